@@ -1,0 +1,39 @@
+//! # piggyback-proto
+//!
+//! The one schema set of piggyback, used by the bus, the recorder and the fleet:
+//!
+//! * [`pb`] — the `piggyback.v1` protobuf messages (prost, compiled at build time by protox, no
+//!   system `protoc`), and [`FILE_DESCRIPTOR_SET`], the schema every MCAP channel carries;
+//! * [`shm`] — the fixed-size `#[repr(C)]` structs that travel over shared memory;
+//! * [`names`] — every bus service, MCAP topic and zenoh key expression, named once;
+//! * [`recording`] — MCAP writing (chunked, indexed, crash-tolerant) and bounded reading.
+//!
+//! ```
+//! use piggyback_proto::pb;
+//! use prost::Message;
+//! let s = pb::ImuSample { t_ns: 1, seq: 0, acc: Some(pb::Vector3 { x: 0.0, y: 0.0, z: 9.81 }), gyr: None };
+//! let back = pb::ImuSample::decode(s.encode_to_vec().as_slice()).unwrap();
+//! assert_eq!(back, s);
+//! ```
+
+pub mod names;
+pub mod recording;
+pub mod shm;
+
+/// The `piggyback.v1` protobuf messages.
+#[allow(clippy::all, missing_docs)]
+pub mod pb {
+    include!(concat!(env!("OUT_DIR"), "/piggyback.v1.rs"));
+}
+
+/// The encoded `google.protobuf.FileDescriptorSet` of all `piggyback.v1` schemas.
+pub const FILE_DESCRIPTOR_SET: &[u8] =
+    include_bytes!(concat!(env!("OUT_DIR"), "/piggyback_v1.fds"));
+
+/// Version of the recorded format; written into every recording's `piggyback` metadata.
+pub const RECORDING_FORMAT_VERSION: &str = "1";
+
+/// Fully-qualified protobuf name of a message type, e.g. `piggyback.v1.ImuSample`.
+pub fn full_name<M: prost::Name>() -> String {
+    M::full_name()
+}

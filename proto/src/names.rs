@@ -1,0 +1,235 @@
+//! Every name that crosses a process boundary, in one place: iceoryx2 bus services, MCAP topics
+//! and zenoh key expressions. Nothing else in the workspace spells these strings.
+
+/// iceoryx2 service of raw IMU samples ([`crate::shm::ImuSample`]).
+pub const BUS_IMU: &str = "piggyback/imu";
+/// iceoryx2 service of camera frames (`[u8]` JPEG behind a [`crate::shm::FrameHeader`]).
+pub const BUS_FRAME: &str = "piggyback/camera/frame";
+/// iceoryx2 service on which every stage publishes its [`crate::pb::StageStatus`].
+pub const BUS_HEALTH: &str = "piggyback/health";
+/// Suffix of the event service that wakes the subscribers of a publish-subscribe service.
+pub const BUS_WAKE_SUFFIX: &str = "/wake";
+
+/// The event service paired with a publish-subscribe service, used to wake its subscribers.
+pub fn bus_wake(service: &str) -> String {
+    format!("{service}{BUS_WAKE_SUFFIX}")
+}
+
+/// One logical data stream: its bus service, MCAP topic, fleet topic and protobuf type.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Stream {
+    /// Short name, used in config and logs.
+    pub name: &'static str,
+    /// iceoryx2 service name (stage outputs carry protobuf bytes behind an `OutputHeader`).
+    pub bus: &'static str,
+    /// MCAP topic.
+    pub mcap: &'static str,
+    /// Last chunk of the zenoh key `piggyback/<store>/<robot>/<topic>`, if published to the fleet.
+    pub fleet: Option<&'static str>,
+    /// Fully-qualified protobuf message name.
+    pub schema: &'static str,
+}
+
+macro_rules! stream {
+    ($id:ident, $name:literal, $bus:literal, $mcap:literal, $fleet:expr, $schema:literal) => {
+        #[doc = concat!("`", $name, "`: MCAP `", $mcap, "`, `", $schema, "`.")]
+        pub const $id: Stream =
+            Stream { name: $name, bus: $bus, mcap: $mcap, fleet: $fleet, schema: $schema };
+    };
+}
+
+// Sources.
+stream!(IMU, "imu", "piggyback/imu", "/imu", None, "piggyback.v1.ImuSample");
+stream!(FRAME, "frame", "piggyback/camera/frame", "/camera/image", None, "piggyback.v1.Frame");
+stream!(
+    CAMERA_INFO,
+    "camera_info",
+    "piggyback/camera/info",
+    "/camera/info",
+    None,
+    "piggyback.v1.CameraInfo"
+);
+stream!(DEPTH, "depth", "piggyback/camera/depth", "/camera/depth", None, "piggyback.v1.DepthImage");
+stream!(
+    PRODUCTS_SEEN,
+    "products_seen",
+    "piggyback/camera/products",
+    "/camera/products",
+    None,
+    "piggyback.v1.VisibleProducts"
+);
+// Stage outputs.
+stream!(
+    VELOCITY,
+    "velocity",
+    "piggyback/out/velocity",
+    "/odometry/velocity",
+    None,
+    "piggyback.v1.Velocity2D"
+);
+stream!(POSE, "pose", "piggyback/out/pose", "/odometry/pose", Some("pose"), "piggyback.v1.Pose2D");
+stream!(
+    CAPTURE,
+    "capture",
+    "piggyback/out/capture",
+    "/capture",
+    Some("capture"),
+    "piggyback.v1.Capture"
+);
+stream!(
+    TRAJECTORY,
+    "trajectory",
+    "piggyback/out/trajectory",
+    "/trajectory",
+    Some("trajectory"),
+    "piggyback.v1.Trajectory"
+);
+stream!(MAP, "map", "piggyback/out/map", "/map", Some("map"), "piggyback.v1.ObjectMap");
+stream!(EVENT, "event", "piggyback/out/event", "/event", Some("event"), "piggyback.v1.RunEvent");
+// Daemon.
+stream!(
+    STATUS,
+    "status",
+    "piggyback/status",
+    "/status",
+    Some("status"),
+    "piggyback.v1.DaemonStatus"
+);
+stream!(LOG, "log", "piggyback/log", "/log", None, "piggyback.v1.LogEntry");
+// Ground truth written by the simulator (never published live).
+stream!(
+    TRUTH_ROBOT_POSE,
+    "truth_robot_pose",
+    "piggyback/truth/robot_pose",
+    "/truth/robot_pose",
+    None,
+    "piggyback.v1.Pose2D"
+);
+stream!(
+    TRUTH_PHONE_POSE,
+    "truth_phone_pose",
+    "piggyback/truth/phone_pose",
+    "/truth/phone_pose",
+    None,
+    "piggyback.v1.Pose3D"
+);
+stream!(
+    TRUTH_DOCK,
+    "truth_dock",
+    "piggyback/truth/dock",
+    "/truth/dock",
+    None,
+    "piggyback.v1.Pose2D"
+);
+stream!(
+    TRUTH_PRODUCTS,
+    "truth_products",
+    "piggyback/truth/products",
+    "/truth/products",
+    None,
+    "piggyback.v1.ProductList"
+);
+
+/// Stage outputs: what the recorder records from the bus and the bridge sends to the fleet.
+pub const STAGE_OUTPUTS: &[Stream] = &[VELOCITY, POSE, CAPTURE, TRAJECTORY, MAP, EVENT];
+
+/// Every stream, for look-ups by MCAP topic or name.
+pub const ALL: &[Stream] = &[
+    IMU,
+    FRAME,
+    CAMERA_INFO,
+    DEPTH,
+    PRODUCTS_SEEN,
+    VELOCITY,
+    POSE,
+    CAPTURE,
+    TRAJECTORY,
+    MAP,
+    EVENT,
+    STATUS,
+    LOG,
+    TRUTH_ROBOT_POSE,
+    TRUTH_PHONE_POSE,
+    TRUTH_DOCK,
+    TRUTH_PRODUCTS,
+];
+
+/// The stream recorded on an MCAP topic.
+pub fn by_mcap_topic(topic: &str) -> Option<&'static Stream> {
+    ALL.iter().find(|s| s.mcap == topic)
+}
+
+/// The stream of a short name.
+pub fn by_name(name: &str) -> Option<&'static Stream> {
+    ALL.iter().find(|s| s.name == name)
+}
+
+/// Foxglove well-known mirrors, written beside our own messages so Foxglove shows a 3D view.
+pub mod foxglove {
+    /// `foxglove.PoseInFrame` of the online odometry estimate.
+    pub const POSE: &str = "/foxglove/pose";
+    /// `foxglove.FrameTransform` world → base_link.
+    pub const TF: &str = "/tf";
+    /// `foxglove.PoseInFrame` of the simulator's ground truth.
+    pub const TRUTH_POSE: &str = "/foxglove/truth_pose";
+}
+
+/// Root of every fleet key.
+pub const FLEET_ROOT: &str = "piggyback";
+
+/// The fleet key format `piggyback/${store}/${robot}/${topic}` (zenoh `kedefine!` syntax).
+pub const FLEET_KEY_FORMAT: &str = "piggyback/${store:*}/${robot:*}/${topic:*}";
+
+/// Why a fleet key could not be built.
+#[derive(Debug, thiserror::Error, PartialEq, Eq)]
+#[error("invalid {what} {value:?} for a fleet key: {why} (use letters, digits, '-', '_' or '.')")]
+pub struct KeyError {
+    pub what: &'static str,
+    pub value: String,
+    pub why: &'static str,
+}
+
+/// Checks one chunk of a fleet key (store, robot or topic): non-empty, no `/`, no wildcards.
+pub fn check_key_chunk(what: &'static str, value: &str) -> Result<(), KeyError> {
+    let err = |why| Err(KeyError { what, value: value.to_string(), why });
+    if value.is_empty() {
+        return err("it is empty");
+    }
+    if !value.chars().all(|c| c.is_ascii_alphanumeric() || matches!(c, '-' | '_' | '.')) {
+        return err("it holds a character other than [A-Za-z0-9._-]");
+    }
+    Ok(())
+}
+
+/// `piggyback/<store>/<robot>/<topic>`.
+pub fn fleet_key(store: &str, robot: &str, topic: &str) -> Result<String, KeyError> {
+    check_key_chunk("store", store)?;
+    check_key_chunk("robot", robot)?;
+    check_key_chunk("topic", topic)?;
+    Ok(format!("{FLEET_ROOT}/{store}/{robot}/{topic}"))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn names_are_unique() {
+        for (i, a) in ALL.iter().enumerate() {
+            for b in &ALL[i + 1..] {
+                assert_ne!(a.name, b.name);
+                assert_ne!(a.mcap, b.mcap);
+                assert_ne!(a.bus, b.bus, "{} and {}", a.name, b.name);
+                assert_ne!(a.bus, BUS_HEALTH);
+            }
+        }
+    }
+
+    #[test]
+    fn fleet_keys() {
+        assert_eq!(fleet_key("store-12", "r1", "pose").unwrap(), "piggyback/store-12/r1/pose");
+        assert!(fleet_key("a/b", "r1", "pose").is_err());
+        assert!(fleet_key("*", "r1", "pose").is_err());
+        assert!(fleet_key("", "r1", "pose").is_err());
+    }
+}

@@ -1,0 +1,590 @@
+//! MCAP recordings in the project's own schemas.
+//!
+//! **Writing.** Every channel carries protobuf messages with the full `piggyback.v1`
+//! FileDescriptorSet as its schema (Foxglove mirrors carry Foxglove's), so `mcap`, Foxglove and
+//! the PyPI `mcap-protobuf-support` decoder read a recording with no `.proto` at hand. Chunks are
+//! zstd-compressed and indexed. The writer closes a chunk itself — after [`WriterOptions::chunk_bytes`]
+//! of payload or [`WriterOptions::flush_interval`] of wall time, whichever first — and flushes
+//! it to the file at once, so a crash or SIGKILL loses at most the chunk in progress and the file
+//! left behind reads up to the last closed chunk ([`Reader`] stops there with
+//! [`RecordingError::Truncated`]).
+//!
+//! **Reading.** [`Reader`] maps the file and streams it linearly: it needs no summary section
+//! (so it reads crashed recordings), bounds every record by the file's own length (so a
+//! corrupt 2 GiB length field fails instead of allocating), and names the file, the message
+//! index and what is wrong in every error.
+
+use std::borrow::Cow;
+use std::collections::{BTreeMap, HashMap};
+use std::fs::File;
+use std::io::BufWriter;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use mcap::read::Options as ReadOptions;
+
+use crate::FILE_DESCRIPTOR_SET;
+
+/// Errors of recording I/O. Every variant names the file.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum RecordingError {
+    #[error("{path}: cannot {action}: {source}")]
+    Io {
+        path: PathBuf,
+        action: &'static str,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error(
+        "{path}: not an MCAP file or damaged header: {source} (is this a recording made by `piggyback`?)"
+    )]
+    NotMcap {
+        path: PathBuf,
+        #[source]
+        source: mcap::McapError,
+    },
+    #[error(
+        "{path}: recording ends early after {messages} readable messages: {source}; \
+         everything before that point is intact (a crashed or still-running recorder leaves such a file)"
+    )]
+    Truncated {
+        path: PathBuf,
+        messages: u64,
+        #[source]
+        source: mcap::McapError,
+    },
+    #[error("{path}: MCAP write failed: {source}")]
+    Write {
+        path: PathBuf,
+        #[source]
+        source: mcap::McapError,
+    },
+    #[error(
+        "{path}: message {index} on topic {topic:?} has schema {found:?}, expected {expected:?} \
+         (the recording was made with another schema set; re-import it or skip the topic)"
+    )]
+    SchemaMismatch { path: PathBuf, index: u64, topic: String, expected: String, found: String },
+    #[error("{path}: message {index} on topic {topic:?} does not decode as {schema}: {source}")]
+    Decode {
+        path: PathBuf,
+        index: u64,
+        topic: String,
+        schema: String,
+        #[source]
+        source: prost::DecodeError,
+    },
+}
+
+/// Tuning of [`Writer`].
+#[derive(Debug, Clone)]
+pub struct WriterOptions {
+    /// Close and flush the chunk in progress once it holds this many payload bytes.
+    pub chunk_bytes: u64,
+    /// Close and flush the chunk in progress once it is this old (wall time).
+    pub flush_interval: Duration,
+    /// zstd level.
+    pub compression_level: u32,
+}
+
+impl Default for WriterOptions {
+    fn default() -> Self {
+        Self { chunk_bytes: 1 << 20, flush_interval: Duration::from_secs(1), compression_level: 3 }
+    }
+}
+
+/// Writes one MCAP recording.
+pub struct Writer {
+    inner: Option<mcap::Writer<BufWriter<File>>>,
+    path: PathBuf,
+    opts: WriterOptions,
+    channels: HashMap<String, u16>,
+    pending_bytes: u64,
+    chunk_started: Option<Instant>,
+    messages: u64,
+    buf: Vec<u8>,
+}
+
+impl Writer {
+    /// Creates (truncates) `path`.
+    pub fn create(path: impl AsRef<Path>, opts: WriterOptions) -> Result<Self, RecordingError> {
+        let path = path.as_ref().to_path_buf();
+        let file = File::create(&path).map_err(|source| RecordingError::Io {
+            path: path.clone(),
+            action: "create the recording",
+            source,
+        })?;
+        let inner = mcap::WriteOptions::new()
+            .compression(Some(mcap::Compression::Zstd))
+            .compression_level(opts.compression_level)
+            .profile("")
+            .library(concat!("piggyback ", env!("CARGO_PKG_VERSION")))
+            // We close chunks ourselves (see the module docs); this is only an upper bound.
+            .chunk_size(Some(opts.chunk_bytes.saturating_mul(4).max(1 << 16)))
+            .create(BufWriter::with_capacity(1 << 16, file))
+            .map_err(|source| RecordingError::Write { path: path.clone(), source })?;
+        let mut w = Self {
+            inner: Some(inner),
+            path,
+            opts,
+            channels: HashMap::new(),
+            pending_bytes: 0,
+            chunk_started: None,
+            messages: 0,
+            buf: Vec::with_capacity(4096),
+        };
+        let mut meta = BTreeMap::new();
+        meta.insert("format_version".to_string(), crate::RECORDING_FORMAT_VERSION.to_string());
+        meta.insert(
+            "writer".to_string(),
+            concat!("piggyback ", env!("CARGO_PKG_VERSION")).to_string(),
+        );
+        w.write_metadata("piggyback", meta)?;
+        Ok(w)
+    }
+
+    /// The file being written.
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    /// Messages written so far.
+    pub fn messages(&self) -> u64 {
+        self.messages
+    }
+
+    fn inner(&mut self) -> &mut mcap::Writer<BufWriter<File>> {
+        #[allow(clippy::expect_used)]
+        self.inner.as_mut().expect("writer used after finish")
+    }
+
+    fn werr(&self, source: mcap::McapError) -> RecordingError {
+        RecordingError::Write { path: self.path.clone(), source }
+    }
+
+    fn channel(
+        &mut self,
+        topic: &str,
+        schema_name: &str,
+        schema_data: &[u8],
+    ) -> Result<u16, RecordingError> {
+        if let Some(id) = self.channels.get(topic) {
+            return Ok(*id);
+        }
+        // One schema record per message type, each carrying the whole descriptor set.
+        let schema_id = self
+            .inner()
+            .add_schema(schema_name, "protobuf", schema_data)
+            .map_err(|e| self.werr(e))?;
+        let id = self
+            .inner()
+            .add_channel(schema_id, topic, "protobuf", &BTreeMap::new())
+            .map_err(|e| self.werr(e))?;
+        self.channels.insert(topic.to_string(), id);
+        Ok(id)
+    }
+
+    /// Writes already-encoded protobuf bytes of `schema_name` (a `piggyback.v1` type) on `topic`.
+    pub fn write_encoded(
+        &mut self,
+        topic: &str,
+        schema_name: &str,
+        t_ns: u64,
+        sequence: u32,
+        data: &[u8],
+    ) -> Result<(), RecordingError> {
+        let channel_id = self.channel(topic, schema_name, FILE_DESCRIPTOR_SET)?;
+        self.write_raw(channel_id, t_ns, sequence, data)
+    }
+
+    fn write_raw(
+        &mut self,
+        channel_id: u16,
+        t_ns: u64,
+        sequence: u32,
+        data: &[u8],
+    ) -> Result<(), RecordingError> {
+        let header = mcap::records::MessageHeader {
+            channel_id,
+            sequence,
+            log_time: t_ns,
+            publish_time: t_ns,
+        };
+        self.inner().write_to_known_channel(&header, data).map_err(|e| self.werr(e))?;
+        self.messages += 1;
+        self.pending_bytes += data.len() as u64;
+        let started = *self.chunk_started.get_or_insert_with(Instant::now);
+        if self.pending_bytes >= self.opts.chunk_bytes
+            || started.elapsed() >= self.opts.flush_interval
+        {
+            self.flush()?;
+        }
+        Ok(())
+    }
+
+    /// Writes a `piggyback.v1` message on `topic`.
+    pub fn write<M: prost::Message + prost::Name>(
+        &mut self,
+        topic: &str,
+        t_ns: u64,
+        msg: &M,
+    ) -> Result<(), RecordingError> {
+        let mut buf = std::mem::take(&mut self.buf);
+        buf.clear();
+        msg.encode(&mut buf)
+            .map_err(|e| self.werr(mcap::McapError::Io(std::io::Error::other(e))))?;
+        let r = self.write_encoded(topic, &M::full_name(), t_ns, 0, &buf);
+        self.buf = buf;
+        r
+    }
+
+    /// Writes a Foxglove well-known message (its own schema) on `topic`.
+    pub fn write_foxglove<M: foxglove::Encode>(
+        &mut self,
+        topic: &str,
+        t_ns: u64,
+        msg: &M,
+    ) -> Result<(), RecordingError> {
+        let channel_id = match self.channels.get(topic) {
+            Some(id) => *id,
+            None => {
+                let schema = M::get_schema()
+                    .unwrap_or_else(|| foxglove::Schema::new("", "", Vec::<u8>::new()));
+                let encoding = M::get_message_encoding();
+                let sid = self
+                    .inner()
+                    .add_schema(&schema.name, &schema.encoding, &schema.data)
+                    .map_err(|e| self.werr(e))?;
+                let id = self
+                    .inner()
+                    .add_channel(sid, topic, &encoding, &BTreeMap::new())
+                    .map_err(|e| self.werr(e))?;
+                self.channels.insert(topic.to_string(), id);
+                id
+            }
+        };
+        let mut buf = std::mem::take(&mut self.buf);
+        buf.clear();
+        msg.encode(&mut buf)
+            .map_err(|e| self.werr(mcap::McapError::Io(std::io::Error::other(e.to_string()))))?;
+        let r = self.write_raw(channel_id, t_ns, 0, &buf);
+        self.buf = buf;
+        r
+    }
+
+    /// Writes a metadata record (e.g. the simulator's drawn parameters).
+    pub fn write_metadata(
+        &mut self,
+        name: &str,
+        metadata: BTreeMap<String, String>,
+    ) -> Result<(), RecordingError> {
+        let m = mcap::records::Metadata { name: name.to_string(), metadata };
+        self.inner().write_metadata(&m).map_err(|e| self.werr(e))
+    }
+
+    /// Closes the chunk in progress and flushes it to the file.
+    pub fn flush(&mut self) -> Result<(), RecordingError> {
+        self.inner().flush().map_err(|e| self.werr(e))?;
+        self.pending_bytes = 0;
+        self.chunk_started = None;
+        Ok(())
+    }
+
+    /// Writes the summary and index and closes the file.
+    pub fn finish(mut self) -> Result<u64, RecordingError> {
+        self.finish_mut()
+    }
+
+    fn finish_mut(&mut self) -> Result<u64, RecordingError> {
+        if let Some(mut inner) = self.inner.take() {
+            inner.finish().map_err(|e| self.werr(e))?;
+            let mut file = inner.into_inner();
+            std::io::Write::flush(&mut file).map_err(|source| RecordingError::Io {
+                path: self.path.clone(),
+                action: "flush the recording",
+                source,
+            })?;
+        }
+        Ok(self.messages)
+    }
+}
+
+impl Drop for Writer {
+    fn drop(&mut self) {
+        if self.inner.is_some()
+            && let Err(e) = self.finish_mut()
+        {
+            tracing::error!(error = %e, "closing the recording on drop failed");
+        }
+    }
+}
+
+/// One message read back from a recording.
+#[derive(Debug, Clone)]
+pub struct RecordedMessage {
+    /// 0-based index of the message in the file.
+    pub index: u64,
+    pub topic: Arc<str>,
+    /// Schema name, e.g. `piggyback.v1.ImuSample`; empty when the channel has none.
+    pub schema: Arc<str>,
+    pub encoding: Arc<str>,
+    pub log_time_ns: u64,
+    pub sequence: u32,
+    pub data: Vec<u8>,
+}
+
+/// Reads a recording, tolerating a missing summary (crashed writer).
+pub struct Reader {
+    path: PathBuf,
+    map: memmap2::Mmap,
+}
+
+impl Reader {
+    /// Opens and maps `path`, checking the leading magic.
+    pub fn open(path: impl AsRef<Path>) -> Result<Self, RecordingError> {
+        let path = path.as_ref().to_path_buf();
+        let file = File::open(&path).map_err(|source| RecordingError::Io {
+            path: path.clone(),
+            action: "open the recording",
+            source,
+        })?;
+        // SAFETY: the map is read-only; a recording being truncated under us by another process
+        // would be a misuse we do not defend against (same contract as every mmap reader).
+        #[allow(unsafe_code)]
+        let map = unsafe { memmap2::Mmap::map(&file) }.map_err(|source| RecordingError::Io {
+            path: path.clone(),
+            action: "map the recording",
+            source,
+        })?;
+        if !map.starts_with(mcap::MAGIC) {
+            return Err(RecordingError::NotMcap { path, source: mcap::McapError::BadMagic });
+        }
+        Ok(Self { path, map })
+    }
+
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    /// File size in bytes.
+    pub fn len(&self) -> usize {
+        self.map.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.map.is_empty()
+    }
+
+    /// True when the file ends with a footer and magic (the writer finished cleanly).
+    pub fn is_complete(&self) -> bool {
+        self.map.ends_with(mcap::MAGIC) && mcap::read::footer(&self.map).is_ok()
+    }
+
+    /// Every message in file order. After an error the iterator ends.
+    pub fn messages(&self) -> Result<Messages<'_>, RecordingError> {
+        let stream =
+            mcap::MessageStream::new_with_options(&self.map, ReadOptions::IgnoreEndMagic.into())
+                .map_err(|source| RecordingError::NotMcap { path: self.path.clone(), source })?;
+        Ok(Messages { path: &self.path, stream, index: 0, done: false, names: HashMap::new() })
+    }
+
+    /// The metadata records (name → key → value), read linearly so a crashed file works too.
+    pub fn metadata(&self) -> Result<BTreeMap<String, BTreeMap<String, String>>, RecordingError> {
+        let reader = mcap::read::LinearReader::new_with_options(
+            &self.map,
+            ReadOptions::IgnoreEndMagic.into(),
+        )
+        .map_err(|source| RecordingError::NotMcap { path: self.path.clone(), source })?;
+        let mut out = BTreeMap::new();
+        for rec in reader {
+            match rec {
+                Ok(mcap::records::Record::Metadata(m)) => {
+                    out.insert(m.name, m.metadata);
+                }
+                Ok(_) => {}
+                // Metadata before the damage is still good.
+                Err(_) => break,
+            }
+        }
+        Ok(out)
+    }
+}
+
+/// Iterator over a recording's messages; see [`Reader::messages`].
+pub struct Messages<'a> {
+    path: &'a Path,
+    stream: mcap::MessageStream<'a>,
+    index: u64,
+    done: bool,
+    names: HashMap<u16, (Arc<str>, Arc<str>, Arc<str>)>,
+}
+
+impl Iterator for Messages<'_> {
+    type Item = Result<RecordedMessage, RecordingError>;
+
+    fn next(&mut self) -> Option<Self::Item> {
+        if self.done {
+            return None;
+        }
+        match self.stream.next()? {
+            Ok(m) => {
+                let (topic, schema, encoding) = self
+                    .names
+                    .entry(m.channel.id)
+                    .or_insert_with(|| {
+                        (
+                            Arc::from(m.channel.topic.as_str()),
+                            Arc::from(m.channel.schema.as_ref().map_or("", |s| s.name.as_str())),
+                            Arc::from(m.channel.message_encoding.as_str()),
+                        )
+                    })
+                    .clone();
+                let msg = RecordedMessage {
+                    index: self.index,
+                    topic,
+                    schema,
+                    encoding,
+                    log_time_ns: m.log_time,
+                    sequence: m.sequence,
+                    data: match m.data {
+                        Cow::Owned(v) => v,
+                        Cow::Borrowed(b) => b.to_vec(),
+                    },
+                };
+                self.index += 1;
+                Some(Ok(msg))
+            }
+            Err(source) => {
+                self.done = true;
+                Some(Err(RecordingError::Truncated {
+                    path: self.path.to_path_buf(),
+                    messages: self.index,
+                    source,
+                }))
+            }
+        }
+    }
+}
+
+impl RecordedMessage {
+    /// Decodes the message as `M`, checking its schema name first.
+    pub fn decode<M: prost::Message + prost::Name + Default>(
+        &self,
+        path: &Path,
+    ) -> Result<M, RecordingError> {
+        let expected = M::full_name();
+        if *self.schema != *expected {
+            return Err(RecordingError::SchemaMismatch {
+                path: path.to_path_buf(),
+                index: self.index,
+                topic: self.topic.to_string(),
+                expected,
+                found: self.schema.to_string(),
+            });
+        }
+        M::decode(self.data.as_slice()).map_err(|source| RecordingError::Decode {
+            path: path.to_path_buf(),
+            index: self.index,
+            topic: self.topic.to_string(),
+            schema: expected,
+            source,
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::pb;
+
+    fn imu(i: u64) -> pb::ImuSample {
+        pb::ImuSample {
+            t_ns: 1_000_000_000 + i * 20_000_000,
+            seq: i,
+            acc: Some(pb::Vector3 { x: 0.1, y: 0.2, z: 9.81 }),
+            gyr: Some(pb::Vector3 { x: 0.0, y: 0.0, z: i as f64 * 1e-3 }),
+        }
+    }
+
+    #[test]
+    fn round_trip() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("a.mcap");
+        let mut w = Writer::create(&p, WriterOptions::default()).unwrap();
+        for i in 0..1000 {
+            w.write(crate::names::IMU.mcap, imu(i).t_ns, &imu(i)).unwrap();
+        }
+        assert_eq!(w.finish().unwrap(), 1000);
+        let r = Reader::open(&p).unwrap();
+        assert!(r.is_complete());
+        let msgs: Vec<_> = r.messages().unwrap().collect::<Result<_, _>>().unwrap();
+        assert_eq!(msgs.len(), 1000);
+        for (i, m) in msgs.iter().enumerate() {
+            assert_eq!(m.decode::<pb::ImuSample>(r.path()).unwrap(), imu(i as u64));
+        }
+        let meta = r.metadata().unwrap();
+        assert_eq!(meta["piggyback"]["format_version"], crate::RECORDING_FORMAT_VERSION);
+        let err = msgs[0].decode::<pb::Frame>(r.path()).unwrap_err();
+        assert!(err.to_string().contains("piggyback.v1.ImuSample"), "{err}");
+    }
+
+    #[test]
+    fn truncated_mid_chunk_reads_up_to_last_chunk() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("a.mcap");
+        let opts = WriterOptions { chunk_bytes: 2000, ..Default::default() };
+        let mut w = Writer::create(&p, opts).unwrap();
+        for i in 0..2000 {
+            w.write("/imu", imu(i).t_ns, &imu(i)).unwrap();
+        }
+        w.finish().unwrap();
+        let full = std::fs::read(&p).unwrap();
+        // Cut inside the data section, well before the summary.
+        let cut = full.len() / 2;
+        std::fs::write(&p, &full[..cut]).unwrap();
+        let r = Reader::open(&p).unwrap();
+        assert!(!r.is_complete());
+        let mut ok = 0;
+        let mut err = None;
+        for m in r.messages().unwrap() {
+            match m {
+                Ok(m) => {
+                    assert_eq!(m.decode::<pb::ImuSample>(r.path()).unwrap(), imu(ok));
+                    ok += 1;
+                }
+                Err(e) => err = Some(e),
+            }
+        }
+        assert!(ok > 500 && ok < 2000, "read {ok}");
+        let err = err.expect("truncation reported");
+        assert!(matches!(err, RecordingError::Truncated { messages, .. } if messages == ok));
+        assert!(err.to_string().contains("a.mcap"), "{err}");
+    }
+
+    #[test]
+    fn huge_declared_record_length_fails_without_allocating() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("a.mcap");
+        let mut w = Writer::create(&p, WriterOptions::default()).unwrap();
+        w.write("/imu", 1, &imu(0)).unwrap();
+        w.finish().unwrap();
+        let mut bytes = std::fs::read(&p).unwrap();
+        // The first record after the 8 magic bytes is the header: opcode, then u64 length.
+        bytes[9..17].copy_from_slice(&(2u64 << 30).to_le_bytes());
+        std::fs::write(&p, &bytes).unwrap();
+        let r = Reader::open(&p).unwrap();
+        let first = r.messages().unwrap().next().expect("an error, not silence");
+        let err = first.unwrap_err();
+        assert!(err.to_string().contains("a.mcap"), "{err}");
+    }
+
+    #[test]
+    fn not_mcap() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("x.mcap");
+        std::fs::write(&p, b"t,ax,ay,az\n").unwrap();
+        let err = Reader::open(&p).err().unwrap();
+        assert!(err.to_string().contains("not an MCAP"), "{err}");
+    }
+}
