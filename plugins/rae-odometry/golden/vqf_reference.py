@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import argparse
 import glob
+import importlib.metadata
 import json
 import os
 import struct
@@ -260,8 +261,8 @@ def cmd_fixtures(args: argparse.Namespace) -> int:
     cases.append(("synth_fast_turns_custom", "synth_fast_turns inputs, non-default motion-bias parameters", 50.0, gyr,
                   acc, CUSTOM_MOTION_PARAMS))
 
-    manifest = {"format_version": FORMAT_VERSION, "generator": f"vqf=={vqf.__version__}"
-                if hasattr(vqf, "__version__") else "vqf", "cases": []}
+    manifest = {"format_version": FORMAT_VERSION, "generator": f"vqf=={importlib.metadata.version('vqf')}",
+                "cases": []}
     for name, source, rate, gyr, acc, params in cases:
         ref = run_reference(1.0 / rate, gyr, acc, params)
         fname = f"{name}.bin"
