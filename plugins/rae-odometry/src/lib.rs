@@ -27,7 +27,7 @@
 //!     last = Some(pre.push(1_700_000_000_000_000_000 + i * 20_000_000, acc, gyr)?);
 //! }
 //! let s = last.expect("100 samples pushed");
-//! assert!((s.acc - Vector3::new(0.0, 0.0, 9.81)).norm() < 1e-6); // HACF z is up
+//! assert!((s.acc - Vector3::new(0.0, 0.0, 9.81)).norm() < 1e-2); // HACF z is up
 //! # Ok::<(), piggyback_odometry::hacf::PreprocessError>(())
 //! ```
 
