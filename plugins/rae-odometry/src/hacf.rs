@@ -208,8 +208,8 @@ impl HacfTransform {
         (q * acc, q * gyr, q)
     }
 
-    /// Batch form of [`apply`](Self::apply) over equally long slices (shortest length wins is
-    /// not allowed: a length mismatch is an error).
+    /// Batch form of [`apply`](Self::apply) over slices of equal length (a length mismatch is
+    /// an error and nothing is applied); returns `(acc, gyr)` per sample.
     pub fn apply_batch(
         &mut self,
         quats: &[UnitQuaternion<f64>],
