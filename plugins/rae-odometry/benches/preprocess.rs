@@ -22,7 +22,11 @@ fn inputs() -> (Vec<Vector3<f64>>, Vec<Vector3<f64>>) {
     let acc = (0..N)
         .map(|i| {
             let t = i as f64 * dt;
-            Vector3::new(0.3 * (1.1 * t).sin(), 9.79 + 0.05 * (7.0 * t).sin(), 0.2 * (0.7 * t).cos())
+            Vector3::new(
+                0.3 * (1.1 * t).sin(),
+                9.79 + 0.05 * (7.0 * t).sin(),
+                0.2 * (0.7 * t).cos(),
+            )
         })
         .collect();
     let gyr = (0..N)
@@ -51,7 +55,8 @@ fn main() {
         let mut f = OrientationFilter::new(VqfParams::default()).expect("default config");
         f.update_batch(&acc, &gyr).expect("finite").iter().map(|o| o.quat).collect()
     };
-    let t_ns: Vec<u64> = (0..N as u64).map(|i| 1_700_000_000_000_000_000 + i * 20_000_000).collect();
+    let t_ns: Vec<u64> =
+        (0..N as u64).map(|i| 1_700_000_000_000_000_000 + i * 20_000_000).collect();
 
     let mut rows: Vec<(&str, f64)> = Vec::new();
     rows.push((
@@ -95,6 +100,12 @@ fn main() {
     println!("\npreprocessing throughput, one core, {N} samples, best of {REPEATS}");
     println!("{:<36} {:>10} {:>14} {:>12}", "step", "time [s]", "samples/s", "ns/sample");
     for (name, secs) in rows {
-        println!("{:<36} {:>10.3} {:>14.3e} {:>12.1}", name, secs, N as f64 / secs, secs * 1e9 / N as f64);
+        println!(
+            "{:<36} {:>10.3} {:>14.3e} {:>12.1}",
+            name,
+            secs,
+            N as f64 / secs,
+            secs * 1e9 / N as f64
+        );
     }
 }

@@ -162,7 +162,11 @@ impl HacfTransform {
     }
 
     /// A transform with a known initial heading `ψ0` (rad), e.g. to continue a run.
-    pub fn with_heading(config: HacfConfig, psi0: f64, axis: PhoneAxis) -> Result<Self, HacfConfigError> {
+    pub fn with_heading(
+        config: HacfConfig,
+        psi0: f64,
+        axis: PhoneAxis,
+    ) -> Result<Self, HacfConfigError> {
         config.validate()?;
         Ok(Self { config, fixed: Some((yaw_removal(psi0), psi0, axis)) })
     }
@@ -215,7 +219,7 @@ impl HacfTransform {
         quats: &[UnitQuaternion<f64>],
         acc: &[Vector3<f64>],
         gyr: &[Vector3<f64>],
-    ) -> Result<Vec<(Vector3<f64>, Vector3<f64>)>, PreprocessError> {
+    ) -> Result<Vec<AccGyr>, PreprocessError> {
         if quats.len() != acc.len() || acc.len() != gyr.len() {
             return Err(PreprocessError::LengthMismatch {
                 t_ns: quats.len(),
@@ -234,6 +238,9 @@ impl HacfTransform {
             .collect())
     }
 }
+
+/// An `(acc, gyr)` pair in the HACF.
+pub type AccGyr = (Vector3<f64>, Vector3<f64>);
 
 fn yaw_removal(psi0: f64) -> UnitQuaternion<f64> {
     UnitQuaternion::from_axis_angle(&Vector3::z_axis(), -psi0)
@@ -287,7 +294,9 @@ pub enum PreprocessError {
         source: OrientationError,
     },
     /// Timestamps must increase strictly. The sample was rejected, state unchanged.
-    #[error("sample at t_ns {t_ns} is not after the previous sample at t_ns {previous_t_ns}: rejected")]
+    #[error(
+        "sample at t_ns {t_ns} is not after the previous sample at t_ns {previous_t_ns}: rejected"
+    )]
     NotIncreasing {
         /// Timestamp of the rejected sample.
         t_ns: u64,
@@ -454,7 +463,10 @@ mod tests {
             ("flat face down", rot(Vector3::x(), 180.0)),
             ("portrait upright, camera +x", rot(Vector3::z(), -90.0) * rot(Vector3::x(), 90.0)),
             ("portrait upside down", rot(Vector3::z(), 40.0) * rot(Vector3::x(), -90.0)),
-            ("landscape", rot(Vector3::z(), 120.0) * rot(Vector3::x(), 90.0) * rot(Vector3::z(), 90.0)),
+            (
+                "landscape",
+                rot(Vector3::z(), 120.0) * rot(Vector3::x(), 90.0) * rot(Vector3::z(), 90.0),
+            ),
             ("camera forward tilted 25° down", rot(Vector3::x(), 65.0)),
             ("nearly flat", rot(Vector3::new(1.0, 1.0, 0.0), 10.0)),
             ("axis exactly at threshold", rot(Vector3::x(), 30.0)),
@@ -554,10 +566,10 @@ mod tests {
     fn batch_equals_streaming() {
         let n = 300;
         let t: Vec<u64> = (0..n).map(|i| 5_000 + i as u64 * 20_000_000).collect();
-        let acc: Vec<_> = (0..n)
-            .map(|i| Vector3::new(0.5 * (i as f64 * 0.1).sin(), 9.7, 0.3))
-            .collect();
-        let gyr: Vec<_> = (0..n).map(|i| Vector3::new(0.0, 0.8 * (i as f64 * 0.05).cos(), 0.02)).collect();
+        let acc: Vec<_> =
+            (0..n).map(|i| Vector3::new(0.5 * (i as f64 * 0.1).sin(), 9.7, 0.3)).collect();
+        let gyr: Vec<_> =
+            (0..n).map(|i| Vector3::new(0.0, 0.8 * (i as f64 * 0.05).cos(), 0.02)).collect();
         let mut a = Preprocessor::new(PreprocessConfig::default()).expect("config");
         let mut b = Preprocessor::new(PreprocessConfig::default()).expect("config");
         let batch = a.process_batch(&t, &acc, &gyr).expect("batch");

@@ -34,5 +34,5 @@
 pub mod hacf;
 pub mod orientation;
 
-pub use hacf::{HacfSample, Preprocessor, PreprocessConfig};
+pub use hacf::{HacfSample, PreprocessConfig, Preprocessor};
 pub use orientation::{OrientationFilter, OrientationOutput, VqfParams};

@@ -117,7 +117,9 @@ fn score(imu: &[UnitQuaternion<f64>], opt: &[[f64; 4]], movement: &[bool]) -> (f
     let (s, c) = head.iter().fold((0.0, 0.0), |(s, c), h| (s + h.sin(), c + h.cos()));
     let offset = s.atan2(c);
     let wrap = |a: f64| (a.sin()).atan2(a.cos());
-    let rms = |v: &mut dyn Iterator<Item = f64>| (v.map(|x| x * x).sum::<f64>() / n as f64).sqrt().to_degrees();
+    let rms = |v: &mut dyn Iterator<Item = f64>| {
+        (v.map(|x| x * x).sum::<f64>() / n as f64).sqrt().to_degrees()
+    };
     (rms(&mut incl.iter().copied()), rms(&mut head.iter().map(|h| wrap(h - offset))), n)
 }
 
@@ -143,14 +145,20 @@ fn scoring_definition() {
 fn broad_rmse_matches_reference() {
     let shared = env_path("PIGGYBACK_SHARED_DATA", workspace_dir().join("../shared/data"));
     let broad_dir = shared.join("broad");
-    let cache = env_path("PIGGYBACK_BROAD_CACHE", workspace_dir().join("target/piggyback-broad-cache"));
+    let cache =
+        env_path("PIGGYBACK_BROAD_CACHE", workspace_dir().join("target/piggyback-broad-cache"));
     let mut hdf5: Vec<String> = match std::fs::read_dir(&broad_dir) {
         Ok(rd) => rd
             .filter_map(|e| e.ok())
-            .filter_map(|e| e.file_name().to_str().and_then(|n| n.strip_suffix(".hdf5")).map(str::to_owned))
+            .filter_map(|e| {
+                e.file_name().to_str().and_then(|n| n.strip_suffix(".hdf5")).map(str::to_owned)
+            })
             .collect(),
         Err(e) => {
-            missing(&format!("BROAD folder {} unreadable ({e}); set PIGGYBACK_SHARED_DATA", broad_dir.display()));
+            missing(&format!(
+                "BROAD folder {} unreadable ({e}); set PIGGYBACK_SHARED_DATA",
+                broad_dir.display()
+            ));
             return;
         }
     };
@@ -172,7 +180,8 @@ fn broad_rmse_matches_reference() {
             return;
         }
     };
-    let summary: Summary = serde_json::from_str(&text).unwrap_or_else(|e| panic!("{}: {e}", summary_path.display()));
+    let summary: Summary =
+        serde_json::from_str(&text).unwrap_or_else(|e| panic!("{}: {e}", summary_path.display()));
     assert_eq!(summary.format_version, 1, "{}: format_version", summary_path.display());
     for name in &hdf5 {
         assert!(
@@ -201,7 +210,10 @@ fn broad_rmse_matches_reference() {
             .collect();
         let (incl, head, n) = score(&quats, &t.opt, &t.movement);
         assert_eq!(n, tr.scored_samples, "{}: scored samples", tr.trial);
-        let (di, dh) = ((incl - tr.reference_inclination_rmse_deg).abs(), (head - tr.reference_heading_rmse_deg).abs());
+        let (di, dh) = (
+            (incl - tr.reference_inclination_rmse_deg).abs(),
+            (head - tr.reference_heading_rmse_deg).abs(),
+        );
         println!(
             "| {} | {n} | {incl:.3} | {:.3} | {head:.3} | {:.3} | {:.1e} |",
             tr.trial,

@@ -75,12 +75,16 @@ fn read_fixture(path: &Path, expected: usize) -> Vec<Sample> {
 #[test]
 fn matches_reference_vqf_sample_by_sample() {
     let dir = fixtures_dir();
-    let text = std::fs::read_to_string(dir.join("manifest.json")).expect("golden/fixtures/manifest.json");
+    let text =
+        std::fs::read_to_string(dir.join("manifest.json")).expect("golden/fixtures/manifest.json");
     let manifest: Manifest = serde_json::from_str(&text).expect("manifest.json");
     assert_eq!(manifest.format_version, 1);
     assert!(manifest.cases.len() >= 5, "fixture cases missing");
     println!("reference: {}", manifest.generator);
-    println!("{:<26} {:>7} {:>14} {:>16} {:>10}", "case", "samples", "max angle [°]", "max bias [rad/s]", "rest diffs");
+    println!(
+        "{:<26} {:>7} {:>14} {:>16} {:>10}",
+        "case", "samples", "max angle [°]", "max bias [rad/s]", "rest diffs"
+    );
     let mut failures = Vec::new();
     for case in &manifest.cases {
         let mut params: VqfParams = serde_json::from_value(case.params.clone())
@@ -125,7 +129,8 @@ fn long_rest_case_really_rests_and_fast_case_really_turns() {
     let text = std::fs::read_to_string(dir.join("manifest.json")).expect("manifest.json");
     let manifest: Manifest = serde_json::from_str(&text).expect("manifest.json");
     let case = |name: &str| {
-        let c = manifest.cases.iter().find(|c| c.name == name).unwrap_or_else(|| panic!("case {name}"));
+        let c =
+            manifest.cases.iter().find(|c| c.name == name).unwrap_or_else(|| panic!("case {name}"));
         read_fixture(&dir.join(&c.file), c.samples)
     };
     let rest = case("synth_long_rest");

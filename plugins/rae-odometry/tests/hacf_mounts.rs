@@ -25,7 +25,8 @@ fn robot_angles(t: f64) -> ([f64; 3], [f64; 3]) {
     let yaw = m * yaw_f;
     let dyaw = dm * yaw_f + m * yaw_df;
     let pitch = m * 0.03 * (2.0 * PI * 1.7 * tm).sin();
-    let dpitch = dm * 0.03 * (2.0 * PI * 1.7 * tm).sin() + m * 0.03 * 2.0 * PI * 1.7 * (2.0 * PI * 1.7 * tm).cos();
+    let dpitch = dm * 0.03 * (2.0 * PI * 1.7 * tm).sin()
+        + m * 0.03 * 2.0 * PI * 1.7 * (2.0 * PI * 1.7 * tm).cos();
     let roll = m * 0.02 * (2.0 * PI * 2.3 * tm + 0.4).sin();
     let droll = dm * 0.02 * (2.0 * PI * 2.3 * tm + 0.4).sin()
         + m * 0.02 * 2.0 * PI * 2.3 * (2.0 * PI * 2.3 * tm + 0.4).cos();
@@ -55,7 +56,8 @@ fn robot_rate_body(t: f64) -> Vector3<f64> {
     let ([_, pitch, roll], [dyaw, dpitch, droll]) = robot_angles(t);
     let rx = Rotation3::from_axis_angle(&Vector3::x_axis(), roll);
     let ry = Rotation3::from_axis_angle(&Vector3::y_axis(), pitch);
-    rx.inverse() * ry.inverse() * Vector3::new(0.0, 0.0, dyaw) + rx.inverse() * Vector3::new(0.0, dpitch, 0.0)
+    rx.inverse() * ry.inverse() * Vector3::new(0.0, 0.0, dyaw)
+        + rx.inverse() * Vector3::new(0.0, dpitch, 0.0)
         + Vector3::new(droll, 0.0, 0.0)
 }
 
@@ -111,7 +113,8 @@ fn run(mount: &Rotation3<f64>) -> Run {
         let t1 = t0 + dt;
         let r_phone = robot_rotation(t1) * mount;
         let acc_phone = r_phone.inverse() * (world_acc(t1) + Vector3::new(0.0, 0.0, G));
-        let s = pre.push(1_000_000_000 + k as u64 * 20_000_000, acc_phone, gyr_phone).expect("finite");
+        let s =
+            pre.push(1_000_000_000 + k as u64 * 20_000_000, acc_phone, gyr_phone).expect("finite");
         acc.push(s.acc);
     }
     Run { acc }
@@ -156,8 +159,9 @@ fn hacf_acceleration_is_the_true_specific_force_up_to_a_constant_yaw() {
     let dt = 1.0 / RATE_HZ;
     let (_, m) = &mounts()[0];
     let r = run(m);
-    let truth: Vec<_> =
-        (0..r.acc.len()).map(|k| world_acc((k + 1) as f64 * dt) + Vector3::new(0.0, 0.0, G)).collect();
+    let truth: Vec<_> = (0..r.acc.len())
+        .map(|k| world_acc((k + 1) as f64 * dt) + Vector3::new(0.0, 0.0, G))
+        .collect();
     let (yaw, max, rms) = best_yaw(&truth, &r.acc);
     println!("vs truth: yaw {:.3}°, max {max:.3} m/s², rms {rms:.3} m/s²", yaw.to_degrees());
     // VQF's inclination lags under sustained acceleration (tau_acc = 3 s): about 0.4° rms here
