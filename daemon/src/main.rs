@@ -1,1 +1,338 @@
-fn main() {}
+//! `piggyback` — the edge daemon and its tools. See the README for the commands and
+//! `docs/exit-codes.md` for what each exit status means.
+
+mod bridge;
+mod config;
+mod daemon;
+mod progress;
+mod recorder;
+mod source;
+mod stages;
+mod status;
+mod supervisor;
+
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+use std::sync::Arc;
+use std::sync::atomic::AtomicBool;
+
+use anyhow::Context;
+use clap::{Args, Parser, Subcommand};
+use piggyback_plugin::runner::{self, Mode, RunnerOptions};
+
+use crate::config::{Config, ConfigError, LogFormat, Rate, SourceKind};
+
+/// Exit statuses (also in docs/exit-codes.md).
+mod exit {
+    pub const OK: u8 = 0;
+    /// A runtime failure (I/O, bus, zenoh, a stage that cannot start).
+    pub const FAILURE: u8 = 1;
+    // 2: command-line usage error (clap).
+    /// The configuration is invalid (`config check`, or any command given a bad config).
+    pub const BAD_CONFIG: u8 = 3;
+    /// An input file was refused (import of a malformed CSV, play of a non-MCAP file).
+    pub const BAD_INPUT: u8 = 4;
+}
+
+#[derive(Parser)]
+#[command(
+    name = "piggyback",
+    version,
+    about = "Neural-inertial store mapping on a robot vacuum: edge daemon and tools"
+)]
+struct Cli {
+    /// Log format on stderr.
+    #[arg(long, global = true, env = "PIGGYBACK_LOG_FORMAT")]
+    log_format: Option<LogFormatArg>,
+    #[command(subcommand)]
+    cmd: Cmd,
+}
+
+#[derive(Clone, Copy, clap::ValueEnum)]
+enum LogFormatArg {
+    Text,
+    Json,
+}
+
+#[derive(Subcommand)]
+enum Cmd {
+    /// Run the daemon: source, stages, recorder and fleet bridge, until the run ends or SIGTERM.
+    Run(RunArgs),
+    /// Play a recording as the live source (the daemon with `source.path` = FILE).
+    Play {
+        /// The recording (.mcap).
+        file: PathBuf,
+        #[command(flatten)]
+        run: RunArgs,
+    },
+    /// Import a CSV IMU log (header t,ax,ay,az,gx,gy,gz; s, m/s², rad/s, phone frame) to MCAP.
+    Import {
+        imu_csv: PathBuf,
+        /// Frame index, header `t,file` (seconds; JPEG paths relative to this CSV).
+        #[arg(long)]
+        frames: Option<PathBuf>,
+        #[arg(short, long)]
+        output: PathBuf,
+        /// IMU gaps longer than this are kept but reported, and recorded on /log.
+        #[arg(long, default_value_t = 1.0)]
+        max_gap_s: f64,
+    },
+    /// Run one configured stage as its own process (the supervisor starts these).
+    Stage {
+        /// The stage's `name` in the config.
+        name: Option<String>,
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// List the built-in stage kinds.
+        #[arg(long)]
+        list: bool,
+    },
+    /// Configuration tools.
+    #[command(subcommand)]
+    Config(ConfigCmd),
+}
+
+#[derive(Subcommand)]
+enum ConfigCmd {
+    /// Check a config file; print every problem with its key path. Exit 3 if any.
+    Check { file: PathBuf },
+    /// Print the built-in defaults as TOML.
+    Defaults,
+}
+
+/// Flags that override the config file (which overrides the built-in defaults).
+#[derive(Args, Clone, Default)]
+struct RunArgs {
+    /// Config file (TOML). Without it, the built-in defaults.
+    #[arg(long, env = "PIGGYBACK_CONFIG")]
+    config: Option<PathBuf>,
+    /// Store id (fleet key chunk).
+    #[arg(long, env = "PIGGYBACK_STORE")]
+    store: Option<String>,
+    /// Robot id (fleet key chunk).
+    #[arg(long, env = "PIGGYBACK_ROBOT")]
+    robot: Option<String>,
+    /// Recording to play as the source.
+    #[arg(long)]
+    source: Option<PathBuf>,
+    /// Playback rate: a factor of real time, or `max`.
+    #[arg(long)]
+    rate: Option<Rate>,
+    /// Write the recording to exactly this file.
+    #[arg(long)]
+    record: Option<PathBuf>,
+    /// Do not record.
+    #[arg(long)]
+    no_record: bool,
+    /// Do not start the fleet bridge.
+    #[arg(long)]
+    no_fleet: bool,
+    /// zenoh endpoint(s) to listen on (replaces fleet.listen).
+    #[arg(long)]
+    listen: Vec<String>,
+    /// iceoryx2 prefix of this daemon's bus (isolates instances).
+    #[arg(long, env = "PIGGYBACK_BUS_PREFIX")]
+    bus_prefix: Option<String>,
+    /// Keep running after the source ends (until SIGTERM).
+    #[arg(long)]
+    stay: bool,
+}
+
+fn init_logging(format: LogFormat) {
+    use tracing_subscriber::EnvFilter;
+    let filter = EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| EnvFilter::new("info,zenoh=warn,zenoh_transport=warn"));
+    let b = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr);
+    let _ = match format {
+        LogFormat::Json => b.json().try_init(),
+        LogFormat::Text => b.try_init(),
+    };
+}
+
+fn load_config(path: Option<&Path>) -> Result<Config, ConfigError> {
+    match path {
+        Some(p) => config::load(p),
+        None => Ok(Config::default()),
+    }
+}
+
+fn apply(mut cfg: Config, a: &RunArgs) -> Config {
+    if let Some(s) = &a.store {
+        cfg.daemon.store = s.clone();
+    }
+    if let Some(r) = &a.robot {
+        cfg.daemon.robot = r.clone();
+    }
+    if let Some(s) = &a.source {
+        cfg.source.kind = SourceKind::Mcap;
+        cfg.source.path = s.clone();
+    }
+    if let Some(r) = a.rate {
+        cfg.source.rate = r;
+    }
+    if let Some(p) = &a.record {
+        cfg.recorder.enabled = true;
+        cfg.recorder.path = Some(p.clone());
+    }
+    if a.no_record {
+        cfg.recorder.enabled = false;
+    }
+    if a.no_fleet {
+        cfg.fleet.enabled = false;
+    }
+    if !a.listen.is_empty() {
+        cfg.fleet.listen = a.listen.clone();
+    }
+    if let Some(p) = &a.bus_prefix {
+        cfg.bus.prefix = p.clone();
+    }
+    if a.stay {
+        cfg.daemon.exit_at_end = false;
+    }
+    cfg
+}
+
+fn cmd_run(cfg: Config) -> anyhow::Result<u8> {
+    let problems = config::validate(&cfg);
+    if !problems.is_empty() {
+        for p in &problems {
+            eprintln!("config: {p}");
+        }
+        return Ok(exit::BAD_CONFIG);
+    }
+    if cfg.source.kind == SourceKind::Mcap && !cfg.source.path.exists() {
+        eprintln!("source.path: {} does not exist", cfg.source.path.display());
+        return Ok(exit::BAD_INPUT);
+    }
+    // The stage processes read the effective config (file + flags) from a private file.
+    let effective =
+        std::env::temp_dir().join(format!("piggyback-{}-config.toml", std::process::id()));
+    std::fs::write(&effective, toml::to_string(&cfg)?)
+        .with_context(|| format!("writing the effective config to {}", effective.display()))?;
+    let r = daemon::run(&cfg, &effective);
+    let _ = std::fs::remove_file(&effective);
+    match r {
+        Ok(_) => Ok(exit::OK),
+        Err(e)
+            if e.chain().any(|c| {
+                c.downcast_ref::<piggyback_proto::recording::RecordingError>().is_some_and(|r| {
+                    matches!(r, piggyback_proto::recording::RecordingError::NotMcap { .. })
+                })
+            }) =>
+        {
+            eprintln!("error: {e:#}");
+            Ok(exit::BAD_INPUT)
+        }
+        Err(e) => Err(e),
+    }
+}
+
+fn cmd_stage(name: Option<String>, config: Option<PathBuf>, list: bool) -> anyhow::Result<u8> {
+    if list {
+        for k in stages::KINDS {
+            println!("{:<20} {}", k.name, k.about);
+        }
+        return Ok(exit::OK);
+    }
+    let name = name.context("give the stage name (or --list)")?;
+    let path = config.context("give --config FILE")?;
+    let cfg = match config::load(&path) {
+        Ok(c) => c,
+        Err(e) => {
+            eprintln!("{e}");
+            return Ok(exit::BAD_CONFIG);
+        }
+    };
+    let section = cfg
+        .stages
+        .iter()
+        .find(|s| s.name == name)
+        .with_context(|| format!("{}: no [[stages]] named {name:?}", path.display()))?;
+    let stage = stages::build(&section.kind, &section.config)
+        .map_err(|e| anyhow::anyhow!("stage {name}: {e}"))?;
+    let stop = Arc::new(AtomicBool::new(false));
+    for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
+        signal_hook::flag::register(sig, stop.clone())?;
+    }
+    let opts = RunnerOptions { heartbeat: cfg.supervisor.heartbeat, mode: Mode::Process };
+    runner::run_stage(&name, stage, &cfg.bus, &opts, stop)
+        .with_context(|| format!("stage {name}"))?;
+    Ok(exit::OK)
+}
+
+fn real_main(cli: Cli) -> anyhow::Result<u8> {
+    let log_format = |file: LogFormat| match cli.log_format {
+        Some(LogFormatArg::Json) => LogFormat::Json,
+        Some(LogFormatArg::Text) => LogFormat::Text,
+        None => file,
+    };
+    match cli.cmd {
+        Cmd::Run(ref a) | Cmd::Play { run: ref a, .. } => {
+            let cfg = match load_config(a.config.as_deref()) {
+                Ok(c) => c,
+                Err(e) => {
+                    init_logging(log_format(LogFormat::Text));
+                    eprintln!("{e}");
+                    return Ok(exit::BAD_CONFIG);
+                }
+            };
+            let mut a = a.clone();
+            if let Cmd::Play { file, .. } = &cli.cmd {
+                a.source = Some(file.clone());
+            }
+            let cfg = apply(cfg, &a);
+            init_logging(log_format(cfg.daemon.log_format));
+            cmd_run(cfg)
+        }
+        Cmd::Import { ref imu_csv, ref frames, ref output, max_gap_s } => {
+            init_logging(log_format(LogFormat::Text));
+            match source::import(imu_csv, frames.as_deref(), output, max_gap_s) {
+                Ok(r) => {
+                    tracing::info!(imu = r.imu, frames = r.frames, gaps = r.gaps.len(), output = %output.display(), "imported");
+                    Ok(exit::OK)
+                }
+                Err(source::ImportError::Recording(e)) => Err(e.into()),
+                Err(e) => {
+                    eprintln!("import refused: {e}");
+                    Ok(exit::BAD_INPUT)
+                }
+            }
+        }
+        Cmd::Stage { ref name, ref config, list } => {
+            init_logging(log_format(LogFormat::Text));
+            cmd_stage(name.clone(), config.clone(), list)
+        }
+        Cmd::Config(ConfigCmd::Check { ref file }) => match config::load(file) {
+            Ok(_) => {
+                println!("{}: ok", file.display());
+                Ok(exit::OK)
+            }
+            Err(ConfigError::Invalid { path, problems }) => {
+                for p in &problems {
+                    println!("{}: {p}", path.display());
+                }
+                Ok(exit::BAD_CONFIG)
+            }
+            Err(e) => {
+                println!("{e}");
+                Ok(exit::BAD_CONFIG)
+            }
+        },
+        Cmd::Config(ConfigCmd::Defaults) => {
+            print!("{}", toml::to_string(&Config::default())?);
+            Ok(exit::OK)
+        }
+    }
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    match real_main(cli) {
+        Ok(code) => ExitCode::from(code),
+        Err(e) => {
+            tracing::error!("{e:#}");
+            eprintln!("error: {e:#}");
+            ExitCode::from(exit::FAILURE)
+        }
+    }
+}

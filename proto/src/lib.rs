@@ -16,6 +16,7 @@
 //! assert_eq!(back, s);
 //! ```
 
+pub mod mirror;
 pub mod names;
 pub mod recording;
 pub mod shm;

@@ -7,13 +7,8 @@ pub const BUS_IMU: &str = "piggyback/imu";
 pub const BUS_FRAME: &str = "piggyback/camera/frame";
 /// iceoryx2 service on which every stage publishes its [`crate::pb::StageStatus`].
 pub const BUS_HEALTH: &str = "piggyback/health";
-/// Suffix of the event service that wakes the subscribers of a publish-subscribe service.
-pub const BUS_WAKE_SUFFIX: &str = "/wake";
-
-/// The event service paired with a publish-subscribe service, used to wake its subscribers.
-pub fn bus_wake(service: &str) -> String {
-    format!("{service}{BUS_WAKE_SUFFIX}")
-}
+/// iceoryx2 event service every publisher notifies after a send; consumers sleep on it.
+pub const BUS_WAKE: &str = "piggyback/wake";
 
 /// One logical data stream: its bus service, MCAP topic, fleet topic and protobuf type.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -87,6 +82,7 @@ stream!(
 stream!(MAP, "map", "piggyback/out/map", "/map", Some("map"), "piggyback.v1.ObjectMap");
 stream!(EVENT, "event", "piggyback/out/event", "/event", Some("event"), "piggyback.v1.RunEvent");
 // Daemon.
+stream!(CONTROL, "control", "piggyback/control", "/control", None, "piggyback.v1.RunEvent");
 stream!(
     STATUS,
     "status",

@@ -1,0 +1,225 @@
+//! The fleet bridge: stage outputs from the bus onto zenoh, and the daemon's queryables.
+//!
+//! Every stage output with a fleet topic is put on `piggyback/<store>/<robot>/<topic>` as
+//! protobuf (`application/protobuf`, the message name as the encoding's schema). Queryables:
+//! * `…/status` — the daemon's health (`DaemonStatus`);
+//! * `…/map` (`?item=NAME` filters by item name) and `…/trajectory` — the latest result;
+//! * `…/schema` — the `piggyback.v1` FileDescriptorSet, so any client can decode the rest.
+//!
+//! The bridge is the only part of piggyback that talks zenoh. Its embedded default is peer
+//! mode listening on `tcp/127.0.0.1:7447` with multicast scouting off: a local client connects
+//! with no router and nothing leaves the machine.
+
+use std::collections::BTreeMap;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+
+use piggyback_plugin::bus::{Bus, BusOptions, OutputSubscriber};
+use piggyback_proto::names::{self, Stream};
+use piggyback_proto::pb;
+use prost::Message;
+use zenoh::Wait;
+use zenoh::bytes::Encoding;
+
+use crate::config::{FleetSection, ZenohMode};
+use crate::status::Board;
+
+/// The zenoh config of `[fleet]`: the native json5 file if given, then our keys on top.
+pub fn zenoh_config(cfg: &FleetSection) -> anyhow::Result<zenoh::Config> {
+    let mut z = match &cfg.zenoh_config {
+        Some(p) => {
+            zenoh::Config::from_file(p).map_err(|e| anyhow::anyhow!("{}: {e}", p.display()))?
+        }
+        None => zenoh::Config::default(),
+    };
+    let mode = match cfg.mode {
+        ZenohMode::Peer => "peer",
+        ZenohMode::Client => "client",
+        ZenohMode::Router => "router",
+    };
+    let set = |z: &mut zenoh::Config, k: &str, v: String| {
+        z.insert_json5(k, &v).map_err(|e| anyhow::anyhow!("fleet: zenoh config {k} = {v}: {e}"))
+    };
+    set(&mut z, "mode", format!("{mode:?}"))?;
+    if !cfg.listen.is_empty() {
+        set(&mut z, "listen/endpoints", serde_json::to_string(&cfg.listen)?)?;
+    }
+    if !cfg.connect.is_empty() {
+        set(&mut z, "connect/endpoints", serde_json::to_string(&cfg.connect)?)?;
+    }
+    set(&mut z, "scouting/multicast/enabled", cfg.multicast_scouting.to_string())?;
+    Ok(z)
+}
+
+fn encoding(schema: &str) -> Encoding {
+    Encoding::APPLICATION_PROTOBUF.with_schema(schema)
+}
+
+fn lock(l: &Mutex<Latest>) -> std::sync::MutexGuard<'_, Latest> {
+    match l.lock() {
+        Ok(g) => g,
+        Err(p) => p.into_inner(),
+    }
+}
+
+/// Latest results kept for the queryables.
+#[derive(Default)]
+struct Latest {
+    map: Option<pb::ObjectMap>,
+    trajectory: Option<Vec<u8>>,
+}
+
+pub struct Bridge {
+    bus: Bus,
+    subs: Vec<(&'static Stream, OutputSubscriber)>,
+    session: zenoh::Session,
+    store: String,
+    robot: String,
+}
+
+impl Bridge {
+    pub fn new(
+        cfg: &FleetSection,
+        store: &str,
+        robot: &str,
+        bus_opts: &BusOptions,
+    ) -> anyhow::Result<Self> {
+        let bus = Bus::open("bridge", bus_opts)?;
+        let subs = names::STAGE_OUTPUTS
+            .iter()
+            .filter(|s| s.fleet.is_some())
+            .map(|s| Ok((s, bus.stream_subscriber(s)?)))
+            .collect::<anyhow::Result<_>>()?;
+        let session = zenoh::open(zenoh_config(cfg)?).wait().map_err(|e| {
+            anyhow::anyhow!("fleet: cannot open the zenoh session on {:?}: {e}", cfg.listen)
+        })?;
+        tracing::info!(listen = ?cfg.listen, connect = ?cfg.connect, mode = ?cfg.mode, "fleet bridge up");
+        Ok(Self { bus, subs, session, store: store.into(), robot: robot.into() })
+    }
+
+    fn key(&self, topic: &str) -> anyhow::Result<String> {
+        Ok(names::fleet_key(&self.store, &self.robot, topic)?)
+    }
+
+    /// Bridges until `stop` is set and the queues are empty.
+    pub fn run(mut self, board: Arc<Board>, stop: Arc<AtomicBool>) -> anyhow::Result<()> {
+        let latest = Arc::new(Mutex::new(Latest::default()));
+        // Queryables live as long as these handles.
+        let b = board.clone();
+        let status_key = self.key("status")?;
+        let _status = self
+            .session
+            .declare_queryable(&status_key)
+            .callback(move |q| {
+                let st = b.snapshot();
+                let key = q.key_expr().clone();
+                if let Err(e) =
+                    q.reply(key, st.encode_to_vec()).encoding(encoding(names::STATUS.schema)).wait()
+                {
+                    tracing::warn!(error = %e, "status reply failed");
+                }
+            })
+            .wait()
+            .map_err(|e| anyhow::anyhow!("fleet: cannot declare {status_key}: {e}"))?;
+        let schema_key = self.key("schema")?;
+        let _schema = self
+            .session
+            .declare_queryable(&schema_key)
+            .callback(|q| {
+                let key = q.key_expr().clone();
+                let enc =
+                    Encoding::APPLICATION_PROTOBUF.with_schema("google.protobuf.FileDescriptorSet");
+                if let Err(e) =
+                    q.reply(key, piggyback_proto::FILE_DESCRIPTOR_SET.to_vec()).encoding(enc).wait()
+                {
+                    tracing::warn!(error = %e, "schema reply failed");
+                }
+            })
+            .wait()
+            .map_err(|e| anyhow::anyhow!("fleet: cannot declare {schema_key}: {e}"))?;
+        let l = latest.clone();
+        let map_key = self.key(names::MAP.fleet.unwrap_or("map"))?;
+        let _map = self
+            .session
+            .declare_queryable(&map_key)
+            .callback(move |q| {
+                let item = q.parameters().get("item").map(|s| s.to_lowercase());
+                let Some(mut map) = lock(&l).map.clone() else { return };
+                if let Some(item) = item {
+                    map.items.retain(|i| i.name.to_lowercase().contains(&item));
+                }
+                let key = q.key_expr().clone();
+                if let Err(e) =
+                    q.reply(key, map.encode_to_vec()).encoding(encoding(names::MAP.schema)).wait()
+                {
+                    tracing::warn!(error = %e, "map reply failed");
+                }
+            })
+            .wait()
+            .map_err(|e| anyhow::anyhow!("fleet: cannot declare {map_key}: {e}"))?;
+        let l = latest.clone();
+        let traj_key = self.key(names::TRAJECTORY.fleet.unwrap_or("trajectory"))?;
+        let _traj = self
+            .session
+            .declare_queryable(&traj_key)
+            .callback(move |q| {
+                let Some(t) = lock(&l).trajectory.clone() else { return };
+                let key = q.key_expr().clone();
+                if let Err(e) = q.reply(key, t).encoding(encoding(names::TRAJECTORY.schema)).wait()
+                {
+                    tracing::warn!(error = %e, "trajectory reply failed");
+                }
+            })
+            .wait()
+            .map_err(|e| anyhow::anyhow!("fleet: cannot declare {traj_key}: {e}"))?;
+        let mut publishers = BTreeMap::new();
+        for (s, _) in &self.subs {
+            let key = self.key(s.fleet.unwrap_or(s.name))?;
+            let p = self
+                .session
+                .declare_publisher(key.clone())
+                .encoding(encoding(s.schema))
+                .wait()
+                .map_err(|e| anyhow::anyhow!("fleet: cannot declare a publisher on {key}: {e}"))?;
+            publishers.insert(s.name, p);
+        }
+        let waiter = self.bus.waiter()?;
+        loop {
+            let stopping = stop.load(Ordering::Relaxed);
+            let mut n = 0;
+            for (s, sub) in &mut self.subs {
+                while let Some(m) = sub.try_recv()? {
+                    n += 1;
+                    let bytes = m.payload().to_vec();
+                    if s.name == names::MAP.name {
+                        match pb::ObjectMap::decode(bytes.as_slice()) {
+                            Ok(map) => lock(&latest).map = Some(map),
+                            Err(e) => tracing::warn!(error = %e, "undecodable map"),
+                        }
+                    } else if s.name == names::TRAJECTORY.name {
+                        lock(&latest).trajectory = Some(bytes.clone());
+                    }
+                    if let Some(p) = publishers.get(s.name)
+                        && let Err(e) = p.put(bytes).wait()
+                    {
+                        tracing::warn!(topic = s.name, error = %e, "fleet put failed");
+                        board.error(format!("fleet put on {}: {e}", s.name));
+                    }
+                }
+            }
+            if stopping && n == 0 {
+                break;
+            }
+            if n == 0 {
+                waiter.wait(Duration::from_millis(100))?;
+            }
+        }
+        drop(publishers);
+        self.session
+            .close()
+            .wait()
+            .map_err(|e| anyhow::anyhow!("fleet: closing the session: {e}"))?;
+        Ok(())
+    }
+}

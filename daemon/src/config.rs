@@ -1,0 +1,498 @@
+//! The daemon's configuration: one TOML file (`config/default.toml` documents every key).
+//!
+//! Layers, lowest first: built-in defaults < the file < environment (`PIGGYBACK_*`, through the
+//! CLI flags' `env`) < command-line flags. Every table denies unknown keys, so a typo is an
+//! error, not a silently ignored setting. [`check`] collects every problem it can find — each
+//! table is parsed on its own so one bad table does not hide the others' problems — and names
+//! each by its key path.
+
+use std::path::{Path, PathBuf};
+use std::time::Duration;
+
+use piggyback_plugin::bus::{BusOptions, millis};
+use piggyback_plugin::runner::Mode;
+use serde::{Deserialize, Serialize};
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
+#[serde(deny_unknown_fields, default)]
+pub struct Config {
+    pub daemon: DaemonSection,
+    pub source: SourceSection,
+    pub bus: BusOptions,
+    pub recorder: RecorderSection,
+    pub fleet: FleetSection,
+    pub supervisor: SupervisorSection,
+    pub stages: Vec<StageSection>,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct DaemonSection {
+    /// Store id: the second chunk of every fleet key.
+    pub store: String,
+    /// Robot id: the third chunk of every fleet key.
+    pub robot: String,
+    /// `text` or `json` (for journald / log shippers).
+    pub log_format: LogFormat,
+    /// How long an orderly shutdown may take before the remaining stages are killed.
+    #[serde(with = "millis")]
+    pub shutdown_timeout: Duration,
+    /// Exit once the source has ended and every stage has handled the run's end.
+    pub exit_at_end: bool,
+}
+
+impl Default for DaemonSection {
+    fn default() -> Self {
+        Self {
+            store: "demo-store".into(),
+            robot: "robot-1".into(),
+            log_format: LogFormat::Text,
+            shutdown_timeout: Duration::from_secs(5),
+            exit_at_end: true,
+        }
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum LogFormat {
+    Text,
+    Json,
+}
+
+/// Playback speed: a factor of real time, or as fast as the consumers take it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Rate {
+    Factor(f64),
+    Max,
+}
+
+impl std::str::FromStr for Rate {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        if s.eq_ignore_ascii_case("max") {
+            return Ok(Rate::Max);
+        }
+        match s.parse::<f64>() {
+            Ok(f) if f.is_finite() && f > 0.0 => Ok(Rate::Factor(f)),
+            _ => Err(format!("rate {s:?} is neither a positive number nor \"max\"")),
+        }
+    }
+}
+
+impl Serialize for Rate {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        match self {
+            Rate::Max => s.serialize_str("max"),
+            Rate::Factor(f) => s.serialize_f64(*f),
+        }
+    }
+}
+
+impl<'de> Deserialize<'de> for Rate {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        #[derive(Deserialize)]
+        #[serde(untagged)]
+        enum Raw {
+            N(f64),
+            S(String),
+        }
+        match Raw::deserialize(d)? {
+            Raw::N(f) => format!("{f}").parse().map_err(serde::de::Error::custom),
+            Raw::S(s) => s.parse().map_err(serde::de::Error::custom),
+        }
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum SourceKind {
+    /// Play an MCAP recording onto the bus.
+    Mcap,
+    /// No source of our own: another process publishes on the bus.
+    None,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SourceSection {
+    pub kind: SourceKind,
+    /// Recording to play (relative paths are relative to the working directory).
+    pub path: PathBuf,
+    pub rate: Rate,
+}
+
+impl Default for SourceSection {
+    fn default() -> Self {
+        Self {
+            kind: SourceKind::Mcap,
+            path: PathBuf::from("data/demo.mcap"),
+            rate: Rate::Factor(1.0),
+        }
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RecorderSection {
+    pub enabled: bool,
+    /// Folder of the recordings; each run writes `<dir>/<store>-<robot>-<start>.mcap`.
+    pub dir: PathBuf,
+    /// Exact file to write instead (overrides `dir`).
+    pub path: Option<PathBuf>,
+    /// Close and flush a chunk after this many payload bytes.
+    pub chunk_bytes: u64,
+    /// ... or after this long, whichever first: a crash loses at most this much.
+    #[serde(with = "millis")]
+    pub flush_interval: Duration,
+    /// Also record the IMU samples and frames seen on the bus (the source's input).
+    pub record_inputs: bool,
+}
+
+impl Default for RecorderSection {
+    fn default() -> Self {
+        Self {
+            enabled: true,
+            dir: PathBuf::from("out/recordings"),
+            path: None,
+            chunk_bytes: 1 << 20,
+            flush_interval: Duration::from_secs(1),
+            record_inputs: true,
+        }
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ZenohMode {
+    Peer,
+    Client,
+    Router,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct FleetSection {
+    pub enabled: bool,
+    pub mode: ZenohMode,
+    /// zenoh endpoints to listen on, e.g. `tcp/127.0.0.1:7447`.
+    pub listen: Vec<String>,
+    /// zenoh endpoints to connect to (a store router in a fleet deployment).
+    pub connect: Vec<String>,
+    pub multicast_scouting: bool,
+    /// A native zenoh json5 config (TLS, access control) applied before the keys above.
+    pub zenoh_config: Option<PathBuf>,
+}
+
+impl Default for FleetSection {
+    fn default() -> Self {
+        Self {
+            enabled: true,
+            mode: ZenohMode::Peer,
+            listen: vec!["tcp/127.0.0.1:7447".into()],
+            connect: vec![],
+            multicast_scouting: false,
+            zenoh_config: None,
+        }
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SupervisorSection {
+    /// First restart delay after a crash; doubles per consecutive crash.
+    #[serde(with = "millis")]
+    pub backoff_initial: Duration,
+    #[serde(with = "millis")]
+    pub backoff_max: Duration,
+    /// A stage process silent (no heartbeat) this long is hung: it is killed and restarted.
+    #[serde(with = "millis")]
+    pub hang_timeout: Duration,
+    /// Heartbeat period of each stage.
+    #[serde(with = "millis")]
+    pub heartbeat: Duration,
+    /// How long a stopping stage may take before it is killed.
+    #[serde(with = "millis")]
+    pub stop_grace: Duration,
+}
+
+impl Default for SupervisorSection {
+    fn default() -> Self {
+        Self {
+            backoff_initial: Duration::from_millis(100),
+            backoff_max: Duration::from_secs(5),
+            hang_timeout: Duration::from_secs(3),
+            heartbeat: Duration::from_millis(100),
+            stop_grace: Duration::from_secs(3),
+        }
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct StageSection {
+    /// Unique name (bus node, logs, status).
+    pub name: String,
+    /// Which stage implementation: see `piggyback stage --list`.
+    pub kind: String,
+    #[serde(default = "default_mode")]
+    pub mode: Mode,
+    #[serde(default = "default_true")]
+    pub enabled: bool,
+    /// The stage's own settings.
+    #[serde(default = "empty_table")]
+    pub config: toml::Table,
+}
+
+fn default_mode() -> Mode {
+    Mode::Process
+}
+fn default_true() -> bool {
+    true
+}
+fn empty_table() -> toml::Table {
+    toml::Table::new()
+}
+
+/// A problem found in a config file, with its key path.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Problem {
+    pub key: String,
+    pub message: String,
+}
+
+impl std::fmt::Display for Problem {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{}: {}", self.key, self.message)
+    }
+}
+
+/// Errors of loading a config.
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    #[error("{path}: cannot read the config: {source}")]
+    Read {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("{path}: {} problem(s):\n{}", problems.len(), problems.iter().map(|p| format!("  - {p}")).collect::<Vec<_>>().join("\n"))]
+    Invalid { path: PathBuf, problems: Vec<Problem> },
+}
+
+fn section<T: for<'de> Deserialize<'de> + Default>(
+    table: &toml::Table,
+    key: &str,
+    problems: &mut Vec<Problem>,
+) -> T {
+    match table.get(key) {
+        None => T::default(),
+        Some(v) => match T::deserialize(v.clone()) {
+            Ok(t) => t,
+            Err(e) => {
+                problems.push(Problem { key: key.to_string(), message: e.message().to_string() });
+                T::default()
+            }
+        },
+    }
+}
+
+/// Parses `text` (from `path`, for messages) and returns the config or every problem found.
+pub fn parse(path: &Path, text: &str) -> Result<Config, ConfigError> {
+    let invalid = |problems| ConfigError::Invalid { path: path.to_path_buf(), problems };
+    let table: toml::Table = match text.parse() {
+        Ok(t) => t,
+        Err(e) => {
+            let key = e.span().map_or("(file)".to_string(), |s| {
+                let line = text[..s.start.min(text.len())].lines().count().max(1);
+                format!("line {line}")
+            });
+            return Err(invalid(vec![Problem { key, message: e.message().to_string() }]));
+        }
+    };
+    let mut problems = Vec::new();
+    const KNOWN: [&str; 7] =
+        ["daemon", "source", "bus", "recorder", "fleet", "supervisor", "stages"];
+    for k in table.keys() {
+        if !KNOWN.contains(&k.as_str()) {
+            problems.push(Problem {
+                key: k.clone(),
+                message: format!("unknown table; expected one of {}", KNOWN.join(", ")),
+            });
+        }
+    }
+    let mut cfg = Config {
+        daemon: section(&table, "daemon", &mut problems),
+        source: section(&table, "source", &mut problems),
+        bus: section(&table, "bus", &mut problems),
+        recorder: section(&table, "recorder", &mut problems),
+        fleet: section(&table, "fleet", &mut problems),
+        supervisor: section(&table, "supervisor", &mut problems),
+        stages: Vec::new(),
+    };
+    match table.get("stages") {
+        None => {}
+        Some(toml::Value::Array(items)) => {
+            for (i, item) in items.iter().enumerate() {
+                match StageSection::deserialize(item.clone()) {
+                    Ok(s) => cfg.stages.push(s),
+                    Err(e) => problems.push(Problem {
+                        key: format!("stages[{i}]"),
+                        message: e.message().to_string(),
+                    }),
+                }
+            }
+        }
+        Some(_) => problems.push(Problem {
+            key: "stages".into(),
+            message: "must be an array of tables ([[stages]])".into(),
+        }),
+    }
+    problems.extend(validate(&cfg));
+    if problems.is_empty() { Ok(cfg) } else { Err(invalid(problems)) }
+}
+
+/// Semantic checks beyond the types.
+pub fn validate(cfg: &Config) -> Vec<Problem> {
+    let mut p = Vec::new();
+    let mut bad = |key: &str, message: String| p.push(Problem { key: key.to_string(), message });
+    for (key, v) in [("daemon.store", &cfg.daemon.store), ("daemon.robot", &cfg.daemon.robot)] {
+        if let Err(e) = piggyback_proto::names::check_key_chunk(
+            if key.ends_with("store") { "store" } else { "robot" },
+            v,
+        ) {
+            bad(key, e.to_string());
+        }
+    }
+    if cfg.bus.prefix.is_empty()
+        || !cfg.bus.prefix.chars().all(|c| c.is_ascii_alphanumeric() || c == '_' || c == '-')
+    {
+        bad("bus.prefix", format!("{:?}: use letters, digits, '_' or '-'", cfg.bus.prefix));
+    }
+    for (key, v) in [
+        ("bus.imu_buffer", cfg.bus.imu_buffer),
+        ("bus.frame_buffer", cfg.bus.frame_buffer),
+        ("bus.output_buffer", cfg.bus.output_buffer),
+        ("bus.frame_max_bytes", cfg.bus.frame_max_bytes),
+        ("bus.output_max_bytes", cfg.bus.output_max_bytes),
+        ("bus.max_subscribers", cfg.bus.max_subscribers),
+    ] {
+        if v == 0 {
+            bad(key, "must be at least 1".into());
+        }
+    }
+    if cfg.source.kind == SourceKind::Mcap && cfg.source.path.as_os_str().is_empty() {
+        bad("source.path", "is empty; give the recording to play".into());
+    }
+    if cfg.recorder.chunk_bytes == 0 {
+        bad("recorder.chunk_bytes", "must be at least 1".into());
+    }
+    if cfg.fleet.enabled && cfg.fleet.listen.is_empty() && cfg.fleet.connect.is_empty() {
+        bad(
+            "fleet.listen",
+            "fleet is enabled but neither fleet.listen nor fleet.connect is set".into(),
+        );
+    }
+    for (i, e) in cfg.fleet.listen.iter().chain(cfg.fleet.connect.iter()).enumerate() {
+        if !e.contains('/') {
+            bad(
+                &format!("fleet.listen/connect[{i}]"),
+                format!("{e:?} is not a zenoh endpoint like tcp/127.0.0.1:7447"),
+            );
+        }
+    }
+    if cfg.supervisor.hang_timeout <= cfg.supervisor.heartbeat * 2 {
+        bad("supervisor.hang_timeout", "must exceed two heartbeats (supervisor.heartbeat)".into());
+    }
+    let mut seen = std::collections::BTreeSet::new();
+    for (i, s) in cfg.stages.iter().enumerate() {
+        if !seen.insert(s.name.as_str()) {
+            bad(&format!("stages[{i}].name"), format!("{:?} is used twice", s.name));
+        }
+        if s.name.is_empty()
+            || !s.name.chars().all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_')
+        {
+            bad(
+                &format!("stages[{i}].name"),
+                format!("{:?}: use letters, digits, '-' or '_'", s.name),
+            );
+        }
+        if !crate::stages::KINDS.iter().any(|k| k.name == s.kind) {
+            bad(
+                &format!("stages[{i}].kind"),
+                format!(
+                    "unknown stage kind {:?}; known: {}",
+                    s.kind,
+                    crate::stages::KINDS.iter().map(|k| k.name).collect::<Vec<_>>().join(", ")
+                ),
+            );
+        } else if let Err(e) = crate::stages::check(&s.kind, &s.config) {
+            bad(&format!("stages[{i}].config"), e);
+        }
+    }
+    p
+}
+
+/// Reads and parses `path`.
+pub fn load(path: &Path) -> Result<Config, ConfigError> {
+    let text = std::fs::read_to_string(path)
+        .map_err(|source| ConfigError::Read { path: path.to_path_buf(), source })?;
+    parse(path, &text)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn default_file_is_valid() {
+        let p = Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/../config/default.toml"));
+        let cfg = load(p).unwrap();
+        assert_eq!(cfg.fleet.listen, vec!["tcp/127.0.0.1:7447".to_string()]);
+        assert!(!cfg.fleet.multicast_scouting);
+    }
+
+    #[test]
+    fn every_problem_is_listed_with_its_key() {
+        let text = r#"
+            [daemon]
+            store = "a/b"
+            colour = "red"
+            [bus]
+            imu_buffer = 0
+            [recorder]
+            chunk_bytes = "big"
+            [fleet]
+            listen = ["localhost"]
+            [wat]
+            x = 1
+            [[stages]]
+            name = "x"
+            kind = "nope"
+        "#;
+        let err = parse(Path::new("bad.toml"), text).unwrap_err();
+        let ConfigError::Invalid { problems, .. } = &err else { panic!("{err}") };
+        let keys: Vec<_> = problems.iter().map(|p| p.key.as_str()).collect();
+        for k in [
+            "wat",
+            "daemon",
+            "recorder",
+            "bus.imu_buffer",
+            "fleet.listen/connect[0]",
+            "stages[0].kind",
+        ] {
+            assert!(keys.contains(&k), "{k} missing from {keys:?}");
+        }
+        let text = err.to_string();
+        assert!(text.contains("bad.toml"), "{text}");
+        assert!(text.contains("colour"), "{text}");
+    }
+
+    #[test]
+    fn rate_parses() {
+        assert_eq!("max".parse::<Rate>().unwrap(), Rate::Max);
+        assert_eq!("2.5".parse::<Rate>().unwrap(), Rate::Factor(2.5));
+        assert!("0".parse::<Rate>().is_err());
+        assert!("-1".parse::<Rate>().is_err());
+    }
+}

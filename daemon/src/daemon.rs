@@ -1,0 +1,200 @@
+//! `piggyback run`: the daemon's lifecycle.
+//!
+//! Start-up order makes sure nothing is missed: stale shared memory of a crashed predecessor is
+//! removed; the recorder and the fleet bridge subscribe; the stages start and the daemon waits
+//! for each one's first heartbeat (`supervisor.hang_timeout` at most); only then does the source
+//! publish. Shutdown runs the other way — on SIGINT/SIGTERM, or when the source has ended and
+//! every stage has handled the end of the run (`daemon.exit_at_end`): the source stops, the
+//! stages get SIGTERM and `supervisor.stop_grace` to finish their end-of-run work, the recorder
+//! drains its queues and writes the index, the bridge drains and closes its session. A second
+//! signal during shutdown skips the waiting.
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+use anyhow::Context;
+use piggyback_plugin::bus::{self, Bus};
+
+use crate::bridge::Bridge;
+use crate::config::{Config, SourceKind};
+use crate::recorder::Recorder;
+use crate::source::{self, Publishers};
+use crate::status::Board;
+use crate::supervisor::Supervisor;
+
+/// How a daemon run ended.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Outcome {
+    /// The source ended and every stage handled the run's end.
+    Completed,
+    /// SIGINT or SIGTERM.
+    Signalled,
+}
+
+fn join<T>(
+    h: Option<std::thread::JoinHandle<anyhow::Result<T>>>,
+    what: &str,
+) -> anyhow::Result<Option<T>> {
+    match h {
+        None => Ok(None),
+        Some(h) => match h.join() {
+            Ok(r) => r.with_context(|| what.to_string()).map(Some),
+            Err(_) => Err(anyhow::anyhow!("{what}: thread panicked")),
+        },
+    }
+}
+
+/// The recording path of this run.
+fn recording_path(cfg: &Config, run_id: &str) -> PathBuf {
+    match &cfg.recorder.path {
+        Some(p) => p.clone(),
+        None => cfg.recorder.dir.join(format!("{run_id}.mcap")),
+    }
+}
+
+/// Runs the daemon until the run completes or a signal arrives.
+pub fn run(cfg: &Config, effective_config: &Path) -> anyhow::Result<Outcome> {
+    let signalled = Arc::new(AtomicBool::new(false));
+    for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
+        signal_hook::flag::register(sig, signalled.clone())
+            .context("installing signal handlers")?;
+    }
+    let removed = bus::cleanup_dead_nodes(&cfg.bus)?;
+    if removed > 0 {
+        tracing::warn!(
+            removed,
+            "a previous daemon or stage died without cleaning up; its shared memory was removed"
+        );
+    }
+    let board = Arc::new(Board::new(&cfg.daemon.store, &cfg.daemon.robot));
+    let run_id = source::run_id(&cfg.daemon.store, &cfg.daemon.robot);
+    board.set_run(&run_id);
+    let daemon_bus = Bus::open("daemon", &cfg.bus)?;
+
+    let rec_stop = Arc::new(AtomicBool::new(false));
+    let recorder = if cfg.recorder.enabled {
+        let path = recording_path(cfg, &run_id);
+        let rec = Recorder::new(&cfg.recorder, &path, &cfg.bus)
+            .with_context(|| format!("starting the recorder on {}", path.display()))?;
+        board.set_recording(&path.display().to_string());
+        tracing::info!(path = %path.display(), "recording");
+        let (b, s) = (board.clone(), rec_stop.clone());
+        Some(std::thread::Builder::new().name("recorder".into()).spawn(move || rec.run(b, s))?)
+    } else {
+        None
+    };
+
+    let bridge_stop = Arc::new(AtomicBool::new(false));
+    let bridge = if cfg.fleet.enabled {
+        let br = Bridge::new(&cfg.fleet, &cfg.daemon.store, &cfg.daemon.robot, &cfg.bus)?;
+        let (b, s) = (board.clone(), bridge_stop.clone());
+        Some(std::thread::Builder::new().name("bridge".into()).spawn(move || br.run(b, s))?)
+    } else {
+        None
+    };
+
+    let mut sup = Supervisor::new(
+        &cfg.stages,
+        &cfg.supervisor,
+        &cfg.bus,
+        effective_config,
+        board.clone(),
+        &daemon_bus,
+    )?;
+    let ready_by = Instant::now() + cfg.supervisor.hang_timeout;
+    loop {
+        sup.poll();
+        if board.all_ready() || signalled.load(Ordering::Relaxed) {
+            break;
+        }
+        if Instant::now() >= ready_by {
+            tracing::warn!("not every stage is up yet; starting the source anyway");
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+
+    let src_stop = Arc::new(AtomicBool::new(false));
+    let mut source = match cfg.source.kind {
+        SourceKind::Mcap => {
+            let pubs = Publishers::new(&daemon_bus)?;
+            tracing::info!(path = %cfg.source.path.display(), rate = ?cfg.source.rate, "playing");
+            Some(source::spawn_play(
+                cfg.source.path.clone(),
+                cfg.source.rate,
+                run_id.clone(),
+                pubs,
+                board.clone(),
+                src_stop.clone(),
+            )?)
+        }
+        SourceKind::None => None,
+    };
+
+    let mut outcome = Outcome::Signalled;
+    let mut source_error = None;
+    let mut ended_at: Option<Instant> = None;
+    while !signalled.load(Ordering::Relaxed) {
+        sup.poll();
+        if source.as_ref().is_some_and(|h| h.is_finished()) {
+            match join(source.take(), "playback") {
+                Ok(Some(rep)) => {
+                    tracing::info!(
+                        imu = rep.imu,
+                        frames = rep.frames,
+                        rejected = rep.rejected_samples,
+                        "source finished"
+                    );
+                    if let Some(d) = &rep.damaged {
+                        tracing::warn!("the recording was damaged; played up to the damage: {d}");
+                    }
+                }
+                Ok(None) => {}
+                Err(e) => {
+                    tracing::error!("{e:#}");
+                    board.error(format!("{e:#}"));
+                    source_error = Some(e);
+                }
+            }
+            ended_at = Some(Instant::now());
+        }
+        if let Some(t) = ended_at
+            && cfg.daemon.exit_at_end
+        {
+            if board.all_run_ended() || source_error.is_some() {
+                outcome = Outcome::Completed;
+                break;
+            }
+            if t.elapsed() > cfg.daemon.shutdown_timeout {
+                tracing::warn!(
+                    "stages did not all confirm the end of the run in time; stopping anyway"
+                );
+                outcome = Outcome::Completed;
+                break;
+            }
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    if outcome == Outcome::Signalled {
+        tracing::info!("signal received; shutting down");
+    }
+    // Shutdown ladder.
+    src_stop.store(true, Ordering::Relaxed);
+    if let Err(e) = join(source.take(), "playback") {
+        tracing::error!("{e:#}");
+    }
+    sup.stop_all();
+    rec_stop.store(true, Ordering::Relaxed);
+    if let Some(n) = join(recorder, "recorder")? {
+        tracing::info!(messages = n, "recording closed");
+    }
+    bridge_stop.store(true, Ordering::Relaxed);
+    join(bridge, "fleet bridge")?;
+    drop(daemon_bus);
+    if let Some(e) = source_error {
+        return Err(e);
+    }
+    Ok(outcome)
+}

@@ -1,0 +1,150 @@
+//! The recorder: every bus message and every stage result into one MCAP file.
+//!
+//! It subscribes before the source starts, so it sees the run from its first sample. IMU
+//! samples and frames (unless `recorder.record_inputs = false`), run control, every stage
+//! output and, once a second, the daemon's status are written with protobuf schemas; poses are
+//! mirrored as Foxglove `PoseInFrame` and `FrameTransform` (world → base_link) so Foxglove
+//! shows them in 3D. Chunks are closed and flushed every `recorder.chunk_bytes` or
+//! `recorder.flush_interval`: a crash or SIGKILL of the daemon loses at most that much (see
+//! `piggyback_proto::recording`). On stop it drains its queues, then writes the index.
+
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+use piggyback_plugin::bus::{Bus, BusOptions, FrameSubscriber, ImuSubscriber, OutputSubscriber};
+use piggyback_proto::names::{self, Stream};
+use piggyback_proto::pb;
+use piggyback_proto::recording::{Writer, WriterOptions};
+use prost::Message;
+
+use crate::config::RecorderSection;
+use crate::status::Board;
+
+struct Subs {
+    imu: Option<ImuSubscriber>,
+    frames: Option<FrameSubscriber>,
+    outputs: Vec<(&'static Stream, OutputSubscriber)>,
+}
+
+/// The recorder's subscriptions, made before anything is published.
+pub struct Recorder {
+    bus: Bus,
+    subs: Subs,
+    writer: Writer,
+}
+
+impl Recorder {
+    pub fn new(
+        cfg: &RecorderSection,
+        path: &std::path::Path,
+        bus_opts: &BusOptions,
+    ) -> anyhow::Result<Self> {
+        let bus = Bus::open("recorder", bus_opts)?;
+        let subs = Subs {
+            imu: if cfg.record_inputs { Some(bus.imu_subscriber()?) } else { None },
+            frames: if cfg.record_inputs { Some(bus.frame_subscriber()?) } else { None },
+            outputs: names::STAGE_OUTPUTS
+                .iter()
+                .chain(std::iter::once(&names::CONTROL))
+                .map(|s| Ok((s, bus.stream_subscriber(s)?)))
+                .collect::<anyhow::Result<_>>()?,
+        };
+        if let Some(dir) = path.parent() {
+            std::fs::create_dir_all(dir)?;
+        }
+        let writer = Writer::create(
+            path,
+            WriterOptions {
+                chunk_bytes: cfg.chunk_bytes,
+                flush_interval: cfg.flush_interval,
+                ..Default::default()
+            },
+        )?;
+        Ok(Self { bus, subs, writer })
+    }
+
+    /// Writes everything queued now; returns how many messages.
+    fn drain(&mut self) -> anyhow::Result<u64> {
+        let mut n = 0;
+        if let Some(sub) = self.subs.imu.as_mut() {
+            while let Some(s) = sub.try_recv()? {
+                self.writer.write(names::IMU.mcap, s.t_ns, &pb::ImuSample::from(&s))?;
+                n += 1;
+            }
+        }
+        if let Some(sub) = self.subs.frames.as_mut() {
+            while let Some(f) = sub.try_recv()? {
+                let h = *f.user_header();
+                let msg = pb::Frame {
+                    t_ns: h.t_ns,
+                    seq: h.seq,
+                    width: h.width,
+                    height: h.height,
+                    encoding: h.encoding as i32,
+                    data: f.payload().to_vec(),
+                };
+                self.writer.write(names::FRAME.mcap, h.t_ns, &msg)?;
+                n += 1;
+            }
+        }
+        for (stream, sub) in &mut self.subs.outputs {
+            while let Some(m) = sub.try_recv()? {
+                let h = *m.user_header();
+                self.writer.write_encoded(
+                    stream.mcap,
+                    stream.schema,
+                    h.t_ns,
+                    h.seq as u32,
+                    m.payload(),
+                )?;
+                if stream.name == names::POSE.name
+                    && let Ok(p) = pb::Pose2D::decode(m.payload())
+                {
+                    self.writer.write_foxglove(
+                        names::foxglove::POSE,
+                        h.t_ns,
+                        &piggyback_proto::mirror::pose_in_frame(&p),
+                    )?;
+                    self.writer.write_foxglove(
+                        names::foxglove::TF,
+                        h.t_ns,
+                        &piggyback_proto::mirror::frame_transform(&p, "base_link"),
+                    )?;
+                }
+                n += 1;
+            }
+        }
+        Ok(n)
+    }
+
+    /// Records until `stop` is set, then drains and closes the file. Returns messages written.
+    pub fn run(mut self, board: Arc<Board>, stop: Arc<AtomicBool>) -> anyhow::Result<u64> {
+        let waiter = self.bus.waiter()?;
+        let mut last_status = Instant::now();
+        let mut last_t_ns = 0u64;
+        loop {
+            let stopping = stop.load(Ordering::Relaxed);
+            let n = self.drain()?;
+            board.set_recorded(self.writer.messages());
+            if last_status.elapsed() >= Duration::from_secs(1) {
+                let st = board.snapshot();
+                // Status is stamped with wall time, like the heartbeats it summarises.
+                last_t_ns = last_t_ns.max(st.t_ns);
+                self.writer.write(names::STATUS.mcap, st.t_ns, &st)?;
+                last_status = Instant::now();
+            }
+            if stopping && n == 0 {
+                break;
+            }
+            if n == 0 {
+                waiter.wait(Duration::from_millis(100))?;
+            }
+        }
+        let st = board.snapshot();
+        self.writer.write(names::STATUS.mcap, st.t_ns, &st)?;
+        let n = self.writer.finish()?;
+        board.set_recorded(n);
+        Ok(n)
+    }
+}

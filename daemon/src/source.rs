@@ -1,0 +1,634 @@
+//! Sources: a recording played onto the bus, and CSV import into a recording.
+//!
+//! **Playback** publishes a recording's IMU samples and camera frames on the bus in file order,
+//! paced at `rate` × real time from the recorded timestamps, or as fast as the consumers take
+//! them (`max`: the bus blocks rather than drops, see `piggyback_plugin::bus`). It frames them
+//! with run-control messages (`STARTED` before the first sample, `ENDED` after the last).
+//! Bad input never stops playback silently:
+//! * a recording that ends early (crashed recorder, truncated copy, corrupt record length)
+//!   plays up to the damage, then logs what happened and ends the run normally;
+//! * a topic with an unknown schema is skipped, with one warning per topic;
+//! * an IMU sample with a NaN/inf value, or a timestamp not after the previous one, is dropped,
+//!   logged and counted (the stages would otherwise integrate garbage).
+//!
+//! **Import** (`piggyback import imu.csv [--frames frames.csv] -o out.mcap`) validates every
+//! row and writes the recording atomically (a temporary file renamed at the end), so a failed
+//! import leaves no half file behind. See [`ImportError`] for what is refused.
+
+use std::collections::BTreeSet;
+use std::io::BufRead;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+use piggyback_plugin::bus::{Bus, FramePublisher, ImuPublisher, OutputPublisher};
+use piggyback_proto::names;
+use piggyback_proto::pb::{self, run_event};
+use piggyback_proto::recording::{Reader, RecordingError, Writer, WriterOptions};
+use piggyback_proto::shm::{FrameHeader, ImuSample};
+
+use crate::config::Rate;
+use crate::status::Board;
+
+/// What a playback did.
+#[derive(Debug, Default, Clone, PartialEq)]
+pub struct PlayReport {
+    pub imu: u64,
+    pub frames: u64,
+    pub skipped_topics: BTreeSet<String>,
+    pub rejected_samples: u64,
+    /// Set when the recording ended early; playback went up to that point.
+    pub damaged: Option<String>,
+    pub interrupted: bool,
+}
+
+/// Publishers a playback writes to.
+pub struct Publishers {
+    pub imu: ImuPublisher,
+    pub frames: FramePublisher,
+    pub control: OutputPublisher,
+}
+
+impl Publishers {
+    pub fn new(bus: &Bus) -> Result<Self, piggyback_plugin::bus::BusError> {
+        Ok(Self {
+            imu: bus.imu_publisher()?,
+            frames: bus.frame_publisher()?,
+            control: bus.stream_publisher(&names::CONTROL)?,
+        })
+    }
+}
+
+fn control(
+    p: &mut Publishers,
+    run_id: &str,
+    t_ns: u64,
+    kind: run_event::Kind,
+    reason: &str,
+) -> anyhow::Result<()> {
+    let ev = pb::RunEvent {
+        run_id: run_id.to_string(),
+        t_ns,
+        kind: kind as i32,
+        reason: reason.to_string(),
+    };
+    p.control.publish(t_ns, &ev)?;
+    Ok(())
+}
+
+/// Plays `path` onto the bus. Returns when the recording is done or `stop` is set.
+pub fn play(
+    path: &Path,
+    rate: Rate,
+    run_id: &str,
+    pubs: &mut Publishers,
+    board: &Board,
+    stop: &AtomicBool,
+) -> anyhow::Result<PlayReport> {
+    let reader = Reader::open(path)?;
+    let mut rep = PlayReport::default();
+    let mut started: Option<(Instant, u64)> = None;
+    let mut last_imu_t: Option<u64> = None;
+    let mut last_t = 0u64;
+    let progress = crate::progress::bar(0, "play");
+    for (n, msg) in reader.messages()?.enumerate() {
+        if stop.load(Ordering::Relaxed) {
+            rep.interrupted = true;
+            break;
+        }
+        let msg = match msg {
+            Ok(m) => m,
+            Err(e @ RecordingError::Truncated { .. }) => {
+                tracing::warn!("{e}; playback ends here");
+                board.error(e.to_string());
+                rep.damaged = Some(e.to_string());
+                break;
+            }
+            Err(e) => return Err(e.into()),
+        };
+        let t = msg.log_time_ns;
+        let known = names::by_mcap_topic(&msg.topic);
+        let is_input =
+            matches!(known, Some(s) if s.name == names::IMU.name || s.name == names::FRAME.name);
+        if !is_input {
+            // Ground truth, camera info, earlier stage outputs: not bus inputs. Unknown
+            // schemas are reported once per topic.
+            if known.is_none_or(|s| s.schema != &*msg.schema)
+                && rep.skipped_topics.insert(msg.topic.to_string())
+            {
+                tracing::warn!(topic = %msg.topic, schema = %msg.schema, "skipping a topic this daemon does not know");
+            }
+            continue;
+        }
+        if started.is_none() {
+            control(pubs, run_id, t, run_event::Kind::Started, "playback")?;
+        }
+        // Pacing.
+        let (wall0, t0) = *started.get_or_insert((Instant::now(), t));
+        if let Rate::Factor(f) = rate {
+            let due = wall0 + Duration::from_secs_f64(t.saturating_sub(t0) as f64 * 1e-9 / f);
+            while let Some(left) = due.checked_duration_since(Instant::now()) {
+                if stop.load(Ordering::Relaxed) {
+                    break;
+                }
+                std::thread::sleep(left.min(Duration::from_millis(50)));
+            }
+        }
+        if known.is_some_and(|s| s.name == names::IMU.name) {
+            let s: pb::ImuSample = match msg.decode(reader.path()) {
+                Ok(s) => s,
+                Err(e) => {
+                    rep.rejected_samples += 1;
+                    tracing::warn!("{e}; sample dropped");
+                    continue;
+                }
+            };
+            let s = ImuSample::from(&s);
+            if !s.is_finite() {
+                rep.rejected_samples += 1;
+                tracing::warn!(
+                    index = msg.index,
+                    t_ns = s.t_ns,
+                    "IMU sample with a non-finite value dropped"
+                );
+                continue;
+            }
+            if last_imu_t.is_some_and(|lt| s.t_ns <= lt) {
+                rep.rejected_samples += 1;
+                tracing::warn!(
+                    index = msg.index,
+                    t_ns = s.t_ns,
+                    "IMU timestamp not after the previous one; sample dropped"
+                );
+                continue;
+            }
+            last_imu_t = Some(s.t_ns);
+            pubs.imu.publish(s)?;
+            rep.imu += 1;
+        } else {
+            let f: pb::Frame = match msg.decode(reader.path()) {
+                Ok(f) => f,
+                Err(e) => {
+                    rep.rejected_samples += 1;
+                    tracing::warn!("{e}; frame dropped");
+                    continue;
+                }
+            };
+            let header = FrameHeader {
+                t_ns: f.t_ns,
+                seq: 0,
+                width: f.width,
+                height: f.height,
+                encoding: f.encoding as u32,
+                _reserved: 0,
+            };
+            // The one copy: from the file's buffer into the loaned shared memory. Stages read
+            // that memory in place.
+            pubs.frames.publish_with(header, f.data.len(), |buf| buf.copy_from_slice(&f.data))?;
+            rep.frames += 1;
+        }
+        last_t = t;
+        if n % 256 == 0 {
+            board.set_published(pubs.imu.published(), pubs.frames.published());
+            if let Some(p) = &progress {
+                p.set_position(rep.imu);
+                p.set_message("IMU samples");
+            }
+        }
+    }
+    board.set_published(pubs.imu.published(), pubs.frames.published());
+    if let Some(p) = progress {
+        p.finish_and_clear();
+    }
+    if started.is_some() {
+        let (kind, why) = if rep.interrupted {
+            (run_event::Kind::Aborted, "interrupted")
+        } else if rep.damaged.is_some() {
+            (run_event::Kind::Ended, "recording ended early")
+        } else {
+            (run_event::Kind::Ended, "end of recording")
+        };
+        control(pubs, run_id, last_t, kind, why)?;
+    }
+    Ok(rep)
+}
+
+/// Why an import was refused. Each names the file and the line.
+#[derive(Debug, thiserror::Error)]
+pub enum ImportError {
+    #[error("{path}: cannot read: {source}")]
+    Read {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error(
+        "{path}: line 1: missing column(s) {missing:?}; the header must be `{expected}` (seconds, m/s², rad/s, raw phone frame)"
+    )]
+    Header { path: PathBuf, missing: Vec<String>, expected: &'static str },
+    #[error(
+        "{path}: line {line}: column {column:?} is {value:?}, not a number; fix or delete the row"
+    )]
+    NotNumber { path: PathBuf, line: usize, column: String, value: String },
+    #[error(
+        "{path}: line {line}: column {column:?} is {value}; a sample must be finite (fix the row or delete it)"
+    )]
+    NotFinite { path: PathBuf, line: usize, column: String, value: f64 },
+    #[error("{path}: line {line}: has {found} cells, the header has {expected}")]
+    Cells { path: PathBuf, line: usize, found: usize, expected: usize },
+    #[error(
+        "{path}: line {line}: t = {t} s is not after the previous row's {prev} s; rows must be in time order with no duplicates (sort the file)"
+    )]
+    Backwards { path: PathBuf, line: usize, t: f64, prev: f64 },
+    #[error(
+        "{path}: line {line}: t = {t} s is negative or too large for nanoseconds since the Unix epoch"
+    )]
+    BadTime { path: PathBuf, line: usize, t: f64 },
+    #[error("{path}: line {line}: frame file {frame:?}: {source}")]
+    FrameFile {
+        path: PathBuf,
+        line: usize,
+        frame: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("{path}: no samples")]
+    Empty { path: PathBuf },
+    #[error(transparent)]
+    Recording(#[from] RecordingError),
+}
+
+/// The result of an import.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ImportReport {
+    pub imu: u64,
+    pub frames: u64,
+    /// IMU gaps longer than the limit, as (line, gap seconds). Kept, logged and recorded as a
+    /// warning on `/log`, so downstream stages can reset rather than integrate across them.
+    pub gaps: Vec<(usize, f64)>,
+}
+
+const IMU_HEADER: &str = "t,ax,ay,az,gx,gy,gz";
+const FRAMES_HEADER: &str = "t,file";
+
+struct Csv {
+    path: PathBuf,
+    cols: Vec<String>,
+    lines: std::iter::Enumerate<std::io::Lines<std::io::BufReader<std::fs::File>>>,
+}
+
+impl Csv {
+    fn open(
+        path: &Path,
+        required: &[&str],
+        expected: &'static str,
+    ) -> Result<(Self, Vec<usize>), ImportError> {
+        let read = |source| ImportError::Read { path: path.to_path_buf(), source };
+        let f = std::fs::File::open(path).map_err(read)?;
+        let mut lines = std::io::BufReader::new(f).lines().enumerate();
+        let header = match lines.next() {
+            Some((_, l)) => l.map_err(read)?,
+            None => return Err(ImportError::Empty { path: path.to_path_buf() }),
+        };
+        let cols: Vec<String> = header
+            .trim()
+            .trim_start_matches('\u{feff}')
+            .split(',')
+            .map(|c| c.trim().to_string())
+            .collect();
+        let missing: Vec<String> = required
+            .iter()
+            .filter(|r| !cols.iter().any(|c| c == *r))
+            .map(|s| s.to_string())
+            .collect();
+        if !missing.is_empty() {
+            return Err(ImportError::Header { path: path.to_path_buf(), missing, expected });
+        }
+        let idx = required.iter().filter_map(|r| cols.iter().position(|c| c == r)).collect();
+        Ok((Self { path: path.to_path_buf(), cols, lines }, idx))
+    }
+
+    /// The next non-empty row as (1-based line number, cells).
+    fn row(&mut self) -> Result<Option<(usize, Vec<String>)>, ImportError> {
+        for (i, l) in self.lines.by_ref() {
+            let l = l.map_err(|source| ImportError::Read { path: self.path.clone(), source })?;
+            let l = l.trim();
+            if l.is_empty() || l.starts_with('#') {
+                continue;
+            }
+            let cells: Vec<String> = l.split(',').map(|c| c.trim().to_string()).collect();
+            if cells.len() != self.cols.len() {
+                return Err(ImportError::Cells {
+                    path: self.path.clone(),
+                    line: i + 1,
+                    found: cells.len(),
+                    expected: self.cols.len(),
+                });
+            }
+            return Ok(Some((i + 1, cells)));
+        }
+        Ok(None)
+    }
+
+    fn number(&self, line: usize, cells: &[String], idx: usize) -> Result<f64, ImportError> {
+        let v = &cells[idx];
+        let column = self.cols[idx].clone();
+        let x: f64 = v.parse().map_err(|_| ImportError::NotNumber {
+            path: self.path.clone(),
+            line,
+            column: column.clone(),
+            value: v.clone(),
+        })?;
+        if !x.is_finite() {
+            return Err(ImportError::NotFinite { path: self.path.clone(), line, column, value: x });
+        }
+        Ok(x)
+    }
+}
+
+fn to_ns(path: &Path, line: usize, t: f64) -> Result<u64, ImportError> {
+    if !(0.0..1.8e10).contains(&t) {
+        return Err(ImportError::BadTime { path: path.to_path_buf(), line, t });
+    }
+    Ok((t * 1e9).round() as u64)
+}
+
+/// Imports `imu_csv` (and optionally `frames_csv`, header `t,file` with JPEG paths relative to
+/// that CSV) into the recording `out`. IMU gaps over `max_gap_s` are kept and reported.
+pub fn import(
+    imu_csv: &Path,
+    frames_csv: Option<&Path>,
+    out: &Path,
+    max_gap_s: f64,
+) -> Result<ImportReport, ImportError> {
+    let tmp = out.with_extension("mcap.partial");
+    let result = import_into(imu_csv, frames_csv, &tmp, max_gap_s);
+    match result {
+        Ok(r) => {
+            std::fs::rename(&tmp, out)
+                .map_err(|source| ImportError::Read { path: out.to_path_buf(), source })?;
+            Ok(r)
+        }
+        Err(e) => {
+            let _ = std::fs::remove_file(&tmp);
+            Err(e)
+        }
+    }
+}
+
+fn import_into(
+    imu_csv: &Path,
+    frames_csv: Option<&Path>,
+    out: &Path,
+    max_gap_s: f64,
+) -> Result<ImportReport, ImportError> {
+    let (mut csv, idx) =
+        Csv::open(imu_csv, &["t", "ax", "ay", "az", "gx", "gy", "gz"], IMU_HEADER)?;
+    // Frames: read and validate the whole (small) index first, then merge by time.
+    let mut frames: Vec<(u64, PathBuf, usize)> = Vec::new();
+    let frames_path = frames_csv.map(Path::to_path_buf);
+    if let Some(fp) = &frames_path {
+        let (mut fc, fidx) = Csv::open(fp, &["t", "file"], FRAMES_HEADER)?;
+        let base = fp.parent().unwrap_or(Path::new("."));
+        let mut prev: Option<f64> = None;
+        while let Some((line, cells)) = fc.row()? {
+            let t = fc.number(line, &cells, fidx[0])?;
+            if let Some(p) = prev
+                && t <= p
+            {
+                return Err(ImportError::Backwards { path: fp.clone(), line, t, prev: p });
+            }
+            prev = Some(t);
+            frames.push((to_ns(fp, line, t)?, base.join(&cells[fidx[1]]), line));
+        }
+    }
+    let mut w = Writer::create(out, WriterOptions::default())?;
+    let mut rep = ImportReport { imu: 0, frames: 0, gaps: vec![] };
+    let mut prev: Option<f64> = None;
+    let mut next_frame = 0usize;
+    let write_frame =
+        |w: &mut Writer, i: usize, rep: &mut ImportReport| -> Result<(), ImportError> {
+            let (t_ns, file, line) = &frames[i];
+            let Some(fp) = frames_path.as_ref() else { return Ok(()) };
+            let data = std::fs::read(file).map_err(|source| ImportError::FrameFile {
+                path: fp.clone(),
+                line: *line,
+                frame: file.clone(),
+                source,
+            })?;
+            let (width, height) = jpeg_size(&data).unwrap_or((0, 0));
+            let f = pb::Frame {
+                t_ns: *t_ns,
+                seq: rep.frames,
+                width,
+                height,
+                encoding: pb::ImageEncoding::Jpeg as i32,
+                data,
+            };
+            w.write(names::FRAME.mcap, *t_ns, &f)?;
+            rep.frames += 1;
+            Ok(())
+        };
+    while let Some((line, cells)) = csv.row()? {
+        let mut v = [0.0; 7];
+        for (k, i) in idx.iter().enumerate() {
+            v[k] = csv.number(line, &cells, *i)?;
+        }
+        let t = v[0];
+        if let Some(p) = prev {
+            if t <= p {
+                return Err(ImportError::Backwards {
+                    path: imu_csv.to_path_buf(),
+                    line,
+                    t,
+                    prev: p,
+                });
+            }
+            if t - p > max_gap_s {
+                let gap = t - p;
+                tracing::warn!(file = %imu_csv.display(), line, gap_s = gap, "gap in the IMU stream; kept, and recorded on /log");
+                let entry = pb::LogEntry {
+                    t_ns: to_ns(imu_csv, line, t)?,
+                    level: pb::log_entry::Level::Warn as i32,
+                    target: "import".into(),
+                    message: format!(
+                        "{}: line {line}: IMU gap of {gap:.3} s before this sample",
+                        imu_csv.display()
+                    ),
+                };
+                w.write(names::LOG.mcap, entry.t_ns, &entry)?;
+                rep.gaps.push((line, gap));
+            }
+        }
+        prev = Some(t);
+        let t_ns = to_ns(imu_csv, line, t)?;
+        while next_frame < frames.len() && frames[next_frame].0 <= t_ns {
+            write_frame(&mut w, next_frame, &mut rep)?;
+            next_frame += 1;
+        }
+        let s = pb::ImuSample {
+            t_ns,
+            seq: rep.imu,
+            acc: Some(pb::Vector3 { x: v[1], y: v[2], z: v[3] }),
+            gyr: Some(pb::Vector3 { x: v[4], y: v[5], z: v[6] }),
+        };
+        w.write(names::IMU.mcap, t_ns, &s)?;
+        rep.imu += 1;
+    }
+    while next_frame < frames.len() {
+        write_frame(&mut w, next_frame, &mut rep)?;
+        next_frame += 1;
+    }
+    if rep.imu == 0 {
+        return Err(ImportError::Empty { path: imu_csv.to_path_buf() });
+    }
+    w.finish()?;
+    Ok(rep)
+}
+
+/// Width and height from a JPEG's SOF marker, if found.
+fn jpeg_size(d: &[u8]) -> Option<(u32, u32)> {
+    let mut i = 2;
+    while i + 9 < d.len() {
+        if d[i] != 0xFF {
+            return None;
+        }
+        let marker = d[i + 1];
+        let len = u16::from_be_bytes([d[i + 2], d[i + 3]]) as usize;
+        if matches!(marker, 0xC0..=0xC3 | 0xC5..=0xC7 | 0xC9..=0xCB | 0xCD..=0xCF) {
+            let h = u16::from_be_bytes([d[i + 5], d[i + 6]]) as u32;
+            let w = u16::from_be_bytes([d[i + 7], d[i + 8]]) as u32;
+            return Some((w, h));
+        }
+        i += 2 + len;
+    }
+    None
+}
+
+/// A run id: `<store>-<robot>-<unix seconds>`.
+pub fn run_id(store: &str, robot: &str) -> String {
+    format!("{store}-{robot}-{}", crate::status::wall_ns() / 1_000_000_000)
+}
+
+/// Spawns playback on its own thread.
+pub fn spawn_play(
+    path: PathBuf,
+    rate: Rate,
+    run_id: String,
+    mut pubs: Publishers,
+    board: Arc<Board>,
+    stop: Arc<AtomicBool>,
+) -> std::io::Result<std::thread::JoinHandle<anyhow::Result<PlayReport>>> {
+    std::thread::Builder::new().name("source".into()).spawn(move || {
+        let _span = tracing::info_span!("source", path = %path.display()).entered();
+        play(&path, rate, &run_id, &mut pubs, &board, &stop)
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn write(dir: &Path, name: &str, text: &str) -> PathBuf {
+        let p = dir.join(name);
+        std::fs::write(&p, text).unwrap();
+        p
+    }
+
+    fn rows(n: usize, dt: f64) -> String {
+        let mut s = String::from("t,ax,ay,az,gx,gy,gz\n");
+        for i in 0..n {
+            s += &format!("{},0.1,0.0,9.81,0.0,0.0,0.01\n", 1000.0 + i as f64 * dt);
+        }
+        s
+    }
+
+    fn err(text: &str) -> String {
+        let d = tempfile::tempdir().unwrap();
+        let p = write(d.path(), "imu.csv", text);
+        let out = d.path().join("out.mcap");
+        let e = import(&p, None, &out, 1.0).unwrap_err().to_string();
+        assert!(!out.exists(), "a failed import must leave no output");
+        assert!(!out.with_extension("mcap.partial").exists());
+        assert!(e.contains("imu.csv"), "{e}");
+        e
+    }
+
+    #[test]
+    fn good_csv_round_trips() {
+        let d = tempfile::tempdir().unwrap();
+        let p = write(d.path(), "imu.csv", &rows(100, 0.02));
+        let out = d.path().join("out.mcap");
+        let r = import(&p, None, &out, 1.0).unwrap();
+        assert_eq!(r.imu, 100);
+        let reader = Reader::open(&out).unwrap();
+        let msgs: Vec<_> = reader.messages().unwrap().collect::<Result<_, _>>().unwrap();
+        assert_eq!(msgs.len(), 100);
+        let s: pb::ImuSample = msgs[1].decode(&out).unwrap();
+        assert_eq!(s.t_ns, 1_000_020_000_000);
+        assert_eq!(s.acc.unwrap().z, 9.81);
+    }
+
+    #[test]
+    fn missing_column() {
+        let e = err("t,ax,ay,az,gx,gy\n0,0,0,9.8,0,0\n");
+        assert!(e.contains("gz") && e.contains("line 1"), "{e}");
+    }
+
+    #[test]
+    fn non_numeric_cell() {
+        let mut t = rows(3, 0.02);
+        t += "1000.1,0.1,abc,9.81,0,0,0\n";
+        let e = err(&t);
+        assert!(e.contains("line 5") && e.contains("\"ay\"") && e.contains("abc"), "{e}");
+    }
+
+    #[test]
+    fn nan_cell() {
+        let mut t = rows(3, 0.02);
+        t += "1000.1,0.1,0.0,9.81,NaN,0,0\n";
+        let e = err(&t);
+        assert!(e.contains("line 5") && e.contains("\"gx\"") && e.contains("NaN"), "{e}");
+    }
+
+    #[test]
+    fn backwards_time() {
+        let mut t = rows(3, 0.02);
+        t += "1000.01,0.1,0.0,9.81,0,0,0\n";
+        let e = err(&t);
+        assert!(e.contains("line 5") && e.contains("not after"), "{e}");
+    }
+
+    #[test]
+    fn five_second_gap_is_kept_and_logged() {
+        let d = tempfile::tempdir().unwrap();
+        let mut t = rows(3, 0.02);
+        t += "1005.04,0.1,0.0,9.81,0,0,0\n";
+        let p = write(d.path(), "imu.csv", &t);
+        let out = d.path().join("out.mcap");
+        let r = import(&p, None, &out, 1.0).unwrap();
+        assert_eq!(r.imu, 4);
+        assert_eq!(r.gaps.len(), 1);
+        assert_eq!(r.gaps[0].0, 5);
+        assert!((r.gaps[0].1 - 5.0).abs() < 1e-9);
+        let reader = Reader::open(&out).unwrap();
+        let logs: Vec<pb::LogEntry> = reader
+            .messages()
+            .unwrap()
+            .map(|m| m.unwrap())
+            .filter(|m| &*m.topic == names::LOG.mcap)
+            .map(|m| m.decode(&out).unwrap())
+            .collect();
+        assert_eq!(logs.len(), 1);
+        assert!(logs[0].message.contains("gap of 5.000 s"), "{}", logs[0].message);
+    }
+
+    #[test]
+    fn ragged_row() {
+        let mut t = rows(2, 0.02);
+        t += "1000.1,0.1\n";
+        let e = err(&t);
+        assert!(e.contains("line 4") && e.contains("2 cells"), "{e}");
+    }
+}

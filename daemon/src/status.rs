@@ -1,0 +1,217 @@
+//! The daemon's health board: what `piggyback/<store>/<robot>/status` answers and the recorder
+//! writes on `/status`. Sources, recorder and supervisor update it; the bridge reads it.
+
+use std::collections::BTreeMap;
+use std::sync::Mutex;
+use std::time::{Instant, SystemTime, UNIX_EPOCH};
+
+use piggyback_proto::pb::{self, stage_status};
+
+pub fn wall_ns() -> u64 {
+    SystemTime::now().duration_since(UNIX_EPOCH).map_or(0, |d| d.as_nanos() as u64)
+}
+
+/// A stage as the supervisor sees it.
+#[derive(Debug, Clone)]
+pub struct StageEntry {
+    /// Latest heartbeat (or the supervisor's own view before the first one).
+    pub status: pb::StageStatus,
+    pub last_heartbeat: Option<Instant>,
+    pub restarts: u32,
+    /// Samples lost across restarts: between the last sample a dead incarnation reported and
+    /// the first its successor got.
+    pub missed_in_restarts: u64,
+    /// Restarts that lost samples (each is one gap).
+    pub gaps_in_restarts: u64,
+    /// `last_imu_seq` of the incarnation that died, until its successor reports.
+    pub dead_last_seq: Option<u64>,
+    /// pid of the incarnation whose heartbeats count.
+    pub pid: u32,
+}
+
+#[derive(Debug, Default)]
+struct Inner {
+    store: String,
+    robot: String,
+    imu_published: u64,
+    frames_published: u64,
+    recorded: u64,
+    stages: BTreeMap<String, StageEntry>,
+    last_error: String,
+    run_id: String,
+    recording: String,
+}
+
+/// Shared, thread-safe health state.
+pub struct Board {
+    inner: Mutex<Inner>,
+    started: Instant,
+}
+
+impl Board {
+    pub fn new(store: &str, robot: &str) -> Self {
+        Self {
+            inner: Mutex::new(Inner {
+                store: store.into(),
+                robot: robot.into(),
+                ..Default::default()
+            }),
+            started: Instant::now(),
+        }
+    }
+
+    fn with<R>(&self, f: impl FnOnce(&mut Inner) -> R) -> R {
+        let mut g = match self.inner.lock() {
+            Ok(g) => g,
+            Err(p) => p.into_inner(),
+        };
+        f(&mut g)
+    }
+
+    pub fn set_published(&self, imu: u64, frames: u64) {
+        self.with(|i| {
+            i.imu_published = imu;
+            i.frames_published = frames;
+        })
+    }
+
+    pub fn set_recorded(&self, n: u64) {
+        self.with(|i| i.recorded = n)
+    }
+
+    pub fn set_recording(&self, path: &str) {
+        self.with(|i| i.recording = path.to_string())
+    }
+
+    pub fn set_run(&self, run_id: &str) {
+        self.with(|i| i.run_id = run_id.to_string())
+    }
+
+    pub fn error(&self, msg: impl Into<String>) {
+        let msg = msg.into();
+        self.with(|i| i.last_error = msg)
+    }
+
+    /// Registers a stage before it starts.
+    pub fn add_stage(&self, name: &str, mode: &str) {
+        self.with(|i| {
+            i.stages.insert(
+                name.to_string(),
+                StageEntry {
+                    status: pb::StageStatus {
+                        name: name.to_string(),
+                        state: stage_status::State::Starting as i32,
+                        mode: mode.to_string(),
+                        ..Default::default()
+                    },
+                    last_heartbeat: None,
+                    restarts: 0,
+                    missed_in_restarts: 0,
+                    gaps_in_restarts: 0,
+                    dead_last_seq: None,
+                    pid: 0,
+                },
+            );
+        })
+    }
+
+    /// A heartbeat arrived.
+    pub fn heartbeat(&self, st: pb::StageStatus) {
+        self.with(|i| {
+            let Some(e) = i.stages.get_mut(&st.name) else {
+                tracing::debug!(stage = %st.name, "heartbeat from a stage this daemon does not host");
+                return;
+            };
+            if e.pid != 0 && st.pid != e.pid && e.dead_last_seq.is_none() {
+                // A late heartbeat of an incarnation already replaced.
+                return;
+            }
+            if let Some(dead) = e.dead_last_seq
+                && st.samples_in > 0
+            {
+                if st.first_imu_seq > dead + 1 {
+                    let lost = st.first_imu_seq - dead - 1;
+                    e.missed_in_restarts += lost;
+                    e.gaps_in_restarts += 1;
+                    tracing::warn!(stage = %st.name, after = dead, next = st.first_imu_seq, lost, "samples missed while the stage restarted");
+                }
+                e.dead_last_seq = None;
+            }
+            e.pid = st.pid;
+            e.last_heartbeat = Some(Instant::now());
+            e.status = st;
+        })
+    }
+
+    /// The supervisor saw the stage die (crash, kill, hang) and will restart it.
+    pub fn stage_died(&self, name: &str, why: &str) {
+        self.with(|i| {
+            if let Some(e) = i.stages.get_mut(name) {
+                e.restarts += 1;
+                // Samples handled by the dead incarnation end at its last heartbeat; if it died
+                // before handling any, the previous watermark stands.
+                let last = if e.status.samples_in > 0 { Some(e.status.last_imu_seq) } else { None };
+                e.dead_last_seq = last.or(e.dead_last_seq);
+                e.status.state = stage_status::State::Restarting as i32;
+                e.status.last_error = why.to_string();
+                e.status.samples_in = 0;
+                e.last_heartbeat = None;
+            }
+            i.last_error = format!("stage {name}: {why}");
+        })
+    }
+
+    pub fn set_stage_state(&self, name: &str, state: stage_status::State, pid: u32) {
+        self.with(|i| {
+            if let Some(e) = i.stages.get_mut(name) {
+                e.status.state = state as i32;
+                if pid != 0 {
+                    e.status.pid = pid;
+                }
+            }
+        })
+    }
+
+    pub fn stage(&self, name: &str) -> Option<StageEntry> {
+        self.with(|i| i.stages.get(name).cloned())
+    }
+
+    /// Every stage has handled the end of the run (or none is hosted).
+    pub fn all_run_ended(&self) -> bool {
+        self.with(|i| i.stages.values().all(|e| e.status.run_ended))
+    }
+
+    /// Every stage has sent a heartbeat since its (re)start.
+    pub fn all_ready(&self) -> bool {
+        self.with(|i| i.stages.values().all(|e| e.last_heartbeat.is_some()))
+    }
+
+    /// The status message.
+    pub fn snapshot(&self) -> pb::DaemonStatus {
+        let uptime = self.started.elapsed().as_nanos() as u64;
+        self.with(|i| pb::DaemonStatus {
+            store: i.store.clone(),
+            robot: i.robot.clone(),
+            version: env!("CARGO_PKG_VERSION").to_string(),
+            t_ns: wall_ns(),
+            uptime_ns: uptime,
+            imu_published: i.imu_published,
+            frames_published: i.frames_published,
+            recorded_messages: i.recorded,
+            stages: i
+                .stages
+                .values()
+                .map(|e| {
+                    let mut s = e.status.clone();
+                    s.restarts = e.restarts;
+                    s.samples_missed += e.missed_in_restarts;
+                    s.gaps += e.gaps_in_restarts;
+                    s
+                })
+                .collect(),
+            last_error: i.last_error.clone(),
+            run_id: i.run_id.clone(),
+            recording: i.recording.clone(),
+        })
+    }
+}

@@ -1,0 +1,341 @@
+//! Hosts the configured stages and keeps them alive.
+//!
+//! A `mode = "process"` stage is a child `piggyback stage NAME --config FILE` (the daemon's
+//! effective config, written to a private file). The supervisor polls its children: one that
+//! exits, crashes or is killed is restarted after a back-off that doubles per consecutive crash
+//! (reset after it has run cleanly for 10 s); one that stops sending heartbeats for
+//! `supervisor.hang_timeout` is hung — it is SIGKILLed and restarted. After each death the
+//! shared-memory resources of dead bus nodes are removed, and the samples the stage missed
+//! meanwhile are counted on the health board. The rest of the pipeline never waits for it: the
+//! bus drops a sample for a subscriber whose queue stays full past `bus.block_timeout`.
+//!
+//! A `mode = "thread"` stage runs the same loop on a thread; a panic or fatal error restarts it
+//! the same way. A hung thread cannot be killed: it is reported as failed.
+//!
+//! Shutdown is a ladder: SIGTERM (or the stop flag) to every stage, `supervisor.stop_grace` to
+//! finish, then SIGKILL.
+
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
+
+use piggyback_plugin::StageError;
+use piggyback_plugin::bus::{self, BusOptions, OutputSubscriber};
+use piggyback_plugin::runner::{self, Mode, RunnerOptions};
+use piggyback_proto::pb::{self, stage_status};
+use prost::Message;
+
+use crate::config::{StageSection, SupervisorSection};
+use crate::status::Board;
+
+enum Handle {
+    Process(Child),
+    Thread { join: JoinHandle<Result<(), StageError>>, stop: Arc<AtomicBool> },
+}
+
+struct Supervised {
+    section: StageSection,
+    handle: Option<Handle>,
+    started: Instant,
+    backoff: Duration,
+    restart_at: Option<Instant>,
+    failed: bool,
+}
+
+pub struct Supervisor {
+    stages: Vec<Supervised>,
+    cfg: SupervisorSection,
+    bus: BusOptions,
+    config_path: PathBuf,
+    exe: PathBuf,
+    board: Arc<Board>,
+    health: OutputSubscriber,
+    stopping: bool,
+}
+
+/// Clean running time after which a stage's back-off resets.
+const STABLE_AFTER: Duration = Duration::from_secs(10);
+
+impl Supervisor {
+    /// `config_path`: the effective config the stage processes read.
+    pub fn new(
+        stages: &[StageSection],
+        cfg: &SupervisorSection,
+        bus_opts: &BusOptions,
+        config_path: &Path,
+        board: Arc<Board>,
+        daemon_bus: &bus::Bus,
+    ) -> anyhow::Result<Self> {
+        let exe = std::env::current_exe()?;
+        let health = daemon_bus.output_subscriber(piggyback_proto::names::BUS_HEALTH)?;
+        let stages = stages
+            .iter()
+            .filter(|s| s.enabled)
+            .map(|s| {
+                board.add_stage(&s.name, s.mode.as_str());
+                Supervised {
+                    section: s.clone(),
+                    handle: None,
+                    started: Instant::now(),
+                    backoff: cfg.backoff_initial,
+                    restart_at: Some(Instant::now()),
+                    failed: false,
+                }
+            })
+            .collect();
+        Ok(Self {
+            stages,
+            cfg: cfg.clone(),
+            bus: bus_opts.clone(),
+            config_path: config_path.to_path_buf(),
+            exe,
+            board,
+            health,
+            stopping: false,
+        })
+    }
+
+    fn spawn(&self, s: &StageSection) -> anyhow::Result<Handle> {
+        match s.mode {
+            Mode::Process => {
+                let mut cmd = Command::new(&self.exe);
+                cmd.arg("stage").arg(&s.name).arg("--config").arg(&self.config_path);
+                #[cfg(target_os = "linux")]
+                {
+                    use std::os::unix::process::CommandExt;
+                    // SAFETY: prctl is async-signal-safe; it only asks the kernel to SIGTERM the
+                    // child when the daemon dies, so no stage outlives a SIGKILLed daemon.
+                    #[allow(unsafe_code)]
+                    unsafe {
+                        cmd.pre_exec(|| {
+                            libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM);
+                            Ok(())
+                        });
+                    }
+                }
+                let child = cmd.spawn()?;
+                Ok(Handle::Process(child))
+            }
+            Mode::Thread => {
+                let stage = crate::stages::build(&s.kind, &s.config)
+                    .map_err(|e| anyhow::anyhow!("stage {}: {e}", s.name))?;
+                let stop = Arc::new(AtomicBool::new(false));
+                let (name, bus, stop2) = (s.name.clone(), self.bus.clone(), stop.clone());
+                let opts = RunnerOptions { heartbeat: self.cfg.heartbeat, mode: Mode::Thread };
+                let join = std::thread::Builder::new()
+                    .name(format!("stage-{name}"))
+                    .spawn(move || runner::run_stage(&name, stage, &bus, &opts, stop2))?;
+                Ok(Handle::Thread { join, stop })
+            }
+        }
+    }
+
+    /// Reads heartbeats into the board.
+    fn drain_health(&mut self) {
+        loop {
+            match self.health.try_recv() {
+                Ok(Some(m)) => match pb::StageStatus::decode(m.payload()) {
+                    Ok(st) => self.board.heartbeat(st),
+                    Err(e) => tracing::warn!(error = %e, "undecodable stage heartbeat"),
+                },
+                Ok(None) => break,
+                Err(e) => {
+                    tracing::warn!(error = %e, "health subscription failed");
+                    break;
+                }
+            }
+        }
+    }
+
+    /// One supervision step: heartbeats, exits, hangs, due restarts. Call every ~50 ms.
+    pub fn poll(&mut self) {
+        self.drain_health();
+        let mut died = false;
+        for i in 0..self.stages.len() {
+            let name = self.stages[i].section.name.clone();
+            // Exit or crash?
+            let exit = match self.stages[i].handle.as_mut() {
+                Some(Handle::Process(child)) => match child.try_wait() {
+                    Ok(Some(status)) => Some(format!("process exited: {status}")),
+                    Ok(None) => None,
+                    Err(e) => Some(format!("cannot wait for the process: {e}")),
+                },
+                Some(Handle::Thread { join, .. }) if join.is_finished() => {
+                    let Some(Handle::Thread { join, .. }) = self.stages[i].handle.take() else {
+                        continue;
+                    };
+                    Some(match join.join() {
+                        Ok(Ok(())) => "thread returned".to_string(),
+                        Ok(Err(e)) => format!("thread failed: {e}"),
+                        Err(_) => "thread panicked".to_string(),
+                    })
+                }
+                _ => None,
+            };
+            // Hung?
+            let hung = exit.is_none() && self.stages[i].handle.is_some() && !self.stopping && {
+                let since = self.board.stage(&name).and_then(|e| e.last_heartbeat);
+                let silent = since.map_or(self.stages[i].started.elapsed(), |t| t.elapsed());
+                silent > self.cfg.hang_timeout
+            };
+            let s = &mut self.stages[i];
+            if hung {
+                match s.handle.as_mut() {
+                    Some(Handle::Process(child)) => {
+                        tracing::error!(stage = %name, timeout = ?self.cfg.hang_timeout, "stage hung (no heartbeat); killing it");
+                        let _ = child.kill();
+                        let _ = child.wait();
+                        s.handle = None;
+                        self.board.stage_died(&name, "hung: no heartbeat; killed");
+                        died = true;
+                    }
+                    Some(Handle::Thread { .. }) if !s.failed => {
+                        tracing::error!(stage = %name, "stage thread hung; it cannot be killed, restart the daemon");
+                        self.board.set_stage_state(&name, stage_status::State::Failed, 0);
+                        self.board.error(format!("stage {name}: thread hung"));
+                        s.failed = true;
+                    }
+                    _ => {}
+                }
+            }
+            if let Some(why) = exit {
+                if let Some(Handle::Process(_)) = s.handle.take() {}
+                if self.stopping {
+                    continue;
+                }
+                tracing::error!(stage = %name, "{why}; restarting in {:?}", s.backoff);
+                self.board.stage_died(&name, &why);
+                died = true;
+            }
+            if s.handle.is_none() && !self.stopping && !s.failed {
+                if s.restart_at.is_none() {
+                    if s.started.elapsed() >= STABLE_AFTER {
+                        s.backoff = self.cfg.backoff_initial;
+                    }
+                    s.restart_at = Some(Instant::now() + s.backoff);
+                    s.backoff = (s.backoff * 2).min(self.cfg.backoff_max);
+                }
+            }
+        }
+        if died && let Err(e) = bus::cleanup_dead_nodes(&self.bus) {
+            tracing::warn!(error = %e, "cleaning up dead bus nodes failed");
+        }
+        // Due (re)starts.
+        for i in 0..self.stages.len() {
+            let due = self.stages[i].handle.is_none()
+                && !self.stopping
+                && !self.stages[i].failed
+                && self.stages[i].restart_at.is_some_and(|t| Instant::now() >= t);
+            if !due {
+                continue;
+            }
+            let section = self.stages[i].section.clone();
+            match self.spawn(&section) {
+                Ok(h) => {
+                    let pid = match &h {
+                        Handle::Process(c) => c.id(),
+                        Handle::Thread { .. } => std::process::id(),
+                    };
+                    tracing::info!(stage = %section.name, mode = section.mode.as_str(), pid, "stage started");
+                    self.board.set_stage_state(&section.name, stage_status::State::Starting, pid);
+                    let s = &mut self.stages[i];
+                    s.handle = Some(h);
+                    s.started = Instant::now();
+                    s.restart_at = None;
+                }
+                Err(e) => {
+                    tracing::error!(stage = %section.name, error = %e, "cannot start the stage");
+                    self.board.error(format!("stage {}: cannot start: {e}", section.name));
+                    let s = &mut self.stages[i];
+                    s.restart_at = Some(Instant::now() + s.backoff);
+                    s.backoff = (s.backoff * 2).min(self.cfg.backoff_max);
+                }
+            }
+        }
+    }
+
+    /// Stops every stage: SIGTERM / stop flag, `stop_grace`, then SIGKILL.
+    pub fn stop_all(&mut self) {
+        self.stopping = true;
+        for s in &mut self.stages {
+            match &s.handle {
+                Some(Handle::Process(c)) => {
+                    // SAFETY: kill(2) on our own child's pid.
+                    #[allow(unsafe_code)]
+                    unsafe {
+                        libc::kill(c.id() as i32, libc::SIGTERM);
+                    }
+                }
+                Some(Handle::Thread { stop, .. }) => stop.store(true, Ordering::Relaxed),
+                None => {}
+            }
+        }
+        let deadline = Instant::now() + self.cfg.stop_grace;
+        loop {
+            self.drain_health();
+            let mut running = 0;
+            for s in &mut self.stages {
+                match &mut s.handle {
+                    Some(Handle::Process(c)) => match c.try_wait() {
+                        Ok(Some(st)) => {
+                            if !st.success() {
+                                tracing::warn!(stage = %s.section.name, "stage exited with {st}");
+                            }
+                            s.handle = None;
+                            self.board.set_stage_state(
+                                &s.section.name,
+                                stage_status::State::Stopped,
+                                0,
+                            );
+                        }
+                        _ => running += 1,
+                    },
+                    Some(Handle::Thread { join, .. }) if join.is_finished() => {
+                        if let Some(Handle::Thread { join, .. }) = s.handle.take()
+                            && let Ok(Err(e)) | Err(e) =
+                                join.join().map_err(|_| StageError::Fatal("panicked".into()))
+                        {
+                            tracing::warn!(stage = %s.section.name, error = %e, "stage thread ended with an error");
+                        }
+                        self.board.set_stage_state(
+                            &s.section.name,
+                            stage_status::State::Stopped,
+                            0,
+                        );
+                    }
+                    Some(Handle::Thread { .. }) => running += 1,
+                    None => {}
+                }
+            }
+            if running == 0 {
+                break;
+            }
+            if Instant::now() >= deadline {
+                for s in &mut self.stages {
+                    if let Some(Handle::Process(c)) = &mut s.handle {
+                        tracing::warn!(stage = %s.section.name, "stage did not stop in time; killing it");
+                        let _ = c.kill();
+                        let _ = c.wait();
+                        s.handle = None;
+                    }
+                }
+                break;
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        if let Err(e) = bus::cleanup_dead_nodes(&self.bus) {
+            tracing::warn!(error = %e, "cleaning up dead bus nodes failed");
+        }
+    }
+}
+
+impl Drop for Supervisor {
+    fn drop(&mut self) {
+        if !self.stopping {
+            self.stop_all();
+        }
+    }
+}

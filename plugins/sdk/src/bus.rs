@@ -1,0 +1,665 @@
+//! The bus: iceoryx2 publish-subscribe over shared memory, one place that creates every service.
+//!
+//! * IMU samples are the fixed-size [`ImuSample`] struct, written in place into a loaned sample.
+//! * Camera frames are `[u8]` slices (JPEG) behind a [`FrameHeader`]; the source writes the bytes
+//!   straight into a loaned shared-memory slice and every subscriber reads that same memory —
+//!   no copy between source and stage ([`is_shared_memory`] lets a stage prove it).
+//! * Stage outputs are protobuf bytes behind an [`OutputHeader`], encoded straight into the loan.
+//!
+//! Every publisher numbers its samples (+1 each); every subscriber runs a [`GapTracker`] that
+//! logs and counts a jump instead of swallowing it. Publishers notify one bus-wide event service
+//! ([`names::BUS_WAKE`]) after sending, so consumers sleep in a [`Waiter`] instead of spinning
+//! (spinning on 2 cores gave 8 ms p99.9).
+//!
+//! Back-pressure: a full subscriber queue makes the publisher retry for up to
+//! [`BusOptions::block_timeout`] (so `play --rate max` never drops a sample while its consumers
+//! keep up), then drop that sample for that subscriber only — a hung stage cannot stall the
+//! pipeline, and its gap shows in its counters.
+//!
+//! iceoryx2's configuration is built here, never read from `config/iceoryx2.toml` in the
+//! working directory, and each daemon instance (and each test) uses its own
+//! [`BusOptions::prefix`] so instances never see each other's services.
+
+use std::time::Duration;
+
+use iceoryx2::port::BackpressureAction;
+use iceoryx2::port::listener::Listener;
+use iceoryx2::port::notifier::Notifier;
+
+/// Notifier and listener ports of the bus-wide wake service (one per publisher / consumer).
+const WAKE_PORTS: usize = 64;
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::prelude::*;
+use piggyback_proto::names::{self, Stream};
+use piggyback_proto::shm::{FrameHeader, ImuSample, OutputHeader};
+use serde::{Deserialize, Serialize};
+
+/// The iceoryx2 service flavour: inter-process shared memory, with ports that may move between
+/// threads (the daemon builds its recorder and bridge before handing them to their threads).
+pub type Svc = ipc_threadsafe::Service;
+
+/// Errors of the bus. iceoryx2's errors are kept as their text: they are many distinct types.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum BusError {
+    #[error("bus: invalid {what} {value:?}: {reason}")]
+    InvalidName { what: &'static str, value: String, reason: String },
+    #[error("bus: cannot create the node {node:?}: {reason}")]
+    Node { node: String, reason: String },
+    #[error(
+        "bus: cannot open service {service:?}: {reason} (another daemon with the same bus.prefix but other bus settings?)"
+    )]
+    Service { service: String, reason: String },
+    #[error("bus: cannot create a {port} on {service:?}: {reason}")]
+    Port { service: String, port: &'static str, reason: String },
+    #[error("bus: send on {service:?} failed: {reason}")]
+    Send { service: String, reason: String },
+    #[error("bus: receive on {service:?} failed: {reason}")]
+    Receive { service: String, reason: String },
+    #[error(
+        "bus: frame of {len} bytes exceeds bus.frame_max_bytes = {max}; raise it in the config"
+    )]
+    FrameTooLarge { len: usize, max: usize },
+    #[error("bus: cannot encode a {schema} message: {reason}")]
+    Encode { schema: &'static str, reason: String },
+    #[error("bus: wait failed: {reason}")]
+    Wait { reason: String },
+}
+
+/// Bus settings (`[bus]` in the config). All processes of one daemon must use the same values.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct BusOptions {
+    /// iceoryx2 `global.prefix`: isolates one daemon instance's services from another's.
+    pub prefix: String,
+    /// Queue length of each IMU subscriber (samples). 1024 = 20 s at 50 Hz.
+    pub imu_buffer: usize,
+    /// Queue length of each frame subscriber (frames).
+    pub frame_buffer: usize,
+    /// Largest encoded frame, bytes.
+    pub frame_max_bytes: usize,
+    /// Queue length of each stage-output subscriber (messages).
+    pub output_buffer: usize,
+    /// Largest encoded stage output, bytes (a full trajectory or map can be large).
+    pub output_max_bytes: usize,
+    /// How long a publisher retries into a full subscriber queue before dropping for it.
+    #[serde(with = "millis")]
+    pub block_timeout: Duration,
+    /// Subscribers per service (recorder, bridge, stages).
+    pub max_subscribers: usize,
+}
+
+impl Default for BusOptions {
+    fn default() -> Self {
+        Self {
+            prefix: "piggyback_".to_string(),
+            imu_buffer: 1024,
+            frame_buffer: 32,
+            frame_max_bytes: 1 << 20,
+            output_buffer: 256,
+            output_max_bytes: 1 << 16,
+            block_timeout: Duration::from_secs(2),
+            max_subscribers: 16,
+        }
+    }
+}
+
+/// Serde helper: a `Duration` as integer milliseconds.
+pub mod millis {
+    use serde::{Deserialize, Deserializer, Serializer};
+    use std::time::Duration;
+
+    pub fn serialize<S: Serializer>(d: &Duration, s: S) -> Result<S::Ok, S::Error> {
+        s.serialize_u64(d.as_millis() as u64)
+    }
+    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<Duration, D::Error> {
+        Ok(Duration::from_millis(u64::deserialize(d)?))
+    }
+}
+
+/// Counts sequence gaps of one subscription. A gap is logged once and counted, never hidden.
+#[derive(Debug, Default, Clone)]
+pub struct GapTracker {
+    last: Option<u64>,
+    pub received: u64,
+    pub gaps: u64,
+    pub missed: u64,
+    /// A publisher restarted (its numbering began again).
+    pub restarts: u64,
+    pub first: Option<u64>,
+}
+
+impl GapTracker {
+    /// Records `seq`; returns the number of samples lost just before it (0 if none).
+    pub fn observe(&mut self, service: &str, seq: u64) -> u64 {
+        self.received += 1;
+        self.first.get_or_insert(seq);
+        let lost = match self.last {
+            Some(last) if seq == last + 1 => 0,
+            Some(last) if seq > last + 1 => {
+                let lost = seq - last - 1;
+                self.gaps += 1;
+                self.missed += lost;
+                tracing::warn!(service, after = last, next = seq, lost, "sequence gap on the bus");
+                lost
+            }
+            Some(last) => {
+                self.restarts += 1;
+                tracing::info!(service, last, next = seq, "publisher restarted its numbering");
+                0
+            }
+            None => 0,
+        };
+        self.last = Some(seq);
+        lost
+    }
+
+    pub fn last(&self) -> Option<u64> {
+        self.last
+    }
+}
+
+/// One participant of the bus (a node): the daemon, a stage thread or a stage process.
+pub struct Bus {
+    node: Node<Svc>,
+    opts: BusOptions,
+}
+
+fn service_name(s: &str) -> Result<ServiceName, BusError> {
+    ServiceName::new(s).map_err(|e| BusError::InvalidName {
+        what: "service name",
+        value: s.to_string(),
+        reason: format!("{e:?}"),
+    })
+}
+
+/// The iceoryx2 configuration of a bus with these options (never read from a file).
+pub fn iceoryx2_config(opts: &BusOptions) -> Result<Config, BusError> {
+    let mut config = Config::default();
+    config.global.prefix =
+        FileName::new(opts.prefix.as_bytes()).map_err(|e| BusError::InvalidName {
+            what: "bus.prefix",
+            value: opts.prefix.clone(),
+            reason: format!("{e:?} (use letters, digits and '_')"),
+        })?;
+    Ok(config)
+}
+
+impl Bus {
+    /// Joins the bus as `node_name`.
+    pub fn open(node_name: &str, opts: &BusOptions) -> Result<Self, BusError> {
+        let config = iceoryx2_config(opts)?;
+        let name = NodeName::new(node_name).map_err(|e| BusError::InvalidName {
+            what: "node name",
+            value: node_name.to_string(),
+            reason: format!("{e:?}"),
+        })?;
+        let node = NodeBuilder::new()
+            .name(&name)
+            .config(&config)
+            // The daemon and the stage runner own signals.
+            .signal_handling_mode(SignalHandlingMode::Disabled)
+            .create::<Svc>()
+            .map_err(|e| BusError::Node {
+                node: node_name.to_string(),
+                reason: format!("{e:?}"),
+            })?;
+        Ok(Self { node, opts: opts.clone() })
+    }
+
+    pub fn options(&self) -> &BusOptions {
+        &self.opts
+    }
+
+    pub fn node(&self) -> &Node<Svc> {
+        &self.node
+    }
+
+    fn wake_factory(
+        &self,
+    ) -> Result<iceoryx2::service::port_factory::event::PortFactory<Svc>, BusError> {
+        let name = names::BUS_WAKE;
+        self.node
+            .service_builder(&service_name(name)?)
+            .event()
+            .max_listeners(WAKE_PORTS)
+            .max_notifiers(WAKE_PORTS)
+            .open_or_create()
+            .map_err(|e| BusError::Service { service: name.into(), reason: format!("{e:?}") })
+    }
+
+    fn wake_notifier(&self) -> Result<Notifier<Svc>, BusError> {
+        self.wake_factory()?.notifier_builder().create().map_err(|e| BusError::Port {
+            service: names::BUS_WAKE.into(),
+            port: "notifier",
+            reason: format!("{e:?}"),
+        })
+    }
+
+    /// A waiter that sleeps until anything is published on this bus.
+    pub fn waiter(&self) -> Result<Waiter, BusError> {
+        let listener =
+            self.wake_factory()?.listener_builder().create().map_err(|e| BusError::Port {
+                service: names::BUS_WAKE.into(),
+                port: "listener",
+                reason: format!("{e:?}"),
+            })?;
+        Ok(Waiter { listener })
+    }
+
+    fn backpressure(
+        &self,
+    ) -> impl Fn(&iceoryx2::port::BackpressureInfo) -> BackpressureAction + Send + 'static {
+        let limit = self.opts.block_timeout;
+        move |info| {
+            if info.elapsed_time >= limit {
+                BackpressureAction::DiscardData
+            } else {
+                std::thread::sleep(Duration::from_micros(50));
+                BackpressureAction::Retry
+            }
+        }
+    }
+
+    /// Publisher of raw IMU samples.
+    pub fn imu_publisher(&self) -> Result<ImuPublisher, BusError> {
+        let s = names::BUS_IMU;
+        let factory = self
+            .node
+            .service_builder(&service_name(s)?)
+            .publish_subscribe::<ImuSample>()
+            .enable_safe_overflow(false)
+            .subscriber_max_buffer_size(self.opts.imu_buffer)
+            .max_subscribers(self.opts.max_subscribers)
+            .max_publishers(2)
+            .open_or_create()
+            .map_err(|e| BusError::Service { service: s.into(), reason: format!("{e:?}") })?;
+        let publisher = factory
+            .publisher_builder()
+            .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
+            .set_backpressure_handler(self.backpressure())
+            .create()
+            .map_err(|e| BusError::Port {
+                service: s.into(),
+                port: "publisher",
+                reason: format!("{e:?}"),
+            })?;
+        Ok(ImuPublisher { publisher, wake: self.wake_notifier()?, seq: 0 })
+    }
+
+    /// Subscriber of raw IMU samples.
+    pub fn imu_subscriber(&self) -> Result<ImuSubscriber, BusError> {
+        let s = names::BUS_IMU;
+        let factory = self
+            .node
+            .service_builder(&service_name(s)?)
+            .publish_subscribe::<ImuSample>()
+            .enable_safe_overflow(false)
+            .subscriber_max_buffer_size(self.opts.imu_buffer)
+            .max_subscribers(self.opts.max_subscribers)
+            .max_publishers(2)
+            .open_or_create()
+            .map_err(|e| BusError::Service { service: s.into(), reason: format!("{e:?}") })?;
+        let subscriber =
+            factory.subscriber_builder().buffer_size(self.opts.imu_buffer).create().map_err(
+                |e| BusError::Port {
+                    service: s.into(),
+                    port: "subscriber",
+                    reason: format!("{e:?}"),
+                },
+            )?;
+        Ok(ImuSubscriber { subscriber, gaps: GapTracker::default() })
+    }
+
+    fn slice_factory<H: std::fmt::Debug + ZeroCopySend>(
+        &self,
+        s: &str,
+        buffer: usize,
+    ) -> Result<
+        iceoryx2::service::port_factory::publish_subscribe::PortFactory<Svc, [u8], H>,
+        BusError,
+    > {
+        self.node
+            .service_builder(&service_name(s)?)
+            .publish_subscribe::<[u8]>()
+            .user_header::<H>()
+            .enable_safe_overflow(false)
+            .subscriber_max_buffer_size(buffer)
+            .max_subscribers(self.opts.max_subscribers)
+            .max_publishers(2)
+            .open_or_create()
+            .map_err(|e| BusError::Service { service: s.into(), reason: format!("{e:?}") })
+    }
+
+    /// Publisher of camera frames.
+    pub fn frame_publisher(&self) -> Result<FramePublisher, BusError> {
+        let s = names::BUS_FRAME;
+        let factory = self.slice_factory::<FrameHeader>(s, self.opts.frame_buffer)?;
+        let publisher = factory
+            .publisher_builder()
+            .initial_max_slice_len(self.opts.frame_max_bytes)
+            .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
+            .set_backpressure_handler(self.backpressure())
+            .create()
+            .map_err(|e| BusError::Port {
+                service: s.into(),
+                port: "publisher",
+                reason: format!("{e:?}"),
+            })?;
+        Ok(FramePublisher {
+            publisher,
+            wake: self.wake_notifier()?,
+            seq: 0,
+            max: self.opts.frame_max_bytes,
+        })
+    }
+
+    /// Subscriber of camera frames.
+    pub fn frame_subscriber(&self) -> Result<FrameSubscriber, BusError> {
+        let s = names::BUS_FRAME;
+        let factory = self.slice_factory::<FrameHeader>(s, self.opts.frame_buffer)?;
+        let subscriber =
+            factory.subscriber_builder().buffer_size(self.opts.frame_buffer).create().map_err(
+                |e| BusError::Port {
+                    service: s.into(),
+                    port: "subscriber",
+                    reason: format!("{e:?}"),
+                },
+            )?;
+        Ok(FrameSubscriber { subscriber, gaps: GapTracker::default() })
+    }
+
+    /// Publisher of protobuf messages on a bus service (a stage output, or the health service).
+    pub fn output_publisher(&self, service: &'static str) -> Result<OutputPublisher, BusError> {
+        let factory = self.slice_factory::<OutputHeader>(service, self.opts.output_buffer)?;
+        let publisher = factory
+            .publisher_builder()
+            .initial_max_slice_len(self.opts.output_max_bytes)
+            .allocation_strategy(AllocationStrategy::PowerOfTwo)
+            .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
+            .set_backpressure_handler(self.backpressure())
+            .create()
+            .map_err(|e| BusError::Port {
+                service: service.into(),
+                port: "publisher",
+                reason: format!("{e:?}"),
+            })?;
+        Ok(OutputPublisher { service, publisher, wake: self.wake_notifier()?, seq: 0 })
+    }
+
+    /// Subscriber of protobuf messages on a bus service.
+    pub fn output_subscriber(&self, service: &'static str) -> Result<OutputSubscriber, BusError> {
+        let factory = self.slice_factory::<OutputHeader>(service, self.opts.output_buffer)?;
+        let subscriber =
+            factory.subscriber_builder().buffer_size(self.opts.output_buffer).create().map_err(
+                |e| BusError::Port {
+                    service: service.into(),
+                    port: "subscriber",
+                    reason: format!("{e:?}"),
+                },
+            )?;
+        Ok(OutputSubscriber { service, subscriber, gaps: GapTracker::default() })
+    }
+
+    /// Publisher of a stage-output stream.
+    pub fn stream_publisher(&self, stream: &'static Stream) -> Result<OutputPublisher, BusError> {
+        self.output_publisher(stream.bus)
+    }
+
+    /// Subscriber of a stage-output stream.
+    pub fn stream_subscriber(&self, stream: &'static Stream) -> Result<OutputSubscriber, BusError> {
+        self.output_subscriber(stream.bus)
+    }
+}
+
+/// Removes the shared-memory resources of bus nodes whose process died; returns how many.
+pub fn cleanup_dead_nodes(opts: &BusOptions) -> Result<usize, BusError> {
+    let config = iceoryx2_config(opts)?;
+    let mut dead = Vec::new();
+    Node::<Svc>::list(&config, |state| {
+        if let NodeState::Dead(view) = state {
+            dead.push(view);
+        }
+        CallbackProgression::Continue
+    })
+    .map_err(|e| BusError::Node { node: "(list)".into(), reason: format!("{e:?}") })?;
+    let mut removed = 0;
+    for view in dead {
+        match view.try_remove_stale_resources() {
+            Ok(()) => removed += 1,
+            Err(e) => tracing::warn!(error = ?e, "could not remove a dead bus node's resources"),
+        }
+    }
+    if removed > 0 {
+        tracing::info!(removed, "removed stale shared-memory resources of dead bus nodes");
+    }
+    Ok(removed)
+}
+
+/// Sleeps until something is published on the bus (any service) or a timeout passes.
+///
+/// One event service serves the whole bus: every publisher notifies it after each send, every
+/// waiter listens. A stage may wake for a service it does not read (a few dozen times a
+/// second at most); it then finds its queues empty and sleeps again.
+pub struct Waiter {
+    listener: Listener<Svc>,
+}
+
+impl Waiter {
+    /// Returns once woken (draining the wake-ups) or after `timeout`.
+    pub fn wait(&self, timeout: Duration) -> Result<(), BusError> {
+        match self.listener.timed_wait(|_| {}, timeout) {
+            Ok(_) => Ok(()),
+            // A signal (SIGTERM to stop us) interrupted the sleep: the caller checks its flag.
+            Err(iceoryx2::port::listener::ListenerWaitError::InterruptSignal) => Ok(()),
+            Err(e) => Err(BusError::Wait { reason: format!("{e:?}") }),
+        }
+    }
+}
+
+pub struct ImuPublisher {
+    publisher: Publisher<Svc, ImuSample, ()>,
+    wake: Notifier<Svc>,
+    seq: u64,
+}
+
+impl ImuPublisher {
+    /// Publishes `sample`, stamping it with the next sequence number; returns that number.
+    pub fn publish(&mut self, mut sample: ImuSample) -> Result<u64, BusError> {
+        sample.seq = self.seq;
+        let loan = self.publisher.loan_uninit().map_err(|e| BusError::Send {
+            service: names::BUS_IMU.into(),
+            reason: format!("{e:?}"),
+        })?;
+        loan.write_payload(sample).send().map_err(|e| BusError::Send {
+            service: names::BUS_IMU.into(),
+            reason: format!("{e:?}"),
+        })?;
+        let _ = self.wake.notify();
+        self.seq += 1;
+        Ok(sample.seq)
+    }
+
+    /// Samples published so far.
+    pub fn published(&self) -> u64 {
+        self.seq
+    }
+}
+
+pub struct ImuSubscriber {
+    subscriber: Subscriber<Svc, ImuSample, ()>,
+    pub gaps: GapTracker,
+}
+
+impl ImuSubscriber {
+    /// The next sample, if any (gaps are tracked).
+    pub fn try_recv(&mut self) -> Result<Option<ImuSample>, BusError> {
+        match self.subscriber.receive() {
+            Ok(Some(sample)) => {
+                let s = *sample.payload();
+                self.gaps.observe(names::BUS_IMU, s.seq);
+                Ok(Some(s))
+            }
+            Ok(None) => Ok(None),
+            Err(e) => {
+                Err(BusError::Receive { service: names::BUS_IMU.into(), reason: format!("{e:?}") })
+            }
+        }
+    }
+}
+
+pub struct FramePublisher {
+    publisher: Publisher<Svc, [u8], FrameHeader>,
+    wake: Notifier<Svc>,
+    seq: u64,
+    max: usize,
+}
+
+impl FramePublisher {
+    /// Loans `len` bytes of shared memory, lets `fill` write the encoded frame straight into
+    /// them, and publishes. Returns the sequence number.
+    pub fn publish_with(
+        &mut self,
+        mut header: FrameHeader,
+        len: usize,
+        fill: impl FnOnce(&mut [u8]),
+    ) -> Result<u64, BusError> {
+        if len > self.max {
+            return Err(BusError::FrameTooLarge { len, max: self.max });
+        }
+        header.seq = self.seq;
+        let err = |e: &dyn std::fmt::Debug| BusError::Send {
+            service: names::BUS_FRAME.into(),
+            reason: format!("{e:?}"),
+        };
+        let mut loan = self.publisher.loan_slice(len).map_err(|e| err(&e))?;
+        *loan.user_header_mut() = header;
+        fill(loan.payload_mut());
+        loan.send().map_err(|e| err(&e))?;
+        let _ = self.wake.notify();
+        self.seq += 1;
+        Ok(header.seq)
+    }
+
+    pub fn published(&self) -> u64 {
+        self.seq
+    }
+}
+
+pub struct FrameSubscriber {
+    subscriber: Subscriber<Svc, [u8], FrameHeader>,
+    pub gaps: GapTracker,
+}
+
+/// A received frame: header and the encoded bytes, still in shared memory.
+pub type FrameSample = iceoryx2::sample::Sample<Svc, [u8], FrameHeader>;
+
+impl FrameSubscriber {
+    /// The next frame, if any. The payload stays in shared memory for the sample's lifetime.
+    pub fn try_recv(&mut self) -> Result<Option<FrameSample>, BusError> {
+        match self.subscriber.receive() {
+            Ok(Some(sample)) => {
+                self.gaps.observe(names::BUS_FRAME, sample.user_header().seq);
+                Ok(Some(sample))
+            }
+            Ok(None) => Ok(None),
+            Err(e) => Err(BusError::Receive {
+                service: names::BUS_FRAME.into(),
+                reason: format!("{e:?}"),
+            }),
+        }
+    }
+}
+
+pub struct OutputPublisher {
+    service: &'static str,
+    publisher: Publisher<Svc, [u8], OutputHeader>,
+    wake: Notifier<Svc>,
+    seq: u64,
+}
+
+impl OutputPublisher {
+    /// Encodes `msg` straight into a loaned slice and publishes it; returns the sequence number.
+    pub fn publish<M: prost::Message + prost::Name>(
+        &mut self,
+        t_ns: u64,
+        msg: &M,
+    ) -> Result<u64, BusError> {
+        let len = msg.encoded_len();
+        let seq = self.seq;
+        let err = |e: &dyn std::fmt::Debug| BusError::Send {
+            service: self.service.into(),
+            reason: format!("{e:?}"),
+        };
+        let mut loan = self.publisher.loan_slice(len).map_err(|e| err(&e))?;
+        *loan.user_header_mut() = OutputHeader { t_ns, seq };
+        let mut buf: &mut [u8] = loan.payload_mut();
+        msg.encode(&mut buf)
+            .map_err(|e| BusError::Encode { schema: self.service, reason: e.to_string() })?;
+        loan.send().map_err(|e| err(&e))?;
+        let _ = self.wake.notify();
+        self.seq += 1;
+        Ok(seq)
+    }
+
+    pub fn service(&self) -> &'static str {
+        self.service
+    }
+
+    pub fn published(&self) -> u64 {
+        self.seq
+    }
+}
+
+pub struct OutputSubscriber {
+    service: &'static str,
+    subscriber: Subscriber<Svc, [u8], OutputHeader>,
+    pub gaps: GapTracker,
+}
+
+/// A received stage output: header and protobuf bytes in shared memory.
+pub type OutputSample = iceoryx2::sample::Sample<Svc, [u8], OutputHeader>;
+
+impl OutputSubscriber {
+    pub fn try_recv(&mut self) -> Result<Option<OutputSample>, BusError> {
+        match self.subscriber.receive() {
+            Ok(Some(sample)) => {
+                self.gaps.observe(self.service, sample.user_header().seq);
+                Ok(Some(sample))
+            }
+            Ok(None) => Ok(None),
+            Err(e) => {
+                Err(BusError::Receive { service: self.service.into(), reason: format!("{e:?}") })
+            }
+        }
+    }
+
+    pub fn service(&self) -> &'static str {
+        self.service
+    }
+}
+
+/// True when `ptr` lies in a shared-memory mapping of this process (`/dev/shm`): the proof that
+/// a payload is read in place, not copied onto the heap.
+pub fn is_shared_memory(ptr: *const u8) -> bool {
+    let addr = ptr as usize;
+    let Ok(maps) = std::fs::read_to_string("/proc/self/maps") else {
+        return false;
+    };
+    maps.lines().any(|line| {
+        let mut parts = line.split_whitespace();
+        let (Some(range), Some(_perms), Some(_off), Some(_dev), Some(_inode)) =
+            (parts.next(), parts.next(), parts.next(), parts.next(), parts.next())
+        else {
+            return false;
+        };
+        let path = parts.next().unwrap_or("");
+        let Some((lo, hi)) = range.split_once('-') else { return false };
+        let (Ok(lo), Ok(hi)) = (usize::from_str_radix(lo, 16), usize::from_str_radix(hi, 16))
+        else {
+            return false;
+        };
+        lo <= addr && addr < hi && path.starts_with("/dev/shm/")
+    })
+}

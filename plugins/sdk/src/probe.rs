@@ -1,0 +1,149 @@
+//! `probe`: a diagnostic stage that checks what the bus delivers and writes a JSON report.
+//!
+//! It verifies that IMU samples arrive once each and in order (by bus sequence number and by
+//! timestamp) and that frame payloads are read in place from shared memory. Operators use it
+//! to check a new deployment's bus; the end-to-end tests use it to prove delivery.
+
+use std::path::PathBuf;
+
+use serde::Serialize;
+
+use crate::bus::is_shared_memory;
+use crate::stage::{Event, Inputs, Outputs, Stage, StageError};
+
+/// What the probe saw.
+#[derive(Debug, Clone, Default, Serialize, PartialEq)]
+pub struct ProbeReport {
+    pub imu_received: u64,
+    pub imu_first_seq: Option<u64>,
+    pub imu_last_seq: Option<u64>,
+    /// Samples whose sequence number was not the previous one + 1.
+    pub imu_seq_breaks: u64,
+    /// Samples whose timestamp was not after the previous one's.
+    pub imu_time_breaks: u64,
+    pub frames_received: u64,
+    /// Frames whose payload lay in a shared-memory mapping of this process.
+    pub frames_in_place: u64,
+    pub frame_bytes: u64,
+    pub runs_ended: u64,
+    pub pid: u32,
+}
+
+pub struct ProbeStage {
+    report_path: Option<PathBuf>,
+    r: ProbeReport,
+    last_t: Option<u64>,
+}
+
+impl ProbeStage {
+    /// `report_path`: where to write the JSON report at each run end and at stop.
+    pub fn new(report_path: Option<PathBuf>) -> Self {
+        Self {
+            report_path,
+            r: ProbeReport { pid: std::process::id(), ..Default::default() },
+            last_t: None,
+        }
+    }
+
+    pub fn report(&self) -> &ProbeReport {
+        &self.r
+    }
+
+    fn write(&self) -> Result<(), StageError> {
+        let Some(p) = &self.report_path else { return Ok(()) };
+        let json =
+            serde_json::to_vec_pretty(&self.r).map_err(|e| StageError::Fatal(e.to_string()))?;
+        if let Some(dir) = p.parent().filter(|d| !d.as_os_str().is_empty()) {
+            std::fs::create_dir_all(dir).map_err(|e| {
+                StageError::Sample(format!(
+                    "{}: cannot create the report folder: {e}",
+                    dir.display()
+                ))
+            })?;
+        }
+        let tmp = p.with_extension("tmp");
+        std::fs::write(&tmp, json).and_then(|_| std::fs::rename(&tmp, p)).map_err(|e| {
+            StageError::Sample(format!("{}: cannot write the probe report: {e}", p.display()))
+        })
+    }
+}
+
+impl Stage for ProbeStage {
+    fn inputs(&self) -> Inputs {
+        Inputs { imu: true, frames: true, streams: vec![] }
+    }
+
+    fn outputs(&self) -> Vec<&'static piggyback_proto::names::Stream> {
+        vec![]
+    }
+
+    fn on_event(&mut self, event: &Event<'_>, _out: &mut Outputs) -> Result<(), StageError> {
+        match event {
+            Event::Imu(s) => {
+                self.r.imu_received += 1;
+                if let Some(last) = self.r.imu_last_seq
+                    && s.seq != last + 1
+                {
+                    self.r.imu_seq_breaks += 1;
+                }
+                if let Some(t) = self.last_t
+                    && s.t_ns <= t
+                {
+                    self.r.imu_time_breaks += 1;
+                }
+                self.r.imu_first_seq.get_or_insert(s.seq);
+                self.r.imu_last_seq = Some(s.seq);
+                self.last_t = Some(s.t_ns);
+            }
+            Event::Frame { data, .. } => {
+                self.r.frames_received += 1;
+                self.r.frame_bytes += data.len() as u64;
+                if is_shared_memory(data.as_ptr()) {
+                    self.r.frames_in_place += 1;
+                }
+            }
+            _ => {}
+        }
+        Ok(())
+    }
+
+    fn on_run_end(
+        &mut self,
+        _run_id: &str,
+        _t_ns: u64,
+        _out: &mut Outputs,
+    ) -> Result<(), StageError> {
+        self.r.runs_ended += 1;
+        self.write()
+    }
+
+    fn stop(&mut self, _out: &mut Outputs) -> Result<(), StageError> {
+        self.write()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::harness::Harness;
+    use piggyback_proto::shm::ImuSample;
+
+    #[test]
+    fn counts_breaks() {
+        let mut h = Harness::new(Box::new(ProbeStage::new(None))).unwrap();
+        for seq in [0u64, 1, 2, 4, 5] {
+            h.imu(ImuSample { t_ns: 1 + seq, seq, ..Default::default() }).unwrap();
+        }
+        h.imu(ImuSample { t_ns: 3, seq: 6, ..Default::default() }).unwrap();
+        // Heap memory is not shared memory.
+        h.frame(Default::default(), &[1, 2, 3]).unwrap();
+        let probe = h.stage() as *const dyn Stage as *const ProbeStage;
+        // SAFETY: the harness holds exactly the ProbeStage boxed above.
+        let r = unsafe { &*probe }.report().clone();
+        assert_eq!(r.imu_received, 6);
+        assert_eq!(r.imu_seq_breaks, 1);
+        assert_eq!(r.imu_time_breaks, 1);
+        assert_eq!(r.frames_received, 1);
+        assert_eq!(r.frames_in_place, 0);
+    }
+}

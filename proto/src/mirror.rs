@@ -1,0 +1,38 @@
+//! Foxglove well-known mirrors of our messages, so a recording opens in Foxglove with a 3D view
+//! and no plug-in. REP-103: planar poses lie in the z = 0 plane, yaw about +z.
+
+use foxglove::messages::{FrameTransform, Pose, PoseInFrame, Quaternion, Timestamp, Vector3};
+
+use crate::pb;
+
+fn stamp(t_ns: u64) -> Timestamp {
+    Timestamp::new((t_ns / 1_000_000_000) as u32, (t_ns % 1_000_000_000) as u32)
+}
+
+fn yaw_quat(yaw: f64) -> Quaternion {
+    let h = 0.5 * yaw;
+    Quaternion { x: 0.0, y: 0.0, z: h.sin(), w: h.cos() }
+}
+
+/// `Pose2D` → `foxglove.PoseInFrame`.
+pub fn pose_in_frame(p: &pb::Pose2D) -> PoseInFrame {
+    PoseInFrame {
+        timestamp: Some(stamp(p.t_ns)),
+        frame_id: if p.frame_id.is_empty() { "world".into() } else { p.frame_id.clone() },
+        pose: Some(Pose {
+            position: Some(Vector3 { x: p.x, y: p.y, z: 0.0 }),
+            orientation: Some(yaw_quat(p.yaw)),
+        }),
+    }
+}
+
+/// `Pose2D` → `foxglove.FrameTransform` parent (`world`) → `child`.
+pub fn frame_transform(p: &pb::Pose2D, child: &str) -> FrameTransform {
+    FrameTransform {
+        timestamp: Some(stamp(p.t_ns)),
+        parent_frame_id: if p.frame_id.is_empty() { "world".into() } else { p.frame_id.clone() },
+        child_frame_id: child.to_string(),
+        translation: Some(Vector3 { x: p.x, y: p.y, z: 0.0 }),
+        rotation: Some(yaw_quat(p.yaw)),
+    }
+}
