@@ -498,6 +498,29 @@ mod tests {
     }
 
     #[test]
+    fn heading_is_well_defined_on_a_sweep_of_attitudes() {
+        // every direction of the rotation axis on a grid, every angle: the chosen reference
+        // axis is never closer to vertical than min_horizontal allows
+        let cfg = HacfConfig::default();
+        let mut count = 0;
+        for i in 0..24 {
+            for j in 0..12 {
+                let (az, el) = (i as f64 * PI / 12.0, (j as f64 + 0.5) * PI / 12.0 - FRAC_PI_2);
+                let axis = Vector3::new(el.cos() * az.cos(), el.cos() * az.sin(), el.sin());
+                for k in 0..36 {
+                    let q = rot(axis, k as f64 * 10.0);
+                    let (psi, used) = cfg.initial_heading(&q);
+                    let a = q * used.vector();
+                    assert!(a.xy().norm() >= cfg.min_horizontal - 1e-12, "{axis:?} {k}");
+                    assert!((a.y.atan2(a.x) - psi).abs() < 1e-12);
+                    count += 1;
+                }
+            }
+        }
+        assert_eq!(count, 24 * 12 * 36);
+    }
+
+    #[test]
     fn flat_phone_uses_the_fallback_and_upright_phone_the_camera_axis() {
         let cfg = HacfConfig::default();
         assert_eq!(cfg.initial_heading(&UnitQuaternion::identity()).1, PhoneAxis::PosY);
