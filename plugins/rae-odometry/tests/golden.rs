@@ -140,3 +140,41 @@ fn long_rest_case_really_rests_and_fast_case_really_turns() {
     let peak = fast.iter().map(|s| s.gyr.norm()).fold(0.0, f64::max);
     assert!(peak > 3.5, "peak rate {peak} rad/s");
 }
+
+#[test]
+fn preprocessor_matches_reference_orientation_turned_into_the_hacf() {
+    // End to end: Preprocessor output vs. the reference quaternion put through the HACF
+    // definition independently (ψ0 from the reference's first orientation).
+    use piggyback_odometry::hacf::{HacfConfig, PreprocessConfig, Preprocessor};
+    let dir = fixtures_dir();
+    let text = std::fs::read_to_string(dir.join("manifest.json")).expect("manifest.json");
+    let manifest: Manifest = serde_json::from_str(&text).expect("manifest.json");
+    for case in &manifest.cases {
+        let mut orientation: VqfParams =
+            serde_json::from_value(case.params.clone()).expect("params");
+        orientation.sample_rate_hz = case.sample_rate_hz;
+        let mut pre =
+            Preprocessor::new(PreprocessConfig { orientation, ..PreprocessConfig::default() })
+                .expect("config");
+        let samples = read_fixture(&dir.join(&case.file), case.samples);
+        let (psi0, _) = HacfConfig::default().initial_heading(&samples[0].quat);
+        let rz = UnitQuaternion::from_axis_angle(&Vector3::z_axis(), -psi0);
+        let period_ns = (1e9 / case.sample_rate_hz).round() as u64;
+        let mut max_angle = 0.0f64;
+        let mut max_acc = 0.0f64;
+        for (i, s) in samples.iter().enumerate() {
+            let out = pre.push(i as u64 * period_ns, s.acc, s.gyr).expect("finite");
+            let q_ref = rz * s.quat;
+            max_angle = max_angle.max(out.quat.angle_to(&q_ref).to_degrees());
+            max_acc = max_acc.max((out.acc - q_ref * s.acc).amax());
+            assert_eq!(out.rest, s.rest, "{} sample {i}: rest", case.name);
+        }
+        println!(
+            "{:<26} HACF orientation max {max_angle:.2e}°, acc max {max_acc:.2e} m/s²",
+            case.name
+        );
+        assert!(max_angle < MAX_ANGLE_DEG, "{}: {max_angle}°", case.name);
+        // 0.05° of rotation moves a 10 m/s² vector by about 0.009 m/s²
+        assert!(max_acc < 0.01, "{}: {max_acc} m/s²", case.name);
+    }
+}
