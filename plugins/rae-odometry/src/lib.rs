@@ -36,3 +36,6 @@ pub mod orientation;
 
 pub use hacf::{HacfSample, PreprocessConfig, Preprocessor};
 pub use orientation::{OrientationFilter, OrientationOutput, VqfParams};
+pub mod geometry;
+pub mod network;
+pub mod rae;
