@@ -27,6 +27,8 @@ pub struct StageEntry {
     pub dead_last_seq: Option<u64>,
     /// pid of the incarnation whose heartbeats count.
     pub pid: u32,
+    /// Why the stage last died, shown while the stage reports no error of its own.
+    pub last_death: String,
 }
 
 #[derive(Debug, Default)]
@@ -110,6 +112,7 @@ impl Board {
                     gaps_in_restarts: 0,
                     dead_last_seq: None,
                     pid: 0,
+                    last_death: String::new(),
                 },
             );
         })
@@ -154,6 +157,7 @@ impl Board {
                 e.dead_last_seq = last.or(e.dead_last_seq);
                 e.status.state = stage_status::State::Restarting as i32;
                 e.status.last_error = why.to_string();
+                e.last_death = why.to_string();
                 e.status.samples_in = 0;
                 e.last_heartbeat = None;
             }
@@ -206,6 +210,9 @@ impl Board {
                     s.restarts = e.restarts;
                     s.samples_missed += e.missed_in_restarts;
                     s.gaps += e.gaps_in_restarts;
+                    if s.last_error.is_empty() && !e.last_death.is_empty() {
+                        s.last_error = format!("last restart: {}", e.last_death);
+                    }
                     s
                 })
                 .collect(),

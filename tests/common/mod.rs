@@ -1,0 +1,187 @@
+//! Shared helpers of the end-to-end tests: recordings, configs, the real binary, loopback ports.
+#![allow(dead_code)]
+
+use std::net::TcpListener;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use piggyback_proto::names;
+use piggyback_proto::pb;
+use piggyback_proto::recording::{Writer, WriterOptions};
+
+pub const BIN: &str = env!("CARGO_BIN_EXE_piggyback");
+
+/// The workspace root.
+pub fn root() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("..")
+}
+
+/// A free TCP port on 127.0.0.1.
+pub fn free_port() -> u16 {
+    TcpListener::bind("127.0.0.1:0")
+        .and_then(|l| l.local_addr())
+        .map(|a| a.port())
+        .expect("a free loopback port")
+}
+
+/// A bus prefix no other test or daemon uses (tests run in parallel).
+pub fn unique_prefix(tag: &str) -> String {
+    static N: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
+    let n = N.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+    format!("pbt_{tag}_{}_{n}_", std::process::id())
+}
+
+/// Writes a synthetic recording: `n_imu` IMU samples at 50 Hz and a frame every 5th sample,
+/// each frame `frame_bytes` long with a recognisable pattern.
+pub fn write_recording(path: &Path, n_imu: u64, frame_bytes: usize) -> Vec<pb::ImuSample> {
+    let mut w = Writer::create(path, WriterOptions::default()).expect("create recording");
+    let t0 = 1_750_000_000_000_000_000u64;
+    let mut out = Vec::new();
+    for i in 0..n_imu {
+        let t = t0 + i * 20_000_000;
+        let s = pb::ImuSample {
+            t_ns: t,
+            seq: i,
+            acc: Some(pb::Vector3 { x: 0.01 * (i as f64 * 0.1).sin(), y: 0.0, z: 9.81 }),
+            gyr: Some(pb::Vector3 { x: 0.0, y: 0.0, z: 0.05 }),
+        };
+        w.write(names::IMU.mcap, t, &s).expect("write imu");
+        out.push(s);
+        if frame_bytes > 0 && i % 5 == 0 {
+            let data: Vec<u8> = (0..frame_bytes).map(|k| ((k as u64 + i) % 251) as u8).collect();
+            let f = pb::Frame {
+                t_ns: t,
+                seq: i / 5,
+                width: 320,
+                height: 240,
+                encoding: pb::ImageEncoding::Jpeg as i32,
+                data,
+            };
+            w.write(names::FRAME.mcap, t, &f).expect("write frame");
+        }
+    }
+    w.finish().expect("finish recording");
+    out
+}
+
+/// A daemon config for a test: own bus prefix, fleet on a free loopback port (or off), the
+/// probe stage as a process.
+pub fn write_config(
+    dir: &Path,
+    tag: &str,
+    source: &Path,
+    rate: &str,
+    fleet_port: Option<u16>,
+) -> PathBuf {
+    let fleet = match fleet_port {
+        Some(p) => format!("enabled = true\nlisten = [\"tcp/127.0.0.1:{p}\"]"),
+        None => "enabled = false".to_string(),
+    };
+    let rate = if rate == "max" { "\"max\"".to_string() } else { rate.to_string() };
+    let text = format!(
+        r#"
+[daemon]
+store = "test-store"
+robot = "r1"
+shutdown_timeout = 10000
+[source]
+path = "{src}"
+rate = {rate}
+[bus]
+prefix = "{prefix}"
+[recorder]
+path = "{rec}"
+flush_interval = 200
+[fleet]
+{fleet}
+[supervisor]
+hang_timeout = 3000
+[[stages]]
+name = "probe"
+kind = "probe"
+mode = "process"
+[stages.config]
+report = "{report}"
+"#,
+        src = source.display(),
+        prefix = unique_prefix(tag),
+        rec = dir.join("rec.mcap").display(),
+        report = dir.join("probe.json").display(),
+    );
+    let p = dir.join("config.toml");
+    std::fs::write(&p, text).expect("write config");
+    p
+}
+
+pub fn spawn_daemon(config: &Path, dir: &Path) -> Child {
+    Command::new(BIN)
+        .arg("run")
+        .arg("--config")
+        .arg(config)
+        .current_dir(dir)
+        .stdin(Stdio::null())
+        .spawn()
+        .expect("start piggyback")
+}
+
+/// Waits for `child` to exit, killing it after `timeout`.
+pub fn wait_exit(child: &mut Child, timeout: Duration) -> std::process::ExitStatus {
+    let deadline = Instant::now() + timeout;
+    loop {
+        if let Some(st) = child.try_wait().expect("wait") {
+            return st;
+        }
+        if Instant::now() > deadline {
+            let _ = child.kill();
+            panic!("piggyback did not exit within {timeout:?}");
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+/// Child pids of `pid` (Linux `/proc`).
+pub fn children(pid: u32) -> Vec<u32> {
+    let mut out = Vec::new();
+    let Ok(tasks) = std::fs::read_dir(format!("/proc/{pid}/task")) else { return out };
+    for t in tasks.flatten() {
+        if let Ok(s) = std::fs::read_to_string(t.path().join("children")) {
+            out.extend(s.split_whitespace().filter_map(|x| x.parse::<u32>().ok()));
+        }
+    }
+    out.sort_unstable();
+    out.dedup();
+    out
+}
+
+/// Waits until `pid` has a child process other than those in `not`; returns it.
+pub fn wait_child(pid: u32, not: &[u32], timeout: Duration) -> Option<u32> {
+    let deadline = Instant::now() + timeout;
+    while Instant::now() < deadline {
+        if let Some(c) = children(pid).into_iter().find(|c| !not.contains(c)) {
+            return Some(c);
+        }
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    None
+}
+
+/// The Python interpreter with the project's test packages, if any (`PIGGYBACK_PYTHON`).
+/// With `PIGGYBACK_REQUIRE_PYTHON=1` (CI) a missing interpreter fails instead of skipping.
+pub fn python() -> Option<PathBuf> {
+    let p = std::env::var_os("PIGGYBACK_PYTHON").map(PathBuf::from).or_else(|| {
+        let v = root().join(".venv/bin/python");
+        v.exists().then_some(v)
+    });
+    if p.is_none() && std::env::var("PIGGYBACK_REQUIRE_PYTHON").as_deref() == Ok("1") {
+        panic!(
+            "PIGGYBACK_REQUIRE_PYTHON=1 but no interpreter: set PIGGYBACK_PYTHON or run .ci/run's venv step"
+        );
+    }
+    if p.is_none() {
+        eprintln!(
+            "SKIP: no Python with the test packages (set PIGGYBACK_PYTHON, or create .venv as .ci/run does)"
+        );
+    }
+    p
+}

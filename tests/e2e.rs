@@ -1,0 +1,313 @@
+//! End-to-end tests of the real `piggyback` binary: playback through the bus into a stage in its
+//! own process, the fault ladder, the fleet bridge, the recorder, and bad input.
+
+mod common;
+
+use std::process::Command;
+use std::time::{Duration, Instant};
+
+use common::*;
+use piggyback_proto::names;
+use piggyback_proto::pb;
+use piggyback_proto::recording::Reader;
+use prost::Message;
+use zenoh::Wait;
+
+fn read_probe(dir: &std::path::Path) -> serde_json::Value {
+    let text = std::fs::read_to_string(dir.join("probe.json")).expect("probe report");
+    serde_json::from_str(&text).expect("probe report is JSON")
+}
+
+fn recorded(path: &std::path::Path, topic: &str) -> usize {
+    let r = Reader::open(path).expect("recording opens");
+    r.messages().expect("stream").filter_map(Result::ok).filter(|m| &*m.topic == topic).count()
+}
+
+#[test]
+fn playback_reaches_a_stage_process_once_in_order_and_zero_copy() {
+    let dir = tempfile::tempdir().unwrap();
+    let src = dir.path().join("src.mcap");
+    write_recording(&src, 3000, 100_000);
+    let cfg = write_config(dir.path(), "deliv", &src, "max", None);
+    let mut d = spawn_daemon(&cfg, dir.path());
+    let daemon_pid = d.id();
+    let st = wait_exit(&mut d, Duration::from_secs(120));
+    assert!(st.success(), "daemon exit {st}");
+
+    let r = read_probe(dir.path());
+    assert_eq!(r["imu_received"], 3000, "{r}");
+    assert_eq!(r["imu_first_seq"], 0, "{r}");
+    assert_eq!(r["imu_last_seq"], 2999, "{r}");
+    assert_eq!(r["imu_seq_breaks"], 0, "{r}");
+    assert_eq!(r["imu_time_breaks"], 0, "{r}");
+    assert_eq!(r["frames_received"], 600, "{r}");
+    // Every frame payload the stage read lay in shared memory: read in place, not copied.
+    assert_eq!(r["frames_in_place"], 600, "{r}");
+    assert_eq!(r["frame_bytes"], 600 * 100_000, "{r}");
+    assert_ne!(r["pid"], daemon_pid, "the stage ran in its own process");
+
+    let rec = dir.path().join("rec.mcap");
+    assert!(Reader::open(&rec).unwrap().is_complete());
+    assert_eq!(recorded(&rec, names::IMU.mcap), 3000);
+    assert_eq!(recorded(&rec, names::FRAME.mcap), 600);
+}
+
+fn query_status(port: u16, key: &str) -> Option<pb::DaemonStatus> {
+    let mut c = zenoh::Config::default();
+    c.insert_json5("mode", "\"client\"").ok()?;
+    c.insert_json5("connect/endpoints", &format!("[\"tcp/127.0.0.1:{port}\"]")).ok()?;
+    c.insert_json5("scouting/multicast/enabled", "false").ok()?;
+    let s = zenoh::open(c).wait().ok()?;
+    let replies = s.get(key).timeout(Duration::from_secs(2)).wait().ok()?;
+    let mut out = None;
+    while let Ok(r) = replies.recv() {
+        if let Ok(sample) = r.result() {
+            out = pb::DaemonStatus::decode(sample.payload().to_bytes().as_ref()).ok();
+        }
+    }
+    let _ = s.close().wait();
+    out
+}
+
+#[test]
+fn sigkilled_stage_is_restarted_and_the_gap_reported() {
+    let dir = tempfile::tempdir().unwrap();
+    let src = dir.path().join("src.mcap");
+    // 40 s of IMU played at 4× real time: 10 s of daemon.
+    write_recording(&src, 2000, 20_000);
+    let port = free_port();
+    let cfg = write_config(dir.path(), "fault", &src, "4.0", Some(port));
+    let mut d = spawn_daemon(&cfg, dir.path());
+    let first = wait_child(d.id(), &[], Duration::from_secs(20)).expect("stage process started");
+    std::thread::sleep(Duration::from_secs(3));
+    // SIGKILL: no chance to clean up its shared memory.
+    unsafe { libc::kill(first as i32, libc::SIGKILL) };
+    let killed = Instant::now();
+    let second = wait_child(d.id(), &[first], Duration::from_secs(5)).expect("stage restarted");
+    let restart = killed.elapsed();
+    assert!(restart < Duration::from_secs(1), "restarted after {restart:?}");
+    assert_ne!(first, second);
+    // Let the new incarnation report, then ask the daemon.
+    std::thread::sleep(Duration::from_millis(800));
+    let st = query_status(port, "piggyback/test-store/r1/status").expect("status over zenoh");
+    let probe = st.stages.iter().find(|s| s.name == "probe").expect("probe in status");
+    assert_eq!(probe.restarts, 1, "{probe:?}");
+    assert!(probe.gaps >= 1 && probe.samples_missed >= 1, "gap reported: {probe:?}");
+    assert!(
+        probe.last_error.contains("signal") || probe.last_error.contains("exited"),
+        "{probe:?}"
+    );
+    assert_eq!(probe.pid, second);
+    let code = wait_exit(&mut d, Duration::from_secs(60));
+    assert!(code.success(), "daemon exit {code}");
+    // The recorder never depended on the stage: the recording is complete and readable.
+    let rec = dir.path().join("rec.mcap");
+    let r = Reader::open(&rec).unwrap();
+    assert!(r.is_complete());
+    assert_eq!(recorded(&rec, names::IMU.mcap), 2000);
+    let statuses: Vec<pb::DaemonStatus> = r
+        .messages()
+        .unwrap()
+        .map(|m| m.unwrap())
+        .filter(|m| &*m.topic == names::STATUS.mcap)
+        .map(|m| m.decode(&rec).unwrap())
+        .collect();
+    let last = statuses.last().expect("status recorded");
+    assert!(last.stages.iter().any(|s| s.name == "probe" && s.restarts == 1), "{last:?}");
+}
+
+#[test]
+fn sigterm_shuts_down_in_order_and_flushes_the_recording() {
+    let dir = tempfile::tempdir().unwrap();
+    let src = dir.path().join("src.mcap");
+    write_recording(&src, 5000, 0);
+    let cfg = write_config(dir.path(), "term", &src, "1.0", None);
+    let mut d = spawn_daemon(&cfg, dir.path());
+    wait_child(d.id(), &[], Duration::from_secs(20)).expect("stage up");
+    std::thread::sleep(Duration::from_secs(2));
+    unsafe { libc::kill(d.id() as i32, libc::SIGTERM) };
+    let st = wait_exit(&mut d, Duration::from_secs(20));
+    assert!(st.success(), "exit {st}");
+    let rec = dir.path().join("rec.mcap");
+    let r = Reader::open(&rec).unwrap();
+    assert!(r.is_complete(), "index written on SIGTERM");
+    let n = recorded(&rec, names::IMU.mcap);
+    assert!(n > 20 && n < 5000, "recorded {n} samples of a 2 s run");
+    // The stage handled its stop and wrote its report.
+    let p = read_probe(dir.path());
+    assert!(p["imu_received"].as_u64().unwrap() > 0);
+}
+
+#[test]
+fn python_clients_read_the_fleet_keys_and_the_recording() {
+    let Some(py) = python() else { return };
+    let dir = tempfile::tempdir().unwrap();
+    let src = dir.path().join("src.mcap");
+    write_recording(&src, 1500, 10_000);
+    let port = free_port();
+    let cfg = write_config(dir.path(), "py", &src, "2.0", Some(port));
+    let mut d = spawn_daemon(&cfg, dir.path());
+    let out = Command::new(&py)
+        .arg(root().join("tests/python/fleet_client.py"))
+        .args([
+            "--connect",
+            &format!("tcp/127.0.0.1:{port}"),
+            "--store",
+            "test-store",
+            "--robot",
+            "r1",
+        ])
+        .args(["--seconds", "8"])
+        .output()
+        .expect("run the Python fleet client");
+    let code = wait_exit(&mut d, Duration::from_secs(60));
+    assert!(code.success());
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "fleet client failed:\n{stdout}\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let report: serde_json::Value =
+        serde_json::from_str(stdout.lines().last().unwrap_or("{}")).expect("JSON");
+    assert_eq!(report["status"]["store"], "test-store", "{report}");
+    assert!(report["status"]["stages"].as_array().is_some_and(|s| !s.is_empty()), "{report}");
+
+    let out = Command::new(&py)
+        .arg(root().join("tests/python/read_mcap.py"))
+        .arg(dir.path().join("rec.mcap"))
+        .output()
+        .expect("run the Python MCAP reader");
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "MCAP reader failed:\n{stdout}\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let counts: serde_json::Value =
+        serde_json::from_str(stdout.lines().last().unwrap_or("{}")).expect("JSON");
+    assert_eq!(counts["errors"], 0, "{counts}");
+    assert_eq!(counts["topics"]["/imu"], 1500, "{counts}");
+    assert_eq!(counts["topics"]["/camera/image"], 300, "{counts}");
+}
+
+fn play(dir: &std::path::Path, src: &std::path::Path) -> (std::process::ExitStatus, String) {
+    let out = Command::new(BIN)
+        .arg("play")
+        .arg(src)
+        .args(["--rate", "max", "--no-fleet", "--bus-prefix", &unique_prefix("bad")])
+        .arg("--record")
+        .arg(dir.join("rec.mcap"))
+        .current_dir(dir)
+        .output()
+        .expect("run piggyback play");
+    (out.status, String::from_utf8_lossy(&out.stderr).to_string())
+}
+
+#[test]
+fn truncated_recording_plays_up_to_the_damage() {
+    let dir = tempfile::tempdir().unwrap();
+    let src = dir.path().join("src.mcap");
+    write_recording(&src, 5000, 2000);
+    let bytes = std::fs::read(&src).unwrap();
+    std::fs::write(&src, &bytes[..bytes.len() / 2]).unwrap();
+    let (st, err) = play(dir.path(), &src);
+    assert!(st.success(), "{st}: {err}");
+    assert!(err.contains("ends early"), "{err}");
+    let n = recorded(&dir.path().join("rec.mcap"), names::IMU.mcap);
+    assert!(n > 1000 && n < 5000, "played {n}");
+}
+
+#[test]
+fn huge_declared_record_length_is_refused_without_allocating() {
+    let dir = tempfile::tempdir().unwrap();
+    let src = dir.path().join("src.mcap");
+    write_recording(&src, 100, 0);
+    let mut bytes = std::fs::read(&src).unwrap();
+    bytes[9..17].copy_from_slice(&(2u64 << 30).to_le_bytes());
+    std::fs::write(&src, &bytes).unwrap();
+    let (st, err) = play(dir.path(), &src);
+    assert!(st.success(), "{st}: {err}");
+    // The reader bounds every record by the file's own length: the 2 GiB header is reported as
+    // damage at the first record, nothing is allocated for it, nothing is played.
+    assert!(err.contains("src.mcap") && err.contains("ends early after 0"), "{err}");
+    assert_eq!(recorded(&dir.path().join("rec.mcap"), names::IMU.mcap), 0);
+}
+
+#[test]
+fn unknown_schema_topic_is_skipped_with_a_warning() {
+    let dir = tempfile::tempdir().unwrap();
+    let src = dir.path().join("src.mcap");
+    {
+        let f = std::fs::File::create(&src).unwrap();
+        let mut w = mcap::Writer::new(std::io::BufWriter::new(f)).unwrap();
+        let sid = w.add_schema("acme.Secret", "protobuf", b"\x0a\x00").unwrap();
+        let cid = w.add_channel(sid, "/acme/secret", "protobuf", &Default::default()).unwrap();
+        let fds = piggyback_proto::FILE_DESCRIPTOR_SET;
+        let isid = w.add_schema(names::IMU.schema, "protobuf", fds).unwrap();
+        let icid = w.add_channel(isid, names::IMU.mcap, "protobuf", &Default::default()).unwrap();
+        for i in 0..100u64 {
+            let t = 1_000_000_000 + i * 20_000_000;
+            let hdr = |c| mcap::records::MessageHeader {
+                channel_id: c,
+                sequence: 0,
+                log_time: t,
+                publish_time: t,
+            };
+            w.write_to_known_channel(&hdr(cid), b"\x01\x02").unwrap();
+            let s = pb::ImuSample {
+                t_ns: t,
+                seq: i,
+                acc: Some(pb::Vector3 { z: 9.8, ..Default::default() }),
+                gyr: Some(Default::default()),
+            };
+            w.write_to_known_channel(&hdr(icid), &s.encode_to_vec()).unwrap();
+        }
+        w.finish().unwrap();
+    }
+    let (st, err) = play(dir.path(), &src);
+    assert!(st.success(), "{st}: {err}");
+    assert!(err.contains("/acme/secret") && err.contains("acme.Secret"), "{err}");
+    assert_eq!(recorded(&dir.path().join("rec.mcap"), names::IMU.mcap), 100);
+}
+
+#[test]
+fn not_an_mcap_file_is_refused_with_exit_4() {
+    let dir = tempfile::tempdir().unwrap();
+    let src = dir.path().join("imu.csv");
+    std::fs::write(&src, "t,ax,ay,az,gx,gy,gz\n").unwrap();
+    let (st, err) = play(dir.path(), &src);
+    assert_eq!(st.code(), Some(4), "{err}");
+    assert!(err.contains("imu.csv") && err.contains("not an MCAP"), "{err}");
+}
+
+#[test]
+fn config_check_lists_every_problem_and_exits_3() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path().join("bad.toml");
+    std::fs::write(&p, "[daemon]\nstore = \"a b\"\nrobto = \"x\"\n[bus]\nimu_buffer = 0\n[[stages]]\nname = \"s\"\nkind = \"nope\"\n").unwrap();
+    let out = Command::new(BIN).args(["config", "check"]).arg(&p).output().unwrap();
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert_eq!(out.status.code(), Some(3), "{text}");
+    for needle in ["daemon", "robto", "bus.imu_buffer", "stages[0].kind"] {
+        assert!(text.contains(needle), "{needle} not in:\n{text}");
+    }
+    let ok = Command::new(BIN)
+        .args(["config", "check"])
+        .arg(root().join("config/default.toml"))
+        .output()
+        .unwrap();
+    assert!(ok.status.success(), "{}", String::from_utf8_lossy(&ok.stdout));
+}
+
+#[test]
+fn import_refuses_bad_csv_with_exit_4_and_writes_nothing() {
+    let dir = tempfile::tempdir().unwrap();
+    let csv = dir.path().join("imu.csv");
+    std::fs::write(&csv, "t,ax,ay,az,gx,gy\n0,0,0,9.8,0,0\n").unwrap();
+    let out = dir.path().join("out.mcap");
+    let o = Command::new(BIN).arg("import").arg(&csv).arg("-o").arg(&out).output().unwrap();
+    assert_eq!(o.status.code(), Some(4));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("gz"));
+    assert!(!out.exists());
+}
