@@ -1,0 +1,342 @@
+//! `piggyback simulate`: one run into an MCAP file, or `--batch` many runs in parallel for
+//! training, with seeds that keep the train / val / test splits disjoint.
+//!
+//! **Seed space.** A run's seed is `split_code << 56 | index` (train 0, val 1, test 2), so the
+//! three splits can never share a run however many are made; a single run's `--seed` below
+//! 2^56 is a train-split seed. Each run draws its own store (in batch mode, unless `--store`
+//! is given), mount, robot and IMU parameters from that seed.
+
+use std::io::IsTerminal;
+use std::path::{Path, PathBuf};
+use std::sync::Mutex;
+use std::sync::atomic::{AtomicU64, Ordering};
+
+use indicatif::{ProgressBar, ProgressStyle};
+use piggyback_proto::recording::Writer;
+use rand::{Rng, SeedableRng};
+use serde::Serialize;
+
+use crate::sim::{CameraConfig, SimConfig, SimSummary, Simulation};
+use crate::store::{BUILTIN_NAMES, Store};
+use crate::{McapSink, SimError, deterministic_writer_options, plot};
+
+/// A data-set split.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Split {
+    Train,
+    Val,
+    Test,
+}
+
+impl Split {
+    pub fn code(self) -> u64 {
+        match self {
+            Split::Train => 0,
+            Split::Val => 1,
+            Split::Test => 2,
+        }
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Split::Train => "train",
+            Split::Val => "val",
+            Split::Test => "test",
+        }
+    }
+}
+
+/// Bits of the seed that hold the run index.
+pub const INDEX_BITS: u32 = 56;
+
+/// The seed of run `index` of `split`.
+pub fn split_seed(split: Split, index: u64) -> u64 {
+    (split.code() << INDEX_BITS) | (index & ((1u64 << INDEX_BITS) - 1))
+}
+
+/// The split a seed belongs to.
+pub fn seed_split(seed: u64) -> Option<Split> {
+    match seed >> INDEX_BITS {
+        0 => Some(Split::Train),
+        1 => Some(Split::Val),
+        2 => Some(Split::Test),
+        _ => None,
+    }
+}
+
+/// Arguments of `piggyback simulate`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct SimulateArgs {
+    /// Store: a built-in layout (small-shop, parallel-aisles, l-shape, open-floor), `random`
+    /// (procedural, drawn from the seed) or the path of a TOML store file. Default: small-shop,
+    /// or in --batch mode one drawn per run.
+    #[arg(long, value_name = "NAME|FILE")]
+    pub store: Option<String>,
+    /// Seed of the run; the same seed gives the same bytes.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Length of the run in minutes (the robot is back on its dock at the end). Default: one
+    /// full coverage pass.
+    #[arg(long, value_name = "M")]
+    pub minutes: Option<f64>,
+    /// The recording to write (.mcap).
+    #[arg(short = 'o', long, value_name = "PATH")]
+    pub output: Option<PathBuf>,
+    /// Also draw the floor plan, products and path into this PNG.
+    #[arg(long, value_name = "PATH.png")]
+    pub plot: Option<PathBuf>,
+    /// Camera frame rate (a divisor of 400; 0 = no camera).
+    #[arg(long, default_value_t = 10)]
+    pub fps: u32,
+    /// Pixels along the image's long side (the other side is 3/4 of it).
+    #[arg(long, default_value_t = 320)]
+    pub image_size: u32,
+    /// JPEG quality 1..100.
+    #[arg(long, default_value_t = 80, value_parser = clap::value_parser!(u8).range(1..=100))]
+    pub jpeg_quality: u8,
+    /// Write a depth map with every N-th frame (0 = none).
+    #[arg(long, default_value_t = 1)]
+    pub depth_every: u32,
+    /// Downsampling factor of the depth map.
+    #[arg(long, default_value_t = 4)]
+    pub depth_downsample: u32,
+    /// Leave out the Foxglove PoseInFrame mirror of the truth.
+    #[arg(long)]
+    pub no_foxglove: bool,
+    /// Write many runs for training instead of one.
+    #[arg(long)]
+    pub batch: bool,
+    /// --batch: number of runs.
+    #[arg(long, default_value_t = 10)]
+    pub count: u64,
+    /// --batch: the split (decides the seed range).
+    #[arg(long, value_enum, default_value_t = Split::Train)]
+    pub split: Split,
+    /// --batch: index of the first run within the split.
+    #[arg(long, default_value_t = 0)]
+    pub first_index: u64,
+    /// --batch: output folder (runs are SPLIT-INDEX.mcap, plus manifest.json).
+    #[arg(long, value_name = "DIR")]
+    pub out_dir: Option<PathBuf>,
+    /// --batch: parallel runs (default: available cores).
+    #[arg(long, value_name = "J")]
+    pub jobs: Option<usize>,
+}
+
+impl SimulateArgs {
+    /// The default arguments (as if no flag was given).
+    pub fn defaults() -> Self {
+        Self {
+            store: None,
+            seed: 0,
+            minutes: None,
+            output: None,
+            plot: None,
+            fps: 10,
+            image_size: 320,
+            jpeg_quality: 80,
+            depth_every: 1,
+            depth_downsample: 4,
+            no_foxglove: false,
+            batch: false,
+            count: 10,
+            split: Split::Train,
+            first_index: 0,
+            out_dir: None,
+            jobs: None,
+        }
+    }
+
+    fn camera(&self) -> CameraConfig {
+        CameraConfig {
+            fps: self.fps,
+            long_side_px: self.image_size,
+            jpeg_quality: self.jpeg_quality,
+            depth_every: self.depth_every,
+            depth_downsample: self.depth_downsample,
+        }
+    }
+
+    fn config(&self, store: Store, seed: u64) -> SimConfig {
+        let mut c = SimConfig::new(store, seed);
+        c.minutes = self.minutes;
+        c.camera = self.camera();
+        c.foxglove_truth = !self.no_foxglove;
+        c
+    }
+}
+
+/// Runs `piggyback simulate`.
+pub fn run(args: &SimulateArgs) -> Result<(), SimError> {
+    if args.batch {
+        return run_batch(args).map(|_| ());
+    }
+    let out = args
+        .output
+        .as_ref()
+        .ok_or_else(|| SimError::Args("-o/--output PATH is required (or use --batch --out-dir DIR)".into()))?;
+    let spec = args.store.as_deref().unwrap_or("small-shop");
+    let store = Store::resolve(spec, args.seed)?;
+    let cfg = args.config(store, args.seed);
+    let bar = progress_bar(1000);
+    let summary = run_one(&cfg, out, &mut |f| {
+        if let Some(b) = &bar {
+            b.set_position((f * 1000.0) as u64);
+        }
+    })?;
+    if let Some(b) = &bar {
+        b.finish_and_clear();
+    }
+    if let Some(p) = &args.plot {
+        plot::plot_run(&cfg.store, &summary.trace, p)?;
+    }
+    tracing::info!(
+        output = %out.display(),
+        store = %cfg.store.name,
+        seed = args.seed,
+        minutes = format!("{:.2}", summary.duration_s / 60.0),
+        imu_samples = summary.imu_samples,
+        frames = summary.frames,
+        bumps = summary.bumps,
+        path_m = format!("{:.1}", summary.path_length_m),
+        "simulated"
+    );
+    Ok(())
+}
+
+/// Simulates `cfg` into the file `out`.
+pub fn run_one(cfg: &SimConfig, out: &Path, progress: &mut dyn FnMut(f64)) -> Result<SimSummary, SimError> {
+    if let Some(dir) = out.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).map_err(|source| SimError::Io { path: dir.to_path_buf(), action: "create the output folder", source })?;
+    }
+    let sim = Simulation::new(cfg.clone())?;
+    let mut writer = Writer::create(out, deterministic_writer_options())?;
+    let summary = {
+        let mut sink = McapSink::new(&mut writer, cfg.foxglove_truth);
+        sim.run(&mut sink, progress)?
+    };
+    writer.finish()?;
+    Ok(summary)
+}
+
+fn progress_bar(len: u64) -> Option<ProgressBar> {
+    if !std::io::stderr().is_terminal() {
+        return None;
+    }
+    let b = ProgressBar::new(len);
+    let style = ProgressStyle::with_template("{spinner} [{elapsed_precise}] {wide_bar} {percent}% ETA {eta}")
+        .unwrap_or_else(|_| ProgressStyle::default_bar());
+    b.set_style(style);
+    Some(b)
+}
+
+/// One line of a batch's `manifest.json`.
+#[derive(Debug, Clone, Serialize)]
+pub struct BatchEntry {
+    pub index: u64,
+    pub seed: u64,
+    pub split: Split,
+    pub store: String,
+    pub file: String,
+    pub duration_s: f64,
+    pub imu_samples: u64,
+    pub frames: u64,
+}
+
+/// The store of batch run `seed` when none is given: a built-in one or a procedural one.
+pub fn batch_store(seed: u64) -> Store {
+    let mut r = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    r.set_stream(9);
+    let k = r.random_range(0..BUILTIN_NAMES.len() * 2);
+    match BUILTIN_NAMES.get(k).and_then(|n| crate::store::builtin(n)) {
+        Some(s) => s,
+        None => Store::procedural(seed),
+    }
+}
+
+/// Runs `--batch`, returning the manifest entries (sorted by index).
+pub fn run_batch(args: &SimulateArgs) -> Result<Vec<BatchEntry>, SimError> {
+    let dir = args.out_dir.as_ref().ok_or_else(|| SimError::Args("--batch needs --out-dir DIR".into()))?;
+    std::fs::create_dir_all(dir).map_err(|source| SimError::Io { path: dir.clone(), action: "create the output folder", source })?;
+    let jobs = args
+        .jobs
+        .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()))
+        .clamp(1, 256);
+    let next = AtomicU64::new(0);
+    let results: Mutex<Vec<Result<BatchEntry, SimError>>> = Mutex::new(Vec::new());
+    let bar = progress_bar(args.count);
+    std::thread::scope(|s| {
+        for _ in 0..jobs.min(args.count.max(1) as usize) {
+            s.spawn(|| {
+                loop {
+                    let i = next.fetch_add(1, Ordering::Relaxed);
+                    if i >= args.count {
+                        break;
+                    }
+                    let index = args.first_index + i;
+                    let seed = split_seed(args.split, index);
+                    let r = batch_one(args, dir, index, seed);
+                    if let Some(b) = &bar {
+                        b.inc(1);
+                    }
+                    if let Ok(mut v) = results.lock() {
+                        v.push(r);
+                    }
+                }
+            });
+        }
+    });
+    if let Some(b) = &bar {
+        b.finish_and_clear();
+    }
+    let results = results.into_inner().map_err(|_| SimError::Args("a batch worker panicked".into()))?;
+    let mut entries = Vec::new();
+    for r in results {
+        entries.push(r?);
+    }
+    entries.sort_by_key(|e| e.index);
+    let manifest = serde_json::to_string_pretty(&entries).map_err(|e| SimError::Args(e.to_string()))?;
+    let mpath = dir.join("manifest.json");
+    std::fs::write(&mpath, manifest).map_err(|source| SimError::Io { path: mpath.clone(), action: "write the manifest", source })?;
+    tracing::info!(runs = entries.len(), split = args.split.name(), dir = %dir.display(), "batch written");
+    Ok(entries)
+}
+
+fn batch_one(args: &SimulateArgs, dir: &Path, index: u64, seed: u64) -> Result<BatchEntry, SimError> {
+    let store = match args.store.as_deref() {
+        Some(spec) if spec != "any" => Store::resolve(spec, seed)?,
+        _ => batch_store(seed),
+    };
+    let name = store.name.clone();
+    let file = format!("{}-{index:06}.mcap", args.split.name());
+    let cfg = args.config(store, seed);
+    let wrap = |e: SimError| SimError::Batch { index, seed, store: name.clone(), source: Box::new(e) };
+    let summary = run_one(&cfg, &dir.join(&file), &mut |_| {}).map_err(wrap)?;
+    tracing::debug!(index, seed, store = %name, "batch run done");
+    Ok(BatchEntry {
+        index,
+        seed,
+        split: args.split,
+        store: name,
+        file,
+        duration_s: summary.duration_s,
+        imu_samples: summary.imu_samples,
+        frames: summary.frames,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn splits_are_disjoint() {
+        for i in [0u64, 1, 12345, (1 << 40) + 7] {
+            assert_eq!(seed_split(split_seed(Split::Train, i)), Some(Split::Train));
+            assert_eq!(seed_split(split_seed(Split::Val, i)), Some(Split::Val));
+            assert_eq!(seed_split(split_seed(Split::Test, i)), Some(Split::Test));
+            assert_ne!(split_seed(Split::Train, i), split_seed(Split::Val, i));
+        }
+    }
+}

@@ -1,0 +1,695 @@
+//! One simulated run: draws every parameter from the seed, drives the robot through its plan at
+//! the physics rate, and hands the IMU samples, ground truth and camera frames to a [`Sink`]
+//! (normally [`McapSink`], which writes the recording).
+//!
+//! **Determinism.** All randomness comes from ChaCha8 streams seeded from the run's seed, one
+//! stream per subsystem (so drawing one more parameter in one subsystem does not shift the
+//! others); no wall clock, no hash-map iteration, no threads inside a run.
+
+use std::collections::BTreeMap;
+
+use nalgebra::{Point2, Rotation3, UnitQuaternion, Vector2, Vector3};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::Serialize;
+
+use piggyback_proto::names;
+use piggyback_proto::pb;
+use piggyback_proto::recording::Writer;
+
+use crate::SimError;
+use crate::camera::{Intrinsics, Renderer, SeenProduct};
+use crate::imu::{DECIMATION, ImuModel, ImuOutput, ImuParams};
+use crate::kinematics::{BodyState, ImuReading, Mount, PhoneOrientation, PhoneState, STANDARD_GRAVITY, ideal_imu, mount_rotation, phone_state};
+use crate::planner::{LegKind, PlanParams, Planner, TRANSIT_CLEARANCE_M, dock_points};
+use crate::robot::{ChassisParams, FloorParams, PHYSICS_DT_S, Phase, Robot, RobotParams};
+use crate::store::{Store, hsv_to_rgb};
+
+/// Version of the simulator's models; recorded in the metadata.
+pub const SIM_MODEL_VERSION: &str = "1";
+
+/// 2026-01-01T00:00:00Z, the earliest start of a simulated run, s since the Unix epoch.
+pub const EPOCH_BASE_S: u64 = 1_767_225_600;
+
+/// Camera output settings.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct CameraConfig {
+    /// Frames per second (a divisor of 400; 0 = no camera).
+    pub fps: u32,
+    /// Pixels along the image's long side (the short side is ¾ of it).
+    pub long_side_px: u32,
+    pub jpeg_quality: u8,
+    /// Write a depth map with every n-th frame (0 = never).
+    pub depth_every: u32,
+    /// Depth map downsampling factor (integer, ≥ 1).
+    pub depth_downsample: u32,
+}
+
+impl Default for CameraConfig {
+    fn default() -> Self {
+        Self { fps: 10, long_side_px: 320, jpeg_quality: 80, depth_every: 1, depth_downsample: 4 }
+    }
+}
+
+/// What to simulate.
+#[derive(Debug, Clone)]
+pub struct SimConfig {
+    pub store: Store,
+    pub seed: u64,
+    /// Run length; `None` = one full coverage pass and home. With a limit, the robot heads home
+    /// in time to be docked at the end, and cleans again (lanes turned 90°) if time is left.
+    pub minutes: Option<f64>,
+    pub camera: CameraConfig,
+    /// Also write Foxglove `PoseInFrame` of the true `base_link` pose.
+    pub foxglove_truth: bool,
+    /// Replace the drawn IMU errors by a perfect IMU (tests).
+    pub perfect_imu: bool,
+    /// Turn off chassis pitch/roll/heave (tests of the pure kinematics).
+    pub rigid_chassis: bool,
+}
+
+impl SimConfig {
+    pub fn new(store: Store, seed: u64) -> Self {
+        Self {
+            store,
+            seed,
+            minutes: None,
+            camera: CameraConfig::default(),
+            foxglove_truth: true,
+            perfect_imu: false,
+            rigid_chassis: false,
+        }
+    }
+}
+
+/// The phone mount, drawn per run.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct MountParams {
+    pub orientation: PhoneOrientation,
+    /// Yaw offset of the camera from the driving direction, deg (±20).
+    pub yaw_deg: f64,
+    /// Tilt, deg (±6; positive looks down).
+    pub tilt_deg: f64,
+    /// Roll of the mount, deg (±2).
+    pub roll_deg: f64,
+    /// IMU position in `base_link`, m (horizontal within 15 cm of the centre, 0.10–0.18 m up).
+    pub lever_arm_m: [f64; 3],
+}
+
+/// Everything drawn for one run (recorded as the `piggyback.sim` metadata).
+#[derive(Debug, Clone, Serialize)]
+pub struct RunParams {
+    pub seed: u64,
+    pub store: String,
+    pub robot: RobotParams,
+    pub chassis: ChassisParams,
+    pub floor: FloorParams,
+    pub imu: ImuParams,
+    pub mount: MountParams,
+    pub plan: PlanParams,
+    pub intrinsics: Intrinsics,
+    pub camera: CameraConfig,
+    /// Rest on the dock before leaving and after returning, s.
+    pub rest_start_s: f64,
+    pub rest_end_s: f64,
+    /// Docking error at the end (lateral m, yaw rad).
+    pub dock_error: [f64; 2],
+    /// Phone clock at true time 0, ns since the Unix epoch.
+    pub t0_ns: u64,
+    pub gravity_mps2: f64,
+}
+
+/// What a run produced.
+#[derive(Debug, Clone, Serialize)]
+pub struct SimSummary {
+    pub duration_s: f64,
+    pub imu_samples: u64,
+    pub imu_dropped: u64,
+    pub frames: u64,
+    pub bumps: u32,
+    pub passes: u32,
+    pub path_length_m: f64,
+    /// `base_link` in `map`, every 0.2 s.
+    pub trace: Vec<[f64; 2]>,
+    /// Final docking offset from the start pose (m).
+    pub end_offset_m: f64,
+}
+
+/// True robot pose (`base_link` in `world`).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RobotTruth {
+    pub x: f64,
+    pub y: f64,
+    pub yaw: f64,
+    pub body: BodyState,
+}
+
+/// One rendered frame with its side channels.
+pub struct FrameOut<'a> {
+    pub t_ns: u64,
+    pub seq: u64,
+    pub width: u32,
+    pub height: u32,
+    pub jpeg: &'a [u8],
+    pub intrinsics: Intrinsics,
+    pub depth: Option<(Intrinsics, &'a [f32])>,
+    /// (name, box, distance from the camera to the product's centre, m)
+    pub products: Vec<(&'a str, SeenProduct, f64)>,
+}
+
+/// Receives a run's outputs, in time order per stream.
+pub trait Sink {
+    /// Called once before the first sample.
+    fn start(&mut self, _params: &RunParams, _store: &Store, _world_products: &[(String, Vector3<f64>, Vector3<f64>)]) -> Result<(), SimError> {
+        Ok(())
+    }
+    /// Every physics step (400 Hz), in `world`: the exact motion and the ideal IMU reading.
+    fn internal(&mut self, _t_s: f64, _body: &BodyState, _phone: &PhoneState, _ideal: &ImuReading) {}
+    /// A delivered IMU sample.
+    fn imu(&mut self, _s: &ImuOutput) -> Result<(), SimError> {
+        Ok(())
+    }
+    /// Ground truth at 50 Hz.
+    fn truth(&mut self, _t_ns: u64, _robot: &RobotTruth, _phone: &PhoneState) -> Result<(), SimError> {
+        Ok(())
+    }
+    /// A camera frame.
+    fn frame(&mut self, _f: &FrameOut<'_>) -> Result<(), SimError> {
+        Ok(())
+    }
+}
+
+fn stream(seed: u64, id: u64) -> ChaCha8Rng {
+    let mut r = ChaCha8Rng::seed_from_u64(seed);
+    r.set_stream(id);
+    r
+}
+
+/// A prepared run.
+pub struct Simulation {
+    pub cfg: SimConfig,
+    pub params: RunParams,
+    mount: Mount,
+}
+
+impl Simulation {
+    /// Draws every parameter of the run from `cfg.seed`.
+    pub fn new(cfg: SimConfig) -> Result<Self, SimError> {
+        let c = cfg.camera;
+        if c.fps > 0 && 400 % c.fps != 0 {
+            return Err(SimError::Args(format!("--fps {} must divide 400", c.fps)));
+        }
+        if c.fps > 0 && !(32..=4096).contains(&c.long_side_px) {
+            return Err(SimError::Args("the image's long side must be 32..4096 px".into()));
+        }
+        if c.depth_downsample == 0 {
+            return Err(SimError::Args("--depth-downsample must be at least 1".into()));
+        }
+        if let Some(m) = cfg.minutes
+            && !(m > 0.0 && m.is_finite())
+        {
+            return Err(SimError::Args(format!("--minutes {m} must be positive")));
+        }
+        let seed = cfg.seed;
+        let mut r_robot = stream(seed, 1);
+        let mut r_mount = stream(seed, 2);
+        let mut r_imu = stream(seed, 3);
+        let mut r_plan = stream(seed, 4);
+        let mut r_misc = stream(seed, 5);
+        let robot = RobotParams::draw(&mut r_robot);
+        let mut chassis = ChassisParams::draw(&mut r_robot);
+        let mut floor = FloorParams::draw(&mut r_robot);
+        if cfg.rigid_chassis {
+            floor.grout_drop_m = 0.0;
+            floor.roughness_m = 0.0;
+            chassis.accel_tilt_rad_per_mps2 = 0.0;
+            chassis.bump_kick = 0.0;
+        }
+        let orientation = match r_mount.random_range(0..4) {
+            0 | 1 => PhoneOrientation::Portrait,
+            2 => PhoneOrientation::LandscapeLeft,
+            _ => PhoneOrientation::LandscapeRight,
+        };
+        let rad = 0.15 * r_mount.random::<f64>().sqrt();
+        let ang = r_mount.random_range(0.0..std::f64::consts::TAU);
+        let mount_p = MountParams {
+            orientation,
+            yaw_deg: r_mount.random_range(-20.0..20.0),
+            tilt_deg: r_mount.random_range(-6.0..6.0),
+            roll_deg: r_mount.random_range(-2.0..2.0),
+            lever_arm_m: [rad * ang.cos(), rad * ang.sin(), r_mount.random_range(0.10..0.18)],
+        };
+        let imu = if cfg.perfect_imu { ImuParams::perfect() } else { ImuParams::draw(&mut r_imu) };
+        // Lanes mostly follow the walls, sometimes not.
+        let base_dir = if r_plan.random_bool(0.5) { 0.0 } else { std::f64::consts::FRAC_PI_2 };
+        let lane_dir = if r_plan.random_bool(0.7) {
+            base_dir + r_plan.random_range(-3f64..3.0).to_radians()
+        } else {
+            r_plan.random_range(0.0..std::f64::consts::PI)
+        };
+        let plan = PlanParams {
+            lane_spacing_m: r_plan.random_range(0.22..0.35),
+            lane_direction_rad: lane_dir,
+            edge_ccw: r_plan.random_bool(0.5),
+        };
+        let long = c.long_side_px;
+        let short = (long * 3 / 4).max(1);
+        let (w, h) = if orientation.is_portrait() { (short, long) } else { (long, short) };
+        let fov = r_misc.random_range(60f64..75.0).to_radians();
+        let f = f64::from(long) * 0.5 / (fov * 0.5).tan();
+        let intrinsics = Intrinsics {
+            width: w,
+            height: h,
+            fx: f,
+            fy: f * r_misc.random_range(0.998..1.002),
+            cx: (f64::from(w) - 1.0) * 0.5 + r_misc.random_range(-2.0..2.0) * f64::from(long) / 320.0,
+            cy: (f64::from(h) - 1.0) * 0.5 + r_misc.random_range(-2.0..2.0) * f64::from(long) / 320.0,
+        };
+        let offset_s = r_misc.random_range(0..365 * 86_400u64);
+        let params = RunParams {
+            seed,
+            store: cfg.store.name.clone(),
+            robot,
+            chassis,
+            floor,
+            imu,
+            mount: mount_p,
+            plan,
+            intrinsics,
+            camera: c,
+            rest_start_s: r_misc.random_range(5.0..20.0),
+            rest_end_s: r_misc.random_range(10.0..30.0),
+            dock_error: [r_misc.random_range(-0.01..0.01), r_misc.random_range(-1f64..1.0).to_radians()],
+            t0_ns: (EPOCH_BASE_S + offset_s) * 1_000_000_000,
+            gravity_mps2: STANDARD_GRAVITY,
+        };
+        let mount = Mount {
+            lever_arm: Vector3::from(mount_p.lever_arm_m),
+            rotation: mount_rotation(
+                orientation,
+                mount_p.yaw_deg.to_radians(),
+                mount_p.tilt_deg.to_radians(),
+                mount_p.roll_deg.to_radians(),
+            ),
+            camera: orientation.camera(),
+        };
+        Ok(Self { cfg, params, mount })
+    }
+
+    pub fn mount(&self) -> &Mount {
+        &self.mount
+    }
+
+    /// Runs to the end, feeding `sink`; `progress` gets the fraction done (by time or plan).
+    pub fn run(&self, sink: &mut dyn Sink, progress: &mut dyn FnMut(f64)) -> Result<SimSummary, SimError> {
+        let p = &self.params;
+        let store = &self.cfg.store;
+        let planner = Planner::new(store);
+        let (dock, approach) = dock_points(store);
+        let home_field = planner.grid.distance_field(approach, TRANSIT_CLEARANCE_M);
+        let yaw0 = store.dock.yaw;
+        let (s0, c0) = yaw0.sin_cos();
+        // world = Rz(−yaw0)(map − dock)
+        let to_world = |x: f64, y: f64| {
+            let (dx, dy) = (x - dock.x, y - dock.y);
+            (c0 * dx + s0 * dy, -s0 * dx + c0 * dy)
+        };
+        let rot_w = Rotation3::from_axis_angle(&Vector3::z_axis(), -yaw0);
+        let world_products: Vec<(String, Vector3<f64>, Vector3<f64>)> = store
+            .products
+            .iter()
+            .map(|pr| {
+                let (x, y) = to_world(pr.position.x, pr.position.y);
+                (pr.name.clone(), Vector3::new(x, y, pr.position.z), rot_w * pr.normal)
+            })
+            .collect();
+        sink.start(p, store, &world_products)?;
+
+        let mut robot = Robot::new(p.robot, p.chassis, p.floor, (dock.x, dock.y, yaw0), stream(p.seed, 6));
+        if self.cfg.rigid_chassis {
+            robot.rigid();
+        }
+        robot.settle();
+        let mut imu = ImuModel::new(p.imu.clone(), self.mount.rotation, p.t0_ns, stream(p.seed, 7));
+        let floor_rgb = {
+            let mut r = stream(p.seed, 8);
+            hsv_to_rgb(r.random_range(0.05..0.15), r.random_range(0.05..0.3), r.random_range(0.55..0.85))
+        };
+        let cam = self.cfg.camera;
+        let mut renderer = (cam.fps > 0).then(|| Renderer::new(store, floor_rgb, p.floor.tile_m, p.floor.tile_offset_m));
+        let frame_every = if cam.fps > 0 { u64::from(400 / cam.fps) } else { u64::MAX };
+        let limit_s = self.cfg.minutes.map(|m| m * 60.0);
+
+        robot.rest_until(p.rest_start_s);
+        let mut phase = Phase::DockedStart;
+        let mut returning = false;
+        let mut passes = 0u32;
+        let mut plan_dir = p.plan.lane_direction_rad;
+        let mut expected_clean_s = 1.0;
+        let mut summary = SimSummary {
+            duration_s: 0.0,
+            imu_samples: 0,
+            imu_dropped: 0,
+            frames: 0,
+            bumps: 0,
+            passes: 0,
+            path_length_m: 0.0,
+            trace: Vec::new(),
+            end_offset_m: 0.0,
+        };
+        let mut frame_seq = 0u64;
+        let mut jpeg = Vec::with_capacity(64 * 1024);
+        let mut k: u64 = 0;
+        let mut last = robot.position();
+        let mut last_progress = -1.0;
+        let dock_target = {
+            let lat = Vector2::new(-s0, c0) * p.dock_error[0];
+            dock + lat
+        };
+        let return_legs = |from: Point2<f64>| -> Result<Vec<crate::planner::Leg>, SimError> {
+            let mut legs = planner.return_home(from).ok_or_else(|| SimError::Plan {
+                store: store.name.clone(),
+                why: format!("no way back to the dock from ({:.2}, {:.2})", from.x, from.y),
+            })?;
+            if let Some(l) = legs.last_mut() {
+                if let Some(pt) = l.points.last_mut() {
+                    *pt = dock_target;
+                }
+            }
+            Ok(legs)
+        };
+        loop {
+            let t = k as f64 * PHYSICS_DT_S;
+            if robot.between_legs() {
+                let pos = robot.position();
+                if robot.idle() {
+                    match phase {
+                        Phase::DockedStart => {
+                            phase = Phase::Cleaning;
+                            let pp = PlanParams { lane_direction_rad: plan_dir, ..p.plan };
+                            let mut legs = planner.edge_pass(&pp);
+                            let end = legs.last().and_then(|l| l.points.last().copied()).unwrap_or(pos);
+                            legs.extend(planner.lanes(&pp, end));
+                            expected_clean_s = Planner::length(&legs) / p.robot.speed_mps * 1.6 + 1.0;
+                            robot.legs.extend(legs);
+                            passes = 1;
+                        }
+                        Phase::Cleaning if !returning => {
+                            let left = limit_s.map(|l| l - t);
+                            let home_s = planner.grid.field_at(&home_field, pos, TRANSIT_CLEARANCE_M) / p.robot.speed_mps * 1.3 + 20.0 + p.rest_end_s;
+                            if left.is_some_and(|l| l > home_s + 90.0) {
+                                plan_dir += std::f64::consts::FRAC_PI_2;
+                                let pp = PlanParams { lane_direction_rad: plan_dir, ..p.plan };
+                                let legs = planner.lanes(&pp, pos);
+                                expected_clean_s += Planner::length(&legs) / p.robot.speed_mps * 1.6;
+                                robot.legs.extend(legs);
+                                passes += 1;
+                            } else {
+                                returning = true;
+                                robot.legs.extend(return_legs(pos)?);
+                            }
+                        }
+                        Phase::Cleaning => {
+                            phase = Phase::DockedEnd;
+                            robot.rest_until(t + p.rest_end_s);
+                        }
+                        Phase::DockedEnd => phase = Phase::Done,
+                        Phase::Done => {}
+                    }
+                }
+                if phase == Phase::Done {
+                    break;
+                }
+            }
+            if k % 400 == 0 && phase == Phase::Cleaning && !returning && !robot.idle() {
+                let pos = robot.position();
+                {
+                    if let Some(l) = limit_s {
+                        let home_s = planner.grid.field_at(&home_field, pos, TRANSIT_CLEARANCE_M) / p.robot.speed_mps * 1.3 + 20.0 + p.rest_end_s;
+                        if t + home_s >= l {
+                            robot.clear_plan();
+                            returning = true;
+                            robot.legs.extend(return_legs(pos)?);
+                        }
+                    }
+                }
+            }
+            robot.step(t);
+            k += 1;
+            let t1 = k as f64 * PHYSICS_DT_S;
+            let motors_on = phase == Phase::Cleaning;
+            // Body state in world.
+            let b = robot.body_state(t1);
+            let (wx, wy) = to_world(b.position.x, b.position.y);
+            let body = BodyState {
+                position: Vector3::new(wx, wy, b.position.z),
+                velocity: rot_w * b.velocity,
+                acceleration: rot_w * b.acceleration,
+                rotation: rot_w * b.rotation,
+                omega: rot_w * b.omega,
+                alpha: rot_w * b.alpha,
+            };
+            let phone = phone_state(&body, &self.mount);
+            let ideal = ideal_imu(&body, &self.mount, p.gravity_mps2);
+            sink.internal(t1, &body, &phone, &ideal);
+            if let Some(s) = imu.push(t1, ideal.specific_force, ideal.angular_rate, motors_on) {
+                summary.imu_samples += 1;
+                sink.imu(&s)?;
+            }
+            if k % DECIMATION == 0 {
+                let t_ns = p.t0_ns + (t1 * 1e9).round() as u64;
+                let truth = RobotTruth { x: wx, y: wy, yaw: wrap(robot.yaw - yaw0), body };
+                sink.truth(t_ns, &truth, &phone)?;
+            }
+            if k % 80 == 0 {
+                let here = robot.position();
+                summary.path_length_m += (here - last).norm();
+                last = here;
+                summary.trace.push([here.x, here.y]);
+                let frac = match limit_s {
+                    Some(l) => t1 / l,
+                    None => t1 / (expected_clean_s + p.rest_start_s + p.rest_end_s + 60.0),
+                }
+                .min(0.999);
+                if frac - last_progress > 0.002 {
+                    last_progress = frac;
+                    progress(frac);
+                }
+            }
+            if let Some(r) = renderer.as_mut()
+                && k % frame_every == 0
+            {
+                // Camera at the phone's position; `map ← optical` for the renderer.
+                let pos_map = Vector3::new(b.position.x, b.position.y, b.position.z) + b.rotation * self.mount.lever_arm;
+                let rot_map = b.rotation * self.mount.rotation * self.mount.camera;
+                let want_depth = cam.depth_every > 0 && frame_seq % u64::from(cam.depth_every) == 0;
+                let out = r.render(pos_map, &rot_map, &p.intrinsics, if want_depth { cam.depth_downsample } else { 0 });
+                jpeg.clear();
+                let mut enc = image::codecs::jpeg::JpegEncoder::new_with_quality(&mut jpeg, cam.jpeg_quality);
+                enc.encode(&out.rgb, p.intrinsics.width, p.intrinsics.height, image::ExtendedColorType::Rgb8)?;
+                let products = out
+                    .products
+                    .iter()
+                    .map(|sp| {
+                        let pr = &store.products[sp.index];
+                        let dist = (pr.position.coords - pos_map).norm();
+                        (pr.name.as_str(), sp.clone(), dist)
+                    })
+                    .collect();
+                let fo = FrameOut {
+                    t_ns: imu.phone_time_ns(t1),
+                    seq: frame_seq,
+                    width: p.intrinsics.width,
+                    height: p.intrinsics.height,
+                    jpeg: &jpeg,
+                    intrinsics: p.intrinsics,
+                    depth: out.depth.as_ref().map(|(i, d)| (*i, d.as_slice())),
+                    products,
+                };
+                sink.frame(&fo)?;
+                frame_seq += 1;
+                summary.frames += 1;
+            }
+        }
+        summary.duration_s = k as f64 * PHYSICS_DT_S;
+        summary.imu_dropped = imu.dropped;
+        summary.bumps = robot.bumps;
+        summary.passes = passes;
+        summary.end_offset_m = (robot.position() - dock).norm();
+        progress(1.0);
+        tracing::debug!(store = %store.name, seed = p.seed, duration_s = summary.duration_s, bumps = summary.bumps, "run finished");
+        let _ = LegKind::Lane;
+        Ok(summary)
+    }
+}
+
+fn wrap(a: f64) -> f64 {
+    let t = (a + std::f64::consts::PI).rem_euclid(2.0 * std::f64::consts::PI);
+    t - std::f64::consts::PI
+}
+
+fn v3(v: &Vector3<f64>) -> pb::Vector3 {
+    pb::Vector3 { x: v.x, y: v.y, z: v.z }
+}
+
+fn quat(r: &Rotation3<f64>) -> pb::Quaternion {
+    let q = UnitQuaternion::from_rotation_matrix(r);
+    pb::Quaternion { x: q.i, y: q.j, z: q.k, w: q.w }
+}
+
+/// Writes a run into an MCAP recording in the project's schemas.
+pub struct McapSink<'w> {
+    pub writer: &'w mut Writer,
+    pub foxglove_truth: bool,
+    t0_ns: u64,
+}
+
+impl<'w> McapSink<'w> {
+    pub fn new(writer: &'w mut Writer, foxglove_truth: bool) -> Self {
+        Self { writer, foxglove_truth, t0_ns: 0 }
+    }
+}
+
+impl Sink for McapSink<'_> {
+    fn start(&mut self, params: &RunParams, store: &Store, world_products: &[(String, Vector3<f64>, Vector3<f64>)]) -> Result<(), SimError> {
+        self.t0_ns = params.t0_ns;
+        let json = |v: &dyn erased::Json| v.to_json();
+        let mut meta = BTreeMap::new();
+        meta.insert("model_version".to_string(), SIM_MODEL_VERSION.to_string());
+        meta.insert("seed".to_string(), params.seed.to_string());
+        meta.insert("store".to_string(), store.name.clone());
+        meta.insert("params".to_string(), json(params)?);
+        meta.insert("store_plan".to_string(), json(store)?);
+        meta.insert(
+            "world_in_map".to_string(),
+            format!("{{\"x\":{},\"y\":{},\"yaw\":{}}}", store.dock.x, store.dock.y, store.dock.yaw),
+        );
+        meta.insert(
+            "frames".to_string(),
+            "world: robot start pose on the dock, z up; map: the store plan; base_link: robot; phone: IMU/camera body".to_string(),
+        );
+        self.writer.write_metadata("piggyback.sim", meta)?;
+        let t = params.t0_ns;
+        self.writer.write(
+            names::TRUTH_DOCK.mcap,
+            t,
+            &pb::Pose2D { t_ns: t, x: store.dock.x, y: store.dock.y, yaw: store.dock.yaw, covariance: vec![], frame_id: "map".into() },
+        )?;
+        let products = world_products
+            .iter()
+            .map(|(n, p, nn)| pb::Product { name: n.clone(), position: Some(v3(p)), face_normal: Some(v3(nn)) })
+            .collect();
+        self.writer.write(names::TRUTH_PRODUCTS.mcap, t, &pb::ProductList { t_ns: t, products })?;
+        Ok(())
+    }
+
+    fn imu(&mut self, s: &ImuOutput) -> Result<(), SimError> {
+        let m = pb::ImuSample { t_ns: s.t_ns, seq: s.seq, acc: Some(v3(&s.acc)), gyr: Some(v3(&s.gyr)) };
+        self.writer.write(names::IMU.mcap, s.t_ns, &m)?;
+        Ok(())
+    }
+
+    fn truth(&mut self, t_ns: u64, robot: &RobotTruth, phone: &PhoneState) -> Result<(), SimError> {
+        self.writer.write(
+            names::TRUTH_ROBOT_POSE.mcap,
+            t_ns,
+            &pb::Pose2D { t_ns, x: robot.x, y: robot.y, yaw: robot.yaw, covariance: vec![], frame_id: "world".into() },
+        )?;
+        self.writer.write(
+            names::TRUTH_PHONE_POSE.mcap,
+            t_ns,
+            &pb::Pose3D {
+                t_ns,
+                position: Some(v3(&phone.position)),
+                orientation: Some(quat(&phone.rotation)),
+                frame_id: "world".into(),
+                child_frame_id: "phone".into(),
+            },
+        )?;
+        if self.foxglove_truth {
+            let q = quat(&robot.body.rotation);
+            let pos = robot.body.position;
+            let msg = foxglove::messages::PoseInFrame {
+                timestamp: Some(foxglove::messages::Timestamp::new((t_ns / 1_000_000_000) as u32, (t_ns % 1_000_000_000) as u32)),
+                frame_id: "world".into(),
+                pose: Some(foxglove::messages::Pose {
+                    position: Some(foxglove::messages::Vector3 { x: pos.x, y: pos.y, z: pos.z }),
+                    orientation: Some(foxglove::messages::Quaternion { x: q.x, y: q.y, z: q.z, w: q.w }),
+                }),
+            };
+            self.writer.write_foxglove(names::foxglove::TRUTH_POSE, t_ns, &msg)?;
+        }
+        Ok(())
+    }
+
+    fn frame(&mut self, f: &FrameOut<'_>) -> Result<(), SimError> {
+        let i = f.intrinsics;
+        self.writer.write(
+            names::CAMERA_INFO.mcap,
+            f.t_ns,
+            &pb::CameraInfo { t_ns: f.t_ns, width: i.width, height: i.height, fx: i.fx, fy: i.fy, cx: i.cx, cy: i.cy },
+        )?;
+        self.writer.write(
+            names::FRAME.mcap,
+            f.t_ns,
+            &pb::Frame {
+                t_ns: f.t_ns,
+                seq: f.seq,
+                width: f.width,
+                height: f.height,
+                encoding: pb::ImageEncoding::Jpeg as i32,
+                data: f.jpeg.to_vec(),
+            },
+        )?;
+        if let Some((di, d)) = f.depth {
+            let mut bytes = Vec::with_capacity(d.len() * 4);
+            for v in d {
+                bytes.extend_from_slice(&v.to_le_bytes());
+            }
+            self.writer.write(
+                names::DEPTH.mcap,
+                f.t_ns,
+                &pb::DepthImage {
+                    t_ns: f.t_ns,
+                    frame_seq: f.seq,
+                    width: di.width,
+                    height: di.height,
+                    depth_m_f32le: bytes,
+                    fx: di.fx,
+                    fy: di.fy,
+                    cx: di.cx,
+                    cy: di.cy,
+                },
+            )?;
+        }
+        let products = f
+            .products
+            .iter()
+            .map(|(n, b, d)| pb::ProductBox { name: (*n).to_string(), x_min: b.x_min, y_min: b.y_min, x_max: b.x_max, y_max: b.y_max, distance_m: *d })
+            .collect();
+        self.writer.write(names::PRODUCTS_SEEN.mcap, f.t_ns, &pb::VisibleProducts { t_ns: f.t_ns, frame_seq: f.seq, products })?;
+        Ok(())
+    }
+}
+
+mod erased {
+    use crate::SimError;
+
+    /// Object-safe JSON serialisation for the metadata values.
+    pub trait Json {
+        fn to_json(&self) -> Result<String, SimError>;
+    }
+
+    impl<T: serde::Serialize> Json for T {
+        fn to_json(&self) -> Result<String, SimError> {
+            serde_json::to_string(self).map_err(|e| SimError::Args(format!("cannot serialise metadata: {e}")))
+        }
+    }
+}
+
+/// Convenience: simulates `cfg` into `writer` (MCAP), returning the summary.
+pub fn simulate(cfg: &SimConfig, writer: &mut Writer, progress: &mut dyn FnMut(f64)) -> Result<SimSummary, SimError> {
+    let sim = Simulation::new(cfg.clone())?;
+    let mut sink = McapSink::new(writer, cfg.foxglove_truth);
+    sim.run(&mut sink, progress)
+}
