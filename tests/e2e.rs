@@ -311,3 +311,50 @@ fn import_refuses_bad_csv_with_exit_4_and_writes_nothing() {
     assert!(String::from_utf8_lossy(&o.stderr).contains("gz"));
     assert!(!out.exists());
 }
+
+#[test]
+fn sigkilled_daemon_leaves_a_readable_recording_and_its_successor_cleans_up() {
+    let dir = tempfile::tempdir().unwrap();
+    let src = dir.path().join("src.mcap");
+    write_recording(&src, 5000, 5_000);
+    let cfg = write_config(dir.path(), "crash", &src, "1.0", None);
+    let mut d = spawn_daemon(&cfg, dir.path());
+    wait_child(d.id(), &[], Duration::from_secs(20)).expect("stage up");
+    let t = Instant::now();
+    std::thread::sleep(Duration::from_secs(3));
+    d.kill().unwrap(); // SIGKILL
+    let _ = d.wait();
+    let played_s = t.elapsed().as_secs_f64();
+    let rec = dir.path().join("rec.mcap");
+    let r = Reader::open(&rec).unwrap();
+    assert!(!r.is_complete(), "a killed recorder cannot have written the index");
+    let mut imu = 0;
+    let mut errors = 0;
+    for m in r.messages().unwrap() {
+        match m {
+            Ok(m) if &*m.topic == names::IMU.mcap => {
+                m.decode::<pb::ImuSample>(&rec).unwrap();
+                imu += 1
+            }
+            Ok(_) => {}
+            Err(_) => errors += 1,
+        }
+    }
+    assert!(errors <= 1, "at most the chunk in progress is lost");
+    // flush_interval = 200 ms: at most ~0.2 s of samples (plus start-up) are missing.
+    assert!(imu as f64 >= (played_s - 1.5) * 50.0, "only {imu} samples survived {played_s:.1} s");
+    // The next daemon on the same bus prefix removes the dead one's shared memory and runs.
+    let cfg2 = std::fs::read_to_string(&cfg).unwrap().replace("rate = 1.0", "rate = \"max\"");
+    std::fs::write(&cfg, cfg2).unwrap();
+    std::fs::remove_file(&rec).unwrap();
+    let out = Command::new(BIN)
+        .arg("run")
+        .arg("--config")
+        .arg(&cfg)
+        .current_dir(dir.path())
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{err}");
+    assert_eq!(recorded(&rec, names::IMU.mcap), 5000);
+}

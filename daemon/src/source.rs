@@ -185,7 +185,7 @@ pub fn play(
             };
             // The one copy: from the file's buffer into the loaned shared memory. Stages read
             // that memory in place.
-            pubs.frames.publish_with(header, f.data.len(), |buf| buf.copy_from_slice(&f.data))?;
+            pubs.frames.publish(header, &f.data)?;
             rep.frames += 1;
         }
         last_t = t;

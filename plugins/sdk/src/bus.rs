@@ -517,25 +517,42 @@ pub struct FramePublisher {
 }
 
 impl FramePublisher {
-    /// Loans `len` bytes of shared memory, lets `fill` write the encoded frame straight into
-    /// them, and publishes. Returns the sequence number.
-    pub fn publish_with(
+    /// Publishes an encoded frame: one copy, from `data` into the loaned shared memory, which
+    /// every subscriber then reads in place. Returns the sequence number.
+    pub fn publish(&mut self, header: FrameHeader, data: &[u8]) -> Result<u64, BusError> {
+        // SAFETY: the closure writes every one of the `data.len()` bytes.
+        unsafe {
+            self.publish_with(data.len(), |buf| {
+                buf.write_copy_of_slice(data);
+                header
+            })
+        }
+    }
+
+    /// Loans `len` bytes of shared memory and lets `fill` write the encoded frame straight into
+    /// them (a camera driver or decoder writing in place: no copy at all), returning the
+    /// frame's header, which is stamped after the fill.
+    ///
+    /// # Safety
+    /// `fill` must initialise every one of the `len` bytes it is given.
+    pub unsafe fn publish_with(
         &mut self,
-        mut header: FrameHeader,
         len: usize,
-        fill: impl FnOnce(&mut [u8]),
+        fill: impl FnOnce(&mut [std::mem::MaybeUninit<u8>]) -> FrameHeader,
     ) -> Result<u64, BusError> {
         if len > self.max {
             return Err(BusError::FrameTooLarge { len, max: self.max });
         }
-        header.seq = self.seq;
         let err = |e: &dyn std::fmt::Debug| BusError::Send {
             service: names::BUS_FRAME.into(),
             reason: format!("{e:?}"),
         };
-        let mut loan = self.publisher.loan_slice(len).map_err(|e| err(&e))?;
+        let mut loan = self.publisher.loan_slice_uninit(len).map_err(|e| err(&e))?;
+        let mut header = fill(loan.payload_mut());
+        header.seq = self.seq;
         *loan.user_header_mut() = header;
-        fill(loan.payload_mut());
+        // SAFETY: the caller's contract: `fill` initialised all `len` bytes.
+        let loan = unsafe { loan.assume_init() };
         loan.send().map_err(|e| err(&e))?;
         let _ = self.wake.notify();
         self.seq += 1;
