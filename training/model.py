@@ -1,0 +1,161 @@
+"""RoNIN-style ResNet1D velocity network.
+
+Layout (RoNIN "ResNet" variant, Yan et al. 2020):
+
+  stem    conv1d k7 s2 -> BN -> ReLU -> max-pool k3 s2
+  stage 1 2 basic blocks,  64 channels, stride 1
+  stage 2 2 basic blocks, 128 channels, stride 2
+  stage 3 2 basic blocks, 256 channels, stride 2
+  stage 4 2 basic blocks, 512 channels, stride 2
+  head    conv1d k1 (transition) -> BN -> flatten -> FC -> ReLU -> dropout
+          -> FC -> ReLU -> dropout -> FC -> 2
+
+All channel counts (stages, transition, FC) are multiplied by `width`.
+
+Input  [B, 6, T]  (acc xyz, gyr xyz in the HACF or heading frame, T = window, 64 by default)
+Output [B, 2]     planar velocity in m/s, in the same frame as the input.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import nn
+
+STAGE_CHANNELS = (64, 128, 256, 512)
+STAGE_STRIDES = (1, 2, 2, 2)
+BLOCKS_PER_STAGE = 2
+TRANSITION_CHANNELS = 128
+FC_DIM = 512
+IN_CHANNELS = 6
+OUT_DIM = 2
+
+
+def _scaled(channels: int, width: float) -> int:
+    return max(1, int(round(channels * width)))
+
+
+def _conv_out_len(length: int, kernel: int, stride: int, padding: int) -> int:
+    return (length + 2 * padding - kernel) // stride + 1
+
+
+class BasicBlock1D(nn.Module):
+    """Two k3 convolutions with BN and an identity (or 1x1 projection) shortcut."""
+
+    def __init__(self, in_ch: int, out_ch: int, stride: int) -> None:
+        super().__init__()
+        self.conv1 = nn.Conv1d(in_ch, out_ch, 3, stride=stride, padding=1, bias=False)
+        self.bn1 = nn.BatchNorm1d(out_ch)
+        self.conv2 = nn.Conv1d(out_ch, out_ch, 3, stride=1, padding=1, bias=False)
+        self.bn2 = nn.BatchNorm1d(out_ch)
+        self.relu = nn.ReLU(inplace=True)
+        if stride != 1 or in_ch != out_ch:
+            self.shortcut = nn.Sequential(
+                nn.Conv1d(in_ch, out_ch, 1, stride=stride, bias=False),
+                nn.BatchNorm1d(out_ch),
+            )
+        else:
+            self.shortcut = nn.Identity()
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        y = self.relu(self.bn1(self.conv1(x)))
+        y = self.bn2(self.conv2(y))
+        return self.relu(y + self.shortcut(x))
+
+
+class ResNet1D(nn.Module):
+    def __init__(self, window: int = 64, width: float = 1.0, dropout: float = 0.5) -> None:
+        super().__init__()
+        if window < 8:
+            raise ValueError(f"window must be at least 8 samples, got {window}")
+        if not (width > 0):
+            raise ValueError(f"width must be > 0, got {width}")
+        self.window = int(window)
+        self.width = float(width)
+        self.dropout_p = float(dropout)
+
+        chans = [_scaled(c, width) for c in STAGE_CHANNELS]
+        self.stem = nn.Sequential(
+            nn.Conv1d(IN_CHANNELS, chans[0], 7, stride=2, padding=3, bias=False),
+            nn.BatchNorm1d(chans[0]),
+            nn.ReLU(inplace=True),
+            nn.MaxPool1d(3, stride=2, padding=1),
+        )
+        length = _conv_out_len(self.window, 7, 2, 3)
+        length = _conv_out_len(length, 3, 2, 1)
+
+        stages = []
+        in_ch = chans[0]
+        for out_ch, stride in zip(chans, STAGE_STRIDES):
+            blocks = []
+            for b in range(BLOCKS_PER_STAGE):
+                blocks.append(BasicBlock1D(in_ch, out_ch, stride if b == 0 else 1))
+                in_ch = out_ch
+            stages.append(nn.Sequential(*blocks))
+            length = _conv_out_len(length, 3, stride, 1)
+        self.stages = nn.Sequential(*stages)
+        self.feature_len = length
+
+        trans = _scaled(TRANSITION_CHANNELS, width)
+        fc = _scaled(FC_DIM, width)
+        self.transition = nn.Sequential(
+            nn.Conv1d(in_ch, trans, 1, bias=False),
+            nn.BatchNorm1d(trans),
+        )
+        self.head = nn.Sequential(
+            nn.Flatten(),
+            nn.Linear(trans * length, fc),
+            nn.ReLU(inplace=True),
+            nn.Dropout(dropout),
+            nn.Linear(fc, fc),
+            nn.ReLU(inplace=True),
+            nn.Dropout(dropout),
+            nn.Linear(fc, OUT_DIM),
+        )
+        self._init_weights()
+
+    def _init_weights(self) -> None:
+        for m in self.modules():
+            if isinstance(m, nn.Conv1d):
+                nn.init.kaiming_normal_(m.weight, mode="fan_out", nonlinearity="relu")
+            elif isinstance(m, nn.BatchNorm1d):
+                nn.init.ones_(m.weight)
+                nn.init.zeros_(m.bias)
+            elif isinstance(m, nn.Linear):
+                nn.init.kaiming_uniform_(m.weight, a=math.sqrt(5))
+                bound = 1.0 / math.sqrt(m.in_features)
+                nn.init.uniform_(m.bias, -bound, bound)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        x = self.stem(x)
+        x = self.stages(x)
+        x = self.transition(x)
+        return self.head(x)
+
+    def config(self) -> dict:
+        return {"window": self.window, "width": self.width, "dropout": self.dropout_p}
+
+
+def build_model(config: dict) -> ResNet1D:
+    return ResNet1D(
+        window=int(config["window"]),
+        width=float(config["width"]),
+        dropout=float(config.get("dropout", 0.5)),
+    )
+
+
+def parameter_count(model: nn.Module) -> int:
+    return sum(p.numel() for p in model.parameters())
+
+
+if __name__ == "__main__":
+    import argparse
+
+    ap = argparse.ArgumentParser(description="Print the layout and parameter count of the network.")
+    ap.add_argument("--width", type=float, default=1.0)
+    ap.add_argument("--window", type=int, default=64)
+    a = ap.parse_args()
+    m = ResNet1D(window=a.window, width=a.width)
+    print(m)
+    print(f"parameters: {parameter_count(m)}")
