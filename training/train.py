@@ -218,9 +218,10 @@ def train(args: argparse.Namespace) -> dict:
         if device.type == "cuda" and ck["rng"].get("cuda") is not None:
             torch.cuda.set_rng_state(ck["rng"]["cuda"])
         epoch, best, bad_epochs = ck["epoch"], ck["best"], ck["bad_epochs"]
-        history, finished = ck["history"], ck.get("finished")
-        if finished == "time budget":
-            finished = None
+        history = ck["history"]
+        # Re-decide whether the run is over with this invocation's --epochs and --patience,
+        # so a finished run can be extended by resuming with a larger limit.
+        finished = None
         say(f"resumed after epoch {epoch} (best val loss {best['val_loss']:.6g} at epoch "
             f"{best['epoch']})")
     elif os.path.exists(last_path):
