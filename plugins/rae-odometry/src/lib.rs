@@ -39,3 +39,6 @@ pub use orientation::{OrientationFilter, OrientationOutput, VqfParams};
 pub mod geometry;
 pub mod network;
 pub mod rae;
+pub mod kalman;
+pub mod baseline;
+pub mod stage;

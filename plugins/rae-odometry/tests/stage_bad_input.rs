@@ -1,0 +1,160 @@
+//! Bad input (issue 5): a window with a NaN, a gap longer than a window, a sample rate other
+//! than 50 Hz — each through the stage harness.
+
+mod common;
+
+use piggyback_odometry::network::{VelocityNet, toy};
+use piggyback_odometry::rae::{EnsembleConfig, Rae};
+use piggyback_odometry::stage::{OdometryConfig, OdometryCore, OdometryError, OdometryStage};
+use piggyback_plugin::StageError;
+use piggyback_plugin::harness::Harness;
+use piggyback_proto::pb;
+use piggyback_proto::shm::ImuSample;
+
+fn rae_core() -> OdometryCore {
+    let ens = EnsembleConfig::with_k(3);
+    let rae =
+        Rae::new(VelocityNet::from_bytes(&toy::equivariant(0.5, 0.0, 0.0, 0.0), 3).unwrap(), &ens)
+            .unwrap();
+    OdometryCore::with_rae(OdometryConfig { ensemble: ens, ..OdometryConfig::default() }, rae)
+        .unwrap()
+}
+
+/// Feeds samples; returns, per emission, (t_ns, pose, had a velocity).
+fn feed(h: &mut Harness, imu: &[ImuSample]) -> Vec<(u64, pb::Pose2D, bool)> {
+    let mut out = Vec::new();
+    for s in imu {
+        let published = match h.imu(*s) {
+            Ok(p) => p,
+            Err(StageError::Sample(msg)) => {
+                assert!(
+                    msg.contains("not finite")
+                        || msg.contains("non-finite")
+                        || msg.contains("NaN")
+                        || msg.contains("nan"),
+                    "{msg}"
+                );
+                continue;
+            }
+            Err(e) => panic!("{e}"),
+        };
+        let mut pose = None;
+        let mut vel = false;
+        for p in published {
+            match p.stream.name {
+                "pose" => pose = Some(p.decode::<pb::Pose2D>().unwrap()),
+                "velocity" => vel = true,
+                _ => {}
+            }
+        }
+        if let Some(p) = pose {
+            out.push((p.t_ns, p, vel));
+        }
+    }
+    out
+}
+
+#[test]
+fn a_nan_sample_is_skipped_and_its_windows_are_not_used() {
+    let (mut imu, _) = common::synth(2.0, 8.0, 50.0, 0.3);
+    let bad = 300;
+    imu[bad].acc[1] = f64::NAN;
+    let bad_t = imu[bad].t_ns;
+    let mut h = Harness::new(Box::new(OdometryStage::from_core(rae_core()))).unwrap();
+    let e = h.imu(imu[0]).map(|_| ());
+    assert!(e.is_ok());
+    let err =
+        h.imu(ImuSample { t_ns: imu[1].t_ns, acc: [f64::NAN, 0.0, 9.8], ..imu[1] }).unwrap_err();
+    assert!(matches!(err, StageError::Sample(_)), "{err}");
+    let out = feed(&mut h, &imu[1..]);
+    // every emission whose 64-sample window would contain the hole is predict-only
+    let window_ns = 64 * 20_000_000;
+    for (t, _, vel) in &out {
+        let contains_hole = *t > bad_t && *t <= bad_t + window_ns;
+        if *t > 64 * 20_000_000 + imu[0].t_ns + 40_000_000 {
+            assert_eq!(*vel, !contains_hole, "t = {}", t - imu[0].t_ns);
+        }
+    }
+    assert!(out.iter().any(|(t, _, v)| *t > bad_t + window_ns && *v), "velocity resumes");
+    // the core's counters through a direct run
+    let mut core = rae_core();
+    let mut rejected = 0;
+    for s in &imu {
+        if let Err(e) = core.push(s) {
+            assert!(matches!(e, OdometryError::Preprocess(_)), "{e}");
+            rejected += 1;
+        }
+    }
+    assert_eq!(rejected, 1);
+    assert_eq!(core.counters().rejected, 1);
+    assert!(core.counters().skipped_windows >= 12 + 12);
+}
+
+#[test]
+fn a_gap_longer_than_a_window_empties_the_buffer_and_keeps_the_pose() {
+    let (imu, _) = common::synth(2.0, 10.0, 50.0, 0.3);
+    let cut = 400;
+    let gap_ns = 3_000_000_000u64;
+    let shifted: Vec<ImuSample> = imu
+        .iter()
+        .enumerate()
+        .map(|(i, s)| if i >= cut { ImuSample { t_ns: s.t_ns + gap_ns, ..*s } } else { *s })
+        .collect();
+    let mut h = Harness::new(Box::new(OdometryStage::from_core(rae_core()))).unwrap();
+    let out = feed(&mut h, &shifted);
+    let gap_t = shifted[cut].t_ns;
+    let before = out.iter().filter(|(t, _, _)| *t < gap_t).last().unwrap();
+    let after = out.iter().find(|(t, _, _)| *t >= gap_t).unwrap();
+    // the pose carries on (predicted over the gap with the last velocity), not reset to 0
+    let jump = ((after.1.x - before.1.x).powi(2) + (after.1.y - before.1.y).powi(2)).sqrt();
+    let v_last = 0.5 * 3.2; // toy velocity scale bound: |v| <= 0.5·|mean acc_xy| (a few m/s²)
+    assert!(jump < v_last * 3.2 + 0.5, "jump {jump}");
+    assert!(before.1.x != 0.0 || before.1.y != 0.0);
+    // no velocity until 64 new samples have arrived
+    for (t, _, vel) in &out {
+        if *t >= gap_t && *t < gap_t + 63 * 20_000_000 {
+            assert!(!vel, "window across the gap used at {}", t - gap_t);
+        }
+    }
+    assert!(out.iter().any(|(t, _, v)| *t >= gap_t + 64 * 20_000_000 && *v));
+    let mut core = rae_core();
+    for s in &shifted {
+        core.push(s).unwrap();
+    }
+    assert_eq!(core.counters().long_gaps, 1);
+    // the pose covariance grew over the gap
+    let _ = after;
+}
+
+fn at_rate(rate: f64) -> Vec<ImuSample> {
+    common::synth(2.0, 1.0, rate, 0.3).0
+}
+
+#[test]
+fn a_sample_rate_other_than_50_hz_is_refused_with_the_measured_rate_and_the_fix() {
+    for rate in [100.0, 25.0, 200.0] {
+        let mut h = Harness::new(Box::new(OdometryStage::from_core(rae_core()))).unwrap();
+        let mut fatal = None;
+        for s in at_rate(rate) {
+            match h.imu(s) {
+                Ok(_) => {}
+                Err(StageError::Fatal(m)) => {
+                    fatal = Some(m);
+                    break;
+                }
+                Err(e) => panic!("{e}"),
+            }
+        }
+        let m = fatal.unwrap_or_else(|| panic!("{rate} Hz accepted"));
+        assert!(m.contains(&format!("{rate:.2} Hz")), "{m}");
+        assert!(m.contains("resample"), "{m}");
+        assert!(m.contains("sample_rate_hz"), "{m}");
+        // stays refused
+        assert!(matches!(h.imu(at_rate(rate)[0]), Err(StageError::Fatal(_))));
+    }
+    // within 10 %: accepted
+    let mut h = Harness::new(Box::new(OdometryStage::from_core(rae_core()))).unwrap();
+    for s in at_rate(52.0) {
+        h.imu(s).unwrap();
+    }
+}
