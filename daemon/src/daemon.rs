@@ -72,6 +72,13 @@ pub fn run(cfg: &Config, effective_config: &Path) -> anyhow::Result<Outcome> {
     let run_id = source::run_id(&cfg.daemon.store, &cfg.daemon.robot);
     board.set_run(&run_id);
     let daemon_bus = Bus::open("daemon", &cfg.bus)?;
+    // The source's publishers exist before any subscriber: an iceoryx2 subscriber connects to
+    // the publishers that exist when it is created, but to a later publisher only at its next
+    // receive — a fast source could fill its queue before that and lose samples.
+    let pubs = match cfg.source.kind {
+        SourceKind::Mcap => Some(Publishers::new(&daemon_bus)?),
+        SourceKind::None => None,
+    };
 
     let rec_stop = Arc::new(AtomicBool::new(false));
     let recorder = if cfg.recorder.enabled {
@@ -117,9 +124,8 @@ pub fn run(cfg: &Config, effective_config: &Path) -> anyhow::Result<Outcome> {
     }
 
     let src_stop = Arc::new(AtomicBool::new(false));
-    let mut source = match cfg.source.kind {
-        SourceKind::Mcap => {
-            let pubs = Publishers::new(&daemon_bus)?;
+    let mut source = match pubs {
+        Some(pubs) => {
             tracing::info!(path = %cfg.source.path.display(), rate = ?cfg.source.rate, "playing");
             Some(source::spawn_play(
                 cfg.source.path.clone(),
@@ -130,7 +136,7 @@ pub fn run(cfg: &Config, effective_config: &Path) -> anyhow::Result<Outcome> {
                 src_stop.clone(),
             )?)
         }
-        SourceKind::None => None,
+        None => None,
     };
 
     let mut outcome = Outcome::Signalled;

@@ -87,6 +87,8 @@ enum Cmd {
         #[arg(long)]
         list: bool,
     },
+    /// Simulate a robot vacuum in a store: IMU, camera, ground truth, as an MCAP recording.
+    Simulate(piggyback_sim::cli::SimulateArgs),
     /// Configuration tools.
     #[command(subcommand)]
     Config(ConfigCmd),
@@ -301,6 +303,23 @@ fn real_main(cli: Cli) -> anyhow::Result<u8> {
         Cmd::Stage { ref name, ref config, list } => {
             init_logging(log_format(LogFormat::Text));
             cmd_stage(name.clone(), config.clone(), list)
+        }
+        Cmd::Simulate(ref args) => {
+            init_logging(log_format(LogFormat::Text));
+            match piggyback_sim::cli::run(args) {
+                Ok(()) => Ok(exit::OK),
+                Err(
+                    e @ (piggyback_sim::SimError::Args(_)
+                    | piggyback_sim::SimError::StoreIo { .. }
+                    | piggyback_sim::SimError::StoreParse { .. }
+                    | piggyback_sim::SimError::StoreInvalid { .. }
+                    | piggyback_sim::SimError::UnknownStore { .. }),
+                ) => {
+                    eprintln!("simulate: {e}");
+                    Ok(exit::BAD_INPUT)
+                }
+                Err(e) => Err(e.into()),
+            }
         }
         Cmd::Config(ConfigCmd::Check { ref file }) => match config::load(file) {
             Ok(_) => {

@@ -254,6 +254,7 @@ impl Bus {
         let limit = self.opts.block_timeout;
         move |info| {
             if info.elapsed_time >= limit {
+                tracing::warn!(elapsed = ?info.elapsed_time, retries = info.retries, receiver = info.receiver_port_id, "a subscriber's queue stayed full; dropping this sample for it");
                 BackpressureAction::DiscardData
             } else {
                 std::thread::sleep(Duration::from_micros(50));
