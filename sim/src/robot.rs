@@ -454,9 +454,10 @@ impl Robot {
                         *started_s = t;
                     }
                     let e = wrap(*heading - self.yaw);
-                    let w_ref = e.signum() * p.turn_rate_rps.min((2.0 * 0.7 * p.turn_accel_rps2 * e.abs()).sqrt());
-                    alpha_des = ((w_ref - self.w) / 0.06).clamp(-p.turn_accel_rps2, p.turn_accel_rps2);
-                    done = (e.abs() < 0.004 && self.w.abs() < 0.02 && self.v.abs() < 0.01) || t - *started_s > 15.0;
+                    // Braking profile far from the target, linear near it (no chattering).
+                    let w_ref = e.signum() * p.turn_rate_rps.min((2.0 * 0.6 * p.turn_accel_rps2 * e.abs()).sqrt()).min(2.5 * e.abs());
+                    alpha_des = ((w_ref - self.w) / 0.08).clamp(-p.turn_accel_rps2, p.turn_accel_rps2);
+                    done = (e.abs() < 0.01 && self.w.abs() < 0.03 && self.v.abs() < 0.01) || t - *started_s > 15.0;
                 }
                 Action::Drive { a, b, reverse, vmax, kind, started_s } => {
                     if started_s.is_nan() {
@@ -471,7 +472,7 @@ impl Robot {
                     let rem = len - along;
                     let sgn = if *reverse { -1.0 } else { 1.0 };
                     let v_ref = if rem > 0.003 {
-                        sgn * vmax.min((2.0 * 0.7 * p.accel_mps2 * rem).sqrt())
+                        sgn * vmax.min((2.0 * 0.7 * p.accel_mps2 * rem).sqrt()).min(2.0 * rem)
                     } else {
                         0.0
                     };
@@ -526,7 +527,9 @@ impl Robot {
             jerk = j;
         }
         if done {
-            self.actions.pop_front();
+            if let Some(a) = self.actions.pop_front() {
+                tracing::trace!(t, ?a, x = self.x, y = self.y, "action done");
+            }
         }
         // Jerk-limited accelerations (constant jerk over the step).
         let a_next = self.a + (a_des - self.a).clamp(-jerk * dt, jerk * dt);

@@ -396,7 +396,7 @@ impl Simulation {
                         }
                         Phase::Cleaning if !returning => {
                             let left = limit_s.map(|l| l - t);
-                            let home_s = planner.grid.field_at(&home_field, pos, TRANSIT_CLEARANCE_M) / p.robot.speed_mps * 1.3 + 20.0 + p.rest_end_s;
+                            let home_s = planner.grid.field_at(&home_field, pos, TRANSIT_CLEARANCE_M) / p.robot.speed_mps * 1.15 + 12.0 + p.rest_end_s;
                             if left.is_some_and(|l| l > home_s + 90.0) {
                                 plan_dir += std::f64::consts::FRAC_PI_2;
                                 let pp = PlanParams { lane_direction_rad: plan_dir, ..p.plan };
@@ -425,7 +425,7 @@ impl Simulation {
                 let pos = robot.position();
                 {
                     if let Some(l) = limit_s {
-                        let home_s = planner.grid.field_at(&home_field, pos, TRANSIT_CLEARANCE_M) / p.robot.speed_mps * 1.3 + 20.0 + p.rest_end_s;
+                        let home_s = planner.grid.field_at(&home_field, pos, TRANSIT_CLEARANCE_M) / p.robot.speed_mps * 1.15 + 12.0 + p.rest_end_s;
                         if t + home_s >= l {
                             robot.clear_plan();
                             returning = true;

@@ -1,7 +1,7 @@
 //! Physics checks of the simulator: the IMU at rest, the turn terms, and dead reckoning of the
 //! noise-free IMU against the ground truth.
 
-use nalgebra::{Rotation3, UnitQuaternion, Vector3};
+use nalgebra::{UnitQuaternion, Vector3};
 use piggyback_sim::imu::{ImuOutput, ImuParams, INTERNAL_RATE_HZ};
 use piggyback_sim::kinematics::{BodyState, ImuReading, PhoneState};
 use piggyback_sim::sim::{CameraConfig, RobotTruth};
@@ -168,15 +168,14 @@ fn integrating_ideal_imu_reproduces_truth() {
             pos_t += (vel_t + vt) * 0.5 * dt - (at - ap) * (dt * dt / 12.0);
             vel_t = vt;
             worst_t = worst_t.max((pos_t - truth.position).norm());
-            worst_att = worst_att.max((q.to_rotation_matrix().inverse() * truth.rotation).angle());
+            worst_att = worst_att.max(q.angle_to(&UnitQuaternion::from_rotation_matrix(&truth.rotation)));
             travelled += (truth.position - v[k - 1].1.position).norm();
             worst = worst.max((pos - truth.position).norm());
         }
         eprintln!("seed {seed}: worst {worst:.4} m, with true attitude {worst_t:.5} m, attitude {worst_att:.2e} rad");
         assert!(travelled > 5.0, "seed {seed}: only {travelled} m driven");
         assert!(worst < 5e-3, "seed {seed} (rigid {rigid}): dead-reckoning error {worst} m over {travelled:.1} m");
-        let r: Rotation3<f64> = q.to_rotation_matrix();
-        let ang = (r.inverse() * v.last().unwrap().1.rotation).angle();
+        let ang = q.angle_to(&UnitQuaternion::from_rotation_matrix(&v.last().unwrap().1.rotation));
         assert!(ang < 1e-5, "seed {seed}: attitude error {ang}");
         eprintln!("seed {seed} rigid {rigid}: {travelled:.1} m, worst {:.3} mm", worst * 1e3);
     }
