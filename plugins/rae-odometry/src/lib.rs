@@ -42,3 +42,4 @@ pub mod rae;
 pub mod kalman;
 pub mod baseline;
 pub mod stage;
+pub mod eval;
