@@ -358,3 +358,21 @@ fn sigkilled_daemon_leaves_a_readable_recording_and_its_successor_cleans_up() {
     assert!(out.status.success(), "{err}");
     assert_eq!(recorded(&rec, names::IMU.mcap), 5000);
 }
+
+#[test]
+fn the_same_stage_runs_as_a_daemon_thread() {
+    let dir = tempfile::tempdir().unwrap();
+    let src = dir.path().join("src.mcap");
+    write_recording(&src, 1000, 1000);
+    let cfg = write_config(dir.path(), "thread", &src, "max", None);
+    let text = std::fs::read_to_string(&cfg).unwrap().replace("mode = \"process\"", "mode = \"thread\"");
+    std::fs::write(&cfg, text).unwrap();
+    let mut d = spawn_daemon(&cfg, dir.path());
+    let pid = d.id();
+    assert!(wait_exit(&mut d, Duration::from_secs(60)).success());
+    let r = read_probe(dir.path());
+    assert_eq!(r["imu_received"], 1000, "{r}");
+    assert_eq!(r["imu_seq_breaks"], 0, "{r}");
+    assert_eq!(r["frames_in_place"], 200, "{r}");
+    assert_eq!(r["pid"], pid, "ran inside the daemon");
+}

@@ -141,12 +141,14 @@ pub fn run(cfg: &Config, effective_config: &Path) -> anyhow::Result<Outcome> {
 
     let mut outcome = Outcome::Signalled;
     let mut source_error = None;
+    let mut spent_publishers = None;
     let mut ended_at: Option<Instant> = None;
     while !signalled.load(Ordering::Relaxed) {
         sup.poll();
         if source.as_ref().is_some_and(|h| h.is_finished()) {
             match join(source.take(), "playback") {
-                Ok(Some(rep)) => {
+                Ok(Some((rep, pubs))) => {
+                    spent_publishers = Some(pubs);
                     tracing::info!(
                         imu = rep.imu,
                         frames = rep.frames,
@@ -188,10 +190,13 @@ pub fn run(cfg: &Config, effective_config: &Path) -> anyhow::Result<Outcome> {
     }
     // Shutdown ladder.
     src_stop.store(true, Ordering::Relaxed);
-    if let Err(e) = join(source.take(), "playback") {
-        tracing::error!("{e:#}");
+    match join(source.take(), "playback") {
+        Ok(Some((_, pubs))) => spent_publishers = Some(pubs),
+        Ok(None) => {}
+        Err(e) => tracing::error!("{e:#}"),
     }
     sup.stop_all();
+    drop(spent_publishers);
     rec_stop.store(true, Ordering::Relaxed);
     if let Some(n) = join(recorder, "recorder")? {
         tracing::info!(messages = n, "recording closed");

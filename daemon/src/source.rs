@@ -511,7 +511,9 @@ pub fn run_id(store: &str, robot: &str) -> String {
     format!("{store}-{robot}-{}", crate::status::wall_ns() / 1_000_000_000)
 }
 
-/// Spawns playback on its own thread.
+/// Spawns playback on its own thread. The thread hands the publishers back with its report:
+/// the daemon keeps them alive until the stages have stopped, because a subscriber that has
+/// not yet mapped a publisher's (re)allocated segment loses the sample if the publisher is gone.
 pub fn spawn_play(
     path: PathBuf,
     rate: Rate,
@@ -519,10 +521,11 @@ pub fn spawn_play(
     mut pubs: Publishers,
     board: Arc<Board>,
     stop: Arc<AtomicBool>,
-) -> std::io::Result<std::thread::JoinHandle<anyhow::Result<PlayReport>>> {
+) -> std::io::Result<std::thread::JoinHandle<anyhow::Result<(PlayReport, Publishers)>>> {
     std::thread::Builder::new().name("source".into()).spawn(move || {
         let _span = tracing::info_span!("source", path = %path.display()).entered();
-        play(&path, rate, &run_id, &mut pubs, &board, &stop)
+        let rep = play(&path, rate, &run_id, &mut pubs, &board, &stop)?;
+        Ok((rep, pubs))
     })
 }
 

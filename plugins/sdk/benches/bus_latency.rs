@@ -28,9 +28,14 @@ fn mono_ns() -> u64 {
     ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64
 }
 
+/// One bus prefix for the parent and its subscriber child: the parent's pid.
+fn bench_id() -> String {
+    std::env::var("PB_BENCH_ID").unwrap_or_else(|_| std::process::id().to_string())
+}
+
 fn opts() -> BusOptions {
     BusOptions {
-        prefix: format!("pbbench_{}_", std::env::var("PB_BENCH_ID").unwrap_or_default()),
+        prefix: format!("pbbench_{}_", bench_id()),
         frame_max_bytes: FRAME_BYTES + 4096,
         frame_buffer: 8,
         ..Default::default()
@@ -102,7 +107,7 @@ fn subscriber(kind: &str) {
 fn spawn_sub(kind: &str) -> (std::process::Child, BufReader<std::process::ChildStdout>) {
     let mut c = Command::new(std::env::current_exe().unwrap())
         .env("PB_BENCH_ROLE", kind)
-        .env("PB_BENCH_ID", std::process::id().to_string())
+        .env("PB_BENCH_ID", bench_id())
         .stdout(Stdio::piped())
         .spawn()
         .expect("spawn subscriber");

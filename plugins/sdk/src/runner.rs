@@ -57,6 +57,9 @@ impl Default for RunnerOptions {
     }
 }
 
+/// How long a stopping stage keeps its publishers alive after its last message.
+const LINGER: Duration = Duration::from_millis(200);
+
 struct Counters {
     samples_in: u64,
     frames_in: u64,
@@ -270,6 +273,9 @@ pub fn run_stage(
     host.drain_control(stage.as_mut())?;
     let stopped = stage.stop(&mut host.out);
     host.heartbeat(stage.as_ref(), stage_status::State::Stopped)?;
+    // Linger before the publishers go: a subscriber maps a publisher's grown data segment only
+    // when it next receives, and loses the sample if the segment's owner is already gone.
+    std::thread::sleep(LINGER);
     tracing::info!(
         samples_in = host.c.samples_in,
         published = host.out.published(),
