@@ -444,17 +444,21 @@ pub fn read_tum(path: &Path) -> Result<Vec<Pose>, EvalError> {
 
 /// `"123.456"` seconds → ns, exactly (no float rounding for up to 9 decimals).
 pub fn parse_seconds_ns(s: &str) -> Option<u64> {
-    let (int, frac) = s.split_once('.').unwrap_or((s, ""));
-    if frac.len() > 9 || !frac.chars().all(|c| c.is_ascii_digit()) {
-        return s
-            .parse::<f64>()
+    let exact = || {
+        let (int, frac) = s.split_once('.').unwrap_or((s, ""));
+        if frac.len() > 9 || !frac.chars().all(|c| c.is_ascii_digit()) {
+            return None;
+        }
+        let int: u64 = int.parse().ok()?;
+        let frac_ns: u64 = if frac.is_empty() { 0 } else { format!("{frac:0<9}").parse().ok()? };
+        int.checked_mul(1_000_000_000)?.checked_add(frac_ns)
+    };
+    exact().or_else(|| {
+        s.parse::<f64>()
             .ok()
-            .filter(|v| v.is_finite() && *v >= 0.0)
-            .map(|v| (v * 1e9).round() as u64);
-    }
-    let int: u64 = int.parse().ok()?;
-    let frac_ns: u64 = if frac.is_empty() { 0 } else { format!("{frac:0<9}").parse().ok()? };
-    int.checked_mul(1_000_000_000)?.checked_add(frac_ns)
+            .filter(|v| v.is_finite() && *v >= 0.0 && *v < 1.8e10)
+            .map(|v| (v * 1e9).round() as u64)
+    })
 }
 
 #[cfg(test)]

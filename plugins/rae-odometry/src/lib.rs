@@ -43,3 +43,5 @@ pub mod kalman;
 pub mod baseline;
 pub mod stage;
 pub mod eval;
+pub mod csv;
+pub mod replay;
