@@ -47,12 +47,19 @@ def file_sha256(path: str) -> str:
     return h.hexdigest()
 
 
+def _umask_mode(mode: int = 0o666) -> int:
+    um = os.umask(0)
+    os.umask(um)
+    return mode & ~um
+
+
 def atomic_write_json(path: str, obj) -> None:
     d = os.path.dirname(os.path.abspath(path))
     fd, tmp = tempfile.mkstemp(dir=d, prefix=".tmp-", suffix=".json")
     with os.fdopen(fd, "w", encoding="utf-8") as f:
         json.dump(obj, f, indent=2)
         f.write("\n")
+    os.chmod(tmp, _umask_mode())
     os.replace(tmp, path)
 
 
@@ -61,6 +68,7 @@ def atomic_torch_save(path: str, obj) -> None:
     fd, tmp = tempfile.mkstemp(dir=d, prefix=".tmp-", suffix=".pt")
     os.close(fd)
     torch.save(obj, tmp)
+    os.chmod(tmp, _umask_mode())
     os.replace(tmp, path)
 
 

@@ -293,6 +293,7 @@ def train(args: argparse.Namespace) -> dict:
             break
         epoch += 1
         train_loss = float(total) / max(count, 1)
+        train_s = time.monotonic() - t0
         val_loss = evaluate(model, xva_t, yva_t)
         seconds = time.monotonic() - t0
         last_epoch_s = seconds
@@ -304,7 +305,9 @@ def train(args: argparse.Namespace) -> dict:
             bad_epochs += 1
         rec = {"epoch": epoch, "train_loss": train_loss, "val_loss": val_loss,
                "val_rmse": rmse_from_mse(val_loss), "seconds": round(seconds, 3),
-               "windows": count, "seconds_per_10k_windows": round(seconds * 1e4 / max(count, 1), 3),
+               "train_seconds": round(train_s, 3), "val_seconds": round(seconds - train_s, 3),
+               "windows": count,
+               "train_seconds_per_10k_windows": round(train_s * 1e4 / max(count, 1), 3),
                "best": improved}
         history.append(rec)
         say(f"epoch {epoch:4d}  train {train_loss:.6g}  val {val_loss:.6g}  "
