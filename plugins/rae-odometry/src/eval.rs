@@ -337,8 +337,10 @@ pub fn table_i(rows: &[TableRow]) -> String {
         rows.first().map(|r| r.grids.iter().map(|g| g.grid_m).collect()).unwrap_or_default();
     let mut s = String::from("| Method |");
     for g in &grids {
-        let _ =
-            write!(s, " RTE@{g} m [m] | RTE-metric@{g} m [m] | RRE@{g} m [rad] | Coverage@{g} m |");
+        let _ = write!(
+            s,
+            " RTE@{g:.1} m [m] | RTE-metric@{g:.1} m [m] | RRE@{g:.1} m [rad] | Coverage@{g:.1} m |"
+        );
     }
     s.push('\n');
     s.push_str("|---|");
@@ -553,4 +555,148 @@ mod tests {
         assert!(t.starts_with("| Method | RTE@0.5 m [m] |"), "{t}");
         assert!(t.contains("| RAE (K=3) | 0.00 | 0.00 | 0.00 | 1.00 |"), "{t}");
     }
+}
+
+/// One row of the evaluation: a label and how to run it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EvalMethod {
+    /// Row label, e.g. `RAE (K=3)`.
+    pub label: String,
+    /// Velocity source.
+    pub method: crate::stage::Method,
+    /// Ensemble size (ignored for the baseline).
+    pub k: usize,
+}
+
+/// The rows of the paper's Table I that exist here: the constant-speed baseline, RoNIN
+/// (K = 1), RAE K = 3 and RAE K = 5. The network rows need `odometry.model`.
+pub fn paper_methods() -> Vec<EvalMethod> {
+    use crate::stage::Method;
+    let m = |label: &str, method, k| EvalMethod { label: label.into(), method, k };
+    vec![
+        m("Baseline (constant speed, gyro heading)", Method::Baseline, 0),
+        m("RoNIN (K=1)", Method::Rae, 1),
+        m("RAE (K=3)", Method::Rae, 3),
+        m("RAE (K=5)", Method::Rae, 5),
+    ]
+}
+
+/// Per-run, per-method metrics and the averaged table.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EvalReport {
+    /// `(recording, method label, metrics per grid)`.
+    pub runs: Vec<(String, String, Vec<GridMetrics>)>,
+    /// Mean over runs, one row per method, in method order.
+    pub table: Vec<TableRow>,
+}
+
+impl EvalReport {
+    /// Table I as Markdown ([`table_i`]).
+    pub fn table_text(&self) -> String {
+        table_i(&self.table)
+    }
+}
+
+/// Why an evaluation over recordings failed.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum EvalRunError {
+    /// A network row without a model.
+    #[error(
+        "eval: row {label:?} needs a velocity model: set odometry.model in the config (or pass --model)"
+    )]
+    NoModel {
+        /// Row label.
+        label: String,
+    },
+    /// A recording without `/truth/robot_pose`.
+    #[error(
+        "{0}: no ground truth (topic /truth/robot_pose); eval needs simulator recordings or recordings with truth"
+    )]
+    NoTruth(PathBuf),
+    /// Reading or running a recording.
+    #[error(transparent)]
+    Replay(#[from] crate::replay::ReplayError),
+    /// The odometry refused.
+    #[error("{path}: {label}: {source}")]
+    Odometry {
+        /// Recording.
+        path: PathBuf,
+        /// Row.
+        label: String,
+        /// Why.
+        #[source]
+        source: crate::stage::OdometryError,
+    },
+    /// Scoring failed.
+    #[error("{path}: {label}: {source}")]
+    Score {
+        /// Recording.
+        path: PathBuf,
+        /// Row.
+        label: String,
+        /// Why.
+        #[source]
+        source: EvalError,
+    },
+}
+
+/// `piggyback eval RUNS... [--grid 0.5,1.0]`: runs every method on every recording through the
+/// stage's core and scores it against `/truth/robot_pose`. `progress(run index, run count)`.
+pub fn eval_runs(
+    recordings: &[PathBuf],
+    base: &crate::stage::OdometryConfig,
+    methods: &[EvalMethod],
+    config: &EvalConfig,
+    progress: &mut dyn FnMut(usize, usize),
+) -> Result<EvalReport, EvalRunError> {
+    use crate::stage::{Method, OdometryCore};
+    let mut cores = Vec::new();
+    for m in methods {
+        let mut c = base.clone();
+        c.method = m.method;
+        if m.method == Method::Rae {
+            if c.model.is_none() {
+                return Err(EvalRunError::NoModel { label: m.label.clone() });
+            }
+            c.ensemble =
+                crate::rae::EnsembleConfig { k: Some(m.k), angles_deg: None, ..c.ensemble };
+        }
+        let core = OdometryCore::new(c).map_err(|source| EvalRunError::Odometry {
+            path: PathBuf::from("<config>"),
+            label: m.label.clone(),
+            source,
+        })?;
+        cores.push(core);
+    }
+    let mut runs = Vec::new();
+    let mut per_method: Vec<Vec<Vec<GridMetrics>>> = vec![Vec::new(); methods.len()];
+    for (i, path) in recordings.iter().enumerate() {
+        progress(i, recordings.len());
+        let truth = crate::replay::read_truth(path)?;
+        if truth.is_empty() {
+            return Err(EvalRunError::NoTruth(path.clone()));
+        }
+        let imu = crate::replay::read_imu(path)?;
+        for (j, (m, core)) in methods.iter().zip(cores.iter_mut()).enumerate() {
+            let err = |source| EvalRunError::Odometry {
+                path: path.clone(),
+                label: m.label.clone(),
+                source,
+            };
+            core.reset_run().map_err(err)?;
+            let est = crate::replay::run_core(core, &imu, &mut |_, _| {}).map_err(err)?;
+            let metrics = evaluate(&est, &truth, config).map_err(|source| EvalRunError::Score {
+                path: path.clone(),
+                label: m.label.clone(),
+                source,
+            })?;
+            per_method[j].push(metrics.clone());
+            runs.push((path.display().to_string(), m.label.clone(), metrics));
+        }
+    }
+    progress(recordings.len(), recordings.len());
+    let table =
+        methods.iter().zip(&per_method).filter_map(|(m, r)| mean_rows(&m.label, r)).collect();
+    Ok(EvalReport { runs, table })
 }

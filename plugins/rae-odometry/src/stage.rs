@@ -419,7 +419,8 @@ impl OdometryCore {
         &self.kalman
     }
 
-    /// Forgets the run: new origin, new heading, empty window, counters kept.
+    /// Forgets the run: new origin, new heading, empty window, the sample rate measured anew;
+    /// counters kept.
     pub fn reset_run(&mut self) -> Result<(), OdometryError> {
         self.pre.reset();
         self.kalman = Kalman::new(self.config.kalman.clone())?;
@@ -428,6 +429,9 @@ impl OdometryCore {
         self.defect_left = 0;
         self.since_emit = 0;
         self.last_t_ns = None;
+        self.rate_start = None;
+        self.rate_checked = false;
+        self.rate_samples = 0;
         self.poses.clear();
         Ok(())
     }

@@ -1,0 +1,62 @@
+//! `eval_runs` over synthetic recordings with truth: every Table I row, the table text.
+
+mod common;
+
+use piggyback_odometry::eval::{EvalConfig, EvalRunError, eval_runs, paper_methods};
+use piggyback_odometry::network::toy;
+use piggyback_odometry::stage::OdometryConfig;
+use piggyback_proto::recording::{Writer, WriterOptions};
+use piggyback_proto::{names, pb};
+
+#[test]
+fn eval_runs_prints_table_i_rows_for_every_method() {
+    let dir = std::env::temp_dir().join(format!("piggyback-evalruns-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let mut recs = Vec::new();
+    for (i, speed) in [0.3, 0.25].into_iter().enumerate() {
+        let (imu, truth) = common::synth(3.0, 30.0, 50.0, speed);
+        let p = dir.join(format!("run{i}.mcap"));
+        let mut w = Writer::create(&p, WriterOptions::default()).unwrap();
+        for (s, t) in imu.iter().zip(&truth) {
+            w.write(names::IMU.mcap, s.t_ns, &pb::ImuSample::from(s)).unwrap();
+            let pose =
+                pb::Pose2D { t_ns: t.t_ns, x: t.x, y: t.y, yaw: t.yaw, ..Default::default() };
+            w.write(names::TRUTH_ROBOT_POSE.mcap, t.t_ns, &pose).unwrap();
+        }
+        w.finish().unwrap();
+        recs.push(p);
+    }
+    let model = dir.join("toy.onnx");
+    std::fs::write(&model, toy::equivariant(0.5, 0.0, 0.0, 0.0)).unwrap();
+
+    // without a model the network rows are refused by name
+    let e = eval_runs(
+        &recs,
+        &OdometryConfig::default(),
+        &paper_methods(),
+        &EvalConfig::default(),
+        &mut |_, _| {},
+    )
+    .unwrap_err();
+    assert!(matches!(e, EvalRunError::NoModel { .. }), "{e}");
+    assert!(e.to_string().contains("RoNIN (K=1)"));
+
+    let cfg = OdometryConfig { model: Some(model), ..OdometryConfig::default() };
+    let mut seen = Vec::new();
+    let report = eval_runs(&recs, &cfg, &paper_methods(), &EvalConfig::default(), &mut |i, n| {
+        seen.push((i, n))
+    })
+    .unwrap();
+    assert_eq!(seen.last(), Some(&(2, 2)));
+    assert_eq!(report.runs.len(), 2 * 4);
+    assert_eq!(report.table.len(), 4);
+    let text = report.table_text();
+    println!("{text}");
+    for m in paper_methods() {
+        assert!(text.contains(&format!("| {} |", m.label)), "{text}");
+    }
+    // the baseline tracks this synthetic run well; the toy network does not (it is no model)
+    let base = &report.table[0].grids[1];
+    assert!(base.rte_metric_m < 1.0 && base.coverage == 1.0, "{base:?}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
