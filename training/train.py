@@ -127,9 +127,15 @@ def _rel(path: str) -> str:
     return path if r.startswith("..") else r
 
 
+def _shown_path(path: str, placeholder: str) -> str:
+    """A path fit for a log or card: relative to the working directory, or a placeholder."""
+    r = _rel(path)
+    return placeholder if os.path.isabs(r) else r
+
+
 def reproduce_command(args: argparse.Namespace, epochs: int, device: torch.device) -> str:
-    data = _rel(args.data) if not os.path.isabs(_rel(args.data)) else "DATA_DIR"
-    out = _rel(args.out) if not os.path.isabs(_rel(args.out)) else "OUT_DIR"
+    data = _shown_path(args.data, "DATA_DIR")
+    out = _shown_path(args.out, "OUT_DIR")
     parts = ["python training/train.py", f"--data {data}", f"--out {out}", f"--frame {args.frame}",
              f"--width {args.width:g}", f"--dropout {args.dropout:g}",
              f"--batch-size {args.batch_size}", f"--lr {args.lr:g}", f"--epochs {epochs}",
@@ -234,7 +240,8 @@ def train(args: argparse.Namespace) -> dict:
         atomic_write_json(log_path, {**log_extra,
             "reproduce": reproduce_command(args, epoch, device),
             "format": "piggyback-train-log", "version": 1,
-            "config": {k: v for k, v in vars(args).items()},
+            "config": {**vars(args), "data": _shown_path(args.data, "DATA_DIR"),
+                       "out": _shown_path(args.out, "OUT_DIR")},
             "identity": identity,
             "data": {"manifest_sha256": manifest_sha, "window": manifest.window,
                      "sample_rate_hz": manifest.sample_rate_hz,

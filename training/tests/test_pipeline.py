@@ -134,6 +134,17 @@ def test_nan_window_is_refused(data_dir, tmp_path):
         load_run(m, m.runs[0])
 
 
+def test_dataset_cli(data_dir, tmp_path):
+    import subprocess
+
+    script = os.path.join(os.path.dirname(HERE), "dataset.py")
+    ok = subprocess.run([sys.executable, script, data_dir, "--read"], capture_output=True, text=True)
+    assert ok.returncode == 0, ok.stderr
+    assert json.loads(ok.stdout)["splits"]["val"]["runs"] == 1
+    bad = subprocess.run([sys.executable, script, str(tmp_path)], capture_output=True, text=True)
+    assert bad.returncode == 2 and bad.stderr.startswith("error: ") and "Fix:" in bad.stderr
+
+
 def test_heading_frame_rotates_by_minus_yaw():
     rng = np.random.default_rng(3)
     x, y, yaw = synth_windows(50, 64, rng)
@@ -233,6 +244,7 @@ def test_train_learns_exports_and_agrees(data_dir, tmp_path):
     assert f"{log['model']['parameters']:,} parameters" in card
     assert "| train | 3 | 288 |" in card
     assert not any(os.path.isabs(tok) for tok in log["reproduce"].split())
+    assert not os.path.isabs(log["config"]["data"]) and not os.path.isabs(log["config"]["out"])
 
 
 def test_resume_matches_uninterrupted_run(data_dir, tmp_path):
