@@ -315,6 +315,28 @@ def test_time_budget_then_resume(data_dir, tmp_path):
     assert log["finished"] == "max epochs" and len(log["epochs"]) == 2
 
 
+def test_epoch_cut_by_budget_is_discarded(data_dir, tmp_path, monkeypatch, capsys):
+    _torch()
+    import types
+
+    import train
+
+    clock = {"t": 0.0}
+
+    def tick():  # a fake clock: every reading is one second later
+        clock["t"] += 1.0
+        return clock["t"]
+
+    monkeypatch.setattr(train, "time", types.SimpleNamespace(monotonic=tick))
+    out = str(tmp_path / "cut")
+    base = ["--data", data_dir, "--out", out, "--epochs", "1", "--no-export", *TINY[:-1]]
+    # 20 s budget, 100 steps of one "second" each: the first epoch is cut part-way
+    assert train.main([*base, "--batch-size", "2", "--steps-per-epoch", "100",
+                       "--max-minutes", "0.34"]) == 0
+    assert "that epoch is discarded" in capsys.readouterr().out
+    assert not os.path.exists(os.path.join(out, "last.pt"))
+
+
 def test_heading_frame_training_and_card(data_dir, tmp_path):
     _torch()
     import onnx
