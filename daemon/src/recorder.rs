@@ -122,7 +122,6 @@ impl Recorder {
     pub fn run(mut self, board: Arc<Board>, stop: Arc<AtomicBool>) -> anyhow::Result<u64> {
         let waiter = self.bus.waiter()?;
         let mut last_status = Instant::now();
-        let mut last_t_ns = 0u64;
         loop {
             let stopping = stop.load(Ordering::Relaxed);
             let n = self.drain()?;
@@ -130,7 +129,6 @@ impl Recorder {
             if last_status.elapsed() >= Duration::from_secs(1) {
                 let st = board.snapshot();
                 // Status is stamped with wall time, like the heartbeats it summarises.
-                last_t_ns = last_t_ns.max(st.t_ns);
                 self.writer.write(names::STATUS.mcap, st.t_ns, &st)?;
                 last_status = Instant::now();
             }

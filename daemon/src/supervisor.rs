@@ -210,14 +210,12 @@ impl Supervisor {
                 self.board.stage_died(&name, &why);
                 died = true;
             }
-            if s.handle.is_none() && !self.stopping && !s.failed {
-                if s.restart_at.is_none() {
-                    if s.started.elapsed() >= STABLE_AFTER {
-                        s.backoff = self.cfg.backoff_initial;
-                    }
-                    s.restart_at = Some(Instant::now() + s.backoff);
-                    s.backoff = (s.backoff * 2).min(self.cfg.backoff_max);
+            if s.handle.is_none() && !self.stopping && !s.failed && s.restart_at.is_none() {
+                if s.started.elapsed() >= STABLE_AFTER {
+                    s.backoff = self.cfg.backoff_initial;
                 }
+                s.restart_at = Some(Instant::now() + s.backoff);
+                s.backoff = (s.backoff * 2).min(self.cfg.backoff_max);
             }
         }
         if died && let Err(e) = bus::cleanup_dead_nodes(&self.bus) {

@@ -411,13 +411,16 @@ impl Reader {
     }
 }
 
+/// Topic, schema name and message encoding of a channel.
+type ChannelNames = (Arc<str>, Arc<str>, Arc<str>);
+
 /// Iterator over a recording's messages; see [`Reader::messages`].
 pub struct Messages<'a> {
     path: &'a Path,
     stream: mcap::MessageStream<'a>,
     index: u64,
     done: bool,
-    names: HashMap<u16, (Arc<str>, Arc<str>, Arc<str>)>,
+    names: HashMap<u16, ChannelNames>,
 }
 
 impl Iterator for Messages<'_> {
