@@ -259,7 +259,8 @@ def train(args: argparse.Namespace) -> dict:
     steps_full = n // args.batch_size + (1 if n % args.batch_size >= 2 else 0)
     steps = min(steps_full, args.steps_per_epoch) if args.steps_per_epoch else steps_full
     budget = args.max_minutes * 60.0 if args.max_minutes is not None else None
-    last_epoch_s = 0.0
+    # Expected length of the next epoch, so the budget check does not start one it must cut.
+    last_epoch_s = float(history[-1]["seconds"]) if history else 0.0
 
     while finished is None:
         if epoch >= args.epochs:
