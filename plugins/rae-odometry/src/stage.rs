@@ -46,7 +46,7 @@ use crate::baseline::{BaselineConfig, BaselineConfigError};
 use crate::geometry::heading_of_axis;
 use crate::hacf::{HacfSample, PreprocessConfig, PreprocessError, Preprocessor};
 use crate::kalman::{Kalman, KalmanConfig, KalmanError};
-use crate::network::{CHANNELS, NetworkError, WINDOW, Window};
+use crate::network::{NetworkError, WINDOW, Window};
 use crate::rae::{EnsembleConfig, EnsembleConfigError, Rae, RaeError};
 
 /// Which velocity source.
@@ -292,19 +292,120 @@ enum Source {
     Baseline,
 }
 
+/// What a new sample's timestamp says about the stream.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Gap {
+    /// Within `gap_warn_periods` periods of the previous sample.
+    None,
+    /// Longer: the windows spanning it are unusable.
+    Short,
+    /// Longer than a window (s given): the buffer was emptied.
+    Long(f64),
+}
+
+/// The last 64 HACF samples and whether they form a usable network window: full, and no
+/// rejected sample or timestamp gap inside. Shared by the stage and the dataset exporter, so
+/// training windows obey the same rules as inference windows.
+#[derive(Debug, Clone)]
+pub struct WindowBuffer {
+    ring: Vec<HacfSample>,
+    head: usize,
+    /// Accepted samples until the newest defect has left the window.
+    defect_left: usize,
+    last_t_ns: Option<u64>,
+    period_s: f64,
+    gap_warn_periods: f64,
+}
+
+impl WindowBuffer {
+    /// An empty buffer for a stream at `sample_rate_hz`.
+    pub fn new(sample_rate_hz: f64, gap_warn_periods: f64) -> Self {
+        Self {
+            ring: Vec::with_capacity(WINDOW),
+            head: 0,
+            defect_left: 0,
+            last_t_ns: None,
+            period_s: 1.0 / sample_rate_hz,
+            gap_warn_periods,
+        }
+    }
+
+    /// Empties the buffer.
+    pub fn clear(&mut self) {
+        self.ring.clear();
+        self.head = 0;
+        self.defect_left = 0;
+        self.last_t_ns = None;
+    }
+
+    /// A sample was rejected: the windows that would contain the hole are unusable.
+    pub fn reject(&mut self) {
+        self.defect_left = WINDOW;
+    }
+
+    /// Appends an accepted sample.
+    pub fn push(&mut self, h: HacfSample) -> Gap {
+        let mut gap = Gap::None;
+        if let Some(prev) = self.last_t_ns {
+            let dt_s = h.t_ns.saturating_sub(prev) as f64 * 1e-9;
+            if dt_s > WINDOW as f64 * self.period_s {
+                self.ring.clear();
+                self.head = 0;
+                self.defect_left = 0;
+                gap = Gap::Long(dt_s);
+            } else if dt_s > self.gap_warn_periods * self.period_s {
+                self.defect_left = WINDOW;
+                gap = Gap::Short;
+            }
+        }
+        self.last_t_ns = Some(h.t_ns);
+        if self.ring.len() < WINDOW {
+            self.ring.push(h);
+        } else {
+            self.ring[self.head] = h;
+            self.head = (self.head + 1) % WINDOW;
+        }
+        self.defect_left = self.defect_left.saturating_sub(1);
+        gap
+    }
+
+    /// Full and free of holes and gaps.
+    pub fn usable(&self) -> bool {
+        self.ring.len() == WINDOW && self.defect_left == 0
+    }
+
+    /// The samples, oldest first.
+    pub fn samples(&self) -> impl Iterator<Item = &HacfSample> {
+        let n = self.ring.len();
+        (0..n).map(move |i| &self.ring[(self.head + i) % n])
+    }
+
+    /// The oldest sample.
+    pub fn oldest(&self) -> Option<&HacfSample> {
+        self.samples().next()
+    }
+
+    /// The network input (channels first: acc xyz, gyr xyz); zero-padded when not full.
+    pub fn window(&self) -> Window {
+        let mut w = Window::default();
+        for (t, s) in self.samples().enumerate() {
+            for c in 0..3 {
+                w.0[c][t] = s.acc[c] as f32;
+                w.0[c + 3][t] = s.gyr[c] as f32;
+            }
+        }
+        w
+    }
+}
+
 /// The shared streaming core of the stage and the replay.
 pub struct OdometryCore {
     config: OdometryConfig,
     pre: Preprocessor,
     source: Source,
     kalman: Kalman,
-    /// Ring of the last `WINDOW` HACF samples.
-    ring: Vec<HacfSample>,
-    head: usize,
-    /// Accepted samples until the newest defect has left the window.
-    defect_left: usize,
+    window: WindowBuffer,
     since_emit: usize,
-    last_t_ns: Option<u64>,
     rate_start: Option<u64>,
     rate_checked: bool,
     rate_samples: u64,
@@ -357,11 +458,11 @@ impl OdometryCore {
             pre,
             source,
             kalman,
-            ring: Vec::with_capacity(WINDOW),
-            head: 0,
-            defect_left: 0,
+            window: WindowBuffer::new(
+                config.preprocess.orientation.sample_rate_hz,
+                config.preprocess.gap_warn_periods,
+            ),
             since_emit: 0,
-            last_t_ns: None,
             rate_start: None,
             rate_checked: false,
             rate_samples: 0,
@@ -424,11 +525,8 @@ impl OdometryCore {
     pub fn reset_run(&mut self) -> Result<(), OdometryError> {
         self.pre.reset();
         self.kalman = Kalman::new(self.config.kalman.clone())?;
-        self.ring.clear();
-        self.head = 0;
-        self.defect_left = 0;
+        self.window.clear();
         self.since_emit = 0;
-        self.last_t_ns = None;
         self.rate_start = None;
         self.rate_checked = false;
         self.rate_samples = 0;
@@ -441,11 +539,6 @@ impl OdometryCore {
         let poses = std::mem::take(&mut self.poses);
         self.reset_run()?;
         Ok(pb::Trajectory { run_id: run_id.to_string(), poses, refined: false })
-    }
-
-    fn window_samples(&self) -> impl Iterator<Item = &HacfSample> {
-        let n = self.ring.len();
-        (0..n).map(move |i| &self.ring[(self.head + i) % n])
     }
 
     fn check_rate(&mut self, t_ns: u64) -> Result<(), OdometryError> {
@@ -486,39 +579,24 @@ impl OdometryCore {
             Ok(h) => h,
             Err(e) => {
                 self.counters.rejected += 1;
-                // the hole is inside every window that will contain the next sample
-                self.defect_left = WINDOW;
+                self.window.reject();
                 return Err(OdometryError::Preprocess(e));
             }
         };
         self.check_rate(h.t_ns)?;
-        if let Some(prev) = self.last_t_ns {
-            let dt_s = (h.t_ns - prev) as f64 * 1e-9;
-            let period = 1.0 / self.config.preprocess.orientation.sample_rate_hz;
-            if dt_s > WINDOW as f64 * period {
+        match self.window.push(h) {
+            Gap::None => {}
+            Gap::Short => self.counters.gaps += 1,
+            Gap::Long(gap_s) => {
                 self.counters.gaps += 1;
                 self.counters.long_gaps += 1;
                 tracing::warn!(
                     t_ns = h.t_ns,
-                    gap_s = dt_s,
+                    gap_s,
                     "IMU gap longer than a window: window buffer emptied, pose kept"
                 );
-                self.ring.clear();
-                self.head = 0;
-                self.defect_left = 0;
-            } else if dt_s > self.config.preprocess.gap_warn_periods * period {
-                self.counters.gaps += 1;
-                self.defect_left = WINDOW;
             }
         }
-        self.last_t_ns = Some(h.t_ns);
-        if self.ring.len() < WINDOW {
-            self.ring.push(h);
-        } else {
-            self.ring[self.head] = h;
-            self.head = (self.head + 1) % WINDOW;
-        }
-        self.defect_left = self.defect_left.saturating_sub(1);
         self.since_emit += 1;
         if self.since_emit < self.config.stride {
             return Ok(None);
@@ -531,7 +609,7 @@ impl OdometryCore {
         let axis = self.pre.hacf().initial_heading().map_or(Vector3::x(), |(_, a)| a.vector());
         let yaw = heading_of_axis(&h.quat, &axis).unwrap_or(0.0);
         let started = self.profile.then(Instant::now);
-        let usable = self.ring.len() == WINDOW && self.defect_left == 0;
+        let usable = self.window.usable();
         let velocity = match &self.source {
             Source::Baseline => Some(self.config.baseline.velocity(yaw, h.rest)),
             Source::Rae(rae) if usable => {
@@ -539,14 +617,7 @@ impl OdometryCore {
                     let f = self.config.ensemble.floor_mps;
                     Some((Vector2::zeros(), Matrix2::identity() * f * f))
                 } else {
-                    let mut w = Window::default();
-                    for (t, s) in self.window_samples().enumerate() {
-                        for c in 0..3 {
-                            w.0[c][t] = s.acc[c] as f32;
-                            w.0[c + 3][t] = s.gyr[c] as f32;
-                        }
-                    }
-                    debug_assert_eq!(CHANNELS, 6);
+                    let w = self.window.window();
                     let out = rae.estimate(&w)?;
                     Some((out.velocity, out.covariance))
                 }
