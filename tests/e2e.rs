@@ -365,7 +365,8 @@ fn the_same_stage_runs_as_a_daemon_thread() {
     let src = dir.path().join("src.mcap");
     write_recording(&src, 1000, 1000);
     let cfg = write_config(dir.path(), "thread", &src, "max", None);
-    let text = std::fs::read_to_string(&cfg).unwrap().replace("mode = \"process\"", "mode = \"thread\"");
+    let text =
+        std::fs::read_to_string(&cfg).unwrap().replace("mode = \"process\"", "mode = \"thread\"");
     std::fs::write(&cfg, text).unwrap();
     let mut d = spawn_daemon(&cfg, dir.path());
     let pid = d.id();
@@ -375,4 +376,32 @@ fn the_same_stage_runs_as_a_daemon_thread() {
     assert_eq!(r["imu_seq_breaks"], 0, "{r}");
     assert_eq!(r["frames_in_place"], 200, "{r}");
     assert_eq!(r["pid"], pid, "ran inside the daemon");
+}
+
+#[test]
+fn nan_and_backwards_samples_in_a_recording_are_dropped_and_logged() {
+    let dir = tempfile::tempdir().unwrap();
+    let src = dir.path().join("src.mcap");
+    {
+        let mut w = piggyback_proto::recording::Writer::create(&src, Default::default()).unwrap();
+        for i in 0..100u64 {
+            let mut t = 1_000_000_000 + i * 20_000_000;
+            let mut acc = pb::Vector3 { x: 0.0, y: 0.0, z: 9.81 };
+            if i == 10 {
+                acc.y = f64::NAN;
+            }
+            if i == 20 {
+                t -= 100_000_000; // goes back before sample 15
+            }
+            let s =
+                pb::ImuSample { t_ns: t, seq: i, acc: Some(acc), gyr: Some(Default::default()) };
+            w.write(names::IMU.mcap, t, &s).unwrap();
+        }
+        w.finish().unwrap();
+    }
+    let (st, err) = play(dir.path(), &src);
+    assert!(st.success(), "{st}: {err}");
+    assert!(err.contains("non-finite"), "{err}");
+    assert!(err.contains("not after the previous"), "{err}");
+    assert_eq!(recorded(&dir.path().join("rec.mcap"), names::IMU.mcap), 98);
 }
