@@ -45,3 +45,4 @@ pub mod stage;
 pub mod eval;
 pub mod csv;
 pub mod replay;
+pub mod dataset;

@@ -25,9 +25,20 @@ pub fn mount() -> Rotation3<f64> {
 /// `rest_s` at rest, then `drive_s` of driving at `speed` m/s, yaw rate 0.15 + 0.08 sin(t/4)
 /// rad/s; sampled at `rate_hz`. Small deterministic vibration on the accelerometer.
 pub fn synth(rest_s: f64, drive_s: f64, rate_hz: f64, speed: f64) -> (Vec<ImuSample>, Vec<Truth>) {
+    synth_with(0.0, rest_s, drive_s, rate_hz, speed)
+}
+
+/// As [`synth`], the robot starting at world yaw `yaw0`.
+pub fn synth_with(
+    yaw0: f64,
+    rest_s: f64,
+    drive_s: f64,
+    rate_hz: f64,
+    speed: f64,
+) -> (Vec<ImuSample>, Vec<Truth>) {
     let n = ((rest_s + drive_s) * rate_hz) as usize;
     let dt = 1.0 / rate_hz;
-    let (mut x, mut y, mut yaw) = (0.0f64, 0.0f64, 0.0f64);
+    let (mut x, mut y, mut yaw) = (0.0f64, 0.0f64, yaw0);
     let mut imu = Vec::with_capacity(n);
     let mut truth = Vec::with_capacity(n);
     let m = mount();
@@ -52,4 +63,11 @@ pub fn synth(rest_s: f64, drive_s: f64, rate_hz: f64, speed: f64) -> (Vec<ImuSam
         yaw += w * dt;
     }
     (imu, truth)
+}
+
+/// The phone's world orientation for a robot at `yaw` (the mount of [`synth`]).
+pub fn phone_orientation(yaw: f64) -> nalgebra::UnitQuaternion<f64> {
+    nalgebra::UnitQuaternion::from_rotation_matrix(
+        &(Rotation3::from_axis_angle(&Vector3::z_axis(), yaw) * mount()),
+    )
 }
