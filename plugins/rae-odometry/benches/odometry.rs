@@ -1,0 +1,92 @@
+//! The paper's Fig. 5 setting: time to process 60 s of IMU (3000 samples at 50 Hz) through the
+//! whole odometry (VQF + HACF, windows every 5 samples, network in the rotation-augmented
+//! ensemble, Kalman filter) for K = 1, 3, 5 on one core, and K = 5 as a ratio of K = 1 in the
+//! same run. Issue 5's target: RAE K = 5 processes an hour of IMU in under a minute.
+//!
+//! Model: the ONNX file at `PIGGYBACK_BENCH_MODEL` if set (e.g. the trained model in
+//! `models/`), else a RoNIN-sized ResNet1D with random weights built in memory
+//! (`network::toy::resnet1d(64, ..)`, same layers and compute as the trained architecture).
+//! The output says which.
+//!
+//! Run: `cargo bench -p piggyback-odometry --bench odometry` (release). Prints a table; no
+//! assertions. Best of 5 trials per K.
+
+#[path = "../tests/common/mod.rs"]
+mod common;
+
+use std::time::Instant;
+
+use piggyback_odometry::network::{VelocityNet, toy};
+use piggyback_odometry::rae::{EnsembleConfig, Rae};
+use piggyback_odometry::stage::{OdometryConfig, OdometryCore};
+
+const TRIALS: usize = 5;
+
+fn main() {
+    let models: Vec<(String, Vec<u8>)> = match std::env::var_os("PIGGYBACK_BENCH_MODEL") {
+        Some(p) => {
+            let b = std::fs::read(&p).unwrap_or_else(|e| panic!("PIGGYBACK_BENCH_MODEL {p:?}: {e}"));
+            vec![(format!("{} (PIGGYBACK_BENCH_MODEL)", std::path::Path::new(&p).display()), b)]
+        }
+        None => vec![
+            (
+                "RoNIN-sized ResNet1D (width 64), random weights, built in memory; set PIGGYBACK_BENCH_MODEL for a trained model".to_string(),
+                toy::resnet1d(64, 42),
+            ),
+            ("ResNet1D at width 32 (quarter of the compute), random weights".to_string(), toy::resnet1d(32, 42)),
+        ],
+    };
+    let (imu, _) = common::synth(0.0, 60.0, 50.0, 0.3);
+    assert_eq!(imu.len(), 3000);
+    for (model_name, bytes) in &models {
+        bench(model_name, bytes, &imu);
+        println!();
+    }
+}
+
+fn bench(model_name: &str, bytes: &[u8], imu: &[piggyback_proto::shm::ImuSample]) {
+    println!("model: {model_name} ({:.1} MB)", bytes.len() as f64 / 1e6);
+    println!(
+        "input: 60 s of IMU, 3000 samples at 50 Hz; stride 5 (600 windows); one core; best of {TRIALS}"
+    );
+    println!();
+    println!("| K | ms per 60 s | ms per window | × K=1 | s per hour of IMU |");
+    println!("|---:|---:|---:|---:|---:|");
+    let mut base_ms = None;
+    for k in [1usize, 3, 5] {
+        let ens = EnsembleConfig::with_k(k);
+        let net = VelocityNet::from_bytes(bytes, k).expect("model loads");
+        let rae = Rae::new(net, &ens).expect("ensemble");
+        let mut core = OdometryCore::with_rae(
+            OdometryConfig { ensemble: ens, ..OdometryConfig::default() },
+            rae,
+        )
+        .expect("core");
+        let mut best = f64::INFINITY;
+        let mut windows = 0;
+        for _ in 0..TRIALS {
+            core.reset_run().expect("reset");
+            let t = Instant::now();
+            let mut n = 0;
+            for s in imu {
+                if let Ok(Some(e)) = core.push(s) {
+                    n += usize::from(e.velocity.is_some());
+                }
+            }
+            best = best.min(t.elapsed().as_secs_f64() * 1e3);
+            windows = n;
+        }
+        let ratio = match base_ms {
+            None => {
+                base_ms = Some(best);
+                1.0
+            }
+            Some(b) => best / b,
+        };
+        println!(
+            "| {k} | {best:.1} | {:.3} | {ratio:.2} | {:.1} |",
+            best / windows.max(1) as f64,
+            best * 60.0 / 1e3
+        );
+    }
+}
