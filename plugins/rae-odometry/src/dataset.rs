@@ -288,7 +288,8 @@ pub fn windows_of(path: &Path, config: &ExportConfig) -> Result<RunWindows, Data
         let mid = dts.len() / 2;
         let median = *dts.select_nth_unstable(mid).1;
         let measured_hz = if median > 0 { 1e9 / median as f64 } else { f64::INFINITY };
-        if !(((measured_hz - expected_hz) / expected_hz).abs() <= config.rate_tolerance) {
+        let deviation = ((measured_hz - expected_hz) / expected_hz).abs();
+        if deviation.is_nan() || deviation > config.rate_tolerance {
             return Err(DatasetError::SampleRate {
                 path: path.to_path_buf(),
                 measured_hz,

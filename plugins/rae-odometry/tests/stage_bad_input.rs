@@ -103,13 +103,19 @@ fn a_gap_longer_than_a_window_empties_the_buffer_and_keeps_the_pose() {
     let mut h = Harness::new(Box::new(OdometryStage::from_core(rae_core()))).unwrap();
     let out = feed(&mut h, &shifted);
     let gap_t = shifted[cut].t_ns;
-    let before = out.iter().filter(|(t, _, _)| *t < gap_t).last().unwrap();
-    let after = out.iter().find(|(t, _, _)| *t >= gap_t).unwrap();
-    // the pose carries on (predicted over the gap with the last velocity), not reset to 0
-    let jump = ((after.1.x - before.1.x).powi(2) + (after.1.y - before.1.y).powi(2)).sqrt();
-    let v_last = 0.5 * 3.2; // toy velocity scale bound: |v| <= 0.5·|mean acc_xy| (a few m/s²)
-    assert!(jump < v_last * 3.2 + 0.5, "jump {jump}");
-    assert!(before.1.x != 0.0 || before.1.y != 0.0);
+    let i = out.iter().rposition(|(t, _, _)| *t < gap_t).unwrap();
+    let (prev, before, after) = (&out[i - 1].1, &out[i].1, &out[i + 1].1);
+    // the pose carries on, predicted across the gap with the last velocity (not reset)
+    let dt = |a: &pb::Pose2D, b: &pb::Pose2D| (b.t_ns - a.t_ns) as f64 * 1e-9;
+    let (vx, vy) = ((before.x - prev.x) / dt(prev, before), (before.y - prev.y) / dt(prev, before));
+    let (ex, ey) = (before.x + vx * dt(before, after), before.y + vy * dt(before, after));
+    let miss = ((after.x - ex).powi(2) + (after.y - ey).powi(2)).sqrt();
+    let travelled = (vx * vx + vy * vy).sqrt() * dt(before, after);
+    assert!(dt(before, after) > 3.0);
+    assert!(miss < 0.2 * travelled + 0.05, "miss {miss} of {travelled}");
+    assert!(before.x != 0.0 || before.y != 0.0);
+    // and its uncertainty grew over the gap
+    assert!(after.covariance[0] > 2.0 * before.covariance[0], "{before:?} {after:?}");
     // no velocity until 64 new samples have arrived
     for (t, _, vel) in &out {
         if *t >= gap_t && *t < gap_t + 63 * 20_000_000 {
@@ -122,8 +128,6 @@ fn a_gap_longer_than_a_window_empties_the_buffer_and_keeps_the_pose() {
         core.push(s).unwrap();
     }
     assert_eq!(core.counters().long_gaps, 1);
-    // the pose covariance grew over the gap
-    let _ = after;
 }
 
 fn at_rate(rate: f64) -> Vec<ImuSample> {
