@@ -342,7 +342,7 @@ pub mod toy {
     /// blocks with `base`, 2·base, 4·base, 8·base channels and strides 1, 2, 2, 2, then RoNIN's
     /// FC output module: 1×1 conv to 128 channels, flatten, FC 512, FC 512, FC 2) with random
     /// weights and batch norm folded away. Same compute as the trained model (base = 64:
-    /// about 4.6 million parameters); only for timing.
+    /// about 4.3 million parameters); only for timing.
     pub fn resnet1d(base: usize, seed: u64) -> Vec<u8> {
         let mut rng = Rng(seed);
         let mut nodes = Vec::new();
