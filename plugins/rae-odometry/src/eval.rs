@@ -19,7 +19,11 @@
 //!    * **coverage** — grid samples that got a pose pair / grid samples.
 //!
 //! The paper removes outliers before aligning; we do not (every sample counts), which can
-//! only make our numbers worse. [`ape_similarity`] is the plain evo-style APE (every pose
+//! only make our numbers worse. Fewer than two pairs give NaN metrics (not an error); an
+//! estimate that never moved is aligned onto the truth's centroid. Caveat of sampling on the
+//! estimate (the default, as the paper's capture rule does on line): each method is scored on
+//! its own picture set, and a method that barely moves gets few samples;
+//! [`SampleOn::Truth`] scores every method on the same set. [`ape_similarity`] is the plain evo-style APE (every pose
 //! matched by timestamp, Sim(2) alignment) used to cross-check against `evo_ape tum GT EST
 //! -as` (`tests/eval_evo.rs`).
 
@@ -212,9 +216,18 @@ fn score_pairs(
 ) -> Result<(f64, f64, f64, Similarity2), EvalError> {
     let est: Vec<_> = pairs.iter().map(|(e, _)| e.xy()).collect();
     let gt: Vec<_> = pairs.iter().map(|(_, g)| g.xy()).collect();
-    let align = |scale| {
-        umeyama(&est, &gt, scale)
-            .map_err(|source| EvalError::Align { what: what.to_string(), source })
+    let n = est.len().max(1) as f64;
+    let mu_s = est.iter().fold(Vector2::zeros(), |a, p| a + p) / n;
+    let mu_t = gt.iter().fold(Vector2::zeros(), |a, p| a + p) / n;
+    let align = |scale| match umeyama(&est, &gt, scale) {
+        // every estimate at one point (a method that never moved): the least-squares answer
+        // maps it onto the truth's centroid (scale 0), or, rigidly, centroid onto centroid
+        Err(AlignError::Degenerate(k)) if k >= 2 => Ok(if scale {
+            Similarity2 { rotation: 0.0, translation: mu_t, scale: 0.0 }
+        } else {
+            Similarity2 { rotation: 0.0, translation: mu_t - mu_s, scale: 1.0 }
+        }),
+        r => r.map_err(|source| EvalError::Align { what: what.to_string(), source }),
     };
     let sim = align(true)?;
     let rigid = align(false)?;
@@ -281,7 +294,17 @@ pub fn evaluate(
             .into_iter()
             .filter(|(e, _)| e.x.is_finite() && e.y.is_finite() && e.yaw.is_finite())
             .collect();
-        let (rte, rte_metric, rre, sim) = score_pairs(&pairs, &format!("grid {grid} m"))?;
+        // fewer than two pairs: nothing to align; the row shows NaN and its coverage
+        let (rte, rte_metric, rre, sim) = if pairs.len() < 2 {
+            (
+                f64::NAN,
+                f64::NAN,
+                f64::NAN,
+                Similarity2 { scale: f64::NAN, ..Similarity2::identity() },
+            )
+        } else {
+            score_pairs(&pairs, &format!("grid {grid} m"))?
+        };
         out.push(GridMetrics {
             grid_m: grid,
             rte_m: rte,
@@ -526,6 +549,12 @@ mod tests {
         let m = evaluate(half, &gt, &cfg).unwrap();
         assert!(m[1].coverage > 0.4 && m[1].coverage < 0.6, "{:?}", m[1]);
         assert!(evaluate(&[], &gt, &cfg).is_err());
+        // an estimate that never moves: finite, bad numbers, not an error
+        let still: Vec<Pose> = gt.iter().map(|p| Pose { x: 0.0, y: 0.0, yaw: 0.0, ..*p }).collect();
+        let m = evaluate(&still, &gt, &cfg).unwrap();
+        assert!(m[1].rte_m > 1.0 && m[1].rte_m.is_finite() && m[1].scale == 0.0, "{:?}", m[1]);
+        let m = evaluate(&still, &gt, &EvalConfig::default()).unwrap();
+        assert!(m[1].rte_m.is_nan() && m[1].samples == 1, "{:?}", m[1]);
         let bad = EvalConfig { grids_m: vec![0.0], ..EvalConfig::default() };
         assert!(evaluate(&gt, &gt, &bad).unwrap_err().to_string().contains("grids_m"));
     }
