@@ -91,6 +91,7 @@ type Plan = Arc<TypedRunnableModel>;
 pub struct VelocityNet {
     plan: Plan,
     batch: usize,
+    plan_batch: usize,
     path: PathBuf,
 }
 
@@ -129,8 +130,30 @@ impl VelocityNet {
         if batch == 0 {
             return Err(NetworkError::ZeroBatch);
         }
+        match Self::plan_for(model.clone(), batch, &path) {
+            Ok(plan) => {
+                tracing::info!(model = %path.display(), batch, "velocity network loaded");
+                Ok(Self { plan, batch, plan_batch: batch, path })
+            }
+            // a model exported with a fixed batch of 1 (no dynamic axis): K passes of one
+            Err(first) if batch > 1 => match Self::plan_for(model, 1, &path) {
+                Ok(plan) => {
+                    tracing::warn!(
+                        model = %path.display(),
+                        batch,
+                        "velocity model only accepts a batch of 1 (export it with a dynamic batch axis): running {batch} passes per window"
+                    );
+                    Ok(Self { plan, batch, plan_batch: 1, path })
+                }
+                Err(_) => Err(first),
+            },
+            Err(e) => Err(e),
+        }
+    }
+
+    fn plan_for(model: InferenceModel, batch: usize, path: &Path) -> Result<Plan, NetworkError> {
         let load = |e: TractError| NetworkError::Load {
-            path: path.clone(),
+            path: path.to_path_buf(),
             batch,
             reason: format!("{e:#}"),
         };
@@ -143,17 +166,21 @@ impl VelocityNet {
             out_fact.shape.iter().map(|d| d.to_i64().ok().map(|v| v as usize)).collect();
         if shape != [Some(batch), Some(2)] {
             return Err(NetworkError::OutputShape {
-                path,
+                path: path.to_path_buf(),
                 batch,
                 shape: format!("{:?}", out_fact.shape),
             });
         }
-        let plan = typed.into_runnable().map_err(load)?;
-        tracing::info!(model = %path.display(), batch, "velocity network loaded");
-        Ok(Self { plan, batch, path })
+        typed.into_runnable().map_err(load)
     }
 
-    /// The batch size the plan was optimised for.
+    /// The batch the plan itself takes: [`batch`](Self::batch), or 1 for a model exported with
+    /// a fixed batch of 1.
+    pub fn plan_batch(&self) -> usize {
+        self.plan_batch
+    }
+
+    /// The number of windows one [`predict`](Self::predict) call is built for (K).
     pub fn batch(&self) -> usize {
         self.batch
     }
@@ -164,11 +191,13 @@ impl VelocityNet {
     }
 
     /// One velocity (m/s, frame of the window) per window, in order. Runs `windows` in batches
-    /// of [`batch`](Self::batch); with exactly `batch` windows that is one forward pass.
+    /// of [`plan_batch`](Self::plan_batch); with exactly `batch` windows and a model with a
+    /// dynamic (or matching) batch axis that is one forward pass.
     pub fn predict(&self, windows: &[Window]) -> Result<Vec<Vector2<f64>>, NetworkError> {
         let mut out = Vec::with_capacity(windows.len());
-        for chunk in windows.chunks(self.batch) {
-            let mut input = vec![0f32; self.batch * CHANNELS * WINDOW];
+        let b = self.plan_batch;
+        for chunk in windows.chunks(b) {
+            let mut input = vec![0f32; b * CHANNELS * WINDOW];
             for (k, w) in chunk.iter().enumerate() {
                 for (c, ch) in w.0.iter().enumerate() {
                     let o = (k * CHANNELS + c) * WINDOW;
@@ -179,8 +208,7 @@ impl VelocityNet {
                 path: self.path.clone(),
                 reason: format!("{e:#}"),
             };
-            let tensor =
-                Tensor::from_shape(&[self.batch, CHANNELS, WINDOW], &input).map_err(run)?;
+            let tensor = Tensor::from_shape(&[b, CHANNELS, WINDOW], &input).map_err(run)?;
             let result = self.plan.run(tvec!(tensor.into())).map_err(run)?;
             let first = result.first().ok_or_else(|| NetworkError::Run {
                 path: self.path.clone(),
@@ -276,13 +304,21 @@ pub mod toy {
     }
 
     fn model(nodes: Vec<pb::NodeProto>, init: Vec<pb::TensorProto>) -> Vec<u8> {
+        model_with_batch(nodes, init, None)
+    }
+
+    fn model_with_batch(
+        nodes: Vec<pb::NodeProto>,
+        init: Vec<pb::TensorProto>,
+        batch: Option<i64>,
+    ) -> Vec<u8> {
         use prost::Message;
         let graph = pb::GraphProto {
             name: "piggyback-toy".into(),
             node: nodes,
             initializer: init,
-            input: vec![value_info("input", &[None, Some(CHANNELS as i64), Some(WINDOW as i64)])],
-            output: vec![value_info("output", &[None, Some(2)])],
+            input: vec![value_info("input", &[batch, Some(CHANNELS as i64), Some(WINDOW as i64)])],
+            output: vec![value_info("output", &[batch, Some(2)])],
             ..Default::default()
         };
         let m = pb::ModelProto {
@@ -311,6 +347,34 @@ pub mod toy {
                 node("Add", &["lin", "b"], "output", vec![]),
             ],
             vec![tensor("W", &[CHANNELS as i64, 2], w), tensor("b", &[2], bias.to_vec())],
+        )
+    }
+
+    /// [`linear`] as a torch export without a dynamic axis would write it: input fixed to
+    /// `[1, 6, 64]` and a final `Reshape` to the constant `[1, 2]`, so it only runs a batch of 1.
+    pub fn linear_fixed_batch1(weights: [[f32; 2]; CHANNELS], bias: [f32; 2]) -> Vec<u8> {
+        let w: Vec<f32> = weights.iter().flatten().copied().collect();
+        let shape = pb::TensorProto {
+            name: "shape".into(),
+            dims: vec![2],
+            data_type: DataType::Int64 as i32,
+            int64_data: vec![1, 2],
+            ..Default::default()
+        };
+        model_with_batch(
+            vec![
+                node(
+                    "ReduceMean",
+                    &["input"],
+                    "mean",
+                    vec![ints("axes", &[2]), int("keepdims", 0)],
+                ),
+                node("MatMul", &["mean", "W"], "lin", vec![]),
+                node("Add", &["lin", "b"], "sum", vec![]),
+                node("Reshape", &["sum", "shape"], "output", vec![]),
+            ],
+            vec![tensor("W", &[CHANNELS as i64, 2], w), tensor("b", &[2], bias.to_vec()), shape],
+            Some(1),
         )
     }
 
@@ -495,6 +559,23 @@ mod tests {
             Err(NetworkError::ZeroBatch)
         ));
         std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn a_model_with_a_fixed_batch_of_one_runs_k_passes() {
+        let w = [[1.0, 0.0], [0.0, 2.0], [0.0, 0.0], [0.0, 0.0], [0.0, 0.0], [0.5, 0.0]];
+        let fixed = toy::linear_fixed_batch1(w, [0.1, -0.1]);
+        let dynamic = toy::linear(w, [0.1, -0.1]);
+        let net = VelocityNet::from_bytes(&fixed, 3).unwrap();
+        assert_eq!((net.batch(), net.plan_batch()), (3, 1));
+        let reference = VelocityNet::from_bytes(&dynamic, 3).unwrap();
+        assert_eq!(reference.plan_batch(), 3);
+        let ws: Vec<Window> =
+            (0..3).map(|k| window(|c, t| (c * 7 + t + k) as f32 * 0.01)).collect();
+        let (a, b) = (net.predict(&ws).unwrap(), reference.predict(&ws).unwrap());
+        for (a, b) in a.iter().zip(&b) {
+            assert!((a - b).norm() < 1e-6);
+        }
     }
 
     #[test]
