@@ -1,0 +1,46 @@
+//! On a simulator recording (its format, not its code): replay with the baseline, score it
+//! against the recorded truth, export training windows. The recording comes from
+//! `PIGGYBACK_SIM_RECORDING` (e.g. `piggyback simulate --minutes 3 --fps 0 -o run.mcap`);
+//! without it the test prints `SKIPPED` and passes, with `PIGGYBACK_REQUIRE_SIM=1` it fails.
+
+use std::path::PathBuf;
+
+use piggyback_odometry::dataset::{ExportConfig, Split, export};
+use piggyback_odometry::eval::{EvalConfig, EvalMethod, eval_runs};
+use piggyback_odometry::replay::{ReplayOptions, read_truth, replay};
+use piggyback_odometry::stage::{Method, OdometryConfig};
+
+#[test]
+fn baseline_replay_eval_and_export_on_a_simulator_recording() {
+    let Some(rec) = std::env::var_os("PIGGYBACK_SIM_RECORDING").map(PathBuf::from) else {
+        assert!(
+            std::env::var_os("PIGGYBACK_REQUIRE_SIM").is_none(),
+            "PIGGYBACK_SIM_RECORDING not set"
+        );
+        println!("SKIPPED: set PIGGYBACK_SIM_RECORDING to a simulator .mcap");
+        return;
+    };
+    let dir = std::env::temp_dir().join(format!("piggyback-simrec-{}", std::process::id()));
+    let cfg = OdometryConfig { method: Method::Baseline, ..OdometryConfig::default() };
+    let s =
+        replay(&rec, &dir.join("replay"), &cfg, &ReplayOptions::default(), &mut |_, _| {}).unwrap();
+    println!("{}", serde_json::to_string_pretty(&s).unwrap());
+    assert_eq!(s.rejected, 0);
+    assert!(!read_truth(&rec).unwrap().is_empty());
+    let methods = vec![EvalMethod { label: "Baseline".into(), method: Method::Baseline, k: 0 }];
+    let report = eval_runs(
+        std::slice::from_ref(&rec),
+        &cfg,
+        &methods,
+        &EvalConfig::default(),
+        &mut |_, _| {},
+    )
+    .unwrap();
+    println!("{}", report.table_text());
+    assert!(report.table[0].grids.iter().all(|g| g.coverage > 0.9));
+    let ex = ExportConfig { split: Some(Split::Train), ..ExportConfig::default() };
+    let m = export(std::slice::from_ref(&rec), &dir.join("windows"), &ex, &mut |_, _| {}).unwrap();
+    println!("{} windows, split {:?}", m.runs[0].windows, m.runs[0].split);
+    assert!(m.runs[0].windows > 0);
+    std::fs::remove_dir_all(&dir).unwrap();
+}
