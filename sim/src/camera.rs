@@ -255,19 +255,21 @@ impl Renderer {
         self.touched.clear();
 
         let mut rgb = vec![0u8; w * h * 3];
+        // Separable vignetting: 1 − 0.22 r²/r²_max.
         let cw = (w as f64 - 1.0) * 0.5;
         let ch = (h as f64 - 1.0) * 0.5;
         let rmax2 = cw * cw + ch * ch;
+        let vig_u: Vec<f64> = (0..w).map(|u| 0.22 * (u as f64 - cw).powi(2) / rmax2).collect();
+        let inv_tile = 1.0 / self.tile_m;
         for v in 0..h {
             let row = base + dv * v as f64;
+            let vig_v = 1.0 - 0.22 * (v as f64 - ch).powi(2) / rmax2;
             for u in 0..w {
                 let d = row + du * u as f64;
                 let (t, hit) = self.cast(&pos, &d, kmin, scale);
                 let p = pos + d * t;
-                let (c, prod) = self.shade(hit, &p, &d, t, intr.fx);
-                // Mild vignetting.
-                let r2 = ((u as f64 - cw).powi(2) + (v as f64 - ch).powi(2)) / rmax2;
-                let vig = 1.0 - 0.22 * r2;
+                let (c, prod) = self.shade(hit, &p, &d, t, intr.fx, inv_tile);
+                let vig = vig_v - vig_u[u];
                 let o = (v * w + u) * 3;
                 rgb[o] = (c[0] * vig).clamp(0.0, 255.0) as u8;
                 rgb[o + 1] = (c[1] * vig).clamp(0.0, 255.0) as u8;
@@ -392,35 +394,41 @@ impl Renderer {
         (d.y * fx - d.x * fy) / f.max(1e-6)
     }
 
-    fn shade(&self, hit: Hit, p: &Vector3<f64>, d: &Vector3<f64>, t: f64, focal: f64) -> ([f64; 3], Option<usize>) {
-        let dist = t * d.norm();
+    fn shade(&self, hit: Hit, p: &Vector3<f64>, d: &Vector3<f64>, t: f64, focal: f64, inv_tile: f64) -> ([f64; 3], Option<usize>) {
+        // Fog by optical depth (≈ distance within the field of view).
+        let dist = t;
         let fog = 1.0 / (1.0 + 0.025 * dist);
         let mul = |c: [f64; 3], k: f64| [c[0] * k, c[1] * k, c[2] * k];
         match hit {
             Hit::Floor => {
-                let fx = ((p.x - self.tile_off[0]) / self.tile_m).rem_euclid(1.0);
-                let fy = ((p.y - self.tile_off[1]) / self.tile_m).rem_euclid(1.0);
-                let ix = ((p.x - self.tile_off[0]) / self.tile_m).floor() as i64;
-                let iy = ((p.y - self.tile_off[1]) / self.tile_m).floor() as i64;
-                let mut c = if (ix + iy).rem_euclid(2) == 0 { self.floor_rgb } else { self.floor_rgb2 };
+                let gx = (p.x - self.tile_off[0]) * inv_tile;
+                let gy = (p.y - self.tile_off[1]) * inv_tile;
+                let (ix, iy) = (gx.floor(), gy.floor());
+                let (fx, fy) = (gx - ix, gy - iy);
+                let mut c = if (ix as i64 + iy as i64) & 1 == 0 { self.floor_rgb } else { self.floor_rgb2 };
                 // Grout, antialiased by the pixel's footprint on the floor.
                 let dl = fx.min(1.0 - fx).min(fy.min(1.0 - fy)) * self.tile_m;
-                let hl = (d.x * d.x + d.y * d.y).sqrt();
-                let foot = dist / focal * (1.0 + hl / d.z.abs().max(1e-3)).min(30.0) * 0.5;
                 let g = 0.004;
-                if dl < (g + foot) * 0.5 {
-                    let cov = (g / foot.max(g)).min(1.0);
-                    c = mul(c, 1.0 - 0.45 * cov);
+                if dl < 0.05 {
+                    let hl = (d.x * d.x + d.y * d.y).sqrt();
+                    let foot = dist / focal * (1.0 + hl / d.z.abs().max(1e-3)).min(30.0) * 0.5;
+                    if dl < (g + foot) * 0.5 {
+                        let cov = (g / foot.max(g)).min(1.0);
+                        c = mul(c, 1.0 - 0.45 * cov);
+                    }
                 }
                 // A soft pool of light under each ceiling panel.
-                let lx = (p.x / 2.4).rem_euclid(1.0) - 0.5;
-                let ly = (p.y / 2.4).rem_euclid(1.0) - 0.5;
+                let lx = p.x * (1.0 / 2.4);
+                let ly = p.y * (1.0 / 2.4);
+                let lx = lx - lx.floor() - 0.5;
+                let ly = ly - ly.floor() - 0.5;
                 let pool = 1.0 + 0.08 * (1.0 - 4.0 * (lx * lx + ly * ly)).max(0.0);
                 (mul(c, fog * pool), None)
             }
             Hit::Ceiling => {
-                let lx = (p.x / 2.4).rem_euclid(1.0);
-                let ly = (p.y / 2.4).rem_euclid(1.0);
+                let lx = p.x * (1.0 / 2.4);
+                let ly = p.y * (1.0 / 2.4);
+                let (lx, ly) = (lx - lx.floor(), ly - ly.floor());
                 let lamp = (0.35..0.65).contains(&lx) && (0.35..0.65).contains(&ly);
                 let c = if lamp { [252.0, 252.0, 246.0] } else { [196.0, 198.0, 200.0] };
                 (mul(c, if lamp { 1.0 } else { fog }), None)

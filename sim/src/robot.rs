@@ -285,7 +285,6 @@ pub struct Robot {
     pub leg_kind: Option<LegKind>,
     pub bumps: u32,
     rng: ChaCha8Rng,
-    jerk_override: Option<f64>,
     disc: [Disc; 3],
     /// Chassis inputs at the end of the last step.
     chassis_u: (f64, f64, f64),
@@ -337,7 +336,6 @@ impl Robot {
             leg_kind: None,
             bumps: 0,
             rng,
-            jerk_override: None,
             disc: [
                 Disc::new(chassis.pitch_hz, chassis.damping, PHYSICS_DT_S),
                 Disc::new(chassis.roll_hz, chassis.damping, PHYSICS_DT_S),
@@ -484,7 +482,6 @@ impl Robot {
                     // Steering towards the line: the same sign forwards and backwards, since
                     // backwards the velocity points opposite to the heading.
                     let psi_cmd = h_ref - (2.5 * cross).atan();
-                    let _ = sgn;
                     let w_ref = (3.0 * wrap(psi_cmd - self.yaw)).clamp(-0.6, 0.6) + self.wobble;
                     alpha_des = ((w_ref - self.w) / 0.1).clamp(-p.turn_accel_rps2, p.turn_accel_rps2);
                     let expected = len / vmax.max(0.05) * 3.0 + 10.0;
@@ -523,9 +520,6 @@ impl Robot {
                 }
             }
         }
-        if let Some(j) = self.jerk_override.take() {
-            jerk = j;
-        }
         if done {
             if let Some(a) = self.actions.pop_front() {
                 tracing::trace!(t, ?a, x = self.x, y = self.y, "action done");
@@ -540,11 +534,6 @@ impl Robot {
         self.advance(t, j_lin, j_ang);
     }
 
-    /// Slip fraction seen at `t` (zero while standing).
-    fn slip_at(&self, t: f64) -> (f64, f64) {
-        self.slip(t)
-    }
-
     fn advance(&mut self, t: f64, j: f64, jw: f64) {
         let dt = PHYSICS_DT_S;
         let (v0, a0, w0, al0, yaw0) = (self.v, self.a, self.w, self.alpha, self.yaw);
@@ -557,7 +546,7 @@ impl Robot {
             let v = v0 + a0 * tau + 0.5 * j * tau * tau;
             let w = w0 + al0 * tau + 0.5 * jw * tau * tau;
             let psi = yaw0 + w0 * tau + 0.5 * al0 * tau * tau + jw * tau * tau * tau / 6.0;
-            let (s, _) = self.slip_at(t + tau);
+            let (s, _) = self.slip(t + tau);
             let vx = v * (1.0 - s);
             let vy = c * w;
             let (sn, cs) = psi.sin_cos();
@@ -576,7 +565,7 @@ impl Robot {
 
     /// Body-frame velocity and acceleration of `base_link` at `t` (after slip and scrub).
     fn body_kinematics(&self, t: f64) -> (Vector2<f64>, Vector2<f64>) {
-        let (s, ds) = self.slip_at(t);
+        let (s, ds) = self.slip(t);
         let c = self.params.scrub_offset_m;
         let vel = Vector2::new(self.v * (1.0 - s), c * self.w);
         let acc = Vector2::new(self.a * (1.0 - s) - self.v * ds, c * self.alpha);

@@ -21,7 +21,7 @@ use crate::SimError;
 use crate::camera::{Intrinsics, Renderer, SeenProduct};
 use crate::imu::{DECIMATION, ImuModel, ImuOutput, ImuParams};
 use crate::kinematics::{BodyState, ImuReading, Mount, PhoneOrientation, PhoneState, STANDARD_GRAVITY, ideal_imu, mount_rotation, phone_state};
-use crate::planner::{LegKind, PlanParams, Planner, TRANSIT_CLEARANCE_M, dock_points};
+use crate::planner::{PlanParams, Planner, TRANSIT_CLEARANCE_M, dock_points};
 use crate::robot::{ChassisParams, FloorParams, PHYSICS_DT_S, Phase, Robot, RobotParams};
 use crate::store::{Store, hsv_to_rgb};
 
@@ -518,7 +518,6 @@ impl Simulation {
         summary.end_offset_m = (robot.position() - dock).norm();
         progress(1.0);
         tracing::debug!(store = %store.name, seed = p.seed, duration_s = summary.duration_s, bumps = summary.bumps, "run finished");
-        let _ = LegKind::Lane;
         Ok(summary)
     }
 }

@@ -114,14 +114,13 @@ fn streams_rates_and_camera_consistency() {
         _ => piggyback_sim::kinematics::PhoneOrientation::LandscapeRight,
     }
     .camera();
-    let t0 = params["t0_ns"].as_u64().unwrap();
+    assert!(params["t0_ns"].as_u64().unwrap() >= 1_767_225_600_000_000_000);
     let (mut boxes, mut inside, mut depth_ok, mut depth_n) = (0, 0, 0, 0);
     for vp in &seen {
         // Truth poses are on the true clock; frames on the phone clock (ppm apart): match by
         // true time, which the frame index gives exactly (frames every 0.1 s of true time).
         let k = ((vp.frame_seq + 1) * 5) as usize - 1;
         let Some(ph) = phone.get(k) else { continue };
-        let _ = t0;
         let q = ph.orientation.as_ref().unwrap();
         let rot = UnitQuaternion::from_quaternion(Quaternion::new(q.w, q.x, q.y, q.z)).to_rotation_matrix() * cam_in_phone;
         let pp = ph.position.as_ref().unwrap();
