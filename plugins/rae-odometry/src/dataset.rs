@@ -88,6 +88,8 @@ pub struct ExportConfig {
     pub rate_tolerance: f64,
     /// Largest distance from a window edge to a truth pose, s. Default 0.1.
     pub truth_max_gap_s: f64,
+    /// Must be the stage's `max_window_gap_periods` (default 2.5: one lost sample tolerated).
+    pub max_window_gap_periods: f64,
 }
 
 impl Default for ExportConfig {
@@ -98,6 +100,7 @@ impl Default for ExportConfig {
             split: None,
             rate_tolerance: 0.1,
             truth_max_gap_s: 0.1,
+            max_window_gap_periods: 2.5,
         }
     }
 }
@@ -299,7 +302,7 @@ pub fn windows_of(path: &Path, config: &ExportConfig) -> Result<RunWindows, Data
     }
     let mut pre = Preprocessor::new(config.preprocess.clone())
         .map_err(|e| DatasetError::Config(e.to_string()))?;
-    let mut buf = WindowBuffer::new(expected_hz, config.preprocess.gap_warn_periods);
+    let mut buf = WindowBuffer::new(expected_hz, config.max_window_gap_periods);
     let max_gap = (config.truth_max_gap_s * 1e9) as u64;
     let mut out = RunWindows::default();
     let mut since = 0usize;

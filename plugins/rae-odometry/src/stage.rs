@@ -22,8 +22,9 @@
 //!   [`StageError::Sample`] (the runner counts and logs it), the core counts it, and no window
 //!   containing the hole is used: until 64 good samples have followed it, the emissions are
 //!   predict-only (a pose, no velocity);
-//! * **a timestamp gap** longer than `gap_warn_periods` sample periods makes the windows that
-//!   span it unusable in the same way; a gap longer than one window (1.28 s) empties the window
+//! * **a timestamp gap** longer than `max_window_gap_periods` sample periods (default 2.5: one
+//!   lost sample is tolerated, the window then spans 1.3 s instead of 1.28 s) makes the windows
+//!   that span it unusable in the same way; a gap longer than one window (1.28 s) empties the window
 //!   buffer (logged), while the pose and the filter carry on;
 //! * **a sample rate other than the configured one** (50 Hz) is measured over the first second
 //!   of timestamps; beyond `rate_tolerance` (default 10 %) the core refuses with
@@ -95,6 +96,10 @@ pub struct OdometryConfig {
     /// Allowed relative deviation of the measured sample rate from
     /// `preprocess.orientation.sample_rate_hz`. Default 0.1 (10 %).
     pub rate_tolerance: f64,
+    /// Longest step between two samples, in sample periods, that a network window may contain.
+    /// Default 2.5: one lost sample is tolerated (phones and the simulator drop single samples);
+    /// a longer gap makes the windows spanning it unusable.
+    pub max_window_gap_periods: f64,
     /// With the network: fuse a zero velocity while VQF reports rest. Default false — VQF's
     /// rest detector also fires during smooth straight driving, where a zero would be wrong.
     pub zero_velocity_at_rest: bool,
@@ -117,6 +122,7 @@ impl Default for OdometryConfig {
             kalman: KalmanConfig::default(),
             baseline: BaselineConfig::default(),
             rate_tolerance: 0.1,
+            max_window_gap_periods: 2.5,
             zero_velocity_at_rest: false,
             yaw_sigma_rad: 0.05,
             frame_id: "world".into(),
@@ -198,9 +204,11 @@ impl OdometryConfig {
         if self.stride == 0 {
             return Err(OdometryError::Stride);
         }
-        for (field, value) in
-            [("rate_tolerance", self.rate_tolerance), ("yaw_sigma_rad", self.yaw_sigma_rad)]
-        {
+        for (field, value) in [
+            ("rate_tolerance", self.rate_tolerance),
+            ("yaw_sigma_rad", self.yaw_sigma_rad),
+            ("max_window_gap_periods", self.max_window_gap_periods),
+        ] {
             if !(value.is_finite() && value > 0.0) {
                 return Err(OdometryError::Number { field, value });
             }
@@ -266,7 +274,7 @@ pub struct Counters {
     pub samples: u64,
     /// Samples rejected by the preprocessor (non-finite, or timestamp not increasing).
     pub rejected: u64,
-    /// Gaps longer than `gap_warn_periods` periods.
+    /// Gaps longer than `max_window_gap_periods` periods.
     pub gaps: u64,
     /// Gaps longer than one window (buffer emptied).
     pub long_gaps: u64,
@@ -295,7 +303,7 @@ enum Source {
 /// What a new sample's timestamp says about the stream.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Gap {
-    /// Within `gap_warn_periods` periods of the previous sample.
+    /// Within `max_gap_periods` periods of the previous sample.
     None,
     /// Longer: the windows spanning it are unusable.
     Short,
@@ -314,19 +322,21 @@ pub struct WindowBuffer {
     defect_left: usize,
     last_t_ns: Option<u64>,
     period_s: f64,
-    gap_warn_periods: f64,
+    max_gap_periods: f64,
 }
 
 impl WindowBuffer {
     /// An empty buffer for a stream at `sample_rate_hz`.
-    pub fn new(sample_rate_hz: f64, gap_warn_periods: f64) -> Self {
+    /// `max_gap_periods`: the longest step between samples, in sample periods, that a window
+    /// may contain (2.5 tolerates one lost sample).
+    pub fn new(sample_rate_hz: f64, max_gap_periods: f64) -> Self {
         Self {
             ring: Vec::with_capacity(WINDOW),
             head: 0,
             defect_left: 0,
             last_t_ns: None,
             period_s: 1.0 / sample_rate_hz,
-            gap_warn_periods,
+            max_gap_periods,
         }
     }
 
@@ -353,7 +363,7 @@ impl WindowBuffer {
                 self.head = 0;
                 self.defect_left = 0;
                 gap = Gap::Long(dt_s);
-            } else if dt_s > self.gap_warn_periods * self.period_s {
+            } else if dt_s > self.max_gap_periods * self.period_s {
                 self.defect_left = WINDOW;
                 gap = Gap::Short;
             }
@@ -460,7 +470,7 @@ impl OdometryCore {
             kalman,
             window: WindowBuffer::new(
                 config.preprocess.orientation.sample_rate_hz,
-                config.preprocess.gap_warn_periods,
+                config.max_window_gap_periods,
             ),
             since_emit: 0,
             rate_start: None,

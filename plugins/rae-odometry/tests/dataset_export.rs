@@ -106,7 +106,7 @@ fn export_writes_the_documented_format() {
     let inputs = f32s(&out.join("a.inputs.f32"));
     let w = windows_of(&a, &cfg).unwrap();
     let mut pre = Preprocessor::new(PreprocessConfig::default()).unwrap();
-    let mut buf = WindowBuffer::new(50.0, 1.5);
+    let mut buf = WindowBuffer::new(50.0, 2.5);
     let mut first = None;
     for s in &imu_a {
         let h = pre.push(s.t_ns, Vector3::from(s.acc), Vector3::from(s.gyr)).unwrap();

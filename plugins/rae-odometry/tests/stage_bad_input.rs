@@ -162,3 +162,28 @@ fn a_sample_rate_other_than_50_hz_is_refused_with_the_measured_rate_and_the_fix(
         h.imu(s).unwrap();
     }
 }
+
+#[test]
+fn one_lost_sample_is_tolerated_a_longer_gap_is_not() {
+    let (imu, _) = common::synth(2.0, 8.0, 50.0, 0.3);
+    for (drop, usable) in [(1usize, true), (2, false)] {
+        // remove `drop` consecutive samples after 6 s
+        let cut = 300;
+        let kept: Vec<ImuSample> = imu[..cut].iter().chain(&imu[cut + drop..]).copied().collect();
+        let mut h = Harness::new(Box::new(OdometryStage::from_core(rae_core()))).unwrap();
+        let out = feed(&mut h, &kept);
+        let gap_t = kept[cut].t_ns;
+        let spanning: Vec<bool> = out
+            .iter()
+            .filter(|(t, _, _)| *t >= gap_t && *t < gap_t + 60 * 20_000_000)
+            .map(|(_, _, v)| *v)
+            .collect();
+        assert!(!spanning.is_empty());
+        assert!(spanning.iter().all(|v| *v == usable), "drop {drop}: {spanning:?}");
+        let mut core = rae_core();
+        for s in &kept {
+            core.push(s).unwrap();
+        }
+        assert_eq!(core.counters().gaps, u64::from(!usable), "drop {drop}");
+    }
+}
