@@ -38,6 +38,25 @@ fn baseline_replay_eval_and_export_on_a_simulator_recording() {
     .unwrap();
     println!("{}", report.table_text());
     assert!(report.table[0].grids.iter().all(|g| g.coverage > 0.9));
+    // the network path on the same data (a toy model: checks windows and gaps, not accuracy)
+    let model = dir.join("toy.onnx");
+    std::fs::write(&model, piggyback_odometry::network::toy::equivariant(0.5, 0.0, 0.0, 0.0))
+        .unwrap();
+    let rae = OdometryConfig { model: Some(model), ..OdometryConfig::default() };
+    let s = replay(
+        &rec,
+        &dir.join("replay-rae"),
+        &rae,
+        &ReplayOptions { ensemble_k: Some(5), ..Default::default() },
+        &mut |_, _| {},
+    )
+    .unwrap();
+    println!(
+        "RAE K={} (toy): {} poses, {} without a usable window",
+        s.k, s.poses, s.skipped_windows
+    );
+    assert_eq!(s.k, 5);
+    assert!(s.skipped_windows < s.poses as u64 / 10, "{s:?}");
     let ex = ExportConfig { split: Some(Split::Train), ..ExportConfig::default() };
     let m = export(std::slice::from_ref(&rec), &dir.join("windows"), &ex, &mut |_, _| {}).unwrap();
     println!("{} windows, split {:?}", m.runs[0].windows, m.runs[0].split);
