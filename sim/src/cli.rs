@@ -292,15 +292,30 @@ pub fn run_batch(args: &SimulateArgs) -> Result<Vec<BatchEntry>, SimError> {
     }
     let results = results.into_inner().map_err(|_| SimError::Args("a batch worker panicked".into()))?;
     let mut entries = Vec::new();
+    let mut failures: Vec<SimError> = Vec::new();
     for r in results {
-        entries.push(r?);
+        match r {
+            Ok(e) => entries.push(e),
+            Err(e) => {
+                tracing::warn!(error = %e, "batch run failed");
+                failures.push(e);
+            }
+        }
     }
     entries.sort_by_key(|e| e.index);
+    // The manifest lists the runs that were written, even when some failed.
     let manifest = serde_json::to_string_pretty(&entries).map_err(|e| SimError::Args(e.to_string()))?;
     let mpath = dir.join("manifest.json");
     std::fs::write(&mpath, manifest).map_err(|source| SimError::Io { path: mpath.clone(), action: "write the manifest", source })?;
-    tracing::info!(runs = entries.len(), split = args.split.name(), dir = %dir.display(), "batch written");
-    Ok(entries)
+    tracing::info!(runs = entries.len(), failed = failures.len(), split = args.split.name(), dir = %dir.display(), "batch written");
+    failures.sort_by_key(|e| match e {
+        SimError::Batch { index, .. } => *index,
+        _ => u64::MAX,
+    });
+    match failures.into_iter().next() {
+        Some(e) => Err(e),
+        None => Ok(entries),
+    }
 }
 
 fn batch_one(args: &SimulateArgs, dir: &Path, index: u64, seed: u64) -> Result<BatchEntry, SimError> {

@@ -18,7 +18,7 @@ use crate::store::{ROBOT_RADIUS_M, Store};
 /// Clearance kept on transits and lanes (robot radius plus a margin), metres.
 pub const TRANSIT_CLEARANCE_M: f64 = ROBOT_RADIUS_M + 0.03;
 /// Clearance of the edge pass (the robot skims walls with its side brush), metres.
-pub const EDGE_CLEARANCE_M: f64 = ROBOT_RADIUS_M + 0.015;
+pub const EDGE_CLEARANCE_M: f64 = ROBOT_RADIUS_M + 0.02;
 /// How far in front of the dock the robot turns round before backing on.
 pub const DOCK_APPROACH_M: f64 = 0.6;
 

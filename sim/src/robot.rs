@@ -44,7 +44,7 @@ pub struct RobotParams {
     pub slip_mean: f64,
     /// Slip fluctuation amplitude, fraction (0.002–0.01).
     pub slip_fluct: f64,
-    /// Offset of the turning centre ahead of `base_link`, m (−0.015–0.015): lateral scrub.
+    /// Offset of the turning centre ahead of `base_link`, m (−0.005–0.005): lateral scrub.
     pub scrub_offset_m: f64,
     /// Bump events per minute of edge/lane driving (0.05–0.4).
     pub bumps_per_min: f64,
@@ -66,7 +66,7 @@ impl RobotParams {
             wobble_tau_s: rng.random_range(0.3..1.5),
             slip_mean: rng.random_range(0.005..0.03),
             slip_fluct: rng.random_range(0.002..0.01),
-            scrub_offset_m: rng.random_range(-0.015..0.015),
+            scrub_offset_m: rng.random_range(-0.005..0.005),
             bumps_per_min: rng.random_range(0.05..0.4),
             backoff_m: rng.random_range(0.03..0.08),
         }
