@@ -58,7 +58,10 @@ fn baseline_replay_eval_and_export_on_a_simulator_recording() {
     assert_eq!(s.k, 5);
     assert!(s.skipped_windows < s.poses as u64 / 10, "{s:?}");
     let ex = ExportConfig { split: Some(Split::Train), ..ExportConfig::default() };
-    let m = export(std::slice::from_ref(&rec), &dir.join("windows"), &ex, &mut |_, _| {}).unwrap();
+    // PIGGYBACK_SIM_EXPORT_DIR keeps the exported windows (e.g. to check them with training/)
+    let win_dir =
+        std::env::var_os("PIGGYBACK_SIM_EXPORT_DIR").map_or(dir.join("windows"), PathBuf::from);
+    let m = export(std::slice::from_ref(&rec), &win_dir, &ex, &mut |_, _| {}).unwrap();
     println!("{} windows, split {:?}", m.runs[0].windows, m.runs[0].split);
     assert!(m.runs[0].windows > 0);
     std::fs::remove_dir_all(&dir).unwrap();
