@@ -115,6 +115,13 @@ fn face_index(f: Face) -> usize {
     }
 }
 
+/// `x.floor()` without a libm call (the baseline x86-64 target has no SSE4.1 `roundsd`).
+#[inline]
+fn ffloor(x: f64) -> f64 {
+    let f = (x as i64) as f64;
+    if f > x { f - 1.0 } else { f }
+}
+
 fn rgbf(c: [u8; 3]) -> [f64; 3] {
     [f64::from(c[0]), f64::from(c[1]), f64::from(c[2])]
 }
@@ -326,7 +333,7 @@ impl Renderer {
         };
         let hl = (d.x * d.x + d.y * d.y).sqrt();
         let k = self.key_of(d);
-        let b = ((k - kmin) * scale).floor();
+        let b = ffloor((k - kmin) * scale);
         if !(0.0..NBINS as f64).contains(&b) {
             return (best, hit);
         }
@@ -403,7 +410,7 @@ impl Renderer {
             Hit::Floor => {
                 let gx = (p.x - self.tile_off[0]) * inv_tile;
                 let gy = (p.y - self.tile_off[1]) * inv_tile;
-                let (ix, iy) = (gx.floor(), gy.floor());
+                let (ix, iy) = (ffloor(gx), ffloor(gy));
                 let (fx, fy) = (gx - ix, gy - iy);
                 let mut c = if (ix as i64 + iy as i64) & 1 == 0 { self.floor_rgb } else { self.floor_rgb2 };
                 // Grout, antialiased by the pixel's footprint on the floor.
@@ -420,15 +427,15 @@ impl Renderer {
                 // A soft pool of light under each ceiling panel.
                 let lx = p.x * (1.0 / 2.4);
                 let ly = p.y * (1.0 / 2.4);
-                let lx = lx - lx.floor() - 0.5;
-                let ly = ly - ly.floor() - 0.5;
+                let lx = lx - ffloor(lx) - 0.5;
+                let ly = ly - ffloor(ly) - 0.5;
                 let pool = 1.0 + 0.08 * (1.0 - 4.0 * (lx * lx + ly * ly)).max(0.0);
                 (mul(c, fog * pool), None)
             }
             Hit::Ceiling => {
                 let lx = p.x * (1.0 / 2.4);
                 let ly = p.y * (1.0 / 2.4);
-                let (lx, ly) = (lx - lx.floor(), ly - ly.floor());
+                let (lx, ly) = (lx - ffloor(lx), ly - ffloor(ly));
                 let lamp = (0.35..0.65).contains(&lx) && (0.35..0.65).contains(&ly);
                 let c = if lamp { [252.0, 252.0, 246.0] } else { [196.0, 198.0, 200.0] };
                 (mul(c, if lamp { 1.0 } else { fog }), None)
