@@ -133,9 +133,11 @@ fn sigterm_shuts_down_in_order_and_flushes_the_recording() {
     assert!(r.is_complete(), "index written on SIGTERM");
     let n = recorded(&rec, names::IMU.mcap);
     assert!(n > 20 && n < 5000, "recorded {n} samples of a 2 s run");
-    // The stage handled its stop and wrote its report.
+    // The stage saw the run aborted before it was stopped (the daemon, not the terminal, stops
+    // the stages), and wrote its report.
     let p = read_probe(dir.path());
     assert!(p["imu_received"].as_u64().unwrap() > 0);
+    assert_eq!(p["runs_ended"], 1, "{p}");
 }
 
 #[test]
@@ -146,6 +148,11 @@ fn python_clients_read_the_fleet_keys_and_the_recording() {
     write_recording(&src, 1500, 10_000);
     let port = free_port();
     let cfg = write_config(dir.path(), "py", &src, "2.0", Some(port));
+    // A stage with results: the odometry (its constant-speed baseline: no model needed).
+    let mut text = std::fs::read_to_string(&cfg).unwrap();
+    text += "[[stages]]\nname = \"odometry\"\nkind = \"rae-odometry\"\nmode = \"process\"\n";
+    text += "[stages.config]\nmethod = \"baseline\"\n";
+    std::fs::write(&cfg, text).unwrap();
     let mut d = spawn_daemon(&cfg, dir.path());
     let out = Command::new(&py)
         .arg(root().join("tests/python/fleet_client.py"))
@@ -157,7 +164,7 @@ fn python_clients_read_the_fleet_keys_and_the_recording() {
             "--robot",
             "r1",
         ])
-        .args(["--seconds", "8"])
+        .args(["--seconds", "12", "--min-samples", "20"])
         .output()
         .expect("run the Python fleet client");
     let code = wait_exit(&mut d, Duration::from_secs(60));
@@ -171,7 +178,10 @@ fn python_clients_read_the_fleet_keys_and_the_recording() {
     let report: serde_json::Value =
         serde_json::from_str(stdout.lines().last().unwrap_or("{}")).expect("JSON");
     assert_eq!(report["status"]["store"], "test-store", "{report}");
-    assert!(report["status"]["stages"].as_array().is_some_and(|s| !s.is_empty()), "{report}");
+    assert!(report["status"]["stages"].as_array().is_some_and(|s| s.len() == 2), "{report}");
+    // Decoded stage results arrived over zenoh, typed by the schema the daemon serves.
+    assert!(report["received"]["pose"].as_u64().unwrap_or(0) >= 10, "{report}");
+    assert!(report["last"]["pose"]["tNs"].is_string(), "{report}");
 
     let out = Command::new(&py)
         .arg(root().join("tests/python/read_mcap.py"))
@@ -189,6 +199,9 @@ fn python_clients_read_the_fleet_keys_and_the_recording() {
     assert_eq!(counts["errors"], 0, "{counts}");
     assert_eq!(counts["topics"]["/imu"], 1500, "{counts}");
     assert_eq!(counts["topics"]["/camera/image"], 300, "{counts}");
+    assert!(counts["topics"]["/odometry/pose"].as_u64().unwrap_or(0) > 0, "{counts}");
+    assert_eq!(counts["schemas"]["/foxglove/pose"], "foxglove.PoseInFrame", "{counts}");
+    assert_eq!(counts["indexed"], true, "{counts}");
 }
 
 fn play(dir: &std::path::Path, src: &std::path::Path) -> (std::process::ExitStatus, String) {

@@ -107,7 +107,17 @@ impl Bridge {
         let latest = Arc::new(Mutex::new(Latest::default()));
         // Queryables live as long as these handles.
         let b = board.clone();
-        let status_key = self.key("status")?;
+        let status_key = self.key(names::STATUS.fleet.unwrap_or("status"))?;
+        // Status is also published once a second, for dashboards that subscribe.
+        let status_pub = self
+            .session
+            .declare_publisher(status_key.clone())
+            .encoding(encoding(names::STATUS.schema))
+            .wait()
+            .map_err(|e| {
+                anyhow::anyhow!("fleet: cannot declare a publisher on {status_key}: {e}")
+            })?;
+        let mut last_status = std::time::Instant::now();
         let _status = self
             .session
             .declare_queryable(&status_key)
@@ -122,7 +132,7 @@ impl Bridge {
             })
             .wait()
             .map_err(|e| anyhow::anyhow!("fleet: cannot declare {status_key}: {e}"))?;
-        let schema_key = self.key("schema")?;
+        let schema_key = self.key(names::FLEET_SCHEMA)?;
         let _schema = self
             .session
             .declare_queryable(&schema_key)
@@ -145,7 +155,10 @@ impl Bridge {
             .declare_queryable(&map_key)
             .callback(move |q| {
                 let item = q.parameters().get("item").map(|s| s.to_lowercase());
-                let Some(mut map) = lock(&l).map.clone() else { return };
+                let Some(mut map) = lock(&l).map.clone() else {
+                    let _ = q.reply_err("no map yet: the run has not produced one").wait();
+                    return;
+                };
                 if let Some(item) = item {
                     map.items.retain(|i| i.name.to_lowercase().contains(&item));
                 }
@@ -164,7 +177,10 @@ impl Bridge {
             .session
             .declare_queryable(&traj_key)
             .callback(move |q| {
-                let Some(t) = lock(&l).trajectory.clone() else { return };
+                let Some(t) = lock(&l).trajectory.clone() else {
+                    let _ = q.reply_err("no trajectory yet: the run has not produced one").wait();
+                    return;
+                };
                 let key = q.key_expr().clone();
                 if let Err(e) = q.reply(key, t).encoding(encoding(names::TRAJECTORY.schema)).wait()
                 {
@@ -208,6 +224,12 @@ impl Bridge {
                     }
                 }
             }
+            if last_status.elapsed() >= Duration::from_secs(1) {
+                last_status = std::time::Instant::now();
+                if let Err(e) = status_pub.put(board.snapshot().encode_to_vec()).wait() {
+                    tracing::warn!(error = %e, "fleet status put failed");
+                }
+            }
             if stopping && n == 0 {
                 break;
             }
@@ -216,6 +238,7 @@ impl Bridge {
             }
         }
         drop(publishers);
+        drop(status_pub);
         self.session
             .close()
             .wait()

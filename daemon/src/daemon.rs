@@ -46,12 +46,21 @@ fn join<T>(
     }
 }
 
-/// The recording path of this run.
+/// The recording path of this run. An existing file is never overwritten: a `-1`, `-2`, ...
+/// suffix is added instead (a restart within the same second, or a fixed `recorder.path`).
 fn recording_path(cfg: &Config, run_id: &str) -> PathBuf {
-    match &cfg.recorder.path {
+    let base = match &cfg.recorder.path {
         Some(p) => p.clone(),
         None => cfg.recorder.dir.join(format!("{run_id}.mcap")),
+    };
+    let mut p = base.clone();
+    let mut n = 1;
+    while p.exists() {
+        let stem = base.file_stem().map(|s| s.to_string_lossy().to_string()).unwrap_or_default();
+        p = base.with_file_name(format!("{stem}-{n}.mcap"));
+        n += 1;
     }
+    p
 }
 
 /// Runs the daemon until the run completes or a signal arrives.

@@ -183,10 +183,15 @@ pub fn play(
                 encoding: f.encoding as u32,
                 _reserved: 0,
             };
-            // The one copy: from the file's buffer into the loaned shared memory. Stages read
-            // that memory in place.
-            pubs.frames.publish(header, &f.data)?;
-            rep.frames += 1;
+            // Into the loaned shared memory; the stages read that memory in place.
+            match pubs.frames.publish(header, &f.data) {
+                Ok(_) => rep.frames += 1,
+                Err(e @ piggyback_plugin::bus::BusError::FrameTooLarge { .. }) => {
+                    rep.rejected_samples += 1;
+                    tracing::warn!(index = msg.index, "{e}; frame dropped");
+                }
+                Err(e) => return Err(e.into()),
+            }
         }
         last_t = t;
         if n % 256 == 0 {

@@ -17,11 +17,24 @@ pub struct Kind {
 }
 
 /// Every built-in kind.
-pub const KINDS: &[Kind] = &[Kind {
-    name: "probe",
-    about: "checks bus delivery (IMU order, zero-copy frames) and writes a JSON report",
-    build: build_probe,
-}];
+pub const KINDS: &[Kind] = &[
+    Kind {
+        name: "probe",
+        about: "checks bus delivery (IMU order, zero-copy frames) and writes a JSON report",
+        build: build_probe,
+    },
+    Kind {
+        name: "rae-odometry",
+        about: "VQF + HACF + velocity network with the rotation-augmented ensemble (or the constant-speed baseline) + Kalman filter: velocity and pose",
+        build: build_odometry,
+    },
+];
+
+fn build_odometry(cfg: &toml::Table) -> Result<Box<dyn Stage>, String> {
+    let c = piggyback_odometry::stage::OdometryConfig::from_toml(cfg).map_err(|e| e.to_string())?;
+    let s = piggyback_odometry::stage::OdometryStage::new(c).map_err(|e| e.to_string())?;
+    Ok(Box::new(s))
+}
 
 #[derive(Deserialize)]
 #[serde(deny_unknown_fields)]

@@ -125,12 +125,13 @@ impl Board {
                 tracing::debug!(stage = %st.name, "heartbeat from a stage this daemon does not host");
                 return;
             };
-            if e.pid != 0 && st.pid != e.pid && e.dead_last_seq.is_none() {
+            if e.pid != 0 && st.pid != e.pid {
                 // A late heartbeat of an incarnation already replaced.
                 return;
             }
             if let Some(dead) = e.dead_last_seq
                 && st.samples_in > 0
+                && (st.first_imu_seq > 0 || st.last_imu_seq > 0)
             {
                 if st.first_imu_seq > dead + 1 {
                     let lost = st.first_imu_seq - dead - 1;
@@ -140,7 +141,6 @@ impl Board {
                 }
                 e.dead_last_seq = None;
             }
-            e.pid = st.pid;
             e.last_heartbeat = Some(Instant::now());
             e.status = st;
         })
@@ -152,9 +152,14 @@ impl Board {
             if let Some(e) = i.stages.get_mut(name) {
                 e.restarts += 1;
                 // Samples handled by the dead incarnation end at its last heartbeat; if it died
-                // before handling any, the previous watermark stands.
+                // before handling any, the previous watermark stands. Its own gap counts carry
+                // over: the successor starts counting from zero.
                 let last = if e.status.samples_in > 0 { Some(e.status.last_imu_seq) } else { None };
                 e.dead_last_seq = last.or(e.dead_last_seq);
+                e.gaps_in_restarts += e.status.gaps;
+                e.missed_in_restarts += e.status.samples_missed;
+                e.status.gaps = 0;
+                e.status.samples_missed = 0;
                 e.status.state = stage_status::State::Restarting as i32;
                 e.status.last_error = why.to_string();
                 e.last_death = why.to_string();
@@ -172,6 +177,18 @@ impl Board {
                 if pid != 0 {
                     e.status.pid = pid;
                 }
+            }
+        })
+    }
+
+    /// A new incarnation of the stage was started as `pid`: only its heartbeats count now.
+    pub fn stage_started(&self, name: &str, pid: u32) {
+        self.with(|i| {
+            if let Some(e) = i.stages.get_mut(name) {
+                e.status.state = stage_status::State::Starting as i32;
+                e.status.pid = pid;
+                e.pid = pid;
+                e.last_heartbeat = None;
             }
         })
     }

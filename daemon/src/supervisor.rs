@@ -54,7 +54,11 @@ pub struct Supervisor {
     board: Arc<Board>,
     health: OutputSubscriber,
     stopping: bool,
+    last_sweep: Instant,
 }
+
+/// How often dead bus nodes are swept even when none of ours died.
+const SWEEP_EVERY: Duration = Duration::from_secs(1);
 
 /// Clean running time after which a stage's back-off resets.
 const STABLE_AFTER: Duration = Duration::from_secs(10);
@@ -95,6 +99,7 @@ impl Supervisor {
             board,
             health,
             stopping: false,
+            last_sweep: Instant::now(),
         })
     }
 
@@ -103,6 +108,9 @@ impl Supervisor {
             Mode::Process => {
                 let mut cmd = Command::new(&self.exe);
                 cmd.arg("stage").arg(&s.name).arg("--config").arg(&self.config_path);
+                // Its own process group: a terminal's Ctrl-C reaches the daemon alone, which
+                // then stops the stages in order.
+                std::os::unix::process::CommandExt::process_group(&mut cmd, 0);
                 #[cfg(target_os = "linux")]
                 {
                     use std::os::unix::process::CommandExt;
@@ -218,8 +226,13 @@ impl Supervisor {
                 s.backoff = (s.backoff * 2).min(self.cfg.backoff_max);
             }
         }
-        if died && let Err(e) = bus::cleanup_dead_nodes(&self.bus) {
-            tracing::warn!(error = %e, "cleaning up dead bus nodes failed");
+        // Also sweep periodically: a dead node that is not ours (a third-party stage, a crashed
+        // tool) would otherwise keep a full queue that slows every publisher.
+        if (died || self.last_sweep.elapsed() >= SWEEP_EVERY) && !self.stopping {
+            self.last_sweep = Instant::now();
+            if let Err(e) = bus::cleanup_dead_nodes(&self.bus) {
+                tracing::warn!(error = %e, "cleaning up dead bus nodes failed");
+            }
         }
         // Due (re)starts.
         for i in 0..self.stages.len() {
@@ -238,7 +251,7 @@ impl Supervisor {
                         Handle::Thread { .. } => std::process::id(),
                     };
                     tracing::info!(stage = %section.name, mode = section.mode.as_str(), pid, "stage started");
-                    self.board.set_stage_state(&section.name, stage_status::State::Starting, pid);
+                    self.board.stage_started(&section.name, pid);
                     let s = &mut self.stages[i];
                     s.handle = Some(h);
                     s.started = Instant::now();

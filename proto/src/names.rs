@@ -2,9 +2,9 @@
 //! and zenoh key expressions. Nothing else in the workspace spells these strings.
 
 /// iceoryx2 service of raw IMU samples ([`crate::shm::ImuSample`]).
-pub const BUS_IMU: &str = "piggyback/imu";
+pub const BUS_IMU: &str = IMU.bus;
 /// iceoryx2 service of camera frames (`[u8]` JPEG behind a [`crate::shm::FrameHeader`]).
-pub const BUS_FRAME: &str = "piggyback/camera/frame";
+pub const BUS_FRAME: &str = FRAME.bus;
 /// iceoryx2 service on which every stage publishes its [`crate::pb::StageStatus`].
 pub const BUS_HEALTH: &str = "piggyback/health";
 /// iceoryx2 event service every publisher notifies after a send; consumers sleep on it.
@@ -173,8 +173,8 @@ pub mod foxglove {
 /// Root of every fleet key.
 pub const FLEET_ROOT: &str = "piggyback";
 
-/// The fleet key format `piggyback/${store}/${robot}/${topic}` (zenoh `kedefine!` syntax).
-pub const FLEET_KEY_FORMAT: &str = "piggyback/${store:*}/${robot:*}/${topic:*}";
+/// Fleet topics answered by queryables only (the others are `Stream::fleet`).
+pub const FLEET_SCHEMA: &str = "schema";
 
 /// Why a fleet key could not be built.
 #[derive(Debug, thiserror::Error, PartialEq, Eq)]

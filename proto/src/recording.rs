@@ -14,7 +14,6 @@
 //! corrupt 2 GiB length field fails instead of allocating), and names the file, the message
 //! index and what is wrong in every error.
 
-use std::borrow::Cow;
 use std::collections::{BTreeMap, HashMap};
 use std::fs::File;
 use std::io::BufWriter;
@@ -383,10 +382,21 @@ impl Reader {
 
     /// Every message in file order. After an error the iterator ends.
     pub fn messages(&self) -> Result<Messages<'_>, RecordingError> {
-        let stream =
-            mcap::MessageStream::new_with_options(&self.map, ReadOptions::IgnoreEndMagic.into())
-                .map_err(|source| RecordingError::NotMcap { path: self.path.clone(), source })?;
-        Ok(Messages { path: &self.path, stream, index: 0, done: false, names: HashMap::new() })
+        let reader = mcap::sans_io::LinearReader::new_with_options(
+            mcap::sans_io::LinearReaderOptions::default()
+                .with_skip_end_magic(true)
+                .with_record_length_limit(MAX_RECORD_BYTES),
+        );
+        Ok(Messages {
+            path: &self.path,
+            map: &self.map,
+            pos: 0,
+            reader,
+            index: 0,
+            done: false,
+            schemas: HashMap::new(),
+            channels: HashMap::new(),
+        })
     }
 
     /// The metadata records (name → key → value), read linearly so a crashed file works too.
@@ -411,60 +421,115 @@ impl Reader {
     }
 }
 
+/// The largest record (or decompressed chunk) a reader accepts: far above any frame, trajectory
+/// or map we write, far below an allocation that could hurt the machine.
+pub const MAX_RECORD_BYTES: usize = 64 << 20;
+
 /// Topic, schema name and message encoding of a channel.
 type ChannelNames = (Arc<str>, Arc<str>, Arc<str>);
 
 /// Iterator over a recording's messages; see [`Reader::messages`].
+///
+/// It drives mcap's sans-I/O linear reader from the mapped file with a record length limit
+/// ([`MAX_RECORD_BYTES`]) that also bounds every record inside a chunk and every chunk's
+/// declared decompressed size, so a corrupt length field is an error, never an allocation.
 pub struct Messages<'a> {
     path: &'a Path,
-    stream: mcap::MessageStream<'a>,
+    map: &'a [u8],
+    pos: usize,
+    reader: mcap::sans_io::LinearReader,
     index: u64,
     done: bool,
-    names: HashMap<u16, ChannelNames>,
+    schemas: HashMap<u16, Arc<str>>,
+    channels: HashMap<u16, ChannelNames>,
+}
+
+impl Messages<'_> {
+    fn fail(&mut self, source: mcap::McapError) -> Option<Result<RecordedMessage, RecordingError>> {
+        self.done = true;
+        Some(Err(RecordingError::Truncated {
+            path: self.path.to_path_buf(),
+            messages: self.index,
+            source,
+        }))
+    }
 }
 
 impl Iterator for Messages<'_> {
     type Item = Result<RecordedMessage, RecordingError>;
 
     fn next(&mut self) -> Option<Self::Item> {
+        use mcap::records::Record;
+        use mcap::sans_io::LinearReadEvent;
         if self.done {
             return None;
         }
-        match self.stream.next()? {
-            Ok(m) => {
-                let (topic, schema, encoding) = self
-                    .names
-                    .entry(m.channel.id)
-                    .or_insert_with(|| {
+        loop {
+            let event = match self.reader.next_event() {
+                None => {
+                    self.done = true;
+                    return None;
+                }
+                Some(Err(e)) => return self.fail(e),
+                Some(Ok(ev)) => ev,
+            };
+            let (opcode, data) = match event {
+                LinearReadEvent::ReadRequest(n) => {
+                    let n = n.min(self.map.len() - self.pos);
+                    self.reader.insert(n).copy_from_slice(&self.map[self.pos..self.pos + n]);
+                    self.reader.notify_read(n);
+                    self.pos += n;
+                    continue;
+                }
+                LinearReadEvent::Record { opcode, data } => (opcode, data),
+            };
+            let record = match mcap::parse_record(opcode, data) {
+                Ok(r) => r,
+                Err(e) => return self.fail(e),
+            };
+            match record {
+                Record::Schema { header, .. } => {
+                    self.schemas.insert(header.id, Arc::from(header.name.as_str()));
+                }
+                Record::Channel(c) => {
+                    let schema =
+                        self.schemas.get(&c.schema_id).cloned().unwrap_or_else(|| Arc::from(""));
+                    self.channels.insert(
+                        c.id,
                         (
-                            Arc::from(m.channel.topic.as_str()),
-                            Arc::from(m.channel.schema.as_ref().map_or("", |s| s.name.as_str())),
-                            Arc::from(m.channel.message_encoding.as_str()),
-                        )
-                    })
-                    .clone();
-                let msg = RecordedMessage {
-                    index: self.index,
-                    topic,
-                    schema,
-                    encoding,
-                    log_time_ns: m.log_time,
-                    sequence: m.sequence,
-                    data: match m.data {
-                        Cow::Owned(v) => v,
-                        Cow::Borrowed(b) => b.to_vec(),
-                    },
-                };
-                self.index += 1;
-                Some(Ok(msg))
-            }
-            Err(source) => {
-                self.done = true;
-                Some(Err(RecordingError::Truncated {
-                    path: self.path.to_path_buf(),
-                    messages: self.index,
-                    source,
-                }))
+                            Arc::from(c.topic.as_str()),
+                            schema,
+                            Arc::from(c.message_encoding.as_str()),
+                        ),
+                    );
+                }
+                Record::Message { header, data } => {
+                    let Some((topic, schema, encoding)) =
+                        self.channels.get(&header.channel_id).cloned()
+                    else {
+                        return self.fail(mcap::McapError::UnknownChannel(
+                            header.sequence,
+                            header.channel_id,
+                        ));
+                    };
+                    let msg = RecordedMessage {
+                        index: self.index,
+                        topic,
+                        schema,
+                        encoding,
+                        log_time_ns: header.log_time,
+                        sequence: header.sequence,
+                        data: data.into_owned(),
+                    };
+                    self.index += 1;
+                    return Some(Ok(msg));
+                }
+                // The summary section follows: nothing more to stream.
+                Record::DataEnd(_) | Record::Footer(_) => {
+                    self.done = true;
+                    return None;
+                }
+                _ => {}
             }
         }
     }
@@ -580,6 +645,77 @@ mod tests {
         let first = r.messages().unwrap().next().expect("an error, not silence");
         let err = first.unwrap_err();
         assert!(err.to_string().contains("a.mcap"), "{err}");
+    }
+
+    /// Offset of the first record with `opcode` (walking top-level records from the magic).
+    fn find_record(bytes: &[u8], opcode: u8) -> usize {
+        let mut at = 8;
+        while bytes[at] != opcode {
+            let len = u64::from_le_bytes(bytes[at + 1..at + 9].try_into().unwrap()) as usize;
+            at += 9 + len;
+        }
+        at
+    }
+
+    #[test]
+    fn huge_declared_chunk_size_is_harmless() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("a.mcap");
+        let mut w = Writer::create(&p, WriterOptions::default()).unwrap();
+        for i in 0..10 {
+            w.write("/imu", imu(i).t_ns, &imu(i)).unwrap();
+        }
+        w.finish().unwrap();
+        let mut bytes = std::fs::read(&p).unwrap();
+        let chunk = find_record(&bytes, 0x06);
+        // Chunk body: start time, end time, then the declared uncompressed size: 64 GiB.
+        bytes[chunk + 25..chunk + 33].copy_from_slice(&(64u64 << 30).to_le_bytes());
+        std::fs::write(&p, &bytes).unwrap();
+        let r = Reader::open(&p).unwrap();
+        // The reader decompresses in bounded pieces and never sizes a buffer from the header:
+        // the lie costs nothing (an allocation of 64 GiB would abort this test).
+        let ok = r.messages().unwrap().filter(Result::is_ok).count();
+        assert_eq!(ok, 10);
+    }
+
+    #[test]
+    fn huge_declared_message_length_inside_a_chunk_fails_without_allocating() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("a.mcap");
+        {
+            // Uncompressed chunks, so the message records inside can be patched.
+            let f = File::create(&p).unwrap();
+            let mut w =
+                mcap::WriteOptions::new().compression(None).create(BufWriter::new(f)).unwrap();
+            let sid =
+                w.add_schema("piggyback.v1.ImuSample", "protobuf", FILE_DESCRIPTOR_SET).unwrap();
+            let cid = w.add_channel(sid, "/imu", "protobuf", &BTreeMap::new()).unwrap();
+            let data = prost::Message::encode_to_vec(&imu(0));
+            for t in 0..10 {
+                let h = mcap::records::MessageHeader {
+                    channel_id: cid,
+                    sequence: 0,
+                    log_time: t,
+                    publish_time: t,
+                };
+                w.write_to_known_channel(&h, &data).unwrap();
+            }
+            w.finish().unwrap();
+        }
+        let mut bytes = std::fs::read(&p).unwrap();
+        let chunk = find_record(&bytes, 0x06);
+        // Records start after opcode+length (9), times (16), size (8), crc (4), the empty
+        // compression string (4) and the records length (8); walk to the first message (0x05).
+        let mut msg = chunk + 49;
+        while bytes[msg] != 0x05 {
+            msg += 9 + u64::from_le_bytes(bytes[msg + 1..msg + 9].try_into().unwrap()) as usize;
+        }
+        bytes[msg + 1..msg + 9].copy_from_slice(&(1u64 << 40).to_le_bytes());
+        std::fs::write(&p, &bytes).unwrap();
+        let r = Reader::open(&p).unwrap();
+        let errs: Vec<_> = r.messages().unwrap().filter_map(Result::err).collect();
+        assert_eq!(errs.len(), 1);
+        assert!(errs[0].to_string().contains("a.mcap"), "{}", errs[0]);
     }
 
     #[test]

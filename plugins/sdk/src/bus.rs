@@ -20,11 +20,16 @@
 //! working directory, and each daemon instance (and each test) uses its own
 //! [`BusOptions::prefix`] so instances never see each other's services.
 
-use std::time::Duration;
+use std::collections::HashMap;
+use std::time::{Duration, Instant};
 
 use iceoryx2::port::BackpressureAction;
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
+
+/// After a subscriber's queue stayed full for `block_timeout`, how long samples for it are
+/// dropped without waiting (then it gets a full `block_timeout` again).
+const DEGRADED_FOR: Duration = Duration::from_secs(5);
 
 /// Notifier and listener ports of the bus-wide wake service (one per publisher / consumer).
 const WAKE_PORTS: usize = 64;
@@ -118,9 +123,11 @@ pub mod millis {
     }
 }
 
-/// Counts sequence gaps of one subscription. A gap is logged once and counted, never hidden.
+/// Counts sequence gaps of one subscription, per publisher (a service such as the health one
+/// has several). A gap is logged once and counted, never hidden.
 #[derive(Debug, Default, Clone)]
 pub struct GapTracker {
+    last_by: HashMap<u128, u64>,
     last: Option<u64>,
     pub received: u64,
     pub gaps: u64,
@@ -131,13 +138,13 @@ pub struct GapTracker {
 }
 
 impl GapTracker {
-    /// Records `seq`; returns the number of samples lost just before it (0 if none).
-    pub fn observe(&mut self, service: &str, seq: u64) -> u64 {
+    /// Records `seq` from `publisher`; returns the samples lost just before it (0 if none).
+    pub fn observe(&mut self, service: &str, publisher: u128, seq: u64) -> u64 {
         self.received += 1;
         self.first.get_or_insert(seq);
-        let lost = match self.last {
-            Some(last) if seq == last + 1 => 0,
-            Some(last) if seq > last + 1 => {
+        let lost = match self.last_by.get(&publisher).copied() {
+            Some(last) if Some(seq) == last.checked_add(1) => 0,
+            Some(last) if seq > last => {
                 let lost = seq - last - 1;
                 self.gaps += 1;
                 self.missed += lost;
@@ -151,6 +158,7 @@ impl GapTracker {
             }
             None => 0,
         };
+        self.last_by.insert(publisher, seq);
         self.last = Some(seq);
         lost
     }
@@ -252,9 +260,27 @@ impl Bus {
         &self,
     ) -> impl Fn(&iceoryx2::port::BackpressureInfo) -> BackpressureAction + Send + 'static {
         let limit = self.opts.block_timeout;
+        // Receivers that already timed out once are dropped for at once while their queue stays
+        // full: one dead or hung subscriber costs one `block_timeout`, not one per sample.
+        let degraded = std::sync::Mutex::new(HashMap::<u128, Instant>::new());
         move |info| {
+            let mut d = match degraded.lock() {
+                Ok(d) => d,
+                Err(p) => p.into_inner(),
+            };
+            if let Some(since) = d.get(&info.receiver_port_id) {
+                if since.elapsed() < DEGRADED_FOR {
+                    return BackpressureAction::DiscardData;
+                }
+                d.remove(&info.receiver_port_id);
+            }
             if info.elapsed_time >= limit {
-                tracing::warn!(elapsed = ?info.elapsed_time, retries = info.retries, receiver = info.receiver_port_id, "a subscriber's queue stayed full; dropping this sample for it");
+                d.insert(info.receiver_port_id, Instant::now());
+                tracing::warn!(
+                    waited = ?info.elapsed_time,
+                    receiver = info.receiver_port_id,
+                    "a subscriber's queue stayed full; dropping samples for it for {DEGRADED_FOR:?}"
+                );
                 BackpressureAction::DiscardData
             } else {
                 std::thread::sleep(Duration::from_micros(50));
@@ -317,6 +343,7 @@ impl Bus {
         &self,
         s: &str,
         buffer: usize,
+        max_publishers: usize,
     ) -> Result<
         iceoryx2::service::port_factory::publish_subscribe::PortFactory<Svc, [u8], H>,
         BusError,
@@ -328,15 +355,21 @@ impl Bus {
             .enable_safe_overflow(false)
             .subscriber_max_buffer_size(buffer)
             .max_subscribers(self.opts.max_subscribers)
-            .max_publishers(2)
+            .max_publishers(max_publishers)
             .open_or_create()
             .map_err(|e| BusError::Service { service: s.into(), reason: format!("{e:?}") })
+    }
+
+    /// Publishers a slice service allows: the health service has one per stage (and a dying
+    /// incarnation beside its successor); others one, plus a restarting one.
+    fn publishers_for(&self, service: &str) -> usize {
+        if service == names::BUS_HEALTH { self.opts.max_subscribers * 2 } else { 2 }
     }
 
     /// Publisher of camera frames.
     pub fn frame_publisher(&self) -> Result<FramePublisher, BusError> {
         let s = names::BUS_FRAME;
-        let factory = self.slice_factory::<FrameHeader>(s, self.opts.frame_buffer)?;
+        let factory = self.slice_factory::<FrameHeader>(s, self.opts.frame_buffer, 2)?;
         let publisher = factory
             .publisher_builder()
             .initial_max_slice_len(self.opts.frame_max_bytes)
@@ -359,7 +392,7 @@ impl Bus {
     /// Subscriber of camera frames.
     pub fn frame_subscriber(&self) -> Result<FrameSubscriber, BusError> {
         let s = names::BUS_FRAME;
-        let factory = self.slice_factory::<FrameHeader>(s, self.opts.frame_buffer)?;
+        let factory = self.slice_factory::<FrameHeader>(s, self.opts.frame_buffer, 2)?;
         let subscriber =
             factory.subscriber_builder().buffer_size(self.opts.frame_buffer).create().map_err(
                 |e| BusError::Port {
@@ -373,7 +406,11 @@ impl Bus {
 
     /// Publisher of protobuf messages on a bus service (a stage output, or the health service).
     pub fn output_publisher(&self, service: &'static str) -> Result<OutputPublisher, BusError> {
-        let factory = self.slice_factory::<OutputHeader>(service, self.opts.output_buffer)?;
+        let factory = self.slice_factory::<OutputHeader>(
+            service,
+            self.opts.output_buffer,
+            self.publishers_for(service),
+        )?;
         let publisher = factory
             .publisher_builder()
             .initial_max_slice_len(self.opts.output_max_bytes)
@@ -391,7 +428,11 @@ impl Bus {
 
     /// Subscriber of protobuf messages on a bus service.
     pub fn output_subscriber(&self, service: &'static str) -> Result<OutputSubscriber, BusError> {
-        let factory = self.slice_factory::<OutputHeader>(service, self.opts.output_buffer)?;
+        let factory = self.slice_factory::<OutputHeader>(
+            service,
+            self.opts.output_buffer,
+            self.publishers_for(service),
+        )?;
         let subscriber =
             factory.subscriber_builder().buffer_size(self.opts.output_buffer).create().map_err(
                 |e| BusError::Port {
@@ -499,7 +540,7 @@ impl ImuSubscriber {
         match self.subscriber.receive() {
             Ok(Some(sample)) => {
                 let s = *sample.payload();
-                self.gaps.observe(names::BUS_IMU, s.seq);
+                self.gaps.observe(names::BUS_IMU, sample.header().publisher_id().value(), s.seq);
                 Ok(Some(s))
             }
             Ok(None) => Ok(None),
@@ -578,7 +619,11 @@ impl FrameSubscriber {
     pub fn try_recv(&mut self) -> Result<Option<FrameSample>, BusError> {
         match self.subscriber.receive() {
             Ok(Some(sample)) => {
-                self.gaps.observe(names::BUS_FRAME, sample.user_header().seq);
+                self.gaps.observe(
+                    names::BUS_FRAME,
+                    sample.header().publisher_id().value(),
+                    sample.user_header().seq,
+                );
                 Ok(Some(sample))
             }
             Ok(None) => Ok(None),
@@ -643,7 +688,11 @@ impl OutputSubscriber {
     pub fn try_recv(&mut self) -> Result<Option<OutputSample>, BusError> {
         match self.subscriber.receive() {
             Ok(Some(sample)) => {
-                self.gaps.observe(self.service, sample.user_header().seq);
+                self.gaps.observe(
+                    self.service,
+                    sample.header().publisher_id().value(),
+                    sample.user_header().seq,
+                );
                 Ok(Some(sample))
             }
             Ok(None) => Ok(None),

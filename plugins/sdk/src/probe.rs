@@ -82,7 +82,7 @@ impl Stage for ProbeStage {
             Event::Imu(s) => {
                 self.r.imu_received += 1;
                 if let Some(last) = self.r.imu_last_seq
-                    && s.seq != last + 1
+                    && Some(s.seq) != last.checked_add(1)
                 {
                     self.r.imu_seq_breaks += 1;
                 }
