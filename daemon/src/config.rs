@@ -280,6 +280,48 @@ pub enum ConfigError {
     Invalid { path: PathBuf, problems: Vec<Problem> },
 }
 
+/// Deserializes `value` as `T`, collecting every bad key: after each error the offending
+/// top-level key is set aside and the rest tried again, so one typo does not hide the next.
+fn collect<T: for<'de> Deserialize<'de>>(
+    value: &toml::Value,
+    prefix: &str,
+    problems: &mut Vec<Problem>,
+) -> Option<T> {
+    let mut v = value.clone();
+    loop {
+        match serde_path_to_error::deserialize::<_, T>(v.clone()) {
+            Ok(t) => return Some(t),
+            Err(e) => {
+                let path = e.path().to_string();
+                let first = path.split(['.', '[']).next().unwrap_or("").to_string();
+                let key = if path == "." || path.is_empty() {
+                    prefix.to_string()
+                } else {
+                    format!("{prefix}.{path}")
+                };
+                let message = e.into_inner().message().to_string();
+                // An unknown key's error names the key in its message, not in its path.
+                let unknown = message
+                    .strip_prefix("unknown field `")
+                    .and_then(|m| m.split('`').next())
+                    .map(str::to_string);
+                problems.push(Problem {
+                    key: match &unknown {
+                        Some(u) => format!("{prefix}.{u}"),
+                        None => key,
+                    },
+                    message,
+                });
+                let drop_key = unknown.unwrap_or(first);
+                let removed = v.as_table_mut().and_then(|t| t.remove(&drop_key));
+                if removed.is_none() {
+                    return None;
+                }
+            }
+        }
+    }
+}
+
 fn section<T: for<'de> Deserialize<'de> + Default>(
     table: &toml::Table,
     key: &str,
@@ -287,13 +329,7 @@ fn section<T: for<'de> Deserialize<'de> + Default>(
 ) -> T {
     match table.get(key) {
         None => T::default(),
-        Some(v) => match T::deserialize(v.clone()) {
-            Ok(t) => t,
-            Err(e) => {
-                problems.push(Problem { key: key.to_string(), message: e.message().to_string() });
-                T::default()
-            }
-        },
+        Some(v) => collect(v, key, problems).unwrap_or_default(),
     }
 }
 
@@ -334,12 +370,10 @@ pub fn parse(path: &Path, text: &str) -> Result<Config, ConfigError> {
         None => {}
         Some(toml::Value::Array(items)) => {
             for (i, item) in items.iter().enumerate() {
-                match StageSection::deserialize(item.clone()) {
-                    Ok(s) => cfg.stages.push(s),
-                    Err(e) => problems.push(Problem {
-                        key: format!("stages[{i}]"),
-                        message: e.message().to_string(),
-                    }),
+                if let Some(s) =
+                    collect::<StageSection>(item, &format!("stages[{i}]"), &mut problems)
+                {
+                    cfg.stages.push(s);
                 }
             }
         }
@@ -393,12 +427,14 @@ pub fn validate(cfg: &Config) -> Vec<Problem> {
             "fleet is enabled but neither fleet.listen nor fleet.connect is set".into(),
         );
     }
-    for (i, e) in cfg.fleet.listen.iter().chain(cfg.fleet.connect.iter()).enumerate() {
-        if !e.contains('/') {
-            bad(
-                &format!("fleet.listen/connect[{i}]"),
-                format!("{e:?} is not a zenoh endpoint like tcp/127.0.0.1:7447"),
-            );
+    for (name, list) in [("listen", &cfg.fleet.listen), ("connect", &cfg.fleet.connect)] {
+        for (i, e) in list.iter().enumerate() {
+            if !e.contains('/') {
+                bad(
+                    &format!("fleet.{name}[{i}]"),
+                    format!("{e:?} is not a zenoh endpoint like tcp/127.0.0.1:7447"),
+                );
+            }
         }
     }
     if cfg.supervisor.hang_timeout <= cfg.supervisor.heartbeat * 2 {
@@ -462,6 +498,7 @@ mod tests {
             imu_buffer = 0
             [recorder]
             chunk_bytes = "big"
+            flush_interval = -5
             [fleet]
             listen = ["localhost"]
             [wat]
@@ -475,10 +512,12 @@ mod tests {
         let keys: Vec<_> = problems.iter().map(|p| p.key.as_str()).collect();
         for k in [
             "wat",
-            "daemon",
-            "recorder",
+            "daemon.colour",
+            "daemon.store",
+            "recorder.chunk_bytes",
+            "recorder.flush_interval",
             "bus.imu_buffer",
-            "fleet.listen/connect[0]",
+            "fleet.listen[0]",
             "stages[0].kind",
         ] {
             assert!(keys.contains(&k), "{k} missing from {keys:?}");

@@ -87,11 +87,65 @@ enum Cmd {
         #[arg(long)]
         list: bool,
     },
+    /// Offline odometry of a recording (.mcap) or IMU CSV, as fast as the CPU allows: writes
+    /// DIR/trajectory.tum, DIR/trajectory_smoothed.tum and DIR/summary.json.
+    Replay {
+        /// `.mcap` recording or `.csv` with header t,ax,ay,az,gx,gy,gz (s, m/s², rad/s, phone frame).
+        input: PathBuf,
+        #[arg(long)]
+        out: PathBuf,
+        /// A daemon config: its `rae-odometry` stage's settings are used (model, ensemble, ...).
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// Ensemble size K (uniform angles over [-π, π)); 1 is the RoNIN baseline.
+        #[arg(long)]
+        ensemble: Option<usize>,
+        /// Skip loop closure (recorded in the summary; the loop-closure stage is not built yet).
+        #[arg(long)]
+        no_loop_closure: bool,
+    },
+    /// The paper's Table I (RTE, RTE-metric, RRE, coverage per grid) over recordings with truth.
+    Eval {
+        /// Simulated recordings with ground truth (held out from training).
+        runs: Vec<PathBuf>,
+        /// Grid spacings in metres.
+        #[arg(long, value_delimiter = ',', default_value = "0.5,1.0")]
+        grid: Vec<f64>,
+        /// A daemon config whose `rae-odometry` stage names the model.
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// Only the baseline row (no model needed).
+        #[arg(long)]
+        baseline_only: bool,
+    },
+    /// Training data sets.
+    #[command(subcommand)]
+    Dataset(DatasetCmd),
     /// Simulate a robot vacuum in a store: IMU, camera, ground truth, as an MCAP recording.
     Simulate(piggyback_sim::cli::SimulateArgs),
     /// Configuration tools.
     #[command(subcommand)]
     Config(ConfigCmd),
+}
+
+#[derive(Subcommand)]
+enum DatasetCmd {
+    /// Network windows and velocity targets from recordings with ground truth, through the
+    /// stage's own preprocessing (format: plugins/rae-odometry/README.md).
+    Export {
+        runs: Vec<PathBuf>,
+        #[arg(short, long)]
+        output: PathBuf,
+        /// Samples between window starts.
+        #[arg(long, default_value_t = 10)]
+        stride: usize,
+        /// Split for recordings whose metadata names none: train, val or test.
+        #[arg(long)]
+        split: Option<String>,
+        /// A daemon config whose `rae-odometry` stage sets the preprocessing.
+        #[arg(long)]
+        config: Option<PathBuf>,
+    },
 }
 
 #[derive(Subcommand)]
@@ -262,6 +316,38 @@ fn cmd_stage(name: Option<String>, config: Option<PathBuf>, list: bool) -> anyho
     Ok(exit::OK)
 }
 
+/// The `rae-odometry` stage settings of a daemon config (defaults without one); a relative
+/// model path is resolved against the config file's folder.
+fn odometry_config(
+    path: Option<&Path>,
+) -> anyhow::Result<piggyback_odometry::stage::OdometryConfig> {
+    let Some(path) = path else { return Ok(Default::default()) };
+    let cfg = config::load(path)?;
+    let Some(section) = cfg.stages.iter().find(|s| s.kind == "rae-odometry") else {
+        anyhow::bail!("{}: no [[stages]] of kind \"rae-odometry\"", path.display());
+    };
+    let mut c = piggyback_odometry::stage::OdometryConfig::from_toml(&section.config)
+        .with_context(|| format!("{}: stages.{}.config", path.display(), section.name))?;
+    if let (Some(m), Some(dir)) = (c.model.as_mut(), path.parent())
+        && m.is_relative()
+    {
+        *m = dir.join(&*m);
+    }
+    Ok(c)
+}
+
+fn counter(label: &str) -> impl FnMut(u64, u64) {
+    let bar = progress::bar(0, label);
+    move |done, total| {
+        if let Some(b) = &bar {
+            if b.length() != Some(total) && total > 0 {
+                b.set_length(total);
+            }
+            b.set_position(done);
+        }
+    }
+}
+
 fn real_main(cli: Cli) -> anyhow::Result<u8> {
     let log_format = |file: LogFormat| match cli.log_format {
         Some(LogFormatArg::Json) => LogFormat::Json,
@@ -303,6 +389,69 @@ fn real_main(cli: Cli) -> anyhow::Result<u8> {
         Cmd::Stage { ref name, ref config, list } => {
             init_logging(log_format(LogFormat::Text));
             cmd_stage(name.clone(), config.clone(), list)
+        }
+        Cmd::Replay { ref input, ref out, ref config, ensemble, no_loop_closure } => {
+            init_logging(log_format(LogFormat::Text));
+            let cfg = odometry_config(config.as_deref())?;
+            let opts = piggyback_odometry::replay::ReplayOptions {
+                ensemble_k: ensemble,
+                loop_closure: !no_loop_closure,
+                ..Default::default()
+            };
+            let mut p = counter("replay");
+            let s = piggyback_odometry::replay::replay(input, out, &cfg, &opts, &mut p)
+                .with_context(|| format!("replaying {}", input.display()))?;
+            tracing::info!(out = %out.display(), method = %s.method, "replay written");
+            Ok(exit::OK)
+        }
+        Cmd::Eval { ref runs, ref grid, ref config, baseline_only } => {
+            init_logging(log_format(LogFormat::Text));
+            let cfg = odometry_config(config.as_deref())?;
+            let mut methods = piggyback_odometry::eval::paper_methods();
+            if baseline_only {
+                methods.truncate(1);
+            }
+            let ec = piggyback_odometry::eval::EvalConfig {
+                grids_m: grid.clone(),
+                ..Default::default()
+            };
+            let mut p = counter("eval");
+            let mut prog = |i: usize, n: usize| p(i as u64, n as u64);
+            let report = piggyback_odometry::eval::eval_runs(runs, &cfg, &methods, &ec, &mut prog)?;
+            print!("{}", report.table_text());
+            Ok(exit::OK)
+        }
+        Cmd::Dataset(DatasetCmd::Export {
+            ref runs,
+            ref output,
+            stride,
+            ref split,
+            ref config,
+        }) => {
+            init_logging(log_format(LogFormat::Text));
+            let cfg = odometry_config(config.as_deref())?;
+            let split = match split.as_deref() {
+                None => None,
+                Some("train") => Some(piggyback_odometry::dataset::Split::Train),
+                Some("val") => Some(piggyback_odometry::dataset::Split::Val),
+                Some("test") => Some(piggyback_odometry::dataset::Split::Test),
+                Some(other) => {
+                    eprintln!("--split {other:?}: expected train, val or test");
+                    return Ok(exit::BAD_INPUT);
+                }
+            };
+            let ec = piggyback_odometry::dataset::ExportConfig {
+                stride,
+                split,
+                preprocess: cfg.preprocess.clone(),
+                max_window_gap_periods: cfg.max_window_gap_periods,
+                ..Default::default()
+            };
+            let mut p = counter("export");
+            let mut prog = |i: usize, n: usize| p(i as u64, n as u64);
+            let m = piggyback_odometry::dataset::export(runs, output, &ec, &mut prog)?;
+            tracing::info!(runs = m.runs.len(), output = %output.display(), "data set written");
+            Ok(exit::OK)
         }
         Cmd::Simulate(ref args) => {
             init_logging(log_format(LogFormat::Text));

@@ -31,8 +31,9 @@ pub const KINDS: &[Kind] = &[
 ];
 
 fn build_odometry(cfg: &toml::Table) -> Result<Box<dyn Stage>, String> {
-    let c = piggyback_odometry::stage::OdometryConfig::from_toml(cfg).map_err(|e| e.to_string())?;
-    let s = piggyback_odometry::stage::OdometryStage::new(c).map_err(|e| e.to_string())?;
+    // Relative model paths are relative to the working directory, like every path of the config.
+    let s = piggyback_odometry::stage::OdometryStage::from_toml(cfg, None)
+        .map_err(|e| e.to_string())?;
     Ok(Box::new(s))
 }
 
