@@ -20,17 +20,39 @@ fn cpu_s() -> Option<f64> {
 }
 
 fn main() {
-    let minutes: f64 = std::env::var("SIM_BENCH_MINUTES").ok().and_then(|v| v.parse().ok()).unwrap_or(60.0);
+    let minutes: f64 =
+        std::env::var("SIM_BENCH_MINUTES").ok().and_then(|v| v.parse().ok()).unwrap_or(60.0);
     let dir = std::env::temp_dir().join(format!("piggyback-sim-bench-{}", std::process::id()));
     let _ = std::fs::create_dir_all(&dir);
     let cases: [(&str, CameraConfig); 4] = [
         ("imu + truth, no camera", CameraConfig { fps: 0, ..CameraConfig::default() }),
-        ("+ camera 10 Hz 160x120, depth 1 Hz", CameraConfig { fps: 10, long_side_px: 160, jpeg_quality: 70, depth_every: 10, depth_downsample: 4 }),
-        ("+ camera 10 Hz 320x240, depth 1 Hz", CameraConfig { fps: 10, long_side_px: 320, jpeg_quality: 80, depth_every: 10, depth_downsample: 4 }),
+        (
+            "+ camera 10 Hz 160x120, depth 1 Hz",
+            CameraConfig {
+                fps: 10,
+                long_side_px: 160,
+                jpeg_quality: 70,
+                depth_every: 10,
+                depth_downsample: 4,
+            },
+        ),
+        (
+            "+ camera 10 Hz 320x240, depth 1 Hz",
+            CameraConfig {
+                fps: 10,
+                long_side_px: 320,
+                jpeg_quality: 80,
+                depth_every: 10,
+                depth_downsample: 4,
+            },
+        ),
         ("+ camera 10 Hz 320x240, depth 10 Hz", CameraConfig::default()),
     ];
     println!("simulated {minutes} min per case, store parallel-aisles, seed 7, one thread");
-    println!("{:<40} {:>10} {:>15} {:>14} {:>11}", "case", "wall s", "wall s / sim h", "CPU s / sim h", "MB / sim h");
+    println!(
+        "{:<40} {:>10} {:>15} {:>14} {:>11}",
+        "case", "wall s", "wall s / sim h", "CPU s / sim h", "MB / sim h"
+    );
     for (name, cam) in cases {
         let Some(st) = store::builtin("parallel-aisles") else { return };
         let mut cfg = SimConfig::new(st, 7);
@@ -48,7 +70,9 @@ fn main() {
         match res {
             Ok(s) => {
                 let per_h = wall * 3600.0 / s.duration_s;
-                let mb = std::fs::metadata(&out).map(|m| m.len() as f64).unwrap_or(0.0) / 1e6 * 3600.0 / s.duration_s;
+                let mb = std::fs::metadata(&out).map(|m| m.len() as f64).unwrap_or(0.0) / 1e6
+                    * 3600.0
+                    / s.duration_s;
                 let cpu_h = cpu * 3600.0 / s.duration_s;
                 println!("{name:<40} {wall:>10.2} {per_h:>15.2} {cpu_h:>14.2} {mb:>11.1}");
             }

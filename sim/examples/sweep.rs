@@ -1,7 +1,7 @@
 //! `cargo run --release -p piggyback-sim --example sweep -- N`: N full-coverage runs (IMU and
 //! truth only) over drawn stores, to check that plans and runs complete everywhere.
 
-use piggyback_sim::cli::{batch_store, split_seed, Split};
+use piggyback_sim::cli::{Split, batch_store, split_seed};
 use piggyback_sim::kinematics::{BodyState, ImuReading, PhoneState};
 use piggyback_sim::sim::CameraConfig;
 use piggyback_sim::{SimConfig, Simulation, Sink};
@@ -13,7 +13,12 @@ struct Check {
 
 impl Sink for Check {
     fn internal(&mut self, _t: f64, _b: &BodyState, _p: &PhoneState, _i: &ImuReading) {}
-    fn truth(&mut self, _t: u64, r: &piggyback_sim::sim::RobotTruth, _p: &PhoneState) -> Result<(), piggyback_sim::SimError> {
+    fn truth(
+        &mut self,
+        _t: u64,
+        r: &piggyback_sim::sim::RobotTruth,
+        _p: &PhoneState,
+    ) -> Result<(), piggyback_sim::SimError> {
         // Back to map coordinates: map = dock + R(dock yaw) world.
         let d = self.store.dock;
         let (s, c) = d.yaw.sin_cos();

@@ -56,7 +56,12 @@ mod tests {
         let dt: f64 = 0.01;
         let n_density = 0.02;
         let sigma = n_density / dt.sqrt();
-        let y: Vec<f64> = (0..200_000).map(|_| { let z: f64 = StandardNormal.sample(&mut rng); sigma * z }).collect();
+        let y: Vec<f64> = (0..200_000)
+            .map(|_| {
+                let z: f64 = StandardNormal.sample(&mut rng);
+                sigma * z
+            })
+            .collect();
         for (tau, a) in overlapping_adev(&y, dt, &[1, 10, 100]) {
             let expect = n_density / tau.sqrt();
             assert!((a / expect - 1.0).abs() < 0.05, "tau {tau}: {a} vs {expect}");

@@ -129,7 +129,8 @@ fn rgbf(c: [u8; 3]) -> [f64; 3] {
 impl Renderer {
     /// `floor_rgb`: the floor's tile colour; `tile_m`, `tile_off`: its grout grid.
     pub fn new(store: &Store, floor_rgb: [u8; 3], tile_m: f64, tile_off: [f64; 2]) -> Self {
-        let mut prisms: Vec<Prism> = (0..store.obstacles.len()).map(|obstacle| Prism::Box { obstacle }).collect();
+        let mut prisms: Vec<Prism> =
+            (0..store.obstacles.len()).map(|obstacle| Prism::Box { obstacle }).collect();
         for (a, b) in store.walls() {
             let d = b - a;
             let n = nalgebra::Vector2::new(-d.y, d.x).normalize();
@@ -167,7 +168,13 @@ impl Renderer {
 
     /// Renders the view of a camera at `pos` with orientation `map ← optical` `rot`.
     /// `depth_k`: also a depth map downsampled by this factor (0 = none).
-    pub fn render(&mut self, pos: Vector3<f64>, rot: &Rotation3<f64>, intr: &Intrinsics, depth_k: u32) -> Rendered {
+    pub fn render(
+        &mut self,
+        pos: Vector3<f64>,
+        rot: &Rotation3<f64>,
+        intr: &Intrinsics,
+        depth_k: u32,
+    ) -> Rendered {
         let (w, h) = (intr.width as usize, intr.height as usize);
         let m = rot.matrix();
         let col = |c: usize| Vector3::new(m[(0, c)], m[(1, c)], m[(2, c)]);
@@ -188,7 +195,12 @@ impl Renderer {
         let (mut kmin, mut kmax) = (f64::INFINITY, f64::NEG_INFINITY);
         for i in 0..=32 {
             let s = i as f64 / 32.0;
-            for (u, v) in [(s * w as f64, 0.0), (s * w as f64, h as f64), (0.0, s * h as f64), (w as f64, s * h as f64)] {
+            for (u, v) in [
+                (s * w as f64, 0.0),
+                (s * w as f64, h as f64),
+                (0.0, s * h as f64),
+                (w as f64, s * h as f64),
+            ] {
                 let d = base + du * (u - 0.5) + dv * (v - 0.5);
                 let k = key(&d);
                 kmin = kmin.min(k);
@@ -208,11 +220,18 @@ impl Renderer {
                 Prism::Box { obstacle } => {
                     let o = &self.store.obstacles[*obstacle];
                     (
-                        [o.min, Point2::new(o.max.x, o.min.y), o.max, Point2::new(o.min.x, o.max.y)],
+                        [
+                            o.min,
+                            Point2::new(o.max.x, o.min.y),
+                            o.max,
+                            Point2::new(o.min.x, o.max.y),
+                        ],
                         o.signed_distance(cam2).max(0.0),
                     )
                 }
-                Prism::Wall { a, b, .. } => ([*a, *b, *b, *a], crate::store::segment_distance(cam2, *a, *b)),
+                Prism::Wall { a, b, .. } => {
+                    ([*a, *b, *b, *a], crate::store::segment_distance(cam2, *a, *b))
+                }
             };
             // Clip the footprint to the half-plane in front of the camera, then take key extremes.
             let rel: Vec<(f64, f64)> = pts
@@ -299,7 +318,14 @@ impl Renderer {
             .iter()
             .filter_map(|&i| {
                 let s = self.seen[i];
-                (s.0 >= MIN_PRODUCT_PIXELS).then_some(SeenProduct { index: i, x_min: s.1, y_min: s.2, x_max: s.3, y_max: s.4, pixels: s.0 })
+                (s.0 >= MIN_PRODUCT_PIXELS).then_some(SeenProduct {
+                    index: i,
+                    x_min: s.1,
+                    y_min: s.2,
+                    x_max: s.3,
+                    y_max: s.4,
+                    pixels: s.0,
+                })
             })
             .collect();
         products.sort_by_key(|p| p.index);
@@ -348,7 +374,8 @@ impl Renderer {
                     let mut face = Face::West;
                     if d.x.abs() > 1e-12 {
                         let (a, bb) = ((o.min.x - pos.x) / d.x, (o.max.x - pos.x) / d.x);
-                        let (lo, hi, fc) = if a < bb { (a, bb, Face::West) } else { (bb, a, Face::East) };
+                        let (lo, hi, fc) =
+                            if a < bb { (a, bb, Face::West) } else { (bb, a, Face::East) };
                         if lo > t0 {
                             t0 = lo;
                             face = fc;
@@ -359,7 +386,8 @@ impl Renderer {
                     }
                     if d.y.abs() > 1e-12 {
                         let (a, bb) = ((o.min.y - pos.y) / d.y, (o.max.y - pos.y) / d.y);
-                        let (lo, hi, fc) = if a < bb { (a, bb, Face::South) } else { (bb, a, Face::North) };
+                        let (lo, hi, fc) =
+                            if a < bb { (a, bb, Face::South) } else { (bb, a, Face::North) };
                         if lo > t0 {
                             t0 = lo;
                             face = fc;
@@ -401,7 +429,15 @@ impl Renderer {
         (d.y * fx - d.x * fy) / f.max(1e-6)
     }
 
-    fn shade(&self, hit: Hit, p: &Vector3<f64>, d: &Vector3<f64>, t: f64, focal: f64, inv_tile: f64) -> ([f64; 3], Option<usize>) {
+    fn shade(
+        &self,
+        hit: Hit,
+        p: &Vector3<f64>,
+        d: &Vector3<f64>,
+        t: f64,
+        focal: f64,
+        inv_tile: f64,
+    ) -> ([f64; 3], Option<usize>) {
         // Fog by optical depth (≈ distance within the field of view).
         let dist = t;
         let fog = 1.0 / (1.0 + 0.025 * dist);
@@ -412,7 +448,8 @@ impl Renderer {
                 let gy = (p.y - self.tile_off[1]) * inv_tile;
                 let (ix, iy) = (ffloor(gx), ffloor(gy));
                 let (fx, fy) = (gx - ix, gy - iy);
-                let mut c = if (ix as i64 + iy as i64) & 1 == 0 { self.floor_rgb } else { self.floor_rgb2 };
+                let mut c =
+                    if (ix as i64 + iy as i64) & 1 == 0 { self.floor_rgb } else { self.floor_rgb2 };
                 // Grout, antialiased by the pixel's footprint on the floor.
                 let dl = fx.min(1.0 - fx).min(fy.min(1.0 - fy)) * self.tile_m;
                 let g = 0.004;
@@ -445,7 +482,8 @@ impl Renderer {
                     Prism::Wall { normal_shade, .. } => normal_shade,
                     Prism::Box { .. } => 1.0,
                 };
-                let c = if p.z < 0.06 { [120.0, 116.0, 110.0] } else { rgbf(self.store.wall_color) };
+                let c =
+                    if p.z < 0.06 { [120.0, 116.0, 110.0] } else { rgbf(self.store.wall_color) };
                 (mul(c, shade * fog), None)
             }
             Hit::Face { obstacle, face } => {
@@ -466,7 +504,9 @@ impl Renderer {
                             let cell = ((fu - 0.08) / 0.84 * 8.0) as u32;
                             let row = u32::from(fz > 0.5);
                             let bit = (bits >> (cell + 8 * row)) & 1;
-                            c = if bit == 1 && !(0.75..1.0).contains(&(((fu - 0.08) / 0.84 * 8.0).fract())) {
+                            c = if bit == 1
+                                && !(0.75..1.0).contains(&(((fu - 0.08) / 0.84 * 8.0).fract()))
+                            {
                                 [40.0, 40.0, 48.0]
                             } else {
                                 [238.0, 236.0, 228.0]
@@ -480,7 +520,8 @@ impl Renderer {
                 let mut c = rgbf(o.color);
                 if o.kind == ObstacleKind::Shelf {
                     // Shelf lips under each product level, darker recess between them.
-                    let lip = [0.3, 0.7, 1.1, 1.5].iter().any(|l| z > l - 0.2 && z < l - 0.15) || z < 0.1;
+                    let lip =
+                        [0.3, 0.7, 1.1, 1.5].iter().any(|l| z > l - 0.2 && z < l - 0.15) || z < 0.1;
                     c = if lip { [70.0, 74.0, 82.0] } else { mul(c, 0.62) };
                 } else if o.kind == ObstacleKind::Counter && z > o.height_m - 0.06 {
                     c = [60.0, 52.0, 46.0];

@@ -172,10 +172,9 @@ pub fn run(args: &SimulateArgs) -> Result<(), SimError> {
     if args.batch {
         return run_batch(args).map(|_| ());
     }
-    let out = args
-        .output
-        .as_ref()
-        .ok_or_else(|| SimError::Args("-o/--output PATH is required (or use --batch --out-dir DIR)".into()))?;
+    let out = args.output.as_ref().ok_or_else(|| {
+        SimError::Args("-o/--output PATH is required (or use --batch --out-dir DIR)".into())
+    })?;
     let spec = args.store.as_deref().unwrap_or("small-shop");
     let store = Store::resolve(spec, args.seed)?;
     let cfg = args.config(store, args.seed);
@@ -206,9 +205,17 @@ pub fn run(args: &SimulateArgs) -> Result<(), SimError> {
 }
 
 /// Simulates `cfg` into the file `out`.
-pub fn run_one(cfg: &SimConfig, out: &Path, progress: &mut dyn FnMut(f64)) -> Result<SimSummary, SimError> {
+pub fn run_one(
+    cfg: &SimConfig,
+    out: &Path,
+    progress: &mut dyn FnMut(f64),
+) -> Result<SimSummary, SimError> {
     if let Some(dir) = out.parent().filter(|d| !d.as_os_str().is_empty()) {
-        std::fs::create_dir_all(dir).map_err(|source| SimError::Io { path: dir.to_path_buf(), action: "create the output folder", source })?;
+        std::fs::create_dir_all(dir).map_err(|source| SimError::Io {
+            path: dir.to_path_buf(),
+            action: "create the output folder",
+            source,
+        })?;
     }
     let sim = Simulation::new(cfg.clone())?;
     let mut writer = Writer::create(out, deterministic_writer_options())?;
@@ -225,8 +232,10 @@ fn progress_bar(len: u64) -> Option<ProgressBar> {
         return None;
     }
     let b = ProgressBar::new(len);
-    let style = ProgressStyle::with_template("{spinner} [{elapsed_precise}] {wide_bar} {percent}% ETA {eta}")
-        .unwrap_or_else(|_| ProgressStyle::default_bar());
+    let style = ProgressStyle::with_template(
+        "{spinner} [{elapsed_precise}] {wide_bar} {percent}% ETA {eta}",
+    )
+    .unwrap_or_else(|_| ProgressStyle::default_bar());
     b.set_style(style);
     Some(b)
 }
@@ -257,8 +266,15 @@ pub fn batch_store(seed: u64) -> Store {
 
 /// Runs `--batch`, returning the manifest entries (sorted by index).
 pub fn run_batch(args: &SimulateArgs) -> Result<Vec<BatchEntry>, SimError> {
-    let dir = args.out_dir.as_ref().ok_or_else(|| SimError::Args("--batch needs --out-dir DIR".into()))?;
-    std::fs::create_dir_all(dir).map_err(|source| SimError::Io { path: dir.clone(), action: "create the output folder", source })?;
+    let dir = args
+        .out_dir
+        .as_ref()
+        .ok_or_else(|| SimError::Args("--batch needs --out-dir DIR".into()))?;
+    std::fs::create_dir_all(dir).map_err(|source| SimError::Io {
+        path: dir.clone(),
+        action: "create the output folder",
+        source,
+    })?;
     let jobs = args
         .jobs
         .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()))
@@ -290,7 +306,8 @@ pub fn run_batch(args: &SimulateArgs) -> Result<Vec<BatchEntry>, SimError> {
     if let Some(b) = &bar {
         b.finish_and_clear();
     }
-    let results = results.into_inner().map_err(|_| SimError::Args("a batch worker panicked".into()))?;
+    let results =
+        results.into_inner().map_err(|_| SimError::Args("a batch worker panicked".into()))?;
     let mut entries = Vec::new();
     let mut failures: Vec<SimError> = Vec::new();
     for r in results {
@@ -304,9 +321,14 @@ pub fn run_batch(args: &SimulateArgs) -> Result<Vec<BatchEntry>, SimError> {
     }
     entries.sort_by_key(|e| e.index);
     // The manifest lists the runs that were written, even when some failed.
-    let manifest = serde_json::to_string_pretty(&entries).map_err(|e| SimError::Args(e.to_string()))?;
+    let manifest =
+        serde_json::to_string_pretty(&entries).map_err(|e| SimError::Args(e.to_string()))?;
     let mpath = dir.join("manifest.json");
-    std::fs::write(&mpath, manifest).map_err(|source| SimError::Io { path: mpath.clone(), action: "write the manifest", source })?;
+    std::fs::write(&mpath, manifest).map_err(|source| SimError::Io {
+        path: mpath.clone(),
+        action: "write the manifest",
+        source,
+    })?;
     tracing::info!(runs = entries.len(), failed = failures.len(), split = args.split.name(), dir = %dir.display(), "batch written");
     failures.sort_by_key(|e| match e {
         SimError::Batch { index, .. } => *index,
@@ -318,7 +340,12 @@ pub fn run_batch(args: &SimulateArgs) -> Result<Vec<BatchEntry>, SimError> {
     }
 }
 
-fn batch_one(args: &SimulateArgs, dir: &Path, index: u64, seed: u64) -> Result<BatchEntry, SimError> {
+fn batch_one(
+    args: &SimulateArgs,
+    dir: &Path,
+    index: u64,
+    seed: u64,
+) -> Result<BatchEntry, SimError> {
     let store = match args.store.as_deref() {
         Some(spec) if spec != "any" => Store::resolve(spec, seed)?,
         _ => batch_store(seed),
@@ -326,7 +353,8 @@ fn batch_one(args: &SimulateArgs, dir: &Path, index: u64, seed: u64) -> Result<B
     let name = store.name.clone();
     let file = format!("{}-{index:06}.mcap", args.split.name());
     let cfg = args.config(store, seed);
-    let wrap = |e: SimError| SimError::Batch { index, seed, store: name.clone(), source: Box::new(e) };
+    let wrap =
+        |e: SimError| SimError::Batch { index, seed, store: name.clone(), source: Box::new(e) };
     let summary = run_one(&cfg, &dir.join(&file), &mut |_| {}).map_err(wrap)?;
     tracing::debug!(index, seed, store = %name, "batch run done");
     Ok(BatchEntry {

@@ -93,7 +93,15 @@ fn sym(rng: &mut ChaCha8Rng, a: f64) -> f64 {
 }
 
 impl TriadErrors {
-    fn draw(rng: &mut ChaCha8Rng, nd: (f64, f64), bi: (f64, f64), rw: (f64, f64), bias: f64, scale: f64, cross: f64) -> Self {
+    fn draw(
+        rng: &mut ChaCha8Rng,
+        nd: (f64, f64),
+        bi: (f64, f64),
+        rw: (f64, f64),
+        bias: f64,
+        scale: f64,
+        cross: f64,
+    ) -> Self {
         let mut c = [0.0; 9];
         for (i, v) in c.iter_mut().enumerate() {
             if i % 4 != 0 {
@@ -230,8 +238,12 @@ pub fn flicker_unit_variance() -> f64 {
 /// Theoretical Allan deviation of a triad's noise model at `tau` (white + flicker + random walk).
 pub fn model_adev(e: &TriadErrors, tau: f64) -> f64 {
     let unit = flicker_unit_variance();
-    let flick: f64 = flicker_taus().iter().map(|&tc| gauss_markov_avar(tc, tau)).sum::<f64>() * unit;
-    (e.noise_density.powi(2) / tau + e.bias_instability.powi(2) * flick + e.bias_random_walk.powi(2) * tau / 3.0).sqrt()
+    let flick: f64 =
+        flicker_taus().iter().map(|&tc| gauss_markov_avar(tc, tau)).sum::<f64>() * unit;
+    (e.noise_density.powi(2) / tau
+        + e.bias_instability.powi(2) * flick
+        + e.bias_random_walk.powi(2) * tau / 3.0)
+        .sqrt()
 }
 
 /// 2nd-order Butterworth low-pass (bilinear transform), direct form II transposed.
@@ -248,7 +260,11 @@ impl Biquad {
         let q = std::f64::consts::FRAC_1_SQRT_2;
         let norm = 1.0 / (1.0 + k / q + k * k);
         let b0 = k * k * norm;
-        Self { b: [b0, 2.0 * b0, b0], a: [2.0 * (k * k - 1.0) * norm, (1.0 - k / q + k * k) * norm], z: [0.0; 2] }
+        Self {
+            b: [b0, 2.0 * b0, b0],
+            a: [2.0 * (k * k - 1.0) * norm, (1.0 - k / q + k * k) * norm],
+            z: [0.0; 2],
+        }
     }
 
     fn prime(&mut self, x: f64) {
@@ -312,7 +328,12 @@ impl TriadState {
         }
     }
 
-    fn internal(&mut self, x: Vector3<f64>, rng: &mut ChaCha8Rng, primed: &mut bool) -> Vector3<f64> {
+    fn internal(
+        &mut self,
+        x: Vector3<f64>,
+        rng: &mut ChaCha8Rng,
+        primed: &mut bool,
+    ) -> Vector3<f64> {
         let mut y = self.m * x;
         if self.sigma > 0.0 {
             for i in 0..3 {
@@ -390,7 +411,12 @@ pub struct ImuModel {
 
 impl ImuModel {
     /// A model starting at `t0_ns` (phone clock at true time 0).
-    pub fn new(params: ImuParams, base_from_phone: Rotation3<f64>, t0_ns: u64, mut rng: ChaCha8Rng) -> Self {
+    pub fn new(
+        params: ImuParams,
+        base_from_phone: Rotation3<f64>,
+        t0_ns: u64,
+        mut rng: ChaCha8Rng,
+    ) -> Self {
         let acc = TriadState::new(&params.acc, params.lowpass_hz, &mut rng);
         let gyr = TriadState::new(&params.gyro, params.lowpass_hz, &mut rng);
         let mut vib_phases = [0.0; 6];
@@ -419,7 +445,13 @@ impl ImuModel {
 
     /// Feeds one internal-rate ideal reading (phone frame) taken at true time `t_s`; returns a
     /// delivered sample every [`DECIMATION`] calls unless it was dropped.
-    pub fn push(&mut self, t_s: f64, f: Vector3<f64>, w: Vector3<f64>, motors_on: bool) -> Option<ImuOutput> {
+    pub fn push(
+        &mut self,
+        t_s: f64,
+        f: Vector3<f64>,
+        w: Vector3<f64>,
+        motors_on: bool,
+    ) -> Option<ImuOutput> {
         let dt = 1.0 / INTERNAL_RATE_HZ;
         let vp = &self.params.vibration;
         let (mut f, mut w) = (f, w);
@@ -427,8 +459,11 @@ impl ImuModel {
             let z: f64 = StandardNormal.sample(&mut self.rng);
             self.wander += -self.wander * dt / 2.0 + vp.speed_wander * (dt).sqrt() * z;
             let scale = 1.0 + self.wander;
-            self.brush_phase = (self.brush_phase + std::f64::consts::TAU * vp.brush_hz * scale * dt).rem_euclid(std::f64::consts::TAU);
-            self.fan_phase = (self.fan_phase + std::f64::consts::TAU * vp.fan_hz * scale * dt).rem_euclid(std::f64::consts::TAU);
+            self.brush_phase = (self.brush_phase
+                + std::f64::consts::TAU * vp.brush_hz * scale * dt)
+                .rem_euclid(std::f64::consts::TAU);
+            self.fan_phase = (self.fan_phase + std::f64::consts::TAU * vp.fan_hz * scale * dt)
+                .rem_euclid(std::f64::consts::TAU);
             let ph = &self.vib_phases;
             let (b1, b2, fan) = (self.brush_phase, 2.0 * self.brush_phase, self.fan_phase);
             let tone = |amp: f64, k: usize| {
@@ -438,10 +473,12 @@ impl ImuModel {
             let mut acc_b = Vector3::zeros();
             let mut gyr_b = Vector3::zeros();
             for i in 0..3 {
-                acc_b[i] = ratio[i] * (tone(vp.brush_acc_mps2, i) + vp.fan_acc_mps2 * (fan + ph[i + 3]).sin());
+                acc_b[i] = ratio[i]
+                    * (tone(vp.brush_acc_mps2, i) + vp.fan_acc_mps2 * (fan + ph[i + 3]).sin());
                 // Rocking about the lateral axis is the strongest rotational mode.
                 let rr = [0.5, 1.0, 0.3][i];
-                gyr_b[i] = rr * vp.gyro_rps * ((b1 + ph[(i + 2) % 6]).sin() + 0.3 * (fan + ph[i]).sin());
+                gyr_b[i] =
+                    rr * vp.gyro_rps * ((b1 + ph[(i + 2) % 6]).sin() + 0.3 * (fan + ph[i]).sin());
             }
             let pb = self.base_from_phone.inverse();
             f += pb * acc_b;
@@ -458,7 +495,8 @@ impl ImuModel {
         let bg = self.gyr.bias(&mut self.rng);
         let seq = self.seq;
         self.seq += 1;
-        let drop = self.params.drop_probability > 0.0 && self.rng.random::<f64>() < self.params.drop_probability;
+        let drop = self.params.drop_probability > 0.0
+            && self.rng.random::<f64>() < self.params.drop_probability;
         let jit: f64 = if self.params.jitter_s > 0.0 {
             let z: f64 = StandardNormal.sample(&mut self.rng);
             z.clamp(-3.0, 3.0) * self.params.jitter_s

@@ -123,7 +123,12 @@ pub fn ideal_imu(body: &BodyState, mount: &Mount, gravity: f64) -> ImuReading {
 
 /// `base_link ← phone` for a mount orientation with the camera facing forward, then turned by
 /// `yaw` about base z, tilted by `tilt` about base y (positive looks down) and rolled by `roll`.
-pub fn mount_rotation(orientation: PhoneOrientation, yaw: f64, tilt: f64, roll: f64) -> Rotation3<f64> {
+pub fn mount_rotation(
+    orientation: PhoneOrientation,
+    yaw: f64,
+    tilt: f64,
+    roll: f64,
+) -> Rotation3<f64> {
     let nominal = orientation.nominal();
     let pert = Rotation3::from_axis_angle(&Vector3::z_axis(), yaw)
         * Rotation3::from_axis_angle(&Vector3::y_axis(), tilt)
@@ -148,9 +153,15 @@ impl PhoneOrientation {
     pub fn nominal(self) -> Rotation3<f64> {
         // Columns: the phone's x, y, z axes expressed in base_link.
         let m = match self {
-            PhoneOrientation::Portrait => Matrix3::new(0.0, 0.0, -1.0, -1.0, 0.0, 0.0, 0.0, 1.0, 0.0),
-            PhoneOrientation::LandscapeLeft => Matrix3::new(0.0, 0.0, -1.0, 0.0, 1.0, 0.0, 1.0, 0.0, 0.0),
-            PhoneOrientation::LandscapeRight => Matrix3::new(0.0, 0.0, -1.0, 0.0, -1.0, 0.0, -1.0, 0.0, 0.0),
+            PhoneOrientation::Portrait => {
+                Matrix3::new(0.0, 0.0, -1.0, -1.0, 0.0, 0.0, 0.0, 1.0, 0.0)
+            }
+            PhoneOrientation::LandscapeLeft => {
+                Matrix3::new(0.0, 0.0, -1.0, 0.0, 1.0, 0.0, 1.0, 0.0, 0.0)
+            }
+            PhoneOrientation::LandscapeRight => {
+                Matrix3::new(0.0, 0.0, -1.0, 0.0, -1.0, 0.0, -1.0, 0.0, 0.0)
+            }
         };
         Rotation3::from_matrix_unchecked(m)
     }
@@ -158,9 +169,15 @@ impl PhoneOrientation {
     /// `phone ← camera optical` (x right, y down, z forward in the displayed image).
     pub fn camera(self) -> Rotation3<f64> {
         let m = match self {
-            PhoneOrientation::Portrait => Matrix3::new(1.0, 0.0, 0.0, 0.0, -1.0, 0.0, 0.0, 0.0, -1.0),
-            PhoneOrientation::LandscapeLeft => Matrix3::new(0.0, -1.0, 0.0, -1.0, 0.0, 0.0, 0.0, 0.0, -1.0),
-            PhoneOrientation::LandscapeRight => Matrix3::new(0.0, 1.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, -1.0),
+            PhoneOrientation::Portrait => {
+                Matrix3::new(1.0, 0.0, 0.0, 0.0, -1.0, 0.0, 0.0, 0.0, -1.0)
+            }
+            PhoneOrientation::LandscapeLeft => {
+                Matrix3::new(0.0, -1.0, 0.0, -1.0, 0.0, 0.0, 0.0, 0.0, -1.0)
+            }
+            PhoneOrientation::LandscapeRight => {
+                Matrix3::new(0.0, 1.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, -1.0)
+            }
         };
         Rotation3::from_matrix_unchecked(m)
     }
@@ -188,7 +205,11 @@ mod tests {
 
     #[test]
     fn nominal_mounts_are_rotations_with_camera_forward() {
-        for o in [PhoneOrientation::Portrait, PhoneOrientation::LandscapeLeft, PhoneOrientation::LandscapeRight] {
+        for o in [
+            PhoneOrientation::Portrait,
+            PhoneOrientation::LandscapeLeft,
+            PhoneOrientation::LandscapeRight,
+        ] {
             let r = o.nominal();
             assert!((r.matrix().determinant() - 1.0).abs() < 1e-12);
             assert!((r.matrix() * r.matrix().transpose() - Matrix3::identity()).norm() < 1e-12);
@@ -201,8 +222,13 @@ mod tests {
             assert!((down + Vector3::z()).norm() < 1e-12, "{o:?}");
         }
         // Portrait: phone y is up; landscape-left: phone x is up.
-        assert!((PhoneOrientation::Portrait.nominal() * Vector3::y() - Vector3::z()).norm() < 1e-12);
-        assert!((PhoneOrientation::LandscapeLeft.nominal() * Vector3::x() - Vector3::z()).norm() < 1e-12);
+        assert!(
+            (PhoneOrientation::Portrait.nominal() * Vector3::y() - Vector3::z()).norm() < 1e-12
+        );
+        assert!(
+            (PhoneOrientation::LandscapeLeft.nominal() * Vector3::x() - Vector3::z()).norm()
+                < 1e-12
+        );
     }
 
     #[test]

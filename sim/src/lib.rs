@@ -36,7 +36,9 @@ pub mod robot;
 pub mod sim;
 pub mod store;
 
-pub use sim::{CameraConfig, McapSink, RunParams, SimConfig, SimSummary, Simulation, Sink, simulate};
+pub use sim::{
+    CameraConfig, McapSink, RunParams, SimConfig, SimSummary, Simulation, Sink, simulate,
+};
 pub use store::Store;
 
 /// Errors of the simulator. Every variant names what it is about (file, key, store).
@@ -86,5 +88,8 @@ pub enum SimError {
 /// only, never by wall time (the default's `flush_interval` would make chunking, and so the
 /// bytes, depend on how fast the machine ran).
 pub fn deterministic_writer_options() -> piggyback_proto::recording::WriterOptions {
-    piggyback_proto::recording::WriterOptions { flush_interval: Duration::MAX, ..Default::default() }
+    piggyback_proto::recording::WriterOptions {
+        flush_interval: Duration::MAX,
+        ..Default::default()
+    }
 }

@@ -129,7 +129,13 @@ impl Grid {
 
     /// Shortest 8-connected path from `a` to `b` keeping clearance `r`, string-pulled against
     /// the store's exact clearance. `None` when `b` cannot be reached.
-    pub fn astar(&self, store: &Store, a: Point2<f64>, b: Point2<f64>, r: f64) -> Option<Vec<Point2<f64>>> {
+    pub fn astar(
+        &self,
+        store: &Store,
+        a: Point2<f64>,
+        b: Point2<f64>,
+        r: f64,
+    ) -> Option<Vec<Point2<f64>>> {
         if segment_free(store, a, b, r) {
             return Some(vec![a, b]);
         }
@@ -220,7 +226,8 @@ impl Grid {
                 if f64::from(self.clear[m]) < r {
                     continue;
                 }
-                let step = if di != 0 && dj != 0 { std::f64::consts::SQRT_2 } else { 1.0 } * self.res;
+                let step =
+                    if di != 0 && dj != 0 { std::f64::consts::SQRT_2 } else { 1.0 } * self.res;
                 if d + step < dist[m] {
                     dist[m] = d + step;
                     heap.push(Reverse(((d + step).to_bits(), m)));
@@ -263,8 +270,15 @@ impl Grid {
         }
         // Lowest row, leftmost cell: on the outer boundary, with its south neighbour outside.
         let start = (0..n).find(|&k| inside[k])?;
-        let off: [(i64, i64); 8] = [(1, 0), (1, 1), (0, 1), (-1, 1), (-1, 0), (-1, -1), (0, -1), (1, -1)];
-        let is_in = |i: i64, j: i64| i >= 0 && j >= 0 && (i as usize) < self.nx && (j as usize) < self.ny && inside[j as usize * self.nx + i as usize];
+        let off: [(i64, i64); 8] =
+            [(1, 0), (1, 1), (0, 1), (-1, 1), (-1, 0), (-1, -1), (0, -1), (1, -1)];
+        let is_in = |i: i64, j: i64| {
+            i >= 0
+                && j >= 0
+                && (i as usize) < self.nx
+                && (j as usize) < self.ny
+                && inside[j as usize * self.nx + i as usize]
+        };
         let (si, sj) = ((start % self.nx) as i64, (start / self.nx) as i64);
         let (mut ci, mut cj) = (si, sj);
         let mut back = 6usize; // index in `off` of the backtrack (outside) cell, seen from the current cell
@@ -298,7 +312,12 @@ impl Grid {
         }
         let mut pts: Vec<Point2<f64>> = cells
             .iter()
-            .map(|&(i, j)| Point2::new(self.origin.x + i as f64 * self.res, self.origin.y + j as f64 * self.res))
+            .map(|&(i, j)| {
+                Point2::new(
+                    self.origin.x + i as f64 * self.res,
+                    self.origin.y + j as f64 * self.res,
+                )
+            })
             .collect();
         if pts.len() < 4 {
             return None;
@@ -414,8 +433,11 @@ impl<'a> Planner<'a> {
     /// [`EDGE_CLEARANCE_M`] from walls and wall-standing furniture.
     pub fn edge_pass(&self, params: &PlanParams) -> Vec<Leg> {
         let (dock, approach) = dock_points(self.store);
-        let mut legs = vec![Leg { kind: LegKind::Undock, points: vec![dock, approach], reverse: false }];
-        let Some(mut ring) = self.grid.wall_contour(approach, EDGE_CLEARANCE_M) else { return legs };
+        let mut legs =
+            vec![Leg { kind: LegKind::Undock, points: vec![dock, approach], reverse: false }];
+        let Some(mut ring) = self.grid.wall_contour(approach, EDGE_CLEARANCE_M) else {
+            return legs;
+        };
         if !params.edge_ccw {
             ring.reverse();
         }
@@ -437,7 +459,8 @@ impl<'a> Planner<'a> {
         let u = Vector2::new(params.lane_direction_rad.cos(), params.lane_direction_rad.sin());
         let v = Vector2::new(-u.y, u.x);
         let proj = |p: &Point2<f64>| (p.coords.dot(&u), p.coords.dot(&v));
-        let (mut ulo, mut uhi, mut vlo, mut vhi) = (f64::INFINITY, f64::NEG_INFINITY, f64::INFINITY, f64::NEG_INFINITY);
+        let (mut ulo, mut uhi, mut vlo, mut vhi) =
+            (f64::INFINITY, f64::NEG_INFINITY, f64::INFINITY, f64::NEG_INFINITY);
         for p in &self.store.boundary {
             let (a, b) = proj(p);
             ulo = ulo.min(a);
@@ -504,8 +527,16 @@ impl<'a> Planner<'a> {
             }
             // Sweep direction: towards the side with more undone lanes next to this one.
             let k0 = intervals[i].0 as i64;
-            let has = |kk: i64| intervals.iter().enumerate().any(|(j, iv)| !done[j] && j != i && iv.0 as i64 == kk);
-            dir = if has(k0 + dir) { dir } else if has(k0 - dir) { -dir } else { dir };
+            let has = |kk: i64| {
+                intervals.iter().enumerate().any(|(j, iv)| !done[j] && j != i && iv.0 as i64 == kk)
+            };
+            dir = if has(k0 + dir) {
+                dir
+            } else if has(k0 - dir) {
+                -dir
+            } else {
+                dir
+            };
             // Follow lanes while the next one overlaps.
             loop {
                 let (k, u0, u1) = intervals[i];
@@ -519,11 +550,15 @@ impl<'a> Planner<'a> {
                 if nk < 0 {
                     break;
                 }
-                let next = intervals.iter().enumerate().filter(|(j, iv)| !done[*j] && iv.0 as i64 == nk).min_by(|(_, x), (_, y)| {
-                    let dx = (ub.clamp(x.1, x.2) - ub).abs();
-                    let dy = (ub.clamp(y.1, y.2) - ub).abs();
-                    dx.total_cmp(&dy)
-                });
+                let next = intervals
+                    .iter()
+                    .enumerate()
+                    .filter(|(j, iv)| !done[*j] && iv.0 as i64 == nk)
+                    .min_by(|(_, x), (_, y)| {
+                        let dx = (ub.clamp(x.1, x.2) - ub).abs();
+                        let dy = (ub.clamp(y.1, y.2) - ub).abs();
+                        dx.total_cmp(&dy)
+                    });
                 let Some((j, &(nk_u, n0, n1))) = next else { break };
                 let uc = ub.clamp(n0, n1);
                 if (uc - ub).abs() > 0.4 {
@@ -558,9 +593,7 @@ impl<'a> Planner<'a> {
 
     /// Length of a leg list, metres.
     pub fn length(legs: &[Leg]) -> f64 {
-        legs.iter()
-            .flat_map(|l| l.points.windows(2).map(|w| (w[1] - w[0]).norm()))
-            .sum()
+        legs.iter().flat_map(|l| l.points.windows(2).map(|w| (w[1] - w[0]).norm())).sum()
     }
 }
 
@@ -574,7 +607,8 @@ mod tests {
         for name in BUILTIN_NAMES {
             let store = builtin(name).unwrap();
             let p = Planner::new(&store);
-            let params = PlanParams { lane_spacing_m: 0.3, lane_direction_rad: 0.1, edge_ccw: true };
+            let params =
+                PlanParams { lane_spacing_m: 0.3, lane_direction_rad: 0.1, edge_ccw: true };
             let mut legs = p.edge_pass(&params);
             let end = *legs.last().unwrap().points.last().unwrap();
             legs.extend(p.lanes(&params, end));
@@ -590,10 +624,16 @@ mod tests {
                     assert!(segment_free(&store, w[0], w[1], r), "{name}: {:?} {w:?}", l.kind);
                 }
             }
-            let lane_len: f64 = Planner::length(&legs.iter().filter(|l| l.kind == LegKind::Lane).cloned().collect::<Vec<_>>());
+            let lane_len: f64 = Planner::length(
+                &legs.iter().filter(|l| l.kind == LegKind::Lane).cloned().collect::<Vec<_>>(),
+            );
             // Lanes at 0.3 m spacing sweep most of the free floor.
             let swept = lane_len * 0.3;
-            assert!(swept > 0.5 * store.free_area_m2(), "{name}: swept {swept:.1} of {:.1} m²", store.free_area_m2());
+            assert!(
+                swept > 0.5 * store.free_area_m2(),
+                "{name}: swept {swept:.1} of {:.1} m²",
+                store.free_area_m2()
+            );
         }
     }
 }

@@ -109,7 +109,9 @@ impl FloorParams {
                 let f = ((c - off) / self.tile_m).rem_euclid(1.0);
                 let d = f.min(1.0 - f) * self.tile_m;
                 if d < self.grout_width_m {
-                    -self.grout_drop_m * 0.5 * (1.0 + (std::f64::consts::PI * d / self.grout_width_m).cos())
+                    -self.grout_drop_m
+                        * 0.5
+                        * (1.0 + (std::f64::consts::PI * d / self.grout_width_m).cos())
                 } else {
                     0.0
                 }
@@ -130,7 +132,9 @@ fn splitmix(mut z: u64) -> u64 {
 }
 
 fn lattice(seed: u64, i: i64, j: i64) -> f64 {
-    let h = splitmix(seed ^ splitmix((i as u64).wrapping_mul(0x1f1f_1f1f) ^ (j as u64).rotate_left(32)));
+    let h = splitmix(
+        seed ^ splitmix((i as u64).wrapping_mul(0x1f1f_1f1f) ^ (j as u64).rotate_left(32)),
+    );
     (h >> 11) as f64 / (1u64 << 53) as f64 * 2.0 - 1.0
 }
 
@@ -202,10 +206,22 @@ impl Disc {
         let wn = 2.0 * std::f64::consts::PI * hz;
         // Augmented state (x, ẋ, u, u̇) with u̇ constant over the step.
         let m = nalgebra::Matrix4::new(
-            0.0, 1.0, 0.0, 0.0,
-            -wn * wn, -2.0 * zeta * wn, wn * wn, 0.0,
-            0.0, 0.0, 0.0, 1.0,
-            0.0, 0.0, 0.0, 0.0,
+            0.0,
+            1.0,
+            0.0,
+            0.0,
+            -wn * wn,
+            -2.0 * zeta * wn,
+            wn * wn,
+            0.0,
+            0.0,
+            0.0,
+            0.0,
+            1.0,
+            0.0,
+            0.0,
+            0.0,
+            0.0,
         );
         let e = (m * dt).exp();
         Disc {
@@ -237,9 +253,21 @@ struct Tone {
 
 #[derive(Debug, Clone, Copy)]
 enum Action {
-    Rest { until_s: f64 },
-    Turn { heading: f64, started_s: f64 },
-    Drive { a: Point2<f64>, b: Point2<f64>, reverse: bool, vmax: f64, kind: LegKind, started_s: f64 },
+    Rest {
+        until_s: f64,
+    },
+    Turn {
+        heading: f64,
+        started_s: f64,
+    },
+    Drive {
+        a: Point2<f64>,
+        b: Point2<f64>,
+        reverse: bool,
+        vmax: f64,
+        kind: LegKind,
+        started_s: f64,
+    },
     Impact,
 }
 
@@ -453,9 +481,14 @@ impl Robot {
                     }
                     let e = wrap(*heading - self.yaw);
                     // Braking profile far from the target, linear near it (no chattering).
-                    let w_ref = e.signum() * p.turn_rate_rps.min((2.0 * 0.6 * p.turn_accel_rps2 * e.abs()).sqrt()).min(2.5 * e.abs());
-                    alpha_des = ((w_ref - self.w) / 0.08).clamp(-p.turn_accel_rps2, p.turn_accel_rps2);
-                    done = (e.abs() < 0.01 && self.w.abs() < 0.03 && self.v.abs() < 0.01) || t - *started_s > 15.0;
+                    let w_ref = e.signum()
+                        * p.turn_rate_rps
+                            .min((2.0 * 0.6 * p.turn_accel_rps2 * e.abs()).sqrt())
+                            .min(2.5 * e.abs());
+                    alpha_des =
+                        ((w_ref - self.w) / 0.08).clamp(-p.turn_accel_rps2, p.turn_accel_rps2);
+                    done = (e.abs() < 0.01 && self.w.abs() < 0.03 && self.v.abs() < 0.01)
+                        || t - *started_s > 15.0;
                 }
                 Action::Drive { a, b, reverse, vmax, kind, started_s } => {
                     if started_s.is_nan() {
@@ -483,7 +516,8 @@ impl Robot {
                     // backwards the velocity points opposite to the heading.
                     let psi_cmd = h_ref - (2.5 * cross).atan();
                     let w_ref = (3.0 * wrap(psi_cmd - self.yaw)).clamp(-0.6, 0.6) + self.wobble;
-                    alpha_des = ((w_ref - self.w) / 0.1).clamp(-p.turn_accel_rps2, p.turn_accel_rps2);
+                    alpha_des =
+                        ((w_ref - self.w) / 0.1).clamp(-p.turn_accel_rps2, p.turn_accel_rps2);
                     let expected = len / vmax.max(0.05) * 3.0 + 10.0;
                     done = (rem < 0.01 && self.v.abs() < 0.01) || t - *started_s > expected;
                     // Bump: an unmapped object (chair leg, box) in the way.
@@ -496,14 +530,29 @@ impl Robot {
                         self.bumps += 1;
                         let here = Point2::new(self.x, self.y);
                         let back = here - u * p.backoff_m;
-                        let dodge = self.rng.random_range(0.2..0.5) * if self.rng.random_bool(0.5) { 1.0 } else { -1.0 };
+                        let dodge = self.rng.random_range(0.2..0.5)
+                            * if self.rng.random_bool(0.5) { 1.0 } else { -1.0 };
                         let h = self.yaw;
                         self.actions.pop_front();
                         for act in [
-                            Action::Drive { a: a0, b: b0, reverse: false, vmax: vm, kind: kd, started_s: t },
+                            Action::Drive {
+                                a: a0,
+                                b: b0,
+                                reverse: false,
+                                vmax: vm,
+                                kind: kd,
+                                started_s: t,
+                            },
                             Action::Turn { heading: h, started_s: f64::NAN },
                             Action::Turn { heading: wrap(h + dodge), started_s: f64::NAN },
-                            Action::Drive { a: here, b: back, reverse: true, vmax: 0.1, kind: LegKind::Transit, started_s: t },
+                            Action::Drive {
+                                a: here,
+                                b: back,
+                                reverse: true,
+                                vmax: 0.1,
+                                kind: LegKind::Transit,
+                                started_s: t,
+                            },
                             Action::Impact,
                         ] {
                             self.actions.push_front(act);
@@ -539,7 +588,11 @@ impl Robot {
         let (v0, a0, w0, al0, yaw0) = (self.v, self.a, self.w, self.alpha, self.yaw);
         let c = self.params.scrub_offset_m;
         // 3-point Gauss–Legendre on [0, dt].
-        let nodes = [(0.5 - 0.387_298_334_620_741_7 * 0.5, 5.0 / 18.0), (0.5, 8.0 / 18.0), (0.5 + 0.387_298_334_620_741_7 * 0.5, 5.0 / 18.0)];
+        let nodes = [
+            (0.5 - 0.387_298_334_620_741_7 * 0.5, 5.0 / 18.0),
+            (0.5, 8.0 / 18.0),
+            (0.5 + 0.387_298_334_620_741_7 * 0.5, 5.0 / 18.0),
+        ];
         let (mut dx, mut dy) = (0.0, 0.0);
         for (f, wgt) in nodes {
             let tau = f * dt;

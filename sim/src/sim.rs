@@ -20,7 +20,10 @@ use piggyback_proto::recording::Writer;
 use crate::SimError;
 use crate::camera::{Intrinsics, Renderer, SeenProduct};
 use crate::imu::{DECIMATION, ImuModel, ImuOutput, ImuParams};
-use crate::kinematics::{BodyState, ImuReading, Mount, PhoneOrientation, PhoneState, STANDARD_GRAVITY, ideal_imu, mount_rotation, phone_state};
+use crate::kinematics::{
+    BodyState, ImuReading, Mount, PhoneOrientation, PhoneState, STANDARD_GRAVITY, ideal_imu,
+    mount_rotation, phone_state,
+};
 use crate::planner::{PlanParams, Planner, TRANSIT_CLEARANCE_M, dock_points};
 use crate::robot::{ChassisParams, FloorParams, PHYSICS_DT_S, Phase, Robot, RobotParams};
 use crate::store::{Store, hsv_to_rgb};
@@ -160,17 +163,28 @@ pub struct FrameOut<'a> {
 /// Receives a run's outputs, in time order per stream.
 pub trait Sink {
     /// Called once before the first sample.
-    fn start(&mut self, _params: &RunParams, _store: &Store, _world_products: &[(String, Vector3<f64>, Vector3<f64>)]) -> Result<(), SimError> {
+    fn start(
+        &mut self,
+        _params: &RunParams,
+        _store: &Store,
+        _world_products: &[(String, Vector3<f64>, Vector3<f64>)],
+    ) -> Result<(), SimError> {
         Ok(())
     }
     /// Every physics step (400 Hz), in `world`: the exact motion and the ideal IMU reading.
-    fn internal(&mut self, _t_s: f64, _body: &BodyState, _phone: &PhoneState, _ideal: &ImuReading) {}
+    fn internal(&mut self, _t_s: f64, _body: &BodyState, _phone: &PhoneState, _ideal: &ImuReading) {
+    }
     /// A delivered IMU sample.
     fn imu(&mut self, _s: &ImuOutput) -> Result<(), SimError> {
         Ok(())
     }
     /// Ground truth at 50 Hz.
-    fn truth(&mut self, _t_ns: u64, _robot: &RobotTruth, _phone: &PhoneState) -> Result<(), SimError> {
+    fn truth(
+        &mut self,
+        _t_ns: u64,
+        _robot: &RobotTruth,
+        _phone: &PhoneState,
+    ) -> Result<(), SimError> {
         Ok(())
     }
     /// A camera frame.
@@ -262,8 +276,10 @@ impl Simulation {
             height: h,
             fx: f,
             fy: f * r_misc.random_range(0.998..1.002),
-            cx: (f64::from(w) - 1.0) * 0.5 + r_misc.random_range(-2.0..2.0) * f64::from(long) / 320.0,
-            cy: (f64::from(h) - 1.0) * 0.5 + r_misc.random_range(-2.0..2.0) * f64::from(long) / 320.0,
+            cx: (f64::from(w) - 1.0) * 0.5
+                + r_misc.random_range(-2.0..2.0) * f64::from(long) / 320.0,
+            cy: (f64::from(h) - 1.0) * 0.5
+                + r_misc.random_range(-2.0..2.0) * f64::from(long) / 320.0,
         };
         let offset_s = r_misc.random_range(0..365 * 86_400u64);
         let params = RunParams {
@@ -279,7 +295,10 @@ impl Simulation {
             camera: c,
             rest_start_s: r_misc.random_range(5.0..20.0),
             rest_end_s: r_misc.random_range(10.0..30.0),
-            dock_error: [r_misc.random_range(-0.01..0.01), r_misc.random_range(-1f64..1.0).to_radians()],
+            dock_error: [
+                r_misc.random_range(-0.01..0.01),
+                r_misc.random_range(-1f64..1.0).to_radians(),
+            ],
             t0_ns: (EPOCH_BASE_S + offset_s) * 1_000_000_000,
             gravity_mps2: STANDARD_GRAVITY,
         };
@@ -301,7 +320,11 @@ impl Simulation {
     }
 
     /// Runs to the end, feeding `sink`; `progress` gets the fraction done (by time or plan).
-    pub fn run(&self, sink: &mut dyn Sink, progress: &mut dyn FnMut(f64)) -> Result<SimSummary, SimError> {
+    pub fn run(
+        &self,
+        sink: &mut dyn Sink,
+        progress: &mut dyn FnMut(f64),
+    ) -> Result<SimSummary, SimError> {
         let p = &self.params;
         let store = &self.cfg.store;
         let planner = Planner::new(store);
@@ -325,7 +348,8 @@ impl Simulation {
             .collect();
         sink.start(p, store, &world_products)?;
 
-        let mut robot = Robot::new(p.robot, p.chassis, p.floor, (dock.x, dock.y, yaw0), stream(p.seed, 6));
+        let mut robot =
+            Robot::new(p.robot, p.chassis, p.floor, (dock.x, dock.y, yaw0), stream(p.seed, 6));
         if self.cfg.rigid_chassis {
             robot.rigid();
         }
@@ -333,10 +357,15 @@ impl Simulation {
         let mut imu = ImuModel::new(p.imu.clone(), self.mount.rotation, p.t0_ns, stream(p.seed, 7));
         let floor_rgb = {
             let mut r = stream(p.seed, 8);
-            hsv_to_rgb(r.random_range(0.05..0.15), r.random_range(0.05..0.3), r.random_range(0.55..0.85))
+            hsv_to_rgb(
+                r.random_range(0.05..0.15),
+                r.random_range(0.05..0.3),
+                r.random_range(0.55..0.85),
+            )
         };
         let cam = self.cfg.camera;
-        let mut renderer = (cam.fps > 0).then(|| Renderer::new(store, floor_rgb, p.floor.tile_m, p.floor.tile_offset_m));
+        let mut renderer = (cam.fps > 0)
+            .then(|| Renderer::new(store, floor_rgb, p.floor.tile_m, p.floor.tile_offset_m));
         let frame_every = if cam.fps > 0 { u64::from(400 / cam.fps) } else { u64::MAX };
         let limit_s = self.cfg.minutes.map(|m| m * 60.0);
 
@@ -388,20 +417,28 @@ impl Simulation {
                             phase = Phase::Cleaning;
                             let pp = PlanParams { lane_direction_rad: plan_dir, ..p.plan };
                             let mut legs = planner.edge_pass(&pp);
-                            let end = legs.last().and_then(|l| l.points.last().copied()).unwrap_or(pos);
+                            let end =
+                                legs.last().and_then(|l| l.points.last().copied()).unwrap_or(pos);
                             legs.extend(planner.lanes(&pp, end));
-                            expected_clean_s = Planner::length(&legs) / p.robot.speed_mps * 1.6 + 1.0;
+                            expected_clean_s =
+                                Planner::length(&legs) / p.robot.speed_mps * 1.6 + 1.0;
                             robot.legs.extend(legs);
                             passes = 1;
                         }
                         Phase::Cleaning if !returning => {
                             let left = limit_s.map(|l| l - t);
-                            let home_s = planner.grid.field_at(&home_field, pos, TRANSIT_CLEARANCE_M) / p.robot.speed_mps * 1.15 + 12.0 + p.rest_end_s;
+                            let home_s =
+                                planner.grid.field_at(&home_field, pos, TRANSIT_CLEARANCE_M)
+                                    / p.robot.speed_mps
+                                    * 1.15
+                                    + 12.0
+                                    + p.rest_end_s;
                             if left.is_some_and(|l| l > home_s + 90.0) {
                                 plan_dir += std::f64::consts::FRAC_PI_2;
                                 let pp = PlanParams { lane_direction_rad: plan_dir, ..p.plan };
                                 let legs = planner.lanes(&pp, pos);
-                                expected_clean_s += Planner::length(&legs) / p.robot.speed_mps * 1.6;
+                                expected_clean_s +=
+                                    Planner::length(&legs) / p.robot.speed_mps * 1.6;
                                 robot.legs.extend(legs);
                                 passes += 1;
                             } else {
@@ -425,7 +462,11 @@ impl Simulation {
                 let pos = robot.position();
                 {
                     if let Some(l) = limit_s {
-                        let home_s = planner.grid.field_at(&home_field, pos, TRANSIT_CLEARANCE_M) / p.robot.speed_mps * 1.15 + 12.0 + p.rest_end_s;
+                        let home_s = planner.grid.field_at(&home_field, pos, TRANSIT_CLEARANCE_M)
+                            / p.robot.speed_mps
+                            * 1.15
+                            + 12.0
+                            + p.rest_end_s;
                         if t + home_s >= l {
                             robot.clear_plan();
                             returning = true;
@@ -480,13 +521,25 @@ impl Simulation {
                 && k % frame_every == 0
             {
                 // Camera at the phone's position; `map ← optical` for the renderer.
-                let pos_map = Vector3::new(b.position.x, b.position.y, b.position.z) + b.rotation * self.mount.lever_arm;
+                let pos_map = Vector3::new(b.position.x, b.position.y, b.position.z)
+                    + b.rotation * self.mount.lever_arm;
                 let rot_map = b.rotation * self.mount.rotation * self.mount.camera;
                 let want_depth = cam.depth_every > 0 && frame_seq % u64::from(cam.depth_every) == 0;
-                let out = r.render(pos_map, &rot_map, &p.intrinsics, if want_depth { cam.depth_downsample } else { 0 });
+                let out = r.render(
+                    pos_map,
+                    &rot_map,
+                    &p.intrinsics,
+                    if want_depth { cam.depth_downsample } else { 0 },
+                );
                 jpeg.clear();
-                let mut enc = image::codecs::jpeg::JpegEncoder::new_with_quality(&mut jpeg, cam.jpeg_quality);
-                enc.encode(&out.rgb, p.intrinsics.width, p.intrinsics.height, image::ExtendedColorType::Rgb8)?;
+                let mut enc =
+                    image::codecs::jpeg::JpegEncoder::new_with_quality(&mut jpeg, cam.jpeg_quality);
+                enc.encode(
+                    &out.rgb,
+                    p.intrinsics.width,
+                    p.intrinsics.height,
+                    image::ExtendedColorType::Rgb8,
+                )?;
                 let products = out
                     .products
                     .iter()
@@ -550,7 +603,12 @@ impl<'w> McapSink<'w> {
 }
 
 impl Sink for McapSink<'_> {
-    fn start(&mut self, params: &RunParams, store: &Store, world_products: &[(String, Vector3<f64>, Vector3<f64>)]) -> Result<(), SimError> {
+    fn start(
+        &mut self,
+        params: &RunParams,
+        store: &Store,
+        world_products: &[(String, Vector3<f64>, Vector3<f64>)],
+    ) -> Result<(), SimError> {
         self.t0_ns = params.t0_ns;
         let json = |v: &dyn erased::Json| v.to_json();
         let mut meta = BTreeMap::new();
@@ -572,18 +630,34 @@ impl Sink for McapSink<'_> {
         self.writer.write(
             names::TRUTH_DOCK.mcap,
             t,
-            &pb::Pose2D { t_ns: t, x: store.dock.x, y: store.dock.y, yaw: store.dock.yaw, covariance: vec![], frame_id: "map".into() },
+            &pb::Pose2D {
+                t_ns: t,
+                x: store.dock.x,
+                y: store.dock.y,
+                yaw: store.dock.yaw,
+                covariance: vec![],
+                frame_id: "map".into(),
+            },
         )?;
         let products = world_products
             .iter()
-            .map(|(n, p, nn)| pb::Product { name: n.clone(), position: Some(v3(p)), face_normal: Some(v3(nn)) })
+            .map(|(n, p, nn)| pb::Product {
+                name: n.clone(),
+                position: Some(v3(p)),
+                face_normal: Some(v3(nn)),
+            })
             .collect();
         self.writer.write(names::TRUTH_PRODUCTS.mcap, t, &pb::ProductList { t_ns: t, products })?;
         Ok(())
     }
 
     fn imu(&mut self, s: &ImuOutput) -> Result<(), SimError> {
-        let m = pb::ImuSample { t_ns: s.t_ns, seq: s.seq, acc: Some(v3(&s.acc)), gyr: Some(v3(&s.gyr)) };
+        let m = pb::ImuSample {
+            t_ns: s.t_ns,
+            seq: s.seq,
+            acc: Some(v3(&s.acc)),
+            gyr: Some(v3(&s.gyr)),
+        };
         self.writer.write(names::IMU.mcap, s.t_ns, &m)?;
         Ok(())
     }
@@ -592,7 +666,14 @@ impl Sink for McapSink<'_> {
         self.writer.write(
             names::TRUTH_ROBOT_POSE.mcap,
             t_ns,
-            &pb::Pose2D { t_ns, x: robot.x, y: robot.y, yaw: robot.yaw, covariance: vec![], frame_id: "world".into() },
+            &pb::Pose2D {
+                t_ns,
+                x: robot.x,
+                y: robot.y,
+                yaw: robot.yaw,
+                covariance: vec![],
+                frame_id: "world".into(),
+            },
         )?;
         self.writer.write(
             names::TRUTH_PHONE_POSE.mcap,
@@ -609,11 +690,19 @@ impl Sink for McapSink<'_> {
             let q = quat(&robot.body.rotation);
             let pos = robot.body.position;
             let msg = foxglove::messages::PoseInFrame {
-                timestamp: Some(foxglove::messages::Timestamp::new((t_ns / 1_000_000_000) as u32, (t_ns % 1_000_000_000) as u32)),
+                timestamp: Some(foxglove::messages::Timestamp::new(
+                    (t_ns / 1_000_000_000) as u32,
+                    (t_ns % 1_000_000_000) as u32,
+                )),
                 frame_id: "world".into(),
                 pose: Some(foxglove::messages::Pose {
                     position: Some(foxglove::messages::Vector3 { x: pos.x, y: pos.y, z: pos.z }),
-                    orientation: Some(foxglove::messages::Quaternion { x: q.x, y: q.y, z: q.z, w: q.w }),
+                    orientation: Some(foxglove::messages::Quaternion {
+                        x: q.x,
+                        y: q.y,
+                        z: q.z,
+                        w: q.w,
+                    }),
                 }),
             };
             self.writer.write_foxglove(names::foxglove::TRUTH_POSE, t_ns, &msg)?;
@@ -626,7 +715,15 @@ impl Sink for McapSink<'_> {
         self.writer.write(
             names::CAMERA_INFO.mcap,
             f.t_ns,
-            &pb::CameraInfo { t_ns: f.t_ns, width: i.width, height: i.height, fx: i.fx, fy: i.fy, cx: i.cx, cy: i.cy },
+            &pb::CameraInfo {
+                t_ns: f.t_ns,
+                width: i.width,
+                height: i.height,
+                fx: i.fx,
+                fy: i.fy,
+                cx: i.cx,
+                cy: i.cy,
+            },
         )?;
         self.writer.write(
             names::FRAME.mcap,
@@ -664,9 +761,20 @@ impl Sink for McapSink<'_> {
         let products = f
             .products
             .iter()
-            .map(|(n, b, d)| pb::ProductBox { name: (*n).to_string(), x_min: b.x_min, y_min: b.y_min, x_max: b.x_max, y_max: b.y_max, distance_m: *d })
+            .map(|(n, b, d)| pb::ProductBox {
+                name: (*n).to_string(),
+                x_min: b.x_min,
+                y_min: b.y_min,
+                x_max: b.x_max,
+                y_max: b.y_max,
+                distance_m: *d,
+            })
             .collect();
-        self.writer.write(names::PRODUCTS_SEEN.mcap, f.t_ns, &pb::VisibleProducts { t_ns: f.t_ns, frame_seq: f.seq, products })?;
+        self.writer.write(
+            names::PRODUCTS_SEEN.mcap,
+            f.t_ns,
+            &pb::VisibleProducts { t_ns: f.t_ns, frame_seq: f.seq, products },
+        )?;
         Ok(())
     }
 }
@@ -681,13 +789,18 @@ mod erased {
 
     impl<T: serde::Serialize> Json for T {
         fn to_json(&self) -> Result<String, SimError> {
-            serde_json::to_string(self).map_err(|e| SimError::Args(format!("cannot serialise metadata: {e}")))
+            serde_json::to_string(self)
+                .map_err(|e| SimError::Args(format!("cannot serialise metadata: {e}")))
         }
     }
 }
 
 /// Convenience: simulates `cfg` into `writer` (MCAP), returning the summary.
-pub fn simulate(cfg: &SimConfig, writer: &mut Writer, progress: &mut dyn FnMut(f64)) -> Result<SimSummary, SimError> {
+pub fn simulate(
+    cfg: &SimConfig,
+    writer: &mut Writer,
+    progress: &mut dyn FnMut(f64),
+) -> Result<SimSummary, SimError> {
     let sim = Simulation::new(cfg.clone())?;
     let mut sink = McapSink::new(writer, cfg.foxglove_truth);
     sim.run(&mut sink, progress)

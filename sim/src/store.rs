@@ -103,10 +103,18 @@ impl Obstacle {
     /// The face's start point (counter-clockwise around the box), direction and length.
     pub fn face_line(&self, face: Face) -> (Point2<f64>, Vector2<f64>, f64) {
         let (a, b) = match face {
-            Face::South => (Point2::new(self.min.x, self.min.y), Point2::new(self.max.x, self.min.y)),
-            Face::East => (Point2::new(self.max.x, self.min.y), Point2::new(self.max.x, self.max.y)),
-            Face::North => (Point2::new(self.max.x, self.max.y), Point2::new(self.min.x, self.max.y)),
-            Face::West => (Point2::new(self.min.x, self.max.y), Point2::new(self.min.x, self.min.y)),
+            Face::South => {
+                (Point2::new(self.min.x, self.min.y), Point2::new(self.max.x, self.min.y))
+            }
+            Face::East => {
+                (Point2::new(self.max.x, self.min.y), Point2::new(self.max.x, self.max.y))
+            }
+            Face::North => {
+                (Point2::new(self.max.x, self.max.y), Point2::new(self.min.x, self.max.y))
+            }
+            Face::West => {
+                (Point2::new(self.min.x, self.max.y), Point2::new(self.min.x, self.min.y))
+            }
         };
         let d = b - a;
         let len = d.norm();
@@ -185,7 +193,8 @@ pub fn builtin(name: &str) -> Option<Store> {
             2.8,
         ),
         "parallel-aisles" => {
-            let mut obs = vec![o(Shelf, 0.0, 9.5, 12.0, 10.0, 2.0), o(Shelf, 11.5, 1.5, 12.0, 9.0, 2.0)];
+            let mut obs =
+                vec![o(Shelf, 0.0, 9.5, 12.0, 10.0, 2.0), o(Shelf, 11.5, 1.5, 12.0, 9.0, 2.0)];
             for xc in [2.0, 4.4, 6.8, 9.2] {
                 obs.push(o(Shelf, xc - 0.45, 2.5, xc + 0.45, 8.0, 1.6));
             }
@@ -266,19 +275,78 @@ pub fn fnv1a(bytes: &[u8]) -> u64 {
 }
 
 const BRANDS: &[&str] = &[
-    "Alpine", "Bluebird", "Copperleaf", "Daybreak", "Evergreen", "Fjord", "Golden Hour", "Harbor",
-    "Ironwood", "Juniper", "Kestrel", "Lakeside", "Meadow", "Northstar", "Orchard", "Pebble",
-    "Quarry", "Riverbend", "Saffron", "Timber", "Upland", "Velvet", "Willow", "Yarrow", "Zephyr",
-    "Brightside", "Cedar", "Driftwood", "Ember", "Foxglen",
+    "Alpine",
+    "Bluebird",
+    "Copperleaf",
+    "Daybreak",
+    "Evergreen",
+    "Fjord",
+    "Golden Hour",
+    "Harbor",
+    "Ironwood",
+    "Juniper",
+    "Kestrel",
+    "Lakeside",
+    "Meadow",
+    "Northstar",
+    "Orchard",
+    "Pebble",
+    "Quarry",
+    "Riverbend",
+    "Saffron",
+    "Timber",
+    "Upland",
+    "Velvet",
+    "Willow",
+    "Yarrow",
+    "Zephyr",
+    "Brightside",
+    "Cedar",
+    "Driftwood",
+    "Ember",
+    "Foxglen",
 ];
 
 const ITEMS: &[&str] = &[
-    "Oat Milk", "Corn Flakes", "Green Tea", "Espresso Beans", "Tomato Soup", "Rice Crackers",
-    "Dish Soap", "Paper Towels", "Olive Oil", "Peanut Butter", "Sparkling Water", "Apple Juice",
-    "Dark Chocolate", "Pasta Shells", "Basmati Rice", "Canned Beans", "Hand Cream", "Toothpaste",
-    "Shampoo", "Laundry Pods", "Granola", "Honey", "Strawberry Jam", "Ketchup", "Soy Sauce",
-    "Chili Flakes", "Sea Salt", "Black Pepper", "Rolled Oats", "Muesli", "Cat Food", "Dog Treats",
-    "Batteries", "Light Bulbs", "Notebook", "Gel Pens", "Sunscreen", "Lip Balm", "Coffee Filters",
+    "Oat Milk",
+    "Corn Flakes",
+    "Green Tea",
+    "Espresso Beans",
+    "Tomato Soup",
+    "Rice Crackers",
+    "Dish Soap",
+    "Paper Towels",
+    "Olive Oil",
+    "Peanut Butter",
+    "Sparkling Water",
+    "Apple Juice",
+    "Dark Chocolate",
+    "Pasta Shells",
+    "Basmati Rice",
+    "Canned Beans",
+    "Hand Cream",
+    "Toothpaste",
+    "Shampoo",
+    "Laundry Pods",
+    "Granola",
+    "Honey",
+    "Strawberry Jam",
+    "Ketchup",
+    "Soy Sauce",
+    "Chili Flakes",
+    "Sea Salt",
+    "Black Pepper",
+    "Rolled Oats",
+    "Muesli",
+    "Cat Food",
+    "Dog Treats",
+    "Batteries",
+    "Light Bulbs",
+    "Notebook",
+    "Gel Pens",
+    "Sunscreen",
+    "Lip Balm",
+    "Coffee Filters",
     "Trail Mix",
 ];
 
@@ -316,10 +384,7 @@ impl Store {
 
     /// Distance from `p` to the nearest wall, or a negative value when `p` is outside the walls.
     pub fn wall_clearance(&self, p: Point2<f64>) -> f64 {
-        let d = self
-            .walls()
-            .map(|(a, b)| segment_distance(p, a, b))
-            .fold(f64::INFINITY, f64::min);
+        let d = self.walls().map(|(a, b)| segment_distance(p, a, b)).fold(f64::INFINITY, f64::min);
         if point_in_polygon(p, &self.boundary) { d } else { -d }
     }
 
@@ -354,10 +419,9 @@ impl Store {
         let mut products = Vec::new();
         for (oi, o) in self.obstacles.iter().enumerate() {
             let levels: Vec<f64> = match o.kind {
-                ObstacleKind::Shelf => [0.3, 0.7, 1.1, 1.5]
-                    .into_iter()
-                    .filter(|z| *z + 0.2 < o.height_m)
-                    .collect(),
+                ObstacleKind::Shelf => {
+                    [0.3, 0.7, 1.1, 1.5].into_iter().filter(|z| *z + 0.2 < o.height_m).collect()
+                }
                 ObstacleKind::Counter | ObstacleKind::Island => vec![o.height_m * 0.55],
                 ObstacleKind::Pillar => continue,
             };
@@ -395,7 +459,11 @@ impl Store {
                             height_m: h,
                             obstacle: oi,
                             face,
-                            color: hsv_to_rgb(hue, rng.random_range(0.45..0.9), rng.random_range(0.55..0.95)),
+                            color: hsv_to_rgb(
+                                hue,
+                                rng.random_range(0.45..0.9),
+                                rng.random_range(0.55..0.95),
+                            ),
                         });
                         s += w + rng.random_range(0.3..1.0);
                     }
@@ -407,16 +475,24 @@ impl Store {
 
     /// Checks the plan; `path` and keys name the offending part.
     pub fn validate(&self, path: &str) -> Result<(), SimError> {
-        let bad = |key: String, why: String| Err(SimError::StoreInvalid { path: path.to_string(), key, why });
+        let bad = |key: String, why: String| {
+            Err(SimError::StoreInvalid { path: path.to_string(), key, why })
+        };
         if self.boundary.len() < 3 {
             return bad("boundary".into(), "needs at least 3 corners".into());
         }
         let area = polygon_area(&self.boundary);
         if area <= 0.0 {
-            return bad("boundary".into(), "corners must run counter-clockwise (positive area)".into());
+            return bad(
+                "boundary".into(),
+                "corners must run counter-clockwise (positive area)".into(),
+            );
         }
         if !(10.0..=2000.0).contains(&area) {
-            return bad("boundary".into(), format!("floor area {area:.1} m² is outside 10..2000 m²"));
+            return bad(
+                "boundary".into(),
+                format!("floor area {area:.1} m² is outside 10..2000 m²"),
+            );
         }
         let n = self.boundary.len();
         for i in 0..n {
@@ -427,7 +503,10 @@ impl Store {
                 let (a, b) = (self.boundary[i], self.boundary[(i + 1) % n]);
                 let (c, d) = (self.boundary[j], self.boundary[(j + 1) % n]);
                 if segments_intersect(a, b, c, d) {
-                    return bad("boundary".into(), format!("walls {i} and {j} cross (the outline must be a simple polygon)"));
+                    return bad(
+                        "boundary".into(),
+                        format!("walls {i} and {j} cross (the outline must be a simple polygon)"),
+                    );
                 }
             }
         }
@@ -440,7 +519,10 @@ impl Store {
                 return bad(key, "is thinner than 0.1 m".into());
             }
             if !(0.5..=self.ceiling_height_m).contains(&o.height_m) {
-                return bad(format!("{key}.height_m"), format!("must be within 0.5 m and the ceiling ({} m)", self.ceiling_height_m));
+                return bad(
+                    format!("{key}.height_m"),
+                    format!("must be within 0.5 m and the ceiling ({} m)", self.ceiling_height_m),
+                );
             }
             let c = Point2::from((o.min.coords + o.max.coords) * 0.5);
             if self.wall_clearance(c) < 0.0 {
@@ -449,11 +531,20 @@ impl Store {
         }
         let d = Point2::new(self.dock.x, self.dock.y);
         if !self.is_free(d, ROBOT_RADIUS_M + 0.01) {
-            return bad("dock".into(), format!("the robot (radius {ROBOT_RADIUS_M} m) does not fit at ({:.2}, {:.2})", d.x, d.y));
+            return bad(
+                "dock".into(),
+                format!(
+                    "the robot (radius {ROBOT_RADIUS_M} m) does not fit at ({:.2}, {:.2})",
+                    d.x, d.y
+                ),
+            );
         }
         let ahead = d + Vector2::new(self.dock.yaw.cos(), self.dock.yaw.sin()) * 0.6;
         if !self.is_free(ahead, ROBOT_RADIUS_M + 0.02) {
-            return bad("dock.yaw_deg".into(), "the robot must face 0.6 m of free floor when docked".into());
+            return bad(
+                "dock.yaw_deg".into(),
+                "the robot must face 0.6 m of free floor when docked".into(),
+            );
         }
         Ok(())
     }
@@ -467,9 +558,15 @@ impl Store {
 
     /// Parses a store from TOML text; `origin` names the source in errors.
     pub fn from_toml_str(text: &str, origin: &str) -> Result<Store, SimError> {
-        let f: StoreFile = toml::from_str(text)
-            .map_err(|e| SimError::StoreParse { path: origin.to_string(), message: e.to_string() })?;
-        let bad = |key: String, why: String| SimError::StoreInvalid { path: origin.to_string(), key, why };
+        let f: StoreFile = toml::from_str(text).map_err(|e| SimError::StoreParse {
+            path: origin.to_string(),
+            message: e.to_string(),
+        })?;
+        let bad = |key: String, why: String| SimError::StoreInvalid {
+            path: origin.to_string(),
+            key,
+            why,
+        };
         let mut store = Store {
             name: f.name.clone(),
             boundary: f.boundary.iter().map(|p| Point2::new(p[0], p[1])).collect(),
@@ -485,7 +582,10 @@ impl Store {
                 ob.color = c;
             }
             if o.min[0] >= o.max[0] || o.min[1] >= o.max[1] {
-                return Err(bad(format!("obstacle[{i}]"), "`min` must be below `max` in x and y".into()));
+                return Err(bad(
+                    format!("obstacle[{i}]"),
+                    "`min` must be below `max` in x and y".into(),
+                ));
             }
             store.obstacles.push(ob);
         }
@@ -496,16 +596,24 @@ impl Store {
         }
         for (i, p) in f.product.iter().enumerate() {
             let key = format!("product[{i}]");
-            let o = store
-                .obstacles
-                .get(p.obstacle)
-                .ok_or_else(|| bad(format!("{key}.obstacle"), format!("no obstacle {} (there are {})", p.obstacle, f.obstacle.len())))?;
+            let o = store.obstacles.get(p.obstacle).ok_or_else(|| {
+                bad(
+                    format!("{key}.obstacle"),
+                    format!("no obstacle {} (there are {})", p.obstacle, f.obstacle.len()),
+                )
+            })?;
             let (a, dir, len) = o.face_line(p.face);
             if !(0.0..=len).contains(&p.along_m) {
-                return Err(bad(format!("{key}.along_m"), format!("must be within the face's 0..{len:.2} m")));
+                return Err(bad(
+                    format!("{key}.along_m"),
+                    format!("must be within the face's 0..{len:.2} m"),
+                ));
             }
             if !(0.0..=o.height_m).contains(&p.z_m) {
-                return Err(bad(format!("{key}.z_m"), format!("must be within the obstacle's 0..{:.2} m", o.height_m)));
+                return Err(bad(
+                    format!("{key}.z_m"),
+                    format!("must be within the obstacle's 0..{:.2} m", o.height_m),
+                ));
             }
             if store.products.iter().any(|q| q.name == p.name) {
                 return Err(bad(format!("{key}.name"), format!("{:?} is used twice", p.name)));
@@ -551,7 +659,9 @@ impl Store {
     /// gondolas along x or y, a counter, sometimes display islands. Always valid.
     pub fn procedural(seed: u64) -> Store {
         for attempt in 0u64.. {
-            let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x5eed_5eed_0000_0000 ^ attempt.wrapping_mul(0x9e37_79b9));
+            let mut rng = ChaCha8Rng::seed_from_u64(
+                seed ^ 0x5eed_5eed_0000_0000 ^ attempt.wrapping_mul(0x9e37_79b9),
+            );
             if let Some(s) = Self::try_procedural(&mut rng, seed)
                 && s.validate("random").is_ok()
             {
@@ -568,12 +678,24 @@ impl Store {
         if w * d < 40.0 {
             return None;
         }
-        let boundary = vec![Point2::new(0.0, 0.0), Point2::new(w, 0.0), Point2::new(w, d), Point2::new(0.0, d)];
+        let boundary = vec![
+            Point2::new(0.0, 0.0),
+            Point2::new(w, 0.0),
+            Point2::new(w, d),
+            Point2::new(0.0, d),
+        ];
         let mut obs = Vec::new();
         let depth = rng.random_range(0.4..0.6);
         let hs = rng.random_range(1.6..2.1);
         // North wall shelf always; west and east sometimes.
-        obs.push(Obstacle::new(Shelf, rng.random_range(0.0..1.0), d - depth, w - rng.random_range(0.0..1.5), d, hs));
+        obs.push(Obstacle::new(
+            Shelf,
+            rng.random_range(0.0..1.0),
+            d - depth,
+            w - rng.random_range(0.0..1.5),
+            d,
+            hs,
+        ));
         if rng.random_bool(0.7) {
             obs.push(Obstacle::new(Shelf, 0.0, rng.random_range(1.2..2.0), depth, d - 1.2, hs));
         }
@@ -620,7 +742,12 @@ impl Store {
                 let gap_y = (o.min.y - q.max.y).max(q.min.y - o.max.y);
                 gap_x.max(gap_y) > 0.6
             });
-            if ok && o.max.x <= w && o.max.y <= d && o.max.x - o.min.x > 0.3 && o.max.y - o.min.y > 0.3 {
+            if ok
+                && o.max.x <= w
+                && o.max.y <= d
+                && o.max.x - o.min.x > 0.3
+                && o.max.y - o.min.y > 0.3
+            {
                 store.obstacles.push(o);
             }
         }

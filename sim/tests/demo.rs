@@ -11,7 +11,10 @@ use piggyback_sim::cli::{SimulateArgs, run};
 fn demo_recording_is_reproducible() {
     let demo = Path::new(env!("CARGO_MANIFEST_DIR")).join("../data/demo.mcap");
     let Ok(expected) = std::fs::read(&demo) else {
-        panic!("{} is missing; regenerate it with the command in this test's header", demo.display());
+        panic!(
+            "{} is missing; regenerate it with the command in this test's header",
+            demo.display()
+        );
     };
     let dir = tempfile::tempdir().unwrap();
     let mut a = SimulateArgs::defaults();
@@ -24,5 +27,10 @@ fn demo_recording_is_reproducible() {
     a.output = Some(dir.path().join("demo.mcap"));
     run(&a).unwrap();
     let got = std::fs::read(dir.path().join("demo.mcap")).unwrap();
-    assert!(got == expected, "data/demo.mcap differs from a fresh run ({} vs {} bytes): regenerate it", expected.len(), got.len());
+    assert!(
+        got == expected,
+        "data/demo.mcap differs from a fresh run ({} vs {} bytes): regenerate it",
+        expected.len(),
+        got.len()
+    );
 }

@@ -4,12 +4,15 @@
 
 use nalgebra::{Rotation3, Vector3};
 use piggyback_sim::allan::{log_cluster_sizes, overlapping_adev};
-use piggyback_sim::imu::{FLICKER_FLOOR, ImuModel, ImuParams, OUTPUT_RATE_HZ, TriadErrors, model_adev};
+use piggyback_sim::imu::{
+    FLICKER_FLOOR, ImuModel, ImuParams, OUTPUT_RATE_HZ, TriadErrors, model_adev,
+};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
 fn static_record(params: &ImuParams, seconds: f64, seed: u64) -> (Vec<[f64; 3]>, Vec<[f64; 3]>) {
-    let mut m = ImuModel::new(params.clone(), Rotation3::identity(), 0, ChaCha8Rng::seed_from_u64(seed));
+    let mut m =
+        ImuModel::new(params.clone(), Rotation3::identity(), 0, ChaCha8Rng::seed_from_u64(seed));
     let f = Vector3::new(0.0, 0.0, 9.80665);
     let n = (seconds * 400.0) as u64;
     let (mut a, mut g) = (Vec::new(), Vec::new());
@@ -39,7 +42,8 @@ fn fit(curve: &[(f64, f64)]) -> (f64, f64, f64) {
 
 fn check_triad(name: &str, e: &TriadErrors, data: &[[f64; 3]]) {
     let dt = 1.0 / OUTPUT_RATE_HZ;
-    let ms: Vec<usize> = log_cluster_sizes(data.len() / 40, 8).into_iter().filter(|&m| m >= 5).collect();
+    let ms: Vec<usize> =
+        log_cluster_sizes(data.len() / 40, 8).into_iter().filter(|&m| m >= 5).collect();
     for axis in 0..3 {
         // Drop dropped-sample gaps' effect: the series is treated as uniformly sampled, which
         // the rare drops (< 0.2 %) barely change.
@@ -47,11 +51,22 @@ fn check_triad(name: &str, e: &TriadErrors, data: &[[f64; 3]]) {
         let curve = overlapping_adev(&y, dt, &ms);
         for &(tau, a) in &curve {
             let model = model_adev(e, tau);
-            assert!((a / model - 1.0).abs() < 0.2, "{name} axis {axis}: tau {tau:.2} s adev {a:.3e} vs model {model:.3e}");
+            assert!(
+                (a / model - 1.0).abs() < 0.2,
+                "{name} axis {axis}: tau {tau:.2} s adev {a:.3e} vs model {model:.3e}"
+            );
         }
         let (n, b, _k) = fit(&curve);
-        assert!((n / e.noise_density - 1.0).abs() < 0.2, "{name} axis {axis}: N {n:.3e} vs drawn {:.3e}", e.noise_density);
-        assert!((b / e.bias_instability - 1.0).abs() < 0.2, "{name} axis {axis}: B {b:.3e} vs drawn {:.3e}", e.bias_instability);
+        assert!(
+            (n / e.noise_density - 1.0).abs() < 0.2,
+            "{name} axis {axis}: N {n:.3e} vs drawn {:.3e}",
+            e.noise_density
+        );
+        assert!(
+            (b / e.bias_instability - 1.0).abs() < 0.2,
+            "{name} axis {axis}: B {b:.3e} vs drawn {:.3e}",
+            e.bias_instability
+        );
         eprintln!(
             "{name} axis {axis}: N {:.3e} (drawn {:.3e}), B {:.3e} (drawn {:.3e})",
             n, e.noise_density, b, e.bias_instability

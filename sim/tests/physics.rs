@@ -2,7 +2,7 @@
 //! noise-free IMU against the ground truth.
 
 use nalgebra::{UnitQuaternion, Vector3};
-use piggyback_sim::imu::{ImuOutput, ImuParams, INTERNAL_RATE_HZ};
+use piggyback_sim::imu::{INTERNAL_RATE_HZ, ImuOutput, ImuParams};
 use piggyback_sim::kinematics::{BodyState, ImuReading, PhoneState};
 use piggyback_sim::sim::{CameraConfig, RobotTruth};
 use piggyback_sim::{SimConfig, SimError, Simulation, Sink, store};
@@ -66,8 +66,14 @@ fn at_rest_reads_gravity_and_bias() {
         let t = m / 50.0;
         let tol_a = 4.0 * p.acc.noise_density / t.sqrt() + 3.0 * p.acc.bias_instability + 1e-4;
         let tol_g = 4.0 * p.gyro.noise_density / t.sqrt() + 3.0 * p.gyro.bias_instability + 1e-6;
-        assert!((mean_a - expect_a).amax() < tol_a, "seed {seed}: acc {mean_a} vs {expect_a} (tol {tol_a})");
-        assert!((mean_g - expect_g).amax() < tol_g, "seed {seed}: gyr {mean_g} vs {expect_g} (tol {tol_g})");
+        assert!(
+            (mean_a - expect_a).amax() < tol_a,
+            "seed {seed}: acc {mean_a} vs {expect_a} (tol {tol_a})"
+        );
+        assert!(
+            (mean_g - expect_g).amax() < tol_g,
+            "seed {seed}: gyr {mean_g} vs {expect_g} (tol {tol_g})"
+        );
         // And it really is gravity: |acc| ≈ g within scale errors.
         assert!((mean_a.norm() - 9.80665).abs() < 0.35, "{}", mean_a.norm());
     }
@@ -154,7 +160,11 @@ fn integrating_ideal_imu_reproduces_truth() {
             q *= UnitQuaternion::from_scaled_axis(dtheta);
             let a = q * ideal.specific_force - g;
             // Third-order (Adams–Moulton) velocity and position updates.
-            let dv = if k >= 2 { (a * 5.0 + a_prev * 8.0 - a_prev2) * (dt / 12.0) } else { (a + a_prev) * 0.5 * dt };
+            let dv = if k >= 2 {
+                (a * 5.0 + a_prev * 8.0 - a_prev2) * (dt / 12.0)
+            } else {
+                (a + a_prev) * 0.5 * dt
+            };
             let v_new = vel + dv;
             pos += (vel + v_new) * 0.5 * dt - (a - a_prev) * (dt * dt / 12.0);
             vel = v_new;
@@ -168,13 +178,19 @@ fn integrating_ideal_imu_reproduces_truth() {
             pos_t += (vel_t + vt) * 0.5 * dt - (at - ap) * (dt * dt / 12.0);
             vel_t = vt;
             worst_t = worst_t.max((pos_t - truth.position).norm());
-            worst_att = worst_att.max(q.angle_to(&UnitQuaternion::from_rotation_matrix(&truth.rotation)));
+            worst_att =
+                worst_att.max(q.angle_to(&UnitQuaternion::from_rotation_matrix(&truth.rotation)));
             travelled += (truth.position - v[k - 1].1.position).norm();
             worst = worst.max((pos - truth.position).norm());
         }
-        eprintln!("seed {seed}: worst {worst:.4} m, with true attitude {worst_t:.5} m, attitude {worst_att:.2e} rad");
+        eprintln!(
+            "seed {seed}: worst {worst:.4} m, with true attitude {worst_t:.5} m, attitude {worst_att:.2e} rad"
+        );
         assert!(travelled > 5.0, "seed {seed}: only {travelled} m driven");
-        assert!(worst < 5e-3, "seed {seed} (rigid {rigid}): dead-reckoning error {worst} m over {travelled:.1} m");
+        assert!(
+            worst < 5e-3,
+            "seed {seed} (rigid {rigid}): dead-reckoning error {worst} m over {travelled:.1} m"
+        );
         let ang = q.angle_to(&UnitQuaternion::from_rotation_matrix(&v.last().unwrap().1.rotation));
         assert!(ang < 1e-5, "seed {seed}: attitude error {ang}");
         eprintln!("seed {seed} rigid {rigid}: {travelled:.1} m, worst {:.3} mm", worst * 1e3);

@@ -14,18 +14,26 @@ use piggyback_sim::{SimConfig, store};
 fn short(seed: u64) -> SimConfig {
     let mut c = SimConfig::new(store::builtin("small-shop").unwrap(), seed);
     c.minutes = Some(1.0);
-    c.camera = CameraConfig { fps: 10, long_side_px: 160, jpeg_quality: 70, depth_every: 2, depth_downsample: 4 };
+    c.camera = CameraConfig {
+        fps: 10,
+        long_side_px: 160,
+        jpeg_quality: 70,
+        depth_every: 2,
+        depth_downsample: 4,
+    };
     c
 }
 
 #[test]
 fn same_seed_same_bytes_other_seed_other_bytes() {
     let dir = tempfile::tempdir().unwrap();
-    let (a, b, c) = (dir.path().join("a.mcap"), dir.path().join("b.mcap"), dir.path().join("c.mcap"));
+    let (a, b, c) =
+        (dir.path().join("a.mcap"), dir.path().join("b.mcap"), dir.path().join("c.mcap"));
     run_one(&short(3), &a, &mut |_| {}).unwrap();
     run_one(&short(3), &b, &mut |_| {}).unwrap();
     run_one(&short(4), &c, &mut |_| {}).unwrap();
-    let (ba, bb, bc) = (std::fs::read(&a).unwrap(), std::fs::read(&b).unwrap(), std::fs::read(&c).unwrap());
+    let (ba, bb, bc) =
+        (std::fs::read(&a).unwrap(), std::fs::read(&b).unwrap(), std::fs::read(&c).unwrap());
     assert!(ba == bb, "same seed must give identical files");
     assert!(ba != bc);
 }
@@ -43,7 +51,8 @@ fn streams_rates_and_camera_consistency() {
     let params: serde_json::Value = serde_json::from_str(&sim["params"]).unwrap();
     assert_eq!(params["seed"], 8);
     assert!(params["imu"]["acc"]["noise_density"].as_f64().unwrap() > 0.0);
-    let mut by_topic: BTreeMap<String, Vec<piggyback_proto::recording::RecordedMessage>> = BTreeMap::new();
+    let mut by_topic: BTreeMap<String, Vec<piggyback_proto::recording::RecordedMessage>> =
+        BTreeMap::new();
     for m in r.messages().unwrap() {
         let m = m.unwrap();
         by_topic.entry(m.topic.to_string()).or_default().push(m);
@@ -64,7 +73,8 @@ fn streams_rates_and_camera_consistency() {
     assert_eq!(n(names::TRUTH_PRODUCTS.mcap), 1);
 
     // IMU: strictly increasing timestamps, seq gaps only for drops.
-    let imu: Vec<pb::ImuSample> = by_topic[names::IMU.mcap].iter().map(|m| m.decode(r.path()).unwrap()).collect();
+    let imu: Vec<pb::ImuSample> =
+        by_topic[names::IMU.mcap].iter().map(|m| m.decode(r.path()).unwrap()).collect();
     for w in imu.windows(2) {
         assert!(w[1].t_ns > w[0].t_ns);
         assert!(w[1].seq > w[0].seq && w[1].seq - w[0].seq <= 3);
@@ -72,15 +82,22 @@ fn streams_rates_and_camera_consistency() {
         assert!((dt - 0.02).abs() < 0.003, "{dt}");
     }
     // Truth starts at the world origin (the dock) and ends near it.
-    let poses: Vec<pb::Pose2D> = by_topic[names::TRUTH_ROBOT_POSE.mcap].iter().map(|m| m.decode(r.path()).unwrap()).collect();
+    let poses: Vec<pb::Pose2D> = by_topic[names::TRUTH_ROBOT_POSE.mcap]
+        .iter()
+        .map(|m| m.decode(r.path()).unwrap())
+        .collect();
     assert!(poses[0].x.abs() < 1e-6 && poses[0].y.abs() < 1e-6 && poses[0].yaw.abs() < 1e-6);
     let last = poses.last().unwrap();
     assert!(last.x.hypot(last.y) < 0.05, "ends {:.3}, {:.3} from the dock", last.x, last.y);
-    assert!(poses.iter().map(|p| p.x.hypot(p.y)).fold(0.0, f64::max) > 1.0, "the robot should leave the dock");
+    assert!(
+        poses.iter().map(|p| p.x.hypot(p.y)).fold(0.0, f64::max) > 1.0,
+        "the robot should leave the dock"
+    );
 
     // Camera: project each listed product's centre with the true phone pose; it should fall in
     // (or next to) its box, and the depth map should agree with the product's optical depth.
-    let products: pb::ProductList = by_topic[names::TRUTH_PRODUCTS.mcap][0].decode(r.path()).unwrap();
+    let products: pb::ProductList =
+        by_topic[names::TRUTH_PRODUCTS.mcap][0].decode(r.path()).unwrap();
     let pos_of: BTreeMap<&str, Vector3<f64>> = products
         .products
         .iter()
@@ -97,9 +114,13 @@ fn streams_rates_and_camera_consistency() {
             (p.name.as_str(), Vector3::new(v.x, v.y, v.z))
         })
         .collect();
-    let phone: Vec<pb::Pose3D> = by_topic[names::TRUTH_PHONE_POSE.mcap].iter().map(|m| m.decode(r.path()).unwrap()).collect();
+    let phone: Vec<pb::Pose3D> = by_topic[names::TRUTH_PHONE_POSE.mcap]
+        .iter()
+        .map(|m| m.decode(r.path()).unwrap())
+        .collect();
     let info: pb::CameraInfo = by_topic[names::CAMERA_INFO.mcap][0].decode(r.path()).unwrap();
-    let seen: Vec<pb::VisibleProducts> = by_topic[names::PRODUCTS_SEEN.mcap].iter().map(|m| m.decode(r.path()).unwrap()).collect();
+    let seen: Vec<pb::VisibleProducts> =
+        by_topic[names::PRODUCTS_SEEN.mcap].iter().map(|m| m.decode(r.path()).unwrap()).collect();
     let depth: BTreeMap<u64, pb::DepthImage> = by_topic[names::DEPTH.mcap]
         .iter()
         .map(|m| {
@@ -122,7 +143,9 @@ fn streams_rates_and_camera_consistency() {
         let k = ((vp.frame_seq + 1) * 5) as usize - 1;
         let Some(ph) = phone.get(k) else { continue };
         let q = ph.orientation.as_ref().unwrap();
-        let rot = UnitQuaternion::from_quaternion(Quaternion::new(q.w, q.x, q.y, q.z)).to_rotation_matrix() * cam_in_phone;
+        let rot = UnitQuaternion::from_quaternion(Quaternion::new(q.w, q.x, q.y, q.z))
+            .to_rotation_matrix()
+            * cam_in_phone;
         let pp = ph.position.as_ref().unwrap();
         let cpos = Vector3::new(pp.x, pp.y, pp.z);
         for b in &vp.products {
@@ -132,7 +155,11 @@ fn streams_rates_and_camera_consistency() {
             let u = info.fx * c.x / c.z + info.cx;
             let v = info.fy * c.y / c.z + info.cy;
             let m = 3.0;
-            if u >= f64::from(b.x_min) - m && u <= f64::from(b.x_max) + m && v >= f64::from(b.y_min) - m && v <= f64::from(b.y_max) + m {
+            if u >= f64::from(b.x_min) - m
+                && u <= f64::from(b.x_max) + m
+                && v >= f64::from(b.y_min) - m
+                && v <= f64::from(b.y_max) + m
+            {
                 inside += 1;
             }
             assert!((b.distance_m - c.norm()).abs() < 1e-6);
@@ -158,7 +185,10 @@ fn streams_rates_and_camera_consistency() {
         }
     }
     assert!(boxes > 20, "only {boxes} product boxes in a minute");
-    assert!(inside as f64 >= 0.9 * boxes as f64, "{inside} of {boxes} product centres project into their boxes");
+    assert!(
+        inside as f64 >= 0.9 * boxes as f64,
+        "{inside} of {boxes} product centres project into their boxes"
+    );
     assert!(depth_ok as f64 >= 0.85 * depth_n as f64, "{depth_ok} of {depth_n} depths agree");
 }
 
