@@ -290,12 +290,12 @@ impl Renderer {
         for v in 0..h {
             let row = base + dv * v as f64;
             let vig_v = 1.0 - 0.22 * (v as f64 - ch).powi(2) / rmax2;
-            for u in 0..w {
+            for (u, vu) in vig_u.iter().enumerate() {
                 let d = row + du * u as f64;
                 let (t, hit) = self.cast(&pos, &d, kmin, scale);
                 let p = pos + d * t;
                 let (c, prod) = self.shade(hit, &p, &d, t, intr.fx, inv_tile);
-                let vig = vig_v - vig_u[u];
+                let vig = vig_v - vu;
                 let o = (v * w + u) * 3;
                 rgb[o] = (c[0] * vig).clamp(0.0, 255.0) as u8;
                 rgb[o + 1] = (c[1] * vig).clamp(0.0, 255.0) as u8;

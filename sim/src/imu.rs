@@ -488,7 +488,7 @@ impl ImuModel {
         let fa = self.acc.internal(f, &mut self.rng, &mut self.primed_a);
         let fg = self.gyr.internal(w, &mut self.rng, &mut self.primed_g);
         self.k += 1;
-        if self.k % DECIMATION != 0 {
+        if !self.k.is_multiple_of(DECIMATION) {
             return None;
         }
         let ba = self.acc.bias(&mut self.rng);

@@ -569,10 +569,8 @@ impl Robot {
                 }
             }
         }
-        if done {
-            if let Some(a) = self.actions.pop_front() {
-                tracing::trace!(t, ?a, x = self.x, y = self.y, "action done");
-            }
+        if done && let Some(a) = self.actions.pop_front() {
+            tracing::trace!(t, ?a, x = self.x, y = self.y, "action done");
         }
         // Jerk-limited accelerations (constant jerk over the step).
         let a_next = self.a + (a_des - self.a).clamp(-jerk * dt, jerk * dt);

@@ -366,7 +366,7 @@ impl Simulation {
         let cam = self.cfg.camera;
         let mut renderer = (cam.fps > 0)
             .then(|| Renderer::new(store, floor_rgb, p.floor.tile_m, p.floor.tile_offset_m));
-        let frame_every = if cam.fps > 0 { u64::from(400 / cam.fps) } else { u64::MAX };
+        let frame_every = 400u32.checked_div(cam.fps).map_or(u64::MAX, u64::from);
         let limit_s = self.cfg.minutes.map(|m| m * 60.0);
 
         robot.rest_until(p.rest_start_s);
@@ -400,10 +400,8 @@ impl Simulation {
                 store: store.name.clone(),
                 why: format!("no way back to the dock from ({:.2}, {:.2})", from.x, from.y),
             })?;
-            if let Some(l) = legs.last_mut() {
-                if let Some(pt) = l.points.last_mut() {
-                    *pt = dock_target;
-                }
+            if let Some(pt) = legs.last_mut().and_then(|l| l.points.last_mut()) {
+                *pt = dock_target;
             }
             Ok(legs)
         };
@@ -458,7 +456,7 @@ impl Simulation {
                     break;
                 }
             }
-            if k % 400 == 0 && phase == Phase::Cleaning && !returning && !robot.idle() {
+            if k.is_multiple_of(400) && phase == Phase::Cleaning && !returning && !robot.idle() {
                 let pos = robot.position();
                 {
                     if let Some(l) = limit_s {
@@ -497,12 +495,12 @@ impl Simulation {
                 summary.imu_samples += 1;
                 sink.imu(&s)?;
             }
-            if k % DECIMATION == 0 {
+            if k.is_multiple_of(DECIMATION) {
                 let t_ns = p.t0_ns + (t1 * 1e9).round() as u64;
                 let truth = RobotTruth { x: wx, y: wy, yaw: wrap(robot.yaw - yaw0), body };
                 sink.truth(t_ns, &truth, &phone)?;
             }
-            if k % 80 == 0 {
+            if k.is_multiple_of(80) {
                 let here = robot.position();
                 summary.path_length_m += (here - last).norm();
                 last = here;
@@ -518,13 +516,14 @@ impl Simulation {
                 }
             }
             if let Some(r) = renderer.as_mut()
-                && k % frame_every == 0
+                && k.is_multiple_of(frame_every)
             {
                 // Camera at the phone's position; `map ← optical` for the renderer.
                 let pos_map = Vector3::new(b.position.x, b.position.y, b.position.z)
                     + b.rotation * self.mount.lever_arm;
                 let rot_map = b.rotation * self.mount.rotation * self.mount.camera;
-                let want_depth = cam.depth_every > 0 && frame_seq % u64::from(cam.depth_every) == 0;
+                let want_depth =
+                    cam.depth_every > 0 && frame_seq.is_multiple_of(u64::from(cam.depth_every));
                 let out = r.render(
                     pos_map,
                     &rot_map,
