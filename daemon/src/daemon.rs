@@ -33,6 +33,51 @@ pub enum Outcome {
     Signalled,
 }
 
+/// A background part of the daemon (recorder, bridge) with its stop flag. Dropped without
+/// [`Background::finish`] — an error path of start-up or of the main loop — it still stops and
+/// joins its thread, so the recording gets its index whatever went wrong.
+struct Background<T> {
+    what: &'static str,
+    stop: Arc<AtomicBool>,
+    handle: Option<std::thread::JoinHandle<anyhow::Result<T>>>,
+}
+
+impl<T> Background<T> {
+    fn spawn(
+        what: &'static str,
+        f: impl FnOnce(Arc<AtomicBool>) -> anyhow::Result<T> + Send + 'static,
+    ) -> anyhow::Result<Self>
+    where
+        T: Send + 'static,
+    {
+        let stop = Arc::new(AtomicBool::new(false));
+        let s = stop.clone();
+        let handle = std::thread::Builder::new().name(what.into()).spawn(move || f(s))?;
+        Ok(Self { what, stop, handle: Some(handle) })
+    }
+
+    /// The thread ended on its own (only on an error: it runs until stopped).
+    fn died(&self) -> bool {
+        self.handle.as_ref().is_some_and(|h| h.is_finished())
+    }
+
+    fn finish(mut self) -> anyhow::Result<Option<T>> {
+        self.stop.store(true, Ordering::Relaxed);
+        join(self.handle.take(), self.what)
+    }
+}
+
+impl<T> Drop for Background<T> {
+    fn drop(&mut self) {
+        if self.handle.is_some() {
+            self.stop.store(true, Ordering::Relaxed);
+            if let Err(e) = join(self.handle.take(), self.what) {
+                tracing::error!("{e:#}");
+            }
+        }
+    }
+}
+
 fn join<T>(
     h: Option<std::thread::JoinHandle<anyhow::Result<T>>>,
     what: &str,
@@ -89,24 +134,22 @@ pub fn run(cfg: &Config, effective_config: &Path) -> anyhow::Result<Outcome> {
         SourceKind::None => None,
     };
 
-    let rec_stop = Arc::new(AtomicBool::new(false));
     let recorder = if cfg.recorder.enabled {
         let path = recording_path(cfg, &run_id);
         let rec = Recorder::new(&cfg.recorder, &path, &cfg.bus)
             .with_context(|| format!("starting the recorder on {}", path.display()))?;
         board.set_recording(&path.display().to_string());
         tracing::info!(path = %path.display(), "recording");
-        let (b, s) = (board.clone(), rec_stop.clone());
-        Some(std::thread::Builder::new().name("recorder".into()).spawn(move || rec.run(b, s))?)
+        let b = board.clone();
+        Some(Background::spawn("recorder", move |stop| rec.run(b, stop))?)
     } else {
         None
     };
 
-    let bridge_stop = Arc::new(AtomicBool::new(false));
     let bridge = if cfg.fleet.enabled {
         let br = Bridge::new(&cfg.fleet, &cfg.daemon.store, &cfg.daemon.robot, &cfg.bus)?;
-        let (b, s) = (board.clone(), bridge_stop.clone());
-        Some(std::thread::Builder::new().name("bridge".into()).spawn(move || br.run(b, s))?)
+        let b = board.clone();
+        Some(Background::spawn("fleet bridge", move |stop| br.run(b, stop))?)
     } else {
         None
     };
@@ -152,8 +195,18 @@ pub fn run(cfg: &Config, effective_config: &Path) -> anyhow::Result<Outcome> {
     let mut source_error = None;
     let mut spent_publishers = None;
     let mut ended_at: Option<Instant> = None;
+    let mut part_error = None;
     while !signalled.load(Ordering::Relaxed) {
         sup.poll();
+        // The recorder and the bridge run until stopped: one that ended has failed (disk full,
+        // zenoh gone). Stop the run rather than go on unrecorded.
+        if recorder.as_ref().is_some_and(Background::died)
+            || bridge.as_ref().is_some_and(Background::died)
+        {
+            tracing::error!("the recorder or the fleet bridge stopped; shutting down");
+            part_error = Some(());
+            break;
+        }
         if source.as_ref().is_some_and(|h| h.is_finished()) {
             match join(source.take(), "playback") {
                 Ok(Some((rep, pubs))) => {
@@ -206,12 +259,15 @@ pub fn run(cfg: &Config, effective_config: &Path) -> anyhow::Result<Outcome> {
     }
     sup.stop_all();
     drop(spent_publishers);
-    rec_stop.store(true, Ordering::Relaxed);
-    if let Some(n) = join(recorder, "recorder")? {
+    let recorded = recorder.map(Background::finish).transpose();
+    let bridged = bridge.map(Background::finish).transpose();
+    if let Some(Some(n)) = recorded? {
         tracing::info!(messages = n, "recording closed");
     }
-    bridge_stop.store(true, Ordering::Relaxed);
-    join(bridge, "fleet bridge")?;
+    bridged?;
+    if part_error.is_some() {
+        anyhow::bail!("a part of the daemon failed (see the log above)");
+    }
     drop(daemon_bus);
     if let Some(e) = source_error {
         return Err(e);
