@@ -3,7 +3,7 @@
 //!
 //!     cargo bench -p piggyback-plugin --bench bus_latency
 //!
-//! The bench re-executes itself as the subscriber process. The publisher stamps each message
+//! The bench re-executes itself as the subscriber process, for both paths. The publisher stamps each message
 //! with CLOCK_MONOTONIC (one clock for every process of the machine) just before sending; the
 //! subscriber, sleeping on the bus waiter (no spinning), takes the difference on receipt.
 //! Messages are paced (1 ms for IMU, 5 ms for 1 MB frames) so the figure is latency, not
@@ -163,39 +163,66 @@ fn iceoryx_frame() -> Vec<f64> {
     collect(c, r)
 }
 
+/// Child of the Unix-socket baseline: reads `n` messages of `size` bytes, prints latencies.
+fn unix_reader(path: &str, size: usize, n: usize) {
+    let mut s = UnixStream::connect(path).expect("connect");
+    let mut buf = vec![0u8; size];
+    let out = std::io::stdout();
+    let mut out = out.lock();
+    writeln!(out, "ready").unwrap();
+    out.flush().unwrap();
+    for _ in 0..n {
+        s.read_exact(&mut buf).unwrap();
+        let now = mono_ns();
+        let t = u64::from_le_bytes(buf[..8].try_into().unwrap());
+        writeln!(out, "{}", now - t).unwrap();
+    }
+    out.flush().unwrap();
+}
+
+/// The baseline: the same messages copied through a Unix stream socket to another process.
 fn unix_socket(msg_bytes: usize, n: usize, pace: Duration) -> Vec<f64> {
     let dir = std::env::temp_dir().join(format!("pbbench-{}", std::process::id()));
     let _ = std::fs::create_dir_all(&dir);
     let path = dir.join(format!("s{msg_bytes}"));
     let _ = std::fs::remove_file(&path);
     let listener = UnixListener::bind(&path).unwrap();
-    let rx = std::thread::spawn(move || {
-        let (mut s, _) = listener.accept().unwrap();
-        let mut buf = vec![0u8; msg_bytes];
-        let mut out = Vec::with_capacity(n);
-        for _ in 0..n {
-            s.read_exact(&mut buf).unwrap();
-            let now = mono_ns();
-            let t = u64::from_le_bytes(buf[..8].try_into().unwrap());
-            out.push((now - t) as f64 / 1e3);
-        }
-        out
-    });
-    let mut s = UnixStream::connect(&path).unwrap();
+    let mut c = Command::new(std::env::current_exe().unwrap())
+        .env("PB_BENCH_ROLE", "unix")
+        .env("PB_BENCH_SOCK", &path)
+        .env("PB_BENCH_SIZE", msg_bytes.to_string())
+        .env("PB_BENCH_N", n.to_string())
+        .stdout(Stdio::piped())
+        .spawn()
+        .expect("spawn reader");
+    let (mut s, _) = listener.accept().unwrap();
+    let mut r = BufReader::new(c.stdout.take().unwrap());
+    let mut line = String::new();
+    r.read_line(&mut line).unwrap();
+    assert_eq!(line.trim(), "ready");
     let mut buf: Vec<u8> = (0..msg_bytes).map(|i| (i % 251) as u8).collect();
     for _ in 0..n {
         buf[..8].copy_from_slice(&mono_ns().to_le_bytes());
         s.write_all(&buf).unwrap();
         std::thread::sleep(pace);
     }
-    let v = rx.join().unwrap();
+    let v = collect(c, r);
     let _ = std::fs::remove_dir_all(&dir);
     v
 }
 
 fn main() {
     if let Ok(role) = std::env::var("PB_BENCH_ROLE") {
-        subscriber(&role);
+        if role == "unix" {
+            let var = |k: &str| std::env::var(k).expect(k);
+            unix_reader(
+                &var("PB_BENCH_SOCK"),
+                var("PB_BENCH_SIZE").parse().unwrap(),
+                var("PB_BENCH_N").parse().unwrap(),
+            );
+        } else {
+            subscriber(&role);
+        }
         return;
     }
     if std::env::args().any(|a| a == "--list") {
