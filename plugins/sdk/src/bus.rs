@@ -401,7 +401,7 @@ impl Bus {
                     reason: format!("{e:?}"),
                 },
             )?;
-        Ok(FrameSubscriber { subscriber, gaps: GapTracker::default() })
+        Ok(FrameSubscriber { service: s, subscriber, gaps: GapTracker::default() })
     }
 
     /// Publisher of protobuf messages on a bus service (a stage output, or the health service).
@@ -606,32 +606,58 @@ impl FramePublisher {
     }
 }
 
-pub struct FrameSubscriber {
-    subscriber: Subscriber<Svc, [u8], FrameHeader>,
+/// Header types of slice services carry their publisher's sequence number.
+pub trait Sequenced {
+    fn seq(&self) -> u64;
+}
+
+impl Sequenced for FrameHeader {
+    fn seq(&self) -> u64 {
+        self.seq
+    }
+}
+
+impl Sequenced for OutputHeader {
+    fn seq(&self) -> u64 {
+        self.seq
+    }
+}
+
+/// Subscriber of a `[u8]` service behind a header `H` (frames, stage outputs, health).
+pub struct SliceSubscriber<H: std::fmt::Debug + ZeroCopySend + 'static> {
+    service: &'static str,
+    subscriber: Subscriber<Svc, [u8], H>,
     pub gaps: GapTracker,
 }
 
+/// Subscriber of camera frames.
+pub type FrameSubscriber = SliceSubscriber<FrameHeader>;
+/// Subscriber of stage outputs.
+pub type OutputSubscriber = SliceSubscriber<OutputHeader>;
 /// A received frame: header and the encoded bytes, still in shared memory.
 pub type FrameSample = iceoryx2::sample::Sample<Svc, [u8], FrameHeader>;
+/// A received stage output: header and protobuf bytes in shared memory.
+pub type OutputSample = iceoryx2::sample::Sample<Svc, [u8], OutputHeader>;
 
-impl FrameSubscriber {
-    /// The next frame, if any. The payload stays in shared memory for the sample's lifetime.
-    pub fn try_recv(&mut self) -> Result<Option<FrameSample>, BusError> {
+impl<H: std::fmt::Debug + ZeroCopySend + Sequenced + 'static> SliceSubscriber<H> {
+    /// The next sample, if any (gaps are tracked). The payload stays in shared memory for the
+    /// sample's lifetime.
+    pub fn try_recv(&mut self) -> Result<Option<iceoryx2::sample::Sample<Svc, [u8], H>>, BusError> {
         match self.subscriber.receive() {
             Ok(Some(sample)) => {
-                self.gaps.observe(
-                    names::BUS_FRAME,
-                    sample.header().publisher_id().value(),
-                    sample.user_header().seq,
-                );
+                let seq = sample.user_header().seq();
+                self.gaps.observe(self.service, sample.header().publisher_id().value(), seq);
                 Ok(Some(sample))
             }
             Ok(None) => Ok(None),
-            Err(e) => Err(BusError::Receive {
-                service: names::BUS_FRAME.into(),
-                reason: format!("{e:?}"),
-            }),
+            Err(e) => {
+                Err(BusError::Receive { service: self.service.into(), reason: format!("{e:?}") })
+            }
         }
+    }
+
+    pub fn service(&self) -> &'static str {
+        self.service
     }
 }
 
@@ -672,38 +698,6 @@ impl OutputPublisher {
 
     pub fn published(&self) -> u64 {
         self.seq
-    }
-}
-
-pub struct OutputSubscriber {
-    service: &'static str,
-    subscriber: Subscriber<Svc, [u8], OutputHeader>,
-    pub gaps: GapTracker,
-}
-
-/// A received stage output: header and protobuf bytes in shared memory.
-pub type OutputSample = iceoryx2::sample::Sample<Svc, [u8], OutputHeader>;
-
-impl OutputSubscriber {
-    pub fn try_recv(&mut self) -> Result<Option<OutputSample>, BusError> {
-        match self.subscriber.receive() {
-            Ok(Some(sample)) => {
-                self.gaps.observe(
-                    self.service,
-                    sample.header().publisher_id().value(),
-                    sample.user_header().seq,
-                );
-                Ok(Some(sample))
-            }
-            Ok(None) => Ok(None),
-            Err(e) => {
-                Err(BusError::Receive { service: self.service.into(), reason: format!("{e:?}") })
-            }
-        }
-    }
-
-    pub fn service(&self) -> &'static str {
-        self.service
     }
 }
 
