@@ -100,6 +100,11 @@ fn sigkilled_stage_is_restarted_and_the_gap_reported() {
     assert_eq!(probe.pid, second);
     let code = wait_exit(&mut d, Duration::from_secs(60));
     assert!(code.success(), "daemon exit {code}");
+    // The new incarnation learnt the run it joined (run control keeps its last message for late
+    // subscribers) and handled its end.
+    let p = read_probe(dir.path());
+    assert_eq!(p["runs_ended"], 1, "{p}");
+    assert_eq!(p["pid"], second, "{p}");
     // The recorder never depended on the stage: the recording is complete and readable.
     let rec = dir.path().join("rec.mcap");
     let r = Reader::open(&rec).unwrap();

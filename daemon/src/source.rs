@@ -194,6 +194,10 @@ pub fn play(
             }
         }
         last_t = t;
+        if n % 32 == 0 {
+            // Hands a stage that (re)started since the run began its STARTED message.
+            pubs.control.update_connections();
+        }
         if n % 256 == 0 {
             board.set_published(pubs.imu.published(), pubs.frames.published());
             if let Some(p) = &progress {

@@ -344,6 +344,7 @@ impl Bus {
         s: &str,
         buffer: usize,
         max_publishers: usize,
+        history: usize,
     ) -> Result<
         iceoryx2::service::port_factory::publish_subscribe::PortFactory<Svc, [u8], H>,
         BusError,
@@ -356,6 +357,7 @@ impl Bus {
             .subscriber_max_buffer_size(buffer)
             .max_subscribers(self.opts.max_subscribers)
             .max_publishers(max_publishers)
+            .history_size(history)
             .open_or_create()
             .map_err(|e| BusError::Service { service: s.into(), reason: format!("{e:?}") })
     }
@@ -369,7 +371,7 @@ impl Bus {
     /// Publisher of camera frames.
     pub fn frame_publisher(&self) -> Result<FramePublisher, BusError> {
         let s = names::BUS_FRAME;
-        let factory = self.slice_factory::<FrameHeader>(s, self.opts.frame_buffer, 2)?;
+        let factory = self.slice_factory::<FrameHeader>(s, self.opts.frame_buffer, 2, 0)?;
         let publisher = factory
             .publisher_builder()
             .initial_max_slice_len(self.opts.frame_max_bytes)
@@ -392,7 +394,7 @@ impl Bus {
     /// Subscriber of camera frames.
     pub fn frame_subscriber(&self) -> Result<FrameSubscriber, BusError> {
         let s = names::BUS_FRAME;
-        let factory = self.slice_factory::<FrameHeader>(s, self.opts.frame_buffer, 2)?;
+        let factory = self.slice_factory::<FrameHeader>(s, self.opts.frame_buffer, 2, 0)?;
         let subscriber =
             factory.subscriber_builder().buffer_size(self.opts.frame_buffer).create().map_err(
                 |e| BusError::Port {
@@ -410,6 +412,7 @@ impl Bus {
             service,
             self.opts.output_buffer,
             self.publishers_for(service),
+            history_for(service),
         )?;
         let publisher = factory
             .publisher_builder()
@@ -432,15 +435,18 @@ impl Bus {
             service,
             self.opts.output_buffer,
             self.publishers_for(service),
+            history_for(service),
         )?;
-        let subscriber =
-            factory.subscriber_builder().buffer_size(self.opts.output_buffer).create().map_err(
-                |e| BusError::Port {
-                    service: service.into(),
-                    port: "subscriber",
-                    reason: format!("{e:?}"),
-                },
-            )?;
+        let subscriber = factory
+            .subscriber_builder()
+            .buffer_size(self.opts.output_buffer)
+            .history_request(history_for(service))
+            .create()
+            .map_err(|e| BusError::Port {
+                service: service.into(),
+                port: "subscriber",
+                reason: format!("{e:?}"),
+            })?;
         Ok(OutputSubscriber { service, subscriber, gaps: GapTracker::default() })
     }
 
@@ -453,6 +459,12 @@ impl Bus {
     pub fn stream_subscriber(&self, stream: &'static Stream) -> Result<OutputSubscriber, BusError> {
         self.output_subscriber(stream.bus)
     }
+}
+
+/// Samples a service keeps for late subscribers: the run control keeps its last message, so a
+/// stage restarted in the middle of a run learns the run it is in (and its end, if past).
+fn history_for(service: &str) -> usize {
+    if service == names::CONTROL.bus { 1 } else { 0 }
 }
 
 /// Removes the shared-memory resources of bus nodes whose process died; returns how many.
@@ -698,6 +710,14 @@ impl OutputPublisher {
 
     pub fn published(&self) -> u64 {
         self.seq
+    }
+
+    /// Connects subscribers that joined since the last send and hands them the history.
+    pub fn update_connections(&self) {
+        use iceoryx2::port::update_connections::UpdateConnections;
+        if let Err(e) = self.publisher.update_connections() {
+            tracing::debug!(service = self.service, error = ?e, "updating connections failed");
+        }
     }
 }
 
