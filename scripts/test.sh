@@ -6,7 +6,7 @@
 # 1. a Python venv (.venv) with the foreign clients and reference implementations the tests
 #    compare against (eclipse-zenoh, mcap, vqf, ...; never torch);
 # 2. reference outputs that are computed, not committed (the BROAD trials' reference scores);
-# 3. the whole workspace's tests, debug profile.
+# 3. the training pipeline's torch-free tests, then the whole workspace's tests (debug profile).
 #
 # Shared reference data is read from ../shared/data beside the checkout (PIGGYBACK_SHARED_DATA
 # overrides). With PIGGYBACK_REQUIRE_SHARED_DATA=1 (CI sets it) a missing file fails the run;
@@ -35,5 +35,8 @@ elif [ "${PIGGYBACK_REQUIRE_SHARED_DATA:-0}" = 1 ]; then
   echo "PIGGYBACK_REQUIRE_SHARED_DATA=1 but $PIGGYBACK_SHARED_DATA/broad is missing" >&2
   exit 1
 fi
+
+# The training pipeline's data-format and CLI tests (torch-free; the torch ones skip).
+.venv/bin/python -m pytest -q training/tests
 
 cargo test --workspace --locked
