@@ -20,9 +20,6 @@ fi
 .venv/bin/pip install -q --disable-pip-version-check \
   -r tests/python/requirements.txt \
   -r plugins/rae-odometry/golden/requirements.txt
-for extra in plugins/rae-odometry/tests/requirements.txt; do
-  [ -f "$extra" ] && .venv/bin/pip install -q --disable-pip-version-check -r "$extra"
-done
 
 export PIGGYBACK_PYTHON="$PWD/.venv/bin/python"
 export PIGGYBACK_SHARED_DATA="${PIGGYBACK_SHARED_DATA:-$PWD/../shared/data}"
