@@ -229,7 +229,7 @@ fn main() {
         return;
     }
     println!(
-        "bus one-way latency, µs (publisher → subscriber; iceoryx2 across processes, Unix socket across threads)"
+        "bus one-way latency, µs (publisher process → subscriber process, both paths)"
     );
     println!("{:<28} {:>6} {:>9} {:>9} {:>9} {:>9}", "path", "n", "p50", "p99", "p99.9", "max");
     let a = report("iceoryx2 IMU (80 B)", iceoryx_imu());
