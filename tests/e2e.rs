@@ -1,5 +1,6 @@
 //! End-to-end tests of the real `piggyback` binary: playback through the bus into a stage in its
 //! own process, the fault ladder, the fleet bridge, the recorder, and bad input.
+#![allow(clippy::unwrap_used, clippy::expect_used)] // test and bench code: a panic is the failure report
 
 mod common;
 

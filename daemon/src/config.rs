@@ -313,10 +313,8 @@ fn collect<T: for<'de> Deserialize<'de>>(
                     message,
                 });
                 let drop_key = unknown.unwrap_or(first);
-                let removed = v.as_table_mut().and_then(|t| t.remove(&drop_key));
-                if removed.is_none() {
-                    return None;
-                }
+                // Nothing left to set aside: the error is about the value as a whole.
+                v.as_table_mut().and_then(|t| t.remove(&drop_key))?;
             }
         }
     }

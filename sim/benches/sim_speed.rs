@@ -3,6 +3,7 @@
 //!
 //! `cargo bench -p piggyback-sim` (release). `SIM_BENCH_MINUTES` sets the simulated length of
 //! each case (default 60); the figure is scaled to one hour.
+#![allow(clippy::unwrap_used, clippy::expect_used)] // test and bench code: a panic is the failure report
 
 use std::time::Instant;
 

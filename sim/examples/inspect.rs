@@ -1,5 +1,6 @@
 //! `cargo run -p piggyback-sim --example inspect -- FILE.mcap [OUT_DIR N...]`: message counts
 //! and bytes per topic; with OUT_DIR, writes frames number N… there as JPEG.
+#![allow(clippy::unwrap_used, clippy::expect_used)] // test and bench code: a panic is the failure report
 
 use std::collections::BTreeMap;
 

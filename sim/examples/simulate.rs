@@ -1,5 +1,6 @@
 //! `cargo run -p piggyback-sim --example simulate -- <simulate flags>`: the same as
 //! `piggyback simulate`, for use before the daemon wires it.
+#![allow(clippy::unwrap_used, clippy::expect_used)] // test and bench code: a panic is the failure report
 
 use clap::Parser;
 

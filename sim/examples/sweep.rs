@@ -1,5 +1,6 @@
 //! `cargo run --release -p piggyback-sim --example sweep -- N`: N full-coverage runs (IMU and
 //! truth only) over drawn stores, to check that plans and runs complete everywhere.
+#![allow(clippy::unwrap_used, clippy::expect_used)] // test and bench code: a panic is the failure report
 
 use piggyback_sim::cli::{Split, batch_store, split_seed};
 use piggyback_sim::kinematics::{BodyState, ImuReading, PhoneState};

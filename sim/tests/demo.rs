@@ -2,6 +2,7 @@
 //! that forgets to regenerate it fails here). Regenerate with:
 //!
 //! `piggyback simulate --store small-shop --seed 1 --minutes 3 --image-size 160 --jpeg-quality 50 --depth-every 10 -o data/demo.mcap`
+#![allow(clippy::unwrap_used, clippy::expect_used)] // test and bench code: a panic is the failure report
 
 use std::path::Path;
 

@@ -1,6 +1,7 @@
 //! The IMU noise model against its own parameters: the Allan deviation of a long static
 //! recording (motors off, phone at rest) matches the drawn white-noise density and bias
 //! instability.
+#![allow(clippy::unwrap_used, clippy::expect_used)] // test and bench code: a panic is the failure report
 
 use nalgebra::{Rotation3, Vector3};
 use piggyback_sim::allan::{log_cluster_sizes, overlapping_adev};

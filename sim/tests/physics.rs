@@ -1,5 +1,6 @@
 //! Physics checks of the simulator: the IMU at rest, the turn terms, and dead reckoning of the
 //! noise-free IMU against the ground truth.
+#![allow(clippy::unwrap_used, clippy::expect_used)] // test and bench code: a panic is the failure report
 
 use nalgebra::{UnitQuaternion, Vector3};
 use piggyback_sim::imu::{INTERNAL_RATE_HZ, ImuOutput, ImuParams};

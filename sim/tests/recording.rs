@@ -1,5 +1,6 @@
 //! The recording itself: bit-for-bit determinism, every stream present at its rate, and the
 //! camera side channels (depth, product boxes) consistent with the true poses and intrinsics.
+#![allow(clippy::unwrap_used, clippy::expect_used)] // test and bench code: a panic is the failure report
 
 use std::collections::BTreeMap;
 

@@ -1,5 +1,6 @@
 //! Shared helpers of the end-to-end tests: recordings, configs, the real binary, loopback ports.
 #![allow(dead_code)]
+#![allow(clippy::unwrap_used, clippy::expect_used)] // test and bench code: a panic is the failure report
 
 use std::net::TcpListener;
 use std::path::{Path, PathBuf};

@@ -10,6 +10,7 @@
 //!
 //! Run: `cargo bench -p piggyback-odometry --bench odometry` (release). Prints a table; no
 //! assertions. Best of 5 trials per K.
+#![allow(clippy::unwrap_used, clippy::expect_used)] // test and bench code: a panic is the failure report
 
 #[path = "../tests/common/mod.rs"]
 mod common;

@@ -4,6 +4,7 @@
 //! by it.
 //!
 //! Run: `cargo bench -p piggyback-odometry` (release profile). Prints a table; no assertions.
+#![allow(clippy::unwrap_used, clippy::expect_used)] // test and bench code: a panic is the failure report
 
 use std::hint::black_box;
 use std::time::Instant;

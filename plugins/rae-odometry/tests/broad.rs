@@ -14,6 +14,7 @@
 //! `PIGGYBACK_REQUIRE_SHARED_DATA=1` (CI) anything missing fails it.
 //!
 //! Print the README table: `cargo test -p piggyback-odometry --test broad -- --nocapture`.
+#![allow(clippy::unwrap_used, clippy::expect_used)] // test and bench code: a panic is the failure report
 
 use std::path::{Path, PathBuf};
 

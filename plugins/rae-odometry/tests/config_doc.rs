@@ -1,5 +1,6 @@
 //! The configuration documented in README.md parses as it stands and shows the defaults, so the
 //! README cannot drift from the code unnoticed.
+#![allow(clippy::unwrap_used, clippy::expect_used)] // test and bench code: a panic is the failure report
 
 use piggyback_odometry::hacf::PreprocessConfig;
 

@@ -1,5 +1,6 @@
 //! `dataset::export` on synthetic recordings with truth: the manifest format, array sizes,
 //! inputs equal to the stage's windows, targets in the estimated HACF, splits.
+#![allow(clippy::unwrap_used, clippy::expect_used)] // test and bench code: a panic is the failure report
 
 mod common;
 

@@ -1,6 +1,7 @@
 //! Cross-check of the alignment + RMSE against the PyPI `evo` package: `golden.json` holds
 //! the RMSE of `evo_ape tum gt.tum est.tum -as` on the committed pair (regenerate with
 //! `tests/fixtures/evo/make_golden.py`, see its docstring).
+#![allow(clippy::unwrap_used, clippy::expect_used)] // test and bench code: a panic is the failure report
 
 use std::path::Path;
 

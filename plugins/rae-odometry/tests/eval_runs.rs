@@ -1,4 +1,5 @@
 //! `eval_runs` over synthetic recordings with truth: every Table I row, the table text.
+#![allow(clippy::unwrap_used, clippy::expect_used)] // test and bench code: a panic is the failure report
 
 mod common;
 

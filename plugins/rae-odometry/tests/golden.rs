@@ -2,6 +2,7 @@
 //! sample, on the fixtures written by `golden/vqf_reference.py fixtures` (format in
 //! `golden/README.md`). Targets (issue 4): orientation within 0.05° at every sample, bias within
 //! 1e-4 rad/s, rest flags equal.
+#![allow(clippy::unwrap_used, clippy::expect_used)] // test and bench code: a panic is the failure report
 
 use std::path::{Path, PathBuf};
 

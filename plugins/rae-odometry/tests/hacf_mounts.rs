@@ -4,6 +4,7 @@
 //! The motion is synthesized analytically: a robot that rests, then drives and turns with some
 //! pitch/roll wobble; each mount rotation turns the robot's true angular rate and specific force
 //! into phone-frame readings, which go through the full [`Preprocessor`] (VQF + HACF).
+#![allow(clippy::unwrap_used, clippy::expect_used)] // test and bench code: a panic is the failure report
 
 use std::f64::consts::PI;
 

@@ -1,5 +1,6 @@
 //! The odometry stage config documented in README.md (the ```toml block after the
 //! `<!-- odometry-config -->` marker) parses and equals the defaults.
+#![allow(clippy::unwrap_used, clippy::expect_used)] // test and bench code: a panic is the failure report
 
 use piggyback_odometry::stage::OdometryConfig;
 

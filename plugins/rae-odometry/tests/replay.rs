@@ -1,5 +1,6 @@
 //! `replay` on a synthetic recording and on the same data as CSV: files, summary, and the
 //! same poses as the stage driven through the harness.
+#![allow(clippy::unwrap_used, clippy::expect_used)] // test and bench code: a panic is the failure report
 
 mod common;
 

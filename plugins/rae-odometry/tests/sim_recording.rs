@@ -2,6 +2,7 @@
 //! against the recorded truth, export training windows. The recording comes from
 //! `PIGGYBACK_SIM_RECORDING` (e.g. `piggyback simulate --minutes 3 --fps 0 -o run.mcap`);
 //! without it the test prints `SKIPPED` and passes, with `PIGGYBACK_REQUIRE_SIM=1` it fails.
+#![allow(clippy::unwrap_used, clippy::expect_used)] // test and bench code: a panic is the failure report
 
 use std::path::PathBuf;
 

@@ -1,5 +1,6 @@
 //! Bad input (issue 5): a window with a NaN, a gap longer than a window, a sample rate other
 //! than 50 Hz — each through the stage harness.
+#![allow(clippy::unwrap_used, clippy::expect_used)] // test and bench code: a panic is the failure report
 
 mod common;
 

@@ -1,5 +1,6 @@
 //! The odometry stage driven through the SDK's test harness: cadence, messages, trajectory,
 //! accuracy of the baseline on a synthetic run, and the RAE wiring with an in-memory model.
+#![allow(clippy::unwrap_used, clippy::expect_used)] // test and bench code: a panic is the failure report
 
 mod common;
 

@@ -8,6 +8,7 @@
 //! subscriber, sleeping on the bus waiter (no spinning), takes the difference on receipt.
 //! Messages are paced (1 ms for IMU, 5 ms for 1 MB frames) so the figure is latency, not
 //! queueing. Prints p50 / p99 / p99.9 / max in µs, and the iceoryx2 / Unix-socket ratio.
+#![allow(clippy::unwrap_used, clippy::expect_used)] // test and bench code: a panic is the failure report
 
 use std::io::{BufRead, BufReader, Read, Write};
 use std::os::unix::net::{UnixListener, UnixStream};
@@ -228,9 +229,7 @@ fn main() {
     if std::env::args().any(|a| a == "--list") {
         return;
     }
-    println!(
-        "bus one-way latency, µs (publisher process → subscriber process, both paths)"
-    );
+    println!("bus one-way latency, µs (publisher process → subscriber process, both paths)");
     println!("{:<28} {:>6} {:>9} {:>9} {:>9} {:>9}", "path", "n", "p50", "p99", "p99.9", "max");
     let a = report("iceoryx2 IMU (80 B)", iceoryx_imu());
     let b = report("unix socket IMU (80 B)", unix_socket(80, IMU_N, Duration::from_millis(1)));
