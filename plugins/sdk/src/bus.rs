@@ -289,11 +289,15 @@ impl Bus {
         }
     }
 
-    /// Publisher of raw IMU samples.
-    pub fn imu_publisher(&self) -> Result<ImuPublisher, BusError> {
+    /// The IMU service, with the settings every participant must agree on.
+    fn imu_factory(
+        &self,
+    ) -> Result<
+        iceoryx2::service::port_factory::publish_subscribe::PortFactory<Svc, ImuSample, ()>,
+        BusError,
+    > {
         let s = names::BUS_IMU;
-        let factory = self
-            .node
+        self.node
             .service_builder(&service_name(s)?)
             .publish_subscribe::<ImuSample>()
             .enable_safe_overflow(false)
@@ -301,7 +305,13 @@ impl Bus {
             .max_subscribers(self.opts.max_subscribers)
             .max_publishers(2)
             .open_or_create()
-            .map_err(|e| BusError::Service { service: s.into(), reason: format!("{e:?}") })?;
+            .map_err(|e| BusError::Service { service: s.into(), reason: format!("{e:?}") })
+    }
+
+    /// Publisher of raw IMU samples.
+    pub fn imu_publisher(&self) -> Result<ImuPublisher, BusError> {
+        let s = names::BUS_IMU;
+        let factory = self.imu_factory()?;
         let publisher = factory
             .publisher_builder()
             .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
@@ -318,16 +328,7 @@ impl Bus {
     /// Subscriber of raw IMU samples.
     pub fn imu_subscriber(&self) -> Result<ImuSubscriber, BusError> {
         let s = names::BUS_IMU;
-        let factory = self
-            .node
-            .service_builder(&service_name(s)?)
-            .publish_subscribe::<ImuSample>()
-            .enable_safe_overflow(false)
-            .subscriber_max_buffer_size(self.opts.imu_buffer)
-            .max_subscribers(self.opts.max_subscribers)
-            .max_publishers(2)
-            .open_or_create()
-            .map_err(|e| BusError::Service { service: s.into(), reason: format!("{e:?}") })?;
+        let factory = self.imu_factory()?;
         let subscriber =
             factory.subscriber_builder().buffer_size(self.opts.imu_buffer).create().map_err(
                 |e| BusError::Port {
