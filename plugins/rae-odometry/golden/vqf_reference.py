@@ -241,6 +241,22 @@ def write_fixture(path: str, gyr: np.ndarray, acc: np.ndarray, ref: dict) -> Non
         fh.write(rec.tobytes())
 
 
+def read_sim_imu(path: str, limit: int):
+    """The first `limit` IMU samples (phone frame) of one of our recordings, via the PyPI `mcap`
+    and `mcap-protobuf-support` packages (the schema travels in the file)."""
+    from mcap.reader import make_reader
+    from mcap_protobuf.decoder import DecoderFactory
+    gyr, acc = [], []
+    with open(path, "rb") as fh:
+        reader = make_reader(fh, decoder_factories=[DecoderFactory()])
+        for _schema, _channel, _message, m in reader.iter_decoded_messages(topics=["/imu"]):
+            gyr.append((m.gyr.x, m.gyr.y, m.gyr.z))
+            acc.append((m.acc.x, m.acc.y, m.acc.z))
+            if len(gyr) >= limit:
+                break
+    return np.asarray(gyr, dtype=float), np.asarray(acc, dtype=float)
+
+
 def cmd_fixtures(args: argparse.Namespace) -> int:
     os.makedirs(args.out, exist_ok=True)
     cases = []
@@ -260,6 +276,11 @@ def cmd_fixtures(args: argparse.Namespace) -> int:
                   {}))
     cases.append(("synth_fast_turns_custom", "synth_fast_turns inputs, non-default motion-bias parameters", 50.0, gyr,
                   acc, CUSTOM_MOTION_PARAMS))
+    if args.sim_mcap:
+        gyr, acc = read_sim_imu(args.sim_mcap, args.sim_samples)
+        cases.append(("sim_demo", f"our simulator at 50 Hz (the bundled demo, first {gyr.shape[0]} samples: "
+                      "rest on the dock, undocking, edge pass; phone-class noise, vibration, jitter, drops)",
+                      50.0, gyr, acc, {}))
 
     manifest = {"format_version": FORMAT_VERSION, "generator": f"vqf=={importlib.metadata.version('vqf')}",
                 "cases": []}
@@ -366,6 +387,8 @@ def main() -> int:
     p = sub.add_parser("fixtures", help="write the golden fixtures")
     p.add_argument("--vqf-data", required=True, help="path to the VQF authors' imu_data.npz")
     p.add_argument("--out", required=True, help="output folder (golden/fixtures)")
+    p.add_argument("--sim-mcap", help="a recording of our simulator (data/demo.mcap) to add as a case")
+    p.add_argument("--sim-samples", type=int, default=6000, help="samples of it to keep")
     p.set_defaults(func=cmd_fixtures)
     p = sub.add_parser("broad", help="export BROAD trials and the reference's scores")
     p.add_argument("--broad-dir", required=True, help="folder with the BROAD *.hdf5 trials")
