@@ -725,23 +725,38 @@ impl OutputPublisher {
 /// True when `ptr` lies in a shared-memory mapping of this process (`/dev/shm`): the proof that
 /// a payload is read in place, not copied onto the heap.
 pub fn is_shared_memory(ptr: *const u8) -> bool {
+    use std::sync::Mutex;
+    // The `/dev/shm` ranges of this process, re-read only when an address falls outside them
+    // (a new segment was mapped), so a stage pays for `/proc/self/maps` a few times, not per frame.
+    static RANGES: Mutex<Vec<(usize, usize)>> = Mutex::new(Vec::new());
     let addr = ptr as usize;
-    let Ok(maps) = std::fs::read_to_string("/proc/self/maps") else {
-        return false;
+    let inside = |r: &[(usize, usize)]| r.iter().any(|&(lo, hi)| lo <= addr && addr < hi);
+    let mut ranges = match RANGES.lock() {
+        Ok(r) => r,
+        Err(p) => p.into_inner(),
     };
-    maps.lines().any(|line| {
-        let mut parts = line.split_whitespace();
-        let (Some(range), Some(_perms), Some(_off), Some(_dev), Some(_inode)) =
-            (parts.next(), parts.next(), parts.next(), parts.next(), parts.next())
-        else {
-            return false;
-        };
-        let path = parts.next().unwrap_or("");
-        let Some((lo, hi)) = range.split_once('-') else { return false };
-        let (Ok(lo), Ok(hi)) = (usize::from_str_radix(lo, 16), usize::from_str_radix(hi, 16))
-        else {
-            return false;
-        };
-        lo <= addr && addr < hi && path.starts_with("/dev/shm/")
-    })
+    if inside(&ranges) {
+        return true;
+    }
+    *ranges = shm_ranges();
+    inside(&ranges)
+}
+
+/// Address ranges of this process's mappings of files under `/dev/shm`.
+fn shm_ranges() -> Vec<(usize, usize)> {
+    let Ok(maps) = std::fs::read_to_string("/proc/self/maps") else {
+        return Vec::new();
+    };
+    maps.lines()
+        .filter_map(|line| {
+            let mut parts = line.split_whitespace();
+            let range = parts.next()?;
+            let path = parts.nth(4).unwrap_or("");
+            if !path.starts_with("/dev/shm/") {
+                return None;
+            }
+            let (lo, hi) = range.split_once('-')?;
+            Some((usize::from_str_radix(lo, 16).ok()?, usize::from_str_radix(hi, 16).ok()?))
+        })
+        .collect()
 }
