@@ -356,11 +356,14 @@ impl Csv {
     }
 }
 
-fn to_ns(path: &Path, line: usize, t: f64) -> Result<u64, ImportError> {
+/// Nanoseconds of the time cell `cell` (already parsed as `t` seconds for range checks): read
+/// exactly from its decimal digits by the one seconds parser the odometry's CSV reader uses too,
+/// so `import` and `replay` of the same file agree to the nanosecond.
+fn to_ns(path: &Path, line: usize, cell: &str, t: f64) -> Result<u64, ImportError> {
     if !(0.0..1.8e10).contains(&t) {
         return Err(ImportError::BadTime { path: path.to_path_buf(), line, t });
     }
-    Ok((t * 1e9).round() as u64)
+    Ok(piggyback_odometry::eval::parse_seconds_ns(cell).unwrap_or((t * 1e9).round() as u64))
 }
 
 /// Imports `imu_csv` (and optionally `frames_csv`, header `t,file` with JPEG paths relative to
@@ -409,7 +412,7 @@ fn import_into(
                 return Err(ImportError::Backwards { path: fp.clone(), line, t, prev: p });
             }
             prev = Some(t);
-            frames.push((to_ns(fp, line, t)?, base.join(&cells[fidx[1]]), line));
+            frames.push((to_ns(fp, line, &cells[fidx[0]], t)?, base.join(&cells[fidx[1]]), line));
         }
     }
     let mut w = Writer::create(out, WriterOptions::default())?;
@@ -458,7 +461,7 @@ fn import_into(
                 let gap = t - p;
                 tracing::warn!(file = %imu_csv.display(), line, gap_s = gap, "gap in the IMU stream; kept, and recorded on /log");
                 let entry = pb::LogEntry {
-                    t_ns: to_ns(imu_csv, line, t)?,
+                    t_ns: to_ns(imu_csv, line, &cells[idx[0]], t)?,
                     level: pb::log_entry::Level::Warn as i32,
                     target: "import".into(),
                     message: format!(
@@ -471,7 +474,7 @@ fn import_into(
             }
         }
         prev = Some(t);
-        let t_ns = to_ns(imu_csv, line, t)?;
+        let t_ns = to_ns(imu_csv, line, &cells[idx[0]], t)?;
         while next_frame < frames.len() && frames[next_frame].0 <= t_ns {
             write_frame(&mut w, next_frame, &mut rep)?;
             next_frame += 1;
@@ -580,6 +583,22 @@ mod tests {
         let s: pb::ImuSample = msgs[1].decode(&out).unwrap();
         assert_eq!(s.t_ns, 1_000_020_000_000);
         assert_eq!(s.acc.unwrap().z, 9.81);
+    }
+
+    #[test]
+    fn timestamps_are_exact_to_the_nanosecond() {
+        let d = tempfile::tempdir().unwrap();
+        let p = write(
+            d.path(),
+            "imu.csv",
+            "t,ax,ay,az,gx,gy,gz\n1700000000.123456789,0,0,9.81,0,0,0\n",
+        );
+        let out = d.path().join("out.mcap");
+        import(&p, None, &out, 1.0).unwrap();
+        let r = Reader::open(&out).unwrap();
+        let m = r.messages().unwrap().next().unwrap().unwrap();
+        let s: pb::ImuSample = m.decode(&out).unwrap();
+        assert_eq!(s.t_ns, 1_700_000_000_123_456_789);
     }
 
     #[test]
