@@ -71,6 +71,11 @@ enum Cmd {
         /// Frame index, header `t,file` (seconds; JPEG paths relative to this CSV).
         #[arg(long)]
         frames: Option<PathBuf>,
+        /// Ground truth: the phone's pose as a TUM file `t x y z qx qy qz qw` (z up, same clock
+        /// as the IMU), e.g. from `training/ronin_convert.py`; makes the recording usable by
+        /// `dataset export` and `eval`.
+        #[arg(long, value_name = "FILE.tum")]
+        truth: Option<PathBuf>,
         #[arg(short, long)]
         output: PathBuf,
         /// IMU gaps longer than this are kept but reported, and recorded on /log.
@@ -117,6 +122,15 @@ enum Cmd {
         /// Only the baseline row (no model needed).
         #[arg(long)]
         baseline_only: bool,
+        /// The velocity model of the network rows (replaces the config's `model`).
+        #[arg(long, value_name = "FILE")]
+        model: Option<PathBuf>,
+        /// Also a row for this heading-frame model (K = 1), e.g. `models/velocity-heading.onnx`.
+        #[arg(long, value_name = "FILE")]
+        heading_model: Option<PathBuf>,
+        /// Also write every run's metrics and the table as JSON here.
+        #[arg(long, value_name = "FILE")]
+        json: Option<PathBuf>,
     },
     /// Training data sets.
     #[command(subcommand)]
@@ -372,11 +386,13 @@ fn real_main(cli: Cli) -> anyhow::Result<u8> {
             init_logging(log_format(cfg.daemon.log_format));
             cmd_run(cfg)
         }
-        Cmd::Import { ref imu_csv, ref frames, ref output, max_gap_s } => {
+        Cmd::Import { ref imu_csv, ref frames, ref truth, ref output, max_gap_s } => {
             init_logging(log_format(LogFormat::Text));
-            match source::import(imu_csv, frames.as_deref(), output, max_gap_s) {
+            let extras =
+                source::ImportExtras { frames_csv: frames.as_deref(), truth_tum: truth.as_deref() };
+            match source::import(imu_csv, &extras, output, max_gap_s) {
                 Ok(r) => {
-                    tracing::info!(imu = r.imu, frames = r.frames, gaps = r.gaps.len(), output = %output.display(), "imported");
+                    tracing::info!(imu = r.imu, frames = r.frames, truth = r.truth, gaps = r.gaps.len(), output = %output.display(), "imported");
                     Ok(exit::OK)
                 }
                 Err(source::ImportError::Recording(e)) => Err(e.into()),
@@ -404,12 +420,26 @@ fn real_main(cli: Cli) -> anyhow::Result<u8> {
             tracing::info!(out = %out.display(), method = %s.method, "replay written");
             Ok(exit::OK)
         }
-        Cmd::Eval { ref runs, ref grid, ref config, baseline_only } => {
+        Cmd::Eval {
+            ref runs,
+            ref grid,
+            ref config,
+            baseline_only,
+            ref model,
+            ref heading_model,
+            ref json,
+        } => {
             init_logging(log_format(LogFormat::Text));
-            let cfg = odometry_config(config.as_deref())?;
+            let mut cfg = odometry_config(config.as_deref())?;
+            if model.is_some() {
+                cfg.model.clone_from(model);
+            }
             let mut methods = piggyback_odometry::eval::paper_methods();
             if baseline_only {
                 methods.truncate(1);
+            }
+            if let Some(h) = heading_model {
+                methods.push(piggyback_odometry::eval::EvalMethod::heading_frame(h.clone()));
             }
             let ec = piggyback_odometry::eval::EvalConfig {
                 grids_m: grid.clone(),
@@ -418,6 +448,11 @@ fn real_main(cli: Cli) -> anyhow::Result<u8> {
             let mut p = counter("eval");
             let mut prog = |i: usize, n: usize| p(i as u64, n as u64);
             let report = piggyback_odometry::eval::eval_runs(runs, &cfg, &methods, &ec, &mut prog)?;
+            if let Some(path) = json {
+                let text = serde_json::to_string_pretty(&report)?;
+                std::fs::write(path, text + "\n")
+                    .with_context(|| format!("writing {}", path.display()))?;
+            }
             print!("{}", report.table_text());
             Ok(exit::OK)
         }

@@ -11,7 +11,7 @@
 //! * an IMU sample with a NaN/inf value, or a timestamp not after the previous one, is dropped,
 //!   logged and counted (the stages would otherwise integrate garbage).
 //!
-//! **Import** (`piggyback import imu.csv [--frames frames.csv] -o out.mcap`) validates every
+//! **Import** (`piggyback import imu.csv [--frames frames.csv] [--truth truth.tum] -o out.mcap`) validates every
 //! row and writes the recording atomically (a temporary file renamed at the end), so a failed
 //! import leaves no half file behind. See [`ImportError`] for what is refused.
 
@@ -264,6 +264,12 @@ pub enum ImportError {
     },
     #[error("{path}: no samples")]
     Empty { path: PathBuf },
+    #[error("ground truth: {0}")]
+    Truth(#[from] piggyback_odometry::eval::EvalError),
+    #[error(
+        "{path}: the ground truth ({truth_start} s .. {truth_end} s) does not overlap the IMU ({imu_start} s .. {imu_end} s); both files must use the same clock"
+    )]
+    TruthDisjoint { path: PathBuf, truth_start: f64, truth_end: f64, imu_start: f64, imu_end: f64 },
     #[error(transparent)]
     Recording(#[from] RecordingError),
 }
@@ -273,6 +279,8 @@ pub enum ImportError {
 pub struct ImportReport {
     pub imu: u64,
     pub frames: u64,
+    /// Ground-truth poses written.
+    pub truth: u64,
     /// IMU gaps longer than the limit, as (line, gap seconds). Kept, logged and recorded as a
     /// warning on `/log`, so downstream stages can reset rather than integrate across them.
     pub gaps: Vec<(usize, f64)>,
@@ -366,16 +374,28 @@ fn to_ns(path: &Path, line: usize, cell: &str, t: f64) -> Result<u64, ImportErro
     Ok(piggyback_odometry::eval::parse_seconds_ns(cell).unwrap_or((t * 1e9).round() as u64))
 }
 
-/// Imports `imu_csv` (and optionally `frames_csv`, header `t,file` with JPEG paths relative to
-/// that CSV) into the recording `out`. IMU gaps over `max_gap_s` are kept and reported.
+/// What to import besides the IMU CSV.
+#[derive(Debug, Clone, Default)]
+pub struct ImportExtras<'a> {
+    /// Frame index, header `t,file` with JPEG paths relative to that CSV.
+    pub frames_csv: Option<&'a Path>,
+    /// Ground truth as a TUM file (`t x y z qx qy qz qw`): the phone's pose in a z-up world
+    /// frame, on the IMU's clock (e.g. from `training/ronin_convert.py`). Written as
+    /// `/truth/phone_pose` and as `/truth/robot_pose` (the position, and the heading of the
+    /// phone axis the HACF uses), so `dataset export` and `eval` can use the recording.
+    pub truth_tum: Option<&'a Path>,
+}
+
+/// Imports `imu_csv` (and the `extras`) into the recording `out`. IMU gaps over `max_gap_s`
+/// are kept and reported.
 pub fn import(
     imu_csv: &Path,
-    frames_csv: Option<&Path>,
+    extras: &ImportExtras<'_>,
     out: &Path,
     max_gap_s: f64,
 ) -> Result<ImportReport, ImportError> {
     let tmp = out.with_extension("mcap.partial");
-    let result = import_into(imu_csv, frames_csv, &tmp, max_gap_s);
+    let result = import_into(imu_csv, extras, &tmp, max_gap_s);
     match result {
         Ok(r) => {
             std::fs::rename(&tmp, out)
@@ -389,12 +409,69 @@ pub fn import(
     }
 }
 
+/// `/truth/robot_pose` and `/truth/phone_pose` messages of a TUM truth file, in time order.
+fn truth_messages(path: &Path) -> Result<Vec<(u64, pb::Pose2D, pb::Pose3D)>, ImportError> {
+    use piggyback_odometry::geometry::heading_of_axis;
+    let poses = piggyback_odometry::eval::read_tum_3d(path)?;
+    let Some(first) = poses.first() else { return Err(ImportError::Empty { path: path.into() }) };
+    // the carrier's yaw: the heading of the phone axis the HACF would pick at the start
+    let (_, axis) =
+        piggyback_odometry::hacf::HacfConfig::default().initial_heading(&first.orientation);
+    let axis = axis.vector();
+    let mut yaw = 0.0;
+    Ok(poses
+        .iter()
+        .map(|p| {
+            yaw = heading_of_axis(&p.orientation, &axis).unwrap_or(yaw);
+            let q = p.orientation.quaternion();
+            (
+                p.t_ns,
+                pb::Pose2D {
+                    t_ns: p.t_ns,
+                    x: p.position.x,
+                    y: p.position.y,
+                    yaw,
+                    covariance: vec![],
+                    frame_id: "world".into(),
+                },
+                pb::Pose3D {
+                    t_ns: p.t_ns,
+                    position: Some(pb::Vector3 {
+                        x: p.position.x,
+                        y: p.position.y,
+                        z: p.position.z,
+                    }),
+                    orientation: Some(pb::Quaternion { x: q.i, y: q.j, z: q.k, w: q.w }),
+                    frame_id: "world".into(),
+                    child_frame_id: "phone".into(),
+                },
+            )
+        })
+        .collect())
+}
+
 fn import_into(
     imu_csv: &Path,
-    frames_csv: Option<&Path>,
+    extras: &ImportExtras<'_>,
     out: &Path,
     max_gap_s: f64,
 ) -> Result<ImportReport, ImportError> {
+    let frames_csv = extras.frames_csv;
+    let truth = match extras.truth_tum {
+        Some(p) => truth_messages(p)?,
+        None => Vec::new(),
+    };
+    let mut next_truth = 0usize;
+    let mut write_truth = |w: &mut Writer, until_ns: u64, rep: &mut ImportReport| {
+        while next_truth < truth.len() && truth[next_truth].0 <= until_ns {
+            let (t, robot, phone) = &truth[next_truth];
+            w.write(names::TRUTH_ROBOT_POSE.mcap, *t, robot)?;
+            w.write(names::TRUTH_PHONE_POSE.mcap, *t, phone)?;
+            rep.truth += 1;
+            next_truth += 1;
+        }
+        Ok::<(), ImportError>(())
+    };
     let (mut csv, idx) =
         Csv::open(imu_csv, &["t", "ax", "ay", "az", "gx", "gy", "gz"], IMU_HEADER)?;
     // Frames: read and validate the whole (small) index first, then merge by time.
@@ -416,7 +493,8 @@ fn import_into(
         }
     }
     let mut w = Writer::create(out, WriterOptions::default())?;
-    let mut rep = ImportReport { imu: 0, frames: 0, gaps: vec![] };
+    let mut rep = ImportReport { imu: 0, frames: 0, truth: 0, gaps: vec![] };
+    let mut imu_span: Option<(u64, u64)> = None;
     let mut prev: Option<f64> = None;
     let mut next_frame = 0usize;
     let write_frame =
@@ -475,6 +553,8 @@ fn import_into(
         }
         prev = Some(t);
         let t_ns = to_ns(imu_csv, line, &cells[idx[0]], t)?;
+        imu_span = Some((imu_span.map_or(t_ns, |s| s.0), t_ns));
+        write_truth(&mut w, t_ns, &mut rep)?;
         while next_frame < frames.len() && frames[next_frame].0 <= t_ns {
             write_frame(&mut w, next_frame, &mut rep)?;
             next_frame += 1;
@@ -492,8 +572,21 @@ fn import_into(
         write_frame(&mut w, next_frame, &mut rep)?;
         next_frame += 1;
     }
-    if rep.imu == 0 {
+    write_truth(&mut w, u64::MAX, &mut rep)?;
+    let Some((imu_start, imu_end)) = imu_span else {
         return Err(ImportError::Empty { path: imu_csv.to_path_buf() });
+    };
+    if let (Some(p), Some(first), Some(last)) = (extras.truth_tum, truth.first(), truth.last())
+        && (first.0 > imu_end || last.0 < imu_start)
+    {
+        let s = |t: u64| t as f64 * 1e-9;
+        return Err(ImportError::TruthDisjoint {
+            path: p.to_path_buf(),
+            truth_start: s(first.0),
+            truth_end: s(last.0),
+            imu_start: s(imu_start),
+            imu_end: s(imu_end),
+        });
     }
     w.finish()?;
     Ok(rep)
@@ -563,7 +656,7 @@ mod tests {
         let d = tempfile::tempdir().unwrap();
         let p = write(d.path(), "imu.csv", text);
         let out = d.path().join("out.mcap");
-        let e = import(&p, None, &out, 1.0).unwrap_err().to_string();
+        let e = import(&p, &ImportExtras::default(), &out, 1.0).unwrap_err().to_string();
         assert!(!out.exists(), "a failed import must leave no output");
         assert!(!out.with_extension("mcap.partial").exists());
         assert!(e.contains("imu.csv"), "{e}");
@@ -575,7 +668,7 @@ mod tests {
         let d = tempfile::tempdir().unwrap();
         let p = write(d.path(), "imu.csv", &rows(100, 0.02));
         let out = d.path().join("out.mcap");
-        let r = import(&p, None, &out, 1.0).unwrap();
+        let r = import(&p, &ImportExtras::default(), &out, 1.0).unwrap();
         assert_eq!(r.imu, 100);
         let reader = Reader::open(&out).unwrap();
         let msgs: Vec<_> = reader.messages().unwrap().collect::<Result<_, _>>().unwrap();
@@ -594,11 +687,94 @@ mod tests {
             "t,ax,ay,az,gx,gy,gz\n1700000000.123456789,0,0,9.81,0,0,0\n",
         );
         let out = d.path().join("out.mcap");
-        import(&p, None, &out, 1.0).unwrap();
+        import(&p, &ImportExtras::default(), &out, 1.0).unwrap();
         let r = Reader::open(&out).unwrap();
         let m = r.messages().unwrap().next().unwrap().unwrap();
         let s: pb::ImuSample = m.decode(&out).unwrap();
         assert_eq!(s.t_ns, 1_700_000_000_123_456_789);
+    }
+
+    /// A portrait phone (rear camera forward, top edge up) carried straight at 0.4 m/s along
+    /// world yaw `heading`, as IMU CSV rows and TUM truth lines.
+    fn straight_walk(n: usize, heading: f64, t_shift: f64) -> (String, String) {
+        let (s, c) = heading.sin_cos();
+        // phone → world: columns are the phone's x, y, z axes in the world
+        let r = nalgebra::Rotation3::from_matrix_unchecked(nalgebra::Matrix3::from_columns(&[
+            nalgebra::Vector3::new(s, -c, 0.0),
+            nalgebra::Vector3::z(),
+            nalgebra::Vector3::new(-c, -s, 0.0),
+        ]));
+        let q = nalgebra::UnitQuaternion::from_rotation_matrix(&r);
+        let mut imu = String::from("t,ax,ay,az,gx,gy,gz\n");
+        let mut tum = String::from("# t x y z qx qy qz qw\n");
+        for i in 0..n {
+            let t = 1000.0 + i as f64 * 0.02;
+            // constant velocity: the specific force is gravity alone, (0, 9.81, 0) in the phone
+            imu += &format!("{t:.2},0,9.81,0,0,0,0\n");
+            let d = 0.4 * i as f64 * 0.02;
+            tum += &format!(
+                "{:.2} {} {} 0.9 {} {} {} {}\n",
+                t + t_shift,
+                d * c,
+                d * s,
+                q.i,
+                q.j,
+                q.k,
+                q.w
+            );
+        }
+        (imu, tum)
+    }
+
+    #[test]
+    fn truth_makes_an_imported_recording_a_training_run() {
+        let d = tempfile::tempdir().unwrap();
+        let heading = 0.5;
+        let (imu, tum) = straight_walk(1500, heading, 0.0);
+        let p = write(d.path(), "imu.csv", &imu);
+        let truth = write(d.path(), "truth.tum", &tum);
+        let out = d.path().join("out.mcap");
+        let extras = ImportExtras { truth_tum: Some(&truth), ..Default::default() };
+        let r = import(&p, &extras, &out, 1.0).unwrap();
+        assert_eq!((r.imu, r.truth), (1500, 1500));
+        // the robot pose carries the rear camera's heading
+        let poses = piggyback_odometry::replay::read_truth(&out).unwrap();
+        assert_eq!(poses.len(), 1500);
+        assert!((poses[10].yaw - heading).abs() < 1e-9, "{:?}", poses[10]);
+        assert!((poses[1499].x - 0.4 * 29.98 * heading.cos()).abs() < 1e-9);
+        // and the exporter turns it into windows whose target is 0.4 m/s along HACF x (the
+        // camera looks where the phone goes)
+        let w = piggyback_odometry::dataset::windows_of(&out, &Default::default()).unwrap();
+        assert!(w.len() > 100, "{} windows", w.len());
+        for k in 0..w.len() {
+            let (vx, vy) = (w.targets[2 * k], w.targets[2 * k + 1]);
+            assert!((vx - 0.4).abs() < 1e-3 && vy.abs() < 1e-3, "window {k}: ({vx}, {vy})");
+        }
+    }
+
+    #[test]
+    fn truth_on_another_clock_or_malformed_is_refused() {
+        let d = tempfile::tempdir().unwrap();
+        let (imu, tum) = straight_walk(100, 0.0, 5000.0);
+        let p = write(d.path(), "imu.csv", &imu);
+        let truth = write(d.path(), "truth.tum", &tum);
+        let out = d.path().join("out.mcap");
+        let extras = ImportExtras { truth_tum: Some(&truth), ..Default::default() };
+        let e = import(&p, &extras, &out, 1.0).unwrap_err().to_string();
+        assert!(e.contains("truth.tum") && e.contains("same clock"), "{e}");
+        assert!(!out.exists());
+        for (bad, why) in [
+            ("1000.00 0 0 0 0 0 0\n", "7 fields"),
+            ("1000.00 0 0 NaN 0 0 0 1\n", "finite"),
+            ("1000.00 0 0 0 0 0 0 0\n", "zero"),
+            ("1000.02 0 0 0 0 0 0 1\n1000.00 0 0 0 0 0 0 1\n", "not after"),
+        ] {
+            let truth = write(d.path(), "bad.tum", bad);
+            let extras = ImportExtras { truth_tum: Some(&truth), ..Default::default() };
+            let e = import(&p, &extras, &out, 1.0).unwrap_err().to_string();
+            assert!(e.contains("bad.tum") && e.contains(why), "{why}: {e}");
+            assert!(!out.exists());
+        }
     }
 
     #[test]
@@ -638,7 +814,7 @@ mod tests {
         t += "1005.04,0.1,0.0,9.81,0,0,0\n";
         let p = write(d.path(), "imu.csv", &t);
         let out = d.path().join("out.mcap");
-        let r = import(&p, None, &out, 1.0).unwrap();
+        let r = import(&p, &ImportExtras::default(), &out, 1.0).unwrap();
         assert_eq!(r.imu, 4);
         assert_eq!(r.gaps.len(), 1);
         assert_eq!(r.gaps[0].0, 5);

@@ -3,9 +3,10 @@
 //! ensemble, Kalman filter) for K = 1, 3, 5 on one core, and K = 5 as a ratio of K = 1 in the
 //! same run. Issue 5's target: RAE K = 5 processes an hour of IMU in under a minute.
 //!
-//! Model: the ONNX file at `PIGGYBACK_BENCH_MODEL` if set (e.g. the trained model in
-//! `models/`), else a RoNIN-sized ResNet1D with random weights built in memory
-//! (`network::toy::resnet1d(64, ..)`, same layers and compute as the trained architecture).
+//! Models: the ONNX file at `PIGGYBACK_BENCH_MODEL` if set; else the shipped model
+//! (`models/velocity-hacf.onnx`, when present) and, for the paper's size, a RoNIN-sized
+//! ResNet1D (width 1, 64 base channels) with random weights built in memory
+//! (`network::toy::resnet1d(64, ..)`, same layers and compute as a full-width trained model).
 //! The output says which.
 //!
 //! Run: `cargo bench -p piggyback-odometry --bench odometry` (release). Prints a table; no
@@ -26,16 +27,25 @@ const TRIALS: usize = 5;
 fn main() {
     let models: Vec<(String, Vec<u8>)> = match std::env::var_os("PIGGYBACK_BENCH_MODEL") {
         Some(p) => {
-            let b = std::fs::read(&p).unwrap_or_else(|e| panic!("PIGGYBACK_BENCH_MODEL {p:?}: {e}"));
+            let b =
+                std::fs::read(&p).unwrap_or_else(|e| panic!("PIGGYBACK_BENCH_MODEL {p:?}: {e}"));
             vec![(format!("{} (PIGGYBACK_BENCH_MODEL)", std::path::Path::new(&p).display()), b)]
         }
-        None => vec![
-            (
-                "RoNIN-sized ResNet1D (width 64), random weights, built in memory; set PIGGYBACK_BENCH_MODEL for a trained model".to_string(),
+        None => {
+            let shipped = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+                .join("../../models/velocity-hacf.onnx");
+            let mut v = Vec::new();
+            match std::fs::read(&shipped) {
+                Ok(b) => v.push(("models/velocity-hacf.onnx (the shipped model)".to_string(), b)),
+                Err(e) => println!("no shipped model at models/velocity-hacf.onnx ({e}): skipped"),
+            }
+            v.push((
+                "RoNIN-sized ResNet1D (width 1: 64 base channels), random weights, built in memory"
+                    .to_string(),
                 toy::resnet1d(64, 42),
-            ),
-            ("ResNet1D at width 32 (quarter of the compute), random weights".to_string(), toy::resnet1d(32, 42)),
-        ],
+            ));
+            v
+        }
     };
     let (imu, _) = common::synth(0.0, 60.0, 50.0, 0.3);
     assert_eq!(imu.len(), 3000);

@@ -431,14 +431,26 @@ pub fn write_tum(path: &Path, poses: &[Pose]) -> Result<(), EvalError> {
     w.flush().map_err(|e| io("write the TUM file", e))
 }
 
-/// Reads a TUM file (comments `#` and blank lines skipped); yaw from the quaternion.
-pub fn read_tum(path: &Path) -> Result<Vec<Pose>, EvalError> {
+/// One line of a TUM file: `t x y z qx qy qz qw`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TumPose {
+    /// ns (the seconds column read exactly by [`parse_seconds_ns`]).
+    pub t_ns: u64,
+    /// m.
+    pub position: nalgebra::Vector3<f64>,
+    /// Normalised.
+    pub orientation: nalgebra::UnitQuaternion<f64>,
+}
+
+/// Reads a TUM file in full 3D (comments `#` and blank lines skipped). Refuses a line without
+/// 8 numbers, a non-finite value, a zero quaternion and a timestamp not after the previous one.
+pub fn read_tum_3d(path: &Path) -> Result<Vec<TumPose>, EvalError> {
     let f = std::fs::File::open(path).map_err(|source| EvalError::Io {
         path: path.to_path_buf(),
         action: "open the TUM file",
         source,
     })?;
-    let mut out = Vec::new();
+    let mut out: Vec<TumPose> = Vec::new();
     for (i, line) in std::io::BufReader::new(f).lines().enumerate() {
         let line = line.map_err(|source| EvalError::Io {
             path: path.to_path_buf(),
@@ -456,15 +468,46 @@ pub fn read_tum(path: &Path) -> Result<Vec<Pose>, EvalError> {
         }
         let v: Vec<f64> = f[1..]
             .iter()
-            .map(|s| s.parse::<f64>().map_err(|e| bad(format!("{s:?}: {e}"))))
+            .map(|s| match s.parse::<f64>() {
+                Ok(x) if x.is_finite() => Ok(x),
+                Ok(x) => Err(bad(format!("{s:?} is {x}; every value must be finite"))),
+                Err(e) => Err(bad(format!("{s:?}: {e}"))),
+            })
             .collect::<Result<_, _>>()?;
         let t_ns = parse_seconds_ns(f[0])
             .ok_or_else(|| bad(format!("timestamp {:?} is not seconds", f[0])))?;
-        let (qx, qy, qz, qw) = (v[3], v[4], v[5], v[6]);
-        let yaw = (2.0 * (qw * qz + qx * qy)).atan2(1.0 - 2.0 * (qy * qy + qz * qz));
-        out.push(Pose { t_ns, x: v[0], y: v[1], yaw });
+        if let Some(prev) = out.last()
+            && t_ns <= prev.t_ns
+        {
+            return Err(bad(format!(
+                "timestamp {} is not after the previous line's; sort the file by time",
+                f[0]
+            )));
+        }
+        let q = nalgebra::Quaternion::new(v[6], v[3], v[4], v[5]);
+        if q.norm() < 1e-9 {
+            return Err(bad("quaternion (qx qy qz qw) is zero".into()));
+        }
+        out.push(TumPose {
+            t_ns,
+            position: nalgebra::Vector3::new(v[0], v[1], v[2]),
+            orientation: nalgebra::UnitQuaternion::from_quaternion(q),
+        });
     }
     Ok(out)
+}
+
+/// Reads a TUM file as planar poses ([`read_tum_3d`]); yaw from the quaternion (z-y-x).
+pub fn read_tum(path: &Path) -> Result<Vec<Pose>, EvalError> {
+    Ok(read_tum_3d(path)?
+        .into_iter()
+        .map(|p| Pose {
+            t_ns: p.t_ns,
+            x: p.position.x,
+            y: p.position.y,
+            yaw: crate::geometry::yaw_of(&p.orientation),
+        })
+        .collect())
 }
 
 /// `"123.456"` seconds → ns, exactly (no float rounding for up to 9 decimals).
@@ -595,13 +638,27 @@ pub struct EvalMethod {
     pub method: crate::stage::Method,
     /// Ensemble size (ignored for the baseline).
     pub k: usize,
+    /// A model for this row only (e.g. the heading-frame variant); `None`: the config's.
+    pub model: Option<PathBuf>,
+}
+
+impl EvalMethod {
+    /// The heading-frame network as its own row (K = 1: such a model cannot be ensembled).
+    pub fn heading_frame(model: PathBuf) -> Self {
+        EvalMethod {
+            label: "Heading-frame network (K=1)".into(),
+            method: crate::stage::Method::Rae,
+            k: 1,
+            model: Some(model),
+        }
+    }
 }
 
 /// The rows of the paper's Table I that exist here: the constant-speed baseline, RoNIN
 /// (K = 1), RAE K = 3 and RAE K = 5. The network rows need `odometry.model`.
 pub fn paper_methods() -> Vec<EvalMethod> {
     use crate::stage::Method;
-    let m = |label: &str, method, k| EvalMethod { label: label.into(), method, k };
+    let m = |label: &str, method, k| EvalMethod { label: label.into(), method, k, model: None };
     vec![
         m("Baseline (constant speed, gyro heading)", Method::Baseline, 0),
         m("RoNIN (K=1)", Method::Rae, 1),
@@ -632,7 +689,7 @@ impl EvalReport {
 pub enum EvalRunError {
     /// A network row without a model.
     #[error(
-        "eval: row {label:?} needs a velocity model: set odometry.model in the config (or pass --model)"
+        "eval: row {label:?} needs a velocity model: set odometry.model in the config (or pass --model FILE)"
     )]
     NoModel {
         /// Row label.
@@ -684,6 +741,9 @@ pub fn eval_runs(
     for m in methods {
         let mut c = base.clone();
         c.method = m.method;
+        if m.model.is_some() {
+            c.model.clone_from(&m.model);
+        }
         if m.method == Method::Rae {
             if c.model.is_none() {
                 return Err(EvalRunError::NoModel { label: m.label.clone() });

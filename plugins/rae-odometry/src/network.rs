@@ -72,6 +72,16 @@ pub enum NetworkError {
         /// What it produced.
         shape: String,
     },
+    /// The model's `piggyback.frame` metadata names a frame the stage does not know.
+    #[error(
+        "velocity model {path}: metadata piggyback.frame = {frame:?}: expected \"hacf\" or \"heading\" (re-export it with training/export_onnx.py)"
+    )]
+    Frame {
+        /// The model file.
+        path: PathBuf,
+        /// What the metadata says.
+        frame: String,
+    },
     /// A batch size of 0.
     #[error("velocity model: batch size must be at least 1")]
     ZeroBatch,
@@ -87,12 +97,38 @@ pub enum NetworkError {
 
 type Plan = Arc<TypedRunnableModel>;
 
+/// The frame a model's input windows and output velocity are expressed in: the ONNX metadata
+/// `piggyback.frame` written by `training/export_onnx.py` (absent: `hacf`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum ModelFrame {
+    /// The heading-agnostic coordinate frame (the paper's; the RAE rotates it about gravity).
+    #[default]
+    Hacf,
+    /// The HACF turned by −ψ, ψ the phone's HACF heading at the window's newest sample: x is
+    /// the phone's forward axis. Not rotation-equivariant, so only K = 1.
+    Heading,
+}
+
+impl ModelFrame {
+    /// `"hacf"` or `"heading"`.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            ModelFrame::Hacf => "hacf",
+            ModelFrame::Heading => "heading",
+        }
+    }
+}
+
+/// Metadata key naming the model's frame.
+pub const FRAME_METADATA: &str = "piggyback.frame";
+
 /// A loaded, optimised velocity network with a fixed batch size.
 pub struct VelocityNet {
     plan: Plan,
     batch: usize,
     plan_batch: usize,
     path: PathBuf,
+    frame: ModelFrame,
 }
 
 impl std::fmt::Debug for VelocityNet {
@@ -130,10 +166,11 @@ impl VelocityNet {
         if batch == 0 {
             return Err(NetworkError::ZeroBatch);
         }
+        let frame = Self::frame_of(&model, &path)?;
         match Self::plan_for(model.clone(), batch, &path) {
             Ok(plan) => {
-                tracing::info!(model = %path.display(), batch, "velocity network loaded");
-                Ok(Self { plan, batch, plan_batch: batch, path })
+                tracing::info!(model = %path.display(), batch, frame = frame.as_str(), "velocity network loaded");
+                Ok(Self { plan, batch, plan_batch: batch, path, frame })
             }
             // a model exported with a fixed batch of 1 (no dynamic axis): K passes of one
             Err(first) if batch > 1 => match Self::plan_for(model, 1, &path) {
@@ -143,11 +180,26 @@ impl VelocityNet {
                         batch,
                         "velocity model only accepts a batch of 1 (export it with a dynamic batch axis): running {batch} passes per window"
                     );
-                    Ok(Self { plan, batch, plan_batch: 1, path })
+                    Ok(Self { plan, batch, plan_batch: 1, path, frame })
                 }
                 Err(_) => Err(first),
             },
             Err(e) => Err(e),
+        }
+    }
+
+    fn frame_of(model: &InferenceModel, path: &Path) -> Result<ModelFrame, NetworkError> {
+        let key = format!("onnx.metadata_props.{FRAME_METADATA}");
+        let Some(value) = model.properties.get(&key) else { return Ok(ModelFrame::Hacf) };
+        let view = value.to_plain_array_view::<String>();
+        let value =
+            view.as_ref().ok().and_then(|v| v.iter().next()).map_or("<not a string>", |s| s);
+        match value {
+            "hacf" => Ok(ModelFrame::Hacf),
+            "heading" => Ok(ModelFrame::Heading),
+            other => {
+                Err(NetworkError::Frame { path: path.to_path_buf(), frame: other.to_string() })
+            }
         }
     }
 
@@ -188,6 +240,11 @@ impl VelocityNet {
     /// The model file.
     pub fn path(&self) -> &Path {
         &self.path
+    }
+
+    /// The frame the model expects its windows in.
+    pub fn frame(&self) -> ModelFrame {
+        self.frame
     }
 
     /// One velocity (m/s, frame of the window) per window, in order. Runs `windows` in batches
@@ -383,6 +440,20 @@ pub mod toy {
     pub fn equivariant(a: f32, b: f32, c: f32, d: f32) -> Vec<u8> {
         // out = in · W: row acc_x → (a, b), acc_y → (-b, a); same for gyr with (c, d).
         linear([[a, b], [-b, a], [0.0, 0.0], [c, d], [-d, c], [0.0, 0.0]], [0.0, 0.0])
+    }
+
+    /// `model` (ONNX bytes) with the metadata `piggyback.frame = frame`, as
+    /// `training/export_onnx.py` writes it.
+    pub fn with_frame(model: &[u8], frame: &str) -> Vec<u8> {
+        use prost::Message;
+        // a toy model of ours always decodes
+        let mut m = pb::ModelProto::decode(model).unwrap_or_default();
+        m.metadata_props.retain(|e| e.key != super::FRAME_METADATA);
+        m.metadata_props.push(pb::StringStringEntryProto {
+            key: super::FRAME_METADATA.into(),
+            value: frame.into(),
+        });
+        m.encode_to_vec()
     }
 
     /// A deterministic pseudo-random generator (splitmix64) for reproducible weights.

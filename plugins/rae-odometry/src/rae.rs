@@ -24,7 +24,7 @@ use nalgebra::{Matrix2, Vector2};
 use serde::{Deserialize, Serialize};
 
 use crate::geometry::{rotate2, wrap_angle};
-use crate::network::{NetworkError, VelocityNet, Window};
+use crate::network::{ModelFrame, NetworkError, VelocityNet, Window};
 
 /// How the K answers are combined.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
@@ -205,6 +205,16 @@ pub enum RaeError {
     /// The network failed to load.
     #[error(transparent)]
     Network(#[from] NetworkError),
+    /// A heading-frame model asked to run an ensemble.
+    #[error(
+        "velocity model {path} is a heading-frame model (piggyback.frame = \"heading\"): it is not \
+         rotation-equivariant, so the ensemble cannot rotate its windows; set ensemble.k = 1 \
+         (or use a model trained with --frame hacf)"
+    )]
+    HeadingEnsemble {
+        /// The model file.
+        path: std::path::PathBuf,
+    },
     /// The network's batch differs from K.
     #[error("velocity model loaded with batch {batch} but the ensemble has K = {k} members")]
     BatchMismatch {
@@ -237,6 +247,9 @@ impl Rae {
         if net.batch() != angles.len() {
             return Err(RaeError::BatchMismatch { batch: net.batch(), k: angles.len() });
         }
+        if net.frame() == ModelFrame::Heading && (angles.len() != 1 || angles[0] != 0.0) {
+            return Err(RaeError::HeadingEnsemble { path: net.path().to_path_buf() });
+        }
         Ok(Self { net, angles, function: config.function, floor_mps: config.floor_mps })
     }
 
@@ -256,11 +269,20 @@ impl Rae {
     }
 
     /// Eq. 1–2: rotate, predict (one batch), rotate back, combine; plus the spread covariance.
-    pub fn estimate(&self, window: &Window) -> Result<RaeOutput, NetworkError> {
-        let batch: Vec<Window> = self.angles.iter().map(|&th| rotate_window(window, th)).collect();
+    /// `window` is in the HACF and so is the answer; `heading` (rad) is the phone's HACF
+    /// heading at the window's newest sample, used only by a [`ModelFrame::Heading`] model
+    /// (its window is turned by −heading on the way in and its answer by +heading on the way
+    /// out, as `training/dataset.py` builds that frame).
+    pub fn estimate(&self, window: &Window, heading: f64) -> Result<RaeOutput, NetworkError> {
+        let offset = match self.net.frame() {
+            ModelFrame::Hacf => 0.0,
+            ModelFrame::Heading => -heading,
+        };
+        let batch: Vec<Window> =
+            self.angles.iter().map(|&th| rotate_window(window, th + offset)).collect();
         let raw = self.net.predict(&batch)?;
         let members: Vec<Vector2<f64>> =
-            raw.iter().zip(&self.angles).map(|(v, &th)| rotate2(v, -th)).collect();
+            raw.iter().zip(&self.angles).map(|(v, &th)| rotate2(v, -(th + offset))).collect();
         Ok(RaeOutput {
             velocity: combine(&members, self.function),
             covariance: spread_covariance(&members, self.floor_mps),
@@ -316,11 +338,11 @@ mod tests {
     fn equivariant_network_gives_the_same_answer_for_every_k() {
         let bytes = toy::equivariant(0.8, 0.3, 0.2, -0.1);
         let w = window(1.0);
-        let reference = rae(&bytes, &EnsembleConfig::ronin()).estimate(&w).unwrap().velocity;
+        let reference = rae(&bytes, &EnsembleConfig::ronin()).estimate(&w, 0.0).unwrap().velocity;
         for k in 1..=8 {
             for f in [EnsembleFunction::Median, EnsembleFunction::Mean] {
                 let out = rae(&bytes, &EnsembleConfig { function: f, ..EnsembleConfig::with_k(k) })
-                    .estimate(&w)
+                    .estimate(&w, 0.0)
                     .unwrap();
                 assert!((out.velocity - reference).norm() < 1e-5, "K={k} {f:?}");
                 for m in &out.members {
@@ -338,9 +360,9 @@ mod tests {
         let w = window(0.7);
         for k in [1, 3, 5] {
             let r = rae(&bytes, &EnsembleConfig::with_k(k));
-            let v = r.estimate(&w).unwrap().velocity;
+            let v = r.estimate(&w, 0.0).unwrap().velocity;
             for alpha in [0.4, -2.0, 3.0] {
-                let vr = r.estimate(&rotate_window(&w, alpha)).unwrap().velocity;
+                let vr = r.estimate(&rotate_window(&w, alpha), 0.0).unwrap().velocity;
                 assert!((vr - rotate2(&v, alpha)).norm() < 1e-5, "K={k} α={alpha}");
             }
         }
@@ -356,19 +378,47 @@ mod tests {
         let w = window(0.3);
         let cfg = EnsembleConfig::with_k(5);
         let r = rae(&bytes, &cfg);
-        let out = r.estimate(&w).unwrap();
+        let out = r.estimate(&w, 0.0).unwrap();
         let single = VelocityNet::from_bytes(&bytes, 1).unwrap();
         for (m, th) in out.members.iter().zip(r.angles()) {
             let direct = single.predict(&[rotate_window(&w, *th)]).unwrap()[0];
             assert!((m - rotate2(&direct, -th)).norm() < 1e-5);
         }
         assert!(out.covariance[(0, 0)] > 0.01 + 1e-6, "spread shows in the covariance");
-        let ronin = rae(&bytes, &EnsembleConfig::ronin()).estimate(&w).unwrap();
+        let ronin = rae(&bytes, &EnsembleConfig::ronin()).estimate(&w, 0.0).unwrap();
         assert!((ronin.velocity - single.predict(&[w]).unwrap()[0]).norm() < 1e-6);
         assert!(matches!(
             Rae::new(VelocityNet::from_bytes(&bytes, 2).unwrap(), &cfg),
             Err(RaeError::BatchMismatch { batch: 2, k: 5 })
         ));
+    }
+
+    #[test]
+    fn heading_frame_model_turns_its_window_by_minus_heading_and_only_runs_alone() {
+        // not rotation-equivariant, so the frame matters
+        let plain = toy::linear(
+            [[1.0, 0.2], [0.0, 0.5], [0.1, 0.0], [0.3, 0.0], [0.0, 0.0], [0.0, 0.2]],
+            [0.05, 0.0],
+        );
+        let heading = toy::with_frame(&plain, "heading");
+        let w = window(0.6);
+        let psi = 1.1;
+        let r = rae(&heading, &EnsembleConfig::ronin());
+        assert_eq!(r.network().frame(), ModelFrame::Heading);
+        let got = r.estimate(&w, psi).unwrap().velocity;
+        let single = VelocityNet::from_bytes(&plain, 1).unwrap();
+        assert_eq!(single.frame(), ModelFrame::Hacf, "no metadata: HACF");
+        let direct = single.predict(&[rotate_window(&w, -psi)]).unwrap()[0];
+        assert!((got - rotate2(&direct, psi)).norm() < 1e-5, "{got:?}");
+        // the HACF model ignores the heading
+        let h = rae(&toy::with_frame(&plain, "hacf"), &EnsembleConfig::ronin());
+        assert_eq!(h.estimate(&w, psi).unwrap().velocity, h.estimate(&w, 0.0).unwrap().velocity);
+        let k3 = EnsembleConfig::with_k(3);
+        let err = Rae::new(VelocityNet::from_bytes(&heading, 3).unwrap(), &k3).unwrap_err();
+        assert!(matches!(err, RaeError::HeadingEnsemble { .. }), "{err}");
+        assert!(err.to_string().contains("ensemble.k = 1"), "{err}");
+        let odd = VelocityNet::from_bytes(&toy::with_frame(&plain, "body"), 1).unwrap_err();
+        assert!(odd.to_string().contains("piggyback.frame = \"body\""), "{odd}");
     }
 
     #[test]

@@ -628,7 +628,7 @@ impl OdometryCore {
                     Some((Vector2::zeros(), Matrix2::identity() * f * f))
                 } else {
                     let w = self.window.window();
-                    let out = rae.estimate(&w)?;
+                    let out = rae.estimate(&w, yaw)?;
                     Some((out.velocity, out.covariance))
                 }
             }

@@ -28,7 +28,8 @@ fn baseline_replay_eval_and_export_on_a_simulator_recording() {
     println!("{}", serde_json::to_string_pretty(&s).unwrap());
     assert_eq!(s.rejected, 0);
     assert!(!read_truth(&rec).unwrap().is_empty());
-    let methods = vec![EvalMethod { label: "Baseline".into(), method: Method::Baseline, k: 0 }];
+    let methods =
+        vec![EvalMethod { label: "Baseline".into(), method: Method::Baseline, k: 0, model: None }];
     let report = eval_runs(
         std::slice::from_ref(&rec),
         &cfg,
