@@ -44,8 +44,9 @@ def render_card(log: dict, reproduce: str, onnx_name: str | None, onnx_bytes: in
                      + ("" if cfg["augment"] else " **off**") + ". Suitable for the RAE stage.")
     else:
         lines.append("Frame: **heading** (inputs and targets rotated by the estimated yaw of the "
-                     "phone's forward axis at the window end). Not for the RAE stage as is: its "
-                     "input must be rotated by -yaw and its output rotated back by +yaw.")
+                     "phone's forward axis at the window end). Not rotation-equivariant: the stage "
+                     "runs it with K = 1 only (window turned by -yaw on the way in, the answer by "
+                     "+yaw on the way out; the ONNX metadata `piggyback.frame` tells it which).")
     lines.append("")
     lines.append("## Interface")
     lines.append("")

@@ -1,0 +1,64 @@
+#!/usr/bin/env bash
+# Rebuilds the shipped velocity models and the README's Table I from nothing but this repository:
+#
+#   training/reproduce.sh DATA_DIR            # simulate, export, train both frames, evaluate
+#   STEP=eval training/reproduce.sh DATA_DIR  # only one step: simulate | export | train | eval
+#
+# DATA_DIR receives the simulated runs (about 9 GB), the exported windows (2 GB), the training
+# folders and the evaluation JSON. Needs the training venv (training/README.md "Install") and a
+# release build (`cargo build --release -p piggyback`). Set PIGGYBACK to use another binary,
+# THREADS for torch's threads per training, MINUTES_HACF / MINUTES_HEADING for the budgets and
+# EPOCHS_HACF / EPOCHS_HEADING to stop at a fixed epoch count instead (the model cards give the
+# epoch counts of the shipped models: with those and the same thread count the runs repeat
+# exactly).
+#
+# The two trainings run side by side, one core each; on a 2-core machine this takes the
+# budgets below (about 1 h 45 min). The seeds of every run follow from its split and index
+# (sim/README.md), so the simulated data is the same on every machine.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+DATA="${1:?usage: training/reproduce.sh DATA_DIR}"
+PIGGYBACK="${PIGGYBACK:-target/release/piggyback}"
+PY="${PY:-.venv-train/bin/python}"
+THREADS="${THREADS:-1}"
+STEP="${STEP:-all}"
+mkdir -p "$DATA"
+
+step() { [ "$STEP" = all ] || [ "$STEP" = "$1" ]; }
+
+if step simulate; then
+  # 320 training runs and 16 validation runs, stores drawn per run (built-in or procedural);
+  # the evaluation runs are procedural stores only, from the test split's seeds: layouts,
+  # mounts, robots and IMU noise that training never saw.
+  "$PIGGYBACK" simulate --batch --split train --count 320 --fps 0 --out-dir "$DATA/train"
+  "$PIGGYBACK" simulate --batch --split val --count 16 --fps 0 --out-dir "$DATA/val"
+  "$PIGGYBACK" simulate --batch --split test --store random --count 12 --fps 0 --out-dir "$DATA/eval"
+fi
+
+if step export; then
+  "$PIGGYBACK" dataset export "$DATA"/train/*.mcap "$DATA"/val/*.mcap --stride 20 -o "$DATA/windows"
+fi
+
+train() { # frame minutes epochs
+  local stop=(--max-minutes "$2")
+  [ -n "$3" ] && stop=(--epochs "$3")
+  "$PY" training/train.py --data "$DATA/windows" --out "$DATA/train-$1" --frame "$1" \
+    --width 0.25 --batch-size 128 --lr 1e-4 --dropout 0.5 --patience 20 --seed 0 \
+    --device cpu --threads "$THREADS" --steps-per-epoch 2000 "${stop[@]}"
+}
+
+if step train; then
+  train hacf "${MINUTES_HACF:-105}" "${EPOCHS_HACF:-}" > "$DATA/train-hacf.log" 2>&1 &
+  hacf=$!
+  train heading "${MINUTES_HEADING:-60}" "${EPOCHS_HEADING:-}" > "$DATA/train-heading.log" 2>&1 &
+  heading=$!
+  wait "$hacf" "$heading"
+  tail -n 3 "$DATA/train-hacf.log" "$DATA/train-heading.log"
+fi
+
+if step eval; then
+  "$PIGGYBACK" eval "$DATA"/eval/*.mcap --config config/default.toml \
+    --model "$DATA/train-hacf/model.onnx" --heading-model "$DATA/train-heading/model.onnx" \
+    --json "$DATA/eval.json"
+fi
