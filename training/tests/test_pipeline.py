@@ -350,7 +350,7 @@ def test_heading_frame_training_and_card(data_dir, tmp_path):
     assert log["config"]["augment"] is False
     meta = {p.key: p.value for p in onnx.load(os.path.join(out, "model.onnx")).metadata_props}
     assert meta["piggyback.frame"] == "heading"
-    assert "Not for the RAE stage" in open(os.path.join(out, "MODEL_CARD.md")).read()
+    assert "K = 1 only" in open(os.path.join(out, "MODEL_CARD.md")).read()
 
 
 def test_no_validation_runs_is_a_clear_error(data_dir, tmp_path, capsys):
