@@ -236,9 +236,20 @@ pub struct Rae {
 
 impl Rae {
     /// Loads the model at `path` with batch K and wraps it.
+    /// A heading-frame model with neither `k` nor `angles_deg` configured runs alone (K = 1)
+    /// instead of the default K.
     pub fn load(path: impl AsRef<Path>, config: &EnsembleConfig) -> Result<Self, RaeError> {
         let k = config.size()?;
-        Self::new(VelocityNet::load(path, k)?, config)
+        let net = VelocityNet::load(path.as_ref(), k)?;
+        if net.frame() == ModelFrame::Heading
+            && k != 1
+            && config.k.is_none()
+            && config.angles_deg.is_none()
+        {
+            let alone = EnsembleConfig { k: Some(1), ..config.clone() };
+            return Self::new(VelocityNet::load(path, 1)?, &alone);
+        }
+        Self::new(net, config)
     }
 
     /// Wraps an already loaded network (its batch must be K).
@@ -417,6 +428,13 @@ mod tests {
         let err = Rae::new(VelocityNet::from_bytes(&heading, 3).unwrap(), &k3).unwrap_err();
         assert!(matches!(err, RaeError::HeadingEnsemble { .. }), "{err}");
         assert!(err.to_string().contains("ensemble.k = 1"), "{err}");
+        // loaded from a file with the default ensemble (no k): it runs alone
+        let dir = tempfile::tempdir().unwrap();
+        let file = dir.path().join("heading.onnx");
+        std::fs::write(&file, &heading).unwrap();
+        assert_eq!(Rae::load(&file, &EnsembleConfig::default()).unwrap().k(), 1);
+        let err = Rae::load(&file, &k3).unwrap_err();
+        assert!(matches!(err, RaeError::HeadingEnsemble { .. }), "{err}");
         let odd = VelocityNet::from_bytes(&toy::with_frame(&plain, "body"), 1).unwrap_err();
         assert!(odd.to_string().contains("piggyback.frame = \"body\""), "{odd}");
     }
