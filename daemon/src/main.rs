@@ -330,8 +330,7 @@ fn cmd_stage(name: Option<String>, config: Option<PathBuf>, list: bool) -> anyho
     Ok(exit::OK)
 }
 
-/// The `rae-odometry` stage settings of a daemon config (defaults without one); a relative
-/// model path is resolved against the config file's folder.
+/// The `rae-odometry` stage settings of a daemon config (defaults without one).
 fn odometry_config(
     path: Option<&Path>,
 ) -> anyhow::Result<piggyback_odometry::stage::OdometryConfig> {
@@ -340,14 +339,10 @@ fn odometry_config(
     let Some(section) = cfg.stages.iter().find(|s| s.kind == "rae-odometry") else {
         anyhow::bail!("{}: no [[stages]] of kind \"rae-odometry\"", path.display());
     };
-    let mut c = piggyback_odometry::stage::OdometryConfig::from_toml(&section.config)
-        .with_context(|| format!("{}: stages.{}.config", path.display(), section.name))?;
-    if let (Some(m), Some(dir)) = (c.model.as_mut(), path.parent())
-        && m.is_relative()
-    {
-        *m = dir.join(&*m);
-    }
-    Ok(c)
+    // a relative `model` is relative to the working directory, like every path of the config
+    // (as the daemon's stage registry reads it)
+    piggyback_odometry::stage::OdometryConfig::from_toml(&section.config)
+        .with_context(|| format!("{}: stages.{}.config", path.display(), section.name))
 }
 
 fn counter(label: &str) -> impl FnMut(u64, u64) {

@@ -79,7 +79,8 @@ pub struct OdometryConfig {
     /// (logged as a warning).
     pub method: Method,
     /// ONNX velocity model (input `[batch, 6, 64]` f32, output `[batch, 2]`). Relative paths
-    /// are resolved by the caller (the daemon: against the config file's folder).
+    /// are resolved by the caller (the daemon: against the working directory, like every path
+    /// of its config).
     pub model: Option<PathBuf>,
     /// The ensemble (K, angles, median/mean, covariance floor).
     pub ensemble: EnsembleConfig,

@@ -25,8 +25,11 @@ fn read_npy_f32(path: &Path) -> (Vec<usize>, Vec<f32>) {
     assert!(header.contains("'descr': '<f4'"), "{}: {header}", path.display());
     assert!(header.contains("'fortran_order': False"), "{}: {header}", path.display());
     let shape_txt = header.split("'shape': (").nth(1).unwrap().split(')').next().unwrap();
-    let shape: Vec<usize> =
-        shape_txt.split(',').filter(|s| !s.trim().is_empty()).map(|s| s.trim().parse().unwrap()).collect();
+    let shape: Vec<usize> = shape_txt
+        .split(',')
+        .filter(|s| !s.trim().is_empty())
+        .map(|s| s.trim().parse().unwrap())
+        .collect();
     let data: Vec<f32> = b[start + hlen..]
         .chunks_exact(4)
         .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
@@ -70,11 +73,18 @@ fn check(model: &str, frame: ModelFrame) {
             for (j, want) in [expected[2 * k], expected[2 * k + 1]].iter().enumerate() {
                 let d = (v[j] - *want as f64).abs();
                 worst = worst.max(d);
-                assert!(d <= tol, "{model} batch {batch} window {k}[{j}]: tract {} torch {want}", v[j]);
+                assert!(
+                    d <= tol,
+                    "{model} batch {batch} window {k}[{j}]: tract {} torch {want}",
+                    v[j]
+                );
             }
         }
     }
-    println!("{model}: {} cases, largest |tract - torch| = {worst:.2e} (tolerance {tol:.0e})", cases.len());
+    println!(
+        "{model}: {} cases, largest |tract - torch| = {worst:.2e} (tolerance {tol:.0e})",
+        cases.len()
+    );
 }
 
 #[test]
