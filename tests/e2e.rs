@@ -313,7 +313,8 @@ fn config_check_lists_every_problem_and_exits_3() {
     }
     let ok = Command::new(BIN)
         .args(["config", "check"])
-        .arg(root().join("config/default.toml"))
+        .arg("config/default.toml")
+        .current_dir(root())
         .output()
         .unwrap();
     assert!(ok.status.success(), "{}", String::from_utf8_lossy(&ok.stdout));
@@ -423,4 +424,34 @@ fn nan_and_backwards_samples_in_a_recording_are_dropped_and_logged() {
     assert!(err.contains("non-finite"), "{err}");
     assert!(err.contains("not after the previous"), "{err}");
     assert_eq!(recorded(&dir.path().join("rec.mcap"), names::IMU.mcap), 98);
+}
+
+#[test]
+fn main_job_runs_the_shipped_network_on_the_bundled_recording() {
+    // The README's main job (`run --config config/default.toml` from the repository root),
+    // played as fast as the stages take it, without the fleet, into a temporary recording.
+    let dir = tempfile::tempdir().unwrap();
+    let rec = dir.path().join("main.mcap");
+    let out = Command::new(BIN)
+        .args(["run", "--config", "config/default.toml", "--rate", "max", "--no-fleet"])
+        .args(["--bus-prefix", &unique_prefix("main")])
+        .arg("--record")
+        .arg(&rec)
+        .current_dir(root())
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{err}");
+    assert!(
+        err.contains("velocity network loaded") && err.contains("velocity-heading.onnx"),
+        "the default config runs the shipped model:\n{err}"
+    );
+    assert!(!err.contains("using the constant-speed baseline"), "{err}");
+    // every window of the 3-minute demo (8821 samples, stride 5) gives a pose; the usable ones
+    // a velocity
+    let poses = recorded(&rec, names::POSE.mcap);
+    let velocities = recorded(&rec, names::VELOCITY.mcap);
+    assert!(poses >= 1700, "{poses} poses");
+    assert!(velocities >= 1650 && velocities <= poses, "{velocities} velocities of {poses}");
+    assert_eq!(recorded(&rec, names::TRAJECTORY.mcap), 1);
 }

@@ -23,6 +23,16 @@ def _fmt(v, digits=4):
     return str(v)
 
 
+def _sources(sources: list, show: int = 6) -> str:
+    """The recordings of a split; long lists as their first and last few."""
+    if not sources:
+        return "-"
+    if len(sources) <= show:
+        return ", ".join(sources)
+    half = show // 2
+    return ", ".join(sources[:half]) + f", … ({len(sources) - show} more) …, " + ", ".join(sources[-half:])
+
+
 def render_card(log: dict, reproduce: str, onnx_name: str | None, onnx_bytes: int | None,
                 onnx_check: dict | None) -> str:
     cfg = log["config"]
@@ -64,7 +74,7 @@ def render_card(log: dict, reproduce: str, onnx_name: str | None, onnx_bytes: in
     lines.append("| --- | ---: | ---: | --- |")
     for s in ("train", "val", "test"):
         d = data["splits"][s]
-        lines.append(f"| {s} | {d['runs']} | {d['windows']} | {', '.join(d['sources']) or '-'} |")
+        lines.append(f"| {s} | {d['runs']} | {d['windows']} | {_sources(d['sources'])} |")
     lines.append("")
     lines.append("Validation and test are split by run (the manifest's `split` field).")
     lines.append("")

@@ -480,8 +480,17 @@ mod tests {
 
     #[test]
     fn default_file_is_valid() {
-        let p = Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/../config/default.toml"));
-        let cfg = load(p).unwrap();
+        // its paths are relative to the repository root (the working directory of the README's
+        // commands); tests run in daemon/, so the model path is made absolute in a copy
+        let root = Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/.."));
+        let text = std::fs::read_to_string(root.join("config/default.toml")).unwrap();
+        let models = root.join("models/");
+        let text = text.replace("model = \"models/", &format!("model = \"{}", models.display()));
+        assert!(text.contains(&*models.to_string_lossy()), "the default config names a model");
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("default.toml");
+        std::fs::write(&p, text).unwrap();
+        let cfg = load(&p).unwrap();
         assert_eq!(cfg.fleet.listen, vec!["tcp/127.0.0.1:7447".to_string()]);
         assert!(!cfg.fleet.multicast_scouting);
     }
