@@ -462,13 +462,13 @@ fn real_main(cli: Cli) -> anyhow::Result<u8> {
             let cfg = odometry_config(config.as_deref())?;
             let split = match split.as_deref() {
                 None => None,
-                Some("train") => Some(piggyback_odometry::dataset::Split::Train),
-                Some("val") => Some(piggyback_odometry::dataset::Split::Val),
-                Some("test") => Some(piggyback_odometry::dataset::Split::Test),
-                Some(other) => {
-                    eprintln!("--split {other:?}: expected train, val or test");
-                    return Ok(exit::BAD_INPUT);
-                }
+                Some(s) => match piggyback_odometry::dataset::Split::parse(s) {
+                    Some(split) => Some(split),
+                    None => {
+                        eprintln!("--split {s:?}: expected train, val or test");
+                        return Ok(exit::BAD_INPUT);
+                    }
+                },
             };
             let ec = piggyback_odometry::dataset::ExportConfig {
                 stride,
