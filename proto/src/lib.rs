@@ -6,7 +6,11 @@
 //!   system `protoc`), and [`FILE_DESCRIPTOR_SET`], the schema every MCAP channel carries;
 //! * [`shm`] — the fixed-size `#[repr(C)]` structs that travel over shared memory;
 //! * [`names`] — every bus service, MCAP topic and zenoh key expression, named once;
-//! * [`recording`] — MCAP writing (chunked, indexed, crash-tolerant) and bounded reading.
+//! * [`recording`] — MCAP writing (chunked, indexed, crash-tolerant) and bounded reading;
+//! * [`geometry`] — the shared planar math (rotations about z, angle wrapping, yaw quaternions,
+//!   Umeyama alignment) and the timestamped planar [`geometry::Pose`];
+//! * [`split`] — the train / val / test splits and the simulator's seed convention;
+//! * [`time`] — decimal seconds to nanoseconds, exactly.
 //!
 //! ```
 //! use piggyback_proto::pb;
@@ -16,10 +20,13 @@
 //! assert_eq!(back, s);
 //! ```
 
+pub mod geometry;
 pub mod mirror;
 pub mod names;
 pub mod recording;
 pub mod shm;
+pub mod split;
+pub mod time;
 
 /// The `piggyback.v1` protobuf messages.
 #[allow(clippy::all, missing_docs)]

@@ -3,6 +3,7 @@
 
 use foxglove::messages::{FrameTransform, Pose, PoseInFrame, Quaternion, Timestamp, Vector3};
 
+use crate::geometry::yaw_quaternion_xyzw;
 use crate::pb;
 
 fn stamp(t_ns: u64) -> Timestamp {
@@ -10,8 +11,8 @@ fn stamp(t_ns: u64) -> Timestamp {
 }
 
 fn yaw_quat(yaw: f64) -> Quaternion {
-    let h = 0.5 * yaw;
-    Quaternion { x: 0.0, y: 0.0, z: h.sin(), w: h.cos() }
+    let [x, y, z, w] = yaw_quaternion_xyzw(yaw);
+    Quaternion { x, y, z, w }
 }
 
 /// `Pose2D` → `foxglove.PoseInFrame`.

@@ -561,6 +561,23 @@ impl RecordedMessage {
     }
 }
 
+/// Recording queries: the ground-truth robot poses (`/truth/robot_pose`, `Pose2D` of base_link
+/// in `world`, written by the simulator or `piggyback import --truth`) of the recording at
+/// `path`, sorted by time; empty when it has none.
+pub fn read_truth(path: impl AsRef<Path>) -> Result<Vec<crate::geometry::Pose>, RecordingError> {
+    let r = Reader::open(path)?;
+    let mut out = Vec::new();
+    for m in r.messages()? {
+        let m = m?;
+        if *m.topic == *crate::names::TRUTH_ROBOT_POSE.mcap {
+            let p: crate::pb::Pose2D = m.decode(r.path())?;
+            out.push(crate::geometry::Pose::from(&p));
+        }
+    }
+    out.sort_by_key(|p| p.t_ns);
+    Ok(out)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -573,6 +590,28 @@ mod tests {
             acc: Some(pb::Vector3 { x: 0.1, y: 0.2, z: 9.81 }),
             gyr: Some(pb::Vector3 { x: 0.0, y: 0.0, z: i as f64 * 1e-3 }),
         }
+    }
+
+    #[test]
+    fn truth_query_sorts_and_skips_other_topics() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("t.mcap");
+        let mut w = Writer::create(&p, WriterOptions::default()).unwrap();
+        for (t, x) in [(30u64, 3.0), (10, 1.0), (20, 2.0)] {
+            let pose = pb::Pose2D { t_ns: t, x, y: -x, yaw: 0.1 * x, ..Default::default() };
+            w.write(crate::names::TRUTH_ROBOT_POSE.mcap, t, &pose).unwrap();
+            w.write(crate::names::IMU.mcap, t, &imu(t)).unwrap();
+        }
+        w.finish().unwrap();
+        let truth = read_truth(&p).unwrap();
+        assert_eq!(truth.iter().map(|p| p.t_ns).collect::<Vec<_>>(), [10, 20, 30]);
+        assert_eq!(truth[1], crate::geometry::Pose { t_ns: 20, x: 2.0, y: -2.0, yaw: 0.2 });
+        let q = dir.path().join("none.mcap");
+        let mut w = Writer::create(&q, WriterOptions::default()).unwrap();
+        w.write(crate::names::IMU.mcap, 1, &imu(1)).unwrap();
+        w.finish().unwrap();
+        assert!(read_truth(&q).unwrap().is_empty());
+        assert!(read_truth(dir.path().join("missing.mcap")).is_err());
     }
 
     #[test]
