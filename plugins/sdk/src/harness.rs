@@ -1,43 +1,46 @@
 //! Drives a [`Stage`] in a unit test: feed events, collect what it publishes — no bus, no
-//! threads, no clock.
+//! threads, no wall clock. The same [`Driver`] as the live runner and the replay engine, so
+//! the clock, ticks and error policy are the daemon's.
 //!
 //! ```
 //! use piggyback_plugin::harness::Harness;
 //! use piggyback_plugin::probe::ProbeStage;
+//! use piggyback_plugin::RunKind;
 //! use piggyback_proto::shm::ImuSample;
 //! let mut h = Harness::new(Box::new(ProbeStage::new(None))).unwrap();
+//! h.run_event("r1", RunKind::Started, 0).unwrap();
 //! for seq in 0..3 {
 //!     h.imu(ImuSample { t_ns: seq * 20_000_000, seq, ..Default::default() }).unwrap();
 //! }
-//! h.end_run("r1", 60_000_000).unwrap();
+//! h.run_event("r1", RunKind::Docked, 60_000_000).unwrap();
 //! ```
 
 use piggyback_proto::names::Stream;
 use piggyback_proto::shm::{FrameHeader, ImuSample, OutputHeader};
 
-use crate::stage::{Event, Outputs, Published, Stage, StageError};
+use crate::driver::Driver;
+use crate::stage::{Outputs, Published, RunKind, Stage, StageError};
 
 pub struct Harness {
-    stage: Box<dyn Stage>,
-    out: Outputs,
+    driver: Driver,
     seq: u64,
 }
 
 impl Harness {
     /// Wraps `stage` and calls its `start`.
-    pub fn new(mut stage: Box<dyn Stage>) -> Result<Self, StageError> {
-        let mut out = Outputs::capture(&stage.outputs());
-        stage.start(&mut out)?;
-        Ok(Self { stage, out, seq: 0 })
+    pub fn new(stage: Box<dyn Stage>) -> Result<Self, StageError> {
+        let out = Outputs::capture(&stage.outputs());
+        Ok(Self { driver: Driver::new("harness", stage, out)?, seq: 0 })
     }
 
     fn take(&mut self) -> Vec<Published> {
-        self.out.take_captured()
+        self.driver.take_captured()
     }
 
-    /// Feeds one IMU sample; returns what the stage published in response.
+    /// Feeds one IMU sample; returns what the stage published in response. A rejected sample
+    /// is counted (see [`Harness::driver`]), not returned as an error.
     pub fn imu(&mut self, s: ImuSample) -> Result<Vec<Published>, StageError> {
-        self.stage.on_event(&Event::Imu(&s), &mut self.out)?;
+        self.driver.imu(&s)?;
         Ok(self.take())
     }
 
@@ -47,7 +50,7 @@ impl Harness {
         header: FrameHeader,
         data: &[u8],
     ) -> Result<Vec<Published>, StageError> {
-        self.stage.on_event(&Event::Frame { header: &header, data }, &mut self.out)?;
+        self.driver.frame(&header, data)?;
         Ok(self.take())
     }
 
@@ -61,36 +64,33 @@ impl Harness {
         let header = OutputHeader { t_ns, seq: self.seq };
         self.seq += 1;
         let data = msg.encode_to_vec();
-        self.stage
-            .on_event(&Event::Output { stream, header: &header, data: &data }, &mut self.out)?;
+        self.driver.output(stream, &header, &data)?;
         Ok(self.take())
     }
 
-    pub fn start_run(&mut self, run_id: &str, t_ns: u64) -> Result<Vec<Published>, StageError> {
-        self.stage.on_event(&Event::RunStarted { run_id, t_ns }, &mut self.out)?;
-        Ok(self.take())
-    }
-
-    /// Calls the end-of-run hook.
-    pub fn end_run(&mut self, run_id: &str, t_ns: u64) -> Result<Vec<Published>, StageError> {
-        self.stage.on_run_end(run_id, t_ns, &mut self.out)?;
+    /// A run event.
+    pub fn run_event(
+        &mut self,
+        run_id: &str,
+        kind: RunKind,
+        t_ns: u64,
+    ) -> Result<Vec<Published>, StageError> {
+        self.driver.run_event(run_id, kind, t_ns, "harness")?;
         Ok(self.take())
     }
 
     /// Calls `stop`.
     pub fn stop(mut self) -> Result<Vec<Published>, StageError> {
-        self.stage.stop(&mut self.out)?;
+        self.driver.stop()?;
         Ok(self.take())
     }
 
     pub fn stage(&self) -> &dyn Stage {
-        self.stage.as_ref()
+        self.driver.stage()
     }
-}
 
-impl Published {
-    /// Decodes the captured message.
-    pub fn decode<M: prost::Message + Default>(&self) -> Result<M, prost::DecodeError> {
-        M::decode(self.data.as_slice())
+    /// The driver (counters of rejected events, the run clock).
+    pub fn driver(&self) -> &Driver {
+        &self.driver
     }
 }

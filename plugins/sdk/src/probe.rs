@@ -51,19 +51,15 @@ impl ProbeStage {
 
     fn write(&self) -> Result<(), StageError> {
         let Some(p) = &self.report_path else { return Ok(()) };
-        let json =
-            serde_json::to_vec_pretty(&self.r).map_err(|e| StageError::Fatal(e.to_string()))?;
+        let json = serde_json::to_vec_pretty(&self.r).map_err(StageError::fatal)?;
         if let Some(dir) = p.parent().filter(|d| !d.as_os_str().is_empty()) {
             std::fs::create_dir_all(dir).map_err(|e| {
-                StageError::Sample(format!(
-                    "{}: cannot create the report folder: {e}",
-                    dir.display()
-                ))
+                StageError::sample(format!("{}: cannot create the report folder: {e}", dir.display()))
             })?;
         }
         let tmp = p.with_extension("tmp");
         std::fs::write(&tmp, json).and_then(|_| std::fs::rename(&tmp, p)).map_err(|e| {
-            StageError::Sample(format!("{}: cannot write the probe report: {e}", p.display()))
+            StageError::sample(format!("{}: cannot write the probe report: {e}", p.display()))
         })
     }
 }
@@ -73,7 +69,7 @@ impl Stage for ProbeStage {
         Inputs { imu: true, frames: true, streams: vec![] }
     }
 
-    fn outputs(&self) -> Vec<&'static piggyback_proto::names::Stream> {
+    fn outputs(&self) -> Vec<crate::stage::OutputDecl> {
         vec![]
     }
 
@@ -102,19 +98,13 @@ impl Stage for ProbeStage {
                     self.r.frames_in_place += 1;
                 }
             }
+            Event::Run(r) if r.kind.is_end() => {
+                self.r.runs_ended += 1;
+                self.write()?;
+            }
             _ => {}
         }
         Ok(())
-    }
-
-    fn on_run_end(
-        &mut self,
-        _run_id: &str,
-        _t_ns: u64,
-        _out: &mut Outputs,
-    ) -> Result<(), StageError> {
-        self.r.runs_ended += 1;
-        self.write()
     }
 
     fn stop(&mut self, _out: &mut Outputs) -> Result<(), StageError> {

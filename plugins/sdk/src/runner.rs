@@ -1,29 +1,56 @@
 //! Hosts a [`Stage`] on the bus — the same loop whether it runs as a thread of the daemon or as
-//! its own process (`piggyback stage NAME`).
+//! its own process (`piggyback stage NAME`, or a third-party executable calling
+//! [`run_stage`]), and the same [`Driver`] as the replay engine.
 //!
-//! The loop sleeps on the bus [`Waiter`], drains its inputs (IMU, then frames, then other
-//! stages' outputs, then the daemon's run control), hands each to the stage, and publishes a
-//! `StageStatus` heartbeat on [`names::BUS_HEALTH`] every [`RunnerOptions::heartbeat`]. The
-//! daemon's supervisor reads these heartbeats to see gaps, count missed samples across a
-//! restart, and spot a hung stage (no heartbeat within its hang timeout).
+//! The loop sleeps on the bus [`Waiter`], drains its inputs (run control first while no run is
+//! open, then IMU, frames and other stages' outputs), hands each to the driver, and publishes a
+//! `StageStatus` heartbeat on [`names::BUS_HEALTH`] every [`RunnerOptions::heartbeat`]: its
+//! counters, its declared output streams (the recorder and the fleet bridge route those), its
+//! state. The daemon's supervisor reads these heartbeats to count missed samples across a
+//! restart and to spot a hung stage.
 //!
-//! A run's end is delivered only after every sample published before it: the source publishes
-//! the `ENDED` control message after its last sample, and the loop drains all data queues once
-//! more before it calls [`Stage::on_run_end`].
+//! Order: the source publishes `STARTED` before its first sample and the run's end after its
+//! last. A sample that arrives while no run is open makes the loop read the control queue
+//! first (the `STARTED` it belongs to is already there), so a stage never handles samples of a
+//! run before its start — the start-up race that shifted the odometry's window grid. A run's
+//! end is delivered only after every data queue has been drained once more.
+//!
+//! **Restart without losing the run**: with [`RunnerOptions::history`] (the daemon passes the
+//! recording it is writing) a (re)started stage first rebuilds its state by replaying the
+//! current run from that recording through the same driver, its outputs muted (they were
+//! published already), then goes on live, skipping live samples the history already held. It
+//! waits up to [`HISTORY_WAIT`] for the recorder to flush the samples between the history's end
+//! and the first live sample; what is still missing is the counted gap. A stage that crashes
+//! costs a gap, not the run. Without a recording the stage starts from scratch (logged).
+//!
+//! **Fatal errors park**: [`run_stage`] returns the error; [`RunOutcome`] tells the host
+//! whether to restart (a crash, a bus failure) or park (a fatal or configuration error, which
+//! a restart would repeat). A process host exits with [`EXIT_PARKED`] so the supervisor knows.
 
+use std::collections::VecDeque;
+use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
+use std::time::{Duration, Instant};
 
 use piggyback_proto::names;
-use piggyback_proto::pb::{self, run_event, stage_status};
+use piggyback_proto::pb::{self, stage_status};
+use piggyback_proto::shm::{ImuSample, OutputHeader};
 use prost::Message;
 
 use crate::bus::{
     Bus, BusError, BusOptions, FrameSubscriber, ImuSubscriber, OutputPublisher, OutputSubscriber,
     Waiter, is_shared_memory,
 };
-use crate::stage::{Event, Outputs, Stage, StageError};
+use crate::driver::Driver;
+use crate::input::{self, Flow, Input, ReadOptions};
+use crate::stage::{OutputDecl, Outputs, RunKind, Stage, StageError};
+
+/// Exit status of a stage process parked by a fatal error (the supervisor does not restart it).
+pub const EXIT_PARKED: i32 = 5;
+
+/// How long a restarted stage waits for the recorder to flush the samples it missed.
+pub const HISTORY_WAIT: Duration = Duration::from_secs(3);
 
 /// How a stage is hosted.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
@@ -31,7 +58,7 @@ use crate::stage::{Event, Outputs, Stage, StageError};
 pub enum Mode {
     /// A thread of the daemon.
     Thread,
-    /// Its own process (`piggyback stage NAME --config FILE`).
+    /// Its own process (`piggyback stage NAME --config FILE`, or an executable of its own).
     Process,
 }
 
@@ -49,29 +76,18 @@ impl Mode {
 pub struct RunnerOptions {
     pub heartbeat: Duration,
     pub mode: Mode,
+    /// The recording of the current run, to rebuild the stage's state from at start.
+    pub history: Option<PathBuf>,
 }
 
 impl Default for RunnerOptions {
     fn default() -> Self {
-        Self { heartbeat: Duration::from_millis(100), mode: Mode::Thread }
+        Self { heartbeat: Duration::from_millis(100), mode: Mode::Thread, history: None }
     }
 }
 
 /// How long a stopping stage keeps its publishers alive after its last message.
 const LINGER: Duration = Duration::from_millis(200);
-
-struct Counters {
-    samples_in: u64,
-    frames_in: u64,
-    frames_in_place: u64,
-    sample_errors: u64,
-    last_error: String,
-    run_ended: bool,
-}
-
-fn now_ns() -> u64 {
-    SystemTime::now().duration_since(UNIX_EPOCH).map_or(0, |d| d.as_nanos() as u64)
-}
 
 struct Host {
     name: String,
@@ -82,53 +98,64 @@ struct Host {
     control: OutputSubscriber,
     health: OutputPublisher,
     waiter: Waiter,
-    out: Outputs,
-    c: Counters,
+    decls: Vec<OutputDecl>,
+    frames_in_place: u64,
+    /// Sequence numbers of the first and last live IMU sample handled.
+    first_seq: Option<u64>,
+    last_seq: Option<u64>,
+    run_ended: bool,
+    recovered: u64,
+    /// Live samples the history already held are skipped: the newest history time per input.
+    skip_imu_until: Option<u64>,
+    skip_frames_until: Option<u64>,
+    /// IMU samples taken off the queue while waiting for the history.
+    early: VecDeque<ImuSample>,
 }
 
 impl Host {
-    fn report(&mut self, e: StageError) -> Result<(), StageError> {
-        match e {
-            StageError::Sample(msg) => {
-                self.c.sample_errors += 1;
-                if self.c.sample_errors <= 10 || self.c.sample_errors.is_power_of_two() {
-                    tracing::warn!(stage = %self.name, count = self.c.sample_errors, "sample rejected: {msg}");
-                }
-                self.c.last_error = msg;
-                Ok(())
-            }
-            other => Err(other),
+    fn imu_sample(&mut self, d: &mut Driver, s: &ImuSample) -> Result<(), StageError> {
+        if self.skip_imu_until.is_some_and(|t| s.t_ns <= t) {
+            return Ok(());
         }
+        if d.run().is_none() {
+            self.drain_control(d)?;
+        }
+        self.first_seq.get_or_insert(s.seq);
+        self.last_seq = Some(s.seq);
+        d.imu(s)
     }
 
     /// Drains the data queues; returns how many events were handled.
-    fn drain_data(&mut self, stage: &mut dyn Stage) -> Result<u64, StageError> {
+    fn drain_data(&mut self, d: &mut Driver) -> Result<u64, StageError> {
         let mut n = 0;
+        while let Some(s) = self.early.pop_front() {
+            n += 1;
+            self.imu_sample(d, &s)?;
+        }
         while let Some(s) = match self.imu.as_mut() {
             Some(sub) => sub.try_recv()?,
             None => None,
         } {
             n += 1;
-            self.c.samples_in += 1;
-            if let Err(e) = stage.on_event(&Event::Imu(&s), &mut self.out) {
-                self.report(e)?;
-            }
+            self.imu_sample(d, &s)?;
         }
         while let Some(f) = match self.frames.as_mut() {
             Some(sub) => sub.try_recv()?,
             None => None,
         } {
             n += 1;
-            self.c.samples_in += 1;
-            self.c.frames_in += 1;
+            let header = *f.user_header();
+            if self.skip_frames_until.is_some_and(|t| header.t_ns <= t) {
+                continue;
+            }
+            if d.run().is_none() {
+                self.drain_control(d)?;
+            }
             let data = f.payload();
             if is_shared_memory(data.as_ptr()) {
-                self.c.frames_in_place += 1;
+                self.frames_in_place += 1;
             }
-            let ev = Event::Frame { header: f.user_header(), data };
-            if let Err(e) = stage.on_event(&ev, &mut self.out) {
-                self.report(e)?;
-            }
+            d.frame(&header, data)?;
         }
         for i in 0..self.streams.len() {
             loop {
@@ -136,17 +163,34 @@ impl Host {
                 let stream: &'static names::Stream = stream;
                 let Some(m) = sub.try_recv()? else { break };
                 n += 1;
-                self.c.samples_in += 1;
-                let ev = Event::Output { stream, header: m.user_header(), data: m.payload() };
-                if let Err(e) = stage.on_event(&ev, &mut self.out) {
-                    self.report(e)?;
+                if d.run().is_none() {
+                    self.drain_control(d)?;
                 }
+                d.output(stream, m.user_header(), m.payload())?;
             }
         }
         Ok(n)
     }
 
-    fn drain_control(&mut self, stage: &mut dyn Stage) -> Result<u64, StageError> {
+    fn control_event(&mut self, d: &mut Driver, ev: &pb::RunEvent) -> Result<(), StageError> {
+        let Some(kind) = RunKind::from_pb(ev.kind()) else { return Ok(()) };
+        if kind.is_end() {
+            if d.run() != Some(ev.run_id.as_str()) {
+                return Ok(());
+            }
+            // Everything published before the end is already queued: drain it first.
+            self.drain_data(d)?;
+            d.run_event(&ev.run_id, kind, ev.t_ns, &ev.reason)?;
+            self.run_ended = true;
+            tracing::info!(stage = %self.name, run = %ev.run_id, kind = kind.as_str(), "end of run handled");
+        } else {
+            self.run_ended = false;
+            d.run_event(&ev.run_id, kind, ev.t_ns, &ev.reason)?;
+        }
+        Ok(())
+    }
+
+    fn drain_control(&mut self, d: &mut Driver) -> Result<u64, StageError> {
         let mut n = 0;
         while let Some(m) = self.control.try_recv()? {
             n += 1;
@@ -157,80 +201,204 @@ impl Host {
                     continue;
                 }
             };
-            match ev.kind() {
-                run_event::Kind::Started => {
-                    self.c.run_ended = false;
-                    let e = Event::RunStarted { run_id: &ev.run_id, t_ns: ev.t_ns };
-                    if let Err(e) = stage.on_event(&e, &mut self.out) {
-                        self.report(e)?;
-                    }
-                }
-                run_event::Kind::Ended | run_event::Kind::Docked | run_event::Kind::Aborted => {
-                    // Everything published before the end is already queued: drain it first.
-                    self.drain_data(stage)?;
-                    if let Err(e) = stage.on_run_end(&ev.run_id, ev.t_ns, &mut self.out) {
-                        self.report(e)?;
-                    }
-                    self.c.run_ended = true;
-                    tracing::info!(stage = %self.name, run = %ev.run_id, "end of run handled");
-                }
-                run_event::Kind::Unspecified => {}
-            }
+            self.control_event(d, &ev)?;
         }
         Ok(n)
     }
 
-    fn status(&self, stage: &dyn Stage, state: stage_status::State) -> pb::StageStatus {
-        let (gaps, missed, first, last) = match &self.imu {
-            Some(s) => {
-                (s.gaps.gaps, s.gaps.missed, s.gaps.first.unwrap_or(0), s.gaps.last().unwrap_or(0))
-            }
-            None => (0, 0, 0, 0),
+    fn status(&self, d: &Driver, state: stage_status::State) -> pb::StageStatus {
+        let (mut gaps, mut missed) = match &self.imu {
+            Some(s) => (s.gaps.gaps, s.gaps.missed),
+            None => (0, 0),
         };
-        let (fg, fm) = self.frames.as_ref().map_or((0, 0), |f| (f.gaps.gaps, f.gaps.missed));
-        let (og, om) =
-            self.streams.iter().fold((0, 0), |(g, m), (_, s)| (g + s.gaps.gaps, m + s.gaps.missed));
-        let last_error = stage.health().last_error.unwrap_or_else(|| self.c.last_error.clone());
+        if let Some(f) = &self.frames {
+            gaps += f.gaps.gaps;
+            missed += f.gaps.missed;
+        }
+        for (_, s) in &self.streams {
+            gaps += s.gaps.gaps;
+            missed += s.gaps.missed;
+        }
+        let c = d.counters();
+        let last_error = d.stage().health().last_error.unwrap_or_else(|| c.last_error.clone());
         pb::StageStatus {
             name: self.name.clone(),
             state: state as i32,
             mode: self.mode.as_str().to_string(),
             pid: std::process::id(),
             restarts: 0,
-            samples_in: self.c.samples_in,
-            samples_out: self.out.published(),
-            gaps: gaps + fg + og,
-            samples_missed: missed + fm + om,
+            samples_in: c.events_in.saturating_sub(self.recovered),
+            samples_out: d.outputs().published(),
+            gaps,
+            samples_missed: missed,
             last_error,
-            t_ns: now_ns(),
-            first_imu_seq: first,
-            last_imu_seq: last,
-            run_ended: self.c.run_ended,
-            frames_in_place: self.c.frames_in_place,
-            frames_in: self.c.frames_in,
+            t_ns: d.outputs().now_ns(),
+            first_imu_seq: self.first_seq.unwrap_or(0),
+            last_imu_seq: self.last_seq.unwrap_or(0),
+            run_ended: self.run_ended,
+            frames_in_place: self.frames_in_place,
+            frames_in: c.frames_in,
+            outputs: self.decls.iter().map(OutputDecl::to_pb).collect(),
+            samples_recovered: self.recovered,
+            sample_errors: c.sample_errors,
         }
     }
 
-    fn heartbeat(&mut self, stage: &dyn Stage, state: stage_status::State) -> Result<(), BusError> {
-        let st = self.status(stage, state);
+    fn heartbeat(&mut self, d: &Driver, state: stage_status::State) -> Result<(), BusError> {
+        let st = self.status(d, state);
         self.health.publish(st.t_ns, &st).map(|_| ())
+    }
+
+    /// Rebuilds the stage's state from the run in `path` (see the module docs).
+    fn recover(&mut self, d: &mut Driver, path: &Path) -> Result<(), StageError> {
+        if !path.exists() {
+            return Ok(());
+        }
+        let inputs = d.stage().inputs();
+        let mut opts = ReadOptions {
+            frames: inputs.frames,
+            streams: inputs.streams.clone(),
+            gap_s: None,
+        };
+        opts.streams.push(&names::CONTROL);
+        // Pass 1: where does the current run start?
+        let mut run_start: Option<u64> = None;
+        let first_pass = input::read_inputs(path, &opts, &mut |at, input, _| {
+            if let Input::Output { stream, data, .. } = &input
+                && stream.name == names::CONTROL.name
+                && let Ok(ev) = pb::RunEvent::decode(data.as_slice())
+            {
+                match RunKind::from_pb(ev.kind()) {
+                    Some(RunKind::Started) => run_start = Some(at),
+                    Some(_) => run_start = None,
+                    None => {}
+                }
+            }
+            Ok(Flow::Continue(()))
+        });
+        let Ok(_) = first_pass else {
+            tracing::info!(stage = %self.name, "no readable history yet: starting from scratch");
+            return Ok(());
+        };
+        let Some(start_at) = run_start else {
+            tracing::info!(stage = %self.name, "no open run in the history: starting from scratch");
+            return Ok(());
+        };
+        let deadline = Instant::now() + HISTORY_WAIT;
+        let mut fed_until: Option<u64> = None;
+        let mut frames_until: Option<u64> = None;
+        let period_ns = 60_000_000; // a few sample periods at 50 Hz
+        d.outputs_mut().set_muted(true);
+        let result = loop {
+            // Pass 2: feed the run (the part not fed yet).
+            let mut failure = None;
+            let read = input::read_inputs(path, &opts, &mut |at, input, _| {
+                if at < start_at {
+                    return Ok(Flow::Continue(()));
+                }
+                let r = match &input {
+                    Input::Imu(s) => {
+                        if fed_until.is_some_and(|t| s.t_ns <= t) {
+                            return Ok(Flow::Continue(()));
+                        }
+                        fed_until = Some(s.t_ns);
+                        self.recovered += 1;
+                        d.imu(s)
+                    }
+                    Input::Frame { header, data } => {
+                        if frames_until.is_some_and(|t| header.t_ns <= t) {
+                            return Ok(Flow::Continue(()));
+                        }
+                        frames_until = Some(header.t_ns);
+                        self.recovered += 1;
+                        d.frame(header, data)
+                    }
+                    Input::Output { stream, data, .. } if stream.name == names::CONTROL.name => {
+                        match pb::RunEvent::decode(data.as_slice()) {
+                            Ok(ev) => match RunKind::from_pb(ev.kind()) {
+                                Some(kind) => {
+                                    self.run_ended = kind.is_end();
+                                    d.run_event(&ev.run_id, kind, ev.t_ns, &ev.reason)
+                                }
+                                None => Ok(()),
+                            },
+                            Err(_) => Ok(()),
+                        }
+                    }
+                    Input::Output { stream, t_ns, data } => {
+                        self.recovered += 1;
+                        d.output(stream, &OutputHeader { t_ns: *t_ns, seq: 0 }, data)
+                    }
+                };
+                match r {
+                    Ok(()) => Ok(Flow::Continue(())),
+                    Err(e) => {
+                        failure = Some(e);
+                        Ok(Flow::Break(()))
+                    }
+                }
+            });
+            if let Some(e) = failure {
+                break Err(e);
+            }
+            if let Err(e) = read {
+                tracing::warn!(stage = %self.name, "history: {}", crate::error_chain(&e));
+            }
+            // Has the history caught up with the live queue?
+            if let Some(sub) = self.imu.as_mut() {
+                while let Some(s) = sub.try_recv()? {
+                    self.early.push_back(s);
+                }
+            }
+            let live_first = self.early.front().map(|s| s.t_ns);
+            let caught_up = match (fed_until, live_first) {
+                (Some(h), Some(l)) => h + period_ns >= l,
+                _ => self.imu.is_none(),
+            };
+            if caught_up || Instant::now() >= deadline {
+                break Ok(());
+            }
+            std::thread::sleep(Duration::from_millis(250));
+        };
+        d.outputs_mut().set_muted(false);
+        result?;
+        self.skip_imu_until = fed_until;
+        self.skip_frames_until = frames_until;
+        tracing::info!(
+            stage = %self.name,
+            recovered = self.recovered,
+            history_until_ns = fed_until.unwrap_or(0),
+            live_from_ns = self.early.front().map_or(0, |s| s.t_ns),
+            "state rebuilt from the run's recording"
+        );
+        Ok(())
     }
 }
 
-/// Runs `stage` named `name` on the bus until `stop` is set. Returns when the stage has been
-/// stopped; a fatal stage error or a bus failure returns `Err` (the supervisor restarts it).
+/// How [`run_stage`] ended, for its host.
+#[derive(Debug)]
+pub enum RunOutcome {
+    /// Stopped on request.
+    Stopped,
+    /// A fatal error: do not restart (the error says why).
+    Parked(StageError),
+}
+
+/// Runs `stage` named `name` on the bus until `stop` is set. `Ok(Stopped)` when stopped;
+/// `Ok(Parked(e))` when a fatal error parked it (its last heartbeat says so); `Err` for a
+/// failure a restart may cure (bus, a non-fatal stage error escaping its handler).
 pub fn run_stage(
     name: &str,
-    mut stage: Box<dyn Stage>,
+    stage: Box<dyn Stage>,
     bus_opts: &BusOptions,
     opts: &RunnerOptions,
     stop: Arc<AtomicBool>,
-) -> Result<(), StageError> {
+) -> Result<RunOutcome, StageError> {
     let span = tracing::info_span!("stage", name = %name, mode = opts.mode.as_str());
     let _enter = span.enter();
     let bus = Bus::open(&format!("stage-{name}"), bus_opts)?;
     let inputs = stage.inputs();
-    let outputs = stage.outputs();
+    let decls = stage.outputs();
     let mut host = Host {
         name: name.to_string(),
         mode: opts.mode,
@@ -244,42 +412,87 @@ pub fn run_stage(
         control: bus.stream_subscriber(&names::CONTROL)?,
         health: bus.output_publisher(names::BUS_HEALTH)?,
         waiter: bus.waiter()?,
-        out: Outputs::on_bus(&bus, &outputs)?,
-        c: Counters {
-            samples_in: 0,
-            frames_in: 0,
-            frames_in_place: 0,
-            sample_errors: 0,
-            last_error: String::new(),
-            run_ended: false,
-        },
+        decls: decls.clone(),
+        frames_in_place: 0,
+        first_seq: None,
+        last_seq: None,
+        run_ended: false,
+        recovered: 0,
+        skip_imu_until: None,
+        skip_frames_until: None,
+        early: VecDeque::new(),
     };
-    stage.start(&mut host.out)?;
-    host.heartbeat(stage.as_ref(), stage_status::State::Running)?;
-    tracing::info!(pid = std::process::id(), "stage running");
-    let mut last_beat = Instant::now();
-    while !stop.load(Ordering::Relaxed) {
-        let n = host.drain_data(stage.as_mut())? + host.drain_control(stage.as_mut())?;
-        if last_beat.elapsed() >= opts.heartbeat {
-            host.heartbeat(stage.as_ref(), stage_status::State::Running)?;
-            last_beat = Instant::now();
+    let out = Outputs::on_bus(&bus, &decls)?;
+    let mut d = match Driver::new(name, stage, out) {
+        Ok(d) => d,
+        Err(e) if e.parks() => {
+            tracing::error!("cannot start: {}", crate::error_chain(&e));
+            let st = pb::StageStatus {
+                name: name.to_string(),
+                state: stage_status::State::Parked as i32,
+                mode: opts.mode.as_str().to_string(),
+                pid: std::process::id(),
+                last_error: crate::error_chain(&e),
+                ..Default::default()
+            };
+            host.health.publish(0, &st)?;
+            std::thread::sleep(LINGER);
+            return Ok(RunOutcome::Parked(e));
         }
-        if n == 0 {
-            let left = opts.heartbeat.saturating_sub(last_beat.elapsed());
-            host.waiter.wait(left.max(Duration::from_millis(1)))?;
+        Err(e) => return Err(e),
+    };
+    let result = (|| -> Result<(), StageError> {
+        if let Some(h) = &opts.history {
+            host.recover(&mut d, h)?;
+        }
+        host.heartbeat(&d, stage_status::State::Running)?;
+        tracing::info!(pid = std::process::id(), "stage running");
+        let mut last_beat = Instant::now();
+        while !stop.load(Ordering::Relaxed) {
+            let n = host.drain_control(&mut d)? + host.drain_data(&mut d)?;
+            if last_beat.elapsed() >= opts.heartbeat {
+                host.heartbeat(&d, stage_status::State::Running)?;
+                last_beat = Instant::now();
+            }
+            if n == 0 {
+                let left = opts.heartbeat.saturating_sub(last_beat.elapsed());
+                host.waiter.wait(left.max(Duration::from_millis(1)))?;
+            }
+        }
+        host.drain_data(&mut d)?;
+        host.drain_control(&mut d)?;
+        d.stop()
+    })();
+    match result {
+        Ok(()) => {
+            host.heartbeat(&d, stage_status::State::Stopped)?;
+            // Linger before the publishers go: a subscriber maps a publisher's grown data
+            // segment only when it next receives, and loses the sample if its owner is gone.
+            std::thread::sleep(LINGER);
+            let c = d.counters();
+            tracing::info!(events_in = c.events_in, published = d.outputs().published(), "stage stopped");
+            Ok(RunOutcome::Stopped)
+        }
+        Err(e) if e.parks() => {
+            tracing::error!("parked: {}", crate::error_chain(&e));
+            host.heartbeat(&d, stage_status::State::Parked)?;
+            std::thread::sleep(LINGER);
+            Ok(RunOutcome::Parked(e))
+        }
+        Err(e) => Err(e),
+    }
+}
+
+/// The process entry of a stage executable: runs `stage` until SIGTERM/SIGINT (the caller
+/// installs the handlers on `stop`) and maps the outcome to an exit status: 0 stopped,
+/// [`EXIT_PARKED`] parked, 1 failed.
+pub fn exit_status(r: &Result<RunOutcome, StageError>) -> i32 {
+    match r {
+        Ok(RunOutcome::Stopped) => 0,
+        Ok(RunOutcome::Parked(_)) => EXIT_PARKED,
+        Err(e) => {
+            tracing::error!("{}", crate::error_chain(e));
+            1
         }
     }
-    host.drain_data(stage.as_mut())?;
-    host.drain_control(stage.as_mut())?;
-    let stopped = stage.stop(&mut host.out);
-    host.heartbeat(stage.as_ref(), stage_status::State::Stopped)?;
-    // Linger before the publishers go: a subscriber maps a publisher's grown data segment only
-    // when it next receives, and loses the sample if the segment's owner is already gone.
-    std::thread::sleep(LINGER);
-    tracing::info!(
-        samples_in = host.c.samples_in,
-        published = host.out.published(),
-        "stage stopped"
-    );
-    stopped
 }

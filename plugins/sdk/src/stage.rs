@@ -1,29 +1,114 @@
-//! The `Stage` trait: one job, fed by bus events, publishing results.
+//! The `Stage` trait (API v2): one job, fed by bus events, publishing results.
 //!
 //! A stage is copper's lifecycle (`start` / `on_event` / `stop`, only `on_event` required) plus
-//! dora's event enum. It never reads the wall clock (time is the `t_ns` of the events it gets),
-//! never touches zenoh, and never knows whether it runs as a thread of the daemon or as its own
-//! process: [`crate::runner`] hosts it either way, [`crate::harness`] drives it in a unit test.
+//! dora's event enum plus an injected clock. It never reads the wall clock (time is the run
+//! clock of [`Outputs::now_ns`], the source's time of the newest event), never touches zenoh,
+//! and never knows whether it runs as a thread of the daemon, as its own process, or under the
+//! replay engine: [`crate::runner`] hosts it live, [`crate::replay`] drives it from a recording,
+//! [`crate::harness`] in a unit test — all three through the one [`crate::driver::Driver`], so
+//! they hand it the same events in the same order.
+//!
+//! What changed from v1, and why:
+//!
+//! * the end of a run is an [`Event::Run`] with its [`RunKind`] (`Started`, `Docked`, `Ended`,
+//!   `Aborted`): a loop-closure stage refines on `Docked` and not on `Aborted`;
+//! * [`Event::Tick`] at every [`Stage::tick`] period of the run clock (data time, so replay
+//!   ticks at the same instants as live);
+//! * errors are typed with their sources; a [`StageError::Fatal`] *parks* the stage (its host
+//!   does not restart it, `status` says why), while a crash is restarted;
+//! * stages declare their output streams ([`OutputDecl`]: recorded, published) and the daemon's
+//!   recorder and fleet bridge route what the stages declare, third-party streams included.
 
 use std::collections::BTreeMap;
+use std::time::Duration;
 
 use piggyback_proto::names::Stream;
+use piggyback_proto::pb;
 use piggyback_proto::shm::{FrameHeader, ImuSample, OutputHeader};
 
 use crate::bus::{Bus, BusError, OutputPublisher};
+
+/// Any error, as a stage error's source.
+pub type BoxError = Box<dyn std::error::Error + Send + Sync + 'static>;
+
+/// What a run event says.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum RunKind {
+    /// The robot left its dock (or the recording began): a new run.
+    Started,
+    /// The robot is back on its dock and at rest: the run is complete (loop closure applies).
+    Docked,
+    /// The run ended otherwise (end of a recording, an explicit end command) — not at the dock.
+    Ended,
+    /// The run was cut short (interrupted, damaged input).
+    Aborted,
+}
+
+impl RunKind {
+    /// Whether this event ends a run.
+    pub fn is_end(self) -> bool {
+        !matches!(self, RunKind::Started)
+    }
+
+    /// From the protobuf enum (`None` for `KIND_UNSPECIFIED`).
+    pub fn from_pb(kind: pb::run_event::Kind) -> Option<Self> {
+        use pb::run_event::Kind as K;
+        match kind {
+            K::Started => Some(RunKind::Started),
+            K::Docked => Some(RunKind::Docked),
+            K::Ended => Some(RunKind::Ended),
+            K::Aborted => Some(RunKind::Aborted),
+            K::Unspecified => None,
+        }
+    }
+
+    /// To the protobuf enum.
+    pub fn to_pb(self) -> pb::run_event::Kind {
+        use pb::run_event::Kind as K;
+        match self {
+            RunKind::Started => K::Started,
+            RunKind::Docked => K::Docked,
+            RunKind::Ended => K::Ended,
+            RunKind::Aborted => K::Aborted,
+        }
+    }
+
+    /// `started`, `docked`, `ended` or `aborted`.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            RunKind::Started => "started",
+            RunKind::Docked => "docked",
+            RunKind::Ended => "ended",
+            RunKind::Aborted => "aborted",
+        }
+    }
+}
+
+/// A run's start or end, as a stage sees it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct RunEvent<'a> {
+    pub run_id: &'a str,
+    pub kind: RunKind,
+    /// Run-clock time of the event, ns.
+    pub t_ns: u64,
+    /// Why (free text: "end of recording", "interrupted", ...).
+    pub reason: &'a str,
+}
 
 /// What a stage is fed. New variants may be added; match with a wildcard arm.
 #[derive(Debug)]
 #[non_exhaustive]
 pub enum Event<'a> {
-    /// A raw IMU sample (phone frame).
+    /// A raw IMU sample (phone frame), already through the source's sample validation.
     Imu(&'a ImuSample),
-    /// A camera frame; `data` is the encoded image, in shared memory for the call's duration.
+    /// A camera frame; `data` is the encoded image (in shared memory when hosted live).
     Frame { header: &'a FrameHeader, data: &'a [u8] },
     /// A protobuf message of another stage's output stream.
     Output { stream: &'static Stream, header: &'a OutputHeader, data: &'a [u8] },
-    /// A run began (source started).
-    RunStarted { run_id: &'a str, t_ns: u64 },
+    /// A run started or ended. Every event of the run has been delivered before its end.
+    Run(RunEvent<'a>),
+    /// The run clock passed a multiple of [`Stage::tick`].
+    Tick { t_ns: u64 },
 }
 
 /// The bus inputs of a stage.
@@ -34,20 +119,93 @@ pub struct Inputs {
     pub streams: Vec<&'static Stream>,
 }
 
-/// A stage's failure.
+/// One output stream a stage declares.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct OutputDecl {
+    pub stream: &'static Stream,
+    /// The recorder writes it to the run's MCAP file.
+    pub record: bool,
+    /// The fleet bridge puts it on zenoh (`piggyback/<store>/<robot>/<stream.fleet>`); needs
+    /// `stream.fleet`.
+    pub publish: bool,
+}
+
+impl OutputDecl {
+    /// Recorded, and published when the stream has a fleet topic.
+    pub const fn new(stream: &'static Stream) -> Self {
+        Self { stream, record: true, publish: stream.fleet.is_some() }
+    }
+
+    /// Recorded only.
+    pub const fn record_only(stream: &'static Stream) -> Self {
+        Self { stream, record: true, publish: false }
+    }
+
+    /// As carried in a heartbeat.
+    pub fn to_pb(&self) -> pb::StreamDecl {
+        pb::StreamDecl {
+            name: self.stream.name.to_string(),
+            bus: self.stream.bus.to_string(),
+            mcap: self.stream.mcap.to_string(),
+            fleet: self.stream.fleet.unwrap_or("").to_string(),
+            schema: self.stream.schema.to_string(),
+            record: self.record,
+            publish: self.publish && self.stream.fleet.is_some(),
+        }
+    }
+}
+
+/// A stage's failure. The `Display` of each variant is its own layer only; the cause is its
+/// `source()` (print the chain with [`crate::error_chain`]).
 #[derive(Debug, thiserror::Error)]
 #[non_exhaustive]
 pub enum StageError {
-    /// This event could not be handled; the stage goes on with the next one.
-    #[error("{0}")]
-    Sample(String),
-    /// The stage cannot go on; its host restarts it.
-    #[error("fatal: {0}")]
-    Fatal(String),
-    #[error("stage configuration: {0}")]
-    Config(String),
-    #[error(transparent)]
+    /// This event could not be handled; the stage goes on with the next one (counted).
+    #[error("event rejected")]
+    Sample(#[source] BoxError),
+    /// The stage cannot go on: its host parks it (no restart) and reports why in `status`.
+    #[error("fatal")]
+    Fatal(#[source] BoxError),
+    /// The stage's configuration is invalid (a fatal error found before the first event).
+    #[error("stage configuration")]
+    Config(#[source] BoxError),
+    /// The stage published on a stream it did not declare (a bug in the stage).
+    #[error("published on {stream:?}, which is not among its declared outputs")]
+    Undeclared { stream: &'static str },
+    /// The stage published a message type other than its stream's schema (a bug in the stage).
+    #[error("published {found} on {stream:?}, whose schema is {expected}")]
+    Schema { stream: &'static str, found: String, expected: &'static str },
+    #[error("bus")]
     Bus(#[from] BusError),
+}
+
+impl StageError {
+    /// A rejected event, from any error.
+    pub fn sample(e: impl Into<BoxError>) -> Self {
+        StageError::Sample(e.into())
+    }
+
+    /// A fatal error, from any error.
+    pub fn fatal(e: impl Into<BoxError>) -> Self {
+        StageError::Fatal(e.into())
+    }
+
+    /// A configuration error, from any error.
+    pub fn config(e: impl Into<BoxError>) -> Self {
+        StageError::Config(e.into())
+    }
+
+    /// Whether the host parks the stage rather than restarting it: fatal and configuration
+    /// errors, and the stage's own bugs (restarting would repeat them).
+    pub fn parks(&self) -> bool {
+        matches!(
+            self,
+            StageError::Fatal(_)
+                | StageError::Config(_)
+                | StageError::Undeclared { .. }
+                | StageError::Schema { .. }
+        )
+    }
 }
 
 /// A stage's own report of its health, merged into its `StageStatus`.
@@ -63,7 +221,12 @@ pub trait Stage: Send {
     fn inputs(&self) -> Inputs;
 
     /// The output streams this stage publishes.
-    fn outputs(&self) -> Vec<&'static Stream>;
+    fn outputs(&self) -> Vec<OutputDecl>;
+
+    /// The tick period on the run clock, if the stage wants [`Event::Tick`]s.
+    fn tick(&self) -> Option<Duration> {
+        None
+    }
 
     /// Called once before the first event.
     fn start(&mut self, _out: &mut Outputs) -> Result<(), StageError> {
@@ -72,17 +235,6 @@ pub trait Stage: Send {
 
     /// Handles one event.
     fn on_event(&mut self, event: &Event<'_>, out: &mut Outputs) -> Result<(), StageError>;
-
-    /// The end-of-run hook: the source has ended the run (end of a recording, robot docked).
-    /// Every event of the run has been delivered before this call.
-    fn on_run_end(
-        &mut self,
-        _run_id: &str,
-        _t_ns: u64,
-        _out: &mut Outputs,
-    ) -> Result<(), StageError> {
-        Ok(())
-    }
 
     /// Called once when the host stops the stage.
     fn stop(&mut self, _out: &mut Outputs) -> Result<(), StageError> {
@@ -95,7 +247,7 @@ pub trait Stage: Send {
     }
 }
 
-/// One message captured by [`Outputs`] in capture mode (the test harness).
+/// One message captured by [`Outputs`] in capture mode (replay engine, test harness).
 #[derive(Debug, Clone, PartialEq)]
 pub struct Published {
     pub stream: &'static Stream,
@@ -108,26 +260,66 @@ enum Sink {
     Capture(Vec<Published>),
 }
 
-/// Where a stage publishes: the bus when hosted, a vector in tests.
+/// Where a stage publishes — the bus when hosted live, a vector under the replay engine and in
+/// tests — and the run clock it reads.
 pub struct Outputs {
     sink: Sink,
     allowed: Vec<&'static Stream>,
     published: u64,
+    now_ns: u64,
+    run_id: String,
+    muted: bool,
 }
 
 impl Outputs {
-    /// Publishers on `bus` for each of `streams`.
-    pub fn on_bus(bus: &Bus, streams: &[&'static Stream]) -> Result<Self, BusError> {
+    /// Publishers on `bus` for each of `decls`.
+    pub fn on_bus(bus: &Bus, decls: &[OutputDecl]) -> Result<Self, BusError> {
         let mut map = BTreeMap::new();
-        for s in streams {
-            map.insert(s.name, bus.stream_publisher(s)?);
+        for d in decls {
+            map.insert(d.stream.name, bus.stream_publisher(d.stream)?);
         }
-        Ok(Self { sink: Sink::Bus(map), allowed: streams.to_vec(), published: 0 })
+        Ok(Self::with_sink(Sink::Bus(map), decls))
     }
 
-    /// Captures into memory (see [`crate::harness`]).
-    pub fn capture(streams: &[&'static Stream]) -> Self {
-        Self { sink: Sink::Capture(Vec::new()), allowed: streams.to_vec(), published: 0 }
+    /// Captures into memory.
+    pub fn capture(decls: &[OutputDecl]) -> Self {
+        Self::with_sink(Sink::Capture(Vec::new()), decls)
+    }
+
+    fn with_sink(sink: Sink, decls: &[OutputDecl]) -> Self {
+        Self {
+            sink,
+            allowed: decls.iter().map(|d| d.stream).collect(),
+            published: 0,
+            now_ns: 0,
+            run_id: String::new(),
+            muted: false,
+        }
+    }
+
+    /// The run clock: the source time of the newest event handed to the stage, ns.
+    pub fn now_ns(&self) -> u64 {
+        self.now_ns
+    }
+
+    /// The current run's id (empty between runs).
+    pub fn run_id(&self) -> &str {
+        &self.run_id
+    }
+
+    pub(crate) fn set_now(&mut self, t_ns: u64) {
+        self.now_ns = self.now_ns.max(t_ns);
+    }
+
+    pub(crate) fn set_run(&mut self, run_id: &str) {
+        self.run_id.clear();
+        self.run_id.push_str(run_id);
+    }
+
+    /// While muted (a restarted stage catching up on history it already published), messages
+    /// are checked but go nowhere.
+    pub(crate) fn set_muted(&mut self, muted: bool) {
+        self.muted = muted;
     }
 
     /// Publishes `msg` on `stream`, which must be one of the stage's declared outputs and whose
@@ -139,18 +331,17 @@ impl Outputs {
         msg: &M,
     ) -> Result<(), StageError> {
         if !self.allowed.iter().any(|s| s.name == stream.name) {
-            return Err(StageError::Fatal(format!(
-                "publishes on {:?}, which is not among its declared outputs",
-                stream.name
-            )));
+            return Err(StageError::Undeclared { stream: stream.name });
         }
         if M::full_name() != stream.schema {
-            return Err(StageError::Fatal(format!(
-                "publishes {} on {:?}, whose schema is {}",
-                M::full_name(),
-                stream.name,
-                stream.schema
-            )));
+            return Err(StageError::Schema {
+                stream: stream.name,
+                found: M::full_name(),
+                expected: stream.schema,
+            });
+        }
+        if self.muted {
+            return Ok(());
         }
         match &mut self.sink {
             Sink::Bus(map) => {
@@ -175,5 +366,12 @@ impl Outputs {
             Sink::Capture(v) => std::mem::take(v),
             Sink::Bus(_) => Vec::new(),
         }
+    }
+}
+
+impl Published {
+    /// Decodes the captured message.
+    pub fn decode<M: prost::Message + Default>(&self) -> Result<M, prost::DecodeError> {
+        M::decode(self.data.as_slice())
     }
 }
