@@ -2,7 +2,8 @@
 //! truth only) over drawn stores, to check that plans and runs complete everywhere.
 #![allow(clippy::unwrap_used, clippy::expect_used)] // test and bench code: a panic is the failure report
 
-use piggyback_sim::cli::{Split, batch_store, split_seed};
+use piggyback_proto::split::{Split, split_seed};
+use piggyback_sim::cli::batch_store;
 use piggyback_sim::kinematics::{BodyState, ImuReading, PhoneState};
 use piggyback_sim::sim::CameraConfig;
 use piggyback_sim::{SimConfig, Simulation, Sink};

@@ -1,9 +1,9 @@
 //! `piggyback simulate`: one run into an MCAP file, or `--batch` many runs in parallel for
 //! training, with seeds that keep the train / val / test splits disjoint.
 //!
-//! **Seed space.** A run's seed is `split_code << 56 | index` (train 0, val 1, test 2), so the
-//! three splits can never share a run however many are made; a single run's `--seed` below
-//! 2^56 is a train-split seed. Each run draws its own store (in batch mode, unless `--store`
+//! **Seed space** ([`piggyback_proto::split`]): a run's seed is `split_code << 56 | index`
+//! (train 0, val 1, test 2), so the three splits can never share a run however many are made;
+//! a single run's `--seed` below 2^56 is a train-split seed. Each run draws its own store (in batch mode, unless `--store`
 //! is given), mount, robot and IMU parameters from that seed.
 
 use std::io::IsTerminal;
@@ -13,57 +13,13 @@ use std::sync::atomic::{AtomicU64, Ordering};
 
 use indicatif::{ProgressBar, ProgressStyle};
 use piggyback_proto::recording::Writer;
+use piggyback_proto::split::{Split, split_seed};
 use rand::{Rng, SeedableRng};
 use serde::Serialize;
 
 use crate::sim::{CameraConfig, SimConfig, SimSummary, Simulation};
 use crate::store::{BUILTIN_NAMES, Store};
 use crate::{McapSink, SimError, deterministic_writer_options, plot};
-
-/// A data-set split.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, Serialize)]
-#[serde(rename_all = "lowercase")]
-pub enum Split {
-    Train,
-    Val,
-    Test,
-}
-
-impl Split {
-    pub fn code(self) -> u64 {
-        match self {
-            Split::Train => 0,
-            Split::Val => 1,
-            Split::Test => 2,
-        }
-    }
-
-    pub fn name(self) -> &'static str {
-        match self {
-            Split::Train => "train",
-            Split::Val => "val",
-            Split::Test => "test",
-        }
-    }
-}
-
-/// Bits of the seed that hold the run index.
-pub const INDEX_BITS: u32 = 56;
-
-/// The seed of run `index` of `split`.
-pub fn split_seed(split: Split, index: u64) -> u64 {
-    (split.code() << INDEX_BITS) | (index & ((1u64 << INDEX_BITS) - 1))
-}
-
-/// The split a seed belongs to.
-pub fn seed_split(seed: u64) -> Option<Split> {
-    match seed >> INDEX_BITS {
-        0 => Some(Split::Train),
-        1 => Some(Split::Val),
-        2 => Some(Split::Test),
-        _ => None,
-    }
-}
 
 /// Arguments of `piggyback simulate`.
 #[derive(Debug, Clone, clap::Args)]
@@ -110,8 +66,8 @@ pub struct SimulateArgs {
     /// --batch: number of runs.
     #[arg(long, default_value_t = 10)]
     pub count: u64,
-    /// --batch: the split (decides the seed range).
-    #[arg(long, value_enum, default_value_t = Split::Train)]
+    /// --batch: the split, train, val or test (decides the seed range).
+    #[arg(long, value_name = "train|val|test", default_value_t = Split::Train, value_parser = clap::value_parser!(Split))]
     pub split: Split,
     /// --batch: index of the first run within the split.
     #[arg(long, default_value_t = 0)]
@@ -329,7 +285,7 @@ pub fn run_batch(args: &SimulateArgs) -> Result<Vec<BatchEntry>, SimError> {
         action: "write the manifest",
         source,
     })?;
-    tracing::info!(runs = entries.len(), failed = failures.len(), split = args.split.name(), dir = %dir.display(), "batch written");
+    tracing::info!(runs = entries.len(), failed = failures.len(), split = args.split.as_str(), dir = %dir.display(), "batch written");
     failures.sort_by_key(|e| match e {
         SimError::Batch { index, .. } => *index,
         _ => u64::MAX,
@@ -351,7 +307,7 @@ fn batch_one(
         _ => batch_store(seed),
     };
     let name = store.name.clone();
-    let file = format!("{}-{index:06}.mcap", args.split.name());
+    let file = format!("{}-{index:06}.mcap", args.split.as_str());
     let cfg = args.config(store, seed);
     let wrap =
         |e: SimError| SimError::Batch { index, seed, store: name.clone(), source: Box::new(e) };
@@ -372,14 +328,21 @@ fn batch_one(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use clap::Parser;
+
+    #[derive(Debug, clap::Parser)]
+    struct Cli {
+        #[command(flatten)]
+        args: SimulateArgs,
+    }
 
     #[test]
-    fn splits_are_disjoint() {
-        for i in [0u64, 1, 12345, (1 << 40) + 7] {
-            assert_eq!(seed_split(split_seed(Split::Train, i)), Some(Split::Train));
-            assert_eq!(seed_split(split_seed(Split::Val, i)), Some(Split::Val));
-            assert_eq!(seed_split(split_seed(Split::Test, i)), Some(Split::Test));
-            assert_ne!(split_seed(Split::Train, i), split_seed(Split::Val, i));
-        }
+    fn split_flag_parses_through_the_one_split() {
+        let c = Cli::try_parse_from(["simulate", "--batch", "--split", "val"]).unwrap();
+        assert_eq!(c.args.split, Split::Val);
+        let c = Cli::try_parse_from(["simulate"]).unwrap();
+        assert_eq!(c.args.split, SimulateArgs::defaults().split);
+        let e = Cli::try_parse_from(["simulate", "--split", "dev"]).unwrap_err().to_string();
+        assert!(e.contains("expected train, val or test"), "{e}");
     }
 }

@@ -11,6 +11,7 @@
 use std::collections::VecDeque;
 
 use nalgebra::{Point2, Rotation3, Vector2, Vector3};
+use piggyback_proto::geometry::wrap_angle;
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, StandardNormal};
@@ -321,11 +322,6 @@ pub struct Robot {
 /// Physics step, s (400 Hz: the phone IMU's internal rate).
 pub const PHYSICS_DT_S: f64 = 1.0 / 400.0;
 
-fn wrap(a: f64) -> f64 {
-    let t = (a + std::f64::consts::PI).rem_euclid(2.0 * std::f64::consts::PI);
-    t - std::f64::consts::PI
-}
-
 impl Robot {
     pub fn new(
         params: RobotParams,
@@ -438,9 +434,9 @@ impl Robot {
             }
             let mut h = d.y.atan2(d.x);
             if leg.reverse {
-                h = wrap(h + std::f64::consts::PI);
+                h = wrap_angle(h + std::f64::consts::PI);
             }
-            if wrap(h - heading).abs() > 5f64.to_radians() {
+            if wrap_angle(h - heading).abs() > 5f64.to_radians() {
                 self.actions.push_back(Action::Turn { heading: h, started_s: f64::NAN });
             }
             heading = h;
@@ -479,7 +475,7 @@ impl Robot {
                     if started_s.is_nan() {
                         *started_s = t;
                     }
-                    let e = wrap(*heading - self.yaw);
+                    let e = wrap_angle(*heading - self.yaw);
                     // Braking profile far from the target, linear near it (no chattering).
                     let w_ref = e.signum()
                         * p.turn_rate_rps
@@ -515,7 +511,8 @@ impl Robot {
                     // Steering towards the line: the same sign forwards and backwards, since
                     // backwards the velocity points opposite to the heading.
                     let psi_cmd = h_ref - (2.5 * cross).atan();
-                    let w_ref = (3.0 * wrap(psi_cmd - self.yaw)).clamp(-0.6, 0.6) + self.wobble;
+                    let w_ref =
+                        (3.0 * wrap_angle(psi_cmd - self.yaw)).clamp(-0.6, 0.6) + self.wobble;
                     alpha_des =
                         ((w_ref - self.w) / 0.1).clamp(-p.turn_accel_rps2, p.turn_accel_rps2);
                     let expected = len / vmax.max(0.05) * 3.0 + 10.0;
@@ -544,7 +541,7 @@ impl Robot {
                                 started_s: t,
                             },
                             Action::Turn { heading: h, started_s: f64::NAN },
-                            Action::Turn { heading: wrap(h + dodge), started_s: f64::NAN },
+                            Action::Turn { heading: wrap_angle(h + dodge), started_s: f64::NAN },
                             Action::Drive {
                                 a: here,
                                 b: back,

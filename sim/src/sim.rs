@@ -13,6 +13,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 
+use piggyback_proto::geometry::wrap_angle;
 use piggyback_proto::names;
 use piggyback_proto::pb;
 use piggyback_proto::recording::Writer;
@@ -497,7 +498,7 @@ impl Simulation {
             }
             if k.is_multiple_of(DECIMATION) {
                 let t_ns = p.t0_ns + (t1 * 1e9).round() as u64;
-                let truth = RobotTruth { x: wx, y: wy, yaw: wrap(robot.yaw - yaw0), body };
+                let truth = RobotTruth { x: wx, y: wy, yaw: wrap_angle(robot.yaw - yaw0), body };
                 sink.truth(t_ns, &truth, &phone)?;
             }
             if k.is_multiple_of(80) {
@@ -572,11 +573,6 @@ impl Simulation {
         tracing::debug!(store = %store.name, seed = p.seed, duration_s = summary.duration_s, bumps = summary.bumps, "run finished");
         Ok(summary)
     }
-}
-
-fn wrap(a: f64) -> f64 {
-    let t = (a + std::f64::consts::PI).rem_euclid(2.0 * std::f64::consts::PI);
-    t - std::f64::consts::PI
 }
 
 fn v3(v: &Vector3<f64>) -> pb::Vector3 {

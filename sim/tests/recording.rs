@@ -214,13 +214,16 @@ fn cli_single_run_with_plot_and_batch() {
     b.minutes = Some(0.4);
     b.fps = 0;
     b.jobs = Some(2);
-    b.split = piggyback_sim::cli::Split::Val;
+    b.split = piggyback_proto::split::Split::Val;
     b.out_dir = Some(dir.path().join("val"));
     let entries = run_batch(&b).unwrap();
     assert_eq!(entries.len(), 3);
     for (i, e) in entries.iter().enumerate() {
         assert_eq!(e.index, i as u64);
-        assert_eq!(piggyback_sim::cli::seed_split(e.seed), Some(piggyback_sim::cli::Split::Val));
+        assert_eq!(
+            piggyback_proto::split::seed_split(e.seed),
+            Some(piggyback_proto::split::Split::Val)
+        );
         assert!(dir.path().join("val").join(&e.file).exists());
     }
     assert!(dir.path().join("val/manifest.json").exists());
