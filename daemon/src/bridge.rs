@@ -1,7 +1,7 @@
 //! The fleet bridge: stage outputs from the bus onto zenoh, and the daemon's queryables.
 //!
-//! Every stage output with a fleet topic is put on `piggyback/<store>/<robot>/<topic>` as
-//! protobuf (`application/protobuf`, the message name as the encoding's schema). Queryables:
+//! Every stage output stream a stage declares with `publish = true` (its heartbeats carry the
+//! declarations) is put on `piggyback/<store>/<robot>/<topic>` as protobuf (`application/protobuf`, the message name as the encoding's schema). Queryables:
 //! * `…/status` — the daemon's health (`DaemonStatus`);
 //! * `…/map` (`?item=NAME` filters by item name) and `…/trajectory` — the latest result;
 //! * `…/schema` — the `piggyback.v1` FileDescriptorSet, so any client can decode the rest.
@@ -86,11 +86,8 @@ impl Bridge {
         bus_opts: &BusOptions,
     ) -> anyhow::Result<Self> {
         let bus = Bus::open("bridge", bus_opts)?;
-        let subs = names::STAGE_OUTPUTS
-            .iter()
-            .filter(|s| s.fleet.is_some())
-            .map(|s| Ok((s, bus.stream_subscriber(s)?)))
-            .collect::<anyhow::Result<_>>()?;
+        // The streams the stages declare with `publish = true` are followed in `run`.
+        let subs = Vec::new();
         let session = zenoh::open(zenoh_config(cfg)?).wait().map_err(|e| {
             anyhow::anyhow!("fleet: cannot open the zenoh session on {:?}: {e}", cfg.listen)
         })?;
@@ -190,19 +187,27 @@ impl Bridge {
             .wait()
             .map_err(|e| anyhow::anyhow!("fleet: cannot declare {traj_key}: {e}"))?;
         let mut publishers = BTreeMap::new();
-        for (s, _) in &self.subs {
-            let key = self.key(s.fleet.unwrap_or(s.name))?;
-            let p = self
-                .session
-                .declare_publisher(key.clone())
-                .encoding(encoding(s.schema))
-                .wait()
-                .map_err(|e| anyhow::anyhow!("fleet: cannot declare a publisher on {key}: {e}"))?;
-            publishers.insert(s.name, p);
-        }
         let waiter = self.bus.waiter()?;
         loop {
             let stopping = stop.load(Ordering::Relaxed);
+            // Streams the stages declared for the fleet (ours and third-party ones).
+            for d in board.declared() {
+                if !d.publish || d.fleet.is_empty() || self.subs.iter().any(|(s, _)| s.name == d.name) {
+                    continue;
+                }
+                let s = crate::recorder::intern(&d);
+                let Some(topic) = s.fleet else { continue };
+                let key = self.key(topic)?;
+                let p = self
+                    .session
+                    .declare_publisher(key.clone())
+                    .encoding(encoding(s.schema))
+                    .wait()
+                    .map_err(|e| anyhow::anyhow!("fleet: cannot declare a publisher on {key}: {e}"))?;
+                publishers.insert(s.name, p);
+                self.subs.push((s, self.bus.stream_subscriber(s)?));
+                board.follows("bridge", s.name);
+            }
             let mut n = 0;
             for (s, sub) in &mut self.subs {
                 while let Some(m) = sub.try_recv()? {

@@ -242,6 +242,12 @@ pub struct StageSection {
     /// The stage's own settings.
     #[serde(default = "empty_table")]
     pub config: toml::Table,
+    /// `kind = "external"`: the executable (relative to the working directory) ...
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub command: Option<PathBuf>,
+    /// ... and its arguments. It reads the `piggyback_plugin::runner::env` variables.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub args: Vec<String>,
 }
 
 fn default_mode() -> Mode {
@@ -451,7 +457,8 @@ pub fn validate(cfg: &Config) -> Vec<Problem> {
                 format!("{:?}: use letters, digits, '-' or '_'", s.name),
             );
         }
-        if !crate::stages::KINDS.iter().any(|k| k.name == s.kind) {
+        let external = s.kind == crate::stages::EXTERNAL;
+        if crate::stages::kind(&s.kind).is_none() {
             bad(
                 &format!("stages[{i}].kind"),
                 format!(
@@ -461,10 +468,40 @@ pub fn validate(cfg: &Config) -> Vec<Problem> {
                 ),
             );
         } else if let Err(e) = crate::stages::check(&s.kind, &s.config) {
-            bad(&format!("stages[{i}].config"), e);
+            bad(&format!("stages[{i}].config"), piggyback_plugin::error_chain(e.as_ref()));
+        }
+        match (&s.command, external) {
+            (None, true) => bad(
+                &format!("stages[{i}].command"),
+                "kind = \"external\" needs the stage executable, e.g. command = \"target/debug/piggyback-stage-example\"".into(),
+            ),
+            (Some(c), true) if !c.exists() => bad(
+                &format!("stages[{i}].command"),
+                format!("{} does not exist (relative to the working directory)", c.display()),
+            ),
+            (Some(_), false) => bad(
+                &format!("stages[{i}].command"),
+                format!("only kind = \"external\" stages have a command; {:?} is built in", s.kind),
+            ),
+            _ => {}
+        }
+        if external && s.mode == Mode::Thread {
+            bad(&format!("stages[{i}].mode"), "an external stage is its own process; use mode = \"process\"".into());
         }
     }
     p
+}
+
+/// The built-in defaults: `config/default.toml`, compiled in. `run`, `play` and `replay`
+/// without `--config` run exactly this (the shipped pipeline and model).
+pub const BUILTIN: &str = include_str!("../../config/default.toml");
+
+/// The name the built-in defaults are reported under.
+pub const BUILTIN_NAME: &str = "config/default.toml (built in)";
+
+/// The built-in defaults, parsed (a test proves they parse).
+pub fn builtin() -> Result<Config, ConfigError> {
+    parse(Path::new(BUILTIN_NAME), BUILTIN)
 }
 
 /// Reads and parses `path`.

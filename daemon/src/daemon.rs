@@ -93,10 +93,10 @@ fn join<T>(
 
 /// The recording path of this run. An existing file is never overwritten: a `-1`, `-2`, ...
 /// suffix is added instead (a restart within the same second, or a fixed `recorder.path`).
-fn recording_path(cfg: &Config, run_id: &str) -> PathBuf {
+fn recording_path(cfg: &Config, stem: &str) -> PathBuf {
     let base = match &cfg.recorder.path {
         Some(p) => p.clone(),
-        None => cfg.recorder.dir.join(format!("{run_id}.mcap")),
+        None => cfg.recorder.dir.join(format!("{stem}.mcap")),
     };
     let mut p = base.clone();
     let mut n = 1;
@@ -123,8 +123,7 @@ pub fn run(cfg: &Config, effective_config: &Path) -> anyhow::Result<Outcome> {
         );
     }
     let board = Arc::new(Board::new(&cfg.daemon.store, &cfg.daemon.robot));
-    let run_id = source::run_id(&cfg.daemon.store, &cfg.daemon.robot);
-    board.set_run(&run_id);
+    let stem = source::recording_stem(&cfg.daemon.store, &cfg.daemon.robot);
     let daemon_bus = Bus::open("daemon", &cfg.bus)?;
     // The source's publishers exist before any subscriber: an iceoryx2 subscriber connects to
     // the publishers that exist when it is created, but to a later publisher only at its next
@@ -134,11 +133,14 @@ pub fn run(cfg: &Config, effective_config: &Path) -> anyhow::Result<Outcome> {
         SourceKind::None => None,
     };
 
+    // The recording the stages rebuild their state from after a restart.
+    let mut history: Option<PathBuf> = None;
     let recorder = if cfg.recorder.enabled {
-        let path = recording_path(cfg, &run_id);
+        let path = recording_path(cfg, &stem);
         let rec = Recorder::new(&cfg.recorder, &path, &cfg.bus)
             .with_context(|| format!("starting the recorder on {}", path.display()))?;
         board.set_recording(&path.display().to_string());
+        history = (cfg.recorder.record_inputs).then(|| path.clone());
         tracing::info!(path = %path.display(), "recording");
         let b = board.clone();
         Some(Background::spawn("recorder", move |stop| rec.run(b, stop))?)
@@ -159,13 +161,20 @@ pub fn run(cfg: &Config, effective_config: &Path) -> anyhow::Result<Outcome> {
         &cfg.supervisor,
         &cfg.bus,
         effective_config,
+        history,
+        cfg.daemon.log_format,
         board.clone(),
         &daemon_bus,
     )?;
     let ready_by = Instant::now() + cfg.supervisor.hang_timeout;
     loop {
         sup.poll();
-        if board.all_ready() || signalled.load(Ordering::Relaxed) {
+        // Every stage is up and what it declared is being recorded and bridged: nothing the
+        // run publishes can be missed.
+        if (board.all_ready()
+            && board.declarations_followed(cfg.recorder.enabled, cfg.fleet.enabled))
+            || signalled.load(Ordering::Relaxed)
+        {
             break;
         }
         if Instant::now() >= ready_by {
@@ -182,7 +191,7 @@ pub fn run(cfg: &Config, effective_config: &Path) -> anyhow::Result<Outcome> {
             Some(source::spawn_play(
                 cfg.source.path.clone(),
                 cfg.source.rate,
-                run_id.clone(),
+                (cfg.daemon.store.clone(), cfg.daemon.robot.clone()),
                 pubs,
                 board.clone(),
                 src_stop.clone(),
@@ -214,10 +223,11 @@ pub fn run(cfg: &Config, effective_config: &Path) -> anyhow::Result<Outcome> {
                     tracing::info!(
                         imu = rep.imu,
                         frames = rep.frames,
-                        rejected = rep.rejected_samples,
+                        dropped = rep.input.imu.dropped(),
+                        run = rep.run_id.as_deref().unwrap_or(""),
                         "source finished"
                     );
-                    if let Some(d) = &rep.damaged {
+                    if let Some(d) = &rep.input.damaged {
                         tracing::warn!("the recording was damaged; played up to the damage: {d}");
                     }
                 }

@@ -6,6 +6,7 @@ mod config;
 mod daemon;
 mod progress;
 mod recorder;
+mod replay;
 mod source;
 mod stages;
 mod status;
@@ -18,7 +19,7 @@ use std::sync::atomic::AtomicBool;
 
 use anyhow::Context;
 use clap::{Args, Parser, Subcommand};
-use piggyback_plugin::runner::{self, Mode, RunnerOptions};
+use piggyback_plugin::runner::{self, Mode};
 
 use crate::config::{Config, ConfigError, LogFormat, Rate, SourceKind};
 
@@ -58,9 +59,9 @@ enum LogFormatArg {
 enum Cmd {
     /// Run the daemon: source, stages, recorder and fleet bridge, until the run ends or SIGTERM.
     Run(RunArgs),
-    /// Play a recording as the live source (the daemon with `source.path` = FILE).
+    /// Play a recording (or a CSV IMU log) as the live source (the daemon with `source.path` = FILE).
     Play {
-        /// The recording (.mcap).
+        /// The recording (.mcap) or IMU log (.csv, header t,ax,ay,az,gx,gy,gz).
         file: PathBuf,
         #[command(flatten)]
         run: RunArgs,
@@ -92,14 +93,16 @@ enum Cmd {
         #[arg(long)]
         list: bool,
     },
-    /// Offline odometry of a recording (.mcap) or IMU CSV, as fast as the CPU allows: writes
-    /// DIR/trajectory.tum, DIR/trajectory_smoothed.tum and DIR/summary.json.
+    /// The configured pipeline, offline, on a recording (.mcap) or IMU CSV, as fast as the CPU
+    /// allows: writes DIR/outputs.mcap, DIR/trajectory.tum, DIR/trajectory_smoothed.tum and
+    /// DIR/summary.json.
     Replay {
         /// `.mcap` recording or `.csv` with header t,ax,ay,az,gx,gy,gz (s, m/s², rad/s, phone frame).
         input: PathBuf,
         #[arg(long)]
         out: PathBuf,
-        /// A daemon config: its `rae-odometry` stage's settings are used (model, ensemble, ...).
+        /// A daemon config: its enabled stages are run. Without it, the built-in defaults
+        /// (config/default.toml: the shipped model).
         #[arg(long)]
         config: Option<PathBuf>,
         /// Ensemble size K (uniform angles over [-π, π)); 1 is the RoNIN baseline.
@@ -155,7 +158,7 @@ enum DatasetCmd {
         stride: usize,
         /// Split for recordings whose metadata names none: train, val or test.
         #[arg(long)]
-        split: Option<String>,
+        split: Option<piggyback_proto::split::Split>,
         /// A daemon config whose `rae-odometry` stage sets the preprocessing.
         #[arg(long)]
         config: Option<PathBuf>,
@@ -219,11 +222,47 @@ fn init_logging(format: LogFormat) {
     };
 }
 
+/// The config file, or the built-in defaults (`config/default.toml`, compiled in).
 fn load_config(path: Option<&Path>) -> Result<Config, ConfigError> {
     match path {
         Some(p) => config::load(p),
-        None => Ok(Config::default()),
+        None => config::builtin(),
     }
+}
+
+/// The one exit-status table (`docs/exit-codes.md`) for every command: what the error chain
+/// holds decides — a config problem 3, a refused input 4, anything else 1 (clap: 2).
+fn exit_code(e: &anyhow::Error) -> u8 {
+    use piggyback_plugin::input::InputError;
+    use piggyback_proto::recording::RecordingError;
+    for c in e.chain() {
+        if c.is::<ConfigError>() || c.is::<crate::replay::StageBuild>() {
+            return exit::BAD_CONFIG;
+        }
+        if let Some(o) = c.downcast_ref::<piggyback_odometry::stage::OdometryError>() {
+            return match o {
+                piggyback_odometry::stage::OdometryError::SampleRate { .. } => exit::BAD_INPUT,
+                piggyback_odometry::stage::OdometryError::Network(_) => exit::FAILURE,
+                _ => exit::BAD_CONFIG,
+            };
+        }
+        if let Some(i) = c.downcast_ref::<InputError>()
+            && i.is_bad_input()
+        {
+            return exit::BAD_INPUT;
+        }
+        if c.is::<piggyback_plugin::input::CsvError>()
+            || c.is::<crate::replay::NoPose>()
+            || c.is::<source::ImportError>()
+            || matches!(
+                c.downcast_ref::<RecordingError>(),
+                Some(RecordingError::NotMcap { .. })
+            )
+        {
+            return exit::BAD_INPUT;
+        }
+    }
+    exit::FAILURE
 }
 
 fn apply(mut cfg: Config, a: &RunArgs) -> Config {
@@ -270,9 +309,19 @@ fn cmd_run(cfg: Config) -> anyhow::Result<u8> {
         }
         return Ok(exit::BAD_CONFIG);
     }
-    if cfg.source.kind == SourceKind::Mcap && !cfg.source.path.exists() {
-        eprintln!("source.path: {} does not exist", cfg.source.path.display());
-        return Ok(exit::BAD_INPUT);
+    if cfg.source.kind == SourceKind::Mcap {
+        // The input's verdict before anything starts: the same reader `replay` uses.
+        piggyback_plugin::input::FileKind::of(&cfg.source.path)?;
+        if !cfg.source.path.exists() {
+            return Err(piggyback_plugin::input::InputError::Missing(cfg.source.path.clone()).into());
+        }
+        if piggyback_plugin::input::FileKind::of(&cfg.source.path)?
+            == piggyback_plugin::input::FileKind::Csv
+        {
+            piggyback_plugin::input::read_imu_csv(&cfg.source.path)?;
+        } else {
+            piggyback_proto::recording::Reader::open(&cfg.source.path)?;
+        }
     }
     // The stage processes read the effective config (file + flags) from a private file.
     let effective =
@@ -281,20 +330,7 @@ fn cmd_run(cfg: Config) -> anyhow::Result<u8> {
         .with_context(|| format!("writing the effective config to {}", effective.display()))?;
     let r = daemon::run(&cfg, &effective);
     let _ = std::fs::remove_file(&effective);
-    match r {
-        Ok(_) => Ok(exit::OK),
-        Err(e)
-            if e.chain().any(|c| {
-                c.downcast_ref::<piggyback_proto::recording::RecordingError>().is_some_and(|r| {
-                    matches!(r, piggyback_proto::recording::RecordingError::NotMcap { .. })
-                })
-            }) =>
-        {
-            eprintln!("error: {e:#}");
-            Ok(exit::BAD_INPUT)
-        }
-        Err(e) => Err(e),
-    }
+    r.map(|_| exit::OK)
 }
 
 fn cmd_stage(name: Option<String>, config: Option<PathBuf>, list: bool) -> anyhow::Result<u8> {
@@ -304,45 +340,54 @@ fn cmd_stage(name: Option<String>, config: Option<PathBuf>, list: bool) -> anyho
         }
         return Ok(exit::OK);
     }
-    let name = name.context("give the stage name (or --list)")?;
-    let path = config.context("give --config FILE")?;
-    let cfg = match config::load(&path) {
-        Ok(c) => c,
+    use piggyback_plugin::runner::{Launch, env};
+    let name = name
+        .or_else(|| std::env::var(env::NAME).ok())
+        .context("give the stage name (or --list)")?;
+    let path = config
+        .or_else(|| std::env::var_os(env::CONFIG).map(PathBuf::from))
+        .context("give --config FILE")?;
+    let mut launch = match Launch::from_config(&name, &path, Mode::Process) {
+        Ok(l) => l,
         Err(e) => {
-            eprintln!("{e}");
+            eprintln!("error: {}", piggyback_plugin::error_chain(&e));
             return Ok(exit::BAD_CONFIG);
         }
     };
+    launch.options.history = std::env::var_os(env::HISTORY).map(PathBuf::from);
+    let cfg = config::load(&path)?;
     let section = cfg
         .stages
         .iter()
         .find(|s| s.name == name)
         .with_context(|| format!("{}: no [[stages]] named {name:?}", path.display()))?;
-    let stage = stages::build(&section.kind, &section.config)
-        .map_err(|e| anyhow::anyhow!("stage {name}: {e}"))?;
+    let stage = match stages::build(&section.kind, &section.config) {
+        Ok(s) => s,
+        Err(e) => {
+            tracing::error!(stage = %name, "cannot start: {}", piggyback_plugin::error_chain(e.as_ref()));
+            return Ok(runner::EXIT_PARKED as u8);
+        }
+    };
     let stop = Arc::new(AtomicBool::new(false));
     for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
         signal_hook::flag::register(sig, stop.clone())?;
     }
-    let opts = RunnerOptions { heartbeat: cfg.supervisor.heartbeat, mode: Mode::Process };
-    runner::run_stage(&name, stage, &cfg.bus, &opts, stop)
-        .with_context(|| format!("stage {name}"))?;
-    Ok(exit::OK)
+    let r = runner::run_stage(&name, stage, &launch.bus, &launch.options, stop);
+    Ok(runner::exit_status(&r) as u8)
 }
 
-/// The `rae-odometry` stage settings of a daemon config (defaults without one).
+/// The `rae-odometry` stage settings of a daemon config (the built-in defaults without one).
 fn odometry_config(
     path: Option<&Path>,
 ) -> anyhow::Result<piggyback_odometry::stage::OdometryConfig> {
-    let Some(path) = path else { return Ok(Default::default()) };
-    let cfg = config::load(path)?;
+    let cfg = load_config(path)?;
+    let name = path.map_or(config::BUILTIN_NAME.to_string(), |p| p.display().to_string());
     let Some(section) = cfg.stages.iter().find(|s| s.kind == "rae-odometry") else {
-        anyhow::bail!("{}: no [[stages]] of kind \"rae-odometry\"", path.display());
+        anyhow::bail!("{name}: no [[stages]] of kind \"rae-odometry\"");
     };
     // a relative `model` is relative to the working directory, like every path of the config
-    // (as the daemon's stage registry reads it)
-    piggyback_odometry::stage::OdometryConfig::from_toml(&section.config)
-        .with_context(|| format!("{}: stages.{}.config", path.display(), section.name))
+    Ok(piggyback_odometry::stage::OdometryConfig::from_toml(&section.config)
+        .with_context(|| format!("{name}: stages.{}.config", section.name))?)
 }
 
 fn counter(label: &str) -> impl FnMut(u64, u64) {
@@ -369,8 +414,7 @@ fn real_main(cli: Cli) -> anyhow::Result<u8> {
                 Ok(c) => c,
                 Err(e) => {
                     init_logging(log_format(LogFormat::Text));
-                    eprintln!("{e}");
-                    return Ok(exit::BAD_CONFIG);
+                    return Err(e.into());
                 }
             };
             let mut a = a.clone();
@@ -385,34 +429,21 @@ fn real_main(cli: Cli) -> anyhow::Result<u8> {
             init_logging(log_format(LogFormat::Text));
             let extras =
                 source::ImportExtras { frames_csv: frames.as_deref(), truth_tum: truth.as_deref() };
-            match source::import(imu_csv, &extras, output, max_gap_s) {
-                Ok(r) => {
-                    tracing::info!(imu = r.imu, frames = r.frames, truth = r.truth, gaps = r.gaps.len(), output = %output.display(), "imported");
-                    Ok(exit::OK)
-                }
-                Err(source::ImportError::Recording(e)) => Err(e.into()),
-                Err(e) => {
-                    eprintln!("import refused: {e}");
-                    Ok(exit::BAD_INPUT)
-                }
-            }
+            let r = source::import(imu_csv, &extras, output, max_gap_s)
+                .with_context(|| format!("import refused ({} not written)", output.display()))?;
+            tracing::info!(imu = r.imu, dropped = r.input.dropped(), frames = r.frames, truth = r.truth, gaps = r.gaps.len(), output = %output.display(), "imported");
+            Ok(exit::OK)
         }
         Cmd::Stage { ref name, ref config, list } => {
             init_logging(log_format(LogFormat::Text));
             cmd_stage(name.clone(), config.clone(), list)
         }
         Cmd::Replay { ref input, ref out, ref config, ensemble, no_loop_closure } => {
-            init_logging(log_format(LogFormat::Text));
-            let cfg = odometry_config(config.as_deref())?;
-            let opts = piggyback_odometry::replay::ReplayOptions {
-                ensemble_k: ensemble,
-                loop_closure: !no_loop_closure,
-                ..Default::default()
-            };
-            let mut p = counter("replay");
-            let s = piggyback_odometry::replay::replay(input, out, &cfg, &opts, &mut p)
+            let cfg = load_config(config.as_deref());
+            init_logging(log_format(cfg.as_ref().map_or(LogFormat::Text, |c| c.daemon.log_format)));
+            let s = replay::run(&cfg?, input, out, ensemble, !no_loop_closure)
                 .with_context(|| format!("replaying {}", input.display()))?;
-            tracing::info!(out = %out.display(), method = %s.method, "replay written");
+            tracing::info!(out = %out.display(), poses = s.poses, distance_m = s.distance_m, dropped = s.validation.dropped(), "replay written");
             Ok(exit::OK)
         }
         Cmd::Eval {
@@ -429,20 +460,20 @@ fn real_main(cli: Cli) -> anyhow::Result<u8> {
             if model.is_some() {
                 cfg.model.clone_from(model);
             }
-            let mut methods = piggyback_odometry::eval::paper_methods();
+            let mut methods = piggyback_eval::paper_methods();
             if baseline_only {
                 methods.truncate(1);
             }
             if let Some(h) = heading_model {
-                methods.push(piggyback_odometry::eval::EvalMethod::heading_frame(h.clone()));
+                methods.push(piggyback_eval::EvalMethod::heading_frame(h.clone()));
             }
-            let ec = piggyback_odometry::eval::EvalConfig {
+            let ec = piggyback_eval::EvalConfig {
                 grids_m: grid.clone(),
                 ..Default::default()
             };
             let mut p = counter("eval");
             let mut prog = |i: usize, n: usize| p(i as u64, n as u64);
-            let report = piggyback_odometry::eval::eval_runs(runs, &cfg, &methods, &ec, &mut prog)?;
+            let report = piggyback_eval::eval_runs(runs, &cfg, &methods, &ec, &mut prog)?;
             if let Some(path) = json {
                 let text = serde_json::to_string_pretty(&report)?;
                 std::fs::write(path, text + "\n")
@@ -460,16 +491,7 @@ fn real_main(cli: Cli) -> anyhow::Result<u8> {
         }) => {
             init_logging(log_format(LogFormat::Text));
             let cfg = odometry_config(config.as_deref())?;
-            let split = match split.as_deref() {
-                None => None,
-                Some(s) => match piggyback_odometry::dataset::Split::parse(s) {
-                    Some(split) => Some(split),
-                    None => {
-                        eprintln!("--split {s:?}: expected train, val or test");
-                        return Ok(exit::BAD_INPUT);
-                    }
-                },
-            };
+            let split = *split;
             let ec = piggyback_odometry::dataset::ExportConfig {
                 stride,
                 split,
@@ -517,7 +539,7 @@ fn real_main(cli: Cli) -> anyhow::Result<u8> {
             }
         },
         Cmd::Config(ConfigCmd::Defaults) => {
-            print!("{}", toml::to_string(&Config::default())?);
+            print!("{}", config::BUILTIN);
             Ok(exit::OK)
         }
     }
@@ -528,9 +550,11 @@ fn main() -> ExitCode {
     match real_main(cli) {
         Ok(code) => ExitCode::from(code),
         Err(e) => {
-            tracing::error!("{e:#}");
-            eprintln!("error: {e:#}");
-            ExitCode::from(exit::FAILURE)
+            // One line: each layer once (a message that embeds its cause is not repeated).
+            let text = piggyback_plugin::error_chain(e.as_ref());
+            tracing::debug!("{text}");
+            eprintln!("error: {text}");
+            ExitCode::from(exit_code(&e))
         }
     }
 }

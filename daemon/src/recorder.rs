@@ -1,10 +1,13 @@
 //! The recorder: every bus message and every stage result into one MCAP file.
 //!
 //! It subscribes before the source starts, so it sees the run from its first sample. IMU
-//! samples and frames (unless `recorder.record_inputs = false`), run control, every stage
-//! output and, once a second, the daemon's status are written with protobuf schemas; poses are
-//! mirrored as Foxglove `PoseInFrame` and `FrameTransform` (world → base_link) so Foxglove
-//! shows them in 3D. Chunks are closed and flushed every `recorder.chunk_bytes` or
+//! samples and frames (unless `recorder.record_inputs = false`), run control, the output
+//! streams the stages *declare* with `record = true` (read from their heartbeats, so a
+//! third-party stage's streams are recorded like ours; the daemon waits for every stage's first
+//! heartbeat before the source starts) and, once a second, the daemon's status are written with
+//! protobuf schemas. Every channel is stamped with the one run clock (the source's time; the
+//! status too, with the wall clock inside the message). Poses are mirrored as Foxglove
+//! `PoseInFrame` and `FrameTransform` (odom → base_link) so Foxglove shows them in 3D. Chunks are closed and flushed every `recorder.chunk_bytes` or
 //! `recorder.flush_interval`: a crash or SIGKILL of the daemon loses at most that much (see
 //! `piggyback_proto::recording`). On stop it drains its queues, then writes the index.
 
@@ -44,11 +47,7 @@ impl Recorder {
         let subs = Subs {
             imu: if cfg.record_inputs { Some(bus.imu_subscriber()?) } else { None },
             frames: if cfg.record_inputs { Some(bus.frame_subscriber()?) } else { None },
-            outputs: names::STAGE_OUTPUTS
-                .iter()
-                .chain(std::iter::once(&names::CONTROL))
-                .map(|s| Ok((s, bus.stream_subscriber(s)?)))
-                .collect::<anyhow::Result<_>>()?,
+            outputs: vec![(&names::CONTROL, bus.stream_subscriber(&names::CONTROL)?)],
         };
         if let Some(dir) = path.parent() {
             std::fs::create_dir_all(dir)?;
@@ -62,6 +61,20 @@ impl Recorder {
             },
         )?;
         Ok(Self { bus, subs, writer })
+    }
+
+    /// Subscribes to streams the stages declared since the last call.
+    fn follow_declarations(&mut self, board: &Board) -> anyhow::Result<()> {
+        for d in board.declared() {
+            if !d.record || self.subs.outputs.iter().any(|(s, _)| s.name == d.name) {
+                continue;
+            }
+            let stream = intern(&d);
+            tracing::debug!(stream = stream.name, topic = stream.mcap, "recording a declared stream");
+            self.subs.outputs.push((stream, self.bus.stream_subscriber(stream)?));
+            board.follows("recorder", stream.name);
+        }
+        Ok(())
     }
 
     /// Writes everything queued now; returns how many messages.
@@ -124,12 +137,15 @@ impl Recorder {
         let mut last_status = Instant::now();
         loop {
             let stopping = stop.load(Ordering::Relaxed);
+            self.follow_declarations(&board)?;
             let n = self.drain()?;
             board.set_recorded(self.writer.messages());
             if last_status.elapsed() >= Duration::from_secs(1) {
                 let st = board.snapshot();
-                // Status is stamped with wall time, like the heartbeats it summarises.
-                self.writer.write(names::STATUS.mcap, st.t_ns, &st)?;
+                // On the run clock, like every other channel (none before the first sample).
+                if st.t_ns > 0 {
+                    self.writer.write(names::STATUS.mcap, st.t_ns, &st)?;
+                }
                 last_status = Instant::now();
             }
             if stopping && n == 0 {
@@ -140,9 +156,46 @@ impl Recorder {
             }
         }
         let st = board.snapshot();
-        self.writer.write(names::STATUS.mcap, st.t_ns, &st)?;
+        if st.t_ns > 0 {
+            self.writer.write(names::STATUS.mcap, st.t_ns, &st)?;
+        }
         let n = self.writer.finish()?;
         board.set_recorded(n);
         Ok(n)
     }
+}
+
+/// The `Stream` of a declaration: ours when the name and names match one of
+/// `piggyback_proto::names`, otherwise a third-party stream, allocated once per distinct
+/// declaration for the life of the daemon (a handful).
+pub fn intern(d: &pb::StreamDecl) -> &'static Stream {
+    use std::sync::Mutex;
+    static SEEN: Mutex<Vec<&'static Stream>> = Mutex::new(Vec::new());
+    let same = |s: &Stream| {
+        s.name == d.name
+            && s.bus == d.bus
+            && s.mcap == d.mcap
+            && s.schema == d.schema
+            && s.fleet.unwrap_or("") == d.fleet
+    };
+    if let Some(s) = names::ALL.iter().find(|s| same(s)) {
+        return s;
+    }
+    let mut seen = match SEEN.lock() {
+        Ok(g) => g,
+        Err(p) => p.into_inner(),
+    };
+    if let Some(s) = seen.iter().find(|s| same(s)) {
+        return s;
+    }
+    let leak = |x: &str| -> &'static str { Box::leak(x.to_string().into_boxed_str()) };
+    let s: &'static Stream = Box::leak(Box::new(Stream {
+        name: leak(&d.name),
+        bus: leak(&d.bus),
+        mcap: leak(&d.mcap),
+        fleet: (!d.fleet.is_empty()).then(|| leak(&d.fleet)),
+        schema: leak(&d.schema),
+    }));
+    seen.push(s);
+    s
 }

@@ -1,32 +1,35 @@
-//! Sources: a recording played onto the bus, and CSV import into a recording.
+//! Sources: a recording (or CSV log) played onto the bus, and CSV import into a recording.
 //!
-//! **Playback** publishes a recording's IMU samples and camera frames on the bus in file order,
-//! paced at `rate` × real time from the recorded timestamps, or as fast as the consumers take
-//! them (`max`: the bus blocks rather than drops, see `piggyback_plugin::bus`). It frames them
-//! with run-control messages (`STARTED` before the first sample, `ENDED` after the last).
-//! Bad input never stops playback silently:
-//! * a recording that ends early (crashed recorder, truncated copy, corrupt record length)
-//!   plays up to the damage, then logs what happened and ends the run normally;
-//! * a topic with an unknown schema is skipped, with one warning per topic;
-//! * an IMU sample with a NaN/inf value, or a timestamp not after the previous one, is dropped,
-//!   logged and counted (the stages would otherwise integrate garbage).
+//! Both read through the SDK's one input layer (`piggyback_plugin::input`): the same CSV
+//! reader, the same sample validator, log-time order — as `replay` does — so a defect gets the
+//! same verdict from `play`, `import` and `replay` (`docs/conventions.md`, "Input").
 //!
-//! **Import** (`piggyback import imu.csv [--frames frames.csv] [--truth truth.tum] -o out.mcap`) validates every
-//! row and writes the recording atomically (a temporary file renamed at the end), so a failed
-//! import leaves no half file behind. See [`ImportError`] for what is refused.
+//! **Playback** publishes the IMU samples and camera frames on the bus, paced at `rate` × real
+//! time from the source timestamps, or as fast as the consumers take them (`max`: the bus
+//! blocks rather than drops, see `piggyback_plugin::bus`). It frames them with run-control
+//! messages (`STARTED` before the first sample, `ENDED` after the last, `ABORTED` when
+//! interrupted); the run id comes from the data (`<store>-<robot>-<first second>`). A recording
+//! that ends early plays up to the damage, then ends the run normally; a topic with an unknown
+//! schema is skipped with one warning; dropped samples are logged once per stretch and counted
+//! in `status`.
+//!
+//! **Import** (`piggyback import imu.csv [--frames frames.csv] [--truth truth.tum] -o out.mcap`)
+//! writes the recording atomically (a temporary file renamed at the end), so a refused import
+//! leaves no half file behind. See [`ImportError`] for what is refused.
 
-use std::collections::BTreeSet;
 use std::io::BufRead;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
+use piggyback_plugin::RunKind;
 use piggyback_plugin::bus::{Bus, FramePublisher, ImuPublisher, OutputPublisher};
+use piggyback_plugin::input::{self, Flow, Input};
 use piggyback_proto::names;
-use piggyback_proto::pb::{self, run_event};
-use piggyback_proto::recording::{Reader, RecordingError, Writer, WriterOptions};
-use piggyback_proto::shm::{FrameHeader, ImuSample};
+use piggyback_proto::pb;
+use piggyback_proto::recording::{RecordingError, Writer, WriterOptions};
+use piggyback_proto::shm::ImuSample;
 
 use crate::config::Rate;
 use crate::status::Board;
@@ -34,13 +37,12 @@ use crate::status::Board;
 /// What a playback did.
 #[derive(Debug, Default, Clone, PartialEq)]
 pub struct PlayReport {
+    /// What the input layer read and validated.
+    pub input: input::InputReport,
     pub imu: u64,
     pub frames: u64,
-    pub skipped_topics: BTreeSet<String>,
-    pub rejected_samples: u64,
-    /// Set when the recording ended early; playback went up to that point.
-    pub damaged: Option<String>,
-    pub interrupted: bool,
+    /// The run's id (derived from the data: `<store>-<robot>-<first sample's second>`).
+    pub run_id: Option<String>,
 }
 
 /// Publishers a playback writes to.
@@ -64,168 +66,131 @@ fn control(
     p: &mut Publishers,
     run_id: &str,
     t_ns: u64,
-    kind: run_event::Kind,
+    kind: RunKind,
     reason: &str,
-) -> anyhow::Result<()> {
+) -> Result<(), piggyback_plugin::bus::BusError> {
     let ev = pb::RunEvent {
         run_id: run_id.to_string(),
         t_ns,
-        kind: kind as i32,
+        kind: kind.to_pb() as i32,
         reason: reason.to_string(),
     };
-    p.control.publish(t_ns, &ev)?;
-    Ok(())
+    p.control.publish(t_ns, &ev).map(|_| ())
 }
 
-/// Plays `path` onto the bus. Returns when the recording is done or `stop` is set.
+/// The id of a run that starts at source time `t_ns`: `<store>-<robot>-<unix seconds>`. From
+/// the data, so the live daemon and `replay` name the same run the same way.
+pub fn run_id(store: &str, robot: &str, t_ns: u64) -> String {
+    format!("{store}-{robot}-{}", t_ns / 1_000_000_000)
+}
+
+/// Plays `path` (a recording or a CSV IMU log, through the one input layer) onto the bus.
+/// Returns when the input is done or `stop` is set.
 pub fn play(
     path: &Path,
     rate: Rate,
-    run_id: &str,
+    ids: (&str, &str),
     pubs: &mut Publishers,
     board: &Board,
     stop: &AtomicBool,
 ) -> anyhow::Result<PlayReport> {
-    let reader = Reader::open(path)?;
     let mut rep = PlayReport::default();
     let mut started: Option<(Instant, u64)> = None;
-    let mut last_imu_t: Option<u64> = None;
     let mut last_t = 0u64;
+    let mut n = 0u64;
     let progress = crate::progress::bar(0, "play");
-    for (n, msg) in reader.messages()?.enumerate() {
+    let opts = input::ReadOptions { frames: true, ..Default::default() };
+    let read = input::read_inputs(path, &opts, &mut |_, inp, summary| {
         if stop.load(Ordering::Relaxed) {
-            rep.interrupted = true;
-            break;
+            return Ok(Flow::Break(()));
         }
-        let msg = match msg {
-            Ok(m) => m,
-            Err(e @ RecordingError::Truncated { .. }) => {
-                tracing::warn!("{e}; playback ends here");
-                board.error(e.to_string());
-                rep.damaged = Some(e.to_string());
-                break;
-            }
-            Err(e) => return Err(e.into()),
-        };
-        let t = msg.log_time_ns;
-        let known = names::by_mcap_topic(&msg.topic);
-        let is_input =
-            matches!(known, Some(s) if s.name == names::IMU.name || s.name == names::FRAME.name);
-        if !is_input {
-            // Ground truth, camera info, earlier stage outputs: not bus inputs. Unknown
-            // schemas are reported once per topic.
-            if known.is_none_or(|s| s.schema != &*msg.schema)
-                && rep.skipped_topics.insert(msg.topic.to_string())
-            {
-                tracing::warn!(topic = %msg.topic, schema = %msg.schema, "skipping a topic this daemon does not know");
-            }
-            continue;
-        }
+        let t = inp.t_ns();
         if started.is_none() {
-            control(pubs, run_id, t, run_event::Kind::Started, "playback")?;
+            let id = run_id(ids.0, ids.1, t);
+            board.set_run(&id);
+            control(pubs, &id, t, RunKind::Started, "playback")?;
+            rep.run_id = Some(id);
         }
-        // Pacing.
+        // Pacing by the source clock.
         let (wall0, t0) = *started.get_or_insert((Instant::now(), t));
         if let Rate::Factor(f) = rate {
             let due = wall0 + Duration::from_secs_f64(t.saturating_sub(t0) as f64 * 1e-9 / f);
             while let Some(left) = due.checked_duration_since(Instant::now()) {
                 if stop.load(Ordering::Relaxed) {
-                    break;
+                    return Ok(Flow::Break(()));
                 }
                 std::thread::sleep(left.min(Duration::from_millis(50)));
             }
         }
-        if known.is_some_and(|s| s.name == names::IMU.name) {
-            let s: pb::ImuSample = match msg.decode(reader.path()) {
-                Ok(s) => s,
-                Err(e) => {
-                    rep.rejected_samples += 1;
-                    tracing::warn!("{e}; sample dropped");
-                    continue;
-                }
-            };
-            let s = ImuSample::from(&s);
-            if !s.is_finite() {
-                rep.rejected_samples += 1;
-                tracing::warn!(
-                    index = msg.index,
-                    t_ns = s.t_ns,
-                    "IMU sample with a non-finite value dropped"
-                );
-                continue;
+        match inp {
+            Input::Imu(s) => {
+                pubs.imu.publish(s)?;
+                rep.imu += 1;
             }
-            if last_imu_t.is_some_and(|lt| s.t_ns <= lt) {
-                rep.rejected_samples += 1;
-                tracing::warn!(
-                    index = msg.index,
-                    t_ns = s.t_ns,
-                    "IMU timestamp not after the previous one; sample dropped"
-                );
-                continue;
-            }
-            last_imu_t = Some(s.t_ns);
-            pubs.imu.publish(s)?;
-            rep.imu += 1;
-        } else {
-            let f: pb::Frame = match msg.decode(reader.path()) {
-                Ok(f) => f,
-                Err(e) => {
-                    rep.rejected_samples += 1;
-                    tracing::warn!("{e}; frame dropped");
-                    continue;
+            Input::Frame { header, data } => {
+                // Into the loaned shared memory; the stages read that memory in place.
+                match pubs.frames.publish(header, &data) {
+                    Ok(_) => rep.frames += 1,
+                    Err(e @ piggyback_plugin::bus::BusError::FrameTooLarge { .. }) => {
+                        tracing::warn!("{}; frame dropped", piggyback_plugin::error_chain(&e));
+                    }
+                    Err(e) => return Err(e.into()),
                 }
-            };
-            let header = FrameHeader {
-                t_ns: f.t_ns,
-                seq: 0,
-                width: f.width,
-                height: f.height,
-                encoding: f.encoding as u32,
-                _reserved: 0,
-            };
-            // Into the loaned shared memory; the stages read that memory in place.
-            match pubs.frames.publish(header, &f.data) {
-                Ok(_) => rep.frames += 1,
-                Err(e @ piggyback_plugin::bus::BusError::FrameTooLarge { .. }) => {
-                    rep.rejected_samples += 1;
-                    tracing::warn!(index = msg.index, "{e}; frame dropped");
-                }
-                Err(e) => return Err(e.into()),
             }
+            Input::Output { .. } => {}
         }
-        last_t = t;
+        last_t = last_t.max(t);
+        board.set_clock(last_t);
+        n += 1;
         if n % 32 == 0 {
             // Hands a stage that (re)started since the run began its STARTED message.
             pubs.control.update_connections();
         }
         if n % 256 == 0 {
             board.set_published(pubs.imu.published(), pubs.frames.published());
+            board.set_input(summary.to_pb());
             if let Some(p) = &progress {
                 p.set_position(rep.imu);
                 p.set_message("IMU samples");
             }
         }
-    }
+        Ok(Flow::Continue(()))
+    });
     board.set_published(pubs.imu.published(), pubs.frames.published());
     if let Some(p) = progress {
         p.finish_and_clear();
     }
-    if started.is_some() {
-        let (kind, why) = if rep.interrupted {
-            (run_event::Kind::Aborted, "interrupted")
-        } else if rep.damaged.is_some() {
-            (run_event::Kind::Ended, "recording ended early")
-        } else {
-            (run_event::Kind::Ended, "end of recording")
-        };
-        control(pubs, run_id, last_t, kind, why)?;
+    // The run ends even when the input failed part-way: the stages close what they have.
+    let failed = read.as_ref().err().map(|e| piggyback_plugin::error_chain(e));
+    if let Ok(r) = &read {
+        board.set_input(r.imu.to_pb());
+        rep.input = r.clone();
     }
+    if let Some(id) = rep.run_id.clone() {
+        let interrupted = rep.input.interrupted || stop.load(Ordering::Relaxed);
+        let (kind, why) = if interrupted {
+            (RunKind::Aborted, "interrupted")
+        } else if failed.is_some() {
+            (RunKind::Aborted, "input failed")
+        } else if rep.input.damaged.is_some() {
+            (RunKind::Ended, "recording ended early")
+        } else {
+            (RunKind::Ended, "end of recording")
+        };
+        control(pubs, &id, last_t, kind, why)?;
+    }
+    if let Some(d) = &rep.input.damaged {
+        board.error(d.clone());
+    }
+    read?;
     Ok(rep)
 }
 
 /// Why an import was refused. Each names the file and the line.
 #[derive(Debug, thiserror::Error)]
 pub enum ImportError {
+    #[error(transparent)]
+    Csv(#[from] input::CsvError),
     #[error("{path}: cannot read: {source}")]
     Read {
         path: PathBuf,
@@ -276,7 +241,10 @@ pub enum ImportError {
 
 /// The result of an import.
 #[derive(Debug, Clone, PartialEq)]
+#[derive(Default)]
 pub struct ImportReport {
+    /// What the one sample validator dropped (the same verdicts as `play` and `replay`).
+    pub input: input::InputSummary,
     pub imu: u64,
     pub frames: u64,
     /// Ground-truth poses written.
@@ -286,7 +254,6 @@ pub struct ImportReport {
     pub gaps: Vec<(usize, f64)>,
 }
 
-const IMU_HEADER: &str = "t,ax,ay,az,gx,gy,gz";
 const FRAMES_HEADER: &str = "t,file";
 
 struct Csv {
@@ -371,7 +338,7 @@ fn to_ns(path: &Path, line: usize, cell: &str, t: f64) -> Result<u64, ImportErro
     if !(0.0..1.8e10).contains(&t) {
         return Err(ImportError::BadTime { path: path.to_path_buf(), line, t });
     }
-    Ok(piggyback_odometry::eval::parse_seconds_ns(cell).unwrap_or((t * 1e9).round() as u64))
+    Ok(piggyback_proto::time::parse_seconds_ns(cell).unwrap_or((t * 1e9).round() as u64))
 }
 
 /// What to import besides the IMU CSV.
@@ -472,8 +439,7 @@ fn import_into(
         }
         Ok::<(), ImportError>(())
     };
-    let (mut csv, idx) =
-        Csv::open(imu_csv, &["t", "ax", "ay", "az", "gx", "gy", "gz"], IMU_HEADER)?;
+    let csv = input::read_imu_csv(imu_csv)?;
     // Frames: read and validate the whole (small) index first, then merge by time.
     let mut frames: Vec<(u64, PathBuf, usize)> = Vec::new();
     let frames_path = frames_csv.map(Path::to_path_buf);
@@ -493,9 +459,8 @@ fn import_into(
         }
     }
     let mut w = Writer::create(out, WriterOptions::default())?;
-    let mut rep = ImportReport { imu: 0, frames: 0, truth: 0, gaps: vec![] };
+    let mut rep = ImportReport::default();
     let mut imu_span: Option<(u64, u64)> = None;
-    let mut prev: Option<f64> = None;
     let mut next_frame = 0usize;
     let write_frame =
         |w: &mut Writer, i: usize, rep: &mut ImportReport| -> Result<(), ImportError> {
@@ -520,54 +485,37 @@ fn import_into(
             rep.frames += 1;
             Ok(())
         };
-    while let Some((line, cells)) = csv.row()? {
-        let mut v = [0.0; 7];
-        for (k, i) in idx.iter().enumerate() {
-            v[k] = csv.number(line, &cells, *i)?;
+    let mut validator = input::Validator::new(imu_csv.display().to_string(), "line", max_gap_s);
+    for row in &csv.rows {
+        let t_ns = row.sample.t_ns;
+        let gap_s = match validator.check(&row.sample, row.line) {
+            input::Verdict::Accept { gap_s } => gap_s,
+            input::Verdict::Drop(_) => continue,
+        };
+        let line = row.line as usize;
+        if let Some(gap) = gap_s {
+            let entry = pb::LogEntry {
+                t_ns,
+                level: pb::log_entry::Level::Warn as i32,
+                target: "import".into(),
+                message: format!(
+                    "{}: line {line}: IMU gap of {gap:.3} s before this sample",
+                    imu_csv.display()
+                ),
+            };
+            w.write(names::LOG.mcap, entry.t_ns, &entry)?;
+            rep.gaps.push((line, gap));
         }
-        let t = v[0];
-        if let Some(p) = prev {
-            if t <= p {
-                return Err(ImportError::Backwards {
-                    path: imu_csv.to_path_buf(),
-                    line,
-                    t,
-                    prev: p,
-                });
-            }
-            if t - p > max_gap_s {
-                let gap = t - p;
-                tracing::warn!(file = %imu_csv.display(), line, gap_s = gap, "gap in the IMU stream; kept, and recorded on /log");
-                let entry = pb::LogEntry {
-                    t_ns: to_ns(imu_csv, line, &cells[idx[0]], t)?,
-                    level: pb::log_entry::Level::Warn as i32,
-                    target: "import".into(),
-                    message: format!(
-                        "{}: line {line}: IMU gap of {gap:.3} s before this sample",
-                        imu_csv.display()
-                    ),
-                };
-                w.write(names::LOG.mcap, entry.t_ns, &entry)?;
-                rep.gaps.push((line, gap));
-            }
-        }
-        prev = Some(t);
-        let t_ns = to_ns(imu_csv, line, &cells[idx[0]], t)?;
         imu_span = Some((imu_span.map_or(t_ns, |s| s.0), t_ns));
         write_truth(&mut w, t_ns, &mut rep)?;
         while next_frame < frames.len() && frames[next_frame].0 <= t_ns {
             write_frame(&mut w, next_frame, &mut rep)?;
             next_frame += 1;
         }
-        let s = pb::ImuSample {
-            t_ns,
-            seq: rep.imu,
-            acc: Some(pb::Vector3 { x: v[1], y: v[2], z: v[3] }),
-            gyr: Some(pb::Vector3 { x: v[4], y: v[5], z: v[6] }),
-        };
-        w.write(names::IMU.mcap, t_ns, &s)?;
+        w.write(names::IMU.mcap, t_ns, &pb::ImuSample::from(&ImuSample { seq: rep.imu, ..row.sample }))?;
         rep.imu += 1;
     }
+    rep.input = validator.finish();
     while next_frame < frames.len() {
         write_frame(&mut w, next_frame, &mut rep)?;
         next_frame += 1;
@@ -611,8 +559,9 @@ fn jpeg_size(d: &[u8]) -> Option<(u32, u32)> {
     None
 }
 
-/// A run id: `<store>-<robot>-<unix seconds>`.
-pub fn run_id(store: &str, robot: &str) -> String {
+/// The stem of a recording's file name: `<store>-<robot>-<unix seconds>` of the wall clock
+/// (the daemon's session; the runs inside carry their own ids).
+pub fn recording_stem(store: &str, robot: &str) -> String {
     format!("{store}-{robot}-{}", crate::status::wall_ns() / 1_000_000_000)
 }
 
@@ -622,14 +571,14 @@ pub fn run_id(store: &str, robot: &str) -> String {
 pub fn spawn_play(
     path: PathBuf,
     rate: Rate,
-    run_id: String,
+    ids: (String, String),
     mut pubs: Publishers,
     board: Arc<Board>,
     stop: Arc<AtomicBool>,
 ) -> std::io::Result<std::thread::JoinHandle<anyhow::Result<(PlayReport, Publishers)>>> {
     std::thread::Builder::new().name("source".into()).spawn(move || {
         let _span = tracing::info_span!("source", path = %path.display()).entered();
-        let rep = play(&path, rate, &run_id, &mut pubs, &board, &stop)?;
+        let rep = play(&path, rate, (&ids.0, &ids.1), &mut pubs, &board, &stop)?;
         Ok((rep, pubs))
     })
 }

@@ -1,11 +1,15 @@
-//! The built-in stage kinds the daemon can host (`[[stages]] kind = ...`).
+//! The stage kinds the daemon can host (`[[stages]] kind = ...`).
 //!
-//! One table: name, what it does, how to check its config, how to build it. A stage runs the
-//! same whether `mode = "thread"` or `mode = "process"`; see `piggyback_plugin::runner`.
+//! One table: name, what it does, how to check its config *without side effects* (no model is
+//! loaded, no file written: `config check` and `run`'s start-up validation call only this),
+//! how to build it. A built-in stage runs the same whether `mode = "thread"` or
+//! `mode = "process"` (see `piggyback_plugin::runner`); kind `external` is a third-party
+//! executable the supervisor starts (`command`, `args`), speaking the same bus.
 
-use std::path::PathBuf;
+use std::io::Read;
+use std::path::{Path, PathBuf};
 
-use piggyback_plugin::Stage;
+use piggyback_plugin::{BoxError, Stage};
 use piggyback_plugin::probe::ProbeStage;
 use serde::Deserialize;
 
@@ -13,27 +17,81 @@ use serde::Deserialize;
 pub struct Kind {
     pub name: &'static str,
     pub about: &'static str,
-    build: fn(&toml::Table) -> Result<Box<dyn Stage>, String>,
+    /// Checks the config table (types, ranges, that files exist) without building the stage.
+    check: fn(&toml::Table) -> Result<(), BoxError>,
+    /// Builds it (`None`: not built in process — an external executable).
+    build: Option<fn(&toml::Table) -> Result<Box<dyn Stage>, BoxError>>,
+    /// Only meaningful on the live bus (the replay engine skips it).
+    pub live_only: bool,
 }
 
-/// Every built-in kind.
+/// The kind of third-party stage executables.
+pub const EXTERNAL: &str = "external";
+
+/// Every kind.
 pub const KINDS: &[Kind] = &[
     Kind {
         name: "probe",
-        about: "checks bus delivery (IMU order, zero-copy frames) and writes a JSON report",
-        build: build_probe,
+        about: "checks bus delivery (IMU order, zero-copy frames) and writes a JSON report (live only)",
+        check: |t| probe_config(t).map(|_| ()),
+        build: Some(build_probe),
+        live_only: true,
     },
     Kind {
         name: "rae-odometry",
         about: "VQF + HACF + velocity network with the rotation-augmented ensemble (or the constant-speed baseline) + Kalman filter: velocity and pose",
-        build: build_odometry,
+        check: check_odometry,
+        build: Some(build_odometry),
+        live_only: false,
+    },
+    Kind {
+        name: EXTERNAL,
+        about: "a third-party stage executable on the SDK (`command`, `args`), started by the supervisor",
+        check: |_| Ok(()),
+        build: None,
+        live_only: false,
     },
 ];
 
-fn build_odometry(cfg: &toml::Table) -> Result<Box<dyn Stage>, String> {
+/// The kind named `name`.
+pub fn kind(name: &str) -> Option<&'static Kind> {
+    KINDS.iter().find(|k| k.name == name)
+}
+
+fn check_odometry(cfg: &toml::Table) -> Result<(), BoxError> {
+    let c = piggyback_odometry::stage::OdometryConfig::from_toml(cfg)?;
+    c.validate()?;
+    if let Some(m) = &c.model {
+        check_onnx(m)?;
+    }
+    Ok(())
+}
+
+/// A model path names a readable file that starts like an ONNX `ModelProto` (field 1,
+/// `ir_version`, a varint: byte 0x08). The model itself is loaded only when the stage starts.
+pub fn check_onnx(path: &Path) -> Result<(), BoxError> {
+    let mut head = [0u8; 1];
+    let mut f = std::fs::File::open(path).map_err(|e| {
+        format!(
+            "model = {:?}: cannot open it ({e}); paths are relative to the working directory",
+            path.display().to_string()
+        )
+    })?;
+    f.read_exact(&mut head)
+        .map_err(|_| format!("model = {:?}: the file is empty", path.display().to_string()))?;
+    if head[0] != 0x08 {
+        return Err(format!(
+            "model = {:?}: not an ONNX model (it does not start with an ONNX ModelProto header)",
+            path.display().to_string()
+        )
+        .into());
+    }
+    Ok(())
+}
+
+fn build_odometry(cfg: &toml::Table) -> Result<Box<dyn Stage>, BoxError> {
     // Relative model paths are relative to the working directory, like every path of the config.
-    let s = piggyback_odometry::stage::OdometryStage::from_toml(cfg, None)
-        .map_err(|e| e.to_string())?;
+    let s = piggyback_odometry::stage::OdometryStage::from_toml(cfg, None)?;
     Ok(Box::new(s))
 }
 
@@ -44,22 +102,26 @@ struct ProbeConfig {
     report: Option<PathBuf>,
 }
 
-fn build_probe(cfg: &toml::Table) -> Result<Box<dyn Stage>, String> {
-    let c = ProbeConfig::deserialize(toml::Value::Table(cfg.clone()))
-        .map_err(|e| e.message().to_string())?;
-    Ok(Box::new(ProbeStage::new(c.report)))
+fn probe_config(cfg: &toml::Table) -> Result<ProbeConfig, BoxError> {
+    Ok(ProbeConfig::deserialize(toml::Value::Table(cfg.clone()))
+        .map_err(|e| e.message().to_string())?)
 }
 
-/// Checks a stage's config without starting it.
-pub fn check(kind: &str, cfg: &toml::Table) -> Result<(), String> {
-    build(kind, cfg).map(|_| ())
+fn build_probe(cfg: &toml::Table) -> Result<Box<dyn Stage>, BoxError> {
+    Ok(Box::new(ProbeStage::new(probe_config(cfg)?.report)))
 }
 
-/// Builds a stage of `kind` from its config table.
-pub fn build(kind: &str, cfg: &toml::Table) -> Result<Box<dyn Stage>, String> {
-    let k = KINDS
-        .iter()
-        .find(|k| k.name == kind)
-        .ok_or_else(|| format!("unknown stage kind {kind:?}"))?;
-    (k.build)(cfg)
+/// Checks a stage's config without building it.
+pub fn check(kind_name: &str, cfg: &toml::Table) -> Result<(), BoxError> {
+    let k = kind(kind_name).ok_or_else(|| format!("unknown stage kind {kind_name:?}"))?;
+    (k.check)(cfg)
+}
+
+/// Builds a built-in stage of `kind` from its config table.
+pub fn build(kind_name: &str, cfg: &toml::Table) -> Result<Box<dyn Stage>, BoxError> {
+    let k = kind(kind_name).ok_or_else(|| format!("unknown stage kind {kind_name:?}"))?;
+    let b = k.build.ok_or_else(|| {
+        format!("stage kind {kind_name:?} is an external executable; the supervisor starts it")
+    })?;
+    b(cfg)
 }

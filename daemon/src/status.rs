@@ -42,6 +42,11 @@ struct Inner {
     last_error: String,
     run_id: String,
     recording: String,
+    /// The run clock: the source time of the newest sample published, ns.
+    clock_ns: u64,
+    input: pb::InputSummary,
+    /// Declared streams the recorder / the bridge have subscribed to.
+    following: BTreeMap<&'static str, std::collections::BTreeSet<String>>,
 }
 
 /// Shared, thread-safe health state.
@@ -83,6 +88,53 @@ impl Board {
 
     pub fn set_recording(&self, path: &str) {
         self.with(|i| i.recording = path.to_string())
+    }
+
+    /// Advances the run clock (the source time of the newest sample published).
+    pub fn set_clock(&self, t_ns: u64) {
+        self.with(|i| i.clock_ns = i.clock_ns.max(t_ns))
+    }
+
+    /// The source's sample-validation counts.
+    pub fn set_input(&self, input: pb::InputSummary) {
+        self.with(|i| i.input = input)
+    }
+
+    /// The output streams the stages declared (from their heartbeats), first declaration of
+    /// each name kept.
+    pub fn declared(&self) -> Vec<pb::StreamDecl> {
+        self.with(|i| {
+            let mut out: Vec<pb::StreamDecl> = Vec::new();
+            for e in i.stages.values() {
+                for d in &e.status.outputs {
+                    if !out.iter().any(|o| o.name == d.name) {
+                        out.push(d.clone());
+                    }
+                }
+            }
+            out
+        })
+    }
+
+    /// `part` (`recorder`, `bridge`) now receives the declared stream `stream`.
+    pub fn follows(&self, part: &'static str, stream: &str) {
+        self.with(|i| {
+            i.following.entry(part).or_default().insert(stream.to_string());
+        })
+    }
+
+    /// Every declared stream is followed by the parts that must record / publish it.
+    pub fn declarations_followed(&self, recorder: bool, bridge: bool) -> bool {
+        let decls = self.declared();
+        self.with(|i| {
+            let has = |part: &str, name: &str| {
+                i.following.get(part).is_some_and(|s| s.contains(name))
+            };
+            decls.iter().all(|d| {
+                (!recorder || !d.record || has("recorder", &d.name))
+                    && (!bridge || !d.publish || has("bridge", &d.name))
+            })
+        })
     }
 
     pub fn set_run(&self, run_id: &str) {
@@ -199,12 +251,21 @@ impl Board {
 
     /// Every stage has handled the end of the run (or none is hosted).
     pub fn all_run_ended(&self) -> bool {
-        self.with(|i| i.stages.values().all(|e| e.status.run_ended))
+        // A parked stage will never confirm: it does not hold the run up.
+        self.with(|i| {
+            i.stages.values().all(|e| {
+                e.status.run_ended || e.status.state == stage_status::State::Parked as i32
+            })
+        })
     }
 
     /// Every stage has sent a heartbeat since its (re)start.
     pub fn all_ready(&self) -> bool {
-        self.with(|i| i.stages.values().all(|e| e.last_heartbeat.is_some()))
+        self.with(|i| {
+            i.stages.values().all(|e| {
+                e.last_heartbeat.is_some() || e.status.state == stage_status::State::Parked as i32
+            })
+        })
     }
 
     /// The status message.
@@ -214,7 +275,8 @@ impl Board {
             store: i.store.clone(),
             robot: i.robot.clone(),
             version: env!("CARGO_PKG_VERSION").to_string(),
-            t_ns: wall_ns(),
+            t_ns: i.clock_ns,
+            wall_ns: wall_ns(),
             uptime_ns: uptime,
             imu_published: i.imu_published,
             frames_published: i.frames_published,
@@ -236,6 +298,7 @@ impl Board {
             last_error: i.last_error.clone(),
             run_id: i.run_id.clone(),
             recording: i.recording.clone(),
+            input: Some(i.input),
         })
     }
 }

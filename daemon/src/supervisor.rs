@@ -24,7 +24,7 @@ use std::time::{Duration, Instant};
 
 use piggyback_plugin::StageError;
 use piggyback_plugin::bus::{self, BusOptions, OutputSubscriber};
-use piggyback_plugin::runner::{self, Mode, RunnerOptions};
+use piggyback_plugin::runner::{self, Mode, RunOutcome, RunnerOptions};
 use piggyback_proto::pb::{self, stage_status};
 use prost::Message;
 
@@ -33,7 +33,7 @@ use crate::status::Board;
 
 enum Handle {
     Process(Child),
-    Thread { join: JoinHandle<Result<(), StageError>>, stop: Arc<AtomicBool> },
+    Thread { join: JoinHandle<Result<RunOutcome, StageError>>, stop: Arc<AtomicBool> },
 }
 
 struct Supervised {
@@ -50,12 +50,17 @@ pub struct Supervisor {
     cfg: SupervisorSection,
     bus: BusOptions,
     config_path: PathBuf,
+    history: Option<PathBuf>,
+    log_format: crate::config::LogFormat,
     exe: PathBuf,
     board: Arc<Board>,
     health: OutputSubscriber,
     stopping: bool,
     last_sweep: Instant,
 }
+
+/// The exit reason of a parked stage.
+const PARKED: &str = "parked by a fatal error";
 
 /// How often dead bus nodes are swept even when none of ours died.
 const SWEEP_EVERY: Duration = Duration::from_secs(1);
@@ -70,6 +75,8 @@ impl Supervisor {
         cfg: &SupervisorSection,
         bus_opts: &BusOptions,
         config_path: &Path,
+        history: Option<PathBuf>,
+        log_format: crate::config::LogFormat,
         board: Arc<Board>,
         daemon_bus: &bus::Bus,
     ) -> anyhow::Result<Self> {
@@ -95,6 +102,8 @@ impl Supervisor {
             cfg: cfg.clone(),
             bus: bus_opts.clone(),
             config_path: config_path.to_path_buf(),
+            history,
+            log_format,
             exe,
             board,
             health,
@@ -106,8 +115,29 @@ impl Supervisor {
     fn spawn(&self, s: &StageSection) -> anyhow::Result<Handle> {
         match s.mode {
             Mode::Process => {
-                let mut cmd = Command::new(&self.exe);
-                cmd.arg("stage").arg(&s.name).arg("--config").arg(&self.config_path);
+                let mut cmd = match &s.command {
+                    Some(exe) => {
+                        let mut c = Command::new(exe);
+                        c.args(&s.args);
+                        c
+                    }
+                    None => {
+                        let mut c = Command::new(&self.exe);
+                        c.arg("stage").arg(&s.name);
+                        c
+                    }
+                };
+                // What every stage executable reads (piggyback_plugin::runner::env).
+                cmd.env(runner::env::NAME, &s.name)
+                    .env(runner::env::CONFIG, &self.config_path)
+                    .env(runner::env::LOG_FORMAT, match self.log_format {
+                        crate::config::LogFormat::Json => "json",
+                        crate::config::LogFormat::Text => "text",
+                    });
+                match &self.history {
+                    Some(h) => cmd.env(runner::env::HISTORY, h),
+                    None => cmd.env_remove(runner::env::HISTORY),
+                };
                 // Its own process group: a terminal's Ctrl-C reaches the daemon alone, which
                 // then stops the stages in order.
                 std::os::unix::process::CommandExt::process_group(&mut cmd, 0);
@@ -128,11 +158,16 @@ impl Supervisor {
                 Ok(Handle::Process(child))
             }
             Mode::Thread => {
-                let stage = crate::stages::build(&s.kind, &s.config)
-                    .map_err(|e| anyhow::anyhow!("stage {}: {e}", s.name))?;
+                let stage = crate::stages::build(&s.kind, &s.config).map_err(|e| {
+                    anyhow::anyhow!("stage {}: {}", s.name, piggyback_plugin::error_chain(e.as_ref()))
+                })?;
                 let stop = Arc::new(AtomicBool::new(false));
                 let (name, bus, stop2) = (s.name.clone(), self.bus.clone(), stop.clone());
-                let opts = RunnerOptions { heartbeat: self.cfg.heartbeat, mode: Mode::Thread };
+                let opts = RunnerOptions {
+                    heartbeat: self.cfg.heartbeat,
+                    mode: Mode::Thread,
+                    history: self.history.clone(),
+                };
                 let join = std::thread::Builder::new()
                     .name(format!("stage-{name}"))
                     .spawn(move || runner::run_stage(&name, stage, &bus, &opts, stop2))?;
@@ -167,6 +202,9 @@ impl Supervisor {
             // Exit or crash?
             let exit = match self.stages[i].handle.as_mut() {
                 Some(Handle::Process(child)) => match child.try_wait() {
+                    Ok(Some(status)) if status.code() == Some(runner::EXIT_PARKED) => {
+                        Some(PARKED.to_string())
+                    }
                     Ok(Some(status)) => Some(format!("process exited: {status}")),
                     Ok(None) => None,
                     Err(e) => Some(format!("cannot wait for the process: {e}")),
@@ -176,8 +214,12 @@ impl Supervisor {
                         continue;
                     };
                     Some(match join.join() {
-                        Ok(Ok(())) => "thread returned".to_string(),
-                        Ok(Err(e)) => format!("thread failed: {e}"),
+                        Ok(Ok(RunOutcome::Stopped)) => "thread returned".to_string(),
+                        Ok(Ok(RunOutcome::Parked(e))) => {
+                            tracing::error!(stage = %name, "{}", piggyback_plugin::error_chain(&e));
+                            PARKED.to_string()
+                        }
+                        Ok(Err(e)) => format!("thread failed: {}", piggyback_plugin::error_chain(&e)),
                         Err(_) => "thread panicked".to_string(),
                     })
                 }
@@ -212,6 +254,15 @@ impl Supervisor {
             if let Some(why) = exit {
                 if let Some(Handle::Process(_)) = s.handle.take() {}
                 if self.stopping {
+                    continue;
+                }
+                if why == PARKED {
+                    // A fatal error: a restart would repeat it. Its last heartbeat says why.
+                    tracing::error!(stage = %name, "stage parked by a fatal error; not restarted (see status)");
+                    s.failed = true;
+                    let keep = self.board.stage(&name).map(|e| e.status.last_error).unwrap_or_default();
+                    self.board.set_stage_state(&name, stage_status::State::Parked, 0);
+                    self.board.error(format!("stage {name}: parked: {keep}"));
                     continue;
                 }
                 tracing::error!(stage = %name, "{why}; restarting in {:?}", s.backoff);
@@ -307,9 +358,9 @@ impl Supervisor {
                     Some(Handle::Thread { join, .. }) if join.is_finished() => {
                         if let Some(Handle::Thread { join, .. }) = s.handle.take()
                             && let Ok(Err(e)) | Err(e) =
-                                join.join().map_err(|_| StageError::Fatal("panicked".into()))
+                                join.join().map_err(|_| StageError::fatal("panicked"))
                         {
-                            tracing::warn!(stage = %s.section.name, error = %e, "stage thread ended with an error");
+                            tracing::warn!(stage = %s.section.name, "stage thread ended with an error: {}", piggyback_plugin::error_chain(&e));
                         }
                         self.board.set_stage_state(
                             &s.section.name,

@@ -79,6 +79,14 @@ stream!(
     Some("trajectory"),
     "piggyback.v1.Trajectory"
 );
+stream!(
+    TRAJECTORY_SMOOTHED,
+    "trajectory_smoothed",
+    "piggyback/out/trajectory_smoothed",
+    "/odometry/trajectory_smoothed",
+    None,
+    "piggyback.v1.Trajectory"
+);
 stream!(MAP, "map", "piggyback/out/map", "/map", Some("map"), "piggyback.v1.ObjectMap");
 stream!(EVENT, "event", "piggyback/out/event", "/event", Some("event"), "piggyback.v1.RunEvent");
 // Daemon.
@@ -127,7 +135,8 @@ stream!(
 );
 
 /// Stage outputs: what the recorder records from the bus and the bridge sends to the fleet.
-pub const STAGE_OUTPUTS: &[Stream] = &[VELOCITY, POSE, CAPTURE, TRAJECTORY, MAP, EVENT];
+pub const STAGE_OUTPUTS: &[Stream] =
+    &[VELOCITY, POSE, CAPTURE, TRAJECTORY, TRAJECTORY_SMOOTHED, MAP, EVENT];
 
 /// Every stream, for look-ups by MCAP topic or name.
 pub const ALL: &[Stream] = &[
@@ -140,6 +149,7 @@ pub const ALL: &[Stream] = &[
     POSE,
     CAPTURE,
     TRAJECTORY,
+    TRAJECTORY_SMOOTHED,
     MAP,
     EVENT,
     STATUS,
@@ -164,7 +174,7 @@ pub fn by_name(name: &str) -> Option<&'static Stream> {
 pub mod foxglove {
     /// `foxglove.PoseInFrame` of the online odometry estimate.
     pub const POSE: &str = "/foxglove/pose";
-    /// `foxglove.FrameTransform` world → base_link.
+    /// `foxglove.FrameTransform` odom → base_link.
     pub const TF: &str = "/tf";
     /// `foxglove.PoseInFrame` of the simulator's ground truth.
     pub const TRUTH_POSE: &str = "/foxglove/truth_pose";

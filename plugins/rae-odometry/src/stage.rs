@@ -37,8 +37,8 @@ use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
 use nalgebra::{Matrix2, Matrix3, Vector2, Vector3};
-use piggyback_plugin::{Event, Inputs, Outputs, Stage, StageError};
-use piggyback_proto::names::{self, Stream};
+use piggyback_plugin::{Event, Inputs, OutputDecl, Outputs, RunKind, Stage, StageError};
+use piggyback_proto::names;
 use piggyback_proto::pb;
 use piggyback_proto::shm::ImuSample;
 use serde::{Deserialize, Serialize};
@@ -107,8 +107,13 @@ pub struct OdometryConfig {
     /// Yaw standard deviation written into each `Pose2D` covariance, rad. Default 0.05 (VQF
     /// does not report a heading uncertainty).
     pub yaw_sigma_rad: f64,
-    /// `frame_id` of the published poses and velocities. Default `"world"`.
+    /// `frame_id` of the published poses and velocities. Default `"odom"` (REP-105: the live
+    /// odometry frame, origin the start pose at the dock; loop-closed outputs are in `map`).
     pub frame_id: String,
+    /// Publish the run's Rauch–Tung–Striebel-smoothed trajectory at its end
+    /// (`trajectory_smoothed`; positions smoothed, yaw as online). Default true. Keeps the
+    /// filter's history for the run (about 200 bytes per pose).
+    pub smooth: bool,
 }
 
 impl Default for OdometryConfig {
@@ -126,7 +131,8 @@ impl Default for OdometryConfig {
             max_window_gap_periods: 2.5,
             zero_velocity_at_rest: false,
             yaw_sigma_rad: 0.05,
-            frame_id: "world".into(),
+            frame_id: "odom".into(),
+            smooth: true,
         }
     }
 }
@@ -461,7 +467,8 @@ impl OdometryCore {
         Self::with_source(config, Source::Rae(Box::new(rae)))
     }
 
-    fn with_source(config: OdometryConfig, source: Source) -> Result<Self, OdometryError> {
+    fn with_source(mut config: OdometryConfig, source: Source) -> Result<Self, OdometryError> {
+        config.kalman.keep_history |= config.smooth;
         let pre =
             Preprocessor::new(config.preprocess.clone()).map_err(OdometryError::Preprocess)?;
         let kalman = Kalman::new(config.kalman.clone())?;
@@ -545,11 +552,44 @@ impl OdometryCore {
         Ok(())
     }
 
-    /// Takes the run's trajectory (and resets for the next run).
-    pub fn finish_run(&mut self, run_id: &str) -> Result<pb::Trajectory, OdometryError> {
+    /// The run's poses after the Rauch–Tung–Striebel smoother (positions smoothed, yaw and
+    /// covariance as online); `None` unless the filter keeps its history.
+    pub fn smoothed_poses(&self) -> Option<Vec<pb::Pose2D>> {
+        if !self.config.kalman.keep_history {
+            return None;
+        }
+        let states = self.kalman.smooth();
+        let mut j = 0;
+        Some(
+            self.poses
+                .iter()
+                .map(|p| {
+                    while j + 1 < states.len() && states[j].t_ns < p.t_ns {
+                        j += 1;
+                    }
+                    match states.get(j).filter(|s| s.t_ns == p.t_ns) {
+                        Some(s) => pb::Pose2D { x: s.x[0], y: s.x[1], ..p.clone() },
+                        None => p.clone(),
+                    }
+                })
+                .collect(),
+        )
+    }
+
+    /// Takes the run's trajectory and, with `smooth`, its smoothed version (and resets for the
+    /// next run).
+    pub fn finish_run(
+        &mut self,
+        run_id: &str,
+    ) -> Result<(pb::Trajectory, Option<pb::Trajectory>), OdometryError> {
+        let smoothed = self.smoothed_poses().map(|poses| pb::Trajectory {
+            run_id: run_id.to_string(),
+            poses,
+            refined: false,
+        });
         let poses = std::mem::take(&mut self.poses);
         self.reset_run()?;
-        Ok(pb::Trajectory { run_id: run_id.to_string(), poses, refined: false })
+        Ok((pb::Trajectory { run_id: run_id.to_string(), poses, refined: false }, smoothed))
     }
 
     fn check_rate(&mut self, t_ns: u64) -> Result<(), OdometryError> {
@@ -664,13 +704,12 @@ impl OdometryCore {
 pub struct OdometryStage {
     core: OdometryCore,
     run_id: String,
-    fatal: Option<String>,
 }
 
 impl OdometryStage {
     /// Builds the stage (loads the model once).
     pub fn new(config: OdometryConfig) -> Result<Self, OdometryError> {
-        Ok(Self { core: OdometryCore::new(config)?, run_id: String::new(), fatal: None })
+        Ok(Self { core: OdometryCore::new(config)?, run_id: String::new() })
     }
 
     /// From the daemon's TOML table; relative `model` paths are resolved against `base_dir`.
@@ -686,7 +725,7 @@ impl OdometryStage {
 
     /// Wraps an existing core (tests with in-memory models).
     pub fn from_core(core: OdometryCore) -> Self {
-        Self { core, run_id: String::new(), fatal: None }
+        Self { core, run_id: String::new() }
     }
 
     /// The core.
@@ -697,8 +736,8 @@ impl OdometryStage {
 
 fn to_stage_error(e: OdometryError) -> StageError {
     match e {
-        OdometryError::Preprocess(e) => StageError::Sample(e.to_string()),
-        other => StageError::Fatal(other.to_string()),
+        e @ OdometryError::Preprocess(_) => StageError::sample(e),
+        other => StageError::fatal(other),
     }
 }
 
@@ -707,53 +746,44 @@ impl Stage for OdometryStage {
         Inputs { imu: true, ..Inputs::default() }
     }
 
-    fn outputs(&self) -> Vec<&'static Stream> {
-        vec![&names::VELOCITY, &names::POSE, &names::TRAJECTORY]
+    fn outputs(&self) -> Vec<OutputDecl> {
+        vec![
+            OutputDecl::record_only(&names::VELOCITY),
+            OutputDecl::new(&names::POSE),
+            OutputDecl::new(&names::TRAJECTORY),
+            OutputDecl::record_only(&names::TRAJECTORY_SMOOTHED),
+        ]
     }
 
     fn on_event(&mut self, event: &Event<'_>, out: &mut Outputs) -> Result<(), StageError> {
         match event {
             Event::Imu(s) => {
-                if let Some(msg) = &self.fatal {
-                    return Err(StageError::Fatal(msg.clone()));
+                let Some(e) = self.core.push(s).map_err(to_stage_error)? else { return Ok(()) };
+                let frame = &self.core.config.frame_id;
+                if let Some(v) = e.velocity_msg(frame) {
+                    out.publish(&names::VELOCITY, e.t_ns, &v)?;
                 }
-                let est = match self.core.push(s) {
-                    Ok(e) => e,
-                    Err(e @ OdometryError::SampleRate { .. }) => {
-                        let msg = e.to_string();
-                        self.fatal = Some(msg.clone());
-                        return Err(StageError::Fatal(msg));
-                    }
-                    Err(e) => return Err(to_stage_error(e)),
-                };
-                if let Some(e) = est {
-                    let frame = &self.core.config.frame_id;
-                    if let Some(v) = e.velocity_msg(frame) {
-                        out.publish(&names::VELOCITY, e.t_ns, &v)?;
-                    }
-                    out.publish(&names::POSE, e.t_ns, &e.pose_msg(frame))?;
+                out.publish(&names::POSE, e.t_ns, &e.pose_msg(frame))
+            }
+            Event::Run(r) if r.kind == RunKind::Started => {
+                self.run_id = r.run_id.to_string();
+                self.core.reset_run().map_err(to_stage_error)
+            }
+            Event::Run(r) => {
+                let (traj, smoothed) = self.core.finish_run(r.run_id).map_err(to_stage_error)?;
+                tracing::info!(
+                    run = r.run_id,
+                    end = r.kind.as_str(),
+                    poses = traj.poses.len(),
+                    "odometry: run trajectory published"
+                );
+                out.publish(&names::TRAJECTORY, r.t_ns, &traj)?;
+                if let Some(s) = smoothed {
+                    out.publish(&names::TRAJECTORY_SMOOTHED, r.t_ns, &s)?;
                 }
                 Ok(())
             }
-            Event::RunStarted { run_id, .. } => {
-                self.run_id = run_id.to_string();
-                self.core.reset_run().map_err(to_stage_error)
-            }
             _ => Ok(()),
         }
-    }
-
-    fn on_run_end(&mut self, run_id: &str, t_ns: u64, out: &mut Outputs) -> Result<(), StageError> {
-        let traj = self.core.finish_run(run_id).map_err(to_stage_error)?;
-        tracing::info!(
-            run = run_id,
-            poses = traj.poses.len(),
-            "odometry: run trajectory published"
-        );
-        out.publish(&names::TRAJECTORY, t_ns, &traj)
-    }
-
-    fn health(&self) -> piggyback_plugin::Health {
-        piggyback_plugin::Health { last_error: self.fatal.clone() }
     }
 }

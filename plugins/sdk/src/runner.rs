@@ -496,3 +496,127 @@ pub fn exit_status(r: &Result<RunOutcome, StageError>) -> i32 {
         }
     }
 }
+
+/// Environment a supervisor hands a stage executable (see [`stage_main`]).
+pub mod env {
+    /// The stage's `name` in the daemon config.
+    pub const NAME: &str = "PIGGYBACK_STAGE_NAME";
+    /// The daemon's effective config (TOML): `[bus]`, `[supervisor]`, `[[stages]]`.
+    pub const CONFIG: &str = "PIGGYBACK_STAGE_CONFIG";
+    /// The recording of the current run ([`super::RunnerOptions::history`]), if any.
+    pub const HISTORY: &str = "PIGGYBACK_STAGE_HISTORY";
+    /// `text` or `json`: the daemon's log format.
+    pub const LOG_FORMAT: &str = "PIGGYBACK_LOG_FORMAT";
+}
+
+/// Why a stage process could not read what its supervisor handed it.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum LaunchError {
+    #[error("{var} is not set: a stage executable is started by the piggyback supervisor (`[[stages]] kind = \"external\"`)")]
+    Env { var: &'static str },
+    #[error("{path}: cannot read the daemon config")]
+    Read {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("{path}: {key}: {message}")]
+    Config { path: PathBuf, key: String, message: String },
+}
+
+/// What a stage process needs from the daemon's effective config.
+#[derive(Debug, Clone)]
+pub struct Launch {
+    pub name: String,
+    pub bus: BusOptions,
+    pub options: RunnerOptions,
+    /// The stage's own `[stages.config]` table.
+    pub config: toml::Table,
+}
+
+impl Launch {
+    /// Reads the stage `name`'s settings from the daemon config at `path`.
+    pub fn from_config(name: &str, path: &Path, mode: Mode) -> Result<Self, LaunchError> {
+        let text = std::fs::read_to_string(path)
+            .map_err(|source| LaunchError::Read { path: path.to_path_buf(), source })?;
+        let bad = |key: &str, message: String| LaunchError::Config {
+            path: path.to_path_buf(),
+            key: key.to_string(),
+            message,
+        };
+        let table: toml::Table = text.parse().map_err(|e: toml::de::Error| bad("(file)", e.message().to_string()))?;
+        let bus = match table.get("bus") {
+            Some(v) => BusOptions::deserialize(v.clone()).map_err(|e| bad("bus", e.to_string()))?,
+            None => BusOptions::default(),
+        };
+        let heartbeat = table
+            .get("supervisor")
+            .and_then(|s| s.get("heartbeat"))
+            .and_then(toml::Value::as_integer)
+            .map_or(RunnerOptions::default().heartbeat, |ms| Duration::from_millis(ms.max(1) as u64));
+        let stages = table.get("stages").and_then(toml::Value::as_array).cloned().unwrap_or_default();
+        let section = stages
+            .iter()
+            .find(|s| s.get("name").and_then(toml::Value::as_str) == Some(name))
+            .ok_or_else(|| bad("stages", format!("no [[stages]] named {name:?}")))?;
+        let config = section.get("config").and_then(toml::Value::as_table).cloned().unwrap_or_default();
+        Ok(Self {
+            name: name.to_string(),
+            bus,
+            options: RunnerOptions { heartbeat, mode, history: None },
+            config,
+        })
+    }
+
+    /// From the environment a supervisor sets ([`env`]).
+    pub fn from_env() -> Result<Self, LaunchError> {
+        let var = |var| std::env::var(var).map_err(|_| LaunchError::Env { var });
+        let name = var(env::NAME)?;
+        let path = PathBuf::from(var(env::CONFIG)?);
+        let mut l = Self::from_config(&name, &path, Mode::Process)?;
+        l.options.history = std::env::var_os(env::HISTORY).map(PathBuf::from);
+        Ok(l)
+    }
+}
+
+use serde::Deserialize as _;
+
+/// The `main` of a stage executable: reads [`Launch::from_env`], builds the stage from its
+/// config table with `build`, runs it until SIGTERM/SIGINT, and returns the exit status the
+/// supervisor reads (0 stopped, [`EXIT_PARKED`] parked — also for a bad config —, 1 failed).
+///
+/// ```no_run
+/// use piggyback_plugin::runner::stage_main;
+/// # fn build(_: &toml::Table) -> Result<Box<dyn piggyback_plugin::Stage>, piggyback_plugin::BoxError> { todo!() }
+/// fn main() -> std::process::ExitCode {
+///     stage_main(build)
+/// }
+/// ```
+pub fn stage_main(
+    build: impl FnOnce(&toml::Table) -> Result<Box<dyn Stage>, crate::BoxError>,
+) -> std::process::ExitCode {
+    let code = (|| -> Result<i32, crate::BoxError> {
+        let launch = Launch::from_env()?;
+        let stage = match build(&launch.config) {
+            Ok(s) => s,
+            Err(e) => {
+                tracing::error!(stage = %launch.name, "configuration: {}", crate::error_chain(e.as_ref()));
+                return Ok(EXIT_PARKED);
+            }
+        };
+        let stop = Arc::new(AtomicBool::new(false));
+        for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
+            signal_hook::flag::register(sig, stop.clone())?;
+        }
+        let r = run_stage(&launch.name, stage, &launch.bus, &launch.options, stop);
+        Ok(exit_status(&r))
+    })();
+    match code {
+        Ok(c) => std::process::ExitCode::from(c as u8),
+        Err(e) => {
+            tracing::error!("{}", crate::error_chain(e.as_ref()));
+            std::process::ExitCode::from(1)
+        }
+    }
+}
