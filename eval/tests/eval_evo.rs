@@ -5,7 +5,7 @@
 
 use std::path::Path;
 
-use piggyback_odometry::eval::{EvalConfig, ape_similarity, evaluate, read_tum};
+use piggyback_eval::{EvalConfig, ape_similarity, evaluate, read_tum};
 
 #[test]
 fn ape_with_scale_matches_evo() {

@@ -1,9 +1,11 @@
 //! `eval_runs` over synthetic recordings with truth: every Table I row, the table text.
 #![allow(clippy::unwrap_used, clippy::expect_used)] // test and bench code: a panic is the failure report
 
+// the odometry tests' IMU synthesiser, one copy
+#[path = "../../plugins/rae-odometry/tests/common/mod.rs"]
 mod common;
 
-use piggyback_odometry::eval::{EvalConfig, EvalRunError, eval_runs, paper_methods};
+use piggyback_eval::{EvalConfig, EvalRunError, eval_runs, paper_methods};
 use piggyback_odometry::network::toy;
 use piggyback_odometry::stage::OdometryConfig;
 use piggyback_proto::recording::{Writer, WriterOptions};

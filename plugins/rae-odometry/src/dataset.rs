@@ -1,9 +1,10 @@
 //! Training-window export: `piggyback dataset export RUNS... -o DIR`.
 //!
 //! Why in Rust: the network must be trained on exactly what the stage feeds it at run time.
-//! So each recording's raw IMU goes through the same [`Preprocessor`] (VQF + HACF) and the same
-//! [`WindowBuffer`] rules (no window across a rejected sample or a timestamp gap) as
-//! [`crate::stage`]; the Python trainer only reads the arrays written here. The format is
+//! So each recording's IMU, read and validated by the SDK's input layer as the daemon reads it
+//! ([`piggyback_plugin::input::read_imu`]), goes through the same [`Preprocessor`] (VQF +
+//! HACF) and the same [`WindowBuffer`] rules (no window across a rejected sample or a
+//! timestamp gap) as [`crate::stage`]; the Python trainer only reads the arrays written here. The format is
 //! documented in the crate README ("Training windows") and versioned in the manifest.
 //!
 //! Targets: the mean ground-truth velocity of `base_link` over the window (displacement of
@@ -14,9 +15,10 @@
 //! even while VQF's heading drifts. A recording without `/truth/phone_pose` uses the robot's
 //! yaw as the phone's true heading (phone assumed to look forward; logged).
 //!
-//! Split: the recording's metadata `piggyback.sim` decides — key `split` (`train`, `val`,
-//! `test`) if present, else the simulator's seed convention (`seed >> 56`: 0 train, 1 val,
-//! 2 test); without either, the `--split` flag; without that, an error.
+//! Split ([`Split`]): the recording's metadata `piggyback.sim` decides — key `split` (`train`,
+//! `val`, `test`) if present, else the simulator's seed convention
+//! ([`piggyback_proto::split::seed_split`]: `seed >> 56`, 0 train, 1 val, 2 test); without
+//! either, the `--split` flag; without that, an error.
 //!
 //! Not done: RoNIN-format directories (`data.hdf5`). HDF5 needs the C library or a pure-Rust
 //! reader we do not have; the follow-up is a small Python converter (h5py is already in the
@@ -28,50 +30,17 @@ use std::io::Write;
 use std::path::{Path, PathBuf};
 
 use nalgebra::{Quaternion, UnitQuaternion, Vector2, Vector3};
+use piggyback_plugin::input::{InputError, read_imu};
+use piggyback_proto::geometry::{heading_of_axis, interpolate, rotate2};
 use piggyback_proto::names;
 use piggyback_proto::pb;
-use piggyback_proto::recording::Reader;
+use piggyback_proto::recording::{Reader, RecordingError, read_truth};
+use piggyback_proto::split::{Split, seed_split};
 use serde::{Deserialize, Serialize};
 
-use crate::eval::interpolate;
-use crate::geometry::{heading_of_axis, rotate2};
 use crate::hacf::{PreprocessConfig, Preprocessor};
 use crate::network::{CHANNELS, WINDOW};
-use crate::replay::{ReplayError, read_imu, read_truth};
 use crate::stage::WindowBuffer;
-
-/// A data-set split.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum Split {
-    /// Training.
-    Train,
-    /// Validation (early stopping).
-    Val,
-    /// Held out.
-    Test,
-}
-
-impl Split {
-    /// `train`, `val` or `test`.
-    pub fn as_str(self) -> &'static str {
-        match self {
-            Split::Train => "train",
-            Split::Val => "val",
-            Split::Test => "test",
-        }
-    }
-
-    /// Parses `train`, `val` or `test`.
-    pub fn parse(s: &str) -> Option<Self> {
-        match s {
-            "train" => Some(Split::Train),
-            "val" => Some(Split::Val),
-            "test" => Some(Split::Test),
-            _ => None,
-        }
-    }
-}
 
 /// Export settings.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -147,9 +116,12 @@ pub struct Manifest {
 #[derive(Debug, thiserror::Error)]
 #[non_exhaustive]
 pub enum DatasetError {
-    /// Reading a recording.
+    /// Reading a recording's IMU samples.
     #[error(transparent)]
-    Read(#[from] ReplayError),
+    Input(#[from] InputError),
+    /// Reading a recording's truth or metadata.
+    #[error(transparent)]
+    Recording(#[from] RecordingError),
     /// No ground truth.
     #[error(
         "{0}: no /truth/robot_pose; export needs recordings with ground truth (simulator runs)"
@@ -233,7 +205,7 @@ impl RunWindows {
     }
 }
 
-fn phone_truth(path: &Path) -> Result<Vec<(u64, UnitQuaternion<f64>)>, ReplayError> {
+fn phone_truth(path: &Path) -> Result<Vec<(u64, UnitQuaternion<f64>)>, RecordingError> {
     let r = Reader::open(path)?;
     let mut out = Vec::new();
     for m in r.messages()? {
@@ -254,21 +226,18 @@ fn phone_truth(path: &Path) -> Result<Vec<(u64, UnitQuaternion<f64>)>, ReplayErr
 
 /// The split of a recording: metadata first, then `flag`.
 pub fn split_of(path: &Path, flag: Option<Split>) -> Result<Split, DatasetError> {
-    let meta = Reader::open(path).and_then(|r| r.metadata()).map_err(ReplayError::from)?;
+    let meta = Reader::open(path).and_then(|r| r.metadata())?;
     if let Some(sim) = meta.get("piggyback.sim") {
         if let Some(v) = sim.get("split") {
-            return Split::parse(v.trim()).ok_or_else(|| DatasetError::BadSplit {
+            return v.trim().parse().map_err(|_| DatasetError::BadSplit {
                 path: path.to_path_buf(),
                 value: v.clone(),
             });
         }
-        if let Some(seed) = sim.get("seed").and_then(|s| s.trim().parse::<u64>().ok()) {
-            match seed >> 56 {
-                0 => return Ok(Split::Train),
-                1 => return Ok(Split::Val),
-                2 => return Ok(Split::Test),
-                _ => {}
-            }
+        if let Some(split) =
+            sim.get("seed").and_then(|s| s.trim().parse::<u64>().ok()).and_then(seed_split)
+        {
+            return Ok(split);
         }
     }
     flag.ok_or_else(|| DatasetError::NoSplit(path.to_path_buf()))
@@ -276,7 +245,7 @@ pub fn split_of(path: &Path, flag: Option<Split>) -> Result<Split, DatasetError>
 
 /// Windows and targets of one recording (see the module docs).
 pub fn windows_of(path: &Path, config: &ExportConfig) -> Result<RunWindows, DatasetError> {
-    let imu = read_imu(path)?;
+    let (imu, _) = read_imu(path)?;
     let truth = read_truth(path)?;
     if truth.is_empty() {
         return Err(DatasetError::NoTruth(path.to_path_buf()));

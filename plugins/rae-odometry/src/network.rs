@@ -284,6 +284,11 @@ impl VelocityNet {
 /// Small ONNX models built in memory with tract's own protobuf types (no Python, no torch),
 /// for tests and benches. Every model takes `input` `[batch, 6, 64]` f32 (batch a
 /// `dim_param`, i.e. dynamic) and returns `output` `[batch, 2]`.
+///
+/// Test support only: compiled for this crate's unit tests and with the `test-support`
+/// feature (this crate's integration tests and benches enable it through a dev-dependency
+/// on the crate itself; another crate's tests name it in their dev-dependencies).
+#[cfg(any(test, feature = "test-support"))]
 pub mod toy {
     use tract_onnx::pb;
     use tract_onnx::pb::attribute_proto::AttributeType;

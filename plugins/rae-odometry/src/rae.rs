@@ -21,9 +21,9 @@ use std::f64::consts::PI;
 use std::path::Path;
 
 use nalgebra::{Matrix2, Vector2};
+use piggyback_proto::geometry::{rotate2, wrap_angle};
 use serde::{Deserialize, Serialize};
 
-use crate::geometry::{rotate2, wrap_angle};
 use crate::network::{ModelFrame, NetworkError, VelocityNet, Window};
 
 /// How the K answers are combined.

@@ -20,6 +20,7 @@ use std::path::{Path, PathBuf};
 
 use nalgebra::{Quaternion, UnitQuaternion, Vector3};
 use piggyback_odometry::orientation::{OrientationFilter, VqfParams};
+use piggyback_proto::geometry::wrap_angle;
 use serde::Deserialize;
 
 const MAGIC: &[u8; 8] = b"PBBROAD1";
@@ -117,11 +118,10 @@ fn score(imu: &[UnitQuaternion<f64>], opt: &[[f64; 4]], movement: &[bool]) -> (f
     let n = incl.len();
     let (s, c) = head.iter().fold((0.0, 0.0), |(s, c), h| (s + h.sin(), c + h.cos()));
     let offset = s.atan2(c);
-    let wrap = |a: f64| (a.sin()).atan2(a.cos());
     let rms = |v: &mut dyn Iterator<Item = f64>| {
         (v.map(|x| x * x).sum::<f64>() / n as f64).sqrt().to_degrees()
     };
-    (rms(&mut incl.iter().copied()), rms(&mut head.iter().map(|h| wrap(h - offset))), n)
+    (rms(&mut incl.iter().copied()), rms(&mut head.iter().map(|h| wrap_angle(h - offset))), n)
 }
 
 #[test]

@@ -7,12 +7,11 @@ mod common;
 use std::collections::BTreeMap;
 
 use nalgebra::Vector3;
-use piggyback_odometry::dataset::{
-    DatasetError, ExportConfig, Split, export, split_of, windows_of,
-};
+use piggyback_odometry::dataset::{DatasetError, ExportConfig, export, split_of, windows_of};
 use piggyback_odometry::hacf::{PreprocessConfig, Preprocessor};
 use piggyback_odometry::stage::WindowBuffer;
 use piggyback_proto::recording::{Writer, WriterOptions};
+use piggyback_proto::split::Split;
 use piggyback_proto::{names, pb};
 
 fn write_run(
@@ -138,7 +137,7 @@ fn export_writes_the_documented_format() {
                 assert!((speed - 0.3).abs() < 0.01, "{name} {i} {speed}");
                 let dir = vy.atan2(vx);
                 // mean heading over the window lags the end heading by about half a window
-                let lag = piggyback_odometry::geometry::wrap_angle(yaw[i] as f64 - dir);
+                let lag = piggyback_proto::geometry::wrap_angle(yaw[i] as f64 - dir);
                 assert!(lag > 0.0 && lag < 0.25, "{name} {i} lag {lag}");
                 checked += 1;
             }

@@ -7,6 +7,7 @@ mod common;
 use piggyback_odometry::network::{VelocityNet, toy};
 use piggyback_odometry::rae::{EnsembleConfig, Rae};
 use piggyback_odometry::stage::{Method, OdometryConfig, OdometryCore, OdometryStage};
+use piggyback_plugin::RunKind;
 use piggyback_plugin::harness::Harness;
 use piggyback_proto::{names, pb};
 
@@ -15,7 +16,7 @@ fn run(
     imu: &[piggyback_proto::shm::ImuSample],
 ) -> (Vec<pb::Pose2D>, Vec<pb::Velocity2D>, pb::Trajectory) {
     let mut h = Harness::new(Box::new(stage)).unwrap();
-    h.start_run("r1", imu[0].t_ns).unwrap();
+    h.run_event("r1", RunKind::Started, imu[0].t_ns).unwrap();
     let (mut poses, mut vels) = (Vec::new(), Vec::new());
     for s in imu {
         for p in h.imu(*s).unwrap() {
@@ -26,9 +27,10 @@ fn run(
             }
         }
     }
-    let end = h.end_run("r1", imu[imu.len() - 1].t_ns).unwrap();
-    assert_eq!(end.len(), 1);
+    let end = h.run_event("r1", RunKind::Docked, imu[imu.len() - 1].t_ns).unwrap();
+    assert_eq!(end.len(), 2, "the trajectory and the smoothed trajectory");
     assert_eq!(end[0].stream.name, names::TRAJECTORY.name);
+    assert_eq!(end[1].stream.name, names::TRAJECTORY_SMOOTHED.name);
     (poses, vels, end[0].decode::<pb::Trajectory>().unwrap())
 }
 
@@ -47,11 +49,11 @@ fn baseline_stage_publishes_at_10_hz_and_tracks_the_synthetic_run() {
     assert_eq!(poses[1].t_ns - poses[0].t_ns, 100_000_000);
     assert_eq!(poses[0].covariance.len(), 9);
     assert_eq!(vels[0].covariance.len(), 4);
-    assert_eq!(poses[0].frame_id, "world");
+    assert_eq!(poses[0].frame_id, "odom", "REP-105: live odometry is in odom");
     // the heading is the gyro's: matches the truth closely; the position within a metre
     let last = poses.last().unwrap();
     let tr = truth.iter().find(|t| t.t_ns == last.t_ns).unwrap();
-    let dyaw = piggyback_odometry::geometry::wrap_angle(last.yaw - tr.yaw);
+    let dyaw = piggyback_proto::geometry::wrap_angle(last.yaw - tr.yaw);
     assert!(dyaw.abs() < 0.05, "yaw error {dyaw}");
     let err = ((last.x - tr.x).powi(2) + (last.y - tr.y).powi(2)).sqrt();
     assert!(err < 1.0, "final position error {err} m after 18 m");

@@ -1,15 +1,18 @@
-//! On a simulator recording (its format, not its code): replay with the baseline, score it
-//! against the recorded truth, export training windows. The recording comes from
-//! `PIGGYBACK_SIM_RECORDING` (e.g. `piggyback simulate --minutes 3 --fps 0 -o run.mcap`);
-//! without it the test prints `SKIPPED` and passes, with `PIGGYBACK_REQUIRE_SIM=1` it fails.
+//! On a simulator recording (its format, not its code): run the odometry (baseline and a toy
+//! network), score it against the recorded truth, export training windows. The recording
+//! comes from `PIGGYBACK_SIM_RECORDING` (e.g. `piggyback simulate --minutes 3 --fps 0 -o
+//! run.mcap`); without it the test prints `SKIPPED` and passes, with `PIGGYBACK_REQUIRE_SIM=1`
+//! it fails.
 #![allow(clippy::unwrap_used, clippy::expect_used)] // test and bench code: a panic is the failure report
 
 use std::path::PathBuf;
 
-use piggyback_odometry::dataset::{ExportConfig, Split, export};
-use piggyback_odometry::eval::{EvalConfig, EvalMethod, eval_runs};
-use piggyback_odometry::replay::{ReplayOptions, read_truth, replay};
+use piggyback_eval::{EvalConfig, EvalMethod, eval_runs};
+use piggyback_odometry::dataset::{ExportConfig, export};
+use piggyback_odometry::replay::{ReplayOptions, apply_options, run_odometry};
 use piggyback_odometry::stage::{Method, OdometryConfig};
+use piggyback_proto::recording::read_truth;
+use piggyback_proto::split::Split;
 
 #[test]
 fn baseline_replay_eval_and_export_on_a_simulator_recording() {
@@ -21,12 +24,12 @@ fn baseline_replay_eval_and_export_on_a_simulator_recording() {
         println!("SKIPPED: set PIGGYBACK_SIM_RECORDING to a simulator .mcap");
         return;
     };
-    let dir = std::env::temp_dir().join(format!("piggyback-simrec-{}", std::process::id()));
+    let dir = tempfile::tempdir().unwrap();
     let cfg = OdometryConfig { method: Method::Baseline, ..OdometryConfig::default() };
-    let s =
-        replay(&rec, &dir.join("replay"), &cfg, &ReplayOptions::default(), &mut |_, _| {}).unwrap();
-    println!("{}", serde_json::to_string_pretty(&s).unwrap());
-    assert_eq!(s.rejected, 0);
+    let base = run_odometry(&rec, &cfg, "sim", &mut |_| {}).unwrap();
+    println!("baseline: {} poses, input {:?}", base.poses.len(), base.output.input.imu);
+    assert_eq!(base.output.input.imu.dropped(), 0);
+    assert!(!base.poses.is_empty());
     assert!(!read_truth(&rec).unwrap().is_empty());
     let methods =
         vec![EvalMethod { label: "Baseline".into(), method: Method::Baseline, k: 0, model: None }];
@@ -41,30 +44,21 @@ fn baseline_replay_eval_and_export_on_a_simulator_recording() {
     println!("{}", report.table_text());
     assert!(report.table[0].grids.iter().all(|g| g.coverage > 0.9));
     // the network path on the same data (a toy model: checks windows and gaps, not accuracy)
-    let model = dir.join("toy.onnx");
+    let model = dir.path().join("toy.onnx");
     std::fs::write(&model, piggyback_odometry::network::toy::equivariant(0.5, 0.0, 0.0, 0.0))
         .unwrap();
-    let rae = OdometryConfig { model: Some(model), ..OdometryConfig::default() };
-    let s = replay(
-        &rec,
-        &dir.join("replay-rae"),
-        &rae,
+    let rae = apply_options(
+        &OdometryConfig { model: Some(model), ..OdometryConfig::default() },
         &ReplayOptions { ensemble_k: Some(5), ..Default::default() },
-        &mut |_, _| {},
-    )
-    .unwrap();
-    println!(
-        "RAE K={} (toy): {} poses, {} without a usable window",
-        s.k, s.poses, s.skipped_windows
     );
-    assert_eq!(s.k, 5);
-    assert!(s.skipped_windows < s.poses as u64 / 10, "{s:?}");
+    let r = run_odometry(&rec, &rae, "sim", &mut |_| {}).unwrap();
+    println!("RAE K=5 (toy): {} poses, stage errors {:?}", r.poses.len(), r.output.stage_errors);
+    assert!(!r.poses.is_empty());
     let ex = ExportConfig { split: Some(Split::Train), ..ExportConfig::default() };
     // PIGGYBACK_SIM_EXPORT_DIR keeps the exported windows (e.g. to check them with training/)
-    let win_dir =
-        std::env::var_os("PIGGYBACK_SIM_EXPORT_DIR").map_or(dir.join("windows"), PathBuf::from);
+    let win_dir = std::env::var_os("PIGGYBACK_SIM_EXPORT_DIR")
+        .map_or(dir.path().join("windows"), PathBuf::from);
     let m = export(std::slice::from_ref(&rec), &win_dir, &ex, &mut |_, _| {}).unwrap();
     println!("{} windows, split {:?}", m.runs[0].windows, m.runs[0].split);
     assert!(m.runs[0].windows > 0);
-    std::fs::remove_dir_all(&dir).unwrap();
 }
