@@ -586,6 +586,7 @@ pub fn spawn_play(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use piggyback_proto::recording::Reader;
 
     fn write(dir: &Path, name: &str, text: &str) -> PathBuf {
         let p = dir.join(name);
@@ -687,7 +688,7 @@ mod tests {
         let r = import(&p, &extras, &out, 1.0).unwrap();
         assert_eq!((r.imu, r.truth), (1500, 1500));
         // the robot pose carries the rear camera's heading
-        let poses = piggyback_odometry::replay::read_truth(&out).unwrap();
+        let poses = piggyback_proto::recording::read_truth(&out).unwrap();
         assert_eq!(poses.len(), 1500);
         assert!((poses[10].yaw - heading).abs() < 1e-9, "{:?}", poses[10]);
         assert!((poses[1499].x - 0.4 * 29.98 * heading.cos()).abs() < 1e-9);
@@ -740,20 +741,27 @@ mod tests {
         assert!(e.contains("line 5") && e.contains("\"ay\"") && e.contains("abc"), "{e}");
     }
 
+    /// NaN and backwards rows get the one validator's verdict — dropped and counted, as
+    /// `play` and `replay` do — and the rest is imported.
     #[test]
-    fn nan_cell() {
+    fn nan_and_backwards_rows_are_dropped_and_counted() {
+        let d = tempfile::tempdir().unwrap();
         let mut t = rows(3, 0.02);
-        t += "1000.1,0.1,0.0,9.81,NaN,0,0\n";
-        let e = err(&t);
-        assert!(e.contains("line 5") && e.contains("\"gx\"") && e.contains("NaN"), "{e}");
-    }
-
-    #[test]
-    fn backwards_time() {
-        let mut t = rows(3, 0.02);
+        t += "1000.06,0.1,0.0,9.81,NaN,0,0\n";
         t += "1000.01,0.1,0.0,9.81,0,0,0\n";
-        let e = err(&t);
-        assert!(e.contains("line 5") && e.contains("not after"), "{e}");
+        t += "1000.04,0.1,0.0,9.81,0,0,0\n";
+        t += "1000.08,0.1,0.0,9.81,0,0,0\n";
+        let p = write(d.path(), "imu.csv", &t);
+        let out = d.path().join("out.mcap");
+        let r = import(&p, &ImportExtras::default(), &out, 1.0).unwrap();
+        assert_eq!((r.imu, r.input.non_finite, r.input.backwards, r.input.duplicates), (4, 1, 1, 1));
+        let reader = Reader::open(&out).unwrap();
+        let ts: Vec<u64> = reader
+            .messages()
+            .unwrap()
+            .map(|m| m.unwrap().decode::<pb::ImuSample>(&out).unwrap().t_ns)
+            .collect();
+        assert_eq!(ts, vec![1_000_000_000_000, 1_000_020_000_000, 1_000_040_000_000, 1_000_080_000_000]);
     }
 
     #[test]

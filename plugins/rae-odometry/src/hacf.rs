@@ -408,7 +408,7 @@ impl Preprocessor {
             let dt_s = (t_ns - previous_t_ns) as f64 * 1e-9;
             if dt_s * self.config.orientation.sample_rate_hz > self.config.gap_warn_periods {
                 self.gaps += 1;
-                tracing::warn!(t_ns, previous_t_ns, dt_s, "IMU timestamp gap");
+                tracing::debug!(t_ns, previous_t_ns, dt_s, "IMU timestamp gap");
             }
         }
         let o = self

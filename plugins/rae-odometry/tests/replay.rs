@@ -1,11 +1,12 @@
-//! `replay` on a synthetic recording and on the same data as CSV: files, summary, and the
-//! same poses as the stage driven through the harness.
+//! The odometry through the SDK's replay engine on a synthetic recording and on the same data
+//! as CSV: the same poses, to the bit, as the stage driven through the harness.
 #![allow(clippy::unwrap_used, clippy::expect_used)] // test and bench code: a panic is the failure report
 
 mod common;
 
-use piggyback_odometry::eval::{EvalConfig, Pose, evaluate, read_tum};
-use piggyback_odometry::replay::{ReplayOptions, read_imu, read_truth, replay};
+use piggyback_odometry::replay::run_odometry;
+use piggyback_plugin::RunKind;
+use piggyback_proto::geometry::Pose;
 use piggyback_odometry::stage::{Method, OdometryConfig, OdometryStage};
 use piggyback_plugin::harness::Harness;
 use piggyback_proto::recording::{Writer, WriterOptions};
@@ -33,61 +34,50 @@ fn write_recording(
 }
 
 #[test]
-fn replay_writes_tum_and_summary_and_matches_the_stage() {
-    let dir = std::env::temp_dir().join(format!("piggyback-replay-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
+fn the_replay_engine_gives_the_harness_poses_bit_for_bit_from_mcap_and_csv() {
+    let dir = tempfile::tempdir().unwrap();
     let (imu, truth) = common::synth(3.0, 40.0, 50.0, 0.3);
-    let rec = dir.join("run.mcap");
+    let rec = dir.path().join("run.mcap");
     write_recording(&rec, &imu, &truth);
-    assert_eq!(read_imu(&rec).unwrap(), imu);
-    assert_eq!(read_truth(&rec).unwrap().len(), truth.len());
+    let (read, report) = piggyback_plugin::input::read_imu(&rec).unwrap();
+    assert_eq!(read, imu);
+    assert_eq!(report.imu.accepted, imu.len() as u64);
+    assert_eq!(piggyback_proto::recording::read_truth(&rec).unwrap().len(), truth.len());
 
     let cfg = OdometryConfig { method: Method::Baseline, ..OdometryConfig::default() };
-    let out = dir.join("out");
     let mut calls = 0;
-    let summary = replay(&rec, &out, &cfg, &ReplayOptions::default(), &mut |done, total| {
-        calls += 1;
-        assert!(done <= total);
-    })
-    .unwrap();
+    let run = run_odometry(&rec, &cfg, "r1", &mut |_| calls += 1).unwrap();
     assert!(calls >= 1);
-    assert_eq!(summary.method, "baseline");
-    assert_eq!(summary.samples, imu.len() as u64);
-    assert_eq!(summary.poses, imu.len() / 5);
-    assert!((summary.duration_s - 42.98).abs() < 1e-9, "{}", summary.duration_s);
-    assert!(summary.distance_m > 11.0 && summary.distance_m < 13.5, "{}", summary.distance_m);
-    let json: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
-    assert!(json["timings_ms"]["preprocess"].as_f64().unwrap() > 0.0);
-    assert_eq!(json["k"], 0);
+    assert_eq!(run.poses.len(), imu.len() / 5);
+    assert_eq!(run.output.input.imu.accepted, imu.len() as u64);
 
-    // the online TUM is exactly what the stage publishes
-    let tum = read_tum(&out.join("trajectory.tum")).unwrap();
+    // exactly what the stage publishes under the harness
     let mut h = Harness::new(Box::new(OdometryStage::new(cfg.clone()).unwrap())).unwrap();
+    h.run_event("r1", RunKind::Started, imu[0].t_ns).unwrap();
     let mut stage_poses = Vec::new();
     for s in &imu {
         for p in h.imu(*s).unwrap() {
             if p.stream.name == "pose" {
-                stage_poses.push(p.decode::<pb::Pose2D>().unwrap());
+                stage_poses.push(Pose::from(&p.decode::<pb::Pose2D>().unwrap()));
             }
         }
     }
-    assert_eq!(tum.len(), stage_poses.len());
-    for (a, b) in tum.iter().zip(&stage_poses) {
-        assert_eq!(a.t_ns, b.t_ns);
-        assert!((a.x - b.x).abs() < 2e-6 && (a.y - b.y).abs() < 2e-6);
-    }
-    // the smoothed trajectory exists and scores no worse than a metre on the truth
-    let smoothed = read_tum(&out.join("trajectory_smoothed.tum")).unwrap();
-    assert_eq!(smoothed.len(), tum.len());
-    let gt: Vec<Pose> =
-        truth.iter().map(|t| Pose { t_ns: t.t_ns, x: t.x, y: t.y, yaw: t.yaw }).collect();
-    let online = evaluate(&tum, &gt, &EvalConfig::default()).unwrap();
-    let smooth = evaluate(&smoothed, &gt, &EvalConfig::default()).unwrap();
-    assert!(online[1].rte_metric_m < 1.0 && smooth[1].rte_metric_m < 1.0, "{online:?} {smooth:?}");
+    assert_eq!(run.poses, stage_poses);
 
-    // CSV input: same samples, same trajectory
-    let csv = dir.join("run.csv");
+    // the smoothed trajectory exists and stays within a metre of the truth, like the online one
+    let smoothed = run.smoothed.clone().unwrap();
+    assert_eq!(smoothed.len(), run.poses.len());
+    let rms = |poses: &[Pose]| {
+        let e: Vec<f64> = poses
+            .iter()
+            .filter_map(|p| truth.iter().find(|t| t.t_ns == p.t_ns).map(|t| (p.x - t.x).hypot(p.y - t.y)))
+            .collect();
+        (e.iter().map(|x| x * x).sum::<f64>() / e.len() as f64).sqrt()
+    };
+    assert!(rms(&run.poses) < 1.0 && rms(&smoothed) < 1.0, "{} {}", rms(&run.poses), rms(&smoothed));
+
+    // CSV input: same samples, same poses to the bit
+    let csv = dir.path().join("run.csv");
     let mut s = String::from("t,ax,ay,az,gx,gy,gz\n");
     for x in &imu {
         s.push_str(&format!(
@@ -103,19 +93,11 @@ fn replay_writes_tum_and_summary_and_matches_the_stage() {
         ));
     }
     std::fs::write(&csv, s).unwrap();
-    let out2 = dir.join("out-csv");
-    let opts = ReplayOptions { smooth: false, loop_closure: false, ..Default::default() };
-    let s2 = replay(&csv, &out2, &cfg, &opts, &mut |_, _| {}).unwrap();
-    assert_eq!(s2.poses, summary.poses);
-    assert_eq!(s2.loop_closure, "off");
-    assert!(!out2.join("trajectory_smoothed.tum").exists());
-    assert_eq!(
-        std::fs::read(out2.join("trajectory.tum")).unwrap(),
-        std::fs::read(out.join("trajectory.tum")).unwrap()
-    );
+    let run2 = run_odometry(&csv, &cfg, "r1", &mut |_| {}).unwrap();
+    assert_eq!(run2.poses, run.poses);
 
     // bad inputs name the file
-    let e = replay(&dir.join("x.bin"), &out2, &cfg, &opts, &mut |_, _| {}).unwrap_err().to_string();
+    let e = run_odometry(&dir.path().join("x.bin"), &cfg, "r1", &mut |_| {}).unwrap_err();
+    let e = piggyback_plugin::error_chain(&e);
     assert!(e.contains("x.bin") && e.contains(".mcap"), "{e}");
-    std::fs::remove_dir_all(&dir).unwrap();
 }

@@ -25,20 +25,14 @@ fn rae_core() -> OdometryCore {
 fn feed(h: &mut Harness, imu: &[ImuSample]) -> Vec<(u64, pb::Pose2D, bool)> {
     let mut out = Vec::new();
     for s in imu {
-        let published = match h.imu(*s) {
-            Ok(p) => p,
-            Err(StageError::Sample(msg)) => {
-                assert!(
-                    msg.contains("not finite")
-                        || msg.contains("non-finite")
-                        || msg.contains("NaN")
-                        || msg.contains("nan"),
-                    "{msg}"
-                );
-                continue;
-            }
-            Err(e) => panic!("{e}"),
-        };
+        let rejected = h.driver().counters().sample_errors;
+        let published = h.imu(*s).unwrap();
+        if h.driver().counters().sample_errors > rejected {
+            // the driver counts a rejected sample and goes on (the stage's Sample error)
+            let msg = &h.driver().counters().last_error;
+            assert!(msg.contains("finite"), "{msg}");
+            continue;
+        }
         let mut pose = None;
         let mut vel = false;
         for p in published {
@@ -143,8 +137,9 @@ fn a_sample_rate_other_than_50_hz_is_refused_with_the_measured_rate_and_the_fix(
         for s in at_rate(rate) {
             match h.imu(s) {
                 Ok(_) => {}
-                Err(StageError::Fatal(m)) => {
-                    fatal = Some(m);
+                Err(e @ StageError::Fatal(_)) => {
+                    assert!(e.parks(), "a fatal error parks the stage (no restart)");
+                    fatal = Some(piggyback_plugin::error_chain(&e));
                     break;
                 }
                 Err(e) => panic!("{e}"),
@@ -154,8 +149,6 @@ fn a_sample_rate_other_than_50_hz_is_refused_with_the_measured_rate_and_the_fix(
         assert!(m.contains(&format!("{rate:.2} Hz")), "{m}");
         assert!(m.contains("resample"), "{m}");
         assert!(m.contains("sample_rate_hz"), "{m}");
-        // stays refused
-        assert!(matches!(h.imu(at_rate(rate)[0]), Err(StageError::Fatal(_))));
     }
     // within 10 %: accepted
     let mut h = Harness::new(Box::new(OdometryStage::from_core(rae_core()))).unwrap();

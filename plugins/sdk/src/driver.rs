@@ -5,9 +5,10 @@
 //!
 //! * **Clock**: before each event the run clock ([`Outputs::now_ns`]) advances to the event's
 //!   time (never backwards). It is data time: replay reproduces it exactly.
-//! * **Ticks**: a stage with a [`Stage::tick`] period gets [`Event::Tick`] when the clock
-//!   crosses a multiple of the period (one tick per crossing, stamped with the largest multiple
-//!   passed), before the event that crossed it.
+//! * **Ticks**: a stage with a [`Stage::tick`] period gets [`Event::Tick`] while a run is open,
+//!   when the clock crosses a multiple of the period, before the event that crossed it. A gap in
+//!   the data longer than several periods gives *one* tick, stamped with the largest multiple
+//!   passed (a stage that needs every period handles the gap itself).
 //! * **Errors**: a [`StageError::Sample`] is counted, logged (the first ten, then at powers of
 //!   two) and the stage goes on; an error that [`StageError::parks`] is returned and the host
 //!   parks the stage; any other error is returned and the host restarts the stage.
@@ -50,7 +51,7 @@ impl Driver {
     /// Wraps `stage` publishing into `out`, and calls its `start`.
     pub fn new(name: &str, mut stage: Box<dyn Stage>, mut out: Outputs) -> Result<Self, StageError> {
         stage.start(&mut out)?;
-        let tick_ns = stage.tick().map(|d: Duration| (d.as_nanos() as u64).max(1));
+        let tick_ns = stage.tick().map(|d: Duration| u64::try_from(d.as_nanos()).unwrap_or(u64::MAX).max(1));
         Ok(Self {
             name: name.to_string(),
             stage,
@@ -113,9 +114,12 @@ impl Driver {
         }
     }
 
-    /// Advances the clock to `t_ns`, delivering a tick first if a boundary was crossed.
+    /// Advances the clock to `t_ns`, delivering a tick first if a boundary was crossed while a
+    /// run is open (ticks belong to a run: none between runs, the grid restarts with each run).
     fn advance(&mut self, t_ns: u64) -> Result<(), StageError> {
-        if let Some(period) = self.tick_ns {
+        if self.run.is_none() {
+            self.next_tick_ns = None;
+        } else if let Some(period) = self.tick_ns {
             let next = *self.next_tick_ns.get_or_insert_with(|| (t_ns / period + 1) * period);
             if t_ns >= next {
                 let at = t_ns / period * period;

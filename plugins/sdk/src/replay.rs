@@ -72,12 +72,6 @@ pub struct ReplayOutput {
     pub stage_errors: Vec<(String, u64, String)>,
 }
 
-impl Default for RunKind {
-    fn default() -> Self {
-        RunKind::Ended
-    }
-}
-
 impl ReplayOutput {
     /// The messages of `stream`, decoded.
     pub fn decoded<M: prost::Message + Default>(
@@ -257,7 +251,7 @@ impl Pipeline {
                 self.feed(&input, &mut out)
             })();
             n += 1;
-            if n % 4096 == 0 {
+            if n.is_multiple_of(4096) {
                 progress(n);
             }
             match r {

@@ -615,7 +615,10 @@ pub fn stage_main(
     match code {
         Ok(c) => std::process::ExitCode::from(c as u8),
         Err(e) => {
-            tracing::error!("{}", crate::error_chain(e.as_ref()));
+            // Also on stderr: a stage binary may have installed no log subscriber.
+            let text = crate::error_chain(e.as_ref());
+            tracing::error!("{text}");
+            eprintln!("error: {text}");
             std::process::ExitCode::from(1)
         }
     }

@@ -32,13 +32,14 @@ use crate::bus::{Bus, BusError, OutputPublisher};
 pub type BoxError = Box<dyn std::error::Error + Send + Sync + 'static>;
 
 /// What a run event says.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default)]
 pub enum RunKind {
     /// The robot left its dock (or the recording began): a new run.
     Started,
     /// The robot is back on its dock and at rest: the run is complete (loop closure applies).
     Docked,
     /// The run ended otherwise (end of a recording, an explicit end command) — not at the dock.
+    #[default]
     Ended,
     /// The run was cut short (interrupted, damaged input).
     Aborted,
