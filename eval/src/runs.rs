@@ -67,7 +67,11 @@ pub struct EvalReport {
 impl EvalReport {
     /// Table I as Markdown ([`table_i`]).
     pub fn table_text(&self) -> String {
-        table_i(&self.table)
+        let mut t = table_i(&self.table);
+        for (label, why) in &self.skipped {
+            t.push_str(&format!("not run: {label}: {why}\n"));
+        }
+        t
     }
 }
 
@@ -107,9 +111,9 @@ pub enum EvalRunError {
         path: PathBuf,
         /// Row.
         label: String,
-        /// Why.
+        /// Why (boxed: the replay's error is large).
         #[source]
-        source: OdometryReplayError,
+        source: Box<OdometryReplayError>,
     },
     /// Scoring failed.
     #[error("{path}: {label}: {source}")]
@@ -154,13 +158,30 @@ pub fn eval_runs(
     config: &EvalConfig,
     progress: &mut dyn FnMut(usize, usize),
 ) -> Result<EvalReport, EvalRunError> {
+    // Rows the config cannot run (no model for a network row; a heading-frame model asked for
+    // K > 1) are named and skipped, not fatal: a first eval prints what the config can run.
     let mut configs = Vec::with_capacity(methods.len());
+    let mut kept = Vec::with_capacity(methods.len());
+    let mut skipped = Vec::new();
     for m in methods {
-        let c = row_config(base, m)?;
-        OdometryStage::new(c.clone())
-            .map_err(|source| EvalRunError::Config { label: m.label.clone(), source })?;
-        configs.push(c);
+        let checked = row_config(base, m).and_then(|c| {
+            OdometryStage::new(c.clone())
+                .map(|_| c)
+                .map_err(|source| EvalRunError::Config { label: m.label.clone(), source })
+        });
+        match checked {
+            Ok(c) => {
+                configs.push(c);
+                kept.push(m.clone());
+            }
+            Err(e) => {
+                let why = piggyback_plugin::error_chain(&e);
+                tracing::warn!(row = %m.label, "row not run: {why}");
+                skipped.push((m.label.clone(), why));
+            }
+        }
     }
+    let methods = kept.as_slice();
     let mut runs = Vec::new();
     let mut per_method: Vec<Vec<Vec<GridMetrics>>> = vec![Vec::new(); methods.len()];
     for (i, path) in recordings.iter().enumerate() {
@@ -174,7 +195,7 @@ pub fn eval_runs(
                 .map_err(|source| EvalRunError::Odometry {
                     path: path.clone(),
                     label: m.label.clone(),
-                    source,
+                    source: Box::new(source),
                 })?
                 .poses;
             let metrics = evaluate(&est, &truth, config).map_err(|source| EvalRunError::Score {
@@ -190,5 +211,5 @@ pub fn eval_runs(
     progress(recordings.len(), recordings.len());
     let table =
         methods.iter().zip(&per_method).filter_map(|(m, r)| mean_rows(&m.label, r)).collect();
-    Ok(EvalReport { runs, table })
+    Ok(EvalReport { runs, table, skipped })
 }
