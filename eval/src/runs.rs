@@ -62,6 +62,9 @@ pub struct EvalReport {
     pub runs: Vec<(String, String, Vec<GridMetrics>)>,
     /// Mean over runs, one row per method, in method order.
     pub table: Vec<TableRow>,
+    /// Rows the config could not run, with why.
+    #[serde(default)]
+    pub skipped: Vec<(String, String)>,
 }
 
 impl EvalReport {
