@@ -1,8 +1,7 @@
 //! On a simulator recording (its format, not its code): run the odometry (baseline and a toy
-//! network), score it against the recorded truth, export training windows. The recording
-//! comes from `PIGGYBACK_SIM_RECORDING` (e.g. `piggyback simulate --minutes 3 --fps 0 -o
-//! run.mcap`); without it the test prints `SKIPPED` and passes, with `PIGGYBACK_REQUIRE_SIM=1`
-//! it fails.
+//! network), score it against the recorded truth, export training windows. The recording is
+//! the bundled `data/demo.mcap` (so CI runs it), or `PIGGYBACK_SIM_RECORDING` for another one
+//! (e.g. `piggyback simulate --minutes 3 --fps 0 -o run.mcap`).
 #![allow(clippy::unwrap_used, clippy::expect_used)] // test and bench code: a panic is the failure report
 
 use std::path::PathBuf;
@@ -16,14 +15,11 @@ use piggyback_proto::split::Split;
 
 #[test]
 fn baseline_replay_eval_and_export_on_a_simulator_recording() {
-    let Some(rec) = std::env::var_os("PIGGYBACK_SIM_RECORDING").map(PathBuf::from) else {
-        assert!(
-            std::env::var_os("PIGGYBACK_REQUIRE_SIM").is_none(),
-            "PIGGYBACK_SIM_RECORDING not set"
-        );
-        println!("SKIPPED: set PIGGYBACK_SIM_RECORDING to a simulator .mcap");
-        return;
-    };
+    let rec = std::env::var_os("PIGGYBACK_SIM_RECORDING").map_or_else(
+        || PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../data/demo.mcap")),
+        PathBuf::from,
+    );
+    assert!(rec.exists(), "{} missing", rec.display());
     let dir = tempfile::tempdir().unwrap();
     let cfg = OdometryConfig { method: Method::Baseline, ..OdometryConfig::default() };
     let base = run_odometry(&rec, &cfg, "sim", &mut |_| {}).unwrap();
