@@ -220,9 +220,13 @@ fn python_clients_read_the_fleet_keys_and_the_recording() {
 }
 
 fn play(dir: &std::path::Path, src: &std::path::Path) -> (std::process::ExitStatus, String) {
+    // the probe only (the built-in defaults' model path is relative to the repository root)
+    let cfg = write_config(dir, "bad", src, "max", None);
     let out = Command::new(BIN)
         .arg("play")
         .arg(src)
+        .arg("--config")
+        .arg(&cfg)
         .args(["--rate", "max", "--no-fleet", "--bus-prefix", &unique_prefix("bad")])
         .arg("--record")
         .arg(dir.join("rec.mcap"))
@@ -424,7 +428,9 @@ fn nan_and_backwards_samples_in_a_recording_are_dropped_and_logged() {
             }
             let s =
                 pb::ImuSample { t_ns: t, seq: i, acc: Some(acc), gyr: Some(Default::default()) };
-            w.write(names::IMU.mcap, t, &s).unwrap();
+            // log time in file order: the glitch is in the sample's own stamp (a message whose
+            // log time goes back is simply put in log-time order by the reader)
+            w.write(names::IMU.mcap, 1_000_000_000 + i * 20_000_000, &s).unwrap();
         }
         w.finish().unwrap();
     }

@@ -252,7 +252,8 @@ pub fn read_inputs(
             rep.imu = v.finish();
         }
     }
-    if rep.imu.accepted == 0 && rep.imu.dropped() == 0 && !rep.interrupted {
+    if rep.imu.accepted == 0 && rep.imu.dropped() == 0 && !rep.interrupted && rep.damaged.is_none()
+    {
         return Err(InputError::NoImu(path.to_path_buf()));
     }
     Ok(rep)
