@@ -32,17 +32,20 @@ fn eval_runs_prints_table_i_rows_for_every_method() {
     let model = dir.join("toy.onnx");
     std::fs::write(&model, toy::equivariant(0.5, 0.0, 0.0, 0.0)).unwrap();
 
-    // without a model the network rows are refused by name
-    let e = eval_runs(
+    // without a model the network rows are not run, and named with the reason
+    let r = eval_runs(
         &recs,
         &OdometryConfig::default(),
         &paper_methods(),
         &EvalConfig::default(),
         &mut |_, _| {},
     )
-    .unwrap_err();
-    assert!(matches!(e, EvalRunError::NoModel { .. }), "{e}");
-    assert!(e.to_string().contains("RoNIN (K=1)"));
+    .unwrap();
+    assert_eq!(r.table.len(), 1, "only the baseline runs");
+    let skipped: Vec<&str> = r.skipped.iter().map(|(l, _)| l.as_str()).collect();
+    assert_eq!(skipped, ["RoNIN (K=1)", "RAE (K=3)", "RAE (K=5)"]);
+    assert!(r.skipped[0].1.contains("needs a velocity model"), "{:?}", r.skipped);
+    assert!(r.table_text().contains("not run: RoNIN (K=1)"), "{}", r.table_text());
 
     let cfg = OdometryConfig { model: Some(model), ..OdometryConfig::default() };
     let mut seen = Vec::new();
@@ -62,4 +65,27 @@ fn eval_runs_prints_table_i_rows_for_every_method() {
     let base = &report.table[0].grids[1];
     assert!(base.rte_metric_m < 1.0 && base.coverage == 1.0, "{base:?}");
     std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn a_recording_without_truth_is_refused_by_name() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path().join("no-truth.mcap");
+    let (imu, _) = common::synth(1.0, 2.0, 50.0, 0.3);
+    let mut w = Writer::create(&p, WriterOptions::default()).unwrap();
+    for s in &imu {
+        w.write(names::IMU.mcap, s.t_ns, &pb::ImuSample::from(s)).unwrap();
+    }
+    w.finish().unwrap();
+    let methods = &paper_methods()[..1];
+    let e = eval_runs(
+        &[p],
+        &OdometryConfig::default(),
+        methods,
+        &EvalConfig::default(),
+        &mut |_, _| {},
+    )
+    .unwrap_err();
+    assert!(matches!(e, EvalRunError::NoTruth(_)), "{e}");
+    assert!(e.to_string().contains("no-truth.mcap"), "{e}");
 }
