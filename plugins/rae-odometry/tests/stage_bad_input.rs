@@ -58,9 +58,12 @@ fn a_nan_sample_is_skipped_and_its_windows_are_not_used() {
     let mut h = Harness::new(Box::new(OdometryStage::from_core(rae_core()))).unwrap();
     let e = h.imu(imu[0]).map(|_| ());
     assert!(e.is_ok());
-    let err =
-        h.imu(ImuSample { t_ns: imu[1].t_ns, acc: [f64::NAN, 0.0, 9.8], ..imu[1] }).unwrap_err();
-    assert!(matches!(err, StageError::Sample(_)), "{err}");
+    // the stage rejects it (a StageError::Sample); the driver counts it and goes on
+    let published =
+        h.imu(ImuSample { t_ns: imu[1].t_ns, acc: [f64::NAN, 0.0, 9.8], ..imu[1] }).unwrap();
+    assert!(published.is_empty());
+    assert_eq!(h.driver().counters().sample_errors, 1);
+    assert!(h.driver().counters().last_error.contains("finite"), "{}", h.driver().counters().last_error);
     let out = feed(&mut h, &imu[1..]);
     // every emission whose 64-sample window would contain the hole is predict-only
     let window_ns = 64 * 20_000_000;
