@@ -20,7 +20,10 @@ fn read_probe(dir: &std::path::Path) -> serde_json::Value {
     serde_json::from_str(&text).expect("probe report is JSON")
 }
 
-fn decoded<M: prost::Message + prost::Name + Default>(path: &std::path::Path, topic: &str) -> Vec<M> {
+fn decoded<M: prost::Message + prost::Name + Default>(
+    path: &std::path::Path,
+    topic: &str,
+) -> Vec<M> {
     let r = Reader::open(path).unwrap();
     r.messages()
         .unwrap()
@@ -439,7 +442,9 @@ fn nan_and_backwards_samples_in_a_recording_are_dropped_and_logged() {
     // one line per stretch, naming the position and the defect
     assert!(err.contains("message 10: 1 IMU sample(s) dropped: a NaN or infinite value"), "{err}");
     assert!(
-        err.contains("message 20: 1 IMU sample(s) dropped: a timestamp before the previous sample's"),
+        err.contains(
+            "message 20: 1 IMU sample(s) dropped: a timestamp before the previous sample's"
+        ),
         "{err}"
     );
     assert_eq!(recorded(&dir.path().join("rec.mcap"), names::IMU.mcap), 98);
@@ -476,7 +481,8 @@ fn main_job_runs_the_shipped_network_on_the_bundled_recording() {
     // and the trajectory is right: the project's own metric (section IV-C) against the demo's
     // truth. The shipped heading model scores RTE-metric 0.82 m on the 1 m grid here, the
     // constant-speed baseline 1.74 m: a regression to the baseline's level breaks this bound.
-    let est: Vec<Pose> = decoded::<pb::Pose2D>(&rec, names::POSE.mcap).iter().map(Pose::from).collect();
+    let est: Vec<Pose> =
+        decoded::<pb::Pose2D>(&rec, names::POSE.mcap).iter().map(Pose::from).collect();
     assert!(est.iter().all(|p| p.x.is_finite() && p.y.is_finite()));
     let truth = piggyback_proto::recording::read_truth(root().join("data/demo.mcap")).unwrap();
     let m = piggyback_eval::evaluate(&est, &truth, &piggyback_eval::EvalConfig::default()).unwrap();

@@ -74,7 +74,8 @@ model = "{model}"
 }
 
 fn run_daemon(cfg: &Path, dir: &Path) -> String {
-    let out = Command::new(BIN).args(["run", "--config"]).arg(cfg).current_dir(dir).output().unwrap();
+    let out =
+        Command::new(BIN).args(["run", "--config"]).arg(cfg).current_dir(dir).output().unwrap();
     let err = String::from_utf8_lossy(&out.stderr).to_string();
     assert!(out.status.success(), "{}: {err}", out.status);
     err
@@ -96,7 +97,7 @@ fn live_and_replay_outputs_are_identical_on_a_defective_recording() {
             match i {
                 300 => s.acc.as_mut().unwrap().x = f64::NAN,
                 600 => s.gyr.as_mut().unwrap().z = f64::INFINITY,
-                900 => s.t_ns = imu[895].t_ns, // backwards
+                900 => s.t_ns = imu[895].t_ns,   // backwards
                 1500 => s.t_ns = imu[1499].t_ns, // duplicate of the previous
                 _ => {}
             }
@@ -151,16 +152,29 @@ fn live_and_replay_outputs_are_identical_on_a_defective_recording() {
     let summary: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
     let v = &summary["validation"];
-    assert_eq!((v["non_finite"].as_u64(), v["backwards"].as_u64(), v["duplicates"].as_u64()), (Some(2), Some(1), Some(1)), "{v}");
+    assert_eq!(
+        (v["non_finite"].as_u64(), v["backwards"].as_u64(), v["duplicates"].as_u64()),
+        (Some(2), Some(1), Some(1)),
+        "{v}"
+    );
     assert_eq!(v["gaps"], 1, "{v}");
     let status: Vec<pb::DaemonStatus> = decoded(&live, names::STATUS.mcap);
     let input = status.last().unwrap().input.unwrap();
-    assert_eq!((input.non_finite, input.backwards, input.duplicates, input.gaps), (2, 1, 1, 1), "{input:?}");
+    assert_eq!(
+        (input.non_finite, input.backwards, input.duplicates, input.gaps),
+        (2, 1, 1, 1),
+        "{input:?}"
+    );
     // one clock: every channel of the live recording lies within the source's time span
     let (t0, t1) = (imu[0].t_ns, imu.last().unwrap().t_ns);
     for m in Reader::open(&live).unwrap().messages().unwrap() {
         let m = m.unwrap();
-        assert!(m.log_time_ns >= t0 && m.log_time_ns <= t1 + 1_000_000_000, "{} at {}", m.topic, m.log_time_ns);
+        assert!(
+            m.log_time_ns >= t0 && m.log_time_ns <= t1 + 1_000_000_000,
+            "{} at {}",
+            m.topic,
+            m.log_time_ns
+        );
     }
 }
 
@@ -179,7 +193,8 @@ fn a_sigkilled_odometry_continues_its_trajectory_and_the_gap_is_in_status() {
     assert_ne!(first, second);
     assert!(wait_exit(&mut d, Duration::from_secs(180)).success());
     let rec = dir.path().join("rec.mcap");
-    let poses: Vec<Pose> = decoded::<pb::Pose2D>(&rec, names::POSE.mcap).iter().map(Pose::from).collect();
+    let poses: Vec<Pose> =
+        decoded::<pb::Pose2D>(&rec, names::POSE.mcap).iter().map(Pose::from).collect();
     let truth: Vec<Pose> = truth.iter().map(Pose::from).collect();
     assert!(poses.len() > 1000, "{} poses", poses.len());
     // no jump larger than the motion during the gap (+ 0.5 m of odometry error)
@@ -193,7 +208,11 @@ fn a_sigkilled_odometry_continues_its_trajectory_and_the_gap_is_in_status() {
         );
         let moved = (b.xy() - a.xy()).norm();
         largest_gap_s = largest_gap_s.max((w[1].t_ns - w[0].t_ns) as f64 * 1e-9);
-        assert!(jump <= moved + 0.5, "jump {jump:.2} m over {:.2} s, truth moved {moved:.2} m", (w[1].t_ns - w[0].t_ns) as f64 * 1e-9);
+        assert!(
+            jump <= moved + 0.5,
+            "jump {jump:.2} m over {:.2} s, truth moved {moved:.2} m",
+            (w[1].t_ns - w[0].t_ns) as f64 * 1e-9
+        );
     }
     // the run's trajectory still holds the whole run (rebuilt from the recording)
     let traj: Vec<pb::Trajectory> = decoded(&rec, names::TRAJECTORY.mcap);
@@ -203,12 +222,19 @@ fn a_sigkilled_odometry_continues_its_trajectory_and_the_gap_is_in_status() {
     let odo = status.last().unwrap().stages.iter().find(|s| s.name == "odometry").unwrap().clone();
     assert_eq!(odo.restarts, 1, "{odo:?}");
     assert!(odo.samples_recovered > 0, "state rebuilt from the recording: {odo:?}");
-    assert!(odo.samples_missed > 0 || odo.gaps > 0 || largest_gap_s > 0.15, "gap reported: {odo:?}");
+    assert!(
+        odo.samples_missed > 0 || odo.gaps > 0 || largest_gap_s > 0.15,
+        "gap reported: {odo:?}"
+    );
 }
 
 fn example_stage_bin() -> PathBuf {
     let p = Path::new(BIN).with_file_name("piggyback-stage-example");
-    assert!(p.exists(), "{} missing: build the workspace (`cargo test --workspace` builds it)", p.display());
+    assert!(
+        p.exists(),
+        "{} missing: build the workspace (`cargo test --workspace` builds it)",
+        p.display()
+    );
     p
 }
 
@@ -228,7 +254,8 @@ fn a_third_party_stage_executable_runs_under_the_supervisor_and_its_stream_is_re
     assert!(speeds.len() > 150 && speeds.len() < 190, "{} speeds", speeds.len());
     assert!(speeds.iter().all(|v| v.vx.is_finite() && v.vx >= 0.0 && v.vx < 1.0));
     let status: Vec<pb::DaemonStatus> = decoded(&rec, names::STATUS.mcap);
-    let st = status.last().unwrap().stages.iter().find(|s| s.name == "speedometer").unwrap().clone();
+    let st =
+        status.last().unwrap().stages.iter().find(|s| s.name == "speedometer").unwrap().clone();
     assert!(st.outputs.iter().any(|o| o.mcap == "/example/speed"), "{st:?}");
     assert_eq!(st.restarts, 0, "{st:?}");
 }
@@ -246,7 +273,8 @@ fn every_command_follows_one_exit_status_table() {
     let bad_cfg = d.join("bad.toml");
     std::fs::write(&bad_cfg, "[daemon]\nrobto = 1\n").unwrap();
     let bad_csv = d.join("bad.csv");
-    std::fs::write(&bad_csv, "t,ax,ay,az,gx,gy,gz\n0,0,0,9.8,0,0,0\n0.02,0,abc,9.8,0,0,0\n").unwrap();
+    std::fs::write(&bad_csv, "t,ax,ay,az,gx,gy,gz\n0,0,0,9.8,0,0,0\n0.02,0,abc,9.8,0,0,0\n")
+        .unwrap();
     let missing = d.join("missing.mcap");
     let demo = root().join("data/demo.mcap");
     let s = |x: &Path| x.display().to_string();
@@ -255,51 +283,108 @@ fn every_command_follows_one_exit_status_table() {
     let mut cases = vec![
         Case { args: vec!["replay".into()], code: 2, says: "required" },
         Case { args: vec!["frobnicate".into()], code: 2, says: "unrecognized" },
-        Case { args: vec!["dataset".into(), "export".into(), s(&demo), "-o".into(), out.clone(), "--split".into(), "bogus".into()], code: 2, says: "train" },
+        Case {
+            args: vec![
+                "dataset".into(),
+                "export".into(),
+                s(&demo),
+                "-o".into(),
+                out.clone(),
+                "--split".into(),
+                "bogus".into(),
+            ],
+            code: 2,
+            says: "train",
+        },
         Case { args: vec!["config".into(), "check".into(), s(&bad_cfg)], code: 3, says: "robto" },
     ];
-    for cmd in [vec!["replay", "X", "--out", "O"], vec!["eval", "X"], vec!["dataset", "export", "X", "-o", "O"], vec!["run"], vec!["play", "X"]] {
-        let mut args: Vec<String> = cmd.iter().map(|a| match *a {
-            "X" => s(&demo),
-            "O" => out.clone(),
-            o => o.to_string(),
-        }).collect();
+    for cmd in [
+        vec!["replay", "X", "--out", "O"],
+        vec!["eval", "X"],
+        vec!["dataset", "export", "X", "-o", "O"],
+        vec!["run"],
+        vec!["play", "X"],
+    ] {
+        let mut args: Vec<String> = cmd
+            .iter()
+            .map(|a| match *a {
+                "X" => s(&demo),
+                "O" => out.clone(),
+                o => o.to_string(),
+            })
+            .collect();
         args.extend(cfgs(&s(&bad_cfg)));
-        args.extend(["--no-fleet".to_string()].into_iter().filter(|_| cmd[0] == "run" || cmd[0] == "play"));
+        args.extend(
+            ["--no-fleet".to_string()].into_iter().filter(|_| cmd[0] == "run" || cmd[0] == "play"),
+        );
         cases.push(Case { args, code: 3, says: "robto" });
     }
     // a missing input: 4, from every command that reads one
-    for cmd in [vec!["replay", "M", "--out", "O"], vec!["play", "M", "--no-fleet"], vec!["import", "M", "-o", "O"]] {
-        let args = cmd.iter().map(|a| match *a {
-            "M" => s(&missing),
-            "O" => s(&d.join("o.mcap")),
-            o => o.to_string(),
-        }).collect();
+    for cmd in [
+        vec!["replay", "M", "--out", "O"],
+        vec!["play", "M", "--no-fleet"],
+        vec!["import", "M", "-o", "O"],
+    ] {
+        let args = cmd
+            .iter()
+            .map(|a| match *a {
+                "M" => s(&missing),
+                "O" => s(&d.join("o.mcap")),
+                o => o.to_string(),
+            })
+            .collect();
         cases.push(Case { args, code: 4, says: "missing.mcap" });
     }
     // the same bad CSV: the same verdict (file, line, column) from import, play and replay
-    for cmd in [vec!["import", "B", "-o", "O"], vec!["play", "B", "--no-fleet"], vec!["replay", "B", "--out", "O"]] {
-        let args = cmd.iter().map(|a| match *a {
-            "B" => s(&bad_csv),
-            "O" => s(&d.join("o2.mcap")),
-            o => o.to_string(),
-        }).collect();
-        cases.push(Case { args, code: 4, says: "bad.csv: line 3: column \"ay\" is \"abc\", not a number" });
+    for cmd in [
+        vec!["import", "B", "-o", "O"],
+        vec!["play", "B", "--no-fleet"],
+        vec!["replay", "B", "--out", "O"],
+    ] {
+        let args = cmd
+            .iter()
+            .map(|a| match *a {
+                "B" => s(&bad_csv),
+                "O" => s(&d.join("o2.mcap")),
+                o => o.to_string(),
+            })
+            .collect();
+        cases.push(Case {
+            args,
+            code: 4,
+            says: "bad.csv: line 3: column \"ay\" is \"abc\", not a number",
+        });
     }
     // a runtime failure: 1 (the output folder cannot be created)
-    cases.push(Case { args: vec!["replay".into(), s(&demo), "--out".into(), "/proc/piggyback-no/o".into()], code: 1, says: "/proc/piggyback-no" });
-    cases.push(Case { args: vec!["config".into(), "check".into(), "config/default.toml".into()], code: 0, says: "ok" });
+    cases.push(Case {
+        args: vec!["replay".into(), s(&demo), "--out".into(), "/proc/piggyback-no/o".into()],
+        code: 1,
+        says: "/proc/piggyback-no",
+    });
+    cases.push(Case {
+        args: vec!["config".into(), "check".into(), "config/default.toml".into()],
+        code: 0,
+        says: "ok",
+    });
     for c in &cases {
         let o = Command::new(BIN)
             .args(&c.args)
-            .args(["--bus-prefix", &unique_prefix("exit")].iter().filter(|_| matches!(c.args[0].as_str(), "run" | "play")))
+            .args(
+                ["--bus-prefix", &unique_prefix("exit")]
+                    .iter()
+                    .filter(|_| matches!(c.args[0].as_str(), "run" | "play")),
+            )
             .current_dir(root())
             .output()
             .unwrap();
-        let text = format!("{}{}", String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr));
+        let text =
+            format!("{}{}", String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr));
         assert_eq!(o.status.code(), Some(c.code), "{:?}: {text}", c.args);
         assert!(text.contains(c.says), "{:?} should say {:?}: {text}", c.args, c.says);
-        assert!(!d.join("o.mcap").exists() && !d.join("o2.mcap").exists(), "a refused input writes nothing");
+        assert!(
+            !d.join("o.mcap").exists() && !d.join("o2.mcap").exists(),
+            "a refused input writes nothing"
+        );
     }
 }
 
@@ -311,19 +396,46 @@ fn replay_of_a_csv_without_config_runs_the_shipped_model() {
     let mut text = String::from("t,ax,ay,az,gx,gy,gz\n");
     for s in &imu {
         let (a, g) = (s.acc.unwrap(), s.gyr.unwrap());
-        text += &format!("{}.{:09},{},{},{},{},{},{}\n", s.t_ns / 1_000_000_000, s.t_ns % 1_000_000_000, a.x, a.y, a.z, g.x, g.y, g.z);
+        text += &format!(
+            "{}.{:09},{},{},{},{},{},{}\n",
+            s.t_ns / 1_000_000_000,
+            s.t_ns % 1_000_000_000,
+            a.x,
+            a.y,
+            a.z,
+            g.x,
+            g.y,
+            g.z
+        );
     }
     std::fs::write(&csv, text).unwrap();
     let out = dir.path().join("d");
-    let o = Command::new(BIN).arg("replay").arg(&csv).arg("--out").arg(&out).current_dir(root()).output().unwrap();
+    let o = Command::new(BIN)
+        .arg("replay")
+        .arg(&csv)
+        .arg("--out")
+        .arg(&out)
+        .current_dir(root())
+        .output()
+        .unwrap();
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(o.status.success(), "{err}");
-    assert!(err.contains("velocity-heading.onnx"), "the built-in defaults run the shipped model: {err}");
+    assert!(
+        err.contains("velocity-heading.onnx"),
+        "the built-in defaults run the shipped model: {err}"
+    );
     let tum = std::fs::read_to_string(out.join("trajectory.tum")).unwrap();
     assert!(tum.lines().filter(|l| !l.starts_with('#')).count() >= 280, "{tum}");
     // a CSV with no usable window is an error, not an empty success
     std::fs::write(&csv, "t,ax,ay,az,gx,gy,gz\n0,0,0,9.8,0,0,0\n").unwrap();
-    let o = Command::new(BIN).arg("replay").arg(&csv).arg("--out").arg(dir.path().join("e")).current_dir(root()).output().unwrap();
+    let o = Command::new(BIN)
+        .arg("replay")
+        .arg(&csv)
+        .arg("--out")
+        .arg(dir.path().join("e"))
+        .current_dir(root())
+        .output()
+        .unwrap();
     assert_eq!(o.status.code(), Some(4), "{}", String::from_utf8_lossy(&o.stderr));
     assert!(String::from_utf8_lossy(&o.stderr).contains("no pose"));
 }

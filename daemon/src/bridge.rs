@@ -192,7 +192,10 @@ impl Bridge {
             let stopping = stop.load(Ordering::Relaxed);
             // Streams the stages declared for the fleet (ours and third-party ones).
             for d in board.declared() {
-                if !d.publish || d.fleet.is_empty() || self.subs.iter().any(|(s, _)| s.name == d.name) {
+                if !d.publish
+                    || d.fleet.is_empty()
+                    || self.subs.iter().any(|(s, _)| s.name == d.name)
+                {
                     continue;
                 }
                 let s = crate::recorder::intern(&d);
@@ -203,7 +206,9 @@ impl Bridge {
                     .declare_publisher(key.clone())
                     .encoding(encoding(s.schema))
                     .wait()
-                    .map_err(|e| anyhow::anyhow!("fleet: cannot declare a publisher on {key}: {e}"))?;
+                    .map_err(|e| {
+                        anyhow::anyhow!("fleet: cannot declare a publisher on {key}: {e}")
+                    })?;
                 publishers.insert(s.name, p);
                 self.subs.push((s, self.bus.stream_subscriber(s)?));
                 board.follows("bridge", s.name);

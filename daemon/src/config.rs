@@ -486,7 +486,10 @@ pub fn validate(cfg: &Config) -> Vec<Problem> {
             _ => {}
         }
         if external && s.mode == Mode::Thread {
-            bad(&format!("stages[{i}].mode"), "an external stage is its own process; use mode = \"process\"".into());
+            bad(
+                &format!("stages[{i}].mode"),
+                "an external stage is its own process; use mode = \"process\"".into(),
+            );
         }
     }
     p

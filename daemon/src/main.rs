@@ -254,10 +254,7 @@ fn exit_code(e: &anyhow::Error) -> u8 {
         if c.is::<piggyback_plugin::input::CsvError>()
             || c.is::<crate::replay::NoPose>()
             || c.is::<source::ImportError>()
-            || matches!(
-                c.downcast_ref::<RecordingError>(),
-                Some(RecordingError::NotMcap { .. })
-            )
+            || matches!(c.downcast_ref::<RecordingError>(), Some(RecordingError::NotMcap { .. }))
         {
             return exit::BAD_INPUT;
         }
@@ -313,7 +310,9 @@ fn cmd_run(cfg: Config) -> anyhow::Result<u8> {
         // The input's verdict before anything starts: the same reader `replay` uses.
         piggyback_plugin::input::FileKind::of(&cfg.source.path)?;
         if !cfg.source.path.exists() {
-            return Err(piggyback_plugin::input::InputError::Missing(cfg.source.path.clone()).into());
+            return Err(
+                piggyback_plugin::input::InputError::Missing(cfg.source.path.clone()).into()
+            );
         }
         if piggyback_plugin::input::FileKind::of(&cfg.source.path)?
             == piggyback_plugin::input::FileKind::Csv
@@ -467,10 +466,7 @@ fn real_main(cli: Cli) -> anyhow::Result<u8> {
             if let Some(h) = heading_model {
                 methods.push(piggyback_eval::EvalMethod::heading_frame(h.clone()));
             }
-            let ec = piggyback_eval::EvalConfig {
-                grids_m: grid.clone(),
-                ..Default::default()
-            };
+            let ec = piggyback_eval::EvalConfig { grids_m: grid.clone(), ..Default::default() };
             let mut p = counter("eval");
             let mut prog = |i: usize, n: usize| p(i as u64, n as u64);
             let report = piggyback_eval::eval_runs(runs, &cfg, &methods, &ec, &mut prog)?;

@@ -70,7 +70,11 @@ impl Recorder {
                 continue;
             }
             let stream = intern(&d);
-            tracing::debug!(stream = stream.name, topic = stream.mcap, "recording a declared stream");
+            tracing::debug!(
+                stream = stream.name,
+                topic = stream.mcap,
+                "recording a declared stream"
+            );
             self.subs.outputs.push((stream, self.bus.stream_subscriber(stream)?));
             board.follows("recorder", stream.name);
         }

@@ -86,7 +86,13 @@ fn first_time(path: &Path) -> Result<u64, input::InputError> {
 }
 
 /// Runs the replay (see the module docs).
-pub fn run(cfg: &Config, input: &Path, out: &Path, ensemble: Option<usize>, loop_closure: bool) -> anyhow::Result<Summary> {
+pub fn run(
+    cfg: &Config,
+    input: &Path,
+    out: &Path,
+    ensemble: Option<usize>,
+    loop_closure: bool,
+) -> anyhow::Result<Summary> {
     let t0 = Instant::now();
     let mut stages: Vec<(String, Box<dyn Stage>)> = Vec::new();
     let mut kinds = Vec::new();
@@ -145,7 +151,11 @@ pub fn run(cfg: &Config, input: &Path, out: &Path, ensemble: Option<usize>, loop
         if m.stream.name == names::POSE.name
             && let Ok(p) = pb::Pose2D::decode(m.data.as_slice())
         {
-            w.write_foxglove(names::foxglove::POSE, m.t_ns, &piggyback_proto::mirror::pose_in_frame(&p))?;
+            w.write_foxglove(
+                names::foxglove::POSE,
+                m.t_ns,
+                &piggyback_proto::mirror::pose_in_frame(&p),
+            )?;
             w.write_foxglove(
                 names::foxglove::TF,
                 m.t_ns,

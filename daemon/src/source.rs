@@ -240,8 +240,7 @@ pub enum ImportError {
 }
 
 /// The result of an import.
-#[derive(Debug, Clone, PartialEq)]
-#[derive(Default)]
+#[derive(Debug, Clone, PartialEq, Default)]
 pub struct ImportReport {
     /// What the one sample validator dropped (the same verdicts as `play` and `replay`).
     pub input: input::InputSummary,
@@ -512,7 +511,11 @@ fn import_into(
             write_frame(&mut w, next_frame, &mut rep)?;
             next_frame += 1;
         }
-        w.write(names::IMU.mcap, t_ns, &pb::ImuSample::from(&ImuSample { seq: rep.imu, ..row.sample }))?;
+        w.write(
+            names::IMU.mcap,
+            t_ns,
+            &pb::ImuSample::from(&ImuSample { seq: rep.imu, ..row.sample }),
+        )?;
         rep.imu += 1;
     }
     rep.input = validator.finish();
@@ -754,14 +757,20 @@ mod tests {
         let p = write(d.path(), "imu.csv", &t);
         let out = d.path().join("out.mcap");
         let r = import(&p, &ImportExtras::default(), &out, 1.0).unwrap();
-        assert_eq!((r.imu, r.input.non_finite, r.input.backwards, r.input.duplicates), (4, 1, 1, 1));
+        assert_eq!(
+            (r.imu, r.input.non_finite, r.input.backwards, r.input.duplicates),
+            (4, 1, 1, 1)
+        );
         let reader = Reader::open(&out).unwrap();
         let ts: Vec<u64> = reader
             .messages()
             .unwrap()
             .map(|m| m.unwrap().decode::<pb::ImuSample>(&out).unwrap().t_ns)
             .collect();
-        assert_eq!(ts, vec![1_000_000_000_000, 1_000_020_000_000, 1_000_040_000_000, 1_000_080_000_000]);
+        assert_eq!(
+            ts,
+            vec![1_000_000_000_000, 1_000_020_000_000, 1_000_040_000_000, 1_000_080_000_000]
+        );
     }
 
     #[test]

@@ -9,8 +9,8 @@
 use std::io::Read;
 use std::path::{Path, PathBuf};
 
-use piggyback_plugin::{BoxError, Stage};
 use piggyback_plugin::probe::ProbeStage;
+use piggyback_plugin::{BoxError, Stage};
 use serde::Deserialize;
 
 /// One stage kind.

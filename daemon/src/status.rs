@@ -127,9 +127,8 @@ impl Board {
     pub fn declarations_followed(&self, recorder: bool, bridge: bool) -> bool {
         let decls = self.declared();
         self.with(|i| {
-            let has = |part: &str, name: &str| {
-                i.following.get(part).is_some_and(|s| s.contains(name))
-            };
+            let has =
+                |part: &str, name: &str| i.following.get(part).is_some_and(|s| s.contains(name));
             decls.iter().all(|d| {
                 (!recorder || !d.record || has("recorder", &d.name))
                     && (!bridge || !d.publish || has("bridge", &d.name))
@@ -253,9 +252,9 @@ impl Board {
     pub fn all_run_ended(&self) -> bool {
         // A parked stage will never confirm: it does not hold the run up.
         self.with(|i| {
-            i.stages.values().all(|e| {
-                e.status.run_ended || e.status.state == stage_status::State::Parked as i32
-            })
+            i.stages
+                .values()
+                .all(|e| e.status.run_ended || e.status.state == stage_status::State::Parked as i32)
         })
     }
 

@@ -130,10 +130,13 @@ impl Supervisor {
                 // What every stage executable reads (piggyback_plugin::runner::env).
                 cmd.env(runner::env::NAME, &s.name)
                     .env(runner::env::CONFIG, &self.config_path)
-                    .env(runner::env::LOG_FORMAT, match self.log_format {
-                        crate::config::LogFormat::Json => "json",
-                        crate::config::LogFormat::Text => "text",
-                    });
+                    .env(
+                        runner::env::LOG_FORMAT,
+                        match self.log_format {
+                            crate::config::LogFormat::Json => "json",
+                            crate::config::LogFormat::Text => "text",
+                        },
+                    );
                 match &self.history {
                     Some(h) => cmd.env(runner::env::HISTORY, h),
                     None => cmd.env_remove(runner::env::HISTORY),
@@ -159,7 +162,11 @@ impl Supervisor {
             }
             Mode::Thread => {
                 let stage = crate::stages::build(&s.kind, &s.config).map_err(|e| {
-                    anyhow::anyhow!("stage {}: {}", s.name, piggyback_plugin::error_chain(e.as_ref()))
+                    anyhow::anyhow!(
+                        "stage {}: {}",
+                        s.name,
+                        piggyback_plugin::error_chain(e.as_ref())
+                    )
                 })?;
                 let stop = Arc::new(AtomicBool::new(false));
                 let (name, bus, stop2) = (s.name.clone(), self.bus.clone(), stop.clone());
@@ -219,7 +226,9 @@ impl Supervisor {
                             tracing::error!(stage = %name, "{}", piggyback_plugin::error_chain(&e));
                             PARKED.to_string()
                         }
-                        Ok(Err(e)) => format!("thread failed: {}", piggyback_plugin::error_chain(&e)),
+                        Ok(Err(e)) => {
+                            format!("thread failed: {}", piggyback_plugin::error_chain(&e))
+                        }
                         Err(_) => "thread panicked".to_string(),
                     })
                 }
@@ -260,7 +269,8 @@ impl Supervisor {
                     // A fatal error: a restart would repeat it. Its last heartbeat says why.
                     tracing::error!(stage = %name, "stage parked by a fatal error; not restarted (see status)");
                     s.failed = true;
-                    let keep = self.board.stage(&name).map(|e| e.status.last_error).unwrap_or_default();
+                    let keep =
+                        self.board.stage(&name).map(|e| e.status.last_error).unwrap_or_default();
                     self.board.set_stage_state(&name, stage_status::State::Parked, 0);
                     self.board.error(format!("stage {name}: parked: {keep}"));
                     continue;

@@ -5,10 +5,10 @@
 mod common;
 
 use piggyback_odometry::replay::run_odometry;
-use piggyback_plugin::RunKind;
-use piggyback_proto::geometry::Pose;
 use piggyback_odometry::stage::{Method, OdometryConfig, OdometryStage};
+use piggyback_plugin::RunKind;
 use piggyback_plugin::harness::Harness;
+use piggyback_proto::geometry::Pose;
 use piggyback_proto::recording::{Writer, WriterOptions};
 use piggyback_proto::{names, pb};
 
@@ -70,11 +70,18 @@ fn the_replay_engine_gives_the_harness_poses_bit_for_bit_from_mcap_and_csv() {
     let rms = |poses: &[Pose]| {
         let e: Vec<f64> = poses
             .iter()
-            .filter_map(|p| truth.iter().find(|t| t.t_ns == p.t_ns).map(|t| (p.x - t.x).hypot(p.y - t.y)))
+            .filter_map(|p| {
+                truth.iter().find(|t| t.t_ns == p.t_ns).map(|t| (p.x - t.x).hypot(p.y - t.y))
+            })
             .collect();
         (e.iter().map(|x| x * x).sum::<f64>() / e.len() as f64).sqrt()
     };
-    assert!(rms(&run.poses) < 1.0 && rms(&smoothed) < 1.0, "{} {}", rms(&run.poses), rms(&smoothed));
+    assert!(
+        rms(&run.poses) < 1.0 && rms(&smoothed) < 1.0,
+        "{} {}",
+        rms(&run.poses),
+        rms(&smoothed)
+    );
 
     // CSV input: same samples, same poses to the bit
     let csv = dir.path().join("run.csv");

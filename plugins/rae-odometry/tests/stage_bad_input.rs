@@ -63,7 +63,11 @@ fn a_nan_sample_is_skipped_and_its_windows_are_not_used() {
         h.imu(ImuSample { t_ns: imu[1].t_ns, acc: [f64::NAN, 0.0, 9.8], ..imu[1] }).unwrap();
     assert!(published.is_empty());
     assert_eq!(h.driver().counters().sample_errors, 1);
-    assert!(h.driver().counters().last_error.contains("finite"), "{}", h.driver().counters().last_error);
+    assert!(
+        h.driver().counters().last_error.contains("finite"),
+        "{}",
+        h.driver().counters().last_error
+    );
     let out = feed(&mut h, &imu[1..]);
     // every emission whose 64-sample window would contain the hole is predict-only
     let window_ns = 64 * 20_000_000;

@@ -49,9 +49,14 @@ pub struct Driver {
 
 impl Driver {
     /// Wraps `stage` publishing into `out`, and calls its `start`.
-    pub fn new(name: &str, mut stage: Box<dyn Stage>, mut out: Outputs) -> Result<Self, StageError> {
+    pub fn new(
+        name: &str,
+        mut stage: Box<dyn Stage>,
+        mut out: Outputs,
+    ) -> Result<Self, StageError> {
         stage.start(&mut out)?;
-        let tick_ns = stage.tick().map(|d: Duration| u64::try_from(d.as_nanos()).unwrap_or(u64::MAX).max(1));
+        let tick_ns =
+            stage.tick().map(|d: Duration| u64::try_from(d.as_nanos()).unwrap_or(u64::MAX).max(1));
         Ok(Self {
             name: name.to_string(),
             stage,

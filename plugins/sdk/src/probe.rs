@@ -54,7 +54,10 @@ impl ProbeStage {
         let json = serde_json::to_vec_pretty(&self.r).map_err(StageError::fatal)?;
         if let Some(dir) = p.parent().filter(|d| !d.as_os_str().is_empty()) {
             std::fs::create_dir_all(dir).map_err(|e| {
-                StageError::sample(format!("{}: cannot create the report folder: {e}", dir.display()))
+                StageError::sample(format!(
+                    "{}: cannot create the report folder: {e}",
+                    dir.display()
+                ))
             })?;
         }
         let tmp = p.with_extension("tmp");

@@ -132,8 +132,7 @@ impl Pipeline {
             let inputs = d.stage().inputs();
             o.frames |= inputs.frames;
             for s in inputs.streams {
-                if !self.produced.contains(&s.name) && !o.streams.iter().any(|x| x.name == s.name)
-                {
+                if !self.produced.contains(&s.name) && !o.streams.iter().any(|x| x.name == s.name) {
                     o.streams.push(s);
                 }
             }
@@ -150,7 +149,12 @@ impl Pipeline {
         let msgs = self.drivers[from].take_captured();
         for m in msgs {
             for j in from + 1..self.drivers.len() {
-                let wants = self.drivers[j].stage().inputs().streams.iter().any(|s| s.name == m.stream.name);
+                let wants = self.drivers[j]
+                    .stage()
+                    .inputs()
+                    .streams
+                    .iter()
+                    .any(|s| s.name == m.stream.name);
                 if wants {
                     let header = OutputHeader { t_ns: m.t_ns, seq: self.seq[from] };
                     let r = self.drivers[j].output(m.stream, &header, &m.data);

@@ -255,11 +255,8 @@ impl Host {
             return Ok(());
         }
         let inputs = d.stage().inputs();
-        let mut opts = ReadOptions {
-            frames: inputs.frames,
-            streams: inputs.streams.clone(),
-            gap_s: None,
-        };
+        let mut opts =
+            ReadOptions { frames: inputs.frames, streams: inputs.streams.clone(), gap_s: None };
         opts.streams.push(&names::CONTROL);
         // Pass 1: where does the current run start?
         let mut run_start: Option<u64> = None;
@@ -470,7 +467,11 @@ pub fn run_stage(
             // segment only when it next receives, and loses the sample if its owner is gone.
             std::thread::sleep(LINGER);
             let c = d.counters();
-            tracing::info!(events_in = c.events_in, published = d.outputs().published(), "stage stopped");
+            tracing::info!(
+                events_in = c.events_in,
+                published = d.outputs().published(),
+                "stage stopped"
+            );
             Ok(RunOutcome::Stopped)
         }
         Err(e) if e.parks() => {
@@ -513,7 +514,9 @@ pub mod env {
 #[derive(Debug, thiserror::Error)]
 #[non_exhaustive]
 pub enum LaunchError {
-    #[error("{var} is not set: a stage executable is started by the piggyback supervisor (`[[stages]] kind = \"external\"`)")]
+    #[error(
+        "{var} is not set: a stage executable is started by the piggyback supervisor (`[[stages]] kind = \"external\"`)"
+    )]
     Env { var: &'static str },
     #[error("{path}: cannot read the daemon config")]
     Read {
@@ -545,7 +548,8 @@ impl Launch {
             key: key.to_string(),
             message,
         };
-        let table: toml::Table = text.parse().map_err(|e: toml::de::Error| bad("(file)", e.message().to_string()))?;
+        let table: toml::Table =
+            text.parse().map_err(|e: toml::de::Error| bad("(file)", e.message().to_string()))?;
         let bus = match table.get("bus") {
             Some(v) => BusOptions::deserialize(v.clone()).map_err(|e| bad("bus", e.to_string()))?,
             None => BusOptions::default(),
@@ -554,13 +558,17 @@ impl Launch {
             .get("supervisor")
             .and_then(|s| s.get("heartbeat"))
             .and_then(toml::Value::as_integer)
-            .map_or(RunnerOptions::default().heartbeat, |ms| Duration::from_millis(ms.max(1) as u64));
-        let stages = table.get("stages").and_then(toml::Value::as_array).cloned().unwrap_or_default();
+            .map_or(RunnerOptions::default().heartbeat, |ms| {
+                Duration::from_millis(ms.max(1) as u64)
+            });
+        let stages =
+            table.get("stages").and_then(toml::Value::as_array).cloned().unwrap_or_default();
         let section = stages
             .iter()
             .find(|s| s.get("name").and_then(toml::Value::as_str) == Some(name))
             .ok_or_else(|| bad("stages", format!("no [[stages]] named {name:?}")))?;
-        let config = section.get("config").and_then(toml::Value::as_table).cloned().unwrap_or_default();
+        let config =
+            section.get("config").and_then(toml::Value::as_table).cloned().unwrap_or_default();
         Ok(Self {
             name: name.to_string(),
             bus,

@@ -39,7 +39,9 @@ pub enum CsvError {
     Header { path: PathBuf, line: usize, missing: Vec<String> },
     #[error("{path}: line {line}: {found} cells, the header has {expected}; fix or delete the row")]
     Cells { path: PathBuf, line: usize, found: usize, expected: usize },
-    #[error("{path}: line {line}: column {column:?} is {value:?}, not a number; fix or delete the row")]
+    #[error(
+        "{path}: line {line}: column {column:?} is {value:?}, not a number; fix or delete the row"
+    )]
     NotNumber { path: PathBuf, line: usize, column: String, value: String },
     #[error(
         "{path}: line {line}: column \"t\" is {value:?}, not a time in seconds >= 0 (since the Unix epoch or any origin)"

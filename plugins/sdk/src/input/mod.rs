@@ -154,12 +154,8 @@ pub fn read_inputs(
     }
     let gap_s = opts.gap_s.unwrap_or(DEFAULT_GAP_S);
     let mut rep = InputReport { path: path.to_path_buf(), ..Default::default() };
-    let consumer = |what, at, source| InputError::Consumer {
-        path: path.to_path_buf(),
-        what,
-        at,
-        source,
-    };
+    let consumer =
+        |what, at, source| InputError::Consumer { path: path.to_path_buf(), what, at, source };
     match kind {
         FileKind::Csv => {
             let csv = read_imu_csv(path)?;
@@ -211,7 +207,8 @@ pub fn read_inputs(
                             i
                         }
                     };
-                    let flow = f(idx, input, &v.summary()).map_err(|e| consumer("message", idx, e))?;
+                    let flow =
+                        f(idx, input, &v.summary()).map_err(|e| consumer("message", idx, e))?;
                     if flow.is_break() {
                         return Ok(Flow::Break(()));
                     }

@@ -174,8 +174,13 @@ impl Validator {
             }
             _ => {
                 self.close_stretch();
-                self.stretch =
-                    Some(Stretch { defect: d, count: 1, first_at: at, last_at: at, first_t_ns: t_ns });
+                self.stretch = Some(Stretch {
+                    defect: d,
+                    count: 1,
+                    first_at: at,
+                    last_at: at,
+                    first_t_ns: t_ns,
+                });
             }
         }
     }
