@@ -20,24 +20,6 @@ fn read_probe(dir: &std::path::Path) -> serde_json::Value {
     serde_json::from_str(&text).expect("probe report is JSON")
 }
 
-fn decoded<M: prost::Message + prost::Name + Default>(
-    path: &std::path::Path,
-    topic: &str,
-) -> Vec<M> {
-    let r = Reader::open(path).unwrap();
-    r.messages()
-        .unwrap()
-        .map(|m| m.unwrap())
-        .filter(|m| &*m.topic == topic)
-        .map(|m| m.decode(path).unwrap())
-        .collect()
-}
-
-fn recorded(path: &std::path::Path, topic: &str) -> usize {
-    let r = Reader::open(path).expect("recording opens");
-    r.messages().expect("stream").filter_map(Result::ok).filter(|m| &*m.topic == topic).count()
-}
-
 #[test]
 fn playback_reaches_a_stage_process_once_in_order_and_zero_copy() {
     let dir = tempfile::tempdir().unwrap();

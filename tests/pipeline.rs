@@ -16,16 +16,6 @@ use piggyback_proto::names;
 use piggyback_proto::pb;
 use piggyback_proto::recording::{Reader, Writer, WriterOptions};
 
-fn decoded<M: prost::Message + prost::Name + Default>(path: &Path, topic: &str) -> Vec<M> {
-    let r = Reader::open(path).unwrap();
-    r.messages()
-        .unwrap()
-        .map(|m| m.unwrap())
-        .filter(|m| &*m.topic == topic)
-        .map(|m| m.decode(path).unwrap())
-        .collect()
-}
-
 /// The first `n` IMU samples of the bundled demo, with its truth.
 fn demo_imu(n: usize) -> (Vec<pb::ImuSample>, Vec<pb::Pose2D>) {
     let demo = root().join("data/demo.mcap");
@@ -34,43 +24,15 @@ fn demo_imu(n: usize) -> (Vec<pb::ImuSample>, Vec<pb::Pose2D>) {
     (imu.into_iter().take(n).collect(), truth)
 }
 
-/// A daemon config running the shipped odometry (a process) on `src`.
+/// A daemon config running the shipped odometry (a process) on `src`; `extra` goes into its
+/// `[stages.config]` (and may add stages after it).
 fn odometry_config(dir: &Path, tag: &str, src: &Path, rate: &str, extra: &str) -> PathBuf {
     let model = root().join("models/velocity-heading.onnx");
-    let text = format!(
-        r#"
-[daemon]
-store = "test-store"
-robot = "r1"
-shutdown_timeout = 30000
-[source]
-path = "{src}"
-rate = {rate}
-[bus]
-prefix = "{prefix}"
-[recorder]
-path = "{rec}"
-flush_interval = 200
-[fleet]
-enabled = false
-[supervisor]
-hang_timeout = 20000
-[[stages]]
-name = "odometry"
-kind = "rae-odometry"
-mode = "process"
-[stages.config]
-model = "{model}"
-{extra}
-"#,
-        src = src.display(),
-        prefix = unique_prefix(tag),
-        rec = dir.join("rec.mcap").display(),
-        model = model.display(),
+    let stages = format!(
+        "[[stages]]\nname = \"odometry\"\nkind = \"rae-odometry\"\nmode = \"process\"\n[stages.config]\nmodel = \"{}\"\n{extra}",
+        model.display()
     );
-    let p = dir.join("config.toml");
-    std::fs::write(&p, text).unwrap();
-    p
+    write_config_with(dir, tag, src, rate, None, 20000, &stages)
 }
 
 fn run_daemon(cfg: &Path, dir: &Path) -> String {
@@ -106,7 +68,7 @@ fn live_and_replay_outputs_are_identical_on_a_defective_recording() {
         }
         w.finish().unwrap();
     }
-    let cfg = odometry_config(dir.path(), "equiv", &src, "\"max\"", "");
+    let cfg = odometry_config(dir.path(), "equiv", &src, "max", "");
     let err = run_daemon(&cfg, dir.path());
     assert!(err.contains("dropped: a NaN or infinite value"), "{err}");
     let live = dir.path().join("rec.mcap");
@@ -124,22 +86,7 @@ fn live_and_replay_outputs_are_identical_on_a_defective_recording() {
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let replayed = out.join("outputs.mcap");
     for topic in [names::POSE.mcap, names::VELOCITY.mcap] {
-        let a: Vec<Vec<u8>> = Reader::open(&live)
-            .unwrap()
-            .messages()
-            .unwrap()
-            .map(|m| m.unwrap())
-            .filter(|m| &*m.topic == topic)
-            .map(|m| m.data)
-            .collect();
-        let b: Vec<Vec<u8>> = Reader::open(&replayed)
-            .unwrap()
-            .messages()
-            .unwrap()
-            .map(|m| m.unwrap())
-            .filter(|m| &*m.topic == topic)
-            .map(|m| m.data)
-            .collect();
+        let (a, b) = (raw(&live, topic), raw(&replayed, topic));
         assert!(a.len() > 300, "{topic}: {} live messages", a.len());
         assert_eq!(a.len(), b.len(), "{topic}: live {} vs replay {}", a.len(), b.len());
         let first_diff = a.iter().zip(&b).position(|(x, y)| x != y);
@@ -246,7 +193,7 @@ fn a_third_party_stage_executable_runs_under_the_supervisor_and_its_stream_is_re
         "method = \"baseline\"\n[[stages]]\nname = \"speedometer\"\nkind = \"external\"\ncommand = \"{}\"\n[stages.config]\nwindow_s = 1.0\n",
         example_stage_bin().display()
     );
-    let cfg = odometry_config(dir.path(), "ext", &src, "\"max\"", &extra);
+    let cfg = odometry_config(dir.path(), "ext", &src, "max", &extra);
     run_daemon(&cfg, dir.path());
     let rec = dir.path().join("rec.mcap");
     let speeds: Vec<pb::Velocity2D> = decoded(&rec, "/example/speed");

@@ -187,31 +187,32 @@ impl Bridge {
             .wait()
             .map_err(|e| anyhow::anyhow!("fleet: cannot declare {traj_key}: {e}"))?;
         let mut publishers = BTreeMap::new();
+        let mut declarations_seen = 0;
         let waiter = self.bus.waiter()?;
         loop {
             let stopping = stop.load(Ordering::Relaxed);
             // Streams the stages declared for the fleet (ours and third-party ones).
-            for d in board.declared() {
-                if !d.publish
-                    || d.fleet.is_empty()
-                    || self.subs.iter().any(|(s, _)| s.name == d.name)
-                {
-                    continue;
+            if let Some((version, decls)) = board.declarations(declarations_seen) {
+                declarations_seen = version;
+                for d in decls {
+                    if !d.publish || self.subs.iter().any(|(s, _)| s.name == d.stream.name) {
+                        continue;
+                    }
+                    let s = d.stream;
+                    let Some(topic) = s.fleet else { continue };
+                    let key = self.key(topic)?;
+                    let p = self
+                        .session
+                        .declare_publisher(key.clone())
+                        .encoding(encoding(s.schema))
+                        .wait()
+                        .map_err(|e| {
+                            anyhow::anyhow!("fleet: cannot declare a publisher on {key}: {e}")
+                        })?;
+                    publishers.insert(s.name, p);
+                    self.subs.push((s, self.bus.stream_subscriber(s)?));
+                    board.follows("bridge", s.name);
                 }
-                let s = crate::recorder::intern(&d);
-                let Some(topic) = s.fleet else { continue };
-                let key = self.key(topic)?;
-                let p = self
-                    .session
-                    .declare_publisher(key.clone())
-                    .encoding(encoding(s.schema))
-                    .wait()
-                    .map_err(|e| {
-                        anyhow::anyhow!("fleet: cannot declare a publisher on {key}: {e}")
-                    })?;
-                publishers.insert(s.name, p);
-                self.subs.push((s, self.bus.stream_subscriber(s)?));
-                board.follows("bridge", s.name);
             }
             let mut n = 0;
             for (s, sub) in &mut self.subs {

@@ -246,9 +246,12 @@ fn exit_code(e: &anyhow::Error) -> u8 {
                 _ => exit::BAD_CONFIG,
             };
         }
-        if let Some(i) = c.downcast_ref::<InputError>()
-            && i.is_bad_input()
-        {
+        // (the replay engine's input errors are transparent: look inside them too)
+        let input = c.downcast_ref::<InputError>().or(match c.downcast_ref() {
+            Some(piggyback_plugin::replay::ReplayError::Input(i)) => Some(i),
+            _ => None,
+        });
+        if input.is_some_and(InputError::is_bad_input) {
             return exit::BAD_INPUT;
         }
         if c.is::<piggyback_plugin::input::CsvError>()

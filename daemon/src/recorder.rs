@@ -35,6 +35,8 @@ pub struct Recorder {
     bus: Bus,
     subs: Subs,
     writer: Writer,
+    /// The board's declarations version last followed.
+    declarations_seen: u64,
 }
 
 impl Recorder {
@@ -60,16 +62,20 @@ impl Recorder {
                 ..Default::default()
             },
         )?;
-        Ok(Self { bus, subs, writer })
+        Ok(Self { bus, subs, writer, declarations_seen: 0 })
     }
 
     /// Subscribes to streams the stages declared since the last call.
     fn follow_declarations(&mut self, board: &Board) -> anyhow::Result<()> {
-        for d in board.declared() {
-            if !d.record || self.subs.outputs.iter().any(|(s, _)| s.name == d.name) {
+        let Some((version, decls)) = board.declarations(self.declarations_seen) else {
+            return Ok(());
+        };
+        self.declarations_seen = version;
+        for d in decls {
+            if !d.record || self.subs.outputs.iter().any(|(s, _)| s.name == d.stream.name) {
                 continue;
             }
-            let stream = intern(&d);
+            let stream = d.stream;
             tracing::debug!(
                 stream = stream.name,
                 topic = stream.mcap,
@@ -167,39 +173,4 @@ impl Recorder {
         board.set_recorded(n);
         Ok(n)
     }
-}
-
-/// The `Stream` of a declaration: ours when the name and names match one of
-/// `piggyback_proto::names`, otherwise a third-party stream, allocated once per distinct
-/// declaration for the life of the daemon (a handful).
-pub fn intern(d: &pb::StreamDecl) -> &'static Stream {
-    use std::sync::Mutex;
-    static SEEN: Mutex<Vec<&'static Stream>> = Mutex::new(Vec::new());
-    let same = |s: &Stream| {
-        s.name == d.name
-            && s.bus == d.bus
-            && s.mcap == d.mcap
-            && s.schema == d.schema
-            && s.fleet.unwrap_or("") == d.fleet
-    };
-    if let Some(s) = names::ALL.iter().find(|s| same(s)) {
-        return s;
-    }
-    let mut seen = match SEEN.lock() {
-        Ok(g) => g,
-        Err(p) => p.into_inner(),
-    };
-    if let Some(s) = seen.iter().find(|s| same(s)) {
-        return s;
-    }
-    let leak = |x: &str| -> &'static str { Box::leak(x.to_string().into_boxed_str()) };
-    let s: &'static Stream = Box::leak(Box::new(Stream {
-        name: leak(&d.name),
-        bus: leak(&d.bus),
-        mcap: leak(&d.mcap),
-        fleet: (!d.fleet.is_empty()).then(|| leak(&d.fleet)),
-        schema: leak(&d.schema),
-    }));
-    seen.push(s);
-    s
 }

@@ -17,7 +17,7 @@ use std::path::Path;
 use std::time::Instant;
 
 use anyhow::Context;
-use piggyback_plugin::input::{self, Flow};
+use piggyback_plugin::input;
 use piggyback_plugin::replay::{Pipeline, RunSpec};
 use piggyback_plugin::{BoxError, Stage};
 use piggyback_proto::geometry::Pose;
@@ -71,20 +71,6 @@ pub struct NoPose {
     pub dropped: u64,
 }
 
-/// The first accepted input's time, ns.
-fn first_time(path: &Path) -> Result<u64, input::InputError> {
-    let mut first = None;
-    let r = input::read_inputs(path, &input::ReadOptions::default(), &mut |_, i, _| {
-        first = Some(i.t_ns());
-        Ok(Flow::Break(()))
-    });
-    match (r, first) {
-        (_, Some(t)) => Ok(t),
-        (Err(e), None) => Err(e),
-        (Ok(_), None) => Err(input::InputError::NoImu(path.to_path_buf())),
-    }
-}
-
 /// Runs the replay (see the module docs).
 pub fn run(
     cfg: &Config,
@@ -109,9 +95,13 @@ pub fn run(
         }
         let mut table = s.config.clone();
         if let (Some(k), "rae-odometry") = (ensemble, s.kind.as_str()) {
-            let mut e = toml::Table::new();
-            e.insert("k".into(), toml::Value::Integer(k as i64));
-            table.insert("ensemble".into(), toml::Value::Table(e));
+            // `--ensemble K`: K uniform angles; the config's function and floor are kept
+            let e =
+                table.entry("ensemble").or_insert_with(|| toml::Value::Table(toml::Table::new()));
+            if let Some(e) = e.as_table_mut() {
+                e.remove("angles_deg");
+                e.insert("k".into(), toml::Value::Integer(k as i64));
+            }
         }
         let stage = crate::stages::build(&s.kind, &table)
             .map_err(|e: BoxError| anyhow::Error::from(StageBuild(e)))
@@ -119,10 +109,10 @@ pub fn run(
         stages.push((s.name.clone(), stage));
         kinds.push(s.kind.clone());
     }
-    let run_id = crate::source::run_id(&cfg.daemon.store, &cfg.daemon.robot, first_time(input)?);
     let mut pipeline = Pipeline::new(stages)?;
     let bar = crate::progress::bar(0, "replay");
-    let output = pipeline.run_file(input, &RunSpec::new(&run_id), &mut |n| {
+    let spec = RunSpec::from_data(&cfg.daemon.store, &cfg.daemon.robot);
+    let output = pipeline.run_file(input, &spec, &mut |n| {
         if let Some(b) = &bar {
             b.set_position(n);
         }
@@ -181,7 +171,7 @@ pub fn run(
     let summary = Summary {
         format: "piggyback-replay-summary/2",
         input: input.display().to_string(),
-        run_id,
+        run_id: output.run_id.clone(),
         stages: pipeline
             .drivers()
             .iter()

@@ -78,12 +78,6 @@ fn control(
     p.control.publish(t_ns, &ev).map(|_| ())
 }
 
-/// The id of a run that starts at source time `t_ns`: `<store>-<robot>-<unix seconds>`. From
-/// the data, so the live daemon and `replay` name the same run the same way.
-pub fn run_id(store: &str, robot: &str, t_ns: u64) -> String {
-    format!("{store}-{robot}-{}", t_ns / 1_000_000_000)
-}
-
 /// Plays `path` (a recording or a CSV IMU log, through the one input layer) onto the bus.
 /// Returns when the input is done or `stop` is set.
 pub fn play(
@@ -106,7 +100,7 @@ pub fn play(
         }
         let t = inp.t_ns();
         if started.is_none() {
-            let id = run_id(ids.0, ids.1, t);
+            let id = names::run_id(ids.0, ids.1, t);
             board.set_run(&id);
             control(pubs, &id, t, RunKind::Started, "playback")?;
             rep.run_id = Some(id);
@@ -229,8 +223,8 @@ pub enum ImportError {
     },
     #[error("{path}: no samples")]
     Empty { path: PathBuf },
-    #[error("ground truth: {0}")]
-    Truth(#[from] piggyback_odometry::eval::EvalError),
+    #[error(transparent)]
+    Truth(#[from] piggyback_eval::TumError),
     #[error(
         "{path}: the ground truth ({truth_start} s .. {truth_end} s) does not overlap the IMU ({imu_start} s .. {imu_end} s); both files must use the same clock"
     )]
@@ -377,8 +371,8 @@ pub fn import(
 
 /// `/truth/robot_pose` and `/truth/phone_pose` messages of a TUM truth file, in time order.
 fn truth_messages(path: &Path) -> Result<Vec<(u64, pb::Pose2D, pb::Pose3D)>, ImportError> {
-    use piggyback_odometry::geometry::heading_of_axis;
-    let poses = piggyback_odometry::eval::read_tum_3d(path)?;
+    use piggyback_proto::geometry::heading_of_axis;
+    let poses = piggyback_eval::read_tum_3d(path)?;
     let Some(first) = poses.first() else { return Err(ImportError::Empty { path: path.into() }) };
     // the carrier's yaw: the heading of the phone axis the HACF would pick at the start
     let (_, axis) =

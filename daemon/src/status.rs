@@ -5,6 +5,7 @@ use std::collections::BTreeMap;
 use std::sync::Mutex;
 use std::time::{Instant, SystemTime, UNIX_EPOCH};
 
+use piggyback_proto::names::{self, Stream};
 use piggyback_proto::pb::{self, stage_status};
 
 pub fn wall_ns() -> u64 {
@@ -45,11 +46,21 @@ struct Inner {
     /// The run clock: the source time of the newest sample published, ns.
     clock_ns: u64,
     input: pb::InputSummary,
+    /// Bumped whenever a stage's declared outputs change.
+    declarations_version: u64,
     /// Declared streams the recorder / the bridge have subscribed to.
     following: BTreeMap<&'static str, std::collections::BTreeSet<String>>,
 }
 
 /// Shared, thread-safe health state.
+/// A stream a stage declared, as the recorder and the bridge route it.
+#[derive(Debug, Clone, Copy)]
+pub struct Declared {
+    pub stream: &'static Stream,
+    pub record: bool,
+    pub publish: bool,
+}
+
 pub struct Board {
     inner: Mutex<Inner>,
     started: Instant,
@@ -102,7 +113,7 @@ impl Board {
 
     /// The output streams the stages declared (from their heartbeats), first declaration of
     /// each name kept.
-    pub fn declared(&self) -> Vec<pb::StreamDecl> {
+    fn declared(&self) -> Vec<pb::StreamDecl> {
         self.with(|i| {
             let mut out: Vec<pb::StreamDecl> = Vec::new();
             for e in i.stages.values() {
@@ -114,6 +125,21 @@ impl Board {
             }
             out
         })
+    }
+
+    /// The declared streams, when they changed since version `seen` (the recorder and the
+    /// bridge poll this every loop; it costs a lock and a compare until a stage declares).
+    pub fn declarations(&self, seen: u64) -> Option<(u64, Vec<Declared>)> {
+        let version = self.with(|i| i.declarations_version);
+        if version == seen {
+            return None;
+        }
+        let decls = self
+            .declared()
+            .iter()
+            .map(|d| Declared { stream: intern(d), record: d.record, publish: d.publish })
+            .collect();
+        Some((version, decls))
     }
 
     /// `part` (`recorder`, `bridge`) now receives the declared stream `stream`.
@@ -193,6 +219,9 @@ impl Board {
                 e.dead_last_seq = None;
             }
             e.last_heartbeat = Some(Instant::now());
+            if e.status.outputs != st.outputs {
+                i.declarations_version += 1;
+            }
             e.status = st;
         })
     }
@@ -300,4 +329,39 @@ impl Board {
             input: Some(i.input),
         })
     }
+}
+
+/// The `Stream` of a declaration: ours when the name and names match one of
+/// `piggyback_proto::names`, otherwise a third-party stream, allocated once per distinct
+/// declaration for the life of the daemon (a handful).
+fn intern(d: &pb::StreamDecl) -> &'static Stream {
+    use std::sync::Mutex;
+    static SEEN: Mutex<Vec<&'static Stream>> = Mutex::new(Vec::new());
+    let same = |s: &Stream| {
+        s.name == d.name
+            && s.bus == d.bus
+            && s.mcap == d.mcap
+            && s.schema == d.schema
+            && s.fleet.unwrap_or("") == d.fleet
+    };
+    if let Some(s) = names::ALL.iter().find(|s| same(s)) {
+        return s;
+    }
+    let mut seen = match SEEN.lock() {
+        Ok(g) => g,
+        Err(p) => p.into_inner(),
+    };
+    if let Some(s) = seen.iter().find(|s| same(s)) {
+        return s;
+    }
+    let leak = |x: &str| -> &'static str { Box::leak(x.to_string().into_boxed_str()) };
+    let s: &'static Stream = Box::leak(Box::new(Stream {
+        name: leak(&d.name),
+        bus: leak(&d.bus),
+        mcap: leak(&d.mcap),
+        fleet: (!d.fleet.is_empty()).then(|| leak(&d.fleet)),
+        schema: leak(&d.schema),
+    }));
+    seen.push(s);
+    s
 }

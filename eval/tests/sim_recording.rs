@@ -8,7 +8,8 @@ use std::path::PathBuf;
 
 use piggyback_eval::{EvalConfig, EvalMethod, eval_runs};
 use piggyback_odometry::dataset::{ExportConfig, export};
-use piggyback_odometry::replay::{ReplayOptions, apply_options, run_odometry};
+use piggyback_odometry::rae::EnsembleConfig;
+use piggyback_odometry::replay::run_odometry;
 use piggyback_odometry::stage::{Method, OdometryConfig};
 use piggyback_proto::recording::read_truth;
 use piggyback_proto::split::Split;
@@ -43,10 +44,11 @@ fn baseline_replay_eval_and_export_on_a_simulator_recording() {
     let model = dir.path().join("toy.onnx");
     std::fs::write(&model, piggyback_odometry::network::toy::equivariant(0.5, 0.0, 0.0, 0.0))
         .unwrap();
-    let rae = apply_options(
-        &OdometryConfig { model: Some(model), ..OdometryConfig::default() },
-        &ReplayOptions { ensemble_k: Some(5), ..Default::default() },
-    );
+    let rae = OdometryConfig {
+        model: Some(model),
+        ensemble: EnsembleConfig::with_k(5),
+        ..OdometryConfig::default()
+    };
     let r = run_odometry(&rec, &rae, "sim", &mut |_| {}).unwrap();
     println!("RAE K=5 (toy): {} poses, stage errors {:?}", r.poses.len(), r.output.stage_errors);
     assert!(!r.poses.is_empty());

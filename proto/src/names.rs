@@ -180,6 +180,13 @@ pub mod foxglove {
     pub const TRUTH_POSE: &str = "/foxglove/truth_pose";
 }
 
+/// The id of a run of `store`/`robot` whose first sample is at source time `t_ns`:
+/// `<store>-<robot>-<unix seconds>`. From the data, so the live daemon and `replay` name the
+/// same run the same way.
+pub fn run_id(store: &str, robot: &str, t_ns: u64) -> String {
+    format!("{store}-{robot}-{}", t_ns / 1_000_000_000)
+}
+
 /// Root of every fleet key.
 pub const FLEET_ROOT: &str = "piggyback";
 

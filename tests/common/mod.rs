@@ -9,7 +9,7 @@ use std::time::{Duration, Instant};
 
 use piggyback_proto::names;
 use piggyback_proto::pb;
-use piggyback_proto::recording::{Writer, WriterOptions};
+use piggyback_proto::recording::{Reader, Writer, WriterOptions};
 
 pub const BIN: &str = env!("CARGO_BIN_EXE_piggyback");
 
@@ -75,6 +75,24 @@ pub fn write_config(
     rate: &str,
     fleet_port: Option<u16>,
 ) -> PathBuf {
+    let stages = format!(
+        "[[stages]]\nname = \"probe\"\nkind = \"probe\"\nmode = \"process\"\n[stages.config]\nreport = \"{}\"\n",
+        dir.join("probe.json").display()
+    );
+    write_config_with(dir, tag, source, rate, fleet_port, 3000, &stages)
+}
+
+/// Like [`write_config`] with other `[[stages]]` (TOML) and `supervisor.hang_timeout` (ms; a
+/// stage that loads a model in a debug build needs longer than the probe).
+pub fn write_config_with(
+    dir: &Path,
+    tag: &str,
+    source: &Path,
+    rate: &str,
+    fleet_port: Option<u16>,
+    hang_timeout_ms: u64,
+    stages: &str,
+) -> PathBuf {
     let fleet = match fleet_port {
         Some(p) => format!("enabled = true\nlisten = [\"tcp/127.0.0.1:{p}\"]"),
         None => "enabled = false".to_string(),
@@ -85,7 +103,7 @@ pub fn write_config(
 [daemon]
 store = "test-store"
 robot = "r1"
-shutdown_timeout = 10000
+shutdown_timeout = 30000
 [source]
 path = "{src}"
 rate = {rate}
@@ -97,18 +115,11 @@ flush_interval = 200
 [fleet]
 {fleet}
 [supervisor]
-hang_timeout = 3000
-[[stages]]
-name = "probe"
-kind = "probe"
-mode = "process"
-[stages.config]
-report = "{report}"
-"#,
+hang_timeout = {hang_timeout_ms}
+{stages}"#,
         src = source.display(),
         prefix = unique_prefix(tag),
         rec = dir.join("rec.mcap").display(),
-        report = dir.join("probe.json").display(),
     );
     let p = dir.join("config.toml");
     std::fs::write(&p, text).expect("write config");
@@ -185,4 +196,32 @@ pub fn python() -> Option<PathBuf> {
         );
     }
     p
+}
+
+/// The messages of `topic` in a recording, decoded.
+pub fn decoded<M: prost::Message + prost::Name + Default>(path: &Path, topic: &str) -> Vec<M> {
+    let r = Reader::open(path).expect("recording opens");
+    r.messages()
+        .expect("stream")
+        .map(|m| m.expect("message"))
+        .filter(|m| &*m.topic == topic)
+        .map(|m| m.decode(path).expect("decodes"))
+        .collect()
+}
+
+/// The encoded payloads of `topic` in a recording, in file order.
+pub fn raw(path: &Path, topic: &str) -> Vec<Vec<u8>> {
+    let r = Reader::open(path).expect("recording opens");
+    r.messages()
+        .expect("stream")
+        .map(|m| m.expect("message"))
+        .filter(|m| &*m.topic == topic)
+        .map(|m| m.data)
+        .collect()
+}
+
+/// How many messages of `topic` a recording holds (up to any damage).
+pub fn recorded(path: &Path, topic: &str) -> usize {
+    let r = Reader::open(path).expect("recording opens");
+    r.messages().expect("stream").filter_map(Result::ok).filter(|m| &*m.topic == topic).count()
 }

@@ -37,16 +37,9 @@ pub mod orientation;
 pub use hacf::{HacfSample, PreprocessConfig, Preprocessor};
 pub use orientation::{OrientationFilter, OrientationOutput, VqfParams};
 pub mod baseline;
-pub mod csv;
 pub mod dataset;
-pub mod eval;
 pub mod kalman;
 pub mod network;
 pub mod rae;
 pub mod replay;
 pub mod stage;
-
-/// TEMPORARY: the shared planar math lives in [`piggyback_proto::geometry`]; this re-export
-/// keeps `crate::geometry` (stage.rs) and `piggyback_odometry::geometry` (the daemon's
-/// source.rs) compiling until they import it from there. Do not add users.
-pub use piggyback_proto::geometry;

@@ -13,36 +13,8 @@ use piggyback_plugin::replay::{Pipeline, ReplayError, ReplayOutput, RunSpec};
 use piggyback_proto::geometry::Pose;
 use piggyback_proto::names;
 use piggyback_proto::pb;
-use serde::{Deserialize, Serialize};
 
-use crate::rae::EnsembleConfig;
 use crate::stage::{OdometryConfig, OdometryError, OdometryStage};
-
-/// Replay switches (the CLI's flags).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct ReplayOptions {
-    /// `--ensemble K`: replaces the ensemble size (uniform angles; function and floor kept).
-    pub ensemble_k: Option<usize>,
-    /// `--no-loop-closure` clears it. Default true (no effect until the loop-closure stage
-    /// exists; recorded in the summary).
-    pub loop_closure: bool,
-}
-
-impl Default for ReplayOptions {
-    fn default() -> Self {
-        Self { ensemble_k: None, loop_closure: true }
-    }
-}
-
-/// Applies the replay flags to a config.
-pub fn apply_options(config: &OdometryConfig, opts: &ReplayOptions) -> OdometryConfig {
-    let mut c = config.clone();
-    if let Some(k) = opts.ensemble_k {
-        c.ensemble = EnsembleConfig { k: Some(k), angles_deg: None, ..c.ensemble };
-    }
-    c
-}
 
 /// Why an odometry replay failed.
 #[derive(Debug, thiserror::Error)]

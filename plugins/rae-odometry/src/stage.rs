@@ -44,11 +44,11 @@ use piggyback_proto::shm::ImuSample;
 use serde::{Deserialize, Serialize};
 
 use crate::baseline::{BaselineConfig, BaselineConfigError};
-use crate::geometry::heading_of_axis;
 use crate::hacf::{HacfSample, PreprocessConfig, PreprocessError, Preprocessor};
 use crate::kalman::{Kalman, KalmanConfig, KalmanError};
 use crate::network::{NetworkError, WINDOW, Window};
 use crate::rae::{EnsembleConfig, EnsembleConfigError, Rae, RaeError};
+use piggyback_proto::geometry::heading_of_axis;
 
 /// Which velocity source.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
@@ -703,13 +703,12 @@ impl OdometryCore {
 /// `trajectory` at each run end out.
 pub struct OdometryStage {
     core: OdometryCore,
-    run_id: String,
 }
 
 impl OdometryStage {
     /// Builds the stage (loads the model once).
     pub fn new(config: OdometryConfig) -> Result<Self, OdometryError> {
-        Ok(Self { core: OdometryCore::new(config)?, run_id: String::new() })
+        Ok(Self { core: OdometryCore::new(config)? })
     }
 
     /// From the daemon's TOML table; relative `model` paths are resolved against `base_dir`.
@@ -725,7 +724,7 @@ impl OdometryStage {
 
     /// Wraps an existing core (tests with in-memory models).
     pub fn from_core(core: OdometryCore) -> Self {
-        Self { core, run_id: String::new() }
+        Self { core }
     }
 
     /// The core.
@@ -766,7 +765,6 @@ impl Stage for OdometryStage {
                 out.publish(&names::POSE, e.t_ns, &e.pose_msg(frame))
             }
             Event::Run(r) if r.kind == RunKind::Started => {
-                self.run_id = r.run_id.to_string();
                 self.core.reset_run().map_err(to_stage_error)
             }
             Event::Run(r) => {

@@ -68,6 +68,8 @@ pub struct ReplayOutput {
     pub input: InputReport,
     /// How the run was closed.
     pub ended: RunKind,
+    /// The run's id (empty when there was no input).
+    pub run_id: String,
     /// Per stage: events rejected, and the last error.
     pub stage_errors: Vec<(String, u64, String)>,
 }
@@ -89,20 +91,48 @@ impl ReplayOutput {
 /// The run a replay frames its inputs with.
 #[derive(Debug, Clone)]
 pub struct RunSpec {
-    pub run_id: String,
+    pub run_id: RunId,
     /// Gap threshold of the validator, s.
     pub gap_s: Option<f64>,
 }
 
+/// How the replayed run is named.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum RunId {
+    /// This id.
+    Given(String),
+    /// As the live source names it, from the first input's time
+    /// ([`piggyback_proto::names::run_id`]).
+    FromData { store: String, robot: String },
+}
+
 impl RunSpec {
+    /// A run with a fixed id.
     pub fn new(run_id: &str) -> Self {
-        Self { run_id: run_id.to_string(), gap_s: None }
+        Self { run_id: RunId::Given(run_id.to_string()), gap_s: None }
+    }
+
+    /// A run of `store`/`robot` named from its data, as the live daemon names it.
+    pub fn from_data(store: &str, robot: &str) -> Self {
+        Self { run_id: RunId::FromData { store: store.into(), robot: robot.into() }, gap_s: None }
+    }
+
+    /// The run's id, given the time of its first input.
+    pub fn id_at(&self, first_t_ns: u64) -> String {
+        match &self.run_id {
+            RunId::Given(id) => id.clone(),
+            RunId::FromData { store, robot } => {
+                piggyback_proto::names::run_id(store, robot, first_t_ns)
+            }
+        }
     }
 }
 
 /// Stages in pipeline order, each with its driver.
 pub struct Pipeline {
     drivers: Vec<Driver>,
+    /// Each stage's inputs, asked once (not per event).
+    inputs: Vec<crate::stage::Inputs>,
     produced: Vec<&'static str>,
     seq: Vec<u64>,
 }
@@ -121,17 +151,17 @@ impl Pipeline {
             drivers.push(d);
         }
         let seq = vec![0; drivers.len()];
-        Ok(Self { drivers, produced, seq })
+        let inputs = drivers.iter().map(|d| d.stage().inputs()).collect();
+        Ok(Self { drivers, inputs, produced, seq })
     }
 
     /// What the reader must deliver: frames if a stage reads them; recorded streams that a
     /// stage reads and no stage here produces.
     pub fn read_options(&self) -> ReadOptions {
         let mut o = ReadOptions::default();
-        for d in &self.drivers {
-            let inputs = d.stage().inputs();
+        for inputs in &self.inputs {
             o.frames |= inputs.frames;
-            for s in inputs.streams {
+            for &s in &inputs.streams {
                 if !self.produced.contains(&s.name) && !o.streams.iter().any(|x| x.name == s.name) {
                     o.streams.push(s);
                 }
@@ -175,7 +205,7 @@ impl Pipeline {
         filter: impl Fn(&crate::stage::Inputs) -> bool,
     ) -> Result<(), ReplayError> {
         for i in 0..self.drivers.len() {
-            if !filter(&self.drivers[i].stage().inputs()) {
+            if !filter(&self.inputs[i]) {
                 continue;
             }
             f(&mut self.drivers[i]).map_err(|e| Self::stage_err(&self.drivers[i], e))?;
@@ -240,16 +270,17 @@ impl Pipeline {
         let mut opts = self.read_options();
         opts.gap_s = spec.gap_s;
         let mut out = Vec::new();
-        let mut started = false;
+        let mut run_id: Option<String> = None;
         let mut last_t = 0u64;
         let mut n = 0u64;
         let mut failure: Option<ReplayError> = None;
         let report = input::read_inputs(path, &opts, &mut |_, input, _| {
             let t = input.t_ns();
             let r = (|| {
-                if !started {
-                    started = true;
-                    self.run_event(&spec.run_id, RunKind::Started, t, "replay", &mut out)?;
+                if run_id.is_none() {
+                    let id = spec.id_at(t);
+                    self.run_event(&id, RunKind::Started, t, "replay", &mut out)?;
+                    run_id = Some(id);
                 }
                 last_t = last_t.max(t);
                 self.feed(&input, &mut out)
@@ -278,11 +309,17 @@ impl Pipeline {
         } else {
             (RunKind::Ended, "end of recording")
         };
-        if started {
-            self.run_event(&spec.run_id, kind, last_t, why, &mut out)?;
+        if let Some(id) = &run_id {
+            self.run_event(id, kind, last_t, why, &mut out)?;
         }
         self.stop(&mut out)?;
-        Ok(ReplayOutput { published: out, input: report, ended: kind, stage_errors: self.errors() })
+        Ok(ReplayOutput {
+            published: out,
+            input: report,
+            ended: kind,
+            run_id: run_id.unwrap_or_default(),
+            stage_errors: self.errors(),
+        })
     }
 
     /// Replays in-memory inputs (already validated) as one run.
@@ -293,22 +330,25 @@ impl Pipeline {
     ) -> Result<ReplayOutput, ReplayError> {
         let mut out = Vec::new();
         let mut last_t = None;
+        let mut run_id = String::new();
         for input in inputs {
             let t = input.t_ns();
             if last_t.is_none() {
-                self.run_event(&spec.run_id, RunKind::Started, t, "replay", &mut out)?;
+                run_id = spec.id_at(t);
+                self.run_event(&run_id, RunKind::Started, t, "replay", &mut out)?;
             }
             last_t = Some(last_t.map_or(t, |l: u64| l.max(t)));
             self.feed(&input, &mut out)?;
         }
         if let Some(t) = last_t {
-            self.run_event(&spec.run_id, RunKind::Ended, t, "end of input", &mut out)?;
+            self.run_event(&run_id, RunKind::Ended, t, "end of input", &mut out)?;
         }
         self.stop(&mut out)?;
         Ok(ReplayOutput {
             published: out,
             input: InputReport::default(),
             ended: RunKind::Ended,
+            run_id,
             stage_errors: self.errors(),
         })
     }

@@ -37,6 +37,7 @@ use piggyback_proto::names;
 use piggyback_proto::pb::{self, stage_status};
 use piggyback_proto::shm::{ImuSample, OutputHeader};
 use prost::Message;
+use serde::Deserialize as _;
 
 use crate::bus::{
     Bus, BusError, BusOptions, FrameSubscriber, ImuSubscriber, OutputPublisher, OutputSubscriber,
@@ -86,6 +87,10 @@ impl Default for RunnerOptions {
     }
 }
 
+/// The history has caught up with the live queue when its newest sample is this close to the
+/// first live one (three sample periods at 50 Hz: one lost sample is not worth waiting for).
+const CAUGHT_UP_NS: u64 = 60_000_000;
+
 /// How long a stopping stage keeps its publishers alive after its last message.
 const LINGER: Duration = Duration::from_millis(200);
 
@@ -108,6 +113,7 @@ struct Host {
     /// Live samples the history already held are skipped: the newest history time per input.
     skip_imu_until: Option<u64>,
     skip_frames_until: Option<u64>,
+    skip_outputs_until: Option<u64>,
     /// IMU samples taken off the queue while waiting for the history.
     early: VecDeque<ImuSample>,
 }
@@ -163,6 +169,9 @@ impl Host {
                 let stream: &'static names::Stream = stream;
                 let Some(m) = sub.try_recv()? else { break };
                 n += 1;
+                if self.skip_outputs_until.is_some_and(|t| m.user_header().t_ns <= t) {
+                    continue;
+                }
                 if d.run().is_none() {
                     self.drain_control(d)?;
                 }
@@ -284,7 +293,7 @@ impl Host {
         let deadline = Instant::now() + HISTORY_WAIT;
         let mut fed_until: Option<u64> = None;
         let mut frames_until: Option<u64> = None;
-        let period_ns = 60_000_000; // a few sample periods at 50 Hz
+        let mut outputs_until: Option<u64> = None;
         d.outputs_mut().set_muted(true);
         let result = loop {
             // Pass 2: feed the run (the part not fed yet).
@@ -323,6 +332,10 @@ impl Host {
                         }
                     }
                     Input::Output { stream, t_ns, data } => {
+                        if outputs_until.is_some_and(|t| *t_ns <= t) {
+                            return Ok(Flow::Continue(()));
+                        }
+                        outputs_until = Some(*t_ns);
                         self.recovered += 1;
                         d.output(stream, &OutputHeader { t_ns: *t_ns, seq: 0 }, data)
                     }
@@ -349,7 +362,7 @@ impl Host {
             }
             let live_first = self.early.front().map(|s| s.t_ns);
             let caught_up = match (fed_until, live_first) {
-                (Some(h), Some(l)) => h + period_ns >= l,
+                (Some(h), Some(l)) => h + CAUGHT_UP_NS >= l,
                 _ => self.imu.is_none(),
             };
             if caught_up || Instant::now() >= deadline {
@@ -361,6 +374,7 @@ impl Host {
         result?;
         self.skip_imu_until = fed_until;
         self.skip_frames_until = frames_until;
+        self.skip_outputs_until = outputs_until;
         tracing::info!(
             stage = %self.name,
             recovered = self.recovered,
@@ -417,6 +431,7 @@ pub fn run_stage(
         recovered: 0,
         skip_imu_until: None,
         skip_frames_until: None,
+        skip_outputs_until: None,
         early: VecDeque::new(),
     };
     let out = Outputs::on_bus(&bus, &decls)?;
@@ -587,8 +602,6 @@ impl Launch {
         Ok(l)
     }
 }
-
-use serde::Deserialize as _;
 
 /// The `main` of a stage executable: reads [`Launch::from_env`], builds the stage from its
 /// config table with `build`, runs it until SIGTERM/SIGINT, and returns the exit status the

@@ -225,10 +225,11 @@ pub fn read_inputs(
                     }
                     Err(e) => return Err(e.into()),
                 };
-                let Some(p) = classify(&msg, opts, reader.path(), &mut rep) else { continue };
-                newest = newest.max(msg.log_time_ns);
-                held.push(Reverse((msg.log_time_ns, msg.index)));
-                pending.insert(msg.index, p);
+                let (log_time, index) = (msg.log_time_ns, msg.index);
+                let Some(p) = classify(msg, opts, reader.path(), &mut rep) else { continue };
+                newest = newest.max(log_time);
+                held.push(Reverse((log_time, index)));
+                pending.insert(index, p);
                 let flow = release(
                     newest.saturating_sub(REORDER_HORIZON_NS),
                     &mut held,
@@ -263,7 +264,7 @@ enum Pending {
 }
 
 fn classify(
-    msg: &piggyback_proto::recording::RecordedMessage,
+    msg: piggyback_proto::recording::RecordedMessage,
     opts: &ReadOptions,
     path: &Path,
     rep: &mut InputReport,
@@ -298,7 +299,7 @@ fn classify(
             }
         }
         _ => {
-            if let Some(s) = opts.streams.iter().find(|s| *s.mcap == *msg.topic) {
+            if let Some(&s) = opts.streams.iter().find(|s| *s.mcap == *msg.topic) {
                 if *s.schema != *msg.schema {
                     rep.undecodable += 1;
                     return None;
@@ -306,7 +307,7 @@ fn classify(
                 return Some(Pending::Other(Input::Output {
                     stream: s,
                     t_ns: msg.log_time_ns,
-                    data: msg.data.clone(),
+                    data: msg.data,
                 }));
             }
             // Ground truth, camera info, status, earlier stage outputs: not inputs. A schema
