@@ -62,9 +62,10 @@ fn export_writes_the_documented_format() {
     let a = dir.join("a.mcap");
     let b = dir.join("b.mcap");
     let c = dir.join("c.mcap");
-    let (imu_a, _) = write_run(&a, 0.0, Some(("seed", &((1u64 << 56) | 7).to_string())), true);
+    let (imu_a, truth_a) =
+        write_run(&a, 0.0, Some(("seed", &((1u64 << 56) | 7).to_string())), true);
     // the robot leaves the dock at world yaw 1.2: the HACF differs from world by 1.2 rad
-    write_run(&b, 1.2, Some(("split", "test")), true);
+    let (_, truth_b) = write_run(&b, 1.2, Some(("split", "test")), true);
     write_run(&c, 0.0, None, false);
     assert_eq!(split_of(&a, None).unwrap(), Split::Val);
     assert_eq!(split_of(&b, Some(Split::Train)).unwrap(), Split::Test);
@@ -124,10 +125,12 @@ fn export_writes_the_documented_format() {
 
     // targets: |v| = 0.3 m/s while driving; direction = robot heading in the estimated HACF,
     // which for run b is the world heading minus 1.2 rad
-    for (name, yaw0) in [("a", 0.0f64), ("b", 1.2)] {
+    for (name, path, yaw0, truth) in [("a", &a, 0.0f64, &truth_a), ("b", &b, 1.2, &truth_b)] {
         let t = f32s(&out.join(format!("{name}.targets.f32")));
         let yaw = f32s(&out.join(format!("{name}.yaw.f32")));
+        let ends = windows_of(path, &cfg).unwrap().t_end_ns;
         let n = yaw.len();
+        assert_eq!(ends.len(), n);
         let mut checked = 0;
         for i in 0..n {
             let (vx, vy) = (t[2 * i] as f64, t[2 * i + 1] as f64);
@@ -139,11 +142,18 @@ fn export_writes_the_documented_format() {
                 // mean heading over the window lags the end heading by about half a window
                 let lag = piggyback_proto::geometry::wrap_angle(yaw[i] as f64 - dir);
                 assert!(lag > 0.0 && lag < 0.25, "{name} {i} lag {lag}");
+                // and that heading is the world heading less the start yaw: the offset between
+                // world and HACF is yaw0 (a target left in world axes would be off by 1.2 rad)
+                let world = truth.iter().find(|p| p.t_ns == ends[i]).unwrap().yaw;
+                let off = piggyback_proto::geometry::wrap_angle(world - yaw0 - dir);
+                assert!(
+                    off > -0.05 && off < 0.3,
+                    "{name} {i}: world {world} - yaw0 {yaw0} - dir {dir} = {off}"
+                );
                 checked += 1;
             }
         }
         assert!(checked > 100);
-        let _ = yaw0;
     }
 
     // duplicate stems and missing truth are refused by name
