@@ -55,7 +55,7 @@ fn live_and_replay_outputs_are_identical_on_a_defective_recording() {
             if (1200..1300).contains(&i) {
                 continue;
             }
-            let mut s = s.clone();
+            let mut s = *s;
             match i {
                 300 => s.acc.as_mut().unwrap().x = f64::NAN,
                 600 => s.gyr.as_mut().unwrap().z = f64::INFINITY,

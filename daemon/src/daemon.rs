@@ -160,9 +160,11 @@ pub fn run(cfg: &Config, effective_config: &Path) -> anyhow::Result<Outcome> {
         &cfg.stages,
         &cfg.supervisor,
         &cfg.bus,
-        effective_config,
-        history,
-        cfg.daemon.log_format,
+        crate::supervisor::Handover {
+            config_path: effective_config.to_path_buf(),
+            history,
+            log_format: cfg.daemon.log_format,
+        },
         board.clone(),
         &daemon_bus,
     )?;

@@ -388,8 +388,8 @@ fn odometry_config(
         anyhow::bail!("{name}: no [[stages]] of kind \"rae-odometry\"");
     };
     // a relative `model` is relative to the working directory, like every path of the config
-    Ok(piggyback_odometry::stage::OdometryConfig::from_toml(&section.config)
-        .with_context(|| format!("{name}: stages.{}.config", section.name))?)
+    piggyback_odometry::stage::OdometryConfig::from_toml(&section.config)
+        .with_context(|| format!("{name}: stages.{}.config", section.name))
 }
 
 fn counter(label: &str) -> impl FnMut(u64, u64) {

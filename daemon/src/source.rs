@@ -136,11 +136,11 @@ pub fn play(
         last_t = last_t.max(t);
         board.set_clock(last_t);
         n += 1;
-        if n % 32 == 0 {
+        if n.is_multiple_of(32) {
             // Hands a stage that (re)started since the run began its STARTED message.
             pubs.control.update_connections();
         }
-        if n % 256 == 0 {
+        if n.is_multiple_of(256) {
             board.set_published(pubs.imu.published(), pubs.frames.published());
             board.set_input(summary.to_pb());
             if let Some(p) = &progress {

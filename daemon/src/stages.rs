@@ -13,6 +13,9 @@ use piggyback_plugin::probe::ProbeStage;
 use piggyback_plugin::{BoxError, Stage};
 use serde::Deserialize;
 
+/// Builds a stage from its config table.
+type BuildFn = fn(&toml::Table) -> Result<Box<dyn Stage>, BoxError>;
+
 /// One stage kind.
 pub struct Kind {
     pub name: &'static str,
@@ -20,7 +23,7 @@ pub struct Kind {
     /// Checks the config table (types, ranges, that files exist) without building the stage.
     check: fn(&toml::Table) -> Result<(), BoxError>,
     /// Builds it (`None`: not built in process — an external executable).
-    build: Option<fn(&toml::Table) -> Result<Box<dyn Stage>, BoxError>>,
+    build: Option<BuildFn>,
     /// Only meaningful on the live bus (the replay engine skips it).
     pub live_only: bool,
 }

@@ -15,7 +15,7 @@
 //! Shutdown is a ladder: SIGTERM (or the stop flag) to every stage, `supervisor.stop_grace` to
 //! finish, then SIGKILL.
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::process::{Child, Command};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -43,6 +43,15 @@ struct Supervised {
     backoff: Duration,
     restart_at: Option<Instant>,
     failed: bool,
+}
+
+/// What the supervisor hands every stage it starts (see `piggyback_plugin::runner::env`).
+pub struct Handover {
+    /// The daemon's effective config, which stage processes read.
+    pub config_path: PathBuf,
+    /// The recording a restarted stage rebuilds its state from.
+    pub history: Option<PathBuf>,
+    pub log_format: crate::config::LogFormat,
 }
 
 pub struct Supervisor {
@@ -74,9 +83,7 @@ impl Supervisor {
         stages: &[StageSection],
         cfg: &SupervisorSection,
         bus_opts: &BusOptions,
-        config_path: &Path,
-        history: Option<PathBuf>,
-        log_format: crate::config::LogFormat,
+        handover: Handover,
         board: Arc<Board>,
         daemon_bus: &bus::Bus,
     ) -> anyhow::Result<Self> {
@@ -101,9 +108,9 @@ impl Supervisor {
             stages,
             cfg: cfg.clone(),
             bus: bus_opts.clone(),
-            config_path: config_path.to_path_buf(),
-            history,
-            log_format,
+            config_path: handover.config_path,
+            history: handover.history,
+            log_format: handover.log_format,
             exe,
             board,
             health,
