@@ -239,10 +239,10 @@ fn exit_code(e: &anyhow::Error) -> u8 {
         if c.is::<ConfigError>() || c.is::<crate::replay::StageBuild>() {
             return exit::BAD_CONFIG;
         }
-        if let Some(o) = c.downcast_ref::<piggyback_odometry::stage::OdometryError>() {
+        if let Some(o) = c.downcast_ref::<piggyback_odometry::config::OdometryError>() {
             return match o {
-                piggyback_odometry::stage::OdometryError::SampleRate { .. } => exit::BAD_INPUT,
-                piggyback_odometry::stage::OdometryError::Network(_) => exit::FAILURE,
+                piggyback_odometry::config::OdometryError::SampleRate { .. } => exit::BAD_INPUT,
+                piggyback_odometry::config::OdometryError::Network(_) => exit::FAILURE,
                 _ => exit::BAD_CONFIG,
             };
         }
@@ -381,14 +381,14 @@ fn cmd_stage(name: Option<String>, config: Option<PathBuf>, list: bool) -> anyho
 /// The `rae-odometry` stage settings of a daemon config (the built-in defaults without one).
 fn odometry_config(
     path: Option<&Path>,
-) -> anyhow::Result<piggyback_odometry::stage::OdometryConfig> {
+) -> anyhow::Result<piggyback_odometry::config::OdometryConfig> {
     let cfg = load_config(path)?;
     let name = path.map_or(config::BUILTIN_NAME.to_string(), |p| p.display().to_string());
     let Some(section) = cfg.stages.iter().find(|s| s.kind == "rae-odometry") else {
         anyhow::bail!("{name}: no [[stages]] of kind \"rae-odometry\"");
     };
     // a relative `model` is relative to the working directory, like every path of the config
-    piggyback_odometry::stage::OdometryConfig::from_toml(&section.config)
+    piggyback_odometry::config::OdometryConfig::from_toml(&section.config)
         .with_context(|| format!("{name}: stages.{}.config", section.name))
 }
 

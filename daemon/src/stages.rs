@@ -62,7 +62,7 @@ pub fn kind(name: &str) -> Option<&'static Kind> {
 }
 
 fn check_odometry(cfg: &toml::Table) -> Result<(), BoxError> {
-    let c = piggyback_odometry::stage::OdometryConfig::from_toml(cfg)?;
+    let c = piggyback_odometry::config::OdometryConfig::from_toml(cfg)?;
     c.validate()?;
     if let Some(m) = &c.model {
         check_onnx(m)?;

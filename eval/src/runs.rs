@@ -9,9 +9,10 @@
 
 use std::path::{Path, PathBuf};
 
+use piggyback_odometry::config::{Method, OdometryConfig, OdometryError};
 use piggyback_odometry::rae::EnsembleConfig;
 use piggyback_odometry::replay::{OdometryReplayError, run_odometry};
-use piggyback_odometry::stage::{Method, OdometryConfig, OdometryError, OdometryStage};
+use piggyback_odometry::stage::OdometryStage;
 use piggyback_proto::recording::{RecordingError, read_truth};
 use serde::{Deserialize, Serialize};
 

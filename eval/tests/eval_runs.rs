@@ -6,8 +6,8 @@
 mod common;
 
 use piggyback_eval::{EvalConfig, EvalRunError, eval_runs, paper_methods};
+use piggyback_odometry::config::OdometryConfig;
 use piggyback_odometry::network::toy;
-use piggyback_odometry::stage::OdometryConfig;
 use piggyback_proto::recording::{Writer, WriterOptions};
 use piggyback_proto::{names, pb};
 

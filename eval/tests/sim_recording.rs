@@ -7,10 +7,10 @@
 use std::path::PathBuf;
 
 use piggyback_eval::{EvalConfig, EvalMethod, eval_runs};
+use piggyback_odometry::config::{Method, OdometryConfig};
 use piggyback_odometry::dataset::{ExportConfig, export};
 use piggyback_odometry::rae::EnsembleConfig;
 use piggyback_odometry::replay::run_odometry;
-use piggyback_odometry::stage::{Method, OdometryConfig};
 use piggyback_proto::recording::read_truth;
 use piggyback_proto::split::Split;
 

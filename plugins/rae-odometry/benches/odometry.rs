@@ -18,9 +18,10 @@ mod common;
 
 use std::time::Instant;
 
+use piggyback_odometry::config::OdometryConfig;
+use piggyback_odometry::core::OdometryCore;
 use piggyback_odometry::network::{VelocityNet, toy};
 use piggyback_odometry::rae::{EnsembleConfig, Rae};
-use piggyback_odometry::stage::{OdometryConfig, OdometryCore};
 
 const TRIALS: usize = 5;
 

@@ -40,7 +40,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::hacf::{PreprocessConfig, Preprocessor};
 use crate::network::{CHANNELS, WINDOW};
-use crate::stage::WindowBuffer;
+use crate::window::WindowBuffer;
 
 /// Export settings.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

@@ -12,7 +12,7 @@
 //! and one exported with a fixed batch equal to K both load; a model whose output is not
 //! `[K, 2]` is refused at load time with the shape it produced.
 //!
-//! [`toy`] builds small ONNX models in memory (no Python, no torch): exactly
+//! `toy` (feature `test-support`) builds small ONNX models in memory (no Python, no torch): exactly
 //! rotation-equivariant and plain linear maps for the tests, and a RoNIN-sized ResNet1D with
 //! random weights for the bench.
 

@@ -14,7 +14,8 @@ use piggyback_proto::geometry::Pose;
 use piggyback_proto::names;
 use piggyback_proto::pb;
 
-use crate::stage::{OdometryConfig, OdometryError, OdometryStage};
+use crate::config::{OdometryConfig, OdometryError};
+use crate::stage::OdometryStage;
 
 /// Why an odometry replay failed.
 #[derive(Debug, thiserror::Error)]

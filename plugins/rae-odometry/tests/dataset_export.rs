@@ -9,7 +9,7 @@ use std::collections::BTreeMap;
 use nalgebra::Vector3;
 use piggyback_odometry::dataset::{DatasetError, ExportConfig, export, split_of, windows_of};
 use piggyback_odometry::hacf::{PreprocessConfig, Preprocessor};
-use piggyback_odometry::stage::WindowBuffer;
+use piggyback_odometry::window::WindowBuffer;
 use piggyback_proto::recording::{Writer, WriterOptions};
 use piggyback_proto::split::Split;
 use piggyback_proto::{names, pb};

@@ -4,8 +4,9 @@
 
 mod common;
 
+use piggyback_odometry::config::{Method, OdometryConfig};
 use piggyback_odometry::replay::run_odometry;
-use piggyback_odometry::stage::{Method, OdometryConfig, OdometryStage};
+use piggyback_odometry::stage::OdometryStage;
 use piggyback_plugin::RunKind;
 use piggyback_plugin::harness::Harness;
 use piggyback_proto::geometry::Pose;

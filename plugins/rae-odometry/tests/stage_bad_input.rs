@@ -4,9 +4,11 @@
 
 mod common;
 
+use piggyback_odometry::config::{OdometryConfig, OdometryError};
+use piggyback_odometry::core::OdometryCore;
 use piggyback_odometry::network::{VelocityNet, toy};
 use piggyback_odometry::rae::{EnsembleConfig, Rae};
-use piggyback_odometry::stage::{OdometryConfig, OdometryCore, OdometryError, OdometryStage};
+use piggyback_odometry::stage::OdometryStage;
 use piggyback_plugin::StageError;
 use piggyback_plugin::harness::Harness;
 use piggyback_proto::pb;

@@ -592,7 +592,7 @@ impl Launch {
         })
     }
 
-    /// From the environment a supervisor sets ([`env`]).
+    /// From the environment a supervisor sets ([`mod@env`]).
     pub fn from_env() -> Result<Self, LaunchError> {
         let var = |var| std::env::var(var).map_err(|_| LaunchError::Env { var });
         let name = var(env::NAME)?;

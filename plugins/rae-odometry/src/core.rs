@@ -1,0 +1,407 @@
+//! The odometry core: raw IMU in, one [`Estimate`] (velocity, filtered position, yaw) per
+//! window stride out. [`crate::stage::OdometryStage`] publishes what it emits.
+//!
+//! Why a core apart from the stage: it is plain streaming computation (sample by sample, no
+//! look-ahead, no bus), which the stage wraps and the benches time. Nothing offline drives it
+//! directly: replay, eval and the tests run the stage under the SDK's replay engine
+//! ([`crate::replay`]), so they get exactly what the daemon publishes.
+//!
+//! Per raw sample: [`Preprocessor::push`] (VQF + HACF) → ring buffer of the last 64 HACF
+//! samples. Every `stride` accepted samples (default 5 = 10 Hz at 50 Hz) the core emits an
+//! [`Estimate`] at the time of the newest sample:
+//!
+//! * velocity: the rotation-augmented ensemble on the window (`method = "rae"`, K = 1 is
+//!   RoNIN) or the constant-speed baseline (`method = "baseline"`, or no `model` configured),
+//!   with its covariance;
+//! * the Kalman filter predicts to that time and fuses the velocity;
+//! * yaw: the HACF heading of the phone axis that defined the HACF x direction (0 at the
+//!   start; the phone is assumed to look forward, REP-103 x forward).
+//!
+//! Bad input (issue 5), each tested in `tests/stage_bad_input.rs`:
+//!
+//! * **a NaN or infinite sample** is rejected by the preprocessor; the stage returns
+//!   [`piggyback_plugin::StageError::Sample`] (the runner counts and logs it), the core counts it, and no window
+//!   containing the hole is used: until 64 good samples have followed it, the emissions are
+//!   predict-only (a pose, no velocity);
+//! * **a timestamp gap** longer than `max_window_gap_periods` sample periods (default 2.5: one
+//!   lost sample is tolerated, the window then spans 1.3 s instead of 1.28 s) makes the windows
+//!   that span it unusable in the same way; a gap longer than one window (1.28 s) empties the window
+//!   buffer (logged), while the pose and the filter carry on;
+//! * **a sample rate other than the configured one** (50 Hz) is measured over the first second
+//!   of timestamps; beyond `rate_tolerance` (default 10 %) the core refuses with
+//!   [`OdometryError::SampleRate`] (a [`piggyback_plugin::StageError::Fatal`] in the daemon) naming the measured
+//!   rate and the fix. We refuse rather than resample: the VQF time constants, the 64-sample
+//!   window and the trained network all assume the configured rate, and a silent resampler
+//!   would hide a mis-configured phone app.
+
+use std::time::{Duration, Instant};
+
+use nalgebra::{Matrix2, Matrix3, Vector2, Vector3};
+use piggyback_proto::geometry::heading_of_axis;
+use piggyback_proto::pb;
+use piggyback_proto::shm::ImuSample;
+use serde::Serialize;
+
+use crate::config::{Method, OdometryConfig, OdometryError};
+use crate::hacf::{HacfSample, Preprocessor};
+use crate::kalman::Kalman;
+use crate::rae::Rae;
+use crate::window::{Gap, WindowBuffer};
+
+/// One emission of the core.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Estimate {
+    /// Time of the newest sample in the window, ns.
+    pub t_ns: u64,
+    /// The fused velocity measurement (world frame) and its covariance; `None` when the window
+    /// was unusable (predict-only step).
+    pub velocity: Option<(Vector2<f64>, Matrix2<f64>)>,
+    /// Filtered position, m.
+    pub position: Vector2<f64>,
+    /// Yaw, rad.
+    pub yaw: f64,
+    /// Covariance of (x, y, yaw).
+    pub covariance: Matrix3<f64>,
+}
+
+impl Estimate {
+    /// As a `Pose2D` message.
+    pub fn pose_msg(&self, frame_id: &str) -> pb::Pose2D {
+        pb::Pose2D {
+            t_ns: self.t_ns,
+            x: self.position.x,
+            y: self.position.y,
+            yaw: self.yaw,
+            covariance: self.covariance.transpose().iter().copied().collect(),
+            frame_id: frame_id.to_string(),
+        }
+    }
+
+    /// As a `Velocity2D` message (when the step fused one).
+    pub fn velocity_msg(&self, frame_id: &str) -> Option<pb::Velocity2D> {
+        self.velocity.map(|(v, c)| pb::Velocity2D {
+            t_ns: self.t_ns,
+            vx: v.x,
+            vy: v.y,
+            covariance: c.transpose().iter().copied().collect(),
+            frame_id: frame_id.to_string(),
+        })
+    }
+}
+
+/// Counters of what the core saw.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize)]
+pub struct Counters {
+    /// Raw samples offered.
+    pub samples: u64,
+    /// Samples rejected by the preprocessor (non-finite, or timestamp not increasing).
+    pub rejected: u64,
+    /// Gaps longer than `max_window_gap_periods` periods.
+    pub gaps: u64,
+    /// Gaps longer than one window (buffer emptied).
+    pub long_gaps: u64,
+    /// Emissions.
+    pub estimates: u64,
+    /// Emissions whose window was unusable (predict-only).
+    pub skipped_windows: u64,
+}
+
+/// Time spent per step, summed (only when profiling is on).
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct Timings {
+    /// VQF + HACF.
+    pub preprocess: Duration,
+    /// Window assembly + network (RAE) or baseline.
+    pub velocity: Duration,
+    /// Kalman filter.
+    pub kalman: Duration,
+}
+
+enum Source {
+    Rae(Box<Rae>),
+    Baseline,
+}
+
+/// The shared streaming core of the stage and the replay.
+pub struct OdometryCore {
+    config: OdometryConfig,
+    pre: Preprocessor,
+    source: Source,
+    kalman: Kalman,
+    window: WindowBuffer,
+    since_emit: usize,
+    rate_start: Option<u64>,
+    rate_checked: bool,
+    rate_samples: u64,
+    counters: Counters,
+    poses: Vec<pb::Pose2D>,
+    profile: bool,
+    timings: Timings,
+}
+
+impl std::fmt::Debug for OdometryCore {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("OdometryCore")
+            .field("method", &self.method())
+            .field("k", &self.k())
+            .field("counters", &self.counters)
+            .finish()
+    }
+}
+
+impl OdometryCore {
+    /// Validates `config`, loads the model (if any) once.
+    pub fn new(config: OdometryConfig) -> Result<Self, OdometryError> {
+        config.validate()?;
+        let source = match (config.effective_method(), &config.model) {
+            (Method::Rae, Some(path)) => Source::Rae(Box::new(Rae::load(path, &config.ensemble)?)),
+            _ => {
+                if config.method == Method::Rae {
+                    tracing::warn!(
+                        "odometry: method = \"rae\" but no model configured: using the constant-speed baseline"
+                    );
+                }
+                Source::Baseline
+            }
+        };
+        Self::with_source(config, source)
+    }
+
+    /// Like [`new`](Self::new) with an already built ensemble (tests, benches, in-memory models).
+    pub fn with_rae(mut config: OdometryConfig, rae: Rae) -> Result<Self, OdometryError> {
+        config.method = Method::Rae;
+        config.validate()?;
+        Self::with_source(config, Source::Rae(Box::new(rae)))
+    }
+
+    fn with_source(mut config: OdometryConfig, source: Source) -> Result<Self, OdometryError> {
+        config.kalman.keep_history |= config.smooth;
+        let pre =
+            Preprocessor::new(config.preprocess.clone()).map_err(OdometryError::Preprocess)?;
+        let kalman = Kalman::new(config.kalman.clone())?;
+        Ok(Self {
+            pre,
+            source,
+            kalman,
+            window: WindowBuffer::new(
+                config.preprocess.orientation.sample_rate_hz,
+                config.max_window_gap_periods,
+            ),
+            since_emit: 0,
+            rate_start: None,
+            rate_checked: false,
+            rate_samples: 0,
+            counters: Counters::default(),
+            poses: Vec::new(),
+            profile: false,
+            timings: Timings::default(),
+            config,
+        })
+    }
+
+    /// Measure time per step (replay's summary). Off by default.
+    pub fn set_profiling(&mut self, on: bool) {
+        self.profile = on;
+    }
+
+    /// The configuration.
+    pub fn config(&self) -> &OdometryConfig {
+        &self.config
+    }
+
+    /// The velocity source in use.
+    pub fn method(&self) -> Method {
+        match self.source {
+            Source::Rae(_) => Method::Rae,
+            Source::Baseline => Method::Baseline,
+        }
+    }
+
+    /// Ensemble size (0 for the baseline).
+    pub fn k(&self) -> usize {
+        match &self.source {
+            Source::Rae(r) => r.k(),
+            Source::Baseline => 0,
+        }
+    }
+
+    /// What the core has seen.
+    pub fn counters(&self) -> Counters {
+        self.counters
+    }
+
+    /// Summed step times (zero unless profiling).
+    pub fn timings(&self) -> Timings {
+        self.timings
+    }
+
+    /// Every pose emitted in this run, in order.
+    pub fn poses(&self) -> &[pb::Pose2D] {
+        &self.poses
+    }
+
+    /// The Kalman filter (for its smoother).
+    pub fn kalman(&self) -> &Kalman {
+        &self.kalman
+    }
+
+    /// Forgets the run: new origin, new heading, empty window, the sample rate measured anew;
+    /// counters kept.
+    pub fn reset_run(&mut self) -> Result<(), OdometryError> {
+        self.pre.reset();
+        self.kalman = Kalman::new(self.config.kalman.clone())?;
+        self.window.clear();
+        self.since_emit = 0;
+        self.rate_start = None;
+        self.rate_checked = false;
+        self.rate_samples = 0;
+        self.poses.clear();
+        Ok(())
+    }
+
+    /// The run's poses after the Rauch–Tung–Striebel smoother (positions smoothed, yaw and
+    /// covariance as online); `None` unless the filter keeps its history.
+    pub fn smoothed_poses(&self) -> Option<Vec<pb::Pose2D>> {
+        if !self.config.kalman.keep_history {
+            return None;
+        }
+        let states = self.kalman.smooth();
+        let mut j = 0;
+        Some(
+            self.poses
+                .iter()
+                .map(|p| {
+                    while j + 1 < states.len() && states[j].t_ns < p.t_ns {
+                        j += 1;
+                    }
+                    match states.get(j).filter(|s| s.t_ns == p.t_ns) {
+                        Some(s) => pb::Pose2D { x: s.x[0], y: s.x[1], ..p.clone() },
+                        None => p.clone(),
+                    }
+                })
+                .collect(),
+        )
+    }
+
+    /// Takes the run's trajectory and, with `smooth`, its smoothed version (and resets for the
+    /// next run).
+    pub fn finish_run(
+        &mut self,
+        run_id: &str,
+    ) -> Result<(pb::Trajectory, Option<pb::Trajectory>), OdometryError> {
+        let smoothed = self.smoothed_poses().map(|poses| pb::Trajectory {
+            run_id: run_id.to_string(),
+            poses,
+            refined: false,
+        });
+        let poses = std::mem::take(&mut self.poses);
+        self.reset_run()?;
+        Ok((pb::Trajectory { run_id: run_id.to_string(), poses, refined: false }, smoothed))
+    }
+
+    fn check_rate(&mut self, t_ns: u64) -> Result<(), OdometryError> {
+        if self.rate_checked {
+            return Ok(());
+        }
+        let start = *self.rate_start.get_or_insert(t_ns);
+        self.rate_samples += 1;
+        let span_s = t_ns.saturating_sub(start) as f64 * 1e-9;
+        if span_s < 1.0 {
+            return Ok(());
+        }
+        self.rate_checked = true;
+        let measured_hz = (self.rate_samples - 1) as f64 / span_s;
+        let expected_hz = self.config.preprocess.orientation.sample_rate_hz;
+        if ((measured_hz - expected_hz) / expected_hz).abs() > self.config.rate_tolerance {
+            return Err(OdometryError::SampleRate {
+                measured_hz,
+                expected_hz,
+                samples: self.rate_samples,
+                span_s,
+            });
+        }
+        Ok(())
+    }
+
+    /// Processes one raw sample; `Ok(Some(_))` at each stride. A rejected sample is an
+    /// `Err(OdometryError::Preprocess(..))` after which the core carries on; a sample-rate
+    /// mismatch is an `Err(OdometryError::SampleRate)` after which it should not be fed.
+    pub fn push(&mut self, s: &ImuSample) -> Result<Option<Estimate>, OdometryError> {
+        self.counters.samples += 1;
+        let started = self.profile.then(Instant::now);
+        let pushed = self.pre.push(s.t_ns, Vector3::from(s.acc), Vector3::from(s.gyr));
+        if let Some(t) = started {
+            self.timings.preprocess += t.elapsed();
+        }
+        let h = match pushed {
+            Ok(h) => h,
+            Err(e) => {
+                self.counters.rejected += 1;
+                self.window.reject();
+                return Err(OdometryError::Preprocess(e));
+            }
+        };
+        self.check_rate(h.t_ns)?;
+        match self.window.push(h) {
+            Gap::None => {}
+            Gap::Short => self.counters.gaps += 1,
+            Gap::Long(gap_s) => {
+                self.counters.gaps += 1;
+                self.counters.long_gaps += 1;
+                tracing::warn!(
+                    t_ns = h.t_ns,
+                    gap_s,
+                    "IMU gap longer than a window: window buffer emptied, pose kept"
+                );
+            }
+        }
+        self.since_emit += 1;
+        if self.since_emit < self.config.stride {
+            return Ok(None);
+        }
+        self.since_emit = 0;
+        self.emit(&h).map(Some)
+    }
+
+    fn emit(&mut self, h: &HacfSample) -> Result<Estimate, OdometryError> {
+        let axis = self.pre.hacf().initial_heading().map_or(Vector3::x(), |(_, a)| a.vector());
+        let yaw = heading_of_axis(&h.quat, &axis).unwrap_or(0.0);
+        let started = self.profile.then(Instant::now);
+        let usable = self.window.usable();
+        let velocity = match &self.source {
+            Source::Baseline => Some(self.config.baseline.velocity(yaw, h.rest)),
+            Source::Rae(rae) if usable => {
+                if self.config.zero_velocity_at_rest && h.rest {
+                    let f = self.config.ensemble.floor_mps;
+                    Some((Vector2::zeros(), Matrix2::identity() * f * f))
+                } else {
+                    let w = self.window.window();
+                    let out = rae.estimate(&w, yaw)?;
+                    Some((out.velocity, out.covariance))
+                }
+            }
+            Source::Rae(_) => None,
+        };
+        if let Some(t) = started {
+            self.timings.velocity += t.elapsed();
+        }
+        let started = self.profile.then(Instant::now);
+        self.kalman.predict_to(h.t_ns)?;
+        if let Some((v, r)) = velocity {
+            self.kalman.update_velocity(v, r)?;
+        } else {
+            self.counters.skipped_windows += 1;
+        }
+        if let Some(t) = started {
+            self.timings.kalman += t.elapsed();
+        }
+        let st = self.kalman.state();
+        let mut covariance = Matrix3::zeros();
+        covariance.fixed_view_mut::<2, 2>(0, 0).copy_from(&st.position_covariance());
+        covariance[(2, 2)] = self.config.yaw_sigma_rad.powi(2);
+        let e = Estimate { t_ns: h.t_ns, velocity, position: st.position(), yaw, covariance };
+        self.counters.estimates += 1;
+        self.poses.push(e.pose_msg(&self.config.frame_id));
+        Ok(e)
+    }
+}
