@@ -19,8 +19,8 @@ use piggyback_plugin::bus::{self, Bus};
 
 use crate::bridge::Bridge;
 use crate::config::{Config, SourceKind};
+use crate::play::{self, Publishers};
 use crate::recorder::Recorder;
-use crate::source::{self, Publishers};
 use crate::status::Board;
 use crate::supervisor::Supervisor;
 
@@ -91,6 +91,12 @@ fn join<T>(
     }
 }
 
+/// The stem of a recording's file name: `<store>-<robot>-<unix seconds>` of the wall clock
+/// (the daemon's session; the runs inside carry their own ids).
+pub fn recording_stem(store: &str, robot: &str) -> String {
+    format!("{store}-{robot}-{}", crate::status::wall_ns() / 1_000_000_000)
+}
+
 /// The recording path of this run. An existing file is never overwritten: a `-1`, `-2`, ...
 /// suffix is added instead (a restart within the same second, or a fixed `recorder.path`).
 fn recording_path(cfg: &Config, stem: &str) -> PathBuf {
@@ -123,7 +129,7 @@ pub fn run(cfg: &Config, effective_config: &Path) -> anyhow::Result<Outcome> {
         );
     }
     let board = Arc::new(Board::new(&cfg.daemon.store, &cfg.daemon.robot));
-    let stem = source::recording_stem(&cfg.daemon.store, &cfg.daemon.robot);
+    let stem = recording_stem(&cfg.daemon.store, &cfg.daemon.robot);
     let daemon_bus = Bus::open("daemon", &cfg.bus)?;
     // The source's publishers exist before any subscriber: an iceoryx2 subscriber connects to
     // the publishers that exist when it is created, but to a later publisher only at its next
@@ -190,7 +196,7 @@ pub fn run(cfg: &Config, effective_config: &Path) -> anyhow::Result<Outcome> {
     let mut source = match pubs {
         Some(pubs) => {
             tracing::info!(path = %cfg.source.path.display(), rate = ?cfg.source.rate, "playing");
-            Some(source::spawn_play(
+            Some(play::spawn_play(
                 cfg.source.path.clone(),
                 cfg.source.rate,
                 (cfg.daemon.store.clone(), cfg.daemon.robot.clone()),

@@ -4,10 +4,11 @@
 mod bridge;
 mod config;
 mod daemon;
+mod import;
+mod play;
 mod progress;
 mod recorder;
 mod replay;
-mod source;
 mod stages;
 mod status;
 mod supervisor;
@@ -256,7 +257,7 @@ fn exit_code(e: &anyhow::Error) -> u8 {
         }
         if c.is::<piggyback_plugin::input::CsvError>()
             || c.is::<crate::replay::NoPose>()
-            || c.is::<source::ImportError>()
+            || c.is::<import::ImportError>()
             || matches!(c.downcast_ref::<RecordingError>(), Some(RecordingError::NotMcap { .. }))
         {
             return exit::BAD_INPUT;
@@ -430,8 +431,8 @@ fn real_main(cli: Cli) -> anyhow::Result<u8> {
         Cmd::Import { ref imu_csv, ref frames, ref truth, ref output, max_gap_s } => {
             init_logging(log_format(LogFormat::Text));
             let extras =
-                source::ImportExtras { frames_csv: frames.as_deref(), truth_tum: truth.as_deref() };
-            let r = source::import(imu_csv, &extras, output, max_gap_s)
+                import::ImportExtras { frames_csv: frames.as_deref(), truth_tum: truth.as_deref() };
+            let r = import::import(imu_csv, &extras, output, max_gap_s)
                 .with_context(|| format!("import refused ({} not written)", output.display()))?;
             tracing::info!(imu = r.imu, dropped = r.input.dropped(), frames = r.frames, truth = r.truth, gaps = r.gaps.len(), output = %output.display(), "imported");
             Ok(exit::OK)

@@ -1,4 +1,4 @@
-//! The one CSV IMU reader: header `t,ax,ay,az,gx,gy,gz` (any column order), `t` in seconds
+//! The one CSV reader ([`CsvTable`]) and, on it, the IMU log ([`read_imu_csv`]): header `t,ax,ay,az,gx,gy,gz` (any column order), `t` in seconds
 //! (decimal, converted to ns exactly up to 9 decimals), acc in m/s², gyr in rad/s, raw phone
 //! frame. `import`, `play` (through an import) and `replay` all read CSV through it, so they
 //! accept and refuse the same files.
@@ -19,11 +19,11 @@ use piggyback_proto::time::parse_seconds_ns;
 /// The required columns, in the documented order.
 pub const IMU_COLUMNS: [&str; 7] = ["t", "ax", "ay", "az", "gx", "gy", "gz"];
 
-/// The documented header.
-pub const IMU_HEADER: &str = "t,ax,ay,az,gx,gy,gz";
+/// The documented header (seconds, m/s², rad/s, phone frame).
+pub const IMU_HEADER: &str = "t,ax,ay,az,gx,gy,gz (s, m/s², rad/s, phone frame)";
 
-/// Why a CSV IMU file could not be read. Every variant names the file; row errors the line
-/// and column.
+/// Why a CSV file could not be read. Every variant names the file; row errors the line and
+/// column.
 #[derive(Debug, thiserror::Error)]
 #[non_exhaustive]
 pub enum CsvError {
@@ -33,10 +33,8 @@ pub enum CsvError {
         #[source]
         source: std::io::Error,
     },
-    #[error(
-        "{path}: line {line}: the header lacks column(s) {missing:?}; expected `{IMU_HEADER}` (s, m/s², rad/s, phone frame)"
-    )]
-    Header { path: PathBuf, line: usize, missing: Vec<String> },
+    #[error("{path}: line {line}: the header lacks column(s) {missing:?}; expected `{expected}`")]
+    Header { path: PathBuf, line: usize, missing: Vec<String>, expected: &'static str },
     #[error("{path}: line {line}: {found} cells, the header has {expected}; fix or delete the row")]
     Cells { path: PathBuf, line: usize, found: usize, expected: usize },
     #[error(
@@ -44,11 +42,11 @@ pub enum CsvError {
     )]
     NotNumber { path: PathBuf, line: usize, column: String, value: String },
     #[error(
-        "{path}: line {line}: column \"t\" is {value:?}, not a time in seconds >= 0 (since the Unix epoch or any origin)"
+        "{path}: line {line}: column {column:?} is {value:?}, not a time in seconds >= 0 (since the Unix epoch or any origin)"
     )]
-    Time { path: PathBuf, line: usize, value: String },
-    #[error("{path}: no IMU samples (a header `{IMU_HEADER}` and at least one row)")]
-    Empty { path: PathBuf },
+    Time { path: PathBuf, line: usize, column: String, value: String },
+    #[error("{path}: no rows (a header `{expected}` and at least one row)")]
+    Empty { path: PathBuf, expected: &'static str },
 }
 
 /// One CSV row as read: the sample and its 1-based line.
@@ -76,80 +74,135 @@ pub fn cells(line: &str) -> Option<Vec<&str>> {
     Some(l.split(',').map(str::trim).collect())
 }
 
-/// Reads every row of a CSV IMU log; `seq` is the row index.
-pub fn read_imu_csv(path: &Path) -> Result<CsvImu, CsvError> {
-    let io = |source| CsvError::Io { path: path.to_path_buf(), source };
-    let f = std::fs::File::open(path).map_err(io)?;
-    let mut lines = std::io::BufReader::new(f).lines().enumerate();
-    let (header_line, cols) = loop {
-        match lines.next() {
-            Some((i, l)) => {
-                let l = l.map_err(io)?;
-                if let Some(c) = cells(&l) {
-                    break (i + 1, c.into_iter().map(str::to_string).collect::<Vec<_>>());
+/// A CSV file with a header naming its columns, read by the rules of this module (any CSV
+/// piggyback reads: the IMU log, `import`'s frame index).
+#[derive(Debug, Clone, PartialEq)]
+pub struct CsvTable {
+    pub path: PathBuf,
+    /// Every column of the header.
+    pub columns: Vec<String>,
+    /// Where each required column is, in the order asked for.
+    pub index: Vec<usize>,
+    /// Data rows: (1-based line, cells), each with as many cells as the header.
+    pub rows: Vec<(u64, Vec<String>)>,
+}
+
+impl CsvTable {
+    /// Reads `path`, requiring the columns `required` (`expected`: the documented header, for
+    /// messages). Extra columns are named once in a warning.
+    pub fn read(path: &Path, required: &[&str], expected: &'static str) -> Result<Self, CsvError> {
+        let io = |source| CsvError::Io { path: path.to_path_buf(), source };
+        let f = std::fs::File::open(path).map_err(io)?;
+        let mut lines = std::io::BufReader::new(f).lines().enumerate();
+        let (header_line, columns) = loop {
+            match lines.next() {
+                Some((i, l)) => {
+                    let l = l.map_err(io)?;
+                    if let Some(c) = cells(&l) {
+                        break (i + 1, c.into_iter().map(str::to_string).collect::<Vec<_>>());
+                    }
                 }
+                None => return Err(CsvError::Empty { path: path.to_path_buf(), expected }),
             }
-            None => return Err(CsvError::Empty { path: path.to_path_buf() }),
-        }
-    };
-    let missing: Vec<String> = IMU_COLUMNS
-        .iter()
-        .filter(|c| !cols.iter().any(|h| h == *c))
-        .map(|s| s.to_string())
-        .collect();
-    if !missing.is_empty() {
-        return Err(CsvError::Header { path: path.to_path_buf(), line: header_line, missing });
-    }
-    let idx: Vec<usize> =
-        IMU_COLUMNS.iter().filter_map(|c| cols.iter().position(|h| h == c)).collect();
-    let extra_columns: Vec<String> =
-        cols.iter().filter(|c| !IMU_COLUMNS.contains(&c.as_str())).cloned().collect();
-    if !extra_columns.is_empty() {
-        tracing::warn!(file = %path.display(), columns = ?extra_columns, "extra CSV columns ignored");
-    }
-    let mut rows = Vec::new();
-    for (i, l) in lines {
-        let l = l.map_err(io)?;
-        let Some(cells) = cells(&l) else { continue };
-        let line = i + 1;
-        if cells.len() != cols.len() {
-            return Err(CsvError::Cells {
+        };
+        let missing: Vec<String> = required
+            .iter()
+            .filter(|c| !columns.iter().any(|h| h == *c))
+            .map(|s| s.to_string())
+            .collect();
+        if !missing.is_empty() {
+            return Err(CsvError::Header {
                 path: path.to_path_buf(),
-                line,
-                found: cells.len(),
-                expected: cols.len(),
+                line: header_line,
+                missing,
+                expected,
             });
         }
-        let t_cell = cells[idx[0]];
-        let t_ns = parse_seconds_ns(t_cell).ok_or_else(|| CsvError::Time {
-            path: path.to_path_buf(),
-            line,
-            value: t_cell.to_string(),
-        })?;
+        let index = required.iter().filter_map(|c| columns.iter().position(|h| h == c)).collect();
+        let extra: Vec<&String> =
+            columns.iter().filter(|c| !required.contains(&c.as_str())).collect();
+        if !extra.is_empty() {
+            tracing::warn!(file = %path.display(), columns = ?extra, "extra CSV columns ignored");
+        }
+        let mut rows = Vec::new();
+        for (i, l) in lines {
+            let l = l.map_err(io)?;
+            let Some(c) = cells(&l) else { continue };
+            let line = i + 1;
+            if c.len() != columns.len() {
+                return Err(CsvError::Cells {
+                    path: path.to_path_buf(),
+                    line,
+                    found: c.len(),
+                    expected: columns.len(),
+                });
+            }
+            rows.push((line as u64, c.into_iter().map(str::to_string).collect()));
+        }
+        if rows.is_empty() {
+            return Err(CsvError::Empty { path: path.to_path_buf(), expected });
+        }
+        Ok(Self { path: path.to_path_buf(), columns, index, rows })
+    }
+
+    /// The columns beyond the required ones.
+    pub fn extra_columns(&self) -> Vec<String> {
+        (0..self.columns.len())
+            .filter(|i| !self.index.contains(i))
+            .map(|i| self.columns[i].clone())
+            .collect()
+    }
+
+    /// Required column `k` of row `r` as it stands.
+    pub fn cell(&self, r: usize, k: usize) -> &str {
+        &self.rows[r].1[self.index[k]]
+    }
+
+    /// Required column `k` of row `r` as a number (`nan` and `inf` are numbers: the sample
+    /// validator decides about them).
+    pub fn number(&self, r: usize, k: usize) -> Result<f64, CsvError> {
+        let cell = self.cell(r, k);
+        cell.parse::<f64>().map_err(|_| CsvError::NotNumber {
+            path: self.path.clone(),
+            line: self.rows[r].0 as usize,
+            column: self.columns[self.index[k]].clone(),
+            value: cell.to_string(),
+        })
+    }
+
+    /// Required column `k` of row `r` as a time in seconds, exactly in ns.
+    pub fn time_ns(&self, r: usize, k: usize) -> Result<u64, CsvError> {
+        let cell = self.cell(r, k);
+        parse_seconds_ns(cell).ok_or_else(|| CsvError::Time {
+            path: self.path.clone(),
+            line: self.rows[r].0 as usize,
+            column: self.columns[self.index[k]].clone(),
+            value: cell.to_string(),
+        })
+    }
+}
+
+/// Reads every row of a CSV IMU log; `seq` is the row index.
+pub fn read_imu_csv(path: &Path) -> Result<CsvImu, CsvError> {
+    let t = CsvTable::read(path, &IMU_COLUMNS, IMU_HEADER)?;
+    let mut rows = Vec::with_capacity(t.rows.len());
+    for r in 0..t.rows.len() {
+        let t_ns = t.time_ns(r, 0)?;
         let mut v = [0.0; 6];
         for (k, slot) in v.iter_mut().enumerate() {
-            let cell = cells[idx[k + 1]];
-            *slot = cell.parse::<f64>().map_err(|_| CsvError::NotNumber {
-                path: path.to_path_buf(),
-                line,
-                column: IMU_COLUMNS[k + 1].to_string(),
-                value: cell.to_string(),
-            })?;
+            *slot = t.number(r, k + 1)?;
         }
         rows.push(CsvRow {
-            line: line as u64,
+            line: t.rows[r].0,
             sample: ImuSample {
                 t_ns,
-                seq: rows.len() as u64,
+                seq: r as u64,
                 acc: [v[0], v[1], v[2]],
                 gyr: [v[3], v[4], v[5]],
             },
         });
     }
-    if rows.is_empty() {
-        return Err(CsvError::Empty { path: path.to_path_buf() });
-    }
-    Ok(CsvImu { path: path.to_path_buf(), rows, extra_columns })
+    Ok(CsvImu { path: path.to_path_buf(), extra_columns: t.extra_columns(), rows })
 }
 
 #[cfg(test)]

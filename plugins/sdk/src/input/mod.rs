@@ -25,7 +25,7 @@ use piggyback_proto::pb;
 use piggyback_proto::recording::{Reader, RecordingError};
 use piggyback_proto::shm::{FrameHeader, ImuSample};
 
-pub use self::csv::{CsvError, read_imu_csv};
+pub use self::csv::{CsvError, CsvTable, read_imu_csv};
 pub use self::validate::{DEFAULT_GAP_S, Defect, InputSummary, Validator, Verdict};
 
 /// How much log time the reorder buffer holds back.

@@ -1,218 +1,36 @@
-//! Sources: a recording (or CSV log) played onto the bus, and CSV import into a recording.
+//! `piggyback import imu.csv [--frames frames.csv] [--truth truth.tum] -o out.mcap`: a CSV
+//! IMU log (and a frame index, and ground truth) into a recording.
 //!
-//! Both read through the SDK's one input layer (`piggyback_plugin::input`): the same CSV
-//! reader, the same sample validator, log-time order — as `replay` does — so a defect gets the
-//! same verdict from `play`, `import` and `replay` (`docs/conventions.md`, "Input").
-//!
-//! **Playback** publishes the IMU samples and camera frames on the bus, paced at `rate` × real
-//! time from the source timestamps, or as fast as the consumers take them (`max`: the bus
-//! blocks rather than drops, see `piggyback_plugin::bus`). It frames them with run-control
-//! messages (`STARTED` before the first sample, `ENDED` after the last, `ABORTED` when
-//! interrupted); the run id comes from the data (`<store>-<robot>-<first second>`). A recording
-//! that ends early plays up to the damage, then ends the run normally; a topic with an unknown
-//! schema is skipped with one warning; dropped samples are logged once per stretch and counted
-//! in `status`.
-//!
-//! **Import** (`piggyback import imu.csv [--frames frames.csv] [--truth truth.tum] -o out.mcap`)
-//! writes the recording atomically (a temporary file renamed at the end), so a refused import
-//! leaves no half file behind. See [`ImportError`] for what is refused.
+//! The IMU log and the frame index are read by the SDK's one CSV reader
+//! (`piggyback_plugin::input::CsvTable`) and every sample passes the one sample validator, so
+//! `import`, `play` and `replay` give a file the same verdict (`docs/conventions.md`,
+//! "Input"). The recording is written atomically (a temporary file renamed at the end): a
+//! refused import leaves no half file behind. See [`ImportError`] for what is refused.
 
-use std::io::BufRead;
 use std::path::{Path, PathBuf};
-use std::sync::Arc;
-use std::sync::atomic::{AtomicBool, Ordering};
-use std::time::{Duration, Instant};
 
-use piggyback_plugin::RunKind;
-use piggyback_plugin::bus::{Bus, FramePublisher, ImuPublisher, OutputPublisher};
-use piggyback_plugin::input::{self, Flow, Input};
+use piggyback_plugin::input::{self, CsvTable};
 use piggyback_proto::names;
 use piggyback_proto::pb;
 use piggyback_proto::recording::{RecordingError, Writer, WriterOptions};
 use piggyback_proto::shm::ImuSample;
-
-use crate::config::Rate;
-use crate::status::Board;
-
-/// What a playback did.
-#[derive(Debug, Default, Clone, PartialEq)]
-pub struct PlayReport {
-    /// What the input layer read and validated.
-    pub input: input::InputReport,
-    pub imu: u64,
-    pub frames: u64,
-    /// The run's id (derived from the data: `<store>-<robot>-<first sample's second>`).
-    pub run_id: Option<String>,
-}
-
-/// Publishers a playback writes to.
-pub struct Publishers {
-    pub imu: ImuPublisher,
-    pub frames: FramePublisher,
-    pub control: OutputPublisher,
-}
-
-impl Publishers {
-    pub fn new(bus: &Bus) -> Result<Self, piggyback_plugin::bus::BusError> {
-        Ok(Self {
-            imu: bus.imu_publisher()?,
-            frames: bus.frame_publisher()?,
-            control: bus.stream_publisher(&names::CONTROL)?,
-        })
-    }
-}
-
-fn control(
-    p: &mut Publishers,
-    run_id: &str,
-    t_ns: u64,
-    kind: RunKind,
-    reason: &str,
-) -> Result<(), piggyback_plugin::bus::BusError> {
-    let ev = pb::RunEvent {
-        run_id: run_id.to_string(),
-        t_ns,
-        kind: kind.to_pb() as i32,
-        reason: reason.to_string(),
-    };
-    p.control.publish(t_ns, &ev).map(|_| ())
-}
-
-/// Plays `path` (a recording or a CSV IMU log, through the one input layer) onto the bus.
-/// Returns when the input is done or `stop` is set.
-pub fn play(
-    path: &Path,
-    rate: Rate,
-    ids: (&str, &str),
-    pubs: &mut Publishers,
-    board: &Board,
-    stop: &AtomicBool,
-) -> anyhow::Result<PlayReport> {
-    let mut rep = PlayReport::default();
-    let mut started: Option<(Instant, u64)> = None;
-    let mut last_t = 0u64;
-    let mut n = 0u64;
-    let progress = crate::progress::bar(0, "play");
-    let opts = input::ReadOptions { frames: true, ..Default::default() };
-    let read = input::read_inputs(path, &opts, &mut |_, inp, summary| {
-        if stop.load(Ordering::Relaxed) {
-            return Ok(Flow::Break(()));
-        }
-        let t = inp.t_ns();
-        if started.is_none() {
-            let id = names::run_id(ids.0, ids.1, t);
-            board.set_run(&id);
-            control(pubs, &id, t, RunKind::Started, "playback")?;
-            rep.run_id = Some(id);
-        }
-        // Pacing by the source clock.
-        let (wall0, t0) = *started.get_or_insert((Instant::now(), t));
-        if let Rate::Factor(f) = rate {
-            let due = wall0 + Duration::from_secs_f64(t.saturating_sub(t0) as f64 * 1e-9 / f);
-            while let Some(left) = due.checked_duration_since(Instant::now()) {
-                if stop.load(Ordering::Relaxed) {
-                    return Ok(Flow::Break(()));
-                }
-                std::thread::sleep(left.min(Duration::from_millis(50)));
-            }
-        }
-        match inp {
-            Input::Imu(s) => {
-                pubs.imu.publish(s)?;
-                rep.imu += 1;
-            }
-            Input::Frame { header, data } => {
-                // Into the loaned shared memory; the stages read that memory in place.
-                match pubs.frames.publish(header, &data) {
-                    Ok(_) => rep.frames += 1,
-                    Err(e @ piggyback_plugin::bus::BusError::FrameTooLarge { .. }) => {
-                        tracing::warn!("{}; frame dropped", piggyback_plugin::error_chain(&e));
-                    }
-                    Err(e) => return Err(e.into()),
-                }
-            }
-            Input::Output { .. } => {}
-        }
-        last_t = last_t.max(t);
-        board.set_clock(last_t);
-        n += 1;
-        if n.is_multiple_of(32) {
-            // Hands a stage that (re)started since the run began its STARTED message.
-            pubs.control.update_connections();
-        }
-        if n.is_multiple_of(256) {
-            board.set_published(pubs.imu.published(), pubs.frames.published());
-            board.set_input(summary.to_pb());
-            if let Some(p) = &progress {
-                p.set_position(rep.imu);
-                p.set_message("IMU samples");
-            }
-        }
-        Ok(Flow::Continue(()))
-    });
-    board.set_published(pubs.imu.published(), pubs.frames.published());
-    if let Some(p) = progress {
-        p.finish_and_clear();
-    }
-    // The run ends even when the input failed part-way: the stages close what they have.
-    let failed = read.as_ref().err().map(|e| piggyback_plugin::error_chain(e));
-    if let Ok(r) = &read {
-        board.set_input(r.imu.to_pb());
-        rep.input = r.clone();
-    }
-    if let Some(id) = rep.run_id.clone() {
-        let interrupted = rep.input.interrupted || stop.load(Ordering::Relaxed);
-        let (kind, why) = if interrupted {
-            (RunKind::Aborted, "interrupted")
-        } else if failed.is_some() {
-            (RunKind::Aborted, "input failed")
-        } else if rep.input.damaged.is_some() {
-            (RunKind::Ended, "recording ended early")
-        } else {
-            (RunKind::Ended, "end of recording")
-        };
-        control(pubs, &id, last_t, kind, why)?;
-    }
-    if let Some(d) = &rep.input.damaged {
-        board.error(d.clone());
-    }
-    read?;
-    Ok(rep)
-}
 
 /// Why an import was refused. Each names the file and the line.
 #[derive(Debug, thiserror::Error)]
 pub enum ImportError {
     #[error(transparent)]
     Csv(#[from] input::CsvError),
-    #[error("{path}: cannot read: {source}")]
-    Read {
+    #[error("{path}: cannot {action}")]
+    Io {
         path: PathBuf,
+        action: &'static str,
         #[source]
         source: std::io::Error,
     },
     #[error(
-        "{path}: line 1: missing column(s) {missing:?}; the header must be `{expected}` (seconds, m/s², rad/s, raw phone frame)"
-    )]
-    Header { path: PathBuf, missing: Vec<String>, expected: &'static str },
-    #[error(
-        "{path}: line {line}: column {column:?} is {value:?}, not a number; fix or delete the row"
-    )]
-    NotNumber { path: PathBuf, line: usize, column: String, value: String },
-    #[error(
-        "{path}: line {line}: column {column:?} is {value}; a sample must be finite (fix the row or delete it)"
-    )]
-    NotFinite { path: PathBuf, line: usize, column: String, value: f64 },
-    #[error("{path}: line {line}: has {found} cells, the header has {expected}")]
-    Cells { path: PathBuf, line: usize, found: usize, expected: usize },
-    #[error(
-        "{path}: line {line}: t = {t} s is not after the previous row's {prev} s; rows must be in time order with no duplicates (sort the file)"
+        "{path}: line {line}: frame time {t} s is not after the previous row's {prev} s; rows must be in time order with no duplicates (sort the file)"
     )]
     Backwards { path: PathBuf, line: usize, t: f64, prev: f64 },
-    #[error(
-        "{path}: line {line}: t = {t} s is negative or too large for nanoseconds since the Unix epoch"
-    )]
-    BadTime { path: PathBuf, line: usize, t: f64 },
     #[error("{path}: line {line}: frame file {frame:?}: {source}")]
     FrameFile {
         path: PathBuf,
@@ -247,92 +65,8 @@ pub struct ImportReport {
     pub gaps: Vec<(usize, f64)>,
 }
 
-const FRAMES_HEADER: &str = "t,file";
-
-struct Csv {
-    path: PathBuf,
-    cols: Vec<String>,
-    lines: std::iter::Enumerate<std::io::Lines<std::io::BufReader<std::fs::File>>>,
-}
-
-impl Csv {
-    fn open(
-        path: &Path,
-        required: &[&str],
-        expected: &'static str,
-    ) -> Result<(Self, Vec<usize>), ImportError> {
-        let read = |source| ImportError::Read { path: path.to_path_buf(), source };
-        let f = std::fs::File::open(path).map_err(read)?;
-        let mut lines = std::io::BufReader::new(f).lines().enumerate();
-        let header = match lines.next() {
-            Some((_, l)) => l.map_err(read)?,
-            None => return Err(ImportError::Empty { path: path.to_path_buf() }),
-        };
-        let cols: Vec<String> = header
-            .trim()
-            .trim_start_matches('\u{feff}')
-            .split(',')
-            .map(|c| c.trim().to_string())
-            .collect();
-        let missing: Vec<String> = required
-            .iter()
-            .filter(|r| !cols.iter().any(|c| c == *r))
-            .map(|s| s.to_string())
-            .collect();
-        if !missing.is_empty() {
-            return Err(ImportError::Header { path: path.to_path_buf(), missing, expected });
-        }
-        let idx = required.iter().filter_map(|r| cols.iter().position(|c| c == r)).collect();
-        Ok((Self { path: path.to_path_buf(), cols, lines }, idx))
-    }
-
-    /// The next non-empty row as (1-based line number, cells).
-    fn row(&mut self) -> Result<Option<(usize, Vec<String>)>, ImportError> {
-        for (i, l) in self.lines.by_ref() {
-            let l = l.map_err(|source| ImportError::Read { path: self.path.clone(), source })?;
-            let l = l.trim();
-            if l.is_empty() || l.starts_with('#') {
-                continue;
-            }
-            let cells: Vec<String> = l.split(',').map(|c| c.trim().to_string()).collect();
-            if cells.len() != self.cols.len() {
-                return Err(ImportError::Cells {
-                    path: self.path.clone(),
-                    line: i + 1,
-                    found: cells.len(),
-                    expected: self.cols.len(),
-                });
-            }
-            return Ok(Some((i + 1, cells)));
-        }
-        Ok(None)
-    }
-
-    fn number(&self, line: usize, cells: &[String], idx: usize) -> Result<f64, ImportError> {
-        let v = &cells[idx];
-        let column = self.cols[idx].clone();
-        let x: f64 = v.parse().map_err(|_| ImportError::NotNumber {
-            path: self.path.clone(),
-            line,
-            column: column.clone(),
-            value: v.clone(),
-        })?;
-        if !x.is_finite() {
-            return Err(ImportError::NotFinite { path: self.path.clone(), line, column, value: x });
-        }
-        Ok(x)
-    }
-}
-
-/// Nanoseconds of the time cell `cell` (already parsed as `t` seconds for range checks): read
-/// exactly from its decimal digits by the one seconds parser the odometry's CSV reader uses too,
-/// so `import` and `replay` of the same file agree to the nanosecond.
-fn to_ns(path: &Path, line: usize, cell: &str, t: f64) -> Result<u64, ImportError> {
-    if !(0.0..1.8e10).contains(&t) {
-        return Err(ImportError::BadTime { path: path.to_path_buf(), line, t });
-    }
-    Ok(piggyback_proto::time::parse_seconds_ns(cell).unwrap_or((t * 1e9).round() as u64))
-}
+/// The frame index's documented header.
+const FRAMES_HEADER: &str = "t,file (seconds; JPEG paths relative to this CSV)";
 
 /// What to import besides the IMU CSV.
 #[derive(Debug, Clone, Default)]
@@ -358,8 +92,11 @@ pub fn import(
     let result = import_into(imu_csv, extras, &tmp, max_gap_s);
     match result {
         Ok(r) => {
-            std::fs::rename(&tmp, out)
-                .map_err(|source| ImportError::Read { path: out.to_path_buf(), source })?;
+            std::fs::rename(&tmp, out).map_err(|source| ImportError::Io {
+                path: out.to_path_buf(),
+                action: "move the finished recording into place",
+                source,
+            })?;
             Ok(r)
         }
         Err(e) => {
@@ -437,18 +174,25 @@ fn import_into(
     let mut frames: Vec<(u64, PathBuf, usize)> = Vec::new();
     let frames_path = frames_csv.map(Path::to_path_buf);
     if let Some(fp) = &frames_path {
-        let (mut fc, fidx) = Csv::open(fp, &["t", "file"], FRAMES_HEADER)?;
+        let fc = CsvTable::read(fp, &["t", "file"], FRAMES_HEADER)?;
         let base = fp.parent().unwrap_or(Path::new("."));
-        let mut prev: Option<f64> = None;
-        while let Some((line, cells)) = fc.row()? {
-            let t = fc.number(line, &cells, fidx[0])?;
+        let mut prev: Option<u64> = None;
+        for r in 0..fc.rows.len() {
+            let line = fc.rows[r].0 as usize;
+            let t_ns = fc.time_ns(r, 0)?;
             if let Some(p) = prev
-                && t <= p
+                && t_ns <= p
             {
-                return Err(ImportError::Backwards { path: fp.clone(), line, t, prev: p });
+                let s = |t: u64| t as f64 * 1e-9;
+                return Err(ImportError::Backwards {
+                    path: fp.clone(),
+                    line,
+                    t: s(t_ns),
+                    prev: s(p),
+                });
             }
-            prev = Some(t);
-            frames.push((to_ns(fp, line, &cells[fidx[0]], t)?, base.join(&cells[fidx[1]]), line));
+            prev = Some(t_ns);
+            frames.push((t_ns, base.join(fc.cell(r, 1)), line));
         }
     }
     let mut w = Writer::create(out, WriterOptions::default())?;
@@ -554,30 +298,6 @@ fn jpeg_size(d: &[u8]) -> Option<(u32, u32)> {
         i += 2 + len;
     }
     None
-}
-
-/// The stem of a recording's file name: `<store>-<robot>-<unix seconds>` of the wall clock
-/// (the daemon's session; the runs inside carry their own ids).
-pub fn recording_stem(store: &str, robot: &str) -> String {
-    format!("{store}-{robot}-{}", crate::status::wall_ns() / 1_000_000_000)
-}
-
-/// Spawns playback on its own thread. The thread hands the publishers back with its report:
-/// the daemon keeps them alive until the stages have stopped, because a subscriber that has
-/// not yet mapped a publisher's (re)allocated segment loses the sample if the publisher is gone.
-pub fn spawn_play(
-    path: PathBuf,
-    rate: Rate,
-    ids: (String, String),
-    mut pubs: Publishers,
-    board: Arc<Board>,
-    stop: Arc<AtomicBool>,
-) -> std::io::Result<std::thread::JoinHandle<anyhow::Result<(PlayReport, Publishers)>>> {
-    std::thread::Builder::new().name("source".into()).spawn(move || {
-        let _span = tracing::info_span!("source", path = %path.display()).entered();
-        let rep = play(&path, rate, (&ids.0, &ids.1), &mut pubs, &board, &stop)?;
-        Ok((rep, pubs))
-    })
 }
 
 #[cfg(test)]
