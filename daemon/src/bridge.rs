@@ -15,9 +15,9 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
-use piggyback_plugin::bus::{Bus, BusOptions, OutputSubscriber};
 use piggyback_proto::names::{self, Stream};
 use piggyback_proto::pb;
+use piggyback_sdk::bus::{Bus, BusOptions, OutputSubscriber};
 use prost::Message;
 use zenoh::Wait;
 use zenoh::bytes::Encoding;

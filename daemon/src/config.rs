@@ -9,8 +9,8 @@
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 
-use piggyback_plugin::bus::{BusOptions, millis};
-use piggyback_plugin::runner::Mode;
+use piggyback_sdk::bus::{BusOptions, millis};
+use piggyback_sdk::runner::Mode;
 use serde::{Deserialize, Serialize};
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
@@ -245,7 +245,7 @@ pub struct StageSection {
     /// `kind = "external"`: the executable (relative to the working directory) ...
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub command: Option<PathBuf>,
-    /// ... and its arguments. It reads the `piggyback_plugin::runner::env` variables.
+    /// ... and its arguments. It reads the `piggyback_sdk::runner::env` variables.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub args: Vec<String>,
 }
@@ -468,7 +468,7 @@ pub fn validate(cfg: &Config) -> Vec<Problem> {
                 ),
             );
         } else if let Err(e) = crate::stages::check(&s.kind, &s.config) {
-            bad(&format!("stages[{i}].config"), piggyback_plugin::error_chain(e.as_ref()));
+            bad(&format!("stages[{i}].config"), piggyback_sdk::error_chain(e.as_ref()));
         }
         match (&s.command, external) {
             (None, true) => bad(

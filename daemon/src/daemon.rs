@@ -15,7 +15,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
 use anyhow::Context;
-use piggyback_plugin::bus::{self, Bus};
+use piggyback_sdk::bus::{self, Bus};
 
 use crate::bridge::Bridge;
 use crate::config::{Config, SourceKind};

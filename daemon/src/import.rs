@@ -2,18 +2,18 @@
 //! IMU log (and a frame index, and ground truth) into a recording.
 //!
 //! The IMU log and the frame index are read by the SDK's one CSV reader
-//! (`piggyback_plugin::input::CsvTable`) and every sample passes the one sample validator, so
+//! (`piggyback_sdk::input::CsvTable`) and every sample passes the one sample validator, so
 //! `import`, `play` and `replay` give a file the same verdict (`docs/conventions.md`,
 //! "Input"). The recording is written atomically (a temporary file renamed at the end): a
 //! refused import leaves no half file behind. See [`ImportError`] for what is refused.
 
 use std::path::{Path, PathBuf};
 
-use piggyback_plugin::input::{self, CsvTable};
 use piggyback_proto::names;
 use piggyback_proto::pb;
 use piggyback_proto::recording::{RecordingError, Writer, WriterOptions};
 use piggyback_proto::shm::ImuSample;
+use piggyback_sdk::input::{self, CsvTable};
 
 /// Why an import was refused. Each names the file and the line.
 #[derive(Debug, thiserror::Error)]
@@ -113,7 +113,7 @@ fn truth_messages(path: &Path) -> Result<Vec<(u64, pb::Pose2D, pb::Pose3D)>, Imp
     let Some(first) = poses.first() else { return Err(ImportError::Empty { path: path.into() }) };
     // the carrier's yaw: the heading of the phone axis the HACF would pick at the start
     let (_, axis) =
-        piggyback_odometry::hacf::HacfConfig::default().initial_heading(&first.orientation);
+        piggyback_rae_odometry::hacf::HacfConfig::default().initial_heading(&first.orientation);
     let axis = axis.vector();
     let mut yaw = 0.0;
     Ok(poses
@@ -411,7 +411,7 @@ mod tests {
         assert!((poses[1499].x - 0.4 * 29.98 * heading.cos()).abs() < 1e-9);
         // and the exporter turns it into windows whose target is 0.4 m/s along HACF x (the
         // camera looks where the phone goes)
-        let w = piggyback_odometry::dataset::windows_of(&out, &Default::default()).unwrap();
+        let w = piggyback_rae_odometry::dataset::windows_of(&out, &Default::default()).unwrap();
         assert!(w.len() > 100, "{} windows", w.len());
         for k in 0..w.len() {
             let (vx, vy) = (w.targets[2 * k], w.targets[2 * k + 1]);

@@ -20,7 +20,7 @@ use std::sync::atomic::AtomicBool;
 
 use anyhow::Context;
 use clap::{Args, Parser, Subcommand};
-use piggyback_plugin::runner::{self, Mode};
+use piggyback_sdk::runner::{self, Mode};
 
 use crate::config::{Config, ConfigError, LogFormat, Rate, SourceKind};
 
@@ -234,28 +234,28 @@ fn load_config(path: Option<&Path>) -> Result<Config, ConfigError> {
 /// The one exit-status table (`docs/exit-codes.md`) for every command: what the error chain
 /// holds decides — a config problem 3, a refused input 4, anything else 1 (clap: 2).
 fn exit_code(e: &anyhow::Error) -> u8 {
-    use piggyback_plugin::input::InputError;
     use piggyback_proto::recording::RecordingError;
+    use piggyback_sdk::input::InputError;
     for c in e.chain() {
         if c.is::<ConfigError>() || c.is::<crate::replay::StageBuild>() {
             return exit::BAD_CONFIG;
         }
-        if let Some(o) = c.downcast_ref::<piggyback_odometry::config::OdometryError>() {
+        if let Some(o) = c.downcast_ref::<piggyback_rae_odometry::config::OdometryError>() {
             return match o {
-                piggyback_odometry::config::OdometryError::SampleRate { .. } => exit::BAD_INPUT,
-                piggyback_odometry::config::OdometryError::Network(_) => exit::FAILURE,
+                piggyback_rae_odometry::config::OdometryError::SampleRate { .. } => exit::BAD_INPUT,
+                piggyback_rae_odometry::config::OdometryError::Network(_) => exit::FAILURE,
                 _ => exit::BAD_CONFIG,
             };
         }
         // (the replay engine's input errors are transparent: look inside them too)
         let input = c.downcast_ref::<InputError>().or(match c.downcast_ref() {
-            Some(piggyback_plugin::replay::ReplayError::Input(i)) => Some(i),
+            Some(piggyback_sdk::replay::ReplayError::Input(i)) => Some(i),
             _ => None,
         });
         if input.is_some_and(InputError::is_bad_input) {
             return exit::BAD_INPUT;
         }
-        if c.is::<piggyback_plugin::input::CsvError>()
+        if c.is::<piggyback_sdk::input::CsvError>()
             || c.is::<crate::replay::NoPose>()
             || c.is::<import::ImportError>()
             || matches!(c.downcast_ref::<RecordingError>(), Some(RecordingError::NotMcap { .. }))
@@ -312,16 +312,14 @@ fn cmd_run(cfg: Config) -> anyhow::Result<u8> {
     }
     if cfg.source.kind == SourceKind::Mcap {
         // The input's verdict before anything starts: the same reader `replay` uses.
-        piggyback_plugin::input::FileKind::of(&cfg.source.path)?;
+        piggyback_sdk::input::FileKind::of(&cfg.source.path)?;
         if !cfg.source.path.exists() {
-            return Err(
-                piggyback_plugin::input::InputError::Missing(cfg.source.path.clone()).into()
-            );
+            return Err(piggyback_sdk::input::InputError::Missing(cfg.source.path.clone()).into());
         }
-        if piggyback_plugin::input::FileKind::of(&cfg.source.path)?
-            == piggyback_plugin::input::FileKind::Csv
+        if piggyback_sdk::input::FileKind::of(&cfg.source.path)?
+            == piggyback_sdk::input::FileKind::Csv
         {
-            piggyback_plugin::input::read_imu_csv(&cfg.source.path)?;
+            piggyback_sdk::input::read_imu_csv(&cfg.source.path)?;
         } else {
             piggyback_proto::recording::Reader::open(&cfg.source.path)?;
         }
@@ -343,7 +341,7 @@ fn cmd_stage(name: Option<String>, config: Option<PathBuf>, list: bool) -> anyho
         }
         return Ok(exit::OK);
     }
-    use piggyback_plugin::runner::{Launch, env};
+    use piggyback_sdk::runner::{Launch, env};
     let name = name
         .or_else(|| std::env::var(env::NAME).ok())
         .context("give the stage name (or --list)")?;
@@ -353,7 +351,7 @@ fn cmd_stage(name: Option<String>, config: Option<PathBuf>, list: bool) -> anyho
     let mut launch = match Launch::from_config(&name, &path, Mode::Process) {
         Ok(l) => l,
         Err(e) => {
-            eprintln!("error: {}", piggyback_plugin::error_chain(&e));
+            eprintln!("error: {}", piggyback_sdk::error_chain(&e));
             return Ok(exit::BAD_CONFIG);
         }
     };
@@ -367,7 +365,7 @@ fn cmd_stage(name: Option<String>, config: Option<PathBuf>, list: bool) -> anyho
     let stage = match stages::build(&section.kind, &section.config) {
         Ok(s) => s,
         Err(e) => {
-            tracing::error!(stage = %name, "cannot start: {}", piggyback_plugin::error_chain(e.as_ref()));
+            tracing::error!(stage = %name, "cannot start: {}", piggyback_sdk::error_chain(e.as_ref()));
             return Ok(runner::EXIT_PARKED as u8);
         }
     };
@@ -382,14 +380,14 @@ fn cmd_stage(name: Option<String>, config: Option<PathBuf>, list: bool) -> anyho
 /// The `rae-odometry` stage settings of a daemon config (the built-in defaults without one).
 fn odometry_config(
     path: Option<&Path>,
-) -> anyhow::Result<piggyback_odometry::config::OdometryConfig> {
+) -> anyhow::Result<piggyback_rae_odometry::config::OdometryConfig> {
     let cfg = load_config(path)?;
     let name = path.map_or(config::BUILTIN_NAME.to_string(), |p| p.display().to_string());
     let Some(section) = cfg.stages.iter().find(|s| s.kind == "rae-odometry") else {
         anyhow::bail!("{name}: no [[stages]] of kind \"rae-odometry\"");
     };
     // a relative `model` is relative to the working directory, like every path of the config
-    piggyback_odometry::config::OdometryConfig::from_toml(&section.config)
+    piggyback_rae_odometry::config::OdometryConfig::from_toml(&section.config)
         .with_context(|| format!("{name}: stages.{}.config", section.name))
 }
 
@@ -492,7 +490,7 @@ fn real_main(cli: Cli) -> anyhow::Result<u8> {
             init_logging(log_format(LogFormat::Text));
             let cfg = odometry_config(config.as_deref())?;
             let split = *split;
-            let ec = piggyback_odometry::dataset::ExportConfig {
+            let ec = piggyback_rae_odometry::dataset::ExportConfig {
                 stride,
                 split,
                 preprocess: cfg.preprocess.clone(),
@@ -501,7 +499,7 @@ fn real_main(cli: Cli) -> anyhow::Result<u8> {
             };
             let mut p = counter("export");
             let mut prog = |i: usize, n: usize| p(i as u64, n as u64);
-            let m = piggyback_odometry::dataset::export(runs, output, &ec, &mut prog)?;
+            let m = piggyback_rae_odometry::dataset::export(runs, output, &ec, &mut prog)?;
             tracing::info!(runs = m.runs.len(), output = %output.display(), "data set written");
             Ok(exit::OK)
         }
@@ -551,7 +549,7 @@ fn main() -> ExitCode {
         Ok(code) => ExitCode::from(code),
         Err(e) => {
             // One line: each layer once (a message that embeds its cause is not repeated).
-            let text = piggyback_plugin::error_chain(e.as_ref());
+            let text = piggyback_sdk::error_chain(e.as_ref());
             tracing::debug!("{text}");
             eprintln!("error: {text}");
             ExitCode::from(exit_code(&e))

@@ -1,12 +1,12 @@
 //! Playback: a recording (or CSV log) onto the bus, as the live source.
 //!
-//! It reads through the SDK's one input layer (`piggyback_plugin::input`): the same CSV
+//! It reads through the SDK's one input layer (`piggyback_sdk::input`): the same CSV
 //! reader, the same sample validator, log-time order — as `replay` and `import` do — so a
 //! defect gets the same verdict from every command (`docs/conventions.md`, "Input").
 //!
 //! It publishes the IMU samples and camera frames on the bus, paced at `rate` × real time from
 //! the source timestamps, or as fast as the consumers take them (`max`: the bus blocks rather
-//! than drops, see `piggyback_plugin::bus`). It frames them with run-control messages
+//! than drops, see `piggyback_sdk::bus`). It frames them with run-control messages
 //! (`STARTED` before the first sample, `ENDED` after the last, `ABORTED` when interrupted); the
 //! run id comes from the data (`piggyback_proto::names::run_id`). A recording that ends early
 //! plays up to the damage, then ends the run normally; a topic with an unknown schema is
@@ -18,11 +18,11 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
-use piggyback_plugin::RunKind;
-use piggyback_plugin::bus::{Bus, FramePublisher, ImuPublisher, OutputPublisher};
-use piggyback_plugin::input::{self, Flow, Input};
 use piggyback_proto::names;
 use piggyback_proto::pb;
+use piggyback_sdk::RunKind;
+use piggyback_sdk::bus::{Bus, FramePublisher, ImuPublisher, OutputPublisher};
+use piggyback_sdk::input::{self, Flow, Input};
 
 use crate::config::Rate;
 use crate::status::Board;
@@ -46,7 +46,7 @@ pub struct Publishers {
 }
 
 impl Publishers {
-    pub fn new(bus: &Bus) -> Result<Self, piggyback_plugin::bus::BusError> {
+    pub fn new(bus: &Bus) -> Result<Self, piggyback_sdk::bus::BusError> {
         Ok(Self {
             imu: bus.imu_publisher()?,
             frames: bus.frame_publisher()?,
@@ -61,7 +61,7 @@ fn control(
     t_ns: u64,
     kind: RunKind,
     reason: &str,
-) -> Result<(), piggyback_plugin::bus::BusError> {
+) -> Result<(), piggyback_sdk::bus::BusError> {
     let ev = pb::RunEvent {
         run_id: run_id.to_string(),
         t_ns,
@@ -118,8 +118,8 @@ pub fn play(
                 // Into the loaned shared memory; the stages read that memory in place.
                 match pubs.frames.publish(header, &data) {
                     Ok(_) => rep.frames += 1,
-                    Err(e @ piggyback_plugin::bus::BusError::FrameTooLarge { .. }) => {
-                        tracing::warn!("{}; frame dropped", piggyback_plugin::error_chain(&e));
+                    Err(e @ piggyback_sdk::bus::BusError::FrameTooLarge { .. }) => {
+                        tracing::warn!("{}; frame dropped", piggyback_sdk::error_chain(&e));
                     }
                     Err(e) => return Err(e.into()),
                 }
@@ -148,7 +148,7 @@ pub fn play(
         p.finish_and_clear();
     }
     // The run ends even when the input failed part-way: the stages close what they have.
-    let failed = read.as_ref().err().map(|e| piggyback_plugin::error_chain(e));
+    let failed = read.as_ref().err().map(|e| piggyback_sdk::error_chain(e));
     if let Ok(r) = &read {
         board.set_input(r.imu.to_pb());
         rep.input = r.clone();

@@ -15,10 +15,10 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
-use piggyback_plugin::bus::{Bus, BusOptions, FrameSubscriber, ImuSubscriber, OutputSubscriber};
 use piggyback_proto::names::{self, Stream};
 use piggyback_proto::pb;
 use piggyback_proto::recording::{Writer, WriterOptions};
+use piggyback_sdk::bus::{Bus, BusOptions, FrameSubscriber, ImuSubscriber, OutputSubscriber};
 use prost::Message;
 
 use crate::config::RecorderSection;

@@ -17,13 +17,13 @@ use std::path::Path;
 use std::time::Instant;
 
 use anyhow::Context;
-use piggyback_plugin::input;
-use piggyback_plugin::replay::{Pipeline, RunSpec};
-use piggyback_plugin::{BoxError, Stage};
 use piggyback_proto::geometry::Pose;
 use piggyback_proto::names;
 use piggyback_proto::pb;
 use piggyback_proto::recording::{Writer, WriterOptions};
+use piggyback_sdk::input;
+use piggyback_sdk::replay::{Pipeline, RunSpec};
+use piggyback_sdk::{BoxError, Stage};
 use prost::Message;
 use serde::Serialize;
 

@@ -3,14 +3,14 @@
 //! One table: name, what it does, how to check its config *without side effects* (no model is
 //! loaded, no file written: `config check` and `run`'s start-up validation call only this),
 //! how to build it. A built-in stage runs the same whether `mode = "thread"` or
-//! `mode = "process"` (see `piggyback_plugin::runner`); kind `external` is a third-party
+//! `mode = "process"` (see `piggyback_sdk::runner`); kind `external` is a third-party
 //! executable the supervisor starts (`command`, `args`), speaking the same bus.
 
 use std::io::Read;
 use std::path::{Path, PathBuf};
 
-use piggyback_plugin::probe::ProbeStage;
-use piggyback_plugin::{BoxError, Stage};
+use piggyback_sdk::probe::ProbeStage;
+use piggyback_sdk::{BoxError, Stage};
 use serde::Deserialize;
 
 /// Builds a stage from its config table.
@@ -62,7 +62,7 @@ pub fn kind(name: &str) -> Option<&'static Kind> {
 }
 
 fn check_odometry(cfg: &toml::Table) -> Result<(), BoxError> {
-    let c = piggyback_odometry::config::OdometryConfig::from_toml(cfg)?;
+    let c = piggyback_rae_odometry::config::OdometryConfig::from_toml(cfg)?;
     c.validate()?;
     if let Some(m) = &c.model {
         check_onnx(m)?;
@@ -94,7 +94,7 @@ pub fn check_onnx(path: &Path) -> Result<(), BoxError> {
 
 fn build_odometry(cfg: &toml::Table) -> Result<Box<dyn Stage>, BoxError> {
     // Relative model paths are relative to the working directory, like every path of the config.
-    let s = piggyback_odometry::stage::OdometryStage::from_toml(cfg, None)?;
+    let s = piggyback_rae_odometry::stage::OdometryStage::from_toml(cfg, None)?;
     Ok(Box::new(s))
 }
 

@@ -22,10 +22,10 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
-use piggyback_plugin::StageError;
-use piggyback_plugin::bus::{self, BusOptions, OutputSubscriber};
-use piggyback_plugin::runner::{self, Mode, RunOutcome, RunnerOptions};
 use piggyback_proto::pb::{self, stage_status};
+use piggyback_sdk::StageError;
+use piggyback_sdk::bus::{self, BusOptions, OutputSubscriber};
+use piggyback_sdk::runner::{self, Mode, RunOutcome, RunnerOptions};
 use prost::Message;
 
 use crate::config::{StageSection, SupervisorSection};
@@ -45,7 +45,7 @@ struct Supervised {
     failed: bool,
 }
 
-/// What the supervisor hands every stage it starts (see `piggyback_plugin::runner::env`).
+/// What the supervisor hands every stage it starts (see `piggyback_sdk::runner::env`).
 pub struct Handover {
     /// The daemon's effective config, which stage processes read.
     pub config_path: PathBuf,
@@ -134,7 +134,7 @@ impl Supervisor {
                         c
                     }
                 };
-                // What every stage executable reads (piggyback_plugin::runner::env).
+                // What every stage executable reads (piggyback_sdk::runner::env).
                 cmd.env(runner::env::NAME, &s.name)
                     .env(runner::env::CONFIG, &self.config_path)
                     .env(
@@ -169,11 +169,7 @@ impl Supervisor {
             }
             Mode::Thread => {
                 let stage = crate::stages::build(&s.kind, &s.config).map_err(|e| {
-                    anyhow::anyhow!(
-                        "stage {}: {}",
-                        s.name,
-                        piggyback_plugin::error_chain(e.as_ref())
-                    )
+                    anyhow::anyhow!("stage {}: {}", s.name, piggyback_sdk::error_chain(e.as_ref()))
                 })?;
                 let stop = Arc::new(AtomicBool::new(false));
                 let (name, bus, stop2) = (s.name.clone(), self.bus.clone(), stop.clone());
@@ -230,11 +226,11 @@ impl Supervisor {
                     Some(match join.join() {
                         Ok(Ok(RunOutcome::Stopped)) => "thread returned".to_string(),
                         Ok(Ok(RunOutcome::Parked(e))) => {
-                            tracing::error!(stage = %name, "{}", piggyback_plugin::error_chain(&e));
+                            tracing::error!(stage = %name, "{}", piggyback_sdk::error_chain(&e));
                             PARKED.to_string()
                         }
                         Ok(Err(e)) => {
-                            format!("thread failed: {}", piggyback_plugin::error_chain(&e))
+                            format!("thread failed: {}", piggyback_sdk::error_chain(&e))
                         }
                         Err(_) => "thread panicked".to_string(),
                     })
@@ -377,7 +373,7 @@ impl Supervisor {
                             && let Ok(Err(e)) | Err(e) =
                                 join.join().map_err(|_| StageError::fatal("panicked"))
                         {
-                            tracing::warn!(stage = %s.section.name, "stage thread ended with an error: {}", piggyback_plugin::error_chain(&e));
+                            tracing::warn!(stage = %s.section.name, "stage thread ended with an error: {}", piggyback_sdk::error_chain(&e));
                         }
                         self.board.set_stage_state(
                             &s.section.name,

@@ -12,7 +12,7 @@
 //!
 //! Why a crate of its own: scoring is not part of running. The odometry stage, the SDK and
 //! the daemon's live path never score anything, so they do not carry this code; this crate
-//! sits on top — it runs the odometry ([`runs`] depends on `piggyback-odometry`) and
+//! sits on top — it runs the odometry ([`runs`] depends on `piggyback-rae-odometry`) and
 //! nothing below depends on it. What both sides need — the planar [`Pose`] and its
 //! interpolation, the Umeyama alignment, the seconds parser and the truth query of a
 //! recording — lives once in `piggyback-proto` ([`piggyback_proto::geometry`],

@@ -2,18 +2,18 @@
 //! ground truth.
 //!
 //! Each method runs through the odometry stage's own replay
-//! ([`piggyback_odometry::replay::run_odometry`]: the SDK's input layer and driver, as live),
+//! ([`piggyback_rae_odometry::replay::run_odometry`]: the SDK's input layer and driver, as live),
 //! and its published poses are scored with [`evaluate`] against the recording's
 //! `/truth/robot_pose` ([`read_truth`]). A row's numbers are the mean over recordings
 //! ([`mean_rows`]).
 
 use std::path::{Path, PathBuf};
 
-use piggyback_odometry::config::{Method, OdometryConfig, OdometryError};
-use piggyback_odometry::rae::EnsembleConfig;
-use piggyback_odometry::replay::{OdometryReplayError, run_odometry};
-use piggyback_odometry::stage::OdometryStage;
 use piggyback_proto::recording::{RecordingError, read_truth};
+use piggyback_rae_odometry::config::{Method, OdometryConfig, OdometryError};
+use piggyback_rae_odometry::rae::EnsembleConfig;
+use piggyback_rae_odometry::replay::{OdometryReplayError, run_odometry};
+use piggyback_rae_odometry::stage::OdometryStage;
 use serde::{Deserialize, Serialize};
 
 use crate::metrics::{EvalConfig, EvalError, GridMetrics, evaluate};
@@ -179,7 +179,7 @@ pub fn eval_runs(
                 kept.push(m.clone());
             }
             Err(e) => {
-                let why = piggyback_plugin::error_chain(&e);
+                let why = piggyback_sdk::error_chain(&e);
                 tracing::warn!(row = %m.label, "row not run: {why}");
                 skipped.push((m.label.clone(), why));
             }

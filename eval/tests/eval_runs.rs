@@ -6,10 +6,10 @@
 mod common;
 
 use piggyback_eval::{EvalConfig, EvalRunError, eval_runs, paper_methods};
-use piggyback_odometry::config::OdometryConfig;
-use piggyback_odometry::network::toy;
 use piggyback_proto::recording::{Writer, WriterOptions};
 use piggyback_proto::{names, pb};
+use piggyback_rae_odometry::config::OdometryConfig;
+use piggyback_rae_odometry::network::toy;
 
 #[test]
 fn eval_runs_prints_table_i_rows_for_every_method() {

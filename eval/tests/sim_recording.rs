@@ -7,12 +7,12 @@
 use std::path::PathBuf;
 
 use piggyback_eval::{EvalConfig, EvalMethod, eval_runs};
-use piggyback_odometry::config::{Method, OdometryConfig};
-use piggyback_odometry::dataset::{ExportConfig, export};
-use piggyback_odometry::rae::EnsembleConfig;
-use piggyback_odometry::replay::run_odometry;
 use piggyback_proto::recording::read_truth;
 use piggyback_proto::split::Split;
+use piggyback_rae_odometry::config::{Method, OdometryConfig};
+use piggyback_rae_odometry::dataset::{ExportConfig, export};
+use piggyback_rae_odometry::rae::EnsembleConfig;
+use piggyback_rae_odometry::replay::run_odometry;
 
 #[test]
 fn baseline_replay_eval_and_export_on_a_simulator_recording() {
@@ -42,7 +42,7 @@ fn baseline_replay_eval_and_export_on_a_simulator_recording() {
     assert!(report.table[0].grids.iter().all(|g| g.coverage > 0.9));
     // the network path on the same data (a toy model: checks windows and gaps, not accuracy)
     let model = dir.path().join("toy.onnx");
-    std::fs::write(&model, piggyback_odometry::network::toy::equivariant(0.5, 0.0, 0.0, 0.0))
+    std::fs::write(&model, piggyback_rae_odometry::network::toy::equivariant(0.5, 0.0, 0.0, 0.0))
         .unwrap();
     let rae = OdometryConfig {
         model: Some(model),

@@ -1,6 +1,6 @@
 //! # piggyback-stage-example — the template for a third-party stage
 //!
-//! A stage written on the SDK ([`piggyback_plugin`]) and the schemas ([`piggyback_proto`])
+//! A stage written on the SDK ([`piggyback_sdk`]) and the schemas ([`piggyback_proto`])
 //! alone, with no daemon code: copy this crate to start your own. It shows the whole contract:
 //!
 //! * a [`Stage`] that declares its inputs (here the odometry's [`names::POSE`] stream), its
@@ -9,9 +9,9 @@
 //! * its configuration, the `[stages.config]` table of the daemon config, parsed with serde
 //!   (`deny_unknown_fields`) and checked, every error naming its key ([`build`]);
 //! * an executable (`src/main.rs`) that the daemon's supervisor starts as its own process
-//!   (`[[stages]] kind = "external"`): logs, then [`piggyback_plugin::runner::stage_main`];
+//!   (`[[stages]] kind = "external"`): logs, then [`piggyback_sdk::runner::stage_main`];
 //! * tests that drive the same stage in process under the SDK's replay engine
-//!   ([`piggyback_plugin::replay::Pipeline`]), with the same clock and ticks as live.
+//!   ([`piggyback_sdk::replay::Pipeline`]), with the same clock and ticks as live.
 //!
 //! The stage, `speedometer`: it keeps the poses of the current window and, at each tick of the
 //! run clock (every `window_s`, on the grid of multiples of `window_s`), publishes the ground
@@ -19,8 +19,8 @@
 //! over the window divided by the time it covers and `vy = 0`.
 //!
 //! ```
-//! use piggyback_plugin::input::Input;
-//! use piggyback_plugin::replay::{Pipeline, RunSpec};
+//! use piggyback_sdk::input::Input;
+//! use piggyback_sdk::replay::{Pipeline, RunSpec};
 //! use piggyback_proto::{names, pb};
 //! use piggyback_stage_example::{SPEED, SpeedometerConfig, SpeedometerStage};
 //! use prost::Message;
@@ -42,9 +42,9 @@
 
 use std::time::Duration;
 
-use piggyback_plugin::{BoxError, Event, Inputs, OutputDecl, Outputs, Stage, StageError};
 use piggyback_proto::names::{self, Stream};
 use piggyback_proto::pb;
+use piggyback_sdk::{BoxError, Event, Inputs, OutputDecl, Outputs, Stage, StageError};
 use prost::Message;
 use serde::Deserialize;
 
@@ -225,7 +225,7 @@ impl Stage for SpeedometerStage {
     }
 }
 
-/// The stage from its `[stages.config]` table: what [`piggyback_plugin::runner::stage_main`]
+/// The stage from its `[stages.config]` table: what [`piggyback_sdk::runner::stage_main`]
 /// calls in the executable, and what a daemon's stage registry could call in process.
 pub fn build(table: &toml::Table) -> Result<Box<dyn Stage>, BoxError> {
     let config = SpeedometerConfig::from_toml(table)?;

@@ -1,7 +1,7 @@
 //! `piggyback-stage-example`: the speedometer as its own executable.
 //!
 //! The daemon's supervisor starts it for a `[[stages]] kind = "external"` entry and hands it,
-//! in the environment ([`piggyback_plugin::runner::env`]), the stage's name, the daemon's
+//! in the environment ([`piggyback_sdk::runner::env`]), the stage's name, the daemon's
 //! effective config (bus settings, heartbeat, the stage's `[stages.config]`), the recording to
 //! rebuild its state from after a restart, and the log format. Started any other way it exits
 //! with status 1 and says which variable is missing.
@@ -12,7 +12,7 @@
 use std::io::IsTerminal;
 use std::process::ExitCode;
 
-use piggyback_plugin::runner::{env, stage_main};
+use piggyback_sdk::runner::{env, stage_main};
 use tracing_subscriber::EnvFilter;
 use tracing_subscriber::filter::LevelFilter;
 

@@ -4,10 +4,10 @@
 
 use std::process::Command;
 
-use piggyback_plugin::input::Input;
-use piggyback_plugin::replay::{Pipeline, ReplayOutput, RunSpec};
-use piggyback_plugin::runner::{EXIT_PARKED, env};
 use piggyback_proto::{names, pb};
+use piggyback_sdk::input::Input;
+use piggyback_sdk::replay::{Pipeline, ReplayOutput, RunSpec};
+use piggyback_sdk::runner::{EXIT_PARKED, env};
 use piggyback_stage_example::{NAME, SPEED, build};
 use prost::Message;
 
@@ -152,7 +152,7 @@ fn a_bad_config_is_refused_naming_the_key() {
     ] {
         let table: toml::Table = config.parse().unwrap();
         let e = build(&table).err().unwrap_or_else(|| panic!("{config:?} was accepted"));
-        let text = piggyback_plugin::error_chain(e.as_ref());
+        let text = piggyback_sdk::error_chain(e.as_ref());
         assert!(text.contains(key) && !text.contains('\n'), "{config:?}: {text}");
     }
     assert!(build(&"window_s = 0.25".parse().unwrap()).is_ok());

@@ -9,7 +9,7 @@
 //! (`network::toy::resnet1d(64, ..)`, same layers and compute as a full-width trained model).
 //! The output says which.
 //!
-//! Run: `cargo bench -p piggyback-odometry --bench odometry` (release). Prints a table; no
+//! Run: `cargo bench -p piggyback-rae-odometry --bench odometry` (release). Prints a table; no
 //! assertions. Best of 5 trials per K.
 #![allow(clippy::unwrap_used, clippy::expect_used)] // test and bench code: a panic is the failure report
 
@@ -18,10 +18,10 @@ mod common;
 
 use std::time::Instant;
 
-use piggyback_odometry::config::OdometryConfig;
-use piggyback_odometry::core::OdometryCore;
-use piggyback_odometry::network::{VelocityNet, toy};
-use piggyback_odometry::rae::{EnsembleConfig, Rae};
+use piggyback_rae_odometry::config::OdometryConfig;
+use piggyback_rae_odometry::core::OdometryCore;
+use piggyback_rae_odometry::network::{VelocityNet, toy};
+use piggyback_rae_odometry::rae::{EnsembleConfig, Rae};
 
 const TRIALS: usize = 5;
 

@@ -3,15 +3,15 @@
 //! issue 4's target is ≥ 2 million/s so that offline replay and dataset export are never bound
 //! by it.
 //!
-//! Run: `cargo bench -p piggyback-odometry` (release profile). Prints a table; no assertions.
+//! Run: `cargo bench -p piggyback-rae-odometry` (release profile). Prints a table; no assertions.
 #![allow(clippy::unwrap_used, clippy::expect_used)] // test and bench code: a panic is the failure report
 
 use std::hint::black_box;
 use std::time::Instant;
 
 use nalgebra::{UnitQuaternion, Vector3};
-use piggyback_odometry::hacf::{HacfConfig, HacfTransform, PreprocessConfig, Preprocessor};
-use piggyback_odometry::orientation::{OrientationFilter, VqfParams};
+use piggyback_rae_odometry::hacf::{HacfConfig, HacfTransform, PreprocessConfig, Preprocessor};
+use piggyback_rae_odometry::orientation::{OrientationFilter, VqfParams};
 
 const N: usize = 2_000_000;
 const REPEATS: usize = 3;

@@ -20,7 +20,7 @@
 //! Bad input (issue 5), each tested in `tests/stage_bad_input.rs`:
 //!
 //! * **a NaN or infinite sample** is rejected by the preprocessor; the stage returns
-//!   [`piggyback_plugin::StageError::Sample`] (the runner counts and logs it), the core counts it, and no window
+//!   [`piggyback_sdk::StageError::Sample`] (the runner counts and logs it), the core counts it, and no window
 //!   containing the hole is used: until 64 good samples have followed it, the emissions are
 //!   predict-only (a pose, no velocity);
 //! * **a timestamp gap** longer than `max_window_gap_periods` sample periods (default 2.5: one
@@ -29,7 +29,7 @@
 //!   buffer (logged), while the pose and the filter carry on;
 //! * **a sample rate other than the configured one** (50 Hz) is measured over the first second
 //!   of timestamps; beyond `rate_tolerance` (default 10 %) the core refuses with
-//!   [`OdometryError::SampleRate`] (a [`piggyback_plugin::StageError::Fatal`] in the daemon) naming the measured
+//!   [`OdometryError::SampleRate`] (a [`piggyback_sdk::StageError::Fatal`] in the daemon) naming the measured
 //!   rate and the fix. We refuse rather than resample: the VQF time constants, the 64-sample
 //!   window and the trained network all assume the configured rate, and a silent resampler
 //!   would hide a mis-configured phone app.

@@ -2,7 +2,7 @@
 //!
 //! Why in Rust: the network must be trained on exactly what the stage feeds it at run time.
 //! So each recording's IMU, read and validated by the SDK's input layer as the daemon reads it
-//! ([`piggyback_plugin::input::read_imu`]), goes through the same [`Preprocessor`] (VQF +
+//! ([`piggyback_sdk::input::read_imu`]), goes through the same [`Preprocessor`] (VQF +
 //! HACF) and the same [`WindowBuffer`] rules (no window across a rejected sample or a
 //! timestamp gap) as [`crate::stage`]; the Python trainer only reads the arrays written here. The format is
 //! documented in the crate README ("Training windows") and versioned in the manifest.
@@ -30,12 +30,12 @@ use std::io::Write;
 use std::path::{Path, PathBuf};
 
 use nalgebra::{Quaternion, UnitQuaternion, Vector2, Vector3};
-use piggyback_plugin::input::{InputError, read_imu};
 use piggyback_proto::geometry::{heading_of_axis, interpolate, rotate2};
 use piggyback_proto::names;
 use piggyback_proto::pb;
 use piggyback_proto::recording::{Reader, RecordingError, read_truth};
 use piggyback_proto::split::{Split, seed_split};
+use piggyback_sdk::input::{InputError, read_imu};
 use serde::{Deserialize, Serialize};
 
 use crate::hacf::{PreprocessConfig, Preprocessor};

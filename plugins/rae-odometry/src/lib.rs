@@ -16,7 +16,7 @@
 //!
 //! ```
 //! use nalgebra::Vector3;
-//! use piggyback_odometry::hacf::{PreprocessConfig, Preprocessor};
+//! use piggyback_rae_odometry::hacf::{PreprocessConfig, Preprocessor};
 //!
 //! let mut pre = Preprocessor::new(PreprocessConfig::default())?; // 50 Hz, reference VQF defaults
 //! // a phone standing upright (its +y axis up), at rest, sampled at 50 Hz
@@ -28,7 +28,7 @@
 //! }
 //! let s = last.expect("100 samples pushed");
 //! assert!((s.acc - Vector3::new(0.0, 0.0, 9.81)).norm() < 1e-2); // HACF z is up
-//! # Ok::<(), piggyback_odometry::hacf::PreprocessError>(())
+//! # Ok::<(), piggyback_rae_odometry::hacf::PreprocessError>(())
 //! ```
 
 pub mod hacf;

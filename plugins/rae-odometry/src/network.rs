@@ -385,7 +385,7 @@ pub mod toy {
         };
         let m = pb::ModelProto {
             ir_version: 7,
-            producer_name: "piggyback-odometry toy".into(),
+            producer_name: "piggyback-rae-odometry toy".into(),
             opset_import: vec![pb::OperatorSetIdProto { domain: String::new(), version: 13 }],
             graph: Some(graph),
             ..Default::default()

@@ -2,17 +2,17 @@
 //!
 //! Why it exists: evaluation, the dataset tools and tests need the odometry stage's exact
 //! answer on a recording. They get it by running [`OdometryStage`] under
-//! [`piggyback_plugin::replay::Pipeline`], with the same input layer (CSV reader, sample
+//! [`piggyback_sdk::replay::Pipeline`], with the same input layer (CSV reader, sample
 //! validator, log-time order) and the same driver as the live daemon; nothing here calls the
 //! core directly. `piggyback replay` runs the whole configured pipeline the same way (in the
 //! daemon, which owns the stage registry).
 
 use std::path::Path;
 
-use piggyback_plugin::replay::{Pipeline, ReplayError, ReplayOutput, RunSpec};
 use piggyback_proto::geometry::Pose;
 use piggyback_proto::names;
 use piggyback_proto::pb;
+use piggyback_sdk::replay::{Pipeline, ReplayError, ReplayOutput, RunSpec};
 
 use crate::config::{OdometryConfig, OdometryError};
 use crate::stage::OdometryStage;

@@ -1,13 +1,13 @@
 //! The odometry stage (`kind = "rae-odometry"`): raw IMU in; `velocity` and `pose` at the
 //! window stride, `trajectory` and `trajectory_smoothed` at each run's end. The work is the
-//! [`OdometryCore`]'s (`crate::core`); this is its `piggyback_plugin::Stage` face: run events
+//! [`OdometryCore`]'s (`crate::core`); this is its `piggyback_sdk::Stage` face: run events
 //! reset and close the run, errors map to the SDK's policy (a rejected sample is counted, a
 //! wrong sample rate parks the stage).
 
 use std::path::Path;
 
-use piggyback_plugin::{Event, Inputs, OutputDecl, Outputs, RunKind, Stage, StageError};
 use piggyback_proto::names;
+use piggyback_sdk::{Event, Inputs, OutputDecl, Outputs, RunKind, Stage, StageError};
 
 use crate::config::{OdometryConfig, OdometryError};
 use crate::core::OdometryCore;

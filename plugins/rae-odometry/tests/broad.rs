@@ -13,14 +13,14 @@
 //! Without the data the test prints why and passes (a user's clone); with
 //! `PIGGYBACK_REQUIRE_SHARED_DATA=1` (CI) anything missing fails it.
 //!
-//! Print the README table: `cargo test -p piggyback-odometry --test broad -- --nocapture`.
+//! Print the README table: `cargo test -p piggyback-rae-odometry --test broad -- --nocapture`.
 #![allow(clippy::unwrap_used, clippy::expect_used)] // test and bench code: a panic is the failure report
 
 use std::path::{Path, PathBuf};
 
 use nalgebra::{Quaternion, UnitQuaternion, Vector3};
-use piggyback_odometry::orientation::{OrientationFilter, VqfParams};
 use piggyback_proto::geometry::wrap_angle;
+use piggyback_rae_odometry::orientation::{OrientationFilter, VqfParams};
 use serde::Deserialize;
 
 const MAGIC: &[u8; 8] = b"PBBROAD1";

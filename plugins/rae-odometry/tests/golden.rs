@@ -7,7 +7,7 @@
 use std::path::{Path, PathBuf};
 
 use nalgebra::{Quaternion, UnitQuaternion, Vector3};
-use piggyback_odometry::orientation::{OrientationFilter, VqfParams};
+use piggyback_rae_odometry::orientation::{OrientationFilter, VqfParams};
 use serde::Deserialize;
 
 const MAX_ANGLE_DEG: f64 = 0.05;
@@ -146,7 +146,7 @@ fn long_rest_case_really_rests_and_fast_case_really_turns() {
 fn preprocessor_matches_reference_orientation_turned_into_the_hacf() {
     // End to end: Preprocessor output vs. the reference quaternion put through the HACF
     // definition independently (ψ0 from the reference's first orientation).
-    use piggyback_odometry::hacf::{HacfConfig, PreprocessConfig, Preprocessor};
+    use piggyback_rae_odometry::hacf::{HacfConfig, PreprocessConfig, Preprocessor};
     let dir = fixtures_dir();
     let text = std::fs::read_to_string(dir.join("manifest.json")).expect("manifest.json");
     let manifest: Manifest = serde_json::from_str(&text).expect("manifest.json");

@@ -9,7 +9,7 @@
 use std::f64::consts::PI;
 
 use nalgebra::{Matrix3, Rotation3, UnitQuaternion, Vector2, Vector3};
-use piggyback_odometry::hacf::{PreprocessConfig, Preprocessor};
+use piggyback_rae_odometry::hacf::{PreprocessConfig, Preprocessor};
 
 const G: f64 = 9.81;
 const RATE_HZ: f64 = 50.0;

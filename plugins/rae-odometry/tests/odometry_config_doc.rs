@@ -2,7 +2,7 @@
 //! `<!-- odometry-config -->` marker) parses and equals the defaults.
 #![allow(clippy::unwrap_used, clippy::expect_used)] // test and bench code: a panic is the failure report
 
-use piggyback_odometry::config::OdometryConfig;
+use piggyback_rae_odometry::config::OdometryConfig;
 
 #[test]
 fn readme_odometry_config_is_the_default() {

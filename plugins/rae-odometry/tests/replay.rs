@@ -4,14 +4,14 @@
 
 mod common;
 
-use piggyback_odometry::config::{Method, OdometryConfig};
-use piggyback_odometry::replay::run_odometry;
-use piggyback_odometry::stage::OdometryStage;
-use piggyback_plugin::RunKind;
-use piggyback_plugin::harness::Harness;
 use piggyback_proto::geometry::Pose;
 use piggyback_proto::recording::{Writer, WriterOptions};
 use piggyback_proto::{names, pb};
+use piggyback_rae_odometry::config::{Method, OdometryConfig};
+use piggyback_rae_odometry::replay::run_odometry;
+use piggyback_rae_odometry::stage::OdometryStage;
+use piggyback_sdk::RunKind;
+use piggyback_sdk::harness::Harness;
 
 fn write_recording(
     path: &std::path::Path,
@@ -40,7 +40,7 @@ fn the_replay_engine_gives_the_harness_poses_bit_for_bit_from_mcap_and_csv() {
     let (imu, truth) = common::synth(3.0, 40.0, 50.0, 0.3);
     let rec = dir.path().join("run.mcap");
     write_recording(&rec, &imu, &truth);
-    let (read, report) = piggyback_plugin::input::read_imu(&rec).unwrap();
+    let (read, report) = piggyback_sdk::input::read_imu(&rec).unwrap();
     assert_eq!(read, imu);
     assert_eq!(report.imu.accepted, imu.len() as u64);
     assert_eq!(piggyback_proto::recording::read_truth(&rec).unwrap().len(), truth.len());
@@ -106,6 +106,6 @@ fn the_replay_engine_gives_the_harness_poses_bit_for_bit_from_mcap_and_csv() {
 
     // bad inputs name the file
     let e = run_odometry(&dir.path().join("x.bin"), &cfg, "r1", &mut |_| {}).unwrap_err();
-    let e = piggyback_plugin::error_chain(&e);
+    let e = piggyback_sdk::error_chain(&e);
     assert!(e.contains("x.bin") && e.contains(".mcap"), "{e}");
 }

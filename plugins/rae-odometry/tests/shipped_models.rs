@@ -7,7 +7,7 @@
 
 use std::path::{Path, PathBuf};
 
-use piggyback_odometry::network::{CHANNELS, ModelFrame, VelocityNet, WINDOW, Window};
+use piggyback_rae_odometry::network::{CHANNELS, ModelFrame, VelocityNet, WINDOW, Window};
 
 fn models_dir() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../../models")

@@ -4,15 +4,15 @@
 
 mod common;
 
-use piggyback_odometry::config::{OdometryConfig, OdometryError};
-use piggyback_odometry::core::OdometryCore;
-use piggyback_odometry::network::{VelocityNet, toy};
-use piggyback_odometry::rae::{EnsembleConfig, Rae};
-use piggyback_odometry::stage::OdometryStage;
-use piggyback_plugin::StageError;
-use piggyback_plugin::harness::Harness;
 use piggyback_proto::pb;
 use piggyback_proto::shm::ImuSample;
+use piggyback_rae_odometry::config::{OdometryConfig, OdometryError};
+use piggyback_rae_odometry::core::OdometryCore;
+use piggyback_rae_odometry::network::{VelocityNet, toy};
+use piggyback_rae_odometry::rae::{EnsembleConfig, Rae};
+use piggyback_rae_odometry::stage::OdometryStage;
+use piggyback_sdk::StageError;
+use piggyback_sdk::harness::Harness;
 
 fn rae_core() -> OdometryCore {
     let ens = EnsembleConfig::with_k(3);
@@ -148,7 +148,7 @@ fn a_sample_rate_other_than_50_hz_is_refused_with_the_measured_rate_and_the_fix(
                 Ok(_) => {}
                 Err(e @ StageError::Fatal(_)) => {
                     assert!(e.parks(), "a fatal error parks the stage (no restart)");
-                    fatal = Some(piggyback_plugin::error_chain(&e));
+                    fatal = Some(piggyback_sdk::error_chain(&e));
                     break;
                 }
                 Err(e) => panic!("{e}"),

@@ -4,14 +4,14 @@
 
 mod common;
 
-use piggyback_odometry::config::{Method, OdometryConfig};
-use piggyback_odometry::core::OdometryCore;
-use piggyback_odometry::network::{VelocityNet, toy};
-use piggyback_odometry::rae::{EnsembleConfig, Rae};
-use piggyback_odometry::stage::OdometryStage;
-use piggyback_plugin::RunKind;
-use piggyback_plugin::harness::Harness;
 use piggyback_proto::{names, pb};
+use piggyback_rae_odometry::config::{Method, OdometryConfig};
+use piggyback_rae_odometry::core::OdometryCore;
+use piggyback_rae_odometry::network::{VelocityNet, toy};
+use piggyback_rae_odometry::rae::{EnsembleConfig, Rae};
+use piggyback_rae_odometry::stage::OdometryStage;
+use piggyback_sdk::RunKind;
+use piggyback_sdk::harness::Harness;
 
 fn run(
     stage: OdometryStage,

@@ -1,7 +1,7 @@
 //! Bus latency across processes: iceoryx2 (this crate's bus) against a plain Unix-socket copy,
 //! measured in the same run.
 //!
-//!     cargo bench -p piggyback-plugin --bench bus_latency
+//!     cargo bench -p piggyback-sdk --bench bus_latency
 //!
 //! The bench re-executes itself as the subscriber process, for both paths. The publisher stamps each message
 //! with CLOCK_MONOTONIC (one clock for every process of the machine) just before sending; the
@@ -15,8 +15,8 @@ use std::os::unix::net::{UnixListener, UnixStream};
 use std::process::{Command, Stdio};
 use std::time::Duration;
 
-use piggyback_plugin::bus::{Bus, BusOptions};
 use piggyback_proto::shm::{FrameHeader, ImuSample};
+use piggyback_sdk::bus::{Bus, BusOptions};
 
 const IMU_N: usize = 5000;
 const FRAME_N: usize = 600;

@@ -3,9 +3,9 @@
 //! the clock, ticks and error policy are the daemon's.
 //!
 //! ```
-//! use piggyback_plugin::harness::Harness;
-//! use piggyback_plugin::probe::ProbeStage;
-//! use piggyback_plugin::RunKind;
+//! use piggyback_sdk::harness::Harness;
+//! use piggyback_sdk::probe::ProbeStage;
+//! use piggyback_sdk::RunKind;
 //! use piggyback_proto::shm::ImuSample;
 //! let mut h = Harness::new(Box::new(ProbeStage::new(None))).unwrap();
 //! h.run_event("r1", RunKind::Started, 0).unwrap();

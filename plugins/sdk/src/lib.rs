@@ -1,4 +1,4 @@
-//! # piggyback-plugin — the stage SDK
+//! # piggyback-sdk — the stage SDK
 //!
 //! Everything a stage needs, and nothing of the daemon:
 //!

@@ -17,15 +17,15 @@
 //! Every published message is captured with the name of the stage that published it.
 //!
 //! ```
-//! use piggyback_plugin::probe::ProbeStage;
-//! use piggyback_plugin::replay::{Pipeline, RunSpec};
-//! use piggyback_plugin::input::Input;
+//! use piggyback_sdk::probe::ProbeStage;
+//! use piggyback_sdk::replay::{Pipeline, RunSpec};
+//! use piggyback_sdk::input::Input;
 //! use piggyback_proto::shm::ImuSample;
 //! let mut p = Pipeline::new(vec![("probe".into(), Box::new(ProbeStage::new(None)) as _)])?;
 //! let inputs = (0..3u64).map(|i| Input::Imu(ImuSample { t_ns: i * 20_000_000, ..Default::default() }));
 //! let out = p.run_inputs(&RunSpec::new("r1"), inputs)?;
-//! assert_eq!(out.ended, piggyback_plugin::RunKind::Ended);
-//! # Ok::<(), piggyback_plugin::replay::ReplayError>(())
+//! assert_eq!(out.ended, piggyback_sdk::RunKind::Ended);
+//! # Ok::<(), piggyback_sdk::replay::ReplayError>(())
 //! ```
 
 use std::path::Path;

@@ -608,8 +608,8 @@ impl Launch {
 /// supervisor reads (0 stopped, [`EXIT_PARKED`] parked — also for a bad config —, 1 failed).
 ///
 /// ```no_run
-/// use piggyback_plugin::runner::stage_main;
-/// # fn build(_: &toml::Table) -> Result<Box<dyn piggyback_plugin::Stage>, piggyback_plugin::BoxError> { todo!() }
+/// use piggyback_sdk::runner::stage_main;
+/// # fn build(_: &toml::Table) -> Result<Box<dyn piggyback_sdk::Stage>, piggyback_sdk::BoxError> { todo!() }
 /// fn main() -> std::process::ExitCode {
 ///     stage_main(build)
 /// }
