@@ -88,10 +88,7 @@ fn sigkilled_stage_is_restarted_and_the_gap_reported() {
     let probe = st.stages.iter().find(|s| s.name == "probe").expect("probe in status");
     assert_eq!(probe.restarts, 1, "{probe:?}");
     assert!(probe.gaps >= 1 && probe.samples_missed >= 1, "gap reported: {probe:?}");
-    assert!(
-        probe.last_error.contains("signal") || probe.last_error.contains("exited"),
-        "{probe:?}"
-    );
+    assert!(probe.last_error.contains("SIGKILL"), "{probe:?}");
     assert_eq!(probe.pid, second);
     let code = wait_exit(&mut d, Duration::from_secs(60));
     assert!(code.success(), "daemon exit {code}");
@@ -326,7 +323,8 @@ fn import_refuses_bad_csv_with_exit_4_and_writes_nothing() {
     let out = dir.path().join("out.mcap");
     let o = Command::new(BIN).arg("import").arg(&csv).arg("-o").arg(&out).output().unwrap();
     assert_eq!(o.status.code(), Some(4));
-    assert!(String::from_utf8_lossy(&o.stderr).contains("gz"));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("imu.csv: line 1: the header lacks column(s) [\"gz\"]"), "{err}");
     assert!(!out.exists());
 }
 

@@ -2,7 +2,7 @@
 //! README cannot drift from the code unnoticed.
 #![allow(clippy::unwrap_used, clippy::expect_used)] // test and bench code: a panic is the failure report
 
-use piggyback_odometry::hacf::PreprocessConfig;
+use piggyback_rae_odometry::hacf::PreprocessConfig;
 
 #[test]
 fn readme_config_example_is_the_default_config() {
@@ -21,5 +21,7 @@ fn unknown_or_misspelt_keys_are_rejected_with_their_name() {
     assert!(err.to_string().contains("tauAcc"), "{err}");
     let err = toml::from_str::<PreprocessConfig>("[hacf]\nheading_axis = \"z\"\n")
         .expect_err("bad axis accepted");
-    assert!(err.to_string().contains("heading_axis") || err.to_string().contains("z"), "{err}");
+    // the key and the rejected value are both named
+    let text = err.to_string();
+    assert!(text.contains("heading_axis") && text.contains("\"z\""), "{err}");
 }
