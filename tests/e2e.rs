@@ -5,7 +5,7 @@
 mod common;
 
 use std::process::Command;
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 use common::*;
 use piggyback_proto::geometry::Pose;
@@ -336,29 +336,32 @@ fn sigkilled_daemon_leaves_a_readable_recording_and_its_successor_cleans_up() {
     let cfg = write_config(dir.path(), "crash", &src, "1.0", None);
     let mut d = spawn_daemon(&cfg, dir.path());
     wait_child(d.id(), &[], Duration::from_secs(20)).expect("stage up");
-    let t = Instant::now();
     std::thread::sleep(Duration::from_secs(3));
     d.kill().unwrap(); // SIGKILL
     let _ = d.wait();
-    let played_s = t.elapsed().as_secs_f64();
     let rec = dir.path().join("rec.mcap");
     let r = Reader::open(&rec).unwrap();
     assert!(!r.is_complete(), "a killed recorder cannot have written the index");
-    let mut imu = 0;
+    let mut imu = 0u64;
     let mut errors = 0;
+    let mut last_status: Option<pb::DaemonStatus> = None;
     for m in r.messages().unwrap() {
         match m {
             Ok(m) if &*m.topic == names::IMU.mcap => {
                 m.decode::<pb::ImuSample>(&rec).unwrap();
                 imu += 1
             }
+            Ok(m) if &*m.topic == names::STATUS.mcap => last_status = Some(m.decode(&rec).unwrap()),
             Ok(_) => {}
             Err(_) => errors += 1,
         }
     }
     assert!(errors <= 1, "at most the chunk in progress is lost");
-    // flush_interval = 200 ms: at most ~0.2 s of samples (plus start-up) are missing.
-    assert!(imu as f64 >= (played_s - 1.5) * 50.0, "only {imu} samples survived {played_s:.1} s");
+    // Everything the source had published when the last surviving status was written survived
+    // (the recorder drains its queues before it writes a status), give or take the samples
+    // published while it wrote: the loss is bounded by the chunk in progress, not by wall time.
+    let st = last_status.expect("a status survived (one a second, chunks every 200 ms)");
+    assert!(imu + 50 >= st.imu_published, "{imu} recorded, {} published by then", st.imu_published);
     // The next daemon on the same bus prefix removes the dead one's shared memory and runs.
     let cfg2 = std::fs::read_to_string(&cfg).unwrap().replace("rate = 1.0", "rate = \"max\"");
     std::fs::write(&cfg, cfg2).unwrap();
