@@ -87,10 +87,21 @@ stream!(
     None,
     "piggyback.v1.Trajectory"
 );
+// The loop-closed run (frame `map`), on the same fleet topic as the live one: subscribers tell
+// them apart by `Trajectory.refined`, and the `…/trajectory` queryable answers the latest.
+stream!(
+    TRAJECTORY_REFINED,
+    "trajectory_refined",
+    "piggyback/out/trajectory_refined",
+    "/trajectory_refined",
+    Some("trajectory"),
+    "piggyback.v1.Trajectory"
+);
 stream!(MAP, "map", "piggyback/out/map", "/map", Some("map"), "piggyback.v1.ObjectMap");
-stream!(EVENT, "event", "piggyback/out/event", "/event", Some("event"), "piggyback.v1.RunEvent");
-// Daemon.
-stream!(CONTROL, "control", "piggyback/control", "/control", None, "piggyback.v1.RunEvent");
+// Daemon. Run events (started, docked, ended, aborted), decided by the source's run
+// segmentation: the stages are framed by them on the bus, the recorder keeps them and the
+// fleet bridge puts them on `…/event`.
+stream!(CONTROL, "control", "piggyback/control", "/control", Some("event"), "piggyback.v1.RunEvent");
 stream!(
     STATUS,
     "status",
@@ -136,7 +147,7 @@ stream!(
 
 /// Stage outputs: what the recorder records from the bus and the bridge sends to the fleet.
 pub const STAGE_OUTPUTS: &[Stream] =
-    &[VELOCITY, POSE, CAPTURE, TRAJECTORY, TRAJECTORY_SMOOTHED, MAP, EVENT];
+    &[VELOCITY, POSE, CAPTURE, TRAJECTORY, TRAJECTORY_SMOOTHED, TRAJECTORY_REFINED, MAP];
 
 /// Every stream, for look-ups by MCAP topic or name.
 pub const ALL: &[Stream] = &[
@@ -150,8 +161,9 @@ pub const ALL: &[Stream] = &[
     CAPTURE,
     TRAJECTORY,
     TRAJECTORY_SMOOTHED,
+    TRAJECTORY_REFINED,
     MAP,
-    EVENT,
+    CONTROL,
     STATUS,
     LOG,
     TRUTH_ROBOT_POSE,
