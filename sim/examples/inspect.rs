@@ -38,6 +38,12 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     }
     for (k, v) in r.metadata()? {
         println!("metadata {k}: {} keys", v.len());
+        // The run schedule's truth (recordings with several runs or pauses).
+        for key in ["runs", "pauses"] {
+            if let Some(j) = v.get(key) {
+                println!("  {key}: {j}");
+            }
+        }
     }
     Ok(())
 }

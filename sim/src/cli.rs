@@ -17,7 +17,7 @@ use piggyback_proto::split::{Split, split_seed};
 use rand::{Rng, SeedableRng};
 use serde::Serialize;
 
-use crate::sim::{CameraConfig, SimConfig, SimSummary, Simulation};
+use crate::sim::{CameraConfig, Pause, PauseTruth, RunTruth, SimConfig, SimSummary, Simulation};
 use crate::store::{BUILTIN_NAMES, Store};
 use crate::{McapSink, SimError, deterministic_writer_options, plot};
 
@@ -33,9 +33,24 @@ pub struct SimulateArgs {
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
     /// Length of the run in minutes (the robot is back on its dock at the end). Default: one
-    /// full coverage pass.
+    /// full coverage pass. With --runs N > 1, M is per run (the first counted from the start,
+    /// later ones from leaving the dock; the rests between runs come on top, so the recording is
+    /// about N·M minutes plus (N−1) rests); a --pause lengthens its run by its duration.
     #[arg(long, value_name = "M")]
     pub minutes: Option<f64>,
+    /// Cleaning runs back to back, a day of cleaning: after docking, the robot rests on the dock
+    /// (--dock-rest-between) and leaves again (undock, edge pass, lanes turned 90° per run).
+    #[arg(long, value_name = "N", default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..))]
+    pub runs: u32,
+    /// Rest on the dock between runs, seconds.
+    #[arg(long, value_name = "S", default_value_t = 60.0)]
+    pub dock_rest_between: f64,
+    /// Stop mid-run for DURATION seconds, at the first moment AT seconds or later after the start
+    /// of the recording when the robot is cleaning at least 1 m from the dock (stuck, or stopped
+    /// by an operator: motors off, wheels still); its run's time limit grows by DURATION.
+    /// Repeatable.
+    #[arg(long = "pause", value_name = "AT:DURATION")]
+    pub pauses: Vec<Pause>,
     /// The recording to write (.mcap).
     #[arg(short = 'o', long, value_name = "PATH")]
     pub output: Option<PathBuf>,
@@ -87,6 +102,9 @@ impl SimulateArgs {
             store: None,
             seed: 0,
             minutes: None,
+            runs: 1,
+            dock_rest_between: 60.0,
+            pauses: Vec::new(),
             output: None,
             plot: None,
             fps: 10,
@@ -117,6 +135,9 @@ impl SimulateArgs {
     fn config(&self, store: Store, seed: u64) -> SimConfig {
         let mut c = SimConfig::new(store, seed);
         c.minutes = self.minutes;
+        c.runs = self.runs;
+        c.dock_rest_between_s = self.dock_rest_between;
+        c.pauses = self.pauses.clone();
         c.camera = self.camera();
         c.foxglove_truth = !self.no_foxglove;
         c
@@ -155,8 +176,25 @@ pub fn run(args: &SimulateArgs) -> Result<(), SimError> {
         frames = summary.frames,
         bumps = summary.bumps,
         path_m = format!("{:.1}", summary.path_length_m),
+        runs = summary.runs.len(),
+        pauses = summary.pauses.len(),
         "simulated"
     );
+    for (i, r) in summary.runs.iter().enumerate() {
+        tracing::info!(
+            run = i,
+            start_s = format!("{:.2}", r.start_s),
+            end_s = format!("{:.2}", r.end_s),
+            "run"
+        );
+    }
+    for pz in &summary.pauses {
+        tracing::info!(
+            start_s = format!("{:.2}", pz.start_s),
+            end_s = format!("{:.2}", pz.end_s),
+            "pause"
+        );
+    }
     Ok(())
 }
 
@@ -207,6 +245,11 @@ pub struct BatchEntry {
     pub duration_s: f64,
     pub imu_samples: u64,
     pub frames: u64,
+    /// The cleaning runs as they happened.
+    pub runs: Vec<RunTruth>,
+    /// The pauses as applied (left out when none).
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub pauses: Vec<PauseTruth>,
 }
 
 /// The store of batch run `seed` when none is given: a built-in one or a procedural one.
@@ -322,6 +365,8 @@ fn batch_one(
         duration_s: summary.duration_s,
         imu_samples: summary.imu_samples,
         frames: summary.frames,
+        runs: summary.runs,
+        pauses: summary.pauses,
     })
 }
 
@@ -344,5 +389,41 @@ mod tests {
         assert_eq!(c.args.split, SimulateArgs::defaults().split);
         let e = Cli::try_parse_from(["simulate", "--split", "dev"]).unwrap_err().to_string();
         assert!(e.contains("expected train, val or test"), "{e}");
+    }
+
+    #[test]
+    fn run_schedule_flags_reach_the_config() {
+        let c = Cli::try_parse_from([
+            "simulate",
+            "--runs",
+            "3",
+            "--dock-rest-between",
+            "45",
+            "--pause",
+            "40:60",
+            "--pause",
+            "200.5:12",
+        ])
+        .unwrap();
+        let store = crate::store::builtin("small-shop").unwrap();
+        let cfg = c.args.config(store.clone(), 1);
+        assert_eq!(cfg.runs, 3);
+        assert_eq!(cfg.dock_rest_between_s, 45.0);
+        assert_eq!(
+            cfg.pauses,
+            vec![Pause { at_s: 40.0, duration_s: 60.0 }, Pause { at_s: 200.5, duration_s: 12.0 }]
+        );
+        // The defaults are the classic single run without pauses.
+        let d = Cli::try_parse_from(["simulate"]).unwrap().args;
+        let dc = d.config(store, 1);
+        assert_eq!((dc.runs, dc.dock_rest_between_s, dc.pauses.len()), (1, 60.0, 0));
+        let sd = SimulateArgs::defaults();
+        assert_eq!((sd.runs, sd.dock_rest_between, sd.pauses.len()), (1, 60.0, 0));
+        for bad in [["--runs", "0"], ["--pause", "40"], ["--pause", "40:-1"], ["--pause", "x:5"]] {
+            let e = Cli::try_parse_from(["simulate", bad[0], bad[1]]);
+            assert!(e.is_err(), "{bad:?} should be refused");
+        }
+        let e = Cli::try_parse_from(["simulate", "--pause", "40"]).unwrap_err().to_string();
+        assert!(e.contains("AT:DURATION"), "{e}");
     }
 }

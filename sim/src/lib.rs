@@ -37,7 +37,8 @@ pub mod sim;
 pub mod store;
 
 pub use sim::{
-    CameraConfig, McapSink, RunParams, SimConfig, SimSummary, Simulation, Sink, simulate,
+    CameraConfig, McapSink, Pause, PauseTruth, RunParams, RunTruth, SimConfig, SimSummary,
+    Simulation, Sink, simulate,
 };
 pub use store::Store;
 

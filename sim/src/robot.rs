@@ -398,6 +398,18 @@ impl Robot {
         self.actions.push_back(Action::Rest { until_s });
     }
 
+    /// Stops now, wherever the robot is, and stands still until `until_s` (the same rest as on
+    /// the dock: the wheels brake to a standstill and stay there), then carries on with what it
+    /// was doing (the interrupted turn or drive restarts its timeout).
+    pub fn pause_until(&mut self, until_s: f64) {
+        if let Some(Action::Turn { started_s, .. } | Action::Drive { started_s, .. }) =
+            self.actions.front_mut()
+        {
+            *started_s = f64::NAN;
+        }
+        self.actions.push_front(Action::Rest { until_s });
+    }
+
     /// True when no action and no leg is left.
     pub fn idle(&self) -> bool {
         self.actions.is_empty() && self.legs.is_empty()

@@ -25,7 +25,7 @@ use crate::kinematics::{
     BodyState, ImuReading, Mount, PhoneOrientation, PhoneState, STANDARD_GRAVITY, ideal_imu,
     mount_rotation, phone_state,
 };
-use crate::planner::{PlanParams, Planner, TRANSIT_CLEARANCE_M, dock_points};
+use crate::planner::{LegKind, PlanParams, Planner, TRANSIT_CLEARANCE_M, dock_points};
 use crate::robot::{ChassisParams, FloorParams, PHYSICS_DT_S, Phase, Robot, RobotParams};
 use crate::store::{Store, hsv_to_rgb};
 
@@ -55,6 +55,74 @@ impl Default for CameraConfig {
     }
 }
 
+/// A pause only takes effect this far (m) from the dock, so that it never looks like docking.
+pub const PAUSE_MIN_DOCK_DISTANCE_M: f64 = 1.0;
+
+/// A stop mid-run, away from the dock (the robot stuck, or an operator stopping it).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct Pause {
+    /// Seconds after the start of the recording. The pause takes effect at the first moment at
+    /// or after this when the robot is cleaning (not resting on the dock, not on the undock or
+    /// dock legs), at least [`PAUSE_MIN_DOCK_DISTANCE_M`] from the dock, and not already paused.
+    pub at_s: f64,
+    /// How long the robot stands still, s.
+    pub duration_s: f64,
+}
+
+impl std::str::FromStr for Pause {
+    type Err = String;
+
+    /// `AT:DURATION`, both in seconds (`40:60`).
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        let (a, d) = s
+            .split_once(':')
+            .ok_or_else(|| format!("{s:?}: expected AT:DURATION in seconds, e.g. 40:60"))?;
+        let num = |v: &str, what: &str| {
+            v.trim().parse::<f64>().map_err(|e| format!("{s:?}: {what} {v:?} is not a number: {e}"))
+        };
+        let p = Pause { at_s: num(a, "AT")?, duration_s: num(d, "DURATION")? };
+        p.check()?;
+        Ok(p)
+    }
+}
+
+impl Pause {
+    fn check(&self) -> Result<(), String> {
+        if !(self.at_s >= 0.0 && self.at_s.is_finite()) {
+            return Err(format!("pause at {} s: the start must be a time ≥ 0 s", self.at_s));
+        }
+        if !(self.duration_s > 0.0 && self.duration_s.is_finite()) {
+            return Err(format!(
+                "pause at {} s: the duration {} s must be positive",
+                self.at_s, self.duration_s
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// One cleaning run as it happened: from leaving the dock (the end of the rest on it, when the
+/// undock leg starts) to being back on it (the dock leg done, the rest begins). Times are true
+/// time: `*_s` since the start of the recording, `*_ns` on the clock of `/truth/*`
+/// (`t0_ns` + true time).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct RunTruth {
+    pub start_s: f64,
+    pub end_s: f64,
+    pub start_ns: u64,
+    pub end_ns: u64,
+}
+
+/// A pause as applied: from the moment it took effect (the robot starts braking, the motors
+/// stop) to the moment the robot drives on. Same clocks as [`RunTruth`].
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct PauseTruth {
+    pub start_s: f64,
+    pub end_s: f64,
+    pub start_ns: u64,
+    pub end_ns: u64,
+}
+
 /// What to simulate.
 #[derive(Debug, Clone)]
 pub struct SimConfig {
@@ -62,7 +130,19 @@ pub struct SimConfig {
     pub seed: u64,
     /// Run length; `None` = one full coverage pass and home. With a limit, the robot heads home
     /// in time to be docked at the end, and cleans again (lanes turned 90°) if time is left.
+    /// With several runs, the length of each run: the first counted from the start (its first
+    /// rest on the dock included), later ones from leaving the dock (the rest between runs comes
+    /// on top); pauses lengthen their run.
     pub minutes: Option<f64>,
+    /// Cleaning runs back to back (a day of cleaning), ≥ 1: after docking the robot rests
+    /// [`Self::dock_rest_between_s`] on the dock and leaves again the same way (undock, edge
+    /// pass, lanes turned 90° per run), with a redrawn docking error.
+    pub runs: u32,
+    /// Rest on the dock between runs, s.
+    pub dock_rest_between_s: f64,
+    /// Stops mid-run away from the dock (motors off, no wheel motion: the same rest as on the
+    /// dock).
+    pub pauses: Vec<Pause>,
     pub camera: CameraConfig,
     /// Also write Foxglove `PoseInFrame` of the true `base_link` pose.
     pub foxglove_truth: bool,
@@ -78,6 +158,9 @@ impl SimConfig {
             store,
             seed,
             minutes: None,
+            runs: 1,
+            dock_rest_between_s: 60.0,
+            pauses: Vec::new(),
             camera: CameraConfig::default(),
             foxglove_truth: true,
             perfect_imu: false,
@@ -121,6 +204,27 @@ pub struct RunParams {
     /// Phone clock at true time 0, ns since the Unix epoch.
     pub t0_ns: u64,
     pub gravity_mps2: f64,
+    /// Runs back to back (left out when 1, so single-run metadata stays as it was).
+    #[serde(skip_serializing_if = "is_one")]
+    pub runs: u32,
+    /// Rest on the dock between runs, s (only with several runs).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub dock_rest_between_s: Option<f64>,
+    /// The pauses asked for (left out when none).
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub pauses: Vec<Pause>,
+}
+
+fn is_one(v: &u32) -> bool {
+    *v == 1
+}
+
+impl RunParams {
+    /// True when the recording's run schedule differs from the classic single run without
+    /// pauses (then the metadata also carries the runs and pauses as they happened).
+    pub fn has_schedule(&self) -> bool {
+        self.runs != 1 || !self.pauses.is_empty()
+    }
 }
 
 /// What a run produced.
@@ -137,6 +241,10 @@ pub struct SimSummary {
     pub trace: Vec<[f64; 2]>,
     /// Final docking offset from the start pose (m).
     pub end_offset_m: f64,
+    /// The cleaning runs, in order (one unless [`SimConfig::runs`] > 1).
+    pub runs: Vec<RunTruth>,
+    /// The pauses as applied, in order (a pause asked for after the last run is left out).
+    pub pauses: Vec<PauseTruth>,
 }
 
 /// True robot pose (`base_link` in `world`).
@@ -192,6 +300,10 @@ pub trait Sink {
     fn frame(&mut self, _f: &FrameOut<'_>) -> Result<(), SimError> {
         Ok(())
     }
+    /// Called once after the last sample, with the run's summary.
+    fn finish(&mut self, _summary: &SimSummary) -> Result<(), SimError> {
+        Ok(())
+    }
 }
 
 fn stream(seed: u64, id: u64) -> ChaCha8Rng {
@@ -225,6 +337,20 @@ impl Simulation {
         {
             return Err(SimError::Args(format!("--minutes {m} must be positive")));
         }
+        if cfg.runs == 0 {
+            return Err(SimError::Args("--runs must be at least 1".into()));
+        }
+        if !(cfg.dock_rest_between_s >= 0.0 && cfg.dock_rest_between_s.is_finite()) {
+            return Err(SimError::Args(format!(
+                "--dock-rest-between {} must be a time ≥ 0 s",
+                cfg.dock_rest_between_s
+            )));
+        }
+        for pz in &cfg.pauses {
+            pz.check().map_err(|e| SimError::Args(format!("--pause: {e}")))?;
+        }
+        let mut cfg = cfg;
+        cfg.pauses.sort_by(|a, b| a.at_s.total_cmp(&b.at_s));
         let seed = cfg.seed;
         let mut r_robot = stream(seed, 1);
         let mut r_mount = stream(seed, 2);
@@ -302,6 +428,9 @@ impl Simulation {
             ],
             t0_ns: (EPOCH_BASE_S + offset_s) * 1_000_000_000,
             gravity_mps2: STANDARD_GRAVITY,
+            runs: cfg.runs,
+            dock_rest_between_s: (cfg.runs > 1).then_some(cfg.dock_rest_between_s),
+            pauses: cfg.pauses.clone(),
         };
         let mount = Mount {
             lever_arm: Vector3::from(mount_p.lever_arm_m),
@@ -375,7 +504,7 @@ impl Simulation {
         let mut returning = false;
         let mut passes = 0u32;
         let mut plan_dir = p.plan.lane_direction_rad;
-        let mut expected_clean_s = 1.0;
+        let mut expected_clean_s = 0.0;
         let mut summary = SimSummary {
             duration_s: 0.0,
             imu_samples: 0,
@@ -386,52 +515,78 @@ impl Simulation {
             path_length_m: 0.0,
             trace: Vec::new(),
             end_offset_m: 0.0,
+            runs: Vec::new(),
+            pauses: Vec::new(),
         };
         let mut frame_seq = 0u64;
         let mut jpeg = Vec::with_capacity(64 * 1024);
         let mut k: u64 = 0;
         let mut last = robot.position();
         let mut last_progress = -1.0;
-        let dock_target = {
-            let lat = Vector2::new(-s0, c0) * p.dock_error[0];
-            dock + lat
-        };
-        let return_legs = |from: Point2<f64>| -> Result<Vec<crate::planner::Leg>, SimError> {
+        let lateral = Vector2::new(-s0, c0);
+        let mut dock_target = dock + lateral * p.dock_error[0];
+        let return_legs = |from: Point2<f64>,
+                           target: Point2<f64>|
+         -> Result<Vec<crate::planner::Leg>, SimError> {
             let mut legs = planner.return_home(from).ok_or_else(|| SimError::Plan {
                 store: store.name.clone(),
                 why: format!("no way back to the dock from ({:.2}, {:.2})", from.x, from.y),
             })?;
             if let Some(pt) = legs.last_mut().and_then(|l| l.points.last_mut()) {
-                *pt = dock_target;
+                *pt = target;
             }
             Ok(legs)
         };
+        // Runs after the first redraw their docking error from a stream of their own, so the
+        // first run (and a single-run recording) is what it always was.
+        let mut r_runs = stream(p.seed, 10);
+        let runs = self.cfg.runs.max(1);
+        let mut run_index = 0u32;
+        // Start of the current run's time limit, s: 0 for the first run (its first rest on the
+        // dock included, as in a single run), the moment it leaves the dock for later ones.
+        let mut window_start_s = 0.0;
+        // Pause time applied in the current run (lengthens its time limit).
+        let mut window_pause_s = 0.0;
+        let mut run_start_s = 0.0;
+        let pauses = &self.cfg.pauses;
+        let mut next_pause = 0usize;
+        let mut paused_until: Option<f64> = None;
+        let t_ns_of = |t: f64| p.t0_ns + (t * 1e9).round() as u64;
+        let total_pause_s: f64 = pauses.iter().map(|pz| pz.duration_s).sum();
         loop {
             let t = k as f64 * PHYSICS_DT_S;
+            let last_run = run_index + 1 >= runs;
+            // Rest on the dock that the run's time limit must leave room for at its end.
+            let rest_after_s = if last_run { p.rest_end_s } else { 0.0 };
+            let deadline_s = limit_s.map(|l| window_start_s + l + window_pause_s);
+            if paused_until.is_some_and(|u| t >= u) {
+                paused_until = None;
+            }
             if robot.between_legs() {
                 let pos = robot.position();
                 if robot.idle() {
                     match phase {
                         Phase::DockedStart => {
                             phase = Phase::Cleaning;
+                            run_start_s = t;
                             let pp = PlanParams { lane_direction_rad: plan_dir, ..p.plan };
                             let mut legs = planner.edge_pass(&pp);
                             let end =
                                 legs.last().and_then(|l| l.points.last().copied()).unwrap_or(pos);
                             legs.extend(planner.lanes(&pp, end));
-                            expected_clean_s =
+                            expected_clean_s +=
                                 Planner::length(&legs) / p.robot.speed_mps * 1.6 + 1.0;
                             robot.legs.extend(legs);
-                            passes = 1;
+                            passes += 1;
                         }
                         Phase::Cleaning if !returning => {
-                            let left = limit_s.map(|l| l - t);
+                            let left = deadline_s.map(|l| l - t);
                             let home_s =
                                 planner.grid.field_at(&home_field, pos, TRANSIT_CLEARANCE_M)
                                     / p.robot.speed_mps
                                     * 1.15
                                     + 12.0
-                                    + p.rest_end_s;
+                                    + rest_after_s;
                             if left.is_some_and(|l| l > home_s + 90.0) {
                                 plan_dir += std::f64::consts::FRAC_PI_2;
                                 let pp = PlanParams { lane_direction_rad: plan_dir, ..p.plan };
@@ -442,12 +597,37 @@ impl Simulation {
                                 passes += 1;
                             } else {
                                 returning = true;
-                                robot.legs.extend(return_legs(pos)?);
+                                robot.legs.extend(return_legs(pos, dock_target)?);
                             }
                         }
                         Phase::Cleaning => {
-                            phase = Phase::DockedEnd;
-                            robot.rest_until(t + p.rest_end_s);
+                            summary.runs.push(RunTruth {
+                                start_s: run_start_s,
+                                end_s: t,
+                                start_ns: t_ns_of(run_start_s),
+                                end_ns: t_ns_of(t),
+                            });
+                            tracing::debug!(
+                                run = run_index,
+                                start_s = run_start_s,
+                                end_s = t,
+                                "run docked"
+                            );
+                            returning = false;
+                            if last_run {
+                                phase = Phase::DockedEnd;
+                                robot.rest_until(t + p.rest_end_s);
+                            } else {
+                                // Rest, then leave again the same way, lanes turned 90°.
+                                phase = Phase::DockedStart;
+                                robot.rest_until(t + self.cfg.dock_rest_between_s);
+                                run_index += 1;
+                                window_start_s = t + self.cfg.dock_rest_between_s;
+                                window_pause_s = 0.0;
+                                plan_dir = p.plan.lane_direction_rad
+                                    + f64::from(run_index) * std::f64::consts::FRAC_PI_2;
+                                dock_target = dock + lateral * r_runs.random_range(-0.01..0.01);
+                            }
                         }
                         Phase::DockedEnd => phase = Phase::Done,
                         Phase::Done => {}
@@ -457,19 +637,47 @@ impl Simulation {
                     break;
                 }
             }
-            if k.is_multiple_of(400) && phase == Phase::Cleaning && !returning && !robot.idle() {
+            // A pause takes effect while cleaning, mid-action, off the dock legs and away from the
+            // dock (so that it never looks like docking).
+            if paused_until.is_none()
+                && phase == Phase::Cleaning
+                && !robot.between_legs()
+                && !matches!(robot.leg_kind, Some(LegKind::Undock | LegKind::Dock))
+                && (robot.position() - dock).norm() >= PAUSE_MIN_DOCK_DISTANCE_M
+                && let Some(pz) = pauses.get(next_pause)
+                && t >= pz.at_s
+            {
+                let until = t + pz.duration_s;
+                robot.pause_until(until);
+                paused_until = Some(until);
+                window_pause_s += pz.duration_s;
+                next_pause += 1;
+                summary.pauses.push(PauseTruth {
+                    start_s: t,
+                    end_s: until,
+                    start_ns: t_ns_of(t),
+                    end_ns: t_ns_of(until),
+                });
+                tracing::debug!(start_s = t, end_s = until, "pause");
+            }
+            if k.is_multiple_of(400)
+                && phase == Phase::Cleaning
+                && !returning
+                && !robot.idle()
+                && paused_until.is_none()
+            {
                 let pos = robot.position();
                 {
-                    if let Some(l) = limit_s {
+                    if let Some(l) = deadline_s {
                         let home_s = planner.grid.field_at(&home_field, pos, TRANSIT_CLEARANCE_M)
                             / p.robot.speed_mps
                             * 1.15
                             + 12.0
-                            + p.rest_end_s;
+                            + rest_after_s;
                         if t + home_s >= l {
                             robot.clear_plan();
                             returning = true;
-                            robot.legs.extend(return_legs(pos)?);
+                            robot.legs.extend(return_legs(pos, dock_target)?);
                         }
                     }
                 }
@@ -477,7 +685,7 @@ impl Simulation {
             robot.step(t);
             k += 1;
             let t1 = k as f64 * PHYSICS_DT_S;
-            let motors_on = phase == Phase::Cleaning;
+            let motors_on = phase == Phase::Cleaning && paused_until.is_none();
             // Body state in world.
             let b = robot.body_state(t1);
             let (wx, wy) = to_world(b.position.x, b.position.y);
@@ -506,9 +714,17 @@ impl Simulation {
                 summary.path_length_m += (here - last).norm();
                 last = here;
                 summary.trace.push([here.x, here.y]);
+                let n = f64::from(runs);
                 let frac = match limit_s {
-                    Some(l) => t1 / l,
-                    None => t1 / (expected_clean_s + p.rest_start_s + p.rest_end_s + 60.0),
+                    Some(l) => t1 / (l * n + total_pause_s),
+                    None => {
+                        t1 / (expected_clean_s / (f64::from(run_index) + 1.0) * n
+                            + p.rest_start_s
+                            + p.rest_end_s
+                            + (n - 1.0) * self.cfg.dock_rest_between_s
+                            + 60.0 * n
+                            + total_pause_s)
+                    }
                 }
                 .min(0.999);
                 if frac - last_progress > 0.002 {
@@ -569,6 +785,7 @@ impl Simulation {
         summary.bumps = robot.bumps;
         summary.passes = passes;
         summary.end_offset_m = (robot.position() - dock).norm();
+        sink.finish(&summary)?;
         progress(1.0);
         tracing::debug!(store = %store.name, seed = p.seed, duration_s = summary.duration_s, bumps = summary.bumps, "run finished");
         Ok(summary)
@@ -589,11 +806,14 @@ pub struct McapSink<'w> {
     pub writer: &'w mut Writer,
     pub foxglove_truth: bool,
     t0_ns: u64,
+    /// The `piggyback.sim` metadata of a recording with a run schedule (several runs or
+    /// pauses), held back to the end so that it can carry the runs and pauses as they happened.
+    pending_meta: Option<BTreeMap<String, String>>,
 }
 
 impl<'w> McapSink<'w> {
     pub fn new(writer: &'w mut Writer, foxglove_truth: bool) -> Self {
-        Self { writer, foxglove_truth, t0_ns: 0 }
+        Self { writer, foxglove_truth, t0_ns: 0, pending_meta: None }
     }
 }
 
@@ -620,7 +840,11 @@ impl Sink for McapSink<'_> {
             "frames".to_string(),
             "world: robot start pose on the dock, z up; map: the store plan; base_link: robot; phone: IMU/camera body".to_string(),
         );
-        self.writer.write_metadata("piggyback.sim", meta)?;
+        if params.has_schedule() {
+            self.pending_meta = Some(meta);
+        } else {
+            self.writer.write_metadata("piggyback.sim", meta)?;
+        }
         let t = params.t0_ns;
         self.writer.write(
             names::TRUTH_DOCK.mcap,
@@ -643,6 +867,16 @@ impl Sink for McapSink<'_> {
             })
             .collect();
         self.writer.write(names::TRUTH_PRODUCTS.mcap, t, &pb::ProductList { t_ns: t, products })?;
+        Ok(())
+    }
+
+    fn finish(&mut self, summary: &SimSummary) -> Result<(), SimError> {
+        if let Some(mut meta) = self.pending_meta.take() {
+            let json = |v: &dyn erased::Json| v.to_json();
+            meta.insert("runs".to_string(), json(&summary.runs)?);
+            meta.insert("pauses".to_string(), json(&summary.pauses)?);
+            self.writer.write_metadata("piggyback.sim", meta)?;
+        }
         Ok(())
     }
 
