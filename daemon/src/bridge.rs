@@ -6,6 +6,9 @@
 //! * `…/map` (`?item=NAME` filters by item name) and `…/trajectory` — the latest result;
 //! * `…/schema` — the `piggyback.v1` FileDescriptorSet, so any client can decode the rest.
 //!
+//! Commands: a put on `…/cmd/end` (any payload; a UTF-8 payload is logged as the operator's
+//! note) ends the open run at the source's next sample (`piggyback_sdk::runs`).
+//!
 //! The bridge is the only part of piggyback that talks zenoh. Its embedded default is peer
 //! mode listening on `tcp/127.0.0.1:7447` with multicast scouting off: a local client connects
 //! with no router and nothing leaves the machine.
@@ -186,6 +189,18 @@ impl Bridge {
             })
             .wait()
             .map_err(|e| anyhow::anyhow!("fleet: cannot declare {traj_key}: {e}"))?;
+        let b = board.clone();
+        let end_key = self.key(names::CMD_END)?;
+        let _end = self
+            .session
+            .declare_subscriber(&end_key)
+            .callback(move |sample| {
+                let note = String::from_utf8_lossy(&sample.payload().to_bytes()).into_owned();
+                tracing::info!(key = %sample.key_expr(), note = %note, "end command received");
+                b.request_end();
+            })
+            .wait()
+            .map_err(|e| anyhow::anyhow!("fleet: cannot subscribe to {end_key}: {e}"))?;
         let mut publishers = BTreeMap::new();
         let mut declarations_seen = 0;
         let waiter = self.bus.waiter()?;
@@ -224,7 +239,9 @@ impl Bridge {
                             Ok(map) => lock(&latest).map = Some(map),
                             Err(e) => tracing::warn!(error = %e, "undecodable map"),
                         }
-                    } else if s.name == names::TRAJECTORY.name {
+                    } else if s.name == names::TRAJECTORY.name
+                        || s.name == names::TRAJECTORY_REFINED.name
+                    {
                         lock(&latest).trajectory = Some(bytes.clone());
                     }
                     if let Some(p) = publishers.get(s.name)

@@ -22,6 +22,8 @@ pub struct Config {
     pub recorder: RecorderSection,
     pub fleet: FleetSection,
     pub supervisor: SupervisorSection,
+    /// Run segmentation: when a run starts and ends (`piggyback_sdk::runs`).
+    pub runs: piggyback_sdk::runs::SegmenterConfig,
     pub stages: Vec<StageSection>,
 }
 
@@ -351,8 +353,8 @@ pub fn parse(path: &Path, text: &str) -> Result<Config, ConfigError> {
         }
     };
     let mut problems = Vec::new();
-    const KNOWN: [&str; 7] =
-        ["daemon", "source", "bus", "recorder", "fleet", "supervisor", "stages"];
+    const KNOWN: [&str; 8] =
+        ["daemon", "source", "bus", "recorder", "fleet", "supervisor", "runs", "stages"];
     for k in table.keys() {
         if !KNOWN.contains(&k.as_str()) {
             problems.push(Problem {
@@ -368,6 +370,7 @@ pub fn parse(path: &Path, text: &str) -> Result<Config, ConfigError> {
         recorder: section(&table, "recorder", &mut problems),
         fleet: section(&table, "fleet", &mut problems),
         supervisor: section(&table, "supervisor", &mut problems),
+        runs: section(&table, "runs", &mut problems),
         stages: Vec::new(),
     };
     match table.get("stages") {
@@ -440,6 +443,9 @@ pub fn validate(cfg: &Config) -> Vec<Problem> {
                 );
             }
         }
+    }
+    if let Err(e) = cfg.runs.validate() {
+        bad(&format!("runs.{}", e.key), format!("= {}: {}", e.value, e.expected));
     }
     if cfg.supervisor.hang_timeout <= cfg.supervisor.heartbeat * 2 {
         bad("supervisor.hang_timeout", "must exceed two heartbeats (supervisor.heartbeat)".into());

@@ -200,6 +200,7 @@ pub fn run(cfg: &Config, effective_config: &Path) -> anyhow::Result<Outcome> {
                 cfg.source.path.clone(),
                 cfg.source.rate,
                 (cfg.daemon.store.clone(), cfg.daemon.robot.clone()),
+                cfg.runs.clone(),
                 pubs,
                 board.clone(),
                 src_stop.clone(),
@@ -232,7 +233,7 @@ pub fn run(cfg: &Config, effective_config: &Path) -> anyhow::Result<Outcome> {
                         imu = rep.imu,
                         frames = rep.frames,
                         dropped = rep.input.imu.dropped(),
-                        run = rep.run_id.as_deref().unwrap_or(""),
+                        runs = rep.runs.len(),
                         "source finished"
                     );
                     if let Some(d) = &rep.input.damaged {

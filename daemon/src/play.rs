@@ -6,12 +6,16 @@
 //!
 //! It publishes the IMU samples and camera frames on the bus, paced at `rate` × real time from
 //! the source timestamps, or as fast as the consumers take them (`max`: the bus blocks rather
-//! than drops, see `piggyback_sdk::bus`). It frames them with run-control messages
-//! (`STARTED` before the first sample, `ENDED` after the last, `ABORTED` when interrupted); the
-//! run id comes from the data (`piggyback_proto::names::run_id`). A recording that ends early
-//! plays up to the damage, then ends the run normally; a topic with an unknown schema is
-//! skipped with one warning; dropped samples are logged once per stretch and counted in
-//! `status`.
+//! than drops, see `piggyback_sdk::bus`). The runs in it are decided by the SDK's run
+//! segmentation (`piggyback_sdk::runs`, the same as `replay`'s): each sample goes through the
+//! segmenter before it is published, the run events it decides are published on the control
+//! stream before the sample, and the live poses of the odometry are read back from the bus for
+//! the dock decisions (waiting for the one a decision needs when the odometry lags). An end
+//! command (`…/cmd/end`, through the board) ends the open run at the next sample. The run ids
+//! come from the data (`piggyback_proto::names::run_id` of each run's start). A recording that
+//! ends early plays up to the damage, then ends the open run as at any end of input; a topic
+//! with an unknown schema is skipped with one warning; dropped samples are logged once per
+//! stretch and counted in `status`.
 
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -21,8 +25,10 @@ use std::time::{Duration, Instant};
 use piggyback_proto::names;
 use piggyback_proto::pb;
 use piggyback_sdk::RunKind;
-use piggyback_sdk::bus::{Bus, FramePublisher, ImuPublisher, OutputPublisher};
+use piggyback_sdk::bus::{Bus, FramePublisher, ImuPublisher, OutputPublisher, OutputSubscriber};
 use piggyback_sdk::input::{self, Flow, Input};
+use piggyback_sdk::runs::{InputEnd, RunDecision, RunSegmenter, SegmenterConfig};
+use prost::Message;
 
 use crate::config::Rate;
 use crate::status::Board;
@@ -34,15 +40,20 @@ pub struct PlayReport {
     pub input: input::InputReport,
     pub imu: u64,
     pub frames: u64,
-    /// The run's id (derived from the data: `<store>-<robot>-<first sample's second>`).
-    pub run_id: Option<String>,
+    /// The runs, as decided: id, how it ended, why.
+    pub runs: Vec<(String, RunKind, String)>,
 }
+
+/// How long a dock decision waits for the odometry's pose of the rest it judges.
+const POSE_WAIT: Duration = Duration::from_secs(10);
 
 /// Publishers a playback writes to.
 pub struct Publishers {
     pub imu: ImuPublisher,
     pub frames: FramePublisher,
     pub control: OutputPublisher,
+    /// The odometry's live poses, for the dock decisions.
+    pub poses: OutputSubscriber,
 }
 
 impl Publishers {
@@ -51,24 +62,48 @@ impl Publishers {
             imu: bus.imu_publisher()?,
             frames: bus.frame_publisher()?,
             control: bus.stream_publisher(&names::CONTROL)?,
+            poses: bus.stream_subscriber(&names::POSE)?,
         })
     }
 }
 
+/// Publishes a run event and notes it on the board and in the report.
 fn control(
     p: &mut Publishers,
-    run_id: &str,
-    t_ns: u64,
-    kind: RunKind,
-    reason: &str,
+    board: &Board,
+    rep: &mut PlayReport,
+    d: RunDecision,
 ) -> Result<(), piggyback_sdk::bus::BusError> {
     let ev = pb::RunEvent {
-        run_id: run_id.to_string(),
-        t_ns,
-        kind: kind.to_pb() as i32,
-        reason: reason.to_string(),
+        run_id: d.run_id.clone(),
+        t_ns: d.t_ns,
+        kind: d.kind.to_pb() as i32,
+        reason: d.reason.clone(),
     };
-    p.control.publish(t_ns, &ev).map(|_| ())
+    tracing::info!(run = %d.run_id, kind = d.kind.as_str(), reason = %d.reason, "run event");
+    board.run_event(&ev);
+    p.control.publish(d.t_ns, &ev)?;
+    if d.kind == RunKind::Started {
+        rep.runs.push((d.run_id, RunKind::Started, d.reason));
+    } else if let Some(r) = rep.runs.iter_mut().rev().find(|r| r.0 == d.run_id) {
+        r.1 = d.kind;
+        r.2 = d.reason;
+    }
+    Ok(())
+}
+
+/// Feeds the poses the odometry has published to the segmenter.
+fn read_poses(
+    p: &mut Publishers,
+    seg: &mut RunSegmenter,
+) -> Result<(), piggyback_sdk::bus::BusError> {
+    while let Some(m) = p.poses.try_recv()? {
+        match pb::Pose2D::decode(m.payload()) {
+            Ok(pose) => seg.pose(pose.t_ns, pose.x, pose.y),
+            Err(e) => tracing::warn!(error = %e, "undecodable pose"),
+        }
+    }
+    Ok(())
 }
 
 /// Plays `path` (a recording or a CSV IMU log, through the one input layer) onto the bus.
@@ -77,11 +112,15 @@ pub fn play(
     path: &Path,
     rate: Rate,
     ids: (&str, &str),
+    runs: &SegmenterConfig,
     pubs: &mut Publishers,
     board: &Board,
     stop: &AtomicBool,
 ) -> anyhow::Result<PlayReport> {
     let mut rep = PlayReport::default();
+    let mut seg = RunSegmenter::new(runs.clone(), ids.0, ids.1);
+    // The rest stretch whose pose the odometry never delivered (waited for once only).
+    let mut gave_up_on: Option<u64> = None;
     let mut started: Option<(Instant, u64)> = None;
     let mut last_t = 0u64;
     let mut n = 0u64;
@@ -92,12 +131,6 @@ pub fn play(
             return Ok(Flow::Break(()));
         }
         let t = inp.t_ns();
-        if started.is_none() {
-            let id = names::run_id(ids.0, ids.1, t);
-            board.set_run(&id);
-            control(pubs, &id, t, RunKind::Started, "playback")?;
-            rep.run_id = Some(id);
-        }
         // Pacing by the source clock.
         let (wall0, t0) = *started.get_or_insert((Instant::now(), t));
         if let Rate::Factor(f) = rate {
@@ -111,6 +144,29 @@ pub fn play(
         }
         match inp {
             Input::Imu(s) => {
+                read_poses(pubs, &mut seg)?;
+                if board.take_end_request() {
+                    seg.request_end();
+                }
+                if let Some(need) = seg.needs_pose(&s)
+                    && gave_up_on != Some(need)
+                {
+                    let until = Instant::now() + POSE_WAIT;
+                    while seg.needs_pose(&s).is_some() && Instant::now() < until {
+                        std::thread::sleep(Duration::from_millis(2));
+                        read_poses(pubs, &mut seg)?;
+                    }
+                    if seg.needs_pose(&s).is_some() {
+                        tracing::warn!(
+                            rest_from_ns = need,
+                            "no pose from the odometry for the rest being judged: the run is not ended by it"
+                        );
+                        gave_up_on = Some(need);
+                    }
+                }
+                for d in seg.imu(&s) {
+                    control(pubs, board, &mut rep, d)?;
+                }
                 pubs.imu.publish(s)?;
                 rep.imu += 1;
             }
@@ -153,19 +209,27 @@ pub fn play(
         board.set_input(r.imu.to_pb());
         rep.input = r.clone();
     }
-    if let Some(id) = rep.run_id.clone() {
-        let interrupted = rep.input.interrupted || stop.load(Ordering::Relaxed);
-        let (kind, why) = if interrupted {
-            (RunKind::Aborted, "interrupted")
-        } else if failed.is_some() {
-            (RunKind::Aborted, "input failed")
-        } else if rep.input.damaged.is_some() {
-            (RunKind::Ended, "recording ended early")
-        } else {
-            (RunKind::Ended, "end of recording")
-        };
-        control(pubs, &id, last_t, kind, why)?;
+    let interrupted = rep.input.interrupted || stop.load(Ordering::Relaxed);
+    let (how, why) = if interrupted {
+        (InputEnd::Interrupted, "interrupted")
+    } else if failed.is_some() {
+        (InputEnd::Failed, "input failed")
+    } else if rep.input.damaged.is_some() {
+        (InputEnd::Complete, "recording ended early")
+    } else {
+        (InputEnd::Complete, "end of recording")
+    };
+    // The end-of-input decision reads the pose of the rest the input ended in.
+    let until = Instant::now() + POSE_WAIT;
+    read_poses(pubs, &mut seg)?;
+    while seg.needs_pose_at_end().is_some() && Instant::now() < until {
+        std::thread::sleep(Duration::from_millis(5));
+        read_poses(pubs, &mut seg)?;
     }
+    if let Some(d) = seg.finish(how, why) {
+        control(pubs, board, &mut rep, d)?;
+    }
+    board.source_ended();
     if let Some(d) = &rep.input.damaged {
         board.error(d.clone());
     }
@@ -180,13 +244,14 @@ pub fn spawn_play(
     path: PathBuf,
     rate: Rate,
     ids: (String, String),
+    runs: SegmenterConfig,
     mut pubs: Publishers,
     board: Arc<Board>,
     stop: Arc<AtomicBool>,
 ) -> std::io::Result<std::thread::JoinHandle<anyhow::Result<(PlayReport, Publishers)>>> {
     std::thread::Builder::new().name("source".into()).spawn(move || {
         let _span = tracing::info_span!("source", path = %path.display()).entered();
-        let rep = play(&path, rate, (&ids.0, &ids.1), &mut pubs, &board, &stop)?;
+        let rep = play(&path, rate, (&ids.0, &ids.1), &runs, &mut pubs, &board, &stop)?;
         Ok((rep, pubs))
     })
 }

@@ -19,7 +19,6 @@ use piggyback_proto::names::{self, Stream};
 use piggyback_proto::pb;
 use piggyback_proto::recording::{Writer, WriterOptions};
 use piggyback_sdk::bus::{Bus, BusOptions, FrameSubscriber, ImuSubscriber, OutputSubscriber};
-use prost::Message;
 
 use crate::config::RecorderSection;
 use crate::status::Board;
@@ -114,27 +113,7 @@ impl Recorder {
         for (stream, sub) in &mut self.subs.outputs {
             while let Some(m) = sub.try_recv()? {
                 let h = *m.user_header();
-                self.writer.write_encoded(
-                    stream.mcap,
-                    stream.schema,
-                    h.t_ns,
-                    h.seq as u32,
-                    m.payload(),
-                )?;
-                if stream.name == names::POSE.name
-                    && let Ok(p) = pb::Pose2D::decode(m.payload())
-                {
-                    self.writer.write_foxglove(
-                        names::foxglove::POSE,
-                        h.t_ns,
-                        &piggyback_proto::mirror::pose_in_frame(&p),
-                    )?;
-                    self.writer.write_foxglove(
-                        names::foxglove::TF,
-                        h.t_ns,
-                        &piggyback_proto::mirror::frame_transform(&p, "base_link"),
-                    )?;
-                }
+                self.writer.write_stream(stream, h.t_ns, h.seq as u32, m.payload())?;
                 n += 1;
             }
         }

@@ -2,12 +2,19 @@
 //! replay engine — every enabled stage of the config (the built-in defaults without
 //! `--config`), the same input layer and driver as the live daemon.
 //!
+//! The runs are the live daemon's: the same run segmentation (`[runs]` of the config,
+//! `piggyback_sdk::runs`) finds them in the recording — one per cleaning run, several in a
+//! recording of a day.
+//!
 //! Writes into DIR:
-//! * `outputs.mcap` — every message every stage published, with its schema (the same
-//!   channels the live recorder writes, Foxglove pose mirrors included);
-//! * `trajectory.tum` — the `pose` stream (TUM `t x y z qx qy qz qw`, z = 0, yaw-only);
-//! * `trajectory_smoothed.tum` — the odometry's smoothed trajectory, when it publishes one;
-//! * `summary.json` — [`Summary`].
+//! * `outputs.mcap` — every message every stage published and every run event, with its
+//!   schema (the same channels and Foxglove mirrors the live recorder writes);
+//! * per run (TUM `t x y z qx qy qz qw`, z = 0, yaw-only): `trajectory.tum` (the live
+//!   estimate, frame `odom`), `trajectory_smoothed.tum` (when the odometry smooths) and
+//!   `trajectory_refined.tum` (loop-closed, frame `map`, when the run docked and a loop-closure
+//!   stage ran); when the recording holds several runs, each run's files carry its number:
+//!   `trajectory.run2.tum`, …;
+//! * `summary.json` — [`Summary`], with every run (its id, how and why it ended, its files).
 //!
 //! Stages that only make sense on the live bus (the probe) and external executables are not
 //! run; the summary names them. A replay whose pipeline publishes no pose is an error (exit 4:
@@ -22,9 +29,8 @@ use piggyback_proto::names;
 use piggyback_proto::pb;
 use piggyback_proto::recording::{Writer, WriterOptions};
 use piggyback_sdk::input;
-use piggyback_sdk::replay::{Pipeline, RunSpec};
-use piggyback_sdk::{BoxError, Stage};
-use prost::Message;
+use piggyback_sdk::replay::{Pipeline, RunRecord, RunSpec};
+use piggyback_sdk::{BoxError, RunKind, Stage};
 use serde::Serialize;
 
 use crate::config::Config;
@@ -34,7 +40,10 @@ use crate::config::Config;
 pub struct Summary {
     pub format: &'static str,
     pub input: String,
+    /// The first run's id.
     pub run_id: String,
+    /// Every run: id, end, times, its trajectory files and its loop closure.
+    pub runs: Vec<RunSummary>,
     /// Stages run, in pipeline order.
     pub stages: Vec<StageSummary>,
     /// Enabled stages not run, with why.
@@ -47,7 +56,20 @@ pub struct Summary {
     pub distance_m: f64,
     /// IMU time over the replay's wall time.
     pub realtime_factor: f64,
+    pub outputs: Vec<String>,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct RunSummary {
+    #[serde(flatten)]
+    pub run: RunRecord,
+    pub poses: usize,
+    pub distance_m: f64,
+    /// Distance of the live estimate's last pose from its first, m.
+    pub end_gap_m: Option<f64>,
+    /// `refined` (with the refined trajectory's end gap), or why not.
     pub loop_closure: String,
+    pub refined_end_gap_m: Option<f64>,
     pub outputs: Vec<String>,
 }
 
@@ -63,12 +85,13 @@ pub struct StageSummary {
 /// The replay's error when no pose came out.
 #[derive(Debug, thiserror::Error)]
 #[error(
-    "{input}: the pipeline published no pose: the odometry needs at least 64 consecutive valid samples at its rate ({accepted} IMU sample(s) accepted, {dropped} dropped)"
+    "{input}: the pipeline published no pose ({runs} run(s) found): a run starts when the IMU leaves rest, and the odometry needs at least 64 consecutive valid samples at its rate inside it ({accepted} IMU sample(s) accepted, {dropped} dropped)"
 )]
 pub struct NoPose {
     pub input: String,
     pub accepted: u64,
     pub dropped: u64,
+    pub runs: usize,
 }
 
 /// Runs the replay (see the module docs).
@@ -83,7 +106,15 @@ pub fn run(
     let mut stages: Vec<(String, Box<dyn Stage>)> = Vec::new();
     let mut kinds = Vec::new();
     let mut not_run = Vec::new();
+    let mut has_loop_closure = false;
     for s in cfg.stages.iter().filter(|s| s.enabled) {
+        if s.kind == crate::stages::LOOP_CLOSURE {
+            if !loop_closure {
+                not_run.push((s.name.clone(), "--no-loop-closure".to_string()));
+                continue;
+            }
+            has_loop_closure = true;
+        }
         let Some(kind) = crate::stages::kind(&s.kind) else { continue };
         if kind.live_only {
             not_run.push((s.name.clone(), "checks the live bus only".to_string()));
@@ -111,7 +142,7 @@ pub fn run(
     }
     let mut pipeline = Pipeline::new(stages)?;
     let bar = crate::progress::bar(0, "replay");
-    let spec = RunSpec::from_data(&cfg.daemon.store, &cfg.daemon.robot);
+    let spec = RunSpec::segmented(&cfg.daemon.store, &cfg.daemon.robot, cfg.runs.clone());
     let output = pipeline.run_file(input, &spec, &mut |n| {
         if let Some(b) = &bar {
             b.set_position(n);
@@ -127,40 +158,79 @@ pub fn run(
             input: input.display().to_string(),
             accepted: output.input.imu.accepted,
             dropped: output.input.imu.dropped(),
+            runs: output.runs.len(),
         }
         .into());
     }
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
     let mut outputs = Vec::new();
-    // Every published message, as the live recorder writes it.
+    // Every published message and run event, as the live recorder writes them.
     let mcap = out.join("outputs.mcap");
     let mut w = Writer::create(&mcap, WriterOptions::default())?;
     for c in &output.published {
         let m = &c.message;
-        w.write_encoded(m.stream.mcap, m.stream.schema, m.t_ns, 0, &m.data)?;
-        if m.stream.name == names::POSE.name
-            && let Ok(p) = pb::Pose2D::decode(m.data.as_slice())
-        {
-            w.write_foxglove(
-                names::foxglove::POSE,
-                m.t_ns,
-                &piggyback_proto::mirror::pose_in_frame(&p),
-            )?;
-            w.write_foxglove(
-                names::foxglove::TF,
-                m.t_ns,
-                &piggyback_proto::mirror::frame_transform(&p, "base_link"),
-            )?;
-        }
+        w.write_stream(m.stream, m.t_ns, 0, &m.data)?;
     }
     w.finish()?;
     outputs.push("outputs.mcap".to_string());
-    piggyback_eval::write_tum(&out.join("trajectory.tum"), &poses)?;
-    outputs.push("trajectory.tum".into());
-    if let Some(t) = output.decoded::<pb::Trajectory>(&names::TRAJECTORY_SMOOTHED)?.pop() {
-        let s: Vec<Pose> = t.poses.iter().map(Pose::from).collect();
-        piggyback_eval::write_tum(&out.join("trajectory_smoothed.tum"), &s)?;
-        outputs.push("trajectory_smoothed.tum".into());
+    let trajectories = |stream| -> anyhow::Result<Vec<pb::Trajectory>> {
+        Ok(output.decoded::<pb::Trajectory>(stream)?)
+    };
+    let (live, smoothed, refined) = (
+        trajectories(&names::TRAJECTORY)?,
+        trajectories(&names::TRAJECTORY_SMOOTHED)?,
+        trajectories(&names::TRAJECTORY_REFINED)?,
+    );
+    let several = output.runs.len() > 1;
+    let mut runs = Vec::new();
+    for (k, run) in output.runs.iter().enumerate() {
+        let file = |stem: &str| {
+            if several { format!("{stem}.run{}.tum", k + 1) } else { format!("{stem}.tum") }
+        };
+        let of = |ts: &[pb::Trajectory]| -> Option<Vec<Pose>> {
+            ts.iter()
+                .rev()
+                .find(|t| t.run_id == run.run_id)
+                .map(|t| t.poses.iter().map(Pose::from).collect())
+        };
+        let mut files = Vec::new();
+        let mut summary = RunSummary {
+            run: run.clone(),
+            poses: 0,
+            distance_m: 0.0,
+            end_gap_m: None,
+            loop_closure: String::new(),
+            refined_end_gap_m: None,
+            outputs: Vec::new(),
+        };
+        if let Some(p) = of(&live) {
+            summary.poses = p.len();
+            summary.distance_m = path_length(&p);
+            summary.end_gap_m = end_gap(&p);
+            piggyback_eval::write_tum(&out.join(file("trajectory")), &p)?;
+            files.push(file("trajectory"));
+        }
+        if let Some(p) = of(&smoothed) {
+            piggyback_eval::write_tum(&out.join(file("trajectory_smoothed")), &p)?;
+            files.push(file("trajectory_smoothed"));
+        }
+        summary.loop_closure = match (of(&refined), run.kind) {
+            (Some(p), _) => {
+                summary.refined_end_gap_m = end_gap(&p);
+                piggyback_eval::write_tum(&out.join(file("trajectory_refined")), &p)?;
+                files.push(file("trajectory_refined"));
+                "refined".into()
+            }
+            (None, _) if !loop_closure => "off (--no-loop-closure)".into(),
+            (None, _) if !has_loop_closure => "no loop-closure stage in the config".into(),
+            (None, RunKind::Docked) => "docked, but no refined trajectory (see the log)".into(),
+            (None, kind) => {
+                format!("skipped: the run {} ({}), not back at the dock", kind.as_str(), run.reason)
+            }
+        };
+        summary.outputs = files.clone();
+        outputs.extend(files);
+        runs.push(summary);
     }
     outputs.push("summary.json".into());
     let duration_s = match (poses.first(), poses.last()) {
@@ -172,6 +242,7 @@ pub fn run(
         format: "piggyback-replay-summary/2",
         input: input.display().to_string(),
         run_id: output.run_id.clone(),
+        runs,
         stages: pipeline
             .drivers()
             .iter()
@@ -189,19 +260,22 @@ pub fn run(
         damaged: output.input.damaged.clone(),
         poses: poses.len(),
         duration_s,
-        distance_m: poses.windows(2).map(|w| (w[1].xy() - w[0].xy()).norm()).sum(),
+        distance_m: path_length(&poses),
         realtime_factor: if wall > 0.0 { duration_s / wall } else { 0.0 },
-        loop_closure: if loop_closure {
-            "requested; not available yet (no loop-closure stage)".into()
-        } else {
-            "off".into()
-        },
         outputs,
     };
     let path = out.join("summary.json");
     std::fs::write(&path, serde_json::to_string_pretty(&summary)? + "\n")
         .with_context(|| format!("writing {}", path.display()))?;
     Ok(summary)
+}
+
+fn path_length(p: &[Pose]) -> f64 {
+    p.windows(2).map(|w| (w[1].xy() - w[0].xy()).norm()).sum()
+}
+
+fn end_gap(p: &[Pose]) -> Option<f64> {
+    Some((p.last()?.xy() - p.first()?.xy()).norm())
 }
 
 /// A stage that could not be built (its error, kept typed for the exit status).

@@ -31,6 +31,9 @@ pub struct Kind {
 /// The kind of third-party stage executables.
 pub const EXTERNAL: &str = "external";
 
+/// The loop-closure kind (`replay --no-loop-closure` leaves it out).
+pub const LOOP_CLOSURE: &str = "loop-closure";
+
 /// Every kind.
 pub const KINDS: &[Kind] = &[
     Kind {
@@ -45,6 +48,18 @@ pub const KINDS: &[Kind] = &[
         about: "VQF + HACF + velocity network with the rotation-augmented ensemble (or the constant-speed baseline) + Kalman filter: velocity and pose",
         check: check_odometry,
         build: Some(build_odometry),
+        live_only: false,
+    },
+    Kind {
+        name: LOOP_CLOSURE,
+        about: "refines each run that ends back on the dock (the paper's MLP, or a pose graph): the refined trajectory in frame map",
+        check: |t| {
+            piggyback_loop_closure::LoopClosureConfig::from_toml(t)?;
+            Ok(())
+        },
+        build: Some(|t| {
+            Ok(Box::new(piggyback_loop_closure::stage::LoopClosureStage::from_toml(t)?))
+        }),
         live_only: false,
     },
     Kind {

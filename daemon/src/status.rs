@@ -50,6 +50,11 @@ struct Inner {
     declarations_version: u64,
     /// Declared streams the recorder / the bridge have subscribed to.
     following: BTreeMap<&'static str, std::collections::BTreeSet<String>>,
+    /// Runs started by the source, and the time of the last run end it published.
+    runs_started: u64,
+    last_end_ns: Option<u64>,
+    /// An end command arrived (`…/cmd/end`) and the source has not taken it yet.
+    end_requested: bool,
 }
 
 /// Shared, thread-safe health state.
@@ -162,8 +167,31 @@ impl Board {
         })
     }
 
-    pub fn set_run(&self, run_id: &str) {
-        self.with(|i| i.run_id = run_id.to_string())
+    /// A run event the source published: the status shows the run (the last one between runs).
+    pub fn run_event(&self, ev: &pb::RunEvent) {
+        self.with(|i| {
+            i.run_id = ev.run_id.clone();
+            if ev.kind() == pb::run_event::Kind::Started {
+                i.runs_started += 1;
+            } else {
+                i.last_end_ns = Some(ev.t_ns);
+            }
+        })
+    }
+
+    /// The source has ended (for logs: nothing else changes).
+    pub fn source_ended(&self) {
+        self.with(|i| tracing::debug!(runs = i.runs_started, "source ended"));
+    }
+
+    /// Asks the source to end the open run (an end command).
+    pub fn request_end(&self) {
+        self.with(|i| i.end_requested = true)
+    }
+
+    /// Takes a pending end command.
+    pub fn take_end_request(&self) -> bool {
+        self.with(|i| std::mem::take(&mut i.end_requested))
     }
 
     pub fn error(&self, msg: impl Into<String>) {
@@ -277,13 +305,16 @@ impl Board {
         self.with(|i| i.stages.get(name).cloned())
     }
 
-    /// Every stage has handled the end of the run (or none is hosted).
+    /// Every stage has handled the end of the last run (or none is hosted, or no run began).
     pub fn all_run_ended(&self) -> bool {
-        // A parked stage will never confirm: it does not hold the run up.
+        // A parked stage will never confirm: it does not hold the run up. A stage confirms the
+        // last end when it reports the run ended with its run clock at that end.
         self.with(|i| {
-            i.stages
-                .values()
-                .all(|e| e.status.run_ended || e.status.state == stage_status::State::Parked as i32)
+            let Some(last_end) = i.last_end_ns else { return i.runs_started == 0 };
+            i.stages.values().all(|e| {
+                (e.status.run_ended && e.status.t_ns >= last_end)
+                    || e.status.state == stage_status::State::Parked as i32
+            })
         })
     }
 

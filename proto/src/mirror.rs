@@ -1,7 +1,9 @@
 //! Foxglove well-known mirrors of our messages, so a recording opens in Foxglove with a 3D view
 //! and no plug-in. REP-103: planar poses lie in the z = 0 plane, yaw about +z.
 
-use foxglove::messages::{FrameTransform, Pose, PoseInFrame, Quaternion, Timestamp, Vector3};
+use foxglove::messages::{
+    FrameTransform, Pose, PoseInFrame, PosesInFrame, Quaternion, Timestamp, Vector3,
+};
 
 use crate::geometry::yaw_quaternion_xyzw;
 use crate::pb;
@@ -35,5 +37,23 @@ pub fn frame_transform(p: &pb::Pose2D, child: &str) -> FrameTransform {
         child_frame_id: child.to_string(),
         translation: Some(Vector3 { x: p.x, y: p.y, z: 0.0 }),
         rotation: Some(yaw_quat(p.yaw)),
+    }
+}
+
+/// `Trajectory` → `foxglove.PosesInFrame` stamped `t_ns`, in its poses' frame (`odom` live,
+/// `map` refined).
+pub fn poses_in_frame(t: &pb::Trajectory, t_ns: u64) -> PosesInFrame {
+    let frame = t.poses.first().map(|p| p.frame_id.as_str()).filter(|f| !f.is_empty());
+    PosesInFrame {
+        timestamp: Some(stamp(t_ns)),
+        frame_id: frame.unwrap_or(if t.refined { "map" } else { "odom" }).to_string(),
+        poses: t
+            .poses
+            .iter()
+            .map(|p| Pose {
+                position: Some(Vector3 { x: p.x, y: p.y, z: 0.0 }),
+                orientation: Some(yaw_quat(p.yaw)),
+            })
+            .collect(),
     }
 }

@@ -101,7 +101,14 @@ stream!(MAP, "map", "piggyback/out/map", "/map", Some("map"), "piggyback.v1.Obje
 // Daemon. Run events (started, docked, ended, aborted), decided by the source's run
 // segmentation: the stages are framed by them on the bus, the recorder keeps them and the
 // fleet bridge puts them on `…/event`.
-stream!(CONTROL, "control", "piggyback/control", "/control", Some("event"), "piggyback.v1.RunEvent");
+stream!(
+    CONTROL,
+    "control",
+    "piggyback/control",
+    "/control",
+    Some("event"),
+    "piggyback.v1.RunEvent"
+);
 stream!(
     STATUS,
     "status",
@@ -186,8 +193,12 @@ pub fn by_name(name: &str) -> Option<&'static Stream> {
 pub mod foxglove {
     /// `foxglove.PoseInFrame` of the online odometry estimate.
     pub const POSE: &str = "/foxglove/pose";
-    /// `foxglove.FrameTransform` odom → base_link.
+    /// `foxglove.FrameTransform` odom → base_link (and map → odom at each run's start).
     pub const TF: &str = "/tf";
+    /// `foxglove.PosesInFrame` of each run's live trajectory (frame `odom`).
+    pub const TRAJECTORY: &str = "/foxglove/trajectory";
+    /// `foxglove.PosesInFrame` of each run's loop-closed trajectory (frame `map`).
+    pub const TRAJECTORY_REFINED: &str = "/foxglove/trajectory_refined";
     /// `foxglove.PoseInFrame` of the simulator's ground truth.
     pub const TRUTH_POSE: &str = "/foxglove/truth_pose";
 }
@@ -226,11 +237,17 @@ pub fn check_key_chunk(what: &'static str, value: &str) -> Result<(), KeyError> 
     Ok(())
 }
 
-/// `piggyback/<store>/<robot>/<topic>`.
+/// Fleet topic of the end command: a put on `piggyback/<store>/<robot>/cmd/end` ends the
+/// robot's open run.
+pub const CMD_END: &str = "cmd/end";
+
+/// `piggyback/<store>/<robot>/<topic>` (a topic may have several chunks: `cmd/end`).
 pub fn fleet_key(store: &str, robot: &str, topic: &str) -> Result<String, KeyError> {
     check_key_chunk("store", store)?;
     check_key_chunk("robot", robot)?;
-    check_key_chunk("topic", topic)?;
+    for chunk in topic.split('/') {
+        check_key_chunk("topic", chunk)?;
+    }
     Ok(format!("{FLEET_ROOT}/{store}/{robot}/{topic}"))
 }
 
@@ -256,5 +273,7 @@ mod tests {
         assert!(fleet_key("a/b", "r1", "pose").is_err());
         assert!(fleet_key("*", "r1", "pose").is_err());
         assert!(fleet_key("", "r1", "pose").is_err());
+        assert_eq!(fleet_key("s", "r1", CMD_END).unwrap(), "piggyback/s/r1/cmd/end");
+        assert!(fleet_key("s", "r1", "cmd//end").is_err());
     }
 }

@@ -197,6 +197,47 @@ impl Writer {
         self.write_raw(channel_id, t_ns, sequence, data)
     }
 
+    /// Writes a stream's encoded message, then its Foxglove mirrors (so a recording opens in
+    /// Foxglove with the path, the pose and the refined path, no plug-in): a `pose` also as
+    /// `foxglove.PoseInFrame` and the `odom → base_link` transform; a trajectory (live or
+    /// refined) also as `foxglove.PosesInFrame`; a run's start also as the `map → odom`
+    /// transform (identity: the run's odom origin is the dock, the map's origin).
+    pub fn write_stream(
+        &mut self,
+        stream: &crate::names::Stream,
+        t_ns: u64,
+        sequence: u32,
+        data: &[u8],
+    ) -> Result<(), RecordingError> {
+        use crate::names::{self, foxglove as fx};
+        use crate::{mirror, pb};
+        use prost::Message;
+        self.write_encoded(stream.mcap, stream.schema, t_ns, sequence, data)?;
+        let name = stream.name;
+        if name == names::POSE.name {
+            if let Ok(p) = pb::Pose2D::decode(data) {
+                self.write_foxglove(fx::POSE, t_ns, &mirror::pose_in_frame(&p))?;
+                self.write_foxglove(fx::TF, t_ns, &mirror::frame_transform(&p, "base_link"))?;
+            }
+        } else if name == names::TRAJECTORY.name || name == names::TRAJECTORY_REFINED.name {
+            if let Ok(t) = pb::Trajectory::decode(data) {
+                let topic = if name == names::TRAJECTORY.name {
+                    fx::TRAJECTORY
+                } else {
+                    fx::TRAJECTORY_REFINED
+                };
+                self.write_foxglove(topic, t_ns, &mirror::poses_in_frame(&t, t_ns))?;
+            }
+        } else if name == names::CONTROL.name
+            && let Ok(ev) = pb::RunEvent::decode(data)
+            && ev.kind() == pb::run_event::Kind::Started
+        {
+            let origin = pb::Pose2D { t_ns, frame_id: "map".into(), ..Default::default() };
+            self.write_foxglove(fx::TF, t_ns, &mirror::frame_transform(&origin, "odom"))?;
+        }
+        Ok(())
+    }
+
     fn write_raw(
         &mut self,
         channel_id: u16,

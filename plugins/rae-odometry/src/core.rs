@@ -137,6 +137,13 @@ pub struct OdometryCore {
     poses: Vec<pb::Pose2D>,
     profile: bool,
     timings: Timings,
+    /// Inside a run: windows are estimated and poses emitted. Between runs (the robot on its
+    /// dock) samples only go through the orientation filter and into the window.
+    in_run: bool,
+    /// The orientation filter's heading at the run's start: the `odom` frame's x axis.
+    origin_yaw: f64,
+    /// Orientation of the newest accepted sample.
+    last_quat: Option<nalgebra::UnitQuaternion<f64>>,
 }
 
 impl std::fmt::Debug for OdometryCore {
@@ -195,6 +202,9 @@ impl OdometryCore {
             poses: Vec::new(),
             profile: false,
             timings: Timings::default(),
+            in_run: true,
+            origin_yaw: 0.0,
+            last_quat: None,
             config,
         })
     }
@@ -245,9 +255,38 @@ impl OdometryCore {
         &self.kalman
     }
 
-    /// Forgets the run: new origin, new heading, empty window, the sample rate measured anew;
-    /// counters kept.
+    /// Begins a run here (the robot leaves its dock): the `odom` origin is the current position
+    /// and its x axis the current heading (`odom` per REP-105: the start pose at the dock). The
+    /// orientation filter and the window go on undisturbed — they have been converging on the
+    /// dock — so the run's first window is already usable.
+    pub fn start_run(&mut self) -> Result<(), OdometryError> {
+        self.kalman = Kalman::new(self.config.kalman.clone())?;
+        self.poses.clear();
+        self.since_emit = 0;
+        self.origin_yaw = self.last_quat.as_ref().map_or(0.0, |q| {
+            let axis = self.pre.hacf().initial_heading().map_or(Vector3::x(), |(_, a)| a.vector());
+            heading_of_axis(q, &axis).unwrap_or(0.0)
+        });
+        self.in_run = true;
+        Ok(())
+    }
+
+    /// Whether a run is open (a core made on its own is in one; the stage waits for a start).
+    pub fn in_run(&self) -> bool {
+        self.in_run
+    }
+
+    /// Leaves the run without a trajectory (the stage before its first run).
+    pub fn idle(&mut self) {
+        self.in_run = false;
+        self.poses.clear();
+    }
+
+    /// Forgets everything: new origin, new heading, empty window, the sample rate measured
+    /// anew; counters kept.
     pub fn reset_run(&mut self) -> Result<(), OdometryError> {
+        self.origin_yaw = 0.0;
+        self.last_quat = None;
         self.pre.reset();
         self.kalman = Kalman::new(self.config.kalman.clone())?;
         self.window.clear();
@@ -283,8 +322,8 @@ impl OdometryCore {
         )
     }
 
-    /// Takes the run's trajectory and, with `smooth`, its smoothed version (and resets for the
-    /// next run).
+    /// Takes the run's trajectory and, with `smooth`, its smoothed version, and leaves the run
+    /// (the orientation filter goes on).
     pub fn finish_run(
         &mut self,
         run_id: &str,
@@ -295,7 +334,8 @@ impl OdometryCore {
             refined: false,
         });
         let poses = std::mem::take(&mut self.poses);
-        self.reset_run()?;
+        self.kalman = Kalman::new(self.config.kalman.clone())?;
+        self.in_run = false;
         Ok((pb::Trajectory { run_id: run_id.to_string(), poses, refined: false }, smoothed))
     }
 
@@ -342,6 +382,7 @@ impl OdometryCore {
             }
         };
         self.check_rate(h.t_ns)?;
+        self.last_quat = Some(h.quat);
         match self.window.push(h) {
             Gap::None => {}
             Gap::Short => self.counters.gaps += 1,
@@ -355,6 +396,9 @@ impl OdometryCore {
                 );
             }
         }
+        if !self.in_run {
+            return Ok(None);
+        }
         self.since_emit += 1;
         if self.since_emit < self.config.stride {
             return Ok(None);
@@ -365,6 +409,8 @@ impl OdometryCore {
 
     fn emit(&mut self, h: &HacfSample) -> Result<Estimate, OdometryError> {
         let axis = self.pre.hacf().initial_heading().map_or(Vector3::x(), |(_, a)| a.vector());
+        // The velocity sources work in the HACF frame; the run's `odom` frame is it turned by
+        // the heading at the run's start.
         let yaw = heading_of_axis(&h.quat, &axis).unwrap_or(0.0);
         let started = self.profile.then(Instant::now);
         let usable = self.window.usable();
@@ -385,6 +431,11 @@ impl OdometryCore {
         if let Some(t) = started {
             self.timings.velocity += t.elapsed();
         }
+        let velocity = velocity.map(|(v, c)| {
+            let r = nalgebra::Rotation2::new(-self.origin_yaw);
+            (r * v, r.matrix() * c * r.matrix().transpose())
+        });
+        let yaw = piggyback_proto::geometry::wrap_angle(yaw - self.origin_yaw);
         let started = self.profile.then(Instant::now);
         self.kalman.predict_to(h.t_ns)?;
         if let Some((v, r)) = velocity {

@@ -1,5 +1,7 @@
 //! The odometry stage (`kind = "rae-odometry"`): raw IMU in; `velocity` and `pose` at the
-//! window stride, `trajectory` and `trajectory_smoothed` at each run's end. The work is the
+//! window stride inside each run, `trajectory` and `trajectory_smoothed` at each run's end.
+//! Between runs (the robot on its dock) the samples only keep the orientation filter and the
+//! window warm; a run's start sets the `odom` origin and heading there. The work is the
 //! [`OdometryCore`]'s (`crate::core`); this is its `piggyback_sdk::Stage` face: run events
 //! reset and close the run, errors map to the SDK's policy (a rejected sample is counted, a
 //! wrong sample rate parks the stage).
@@ -67,6 +69,12 @@ impl Stage for OdometryStage {
         ]
     }
 
+    fn start(&mut self, _out: &mut Outputs) -> Result<(), StageError> {
+        // Poses only inside runs; between them the samples keep the orientation filter warm.
+        self.core.idle();
+        Ok(())
+    }
+
     fn on_event(&mut self, event: &Event<'_>, out: &mut Outputs) -> Result<(), StageError> {
         match event {
             Event::Imu(s) => {
@@ -78,7 +86,7 @@ impl Stage for OdometryStage {
                 out.publish(&names::POSE, e.t_ns, &e.pose_msg(frame))
             }
             Event::Run(r) if r.kind == RunKind::Started => {
-                self.core.reset_run().map_err(to_stage_error)
+                self.core.start_run().map_err(to_stage_error)
             }
             Event::Run(r) => {
                 let (traj, smoothed) = self.core.finish_run(r.run_id).map_err(to_stage_error)?;

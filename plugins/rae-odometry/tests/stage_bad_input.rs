@@ -11,8 +11,8 @@ use piggyback_rae_odometry::core::OdometryCore;
 use piggyback_rae_odometry::network::{VelocityNet, toy};
 use piggyback_rae_odometry::rae::{EnsembleConfig, Rae};
 use piggyback_rae_odometry::stage::OdometryStage;
-use piggyback_sdk::StageError;
 use piggyback_sdk::harness::Harness;
+use piggyback_sdk::{RunKind, StageError};
 
 fn rae_core() -> OdometryCore {
     let ens = EnsembleConfig::with_k(3);
@@ -23,9 +23,13 @@ fn rae_core() -> OdometryCore {
         .unwrap()
 }
 
-/// Feeds samples; returns, per emission, (t_ns, pose, had a velocity).
+/// Feeds samples inside one run (the stage emits poses only in a run); returns, per emission,
+/// (t_ns, pose, had a velocity).
 fn feed(h: &mut Harness, imu: &[ImuSample]) -> Vec<(u64, pb::Pose2D, bool)> {
     let mut out = Vec::new();
+    if h.driver().run().is_none() {
+        h.run_event("r1", RunKind::Started, imu.first().map_or(0, |s| s.t_ns)).unwrap();
+    }
     for s in imu {
         let rejected = h.driver().counters().sample_errors;
         let published = h.imu(*s).unwrap();

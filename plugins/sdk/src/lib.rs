@@ -25,6 +25,7 @@ pub mod input;
 pub mod probe;
 pub mod replay;
 pub mod runner;
+pub mod runs;
 pub mod stage;
 
 pub use stage::{

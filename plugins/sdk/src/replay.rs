@@ -5,14 +5,19 @@
 //!
 //! Order of events, as live:
 //!
-//! 1. `Run(Started)` at the time of the first input (the run id is given: the daemon derives
-//!    it from the same data);
+//! 1. the runs: with [`RunId::Segmented`] (what `piggyback replay` uses) the SDK's run
+//!    segmentation ([`crate::runs`]) decides them from the IMU samples and the poses the
+//!    pipeline publishes, exactly as the daemon's source does live — several runs in a
+//!    recording of a day, a run's events before the sample that caused them, end commands
+//!    recorded on the control stream honoured at their time. Otherwise one run frames the whole
+//!    input: `Run(Started)` at the time of the first input;
 //! 2. every input in log-time order ([`crate::input::read_inputs`]): an IMU sample or frame to
 //!    each stage that reads it; a recorded stage-output message to each stage that reads that
 //!    stream *unless a stage of this pipeline produces it* (then the recomputed one is used);
 //!    what a stage publishes goes at once to the stages after it that read that stream;
-//! 3. `Run(Ended)` (or `Aborted` when interrupted) at the time of the last input, after which
-//!    each stage's `stop`.
+//! 3. the open run's end at the time of the last input (`Ended`, `Aborted` when interrupted;
+//!    segmented: as [`crate::runs::RunSegmenter::finish`] decides), after which each stage's
+//!    `stop`.
 //!
 //! Every published message is captured with the name of the stage that published it.
 //!
@@ -35,7 +40,11 @@ use piggyback_proto::shm::OutputHeader;
 
 use crate::driver::Driver;
 use crate::input::{self, Flow, Input, InputError, InputReport, ReadOptions};
+use crate::runs::{END_COMMAND, InputEnd, RunDecision, RunSegmenter, SegmenterConfig};
 use crate::stage::{BoxError, Outputs, Published, RunKind, Stage, StageError};
+use piggyback_proto::names;
+use piggyback_proto::pb;
+use prost::Message;
 
 /// Why a replay failed.
 #[derive(Debug, thiserror::Error)]
@@ -66,10 +75,12 @@ pub struct ReplayOutput {
     pub published: Vec<Captured>,
     /// What the input reader saw (empty for [`Pipeline::run_inputs`]).
     pub input: InputReport,
-    /// How the run was closed.
+    /// How the (last) run was closed.
     pub ended: RunKind,
-    /// The run's id (empty when there was no input).
+    /// The (first) run's id (empty when there was no run).
     pub run_id: String,
+    /// Every run, in order.
+    pub runs: Vec<RunRecord>,
     /// Per stage: events rejected, and the last error.
     pub stage_errors: Vec<(String, u64, String)>,
 }
@@ -88,6 +99,18 @@ impl ReplayOutput {
     }
 }
 
+/// One run of a replay.
+#[derive(Debug, Clone, PartialEq, Eq, serde::Serialize)]
+pub struct RunRecord {
+    pub run_id: String,
+    /// How it ended.
+    pub kind: RunKind,
+    pub start_ns: u64,
+    pub end_ns: u64,
+    /// Why it ended.
+    pub reason: String,
+}
+
 /// The run a replay frames its inputs with.
 #[derive(Debug, Clone)]
 pub struct RunSpec {
@@ -97,13 +120,15 @@ pub struct RunSpec {
 }
 
 /// How the replayed run is named.
-#[derive(Debug, Clone, PartialEq, Eq)]
+#[derive(Debug, Clone, PartialEq)]
 pub enum RunId {
     /// This id.
     Given(String),
     /// As the live source names it, from the first input's time
     /// ([`piggyback_proto::names::run_id`]).
     FromData { store: String, robot: String },
+    /// The runs the live source's segmentation finds in the data, named as it names them.
+    Segmented { store: String, robot: String, config: SegmenterConfig },
 }
 
 impl RunSpec {
@@ -117,13 +142,30 @@ impl RunSpec {
         Self { run_id: RunId::FromData { store: store.into(), robot: robot.into() }, gap_s: None }
     }
 
-    /// The run's id, given the time of its first input.
+    /// The runs of `store`/`robot` as the live daemon segments them.
+    pub fn segmented(store: &str, robot: &str, config: SegmenterConfig) -> Self {
+        Self {
+            run_id: RunId::Segmented { store: store.into(), robot: robot.into(), config },
+            gap_s: None,
+        }
+    }
+
+    /// The run's id, given the time of its first input (one run framing the input).
     pub fn id_at(&self, first_t_ns: u64) -> String {
         match &self.run_id {
             RunId::Given(id) => id.clone(),
-            RunId::FromData { store, robot } => {
+            RunId::FromData { store, robot } | RunId::Segmented { store, robot, .. } => {
                 piggyback_proto::names::run_id(store, robot, first_t_ns)
             }
+        }
+    }
+
+    fn segmenter(&self) -> Option<RunSegmenter> {
+        match &self.run_id {
+            RunId::Segmented { store, robot, config } => {
+                Some(RunSegmenter::new(config.clone(), store, robot))
+            }
+            _ => None,
         }
     }
 }
@@ -260,7 +302,30 @@ impl Pipeline {
             .collect()
     }
 
-    /// Replays the inputs of `path` as one run (see the module docs).
+    /// A decided run event to every stage, noted in `runs`.
+    fn decision(
+        &mut self,
+        d: &RunDecision,
+        runs: &mut Vec<RunRecord>,
+        out: &mut Vec<Captured>,
+    ) -> Result<(), ReplayError> {
+        if d.kind == RunKind::Started {
+            runs.push(RunRecord {
+                run_id: d.run_id.clone(),
+                kind: RunKind::Started,
+                start_ns: d.t_ns,
+                end_ns: d.t_ns,
+                reason: d.reason.clone(),
+            });
+        } else if let Some(r) = runs.iter_mut().rev().find(|r| r.run_id == d.run_id) {
+            r.kind = d.kind;
+            r.end_ns = d.t_ns;
+            r.reason = d.reason.clone();
+        }
+        self.run_event(&d.run_id, d.kind, d.t_ns, &d.reason, out)
+    }
+
+    /// Replays the inputs of `path` (see the module docs).
     pub fn run_file(
         &mut self,
         path: &Path,
@@ -269,21 +334,60 @@ impl Pipeline {
     ) -> Result<ReplayOutput, ReplayError> {
         let mut opts = self.read_options();
         opts.gap_s = spec.gap_s;
+        let mut seg = spec.segmenter();
+        if seg.is_some() {
+            // Recorded end commands.
+            opts.streams.push(&names::CONTROL);
+        }
         let mut out = Vec::new();
-        let mut run_id: Option<String> = None;
+        let mut runs: Vec<RunRecord> = Vec::new();
+        let mut framed: Option<String> = None;
         let mut last_t = 0u64;
         let mut n = 0u64;
         let mut failure: Option<ReplayError> = None;
         let report = input::read_inputs(path, &opts, &mut |_, input, _| {
             let t = input.t_ns();
             let r = (|| {
-                if run_id.is_none() {
-                    let id = spec.id_at(t);
-                    self.run_event(&id, RunKind::Started, t, "replay", &mut out)?;
-                    run_id = Some(id);
-                }
                 last_t = last_t.max(t);
-                self.feed(&input, &mut out)
+                let Some(seg) = seg.as_mut() else {
+                    if framed.is_none() {
+                        let d = RunDecision {
+                            run_id: spec.id_at(t),
+                            kind: RunKind::Started,
+                            t_ns: t,
+                            reason: "replay".into(),
+                        };
+                        self.decision(&d, &mut runs, &mut out)?;
+                        framed = Some(d.run_id);
+                    }
+                    return self.feed(&input, &mut out);
+                };
+                match &input {
+                    Input::Imu(s) => {
+                        for d in seg.imu(s) {
+                            self.decision(&d, &mut runs, &mut out)?;
+                        }
+                        let from = out.len();
+                        self.feed(&input, &mut out)?;
+                        for c in &out[from..] {
+                            if c.message.stream.name == names::POSE.name
+                                && let Ok(p) = pb::Pose2D::decode(c.message.data.as_slice())
+                            {
+                                seg.pose(p.t_ns, p.x, p.y);
+                            }
+                        }
+                        Ok(())
+                    }
+                    Input::Output { stream, data, .. } if stream.name == names::CONTROL.name => {
+                        if let Ok(ev) = pb::RunEvent::decode(data.as_slice())
+                            && ev.reason.starts_with(END_COMMAND)
+                        {
+                            seg.request_end();
+                        }
+                        Ok(())
+                    }
+                    _ => self.feed(&input, &mut out),
+                }
             })();
             n += 1;
             if n.is_multiple_of(4096) {
@@ -302,22 +406,33 @@ impl Pipeline {
         }
         let report = report?;
         progress(n);
-        let (kind, why) = if report.interrupted {
-            (RunKind::Aborted, "interrupted")
+        let (how, why) = if report.interrupted {
+            (InputEnd::Interrupted, "interrupted")
         } else if report.damaged.is_some() {
-            (RunKind::Ended, "recording ended early")
+            (InputEnd::Complete, "recording ended early")
         } else {
-            (RunKind::Ended, "end of recording")
+            (InputEnd::Complete, "end of recording")
         };
-        if let Some(id) = &run_id {
-            self.run_event(id, kind, last_t, why, &mut out)?;
+        let end = match (seg.as_mut(), framed) {
+            (Some(seg), _) => seg.finish(how, why),
+            (None, Some(run_id)) => Some(RunDecision {
+                run_id,
+                kind: if how == InputEnd::Interrupted { RunKind::Aborted } else { RunKind::Ended },
+                t_ns: last_t,
+                reason: why.into(),
+            }),
+            (None, None) => None,
+        };
+        if let Some(d) = end {
+            self.decision(&d, &mut runs, &mut out)?;
         }
         self.stop(&mut out)?;
         Ok(ReplayOutput {
             published: out,
             input: report,
-            ended: kind,
-            run_id: run_id.unwrap_or_default(),
+            ended: runs.last().map_or(RunKind::Ended, |r| r.kind),
+            run_id: runs.first().map(|r| r.run_id.clone()).unwrap_or_default(),
+            runs,
             stage_errors: self.errors(),
         })
     }
@@ -331,17 +446,27 @@ impl Pipeline {
         let mut out = Vec::new();
         let mut last_t = None;
         let mut run_id = String::new();
+        let mut first_t = 0;
         for input in inputs {
             let t = input.t_ns();
             if last_t.is_none() {
                 run_id = spec.id_at(t);
+                first_t = t;
                 self.run_event(&run_id, RunKind::Started, t, "replay", &mut out)?;
             }
             last_t = Some(last_t.map_or(t, |l: u64| l.max(t)));
             self.feed(&input, &mut out)?;
         }
+        let mut runs = Vec::new();
         if let Some(t) = last_t {
             self.run_event(&run_id, RunKind::Ended, t, "end of input", &mut out)?;
+            runs.push(RunRecord {
+                run_id: run_id.clone(),
+                kind: RunKind::Ended,
+                start_ns: first_t,
+                end_ns: t,
+                reason: "end of input".into(),
+            });
         }
         self.stop(&mut out)?;
         Ok(ReplayOutput {
@@ -349,6 +474,7 @@ impl Pipeline {
             input: InputReport::default(),
             ended: RunKind::Ended,
             run_id,
+            runs,
             stage_errors: self.errors(),
         })
     }

@@ -9,11 +9,14 @@
 //! state. The daemon's supervisor reads these heartbeats to count missed samples across a
 //! restart and to spot a hung stage.
 //!
-//! Order: the source publishes `STARTED` before its first sample and the run's end after its
-//! last. A sample that arrives while no run is open makes the loop read the control queue
-//! first (the `STARTED` it belongs to is already there), so a stage never handles samples of a
-//! run before its start — the start-up race that shifted the odometry's window grid. A run's
-//! end is delivered only after every data queue has been drained once more.
+//! Order: the source publishes a run's `STARTED` before the run's first sample and its end
+//! after its last (`crate::runs`), and a run's events carry data time. Before each sample,
+//! frame or output is handed on, the loop reads the control queue (what the source published
+//! before the sample is there by then) and applies the run events that are due: a start at or
+//! before the item's time, an end before it. So a stage never handles samples of a run before
+//! its start nor after its end, while samples stream on between runs — the same order as the
+//! replay engine's. Events that no later item makes due (the last end of a recording) are
+//! applied once a pass over every data queue, begun after they were read, found nothing.
 //!
 //! **Restart without losing the run**: with [`RunnerOptions::history`] (the daemon passes the
 //! recording it is writing) a (re)started stage first rebuilds its state by replaying the
@@ -91,6 +94,10 @@ impl Default for RunnerOptions {
 /// first live one (three sample periods at 50 Hz: one lost sample is not worth waiting for).
 const CAUGHT_UP_NS: u64 = 60_000_000;
 
+/// How much of the data before the current run's start a restarted stage is fed (between runs
+/// the stages see the samples on the dock; the orientation filter converges there).
+const WARM_UP_NS: u64 = 30_000_000_000;
+
 /// How long a stopping stage keeps its publishers alive after its last message.
 const LINGER: Duration = Duration::from_millis(200);
 
@@ -116,6 +123,8 @@ struct Host {
     skip_outputs_until: Option<u64>,
     /// IMU samples taken off the queue while waiting for the history.
     early: VecDeque<ImuSample>,
+    /// Run events read from the control queue and not yet due.
+    pending: VecDeque<pb::RunEvent>,
 }
 
 impl Host {
@@ -123,9 +132,7 @@ impl Host {
         if self.skip_imu_until.is_some_and(|t| s.t_ns <= t) {
             return Ok(());
         }
-        if d.run().is_none() {
-            self.drain_control(d)?;
-        }
+        self.control_due(d, s.t_ns)?;
         self.first_seq.get_or_insert(s.seq);
         self.last_seq = Some(s.seq);
         d.imu(s)
@@ -154,9 +161,7 @@ impl Host {
             if self.skip_frames_until.is_some_and(|t| header.t_ns <= t) {
                 continue;
             }
-            if d.run().is_none() {
-                self.drain_control(d)?;
-            }
+            self.control_due(d, header.t_ns)?;
             let data = f.payload();
             if is_shared_memory(data.as_ptr()) {
                 self.frames_in_place += 1;
@@ -172,9 +177,7 @@ impl Host {
                 if self.skip_outputs_until.is_some_and(|t| m.user_header().t_ns <= t) {
                     continue;
                 }
-                if d.run().is_none() {
-                    self.drain_control(d)?;
-                }
+                self.control_due(d, m.user_header().t_ns)?;
                 d.output(stream, m.user_header(), m.payload())?;
             }
         }
@@ -183,33 +186,57 @@ impl Host {
 
     fn control_event(&mut self, d: &mut Driver, ev: &pb::RunEvent) -> Result<(), StageError> {
         let Some(kind) = RunKind::from_pb(ev.kind()) else { return Ok(()) };
+        let open = d.run() == Some(ev.run_id.as_str());
+        d.run_event(&ev.run_id, kind, ev.t_ns, &ev.reason)?;
         if kind.is_end() {
-            if d.run() != Some(ev.run_id.as_str()) {
-                return Ok(());
+            if open {
+                self.run_ended = true;
+                tracing::info!(stage = %self.name, run = %ev.run_id, kind = kind.as_str(), "end of run handled");
             }
-            // Everything published before the end is already queued: drain it first.
-            self.drain_data(d)?;
-            d.run_event(&ev.run_id, kind, ev.t_ns, &ev.reason)?;
-            self.run_ended = true;
-            tracing::info!(stage = %self.name, run = %ev.run_id, kind = kind.as_str(), "end of run handled");
         } else {
             self.run_ended = false;
-            d.run_event(&ev.run_id, kind, ev.t_ns, &ev.reason)?;
         }
         Ok(())
     }
 
-    fn drain_control(&mut self, d: &mut Driver) -> Result<u64, StageError> {
+    /// Reads the control queue into `pending`; returns how many messages it read.
+    fn read_control(&mut self) -> Result<u64, StageError> {
         let mut n = 0;
         while let Some(m) = self.control.try_recv()? {
             n += 1;
-            let ev = match pb::RunEvent::decode(m.payload()) {
-                Ok(ev) => ev,
+            match pb::RunEvent::decode(m.payload()) {
+                Ok(ev) => self.pending.push_back(ev),
                 Err(e) => {
-                    tracing::warn!(stage = %self.name, error = %e, "undecodable run-control message");
-                    continue;
+                    tracing::warn!(stage = %self.name, error = %e, "undecodable run-control message")
                 }
+            }
+        }
+        Ok(n)
+    }
+
+    /// Applies the pending run events due before an item at `t_ns`.
+    fn control_due(&mut self, d: &mut Driver, t_ns: u64) -> Result<(), StageError> {
+        self.read_control()?;
+        while let Some(ev) = self.pending.front() {
+            let due = if ev.kind() == pb::run_event::Kind::Started {
+                ev.t_ns <= t_ns
+            } else {
+                ev.t_ns < t_ns
             };
+            if !due {
+                break;
+            }
+            let Some(ev) = self.pending.pop_front() else { break };
+            self.control_event(d, &ev)?;
+        }
+        Ok(())
+    }
+
+    /// Applies every pending run event (their data has all been handled).
+    fn control_all(&mut self, d: &mut Driver) -> Result<u64, StageError> {
+        let mut n = 0;
+        while let Some(ev) = self.pending.pop_front() {
+            n += 1;
             self.control_event(d, &ev)?;
         }
         Ok(n)
@@ -267,15 +294,15 @@ impl Host {
         let mut opts =
             ReadOptions { frames: inputs.frames, streams: inputs.streams.clone(), gap_s: None };
         opts.streams.push(&names::CONTROL);
-        // Pass 1: where does the current run start?
-        let mut run_start: Option<u64> = None;
+        // Pass 1: where does the current run start (message index, run-clock time)?
+        let mut run_start: Option<(u64, u64)> = None;
         let first_pass = input::read_inputs(path, &opts, &mut |at, input, _| {
             if let Input::Output { stream, data, .. } = &input
                 && stream.name == names::CONTROL.name
                 && let Ok(ev) = pb::RunEvent::decode(data.as_slice())
             {
                 match RunKind::from_pb(ev.kind()) {
-                    Some(RunKind::Started) => run_start = Some(at),
+                    Some(RunKind::Started) => run_start = Some((at, ev.t_ns)),
                     Some(_) => run_start = None,
                     None => {}
                 }
@@ -286,7 +313,7 @@ impl Host {
             tracing::info!(stage = %self.name, "no readable history yet: starting from scratch");
             return Ok(());
         };
-        let Some(start_at) = run_start else {
+        let Some((start_at, start_t)) = run_start else {
             tracing::info!(stage = %self.name, "no open run in the history: starting from scratch");
             return Ok(());
         };
@@ -299,7 +326,10 @@ impl Host {
             // Pass 2: feed the run (the part not fed yet).
             let mut failure = None;
             let read = input::read_inputs(path, &opts, &mut |at, input, _| {
-                if at < start_at {
+                // The run's own events from its start; its data from a warm-up before it (the
+                // samples a stage sees on the dock, between runs: VQF converges there).
+                let is_control = matches!(&input, Input::Output { stream, .. } if stream.name == names::CONTROL.name);
+                if at < start_at && (is_control || input.t_ns() + WARM_UP_NS < start_t) {
                     return Ok(Flow::Continue(()));
                 }
                 let r = match &input {
@@ -433,6 +463,7 @@ pub fn run_stage(
         skip_frames_until: None,
         skip_outputs_until: None,
         early: VecDeque::new(),
+        pending: VecDeque::new(),
     };
     let out = Outputs::on_bus(&bus, &decls)?;
     let mut d = match Driver::new(name, stage, out) {
@@ -461,7 +492,14 @@ pub fn run_stage(
         tracing::info!(pid = std::process::id(), "stage running");
         let mut last_beat = Instant::now();
         while !stop.load(Ordering::Relaxed) {
-            let n = host.drain_control(&mut d)? + host.drain_data(&mut d)?;
+            let fetched = host.read_control()?;
+            let mut n = host.drain_data(&mut d)?;
+            if n == 0 {
+                // A pass over every data queue, begun after these events were read, found
+                // nothing: their data is all handled.
+                n += host.control_all(&mut d)?;
+            }
+            n += fetched;
             if last_beat.elapsed() >= opts.heartbeat {
                 host.heartbeat(&d, stage_status::State::Running)?;
                 last_beat = Instant::now();
@@ -471,8 +509,9 @@ pub fn run_stage(
                 host.waiter.wait(left.max(Duration::from_millis(1)))?;
             }
         }
+        host.read_control()?;
         host.drain_data(&mut d)?;
-        host.drain_control(&mut d)?;
+        host.control_all(&mut d)?;
         d.stop()
     })();
     match result {

@@ -32,7 +32,8 @@ use crate::bus::{Bus, BusError, OutputPublisher};
 pub type BoxError = Box<dyn std::error::Error + Send + Sync + 'static>;
 
 /// What a run event says.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default, serde::Serialize)]
+#[serde(rename_all = "lowercase")]
 pub enum RunKind {
     /// The robot left its dock (or the recording began): a new run.
     Started,

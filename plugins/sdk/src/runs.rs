@@ -1,0 +1,640 @@
+//! Run segmentation: where a cleaning run begins and ends in a stream of IMU samples and live
+//! pose estimates — the one decision every host makes the same way (the daemon's source live,
+//! the [`crate::replay`] engine offline), so a recording re-segments into the runs the daemon
+//! announced.
+//!
+//! A commercial robot vacuum leaves its dock, cleans, and comes back to charge. From the phone
+//! alone:
+//!
+//! * **rest** is the IMU at rest: gyro rate below `rest.gyr_deg_s` and the accelerometer within
+//!   `rest.acc_mps2` of its low-pass mean (time constant `rest.tau_s`), both continuously for
+//!   `rest.min_s` (VQF's rest detector, Laidig & Seel 2023, with thresholds for a robot: its drive
+//!   shakes the phone well above them);
+//! * a run **starts** at the first sample that is not at rest, after rest (on the dock), or at
+//!   the first moving sample of an input that began in motion (said in the reason); after a
+//!   run has ended, the next starts only after rest again;
+//! * a run ends **docked** when the robot has been at rest for `dock_rest_s` (default 30 s) within
+//!   `dock_radius_m + dock_radius_per_m × path length` of the run's start *by the live
+//!   estimate* (the first pose of the run and the first pose of the rest stretch). Drift grows
+//!   with the distance driven, so the radius does too: a run that drifted 5 m over 300 m still
+//!   docks, a pause in the middle of the store does not;
+//! * a **pause** mid-run (stuck, bumped, lifted, an operator stopping it) is rest away from the
+//!   start, or shorter than `dock_rest_s`: not an end;
+//! * an **end command** (`piggyback/<store>/<robot>/cmd/end`) ends the open run at the next
+//!   sample: `docked` if the robot is at rest for `end_rest_min_s` near its start, else `ended`;
+//! * the **end of the input** ends an open run: `docked` if at rest near the start, else
+//!   `aborted` (not back at the dock, interrupted, or the input failed) — no loop closure;
+//! * a run shorter than `min_run_s` that comes back to rest near its start (someone nudged the
+//!   docked robot) is `aborted` as a false start.
+//!
+//! Order (what makes live and replay agree): [`RunSegmenter::imu`] is called with each sample
+//! *before* the sample is handed on, and returns the run events to publish before it. A start
+//! carries the sample's own time (the sample belongs to the run); an end carries the previous
+//! sample's time (the sample does not). The decisions read poses only up to the start of the
+//! rest stretch they judge, which the odometry published long before (`dock_rest_s` earlier):
+//! live, the host waits for that pose if the odometry lags ([`RunSegmenter::needs_pose`]), so
+//! both hosts decide on the same data.
+
+use piggyback_proto::shm::ImuSample;
+
+use crate::stage::RunKind;
+
+/// The reason of a run end that an end command caused; a replay of a recording honours the
+/// recorded ones (they are the only run events it does not recompute).
+pub const END_COMMAND: &str = "end command";
+
+/// The IMU rest detector's settings.
+#[derive(Debug, Clone, PartialEq, serde::Deserialize, serde::Serialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RestConfig {
+    /// Largest gyro rate at rest, deg/s.
+    pub gyr_deg_s: f64,
+    /// Largest deviation of the accelerometer from its low-pass mean at rest, m/s².
+    pub acc_mps2: f64,
+    /// Time constant of that low-pass, s.
+    pub tau_s: f64,
+    /// How long both must hold before it is rest, s.
+    pub min_s: f64,
+}
+
+impl Default for RestConfig {
+    fn default() -> Self {
+        Self { gyr_deg_s: 1.5, acc_mps2: 0.25, tau_s: 0.5, min_s: 1.5 }
+    }
+}
+
+/// Run segmentation settings (the daemon's `[runs]` section).
+#[derive(Debug, Clone, PartialEq, serde::Deserialize, serde::Serialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SegmenterConfig {
+    /// At rest this long near the start: docked, s.
+    pub dock_rest_s: f64,
+    /// Near the start: within this distance of it by the live estimate, m ...
+    pub dock_radius_m: f64,
+    /// ... plus this fraction of the path length driven (the estimate drifts with distance).
+    pub dock_radius_per_m: f64,
+    /// At the end of the input or on an end command, the robot counts as docked when it has
+    /// been at rest this long near the start, s.
+    pub end_rest_min_s: f64,
+    /// A run shorter than this that returns to rest near its start is a false start, s.
+    pub min_run_s: f64,
+    pub rest: RestConfig,
+}
+
+impl Default for SegmenterConfig {
+    fn default() -> Self {
+        Self {
+            dock_rest_s: 30.0,
+            dock_radius_m: 2.0,
+            dock_radius_per_m: 0.03,
+            end_rest_min_s: 2.0,
+            min_run_s: 10.0,
+            rest: RestConfig::default(),
+        }
+    }
+}
+
+/// An invalid setting.
+#[derive(Debug, thiserror::Error)]
+#[error("runs.{key} = {value}: {expected}")]
+pub struct SegmenterConfigError {
+    pub key: &'static str,
+    pub value: f64,
+    pub expected: &'static str,
+}
+
+impl SegmenterConfig {
+    /// Checks every value.
+    pub fn validate(&self) -> Result<(), SegmenterConfigError> {
+        let checks: [(&'static str, f64, bool, &'static str); 9] = [
+            (
+                "dock_rest_s",
+                self.dock_rest_s,
+                self.dock_rest_s > 0.0,
+                "expected > 0 (30: half a minute on the dock)",
+            ),
+            ("dock_radius_m", self.dock_radius_m, self.dock_radius_m >= 0.0, "expected ≥ 0 m"),
+            (
+                "dock_radius_per_m",
+                self.dock_radius_per_m,
+                self.dock_radius_per_m >= 0.0,
+                "expected ≥ 0 (0.03 = 3 % of the path)",
+            ),
+            ("end_rest_min_s", self.end_rest_min_s, self.end_rest_min_s >= 0.0, "expected ≥ 0 s"),
+            ("min_run_s", self.min_run_s, self.min_run_s >= 0.0, "expected ≥ 0 s"),
+            (
+                "rest.gyr_deg_s",
+                self.rest.gyr_deg_s,
+                self.rest.gyr_deg_s > 0.0,
+                "expected > 0 deg/s",
+            ),
+            ("rest.acc_mps2", self.rest.acc_mps2, self.rest.acc_mps2 > 0.0, "expected > 0 m/s²"),
+            ("rest.tau_s", self.rest.tau_s, self.rest.tau_s > 0.0, "expected > 0 s"),
+            ("rest.min_s", self.rest.min_s, self.rest.min_s >= 0.0, "expected ≥ 0 s"),
+        ];
+        for (key, value, ok, expected) in checks {
+            if !ok || !value.is_finite() {
+                return Err(SegmenterConfigError { key, value, expected });
+            }
+        }
+        Ok(())
+    }
+}
+
+/// One run event the segmenter decided.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct RunDecision {
+    pub run_id: String,
+    pub kind: RunKind,
+    pub t_ns: u64,
+    pub reason: String,
+}
+
+/// How the input ended, for [`RunSegmenter::finish`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum InputEnd {
+    /// The input was read to its end (or to the damage of a recording that ends early).
+    Complete,
+    /// Stopped on request.
+    Interrupted,
+    /// Reading failed part-way.
+    Failed,
+}
+
+/// The rest detector: per sample, whether the IMU is still, and since when it has been.
+#[derive(Debug, Clone)]
+struct Rest {
+    cfg: RestConfig,
+    acc_lp: Option<[f64; 3]>,
+    last_t: Option<u64>,
+    /// First sample of the current still stretch.
+    still_since: Option<u64>,
+}
+
+impl Rest {
+    fn new(cfg: RestConfig) -> Self {
+        Self { cfg, acc_lp: None, last_t: None, still_since: None }
+    }
+
+    /// Takes one sample; returns whether it is still.
+    fn push(&mut self, s: &ImuSample) -> bool {
+        let dt = self.last_t.map_or(0.0, |t| s.t_ns.saturating_sub(t) as f64 * 1e-9);
+        self.last_t = Some(s.t_ns);
+        let lp = self.acc_lp.get_or_insert(s.acc);
+        let a = (dt / self.cfg.tau_s).min(1.0);
+        for (l, v) in lp.iter_mut().zip(s.acc) {
+            *l += a * (v - *l);
+        }
+        let dev = lp.iter().zip(s.acc).map(|(l, v)| (v - l).powi(2)).sum::<f64>().sqrt();
+        let gyr = s.gyr.iter().map(|g| g * g).sum::<f64>().sqrt().to_degrees();
+        let still = gyr < self.cfg.gyr_deg_s && dev < self.cfg.acc_mps2;
+        if still {
+            self.still_since.get_or_insert(s.t_ns);
+        } else {
+            self.still_since = None;
+        }
+        still
+    }
+
+    /// Start of the current rest (still for at least `min_s`), if at rest at `t_ns`.
+    fn rest_since(&self, t_ns: u64) -> Option<u64> {
+        self.still_since.filter(|&s| t_ns.saturating_sub(s) as f64 * 1e-9 >= self.cfg.min_s)
+    }
+}
+
+#[derive(Debug, Clone)]
+struct OpenRun {
+    id: String,
+    start_ns: u64,
+    /// First pose of the run.
+    start_xy: Option<[f64; 2]>,
+    last_xy: Option<[f64; 2]>,
+    path_m: f64,
+    /// The rest stretch being judged: its start and its first pose (with the path length
+    /// driven up to it).
+    rest_start: Option<u64>,
+    rest_pose: Option<([f64; 2], f64)>,
+}
+
+impl OpenRun {
+    fn distance_at_rest(&self) -> Option<(f64, f64)> {
+        let (xy, path) = self.rest_pose?;
+        let s = self.start_xy?;
+        Some((((xy[0] - s[0]).powi(2) + (xy[1] - s[1]).powi(2)).sqrt(), path))
+    }
+}
+
+/// Decides the runs (see the module docs).
+#[derive(Debug, Clone)]
+pub struct RunSegmenter {
+    cfg: SegmenterConfig,
+    store: String,
+    robot: String,
+    rest: Rest,
+    /// Rest has been seen since the input began or the last run ended.
+    rested: bool,
+    /// A run has ended: the next one starts only after rest (the robot back on a dock).
+    ended_one: bool,
+    run: Option<OpenRun>,
+    prev_t: Option<u64>,
+    end_requested: bool,
+    /// Runs started, and ids used, to keep ids unique within a second.
+    last_id_s: Option<u64>,
+    same_second: u32,
+}
+
+impl RunSegmenter {
+    /// A segmenter naming runs `<store>-<robot>-<unix seconds of the start>`.
+    pub fn new(cfg: SegmenterConfig, store: &str, robot: &str) -> Self {
+        Self {
+            rest: Rest::new(cfg.rest.clone()),
+            cfg,
+            store: store.to_string(),
+            robot: robot.to_string(),
+            rested: false,
+            ended_one: false,
+            run: None,
+            prev_t: None,
+            end_requested: false,
+            last_id_s: None,
+            same_second: 0,
+        }
+    }
+
+    /// The open run's id.
+    pub fn run(&self) -> Option<&str> {
+        self.run.as_ref().map(|r| r.id.as_str())
+    }
+
+    /// The settings.
+    pub fn config(&self) -> &SegmenterConfig {
+        &self.cfg
+    }
+
+    fn new_id(&mut self, t_ns: u64) -> String {
+        let s = t_ns / 1_000_000_000;
+        let id = piggyback_proto::names::run_id(&self.store, &self.robot, t_ns);
+        if self.last_id_s == Some(s) {
+            self.same_second += 1;
+            return format!("{id}-{}", self.same_second + 1);
+        }
+        self.last_id_s = Some(s);
+        self.same_second = 0;
+        id
+    }
+
+    /// A live pose estimate (the odometry's `pose` stream), in time order.
+    pub fn pose(&mut self, t_ns: u64, x: f64, y: f64) {
+        let Some(r) = self.run.as_mut() else { return };
+        if t_ns < r.start_ns || !x.is_finite() || !y.is_finite() {
+            return;
+        }
+        let xy = [x, y];
+        if let Some(l) = r.last_xy {
+            r.path_m += ((x - l[0]).powi(2) + (y - l[1]).powi(2)).sqrt();
+        }
+        r.last_xy = Some(xy);
+        r.start_xy.get_or_insert(xy);
+        if let Some(rs) = r.rest_start
+            && t_ns >= rs
+            && r.rest_pose.is_none()
+        {
+            r.rest_pose = Some((xy, r.path_m));
+        }
+    }
+
+    /// Asks for the end of the open run at the next sample ([`END_COMMAND`]).
+    pub fn request_end(&mut self) {
+        if self.run.is_some() {
+            self.end_requested = true;
+        } else {
+            tracing::info!("end command with no run open: ignored");
+        }
+    }
+
+    /// The pose time the decision at sample `s` needs and has not got: the host waits for a
+    /// pose at or after it (live, when the odometry lags), then calls [`RunSegmenter::imu`].
+    pub fn needs_pose(&self, s: &ImuSample) -> Option<u64> {
+        let r = self.run.as_ref()?;
+        let rs = r.rest_start?;
+        let due =
+            self.end_requested || s.t_ns.saturating_sub(rs) as f64 * 1e-9 >= self.cfg.dock_rest_s;
+        (due && r.rest_pose.is_none()).then_some(rs)
+    }
+
+    /// At the end of the input: the pose time [`RunSegmenter::finish`] needs and has not got.
+    pub fn needs_pose_at_end(&self) -> Option<u64> {
+        let r = self.run.as_ref()?;
+        let rs = r.rest_start?;
+        r.rest_pose.is_none().then_some(rs)
+    }
+
+    /// Whether the open run, at rest since `rest_start`, is near its start; with the distance,
+    /// the allowed radius and the path length for the reason.
+    fn near_start(&self) -> Option<(bool, f64, f64, f64)> {
+        let r = self.run.as_ref()?;
+        let (d, path) = r.distance_at_rest()?;
+        let radius = self.cfg.dock_radius_m + self.cfg.dock_radius_per_m * path;
+        Some((d <= radius, d, radius, path))
+    }
+
+    fn end(&mut self, kind: RunKind, t_ns: u64, reason: String) -> Option<RunDecision> {
+        let r = self.run.take()?;
+        self.rested = false;
+        self.ended_one = true;
+        self.end_requested = false;
+        let moving_s = r.rest_start.unwrap_or(t_ns).saturating_sub(r.start_ns) as f64 * 1e-9;
+        if kind == RunKind::Docked && moving_s < self.cfg.min_run_s {
+            let reason = format!(
+                "false start: back at rest after {moving_s:.1} s (less than {} s)",
+                self.cfg.min_run_s
+            );
+            return Some(RunDecision { run_id: r.id, kind: RunKind::Aborted, t_ns, reason });
+        }
+        Some(RunDecision { run_id: r.id, kind, t_ns, reason })
+    }
+
+    /// Takes sample `s` (before it is handed on); returns the run events to publish before it.
+    pub fn imu(&mut self, s: &ImuSample) -> Vec<RunDecision> {
+        let mut out = Vec::new();
+        let still = self.rest.push(s);
+        let prev = self.prev_t.unwrap_or(s.t_ns);
+        self.prev_t = Some(s.t_ns);
+        let rest_since = self.rest.rest_since(s.t_ns);
+        let Some(r) = self.run.as_mut() else {
+            if rest_since.is_some() {
+                self.rested = true;
+            }
+            if !still && (self.rested || !self.ended_one) {
+                let id = self.new_id(s.t_ns);
+                let reason = if self.rested {
+                    "left the dock (motion after rest)"
+                } else {
+                    "moving when the input began (not seen on the dock)"
+                };
+                self.run = Some(OpenRun {
+                    id: id.clone(),
+                    start_ns: s.t_ns,
+                    start_xy: None,
+                    last_xy: None,
+                    path_m: 0.0,
+                    rest_start: None,
+                    rest_pose: None,
+                });
+                out.push(RunDecision {
+                    run_id: id,
+                    kind: RunKind::Started,
+                    t_ns: s.t_ns,
+                    reason: reason.to_string(),
+                });
+            }
+            return out;
+        };
+        // The rest stretch being judged (a new one resets the pose taken for it).
+        let stretch = rest_since.map(|t| t.max(r.start_ns));
+        if r.rest_start != stretch {
+            r.rest_start = stretch;
+            r.rest_pose = None;
+        }
+        let rested_s = r.rest_start.map(|t| s.t_ns.saturating_sub(t) as f64 * 1e-9);
+        if self.end_requested {
+            let (kind, reason) = match (rested_s, self.near_start()) {
+                (Some(rs), Some((true, d, _, _))) if rs >= self.cfg.end_rest_min_s => {
+                    (RunKind::Docked, format!("{END_COMMAND}: at rest {d:.1} m from the start"))
+                }
+                _ => (RunKind::Ended, END_COMMAND.to_string()),
+            };
+            out.extend(self.end(kind, prev, reason));
+        } else if rested_s.is_some_and(|rs| rs >= self.cfg.dock_rest_s)
+            && let Some((true, d, radius, path)) = self.near_start()
+        {
+            let reason = format!(
+                "at rest for {:.0} s, {d:.1} m from the start (within {radius:.1} m after {path:.0} m)",
+                self.cfg.dock_rest_s
+            );
+            out.extend(self.end(RunKind::Docked, prev, reason));
+        }
+        out
+    }
+
+    /// The input ended: the open run's end, if one is open.
+    pub fn finish(&mut self, how: InputEnd, why: &str) -> Option<RunDecision> {
+        let t = self.prev_t?;
+        self.run.as_ref()?;
+        let rested_s = self
+            .run
+            .as_ref()
+            .and_then(|r| r.rest_start)
+            .map(|rs| t.saturating_sub(rs) as f64 * 1e-9);
+        let (kind, reason) = match how {
+            InputEnd::Interrupted => (RunKind::Aborted, "interrupted".to_string()),
+            InputEnd::Failed => (RunKind::Aborted, "input failed".to_string()),
+            InputEnd::Complete => match (rested_s, self.near_start()) {
+                (Some(rs), Some((true, d, _, _))) if rs >= self.cfg.end_rest_min_s => {
+                    (RunKind::Docked, format!("{why}, at rest {d:.1} m from the start"))
+                }
+                (Some(_), Some((false, d, radius, _))) => (
+                    RunKind::Aborted,
+                    format!(
+                        "{why}, at rest {d:.1} m from the start (more than {radius:.1} m): not back at the dock"
+                    ),
+                ),
+                _ => (RunKind::Aborted, format!("{why}, while moving: not back at the dock")),
+            },
+        };
+        self.end(kind, t, reason)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    #![allow(clippy::unwrap_used, clippy::expect_used)]
+    use super::*;
+
+    const DT: u64 = 20_000_000;
+
+    /// A sample at `t`, moving (vibration and turning) or at rest.
+    fn sample(k: u64, moving: bool) -> ImuSample {
+        let wobble = if moving { ((k * 7919) % 13) as f64 / 13.0 - 0.5 } else { 0.0 };
+        ImuSample {
+            t_ns: 1_700_000_000_000_000_000 + k * DT,
+            acc: [wobble * 2.0, -wobble, 9.81 + wobble],
+            gyr: [0.0, 0.0, if moving { 0.2 } else { 0.0 }],
+            ..Default::default()
+        }
+    }
+
+    struct Script {
+        seg: RunSegmenter,
+        k: u64,
+        events: Vec<RunDecision>,
+    }
+
+    impl Script {
+        fn new() -> Self {
+            Self {
+                seg: RunSegmenter::new(SegmenterConfig::default(), "s", "r"),
+                k: 0,
+                events: Vec::new(),
+            }
+        }
+
+        /// `secs` of samples; while moving, the pose walks along x at 0.3 m/s from `x0`
+        /// (going `dir`), poses at 10 Hz.
+        fn drive(&mut self, secs: f64, moving: bool, x: &mut f64, dir: f64) {
+            let n = (secs * 50.0) as u64;
+            for _ in 0..n {
+                let s = sample(self.k, moving);
+                self.events.extend(self.seg.imu(&s));
+                if moving {
+                    *x += dir * 0.3 * 0.02;
+                }
+                if self.k.is_multiple_of(5) {
+                    self.seg.pose(s.t_ns, *x, 0.0);
+                }
+                self.k += 1;
+            }
+        }
+
+        fn kinds(&self) -> Vec<RunKind> {
+            self.events.iter().map(|e| e.kind).collect()
+        }
+    }
+
+    #[test]
+    fn a_run_from_rest_to_rest_at_the_dock() {
+        let mut s = Script::new();
+        let mut x = 0.0;
+        s.drive(10.0, false, &mut x, 1.0);
+        assert!(s.events.is_empty());
+        s.drive(60.0, true, &mut x, 1.0);
+        s.drive(60.0, true, &mut x, -1.0);
+        assert_eq!(s.kinds(), [RunKind::Started]);
+        assert!(s.events[0].reason.contains("left the dock"), "{:?}", s.events[0]);
+        assert_eq!(s.events[0].t_ns, sample(500, true).t_ns);
+        s.drive(40.0, false, &mut x, 1.0);
+        assert_eq!(s.kinds(), [RunKind::Started, RunKind::Docked], "{:?}", s.events);
+        let end = &s.events[1];
+        assert_eq!(end.run_id, s.events[0].run_id);
+        // At rest from sample 6500 (+ the detector's time), docked 30 s later.
+        let rest_from = sample(6500, false).t_ns;
+        let docked_after = (end.t_ns - rest_from) as f64 * 1e-9;
+        assert!((29.9..31.0).contains(&docked_after), "{docked_after} s");
+        assert!(s.seg.finish(InputEnd::Complete, "end of recording").is_none());
+    }
+
+    #[test]
+    fn a_pause_away_from_the_dock_is_not_an_end() {
+        let mut s = Script::new();
+        let mut x = 0.0;
+        s.drive(5.0, false, &mut x, 1.0);
+        s.drive(60.0, true, &mut x, 1.0);
+        s.drive(60.0, false, &mut x, 1.0);
+        assert_eq!(s.kinds(), [RunKind::Started], "{:?}", s.events);
+        s.drive(60.0, true, &mut x, -1.0);
+        s.drive(35.0, false, &mut x, 1.0);
+        assert_eq!(s.kinds(), [RunKind::Started, RunKind::Docked], "{:?}", s.events);
+    }
+
+    #[test]
+    fn two_runs_and_an_aborted_end() {
+        let mut s = Script::new();
+        let mut x = 0.0;
+        s.drive(5.0, false, &mut x, 1.0);
+        s.drive(30.0, true, &mut x, 1.0);
+        s.drive(30.0, true, &mut x, -1.0);
+        s.drive(40.0, false, &mut x, 1.0);
+        s.drive(30.0, true, &mut x, 1.0);
+        let r = s.seg.finish(InputEnd::Complete, "end of recording").unwrap();
+        s.events.push(r);
+        assert_eq!(
+            s.kinds(),
+            [RunKind::Started, RunKind::Docked, RunKind::Started, RunKind::Aborted],
+            "{:?}",
+            s.events
+        );
+        assert_ne!(s.events[0].run_id, s.events[2].run_id);
+        assert!(s.events[3].reason.contains("while moving"), "{}", s.events[3].reason);
+    }
+
+    #[test]
+    fn end_of_input_at_the_dock_docks_and_far_away_aborts() {
+        let mut s = Script::new();
+        let mut x = 0.0;
+        s.drive(5.0, false, &mut x, 1.0);
+        s.drive(30.0, true, &mut x, 1.0);
+        s.drive(30.0, true, &mut x, -1.0);
+        s.drive(5.0, false, &mut x, 1.0);
+        assert_eq!(
+            s.seg.finish(InputEnd::Complete, "end of recording").unwrap().kind,
+            RunKind::Docked
+        );
+
+        let mut s = Script::new();
+        let mut x = 0.0;
+        s.drive(5.0, false, &mut x, 1.0);
+        s.drive(60.0, true, &mut x, 1.0);
+        s.drive(5.0, false, &mut x, 1.0);
+        let e = s.seg.finish(InputEnd::Complete, "end of recording").unwrap();
+        assert_eq!(e.kind, RunKind::Aborted);
+        assert!(e.reason.contains("not back at the dock"), "{}", e.reason);
+    }
+
+    #[test]
+    fn end_command_and_false_start() {
+        let mut s = Script::new();
+        let mut x = 0.0;
+        s.drive(5.0, false, &mut x, 1.0);
+        s.drive(20.0, true, &mut x, 1.0);
+        s.seg.request_end();
+        s.drive(1.0, true, &mut x, 1.0);
+        assert_eq!(s.kinds(), [RunKind::Started, RunKind::Ended]);
+        assert_eq!(s.events[1].reason, END_COMMAND);
+
+        let mut s = Script::new();
+        let mut x = 0.0;
+        s.drive(5.0, false, &mut x, 1.0);
+        s.drive(2.0, true, &mut x, 1.0);
+        s.drive(2.0, true, &mut x, -1.0);
+        s.drive(35.0, false, &mut x, 1.0);
+        assert_eq!(s.kinds(), [RunKind::Started, RunKind::Aborted], "{:?}", s.events);
+        assert!(s.events[1].reason.contains("false start"));
+    }
+
+    #[test]
+    fn the_dock_decision_waits_for_its_pose() {
+        let mut seg = RunSegmenter::new(SegmenterConfig::default(), "s", "r");
+        for k in 0..250 {
+            seg.imu(&sample(k, false));
+        }
+        for k in 250..1000 {
+            seg.imu(&sample(k, true));
+            if k % 5 == 0 {
+                seg.pose(sample(k, true).t_ns, 0.0, 0.0);
+            }
+        }
+        // 31 s at rest and no pose since: the decision needs one.
+        let mut needed = None;
+        for k in 1000..2600 {
+            let s = sample(k, false);
+            if let Some(t) = seg.needs_pose(&s) {
+                needed = Some((k, t));
+                break;
+            }
+            assert!(seg.imu(&s).is_empty());
+        }
+        let (k, t) = needed.expect("a pose is asked for");
+        seg.pose(t, 0.1, 0.0);
+        let s = sample(k, false);
+        assert!(seg.needs_pose(&s).is_none());
+        assert_eq!(seg.imu(&s).len(), 1);
+    }
+
+    #[test]
+    fn config_errors_name_the_key() {
+        let mut c = SegmenterConfig::default();
+        c.dock_rest_s = 0.0;
+        let e = c.validate().unwrap_err().to_string();
+        assert!(e.starts_with("runs.dock_rest_s = 0"), "{e}");
+    }
+}
