@@ -454,11 +454,12 @@ fn main_job_runs_the_shipped_network_on_the_bundled_recording() {
         "the default config runs the shipped model:\n{err}"
     );
     assert!(!err.contains("using the constant-speed baseline"), "{err}");
-    // every window of the 3-minute demo (8821 samples, stride 5) gives a pose; the usable ones
-    // a velocity
+    // the run starts when the robot leaves its dock, 14 s into the 3-minute demo, and ends at
+    // the end of the recording: every window of its 162 s (stride 5) gives a pose, the usable
+    // ones a velocity
     let poses = recorded(&rec, names::POSE.mcap);
     let velocities = recorded(&rec, names::VELOCITY.mcap);
-    assert!(poses >= 1700, "{poses} poses");
+    assert!(poses >= 1600, "{poses} poses");
     assert!(velocities >= 1650 && velocities <= poses, "{velocities} velocities of {poses}");
     assert_eq!(recorded(&rec, names::TRAJECTORY.mcap), 1);
     // and the trajectory is right: the project's own metric (section IV-C) against the demo's

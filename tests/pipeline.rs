@@ -338,7 +338,8 @@ fn every_command_follows_one_exit_status_table() {
 #[test]
 fn replay_of_a_csv_without_config_runs_the_shipped_model() {
     let dir = tempfile::tempdir().unwrap();
-    let (imu, _) = demo_imu(1500);
+    // 50 s of the demo: 14 s on the dock, then the run
+    let (imu, _) = demo_imu(2500);
     let csv = dir.path().join("phone.csv");
     let mut text = String::from("t,ax,ay,az,gx,gy,gz\n");
     for s in &imu {

@@ -135,6 +135,9 @@ enum Cmd {
         /// Also write every run's metrics and the table as JSON here.
         #[arg(long, value_name = "FILE")]
         json: Option<PathBuf>,
+        /// Leave out the loop-closed rows.
+        #[arg(long)]
+        no_loop_closure: bool,
     },
     /// Training data sets.
     #[command(subcommand)]
@@ -455,6 +458,7 @@ fn real_main(cli: Cli) -> anyhow::Result<u8> {
             ref model,
             ref heading_model,
             ref json,
+            no_loop_closure,
         } => {
             init_logging(log_format(LogFormat::Text));
             let mut cfg = odometry_config(config.as_deref())?;
@@ -468,10 +472,16 @@ fn real_main(cli: Cli) -> anyhow::Result<u8> {
             if let Some(h) = heading_model {
                 methods.push(piggyback_eval::EvalMethod::heading_frame(h.clone()));
             }
+            if !no_loop_closure {
+                methods = methods.into_iter().map(|m| m.with_closures()).collect();
+            }
+            // The runs as the daemon with this config (or the built-in one) segments them.
+            let segmentation = load_config(config.as_deref())?.runs;
             let ec = piggyback_eval::EvalConfig { grids_m: grid.clone(), ..Default::default() };
             let mut p = counter("eval");
             let mut prog = |i: usize, n: usize| p(i as u64, n as u64);
-            let report = piggyback_eval::eval_runs(runs, &cfg, &methods, &ec, &mut prog)?;
+            let report =
+                piggyback_eval::eval_runs(runs, &cfg, &methods, &ec, &segmentation, &mut prog)?;
             if let Some(path) = json {
                 let text = serde_json::to_string_pretty(&report)?;
                 std::fs::write(path, text + "\n")

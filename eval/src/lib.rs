@@ -41,6 +41,6 @@ pub mod tum;
 pub use metrics::{
     EvalConfig, EvalError, GridMetrics, SampleOn, ape_similarity, evaluate, grid_sample,
 };
-pub use runs::{EvalMethod, EvalReport, EvalRunError, eval_runs, paper_methods};
+pub use runs::{ClosureRow, EvalMethod, EvalReport, EvalRunError, eval_runs, paper_methods};
 pub use table::{TableRow, mean_rows, table_i};
 pub use tum::{TumError, TumPose, read_tum, read_tum_3d, write_tum};

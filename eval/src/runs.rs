@@ -1,19 +1,30 @@
 //! `piggyback eval RUNS... [--grid 0.5,1.0]`: every row of Table I on every recording with
 //! ground truth.
 //!
-//! Each method runs through the odometry stage's own replay
-//! ([`piggyback_rae_odometry::replay::run_odometry`]: the SDK's input layer and driver, as live),
-//! and its published poses are scored with [`evaluate`] against the recording's
-//! `/truth/robot_pose` ([`read_truth`]). A row's numbers are the mean over recordings
+//! Each method runs as the daemon runs it: the odometry stage, followed by a loop-closure stage
+//! per closure row of the method ([`EvalMethod::closures`]), under the SDK's replay engine
+//! with the live run segmentation (`piggyback_sdk::runs`: the run starts when the robot leaves
+//! its dock and ends docked or not) — the same input layer, driver and stages as live. The
+//! open row scores the published poses, each closure row the refined trajectory of each run
+//! that docked (a run that did not dock keeps its open poses, as in the product, and is
+//! counted in [`EvalReport::closure`]). Scores are [`evaluate`] against the recording's
+//! `/truth/robot_pose` ([`read_truth`]); a row's numbers are the mean over recordings
 //! ([`mean_rows`]).
 
 use std::path::{Path, PathBuf};
 
+use piggyback_loop_closure::{LoopClosureConfig, LoopClosureStage};
+use piggyback_proto::geometry::Pose;
+use piggyback_proto::names;
+use piggyback_proto::pb;
 use piggyback_proto::recording::{RecordingError, read_truth};
 use piggyback_rae_odometry::config::{Method, OdometryConfig, OdometryError};
 use piggyback_rae_odometry::rae::EnsembleConfig;
-use piggyback_rae_odometry::replay::{OdometryReplayError, run_odometry};
+use piggyback_rae_odometry::replay::OdometryReplayError;
 use piggyback_rae_odometry::stage::OdometryStage;
+use piggyback_sdk::replay::{Pipeline, RunSpec};
+use piggyback_sdk::runs::SegmenterConfig;
+use piggyback_sdk::{RunKind, Stage};
 use serde::{Deserialize, Serialize};
 
 use crate::metrics::{EvalConfig, EvalError, GridMetrics, evaluate};
@@ -30,6 +41,32 @@ pub struct EvalMethod {
     pub k: usize,
     /// A model for this row only (e.g. the heading-frame variant); `None`: the config's.
     pub model: Option<PathBuf>,
+    /// Loop-closed rows of the same odometry: each its own row (label, refinement).
+    #[serde(default)]
+    pub closures: Vec<ClosureRow>,
+}
+
+/// A loop-closed row: the odometry of its [`EvalMethod`], refined at the dock.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ClosureRow {
+    pub label: String,
+    pub config: LoopClosureConfig,
+}
+
+impl ClosureRow {
+    /// The paper's MLP refinement (`method = "mlp"`, its defaults).
+    pub fn mlp(label: &str) -> Self {
+        Self { label: label.into(), config: LoopClosureConfig::default() }
+    }
+
+    /// The pose-graph alternative (`method = "pose-graph"`, its defaults).
+    pub fn pose_graph(label: &str) -> Self {
+        let config = LoopClosureConfig {
+            method: piggyback_loop_closure::Method::PoseGraph,
+            ..LoopClosureConfig::default()
+        };
+        Self { label: label.into(), config }
+    }
 }
 
 impl EvalMethod {
@@ -40,14 +77,41 @@ impl EvalMethod {
             method: Method::Rae,
             k: 1,
             model: Some(model),
+            closures: Vec::new(),
         }
+    }
+
+    /// With the loop-closed rows the README's Table I shows: the paper's MLP for the RAE rows
+    /// (RAE-LC) and the heading-frame network, the pose graph beside it for RAE K = 5 and the
+    /// heading-frame network.
+    pub fn with_closures(mut self) -> Self {
+        let (mlp, graph) = match (self.method, self.k, self.model.is_some()) {
+            (Method::Rae, 3, false) => (Some("RAE-LC (K=3)".to_string()), None),
+            (Method::Rae, 5, false) => {
+                (Some("RAE-LC (K=5)".into()), Some("RAE (K=5) + pose graph".to_string()))
+            }
+            (Method::Rae, 1, true) => (
+                Some(format!("{} + LC (MLP)", self.label)),
+                Some(format!("{} + pose graph", self.label)),
+            ),
+            _ => (None, None),
+        };
+        self.closures.extend(mlp.map(|l| ClosureRow::mlp(&l)));
+        self.closures.extend(graph.map(|l| ClosureRow::pose_graph(&l)));
+        self
     }
 }
 
 /// The rows of the paper's Table I that exist here: the constant-speed baseline, RoNIN
 /// (K = 1), RAE K = 3 and RAE K = 5. The network rows need `odometry.model`.
 pub fn paper_methods() -> Vec<EvalMethod> {
-    let m = |label: &str, method, k| EvalMethod { label: label.into(), method, k, model: None };
+    let m = |label: &str, method, k| EvalMethod {
+        label: label.into(),
+        method,
+        k,
+        model: None,
+        closures: Vec::new(),
+    };
     vec![
         m("Baseline (constant speed, gyro heading)", Method::Baseline, 0),
         m("RoNIN (K=1)", Method::Rae, 1),
@@ -66,6 +130,9 @@ pub struct EvalReport {
     /// Rows the config could not run, with why.
     #[serde(default)]
     pub skipped: Vec<(String, String)>,
+    /// Per closure row: runs refined (they docked), runs in all.
+    #[serde(default)]
+    pub closure: Vec<(String, usize, usize)>,
 }
 
 impl EvalReport {
@@ -74,6 +141,13 @@ impl EvalReport {
         let mut t = table_i(&self.table);
         for (label, why) in &self.skipped {
             t.push_str(&format!("not run: {label}: {why}\n"));
+        }
+        for (label, refined, runs) in &self.closure {
+            if refined < runs {
+                t.push_str(&format!(
+                    "{label}: {refined} of {runs} run(s) docked and were refined; the others keep their open poses\n"
+                ));
+            }
         }
         t
     }
@@ -152,14 +226,80 @@ fn run_id(path: &Path) -> String {
     path.file_stem().map_or_else(|| "eval".into(), |s| s.to_string_lossy().into_owned())
 }
 
-/// Runs every method on every recording through the odometry stage and scores it against
-/// `/truth/robot_pose` (see the module docs). Every row's configuration is checked (its model
+/// One method on one recording: the open poses and each closure row's poses (refined runs,
+/// open poses for runs that did not dock), with the number of runs and of refined runs.
+struct Scored {
+    open: Vec<Pose>,
+    closed: Vec<(Vec<Pose>, usize)>,
+    runs: usize,
+}
+
+fn run_method(
+    path: &Path,
+    odometry: &OdometryConfig,
+    closures: &[ClosureRow],
+    runs: &SegmenterConfig,
+) -> Result<Scored, OdometryReplayError> {
+    let mut stages: Vec<(String, Box<dyn Stage>)> = vec![(
+        "odometry".into(),
+        Box::new(OdometryStage::new(odometry.clone()).map_err(OdometryReplayError::Config)?),
+    )];
+    for (i, c) in closures.iter().enumerate() {
+        let stage = LoopClosureStage::new(c.config.clone())
+            .map_err(|e| OdometryReplayError::Replay(stage_config_error(&c.label, e)))?;
+        stages.push((format!("closure-{i}"), Box::new(stage)));
+    }
+    let mut p = Pipeline::new(stages)?;
+    let spec = RunSpec::segmented("eval", &run_id(path), runs.clone());
+    let out = p.run_file(path, &spec, &mut |_| {})?;
+    let open: Vec<Pose> = out.decoded::<pb::Pose2D>(&names::POSE)?.iter().map(Pose::from).collect();
+    let mut closed = Vec::new();
+    for i in 0..closures.len() {
+        let stage = format!("closure-{i}");
+        let mut refined: Vec<pb::Trajectory> = Vec::new();
+        for c in out.published.iter().filter(|c| c.stage == stage) {
+            refined.push(c.message.decode()?);
+        }
+        // Each run: its refined poses if it was refined, else its open ones.
+        let mut poses = Vec::new();
+        let mut n = 0;
+        for r in &out.runs {
+            match refined.iter().find(|t| t.run_id == r.run_id) {
+                Some(t) => {
+                    n += 1;
+                    poses.extend(t.poses.iter().map(Pose::from));
+                }
+                None => poses.extend(
+                    open.iter().filter(|p| p.t_ns >= r.start_ns && p.t_ns <= r.end_ns).copied(),
+                ),
+            }
+        }
+        closed.push((poses, n));
+    }
+    let docked = out.runs.iter().filter(|r| r.kind == RunKind::Docked).count();
+    tracing::debug!(recording = %path.display(), runs = out.runs.len(), docked, "segmented");
+    Ok(Scored { open, closed, runs: out.runs.len() })
+}
+
+fn stage_config_error(
+    label: &str,
+    e: piggyback_loop_closure::LoopClosureError,
+) -> piggyback_sdk::replay::ReplayError {
+    piggyback_sdk::replay::ReplayError::Stage {
+        stage: label.to_string(),
+        source: piggyback_sdk::StageError::config(e),
+    }
+}
+
+/// Runs every method (and its closure rows) on every recording, segmented into runs by
+/// `segmentation`, and scores it against `/truth/robot_pose` (see the module docs). Every row's configuration is checked (its model
 /// loaded) before the first recording is read. `progress(run index, run count)`.
 pub fn eval_runs(
     recordings: &[PathBuf],
     base: &OdometryConfig,
     methods: &[EvalMethod],
     config: &EvalConfig,
+    segmentation: &SegmenterConfig,
     progress: &mut dyn FnMut(usize, usize),
 ) -> Result<EvalReport, EvalRunError> {
     // Rows the config cannot run (no model for a network row; a heading-frame model asked for
@@ -187,33 +327,52 @@ pub fn eval_runs(
     }
     let methods = kept.as_slice();
     let mut runs = Vec::new();
-    let mut per_method: Vec<Vec<Vec<GridMetrics>>> = vec![Vec::new(); methods.len()];
+    // Per row (open, then its closures, method by method): metrics per recording.
+    let labels: Vec<String> = methods
+        .iter()
+        .flat_map(|m| {
+            std::iter::once(m.label.clone()).chain(m.closures.iter().map(|c| c.label.clone()))
+        })
+        .collect();
+    let mut per_row: Vec<Vec<Vec<GridMetrics>>> = vec![Vec::new(); labels.len()];
+    let mut closure: Vec<(String, usize, usize)> =
+        methods.iter().flat_map(|m| m.closures.iter().map(|c| (c.label.clone(), 0, 0))).collect();
     for (i, path) in recordings.iter().enumerate() {
         progress(i, recordings.len());
         let truth = read_truth(path)?;
         if truth.is_empty() {
             return Err(EvalRunError::NoTruth(path.clone()));
         }
-        for (j, (m, c)) in methods.iter().zip(&configs).enumerate() {
-            let est = run_odometry(path, c, &run_id(path), &mut |_| {})
-                .map_err(|source| EvalRunError::Odometry {
+        let mut row = 0;
+        let mut crow = 0;
+        for (m, c) in methods.iter().zip(&configs) {
+            let scored = run_method(path, c, &m.closures, segmentation).map_err(|source| {
+                EvalRunError::Odometry {
                     path: path.clone(),
                     label: m.label.clone(),
                     source: Box::new(source),
-                })?
-                .poses;
-            let metrics = evaluate(&est, &truth, config).map_err(|source| EvalRunError::Score {
-                path: path.clone(),
-                label: m.label.clone(),
-                source,
+                }
             })?;
-            tracing::debug!(recording = %path.display(), method = %m.label, poses = est.len(), "scored");
-            per_method[j].push(metrics.clone());
-            runs.push((path.display().to_string(), m.label.clone(), metrics));
+            let rows = std::iter::once((&m.label, &scored.open)).chain(
+                m.closures.iter().map(|c| &c.label).zip(scored.closed.iter().map(|(p, _)| p)),
+            );
+            for (label, est) in rows {
+                let metrics = evaluate(est, &truth, config).map_err(|source| {
+                    EvalRunError::Score { path: path.clone(), label: label.clone(), source }
+                })?;
+                tracing::debug!(recording = %path.display(), method = %label, poses = est.len(), "scored");
+                per_row[row].push(metrics.clone());
+                runs.push((path.display().to_string(), label.clone(), metrics));
+                row += 1;
+            }
+            for (_, refined) in &scored.closed {
+                closure[crow].1 += refined;
+                closure[crow].2 += scored.runs;
+                crow += 1;
+            }
         }
     }
     progress(recordings.len(), recordings.len());
-    let table =
-        methods.iter().zip(&per_method).filter_map(|(m, r)| mean_rows(&m.label, r)).collect();
-    Ok(EvalReport { runs, table, skipped })
+    let table = labels.iter().zip(&per_row).filter_map(|(l, r)| mean_rows(l, r)).collect();
+    Ok(EvalReport { runs, table, skipped, closure })
 }

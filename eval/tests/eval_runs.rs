@@ -10,6 +10,7 @@ use piggyback_proto::recording::{Writer, WriterOptions};
 use piggyback_proto::{names, pb};
 use piggyback_rae_odometry::config::OdometryConfig;
 use piggyback_rae_odometry::network::toy;
+use piggyback_sdk::runs::SegmenterConfig;
 
 #[test]
 fn eval_runs_prints_table_i_rows_for_every_method() {
@@ -38,6 +39,7 @@ fn eval_runs_prints_table_i_rows_for_every_method() {
         &OdometryConfig::default(),
         &paper_methods(),
         &EvalConfig::default(),
+        &SegmenterConfig::default(),
         &mut |_, _| {},
     )
     .unwrap();
@@ -49,9 +51,14 @@ fn eval_runs_prints_table_i_rows_for_every_method() {
 
     let cfg = OdometryConfig { model: Some(model), ..OdometryConfig::default() };
     let mut seen = Vec::new();
-    let report = eval_runs(&recs, &cfg, &paper_methods(), &EvalConfig::default(), &mut |i, n| {
-        seen.push((i, n))
-    })
+    let report = eval_runs(
+        &recs,
+        &cfg,
+        &paper_methods(),
+        &EvalConfig::default(),
+        &SegmenterConfig::default(),
+        &mut |i, n| seen.push((i, n)),
+    )
     .unwrap();
     assert_eq!(seen.last(), Some(&(2, 2)));
     assert_eq!(report.runs.len(), 2 * 4);
@@ -83,6 +90,7 @@ fn a_recording_without_truth_is_refused_by_name() {
         &OdometryConfig::default(),
         methods,
         &EvalConfig::default(),
+        &SegmenterConfig::default(),
         &mut |_, _| {},
     )
     .unwrap_err();

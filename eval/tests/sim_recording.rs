@@ -13,6 +13,7 @@ use piggyback_rae_odometry::config::{Method, OdometryConfig};
 use piggyback_rae_odometry::dataset::{ExportConfig, export};
 use piggyback_rae_odometry::rae::EnsembleConfig;
 use piggyback_rae_odometry::replay::run_odometry;
+use piggyback_sdk::runs::SegmenterConfig;
 
 #[test]
 fn baseline_replay_eval_and_export_on_a_simulator_recording() {
@@ -28,13 +29,19 @@ fn baseline_replay_eval_and_export_on_a_simulator_recording() {
     assert_eq!(base.output.input.imu.dropped(), 0);
     assert!(!base.poses.is_empty());
     assert!(!read_truth(&rec).unwrap().is_empty());
-    let methods =
-        vec![EvalMethod { label: "Baseline".into(), method: Method::Baseline, k: 0, model: None }];
+    let methods = vec![EvalMethod {
+        label: "Baseline".into(),
+        method: Method::Baseline,
+        k: 0,
+        model: None,
+        closures: Vec::new(),
+    }];
     let report = eval_runs(
         std::slice::from_ref(&rec),
         &cfg,
         &methods,
         &EvalConfig::default(),
+        &SegmenterConfig::default(),
         &mut |_, _| {},
     )
     .unwrap();

@@ -1,0 +1,151 @@
+//! Runs and loop closure end to end (issue 10), on simulator recordings made by the real binary:
+//! a day of two cleaning runs gives two docked runs and two refined trajectories — the same
+//! live (`run`) and offline (`replay`); a pause of a minute mid-run does not end the run; a
+//! recording that stops before the robot is back ends its run as aborted and is not refined,
+//! and the summary says so.
+#![allow(clippy::unwrap_used, clippy::expect_used)] // test and bench code: a panic is the failure report
+
+mod common;
+
+use std::path::Path;
+use std::process::Command;
+
+use common::*;
+use piggyback_proto::names;
+use piggyback_proto::pb;
+use piggyback_proto::recording::{Writer, WriterOptions};
+
+/// `piggyback simulate` on a small shop, no camera, with `extra` arguments.
+fn simulate(out: &Path, extra: &[&str]) {
+    let o = Command::new(BIN)
+        .args(["simulate", "--store", "small-shop", "--seed", "2", "--fps", "0", "-o"])
+        .arg(out)
+        .args(extra)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+}
+
+/// `piggyback replay` with the built-in defaults; the summary.
+fn replay(input: &Path, out: &Path) -> serde_json::Value {
+    let o = Command::new(BIN)
+        .arg("replay")
+        .arg(input)
+        .arg("--out")
+        .arg(out)
+        .current_dir(root())
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.success(), "{err}");
+    serde_json::from_slice(&std::fs::read(out.join("summary.json")).unwrap()).unwrap()
+}
+
+fn runs(summary: &serde_json::Value) -> Vec<serde_json::Value> {
+    summary["runs"].as_array().unwrap().clone()
+}
+
+fn events(rec: &Path) -> Vec<(String, i32, u64)> {
+    decoded::<pb::RunEvent>(rec, names::CONTROL.mcap)
+        .into_iter()
+        .map(|e| (e.run_id, e.kind, e.t_ns))
+        .collect()
+}
+
+#[test]
+fn a_day_of_two_runs_gives_two_refined_trajectories_live_and_replayed() {
+    let dir = tempfile::tempdir().unwrap();
+    let day = dir.path().join("day.mcap");
+    simulate(&day, &["--minutes", "1.5", "--runs", "2", "--dock-rest-between", "60"]);
+    let s = replay(&day, &dir.path().join("r"));
+    let rs = runs(&s);
+    assert_eq!(rs.len(), 2, "{s:#}");
+    for (k, r) in rs.iter().enumerate() {
+        assert_eq!(r["kind"], "docked", "{r:#}");
+        assert_eq!(r["loop_closure"], "refined", "{r:#}");
+        let refined = dir.path().join("r").join(format!("trajectory_refined.run{}.tum", k + 1));
+        let tum = std::fs::read_to_string(&refined).unwrap();
+        assert!(tum.lines().count() > 300, "{}", refined.display());
+        assert!(dir.path().join("r").join(format!("trajectory.run{}.tum", k + 1)).exists());
+        // closure brings the end back to the start
+        let (open, closed) =
+            (r["end_gap_m"].as_f64().unwrap(), r["refined_end_gap_m"].as_f64().unwrap());
+        assert!(closed < open, "run {k}: end gap {open} m → {closed} m");
+    }
+    assert_ne!(rs[0]["run_id"], rs[1]["run_id"]);
+    // the first leaves the dock after the simulator's rest (5–20 s), the second after the
+    // 60 s between runs
+    let (s0, e0, s1) = (
+        rs[0]["start_ns"].as_u64().unwrap(),
+        rs[0]["end_ns"].as_u64().unwrap(),
+        rs[1]["start_ns"].as_u64().unwrap(),
+    );
+    let between = (s1 - e0) as f64 * 1e-9;
+    assert!((20.0..75.0).contains(&between), "{between} s between the runs");
+    assert!(e0 > s0);
+
+    // Live: the daemon on the same recording finds the same runs and refines them the same.
+    let rec = dir.path().join("live.mcap");
+    let o = Command::new(BIN)
+        .args(["run", "--config", "config/default.toml", "--rate", "max", "--no-fleet"])
+        .args(["--bus-prefix", &unique_prefix("runs")])
+        .arg("--source")
+        .arg(&day)
+        .arg("--record")
+        .arg(&rec)
+        .current_dir(root())
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let offline = dir.path().join("r/outputs.mcap");
+    let live_events = events(&rec);
+    assert_eq!(live_events.len(), 4, "{live_events:?}");
+    assert_eq!(live_events, events(&offline));
+    assert_eq!(
+        raw(&rec, names::TRAJECTORY_REFINED.mcap),
+        raw(&offline, names::TRAJECTORY_REFINED.mcap),
+        "the refined trajectories live and replayed"
+    );
+    let refined: Vec<pb::Trajectory> = decoded(&rec, names::TRAJECTORY_REFINED.mcap);
+    assert_eq!(refined.len(), 2);
+    assert!(refined.iter().all(|t| t.refined && t.poses.iter().all(|p| p.frame_id == "map")));
+    // Foxglove sees both paths
+    assert_eq!(recorded(&rec, names::foxglove::TRAJECTORY_REFINED), 2);
+    assert_eq!(recorded(&rec, names::foxglove::TRAJECTORY), 2);
+}
+
+#[test]
+fn a_minute_of_rest_mid_run_does_not_end_the_run() {
+    let dir = tempfile::tempdir().unwrap();
+    let rec = dir.path().join("pause.mcap");
+    simulate(&rec, &["--minutes", "2", "--pause", "40:60"]);
+    let s = replay(&rec, &dir.path().join("r"));
+    let rs = runs(&s);
+    assert_eq!(rs.len(), 1, "{s:#}");
+    assert_eq!(rs[0]["kind"], "docked", "{s:#}");
+    assert_eq!(rs[0]["loop_closure"], "refined");
+}
+
+#[test]
+fn a_recording_that_stops_before_the_dock_is_aborted_and_not_refined() {
+    let dir = tempfile::tempdir().unwrap();
+    let full = dir.path().join("full.mcap");
+    simulate(&full, &["--minutes", "2"]);
+    // the first 70 s only: the robot is still out cleaning
+    let cut = dir.path().join("cut.mcap");
+    let imu: Vec<pb::ImuSample> = decoded(&full, names::IMU.mcap);
+    let mut w = Writer::create(&cut, WriterOptions::default()).unwrap();
+    for s in imu.iter().take(70 * 50) {
+        w.write(names::IMU.mcap, s.t_ns, s).unwrap();
+    }
+    w.finish().unwrap();
+    let out = dir.path().join("r");
+    let s = replay(&cut, &out);
+    let rs = runs(&s);
+    assert_eq!(rs.len(), 1, "{s:#}");
+    assert_eq!(rs[0]["kind"], "aborted", "{s:#}");
+    let why = rs[0]["loop_closure"].as_str().unwrap();
+    assert!(why.starts_with("skipped") && why.contains("not back at the dock"), "{why}");
+    assert!(out.join("trajectory.tum").exists());
+    assert!(!out.join("trajectory_refined.tum").exists());
+}
