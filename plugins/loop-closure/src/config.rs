@@ -1,0 +1,383 @@
+//! `[[stages]] kind = "loop-closure"` settings ([`LoopClosureConfig`]) and every way a
+//! refinement can fail ([`LoopClosureError`]). Every field is optional; unknown keys are
+//! rejected with their path.
+
+use serde::{Deserialize, Serialize};
+
+/// Which refinement.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+pub enum Method {
+    /// The paper's: a small MLP predicts per-frame corrections, trained by Adam on the
+    /// closure loss ([`crate::mlp`]).
+    #[default]
+    #[serde(rename = "mlp")]
+    Mlp,
+    /// A classical pose graph with a dock-return edge, solved by Levenberg–Marquardt
+    /// ([`crate::graph`]).
+    #[serde(rename = "pose-graph")]
+    PoseGraph,
+}
+
+impl Method {
+    /// `"mlp"` or `"pose-graph"`.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Method::Mlp => "mlp",
+            Method::PoseGraph => "pose-graph",
+        }
+    }
+}
+
+/// Which odometry stream the stage refines.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+pub enum Input {
+    /// `trajectory`: the filter's online poses.
+    #[default]
+    #[serde(rename = "trajectory")]
+    Trajectory,
+    /// `trajectory_smoothed`: the Rauch–Tung–Striebel-smoothed poses.
+    #[serde(rename = "trajectory_smoothed")]
+    TrajectorySmoothed,
+}
+
+impl Input {
+    /// The stream.
+    pub fn stream(self) -> &'static piggyback_proto::names::Stream {
+        match self {
+            Input::Trajectory => &piggyback_proto::names::TRAJECTORY,
+            Input::TrajectorySmoothed => &piggyback_proto::names::TRAJECTORY_SMOOTHED,
+        }
+    }
+}
+
+/// `[stages.config.mlp]`: the paper's refinement.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct MlpConfig {
+    /// Adam steps (one epoch = one full-batch step). Default 100 (the paper).
+    pub epochs: usize,
+    /// Adam learning rate. Default 0.01 (the paper).
+    pub lr: f64,
+    /// Units in each of the two hidden layers. Default 64 (the paper).
+    pub hidden: usize,
+    /// Frame rate of the refinement, Hz: the trajectory is decimated to this rate, the MLP
+    /// optimised on the decimated frames and its corrections interpolated to every pose.
+    /// 0 = every pose. Default 2.
+    pub rate_hz: f64,
+    /// Seed of the weight initialisation. Default 0.
+    pub seed: u64,
+    /// Ours, not the paper's: weight of `wrap(yaw'_T − yaw'_1)²` in the loss (the robot docks
+    /// facing the way it left). Default 0 (off: the paper's loss).
+    pub yaw_closure_weight: f64,
+    /// Arithmetic of the MLP's forward and backward passes: `"f32"` (default; twice as fast)
+    /// or `"f64"`. The trajectory part of the loss is always f64.
+    pub precision: Precision,
+}
+
+impl Default for MlpConfig {
+    fn default() -> Self {
+        Self {
+            epochs: 100,
+            lr: 0.01,
+            hidden: 64,
+            rate_hz: 2.0,
+            seed: 0,
+            yaw_closure_weight: 0.0,
+            precision: Precision::F32,
+        }
+    }
+}
+
+/// Floating-point type of the MLP.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum Precision {
+    #[default]
+    F32,
+    F64,
+}
+
+/// `[stages.config.pose_graph]`: the classical alternative.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PoseGraphConfig {
+    /// Node rate, Hz: one node per `1 / rate_hz` of the trajectory, the poses between two
+    /// nodes follow them rigidly. 0 = a node at every pose. Default 0.
+    pub rate_hz: f64,
+    /// σ of the dock-return edge's position, m. Default 0.05.
+    pub dock_sigma_m: f64,
+    /// σ of the dock-return edge's heading, degrees. Default 3.
+    pub dock_yaw_sigma_deg: f64,
+    /// Constrain the heading at the dock too (the robot docks facing the way it left).
+    /// Default true.
+    pub dock_yaw: bool,
+    /// Heading random-walk density of the odometry edges, °/√s. Default 1.0: the odometry's
+    /// heading drifts by gyro bias (linear in time, ~15° in 10 min for a phone after VQF's
+    /// bias estimation), which a random walk of this density covers at one σ over ~4 min.
+    pub yaw_rw_deg_per_sqrt_s: f64,
+    /// Floor of the position-increment σ per √metre travelled, m/√m. Default 0.01.
+    pub pos_floor_m_per_sqrt_m: f64,
+    /// Floor of the position-increment σ per √second, m/√s. Default 0.01.
+    pub pos_floor_m_per_sqrt_s: f64,
+    /// Levenberg–Marquardt iterations at most. Default 20.
+    pub max_iterations: usize,
+}
+
+impl Default for PoseGraphConfig {
+    fn default() -> Self {
+        Self {
+            rate_hz: 0.0,
+            dock_sigma_m: 0.05,
+            dock_yaw_sigma_deg: 3.0,
+            dock_yaw: true,
+            yaw_rw_deg_per_sqrt_s: 1.0,
+            pos_floor_m_per_sqrt_m: 0.01,
+            pos_floor_m_per_sqrt_s: 0.01,
+            max_iterations: 20,
+        }
+    }
+}
+
+/// `[[stages]] kind = "loop-closure"` settings.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct LoopClosureConfig {
+    /// `"mlp"` (default, the paper's) or `"pose-graph"`.
+    pub method: Method,
+    /// `"trajectory"` (default) or `"trajectory_smoothed"`: the odometry stream to refine.
+    pub input: Input,
+    /// `frame_id` of the refined poses. Default `"map"` (REP-105: loop-closed poses).
+    pub frame_id: String,
+    /// The paper's MLP.
+    pub mlp: MlpConfig,
+    /// The pose graph.
+    pub pose_graph: PoseGraphConfig,
+}
+
+impl Default for LoopClosureConfig {
+    fn default() -> Self {
+        Self {
+            method: Method::Mlp,
+            input: Input::Trajectory,
+            frame_id: "map".into(),
+            mlp: MlpConfig::default(),
+            pose_graph: PoseGraphConfig::default(),
+        }
+    }
+}
+
+/// Why a configuration was rejected or a refinement failed.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[non_exhaustive]
+pub enum LoopClosureError {
+    /// The TOML table does not match [`LoopClosureConfig`] (unknown key, wrong type).
+    #[error(
+        "loop-closure config: {path}: {message} (keys: method, input, frame_id, [mlp], [pose_graph]; see the crate docs)"
+    )]
+    Toml {
+        /// Key path (`mlp.epochs`), `.` for the table itself.
+        path: String,
+        /// What serde said.
+        message: String,
+    },
+    /// A number out of its range.
+    #[error("loop-closure config: {field} = {value}: expected {expected}")]
+    Number {
+        /// Key path.
+        field: &'static str,
+        /// Rejected value.
+        value: f64,
+        /// The valid range, as a fix.
+        expected: &'static str,
+    },
+    /// Fewer than three poses.
+    #[error(
+        "loop closure needs at least 3 poses, got {got}: the run is too short to refine (publish the odometry as is)"
+    )]
+    TooFewPoses {
+        /// Poses handed in.
+        got: usize,
+    },
+    /// A pose with a non-finite position or yaw.
+    #[error(
+        "pose {index} (t_ns {t_ns}) has a non-finite x, y or yaw: drop it before refining (the odometry should not publish it)"
+    )]
+    NonFinite {
+        /// Index in the input.
+        index: usize,
+        /// Its time.
+        t_ns: u64,
+    },
+    /// Time going backwards.
+    #[error(
+        "pose {index} (t_ns {t_ns}) is before the pose before it (t_ns {prev_t_ns}): sort the trajectory by time"
+    )]
+    Backwards {
+        /// Index in the input.
+        index: usize,
+        /// Its time.
+        t_ns: u64,
+        /// The previous pose's time.
+        prev_t_ns: u64,
+    },
+    /// The optimisation produced a non-finite value.
+    #[error(
+        "{method}: the optimisation diverged (non-finite loss at step {step}): lower mlp.lr or check the input"
+    )]
+    Diverged {
+        /// `"mlp"` or `"pose-graph"`.
+        method: &'static str,
+        /// Epoch or iteration.
+        step: usize,
+    },
+    /// The pose graph's normal equations stayed indefinite whatever the damping.
+    #[error(
+        "pose-graph: the normal equations are not positive definite at iteration {iteration} even with damping {damping:e}: check the input covariances"
+    )]
+    Indefinite {
+        /// Iteration.
+        iteration: usize,
+        /// Last damping tried.
+        damping: f64,
+    },
+}
+
+impl LoopClosureConfig {
+    /// Parses a `toml::Table` (the daemon's `[stages.config]`), then [`Self::validate`]s it.
+    pub fn from_toml(table: &toml::Table) -> Result<Self, LoopClosureError> {
+        let cfg: Self = serde_path_to_error::deserialize(toml::Value::Table(table.clone()))
+            .map_err(|e| LoopClosureError::Toml {
+                path: e.path().to_string(),
+                message: e.inner().message().to_string(),
+            })?;
+        cfg.validate()?;
+        Ok(cfg)
+    }
+
+    /// Checks every number.
+    pub fn validate(&self) -> Result<(), LoopClosureError> {
+        let m = &self.mlp;
+        let g = &self.pose_graph;
+        let positive = "a finite number > 0";
+        let non_negative = "a finite number >= 0 (0 = every pose)";
+        let checks: [(&'static str, f64, bool, &'static str); 11] = [
+            ("mlp.lr", m.lr, m.lr.is_finite() && m.lr > 0.0, positive),
+            ("mlp.rate_hz", m.rate_hz, m.rate_hz.is_finite() && m.rate_hz >= 0.0, non_negative),
+            (
+                "mlp.yaw_closure_weight",
+                m.yaw_closure_weight,
+                m.yaw_closure_weight.is_finite() && m.yaw_closure_weight >= 0.0,
+                "a finite number >= 0 (0 = off, the paper's loss)",
+            ),
+            ("mlp.epochs", m.epochs as f64, m.epochs >= 1, "at least 1 (the paper: 100)"),
+            (
+                "mlp.hidden",
+                m.hidden as f64,
+                (1..=4096).contains(&m.hidden),
+                "between 1 and 4096 (the paper: 64)",
+            ),
+            (
+                "pose_graph.rate_hz",
+                g.rate_hz,
+                g.rate_hz.is_finite() && g.rate_hz >= 0.0,
+                non_negative,
+            ),
+            ("pose_graph.dock_sigma_m", g.dock_sigma_m, fin_pos(g.dock_sigma_m), positive),
+            (
+                "pose_graph.dock_yaw_sigma_deg",
+                g.dock_yaw_sigma_deg,
+                fin_pos(g.dock_yaw_sigma_deg),
+                positive,
+            ),
+            (
+                "pose_graph.yaw_rw_deg_per_sqrt_s",
+                g.yaw_rw_deg_per_sqrt_s,
+                fin_pos(g.yaw_rw_deg_per_sqrt_s),
+                positive,
+            ),
+            (
+                "pose_graph.pos_floor_m_per_sqrt_m",
+                g.pos_floor_m_per_sqrt_m,
+                g.pos_floor_m_per_sqrt_m.is_finite() && g.pos_floor_m_per_sqrt_m >= 0.0,
+                "a finite number >= 0",
+            ),
+            (
+                "pose_graph.pos_floor_m_per_sqrt_s",
+                g.pos_floor_m_per_sqrt_s,
+                g.pos_floor_m_per_sqrt_s.is_finite() && g.pos_floor_m_per_sqrt_s >= 0.0,
+                "a finite number >= 0",
+            ),
+        ];
+        for (field, value, ok, expected) in checks {
+            if !ok {
+                return Err(LoopClosureError::Number { field, value, expected });
+            }
+        }
+        if g.max_iterations == 0 {
+            return Err(LoopClosureError::Number {
+                field: "pose_graph.max_iterations",
+                value: 0.0,
+                expected: "at least 1 (default 20)",
+            });
+        }
+        Ok(())
+    }
+}
+
+fn fin_pos(v: f64) -> bool {
+    v.is_finite() && v > 0.0
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn parse(s: &str) -> Result<LoopClosureConfig, LoopClosureError> {
+        LoopClosureConfig::from_toml(&s.parse::<toml::Table>().unwrap())
+    }
+
+    #[test]
+    fn empty_table_is_the_default() {
+        assert_eq!(parse("").unwrap(), LoopClosureConfig::default());
+    }
+
+    #[test]
+    fn the_documented_example_parses() {
+        let c = parse(
+            r#"
+            method = "pose-graph"
+            input = "trajectory_smoothed"
+            [mlp]
+            epochs = 100
+            lr = 0.01
+            hidden = 64
+            rate_hz = 2.0
+            seed = 0
+            [pose_graph]
+            dock_sigma_m = 0.05
+            dock_yaw = false
+            "#,
+        )
+        .unwrap();
+        assert_eq!(c.method, Method::PoseGraph);
+        assert_eq!(c.input, Input::TrajectorySmoothed);
+        assert!(!c.pose_graph.dock_yaw);
+    }
+
+    #[test]
+    fn unknown_keys_name_their_path() {
+        let e = parse("[mlp]\nepoch = 3\n").unwrap_err();
+        let text = e.to_string();
+        assert!(text.contains("mlp.epoch") && text.contains("unknown field"), "{text}");
+        let e = parse("method = \"graph\"\n").unwrap_err();
+        assert!(e.to_string().contains("method") && e.to_string().contains("pose-graph"), "{e}");
+    }
+
+    #[test]
+    fn bad_numbers_name_the_field() {
+        let e = parse("[mlp]\nlr = -1.0\n").unwrap_err();
+        assert!(matches!(e, LoopClosureError::Number { field: "mlp.lr", .. }), "{e}");
+        let e = parse("[pose_graph]\ndock_sigma_m = 0.0\n").unwrap_err();
+        assert!(e.to_string().contains("pose_graph.dock_sigma_m"), "{e}");
+    }
+}

@@ -1,0 +1,252 @@
+//! Offline loop closure at the dock (the paper's section "Offline Pose Refinement through Loop
+//! Closure"): a robot vacuum starts and ends its run on its charging dock, so the run's last
+//! pose must coincide with its first; the drift the odometry accumulated shows as the gap
+//! between them, and spreading its correction over the run refines every pose.
+//!
+//! Two methods, chosen by `method` in the stage's config ([`LoopClosureConfig`]):
+//!
+//! * **`mlp`** ([`mlp`], the paper's, the default): a three-layer MLP maps the normalised frame
+//!   index to per-frame corrections — a rotation increment `r_t` and a displacement `l_t` —
+//!   trained by Adam (lr 0.01, 100 full-batch epochs) on
+//!   `‖p'_T − p_1‖² + ‖Σ r_t‖² + max_t |p'_t − p'_{t−1} − v_t|`. See the module docs for how
+//!   `r_t` is read (cumulatively), how the outputs are scaled and what the loss does and does
+//!   not constrain.
+//! * **`pose-graph`** ([`graph`], the classical alternative): nodes at the poses, odometry
+//!   edges weighted by the filter's covariance growth and a heading random walk, and one
+//!   dock-return edge from the last node to the first; Levenberg–Marquardt with the first node
+//!   (the dock) fixed, each step one sparse Cholesky solve (`nalgebra-sparse`).
+//!
+//! Both run on a decimated copy of the trajectory (`rate_hz`) when asked to and interpolate
+//! their corrections back to every input pose, so the output has the input's poses, times and
+//! covariances, in frame `map` (REP-105: loop-closed poses are `map`, the odometry's `odom`).
+//!
+//! [`refine`] is the library entry; [`stage::LoopClosureStage`] the daemon stage
+//! (`kind = "loop-closure"`), which refines a run's `trajectory` when the run ends `Docked` and
+//! publishes it on `trajectory_refined`.
+//!
+//! Crate choices: nalgebra (the workspace's one math crate; its dynamic `gemm` calls the
+//! `matrixmultiply` kernels for f32/f64) for the MLP's batched matrix products; gradients are
+//! written out by hand (reverse mode through the MLP, the cumulative sums, the rotations and
+//! the max) rather than taken from an autodiff crate — the network is three matrices and the
+//! loss a dozen lines, and a finite-difference test checks every layer. `nalgebra-sparse`
+//! (dimforge's sparse companion of nalgebra) provides the CSC matrix and the sparse Cholesky of
+//! the pose graph; with the first node fixed the system is block-tridiagonal, so the Cholesky
+//! factor has no fill-in and needs no reordering. No random-number crate: the MLP's
+//! initialisation uses a splitmix64 generator seeded from the config.
+
+pub mod config;
+pub mod graph;
+pub mod mlp;
+pub mod stage;
+
+use std::time::Instant;
+
+use piggyback_proto::pb;
+
+pub use config::{
+    Input, LoopClosureConfig, LoopClosureError, Method, MlpConfig, PoseGraphConfig, Precision,
+};
+pub use stage::LoopClosureStage;
+
+/// What a refinement did.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Report {
+    /// The method used.
+    pub method: Method,
+    /// Frames (MLP) or nodes (pose graph) optimised, after decimation.
+    pub frames: usize,
+    /// Adam epochs or Levenberg–Marquardt iterations run.
+    pub iterations: usize,
+    /// Distance from the last input pose to the first, m.
+    pub gap_before_m: f64,
+    /// Distance from the last refined pose to the first, m.
+    pub gap_after_m: f64,
+    /// The final loss (MLP: the paper's loss; pose graph: χ², Σ eᵀΩe).
+    pub final_loss: f64,
+    /// Wall time of the refinement, s (the only non-deterministic field).
+    pub elapsed_s: f64,
+}
+
+/// A refined trajectory.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Refined {
+    /// One refined pose per input pose: same `t_ns`, covariance copied, `frame_id` from the
+    /// config (`"map"`).
+    pub poses: Vec<pb::Pose2D>,
+    /// What was done.
+    pub report: Report,
+}
+
+/// A planar pose, the unit both methods work in.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub(crate) struct P3 {
+    pub x: f64,
+    pub y: f64,
+    pub yaw: f64,
+}
+
+/// Refines a run that ended on its dock: the last pose is pulled onto the first and the
+/// correction spread over the run by `cfg.method`.
+///
+/// Errors: fewer than 3 poses, a non-finite position or yaw, time going backwards, an invalid
+/// config, or an optimisation that diverged. A non-finite or malformed covariance is treated as
+/// unknown.
+pub fn refine(poses: &[pb::Pose2D], cfg: &LoopClosureConfig) -> Result<Refined, LoopClosureError> {
+    let started = Instant::now();
+    cfg.validate()?;
+    check_input(poses)?;
+    let input: Vec<P3> = poses.iter().map(|p| P3 { x: p.x, y: p.y, yaw: p.yaw }).collect();
+    let (out, frames, iterations, final_loss) = match cfg.method {
+        Method::Mlp => {
+            let nodes = select_nodes(poses, cfg.mlp.rate_hz);
+            let r = mlp::refine_nodes(poses, &input, &nodes, &cfg.mlp)?;
+            (r.poses, nodes.len(), r.epochs, r.final_loss)
+        }
+        Method::PoseGraph => {
+            let nodes = select_nodes(poses, cfg.pose_graph.rate_hz);
+            let r = graph::refine_nodes(poses, &input, &nodes, &cfg.pose_graph)?;
+            (r.poses, nodes.len(), r.iterations, r.chi2)
+        }
+    };
+    if let Some(i) =
+        out.iter().position(|p| !(p.x.is_finite() && p.y.is_finite() && p.yaw.is_finite()))
+    {
+        tracing::warn!(pose = i, "loop closure produced a non-finite pose");
+        return Err(LoopClosureError::Diverged { method: cfg.method.as_str(), step: iterations });
+    }
+    let gap = |a: &P3, b: &P3| (a.x - b.x).hypot(a.y - b.y);
+    let n = input.len();
+    let report = Report {
+        method: cfg.method,
+        frames,
+        iterations,
+        gap_before_m: gap(&input[n - 1], &input[0]),
+        gap_after_m: gap(&out[n - 1], &out[0]),
+        final_loss,
+        elapsed_s: started.elapsed().as_secs_f64(),
+    };
+    let poses = poses
+        .iter()
+        .zip(&out)
+        .map(|(p, q)| pb::Pose2D {
+            t_ns: p.t_ns,
+            x: q.x,
+            y: q.y,
+            yaw: piggyback_proto::geometry::wrap_angle(q.yaw),
+            covariance: p.covariance.clone(),
+            frame_id: cfg.frame_id.clone(),
+        })
+        .collect();
+    Ok(Refined { poses, report })
+}
+
+fn check_input(poses: &[pb::Pose2D]) -> Result<(), LoopClosureError> {
+    if poses.len() < 3 {
+        return Err(LoopClosureError::TooFewPoses { got: poses.len() });
+    }
+    let mut prev: Option<u64> = None;
+    for (index, p) in poses.iter().enumerate() {
+        if !(p.x.is_finite() && p.y.is_finite() && p.yaw.is_finite()) {
+            return Err(LoopClosureError::NonFinite { index, t_ns: p.t_ns });
+        }
+        if let Some(prev_t_ns) = prev
+            && p.t_ns < prev_t_ns
+        {
+            return Err(LoopClosureError::Backwards { index, t_ns: p.t_ns, prev_t_ns });
+        }
+        prev = Some(p.t_ns);
+    }
+    Ok(())
+}
+
+/// Indices of the poses the optimisation runs on: the first, then the first pose at least
+/// `1 / rate_hz` after the previous one chosen, and the last. Every pose when `rate_hz` is 0 or
+/// when fewer than 3 would be chosen.
+pub(crate) fn select_nodes(poses: &[pb::Pose2D], rate_hz: f64) -> Vec<usize> {
+    let n = poses.len();
+    if rate_hz <= 0.0 || n < 3 {
+        return (0..n).collect();
+    }
+    let period_ns = (1e9 / rate_hz).round().max(1.0) as u64;
+    let mut nodes = vec![0];
+    let mut next = poses[0].t_ns.saturating_add(period_ns);
+    for (i, p) in poses.iter().enumerate().take(n - 1).skip(1) {
+        if p.t_ns >= next {
+            nodes.push(i);
+            next = p.t_ns.saturating_add(period_ns);
+        }
+    }
+    nodes.push(n - 1);
+    if nodes.len() < 3 { (0..n).collect() } else { nodes }
+}
+
+/// For pose `i`, the node segment `(k, α)` it lies in: nodes `k` and `k + 1`, weight `α` of node
+/// `k + 1` by time (by index when the two nodes share a time). Nodes themselves get `α = 1`
+/// of their own segment, except the first (`k = 0, α = 0`).
+pub(crate) fn segments(poses: &[pb::Pose2D], nodes: &[usize]) -> Vec<(usize, f64)> {
+    let mut out = Vec::with_capacity(poses.len());
+    out.push((0, 0.0));
+    for k in 0..nodes.len().saturating_sub(1) {
+        let (a, b) = (nodes[k], nodes[k + 1]);
+        let (ta, tb) = (poses[a].t_ns, poses[b].t_ns);
+        for (i, p) in poses.iter().enumerate().take(b + 1).skip(a + 1) {
+            let alpha = if tb > ta {
+                (p.t_ns - ta) as f64 / (tb - ta) as f64
+            } else {
+                (i - a) as f64 / (b - a) as f64
+            };
+            out.push((k, alpha));
+        }
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn poses(n: usize, dt_ns: u64) -> Vec<pb::Pose2D> {
+        (0..n)
+            .map(|i| pb::Pose2D { t_ns: i as u64 * dt_ns, x: i as f64, ..Default::default() })
+            .collect()
+    }
+
+    #[test]
+    fn decimation_keeps_first_and_last() {
+        let p = poses(101, 100_000_000); // 10 s at 10 Hz
+        let n = select_nodes(&p, 2.0);
+        assert_eq!(n.first(), Some(&0));
+        assert_eq!(n.last(), Some(&100));
+        assert_eq!(n.len(), 21);
+        assert!(n.windows(2).all(|w| w[1] - w[0] == 5));
+        assert_eq!(select_nodes(&p, 0.0).len(), 101);
+        // a rate below the run's length still leaves three nodes (all poses)
+        assert_eq!(select_nodes(&poses(5, 100_000_000), 0.01).len(), 5);
+    }
+
+    #[test]
+    fn segments_cover_every_pose() {
+        let p = poses(11, 100_000_000);
+        let nodes = vec![0, 4, 10];
+        let s = segments(&p, &nodes);
+        assert_eq!(s.len(), 11);
+        assert_eq!(s[4], (0, 1.0));
+        assert_eq!(s[5].0, 1);
+        assert!((s[7].1 - 0.5).abs() < 1e-12);
+    }
+
+    #[test]
+    fn bad_input_is_a_typed_error() {
+        let cfg = LoopClosureConfig::default();
+        assert_eq!(
+            refine(&poses(2, 1), &cfg).unwrap_err(),
+            LoopClosureError::TooFewPoses { got: 2 }
+        );
+        let mut p = poses(5, 1);
+        p[3].y = f64::NAN;
+        assert!(matches!(refine(&p, &cfg), Err(LoopClosureError::NonFinite { index: 3, .. })));
+        let mut p = poses(5, 10);
+        p[2].t_ns = 1;
+        assert!(matches!(refine(&p, &cfg), Err(LoopClosureError::Backwards { index: 2, .. })));
+    }
+}

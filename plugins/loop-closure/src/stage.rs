@@ -1,0 +1,298 @@
+//! The loop-closure stage (`kind = "loop-closure"`): a run's odometry trajectory in, the
+//! refined trajectory out on `trajectory_refined` when the run ended on its dock.
+//!
+//! The odometry publishes a run's `pb::Trajectory` when the run ends, and the run's end
+//! reaches this stage as an [`Event::Run`]; live, the two may arrive in either order (the
+//! trajectory comes through the bus, the event from the daemon), so the stage keeps both per
+//! run id and acts once both are in:
+//!
+//! * `Docked`: refine ([`crate::refine`]) and publish `Trajectory { refined: true }` at the
+//!   event's time; the report is logged;
+//! * `Ended` / `Aborted`: nothing to close — the robot is not back at its start — logged as
+//!   skipped (this needs no trajectory, so it is decided on the event).
+//!
+//! A refinement that fails is a rejected event ([`StageError::Sample`]): the stage goes on.
+//! Memory stays bounded: a run is forgotten once handled (its id kept in a short list, so that
+//! its late other half is dropped), and at most [`MAX_PENDING`] half-complete runs are kept.
+
+use std::collections::VecDeque;
+
+use piggyback_proto::names;
+use piggyback_proto::pb;
+use piggyback_sdk::{Event, Inputs, OutputDecl, Outputs, RunKind, Stage, StageError};
+use prost::Message;
+
+use crate::config::{LoopClosureConfig, LoopClosureError};
+
+/// Runs waiting for their other half, at most.
+pub const MAX_PENDING: usize = 4;
+/// Handled run ids remembered (to drop a late trajectory or event of a handled run).
+const DONE_MEMORY: usize = 16;
+
+struct Pending {
+    run_id: String,
+    poses: Option<Vec<pb::Pose2D>>,
+    /// The run's end: kind and time.
+    end: Option<(RunKind, u64)>,
+}
+
+/// The daemon stage: `trajectory` (or `trajectory_smoothed`) in, `trajectory_refined` out.
+pub struct LoopClosureStage {
+    config: LoopClosureConfig,
+    pending: VecDeque<Pending>,
+    done: VecDeque<String>,
+}
+
+impl LoopClosureStage {
+    /// A stage with `config` (validated).
+    pub fn new(config: LoopClosureConfig) -> Result<Self, LoopClosureError> {
+        config.validate()?;
+        Ok(Self { config, pending: VecDeque::new(), done: VecDeque::new() })
+    }
+
+    /// From the daemon's `[stages.config]` table.
+    pub fn from_toml(table: &toml::Table) -> Result<Self, LoopClosureError> {
+        Self::new(LoopClosureConfig::from_toml(table)?)
+    }
+
+    /// The configuration.
+    pub fn config(&self) -> &LoopClosureConfig {
+        &self.config
+    }
+
+    /// Runs waiting for their trajectory or their end.
+    pub fn pending(&self) -> usize {
+        self.pending.len()
+    }
+
+    fn entry(&mut self, run_id: &str) -> Option<&mut Pending> {
+        if self.done.iter().any(|d| d == run_id) {
+            return None;
+        }
+        if let Some(i) = self.pending.iter().position(|p| p.run_id == run_id) {
+            return self.pending.get_mut(i);
+        }
+        if self.pending.len() >= MAX_PENDING
+            && let Some(old) = self.pending.pop_front()
+        {
+            tracing::warn!(
+                run = old.run_id,
+                has_trajectory = old.poses.is_some(),
+                has_end = old.end.is_some(),
+                "loop closure: forgot a run that never got both its trajectory and its end"
+            );
+        }
+        self.pending.push_back(Pending { run_id: run_id.to_string(), poses: None, end: None });
+        self.pending.back_mut()
+    }
+
+    fn mark_done(&mut self, run_id: &str) {
+        self.pending.retain(|p| p.run_id != run_id);
+        if self.done.len() >= DONE_MEMORY {
+            self.done.pop_front();
+        }
+        self.done.push_back(run_id.to_string());
+    }
+
+    /// Refines and publishes when both halves of a docked run are in.
+    fn try_close(&mut self, run_id: &str, out: &mut Outputs) -> Result<(), StageError> {
+        let Some(i) = self.pending.iter().position(|p| p.run_id == run_id) else { return Ok(()) };
+        let p = &self.pending[i];
+        let (Some(_), Some((RunKind::Docked, t_ns))) = (&p.poses, p.end) else { return Ok(()) };
+        let poses = self.pending.remove(i).and_then(|p| p.poses).unwrap_or_default();
+        self.mark_done(run_id);
+        let refined = match crate::refine(&poses, &self.config) {
+            Ok(r) => r,
+            Err(e) => {
+                tracing::warn!(run = run_id, "loop closure failed: {e}");
+                return Err(StageError::sample(e));
+            }
+        };
+        let r = &refined.report;
+        tracing::info!(
+            run = run_id,
+            method = r.method.as_str(),
+            poses = refined.poses.len(),
+            frames = r.frames,
+            iterations = r.iterations,
+            gap_before_m = r.gap_before_m,
+            gap_after_m = r.gap_after_m,
+            final_loss = r.final_loss,
+            elapsed_s = r.elapsed_s,
+            "loop closure: run refined"
+        );
+        let msg =
+            pb::Trajectory { run_id: run_id.to_string(), poses: refined.poses, refined: true };
+        out.publish(&names::TRAJECTORY_REFINED, t_ns, &msg)
+    }
+}
+
+impl Stage for LoopClosureStage {
+    fn inputs(&self) -> Inputs {
+        Inputs { streams: vec![self.config.input.stream()], ..Inputs::default() }
+    }
+
+    fn outputs(&self) -> Vec<OutputDecl> {
+        vec![OutputDecl::new(&names::TRAJECTORY_REFINED)]
+    }
+
+    fn on_event(&mut self, event: &Event<'_>, out: &mut Outputs) -> Result<(), StageError> {
+        match event {
+            Event::Output { stream, data, .. }
+                if stream.name == self.config.input.stream().name =>
+            {
+                let traj = pb::Trajectory::decode(*data).map_err(StageError::sample)?;
+                let run_id = traj.run_id.clone();
+                if let Some(p) = self.entry(&run_id) {
+                    p.poses = Some(traj.poses);
+                    self.try_close(&run_id, out)?;
+                }
+                Ok(())
+            }
+            Event::Run(r) if r.kind.is_end() => {
+                if r.kind != RunKind::Docked {
+                    if !self.done.iter().any(|d| d == r.run_id) {
+                        tracing::info!(
+                            run = r.run_id,
+                            "loop closure skipped: run {} {} ({}), not back at the dock",
+                            r.run_id,
+                            r.kind.as_str(),
+                            r.reason
+                        );
+                        self.mark_done(r.run_id);
+                    }
+                    return Ok(());
+                }
+                if let Some(p) = self.entry(r.run_id) {
+                    p.end = Some((r.kind, r.t_ns));
+                    self.try_close(r.run_id, out)?;
+                }
+                Ok(())
+            }
+            _ => Ok(()),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use piggyback_sdk::harness::Harness;
+
+    /// A square of side 2 m at 10 Hz that misses its start by ~0.3 m.
+    fn trajectory(run_id: &str) -> pb::Trajectory {
+        let mut poses = Vec::new();
+        let (mut x, mut y) = (0.0f64, 0.0f64);
+        let mut t_ns = 0u64;
+        for side in 0..4 {
+            let yaw = side as f64 * std::f64::consts::FRAC_PI_2 + 0.02 * side as f64;
+            for _ in 0..20 {
+                poses.push(pb::Pose2D {
+                    t_ns,
+                    x,
+                    y,
+                    yaw,
+                    frame_id: "odom".into(),
+                    ..Default::default()
+                });
+                x += 0.1 * yaw.cos();
+                y += 0.1 * yaw.sin();
+                t_ns += 100_000_000;
+            }
+        }
+        poses.push(pb::Pose2D { t_ns, x, y, yaw: 0.06, ..Default::default() });
+        pb::Trajectory { run_id: run_id.into(), poses, refined: false }
+    }
+
+    fn stage() -> Harness {
+        let cfg =
+            LoopClosureConfig { method: crate::Method::PoseGraph, ..LoopClosureConfig::default() };
+        Harness::new(Box::new(LoopClosureStage::new(cfg).unwrap())).unwrap()
+    }
+
+    fn check_refined(out: &[piggyback_sdk::stage::Published], run_id: &str, t_ns: u64) {
+        assert_eq!(out.len(), 1, "{out:?}");
+        assert_eq!(out[0].stream.name, names::TRAJECTORY_REFINED.name);
+        assert_eq!(out[0].t_ns, t_ns);
+        let t: pb::Trajectory = out[0].decode().unwrap();
+        assert_eq!(t.run_id, run_id);
+        assert!(t.refined);
+        assert_eq!(t.poses.len(), trajectory(run_id).poses.len());
+        assert!(t.poses.iter().all(|p| p.frame_id == "map"));
+        let (a, b) = (&t.poses[0], &t.poses[t.poses.len() - 1]);
+        assert!((a.x - b.x).hypot(a.y - b.y) < 0.05, "gap after {a:?} {b:?}");
+    }
+
+    #[test]
+    fn trajectory_then_docked() {
+        let mut h = stage();
+        h.run_event("r1", RunKind::Started, 0).unwrap();
+        let out = h.output(&names::TRAJECTORY, 8_000_000_000, &trajectory("r1")).unwrap();
+        assert!(out.is_empty());
+        let out = h.run_event("r1", RunKind::Docked, 8_100_000_000).unwrap();
+        check_refined(&out, "r1", 8_100_000_000);
+        assert_eq!(h.driver().counters().sample_errors, 0);
+    }
+
+    #[test]
+    fn docked_then_trajectory() {
+        let mut h = stage();
+        h.run_event("r2", RunKind::Started, 0).unwrap();
+        assert!(h.run_event("r2", RunKind::Docked, 8_000_000_000).unwrap().is_empty());
+        let out = h.output(&names::TRAJECTORY, 8_200_000_000, &trajectory("r2")).unwrap();
+        // published at the run's end, not at the trajectory's arrival
+        check_refined(&out, "r2", 8_000_000_000);
+    }
+
+    #[test]
+    fn aborted_and_ended_runs_are_not_refined() {
+        let mut h = stage();
+        for (id, kind) in [("a", RunKind::Aborted), ("e", RunKind::Ended)] {
+            h.run_event(id, RunKind::Started, 0).unwrap();
+            assert!(h.output(&names::TRAJECTORY, 1, &trajectory(id)).unwrap().is_empty());
+            assert!(h.run_event(id, kind, 2).unwrap().is_empty());
+        }
+        // the other order: the late trajectory of a handled run is dropped, not kept
+        h.run_event("b", RunKind::Started, 3).unwrap();
+        assert!(h.run_event("b", RunKind::Aborted, 4).unwrap().is_empty());
+        assert!(h.output(&names::TRAJECTORY, 5, &trajectory("b")).unwrap().is_empty());
+        assert_eq!(h.driver().counters().sample_errors, 0);
+    }
+
+    #[test]
+    fn pending_runs_are_bounded() {
+        let mut s = LoopClosureStage::new(LoopClosureConfig::default()).unwrap();
+        let mut out = Outputs::capture(&s.outputs());
+        for i in 0..10 {
+            let t = trajectory(&format!("r{i}"));
+            let data = t.encode_to_vec();
+            let header = piggyback_proto::shm::OutputHeader { t_ns: i, seq: i };
+            s.on_event(
+                &Event::Output { stream: &names::TRAJECTORY, header: &header, data: &data },
+                &mut out,
+            )
+            .unwrap();
+        }
+        assert_eq!(s.pending(), MAX_PENDING);
+    }
+
+    #[test]
+    fn a_failed_refinement_is_a_rejected_event() {
+        let mut h = stage();
+        h.run_event("short", RunKind::Started, 0).unwrap();
+        let mut t = trajectory("short");
+        t.poses.truncate(2);
+        h.output(&names::TRAJECTORY, 1, &t).unwrap();
+        assert!(h.run_event("short", RunKind::Docked, 2).unwrap().is_empty());
+        assert_eq!(h.driver().counters().sample_errors, 1);
+        assert!(h.driver().counters().last_error.contains("at least 3 poses"));
+    }
+
+    #[test]
+    fn inputs_follow_the_config() {
+        let t: toml::Table = "input = \"trajectory_smoothed\"".parse().unwrap();
+        let s = LoopClosureStage::from_toml(&t).unwrap();
+        assert_eq!(s.inputs().streams[0].name, names::TRAJECTORY_SMOOTHED.name);
+        assert!(!s.inputs().imu);
+    }
+}
