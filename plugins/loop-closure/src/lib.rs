@@ -20,6 +20,49 @@
 //! their corrections back to every input pose, so the output has the input's poses, times and
 //! covariances, in frame `map` (REP-105: loop-closed poses are `map`, the odometry's `odom`).
 //!
+//! # Configuration (`[[stages]] kind = "loop-closure"`, every key optional; the defaults)
+//!
+//! ```toml
+//! [stages.config]
+//! method = "mlp"               # or "pose-graph"
+//! input = "trajectory"         # or "trajectory_smoothed"
+//! frame_id = "map"
+//! [stages.config.mlp]
+//! epochs = 100                 # Adam steps, full batch (the paper)
+//! lr = 0.01                    # (the paper)
+//! hidden = 64                  # units per hidden layer (the paper)
+//! rate_hz = 2.0                # refinement frame rate; 0 = every pose
+//! seed = 0
+//! yaw_closure_weight = 0.0     # ours: w · wrap(ψ'_T − ψ'_1)²; 0 = the paper's loss
+//! precision = "f32"            # or "f64"
+//! [stages.config.pose_graph]
+//! rate_hz = 0.0                # node rate; 0 = a node at every pose
+//! dock_sigma_m = 0.05
+//! dock_yaw_sigma_deg = 3.0
+//! dock_yaw = true
+//! yaw_rw_deg_per_sqrt_s = 1.0
+//! pos_floor_m_per_sqrt_m = 0.01
+//! pos_floor_m_per_sqrt_s = 0.01
+//! max_iterations = 20
+//! ```
+//!
+//! # What they achieve (tests/synthetic.rs, benches/refine.rs)
+//!
+//! On a 10-minute lawnmower run (0.3 m/s, 10 Hz poses) whose odometry has a heading drift
+//! growing linearly to 15° (end gap 2.04 m, RMS error 0.94 m):
+//!
+//! | method | gap after | RMS vs truth | heading RMS |
+//! |---|---:|---:|---:|
+//! | input | 2.04 m | 0.94 m | 8.7° |
+//! | `pose-graph` (defaults) | 0.00 m | 0.027 m | 0.18° |
+//! | `pose-graph`, `dock_yaw = false` | 0.00 m | 0.40 m | |
+//! | `mlp` (the paper's loss) | 0.04 m | 1.66 m | 8.8° |
+//! | `mlp`, `yaw_closure_weight = 10` | 0.006 m | 0.21 m | 1.2° |
+//!
+//! The paper's loss closes the gap but spreads it as a translation; on a heading drift that is
+//! not the truth (see [`mlp`]). Time on one core (release): 15 min of poses (9000) — `mlp`
+//! 0.16 s, `pose-graph` 0.03 s; one hour (36000) — `mlp` 0.75 s, `pose-graph` 0.44 s.
+//!
 //! [`refine`] is the library entry; [`stage::LoopClosureStage`] the daemon stage
 //! (`kind = "loop-closure"`), which refines a run's `trajectory` when the run ends `Docked` and
 //! publishes it on `trajectory_refined`.

@@ -11,7 +11,7 @@
 //! ```text
 //! r_t  = a_t / T                         rotation increment, rad
 //! θ_t  = Σ_{s=2..t} r_s                  cumulative rotation correction (θ_1 = 0)
-//! p'_t = p_1 + Σ_{t'=2..t} Z(v_{t'} | θ_{t'}) + l_t
+//! p'_t = p_1 + Σ_{t'=2..t} Z(v_{t'} | θ_{t'}) + (l_t − l_1)
 //! ψ'_t = ψ_t + θ_t
 //! L    = ‖p'_T − p_1‖² + (Σ_{t=2..T} r_t)² + max_{t≥2} ‖p'_t − p'_{t−1} − v_t‖
 //!        [ + w · wrap(ψ'_T − ψ'_1)²   ours, `yaw_closure_weight`, off by default ]
@@ -26,6 +26,13 @@
 //! constant `r` undoes a constant gyro bias, and `(Σ r_t)² = θ_T²` is the total heading
 //! correction at the end — a regulariser on how far the end heading is turned.
 //!
+//! **The dock stays put.** The paper's formula adds `l_t` as is and compares `p'_T` with the
+//! *unrefined* `p_1`; then a constant `l_t = p_1 − p_T` (the whole run shifted by the gap)
+//! makes every term zero — the closure holds, no displacement changes — and Adam finds that
+//! degenerate answer (we measured it: the gap "closes" while the first pose moves away from the
+//! dock by the gap). The paper's text says `p'_T` should match `p'_1`; we take `l_t − l_1`, so
+//! `p'_1 = p_1` (the dock is the origin) and both readings coincide.
+//!
 //! **Scaling.** `r_t = a_t / T` keeps the cumulative correction `O(1)` rad for `O(1)` network
 //! outputs whatever `T`; `l_t` is in metres. The last layer starts at zero, so the refinement
 //! starts at the identity (refined = input, loss = the squared gap) and Adam moves away from it;
@@ -37,16 +44,27 @@
 //! the run; the regulariser keeps the end heading correction small. Nothing in the paper's loss
 //! asks the heading to close, and the displacement corrections `l_t` can close any gap alone at
 //! a max-term cost of only `gap / T`: on a pure heading drift the MLP closes the gap to
-//! centimetres but spreads it more like a translation ramp than a rotation, so the refined
-//! path is better than the input but not the truth (the crate's synthetic-drift test measures
-//! it). `yaw_closure_weight` adds the heading closure the dock gives us for free.
+//! centimetres but spreads it as a translation ramp rather than a rotation — the regulariser
+//! prefers no rotation — so the refined path need not be closer to the truth than the input.
+//! The crate's synthetic-drift test measures it: on a 10-minute lawnmower run with a 15°
+//! heading drift the gap goes from 2.04 m to 0.04 m, but the RMS error against the truth from
+//! 0.94 m to 1.66 m. `yaw_closure_weight` adds the heading closure the dock gives us for free
+//! (with 10: RMS 0.21 m, heading RMS 1.2°).
+//!
+//! **Adam and small gaps.** Adam's steps are about `lr` in parameter space whatever the
+//! gradient's size, so even a run that closes to a micrometre is moved a little (0.7 mm at
+//! most on the synthetic run); and more epochs do not converge further, the max term being
+//! non-smooth (1000 epochs are no better than 100 on the synthetic run).
 //!
 //! **Gradients** are by hand, reverse mode: the loss's derivatives with respect to `θ_t` (the
 //! closure term through every rotation, the max term at its argmax — a subgradient, zero when
 //! all terms are zero — the regulariser and the heading closure at `T`) are turned into
 //! derivatives with respect to `r_t` by a reverse cumulative sum, divided by `T`, and
 //! back-propagated through the MLP as matrix products over the batch of `T` frames. A
-//! finite-difference test checks every layer in f64.
+//! finite-difference test checks every parameter of every layer in f64: the code is generic
+//! over the scalar ([`Float`]); the optimiser runs it in f32 by default (`precision = "f64"` to
+//! change) — f32 halves the time of the matrix products and gives the same gap to the
+//! millimetre in the bench.
 //!
 //! **Frame rate.** The optimisation runs on the trajectory decimated to `rate_hz` (default
 //! 2 Hz; 0 = every pose): the MLP's cost is `O(T · hidden²)` per epoch, so decimation is the
