@@ -342,6 +342,20 @@ mod tests {
     }
 
     #[test]
+    fn the_crate_docs_list_the_defaults() {
+        let src = include_str!("lib.rs");
+        let start = src.find("//! ```toml\n").unwrap() + "//! ```toml\n".len();
+        let len = src[start..].find("//! ```\n").unwrap();
+        let block: String = src[start..start + len]
+            .lines()
+            .map(|l| format!("{}\n", l.trim_start_matches("//!").trim_start()))
+            .collect();
+        let doc: toml::Table = block.parse().unwrap();
+        let table = doc["stages"]["config"].as_table().unwrap();
+        assert_eq!(LoopClosureConfig::from_toml(table).unwrap(), LoopClosureConfig::default());
+    }
+
+    #[test]
     fn the_documented_example_parses() {
         let c = parse(
             r#"

@@ -245,6 +245,16 @@ mod tests {
     }
 
     #[test]
+    fn the_default_mlp_stage_refines_too() {
+        let s = LoopClosureStage::new(LoopClosureConfig::default()).unwrap();
+        let mut h = Harness::new(Box::new(s)).unwrap();
+        h.run_event("m", RunKind::Started, 0).unwrap();
+        h.output(&names::TRAJECTORY, 8_000_000_000, &trajectory("m")).unwrap();
+        let out = h.run_event("m", RunKind::Docked, 8_100_000_000).unwrap();
+        check_refined(&out, "m", 8_100_000_000);
+    }
+
+    #[test]
     fn aborted_and_ended_runs_are_not_refined() {
         let mut h = stage();
         for (id, kind) in [("a", RunKind::Aborted), ("e", RunKind::Ended)] {
