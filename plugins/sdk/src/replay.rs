@@ -60,7 +60,10 @@ pub enum ReplayError {
     },
 }
 
-/// A message a stage published during the replay.
+/// The publisher name of the run events in [`ReplayOutput::published`].
+pub const RUNS_STAGE: &str = "runs";
+
+/// A message a stage published during the replay (or a run event, from [`RUNS_STAGE`]).
 #[derive(Debug, Clone, PartialEq)]
 pub struct Captured {
     /// The stage that published it.
@@ -71,7 +74,7 @@ pub struct Captured {
 /// What a replay produced.
 #[derive(Debug, Clone, Default)]
 pub struct ReplayOutput {
-    /// Every published message, in publication order.
+    /// Every published message and run event, in publication order.
     pub published: Vec<Captured>,
     /// What the input reader saw (empty for [`Pipeline::run_inputs`]).
     pub input: InputReport,
@@ -322,6 +325,17 @@ impl Pipeline {
             r.end_ns = d.t_ns;
             r.reason = d.reason.clone();
         }
+        // The run event itself, as the daemon's source publishes it on the control stream.
+        let ev = pb::RunEvent {
+            run_id: d.run_id.clone(),
+            t_ns: d.t_ns,
+            kind: d.kind.to_pb() as i32,
+            reason: d.reason.clone(),
+        };
+        out.push(Captured {
+            stage: RUNS_STAGE.to_string(),
+            message: Published { stream: &names::CONTROL, t_ns: d.t_ns, data: ev.encode_to_vec() },
+        });
         self.run_event(&d.run_id, d.kind, d.t_ns, &d.reason, out)
     }
 
@@ -381,8 +395,9 @@ impl Pipeline {
                     Input::Output { stream, data, .. } if stream.name == names::CONTROL.name => {
                         if let Ok(ev) = pb::RunEvent::decode(data.as_slice())
                             && ev.reason.starts_with(END_COMMAND)
+                            && RunKind::from_pb(ev.kind()).is_some_and(RunKind::is_end)
                         {
-                            seg.request_end();
+                            seg.request_end_after(ev.t_ns);
                         }
                         Ok(())
                     }

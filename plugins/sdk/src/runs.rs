@@ -6,10 +6,18 @@
 //! A commercial robot vacuum leaves its dock, cleans, and comes back to charge. From the phone
 //! alone:
 //!
-//! * **rest** is the IMU at rest: gyro rate below `rest.gyr_deg_s` and the accelerometer within
-//!   `rest.acc_mps2` of its low-pass mean (time constant `rest.tau_s`), both continuously for
-//!   `rest.min_s` (VQF's rest detector, Laidig & Seel 2023, with thresholds for a robot: its drive
-//!   shakes the phone well above them);
+//! * **rest** is the IMU at rest. Per sample, the deviations of the accelerometer and the gyro
+//!   from their low-pass means (time constant `rest.tau_s`, as VQF's rest detector, Laidig & Seel
+//!   2023) are averaged over the last `rest.window_s` (RMS). A robot driving straight at constant
+//!   speed is told from one standing by its vibration only, and how much a robot shakes a phone
+//!   varies from robot to robot, so the thresholds are relative: `rest.ratio` × the quietest
+//!   window the input has had (the phone at rest on its dock), clamped to
+//!   [`rest.acc_min_mps2`, `rest.acc_mps2`] and [`rest.gyr_dev_min_deg_s`, `rest.gyr_dev_deg_s`];
+//!   and the gyro rate itself must stay below `rest.gyr_deg_s` (a turn on the spot at a constant
+//!   rate does not deviate from its mean). Both for `rest.min_s`: rest. (Measured on simulated
+//!   runs: the windowed deviations at rest are 0.015–0.05 m/s² and 0.08–0.17 °/s, while
+//!   driving never below 0.066 m/s² and 0.3 °/s.) An input that begins in motion has no quiet
+//!   window yet: until it has rested once, a very smooth robot may look at rest to it;
 //! * a run **starts** at the first sample that is not at rest, after rest (on the dock), or at
 //!   the first moving sample of an input that began in motion (said in the reason); after a
 //!   run has ended, the next starts only after rest again;
@@ -47,19 +55,37 @@ pub const END_COMMAND: &str = "end command";
 #[derive(Debug, Clone, PartialEq, serde::Deserialize, serde::Serialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct RestConfig {
-    /// Largest gyro rate at rest, deg/s.
+    /// Largest gyro rate at rest, deg/s (no turning on the spot).
     pub gyr_deg_s: f64,
-    /// Largest deviation of the accelerometer from its low-pass mean at rest, m/s².
+    /// Rest: the windowed deviations below this many times the quietest window seen.
+    pub ratio: f64,
+    /// The accelerometer threshold is clamped to [acc_min_mps2, acc_mps2], m/s².
+    pub acc_min_mps2: f64,
     pub acc_mps2: f64,
-    /// Time constant of that low-pass, s.
+    /// The gyro-deviation threshold is clamped to [gyr_dev_min_deg_s, gyr_dev_deg_s], deg/s.
+    pub gyr_dev_min_deg_s: f64,
+    pub gyr_dev_deg_s: f64,
+    /// Time constant of the low-pass means, s.
     pub tau_s: f64,
-    /// How long both must hold before it is rest, s.
+    /// Length of the RMS window, s.
+    pub window_s: f64,
+    /// How long the criteria must hold before it is rest, s.
     pub min_s: f64,
 }
 
 impl Default for RestConfig {
     fn default() -> Self {
-        Self { gyr_deg_s: 1.5, acc_mps2: 0.25, tau_s: 0.5, min_s: 1.5 }
+        Self {
+            gyr_deg_s: 1.5,
+            ratio: 2.0,
+            acc_min_mps2: 0.01,
+            acc_mps2: 0.25,
+            gyr_dev_min_deg_s: 0.05,
+            gyr_dev_deg_s: 1.0,
+            tau_s: 0.5,
+            window_s: 1.0,
+            min_s: 1.5,
+        }
     }
 }
 
@@ -106,7 +132,8 @@ pub struct SegmenterConfigError {
 impl SegmenterConfig {
     /// Checks every value.
     pub fn validate(&self) -> Result<(), SegmenterConfigError> {
-        let checks: [(&'static str, f64, bool, &'static str); 9] = [
+        let r = &self.rest;
+        let checks: [(&'static str, f64, bool, &'static str); 14] = [
             (
                 "dock_rest_s",
                 self.dock_rest_s,
@@ -122,15 +149,35 @@ impl SegmenterConfig {
             ),
             ("end_rest_min_s", self.end_rest_min_s, self.end_rest_min_s >= 0.0, "expected ≥ 0 s"),
             ("min_run_s", self.min_run_s, self.min_run_s >= 0.0, "expected ≥ 0 s"),
+            ("rest.gyr_deg_s", r.gyr_deg_s, r.gyr_deg_s > 0.0, "expected > 0 deg/s"),
+            ("rest.ratio", r.ratio, r.ratio >= 1.0, "expected ≥ 1 (2: twice the quiet level)"),
+            ("rest.acc_min_mps2", r.acc_min_mps2, r.acc_min_mps2 > 0.0, "expected > 0 m/s²"),
             (
-                "rest.gyr_deg_s",
-                self.rest.gyr_deg_s,
-                self.rest.gyr_deg_s > 0.0,
+                "rest.acc_mps2",
+                r.acc_mps2,
+                r.acc_mps2 >= r.acc_min_mps2,
+                "expected ≥ rest.acc_min_mps2",
+            ),
+            (
+                "rest.gyr_dev_min_deg_s",
+                r.gyr_dev_min_deg_s,
+                r.gyr_dev_min_deg_s > 0.0,
                 "expected > 0 deg/s",
             ),
-            ("rest.acc_mps2", self.rest.acc_mps2, self.rest.acc_mps2 > 0.0, "expected > 0 m/s²"),
-            ("rest.tau_s", self.rest.tau_s, self.rest.tau_s > 0.0, "expected > 0 s"),
-            ("rest.min_s", self.rest.min_s, self.rest.min_s >= 0.0, "expected ≥ 0 s"),
+            (
+                "rest.gyr_dev_deg_s",
+                r.gyr_dev_deg_s,
+                r.gyr_dev_deg_s >= r.gyr_dev_min_deg_s,
+                "expected ≥ rest.gyr_dev_min_deg_s",
+            ),
+            ("rest.tau_s", r.tau_s, r.tau_s > 0.0, "expected > 0 s"),
+            (
+                "rest.window_s",
+                r.window_s,
+                r.window_s > 0.0 && r.window_s <= 10.0,
+                "expected in (0, 10] s",
+            ),
+            ("rest.min_s", r.min_s, r.min_s >= 0.0, "expected ≥ 0 s"),
         ];
         for (key, value, ok, expected) in checks {
             if !ok || !value.is_finite() {
@@ -161,39 +208,110 @@ pub enum InputEnd {
     Failed,
 }
 
-/// The rest detector: per sample, whether the IMU is still, and since when it has been.
+/// A running RMS over the last `n` values, and the smallest full-window RMS seen.
+#[derive(Debug, Clone)]
+struct WindowRms {
+    sq: std::collections::VecDeque<f64>,
+    sum: f64,
+    n: usize,
+    quietest: f64,
+}
+
+impl WindowRms {
+    fn new(n: usize) -> Self {
+        Self {
+            sq: std::collections::VecDeque::with_capacity(n + 1),
+            sum: 0.0,
+            n,
+            quietest: f64::INFINITY,
+        }
+    }
+
+    /// Adds a value; the window's RMS once full.
+    fn push(&mut self, v: f64) -> Option<f64> {
+        self.sq.push_back(v * v);
+        self.sum += v * v;
+        if self.sq.len() > self.n
+            && let Some(old) = self.sq.pop_front()
+        {
+            self.sum -= old;
+        }
+        if self.sq.len() < self.n {
+            return None;
+        }
+        // recomputed now and then: the running sum drifts by rounding
+        if self.sq.len() == self.n && self.sum < 0.0 {
+            self.sum = self.sq.iter().sum();
+        }
+        let rms = (self.sum.max(0.0) / self.n as f64).sqrt();
+        self.quietest = self.quietest.min(rms);
+        Some(rms)
+    }
+}
+
+/// The rest detector (see the module docs): per sample, whether the IMU is still, and since
+/// when it has been.
 #[derive(Debug, Clone)]
 struct Rest {
     cfg: RestConfig,
     acc_lp: Option<[f64; 3]>,
+    gyr_lp: Option<[f64; 3]>,
+    acc_rms: WindowRms,
+    gyr_rms: WindowRms,
     last_t: Option<u64>,
     /// First sample of the current still stretch.
     still_since: Option<u64>,
 }
 
+/// Deviation of `v` from the low-pass `lp` (updated with factor `a`).
+fn deviation(lp: &mut Option<[f64; 3]>, v: [f64; 3], a: f64) -> f64 {
+    let lp = lp.get_or_insert(v);
+    for (l, x) in lp.iter_mut().zip(v) {
+        *l += a * (x - *l);
+    }
+    lp.iter().zip(v).map(|(l, x)| (x - l).powi(2)).sum::<f64>().sqrt()
+}
+
 impl Rest {
     fn new(cfg: RestConfig) -> Self {
-        Self { cfg, acc_lp: None, last_t: None, still_since: None }
+        // the window in samples at the robot's 50 Hz (the rate every source delivers)
+        let n = ((cfg.window_s * 50.0).round() as usize).max(2);
+        Self {
+            cfg,
+            acc_lp: None,
+            gyr_lp: None,
+            acc_rms: WindowRms::new(n),
+            gyr_rms: WindowRms::new(n),
+            last_t: None,
+            still_since: None,
+        }
     }
 
-    /// Takes one sample; returns whether it is still.
-    fn push(&mut self, s: &ImuSample) -> bool {
+    /// Takes one sample; returns whether it is still (`None` until a window is full).
+    fn push(&mut self, s: &ImuSample) -> Option<bool> {
         let dt = self.last_t.map_or(0.0, |t| s.t_ns.saturating_sub(t) as f64 * 1e-9);
         self.last_t = Some(s.t_ns);
-        let lp = self.acc_lp.get_or_insert(s.acc);
         let a = (dt / self.cfg.tau_s).min(1.0);
-        for (l, v) in lp.iter_mut().zip(s.acc) {
-            *l += a * (v - *l);
-        }
-        let dev = lp.iter().zip(s.acc).map(|(l, v)| (v - l).powi(2)).sum::<f64>().sqrt();
-        let gyr = s.gyr.iter().map(|g| g * g).sum::<f64>().sqrt().to_degrees();
-        let still = gyr < self.cfg.gyr_deg_s && dev < self.cfg.acc_mps2;
+        let gyr_deg = s.gyr.map(f64::to_degrees);
+        let da = deviation(&mut self.acc_lp, s.acc, a);
+        let dg = deviation(&mut self.gyr_lp, gyr_deg, a);
+        let rate = gyr_deg.iter().map(|g| g * g).sum::<f64>().sqrt();
+        let c = &self.cfg;
+        let still = match (self.acc_rms.push(da), self.gyr_rms.push(dg)) {
+            (Some(ra), Some(rg)) => {
+                let ta = (c.ratio * self.acc_rms.quietest).clamp(c.acc_min_mps2, c.acc_mps2);
+                let tg =
+                    (c.ratio * self.gyr_rms.quietest).clamp(c.gyr_dev_min_deg_s, c.gyr_dev_deg_s);
+                ra < ta && rg < tg && rate < c.gyr_deg_s
+            }
+            _ => return None,
+        };
         if still {
             self.still_since.get_or_insert(s.t_ns);
         } else {
             self.still_since = None;
         }
-        still
+        Some(still)
     }
 
     /// Start of the current rest (still for at least `min_s`), if at rest at `t_ns`.
@@ -238,6 +356,8 @@ pub struct RunSegmenter {
     run: Option<OpenRun>,
     prev_t: Option<u64>,
     end_requested: bool,
+    /// A requested end applies at the first sample after this time (a replayed command).
+    end_after: u64,
     /// Runs started, and ids used, to keep ids unique within a second.
     last_id_s: Option<u64>,
     same_second: u32,
@@ -256,6 +376,7 @@ impl RunSegmenter {
             run: None,
             prev_t: None,
             end_requested: false,
+            end_after: 0,
             last_id_s: None,
             same_second: 0,
         }
@@ -305,8 +426,16 @@ impl RunSegmenter {
 
     /// Asks for the end of the open run at the next sample ([`END_COMMAND`]).
     pub fn request_end(&mut self) {
+        self.request_end_after(0);
+    }
+
+    /// Asks for the end of the open run at the first sample after `t_ns`: a replay applies a
+    /// recorded end command (whose event carries the time it took effect) exactly there,
+    /// whichever order the recording holds the event and the sample of that time in.
+    pub fn request_end_after(&mut self, t_ns: u64) {
         if self.run.is_some() {
             self.end_requested = true;
+            self.end_after = t_ns;
         } else {
             tracing::info!("end command with no run open: ignored");
         }
@@ -365,7 +494,7 @@ impl RunSegmenter {
             if rest_since.is_some() {
                 self.rested = true;
             }
-            if !still && (self.rested || !self.ended_one) {
+            if still == Some(false) && (self.rested || !self.ended_one) {
                 let id = self.new_id(s.t_ns);
                 let reason = if self.rested {
                     "left the dock (motion after rest)"
@@ -397,7 +526,7 @@ impl RunSegmenter {
             r.rest_pose = None;
         }
         let rested_s = r.rest_start.map(|t| s.t_ns.saturating_sub(t) as f64 * 1e-9);
-        if self.end_requested {
+        if self.end_requested && s.t_ns > self.end_after {
             let (kind, reason) = match (rested_s, self.near_start()) {
                 (Some(rs), Some((true, d, _, _))) if rs >= self.cfg.end_rest_min_s => {
                     (RunKind::Docked, format!("{END_COMMAND}: at rest {d:.1} m from the start"))
@@ -453,13 +582,16 @@ mod tests {
 
     const DT: u64 = 20_000_000;
 
-    /// A sample at `t`, moving (vibration and turning) or at rest.
+    /// A sample at `t`, moving (vibration) or at rest (sensor noise only).
     fn sample(k: u64, moving: bool) -> ImuSample {
-        let wobble = if moving { ((k * 7919) % 13) as f64 / 13.0 - 0.5 } else { 0.0 };
+        let noise = |salt: u64| {
+            ((k.wrapping_mul(7919).wrapping_add(salt * 104_729)) % 101) as f64 / 101.0 - 0.5
+        };
+        let (acc, gyr) = if moving { (0.4, 0.02) } else { (0.04, 0.001) };
         ImuSample {
             t_ns: 1_700_000_000_000_000_000 + k * DT,
-            acc: [wobble * 2.0, -wobble, 9.81 + wobble],
-            gyr: [0.0, 0.0, if moving { 0.2 } else { 0.0 }],
+            acc: [acc * noise(1), acc * noise(2), 9.81 + acc * noise(3)],
+            gyr: [gyr * noise(4), gyr * noise(5), gyr * noise(6)],
             ..Default::default()
         }
     }
@@ -511,7 +643,9 @@ mod tests {
         s.drive(60.0, true, &mut x, -1.0);
         assert_eq!(s.kinds(), [RunKind::Started]);
         assert!(s.events[0].reason.contains("left the dock"), "{:?}", s.events[0]);
-        assert_eq!(s.events[0].t_ns, sample(500, true).t_ns);
+        // the windowed detector sees the motion within half a window
+        let lag = s.events[0].t_ns - sample(500, true).t_ns;
+        assert!(lag <= 500_000_000, "started {lag} ns after the motion");
         s.drive(40.0, false, &mut x, 1.0);
         assert_eq!(s.kinds(), [RunKind::Started, RunKind::Docked], "{:?}", s.events);
         let end = &s.events[1];
