@@ -462,6 +462,17 @@ fn main_job_runs_the_shipped_network_on_the_bundled_recording() {
     assert!(poses >= 1600, "{poses} poses");
     assert!(velocities >= 1650 && velocities <= poses, "{velocities} velocities of {poses}");
     assert_eq!(recorded(&rec, names::TRAJECTORY.mcap), 1);
+    // the demo robot is back on its dock at the end: the run is loop-closed
+    let runs: Vec<pb::RunEvent> = decoded(&rec, names::CONTROL.mcap);
+    assert_eq!(
+        runs.iter().map(|e| e.kind()).collect::<Vec<_>>(),
+        [pb::run_event::Kind::Started, pb::run_event::Kind::Docked],
+        "{runs:?}"
+    );
+    let refined: Vec<pb::Trajectory> = decoded(&rec, names::TRAJECTORY_REFINED.mcap);
+    assert_eq!(refined.len(), 1);
+    let (first, last) = (&refined[0].poses[0], refined[0].poses.last().unwrap());
+    assert!(((last.x - first.x).powi(2) + (last.y - first.y).powi(2)).sqrt() < 0.1);
     // and the trajectory is right: the project's own metric (section IV-C) against the demo's
     // truth. The shipped heading model scores RTE-metric 0.82 m on the 1 m grid here, the
     // constant-speed baseline 1.74 m: a regression to the baseline's level breaks this bound.

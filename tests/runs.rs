@@ -149,3 +149,66 @@ fn a_recording_that_stops_before_the_dock_is_aborted_and_not_refined() {
     assert!(out.join("trajectory.tum").exists());
     assert!(!out.join("trajectory_refined.tum").exists());
 }
+
+#[test]
+fn an_end_command_over_zenoh_ends_the_run_and_is_on_the_fleet() {
+    use zenoh::Wait;
+    let dir = tempfile::tempdir().unwrap();
+    let port = free_port();
+    let model = root().join("models/velocity-heading.onnx");
+    let stages = format!(
+        "[[stages]]\nname = \"odometry\"\nkind = \"rae-odometry\"\nmode = \"thread\"\n[stages.config]\nmodel = \"{}\"\n",
+        model.display()
+    );
+    let cfg = write_config_with(
+        dir.path(),
+        "endcmd",
+        &root().join("data/demo.mcap"),
+        "10",
+        Some(port),
+        20000,
+        &stages,
+    );
+    let mut daemon = spawn_daemon(&cfg, dir.path());
+    // a monitor on loopback: subscribes to the run events, then ends the run
+    let mut z = zenoh::Config::default();
+    z.insert_json5("mode", "\"client\"").unwrap();
+    z.insert_json5("connect/endpoints", &format!("[\"tcp/127.0.0.1:{port}\"]")).unwrap();
+    z.insert_json5("scouting/multicast/enabled", "false").unwrap();
+    let session = (0..100)
+        .find_map(|_| {
+            std::thread::sleep(std::time::Duration::from_millis(100));
+            zenoh::open(z.clone()).wait().ok()
+        })
+        .expect("the daemon's zenoh peer on loopback");
+    let events = session.declare_subscriber("piggyback/test-store/r1/event").wait().unwrap();
+    // the run starts 14 s into the demo (1.4 s at rate 10): wait for its start on the fleet
+    let started = events.recv_timeout(std::time::Duration::from_secs(60)).unwrap().unwrap();
+    let ev =
+        <pb::RunEvent as prost::Message>::decode(started.payload().to_bytes().as_ref()).unwrap();
+    assert_eq!(ev.kind(), pb::run_event::Kind::Started, "{ev:?}");
+    std::thread::sleep(std::time::Duration::from_secs(2));
+    session.put("piggyback/test-store/r1/cmd/end", "operator: done for today").wait().unwrap();
+    let ended = events.recv_timeout(std::time::Duration::from_secs(30)).unwrap().unwrap();
+    let end =
+        <pb::RunEvent as prost::Message>::decode(ended.payload().to_bytes().as_ref()).unwrap();
+    assert_eq!(end.run_id, ev.run_id);
+    assert_eq!(end.kind(), pb::run_event::Kind::Ended, "{end:?}");
+    assert_eq!(end.reason, piggyback_sdk::runs::END_COMMAND);
+    let status = wait_exit(&mut daemon, std::time::Duration::from_secs(120));
+    assert!(status.success());
+    session.close().wait().unwrap();
+    // recorded: the run ended by the command long before the recording did, not docked
+    let rec = dir.path().join("rec.mcap");
+    let recorded_events: Vec<pb::RunEvent> = decoded(&rec, names::CONTROL.mcap);
+    assert_eq!(recorded_events.len(), 2, "{recorded_events:?}");
+    assert_eq!(recorded_events[1], end);
+    let last_imu = decoded::<pb::ImuSample>(&rec, names::IMU.mcap).last().unwrap().t_ns;
+    assert!(last_imu > end.t_ns + 60_000_000_000, "the run ended mid-recording");
+    // a replay of the recording honours the recorded command: the same run, the same end
+    let s = replay(&rec, &dir.path().join("r"));
+    let rs = runs(&s);
+    assert_eq!(rs.len(), 1, "{s:#}");
+    assert_eq!(rs[0]["end_ns"].as_u64().unwrap(), end.t_ns);
+    assert_eq!(rs[0]["kind"], "ended");
+}

@@ -109,7 +109,7 @@ enum Cmd {
         /// Ensemble size K (uniform angles over [-π, π)); 1 is the RoNIN baseline.
         #[arg(long)]
         ensemble: Option<usize>,
-        /// Skip loop closure (recorded in the summary; the loop-closure stage is not built yet).
+        /// Leave the loop-closure stages out (the summary says so per run).
         #[arg(long)]
         no_loop_closure: bool,
     },

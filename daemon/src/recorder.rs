@@ -48,7 +48,9 @@ impl Recorder {
         let subs = Subs {
             imu: if cfg.record_inputs { Some(bus.imu_subscriber()?) } else { None },
             frames: if cfg.record_inputs { Some(bus.frame_subscriber()?) } else { None },
-            outputs: vec![(&names::CONTROL, bus.stream_subscriber(&names::CONTROL)?)],
+            // the run events and every stage output: as declared (the board declares the
+            // daemon's own run events)
+            outputs: Vec::new(),
         };
         if let Some(dir) = path.parent() {
             std::fs::create_dir_all(dir)?;

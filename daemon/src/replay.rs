@@ -239,7 +239,7 @@ pub fn run(
     };
     let wall = t0.elapsed().as_secs_f64();
     let summary = Summary {
-        format: "piggyback-replay-summary/2",
+        format: "piggyback-replay-summary/3",
         input: input.display().to_string(),
         run_id: output.run_id.clone(),
         runs,

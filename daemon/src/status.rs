@@ -77,6 +77,8 @@ impl Board {
             inner: Mutex::new(Inner {
                 store: store.into(),
                 robot: robot.into(),
+                // version 1: the daemon's own declarations, followed from the start
+                declarations_version: 1,
                 ..Default::default()
             }),
             started: Instant::now(),
@@ -116,11 +118,13 @@ impl Board {
         self.with(|i| i.input = input)
     }
 
-    /// The output streams the stages declared (from their heartbeats), first declaration of
-    /// each name kept.
+    /// The output streams the daemon and the stages declared (the stages' from their
+    /// heartbeats), first declaration of each name kept. The daemon's own: the run events of
+    /// its source, recorded and on the fleet (`…/event`).
     fn declared(&self) -> Vec<pb::StreamDecl> {
         self.with(|i| {
-            let mut out: Vec<pb::StreamDecl> = Vec::new();
+            let mut out: Vec<pb::StreamDecl> =
+                vec![piggyback_sdk::OutputDecl::new(&names::CONTROL).to_pb()];
             for e in i.stages.values() {
                 for d in &e.status.outputs {
                     if !out.iter().any(|o| o.name == d.name) {
