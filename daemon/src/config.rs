@@ -444,7 +444,7 @@ pub fn validate(cfg: &Config) -> Vec<Problem> {
             }
         }
     }
-    if let Err(e) = cfg.runs.validate() {
+    for e in cfg.runs.problems() {
         bad(&format!("runs.{}", e.key), format!("= {}: {}", e.value, e.expected));
     }
     if cfg.supervisor.hang_timeout <= cfg.supervisor.heartbeat * 2 {

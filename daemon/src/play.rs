@@ -74,12 +74,7 @@ fn control(
     rep: &mut PlayReport,
     d: RunDecision,
 ) -> Result<(), piggyback_sdk::bus::BusError> {
-    let ev = pb::RunEvent {
-        run_id: d.run_id.clone(),
-        t_ns: d.t_ns,
-        kind: d.kind.to_pb() as i32,
-        reason: d.reason.clone(),
-    };
+    let ev = d.to_pb();
     tracing::info!(run = %d.run_id, kind = d.kind.as_str(), reason = %d.reason, "run event");
     board.run_event(&ev);
     p.control.publish(d.t_ns, &ev)?;
@@ -150,9 +145,13 @@ pub fn play(
                 }
                 if let Some(need) = seg.needs_pose(&s)
                     && gave_up_on != Some(need)
+                    && board.declares(names::POSE.name)
                 {
                     let until = Instant::now() + POSE_WAIT;
-                    while seg.needs_pose(&s).is_some() && Instant::now() < until {
+                    while seg.needs_pose(&s).is_some()
+                        && Instant::now() < until
+                        && !stop.load(Ordering::Relaxed)
+                    {
                         std::thread::sleep(Duration::from_millis(2));
                         read_poses(pubs, &mut seg)?;
                     }
@@ -209,20 +208,19 @@ pub fn play(
         board.set_input(r.imu.to_pb());
         rep.input = r.clone();
     }
-    let interrupted = rep.input.interrupted || stop.load(Ordering::Relaxed);
-    let (how, why) = if interrupted {
-        (InputEnd::Interrupted, "interrupted")
-    } else if failed.is_some() {
-        (InputEnd::Failed, "input failed")
-    } else if rep.input.damaged.is_some() {
-        (InputEnd::Complete, "recording ended early")
-    } else {
-        (InputEnd::Complete, "end of recording")
-    };
+    let (how, why) = InputEnd::of(
+        rep.input.interrupted || stop.load(Ordering::Relaxed),
+        failed.is_some(),
+        rep.input.damaged.is_some(),
+    );
     // The end-of-input decision reads the pose of the rest the input ended in.
     let until = Instant::now() + POSE_WAIT;
     read_poses(pubs, &mut seg)?;
-    while seg.needs_pose_at_end().is_some() && Instant::now() < until {
+    while seg.needs_pose_at_end().is_some()
+        && Instant::now() < until
+        && board.declares(names::POSE.name)
+        && !stop.load(Ordering::Relaxed)
+    {
         std::thread::sleep(Duration::from_millis(5));
         read_poses(pubs, &mut seg)?;
     }

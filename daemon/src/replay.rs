@@ -52,9 +52,10 @@ pub struct Summary {
     pub validation: input::InputSummary,
     pub damaged: Option<String>,
     pub poses: usize,
+    /// Summed over the runs.
     pub duration_s: f64,
     pub distance_m: f64,
-    /// IMU time over the replay's wall time.
+    /// Time from the first run's start to the last run's end over the replay's wall time.
     pub realtime_factor: f64,
     pub outputs: Vec<String>,
 }
@@ -233,9 +234,14 @@ pub fn run(
         runs.push(summary);
     }
     outputs.push("summary.json".into());
-    let duration_s = match (poses.first(), poses.last()) {
-        (Some(a), Some(b)) => b.t_ns.saturating_sub(a.t_ns) as f64 * 1e-9,
-        _ => 0.0,
+    // Over the runs (each run's time and path; not the time between runs nor the jumps
+    // between their origins).
+    let duration_s: f64 =
+        output.runs.iter().map(|r| r.end_ns.saturating_sub(r.start_ns) as f64 * 1e-9).sum();
+    let distance_m: f64 = runs.iter().map(|r| r.distance_m).sum();
+    let span_s = match (output.runs.first(), output.runs.last()) {
+        (Some(a), Some(b)) => b.end_ns.saturating_sub(a.start_ns) as f64 * 1e-9,
+        _ => duration_s,
     };
     let wall = t0.elapsed().as_secs_f64();
     let summary = Summary {
@@ -260,8 +266,8 @@ pub fn run(
         damaged: output.input.damaged.clone(),
         poses: poses.len(),
         duration_s,
-        distance_m: path_length(&poses),
-        realtime_factor: if wall > 0.0 { duration_s / wall } else { 0.0 },
+        distance_m,
+        realtime_factor: if wall > 0.0 { span_s / wall } else { 0.0 },
         outputs,
     };
     let path = out.join("summary.json");

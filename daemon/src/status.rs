@@ -136,6 +136,11 @@ impl Board {
         })
     }
 
+    /// Whether a stage declares `stream` (by name).
+    pub fn declares(&self, stream: &str) -> bool {
+        self.declared().iter().any(|d| d.name == stream)
+    }
+
     /// The declared streams, when they changed since version `seen` (the recorder and the
     /// bridge poll this every loop; it costs a lock and a compare until a stage declares).
     pub fn declarations(&self, seen: u64) -> Option<(u64, Vec<Declared>)> {

@@ -56,7 +56,11 @@ pub struct ClosureRow {
 impl ClosureRow {
     /// The paper's MLP refinement (`method = "mlp"`, its defaults).
     pub fn mlp(label: &str) -> Self {
-        Self { label: label.into(), config: LoopClosureConfig::default() }
+        let config = LoopClosureConfig {
+            method: piggyback_loop_closure::Method::Mlp,
+            ..LoopClosureConfig::default()
+        };
+        Self { label: label.into(), config }
     }
 
     /// The pose-graph alternative (`method = "pose-graph"`, its defaults).

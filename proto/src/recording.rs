@@ -602,6 +602,23 @@ impl RecordedMessage {
     }
 }
 
+/// Recording queries: every message on `topic`, decoded as `M`, in file order. A recording that
+/// ends early gives the messages before the damage.
+pub fn read_topic<M: prost::Message + prost::Name + Default>(
+    path: impl AsRef<Path>,
+    topic: &str,
+) -> Result<Vec<M>, RecordingError> {
+    let r = Reader::open(path)?;
+    let mut out = Vec::new();
+    for m in r.messages()? {
+        let Ok(m) = m else { break };
+        if *m.topic == *topic {
+            out.push(m.decode(r.path())?);
+        }
+    }
+    Ok(out)
+}
+
 /// Recording queries: the ground-truth robot poses (`/truth/robot_pose`, `Pose2D` of base_link
 /// in `world`, written by the simulator or `piggyback import --truth`) of the recording at
 /// `path`, sorted by time; empty when it has none.

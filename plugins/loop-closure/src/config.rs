@@ -9,11 +9,13 @@ use serde::{Deserialize, Serialize};
 pub enum Method {
     /// The paper's: a small MLP predicts per-frame corrections, trained by Adam on the
     /// closure loss ([`crate::mlp`]).
-    #[default]
     #[serde(rename = "mlp")]
     Mlp,
     /// A classical pose graph with a dock-return edge, solved by Levenberg–Marquardt
-    /// ([`crate::graph`]).
+    /// ([`crate::graph`]). The default: it measured better than the paper's MLP on every row of
+    /// the README's Table I (held-out simulated runs), and the MLP made the default
+    /// heading-frame row worse.
+    #[default]
     #[serde(rename = "pose-graph")]
     PoseGraph,
 }
@@ -142,7 +144,7 @@ impl Default for PoseGraphConfig {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct LoopClosureConfig {
-    /// `"mlp"` (default, the paper's) or `"pose-graph"`.
+    /// `"pose-graph"` (default) or `"mlp"` (the paper's).
     pub method: Method,
     /// `"trajectory"` (default) or `"trajectory_smoothed"`: the odometry stream to refine.
     pub input: Input,
@@ -157,7 +159,7 @@ pub struct LoopClosureConfig {
 impl Default for LoopClosureConfig {
     fn default() -> Self {
         Self {
-            method: Method::Mlp,
+            method: Method::PoseGraph,
             input: Input::Trajectory,
             frame_id: "map".into(),
             mlp: MlpConfig::default(),

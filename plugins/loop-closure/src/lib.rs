@@ -5,13 +5,14 @@
 //!
 //! Two methods, chosen by `method` in the stage's config ([`LoopClosureConfig`]):
 //!
-//! * **`mlp`** ([`mlp`], the paper's, the default): a three-layer MLP maps the normalised frame
+//! * **`mlp`** ([`mlp`], the paper's): a three-layer MLP maps the normalised frame
 //!   index to per-frame corrections — a rotation increment `r_t` and a displacement `l_t` —
 //!   trained by Adam (lr 0.01, 100 full-batch epochs) on
 //!   `‖p'_T − p_1‖² + ‖Σ r_t‖² + max_t |p'_t − p'_{t−1} − v_t|`. See the module docs for how
 //!   `r_t` is read (cumulatively), how the outputs are scaled and what the loss does and does
 //!   not constrain.
-//! * **`pose-graph`** ([`graph`], the classical alternative): nodes at the poses, odometry
+//! * **`pose-graph`** ([`graph`], the classical alternative, the default — it measured better
+//!   than the paper's MLP on every row of the README's Table I): nodes at the poses, odometry
 //!   edges weighted by the filter's covariance growth and a heading random walk, and one
 //!   dock-return edge from the last node to the first; Levenberg–Marquardt with the first node
 //!   (the dock) fixed, each step one sparse Cholesky solve (`nalgebra-sparse`).
@@ -24,7 +25,7 @@
 //!
 //! ```toml
 //! [stages.config]
-//! method = "mlp"               # or "pose-graph"
+//! method = "pose-graph"        # or "mlp" (the paper's)
 //! input = "trajectory"         # or "trajectory_smoothed"
 //! frame_id = "map"
 //! [stages.config.mlp]

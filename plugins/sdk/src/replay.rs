@@ -326,12 +326,7 @@ impl Pipeline {
             r.reason = d.reason.clone();
         }
         // The run event itself, as the daemon's source publishes it on the control stream.
-        let ev = pb::RunEvent {
-            run_id: d.run_id.clone(),
-            t_ns: d.t_ns,
-            kind: d.kind.to_pb() as i32,
-            reason: d.reason.clone(),
-        };
+        let ev = d.to_pb();
         out.push(Captured {
             stage: RUNS_STAGE.to_string(),
             message: Published { stream: &names::CONTROL, t_ns: d.t_ns, data: ev.encode_to_vec() },
@@ -349,9 +344,24 @@ impl Pipeline {
         let mut opts = self.read_options();
         opts.gap_s = spec.gap_s;
         let mut seg = spec.segmenter();
-        if seg.is_some() {
-            // Recorded end commands.
-            opts.streams.push(&names::CONTROL);
+        // End commands the daemon recorded (`/control`, reason `end command…`): each ends the
+        // run open at its time, as it did live. Read ahead, so that where the recorder wrote
+        // the event among the samples does not matter.
+        let mut commands: std::collections::VecDeque<u64> = std::collections::VecDeque::new();
+        if seg.is_some() && input::FileKind::of(path)? == input::FileKind::Mcap {
+            let recorded: Vec<pb::RunEvent> =
+                piggyback_proto::recording::read_topic(path, names::CONTROL.mcap)
+                    .unwrap_or_default();
+            let mut t: Vec<u64> = recorded
+                .iter()
+                .filter(|e| {
+                    e.reason.starts_with(END_COMMAND)
+                        && RunKind::from_pb(e.kind()).is_some_and(RunKind::is_end)
+                })
+                .map(|e| e.t_ns)
+                .collect();
+            t.sort_unstable();
+            commands.extend(t);
         }
         let mut out = Vec::new();
         let mut runs: Vec<RunRecord> = Vec::new();
@@ -378,6 +388,11 @@ impl Pipeline {
                 };
                 match &input {
                     Input::Imu(s) => {
+                        while commands.front().is_some_and(|&c| c < s.t_ns) {
+                            if let Some(c) = commands.pop_front() {
+                                seg.request_end_after(c);
+                            }
+                        }
                         for d in seg.imu(s) {
                             self.decision(&d, &mut runs, &mut out)?;
                         }
@@ -389,15 +404,6 @@ impl Pipeline {
                             {
                                 seg.pose(p.t_ns, p.x, p.y);
                             }
-                        }
-                        Ok(())
-                    }
-                    Input::Output { stream, data, .. } if stream.name == names::CONTROL.name => {
-                        if let Ok(ev) = pb::RunEvent::decode(data.as_slice())
-                            && ev.reason.starts_with(END_COMMAND)
-                            && RunKind::from_pb(ev.kind()).is_some_and(RunKind::is_end)
-                        {
-                            seg.request_end_after(ev.t_ns);
                         }
                         Ok(())
                     }
@@ -421,13 +427,7 @@ impl Pipeline {
         }
         let report = report?;
         progress(n);
-        let (how, why) = if report.interrupted {
-            (InputEnd::Interrupted, "interrupted")
-        } else if report.damaged.is_some() {
-            (InputEnd::Complete, "recording ended early")
-        } else {
-            (InputEnd::Complete, "end of recording")
-        };
+        let (how, why) = InputEnd::of(report.interrupted, false, report.damaged.is_some());
         let end = match (seg.as_mut(), framed) {
             (Some(seg), _) => seg.finish(how, why),
             (None, Some(run_id)) => Some(RunDecision {

@@ -190,8 +190,11 @@ impl Host {
         d.run_event(&ev.run_id, kind, ev.t_ns, &ev.reason)?;
         if kind.is_end() {
             if open {
-                self.run_ended = true;
                 tracing::info!(stage = %self.name, run = %ev.run_id, kind = kind.as_str(), "end of run handled");
+            }
+            // between runs (a stage restarted on the dock hears the last end again): ended too
+            if open || d.run().is_none() {
+                self.run_ended = true;
             }
         } else {
             self.run_ended = false;
@@ -214,9 +217,16 @@ impl Host {
         Ok(n)
     }
 
-    /// Applies the pending run events due before an item at `t_ns`.
+    /// Reads the control queue, then applies the pending run events due before an item at
+    /// `t_ns`.
     fn control_due(&mut self, d: &mut Driver, t_ns: u64) -> Result<(), StageError> {
         self.read_control()?;
+        self.apply_due(d, t_ns)
+    }
+
+    /// Applies the pending run events due before an item at `t_ns` (a start at or before it,
+    /// an end before it).
+    fn apply_due(&mut self, d: &mut Driver, t_ns: u64) -> Result<(), StageError> {
         while let Some(ev) = self.pending.front() {
             let due = if ev.kind() == pb::run_event::Kind::Started {
                 ev.t_ns <= t_ns
@@ -321,6 +331,8 @@ impl Host {
         let mut fed_until: Option<u64> = None;
         let mut frames_until: Option<u64> = None;
         let mut outputs_until: Option<u64> = None;
+        // Index of the last run event taken from the history (a re-read must not repeat it).
+        let mut control_until: Option<u64> = None;
         d.outputs_mut().set_muted(true);
         let result = loop {
             // Pass 2: feed the run (the part not fed yet).
@@ -332,6 +344,20 @@ impl Host {
                 if at < start_at && (is_control || input.t_ns() + WARM_UP_NS < start_t) {
                     return Ok(Flow::Continue(()));
                 }
+                // Run events go through `pending` and are applied by the live rule (before
+                // the first item they are due for), whatever order the recorder wrote them in.
+                if let Input::Output { stream, data, .. } = &input
+                    && stream.name == names::CONTROL.name
+                {
+                    if control_until.is_some_and(|c| at <= c) {
+                        return Ok(Flow::Continue(()));
+                    }
+                    control_until = Some(at);
+                    if let Ok(ev) = pb::RunEvent::decode(data.as_slice()) {
+                        self.pending.push_back(ev);
+                    }
+                    return Ok(Flow::Continue(()));
+                }
                 let r = match &input {
                     Input::Imu(s) => {
                         if fed_until.is_some_and(|t| s.t_ns <= t) {
@@ -339,7 +365,7 @@ impl Host {
                         }
                         fed_until = Some(s.t_ns);
                         self.recovered += 1;
-                        d.imu(s)
+                        self.apply_due(d, s.t_ns).and_then(|()| d.imu(s))
                     }
                     Input::Frame { header, data } => {
                         if frames_until.is_some_and(|t| header.t_ns <= t) {
@@ -347,19 +373,7 @@ impl Host {
                         }
                         frames_until = Some(header.t_ns);
                         self.recovered += 1;
-                        d.frame(header, data)
-                    }
-                    Input::Output { stream, data, .. } if stream.name == names::CONTROL.name => {
-                        match pb::RunEvent::decode(data.as_slice()) {
-                            Ok(ev) => match RunKind::from_pb(ev.kind()) {
-                                Some(kind) => {
-                                    self.run_ended = kind.is_end();
-                                    d.run_event(&ev.run_id, kind, ev.t_ns, &ev.reason)
-                                }
-                                None => Ok(()),
-                            },
-                            Err(_) => Ok(()),
-                        }
+                        self.apply_due(d, header.t_ns).and_then(|()| d.frame(header, data))
                     }
                     Input::Output { stream, t_ns, data } => {
                         if outputs_until.is_some_and(|t| *t_ns <= t) {
@@ -367,7 +381,8 @@ impl Host {
                         }
                         outputs_until = Some(*t_ns);
                         self.recovered += 1;
-                        d.output(stream, &OutputHeader { t_ns: *t_ns, seq: 0 }, data)
+                        let header = OutputHeader { t_ns: *t_ns, seq: 0 };
+                        self.apply_due(d, *t_ns).and_then(|()| d.output(stream, &header, data))
                     }
                 };
                 match r {

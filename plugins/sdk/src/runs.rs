@@ -31,7 +31,10 @@
 //! * an **end command** (`piggyback/<store>/<robot>/cmd/end`) ends the open run at the next
 //!   sample: `docked` if the robot is at rest for `end_rest_min_s` near its start, else `ended`;
 //! * the **end of the input** ends an open run: `docked` if at rest near the start, else
-//!   `aborted` (not back at the dock, interrupted, or the input failed) — no loop closure;
+//!   `aborted` (not back at the dock, interrupted, or the input failed) — no loop closure. When
+//!   the robot has stopped for good like this (and on an end command), "near" allows what the
+//!   odometry may have drifted: `dock_radius_m + end_radius_per_m × path` (10 %: the simulated
+//!   held-out runs end up to 4 % of their path away from their start by the estimate);
 //! * a run shorter than `min_run_s` that comes back to rest near its start (someone nudged the
 //!   docked robot) is `aborted` as a false start.
 //!
@@ -99,6 +102,10 @@ pub struct SegmenterConfig {
     pub dock_radius_m: f64,
     /// ... plus this fraction of the path length driven (the estimate drifts with distance).
     pub dock_radius_per_m: f64,
+    /// At the end of the input or on an end command the robot has stopped for good, so "near"
+    /// is looser: within `dock_radius_m` + this fraction of the path (what IMU odometry may
+    /// plausibly drift). Farther, the robot is taken to have stopped elsewhere.
+    pub end_radius_per_m: f64,
     /// At the end of the input or on an end command, the robot counts as docked when it has
     /// been at rest this long near the start, s.
     pub end_rest_min_s: f64,
@@ -113,6 +120,7 @@ impl Default for SegmenterConfig {
             dock_rest_s: 30.0,
             dock_radius_m: 2.0,
             dock_radius_per_m: 0.03,
+            end_radius_per_m: 0.10,
             end_rest_min_s: 2.0,
             min_run_s: 10.0,
             rest: RestConfig::default(),
@@ -130,10 +138,18 @@ pub struct SegmenterConfigError {
 }
 
 impl SegmenterConfig {
-    /// Checks every value.
+    /// The first invalid value ([`SegmenterConfig::problems`] lists them all).
     pub fn validate(&self) -> Result<(), SegmenterConfigError> {
+        match self.problems().into_iter().next() {
+            Some(e) => Err(e),
+            None => Ok(()),
+        }
+    }
+
+    /// Every invalid value.
+    pub fn problems(&self) -> Vec<SegmenterConfigError> {
         let r = &self.rest;
-        let checks: [(&'static str, f64, bool, &'static str); 14] = [
+        let checks: [(&'static str, f64, bool, &'static str); 15] = [
             (
                 "dock_rest_s",
                 self.dock_rest_s,
@@ -146,6 +162,12 @@ impl SegmenterConfig {
                 self.dock_radius_per_m,
                 self.dock_radius_per_m >= 0.0,
                 "expected ≥ 0 (0.03 = 3 % of the path)",
+            ),
+            (
+                "end_radius_per_m",
+                self.end_radius_per_m,
+                self.end_radius_per_m >= self.dock_radius_per_m,
+                "expected ≥ dock_radius_per_m (0.10 = 10 % of the path)",
             ),
             ("end_rest_min_s", self.end_rest_min_s, self.end_rest_min_s >= 0.0, "expected ≥ 0 s"),
             ("min_run_s", self.min_run_s, self.min_run_s >= 0.0, "expected ≥ 0 s"),
@@ -179,12 +201,11 @@ impl SegmenterConfig {
             ),
             ("rest.min_s", r.min_s, r.min_s >= 0.0, "expected ≥ 0 s"),
         ];
-        for (key, value, ok, expected) in checks {
-            if !ok || !value.is_finite() {
-                return Err(SegmenterConfigError { key, value, expected });
-            }
-        }
-        Ok(())
+        checks
+            .into_iter()
+            .filter(|(_, value, ok, _)| !ok || !value.is_finite())
+            .map(|(key, value, _, expected)| SegmenterConfigError { key, value, expected })
+            .collect()
     }
 }
 
@@ -195,6 +216,18 @@ pub struct RunDecision {
     pub kind: RunKind,
     pub t_ns: u64,
     pub reason: String,
+}
+
+impl RunDecision {
+    /// As published on the control stream.
+    pub fn to_pb(&self) -> piggyback_proto::pb::RunEvent {
+        piggyback_proto::pb::RunEvent {
+            run_id: self.run_id.clone(),
+            t_ns: self.t_ns,
+            kind: self.kind.to_pb() as i32,
+            reason: self.reason.clone(),
+        }
+    }
 }
 
 /// How the input ended, for [`RunSegmenter::finish`].
@@ -208,42 +241,42 @@ pub enum InputEnd {
     Failed,
 }
 
-/// A running RMS over the last `n` values, and the smallest full-window RMS seen.
+/// A running RMS over the last `window_ns` of values, and the smallest full-window RMS seen.
 #[derive(Debug, Clone)]
 struct WindowRms {
-    sq: std::collections::VecDeque<f64>,
+    sq: std::collections::VecDeque<(u64, f64)>,
     sum: f64,
-    n: usize,
+    window_ns: u64,
     quietest: f64,
 }
 
 impl WindowRms {
-    fn new(n: usize) -> Self {
+    fn new(window_s: f64) -> Self {
         Self {
-            sq: std::collections::VecDeque::with_capacity(n + 1),
+            sq: std::collections::VecDeque::new(),
             sum: 0.0,
-            n,
+            window_ns: (window_s * 1e9) as u64,
             quietest: f64::INFINITY,
         }
     }
 
-    /// Adds a value; the window's RMS once full.
-    fn push(&mut self, v: f64) -> Option<f64> {
-        self.sq.push_back(v * v);
+    /// Adds a value at `t_ns`; the RMS of the last window once the values span one.
+    fn push(&mut self, t_ns: u64, v: f64) -> Option<f64> {
+        self.sq.push_back((t_ns, v * v));
         self.sum += v * v;
-        if self.sq.len() > self.n
-            && let Some(old) = self.sq.pop_front()
-        {
+        let mut spans = false;
+        while let Some(&(t0, old)) = self.sq.front() {
+            if t0 + self.window_ns >= t_ns {
+                break;
+            }
+            spans = true;
             self.sum -= old;
+            self.sq.pop_front();
         }
-        if self.sq.len() < self.n {
+        if !spans && self.sq.front().is_none_or(|&(t0, _)| t0 + self.window_ns > t_ns) {
             return None;
         }
-        // recomputed now and then: the running sum drifts by rounding
-        if self.sq.len() == self.n && self.sum < 0.0 {
-            self.sum = self.sq.iter().sum();
-        }
-        let rms = (self.sum.max(0.0) / self.n as f64).sqrt();
+        let rms = (self.sum.max(0.0) / self.sq.len() as f64).sqrt();
         self.quietest = self.quietest.min(rms);
         Some(rms)
     }
@@ -274,14 +307,12 @@ fn deviation(lp: &mut Option<[f64; 3]>, v: [f64; 3], a: f64) -> f64 {
 
 impl Rest {
     fn new(cfg: RestConfig) -> Self {
-        // the window in samples at the robot's 50 Hz (the rate every source delivers)
-        let n = ((cfg.window_s * 50.0).round() as usize).max(2);
         Self {
+            acc_rms: WindowRms::new(cfg.window_s),
+            gyr_rms: WindowRms::new(cfg.window_s),
             cfg,
             acc_lp: None,
             gyr_lp: None,
-            acc_rms: WindowRms::new(n),
-            gyr_rms: WindowRms::new(n),
             last_t: None,
             still_since: None,
         }
@@ -297,7 +328,7 @@ impl Rest {
         let dg = deviation(&mut self.gyr_lp, gyr_deg, a);
         let rate = gyr_deg.iter().map(|g| g * g).sum::<f64>().sqrt();
         let c = &self.cfg;
-        let still = match (self.acc_rms.push(da), self.gyr_rms.push(dg)) {
+        let still = match (self.acc_rms.push(s.t_ns, da), self.gyr_rms.push(s.t_ns, dg)) {
             (Some(ra), Some(rg)) => {
                 let ta = (c.ratio * self.acc_rms.quietest).clamp(c.acc_min_mps2, c.acc_mps2);
                 let tg =
@@ -332,7 +363,13 @@ struct OpenRun {
     /// driven up to it).
     rest_start: Option<u64>,
     rest_pose: Option<([f64; 2], f64)>,
+    /// The last [`RECENT_NS`] of poses (time, position, path length up to it): the pose at a
+    /// rest's start is the first pose at or after it, whenever it arrived.
+    recent: std::collections::VecDeque<(u64, [f64; 2], f64)>,
 }
+
+/// How much pose history a run keeps for its rest decisions (longer than `rest.min_s`).
+const RECENT_NS: u64 = 10_000_000_000;
 
 impl OpenRun {
     fn distance_at_rest(&self) -> Option<(f64, f64)> {
@@ -361,6 +398,22 @@ pub struct RunSegmenter {
     /// Runs started, and ids used, to keep ids unique within a second.
     last_id_s: Option<u64>,
     same_second: u32,
+}
+
+impl InputEnd {
+    /// From what the input layer reports: stopped on request (`interrupted`), reading failed
+    /// (`failed`), a recording that ends early (`damaged`), or complete; with the reason.
+    pub fn of(interrupted: bool, failed: bool, damaged: bool) -> (Self, &'static str) {
+        if interrupted {
+            (InputEnd::Interrupted, "interrupted")
+        } else if failed {
+            (InputEnd::Failed, "input failed")
+        } else if damaged {
+            (InputEnd::Complete, "recording ended early")
+        } else {
+            (InputEnd::Complete, "end of recording")
+        }
+    }
 }
 
 impl RunSegmenter {
@@ -416,6 +469,10 @@ impl RunSegmenter {
         }
         r.last_xy = Some(xy);
         r.start_xy.get_or_insert(xy);
+        r.recent.push_back((t_ns, xy, r.path_m));
+        while r.recent.front().is_some_and(|p| p.0 + RECENT_NS < t_ns) {
+            r.recent.pop_front();
+        }
         if let Some(rs) = r.rest_start
             && t_ns >= rs
             && r.rest_pose.is_none()
@@ -460,10 +517,11 @@ impl RunSegmenter {
 
     /// Whether the open run, at rest since `rest_start`, is near its start; with the distance,
     /// the allowed radius and the path length for the reason.
-    fn near_start(&self) -> Option<(bool, f64, f64, f64)> {
+    fn near_start(&self, stopped: bool) -> Option<(bool, f64, f64, f64)> {
         let r = self.run.as_ref()?;
         let (d, path) = r.distance_at_rest()?;
-        let radius = self.cfg.dock_radius_m + self.cfg.dock_radius_per_m * path;
+        let per_m = if stopped { self.cfg.end_radius_per_m } else { self.cfg.dock_radius_per_m };
+        let radius = self.cfg.dock_radius_m + per_m * path;
         Some((d <= radius, d, radius, path))
     }
 
@@ -474,8 +532,10 @@ impl RunSegmenter {
         self.end_requested = false;
         let moving_s = r.rest_start.unwrap_or(t_ns).saturating_sub(r.start_ns) as f64 * 1e-9;
         if kind == RunKind::Docked && moving_s < self.cfg.min_run_s {
+            // an end command keeps its prefix: a replay must see it was one
+            let by = if reason.starts_with(END_COMMAND) { "end command: " } else { "" };
             let reason = format!(
-                "false start: back at rest after {moving_s:.1} s (less than {} s)",
+                "{by}false start: back at rest after {moving_s:.1} s (less than {} s)",
                 self.cfg.min_run_s
             );
             return Some(RunDecision { run_id: r.id, kind: RunKind::Aborted, t_ns, reason });
@@ -509,6 +569,7 @@ impl RunSegmenter {
                     path_m: 0.0,
                     rest_start: None,
                     rest_pose: None,
+                    recent: std::collections::VecDeque::new(),
                 });
                 out.push(RunDecision {
                     run_id: id,
@@ -523,11 +584,13 @@ impl RunSegmenter {
         let stretch = rest_since.map(|t| t.max(r.start_ns));
         if r.rest_start != stretch {
             r.rest_start = stretch;
-            r.rest_pose = None;
+            r.rest_pose = stretch.and_then(|rs| {
+                r.recent.iter().find(|p| p.0 >= rs).map(|&(_, xy, path)| (xy, path))
+            });
         }
         let rested_s = r.rest_start.map(|t| s.t_ns.saturating_sub(t) as f64 * 1e-9);
         if self.end_requested && s.t_ns > self.end_after {
-            let (kind, reason) = match (rested_s, self.near_start()) {
+            let (kind, reason) = match (rested_s, self.near_start(true)) {
                 (Some(rs), Some((true, d, _, _))) if rs >= self.cfg.end_rest_min_s => {
                     (RunKind::Docked, format!("{END_COMMAND}: at rest {d:.1} m from the start"))
                 }
@@ -535,7 +598,7 @@ impl RunSegmenter {
             };
             out.extend(self.end(kind, prev, reason));
         } else if rested_s.is_some_and(|rs| rs >= self.cfg.dock_rest_s)
-            && let Some((true, d, radius, path)) = self.near_start()
+            && let Some((true, d, radius, path)) = self.near_start(false)
         {
             let reason = format!(
                 "at rest for {:.0} s, {d:.1} m from the start (within {radius:.1} m after {path:.0} m)",
@@ -558,7 +621,7 @@ impl RunSegmenter {
         let (kind, reason) = match how {
             InputEnd::Interrupted => (RunKind::Aborted, "interrupted".to_string()),
             InputEnd::Failed => (RunKind::Aborted, "input failed".to_string()),
-            InputEnd::Complete => match (rested_s, self.near_start()) {
+            InputEnd::Complete => match (rested_s, self.near_start(true)) {
                 (Some(rs), Some((true, d, _, _))) if rs >= self.cfg.end_rest_min_s => {
                     (RunKind::Docked, format!("{why}, at rest {d:.1} m from the start"))
                 }
@@ -566,6 +629,13 @@ impl RunSegmenter {
                     RunKind::Aborted,
                     format!(
                         "{why}, at rest {d:.1} m from the start (more than {radius:.1} m): not back at the dock"
+                    ),
+                ),
+                (Some(rs), Some((true, d, _, _))) => (
+                    RunKind::Aborted,
+                    format!(
+                        "{why}, {d:.1} m from the start but at rest for only {rs:.1} s (less than {} s): not known to be back at the dock",
+                        self.cfg.end_rest_min_s
                     ),
                 ),
                 _ => (RunKind::Aborted, format!("{why}, while moving: not back at the dock")),
@@ -766,9 +836,10 @@ mod tests {
 
     #[test]
     fn config_errors_name_the_key() {
-        let mut c = SegmenterConfig::default();
-        c.dock_rest_s = 0.0;
+        let c = SegmenterConfig { dock_rest_s: 0.0, min_run_s: -1.0, ..Default::default() };
         let e = c.validate().unwrap_err().to_string();
         assert!(e.starts_with("runs.dock_rest_s = 0"), "{e}");
+        let keys: Vec<&str> = c.problems().iter().map(|p| p.key).collect();
+        assert_eq!(keys, ["dock_rest_s", "min_run_s"]);
     }
 }
