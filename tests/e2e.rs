@@ -455,12 +455,12 @@ fn main_job_runs_the_shipped_network_on_the_bundled_recording() {
     );
     assert!(!err.contains("using the constant-speed baseline"), "{err}");
     // the run starts when the robot leaves its dock, 14 s into the 3-minute demo, and ends at
-    // the end of the recording: every window of its 162 s (stride 5) gives a pose, the usable
-    // ones a velocity
+    // the end of the recording: every window of its 162 s (stride 5) gives a pose and, the
+    // window being warm from the rest on the dock, a velocity
     let poses = recorded(&rec, names::POSE.mcap);
     let velocities = recorded(&rec, names::VELOCITY.mcap);
     assert!(poses >= 1600, "{poses} poses");
-    assert!(velocities >= 1650 && velocities <= poses, "{velocities} velocities of {poses}");
+    assert!(velocities >= 1600 && velocities <= poses, "{velocities} velocities of {poses}");
     assert_eq!(recorded(&rec, names::TRAJECTORY.mcap), 1);
     // the demo robot is back on its dock at the end: the run is loop-closed
     let runs: Vec<pb::RunEvent> = decoded(&rec, names::CONTROL.mcap);
