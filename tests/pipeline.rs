@@ -197,8 +197,8 @@ fn a_third_party_stage_executable_runs_under_the_supervisor_and_its_stream_is_re
     run_daemon(&cfg, dir.path());
     let rec = dir.path().join("rec.mcap");
     let speeds: Vec<pb::Velocity2D> = decoded(&rec, "/example/speed");
-    // one a second of the 3-minute demo
-    assert!(speeds.len() > 150 && speeds.len() < 190, "{} speeds", speeds.len());
+    // one a second of the demo's run (162 s: it starts when the robot leaves its dock, 14 s in)
+    assert!(speeds.len() > 140 && speeds.len() < 175, "{} speeds", speeds.len());
     assert!(speeds.iter().all(|v| v.vx.is_finite() && v.vx >= 0.0 && v.vx < 1.0));
     let status: Vec<pb::DaemonStatus> = decoded(&rec, names::STATUS.mcap);
     let st =

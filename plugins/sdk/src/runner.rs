@@ -15,7 +15,8 @@
 //! before the sample is there by then) and applies the run events that are due: a start at or
 //! before the item's time, an end before it. So a stage never handles samples of a run before
 //! its start nor after its end, while samples stream on between runs — the same order as the
-//! replay engine's. Events that no later item makes due (the last end of a recording) are
+//! replay engine's; the data queues are merged by time for it (their oldest head goes first).
+//! Events that no later item makes due (the last end of a recording) are
 //! applied once a pass over every data queue, begun after they were read, found nothing.
 //!
 //! **Restart without losing the run**: with [`RunnerOptions::history`] (the daemon passes the
@@ -43,8 +44,8 @@ use prost::Message;
 use serde::Deserialize as _;
 
 use crate::bus::{
-    Bus, BusError, BusOptions, FrameSubscriber, ImuSubscriber, OutputPublisher, OutputSubscriber,
-    Waiter, is_shared_memory,
+    Bus, BusError, BusOptions, FrameSample, FrameSubscriber, ImuSubscriber, OutputPublisher,
+    OutputSample, OutputSubscriber, Waiter, is_shared_memory,
 };
 use crate::driver::Driver;
 use crate::input::{self, Flow, Input, ReadOptions};
@@ -139,46 +140,81 @@ impl Host {
     }
 
     /// Drains the data queues; returns how many events were handled.
+    /// Drains the data queues, handing the items on in time order across them (the queue
+    /// heads are compared, the oldest goes first), so a run event falls between the same
+    /// items as in a replay; returns how many items were handled.
     fn drain_data(&mut self, d: &mut Driver) -> Result<u64, StageError> {
         let mut n = 0;
-        while let Some(s) = self.early.pop_front() {
-            n += 1;
-            self.imu_sample(d, &s)?;
-        }
-        while let Some(s) = match self.imu.as_mut() {
-            Some(sub) => sub.try_recv()?,
-            None => None,
-        } {
-            n += 1;
-            self.imu_sample(d, &s)?;
-        }
-        while let Some(f) = match self.frames.as_mut() {
-            Some(sub) => sub.try_recv()?,
-            None => None,
-        } {
-            n += 1;
-            let header = *f.user_header();
-            if self.skip_frames_until.is_some_and(|t| header.t_ns <= t) {
-                continue;
+        let mut imu: Option<ImuSample> = None;
+        let mut frame: Option<FrameSample> = None;
+        let mut outputs: Vec<Option<OutputSample>> =
+            (0..self.streams.len()).map(|_| None).collect();
+        loop {
+            if imu.is_none() {
+                imu = match self.early.pop_front() {
+                    Some(s) => Some(s),
+                    None => match self.imu.as_mut() {
+                        Some(sub) => sub.try_recv()?,
+                        None => None,
+                    },
+                };
             }
-            self.control_due(d, header.t_ns)?;
-            let data = f.payload();
-            if is_shared_memory(data.as_ptr()) {
-                self.frames_in_place += 1;
+            if frame.is_none()
+                && let Some(sub) = self.frames.as_mut()
+            {
+                frame = sub.try_recv()?;
             }
-            d.frame(&header, data)?;
-        }
-        for i in 0..self.streams.len() {
-            loop {
-                let (stream, sub) = &mut self.streams[i];
-                let stream: &'static names::Stream = stream;
-                let Some(m) = sub.try_recv()? else { break };
-                n += 1;
-                if self.skip_outputs_until.is_some_and(|t| m.user_header().t_ns <= t) {
-                    continue;
+            for (head, (_, sub)) in outputs.iter_mut().zip(self.streams.iter_mut()) {
+                if head.is_none() {
+                    *head = sub.try_recv()?;
                 }
-                self.control_due(d, m.user_header().t_ns)?;
-                d.output(stream, m.user_header(), m.payload())?;
+            }
+            // The oldest head (ties: IMU, then frames, then outputs in input order).
+            let mut best: Option<(u64, usize)> = imu.as_ref().map(|s| (s.t_ns, 0));
+            let mut consider = |t: u64, k: usize| {
+                if best.is_none_or(|(bt, _)| t < bt) {
+                    best = Some((t, k));
+                }
+            };
+            if let Some(f) = &frame {
+                consider(f.user_header().t_ns, 1);
+            }
+            for (i, m) in outputs.iter().enumerate() {
+                if let Some(m) = m {
+                    consider(m.user_header().t_ns, 2 + i);
+                }
+            }
+            let Some((_, k)) = best else { break };
+            n += 1;
+            match k {
+                0 => {
+                    if let Some(s) = imu.take() {
+                        self.imu_sample(d, &s)?;
+                    }
+                }
+                1 => {
+                    let Some(f) = frame.take() else { continue };
+                    let header = *f.user_header();
+                    if self.skip_frames_until.is_some_and(|t| header.t_ns <= t) {
+                        continue;
+                    }
+                    self.control_due(d, header.t_ns)?;
+                    let data = f.payload();
+                    if is_shared_memory(data.as_ptr()) {
+                        self.frames_in_place += 1;
+                    }
+                    d.frame(&header, data)?;
+                }
+                k => {
+                    let i = k - 2;
+                    let Some(m) = outputs[i].take() else { continue };
+                    let stream: &'static names::Stream = self.streams[i].0;
+                    if self.skip_outputs_until.is_some_and(|t| m.user_header().t_ns <= t) {
+                        continue;
+                    }
+                    self.control_due(d, m.user_header().t_ns)?;
+                    d.output(stream, m.user_header(), m.payload())?;
+                }
             }
         }
         Ok(n)
