@@ -17,14 +17,18 @@ use piggyback_proto::split::{Split, split_seed};
 use rand::{Rng, SeedableRng};
 use serde::Serialize;
 
-use crate::sim::{CameraConfig, Pause, PauseTruth, RunTruth, SimConfig, SimSummary, Simulation};
+use crate::planner::Pattern;
+use crate::sim::{
+    CameraConfig, DockYawOffset, Pause, PauseTruth, RunTruth, SimConfig, SimSummary, Simulation,
+};
 use crate::store::{BUILTIN_NAMES, Store};
 use crate::{McapSink, SimError, deterministic_writer_options, plot};
 
 /// Arguments of `piggyback simulate`.
 #[derive(Debug, Clone, clap::Args)]
 pub struct SimulateArgs {
-    /// Store: a built-in layout (small-shop, parallel-aisles, l-shape, open-floor), `random`
+    /// Store: a built-in layout (small-shop, parallel-aisles, l-shape, open-floor, and
+    /// diagonal-aisles, which --batch never draws by itself), `random`
     /// (procedural, drawn from the seed) or the path of a TOML store file. Default: small-shop,
     /// or in --batch mode one drawn per run.
     #[arg(long, value_name = "NAME|FILE")]
@@ -51,6 +55,18 @@ pub struct SimulateArgs {
     /// Repeatable.
     #[arg(long = "pause", value_name = "AT:DURATION")]
     pub pauses: Vec<Pause>,
+    /// Coverage pattern: `lanes` (edge pass, then boustrophedon lanes) or `bounce` (straight
+    /// until the bumper meets a wall or an obstacle, a turn on the spot to a random heading
+    /// away from it, straight again; undock and the way home as with lanes). Default lanes,
+    /// in --batch mode too.
+    #[arg(long, value_name = "lanes|bounce", default_value_t = Pattern::Lanes)]
+    pub pattern: Pattern,
+    /// Turn the store's dock in place by D degrees (counter-clockwise), so that the recording's
+    /// `world` (and an odometry's `odom`) is rotated by D against the store's axes; `random`
+    /// draws D uniform in ±45° from the seed. The turned dock must still face 0.6 m of free
+    /// floor. Default: the store's own dock.
+    #[arg(long, value_name = "D|random", allow_hyphen_values = true)]
+    pub dock_yaw_offset_deg: Option<DockYawOffset>,
     /// The recording to write (.mcap).
     #[arg(short = 'o', long, value_name = "PATH")]
     pub output: Option<PathBuf>,
@@ -105,6 +121,8 @@ impl SimulateArgs {
             runs: 1,
             dock_rest_between: 60.0,
             pauses: Vec::new(),
+            pattern: Pattern::Lanes,
+            dock_yaw_offset_deg: None,
             output: None,
             plot: None,
             fps: 10,
@@ -140,6 +158,8 @@ impl SimulateArgs {
         c.pauses = self.pauses.clone();
         c.camera = self.camera();
         c.foxglove_truth = !self.no_foxglove;
+        c.pattern = self.pattern;
+        c.dock_yaw_offset = self.dock_yaw_offset_deg;
         c
     }
 }
@@ -425,5 +445,31 @@ mod tests {
         }
         let e = Cli::try_parse_from(["simulate", "--pause", "40"]).unwrap_err().to_string();
         assert!(e.contains("AT:DURATION"), "{e}");
+    }
+
+    #[test]
+    fn pattern_and_dock_yaw_flags_reach_the_config() {
+        let store = crate::store::builtin("small-shop").unwrap();
+        let d = Cli::try_parse_from(["simulate"]).unwrap().args;
+        let dc = d.config(store.clone(), 1);
+        assert_eq!((dc.pattern, dc.dock_yaw_offset), (Pattern::Lanes, None));
+        let sd = SimulateArgs::defaults();
+        assert_eq!((sd.pattern, sd.dock_yaw_offset_deg), (Pattern::Lanes, None));
+        let c = Cli::try_parse_from([
+            "simulate",
+            "--pattern",
+            "bounce",
+            "--dock-yaw-offset-deg",
+            "-30",
+        ])
+        .unwrap();
+        let cfg = c.args.config(store.clone(), 1);
+        assert_eq!(cfg.pattern, Pattern::Bounce);
+        assert_eq!(cfg.dock_yaw_offset, Some(DockYawOffset::Deg(-30.0)));
+        let c = Cli::try_parse_from(["simulate", "--dock-yaw-offset-deg", "random"]).unwrap();
+        assert_eq!(c.args.config(store, 1).dock_yaw_offset, Some(DockYawOffset::Random));
+        for bad in [["--pattern", "spiral"], ["--dock-yaw-offset-deg", "east"]] {
+            assert!(Cli::try_parse_from(["simulate", bad[0], bad[1]]).is_err(), "{bad:?}");
+        }
     }
 }

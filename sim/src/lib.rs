@@ -36,9 +36,10 @@ pub mod robot;
 pub mod sim;
 pub mod store;
 
+pub use planner::Pattern;
 pub use sim::{
-    CameraConfig, McapSink, Pause, PauseTruth, RunParams, RunTruth, SimConfig, SimSummary,
-    Simulation, Sink, simulate,
+    CameraConfig, DockYawOffset, McapSink, Pause, PauseTruth, RunParams, RunTruth, SimConfig,
+    SimSummary, Simulation, Sink, simulate,
 };
 pub use store::Store;
 

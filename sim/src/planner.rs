@@ -1,7 +1,9 @@
 //! Coverage planning the way commercial robot vacuums clean: leave the dock, an edge pass along
 //! the walls (and round whatever stands against them), boustrophedon lanes over the rest of the
 //! floor (spacing and direction drawn per run), planned transits between lane blocks, and the
-//! way home to the dock.
+//! way home to the dock. Or, with [`Pattern::Bounce`], the way the cheapest robots clean: no
+//! map, straight ahead until the bumper meets something, a turn on the spot to a random heading
+//! away from it, straight ahead again ([`Planner::bounce`]).
 //!
 //! Free space is the store's exact clearance field ([`Store::clearance`]); transits use 8-connected
 //! A* on a 5 cm grid of that field, shortened by line-of-sight string pulling against the exact
@@ -33,7 +35,57 @@ pub enum LegKind {
     Transit,
     Return,
     Dock,
+    /// A straight run of the random-bounce pattern, ending in the bumper's contact (forward),
+    /// or the short back-off after it (reverse).
+    Bounce,
 }
+
+/// How the robot covers the floor.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Pattern {
+    /// Edge pass, then boustrophedon lanes (the default).
+    #[default]
+    Lanes,
+    /// Random bounce: straight until a bump, a turn on the spot by a random angle away from
+    /// the obstacle, straight again (no edge pass, no lanes).
+    Bounce,
+}
+
+impl Pattern {
+    pub fn is_lanes(&self) -> bool {
+        *self == Pattern::Lanes
+    }
+}
+
+impl std::str::FromStr for Pattern {
+    type Err = String;
+
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        match s {
+            "lanes" => Ok(Pattern::Lanes),
+            "bounce" => Ok(Pattern::Bounce),
+            _ => Err(format!("{s:?}: expected lanes or bounce")),
+        }
+    }
+}
+
+impl std::fmt::Display for Pattern {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            Pattern::Lanes => "lanes",
+            Pattern::Bounce => "bounce",
+        })
+    }
+}
+
+/// Largest turn away from the surface normal of what the bumper hit, rad (85°): the new
+/// heading is uniform within ± this of the normal, so the turn itself is 95°–265°.
+pub const BOUNCE_SPREAD_RAD: f64 = 85.0 * std::f64::consts::PI / 180.0;
+/// A bounce heading is redrawn (up to [`BOUNCE_TRIES`] times) while its free run is shorter.
+pub const BOUNCE_MIN_RUN_M: f64 = 0.5;
+/// Draws of a bounce heading before the longest run drawn is taken.
+pub const BOUNCE_TRIES: usize = 12;
 
 /// A polyline the robot drives, turning in place at corners.
 #[derive(Debug, Clone, PartialEq, Serialize)]
@@ -51,6 +103,10 @@ pub struct PlanParams {
     pub lane_direction_rad: f64,
     /// Edge pass direction.
     pub edge_ccw: bool,
+    /// Coverage pattern (left out of the metadata when [`Pattern::Lanes`], so lane runs'
+    /// metadata stays as it was).
+    #[serde(skip_serializing_if = "Pattern::is_lanes")]
+    pub pattern: Pattern,
 }
 
 /// Clearance field sampled on a grid, with A*.
@@ -579,6 +635,107 @@ impl<'a> Planner<'a> {
         legs
     }
 
+    /// The undock leg alone: off the dock to the approach point in front of it.
+    pub fn undock(&self) -> Leg {
+        let (dock, approach) = dock_points(self.store);
+        Leg { kind: LegKind::Undock, points: vec![dock, approach], reverse: false }
+    }
+
+    /// How far a robot at `p` can drive along `u` before its bumper meets a wall or an
+    /// obstacle (the clearance falls below `r`), metres, to the millimetre. The first 5 cm may
+    /// start up to 1 cm inside `r` (the robot has just backed off a contact at `r`).
+    pub fn free_run(&self, p: Point2<f64>, u: Vector2<f64>, r: f64) -> f64 {
+        let (lo, hi) = self.store.bounds();
+        let max = (hi - lo).norm() + 1.0;
+        let blocked = |s: f64| {
+            let c = self.store.clearance(p + u * s);
+            c < r - 0.01 || (s > 0.05 && c < r)
+        };
+        let step = 0.02;
+        let mut s = 0.0;
+        while s < max && !blocked(s + step) {
+            s += step;
+        }
+        // Bisection within the last step.
+        let (mut a, mut b) = (s, s + step);
+        while b - a > 0.001 {
+            let m = 0.5 * (a + b);
+            if blocked(m) {
+                b = m;
+            } else {
+                a = m;
+            }
+        }
+        a
+    }
+
+    /// Outward unit normal of the clearance field at `p` (the direction away from the nearest
+    /// wall or obstacle), or `None` where it is flat.
+    fn clearance_normal(&self, p: Point2<f64>) -> Option<Vector2<f64>> {
+        let h = 0.01;
+        let c = |dx: f64, dy: f64| self.store.clearance(p + Vector2::new(dx, dy));
+        let g = Vector2::new(c(h, 0.0) - c(-h, 0.0), c(0.0, h) - c(0.0, -h));
+        (g.norm() > 1e-6).then(|| g.normalize())
+    }
+
+    /// Random-bounce coverage from `from`, where the robot faces `facing` (rad, `map`): drive
+    /// straight until the bumper meets a wall or an obstacle (clearance [`TRANSIT_CLEARANCE_M`],
+    /// the same the planned transits keep, so the impact's overshoot of a couple of centimetres
+    /// stays clear), back off `backoff_m`, turn on the spot to a heading drawn uniform within
+    /// ±[`BOUNCE_SPREAD_RAD`] of the surface normal there (a turn of 95°–265° from the heading
+    /// into the obstacle; redrawn while the free run ahead is under [`BOUNCE_MIN_RUN_M`]),
+    /// and drive again, until `length_m` has been driven. The first heading is drawn the same
+    /// way round the normal of whatever is within 10 cm of the bumper at `from`, or round
+    /// `facing` in open floor. Every heading comes from `rng`.
+    pub fn bounce(
+        &self,
+        from: Point2<f64>,
+        facing: f64,
+        length_m: f64,
+        backoff_m: f64,
+        rng: &mut impl rand::Rng,
+    ) -> Vec<Leg> {
+        let r = TRANSIT_CLEARANCE_M;
+        let mut legs = Vec::new();
+        let mut p = from;
+        let mut normal =
+            if self.store.clearance(p) < r + 0.1 { self.clearance_normal(p) } else { None }
+                .unwrap_or_else(|| Vector2::new(facing.cos(), facing.sin()));
+        let mut driven = 0.0;
+        while driven < length_m {
+            let base = normal.y.atan2(normal.x);
+            let mut best: Option<(f64, Vector2<f64>)> = None;
+            for _ in 0..BOUNCE_TRIES {
+                let h = base + rng.random_range(-BOUNCE_SPREAD_RAD..BOUNCE_SPREAD_RAD);
+                let u = Vector2::new(h.cos(), h.sin());
+                let run = self.free_run(p, u, r);
+                if best.is_none_or(|(b, _)| run > b) {
+                    best = Some((run, u));
+                }
+                if run >= BOUNCE_MIN_RUN_M {
+                    break;
+                }
+            }
+            let Some((run, u)) = best else { break };
+            if run < 0.05 {
+                tracing::debug!(x = p.x, y = p.y, "bounce: boxed in, ending the pattern");
+                break;
+            }
+            let hit = p + u * run;
+            legs.push(Leg { kind: LegKind::Bounce, points: vec![p, hit], reverse: false });
+            let back = hit - u * backoff_m;
+            legs.push(Leg { kind: LegKind::Bounce, points: vec![hit, back], reverse: true });
+            driven += run + backoff_m;
+            normal = self.clearance_normal(hit).unwrap_or(-u);
+            // A normal pointing on into the obstacle (a corner's cusp) is no way out.
+            if normal.dot(&u) > 0.0 {
+                normal = -u;
+            }
+            p = back;
+        }
+        legs
+    }
+
     /// The way home from `from`: transit to the approach point, then back onto the dock.
     /// The turn round in front of the dock is added by the driver.
     pub fn return_home(&self, from: Point2<f64>) -> Option<Vec<Leg>> {
@@ -600,15 +757,19 @@ impl<'a> Planner<'a> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::store::{BUILTIN_NAMES, builtin};
+    use crate::store::{BUILTIN_NAMES, EXTRA_BUILTIN_NAMES, builtin};
 
     #[test]
     fn plans_cover_and_stay_clear() {
-        for name in BUILTIN_NAMES {
+        for name in BUILTIN_NAMES.iter().chain(EXTRA_BUILTIN_NAMES) {
             let store = builtin(name).unwrap();
             let p = Planner::new(&store);
-            let params =
-                PlanParams { lane_spacing_m: 0.3, lane_direction_rad: 0.1, edge_ccw: true };
+            let params = PlanParams {
+                lane_spacing_m: 0.3,
+                lane_direction_rad: 0.1,
+                edge_ccw: true,
+                pattern: Pattern::Lanes,
+            };
             let mut legs = p.edge_pass(&params);
             let end = *legs.last().unwrap().points.last().unwrap();
             legs.extend(p.lanes(&params, end));
@@ -634,6 +795,34 @@ mod tests {
                 "{name}: swept {swept:.1} of {:.1} m²",
                 store.free_area_m2()
             );
+        }
+    }
+
+    #[test]
+    fn bounce_runs_stay_clear_and_spread() {
+        use rand::SeedableRng;
+        for name in BUILTIN_NAMES.iter().chain(EXTRA_BUILTIN_NAMES) {
+            let store = builtin(name).unwrap();
+            let p = Planner::new(&store);
+            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+            let (_, approach) = dock_points(&store);
+            let legs = p.bounce(approach, store.dock.yaw, 150.0, 0.05, &mut rng);
+            assert!(Planner::length(&legs) >= 150.0, "{name}: {}", Planner::length(&legs));
+            let mut z = nalgebra::Complex::new(0.0, 0.0);
+            let mut n = 0.0;
+            for l in &legs {
+                let (a, b) = (l.points[0], l.points[1]);
+                assert!(segment_free(&store, a, b, TRANSIT_CLEARANCE_M - 0.011), "{name}: {a} {b}");
+                if !l.reverse {
+                    // Each run ends at the bumper's contact.
+                    assert!((store.clearance(b) - TRANSIT_CLEARANCE_M).abs() < 0.003, "{name}");
+                    let h = (b - a).y.atan2((b - a).x);
+                    z += nalgebra::Complex::from_polar((b - a).norm(), 4.0 * h);
+                    n += (b - a).norm();
+                }
+            }
+            let conc = z.norm() / n;
+            assert!(conc < 0.3, "{name}: concentration {conc:.2}");
         }
     }
 }

@@ -313,6 +313,8 @@ pub struct Robot {
     /// Current leg kind, for the log and bump events.
     pub leg_kind: Option<LegKind>,
     pub bumps: u32,
+    /// Contacts at the end of bounce runs (walls and obstacles the bumper met).
+    pub contacts: u32,
     rng: ChaCha8Rng,
     disc: [Disc; 3],
     /// Chassis inputs at the end of the last step.
@@ -359,6 +361,7 @@ impl Robot {
             legs: VecDeque::new(),
             leg_kind: None,
             bumps: 0,
+            contacts: 0,
             rng,
             disc: [
                 Disc::new(chassis.pitch_hz, chassis.damping, PHYSICS_DT_S),
@@ -437,6 +440,9 @@ impl Robot {
             LegKind::Edge => (p.speed_mps * p.edge_speed_frac).max(0.15),
             LegKind::Hop => p.speed_mps.min(0.25),
             LegKind::Undock | LegKind::Dock => 0.15,
+            // The back-off after a bounce's contact, as after a bump.
+            LegKind::Bounce if leg.reverse => 0.1,
+            LegKind::Bounce => p.speed_mps,
         };
         let mut heading = self.yaw;
         for w in leg.points.windows(2) {
@@ -460,6 +466,10 @@ impl Robot {
                 kind: leg.kind,
                 started_s: f64::NAN,
             });
+            // A bounce runs into its obstacle at speed: the bumper stops the robot.
+            if leg.kind == LegKind::Bounce && !leg.reverse {
+                self.actions.push_back(Action::Impact);
+            }
         }
     }
 
@@ -510,7 +520,11 @@ impl Robot {
                     let cross = u.x * rel.y - u.y * rel.x;
                     let rem = len - along;
                     let sgn = if *reverse { -1.0 } else { 1.0 };
-                    let v_ref = if rem > 0.003 {
+                    // A bounce does not brake for its end: the bumper's contact is there.
+                    let bounce = *kind == LegKind::Bounce && !*reverse;
+                    let v_ref = if bounce {
+                        vmax.min(2.0 * rem.max(0.0) + 0.15)
+                    } else if rem > 0.003 {
                         sgn * vmax.min((2.0 * 0.7 * p.accel_mps2 * rem).sqrt()).min(2.0 * rem)
                     } else {
                         0.0
@@ -528,9 +542,15 @@ impl Robot {
                     alpha_des =
                         ((w_ref - self.w) / 0.1).clamp(-p.turn_accel_rps2, p.turn_accel_rps2);
                     let expected = len / vmax.max(0.05) * 3.0 + 10.0;
-                    done = (rem < 0.01 && self.v.abs() < 0.01) || t - *started_s > expected;
+                    done = (rem < 0.01 && (bounce || self.v.abs() < 0.01))
+                        || t - *started_s > expected;
+                    if bounce && rem < 0.01 {
+                        self.contacts += 1;
+                        self.pitch[1] += self.chassis.bump_kick * self.v;
+                    }
                     // Bump: an unmapped object (chair leg, box) in the way.
-                    if matches!(kind, LegKind::Lane | LegKind::Edge)
+                    if matches!(kind, LegKind::Lane | LegKind::Edge | LegKind::Bounce)
+                        && !*reverse
                         && self.v > 0.1
                         && rem > 0.3
                         && self.rng.random::<f64>() < p.bumps_per_min / 60.0 * dt

@@ -25,7 +25,7 @@ use crate::kinematics::{
     BodyState, ImuReading, Mount, PhoneOrientation, PhoneState, STANDARD_GRAVITY, ideal_imu,
     mount_rotation, phone_state,
 };
-use crate::planner::{LegKind, PlanParams, Planner, TRANSIT_CLEARANCE_M, dock_points};
+use crate::planner::{LegKind, Pattern, PlanParams, Planner, TRANSIT_CLEARANCE_M, dock_points};
 use crate::robot::{ChassisParams, FloorParams, PHYSICS_DT_S, Phase, Robot, RobotParams};
 use crate::store::{Store, hsv_to_rgb};
 
@@ -123,6 +123,34 @@ pub struct PauseTruth {
     pub end_ns: u64,
 }
 
+/// A turn of the store's dock in place, so that the recording's `world` (and an odometry's
+/// `odom`, x = the dock heading at the start) is rotated against the store's axes.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum DockYawOffset {
+    /// Turned by this many degrees (counter-clockwise seen from above).
+    Deg(f64),
+    /// Turned by an angle drawn uniform in ±45° from the run's seed (its own random stream).
+    Random,
+}
+
+impl std::str::FromStr for DockYawOffset {
+    type Err = String;
+
+    /// `random`, or degrees (`30`, `-12.5`).
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        if s.trim() == "random" {
+            return Ok(DockYawOffset::Random);
+        }
+        match s.trim().parse::<f64>() {
+            Ok(d) if d.is_finite() => Ok(DockYawOffset::Deg(d)),
+            _ => Err(format!("{s:?}: expected degrees (e.g. 30) or random")),
+        }
+    }
+}
+
+/// Half-width of the range a [`DockYawOffset::Random`] turn is drawn from, degrees.
+pub const RANDOM_DOCK_YAW_MAX_DEG: f64 = 45.0;
+
 /// What to simulate.
 #[derive(Debug, Clone)]
 pub struct SimConfig {
@@ -150,6 +178,10 @@ pub struct SimConfig {
     pub perfect_imu: bool,
     /// Turn off chassis pitch/roll/heave (tests of the pure kinematics).
     pub rigid_chassis: bool,
+    /// Coverage pattern: lanes (default) or random bounce.
+    pub pattern: Pattern,
+    /// Turn the store's dock in place (`None`: the store's own dock yaw).
+    pub dock_yaw_offset: Option<DockYawOffset>,
 }
 
 impl SimConfig {
@@ -165,6 +197,8 @@ impl SimConfig {
             foxglove_truth: true,
             perfect_imu: false,
             rigid_chassis: false,
+            pattern: Pattern::Lanes,
+            dock_yaw_offset: None,
         }
     }
 }
@@ -213,6 +247,10 @@ pub struct RunParams {
     /// The pauses asked for (left out when none).
     #[serde(skip_serializing_if = "Vec::is_empty")]
     pub pauses: Vec<Pause>,
+    /// How far the store's dock was turned in place, degrees (left out when it was not; the
+    /// `store_plan` and `world_in_map` metadata hold the turned dock).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub dock_yaw_offset_deg: Option<f64>,
 }
 
 fn is_one(v: &u32) -> bool {
@@ -352,6 +390,20 @@ impl Simulation {
         let mut cfg = cfg;
         cfg.pauses.sort_by(|a, b| a.at_s.total_cmp(&b.at_s));
         let seed = cfg.seed;
+        // The dock's turn comes from a stream of its own, so nothing else shifts.
+        let dock_yaw_offset_deg = cfg.dock_yaw_offset.map(|d| match d {
+            DockYawOffset::Deg(v) => v,
+            DockYawOffset::Random => {
+                stream(seed, 12).random_range(-RANDOM_DOCK_YAW_MAX_DEG..RANDOM_DOCK_YAW_MAX_DEG)
+            }
+        });
+        if let Some(d) = dock_yaw_offset_deg {
+            if !d.is_finite() {
+                return Err(SimError::Args(format!("--dock-yaw-offset-deg {d} is not an angle")));
+            }
+            cfg.store.dock.yaw = wrap_angle(cfg.store.dock.yaw + d.to_radians());
+            cfg.store.validate(&format!("{} (dock turned {d:.2}°)", cfg.store.name))?;
+        }
         let mut r_robot = stream(seed, 1);
         let mut r_mount = stream(seed, 2);
         let mut r_imu = stream(seed, 3);
@@ -392,6 +444,7 @@ impl Simulation {
             lane_spacing_m: r_plan.random_range(0.22..0.35),
             lane_direction_rad: lane_dir,
             edge_ccw: r_plan.random_bool(0.5),
+            pattern: cfg.pattern,
         };
         let long = c.long_side_px;
         let short = (long * 3 / 4).max(1);
@@ -431,6 +484,7 @@ impl Simulation {
             runs: cfg.runs,
             dock_rest_between_s: (cfg.runs > 1).then_some(cfg.dock_rest_between_s),
             pauses: cfg.pauses.clone(),
+            dock_yaw_offset_deg,
         };
         let mount = Mount {
             lever_arm: Vector3::from(mount_p.lever_arm_m),
@@ -540,6 +594,9 @@ impl Simulation {
         // Runs after the first redraw their docking error from a stream of their own, so the
         // first run (and a single-run recording) is what it always was.
         let mut r_runs = stream(p.seed, 10);
+        // Bounce headings: a stream of their own (lane runs never draw from it).
+        let mut r_bounce = stream(p.seed, 11);
+        let bounce_pass_m = store.free_area_m2() / p.plan.lane_spacing_m;
         let runs = self.cfg.runs.max(1);
         let mut run_index = 0u32;
         // Start of the current run's time limit, s: 0 for the first run (its first rest on the
@@ -570,10 +627,30 @@ impl Simulation {
                             phase = Phase::Cleaning;
                             run_start_s = t;
                             let pp = PlanParams { lane_direction_rad: plan_dir, ..p.plan };
-                            let mut legs = planner.edge_pass(&pp);
-                            let end =
-                                legs.last().and_then(|l| l.points.last().copied()).unwrap_or(pos);
-                            legs.extend(planner.lanes(&pp, end));
+                            let legs = match p.plan.pattern {
+                                Pattern::Lanes => {
+                                    let mut legs = planner.edge_pass(&pp);
+                                    let end = legs
+                                        .last()
+                                        .and_then(|l| l.points.last().copied())
+                                        .unwrap_or(pos);
+                                    legs.extend(planner.lanes(&pp, end));
+                                    legs
+                                }
+                                Pattern::Bounce => {
+                                    let undock = planner.undock();
+                                    let end = undock.points.last().copied().unwrap_or(pos);
+                                    let mut legs = vec![undock];
+                                    legs.extend(planner.bounce(
+                                        end,
+                                        yaw0,
+                                        bounce_pass_m,
+                                        p.robot.backoff_m,
+                                        &mut r_bounce,
+                                    ));
+                                    legs
+                                }
+                            };
                             expected_clean_s +=
                                 Planner::length(&legs) / p.robot.speed_mps * 1.6 + 1.0;
                             robot.legs.extend(legs);
@@ -590,7 +667,16 @@ impl Simulation {
                             if left.is_some_and(|l| l > home_s + 90.0) {
                                 plan_dir += std::f64::consts::FRAC_PI_2;
                                 let pp = PlanParams { lane_direction_rad: plan_dir, ..p.plan };
-                                let legs = planner.lanes(&pp, pos);
+                                let legs = match p.plan.pattern {
+                                    Pattern::Lanes => planner.lanes(&pp, pos),
+                                    Pattern::Bounce => planner.bounce(
+                                        pos,
+                                        robot.yaw,
+                                        bounce_pass_m,
+                                        p.robot.backoff_m,
+                                        &mut r_bounce,
+                                    ),
+                                };
                                 expected_clean_s +=
                                     Planner::length(&legs) / p.robot.speed_mps * 1.6;
                                 robot.legs.extend(legs);
@@ -783,6 +869,9 @@ impl Simulation {
         summary.duration_s = k as f64 * PHYSICS_DT_S;
         summary.imu_dropped = imu.dropped;
         summary.bumps = robot.bumps;
+        if robot.contacts > 0 {
+            tracing::debug!(contacts = robot.contacts, "bounce contacts");
+        }
         summary.passes = passes;
         summary.end_offset_m = (robot.position() - dock).norm();
         sink.finish(&summary)?;

@@ -9,6 +9,10 @@ use super::*;
 /// Names of the built-in layouts.
 pub const BUILTIN_NAMES: &[&str] = &["small-shop", "parallel-aisles", "l-shape", "open-floor"];
 
+/// Built-in layouts that `--batch` never draws by itself (so adding them changed no batch):
+/// name them with `--store`.
+pub const EXTRA_BUILTIN_NAMES: &[&str] = &["diagonal-aisles"];
+
 /// The pseudo store name that draws a procedural layout from the seed.
 pub const PROCEDURAL_NAME: &str = "random";
 
@@ -89,6 +93,34 @@ pub fn builtin(name: &str) -> Option<Store> {
             [240, 236, 226],
             3.0,
         ),
+        // Walls at 45° to the shelves: a 10 × 10 m square turned 45° in `map`, gondolas (and
+        // the floor's tiles) along `map` x and y, with a cross aisle; the dock on the
+        // south-west wall, facing north-east into the room.
+        "diagonal-aisles" => {
+            let h = 10.0 * std::f64::consts::FRAC_1_SQRT_2;
+            let mut obs = Vec::new();
+            // The middle gondola and its neighbours, split by a 1.4 m cross aisle at y = h.
+            for (dx, y0) in [(0.0, h - 5.3), (-2.2, 3.95), (2.2, 3.95)] {
+                let xc = h + dx;
+                obs.push(o(Shelf, xc - 0.45, y0, xc + 0.45, h - 0.7, 1.6));
+                obs.push(o(Shelf, xc - 0.45, h + 0.7, xc + 0.45, 2.0 * h - y0, 1.6));
+            }
+            obs.push(o(Shelf, h - 4.85, h - 0.9, h - 3.95, h + 0.9, 1.6));
+            obs.push(o(Island, h + 3.95, h - 0.9, h + 4.85, h + 0.9, 0.9));
+            let off = 0.3 * std::f64::consts::FRAC_1_SQRT_2;
+            (
+                vec![
+                    Point2::new(h, 0.0),
+                    Point2::new(2.0 * h, h),
+                    Point2::new(h, 2.0 * h),
+                    Point2::new(0.0, h),
+                ],
+                obs,
+                Dock { x: h - 1.6 + off, y: 1.6 + off, yaw: std::f64::consts::FRAC_PI_4 },
+                [228, 232, 226],
+                3.0,
+            )
+        }
         _ => return None,
     };
     let mut store = Store {

@@ -113,7 +113,11 @@ impl Store {
         }
         Err(SimError::UnknownStore {
             name: spec.to_string(),
-            known: format!("{}, {PROCEDURAL_NAME}", BUILTIN_NAMES.join(", ")),
+            known: format!(
+                "{}, {}, {PROCEDURAL_NAME}",
+                BUILTIN_NAMES.join(", "),
+                EXTRA_BUILTIN_NAMES.join(", ")
+            ),
         })
     }
 }

@@ -20,7 +20,7 @@ mod geometry;
 mod procedural;
 mod products;
 
-pub use builtin::{BUILTIN_NAMES, PROCEDURAL_NAME, builtin};
+pub use builtin::{BUILTIN_NAMES, EXTRA_BUILTIN_NAMES, PROCEDURAL_NAME, builtin};
 pub use geometry::{point_in_polygon, polygon_area, segment_distance, segments_intersect};
 pub use products::{fnv1a, hsv_to_rgb};
 
@@ -309,7 +309,7 @@ mod tests {
 
     #[test]
     fn builtins_are_valid_and_sized() {
-        for name in BUILTIN_NAMES {
+        for name in BUILTIN_NAMES.iter().chain(EXTRA_BUILTIN_NAMES) {
             let s = builtin(name).unwrap();
             s.validate(name).unwrap();
             let a = s.floor_area_m2();
