@@ -138,6 +138,12 @@ enum Cmd {
         /// Leave out the loop-closed rows.
         #[arg(long)]
         no_loop_closure: bool,
+        /// Also the heading-frame network's rows with the rectilinear-store heading prior.
+        #[arg(long)]
+        heading_prior: bool,
+        /// Only the heading-frame network's rows (with --heading-model).
+        #[arg(long)]
+        heading_only: bool,
     },
     /// Training data sets.
     #[command(subcommand)]
@@ -459,6 +465,8 @@ fn real_main(cli: Cli) -> anyhow::Result<u8> {
             ref heading_model,
             ref json,
             no_loop_closure,
+            heading_prior,
+            heading_only,
         } => {
             init_logging(log_format(LogFormat::Text));
             let mut cfg = odometry_config(config.as_deref())?;
@@ -469,8 +477,15 @@ fn real_main(cli: Cli) -> anyhow::Result<u8> {
             if baseline_only {
                 methods.truncate(1);
             }
+            if heading_only {
+                methods.clear();
+            }
             if let Some(h) = heading_model {
                 methods.push(piggyback_eval::EvalMethod::heading_frame(h.clone()));
+                if heading_prior {
+                    let m = piggyback_eval::EvalMethod::heading_frame(h.clone());
+                    methods.push(m.with_heading_prior());
+                }
             }
             if !no_loop_closure {
                 methods = methods.into_iter().map(|m| m.with_closures()).collect();

@@ -40,6 +40,7 @@ pub mod tum;
 
 pub use metrics::{
     EvalConfig, EvalError, GridMetrics, SampleOn, ape_similarity, evaluate, grid_sample,
+    heading_error_deg,
 };
 pub use runs::{ClosureRow, EvalMethod, EvalReport, EvalRunError, eval_runs, paper_methods};
 pub use table::{TableRow, mean_rows, table_i};

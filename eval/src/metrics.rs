@@ -342,3 +342,50 @@ mod tests {
         assert!(evaluate(&gt, &gt, &bad).unwrap_err().to_string().contains("grids_m"));
     }
 }
+
+/// Heading error of an estimate against the truth: RMS and maximum of the yaw difference after
+/// the best constant offset (their circular mean: the phone's mount yaw and the frames' heading
+/// offset are constant), at every estimated pose the truth covers (within 0.1 s), deg.
+/// `None` without a paired pose.
+pub fn heading_error_deg(estimate: &[Pose], truth: &[Pose]) -> Option<(f64, f64)> {
+    let diffs: Vec<f64> = estimate
+        .iter()
+        .filter_map(|e| {
+            let t = interpolate(truth, e.t_ns, 100_000_000)?;
+            Some(wrap_angle(e.yaw - t.yaw))
+        })
+        .collect();
+    if diffs.is_empty() {
+        return None;
+    }
+    let (s, c) = diffs.iter().fold((0.0, 0.0), |(s, c), d| (s + d.sin(), c + d.cos()));
+    let offset = s.atan2(c);
+    let errs: Vec<f64> = diffs.iter().map(|d| wrap_angle(d - offset).abs()).collect();
+    let rms = (errs.iter().map(|e| e * e).sum::<f64>() / errs.len() as f64).sqrt();
+    let max = errs.iter().copied().fold(0.0, f64::max);
+    Some((rms.to_degrees(), max.to_degrees()))
+}
+
+#[cfg(test)]
+mod heading_tests {
+    use super::*;
+
+    #[test]
+    fn a_constant_offset_is_no_error_and_a_ramp_is_its_rms() {
+        let truth: Vec<Pose> = (0..101u64)
+            .map(|i| Pose { t_ns: i * 100_000_000, x: 0.0, y: 0.0, yaw: 0.01 * i as f64 })
+            .collect();
+        let offset: Vec<Pose> = truth.iter().map(|p| Pose { yaw: p.yaw + 0.3, ..*p }).collect();
+        let (rms, max) = heading_error_deg(&offset, &truth).unwrap_or((1.0, 1.0));
+        assert!(rms < 1e-9 && max < 1e-9, "{rms} {max}");
+        // a ramp 0..1° about its mean: max 0.5°, RMS 1/sqrt(12)°
+        let ramp: Vec<Pose> = truth
+            .iter()
+            .enumerate()
+            .map(|(i, p)| Pose { yaw: p.yaw + (i as f64 / 100.0).to_radians(), ..*p })
+            .collect();
+        let (rms, max) = heading_error_deg(&ramp, &truth).unwrap_or((0.0, 0.0));
+        assert!((max - 0.5).abs() < 1e-3, "{max}");
+        assert!((rms - 1.0 / 12f64.sqrt()).abs() < 5e-3, "{rms}");
+    }
+}

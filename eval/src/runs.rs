@@ -44,6 +44,9 @@ pub struct EvalMethod {
     /// Loop-closed rows of the same odometry: each its own row (label, refinement).
     #[serde(default)]
     pub closures: Vec<ClosureRow>,
+    /// With the rectilinear-store heading prior (`heading_prior.enabled`).
+    #[serde(default)]
+    pub heading_prior: bool,
 }
 
 /// A loop-closed row: the odometry of its [`EvalMethod`], refined at the dock.
@@ -82,7 +85,15 @@ impl EvalMethod {
             k: 1,
             model: Some(model),
             closures: Vec::new(),
+            heading_prior: false,
         }
+    }
+
+    /// The same row with the rectilinear-store heading prior on.
+    pub fn with_heading_prior(mut self) -> Self {
+        self.label = format!("{} + heading prior", self.label);
+        self.heading_prior = true;
+        self
     }
 
     /// With the loop-closed rows the README's Table I shows: the paper's MLP for the RAE rows
@@ -115,6 +126,7 @@ pub fn paper_methods() -> Vec<EvalMethod> {
         k,
         model: None,
         closures: Vec::new(),
+        heading_prior: false,
     };
     vec![
         m("Baseline (constant speed, gyro heading)", Method::Baseline, 0),
@@ -137,6 +149,9 @@ pub struct EvalReport {
     /// Per closure row: runs refined (they docked), runs in all.
     #[serde(default)]
     pub closure: Vec<(String, usize, usize)>,
+    /// Heading error after the best constant offset, deg: `(recording, row, RMS, max)`.
+    #[serde(default)]
+    pub heading: Vec<(String, String, f64, f64)>,
 }
 
 impl EvalReport {
@@ -145,6 +160,20 @@ impl EvalReport {
         let mut t = table_i(&self.table);
         for (label, why) in &self.skipped {
             t.push_str(&format!("not run: {label}: {why}\n"));
+        }
+        if !self.heading.is_empty() {
+            t.push_str("\n| Method | heading RMS [deg] | heading max [deg] |\n|---|---:|---:|\n");
+            for row in &self.table {
+                let of: Vec<&(String, String, f64, f64)> =
+                    self.heading.iter().filter(|h| h.1 == row.method).collect();
+                if of.is_empty() {
+                    continue;
+                }
+                let n = of.len() as f64;
+                let rms = of.iter().map(|h| h.2).sum::<f64>() / n;
+                let max = of.iter().map(|h| h.3).sum::<f64>() / n;
+                t.push_str(&format!("| {} | {rms:.2} | {max:.2} |\n", row.method));
+            }
         }
         for (label, refined, runs) in &self.closure {
             if refined < runs {
@@ -214,6 +243,9 @@ pub enum EvalRunError {
 fn row_config(base: &OdometryConfig, m: &EvalMethod) -> Result<OdometryConfig, EvalRunError> {
     let mut c = base.clone();
     c.method = m.method;
+    if m.heading_prior {
+        c.heading_prior.enabled = true;
+    }
     if m.model.is_some() {
         c.model.clone_from(&m.model);
     }
@@ -339,6 +371,7 @@ pub fn eval_runs(
         })
         .collect();
     let mut per_row: Vec<Vec<Vec<GridMetrics>>> = vec![Vec::new(); labels.len()];
+    let mut heading = Vec::new();
     let mut closure: Vec<(String, usize, usize)> =
         methods.iter().flat_map(|m| m.closures.iter().map(|c| (c.label.clone(), 0, 0))).collect();
     for (i, path) in recordings.iter().enumerate() {
@@ -366,6 +399,9 @@ pub fn eval_runs(
                 })?;
                 tracing::debug!(recording = %path.display(), method = %label, poses = est.len(), "scored");
                 per_row[row].push(metrics.clone());
+                if let Some((rms, max)) = crate::metrics::heading_error_deg(est, &truth) {
+                    heading.push((path.display().to_string(), label.clone(), rms, max));
+                }
                 runs.push((path.display().to_string(), label.clone(), metrics));
                 row += 1;
             }
@@ -378,5 +414,5 @@ pub fn eval_runs(
     }
     progress(recordings.len(), recordings.len());
     let table = labels.iter().zip(&per_row).filter_map(|(l, r)| mean_rows(l, r)).collect();
-    Ok(EvalReport { runs, table, skipped, closure })
+    Ok(EvalReport { runs, table, skipped, closure, heading })
 }

@@ -35,6 +35,7 @@ fn baseline_replay_eval_and_export_on_a_simulator_recording() {
         k: 0,
         model: None,
         closures: Vec::new(),
+        heading_prior: false,
     }];
     let report = eval_runs(
         std::slice::from_ref(&rec),

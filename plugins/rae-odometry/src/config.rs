@@ -77,6 +77,8 @@ pub struct OdometryConfig {
     /// (`trajectory_smoothed`; positions smoothed, yaw as online). Default true. Keeps the
     /// filter's history for the run (about 200 bytes per pose).
     pub smooth: bool,
+    /// The rectilinear-store heading prior ([`crate::heading`]). Off by default.
+    pub heading_prior: crate::heading::HeadingPriorConfig,
 }
 
 impl Default for OdometryConfig {
@@ -96,6 +98,7 @@ impl Default for OdometryConfig {
             yaw_sigma_rad: 0.05,
             frame_id: "odom".into(),
             smooth: true,
+            heading_prior: crate::heading::HeadingPriorConfig::default(),
         }
     }
 }
@@ -182,6 +185,9 @@ impl OdometryConfig {
             if !(value.is_finite() && value > 0.0) {
                 return Err(OdometryError::Number { field, value });
             }
+        }
+        if let Some((field, value)) = self.heading_prior.invalid() {
+            return Err(OdometryError::Number { field, value });
         }
         Preprocessor::new(self.preprocess.clone()).map_err(OdometryError::Preprocess)?;
         self.ensemble.angles()?;

@@ -144,6 +144,8 @@ pub struct OdometryCore {
     origin_yaw: f64,
     /// Orientation of the newest accepted sample.
     last_quat: Option<nalgebra::UnitQuaternion<f64>>,
+    /// The rectilinear-store heading prior (off unless configured).
+    prior: crate::heading::HeadingPrior,
 }
 
 impl std::fmt::Debug for OdometryCore {
@@ -205,6 +207,7 @@ impl OdometryCore {
             in_run: true,
             origin_yaw: 0.0,
             last_quat: None,
+            prior: crate::heading::HeadingPrior::new(config.heading_prior.clone()),
             config,
         })
     }
@@ -263,12 +266,18 @@ impl OdometryCore {
         self.kalman = Kalman::new(self.config.kalman.clone())?;
         self.poses.clear();
         self.since_emit = 0;
+        self.prior.reset();
         self.origin_yaw = self.last_quat.as_ref().map_or(0.0, |q| {
             let axis = self.pre.hacf().initial_heading().map_or(Vector3::x(), |(_, a)| a.vector());
             heading_of_axis(q, &axis).unwrap_or(0.0)
         });
         self.in_run = true;
         Ok(())
+    }
+
+    /// What the heading prior did in this run.
+    pub fn prior_report(&self) -> crate::heading::PriorReport {
+        self.prior.report()
     }
 
     /// Whether a run is open (a core made on its own is in one; the stage waits for a start).
@@ -436,6 +445,18 @@ impl OdometryCore {
             (r * v, r.matrix() * c * r.matrix().transpose())
         });
         let yaw = piggyback_proto::geometry::wrap_angle(yaw - self.origin_yaw);
+        // The heading prior's correction (0 when it is off): heading and velocity turned by it.
+        self.prior.step(h.t_ns, yaw, velocity.map(|(v, _)| v));
+        let (velocity, yaw) = if self.prior.enabled() {
+            let d = self.prior.correction();
+            let r = nalgebra::Rotation2::new(d);
+            (
+                velocity.map(|(v, c)| (r * v, r.matrix() * c * r.matrix().transpose())),
+                piggyback_proto::geometry::wrap_angle(yaw + d),
+            )
+        } else {
+            (velocity, yaw)
+        };
         let started = self.profile.then(Instant::now);
         self.kalman.predict_to(h.t_ns)?;
         if let Some((v, r)) = velocity {

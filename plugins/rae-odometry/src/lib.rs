@@ -32,6 +32,7 @@
 //! ```
 
 pub mod hacf;
+pub mod heading;
 pub mod orientation;
 
 pub use hacf::{HacfSample, PreprocessConfig, Preprocessor};

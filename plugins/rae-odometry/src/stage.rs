@@ -89,6 +89,18 @@ impl Stage for OdometryStage {
                 self.core.start_run().map_err(to_stage_error)
             }
             Event::Run(r) => {
+                if self.core.config().heading_prior.enabled {
+                    let p = self.core.prior_report();
+                    tracing::info!(
+                        run = r.run_id,
+                        segments = p.segments,
+                        corrections = p.corrections,
+                        concentration = p.concentration,
+                        axis_deg = p.axis_rad.to_degrees(),
+                        correction_deg = p.correction_rad.to_degrees(),
+                        "odometry: heading prior"
+                    );
+                }
                 let (traj, smoothed) = self.core.finish_run(r.run_id).map_err(to_stage_error)?;
                 tracing::info!(
                     run = r.run_id,

@@ -1,0 +1,324 @@
+//! The rectilinear-store heading prior (`[heading_prior]`, off by default): stores are built on
+//! a grid and robot vacuums clean in lanes, so while the robot drives straight it most likely
+//! drives along one of the store's two axes. The orientation filter's heading drifts (a gyro
+//! bias integrates); the prior estimates the store's axes from the straight stretches driven so
+//! far and pulls the heading toward the nearest one while the robot drives straight near it —
+//! and stays quiet when the stretches' headings are not concentrated on one pair of axes (a
+//! random-bounce robot, a round store, aisles at two angles).
+//!
+//! Causal and per run (reset at each run's start, so a restarted stage rebuilds it from the
+//! run's recording exactly):
+//!
+//! * **straight**: over the last `straight_s` the heading changed by less than `straight_deg`
+//!   and the speed stayed above `min_speed_mps`. The direction of travel is the velocity's (not
+//!   the phone's axis: the phone's mount yaw does not enter, and reversing is the same axis);
+//! * **the axes**: each finished straight stretch adds its mean direction θ to the circular
+//!   statistics of 4θ (axes are 90° apart), weighted by its length × e^{−t/axis_tau_s} (t since
+//!   the run's start): the heading drifts with the time since the dock, so the early stretches
+//!   say best where the axes lie in `odom` — and later ones, already corrected, must not drag
+//!   the axes along with what is left of the drift. The axis angle is
+//!   α = arg(Σ w e^{4iθ}) / 4 and the concentration R = |Σ w e^{4iθ}| / Σ w ∈ [0, 1] (1: every
+//!   stretch on the axes);
+//! * **the correction** δ (added to the heading and the velocity's direction) is a random walk
+//!   (`drift_deg_per_sqrt_s`) starting at 0 at the dock. Every `update_every_s` of straight
+//!   driving, once `min_segments` stretches are in and R ≥ `concentration`, the current
+//!   direction's offset from the nearest axis, when within `gate_deg`, is a measurement of δ
+//!   with standard deviation `sigma_deg / R` (a scalar Kalman update).
+
+use std::collections::VecDeque;
+
+use nalgebra::Vector2;
+use piggyback_proto::geometry::wrap_angle;
+use serde::{Deserialize, Serialize};
+
+/// `[heading_prior]` settings.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct HeadingPriorConfig {
+    /// Apply the prior. Default false (see the README's table for when it helps).
+    pub enabled: bool,
+    /// A stretch is straight after this long without turning, s.
+    pub straight_s: f64,
+    /// Largest heading change within `straight_s`, deg.
+    pub straight_deg: f64,
+    /// Slowest speed that counts as driving, m/s.
+    pub min_speed_mps: f64,
+    /// Smallest concentration R of the stretches' headings (mod 90°) to trust the axes.
+    pub concentration: f64,
+    /// Straight stretches needed before the first correction.
+    pub min_segments: usize,
+    /// Time constant of the weight of a stretch in the axis statistics, by its time since the
+    /// run's start, s (early stretches have drifted least).
+    pub axis_tau_s: f64,
+    /// Largest offset from the nearest axis that is taken as driving along it, deg.
+    pub gate_deg: f64,
+    /// Measurement noise of one correction at R = 1, deg.
+    pub sigma_deg: f64,
+    /// Random walk of the heading correction, deg/√s.
+    pub drift_deg_per_sqrt_s: f64,
+    /// One correction per this much straight driving, s.
+    pub update_every_s: f64,
+}
+
+impl Default for HeadingPriorConfig {
+    fn default() -> Self {
+        Self {
+            enabled: false,
+            straight_s: 3.0,
+            straight_deg: 2.0,
+            min_speed_mps: 0.1,
+            concentration: 0.7,
+            min_segments: 8,
+            axis_tau_s: 120.0,
+            gate_deg: 8.0,
+            sigma_deg: 3.0,
+            drift_deg_per_sqrt_s: 0.1,
+            update_every_s: 1.0,
+        }
+    }
+}
+
+impl HeadingPriorConfig {
+    /// The first invalid value: (field, value).
+    pub fn invalid(&self) -> Option<(&'static str, f64)> {
+        [
+            ("heading_prior.straight_s", self.straight_s),
+            ("heading_prior.straight_deg", self.straight_deg),
+            ("heading_prior.min_speed_mps", self.min_speed_mps),
+            ("heading_prior.concentration", self.concentration),
+            ("heading_prior.axis_tau_s", self.axis_tau_s),
+            ("heading_prior.gate_deg", self.gate_deg),
+            ("heading_prior.sigma_deg", self.sigma_deg),
+            ("heading_prior.drift_deg_per_sqrt_s", self.drift_deg_per_sqrt_s),
+            ("heading_prior.update_every_s", self.update_every_s),
+        ]
+        .into_iter()
+        .find(|(_, v)| !(v.is_finite() && *v > 0.0))
+        .or_else(|| {
+            (self.concentration > 1.0)
+                .then_some(("heading_prior.concentration", self.concentration))
+        })
+    }
+}
+
+/// What the prior did in a run (the stage's log at the run's end).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize)]
+pub struct PriorReport {
+    pub segments: usize,
+    pub corrections: usize,
+    /// Concentration of the stretches' headings (mod 90°) and the axis angle, rad.
+    pub concentration: f64,
+    pub axis_rad: f64,
+    /// The correction now, rad.
+    pub correction_rad: f64,
+}
+
+/// The prior's state (see the module docs).
+#[derive(Debug, Clone)]
+pub struct HeadingPrior {
+    cfg: HeadingPriorConfig,
+    delta: f64,
+    var: f64,
+    last_t: Option<u64>,
+    /// Recent (t, heading before the correction) for the straightness test.
+    recent: VecDeque<(u64, f64)>,
+    /// The straight stretch in progress: since, sum of unit directions, length.
+    stretch: Option<(u64, Vector2<f64>, f64)>,
+    last_update: u64,
+    stats: Vector2<f64>,
+    weight: f64,
+    /// The run's first step.
+    start_t: Option<u64>,
+    report: PriorReport,
+}
+
+fn deg(d: f64) -> f64 {
+    d.to_radians()
+}
+
+impl HeadingPrior {
+    pub fn new(cfg: HeadingPriorConfig) -> Self {
+        Self {
+            cfg,
+            delta: 0.0,
+            var: 0.0,
+            last_t: None,
+            recent: VecDeque::new(),
+            stretch: None,
+            last_update: 0,
+            stats: Vector2::zeros(),
+            weight: 0.0,
+            start_t: None,
+            report: PriorReport::default(),
+        }
+    }
+
+    /// Whether the prior is switched on.
+    pub fn enabled(&self) -> bool {
+        self.cfg.enabled
+    }
+
+    /// Forgets the run (a new run starts at the dock: no correction).
+    pub fn reset(&mut self) {
+        *self = Self::new(self.cfg.clone());
+    }
+
+    /// The run's report so far.
+    pub fn report(&self) -> PriorReport {
+        self.report
+    }
+
+    /// The correction to add to the heading and to the velocity's direction, rad.
+    pub fn correction(&self) -> f64 {
+        self.delta
+    }
+
+    fn add_stretch(&mut self, t_ns: u64) {
+        let Some((since, dir, len)) = self.stretch.take() else { return };
+        if (t_ns.saturating_sub(since) as f64) * 1e-9 < self.cfg.straight_s || len <= 0.0 {
+            return;
+        }
+        let theta = dir.y.atan2(dir.x);
+        let age_s = t_ns.saturating_sub(self.start_t.unwrap_or(t_ns)) as f64 * 1e-9;
+        let w = len * (-age_s / self.cfg.axis_tau_s).exp();
+        self.stats += Vector2::new((4.0 * theta).cos(), (4.0 * theta).sin()) * w;
+        self.weight += w;
+        self.report.segments += 1;
+    }
+
+    /// One odometry step at `t_ns`: the heading (before the correction) and the velocity in
+    /// the same frame (`None` when the step had none). Updates the correction.
+    pub fn step(&mut self, t_ns: u64, yaw: f64, velocity: Option<Vector2<f64>>) {
+        if !self.cfg.enabled {
+            return;
+        }
+        let dt = self.last_t.map_or(0.0, |t| t_ns.saturating_sub(t) as f64 * 1e-9);
+        self.last_t = Some(t_ns);
+        self.start_t.get_or_insert(t_ns);
+        self.var += deg(self.cfg.drift_deg_per_sqrt_s).powi(2) * dt;
+        self.recent.push_back((t_ns, yaw));
+        let window_ns = (self.cfg.straight_s * 1e9) as u64;
+        while self.recent.front().is_some_and(|&(t, _)| t + window_ns < t_ns) {
+            self.recent.pop_front();
+        }
+        let spans = self.recent.front().is_some_and(|&(t, _)| t + window_ns <= t_ns + 100_000_000);
+        let turned =
+            self.recent.iter().map(|&(_, y)| wrap_angle(y - yaw).abs()).fold(0.0, f64::max);
+        let moving = velocity.filter(|v| v.norm() >= self.cfg.min_speed_mps);
+        let straight = spans && turned < deg(self.cfg.straight_deg) && moving.is_some();
+        let Some(v) = moving.filter(|_| straight) else {
+            self.add_stretch(t_ns);
+            return;
+        };
+        // the direction of travel, corrected; reversing is the same axis (4θ)
+        let theta = wrap_angle(v.y.atan2(v.x) + self.delta);
+        let unit = Vector2::new(theta.cos(), theta.sin());
+        let len = v.norm() * dt;
+        let s = self.stretch.get_or_insert((t_ns, Vector2::zeros(), 0.0));
+        // directions averaged as axes: fold the reverse onto the forward half-plane
+        let unit = if s.1.dot(&unit) < 0.0 { -unit } else { unit };
+        s.1 += unit;
+        s.2 += len;
+        let (since, dir) = (s.0, s.1);
+        let every_ns = (self.cfg.update_every_s * 1e9) as u64;
+        if self.report.segments < self.cfg.min_segments
+            || self.weight <= 0.0
+            || t_ns.saturating_sub(self.last_update) < every_ns
+            || t_ns.saturating_sub(since) < window_ns
+        {
+            return;
+        }
+        let r = self.stats.norm() / self.weight;
+        let axis = self.stats.y.atan2(self.stats.x) / 4.0;
+        self.report.concentration = r;
+        self.report.axis_rad = axis;
+        if r < self.cfg.concentration {
+            return;
+        }
+        let now = dir.y.atan2(dir.x);
+        // offset from the nearest axis, in [-45°, 45°)
+        let q = std::f64::consts::FRAC_PI_2;
+        let e = wrap_angle(4.0 * (now - axis)) / 4.0;
+        let e = if e.abs() > q / 2.0 { e - q * e.signum() } else { e };
+        if e.abs() > deg(self.cfg.gate_deg) {
+            return;
+        }
+        let noise = (deg(self.cfg.sigma_deg) / r).powi(2);
+        let k = self.var / (self.var + noise);
+        self.delta = wrap_angle(self.delta - k * e);
+        self.var *= 1.0 - k;
+        self.last_update = t_ns;
+        self.report.corrections += 1;
+        self.report.correction_rad = self.delta;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    #![allow(clippy::unwrap_used, clippy::expect_used)]
+    use super::*;
+
+    fn on() -> HeadingPriorConfig {
+        HeadingPriorConfig { enabled: true, ..Default::default() }
+    }
+
+    /// Drives `legs` (heading, seconds) at 0.3 m/s with the heading estimate off by
+    /// `bias_deg_per_min` × time; returns the heading errors (corrected estimate − truth) at
+    /// the end of each leg, deg.
+    fn drive(prior: &mut HeadingPrior, legs: &[(f64, f64)], bias_deg_per_min: f64) -> Vec<f64> {
+        let mut t = 0u64;
+        let mut out = Vec::new();
+        for &(heading_deg, secs) in legs {
+            for _ in 0..(secs * 10.0) as usize {
+                t += 100_000_000;
+                let err = deg(bias_deg_per_min) * t as f64 * 1e-9 / 60.0;
+                let est = wrap_angle(deg(heading_deg) + err);
+                let v = Vector2::new(est.cos(), est.sin()) * 0.3;
+                prior.step(t, est, Some(v));
+            }
+            let err = deg(bias_deg_per_min) * t as f64 * 1e-9 / 60.0;
+            out.push(wrap_angle(err + prior.correction()).to_degrees());
+        }
+        out
+    }
+
+    #[test]
+    fn lanes_with_a_gyro_bias_ramp_are_corrected_to_under_a_degree() {
+        // boustrophedon lanes along the store's x axis (with cross moves along y), 20 min,
+        // heading drifting 0.5°/min (10° by the end)
+        let mut legs = Vec::new();
+        for k in 0..60 {
+            legs.push((if k % 2 == 0 { 0.0 } else { 180.0 }, 15.0));
+            legs.push((90.0, 5.0));
+        }
+        let mut p = HeadingPrior::new(on());
+        let errs = drive(&mut p, &legs, 0.5);
+        let last = errs.last().unwrap().abs();
+        let mut off = HeadingPrior::new(HeadingPriorConfig::default());
+        let raw = drive(&mut off, &legs, 0.5).last().unwrap().abs();
+        assert!(raw > 9.0, "{raw}");
+        assert!(last < 1.0, "corrected to {last}° (uncorrected {raw}°), {:?}", p.report());
+    }
+
+    #[test]
+    fn random_bounce_headings_trigger_no_correction() {
+        // straight stretches in pseudo-random directions
+        let legs: Vec<(f64, f64)> =
+            (0..80u64).map(|k| ((k as f64 * 137.508) % 360.0, 10.0)).collect();
+        let mut p = HeadingPrior::new(on());
+        drive(&mut p, &legs, 0.5);
+        let r = p.report();
+        assert!(r.segments >= 60, "{r:?}");
+        assert_eq!(r.corrections, 0, "{r:?}");
+        assert_eq!(p.correction(), 0.0);
+    }
+
+    #[test]
+    fn off_by_default_and_invalid_values_are_named() {
+        let mut p = HeadingPrior::new(HeadingPriorConfig::default());
+        drive(&mut p, &[(0.0, 100.0)], 1.0);
+        assert_eq!(p.correction(), 0.0);
+        let c = HeadingPriorConfig { gate_deg: -1.0, ..Default::default() };
+        assert_eq!(c.invalid(), Some(("heading_prior.gate_deg", -1.0)));
+    }
+}
