@@ -174,8 +174,10 @@ impl HeadingPrior {
     }
 
     fn add_stretch(&mut self, t_ns: u64) {
-        let Some((since, dir, len)) = self.stretch.take() else { return };
-        if (t_ns.saturating_sub(since) as f64) * 1e-9 < self.cfg.straight_s || len <= 0.0 {
+        // (a stretch is straight from its first step: the straightness test looked back
+        // `straight_s` already)
+        let Some((_, dir, len)) = self.stretch.take() else { return };
+        if len <= 0.0 {
             return;
         }
         let theta = dir.y.atan2(dir.x);
@@ -219,12 +221,11 @@ impl HeadingPrior {
         let unit = if s.1.dot(&unit) < 0.0 { -unit } else { unit };
         s.1 += unit;
         s.2 += len;
-        let (since, dir) = (s.0, s.1);
+        let dir = s.1;
         let every_ns = (self.cfg.update_every_s * 1e9) as u64;
         if self.report.segments < self.cfg.min_segments
             || self.weight <= 0.0
             || t_ns.saturating_sub(self.last_update) < every_ns
-            || t_ns.saturating_sub(since) < window_ns
         {
             return;
         }
