@@ -24,10 +24,9 @@ use std::time::{Duration, Instant};
 
 use piggyback_proto::names;
 use piggyback_proto::pb;
-use piggyback_sdk::RunKind;
 use piggyback_sdk::bus::{Bus, FramePublisher, ImuPublisher, OutputPublisher, OutputSubscriber};
 use piggyback_sdk::input::{self, Flow, Input};
-use piggyback_sdk::runs::{InputEnd, RunDecision, RunSegmenter, SegmenterConfig};
+use piggyback_sdk::runs::{InputEnd, RunDecision, RunRecord, RunSegmenter, SegmenterConfig};
 use prost::Message;
 
 use crate::config::Rate;
@@ -40,8 +39,8 @@ pub struct PlayReport {
     pub input: input::InputReport,
     pub imu: u64,
     pub frames: u64,
-    /// The runs, as decided: id, how it ended, why.
-    pub runs: Vec<(String, RunKind, String)>,
+    /// The runs, as decided.
+    pub runs: Vec<RunRecord>,
 }
 
 /// How long a dock decision waits for the odometry's pose of the rest it judges.
@@ -78,12 +77,7 @@ fn control(
     tracing::info!(run = %d.run_id, kind = d.kind.as_str(), reason = %d.reason, "run event");
     board.run_event(&ev);
     p.control.publish(d.t_ns, &ev)?;
-    if d.kind == RunKind::Started {
-        rep.runs.push((d.run_id, RunKind::Started, d.reason));
-    } else if let Some(r) = rep.runs.iter_mut().rev().find(|r| r.0 == d.run_id) {
-        r.1 = d.kind;
-        r.2 = d.reason;
-    }
+    RunRecord::note(&mut rep.runs, &d);
     Ok(())
 }
 
@@ -227,7 +221,6 @@ pub fn play(
     if let Some(d) = seg.finish(how, why) {
         control(pubs, board, &mut rep, d)?;
     }
-    board.source_ended();
     if let Some(d) = &rep.input.damaged {
         board.error(d.clone());
     }

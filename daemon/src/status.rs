@@ -188,11 +188,6 @@ impl Board {
         })
     }
 
-    /// The source has ended (for logs: nothing else changes).
-    pub fn source_ended(&self) {
-        self.with(|i| tracing::debug!(runs = i.runs_started, "source ended"));
-    }
-
     /// Asks the source to end the open run (an end command).
     pub fn request_end(&self) {
         self.with(|i| i.end_requested = true)

@@ -152,10 +152,6 @@ stream!(
     "piggyback.v1.ProductList"
 );
 
-/// Stage outputs: what the recorder records from the bus and the bridge sends to the fleet.
-pub const STAGE_OUTPUTS: &[Stream] =
-    &[VELOCITY, POSE, CAPTURE, TRAJECTORY, TRAJECTORY_SMOOTHED, TRAJECTORY_REFINED, MAP];
-
 /// Every stream, for look-ups by MCAP topic or name.
 pub const ALL: &[Stream] = &[
     IMU,

@@ -132,10 +132,6 @@ pub struct HeadingPrior {
     report: PriorReport,
 }
 
-fn deg(d: f64) -> f64 {
-    d.to_radians()
-}
-
 impl HeadingPrior {
     pub fn new(cfg: HeadingPriorConfig) -> Self {
         Self {
@@ -197,7 +193,7 @@ impl HeadingPrior {
         let dt = self.last_t.map_or(0.0, |t| t_ns.saturating_sub(t) as f64 * 1e-9);
         self.last_t = Some(t_ns);
         self.start_t.get_or_insert(t_ns);
-        self.var += deg(self.cfg.drift_deg_per_sqrt_s).powi(2) * dt;
+        self.var += self.cfg.drift_deg_per_sqrt_s.to_radians().powi(2) * dt;
         self.recent.push_back((t_ns, yaw));
         let window_ns = (self.cfg.straight_s * 1e9) as u64;
         while self.recent.front().is_some_and(|&(t, _)| t + window_ns < t_ns) {
@@ -207,7 +203,7 @@ impl HeadingPrior {
         let turned =
             self.recent.iter().map(|&(_, y)| wrap_angle(y - yaw).abs()).fold(0.0, f64::max);
         let moving = velocity.filter(|v| v.norm() >= self.cfg.min_speed_mps);
-        let straight = spans && turned < deg(self.cfg.straight_deg) && moving.is_some();
+        let straight = spans && turned < self.cfg.straight_deg.to_radians() && moving.is_some();
         let Some(v) = moving.filter(|_| straight) else {
             self.add_stretch(t_ns);
             return;
@@ -241,10 +237,10 @@ impl HeadingPrior {
         let q = std::f64::consts::FRAC_PI_2;
         let e = wrap_angle(4.0 * (now - axis)) / 4.0;
         let e = if e.abs() > q / 2.0 { e - q * e.signum() } else { e };
-        if e.abs() > deg(self.cfg.gate_deg) {
+        if e.abs() > self.cfg.gate_deg.to_radians() {
             return;
         }
-        let noise = (deg(self.cfg.sigma_deg) / r).powi(2);
+        let noise = (self.cfg.sigma_deg.to_radians() / r).powi(2);
         let k = self.var / (self.var + noise);
         self.delta = wrap_angle(self.delta - k * e);
         self.var *= 1.0 - k;
@@ -272,12 +268,12 @@ mod tests {
         for &(heading_deg, secs) in legs {
             for _ in 0..(secs * 10.0) as usize {
                 t += 100_000_000;
-                let err = deg(bias_deg_per_min) * t as f64 * 1e-9 / 60.0;
-                let est = wrap_angle(deg(heading_deg) + err);
+                let err = bias_deg_per_min.to_radians() * t as f64 * 1e-9 / 60.0;
+                let est = wrap_angle(heading_deg.to_radians() + err);
                 let v = Vector2::new(est.cos(), est.sin()) * 0.3;
                 prior.step(t, est, Some(v));
             }
-            let err = deg(bias_deg_per_min) * t as f64 * 1e-9 / 60.0;
+            let err = bias_deg_per_min.to_radians() * t as f64 * 1e-9 / 60.0;
             out.push(wrap_angle(err + prior.correction()).to_degrees());
         }
         out

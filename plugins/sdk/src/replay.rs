@@ -40,6 +40,7 @@ use piggyback_proto::shm::OutputHeader;
 
 use crate::driver::Driver;
 use crate::input::{self, Flow, Input, InputError, InputReport, ReadOptions};
+pub use crate::runs::RunRecord;
 use crate::runs::{END_COMMAND, InputEnd, RunDecision, RunSegmenter, SegmenterConfig};
 use crate::stage::{BoxError, Outputs, Published, RunKind, Stage, StageError};
 use piggyback_proto::names;
@@ -102,18 +103,6 @@ impl ReplayOutput {
     }
 }
 
-/// One run of a replay.
-#[derive(Debug, Clone, PartialEq, Eq, serde::Serialize)]
-pub struct RunRecord {
-    pub run_id: String,
-    /// How it ended.
-    pub kind: RunKind,
-    pub start_ns: u64,
-    pub end_ns: u64,
-    /// Why it ended.
-    pub reason: String,
-}
-
 /// The run a replay frames its inputs with.
 #[derive(Debug, Clone)]
 pub struct RunSpec {
@@ -127,9 +116,6 @@ pub struct RunSpec {
 pub enum RunId {
     /// This id.
     Given(String),
-    /// As the live source names it, from the first input's time
-    /// ([`piggyback_proto::names::run_id`]).
-    FromData { store: String, robot: String },
     /// The runs the live source's segmentation finds in the data, named as it names them.
     Segmented { store: String, robot: String, config: SegmenterConfig },
 }
@@ -138,11 +124,6 @@ impl RunSpec {
     /// A run with a fixed id.
     pub fn new(run_id: &str) -> Self {
         Self { run_id: RunId::Given(run_id.to_string()), gap_s: None }
-    }
-
-    /// A run of `store`/`robot` named from its data, as the live daemon names it.
-    pub fn from_data(store: &str, robot: &str) -> Self {
-        Self { run_id: RunId::FromData { store: store.into(), robot: robot.into() }, gap_s: None }
     }
 
     /// The runs of `store`/`robot` as the live daemon segments them.
@@ -157,7 +138,7 @@ impl RunSpec {
     pub fn id_at(&self, first_t_ns: u64) -> String {
         match &self.run_id {
             RunId::Given(id) => id.clone(),
-            RunId::FromData { store, robot } | RunId::Segmented { store, robot, .. } => {
+            RunId::Segmented { store, robot, .. } => {
                 piggyback_proto::names::run_id(store, robot, first_t_ns)
             }
         }
@@ -312,19 +293,7 @@ impl Pipeline {
         runs: &mut Vec<RunRecord>,
         out: &mut Vec<Captured>,
     ) -> Result<(), ReplayError> {
-        if d.kind == RunKind::Started {
-            runs.push(RunRecord {
-                run_id: d.run_id.clone(),
-                kind: RunKind::Started,
-                start_ns: d.t_ns,
-                end_ns: d.t_ns,
-                reason: d.reason.clone(),
-            });
-        } else if let Some(r) = runs.iter_mut().rev().find(|r| r.run_id == d.run_id) {
-            r.kind = d.kind;
-            r.end_ns = d.t_ns;
-            r.reason = d.reason.clone();
-        }
+        RunRecord::note(runs, d);
         // The run event itself, as the daemon's source publishes it on the control stream.
         let ev = d.to_pb();
         out.push(Captured {
@@ -460,28 +429,32 @@ impl Pipeline {
     ) -> Result<ReplayOutput, ReplayError> {
         let mut out = Vec::new();
         let mut last_t = None;
-        let mut run_id = String::new();
-        let mut first_t = 0;
+        let mut runs = Vec::new();
         for input in inputs {
             let t = input.t_ns();
             if last_t.is_none() {
-                run_id = spec.id_at(t);
-                first_t = t;
-                self.run_event(&run_id, RunKind::Started, t, "replay", &mut out)?;
+                let d = RunDecision {
+                    run_id: spec.id_at(t),
+                    kind: RunKind::Started,
+                    t_ns: t,
+                    reason: "replay".into(),
+                };
+                RunRecord::note(&mut runs, &d);
+                self.run_event(&d.run_id, d.kind, t, &d.reason, &mut out)?;
             }
             last_t = Some(last_t.map_or(t, |l: u64| l.max(t)));
             self.feed(&input, &mut out)?;
         }
-        let mut runs = Vec::new();
+        let run_id = runs.first().map(|r| r.run_id.clone()).unwrap_or_default();
         if let Some(t) = last_t {
-            self.run_event(&run_id, RunKind::Ended, t, "end of input", &mut out)?;
-            runs.push(RunRecord {
+            let d = RunDecision {
                 run_id: run_id.clone(),
                 kind: RunKind::Ended,
-                start_ns: first_t,
-                end_ns: t,
+                t_ns: t,
                 reason: "end of input".into(),
-            });
+            };
+            RunRecord::note(&mut runs, &d);
+            self.run_event(&d.run_id, d.kind, t, &d.reason, &mut out)?;
         }
         self.stop(&mut out)?;
         Ok(ReplayOutput {

@@ -218,6 +218,37 @@ pub struct RunDecision {
     pub reason: String,
 }
 
+/// One run as decided: its id, how and when it started and ended.
+#[derive(Debug, Clone, PartialEq, Eq, serde::Serialize)]
+pub struct RunRecord {
+    pub run_id: String,
+    /// How it ended (`started` while open).
+    pub kind: RunKind,
+    pub start_ns: u64,
+    pub end_ns: u64,
+    /// Why it started, then why it ended.
+    pub reason: String,
+}
+
+impl RunRecord {
+    /// Notes decision `d` in `runs`: a start opens a record, an end closes its run's.
+    pub fn note(runs: &mut Vec<RunRecord>, d: &RunDecision) {
+        if d.kind == RunKind::Started {
+            runs.push(RunRecord {
+                run_id: d.run_id.clone(),
+                kind: RunKind::Started,
+                start_ns: d.t_ns,
+                end_ns: d.t_ns,
+                reason: d.reason.clone(),
+            });
+        } else if let Some(r) = runs.iter_mut().rev().find(|r| r.run_id == d.run_id) {
+            r.kind = d.kind;
+            r.end_ns = d.t_ns;
+            r.reason.clone_from(&d.reason);
+        }
+    }
+}
+
 impl RunDecision {
     /// As published on the control stream.
     pub fn to_pb(&self) -> piggyback_proto::pb::RunEvent {
@@ -357,14 +388,13 @@ struct OpenRun {
     start_ns: u64,
     /// First pose of the run.
     start_xy: Option<[f64; 2]>,
-    last_xy: Option<[f64; 2]>,
-    path_m: f64,
     /// The rest stretch being judged: its start and its first pose (with the path length
     /// driven up to it).
     rest_start: Option<u64>,
     rest_pose: Option<([f64; 2], f64)>,
-    /// The last [`RECENT_NS`] of poses (time, position, path length up to it): the pose at a
-    /// rest's start is the first pose at or after it, whenever it arrived.
+    /// The last [`RECENT_NS`] of poses (time, position, path length up to it; never empty once
+    /// a pose came): the pose at a rest's start is the first pose at or after it, whenever it
+    /// arrived.
     recent: std::collections::VecDeque<(u64, [f64; 2], f64)>,
 }
 
@@ -464,12 +494,13 @@ impl RunSegmenter {
             return;
         }
         let xy = [x, y];
-        if let Some(l) = r.last_xy {
-            r.path_m += ((x - l[0]).powi(2) + (y - l[1]).powi(2)).sqrt();
-        }
-        r.last_xy = Some(xy);
+        // the path so far: the newest pose's, plus the step to this one
+        let path = r
+            .recent
+            .back()
+            .map_or(0.0, |&(_, l, path)| path + ((x - l[0]).powi(2) + (y - l[1]).powi(2)).sqrt());
         r.start_xy.get_or_insert(xy);
-        r.recent.push_back((t_ns, xy, r.path_m));
+        r.recent.push_back((t_ns, xy, path));
         while r.recent.front().is_some_and(|p| p.0 + RECENT_NS < t_ns) {
             r.recent.pop_front();
         }
@@ -477,7 +508,7 @@ impl RunSegmenter {
             && t_ns >= rs
             && r.rest_pose.is_none()
         {
-            r.rest_pose = Some((xy, r.path_m));
+            r.rest_pose = Some((xy, path));
         }
     }
 
@@ -565,8 +596,6 @@ impl RunSegmenter {
                     id: id.clone(),
                     start_ns: s.t_ns,
                     start_xy: None,
-                    last_xy: None,
-                    path_m: 0.0,
                     rest_start: None,
                     rest_pose: None,
                     recent: std::collections::VecDeque::new(),
