@@ -144,6 +144,10 @@ enum Cmd {
         /// Only the heading-frame network's rows (with --heading-model).
         #[arg(long)]
         heading_only: bool,
+        /// Also write each recording's truth and every row's trajectory as TUM files under
+        /// DIR/<recording stem>/ (truth.tum, <row>.tum).
+        #[arg(long, value_name = "DIR")]
+        dump: Option<PathBuf>,
     },
     /// Training data sets.
     #[command(subcommand)]
@@ -467,6 +471,7 @@ fn real_main(cli: Cli) -> anyhow::Result<u8> {
             no_loop_closure,
             heading_prior,
             heading_only,
+            ref dump,
         } => {
             init_logging(log_format(LogFormat::Text));
             let mut cfg = odometry_config(config.as_deref())?;
@@ -492,7 +497,11 @@ fn real_main(cli: Cli) -> anyhow::Result<u8> {
             }
             // The runs as the daemon with this config (or the built-in one) segments them.
             let segmentation = load_config(config.as_deref())?.runs;
-            let ec = piggyback_eval::EvalConfig { grids_m: grid.clone(), ..Default::default() };
+            let ec = piggyback_eval::EvalConfig {
+                grids_m: grid.clone(),
+                dump_dir: dump.clone(),
+                ..Default::default()
+            };
             let mut p = counter("eval");
             let mut prog = |i: usize, n: usize| p(i as u64, n as u64);
             let report =

@@ -54,6 +54,9 @@ pub struct EvalConfig {
     pub max_gap_s: f64,
     /// Default `estimate`.
     pub sample_on: SampleOn,
+    /// Also write each recording's truth and every row's estimate as TUM files under
+    /// `<dump_dir>/<recording stem>/` (`truth.tum`, `<row>.tum`). Default none.
+    pub dump_dir: Option<std::path::PathBuf>,
 }
 
 impl Default for EvalConfig {
@@ -63,6 +66,7 @@ impl Default for EvalConfig {
             turn_deg: 90.0,
             max_gap_s: 0.25,
             sample_on: SampleOn::Estimate,
+            dump_dir: None,
         }
     }
 }

@@ -226,6 +226,14 @@ pub enum EvalRunError {
         #[source]
         source: Box<OdometryReplayError>,
     },
+    /// Writing a `dump_dir` file.
+    #[error("eval: writing {path}: {why} (check --dump's directory)")]
+    Dump {
+        /// The file.
+        path: PathBuf,
+        /// Why.
+        why: String,
+    },
     /// Scoring failed.
     #[error("{path}: {label}: {source}")]
     Score {
@@ -327,6 +335,18 @@ fn stage_config_error(
     }
 }
 
+/// Writes `poses` as `<dir>/<label as a file name>.tum` (the eval's `dump_dir`).
+fn dump_tum(dir: &Path, label: &str, poses: &[Pose]) -> Result<(), EvalRunError> {
+    let name: String = label
+        .chars()
+        .map(|c| if c.is_ascii_alphanumeric() || c == '-' || c == '.' { c } else { '_' })
+        .collect();
+    let path = dir.join(format!("{name}.tum"));
+    std::fs::create_dir_all(dir)
+        .map_err(|e| EvalRunError::Dump { path: path.clone(), why: e.to_string() })?;
+    crate::tum::write_tum(&path, poses).map_err(|e| EvalRunError::Dump { path, why: e.to_string() })
+}
+
 /// Runs every method (and its closure rows) on every recording, segmented into runs by
 /// `segmentation`, and scores it against `/truth/robot_pose` (see the module docs). Every row's configuration is checked (its model
 /// loaded) before the first recording is read. `progress(run index, run count)`.
@@ -380,6 +400,12 @@ pub fn eval_runs(
         if truth.is_empty() {
             return Err(EvalRunError::NoTruth(path.clone()));
         }
+        let dump = config.dump_dir.as_ref().map(|d| {
+            d.join(path.file_stem().map_or_else(|| "recording".into(), |s| s.to_os_string()))
+        });
+        if let Some(d) = &dump {
+            dump_tum(d, "truth", &truth)?;
+        }
         let mut row = 0;
         let mut crow = 0;
         for (m, c) in methods.iter().zip(&configs) {
@@ -398,6 +424,9 @@ pub fn eval_runs(
                     EvalRunError::Score { path: path.clone(), label: label.clone(), source }
                 })?;
                 tracing::debug!(recording = %path.display(), method = %label, poses = est.len(), "scored");
+                if let Some(d) = &dump {
+                    dump_tum(d, label, est)?;
+                }
                 per_row[row].push(metrics.clone());
                 if let Some((rms, max)) = crate::metrics::heading_error_deg(est, &truth) {
                     heading.push((path.display().to_string(), label.clone(), rms, max));
