@@ -81,6 +81,9 @@ pub struct StageSummary {
     pub published: usize,
     pub rejected: u64,
     pub last_error: String,
+    /// The stage's own figures at the end (e.g. the odometry's `mount_yaw_deg`,
+    /// `mount_yaw_sigma_deg`).
+    pub figures: std::collections::BTreeMap<String, f64>,
 }
 
 /// The replay's error when no pose came out.
@@ -245,7 +248,7 @@ pub fn run(
     };
     let wall = t0.elapsed().as_secs_f64();
     let summary = Summary {
-        format: "piggyback-replay-summary/3",
+        format: "piggyback-replay-summary/4",
         input: input.display().to_string(),
         run_id: output.run_id.clone(),
         runs,
@@ -259,6 +262,7 @@ pub fn run(
                 published: output.published.iter().filter(|c| c.stage == d.name()).count(),
                 rejected: d.counters().sample_errors,
                 last_error: d.counters().last_error.clone(),
+                figures: d.stage().health().figures.into_iter().collect(),
             })
             .collect(),
         not_run,

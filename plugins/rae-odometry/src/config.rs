@@ -64,9 +64,6 @@ pub struct OdometryConfig {
     /// Default 2.5: one lost sample is tolerated (phones and the simulator drop single samples);
     /// a longer gap makes the windows spanning it unusable.
     pub max_window_gap_periods: f64,
-    /// With the network: fuse a zero velocity while VQF reports rest. Default false — VQF's
-    /// rest detector also fires during smooth straight driving, where a zero would be wrong.
-    pub zero_velocity_at_rest: bool,
     /// Yaw standard deviation written into each `Pose2D` covariance, rad. Default 0.05 (VQF
     /// does not report a heading uncertainty).
     pub yaw_sigma_rad: f64,
@@ -79,6 +76,43 @@ pub struct OdometryConfig {
     pub smooth: bool,
     /// The rectilinear-store heading prior ([`crate::heading`]). Off by default.
     pub heading_prior: crate::heading::HeadingPriorConfig,
+    /// The phone's mount yaw on the robot ([`crate::mount`]).
+    pub mount: crate::mount::MountConfig,
+    /// The robot's motion constraints as filter measurements.
+    pub constraints: ConstraintsConfig,
+}
+
+/// `[constraints]`: what the robot's motion tells the filter, each switchable with its own noise.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ConstraintsConfig {
+    /// No velocity across the robot's forward axis (a differential drive does not slip
+    /// sideways; the axis from the heading and the mount yaw). Default false.
+    pub no_side_slip: bool,
+    /// Its standard deviation, m/s. Default 0.05.
+    pub side_slip_sigma_mps: f64,
+    /// Zero velocity while the orientation filter detects rest. Default false.
+    pub zero_velocity: bool,
+    /// Its standard deviation, m/s. Default 0.01.
+    pub zero_velocity_sigma_mps: f64,
+    /// Zero yaw rate while the orientation filter detects rest: its heading rate is then the
+    /// residual gyro bias, a state of the filter. Default false.
+    pub zero_yaw_rate: bool,
+    /// Its standard deviation, °/s. Default 0.05.
+    pub zero_yaw_rate_sigma_deg_s: f64,
+}
+
+impl Default for ConstraintsConfig {
+    fn default() -> Self {
+        Self {
+            no_side_slip: false,
+            side_slip_sigma_mps: 0.05,
+            zero_velocity: false,
+            zero_velocity_sigma_mps: 0.01,
+            zero_yaw_rate: false,
+            zero_yaw_rate_sigma_deg_s: 0.05,
+        }
+    }
 }
 
 impl Default for OdometryConfig {
@@ -94,11 +128,12 @@ impl Default for OdometryConfig {
             baseline: BaselineConfig::default(),
             rate_tolerance: 0.1,
             max_window_gap_periods: 2.5,
-            zero_velocity_at_rest: false,
             yaw_sigma_rad: 0.05,
             frame_id: "odom".into(),
             smooth: true,
             heading_prior: crate::heading::HeadingPriorConfig::default(),
+            mount: crate::mount::MountConfig::default(),
+            constraints: ConstraintsConfig::default(),
         }
     }
 }
@@ -119,8 +154,10 @@ pub enum OdometryError {
     #[error("odometry config: stride = 0: expected at least 1 sample (5 = 10 Hz at 50 Hz)")]
     Stride,
     /// A bad number elsewhere.
-    #[error("odometry config: {field} = {value}: expected a finite number > 0")]
+    #[error("odometry config: {field} = {value}: expected {expected}")]
     Number {
+        /// What the field takes.
+        expected: &'static str,
         /// Field name.
         field: &'static str,
         /// Rejected value.
@@ -181,19 +218,39 @@ impl OdometryConfig {
             ("rate_tolerance", self.rate_tolerance),
             ("yaw_sigma_rad", self.yaw_sigma_rad),
             ("max_window_gap_periods", self.max_window_gap_periods),
+            ("constraints.side_slip_sigma_mps", self.constraints.side_slip_sigma_mps),
+            ("constraints.zero_velocity_sigma_mps", self.constraints.zero_velocity_sigma_mps),
+            ("constraints.zero_yaw_rate_sigma_deg_s", self.constraints.zero_yaw_rate_sigma_deg_s),
         ] {
             if !(value.is_finite() && value > 0.0) {
-                return Err(OdometryError::Number { field, value });
+                return Err(OdometryError::Number {
+                    field,
+                    value,
+                    expected: "a finite number > 0",
+                });
             }
         }
         if let Some((field, value)) = self.heading_prior.invalid() {
-            return Err(OdometryError::Number { field, value });
+            return Err(OdometryError::Number { field, value, expected: "a finite number > 0" });
+        }
+        if let Some((field, value)) = self.mount.invalid() {
+            let expected = if field == "mount.yaw_deg" {
+                "an angle in [-180, 180] degrees"
+            } else {
+                "a finite number > 0"
+            };
+            return Err(OdometryError::Number { field, value, expected });
         }
         Preprocessor::new(self.preprocess.clone()).map_err(OdometryError::Preprocess)?;
         self.ensemble.angles()?;
         self.kalman.validate()?;
         self.baseline.validate()?;
         Ok(())
+    }
+
+    /// Whether the filter needs its heading block (a measurement observes it).
+    pub fn heading_state(&self) -> bool {
+        self.constraints.zero_yaw_rate || self.heading_prior.enabled
     }
 
     /// The method actually used: the baseline when `method = "rae"` but no model is set.

@@ -13,9 +13,13 @@
 //! * velocity: the rotation-augmented ensemble on the window (`method = "rae"`, K = 1 is
 //!   RoNIN) or the constant-speed baseline (`method = "baseline"`, or no `model` configured),
 //!   with its covariance;
-//! * the Kalman filter predicts to that time and fuses the velocity;
-//! * yaw: the HACF heading of the phone axis that defined the HACF x direction (0 at the
-//!   start; the phone is assumed to look forward, REP-103 x forward).
+//! * the Kalman filter predicts to that time and fuses the velocity, then the motion
+//!   constraints that are on (`[constraints]`: no side slip; zero velocity and zero yaw rate at
+//!   rest) and the heading prior's measurement (`[heading_prior]`);
+//! * yaw: the robot's heading (REP-103 `base_link`, x forward) in `odom`: the HACF heading of the
+//!   phone axis that defined the HACF x direction, less the mount yaw ([`crate::mount`]), plus
+//!   the filter's heading correction. `odom`'s x axis is the robot's heading at the run's start
+//!   by the mount yaw known then (the estimate of earlier runs, or the configured one).
 //!
 //! Bad input (issue 5), each tested in `tests/stage_bad_input.rs`:
 //!
@@ -45,6 +49,7 @@ use serde::Serialize;
 use crate::config::{Method, OdometryConfig, OdometryError};
 use crate::hacf::{HacfSample, Preprocessor};
 use crate::kalman::Kalman;
+use crate::mount::{MountEstimate, MountEstimator};
 use crate::rae::Rae;
 use crate::window::{Gap, WindowBuffer};
 
@@ -140,8 +145,15 @@ pub struct OdometryCore {
     /// Inside a run: windows are estimated and poses emitted. Between runs (the robot on its
     /// dock) samples only go through the orientation filter and into the window.
     in_run: bool,
-    /// The orientation filter's heading at the run's start: the `odom` frame's x axis.
+    /// The robot's heading at the run's start by the orientation filter and the mount yaw
+    /// known then: the `odom` frame's x axis.
     origin_yaw: f64,
+    /// The mount yaw used for `origin_yaw`.
+    origin_mount: f64,
+    /// The phone's heading at the previous emission (its rate gates the mount estimate and is
+    /// the zero-yaw-rate measurement).
+    last_heading: Option<(u64, f64)>,
+    mount: MountEstimator,
     /// Orientation of the newest accepted sample.
     last_quat: Option<nalgebra::UnitQuaternion<f64>>,
     /// The rectilinear-store heading prior (off unless configured).
@@ -185,6 +197,7 @@ impl OdometryCore {
 
     fn with_source(mut config: OdometryConfig, source: Source) -> Result<Self, OdometryError> {
         config.kalman.keep_history |= config.smooth;
+        config.kalman.heading_state = config.heading_state();
         let pre =
             Preprocessor::new(config.preprocess.clone()).map_err(OdometryError::Preprocess)?;
         let kalman = Kalman::new(config.kalman.clone())?;
@@ -206,6 +219,9 @@ impl OdometryCore {
             timings: Timings::default(),
             in_run: true,
             origin_yaw: 0.0,
+            origin_mount: 0.0,
+            last_heading: None,
+            mount: MountEstimator::new(config.mount.clone()),
             last_quat: None,
             prior: crate::heading::HeadingPrior::new(config.heading_prior.clone()),
             config,
@@ -267,12 +283,18 @@ impl OdometryCore {
         self.poses.clear();
         self.since_emit = 0;
         self.prior.reset();
+        self.origin_mount = self.mount.estimate().yaw_rad;
         self.origin_yaw = self.last_quat.as_ref().map_or(0.0, |q| {
             let axis = self.pre.hacf().initial_heading().map_or(Vector3::x(), |(_, a)| a.vector());
             heading_of_axis(q, &axis).unwrap_or(0.0)
-        });
+        }) - self.origin_mount;
         self.in_run = true;
         Ok(())
+    }
+
+    /// The mount yaw in use ([`crate::mount`]).
+    pub fn mount_yaw(&self) -> MountEstimate {
+        self.mount.estimate()
     }
 
     /// What the heading prior did in this run.
@@ -295,6 +317,9 @@ impl OdometryCore {
     /// anew; counters kept.
     pub fn reset_run(&mut self) -> Result<(), OdometryError> {
         self.origin_yaw = 0.0;
+        self.origin_mount = 0.0;
+        self.last_heading = None;
+        self.mount.reset();
         self.last_quat = None;
         self.pre.reset();
         self.kalman = Kalman::new(self.config.kalman.clone())?;
@@ -419,50 +444,71 @@ impl OdometryCore {
     fn emit(&mut self, h: &HacfSample) -> Result<Estimate, OdometryError> {
         let axis = self.pre.hacf().initial_heading().map_or(Vector3::x(), |(_, a)| a.vector());
         // The velocity sources work in the HACF frame; the run's `odom` frame is it turned by
-        // the heading at the run's start.
-        let yaw = heading_of_axis(&h.quat, &axis).unwrap_or(0.0);
+        // the robot's heading at the run's start.
+        let heading = heading_of_axis(&h.quat, &axis).unwrap_or(0.0);
         let started = self.profile.then(Instant::now);
         let usable = self.window.usable();
         let velocity = match &self.source {
-            Source::Baseline => Some(self.config.baseline.velocity(yaw, h.rest)),
+            Source::Baseline => Some(self.config.baseline.velocity(heading, h.rest)),
             Source::Rae(rae) if usable => {
-                if self.config.zero_velocity_at_rest && h.rest {
-                    let f = self.config.ensemble.floor_mps;
-                    Some((Vector2::zeros(), Matrix2::identity() * f * f))
-                } else {
-                    let w = self.window.window();
-                    let out = rae.estimate(&w, yaw)?;
-                    Some((out.velocity, out.covariance))
-                }
+                let w = self.window.window();
+                let out = rae.estimate(&w, heading)?;
+                Some((out.velocity, out.covariance))
             }
             Source::Rae(_) => None,
         };
         if let Some(t) = started {
             self.timings.velocity += t.elapsed();
         }
-        let velocity = velocity.map(|(v, c)| {
-            let r = nalgebra::Rotation2::new(-self.origin_yaw);
-            (r * v, r.matrix() * c * r.matrix().transpose())
-        });
-        let yaw = piggyback_proto::geometry::wrap_angle(yaw - self.origin_yaw);
-        // The heading prior's correction (0 when it is off): heading and velocity turned by it.
-        self.prior.step(h.t_ns, yaw, velocity.map(|(v, _)| v));
-        let (velocity, yaw) = if self.prior.enabled() {
-            let d = self.prior.correction();
-            let r = nalgebra::Rotation2::new(d);
-            (
-                velocity.map(|(v, c)| (r * v, r.matrix() * c * r.matrix().transpose())),
-                piggyback_proto::geometry::wrap_angle(yaw + d),
-            )
-        } else {
-            (velocity, yaw)
-        };
         let started = self.profile.then(Instant::now);
+        let (dt, heading_rate) = match self.last_heading {
+            Some((t, y)) if h.t_ns > t => {
+                let dt = (h.t_ns - t) as f64 * 1e-9;
+                (dt, piggyback_proto::geometry::wrap_angle(heading - y) / dt)
+            }
+            _ => (0.0, 0.0),
+        };
+        self.last_heading = Some((h.t_ns, heading));
+        if let Some((v, _)) = &velocity
+            && !h.rest
+        {
+            // the mount: the velocity's direction in the phone's heading frame
+            self.mount.step(nalgebra::Rotation2::new(-heading) * v, heading_rate, dt);
+        }
+        let mount = self.mount.estimate().yaw_rad;
+        let wrap = piggyback_proto::geometry::wrap_angle;
+        // the robot's heading in `odom` by the orientation filter (before the correction)
+        let raw_yaw = wrap(heading - mount - self.origin_yaw);
+        let frame = |v: Vector2<f64>, c: Matrix2<f64>, by: f64| {
+            let r = nalgebra::Rotation2::new(by);
+            (r * v, r.matrix() * c * r.matrix().transpose())
+        };
+        let raw = velocity.map(|(v, c)| frame(v, c, -self.origin_yaw));
         self.kalman.predict_to(h.t_ns)?;
+        let delta = self.kalman.state().heading_correction();
+        let prior = self.prior.step(h.t_ns, raw_yaw, raw.map(|(v, _)| v), delta);
+        if let Some((z, sigma)) = prior {
+            self.kalman.update_heading_correction(z, sigma)?;
+        }
+        let c = &self.config.constraints;
+        if h.rest && c.zero_yaw_rate && dt > 0.0 {
+            let sigma = c.zero_yaw_rate_sigma_deg_s.to_radians();
+            self.kalman.update_yaw_rate_bias(heading_rate, sigma)?;
+        }
+        // the velocity and the heading, turned by the heading correction (0 without one)
+        let delta = self.kalman.state().heading_correction();
+        let velocity = raw.map(|(v, c)| frame(v, c, delta));
+        let yaw = wrap(raw_yaw + delta);
         if let Some((v, r)) = velocity {
             self.kalman.update_velocity(v, r)?;
         } else {
             self.counters.skipped_windows += 1;
+        }
+        if c.no_side_slip {
+            self.kalman.update_no_side_slip(yaw, c.side_slip_sigma_mps)?;
+        }
+        if h.rest && c.zero_velocity {
+            self.kalman.update_zero_velocity(c.zero_velocity_sigma_mps)?;
         }
         if let Some(t) = started {
             self.timings.kalman += t.elapsed();
@@ -470,7 +516,7 @@ impl OdometryCore {
         let st = self.kalman.state();
         let mut covariance = Matrix3::zeros();
         covariance.fixed_view_mut::<2, 2>(0, 0).copy_from(&st.position_covariance());
-        covariance[(2, 2)] = self.config.yaw_sigma_rad.powi(2);
+        covariance[(2, 2)] = self.config.yaw_sigma_rad.powi(2) + st.heading_variance();
         let e = Estimate { t_ns: h.t_ns, velocity, position: st.position(), yaw, covariance };
         self.counters.estimates += 1;
         self.poses.push(e.pose_msg(&self.config.frame_id));

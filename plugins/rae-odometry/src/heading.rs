@@ -19,11 +19,12 @@
 //!   the axes along with what is left of the drift. The axis angle is
 //!   α = arg(Σ w e^{4iθ}) / 4 and the concentration R = |Σ w e^{4iθ}| / Σ w ∈ [0, 1] (1: every
 //!   stretch on the axes);
-//! * **the correction** δ (added to the heading and the velocity's direction) is a random walk
-//!   (`drift_deg_per_sqrt_s`) starting at 0 at the dock. Every `update_every_s` of straight
-//!   driving, once `min_segments` stretches are in and R ≥ `concentration`, the current
-//!   direction's offset from the nearest axis, when within `gate_deg`, is a measurement of δ
-//!   with standard deviation `sigma_deg / R` (a scalar Kalman update).
+//! * **the measurement**: the correction δ (added to the heading and the velocity's direction)
+//!   is the odometry filter's heading state ([`crate::kalman`]: a random walk from 0 at the dock,
+//!   with the residual gyro bias). Every `update_every_s` of straight driving, once
+//!   `min_segments` stretches are in and R ≥ `concentration`, the current direction's offset e
+//!   from the nearest axis, when within `gate_deg`, gives the measurement δ − e with standard
+//!   deviation `sigma_deg / R`.
 
 use std::collections::VecDeque;
 
@@ -54,8 +55,6 @@ pub struct HeadingPriorConfig {
     pub gate_deg: f64,
     /// Measurement noise of one correction at R = 1, deg.
     pub sigma_deg: f64,
-    /// Random walk of the heading correction, deg/√s.
-    pub drift_deg_per_sqrt_s: f64,
     /// One correction per this much straight driving, s.
     pub update_every_s: f64,
 }
@@ -72,7 +71,6 @@ impl Default for HeadingPriorConfig {
             axis_tau_s: 120.0,
             gate_deg: 8.0,
             sigma_deg: 3.0,
-            drift_deg_per_sqrt_s: 0.1,
             update_every_s: 1.0,
         }
     }
@@ -89,7 +87,6 @@ impl HeadingPriorConfig {
             ("heading_prior.axis_tau_s", self.axis_tau_s),
             ("heading_prior.gate_deg", self.gate_deg),
             ("heading_prior.sigma_deg", self.sigma_deg),
-            ("heading_prior.drift_deg_per_sqrt_s", self.drift_deg_per_sqrt_s),
             ("heading_prior.update_every_s", self.update_every_s),
         ]
         .into_iter()
@@ -109,7 +106,7 @@ pub struct PriorReport {
     /// Concentration of the stretches' headings (mod 90°) and the axis angle, rad.
     pub concentration: f64,
     pub axis_rad: f64,
-    /// The correction now, rad.
+    /// The correction at the last measurement, rad.
     pub correction_rad: f64,
 }
 
@@ -117,8 +114,6 @@ pub struct PriorReport {
 #[derive(Debug, Clone)]
 pub struct HeadingPrior {
     cfg: HeadingPriorConfig,
-    delta: f64,
-    var: f64,
     last_t: Option<u64>,
     /// Recent (t, heading before the correction) for the straightness test.
     recent: VecDeque<(u64, f64)>,
@@ -136,8 +131,6 @@ impl HeadingPrior {
     pub fn new(cfg: HeadingPriorConfig) -> Self {
         Self {
             cfg,
-            delta: 0.0,
-            var: 0.0,
             last_t: None,
             recent: VecDeque::new(),
             stretch: None,
@@ -164,11 +157,6 @@ impl HeadingPrior {
         self.report
     }
 
-    /// The correction to add to the heading and to the velocity's direction, rad.
-    pub fn correction(&self) -> f64 {
-        self.delta
-    }
-
     fn add_stretch(&mut self, t_ns: u64) {
         // (a stretch is straight from its first step: the straightness test looked back
         // `straight_s` already)
@@ -184,16 +172,23 @@ impl HeadingPrior {
         self.report.segments += 1;
     }
 
-    /// One odometry step at `t_ns`: the heading (before the correction) and the velocity in
-    /// the same frame (`None` when the step had none). Updates the correction.
-    pub fn step(&mut self, t_ns: u64, yaw: f64, velocity: Option<Vector2<f64>>) {
+    /// One odometry step at `t_ns`: the heading (before the correction), the velocity in the
+    /// same frame (`None` when the step had none) and the filter's correction `delta` now.
+    /// Returns a measurement of the correction and its standard deviation, rad, when there is
+    /// one.
+    pub fn step(
+        &mut self,
+        t_ns: u64,
+        yaw: f64,
+        velocity: Option<Vector2<f64>>,
+        delta: f64,
+    ) -> Option<(f64, f64)> {
         if !self.cfg.enabled {
-            return;
+            return None;
         }
         let dt = self.last_t.map_or(0.0, |t| t_ns.saturating_sub(t) as f64 * 1e-9);
         self.last_t = Some(t_ns);
         self.start_t.get_or_insert(t_ns);
-        self.var += self.cfg.drift_deg_per_sqrt_s.to_radians().powi(2) * dt;
         self.recent.push_back((t_ns, yaw));
         let window_ns = (self.cfg.straight_s * 1e9) as u64;
         while self.recent.front().is_some_and(|&(t, _)| t + window_ns < t_ns) {
@@ -206,10 +201,10 @@ impl HeadingPrior {
         let straight = spans && turned < self.cfg.straight_deg.to_radians() && moving.is_some();
         let Some(v) = moving.filter(|_| straight) else {
             self.add_stretch(t_ns);
-            return;
+            return None;
         };
         // the direction of travel, corrected; reversing is the same axis (4θ)
-        let theta = wrap_angle(v.y.atan2(v.x) + self.delta);
+        let theta = wrap_angle(v.y.atan2(v.x) + delta);
         let unit = Vector2::new(theta.cos(), theta.sin());
         let len = v.norm() * dt;
         let s = self.stretch.get_or_insert((t_ns, Vector2::zeros(), 0.0));
@@ -223,14 +218,14 @@ impl HeadingPrior {
             || self.weight <= 0.0
             || t_ns.saturating_sub(self.last_update) < every_ns
         {
-            return;
+            return None;
         }
         let r = self.stats.norm() / self.weight;
         let axis = self.stats.y.atan2(self.stats.x) / 4.0;
         self.report.concentration = r;
         self.report.axis_rad = axis;
         if r < self.cfg.concentration {
-            return;
+            return None;
         }
         let now = dir.y.atan2(dir.x);
         // offset from the nearest axis, in [-45°, 45°)
@@ -238,15 +233,12 @@ impl HeadingPrior {
         let e = wrap_angle(4.0 * (now - axis)) / 4.0;
         let e = if e.abs() > q / 2.0 { e - q * e.signum() } else { e };
         if e.abs() > self.cfg.gate_deg.to_radians() {
-            return;
+            return None;
         }
-        let noise = (self.cfg.sigma_deg.to_radians() / r).powi(2);
-        let k = self.var / (self.var + noise);
-        self.delta = wrap_angle(self.delta - k * e);
-        self.var *= 1.0 - k;
         self.last_update = t_ns;
         self.report.corrections += 1;
-        self.report.correction_rad = self.delta;
+        self.report.correction_rad = delta;
+        Some((wrap_angle(delta - e), self.cfg.sigma_deg.to_radians() / r))
     }
 }
 
@@ -254,6 +246,7 @@ impl HeadingPrior {
 mod tests {
     #![allow(clippy::unwrap_used, clippy::expect_used)]
     use super::*;
+    use crate::kalman::{Kalman, KalmanConfig};
 
     fn on() -> HeadingPriorConfig {
         HeadingPriorConfig { enabled: true, ..Default::default() }
@@ -262,19 +255,27 @@ mod tests {
     /// Drives `legs` (heading, seconds) at 0.3 m/s with the heading estimate off by
     /// `bias_deg_per_min` × time; returns the heading errors (corrected estimate − truth) at
     /// the end of each leg, deg.
+    /// (through the odometry filter's heading state, which the prior's measurements update)
     fn drive(prior: &mut HeadingPrior, legs: &[(f64, f64)], bias_deg_per_min: f64) -> Vec<f64> {
+        let cfg = KalmanConfig { heading_state: true, ..Default::default() };
+        let mut kalman = Kalman::new(cfg).unwrap();
         let mut t = 0u64;
         let mut out = Vec::new();
         for &(heading_deg, secs) in legs {
             for _ in 0..(secs * 10.0) as usize {
                 t += 100_000_000;
+                kalman.predict_to(t).unwrap();
                 let err = bias_deg_per_min.to_radians() * t as f64 * 1e-9 / 60.0;
                 let est = wrap_angle(heading_deg.to_radians() + err);
                 let v = Vector2::new(est.cos(), est.sin()) * 0.3;
-                prior.step(t, est, Some(v));
+                kalman.update_velocity(v, nalgebra::Matrix2::identity() * 0.01).unwrap();
+                let delta = kalman.state().heading_correction();
+                if let Some((z, sigma)) = prior.step(t, est, Some(v), delta) {
+                    kalman.update_heading_correction(z, sigma).unwrap();
+                }
             }
             let err = bias_deg_per_min.to_radians() * t as f64 * 1e-9 / 60.0;
-            out.push(wrap_angle(err + prior.correction()).to_degrees());
+            out.push(wrap_angle(err + kalman.state().heading_correction()).to_degrees());
         }
         out
     }
@@ -307,14 +308,14 @@ mod tests {
         let r = p.report();
         assert!(r.segments >= 60, "{r:?}");
         assert_eq!(r.corrections, 0, "{r:?}");
-        assert_eq!(p.correction(), 0.0);
     }
 
     #[test]
     fn off_by_default_and_invalid_values_are_named() {
         let mut p = HeadingPrior::new(HeadingPriorConfig::default());
-        drive(&mut p, &[(0.0, 100.0)], 1.0);
-        assert_eq!(p.correction(), 0.0);
+        let errs = drive(&mut p, &[(0.0, 100.0)], 1.0);
+        assert!((errs[0] - 100.0 / 60.0).abs() < 1e-9, "{errs:?}");
+        assert_eq!(p.report().corrections, 0);
         let c = HeadingPriorConfig { gate_deg: -1.0, ..Default::default() };
         assert_eq!(c.invalid(), Some(("heading_prior.gate_deg", -1.0)));
     }

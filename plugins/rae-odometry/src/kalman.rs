@@ -1,28 +1,59 @@
 //! A planar constant-velocity Kalman filter that integrates velocity measurements into
-//! positions (paper, section III-B, last step), and its offline Rauch–Tung–Striebel smoother.
+//! positions (paper, section III-B, last step), with a heading-correction state that the robot's
+//! motion constraints and the heading prior feed, and its offline Rauch–Tung–Striebel smoother.
 //!
 //! Why a filter and not a plain sum: the ensemble hands over a velocity *and* its covariance
 //! (the spread of the K answers). The filter weighs each measurement by it, carries a position
 //! covariance for the `Pose2D` it publishes, and bridges missing windows (a rejected sample, a
 //! gap) by predicting with the last velocity while its uncertainty grows.
 //!
-//! State `(x, y, vx, vy)` in the world frame of the run (the HACF's horizontal axes: x is the
-//! phone's heading at the start), m and m/s. Process model: constant velocity driven by white
-//! acceleration noise of spectral density `accel_sigma_mps2²`, i.e. for a step of `dt` s
+//! State `(x, y, vx, vy, δψ, b)` in the run's `odom` frame, m, m/s, rad, rad/s:
 //!
-//! ```text
-//! F = [I  dt·I; 0  I]      Q = q·[dt³/3·I  dt²/2·I; dt²/2·I  dt·I],  q = accel_sigma_mps2²
-//! ```
+//! * `(x, y, vx, vy)`: position and velocity. Process model: constant velocity driven by white
+//!   acceleration noise of spectral density `accel_sigma_mps2²`, for a step of `dt` s
+//!   `F = [I dt·I; 0 I]`, `Q = q·[dt³/3·I dt²/2·I; dt²/2·I dt·I]`;
+//! * `δψ`: the correction to add to the orientation filter's heading (the true heading is
+//!   ψ_VQF + δψ), and `b`: the orientation filter's residual yaw-rate bias (its heading drifts at
+//!   `b`, so `δψ' = −b`). `δψ` walks with `yaw_walk_deg_per_sqrt_s`, `b` with
+//!   `yaw_bias_walk_deg_s_per_sqrt_s`; both start at 0 (the run starts at the dock, where the
+//!   orientation filter has just estimated its bias at rest).
 //!
-//! Measurement: the velocity, `H = [0 I]`, covariance as given. Yaw is not part of the state:
-//! it comes from the orientation filter (see [`crate::stage`]).
+//! The heading block is switched on by [`KalmanConfig::heading_state`] (the core does when any
+//! measurement that observes it is on). Off, it stays exactly zero with zero covariance; with
+//! every new measurement off the filter gives what the four-state one gave before (a golden test
+//! holds it to that).
+//!
+//! Measurements (each a linear Kalman update, Joseph form):
+//!
+//! * the network's velocity `z = v` ([`Kalman::update_velocity`]), turned into `odom` by the
+//!   orientation filter's heading plus the current estimate of δψ. Why not `z = R(−δψ)·v` with
+//!   its Jacobian: every turn of the robot would then leak a little into δψ (a change of the
+//!   measured direction is either), while the network's velocity carries no heading
+//!   information at all; so δψ and b are moved only by the measurements below that observe
+//!   them, and the position-velocity block is exactly the four-state filter's;
+//! * zero velocity at rest `v = 0` ([`Kalman::update_zero_velocity`]);
+//! * zero yaw rate at rest: the orientation filter's heading rate is then `b`
+//!   ([`Kalman::update_yaw_rate_bias`]);
+//! * the non-holonomic constraint: no velocity across the robot's forward axis
+//!   ([`Kalman::update_no_side_slip`]);
+//! * a heading measurement `δψ = z` (the heading prior: [`Kalman::update_heading_correction`]).
 //!
 //! The smoother ([`Kalman::smooth`]) needs the filter's history, kept when
-//! [`KalmanConfig::keep_history`] is on (replay does; about 400 bytes per step, 14 MB per hour
+//! [`KalmanConfig::keep_history`] is on (replay does; about 800 bytes per step, 29 MB per hour
 //! at 10 Hz).
 
-use nalgebra::{Matrix2, Matrix4, Vector2, Vector4};
+use nalgebra::{Matrix2, SMatrix, SVector, Vector2};
 use serde::{Deserialize, Serialize};
+
+/// State dimension.
+pub const N: usize = 6;
+/// Index of the heading correction δψ in the state.
+pub const YAW: usize = 4;
+/// Index of the yaw-rate bias b in the state.
+pub const BIAS: usize = 5;
+
+type Vn = SVector<f64, N>;
+type Mn = SMatrix<f64, N, N>;
 
 /// `[odometry.kalman]`: every field optional.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -36,6 +67,19 @@ pub struct KalmanConfig {
     pub initial_velocity_sigma_mps: f64,
     /// Initial position standard deviation, m. Default 0.01 (the run's origin is its start).
     pub initial_position_sigma_m: f64,
+    /// Random walk of the heading correction δψ, deg/√s. Default 0.1 (the orientation filter's
+    /// heading noise in motion, vibration and scale errors included).
+    pub yaw_walk_deg_per_sqrt_s: f64,
+    /// Random walk of the residual yaw-rate bias b, °/s per √s. Default 0.0005 (phone gyros:
+    /// 1e-4–1e-3).
+    pub yaw_bias_walk_deg_s_per_sqrt_s: f64,
+    /// Initial standard deviation of b, °/s. Default 0.02 (after the orientation filter's
+    /// estimate on the dock).
+    pub initial_yaw_bias_sigma_deg_s: f64,
+    /// Carry the heading block (δψ, b). Set by the core when a measurement observes it; off, the
+    /// filter is the four-state one. Not a config key.
+    #[serde(skip)]
+    pub heading_state: bool,
     /// Keep every step for [`Kalman::smooth`]. Default false (the stage turns it on in replay).
     pub keep_history: bool,
 }
@@ -46,6 +90,10 @@ impl Default for KalmanConfig {
             accel_sigma_mps2: 0.5,
             initial_velocity_sigma_mps: 0.5,
             initial_position_sigma_m: 0.01,
+            yaw_walk_deg_per_sqrt_s: 0.1,
+            yaw_bias_walk_deg_s_per_sqrt_s: 0.0005,
+            initial_yaw_bias_sigma_deg_s: 0.02,
+            heading_state: false,
             keep_history: false,
         }
     }
@@ -72,7 +120,7 @@ pub enum KalmanError {
     },
     /// A non-finite measurement or a covariance that is not symmetric positive definite.
     #[error(
-        "kalman: velocity measurement at t_ns {t_ns} is not finite or its covariance is not positive definite"
+        "kalman: measurement at t_ns {t_ns} is not finite or its covariance is not positive definite"
     )]
     BadMeasurement {
         /// Measurement time.
@@ -87,6 +135,9 @@ impl KalmanConfig {
             ("accel_sigma_mps2", self.accel_sigma_mps2),
             ("initial_velocity_sigma_mps", self.initial_velocity_sigma_mps),
             ("initial_position_sigma_m", self.initial_position_sigma_m),
+            ("yaw_walk_deg_per_sqrt_s", self.yaw_walk_deg_per_sqrt_s),
+            ("yaw_bias_walk_deg_s_per_sqrt_s", self.yaw_bias_walk_deg_s_per_sqrt_s),
+            ("initial_yaw_bias_sigma_deg_s", self.initial_yaw_bias_sigma_deg_s),
         ] {
             if !(value.is_finite() && value > 0.0) {
                 return Err(KalmanError::Config { field, value });
@@ -101,10 +152,10 @@ impl KalmanConfig {
 pub struct KalmanState {
     /// Time, ns.
     pub t_ns: u64,
-    /// `(x, y, vx, vy)`.
-    pub x: Vector4<f64>,
+    /// `(x, y, vx, vy, δψ, b)`.
+    pub x: Vn,
     /// Its covariance.
-    pub p: Matrix4<f64>,
+    pub p: Mn,
 }
 
 impl KalmanState {
@@ -120,16 +171,28 @@ impl KalmanState {
     pub fn position_covariance(&self) -> Matrix2<f64> {
         self.p.fixed_view::<2, 2>(0, 0).into_owned()
     }
+    /// The heading correction δψ, rad.
+    pub fn heading_correction(&self) -> f64 {
+        self.x[YAW]
+    }
+    /// Its variance, rad².
+    pub fn heading_variance(&self) -> f64 {
+        self.p[(YAW, YAW)]
+    }
+    /// The residual yaw-rate bias b, rad/s.
+    pub fn yaw_rate_bias(&self) -> f64 {
+        self.x[BIAS]
+    }
 }
 
 #[derive(Debug, Clone)]
 struct Step {
-    f: Matrix4<f64>,
+    f: Mn,
     prior: KalmanState,
     post: KalmanState,
 }
 
-/// The constant-velocity filter.
+/// The constant-velocity filter with its heading block.
 #[derive(Debug, Clone)]
 pub struct Kalman {
     config: KalmanConfig,
@@ -143,15 +206,18 @@ impl Kalman {
     /// clock starts at the first [`predict_to`](Self::predict_to).
     pub fn new(config: KalmanConfig) -> Result<Self, KalmanError> {
         config.validate()?;
-        let mut p = Matrix4::zeros();
+        let mut p = Mn::zeros();
         let (sp, sv) = (config.initial_position_sigma_m, config.initial_velocity_sigma_mps);
         p[(0, 0)] = sp * sp;
         p[(1, 1)] = sp * sp;
         p[(2, 2)] = sv * sv;
         p[(3, 3)] = sv * sv;
+        if config.heading_state {
+            p[(BIAS, BIAS)] = config.initial_yaw_bias_sigma_deg_s.to_radians().powi(2);
+        }
         Ok(Self {
             config,
-            state: KalmanState { t_ns: 0, x: Vector4::zeros(), p },
+            state: KalmanState { t_ns: 0, x: Vn::zeros(), p },
             started: false,
             history: Vec::new(),
         })
@@ -183,12 +249,27 @@ impl Kalman {
             return Err(KalmanError::Backwards { t_ns, filter_t_ns: self.state.t_ns });
         }
         let dt = (t_ns - self.state.t_ns) as f64 * 1e-9;
-        let mut f = Matrix4::identity();
+        let mut f = Mn::identity();
         f[(0, 2)] = dt;
         f[(1, 3)] = dt;
         let q = self.config.accel_sigma_mps2.powi(2);
         let (a, b, c) = (q * dt.powi(3) / 3.0, q * dt * dt / 2.0, q * dt);
-        let qm = Matrix4::new(a, 0.0, b, 0.0, 0.0, a, 0.0, b, b, 0.0, c, 0.0, 0.0, b, 0.0, c);
+        let mut qm = Mn::zeros();
+        for i in 0..2 {
+            qm[(i, i)] = a;
+            qm[(i, i + 2)] = b;
+            qm[(i + 2, i)] = b;
+            qm[(i + 2, i + 2)] = c;
+        }
+        if self.config.heading_state {
+            f[(YAW, BIAS)] = -dt;
+            let qy = self.config.yaw_walk_deg_per_sqrt_s.to_radians().powi(2);
+            let qb = self.config.yaw_bias_walk_deg_s_per_sqrt_s.to_radians().powi(2);
+            qm[(YAW, YAW)] = qy * dt + qb * dt.powi(3) / 3.0;
+            qm[(YAW, BIAS)] = -qb * dt * dt / 2.0;
+            qm[(BIAS, YAW)] = qm[(YAW, BIAS)];
+            qm[(BIAS, BIAS)] = qb * dt;
+        }
         self.state.x = f * self.state.x;
         self.state.p = f * self.state.p * f.transpose() + qm;
         self.state.t_ns = t_ns;
@@ -198,40 +279,101 @@ impl Kalman {
         Ok(())
     }
 
-    /// Fuses a velocity measurement `z` (m/s, world frame) with covariance `r` at the filter's
-    /// current time (call [`predict_to`](Self::predict_to) first).
-    pub fn update_velocity(&mut self, z: Vector2<f64>, r: Matrix2<f64>) -> Result<(), KalmanError> {
+    /// One extended-Kalman update: `innovation` = z − h(x̂), `h` its Jacobian, `r` the
+    /// measurement covariance.
+    fn update<const M: usize>(
+        &mut self,
+        innovation: SVector<f64, M>,
+        h: SMatrix<f64, M, N>,
+        r: SMatrix<f64, M, M>,
+    ) -> Result<(), KalmanError> {
         let t_ns = self.state.t_ns;
-        let before = self.state;
-        if !(z.iter().chain(r.iter()).all(|v| v.is_finite())) {
+        if !(innovation.iter().chain(r.iter()).chain(h.iter()).all(|v| v.is_finite())) {
             return Err(KalmanError::BadMeasurement { t_ns });
         }
+        let before = self.state;
         let p = self.state.p;
-        let s = p.fixed_view::<2, 2>(2, 2) + r;
+        let pht = p * h.transpose();
+        let s = h * pht + r;
         let Some(s_inv) = s.cholesky().map(|c| c.inverse()) else {
             return Err(KalmanError::BadMeasurement { t_ns });
         };
-        // K = P Hᵀ S⁻¹, with H = [0 I]: P Hᵀ is P's last two columns.
-        let pht = p.fixed_view::<4, 2>(0, 2).into_owned();
         let k = pht * s_inv;
-        let innovation = z - Vector2::new(self.state.x[2], self.state.x[3]);
         self.state.x += k * innovation;
         // Joseph form for symmetry: (I - KH) P (I - KH)ᵀ + K R Kᵀ
-        let mut kh = Matrix4::zeros();
-        kh.fixed_view_mut::<4, 2>(0, 2).copy_from(&k);
-        let i_kh = Matrix4::identity() - kh;
+        let i_kh = Mn::identity() - k * h;
         self.state.p = i_kh * p * i_kh.transpose() + k * r * k.transpose();
         if self.config.keep_history {
             match self.history.last_mut() {
                 Some(last) if last.post.t_ns == t_ns => last.post = self.state,
-                _ => self.history.push(Step {
-                    f: Matrix4::identity(),
-                    prior: before,
-                    post: self.state,
-                }),
+                _ => self.history.push(Step { f: Mn::identity(), prior: before, post: self.state }),
             }
         }
         Ok(())
+    }
+
+    /// Fuses a velocity measurement `z` (m/s, `odom` frame, already turned by the current
+    /// heading correction: see the module docs) with covariance `r` at the filter's current time
+    /// (call [`predict_to`](Self::predict_to) first).
+    pub fn update_velocity(&mut self, z: Vector2<f64>, r: Matrix2<f64>) -> Result<(), KalmanError> {
+        let mut h = SMatrix::<f64, 2, N>::zeros();
+        h[(0, 2)] = 1.0;
+        h[(1, 3)] = 1.0;
+        self.update(z - self.state.velocity(), h, r)
+    }
+
+    /// Zero velocity (the robot at rest), with standard deviation `sigma_mps` per axis.
+    pub fn update_zero_velocity(&mut self, sigma_mps: f64) -> Result<(), KalmanError> {
+        let mut h = SMatrix::<f64, 2, N>::zeros();
+        h[(0, 2)] = 1.0;
+        h[(1, 3)] = 1.0;
+        self.update(-self.state.velocity(), h, Matrix2::identity() * sigma_mps * sigma_mps)
+    }
+
+    /// Zero yaw rate (the robot at rest): the orientation filter's heading changes at
+    /// `heading_rate` rad/s, which is then its residual bias b; `sigma` rad/s. Needs the heading
+    /// block (ignored without it).
+    pub fn update_yaw_rate_bias(
+        &mut self,
+        heading_rate: f64,
+        sigma: f64,
+    ) -> Result<(), KalmanError> {
+        if !self.config.heading_state {
+            return Ok(());
+        }
+        let mut h = SMatrix::<f64, 1, N>::zeros();
+        h[(0, BIAS)] = 1.0;
+        let innovation = SVector::<f64, 1>::new(heading_rate - self.state.x[BIAS]);
+        self.update(innovation, h, SMatrix::<f64, 1, 1>::new(sigma * sigma))
+    }
+
+    /// No side slip: the velocity across the robot's forward axis is 0 (standard deviation
+    /// `sigma_mps`); `robot_yaw` is the robot's heading in `odom`, corrected like the velocity.
+    pub fn update_no_side_slip(
+        &mut self,
+        robot_yaw: f64,
+        sigma_mps: f64,
+    ) -> Result<(), KalmanError> {
+        let (s, c) = robot_yaw.sin_cos();
+        let v = self.state.velocity();
+        let mut h = SMatrix::<f64, 1, N>::zeros();
+        h[(0, 2)] = -s;
+        h[(0, 3)] = c;
+        let innovation = SVector::<f64, 1>::new(s * v.x - c * v.y);
+        self.update(innovation, h, SMatrix::<f64, 1, 1>::new(sigma_mps * sigma_mps))
+    }
+
+    /// A measurement of the heading correction: `δψ = z` with standard deviation `sigma` rad.
+    /// Needs the heading block (ignored without it).
+    pub fn update_heading_correction(&mut self, z: f64, sigma: f64) -> Result<(), KalmanError> {
+        if !self.config.heading_state {
+            return Ok(());
+        }
+        let mut h = SMatrix::<f64, 1, N>::zeros();
+        h[(0, YAW)] = 1.0;
+        let innovation =
+            SVector::<f64, 1>::new(piggyback_proto::geometry::wrap_angle(z - self.state.x[YAW]));
+        self.update(innovation, h, SMatrix::<f64, 1, 1>::new(sigma * sigma))
     }
 
     /// Rauch–Tung–Striebel smoothing of the kept history: one state per step, in time order.
@@ -242,7 +384,7 @@ impl Kalman {
         for i in (0..n.saturating_sub(1)).rev() {
             let next = &self.history[i + 1];
             let cur = &self.history[i];
-            let Some(prior_inv) = next.prior.p.try_inverse() else {
+            let Some(prior_inv) = invert(&next.prior.p, self.config.heading_state) else {
                 continue;
             };
             let c = cur.post.p * next.f.transpose() * prior_inv;
@@ -252,6 +394,18 @@ impl Kalman {
         }
         out
     }
+}
+
+/// The inverse of a prior covariance; without the heading block only its position-velocity
+/// part (the rest is zero and stays zero).
+fn invert(p: &Mn, heading_state: bool) -> Option<Mn> {
+    if heading_state {
+        return p.try_inverse();
+    }
+    let inv = p.fixed_view::<4, 4>(0, 0).into_owned().try_inverse()?;
+    let mut out = Mn::zeros();
+    out.fixed_view_mut::<4, 4>(0, 0).copy_from(&inv);
+    Some(out)
 }
 
 #[cfg(test)]
@@ -290,10 +444,11 @@ mod tests {
         let pv = k.state().p[(2, 2)];
         k.update_velocity(Vector2::zeros(), Matrix2::identity() * 0.01).unwrap();
         assert!(k.state().p[(2, 2)] < pv.min(0.01) + 1e-12);
-        // symmetric, positive definite
+        // symmetric, positive definite (the heading block is off: zero)
         let p = k.state().p;
         assert!((p - p.transpose()).norm() < 1e-12);
-        assert!(p.cholesky().is_some());
+        assert!(p.fixed_view::<4, 4>(0, 0).into_owned().cholesky().is_some());
+        assert_eq!(p.fixed_view::<2, 6>(4, 0).norm(), 0.0);
         // a very uncertain measurement barely moves the estimate
         let before = k.state().velocity();
         k.update_velocity(Vector2::new(5.0, 5.0), Matrix2::identity() * 1e6).unwrap();
@@ -302,6 +457,59 @@ mod tests {
         assert!(k.update_velocity(Vector2::new(f64::NAN, 0.0), Matrix2::identity()).is_err());
         assert!(k.update_velocity(Vector2::zeros(), -Matrix2::identity() * 10.0).is_err());
         assert!(Kalman::new(KalmanConfig { accel_sigma_mps2: 0.0, ..Default::default() }).is_err());
+    }
+
+    #[test]
+    fn the_rest_bias_integrates_into_the_heading_correction_and_a_heading_measurement_pulls_it() {
+        let cfg = KalmanConfig { heading_state: true, ..Default::default() };
+        let mut k = Kalman::new(cfg).unwrap();
+        // 60 s at rest, the orientation filter's heading drifting at 0.05 °/s
+        let b0 = 0.05f64.to_radians();
+        for i in 0..600u64 {
+            k.predict_to(i * DT).unwrap();
+            k.update_zero_velocity(0.01).unwrap();
+            k.update_yaw_rate_bias(b0, 0.05f64.to_radians()).unwrap();
+        }
+        let st = *k.state();
+        assert!((st.yaw_rate_bias() - b0).abs() < 0.1 * b0, "{}", st.yaw_rate_bias().to_degrees());
+        // then 100 s without a heading measurement: δψ' = −b (closed form, b constant)
+        let (d0, bias) = (st.heading_correction(), st.yaw_rate_bias());
+        for i in 1..=1000u64 {
+            k.predict_to(599 * DT + i * DT).unwrap();
+        }
+        let want = d0 - bias * 100.0;
+        assert!((k.state().heading_correction() - want).abs() < 1e-9);
+        // its variance grew; a heading measurement pulls δψ toward it by the gain
+        let var = k.state().heading_variance();
+        assert!(var > st.heading_variance());
+        let before = k.state().heading_correction();
+        let sigma = var.sqrt(); // equal weights: half way
+        k.update_heading_correction(0.0, sigma).unwrap();
+        let after = k.state().heading_correction();
+        assert!((after - before / 2.0).abs() < 0.02 * before.abs(), "{before} → {after}");
+        // without the heading block the heading measurements are ignored
+        let mut off = Kalman::new(KalmanConfig::default()).unwrap();
+        off.predict_to(0).unwrap();
+        off.update_heading_correction(0.3, 0.01).unwrap();
+        off.update_yaw_rate_bias(0.3, 0.01).unwrap();
+        assert_eq!(off.state().heading_correction(), 0.0);
+        assert_eq!(off.state().yaw_rate_bias(), 0.0);
+    }
+
+    #[test]
+    fn no_side_slip_removes_the_velocity_across_the_robot() {
+        let mut k = Kalman::new(KalmanConfig::default()).unwrap();
+        let yaw = 30f64.to_radians();
+        let (fwd, left) = (Vector2::new(yaw.cos(), yaw.sin()), Vector2::new(-yaw.sin(), yaw.cos()));
+        for i in 0..50u64 {
+            k.predict_to(i * DT).unwrap();
+            // the network says 0.3 m/s forward and 0.05 m/s to the left
+            k.update_velocity(fwd * 0.3 + left * 0.05, Matrix2::identity() * 0.01).unwrap();
+            k.update_no_side_slip(yaw, 0.01).unwrap();
+        }
+        let v = k.state().velocity();
+        assert!(v.dot(&left).abs() < 0.003, "{v:?}");
+        assert!((v.dot(&fwd) - 0.3).abs() < 0.003, "{v:?}");
     }
 
     /// Deterministic standard normal samples (Box–Muller over splitmix64).

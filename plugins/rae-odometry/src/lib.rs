@@ -42,6 +42,7 @@ pub mod config;
 pub mod core;
 pub mod dataset;
 pub mod kalman;
+pub mod mount;
 pub mod network;
 pub mod rae;
 pub mod replay;

@@ -49,8 +49,16 @@ impl std::fmt::Display for Signal {
 }
 
 /// Parameters of the 6D VQF, named after the reference's (`tauAcc` → `tau_acc`, …), with the
-/// reference's defaults. The magnetometer parameters are not exposed: they do not affect the 6D
-/// output.
+/// reference's defaults ([`VqfParams::reference`]) except the two rest thresholds, which are
+/// tighter for a phone on a robot: `rest_th_gyr` 0.5 °/s (reference 2.0) and `rest_th_acc`
+/// 0.1 m/s² (reference 0.5). Why: the reference's thresholds are made for a body that is never
+/// quite still (a hand, a human body). A robot driving straight or curving slowly at under 2 °/s
+/// passes them, and the filter then takes the robot's turning for gyro bias — at rest its bias
+/// estimate follows the gyro within seconds (`bias_sigma_rest`). On the held-out simulated runs
+/// of the README's Table I this alone cut the heading error from 32° to 6° RMS (RTE-metric@1m
+/// 3.29 → 1.20 m). A phone on a docked robot is far quieter than the new thresholds (noise
+/// about 0.02 m/s² and 0.05 °/s). The magnetometer parameters are not exposed: they do not
+/// affect the 6D output.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct VqfParams {
@@ -84,14 +92,22 @@ pub struct VqfParams {
     pub rest_min_t: f64,
     /// `restFilterTau`: time constant of the rest detection low-pass filters in s. Default 0.5 s.
     pub rest_filter_tau: f64,
-    /// `restThGyr`: gyro deviation threshold for rest, in °/s. Default 2.0.
+    /// `restThGyr`: gyro deviation threshold for rest, in °/s. Default 0.5 (reference 2.0).
     pub rest_th_gyr: f64,
-    /// `restThAcc`: accelerometer deviation threshold for rest, in m/s². Default 0.5.
+    /// `restThAcc`: accelerometer deviation threshold for rest, in m/s². Default 0.1 (reference
+    /// 0.5).
     pub rest_th_acc: f64,
 }
 
 impl Default for VqfParams {
     fn default() -> Self {
+        Self { rest_th_gyr: 0.5, rest_th_acc: 0.1, ..Self::reference() }
+    }
+}
+
+impl VqfParams {
+    /// The reference implementation's defaults (the golden tests' and the BROAD trials').
+    pub fn reference() -> Self {
         Self {
             sample_rate_hz: 50.0,
             tau_acc: 3.0,
@@ -351,8 +367,11 @@ mod tests {
     use super::*;
 
     #[test]
-    fn defaults_are_the_reference_defaults() {
-        let p = VqfParams::default();
+    fn the_reference_is_the_reference_defaults_and_the_default_differs_in_the_rest_thresholds() {
+        let d = VqfParams::default();
+        assert_eq!((d.rest_th_gyr, d.rest_th_acc), (0.5, 0.1));
+        assert_eq!(VqfParams { rest_th_gyr: 2.0, rest_th_acc: 0.5, ..d }, VqfParams::reference());
+        let p = VqfParams::reference();
         let r = vqf_rs::Params::default();
         assert_eq!(p.tau_acc, r.tau_acc);
         assert_eq!(p.motion_bias_est_enabled, r.motion_bias_est_enabled);
@@ -376,7 +395,7 @@ mod tests {
         assert!(err.is_err(), "unknown field accepted");
         let p: VqfParams = serde_json::from_str(r#"{"tau_acc": 1.5}"#).expect("partial config");
         assert_eq!(p.tau_acc, 1.5);
-        assert_eq!(p.rest_th_acc, 0.5);
+        assert_eq!(p.rest_th_acc, 0.1); // the missing keys: the defaults, not the reference
 
         let bad = VqfParams { sample_rate_hz: 0.0, tau_acc: f64::NAN, rest_th_gyr: -1.0, ..p };
         let e = OrientationFilter::new(bad).expect_err("invalid config accepted");

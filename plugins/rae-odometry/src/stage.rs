@@ -9,7 +9,7 @@
 use std::path::Path;
 
 use piggyback_proto::names;
-use piggyback_sdk::{Event, Inputs, OutputDecl, Outputs, RunKind, Stage, StageError};
+use piggyback_sdk::{Event, Health, Inputs, OutputDecl, Outputs, RunKind, Stage, StageError};
 
 use crate::config::{OdometryConfig, OdometryError};
 use crate::core::OdometryCore;
@@ -102,10 +102,13 @@ impl Stage for OdometryStage {
                     );
                 }
                 let (traj, smoothed) = self.core.finish_run(r.run_id).map_err(to_stage_error)?;
+                let m = self.core.mount_yaw();
                 tracing::info!(
                     run = r.run_id,
                     end = r.kind.as_str(),
                     poses = traj.poses.len(),
+                    mount_yaw_deg = m.yaw_rad.to_degrees(),
+                    mount_yaw_sigma_deg = m.sigma_rad.map(f64::to_degrees),
                     "odometry: run trajectory published"
                 );
                 out.publish(&names::TRAJECTORY, r.t_ns, &traj)?;
@@ -116,5 +119,24 @@ impl Stage for OdometryStage {
             }
             _ => Ok(()),
         }
+    }
+
+    /// The mount yaw in use (with its standard deviation once estimated) and the filter's
+    /// heading correction.
+    fn health(&self) -> Health {
+        let m = self.core.mount_yaw();
+        let mut figures = vec![
+            ("mount_yaw_deg".to_string(), m.yaw_rad.to_degrees()),
+            ("mount_straight_s".to_string(), m.straight_s),
+        ];
+        if let Some(s) = m.sigma_rad {
+            figures.push(("mount_yaw_sigma_deg".into(), s.to_degrees()));
+        }
+        if self.core.config().heading_state() {
+            let st = self.core.kalman().state();
+            figures.push(("heading_correction_deg".into(), st.heading_correction().to_degrees()));
+            figures.push(("yaw_rate_bias_deg_s".into(), st.yaw_rate_bias().to_degrees()));
+        }
+        Health { last_error: None, figures }
     }
 }

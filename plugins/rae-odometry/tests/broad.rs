@@ -201,7 +201,7 @@ fn broad_rmse_matches_reference() {
     for tr in &summary.trials {
         let t = read_trial(&cache.join(&tr.file), tr.samples);
         assert_eq!(t.rate_hz, tr.sample_rate_hz, "{}: rate", tr.trial);
-        let params = VqfParams { sample_rate_hz: t.rate_hz, ..VqfParams::default() };
+        let params = VqfParams { sample_rate_hz: t.rate_hz, ..VqfParams::reference() };
         let mut f = OrientationFilter::new(params).expect("default params");
         let quats: Vec<_> = f
             .update_batch(&t.acc, &t.gyr)

@@ -24,12 +24,16 @@ fn before_the_heading_state() -> OdometryConfig {
     };
     cfg.preprocess.orientation.rest_th_acc = 0.5;
     cfg.preprocess.orientation.rest_th_gyr = 2.0;
+    cfg.mount.estimate = false;
+    cfg.constraints = Default::default();
+    cfg.heading_prior.enabled = false;
     cfg
 }
 
 #[test]
 fn the_filter_with_a_heading_state_and_every_new_measurement_off_reproduces_the_golden_run() {
     let cfg = before_the_heading_state();
+    assert!(!cfg.heading_state());
     let run = run_odometry(&root().join("data/demo.mcap"), &cfg, "demo", &mut |_| {}).unwrap();
     let golden = PathBuf::from(concat!(
         env!("CARGO_MANIFEST_DIR"),
@@ -61,4 +65,15 @@ fn the_filter_with_a_heading_state_and_every_new_measurement_off_reproduces_the_
     }
     // (not bit for bit: the network's kernels may differ between CPUs by float rounding)
     assert!(worst < 1e-5, "largest difference {worst} (m or rad)");
+    // and with the heading block carried (the prior on, but never confident enough to measure
+    // on this short run), the positions do not move either
+    let mut carried = cfg.clone();
+    carried.heading_prior.enabled = true;
+    carried.heading_prior.min_segments = usize::MAX;
+    assert!(carried.heading_state());
+    let run = run_odometry(&root().join("data/demo.mcap"), &carried, "demo", &mut |_| {}).unwrap();
+    assert_eq!(run.poses.len(), want.len());
+    for (p, w) in run.poses.iter().zip(&want) {
+        assert!((p.x - w[1]).abs() < 1e-5 && (p.y - w[2]).abs() < 1e-5, "{p:?} vs {w:?}");
+    }
 }

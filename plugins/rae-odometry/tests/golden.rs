@@ -39,6 +39,16 @@ struct Sample {
     rest: bool,
 }
 
+/// The reference's defaults overridden by a case's parameters (the fixtures were made with
+/// PyPI `vqf`, whose defaults are [`VqfParams::reference`], not piggyback's rest thresholds).
+fn reference_with(params: &serde_json::Value) -> Result<VqfParams, serde_json::Error> {
+    let mut merged = serde_json::to_value(VqfParams::reference())?;
+    if let (Some(m), Some(p)) = (merged.as_object_mut(), params.as_object()) {
+        m.extend(p.iter().map(|(k, v)| (k.clone(), v.clone())));
+    }
+    serde_json::from_value(merged)
+}
+
 fn fixtures_dir() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("golden/fixtures")
 }
@@ -88,8 +98,8 @@ fn matches_reference_vqf_sample_by_sample() {
     );
     let mut failures = Vec::new();
     for case in &manifest.cases {
-        let mut params: VqfParams = serde_json::from_value(case.params.clone())
-            .unwrap_or_else(|e| panic!("{}: params: {e}", case.name));
+        let mut params: VqfParams =
+            reference_with(&case.params).unwrap_or_else(|e| panic!("{}: params: {e}", case.name));
         params.sample_rate_hz = case.sample_rate_hz;
         let samples = read_fixture(&dir.join(&case.file), case.samples);
         let mut f = OrientationFilter::new(params).expect("valid params");
@@ -151,8 +161,7 @@ fn preprocessor_matches_reference_orientation_turned_into_the_hacf() {
     let text = std::fs::read_to_string(dir.join("manifest.json")).expect("manifest.json");
     let manifest: Manifest = serde_json::from_str(&text).expect("manifest.json");
     for case in &manifest.cases {
-        let mut orientation: VqfParams =
-            serde_json::from_value(case.params.clone()).expect("params");
+        let mut orientation: VqfParams = reference_with(&case.params).expect("params");
         orientation.sample_rate_hz = case.sample_rate_hz;
         let mut pre =
             Preprocessor::new(PreprocessConfig { orientation, ..PreprocessConfig::default() })

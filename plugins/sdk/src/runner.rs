@@ -302,7 +302,8 @@ impl Host {
             missed += s.gaps.missed;
         }
         let c = d.counters();
-        let last_error = d.stage().health().last_error.unwrap_or_else(|| c.last_error.clone());
+        let health = d.stage().health();
+        let last_error = health.last_error.unwrap_or_else(|| c.last_error.clone());
         pb::StageStatus {
             name: self.name.clone(),
             state: state as i32,
@@ -323,6 +324,7 @@ impl Host {
             outputs: self.decls.iter().map(OutputDecl::to_pb).collect(),
             samples_recovered: self.recovered,
             sample_errors: c.sample_errors,
+            figures: health.figures.into_iter().collect(),
         }
     }
 

@@ -215,6 +215,9 @@ impl StageError {
 pub struct Health {
     /// Last error the stage wants shown, if any.
     pub last_error: Option<String>,
+    /// The stage's own figures (name with its unit, value), shown in its `StageStatus` and the
+    /// replay's `summary.json`.
+    pub figures: Vec<(String, f64)>,
 }
 
 /// One pipeline stage.
