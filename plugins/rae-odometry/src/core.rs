@@ -198,6 +198,7 @@ impl OdometryCore {
     fn with_source(mut config: OdometryConfig, source: Source) -> Result<Self, OdometryError> {
         config.kalman.keep_history |= config.smooth;
         config.kalman.heading_state = config.heading_state();
+        config.kalman.yaw_bias_state = config.constraints.zero_yaw_rate;
         let pre =
             Preprocessor::new(config.preprocess.clone()).map_err(OdometryError::Preprocess)?;
         let kalman = Kalman::new(config.kalman.clone())?;

@@ -80,6 +80,12 @@ pub struct KalmanConfig {
     /// filter is the four-state one. Not a config key.
     #[serde(skip)]
     pub heading_state: bool,
+    /// Let b move (within the heading block). Set by the core only with the zero-yaw-rate
+    /// measurement, the one that observes b: the heading prior's corrections alone would be
+    /// read as a bias and integrated (on the held-out runs that doubled the prior's heading
+    /// error). Off, b stays 0. Not a config key.
+    #[serde(skip)]
+    pub yaw_bias_state: bool,
     /// Keep every step for [`Kalman::smooth`]. Default false (the stage turns it on in replay).
     pub keep_history: bool,
 }
@@ -94,6 +100,7 @@ impl Default for KalmanConfig {
             yaw_bias_walk_deg_s_per_sqrt_s: 0.0005,
             initial_yaw_bias_sigma_deg_s: 0.02,
             heading_state: false,
+            yaw_bias_state: false,
             keep_history: false,
         }
     }
@@ -212,7 +219,7 @@ impl Kalman {
         p[(1, 1)] = sp * sp;
         p[(2, 2)] = sv * sv;
         p[(3, 3)] = sv * sv;
-        if config.heading_state {
+        if config.heading_state && config.yaw_bias_state {
             p[(BIAS, BIAS)] = config.initial_yaw_bias_sigma_deg_s.to_radians().powi(2);
         }
         Ok(Self {
@@ -264,7 +271,11 @@ impl Kalman {
         if self.config.heading_state {
             f[(YAW, BIAS)] = -dt;
             let qy = self.config.yaw_walk_deg_per_sqrt_s.to_radians().powi(2);
-            let qb = self.config.yaw_bias_walk_deg_s_per_sqrt_s.to_radians().powi(2);
+            let qb = if self.config.yaw_bias_state {
+                self.config.yaw_bias_walk_deg_s_per_sqrt_s.to_radians().powi(2)
+            } else {
+                0.0
+            };
             qm[(YAW, YAW)] = qy * dt + qb * dt.powi(3) / 3.0;
             qm[(YAW, BIAS)] = -qb * dt * dt / 2.0;
             qm[(BIAS, YAW)] = qm[(YAW, BIAS)];
@@ -384,7 +395,7 @@ impl Kalman {
         for i in (0..n.saturating_sub(1)).rev() {
             let next = &self.history[i + 1];
             let cur = &self.history[i];
-            let Some(prior_inv) = invert(&next.prior.p, self.config.heading_state) else {
+            let Some(prior_inv) = invert(&next.prior.p, &self.config) else {
                 continue;
             };
             let c = cur.post.p * next.f.transpose() * prior_inv;
@@ -396,15 +407,23 @@ impl Kalman {
     }
 }
 
-/// The inverse of a prior covariance; without the heading block only its position-velocity
-/// part (the rest is zero and stays zero).
-fn invert(p: &Mn, heading_state: bool) -> Option<Mn> {
-    if heading_state {
-        return p.try_inverse();
-    }
-    let inv = p.fixed_view::<4, 4>(0, 0).into_owned().try_inverse()?;
+/// The inverse of a prior covariance over the states that move (a prefix of the state: the
+/// position-velocity block, then δψ, then b); the rest is zero and stays zero.
+fn invert(p: &Mn, config: &KalmanConfig) -> Option<Mn> {
+    let n = match (config.heading_state, config.yaw_bias_state) {
+        (false, _) => 4,
+        (true, false) => 5,
+        (true, true) => N,
+    };
     let mut out = Mn::zeros();
-    out.fixed_view_mut::<4, 4>(0, 0).copy_from(&inv);
+    if n == 4 {
+        // (the fixed-size inverse: what the four-state filter's smoother computed)
+        let inv = p.fixed_view::<4, 4>(0, 0).into_owned().try_inverse()?;
+        out.fixed_view_mut::<4, 4>(0, 0).copy_from(&inv);
+    } else {
+        let inv = p.view((0, 0), (n, n)).into_owned().try_inverse()?;
+        out.view_mut((0, 0), (n, n)).copy_from(&inv);
+    }
     Some(out)
 }
 
@@ -461,7 +480,7 @@ mod tests {
 
     #[test]
     fn the_rest_bias_integrates_into_the_heading_correction_and_a_heading_measurement_pulls_it() {
-        let cfg = KalmanConfig { heading_state: true, ..Default::default() };
+        let cfg = KalmanConfig { heading_state: true, yaw_bias_state: true, ..Default::default() };
         let mut k = Kalman::new(cfg).unwrap();
         // 60 s at rest, the orientation filter's heading drifting at 0.05 °/s
         let b0 = 0.05f64.to_radians();
