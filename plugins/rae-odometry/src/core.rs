@@ -154,6 +154,8 @@ pub struct OdometryCore {
     /// the zero-yaw-rate measurement).
     last_heading: Option<(u64, f64)>,
     mount: MountEstimator,
+    /// Σ of the horizontal specific force (HACF) since the last emission, and the count.
+    stride_acc: (Vector2<f64>, usize),
     /// Orientation of the newest accepted sample.
     last_quat: Option<nalgebra::UnitQuaternion<f64>>,
     /// The rectilinear-store heading prior (off unless configured).
@@ -223,6 +225,7 @@ impl OdometryCore {
             origin_mount: 0.0,
             last_heading: None,
             mount: MountEstimator::new(config.mount.clone()),
+            stride_acc: (Vector2::zeros(), 0),
             last_quat: None,
             prior: crate::heading::HeadingPrior::new(config.heading_prior.clone()),
             config,
@@ -285,6 +288,7 @@ impl OdometryCore {
         self.since_emit = 0;
         self.prior.reset();
         self.origin_mount = self.mount.estimate().yaw_rad;
+        self.stride_acc = (Vector2::zeros(), 0);
         self.origin_yaw = self.last_quat.as_ref().map_or(0.0, |q| {
             let axis = self.pre.hacf().initial_heading().map_or(Vector3::x(), |(_, a)| a.vector());
             heading_of_axis(q, &axis).unwrap_or(0.0)
@@ -418,6 +422,8 @@ impl OdometryCore {
         };
         self.check_rate(h.t_ns)?;
         self.last_quat = Some(h.quat);
+        self.stride_acc.0 += Vector2::new(h.acc.x, h.acc.y);
+        self.stride_acc.1 += 1;
         match self.window.push(h) {
             Gap::None => {}
             Gap::Short => self.counters.gaps += 1,
@@ -470,12 +476,16 @@ impl OdometryCore {
             _ => (0.0, 0.0),
         };
         self.last_heading = Some((h.t_ns, heading));
-        if let Some((v, _)) = &velocity
-            && !h.rest
-        {
-            // the mount: the velocity's direction in the phone's heading frame
-            self.mount.step(nalgebra::Rotation2::new(-heading) * v, heading_rate, dt);
+        if !h.rest {
+            // the mount: the step's horizontal specific force and the velocity, in the phone's
+            // heading frame
+            let to_phone = nalgebra::Rotation2::new(-heading);
+            let n = self.stride_acc.1.max(1) as f64;
+            let acc = to_phone * (self.stride_acc.0 / n);
+            let v = velocity.as_ref().map(|(v, _)| to_phone * v);
+            self.mount.step(acc, v, heading_rate, dt);
         }
+        self.stride_acc = (Vector2::zeros(), 0);
         let mount = self.mount.estimate().yaw_rad;
         let wrap = piggyback_proto::geometry::wrap_angle;
         // the robot's heading in `odom` by the orientation filter (before the correction)

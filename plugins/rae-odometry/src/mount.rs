@@ -1,22 +1,32 @@
 //! The mount yaw (`[mount]`): the angle from the robot's forward axis (`base_link` x, REP-103)
-//! to the phone's heading reference axis (the HACF's x), positive counter-clockwise. A
-//! differential-drive robot moves along its forward axis, so while it drives straight the
-//! velocity network's direction in the phone's heading frame is −(mount yaw), or π − (mount
-//! yaw) when it reverses.
+//! to the phone's heading reference axis (the HACF's x), positive counter-clockwise.
+//!
+//! A differential-drive robot cannot move sideways: while it does not turn, its horizontal
+//! acceleration lies along its forward axis (speeding up, braking, bumps; the cleaning motors'
+//! vibration is strongest along it too). So the principal axis of the horizontal specific force,
+//! in the phone's heading frame, is the robot's forward axis, at −(mount yaw). The velocity
+//! network's direction only decides which end of that axis is forward.
+//!
+//! Why not the network's direction alone (the first design): on the held-out simulated runs it
+//! is shrunk toward 0 — mounts of ±16° came out as about ±8° — because the network learned to
+//! hedge toward the mount it saw most. The acceleration's axis needs no learning.
 //!
 //! Estimated online over every run since the stage started (the phone stays on its mount):
 //!
-//! * a step counts while the robot drives straight: speed at least `min_speed_mps` and the
-//!   heading turning slower than `max_turn_deg_s` (turning in place has no speed; a curve turns);
-//! * each such step adds `dt · e^{−2iθ}` (θ the direction of the velocity in the phone's heading
-//!   frame): the doubled angle makes reversing count the same as driving forward;
-//! * the estimate is arg(Σ)/2, turned by π when the robot mostly drove along its reverse
-//!   (`Σ dt·e^{iθ}` points backward: the phone's reference axis faces the robot's rear);
-//! * its standard deviation is the doubled angle's circular spread √(−2 ln R)/2 over √(seconds
-//!   counted) (R = |Σ|/Σ dt; the network's errors are correlated over about a second).
+//! * a step counts while the robot moves and does not turn: not at rest and the heading turning
+//!   slower than `max_turn_deg_s` (turning in place and curves add centripetal and lever-arm
+//!   accelerations across the axis);
+//! * each such step adds the step's mean horizontal specific force `a` (phone heading frame, a
+//!   tenth of a second: averaging over a second blurred the braking away and doubled the error)
+//!   to the second moments; the axis is the major eigenvector of their covariance (a constant
+//!   offset, such as a small tilt error's gravity leak, drops out), at angle φ: the mount yaw is
+//!   −φ or π − φ, whichever puts forward where the network's velocity mostly pointed (while
+//!   faster than `min_speed_mps`);
+//! * its standard deviation is √(λ₁λ₂)/(λ₁ − λ₂)/√(seconds counted) (the principal axis of a
+//!   2-D spread, with the samples correlated over about a second).
 //!
-//! Until `min_s` seconds of straight driving are in, the configured `yaw_deg` is used (0 unless
-//! the mount is known); with `estimate = false` always.
+//! Until `min_s` seconds are counted, the configured `yaw_deg` is used (0 unless the mount is
+//! known); with `estimate = false` always.
 
 use nalgebra::Vector2;
 use serde::{Deserialize, Serialize};
@@ -29,11 +39,12 @@ pub struct MountConfig {
     pub yaw_deg: f64,
     /// Estimate it online. Default true.
     pub estimate: bool,
-    /// Slowest speed that counts as driving, m/s. Default 0.15.
+    /// Slowest speed at which the network's direction says which way is forward, m/s.
+    /// Default 0.15.
     pub min_speed_mps: f64,
-    /// Fastest heading change that counts as straight, °/s. Default 3.
+    /// Fastest heading change that counts as not turning, °/s. Default 3.
     pub max_turn_deg_s: f64,
-    /// Straight driving before the estimate replaces `yaw_deg`, s. Default 20.
+    /// Driving counted before the estimate replaces `yaw_deg`, s. Default 20.
     pub min_s: f64,
 }
 
@@ -74,14 +85,23 @@ pub struct MountEstimate {
 #[derive(Debug, Clone)]
 pub struct MountEstimator {
     cfg: MountConfig,
-    doubled: Vector2<f64>,
-    direction: Vector2<f64>,
+    /// Σ dt·a, Σ dt·a·aᵀ (xx, xy, yy), Σ dt.
+    sum: Vector2<f64>,
+    moments: [f64; 3],
     seconds: f64,
+    /// Σ dt·(unit direction of the velocity) while fast enough.
+    direction: Vector2<f64>,
 }
 
 impl MountEstimator {
     pub fn new(cfg: MountConfig) -> Self {
-        Self { cfg, doubled: Vector2::zeros(), direction: Vector2::zeros(), seconds: 0.0 }
+        Self {
+            cfg,
+            sum: Vector2::zeros(),
+            moments: [0.0; 3],
+            seconds: 0.0,
+            direction: Vector2::zeros(),
+        }
     }
 
     /// Forgets what was counted (a new mount).
@@ -89,20 +109,33 @@ impl MountEstimator {
         *self = Self::new(self.cfg.clone());
     }
 
-    /// One odometry step of `dt` s: the velocity in the phone's heading frame and the heading's
-    /// rate, rad/s.
-    pub fn step(&mut self, velocity: Vector2<f64>, heading_rate: f64, dt: f64) {
-        if !self.cfg.estimate
-            || !(dt > 0.0 && dt < 1.0)
-            || velocity.norm() < self.cfg.min_speed_mps
-            || !(heading_rate.abs() < self.cfg.max_turn_deg_s.to_radians())
-        {
+    /// One odometry step of `dt` s while the robot is not at rest: the step's mean horizontal
+    /// specific force and the network's velocity (if any), both in the phone's heading frame,
+    /// and the heading's rate, rad/s.
+    pub fn step(
+        &mut self,
+        acceleration: Vector2<f64>,
+        velocity: Option<Vector2<f64>>,
+        heading_rate: f64,
+        dt: f64,
+    ) {
+        let counts = self.cfg.estimate
+            && dt > 0.0
+            && dt < 1.0
+            && acceleration.iter().all(|v| v.is_finite())
+            && heading_rate.abs() < self.cfg.max_turn_deg_s.to_radians();
+        if !counts {
             return;
         }
-        let theta = velocity.y.atan2(velocity.x);
-        self.doubled += Vector2::new((2.0 * theta).cos(), -(2.0 * theta).sin()) * dt;
-        self.direction += Vector2::new(theta.cos(), theta.sin()) * dt;
+        let a = acceleration;
+        self.sum += a * dt;
+        self.moments[0] += a.x * a.x * dt;
+        self.moments[1] += a.x * a.y * dt;
+        self.moments[2] += a.y * a.y * dt;
         self.seconds += dt;
+        if let Some(v) = velocity.filter(|v| v.norm() >= self.cfg.min_speed_mps) {
+            self.direction += v.normalize() * dt;
+        }
     }
 
     /// The mount yaw in use now.
@@ -115,14 +148,27 @@ impl MountEstimator {
         if !self.cfg.estimate || self.seconds < self.cfg.min_s {
             return configured;
         }
-        let mut yaw = self.doubled.y.atan2(self.doubled.x) / 2.0;
-        // forward is θ = −yaw: if the robot mostly moved the other way, the axis faces back
-        if self.direction.dot(&Vector2::new((-yaw).cos(), (-yaw).sin())) < 0.0 {
-            yaw = piggyback_proto::geometry::wrap_angle(yaw + std::f64::consts::PI);
+        let w = self.seconds;
+        let mean = self.sum / w;
+        let (cxx, cxy, cyy) = (
+            self.moments[0] / w - mean.x * mean.x,
+            self.moments[1] / w - mean.x * mean.y,
+            self.moments[2] / w - mean.y * mean.y,
+        );
+        let phi = 0.5 * (2.0 * cxy).atan2(cxx - cyy);
+        let mut yaw = -phi;
+        // forward is at −yaw: if the network's velocity mostly pointed the other way, turn
+        if self.direction.dot(&Vector2::new(phi.cos(), phi.sin())) < 0.0 {
+            yaw += std::f64::consts::PI;
         }
-        let r = (self.doubled.norm() / self.seconds).clamp(1e-12, 1.0);
-        let sigma = (-2.0 * r.ln()).sqrt() / 2.0 / self.seconds.sqrt();
-        MountEstimate { yaw_rad: yaw, sigma_rad: Some(sigma), straight_s: self.seconds }
+        let half = ((cxx - cyy).powi(2) / 4.0 + cxy * cxy).sqrt();
+        let (l1, l2) = ((cxx + cyy) / 2.0 + half, ((cxx + cyy) / 2.0 - half).max(0.0));
+        let sigma = if l1 > l2 { (l1 * l2).sqrt() / (l1 - l2) / w.sqrt() } else { f64::INFINITY };
+        MountEstimate {
+            yaw_rad: piggyback_proto::geometry::wrap_angle(yaw),
+            sigma_rad: Some(sigma),
+            straight_s: self.seconds,
+        }
     }
 }
 
@@ -135,27 +181,38 @@ mod tests {
         Vector2::new(deg.to_radians().cos(), deg.to_radians().sin()) * speed
     }
 
+    /// Deterministic pseudo-random numbers in [−1, 1).
+    fn noise(i: u64) -> f64 {
+        let mut z = i.wrapping_mul(0x9E37_79B9_7F4A_7C15);
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        ((z ^ (z >> 31)) >> 11) as f64 / (1u64 << 52) as f64 - 1.0
+    }
+
     #[test]
-    fn straight_driving_forward_and_back_gives_the_mount_and_turns_do_not_bias_it() {
+    fn the_acceleration_axis_gives_the_mount_forward_and_back_and_turns_do_not_bias_it() {
         for mount in [-20.0, -7.5, 0.0, 12.0, 20.0, 170.0] {
             let mut m = MountEstimator::new(MountConfig::default());
             assert_eq!(m.estimate().yaw_rad, 0.0);
-            for i in 0..3000 {
-                let wobble = ((i as f64) * 0.37).sin() * 3.0;
+            let fwd = -f64::to_radians(mount);
+            let (f, l) = (dir(-mount, 1.0), dir(90.0 - mount, 1.0));
+            for i in 0..3000u64 {
+                // speeding up and braking along the axis, isotropic noise, a constant tilt leak
+                let a = f * (0.3 * noise(3 * i))
+                    + l * (0.05 * noise(3 * i + 1))
+                    + Vector2::new(0.02, -0.01);
                 // forward 70 %, reversing 30 %
-                let d = if i % 10 < 7 { -mount + wobble } else { 180.0 - mount + wobble };
-                m.step(dir(d, 0.3), 0.0, 0.1);
-                // turning in place: a small velocity in any direction, a high rate
-                m.step(dir(i as f64 * 13.0, 0.05), 0.5, 0.1);
-                // a curve: fast enough, but turning
-                m.step(dir(i as f64 * 7.0, 0.3), 0.2, 0.1);
+                let v = if i % 10 < 7 { dir(-mount, 0.3) } else { dir(180.0 - mount, 0.3) };
+                m.step(a, Some(v), 0.0, 0.1);
+                // turning: a large lateral (centripetal) acceleration, not counted
+                m.step(l * 0.5, Some(v), 0.5, 0.1);
             }
             let e = m.estimate();
             let err = piggyback_proto::geometry::wrap_angle(e.yaw_rad - f64::to_radians(mount));
-            assert!(err.abs() < 0.2f64.to_radians(), "mount {mount}: {:?}", e);
+            assert!(err.abs() < 1f64.to_radians(), "mount {mount}: {e:?} ({fwd})");
             assert!((e.straight_s - 300.0).abs() < 1e-6, "{e:?}");
             let s = e.sigma_rad.unwrap();
-            assert!(s > 0.0 && s < 0.5f64.to_radians(), "{s}");
+            assert!(s > 0.0 && s < 1f64.to_radians(), "{s}");
         }
     }
 
@@ -164,13 +221,13 @@ mod tests {
         let cfg = MountConfig { yaw_deg: 5.0, ..Default::default() };
         let mut m = MountEstimator::new(cfg.clone());
         for _ in 0..100 {
-            m.step(dir(10.0, 0.3), 0.0, 0.1);
+            m.step(dir(10.0, 0.3), Some(dir(10.0, 0.3)), 0.0, 0.1);
         }
         assert_eq!(m.estimate().yaw_rad, 5f64.to_radians());
         assert_eq!(m.estimate().sigma_rad, None);
         let mut off = MountEstimator::new(MountConfig { estimate: false, ..cfg });
         for _ in 0..1000 {
-            off.step(dir(10.0, 0.3), 0.0, 0.1);
+            off.step(dir(10.0, 0.3), Some(dir(10.0, 0.3)), 0.0, 0.1);
         }
         assert_eq!(off.estimate().yaw_rad, 5f64.to_radians());
         assert_eq!(
