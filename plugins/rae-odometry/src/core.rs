@@ -18,8 +18,9 @@
 //!   rest) and the heading prior's measurement (`[heading_prior]`);
 //! * yaw: the robot's heading (REP-103 `base_link`, x forward) in `odom`: the HACF heading of the
 //!   phone axis that defined the HACF x direction, less the mount yaw ([`crate::mount`]), plus
-//!   the filter's heading correction. `odom`'s x axis is the robot's heading at the run's start
-//!   by the mount yaw known then (the estimate of earlier runs, or the configured one).
+//!   the filter's heading correction. The mount yaw is the one known at the run's start (the
+//!   estimate of earlier runs, or the configured one) for the whole run, so that a run's poses
+//!   never jump when the estimate moves; `odom`'s x axis is the robot's heading at the start.
 //!
 //! Bad input (issue 5), each tested in `tests/stage_bad_input.rs`:
 //!
@@ -486,10 +487,11 @@ impl OdometryCore {
             self.mount.step(acc, v, heading_rate, dt);
         }
         self.stride_acc = (Vector2::zeros(), 0);
-        let mount = self.mount.estimate().yaw_rad;
         let wrap = piggyback_proto::geometry::wrap_angle;
-        // the robot's heading in `odom` by the orientation filter (before the correction)
-        let raw_yaw = wrap(heading - mount - self.origin_yaw);
+        // the robot's heading in `odom` by the orientation filter (before the correction), with
+        // the mount yaw known at the run's start: a run's poses never jump when the estimate
+        // moves (it applies from the next run on)
+        let raw_yaw = wrap(heading - self.origin_mount - self.origin_yaw);
         let frame = |v: Vector2<f64>, c: Matrix2<f64>, by: f64| {
             let r = nalgebra::Rotation2::new(by);
             (r * v, r.matrix() * c * r.matrix().transpose())

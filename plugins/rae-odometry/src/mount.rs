@@ -46,11 +46,20 @@ pub struct MountConfig {
     pub max_turn_deg_s: f64,
     /// Driving counted before the estimate replaces `yaw_deg`, s. Default 20.
     pub min_s: f64,
+    /// ... and the estimate's standard deviation below this, deg. Default 1.
+    pub max_sigma_deg: f64,
 }
 
 impl Default for MountConfig {
     fn default() -> Self {
-        Self { yaw_deg: 0.0, estimate: true, min_speed_mps: 0.15, max_turn_deg_s: 3.0, min_s: 20.0 }
+        Self {
+            yaw_deg: 0.0,
+            estimate: true,
+            min_speed_mps: 0.15,
+            max_turn_deg_s: 3.0,
+            min_s: 20.0,
+            max_sigma_deg: 1.0,
+        }
     }
 }
 
@@ -64,6 +73,7 @@ impl MountConfig {
             ("mount.min_speed_mps", self.min_speed_mps),
             ("mount.max_turn_deg_s", self.max_turn_deg_s),
             ("mount.min_s", self.min_s),
+            ("mount.max_sigma_deg", self.max_sigma_deg),
         ]
         .into_iter()
         .find(|(_, v)| !(v.is_finite() && *v > 0.0))
@@ -138,15 +148,23 @@ impl MountEstimator {
         }
     }
 
-    /// The mount yaw in use now.
+    /// The mount yaw in use now: the estimate once it is good enough (`min_s`, `max_sigma_deg`),
+    /// else the configured one.
     pub fn estimate(&self) -> MountEstimate {
-        let configured = MountEstimate {
-            yaw_rad: self.cfg.yaw_deg.to_radians(),
-            sigma_rad: None,
-            straight_s: self.seconds,
-        };
+        match self.estimated() {
+            Some(e) if e.sigma_rad.is_some_and(|s| s < self.cfg.max_sigma_deg.to_radians()) => e,
+            _ => MountEstimate {
+                yaw_rad: self.cfg.yaw_deg.to_radians(),
+                sigma_rad: None,
+                straight_s: self.seconds,
+            },
+        }
+    }
+
+    /// The estimate so far, however uncertain (`None` before `min_s` or when not estimating).
+    pub fn estimated(&self) -> Option<MountEstimate> {
         if !self.cfg.estimate || self.seconds < self.cfg.min_s {
-            return configured;
+            return None;
         }
         let w = self.seconds;
         let mean = self.sum / w;
@@ -164,11 +182,11 @@ impl MountEstimator {
         let half = ((cxx - cyy).powi(2) / 4.0 + cxy * cxy).sqrt();
         let (l1, l2) = ((cxx + cyy) / 2.0 + half, ((cxx + cyy) / 2.0 - half).max(0.0));
         let sigma = if l1 > l2 { (l1 * l2).sqrt() / (l1 - l2) / w.sqrt() } else { f64::INFINITY };
-        MountEstimate {
+        Some(MountEstimate {
             yaw_rad: piggyback_proto::geometry::wrap_angle(yaw),
             sigma_rad: Some(sigma),
             straight_s: self.seconds,
-        }
+        })
     }
 }
 
