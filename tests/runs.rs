@@ -212,3 +212,31 @@ fn an_end_command_over_zenoh_ends_the_run_and_is_on_the_fleet() {
     assert_eq!(rs[0]["end_ns"].as_u64().unwrap(), end.t_ns);
     assert_eq!(rs[0]["kind"], "ended");
 }
+
+/// The odometry's mount-yaw estimate (in `summary.json`'s stage figures) follows the phone's
+/// mount on the robot: −20°, 0 and +20° on the same robot and store. Measured on 12 held-out
+/// runs the estimate's error is up to 7° (README, "Mount yaw"): the bound here is what it
+/// reaches on this robot, with room for float noise between machines, not the 1° aimed for.
+#[test]
+fn the_mount_yaw_estimate_follows_the_phone_mount() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut estimates = Vec::new();
+    for mount in [-20.0f64, 0.0, 20.0] {
+        let rec = dir.path().join(format!("mount{mount}.mcap"));
+        simulate(&rec, &["--minutes", "8", "--mount-yaw-deg", &mount.to_string()]);
+        let summary = replay(&rec, &dir.path().join(format!("out{mount}")));
+        let stages = summary["stages"].as_array().unwrap();
+        let odometry = stages.iter().find(|s| s["kind"] == "rae-odometry").unwrap();
+        let f = &odometry["figures"];
+        let (est, sigma) = (
+            f["mount_yaw_estimate_deg"].as_f64().unwrap(),
+            f["mount_yaw_sigma_deg"].as_f64().unwrap(),
+        );
+        println!("mount {mount}°: estimate {est:.2}° ± {sigma:.2}°, {}", f);
+        assert!((est - mount).abs() < 5.0, "mount {mount}°: estimate {est}°");
+        assert!(sigma > 0.0 && sigma < 5.0, "{sigma}");
+        estimates.push(est);
+    }
+    // the three estimates are as far apart as the mounts
+    assert!((estimates[2] - estimates[0] - 40.0).abs() < 6.0, "{estimates:?}");
+}

@@ -67,6 +67,10 @@ pub struct SimulateArgs {
     /// floor. Default: the store's own dock.
     #[arg(long, value_name = "D|random", allow_hyphen_values = true)]
     pub dock_yaw_offset_deg: Option<DockYawOffset>,
+    /// Mount the phone turned by D degrees (counter-clockwise from the robot's forward axis,
+    /// within ±45°) instead of the drawn yaw (±20°); everything else is drawn as before.
+    #[arg(long, value_name = "D", allow_hyphen_values = true)]
+    pub mount_yaw_deg: Option<f64>,
     /// The recording to write (.mcap).
     #[arg(short = 'o', long, value_name = "PATH")]
     pub output: Option<PathBuf>,
@@ -123,6 +127,7 @@ impl SimulateArgs {
             pauses: Vec::new(),
             pattern: Pattern::Lanes,
             dock_yaw_offset_deg: None,
+            mount_yaw_deg: None,
             output: None,
             plot: None,
             fps: 10,
@@ -160,6 +165,7 @@ impl SimulateArgs {
         c.foxglove_truth = !self.no_foxglove;
         c.pattern = self.pattern;
         c.dock_yaw_offset = self.dock_yaw_offset_deg;
+        c.mount_yaw_deg = self.mount_yaw_deg;
         c
     }
 }

@@ -182,6 +182,8 @@ pub struct SimConfig {
     pub pattern: Pattern,
     /// Turn the store's dock in place (`None`: the store's own dock yaw).
     pub dock_yaw_offset: Option<DockYawOffset>,
+    /// The phone's mount yaw, deg, in place of the drawn one (`None`: drawn, ±20°).
+    pub mount_yaw_deg: Option<f64>,
 }
 
 impl SimConfig {
@@ -199,6 +201,7 @@ impl SimConfig {
             rigid_chassis: false,
             pattern: Pattern::Lanes,
             dock_yaw_offset: None,
+            mount_yaw_deg: None,
         }
     }
 }
@@ -397,6 +400,13 @@ impl Simulation {
                 stream(seed, 12).random_range(-RANDOM_DOCK_YAW_MAX_DEG..RANDOM_DOCK_YAW_MAX_DEG)
             }
         });
+        if let Some(d) = cfg.mount_yaw_deg
+            && !(d.is_finite() && d.abs() <= 45.0)
+        {
+            return Err(SimError::Args(format!(
+                "--mount-yaw-deg {d}: expected an angle within ±45 degrees"
+            )));
+        }
         if let Some(d) = dock_yaw_offset_deg {
             if !d.is_finite() {
                 return Err(SimError::Args(format!("--dock-yaw-offset-deg {d} is not an angle")));
@@ -427,7 +437,11 @@ impl Simulation {
         let ang = r_mount.random_range(0.0..std::f64::consts::TAU);
         let mount_p = MountParams {
             orientation,
-            yaw_deg: r_mount.random_range(-20.0..20.0),
+            // (drawn either way, so that every later draw stays the same)
+            yaw_deg: match (r_mount.random_range(-20.0..20.0), cfg.mount_yaw_deg) {
+                (_, Some(d)) => d,
+                (drawn, None) => drawn,
+            },
             tilt_deg: r_mount.random_range(-6.0..6.0),
             roll_deg: r_mount.random_range(-2.0..2.0),
             lever_arm_m: [rad * ang.cos(), rad * ang.sin(), r_mount.random_range(0.10..0.18)],

@@ -298,9 +298,14 @@ impl OdometryCore {
         Ok(())
     }
 
-    /// The mount yaw in use ([`crate::mount`]).
+    /// The mount yaw in use from the next run's start ([`crate::mount`]).
     pub fn mount_yaw(&self) -> MountEstimate {
         self.mount.estimate()
+    }
+
+    /// The mount yaw's estimate so far, however uncertain.
+    pub fn mount_estimate(&self) -> Option<MountEstimate> {
+        self.mount.estimated()
     }
 
     /// What the heading prior did in this run.

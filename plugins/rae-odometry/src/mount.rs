@@ -87,7 +87,7 @@ pub struct MountEstimate {
     pub yaw_rad: f64,
     /// Standard deviation, rad (`None` while the configured value is used).
     pub sigma_rad: Option<f64>,
-    /// Straight driving counted, s.
+    /// Driving counted (not turning), s.
     pub straight_s: f64,
 }
 

@@ -108,6 +108,8 @@ impl Stage for OdometryStage {
                     end = r.kind.as_str(),
                     poses = traj.poses.len(),
                     mount_yaw_deg = m.yaw_rad.to_degrees(),
+                    mount_yaw_estimate_deg =
+                        self.core.mount_estimate().map(|e| e.yaw_rad.to_degrees()),
                     mount_yaw_sigma_deg = m.sigma_rad.map(f64::to_degrees),
                     "odometry: run trajectory published"
                 );
@@ -121,16 +123,20 @@ impl Stage for OdometryStage {
         }
     }
 
-    /// The mount yaw in use (with its standard deviation once estimated) and the filter's
-    /// heading correction.
+    /// The mount yaw in use, its estimate with the standard deviation, and the filter's heading
+    /// correction.
     fn health(&self) -> Health {
         let m = self.core.mount_yaw();
         let mut figures = vec![
             ("mount_yaw_deg".to_string(), m.yaw_rad.to_degrees()),
-            ("mount_straight_s".to_string(), m.straight_s),
+            ("mount_counted_s".to_string(), m.straight_s),
         ];
-        if let Some(s) = m.sigma_rad {
-            figures.push(("mount_yaw_sigma_deg".into(), s.to_degrees()));
+        // the estimate and its standard deviation, also while not yet good enough to be used
+        if let Some(e) = self.core.mount_estimate() {
+            figures.push(("mount_yaw_estimate_deg".into(), e.yaw_rad.to_degrees()));
+            if let Some(s) = e.sigma_rad {
+                figures.push(("mount_yaw_sigma_deg".into(), s.to_degrees()));
+            }
         }
         if self.core.config().heading_state() {
             let st = self.core.kalman().state();
