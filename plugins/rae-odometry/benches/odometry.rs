@@ -1,7 +1,8 @@
 //! The paper's Fig. 5 setting: time to process 60 s of IMU (3000 samples at 50 Hz) through the
 //! whole odometry (VQF + HACF, windows every 5 samples, network in the rotation-augmented
 //! ensemble, Kalman filter) for K = 1, 3, 5 on one core, and K = 1 with the heading prior on,
-//! each as a ratio of K = 1 in the same run. Issue 5's target: RAE K = 5 processes an hour of
+//! and with the prior and every motion constraint on (no side slip, zero velocity and zero yaw
+//! rate at rest), each as a ratio of K = 1 in the same run. Issue 5's target: RAE K = 5 processes an hour of
 //! IMU in under a minute; issue 11's: the heading constraints add under 10 %.
 //!
 //! Models: the ONNX file at `PIGGYBACK_BENCH_MODEL` if set; else the shipped model
@@ -66,13 +67,17 @@ fn bench(model_name: &str, bytes: &[u8], imu: &[piggyback_proto::shm::ImuSample]
     println!("| K | ms per 60 s | ms per window | × K=1 | s per hour of IMU |");
     println!("|---:|---:|---:|---:|---:|");
     let mut base_ms = None;
-    // K = 1, 3, 5, then K = 1 with the heading prior on (its cost beside K = 1's)
-    for (k, prior) in [(1usize, false), (3, false), (5, false), (1, true)] {
+    // K = 1, 3, 5, then K = 1 with the heading prior on, then with the prior and every
+    // constraint (their cost beside K = 1's)
+    for (k, extra) in [(1usize, 0), (3, 0), (5, 0), (1, 1), (1, 2)] {
         let ens = EnsembleConfig::with_k(k);
         let net = VelocityNet::from_bytes(bytes, k).expect("model loads");
         let rae = Rae::new(net, &ens).expect("ensemble");
         let mut config = OdometryConfig { ensemble: ens, ..OdometryConfig::default() };
-        config.heading_prior.enabled = prior;
+        config.heading_prior.enabled = extra >= 1;
+        config.constraints.no_side_slip = extra >= 2;
+        config.constraints.zero_velocity = extra >= 2;
+        config.constraints.zero_yaw_rate = extra >= 2;
         let mut core = OdometryCore::with_rae(config, rae).expect("core");
         let mut best = f64::INFINITY;
         let mut windows = 0;
@@ -88,7 +93,11 @@ fn bench(model_name: &str, bytes: &[u8], imu: &[piggyback_proto::shm::ImuSample]
             best = best.min(t.elapsed().as_secs_f64() * 1e3);
             windows = n;
         }
-        let k = if prior { format!("{k} + heading prior") } else { k.to_string() };
+        let k = match extra {
+            0 => k.to_string(),
+            1 => format!("{k} + heading prior"),
+            _ => format!("{k} + heading prior + constraints"),
+        };
         let ratio = match base_ms {
             None => {
                 base_ms = Some(best);
