@@ -148,6 +148,12 @@ enum Cmd {
         /// DIR/<recording stem>/ (truth.tum, <row>.tum).
         #[arg(long, value_name = "DIR")]
         dump: Option<PathBuf>,
+        /// The paper's Table II instead: the item position error of the object map with the
+        /// poses of the baseline, RAE-LC (K=5), the heading-frame network + pose graph (with
+        /// --heading-model) and the ground truth, from the recordings' names and depth
+        /// (recordings with a camera: `simulate --fps 10`).
+        #[arg(long)]
+        mapping: bool,
     },
     /// Training data sets.
     #[command(subcommand)]
@@ -404,6 +410,29 @@ fn odometry_config(
         .with_context(|| format!("{name}: stages.{}.config", section.name))
 }
 
+/// The config's capture-trigger and mapping settings (their defaults where it has none).
+fn mapping_configs(
+    cfg: &config::Config,
+    path: Option<&Path>,
+) -> anyhow::Result<(
+    piggyback_capture_trigger::CaptureConfig,
+    piggyback_mapping::config::MappingConfig,
+)> {
+    let name = path.map_or(config::BUILTIN_NAME.to_string(), |p| p.display().to_string());
+    let section = |kind: &str| cfg.stages.iter().find(|s| s.kind == kind);
+    let capture = match section(stages::CAPTURE_TRIGGER) {
+        Some(s) => piggyback_capture_trigger::CaptureConfig::from_toml(&s.config)
+            .with_context(|| format!("{name}: stages.{}.config", s.name))?,
+        None => Default::default(),
+    };
+    let mapping = match section("mapping") {
+        Some(s) => piggyback_mapping::config::MappingConfig::from_toml(&s.config)
+            .with_context(|| format!("{name}: stages.{}.config", s.name))?,
+        None => Default::default(),
+    };
+    Ok((capture, mapping))
+}
+
 fn counter(label: &str) -> impl FnMut(u64, u64) {
     let bar = progress::bar(0, label);
     move |done, total| {
@@ -472,11 +501,35 @@ fn real_main(cli: Cli) -> anyhow::Result<u8> {
             heading_prior,
             heading_only,
             ref dump,
+            mapping,
         } => {
             init_logging(log_format(LogFormat::Text));
             let mut cfg = odometry_config(config.as_deref())?;
             if model.is_some() {
                 cfg.model.clone_from(model);
+            }
+            if mapping {
+                let daemon = load_config(config.as_deref())?;
+                let (capture, map_cfg) = mapping_configs(&daemon, config.as_deref())?;
+                let rows = piggyback_eval::mapping::table_ii_rows(heading_model.clone());
+                let mut p = counter("eval --mapping");
+                let mut prog = |i: usize, n: usize| p(i as u64, n as u64);
+                let report = piggyback_eval::mapping::eval_mapping(
+                    runs,
+                    &cfg,
+                    &rows,
+                    &capture,
+                    &map_cfg,
+                    &daemon.runs,
+                    &mut prog,
+                )?;
+                if let Some(path) = json {
+                    let text = serde_json::to_string_pretty(&report)?;
+                    std::fs::write(path, text + "\n")
+                        .with_context(|| format!("writing {}", path.display()))?;
+                }
+                print!("{}", report.table_text());
+                return Ok(exit::OK);
             }
             let mut methods = piggyback_eval::paper_methods();
             if baseline_only {

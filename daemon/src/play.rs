@@ -53,7 +53,14 @@ pub struct Publishers {
     pub control: OutputPublisher,
     /// The odometry's live poses, for the dock decisions.
     pub poses: OutputSubscriber,
+    /// The camera's side channels a recording carries (camera_info, depth, products_seen),
+    /// played onto the bus like the frames they belong to.
+    pub side: Vec<(&'static names::Stream, OutputPublisher)>,
 }
+
+/// The recorded camera side channels a playback publishes (see [`Publishers::side`]).
+pub const SIDE_CHANNELS: [&names::Stream; 3] =
+    [&names::CAMERA_INFO, &names::DEPTH, &names::PRODUCTS_SEEN];
 
 impl Publishers {
     pub fn new(bus: &Bus) -> Result<Self, piggyback_sdk::bus::BusError> {
@@ -62,6 +69,10 @@ impl Publishers {
             frames: bus.frame_publisher()?,
             control: bus.stream_publisher(&names::CONTROL)?,
             poses: bus.stream_subscriber(&names::POSE)?,
+            side: SIDE_CHANNELS
+                .iter()
+                .map(|&st| Ok((st, bus.stream_publisher(st)?)))
+                .collect::<Result<_, piggyback_sdk::bus::BusError>>()?,
         })
     }
 }
@@ -114,7 +125,8 @@ pub fn play(
     let mut last_t = 0u64;
     let mut n = 0u64;
     let progress = crate::progress::bar(0, "play");
-    let opts = input::ReadOptions { frames: true, ..Default::default() };
+    let opts =
+        input::ReadOptions { frames: true, streams: SIDE_CHANNELS.to_vec(), ..Default::default() };
     let read = input::read_inputs(path, &opts, &mut |_, inp, summary| {
         if stop.load(Ordering::Relaxed) {
             return Ok(Flow::Break(()));
@@ -173,7 +185,11 @@ pub fn play(
                     Err(e) => return Err(e.into()),
                 }
             }
-            Input::Output { .. } => {}
+            Input::Output { stream, t_ns, data } => {
+                if let Some((_, p)) = pubs.side.iter_mut().find(|(st, _)| st.name == stream.name) {
+                    p.publish_encoded(t_ns, &data)?;
+                }
+            }
         }
         last_t = last_t.max(t);
         board.set_clock(last_t);

@@ -14,6 +14,10 @@
 //!   `trajectory_refined.tum` (loop-closed, frame `map`, when the run docked and a loop-closure
 //!   stage ran); when the recording holds several runs, each run's files carry its number:
 //!   `trajectory.run2.tum`, …;
+//! * per run, with a capture-trigger stage: `captures.tum` (each capture at its frame's time
+//!   and live pose) and the pictures under `captures/<run_id>/<sha256>.jpg`; with a mapping
+//!   stage: `map.json` (the run's last object map, the loop-closed one when the run refined;
+//!   schema in `plugins/mapping/src/map.rs`), numbered like the trajectories;
 //! * `summary.json` — [`Summary`], with every run (its id, how and why it ended, its files).
 //!
 //! Stages that only make sense on the live bus (the probe) and external executables are not
@@ -71,6 +75,12 @@ pub struct RunSummary {
     /// `refined` (with the refined trajectory's end gap), or why not.
     pub loop_closure: String,
     pub refined_end_gap_m: Option<f64>,
+    /// Captures of the run (`captures.tum`: each at its frame's time and live pose).
+    pub captures: usize,
+    /// Items of the run's last object map (`map.json`), if a mapping stage ran.
+    pub map_items: Option<usize>,
+    /// That map was placed with the loop-closed trajectory.
+    pub map_refined: bool,
     pub outputs: Vec<String>,
 }
 
@@ -138,6 +148,11 @@ pub fn run(
                 e.insert("k".into(), toml::Value::Integer(k as i64));
             }
         }
+        if s.kind == crate::stages::CAPTURE_TRIGGER {
+            // the pictures go with the replay's other outputs: DIR/captures/<run>/<sha256>.jpg
+            let dir = out.join("captures");
+            table.insert("dir".into(), toml::Value::String(dir.display().to_string()));
+        }
         let stage = crate::stages::build(&s.kind, &table)
             .map_err(|e: BoxError| anyhow::Error::from(StageBuild(e)))
             .with_context(|| format!("stage {:?}", s.name))?;
@@ -185,12 +200,15 @@ pub fn run(
         trajectories(&names::TRAJECTORY_SMOOTHED)?,
         trajectories(&names::TRAJECTORY_REFINED)?,
     );
+    let captures = output.decoded::<pb::Capture>(&names::CAPTURE)?;
+    let maps = output.decoded::<pb::ObjectMap>(&names::MAP)?;
     let several = output.runs.len() > 1;
     let mut runs = Vec::new();
     for (k, run) in output.runs.iter().enumerate() {
-        let file = |stem: &str| {
-            if several { format!("{stem}.run{}.tum", k + 1) } else { format!("{stem}.tum") }
+        let named = |stem: &str, ext: &str| {
+            if several { format!("{stem}.run{}.{ext}", k + 1) } else { format!("{stem}.{ext}") }
         };
+        let file = |stem: &str| named(stem, "tum");
         let of = |ts: &[pb::Trajectory]| -> Option<Vec<Pose>> {
             ts.iter()
                 .rev()
@@ -205,8 +223,32 @@ pub fn run(
             end_gap_m: None,
             loop_closure: String::new(),
             refined_end_gap_m: None,
+            captures: 0,
+            map_items: None,
+            map_refined: false,
             outputs: Vec::new(),
         };
+        let caps: Vec<Pose> = captures
+            .iter()
+            .filter(|c| c.run_id == run.run_id)
+            .filter_map(|c| c.pose.as_ref().map(|p| Pose { t_ns: c.frame_t_ns, ..Pose::from(p) }))
+            .collect();
+        summary.captures = caps.len();
+        if !caps.is_empty() {
+            piggyback_eval::write_tum(&out.join(file("captures")), &caps)?;
+            files.push(file("captures"));
+        }
+        // the run's last map: the loop-closed one when the run refined
+        if let Some(m) = maps.iter().rev().find(|m| m.run_id == run.run_id) {
+            let map = piggyback_mapping::map::ObjectMap::from_pb(m);
+            let name = named("map", "json");
+            let path = out.join(&name);
+            std::fs::write(&path, serde_json::to_string_pretty(&map.to_json())? + "\n")
+                .with_context(|| format!("writing {}", path.display()))?;
+            summary.map_items = Some(m.items.len());
+            summary.map_refined = m.refined;
+            files.push(name);
+        }
         if let Some(p) = of(&live) {
             summary.poses = p.len();
             summary.distance_m = path_length(&p);
@@ -248,7 +290,7 @@ pub fn run(
     };
     let wall = t0.elapsed().as_secs_f64();
     let summary = Summary {
-        format: "piggyback-replay-summary/4",
+        format: "piggyback-replay-summary/5",
         input: input.display().to_string(),
         run_id: output.run_id.clone(),
         runs,

@@ -34,6 +34,9 @@ pub const EXTERNAL: &str = "external";
 /// The loop-closure kind (`replay --no-loop-closure` leaves it out).
 pub const LOOP_CLOSURE: &str = "loop-closure";
 
+/// The capture-trigger kind (`replay` points its image store into the output folder).
+pub const CAPTURE_TRIGGER: &str = "capture-trigger";
+
 /// Every kind.
 pub const KINDS: &[Kind] = &[
     Kind {
@@ -60,6 +63,26 @@ pub const KINDS: &[Kind] = &[
         build: Some(|t| {
             Ok(Box::new(piggyback_loop_closure::stage::LoopClosureStage::from_toml(t)?))
         }),
+        live_only: false,
+    },
+    Kind {
+        name: CAPTURE_TRIGGER,
+        about: "keeps one camera frame every metre and quarter turn of estimated motion: stores it content-addressed under the run's folder and publishes a capture",
+        check: |t| {
+            piggyback_capture_trigger::CaptureConfig::from_toml(t)?;
+            Ok(())
+        },
+        build: Some(|t| Ok(Box::new(piggyback_capture_trigger::CaptureStage::from_toml(t)?))),
+        live_only: false,
+    },
+    Kind {
+        name: "mapping",
+        about: "names and depth of each capture, back-projected by the capture's pose and clustered per name: the run's object map (live, then loop-closed)",
+        check: |t| {
+            piggyback_mapping::config::MappingConfig::from_toml(t)?;
+            Ok(())
+        },
+        build: Some(|t| Ok(Box::new(piggyback_mapping::stage::MappingStage::from_toml(t)?))),
         live_only: false,
     },
     Kind {

@@ -8,6 +8,8 @@
 //! * [`table`] — Table I: rows, their mean over runs, Markdown;
 //! * [`runs`] — `piggyback eval RUNS...`: every method of Table I on every recording with
 //!   ground truth ([`eval_runs`]);
+//! * [`mapping`] — `piggyback eval --mapping RUNS...`: Table II, the item position error of the
+//!   object map with each method's poses ([`mapping::eval_mapping`]);
 //! * [`tum`] — TUM trajectory files (`t x y z qx qy qz qw`), read and written.
 //!
 //! Why a crate of its own: scoring is not part of running. The odometry stage, the SDK and
@@ -33,6 +35,7 @@
 //!
 //! [`Pose`]: piggyback_proto::geometry::Pose
 
+pub mod mapping;
 pub mod metrics;
 pub mod runs;
 pub mod table;

@@ -226,6 +226,21 @@ pub enum EvalRunError {
         #[source]
         source: Box<OdometryReplayError>,
     },
+    /// A mapping row could not run on a recording (`eval --mapping`).
+    #[error("{path}: {label}: {why}")]
+    Mapping {
+        /// Recording.
+        path: PathBuf,
+        /// Row.
+        label: String,
+        /// Why.
+        why: piggyback_sdk::BoxError,
+    },
+    /// A recording without `/truth/products` (`eval --mapping`).
+    #[error(
+        "{0}: no product with one true location (topic /truth/products); eval --mapping needs simulator recordings with a camera (simulate --fps 10)"
+    )]
+    NoProducts(PathBuf),
     /// Writing a `dump_dir` file.
     #[error("eval: writing {path}: {why} (check --dump's directory)")]
     Dump {
@@ -248,7 +263,10 @@ pub enum EvalRunError {
 }
 
 /// The odometry config of one row: `base` with the row's method, model and ensemble size.
-fn row_config(base: &OdometryConfig, m: &EvalMethod) -> Result<OdometryConfig, EvalRunError> {
+pub(crate) fn row_config(
+    base: &OdometryConfig,
+    m: &EvalMethod,
+) -> Result<OdometryConfig, EvalRunError> {
     let mut c = base.clone();
     c.method = m.method;
     if m.heading_prior {

@@ -305,6 +305,10 @@ pub struct FrameOut<'a> {
     pub height: u32,
     pub jpeg: &'a [u8],
     pub intrinsics: Intrinsics,
+    /// The camera's optical frame in `base_link` (the mount's calibration): translation, m,
+    /// and rotation `base_link ← optical`.
+    pub base_t_optical: Vector3<f64>,
+    pub base_q_optical: nalgebra::UnitQuaternion<f64>,
     pub depth: Option<(Intrinsics, &'a [f32])>,
     /// (name, box, distance from the camera to the product's centre, m)
     pub products: Vec<(&'a str, SeenProduct, f64)>,
@@ -872,6 +876,10 @@ impl Simulation {
                     height: p.intrinsics.height,
                     jpeg: &jpeg,
                     intrinsics: p.intrinsics,
+                    base_t_optical: self.mount.lever_arm + Vector3::new(0.0, 0.0, b.position.z),
+                    base_q_optical: nalgebra::UnitQuaternion::from_rotation_matrix(
+                        &(self.mount.rotation * self.mount.camera),
+                    ),
                     depth: out.depth.as_ref().map(|(i, d)| (*i, d.as_slice())),
                     products,
                 };
@@ -1055,6 +1063,13 @@ impl Sink for McapSink<'_> {
                 fy: i.fy,
                 cx: i.cx,
                 cy: i.cy,
+                base_t_optical: Some(v3(&f.base_t_optical)),
+                base_q_optical: Some(pb::Quaternion {
+                    x: f.base_q_optical.i,
+                    y: f.base_q_optical.j,
+                    z: f.base_q_optical.k,
+                    w: f.base_q_optical.w,
+                }),
             },
         )?;
         self.writer.write(

@@ -705,6 +705,23 @@ impl OutputPublisher {
         Ok(seq)
     }
 
+    /// Publishes an already encoded message of the service's schema (a recorded one, played
+    /// back); returns the sequence number.
+    pub fn publish_encoded(&mut self, t_ns: u64, data: &[u8]) -> Result<u64, BusError> {
+        let seq = self.seq;
+        let err = |e: &dyn std::fmt::Debug| BusError::Send {
+            service: self.service.into(),
+            reason: format!("{e:?}"),
+        };
+        let mut loan = self.publisher.loan_slice(data.len()).map_err(|e| err(&e))?;
+        *loan.user_header_mut() = OutputHeader { t_ns, seq };
+        loan.payload_mut().copy_from_slice(data);
+        loan.send().map_err(|e| err(&e))?;
+        let _ = self.wake.notify();
+        self.seq += 1;
+        Ok(seq)
+    }
+
     pub fn service(&self) -> &'static str {
         self.service
     }

@@ -1,0 +1,279 @@
+//! `piggyback eval --mapping RUNS...`: the paper's Table II — how far each mapped item lies
+//! from where it truly is, with the poses of each method.
+//!
+//! Each row runs the daemon's stages under the replay engine with the live run segmentation:
+//! its pose source (the odometry of an [`EvalMethod`], optionally followed by a loop-closure
+//! stage; or the recording's ground truth, republished as the pose stream by [`TruthPoses`]),
+//! then the capture trigger (no images stored) and the mapping stage with the recording's
+//! names and depth, so the poses are what differs between rows. The run's last map (the
+//! loop-closed one when the run docked and the row closes loops) is compared with the
+//! recording's `/truth/products`: for every item whose name (normalised) has exactly one true
+//! location, the floor-plane (xy) distance from the truth to the map's best-observed cluster of
+//! that name. A row reports the mean ± standard deviation of that error over all such items of
+//! all recordings, and how many of them the map found.
+
+use std::path::{Path, PathBuf};
+
+use piggyback_capture_trigger::{CaptureConfig, CaptureStage};
+use piggyback_loop_closure::LoopClosureStage;
+use piggyback_mapping::config::MappingConfig;
+use piggyback_mapping::names::normalize;
+use piggyback_mapping::stage::MappingStage;
+use piggyback_proto::names;
+use piggyback_proto::pb;
+use piggyback_proto::recording::read_topic;
+use piggyback_rae_odometry::config::OdometryConfig;
+use piggyback_rae_odometry::stage::OdometryStage;
+use piggyback_sdk::replay::{Pipeline, ReplayError, RunSpec};
+use piggyback_sdk::runs::SegmenterConfig;
+use piggyback_sdk::{Event, Inputs, OutputDecl, Outputs, Stage, StageError};
+use prost::Message;
+use serde::{Deserialize, Serialize};
+
+use crate::runs::{ClosureRow, EvalMethod, EvalRunError, row_config};
+
+/// Where a mapping row's poses come from.
+#[derive(Debug, Clone, PartialEq)]
+pub enum PoseSource {
+    /// The odometry of a Table I row, refined at the dock by `closure` when given.
+    Odometry { method: EvalMethod, closure: Option<ClosureRow> },
+    /// The recording's ground truth (`/truth/robot_pose`).
+    Truth,
+}
+
+/// One row of Table II.
+#[derive(Debug, Clone, PartialEq)]
+pub struct MappingRow {
+    pub label: String,
+    pub poses: PoseSource,
+}
+
+/// One row's result.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct MappingRowResult {
+    pub label: String,
+    /// Items with one true location that the runs' cameras could have seen (named in some
+    /// capture's recorded names).
+    pub items: usize,
+    /// Of those, the ones the map has.
+    pub found: usize,
+    /// Mean and standard deviation of the found items' xy error, m.
+    pub mean_m: f64,
+    pub std_m: f64,
+}
+
+/// Table II over recordings, with every item's error.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
+pub struct MappingReport {
+    pub rows: Vec<MappingRowResult>,
+    /// `(recording, row, item, xy error in m)`.
+    pub items: Vec<(String, String, String, f64)>,
+}
+
+impl MappingReport {
+    /// Table II as Markdown.
+    pub fn table_text(&self) -> String {
+        let mut s = String::from(
+            "| Method | Position error [m] (mean ± std) | Items found / seen |\n|---|---:|---:|\n",
+        );
+        for r in &self.rows {
+            s.push_str(&format!(
+                "| {} | {:.2} ± {:.2} | {} / {} |\n",
+                r.label, r.mean_m, r.std_m, r.found, r.items
+            ));
+        }
+        s
+    }
+}
+
+/// The recording's ground-truth robot poses as the `pose` stream (frame `world`, the robot's
+/// start pose on its dock: the odometry's `odom` origin), so the capture trigger and the
+/// mapping run on the truth.
+#[derive(Debug, Default)]
+pub struct TruthPoses;
+
+impl Stage for TruthPoses {
+    fn inputs(&self) -> Inputs {
+        Inputs { streams: vec![&names::TRUTH_ROBOT_POSE], ..Inputs::default() }
+    }
+
+    fn outputs(&self) -> Vec<OutputDecl> {
+        vec![OutputDecl::record_only(&names::POSE)]
+    }
+
+    fn on_event(&mut self, event: &Event<'_>, out: &mut Outputs) -> Result<(), StageError> {
+        if let Event::Output { stream, data, .. } = event
+            && stream.name == names::TRUTH_ROBOT_POSE.name
+        {
+            let p = pb::Pose2D::decode(*data).map_err(StageError::sample)?;
+            return out.publish(&names::POSE, p.t_ns, &p);
+        }
+        Ok(())
+    }
+}
+
+/// The rows the README's Table II shows: the baseline, the paper's RAE-LC (K = 5), the
+/// default config (heading-frame network + pose graph, when `heading_model` is given) and the
+/// ground truth.
+pub fn table_ii_rows(heading_model: Option<PathBuf>) -> Vec<MappingRow> {
+    let paper = crate::runs::paper_methods();
+    let mut rows = Vec::new();
+    if let Some(b) = paper.iter().find(|m| m.k == 0) {
+        rows.push(MappingRow {
+            label: b.label.clone(),
+            poses: PoseSource::Odometry { method: b.clone(), closure: None },
+        });
+    }
+    if let Some(k5) = paper.iter().find(|m| m.k == 5) {
+        rows.push(MappingRow {
+            label: "RAE-LC (K=5)".into(),
+            poses: PoseSource::Odometry {
+                method: k5.clone(),
+                closure: Some(ClosureRow::mlp("RAE-LC (K=5)")),
+            },
+        });
+    }
+    if let Some(m) = heading_model {
+        let method = EvalMethod::heading_frame(m);
+        rows.push(MappingRow {
+            label: format!("{} + pose graph (the default config)", method.label),
+            poses: PoseSource::Odometry {
+                closure: Some(ClosureRow::pose_graph("pose graph")),
+                method,
+            },
+        });
+    }
+    rows.push(MappingRow { label: "Ground-truth poses".into(), poses: PoseSource::Truth });
+    rows
+}
+
+fn replay_error(path: &Path, label: &str, e: impl Into<piggyback_sdk::BoxError>) -> EvalRunError {
+    EvalRunError::Mapping { path: path.to_path_buf(), label: label.to_string(), why: e.into() }
+}
+
+/// The last map of each run of one row on one recording.
+fn run_row(
+    path: &Path,
+    row: &MappingRow,
+    base: &OdometryConfig,
+    capture: &CaptureConfig,
+    mapping: &MappingConfig,
+    segmentation: &SegmenterConfig,
+) -> Result<Vec<pb::ObjectMap>, EvalRunError> {
+    let err = |e: piggyback_sdk::BoxError| replay_error(path, &row.label, e);
+    let mut stages: Vec<(String, Box<dyn Stage>)> = Vec::new();
+    match &row.poses {
+        PoseSource::Odometry { method, closure } => {
+            let c = row_config(base, method)?;
+            let odo = OdometryStage::new(c).map_err(|e| err(e.into()))?;
+            stages.push(("odometry".into(), Box::new(odo)));
+            if let Some(cl) = closure {
+                let lc = LoopClosureStage::new(cl.config.clone()).map_err(|e| err(e.into()))?;
+                stages.push(("loop-closure".into(), Box::new(lc)));
+            }
+        }
+        PoseSource::Truth => stages.push(("truth".into(), Box::new(TruthPoses))),
+    }
+    let cap = CaptureStage::new(CaptureConfig { store: false, ..capture.clone() })
+        .map_err(|e| err(e.into()))?;
+    stages.push(("capture".into(), Box::new(cap)));
+    let map = MappingStage::new(mapping.clone()).map_err(|e| err(e.into()))?;
+    stages.push(("mapping".into(), Box::new(map)));
+    let mut p = Pipeline::new(stages).map_err(|e: ReplayError| err(e.into()))?;
+    let spec = RunSpec::segmented("eval", "mapping", segmentation.clone());
+    let out = p.run_file(path, &spec, &mut |_| {}).map_err(|e| err(e.into()))?;
+    let maps: Vec<pb::ObjectMap> =
+        out.decoded::<pb::ObjectMap>(&names::MAP).map_err(|e| err(e.into()))?;
+    Ok(out
+        .runs
+        .iter()
+        .filter_map(|r| maps.iter().rev().find(|m| m.run_id == r.run_id).cloned())
+        .collect())
+}
+
+/// Items with exactly one true location: normalised name → xy.
+fn unique_truth(path: &Path) -> Result<Vec<(String, [f64; 2])>, EvalRunError> {
+    let lists: Vec<pb::ProductList> = read_topic(path, names::TRUTH_PRODUCTS.mcap)?;
+    let mut all: Vec<(String, [f64; 2])> = Vec::new();
+    for l in lists.iter().take(1) {
+        for p in &l.products {
+            if let Some(v) = &p.position {
+                all.push((normalize(&p.name), [v.x, v.y]));
+            }
+        }
+    }
+    let count = |n: &str| all.iter().filter(|(m, _)| m == n).count();
+    Ok(all.iter().filter(|(n, _)| count(n) == 1).cloned().collect())
+}
+
+/// Names the recording's cameras saw (normalised).
+fn seen_names(path: &Path) -> Result<std::collections::BTreeSet<String>, EvalRunError> {
+    let seen: Vec<pb::VisibleProducts> = read_topic(path, names::PRODUCTS_SEEN.mcap)?;
+    Ok(seen.iter().flat_map(|v| v.products.iter().map(|p| normalize(&p.name))).collect())
+}
+
+/// Runs every row on every recording (see the module docs). `progress(done, total)`.
+pub fn eval_mapping(
+    recordings: &[PathBuf],
+    base: &OdometryConfig,
+    rows: &[MappingRow],
+    capture: &CaptureConfig,
+    mapping: &MappingConfig,
+    segmentation: &SegmenterConfig,
+    progress: &mut dyn FnMut(usize, usize),
+) -> Result<MappingReport, EvalRunError> {
+    let mut report = MappingReport::default();
+    let mut per_row: Vec<(usize, Vec<f64>)> = vec![(0, Vec::new()); rows.len()];
+    let total = recordings.len() * rows.len();
+    for (i, path) in recordings.iter().enumerate() {
+        let truth = unique_truth(path)?;
+        if truth.is_empty() {
+            return Err(EvalRunError::NoProducts(path.clone()));
+        }
+        let seen = seen_names(path)?;
+        let candidates: Vec<&(String, [f64; 2])> =
+            truth.iter().filter(|(n, _)| seen.contains(n)).collect();
+        for (j, row) in rows.iter().enumerate() {
+            progress(i * rows.len() + j, total);
+            let maps = run_row(path, row, base, capture, mapping, segmentation)?;
+            for map in &maps {
+                per_row[j].0 += candidates.len();
+                for (name, xy) in &candidates {
+                    let best = map
+                        .items
+                        .iter()
+                        .filter(|it| it.name == *name)
+                        .max_by_key(|it| it.observations);
+                    if let Some(it) = best {
+                        let e = (it.x - xy[0]).hypot(it.y - xy[1]);
+                        per_row[j].1.push(e);
+                        report.items.push((
+                            path.display().to_string(),
+                            row.label.clone(),
+                            name.clone(),
+                            e,
+                        ));
+                    }
+                }
+            }
+        }
+    }
+    progress(total, total);
+    for (row, (items, errs)) in rows.iter().zip(per_row) {
+        let n = errs.len() as f64;
+        let mean = if errs.is_empty() { f64::NAN } else { errs.iter().sum::<f64>() / n };
+        let var = if errs.len() > 1 {
+            errs.iter().map(|e| (e - mean).powi(2)).sum::<f64>() / (n - 1.0)
+        } else {
+            0.0
+        };
+        report.rows.push(MappingRowResult {
+            label: row.label.clone(),
+            items,
+            found: errs.len(),
+            mean_m: mean,
+            std_m: var.sqrt(),
+        });
+    }
+    Ok(report)
+}

@@ -1,0 +1,374 @@
+//! Perception interfaces: what names the items of a capture ([`Namer`]) and what measures its
+//! metric depth ([`DepthProvider`]), with the providers that need no network — the names and
+//! depth a recording carries ([`RecordedNames`], [`RecordedDepth`]: the simulator writes both;
+//! a phone with a depth sensor would write depth).
+//!
+//! The interfaces are shaped for the real providers (Depth Anything V2 on a worker thread, a
+//! multimodal LLM behind an HTTP API, both slow and fallible):
+//!
+//! * **asynchronous**: [`Namer::submit`] queues a batch and returns at once; answers come out of
+//!   [`Namer::poll`], which the stage calls on every event and tick, in any order;
+//! * **batched**: `submit` takes a slice, so a provider may send several captures in one request;
+//! * **fallible per capture**: each [`Answer`] carries its own `Result`; a failed capture does not
+//!   fail the others, and the stage maps what it has;
+//! * **with provenance**: each answer says which provider (and model) produced it
+//!   ([`Provenance`]), and the map says it per item.
+//!
+//! Providers that read recorded side channels get them through [`Namer::recorded`] /
+//! [`DepthProvider::recorded`] (the stage forwards the streams it reads).
+
+use std::collections::VecDeque;
+
+use piggyback_proto::names::{self, Stream};
+use piggyback_proto::pb;
+use prost::Message;
+
+use crate::geometry::{DepthMap, Intrinsics};
+
+/// One capture handed to the providers.
+#[derive(Debug, Clone, Copy)]
+pub struct CaptureInput<'a> {
+    pub capture: &'a pb::Capture,
+    /// The encoded image, when the host has it (a stored capture read back); `None` for
+    /// providers that do not look at pixels (the recorded ones).
+    pub image: Option<&'a [u8]>,
+}
+
+/// Who produced an answer.
+#[derive(Debug, Clone, PartialEq, Eq, Default)]
+pub struct Provenance {
+    /// `recorded`, `depth-anything-v2`, `openai-chat`, …
+    pub provider: String,
+    /// The model or the recorded topic.
+    pub detail: String,
+}
+
+impl Provenance {
+    /// `provider` or `provider:detail`.
+    pub fn label(&self) -> String {
+        if self.detail.is_empty() {
+            self.provider.clone()
+        } else {
+            format!("{}:{}", self.provider, self.detail)
+        }
+    }
+}
+
+/// An item named in a capture, with its pixel box in the frame when the provider gives one.
+#[derive(Debug, Clone, PartialEq)]
+pub struct NamedItem {
+    pub name: String,
+    /// `[x_min, y_min, x_max, y_max]`, frame pixels.
+    pub bbox: Option<[u32; 4]>,
+}
+
+/// Why a provider could not answer for a capture.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[non_exhaustive]
+pub enum PerceptionError {
+    #[error("capture {capture}: {what}")]
+    Missing { capture: u64, what: String },
+    #[error("capture {capture}: {what}")]
+    Invalid { capture: u64, what: String },
+}
+
+/// One provider's answer for one capture.
+#[derive(Debug, Clone)]
+pub struct Answer<T> {
+    pub capture: u64,
+    pub result: Result<T, PerceptionError>,
+    pub provenance: Provenance,
+}
+
+/// Names the items of captures.
+pub trait Namer: Send {
+    /// Short name, for logs and the map's `name_source`.
+    fn source(&self) -> String;
+    /// Queues captures; never blocks.
+    fn submit(&mut self, batch: &[CaptureInput<'_>]);
+    /// Answers ready now.
+    fn poll(&mut self) -> Vec<Answer<Vec<NamedItem>>>;
+    /// The recorded streams this provider reads.
+    fn streams(&self) -> Vec<&'static Stream> {
+        Vec::new()
+    }
+    /// A message of one of [`Namer::streams`].
+    fn recorded(&mut self, _stream: &'static Stream, _data: &[u8]) {}
+}
+
+/// Measures the metric depth of captures.
+pub trait DepthProvider: Send {
+    /// Short name, for logs and the map's `depth_source`.
+    fn source(&self) -> String;
+    /// Queues captures; never blocks.
+    fn submit(&mut self, batch: &[CaptureInput<'_>]);
+    /// Answers ready now.
+    fn poll(&mut self) -> Vec<Answer<DepthMap>>;
+    /// The recorded streams this provider reads.
+    fn streams(&self) -> Vec<&'static Stream> {
+        Vec::new()
+    }
+    /// A message of one of [`DepthProvider::streams`].
+    fn recorded(&mut self, _stream: &'static Stream, _data: &[u8]) {}
+}
+
+/// Recorded messages keyed by frame time, and captures waiting for theirs: a recorded side
+/// channel is written with its frame, so it is in before the capture is; a capture whose frame
+/// has none is answered with an error once messages `horizon_ns` newer than its frame arrived
+/// (or at once, when the recorded message was already dropped from the buffer).
+struct Matcher<T> {
+    held: VecDeque<(u64, T)>,
+    waiting: VecDeque<u64>,
+    ready: Vec<(u64, Result<T, String>)>,
+    newest: u64,
+}
+
+/// Messages kept (at 10 Hz frames, 10 s).
+const HELD: usize = 100;
+/// A capture waits this long (frame time) for a recorded message.
+const HORIZON_NS: u64 = 2_000_000_000;
+
+impl<T: Clone> Matcher<T> {
+    fn new() -> Self {
+        Self { held: VecDeque::new(), waiting: VecDeque::new(), ready: Vec::new(), newest: 0 }
+    }
+
+    fn hold(&mut self, frame_t: u64, v: T) {
+        if self.held.len() >= HELD {
+            self.held.pop_front();
+        }
+        self.newest = self.newest.max(frame_t);
+        self.held.push_back((frame_t, v));
+        let newest = self.newest;
+        let mut still = VecDeque::new();
+        while let Some(c) = self.waiting.pop_front() {
+            if let Some((_, v)) = self.held.iter().find(|(t, _)| *t == c) {
+                self.ready.push((c, Ok(v.clone())));
+            } else if newest > c + HORIZON_NS {
+                self.ready.push((c, Err("no recorded message for its frame".into())));
+            } else {
+                still.push_back(c);
+            }
+        }
+        self.waiting = still;
+    }
+
+    fn want(&mut self, frame_t: u64) {
+        if let Some((_, v)) = self.held.iter().find(|(t, _)| *t == frame_t) {
+            self.ready.push((frame_t, Ok(v.clone())));
+        } else if self.held.front().is_some_and(|(t, _)| *t > frame_t)
+            || self.newest > frame_t + HORIZON_NS
+        {
+            self.ready.push((frame_t, Err("no recorded message for its frame".into())));
+        } else {
+            self.waiting.push_back(frame_t);
+        }
+    }
+}
+
+/// Names and pixel boxes from the recording's `products_seen` stream (the simulator's visible
+/// products).
+pub struct RecordedNames {
+    m: Matcher<Vec<NamedItem>>,
+    /// capture id by frame time
+    ids: Vec<(u64, u64)>,
+}
+
+impl Default for RecordedNames {
+    fn default() -> Self {
+        Self { m: Matcher::new(), ids: Vec::new() }
+    }
+}
+
+fn take_ready<T: Clone>(
+    m: &mut Matcher<T>,
+    ids: &mut Vec<(u64, u64)>,
+    what: &str,
+    provenance: &Provenance,
+) -> Vec<Answer<T>> {
+    m.ready
+        .drain(..)
+        .map(|(frame_t, r)| {
+            let capture = ids.iter().find(|(f, _)| *f == frame_t).map_or(frame_t, |(_, c)| *c);
+            ids.retain(|(f, _)| *f != frame_t);
+            Answer {
+                capture,
+                result: r.map_err(|e| PerceptionError::Missing {
+                    capture,
+                    what: format!("{what}: {e}"),
+                }),
+                provenance: provenance.clone(),
+            }
+        })
+        .collect()
+}
+
+impl Namer for RecordedNames {
+    fn source(&self) -> String {
+        "recorded".into()
+    }
+
+    fn submit(&mut self, batch: &[CaptureInput<'_>]) {
+        for c in batch {
+            self.ids.push((c.capture.frame_t_ns, c.capture.id));
+            self.m.want(c.capture.frame_t_ns);
+        }
+    }
+
+    fn poll(&mut self) -> Vec<Answer<Vec<NamedItem>>> {
+        let p =
+            Provenance { provider: "recorded".into(), detail: names::PRODUCTS_SEEN.mcap.into() };
+        take_ready(&mut self.m, &mut self.ids, "names", &p)
+    }
+
+    fn streams(&self) -> Vec<&'static Stream> {
+        vec![&names::PRODUCTS_SEEN]
+    }
+
+    fn recorded(&mut self, stream: &'static Stream, data: &[u8]) {
+        if stream.name != names::PRODUCTS_SEEN.name {
+            return;
+        }
+        let Ok(v) = pb::VisibleProducts::decode(data) else {
+            tracing::warn!("mapping: a products_seen message did not decode; skipped");
+            return;
+        };
+        let items = v
+            .products
+            .into_iter()
+            .map(|p| NamedItem { name: p.name, bbox: Some([p.x_min, p.y_min, p.x_max, p.y_max]) })
+            .collect();
+        self.m.hold(v.t_ns, items);
+    }
+}
+
+/// Metric depth from the recording's `depth` stream.
+pub struct RecordedDepth {
+    m: Matcher<std::sync::Arc<DepthMap>>,
+    ids: Vec<(u64, u64)>,
+}
+
+impl Default for RecordedDepth {
+    fn default() -> Self {
+        Self { m: Matcher::new(), ids: Vec::new() }
+    }
+}
+
+impl DepthProvider for RecordedDepth {
+    fn source(&self) -> String {
+        "recorded".into()
+    }
+
+    fn submit(&mut self, batch: &[CaptureInput<'_>]) {
+        for c in batch {
+            self.ids.push((c.capture.frame_t_ns, c.capture.id));
+            self.m.want(c.capture.frame_t_ns);
+        }
+    }
+
+    fn poll(&mut self) -> Vec<Answer<DepthMap>> {
+        let p = Provenance { provider: "recorded".into(), detail: names::DEPTH.mcap.into() };
+        take_ready(&mut self.m, &mut self.ids, "depth", &p)
+            .into_iter()
+            .map(|a| Answer {
+                capture: a.capture,
+                result: a.result.map(|d| (*d).clone()),
+                provenance: a.provenance,
+            })
+            .collect()
+    }
+
+    fn streams(&self) -> Vec<&'static Stream> {
+        vec![&names::DEPTH]
+    }
+
+    fn recorded(&mut self, stream: &'static Stream, data: &[u8]) {
+        if stream.name != names::DEPTH.name {
+            return;
+        }
+        let Ok(d) = pb::DepthImage::decode(data) else {
+            tracing::warn!("mapping: a depth message did not decode; skipped");
+            return;
+        };
+        match depth_map(&d) {
+            Ok(m) => self.m.hold(d.t_ns, std::sync::Arc::new(m)),
+            Err(e) => tracing::warn!(frame_ns = d.t_ns, "mapping: recorded depth skipped: {e}"),
+        }
+    }
+}
+
+/// A recorded `DepthImage` as a [`DepthMap`].
+pub fn depth_map(d: &pb::DepthImage) -> Result<DepthMap, crate::geometry::GeometryError> {
+    let intrinsics =
+        Intrinsics { width: d.width, height: d.height, fx: d.fx, fy: d.fy, cx: d.cx, cy: d.cy };
+    intrinsics.validate()?;
+    let data = d
+        .depth_m_f32le
+        .chunks_exact(4)
+        .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+        .collect();
+    DepthMap::new(intrinsics, data)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn capture(id: u64, frame_t: u64) -> pb::Capture {
+        pb::Capture { id, frame_t_ns: frame_t, ..Default::default() }
+    }
+
+    fn products(t: u64, name: &str) -> Vec<u8> {
+        pb::VisibleProducts {
+            t_ns: t,
+            frame_seq: 0,
+            products: vec![pb::ProductBox {
+                name: name.into(),
+                x_min: 1,
+                y_min: 2,
+                x_max: 3,
+                y_max: 4,
+                distance_m: 1.0,
+            }],
+        }
+        .encode_to_vec()
+    }
+
+    #[test]
+    fn recorded_names_answer_each_capture_from_its_frame() {
+        let mut n = RecordedNames::default();
+        n.recorded(&names::PRODUCTS_SEEN, &products(100, "oat milk"));
+        n.recorded(&names::PRODUCTS_SEEN, &products(200, "rice"));
+        let c = capture(7, 200);
+        n.submit(&[CaptureInput { capture: &c, image: None }]);
+        let a = n.poll();
+        assert_eq!(a.len(), 1);
+        assert_eq!(a[0].capture, 7);
+        let items = a[0].result.as_ref().unwrap();
+        assert_eq!(items[0].name, "rice");
+        assert_eq!(items[0].bbox, Some([1, 2, 3, 4]));
+        assert_eq!(a[0].provenance.label(), "recorded:/camera/products");
+    }
+
+    #[test]
+    fn a_capture_waits_for_its_message_then_errors_past_the_horizon() {
+        let mut n = RecordedNames::default();
+        let (early, never) = (capture(1, 1_000), capture(2, 5_000));
+        n.recorded(&names::PRODUCTS_SEEN, &products(10, "a"));
+        n.submit(&[
+            CaptureInput { capture: &early, image: None },
+            CaptureInput { capture: &never, image: None },
+        ]);
+        assert!(n.poll().is_empty());
+        n.recorded(&names::PRODUCTS_SEEN, &products(1_000, "b"));
+        let a = n.poll();
+        assert_eq!(a.len(), 1);
+        assert_eq!(a[0].capture, 1);
+        n.recorded(&names::PRODUCTS_SEEN, &products(5_000 + HORIZON_NS + 1, "c"));
+        let a = n.poll();
+        assert_eq!(a.len(), 1);
+        assert_eq!(a[0].capture, 2);
+        let e = a[0].result.as_ref().unwrap_err().to_string();
+        assert!(e.contains("capture 2") && e.contains("no recorded message"), "{e}");
+    }
+}

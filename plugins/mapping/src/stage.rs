@@ -1,0 +1,506 @@
+//! The mapping stage (`kind = "mapping"`): captures in, the run's object map out on `map`.
+//!
+//! For each `Capture` of a run the stage asks its namer and its depth provider
+//! ([`crate::perception`]); once both answered, the capture's observations are computed in the
+//! camera's optical frame — per named item with a pixel box, the box centre back-projected at
+//! the box's robust depth ([`crate::geometry::DepthMap::box_depth`]); without boxes (the paper's
+//! association), every name of the image at the robust centre of the image's points — and kept
+//! (the depth map itself is dropped). A map places them with the capture's pose and the camera's
+//! extrinsic calibration, clusters them per normalised name ([`crate::cluster`]) and is
+//! published as `ObjectMap`:
+//!
+//! * while the run goes on, every `publish_every` newly mapped captures (live poses, `odom`);
+//! * at the run's end (live poses, `odom`);
+//! * when the run's loop-closed trajectory (`trajectory_refined`) arrives — before or after the
+//!   run's end event, live the two may come in either order — again, every capture re-posed
+//!   from it at its frame's time (`refined = true`, frame `map`).
+//!
+//! The camera's calibration (intrinsics of the frames, the optical frame in `base_link`) comes
+//! from `[camera]` of the config, or else from the recording's `camera_info` stream; a capture
+//! that cannot be placed for want of it is counted and logged, not dropped silently.
+//!
+//! # Configuration (every key optional; the defaults)
+//!
+//! ```toml
+//! names = "recorded"         # the namer: the recording's products_seen (names with pixel boxes)
+//! depth = "recorded"         # the depth provider: the recording's depth stream
+//! max_depth_m = 6.0          # observations farther than this from the camera are dropped
+//! image_stride = 4           # without boxes: every n-th depth pixel stands for the image's names
+//! publish_every = 20         # an incremental map every this many newly mapped captures (0 = at the end only)
+//! keep_runs = 4              # ended runs kept for their loop-closed trajectory
+//! [cluster]
+//! radius_m = 1.0             # one item's points closer than this (xy) chain into one cluster
+//! min_observations = 2       # a cluster with fewer is dropped as an outlier
+//! min_captures = 1
+//! [camera]                   # absent keys: from the recording's camera_info
+//! # base_t_optical_m = [0.1, 0.0, 0.3]
+//! # base_q_optical_xyzw = [-0.5, 0.5, -0.5, 0.5]   # a level camera looking forward
+//! # intrinsics = { width = 320, height = 240, fx = 250.0, fy = 250.0, cx = 159.5, cy = 119.5 }
+//! ```
+
+use std::collections::VecDeque;
+
+use nalgebra::{Isometry3, Point3, Quaternion, Translation3, UnitQuaternion};
+use piggyback_proto::geometry::{Pose, interpolate};
+use piggyback_proto::names::{self, Stream};
+use piggyback_proto::pb;
+use piggyback_sdk::{Event, Health, Inputs, OutputDecl, Outputs, Stage, StageError};
+use prost::Message;
+
+use crate::cluster::{Observation, cluster};
+use crate::config::{DepthFrom, MappingConfig, MappingError, NamesFrom};
+use crate::geometry::{DepthMap, Intrinsics, base_in_map};
+use crate::map::ObjectMap;
+use crate::names::normalize;
+use crate::perception::{
+    Answer, CaptureInput, DepthProvider, NamedItem, Namer, Provenance, RecordedDepth, RecordedNames,
+};
+
+/// Largest gap of the refined trajectory across a capture's frame time, ns.
+const REPOSE_MAX_GAP_NS: u64 = 1_000_000_000;
+
+/// One capture of a run.
+struct Rec {
+    id: u64,
+    frame_t: u64,
+    pose: Pose,
+    names: Option<Result<Vec<NamedItem>, String>>,
+    depth: Option<Result<DepthMap, String>>,
+    /// (normalised name, point in the optical frame); computed once both answered.
+    obs: Option<Vec<(String, Point3<f64>)>>,
+}
+
+struct RunMap {
+    run_id: String,
+    recs: Vec<Rec>,
+    refined: Option<Vec<Pose>>,
+    ended: bool,
+    mapped_since_publish: u32,
+}
+
+/// What the stage counted (its status figures).
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct MappingCounts {
+    pub captures: u64,
+    pub mapped: u64,
+    pub perception_errors: u64,
+    pub uncalibrated: u64,
+    pub maps_published: u64,
+    pub items_last_map: u64,
+}
+
+/// The stage.
+pub struct MappingStage {
+    config: MappingConfig,
+    namer: Box<dyn Namer>,
+    depth: Box<dyn DepthProvider>,
+    intrinsics: Option<Intrinsics>,
+    extrinsic: Option<Isometry3<f64>>,
+    runs: VecDeque<RunMap>,
+    counts: MappingCounts,
+    name_source: String,
+    depth_source: String,
+}
+
+fn extrinsic_of(t: [f64; 3], q: [f64; 4]) -> Isometry3<f64> {
+    Isometry3::from_parts(
+        Translation3::new(t[0], t[1], t[2]),
+        UnitQuaternion::from_quaternion(Quaternion::new(q[3], q[0], q[1], q[2])),
+    )
+}
+
+impl MappingStage {
+    /// A stage with `config` (validated) and its providers.
+    pub fn new(config: MappingConfig) -> Result<Self, MappingError> {
+        config.validate()?;
+        let namer: Box<dyn Namer> = match config.names {
+            NamesFrom::Recorded => Box::new(RecordedNames::default()),
+        };
+        let depth: Box<dyn DepthProvider> = match config.depth {
+            DepthFrom::Recorded => Box::new(RecordedDepth::default()),
+        };
+        Ok(Self::with_providers(config, namer, depth))
+    }
+
+    /// A stage with other providers (tests, the perception issue's real ones).
+    pub fn with_providers(
+        config: MappingConfig,
+        namer: Box<dyn Namer>,
+        depth: Box<dyn DepthProvider>,
+    ) -> Self {
+        let c = &config.camera;
+        let extrinsic = match (c.base_t_optical_m, c.base_q_optical_xyzw) {
+            (Some(t), Some(q)) => Some(extrinsic_of(t, q)),
+            _ => None,
+        };
+        Self {
+            intrinsics: c.intrinsics,
+            extrinsic,
+            name_source: namer.source(),
+            depth_source: depth.source(),
+            config,
+            namer,
+            depth,
+            runs: VecDeque::new(),
+            counts: MappingCounts::default(),
+        }
+    }
+
+    /// From the daemon's `[stages.config]` table.
+    pub fn from_toml(table: &toml::Table) -> Result<Self, MappingError> {
+        Self::new(MappingConfig::from_toml(table)?)
+    }
+
+    /// The counts so far.
+    pub fn counts(&self) -> MappingCounts {
+        self.counts
+    }
+
+    fn run_mut(&mut self, run_id: &str) -> &mut RunMap {
+        if let Some(i) = self.runs.iter().position(|r| r.run_id == run_id) {
+            return &mut self.runs[i];
+        }
+        while self.runs.len() >= self.config.keep_runs + 1 {
+            self.runs.pop_front();
+        }
+        self.runs.push_back(RunMap {
+            run_id: run_id.to_string(),
+            recs: Vec::new(),
+            refined: None,
+            ended: false,
+            mapped_since_publish: 0,
+        });
+        let n = self.runs.len() - 1;
+        &mut self.runs[n]
+    }
+
+    fn on_capture(&mut self, c: pb::Capture) {
+        self.counts.captures += 1;
+        let pose =
+            c.pose.as_ref().map_or(Pose { t_ns: c.frame_t_ns, x: 0.0, y: 0.0, yaw: 0.0 }, |p| {
+                Pose { t_ns: c.frame_t_ns, ..Pose::from(p) }
+            });
+        let input = [CaptureInput { capture: &c, image: None }];
+        self.namer.submit(&input);
+        self.depth.submit(&input);
+        let run = self.run_mut(&c.run_id);
+        if run.recs.iter().any(|r| r.id == c.id) {
+            return;
+        }
+        run.recs.push(Rec {
+            id: c.id,
+            frame_t: c.frame_t_ns,
+            pose,
+            names: None,
+            depth: None,
+            obs: None,
+        });
+    }
+
+    fn on_camera_info(&mut self, ci: &pb::CameraInfo) {
+        if self.config.camera.intrinsics.is_none() {
+            let i = Intrinsics {
+                width: ci.width,
+                height: ci.height,
+                fx: ci.fx,
+                fy: ci.fy,
+                cx: ci.cx,
+                cy: ci.cy,
+            };
+            if i.validate().is_ok() {
+                self.intrinsics = Some(i);
+            }
+        }
+        if self.config.camera.base_t_optical_m.is_none()
+            && let (Some(t), Some(q)) = (&ci.base_t_optical, &ci.base_q_optical)
+        {
+            self.extrinsic = Some(extrinsic_of([t.x, t.y, t.z], [q.x, q.y, q.z, q.w]));
+        }
+    }
+
+    /// Takes the providers' answers; computes the observations of captures with both.
+    fn collect(&mut self) {
+        fn put<T>(
+            runs: &mut VecDeque<RunMap>,
+            answers: Vec<Answer<T>>,
+            errors: &mut u64,
+            slot: fn(&mut Rec) -> &mut Option<Result<T, String>>,
+            what: &str,
+        ) -> Option<Provenance> {
+            let mut prov = None;
+            for a in answers {
+                let Some(rec) = runs
+                    .iter_mut()
+                    .rev()
+                    .flat_map(|r| r.recs.iter_mut())
+                    .find(|r| r.id == a.capture)
+                else {
+                    continue;
+                };
+                if let Err(e) = &a.result {
+                    *errors += 1;
+                    tracing::warn!(capture = a.capture, "mapping: no {what}: {e}");
+                }
+                *slot(rec) = Some(a.result.map_err(|e| e.to_string()));
+                prov = Some(a.provenance);
+            }
+            prov
+        }
+        let names = self.namer.poll();
+        let depth = self.depth.poll();
+        if let Some(p) = put(
+            &mut self.runs,
+            names,
+            &mut self.counts.perception_errors,
+            |r| &mut r.names,
+            "names",
+        ) {
+            self.name_source = p.label();
+        }
+        if let Some(p) = put(
+            &mut self.runs,
+            depth,
+            &mut self.counts.perception_errors,
+            |r| &mut r.depth,
+            "depth",
+        ) {
+            self.depth_source = p.label();
+        }
+        let (max_depth, stride) = (self.config.max_depth_m, self.config.image_stride);
+        for run in self.runs.iter_mut() {
+            for rec in run.recs.iter_mut().filter(|r| r.obs.is_none()) {
+                let (Some(n), Some(d)) = (&rec.names, &rec.depth) else { continue };
+                let obs = match (n, d) {
+                    (Ok(items), Ok(depth)) => match self.intrinsics {
+                        Some(intr) => observations(items, depth, &intr, max_depth, stride),
+                        None => {
+                            self.counts.uncalibrated += 1;
+                            tracing::warn!(
+                                capture = rec.id,
+                                "mapping: no camera intrinsics (neither [camera] intrinsics in the config nor a camera_info message): capture not mapped"
+                            );
+                            Vec::new()
+                        }
+                    },
+                    _ => Vec::new(),
+                };
+                rec.depth = None; // the depth map is not needed any more
+                rec.obs = Some(obs);
+                run.mapped_since_publish += 1;
+                self.counts.mapped += 1;
+            }
+        }
+    }
+
+    /// The map of `run` with its current poses.
+    fn build(&self, run: &RunMap, t_ns: u64) -> Option<pb::ObjectMap> {
+        let ext = self.extrinsic?;
+        let mut obs = Vec::new();
+        let mut mapped = 0u32;
+        for rec in &run.recs {
+            let Some(o) = &rec.obs else { continue };
+            mapped += 1;
+            let pose = match &run.refined {
+                Some(traj) => interpolate(traj, rec.frame_t, REPOSE_MAX_GAP_NS),
+                None => Some(rec.pose),
+            };
+            let Some(p) = pose else { continue };
+            let t = base_in_map(p.x, p.y, p.yaw) * ext;
+            for (name, pt) in o {
+                obs.push(Observation {
+                    name: name.clone(),
+                    point: t * pt,
+                    capture: rec.id,
+                    weight: 1.0,
+                });
+            }
+        }
+        let clusters = cluster(&obs, &self.config.cluster);
+        let map = ObjectMap::from_clusters(
+            run.run_id.clone(),
+            t_ns,
+            clusters,
+            &self.name_source,
+            &self.depth_source,
+        );
+        let mut msg = map.to_pb();
+        msg.refined = run.refined.is_some();
+        msg.frame_id = if msg.refined { "map" } else { "odom" }.to_string();
+        msg.captures = run.recs.len() as u32;
+        msg.captures_mapped = mapped;
+        Some(msg)
+    }
+
+    fn publish(&mut self, run_id: &str, out: &mut Outputs) -> Result<(), StageError> {
+        let Some(i) = self.runs.iter().position(|r| r.run_id == run_id) else { return Ok(()) };
+        let t = out.now_ns();
+        let Some(msg) = self.build(&self.runs[i], t) else {
+            if self.counts.uncalibrated == 0 {
+                tracing::warn!(
+                    run = run_id,
+                    "mapping: no camera extrinsic (neither [camera] base_t_optical_m / base_q_optical_xyzw in the config nor in camera_info): no map"
+                );
+            }
+            self.counts.uncalibrated += 1;
+            return Ok(());
+        };
+        self.runs[i].mapped_since_publish = 0;
+        self.counts.maps_published += 1;
+        self.counts.items_last_map = msg.items.len() as u64;
+        tracing::info!(
+            run = run_id,
+            items = msg.items.len(),
+            captures = msg.captures,
+            mapped = msg.captures_mapped,
+            refined = msg.refined,
+            "mapping: map published"
+        );
+        out.publish(&names::MAP, t, &msg)
+    }
+
+    fn after_event(&mut self, out: &mut Outputs) -> Result<(), StageError> {
+        self.collect();
+        if self.config.publish_every == 0 {
+            return Ok(());
+        }
+        let due: Vec<String> = self
+            .runs
+            .iter()
+            .filter(|r| !r.ended && r.mapped_since_publish >= self.config.publish_every)
+            .map(|r| r.run_id.clone())
+            .collect();
+        for id in due {
+            self.publish(&id, out)?;
+        }
+        Ok(())
+    }
+
+    fn recorded_streams(&self) -> Vec<&'static Stream> {
+        let mut v = self.namer.streams();
+        for s in self.depth.streams() {
+            if !v.iter().any(|x| x.name == s.name) {
+                v.push(s);
+            }
+        }
+        v
+    }
+}
+
+/// A capture's observations in the optical frame.
+fn observations(
+    items: &[NamedItem],
+    depth: &DepthMap,
+    frame: &Intrinsics,
+    max_depth_m: f64,
+    stride: u32,
+) -> Vec<(String, Point3<f64>)> {
+    let mut out = Vec::new();
+    let mut unboxed = Vec::new();
+    for it in items {
+        let name = normalize(&it.name);
+        if name.is_empty() {
+            continue;
+        }
+        match it.bbox {
+            Some([x0, y0, x1, y1]) => {
+                if let Some(b) = depth.box_depth(frame, x0, y0, x1, y1)
+                    && b.z_m <= max_depth_m
+                {
+                    out.push((name, frame.back_project(b.u, b.v, b.z_m)));
+                }
+            }
+            None => unboxed.push(name),
+        }
+    }
+    if !unboxed.is_empty() {
+        let pts: Vec<Point3<f64>> =
+            depth.image_points(stride).into_iter().filter(|p| p.z <= max_depth_m).collect();
+        if let Some(c) = median_point(&pts) {
+            for n in unboxed {
+                out.push((n, c));
+            }
+        }
+    }
+    out
+}
+
+/// Per-axis median.
+fn median_point(pts: &[Point3<f64>]) -> Option<Point3<f64>> {
+    if pts.is_empty() {
+        return None;
+    }
+    let med = |k: usize| {
+        let mut v: Vec<f64> = pts.iter().map(|p| p[k]).collect();
+        v.sort_by(f64::total_cmp);
+        v[v.len() / 2]
+    };
+    Some(Point3::new(med(0), med(1), med(2)))
+}
+
+impl Stage for MappingStage {
+    fn inputs(&self) -> Inputs {
+        let mut streams = vec![&names::CAPTURE, &names::CAMERA_INFO, &names::TRAJECTORY_REFINED];
+        streams.extend(self.recorded_streams());
+        Inputs { imu: false, frames: false, streams }
+    }
+
+    fn outputs(&self) -> Vec<OutputDecl> {
+        vec![OutputDecl::new(&names::MAP)]
+    }
+
+    fn on_event(&mut self, event: &Event<'_>, out: &mut Outputs) -> Result<(), StageError> {
+        match event {
+            Event::Output { stream, data, .. } => {
+                if stream.name == names::CAPTURE.name {
+                    let c = pb::Capture::decode(*data).map_err(StageError::sample)?;
+                    self.on_capture(c);
+                } else if stream.name == names::CAMERA_INFO.name {
+                    let ci = pb::CameraInfo::decode(*data).map_err(StageError::sample)?;
+                    self.on_camera_info(&ci);
+                } else if stream.name == names::TRAJECTORY_REFINED.name {
+                    let t = pb::Trajectory::decode(*data).map_err(StageError::sample)?;
+                    if let Some(i) = self.runs.iter().position(|r| r.run_id == t.run_id) {
+                        self.runs[i].refined = Some(t.poses.iter().map(Pose::from).collect());
+                        self.collect();
+                        let id = t.run_id.clone();
+                        self.publish(&id, out)?;
+                    }
+                    return Ok(());
+                } else {
+                    self.namer.recorded(stream, data);
+                    self.depth.recorded(stream, data);
+                }
+                self.after_event(out)
+            }
+            Event::Run(r) if r.kind.is_end() => {
+                self.collect();
+                let id = r.run_id.to_string();
+                let Some(run) = self.runs.iter_mut().find(|x| x.run_id == id) else {
+                    return Ok(());
+                };
+                run.ended = true;
+                // a refined map already out is republished only when captures came after it
+                if run.refined.is_none() || run.mapped_since_publish > 0 {
+                    self.publish(&id, out)?;
+                }
+                Ok(())
+            }
+            _ => Ok(()),
+        }
+    }
+
+    fn health(&self) -> Health {
+        let c = &self.counts;
+        Health {
+            last_error: None,
+            figures: vec![
+                ("captures".into(), c.captures as f64),
+                ("captures_mapped".into(), c.mapped as f64),
+                ("perception_errors".into(), c.perception_errors as f64),
+                ("uncalibrated".into(), c.uncalibrated as f64),
+                ("maps_published".into(), c.maps_published as f64),
+                ("items".into(), c.items_last_map as f64),
+            ],
+        }
+    }
+}

@@ -1,0 +1,181 @@
+//! A synthetic store scene, end to end: five products at known `map` positions, a forward
+//! camera 0.3 m up on a robot at known poses, a depth map rendered by hand at a quarter of the
+//! frame's resolution (each product a flat face square to the camera in front of a back wall),
+//! detection boxes from projecting the faces by hand; then box depth, back-projection, the
+//! capture pose, clustering and the map query must put every product within 2 cm of the truth.
+
+use nalgebra::{Isometry3, Point3};
+use piggyback_mapping::cluster::cluster;
+use piggyback_mapping::geometry::{base_in_map, optical_in_base};
+use piggyback_mapping::names::normalize;
+use piggyback_mapping::{
+    ClusterParams, DepthMap, GeometryError, Intrinsics, ObjectMap, Observation,
+};
+
+const FRAME: Intrinsics =
+    Intrinsics { width: 640, height: 480, fx: 525.0, fy: 525.0, cx: 319.5, cy: 239.5 };
+/// Optical z of the wall behind the shelves, metres.
+const WALL_M: f32 = 6.0;
+/// Half width and half height of a product's face, metres.
+const HALF_W: f64 = 0.06;
+const HALF_H: f64 = 0.08;
+
+fn products() -> Vec<(&'static str, Point3<f64>)> {
+    vec![
+        ("Oat Milk", Point3::new(4.0, 0.8, 0.45)),
+        ("Cookies", Point3::new(4.0, 0.0, 0.30)),
+        ("Swiss Cheese", Point3::new(4.0, -0.7, 0.55)),
+        ("Coffee Beans", Point3::new(4.2, 1.6, 0.20)),
+        ("Dish Soap", Point3::new(3.8, -1.5, 0.35)),
+    ]
+}
+
+/// (x, y, yaw) of base_link in map: metres, radians.
+const POSES: [(f64, f64, f64); 4] =
+    [(0.0, 0.0, 0.0), (0.5, 0.3, 0.08), (1.0, -0.2, -0.1), (1.5, 0.1, 0.05)];
+
+fn camera_in_map(pose: (f64, f64, f64)) -> Isometry3<f64> {
+    // Forward-looking: optical z along base_link x, 0.1 m ahead of the base origin, 0.3 m up.
+    base_in_map(pose.0, pose.1, pose.2) * optical_in_base(0.1, 0.0, 0.3, 0.0, 0.0)
+}
+
+/// A product seen in one capture: its face centre in the optical frame and its box in frame
+/// pixels (half-open `x_min..x_max`, `y_min..y_max`: the pixels whose centres are on the face).
+struct Sighting {
+    name: &'static str,
+    truth: Point3<f64>,
+    optical: Point3<f64>,
+    bbox: (u32, u32, u32, u32),
+}
+
+fn sightings(camera: &Isometry3<f64>) -> Vec<Sighting> {
+    let to_optical = camera.inverse();
+    let mut out = Vec::new();
+    for (name, truth) in products() {
+        let p = to_optical * truth;
+        if p.z <= 0.5 {
+            continue;
+        }
+        // Projected by hand: u = fx x / z + cx, v = fy y / z + cy.
+        let u_lo = FRAME.fx * (p.x - HALF_W) / p.z + FRAME.cx;
+        let u_hi = FRAME.fx * (p.x + HALF_W) / p.z + FRAME.cx;
+        let v_lo = FRAME.fy * (p.y - HALF_H) / p.z + FRAME.cy;
+        let v_hi = FRAME.fy * (p.y + HALF_H) / p.z + FRAME.cy;
+        if u_lo < 0.0 || v_lo < 0.0 || u_hi > 639.0 || v_hi > 479.0 {
+            continue; // not wholly in the frame
+        }
+        let bbox = (
+            u_lo.ceil() as u32,
+            v_lo.ceil() as u32,
+            u_hi.floor() as u32 + 1,
+            v_hi.floor() as u32 + 1,
+        );
+        out.push(Sighting { name, truth, optical: p, bbox });
+    }
+    out
+}
+
+/// The exact depth of the scene at the depth map's resolution: each face is square to the
+/// camera at its centre's optical z; the nearest surface wins; the wall behind everything.
+fn render(depth_k: &Intrinsics, seen: &[Sighting]) -> Result<DepthMap, GeometryError> {
+    let mut data = vec![WALL_M; depth_k.width as usize * depth_k.height as usize];
+    for j in 0..depth_k.height {
+        for i in 0..depth_k.width {
+            let k = j as usize * depth_k.width as usize + i as usize;
+            for s in seen {
+                let z = s.optical.z;
+                let q = depth_k.back_project(f64::from(i), f64::from(j), z);
+                let on_face =
+                    (q.x - s.optical.x).abs() <= HALF_W && (q.y - s.optical.y).abs() <= HALF_H;
+                if on_face && (z as f32) < data[k] {
+                    data[k] = z as f32;
+                }
+            }
+        }
+    }
+    // A few missing returns, as real depth has.
+    for k in (0..data.len()).step_by(97) {
+        data[k] = if k % 2 == 0 { 0.0 } else { f32::NAN };
+    }
+    DepthMap::new(*depth_k, data)
+}
+
+#[test]
+fn five_products_are_placed_within_2_cm() {
+    let depth_k = FRAME.scaled(160, 120);
+    let mut observations = Vec::new();
+    let mut seen_count = std::collections::BTreeMap::<&str, u32>::new();
+    for (capture, &pose) in POSES.iter().enumerate() {
+        let camera = camera_in_map(pose);
+        let seen = sightings(&camera);
+        let depth = render(&depth_k, &seen).unwrap();
+        for s in &seen {
+            let (x0, y0, x1, y1) = s.bbox;
+            let bd = depth.box_depth(&FRAME, x0, y0, x1, y1).unwrap();
+            assert!(
+                (bd.z_m - s.optical.z).abs() < 1e-5,
+                "{}: depth {} vs {}",
+                s.name,
+                bd.z_m,
+                s.optical.z
+            );
+            let point = camera * FRAME.back_project(bd.u, bd.v, bd.z_m);
+            let err = (point - s.truth).norm();
+            assert!(err < 0.02, "{} from pose {pose:?}: {err} m off", s.name);
+
+            // A loose box (20 % wider and taller each side, with wall showing around the face)
+            // reads the same depth: the middle half is still on the face.
+            let (pw, ph) = ((x1 - x0) / 5, (y1 - y0) / 5);
+            let loose = depth
+                .box_depth(&FRAME, x0.saturating_sub(pw), y0.saturating_sub(ph), x1 + pw, y1 + ph)
+                .unwrap();
+            assert!((loose.z_m - s.optical.z).abs() < 1e-5, "{}: loose box", s.name);
+
+            *seen_count.entry(s.name).or_default() += 1;
+            observations.push(Observation {
+                name: normalize(s.name),
+                point,
+                capture: capture as u64,
+                weight: 1.0,
+            });
+        }
+    }
+    assert_eq!(seen_count.len(), 5, "every product seen: {seen_count:?}");
+    assert!(seen_count.values().all(|&n| n >= 2), "{seen_count:?}");
+
+    let clusters = cluster(&observations, &ClusterParams::default());
+    assert_eq!(clusters.len(), 5);
+    let map = ObjectMap::from_clusters("store-rae-1", 42, clusters, "recorded", "recorded");
+    let map = ObjectMap::from_json(&map.to_json()).unwrap();
+    for (name, truth) in products() {
+        let hits = map.query(name, 0.7);
+        assert!(!hits.is_empty(), "{name} not found");
+        let e = hits[0].1;
+        assert_eq!(e.name, normalize(name));
+        assert_eq!(e.observations, seen_count[name]);
+        let err = (Point3::new(e.x, e.y, e.z) - truth).norm();
+        assert!(err < 0.02, "{name}: map entry {err} m off");
+        assert!(e.spread_m < 0.02, "{name}: spread {}", e.spread_m);
+    }
+    // A typo finds the right product first.
+    assert_eq!(map.query("swis chese", 0.5)[0].1.name, "swiss cheese");
+}
+
+#[test]
+fn image_points_of_the_scene_land_on_the_faces_or_the_wall() {
+    let depth_k = FRAME.scaled(160, 120);
+    let camera = camera_in_map(POSES[0]);
+    let seen = sightings(&camera);
+    let depth = render(&depth_k, &seen).unwrap();
+    let points = depth.image_points(4);
+    assert!(!points.is_empty());
+    for p in &points {
+        let on_wall = (p.z - f64::from(WALL_M)).abs() < 1e-5;
+        let on_face = seen.iter().any(|s| {
+            (p.z - s.optical.z).abs() < 1e-5
+                && (p.x - s.optical.x).abs() <= HALF_W + 1e-6
+                && (p.y - s.optical.y).abs() <= HALF_H + 1e-6
+        });
+        assert!(on_wall || on_face, "{p}");
+    }
+}
