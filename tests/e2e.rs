@@ -484,4 +484,62 @@ fn main_job_runs_the_shipped_network_on_the_bundled_recording() {
     let one_m = m.iter().find(|g| (g.grid_m - 1.0).abs() < 1e-9).unwrap();
     assert!(one_m.rte_metric_m < 1.2, "RTE-metric@1m {} m: {m:?}", one_m.rte_metric_m);
     assert!(one_m.coverage > 0.9, "{m:?}");
+
+    // the pictures: one every metre and quarter turn of the ~29 m estimated path, each stored
+    let captures: Vec<pb::Capture> = decoded(&rec, names::CAPTURE.mcap);
+    assert!((25..=60).contains(&captures.len()), "{} captures", captures.len());
+    for c in &captures {
+        assert_eq!(c.id, c.frame_t_ns);
+        let jpeg = std::fs::read(root().join("out/captures").join(&c.image)).unwrap();
+        assert_eq!(&jpeg[..2], &[0xff, 0xd8], "{} is a JPEG", c.image);
+    }
+    // and the map: live while the run goes, then placed by the loop-closed trajectory
+    let maps: Vec<pb::ObjectMap> = decoded(&rec, names::MAP.mcap);
+    let last = maps.last().expect("a map");
+    assert!(last.refined && last.frame_id == "map", "{last:?}");
+    assert_eq!(last.captures as usize, captures.len());
+    assert!(last.items.len() >= 20, "{} items", last.items.len());
+    // each item near its true place (the demo's products by name; the odometry's error is in it)
+    let truth: Vec<pb::ProductList> =
+        decoded(&root().join("data/demo.mcap"), names::TRUTH_PRODUCTS.mcap);
+    let mut errors: Vec<f64> = last
+        .items
+        .iter()
+        .filter_map(|it| {
+            let t = truth[0].products.iter().find(|p| p.name.to_lowercase() == it.name)?;
+            let p = t.position.as_ref()?;
+            Some((it.x - p.x).hypot(it.y - p.y))
+        })
+        .collect();
+    errors.sort_by(f64::total_cmp);
+    assert!(errors.len() >= 10, "{errors:?}");
+    let median = errors[errors.len() / 2];
+    assert!(median < 1.5, "median item error {median} m: {errors:?}");
+
+    // replay gives the same captures and the same map, and writes them as files
+    let out_dir = dir.path().join("replayed");
+    let o = Command::new(BIN)
+        .args(["replay", "data/demo.mcap", "--config", "config/default.toml", "--out"])
+        .arg(&out_dir)
+        .current_dir(root())
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let replayed: Vec<pb::Capture> = decoded(&out_dir.join("outputs.mcap"), names::CAPTURE.mcap);
+    let ids = |v: &[pb::Capture]| v.iter().map(|c| c.id).collect::<Vec<_>>();
+    assert_eq!(ids(&captures), ids(&replayed), "live and replay capture the same frames");
+    let tum = std::fs::read_to_string(out_dir.join("captures.tum")).unwrap();
+    assert_eq!(tum.lines().filter(|l| !l.starts_with('#')).count(), captures.len());
+    for c in &replayed {
+        assert!(out_dir.join("captures").join(&c.image).exists(), "{}", c.image);
+    }
+    let json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out_dir.join("map.json")).unwrap()).unwrap();
+    assert_eq!(json["format"], "piggyback-map/1");
+    assert_eq!(json["frame_id"], "map");
+    let names_of = |items: &[serde_json::Value]| {
+        items.iter().map(|i| i["name"].as_str().unwrap_or("").to_string()).collect::<Vec<_>>()
+    };
+    let live_names: Vec<String> = last.items.iter().map(|i| i.name.clone()).collect();
+    assert_eq!(names_of(json["items"].as_array().unwrap()), live_names);
 }

@@ -3,7 +3,7 @@
 //! Every stage output stream a stage declares with `publish = true` (its heartbeats carry the
 //! declarations) is put on `piggyback/<store>/<robot>/<topic>` as protobuf (`application/protobuf`, the message name as the encoding's schema). Queryables:
 //! * `…/status` — the daemon's health (`DaemonStatus`);
-//! * `…/map` (`?item=NAME` filters by item name) and `…/trajectory` — the latest result;
+//! * `…/map` (`?item=NAME`: the items whose name matches, fuzzy, best first) and `…/trajectory` — the latest result;
 //! * `…/schema` — the `piggyback.v1` FileDescriptorSet, so any client can decode the rest.
 //!
 //! Commands: a put on `…/cmd/end` (any payload; a UTF-8 payload is logged as the operator's
@@ -154,13 +154,14 @@ impl Bridge {
             .session
             .declare_queryable(&map_key)
             .callback(move |q| {
-                let item = q.parameters().get("item").map(|s| s.to_lowercase());
+                let item = q.parameters().get("item").map(str::to_string);
                 let Some(mut map) = lock(&l).map.clone() else {
                     let _ = q.reply_err("no map yet: the run has not produced one").wait();
                     return;
                 };
                 if let Some(item) = item {
-                    map.items.retain(|i| i.name.to_lowercase().contains(&item));
+                    // fuzzy and ranked: case, plurals, punctuation and a typo do not matter
+                    map = piggyback_mapping::map::matching(&map, &item);
                 }
                 let key = q.key_expr().clone();
                 if let Err(e) =

@@ -112,6 +112,10 @@ enum Cmd {
         /// Leave the loop-closure stages out (the summary says so per run).
         #[arg(long)]
         no_loop_closure: bool,
+        /// Also draw each run as a PNG (`plot.png`): the estimated (loop-closed) and, when the
+        /// recording has it, the true path, the captures and the mapped items.
+        #[arg(long)]
+        plot: bool,
     },
     /// The paper's Table I (RTE, RTE-metric, RRE, coverage per grid) over recordings with truth.
     Eval {
@@ -481,10 +485,11 @@ fn real_main(cli: Cli) -> anyhow::Result<u8> {
             init_logging(log_format(LogFormat::Text));
             cmd_stage(name.clone(), config.clone(), list)
         }
-        Cmd::Replay { ref input, ref out, ref config, ensemble, no_loop_closure } => {
+        Cmd::Replay { ref input, ref out, ref config, ensemble, no_loop_closure, plot } => {
             let cfg = load_config(config.as_deref());
             init_logging(log_format(cfg.as_ref().map_or(LogFormat::Text, |c| c.daemon.log_format)));
-            let s = replay::run(&cfg?, input, out, ensemble, !no_loop_closure)
+            let opts = replay::Options { ensemble, loop_closure: !no_loop_closure, plot };
+            let s = replay::run(&cfg?, input, out, &opts)
                 .with_context(|| format!("replaying {}", input.display()))?;
             tracing::info!(out = %out.display(), poses = s.poses, distance_m = s.distance_m, dropped = s.validation.dropped(), "replay written");
             Ok(exit::OK)

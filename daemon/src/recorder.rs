@@ -108,7 +108,7 @@ impl Recorder {
                     encoding: h.encoding as i32,
                     data: f.payload().to_vec(),
                 };
-                self.writer.write(names::FRAME.mcap, h.t_ns, &msg)?;
+                self.writer.write_frame(&msg)?;
                 n += 1;
             }
         }

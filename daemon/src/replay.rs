@@ -108,14 +108,20 @@ pub struct NoPose {
     pub runs: usize,
 }
 
+/// What `replay` does besides the pipeline.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct Options {
+    /// `--ensemble K`.
+    pub ensemble: Option<usize>,
+    /// Run the loop-closure stages (not `--no-loop-closure`).
+    pub loop_closure: bool,
+    /// `--plot`: each run's picture.
+    pub plot: bool,
+}
+
 /// Runs the replay (see the module docs).
-pub fn run(
-    cfg: &Config,
-    input: &Path,
-    out: &Path,
-    ensemble: Option<usize>,
-    loop_closure: bool,
-) -> anyhow::Result<Summary> {
+pub fn run(cfg: &Config, input: &Path, out: &Path, opts: &Options) -> anyhow::Result<Summary> {
+    let (ensemble, loop_closure) = (opts.ensemble, opts.loop_closure);
     let t0 = Instant::now();
     let mut stages: Vec<(String, Box<dyn Stage>)> = Vec::new();
     let mut kinds = Vec::new();
@@ -188,6 +194,15 @@ pub fn run(
     let mut w = Writer::create(&mcap, WriterOptions::default())?;
     for c in &output.published {
         let m = &c.message;
+        if m.stream.name == names::CAPTURE.name
+            && let Ok(cap) = m.decode::<pb::Capture>()
+            && !cap.image.is_empty()
+            && let Ok(bytes) = std::fs::read(out.join("captures").join(&cap.image))
+        {
+            // the stored picture, so that the capture's Foxglove image mirror has it
+            let format = if cap.image.ends_with(".png") { "png" } else { "jpeg" };
+            w.hold_frame(cap.frame_t_ns, format, bytes);
+        }
         w.write_stream(m.stream, m.t_ns, 0, &m.data)?;
     }
     w.finish()?;
@@ -274,6 +289,13 @@ pub fn run(
                 format!("skipped: the run {} ({}), not back at the dock", kind.as_str(), run.reason)
             }
         };
+        if opts.plot {
+            let est = of(&refined).or_else(|| of(&live)).unwrap_or_default();
+            let map = maps.iter().rev().find(|m| m.run_id == run.run_id);
+            let name = named("plot", "png");
+            plot_run(input, run, &est, &caps, map, &out.join(&name))?;
+            files.push(name);
+        }
         summary.outputs = files.clone();
         outputs.extend(files);
         runs.push(summary);
@@ -320,6 +342,54 @@ pub fn run(
     std::fs::write(&path, serde_json::to_string_pretty(&summary)? + "\n")
         .with_context(|| format!("writing {}", path.display()))?;
     Ok(summary)
+}
+
+/// The run's picture: its estimate, the recording's truth over the run's time (when it has
+/// one), its captures and its map with the true places of the mapped items.
+fn plot_run(
+    input: &Path,
+    run: &RunRecord,
+    estimate: &[Pose],
+    captures: &[Pose],
+    map: Option<&pb::ObjectMap>,
+    path: &Path,
+) -> anyhow::Result<()> {
+    use piggyback_eval::plot::{Item, Picture, plot};
+    let is_mcap = input.extension().is_some_and(|e| e.eq_ignore_ascii_case("mcap"));
+    let truth: Vec<Pose> = if is_mcap {
+        piggyback_proto::recording::read_truth(input)?
+            .into_iter()
+            .filter(|p| p.t_ns >= run.start_ns && p.t_ns <= run.end_ns)
+            .collect()
+    } else {
+        Vec::new()
+    };
+    let items: Vec<Item> = map
+        .map(|m| m.items.iter().map(|i| Item { name: i.name.clone(), x: i.x, y: i.y }).collect())
+        .unwrap_or_default();
+    let mut true_items = Vec::new();
+    if is_mcap {
+        let lists: Vec<pb::ProductList> =
+            piggyback_proto::recording::read_topic(input, names::TRUTH_PRODUCTS.mcap)?;
+        for p in lists.iter().take(1).flat_map(|l| &l.products) {
+            let name = piggyback_mapping::names::normalize(&p.name);
+            if let Some(v) = &p.position
+                && items.iter().any(|i| i.name == name)
+            {
+                true_items.push(Item { name, x: v.x, y: v.y });
+            }
+        }
+    }
+    let pic = Picture {
+        title: run.run_id.clone(),
+        estimate,
+        truth: &truth,
+        captures,
+        items: &items,
+        true_items: &true_items,
+    };
+    plot(&pic, path)?;
+    Ok(())
 }
 
 fn path_length(p: &[Pose]) -> f64 {

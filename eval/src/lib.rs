@@ -10,6 +10,7 @@
 //!   ground truth ([`eval_runs`]);
 //! * [`mapping`] — `piggyback eval --mapping RUNS...`: Table II, the item position error of the
 //!   object map with each method's poses ([`mapping::eval_mapping`]);
+//! * [`plot`] — the run's picture: trajectories, captures, mapped items with labels;
 //! * [`tum`] — TUM trajectory files (`t x y z qx qy qz qw`), read and written.
 //!
 //! Why a crate of its own: scoring is not part of running. The odometry stage, the SDK and
@@ -35,8 +36,10 @@
 //!
 //! [`Pose`]: piggyback_proto::geometry::Pose
 
+mod glyphs;
 pub mod mapping;
 pub mod metrics;
+pub mod plot;
 pub mod runs;
 pub mod table;
 pub mod tum;

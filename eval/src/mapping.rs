@@ -36,7 +36,7 @@ use crate::runs::{ClosureRow, EvalMethod, EvalRunError, row_config};
 #[derive(Debug, Clone, PartialEq)]
 pub enum PoseSource {
     /// The odometry of a Table I row, refined at the dock by `closure` when given.
-    Odometry { method: EvalMethod, closure: Option<ClosureRow> },
+    Odometry { method: Box<EvalMethod>, closure: Option<ClosureRow> },
     /// The recording's ground truth (`/truth/robot_pose`).
     Truth,
 }
@@ -121,14 +121,14 @@ pub fn table_ii_rows(heading_model: Option<PathBuf>) -> Vec<MappingRow> {
     if let Some(b) = paper.iter().find(|m| m.k == 0) {
         rows.push(MappingRow {
             label: b.label.clone(),
-            poses: PoseSource::Odometry { method: b.clone(), closure: None },
+            poses: PoseSource::Odometry { method: Box::new(b.clone()), closure: None },
         });
     }
     if let Some(k5) = paper.iter().find(|m| m.k == 5) {
         rows.push(MappingRow {
             label: "RAE-LC (K=5)".into(),
             poses: PoseSource::Odometry {
-                method: k5.clone(),
+                method: Box::new(k5.clone()),
                 closure: Some(ClosureRow::mlp("RAE-LC (K=5)")),
             },
         });
@@ -139,7 +139,7 @@ pub fn table_ii_rows(heading_model: Option<PathBuf>) -> Vec<MappingRow> {
             label: format!("{} + pose graph (the default config)", method.label),
             poses: PoseSource::Odometry {
                 closure: Some(ClosureRow::pose_graph("pose graph")),
-                method,
+                method: Box::new(method),
             },
         });
     }

@@ -2,7 +2,8 @@
 //! and no plug-in. REP-103: planar poses lie in the z = 0 plane, yaw about +z.
 
 use foxglove::messages::{
-    FrameTransform, Pose, PoseInFrame, PosesInFrame, Quaternion, Timestamp, Vector3,
+    CameraCalibration, Color, CompressedImage, FrameTransform, Pose, PoseInFrame, PosesInFrame,
+    Quaternion, SceneEntity, SceneUpdate, SpherePrimitive, TextPrimitive, Timestamp, Vector3,
 };
 
 use crate::geometry::yaw_quaternion_xyzw;
@@ -55,5 +56,96 @@ pub fn poses_in_frame(t: &pb::Trajectory, t_ns: u64) -> PosesInFrame {
                 orientation: Some(yaw_quat(p.yaw)),
             })
             .collect(),
+    }
+}
+
+/// The camera's frame id in the mirrors (its optical frame: x right, y down, z forward).
+pub const CAMERA_FRAME: &str = "camera";
+
+/// The Foxglove image format of an encoding (`jpeg` unless PNG).
+pub fn image_format(e: pb::ImageEncoding) -> &'static str {
+    match e {
+        pb::ImageEncoding::Png => "png",
+        _ => "jpeg",
+    }
+}
+
+/// An encoded image → `foxglove.CompressedImage`.
+pub fn compressed_image(t_ns: u64, frame_id: &str, format: &str, data: Vec<u8>) -> CompressedImage {
+    CompressedImage {
+        timestamp: Some(stamp(t_ns)),
+        frame_id: frame_id.to_string(),
+        data: data.into(),
+        format: format.to_string(),
+    }
+}
+
+/// `CameraInfo` → `foxglove.CameraCalibration` (pinhole, no distortion).
+pub fn camera_calibration(ci: &pb::CameraInfo) -> CameraCalibration {
+    CameraCalibration {
+        timestamp: Some(stamp(ci.t_ns)),
+        frame_id: CAMERA_FRAME.into(),
+        width: ci.width,
+        height: ci.height,
+        distortion_model: "plumb_bob".into(),
+        d: vec![0.0; 5],
+        k: vec![ci.fx, 0.0, ci.cx, 0.0, ci.fy, ci.cy, 0.0, 0.0, 1.0],
+        r: vec![1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
+        p: vec![ci.fx, 0.0, ci.cx, 0.0, 0.0, ci.fy, ci.cy, 0.0, 0.0, 0.0, 1.0, 0.0],
+    }
+}
+
+/// `ObjectMap` → `foxglove.SceneUpdate`: one entity per map (`map/<run_id>`, replacing the
+/// run's previous map), a sphere per item (diameter its spread, at least 0.2 m) and its name
+/// as a label above it, in the map's frame.
+pub fn scene_update(m: &pb::ObjectMap, t_ns: u64) -> SceneUpdate {
+    let frame_id = if m.frame_id.is_empty() { "map".to_string() } else { m.frame_id.clone() };
+    let at = |x: f64, y: f64, z: f64| Pose {
+        position: Some(Vector3 { x, y, z }),
+        orientation: Some(Quaternion { x: 0.0, y: 0.0, z: 0.0, w: 1.0 }),
+    };
+    let colour = Color { r: 0.9, g: 0.2, b: 0.2, a: 0.9 };
+    let spheres = m
+        .items
+        .iter()
+        .map(|i| {
+            let d = (2.0 * i.spread_m).max(0.2);
+            SpherePrimitive {
+                pose: Some(at(i.x, i.y, i.z)),
+                size: Some(Vector3 { x: d, y: d, z: d }),
+                color: Some(colour),
+            }
+        })
+        .collect();
+    let texts = m
+        .items
+        .iter()
+        .map(|i| TextPrimitive {
+            pose: Some(at(i.x, i.y, i.z + 0.25)),
+            billboard: true,
+            font_size: 14.0,
+            scale_invariant: true,
+            color: Some(Color { r: 1.0, g: 1.0, b: 1.0, a: 1.0 }),
+            text: format!("{} ({})", i.name, i.observations),
+        })
+        .collect();
+    SceneUpdate {
+        deletions: vec![],
+        entities: vec![SceneEntity {
+            timestamp: Some(stamp(t_ns)),
+            frame_id,
+            id: format!("map/{}", m.run_id),
+            lifetime: None,
+            frame_locked: false,
+            metadata: vec![],
+            arrows: vec![],
+            cubes: vec![],
+            spheres,
+            cylinders: vec![],
+            lines: vec![],
+            triangles: vec![],
+            texts,
+            models: vec![],
+        }],
     }
 }

@@ -197,6 +197,14 @@ pub mod foxglove {
     pub const TRAJECTORY_REFINED: &str = "/foxglove/trajectory_refined";
     /// `foxglove.PoseInFrame` of the simulator's ground truth.
     pub const TRUTH_POSE: &str = "/foxglove/truth_pose";
+    /// `foxglove.CompressedImage` of every recorded camera frame.
+    pub const CAMERA: &str = "/foxglove/camera";
+    /// `foxglove.CompressedImage` of each captured frame.
+    pub const CAPTURE: &str = "/foxglove/capture";
+    /// `foxglove.CameraCalibration` of the camera.
+    pub const CAMERA_CALIBRATION: &str = "/foxglove/camera_calibration";
+    /// `foxglove.SceneUpdate` of the object map: a labelled sphere per item.
+    pub const MAP: &str = "/foxglove/map";
 }
 
 /// The id of a run of `store`/`robot` whose first sample is at source time `t_ns`:

@@ -103,7 +103,12 @@ pub struct Writer {
     chunk_started: Option<Instant>,
     messages: u64,
     buf: Vec<u8>,
+    /// The newest frames written (time, format, bytes), for the captures' image mirror.
+    recent_frames: std::collections::VecDeque<(u64, &'static str, Vec<u8>)>,
 }
+
+/// Frames held for the captures' image mirror (3 s at 10 Hz: a capture comes within its wait).
+const RECENT_FRAMES: usize = 32;
 
 impl Writer {
     /// Creates (truncates) `path`.
@@ -132,6 +137,7 @@ impl Writer {
             chunk_started: None,
             messages: 0,
             buf: Vec::with_capacity(4096),
+            recent_frames: std::collections::VecDeque::new(),
         };
         let mut meta = BTreeMap::new();
         meta.insert("format_version".to_string(), crate::RECORDING_FORMAT_VERSION.to_string());
@@ -198,9 +204,12 @@ impl Writer {
     }
 
     /// Writes a stream's encoded message, then its Foxglove mirrors (so a recording opens in
-    /// Foxglove with the path, the pose and the refined path, no plug-in): a `pose` also as
-    /// `foxglove.PoseInFrame` and the `odom → base_link` transform; a trajectory (live or
-    /// refined) also as `foxglove.PosesInFrame`; a run's start also as the `map → odom`
+    /// Foxglove with the path, the pose, the refined path, the pictures and the map, no
+    /// plug-in): a `pose` also as `foxglove.PoseInFrame` and the `odom → base_link` transform; a
+    /// trajectory (live or refined) also as `foxglove.PosesInFrame`; a `map` as
+    /// `foxglove.SceneUpdate` (a labelled sphere per item); a `capture` as the
+    /// `foxglove.CompressedImage` of its frame when the frame was written or held
+    /// ([`Writer::write_frame`], [`Writer::hold_frame`]); a run's start also as the `map → odom`
     /// transform (identity: the run's odom origin is the dock, the map's origin).
     pub fn write_stream(
         &mut self,
@@ -228,6 +237,18 @@ impl Writer {
                 };
                 self.write_foxglove(topic, t_ns, &mirror::poses_in_frame(&t, t_ns))?;
             }
+        } else if name == names::MAP.name {
+            if let Ok(m) = pb::ObjectMap::decode(data) {
+                self.write_foxglove(fx::MAP, t_ns, &mirror::scene_update(&m, t_ns))?;
+            }
+        } else if name == names::CAPTURE.name {
+            if let Ok(c) = pb::Capture::decode(data)
+                && let Some(i) = self.recent_frames.iter().position(|f| f.0 == c.frame_t_ns)
+            {
+                let (t, format, bytes) = self.recent_frames[i].clone();
+                let img = mirror::compressed_image(t, mirror::CAMERA_FRAME, format, bytes);
+                self.write_foxglove(fx::CAPTURE, t_ns, &img)?;
+            }
         } else if name == names::CONTROL.name
             && let Ok(ev) = pb::RunEvent::decode(data)
             && ev.kind() == pb::run_event::Kind::Started
@@ -236,6 +257,42 @@ impl Writer {
             self.write_foxglove(fx::TF, t_ns, &mirror::frame_transform(&origin, "odom"))?;
         }
         Ok(())
+    }
+
+    /// Writes a camera frame, its Foxglove mirror (`foxglove.CompressedImage` on
+    /// `/foxglove/camera`, frame `camera`) and keeps it for the image of a capture of it
+    /// ([`Writer::hold_frame`]).
+    pub fn write_frame(&mut self, f: &crate::pb::Frame) -> Result<(), RecordingError> {
+        use crate::names::{self, foxglove as fx};
+        self.write(names::FRAME.mcap, f.t_ns, f)?;
+        let format = crate::mirror::image_format(f.encoding());
+        let img = crate::mirror::compressed_image(
+            f.t_ns,
+            crate::mirror::CAMERA_FRAME,
+            format,
+            f.data.clone(),
+        );
+        self.write_foxglove(fx::CAMERA, f.t_ns, &img)?;
+        self.hold_frame(f.t_ns, format, f.data.clone());
+        Ok(())
+    }
+
+    /// Keeps an encoded frame (`format` `jpeg` or `png`) so that a `capture` of it written
+    /// next ([`Writer::write_stream`]) is mirrored with its picture on `/foxglove/capture`.
+    pub fn hold_frame(&mut self, t_ns: u64, format: &'static str, data: Vec<u8>) {
+        if self.recent_frames.len() >= RECENT_FRAMES {
+            self.recent_frames.pop_front();
+        }
+        self.recent_frames.push_back((t_ns, format, data));
+    }
+
+    /// Writes the camera's calibration and its Foxglove mirror (`foxglove.CameraCalibration` on
+    /// `/foxglove/camera_calibration`, frame `camera`, so the Image panel and the 3D panel know
+    /// the camera).
+    pub fn write_camera_info(&mut self, ci: &crate::pb::CameraInfo) -> Result<(), RecordingError> {
+        use crate::names::{self, foxglove as fx};
+        self.write(names::CAMERA_INFO.mcap, ci.t_ns, ci)?;
+        self.write_foxglove(fx::CAMERA_CALIBRATION, ci.t_ns, &crate::mirror::camera_calibration(ci))
     }
 
     fn write_raw(

@@ -1052,26 +1052,22 @@ impl Sink for McapSink<'_> {
 
     fn frame(&mut self, f: &FrameOut<'_>) -> Result<(), SimError> {
         let i = f.intrinsics;
-        self.writer.write(
-            names::CAMERA_INFO.mcap,
-            f.t_ns,
-            &pb::CameraInfo {
-                t_ns: f.t_ns,
-                width: i.width,
-                height: i.height,
-                fx: i.fx,
-                fy: i.fy,
-                cx: i.cx,
-                cy: i.cy,
-                base_t_optical: Some(v3(&f.base_t_optical)),
-                base_q_optical: Some(pb::Quaternion {
-                    x: f.base_q_optical.i,
-                    y: f.base_q_optical.j,
-                    z: f.base_q_optical.k,
-                    w: f.base_q_optical.w,
-                }),
-            },
-        )?;
+        self.writer.write_camera_info(&pb::CameraInfo {
+            t_ns: f.t_ns,
+            width: i.width,
+            height: i.height,
+            fx: i.fx,
+            fy: i.fy,
+            cx: i.cx,
+            cy: i.cy,
+            base_t_optical: Some(v3(&f.base_t_optical)),
+            base_q_optical: Some(pb::Quaternion {
+                x: f.base_q_optical.i,
+                y: f.base_q_optical.j,
+                z: f.base_q_optical.k,
+                w: f.base_q_optical.w,
+            }),
+        })?;
         self.writer.write(
             names::FRAME.mcap,
             f.t_ns,

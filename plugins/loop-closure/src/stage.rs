@@ -121,8 +121,12 @@ impl LoopClosureStage {
             elapsed_s = r.elapsed_s,
             "loop closure: run refined"
         );
-        let msg =
-            pb::Trajectory { run_id: run_id.to_string(), poses: refined.poses, refined: true };
+        let msg = pb::Trajectory {
+            run_id: run_id.to_string(),
+            poses: refined.poses,
+            refined: true,
+            mount: None,
+        };
         out.publish(&names::TRAJECTORY_REFINED, t_ns, &msg)
     }
 }
@@ -201,7 +205,7 @@ mod tests {
             }
         }
         poses.push(pb::Pose2D { t_ns, x, y, yaw: 0.06, ..Default::default() });
-        pb::Trajectory { run_id: run_id.into(), poses, refined: false }
+        pb::Trajectory { run_id: run_id.into(), poses, refined: false, mount: None }
     }
 
     fn stage() -> Harness {

@@ -301,6 +301,21 @@ impl ObjectMap {
     }
 }
 
+/// The lowest [`names::similarity`] a map query (`…/map?item=NAME`, `ObjectMap::query`)
+/// answers with: a typo still matches ("oat mlik"), another product that shares a word does
+/// not ("almond milk" for "oat milk" scores 0.5).
+pub const QUERY_MIN_SCORE: f64 = 0.6;
+
+/// `map` with only the items matching `item` ([`QUERY_MIN_SCORE`]), best match first: what the
+/// fleet's map queryable answers for `?item=NAME`.
+pub fn matching(map: &pb::ObjectMap, item: &str) -> pb::ObjectMap {
+    let items = names::rank(item, &map.items, |i| i.name.as_str(), QUERY_MIN_SCORE)
+        .into_iter()
+        .map(|(_, i)| i.clone())
+        .collect();
+    pb::ObjectMap { items, ..map.clone() }
+}
+
 fn json_kind(v: &Value) -> &'static str {
     match v {
         Value::Null => "null",
@@ -475,5 +490,21 @@ mod tests {
         let all = m.query("milk", 0.1);
         assert_eq!(all.len(), 3);
         assert!(m.query("dish soap", 0.3).is_empty());
+    }
+
+    #[test]
+    fn matching_keeps_the_matches_best_first() {
+        let item = |name: &str| pb::MapItem { name: name.into(), ..Default::default() };
+        let map = pb::ObjectMap {
+            run_id: "r".into(),
+            items: vec![item("almond milk"), item("oat milk 1l"), item("oat milk"), item("rice")],
+            ..Default::default()
+        };
+        let m = matching(&map, "Oat Milks");
+        let got: Vec<&str> = m.items.iter().map(|i| i.name.as_str()).collect();
+        assert_eq!(got, ["oat milk", "oat milk 1l"]);
+        assert_eq!(m.run_id, "r");
+        assert_eq!(matching(&map, "oat mlik").items[0].name, "oat milk");
+        assert!(matching(&map, "toothpaste").items.is_empty());
     }
 }

@@ -179,3 +179,118 @@ fn image_points_of_the_scene_land_on_the_faces_or_the_wall() {
         assert!(on_wall || on_face, "{p}");
     }
 }
+
+/// The same scene through the mapping *stage*, as the daemon hosts it: the recording's
+/// camera_info (intrinsics and extrinsic), per capture its recorded names with boxes and its
+/// depth, the captures with live poses 0.5 m off, then the run's end (a live map, off by the
+/// pose error) and the loop-closed trajectory with the true poses (a refined map within 2 cm).
+#[test]
+fn the_stage_maps_live_then_refines_with_the_loop_closed_poses() {
+    use piggyback_mapping::stage::MappingStage;
+    use piggyback_proto::names;
+    use piggyback_proto::pb;
+    use piggyback_sdk::RunKind;
+    use piggyback_sdk::harness::Harness;
+
+    let stage = MappingStage::new(Default::default()).unwrap();
+    let mut h = Harness::new(Box::new(stage)).unwrap();
+    h.run_event("r1", RunKind::Started, 0).unwrap();
+    let ext = optical_in_base(0.1, 0.0, 0.3, 0.0, 0.0);
+    let (t, q) = (ext.translation.vector, ext.rotation);
+    let info = pb::CameraInfo {
+        t_ns: 1,
+        width: FRAME.width,
+        height: FRAME.height,
+        fx: FRAME.fx,
+        fy: FRAME.fy,
+        cx: FRAME.cx,
+        cy: FRAME.cy,
+        base_t_optical: Some(pb::Vector3 { x: t.x, y: t.y, z: t.z }),
+        base_q_optical: Some(pb::Quaternion { x: q.i, y: q.j, z: q.k, w: q.w }),
+    };
+    h.output(&names::CAMERA_INFO, 1, &info).unwrap();
+    let depth_k = FRAME.scaled(160, 120);
+    let mut truth_poses = Vec::new();
+    for (k, &pose) in POSES.iter().enumerate() {
+        let frame_t = 1_000_000_000 * (k as u64 + 1);
+        let seen = sightings(&camera_in_map(pose));
+        let depth = render(&depth_k, &seen).unwrap();
+        let products = seen
+            .iter()
+            .map(|s| pb::ProductBox {
+                name: s.name.into(),
+                x_min: s.bbox.0,
+                y_min: s.bbox.1,
+                x_max: s.bbox.2,
+                y_max: s.bbox.3,
+                distance_m: 0.0,
+            })
+            .collect();
+        let vis = pb::VisibleProducts { t_ns: frame_t, frame_seq: k as u64, products };
+        h.output(&names::PRODUCTS_SEEN, frame_t, &vis).unwrap();
+        let d = pb::DepthImage {
+            t_ns: frame_t,
+            frame_seq: k as u64,
+            width: depth_k.width,
+            height: depth_k.height,
+            depth_m_f32le: depth.data.iter().flat_map(|v| v.to_le_bytes()).collect(),
+            fx: depth_k.fx,
+            fy: depth_k.fy,
+            cx: depth_k.cx,
+            cy: depth_k.cy,
+        };
+        h.output(&names::DEPTH, frame_t, &d).unwrap();
+        let live = pb::Pose2D {
+            t_ns: frame_t,
+            x: pose.0 + 0.5,
+            y: pose.1,
+            yaw: pose.2,
+            frame_id: "odom".into(),
+            ..Default::default()
+        };
+        let cap = pb::Capture {
+            id: frame_t,
+            t_ns: frame_t + 1,
+            pose: Some(live),
+            frame_t_ns: frame_t,
+            frame_seq: k as u64,
+            run_id: "r1".into(),
+            ..Default::default()
+        };
+        assert!(h.output(&names::CAPTURE, frame_t + 1, &cap).unwrap().is_empty());
+        truth_poses.push(pb::Pose2D {
+            t_ns: frame_t,
+            x: pose.0,
+            y: pose.1,
+            yaw: pose.2,
+            frame_id: "map".into(),
+            ..Default::default()
+        });
+    }
+    let live = h.run_event("r1", RunKind::Docked, 9_000_000_000).unwrap();
+    assert_eq!(live.len(), 1);
+    let live: pb::ObjectMap = live[0].decode().unwrap();
+    assert!(!live.refined);
+    assert_eq!(live.frame_id, "odom");
+    assert_eq!((live.captures, live.captures_mapped), (4, 4));
+    assert_eq!(live.items.len(), 5);
+    let refined =
+        pb::Trajectory { run_id: "r1".into(), poses: truth_poses, refined: true, mount: None };
+    let out = h.output(&names::TRAJECTORY_REFINED, 9_100_000_000, &refined).unwrap();
+    assert_eq!(out.len(), 1);
+    let map: pb::ObjectMap = out[0].decode().unwrap();
+    assert!(map.refined);
+    assert_eq!(map.frame_id, "map");
+    for (name, truth) in products() {
+        let e = map.items.iter().find(|i| i.name == normalize(name)).unwrap();
+        let err = (Point3::new(e.x, e.y, e.z) - truth).norm();
+        assert!(err < 0.02, "{name}: refined map entry {err} m off");
+        assert!(!e.captures.is_empty());
+        assert_eq!(e.name_source, "recorded:/camera/products");
+        assert_eq!(e.depth_source, "recorded:/camera/depth");
+        // the live map was placed by the live poses: about 0.5 m off
+        let l = live.items.iter().find(|i| i.name == e.name).unwrap();
+        let off = (Point3::new(l.x, l.y, l.z) - truth).norm();
+        assert!(off > 0.3, "{name}: live entry only {off} m off");
+    }
+}

@@ -1,0 +1,172 @@
+//! The run's picture, like the paper's Fig. 6 and 7: the estimated trajectory (and the true one
+//! when known), the capture points, the mapped items with their names, and — when the truth is
+//! known — each item's true place with a line to where the map put it. A PNG drawn with
+//! plotters on a bitmap; labels use our own pixel font ([`crate::glyphs`]), so no font file is
+//! needed.
+//!
+//! Colours: grey = true path, blue = estimated path, orange dots = captures, red dots with
+//! labels = mapped items, green crosses = the items' true places, thin red lines = the error.
+
+use std::path::{Path, PathBuf};
+
+use piggyback_proto::geometry::Pose;
+use plotters::prelude::*;
+
+/// A labelled point on the floor, m.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Item {
+    pub name: String,
+    pub x: f64,
+    pub y: f64,
+}
+
+/// What one picture shows.
+#[derive(Debug, Clone, Default)]
+pub struct Picture<'a> {
+    pub title: String,
+    pub estimate: &'a [Pose],
+    pub truth: &'a [Pose],
+    pub captures: &'a [Pose],
+    pub items: &'a [Item],
+    /// True places of the items, matched to `items` by name.
+    pub true_items: &'a [Item],
+}
+
+/// Why a picture could not be drawn.
+#[derive(Debug, thiserror::Error)]
+#[error("plot {path}: {why}")]
+pub struct PlotError {
+    pub path: PathBuf,
+    pub why: String,
+}
+
+/// Writes `pic` as a PNG to `path`.
+pub fn plot(pic: &Picture<'_>, path: &Path) -> Result<(), PlotError> {
+    let err =
+        |e: &dyn std::fmt::Display| PlotError { path: path.to_path_buf(), why: e.to_string() };
+    let xy = pic
+        .estimate
+        .iter()
+        .chain(pic.truth)
+        .chain(pic.captures)
+        .map(|p| (p.x, p.y))
+        .chain(pic.items.iter().chain(pic.true_items).map(|i| (i.x, i.y)));
+    let (mut x0, mut x1, mut y0, mut y1) = (f64::MAX, f64::MIN, f64::MAX, f64::MIN);
+    for (x, y) in xy.filter(|(x, y)| x.is_finite() && y.is_finite()) {
+        (x0, x1, y0, y1) = (x0.min(x), x1.max(x), y0.min(y), y1.max(y));
+    }
+    if x0 > x1 {
+        return Err(err(&"nothing to draw"));
+    }
+    let pad = 1.0;
+    let (x0, x1, y0, y1) = (x0 - pad, x1 + pad, y0 - pad, y1 + pad + 1.0);
+    let px_per_m = (1400.0 / (x1 - x0)).min(1400.0 / (y1 - y0)).max(10.0);
+    let w = ((x1 - x0) * px_per_m).round().max(200.0) as u32;
+    let h = ((y1 - y0) * px_per_m).round().max(200.0) as u32;
+    let root = BitMapBackend::new(path, (w, h)).into_drawing_area();
+    root.fill(&WHITE).map_err(|e| err(&e))?;
+    let mut chart =
+        ChartBuilder::on(&root).build_cartesian_2d(x0..x1, y0..y1).map_err(|e| err(&e))?;
+    let grid = RGBColor(232, 232, 236);
+    let mut lines = Vec::new();
+    let mut g = x0.ceil();
+    while g <= x1 {
+        lines.push(vec![(g, y0), (g, y1)]);
+        g += 1.0;
+    }
+    let mut g = y0.ceil();
+    while g <= y1 {
+        lines.push(vec![(x0, g), (x1, g)]);
+        g += 1.0;
+    }
+    chart
+        .draw_series(lines.into_iter().map(|l| PathElement::new(l, grid.stroke_width(1))))
+        .map_err(|e| err(&e))?;
+    let path_of = |t: &[Pose]| t.iter().map(|p| (p.x, p.y)).collect::<Vec<_>>();
+    if !pic.truth.is_empty() {
+        chart
+            .draw_series(std::iter::once(PathElement::new(
+                path_of(pic.truth),
+                RGBColor(150, 150, 150).stroke_width(2),
+            )))
+            .map_err(|e| err(&e))?;
+    }
+    chart
+        .draw_series(std::iter::once(PathElement::new(
+            path_of(pic.estimate),
+            RGBColor(30, 90, 200).mix(0.8).stroke_width(2),
+        )))
+        .map_err(|e| err(&e))?;
+    chart
+        .draw_series(
+            pic.captures
+                .iter()
+                .map(|p| Circle::new((p.x, p.y), 3, RGBColor(240, 140, 20).filled())),
+        )
+        .map_err(|e| err(&e))?;
+    let red = RGBColor(210, 40, 40);
+    let green = RGBColor(20, 150, 60);
+    // error lines and true places
+    for t in pic.true_items {
+        if let Some(i) = pic.items.iter().find(|i| i.name == t.name) {
+            chart
+                .draw_series(std::iter::once(PathElement::new(
+                    vec![(t.x, t.y), (i.x, i.y)],
+                    red.mix(0.6).stroke_width(1),
+                )))
+                .map_err(|e| err(&e))?;
+            chart
+                .draw_series(std::iter::once(Cross::new((t.x, t.y), 4, green.stroke_width(2))))
+                .map_err(|e| err(&e))?;
+        }
+    }
+    chart
+        .draw_series(pic.items.iter().map(|i| Circle::new((i.x, i.y), 4, red.filled())))
+        .map_err(|e| err(&e))?;
+    // labels: the pixel font, right of each item
+    let to_px = |x: f64, y: f64| (((x - x0) * px_per_m) as i32, ((y1 - y) * px_per_m) as i32);
+    let label = |text: &str, at: (i32, i32), scale: i32, colour: &RGBColor| {
+        for (dx, dy) in crate::glyphs::pixels(text, scale) {
+            let (px, py) = (at.0 + dx, at.1 + dy);
+            if px >= 0 && py >= 0 && (px as u32) < w && (py as u32) < h {
+                let _ = root.draw_pixel((px, py), colour);
+            }
+        }
+    };
+    for i in pic.items {
+        let (px, py) = to_px(i.x, i.y);
+        label(&i.name, (px + 6, py - 3), 1, &RGBColor(60, 20, 20));
+    }
+    label(&pic.title, (8, 8), 2, &BLACK);
+    root.present().map_err(|e| err(&e))?;
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_picture_is_written_and_an_empty_one_refused() {
+        let d = tempfile::tempdir().unwrap();
+        let line: Vec<Pose> = (0..50u64)
+            .map(|i| Pose { t_ns: i, x: 0.1 * i as f64, y: 0.02 * i as f64, yaw: 0.0 })
+            .collect();
+        let items = vec![Item { name: "oat milk".into(), x: 2.0, y: 1.5 }];
+        let truth = vec![Item { name: "oat milk".into(), x: 2.2, y: 1.4 }];
+        let pic = Picture {
+            title: "test".into(),
+            estimate: &line,
+            truth: &line,
+            captures: &line[..5],
+            items: &items,
+            true_items: &truth,
+        };
+        let p = d.path().join("a.png");
+        plot(&pic, &p).unwrap();
+        let bytes = std::fs::read(&p).unwrap();
+        assert_eq!(&bytes[1..4], b"PNG");
+        let e = plot(&Picture::default(), &d.path().join("b.png")).unwrap_err().to_string();
+        assert!(e.contains("nothing to draw"), "{e}");
+    }
+}

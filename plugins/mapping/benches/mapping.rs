@@ -1,0 +1,134 @@
+//! Mapping a 15-minute run's captures, on one core: the mapping stage fed what the daemon feeds
+//! it — per capture the recorded names with boxes and the recorded depth (80×60, the
+//! simulator's default), the capture itself — then the run's end (the live map) and the
+//! loop-closed trajectory (every capture re-posed, the refined map). Issue target: under 5 s.
+//!
+//! The run: 0.3 m/s for 15 min with a capture every metre and a quarter turn every 10 m (about
+//! 360 captures), each seeing 8 of 120 products on shelves 1.5 m to each side, so every product
+//! is seen about 24 times.
+//!
+//! Run: `cargo bench -p piggyback-mapping --bench mapping` (release). Prints a table; no
+//! assertions. Best of 3 trials.
+#![allow(clippy::unwrap_used, clippy::expect_used)] // bench code: a panic is the failure report
+
+use std::time::Instant;
+
+use piggyback_mapping::geometry::optical_in_base;
+use piggyback_mapping::stage::MappingStage;
+use piggyback_proto::names;
+use piggyback_proto::pb;
+use piggyback_sdk::RunKind;
+use piggyback_sdk::harness::Harness;
+
+const TRIALS: usize = 3;
+const W: u32 = 320;
+const H: u32 = 240;
+const DEPTH_K: u32 = 4;
+
+struct Input {
+    info: pb::CameraInfo,
+    frames: Vec<(pb::VisibleProducts, pb::DepthImage, pb::Capture)>,
+    refined: pb::Trajectory,
+}
+
+fn input() -> Input {
+    let ext = optical_in_base(0.1, 0.0, 0.3, 0.0, 0.0);
+    let (t, q) = (ext.translation.vector, ext.rotation);
+    let f = 250.0;
+    let info = pb::CameraInfo {
+        t_ns: 0,
+        width: W,
+        height: H,
+        fx: f,
+        fy: f,
+        cx: f64::from(W) / 2.0 - 0.5,
+        cy: f64::from(H) / 2.0 - 0.5,
+        base_t_optical: Some(pb::Vector3 { x: t.x, y: t.y, z: t.z }),
+        base_q_optical: Some(pb::Quaternion { x: q.i, y: q.j, z: q.k, w: q.w }),
+    };
+    let (dw, dh) = (W / DEPTH_K, H / DEPTH_K);
+    let mut frames = Vec::new();
+    let mut poses = Vec::new();
+    let n = (15.0 * 60.0 * 0.3) as u64; // one capture per metre
+    for k in 0..n {
+        let t_ns = 1_000_000_000 + k * 3_333_333_333;
+        let yaw = (k / 10) as f64 * std::f64::consts::FRAC_PI_2;
+        let pose = pb::Pose2D {
+            t_ns,
+            x: (k % 40) as f64,
+            y: (k / 40) as f64 * 3.0,
+            yaw,
+            frame_id: "odom".into(),
+            ..Default::default()
+        };
+        let products = (0..8u32)
+            .map(|i| {
+                let x0 = 10 + 38 * i;
+                pb::ProductBox {
+                    name: format!("product {} {}", (k * 8 + u64::from(i)) % 120, "500g"),
+                    x_min: x0,
+                    y_min: 80 + (i % 3) * 30,
+                    x_max: x0 + 30,
+                    y_max: 110 + (i % 3) * 30,
+                    distance_m: 1.5,
+                }
+            })
+            .collect();
+        let depth: Vec<u8> =
+            (0..dw * dh).flat_map(|i| (1.5f32 + 0.01 * (i % 7) as f32).to_le_bytes()).collect();
+        frames.push((
+            pb::VisibleProducts { t_ns, frame_seq: k, products },
+            pb::DepthImage {
+                t_ns,
+                frame_seq: k,
+                width: dw,
+                height: dh,
+                depth_m_f32le: depth,
+                fx: f / f64::from(DEPTH_K),
+                fy: f / f64::from(DEPTH_K),
+                cx: (f64::from(W) / 2.0) / f64::from(DEPTH_K) - 0.5,
+                cy: (f64::from(H) / 2.0) / f64::from(DEPTH_K) - 0.5,
+            },
+            pb::Capture {
+                id: t_ns,
+                t_ns: t_ns + 1,
+                pose: Some(pose.clone()),
+                frame_t_ns: t_ns,
+                frame_seq: k,
+                run_id: "bench".into(),
+                ..Default::default()
+            },
+        ));
+        poses.push(pb::Pose2D { y: pose.y + 0.2, frame_id: "map".into(), ..pose });
+    }
+    let refined = pb::Trajectory { run_id: "bench".into(), poses, refined: true, mount: None };
+    Input { info, frames, refined }
+}
+
+fn main() {
+    let input = input();
+    println!("| captures | items (live map) | items (refined map) | best s (all of it) |");
+    println!("|---:|---:|---:|---:|");
+    let mut best = f64::INFINITY;
+    let mut items = (0, 0);
+    for _ in 0..TRIALS {
+        let mut h = Harness::new(Box::new(MappingStage::new(Default::default()).unwrap())).unwrap();
+        let t0 = Instant::now();
+        h.run_event("bench", RunKind::Started, 0).unwrap();
+        h.output(&names::CAMERA_INFO, 0, &input.info).unwrap();
+        for (vis, depth, cap) in &input.frames {
+            h.output(&names::PRODUCTS_SEEN, vis.t_ns, vis).unwrap();
+            h.output(&names::DEPTH, depth.t_ns, depth).unwrap();
+            h.output(&names::CAPTURE, cap.t_ns, cap).unwrap();
+        }
+        let end = input.frames.last().unwrap().2.t_ns + 1;
+        let live = h.run_event("bench", RunKind::Docked, end).unwrap();
+        let refined = h.output(&names::TRAJECTORY_REFINED, end + 1, &input.refined).unwrap();
+        best = best.min(t0.elapsed().as_secs_f64());
+        let count = |p: &[piggyback_sdk::stage::Published]| {
+            p.last().map_or(0, |m| m.decode::<pb::ObjectMap>().unwrap().items.len())
+        };
+        items = (count(&live), count(&refined));
+    }
+    println!("| {} | {} | {} | {best:.3} |", input.frames.len(), items.0, items.1);
+}
