@@ -18,8 +18,12 @@ pub struct CaptureConfig {
     pub max_wait_s: f64,
     /// Largest time between a trigger and its frame, s. Default 0.5.
     pub max_frame_age_s: f64,
-    /// Frames kept in memory for the nearest-in-time choice, s. Default 1.0.
+    /// Frames kept in memory behind the newest pose for the nearest-in-time choice, s. Default
+    /// 1.0.
     pub buffer_s: f64,
+    /// Memory for frames ahead of the poses (the odometry runs behind the camera when a
+    /// recording plays faster than real time), MB. Default 64.
+    pub max_buffer_mb: f64,
     /// Write the captured JPEGs. Default true.
     pub store: bool,
     /// The store's root (`<dir>/<run_id>/<sha256>.jpg`). Default `captures`.
@@ -37,6 +41,7 @@ impl Default for CaptureConfig {
             max_wait_s: 0.5,
             max_frame_age_s: 0.5,
             buffer_s: 1.0,
+            max_buffer_mb: 64.0,
             store: true,
             dir: PathBuf::from("captures"),
             quota_mb: 2048.0,
@@ -77,7 +82,7 @@ impl CaptureConfig {
     pub fn validate(&self) -> Result<(), CaptureError> {
         let positive = "a finite number > 0";
         let non_negative = "a finite number >= 0";
-        let checks: [(&'static str, f64, bool, &'static str); 6] = [
+        let checks: [(&'static str, f64, bool, &'static str); 7] = [
             ("distance_m", self.distance_m, self.distance_m > 0.0, positive),
             (
                 "angle_deg",
@@ -88,6 +93,7 @@ impl CaptureConfig {
             ("max_wait_s", self.max_wait_s, self.max_wait_s >= 0.0, non_negative),
             ("max_frame_age_s", self.max_frame_age_s, self.max_frame_age_s > 0.0, positive),
             ("buffer_s", self.buffer_s, self.buffer_s > 0.0, positive),
+            ("max_buffer_mb", self.max_buffer_mb, self.max_buffer_mb > 0.0, positive),
             ("quota_mb", self.quota_mb, self.quota_mb >= 0.0, non_negative),
         ];
         for (key, value, ok, expected) in checks {

@@ -17,7 +17,9 @@
 //! turn passes 360°). The trigger keeps the camera frame *nearest in time* to the trigger pose:
 //! it waits for the first frame at or after the trigger (at most `max_wait_s` of run clock), and
 //! compares it with the newest frame before it. A frame older than `max_frame_age_s` is no
-//! picture of the trigger's place; then the trigger is counted as missed.
+//! picture of the trigger's place; then the trigger is counted as missed. The trigger's clock is
+//! the poses' (frames come straight from the camera, poses after the odometry: played faster
+//! than real time, the frames run ahead), so live and replay keep the same frames.
 //!
 //! The published `Capture` carries the pose interpolated at the *frame's* time (the mapping
 //! stage re-poses it from the refined trajectory when the run closes its loop), the frame's
@@ -33,7 +35,8 @@
 //! capture_at_start = true    # the first pose of a run captures (the view from the dock)
 //! max_wait_s = 0.5           # run-clock time to wait for a frame at or after the trigger
 //! max_frame_age_s = 0.5      # a frame further than this from the trigger is not its picture
-//! buffer_s = 1.0             # frames kept (in memory) for the nearest-in-time choice
+//! buffer_s = 1.0             # frames kept (in memory) behind the newest pose for the nearest-in-time choice
+//! max_buffer_mb = 64.0       # memory for frames ahead of the poses (a recording played faster than real time)
 //! store = true               # write the JPEGs (false: publish the captures only)
 //! dir = "captures"           # the store's root: <dir>/<run_id>/<sha256>.jpg, relative to the working directory
 //! quota_mb = 2048.0          # the store's size limit, MB (10^6 bytes); see "Disk quota"

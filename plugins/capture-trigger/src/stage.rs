@@ -52,6 +52,10 @@ pub struct CaptureStage {
     last: Option<Pose>,
     pending: Option<Trigger>,
     last_frame_t: Option<u64>,
+    /// The newest pose's time: the trigger's clock (frames may run ahead of the poses, which
+    /// wait for the odometry).
+    pose_clock: u64,
+    held_bytes: usize,
     over_quota_logged: bool,
     counts: CaptureCounts,
 }
@@ -74,6 +78,8 @@ impl CaptureStage {
             last: None,
             pending: None,
             last_frame_t: None,
+            pose_clock: 0,
+            held_bytes: 0,
             over_quota_logged: false,
             counts: CaptureCounts::default(),
         })
@@ -102,6 +108,8 @@ impl CaptureStage {
             return Ok(()); // out of order or repeated: not a new pose
         }
         self.poses.push_back(pose);
+        self.pose_clock = pose.t_ns;
+        self.trim_frames();
         let keep = Self::ns(self.config.buffer_s + self.config.max_wait_s + 1.0);
         while self.poses.front().is_some_and(|f| f.t_ns + keep < pose.t_ns) {
             self.poses.pop_front();
@@ -137,24 +145,40 @@ impl CaptureStage {
         if self.frames.back().is_some_and(|b| b.t_ns >= h.t_ns) {
             return Ok(());
         }
+        self.held_bytes += data.len();
         self.frames.push_back(Held {
             t_ns: h.t_ns,
             seq: h.seq,
             encoding: h.encoding,
             data: data.to_vec(),
         });
-        let keep = Self::ns(self.config.buffer_s);
-        while self.frames.len() > 2 && self.frames.front().is_some_and(|f| f.t_ns + keep < h.t_ns) {
-            self.frames.pop_front();
-        }
+        self.trim_frames();
         self.resolve(out, false)?;
         self.expire(out)
     }
 
-    /// A pending trigger past its wait takes the best frame there is.
+    /// Frames more than `buffer_s` behind the pose clock can no longer be a trigger's nearest;
+    /// frames ahead of it are kept (the poses catch up), up to `max_buffer_mb`.
+    fn trim_frames(&mut self) {
+        let keep = Self::ns(self.config.buffer_s);
+        let cap = (self.config.max_buffer_mb * 1e6) as usize;
+        loop {
+            let stale = self.frames.len() > 2
+                && self.frames.front().is_some_and(|f| f.t_ns + keep < self.pose_clock);
+            let full = self.held_bytes > cap && self.frames.len() > 1;
+            if !(stale || full) {
+                break;
+            }
+            if let Some(f) = self.frames.pop_front() {
+                self.held_bytes -= f.data.len();
+            }
+        }
+    }
+
+    /// A pending trigger whose wait has passed on the pose clock takes the best frame there is.
     fn expire(&mut self, out: &mut Outputs) -> Result<(), StageError> {
         if let Some(t) = self.pending
-            && out.now_ns() > t.t_ns + Self::ns(self.config.max_wait_s)
+            && self.pose_clock > t.t_ns + Self::ns(self.config.max_wait_s)
         {
             return self.resolve(out, true);
         }
@@ -280,6 +304,11 @@ impl Stage for CaptureStage {
         match event {
             Event::Output { stream, data, .. } if stream.name == names::POSE.name => {
                 let p = pb::Pose2D::decode(*data).map_err(StageError::sample)?;
+                if out.run_id().is_empty() {
+                    // between runs (live, the odometry's last poses of a run may come after
+                    // its end): the robot rests on its dock, nothing to capture
+                    return Ok(());
+                }
                 self.on_pose(&p, out)
             }
             Event::Frame { header, data } => self.on_frame(header, data, out),

@@ -121,12 +121,8 @@ impl LoopClosureStage {
             elapsed_s = r.elapsed_s,
             "loop closure: run refined"
         );
-        let msg = pb::Trajectory {
-            run_id: run_id.to_string(),
-            poses: refined.poses,
-            refined: true,
-            mount: None,
-        };
+        let msg =
+            pb::Trajectory { run_id: run_id.to_string(), poses: refined.poses, refined: true };
         out.publish(&names::TRAJECTORY_REFINED, t_ns, &msg)
     }
 }
@@ -205,7 +201,7 @@ mod tests {
             }
         }
         poses.push(pb::Pose2D { t_ns, x, y, yaw: 0.06, ..Default::default() });
-        pb::Trajectory { run_id: run_id.into(), poses, refined: false, mount: None }
+        pb::Trajectory { run_id: run_id.into(), poses, refined: false }
     }
 
     fn stage() -> Harness {

@@ -101,7 +101,7 @@ fn input() -> Input {
         ));
         poses.push(pb::Pose2D { y: pose.y + 0.2, frame_id: "map".into(), ..pose });
     }
-    let refined = pb::Trajectory { run_id: "bench".into(), poses, refined: true, mount: None };
+    let refined = pb::Trajectory { run_id: "bench".into(), poses, refined: true };
     Input { info, frames, refined }
 }
 

@@ -51,9 +51,6 @@ pub struct MappingConfig {
     pub publish_every: u32,
     /// Runs kept after their end, waiting for their loop-closed trajectory.
     pub keep_runs: usize,
-    /// Turn the map by the odometry's mount-yaw estimate at the run's end (its `trajectory`'s
-    /// `mount`), when its standard deviation is at most this, deg; 0 = never.
-    pub mount_max_sigma_deg: f64,
     pub cluster: ClusterParams,
     pub camera: CameraConfig,
 }
@@ -67,7 +64,6 @@ impl Default for MappingConfig {
             image_stride: 4,
             publish_every: 20,
             keep_runs: 4,
-            mount_max_sigma_deg: 3.0,
             cluster: ClusterParams::default(),
             camera: CameraConfig::default(),
         }
@@ -105,13 +101,6 @@ impl MappingConfig {
                 key: "max_depth_m",
                 value: self.max_depth_m,
                 expected: "a finite number > 0",
-            });
-        }
-        if !(self.mount_max_sigma_deg.is_finite() && self.mount_max_sigma_deg >= 0.0) {
-            return Err(MappingError::Number {
-                key: "mount_max_sigma_deg",
-                value: self.mount_max_sigma_deg,
-                expected: "a finite number >= 0 (0 = never turn the map)",
             });
         }
         if self.image_stride == 0 {

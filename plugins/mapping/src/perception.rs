@@ -121,16 +121,19 @@ struct Matcher<T> {
     waiting: VecDeque<u64>,
     ready: Vec<(u64, Result<T, String>)>,
     newest: u64,
+    /// Messages older than this are not wanted any more (captures come in time order).
+    wanted_from: u64,
 }
 
-/// Messages kept (at 10 Hz frames, 10 s).
-const HELD: usize = 100;
+/// Messages kept at most (at 10 Hz frames, 3.4 min: the recorded side channels run ahead of
+/// the captures, which wait for the odometry, when a recording plays faster than real time).
+const HELD: usize = 2048;
 /// A capture waits this long (frame time) for a recorded message.
 const HORIZON_NS: u64 = 2_000_000_000;
 
 impl<T: Clone> Matcher<T> {
     fn new() -> Self {
-        Self { held: VecDeque::new(), waiting: VecDeque::new(), ready: Vec::new(), newest: 0 }
+        Self { held: VecDeque::new(), waiting: VecDeque::new(), ready: Vec::new(), newest: 0, wanted_from: 0 }
     }
 
     fn hold(&mut self, frame_t: u64, v: T) {
@@ -154,6 +157,10 @@ impl<T: Clone> Matcher<T> {
     }
 
     fn want(&mut self, frame_t: u64) {
+        self.wanted_from = self.wanted_from.max(frame_t.saturating_sub(HORIZON_NS));
+        while self.held.front().is_some_and(|(t, _)| *t < self.wanted_from) {
+            self.held.pop_front();
+        }
         if let Some((_, v)) = self.held.iter().find(|(t, _)| *t == frame_t) {
             self.ready.push((frame_t, Ok(v.clone())));
         } else if self.held.front().is_some_and(|(t, _)| *t > frame_t)

@@ -13,13 +13,7 @@
 //! * at the run's end (live poses, `odom`);
 //! * when the run's loop-closed trajectory (`trajectory_refined`) arrives — before or after the
 //!   run's end event, live the two may come in either order — again, every capture re-posed
-//!   from it at its frame's time (`refined = true`, frame `map`);
-//! * when the odometry's trajectory of the run (`trajectory`) brings its mount-yaw estimate:
-//!   the odometry's frame of a run is fixed at the run's start with the mount yaw known then
-//!   (the configured one on a first run), so it is turned from the robot's by the difference to
-//!   the run's final estimate; the captures' poses are turned back by it about the origin (the
-//!   dock) before they place anything, when the estimate's standard deviation is at most
-//!   `mount_max_sigma_deg`, and the map is published again if the run had ended.
+//!   from it at its frame's time (`refined = true`, frame `map`).
 //!
 //! The camera's calibration (intrinsics of the frames, the optical frame in `base_link`) comes
 //! from `[camera]` of the config, or else from the recording's `camera_info` stream; a capture
@@ -34,7 +28,6 @@
 //! image_stride = 4           # without boxes: every n-th depth pixel stands for the image's names
 //! publish_every = 20         # an incremental map every this many newly mapped captures (0 = at the end only)
 //! keep_runs = 4              # ended runs kept for their loop-closed trajectory
-//! mount_max_sigma_deg = 3.0  # turn the map by the odometry's mount-yaw estimate when this sure (0 = never)
 //! [cluster]
 //! radius_m = 1.0             # one item's points closer than this (xy) chain into one cluster
 //! min_observations = 2       # a cluster with fewer is dropped as an outlier
@@ -81,8 +74,6 @@ struct RunMap {
     run_id: String,
     recs: Vec<Rec>,
     refined: Option<Vec<Pose>>,
-    /// The turn from the odometry's frame to the robot's (the mount estimate), rad.
-    turn: f64,
     ended: bool,
     mapped_since_publish: u32,
 }
@@ -176,7 +167,6 @@ impl MappingStage {
             run_id: run_id.to_string(),
             recs: Vec::new(),
             refined: None,
-            turn: 0.0,
             ended: false,
             mapped_since_publish: 0,
         });
@@ -315,9 +305,7 @@ impl MappingStage {
                 None => Some(rec.pose),
             };
             let Some(p) = pose else { continue };
-            let (s, c) = run.turn.sin_cos();
-            let (x, y) = (c * p.x - s * p.y, s * p.x + c * p.y);
-            let t = base_in_map(x, y, p.yaw + run.turn) * ext;
+            let t = base_in_map(p.x, p.y, p.yaw) * ext;
             for (name, pt) in o {
                 obs.push(Observation {
                     name: name.clone(),
@@ -368,34 +356,6 @@ impl MappingStage {
             "mapping: map published"
         );
         out.publish(&names::MAP, t, &msg)
-    }
-
-    /// The odometry's mount yaw of a run (see the module docs).
-    fn on_mount(&mut self, t: &pb::Trajectory, out: &mut Outputs) -> Result<(), StageError> {
-        let Some(m) = t.mount.filter(|m| m.estimated) else { return Ok(()) };
-        let max = self.config.mount_max_sigma_deg.to_radians();
-        if !(m.sigma_rad <= max && max > 0.0) {
-            return Ok(());
-        }
-        let Some(i) = self.runs.iter().position(|r| r.run_id == t.run_id) else { return Ok(()) };
-        let turn = m.estimate_rad - m.applied_rad;
-        let run = &mut self.runs[i];
-        if (run.turn - turn).abs() < 1e-12 {
-            return Ok(());
-        }
-        run.turn = turn;
-        tracing::info!(
-            run = t.run_id,
-            turn_deg = turn.to_degrees(),
-            sigma_deg = m.sigma_rad.to_degrees(),
-            "mapping: the map turns by the odometry's mount-yaw estimate"
-        );
-        if run.ended {
-            let id = t.run_id.clone();
-            self.collect();
-            return self.publish(&id, out);
-        }
-        Ok(())
     }
 
     fn after_event(&mut self, out: &mut Outputs) -> Result<(), StageError> {
@@ -479,12 +439,7 @@ fn median_point(pts: &[Point3<f64>]) -> Option<Point3<f64>> {
 
 impl Stage for MappingStage {
     fn inputs(&self) -> Inputs {
-        let mut streams = vec![
-            &names::CAPTURE,
-            &names::CAMERA_INFO,
-            &names::TRAJECTORY,
-            &names::TRAJECTORY_REFINED,
-        ];
+        let mut streams = vec![&names::CAPTURE, &names::CAMERA_INFO, &names::TRAJECTORY_REFINED];
         streams.extend(self.recorded_streams());
         Inputs { imu: false, frames: false, streams }
     }
@@ -502,9 +457,6 @@ impl Stage for MappingStage {
                 } else if stream.name == names::CAMERA_INFO.name {
                     let ci = pb::CameraInfo::decode(*data).map_err(StageError::sample)?;
                     self.on_camera_info(&ci);
-                } else if stream.name == names::TRAJECTORY.name {
-                    let t = pb::Trajectory::decode(*data).map_err(StageError::sample)?;
-                    return self.on_mount(&t, out);
                 } else if stream.name == names::TRAJECTORY_REFINED.name {
                     let t = pb::Trajectory::decode(*data).map_err(StageError::sample)?;
                     if let Some(i) = self.runs.iter().position(|r| r.run_id == t.run_id) {

@@ -377,20 +377,11 @@ impl OdometryCore {
             run_id: run_id.to_string(),
             poses,
             refined: false,
-            mount: None,
         });
-        let est = self.mount.estimated();
-        let mount = Some(pb::MountYaw {
-            applied_rad: self.origin_mount,
-            estimated: est.is_some(),
-            estimate_rad: est.map_or(0.0, |e| e.yaw_rad),
-            sigma_rad: est.and_then(|e| e.sigma_rad).unwrap_or(0.0),
-        });
-        let smoothed = smoothed.map(|t| pb::Trajectory { mount, ..t });
         let poses = std::mem::take(&mut self.poses);
         self.kalman = Kalman::new(self.config.kalman.clone())?;
         self.in_run = false;
-        Ok((pb::Trajectory { run_id: run_id.to_string(), poses, refined: false, mount }, smoothed))
+        Ok((pb::Trajectory { run_id: run_id.to_string(), poses, refined: false }, smoothed))
     }
 
     fn check_rate(&mut self, t_ns: u64) -> Result<(), OdometryError> {
