@@ -291,6 +291,14 @@ pub fn run(cfg: &Config, input: &Path, out: &Path, opts: &Options) -> anyhow::Re
         };
         if opts.plot {
             let est = of(&refined).or_else(|| of(&live)).unwrap_or_default();
+            // the captures where the drawn (loop-closed) path puts them
+            let caps: Vec<Pose> = caps
+                .iter()
+                .map(|c| {
+                    piggyback_proto::geometry::interpolate(&est, c.t_ns, 1_000_000_000)
+                        .unwrap_or(*c)
+                })
+                .collect();
             let map = maps.iter().rev().find(|m| m.run_id == run.run_id);
             let name = named("plot", "png");
             plot_run(input, run, &est, &caps, map, &out.join(&name))?;

@@ -125,14 +125,7 @@ mod tests {
 
     #[test]
     fn the_crate_docs_list_the_defaults() {
-        let src = include_str!("lib.rs");
-        let start = src.find("//! ```toml\n").unwrap() + "//! ```toml\n".len();
-        let len = src[start..].find("//! ```\n").unwrap();
-        let block: String = src[start..start + len]
-            .lines()
-            .map(|l| l.strip_prefix("//! ").unwrap_or(l.trim_start_matches("//!")))
-            .collect::<Vec<_>>()
-            .join("\n");
+        let block = piggyback_sdk::harness::doc_toml_block(include_str!("lib.rs")).unwrap();
         assert_eq!(parse(&block).unwrap(), CaptureConfig::default());
     }
 

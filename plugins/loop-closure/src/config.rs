@@ -345,13 +345,7 @@ mod tests {
 
     #[test]
     fn the_crate_docs_list_the_defaults() {
-        let src = include_str!("lib.rs");
-        let start = src.find("//! ```toml\n").unwrap() + "//! ```toml\n".len();
-        let len = src[start..].find("//! ```\n").unwrap();
-        let block: String = src[start..start + len]
-            .lines()
-            .map(|l| format!("{}\n", l.trim_start_matches("//!").trim_start()))
-            .collect();
+        let block = piggyback_sdk::harness::doc_toml_block(include_str!("lib.rs")).unwrap();
         let doc: toml::Table = block.parse().unwrap();
         let table = doc["stages"]["config"].as_table().unwrap();
         assert_eq!(LoopClosureConfig::from_toml(table).unwrap(), LoopClosureConfig::default());

@@ -123,6 +123,8 @@ struct Matcher<T> {
     newest: u64,
     /// Messages older than this are not wanted any more (captures come in time order).
     wanted_from: u64,
+    /// Capture id by frame time, for the captures waiting or answered.
+    ids: Vec<(u64, u64)>,
 }
 
 /// Messages kept at most (at 10 Hz frames, 3.4 min: the recorded side channels run ahead of
@@ -133,7 +135,14 @@ const HORIZON_NS: u64 = 2_000_000_000;
 
 impl<T: Clone> Matcher<T> {
     fn new() -> Self {
-        Self { held: VecDeque::new(), waiting: VecDeque::new(), ready: Vec::new(), newest: 0, wanted_from: 0 }
+        Self {
+            held: VecDeque::new(),
+            waiting: VecDeque::new(),
+            ready: Vec::new(),
+            newest: 0,
+            wanted_from: 0,
+            ids: Vec::new(),
+        }
     }
 
     fn hold(&mut self, frame_t: u64, v: T) {
@@ -173,41 +182,46 @@ impl<T: Clone> Matcher<T> {
     }
 }
 
+impl<T: Clone> Matcher<T> {
+    fn submit(&mut self, batch: &[CaptureInput<'_>]) {
+        for c in batch {
+            self.ids.push((c.capture.frame_t_ns, c.capture.id));
+            self.want(c.capture.frame_t_ns);
+        }
+    }
+
+    /// The answers ready, each for its capture.
+    fn answers(&mut self, what: &str, provenance: &Provenance) -> Vec<Answer<T>> {
+        let ready: Vec<_> = self.ready.drain(..).collect();
+        ready
+            .into_iter()
+            .map(|(frame_t, r)| {
+                let capture =
+                    self.ids.iter().find(|(f, _)| *f == frame_t).map_or(frame_t, |(_, c)| *c);
+                self.ids.retain(|(f, _)| *f != frame_t);
+                Answer {
+                    capture,
+                    result: r.map_err(|e| PerceptionError::Missing {
+                        capture,
+                        what: format!("{what}: {e}"),
+                    }),
+                    provenance: provenance.clone(),
+                }
+            })
+            .collect()
+    }
+}
+
 /// Names and pixel boxes from the recording's `products_seen` stream (the simulator's visible
 /// products).
 pub struct RecordedNames {
     m: Matcher<Vec<NamedItem>>,
-    /// capture id by frame time
-    ids: Vec<(u64, u64)>,
 }
 
 impl Default for RecordedNames {
     fn default() -> Self {
-        Self { m: Matcher::new(), ids: Vec::new() }
+        Self { m: Matcher::new() }
     }
-}
-
-fn take_ready<T: Clone>(
-    m: &mut Matcher<T>,
-    ids: &mut Vec<(u64, u64)>,
-    what: &str,
-    provenance: &Provenance,
-) -> Vec<Answer<T>> {
-    m.ready
-        .drain(..)
-        .map(|(frame_t, r)| {
-            let capture = ids.iter().find(|(f, _)| *f == frame_t).map_or(frame_t, |(_, c)| *c);
-            ids.retain(|(f, _)| *f != frame_t);
-            Answer {
-                capture,
-                result: r.map_err(|e| PerceptionError::Missing {
-                    capture,
-                    what: format!("{what}: {e}"),
-                }),
-                provenance: provenance.clone(),
-            }
-        })
-        .collect()
 }
 
 impl Namer for RecordedNames {
@@ -216,16 +230,13 @@ impl Namer for RecordedNames {
     }
 
     fn submit(&mut self, batch: &[CaptureInput<'_>]) {
-        for c in batch {
-            self.ids.push((c.capture.frame_t_ns, c.capture.id));
-            self.m.want(c.capture.frame_t_ns);
-        }
+        self.m.submit(batch);
     }
 
     fn poll(&mut self) -> Vec<Answer<Vec<NamedItem>>> {
         let p =
             Provenance { provider: "recorded".into(), detail: names::PRODUCTS_SEEN.mcap.into() };
-        take_ready(&mut self.m, &mut self.ids, "names", &p)
+        self.m.answers("names", &p)
     }
 
     fn streams(&self) -> Vec<&'static Stream> {
@@ -252,12 +263,11 @@ impl Namer for RecordedNames {
 /// Metric depth from the recording's `depth` stream.
 pub struct RecordedDepth {
     m: Matcher<std::sync::Arc<DepthMap>>,
-    ids: Vec<(u64, u64)>,
 }
 
 impl Default for RecordedDepth {
     fn default() -> Self {
-        Self { m: Matcher::new(), ids: Vec::new() }
+        Self { m: Matcher::new() }
     }
 }
 
@@ -267,15 +277,13 @@ impl DepthProvider for RecordedDepth {
     }
 
     fn submit(&mut self, batch: &[CaptureInput<'_>]) {
-        for c in batch {
-            self.ids.push((c.capture.frame_t_ns, c.capture.id));
-            self.m.want(c.capture.frame_t_ns);
-        }
+        self.m.submit(batch);
     }
 
     fn poll(&mut self) -> Vec<Answer<DepthMap>> {
         let p = Provenance { provider: "recorded".into(), detail: names::DEPTH.mcap.into() };
-        take_ready(&mut self.m, &mut self.ids, "depth", &p)
+        self.m
+            .answers("depth", &p)
             .into_iter()
             .map(|a| Answer {
                 capture: a.capture,

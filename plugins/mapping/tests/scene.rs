@@ -274,8 +274,7 @@ fn the_stage_maps_live_then_refines_with_the_loop_closed_poses() {
     assert_eq!(live.frame_id, "odom");
     assert_eq!((live.captures, live.captures_mapped), (4, 4));
     assert_eq!(live.items.len(), 5);
-    let refined =
-        pb::Trajectory { run_id: "r1".into(), poses: truth_poses, refined: true };
+    let refined = pb::Trajectory { run_id: "r1".into(), poses: truth_poses, refined: true };
     let out = h.output(&names::TRAJECTORY_REFINED, 9_100_000_000, &refined).unwrap();
     assert_eq!(out.len(), 1);
     let map: pb::ObjectMap = out[0].decode().unwrap();

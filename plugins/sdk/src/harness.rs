@@ -94,3 +94,17 @@ impl Harness {
         &self.driver
     }
 }
+
+/// The first ` ```toml ` block of a source file's `//!` docs, as TOML text: what a stage's
+/// config test parses to check that its crate docs list the defaults.
+pub fn doc_toml_block(src: &str) -> Option<String> {
+    let fence = "//! ```toml\n";
+    let start = src.find(fence)? + fence.len();
+    let len = src[start..].find("//! ```\n")?;
+    Some(
+        src[start..start + len]
+            .lines()
+            .map(|l| format!("{}\n", l.trim_start_matches("//!").trim_start()))
+            .collect(),
+    )
+}
