@@ -158,6 +158,10 @@ enum Cmd {
         /// (recordings with a camera: `simulate --fps 10`).
         #[arg(long)]
         mapping: bool,
+        /// With --mapping: each recording's and row's picture (path, captures, mapped items
+        /// and their true places) as DIR/<recording>.<row>.png.
+        #[arg(long, value_name = "DIR")]
+        plot: Option<PathBuf>,
     },
     /// Training data sets.
     #[command(subcommand)]
@@ -507,6 +511,7 @@ fn real_main(cli: Cli) -> anyhow::Result<u8> {
             heading_only,
             ref dump,
             mapping,
+            ref plot,
         } => {
             init_logging(log_format(LogFormat::Text));
             let mut cfg = odometry_config(config.as_deref())?;
@@ -526,6 +531,7 @@ fn real_main(cli: Cli) -> anyhow::Result<u8> {
                     &capture,
                     &map_cfg,
                     &daemon.runs,
+                    plot.as_deref(),
                     &mut prog,
                 )?;
                 if let Some(path) = json {

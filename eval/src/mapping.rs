@@ -19,9 +19,10 @@ use piggyback_loop_closure::LoopClosureStage;
 use piggyback_mapping::config::MappingConfig;
 use piggyback_mapping::names::normalize;
 use piggyback_mapping::stage::MappingStage;
+use piggyback_proto::geometry::{Pose, interpolate};
 use piggyback_proto::names;
 use piggyback_proto::pb;
-use piggyback_proto::recording::read_topic;
+use piggyback_proto::recording::{read_topic, read_truth};
 use piggyback_rae_odometry::config::OdometryConfig;
 use piggyback_rae_odometry::stage::OdometryStage;
 use piggyback_sdk::replay::{Pipeline, ReplayError, RunSpec};
@@ -159,7 +160,7 @@ fn run_row(
     capture: &CaptureConfig,
     mapping: &MappingConfig,
     segmentation: &SegmenterConfig,
-) -> Result<Vec<pb::ObjectMap>, EvalRunError> {
+) -> Result<Vec<RunMap>, EvalRunError> {
     let err = |e: piggyback_sdk::BoxError| replay_error(path, &row.label, e);
     let mut stages: Vec<(String, Box<dyn Stage>)> = Vec::new();
     match &row.poses {
@@ -184,11 +185,85 @@ fn run_row(
     let out = p.run_file(path, &spec, &mut |_| {}).map_err(|e| err(e.into()))?;
     let maps: Vec<pb::ObjectMap> =
         out.decoded::<pb::ObjectMap>(&names::MAP).map_err(|e| err(e.into()))?;
+    let live: Vec<Pose> = out
+        .decoded::<pb::Pose2D>(&names::POSE)
+        .map_err(|e| err(e.into()))?
+        .iter()
+        .map(Pose::from)
+        .collect();
+    let refined: Vec<pb::Trajectory> =
+        out.decoded(&names::TRAJECTORY_REFINED).map_err(|e| err(e.into()))?;
+    let captures: Vec<pb::Capture> = out.decoded(&names::CAPTURE).map_err(|e| err(e.into()))?;
     Ok(out
         .runs
         .iter()
-        .filter_map(|r| maps.iter().rev().find(|m| m.run_id == r.run_id).cloned())
+        .filter_map(|r| {
+            let map = maps.iter().rev().find(|m| m.run_id == r.run_id)?.clone();
+            let path: Vec<Pose> = match refined.iter().find(|t| t.run_id == r.run_id) {
+                Some(t) => t.poses.iter().map(Pose::from).collect(),
+                None => live
+                    .iter()
+                    .filter(|p| p.t_ns >= r.start_ns && p.t_ns <= r.end_ns)
+                    .copied()
+                    .collect(),
+            };
+            let captures = captures
+                .iter()
+                .filter(|c| c.run_id == r.run_id)
+                .filter_map(|c| interpolate(&path, c.frame_t_ns, 1_000_000_000))
+                .collect();
+            Some(RunMap { map, path, captures, span: (r.start_ns, r.end_ns) })
+        })
         .collect())
+}
+
+/// One run's map with the path that placed it and its captures on that path.
+struct RunMap {
+    map: pb::ObjectMap,
+    path: Vec<Pose>,
+    captures: Vec<Pose>,
+    span: (u64, u64),
+}
+
+/// `<dir>/<recording stem>.<row>[.runK].png`: the run's picture ([`crate::plot`]).
+fn plot_row(
+    dir: &Path,
+    recording: &Path,
+    row: &str,
+    k: Option<usize>,
+    run: &RunMap,
+    truth: &[Pose],
+    products: &[(String, [f64; 2])],
+) -> Result<(), EvalRunError> {
+    use crate::plot::{Item, Picture, plot};
+    let slug: String =
+        row.chars().map(|c| if c.is_ascii_alphanumeric() || c == '-' { c } else { '_' }).collect();
+    let stem = recording.file_stem().map_or_else(|| "recording".into(), |s| s.to_string_lossy());
+    let name = match k {
+        Some(k) => format!("{stem}.{slug}.run{k}.png"),
+        None => format!("{stem}.{slug}.png"),
+    };
+    let items: Vec<Item> =
+        run.map.items.iter().map(|i| Item { name: i.name.clone(), x: i.x, y: i.y }).collect();
+    let true_items: Vec<Item> = products
+        .iter()
+        .filter(|(n, _)| items.iter().any(|i| &i.name == n))
+        .map(|(n, xy)| Item { name: n.clone(), x: xy[0], y: xy[1] })
+        .collect();
+    let truth: Vec<Pose> =
+        truth.iter().filter(|p| p.t_ns >= run.span.0 && p.t_ns <= run.span.1).copied().collect();
+    let pic = Picture {
+        title: format!("{stem}: {row}"),
+        estimate: &run.path,
+        truth: &truth,
+        captures: &run.captures,
+        items: &items,
+        true_items: &true_items,
+    };
+    std::fs::create_dir_all(dir)
+        .map_err(|e| EvalRunError::Dump { path: dir.to_path_buf(), why: e.to_string() })?;
+    let path = dir.join(name);
+    plot(&pic, &path).map_err(|e| EvalRunError::Dump { path, why: e.why })
 }
 
 /// Items with exactly one true location: normalised name → xy.
@@ -220,6 +295,7 @@ pub fn eval_mapping(
     capture: &CaptureConfig,
     mapping: &MappingConfig,
     segmentation: &SegmenterConfig,
+    plot_dir: Option<&Path>,
     progress: &mut dyn FnMut(usize, usize),
 ) -> Result<MappingReport, EvalRunError> {
     let mut report = MappingReport::default();
@@ -231,12 +307,18 @@ pub fn eval_mapping(
             return Err(EvalRunError::NoProducts(path.clone()));
         }
         let seen = seen_names(path)?;
+        let truth_path = if plot_dir.is_some() { read_truth(path)? } else { Vec::new() };
         let candidates: Vec<&(String, [f64; 2])> =
             truth.iter().filter(|(n, _)| seen.contains(n)).collect();
         for (j, row) in rows.iter().enumerate() {
             progress(i * rows.len() + j, total);
-            let maps = run_row(path, row, base, capture, mapping, segmentation)?;
-            for map in &maps {
+            let runs = run_row(path, row, base, capture, mapping, segmentation)?;
+            for (k, run) in runs.iter().enumerate() {
+                if let Some(dir) = plot_dir {
+                    let k = (runs.len() > 1).then_some(k + 1);
+                    plot_row(dir, path, &row.label, k, run, &truth_path, &truth)?;
+                }
+                let map = &run.map;
                 per_row[j].0 += candidates.len();
                 for (name, xy) in &candidates {
                     let best = map
