@@ -493,6 +493,10 @@ fn main_job_runs_the_shipped_network_on_the_bundled_recording() {
         let jpeg = std::fs::read(root().join("out/captures").join(&c.image)).unwrap();
         assert_eq!(&jpeg[..2], &[0xff, 0xd8], "{} is a JPEG", c.image);
     }
+    // in Foxglove: every frame and each capture's picture as images, the map as a scene
+    assert_eq!(recorded(&rec, names::foxglove::CAMERA), recorded(&rec, names::FRAME.mcap));
+    assert_eq!(recorded(&rec, names::foxglove::CAPTURE), captures.len());
+    assert_eq!(recorded(&rec, names::foxglove::MAP), recorded(&rec, names::MAP.mcap));
     // and the map: live while the run goes, then placed by the loop-closed trajectory
     let maps: Vec<pb::ObjectMap> = decoded(&rec, names::MAP.mcap);
     let last = maps.last().expect("a map");

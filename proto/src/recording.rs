@@ -105,10 +105,13 @@ pub struct Writer {
     buf: Vec<u8>,
     /// The newest frames written (time, format, bytes), for the captures' image mirror.
     recent_frames: std::collections::VecDeque<(u64, &'static str, Vec<u8>)>,
+    recent_bytes: usize,
 }
 
-/// Frames held for the captures' image mirror (3 s at 10 Hz: a capture comes within its wait).
-const RECENT_FRAMES: usize = 32;
+/// Bytes of frames held for the captures' image mirror: frames run ahead of the captures by the
+/// odometry's lag (seconds when a recording plays faster than real time); the captures come in
+/// time order, so frames older than the last capture's are let go.
+const RECENT_FRAME_BYTES: usize = 32 << 20;
 
 impl Writer {
     /// Creates (truncates) `path`.
@@ -138,6 +141,7 @@ impl Writer {
             messages: 0,
             buf: Vec::with_capacity(4096),
             recent_frames: std::collections::VecDeque::new(),
+            recent_bytes: 0,
         };
         let mut meta = BTreeMap::new();
         meta.insert("format_version".to_string(), crate::RECORDING_FORMAT_VERSION.to_string());
@@ -246,6 +250,9 @@ impl Writer {
                 && let Some(i) = self.recent_frames.iter().position(|f| f.0 == c.frame_t_ns)
             {
                 let (t, format, bytes) = self.recent_frames[i].clone();
+                for f in self.recent_frames.drain(..i) {
+                    self.recent_bytes -= f.2.len();
+                }
                 let img = mirror::compressed_image(t, mirror::CAMERA_FRAME, format, bytes);
                 self.write_foxglove(fx::CAPTURE, t_ns, &img)?;
             }
@@ -280,10 +287,13 @@ impl Writer {
     /// Keeps an encoded frame (`format` `jpeg` or `png`) so that a `capture` of it written
     /// next ([`Writer::write_stream`]) is mirrored with its picture on `/foxglove/capture`.
     pub fn hold_frame(&mut self, t_ns: u64, format: &'static str, data: Vec<u8>) {
-        if self.recent_frames.len() >= RECENT_FRAMES {
-            self.recent_frames.pop_front();
-        }
+        self.recent_bytes += data.len();
         self.recent_frames.push_back((t_ns, format, data));
+        while self.recent_bytes > RECENT_FRAME_BYTES
+            && let Some(f) = self.recent_frames.pop_front()
+        {
+            self.recent_bytes -= f.2.len();
+        }
     }
 
     /// Writes the camera's calibration and its Foxglove mirror (`foxglove.CameraCalibration` on
