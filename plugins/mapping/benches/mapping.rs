@@ -3,9 +3,9 @@
 //! simulator's default), the capture itself — then the run's end (the live map) and the
 //! loop-closed trajectory (every capture re-posed, the refined map). Issue target: under 5 s.
 //!
-//! The run: 0.3 m/s for 15 min with a capture every metre and a quarter turn every 10 m (about
-//! 360 captures), each seeing 8 of 120 products on shelves 1.5 m to each side, so every product
-//! is seen about 24 times.
+//! The run: 0.3 m/s for 15 min with a capture every metre (270 captures) along 40 m lanes 3 m
+//! apart, the camera looking left at a shelf face 1.5 m away with a product every 0.25 m: each
+//! capture names about 7 products with their boxes, each product is seen about twice.
 //!
 //! Run: `cargo bench -p piggyback-mapping --bench mapping` (release). Prints a table; no
 //! assertions. Best of 3 trials.
@@ -32,50 +32,59 @@ struct Input {
 }
 
 fn input() -> Input {
-    let ext = optical_in_base(0.1, 0.0, 0.3, 0.0, 0.0);
+    // the camera looks left of the robot at a shelf face 1.5 m away (a flat face: its depth is
+    // 1.5 m across the image)
+    let ext = optical_in_base(0.1, 0.0, 0.3, std::f64::consts::FRAC_PI_2, 0.0);
     let (t, q) = (ext.translation.vector, ext.rotation);
     let f = 250.0;
+    let (cx, cy) = (f64::from(W) / 2.0 - 0.5, f64::from(H) / 2.0 - 0.5);
     let info = pb::CameraInfo {
         t_ns: 0,
         width: W,
         height: H,
         fx: f,
         fy: f,
-        cx: f64::from(W) / 2.0 - 0.5,
-        cy: f64::from(H) / 2.0 - 0.5,
+        cx,
+        cy,
         base_t_optical: Some(pb::Vector3 { x: t.x, y: t.y, z: t.z }),
         base_q_optical: Some(pb::Quaternion { x: q.i, y: q.j, z: q.k, w: q.w }),
     };
     let (dw, dh) = (W / DEPTH_K, H / DEPTH_K);
+    let depth: Vec<u8> = (0..dw * dh).flat_map(|_| 1.5f32.to_le_bytes()).collect();
     let mut frames = Vec::new();
     let mut poses = Vec::new();
     let n = (15.0 * 60.0 * 0.3) as u64; // one capture per metre
+    const LANE_M: u64 = 40;
     for k in 0..n {
         let t_ns = 1_000_000_000 + k * 3_333_333_333;
-        let yaw = (k / 10) as f64 * std::f64::consts::FRAC_PI_2;
-        let pose = pb::Pose2D {
-            t_ns,
-            x: (k % 40) as f64,
-            y: (k / 40) as f64 * 3.0,
-            yaw,
-            frame_id: "odom".into(),
-            ..Default::default()
-        };
-        let products = (0..8u32)
-            .map(|i| {
-                let x0 = 10 + 38 * i;
-                pb::ProductBox {
-                    name: format!("product {} {}", (k * 8 + u64::from(i)) % 120, "500g"),
-                    x_min: x0,
-                    y_min: 80 + (i % 3) * 30,
-                    x_max: x0 + 30,
-                    y_max: 110 + (i % 3) * 30,
-                    distance_m: 1.5,
-                }
-            })
-            .collect();
-        let depth: Vec<u8> =
-            (0..dw * dh).flat_map(|i| (1.5f32 + 0.01 * (i % 7) as f32).to_le_bytes()).collect();
+        // lanes along x, 3 m apart, driven east then west; the shelf is on the robot's left
+        let lane = k / LANE_M;
+        let along = (k % LANE_M) as f64;
+        let east = lane.is_multiple_of(2);
+        let (x, yaw) =
+            if east { (along, 0.0) } else { (LANE_M as f64 - along, std::f64::consts::PI) };
+        let y = lane as f64 * 3.0;
+        let pose = pb::Pose2D { t_ns, x, y, yaw, frame_id: "odom".into(), ..Default::default() };
+        // products every 0.25 m along the shelf, 0.3 m up (at the camera's height: v = cy)
+        let mut products = Vec::new();
+        for j in 0..=(4 * LANE_M) {
+            let px = j as f64 * 0.25;
+            // the image's right is +x looking north (east-bound), −x looking south
+            let dx = if east { px - x } else { x - px };
+            let u = cx + f * dx / 1.5;
+            if !(15.0..f64::from(W) - 15.0).contains(&u) {
+                continue;
+            }
+            let u = u as u32;
+            products.push(pb::ProductBox {
+                name: format!("product {lane}-{j} 500g"),
+                x_min: u - 12,
+                y_min: cy as u32 - 12,
+                x_max: u + 12,
+                y_max: cy as u32 + 12,
+                distance_m: 1.5,
+            });
+        }
         frames.push((
             pb::VisibleProducts { t_ns, frame_seq: k, products },
             pb::DepthImage {
@@ -83,11 +92,11 @@ fn input() -> Input {
                 frame_seq: k,
                 width: dw,
                 height: dh,
-                depth_m_f32le: depth,
+                depth_m_f32le: depth.clone(),
                 fx: f / f64::from(DEPTH_K),
                 fy: f / f64::from(DEPTH_K),
-                cx: (f64::from(W) / 2.0) / f64::from(DEPTH_K) - 0.5,
-                cy: (f64::from(H) / 2.0) / f64::from(DEPTH_K) - 0.5,
+                cx: (cx + 0.5) / f64::from(DEPTH_K) - 0.5,
+                cy: (cy + 0.5) / f64::from(DEPTH_K) - 0.5,
             },
             pb::Capture {
                 id: t_ns,
@@ -107,8 +116,10 @@ fn input() -> Input {
 
 fn main() {
     let input = input();
-    println!("| captures | items (live map) | items (refined map) | best s (all of it) |");
-    println!("|---:|---:|---:|---:|");
+    println!(
+        "| captures | observations | items (live map) | items (refined map) | best s (all of it) |"
+    );
+    println!("|---:|---:|---:|---:|---:|");
     let mut best = f64::INFINITY;
     let mut items = (0, 0);
     for _ in 0..TRIALS {
@@ -130,5 +141,6 @@ fn main() {
         };
         items = (count(&live), count(&refined));
     }
-    println!("| {} | {} | {} | {best:.3} |", input.frames.len(), items.0, items.1);
+    let obs: usize = input.frames.iter().map(|f| f.0.products.len()).sum();
+    println!("| {} | {obs} | {} | {} | {best:.3} |", input.frames.len(), items.0, items.1);
 }
