@@ -47,12 +47,15 @@ pub fn folder_name(run_id: &str) -> String {
 }
 
 impl ImageStore {
-    /// Opens (creates) the store at `root`: counts what is stored and deletes the `.tmp` files
-    /// a crash left.
+    /// Opens the store at `root`: counts what is stored and deletes the `.tmp` files a crash
+    /// left. The folder is created with the first picture (a stage that never captures writes
+    /// nothing).
     pub fn open(root: &Path, quota_bytes: u64) -> Result<Self, CaptureError> {
         let io = |what, source| CaptureError::Io { path: root.to_path_buf(), what, source };
-        std::fs::create_dir_all(root).map_err(|e| io("cannot create the folder", e))?;
         let mut used = 0u64;
+        if !root.exists() {
+            return Ok(Self { root: root.to_path_buf(), quota_bytes, used_bytes: 0 });
+        }
         for run in std::fs::read_dir(root).map_err(|e| io("cannot list the folder", e))? {
             let run = run.map_err(|e| io("cannot list the folder", e))?;
             if !run.file_type().is_ok_and(|t| t.is_dir()) {
@@ -180,6 +183,16 @@ mod tests {
         assert_eq!(count, 3);
         let s2 = ImageStore::open(d.path(), 25).unwrap();
         assert_eq!(s2.used_bytes(), 25);
+    }
+
+    #[test]
+    fn opening_writes_nothing() {
+        let d = tempfile::tempdir().unwrap();
+        let root = d.path().join("not-yet");
+        let mut s = ImageStore::open(&root, 100).unwrap();
+        assert!(!root.exists());
+        assert!(matches!(s.put("r", b"x", "jpg").unwrap(), Stored::Image { .. }));
+        assert!(root.join("r").is_dir());
     }
 
     #[test]
