@@ -387,3 +387,71 @@ fn replay_of_a_csv_without_config_runs_the_shipped_model() {
     assert_eq!(o.status.code(), Some(4), "{}", String::from_utf8_lossy(&o.stderr));
     assert!(String::from_utf8_lossy(&o.stderr).contains("no pose"));
 }
+
+/// The mapping stage with its depth from a Depth Anything model (the generated stand-in,
+/// `models/test/depth-tiny.onnx`: depth = the picture's red value × scale) on the stored
+/// captures of the demo: replay writes a map whose items say where their depth came from.
+#[test]
+fn replay_maps_with_depth_from_a_model_on_the_stored_pictures() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut cfg = std::fs::read_to_string(root().join("config/default.toml")).unwrap();
+    let model = root().join("models/test/depth-tiny.onnx");
+    cfg = cfg.replace(
+        "depth = \"recorded\"",
+        &format!(
+            "depth = \"depth-anything\"\n[stages.config.depth_anything]\nmodel = \"{}\"\nscale = 3.0",
+            model.display()
+        ),
+    );
+    let path = dir.path().join("cfg.toml");
+    std::fs::write(&path, cfg).unwrap();
+    let check = Command::new(BIN)
+        .args(["config", "check"])
+        .arg(&path)
+        .current_dir(root())
+        .output()
+        .unwrap();
+    assert!(
+        check.status.success(),
+        "{}{}",
+        String::from_utf8_lossy(&check.stdout),
+        String::from_utf8_lossy(&check.stderr)
+    );
+    let out = dir.path().join("out");
+    let o = Command::new(BIN)
+        .args(["replay", "data/demo.mcap", "--config"])
+        .arg(&path)
+        .arg("--out")
+        .arg(&out)
+        .current_dir(root())
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.success(), "{err}");
+    assert!(err.contains("depth model loaded"), "{err}");
+    let json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("map.json")).unwrap()).unwrap();
+    let items = json["items"].as_array().unwrap();
+    assert!(items.len() >= 10, "{json}");
+    assert!(
+        items.iter().all(|i| i["depth_source"] == "depth-anything-v2:depth-tiny.onnx"),
+        "{json}"
+    );
+    // a model that is not a depth model is refused at start, by config check and by replay
+    let bad = std::fs::read_to_string(&path)
+        .unwrap()
+        .replace("models/test/depth-tiny.onnx", "models/velocity-heading.onnx");
+    std::fs::write(&path, bad).unwrap();
+    let o = Command::new(BIN)
+        .args(["replay", "data/demo.mcap", "--config"])
+        .arg(&path)
+        .arg("--out")
+        .arg(dir.path().join("out2"))
+        .current_dir(root())
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success(), "{err}");
+    assert!(err.contains("velocity-heading.onnx") && err.contains("[1, 3, H, W]"), "{err}");
+    assert!(!dir.path().join("out2").exists(), "a refused config writes nothing");
+}

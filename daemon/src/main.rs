@@ -524,16 +524,14 @@ fn real_main(cli: Cli) -> anyhow::Result<u8> {
                 let rows = piggyback_eval::mapping::table_ii_rows(heading_model.clone());
                 let mut p = counter("eval --mapping");
                 let mut prog = |i: usize, n: usize| p(i as u64, n as u64);
-                let report = piggyback_eval::mapping::eval_mapping(
-                    runs,
-                    &cfg,
-                    &rows,
-                    &capture,
-                    &map_cfg,
-                    &daemon.runs,
-                    plot.as_deref(),
-                    &mut prog,
-                )?;
+                let setup = piggyback_eval::mapping::MappingSetup {
+                    base: &cfg,
+                    capture: &capture,
+                    mapping: &map_cfg,
+                    segmentation: &daemon.runs,
+                    plot_dir: plot.as_deref(),
+                };
+                let report = piggyback_eval::mapping::eval_mapping(runs, &rows, &setup, &mut prog)?;
                 if let Some(path) = json {
                     let text = serde_json::to_string_pretty(&report)?;
                     std::fs::write(path, text + "\n")

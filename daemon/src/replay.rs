@@ -154,10 +154,16 @@ pub fn run(cfg: &Config, input: &Path, out: &Path, opts: &Options) -> anyhow::Re
                 e.insert("k".into(), toml::Value::Integer(k as i64));
             }
         }
+        let pictures = toml::Value::String(out.join("captures").display().to_string());
         if s.kind == crate::stages::CAPTURE_TRIGGER {
             // the pictures go with the replay's other outputs: DIR/captures/<run>/<sha256>.jpg
-            let dir = out.join("captures");
-            table.insert("dir".into(), toml::Value::String(dir.display().to_string()));
+            table.insert("dir".into(), pictures.clone());
+        }
+        if s.kind == "mapping"
+            && let Some(d) = table.get_mut("depth_anything").and_then(|v| v.as_table_mut())
+        {
+            // ... where a depth model reads them
+            d.insert("images_dir".into(), pictures);
         }
         let stage = crate::stages::build(&s.kind, &table)
             .map_err(|e: BoxError| anyhow::Error::from(StageBuild(e)))

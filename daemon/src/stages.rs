@@ -79,7 +79,12 @@ pub const KINDS: &[Kind] = &[
         name: "mapping",
         about: "names and depth of each capture, back-projected by the capture's pose and clustered per name: the run's object map (live, then loop-closed)",
         check: |t| {
-            piggyback_mapping::config::MappingConfig::from_toml(t)?;
+            let c = piggyback_mapping::config::MappingConfig::from_toml(t)?;
+            if let Some(d) = &c.depth_anything
+                && c.depth == piggyback_mapping::config::DepthFrom::DepthAnything
+            {
+                check_onnx(&d.model)?;
+            }
             Ok(())
         },
         build: Some(|t| Ok(Box::new(piggyback_mapping::stage::MappingStage::from_toml(t)?))),

@@ -287,17 +287,27 @@ fn seen_names(path: &Path) -> Result<std::collections::BTreeSet<String>, EvalRun
     Ok(seen.iter().flat_map(|v| v.products.iter().map(|p| normalize(&p.name))).collect())
 }
 
+/// What every mapping row runs with besides its poses.
+#[derive(Debug, Clone, Copy)]
+pub struct MappingSetup<'a> {
+    /// The odometry config the rows start from (their method, model and ensemble replace its).
+    pub base: &'a OdometryConfig,
+    pub capture: &'a CaptureConfig,
+    pub mapping: &'a MappingConfig,
+    /// The run segmentation (the daemon's `[runs]`).
+    pub segmentation: &'a SegmenterConfig,
+    /// Write each recording's and row's picture here.
+    pub plot_dir: Option<&'a Path>,
+}
+
 /// Runs every row on every recording (see the module docs). `progress(done, total)`.
 pub fn eval_mapping(
     recordings: &[PathBuf],
-    base: &OdometryConfig,
     rows: &[MappingRow],
-    capture: &CaptureConfig,
-    mapping: &MappingConfig,
-    segmentation: &SegmenterConfig,
-    plot_dir: Option<&Path>,
+    setup: &MappingSetup<'_>,
     progress: &mut dyn FnMut(usize, usize),
 ) -> Result<MappingReport, EvalRunError> {
+    let MappingSetup { base, capture, mapping, segmentation, plot_dir } = *setup;
     let mut report = MappingReport::default();
     let mut per_row: Vec<(usize, Vec<f64>)> = vec![(0, Vec::new()); rows.len()];
     let total = recordings.len() * rows.len();

@@ -21,6 +21,10 @@ pub enum DepthFrom {
     #[default]
     #[serde(rename = "recorded")]
     Recorded,
+    /// Depth Anything V2 (metric) on the stored picture ([`crate::depth_anything`];
+    /// `[depth_anything]` names the model).
+    #[serde(rename = "depth-anything")]
+    DepthAnything,
 }
 
 /// `[stages.config.camera]`: the camera's calibration, when the recording's `camera_info` does
@@ -51,8 +55,12 @@ pub struct MappingConfig {
     pub publish_every: u32,
     /// Runs kept after their end, waiting for their loop-closed trajectory.
     pub keep_runs: usize,
+    /// At a run's end, how long to wait for answers still out, s.
+    pub end_wait_s: f64,
     pub cluster: ClusterParams,
     pub camera: CameraConfig,
+    /// With `depth = "depth-anything"`: the model and its settings.
+    pub depth_anything: Option<crate::depth_anything::DepthAnythingConfig>,
 }
 
 impl Default for MappingConfig {
@@ -64,8 +72,10 @@ impl Default for MappingConfig {
             image_stride: 4,
             publish_every: 20,
             keep_runs: 4,
+            end_wait_s: 60.0,
             cluster: ClusterParams::default(),
             camera: CameraConfig::default(),
+            depth_anything: None,
         }
     }
 }
@@ -80,6 +90,12 @@ pub enum MappingError {
     Number { key: &'static str, value: f64, expected: &'static str },
     #[error("mapping config: camera: {0}")]
     Camera(String),
+    #[error(
+        "mapping config: depth = \"depth-anything\" needs [depth_anything] model = \"PATH\" (an ONNX export of Depth Anything V2 metric; see models/README.md)"
+    )]
+    NoDepthModel,
+    #[error("mapping config")]
+    Depth(#[source] crate::depth_anything::DepthModelError),
 }
 
 impl MappingConfig {
@@ -109,6 +125,18 @@ impl MappingConfig {
                 value: 0.0,
                 expected: "at least 1",
             });
+        }
+        if !(self.end_wait_s.is_finite() && self.end_wait_s >= 0.0) {
+            return Err(MappingError::Number {
+                key: "end_wait_s",
+                value: self.end_wait_s,
+                expected: "a finite number of seconds >= 0",
+            });
+        }
+        if self.depth == DepthFrom::DepthAnything
+            && self.depth_anything.as_ref().is_none_or(|d| d.model.as_os_str().is_empty())
+        {
+            return Err(MappingError::NoDepthModel);
         }
         if self.keep_runs == 0 {
             return Err(MappingError::Number {

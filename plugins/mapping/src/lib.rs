@@ -17,6 +17,7 @@
 
 pub mod cluster;
 pub mod config;
+pub mod depth_anything;
 pub mod geometry;
 pub mod map;
 pub mod names;

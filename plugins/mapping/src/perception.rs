@@ -29,9 +29,11 @@ use crate::geometry::{DepthMap, Intrinsics};
 #[derive(Debug, Clone, Copy)]
 pub struct CaptureInput<'a> {
     pub capture: &'a pb::Capture,
-    /// The encoded image, when the host has it (a stored capture read back); `None` for
-    /// providers that do not look at pixels (the recorded ones).
+    /// The encoded image, when the host has it in memory; `None`: providers that look at
+    /// pixels read the stored picture (`capture.image`).
     pub image: Option<&'a [u8]>,
+    /// The frames' pinhole intrinsics, when known (camera_info or the config).
+    pub frame: Option<Intrinsics>,
 }
 
 /// Who produced an answer.
@@ -94,6 +96,10 @@ pub trait Namer: Send {
     }
     /// A message of one of [`Namer::streams`].
     fn recorded(&mut self, _stream: &'static Stream, _data: &[u8]) {}
+    /// Captures submitted and not answered yet (the stage waits for them at a run's end).
+    fn pending(&self) -> usize {
+        0
+    }
 }
 
 /// Measures the metric depth of captures.
@@ -110,6 +116,10 @@ pub trait DepthProvider: Send {
     }
     /// A message of one of [`DepthProvider::streams`].
     fn recorded(&mut self, _stream: &'static Stream, _data: &[u8]) {}
+    /// Captures submitted and not answered yet (the stage waits for them at a run's end).
+    fn pending(&self) -> usize {
+        0
+    }
 }
 
 /// Recorded messages keyed by frame time, and captures waiting for theirs: a recorded side
@@ -355,7 +365,7 @@ mod tests {
         n.recorded(&names::PRODUCTS_SEEN, &products(100, "oat milk"));
         n.recorded(&names::PRODUCTS_SEEN, &products(200, "rice"));
         let c = capture(7, 200);
-        n.submit(&[CaptureInput { capture: &c, image: None }]);
+        n.submit(&[CaptureInput { capture: &c, image: None, frame: None }]);
         let a = n.poll();
         assert_eq!(a.len(), 1);
         assert_eq!(a[0].capture, 7);
@@ -371,8 +381,8 @@ mod tests {
         let (early, never) = (capture(1, 1_000), capture(2, 5_000));
         n.recorded(&names::PRODUCTS_SEEN, &products(10, "a"));
         n.submit(&[
-            CaptureInput { capture: &early, image: None },
-            CaptureInput { capture: &never, image: None },
+            CaptureInput { capture: &early, image: None, frame: None },
+            CaptureInput { capture: &never, image: None, frame: None },
         ]);
         assert!(n.poll().is_empty());
         n.recorded(&names::PRODUCTS_SEEN, &products(1_000, "b"));

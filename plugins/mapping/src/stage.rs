@@ -23,11 +23,12 @@
 //!
 //! ```toml
 //! names = "recorded"         # the namer: the recording's products_seen (names with pixel boxes)
-//! depth = "recorded"         # the depth provider: the recording's depth stream
+//! depth = "recorded"         # the depth provider: the recording's depth stream, or "depth-anything" ([depth_anything])
 //! max_depth_m = 6.0          # observations farther than this from the camera are dropped
 //! image_stride = 4           # without boxes: every n-th depth pixel stands for the image's names
 //! publish_every = 20         # an incremental map every this many newly mapped captures (0 = at the end only)
 //! keep_runs = 4              # ended runs kept for their loop-closed trajectory
+//! end_wait_s = 60.0          # at a run's end, wait this long for answers still out (a model at work)
 //! [cluster]
 //! radius_m = 1.0             # one item's points closer than this (xy) chain into one cluster
 //! min_observations = 2       # a cluster with fewer is dropped as an outlier
@@ -118,6 +119,12 @@ impl MappingStage {
         };
         let depth: Box<dyn DepthProvider> = match config.depth {
             DepthFrom::Recorded => Box::new(RecordedDepth::default()),
+            DepthFrom::DepthAnything => {
+                let c = config.depth_anything.clone().unwrap_or_default();
+                Box::new(
+                    crate::depth_anything::DepthAnything::new(&c).map_err(MappingError::Depth)?,
+                )
+            }
         };
         Ok(Self::with_providers(config, namer, depth))
     }
@@ -180,7 +187,7 @@ impl MappingStage {
             c.pose.as_ref().map_or(Pose { t_ns: c.frame_t_ns, x: 0.0, y: 0.0, yaw: 0.0 }, |p| {
                 Pose { t_ns: c.frame_t_ns, ..Pose::from(p) }
             });
-        let input = [CaptureInput { capture: &c, image: None }];
+        let input = [CaptureInput { capture: &c, image: None, frame: self.intrinsics }];
         self.namer.submit(&input);
         self.depth.submit(&input);
         let run = self.run_mut(&c.run_id);
@@ -358,6 +365,28 @@ impl MappingStage {
         out.publish(&names::MAP, t, &msg)
     }
 
+    /// At a run's end: the answers still out (a model on its worker thread), for at most
+    /// `end_wait_s`, so that the run's map has every capture (and a replay gives the same map).
+    fn wait_for_answers(&mut self) {
+        let t0 = std::time::Instant::now();
+        let limit = std::time::Duration::from_secs_f64(self.config.end_wait_s);
+        loop {
+            self.collect();
+            let left = self.namer.pending() + self.depth.pending();
+            if left == 0 {
+                return;
+            }
+            if t0.elapsed() >= limit {
+                tracing::warn!(
+                    pending = left,
+                    "mapping: the run ends with captures still unanswered; they join the map when they come"
+                );
+                return;
+            }
+            std::thread::sleep(std::time::Duration::from_millis(5));
+        }
+    }
+
     fn after_event(&mut self, out: &mut Outputs) -> Result<(), StageError> {
         self.collect();
         if self.config.publish_every == 0 {
@@ -473,6 +502,7 @@ impl Stage for MappingStage {
                 self.after_event(out)
             }
             Event::Run(r) if r.kind.is_end() => {
+                self.wait_for_answers();
                 self.collect();
                 let id = r.run_id.to_string();
                 let Some(run) = self.runs.iter_mut().find(|x| x.run_id == id) else {
