@@ -455,3 +455,129 @@ fn replay_maps_with_depth_from_a_model_on_the_stored_pictures() {
     assert!(err.contains("velocity-heading.onnx") && err.contains("[1, 3, H, W]"), "{err}");
     assert!(!dir.path().join("out2").exists(), "a refused config writes nothing");
 }
+
+/// A chat-completions server on 127.0.0.1 that names what the simulator says each picture
+/// shows: it finds the request's picture among the recording's frames and answers with that
+/// frame's visible products (names and boxes) as the JSON the captioner asks for.
+fn recording_namer(
+    recording: &Path,
+) -> (std::net::SocketAddr, std::sync::Arc<std::sync::atomic::AtomicUsize>) {
+    use std::collections::HashMap;
+    use std::io::{BufRead, BufReader, Read, Write};
+    let frames: Vec<pb::Frame> = decoded(recording, names::FRAME.mcap);
+    let seen: Vec<pb::VisibleProducts> = decoded(recording, names::PRODUCTS_SEEN.mcap);
+    let by_time: HashMap<u64, &pb::VisibleProducts> = seen.iter().map(|v| (v.t_ns, v)).collect();
+    let mut answers: HashMap<String, String> = HashMap::new();
+    for f in &frames {
+        let items: Vec<serde_json::Value> = by_time
+            .get(&f.t_ns)
+            .map(|v| {
+                v.products
+                    .iter()
+                    .map(|p| serde_json::json!({"name": p.name, "box": [p.x_min, p.y_min, p.x_max, p.y_max]}))
+                    .collect()
+            })
+            .unwrap_or_default();
+        let key = piggyback_mapping::captioner::base64(&f.data);
+        answers.insert(key, serde_json::json!({"items": items}).to_string());
+    }
+    let l = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+    let addr = l.local_addr().unwrap();
+    let count = std::sync::Arc::new(std::sync::atomic::AtomicUsize::new(0));
+    let c2 = count.clone();
+    std::thread::spawn(move || {
+        let answers = std::sync::Arc::new(answers);
+        for conn in l.incoming().flatten() {
+            let (answers, count) = (answers.clone(), c2.clone());
+            std::thread::spawn(move || {
+                let mut r = BufReader::new(conn.try_clone().unwrap());
+                loop {
+                    let mut len = 0usize;
+                    loop {
+                        let mut line = String::new();
+                        if r.read_line(&mut line).unwrap_or(0) == 0 {
+                            return;
+                        }
+                        if let Some(v) = line.to_ascii_lowercase().strip_prefix("content-length:") {
+                            len = v.trim().parse().unwrap_or(0);
+                        }
+                        if line == "\r\n" {
+                            break;
+                        }
+                    }
+                    let mut body = vec![0u8; len];
+                    r.read_exact(&mut body).unwrap();
+                    count.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
+                    let req: serde_json::Value = serde_json::from_slice(&body).unwrap();
+                    let url =
+                        req["messages"][0]["content"][1]["image_url"]["url"].as_str().unwrap_or("");
+                    let b64 = url.split_once("base64,").map_or("", |(_, b)| b);
+                    let content =
+                        answers.get(b64).cloned().unwrap_or_else(|| "{\"items\": []}".into());
+                    let reply = serde_json::json!({"choices": [{"message": {"content": content}}]})
+                        .to_string();
+                    let text = format!(
+                        "HTTP/1.1 200 OK\r\nContent-Type: application/json\r\nContent-Length: {}\r\n\r\n{reply}",
+                        reply.len()
+                    );
+                    if conn.try_clone().unwrap().write_all(text.as_bytes()).is_err() {
+                        return;
+                    }
+                }
+            });
+        }
+    });
+    (addr, count)
+}
+
+/// The README's perception set-up, end to end: `replay` of the demo with the captioner pointed
+/// at a local server (answering from the recording's names) and the depth from the generated
+/// model writes a map named by the captioner; a second replay asks nothing again.
+#[test]
+fn replay_maps_with_a_captioner_and_a_depth_model() {
+    let dir = tempfile::tempdir().unwrap();
+    let demo = root().join("data/demo.mcap");
+    let (addr, asked) = recording_namer(&demo);
+    let mut cfg = std::fs::read_to_string(root().join("config/default.toml")).unwrap();
+    let model = root().join("models/test/depth-tiny.onnx");
+    let queue = dir.path().join("queue");
+    cfg = cfg.replace("names = \"recorded\"", "names = \"captioner\"");
+    cfg = cfg.replace(
+        "depth = \"recorded\"",
+        &format!(
+            "depth = \"depth-anything\"\n[stages.config.depth_anything]\nmodel = \"{}\"\n[stages.config.captioner]\nendpoint = \"http://{addr}/v1/chat/completions\"\nmodel = \"recording\"\nqueue_dir = \"{}\"\napi_key_env = \"PIGGYBACK_NO_KEY_IN_TESTS\"",
+            model.display(),
+            queue.display()
+        ),
+    );
+    let path = dir.path().join("cfg.toml");
+    std::fs::write(&path, cfg).unwrap();
+    let replay = |out: &Path| {
+        let o = Command::new(BIN)
+            .args(["replay", "data/demo.mcap", "--config"])
+            .arg(&path)
+            .arg("--out")
+            .arg(out)
+            .current_dir(root())
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&o.stderr).to_string();
+        assert!(o.status.success(), "{err}");
+        let json: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(out.join("map.json")).unwrap()).unwrap();
+        json
+    };
+    let json = replay(&dir.path().join("a"));
+    let items = json["items"].as_array().unwrap();
+    assert!(items.len() >= 10, "{json}");
+    assert!(items.iter().all(|i| i["name_source"] == "openai-chat:recording"), "{json}");
+    assert!(items.iter().all(|i| i["depth_source"] == "depth-anything-v2:depth-tiny.onnx"));
+    let n = asked.load(std::sync::atomic::Ordering::SeqCst);
+    assert!(n >= 20, "{n} requests");
+    // every answer kept with its capture; the same map again without asking
+    assert_eq!(std::fs::read_dir(queue.join("done")).unwrap().count(), n);
+    assert_eq!(std::fs::read_dir(queue.join("pending")).unwrap().count(), 0);
+    let again = replay(&dir.path().join("b"));
+    assert_eq!(asked.load(std::sync::atomic::Ordering::SeqCst), n, "nothing asked again");
+    assert_eq!(again["items"], json["items"]);
+}

@@ -159,11 +159,13 @@ pub fn run(cfg: &Config, input: &Path, out: &Path, opts: &Options) -> anyhow::Re
             // the pictures go with the replay's other outputs: DIR/captures/<run>/<sha256>.jpg
             table.insert("dir".into(), pictures.clone());
         }
-        if s.kind == "mapping"
-            && let Some(d) = table.get_mut("depth_anything").and_then(|v| v.as_table_mut())
-        {
-            // ... where a depth model reads them
-            d.insert("images_dir".into(), pictures);
+        if s.kind == "mapping" {
+            // ... where a depth model and a captioner read them
+            for key in ["depth_anything", "captioner"] {
+                if let Some(d) = table.get_mut(key).and_then(|v| v.as_table_mut()) {
+                    d.insert("images_dir".into(), pictures.clone());
+                }
+            }
         }
         let stage = crate::stages::build(&s.kind, &table)
             .map_err(|e: BoxError| anyhow::Error::from(StageBuild(e)))

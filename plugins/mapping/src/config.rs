@@ -12,6 +12,10 @@ pub enum NamesFrom {
     #[default]
     #[serde(rename = "recorded")]
     Recorded,
+    /// A multimodal LLM behind an OpenAI-compatible chat API on the stored picture
+    /// ([`crate::captioner`]; `[captioner]` says where).
+    #[serde(rename = "captioner")]
+    Captioner,
 }
 
 /// Which provider measures the captures' depth.
@@ -61,6 +65,8 @@ pub struct MappingConfig {
     pub camera: CameraConfig,
     /// With `depth = "depth-anything"`: the model and its settings.
     pub depth_anything: Option<crate::depth_anything::DepthAnythingConfig>,
+    /// With `names = "captioner"`: the endpoint, model, prompt, queue.
+    pub captioner: Option<crate::captioner::CaptionerConfig>,
 }
 
 impl Default for MappingConfig {
@@ -76,6 +82,7 @@ impl Default for MappingConfig {
             cluster: ClusterParams::default(),
             camera: CameraConfig::default(),
             depth_anything: None,
+            captioner: None,
         }
     }
 }
@@ -96,6 +103,8 @@ pub enum MappingError {
     NoDepthModel,
     #[error("mapping config")]
     Depth(#[source] crate::depth_anything::DepthModelError),
+    #[error("mapping config")]
+    Captioner(#[source] crate::captioner::CaptionerError),
 }
 
 impl MappingConfig {
@@ -137,6 +146,9 @@ impl MappingConfig {
             && self.depth_anything.as_ref().is_none_or(|d| d.model.as_os_str().is_empty())
         {
             return Err(MappingError::NoDepthModel);
+        }
+        if let Some(c) = &self.captioner {
+            c.validate().map_err(MappingError::Captioner)?;
         }
         if self.keep_runs == 0 {
             return Err(MappingError::Number {

@@ -15,6 +15,7 @@
 //! through [`cluster::cluster`] and [`ObjectMap::from_clusters`] into the map, written as
 //! `map.json` by [`ObjectMap::to_json`] and looked up by [`ObjectMap::query`].
 
+pub mod captioner;
 pub mod cluster;
 pub mod config;
 pub mod depth_anything;

@@ -22,7 +22,7 @@
 //! # Configuration (every key optional; the defaults)
 //!
 //! ```toml
-//! names = "recorded"         # the namer: the recording's products_seen (names with pixel boxes)
+//! names = "recorded"         # the namer: the recording's products_seen (names with pixel boxes), or "captioner" ([captioner])
 //! depth = "recorded"         # the depth provider: the recording's depth stream, or "depth-anything" ([depth_anything])
 //! max_depth_m = 6.0          # observations farther than this from the camera are dropped
 //! image_stride = 4           # without boxes: every n-th depth pixel stands for the image's names
@@ -116,6 +116,10 @@ impl MappingStage {
         config.validate()?;
         let namer: Box<dyn Namer> = match config.names {
             NamesFrom::Recorded => Box::new(RecordedNames::default()),
+            NamesFrom::Captioner => {
+                let c = config.captioner.clone().unwrap_or_default();
+                Box::new(crate::captioner::Captioner::new(&c).map_err(MappingError::Captioner)?)
+            }
         };
         let depth: Box<dyn DepthProvider> = match config.depth {
             DepthFrom::Recorded => Box::new(RecordedDepth::default()),
