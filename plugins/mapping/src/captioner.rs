@@ -49,6 +49,9 @@ pub struct CaptionerConfig {
     pub prompt: String,
     /// Ask for pixel boxes as JSON (the prompt gets the answer's form appended).
     pub ask_json: bool,
+    /// The request's `response_format`: `"text"` (none sent: every server takes it) or
+    /// `"json_object"` (OpenAI, vLLM, llama.cpp: the answer is then JSON for sure).
+    pub response_format: ResponseFormat,
     /// The API key's environment variable (used when set).
     pub api_key_env: Option<String>,
     /// Or a file holding the key (first line).
@@ -73,6 +76,7 @@ impl Default for CaptionerConfig {
             model: "gpt-4.1".into(),
             prompt: PAPER_PROMPT.into(),
             ask_json: true,
+            response_format: ResponseFormat::Text,
             api_key_env: Some("OPENAI_API_KEY".into()),
             api_key_file: None,
             connect_timeout_s: 5.0,
@@ -85,6 +89,18 @@ impl Default for CaptionerConfig {
             images_dir: PathBuf::from("out/captures"),
         }
     }
+}
+
+/// The answer's form the request asks the server for.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+pub enum ResponseFormat {
+    /// No `response_format` in the request; the prompt asks for JSON, the parser takes text too.
+    #[default]
+    #[serde(rename = "text")]
+    Text,
+    /// `"response_format": {"type": "json_object"}`.
+    #[serde(rename = "json_object")]
+    JsonObject,
 }
 
 /// Why the captioner cannot start.
@@ -470,7 +486,7 @@ fn ask(cfg: &CaptionerConfig, agent: &ureq::Agent, key: Option<&str>, job: &Job)
         Err(e) => return fail(answer, format!("picture {}: {e}", path.display())),
     };
     let mime = if job.image.ends_with(".png") { "image/png" } else { "image/jpeg" };
-    let body = serde_json::json!({
+    let mut body = serde_json::json!({
         "model": cfg.model,
         "max_tokens": cfg.max_tokens,
         "messages": [{
@@ -481,6 +497,9 @@ fn ask(cfg: &CaptionerConfig, agent: &ureq::Agent, key: Option<&str>, job: &Job)
             ],
         }],
     });
+    if cfg.response_format == ResponseFormat::JsonObject {
+        body["response_format"] = serde_json::json!({"type": "json_object"});
+    }
     let mut req = agent.post(&cfg.endpoint).header("Content-Type", "application/json");
     if let Some(k) = key {
         req = req.header("Authorization", &format!("Bearer {k}"));

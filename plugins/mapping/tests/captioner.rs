@@ -181,6 +181,7 @@ fn an_answer_gives_names_with_boxes_and_is_stored_with_its_capture() {
     assert!(head.to_ascii_lowercase().contains("authorization: bearer sk-test-123"), "{head}");
     let req: serde_json::Value = serde_json::from_str(body).unwrap();
     assert_eq!(req["model"], "test-model");
+    assert!(req.get("response_format").is_none(), "text: none sent");
     let text = req["messages"][0]["content"][0]["text"].as_str().unwrap();
     assert!(text.starts_with(piggyback_mapping::captioner::PAPER_PROMPT), "{text}");
     let url = req["messages"][0]["content"][1]["image_url"]["url"].as_str().unwrap();
@@ -193,6 +194,18 @@ fn an_answer_gives_names_with_boxes_and_is_stored_with_its_capture() {
     submit(&mut c, &[1]);
     assert_eq!(answers(&mut c, 1)[0].result.as_ref().unwrap().len(), 2);
     assert_eq!(server.seen.lock().unwrap().len(), 1, "not asked again");
+    // json_object mode asks the server for JSON
+    let d2 = tempfile::tempdir().unwrap();
+    let cfg = CaptionerConfig {
+        response_format: piggyback_mapping::captioner::ResponseFormat::JsonObject,
+        ..config(d2.path(), server.addr)
+    };
+    let mut c = Captioner::new(&cfg).unwrap();
+    submit(&mut c, &[1]);
+    answers(&mut c, 1);
+    let seen = server.seen.lock().unwrap().clone();
+    let req: serde_json::Value = serde_json::from_str(&seen[1].1).unwrap();
+    assert_eq!(req["response_format"]["type"], "json_object");
 }
 
 #[test]
