@@ -10,7 +10,8 @@
 //! published as `ObjectMap`:
 //!
 //! * while the run goes on, every `publish_every` newly mapped captures (live poses, `odom`);
-//! * at the run's end (live poses, `odom`);
+//! * at the run's end (live poses, `odom`), after waiting up to `end_wait_s` for the answers
+//!   still out, and again when late answers (an uplink down past that wait) have all come in;
 //! * when the run's loop-closed trajectory (`trajectory_refined`) arrives — before or after the
 //!   run's end event, live the two may come in either order — again, every capture re-posed
 //!   from it at its frame's time (`refined = true`, frame `map`).
@@ -393,13 +394,20 @@ impl MappingStage {
 
     fn after_event(&mut self, out: &mut Outputs) -> Result<(), StageError> {
         self.collect();
-        if self.config.publish_every == 0 {
-            return Ok(());
-        }
+        // an ended run whose last answers came late (the uplink was down past `end_wait_s`)
+        // is published again once they are all in
+        let settled = self.namer.pending() + self.depth.pending() == 0;
+        let every = self.config.publish_every;
         let due: Vec<String> = self
             .runs
             .iter()
-            .filter(|r| !r.ended && r.mapped_since_publish >= self.config.publish_every)
+            .filter(|r| {
+                if r.ended {
+                    settled && r.mapped_since_publish > 0
+                } else {
+                    every > 0 && r.mapped_since_publish >= every
+                }
+            })
             .map(|r| r.run_id.clone())
             .collect();
         for id in due {
@@ -519,8 +527,14 @@ impl Stage for MappingStage {
                 }
                 Ok(())
             }
+            Event::Tick { .. } => self.after_event(out),
             _ => Ok(()),
         }
+    }
+
+    fn tick(&self) -> Option<std::time::Duration> {
+        // answers of a model or a captioner come from their threads between events
+        Some(std::time::Duration::from_secs(1))
     }
 
     fn health(&self) -> Health {

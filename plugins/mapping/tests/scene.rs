@@ -293,3 +293,114 @@ fn the_stage_maps_live_then_refines_with_the_loop_closed_poses() {
         assert!(off > 0.3, "{name}: live entry only {off} m off");
     }
 }
+
+/// A namer whose answers come late (an uplink down past the run's end): the stage publishes the
+/// run's map again once they are in.
+#[test]
+fn late_answers_after_the_run_end_republish_the_map() {
+    use piggyback_mapping::config::MappingConfig;
+    use piggyback_mapping::perception::{
+        Answer, CaptureInput, NamedItem, Namer, Provenance, RecordedDepth,
+    };
+    use piggyback_mapping::stage::MappingStage;
+    use piggyback_proto::names;
+    use piggyback_proto::pb;
+    use piggyback_sdk::RunKind;
+    use piggyback_sdk::harness::Harness;
+    use std::sync::Arc;
+    use std::sync::atomic::{AtomicBool, Ordering};
+
+    struct Late {
+        open: Arc<AtomicBool>,
+        asked: Vec<u64>,
+    }
+    impl Namer for Late {
+        fn source(&self) -> String {
+            "late".into()
+        }
+        fn submit(&mut self, batch: &[CaptureInput<'_>]) {
+            self.asked.extend(batch.iter().map(|c| c.capture.id));
+        }
+        fn poll(&mut self) -> Vec<Answer<Vec<NamedItem>>> {
+            if !self.open.load(Ordering::SeqCst) {
+                return Vec::new();
+            }
+            self.asked
+                .drain(..)
+                .map(|capture| Answer {
+                    capture,
+                    result: Ok(vec![NamedItem {
+                        name: "Oat Milk".into(),
+                        bbox: Some([300, 220, 340, 260]),
+                    }]),
+                    provenance: Provenance { provider: "late".into(), detail: String::new() },
+                })
+                .collect()
+        }
+        fn pending(&self) -> usize {
+            if self.open.load(Ordering::SeqCst) { 0 } else { self.asked.len() }
+        }
+    }
+    let open = Arc::new(AtomicBool::new(false));
+    let cfg = MappingConfig { end_wait_s: 0.0, ..MappingConfig::default() };
+    let stage = MappingStage::with_providers(
+        cfg,
+        Box::new(Late { open: open.clone(), asked: Vec::new() }),
+        Box::new(RecordedDepth::default()),
+    );
+    let mut h = Harness::new(Box::new(stage)).unwrap();
+    h.run_event("r1", RunKind::Started, 0).unwrap();
+    let ext = optical_in_base(0.1, 0.0, 0.3, 0.0, 0.0);
+    let (t, q) = (ext.translation.vector, ext.rotation);
+    let info = pb::CameraInfo {
+        t_ns: 1,
+        width: FRAME.width,
+        height: FRAME.height,
+        fx: FRAME.fx,
+        fy: FRAME.fy,
+        cx: FRAME.cx,
+        cy: FRAME.cy,
+        base_t_optical: Some(pb::Vector3 { x: t.x, y: t.y, z: t.z }),
+        base_q_optical: Some(pb::Quaternion { x: q.i, y: q.j, z: q.k, w: q.w }),
+    };
+    h.output(&names::CAMERA_INFO, 1, &info).unwrap();
+    for k in 0..3u64 {
+        let frame_t = 1_000_000_000 * (k + 1);
+        let depth_k = FRAME.scaled(160, 120);
+        let d = pb::DepthImage {
+            t_ns: frame_t,
+            frame_seq: k,
+            width: 160,
+            height: 120,
+            depth_m_f32le: (0..160 * 120).flat_map(|_| 2.0f32.to_le_bytes()).collect(),
+            fx: depth_k.fx,
+            fy: depth_k.fy,
+            cx: depth_k.cx,
+            cy: depth_k.cy,
+        };
+        h.output(&names::DEPTH, frame_t, &d).unwrap();
+        let cap = pb::Capture {
+            id: frame_t,
+            pose: Some(pb::Pose2D { t_ns: frame_t, x: 0.01 * k as f64, ..Default::default() }),
+            frame_t_ns: frame_t,
+            run_id: "r1".into(),
+            ..Default::default()
+        };
+        h.output(&names::CAPTURE, frame_t + 1, &cap).unwrap();
+    }
+    let end = h.run_event("r1", RunKind::Ended, 5_000_000_000).unwrap();
+    let m: pb::ObjectMap = end[0].decode().unwrap();
+    assert!(m.items.is_empty(), "no names yet: {m:?}");
+    assert_eq!(m.captures_mapped, 0);
+    // the uplink is back: the next event takes the answers and publishes the map again
+    open.store(true, Ordering::SeqCst);
+    let again = h.output(&names::CAMERA_INFO, 6_000_000_000, &info).unwrap();
+    assert_eq!(again.len(), 1);
+    let m: pb::ObjectMap = again[0].decode().unwrap();
+    assert_eq!(m.captures_mapped, 3);
+    assert_eq!(m.items.len(), 1);
+    assert_eq!(m.items[0].name, "oat milk");
+    assert_eq!(m.items[0].name_source, "late");
+    // nothing more to say
+    assert!(h.output(&names::CAMERA_INFO, 7_000_000_000, &info).unwrap().is_empty());
+}
