@@ -55,6 +55,8 @@ pub struct CaptureStage {
     /// The newest pose's time: the trigger's clock (frames may run ahead of the poses, which
     /// wait for the odometry).
     pose_clock: u64,
+    /// Between runs (the robot on its dock) only `buffer_s` of frames are kept.
+    in_run: bool,
     held_bytes: usize,
     over_quota_logged: bool,
     counts: CaptureCounts,
@@ -79,6 +81,7 @@ impl CaptureStage {
             pending: None,
             last_frame_t: None,
             pose_clock: 0,
+            in_run: false,
             held_bytes: 0,
             over_quota_logged: false,
             counts: CaptureCounts::default(),
@@ -158,13 +161,18 @@ impl CaptureStage {
     }
 
     /// Frames more than `buffer_s` behind the pose clock can no longer be a trigger's nearest;
-    /// frames ahead of it are kept (the poses catch up), up to `max_buffer_mb`.
+    /// frames ahead of it are kept (the poses catch up), up to `max_buffer_mb`. Between runs
+    /// the clock is the newest frame's.
     fn trim_frames(&mut self) {
         let keep = Self::ns(self.config.buffer_s);
         let cap = (self.config.max_buffer_mb * 1e6) as usize;
+        let clock = match (self.in_run, self.frames.back()) {
+            (false, Some(f)) => f.t_ns,
+            _ => self.pose_clock,
+        };
         loop {
-            let stale = self.frames.len() > 2
-                && self.frames.front().is_some_and(|f| f.t_ns + keep < self.pose_clock);
+            let stale =
+                self.frames.len() > 2 && self.frames.front().is_some_and(|f| f.t_ns + keep < clock);
             let full = self.held_bytes > cap && self.frames.len() > 1;
             if !(stale || full) {
                 break;
@@ -314,12 +322,15 @@ impl Stage for CaptureStage {
             Event::Frame { header, data } => self.on_frame(header, data, out),
             Event::Run(r) if r.kind == RunKind::Started => {
                 self.reset_run();
+                self.in_run = true;
                 Ok(())
             }
             Event::Run(r) if r.kind.is_end() => {
                 // the last trigger of the run takes the best frame it has
                 let res = self.resolve(out, true);
                 self.reset_run();
+                self.in_run = false;
+                self.trim_frames();
                 res
             }
             _ => Ok(()),
