@@ -106,6 +106,8 @@ pub struct Writer {
     /// The newest frames written (time, format, bytes), for the captures' image mirror.
     recent_frames: std::collections::VecDeque<(u64, &'static str, Vec<u8>)>,
     recent_bytes: usize,
+    /// Captures written before their frame (frame time, capture time): mirrored when it comes.
+    waiting_captures: Vec<(u64, u64)>,
 }
 
 /// Bytes of frames held for the captures' image mirror: frames run ahead of the captures by the
@@ -142,6 +144,7 @@ impl Writer {
             buf: Vec::with_capacity(4096),
             recent_frames: std::collections::VecDeque::new(),
             recent_bytes: 0,
+            waiting_captures: Vec::new(),
         };
         let mut meta = BTreeMap::new();
         meta.insert("format_version".to_string(), crate::RECORDING_FORMAT_VERSION.to_string());
@@ -246,15 +249,25 @@ impl Writer {
                 self.write_foxglove(fx::MAP, t_ns, &mirror::scene_update(&m, t_ns))?;
             }
         } else if name == names::CAPTURE.name {
-            if let Ok(c) = pb::Capture::decode(data)
-                && let Some(i) = self.recent_frames.iter().position(|f| f.0 == c.frame_t_ns)
-            {
-                let (t, format, bytes) = self.recent_frames[i].clone();
-                for f in self.recent_frames.drain(..i) {
-                    self.recent_bytes -= f.2.len();
+            if let Ok(c) = pb::Capture::decode(data) {
+                match self.recent_frames.iter().position(|f| f.0 == c.frame_t_ns) {
+                    Some(i) => {
+                        let (t, format, bytes) = self.recent_frames[i].clone();
+                        for f in self.recent_frames.drain(..i) {
+                            self.recent_bytes -= f.2.len();
+                        }
+                        let img = mirror::compressed_image(t, mirror::CAMERA_FRAME, format, bytes);
+                        self.write_foxglove(fx::CAPTURE, t_ns, &img)?;
+                    }
+                    // live, the capture may be read off the bus before its frame
+                    None if self.recent_frames.back().is_none_or(|f| f.0 < c.frame_t_ns) => {
+                        if self.waiting_captures.len() >= 16 {
+                            self.waiting_captures.remove(0);
+                        }
+                        self.waiting_captures.push((c.frame_t_ns, t_ns));
+                    }
+                    None => {}
                 }
-                let img = mirror::compressed_image(t, mirror::CAMERA_FRAME, format, bytes);
-                self.write_foxglove(fx::CAPTURE, t_ns, &img)?;
             }
         } else if name == names::CONTROL.name
             && let Ok(ev) = pb::RunEvent::decode(data)
@@ -280,6 +293,16 @@ impl Writer {
             f.data.clone(),
         );
         self.write_foxglove(fx::CAMERA, f.t_ns, &img)?;
+        if let Some(i) = self.waiting_captures.iter().position(|c| c.0 == f.t_ns) {
+            let (_, t_capture) = self.waiting_captures.remove(i);
+            let img = crate::mirror::compressed_image(
+                f.t_ns,
+                crate::mirror::CAMERA_FRAME,
+                format,
+                f.data.clone(),
+            );
+            self.write_foxglove(fx::CAPTURE, t_capture, &img)?;
+        }
         self.hold_frame(f.t_ns, format, f.data.clone());
         Ok(())
     }
@@ -737,6 +760,46 @@ mod tests {
         w.finish().unwrap();
         assert!(read_truth(&q).unwrap().is_empty());
         assert!(read_truth(dir.path().join("missing.mcap")).is_err());
+    }
+
+    /// A capture gets its frame's picture on `/foxglove/capture` whether the frame was written
+    /// before it or (live, read off the bus later) after it; a map becomes a scene.
+    #[test]
+    fn captures_and_maps_get_their_foxglove_mirrors() {
+        use crate::names::{self, foxglove as fx};
+        use prost::Message;
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("m.mcap");
+        let mut w = Writer::create(&p, WriterOptions::default()).unwrap();
+        let frame = |t: u64| pb::Frame {
+            t_ns: t,
+            data: vec![0xff, 0xd8, t as u8],
+            encoding: pb::ImageEncoding::Jpeg as i32,
+            ..Default::default()
+        };
+        let capture = |t: u64| pb::Capture { id: t, frame_t_ns: t, ..Default::default() };
+        w.write_frame(&frame(10)).unwrap();
+        w.write_stream(&names::CAPTURE, 11, 0, &capture(10).encode_to_vec()).unwrap();
+        // the capture first, its frame after
+        w.write_stream(&names::CAPTURE, 21, 0, &capture(20).encode_to_vec()).unwrap();
+        w.write_frame(&frame(20)).unwrap();
+        let map = pb::ObjectMap {
+            run_id: "r".into(),
+            items: vec![pb::MapItem { name: "oat milk".into(), ..Default::default() }],
+            ..Default::default()
+        };
+        w.write_stream(&names::MAP, 30, 0, &map.encode_to_vec()).unwrap();
+        w.finish().unwrap();
+        let r = Reader::open(&p).unwrap();
+        let msgs: Vec<_> = r.messages().unwrap().collect::<Result<_, _>>().unwrap();
+        let on = |topic: &str| msgs.iter().filter(|m| *m.topic == *topic).count();
+        assert_eq!(on(fx::CAMERA), 2);
+        assert_eq!(on(fx::CAPTURE), 2);
+        assert_eq!(on(fx::MAP), 1);
+        let schema =
+            |topic: &str| msgs.iter().find(|m| *m.topic == *topic).map(|m| m.schema.to_string());
+        assert_eq!(schema(fx::CAPTURE).as_deref(), Some("foxglove.CompressedImage"));
+        assert_eq!(schema(fx::MAP).as_deref(), Some("foxglove.SceneUpdate"));
     }
 
     #[test]
