@@ -547,3 +547,56 @@ fn main_job_runs_the_shipped_network_on_the_bundled_recording() {
     let live_names: Vec<String> = last.items.iter().map(|i| i.name.clone()).collect();
     assert_eq!(names_of(json["items"].as_array().unwrap()), live_names);
 }
+
+#[test]
+fn where_is_the_item_a_query_across_the_fleet_finds_it_in_the_robots_map() {
+    // the main job on the demo, staying up after its run with its map; a fleet query on loopback
+    let port = free_port();
+    let mut d = Command::new(BIN)
+        .args(["run", "--config", "config/default.toml", "--rate", "max", "--stay", "--no-record"])
+        .args(["--bus-prefix", &unique_prefix("query")])
+        .args(["--listen", &format!("tcp/127.0.0.1:{port}")])
+        .current_dir(root())
+        .stdin(std::process::Stdio::null())
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    // `None` while the daemon is not listening yet
+    let try_ask = |item: &str, store: &str| -> Option<serde_json::Value> {
+        let o = Command::new(BIN)
+            .args(["query", item, "--store", store, "--json", "--timeout-ms", "1000"])
+            .args(["--connect", &format!("tcp/127.0.0.1:{port}")])
+            .output()
+            .unwrap();
+        o.status.success().then(|| serde_json::from_slice(&o.stdout).unwrap())
+    };
+    let ask = |item: &str, store: &str| try_ask(item, store).expect("the query runs");
+    // a plural, upper case: the map's "copperleaf battery 1l" (the demo's product)
+    let t0 = std::time::Instant::now();
+    let found = loop {
+        let v = try_ask("Copperleaf Batteries 1L", "demo-store").unwrap_or_default();
+        if v.as_array().is_some_and(|a| !a.is_empty() && a[0]["refined"] == true) {
+            break v;
+        }
+        assert!(t0.elapsed() < Duration::from_secs(90), "no loop-closed map answered: {v}");
+        std::thread::sleep(Duration::from_millis(500));
+    };
+    let m = &found[0];
+    assert_eq!((m["store"].as_str(), m["robot"].as_str()), (Some("demo-store"), Some("robot-1")));
+    assert_eq!(m["item"], "copperleaf battery 1l");
+    assert!(m["observations"].as_u64().unwrap() >= 2);
+    // near its true place on the demo's shelves
+    let truth: Vec<pb::ProductList> =
+        decoded(&root().join("data/demo.mcap"), names::TRUTH_PRODUCTS.mcap);
+    let norm = piggyback_mapping::names::normalize;
+    let p = truth[0].products.iter().find(|p| norm(&p.name) == "copperleaf battery 1l");
+    let p = p.unwrap().position.unwrap();
+    let err = (m["x"].as_f64().unwrap() - p.x).hypot(m["y"].as_f64().unwrap() - p.y);
+    assert!(err < 2.0, "{err} m from its true place: {m}");
+    // another store has no such robot; an item nobody saw is not found
+    assert_eq!(ask("Copperleaf Batteries 1L", "store-12"), serde_json::json!([]));
+    assert_eq!(ask("toothpaste", "demo-store"), serde_json::json!([]));
+    unsafe { libc::kill(d.id() as i32, libc::SIGTERM) };
+    assert!(wait_exit(&mut d, Duration::from_secs(30)).success());
+}

@@ -150,6 +150,7 @@ impl Bridge {
             .map_err(|e| anyhow::anyhow!("fleet: cannot declare {schema_key}: {e}"))?;
         let l = latest.clone();
         let map_key = self.key(names::MAP.fleet.unwrap_or("map"))?;
+        let reply_key = map_key.clone();
         let _map = self
             .session
             .declare_queryable(&map_key)
@@ -163,7 +164,8 @@ impl Bridge {
                     // fuzzy and ranked: case, plurals, punctuation and a typo do not matter
                     map = piggyback_mapping::map::matching(&map, &item);
                 }
-                let key = q.key_expr().clone();
+                // this robot's own key (a query may name many robots with a wildcard)
+                let key = reply_key.clone();
                 if let Err(e) =
                     q.reply(key, map.encode_to_vec()).encoding(encoding(names::MAP.schema)).wait()
                 {

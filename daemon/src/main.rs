@@ -7,6 +7,7 @@ mod daemon;
 mod import;
 mod play;
 mod progress;
+mod query;
 mod recorder;
 mod replay;
 mod stages;
@@ -171,6 +172,27 @@ enum Cmd {
     /// Configuration tools.
     #[command(subcommand)]
     Config(ConfigCmd),
+    /// Where is ITEM? Asks every robot's map (`piggyback/<store>/<robot>/map?item=ITEM`) and
+    /// prints the matches, best first, with store, robot, position and how sure the map is.
+    Query {
+        /// The item's name (fuzzy: case, plurals, a typo).
+        item: String,
+        /// Only this store.
+        #[arg(long)]
+        store: Option<String>,
+        /// zenoh endpoint(s) to connect to (a daemon's listen endpoint, a store or fleet router).
+        #[arg(long, default_value = "tcp/127.0.0.1:7447")]
+        connect: Vec<String>,
+        /// A native zenoh json5 config (TLS) applied first.
+        #[arg(long, value_name = "FILE")]
+        zenoh_config: Option<PathBuf>,
+        /// How long to wait for the robots' answers, ms.
+        #[arg(long, default_value_t = 2000)]
+        timeout_ms: u64,
+        /// JSON instead of a table.
+        #[arg(long)]
+        json: bool,
+    },
 }
 
 #[derive(Subcommand)]
@@ -615,6 +637,24 @@ fn real_main(cli: Cli) -> anyhow::Result<u8> {
                 }
                 Err(e) => Err(e.into()),
             }
+        }
+        Cmd::Query { ref item, ref store, ref connect, ref zenoh_config, timeout_ms, json } => {
+            init_logging(log_format(LogFormat::Text));
+            let matches = query::query(
+                item,
+                store.as_deref(),
+                connect,
+                zenoh_config.as_deref(),
+                std::time::Duration::from_millis(timeout_ms),
+            )?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&matches)?);
+            } else if matches.is_empty() {
+                println!("no robot's map has {item:?}");
+            } else {
+                print!("{}", query::table(&matches));
+            }
+            Ok(exit::OK)
         }
         Cmd::Config(ConfigCmd::Check { ref file }) => match config::load(file) {
             Ok(_) => {
