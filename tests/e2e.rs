@@ -594,6 +594,21 @@ fn where_is_the_item_a_query_across_the_fleet_finds_it_in_the_robots_map() {
     let p = p.unwrap().position.unwrap();
     let err = (m["x"].as_f64().unwrap() - p.x).hypot(m["y"].as_f64().unwrap() - p.y);
     assert!(err < 2.0, "{err} m from its true place: {m}");
+    // the monitor's look at the fleet: this robot, its run, captures, map and stages
+    let o = Command::new(BIN)
+        .args(["monitor", "--once", "--json", "--connect", &format!("tcp/127.0.0.1:{port}")])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let robots: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let r = &robots[0];
+    assert_eq!(robots.as_array().unwrap().len(), 1, "{robots}");
+    assert_eq!((r["store"].as_str(), r["robot"].as_str()), (Some("demo-store"), Some("robot-1")));
+    assert!(r["captures"].as_u64().unwrap() >= 20, "{r}");
+    assert!(r["map_items"].as_u64().unwrap() >= 20, "{r}");
+    assert_eq!(r["stages_running"], r["stages"], "{r}");
+    assert!(r["distance_m"].as_f64().unwrap() > 20.0, "{r}");
+    assert_eq!(r["trajectory_refined"], true, "{r}");
     // another store has no such robot; an item nobody saw is not found
     assert_eq!(ask("Copperleaf Batteries 1L", "store-12"), serde_json::json!([]));
     assert_eq!(ask("toothpaste", "demo-store"), serde_json::json!([]));

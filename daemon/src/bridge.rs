@@ -118,12 +118,14 @@ impl Bridge {
                 anyhow::anyhow!("fleet: cannot declare a publisher on {status_key}: {e}")
             })?;
         let mut last_status = std::time::Instant::now();
+        let status_reply_key = status_key.clone();
         let _status = self
             .session
             .declare_queryable(&status_key)
             .callback(move |q| {
                 let st = b.snapshot();
-                let key = q.key_expr().clone();
+                // this robot's own key: a query may name many robots with a wildcard
+                let key = status_reply_key.clone();
                 if let Err(e) =
                     q.reply(key, st.encode_to_vec()).encoding(encoding(names::STATUS.schema)).wait()
                 {
@@ -133,11 +135,12 @@ impl Bridge {
             .wait()
             .map_err(|e| anyhow::anyhow!("fleet: cannot declare {status_key}: {e}"))?;
         let schema_key = self.key(names::FLEET_SCHEMA)?;
+        let schema_reply_key = schema_key.clone();
         let _schema = self
             .session
             .declare_queryable(&schema_key)
-            .callback(|q| {
-                let key = q.key_expr().clone();
+            .callback(move |q| {
+                let key = schema_reply_key.clone();
                 let enc =
                     Encoding::APPLICATION_PROTOBUF.with_schema("google.protobuf.FileDescriptorSet");
                 if let Err(e) =
@@ -176,6 +179,7 @@ impl Bridge {
             .map_err(|e| anyhow::anyhow!("fleet: cannot declare {map_key}: {e}"))?;
         let l = latest.clone();
         let traj_key = self.key(names::TRAJECTORY.fleet.unwrap_or("trajectory"))?;
+        let traj_reply_key = traj_key.clone();
         let _traj = self
             .session
             .declare_queryable(&traj_key)
@@ -184,7 +188,7 @@ impl Bridge {
                     let _ = q.reply_err("no trajectory yet: the run has not produced one").wait();
                     return;
                 };
-                let key = q.key_expr().clone();
+                let key = traj_reply_key.clone();
                 if let Err(e) = q.reply(key, t).encoding(encoding(names::TRAJECTORY.schema)).wait()
                 {
                     tracing::warn!(error = %e, "trajectory reply failed");

@@ -172,6 +172,28 @@ enum Cmd {
     /// Configuration tools.
     #[command(subcommand)]
     Config(ConfigCmd),
+    /// Every robot of the fleet (or of one store): run, distance, last pose, captures, map
+    /// size, stages, problems, last seen; refreshed every second, or once.
+    Monitor {
+        /// Only this store.
+        #[arg(long)]
+        store: Option<String>,
+        /// zenoh endpoint(s) to connect to (a daemon's listen endpoint, a store or fleet router).
+        #[arg(long, default_value = "tcp/127.0.0.1:7447")]
+        connect: Vec<String>,
+        /// A native zenoh json5 config (TLS) applied first.
+        #[arg(long, value_name = "FILE")]
+        zenoh_config: Option<PathBuf>,
+        /// One look, then exit.
+        #[arg(long)]
+        once: bool,
+        /// JSON instead of a table.
+        #[arg(long)]
+        json: bool,
+        /// How long to wait for the robots' answers, ms.
+        #[arg(long, default_value_t = 1000)]
+        timeout_ms: u64,
+    },
     /// Where is ITEM? Asks every robot's map (`piggyback/<store>/<robot>/map?item=ITEM`) and
     /// prints the matches, best first, with store, robot, position and how sure the map is.
     Query {
@@ -637,6 +659,27 @@ fn real_main(cli: Cli) -> anyhow::Result<u8> {
                 }
                 Err(e) => Err(e.into()),
             }
+        }
+        Cmd::Monitor { ref store, ref connect, ref zenoh_config, once, json, timeout_ms } => {
+            init_logging(log_format(LogFormat::Text));
+            let session = query::client(connect, zenoh_config.as_deref()).context("monitor")?;
+            let timeout = std::time::Duration::from_millis(timeout_ms);
+            loop {
+                let robots = query::monitor(&session, store.as_deref(), timeout)?;
+                if json {
+                    println!("{}", serde_json::to_string(&robots)?);
+                } else {
+                    if !once {
+                        print!("\x1b[2J\x1b[H"); // a fresh screen per refresh
+                    }
+                    print!("{}", query::monitor_table(&robots));
+                }
+                if once {
+                    break;
+                }
+                std::thread::sleep(std::time::Duration::from_secs(1));
+            }
+            Ok(exit::OK)
         }
         Cmd::Query { ref item, ref store, ref connect, ref zenoh_config, timeout_ms, json } => {
             init_logging(log_format(LogFormat::Text));

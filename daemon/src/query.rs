@@ -3,6 +3,9 @@
 //! with the matching items of its latest map, fuzzy and best first) and prints each match with
 //! its store, robot, position and how sure the map is (observations, spread, whether the map
 //! was loop-closed, where its names and depth came from).
+//!
+//! `piggyback monitor [--store S] [--connect ENDPOINT] [--once] [--json]`: every robot's state
+//! from its `status`, `trajectory` and `map` queryables, refreshed every second (or once).
 
 use std::time::Duration;
 
@@ -44,17 +47,7 @@ pub fn query(
     zenoh_config: Option<&std::path::Path>,
     timeout: Duration,
 ) -> anyhow::Result<Vec<Match>> {
-    let fleet = FleetSection {
-        enabled: true,
-        mode: ZenohMode::Client,
-        listen: vec![],
-        connect: connect.to_vec(),
-        multicast_scouting: false,
-        zenoh_config: zenoh_config.map(std::path::Path::to_path_buf),
-    };
-    let session = zenoh::open(crate::bridge::zenoh_config(&fleet)?)
-        .wait()
-        .map_err(|e| anyhow::anyhow!("query: cannot connect to {connect:?}: {e}"))?;
+    let session = client(connect, zenoh_config).context("query")?;
     let topic = names::MAP.fleet.unwrap_or("map");
     let key = format!("{}/{}/*/{topic}", names::FLEET_ROOT, store.unwrap_or("*"));
     let selector = format!("{key}?item={item}");
@@ -120,6 +113,160 @@ pub fn table(matches: &[Match]) -> String {
             m.spread_m,
             if m.refined { "loop-closed" } else { "live" },
             m.score
+        ));
+    }
+    s
+}
+
+/// One robot as `piggyback monitor` shows it.
+#[derive(Debug, Clone, Serialize, Default)]
+pub struct RobotView {
+    pub store: String,
+    pub robot: String,
+    /// The open run (empty: none; the robot rests on its dock or the source ended).
+    pub run_id: String,
+    /// Path length of the latest trajectory, m.
+    pub distance_m: f64,
+    /// The latest trajectory's last pose (x, y in m, yaw in rad), and whether it is loop-closed.
+    pub last_pose: Option<[f64; 3]>,
+    pub trajectory_refined: bool,
+    /// Captures of the capture stage (its status figure).
+    pub captures: Option<u64>,
+    /// Items of the latest map.
+    pub map_items: Option<usize>,
+    /// Stages: running / all; the first problem (a parked or failed stage, the last error).
+    pub stages_running: usize,
+    pub stages: usize,
+    pub problem: String,
+    /// Seconds since the robot's status was made (wall clock).
+    pub last_seen_s: f64,
+}
+
+fn robot_of(key: &str) -> Option<(String, String)> {
+    let parts: Vec<&str> = key.split('/').collect();
+    match parts.as_slice() {
+        [_, s, r, ..] => Some((s.to_string(), r.to_string())),
+        _ => None,
+    }
+}
+
+/// Every robot's status, latest trajectory and map (see `piggyback monitor`).
+pub fn monitor(
+    session: &zenoh::Session,
+    store: Option<&str>,
+    timeout: Duration,
+) -> anyhow::Result<Vec<RobotView>> {
+    use std::collections::BTreeMap;
+    let s = store.unwrap_or("*");
+    let get = |topic: &str| -> anyhow::Result<Vec<(String, Vec<u8>)>> {
+        let key = format!("{}/{s}/*/{topic}", names::FLEET_ROOT);
+        let replies = session
+            .get(&key)
+            .timeout(timeout)
+            .wait()
+            .map_err(|e| anyhow::anyhow!("monitor {key}: {e}"))?;
+        let mut out = Vec::new();
+        while let Ok(r) = replies.recv() {
+            if let Ok(sample) = r.result() {
+                out.push((sample.key_expr().to_string(), sample.payload().to_bytes().to_vec()));
+            }
+        }
+        Ok(out)
+    };
+    let mut robots: BTreeMap<(String, String), RobotView> = BTreeMap::new();
+    let now_ns = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_nanos() as u64);
+    for (key, bytes) in get(names::STATUS.fleet.unwrap_or("status"))? {
+        let Some(id) = robot_of(&key) else { continue };
+        let Ok(st) = pb::DaemonStatus::decode(bytes.as_slice()) else { continue };
+        let v = robots.entry(id.clone()).or_default();
+        (v.store, v.robot) = id;
+        v.run_id = st.run_id.clone();
+        v.stages = st.stages.len();
+        v.stages_running =
+            st.stages.iter().filter(|s| s.state() == pb::stage_status::State::Running).count();
+        v.problem = st
+            .stages
+            .iter()
+            .find(|s| {
+                matches!(
+                    s.state(),
+                    pb::stage_status::State::Parked | pb::stage_status::State::Failed
+                )
+            })
+            .map(|s| format!("{}: {}", s.name, s.last_error))
+            .unwrap_or_else(|| st.last_error.clone());
+        v.captures =
+            st.stages.iter().find_map(|s| s.figures.get("captures").copied()).map(|c| c as u64);
+        v.last_seen_s = now_ns.saturating_sub(st.wall_ns) as f64 * 1e-9;
+    }
+    for (key, bytes) in get(names::TRAJECTORY.fleet.unwrap_or("trajectory"))? {
+        let Some(id) = robot_of(&key) else { continue };
+        let Ok(t) = pb::Trajectory::decode(bytes.as_slice()) else { continue };
+        let v = robots.entry(id.clone()).or_default();
+        (v.store, v.robot) = id;
+        v.distance_m = t.poses.windows(2).map(|w| (w[1].x - w[0].x).hypot(w[1].y - w[0].y)).sum();
+        v.last_pose = t.poses.last().map(|p| [p.x, p.y, p.yaw]);
+        v.trajectory_refined = t.refined;
+    }
+    for (key, bytes) in get(names::MAP.fleet.unwrap_or("map"))? {
+        let Some(id) = robot_of(&key) else { continue };
+        let Ok(m) = pb::ObjectMap::decode(bytes.as_slice()) else { continue };
+        let v = robots.entry(id.clone()).or_default();
+        (v.store, v.robot) = id;
+        v.map_items = Some(m.items.len());
+    }
+    Ok(robots.into_values().collect())
+}
+
+/// A client session to `connect` (a daemon, a store or fleet router).
+pub fn client(
+    connect: &[String],
+    zenoh_config: Option<&std::path::Path>,
+) -> anyhow::Result<zenoh::Session> {
+    let fleet = FleetSection {
+        enabled: true,
+        mode: ZenohMode::Client,
+        listen: vec![],
+        connect: connect.to_vec(),
+        multicast_scouting: false,
+        zenoh_config: zenoh_config.map(std::path::Path::to_path_buf),
+    };
+    zenoh::open(crate::bridge::zenoh_config(&fleet)?)
+        .wait()
+        .map_err(|e| anyhow::anyhow!("cannot connect to {connect:?}: {e}"))
+}
+
+/// The robots as a table.
+pub fn monitor_table(robots: &[RobotView]) -> String {
+    let mut s = String::from(
+        "| store | robot | run | distance [m] | last pose (x, y, yaw°) | captures | map items | stages | problem | last seen [s] |\n|---|---|---|---:|---|---:|---:|---|---|---:|\n",
+    );
+    for r in robots {
+        let pose = r.last_pose.map_or("—".to_string(), |p| {
+            format!(
+                "{:.1}, {:.1}, {:.0}{}",
+                p[0],
+                p[1],
+                p[2].to_degrees(),
+                if r.trajectory_refined { " (loop-closed)" } else { "" }
+            )
+        });
+        let opt = |v: Option<String>| v.unwrap_or_else(|| "—".into());
+        s.push_str(&format!(
+            "| {} | {} | {} | {:.1} | {} | {} | {} | {}/{} | {} | {:.1} |\n",
+            r.store,
+            r.robot,
+            if r.run_id.is_empty() { "—" } else { &r.run_id },
+            r.distance_m,
+            pose,
+            opt(r.captures.map(|c| c.to_string())),
+            opt(r.map_items.map(|c| c.to_string())),
+            r.stages_running,
+            r.stages,
+            if r.problem.is_empty() { "—" } else { &r.problem },
+            r.last_seen_s
         ));
     }
     s
