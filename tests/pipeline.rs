@@ -388,6 +388,18 @@ fn replay_of_a_csv_without_config_runs_the_shipped_model() {
     assert!(String::from_utf8_lossy(&o.stderr).contains("no pose"));
 }
 
+/// `piggyback replay data/demo.mcap --config CFG --out OUT` from the repository root.
+fn replay_demo(cfg: &Path, out: &Path) -> std::process::Output {
+    Command::new(BIN)
+        .args(["replay", "data/demo.mcap", "--config"])
+        .arg(cfg)
+        .arg("--out")
+        .arg(out)
+        .current_dir(root())
+        .output()
+        .unwrap()
+}
+
 /// The mapping stage with its depth from a Depth Anything model (the generated stand-in,
 /// `models/test/depth-tiny.onnx`: depth = the picture's red value × scale) on the stored
 /// captures of the demo: replay writes a map whose items say where their depth came from.
@@ -418,14 +430,7 @@ fn replay_maps_with_depth_from_a_model_on_the_stored_pictures() {
         String::from_utf8_lossy(&check.stderr)
     );
     let out = dir.path().join("out");
-    let o = Command::new(BIN)
-        .args(["replay", "data/demo.mcap", "--config"])
-        .arg(&path)
-        .arg("--out")
-        .arg(&out)
-        .current_dir(root())
-        .output()
-        .unwrap();
+    let o = replay_demo(&path, &out);
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(o.status.success(), "{err}");
     assert!(err.contains("depth model loaded"), "{err}");
@@ -442,14 +447,7 @@ fn replay_maps_with_depth_from_a_model_on_the_stored_pictures() {
         .unwrap()
         .replace("models/test/depth-tiny.onnx", "models/velocity-heading.onnx");
     std::fs::write(&path, bad).unwrap();
-    let o = Command::new(BIN)
-        .args(["replay", "data/demo.mcap", "--config"])
-        .arg(&path)
-        .arg("--out")
-        .arg(dir.path().join("out2"))
-        .current_dir(root())
-        .output()
-        .unwrap();
+    let o = replay_demo(&path, &dir.path().join("out2"));
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(!o.status.success(), "{err}");
     assert!(err.contains("velocity-heading.onnx") && err.contains("[1, 3, H, W]"), "{err}");
@@ -553,14 +551,7 @@ fn replay_maps_with_a_captioner_and_a_depth_model() {
     let path = dir.path().join("cfg.toml");
     std::fs::write(&path, cfg).unwrap();
     let replay = |out: &Path| {
-        let o = Command::new(BIN)
-            .args(["replay", "data/demo.mcap", "--config"])
-            .arg(&path)
-            .arg("--out")
-            .arg(out)
-            .current_dir(root())
-            .output()
-            .unwrap();
+        let o = replay_demo(&path, out);
         let err = String::from_utf8_lossy(&o.stderr).to_string();
         assert!(o.status.success(), "{err}");
         let json: serde_json::Value =

@@ -175,15 +175,8 @@ enum Cmd {
     /// Every robot of the fleet (or of one store): run, distance, last pose, captures, map
     /// size, stages, problems, last seen; refreshed every second, or once.
     Monitor {
-        /// Only this store.
-        #[arg(long)]
-        store: Option<String>,
-        /// zenoh endpoint(s) to connect to (a daemon's listen endpoint, a store or fleet router).
-        #[arg(long, default_value = "tcp/127.0.0.1:7447")]
-        connect: Vec<String>,
-        /// A native zenoh json5 config (TLS) applied first.
-        #[arg(long, value_name = "FILE")]
-        zenoh_config: Option<PathBuf>,
+        #[command(flatten)]
+        fleet: FleetClientArgs,
         /// One look, then exit.
         #[arg(long)]
         once: bool,
@@ -199,15 +192,8 @@ enum Cmd {
     Query {
         /// The item's name (fuzzy: case, plurals, a typo).
         item: String,
-        /// Only this store.
-        #[arg(long)]
-        store: Option<String>,
-        /// zenoh endpoint(s) to connect to (a daemon's listen endpoint, a store or fleet router).
-        #[arg(long, default_value = "tcp/127.0.0.1:7447")]
-        connect: Vec<String>,
-        /// A native zenoh json5 config (TLS) applied first.
-        #[arg(long, value_name = "FILE")]
-        zenoh_config: Option<PathBuf>,
+        #[command(flatten)]
+        fleet: FleetClientArgs,
         /// How long to wait for the robots' answers, ms.
         #[arg(long, default_value_t = 2000)]
         timeout_ms: u64,
@@ -215,6 +201,20 @@ enum Cmd {
         #[arg(long)]
         json: bool,
     },
+}
+
+/// Where a fleet client (`monitor`, `query`) connects, and which store it asks.
+#[derive(Args)]
+struct FleetClientArgs {
+    /// Only this store.
+    #[arg(long)]
+    store: Option<String>,
+    /// zenoh endpoint(s) to connect to (a daemon's listen endpoint, a store or fleet router).
+    #[arg(long, default_value = "tcp/127.0.0.1:7447")]
+    connect: Vec<String>,
+    /// A native zenoh json5 config (TLS) applied first.
+    #[arg(long, value_name = "FILE")]
+    zenoh_config: Option<PathBuf>,
 }
 
 #[derive(Subcommand)]
@@ -660,12 +660,13 @@ fn real_main(cli: Cli) -> anyhow::Result<u8> {
                 Err(e) => Err(e.into()),
             }
         }
-        Cmd::Monitor { ref store, ref connect, ref zenoh_config, once, json, timeout_ms } => {
+        Cmd::Monitor { ref fleet, once, json, timeout_ms } => {
             init_logging(log_format(LogFormat::Text));
-            let session = query::client(connect, zenoh_config.as_deref()).context("monitor")?;
+            let session =
+                query::client(&fleet.connect, fleet.zenoh_config.as_deref()).context("monitor")?;
             let timeout = std::time::Duration::from_millis(timeout_ms);
             loop {
-                let robots = query::monitor(&session, store.as_deref(), timeout)?;
+                let robots = query::monitor(&session, fleet.store.as_deref(), timeout)?;
                 if json {
                     println!("{}", serde_json::to_string(&robots)?);
                 } else {
@@ -681,15 +682,12 @@ fn real_main(cli: Cli) -> anyhow::Result<u8> {
             }
             Ok(exit::OK)
         }
-        Cmd::Query { ref item, ref store, ref connect, ref zenoh_config, timeout_ms, json } => {
+        Cmd::Query { ref item, ref fleet, timeout_ms, json } => {
             init_logging(log_format(LogFormat::Text));
-            let matches = query::query(
-                item,
-                store.as_deref(),
-                connect,
-                zenoh_config.as_deref(),
-                std::time::Duration::from_millis(timeout_ms),
-            )?;
+            let session =
+                query::client(&fleet.connect, fleet.zenoh_config.as_deref()).context("query")?;
+            let timeout = std::time::Duration::from_millis(timeout_ms);
+            let matches = query::query(&session, item, fleet.store.as_deref(), timeout)?;
             if json {
                 println!("{}", serde_json::to_string_pretty(&matches)?);
             } else if matches.is_empty() {

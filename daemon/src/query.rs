@@ -41,31 +41,17 @@ pub struct Match {
 
 /// Asks (see the module docs); matches best first.
 pub fn query(
+    session: &zenoh::Session,
     item: &str,
     store: Option<&str>,
-    connect: &[String],
-    zenoh_config: Option<&std::path::Path>,
     timeout: Duration,
 ) -> anyhow::Result<Vec<Match>> {
-    let session = client(connect, zenoh_config).context("query")?;
     let topic = names::MAP.fleet.unwrap_or("map");
-    let key = format!("{}/{}/*/{topic}", names::FLEET_ROOT, store.unwrap_or("*"));
-    let selector = format!("{key}?item={item}");
-    let replies = session
-        .get(&selector)
-        .timeout(timeout)
-        .wait()
-        .map_err(|e| anyhow::anyhow!("query {selector}: {e}"))?;
     let mut out = Vec::new();
-    while let Ok(reply) = replies.recv() {
-        let Ok(sample) = reply.result() else { continue }; // a robot without a map yet
-        let parts: Vec<&str> = sample.key_expr().as_str().split('/').collect();
-        let (store, robot) = match parts.as_slice() {
-            [_, s, r, ..] => (s.to_string(), r.to_string()),
-            _ => continue,
-        };
-        let map = pb::ObjectMap::decode(sample.payload().to_bytes().as_ref())
-            .with_context(|| format!("query: {}: not an ObjectMap", sample.key_expr()))?;
+    for (key, bytes) in ask(session, store, topic, &format!("?item={item}"), timeout)? {
+        let Some((store, robot)) = robot_of(&key) else { continue };
+        let map = pb::ObjectMap::decode(bytes.as_slice())
+            .with_context(|| format!("query: {key}: not an ObjectMap"))?;
         for it in &map.items {
             out.push(Match {
                 store: store.clone(),
@@ -85,7 +71,6 @@ pub fn query(
             });
         }
     }
-    let _ = session.close().wait();
     out.sort_by(|a, b| {
         b.score
             .total_cmp(&a.score)
@@ -142,6 +127,30 @@ pub struct RobotView {
     pub last_seen_s: f64,
 }
 
+/// Every robot's answer (its key and payload) on `piggyback/<store or *>/*/<topic><params>`; a
+/// robot that answers with an error (no map yet) is left out.
+fn ask(
+    session: &zenoh::Session,
+    store: Option<&str>,
+    topic: &str,
+    params: &str,
+    timeout: Duration,
+) -> anyhow::Result<Vec<(String, Vec<u8>)>> {
+    let selector = format!("{}/{}/*/{topic}{params}", names::FLEET_ROOT, store.unwrap_or("*"));
+    let replies = session
+        .get(&selector)
+        .timeout(timeout)
+        .wait()
+        .map_err(|e| anyhow::anyhow!("asking {selector}: {e}"))?;
+    let mut out = Vec::new();
+    while let Ok(r) = replies.recv() {
+        if let Ok(sample) = r.result() {
+            out.push((sample.key_expr().to_string(), sample.payload().to_bytes().to_vec()));
+        }
+    }
+    Ok(out)
+}
+
 fn robot_of(key: &str) -> Option<(String, String)> {
     let parts: Vec<&str> = key.split('/').collect();
     match parts.as_slice() {
@@ -157,22 +166,7 @@ pub fn monitor(
     timeout: Duration,
 ) -> anyhow::Result<Vec<RobotView>> {
     use std::collections::BTreeMap;
-    let s = store.unwrap_or("*");
-    let get = |topic: &str| -> anyhow::Result<Vec<(String, Vec<u8>)>> {
-        let key = format!("{}/{s}/*/{topic}", names::FLEET_ROOT);
-        let replies = session
-            .get(&key)
-            .timeout(timeout)
-            .wait()
-            .map_err(|e| anyhow::anyhow!("monitor {key}: {e}"))?;
-        let mut out = Vec::new();
-        while let Ok(r) = replies.recv() {
-            if let Ok(sample) = r.result() {
-                out.push((sample.key_expr().to_string(), sample.payload().to_bytes().to_vec()));
-            }
-        }
-        Ok(out)
-    };
+    let get = |topic: &str| ask(session, store, topic, "", timeout);
     let mut robots: BTreeMap<(String, String), RobotView> = BTreeMap::new();
     let now_ns = std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)

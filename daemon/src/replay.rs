@@ -370,41 +370,18 @@ fn plot_run(
     map: Option<&pb::ObjectMap>,
     path: &Path,
 ) -> anyhow::Result<()> {
-    use piggyback_eval::plot::{Item, Picture, plot};
     let is_mcap = input.extension().is_some_and(|e| e.eq_ignore_ascii_case("mcap"));
-    let truth: Vec<Pose> = if is_mcap {
-        piggyback_proto::recording::read_truth(input)?
+    let (truth, products) = if is_mcap {
+        let truth = piggyback_proto::recording::read_truth(input)?
             .into_iter()
             .filter(|p| p.t_ns >= run.start_ns && p.t_ns <= run.end_ns)
-            .collect()
+            .collect();
+        (truth, piggyback_eval::mapping::true_products(input)?)
     } else {
-        Vec::new()
+        (Vec::new(), Vec::new())
     };
-    let items: Vec<Item> = map
-        .map(|m| m.items.iter().map(|i| Item { name: i.name.clone(), x: i.x, y: i.y }).collect())
-        .unwrap_or_default();
-    let mut true_items = Vec::new();
-    if is_mcap {
-        let lists: Vec<pb::ProductList> =
-            piggyback_proto::recording::read_topic(input, names::TRUTH_PRODUCTS.mcap)?;
-        for p in lists.iter().take(1).flat_map(|l| &l.products) {
-            let name = piggyback_mapping::names::normalize(&p.name);
-            if let Some(v) = &p.position
-                && items.iter().any(|i| i.name == name)
-            {
-                true_items.push(Item { name, x: v.x, y: v.y });
-            }
-        }
-    }
-    let pic = Picture {
-        title: run.run_id.clone(),
-        estimate,
-        truth: &truth,
-        captures,
-        items: &items,
-        true_items: &true_items,
-    };
-    plot(&pic, path)?;
+    let title = run.run_id.clone();
+    piggyback_eval::plot::plot_with_map(path, title, estimate, &truth, captures, map, &products)?;
     Ok(())
 }
 

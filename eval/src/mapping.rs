@@ -235,7 +235,6 @@ fn plot_row(
     truth: &[Pose],
     products: &[(String, [f64; 2])],
 ) -> Result<(), EvalRunError> {
-    use crate::plot::{Item, Picture, plot};
     let slug: String =
         row.chars().map(|c| if c.is_ascii_alphanumeric() || c == '-' { c } else { '_' }).collect();
     let stem = recording.file_stem().map_or_else(|| "recording".into(), |s| s.to_string_lossy());
@@ -243,40 +242,40 @@ fn plot_row(
         Some(k) => format!("{stem}.{slug}.run{k}.png"),
         None => format!("{stem}.{slug}.png"),
     };
-    let items: Vec<Item> =
-        run.map.items.iter().map(|i| Item { name: i.name.clone(), x: i.x, y: i.y }).collect();
-    let true_items: Vec<Item> = products
-        .iter()
-        .filter(|(n, _)| items.iter().any(|i| &i.name == n))
-        .map(|(n, xy)| Item { name: n.clone(), x: xy[0], y: xy[1] })
-        .collect();
     let truth: Vec<Pose> =
         truth.iter().filter(|p| p.t_ns >= run.span.0 && p.t_ns <= run.span.1).copied().collect();
-    let pic = Picture {
-        title: format!("{stem}: {row}"),
-        estimate: &run.path,
-        truth: &truth,
-        captures: &run.captures,
-        items: &items,
-        true_items: &true_items,
-    };
     std::fs::create_dir_all(dir)
         .map_err(|e| EvalRunError::Dump { path: dir.to_path_buf(), why: e.to_string() })?;
     let path = dir.join(name);
-    plot(&pic, &path).map_err(|e| EvalRunError::Dump { path, why: e.why })
+    let title = format!("{stem}: {row}");
+    crate::plot::plot_with_map(
+        &path,
+        title,
+        &run.path,
+        &truth,
+        &run.captures,
+        Some(&run.map),
+        products,
+    )
+    .map_err(|e| EvalRunError::Dump { path, why: e.why })
+}
+
+/// The recording's true product places (`/truth/products`): normalised name → xy, m.
+pub fn true_products(
+    path: &Path,
+) -> Result<Vec<(String, [f64; 2])>, piggyback_proto::recording::RecordingError> {
+    let lists: Vec<pb::ProductList> = read_topic(path, names::TRUTH_PRODUCTS.mcap)?;
+    Ok(lists
+        .iter()
+        .take(1)
+        .flat_map(|l| &l.products)
+        .filter_map(|p| p.position.as_ref().map(|v| (normalize(&p.name), [v.x, v.y])))
+        .collect())
 }
 
 /// Items with exactly one true location: normalised name → xy.
 fn unique_truth(path: &Path) -> Result<Vec<(String, [f64; 2])>, EvalRunError> {
-    let lists: Vec<pb::ProductList> = read_topic(path, names::TRUTH_PRODUCTS.mcap)?;
-    let mut all: Vec<(String, [f64; 2])> = Vec::new();
-    for l in lists.iter().take(1) {
-        for p in &l.products {
-            if let Some(v) = &p.position {
-                all.push((normalize(&p.name), [v.x, v.y]));
-            }
-        }
-    }
+    let all = true_products(path)?;
     let count = |n: &str| all.iter().filter(|(m, _)| m == n).count();
     Ok(all.iter().filter(|(n, _)| count(n) == 1).cloned().collect())
 }

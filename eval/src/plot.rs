@@ -40,6 +40,29 @@ pub struct PlotError {
     pub why: String,
 }
 
+/// Writes a run's picture with its map to `path`: the map's items by name and, of `products`
+/// (true places by normalised name), those the map has.
+pub fn plot_with_map(
+    path: &Path,
+    title: String,
+    estimate: &[Pose],
+    truth: &[Pose],
+    captures: &[Pose],
+    map: Option<&piggyback_proto::pb::ObjectMap>,
+    products: &[(String, [f64; 2])],
+) -> Result<(), PlotError> {
+    let items: Vec<Item> = map
+        .map(|m| m.items.iter().map(|i| Item { name: i.name.clone(), x: i.x, y: i.y }).collect())
+        .unwrap_or_default();
+    let true_items: Vec<Item> = products
+        .iter()
+        .filter(|(n, _)| items.iter().any(|i| &i.name == n))
+        .map(|(n, xy)| Item { name: n.clone(), x: xy[0], y: xy[1] })
+        .collect();
+    let pic = Picture { title, estimate, truth, captures, items: &items, true_items: &true_items };
+    plot(&pic, path)
+}
+
 /// Writes `pic` as a PNG to `path`.
 pub fn plot(pic: &Picture<'_>, path: &Path) -> Result<(), PlotError> {
     let err =

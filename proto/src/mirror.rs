@@ -71,7 +71,12 @@ pub fn image_format(e: pb::ImageEncoding) -> &'static str {
 }
 
 /// An encoded image → `foxglove.CompressedImage`.
-pub fn compressed_image(t_ns: u64, frame_id: &str, format: &str, data: Vec<u8>) -> CompressedImage {
+pub fn compressed_image(
+    t_ns: u64,
+    frame_id: &str,
+    format: &str,
+    data: impl Into<prost::bytes::Bytes>,
+) -> CompressedImage {
     CompressedImage {
         timestamp: Some(stamp(t_ns)),
         frame_id: frame_id.to_string(),

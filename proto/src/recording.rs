@@ -104,7 +104,7 @@ pub struct Writer {
     messages: u64,
     buf: Vec<u8>,
     /// The newest frames written (time, format, bytes), for the captures' image mirror.
-    recent_frames: std::collections::VecDeque<(u64, &'static str, Vec<u8>)>,
+    recent_frames: std::collections::VecDeque<(u64, &'static str, prost::bytes::Bytes)>,
     recent_bytes: usize,
     /// Captures written before their frame (frame time, capture time): mirrored when it comes.
     waiting_captures: Vec<(u64, u64)>,
@@ -286,30 +286,32 @@ impl Writer {
         use crate::names::{self, foxglove as fx};
         self.write(names::FRAME.mcap, f.t_ns, f)?;
         let format = crate::mirror::image_format(f.encoding());
+        // one copy of the picture, shared by its mirrors and the held frame
+        let data = prost::bytes::Bytes::from(f.data.clone());
         let img = crate::mirror::compressed_image(
             f.t_ns,
             crate::mirror::CAMERA_FRAME,
             format,
-            f.data.clone(),
+            data.clone(),
         );
         self.write_foxglove(fx::CAMERA, f.t_ns, &img)?;
         if let Some(i) = self.waiting_captures.iter().position(|c| c.0 == f.t_ns) {
             let (_, t_capture) = self.waiting_captures.remove(i);
-            let img = crate::mirror::compressed_image(
-                f.t_ns,
-                crate::mirror::CAMERA_FRAME,
-                format,
-                f.data.clone(),
-            );
             self.write_foxglove(fx::CAPTURE, t_capture, &img)?;
         }
-        self.hold_frame(f.t_ns, format, f.data.clone());
+        self.hold_frame(f.t_ns, format, data);
         Ok(())
     }
 
     /// Keeps an encoded frame (`format` `jpeg` or `png`) so that a `capture` of it written
     /// next ([`Writer::write_stream`]) is mirrored with its picture on `/foxglove/capture`.
-    pub fn hold_frame(&mut self, t_ns: u64, format: &'static str, data: Vec<u8>) {
+    pub fn hold_frame(
+        &mut self,
+        t_ns: u64,
+        format: &'static str,
+        data: impl Into<prost::bytes::Bytes>,
+    ) {
+        let data = data.into();
         self.recent_bytes += data.len();
         self.recent_frames.push_back((t_ns, format, data));
         while self.recent_bytes > RECENT_FRAME_BYTES

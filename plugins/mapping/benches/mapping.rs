@@ -35,20 +35,10 @@ fn input() -> Input {
     // the camera looks left of the robot at a shelf face 1.5 m away (a flat face: its depth is
     // 1.5 m across the image)
     let ext = optical_in_base(0.1, 0.0, 0.3, std::f64::consts::FRAC_PI_2, 0.0);
-    let (t, q) = (ext.translation.vector, ext.rotation);
     let f = 250.0;
     let (cx, cy) = (f64::from(W) / 2.0 - 0.5, f64::from(H) / 2.0 - 0.5);
-    let info = pb::CameraInfo {
-        t_ns: 0,
-        width: W,
-        height: H,
-        fx: f,
-        fy: f,
-        cx,
-        cy,
-        base_t_optical: Some(pb::Vector3 { x: t.x, y: t.y, z: t.z }),
-        base_q_optical: Some(pb::Quaternion { x: q.i, y: q.j, z: q.k, w: q.w }),
-    };
+    let frame = piggyback_mapping::Intrinsics { width: W, height: H, fx: f, fy: f, cx, cy };
+    let info = piggyback_mapping::geometry::camera_info(0, &frame, Some(&ext));
     let (dw, dh) = (W / DEPTH_K, H / DEPTH_K);
     let depth: Vec<u8> = (0..dw * dh).flat_map(|_| 1.5f32.to_le_bytes()).collect();
     let mut frames = Vec::new();

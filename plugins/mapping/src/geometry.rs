@@ -13,6 +13,7 @@
 use std::ops::Range;
 
 use nalgebra::{Isometry3, Matrix3, Point3, Rotation3, Translation3, UnitQuaternion, Vector3};
+use piggyback_proto::pb;
 
 /// What is wrong with camera intrinsics or a depth map, and how to fix it.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -159,6 +160,59 @@ pub fn optical_in_base(x: f64, y: f64, z: f64, yaw: f64, pitch: f64) -> Isometry
         * UnitQuaternion::from_axis_angle(&Vector3::y_axis(), pitch)
         * UnitQuaternion::from_rotation_matrix(&forward);
     Isometry3::from_parts(Translation3::new(x, y, z), turn)
+}
+
+/// The pose `base_link ← optical` of a translation (m) and a quaternion `[x, y, z, w]`.
+pub fn extrinsic(t: [f64; 3], q_xyzw: [f64; 4]) -> Isometry3<f64> {
+    let [x, y, z, w] = q_xyzw;
+    Isometry3::from_parts(
+        Translation3::new(t[0], t[1], t[2]),
+        UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(w, x, y, z)),
+    )
+}
+
+/// The camera's calibration as a `CameraInfo`: the frames' intrinsics and, when known, the
+/// optical frame in `base_link`.
+pub fn camera_info(
+    t_ns: u64,
+    i: &Intrinsics,
+    base_optical: Option<&Isometry3<f64>>,
+) -> pb::CameraInfo {
+    let (t, q) = base_optical.map_or((None, None), |e| {
+        let (t, q) = (e.translation.vector, e.rotation);
+        (
+            Some(pb::Vector3 { x: t.x, y: t.y, z: t.z }),
+            Some(pb::Quaternion { x: q.i, y: q.j, z: q.k, w: q.w }),
+        )
+    });
+    pb::CameraInfo {
+        t_ns,
+        width: i.width,
+        height: i.height,
+        fx: i.fx,
+        fy: i.fy,
+        cx: i.cx,
+        cy: i.cy,
+        base_t_optical: t,
+        base_q_optical: q,
+    }
+}
+
+/// A `CameraInfo`'s intrinsics and (when it carries one) extrinsic.
+pub fn from_camera_info(ci: &pb::CameraInfo) -> (Intrinsics, Option<Isometry3<f64>>) {
+    let i = Intrinsics {
+        width: ci.width,
+        height: ci.height,
+        fx: ci.fx,
+        fy: ci.fy,
+        cx: ci.cx,
+        cy: ci.cy,
+    };
+    let e = match (&ci.base_t_optical, &ci.base_q_optical) {
+        (Some(t), Some(q)) => Some(extrinsic([t.x, t.y, t.z], [q.x, q.y, q.z, q.w])),
+        _ => None,
+    };
+    (i, e)
 }
 
 /// The depth of a detection box: the median valid depth in its central part, and its centre.

@@ -42,7 +42,7 @@
 
 use std::collections::VecDeque;
 
-use nalgebra::{Isometry3, Point3, Quaternion, Translation3, UnitQuaternion};
+use nalgebra::{Isometry3, Point3};
 use piggyback_proto::geometry::{Pose, interpolate};
 use piggyback_proto::names::{self, Stream};
 use piggyback_proto::pb;
@@ -104,13 +104,6 @@ pub struct MappingStage {
     depth_source: String,
 }
 
-fn extrinsic_of(t: [f64; 3], q: [f64; 4]) -> Isometry3<f64> {
-    Isometry3::from_parts(
-        Translation3::new(t[0], t[1], t[2]),
-        UnitQuaternion::from_quaternion(Quaternion::new(q[3], q[0], q[1], q[2])),
-    )
-}
-
 impl MappingStage {
     /// A stage with `config` (validated) and its providers.
     pub fn new(config: MappingConfig) -> Result<Self, MappingError> {
@@ -142,7 +135,7 @@ impl MappingStage {
     ) -> Self {
         let c = &config.camera;
         let extrinsic = match (c.base_t_optical_m, c.base_q_optical_xyzw) {
-            (Some(t), Some(q)) => Some(extrinsic_of(t, q)),
+            (Some(t), Some(q)) => Some(crate::geometry::extrinsic(t, q)),
             _ => None,
         };
         Self {
@@ -210,23 +203,12 @@ impl MappingStage {
     }
 
     fn on_camera_info(&mut self, ci: &pb::CameraInfo) {
-        if self.config.camera.intrinsics.is_none() {
-            let i = Intrinsics {
-                width: ci.width,
-                height: ci.height,
-                fx: ci.fx,
-                fy: ci.fy,
-                cx: ci.cx,
-                cy: ci.cy,
-            };
-            if i.validate().is_ok() {
-                self.intrinsics = Some(i);
-            }
+        let (i, e) = crate::geometry::from_camera_info(ci);
+        if self.config.camera.intrinsics.is_none() && i.validate().is_ok() {
+            self.intrinsics = Some(i);
         }
-        if self.config.camera.base_t_optical_m.is_none()
-            && let (Some(t), Some(q)) = (&ci.base_t_optical, &ci.base_q_optical)
-        {
-            self.extrinsic = Some(extrinsic_of([t.x, t.y, t.z], [q.x, q.y, q.z, q.w]));
+        if self.config.camera.base_t_optical_m.is_none() && e.is_some() {
+            self.extrinsic = e;
         }
     }
 

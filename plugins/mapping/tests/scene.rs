@@ -196,18 +196,7 @@ fn the_stage_maps_live_then_refines_with_the_loop_closed_poses() {
     let mut h = Harness::new(Box::new(stage)).unwrap();
     h.run_event("r1", RunKind::Started, 0).unwrap();
     let ext = optical_in_base(0.1, 0.0, 0.3, 0.0, 0.0);
-    let (t, q) = (ext.translation.vector, ext.rotation);
-    let info = pb::CameraInfo {
-        t_ns: 1,
-        width: FRAME.width,
-        height: FRAME.height,
-        fx: FRAME.fx,
-        fy: FRAME.fy,
-        cx: FRAME.cx,
-        cy: FRAME.cy,
-        base_t_optical: Some(pb::Vector3 { x: t.x, y: t.y, z: t.z }),
-        base_q_optical: Some(pb::Quaternion { x: q.i, y: q.j, z: q.k, w: q.w }),
-    };
+    let info = piggyback_mapping::geometry::camera_info(1, &FRAME, Some(&ext));
     h.output(&names::CAMERA_INFO, 1, &info).unwrap();
     let depth_k = FRAME.scaled(160, 120);
     let mut truth_poses = Vec::new();
@@ -351,18 +340,7 @@ fn late_answers_after_the_run_end_republish_the_map() {
     let mut h = Harness::new(Box::new(stage)).unwrap();
     h.run_event("r1", RunKind::Started, 0).unwrap();
     let ext = optical_in_base(0.1, 0.0, 0.3, 0.0, 0.0);
-    let (t, q) = (ext.translation.vector, ext.rotation);
-    let info = pb::CameraInfo {
-        t_ns: 1,
-        width: FRAME.width,
-        height: FRAME.height,
-        fx: FRAME.fx,
-        fy: FRAME.fy,
-        cx: FRAME.cx,
-        cy: FRAME.cy,
-        base_t_optical: Some(pb::Vector3 { x: t.x, y: t.y, z: t.z }),
-        base_q_optical: Some(pb::Quaternion { x: q.i, y: q.j, z: q.k, w: q.w }),
-    };
+    let info = piggyback_mapping::geometry::camera_info(1, &FRAME, Some(&ext));
     h.output(&names::CAMERA_INFO, 1, &info).unwrap();
     for k in 0..3u64 {
         let frame_t = 1_000_000_000 * (k + 1);
