@@ -199,6 +199,7 @@ pub fn run(cfg: &Config, effective_config: &Path) -> anyhow::Result<Outcome> {
             Some(play::spawn_play(
                 cfg.source.path.clone(),
                 cfg.source.rate,
+                crate::stages::imu_rate_hz(&cfg.stages),
                 (cfg.daemon.store.clone(), cfg.daemon.robot.clone()),
                 cfg.runs.clone(),
                 pubs,
@@ -233,6 +234,7 @@ pub fn run(cfg: &Config, effective_config: &Path) -> anyhow::Result<Outcome> {
                         imu = rep.imu,
                         frames = rep.frames,
                         dropped = rep.input.imu.dropped(),
+                        imu_rate = ?rep.input.rate,
                         runs = rep.runs.len(),
                         "source finished"
                     );

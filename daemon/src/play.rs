@@ -106,27 +106,158 @@ fn read_poses(
     Ok(())
 }
 
-/// Plays `path` (a recording or a CSV IMU log, through the one input layer) onto the bus.
-/// Returns when the input is done or `stop` is set.
+/// What every source does with each input it hands on: the run segmentation, the bus, the
+/// board. Playback of a file ([`play`]) and the live sources (`crate::ingest`) feed through it,
+/// so a live stream and a recording of it reach the stages the same way.
+pub struct Feeder<'a> {
+    pubs: &'a mut Publishers,
+    board: &'a Board,
+    stop: &'a AtomicBool,
+    seg: RunSegmenter,
+    /// The rest stretch whose pose the odometry never delivered (waited for once only).
+    gave_up_on: Option<u64>,
+    last_t: u64,
+    n: u64,
+    pub rep: PlayReport,
+}
+
+impl<'a> Feeder<'a> {
+    pub fn new(
+        ids: (&str, &str),
+        runs: &SegmenterConfig,
+        pubs: &'a mut Publishers,
+        board: &'a Board,
+        stop: &'a AtomicBool,
+    ) -> Self {
+        Self {
+            pubs,
+            board,
+            stop,
+            seg: RunSegmenter::new(runs.clone(), ids.0, ids.1),
+            gave_up_on: None,
+            last_t: 0,
+            n: 0,
+            rep: PlayReport::default(),
+        }
+    }
+
+    /// Hands one validated input on (see [`play`]).
+    pub fn input(&mut self, inp: Input, summary: &input::InputSummary) -> anyhow::Result<()> {
+        let (pubs, board, stop) = (&mut *self.pubs, self.board, self.stop);
+        let t = inp.t_ns();
+        match inp {
+            Input::Imu(s) => {
+                read_poses(pubs, &mut self.seg)?;
+                if board.take_end_request() {
+                    self.seg.request_end();
+                }
+                if let Some(need) = self.seg.needs_pose(&s)
+                    && self.gave_up_on != Some(need)
+                    && board.declares(names::POSE.name)
+                {
+                    let until = Instant::now() + POSE_WAIT;
+                    while self.seg.needs_pose(&s).is_some()
+                        && Instant::now() < until
+                        && !stop.load(Ordering::Relaxed)
+                    {
+                        std::thread::sleep(Duration::from_millis(2));
+                        read_poses(pubs, &mut self.seg)?;
+                    }
+                    if self.seg.needs_pose(&s).is_some() {
+                        tracing::warn!(
+                            rest_from_ns = need,
+                            "no pose from the odometry for the rest being judged: the run is not ended by it"
+                        );
+                        self.gave_up_on = Some(need);
+                    }
+                }
+                for d in self.seg.imu(&s) {
+                    control(pubs, board, &mut self.rep, d)?;
+                }
+                pubs.imu.publish(s)?;
+                self.rep.imu += 1;
+            }
+            Input::Frame { header, data } => {
+                // Into the loaned shared memory; the stages read that memory in place.
+                match pubs.frames.publish(header, &data) {
+                    Ok(_) => self.rep.frames += 1,
+                    Err(e @ piggyback_sdk::bus::BusError::FrameTooLarge { .. }) => {
+                        tracing::warn!("{}; frame dropped", piggyback_sdk::error_chain(&e));
+                    }
+                    Err(e) => return Err(e.into()),
+                }
+            }
+            Input::Output { stream, t_ns, data } => {
+                if let Some((_, p)) = pubs.side.iter_mut().find(|(st, _)| st.name == stream.name) {
+                    p.publish_encoded(t_ns, &data)?;
+                }
+            }
+        }
+        self.last_t = self.last_t.max(t);
+        board.set_clock(self.last_t);
+        self.n += 1;
+        if self.n.is_multiple_of(32) {
+            // Hands a stage that (re)started since the run began its STARTED message.
+            pubs.control.update_connections();
+        }
+        if self.n.is_multiple_of(256) {
+            board.set_published(pubs.imu.published(), pubs.frames.published());
+            board.set_input(summary.to_pb());
+        }
+        Ok(())
+    }
+
+    /// The input ended (`interrupted`: stopped; `failed`: could not be read on; `damaged`:
+    /// read up to damage): ends the open run as decided for that end.
+    pub fn finish(
+        mut self,
+        interrupted: bool,
+        failed: bool,
+        damaged: bool,
+    ) -> anyhow::Result<PlayReport> {
+        let (pubs, board, stop) = (&mut *self.pubs, self.board, self.stop);
+        board.set_published(pubs.imu.published(), pubs.frames.published());
+        let (how, why) = InputEnd::of(interrupted || stop.load(Ordering::Relaxed), failed, damaged);
+        // The end-of-input decision reads the pose of the rest the input ended in.
+        let until = Instant::now() + POSE_WAIT;
+        read_poses(pubs, &mut self.seg)?;
+        while self.seg.needs_pose_at_end().is_some()
+            && Instant::now() < until
+            && board.declares(names::POSE.name)
+            && !stop.load(Ordering::Relaxed)
+        {
+            std::thread::sleep(Duration::from_millis(5));
+            read_poses(pubs, &mut self.seg)?;
+        }
+        if let Some(d) = self.seg.finish(how, why) {
+            control(pubs, board, &mut self.rep, d)?;
+        }
+        Ok(self.rep)
+    }
+}
+
+/// Plays `path` (a recording or a CSV IMU log, through the one input layer, resampled onto
+/// `imu_rate_hz`) onto the bus. Returns when the input is done or `stop` is set.
+#[allow(clippy::too_many_arguments)]
 pub fn play(
     path: &Path,
     rate: Rate,
+    imu_rate_hz: Option<f64>,
     ids: (&str, &str),
     runs: &SegmenterConfig,
     pubs: &mut Publishers,
     board: &Board,
     stop: &AtomicBool,
 ) -> anyhow::Result<PlayReport> {
-    let mut rep = PlayReport::default();
-    let mut seg = RunSegmenter::new(runs.clone(), ids.0, ids.1);
-    // The rest stretch whose pose the odometry never delivered (waited for once only).
-    let mut gave_up_on: Option<u64> = None;
+    let mut feeder = Feeder::new(ids, runs, pubs, board, stop);
     let mut started: Option<(Instant, u64)> = None;
-    let mut last_t = 0u64;
-    let mut n = 0u64;
     let progress = crate::progress::bar(0, "play");
-    let opts =
-        input::ReadOptions { frames: true, streams: SIDE_CHANNELS.to_vec(), ..Default::default() };
+    let opts = input::ReadOptions {
+        frames: true,
+        streams: SIDE_CHANNELS.to_vec(),
+        imu_rate_hz,
+        ..Default::default()
+    };
     let read = input::read_inputs(path, &opts, &mut |_, inp, summary| {
         if stop.load(Ordering::Relaxed) {
             return Ok(Flow::Break(()));
@@ -143,100 +274,28 @@ pub fn play(
                 std::thread::sleep(left.min(Duration::from_millis(50)));
             }
         }
-        match inp {
-            Input::Imu(s) => {
-                read_poses(pubs, &mut seg)?;
-                if board.take_end_request() {
-                    seg.request_end();
-                }
-                if let Some(need) = seg.needs_pose(&s)
-                    && gave_up_on != Some(need)
-                    && board.declares(names::POSE.name)
-                {
-                    let until = Instant::now() + POSE_WAIT;
-                    while seg.needs_pose(&s).is_some()
-                        && Instant::now() < until
-                        && !stop.load(Ordering::Relaxed)
-                    {
-                        std::thread::sleep(Duration::from_millis(2));
-                        read_poses(pubs, &mut seg)?;
-                    }
-                    if seg.needs_pose(&s).is_some() {
-                        tracing::warn!(
-                            rest_from_ns = need,
-                            "no pose from the odometry for the rest being judged: the run is not ended by it"
-                        );
-                        gave_up_on = Some(need);
-                    }
-                }
-                for d in seg.imu(&s) {
-                    control(pubs, board, &mut rep, d)?;
-                }
-                pubs.imu.publish(s)?;
-                rep.imu += 1;
-            }
-            Input::Frame { header, data } => {
-                // Into the loaned shared memory; the stages read that memory in place.
-                match pubs.frames.publish(header, &data) {
-                    Ok(_) => rep.frames += 1,
-                    Err(e @ piggyback_sdk::bus::BusError::FrameTooLarge { .. }) => {
-                        tracing::warn!("{}; frame dropped", piggyback_sdk::error_chain(&e));
-                    }
-                    Err(e) => return Err(e.into()),
-                }
-            }
-            Input::Output { stream, t_ns, data } => {
-                if let Some((_, p)) = pubs.side.iter_mut().find(|(st, _)| st.name == stream.name) {
-                    p.publish_encoded(t_ns, &data)?;
-                }
-            }
-        }
-        last_t = last_t.max(t);
-        board.set_clock(last_t);
-        n += 1;
-        if n.is_multiple_of(32) {
-            // Hands a stage that (re)started since the run began its STARTED message.
-            pubs.control.update_connections();
-        }
-        if n.is_multiple_of(256) {
-            board.set_published(pubs.imu.published(), pubs.frames.published());
-            board.set_input(summary.to_pb());
-            if let Some(p) = &progress {
-                p.set_position(rep.imu);
-                p.set_message("IMU samples");
-            }
+        feeder.input(inp, summary)?;
+        if feeder.n.is_multiple_of(256)
+            && let Some(p) = &progress
+        {
+            p.set_position(feeder.rep.imu);
+            p.set_message("IMU samples");
         }
         Ok(Flow::Continue(()))
     });
-    board.set_published(pubs.imu.published(), pubs.frames.published());
     if let Some(p) = progress {
         p.finish_and_clear();
     }
     // The run ends even when the input failed part-way: the stages close what they have.
     let failed = read.as_ref().err().map(|e| piggyback_sdk::error_chain(e));
+    let mut input_rep = input::InputReport::default();
     if let Ok(r) = &read {
         board.set_input(r.imu.to_pb());
-        rep.input = r.clone();
+        input_rep = r.clone();
     }
-    let (how, why) = InputEnd::of(
-        rep.input.interrupted || stop.load(Ordering::Relaxed),
-        failed.is_some(),
-        rep.input.damaged.is_some(),
-    );
-    // The end-of-input decision reads the pose of the rest the input ended in.
-    let until = Instant::now() + POSE_WAIT;
-    read_poses(pubs, &mut seg)?;
-    while seg.needs_pose_at_end().is_some()
-        && Instant::now() < until
-        && board.declares(names::POSE.name)
-        && !stop.load(Ordering::Relaxed)
-    {
-        std::thread::sleep(Duration::from_millis(5));
-        read_poses(pubs, &mut seg)?;
-    }
-    if let Some(d) = seg.finish(how, why) {
-        control(pubs, board, &mut rep, d)?;
-    }
+    let mut rep =
+        feeder.finish(input_rep.interrupted, failed.is_some(), input_rep.damaged.is_some())?;
+    rep.input = input_rep;
     if let Some(d) = &rep.input.damaged {
         board.error(d.clone());
     }
@@ -250,6 +309,7 @@ pub fn play(
 pub fn spawn_play(
     path: PathBuf,
     rate: Rate,
+    imu_rate_hz: Option<f64>,
     ids: (String, String),
     runs: SegmenterConfig,
     mut pubs: Publishers,
@@ -258,7 +318,8 @@ pub fn spawn_play(
 ) -> std::io::Result<std::thread::JoinHandle<anyhow::Result<(PlayReport, Publishers)>>> {
     std::thread::Builder::new().name("source".into()).spawn(move || {
         let _span = tracing::info_span!("source", path = %path.display()).entered();
-        let rep = play(&path, rate, (&ids.0, &ids.1), &runs, &mut pubs, &board, &stop)?;
+        let rep =
+            play(&path, rate, imu_rate_hz, (&ids.0, &ids.1), &runs, &mut pubs, &board, &stop)?;
         Ok((rep, pubs))
     })
 }

@@ -54,6 +54,8 @@ pub struct Summary {
     pub not_run: Vec<(String, String)>,
     /// The input layer's counts (accepted, dropped by kind, gaps).
     pub validation: input::InputSummary,
+    /// The IMU rate as read and what the resampler did with it (`input::resample`).
+    pub imu_rate: Option<input::RateMode>,
     pub damaged: Option<String>,
     pub poses: usize,
     /// Summed over the runs.
@@ -328,7 +330,7 @@ pub fn run(cfg: &Config, input: &Path, out: &Path, opts: &Options) -> anyhow::Re
     };
     let wall = t0.elapsed().as_secs_f64();
     let summary = Summary {
-        format: "piggyback-replay-summary/5",
+        format: "piggyback-replay-summary/6",
         input: input.display().to_string(),
         run_id: output.run_id.clone(),
         runs,
@@ -347,6 +349,7 @@ pub fn run(cfg: &Config, input: &Path, out: &Path, opts: &Options) -> anyhow::Re
             .collect(),
         not_run,
         validation: output.input.imu,
+        imu_rate: output.input.rate,
         damaged: output.input.damaged.clone(),
         poses: poses.len(),
         duration_s,

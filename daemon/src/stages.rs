@@ -171,3 +171,16 @@ pub fn build(kind_name: &str, cfg: &toml::Table) -> Result<Box<dyn Stage>, BoxEr
     })?;
     b(cfg)
 }
+
+/// The IMU rate the configured stages need (the odometry's
+/// `preprocess.orientation.sample_rate_hz`), which every live source resamples onto, as the
+/// replay engine does from the stages' declared [`piggyback_sdk::Inputs::imu_rate_hz`].
+/// `None` when no enabled stage names one (or its config does not parse: `config check` has
+/// refused that already).
+pub fn imu_rate_hz(stages: &[crate::config::StageSection]) -> Option<f64> {
+    stages.iter().filter(|s| s.enabled && s.kind == "rae-odometry").find_map(|s| {
+        piggyback_rae_odometry::config::OdometryConfig::from_toml(&s.config)
+            .ok()
+            .map(|c| c.preprocess.orientation.sample_rate_hz)
+    })
+}

@@ -46,6 +46,7 @@ struct Inner {
     /// The run clock: the source time of the newest sample published, ns.
     clock_ns: u64,
     input: pb::InputSummary,
+    ingest: Option<pb::IngestStatus>,
     /// Bumped whenever a stage's declared outputs change.
     declarations_version: u64,
     /// Declared streams the recorder / the bridge have subscribed to.
@@ -116,6 +117,11 @@ impl Board {
     /// The source's sample-validation counts.
     pub fn set_input(&self, input: pb::InputSummary) {
         self.with(|i| i.input = input)
+    }
+
+    /// A live source's transport, order and clock figures.
+    pub fn set_ingest(&self, ingest: pb::IngestStatus) {
+        self.with(|i| i.ingest = Some(ingest))
     }
 
     /// The output streams the daemon and the stages declared (the stages' from their
@@ -362,6 +368,7 @@ impl Board {
             run_id: i.run_id.clone(),
             recording: i.recording.clone(),
             input: Some(i.input),
+            ingest: i.ingest.clone(),
         })
     }
 }

@@ -154,3 +154,108 @@ pub fn scene_update(m: &pb::ObjectMap, t_ns: u64) -> SceneUpdate {
         }],
     }
 }
+
+/// Why an incoming `foxglove.CompressedImage` is not a frame we can use.
+#[derive(Debug, thiserror::Error, PartialEq, Eq)]
+pub enum ImageError {
+    #[error("not a foxglove.CompressedImage: {0}")]
+    Decode(String),
+    #[error("image format {0:?}: only \"jpeg\" (or \"jpg\") and \"png\" are read")]
+    Format(String),
+    #[error("the {0} data has no readable size (a truncated or corrupt picture)")]
+    Size(&'static str),
+    #[error("no timestamp")]
+    NoTime,
+}
+
+/// A `foxglove.CompressedImage` (protobuf bytes) → a frame: time ns, width, height, encoding,
+/// the encoded picture. The size is read from the picture's own header.
+pub fn frame_of_compressed_image(
+    bytes: &[u8],
+) -> Result<(u64, u32, u32, pb::ImageEncoding, Vec<u8>), ImageError> {
+    use prost::Message;
+    let img = CompressedImage::decode(bytes).map_err(|e| ImageError::Decode(e.to_string()))?;
+    let t_ns = img.timestamp.map(|t| t.total_nanos()).ok_or(ImageError::NoTime)?;
+    let (enc, size) = match img.format.to_ascii_lowercase().as_str() {
+        "jpeg" | "jpg" => {
+            (pb::ImageEncoding::Jpeg, jpeg_size(&img.data).ok_or(ImageError::Size("JPEG"))?)
+        }
+        "png" => (pb::ImageEncoding::Png, png_size(&img.data).ok_or(ImageError::Size("PNG"))?),
+        other => return Err(ImageError::Format(other.to_string())),
+    };
+    Ok((t_ns, size.0, size.1, enc, img.data.to_vec()))
+}
+
+/// Width and height of a JPEG from its start-of-frame marker.
+pub fn jpeg_size(d: &[u8]) -> Option<(u32, u32)> {
+    if d.len() < 4 || d[0] != 0xFF || d[1] != 0xD8 {
+        return None;
+    }
+    let mut i = 2;
+    while i + 4 <= d.len() {
+        if d[i] != 0xFF {
+            return None;
+        }
+        let m = d[i + 1];
+        if m == 0xFF {
+            i += 1; // fill byte
+            continue;
+        }
+        if m == 0xD8 || m == 0x01 || (0xD0..=0xD7).contains(&m) {
+            i += 2;
+            continue;
+        }
+        let len = u16::from_be_bytes([d[i + 2], d[i + 3]]) as usize;
+        let is_sof = (0xC0..=0xCF).contains(&m) && !matches!(m, 0xC4 | 0xC8 | 0xCC);
+        if is_sof {
+            if i + 9 > d.len() {
+                return None;
+            }
+            let h = u16::from_be_bytes([d[i + 5], d[i + 6]]) as u32;
+            let w = u16::from_be_bytes([d[i + 7], d[i + 8]]) as u32;
+            return (w > 0 && h > 0).then_some((w, h));
+        }
+        i += 2 + len;
+    }
+    None
+}
+
+/// Width and height of a PNG from its IHDR chunk.
+pub fn png_size(d: &[u8]) -> Option<(u32, u32)> {
+    if d.len() < 24 || &d[..8] != b"\x89PNG\r\n\x1a\n" || &d[12..16] != b"IHDR" {
+        return None;
+    }
+    let w = u32::from_be_bytes(d[16..20].try_into().ok()?);
+    let h = u32::from_be_bytes(d[20..24].try_into().ok()?);
+    Some((w, h))
+}
+
+#[cfg(test)]
+mod image_tests {
+    use super::*;
+
+    #[test]
+    fn sizes_of_real_pictures() {
+        let mut jpg = Vec::new();
+        let img = image::RgbImage::from_pixel(37, 21, image::Rgb([10, 200, 30]));
+        image::codecs::jpeg::JpegEncoder::new_with_quality(&mut jpg, 70)
+            .encode_image(&img)
+            .unwrap();
+        assert_eq!(jpeg_size(&jpg), Some((37, 21)));
+        assert_eq!(jpeg_size(&jpg[..10]), None);
+        assert_eq!(jpeg_size(b"not a jpeg"), None);
+        let mut png = Vec::new();
+        img.write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png).unwrap();
+        assert_eq!(png_size(&png), Some((37, 21)));
+        let msg = compressed_image(1_500_000_123, "camera", "jpeg", jpg.clone());
+        let bytes = prost::Message::encode_to_vec(&msg);
+        let (t, w, h, enc, data) = frame_of_compressed_image(&bytes).unwrap();
+        assert_eq!((t, w, h, enc), (1_500_000_123, 37, 21, pb::ImageEncoding::Jpeg));
+        assert_eq!(data, jpg);
+        let bad = compressed_image(1, "camera", "webp", jpg);
+        assert!(matches!(
+            frame_of_compressed_image(&prost::Message::encode_to_vec(&bad)),
+            Err(ImageError::Format(_))
+        ));
+    }
+}

@@ -245,6 +245,15 @@ pub fn check_key_chunk(what: &'static str, value: &str) -> Result<(), KeyError> 
 /// robot's open run.
 pub const CMD_END: &str = "cmd/end";
 
+/// Fleet topic a phone app puts its IMU batches on (`piggyback.v1.ImuBatch`, any rate).
+pub const INGEST_IMU: &str = "ingest/imu";
+/// Fleet topic a phone app puts its camera frames on (`foxglove.CompressedImage`, JPEG).
+pub const INGEST_CAMERA: &str = "ingest/camera";
+/// Schema of [`INGEST_IMU`].
+pub const INGEST_IMU_SCHEMA: &str = "piggyback.v1.ImuBatch";
+/// Schema of [`INGEST_CAMERA`].
+pub const INGEST_CAMERA_SCHEMA: &str = "foxglove.CompressedImage";
+
 /// `piggyback/<store>/<robot>/<topic>` (a topic may have several chunks: `cmd/end`).
 pub fn fleet_key(store: &str, robot: &str, topic: &str) -> Result<String, KeyError> {
     check_key_chunk("store", store)?;

@@ -71,6 +71,11 @@ pub struct SimulateArgs {
     /// within ±45°) instead of the drawn yaw (±20°); everything else is drawn as before.
     #[arg(long, value_name = "D", allow_hyphen_values = true)]
     pub mount_yaw_deg: Option<f64>,
+    /// IMU rate delivered, Hz: 50 (the phone's usual), 100, 200 or 400 (the sensor's internal
+    /// rate). Every rate is the same draw: the 50 Hz samples are exactly every 8th sample of the
+    /// 400 Hz run, so a resampler can be checked against the 50 Hz run of the same seed.
+    #[arg(long, value_name = "HZ", default_value_t = 50)]
+    pub imu_rate_hz: u32,
     /// The recording to write (.mcap).
     #[arg(short = 'o', long, value_name = "PATH")]
     pub output: Option<PathBuf>,
@@ -128,6 +133,7 @@ impl SimulateArgs {
             pattern: Pattern::Lanes,
             dock_yaw_offset_deg: None,
             mount_yaw_deg: None,
+            imu_rate_hz: 50,
             output: None,
             plot: None,
             fps: 10,
@@ -166,6 +172,7 @@ impl SimulateArgs {
         c.pattern = self.pattern;
         c.dock_yaw_offset = self.dock_yaw_offset_deg;
         c.mount_yaw_deg = self.mount_yaw_deg;
+        c.imu_rate_hz = self.imu_rate_hz;
         c
     }
 }

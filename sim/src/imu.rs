@@ -407,6 +407,10 @@ pub struct ImuModel {
     base_from_phone: Rotation3<f64>,
     vib_phases: [f64; 6],
     pub dropped: u64,
+    /// Internal samples per delivered sample (8 at 50 Hz; [`Self::with_rate`]).
+    every: u64,
+    /// The bias drawn at the last 50 Hz sample, held for the samples between.
+    held_bias: Option<(Vector3<f64>, Vector3<f64>)>,
 }
 
 impl ImuModel {
@@ -440,7 +444,19 @@ impl ImuModel {
             base_from_phone,
             vib_phases,
             dropped: 0,
+            every: DECIMATION,
+            held_bias: None,
         }
+    }
+
+    /// Delivers `hz` (50, 100, 200 or 400) instead of 50 Hz. The random draws stay those of
+    /// the 50 Hz model (bias, jitter and drops are drawn at every 8th internal sample only), so
+    /// the 50 Hz samples of a seed are exactly every 8th sample of its 400 Hz run; the samples
+    /// between carry the bias of the previous 50 Hz sample (the turn-on bias before the first),
+    /// no jitter, and are never dropped.
+    pub fn with_rate(mut self, hz: u32) -> Self {
+        self.every = (INTERNAL_RATE_HZ as u64 / u64::from(hz.max(1))).clamp(1, DECIMATION);
+        self
     }
 
     /// Feeds one internal-rate ideal reading (phone frame) taken at true time `t_s`; returns a
@@ -489,10 +505,24 @@ impl ImuModel {
         let fg = self.gyr.internal(w, &mut self.rng, &mut self.primed_g);
         self.k += 1;
         if !self.k.is_multiple_of(DECIMATION) {
-            return None;
+            if !self.k.is_multiple_of(self.every) {
+                return None;
+            }
+            // A sample between two 50 Hz ones (rates above 50 Hz): no draws.
+            let (ba, bg) = self.held_bias.unwrap_or((self.acc.turn_on, self.gyr.turn_on));
+            let seq = self.seq;
+            self.seq += 1;
+            let phone_s = t_s * (1.0 + self.params.clock_ppm * 1e-6);
+            let mut t_ns = self.t0_ns.saturating_add_signed((phone_s * 1e9).round() as i64);
+            if t_ns <= self.last_t_ns {
+                t_ns = self.last_t_ns + 1;
+            }
+            self.last_t_ns = t_ns;
+            return Some(ImuOutput { t_ns, seq, acc: fa + ba, gyr: fg + bg, true_time_s: t_s });
         }
         let ba = self.acc.bias(&mut self.rng);
         let bg = self.gyr.bias(&mut self.rng);
+        self.held_bias = Some((ba, bg));
         let seq = self.seq;
         self.seq += 1;
         let drop = self.params.drop_probability > 0.0

@@ -184,6 +184,9 @@ pub struct SimConfig {
     pub dock_yaw_offset: Option<DockYawOffset>,
     /// The phone's mount yaw, deg, in place of the drawn one (`None`: drawn, ±20°).
     pub mount_yaw_deg: Option<f64>,
+    /// Delivered IMU rate, Hz: a divisor of 400 that 50 divides (50, 100, 200, 400); see
+    /// [`ImuModel::with_rate`].
+    pub imu_rate_hz: u32,
 }
 
 impl SimConfig {
@@ -202,6 +205,7 @@ impl SimConfig {
             pattern: Pattern::Lanes,
             dock_yaw_offset: None,
             mount_yaw_deg: None,
+            imu_rate_hz: 50,
         }
     }
 }
@@ -385,6 +389,12 @@ impl Simulation {
         if cfg.runs == 0 {
             return Err(SimError::Args("--runs must be at least 1".into()));
         }
+        if ![50, 100, 200, 400].contains(&cfg.imu_rate_hz) {
+            return Err(SimError::Args(format!(
+                "--imu-rate-hz {} must be 50, 100, 200 or 400",
+                cfg.imu_rate_hz
+            )));
+        }
         if !(cfg.dock_rest_between_s >= 0.0 && cfg.dock_rest_between_s.is_finite()) {
             return Err(SimError::Args(format!(
                 "--dock-rest-between {} must be a time ≥ 0 s",
@@ -556,7 +566,8 @@ impl Simulation {
             robot.rigid();
         }
         robot.settle();
-        let mut imu = ImuModel::new(p.imu.clone(), self.mount.rotation, p.t0_ns, stream(p.seed, 7));
+        let mut imu = ImuModel::new(p.imu.clone(), self.mount.rotation, p.t0_ns, stream(p.seed, 7))
+            .with_rate(self.cfg.imu_rate_hz);
         let floor_rgb = {
             let mut r = stream(p.seed, 8);
             hsv_to_rgb(

@@ -301,7 +301,7 @@ impl CaptureStage {
 
 impl Stage for CaptureStage {
     fn inputs(&self) -> Inputs {
-        Inputs { imu: false, frames: true, streams: vec![&names::POSE] }
+        Inputs { imu: false, frames: true, streams: vec![&names::POSE], imu_rate_hz: None }
     }
 
     fn outputs(&self) -> Vec<OutputDecl> {

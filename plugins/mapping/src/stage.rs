@@ -464,7 +464,7 @@ impl Stage for MappingStage {
     fn inputs(&self) -> Inputs {
         let mut streams = vec![&names::CAPTURE, &names::CAMERA_INFO, &names::TRAJECTORY_REFINED];
         streams.extend(self.recorded_streams());
-        Inputs { imu: false, frames: false, streams }
+        Inputs { imu: false, frames: false, streams, imu_rate_hz: None }
     }
 
     fn outputs(&self) -> Vec<OutputDecl> {

@@ -57,7 +57,11 @@ fn to_stage_error(e: OdometryError) -> StageError {
 
 impl Stage for OdometryStage {
     fn inputs(&self) -> Inputs {
-        Inputs { imu: true, ..Inputs::default() }
+        Inputs {
+            imu: true,
+            imu_rate_hz: Some(self.core.config().preprocess.orientation.sample_rate_hz),
+            ..Inputs::default()
+        }
     }
 
     fn outputs(&self) -> Vec<OutputDecl> {

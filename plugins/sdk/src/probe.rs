@@ -69,7 +69,7 @@ impl ProbeStage {
 
 impl Stage for ProbeStage {
     fn inputs(&self) -> Inputs {
-        Inputs { imu: true, frames: true, streams: vec![] }
+        Inputs { imu: true, frames: true, streams: vec![], imu_rate_hz: None }
     }
 
     fn outputs(&self) -> Vec<crate::stage::OutputDecl> {

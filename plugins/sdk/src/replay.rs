@@ -182,11 +182,15 @@ impl Pipeline {
     }
 
     /// What the reader must deliver: frames if a stage reads them; recorded streams that a
-    /// stage reads and no stage here produces.
+    /// stage reads and no stage here produces; the IMU at the first rate a stage declares (a
+    /// stage that wants another refuses the stream with its own error).
     pub fn read_options(&self) -> ReadOptions {
         let mut o = ReadOptions::default();
         for inputs in &self.inputs {
             o.frames |= inputs.frames;
+            if o.imu_rate_hz.is_none() {
+                o.imu_rate_hz = inputs.imu_rate_hz;
+            }
             for &s in &inputs.streams {
                 if !self.produced.contains(&s.name) && !o.streams.iter().any(|x| x.name == s.name) {
                     o.streams.push(s);

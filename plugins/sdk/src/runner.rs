@@ -339,8 +339,13 @@ impl Host {
             return Ok(());
         }
         let inputs = d.stage().inputs();
-        let mut opts =
-            ReadOptions { frames: inputs.frames, streams: inputs.streams.clone(), gap_s: None };
+        // The recording holds the bus's samples, already at the stages' rate.
+        let mut opts = ReadOptions {
+            frames: inputs.frames,
+            streams: inputs.streams.clone(),
+            gap_s: None,
+            imu_rate_hz: None,
+        };
         opts.streams.push(&names::CONTROL);
         // Pass 1: where does the current run start (message index, run-clock time)?
         let mut run_start: Option<(u64, u64)> = None;

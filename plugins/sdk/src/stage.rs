@@ -119,6 +119,9 @@ pub struct Inputs {
     pub imu: bool,
     pub frames: bool,
     pub streams: Vec<&'static Stream>,
+    /// The IMU rate the stage was built for, Hz: every source resamples onto it
+    /// (`crate::input::resample`). `None`: any rate, as it comes.
+    pub imu_rate_hz: Option<f64>,
 }
 
 /// One output stream a stage declares.

@@ -14,6 +14,7 @@
 //! the damage, which the report names; it is not an error.
 
 pub mod csv;
+pub mod resample;
 pub mod validate;
 
 use std::cmp::Reverse;
@@ -26,6 +27,7 @@ use piggyback_proto::recording::{Reader, RecordingError};
 use piggyback_proto::shm::{FrameHeader, ImuSample};
 
 pub use self::csv::{CsvError, CsvTable, read_imu_csv};
+pub use self::resample::{RateMode, Resampler};
 pub use self::validate::{DEFAULT_GAP_S, Defect, InputSummary, Validator, Verdict};
 
 /// How much log time the reorder buffer holds back.
@@ -62,6 +64,9 @@ pub struct ReadOptions {
     pub streams: Vec<&'static Stream>,
     /// Gap threshold of the validator, s (default [`DEFAULT_GAP_S`]).
     pub gap_s: Option<f64>,
+    /// The IMU rate the consumers need (a stage's [`crate::stage::Inputs::imu_rate_hz`]):
+    /// samples are resampled onto it ([`resample`]); `None` hands them on as they are.
+    pub imu_rate_hz: Option<f64>,
 }
 
 /// What a read saw.
@@ -81,6 +86,10 @@ pub struct InputReport {
     pub extra_columns: Vec<String>,
     /// Set when a recording ended early; it was read up to the damage.
     pub damaged: Option<String>,
+    /// What the resampler decided (`None`: no rate was asked for).
+    pub rate: Option<RateMode>,
+    /// IMU samples handed on after resampling (equal to `imu.accepted` when native).
+    pub imu_out: u64,
     /// The callback asked to stop.
     pub interrupted: bool,
 }
@@ -154,6 +163,7 @@ pub fn read_inputs(
     }
     let gap_s = opts.gap_s.unwrap_or(DEFAULT_GAP_S);
     let mut rep = InputReport { path: path.to_path_buf(), ..Default::default() };
+    let mut cond = Conditioner::new(opts.imu_rate_hz, gap_s);
     let consumer =
         |what, at, source| InputError::Consumer { path: path.to_path_buf(), what, at, source };
     match kind {
@@ -161,14 +171,28 @@ pub fn read_inputs(
             let csv = read_imu_csv(path)?;
             rep.extra_columns = csv.extra_columns;
             let mut v = Validator::new(path.display().to_string(), "line", gap_s);
+            let mut last_line = 0;
             for row in csv.rows {
                 if let Verdict::Accept { .. } = v.check(&row.sample, row.line) {
-                    let flow = f(row.line, Input::Imu(row.sample), &v.summary())
+                    let sum = v.summary();
+                    last_line = row.line;
+                    let flow = cond
+                        .push(Input::Imu(row.sample), &mut |i| f(row.line, i, &sum))
                         .map_err(|e| consumer("line", row.line, e))?;
                     if flow.is_break() {
                         rep.interrupted = true;
                         break;
                     }
+                }
+            }
+            if !rep.interrupted {
+                let sum = v.summary();
+                if cond
+                    .finish(&mut |i| f(last_line, i, &sum))
+                    .map_err(|e| consumer("line", last_line, e))?
+                    .is_break()
+                {
+                    rep.interrupted = true;
                 }
             }
             rep.imu = v.finish();
@@ -179,6 +203,7 @@ pub fn read_inputs(
             let mut held: BinaryHeap<Reverse<(u64, u64)>> = BinaryHeap::new();
             let mut pending: std::collections::HashMap<u64, Pending> = Default::default();
             let mut newest = 0u64;
+            let mut reader_last_index = 0u64;
             let mut release = |until: u64,
                                held: &mut BinaryHeap<Reverse<(u64, u64)>>,
                                pending: &mut std::collections::HashMap<u64, Pending>,
@@ -207,8 +232,10 @@ pub fn read_inputs(
                             i
                         }
                     };
-                    let flow =
-                        f(idx, input, &v.summary()).map_err(|e| consumer("message", idx, e))?;
+                    let sum = v.summary();
+                    let flow = cond
+                        .push(input, &mut |i| f(idx, i, &sum))
+                        .map_err(|e| consumer("message", idx, e))?;
                     if flow.is_break() {
                         return Ok(Flow::Break(()));
                     }
@@ -226,6 +253,7 @@ pub fn read_inputs(
                     Err(e) => return Err(e.into()),
                 };
                 let (log_time, index) = (msg.log_time_ns, msg.index);
+                reader_last_index = index;
                 let Some(p) = classify(msg, opts, reader.path(), &mut rep) else { continue };
                 newest = newest.max(log_time);
                 held.push(Reverse((log_time, index)));
@@ -247,9 +275,22 @@ pub fn read_inputs(
             {
                 rep.interrupted = true;
             }
+            if !rep.interrupted {
+                let sum = v.summary();
+                let at = reader_last_index;
+                if cond
+                    .finish(&mut |i| f(at, i, &sum))
+                    .map_err(|e| consumer("message", at, e))?
+                    .is_break()
+                {
+                    rep.interrupted = true;
+                }
+            }
             rep.imu = v.finish();
         }
     }
+    rep.rate = cond.mode();
+    rep.imu_out = cond.imu_out();
     if rep.imu.accepted == 0 && rep.imu.dropped() == 0 && !rep.interrupted && rep.damaged.is_none()
     {
         return Err(InputError::NoImu(path.to_path_buf()));
@@ -337,4 +378,108 @@ pub fn read_imu(path: &Path) -> Result<(Vec<ImuSample>, InputReport), InputError
         return Err(InputError::NoImu(path.to_path_buf()));
     }
     Ok((out, rep))
+}
+
+/// How far behind the newest input a held non-IMU input may fall before it is handed on
+/// anyway (an IMU gap must not hold the frames back for ever).
+pub const HOLD_LIMIT_NS: u64 = 1_500_000_000;
+
+/// Between the validator and a consumer: resamples the IMU onto the consumers' rate
+/// ([`Resampler`]) and hands every other input (frames, side channels) on in time order with
+/// the resampled IMU, which lags its input by up to the kernel's half width. Every source uses
+/// it: the file reader here, the daemon's live sources.
+#[derive(Debug)]
+pub struct Conditioner {
+    rs: Option<Resampler>,
+    held: std::collections::VecDeque<Input>,
+    newest_ns: u64,
+    imu_out: u64,
+    made: Vec<ImuSample>,
+}
+
+impl Conditioner {
+    /// Resamples onto `imu_rate_hz` (none: passes everything through as it comes); input
+    /// steps longer than `gap_s` are gaps.
+    pub fn new(imu_rate_hz: Option<f64>, gap_s: f64) -> Self {
+        Self {
+            rs: imu_rate_hz.map(|hz| Resampler::new(hz, gap_s)),
+            held: Default::default(),
+            newest_ns: 0,
+            imu_out: 0,
+            made: Vec::new(),
+        }
+    }
+
+    /// What the resampler decided (`None`: no rate asked for).
+    pub fn mode(&self) -> Option<RateMode> {
+        self.rs.as_ref().map(Resampler::mode)
+    }
+
+    /// IMU samples handed on.
+    pub fn imu_out(&self) -> u64 {
+        self.imu_out
+    }
+
+    /// Feeds one validated input (in time order); hands what is due to `f`.
+    pub fn push<E>(
+        &mut self,
+        input: Input,
+        f: &mut dyn FnMut(Input) -> Result<Flow, E>,
+    ) -> Result<Flow, E> {
+        let Some(rs) = self.rs.as_mut() else {
+            if matches!(input, Input::Imu(_)) {
+                self.imu_out += 1;
+            }
+            return f(input);
+        };
+        self.newest_ns = self.newest_ns.max(input.t_ns());
+        match input {
+            Input::Imu(s) => {
+                let made = &mut self.made;
+                rs.push(s, &mut |o| made.push(o));
+            }
+            other => self.held.push_back(other),
+        }
+        self.release(false, f)
+    }
+
+    /// The input ended: hands on everything left.
+    pub fn finish<E>(&mut self, f: &mut dyn FnMut(Input) -> Result<Flow, E>) -> Result<Flow, E> {
+        if let Some(rs) = self.rs.as_mut() {
+            let made = &mut self.made;
+            rs.finish(&mut |o| made.push(o));
+        }
+        self.release(true, f)
+    }
+
+    fn release<E>(
+        &mut self,
+        all: bool,
+        f: &mut dyn FnMut(Input) -> Result<Flow, E>,
+    ) -> Result<Flow, E> {
+        let made = std::mem::take(&mut self.made);
+        for s in made {
+            while self.held.front().is_some_and(|h| h.t_ns() <= s.t_ns) {
+                let h = self.held.pop_front().expect("front");
+                if f(h)?.is_break() {
+                    return Ok(Flow::Break(()));
+                }
+            }
+            self.imu_out += 1;
+            if f(Input::Imu(s))?.is_break() {
+                return Ok(Flow::Break(()));
+            }
+        }
+        let native = matches!(self.mode(), Some(RateMode::Native { .. }));
+        while let Some(h) = self.held.front() {
+            if !(all || native || h.t_ns() + HOLD_LIMIT_NS < self.newest_ns) {
+                break;
+            }
+            let h = self.held.pop_front().expect("front");
+            if f(h)?.is_break() {
+                return Ok(Flow::Break(()));
+            }
+        }
+        Ok(Flow::Continue(()))
+    }
 }
