@@ -98,6 +98,11 @@ impl Bridge {
         Ok(Self { bus, subs, session, store: store.into(), robot: robot.into() })
     }
 
+    /// The fleet session (shared: the zenoh live source subscribes on it).
+    pub fn session(&self) -> zenoh::Session {
+        self.session.clone()
+    }
+
     fn key(&self, topic: &str) -> anyhow::Result<String> {
         Ok(names::fleet_key(&self.store, &self.robot, topic)?)
     }

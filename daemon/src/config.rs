@@ -111,8 +111,61 @@ impl<'de> Deserialize<'de> for Rate {
 pub enum SourceKind {
     /// Play an MCAP recording onto the bus.
     Mcap,
+    /// A phone app streams over zenoh: `piggyback/<store>/<robot>/ingest/imu` (`ImuBatch`) and
+    /// `…/ingest/camera` (`foxglove.CompressedImage`), on the fleet session (`docs/ingest.md`).
+    Zenoh,
+    /// Sensor Logger's HTTP push (`[source.http]`).
+    Http,
     /// No source of our own: another process publishes on the bus.
     None,
+}
+
+/// Which clock a live source's samples keep (`crate::ingest`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ClockMode {
+    /// The sender's timestamps, unchanged (phones keep UTC by NTP).
+    Sender,
+    /// The sender's timestamps plus the offset locked at the first batch.
+    Receiver,
+}
+
+/// Axis and unit convention of a Sensor Logger phone (its "Standardise Units & Frames"
+/// setting makes an iPhone report as Android does).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum PhonePlatform {
+    /// Android, or iOS with standardisation on: m/s², specific force (+z up when flat).
+    Android,
+    /// iOS without standardisation: acceleration negated; uncalibrated acceleration in g.
+    Ios,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct HttpSection {
+    /// Address the endpoint listens on (loopback by default; the phone's Wi-Fi address of the
+    /// edge box in a store).
+    pub listen: String,
+    /// File holding this robot's bearer token (one line); the phone sends it as
+    /// `Authorization: Bearer …` or, since Sensor Logger sets no headers, as `?token=…` in
+    /// the push URL. Empty: no token is asked (loopback only).
+    pub token_file: PathBuf,
+    /// Largest request body accepted; larger ones are refused unread (413).
+    pub max_body_bytes: u64,
+    /// The phone's axis and unit convention.
+    pub platform: PhonePlatform,
+}
+
+impl Default for HttpSection {
+    fn default() -> Self {
+        Self {
+            listen: "127.0.0.1:8090".into(),
+            token_file: PathBuf::new(),
+            max_body_bytes: 8 << 20,
+            platform: PhonePlatform::Android,
+        }
+    }
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -122,6 +175,15 @@ pub struct SourceSection {
     /// Recording to play (relative paths are relative to the working directory).
     pub path: PathBuf,
     pub rate: Rate,
+    /// Live sources: which clock the samples keep.
+    pub clock: ClockMode,
+    /// Live sources: how long samples wait for late ones of earlier time (sender time).
+    #[serde(with = "millis")]
+    pub reorder: Duration,
+    /// Live sources: a move of the clock offset larger than this is a step of the sender's clock.
+    #[serde(with = "millis")]
+    pub clock_step: Duration,
+    pub http: HttpSection,
 }
 
 impl Default for SourceSection {
@@ -130,6 +192,10 @@ impl Default for SourceSection {
             kind: SourceKind::Mcap,
             path: PathBuf::from("data/demo.mcap"),
             rate: Rate::Factor(1.0),
+            clock: ClockMode::Sender,
+            reorder: Duration::from_millis(100),
+            clock_step: Duration::from_millis(1000),
+            http: HttpSection::default(),
         }
     }
 }
@@ -424,6 +490,34 @@ pub fn validate(cfg: &Config) -> Vec<Problem> {
     }
     if cfg.source.kind == SourceKind::Mcap && cfg.source.path.as_os_str().is_empty() {
         bad("source.path", "is empty; give the recording to play".into());
+    }
+    if cfg.source.kind == SourceKind::Zenoh && !cfg.fleet.enabled {
+        bad(
+            "source.kind",
+            "is \"zenoh\" but fleet.enabled is false: the zenoh source uses the fleet's session (enable [fleet])".into(),
+        );
+    }
+    if cfg.source.kind == SourceKind::Http {
+        let h = &cfg.source.http;
+        match h.listen.parse::<std::net::SocketAddr>() {
+            Err(e) => bad(
+                "source.http.listen",
+                format!("{:?}: {e} (give ADDRESS:PORT, e.g. 127.0.0.1:8090)", h.listen),
+            ),
+            Ok(a) if !a.ip().is_loopback() && h.token_file.as_os_str().is_empty() => bad(
+                "source.http.token_file",
+                format!(
+                    "is empty but source.http.listen {a} is not loopback: give each robot a token file"
+                ),
+            ),
+            Ok(_) => {}
+        }
+        if !h.token_file.as_os_str().is_empty() && !h.token_file.is_file() {
+            bad("source.http.token_file", format!("{}: no such file", h.token_file.display()));
+        }
+        if h.max_body_bytes == 0 {
+            bad("source.http.max_body_bytes", "must be at least 1".into());
+        }
     }
     if cfg.recorder.chunk_bytes == 0 {
         bad("recorder.chunk_bytes", "must be at least 1".into());

@@ -135,7 +135,9 @@ pub fn run(cfg: &Config, effective_config: &Path) -> anyhow::Result<Outcome> {
     // the publishers that exist when it is created, but to a later publisher only at its next
     // receive — a fast source could fill its queue before that and lose samples.
     let pubs = match cfg.source.kind {
-        SourceKind::Mcap => Some(Publishers::new(&daemon_bus)?),
+        SourceKind::Mcap | SourceKind::Zenoh | SourceKind::Http => {
+            Some(Publishers::new(&daemon_bus)?)
+        }
         SourceKind::None => None,
     };
 
@@ -154,8 +156,11 @@ pub fn run(cfg: &Config, effective_config: &Path) -> anyhow::Result<Outcome> {
         None
     };
 
+    // The zenoh source subscribes on the fleet's one session.
+    let mut fleet_session = None;
     let bridge = if cfg.fleet.enabled {
         let br = Bridge::new(&cfg.fleet, &cfg.daemon.store, &cfg.daemon.robot, &cfg.bus)?;
+        fleet_session = Some(br.session());
         let b = board.clone();
         Some(Background::spawn("fleet bridge", move |stop| br.run(b, stop))?)
     } else {
@@ -194,6 +199,16 @@ pub fn run(cfg: &Config, effective_config: &Path) -> anyhow::Result<Outcome> {
 
     let src_stop = Arc::new(AtomicBool::new(false));
     let mut source = match pubs {
+        Some(pubs) if cfg.source.kind != SourceKind::Mcap => {
+            tracing::info!(kind = ?cfg.source.kind, clock = ?cfg.source.clock, "live source");
+            Some(crate::ingest::spawn_live(
+                cfg,
+                fleet_session.take(),
+                pubs,
+                board.clone(),
+                src_stop.clone(),
+            )?)
+        }
         Some(pubs) => {
             tracing::info!(path = %cfg.source.path.display(), rate = ?cfg.source.rate, "playing");
             Some(play::spawn_play(

@@ -5,6 +5,7 @@ mod bridge;
 mod config;
 mod daemon;
 mod import;
+mod ingest;
 mod play;
 mod progress;
 mod query;

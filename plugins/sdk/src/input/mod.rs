@@ -27,7 +27,7 @@ use piggyback_proto::recording::{Reader, RecordingError};
 use piggyback_proto::shm::{FrameHeader, ImuSample};
 
 pub use self::csv::{CsvError, CsvTable, read_imu_csv};
-pub use self::resample::{RateMode, Resampler};
+pub use self::resample::{RateMode, Resampler, SplitJoiner};
 pub use self::validate::{DEFAULT_GAP_S, Defect, InputSummary, Validator, Verdict};
 
 /// How much log time the reorder buffer holds back.

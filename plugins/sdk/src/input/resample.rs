@@ -90,6 +90,8 @@ pub struct Resampler {
     /// Its sequence number.
     next_seq: u64,
     made: u64,
+    /// Never native: always onto the grid ([`Resampler::on_grid`]).
+    grid_only: bool,
 }
 
 fn grid_ceil(t: u64, period: u64) -> u64 {
@@ -109,7 +111,15 @@ impl Resampler {
             next_ns: None,
             next_seq: 0,
             made: 0,
+            grid_only: false,
         }
+    }
+
+    /// A resampler that always puts its outputs on the grid, also at the target rate itself
+    /// (filtered at or above it, interpolated below): for a stream that must meet another on
+    /// the same grid points ([`SplitJoiner`]).
+    pub fn on_grid(target_hz: f64, gap_s: f64) -> Self {
+        Self { grid_only: true, ..Self::new(target_hz, gap_s) }
     }
 
     /// What was decided so far.
@@ -160,7 +170,10 @@ impl Resampler {
     fn decide(&mut self, out: &mut dyn FnMut(ImuSample)) {
         let mut steps: Vec<u64> =
             self.buf.iter().zip(self.buf.iter().skip(1)).map(|(a, b)| b.t_ns - a.t_ns).collect();
-        if steps.is_empty() {
+        if steps.is_empty() && self.grid_only {
+            // One sample: onto the grid only if it lies on it.
+            self.mode = RateMode::Filtered { measured_hz: self.target_hz };
+        } else if steps.is_empty() {
             // One sample: nothing to measure; pass it as it is.
             self.mode = RateMode::Native { measured_hz: self.target_hz };
         } else {
@@ -168,7 +181,13 @@ impl Resampler {
             let median = steps[steps.len() / 2].max(1) as f64 * 1e-9;
             let measured_hz = 1.0 / median;
             let rel = measured_hz / self.target_hz - 1.0;
-            self.mode = if rel.abs() <= RATE_TOLERANCE {
+            self.mode = if self.grid_only {
+                if rel >= -RATE_TOLERANCE {
+                    RateMode::Filtered { measured_hz }
+                } else {
+                    RateMode::Interpolated { measured_hz }
+                }
+            } else if rel.abs() <= RATE_TOLERANCE {
                 RateMode::Native { measured_hz }
             } else if rel > 0.0 {
                 RateMode::Filtered { measured_hz }
@@ -302,6 +321,86 @@ impl Resampler {
             self.next_seq += 1;
         }
         self.buf.push_back(s);
+    }
+}
+
+/// Accelerometer and gyroscope logged as two streams with their own timestamps (phone apps
+/// do): each resampled onto the same absolute grid ([`Resampler::on_grid`]), then joined per
+/// grid point into one IMU stream. A grid point only one of them reached (a gap in the other)
+/// is left out and counted.
+#[derive(Debug, Clone)]
+pub struct SplitJoiner {
+    acc: Resampler,
+    gyr: Resampler,
+    a: VecDeque<(u64, [f64; 3])>,
+    g: VecDeque<(u64, [f64; 3])>,
+    period_ns: u64,
+    /// Grid points only one stream reached.
+    pub unmatched: u64,
+}
+
+impl SplitJoiner {
+    pub fn new(target_hz: f64, gap_s: f64) -> Self {
+        let acc = Resampler::on_grid(target_hz, gap_s);
+        let period_ns = acc.period_ns;
+        Self {
+            acc,
+            gyr: Resampler::on_grid(target_hz, gap_s),
+            a: VecDeque::new(),
+            g: VecDeque::new(),
+            period_ns,
+            unmatched: 0,
+        }
+    }
+
+    /// What the two resamplers decided (accelerometer, gyroscope).
+    pub fn modes(&self) -> (RateMode, RateMode) {
+        (self.acc.mode(), self.gyr.mode())
+    }
+
+    /// One accelerometer reading (specific force, m/s², phone frame), after the previous one.
+    pub fn push_acc(&mut self, t_ns: u64, v: [f64; 3], out: &mut dyn FnMut(ImuSample)) {
+        let a = &mut self.a;
+        self.acc.push(ImuSample { t_ns, seq: 0, acc: v, gyr: [0.0; 3] }, &mut |o| {
+            a.push_back((o.t_ns, o.acc))
+        });
+        self.join(out);
+    }
+
+    /// One gyroscope reading (rad/s, phone frame), after the previous one.
+    pub fn push_gyr(&mut self, t_ns: u64, v: [f64; 3], out: &mut dyn FnMut(ImuSample)) {
+        let g = &mut self.g;
+        self.gyr.push(ImuSample { t_ns, seq: 0, acc: [0.0; 3], gyr: v }, &mut |o| {
+            g.push_back((o.t_ns, o.gyr))
+        });
+        self.join(out);
+    }
+
+    /// Both streams ended.
+    pub fn finish(&mut self, out: &mut dyn FnMut(ImuSample)) {
+        let (a, g) = (&mut self.a, &mut self.g);
+        self.acc.finish(&mut |o| a.push_back((o.t_ns, o.acc)));
+        self.gyr.finish(&mut |o| g.push_back((o.t_ns, o.gyr)));
+        self.join(out);
+        self.unmatched += (self.a.len() + self.g.len()) as u64;
+        self.a.clear();
+        self.g.clear();
+    }
+
+    fn join(&mut self, out: &mut dyn FnMut(ImuSample)) {
+        while let (Some(&(ta, va)), Some(&(tg, vg))) = (self.a.front(), self.g.front()) {
+            if ta == tg {
+                out(ImuSample { t_ns: ta, seq: ta / self.period_ns, acc: va, gyr: vg });
+                self.a.pop_front();
+                self.g.pop_front();
+            } else if ta < tg {
+                self.a.pop_front();
+                self.unmatched += 1;
+            } else {
+                self.g.pop_front();
+                self.unmatched += 1;
+            }
+        }
     }
 }
 
@@ -450,6 +549,32 @@ mod tests {
         for s in &out {
             let want = 3.0 * s.t_ns as f64 * 1e-9;
             assert!((s.acc[0] - want).abs() < 1e-6 * want.abs().max(1.0));
+        }
+    }
+
+    /// Two streams at 100 Hz with timestamps 3 ms apart meet on the 50 Hz grid.
+    #[test]
+    fn split_streams_are_joined_on_the_grid() {
+        let mut j = SplitJoiner::new(50.0, 0.1);
+        let mut out = Vec::new();
+        for k in 0..500u64 {
+            let t = 1_000_000_000_000 + k * 10_000_000;
+            let x = k as f64 * 0.01;
+            j.push_acc(t, [x, 0.0, 9.81], &mut |o| out.push(o));
+            j.push_gyr(t + 3_000_000, [0.0, 0.0, 2.0 * x], &mut |o| out.push(o));
+        }
+        j.finish(&mut |o| out.push(o));
+        assert!(matches!(j.modes().0, RateMode::Filtered { .. }));
+        assert!(out.len() >= 245, "{}", out.len());
+        for w in out.windows(2) {
+            assert_eq!(w[1].t_ns - w[0].t_ns, 20_000_000);
+            assert_eq!(w[1].seq, w[0].seq + 1);
+        }
+        // a ramp in each stream, read at the grid time
+        for s in &out[15..out.len() - 15] {
+            let tk = (s.t_ns - 1_000_000_000_000) as f64 * 1e-9;
+            assert!((s.acc[0] - tk).abs() < 1e-3, "{} vs {tk}", s.acc[0]);
+            assert!((s.gyr[2] - 2.0 * (tk - 0.003)).abs() < 2e-3, "{}", s.gyr[2]);
         }
     }
 

@@ -1,0 +1,577 @@
+//! Live sources: a real phone (or the robot's board) streams its IMU and camera into the daemon.
+//!
+//! Every transport — zenoh ([`zenoh_ingest`]: `…/ingest/imu` and `…/ingest/camera`), Sensor
+//! Logger's HTTP push ([`http`]) — turns what it receives into [`Arrival`]s on one channel. One
+//! [`Feed`] puts them in order, applies the clock rule, and passes every sample through the
+//! one validator and the one resampler (`piggyback_sdk::input`), then the playback's
+//! [`Feeder`] (run segmentation, bus, board): a live stream reaches the stages the way a
+//! recording of it does in `play` and `replay`.
+//!
+//! The rules (`docs/ingest.md`):
+//!
+//! * **Order.** Samples are held in a reorder buffer for `reorder` (100 ms) of sender time
+//!   behind the newest one, and handed on in time order. A sample placed before samples that
+//!   arrived earlier is counted (`reordered`); one older than what was already handed on is
+//!   dropped and counted (`late`). Nothing is reordered silently.
+//! * **Duplicates.** A batch whose sequence number was seen in the last 1024 is dropped
+//!   (`duplicate_batches`); a repeated sample time is the validator's duplicate.
+//! * **Clock.** The offset receiver − sender is the smallest (arrival time − newest sample
+//!   time) seen, a lower envelope of the transport delay (reported as `clock_offset_s`).
+//!   `clock = "sender"` (default) keeps the sender's timestamps: phones keep UTC by NTP, and a
+//!   recording of the stream then replays with the same times. `clock = "receiver"` adds the
+//!   offset locked at the first batch to every sample and frame; when the envelope over the
+//!   last 50 batches moves by more than `clock_step` (1 s) from it — the sender's clock was
+//!   stepped — the offset is locked again and the step counted (`clock_steps`); samples that
+//!   then fall behind are the validator's `backwards`.
+//! * **Gaps** are the validator's (`gaps`, `longest_gap_s` in status); the resampler leaves them
+//!   gaps.
+
+pub mod http;
+pub mod sensorlogger;
+pub mod zenoh_ingest;
+
+use std::collections::{BTreeMap, HashSet, VecDeque};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::mpsc::{Receiver, RecvTimeoutError};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use piggyback_proto::pb;
+use piggyback_proto::shm::{FrameHeader, ImuSample};
+use piggyback_sdk::input::{Conditioner, Flow, Input, Validator, Verdict};
+use piggyback_sdk::runs::SegmenterConfig;
+
+use crate::config::{ClockMode, SourceSection};
+use crate::play::{Feeder, PlayReport, Publishers};
+use crate::status::{Board, wall_ns};
+
+/// Batches remembered for duplicate detection.
+const SEEN_BATCHES: usize = 1024;
+/// Batches over which the clock envelope is watched for steps.
+const STEP_WINDOW: usize = 50;
+/// Arrivals a transport may queue before it refuses more (bounded memory).
+pub const QUEUE: usize = 4096;
+
+/// What a transport hands the feed.
+#[derive(Debug)]
+pub enum Arrival {
+    /// IMU samples on the sender's clock, any order, any rate. `batch`: the sender's batch
+    /// sequence number, when it has one.
+    Imu { batch: Option<u64>, samples: Vec<ImuSample>, recv_ns: u64 },
+    /// A camera frame on the sender's clock.
+    Frame { header: FrameHeader, data: Vec<u8>, recv_ns: u64 },
+    /// The sender ended its stream: the input ends, as at the end of a file.
+    End,
+}
+
+/// Counts the transports keep themselves (refusals happen before an arrival exists).
+#[derive(Debug, Default)]
+pub struct TransportCounters {
+    /// Batches refused: undecodable, malformed, wrong token, too large, queue full.
+    pub rejected: AtomicU64,
+    /// The last refusal, for status.
+    pub last_error: Mutex<String>,
+}
+
+impl TransportCounters {
+    pub fn reject(&self, why: impl Into<String>) {
+        let why = why.into();
+        let n = self.rejected.fetch_add(1, Ordering::Relaxed);
+        // once per power of two: a misbehaving sender does not flood the log
+        if (n + 1).is_power_of_two() {
+            tracing::warn!(rejected = n + 1, "ingest: refused: {why}");
+        }
+        if let Ok(mut g) = self.last_error.lock() {
+            *g = why;
+        }
+    }
+}
+
+/// The order, duplicate and clock rules, the validator and the resampler (module docs).
+pub struct Feed {
+    clock: ClockMode,
+    reorder_ns: u64,
+    step_ns: i64,
+    validator: Validator,
+    cond: Conditioner,
+    /// Held samples by (time, arrival order).
+    held: BTreeMap<(u64, u64), ImuSample>,
+    arrivals: u64,
+    newest: u64,
+    /// Samples up to this time have been handed on.
+    released: Option<u64>,
+    seen: HashSet<u64>,
+    seen_order: VecDeque<u64>,
+    /// Lowest (arrival − newest sample) seen, ns.
+    envelope: Option<i64>,
+    recent: VecDeque<i64>,
+    locked: Option<i64>,
+    last_arrival: Option<Instant>,
+    status: pb::IngestStatus,
+}
+
+impl Feed {
+    /// A feed for `transport` resampling onto `imu_rate_hz`.
+    pub fn new(src: &SourceSection, transport: &str, imu_rate_hz: Option<f64>) -> Self {
+        let gap_s = piggyback_sdk::input::DEFAULT_GAP_S;
+        Self {
+            clock: src.clock,
+            reorder_ns: src.reorder.as_nanos() as u64,
+            step_ns: src.clock_step.as_nanos() as i64,
+            validator: Validator::new(transport.to_string(), "sample", gap_s),
+            cond: Conditioner::new(imu_rate_hz, gap_s),
+            held: BTreeMap::new(),
+            arrivals: 0,
+            newest: 0,
+            released: None,
+            seen: HashSet::new(),
+            seen_order: VecDeque::new(),
+            envelope: None,
+            recent: VecDeque::new(),
+            locked: None,
+            last_arrival: None,
+            status: pb::IngestStatus {
+                transport: transport.to_string(),
+                clock: match src.clock {
+                    ClockMode::Sender => "sender",
+                    ClockMode::Receiver => "receiver",
+                }
+                .into(),
+                rate_mode: "deciding".into(),
+                ..Default::default()
+            },
+        }
+    }
+
+    /// The figures so far.
+    pub fn status(&self) -> pb::IngestStatus {
+        let mut s = self.status.clone();
+        s.clock_offset_s = self.envelope.map(|e| e as f64 * 1e-9).unwrap_or(0.0);
+        if let Some(m) = self.cond.mode() {
+            s.rate_mode = match m {
+                piggyback_sdk::input::RateMode::Deciding => "deciding",
+                piggyback_sdk::input::RateMode::Native { .. } => "native",
+                piggyback_sdk::input::RateMode::Filtered { .. } => "filtered",
+                piggyback_sdk::input::RateMode::Interpolated { .. } => "interpolated",
+            }
+            .into();
+            s.measured_rate_hz = m.measured_hz().unwrap_or(0.0);
+        }
+        s
+    }
+
+    /// The validator's counts.
+    pub fn input_summary(&self) -> piggyback_sdk::input::InputSummary {
+        self.validator.summary()
+    }
+
+    /// The clock's offset for samples arriving at `recv_ns` whose newest is `newest_ns`.
+    fn clock(&mut self, recv_ns: u64, newest_ns: u64) -> i64 {
+        let est = recv_ns as i64 - newest_ns as i64;
+        self.envelope = Some(self.envelope.map_or(est, |e| e.min(est)));
+        self.recent.push_back(est);
+        if self.recent.len() > STEP_WINDOW {
+            self.recent.pop_front();
+        }
+        let window_min = self.recent.iter().copied().min().unwrap_or(est);
+        match self.locked {
+            None => self.locked = Some(est),
+            Some(l) if (window_min - l).abs() > self.step_ns || est < l - self.step_ns => {
+                let now = if est < l - self.step_ns { est } else { window_min };
+                tracing::warn!(
+                    from_s = l as f64 * 1e-9,
+                    to_s = now as f64 * 1e-9,
+                    "ingest: the sender's clock stepped; offset locked again"
+                );
+                self.status.clock_steps += 1;
+                self.locked = Some(now);
+                self.envelope = Some(now);
+                self.recent.clear();
+                self.recent.push_back(now);
+            }
+            Some(_) => {}
+        }
+        match self.clock {
+            ClockMode::Sender => 0,
+            ClockMode::Receiver => self.locked.unwrap_or(0),
+        }
+    }
+
+    /// Takes one arrival; hands what is due on to `out`. Returns `false` at the sender's end.
+    pub fn arrive(
+        &mut self,
+        a: Arrival,
+        out: &mut dyn FnMut(Input, &piggyback_sdk::input::InputSummary) -> anyhow::Result<()>,
+    ) -> anyhow::Result<bool> {
+        self.last_arrival = Some(Instant::now());
+        match a {
+            Arrival::End => {
+                self.finish(out)?;
+                return Ok(false);
+            }
+            Arrival::Imu { batch, samples, recv_ns } => {
+                self.status.batches += 1;
+                if let Some(b) = batch {
+                    if !self.seen.insert(b) {
+                        self.status.duplicate_batches += 1;
+                        return Ok(true);
+                    }
+                    self.seen_order.push_back(b);
+                    if self.seen_order.len() > SEEN_BATCHES
+                        && let Some(old) = self.seen_order.pop_front()
+                    {
+                        self.seen.remove(&old);
+                    }
+                }
+                let Some(newest) = samples.iter().map(|s| s.t_ns).max() else { return Ok(true) };
+                let shift = self.clock(recv_ns, newest);
+                for mut s in samples {
+                    s.t_ns = s.t_ns.saturating_add_signed(shift);
+                    if self.released.is_some_and(|r| s.t_ns <= r) {
+                        self.status.late += 1;
+                        continue;
+                    }
+                    if self.held.range((s.t_ns + 1, 0)..).next().is_some() {
+                        self.status.reordered += 1;
+                    }
+                    self.held.insert((s.t_ns, self.arrivals), s);
+                    self.arrivals += 1;
+                    self.newest = self.newest.max(s.t_ns);
+                }
+                self.release(self.newest.saturating_sub(self.reorder_ns), out)?;
+            }
+            Arrival::Frame { mut header, data, recv_ns } => {
+                self.status.frames += 1;
+                let shift = match self.clock {
+                    ClockMode::Sender => 0,
+                    ClockMode::Receiver => {
+                        self.locked.unwrap_or_else(|| recv_ns as i64 - header.t_ns as i64)
+                    }
+                };
+                header.t_ns = header.t_ns.saturating_add_signed(shift);
+                let sum = self.validator.summary();
+                let _: Flow = self.cond.push(Input::Frame { header, data }, &mut |i| {
+                    out(i, &sum).map(|_| Flow::Continue(()))
+                })?;
+            }
+        }
+        Ok(true)
+    }
+
+    /// Hands on every held sample up to `until` (sender time), in time order.
+    fn release(
+        &mut self,
+        until: u64,
+        out: &mut dyn FnMut(Input, &piggyback_sdk::input::InputSummary) -> anyhow::Result<()>,
+    ) -> anyhow::Result<()> {
+        while let Some((&(t, k), _)) = self.held.first_key_value() {
+            if t > until {
+                break;
+            }
+            let s = self.held.remove(&(t, k)).expect("first");
+            self.released = Some(self.released.map_or(t, |r| r.max(t)));
+            if let Verdict::Accept { .. } = self.validator.check(&s, k) {
+                let sum = self.validator.summary();
+                let _: Flow = self
+                    .cond
+                    .push(Input::Imu(s), &mut |i| out(i, &sum).map(|_| Flow::Continue(())))?;
+            }
+        }
+        Ok(())
+    }
+
+    /// Nothing arrived for a reorder window of wall time: the held samples are handed on
+    /// (a sender that paused must not keep its last samples back).
+    pub fn idle(
+        &mut self,
+        out: &mut dyn FnMut(Input, &piggyback_sdk::input::InputSummary) -> anyhow::Result<()>,
+    ) -> anyhow::Result<()> {
+        let quiet = self
+            .last_arrival
+            .is_some_and(|t| t.elapsed() >= Duration::from_nanos(self.reorder_ns.max(1)));
+        if quiet && !self.held.is_empty() {
+            self.release(u64::MAX, out)?;
+        }
+        Ok(())
+    }
+
+    /// The input ended: hands on everything held, the resampler's tail included.
+    pub fn finish(
+        &mut self,
+        out: &mut dyn FnMut(Input, &piggyback_sdk::input::InputSummary) -> anyhow::Result<()>,
+    ) -> anyhow::Result<()> {
+        self.release(u64::MAX, out)?;
+        let sum = self.validator.summary();
+        let _: Flow = self.cond.finish(&mut |i| out(i, &sum).map(|_| Flow::Continue(())))?;
+        Ok(())
+    }
+}
+
+/// Runs a live source: arrivals from `rx` through the [`Feed`] and the [`Feeder`] until the
+/// sender ends its stream, every transport is gone, or `stop` is set.
+#[allow(clippy::too_many_arguments)]
+pub fn live(
+    rx: Receiver<Arrival>,
+    src: &SourceSection,
+    transport: &str,
+    counters: &TransportCounters,
+    imu_rate_hz: Option<f64>,
+    ids: (&str, &str),
+    runs: &SegmenterConfig,
+    pubs: &mut Publishers,
+    board: &Board,
+    stop: &AtomicBool,
+) -> anyhow::Result<PlayReport> {
+    let mut feeder = Feeder::new(ids, runs, pubs, board, stop);
+    let mut feed = Feed::new(src, transport, imu_rate_hz);
+    let mut last_status = Instant::now();
+    let mut interrupted = false;
+    let mut failed = None;
+    loop {
+        if stop.load(Ordering::Relaxed) {
+            interrupted = true;
+            break;
+        }
+        let step = match rx.recv_timeout(Duration::from_millis(20)) {
+            Ok(a) => feed.arrive(a, &mut |i, s| feeder.input(i, s)),
+            Err(RecvTimeoutError::Timeout) => {
+                feed.idle(&mut |i, s| feeder.input(i, s)).map(|_| true)
+            }
+            Err(RecvTimeoutError::Disconnected) => {
+                feed.finish(&mut |i, s| feeder.input(i, s)).map(|_| false)
+            }
+        };
+        match step {
+            Ok(true) => {}
+            Ok(false) => break,
+            Err(e) => {
+                failed = Some(e);
+                break;
+            }
+        }
+        if last_status.elapsed() >= Duration::from_millis(500) {
+            last_status = Instant::now();
+            board.set_ingest(with_counters(feed.status(), counters));
+            board.set_input(feed.input_summary().to_pb());
+        }
+    }
+    if interrupted && failed.is_none() {
+        // What arrived before the stop is handed on.
+        if let Err(e) = feed.finish(&mut |i, s| feeder.input(i, s)) {
+            failed = Some(e);
+        }
+    }
+    board.set_ingest(with_counters(feed.status(), counters));
+    let summary = feed.input_summary();
+    board.set_input(summary.to_pb());
+    let mut rep = feeder.finish(interrupted, failed.is_some(), false)?;
+    rep.input.imu = summary;
+    rep.input.rate = feed.cond.mode();
+    rep.input.imu_out = feed.cond.imu_out();
+    rep.input.path = transport.into();
+    tracing::info!(status = ?feed.status(), rejected = counters.rejected.load(Ordering::Relaxed), "live source ended");
+    match failed {
+        Some(e) => Err(e),
+        None => Ok(rep),
+    }
+}
+
+fn with_counters(mut s: pb::IngestStatus, c: &TransportCounters) -> pb::IngestStatus {
+    s.rejected = c.rejected.load(Ordering::Relaxed);
+    s
+}
+
+/// The receiver's clock now, ns since the Unix epoch.
+pub fn now_ns() -> u64 {
+    wall_ns()
+}
+
+/// A transport's handle: what it needs to stop and what it counted.
+pub struct Transport {
+    pub counters: Arc<TransportCounters>,
+    /// Held to keep the transport up (its subscriptions or server); dropping it stops it.
+    pub _guard: Box<dyn Send>,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn src(clock: ClockMode) -> SourceSection {
+        SourceSection { clock, ..SourceSection::default() }
+    }
+
+    fn sample(t_ms: u64) -> ImuSample {
+        ImuSample { t_ns: t_ms * 1_000_000, seq: t_ms, acc: [0.0, 0.0, 9.81], gyr: [0.0; 3] }
+    }
+
+    fn drive(feed: &mut Feed, arrivals: Vec<Arrival>) -> Vec<u64> {
+        let mut out = Vec::new();
+        for a in arrivals {
+            feed.arrive(a, &mut |i, _| {
+                if let Input::Imu(s) = i {
+                    out.push(s.t_ns / 1_000_000);
+                }
+                Ok(())
+            })
+            .unwrap();
+        }
+        feed.finish(&mut |i, _| {
+            if let Input::Imu(s) = i {
+                out.push(s.t_ns / 1_000_000);
+            }
+            Ok(())
+        })
+        .unwrap();
+        out
+    }
+
+    fn batch(b: u64, ms: &[u64], recv_ms: u64) -> Arrival {
+        Arrival::Imu {
+            batch: Some(b),
+            samples: ms.iter().map(|&m| sample(m)).collect(),
+            recv_ns: recv_ms * 1_000_000,
+        }
+    }
+
+    #[test]
+    fn order_duplicates_and_late_samples_are_counted_never_silent() {
+        let mut f = Feed::new(&src(ClockMode::Sender), "test", None);
+        let out = drive(
+            &mut f,
+            vec![
+                batch(0, &[1000, 1020, 1060, 1040], 1070), // reordered within the batch
+                batch(1, &[1080, 1100], 1110),
+                batch(1, &[1080, 1100], 1111), // the same batch again
+                batch(3, &[1200, 1220, 1240, 1260], 1270), // arrives before batch 2
+                batch(2, &[1120, 1140], 1280), // within the reorder window
+                batch(4, &[1300, 1400, 1500], 1510),
+                batch(5, &[1160], 1520), // far too late
+            ],
+        );
+        let s = f.status();
+        assert_eq!(s.batches, 7);
+        assert_eq!(s.duplicate_batches, 1);
+        assert_eq!(s.reordered, 3, "{s:?}");
+        assert_eq!(s.late, 1);
+        let mut sorted = out.clone();
+        sorted.sort_unstable();
+        assert_eq!(out, sorted, "handed on in time order");
+        assert!(!out.contains(&1160));
+        assert_eq!(out.len(), 15);
+        // the envelope: the smallest arrival − newest sample
+        assert!((s.clock_offset_s - 0.0).abs() < 0.0105, "{}", s.clock_offset_s);
+    }
+
+    #[test]
+    fn receiver_clock_adds_the_locked_offset_and_relocks_on_a_step() {
+        let mut f = Feed::new(&src(ClockMode::Receiver), "test", None);
+        // sender 5 s behind the receiver, 10 ms transport delay
+        let mut arrivals = Vec::new();
+        for b in 0..10 {
+            let t = 1000 + b * 100;
+            arrivals.push(batch(b, &[t, t + 50], t + 50 + 5010));
+        }
+        // the sender's clock steps 3 s forward
+        for b in 10..20 {
+            let t = 1000 + b * 100 + 3000;
+            arrivals.push(batch(b, &[t, t + 50], t + 50 + 2010));
+        }
+        let out = drive(&mut f, arrivals);
+        let s = f.status();
+        assert_eq!(s.clock_steps, 1, "{s:?}");
+        assert_eq!(out[0], 1000 + 5010);
+        // after the step the samples carry receiver time again
+        assert_eq!(*out.last().unwrap(), 1000 + 1900 + 3000 + 50 + 2010);
+    }
+
+    #[test]
+    fn a_400_hz_stream_is_resampled_like_the_file_reader_does() {
+        let mut f = Feed::new(&src(ClockMode::Sender), "test", Some(50.0));
+        let samples: Vec<ImuSample> = (0..2000)
+            .map(|k| ImuSample {
+                t_ns: 1_000_000_000_000 + k * 2_500_000,
+                seq: k,
+                acc: [0.0, 0.0, 9.81],
+                gyr: [0.0; 3],
+            })
+            .collect();
+        let mut arrivals = Vec::new();
+        for (b, c) in samples.chunks(40).enumerate() {
+            arrivals.push(Arrival::Imu {
+                batch: Some(b as u64),
+                samples: c.to_vec(),
+                recv_ns: c.last().unwrap().t_ns + 1_000_000,
+            });
+        }
+        let out = drive(&mut f, arrivals);
+        let mut direct = Conditioner::new(Some(50.0), piggyback_sdk::input::DEFAULT_GAP_S);
+        let mut want = Vec::new();
+        for s in &samples {
+            let _: Flow = direct
+                .push::<()>(Input::Imu(*s), &mut |i| {
+                    want.push(i.t_ns() / 1_000_000);
+                    Ok(Flow::Continue(()))
+                })
+                .unwrap();
+        }
+        let _: Flow = direct
+            .finish::<()>(&mut |i| {
+                want.push(i.t_ns() / 1_000_000);
+                Ok(Flow::Continue(()))
+            })
+            .unwrap();
+        assert_eq!(out, want);
+        assert_eq!(f.status().rate_mode, "filtered");
+    }
+}
+
+/// Starts the configured live source (`source.kind` zenoh or http) on its own thread, as
+/// `play::spawn_play` does for a file. The transport is up (subscribed, listening) when this
+/// returns, so a bad address fails the start, not the run.
+pub fn spawn_live(
+    cfg: &crate::config::Config,
+    session: Option<zenoh::Session>,
+    mut pubs: Publishers,
+    board: Arc<Board>,
+    stop: Arc<AtomicBool>,
+) -> anyhow::Result<std::thread::JoinHandle<anyhow::Result<(PlayReport, Publishers)>>> {
+    use crate::config::SourceKind;
+    let imu_rate_hz = crate::stages::imu_rate_hz(&cfg.stages);
+    let (tx, rx) = std::sync::mpsc::sync_channel(QUEUE);
+    let (transport, name) = match cfg.source.kind {
+        SourceKind::Zenoh => {
+            let session = session.ok_or_else(|| {
+                anyhow::anyhow!("source.kind = \"zenoh\" needs the fleet session ([fleet] enabled)")
+            })?;
+            (zenoh_ingest::start(&session, &cfg.daemon.store, &cfg.daemon.robot, tx)?, "zenoh")
+        }
+        SourceKind::Http => {
+            let (t, addr) = http::start(&cfg.source.http, imu_rate_hz.unwrap_or(50.0), tx)?;
+            tracing::info!(%addr, "ingest: http");
+            (t, "http")
+        }
+        other => anyhow::bail!("source.kind {other:?} is not a live source"),
+    };
+    let src = cfg.source.clone();
+    let ids = (cfg.daemon.store.clone(), cfg.daemon.robot.clone());
+    let runs = cfg.runs.clone();
+    Ok(std::thread::Builder::new().name("source".into()).spawn(move || {
+        let _span = tracing::info_span!("source", transport = name).entered();
+        let counters = transport.counters.clone();
+        let rep = live(
+            rx,
+            &src,
+            name,
+            &counters,
+            imu_rate_hz,
+            (&ids.0, &ids.1),
+            &runs,
+            &mut pubs,
+            &board,
+            &stop,
+        );
+        drop(transport);
+        Ok((rep?, pubs))
+    })?)
+}
