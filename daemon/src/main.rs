@@ -13,6 +13,7 @@ mod recorder;
 mod replay;
 mod stages;
 mod status;
+mod stream;
 mod supervisor;
 
 use std::path::{Path, PathBuf};
@@ -69,9 +70,16 @@ enum Cmd {
         #[command(flatten)]
         run: RunArgs,
     },
-    /// Import a CSV IMU log (header t,ax,ay,az,gx,gy,gz; s, m/s², rad/s, phone frame) to MCAP.
+    /// Import a CSV IMU log (header t,ax,ay,az,gx,gy,gz; s, m/s², rad/s, phone frame), or a
+    /// Sensor Logger zip export (its accelerometer, gyroscope and camera files, resampled as
+    /// its HTTP push is), to MCAP.
     Import {
+        /// The CSV log, or the Sensor Logger export (.zip).
         imu_csv: PathBuf,
+        /// .zip: the phone's axis and unit convention (default: from the export's
+        /// Metadata.csv; `ios` = an iPhone without "Standardise Units & Frames").
+        #[arg(long, value_name = "android|ios")]
+        platform: Option<String>,
         /// Frame index, header `t,file` (seconds; JPEG paths relative to this CSV).
         #[arg(long)]
         frames: Option<PathBuf>,
@@ -187,6 +195,37 @@ enum Cmd {
         /// How long to wait for the robots' answers, ms.
         #[arg(long, default_value_t = 1000)]
         timeout_ms: u64,
+    },
+    /// The reference publisher of the zenoh ingest: streams a recording or CSV IMU log as a
+    /// phone app would (`ImuBatch` on `piggyback/<store>/<robot>/ingest/imu`, frames as
+    /// `foxglove.CompressedImage` on `…/ingest/camera`), paced at real time, then a last batch.
+    Stream {
+        /// The recording (.mcap) or IMU log (.csv, header t,ax,ay,az,gx,gy,gz), at any rate.
+        file: PathBuf,
+        /// The robot's store.
+        #[arg(long, default_value = "demo-store")]
+        store: String,
+        /// The robot.
+        #[arg(long, default_value = "robot-1")]
+        robot: String,
+        /// zenoh endpoint(s) to connect to (the daemon's listen endpoint, or a store router).
+        #[arg(long, default_value = "tcp/127.0.0.1:7447")]
+        connect: Vec<String>,
+        /// A native zenoh json5 config (TLS) applied first.
+        #[arg(long, value_name = "FILE")]
+        zenoh_config: Option<PathBuf>,
+        /// Pace: factor of real time, or "max".
+        #[arg(long, default_value = "1")]
+        rate: config::Rate,
+        /// One IMU batch per this many ms of samples.
+        #[arg(long, default_value_t = 100)]
+        batch_ms: u64,
+        /// How long to wait for the daemon's subscription, s.
+        #[arg(long, default_value_t = 30.0)]
+        wait_s: f64,
+        /// Print what was sent as JSON.
+        #[arg(long)]
+        json: bool,
     },
     /// Where is ITEM? Asks every robot's map (`piggyback/<store>/<robot>/map?item=ITEM`) and
     /// prints the matches, best first, with store, robot, position and how sure the map is.
@@ -521,8 +560,40 @@ fn real_main(cli: Cli) -> anyhow::Result<u8> {
             init_logging(log_format(cfg.daemon.log_format));
             cmd_run(cfg)
         }
-        Cmd::Import { ref imu_csv, ref frames, ref truth, ref output, max_gap_s } => {
+        Cmd::Import {
+            ref imu_csv,
+            ref frames,
+            ref truth,
+            ref output,
+            max_gap_s: _,
+            ref platform,
+        } if imu_csv.extension().is_some_and(|e| e.eq_ignore_ascii_case("zip")) => {
             init_logging(log_format(LogFormat::Text));
+            if frames.is_some() || truth.is_some() {
+                anyhow::bail!(
+                    "--frames and --truth are for a CSV log; a Sensor Logger export carries its own camera files"
+                );
+            }
+            let platform = match platform.as_deref() {
+                None => None,
+                Some("android") => Some(config::PhonePlatform::Android),
+                Some("ios") => Some(config::PhonePlatform::Ios),
+                Some(other) => anyhow::bail!("--platform {other:?}: use android or ios"),
+            };
+            let rate = piggyback_rae_odometry::config::OdometryConfig::default()
+                .preprocess
+                .orientation
+                .sample_rate_hz;
+            let r = import::import_sensor_logger(imu_csv, output, platform, rate)
+                .with_context(|| format!("import refused ({} not written)", output.display()))?;
+            tracing::info!(imu = r.imu, dropped = r.input.dropped(), frames = r.frames, output = %output.display(), "imported");
+            Ok(exit::OK)
+        }
+        Cmd::Import { ref imu_csv, ref frames, ref truth, ref output, max_gap_s, ref platform } => {
+            init_logging(log_format(LogFormat::Text));
+            if platform.is_some() {
+                anyhow::bail!("--platform is for a Sensor Logger export (.zip), not a CSV log");
+            }
             let extras =
                 import::ImportExtras { frames_csv: frames.as_deref(), truth_tum: truth.as_deref() };
             let r = import::import(imu_csv, &extras, output, max_gap_s)
@@ -680,6 +751,39 @@ fn real_main(cli: Cli) -> anyhow::Result<u8> {
                     break;
                 }
                 std::thread::sleep(std::time::Duration::from_secs(1));
+            }
+            Ok(exit::OK)
+        }
+        Cmd::Stream {
+            ref file,
+            ref store,
+            ref robot,
+            ref connect,
+            ref zenoh_config,
+            rate,
+            batch_ms,
+            wait_s,
+            json,
+        } => {
+            init_logging(log_format(LogFormat::Text));
+            let session = query::client(connect, zenoh_config.as_deref()).context("stream")?;
+            let rep = stream::stream(&session, file, (store, robot), rate, batch_ms, wait_s)
+                .with_context(|| format!("streaming {}", file.display()))?;
+            // let the last puts leave before the session closes
+            std::thread::sleep(std::time::Duration::from_millis(300));
+            let _ = zenoh::Wait::wait(session.close());
+            if json {
+                println!("{}", serde_json::to_string_pretty(&rep)?);
+            } else {
+                println!(
+                    "{}: {} IMU samples in {} batches, {} frames, {:.1} s of data in {:.1} s",
+                    file.display(),
+                    rep.samples,
+                    rep.batches,
+                    rep.frames,
+                    rep.span_s,
+                    rep.wall_s
+                );
             }
             Ok(exit::OK)
         }

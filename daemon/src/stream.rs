@@ -1,0 +1,147 @@
+//! `piggyback stream FILE`: the reference publisher of the zenoh ingest (`docs/ingest.md`). It
+//! streams a recording or CSV IMU log, at its own rate and paced at real time (or faster), as
+//! a phone app would: `piggyback.v1.ImuBatch` every `batch_ms` on
+//! `piggyback/<store>/<robot>/ingest/imu` and each camera frame as a
+//! `foxglove.CompressedImage` on `…/ingest/camera`, then a last, empty batch marked `last`.
+//!
+//! Puts block rather than drop when the network is behind (zenoh congestion control
+//! `Block`), and the stream waits (up to `wait_s`) until the daemon's subscription is seen, so
+//! no sample is lost to a daemon that was still starting.
+
+use std::path::Path;
+use std::time::{Duration, Instant};
+
+use piggyback_proto::names;
+use piggyback_proto::pb;
+use piggyback_sdk::input::{self, Flow, Input};
+use prost::Message;
+use zenoh::Wait;
+use zenoh::bytes::Encoding;
+use zenoh::qos::CongestionControl;
+
+use crate::config::Rate;
+
+/// What a stream sent.
+#[derive(Debug, Default, serde::Serialize)]
+pub struct StreamReport {
+    pub batches: u64,
+    pub samples: u64,
+    pub frames: u64,
+    /// The source's span, s.
+    pub span_s: f64,
+    pub wall_s: f64,
+}
+
+/// Streams `path` to `store`/`robot` over `session`.
+pub fn stream(
+    session: &zenoh::Session,
+    path: &Path,
+    ids: (&str, &str),
+    rate: Rate,
+    batch_ms: u64,
+    wait_s: f64,
+) -> anyhow::Result<StreamReport> {
+    let imu_key = names::fleet_key(ids.0, ids.1, names::INGEST_IMU)?;
+    let cam_key = names::fleet_key(ids.0, ids.1, names::INGEST_CAMERA)?;
+    let declare = |key: &str, schema: &str| {
+        session
+            .declare_publisher(key.to_string())
+            .encoding(Encoding::APPLICATION_PROTOBUF.with_schema(schema))
+            .congestion_control(CongestionControl::Block)
+            .wait()
+            .map_err(|e| anyhow::anyhow!("cannot declare a publisher on {key}: {e}"))
+    };
+    let imu_pub = declare(&imu_key, names::INGEST_IMU_SCHEMA)?;
+    let cam_pub = declare(&cam_key, names::INGEST_CAMERA_SCHEMA)?;
+    let until = Instant::now() + Duration::from_secs_f64(wait_s.max(0.0));
+    loop {
+        let matched = imu_pub
+            .matching_status()
+            .wait()
+            .map_err(|e| anyhow::anyhow!("{imu_key}: matching status: {e}"))?
+            .matching();
+        if matched {
+            break;
+        }
+        if Instant::now() >= until {
+            anyhow::bail!(
+                "no daemon subscribes to {imu_key} after {wait_s} s: is a daemon with source.kind = \"zenoh\", store {:?} and robot {:?} reachable?",
+                ids.0,
+                ids.1
+            );
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let mut rep = StreamReport::default();
+    let mut batch = pb::ImuBatch::default();
+    let batch_ns = batch_ms.max(1) * 1_000_000;
+    let mut batch_start: Option<u64> = None;
+    let mut started: Option<(Instant, u64)> = None;
+    let mut first_last: Option<(u64, u64)> = None;
+    let wall0 = Instant::now();
+    let put_batch = |batch: &mut pb::ImuBatch, rep: &mut StreamReport| -> anyhow::Result<()> {
+        batch.sent_ns = crate::ingest::now_ns();
+        batch.seq = rep.batches;
+        imu_pub
+            .put(batch.encode_to_vec())
+            .wait()
+            .map_err(|e| anyhow::anyhow!("{imu_key}: put: {e}"))?;
+        rep.batches += 1;
+        batch.samples.clear();
+        Ok(())
+    };
+    // The file as it is: no resampling here (the daemon does it), frames too.
+    let opts = input::ReadOptions { frames: true, ..Default::default() };
+    let read = input::read_inputs(path, &opts, &mut |_, inp, _| {
+        let t = inp.t_ns();
+        first_last = Some(first_last.map_or((t, t), |(a, b)| (a.min(t), b.max(t))));
+        let (wall_start, t0) = *started.get_or_insert((Instant::now(), t));
+        if let Rate::Factor(f) = rate {
+            let due = wall_start + Duration::from_secs_f64(t.saturating_sub(t0) as f64 * 1e-9 / f);
+            if let Some(left) = due.checked_duration_since(Instant::now()) {
+                std::thread::sleep(left);
+            }
+        }
+        match inp {
+            Input::Imu(s) => {
+                let start = *batch_start.get_or_insert(s.t_ns);
+                batch.samples.push(pb::ImuSample::from(&s));
+                rep.samples += 1;
+                if s.t_ns >= start + batch_ns {
+                    put_batch(&mut batch, &mut rep)?;
+                    batch_start = None;
+                }
+            }
+            Input::Frame { header, data } => {
+                let format = piggyback_proto::mirror::image_format(
+                    pb::ImageEncoding::try_from(header.encoding as i32)
+                        .unwrap_or(pb::ImageEncoding::Jpeg),
+                );
+                let img = piggyback_proto::mirror::compressed_image(
+                    header.t_ns,
+                    piggyback_proto::mirror::CAMERA_FRAME,
+                    format,
+                    data,
+                );
+                cam_pub
+                    .put(img.encode_to_vec())
+                    .wait()
+                    .map_err(|e| anyhow::anyhow!("{cam_key}: put: {e}"))?;
+                rep.frames += 1;
+            }
+            Input::Output { .. } => {}
+        }
+        Ok(Flow::Continue(()))
+    })?;
+    if !batch.samples.is_empty() {
+        put_batch(&mut batch, &mut rep)?;
+    }
+    batch.last = true;
+    put_batch(&mut batch, &mut rep)?;
+    if read.damaged.is_some() {
+        tracing::warn!(path = %path.display(), "the recording was damaged; streamed up to the damage");
+    }
+    rep.span_s = first_last.map_or(0.0, |(a, b)| (b - a) as f64 * 1e-9);
+    rep.wall_s = wall0.elapsed().as_secs_f64();
+    Ok(rep)
+}
