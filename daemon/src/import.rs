@@ -293,6 +293,231 @@ fn import_into(
     Ok(rep)
 }
 
+/// The files of a Sensor Logger export this import reads, by lowercase stem; the decoder
+/// picks among them (`crate::ingest::sensorlogger`).
+const EXPORT_FILES: [&str; 6] = [
+    "accelerometeruncalibrated",
+    "totalacceleration",
+    "accelerometer",
+    "gravity",
+    "gyroscopeuncalibrated",
+    "gyroscope",
+];
+
+/// `piggyback import EXPORT.zip -o out.mcap`: a Sensor Logger zip export (its accelerometer,
+/// gyroscope and camera files, raw or calibrated), decoded and resampled onto `imu_rate_hz`
+/// exactly as the HTTP push of the same readings is (`crate::ingest::sensorlogger`), so an
+/// export replays the way the live stream ran. `platform` `None`: from the export's
+/// `Metadata.csv` (`platform`, `standardisation`), Android when it has none.
+pub fn import_sensor_logger(
+    zip_path: &Path,
+    out: &Path,
+    platform: Option<crate::config::PhonePlatform>,
+    imu_rate_hz: f64,
+) -> Result<ImportReport, ImportError> {
+    let tmp = out.with_extension("mcap.partial");
+    let result = sensor_logger_into(zip_path, &tmp, platform, imu_rate_hz);
+    match result {
+        Ok(r) => {
+            std::fs::rename(&tmp, out).map_err(|source| ImportError::Io {
+                path: out.to_path_buf(),
+                action: "move the finished recording into place",
+                source,
+            })?;
+            Ok(r)
+        }
+        Err(e) => {
+            let _ = std::fs::remove_file(&tmp);
+            Err(e)
+        }
+    }
+}
+
+/// A CSV entry of an export: its lowercase header, and its rows (line number, cells).
+type ExportTable = (Vec<String>, Vec<(usize, Vec<String>)>);
+
+/// The header and rows of one CSV entry.
+fn export_csv(zip_path: &Path, entry: &str, text: &str) -> Result<ExportTable, ImportError> {
+    let mut lines = text.lines().enumerate().filter(|(_, l)| !l.trim().is_empty());
+    let Some((_, head)) = lines.next() else {
+        return Err(ImportError::ExportRow {
+            path: zip_path.into(),
+            entry: entry.into(),
+            line: 1,
+            why: "empty file (expected a header such as time,seconds_elapsed,z,y,x)".into(),
+        });
+    };
+    let header = head.split(',').map(|c| c.trim().trim_matches('"').to_ascii_lowercase()).collect();
+    let rows = lines
+        .map(|(i, l)| {
+            (i + 1, l.split(',').map(|c| c.trim().trim_matches('"').to_string()).collect())
+        })
+        .collect();
+    Ok((header, rows))
+}
+
+fn sensor_logger_into(
+    zip_path: &Path,
+    out: &Path,
+    platform: Option<crate::config::PhonePlatform>,
+    imu_rate_hz: f64,
+) -> Result<ImportReport, ImportError> {
+    use crate::config::PhonePlatform;
+    use crate::ingest::sensorlogger::{Decoder, Reading};
+    use std::io::Read;
+    let zerr = |source| ImportError::Zip { path: zip_path.to_path_buf(), source };
+    let file = std::fs::File::open(zip_path).map_err(|source| ImportError::Io {
+        path: zip_path.to_path_buf(),
+        action: "open the export",
+        source,
+    })?;
+    let mut zip = zip::ZipArchive::new(file).map_err(zerr)?;
+    let mut readings: Vec<Reading> = Vec::new();
+    let mut found = Vec::new();
+    let mut meta_platform: Option<PhonePlatform> = None;
+    for i in 0..zip.len() {
+        let mut e = zip.by_index(i).map_err(zerr)?;
+        if e.is_dir() {
+            continue;
+        }
+        let name = e.name().to_string();
+        let base = name.rsplit('/').next().unwrap_or(&name).to_string();
+        let (stem, ext) = base.rsplit_once('.').unwrap_or((&base, ""));
+        let (stem, ext) = (stem.to_ascii_lowercase(), ext.to_ascii_lowercase());
+        let in_camera = name.to_ascii_lowercase().split('/').any(|d| d == "camera");
+        let mut bytes = Vec::new();
+        let read_err = |source| ImportError::Io {
+            path: zip_path.to_path_buf(),
+            action: "read an entry of the export",
+            source,
+        };
+        if in_camera && matches!(ext.as_str(), "jpg" | "jpeg" | "png") {
+            // Camera/<UTC milliseconds>.jpg
+            let Ok(ms) = stem.parse::<u64>() else {
+                return Err(ImportError::ExportRow {
+                    path: zip_path.into(),
+                    entry: name,
+                    line: 0,
+                    why: "a camera picture's name is not its time in milliseconds".into(),
+                });
+            };
+            e.read_to_end(&mut bytes).map_err(read_err)?;
+            readings.push(Reading::Image { t_ns: ms * 1_000_000, format: ext, data: bytes });
+            continue;
+        }
+        if ext != "csv" {
+            continue;
+        }
+        let is_imu = EXPORT_FILES.contains(&stem.as_str());
+        if !is_imu && stem != "metadata" {
+            continue;
+        }
+        e.read_to_end(&mut bytes).map_err(read_err)?;
+        let text = String::from_utf8_lossy(&bytes);
+        let (header, rows) = export_csv(zip_path, &name, &text)?;
+        let col = |c: &str| header.iter().position(|h| h == c);
+        if stem == "metadata" {
+            if let (Some(p), Some(row)) = (col("platform"), rows.first()) {
+                let ios = row.1.get(p).is_some_and(|v| v.eq_ignore_ascii_case("ios"));
+                let standard = col("standardisation")
+                    .and_then(|k| row.1.get(k))
+                    .is_some_and(|v| v.eq_ignore_ascii_case("true"));
+                meta_platform = Some(if ios && !standard {
+                    PhonePlatform::Ios
+                } else {
+                    PhonePlatform::Android
+                });
+            }
+            continue;
+        }
+        found.push(base.clone());
+        let (Some(ct), Some(cx), Some(cy), Some(cz)) = (col("time"), col("x"), col("y"), col("z"))
+        else {
+            return Err(ImportError::ExportRow {
+                path: zip_path.into(),
+                entry: name,
+                line: 1,
+                why: format!("header {header:?} lacks time, x, y or z"),
+            });
+        };
+        for (line, cells) in rows {
+            let bad = |why: String| ImportError::ExportRow {
+                path: zip_path.into(),
+                entry: name.clone(),
+                line,
+                why,
+            };
+            let num = |k: usize, what: &str| -> Result<f64, ImportError> {
+                cells
+                    .get(k)
+                    .and_then(|c| c.parse::<f64>().ok())
+                    .ok_or_else(|| bad(format!("{what} {:?} is not a number", cells.get(k))))
+            };
+            let t_ns = cells
+                .get(ct)
+                .and_then(|c| c.parse::<u64>().ok())
+                .ok_or_else(|| bad(format!("time {:?} is not UTC nanoseconds", cells.get(ct))))?;
+            let v = [num(cx, "x")?, num(cy, "y")?, num(cz, "z")?];
+            readings.push(Reading::Xyz { name: stem.clone(), t_ns, v });
+        }
+    }
+    let has = |n: &str| found.iter().any(|f| f.to_ascii_lowercase().starts_with(n));
+    let acc = has("accelerometeruncalibrated.")
+        || has("totalacceleration.")
+        || (has("accelerometer.") && has("gravity."));
+    let gyr = has("gyroscope.") || has("gyroscopeuncalibrated.");
+    if !acc || !gyr {
+        return Err(ImportError::NotAnExport { path: zip_path.into(), found: found.join(", ") });
+    }
+    let platform = platform.or(meta_platform).unwrap_or(PhonePlatform::Android);
+    tracing::info!(?platform, files = %found.join(", "), "Sensor Logger export");
+    let mut decoder = Decoder::new(platform, imu_rate_hz);
+    let decoded = decoder.readings(readings);
+    let mut imu = decoded.imu;
+    imu.extend(decoder.finish());
+    let mut frames = decoded.frames;
+    frames.sort_by_key(|f| f.0.t_ns);
+    let mut w = Writer::create(out, WriterOptions::default())?;
+    let mut rep = ImportReport::default();
+    let mut validator =
+        input::Validator::new(zip_path.display().to_string(), "sample", input::DEFAULT_GAP_S);
+    let mut next_frame = 0;
+    let mut write_frames =
+        |w: &mut Writer, until: u64, rep: &mut ImportReport| -> Result<(), ImportError> {
+            while next_frame < frames.len() && frames[next_frame].0.t_ns <= until {
+                let (h, data) = &frames[next_frame];
+                let f = pb::Frame {
+                    t_ns: h.t_ns,
+                    seq: h.seq,
+                    width: h.width,
+                    height: h.height,
+                    encoding: h.encoding as i32,
+                    data: data.clone(),
+                };
+                w.write(names::FRAME.mcap, h.t_ns, &f)?;
+                rep.frames += 1;
+                next_frame += 1;
+            }
+            Ok(())
+        };
+    for (k, s) in imu.iter().enumerate() {
+        if let input::Verdict::Drop(_) = validator.check(s, k as u64) {
+            continue;
+        }
+        write_frames(&mut w, s.t_ns, &mut rep)?;
+        w.write(names::IMU.mcap, s.t_ns, &pb::ImuSample::from(s))?;
+        rep.imu += 1;
+    }
+    write_frames(&mut w, u64::MAX, &mut rep)?;
+    rep.input = validator.finish();
+    if rep.imu == 0 {
+        return Err(ImportError::Empty { path: zip_path.to_path_buf() });
+    }
+    tracing::info!(counts = ?decoder.counts, "Sensor Logger export decoded");
+    w.finish()?;
+    Ok(rep)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -511,230 +736,4 @@ mod tests {
         let e = err(&t);
         assert!(e.contains("line 4") && e.contains("2 cells"), "{e}");
     }
-}
-
-/// The files of a Sensor Logger export this import reads, by lowercase stem; the decoder
-/// picks among them (`crate::ingest::sensorlogger`).
-const EXPORT_FILES: [&str; 6] = [
-    "accelerometeruncalibrated",
-    "totalacceleration",
-    "accelerometer",
-    "gravity",
-    "gyroscopeuncalibrated",
-    "gyroscope",
-];
-
-/// `piggyback import EXPORT.zip -o out.mcap`: a Sensor Logger zip export (its accelerometer,
-/// gyroscope and camera files, raw or calibrated), decoded and resampled onto `imu_rate_hz`
-/// exactly as the HTTP push of the same readings is (`crate::ingest::sensorlogger`), so an
-/// export replays the way the live stream ran. `platform` `None`: from the export's
-/// `Metadata.csv` (`platform`, `standardisation`), Android when it has none.
-pub fn import_sensor_logger(
-    zip_path: &Path,
-    out: &Path,
-    platform: Option<crate::config::PhonePlatform>,
-    imu_rate_hz: f64,
-) -> Result<ImportReport, ImportError> {
-    let tmp = out.with_extension("mcap.partial");
-    let result = sensor_logger_into(zip_path, &tmp, platform, imu_rate_hz);
-    match result {
-        Ok(r) => {
-            std::fs::rename(&tmp, out).map_err(|source| ImportError::Io {
-                path: out.to_path_buf(),
-                action: "move the finished recording into place",
-                source,
-            })?;
-            Ok(r)
-        }
-        Err(e) => {
-            let _ = std::fs::remove_file(&tmp);
-            Err(e)
-        }
-    }
-}
-
-/// The rows of one CSV entry as (header → column) and rows of cells.
-fn export_csv(
-    zip_path: &Path,
-    entry: &str,
-    text: &str,
-) -> Result<(Vec<String>, Vec<(usize, Vec<String>)>), ImportError> {
-    let mut lines = text.lines().enumerate().filter(|(_, l)| !l.trim().is_empty());
-    let Some((_, head)) = lines.next() else {
-        return Err(ImportError::ExportRow {
-            path: zip_path.into(),
-            entry: entry.into(),
-            line: 1,
-            why: "empty file (expected a header such as time,seconds_elapsed,z,y,x)".into(),
-        });
-    };
-    let header = head.split(',').map(|c| c.trim().trim_matches('"').to_ascii_lowercase()).collect();
-    let rows = lines
-        .map(|(i, l)| {
-            (i + 1, l.split(',').map(|c| c.trim().trim_matches('"').to_string()).collect())
-        })
-        .collect();
-    Ok((header, rows))
-}
-
-fn sensor_logger_into(
-    zip_path: &Path,
-    out: &Path,
-    platform: Option<crate::config::PhonePlatform>,
-    imu_rate_hz: f64,
-) -> Result<ImportReport, ImportError> {
-    use crate::config::PhonePlatform;
-    use crate::ingest::sensorlogger::{Decoder, Reading};
-    use std::io::Read;
-    let zerr = |source| ImportError::Zip { path: zip_path.to_path_buf(), source };
-    let file = std::fs::File::open(zip_path).map_err(|source| ImportError::Io {
-        path: zip_path.to_path_buf(),
-        action: "open the export",
-        source,
-    })?;
-    let mut zip = zip::ZipArchive::new(file).map_err(zerr)?;
-    let mut readings: Vec<Reading> = Vec::new();
-    let mut found = Vec::new();
-    let mut meta_platform: Option<PhonePlatform> = None;
-    for i in 0..zip.len() {
-        let mut e = zip.by_index(i).map_err(zerr)?;
-        if e.is_dir() {
-            continue;
-        }
-        let name = e.name().to_string();
-        let base = name.rsplit('/').next().unwrap_or(&name).to_string();
-        let (stem, ext) = base.rsplit_once('.').unwrap_or((&base, ""));
-        let (stem, ext) = (stem.to_ascii_lowercase(), ext.to_ascii_lowercase());
-        let in_camera = name.to_ascii_lowercase().split('/').any(|d| d == "camera");
-        let mut bytes = Vec::new();
-        let read_err = |source| ImportError::Io {
-            path: zip_path.to_path_buf(),
-            action: "read an entry of the export",
-            source,
-        };
-        if in_camera && matches!(ext.as_str(), "jpg" | "jpeg" | "png") {
-            // Camera/<UTC milliseconds>.jpg
-            let Ok(ms) = stem.parse::<u64>() else {
-                return Err(ImportError::ExportRow {
-                    path: zip_path.into(),
-                    entry: name,
-                    line: 0,
-                    why: "a camera picture's name is not its time in milliseconds".into(),
-                });
-            };
-            e.read_to_end(&mut bytes).map_err(read_err)?;
-            readings.push(Reading::Image { t_ns: ms * 1_000_000, format: ext, data: bytes });
-            continue;
-        }
-        if ext != "csv" {
-            continue;
-        }
-        let is_imu = EXPORT_FILES.contains(&stem.as_str());
-        if !is_imu && stem != "metadata" {
-            continue;
-        }
-        e.read_to_end(&mut bytes).map_err(read_err)?;
-        let text = String::from_utf8_lossy(&bytes);
-        let (header, rows) = export_csv(zip_path, &name, &text)?;
-        let col = |c: &str| header.iter().position(|h| h == c);
-        if stem == "metadata" {
-            if let (Some(p), Some(row)) = (col("platform"), rows.first()) {
-                let ios = row.1.get(p).is_some_and(|v| v.eq_ignore_ascii_case("ios"));
-                let standard = col("standardisation")
-                    .and_then(|k| row.1.get(k))
-                    .is_some_and(|v| v.eq_ignore_ascii_case("true"));
-                meta_platform = Some(if ios && !standard {
-                    PhonePlatform::Ios
-                } else {
-                    PhonePlatform::Android
-                });
-            }
-            continue;
-        }
-        found.push(base.clone());
-        let (Some(ct), Some(cx), Some(cy), Some(cz)) = (col("time"), col("x"), col("y"), col("z"))
-        else {
-            return Err(ImportError::ExportRow {
-                path: zip_path.into(),
-                entry: name,
-                line: 1,
-                why: format!("header {header:?} lacks time, x, y or z"),
-            });
-        };
-        for (line, cells) in rows {
-            let bad = |why: String| ImportError::ExportRow {
-                path: zip_path.into(),
-                entry: name.clone(),
-                line,
-                why,
-            };
-            let num = |k: usize, what: &str| -> Result<f64, ImportError> {
-                cells
-                    .get(k)
-                    .and_then(|c| c.parse::<f64>().ok())
-                    .ok_or_else(|| bad(format!("{what} {:?} is not a number", cells.get(k))))
-            };
-            let t_ns = cells
-                .get(ct)
-                .and_then(|c| c.parse::<u64>().ok())
-                .ok_or_else(|| bad(format!("time {:?} is not UTC nanoseconds", cells.get(ct))))?;
-            let v = [num(cx, "x")?, num(cy, "y")?, num(cz, "z")?];
-            readings.push(Reading::Xyz { name: stem.clone(), t_ns, v });
-        }
-    }
-    let has = |n: &str| found.iter().any(|f| f.to_ascii_lowercase().starts_with(n));
-    let acc = has("accelerometeruncalibrated.")
-        || has("totalacceleration.")
-        || (has("accelerometer.") && has("gravity."));
-    let gyr = has("gyroscope.") || has("gyroscopeuncalibrated.");
-    if !acc || !gyr {
-        return Err(ImportError::NotAnExport { path: zip_path.into(), found: found.join(", ") });
-    }
-    let platform = platform.or(meta_platform).unwrap_or(PhonePlatform::Android);
-    tracing::info!(?platform, files = %found.join(", "), "Sensor Logger export");
-    let mut decoder = Decoder::new(platform, imu_rate_hz);
-    let decoded = decoder.readings(readings);
-    let mut imu = decoded.imu;
-    imu.extend(decoder.finish());
-    let mut frames = decoded.frames;
-    frames.sort_by_key(|f| f.0.t_ns);
-    let mut w = Writer::create(out, WriterOptions::default())?;
-    let mut rep = ImportReport::default();
-    let mut validator =
-        input::Validator::new(zip_path.display().to_string(), "sample", input::DEFAULT_GAP_S);
-    let mut next_frame = 0;
-    let mut write_frames =
-        |w: &mut Writer, until: u64, rep: &mut ImportReport| -> Result<(), ImportError> {
-            while next_frame < frames.len() && frames[next_frame].0.t_ns <= until {
-                let (h, data) = &frames[next_frame];
-                let f = pb::Frame {
-                    t_ns: h.t_ns,
-                    seq: h.seq,
-                    width: h.width,
-                    height: h.height,
-                    encoding: h.encoding as i32,
-                    data: data.clone(),
-                };
-                w.write(names::FRAME.mcap, h.t_ns, &f)?;
-                rep.frames += 1;
-                next_frame += 1;
-            }
-            Ok(())
-        };
-    for (k, s) in imu.iter().enumerate() {
-        if let input::Verdict::Drop(_) = validator.check(s, k as u64) {
-            continue;
-        }
-        write_frames(&mut w, s.t_ns, &mut rep)?;
-        w.write(names::IMU.mcap, s.t_ns, &pb::ImuSample::from(s))?;
-        rep.imu += 1;
-    }
-    write_frames(&mut w, u64::MAX, &mut rep)?;
-    rep.input = validator.finish();
-    if rep.imu == 0 {
-        return Err(ImportError::Empty { path: zip_path.to_path_buf() });
-    }
-    tracing::info!(counts = ?decoder.counts, "Sensor Logger export decoded");
-    w.finish()?;
-    Ok(rep)
 }

@@ -766,7 +766,19 @@ fn real_main(cli: Cli) -> anyhow::Result<u8> {
             json,
         } => {
             init_logging(log_format(LogFormat::Text));
-            let session = query::client(connect, zenoh_config.as_deref()).context("stream")?;
+            // The daemon may still be starting: try to connect until `wait_s` has passed.
+            let until =
+                std::time::Instant::now() + std::time::Duration::from_secs_f64(wait_s.max(0.0));
+            let session = loop {
+                match query::client(connect, zenoh_config.as_deref()) {
+                    Ok(s) => break s,
+                    Err(e) if std::time::Instant::now() < until => {
+                        tracing::debug!("{e:#}; retrying");
+                        std::thread::sleep(std::time::Duration::from_millis(250));
+                    }
+                    Err(e) => return Err(e.context("stream")),
+                }
+            };
             let rep = stream::stream(&session, file, (store, robot), rate, batch_ms, wait_s)
                 .with_context(|| format!("streaming {}", file.display()))?;
             // let the last puts leave before the session closes

@@ -306,6 +306,7 @@ pub fn play(
 /// Spawns playback on its own thread. The thread hands the publishers back with its report:
 /// the daemon keeps them alive until the stages have stopped, because a subscriber that has
 /// not yet mapped a publisher's (re)allocated segment loses the sample if the publisher is gone.
+#[allow(clippy::too_many_arguments)]
 pub fn spawn_play(
     path: PathBuf,
     rate: Rate,

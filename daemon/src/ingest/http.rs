@@ -165,6 +165,7 @@ fn handle(
         }
     };
     if !decoder.first_time(id) {
+        c.duplicates.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
         return respond(req, 200, "duplicate\n");
     }
     let decoded = decoder.readings(readings);

@@ -69,6 +69,8 @@ pub enum Arrival {
 pub struct TransportCounters {
     /// Batches refused: undecodable, malformed, wrong token, too large, queue full.
     pub rejected: AtomicU64,
+    /// Batches the transport recognised as seen already (a retried push).
+    pub duplicates: AtomicU64,
     /// The last refusal, for status.
     pub last_error: Mutex<String>,
 }
@@ -264,11 +266,12 @@ impl Feed {
         until: u64,
         out: &mut dyn FnMut(Input, &piggyback_sdk::input::InputSummary) -> anyhow::Result<()>,
     ) -> anyhow::Result<()> {
-        while let Some((&(t, k), _)) = self.held.first_key_value() {
+        while let Some(entry) = self.held.first_entry() {
+            let (t, k) = *entry.key();
             if t > until {
                 break;
             }
-            let s = self.held.remove(&(t, k)).expect("first");
+            let s = entry.remove();
             self.released = Some(self.released.map_or(t, |r| r.max(t)));
             if let Verdict::Accept { .. } = self.validator.check(&s, k) {
                 let sum = self.validator.summary();
@@ -378,6 +381,7 @@ pub fn live(
 
 fn with_counters(mut s: pb::IngestStatus, c: &TransportCounters) -> pb::IngestStatus {
     s.rejected = c.rejected.load(Ordering::Relaxed);
+    s.duplicate_batches += c.duplicates.load(Ordering::Relaxed);
     s
 }
 
@@ -391,6 +395,56 @@ pub struct Transport {
     pub counters: Arc<TransportCounters>,
     /// Held to keep the transport up (its subscriptions or server); dropping it stops it.
     pub _guard: Box<dyn Send>,
+}
+
+/// Starts the configured live source (`source.kind` zenoh or http) on its own thread, as
+/// `play::spawn_play` does for a file. The transport is up (subscribed, listening) when this
+/// returns, so a bad address fails the start, not the run.
+pub fn spawn_live(
+    cfg: &crate::config::Config,
+    session: Option<zenoh::Session>,
+    mut pubs: Publishers,
+    board: Arc<Board>,
+    stop: Arc<AtomicBool>,
+) -> anyhow::Result<std::thread::JoinHandle<anyhow::Result<(PlayReport, Publishers)>>> {
+    use crate::config::SourceKind;
+    let imu_rate_hz = crate::stages::imu_rate_hz(&cfg.stages);
+    let (tx, rx) = std::sync::mpsc::sync_channel(QUEUE);
+    let (transport, name) = match cfg.source.kind {
+        SourceKind::Zenoh => {
+            let session = session.ok_or_else(|| {
+                anyhow::anyhow!("source.kind = \"zenoh\" needs the fleet session ([fleet] enabled)")
+            })?;
+            (zenoh_ingest::start(&session, &cfg.daemon.store, &cfg.daemon.robot, tx)?, "zenoh")
+        }
+        SourceKind::Http => {
+            let (t, addr) = http::start(&cfg.source.http, imu_rate_hz.unwrap_or(50.0), tx)?;
+            tracing::info!(%addr, "ingest: http");
+            (t, "http")
+        }
+        other => anyhow::bail!("source.kind {other:?} is not a live source"),
+    };
+    let src = cfg.source.clone();
+    let ids = (cfg.daemon.store.clone(), cfg.daemon.robot.clone());
+    let runs = cfg.runs.clone();
+    Ok(std::thread::Builder::new().name("source".into()).spawn(move || {
+        let _span = tracing::info_span!("source", transport = name).entered();
+        let counters = transport.counters.clone();
+        let rep = live(
+            rx,
+            &src,
+            name,
+            &counters,
+            imu_rate_hz,
+            (&ids.0, &ids.1),
+            &runs,
+            &mut pubs,
+            &board,
+            &stop,
+        );
+        drop(transport);
+        Ok((rep?, pubs))
+    })?)
 }
 
 #[cfg(test)]
@@ -524,54 +578,4 @@ mod tests {
         assert_eq!(out, want);
         assert_eq!(f.status().rate_mode, "filtered");
     }
-}
-
-/// Starts the configured live source (`source.kind` zenoh or http) on its own thread, as
-/// `play::spawn_play` does for a file. The transport is up (subscribed, listening) when this
-/// returns, so a bad address fails the start, not the run.
-pub fn spawn_live(
-    cfg: &crate::config::Config,
-    session: Option<zenoh::Session>,
-    mut pubs: Publishers,
-    board: Arc<Board>,
-    stop: Arc<AtomicBool>,
-) -> anyhow::Result<std::thread::JoinHandle<anyhow::Result<(PlayReport, Publishers)>>> {
-    use crate::config::SourceKind;
-    let imu_rate_hz = crate::stages::imu_rate_hz(&cfg.stages);
-    let (tx, rx) = std::sync::mpsc::sync_channel(QUEUE);
-    let (transport, name) = match cfg.source.kind {
-        SourceKind::Zenoh => {
-            let session = session.ok_or_else(|| {
-                anyhow::anyhow!("source.kind = \"zenoh\" needs the fleet session ([fleet] enabled)")
-            })?;
-            (zenoh_ingest::start(&session, &cfg.daemon.store, &cfg.daemon.robot, tx)?, "zenoh")
-        }
-        SourceKind::Http => {
-            let (t, addr) = http::start(&cfg.source.http, imu_rate_hz.unwrap_or(50.0), tx)?;
-            tracing::info!(%addr, "ingest: http");
-            (t, "http")
-        }
-        other => anyhow::bail!("source.kind {other:?} is not a live source"),
-    };
-    let src = cfg.source.clone();
-    let ids = (cfg.daemon.store.clone(), cfg.daemon.robot.clone());
-    let runs = cfg.runs.clone();
-    Ok(std::thread::Builder::new().name("source".into()).spawn(move || {
-        let _span = tracing::info_span!("source", transport = name).entered();
-        let counters = transport.counters.clone();
-        let rep = live(
-            rx,
-            &src,
-            name,
-            &counters,
-            imu_rate_hz,
-            (&ids.0, &ids.1),
-            &runs,
-            &mut pubs,
-            &board,
-            &stop,
-        );
-        drop(transport);
-        Ok((rep?, pubs))
-    })?)
 }

@@ -460,7 +460,7 @@ impl Conditioner {
         let made = std::mem::take(&mut self.made);
         for s in made {
             while self.held.front().is_some_and(|h| h.t_ns() <= s.t_ns) {
-                let h = self.held.pop_front().expect("front");
+                let Some(h) = self.held.pop_front() else { break };
                 if f(h)?.is_break() {
                     return Ok(Flow::Break(()));
                 }
@@ -475,7 +475,7 @@ impl Conditioner {
             if !(all || native || h.t_ns() + HOLD_LIMIT_NS < self.newest_ns) {
                 break;
             }
-            let h = self.held.pop_front().expect("front");
+            let Some(h) = self.held.pop_front() else { break };
             if f(h)?.is_break() {
                 return Ok(Flow::Break(()));
             }
