@@ -226,6 +226,10 @@ enum Cmd {
         /// Print what was sent as JSON.
         #[arg(long)]
         json: bool,
+        /// Move the file's times so that its first sample is now, as a phone on NTP time
+        /// stamps them (the daemon's probe stage then measures the end-to-end latency).
+        #[arg(long)]
+        restamp: bool,
     },
     /// Where is ITEM? Asks every robot's map (`piggyback/<store>/<robot>/map?item=ITEM`) and
     /// prints the matches, best first, with store, robot, position and how sure the map is.
@@ -764,6 +768,7 @@ fn real_main(cli: Cli) -> anyhow::Result<u8> {
             batch_ms,
             wait_s,
             json,
+            restamp,
         } => {
             init_logging(log_format(LogFormat::Text));
             // The daemon may still be starting: try to connect until `wait_s` has passed.
@@ -779,7 +784,7 @@ fn real_main(cli: Cli) -> anyhow::Result<u8> {
                     Err(e) => return Err(e.context("stream")),
                 }
             };
-            let rep = stream::stream(&session, file, (store, robot), rate, batch_ms, wait_s)
+            let rep = stream::stream(&session, file, (store, robot), rate, batch_ms, wait_s, restamp)
                 .with_context(|| format!("streaming {}", file.display()))?;
             // let the last puts leave before the session closes
             std::thread::sleep(std::time::Duration::from_millis(300));

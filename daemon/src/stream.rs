@@ -40,6 +40,7 @@ pub fn stream(
     rate: Rate,
     batch_ms: u64,
     wait_s: f64,
+    restamp: bool,
 ) -> anyhow::Result<StreamReport> {
     let imu_key = names::fleet_key(ids.0, ids.1, names::INGEST_IMU)?;
     let cam_key = names::fleet_key(ids.0, ids.1, names::INGEST_CAMERA)?;
@@ -78,6 +79,8 @@ pub fn stream(
     let mut batch_start: Option<u64> = None;
     let mut started: Option<(Instant, u64)> = None;
     let mut first_last: Option<(u64, u64)> = None;
+    // --restamp: the file's times moved so that its first input is now (a phone on NTP time).
+    let mut shift: Option<i64> = None;
     let wall0 = Instant::now();
     let put_batch = |batch: &mut pb::ImuBatch, rep: &mut StreamReport| -> anyhow::Result<()> {
         batch.sent_ns = crate::ingest::now_ns();
@@ -102,8 +105,12 @@ pub fn stream(
                 std::thread::sleep(left);
             }
         }
+        let d = *shift.get_or_insert_with(|| {
+            if restamp { crate::ingest::now_ns() as i64 - t as i64 } else { 0 }
+        });
         match inp {
-            Input::Imu(s) => {
+            Input::Imu(mut s) => {
+                s.t_ns = s.t_ns.saturating_add_signed(d);
                 let start = *batch_start.get_or_insert(s.t_ns);
                 batch.samples.push(pb::ImuSample::from(&s));
                 rep.samples += 1;
@@ -112,7 +119,8 @@ pub fn stream(
                     batch_start = None;
                 }
             }
-            Input::Frame { header, data } => {
+            Input::Frame { mut header, data } => {
+                header.t_ns = header.t_ns.saturating_add_signed(d);
                 let format = piggyback_proto::mirror::image_format(
                     pb::ImageEncoding::try_from(header.encoding as i32)
                         .unwrap_or(pb::ImageEncoding::Jpeg),

@@ -27,13 +27,23 @@ pub struct ProbeReport {
     pub frame_bytes: u64,
     pub runs_ended: u64,
     pub pid: u32,
+    /// Age of each IMU sample at this stage's input (the wall clock − its timestamp), ms,
+    /// median and 99th percentile: the end-to-end latency of a source that stamps on the wall
+    /// clock (`piggyback stream --restamp`). Meaningless for a played recording.
+    pub imu_age_ms_p50: Option<f64>,
+    pub imu_age_ms_p99: Option<f64>,
 }
 
 pub struct ProbeStage {
     report_path: Option<PathBuf>,
     r: ProbeReport,
     last_t: Option<u64>,
+    /// The latest IMU ages, ms (at most [`AGES`]).
+    ages: std::collections::VecDeque<f64>,
 }
+
+/// IMU ages kept for the percentiles (the last 10 minutes at 50 Hz).
+const AGES: usize = 30_000;
 
 impl ProbeStage {
     /// `report_path`: where to write the JSON report at each run end and at stop.
@@ -42,6 +52,7 @@ impl ProbeStage {
             report_path,
             r: ProbeReport { pid: std::process::id(), ..Default::default() },
             last_t: None,
+            ages: Default::default(),
         }
     }
 
@@ -49,8 +60,15 @@ impl ProbeStage {
         &self.r
     }
 
-    fn write(&self) -> Result<(), StageError> {
+    fn write(&mut self) -> Result<(), StageError> {
         let Some(p) = &self.report_path else { return Ok(()) };
+        if !self.ages.is_empty() {
+            let mut a: Vec<f64> = self.ages.iter().copied().collect();
+            a.sort_by(f64::total_cmp);
+            let q = |f: f64| a[((a.len() - 1) as f64 * f).round() as usize];
+            self.r.imu_age_ms_p50 = Some(q(0.5));
+            self.r.imu_age_ms_p99 = Some(q(0.99));
+        }
         let json = serde_json::to_vec_pretty(&self.r).map_err(StageError::fatal)?;
         if let Some(dir) = p.parent().filter(|d| !d.as_os_str().is_empty()) {
             std::fs::create_dir_all(dir).map_err(|e| {
@@ -90,6 +108,13 @@ impl Stage for ProbeStage {
                 {
                     self.r.imu_time_breaks += 1;
                 }
+                let now = std::time::SystemTime::now()
+                    .duration_since(std::time::UNIX_EPOCH)
+                    .map_or(0, |d| d.as_nanos() as u64);
+                if self.ages.len() == AGES {
+                    self.ages.pop_front();
+                }
+                self.ages.push_back((now as f64 - s.t_ns as f64) * 1e-6);
                 self.r.imu_first_seq.get_or_insert(s.seq);
                 self.r.imu_last_seq = Some(s.seq);
                 self.last_t = Some(s.t_ns);
