@@ -90,6 +90,8 @@ pub struct ImportExtras<'a> {
     /// `/truth/phone_pose` and as `/truth/robot_pose` (the position, and the heading of the
     /// phone axis the HACF uses), so `dataset export` and `eval` can use the recording.
     pub truth_tum: Option<&'a Path>,
+    /// The units of the IMU CSV's columns (default s, m/s², rad/s).
+    pub units: input::CsvUnits,
 }
 
 /// Imports `imu_csv` (and the `extras`) into the recording `out`. IMU gaps over `max_gap_s`
@@ -181,7 +183,7 @@ fn import_into(
         }
         Ok::<(), ImportError>(())
     };
-    let csv = input::read_imu_csv(imu_csv)?;
+    let csv = input::read_imu_csv_in(imu_csv, &extras.units)?;
     // Frames: read and validate the whole (small) index first, then merge by time.
     let mut frames: Vec<(u64, PathBuf, usize)> = Vec::new();
     let frames_path = frames_csv.map(Path::to_path_buf);

@@ -93,6 +93,15 @@ enum Cmd {
         /// IMU gaps longer than this are kept but reported, and recorded on /log.
         #[arg(long, default_value_t = 1.0)]
         max_gap_s: f64,
+        /// CSV: the unit of column t (s, ms, us, ns).
+        #[arg(long, default_value = "s")]
+        time_unit: piggyback_proto::time::TimeUnit,
+        /// CSV: the unit of ax, ay, az (m/s2, g).
+        #[arg(long, default_value = "m/s2", value_parser = ["m/s2", "g"])]
+        acc_unit: String,
+        /// CSV: the unit of gx, gy, gz (rad/s, deg/s).
+        #[arg(long, default_value = "rad/s", value_parser = ["rad/s", "deg/s"])]
+        gyro_unit: String,
     },
     /// Run one configured stage as its own process (the supervisor starts these).
     Stage {
@@ -564,14 +573,9 @@ fn real_main(cli: Cli) -> anyhow::Result<u8> {
             init_logging(log_format(cfg.daemon.log_format));
             cmd_run(cfg)
         }
-        Cmd::Import {
-            ref imu_csv,
-            ref frames,
-            ref truth,
-            ref output,
-            max_gap_s: _,
-            ref platform,
-        } if imu_csv.extension().is_some_and(|e| e.eq_ignore_ascii_case("zip")) => {
+        Cmd::Import { ref imu_csv, ref frames, ref truth, ref output, ref platform, .. }
+            if imu_csv.extension().is_some_and(|e| e.eq_ignore_ascii_case("zip")) =>
+        {
             init_logging(log_format(LogFormat::Text));
             if frames.is_some() || truth.is_some() {
                 anyhow::bail!(
@@ -593,13 +597,31 @@ fn real_main(cli: Cli) -> anyhow::Result<u8> {
             tracing::info!(imu = r.imu, dropped = r.input.dropped(), frames = r.frames, output = %output.display(), "imported");
             Ok(exit::OK)
         }
-        Cmd::Import { ref imu_csv, ref frames, ref truth, ref output, max_gap_s, ref platform } => {
+        Cmd::Import {
+            ref imu_csv,
+            ref frames,
+            ref truth,
+            ref output,
+            max_gap_s,
+            ref platform,
+            time_unit,
+            ref acc_unit,
+            ref gyro_unit,
+        } => {
             init_logging(log_format(LogFormat::Text));
             if platform.is_some() {
                 anyhow::bail!("--platform is for a Sensor Logger export (.zip), not a CSV log");
             }
-            let extras =
-                import::ImportExtras { frames_csv: frames.as_deref(), truth_tum: truth.as_deref() };
+            let units = piggyback_sdk::input::CsvUnits {
+                time: time_unit,
+                acc_scale: if acc_unit == "g" { ingest::sensorlogger::G } else { 1.0 },
+                gyr_scale: if gyro_unit == "deg/s" { std::f64::consts::PI / 180.0 } else { 1.0 },
+            };
+            let extras = import::ImportExtras {
+                frames_csv: frames.as_deref(),
+                truth_tum: truth.as_deref(),
+                units,
+            };
             let r = import::import(imu_csv, &extras, output, max_gap_s)
                 .with_context(|| format!("import refused ({} not written)", output.display()))?;
             tracing::info!(imu = r.imu, dropped = r.input.dropped(), frames = r.frames, truth = r.truth, gaps = r.gaps.len(), output = %output.display(), "imported");
@@ -784,8 +806,9 @@ fn real_main(cli: Cli) -> anyhow::Result<u8> {
                     Err(e) => return Err(e.context("stream")),
                 }
             };
-            let rep = stream::stream(&session, file, (store, robot), rate, batch_ms, wait_s, restamp)
-                .with_context(|| format!("streaming {}", file.display()))?;
+            let rep =
+                stream::stream(&session, file, (store, robot), rate, batch_ms, wait_s, restamp)
+                    .with_context(|| format!("streaming {}", file.display()))?;
             // let the last puts leave before the session closes
             std::thread::sleep(std::time::Duration::from_millis(300));
             let _ = zenoh::Wait::wait(session.close());

@@ -8,20 +8,64 @@
 /// float parser accepts (`1e9`, more than 9 decimals) go through f64, rounded to the nearest
 /// ns; `None` for a negative, non-finite or out-of-range (past year 2540) value.
 pub fn parse_seconds_ns(s: &str) -> Option<u64> {
+    parse_time_ns(s, TimeUnit::S)
+}
+
+/// The unit of a time column.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum TimeUnit {
+    #[default]
+    S,
+    Ms,
+    Us,
+    Ns,
+}
+
+impl TimeUnit {
+    /// Decimal digits from this unit down to a nanosecond.
+    fn digits(self) -> u32 {
+        match self {
+            TimeUnit::S => 9,
+            TimeUnit::Ms => 6,
+            TimeUnit::Us => 3,
+            TimeUnit::Ns => 0,
+        }
+    }
+}
+
+impl std::str::FromStr for TimeUnit {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "s" => Ok(TimeUnit::S),
+            "ms" => Ok(TimeUnit::Ms),
+            "us" | "µs" => Ok(TimeUnit::Us),
+            "ns" => Ok(TimeUnit::Ns),
+            other => Err(format!("time unit {other:?}: use s, ms, us or ns")),
+        }
+    }
+}
+
+/// A decimal time in `unit` → ns, exactly where the decimals allow (see [`parse_seconds_ns`]).
+pub fn parse_time_ns(s: &str, unit: TimeUnit) -> Option<u64> {
+    let digits = unit.digits() as usize;
+    let scale = 10u64.pow(unit.digits());
     let exact = || {
         let (int, frac) = s.split_once('.').unwrap_or((s, ""));
-        if frac.len() > 9 || !frac.chars().all(|c| c.is_ascii_digit()) {
+        if frac.len() > digits || !frac.chars().all(|c| c.is_ascii_digit()) {
             return None;
         }
         let int: u64 = int.parse().ok()?;
-        let frac_ns: u64 = if frac.is_empty() { 0 } else { format!("{frac:0<9}").parse().ok()? };
-        int.checked_mul(1_000_000_000)?.checked_add(frac_ns)
+        let frac_ns: u64 =
+            if frac.is_empty() { 0 } else { format!("{frac:0<digits$}").parse().ok()? };
+        int.checked_mul(scale)?.checked_add(frac_ns)
     };
     exact().or_else(|| {
         s.parse::<f64>()
             .ok()
-            .filter(|v| v.is_finite() && *v >= 0.0 && *v < 1.8e10)
-            .map(|v| (v * 1e9).round() as u64)
+            .map(|v| v * scale as f64)
+            .filter(|v| v.is_finite() && *v >= 0.0 && *v < 1.8e19)
+            .map(|v| v.round() as u64)
     })
 }
 
@@ -40,5 +84,19 @@ mod tests {
         assert_eq!(parse_seconds_ns("nan"), None);
         assert_eq!(parse_seconds_ns("x"), None);
         assert_eq!(parse_seconds_ns("1.2.3"), None);
+    }
+
+    #[test]
+    fn other_units_to_ns() {
+        assert_eq!(parse_time_ns("1700000000123", TimeUnit::Ms), Some(1_700_000_000_123_000_000));
+        assert_eq!(parse_time_ns("1700000000123.5", TimeUnit::Ms), Some(1_700_000_000_123_500_000));
+        assert_eq!(
+            parse_time_ns("1700000000123456789", TimeUnit::Ns),
+            Some(1_700_000_000_123_456_789)
+        );
+        assert_eq!(parse_time_ns("12.5", TimeUnit::Us), Some(12_500));
+        assert_eq!(parse_time_ns("1.5", TimeUnit::Ns), Some(2), "a fraction of a ns: via f64");
+        assert_eq!("ms".parse::<TimeUnit>(), Ok(TimeUnit::Ms));
+        assert!("h".parse::<TimeUnit>().is_err());
     }
 }

@@ -14,7 +14,7 @@ use std::io::BufRead;
 use std::path::{Path, PathBuf};
 
 use piggyback_proto::shm::ImuSample;
-use piggyback_proto::time::parse_seconds_ns;
+use piggyback_proto::time::{TimeUnit, parse_time_ns};
 
 /// The required columns, in the documented order.
 pub const IMU_COLUMNS: [&str; 7] = ["t", "ax", "ay", "az", "gx", "gy", "gz"];
@@ -172,8 +172,13 @@ impl CsvTable {
 
     /// Required column `k` of row `r` as a time in seconds, exactly in ns.
     pub fn time_ns(&self, r: usize, k: usize) -> Result<u64, CsvError> {
+        self.time_ns_in(r, k, TimeUnit::S)
+    }
+
+    /// Required column `k` of row `r` as a time in `unit`, exactly in ns.
+    pub fn time_ns_in(&self, r: usize, k: usize, unit: TimeUnit) -> Result<u64, CsvError> {
         let cell = self.cell(r, k);
-        parse_seconds_ns(cell).ok_or_else(|| CsvError::Time {
+        parse_time_ns(cell, unit).ok_or_else(|| CsvError::Time {
             path: self.path.clone(),
             line: self.rows[r].0 as usize,
             column: self.columns[self.index[k]].clone(),
@@ -182,15 +187,37 @@ impl CsvTable {
     }
 }
 
+/// The units a CSV IMU log's columns are in (the default: s, m/s², rad/s).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct CsvUnits {
+    pub time: TimeUnit,
+    /// Factor to m/s² (9.80665 for g).
+    pub acc_scale: f64,
+    /// Factor to rad/s (π/180 for deg/s).
+    pub gyr_scale: f64,
+}
+
+impl Default for CsvUnits {
+    fn default() -> Self {
+        Self { time: TimeUnit::S, acc_scale: 1.0, gyr_scale: 1.0 }
+    }
+}
+
 /// Reads every row of a CSV IMU log; `seq` is the row index.
 pub fn read_imu_csv(path: &Path) -> Result<CsvImu, CsvError> {
+    read_imu_csv_in(path, &CsvUnits::default())
+}
+
+/// Reads every row of a CSV IMU log whose columns are in `units`, converted to SI.
+pub fn read_imu_csv_in(path: &Path, units: &CsvUnits) -> Result<CsvImu, CsvError> {
     let t = CsvTable::read(path, &IMU_COLUMNS, IMU_HEADER)?;
     let mut rows = Vec::with_capacity(t.rows.len());
     for r in 0..t.rows.len() {
-        let t_ns = t.time_ns(r, 0)?;
+        let t_ns = t.time_ns_in(r, 0, units.time)?;
         let mut v = [0.0; 6];
         for (k, slot) in v.iter_mut().enumerate() {
-            *slot = t.number(r, k + 1)?;
+            let scale = if k < 3 { units.acc_scale } else { units.gyr_scale };
+            *slot = t.number(r, k + 1)? * scale;
         }
         rows.push(CsvRow {
             line: t.rows[r].0,
@@ -209,6 +236,22 @@ pub fn read_imu_csv(path: &Path) -> Result<CsvImu, CsvError> {
 #[allow(clippy::unwrap_used)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn stated_units_are_converted() {
+        let d = tempfile::tempdir().unwrap();
+        let p = d.path().join("imu.csv");
+        std::fs::write(&p, "t,ax,ay,az,gx,gy,gz\n1700000000123,0,0,1,0,0,90\n").unwrap();
+        let u = CsvUnits {
+            time: TimeUnit::Ms,
+            acc_scale: 9.80665,
+            gyr_scale: std::f64::consts::PI / 180.0,
+        };
+        let s = read_imu_csv_in(&p, &u).unwrap();
+        assert_eq!(s.rows[0].sample.t_ns, 1_700_000_000_123_000_000);
+        assert_eq!(s.rows[0].sample.acc[2], 9.80665);
+        assert!((s.rows[0].sample.gyr[2] - std::f64::consts::FRAC_PI_2).abs() < 1e-15);
+    }
 
     fn read(text: &str) -> Result<CsvImu, CsvError> {
         let d = tempfile::tempdir().unwrap();

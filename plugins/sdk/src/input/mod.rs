@@ -26,7 +26,7 @@ use piggyback_proto::pb;
 use piggyback_proto::recording::{Reader, RecordingError};
 use piggyback_proto::shm::{FrameHeader, ImuSample};
 
-pub use self::csv::{CsvError, CsvTable, read_imu_csv};
+pub use self::csv::{CsvError, CsvTable, CsvUnits, read_imu_csv, read_imu_csv_in};
 pub use self::resample::{RateMode, Resampler, SplitJoiner};
 pub use self::validate::{DEFAULT_GAP_S, Defect, InputSummary, Validator, Verdict};
 
