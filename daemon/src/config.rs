@@ -116,6 +116,8 @@ pub enum SourceKind {
     Zenoh,
     /// Sensor Logger's HTTP push (`[source.http]`).
     Http,
+    /// An IMU on the robot's own board, through Linux IIO buffers (`[source.iio]`).
+    Iio,
     /// No source of our own: another process publishes on the bus.
     None,
 }
@@ -184,6 +186,15 @@ pub struct SourceSection {
     #[serde(with = "millis")]
     pub clock_step: Duration,
     pub http: HttpSection,
+    pub iio: IioSection,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
+#[serde(deny_unknown_fields, default)]
+pub struct IioSection {
+    /// IIO device folders (`/sys/bus/iio/devices/iio:deviceN`): one with accelerometer and
+    /// gyroscope, or two (one each).
+    pub devices: Vec<PathBuf>,
 }
 
 impl Default for SourceSection {
@@ -196,6 +207,7 @@ impl Default for SourceSection {
             reorder: Duration::from_millis(100),
             clock_step: Duration::from_millis(1000),
             http: HttpSection::default(),
+            iio: IioSection::default(),
         }
     }
 }
@@ -495,6 +507,12 @@ pub fn validate(cfg: &Config) -> Vec<Problem> {
         bad(
             "source.kind",
             "is \"zenoh\" but fleet.enabled is false: the zenoh source uses the fleet's session (enable [fleet])".into(),
+        );
+    }
+    if cfg.source.kind == SourceKind::Iio && !(1..=2).contains(&cfg.source.iio.devices.len()) {
+        bad(
+            "source.iio.devices",
+            "give one IIO device folder with accelerometer and gyroscope, or two (one each), e.g. [\"/sys/bus/iio/devices/iio:device0\"]".into(),
         );
     }
     if cfg.source.kind == SourceKind::Http {

@@ -135,7 +135,7 @@ pub fn run(cfg: &Config, effective_config: &Path) -> anyhow::Result<Outcome> {
     // the publishers that exist when it is created, but to a later publisher only at its next
     // receive — a fast source could fill its queue before that and lose samples.
     let pubs = match cfg.source.kind {
-        SourceKind::Mcap | SourceKind::Zenoh | SourceKind::Http => {
+        SourceKind::Mcap | SourceKind::Zenoh | SourceKind::Http | SourceKind::Iio => {
             Some(Publishers::new(&daemon_bus)?)
         }
         SourceKind::None => None,

@@ -1,7 +1,7 @@
 //! Live sources: a real phone (or the robot's board) streams its IMU and camera into the daemon.
 //!
 //! Every transport — zenoh ([`zenoh_ingest`]: `…/ingest/imu` and `…/ingest/camera`), Sensor
-//! Logger's HTTP push ([`http`]) — turns what it receives into [`Arrival`]s on one channel. One
+//! Logger's HTTP push ([`http`]), a board's IIO buffers ([`iio`]) — turns what it receives into [`Arrival`]s on one channel. One
 //! [`Feed`] puts them in order, applies the clock rule, and passes every sample through the
 //! one validator and the one resampler (`piggyback_sdk::input`), then the playback's
 //! [`Feeder`] (run segmentation, bus, board): a live stream reaches the stages the way a
@@ -27,6 +27,7 @@
 //!   gaps.
 
 pub mod http;
+pub mod iio;
 pub mod sensorlogger;
 pub mod zenoh_ingest;
 
@@ -421,6 +422,9 @@ pub fn spawn_live(
             let (t, addr) = http::start(&cfg.source.http, imu_rate_hz.unwrap_or(50.0), tx)?;
             tracing::info!(%addr, "ingest: http");
             (t, "http")
+        }
+        SourceKind::Iio => {
+            (iio::start(&cfg.source.iio.devices, imu_rate_hz.unwrap_or(50.0), tx)?, "iio")
         }
         other => anyhow::bail!("source.kind {other:?} is not a live source"),
     };
