@@ -102,9 +102,17 @@ pub fn import(
     out: &Path,
     max_gap_s: f64,
 ) -> Result<ImportReport, ImportError> {
+    atomically(out, |tmp| import_into(imu_csv, extras, tmp, max_gap_s))
+}
+
+/// Writes the recording `out` through `write` into a temporary file renamed at the end: a
+/// refused import leaves no half file behind.
+fn atomically(
+    out: &Path,
+    write: impl FnOnce(&Path) -> Result<ImportReport, ImportError>,
+) -> Result<ImportReport, ImportError> {
     let tmp = out.with_extension("mcap.partial");
-    let result = import_into(imu_csv, extras, &tmp, max_gap_s);
-    match result {
+    match write(&tmp) {
         Ok(r) => {
             std::fs::rename(&tmp, out).map_err(|source| ImportError::Io {
                 path: out.to_path_buf(),
@@ -295,17 +303,6 @@ fn import_into(
     Ok(rep)
 }
 
-/// The files of a Sensor Logger export this import reads, by lowercase stem; the decoder
-/// picks among them (`crate::ingest::sensorlogger`).
-const EXPORT_FILES: [&str; 6] = [
-    "accelerometeruncalibrated",
-    "totalacceleration",
-    "accelerometer",
-    "gravity",
-    "gyroscopeuncalibrated",
-    "gyroscope",
-];
-
 /// `piggyback import EXPORT.zip -o out.mcap`: a Sensor Logger zip export (its accelerometer,
 /// gyroscope and camera files, raw or calibrated), decoded and resampled onto `imu_rate_hz`
 /// exactly as the HTTP push of the same readings is (`crate::ingest::sensorlogger`), so an
@@ -317,22 +314,7 @@ pub fn import_sensor_logger(
     platform: Option<crate::config::PhonePlatform>,
     imu_rate_hz: f64,
 ) -> Result<ImportReport, ImportError> {
-    let tmp = out.with_extension("mcap.partial");
-    let result = sensor_logger_into(zip_path, &tmp, platform, imu_rate_hz);
-    match result {
-        Ok(r) => {
-            std::fs::rename(&tmp, out).map_err(|source| ImportError::Io {
-                path: out.to_path_buf(),
-                action: "move the finished recording into place",
-                source,
-            })?;
-            Ok(r)
-        }
-        Err(e) => {
-            let _ = std::fs::remove_file(&tmp);
-            Err(e)
-        }
-    }
+    atomically(out, |tmp| sensor_logger_into(zip_path, tmp, platform, imu_rate_hz))
 }
 
 /// A CSV entry of an export: its lowercase header, and its rows (line number, cells).
@@ -410,7 +392,7 @@ fn sensor_logger_into(
         if ext != "csv" {
             continue;
         }
-        let is_imu = EXPORT_FILES.contains(&stem.as_str());
+        let is_imu = crate::ingest::sensorlogger::IMU_NAMES.contains(&stem.as_str());
         if !is_imu && stem != "metadata" {
             continue;
         }

@@ -141,7 +141,9 @@ pub fn parse_push(body: &[u8]) -> Result<(Option<u64>, Vec<Reading>), SensorLogg
     Ok((push.message_id, out))
 }
 
-const IMU_NAMES: [&str; 6] = [
+/// The sensors that make the IMU (push reading names; the lowercase stems of an export's CSV
+/// files).
+pub const IMU_NAMES: [&str; 6] = [
     "accelerometeruncalibrated",
     "totalacceleration",
     "accelerometer",
