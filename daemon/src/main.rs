@@ -11,6 +11,7 @@ mod progress;
 mod query;
 mod recorder;
 mod replay;
+mod router;
 mod stages;
 mod status;
 mod stream;
@@ -239,6 +240,16 @@ enum Cmd {
         /// stamps them (the daemon's probe stage then measures the end-to-end latency).
         #[arg(long)]
         restamp: bool,
+    },
+    /// A store's or the fleet's zenoh router with mutual TLS and access control made from the
+    /// fleet's key space (`deploy/router/*.toml`, `deploy/README.md`); until SIGTERM.
+    Router {
+        /// The router's config (role, store, robots, monitors, endpoints, certificates).
+        #[arg(long)]
+        config: PathBuf,
+        /// Print the zenoh config it makes (JSON, for `zenohd -c`) and exit.
+        #[arg(long)]
+        print: bool,
     },
     /// Where is ITEM? Asks every robot's map (`piggyback/<store>/<robot>/map?item=ITEM`) and
     /// prints the matches, best first, with store, robot, position and how sure the map is.
@@ -825,6 +836,21 @@ fn real_main(cli: Cli) -> anyhow::Result<u8> {
                     rep.wall_s
                 );
             }
+            Ok(exit::OK)
+        }
+        Cmd::Router { ref config, print } => {
+            init_logging(log_format(LogFormat::Text));
+            let cfg = router::load(config)?;
+            if print {
+                println!("{}", serde_json::to_string_pretty(&router::zenoh_config(&cfg)?)?);
+                return Ok(exit::OK);
+            }
+            let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+            for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
+                signal_hook::flag::register(sig, stop.clone())
+                    .context("installing signal handlers")?;
+            }
+            router::run(&cfg, &stop)?;
             Ok(exit::OK)
         }
         Cmd::Query { ref item, ref fleet, timeout_ms, json } => {

@@ -1,0 +1,267 @@
+//! `piggyback router --config FILE`: a store's or the fleet's zenoh router (zenoh's own router
+//! mode, as `zenohd` runs it), with mutual TLS and access control made from the fleet's key
+//! space (`piggyback/<store>/<robot>/<topic>`, `piggyback_proto::names`). `--print` writes the
+//! zenoh config it makes, for `zenohd -c` instead.
+//!
+//! Who is who is the certificate's common name (`deploy/certs/make-certs.sh`):
+//!
+//! | common name | who | may |
+//! |---|---|---|
+//! | `<robot>.<store>.robot.piggyback` | a robot's daemon | put, delete and answer queries under its own `piggyback/<store>/<robot>/**`; subscribe to its own `cmd/**` and `ingest/**` only |
+//! | `<name>.monitor.piggyback` | an operator's monitor | subscribe to and query everything; put nothing but `…/cmd/**` |
+//! | `<store>.router.piggyback` | a store's router (on the fleet router) | carry its store's data (`piggyback/<store>/**`) up and queries and commands down |
+//! | `fleet.router.piggyback` | the fleet router (on a store router) | the same link, seen from the store |
+//!
+//! Everything else is denied (`default_permission = "deny"`); a client without a certificate of
+//! the fleet's CA cannot connect at all (mutual TLS). Declarations and queries may name any key
+//! under `piggyback/**` (a monitor asks `piggyback/*/*/map`); what flows back is limited by the
+//! data rules: puts, deletes and replies only on the keys above.
+
+use std::path::PathBuf;
+
+use serde::Deserialize;
+use serde_json::{Value, json};
+
+use piggyback_proto::names::{self, FLEET_ROOT, KeyError};
+
+/// The router's role.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Role {
+    /// A store's router: the store's robots and monitors connect; it connects to the fleet router.
+    Store,
+    /// The fleet's router: the store routers and monitors connect.
+    Fleet,
+}
+
+/// `deploy/router/*.toml`.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RouterConfig {
+    pub role: Role,
+    /// Role store: the store id.
+    #[serde(default)]
+    pub store: Option<String>,
+    /// Role store: its robots (their certificates: `<robot>.<store>.robot.piggyback`).
+    #[serde(default)]
+    pub robots: Vec<String>,
+    /// Role fleet: the stores whose routers connect.
+    #[serde(default)]
+    pub stores: Vec<String>,
+    /// Monitors allowed (`<name>.monitor.piggyback`).
+    #[serde(default)]
+    pub monitors: Vec<String>,
+    /// zenoh endpoints to listen on (`tls/0.0.0.0:7447`).
+    pub listen: Vec<String>,
+    /// Role store: the fleet router (`tls/fleet-router.example:7447`).
+    #[serde(default)]
+    pub connect: Vec<String>,
+    /// The fleet's CA, this router's certificate and key (PEM).
+    pub ca: PathBuf,
+    pub cert: PathBuf,
+    pub key: PathBuf,
+}
+
+/// Common name of a robot's certificate.
+pub fn robot_cn(store: &str, robot: &str) -> String {
+    format!("{robot}.{store}.robot.piggyback")
+}
+
+/// Common name of a monitor's certificate.
+pub fn monitor_cn(name: &str) -> String {
+    format!("{name}.monitor.piggyback")
+}
+
+/// Common name of a store router's certificate.
+pub fn store_router_cn(store: &str) -> String {
+    format!("{store}.router.piggyback")
+}
+
+/// Common name of the fleet router's certificate.
+pub const FLEET_ROUTER_CN: &str = "fleet.router.piggyback";
+
+/// The messages that carry data.
+const DATA: [&str; 3] = ["put", "delete", "reply"];
+
+fn rule(id: &str, flows: &[&str], messages: &[&str], keys: &[String]) -> Value {
+    json!({ "id": id, "flows": flows, "messages": messages, "permission": "allow", "key_exprs": keys })
+}
+
+/// The zenoh config (JSON) of `cfg`.
+pub fn zenoh_config(cfg: &RouterConfig) -> anyhow::Result<Value> {
+    let all = format!("{FLEET_ROOT}/**");
+    let mut rules = Vec::new();
+    let mut subjects = Vec::new();
+    let mut policies = Vec::new();
+    // Everyone known: declarations may name any fleet key (they carry no data).
+    rules.push(rule(
+        "declare-any",
+        &["ingress", "egress"],
+        &["declare_subscriber", "declare_queryable"],
+        &[all.clone()],
+    ));
+    let mut known = Vec::new();
+    if !cfg.monitors.is_empty() {
+        for m in &cfg.monitors {
+            names::check_key_chunk("monitor", m)?;
+        }
+        subjects.push(json!({ "id": "monitors", "cert_common_names": cfg.monitors.iter().map(|m| monitor_cn(m)).collect::<Vec<_>>() }));
+        rules.push(rule(
+            "monitor-read",
+            &["ingress"],
+            &["declare_subscriber", "query"],
+            &[all.clone()],
+        ));
+        rules.push(rule(
+            "monitor-cmd",
+            &["ingress"],
+            &["put"],
+            &[format!("{FLEET_ROOT}/*/*/{}", "cmd/**")],
+        ));
+        rules.push(rule("monitor-receive", &["egress"], &DATA, &[all.clone()]));
+        policies.push(json!({ "rules": ["declare-any", "monitor-read", "monitor-cmd", "monitor-receive"], "subjects": ["monitors"] }));
+        known.push("monitors".to_string());
+    }
+    match cfg.role {
+        Role::Store => {
+            let store = cfg
+                .store
+                .as_deref()
+                .ok_or_else(|| anyhow::anyhow!("role = \"store\" needs `store`"))?;
+            names::check_key_chunk("store", store)?;
+            if !cfg.stores.is_empty() {
+                anyhow::bail!("`stores` is for role = \"fleet\"; a store router has `store`");
+            }
+            for r in &cfg.robots {
+                names::check_key_chunk("robot", r)?;
+                // key expressions under the robot's own prefix (wildcards: not fleet keys)
+                let own = |tail: &str| format!("{FLEET_ROOT}/{store}/{r}/{tail}");
+                let mine = own("**");
+                let (cmd, ingest) = (own("cmd/**"), own("ingest/**"));
+                let id = format!("robot-{r}");
+                subjects.push(json!({ "id": id, "cert_common_names": [robot_cn(store, r)] }));
+                rules.push(rule(
+                    &format!("{id}-publish"),
+                    &["ingress"],
+                    &["put", "delete", "declare_queryable", "reply"],
+                    std::slice::from_ref(&mine),
+                ));
+                rules.push(rule(
+                    &format!("{id}-subscribe"),
+                    &["ingress"],
+                    &["declare_subscriber"],
+                    &[cmd.clone(), ingest.clone()],
+                ));
+                rules.push(rule(
+                    &format!("{id}-receive"),
+                    &["egress"],
+                    &["put", "delete"],
+                    &[cmd, ingest],
+                ));
+                // a query reaches only the queryables it matches: the robot's own
+                rules.push(rule(&format!("{id}-queried"), &["egress"], &["query"], &[all.clone()]));
+                policies.push(json!({
+                    "rules": ["declare-any", format!("{id}-publish"), format!("{id}-subscribe"), format!("{id}-receive"), format!("{id}-queried")],
+                    "subjects": [id],
+                }));
+                known.push(format!("robot {r}"));
+            }
+            // the link to the fleet router: this store's data up, queries and commands down
+            subjects.push(json!({ "id": "fleet-router", "cert_common_names": [FLEET_ROUTER_CN] }));
+            push_link(&mut rules, &mut policies, "fleet-router", store)?;
+        }
+        Role::Fleet => {
+            if cfg.store.is_some() || !cfg.robots.is_empty() {
+                anyhow::bail!(
+                    "`store` and `robots` are for role = \"store\"; the fleet router lists `stores`"
+                );
+            }
+            for s in &cfg.stores {
+                names::check_key_chunk("store", s)?;
+                let id = format!("router-{s}");
+                subjects.push(json!({ "id": id, "cert_common_names": [store_router_cn(s)] }));
+                push_link(&mut rules, &mut policies, &id, s)?;
+                known.push(format!("store {s}"));
+            }
+        }
+    }
+    let tls = json!({
+        "root_ca_certificate": cfg.ca,
+        "listen_certificate": cfg.cert,
+        "listen_private_key": cfg.key,
+        "connect_certificate": cfg.cert,
+        "connect_private_key": cfg.key,
+        "enable_mtls": true,
+        "verify_name_on_connect": true,
+    });
+    tracing::debug!(?known, "access control");
+    Ok(json!({
+        "mode": "router",
+        "listen": { "endpoints": cfg.listen },
+        "connect": { "endpoints": cfg.connect },
+        "scouting": { "multicast": { "enabled": false }, "gossip": { "enabled": false } },
+        "transport": { "link": { "tls": tls } },
+        "access_control": {
+            "enabled": true,
+            "default_permission": "deny",
+            "rules": rules,
+            "subjects": subjects,
+            "policies": policies,
+        },
+    }))
+}
+
+/// A router-to-router link for `store`: its data both ways, queries on anything.
+fn push_link(
+    rules: &mut Vec<Value>,
+    policies: &mut Vec<Value>,
+    subject: &str,
+    store: &str,
+) -> Result<(), KeyError> {
+    names::check_key_chunk("store", store)?;
+    let data = format!("{FLEET_ROOT}/{store}/**");
+    let all = format!("{FLEET_ROOT}/**");
+    let id = format!("{subject}-link");
+    rules.push(rule(&format!("{id}-data"), &["ingress", "egress"], &DATA, &[data]));
+    rules.push(rule(&format!("{id}-query"), &["ingress", "egress"], &["query"], &[all]));
+    policies.push(json!({ "rules": ["declare-any", format!("{id}-data"), format!("{id}-query")], "subjects": [subject] }));
+    Ok(())
+}
+
+/// Reads `path`.
+pub fn load(path: &std::path::Path) -> anyhow::Result<RouterConfig> {
+    let text = std::fs::read_to_string(path)
+        .map_err(|e| anyhow::anyhow!("{}: cannot read the router config: {e}", path.display()))?;
+    let de = toml::Deserializer::parse(&text)
+        .map_err(|e| anyhow::anyhow!("{}: not TOML: {e}", path.display()))?;
+    let cfg: RouterConfig = serde_path_to_error::deserialize(de)
+        .map_err(|e| anyhow::anyhow!("{}: {}: {}", path.display(), e.path(), e.inner()))?;
+    for p in [&cfg.ca, &cfg.cert, &cfg.key] {
+        if !p.is_file() {
+            anyhow::bail!(
+                "{}: {}: no such file (make the certificates with deploy/certs/make-certs.sh)",
+                path.display(),
+                p.display()
+            );
+        }
+    }
+    Ok(cfg)
+}
+
+/// Runs the router until `stop` is set.
+pub fn run(cfg: &RouterConfig, stop: &std::sync::atomic::AtomicBool) -> anyhow::Result<()> {
+    use zenoh::Wait;
+    let json = zenoh_config(cfg)?;
+    let z = zenoh::Config::from_json5(&json.to_string())
+        .map_err(|e| anyhow::anyhow!("router: the zenoh config it made is refused: {e}"))?;
+    let session = zenoh::open(z)
+        .wait()
+        .map_err(|e| anyhow::anyhow!("router: cannot start on {:?}: {e}", cfg.listen))?;
+    tracing::info!(role = ?cfg.role, store = ?cfg.store, listen = ?cfg.listen, connect = ?cfg.connect, zid = %session.zid(), "router up");
+    while !stop.load(std::sync::atomic::Ordering::Relaxed) {
+        std::thread::sleep(std::time::Duration::from_millis(100));
+    }
+    tracing::info!("router stopping");
+    session.close().wait().map_err(|e| anyhow::anyhow!("router: closing: {e}"))?;
+    Ok(())
+}

@@ -1,0 +1,233 @@
+//! The fleet's routers (issue 14): a fleet router and two store routers started by the test
+//! (`piggyback router`, configs as in `deploy/router/`) with certificates from
+//! `deploy/certs/make-certs.sh`, on loopback. The access-control matrix is checked with real
+//! zenoh sessions.
+#![allow(clippy::unwrap_used, clippy::expect_used)] // test code: a panic is the failure report
+
+mod common;
+
+use std::path::Path;
+use std::process::{Child, Command};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use common::*;
+use zenoh::Wait;
+
+struct Routers(Vec<Child>);
+
+impl Drop for Routers {
+    fn drop(&mut self) {
+        for c in &mut self.0 {
+            let _ = c.kill();
+            let _ = c.wait();
+        }
+    }
+}
+
+fn certs(dir: &Path, names: &[&str]) {
+    let o = Command::new("bash")
+        .arg(root().join("deploy/certs/make-certs.sh"))
+        .arg(dir)
+        .args(names)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+}
+
+fn router(dir: &Path, certs: &Path, name: &str, body: &str) -> Child {
+    let cn = match name {
+        "fleet" => "fleet.router.piggyback".to_string(),
+        s => format!("{s}.router.piggyback"),
+    };
+    let text = format!(
+        "{body}\nca = \"{c}/ca.pem\"\ncert = \"{c}/{cn}.pem\"\nkey = \"{c}/{cn}-key.pem\"\n",
+        c = certs.display()
+    );
+    let p = dir.join(format!("{name}.toml"));
+    std::fs::write(&p, text).unwrap();
+    Command::new(BIN).args(["router", "--config"]).arg(&p).spawn().unwrap()
+}
+
+/// A client session to `port` trusting the CA in `ca` and presenting `name`'s certificate from
+/// `certs` (`None`: no certificate at all).
+fn client_of(
+    port: u16,
+    ca: &Path,
+    certs: &Path,
+    name: Option<&str>,
+) -> zenoh::Result<zenoh::Session> {
+    let mut c = zenoh::Config::default();
+    let set = |c: &mut zenoh::Config, k: &str, v: String| c.insert_json5(k, &v).unwrap();
+    set(&mut c, "mode", "\"client\"".into());
+    set(&mut c, "connect/endpoints", format!("[\"tls/localhost:{port}\"]"));
+    set(&mut c, "scouting/multicast/enabled", "false".into());
+    set(&mut c, "transport/link/tls/root_ca_certificate", format!("\"{}/ca.pem\"", ca.display()));
+    if let Some(n) = name {
+        set(&mut c, "transport/link/tls/enable_mtls", "true".into());
+        set(
+            &mut c,
+            "transport/link/tls/connect_certificate",
+            format!("\"{}/{n}.pem\"", certs.display()),
+        );
+        set(
+            &mut c,
+            "transport/link/tls/connect_private_key",
+            format!("\"{}/{n}-key.pem\"", certs.display()),
+        );
+    }
+    zenoh::open(c).wait()
+}
+
+fn client(port: u16, certs: &Path, name: Option<&str>) -> zenoh::Result<zenoh::Session> {
+    client_of(port, certs, certs, name)
+}
+
+fn wait_client(port: u16, certs: &Path, name: &str) -> zenoh::Session {
+    let until = Instant::now() + Duration::from_secs(30);
+    loop {
+        match client(port, certs, Some(name)) {
+            Ok(s) => return s,
+            Err(e) if Instant::now() < until => {
+                let _ = e;
+                std::thread::sleep(Duration::from_millis(200));
+            }
+            Err(e) => panic!("{name} cannot connect to {port}: {e}"),
+        }
+    }
+}
+
+type Seen = Arc<Mutex<Vec<(String, String)>>>;
+
+fn subscribe(s: &zenoh::Session, key: &str) -> (zenoh::pubsub::Subscriber<()>, Seen) {
+    let seen: Seen = Default::default();
+    let w = seen.clone();
+    let sub = s
+        .declare_subscriber(key)
+        .callback(move |m| {
+            let p = String::from_utf8_lossy(&m.payload().to_bytes()).to_string();
+            w.lock().unwrap().push((m.key_expr().to_string(), p));
+        })
+        .wait()
+        .unwrap();
+    (sub, seen)
+}
+
+fn put(s: &zenoh::Session, key: &str, payload: &str) {
+    s.put(key, payload.to_string()).wait().unwrap();
+}
+
+#[test]
+fn access_control_matrix_through_a_fleet_router_and_two_store_routers() {
+    let dir = tempfile::tempdir().unwrap();
+    let c = dir.path().join("certs");
+    certs(
+        &c,
+        &[
+            "fleet.router.piggyback",
+            "store-a.router.piggyback",
+            "store-b.router.piggyback",
+            "robot-1.store-a.robot.piggyback",
+            "robot-2.store-a.robot.piggyback",
+            "robot-1.store-b.robot.piggyback",
+            "ops.monitor.piggyback",
+        ],
+    );
+    // a certificate of another CA, with a robot's name
+    let other = dir.path().join("other-ca");
+    certs(&other, &["robot-1.store-a.robot.piggyback"]);
+    let (pf, pa, pb) = (free_port(), free_port(), free_port());
+    let mut routers = Routers(Vec::new());
+    routers.0.push(router(
+        dir.path(),
+        &c,
+        "fleet",
+        &format!("role = \"fleet\"\nstores = [\"store-a\", \"store-b\"]\nmonitors = [\"ops\"]\nlisten = [\"tls/127.0.0.1:{pf}\"]"),
+    ));
+    for (store, port, robots) in
+        [("store-a", pa, "\"robot-1\", \"robot-2\""), ("store-b", pb, "\"robot-1\"")]
+    {
+        routers.0.push(router(
+            dir.path(),
+            &c,
+            store,
+            &format!(
+                "role = \"store\"\nstore = \"{store}\"\nrobots = [{robots}]\nmonitors = [\"ops\"]\nlisten = [\"tls/127.0.0.1:{port}\"]\nconnect = [\"tls/localhost:{pf}\"]"
+            ),
+        ));
+    }
+    let monitor = wait_client(pf, &c, "ops.monitor.piggyback");
+    // puts from another session: a session's own subscribers see its puts without a router
+    let monitor_put = wait_client(pf, &c, "ops.monitor.piggyback");
+    let a1 = wait_client(pa, &c, "robot-1.store-a.robot.piggyback");
+    let a2 = wait_client(pa, &c, "robot-2.store-a.robot.piggyback");
+    let b1 = wait_client(pb, &c, "robot-1.store-b.robot.piggyback");
+    // a second monitor session on store A's router, to see what reaches the store
+    let monitor_a = wait_client(pa, &c, "ops.monitor.piggyback");
+    let (_ms, seen_fleet) = subscribe(&monitor, "piggyback/**");
+    let (_ma, seen_store_a) = subscribe(&monitor_a, "piggyback/**");
+    // store A's robot 1 tries to listen to store B (from a session of its own)
+    let a1_spy = wait_client(pa, &c, "robot-1.store-a.robot.piggyback");
+    let (_spy, seen_by_a1) = subscribe(&a1_spy, "piggyback/store-b/**");
+    let (_cmd, cmds_a1) = subscribe(&a1, "piggyback/store-a/robot-1/cmd/**");
+    let (_cmd2, cmds_a2) = subscribe(&a2, "piggyback/store-a/robot-2/cmd/**");
+    let _q = a1
+        .declare_queryable("piggyback/store-a/robot-1/status")
+        .callback(|q| {
+            q.reply("piggyback/store-a/robot-1/status", "a1 ok".to_string()).wait().unwrap();
+        })
+        .wait()
+        .unwrap();
+    // routers and the links between them learn the declarations
+    std::thread::sleep(Duration::from_secs(3));
+
+    put(&a1, "piggyback/store-a/robot-1/pose", "a1 own");
+    put(&a1, "piggyback/store-b/robot-1/pose", "a1 as b1");
+    put(&a1, "piggyback/store-a/robot-2/pose", "a1 as a2");
+    put(&b1, "piggyback/store-b/robot-1/pose", "b1 own");
+    put(&a2, "piggyback/store-a/robot-2/map", "a2 own");
+    // a monitor commands a robot, and may not forge its data
+    put(&monitor_put, "piggyback/store-a/robot-1/cmd/end", "stop, please");
+    put(&monitor_put, "piggyback/store-a/robot-2/pose", "monitor as a2");
+    let replies: Vec<String> = monitor
+        .get("piggyback/*/*/status")
+        .timeout(Duration::from_secs(5))
+        .wait()
+        .unwrap()
+        .iter()
+        .filter_map(|r| r.into_result().ok())
+        .map(|s| String::from_utf8_lossy(&s.payload().to_bytes()).to_string())
+        .collect();
+    std::thread::sleep(Duration::from_secs(2));
+
+    let payloads =
+        |s: &Seen| -> Vec<String> { s.lock().unwrap().iter().map(|(_, p)| p.clone()).collect() };
+    let fleet = payloads(&seen_fleet);
+    for ok in ["a1 own", "b1 own", "a2 own"] {
+        assert!(
+            fleet.contains(&ok.to_string()),
+            "the monitor on the fleet router misses {ok:?}: {fleet:?}"
+        );
+    }
+    for forged in ["a1 as b1", "a1 as a2", "monitor as a2"] {
+        assert!(!fleet.contains(&forged.to_string()), "{forged:?} got through: {fleet:?}");
+        let store = payloads(&seen_store_a);
+        assert!(!store.contains(&forged.to_string()), "{forged:?} reached store A: {store:?}");
+    }
+    assert!(payloads(&seen_store_a).contains(&"a1 own".to_string()));
+    // a store-A robot sees nothing of store B
+    assert!(seen_by_a1.lock().unwrap().is_empty(), "{:?}", seen_by_a1.lock().unwrap());
+    // the command reached its robot only
+    assert_eq!(payloads(&cmds_a1), vec!["stop, please".to_string()]);
+    assert!(cmds_a2.lock().unwrap().is_empty());
+    // the monitor's query was answered through both routers
+    assert_eq!(replies, vec!["a1 ok".to_string()]);
+
+    // no certificate, or one of another CA: no connection at all
+    assert!(client(pa, &c, None).is_err(), "a client without a certificate connected");
+    assert!(
+        client_of(pa, &c, &other, Some("robot-1.store-a.robot.piggyback")).is_err(),
+        "a certificate of another CA connected"
+    );
+    drop(routers);
+}
