@@ -320,6 +320,13 @@ fn sensor_logger_pushes_give_the_zip_imports_trajectory_and_bad_requests_are_ref
     let t = std::time::Instant::now();
     assert_eq!(http(http_port, &head, &[b' '; 1024]), 413);
     assert!(t.elapsed() < Duration::from_secs(5));
+    // a client without the token announcing a petabyte and sending none of it: refused at once
+    // (the body is neither read nor drained), and the endpoint serves on
+    let head = "POST /push HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Length: 1000000000000000\r\n\r\n";
+    let t = std::time::Instant::now();
+    assert_eq!(http(http_port, head, b""), 401);
+    assert!(t.elapsed() < Duration::from_secs(5));
+    assert_eq!(http(http_port, "GET / HTTP/1.1\r\nHost: x\r\n\r\n", b""), 405);
     // the stream: 0.5 s batches, some sent twice (a retry), with the token in the URL
     let mut retries = 0;
     for (i, chunk) in samples.chunks(50).enumerate() {
@@ -355,7 +362,7 @@ fn sensor_logger_pushes_give_the_zip_imports_trajectory_and_bad_requests_are_ref
     assert_same_poses(&live, &out.join("outputs.mcap"));
     let ing = last_ingest(&live);
     assert_eq!(ing.transport, "http");
-    assert_eq!(ing.rejected, 5, "{ing:?}");
+    assert_eq!(ing.rejected, 6, "{ing:?}");
     assert_eq!(ing.late, 0, "{ing:?}");
     assert_eq!(ing.duplicate_batches, retries, "{ing:?}");
 }

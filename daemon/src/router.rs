@@ -98,7 +98,7 @@ pub fn zenoh_config(cfg: &RouterConfig) -> anyhow::Result<Value> {
         "declare-any",
         &["ingress", "egress"],
         &["declare_subscriber", "declare_queryable"],
-        &[all.clone()],
+        std::slice::from_ref(&all),
     ));
     let mut known = Vec::new();
     if !cfg.monitors.is_empty() {
@@ -110,7 +110,7 @@ pub fn zenoh_config(cfg: &RouterConfig) -> anyhow::Result<Value> {
             "monitor-read",
             &["ingress"],
             &["declare_subscriber", "query"],
-            &[all.clone()],
+            std::slice::from_ref(&all),
         ));
         rules.push(rule(
             "monitor-cmd",
@@ -118,7 +118,7 @@ pub fn zenoh_config(cfg: &RouterConfig) -> anyhow::Result<Value> {
             &["put"],
             &[format!("{FLEET_ROOT}/*/*/{}", "cmd/**")],
         ));
-        rules.push(rule("monitor-receive", &["egress"], &DATA, &[all.clone()]));
+        rules.push(rule("monitor-receive", &["egress"], &DATA, std::slice::from_ref(&all)));
         policies.push(json!({ "rules": ["declare-any", "monitor-read", "monitor-cmd", "monitor-receive"], "subjects": ["monitors"] }));
         known.push("monitors".to_string());
     }
@@ -159,7 +159,12 @@ pub fn zenoh_config(cfg: &RouterConfig) -> anyhow::Result<Value> {
                     &[cmd, ingest],
                 ));
                 // a query reaches only the queryables it matches: the robot's own
-                rules.push(rule(&format!("{id}-queried"), &["egress"], &["query"], &[all.clone()]));
+                rules.push(rule(
+                    &format!("{id}-queried"),
+                    &["egress"],
+                    &["query"],
+                    std::slice::from_ref(&all),
+                ));
                 policies.push(json!({
                     "rules": ["declare-any", format!("{id}-publish"), format!("{id}-subscribe"), format!("{id}-receive"), format!("{id}-queried")],
                     "subjects": [id],

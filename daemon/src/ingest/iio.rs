@@ -339,7 +339,9 @@ pub fn start(
                 }
                 drop(g);
                 if !samples.is_empty()
-                    && tx.send(Arrival::Imu { batch: None, samples, recv_ns }).is_err()
+                    && tx
+                        .send(Arrival::Imu { batch: None, samples, recv_ns, newest_ns: None })
+                        .is_err()
                 {
                     break;
                 }

@@ -57,8 +57,9 @@ pub const QUEUE: usize = 4096;
 #[derive(Debug)]
 pub enum Arrival {
     /// IMU samples on the sender's clock, any order, any rate. `batch`: the sender's batch
-    /// sequence number, when it has one.
-    Imu { batch: Option<u64>, samples: Vec<ImuSample>, recv_ns: u64 },
+    /// sequence number, when it has one. `newest_ns`: the newest raw reading's time when the
+    /// samples were made from readings by a filter that lags them (the clock estimate uses it).
+    Imu { batch: Option<u64>, samples: Vec<ImuSample>, recv_ns: u64, newest_ns: Option<u64> },
     /// A camera frame on the sender's clock.
     Frame { header: FrameHeader, data: Vec<u8>, recv_ns: u64 },
     /// The sender ended its stream: the input ends, as at the end of a file.
@@ -212,7 +213,7 @@ impl Feed {
                 self.finish(out)?;
                 return Ok(false);
             }
-            Arrival::Imu { batch, samples, recv_ns } => {
+            Arrival::Imu { batch, samples, recv_ns, newest_ns } => {
                 self.status.batches += 1;
                 if let Some(b) = batch {
                     if !self.seen.insert(b) {
@@ -227,7 +228,7 @@ impl Feed {
                     }
                 }
                 let Some(newest) = samples.iter().map(|s| s.t_ns).max() else { return Ok(true) };
-                let shift = self.clock(recv_ns, newest);
+                let shift = self.clock(recv_ns, newest_ns.unwrap_or(newest).max(newest));
                 for mut s in samples {
                     s.t_ns = s.t_ns.saturating_add_signed(shift);
                     if self.released.is_some_and(|r| s.t_ns <= r) {
@@ -489,6 +490,7 @@ mod tests {
             batch: Some(b),
             samples: ms.iter().map(|&m| sample(m)).collect(),
             recv_ns: recv_ms * 1_000_000,
+            newest_ns: None,
         }
     }
 
@@ -560,6 +562,7 @@ mod tests {
                 batch: Some(b as u64),
                 samples: c.to_vec(),
                 recv_ns: c.last().unwrap().t_ns + 1_000_000,
+                newest_ns: None,
             });
         }
         let out = drive(&mut f, arrivals);

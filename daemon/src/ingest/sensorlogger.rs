@@ -84,6 +84,16 @@ pub enum Reading {
     Other,
 }
 
+impl Reading {
+    /// The time of an IMU reading (`None` for pictures and other sensors).
+    pub fn imu_time(&self) -> Option<u64> {
+        match self {
+            Reading::Xyz { t_ns, .. } => Some(*t_ns),
+            _ => None,
+        }
+    }
+}
+
 /// The app's time field: an integer of UTC ns (some versions send it as a string).
 fn time_ns(v: &serde_json::Value) -> Option<u64> {
     match v {

@@ -40,7 +40,11 @@ pub fn start(
             match pb::ImuBatch::decode(sample.payload().to_bytes().as_ref()) {
                 Ok(b) => {
                     let samples = b.samples.iter().map(ImuSample::from).collect();
-                    send(&t, &c, Arrival::Imu { batch: Some(b.seq), samples, recv_ns });
+                    send(
+                        &t,
+                        &c,
+                        Arrival::Imu { batch: Some(b.seq), samples, recv_ns, newest_ns: None },
+                    );
                     if b.last {
                         let _ = t.send(Arrival::End);
                     }
