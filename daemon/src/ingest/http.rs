@@ -293,12 +293,12 @@ fn handle(
             return respond(stream, 400, &format!("{e}\n"));
         }
     };
-    if !decoder.first_time(id) {
+    if !decoder.first_time(&id) {
         c.duplicates.fetch_add(1, Ordering::Relaxed);
         return respond(stream, 200, "duplicate\n");
     }
     let newest_ns = readings.iter().filter_map(super::sensorlogger::Reading::imu_time).max();
-    let decoded = decoder.readings(readings);
+    let decoded = decoder.push(readings);
     drop(decoder);
     // A full queue makes this request wait (the app holds its next batch meanwhile): nothing
     // the phone sent is dropped for being early.
@@ -306,7 +306,9 @@ fn handle(
         let _ = tx.send(Arrival::Imu { batch: None, samples: decoded.imu, recv_ns, newest_ns });
     }
     for (header, data) in decoded.frames {
-        let _ = tx.send(Arrival::Frame { header, data, recv_ns });
+        if c.room_for_frame(data.len()) {
+            let _ = tx.send(Arrival::Frame { header, data, recv_ns });
+        }
     }
     respond(stream, 200, "ok\n")
 }

@@ -53,6 +53,21 @@ pub enum Role {
     Acc(usize),
     Gyr(usize),
     Timestamp,
+    /// Another enabled scan element (a temperature): laid out, not read.
+    Other,
+}
+
+/// The role of scan element `name`.
+fn role(name: &str) -> Role {
+    for (k, a) in AXES.iter().enumerate() {
+        if name == format!("in_accel_{a}") {
+            return Role::Acc(k);
+        }
+        if name == format!("in_anglvel_{a}") {
+            return Role::Gyr(k);
+        }
+    }
+    if name == "in_timestamp" { Role::Timestamp } else { Role::Other }
 }
 
 /// One enabled scan element.
@@ -125,17 +140,29 @@ impl ScanLayout {
     pub fn from_sysfs(dev: &Path) -> Result<Self, IioError> {
         let scan = dev.join("scan_elements");
         let mut channels = Vec::new();
-        let mut wanted: Vec<(String, Role, &str)> = Vec::new();
-        for (k, a) in AXES.iter().enumerate() {
-            wanted.push((format!("in_accel_{a}"), Role::Acc(k), "in_accel"));
-            wanted.push((format!("in_anglvel_{a}"), Role::Gyr(k), "in_anglvel"));
-        }
-        wanted.push(("in_timestamp".into(), Role::Timestamp, ""));
-        for (name, role, kind) in wanted {
-            let en = scan.join(format!("{name}_en"));
-            if !en.exists() || read_attr(&en)? != "1" {
-                continue;
+        // every enabled element takes its place in the record, IMU or not
+        let entries = std::fs::read_dir(&scan).map_err(|source| IioError::Io {
+            path: scan.clone(),
+            action: "list",
+            source,
+        })?;
+        let mut enabled: Vec<String> = Vec::new();
+        for e in entries.flatten() {
+            let file = e.file_name().to_string_lossy().to_string();
+            if let Some(name) = file.strip_suffix("_en")
+                && read_attr(&e.path())? == "1"
+            {
+                enabled.push(name.to_string());
             }
+        }
+        enabled.sort();
+        for name in enabled {
+            let role = role(&name);
+            let kind = match role {
+                Role::Acc(_) => "in_accel",
+                Role::Gyr(_) => "in_anglvel",
+                _ => "",
+            };
             let ty_path = scan.join(format!("{name}_type"));
             let ty = read_attr(&ty_path)?;
             let Some((big_endian, signed, bits, storage_bits, shift)) = parse_type(&ty) else {
@@ -226,6 +253,7 @@ impl ScanLayout {
                 raw as i64
             };
             match c.role {
+                Role::Other => {}
                 Role::Timestamp => t = v.max(0) as u64,
                 Role::Acc(k) => acc[k] = (v as f64 + c.offset) * c.scale,
                 Role::Gyr(k) => gyr[k] = (v as f64 + c.offset) * c.scale,
@@ -246,15 +274,18 @@ fn enable(dev: &Path) -> Result<(), IioError> {
     };
     let scan = dev.join("scan_elements");
     let _ = write(dev.join("buffer/enable"), "0");
-    for kind in ["in_accel", "in_anglvel"] {
-        for a in AXES {
-            let en = scan.join(format!("{kind}_{a}_en"));
-            if en.exists() {
-                write(en, "1")?;
-            }
+    // the IMU's elements on, every other element off (the record is then the IMU only)
+    let entries = std::fs::read_dir(&scan).map_err(|source| IioError::Io {
+        path: scan.clone(),
+        action: "list",
+        source,
+    })?;
+    for e in entries.flatten() {
+        let file = e.file_name().to_string_lossy().to_string();
+        if let Some(name) = file.strip_suffix("_en") {
+            write(e.path(), if role(name) == Role::Other { "0" } else { "1" })?;
         }
     }
-    write(scan.join("in_timestamp_en"), "1")?;
     write(dev.join("buffer/enable"), "1")
 }
 
@@ -421,6 +452,39 @@ mod tests {
         assert!((gyr[2] - 300.0 * 0.001065264).abs() < 1e-12);
         assert!((acc[2] - (16400.0 + 2.0) * 0.000598).abs() < 1e-12, "{}", acc[2]);
         assert!(l.decode(&rec[..20]).is_none());
+    }
+
+    #[test]
+    fn another_enabled_element_takes_its_place_in_the_record() {
+        let d = tempfile::tempdir().unwrap();
+        let dev = fake_device(d.path(), false);
+        // a temperature between the gyroscope and the accelerometer: index 3, 16 bits
+        let scan = dev.join("scan_elements");
+        for (n, i) in [("in_accel_x", 4), ("in_accel_y", 5), ("in_accel_z", 6), ("in_timestamp", 7)]
+        {
+            std::fs::write(scan.join(format!("{n}_index")), format!("{i}")).unwrap();
+        }
+        std::fs::write(scan.join("in_temp_en"), "1").unwrap();
+        std::fs::write(scan.join("in_temp_index"), "3").unwrap();
+        std::fs::write(scan.join("in_temp_type"), "le:s16/16>>0").unwrap();
+        let l = ScanLayout::from_sysfs(&dev).unwrap();
+        assert_eq!(l.record_bytes, 24);
+        let mut rec = Vec::new();
+        for v in [0i16, 0, 0, 999, 0, 0, 16400] {
+            rec.extend_from_slice(&v.to_le_bytes());
+        }
+        rec.extend_from_slice(&[0; 2]);
+        rec.extend_from_slice(&5i64.to_le_bytes());
+        let (t, acc, _) = l.decode(&rec).unwrap();
+        assert_eq!(t, 5);
+        assert!(
+            (acc[2] - 16402.0 * 0.000598).abs() < 1e-12,
+            "the temperature shifted the rest: {acc:?}"
+        );
+        // enabling for a run turns the temperature off
+        enable(&dev).unwrap();
+        assert_eq!(std::fs::read_to_string(scan.join("in_temp_en")).unwrap(), "0");
+        assert_eq!(std::fs::read_to_string(dev.join("buffer/enable")).unwrap(), "1");
     }
 
     #[test]

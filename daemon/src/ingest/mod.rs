@@ -51,7 +51,14 @@ const SEEN_BATCHES: usize = 1024;
 /// Batches over which the clock envelope is watched for steps.
 const STEP_WINDOW: usize = 50;
 /// Arrivals a transport may queue before it refuses more (bounded memory).
-pub const QUEUE: usize = 4096;
+pub const QUEUE: usize = 1024;
+/// Bytes of camera frames a transport may queue for the source; a frame beyond is refused.
+pub const QUEUE_BYTES: u64 = 64 << 20;
+/// Samples further than this from their batch's median time are refused (a corrupt stamp
+/// must not move the stream's clock).
+const OUTLIER_NS: u64 = 10_000_000_000;
+/// Samples the reorder buffer holds at most (20 s at 500 Hz); beyond, the oldest go on.
+const MAX_HELD: usize = 10_000;
 
 /// What a transport hands the feed.
 #[derive(Debug)]
@@ -73,11 +80,26 @@ pub struct TransportCounters {
     pub rejected: AtomicU64,
     /// Batches the transport recognised as seen already (a retried push).
     pub duplicates: AtomicU64,
+    /// The sender said its stream ends (set where a blocking send is not allowed).
+    pub ended: AtomicBool,
+    /// Bytes of frames queued for the source, not yet taken (at most [`QUEUE_BYTES`]).
+    pub queued_bytes: AtomicU64,
     /// The last refusal, for status.
     pub last_error: Mutex<String>,
 }
 
 impl TransportCounters {
+    /// Takes room for a frame of `n` bytes in the queue; `false` (and counted) when full.
+    pub fn room_for_frame(&self, n: usize) -> bool {
+        let before = self.queued_bytes.fetch_add(n as u64, Ordering::Relaxed);
+        if before + n as u64 > QUEUE_BYTES {
+            self.queued_bytes.fetch_sub(n as u64, Ordering::Relaxed);
+            self.reject(format!("a frame of {n} bytes: the source is {before} bytes behind"));
+            return false;
+        }
+        true
+    }
+
     pub fn reject(&self, why: impl Into<String>) {
         let why = why.into();
         let n = self.rejected.fetch_add(1, Ordering::Relaxed);
@@ -106,6 +128,9 @@ pub struct Feed {
     released: Option<u64>,
     seen: HashSet<u64>,
     seen_order: VecDeque<u64>,
+    max_seq: Option<u64>,
+    /// Samples refused by the feed: outliers, impossible times.
+    refused: u64,
     /// Lowest (arrival − newest sample) seen, ns.
     envelope: Option<i64>,
     recent: VecDeque<i64>,
@@ -130,6 +155,8 @@ impl Feed {
             released: None,
             seen: HashSet::new(),
             seen_order: VecDeque::new(),
+            max_seq: None,
+            refused: 0,
             envelope: None,
             recent: VecDeque::new(),
             locked: None,
@@ -150,6 +177,7 @@ impl Feed {
     /// The figures so far.
     pub fn status(&self) -> pb::IngestStatus {
         let mut s = self.status.clone();
+        s.rejected = self.refused;
         s.clock_offset_s = self.envelope.map(|e| e as f64 * 1e-9).unwrap_or(0.0);
         if let Some(m) = self.cond.mode() {
             s.rate_mode = match m {
@@ -216,6 +244,14 @@ impl Feed {
             Arrival::Imu { batch, samples, recv_ns, newest_ns } => {
                 self.status.batches += 1;
                 if let Some(b) = batch {
+                    // a sequence far below the highest seen: the sender started again
+                    if self.max_seq.is_some_and(|m| b + (SEEN_BATCHES as u64) < m) {
+                        tracing::info!(seq = b, "ingest: the sender's batches start again");
+                        self.seen.clear();
+                        self.seen_order.clear();
+                        self.max_seq = None;
+                    }
+                    self.max_seq = Some(self.max_seq.map_or(b, |m| m.max(b)));
                     if !self.seen.insert(b) {
                         self.status.duplicate_batches += 1;
                         return Ok(true);
@@ -226,6 +262,18 @@ impl Feed {
                     {
                         self.seen.remove(&old);
                     }
+                }
+                let mut samples = samples;
+                if !samples.is_empty() {
+                    let mut times: Vec<u64> = samples.iter().map(|s| s.t_ns).collect();
+                    times.sort_unstable();
+                    let median = times[times.len() / 2];
+                    let before = samples.len();
+                    samples.retain(|s| {
+                        s.t_ns.abs_diff(median) <= OUTLIER_NS
+                            && s.t_ns <= piggyback_sdk::input::resample::MAX_TIME_NS
+                    });
+                    self.refused += (before - samples.len()) as u64;
                 }
                 let Some(newest) = samples.iter().map(|s| s.t_ns).max() else { return Ok(true) };
                 let shift = self.clock(recv_ns, newest_ns.unwrap_or(newest).max(newest));
@@ -243,6 +291,11 @@ impl Feed {
                     self.newest = self.newest.max(s.t_ns);
                 }
                 self.release(self.newest.saturating_sub(self.reorder_ns), out)?;
+                // a sender whose times stand still must not fill the memory
+                while self.held.len() > MAX_HELD {
+                    let Some((&(t, _), _)) = self.held.first_key_value() else { break };
+                    self.release(t, out)?;
+                }
             }
             Arrival::Frame { mut header, data, recv_ns } => {
                 self.status.frames += 1;
@@ -338,7 +391,15 @@ pub fn live(
             break;
         }
         let step = match rx.recv_timeout(Duration::from_millis(20)) {
-            Ok(a) => feed.arrive(a, &mut |i, s| feeder.input(i, s)),
+            Ok(a) => {
+                if let Arrival::Frame { data, .. } = &a {
+                    counters.queued_bytes.fetch_sub(data.len() as u64, Ordering::Relaxed);
+                }
+                feed.arrive(a, &mut |i, s| feeder.input(i, s))
+            }
+            Err(RecvTimeoutError::Timeout) if counters.ended.load(Ordering::Relaxed) => {
+                feed.finish(&mut |i, s| feeder.input(i, s)).map(|_| false)
+            }
             Err(RecvTimeoutError::Timeout) => {
                 feed.idle(&mut |i, s| feeder.input(i, s)).map(|_| true)
             }
@@ -382,7 +443,7 @@ pub fn live(
 }
 
 fn with_counters(mut s: pb::IngestStatus, c: &TransportCounters) -> pb::IngestStatus {
-    s.rejected = c.rejected.load(Ordering::Relaxed);
+    s.rejected += c.rejected.load(Ordering::Relaxed);
     s.duplicate_batches += c.duplicates.load(Ordering::Relaxed);
     s
 }

@@ -105,10 +105,17 @@ fn time_ns(v: &serde_json::Value) -> Option<u64> {
     }
 }
 
-/// The readings of one push body (in body order), and its `messageId`.
-pub fn parse_push(body: &[u8]) -> Result<(Option<u64>, Vec<Reading>), SensorLoggerError> {
+/// Who sent a push: its `messageId` within its `sessionId` (a recording on the phone).
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct PushId {
+    pub message_id: Option<u64>,
+    pub session_id: Option<String>,
+}
+
+/// The readings of one push body (in body order), and who sent it.
+pub fn parse_push(body: &[u8]) -> Result<(PushId, Vec<Reading>), SensorLoggerError> {
     let push: Push = serde_json::from_slice(body)?;
-    let _ = push.session_id;
+    let id = PushId { message_id: push.message_id, session_id: push.session_id };
     let mut out = Vec::with_capacity(push.payload.len());
     for (index, r) in push.payload.into_iter().enumerate() {
         let bad = |why: &str| SensorLoggerError::Reading {
@@ -117,9 +124,11 @@ pub fn parse_push(body: &[u8]) -> Result<(Option<u64>, Vec<Reading>), SensorLogg
             why: why.to_string(),
         };
         let name = r.name.to_ascii_lowercase();
-        let Some(t_ns) = time_ns(&r.time) else {
+        let Some(t_ns) =
+            time_ns(&r.time).filter(|t| *t <= piggyback_sdk::input::resample::MAX_TIME_NS)
+        else {
             if is_imu(&name) || name == "camera" {
-                return Err(bad("`time` is not a number of nanoseconds"));
+                return Err(bad("`time` is not a number of nanoseconds since 1970 (before 2096)"));
             }
             out.push(Reading::Other);
             continue;
@@ -148,7 +157,7 @@ pub fn parse_push(body: &[u8]) -> Result<(Option<u64>, Vec<Reading>), SensorLogg
             out.push(Reading::Other);
         }
     }
-    Ok((push.message_id, out))
+    Ok((id, out))
 }
 
 /// The sensors that make the IMU (push reading names; the lowercase stems of an export's CSV
@@ -185,6 +194,8 @@ pub struct DecodeCounts {
     pub frames: u64,
     /// Pictures in a format other than JPEG or PNG, or without a readable size.
     pub bad_frames: u64,
+    /// Readings more than 10 s from their batch's others: dropped.
+    pub outliers: u64,
 }
 
 /// The decoder of one phone's stream (module docs): readings in, joined IMU samples and
@@ -200,6 +211,7 @@ pub struct Decoder {
     gravity: VecDeque<(u64, [f64; 3])>,
     seen: HashSet<u64>,
     seen_order: VecDeque<u64>,
+    session: Option<String>,
     frame_seq: u64,
     pub counts: DecodeCounts,
 }
@@ -223,15 +235,22 @@ impl Decoder {
             gravity: VecDeque::new(),
             seen: HashSet::new(),
             seen_order: VecDeque::new(),
+            session: None,
             frame_seq: 0,
             counts: DecodeCounts::default(),
         }
     }
 
-    /// Whether `message_id` is new (a push seen again is dropped whole).
-    pub fn first_time(&mut self, message_id: Option<u64>) -> bool {
+    /// Whether the push is new (a push seen again is dropped whole). Message ids count within
+    /// a session (a recording on the phone): a new session starts them again.
+    pub fn first_time(&mut self, push: &PushId) -> bool {
         self.counts.messages += 1;
-        let Some(id) = message_id else { return true };
+        if push.session_id.is_some() && push.session_id != self.session {
+            self.session = push.session_id.clone();
+            self.seen.clear();
+            self.seen_order.clear();
+        }
+        let Some(id) = push.message_id else { return true };
         if !self.seen.insert(id) {
             self.counts.duplicate_messages += 1;
             return false;
@@ -245,8 +264,18 @@ impl Decoder {
         true
     }
 
-    /// Decodes one batch of readings.
+    /// Decodes one push's readings (a reading more than 10 s from the push's others is
+    /// dropped as a corrupt stamp).
+    pub fn push(&mut self, readings: Vec<Reading>) -> Decoded {
+        self.decode(readings, true)
+    }
+
+    /// Decodes a whole recording's readings (an export).
     pub fn readings(&mut self, readings: Vec<Reading>) -> Decoded {
+        self.decode(readings, false)
+    }
+
+    fn decode(&mut self, readings: Vec<Reading>, one_push: bool) -> Decoded {
         let mut out = Decoded::default();
         let names: HashSet<&str> = readings
             .iter()
@@ -329,6 +358,15 @@ impl Decoder {
         }
         acc.sort_by_key(|r| r.0);
         gyr.sort_by_key(|r| r.0);
+        // a reading far from its batch's others has a corrupt stamp: it must not hold the
+        // stream back (every later reading would look late)
+        for v in [&mut acc, &mut gyr].into_iter().filter(|_| one_push) {
+            if let Some(&(median, _)) = v.get(v.len() / 2) {
+                let before = v.len();
+                v.retain(|r| r.0.abs_diff(median) <= 10_000_000_000);
+                self.counts.outliers += (before - v.len()) as u64;
+            }
+        }
         if self.acc_from == Some(AccFrom::UserPlusGravity) {
             acc = acc
                 .into_iter()
@@ -434,17 +472,22 @@ mod tests {
         for id in 0..10 {
             let body =
                 push_body(id, t0 + id * 200_000_000, 20, "accelerometeruncalibrated", "gyroscope");
-            let (mid, readings) = parse_push(body.as_bytes()).unwrap();
-            assert_eq!(mid, Some(id));
-            if d.first_time(mid) {
-                imu.extend(d.readings(readings).imu);
+            let (pid, readings) = parse_push(body.as_bytes()).unwrap();
+            assert_eq!(pid.message_id, Some(id));
+            if d.first_time(&pid) {
+                imu.extend(d.push(readings).imu);
             }
             // the same push again
-            let (mid, _) = parse_push(body.as_bytes()).unwrap();
-            assert!(!d.first_time(mid));
+            let (pid, _) = parse_push(body.as_bytes()).unwrap();
+            assert!(!d.first_time(&pid));
         }
         imu.extend(d.finish());
         assert_eq!(d.counts.duplicate_messages, 10);
+        // a new recording on the phone counts its messages from 0 again: not duplicates
+        let body = push_body(0, t0 + 3_000_000_000, 20, "accelerometeruncalibrated", "gyroscope")
+            .replace("s-1", "s-2");
+        let (pid, _) = parse_push(body.as_bytes()).unwrap();
+        assert!(d.first_time(&pid));
         assert!((95..=101).contains(&imu.len()), "{}", imu.len());
         for s in &imu {
             assert_eq!(s.t_ns % 20_000_000, 0);

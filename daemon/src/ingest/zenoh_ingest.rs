@@ -17,7 +17,12 @@ use super::{Arrival, Transport, TransportCounters, now_ns};
 fn send(tx: &SyncSender<Arrival>, c: &TransportCounters, a: Arrival) {
     match tx.try_send(a) {
         Ok(()) => {}
-        Err(TrySendError::Full(_)) => c.reject("the ingest queue is full (the source is behind)"),
+        Err(TrySendError::Full(a)) => {
+            if let Arrival::Frame { data, .. } = &a {
+                c.queued_bytes.fetch_sub(data.len() as u64, std::sync::atomic::Ordering::Relaxed);
+            }
+            c.reject("the ingest queue is full (the source is behind)")
+        }
         Err(TrySendError::Disconnected(_)) => {}
     }
 }
@@ -46,7 +51,9 @@ pub fn start(
                         Arrival::Imu { batch: Some(b.seq), samples, recv_ns, newest_ns: None },
                     );
                     if b.last {
-                        let _ = t.send(Arrival::End);
+                        // not a blocking send in zenoh's receive thread: the source ends
+                        // once it has taken what is queued
+                        c.ended.store(true, std::sync::atomic::Ordering::Relaxed);
                     }
                 }
                 Err(e) => {
@@ -74,7 +81,9 @@ pub fn start(
                         encoding: enc as u32,
                         _reserved: 0,
                     };
-                    send(&t, &c, Arrival::Frame { header, data, recv_ns });
+                    if c.room_for_frame(data.len()) {
+                        send(&t, &c, Arrival::Frame { header, data, recv_ns });
+                    }
                 }
                 Err(e) => c.reject(format!("{}: {e}", sample.key_expr())),
             }

@@ -383,6 +383,9 @@ pub fn read_imu(path: &Path) -> Result<(Vec<ImuSample>, InputReport), InputError
 /// How far behind the newest input a held non-IMU input may fall before it is handed on
 /// anyway (an IMU gap must not hold the frames back for ever).
 pub const HOLD_LIMIT_NS: u64 = 1_500_000_000;
+/// Non-IMU inputs held at most (a frame stamped in the future must not hold the others back
+/// for ever); beyond, the oldest go on.
+pub const HOLD_MAX: usize = 512;
 
 /// Between the validator and a consumer: resamples the IMU onto the consumers' rate
 /// ([`Resampler`]) and hands every other input (frames, side channels) on in time order with
@@ -472,7 +475,8 @@ impl Conditioner {
         }
         let native = matches!(self.mode(), Some(RateMode::Native { .. }));
         while let Some(h) = self.held.front() {
-            if !(all || native || h.t_ns() + HOLD_LIMIT_NS < self.newest_ns) {
+            let full = self.held.len() > HOLD_MAX;
+            if !(all || native || full || h.t_ns() + HOLD_LIMIT_NS < self.newest_ns) {
                 break;
             }
             let Some(h) = self.held.pop_front() else { break };

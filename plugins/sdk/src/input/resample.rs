@@ -92,11 +92,19 @@ pub struct Resampler {
     made: u64,
     /// Never native: always onto the grid ([`Resampler::on_grid`]).
     grid_only: bool,
+    last_in: Option<u64>,
+    /// Samples left out by [`Resampler::push`].
+    pub refused: u64,
 }
 
+/// The first grid point at or after `t` (saturating: a time near `u64::MAX` stays there).
 fn grid_ceil(t: u64, period: u64) -> u64 {
-    t.div_ceil(period) * period
+    t.div_ceil(period).saturating_mul(period)
 }
+
+/// Samples beyond this time (year 2096) are refused: no clock of a phone or board reads it, and
+/// the grid arithmetic stays far from `u64::MAX`.
+pub const MAX_TIME_NS: u64 = 4_000_000_000_000_000_000;
 
 impl Resampler {
     /// A resampler onto `target_hz`; input steps longer than `gap_s` are gaps.
@@ -112,6 +120,8 @@ impl Resampler {
             next_seq: 0,
             made: 0,
             grid_only: false,
+            last_in: None,
+            refused: 0,
         }
     }
 
@@ -138,7 +148,15 @@ impl Resampler {
     }
 
     /// Feeds one sample (strictly after the previous one); hands every output now due to `out`.
+    /// A sample not after the previous one, or past [`MAX_TIME_NS`], is left out (the
+    /// validator before this has counted such samples; a split stream's own order is
+    /// its decoder's).
     pub fn push(&mut self, s: ImuSample, out: &mut dyn FnMut(ImuSample)) {
+        if s.t_ns > MAX_TIME_NS || self.last_in.is_some_and(|l| s.t_ns <= l) {
+            self.refused += 1;
+            return;
+        }
+        self.last_in = Some(s.t_ns);
         match self.mode {
             RateMode::Deciding => {
                 self.buf.push_back(s);
@@ -324,6 +342,9 @@ impl Resampler {
     }
 }
 
+/// Grid points one stream of a [`SplitJoiner`] may get ahead of the other (a minute at 50 Hz).
+pub const JOIN_QUEUE: usize = 3000;
+
 /// Accelerometer and gyroscope logged as two streams with their own timestamps (phone apps
 /// do): each resampled onto the same absolute grid ([`Resampler::on_grid`]), then joined per
 /// grid point into one IMU stream. A grid point only one of them reached (a gap in the other)
@@ -388,6 +409,14 @@ impl SplitJoiner {
     }
 
     fn join(&mut self, out: &mut dyn FnMut(ImuSample)) {
+        // One stream without the other (a sensor the phone does not send): its outputs are
+        // dropped beyond a minute of them, counted, rather than kept for ever.
+        for q in [&mut self.a, &mut self.g] {
+            while q.len() > JOIN_QUEUE {
+                q.pop_front();
+                self.unmatched += 1;
+            }
+        }
         while let (Some(&(ta, va)), Some(&(tg, vg))) = (self.a.front(), self.g.front()) {
             if ta == tg {
                 out(ImuSample { t_ns: ta, seq: ta / self.period_ns, acc: va, gyr: vg });
@@ -550,6 +579,30 @@ mod tests {
             let want = 3.0 * s.t_ns as f64 * 1e-9;
             assert!((s.acc[0] - want).abs() < 1e-6 * want.abs().max(1.0));
         }
+    }
+
+    #[test]
+    fn absurd_and_backward_times_are_left_out() {
+        let mut r = Resampler::new(50.0, 0.1);
+        let mut out = Vec::new();
+        let base = stream(400.0, 2.0, |_| 1.0);
+        for s in &base[..400] {
+            r.push(*s, &mut |o| out.push(o));
+        }
+        r.push(ImuSample { t_ns: u64::MAX, ..base[400] }, &mut |o| out.push(o));
+        r.push(base[10], &mut |o| out.push(o));
+        for s in &base[400..] {
+            r.push(*s, &mut |o| out.push(o));
+        }
+        r.finish(&mut |o| out.push(o));
+        assert_eq!(r.refused, 2);
+        assert!(out.windows(2).all(|w| w[1].t_ns - w[0].t_ns == 20_000_000));
+        // one stream alone does not grow the joiner without bound
+        let mut j = SplitJoiner::new(50.0, 0.1);
+        for k in 0..100_000u64 {
+            j.push_gyr(1_000_000_000_000 + k * 10_000_000, [0.0; 3], &mut |_| {});
+        }
+        assert!(j.g.len() <= JOIN_QUEUE && j.unmatched > 40_000);
     }
 
     /// Two streams at 100 Hz with timestamps 3 ms apart meet on the 50 Hz grid.
