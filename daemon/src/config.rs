@@ -189,12 +189,24 @@ pub struct SourceSection {
     pub iio: IioSection,
 }
 
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct IioSection {
     /// IIO device folders (`/sys/bus/iio/devices/iio:deviceN`): one with accelerometer and
     /// gyroscope, or two (one each).
     pub devices: Vec<PathBuf>,
+    /// The board's V4L2 MJPEG camera (`/dev/video0`); empty: none.
+    pub camera: PathBuf,
+    /// Its picture size and rate.
+    pub width: u32,
+    pub height: u32,
+    pub fps: u32,
+}
+
+impl Default for IioSection {
+    fn default() -> Self {
+        Self { devices: Vec::new(), camera: PathBuf::new(), width: 640, height: 480, fps: 10 }
+    }
 }
 
 impl Default for SourceSection {

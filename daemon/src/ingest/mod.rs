@@ -1,7 +1,8 @@
 //! Live sources: a real phone (or the robot's board) streams its IMU and camera into the daemon.
 //!
 //! Every transport — zenoh ([`zenoh_ingest`]: `…/ingest/imu` and `…/ingest/camera`), Sensor
-//! Logger's HTTP push ([`http`]), a board's IIO buffers ([`iio`]) — turns what it receives into [`Arrival`]s on one channel. One
+//! Logger's HTTP push ([`http`]), a board's IIO buffers ([`iio`]) and V4L2 camera ([`v4l2`]) —
+//! turns what it receives into [`Arrival`]s on one channel. One
 //! [`Feed`] puts them in order, applies the clock rule, and passes every sample through the
 //! one validator and the one resampler (`piggyback_sdk::input`), then the playback's
 //! [`Feeder`] (run segmentation, bus, board): a live stream reaches the stages the way a
@@ -29,6 +30,7 @@
 pub mod http;
 pub mod iio;
 pub mod sensorlogger;
+pub mod v4l2;
 pub mod zenoh_ingest;
 
 use std::collections::{BTreeMap, HashSet, VecDeque};
@@ -486,7 +488,21 @@ pub fn spawn_live(
             (t, "http")
         }
         SourceKind::Iio => {
-            (iio::start(&cfg.source.iio.devices, imu_rate_hz.unwrap_or(50.0), tx)?, "iio")
+            let imu = iio::start(&cfg.source.iio.devices, imu_rate_hz.unwrap_or(50.0), tx.clone())?;
+            let cam = &cfg.source.iio.camera;
+            let t = if cam.as_os_str().is_empty() {
+                imu
+            } else {
+                let settings = v4l2::CameraSettings {
+                    device: cam.clone(),
+                    width: cfg.source.iio.width,
+                    height: cfg.source.iio.height,
+                    fps: cfg.source.iio.fps,
+                };
+                let camera = v4l2::start(&settings, tx, imu.counters.clone())?;
+                Transport { counters: imu.counters, _guard: Box::new((imu._guard, camera)) }
+            };
+            (t, "iio")
         }
         other => anyhow::bail!("source.kind {other:?} is not a live source"),
     };
