@@ -298,7 +298,7 @@ fn monotonic_to_realtime_ns() -> i64 {
     let mut ts = libc::timespec { tv_sec: 0, tv_nsec: 0 };
     // SAFETY: a valid timespec pointer.
     unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut ts) };
-    let mono = i64::from(ts.tv_sec) * 1_000_000_000 + i64::from(ts.tv_nsec);
+    let mono = ts.tv_sec * 1_000_000_000 + ts.tv_nsec;
     now_ns() as i64 - mono
 }
 
