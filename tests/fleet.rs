@@ -231,3 +231,51 @@ fn access_control_matrix_through_a_fleet_router_and_two_store_routers() {
     );
     drop(routers);
 }
+
+/// `deploy/piggyback.toml`, with the install's paths pointing into a temporary tree as
+/// `deploy/install.sh` fills them, passes `config check` (what the unit's ExecCondition runs).
+#[test]
+fn the_deploy_config_passes_config_check_once_installed() {
+    let dir = tempfile::tempdir().unwrap();
+    let etc = dir.path().join("etc");
+    let var = dir.path().join("var");
+    std::fs::create_dir_all(&etc).unwrap();
+    std::fs::create_dir_all(&var).unwrap();
+    std::fs::write(etc.join("robot.token"), "0123456789abcdef0123456789abcdef\n").unwrap();
+    std::fs::write(etc.join("captioner.key"), "sk-test\n").unwrap();
+    std::fs::write(etc.join("robot.json5"), "{}\n").unwrap();
+    let models = root().join("models");
+    let text = std::fs::read_to_string(root().join("deploy/piggyback.toml"))
+        .unwrap()
+        .replace(
+            "/usr/local/share/piggyback/models/depth_anything_v2_metric_indoor_vits.onnx",
+            &models.join("test/depth-tiny.onnx").display().to_string(),
+        )
+        .replace("/usr/local/share/piggyback/models", &models.display().to_string())
+        .replace("/etc/piggyback", &etc.display().to_string())
+        .replace("/var/lib/piggyback", &var.display().to_string());
+    let cfg = dir.path().join("piggyback.toml");
+    std::fs::write(&cfg, text).unwrap();
+    let o = Command::new(BIN).args(["config", "check"]).arg(&cfg).output().unwrap();
+    assert!(
+        o.status.success(),
+        "{}{}",
+        String::from_utf8_lossy(&o.stdout),
+        String::from_utf8_lossy(&o.stderr)
+    );
+    // and the router configs make a zenoh config zenoh accepts
+    let c = dir.path().join("certs");
+    certs(&c, &["store-12.router.piggyback", "fleet.router.piggyback"]);
+    for name in ["store", "fleet"] {
+        let text = std::fs::read_to_string(root().join(format!("deploy/router/{name}.toml")))
+            .unwrap()
+            .replace("/etc/piggyback/certs", &c.display().to_string());
+        let p = dir.path().join(format!("{name}.toml"));
+        std::fs::write(&p, text).unwrap();
+        let o = Command::new(BIN).args(["router", "--print", "--config"]).arg(&p).output().unwrap();
+        assert!(o.status.success(), "{name}: {}", String::from_utf8_lossy(&o.stderr));
+        let z: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+        assert_eq!(z["access_control"]["default_permission"], "deny");
+        assert_eq!(z["transport"]["link"]["tls"]["enable_mtls"], true);
+    }
+}

@@ -225,12 +225,16 @@ pub fn run(cfg: &Config, effective_config: &Path) -> anyhow::Result<Outcome> {
         None => None,
     };
 
+    // Stages up, source started: systemd may count the service as running.
+    let mut notifier = crate::notify::Notifier::from_env();
+    notifier.ready();
     let mut outcome = Outcome::Signalled;
     let mut source_error = None;
     let mut spent_publishers = None;
     let mut ended_at: Option<Instant> = None;
     let mut part_error = None;
     while !signalled.load(Ordering::Relaxed) {
+        notifier.alive();
         sup.poll();
         // The recorder and the bridge run until stopped: one that ended has failed (disk full,
         // zenoh gone). Stop the run rather than go on unrecorded.
@@ -287,6 +291,7 @@ pub fn run(cfg: &Config, effective_config: &Path) -> anyhow::Result<Outcome> {
         tracing::info!("signal received; shutting down");
     }
     // Shutdown ladder.
+    notifier.stopping();
     src_stop.store(true, Ordering::Relaxed);
     match join(source.take(), "playback") {
         Ok(Some((_, pubs))) => spent_publishers = Some(pubs),

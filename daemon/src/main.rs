@@ -6,6 +6,7 @@ mod config;
 mod daemon;
 mod import;
 mod ingest;
+mod notify;
 mod play;
 mod progress;
 mod query;
@@ -842,6 +843,7 @@ fn real_main(cli: Cli) -> anyhow::Result<u8> {
             init_logging(log_format(LogFormat::Text));
             let cfg = router::load(config)?;
             if print {
+                router::checked(&cfg)?;
                 println!("{}", serde_json::to_string_pretty(&router::zenoh_config(&cfg)?)?);
                 return Ok(exit::OK);
             }

@@ -253,19 +253,28 @@ pub fn load(path: &std::path::Path) -> anyhow::Result<RouterConfig> {
     Ok(cfg)
 }
 
+/// The zenoh config of `cfg`, as zenoh reads it (so `--print` refuses what `run` would).
+pub fn checked(cfg: &RouterConfig) -> anyhow::Result<zenoh::Config> {
+    let json = zenoh_config(cfg)?;
+    zenoh::Config::from_json5(&json.to_string())
+        .map_err(|e| anyhow::anyhow!("router: the zenoh config it made is refused: {e}"))
+}
+
 /// Runs the router until `stop` is set.
 pub fn run(cfg: &RouterConfig, stop: &std::sync::atomic::AtomicBool) -> anyhow::Result<()> {
     use zenoh::Wait;
-    let json = zenoh_config(cfg)?;
-    let z = zenoh::Config::from_json5(&json.to_string())
-        .map_err(|e| anyhow::anyhow!("router: the zenoh config it made is refused: {e}"))?;
+    let z = checked(cfg)?;
     let session = zenoh::open(z)
         .wait()
         .map_err(|e| anyhow::anyhow!("router: cannot start on {:?}: {e}", cfg.listen))?;
     tracing::info!(role = ?cfg.role, store = ?cfg.store, listen = ?cfg.listen, connect = ?cfg.connect, zid = %session.zid(), "router up");
+    let mut notifier = crate::notify::Notifier::from_env();
+    notifier.ready();
     while !stop.load(std::sync::atomic::Ordering::Relaxed) {
+        notifier.alive();
         std::thread::sleep(std::time::Duration::from_millis(100));
     }
+    notifier.stopping();
     tracing::info!("router stopping");
     session.close().wait().map_err(|e| anyhow::anyhow!("router: closing: {e}"))?;
     Ok(())
