@@ -12,6 +12,8 @@ use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use common::*;
+use piggyback_proto::names;
+use piggyback_proto::pb;
 use zenoh::Wait;
 
 struct Routers(Vec<Child>);
@@ -278,4 +280,115 @@ fn the_deploy_config_passes_config_check_once_installed() {
         assert_eq!(z["access_control"]["default_permission"], "deny");
         assert_eq!(z["transport"]["link"]["tls"]["enable_mtls"], true);
     }
+}
+
+/// The daemon as a TLS client of its store router, the router stopped for 10 s while the run
+/// goes (from just before it starts), then started again: the daemon runs and records through,
+/// and the monitor on the router gets every run event and the final, loop-closed map.
+#[test]
+fn the_daemon_rides_out_its_router_restarting() {
+    use prost::Message;
+    let dir = tempfile::tempdir().unwrap();
+    let c = dir.path().join("certs");
+    certs(&c, &["store-a.router.piggyback", "r1.store-a.robot.piggyback", "ops.monitor.piggyback"]);
+    let port = free_port();
+    let body = format!(
+        "role = \"store\"\nstore = \"store-a\"\nrobots = [\"r1\"]\nmonitors = [\"ops\"]\nlisten = [\"tls/127.0.0.1:{port}\"]"
+    );
+    let mut r = Routers(vec![router(dir.path(), &c, "store-a", &body)]);
+    let monitor = wait_client(port, &c, "ops.monitor.piggyback");
+    let (_sub, seen) = {
+        let seen: Arc<Mutex<Vec<(String, Vec<u8>)>>> = Default::default();
+        let w = seen.clone();
+        let sub = monitor
+            .declare_subscriber("piggyback/store-a/r1/**")
+            .callback(move |m| {
+                w.lock().unwrap().push((m.key_expr().to_string(), m.payload().to_bytes().to_vec()))
+            })
+            .wait()
+            .unwrap();
+        (sub, seen)
+    };
+    // the daemon: the default pipeline on the demo at 4× real time, a client of the router
+    let z5 = dir.path().join("robot.json5");
+    std::fs::write(
+        &z5,
+        format!(
+            "{{ transport: {{ link: {{ tls: {{ root_ca_certificate: \"{c}/ca.pem\", connect_certificate: \"{c}/r1.store-a.robot.piggyback.pem\", connect_private_key: \"{c}/r1.store-a.robot.piggyback-key.pem\", enable_mtls: true }} }} }} }}",
+            c = c.display()
+        ),
+    )
+    .unwrap();
+    let default = std::fs::read_to_string(root().join("config/default.toml")).unwrap();
+    let stages = &default[default.find("[[stages]]").unwrap()..];
+    let stages = stages
+        .replace("\"models/", &format!("\"{}/models/", root().display()))
+        .replace("\"out/", &format!("\"{}/out/", dir.path().display()));
+    let cfg = write_config_with(
+        dir.path(),
+        "reconnect",
+        &root().join("data/demo.mcap"),
+        "4",
+        None,
+        20000,
+        &stages,
+    );
+    let text = std::fs::read_to_string(&cfg).unwrap().replace(
+        "[fleet]\nenabled = false",
+        &format!(
+            "[fleet]\nenabled = true\nmode = \"client\"\nlisten = []\nconnect = [\"tls/localhost:{port}\"]\nzenoh_config = \"{}\"",
+            z5.display()
+        ),
+    );
+    let text = text.replace(
+        "[daemon]\nstore = \"test-store\"\nrobot = \"r1\"",
+        "[daemon]\nstore = \"store-a\"\nrobot = \"r1\"",
+    );
+    std::fs::write(&cfg, text).unwrap();
+    let mut daemon = spawn_daemon(&cfg, dir.path());
+    // the daemon is connected when its status reaches the monitor
+    let until = Instant::now() + Duration::from_secs(60);
+    while !seen.lock().unwrap().iter().any(|(k, _)| k.ends_with("/status")) {
+        assert!(Instant::now() < until, "no status from the daemon");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    // the router goes away before the run starts (the demo rests 14 s on its dock: 3.5 s here)
+    for ch in &mut r.0 {
+        let _ = ch.kill();
+        let _ = ch.wait();
+    }
+    r.0.clear();
+    let before = seen.lock().unwrap().len();
+    std::thread::sleep(Duration::from_secs(10));
+    r.0.push(router(dir.path(), &c, "store-a", &body));
+    let st = wait_exit(&mut daemon, Duration::from_secs(240));
+    assert!(st.success(), "{st}");
+    std::thread::sleep(Duration::from_secs(2));
+    let seen = seen.lock().unwrap();
+    assert!(seen.len() > before, "nothing arrived after the router came back");
+    let events: Vec<pb::RunEvent> = seen
+        .iter()
+        .filter(|(k, _)| k.ends_with("/event"))
+        .filter_map(|(_, b)| pb::RunEvent::decode(b.as_slice()).ok())
+        .collect();
+    let kinds: Vec<_> = events.iter().map(|e| e.kind()).collect();
+    assert!(kinds.contains(&pb::run_event::Kind::Started), "{kinds:?}");
+    assert!(kinds.iter().any(|k| *k != pb::run_event::Kind::Started), "no end event: {kinds:?}");
+    let maps: Vec<pb::ObjectMap> = seen
+        .iter()
+        .filter(|(k, _)| k.ends_with("/map"))
+        .filter_map(|(_, b)| pb::ObjectMap::decode(b.as_slice()).ok())
+        .collect();
+    assert!(
+        maps.iter().any(|m| m.refined && !m.items.is_empty()),
+        "{} maps, none refined",
+        maps.len()
+    );
+    // nothing recorded was lost: every IMU sample of the demo is in the recording
+    let rec = dir.path().join("rec.mcap");
+    assert_eq!(
+        recorded(&rec, names::IMU.mcap),
+        recorded(&root().join("data/demo.mcap"), names::IMU.mcap)
+    );
+    assert!(recorded(&rec, names::TRAJECTORY_REFINED.mcap) >= 1);
 }

@@ -4,7 +4,14 @@
 //! declarations) is put on `piggyback/<store>/<robot>/<topic>` as protobuf (`application/protobuf`, the message name as the encoding's schema). Queryables:
 //! * `…/status` — the daemon's health (`DaemonStatus`);
 //! * `…/map` (`?item=NAME`: the items whose name matches, fuzzy, best first) and `…/trajectory` — the latest result;
+//! * `…/pose` — the last pose, for a monitor that joins late;
 //! * `…/schema` — the `piggyback.v1` FileDescriptorSet, so any client can decode the rest.
+//!
+//! Resilience (client mode): the link to the store router is watched every 250 ms. While the
+//! router is gone the run goes on and is recorded; the run events, trajectories, maps and
+//! captures put meanwhile (and in the 5 s before the loss was seen) are kept, in order (at most
+//! 20 000 messages or 64 MB), and put again 1.5 s after the router is back. A subscriber may
+//! so see a message twice (at least once); the ids in them (run id, capture id) tell.
 //!
 //! Commands: a put on `…/cmd/end` (any payload; a UTF-8 payload is logged as the operator's
 //! note) ends the open run at the source's next sample (`piggyback_sdk::runs`).
@@ -52,6 +59,11 @@ pub fn zenoh_config(cfg: &FleetSection) -> anyhow::Result<zenoh::Config> {
         set(&mut z, "connect/endpoints", serde_json::to_string(&cfg.connect)?)?;
     }
     set(&mut z, "scouting/multicast/enabled", cfg.multicast_scouting.to_string())?;
+    if cfg.mode == ZenohMode::Client {
+        // A router that is down when the daemon starts must not stop it: the session opens
+        // anyway and keeps trying (the bridge then re-publishes what the fleet missed).
+        set(&mut z, "connect/exit_on_failure", "false".into())?;
+    }
     Ok(z)
 }
 
@@ -71,12 +83,69 @@ fn lock(l: &Mutex<Latest>) -> std::sync::MutexGuard<'_, Latest> {
 struct Latest {
     map: Option<pb::ObjectMap>,
     trajectory: Option<Vec<u8>>,
+    pose: Option<Vec<u8>>,
+}
+
+/// The streams the fleet must not lose: put again after the robot's router comes back.
+const KEEP: [&Stream; 5] =
+    [&names::CONTROL, &names::TRAJECTORY, &names::TRAJECTORY_REFINED, &names::MAP, &names::CAPTURE];
+/// How far back a put counts as possibly lost when the router is seen gone (its link may have
+/// dropped up to a check period and a TCP timeout earlier).
+const RECENT: Duration = Duration::from_secs(5);
+/// Messages (and bytes) kept for re-publishing at most; the oldest go first.
+const MISSED_MAX: usize = 20_000;
+const MISSED_MAX_BYTES: usize = 64 << 20;
+
+/// What was put while the router was away, in order, to put again when it is back.
+#[derive(Default)]
+struct Resend {
+    recent: std::collections::VecDeque<(std::time::Instant, &'static str, Vec<u8>)>,
+    missed: std::collections::VecDeque<(&'static str, Vec<u8>)>,
+    missed_bytes: usize,
+    connected: bool,
+    /// Times the router came back.
+    pub reconnects: u64,
+}
+
+impl Resend {
+    fn put(&mut self, stream: &'static str, bytes: &[u8]) {
+        if !KEEP.iter().any(|s| s.name == stream) {
+            return;
+        }
+        if self.connected {
+            let now = std::time::Instant::now();
+            self.recent.push_back((now, stream, bytes.to_vec()));
+            while self.recent.front().is_some_and(|r| now.duration_since(r.0) > RECENT) {
+                self.recent.pop_front();
+            }
+        } else {
+            self.keep(stream, bytes.to_vec());
+        }
+    }
+
+    fn keep(&mut self, stream: &'static str, bytes: Vec<u8>) {
+        self.missed_bytes += bytes.len();
+        self.missed.push_back((stream, bytes));
+        while self.missed.len() > MISSED_MAX || self.missed_bytes > MISSED_MAX_BYTES {
+            let Some((_, b)) = self.missed.pop_front() else { break };
+            self.missed_bytes -= b.len();
+        }
+    }
+
+    /// The router went away: the last few seconds' puts may be lost too.
+    fn lost(&mut self) {
+        self.connected = false;
+        for (_, s, b) in std::mem::take(&mut self.recent) {
+            self.keep(s, b);
+        }
+    }
 }
 
 pub struct Bridge {
     bus: Bus,
     subs: Vec<(&'static Stream, OutputSubscriber)>,
     session: zenoh::Session,
+    mode: ZenohMode,
     store: String,
     robot: String,
 }
@@ -95,7 +164,7 @@ impl Bridge {
             anyhow::anyhow!("fleet: cannot open the zenoh session on {:?}: {e}", cfg.listen)
         })?;
         tracing::info!(listen = ?cfg.listen, connect = ?cfg.connect, mode = ?cfg.mode, "fleet bridge up");
-        Ok(Self { bus, subs, session, store: store.into(), robot: robot.into() })
+        Ok(Self { bus, subs, session, mode: cfg.mode, store: store.into(), robot: robot.into() })
     }
 
     /// The fleet session (shared: the zenoh live source subscribes on it).
@@ -183,6 +252,26 @@ impl Bridge {
             .wait()
             .map_err(|e| anyhow::anyhow!("fleet: cannot declare {map_key}: {e}"))?;
         let l = latest.clone();
+        let pose_key = self.key(names::POSE.fleet.unwrap_or("pose"))?;
+        let pose_reply_key = pose_key.clone();
+        // a monitor that joins late asks for the robot's last pose
+        let _pose = self
+            .session
+            .declare_queryable(&pose_key)
+            .callback(move |q| {
+                let Some(p) = lock(&l).pose.clone() else {
+                    let _ = q.reply_err("no pose yet").wait();
+                    return;
+                };
+                if let Err(e) =
+                    q.reply(pose_reply_key.clone(), p).encoding(encoding(names::POSE.schema)).wait()
+                {
+                    tracing::warn!(error = %e, "pose reply failed");
+                }
+            })
+            .wait()
+            .map_err(|e| anyhow::anyhow!("fleet: cannot declare {pose_key}: {e}"))?;
+        let l = latest.clone();
         let traj_key = self.key(names::TRAJECTORY.fleet.unwrap_or("trajectory"))?;
         let traj_reply_key = traj_key.clone();
         let _traj = self
@@ -216,8 +305,49 @@ impl Bridge {
         let mut publishers = BTreeMap::new();
         let mut declarations_seen = 0;
         let waiter = self.bus.waiter()?;
+        // A client's link to its router is watched; a peer has no router to lose.
+        let watch = self.mode == ZenohMode::Client;
+        let mut resend = Resend { connected: true, ..Default::default() };
+        let mut last_watch = std::time::Instant::now();
+        let mut back_since: Option<std::time::Instant> = None;
         loop {
             let stopping = stop.load(Ordering::Relaxed);
+            if watch && last_watch.elapsed() >= Duration::from_millis(250) {
+                last_watch = std::time::Instant::now();
+                let up = self.session.info().routers_zid().wait().next().is_some();
+                if !up && resend.connected {
+                    tracing::warn!(
+                        "fleet: the router is gone; the run goes on and is recorded, and what the fleet misses is put again when it is back"
+                    );
+                    board.error("fleet: the router is unreachable".to_string());
+                    resend.lost();
+                    back_since = None;
+                } else if up && !resend.connected {
+                    back_since.get_or_insert_with(std::time::Instant::now);
+                }
+                // back: once its subscriptions have had a moment to arrive, put again
+                if up
+                    && !resend.connected
+                    && back_since.is_some_and(|t| t.elapsed() >= Duration::from_millis(1500))
+                {
+                    resend.connected = true;
+                    resend.reconnects += 1;
+                    let missed = std::mem::take(&mut resend.missed);
+                    resend.missed_bytes = 0;
+                    tracing::info!(
+                        messages = missed.len(),
+                        "fleet: the router is back; putting again what it missed"
+                    );
+                    for (stream, bytes) in missed {
+                        if let Some(p) = publishers.get(stream) {
+                            let p: &zenoh::pubsub::Publisher<'_> = p;
+                            if let Err(e) = p.put(bytes).wait() {
+                                tracing::warn!(topic = stream, error = %e, "fleet re-put failed");
+                            }
+                        }
+                    }
+                }
+            }
             // Streams the stages declared for the fleet (ours and third-party ones).
             if let Some((version, decls)) = board.declarations(declarations_seen) {
                 declarations_seen = version;
@@ -246,6 +376,10 @@ impl Bridge {
                 while let Some(m) = sub.try_recv()? {
                     n += 1;
                     let bytes = m.payload().to_vec();
+                    resend.put(s.name, &bytes);
+                    if s.name == names::POSE.name {
+                        lock(&latest).pose = Some(bytes.clone());
+                    }
                     if s.name == names::MAP.name {
                         match pb::ObjectMap::decode(bytes.as_slice()) {
                             Ok(map) => lock(&latest).map = Some(map),
