@@ -100,6 +100,8 @@ fn wait_client(port: u16, certs: &Path, name: &str) -> zenoh::Session {
 }
 
 type Seen = Arc<Mutex<Vec<(String, String)>>>;
+/// (key, payload bytes) as received.
+type SeenBytes = Arc<Mutex<Vec<(String, Vec<u8>)>>>;
 
 fn subscribe(s: &zenoh::Session, key: &str) -> (zenoh::pubsub::Subscriber<()>, Seen) {
     let seen: Seen = Default::default();
@@ -298,7 +300,7 @@ fn the_daemon_rides_out_its_router_restarting() {
     let mut r = Routers(vec![router(dir.path(), &c, "store-a", &body)]);
     let monitor = wait_client(port, &c, "ops.monitor.piggyback");
     let (_sub, seen) = {
-        let seen: Arc<Mutex<Vec<(String, Vec<u8>)>>> = Default::default();
+        let seen: SeenBytes = Default::default();
         let w = seen.clone();
         let sub = monitor
             .declare_subscriber("piggyback/store-a/r1/**")
