@@ -286,16 +286,19 @@ fn the_deploy_config_passes_config_check_once_installed() {
 
 /// The daemon as a TLS client of its store router, the router stopped for 10 s while the run
 /// goes (from just before it starts), then started again: the daemon runs and records through,
-/// and the monitor on the router gets every run event and the final, loop-closed map.
+/// and the monitor on the router gets every run event and the final, loop-closed map. Then the
+/// robot is offline: `piggyback query` gets its map from the router's store, also after the
+/// router restarted.
 #[test]
-fn the_daemon_rides_out_its_router_restarting() {
+fn the_daemon_rides_out_its_router_restarting_and_its_map_outlives_it() {
     use prost::Message;
     let dir = tempfile::tempdir().unwrap();
     let c = dir.path().join("certs");
     certs(&c, &["store-a.router.piggyback", "r1.store-a.robot.piggyback", "ops.monitor.piggyback"]);
     let port = free_port();
     let body = format!(
-        "role = \"store\"\nstore = \"store-a\"\nrobots = [\"r1\"]\nmonitors = [\"ops\"]\nlisten = [\"tls/127.0.0.1:{port}\"]"
+        "role = \"store\"\nstore = \"store-a\"\nrobots = [\"r1\"]\nmonitors = [\"ops\"]\nlisten = [\"tls/127.0.0.1:{port}\"]\nstorage = \"{}\"",
+        dir.path().join("router.redb").display()
     );
     let mut r = Routers(vec![router(dir.path(), &c, "store-a", &body)]);
     let monitor = wait_client(port, &c, "ops.monitor.piggyback");
@@ -393,4 +396,43 @@ fn the_daemon_rides_out_its_router_restarting() {
         recorded(&root().join("data/demo.mcap"), names::IMU.mcap)
     );
     assert!(recorded(&rec, names::TRAJECTORY_REFINED.mcap) >= 1);
+    let item = maps.iter().rev().find(|m| m.refined).unwrap().items[0].name.clone();
+    drop(seen);
+
+    // the robot is offline now: its map comes from the router's store, before and after the
+    // router restarts
+    let mz5 = dir.path().join("monitor.json5");
+    std::fs::write(
+        &mz5,
+        format!(
+            "{{ transport: {{ link: {{ tls: {{ root_ca_certificate: \"{c}/ca.pem\", connect_certificate: \"{c}/ops.monitor.piggyback.pem\", connect_private_key: \"{c}/ops.monitor.piggyback-key.pem\", enable_mtls: true }} }} }} }}",
+            c = c.display()
+        ),
+    )
+    .unwrap();
+    let ask = || -> Vec<serde_json::Value> {
+        let o = Command::new(BIN)
+            .args(["query", &item, "--json", "--connect", &format!("tls/localhost:{port}")])
+            .arg("--zenoh-config")
+            .arg(&mz5)
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        serde_json::from_slice(&o.stdout).unwrap()
+    };
+    let m = ask();
+    assert!(!m.is_empty(), "no stored match for {item:?}");
+    assert_eq!(m[0]["robot"], "r1");
+    assert_eq!(m[0]["stored"], true, "{:?}", m[0]);
+    assert_eq!(m[0]["refined"], true);
+    for ch in &mut r.0 {
+        let _ = ch.kill();
+        let _ = ch.wait();
+    }
+    r.0.clear();
+    r.0.push(router(dir.path(), &c, "store-a", &body));
+    std::thread::sleep(Duration::from_secs(2));
+    let again = ask();
+    assert_eq!(again.len(), m.len(), "the store lost matches over a router restart");
+    assert_eq!(again[0]["stored"], true);
 }

@@ -37,6 +37,8 @@ pub struct Match {
     pub depth_source: String,
     /// How well the name matches the query, 0 to 1.
     pub score: f64,
+    /// From a router's store: the robot itself did not answer (offline).
+    pub stored: bool,
 }
 
 /// Asks (see the module docs); matches best first.
@@ -48,7 +50,7 @@ pub fn query(
 ) -> anyhow::Result<Vec<Match>> {
     let topic = names::MAP.fleet.unwrap_or("map");
     let mut out = Vec::new();
-    for (key, bytes) in ask(session, store, topic, &format!("?item={item}"), timeout)? {
+    for (key, bytes, stored) in ask(session, store, topic, &format!("?item={item}"), timeout)? {
         let Some((store, robot)) = robot_of(&key) else { continue };
         let map = pb::ObjectMap::decode(bytes.as_slice())
             .with_context(|| format!("query: {key}: not an ObjectMap"))?;
@@ -68,6 +70,7 @@ pub fn query(
                 name_source: it.name_source.clone(),
                 depth_source: it.depth_source.clone(),
                 score: piggyback_mapping::names::similarity(item, &it.name),
+                stored,
             });
         }
     }
@@ -96,7 +99,12 @@ pub fn table(matches: &[Match]) -> String {
             m.z,
             m.observations,
             m.spread_m,
-            if m.refined { "loop-closed" } else { "live" },
+            match (m.refined, m.stored) {
+                (true, false) => "loop-closed",
+                (false, false) => "live",
+                (true, true) => "loop-closed, stored (robot offline)",
+                (false, true) => "stored (robot offline)",
+            },
             m.score
         ));
     }
@@ -125,30 +133,44 @@ pub struct RobotView {
     pub problem: String,
     /// Seconds since the robot's status was made (wall clock).
     pub last_seen_s: f64,
+    /// The trajectory or map came from a router's store: the robot is offline.
+    pub stored: bool,
 }
 
-/// Every robot's answer (its key and payload) on `piggyback/<store or *>/*/<topic><params>`; a
-/// robot that answers with an error (no map yet) is left out.
+/// Every robot's answer on `piggyback/<store or *>/*/<topic><params>` (a robot that answers
+/// with an error, no map yet, is left out). Asks `piggyback/<store|*>/*/<topic><params>`; one answer per key, the robot's own before
+/// a router's stored one (`stored` true: the robot did not answer, the router's store did).
 fn ask(
     session: &zenoh::Session,
     store: Option<&str>,
     topic: &str,
     params: &str,
     timeout: Duration,
-) -> anyhow::Result<Vec<(String, Vec<u8>)>> {
+) -> anyhow::Result<Vec<(String, Vec<u8>, bool)>> {
     let selector = format!("{}/{}/*/{topic}{params}", names::FLEET_ROOT, store.unwrap_or("*"));
     let replies = session
         .get(&selector)
+        .consolidation(zenoh::query::ConsolidationMode::None)
         .timeout(timeout)
         .wait()
         .map_err(|e| anyhow::anyhow!("asking {selector}: {e}"))?;
-    let mut out = Vec::new();
+    let mut by_key: std::collections::BTreeMap<String, (Vec<u8>, bool)> = Default::default();
     while let Ok(r) = replies.recv() {
         if let Ok(sample) = r.result() {
-            out.push((sample.key_expr().to_string(), sample.payload().to_bytes().to_vec()));
+            let stored =
+                sample.attachment().is_some_and(|a| a.to_bytes().as_ref() == crate::router::STORED);
+            let key = sample.key_expr().to_string();
+            let bytes = sample.payload().to_bytes().to_vec();
+            match by_key.get(&key) {
+                Some((_, false)) => {}
+                Some((_, true)) if stored => {}
+                _ => {
+                    by_key.insert(key, (bytes, stored));
+                }
+            }
         }
     }
-    Ok(out)
+    Ok(by_key.into_iter().map(|(k, (b, s))| (k, b, s)).collect())
 }
 
 fn robot_of(key: &str) -> Option<(String, String)> {
@@ -171,7 +193,7 @@ pub fn monitor(
     let now_ns = std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)
         .map_or(0, |d| d.as_nanos() as u64);
-    for (key, bytes) in get(names::STATUS.fleet.unwrap_or("status"))? {
+    for (key, bytes, _) in get(names::STATUS.fleet.unwrap_or("status"))? {
         let Some(id) = robot_of(&key) else { continue };
         let Ok(st) = pb::DaemonStatus::decode(bytes.as_slice()) else { continue };
         let v = robots.entry(id.clone()).or_default();
@@ -195,7 +217,7 @@ pub fn monitor(
             st.stages.iter().find_map(|s| s.figures.get("captures").copied()).map(|c| c as u64);
         v.last_seen_s = now_ns.saturating_sub(st.wall_ns) as f64 * 1e-9;
     }
-    for (key, bytes) in get(names::TRAJECTORY.fleet.unwrap_or("trajectory"))? {
+    for (key, bytes, stored) in get(names::TRAJECTORY.fleet.unwrap_or("trajectory"))? {
         let Some(id) = robot_of(&key) else { continue };
         let Ok(t) = pb::Trajectory::decode(bytes.as_slice()) else { continue };
         let v = robots.entry(id.clone()).or_default();
@@ -203,13 +225,15 @@ pub fn monitor(
         v.distance_m = t.poses.windows(2).map(|w| (w[1].x - w[0].x).hypot(w[1].y - w[0].y)).sum();
         v.last_pose = t.poses.last().map(|p| [p.x, p.y, p.yaw]);
         v.trajectory_refined = t.refined;
+        v.stored |= stored;
     }
-    for (key, bytes) in get(names::MAP.fleet.unwrap_or("map"))? {
+    for (key, bytes, stored) in get(names::MAP.fleet.unwrap_or("map"))? {
         let Some(id) = robot_of(&key) else { continue };
         let Ok(m) = pb::ObjectMap::decode(bytes.as_slice()) else { continue };
         let v = robots.entry(id.clone()).or_default();
         (v.store, v.robot) = id;
         v.map_items = Some(m.items.len());
+        v.stored |= stored;
     }
     Ok(robots.into_values().collect())
 }
@@ -259,7 +283,11 @@ pub fn monitor_table(robots: &[RobotView]) -> String {
             opt(r.map_items.map(|c| c.to_string())),
             r.stages_running,
             r.stages,
-            if r.problem.is_empty() { "—" } else { &r.problem },
+            match (r.problem.is_empty(), r.stored && r.stages == 0) {
+                (_, true) => "offline: map and trajectory from the router's store",
+                (true, false) => "—",
+                (false, false) => &r.problem,
+            },
             r.last_seen_s
         ));
     }

@@ -19,6 +19,7 @@
 
 use std::path::PathBuf;
 
+use redb::ReadableTable;
 use serde::Deserialize;
 use serde_json::{Value, json};
 
@@ -60,6 +61,10 @@ pub struct RouterConfig {
     pub ca: PathBuf,
     pub cert: PathBuf,
     pub key: PathBuf,
+    /// The store of each robot's last map, trajectory and run events (a redb file); none:
+    /// nothing is kept.
+    #[serde(default)]
+    pub storage: Option<PathBuf>,
 }
 
 /// Common name of a robot's certificate.
@@ -267,7 +272,11 @@ pub fn run(cfg: &RouterConfig, stop: &std::sync::atomic::AtomicBool) -> anyhow::
     let session = zenoh::open(z)
         .wait()
         .map_err(|e| anyhow::anyhow!("router: cannot start on {:?}: {e}", cfg.listen))?;
-    tracing::info!(role = ?cfg.role, store = ?cfg.store, listen = ?cfg.listen, connect = ?cfg.connect, zid = %session.zid(), "router up");
+    let _store = match &cfg.storage {
+        Some(p) => Some(serve_store(&session, std::sync::Arc::new(Store::open(p)?))?),
+        None => None,
+    };
+    tracing::info!(role = ?cfg.role, store = ?cfg.store, listen = ?cfg.listen, connect = ?cfg.connect, storage = ?cfg.storage, zid = %session.zid(), "router up");
     let mut notifier = crate::notify::Notifier::from_env();
     notifier.ready();
     while !stop.load(std::sync::atomic::Ordering::Relaxed) {
@@ -278,4 +287,143 @@ pub fn run(cfg: &RouterConfig, stop: &std::sync::atomic::AtomicBool) -> anyhow::
     tracing::info!("router stopping");
     session.close().wait().map_err(|e| anyhow::anyhow!("router: closing: {e}"))?;
     Ok(())
+}
+
+/// The attachment a router's stored reply carries (the robot's own replies carry none).
+pub const STORED: &[u8] = b"piggyback-stored";
+/// Run events kept per robot.
+const EVENTS_KEPT: u64 = 64;
+
+const LATEST: redb::TableDefinition<&str, &[u8]> = redb::TableDefinition::new("latest");
+
+/// The topics a router keeps (the last of each per robot; the last 64 run events).
+fn kept(key: &str) -> Option<&'static str> {
+    let topic = key.rsplit('/').next()?;
+    [names::MAP.fleet, names::TRAJECTORY.fleet, names::CONTROL.fleet]
+        .into_iter()
+        .flatten()
+        .find(|t| *t == topic)
+}
+
+/// The router's store (`storage = "FILE"` in its config): every robot's last map and
+/// trajectory and its last 64 run events, in a redb file, so a monitor can ask for the map of a
+/// robot that is offline, after the router restarted too. Stored replies carry the
+/// [`STORED`] attachment; `piggyback query` and `monitor` prefer a robot's own answer.
+pub struct Store {
+    db: redb::Database,
+}
+
+impl Store {
+    pub fn open(path: &std::path::Path) -> anyhow::Result<Self> {
+        let db = redb::Database::create(path).map_err(|e| {
+            anyhow::anyhow!("{}: cannot open the router's store: {e}", path.display())
+        })?;
+        let w = db.begin_write()?;
+        w.open_table(LATEST)?;
+        w.commit()?;
+        Ok(Self { db })
+    }
+
+    /// Keeps `bytes` put on `key` if it is a kept topic.
+    pub fn put(&self, key: &str, bytes: &[u8]) -> anyhow::Result<()> {
+        let Some(topic) = kept(key) else { return Ok(()) };
+        let w = self.db.begin_write()?;
+        {
+            let mut t = w.open_table(LATEST)?;
+            if Some(topic) == names::CONTROL.fleet {
+                // a ring of the last events: slot = count modulo EVENTS_KEPT
+                let count_key = format!("{key}#count");
+                let n = t
+                    .get(count_key.as_str())?
+                    .and_then(|v| v.value().try_into().ok().map(u64::from_le_bytes))
+                    .unwrap_or(0);
+                t.insert(format!("{key}#{:02}", n % EVENTS_KEPT).as_str(), bytes)?;
+                t.insert(count_key.as_str(), n.wrapping_add(1).to_le_bytes().as_slice())?;
+            } else {
+                t.insert(key, bytes)?;
+            }
+        }
+        w.commit()?;
+        Ok(())
+    }
+
+    /// Every kept value whose key matches `selector_key` (a key expression), as (key, bytes).
+    pub fn get(
+        &self,
+        selector_key: &zenoh::key_expr::KeyExpr<'_>,
+    ) -> anyhow::Result<Vec<(String, Vec<u8>)>> {
+        let r = self.db.begin_read()?;
+        let t = r.open_table(LATEST)?;
+        let mut out = Vec::new();
+        for item in t.iter()? {
+            let (k, v) = item?;
+            let k = k.value();
+            if k.ends_with("#count") {
+                continue;
+            }
+            let key = k.split('#').next().unwrap_or(k);
+            let Ok(ke) = zenoh::key_expr::KeyExpr::try_from(key) else { continue };
+            if selector_key.intersects(&ke) {
+                out.push((key.to_string(), v.value().to_vec()));
+            }
+        }
+        Ok(out)
+    }
+}
+
+/// Subscribes the router's own session to the kept topics and answers queries for them from
+/// the store. Returns the handles that keep both alive.
+pub fn serve_store(
+    session: &zenoh::Session,
+    store: std::sync::Arc<Store>,
+) -> anyhow::Result<Box<dyn Send>> {
+    use zenoh::Wait;
+    let s = store.clone();
+    let sub = session
+        .declare_subscriber(format!("{FLEET_ROOT}/**"))
+        .callback(move |m| {
+            let key = m.key_expr().to_string();
+            if let Err(e) = s.put(&key, &m.payload().to_bytes()) {
+                tracing::warn!(%key, "router store: cannot keep it: {e:#}");
+            }
+        })
+        .wait()
+        .map_err(|e| anyhow::anyhow!("router store: cannot subscribe: {e}"))?;
+    let mut queryables = Vec::new();
+    for topic in
+        [names::MAP.fleet, names::TRAJECTORY.fleet, names::CONTROL.fleet].into_iter().flatten()
+    {
+        let s = store.clone();
+        let q = session
+            .declare_queryable(format!("{FLEET_ROOT}/*/*/{topic}"))
+            .callback(move |q| {
+                let item = q.parameters().get("item").map(str::to_string);
+                let found = match s.get(q.key_expr()) {
+                    Ok(f) => f,
+                    Err(e) => {
+                        tracing::warn!("router store: {e:#}");
+                        return;
+                    }
+                };
+                for (key, mut bytes) in found {
+                    if let Some(item) = &item
+                        && key.ends_with(names::MAP.fleet.unwrap_or("map"))
+                        && let Ok(map) = <piggyback_proto::pb::ObjectMap as prost::Message>::decode(
+                            bytes.as_slice(),
+                        )
+                    {
+                        bytes = prost::Message::encode_to_vec(&piggyback_mapping::map::matching(
+                            &map, item,
+                        ));
+                    }
+                    if let Err(e) = q.reply(key, bytes).attachment(STORED).wait() {
+                        tracing::warn!(error = %e, "router store: reply failed");
+                    }
+                }
+            })
+            .wait()
+            .map_err(|e| anyhow::anyhow!("router store: cannot declare a queryable: {e}"))?;
+        queryables.push(q);
+    }
+    Ok(Box::new((sub, queryables)))
 }
