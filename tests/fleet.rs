@@ -436,3 +436,123 @@ fn the_daemon_rides_out_its_router_restarting_and_its_map_outlives_it() {
     assert_eq!(again.len(), m.len(), "the store lost matches over a router restart");
     assert_eq!(again[0]["stored"], true);
 }
+
+/// A foreign client (Python `eclipse-zenoh`) with a monitor's certificate on the fleet router
+/// sees the live poses of two robots in two stores through the store routers, and reads the
+/// map of a robot that has stopped from the fleet router's store.
+#[test]
+fn a_python_monitor_sees_two_stores_and_reads_a_stopped_robots_map() {
+    use prost::Message;
+    let Some(py) = python() else { return };
+    let dir = tempfile::tempdir().unwrap();
+    let c = dir.path().join("certs");
+    certs(
+        &c,
+        &[
+            "fleet.router.piggyback",
+            "store-a.router.piggyback",
+            "store-b.router.piggyback",
+            "robot-1.store-a.robot.piggyback",
+            "robot-2.store-a.robot.piggyback",
+            "robot-1.store-b.robot.piggyback",
+            "ops.monitor.piggyback",
+        ],
+    );
+    let (pf, pa, pb) = (free_port(), free_port(), free_port());
+    let mut routers = Routers(Vec::new());
+    routers.0.push(router(
+        dir.path(),
+        &c,
+        "fleet",
+        &format!(
+            "role = \"fleet\"\nstores = [\"store-a\", \"store-b\"]\nmonitors = [\"ops\"]\nlisten = [\"tls/127.0.0.1:{pf}\"]\nstorage = \"{}\"",
+            dir.path().join("fleet.redb").display()
+        ),
+    ));
+    for (store, port, robots) in
+        [("store-a", pa, "\"robot-1\", \"robot-2\""), ("store-b", pb, "\"robot-1\"")]
+    {
+        routers.0.push(router(
+            dir.path(),
+            &c,
+            store,
+            &format!(
+                "role = \"store\"\nstore = \"{store}\"\nrobots = [{robots}]\nmonitors = [\"ops\"]\nlisten = [\"tls/127.0.0.1:{port}\"]\nconnect = [\"tls/localhost:{pf}\"]"
+            ),
+        ));
+    }
+    // robot 2 of store A maps, then stops
+    let a2 = wait_client(pa, &c, "robot-2.store-a.robot.piggyback");
+    // the fleet router's store and the store router's link need a moment
+    std::thread::sleep(Duration::from_secs(3));
+    let map = pb::ObjectMap {
+        run_id: "store-a-robot-2-1".into(),
+        refined: true,
+        frame_id: "map".into(),
+        items: vec![pb::MapItem {
+            name: "oat milk".into(),
+            x: 3.0,
+            y: 4.0,
+            observations: 5,
+            ..Default::default()
+        }],
+        ..Default::default()
+    };
+    a2.put("piggyback/store-a/robot-2/map", map.encode_to_vec()).wait().unwrap();
+    std::thread::sleep(Duration::from_millis(500));
+    a2.close().wait().unwrap();
+    // two robots in two stores drive
+    let stop = Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let mut drivers = Vec::new();
+    for (port, name, key) in [
+        (pa, "robot-1.store-a.robot.piggyback", "piggyback/store-a/robot-1/pose"),
+        (pb, "robot-1.store-b.robot.piggyback", "piggyback/store-b/robot-1/pose"),
+    ] {
+        let s = wait_client(port, &c, name);
+        let stop = stop.clone();
+        drivers.push(std::thread::spawn(move || {
+            let mut k = 0u64;
+            while !stop.load(std::sync::atomic::Ordering::Relaxed) {
+                let p = pb::Pose2D {
+                    t_ns: k,
+                    x: k as f64 * 0.05,
+                    frame_id: "odom".into(),
+                    ..Default::default()
+                };
+                s.put(key, p.encode_to_vec()).wait().unwrap();
+                k += 1;
+                std::thread::sleep(Duration::from_millis(100));
+            }
+        }));
+    }
+    let schema = dir.path().join("piggyback.fds");
+    std::fs::write(&schema, piggyback_proto::FILE_DESCRIPTOR_SET).unwrap();
+    let out = Command::new(&py)
+        .arg(root().join("tests/python/fleet_monitor.py"))
+        .args(["--connect", &format!("tls/localhost:{pf}"), "--name", "ops.monitor.piggyback"])
+        .arg("--certs")
+        .arg(&c)
+        .arg("--schema")
+        .arg(&schema)
+        .args(["--seconds", "5"])
+        .output()
+        .unwrap();
+    stop.store(true, std::sync::atomic::Ordering::Relaxed);
+    for d in drivers {
+        d.join().unwrap();
+    }
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{stdout}\n{}", String::from_utf8_lossy(&out.stderr));
+    let r: serde_json::Value = serde_json::from_str(stdout.lines().last().unwrap()).unwrap();
+    for robot in ["store-a/robot-1", "store-b/robot-1"] {
+        assert!(r["poses"][robot].as_u64().unwrap_or(0) >= 20, "{robot}: {r}");
+    }
+    let maps = r["maps"].as_array().unwrap();
+    assert!(
+        maps.iter().any(|m| m["key"] == "piggyback/store-a/robot-2/map"
+            && m["stored"] == true
+            && m["items"] == 1),
+        "{r}"
+    );
+    drop(routers);
+}
