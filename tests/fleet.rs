@@ -556,3 +556,139 @@ fn a_python_monitor_sees_two_stores_and_reads_a_stopped_robots_map() {
     );
     drop(routers);
 }
+
+/// Reads one WebSocket frame (server frames are not masked): (opcode, payload).
+fn ws_frame(s: &mut std::net::TcpStream) -> (u8, Vec<u8>) {
+    use std::io::Read;
+    let mut h = [0u8; 2];
+    s.read_exact(&mut h).unwrap();
+    let mut len = u64::from(h[1] & 0x7f);
+    if len == 126 {
+        let mut b = [0u8; 2];
+        s.read_exact(&mut b).unwrap();
+        len = u64::from(u16::from_be_bytes(b));
+    } else if len == 127 {
+        let mut b = [0u8; 8];
+        s.read_exact(&mut b).unwrap();
+        len = u64::from_be_bytes(b);
+    }
+    let mut p = vec![0u8; len as usize];
+    s.read_exact(&mut p).unwrap();
+    (h[0] & 0x0f, p)
+}
+
+/// `piggyback view`: a Foxglove client (the WebSocket protocol, by hand) connects, sees the
+/// robot's channels advertised, subscribes to the map and receives the robot's map live.
+#[test]
+fn a_robot_live_in_foxglove_through_the_view() {
+    use prost::Message;
+    use std::io::{Read, Write};
+    let zport = free_port();
+    let wport = free_port();
+    // the "robot": a zenoh peer listening on loopback
+    let mut zc = zenoh::Config::default();
+    zc.insert_json5("mode", "\"peer\"").unwrap();
+    zc.insert_json5("listen/endpoints", &format!("[\"tcp/127.0.0.1:{zport}\"]")).unwrap();
+    zc.insert_json5("scouting/multicast/enabled", "false").unwrap();
+    let robot = zenoh::open(zc).wait().unwrap();
+    let mut view = Routers(vec![
+        Command::new(BIN)
+            .args([
+                "view",
+                "--store",
+                "s1",
+                "--robot",
+                "r1",
+                "--connect",
+                &format!("tcp/127.0.0.1:{zport}"),
+            ])
+            .args(["--listen", &format!("127.0.0.1:{wport}")])
+            .spawn()
+            .unwrap(),
+    ]);
+    let until = Instant::now() + Duration::from_secs(30);
+    let mut ws = loop {
+        match std::net::TcpStream::connect(("127.0.0.1", wport)) {
+            Ok(s) => break s,
+            Err(_) if Instant::now() < until => std::thread::sleep(Duration::from_millis(100)),
+            Err(e) => panic!("the view does not listen: {e}"),
+        }
+    };
+    ws.set_read_timeout(Some(Duration::from_secs(10))).unwrap();
+    ws.write_all(
+        format!(
+            "GET / HTTP/1.1\r\nHost: 127.0.0.1:{wport}\r\nUpgrade: websocket\r\nConnection: Upgrade\r\nSec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\nSec-WebSocket-Version: 13\r\nSec-WebSocket-Protocol: foxglove.sdk.v1\r\n\r\n"
+        )
+        .as_bytes(),
+    )
+    .unwrap();
+    let mut head = Vec::new();
+    let mut b = [0u8; 1];
+    while !head.ends_with(b"\r\n\r\n") {
+        ws.read_exact(&mut b).unwrap();
+        head.push(b[0]);
+    }
+    let head = String::from_utf8_lossy(&head).to_string();
+    assert!(head.starts_with("HTTP/1.1 101"), "{head}");
+    // serverInfo, then the channels
+    let mut channels: Vec<serde_json::Value> = Vec::new();
+    for _ in 0..4 {
+        let (op, p) = ws_frame(&mut ws);
+        if op != 1 {
+            continue;
+        }
+        let j: serde_json::Value = serde_json::from_slice(&p).unwrap();
+        if j["op"] == "advertise" {
+            channels.extend(j["channels"].as_array().unwrap().iter().cloned());
+        }
+        if channels.len() >= 5 {
+            break;
+        }
+    }
+    let topics: Vec<&str> = channels.iter().filter_map(|c| c["topic"].as_str()).collect();
+    for t in ["/foxglove/pose", "/tf", "/foxglove/trajectory", "/foxglove/map"] {
+        assert!(topics.contains(&t), "{t} not advertised: {topics:?}");
+    }
+    let map_ch =
+        channels.iter().find(|c| c["topic"] == "/foxglove/map").unwrap()["id"].as_u64().unwrap();
+    // subscribe (a client frame is masked)
+    let msg =
+        format!("{{\"op\":\"subscribe\",\"subscriptions\":[{{\"id\":7,\"channelId\":{map_ch}}}]}}");
+    let mask = [1u8, 2, 3, 4];
+    let mut f = vec![0x81, 0x80 | msg.len() as u8];
+    f.extend_from_slice(&mask);
+    f.extend(msg.bytes().enumerate().map(|(i, c)| c ^ mask[i % 4]));
+    ws.write_all(&f).unwrap();
+    std::thread::sleep(Duration::from_millis(500));
+    let map = pb::ObjectMap {
+        run_id: "s1-r1-1".into(),
+        t_ns: 1_700_000_000_000_000_000,
+        frame_id: "map".into(),
+        refined: true,
+        items: vec![pb::MapItem {
+            name: "oat milk".into(),
+            x: 2.0,
+            y: 1.0,
+            observations: 4,
+            ..Default::default()
+        }],
+        ..Default::default()
+    };
+    // the robot's map arrives live as a SceneUpdate on the subscription
+    let until = Instant::now() + Duration::from_secs(10);
+    let data = loop {
+        robot.put("piggyback/s1/r1/map", map.encode_to_vec()).wait().unwrap();
+        let (op, p) = ws_frame(&mut ws);
+        if op == 2 && p.first() == Some(&1) {
+            break p;
+        }
+        assert!(Instant::now() < until, "no map message");
+    };
+    assert_eq!(u32::from_le_bytes(data[1..5].try_into().unwrap()), 7, "subscription id");
+    let scene = foxglove::messages::SceneUpdate::decode(&data[13..]).unwrap();
+    assert!(
+        scene.entities.iter().any(|e| e.texts.iter().any(|t| t.text.contains("oat milk"))),
+        "{scene:?}"
+    );
+    drop(view.0.pop());
+}

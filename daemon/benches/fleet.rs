@@ -69,7 +69,8 @@ fn proc_usage(pid: u32) -> (f64, f64) {
 fn main() {
     let dir = tempfile::tempdir().unwrap();
     let certs = dir.path().join("certs");
-    let mut names: Vec<String> = (0..ROBOTS).map(|i| format!("r{i}.store-x.robot.piggyback")).collect();
+    let mut names: Vec<String> =
+        (0..ROBOTS).map(|i| format!("r{i}.store-x.robot.piggyback")).collect();
     names.push("store-x.router.piggyback".into());
     names.push("ops.monitor.piggyback".into());
     let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
@@ -111,8 +112,9 @@ fn main() {
         })
         .wait()
         .unwrap();
-    let sessions: Vec<zenoh::Session> =
-        (0..ROBOTS).map(|i| client(port, &certs, &format!("r{i}.store-x.robot.piggyback"))).collect();
+    let sessions: Vec<zenoh::Session> = (0..ROBOTS)
+        .map(|i| client(port, &certs, &format!("r{i}.store-x.robot.piggyback")))
+        .collect();
     std::thread::sleep(Duration::from_secs(2));
     lat.lock().unwrap().clear();
     let (cpu0, _) = proc_usage(router.id());
@@ -144,7 +146,8 @@ fn main() {
                     publisher.put(p.encode_to_vec()).wait().unwrap();
                     sent += 1;
                     k += 1;
-                    if let Some(left) = (start + period * k).checked_duration_since(Instant::now()) {
+                    if let Some(left) = (start + period * k).checked_duration_since(Instant::now())
+                    {
                         std::thread::sleep(left);
                     }
                 }
@@ -169,7 +172,9 @@ fn main() {
     let _ = router.wait();
     let mut l = lat.lock().unwrap().clone();
     l.sort_by(f64::total_cmp);
-    let q = |f: f64| l.get(((l.len().max(1) - 1) as f64 * f).round() as usize).copied().unwrap_or(f64::NAN);
+    let q = |f: f64| {
+        l.get(((l.len().max(1) - 1) as f64 * f).round() as usize).copied().unwrap_or(f64::NAN)
+    };
     println!(
         "{ROBOTS} robots × {HZ} Hz poses for {wall:.1} s through one router (TLS + access control, loopback)"
     );

@@ -17,6 +17,7 @@ mod stages;
 mod status;
 mod stream;
 mod supervisor;
+mod view;
 
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
@@ -251,6 +252,23 @@ enum Cmd {
         /// Print the zenoh config it makes (JSON, for `zenohd -c`) and exit.
         #[arg(long)]
         print: bool,
+    },
+    /// One robot live in Foxglove: its pose, trajectory and map from the fleet, served through
+    /// Foxglove's WebSocket protocol (connect Foxglove to ws://LISTEN); until SIGTERM.
+    View {
+        #[arg(long)]
+        store: String,
+        #[arg(long)]
+        robot: String,
+        /// zenoh endpoint(s) to connect to (a store or fleet router, or the daemon itself).
+        #[arg(long, default_value = "tcp/127.0.0.1:7447")]
+        connect: Vec<String>,
+        /// A native zenoh json5 config (TLS with a monitor's certificate) applied first.
+        #[arg(long, value_name = "FILE")]
+        zenoh_config: Option<PathBuf>,
+        /// Where the Foxglove WebSocket server listens (loopback by default).
+        #[arg(long, default_value = "127.0.0.1:8765")]
+        listen: std::net::SocketAddr,
     },
     /// Where is ITEM? Asks every robot's map (`piggyback/<store>/<robot>/map?item=ITEM`) and
     /// prints the matches, best first, with store, robot, position and how sure the map is.
@@ -837,6 +855,18 @@ fn real_main(cli: Cli) -> anyhow::Result<u8> {
                     rep.wall_s
                 );
             }
+            Ok(exit::OK)
+        }
+        Cmd::View { ref store, ref robot, ref connect, ref zenoh_config, listen } => {
+            init_logging(log_format(LogFormat::Text));
+            let session = query::client(connect, zenoh_config.as_deref()).context("view")?;
+            let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+            for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
+                signal_hook::flag::register(sig, stop.clone())
+                    .context("installing signal handlers")?;
+            }
+            view::view(&session, store, robot, listen, &stop)?;
+            let _ = zenoh::Wait::wait(session.close());
             Ok(exit::OK)
         }
         Cmd::Router { ref config, print } => {
