@@ -134,6 +134,7 @@ fn access_control_matrix_through_a_fleet_router_and_two_store_routers() {
             "robot-1.store-a.robot.piggyback",
             "robot-2.store-a.robot.piggyback",
             "robot-1.store-b.robot.piggyback",
+            "robot-1.store-a.phone.piggyback",
             "ops.monitor.piggyback",
         ],
     );
@@ -175,6 +176,9 @@ fn access_control_matrix_through_a_fleet_router_and_two_store_routers() {
     let (_spy, seen_by_a1) = subscribe(&a1_spy, "piggyback/store-b/**");
     let (_cmd, cmds_a1) = subscribe(&a1, "piggyback/store-a/robot-1/cmd/**");
     let (_cmd2, cmds_a2) = subscribe(&a2, "piggyback/store-a/robot-2/cmd/**");
+    // robot 1's phone streams into its robot's ingest keys
+    let phone = wait_client(pa, &c, "robot-1.store-a.phone.piggyback");
+    let (_ing, ingest_a1) = subscribe(&a1, "piggyback/store-a/robot-1/ingest/**");
     let _q = a1
         .declare_queryable("piggyback/store-a/robot-1/status")
         .callback(|q| {
@@ -193,6 +197,9 @@ fn access_control_matrix_through_a_fleet_router_and_two_store_routers() {
     // a monitor commands a robot, and may not forge its data
     put(&monitor_put, "piggyback/store-a/robot-1/cmd/end", "stop, please");
     put(&monitor_put, "piggyback/store-a/robot-2/pose", "monitor as a2");
+    put(&phone, "piggyback/store-a/robot-1/ingest/imu", "phone imu");
+    put(&phone, "piggyback/store-a/robot-1/pose", "phone as a1");
+    put(&phone, "piggyback/store-a/robot-2/ingest/imu", "phone into a2");
     let replies: Vec<String> = monitor
         .get("piggyback/*/*/status")
         .timeout(Duration::from_secs(5))
@@ -213,7 +220,8 @@ fn access_control_matrix_through_a_fleet_router_and_two_store_routers() {
             "the monitor on the fleet router misses {ok:?}: {fleet:?}"
         );
     }
-    for forged in ["a1 as b1", "a1 as a2", "monitor as a2"] {
+    assert_eq!(payloads(&ingest_a1), vec!["phone imu".to_string()]);
+    for forged in ["a1 as b1", "a1 as a2", "monitor as a2", "phone as a1", "phone into a2"] {
         assert!(!fleet.contains(&forged.to_string()), "{forged:?} got through: {fleet:?}");
         let store = payloads(&seen_store_a);
         assert!(!store.contains(&forged.to_string()), "{forged:?} reached store A: {store:?}");

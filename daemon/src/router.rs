@@ -8,6 +8,7 @@
 //! | common name | who | may |
 //! |---|---|---|
 //! | `<robot>.<store>.robot.piggyback` | a robot's daemon | put, delete and answer queries under its own `piggyback/<store>/<robot>/**`; subscribe to its own `cmd/**` and `ingest/**` only |
+//! | `<robot>.<store>.phone.piggyback` | the robot's phone | put into its robot's `ingest/**` only |
 //! | `<name>.monitor.piggyback` | an operator's monitor | subscribe to and query everything; put nothing but `…/cmd/**` |
 //! | `<store>.router.piggyback` | a store's router (on the fleet router) | carry its store's data (`piggyback/<store>/**`) up and queries and commands down |
 //! | `fleet.router.piggyback` | the fleet router (on a store router) | the same link, seen from the store |
@@ -70,6 +71,11 @@ pub struct RouterConfig {
 /// Common name of a robot's certificate.
 pub fn robot_cn(store: &str, robot: &str) -> String {
     format!("{robot}.{store}.robot.piggyback")
+}
+
+/// Common name of the certificate of a robot's phone (it streams into the robot's ingest keys).
+pub fn phone_cn(store: &str, robot: &str) -> String {
+    format!("{robot}.{store}.phone.piggyback")
 }
 
 /// Common name of a monitor's certificate.
@@ -174,6 +180,16 @@ pub fn zenoh_config(cfg: &RouterConfig) -> anyhow::Result<Value> {
                     "rules": ["declare-any", format!("{id}-publish"), format!("{id}-subscribe"), format!("{id}-receive"), format!("{id}-queried")],
                     "subjects": [id],
                 }));
+                // the robot's phone: puts into the robot's ingest keys, nothing else
+                let phone = format!("phone-{r}");
+                subjects.push(json!({ "id": phone, "cert_common_names": [phone_cn(store, r)] }));
+                rules.push(rule(
+                    &format!("{phone}-stream"),
+                    &["ingress"],
+                    &["put"],
+                    std::slice::from_ref(&own("ingest/**")),
+                ));
+                policies.push(json!({ "rules": ["declare-any", format!("{phone}-stream")], "subjects": [phone] }));
                 known.push(format!("robot {r}"));
             }
             // the link to the fleet router: this store's data up, queries and commands down
