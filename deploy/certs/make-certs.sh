@@ -6,7 +6,9 @@
 # makes DIR/ca.pem and DIR/ca-key.pem (the fleet's CA, once: an existing CA is reused) and, per
 # NAME, DIR/NAME.pem and DIR/NAME-key.pem: an EC P-256 key and a certificate whose common name
 # is NAME, signed by the CA, valid for 825 days, with NAME, localhost and 127.0.0.1 as subject
-# alternative names (so a router NAME can be reached by name, and on loopback in tests).
+# alternative names (so a router NAME can be reached by name, and on loopback in tests), plus
+# those in $SANS (e.g. SANS="DNS:store-router.local,IP:10.0.12.2" for a router's address: a
+# client checks that the name it connects to is in the router's certificate).
 #
 # The names say who holds the certificate; the routers' access control reads them
 # (`piggyback router`, daemon/src/router.rs):
@@ -41,7 +43,7 @@ for name in "$@"; do
   rm "$dir/$name-key.ec.pem"
   openssl req -new -key "$dir/$name-key.pem" -subj "/CN=$name" -out "$dir/$name.csr"
   ext="$dir/$name.ext"
-  printf 'basicConstraints=CA:FALSE\nkeyUsage=critical,digitalSignature\nextendedKeyUsage=serverAuth,clientAuth\nsubjectAltName=DNS:%s,DNS:localhost,IP:127.0.0.1\n' "$name" > "$ext"
+  printf 'basicConstraints=CA:FALSE\nkeyUsage=critical,digitalSignature\nextendedKeyUsage=serverAuth,clientAuth\nsubjectAltName=DNS:%s,DNS:localhost,IP:127.0.0.1%s\n' "$name" "${SANS:+,$SANS}" > "$ext"
   openssl x509 -req -in "$dir/$name.csr" -CA "$dir/ca.pem" -CAkey "$dir/ca-key.pem" \
     -CAcreateserial -days 825 -sha256 -extfile "$ext" -out "$dir/$name.pem" 2>/dev/null
   rm "$dir/$name.csr" "$ext"
