@@ -135,6 +135,9 @@ pub struct RobotView {
     pub last_seen_s: f64,
     /// The trajectory or map came from a router's store: the robot is offline.
     pub stored: bool,
+    /// A live source's health: transport, rate, and what it refused or reordered (empty while
+    /// playing a file).
+    pub source: String,
 }
 
 /// Every robot's answer on `piggyback/<store or *>/*/<topic><params>` (a robot that answers
@@ -216,6 +219,12 @@ pub fn monitor(
         v.captures =
             st.stages.iter().find_map(|s| s.figures.get("captures").copied()).map(|c| c as u64);
         v.last_seen_s = now_ns.saturating_sub(st.wall_ns) as f64 * 1e-9;
+        if let Some(i) = &st.ingest {
+            v.source = format!(
+                "{} {:.0} Hz {}, {} late, {} rejected, clock {:+.1} s",
+                i.transport, i.measured_rate_hz, i.rate_mode, i.late, i.rejected, i.clock_offset_s
+            );
+        }
     }
     for (key, bytes, stored) in get(names::TRAJECTORY.fleet.unwrap_or("trajectory"))? {
         let Some(id) = robot_of(&key) else { continue };
@@ -259,7 +268,7 @@ pub fn client(
 /// The robots as a table.
 pub fn monitor_table(robots: &[RobotView]) -> String {
     let mut s = String::from(
-        "| store | robot | run | distance [m] | last pose (x, y, yaw°) | captures | map items | stages | problem | last seen [s] |\n|---|---|---|---:|---|---:|---:|---|---|---:|\n",
+        "| store | robot | run | distance [m] | last pose (x, y, yaw°) | captures | map items | stages | source | problem | last seen [s] |\n|---|---|---|---:|---|---:|---:|---|---|---|---:|\n",
     );
     for r in robots {
         let pose = r.last_pose.map_or("—".to_string(), |p| {
@@ -273,7 +282,7 @@ pub fn monitor_table(robots: &[RobotView]) -> String {
         });
         let opt = |v: Option<String>| v.unwrap_or_else(|| "—".into());
         s.push_str(&format!(
-            "| {} | {} | {} | {:.1} | {} | {} | {} | {}/{} | {} | {:.1} |\n",
+            "| {} | {} | {} | {:.1} | {} | {} | {} | {}/{} | {} | {} | {:.1} |\n",
             r.store,
             r.robot,
             if r.run_id.is_empty() { "—" } else { &r.run_id },
@@ -283,6 +292,7 @@ pub fn monitor_table(robots: &[RobotView]) -> String {
             opt(r.map_items.map(|c| c.to_string())),
             r.stages_running,
             r.stages,
+            if r.source.is_empty() { "—" } else { &r.source },
             match (r.problem.is_empty(), r.stored && r.stages == 0) {
                 (_, true) => "offline: map and trajectory from the router's store",
                 (true, false) => "—",
