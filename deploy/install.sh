@@ -8,14 +8,17 @@
 # CERT_DIR holds ca.pem and the certificates of deploy/certs/make-certs.sh. Existing configs in
 # /etc/piggyback are kept (edit them there); the binary, models and units are replaced.
 set -euo pipefail
-cd "$(dirname "$0")/.."
 router=0
 if [ "${1:-}" = "--router" ]; then router=1; shift; fi
 if [ $# -ne 2 ]; then
   echo "usage: $0 [--router] CERT_DIR NAME_OR_ROUTER_TOML" >&2
   exit 2
 fi
-certs=$1
+# the arguments are the caller's paths
+certs=$(realpath "$1")
+arg2=$2
+[ "$router" = 1 ] && arg2=$(realpath "$2")
+cd "$(dirname "$0")/.."
 bin=target/release/piggyback
 [ -x "$bin" ] || { echo "$bin missing: cargo build --release first" >&2; exit 1; }
 
@@ -26,17 +29,20 @@ install -d -o root -g piggyback -m 0750 /etc/piggyback /etc/piggyback/certs
 install -o root -g piggyback -m 0644 "$certs/ca.pem" /etc/piggyback/certs/ca.pem
 
 if [ "$router" = 1 ]; then
-  [ -f /etc/piggyback/router.toml ] || install -o root -g piggyback -m 0640 "$2" /etc/piggyback/router.toml
-  for f in "$certs"/*.router.piggyback.pem "$certs"/*.router.piggyback-key.pem; do
-    [ -f "$f" ] && install -o root -g piggyback -m 0640 "$f" /etc/piggyback/certs/
+  [ -f /etc/piggyback/router.toml ] || install -o root -g piggyback -m 0640 "$arg2" /etc/piggyback/router.toml
+  # only this router's own certificate and key (those router.toml names)
+  for k in cert key; do
+    f=$(sed -n "s/^$k *= *\"\(.*\)\".*/\1/p" /etc/piggyback/router.toml)
+    install -o root -g piggyback -m 0640 "$certs/$(basename "$f")" "$f"
   done
   install -m 0644 deploy/systemd/piggyback-router.service /etc/systemd/system/
   systemctl daemon-reload
-  systemctl enable --now piggyback-router
+  systemctl enable piggyback-router
+  systemctl restart piggyback-router
   exit 0
 fi
 
-name=$2
+name=$arg2
 install -o root -g piggyback -m 0640 "$certs/$name.pem" "$certs/$name-key.pem" /etc/piggyback/certs/
 install -d -m 0755 /usr/local/share/piggyback/models
 install -m 0644 models/*.onnx models/*.md /usr/local/share/piggyback/models/
@@ -54,4 +60,5 @@ install -m 0644 deploy/systemd/piggyback.service /etc/systemd/system/
 systemctl daemon-reload
 su -s /bin/sh piggyback -c "/usr/local/bin/piggyback config check /etc/piggyback/piggyback.toml" \
   || echo "fix /etc/piggyback/piggyback.toml before starting (the unit will not start with it)" >&2
-systemctl enable --now piggyback
+systemctl enable piggyback
+systemctl restart piggyback

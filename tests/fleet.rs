@@ -292,38 +292,10 @@ fn the_deploy_config_passes_config_check_once_installed() {
     }
 }
 
-/// The daemon as a TLS client of its store router, the router stopped for 10 s while the run
-/// goes (from just before it starts), then started again: the daemon runs and records through,
-/// and the monitor on the router gets every run event and the final, loop-closed map. Then the
-/// robot is offline: `piggyback query` gets its map from the router's store, also after the
-/// router restarted.
-#[test]
-fn the_daemon_rides_out_its_router_restarting_and_its_map_outlives_it() {
-    use prost::Message;
-    let dir = tempfile::tempdir().unwrap();
-    let c = dir.path().join("certs");
-    certs(&c, &["store-a.router.piggyback", "r1.store-a.robot.piggyback", "ops.monitor.piggyback"]);
-    let port = free_port();
-    let body = format!(
-        "role = \"store\"\nstore = \"store-a\"\nrobots = [\"r1\"]\nmonitors = [\"ops\"]\nlisten = [\"tls/127.0.0.1:{port}\"]\nstorage = \"{}\"",
-        dir.path().join("router.redb").display()
-    );
-    let mut r = Routers(vec![router(dir.path(), &c, "store-a", &body)]);
-    let monitor = wait_client(port, &c, "ops.monitor.piggyback");
-    let (_sub, seen) = {
-        let seen: SeenBytes = Default::default();
-        let w = seen.clone();
-        let sub = monitor
-            .declare_subscriber("piggyback/store-a/r1/**")
-            .callback(move |m| {
-                w.lock().unwrap().push((m.key_expr().to_string(), m.payload().to_bytes().to_vec()))
-            })
-            .wait()
-            .unwrap();
-        (sub, seen)
-    };
-    // the daemon: the default pipeline on the demo at 4× real time, a client of the router
-    let z5 = dir.path().join("robot.json5");
+/// The reconnection test's daemon config: the default pipeline on the demo at 3× real time,
+/// a TLS client of the store router on `port`.
+fn reconnect_config(dir: &Path, c: &Path, port: u16) -> (std::path::PathBuf, std::path::PathBuf) {
+    let z5 = dir.join("robot.json5");
     std::fs::write(
         &z5,
         format!(
@@ -336,12 +308,12 @@ fn the_daemon_rides_out_its_router_restarting_and_its_map_outlives_it() {
     let stages = &default[default.find("[[stages]]").unwrap()..];
     let stages = stages
         .replace("\"models/", &format!("\"{}/models/", root().display()))
-        .replace("\"out/", &format!("\"{}/out/", dir.path().display()));
+        .replace("\"out/", &format!("\"{}/out/", dir.display()));
     let cfg = write_config_with(
-        dir.path(),
+        dir,
         "reconnect",
         &root().join("data/demo.mcap"),
-        "4",
+        "3",
         None,
         20000,
         &stages,
@@ -358,14 +330,51 @@ fn the_daemon_rides_out_its_router_restarting_and_its_map_outlives_it() {
         "[daemon]\nstore = \"store-a\"\nrobot = \"r1\"",
     );
     std::fs::write(&cfg, text).unwrap();
+    (cfg, z5)
+}
+
+/// The daemon as a TLS client of its store router, the router stopped for 10 s while the run
+/// goes (from just before it starts), then started again: the daemon runs and records through,
+/// and the monitor on the router gets every run event and the final, loop-closed map. Then the
+/// robot is offline: `piggyback query` gets its map from the router's store, also after the
+/// router restarted.
+#[test]
+fn the_daemon_rides_out_its_router_restarting_and_its_map_outlives_it() {
+    use prost::Message;
+    let dir = tempfile::tempdir().unwrap();
+    let c = dir.path().join("certs");
+    certs(&c, &["store-a.router.piggyback", "r1.store-a.robot.piggyback", "ops.monitor.piggyback"]);
+    let port = free_port();
+    let body = format!(
+        "role = \"store\"\nstore = \"store-a\"\nrobots = [\"r1\"]\nmonitors = [\"ops\"]\nlisten = [\"tls/127.0.0.1:{port}\"]\nstorage = \"{}\"",
+        dir.path().join("router.redb").display()
+    );
+    // the robot's box boots before its store's router: the daemon starts without it
+    let mut r = Routers(Vec::new());
+    let (cfg, _z5) = reconnect_config(dir.path(), &c, port);
     let mut daemon = spawn_daemon(&cfg, dir.path());
+    std::thread::sleep(Duration::from_millis(1500));
+    r.0.push(router(dir.path(), &c, "store-a", &body));
+    let monitor = wait_client(port, &c, "ops.monitor.piggyback");
+    let (_sub, seen) = {
+        let seen: SeenBytes = Default::default();
+        let w = seen.clone();
+        let sub = monitor
+            .declare_subscriber("piggyback/store-a/r1/**")
+            .callback(move |m| {
+                w.lock().unwrap().push((m.key_expr().to_string(), m.payload().to_bytes().to_vec()))
+            })
+            .wait()
+            .unwrap();
+        (sub, seen)
+    };
     // the daemon is connected when its status reaches the monitor
     let until = Instant::now() + Duration::from_secs(60);
     while !seen.lock().unwrap().iter().any(|(k, _)| k.ends_with("/status")) {
         assert!(Instant::now() < until, "no status from the daemon");
         std::thread::sleep(Duration::from_millis(50));
     }
-    // the router goes away before the run starts (the demo rests 14 s on its dock: 3.5 s here)
+    // the router goes away before the run starts (the demo rests 14 s on its dock: 4.7 s here)
     for ch in &mut r.0 {
         let _ = ch.kill();
         let _ = ch.wait();

@@ -7,11 +7,15 @@
 //! * `…/pose` — the last pose, for a monitor that joins late;
 //! * `…/schema` — the `piggyback.v1` FileDescriptorSet, so any client can decode the rest.
 //!
-//! Resilience (client mode): the link to the store router is watched every 250 ms. While the
-//! router is gone the run goes on and is recorded; the run events, trajectories, maps and
-//! captures put meanwhile (and in the 5 s before the loss was seen) are kept, in order (at most
-//! 20 000 messages or 64 MB), and put again 1.5 s after the router is back. A subscriber may
-//! so see a message twice (at least once); the ids in them (run id, capture id) tell.
+//! Resilience (client mode: a zenoh peer that connects to its store router only, so it opens
+//! and runs while the router is down): the link is watched every 250 ms. While the router is
+//! gone the run goes on and is recorded; the run events, trajectories, maps and captures put
+//! meanwhile (and in the 12 s before the loss was seen: zenoh's 10 s lease closes a link that
+//! died silently) are kept, in order (at most 20 000 messages or 64 MB, the oldest dropped
+//! first), and put again, 200 per turn of the loop and before anything newer of those streams,
+//! from 1.5 s after the router is back. Those streams' puts wait for room rather than drop. A
+//! subscriber may so see a message twice (at least once); the ids in them (run id, capture id)
+//! tell.
 //!
 //! Commands: a put on `…/cmd/end` (any payload; a UTF-8 payload is logged as the operator's
 //! note) ends the open run at the source's next sample (`piggyback_sdk::runs`).
@@ -43,9 +47,12 @@ pub fn zenoh_config(cfg: &FleetSection) -> anyhow::Result<zenoh::Config> {
         }
         None => zenoh::Config::default(),
     };
+    // "client" (a robot of a store router) opens as a zenoh peer that connects to its router
+    // only: a zenoh client cannot open while its router is down (zenoh 1.10 fails at once), and
+    // a robot that boots before its store's router must run and record all the same. It
+    // listens nowhere and learns no other peers (gossip off), so it is a leaf of its router.
     let mode = match cfg.mode {
-        ZenohMode::Peer => "peer",
-        ZenohMode::Client => "client",
+        ZenohMode::Peer | ZenohMode::Client => "peer",
         ZenohMode::Router => "router",
     };
     let set = |z: &mut zenoh::Config, k: &str, v: String| {
@@ -60,8 +67,8 @@ pub fn zenoh_config(cfg: &FleetSection) -> anyhow::Result<zenoh::Config> {
     }
     set(&mut z, "scouting/multicast/enabled", cfg.multicast_scouting.to_string())?;
     if cfg.mode == ZenohMode::Client {
-        // A router that is down when the daemon starts must not stop it: the session opens
-        // anyway and keeps trying (the bridge then re-publishes what the fleet missed).
+        set(&mut z, "listen/endpoints", serde_json::to_string(&cfg.listen)?)?;
+        set(&mut z, "scouting/gossip/enabled", "false".into())?;
         set(&mut z, "connect/exit_on_failure", "false".into())?;
     }
     Ok(z)
@@ -89,9 +96,11 @@ struct Latest {
 /// The streams the fleet must not lose: put again after the robot's router comes back.
 const KEEP: [&Stream; 5] =
     [&names::CONTROL, &names::TRAJECTORY, &names::TRAJECTORY_REFINED, &names::MAP, &names::CAPTURE];
-/// How far back a put counts as possibly lost when the router is seen gone (its link may have
-/// dropped up to a check period and a TCP timeout earlier).
-const RECENT: Duration = Duration::from_secs(5);
+/// How far back a put counts as possibly lost when the router is seen gone: a link that dies
+/// silently (Wi-Fi) is closed by zenoh's lease (10 s), then seen at the next check.
+const RECENT: Duration = Duration::from_secs(12);
+/// Messages re-put per turn of the bridge loop (the bus is read between turns).
+const RESEND_PER_TURN: usize = 200;
 /// Messages (and bytes) kept for re-publishing at most; the oldest go first.
 const MISSED_MAX: usize = 20_000;
 const MISSED_MAX_BYTES: usize = 64 << 20;
@@ -108,18 +117,27 @@ struct Resend {
 }
 
 impl Resend {
-    fn put(&mut self, stream: &'static str, bytes: &[u8]) {
+    /// Whether a message of `stream` goes out now; if not it is kept, in order, for later (the
+    /// router is gone, or what it missed is still being put again).
+    fn put(&mut self, stream: &'static str, bytes: &[u8]) -> bool {
         if !KEEP.iter().any(|s| s.name == stream) {
-            return;
+            return true;
         }
-        if self.connected {
-            let now = std::time::Instant::now();
-            self.recent.push_back((now, stream, bytes.to_vec()));
-            while self.recent.front().is_some_and(|r| now.duration_since(r.0) > RECENT) {
-                self.recent.pop_front();
-            }
+        if self.connected && self.missed.is_empty() {
+            self.sent(stream, bytes.to_vec());
+            true
         } else {
             self.keep(stream, bytes.to_vec());
+            false
+        }
+    }
+
+    /// Remembers a message put, in case the link turns out to have been gone already.
+    fn sent(&mut self, stream: &'static str, bytes: Vec<u8>) {
+        let now = std::time::Instant::now();
+        self.recent.push_back((now, stream, bytes));
+        while self.recent.front().is_some_and(|r| now.duration_since(r.0) > RECENT) {
+            self.recent.pop_front();
         }
     }
 
@@ -315,6 +333,9 @@ impl Bridge {
             if watch && last_watch.elapsed() >= Duration::from_millis(250) {
                 last_watch = std::time::Instant::now();
                 let up = self.session.info().routers_zid().wait().next().is_some();
+                if !up {
+                    back_since = None;
+                }
                 if !up && resend.connected {
                     tracing::warn!(
                         "fleet: the router is gone; the run goes on and is recorded, and what the fleet misses is put again when it is back"
@@ -332,20 +353,25 @@ impl Bridge {
                 {
                     resend.connected = true;
                     resend.reconnects += 1;
-                    let missed = std::mem::take(&mut resend.missed);
-                    resend.missed_bytes = 0;
                     tracing::info!(
-                        messages = missed.len(),
+                        messages = resend.missed.len(),
                         "fleet: the router is back; putting again what it missed"
                     );
-                    for (stream, bytes) in missed {
-                        if let Some(p) = publishers.get(stream) {
-                            let p: &zenoh::pubsub::Publisher<'_> = p;
-                            if let Err(e) = p.put(bytes).wait() {
-                                tracing::warn!(topic = stream, error = %e, "fleet re-put failed");
-                            }
+                }
+            }
+            // What the router missed goes out in order, a bounded part per turn, before
+            // anything newer of those streams.
+            if resend.connected {
+                for _ in 0..RESEND_PER_TURN {
+                    let Some((stream, bytes)) = resend.missed.pop_front() else { break };
+                    resend.missed_bytes -= bytes.len();
+                    if let Some(p) = publishers.get(stream) {
+                        let p: &zenoh::pubsub::Publisher<'_> = p;
+                        if let Err(e) = p.put(bytes.clone()).wait() {
+                            tracing::warn!(topic = stream, error = %e, "fleet re-put failed");
                         }
                     }
+                    resend.sent(stream, bytes);
                 }
             }
             // Streams the stages declared for the fleet (ours and third-party ones).
@@ -358,10 +384,17 @@ impl Bridge {
                     let s = d.stream;
                     let Some(topic) = s.fleet else { continue };
                     let key = self.key(topic)?;
+                    // what the fleet must not lose waits for room rather than being dropped
+                    let cc = if KEEP.iter().any(|k| k.name == s.name) {
+                        zenoh::qos::CongestionControl::Block
+                    } else {
+                        zenoh::qos::CongestionControl::Drop
+                    };
                     let p = self
                         .session
                         .declare_publisher(key.clone())
                         .encoding(encoding(s.schema))
+                        .congestion_control(cc)
                         .wait()
                         .map_err(|e| {
                             anyhow::anyhow!("fleet: cannot declare a publisher on {key}: {e}")
@@ -376,7 +409,7 @@ impl Bridge {
                 while let Some(m) = sub.try_recv()? {
                     n += 1;
                     let bytes = m.payload().to_vec();
-                    resend.put(s.name, &bytes);
+                    let now = resend.put(s.name, &bytes);
                     if s.name == names::POSE.name {
                         lock(&latest).pose = Some(bytes.clone());
                     }
@@ -390,7 +423,8 @@ impl Bridge {
                     {
                         lock(&latest).trajectory = Some(bytes.clone());
                     }
-                    if let Some(p) = publishers.get(s.name)
+                    if now
+                        && let Some(p) = publishers.get(s.name)
                         && let Err(e) = p.put(bytes).wait()
                     {
                         tracing::warn!(topic = s.name, error = %e, "fleet put failed");

@@ -104,10 +104,11 @@ pub fn zenoh_config(cfg: &RouterConfig) -> anyhow::Result<Value> {
     let mut rules = Vec::new();
     let mut subjects = Vec::new();
     let mut policies = Vec::new();
-    // Everyone known: declarations may name any fleet key (they carry no data).
+    // Everyone known is told of the fleet's declarations (they carry no data); what each may
+    // declare itself is its own rule.
     rules.push(rule(
         "declare-any",
-        &["ingress", "egress"],
+        &["egress"],
         &["declare_subscriber", "declare_queryable"],
         std::slice::from_ref(&all),
     ));
@@ -249,8 +250,20 @@ fn push_link(
     let all = format!("{FLEET_ROOT}/**");
     let id = format!("{subject}-link");
     rules.push(rule(&format!("{id}-data"), &["ingress", "egress"], &DATA, &[data]));
-    rules.push(rule(&format!("{id}-query"), &["ingress", "egress"], &["query"], &[all]));
-    policies.push(json!({ "rules": ["declare-any", format!("{id}-data"), format!("{id}-query")], "subjects": [subject] }));
+    rules.push(rule(
+        &format!("{id}-query"),
+        &["ingress", "egress"],
+        &["query"],
+        std::slice::from_ref(&all),
+    ));
+    // a router declares what its side subscribes to and answers, for the whole fleet
+    rules.push(rule(
+        &format!("{id}-declare"),
+        &["ingress"],
+        &["declare_subscriber", "declare_queryable"],
+        &[all],
+    ));
+    policies.push(json!({ "rules": ["declare-any", format!("{id}-data"), format!("{id}-query"), format!("{id}-declare")], "subjects": [subject] }));
     Ok(())
 }
 
@@ -314,11 +327,15 @@ const LATEST: redb::TableDefinition<&str, &[u8]> = redb::TableDefinition::new("l
 
 /// The topics a router keeps (the last of each per robot; the last 64 run events).
 fn kept(key: &str) -> Option<&'static str> {
-    let topic = key.rsplit('/').next()?;
+    let chunks: Vec<&str> = key.split('/').collect();
+    let [root, _, _, topic] = chunks.as_slice() else { return None };
+    if *root != FLEET_ROOT {
+        return None;
+    }
     [names::MAP.fleet, names::TRAJECTORY.fleet, names::CONTROL.fleet]
         .into_iter()
         .flatten()
-        .find(|t| *t == topic)
+        .find(|t| t == topic)
 }
 
 /// The router's store (`storage = "FILE"` in its config): every robot's last map and
@@ -340,21 +357,28 @@ impl Store {
         Ok(Self { db })
     }
 
-    /// Keeps `bytes` put on `key` if it is a kept topic.
-    pub fn put(&self, key: &str, bytes: &[u8]) -> anyhow::Result<()> {
+    /// Keeps `bytes` put on `key` if it is a kept topic (a delete removes the kept value).
+    pub fn put(&self, key: &str, bytes: &[u8], delete: bool) -> anyhow::Result<()> {
         let Some(topic) = kept(key) else { return Ok(()) };
         let w = self.db.begin_write()?;
         {
             let mut t = w.open_table(LATEST)?;
             if Some(topic) == names::CONTROL.fleet {
-                // a ring of the last events: slot = count modulo EVENTS_KEPT
+                // the last EVENTS_KEPT events under keys that sort in arrival order
                 let count_key = format!("{key}#count");
                 let n = t
                     .get(count_key.as_str())?
                     .and_then(|v| v.value().try_into().ok().map(u64::from_le_bytes))
                     .unwrap_or(0);
-                t.insert(format!("{key}#{:02}", n % EVENTS_KEPT).as_str(), bytes)?;
-                t.insert(count_key.as_str(), n.wrapping_add(1).to_le_bytes().as_slice())?;
+                if !delete {
+                    t.insert(format!("{key}#{n:020}").as_str(), bytes)?;
+                    t.insert(count_key.as_str(), (n + 1).to_le_bytes().as_slice())?;
+                    if n >= EVENTS_KEPT {
+                        t.remove(format!("{key}#{:020}", n - EVENTS_KEPT).as_str())?;
+                    }
+                }
+            } else if delete {
+                t.remove(key)?;
             } else {
                 t.insert(key, bytes)?;
             }
@@ -363,10 +387,12 @@ impl Store {
         Ok(())
     }
 
-    /// Every kept value whose key matches `selector_key` (a key expression), as (key, bytes).
+    /// Every kept value of `topic` whose key matches `selector_key` (a key expression), as
+    /// (key, bytes), events oldest first.
     pub fn get(
         &self,
         selector_key: &zenoh::key_expr::KeyExpr<'_>,
+        topic: &str,
     ) -> anyhow::Result<Vec<(String, Vec<u8>)>> {
         let r = self.db.begin_read()?;
         let t = r.open_table(LATEST)?;
@@ -378,6 +404,9 @@ impl Store {
                 continue;
             }
             let key = k.split('#').next().unwrap_or(k);
+            if kept(key) != Some(topic) {
+                continue;
+            }
             let Ok(ke) = zenoh::key_expr::KeyExpr::try_from(key) else { continue };
             if selector_key.intersects(&ke) {
                 out.push((key.to_string(), v.value().to_vec()));
@@ -394,17 +423,25 @@ pub fn serve_store(
     store: std::sync::Arc<Store>,
 ) -> anyhow::Result<Box<dyn Send>> {
     use zenoh::Wait;
-    let s = store.clone();
-    let sub = session
-        .declare_subscriber(format!("{FLEET_ROOT}/**"))
-        .callback(move |m| {
-            let key = m.key_expr().to_string();
-            if let Err(e) = s.put(&key, &m.payload().to_bytes()) {
-                tracing::warn!(%key, "router store: cannot keep it: {e:#}");
-            }
-        })
-        .wait()
-        .map_err(|e| anyhow::anyhow!("router store: cannot subscribe: {e}"))?;
+    let mut subs = Vec::new();
+    for topic in
+        [names::MAP.fleet, names::TRAJECTORY.fleet, names::CONTROL.fleet].into_iter().flatten()
+    {
+        let s = store.clone();
+        // only what is kept: a subscription on the fleet router pulls it up from every store
+        let sub = session
+            .declare_subscriber(format!("{FLEET_ROOT}/*/*/{topic}"))
+            .callback(move |m| {
+                let key = m.key_expr().to_string();
+                let delete = m.kind() == zenoh::sample::SampleKind::Delete;
+                if let Err(e) = s.put(&key, &m.payload().to_bytes(), delete) {
+                    tracing::warn!(%key, "router store: cannot keep it: {e:#}");
+                }
+            })
+            .wait()
+            .map_err(|e| anyhow::anyhow!("router store: cannot subscribe: {e}"))?;
+        subs.push(sub);
+    }
     let mut queryables = Vec::new();
     for topic in
         [names::MAP.fleet, names::TRAJECTORY.fleet, names::CONTROL.fleet].into_iter().flatten()
@@ -414,7 +451,7 @@ pub fn serve_store(
             .declare_queryable(format!("{FLEET_ROOT}/*/*/{topic}"))
             .callback(move |q| {
                 let item = q.parameters().get("item").map(str::to_string);
-                let found = match s.get(q.key_expr()) {
+                let found = match s.get(q.key_expr(), topic) {
                     Ok(f) => f,
                     Err(e) => {
                         tracing::warn!("router store: {e:#}");
@@ -441,5 +478,5 @@ pub fn serve_store(
             .map_err(|e| anyhow::anyhow!("router store: cannot declare a queryable: {e}"))?;
         queryables.push(q);
     }
-    Ok(Box::new((sub, queryables)))
+    Ok(Box::new((subs, queryables)))
 }

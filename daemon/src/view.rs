@@ -46,32 +46,44 @@ pub fn view(
     let topic = |t: &names::Stream| t.fleet.unwrap_or("");
     let (pose_t, traj_t, map_t) =
         (topic(&names::POSE), topic(&names::TRAJECTORY), topic(&names::MAP));
+    let show = std::sync::Arc::new(move |key: &str, bytes: &[u8]| {
+        let Some(t) = key.rsplit('/').next() else { return };
+        if t == pose_t {
+            if let Ok(p) = pb::Pose2D::decode(bytes) {
+                pose.log_with_time(&mirror::pose_in_frame(&p), p.t_ns);
+                tf.log_with_time(&mirror::frame_transform(&p, "base_link"), p.t_ns);
+            }
+        } else if t == traj_t {
+            if let Ok(tr) = pb::Trajectory::decode(bytes) {
+                let t_ns = tr.poses.last().map_or(0, |p| p.t_ns);
+                let ch = if tr.refined { &refined } else { &traj };
+                ch.log_with_time(&mirror::poses_in_frame(&tr, t_ns), t_ns);
+            }
+        } else if t == map_t
+            && let Ok(m) = pb::ObjectMap::decode(bytes)
+        {
+            let t_ns = m.t_ns;
+            map.log_with_time(&mirror::scene_update(&m, t_ns), t_ns);
+        }
+    });
+    let live = show.clone();
     let sub = session
         .declare_subscriber(format!("{prefix}/**"))
-        .callback(move |s| {
-            let key = s.key_expr().to_string();
-            let bytes = s.payload().to_bytes();
-            let Some(t) = key.rsplit('/').next() else { return };
-            if t == pose_t {
-                if let Ok(p) = pb::Pose2D::decode(bytes.as_ref()) {
-                    pose.log_with_time(&mirror::pose_in_frame(&p), p.t_ns);
-                    tf.log_with_time(&mirror::frame_transform(&p, "base_link"), p.t_ns);
-                }
-            } else if t == traj_t {
-                if let Ok(tr) = pb::Trajectory::decode(bytes.as_ref()) {
-                    let t_ns = tr.poses.last().map_or(0, |p| p.t_ns);
-                    let ch = if tr.refined { &refined } else { &traj };
-                    ch.log_with_time(&mirror::poses_in_frame(&tr, t_ns), t_ns);
-                }
-            } else if t == map_t
-                && let Ok(m) = pb::ObjectMap::decode(bytes.as_ref())
-            {
-                let t_ns = m.t_ns;
-                map.log_with_time(&mirror::scene_update(&m, t_ns), t_ns);
-            }
-        })
+        .callback(move |s| live(s.key_expr().as_ref(), &s.payload().to_bytes()))
         .wait()
         .map_err(|e| anyhow::anyhow!("view: cannot subscribe to {prefix}/**: {e}"))?;
+    // what the robot (or a router's store) has already: its latest trajectory and map
+    for t in [traj_t, map_t] {
+        if let Ok(replies) =
+            session.get(format!("{prefix}/{t}")).timeout(std::time::Duration::from_secs(3)).wait()
+        {
+            while let Ok(r) = replies.recv() {
+                if let Ok(s) = r.result() {
+                    show(s.key_expr().as_ref(), &s.payload().to_bytes());
+                }
+            }
+        }
+    }
     tracing::info!(%listen, robot = %prefix, "Foxglove live view: connect Foxglove to ws://{listen}");
     while !stop.load(Ordering::Relaxed) {
         std::thread::sleep(std::time::Duration::from_millis(100));

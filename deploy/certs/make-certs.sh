@@ -8,7 +8,8 @@
 # is NAME, signed by the CA, valid for 825 days, with NAME, localhost and 127.0.0.1 as subject
 # alternative names (so a router NAME can be reached by name, and on loopback in tests), plus
 # those in $SANS (e.g. SANS="DNS:store-router.local,IP:10.0.12.2" for a router's address: a
-# client checks that the name it connects to is in the router's certificate).
+# client checks that the name it connects to is in the router's certificate). $SANS goes into
+# every certificate of the run: make each router's in a run of its own.
 #
 # The names say who holds the certificate; the routers' access control reads them
 # (`piggyback router`, daemon/src/router.rs):
@@ -37,6 +38,7 @@ fi
 for name in "$@"; do
   case "$name" in
     *[!A-Za-z0-9._-]*) echo "$name: use letters, digits, '.', '_' or '-'" >&2; exit 2 ;;
+    ca) echo "ca: that name is the CA's own files" >&2; exit 2 ;;
   esac
   openssl ecparam -name prime256v1 -genkey -noout -out "$dir/$name-key.ec.pem"
   openssl pkcs8 -topk8 -nocrypt -in "$dir/$name-key.ec.pem" -out "$dir/$name-key.pem"
