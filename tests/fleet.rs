@@ -121,10 +121,15 @@ fn put(s: &zenoh::Session, key: &str, payload: &str) {
     s.put(key, payload.to_string()).wait().unwrap();
 }
 
-#[test]
-fn access_control_matrix_through_a_fleet_router_and_two_store_routers() {
-    let dir = tempfile::tempdir().unwrap();
-    let c = dir.path().join("certs");
+/// A fleet router and the routers of stores A (robots 1, 2) and B (robot 1) on loopback, with
+/// certificates for them, their robots, robot 1 of A's phone and the monitor `ops`; the fleet
+/// router keeps a store in `fleet_storage` when given. Returns the routers, the certificates'
+/// folder and the ports (fleet, A, B).
+fn two_store_fleet(
+    dir: &Path,
+    fleet_storage: Option<&Path>,
+) -> (Routers, std::path::PathBuf, [u16; 3]) {
+    let c = dir.join("certs");
     certs(
         &c,
         &[
@@ -138,22 +143,23 @@ fn access_control_matrix_through_a_fleet_router_and_two_store_routers() {
             "ops.monitor.piggyback",
         ],
     );
-    // a certificate of another CA, with a robot's name
-    let other = dir.path().join("other-ca");
-    certs(&other, &["robot-1.store-a.robot.piggyback"]);
     let (pf, pa, pb) = (free_port(), free_port(), free_port());
+    let storage =
+        fleet_storage.map_or(String::new(), |p| format!("\nstorage = \"{}\"", p.display()));
     let mut routers = Routers(Vec::new());
     routers.0.push(router(
-        dir.path(),
+        dir,
         &c,
         "fleet",
-        &format!("role = \"fleet\"\nstores = [\"store-a\", \"store-b\"]\nmonitors = [\"ops\"]\nlisten = [\"tls/127.0.0.1:{pf}\"]"),
+        &format!(
+            "role = \"fleet\"\nstores = [\"store-a\", \"store-b\"]\nmonitors = [\"ops\"]\nlisten = [\"tls/127.0.0.1:{pf}\"]{storage}"
+        ),
     ));
     for (store, port, robots) in
         [("store-a", pa, "\"robot-1\", \"robot-2\""), ("store-b", pb, "\"robot-1\"")]
     {
         routers.0.push(router(
-            dir.path(),
+            dir,
             &c,
             store,
             &format!(
@@ -161,6 +167,16 @@ fn access_control_matrix_through_a_fleet_router_and_two_store_routers() {
             ),
         ));
     }
+    (routers, c, [pf, pa, pb])
+}
+
+#[test]
+fn access_control_matrix_through_a_fleet_router_and_two_store_routers() {
+    let dir = tempfile::tempdir().unwrap();
+    let (routers, c, [pf, pa, pb]) = two_store_fleet(dir.path(), None);
+    // a certificate of another CA, with a robot's name
+    let other = dir.path().join("other-ca");
+    certs(&other, &["robot-1.store-a.robot.piggyback"]);
     let monitor = wait_client(pf, &c, "ops.monitor.piggyback");
     // puts from another session: a session's own subscribers see its puts without a router
     let monitor_put = wait_client(pf, &c, "ops.monitor.piggyback");
@@ -462,42 +478,8 @@ fn a_python_monitor_sees_two_stores_and_reads_a_stopped_robots_map() {
     use prost::Message;
     let Some(py) = python() else { return };
     let dir = tempfile::tempdir().unwrap();
-    let c = dir.path().join("certs");
-    certs(
-        &c,
-        &[
-            "fleet.router.piggyback",
-            "store-a.router.piggyback",
-            "store-b.router.piggyback",
-            "robot-1.store-a.robot.piggyback",
-            "robot-2.store-a.robot.piggyback",
-            "robot-1.store-b.robot.piggyback",
-            "ops.monitor.piggyback",
-        ],
-    );
-    let (pf, pa, pb) = (free_port(), free_port(), free_port());
-    let mut routers = Routers(Vec::new());
-    routers.0.push(router(
-        dir.path(),
-        &c,
-        "fleet",
-        &format!(
-            "role = \"fleet\"\nstores = [\"store-a\", \"store-b\"]\nmonitors = [\"ops\"]\nlisten = [\"tls/127.0.0.1:{pf}\"]\nstorage = \"{}\"",
-            dir.path().join("fleet.redb").display()
-        ),
-    ));
-    for (store, port, robots) in
-        [("store-a", pa, "\"robot-1\", \"robot-2\""), ("store-b", pb, "\"robot-1\"")]
-    {
-        routers.0.push(router(
-            dir.path(),
-            &c,
-            store,
-            &format!(
-                "role = \"store\"\nstore = \"{store}\"\nrobots = [{robots}]\nmonitors = [\"ops\"]\nlisten = [\"tls/127.0.0.1:{port}\"]\nconnect = [\"tls/localhost:{pf}\"]"
-            ),
-        ));
-    }
+    let (routers, c, [pf, pa, pb]) =
+        two_store_fleet(dir.path(), Some(&dir.path().join("fleet.redb")));
     // robot 2 of store A maps, then stops
     let a2 = wait_client(pa, &c, "robot-2.store-a.robot.piggyback");
     // the fleet router's store and the store router's link need a moment
