@@ -112,8 +112,6 @@ struct Resend {
     missed: std::collections::VecDeque<(&'static str, Vec<u8>)>,
     missed_bytes: usize,
     connected: bool,
-    /// Times the router came back.
-    pub reconnects: u64,
 }
 
 impl Resend {
@@ -352,7 +350,6 @@ impl Bridge {
                     && back_since.is_some_and(|t| t.elapsed() >= Duration::from_millis(1500))
                 {
                     resend.connected = true;
-                    resend.reconnects += 1;
                     tracing::info!(
                         messages = resend.missed.len(),
                         "fleet: the router is back; putting again what it missed"

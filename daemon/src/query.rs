@@ -193,9 +193,7 @@ pub fn monitor(
     use std::collections::BTreeMap;
     let get = |topic: &str| ask(session, store, topic, "", timeout);
     let mut robots: BTreeMap<(String, String), RobotView> = BTreeMap::new();
-    let now_ns = std::time::SystemTime::now()
-        .duration_since(std::time::UNIX_EPOCH)
-        .map_or(0, |d| d.as_nanos() as u64);
+    let now_ns = crate::status::wall_ns();
     for (key, bytes, _) in get(names::STATUS.fleet.unwrap_or("status"))? {
         let Some(id) = robot_of(&key) else { continue };
         let Ok(st) = pb::DaemonStatus::decode(bytes.as_slice()) else { continue };

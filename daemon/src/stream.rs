@@ -83,7 +83,7 @@ pub fn stream(
     let mut shift: Option<i64> = None;
     let wall0 = Instant::now();
     let put_batch = |batch: &mut pb::ImuBatch, rep: &mut StreamReport| -> anyhow::Result<()> {
-        batch.sent_ns = crate::ingest::now_ns();
+        batch.sent_ns = crate::status::wall_ns();
         batch.seq = rep.batches;
         imu_pub
             .put(batch.encode_to_vec())
@@ -106,7 +106,7 @@ pub fn stream(
             }
         }
         let d = *shift.get_or_insert_with(|| {
-            if restamp { crate::ingest::now_ns() as i64 - t as i64 } else { 0 }
+            if restamp { crate::status::wall_ns() as i64 - t as i64 } else { 0 }
         });
         match inp {
             Input::Imu(mut s) => {

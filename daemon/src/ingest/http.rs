@@ -26,7 +26,7 @@ use std::time::Duration;
 use sha2::{Digest, Sha256};
 
 use super::sensorlogger::{Decoder, parse_push};
-use super::{Arrival, Transport, TransportCounters, now_ns};
+use super::{Arrival, Transport, TransportCounters};
 use crate::config::HttpSection;
 
 /// The largest request head (request line and headers) read.
@@ -233,7 +233,7 @@ fn handle(
     tx: &SyncSender<Arrival>,
     c: &TransportCounters,
 ) {
-    let recv_ns = now_ns();
+    let recv_ns = crate::status::wall_ns();
     let head = match read_head(stream) {
         Ok(h) => h,
         Err(0) => return,
@@ -299,6 +299,9 @@ fn handle(
     }
     let newest_ns = readings.iter().filter_map(super::sensorlogger::Reading::imu_time).max();
     let decoded = decoder.push(readings);
+    let k = &decoder.counts;
+    c.late.store(k.late, Ordering::Relaxed);
+    c.refused.store(k.outliers + k.bad_frames + k.no_gravity, Ordering::Relaxed);
     drop(decoder);
     // A full queue makes this request wait (the app holds its next batch meanwhile): nothing
     // the phone sent is dropped for being early.

@@ -31,7 +31,7 @@ use std::sync::{Arc, Mutex};
 use piggyback_proto::shm::ImuSample;
 use piggyback_sdk::input::SplitJoiner;
 
-use super::{Arrival, Transport, TransportCounters, now_ns};
+use super::{Arrival, Transport, TransportCounters};
 
 /// Why an IIO device cannot be read.
 #[derive(Debug, thiserror::Error)]
@@ -344,7 +344,7 @@ pub fn start(
                         continue;
                     }
                 };
-                let recv_ns = now_ns();
+                let recv_ns = crate::status::wall_ns();
                 let mut samples = Vec::new();
                 let mut g = match j.lock() {
                     Ok(g) => g,

@@ -34,9 +34,9 @@ pub mod v4l2;
 pub mod zenoh_ingest;
 
 use std::collections::{BTreeMap, HashSet, VecDeque};
+use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::mpsc::{Receiver, RecvTimeoutError};
-use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use piggyback_proto::pb;
@@ -46,7 +46,7 @@ use piggyback_sdk::runs::SegmenterConfig;
 
 use crate::config::{ClockMode, SourceSection};
 use crate::play::{Feeder, PlayReport, Publishers};
-use crate::status::{Board, wall_ns};
+use crate::status::Board;
 
 /// Batches remembered for duplicate detection.
 const SEEN_BATCHES: usize = 1024;
@@ -86,8 +86,11 @@ pub struct TransportCounters {
     pub ended: AtomicBool,
     /// Bytes of frames queued for the source, not yet taken (at most [`QUEUE_BYTES`]).
     pub queued_bytes: AtomicU64,
-    /// The last refusal, for status.
-    pub last_error: Mutex<String>,
+    /// Readings a decoder dropped as older than their stream's newest (Sensor Logger's two
+    /// streams are ordered before the feed sees them).
+    pub late: AtomicU64,
+    /// Readings a decoder refused: outliers, pictures without a size, no gravity to add.
+    pub refused: AtomicU64,
 }
 
 impl TransportCounters {
@@ -108,9 +111,6 @@ impl TransportCounters {
         // once per power of two: a misbehaving sender does not flood the log
         if (n + 1).is_power_of_two() {
             tracing::warn!(rejected = n + 1, "ingest: refused: {why}");
-        }
-        if let Ok(mut g) = self.last_error.lock() {
-            *g = why;
         }
     }
 }
@@ -182,13 +182,7 @@ impl Feed {
         s.rejected = self.refused;
         s.clock_offset_s = self.envelope.map(|e| e as f64 * 1e-9).unwrap_or(0.0);
         if let Some(m) = self.cond.mode() {
-            s.rate_mode = match m {
-                piggyback_sdk::input::RateMode::Deciding => "deciding",
-                piggyback_sdk::input::RateMode::Native { .. } => "native",
-                piggyback_sdk::input::RateMode::Filtered { .. } => "filtered",
-                piggyback_sdk::input::RateMode::Interpolated { .. } => "interpolated",
-            }
-            .into();
+            s.rate_mode = m.name().into();
             s.measured_rate_hz = m.measured_hz().unwrap_or(0.0);
         }
         s
@@ -445,14 +439,10 @@ pub fn live(
 }
 
 fn with_counters(mut s: pb::IngestStatus, c: &TransportCounters) -> pb::IngestStatus {
-    s.rejected += c.rejected.load(Ordering::Relaxed);
+    s.rejected += c.rejected.load(Ordering::Relaxed) + c.refused.load(Ordering::Relaxed);
+    s.late += c.late.load(Ordering::Relaxed);
     s.duplicate_batches += c.duplicates.load(Ordering::Relaxed);
     s
-}
-
-/// The receiver's clock now, ns since the Unix epoch.
-pub fn now_ns() -> u64 {
-    wall_ns()
 }
 
 /// A transport's handle: what it needs to stop and what it counted.

@@ -21,7 +21,7 @@ use std::sync::mpsc::SyncSender;
 use piggyback_proto::pb;
 use piggyback_proto::shm::FrameHeader;
 
-use super::{Arrival, TransportCounters, now_ns};
+use super::{Arrival, TransportCounters};
 
 /// The standard Huffman tables (T.81 K.3) as one DHT segment: luminance DC (class 0, id 0),
 /// chrominance DC (0, 1), luminance AC (1, 0), chrominance AC (1, 1).
@@ -299,7 +299,7 @@ fn monotonic_to_realtime_ns() -> i64 {
     // SAFETY: a valid timespec pointer.
     unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut ts) };
     let mono = ts.tv_sec * 1_000_000_000 + ts.tv_nsec;
-    now_ns() as i64 - mono
+    crate::status::wall_ns() as i64 - mono
 }
 
 /// Opens and starts the camera; its frames go to `tx` from a thread of their own, counted in
@@ -414,7 +414,7 @@ pub fn start(
                 c.reject(format!("{e:#}"));
                 continue;
             }
-            let recv_ns = now_ns();
+            let recv_ns = crate::status::wall_ns();
             let m = &maps[b.index as usize];
             let n = (b.bytesused as usize).min(m.len);
             // SAFETY: the driver filled `bytesused` bytes of this mapped buffer, which is ours

@@ -12,7 +12,7 @@ use piggyback_proto::shm::{FrameHeader, ImuSample};
 use prost::Message;
 use zenoh::Wait;
 
-use super::{Arrival, Transport, TransportCounters, now_ns};
+use super::{Arrival, Transport, TransportCounters};
 
 fn send(tx: &SyncSender<Arrival>, c: &TransportCounters, a: Arrival) {
     match tx.try_send(a) {
@@ -41,7 +41,7 @@ pub fn start(
     let imu = session
         .declare_subscriber(&imu_key)
         .callback(move |sample| {
-            let recv_ns = now_ns();
+            let recv_ns = crate::status::wall_ns();
             match pb::ImuBatch::decode(sample.payload().to_bytes().as_ref()) {
                 Ok(b) => {
                     let samples = b.samples.iter().map(ImuSample::from).collect();
@@ -68,7 +68,7 @@ pub fn start(
     let cam = session
         .declare_subscriber(&cam_key)
         .callback(move |sample| {
-            let recv_ns = now_ns();
+            let recv_ns = crate::status::wall_ns();
             match piggyback_proto::mirror::frame_of_compressed_image(
                 sample.payload().to_bytes().as_ref(),
             ) {

@@ -455,13 +455,13 @@ impl Conditioner {
         self.release(true, f)
     }
 
-    fn release<E>(
+    /// Hands `made` on, each after the held inputs that are not later than it.
+    fn hand_on<E>(
         &mut self,
-        all: bool,
+        made: &mut Vec<ImuSample>,
         f: &mut dyn FnMut(Input) -> Result<Flow, E>,
     ) -> Result<Flow, E> {
-        let made = std::mem::take(&mut self.made);
-        for s in made {
+        for s in made.drain(..) {
             while self.held.front().is_some_and(|h| h.t_ns() <= s.t_ns) {
                 let Some(h) = self.held.pop_front() else { break };
                 if f(h)?.is_break() {
@@ -472,6 +472,22 @@ impl Conditioner {
             if f(Input::Imu(s))?.is_break() {
                 return Ok(Flow::Break(()));
             }
+        }
+        Ok(Flow::Continue(()))
+    }
+
+    fn release<E>(
+        &mut self,
+        all: bool,
+        f: &mut dyn FnMut(Input) -> Result<Flow, E>,
+    ) -> Result<Flow, E> {
+        // the made samples' buffer keeps its capacity: no allocation per sample
+        let mut made = std::mem::take(&mut self.made);
+        let flow = self.hand_on(&mut made, f);
+        made.clear();
+        self.made = made;
+        if flow?.is_break() {
+            return Ok(Flow::Break(()));
         }
         let native = matches!(self.mode(), Some(RateMode::Native { .. }));
         while let Some(h) = self.held.front() {

@@ -64,6 +64,16 @@ pub enum RateMode {
 }
 
 impl RateMode {
+    /// The mode's name, as in `summary.json` and status: deciding, native, filtered, interpolated.
+    pub fn name(&self) -> &'static str {
+        match self {
+            RateMode::Deciding => "deciding",
+            RateMode::Native { .. } => "native",
+            RateMode::Filtered { .. } => "filtered",
+            RateMode::Interpolated { .. } => "interpolated",
+        }
+    }
+
     /// The measured input rate, Hz (`None` while deciding).
     pub fn measured_hz(&self) -> Option<f64> {
         match *self {
@@ -89,7 +99,6 @@ pub struct Resampler {
     next_ns: Option<u64>,
     /// Its sequence number.
     next_seq: u64,
-    made: u64,
     /// Never native: always onto the grid ([`Resampler::on_grid`]).
     grid_only: bool,
     last_in: Option<u64>,
@@ -118,7 +127,6 @@ impl Resampler {
             buf: VecDeque::new(),
             next_ns: None,
             next_seq: 0,
-            made: 0,
             grid_only: false,
             last_in: None,
             refused: 0,
@@ -135,16 +143,6 @@ impl Resampler {
     /// What was decided so far.
     pub fn mode(&self) -> RateMode {
         self.mode
-    }
-
-    /// The target rate, Hz.
-    pub fn target_hz(&self) -> f64 {
-        self.target_hz
-    }
-
-    /// Samples made (filtered or interpolated; native samples are not counted).
-    pub fn made(&self) -> u64 {
-        self.made
     }
 
     /// Feeds one sample (strictly after the previous one); hands every output now due to `out`.
@@ -271,7 +269,6 @@ impl Resampler {
             }
             if let Some(v) = self.kernel_at(t) {
                 out(ImuSample { t_ns: t, seq: self.next_seq, acc: v.0, gyr: v.1 });
-                self.made += 1;
             }
             self.next_ns = Some(t + self.period_ns);
             self.next_seq += 1;
@@ -333,7 +330,6 @@ impl Resampler {
                     acc: lerp(a.acc, s.acc),
                     gyr: lerp(a.gyr, s.gyr),
                 });
-                self.made += 1;
             }
             self.next_ns = Some(t + self.period_ns);
             self.next_seq += 1;
