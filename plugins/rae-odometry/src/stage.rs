@@ -99,8 +99,9 @@ impl Stage for OdometryStage {
                         run = r.run_id,
                         segments = p.segments,
                         corrections = p.corrections,
-                        concentration = p.concentration,
-                        axis_deg = p.axis_rad.to_degrees(),
+                        support = p.support,
+                        visits = p.visits,
+                        direction_deg = p.direction_rad.to_degrees(),
                         correction_deg = p.correction_rad.to_degrees(),
                         "odometry: heading prior"
                     );
