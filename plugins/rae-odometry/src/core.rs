@@ -201,7 +201,8 @@ impl OdometryCore {
     fn with_source(mut config: OdometryConfig, source: Source) -> Result<Self, OdometryError> {
         config.kalman.keep_history |= config.smooth;
         config.kalman.heading_state = config.heading_state();
-        config.kalman.yaw_bias_state = config.constraints.zero_yaw_rate;
+        config.kalman.yaw_bias_state = config.constraints.zero_yaw_rate
+            || (config.heading_prior.enabled && config.heading_prior.track_bias);
         let pre =
             Preprocessor::new(config.preprocess.clone()).map_err(OdometryError::Preprocess)?;
         let kalman = Kalman::new(config.kalman.clone())?;

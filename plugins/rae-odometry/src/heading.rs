@@ -80,6 +80,10 @@ pub struct HeadingPriorConfig {
     pub sigma_deg: f64,
     /// One correction per this much straight driving, s.
     pub update_every_s: f64,
+    /// Let the corrections also estimate the orientation filter's residual yaw-rate bias (the
+    /// filter's `b`, see `[kalman] yaw_bias_tau_s`), so that a drifting heading is followed
+    /// between straight stretches too.
+    pub track_bias: bool,
 }
 
 impl Default for HeadingPriorConfig {
@@ -98,6 +102,7 @@ impl Default for HeadingPriorConfig {
             gate_deg: 5.0,
             sigma_deg: 2.0,
             update_every_s: 1.0,
+            track_bias: false,
         }
     }
 }

@@ -76,6 +76,11 @@ pub struct KalmanConfig {
     /// Initial standard deviation of b, °/s. Default 0.02 (after the orientation filter's
     /// estimate on the dock).
     pub initial_yaw_bias_sigma_deg_s: f64,
+    /// Correlation time of b, s: with it, b is a first-order Gauss–Markov process that returns
+    /// toward 0 while nothing observes it (its steady-state standard deviation is
+    /// `yaw_bias_walk_deg_s_per_sqrt_s`·√(τ/2)), so that a bias learned wrong cannot turn the
+    /// heading on for ever. Default 0: a random walk.
+    pub yaw_bias_tau_s: f64,
     /// Carry the heading block (δψ, b). Set by the core when a measurement observes it; off, the
     /// filter is the four-state one. Not a config key.
     #[serde(skip)]
@@ -99,6 +104,7 @@ impl Default for KalmanConfig {
             yaw_walk_deg_per_sqrt_s: 0.1,
             yaw_bias_walk_deg_s_per_sqrt_s: 0.0005,
             initial_yaw_bias_sigma_deg_s: 0.02,
+            yaw_bias_tau_s: 0.0,
             heading_state: false,
             yaw_bias_state: false,
             keep_history: false,
@@ -149,6 +155,12 @@ impl KalmanConfig {
             if !(value.is_finite() && value > 0.0) {
                 return Err(KalmanError::Config { field, value });
             }
+        }
+        if !(self.yaw_bias_tau_s.is_finite() && self.yaw_bias_tau_s >= 0.0) {
+            return Err(KalmanError::Config {
+                field: "yaw_bias_tau_s",
+                value: self.yaw_bias_tau_s,
+            });
         }
         Ok(())
     }
@@ -270,6 +282,12 @@ impl Kalman {
         }
         if self.config.heading_state {
             f[(YAW, BIAS)] = -dt;
+            let tau = self.config.yaw_bias_tau_s;
+            if tau > 0.0 && self.config.yaw_bias_state {
+                let phi = (-dt / tau).exp();
+                f[(BIAS, BIAS)] = phi;
+                f[(YAW, BIAS)] = -tau * (1.0 - phi);
+            }
             let qy = self.config.yaw_walk_deg_per_sqrt_s.to_radians().powi(2);
             let qb = if self.config.yaw_bias_state {
                 self.config.yaw_bias_walk_deg_s_per_sqrt_s.to_radians().powi(2)
@@ -513,6 +531,42 @@ mod tests {
         off.update_yaw_rate_bias(0.3, 0.01).unwrap();
         assert_eq!(off.state().heading_correction(), 0.0);
         assert_eq!(off.state().yaw_rate_bias(), 0.0);
+    }
+
+    #[test]
+    fn a_gauss_markov_bias_returns_toward_zero_and_turns_the_heading_by_its_integral() {
+        let tau = 120.0;
+        let cfg = KalmanConfig {
+            heading_state: true,
+            yaw_bias_state: true,
+            yaw_bias_tau_s: tau,
+            ..Default::default()
+        };
+        let mut k = Kalman::new(cfg).unwrap();
+        k.predict_to(0).unwrap();
+        let b0 = 0.03f64.to_radians();
+        // learn a bias at rest, then predict τ seconds with nothing observing it
+        for i in 1..=100u64 {
+            k.predict_to(i * DT).unwrap();
+            k.update_yaw_rate_bias(b0, 1e-4f64.to_radians()).unwrap();
+        }
+        let st = *k.state();
+        let t0 = 100 * DT;
+        for i in 1..=1200u64 {
+            k.predict_to(t0 + i * DT).unwrap();
+        }
+        // b(t) = b·e^(−t/τ), δψ(t) = δψ − b·τ·(1 − e^(−t/τ)) (closed form)
+        let (b, d) = (st.yaw_rate_bias(), st.heading_correction());
+        let e = (-1.0f64).exp();
+        assert!((k.state().yaw_rate_bias() - b * e).abs() < 1e-12 * b.abs().max(1.0));
+        assert!((k.state().heading_correction() - (d - b * tau * (1.0 - e))).abs() < 1e-9);
+        // a random walk (τ = 0, the default) keeps it
+        assert_eq!(KalmanConfig::default().yaw_bias_tau_s, 0.0);
+        let bad = KalmanConfig { yaw_bias_tau_s: -1.0, ..Default::default() };
+        assert!(matches!(
+            Kalman::new(bad),
+            Err(KalmanError::Config { field: "yaw_bias_tau_s", .. })
+        ));
     }
 
     #[test]
