@@ -214,9 +214,10 @@ fn an_end_command_over_zenoh_ends_the_run_and_is_on_the_fleet() {
 }
 
 /// The odometry's mount-yaw estimate (in `summary.json`'s stage figures) follows the phone's
-/// mount on the robot: −20°, 0 and +20° on the same robot and store. Measured on 12 held-out
-/// runs the estimate's error is up to 7° (README, "Mount yaw"): the bound here is what it
-/// reaches on this robot, with room for float noise between machines, not the 1° aimed for.
+/// mount on the robot: −20°, 0 and +20° on the same robot and store. Measured on the README's
+/// 20 held-out test runs the estimate's error is 4.0° RMS, up to 8.7°
+/// (`plugins/rae-odometry/README.md`, Follow-ups): the bound here is what it reaches on this
+/// robot, with room for float noise between machines, not the 1° aimed for.
 #[test]
 fn the_mount_yaw_estimate_follows_the_phone_mount() {
     let dir = tempfile::tempdir().unwrap();
