@@ -19,7 +19,6 @@
 //!   lanes need not run along the walls — in the simulator they are often 2–6° off them, or at
 //!   any angle, and a store can have diagonal aisles — and one axis fitted to all of them lies
 //!   between them, so that every correction was wrong by a few degrees. The stretches are kept
-//!   in the corrected frame, where the directions stay put once the prior corrects;
 //!   in the corrected frame, where the directions stay put once the prior corrects. A stretch
 //!   that starts within `revisit_s` of the last one's end, in its direction and with the
 //!   heading within 2·`straight_deg` of where it ended, is the same visit (a lane broken by a
@@ -33,9 +32,11 @@
 //!   `max_chance` — and their length is at least `min_support` of all straight length so far.
 //!   Since a correction moves a stretch by at most `gate_deg`, the prior cannot pull enough
 //!   stretches together to make a direction of its own. Once `settle_visits` visits are near
-//!   it, a direction's angle is fixed (see [`HeadingPrior::direction_near`] for why);
+//!   it, a direction's angle is fixed: re-estimated from every visit it crept after a drifting
+//!   heading, since each stretch is kept a little behind the heading;
 //! * **the measurement**: the correction δ (added to the heading and the velocity's direction)
-//!   is the odometry filter's heading state ([`crate::kalman`]: a random walk from 0 at the dock).
+//!   is the odometry filter's heading state ([`crate::kalman`]: a random walk from 0 at the dock;
+//!   with `track_bias` the filter's residual yaw-rate bias too).
 //!   Every `update_every_s` of straight driving, once `min_segments` stretches are in, the
 //!   direction driven over that interval, when within `gate_deg` of a direction that counts,
 //!   is offset from it by e, and the prior measures δ − e with standard deviation `sigma_deg`

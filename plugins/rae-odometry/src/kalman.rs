@@ -123,6 +123,14 @@ pub enum KalmanError {
         /// Rejected value.
         value: f64,
     },
+    /// A setting that is not a finite number ≥ 0.
+    #[error("kalman.{field} = {value}: expected a finite number ≥ 0")]
+    ConfigNonNegative {
+        /// Field name.
+        field: &'static str,
+        /// Rejected value.
+        value: f64,
+    },
     /// Time went backwards.
     #[error("kalman: time t_ns {t_ns} is before the filter's time {filter_t_ns}")]
     Backwards {
@@ -157,7 +165,7 @@ impl KalmanConfig {
             }
         }
         if !(self.yaw_bias_tau_s.is_finite() && self.yaw_bias_tau_s >= 0.0) {
-            return Err(KalmanError::Config {
+            return Err(KalmanError::ConfigNonNegative {
                 field: "yaw_bias_tau_s",
                 value: self.yaw_bias_tau_s,
             });
@@ -565,7 +573,7 @@ mod tests {
         let bad = KalmanConfig { yaw_bias_tau_s: -1.0, ..Default::default() };
         assert!(matches!(
             Kalman::new(bad),
-            Err(KalmanError::Config { field: "yaw_bias_tau_s", .. })
+            Err(KalmanError::ConfigNonNegative { field: "yaw_bias_tau_s", .. })
         ));
     }
 
