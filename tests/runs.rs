@@ -241,3 +241,50 @@ fn the_mount_yaw_estimate_follows_the_phone_mount() {
     // the three estimates are as far apart as the mounts
     assert!((estimates[2] - estimates[0] - 40.0).abs() < 6.0, "{estimates:?}");
 }
+
+/// The heading prior, end to end (`piggyback eval --heading-prior`) on two recordings of the
+/// same robot and store: cleaning in lanes it corrects the heading (RMS against the truth
+/// drops), and on a random-bounce robot it stays quiet — its row is the open row, to the bit.
+/// (Position is not asserted: on this lane run RTE-metric moves 0.88 → 0.92 m, as on some of
+/// the README's held-out runs, where the prior is therefore off by default.)
+#[test]
+fn the_heading_prior_corrects_lanes_and_stays_quiet_on_a_bounce_robot() {
+    let dir = tempfile::tempdir().unwrap();
+    let (lanes, bounce) = (dir.path().join("lanes.mcap"), dir.path().join("bounce.mcap"));
+    simulate(&lanes, &["--minutes", "10"]);
+    simulate(&bounce, &["--minutes", "10", "--pattern", "bounce"]);
+    let json = dir.path().join("eval.json");
+    let o = Command::new(BIN)
+        .arg("eval")
+        .args([&lanes, &bounce])
+        .args(["--config", "config/default.toml", "--model", "models/velocity-hacf.onnx"])
+        .args(["--heading-model", "models/velocity-heading.onnx", "--heading-only"])
+        .args(["--heading-prior", "--no-loop-closure", "--grid", "1.0", "--json"])
+        .arg(&json)
+        .current_dir(root())
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let report: serde_json::Value = serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
+    let open = "Heading-frame network (K=1)";
+    let prior = "Heading-frame network (K=1) + heading prior";
+    let heading_rms = |rec: &Path, row: &str| {
+        let rows = report["heading"].as_array().unwrap();
+        let r = rows
+            .iter()
+            .find(|r| r[0].as_str() == rec.to_str() && r[1].as_str() == Some(row))
+            .unwrap_or_else(|| panic!("no heading row {row} for {}", rec.display()));
+        r[2].as_f64().unwrap()
+    };
+    let metrics = |rec: &Path, row: &str| {
+        let runs = report["runs"].as_array().unwrap();
+        runs.iter().find(|r| r[0].as_str() == rec.to_str() && r[1].as_str() == Some(row)).unwrap()
+            [2]
+        .clone()
+    };
+    let (before, after) = (heading_rms(&lanes, open), heading_rms(&lanes, prior));
+    println!("lanes: heading RMS {before:.2}° → {after:.2}°");
+    assert!(after < 0.8 * before, "lanes: heading RMS {before}° → {after}°");
+    assert_eq!(heading_rms(&bounce, open), heading_rms(&bounce, prior), "bounce: the prior fired");
+    assert_eq!(metrics(&bounce, open), metrics(&bounce, prior));
+}
