@@ -268,20 +268,18 @@ fn the_heading_prior_corrects_lanes_and_stays_quiet_on_a_bounce_robot() {
     let report: serde_json::Value = serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
     let open = "Heading-frame network (K=1)";
     let prior = "Heading-frame network (K=1) + heading prior";
-    let heading_rms = |rec: &Path, row: &str| {
-        let rows = report["heading"].as_array().unwrap();
-        let r = rows
+    // a row of the report's `section` ([recording, row, value...]) for one recording
+    let find = |section: &str, rec: &Path, row: &str| {
+        report[section]
+            .as_array()
+            .unwrap()
             .iter()
             .find(|r| r[0].as_str() == rec.to_str() && r[1].as_str() == Some(row))
-            .unwrap_or_else(|| panic!("no heading row {row} for {}", rec.display()));
-        r[2].as_f64().unwrap()
+            .unwrap_or_else(|| panic!("no {section} row {row} for {}", rec.display()))
+            .clone()
     };
-    let metrics = |rec: &Path, row: &str| {
-        let runs = report["runs"].as_array().unwrap();
-        runs.iter().find(|r| r[0].as_str() == rec.to_str() && r[1].as_str() == Some(row)).unwrap()
-            [2]
-        .clone()
-    };
+    let heading_rms = |rec: &Path, row: &str| find("heading", rec, row)[2].as_f64().unwrap();
+    let metrics = |rec: &Path, row: &str| find("runs", rec, row)[2].clone();
     let (before, after) = (heading_rms(&lanes, open), heading_rms(&lanes, prior));
     println!("lanes: heading RMS {before:.2}° → {after:.2}°");
     assert!(after < 0.8 * before, "lanes: heading RMS {before}° → {after}°");

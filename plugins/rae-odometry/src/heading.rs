@@ -192,8 +192,9 @@ pub struct HeadingPrior {
     /// Recent (t, heading before the correction) for the straightness test.
     recent: VecDeque<(u64, f64)>,
     stretch: Option<Stretch>,
-    /// Visits: Σ of the corrected displacements folded modulo 90° (as vectors at 4θ), m.
-    kept: Vec<Vector2<f64>>,
+    /// The last visit's corrected displacements folded modulo 90°, summed as vectors at 4θ, m
+    /// (a stretch may be merged only into the last visit).
+    last_visit: Vector2<f64>,
     /// The last stretch's end: time, ns, and heading (before the correction), rad.
     last_end: Option<(u64, f64)>,
     /// Each visit's direction modulo 90° (corrected frame), rad, and length, m.
@@ -212,7 +213,7 @@ impl HeadingPrior {
             last_t: None,
             recent: VecDeque::new(),
             stretch: None,
-            kept: Vec::new(),
+            last_visit: Vector2::zeros(),
             last_end: None,
             directions: Vec::new(),
             settled: Vec::new(),
@@ -255,21 +256,21 @@ impl HeadingPrior {
         let same_visit = self.last_end.is_some_and(|(end, end_yaw)| {
             start_t.saturating_sub(end) <= revisit_ns
                 && wrap_angle(start_yaw - end_yaw).abs() <= 2.0 * self.cfg.straight_deg.to_radians()
-        }) && self
-            .kept
-            .last()
-            .is_some_and(|sum| wrap_angle(sum.y.atan2(sum.x) - 4.0 * theta).abs() <= 4.0 * width);
+        }) && wrap_angle(self.last_visit.y.atan2(self.last_visit.x) - 4.0 * theta)
+            .abs()
+            <= 4.0 * width;
         self.last_end = Some((t_ns, s.end_yaw));
         if same_visit {
-            if let (Some(k), Some(d)) = (self.kept.last_mut(), self.directions.last_mut()) {
-                *k += v4;
-                *d = (k.y.atan2(k.x).rem_euclid(std::f64::consts::TAU) / 4.0, d.1 + len);
+            self.last_visit += v4;
+            let v = self.last_visit;
+            if let Some(d) = self.directions.last_mut() {
+                *d = (v.y.atan2(v.x).rem_euclid(std::f64::consts::TAU) / 4.0, d.1 + len);
             }
         } else {
-            self.kept.push(v4);
+            self.last_visit = v4;
             self.directions.push((theta.rem_euclid(std::f64::consts::FRAC_PI_2), len));
         }
-        self.report.visits = self.kept.len();
+        self.report.visits = self.directions.len();
     }
 
     /// The direction driven again and again nearest to `phi` (see the module docs): its angle
