@@ -213,16 +213,15 @@ fn an_end_command_over_zenoh_ends_the_run_and_is_on_the_fleet() {
     assert_eq!(rs[0]["kind"], "ended");
 }
 
-/// The odometry's mount-yaw estimate (in `summary.json`'s stage figures) follows the phone's
-/// mount on the robot: −20°, 0 and +20° on the same robot and store. Measured on the README's
-/// 20 held-out test runs the estimate's error is 4.0° RMS, up to 8.7°
-/// (`plugins/rae-odometry/README.md`, Follow-ups): the bound here is what it reaches on this
-/// robot, with room for float noise between machines, not the 1° aimed for.
+/// The odometry's mount-yaw estimate (in `summary.json`'s stage figures) recovers the phone's
+/// mount on the robot within 1°: mounts from −20° to +20° on the same robot and store (measured
+/// here: at most 0.25° off; on the README's 20 held-out test runs 0.38° RMS, at most 1.03°).
 #[test]
 fn the_mount_yaw_estimate_follows_the_phone_mount() {
     let dir = tempfile::tempdir().unwrap();
     let mut estimates = Vec::new();
-    for mount in [-20.0f64, 0.0, 20.0] {
+    let mounts = [-20.0f64, -10.0, 0.0, 10.0, 20.0];
+    for mount in mounts {
         let rec = dir.path().join(format!("mount{mount}.mcap"));
         simulate(&rec, &["--minutes", "8", "--mount-yaw-deg", &mount.to_string()]);
         let summary = replay(&rec, &dir.path().join(format!("out{mount}")));
@@ -234,12 +233,14 @@ fn the_mount_yaw_estimate_follows_the_phone_mount() {
             f["mount_yaw_sigma_deg"].as_f64().unwrap(),
         );
         println!("mount {mount}°: estimate {est:.2}° ± {sigma:.2}°, {}", f);
-        assert!((est - mount).abs() < 5.0, "mount {mount}°: estimate {est}°");
-        assert!(sigma > 0.0 && sigma < 5.0, "{sigma}");
+        assert!((est - mount).abs() < 1.0, "mount {mount}°: estimate {est}°");
+        // the estimate is in use: its standard deviation is below the 1° it needs
+        assert!(sigma > 0.0 && sigma < 1.0, "{sigma}");
+        assert_eq!(f["mount_yaw_deg"].as_f64().unwrap(), est);
         estimates.push(est);
     }
-    // the three estimates are as far apart as the mounts
-    assert!((estimates[2] - estimates[0] - 40.0).abs() < 6.0, "{estimates:?}");
+    // the estimates are as far apart as the mounts
+    assert!((estimates[4] - estimates[0] - 40.0).abs() < 1.0, "{estimates:?}");
 }
 
 /// The heading prior, end to end (`piggyback eval --heading-prior`) on two recordings of the

@@ -87,7 +87,7 @@ pub struct OdometryConfig {
 #[serde(deny_unknown_fields, default)]
 pub struct ConstraintsConfig {
     /// No velocity across the robot's forward axis (a differential drive does not slip
-    /// sideways; the axis from the heading and the mount yaw). Default false.
+    /// sideways; the axis from the heading and the mount yaw known at each step). Default false.
     pub no_side_slip: bool,
     /// Its standard deviation, m/s. Default 0.05.
     pub side_slip_sigma_mps: f64,
@@ -236,6 +236,8 @@ impl OdometryConfig {
         if let Some((field, value)) = self.mount.invalid() {
             let expected = if field == "mount.yaw_deg" {
                 "an angle in [-180, 180] degrees"
+            } else if field == "mount.sigma_floor_deg" {
+                "a finite number >= 0"
             } else {
                 "a finite number > 0"
             };

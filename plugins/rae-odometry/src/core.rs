@@ -50,7 +50,7 @@ use serde::Serialize;
 use crate::config::{Method, OdometryConfig, OdometryError};
 use crate::hacf::{HacfSample, Preprocessor};
 use crate::kalman::Kalman;
-use crate::mount::{MountEstimate, MountEstimator};
+use crate::mount::{MountEstimate, MountEstimator, MountStep};
 use crate::rae::Rae;
 use crate::window::{Gap, WindowBuffer};
 
@@ -156,7 +156,7 @@ pub struct OdometryCore {
     last_heading: Option<(u64, f64)>,
     mount: MountEstimator,
     /// Σ of the horizontal specific force (HACF) since the last emission, and the count.
-    stride_acc: (Vector2<f64>, usize),
+    stride_acc: (Vector3<f64>, usize),
     /// Orientation of the newest accepted sample.
     last_quat: Option<nalgebra::UnitQuaternion<f64>>,
     /// The rectilinear-store heading prior (off unless configured).
@@ -227,7 +227,7 @@ impl OdometryCore {
             origin_mount: 0.0,
             last_heading: None,
             mount: MountEstimator::new(config.mount.clone()),
-            stride_acc: (Vector2::zeros(), 0),
+            stride_acc: (Vector3::zeros(), 0),
             last_quat: None,
             prior: crate::heading::HeadingPrior::new(config.heading_prior.clone()),
             config,
@@ -290,7 +290,7 @@ impl OdometryCore {
         self.since_emit = 0;
         self.prior.reset();
         self.origin_mount = self.mount.estimate().yaw_rad;
-        self.stride_acc = (Vector2::zeros(), 0);
+        self.stride_acc = (Vector3::zeros(), 0);
         self.origin_yaw = self.last_quat.as_ref().map_or(0.0, |q| {
             let axis = self.pre.hacf().initial_heading().map_or(Vector3::x(), |(_, a)| a.vector());
             heading_of_axis(q, &axis).unwrap_or(0.0)
@@ -429,7 +429,8 @@ impl OdometryCore {
         };
         self.check_rate(h.t_ns)?;
         self.last_quat = Some(h.quat);
-        self.stride_acc.0 += Vector2::new(h.acc.x, h.acc.y);
+        // in the phone frame, for the mount estimate (see crate::mount)
+        self.stride_acc.0 += h.quat.inverse() * h.acc;
         self.stride_acc.1 += 1;
         match self.window.push(h) {
             Gap::None => {}
@@ -484,15 +485,20 @@ impl OdometryCore {
         };
         self.last_heading = Some((h.t_ns, heading));
         if !h.rest {
-            // the mount: the step's horizontal specific force and the velocity, in the phone's
-            // heading frame
+            // the mount: the step's specific force in the phone frame and the velocity in the
+            // phone's heading frame
             let to_phone = nalgebra::Rotation2::new(-heading);
             let n = self.stride_acc.1.max(1) as f64;
-            let acc = to_phone * (self.stride_acc.0 / n);
-            let v = velocity.as_ref().map(|(v, _)| to_phone * v);
-            self.mount.step(acc, v, heading_rate, dt);
+            self.mount.step(MountStep {
+                t_ns: h.t_ns,
+                dt,
+                acceleration: self.stride_acc.0 / n,
+                reference_axis: axis,
+                velocity: velocity.as_ref().map(|(v, _)| to_phone * v),
+                heading_rate,
+            });
         }
-        self.stride_acc = (Vector2::zeros(), 0);
+        self.stride_acc = (Vector3::zeros(), 0);
         let wrap = piggyback_proto::geometry::wrap_angle;
         // the robot's heading in `odom` by the orientation filter (before the correction), with
         // the mount yaw known at the run's start: a run's poses never jump when the estimate
@@ -524,7 +530,11 @@ impl OdometryCore {
             self.counters.skipped_windows += 1;
         }
         if c.no_side_slip {
-            self.kalman.update_no_side_slip(yaw, c.side_slip_sigma_mps)?;
+            // the robot's forward axis with the mount yaw known now, not the one at the run's
+            // start: in a stage's first run that is the configured one (0), up to 20° off
+            let mount_now = self.mount.estimate().yaw_rad;
+            let forward = wrap(yaw + self.origin_mount - mount_now);
+            self.kalman.update_no_side_slip(forward, c.side_slip_sigma_mps)?;
         }
         if h.rest && c.zero_velocity {
             self.kalman.update_zero_velocity(c.zero_velocity_sigma_mps)?;
