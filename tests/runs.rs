@@ -215,7 +215,7 @@ fn an_end_command_over_zenoh_ends_the_run_and_is_on_the_fleet() {
 
 /// The odometry's mount-yaw estimate (in `summary.json`'s stage figures) recovers the phone's
 /// mount on the robot within 1°: mounts from −20° to +20° on the same robot and store (measured
-/// here: at most 0.25° off; on the README's 20 held-out test runs 0.38° RMS, at most 1.03°).
+/// here: at most 0.22° off; on the README's 20 held-out test runs 0.20° RMS, at most 0.39°).
 #[test]
 fn the_mount_yaw_estimate_follows_the_phone_mount() {
     let dir = tempfile::tempdir().unwrap();

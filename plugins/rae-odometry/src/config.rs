@@ -87,10 +87,13 @@ pub struct OdometryConfig {
 #[serde(deny_unknown_fields, default)]
 pub struct ConstraintsConfig {
     /// No velocity across the robot's forward axis (a differential drive does not slip
-    /// sideways; the axis from the heading and the mount yaw known at each step). Default false.
+    /// sideways; the axis from the heading and the mount yaw of the run's start). Default false.
     pub no_side_slip: bool,
     /// Its standard deviation, m/s. Default 0.05.
     pub side_slip_sigma_mps: f64,
+    /// ... applied only while the heading turns slower than this, °/s: turning, the phone
+    /// (off the robot's centre) moves sideways. Default 3.
+    pub side_slip_max_turn_deg_s: f64,
     /// Zero velocity while the orientation filter detects rest. Default false.
     pub zero_velocity: bool,
     /// Its standard deviation, m/s. Default 0.01.
@@ -107,6 +110,7 @@ impl Default for ConstraintsConfig {
         Self {
             no_side_slip: false,
             side_slip_sigma_mps: 0.05,
+            side_slip_max_turn_deg_s: 3.0,
             zero_velocity: false,
             zero_velocity_sigma_mps: 0.01,
             zero_yaw_rate: false,
@@ -219,6 +223,7 @@ impl OdometryConfig {
             ("yaw_sigma_rad", self.yaw_sigma_rad),
             ("max_window_gap_periods", self.max_window_gap_periods),
             ("constraints.side_slip_sigma_mps", self.constraints.side_slip_sigma_mps),
+            ("constraints.side_slip_max_turn_deg_s", self.constraints.side_slip_max_turn_deg_s),
             ("constraints.zero_velocity_sigma_mps", self.constraints.zero_velocity_sigma_mps),
             ("constraints.zero_yaw_rate_sigma_deg_s", self.constraints.zero_yaw_rate_sigma_deg_s),
         ] {

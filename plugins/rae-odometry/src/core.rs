@@ -529,12 +529,10 @@ impl OdometryCore {
         } else {
             self.counters.skipped_windows += 1;
         }
-        if c.no_side_slip {
-            // the robot's forward axis with the mount yaw known now, not the one at the run's
-            // start: in a stage's first run that is the configured one (0), up to 20° off
-            let mount_now = self.mount.estimate().yaw_rad;
-            let forward = wrap(yaw + self.origin_mount - mount_now);
-            self.kalman.update_no_side_slip(forward, c.side_slip_sigma_mps)?;
+        if c.no_side_slip && heading_rate.abs() < c.side_slip_max_turn_deg_s.to_radians() {
+            // the robot's forward axis with the mount yaw of the run's start, like the published
+            // yaw: a mount that changed mid-run would bend the run's path
+            self.kalman.update_no_side_slip(yaw, c.side_slip_sigma_mps)?;
         }
         if h.rest && c.zero_velocity {
             self.kalman.update_zero_velocity(c.zero_velocity_sigma_mps)?;
