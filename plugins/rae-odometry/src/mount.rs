@@ -18,8 +18,8 @@
 //! axis (the HACF's) projected onto that plane. The orientation filter's tilt, by contrast,
 //! follows the robot's accelerations for seconds (`tau_acc`) and carries that leak through the
 //! turns, where it comes out across the robot: measured in the filter's frame, the axis was
-//! 4.0° RMS off on the README's 20 held-out runs (at most 8.5°); in the phone frame 1.2° (in an
-//! offline check with the same gating).
+//! 4.0° RMS off on the README's 20 held-out runs (at most 8.7°); in the phone frame 1.2° (in an
+//! offline check with the same gating and 0.1 s means).
 //!
 //! Estimated online over every run since the stage started (the phone stays on its mount):
 //!
@@ -29,8 +29,8 @@
 //!   steps, counted only when the whole window is straight and unbroken. A differential drive's
 //!   own accelerations (starting, braking) are slow; vibration is fast, and its direction need
 //!   not be the robot's axis: in the simulated runs the brush roll's shaking is a line up to 35°
-//!   off it, and with 0.1 s means it pulled the axis up to 7° off (offline, on 16 validation
-//!   runs: 0.1 s means 1.6° RMS, at most 4.9°; 1 s means 0.22°, at most 0.49°). A window with a
+//!   off it, and with 0.1 s means it pulled the axis up to 5° off (offline, on 16 validation
+//!   runs: 0.1 s means 1.3° RMS, at most 4.9°; 1 s means 0.25°, at most 0.51°). A window with a
 //!   turn in it is not counted, which also keeps out a turn's spin-up, where the lever arm's
 //!   tangential acceleration α × r lies across the robot;
 //! * each window adds its mean (phone frame) to the first and second moments, with the weight of
