@@ -155,7 +155,8 @@ pub struct OdometryCore {
     /// the zero-yaw-rate measurement).
     last_heading: Option<(u64, f64)>,
     mount: MountEstimator,
-    /// Σ of the horizontal specific force (HACF) since the last emission, and the count.
+    /// Σ of the specific force in the phone frame since the last emission (for the mount
+    /// estimate), and the count.
     stride_acc: (Vector3<f64>, usize),
     /// Orientation of the newest accepted sample.
     last_quat: Option<nalgebra::UnitQuaternion<f64>>,
