@@ -216,15 +216,26 @@ fn access_control_matrix_through_a_fleet_router_and_two_store_routers() {
     put(&phone, "piggyback/store-a/robot-1/ingest/imu", "phone imu");
     put(&phone, "piggyback/store-a/robot-1/pose", "phone as a1");
     put(&phone, "piggyback/store-a/robot-2/ingest/imu", "phone into a2");
-    let replies: Vec<String> = monitor
-        .get("piggyback/*/*/status")
-        .timeout(Duration::from_secs(5))
-        .wait()
-        .unwrap()
-        .iter()
-        .filter_map(|r| r.into_result().ok())
-        .map(|s| String::from_utf8_lossy(&s.payload().to_bytes()).to_string())
-        .collect();
+    // the queryable's declaration crosses two routers; on a loaded machine the 3 s above were
+    // once not enough (no reply at all), so ask again until it answers, for up to 20 s
+    let ask = || -> Vec<String> {
+        monitor
+            .get("piggyback/*/*/status")
+            .timeout(Duration::from_secs(5))
+            .wait()
+            .unwrap()
+            .iter()
+            .filter_map(|r| r.into_result().ok())
+            .map(|s| String::from_utf8_lossy(&s.payload().to_bytes()).to_string())
+            .collect()
+    };
+    let mut replies = ask();
+    for _ in 0..3 {
+        if !replies.is_empty() {
+            break;
+        }
+        replies = ask();
+    }
     std::thread::sleep(Duration::from_secs(2));
 
     let payloads =
