@@ -238,14 +238,7 @@ impl OdometryConfig {
         if let Some((field, value)) = self.heading_prior.invalid() {
             return Err(OdometryError::Number { field, value, expected: "a finite number > 0" });
         }
-        if let Some((field, value)) = self.mount.invalid() {
-            let expected = if field == "mount.yaw_deg" {
-                "an angle in [-180, 180] degrees"
-            } else if field == "mount.sigma_floor_deg" {
-                "a finite number >= 0"
-            } else {
-                "a finite number > 0"
-            };
+        if let Some((field, value, expected)) = self.mount.invalid() {
             return Err(OdometryError::Number { field, value, expected });
         }
         Preprocessor::new(self.preprocess.clone()).map_err(OdometryError::Preprocess)?;

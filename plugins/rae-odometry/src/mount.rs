@@ -28,9 +28,10 @@
 //! * the specific force is **low-passed**: the mean over the last `window_s` (1 s) of such
 //!   steps, counted only when the whole window is straight and unbroken. A differential drive's
 //!   own accelerations (starting, braking) are slow; vibration is fast, and its direction need
-//!   not be the robot's axis: in the simulated runs the brush roll's shaking is a line up to 35°
-//!   off it, and with 0.1 s means it pulled the axis up to 5° off (offline, on 16 validation
-//!   runs: 0.1 s means 1.3° RMS, at most 4.9°; 1 s means 0.25°, at most 0.51°). A window with a
+//!   not be the robot's axis: in a simulated validation run the brush roll's shaking is a line
+//!   30° off it (its forward/lateral cross-spectrum at 15–20 Hz), and with 0.1 s means it pulled
+//!   the axis up to 5° off (offline, on 16 validation runs: 0.1 s means 1.3° RMS, at most 4.9°;
+//!   1 s means 0.25°, at most 0.51°). A window with a
 //!   turn in it is not counted, which also keeps out a turn's spin-up, where the lever arm's
 //!   tangential acceleration α × r lies across the robot;
 //! * each window adds its mean (phone frame) to the first and second moments, with the weight of
@@ -97,13 +98,13 @@ impl Default for MountConfig {
 }
 
 impl MountConfig {
-    /// The first invalid value: (key, value).
-    pub fn invalid(&self) -> Option<(&'static str, f64)> {
+    /// The first invalid value: (key, value, what is expected).
+    pub fn invalid(&self) -> Option<(&'static str, f64, &'static str)> {
         if !(self.yaw_deg.is_finite() && self.yaw_deg.abs() <= 180.0) {
-            return Some(("mount.yaw_deg", self.yaw_deg));
+            return Some(("mount.yaw_deg", self.yaw_deg, "an angle in [-180, 180] degrees"));
         }
         if !(self.sigma_floor_deg.is_finite() && self.sigma_floor_deg >= 0.0) {
-            return Some(("mount.sigma_floor_deg", self.sigma_floor_deg));
+            return Some(("mount.sigma_floor_deg", self.sigma_floor_deg, "a finite number >= 0"));
         }
         [
             ("mount.min_speed_mps", self.min_speed_mps),
@@ -114,6 +115,7 @@ impl MountConfig {
         ]
         .into_iter()
         .find(|(_, v)| !(v.is_finite() && *v > 0.0))
+        .map(|(k, v)| (k, v, "a finite number > 0"))
     }
 }
 
@@ -167,19 +169,22 @@ impl Moments {
         self.w += dt;
     }
 
+    fn merge(&mut self, o: &Self) {
+        self.sum += o.sum;
+        self.m2 += o.m2;
+        self.w += o.w;
+    }
+
     fn without(&self, o: &Self) -> Self {
         Self { sum: self.sum - o.sum, m2: self.m2 - o.m2, w: self.w - o.w }
     }
 
-    /// The angle φ of the covariance's major axis in the plane of `x` and `y` (from `x`), and
-    /// the plane's two eigenvalues.
-    fn axis(&self, x: &Vector3<f64>, y: &Vector3<f64>) -> (f64, f64, f64) {
+    /// The angle of the covariance's major axis in the plane of `x` and `y`, from `x`.
+    fn axis(&self, x: &Vector3<f64>, y: &Vector3<f64>) -> f64 {
         let mean = self.sum / self.w;
         let cov = self.m2 / self.w - mean * mean.transpose();
         let (cxx, cxy, cyy) = (x.dot(&(cov * x)), x.dot(&(cov * y)), y.dot(&(cov * y)));
-        let half = ((cxx - cyy).powi(2) / 4.0 + cxy * cxy).sqrt();
-        let (l1, l2) = ((cxx + cyy) / 2.0 + half, ((cxx + cyy) / 2.0 - half).max(0.0));
-        (0.5 * (2.0 * cxy).atan2(cxx - cyy), l1, l2)
+        0.5 * (2.0 * cxy).atan2(cxx - cyy)
     }
 }
 
@@ -187,12 +192,10 @@ impl Moments {
 #[derive(Debug, Clone)]
 pub struct MountEstimator {
     cfg: MountConfig,
-    /// Every counted window, and the closed batches, the last one still open.
+    /// The closed batches, their sum, and the batch still open.
     total: Moments,
     batches: Vec<Moments>,
     open: Moments,
-    /// Σ dt counted.
-    seconds: f64,
     /// Σ dt·(unit direction of the velocity) while fast enough.
     direction: Vector2<f64>,
     /// The reference axis of the steps counted last.
@@ -211,7 +214,6 @@ impl MountEstimator {
             total: Moments::zero(),
             batches: Vec::new(),
             open: Moments::zero(),
-            seconds: 0.0,
             direction: Vector2::zeros(),
             axis: -Vector3::z(),
             window: VecDeque::new(),
@@ -239,10 +241,11 @@ impl MountEstimator {
         let unbroken = self.window.back().is_none_or(|p| {
             s.t_ns > p.t_ns && (s.t_ns - p.t_ns) as f64 * 1e-9 < 1.5 * s.dt.max(p.dt)
         });
-        if s.heading_rate.abs() >= self.cfg.max_turn_deg_s.to_radians() || !unbroken {
+        let turning = s.heading_rate.abs() >= self.cfg.max_turn_deg_s.to_radians();
+        if turning || !unbroken {
             self.window.clear();
             self.window_span = 0.0;
-            if s.heading_rate.abs() >= self.cfg.max_turn_deg_s.to_radians() {
+            if turning {
                 return;
             }
         }
@@ -263,21 +266,21 @@ impl MountEstimator {
 
     fn count(&mut self, a: Vector3<f64>, s: &MountStep) {
         self.open.add(a, s.dt);
-        self.seconds += s.dt;
         self.axis = s.reference_axis;
         if let Some(v) = s.velocity.filter(|v| v.norm() >= self.cfg.min_speed_mps) {
             self.direction += v.normalize() * s.dt;
         }
         if self.open.w >= BATCH_S {
-            self.total = Moments {
-                sum: self.total.sum + self.open.sum,
-                m2: self.total.m2 + self.open.m2,
-                w: self.total.w + self.open.w,
-            };
+            self.total.merge(&self.open);
             self.batches.push(self.open);
             self.open = Moments::zero();
             self.latest = self.compute();
         }
+    }
+
+    /// Driving counted, s.
+    fn seconds(&self) -> f64 {
+        self.total.w + self.open.w
     }
 
     /// The estimate from the closed batches (see the module docs).
@@ -289,7 +292,7 @@ impl MountEstimator {
         let up = (total.sum / total.w).try_normalize(1e-9)?;
         let x = (self.axis - up * self.axis.dot(&up)).try_normalize(1e-6)?;
         let y = up.cross(&x);
-        let (phi, _, _) = total.axis(&x, &y);
+        let phi = total.axis(&x, &y);
         let mut yaw = -phi;
         // forward is at −yaw: if the network's velocity mostly pointed the other way, turn
         if self.direction.dot(&Vector2::new(phi.cos(), phi.sin())) < 0.0 {
@@ -301,7 +304,7 @@ impl MountEstimator {
             .batches
             .iter()
             .map(|m| {
-                let (p, _, _) = total.without(m).axis(&x, &y);
+                let p = total.without(m).axis(&x, &y);
                 0.5 * piggyback_proto::geometry::wrap_angle(2.0 * (p - phi))
             })
             .collect();
@@ -322,7 +325,7 @@ impl MountEstimator {
             _ => MountEstimate {
                 yaw_rad: self.cfg.yaw_deg.to_radians(),
                 sigma_rad: None,
-                straight_s: self.seconds,
+                straight_s: self.seconds(),
             },
         }
     }
@@ -332,7 +335,7 @@ impl MountEstimator {
     /// or when the reference axis is vertical).
     pub fn estimated(&self) -> Option<MountEstimate> {
         let latest = self.latest.filter(|_| self.cfg.estimate)?;
-        Some(MountEstimate { straight_s: self.seconds, ..latest })
+        Some(MountEstimate { straight_s: self.seconds(), ..latest })
     }
 }
 
