@@ -416,7 +416,8 @@ impl OdometryCore {
     pub fn push(&mut self, s: &ImuSample) -> Result<Option<Estimate>, OdometryError> {
         self.counters.samples += 1;
         let started = self.profile.then(Instant::now);
-        let pushed = self.pre.push(s.t_ns, Vector3::from(s.acc), Vector3::from(s.gyr));
+        let acc = Vector3::from(s.acc);
+        let pushed = self.pre.push(s.t_ns, acc, Vector3::from(s.gyr));
         if let Some(t) = started {
             self.timings.preprocess += t.elapsed();
         }
@@ -430,8 +431,8 @@ impl OdometryCore {
         };
         self.check_rate(h.t_ns)?;
         self.last_quat = Some(h.quat);
-        // in the phone frame, for the mount estimate (see crate::mount)
-        self.stride_acc.0 += h.quat.inverse() * h.acc;
+        // the raw sample is in the phone frame, as the mount estimate needs (see crate::mount)
+        self.stride_acc.0 += acc;
         self.stride_acc.1 += 1;
         match self.window.push(h) {
             Gap::None => {}
