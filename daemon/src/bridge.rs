@@ -91,11 +91,19 @@ struct Latest {
     map: Option<pb::ObjectMap>,
     trajectory: Option<Vec<u8>>,
     pose: Option<Vec<u8>>,
+    /// The last run report of the loop closure.
+    closure: Option<Vec<u8>>,
 }
 
 /// The streams the fleet must not lose: put again after the robot's router comes back.
-const KEEP: [&Stream; 5] =
-    [&names::CONTROL, &names::TRAJECTORY, &names::TRAJECTORY_REFINED, &names::MAP, &names::CAPTURE];
+const KEEP: [&Stream; 6] = [
+    &names::CONTROL,
+    &names::TRAJECTORY,
+    &names::TRAJECTORY_REFINED,
+    &names::CLOSURE,
+    &names::MAP,
+    &names::CAPTURE,
+];
 /// How far back a put counts as possibly lost when the router is seen gone: a link that dies
 /// silently (Wi-Fi) is closed by zenoh's lease (10 s), then seen at the next check.
 const RECENT: Duration = Duration::from_secs(12);
@@ -190,6 +198,31 @@ impl Bridge {
 
     fn key(&self, topic: &str) -> anyhow::Result<String> {
         Ok(names::fleet_key(&self.store, &self.robot, topic)?)
+    }
+
+    /// A queryable on `stream`'s fleet key that answers the latest message `get` finds.
+    fn latest_queryable(
+        &self,
+        stream: &'static Stream,
+        latest: &Arc<Mutex<Latest>>,
+        get: fn(&Latest) -> Option<Vec<u8>>,
+    ) -> anyhow::Result<zenoh::query::Queryable<()>> {
+        let l = latest.clone();
+        let key = self.key(stream.fleet.unwrap_or(stream.name))?;
+        let reply_key = key.clone();
+        self.session
+            .declare_queryable(&key)
+            .callback(move |q| {
+                let Some(bytes) = get(&lock(&l)) else {
+                    let _ = q.reply_err(format!("no {} yet: the run has not produced one", stream.name)).wait();
+                    return;
+                };
+                if let Err(e) = q.reply(reply_key.clone(), bytes).encoding(encoding(stream.schema)).wait() {
+                    tracing::warn!(error = %e, "{} reply failed", stream.name);
+                }
+            })
+            .wait()
+            .map_err(|e| anyhow::anyhow!("fleet: cannot declare {key}: {e}"))
     }
 
     /// Bridges until `stop` is set and the queues are empty.
@@ -287,25 +320,8 @@ impl Bridge {
             })
             .wait()
             .map_err(|e| anyhow::anyhow!("fleet: cannot declare {pose_key}: {e}"))?;
-        let l = latest.clone();
-        let traj_key = self.key(names::TRAJECTORY.fleet.unwrap_or("trajectory"))?;
-        let traj_reply_key = traj_key.clone();
-        let _traj = self
-            .session
-            .declare_queryable(&traj_key)
-            .callback(move |q| {
-                let Some(t) = lock(&l).trajectory.clone() else {
-                    let _ = q.reply_err("no trajectory yet: the run has not produced one").wait();
-                    return;
-                };
-                let key = traj_reply_key.clone();
-                if let Err(e) = q.reply(key, t).encoding(encoding(names::TRAJECTORY.schema)).wait()
-                {
-                    tracing::warn!(error = %e, "trajectory reply failed");
-                }
-            })
-            .wait()
-            .map_err(|e| anyhow::anyhow!("fleet: cannot declare {traj_key}: {e}"))?;
+        let _traj = self.latest_queryable(&names::TRAJECTORY, &latest, |l| l.trajectory.clone())?;
+        let _closure = self.latest_queryable(&names::CLOSURE, &latest, |l| l.closure.clone())?;
         let b = board.clone();
         let end_key = self.key(names::CMD_END)?;
         let _end = self
@@ -419,6 +435,8 @@ impl Bridge {
                         || s.name == names::TRAJECTORY_REFINED.name
                     {
                         lock(&latest).trajectory = Some(bytes.clone());
+                    } else if s.name == names::CLOSURE.name {
+                        lock(&latest).closure = Some(bytes.clone());
                     }
                     if now
                         && let Some(p) = publishers.get(s.name)

@@ -138,6 +138,9 @@ pub struct RobotView {
     /// A live source's health: transport, rate, and what it refused or reordered (empty while
     /// playing a file).
     pub source: String,
+    /// The last run's loop closure: its run, decision and why (`run-3 not-closed: heading
+    /// test: …`); empty before a run has ended.
+    pub closure: String,
 }
 
 /// Every robot's answer on `piggyback/<store or *>/*/<topic><params>` (a robot that answers
@@ -234,6 +237,14 @@ pub fn monitor(
         v.trajectory_refined = t.refined;
         v.stored |= stored;
     }
+    for (key, bytes, stored) in get(names::CLOSURE.fleet.unwrap_or("closure"))? {
+        let Some(id) = robot_of(&key) else { continue };
+        let Ok(c) = pb::ClosureReport::decode(bytes.as_slice()) else { continue };
+        let v = robots.entry(id.clone()).or_default();
+        (v.store, v.robot) = id;
+        v.closure = format!("{} {}: {}", c.run_id, c.decision, c.reason);
+        v.stored |= stored;
+    }
     for (key, bytes, stored) in get(names::MAP.fleet.unwrap_or("map"))? {
         let Some(id) = robot_of(&key) else { continue };
         let Ok(m) = pb::ObjectMap::decode(bytes.as_slice()) else { continue };
@@ -266,7 +277,7 @@ pub fn client(
 /// The robots as a table.
 pub fn monitor_table(robots: &[RobotView]) -> String {
     let mut s = String::from(
-        "| store | robot | run | distance [m] | last pose (x, y, yaw°) | captures | map items | stages | source | problem | last seen [s] |\n|---|---|---|---:|---|---:|---:|---|---|---|---:|\n",
+        "| store | robot | run | distance [m] | last pose (x, y, yaw°) | captures | map items | stages | source | loop closure | problem | last seen [s] |\n|---|---|---|---:|---|---:|---:|---|---|---|---|---:|\n",
     );
     for r in robots {
         let pose = r.last_pose.map_or("—".to_string(), |p| {
@@ -280,7 +291,7 @@ pub fn monitor_table(robots: &[RobotView]) -> String {
         });
         let opt = |v: Option<String>| v.unwrap_or_else(|| "—".into());
         s.push_str(&format!(
-            "| {} | {} | {} | {:.1} | {} | {} | {} | {}/{} | {} | {} | {:.1} |\n",
+            "| {} | {} | {} | {:.1} | {} | {} | {} | {}/{} | {} | {} | {} | {:.1} |\n",
             r.store,
             r.robot,
             if r.run_id.is_empty() { "—" } else { &r.run_id },
@@ -291,6 +302,7 @@ pub fn monitor_table(robots: &[RobotView]) -> String {
             r.stages_running,
             r.stages,
             if r.source.is_empty() { "—" } else { &r.source },
+            if r.closure.is_empty() { "—" } else { &r.closure },
             match (r.problem.is_empty(), r.stored && r.stages == 0) {
                 (_, true) => "offline: map and trajectory from the router's store",
                 (true, false) => "—",

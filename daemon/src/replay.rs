@@ -77,6 +77,9 @@ pub struct RunSummary {
     /// `refined` (with the refined trajectory's end gap), or why not.
     pub loop_closure: String,
     pub refined_end_gap_m: Option<f64>,
+    /// The loop closure's run report (`closure`): the dock tests with their numbers, the
+    /// decision, the solver's figures.
+    pub closure: Option<serde_json::Value>,
     /// Captures of the run (`captures.tum`: each at its frame's time and live pose).
     pub captures: usize,
     /// Items of the run's last object map (`map.json`), if a mapping stage ran.
@@ -225,6 +228,7 @@ pub fn run(cfg: &Config, input: &Path, out: &Path, opts: &Options) -> anyhow::Re
         trajectories(&names::TRAJECTORY_SMOOTHED)?,
         trajectories(&names::TRAJECTORY_REFINED)?,
     );
+    let reports = output.decoded::<pb::ClosureReport>(&names::CLOSURE)?;
     let captures = output.decoded::<pb::Capture>(&names::CAPTURE)?;
     let maps = output.decoded::<pb::ObjectMap>(&names::MAP)?;
     let several = output.runs.len() > 1;
@@ -248,6 +252,7 @@ pub fn run(cfg: &Config, input: &Path, out: &Path, opts: &Options) -> anyhow::Re
             end_gap_m: None,
             loop_closure: String::new(),
             refined_end_gap_m: None,
+            closure: None,
             captures: 0,
             map_items: None,
             map_refined: false,
@@ -285,6 +290,8 @@ pub fn run(cfg: &Config, input: &Path, out: &Path, opts: &Options) -> anyhow::Re
             piggyback_eval::write_tum(&out.join(file("trajectory_smoothed")), &p)?;
             files.push(file("trajectory_smoothed"));
         }
+        let report = reports.iter().rev().find(|r| r.run_id == run.run_id);
+        summary.closure = report.map(closure_json);
         summary.loop_closure = match (of(&refined), run.kind) {
             (Some(p), _) => {
                 summary.refined_end_gap_m = end_gap(&p);
@@ -294,7 +301,10 @@ pub fn run(cfg: &Config, input: &Path, out: &Path, opts: &Options) -> anyhow::Re
             }
             (None, _) if !loop_closure => "off (--no-loop-closure)".into(),
             (None, _) if !has_loop_closure => "no loop-closure stage in the config".into(),
-            (None, RunKind::Docked) => "docked, but no refined trajectory (see the log)".into(),
+            (None, RunKind::Docked) => match report {
+                Some(r) => format!("{}: {}", r.decision, r.reason),
+                None => "docked, but no refined trajectory (see the log)".into(),
+            },
             (None, kind) => {
                 format!("skipped: the run {} ({}), not back at the dock", kind.as_str(), run.reason)
             }
@@ -330,7 +340,7 @@ pub fn run(cfg: &Config, input: &Path, out: &Path, opts: &Options) -> anyhow::Re
     };
     let wall = t0.elapsed().as_secs_f64();
     let summary = Summary {
-        format: "piggyback-replay-summary/6",
+        format: "piggyback-replay-summary/7",
         input: input.display().to_string(),
         run_id: output.run_id.clone(),
         runs,
@@ -400,3 +410,34 @@ fn end_gap(p: &[Pose]) -> Option<f64> {
 #[derive(Debug, thiserror::Error)]
 #[error("cannot build the stage")]
 pub struct StageBuild(#[source] pub BoxError);
+
+/// A run report as `summary.json` shows it.
+fn closure_json(r: &pb::ClosureReport) -> serde_json::Value {
+    let tests: Vec<serde_json::Value> = r
+        .tests
+        .iter()
+        .map(|t| {
+            serde_json::json!({
+                "name": t.name, "value": t.value, "sigma": t.sigma, "chi2": t.chi2,
+                "gate": t.gate, "passed": t.passed,
+            })
+        })
+        .collect();
+    serde_json::json!({
+        "end_kind": r.end_kind,
+        "method": r.method,
+        "decision": r.decision,
+        "reason": r.reason,
+        "tests": tests,
+        "gap_before_m": r.gap_before_m,
+        "gap_after_m": r.gap_after_m,
+        "iterations": r.iterations,
+        "cost_before": r.cost_before,
+        "cost_after": r.cost_after,
+        "down_weighted": r.down_weighted,
+        "dock_residual_m": r.dock_residual_m,
+        "dock_residual_rad": r.dock_residual_rad,
+        "dock_weight": r.dock_weight,
+        "drift_rad": r.drift_rad,
+    })
+}

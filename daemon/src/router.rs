@@ -332,11 +332,12 @@ fn kept(key: &str) -> Option<&'static str> {
     if *root != FLEET_ROOT {
         return None;
     }
-    [names::MAP.fleet, names::TRAJECTORY.fleet, names::CONTROL.fleet]
-        .into_iter()
-        .flatten()
-        .find(|t| t == topic)
+    KEPT.into_iter().flatten().find(|t| t == topic)
 }
+
+/// The fleet topics a router keeps.
+const KEPT: [Option<&str>; 4] =
+    [names::MAP.fleet, names::TRAJECTORY.fleet, names::CLOSURE.fleet, names::CONTROL.fleet];
 
 /// The router's store (`storage = "FILE"` in its config): every robot's last map and
 /// trajectory and its last 64 run events, in a redb file, so a monitor can ask for the map of a
@@ -424,9 +425,7 @@ pub fn serve_store(
 ) -> anyhow::Result<Box<dyn Send>> {
     use zenoh::Wait;
     let mut subs = Vec::new();
-    for topic in
-        [names::MAP.fleet, names::TRAJECTORY.fleet, names::CONTROL.fleet].into_iter().flatten()
-    {
+    for topic in KEPT.into_iter().flatten() {
         let s = store.clone();
         // only what is kept: a subscription on the fleet router pulls it up from every store
         let sub = session
@@ -443,9 +442,7 @@ pub fn serve_store(
         subs.push(sub);
     }
     let mut queryables = Vec::new();
-    for topic in
-        [names::MAP.fleet, names::TRAJECTORY.fleet, names::CONTROL.fleet].into_iter().flatten()
-    {
+    for topic in KEPT.into_iter().flatten() {
         let s = store.clone();
         let q = session
             .declare_queryable(format!("{FLEET_ROOT}/*/*/{topic}"))

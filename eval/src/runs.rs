@@ -152,6 +152,32 @@ pub struct EvalReport {
     /// Heading error after the best constant offset, deg: `(recording, row, RMS, max)`.
     #[serde(default)]
     pub heading: Vec<(String, String, f64, f64)>,
+    /// How each recording's run ends (the simulator's `ending`: seated, parked, end-command,
+    /// retry; `unknown` without simulator metadata): `(recording, kind)`.
+    #[serde(default)]
+    pub end_kinds: Vec<(String, String)>,
+    /// Each closure row with its open row: `(closed label, open label)`.
+    #[serde(default)]
+    pub closure_of: Vec<(String, String)>,
+}
+
+/// A closed row counts as worse than its open row on a run when its error is more than this
+/// fraction above the open row's.
+pub const WORSE_FRACTION: f64 = 0.05;
+
+/// The simulator's ending of a recording's last run, from its `piggyback.sim` metadata
+/// (`seated` for simulator recordings made before endings were drawn; `unknown` without the
+/// metadata).
+pub fn end_kind(path: &Path) -> String {
+    let meta = piggyback_proto::recording::Reader::open(path).and_then(|r| r.metadata());
+    let Some(params) = meta.ok().and_then(|m| m.get("piggyback.sim").and_then(|s| s.get("params").cloned()))
+    else {
+        return "unknown".into();
+    };
+    serde_json::from_str::<serde_json::Value>(&params)
+        .ok()
+        .map(|v| v["ending"]["kind"].as_str().unwrap_or("seated").to_string())
+        .unwrap_or_else(|| "unknown".into())
 }
 
 impl EvalReport {
@@ -178,8 +204,62 @@ impl EvalReport {
         for (label, refined, runs) in &self.closure {
             if refined < runs {
                 t.push_str(&format!(
-                    "{label}: {refined} of {runs} run(s) docked and were refined; the others keep their open poses\n"
+                    "{label}: {refined} of {runs} run(s) had a constraint applied; the others keep their open poses\n"
                 ));
+            }
+        }
+        t.push_str(&self.end_kind_text());
+        t
+    }
+
+    /// The metrics of `label` on `recording`.
+    fn metrics(&self, recording: &str, label: &str) -> Option<&Vec<GridMetrics>> {
+        self.runs.iter().find(|(r, l, _)| r == recording && l == label).map(|(_, _, m)| m)
+    }
+
+    /// Table I per end kind, with the runs on which each closed row is worse than its open
+    /// row by more than [`WORSE_FRACTION`] (RTE / RTE-metric at the table's last grid).
+    pub fn end_kind_text(&self) -> String {
+        let mut kinds: Vec<&str> = self.end_kinds.iter().map(|(_, k)| k.as_str()).collect();
+        kinds.sort_unstable();
+        kinds.dedup();
+        if self.closure_of.is_empty() || kinds.is_empty() {
+            return String::new();
+        }
+        let mut t = String::new();
+        for kind in kinds {
+            let recs: Vec<&str> = self
+                .end_kinds
+                .iter()
+                .filter(|(_, k)| k == kind)
+                .map(|(r, _)| r.as_str())
+                .collect();
+            t.push_str(&format!("\nRuns that end {kind} ({}):\n\n", recs.len()));
+            let rows: Vec<TableRow> = self
+                .table
+                .iter()
+                .filter_map(|row| {
+                    let per: Vec<Vec<GridMetrics>> =
+                        recs.iter().filter_map(|r| self.metrics(r, &row.method).cloned()).collect();
+                    mean_rows(&row.method, &per)
+                })
+                .collect();
+            t.push_str(&table_i(&rows));
+            t.push_str("\n| Closed row | worse than open by > 5 % (RTE / RTE-metric) |\n|---|---:|\n");
+            for (closed, open) in &self.closure_of {
+                let (mut worse, mut worse_metric, mut n) = (0, 0, 0);
+                for r in &recs {
+                    let (Some(c), Some(o)) = (self.metrics(r, closed), self.metrics(r, open))
+                    else {
+                        continue;
+                    };
+                    let (Some(c), Some(o)) = (c.last(), o.last()) else { continue };
+                    n += 1;
+                    worse += usize::from(c.rte_m > o.rte_m * (1.0 + WORSE_FRACTION));
+                    worse_metric +=
+                        usize::from(c.rte_metric_m > o.rte_metric_m * (1.0 + WORSE_FRACTION));
+                }
+                t.push_str(&format!("| {closed} | {worse} / {worse_metric} of {n} |\n"));
             }
         }
         t
@@ -410,6 +490,11 @@ pub fn eval_runs(
         .collect();
     let mut per_row: Vec<Vec<Vec<GridMetrics>>> = vec![Vec::new(); labels.len()];
     let mut heading = Vec::new();
+    let mut end_kinds = Vec::new();
+    let closure_of = methods
+        .iter()
+        .flat_map(|m| m.closures.iter().map(|c| (c.label.clone(), m.label.clone())))
+        .collect();
     let mut closure: Vec<(String, usize, usize)> =
         methods.iter().flat_map(|m| m.closures.iter().map(|c| (c.label.clone(), 0, 0))).collect();
     for (i, path) in recordings.iter().enumerate() {
@@ -424,6 +509,7 @@ pub fn eval_runs(
         if let Some(d) = &dump {
             dump_tum(d, "truth", &truth)?;
         }
+        end_kinds.push((path.display().to_string(), end_kind(path)));
         let mut row = 0;
         let mut crow = 0;
         for (m, c) in methods.iter().zip(&configs) {
@@ -461,5 +547,5 @@ pub fn eval_runs(
     }
     progress(recordings.len(), recordings.len());
     let table = labels.iter().zip(&per_row).filter_map(|(l, r)| mean_rows(l, r)).collect();
-    Ok(EvalReport { runs, table, skipped, closure, heading })
+    Ok(EvalReport { runs, table, skipped, closure, heading, end_kinds, closure_of })
 }

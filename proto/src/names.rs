@@ -97,6 +97,16 @@ stream!(
     Some("trajectory"),
     "piggyback.v1.Trajectory"
 );
+// What the loop closure did with each run that ended: the dock tests, the decision, the
+// solver's figures.
+stream!(
+    CLOSURE,
+    "closure",
+    "piggyback/out/closure",
+    "/closure",
+    Some("closure"),
+    "piggyback.v1.ClosureReport"
+);
 stream!(MAP, "map", "piggyback/out/map", "/map", Some("map"), "piggyback.v1.ObjectMap");
 // Daemon. Run events (started, docked, ended, aborted), decided by the source's run
 // segmentation: the stages are framed by them on the bus, the recorder keeps them and the
@@ -152,6 +162,10 @@ stream!(
     "piggyback.v1.ProductList"
 );
 
+/// The reason of a run end that an end command caused (`…/cmd/end`); a replay of a recording
+/// honours the recorded ones, and the simulator writes one where its robot is stopped by one.
+pub const END_COMMAND: &str = "end command";
+
 /// Every stream, for look-ups by MCAP topic or name.
 pub const ALL: &[Stream] = &[
     IMU,
@@ -165,6 +179,7 @@ pub const ALL: &[Stream] = &[
     TRAJECTORY,
     TRAJECTORY_SMOOTHED,
     TRAJECTORY_REFINED,
+    CLOSURE,
     MAP,
     CONTROL,
     STATUS,

@@ -19,7 +19,7 @@ use serde::Serialize;
 
 use crate::planner::Pattern;
 use crate::sim::{
-    CameraConfig, DockYawOffset, Pause, PauseTruth, RunTruth, SimConfig, SimSummary, Simulation,
+    CameraConfig, DockYawOffset, EndingSpec, Pause, PauseTruth, RunTruth, SimConfig, SimSummary, Simulation,
 };
 use crate::store::{BUILTIN_NAMES, Store};
 use crate::{McapSink, SimError, deterministic_writer_options, plot};
@@ -76,6 +76,12 @@ pub struct SimulateArgs {
     /// 400 Hz run, so a resampler can be checked against the 50 Hz run of the same seed.
     #[arg(long, value_name = "HZ", default_value_t = 50)]
     pub imu_rate_hz: u32,
+    /// How the (last) run ends: seated (on the dock, with the drawn docking error), parked
+    /// (at rest 0.3–1.5 m from the dock, facing any way), end-command (stopped mid-store by an
+    /// end command), retry (a docking that needs two tries), or mixed (drawn per run: 40 / 25
+    /// / 15 / 20 %). Default seated, mixed with --batch.
+    #[arg(long, value_name = "KIND")]
+    pub end: Option<EndingSpec>,
     /// The recording to write (.mcap).
     #[arg(short = 'o', long, value_name = "PATH")]
     pub output: Option<PathBuf>,
@@ -134,6 +140,7 @@ impl SimulateArgs {
             dock_yaw_offset_deg: None,
             mount_yaw_deg: None,
             imu_rate_hz: 50,
+            end: None,
             output: None,
             plot: None,
             fps: 10,
@@ -173,6 +180,11 @@ impl SimulateArgs {
         c.dock_yaw_offset = self.dock_yaw_offset_deg;
         c.mount_yaw_deg = self.mount_yaw_deg;
         c.imu_rate_hz = self.imu_rate_hz;
+        c.ending = self.end.unwrap_or(if self.batch {
+            EndingSpec::Mixed
+        } else {
+            EndingSpec::default()
+        });
         c
     }
 }

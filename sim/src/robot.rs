@@ -310,6 +310,9 @@ pub struct Robot {
     wobble: f64,
     actions: VecDeque<Action>,
     pub legs: VecDeque<Leg>,
+    /// A heading to turn to on the spot once every leg is driven (how the robot ends up seated
+    /// on its dock, or parked beside it).
+    pub final_heading: Option<f64>,
     /// Current leg kind, for the log and bump events.
     pub leg_kind: Option<LegKind>,
     pub bumps: u32,
@@ -359,6 +362,7 @@ impl Robot {
             wobble: 0.0,
             actions: VecDeque::new(),
             legs: VecDeque::new(),
+            final_heading: None,
             leg_kind: None,
             bumps: 0,
             contacts: 0,
@@ -415,13 +419,14 @@ impl Robot {
 
     /// True when no action and no leg is left.
     pub fn idle(&self) -> bool {
-        self.actions.is_empty() && self.legs.is_empty()
+        self.actions.is_empty() && self.legs.is_empty() && self.final_heading.is_none()
     }
 
     /// Drops everything still planned.
     pub fn clear_plan(&mut self) {
         self.actions.clear();
         self.legs.clear();
+        self.final_heading = None;
     }
 
     /// True while no action is in progress (between legs): the moment to re-plan.
@@ -479,7 +484,12 @@ impl Robot {
         let p = self.params;
         // Next action.
         while self.actions.is_empty() {
-            let Some(leg) = self.legs.pop_front() else { break };
+            let Some(leg) = self.legs.pop_front() else {
+                if let Some(heading) = self.final_heading.take() {
+                    self.actions.push_back(Action::Turn { heading, started_s: f64::NAN });
+                }
+                break;
+            };
             self.leg_kind = Some(leg.kind);
             self.expand_leg(&leg);
         }

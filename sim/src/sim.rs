@@ -148,6 +148,105 @@ impl std::str::FromStr for DockYawOffset {
     }
 }
 
+/// How a recording's last run ends.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum RunEnding {
+    /// Back on the dock, with the drawn docking error (lateral and yaw) actually applied.
+    #[default]
+    Seated,
+    /// At rest 0.3–1.5 m from the dock, facing any way (a failed docking, parked by hand).
+    Parked,
+    /// Stopped where it is, mid-store, by an end command (recorded on `/control`).
+    EndCommand,
+    /// A docking that needs two tries: the first backs on misaligned and short of the dock,
+    /// drives out to the approach point and backs on again (then seated, as `Seated`).
+    Retry,
+}
+
+impl RunEnding {
+    /// Every ending, in the order `--end` lists them.
+    pub const ALL: [RunEnding; 4] =
+        [RunEnding::Seated, RunEnding::Parked, RunEnding::EndCommand, RunEnding::Retry];
+
+    /// The name in `--end` and in the metadata.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            RunEnding::Seated => "seated",
+            RunEnding::Parked => "parked",
+            RunEnding::EndCommand => "end-command",
+            RunEnding::Retry => "retry",
+        }
+    }
+}
+
+/// `--end`: one ending, or one drawn per run.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum EndingSpec {
+    /// This ending.
+    Kind(RunEnding),
+    /// Drawn from the run's seed (its own random stream): seated 40 %, parked 25 %, retry
+    /// 20 %, end command 15 %.
+    Mixed,
+}
+
+impl Default for EndingSpec {
+    fn default() -> Self {
+        EndingSpec::Kind(RunEnding::Seated)
+    }
+}
+
+impl EndingSpec {
+    fn draw(self, r: &mut ChaCha8Rng) -> RunEnding {
+        let u: f64 = r.random();
+        match self {
+            EndingSpec::Kind(k) => k,
+            EndingSpec::Mixed if u < 0.40 => RunEnding::Seated,
+            EndingSpec::Mixed if u < 0.65 => RunEnding::Parked,
+            EndingSpec::Mixed if u < 0.85 => RunEnding::Retry,
+            EndingSpec::Mixed => RunEnding::EndCommand,
+        }
+    }
+}
+
+impl std::str::FromStr for EndingSpec {
+    type Err = String;
+
+    /// `seated`, `parked`, `end-command`, `retry` or `mixed`.
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        if s == "mixed" {
+            return Ok(EndingSpec::Mixed);
+        }
+        RunEnding::ALL.iter().find(|k| k.as_str() == s).map(|&k| EndingSpec::Kind(k)).ok_or_else(
+            || format!("{s:?}: expected seated, parked, end-command, retry or mixed"),
+        )
+    }
+}
+
+/// The drawn ending of a recording's last run (the `ending` of the `piggyback.sim` metadata).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct EndParams {
+    pub kind: RunEnding,
+    /// Parked: distance from the dock, m (0.3–1.5; shortened where the floor is not free).
+    pub parked_m: f64,
+    /// Parked: bearing of the parking spot from the dock's heading, deg (±70).
+    pub parked_bearing_deg: f64,
+    /// Parked: the robot's heading there, relative to its heading on the dock, deg (any).
+    pub parked_yaw_deg: f64,
+}
+
+impl EndParams {
+    fn draw(spec: EndingSpec, r: &mut ChaCha8Rng) -> Self {
+        let kind = spec.draw(r);
+        Self {
+            kind,
+            parked_m: r.random_range(0.3..1.5),
+            parked_bearing_deg: r.random_range(-70.0..70.0),
+            parked_yaw_deg: r.random_range(-180.0..180.0),
+        }
+    }
+}
+
 /// Half-width of the range a [`DockYawOffset::Random`] turn is drawn from, degrees.
 pub const RANDOM_DOCK_YAW_MAX_DEG: f64 = 45.0;
 
@@ -187,6 +286,8 @@ pub struct SimConfig {
     /// Delivered IMU rate, Hz: a divisor of 400 that 50 divides (50, 100, 200, 400); see
     /// [`ImuModel::with_rate`].
     pub imu_rate_hz: u32,
+    /// How the last run ends (earlier runs of a day always end seated).
+    pub ending: EndingSpec,
 }
 
 impl SimConfig {
@@ -206,6 +307,7 @@ impl SimConfig {
             dock_yaw_offset: None,
             mount_yaw_deg: None,
             imu_rate_hz: 50,
+            ending: EndingSpec::default(),
         }
     }
 }
@@ -240,8 +342,10 @@ pub struct RunParams {
     /// Rest on the dock before leaving and after returning, s.
     pub rest_start_s: f64,
     pub rest_end_s: f64,
-    /// Docking error at the end (lateral m, yaw rad).
+    /// Docking error at the end (lateral m, yaw rad), applied to a seated run's last pose.
     pub dock_error: [f64; 2],
+    /// How the last run ends.
+    pub ending: EndParams,
     /// Phone clock at true time 0, ns since the Unix epoch.
     pub t0_ns: u64,
     pub gravity_mps2: f64,
@@ -349,6 +453,11 @@ pub trait Sink {
     fn frame(&mut self, _f: &FrameOut<'_>) -> Result<(), SimError> {
         Ok(())
     }
+
+    /// An end command reached the robot at `t_ns` (phone clock), as the daemon records one.
+    fn end_command(&mut self, _t_ns: u64) -> Result<(), SimError> {
+        Ok(())
+    }
     /// Called once after the last sample, with the run's summary.
     fn finish(&mut self, _summary: &SimSummary) -> Result<(), SimError> {
         Ok(())
@@ -359,6 +468,28 @@ fn stream(seed: u64, id: u64) -> ChaCha8Rng {
     let mut r = ChaCha8Rng::seed_from_u64(seed);
     r.set_stream(id);
     r
+}
+
+/// The way home planned for a run's end.
+struct HomePlan {
+    legs: Vec<crate::planner::Leg>,
+    /// The heading to turn to on the spot at the end (seated: the dock's plus the docking
+    /// error; parked: any).
+    final_heading: Option<f64>,
+    /// Stop where it is: an end command follows.
+    end_command: bool,
+}
+
+/// An end command reaches the robot this long after it stopped, s.
+const END_COMMAND_AFTER_S: f64 = 3.0;
+
+impl HomePlan {
+    /// Hands the plan to the robot; the time of the end command to send, if any.
+    fn apply(self, robot: &mut Robot, t: f64) -> Option<f64> {
+        robot.legs.extend(self.legs);
+        robot.final_heading = self.final_heading;
+        self.end_command.then_some(t + END_COMMAND_AFTER_S)
+    }
 }
 
 /// A prepared run.
@@ -507,6 +638,7 @@ impl Simulation {
                 r_misc.random_range(-0.01..0.01),
                 r_misc.random_range(-1f64..1.0).to_radians(),
             ],
+            ending: EndParams::draw(cfg.ending, &mut stream(seed, 13)),
             t0_ns: (EPOCH_BASE_S + offset_s) * 1_000_000_000,
             gravity_mps2: STANDARD_GRAVITY,
             runs: cfg.runs,
@@ -620,6 +752,71 @@ impl Simulation {
             }
             Ok(legs)
         };
+        // The way home, as the run's ending has it (earlier runs of a day always dock).
+        let plan_home = |from: Point2<f64>,
+                         target: Point2<f64>,
+                         last_run: bool|
+         -> Result<HomePlan, SimError> {
+            let end = if last_run { p.ending.kind } else { RunEnding::Seated };
+            let seated_yaw = last_run.then_some(yaw0 + p.dock_error[1]);
+            if end == RunEnding::EndCommand {
+                return Ok(HomePlan { legs: Vec::new(), final_heading: None, end_command: true });
+            }
+            let mut legs = return_legs(from, target)?;
+            let h = Vector2::new(yaw0.cos(), yaw0.sin());
+            let final_heading = match end {
+                RunEnding::Seated | RunEnding::EndCommand => seated_yaw,
+                RunEnding::Retry => {
+                    // First try: backs on misaligned and stops short, drives out, tries again.
+                    let side = if p.dock_error[1] >= 0.0 { 1.0 } else { -1.0 };
+                    let miss = dock + h * 0.12 + lateral * (0.05 * side);
+                    let again = legs.pop().into_iter();
+                    legs.push(crate::planner::Leg {
+                        kind: LegKind::Dock,
+                        points: vec![approach, miss],
+                        reverse: true,
+                    });
+                    legs.push(crate::planner::Leg {
+                        kind: LegKind::Undock,
+                        points: vec![miss, approach],
+                        reverse: false,
+                    });
+                    legs.extend(again);
+                    seated_yaw
+                }
+                RunEnding::Parked => {
+                    legs.pop();
+                    let e = p.ending;
+                    let (sb, cb) = (yaw0 + e.parked_bearing_deg.to_radians()).sin_cos();
+                    let spot = (0..8)
+                        .map(|i| dock + Vector2::new(cb, sb) * (e.parked_m - 0.15 * f64::from(i)))
+                        .find(|q| {
+                            (q - dock).norm() >= 0.3
+                                && crate::planner::segment_free(
+                                    store,
+                                    approach,
+                                    *q,
+                                    TRANSIT_CLEARANCE_M,
+                                )
+                        })
+                        .unwrap_or(approach);
+                    tracing::debug!(
+                        x = spot.x,
+                        y = spot.y,
+                        from_dock_m = (spot - dock).norm(),
+                        "parked beside the dock"
+                    );
+                    legs.push(crate::planner::Leg {
+                        kind: LegKind::Transit,
+                        points: vec![approach, spot],
+                        reverse: false,
+                    });
+                    Some(yaw0 + e.parked_yaw_deg.to_radians())
+                }
+            };
+            Ok(HomePlan { legs, final_heading, end_command: false })
+        };
+        let mut end_command_at: Option<f64> = None;
         // Runs after the first redraw their docking error from a stream of their own, so the
         // first run (and a single-run recording) is what it always was.
         let mut r_runs = stream(p.seed, 10);
@@ -712,7 +909,8 @@ impl Simulation {
                                 passes += 1;
                             } else {
                                 returning = true;
-                                robot.legs.extend(return_legs(pos, dock_target)?);
+                                let h = plan_home(pos, dock_target, last_run)?;
+                                end_command_at = h.apply(&mut robot, t);
                             }
                         }
                         Phase::Cleaning => {
@@ -792,10 +990,17 @@ impl Simulation {
                         if t + home_s >= l {
                             robot.clear_plan();
                             returning = true;
-                            robot.legs.extend(return_legs(pos, dock_target)?);
+                            let h = plan_home(pos, dock_target, last_run)?;
+                            end_command_at = h.apply(&mut robot, t);
                         }
                     }
                 }
+            }
+            if let Some(at) = end_command_at
+                && t >= at
+            {
+                end_command_at = None;
+                sink.end_command(imu.phone_time_ns(t))?;
             }
             robot.step(t);
             k += 1;
@@ -999,6 +1204,17 @@ impl Sink for McapSink<'_> {
             meta.insert("pauses".to_string(), json(&summary.pauses)?);
             self.writer.write_metadata("piggyback.sim", meta)?;
         }
+        Ok(())
+    }
+
+    fn end_command(&mut self, t_ns: u64) -> Result<(), SimError> {
+        let ev = pb::RunEvent {
+            run_id: String::new(),
+            t_ns,
+            kind: pb::run_event::Kind::Ended as i32,
+            reason: names::END_COMMAND.to_string(),
+        };
+        self.writer.write(names::CONTROL.mcap, t_ns, &ev)?;
         Ok(())
     }
 

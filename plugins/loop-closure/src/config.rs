@@ -4,6 +4,8 @@
 
 use serde::{Deserialize, Serialize};
 
+pub use crate::dock::{DockTestConfig, OnHeadingRejected};
+
 /// Which refinement.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
 pub enum Method {
@@ -99,6 +101,19 @@ pub enum Precision {
     F64,
 }
 
+/// The robust loss on the pose graph's factors ([`crate::graph`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum Robust {
+    /// Plain least squares.
+    None,
+    /// Cauchy: `c² ln(1 + s/c²)` (the default).
+    #[default]
+    Cauchy,
+    /// Huber: quadratic up to `c` σ, linear beyond.
+    Huber,
+}
+
 /// `[stages.config.pose_graph]`: the classical alternative.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -123,6 +138,10 @@ pub struct PoseGraphConfig {
     pub pos_floor_m_per_sqrt_s: f64,
     /// Levenberg–Marquardt iterations at most. Default 20.
     pub max_iterations: usize,
+    /// Robust loss on every factor: `"cauchy"` (default), `"huber"` or `"none"`.
+    pub robust: Robust,
+    /// Scale of the robust loss, σ (a factor's residual beyond it weighs less). Default 3.
+    pub robust_scale: f64,
 }
 
 impl Default for PoseGraphConfig {
@@ -136,6 +155,8 @@ impl Default for PoseGraphConfig {
             pos_floor_m_per_sqrt_m: 0.01,
             pos_floor_m_per_sqrt_s: 0.01,
             max_iterations: 20,
+            robust: Robust::Cauchy,
+            robust_scale: 3.0,
         }
     }
 }
@@ -154,6 +175,9 @@ pub struct LoopClosureConfig {
     pub mlp: MlpConfig,
     /// The pose graph.
     pub pose_graph: PoseGraphConfig,
+    /// The tests the dock return must pass before either method applies it
+    /// ([`crate::dock`]).
+    pub dock_test: DockTestConfig,
 }
 
 impl Default for LoopClosureConfig {
@@ -164,6 +188,7 @@ impl Default for LoopClosureConfig {
             frame_id: "map".into(),
             mlp: MlpConfig::default(),
             pose_graph: PoseGraphConfig::default(),
+            dock_test: DockTestConfig::default(),
         }
     }
 }
@@ -174,7 +199,7 @@ impl Default for LoopClosureConfig {
 pub enum LoopClosureError {
     /// The TOML table does not match [`LoopClosureConfig`] (unknown key, wrong type).
     #[error(
-        "loop-closure config: {path}: {message} (keys: method, input, frame_id, [mlp], [pose_graph]; see the crate docs)"
+        "loop-closure config: {path}: {message} (keys: method, input, frame_id, [mlp], [pose_graph], [dock_test]; see the crate docs)"
     )]
     Toml {
         /// Key path (`mlp.epochs`), `.` for the table itself.
@@ -262,7 +287,32 @@ impl LoopClosureConfig {
         let g = &self.pose_graph;
         let positive = "a finite number > 0";
         let non_negative = "a finite number >= 0 (0 = every pose)";
-        let checks: [(&'static str, f64, bool, &'static str); 11] = [
+        let d = &self.dock_test;
+        let checks: [(&'static str, f64, bool, &'static str); 15] = [
+            (
+                "pose_graph.robust_scale",
+                g.robust_scale,
+                fin_pos(g.robust_scale),
+                "a finite number > 0 (σ; default 3)",
+            ),
+            (
+                "dock_test.position_gate",
+                d.position_gate,
+                fin_pos(d.position_gate),
+                "a χ² > 0 (11.83: 99.73 % with 2 degrees of freedom)",
+            ),
+            (
+                "dock_test.heading_gate",
+                d.heading_gate,
+                fin_pos(d.heading_gate),
+                "a χ² > 0 (9: 3σ)",
+            ),
+            (
+                "dock_test.heading_drift_deg_per_min",
+                d.heading_drift_deg_per_min,
+                fin_pos(d.heading_drift_deg_per_min),
+                "a finite number > 0 (degrees per minute; default 1)",
+            ),
             ("mlp.lr", m.lr, m.lr.is_finite() && m.lr > 0.0, positive),
             ("mlp.rate_hz", m.rate_hz, m.rate_hz.is_finite() && m.rate_hz >= 0.0, non_negative),
             (

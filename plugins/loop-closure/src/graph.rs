@@ -22,13 +22,25 @@
 //! `dock_sigma_m` in position and `dock_yaw_sigma_deg` in heading (heading only with
 //! `dock_yaw = true`: the robot docks facing the way it left).
 //!
+//! **Factors.** The graph is a list of [`Factor`]s, each a relative-pose measurement between
+//! two nodes with its information and its kind (odometry, dock; the landmark factors of a
+//! later stage join the same list); the normal matrix's block pattern is made from the
+//! factors, so a factor between any two nodes has its place.
+//!
+//! **Robust loss** (`robust`, `robust_scale`): every factor's squared Mahalanobis residual `s`
+//! goes through a kernel `ρ(s)` — Cauchy `c² ln(1 + s/c²)` (the default) or Huber (`s` up to
+//! `c²`, then `2c√s − c²`), `c = robust_scale` σ — minimised by iteratively reweighted least
+//! squares inside Levenberg–Marquardt (each factor weighted by `ρ'(s)` at the current state):
+//! one wrong constraint that the dock tests let through is down-weighted instead of bending the
+//! run. The report counts the factors whose final weight is below ½.
+//!
 //! **Solver.** Levenberg–Marquardt (Marquardt's scaling: `H + λ diag(H)`), the state updated
-//! additively (headings unwrapped, residuals wrapped). With the first node fixed the dock edge
-//! touches only the last node's diagonal block, so the normal matrix is block-tridiagonal; it
-//! is assembled once as a `nalgebra-sparse` CSC pattern, factored symbolically once, and each
-//! iteration refactors the values and solves (a banded matrix: the Cholesky factor has no
-//! fill-in, so no reordering is needed). Iterations stop when the relative cost decrease falls
-//! below 1e-10, the step below 1e-9, or after `max_iterations`.
+//! additively (headings unwrapped, residuals wrapped). The normal matrix is assembled into a
+//! `nalgebra-sparse` CSC pattern made once from the factors, factored symbolically once, and
+//! each iteration refactors the values and solves. With the first node fixed the odometry chain
+//! and the dock factor give a block-tridiagonal matrix, whose Cholesky factor has no fill-in, so
+//! no reordering is needed (factors across the chain will need one). Iterations stop when the
+//! relative cost decrease falls below 1e-10, the step below 1e-9, or after `max_iterations`.
 //!
 //! **Between nodes** a pose follows its two neighbouring nodes rigidly: its offset from each
 //! node (in the input) is carried by that node's refined pose, and the two results are blended
@@ -41,42 +53,43 @@ use nalgebra_sparse::factorization::CscCholesky;
 use piggyback_proto::geometry::wrap_angle;
 use piggyback_proto::pb;
 
-use crate::config::{LoopClosureError, PoseGraphConfig};
+use crate::config::{LoopClosureError, PoseGraphConfig, Robust};
+use crate::dock::{floored, position_covariance};
 use crate::{P3, segments};
 
 /// Smallest variances an edge may have (keeps the system well conditioned for repeated poses).
 const MIN_POS_VAR_M2: f64 = 1e-8;
 const MIN_YAW_VAR_RAD2: f64 = 1e-10;
 
-/// One edge `i → j`: measurement and information.
-struct Edge {
-    i: usize,
-    j: usize,
-    z: Vector3<f64>,
-    info: Matrix3<f64>,
+/// What a factor stands for.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) enum FactorKind {
+    /// Consecutive nodes: the odometry's relative pose.
+    Odometry,
+    /// The last node back on the first: the dock return.
+    Dock,
+}
+
+/// One relative-pose factor `i → j`: measurement, information, kind.
+pub(crate) struct Factor {
+    pub kind: FactorKind,
+    pub i: usize,
+    pub j: usize,
+    pub z: Vector3<f64>,
+    pub info: Matrix3<f64>,
 }
 
 /// The pose graph's result, before the protobuf wrapping.
 pub(crate) struct GraphResult {
     pub poses: Vec<P3>,
     pub iterations: usize,
-    pub chi2: f64,
-}
-
-fn cov2(p: &pb::Pose2D) -> Option<Matrix2<f64>> {
-    let c = &p.covariance;
-    (c.len() == 9 && c.iter().all(|v| v.is_finite()))
-        .then(|| Matrix2::new(c[0], 0.5 * (c[1] + c[3]), 0.5 * (c[1] + c[3]), c[4]))
-}
-
-/// Information of a symmetric 2×2 covariance whose eigenvalues are floored at `floor`.
-fn floored_info(cov: Option<Matrix2<f64>>, floor: f64) -> Matrix2<f64> {
-    let Some(c) = cov else { return Matrix2::identity() / floor };
-    let eig = c.symmetric_eigen();
-    let l0 = eig.eigenvalues[0].max(floor);
-    let l1 = eig.eigenvalues[1].max(floor);
-    let v = eig.eigenvectors;
-    v * Matrix2::new(1.0 / l0, 0.0, 0.0, 1.0 / l1) * v.transpose()
+    /// Robust cost at the input and at the solution.
+    pub cost_before: f64,
+    pub cost: f64,
+    /// Factors whose final robust weight is below ½.
+    pub down_weighted: usize,
+    /// The dock factor at the solution: residual (m, rad) and robust weight.
+    pub dock_residual: Option<(f64, f64, f64)>,
 }
 
 fn rot_t(yaw: f64) -> Matrix2<f64> {
@@ -84,14 +97,15 @@ fn rot_t(yaw: f64) -> Matrix2<f64> {
     Matrix2::new(c, s, -s, c)
 }
 
-fn build_edges(
+/// The odometry factors between consecutive nodes.
+fn odometry_factors(
     pb_poses: &[pb::Pose2D],
     input: &[P3],
     nodes: &[usize],
     cfg: &PoseGraphConfig,
-) -> Vec<Edge> {
+) -> Vec<Factor> {
     let yaw_q = cfg.yaw_rw_deg_per_sqrt_s.to_radians().powi(2);
-    let mut edges = Vec::with_capacity(nodes.len());
+    let mut factors = Vec::with_capacity(nodes.len());
     for k in 1..nodes.len() {
         let (a, b) = (nodes[k - 1], nodes[k]);
         let (pa, pb_) = (input[a], input[b]);
@@ -102,28 +116,38 @@ fn build_edges(
         let floor = (cfg.pos_floor_m_per_sqrt_m.powi(2) * d.norm()
             + cfg.pos_floor_m_per_sqrt_s.powi(2) * dt)
             .max(MIN_POS_VAR_M2);
-        let growth = match (cov2(&pb_poses[a]), cov2(&pb_poses[b])) {
+        let growth = match (position_covariance(&pb_poses[a]), position_covariance(&pb_poses[b]))
+        {
             (Some(ca), Some(cb)) => Some(rt * (cb - ca) * rt.transpose()),
             _ => None,
         };
-        let ip = floored_info(growth, floor);
+        let ip = floored(growth, floor).try_inverse().unwrap_or_else(|| Matrix2::identity() / floor);
         let mut info = Matrix3::zeros();
         info.fixed_view_mut::<2, 2>(0, 0).copy_from(&ip);
         info[(2, 2)] = 1.0 / (yaw_q * dt).max(MIN_YAW_VAR_RAD2);
-        edges.push(Edge {
+        factors.push(Factor {
+            kind: FactorKind::Odometry,
             i: k - 1,
             j: k,
             z: Vector3::new(zp.x, zp.y, wrap_angle(pb_.yaw - pa.yaw)),
             info,
         });
     }
-    edges
+    factors
 }
 
-fn dock_info(cfg: &PoseGraphConfig) -> Matrix3<f64> {
+/// The dock factor from the last node to the first: `(0, 0, 0)`, heading only with
+/// `with_heading`.
+fn dock_factor(n: usize, cfg: &PoseGraphConfig, with_heading: bool) -> Factor {
     let ip = 1.0 / cfg.dock_sigma_m.powi(2);
-    let iy = if cfg.dock_yaw { 1.0 / cfg.dock_yaw_sigma_deg.to_radians().powi(2) } else { 0.0 };
-    Matrix3::from_diagonal(&Vector3::new(ip, ip, iy))
+    let iy = if with_heading { 1.0 / cfg.dock_yaw_sigma_deg.to_radians().powi(2) } else { 0.0 };
+    Factor {
+        kind: FactorKind::Dock,
+        i: 0,
+        j: n - 1,
+        z: Vector3::zeros(),
+        info: Matrix3::from_diagonal(&Vector3::new(ip, ip, iy)),
+    }
 }
 
 /// Residual and Jacobians (w.r.t. node `i`, node `j`) of a relative-pose edge.
@@ -155,123 +179,190 @@ fn residual(
     (e, ja, jb)
 }
 
-/// The normal equations of the free nodes `1..n` (index `k − 1`): diagonal blocks `d`,
-/// off-diagonal blocks `b[k] = H_{k−1,k}` and the gradient `g`.
+impl Robust {
+    /// `(ρ(s), ρ'(s))` of a squared Mahalanobis residual `s`, scale `c` σ.
+    fn kernel(self, s: f64, c: f64) -> (f64, f64) {
+        let c2 = c * c;
+        match self {
+            Robust::None => (s, 1.0),
+            Robust::Cauchy => (c2 * (s / c2).ln_1p(), 1.0 / (1.0 + s / c2)),
+            Robust::Huber if s <= c2 => (s, 1.0),
+            Robust::Huber => (2.0 * c * s.sqrt() - c2, c / s.sqrt()),
+        }
+    }
+}
+
+/// The block pattern of the free nodes `1..n` (index `k − 1`, node 0 fixed): per block
+/// column, its row blocks in order; and per factor the places of its blocks.
+struct Pattern {
+    /// Row blocks of each block column, ascending (the diagonal included).
+    rows: Vec<Vec<usize>>,
+    /// Per factor: `(column of i, place of j in it)` and `(column of j, place of i in it)`
+    /// for the off-diagonal blocks (both nodes free), and the places of the diagonals.
+    places: Vec<FactorPlaces>,
+}
+
+#[derive(Clone, Copy, Default)]
+struct FactorPlaces {
+    ii: Option<usize>,
+    jj: Option<usize>,
+    ij: Option<usize>,
+    ji: Option<usize>,
+}
+
+impl Pattern {
+    fn new(m: usize, factors: &[Factor]) -> Self {
+        let mut rows: Vec<Vec<usize>> = (0..m).map(|k| vec![k]).collect();
+        for f in factors {
+            if f.i > 0 && f.j > 0 && f.i != f.j {
+                let (a, b) = (f.i - 1, f.j - 1);
+                rows[a].push(b);
+                rows[b].push(a);
+            }
+        }
+        for r in &mut rows {
+            r.sort_unstable();
+            r.dedup();
+        }
+        let at = |col: usize, row: usize, rows: &[Vec<usize>]| rows[col].binary_search(&row).ok();
+        let places = factors
+            .iter()
+            .map(|f| {
+                let (fi, fj) = (f.i.checked_sub(1), f.j.checked_sub(1));
+                FactorPlaces {
+                    ii: fi.and_then(|a| at(a, a, &rows)),
+                    jj: fj.and_then(|b| at(b, b, &rows)),
+                    ij: fi.zip(fj).and_then(|(a, b)| at(a, b, &rows)),
+                    ji: fi.zip(fj).and_then(|(a, b)| at(b, a, &rows)),
+                }
+            })
+            .collect();
+        Self { rows, places }
+    }
+
+    /// The CSC offsets and row indices of the full symmetric matrix.
+    fn csc(&self) -> (Vec<usize>, Vec<usize>) {
+        let mut offsets = vec![0];
+        let mut idx = Vec::new();
+        for col in &self.rows {
+            for _a in 0..3 {
+                for &r in col {
+                    idx.extend(3 * r..3 * r + 3);
+                }
+                offsets.push(idx.len());
+            }
+        }
+        (offsets, idx)
+    }
+}
+
+/// The damped normal equations: blocks `H[row][col]` per column in [`Pattern::rows`] order,
+/// and the gradient.
 struct Normal {
-    d: Vec<Matrix3<f64>>,
-    b: Vec<Matrix3<f64>>,
+    blocks: Vec<Vec<Matrix3<f64>>>,
     g: Vec<Vector3<f64>>,
 }
 
 struct Graph<'a> {
-    edges: &'a [Edge],
-    dock: Matrix3<f64>,
-    n: usize,
+    factors: &'a [Factor],
+    robust: Robust,
+    scale: f64,
 }
 
 impl Graph<'_> {
-    fn chi2(&self, x: &[[f64; 3]]) -> f64 {
-        let mut total = 0.0;
-        for e in self.edges {
-            let (r, _, _) = residual(&x[e.i], &x[e.j], &e.z);
-            total += (r.transpose() * e.info * r)[0];
-        }
-        let (r, _, _) = residual(&x[0], &x[self.n - 1], &Vector3::zeros());
-        total + (r.transpose() * self.dock * r)[0]
+    /// Robust cost, and per factor `(s, weight)`.
+    fn cost(&self, x: &[[f64; 3]]) -> f64 {
+        self.factors
+            .iter()
+            .map(|f| {
+                let (r, _, _) = residual(&x[f.i], &x[f.j], &f.z);
+                self.robust.kernel((r.transpose() * f.info * r)[0], self.scale).0
+            })
+            .sum()
     }
 
-    /// Diagonal blocks `D_k`, off-diagonal blocks `B_k = H_{k−1,k}` and gradient `g_k`, for
-    /// nodes `k = 1..n` (index `k − 1`; node 0 is fixed).
-    fn normal(&self, x: &[[f64; 3]]) -> Normal {
-        let m = self.n - 1;
-        let mut d = vec![Matrix3::zeros(); m];
-        let mut b = vec![Matrix3::zeros(); m];
+    fn weights(&self, x: &[[f64; 3]]) -> Vec<f64> {
+        self.factors
+            .iter()
+            .map(|f| {
+                let (r, _, _) = residual(&x[f.i], &x[f.j], &f.z);
+                self.robust.kernel((r.transpose() * f.info * r)[0], self.scale).1
+            })
+            .collect()
+    }
+
+    /// The reweighted normal equations at `x` (node 0 fixed).
+    fn normal(&self, x: &[[f64; 3]], pattern: &Pattern) -> Normal {
+        let m = pattern.rows.len();
+        let mut blocks: Vec<Vec<Matrix3<f64>>> =
+            pattern.rows.iter().map(|r| vec![Matrix3::zeros(); r.len()]).collect();
         let mut g = vec![Vector3::zeros(); m];
-        for e in self.edges {
-            let (r, ja, jb) = residual(&x[e.i], &x[e.j], &e.z);
-            let oja = e.info * ja;
-            let ojb = e.info * jb;
-            let jdx = e.j - 1;
-            d[jdx] += jb.transpose() * ojb;
-            g[jdx] += jb.transpose() * (e.info * r);
-            if e.i > 0 {
-                let idx = e.i - 1;
-                d[idx] += ja.transpose() * oja;
-                g[idx] += ja.transpose() * (e.info * r);
-                // H_{i,j} with i = j − 1: stored at b[j − 1]
-                b[jdx] += ja.transpose() * ojb;
+        for (f, pl) in self.factors.iter().zip(&pattern.places) {
+            let (r, ja, jb) = residual(&x[f.i], &x[f.j], &f.z);
+            let s = (r.transpose() * f.info * r)[0];
+            let w = self.robust.kernel(s, self.scale).1;
+            let info = f.info * w;
+            let (oja, ojb, or) = (info * ja, info * jb, info * r);
+            if let (Some(b), Some(p)) = (f.j.checked_sub(1), pl.jj) {
+                blocks[b][p] += jb.transpose() * ojb;
+                g[b] += jb.transpose() * or;
+            }
+            if let (Some(a), Some(p)) = (f.i.checked_sub(1), pl.ii) {
+                blocks[a][p] += ja.transpose() * oja;
+                g[a] += ja.transpose() * or;
+            }
+            if let (Some(a), Some(b), Some(pij), Some(pji)) =
+                (f.i.checked_sub(1), f.j.checked_sub(1), pl.ij, pl.ji)
+            {
+                // column a, row b: H_{b,a} = J_bᵀ Ω J_a; column b, row a: its transpose
+                let hba = jb.transpose() * oja;
+                blocks[a][pij] += hba;
+                blocks[b][pji] += hba.transpose();
             }
         }
-        let (r, _, jb) = residual(&x[0], &x[self.n - 1], &Vector3::zeros());
-        d[m - 1] += jb.transpose() * self.dock * jb;
-        g[m - 1] += jb.transpose() * (self.dock * r);
-        Normal { d, b, g }
+        Normal { blocks, g }
     }
 }
 
-/// The CSC pattern of the full symmetric block-tridiagonal matrix of `m` 3×3 blocks.
-fn pattern(m: usize) -> (Vec<usize>, Vec<usize>) {
-    let mut offsets = Vec::with_capacity(3 * m + 1);
-    let mut rows = Vec::with_capacity(27 * m);
-    offsets.push(0);
-    for k in 0..m {
-        for _a in 0..3 {
-            let lo = k.saturating_sub(1);
-            let hi = (k + 1).min(m - 1);
-            for blk in lo..=hi {
-                rows.extend(3 * blk..3 * blk + 3);
-            }
-            offsets.push(rows.len());
-        }
-    }
-    (offsets, rows)
-}
-
-/// The values of the damped matrix, in the order of [`pattern`].
-fn values(d: &[Matrix3<f64>], b: &[Matrix3<f64>], lambda: f64, out: &mut Vec<f64>) {
-    let m = d.len();
+/// The values of the damped matrix, in the order of [`Pattern::csc`].
+fn values(pattern: &Pattern, blocks: &[Vec<Matrix3<f64>>], lambda: f64, out: &mut Vec<f64>) {
     out.clear();
-    for k in 0..m {
+    for (col, (rows, bl)) in pattern.rows.iter().zip(blocks).enumerate() {
         for a in 0..3 {
-            if k > 0 {
-                // rows of node k−1, column a of node k: H_{k−1,k}[r][a] = b[k][r][a]
+            for (&row, h) in rows.iter().zip(bl) {
                 for r in 0..3 {
-                    out.push(b[k][(r, a)]);
-                }
-            }
-            for r in 0..3 {
-                let mut v = d[k][(r, a)];
-                if r == a {
-                    v += lambda * v.max(1e-9);
-                }
-                out.push(v);
-            }
-            if k + 1 < m {
-                // rows of node k+1: H_{k+1,k}[r][a] = H_{k,k+1}[a][r] = b[k+1][a][r]
-                for r in 0..3 {
-                    out.push(b[k + 1][(a, r)]);
+                    let mut v = h[(r, a)];
+                    if row == col && r == a {
+                        v += lambda * v.max(1e-9);
+                    }
+                    out.push(v);
                 }
             }
         }
     }
 }
 
-/// Builds and solves the graph on the `nodes` of `input`, and carries every pose along.
+/// Builds and solves the graph on the `nodes` of `input`, and carries every pose along; the
+/// dock factor constrains the heading only with `dock_heading`.
 pub(crate) fn refine_nodes(
     pb_poses: &[pb::Pose2D],
     input: &[P3],
     nodes: &[usize],
     cfg: &PoseGraphConfig,
+    dock_heading: bool,
 ) -> Result<GraphResult, LoopClosureError> {
     let n = nodes.len();
-    let edges = build_edges(pb_poses, input, nodes, cfg);
-    let graph = Graph { edges: &edges, dock: dock_info(cfg), n };
+    let mut factors = odometry_factors(pb_poses, input, nodes, cfg);
+    factors.push(dock_factor(n, cfg, dock_heading));
+    let graph = Graph { factors: &factors, robust: cfg.robust, scale: cfg.robust_scale };
     let mut x: Vec<[f64; 3]> =
         nodes.iter().map(|&i| [input[i].x, input[i].y, input[i].yaw]).collect();
     let m = n - 1;
-    let (offsets, rows) = pattern(m);
+    let pattern = Pattern::new(m, &factors);
+    let (offsets, rows) = pattern.csc();
     let mut vals = Vec::with_capacity(rows.len());
-    let mut cost = graph.chi2(&x);
+    let cost_before = graph.cost(&x);
+    let mut cost = cost_before;
     let mut lambda = 1e-6;
     let mut chol: Option<CscCholesky<f64>> = None;
     let mut iterations = 0;
@@ -279,10 +370,10 @@ pub(crate) fn refine_nodes(
     let mut trial = x.clone();
     'outer: for it in 0..cfg.max_iterations {
         iterations = it + 1;
-        let Normal { d, b, g } = graph.normal(&x);
+        let Normal { blocks, g } = graph.normal(&x, &pattern);
         let mut accepted = false;
         for _retry in 0..12 {
-            values(&d, &b, lambda, &mut vals);
+            values(&pattern, &blocks, lambda, &mut vals);
             let factored = match chol.as_mut() {
                 Some(c) => c.refactor(&vals).is_ok(),
                 None => {
@@ -323,7 +414,7 @@ pub(crate) fn refine_nodes(
                     trial[k][a] = x[k][a] + s;
                 }
             }
-            let new_cost = graph.chi2(&trial);
+            let new_cost = graph.cost(&trial);
             if !new_cost.is_finite() {
                 return Err(LoopClosureError::Diverged { method: "pose-graph", step: it });
             }
@@ -349,6 +440,14 @@ pub(crate) fn refine_nodes(
             break;
         }
     }
+    let weights = graph.weights(&x);
+    let down_weighted = weights.iter().filter(|w| **w < 0.5).count();
+    let dock_residual = factors.iter().zip(&weights).find(|(f, _)| f.kind == FactorKind::Dock).map(
+        |(f, w)| {
+            let (r, _, _) = residual(&x[f.i], &x[f.j], &f.z);
+            (r[0].hypot(r[1]), r[2], *w)
+        },
+    );
     // carry every pose: rigidly with each neighbouring node, blended in time
     let corr: Vec<(f64, f64, f64)> =
         nodes.iter().zip(&x).map(|(&i, s)| (s[0], s[1], s[2] - input[i].yaw)).collect();
@@ -374,7 +473,7 @@ pub(crate) fn refine_nodes(
             yaw: p.yaw + corr[k].2 + alpha * (corr[k + 1].2 - corr[k].2),
         });
     }
-    Ok(GraphResult { poses, iterations, chi2: cost })
+    Ok(GraphResult { poses, iterations, cost_before, cost, down_weighted, dock_residual })
 }
 
 #[cfg(test)]
@@ -402,24 +501,61 @@ mod tests {
         }
     }
 
+    fn factor(kind: FactorKind, i: usize, j: usize) -> Factor {
+        Factor { kind, i, j, z: Vector3::new(0.3, -0.1, 0.2), info: Matrix3::identity() * 2.0 }
+    }
+
+    /// The sparse normal matrix equals the dense `Σ wJᵀΩJ` of every factor, for a chain with a
+    /// dock factor and a factor across the chain (as a landmark's will be).
     #[test]
-    fn pattern_is_symmetric_block_tridiagonal() {
-        let (off, rows) = pattern(3);
-        assert_eq!(off.len(), 10);
-        assert_eq!(rows.len(), 3 * 6 + 3 * 9 + 3 * 6);
-        let mut d = vec![Matrix3::identity() * 4.0; 3];
-        d[1][(0, 1)] = 0.5;
-        d[1][(1, 0)] = 0.5;
-        let mut b = vec![Matrix3::zeros(); 3];
-        b[1][(0, 2)] = 0.25;
-        b[2][(1, 0)] = -0.125;
+    fn normal_matrix_matches_dense_assembly() {
+        let factors = vec![
+            factor(FactorKind::Odometry, 0, 1),
+            factor(FactorKind::Odometry, 1, 2),
+            factor(FactorKind::Odometry, 2, 3),
+            factor(FactorKind::Dock, 0, 3),
+            factor(FactorKind::Dock, 1, 3),
+        ];
+        let x = vec![[0.0, 0.0, 0.0], [1.0, 0.2, 0.3], [1.5, 1.0, 1.2], [0.4, 0.9, 2.5]];
+        let graph = Graph { factors: &factors, robust: Robust::Cauchy, scale: 1.0 };
+        let pattern = Pattern::new(3, &factors);
+        let (off, rows) = pattern.csc();
+        let nm = graph.normal(&x, &pattern);
         let mut v = Vec::new();
-        values(&d, &b, 0.0, &mut v);
-        let csc = CscMatrix::try_from_csc_data(9, 9, off, rows, v).unwrap();
-        let dense = DMatrix::from(&csc);
-        assert_eq!(dense, dense.transpose());
-        assert_eq!(dense[(0, 5)], 0.25);
-        assert_eq!(dense[(4, 6)], -0.125);
-        assert!(CscCholesky::factor(&csc).is_ok());
+        values(&pattern, &nm.blocks, 0.0, &mut v);
+        let sparse = DMatrix::from(&CscMatrix::try_from_csc_data(9, 9, off, rows, v).unwrap());
+        let mut dense = DMatrix::<f64>::zeros(12, 12);
+        let mut grad = DMatrix::<f64>::zeros(12, 1);
+        for f in &factors {
+            let (r, ja, jb) = residual(&x[f.i], &x[f.j], &f.z);
+            let w = Robust::Cauchy.kernel((r.transpose() * f.info * r)[0], 1.0).1;
+            let mut j = DMatrix::<f64>::zeros(3, 12);
+            j.view_mut((0, 3 * f.i), (3, 3)).copy_from(&ja);
+            j.view_mut((0, 3 * f.j), (3, 3)).copy_from(&jb);
+            let info = DMatrix::from_iterator(3, 3, f.info.iter().copied()) * w;
+            dense += j.transpose() * &info * &j;
+            grad += j.transpose() * &info * DMatrix::from_column_slice(3, 1, r.as_slice());
+        }
+        let free = dense.view((3, 3), (9, 9)).clone_owned();
+        assert!((&sparse - &free).abs().max() < 1e-12, "{sparse} vs {free}");
+        assert!((&sparse - sparse.transpose()).abs().max() < 1e-12);
+        for k in 0..3 {
+            for a in 0..3 {
+                assert!((nm.g[k][a] - grad[(3 * (k + 1) + a, 0)]).abs() < 1e-12);
+            }
+        }
+    }
+
+    #[test]
+    fn kernels_and_their_derivatives() {
+        for robust in [Robust::None, Robust::Cauchy, Robust::Huber] {
+            for s in [0.1, 2.0, 30.0] {
+                let h = 1e-6;
+                let fd = (robust.kernel(s + h, 3.0).0 - robust.kernel(s - h, 3.0).0) / (2.0 * h);
+                assert!((fd - robust.kernel(s, 3.0).1).abs() < 1e-6, "{robust:?} at {s}");
+            }
+        }
+        // a residual of 10σ weighs less than a tenth under Cauchy with c = 3
+        assert!(Robust::Cauchy.kernel(100.0, 3.0).1 < 0.1);
     }
 }

@@ -13,9 +13,10 @@
 //!   not constrain.
 //! * **`pose-graph`** ([`graph`], the classical alternative, the default — it measured better
 //!   than the paper's MLP on every row of the README's Table I): nodes at the poses, odometry
-//!   edges weighted by the filter's covariance growth and a heading random walk, and one
-//!   dock-return edge from the last node to the first; Levenberg–Marquardt with the first node
-//!   (the dock) fixed, each step one sparse Cholesky solve (`nalgebra-sparse`).
+//!   factors weighted by the filter's covariance growth and a heading random walk, and one
+//!   dock-return factor from the last node to the first, each under a robust loss;
+//!   Levenberg–Marquardt with the first node (the dock) fixed, each step one sparse Cholesky
+//!   solve (`nalgebra-sparse`).
 //!
 //! Both run on a decimated copy of the trajectory (`rate_hz`) when asked to and interpolate
 //! their corrections back to every input pose, so the output has the input's poses, times and
@@ -45,7 +46,26 @@
 //! pos_floor_m_per_sqrt_m = 0.01
 //! pos_floor_m_per_sqrt_s = 0.01
 //! max_iterations = 20
+//! robust = "cauchy"            # or "huber", "none": the loss on every factor
+//! robust_scale = 3.0           # σ
+//! [stages.config.dock_test]    # the tests before either method applies anything
+//! enabled = true
+//! position_gate = 11.83        # χ², 2 degrees of freedom (99.73 %)
+//! heading_gate = 9.0           # χ², 1 degree of freedom (3σ)
+//! heading_drift_deg_per_min = 1.0
+//! on_heading_rejected = "open" # or "position-only"
 //! ```
+//!
+//! # The dock return is a hypothesis ([`dock`])
+//!
+//! A run the segmenter calls docked ended at rest near its start by the live estimate; the
+//! robot may be seated on its dock, or parked beside it facing another way. Before either
+//! method applies anything, the end position is tested against the start (the filter's
+//! position covariance grown over the run, after the heading drift that explains it), the end
+//! heading against the start heading (the heading drift), and the two against each other
+//! (the heading drift the end position implies), each with a χ² gate. What fails is not
+//! applied, and the run report ([`Report::to_pb`], published on `closure`) says which test
+//! failed with its numbers.
 //!
 //! # What they achieve (tests/synthetic.rs, benches/refine.rs)
 //!
@@ -79,6 +99,7 @@
 //! initialisation uses a splitmix64 generator seeded from the config.
 
 pub mod config;
+pub mod dock;
 pub mod graph;
 pub mod mlp;
 pub mod stage;
@@ -89,7 +110,9 @@ use piggyback_proto::pb;
 
 pub use config::{
     Input, LoopClosureConfig, LoopClosureError, Method, MlpConfig, PoseGraphConfig, Precision,
+    Robust,
 };
+pub use dock::{Decision, DockTest, DockTestConfig, OnHeadingRejected, Verdict};
 pub use stage::LoopClosureStage;
 
 /// What a refinement did.
@@ -97,7 +120,9 @@ pub use stage::LoopClosureStage;
 pub struct Report {
     /// The method used.
     pub method: Method,
-    /// Frames (MLP) or nodes (pose graph) optimised, after decimation.
+    /// The dock tests and what they allowed ([`dock`]).
+    pub verdict: Verdict,
+    /// Frames (MLP) or nodes (pose graph) optimised, after decimation (0: nothing applied).
     pub frames: usize,
     /// Adam epochs or Levenberg–Marquardt iterations run.
     pub iterations: usize,
@@ -105,17 +130,87 @@ pub struct Report {
     pub gap_before_m: f64,
     /// Distance from the last refined pose to the first, m.
     pub gap_after_m: f64,
-    /// The final loss (MLP: the paper's loss; pose graph: χ², Σ eᵀΩe).
+    /// Pose graph: the robust cost Σ ρ(eᵀΩe) at the input (MLP: 0, not kept).
+    pub cost_before: f64,
+    /// The final loss (MLP: the paper's loss; pose graph: the robust cost).
     pub final_loss: f64,
+    /// Pose graph: factors whose final robust weight is below ½.
+    pub down_weighted: usize,
+    /// Pose graph: the dock factor's residual at the solution (m, rad) and its robust weight.
+    pub dock_residual: Option<(f64, f64, f64)>,
     /// Wall time of the refinement, s (the only non-deterministic field).
     pub elapsed_s: f64,
+}
+
+impl Report {
+    /// True when a constraint was applied (the poses are refined).
+    pub fn applied(&self) -> bool {
+        self.verdict.decision != Decision::NotClosed
+    }
+
+    /// The run report as published on `closure`.
+    pub fn to_pb(&self, run_id: &str, t_ns: u64, end_kind: &str, poses: usize) -> pb::ClosureReport {
+        let (dock_m, dock_rad, dock_w) = self.dock_residual.unwrap_or((0.0, 0.0, 0.0));
+        pb::ClosureReport {
+            run_id: run_id.to_string(),
+            t_ns,
+            end_kind: end_kind.to_string(),
+            method: self.method.as_str().to_string(),
+            decision: self.verdict.decision.as_str().to_string(),
+            reason: self.verdict.reason.clone(),
+            tests: self
+                .verdict
+                .tests
+                .iter()
+                .map(|t| pb::ClosureTest {
+                    name: t.name.to_string(),
+                    value: t.value,
+                    sigma: t.sigma,
+                    chi2: t.chi2,
+                    gate: t.gate,
+                    passed: t.passed,
+                })
+                .collect(),
+            gap_before_m: self.gap_before_m,
+            gap_after_m: self.gap_after_m,
+            iterations: u32::try_from(self.iterations).unwrap_or(u32::MAX),
+            cost_before: self.cost_before,
+            cost_after: self.final_loss,
+            down_weighted: u32::try_from(self.down_weighted).unwrap_or(u32::MAX),
+            dock_residual_m: dock_m,
+            dock_residual_rad: dock_rad,
+            dock_weight: dock_w,
+            drift_rad: self.verdict.drift_rad,
+            poses: u32::try_from(poses).unwrap_or(u32::MAX),
+        }
+    }
+}
+
+/// The report of a run that was not refined at all (`decision = "skipped"`): it did not end
+/// at rest near its start, or its refinement failed (`reason`).
+pub fn skipped_report(
+    run_id: &str,
+    t_ns: u64,
+    end_kind: &str,
+    method: Method,
+    reason: String,
+) -> pb::ClosureReport {
+    pb::ClosureReport {
+        run_id: run_id.to_string(),
+        t_ns,
+        end_kind: end_kind.to_string(),
+        method: method.as_str().to_string(),
+        decision: "skipped".into(),
+        reason,
+        ..pb::ClosureReport::default()
+    }
 }
 
 /// A refined trajectory.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Refined {
-    /// One refined pose per input pose: same `t_ns`, covariance copied, `frame_id` from the
-    /// config (`"map"`).
+    /// One pose per input pose: same `t_ns`, covariance copied. Refined (frame `map` from the
+    /// config) when [`Report::applied`], else the input poses unchanged.
     pub poses: Vec<pb::Pose2D>,
     /// What was done.
     pub report: Report,
@@ -129,8 +224,10 @@ pub(crate) struct P3 {
     pub yaw: f64,
 }
 
-/// Refines a run that ended on its dock: the last pose is pulled onto the first and the
-/// correction spread over the run by `cfg.method`.
+/// Refines a run that ended at rest near its start: the dock return is tested first
+/// ([`dock::test_dock_return`]); what passes is applied — the last pose pulled onto the first
+/// and the correction spread over the run by `cfg.method` —, and when nothing passes the
+/// input is handed back unchanged with the report saying why.
 ///
 /// Errors: fewer than 3 poses, a non-finite position or yaw, time going backwards, an invalid
 /// config, or an optimisation that diverged. A non-finite or malformed covariance is treated as
@@ -140,35 +237,65 @@ pub fn refine(poses: &[pb::Pose2D], cfg: &LoopClosureConfig) -> Result<Refined, 
     cfg.validate()?;
     check_input(poses)?;
     let input: Vec<P3> = poses.iter().map(|p| P3 { x: p.x, y: p.y, yaw: p.yaw }).collect();
-    let (out, frames, iterations, final_loss) = match cfg.method {
-        Method::Mlp => {
-            let nodes = select_nodes(poses, cfg.mlp.rate_hz);
-            let r = mlp::refine_nodes(poses, &input, &nodes, &cfg.mlp)?;
-            (r.poses, nodes.len(), r.epochs, r.final_loss)
+    let want_heading = match cfg.method {
+        Method::Mlp => cfg.mlp.yaw_closure_weight > 0.0,
+        Method::PoseGraph => cfg.pose_graph.dock_yaw,
+    };
+    let verdict = dock::test_dock_return(poses, &cfg.dock_test, &cfg.pose_graph, want_heading);
+    let gap = |a: &P3, b: &P3| (a.x - b.x).hypot(a.y - b.y);
+    let n = input.len();
+    let mut report = Report {
+        method: cfg.method,
+        verdict,
+        frames: 0,
+        iterations: 0,
+        gap_before_m: gap(&input[n - 1], &input[0]),
+        gap_after_m: gap(&input[n - 1], &input[0]),
+        cost_before: 0.0,
+        final_loss: 0.0,
+        down_weighted: 0,
+        dock_residual: None,
+        elapsed_s: 0.0,
+    };
+    let heading = report.verdict.decision == Decision::Closed;
+    let out = match (report.verdict.decision, cfg.method) {
+        (Decision::NotClosed, _) => {
+            report.elapsed_s = started.elapsed().as_secs_f64();
+            return Ok(Refined { poses: poses.to_vec(), report });
         }
-        Method::PoseGraph => {
+        (_, Method::Mlp) => {
+            let nodes = select_nodes(poses, cfg.mlp.rate_hz);
+            let mut mlp_cfg = cfg.mlp.clone();
+            if !heading {
+                mlp_cfg.yaw_closure_weight = 0.0;
+            }
+            let r = mlp::refine_nodes(poses, &input, &nodes, &mlp_cfg)?;
+            (report.frames, report.iterations, report.final_loss) = (nodes.len(), r.epochs, r.final_loss);
+            r.poses
+        }
+        (_, Method::PoseGraph) => {
             let nodes = select_nodes(poses, cfg.pose_graph.rate_hz);
-            let r = graph::refine_nodes(poses, &input, &nodes, &cfg.pose_graph)?;
-            (r.poses, nodes.len(), r.iterations, r.chi2)
+            let r = graph::refine_nodes(poses, &input, &nodes, &cfg.pose_graph, heading)?;
+            report.frames = nodes.len();
+            report.iterations = r.iterations;
+            report.cost_before = r.cost_before;
+            report.final_loss = r.cost;
+            report.down_weighted = r.down_weighted;
+            report.dock_residual = r.dock_residual;
+            r.poses
         }
     };
     if let Some(i) =
         out.iter().position(|p| !(p.x.is_finite() && p.y.is_finite() && p.yaw.is_finite()))
     {
         tracing::warn!(pose = i, "loop closure produced a non-finite pose");
-        return Err(LoopClosureError::Diverged { method: cfg.method.as_str(), step: iterations });
+        return Err(LoopClosureError::Diverged {
+            method: cfg.method.as_str(),
+            step: report.iterations,
+        });
     }
-    let gap = |a: &P3, b: &P3| (a.x - b.x).hypot(a.y - b.y);
-    let n = input.len();
-    let report = Report {
-        method: cfg.method,
-        frames,
-        iterations,
-        gap_before_m: gap(&input[n - 1], &input[0]),
-        gap_after_m: gap(&out[n - 1], &out[0]),
-        final_loss,
-        elapsed_s: started.elapsed().as_secs_f64(),
-    };
+    report.gap_after_m = gap(&out[n - 1], &out[0]);
+    report.elapsed_s = started.elapsed().as_secs_f64();
     let poses = poses
         .iter()
         .zip(&out)

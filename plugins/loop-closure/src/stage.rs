@@ -94,17 +94,27 @@ impl LoopClosureStage {
         self.done.push_back(run_id.to_string());
     }
 
-    /// Refines and publishes when both halves of a docked run are in.
+    /// Tests, refines and publishes when both halves of a docked run are in: the run report
+    /// on `closure` always, the refined trajectory when a constraint was applied.
     fn try_close(&mut self, run_id: &str, out: &mut Outputs) -> Result<(), StageError> {
         let Some(i) = self.pending.iter().position(|p| p.run_id == run_id) else { return Ok(()) };
         let p = &self.pending[i];
         let (Some(_), Some((RunKind::Docked, t_ns))) = (&p.poses, p.end) else { return Ok(()) };
         let poses = self.pending.remove(i).and_then(|p| p.poses).unwrap_or_default();
         self.mark_done(run_id);
+        let end_kind = RunKind::Docked.as_str();
         let refined = match crate::refine(&poses, &self.config) {
             Ok(r) => r,
             Err(e) => {
                 tracing::warn!(run = run_id, "loop closure failed: {e}");
+                let report = crate::skipped_report(
+                    run_id,
+                    t_ns,
+                    end_kind,
+                    self.config.method,
+                    format!("refinement failed: {e}"),
+                );
+                out.publish(&names::CLOSURE, t_ns, &report)?;
                 return Err(StageError::sample(e));
             }
         };
@@ -112,15 +122,22 @@ impl LoopClosureStage {
         tracing::info!(
             run = run_id,
             method = r.method.as_str(),
+            decision = r.verdict.decision.as_str(),
             poses = refined.poses.len(),
             frames = r.frames,
             iterations = r.iterations,
             gap_before_m = r.gap_before_m,
             gap_after_m = r.gap_after_m,
             final_loss = r.final_loss,
+            down_weighted = r.down_weighted,
             elapsed_s = r.elapsed_s,
-            "loop closure: run refined"
+            "loop closure: {}",
+            r.verdict.reason
         );
+        out.publish(&names::CLOSURE, t_ns, &r.to_pb(run_id, t_ns, end_kind, poses.len()))?;
+        if !r.applied() {
+            return Ok(());
+        }
         let msg =
             pb::Trajectory { run_id: run_id.to_string(), poses: refined.poses, refined: true };
         out.publish(&names::TRAJECTORY_REFINED, t_ns, &msg)
@@ -133,7 +150,7 @@ impl Stage for LoopClosureStage {
     }
 
     fn outputs(&self) -> Vec<OutputDecl> {
-        vec![OutputDecl::new(&names::TRAJECTORY_REFINED)]
+        vec![OutputDecl::new(&names::TRAJECTORY_REFINED), OutputDecl::new(&names::CLOSURE)]
     }
 
     fn on_event(&mut self, event: &Event<'_>, out: &mut Outputs) -> Result<(), StageError> {
@@ -152,14 +169,21 @@ impl Stage for LoopClosureStage {
             Event::Run(r) if r.kind.is_end() => {
                 if r.kind != RunKind::Docked {
                     if !self.done.iter().any(|d| d == r.run_id) {
-                        tracing::info!(
-                            run = r.run_id,
-                            "loop closure skipped: run {} {} ({}), not back at the dock",
-                            r.run_id,
+                        let reason = format!(
+                            "run {} ({}): not at rest near its start, no closure",
                             r.kind.as_str(),
                             r.reason
                         );
+                        tracing::info!(run = r.run_id, "loop closure skipped: {reason}");
                         self.mark_done(r.run_id);
+                        let report = crate::skipped_report(
+                            r.run_id,
+                            r.t_ns,
+                            r.kind.as_str(),
+                            self.config.method,
+                            reason,
+                        );
+                        out.publish(&names::CLOSURE, r.t_ns, &report)?;
                     }
                     return Ok(());
                 }
@@ -187,20 +211,30 @@ mod tests {
         for side in 0..4 {
             let yaw = side as f64 * std::f64::consts::FRAC_PI_2 + 0.02 * side as f64;
             for _ in 0..20 {
+                // the filter's position variance grows 0.01 m²/s
+                let var = 0.01 * t_ns as f64 * 1e-9;
                 poses.push(pb::Pose2D {
                     t_ns,
                     x,
                     y,
                     yaw,
+                    covariance: vec![var, 0.0, 0.0, 0.0, var, 0.0, 0.0, 0.0, 0.0025],
                     frame_id: "odom".into(),
-                    ..Default::default()
                 });
                 x += 0.1 * yaw.cos();
                 y += 0.1 * yaw.sin();
                 t_ns += 100_000_000;
             }
         }
-        poses.push(pb::Pose2D { t_ns, x, y, yaw: 0.06, ..Default::default() });
+        let var = 0.01 * t_ns as f64 * 1e-9;
+        poses.push(pb::Pose2D {
+            t_ns,
+            x,
+            y,
+            yaw: 0.06,
+            covariance: vec![var, 0.0, 0.0, 0.0, var, 0.0, 0.0, 0.0, 0.0025],
+            ..Default::default()
+        });
         pb::Trajectory { run_id: run_id.into(), poses, refined: false }
     }
 
@@ -211,10 +245,16 @@ mod tests {
     }
 
     fn check_refined(out: &[piggyback_sdk::stage::Published], run_id: &str, t_ns: u64) {
-        assert_eq!(out.len(), 1, "{out:?}");
-        assert_eq!(out[0].stream.name, names::TRAJECTORY_REFINED.name);
-        assert_eq!(out[0].t_ns, t_ns);
-        let t: pb::Trajectory = out[0].decode().unwrap();
+        assert_eq!(out.len(), 2, "{out:?}");
+        assert_eq!(out[0].stream.name, names::CLOSURE.name);
+        let report: pb::ClosureReport = out[0].decode().unwrap();
+        assert_eq!((report.run_id.as_str(), report.end_kind.as_str()), (run_id, "docked"));
+        assert_eq!(report.decision, "closed", "{}", report.reason);
+        assert_eq!(report.tests.len(), 3);
+        assert!(report.tests.iter().all(|t| t.passed));
+        assert_eq!(out[1].stream.name, names::TRAJECTORY_REFINED.name);
+        assert_eq!(out[1].t_ns, t_ns);
+        let t: pb::Trajectory = out[1].decode().unwrap();
         assert_eq!(t.run_id, run_id);
         assert!(t.refined);
         assert_eq!(t.poses.len(), trajectory(run_id).poses.len());
@@ -254,19 +294,43 @@ mod tests {
         check_refined(&out, "m", 8_100_000_000);
     }
 
+    /// The report alone, on `closure`.
+    fn only_report(out: &[piggyback_sdk::stage::Published]) -> pb::ClosureReport {
+        assert_eq!(out.len(), 1, "{out:?}");
+        assert_eq!(out[0].stream.name, names::CLOSURE.name);
+        out[0].decode().unwrap()
+    }
+
     #[test]
     fn aborted_and_ended_runs_are_not_refined() {
         let mut h = stage();
         for (id, kind) in [("a", RunKind::Aborted), ("e", RunKind::Ended)] {
             h.run_event(id, RunKind::Started, 0).unwrap();
             assert!(h.output(&names::TRAJECTORY, 1, &trajectory(id)).unwrap().is_empty());
-            assert!(h.run_event(id, kind, 2).unwrap().is_empty());
+            let r = only_report(&h.run_event(id, kind, 2).unwrap());
+            assert_eq!((r.decision.as_str(), r.end_kind.as_str()), ("skipped", kind.as_str()));
+            assert!(r.reason.contains("not at rest near its start"), "{}", r.reason);
         }
         // the other order: the late trajectory of a handled run is dropped, not kept
         h.run_event("b", RunKind::Started, 3).unwrap();
-        assert!(h.run_event("b", RunKind::Aborted, 4).unwrap().is_empty());
+        only_report(&h.run_event("b", RunKind::Aborted, 4).unwrap());
         assert!(h.output(&names::TRAJECTORY, 5, &trajectory("b")).unwrap().is_empty());
         assert_eq!(h.driver().counters().sample_errors, 0);
+    }
+
+    #[test]
+    fn a_run_that_ends_facing_the_other_way_is_reported_not_refined() {
+        let mut h = stage();
+        h.run_event("t", RunKind::Started, 0).unwrap();
+        let mut t = trajectory("t");
+        if let Some(last) = t.poses.last_mut() {
+            last.yaw = 3.0;
+        }
+        h.output(&names::TRAJECTORY, 8_000_000_000, &t).unwrap();
+        let r = only_report(&h.run_event("t", RunKind::Docked, 8_100_000_000).unwrap());
+        assert_eq!(r.decision, "not-closed");
+        assert!(r.reason.contains("heading test") && r.reason.contains("not applied"), "{}", r.reason);
+        assert!(!r.tests[1].passed);
     }
 
     #[test]
@@ -293,7 +357,8 @@ mod tests {
         let mut t = trajectory("short");
         t.poses.truncate(2);
         h.output(&names::TRAJECTORY, 1, &t).unwrap();
-        assert!(h.run_event("short", RunKind::Docked, 2).unwrap().is_empty());
+        let out = h.run_event("short", RunKind::Docked, 2).unwrap();
+        assert_eq!(only_report(&out).decision, "skipped");
         assert_eq!(h.driver().counters().sample_errors, 1);
         assert!(h.driver().counters().last_error.contains("at least 3 poses"));
     }

@@ -169,3 +169,86 @@ fn mlp_sweep() {
         );
     }
 }
+
+/// The drift case's truth with `extra` appended at its end: each `(dx, dyaw)` a straight of
+/// `dx` m along the current heading or a turn in place by `dyaw` rad, at the common speeds.
+fn ending(extra: &[(f64, f64)], drift_deg: f64, q: f64) -> (Vec<pb::Pose2D>, Vec<pb::Pose2D>) {
+    let mut t = common::truth(14, 10.0);
+    for &(dx, dyaw) in extra {
+        let &(t0, x0, y0, yaw0) = t.last().unwrap();
+        let steps = ((dx.abs() / 0.03).max(dyaw.abs() / 0.157)).ceil().max(1.0) as usize;
+        for k in 1..=steps {
+            let u = k as f64 / steps as f64;
+            t.push((
+                t0 + k as f64 / common::RATE_HZ,
+                x0 + u * dx * yaw0.cos(),
+                y0 + u * dx * yaw0.sin(),
+                yaw0 + u * dyaw,
+            ));
+        }
+    }
+    (common::to_pb(&t, q), common::to_pb(&common::drifted(&t, drift_deg), q))
+}
+
+/// Largest distance between two trajectories' poses, m.
+fn moved(a: &[pb::Pose2D], b: &[pb::Pose2D]) -> f64 {
+    a.iter().zip(b).map(|(a, b)| (a.x - b.x).hypot(a.y - b.y)).fold(0.0f64, f64::max)
+}
+
+/// Heading error after the best constant offset (as the eval scores it), RMS and max, degrees.
+fn heading_error_deg(est: &[pb::Pose2D], truth: &[pb::Pose2D]) -> (f64, f64) {
+    use piggyback_proto::geometry::wrap_angle;
+    let d: Vec<f64> = est.iter().zip(truth).map(|(a, b)| wrap_angle(a.yaw - b.yaw)).collect();
+    let (s, c) = d.iter().fold((0.0, 0.0), |(s, c), e| (s + e.sin(), c + e.cos()));
+    let mean = s.atan2(c);
+    let e: Vec<f64> = d.iter().map(|e| wrap_angle(e - mean).to_degrees()).collect();
+    let rms = (e.iter().map(|v| v * v).sum::<f64>() / e.len() as f64).sqrt();
+    (rms, e.iter().fold(0.0f64, |m, v| m.max(v.abs())))
+}
+
+/// The robot turned round on the spot at the end (it ends at rest where it started, facing
+/// the other way): nothing applied, by either method, and the report says why.
+#[test]
+fn a_run_that_ends_180_degrees_off_keeps_its_open_trajectory() {
+    let (_, est) = ending(&[(0.0, std::f64::consts::PI)], 5.0, 1e-3);
+    for method in [Method::PoseGraph, Method::Mlp] {
+        let r = refine(&est, &cfg(method)).unwrap();
+        println!("{}: {}", method.as_str(), r.report.verdict.reason);
+        assert!(!r.report.applied(), "{:?}", r.report.verdict);
+        assert!(moved(&r.poses, &est) < 0.01);
+        let heading = &r.report.verdict.tests[1];
+        assert!(!heading.passed && heading.value.abs().to_degrees() > 170.0, "{heading:?}");
+        assert!(r.report.verdict.reason.contains("heading test: -175.0° off"), "{}", r.report.verdict.reason);
+        assert!(r.report.verdict.reason.contains("not applied"));
+    }
+}
+
+/// Parked 1.5 m beyond the dock, facing the way it left: the position test fails (the filter's
+/// position σ is 0.24 m at the end), nothing is applied.
+#[test]
+fn a_run_parked_1_5_m_from_the_dock_is_not_closed() {
+    let (_, est) = ending(&[(0.0, -std::f64::consts::FRAC_PI_2), (1.5, 0.0), (0.0, std::f64::consts::FRAC_PI_2)], 5.0, 1e-4);
+    let r = refine(&est, &cfg(Method::PoseGraph)).unwrap();
+    println!("{}", r.report.verdict.reason);
+    assert!(!r.report.applied(), "{:?}", r.report.verdict);
+    assert!(moved(&r.poses, &est) < 0.01);
+}
+
+/// Seated with a 2° docking error (the end heading 2° off the start's) and a 15° drift: closed,
+/// the heading error (after the best constant offset, as the eval scores it) under 1°.
+#[test]
+fn a_seated_run_with_a_2_degree_docking_error_is_closed() {
+    let (truth, est) = ending(&[(0.0, 2f64.to_radians())], 15.0, 1e-3);
+    let (before, _) = heading_error_deg(&est, &truth);
+    for method in [Method::PoseGraph] {
+        let r = refine(&est, &cfg(method)).unwrap();
+        let (rms, max) = heading_error_deg(&r.poses, &truth);
+        println!(
+            "{}: {} — heading error RMS {before:.2}° → {rms:.2}°, max {max:.2}°",
+            method.as_str(),
+            r.report.verdict.reason
+        );
+        assert_eq!(r.report.verdict.decision, piggyback_loop_closure::Decision::Closed);
+        assert!(rms < 1.0 && max < 1.5, "RMS {rms}°, max {max}°");
+    }
+}

@@ -52,7 +52,7 @@ use crate::stage::RunKind;
 
 /// The reason of a run end that an end command caused; a replay of a recording honours the
 /// recorded ones (they are the only run events it does not recompute).
-pub const END_COMMAND: &str = "end command";
+pub use piggyback_proto::names::END_COMMAND;
 
 /// The IMU rest detector's settings.
 #[derive(Debug, Clone, PartialEq, serde::Deserialize, serde::Serialize)]

@@ -1,0 +1,460 @@
+//! The dock return as a hypothesis, tested before any constraint is applied.
+//!
+//! A run the segmenter calls `docked` ended at rest near its start *by the live estimate*;
+//! whether the robot is seated on its dock facing as it left, parked beside it, or stopped
+//! after a failed docking, the estimate alone cannot say for sure. The closure's constraints
+//! (end position = start, end heading = start heading) are therefore tested against the run's
+//! own uncertainty first, each on its own, with a χ² gate ([`test_dock_return`]):
+//!
+//! * **the drift model.** Under the hypothesis "seated", the odometry's end pose differs from
+//!   its start pose only by what it drifted: a heading error `δ` that grows linearly over the
+//!   run (a residual yaw-rate bias, what the odometry's heading does on held-out runs), of σ
+//!   `σ_δ = heading_drift_deg_per_min × T`, which turned every step of the path with it — taken
+//!   out again, the path closes: `e(δ) = Σ_k R(−δ w_k) d_k ≈ 0` for the path's steps `d_k` at the
+//!   run's time fractions `w_k` —, plus a position error that is not the heading's, of
+//!   covariance `Σ_p = P_end − P_start` (the filter's position covariance grown over the run,
+//!   floored as the pose graph floors it) `+ dock_sigma_m² I`; and a docking error in heading
+//!   of σ `σ_dock = dock_yaw_sigma_deg`;
+//! * **the position test** (χ², 2 degrees of freedom): the end gap after the heading drift
+//!   that explains it best, `min_δ e(δ)ᵀ Σ_p⁻¹ e(δ) + δ² / σ_δ²` (in the linear case exactly
+//!   the end gap's Mahalanobis distance under `Σ_p + σ_δ² a aᵀ`, `a = ∂e/∂δ`). Failed: the
+//!   robot is not back at the dock; no closure;
+//! * **the heading test** (χ², 1 degree of freedom): the end heading against the start
+//!   heading, `wrap(ψ_T − ψ_0)² / (σ_δ² + σ_dock²)`;
+//! * **the consistency test** (χ², 1 degree of freedom): two estimates of the same drift, the
+//!   end heading's `wrap(ψ_T − ψ_0)` and the end position's alone
+//!   `δ̂ = argmin e(δ)ᵀ Σ_p⁻¹ e(δ)` (of variance `1 / (aᵀ Σ_p⁻¹ a)`; no prior, it is common to
+//!   both), against each other. A seated robot's end heading is explained by the same drift
+//!   that moved its end position; a robot parked facing another way shows a heading the
+//!   position does not explain. This test, not the heading test alone, is what catches a
+//!   robot parked a few tens of degrees off, within what the heading may have drifted; where
+//!   the path cannot tell (its steps' time-weighted sum `a` near zero) it passes.
+//!
+//! A failed heading or consistency test means the robot does not face the way it left: it
+//! is not seated on its dock (a seated robot faces the dock's way), so by default
+//! (`on_heading_rejected = "open"`) nothing is applied — closing only the position of such
+//! runs measured worse than the open trajectory (the README's Table I per end kind);
+//! `"position-only"` applies the position constraint alone.
+
+use nalgebra::{Matrix2, Vector2};
+use serde::{Deserialize, Serialize};
+
+use piggyback_proto::geometry::wrap_angle;
+use piggyback_proto::pb;
+
+use crate::config::PoseGraphConfig;
+
+/// What to do when the heading (or consistency) test fails.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+pub enum OnHeadingRejected {
+    /// Nothing applied: the run keeps its open trajectory (the default).
+    #[default]
+    #[serde(rename = "open")]
+    Open,
+    /// The position constraint alone.
+    #[serde(rename = "position-only")]
+    PositionOnly,
+}
+
+/// `[stages.config.dock_test]`: the tests a dock return must pass.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct DockTestConfig {
+    /// Test at all. Default true; false applies every constraint untested (as before).
+    pub enabled: bool,
+    /// Gate of the position test, χ² with 2 degrees of freedom. Default 11.83 (99.73 %, the
+    /// two-dimensional "3σ").
+    pub position_gate: f64,
+    /// Gate of the heading and consistency tests, χ² with 1 degree of freedom. Default 9
+    /// (3σ).
+    pub heading_gate: f64,
+    /// σ of the odometry's heading drift per minute of the run, degrees (it grows linearly:
+    /// a residual yaw-rate bias). Default 1.0: 20 minutes, 20°.
+    pub heading_drift_deg_per_min: f64,
+    /// `"open"` (default: nothing applied) or `"position-only"`.
+    pub on_heading_rejected: OnHeadingRejected,
+}
+
+impl Default for DockTestConfig {
+    fn default() -> Self {
+        Self {
+            enabled: true,
+            position_gate: 11.83,
+            heading_gate: 9.0,
+            heading_drift_deg_per_min: 1.0,
+            on_heading_rejected: OnHeadingRejected::Open,
+        }
+    }
+}
+
+/// One test's numbers.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct DockTest {
+    /// `"position"`, `"heading"` or `"consistency"`.
+    pub name: &'static str,
+    /// The offset tested: m (position, after the best heading drift) or rad.
+    pub value: f64,
+    /// Its σ under the hypothesis, same unit (position: along the offset).
+    pub sigma: f64,
+    /// Its χ².
+    pub chi2: f64,
+    /// The gate.
+    pub gate: f64,
+    /// `chi2 <= gate`.
+    pub passed: bool,
+}
+
+impl DockTest {
+    /// `heading test: 171.0° off, 3σ = 14.2°: passed` (the value and the gate in the value's
+    /// unit: the gate is `√gate · σ`).
+    pub fn sentence(&self) -> String {
+        let k = self.gate.sqrt();
+        let verdict = if self.passed { "passed" } else { "failed" };
+        match self.name {
+            "position" => format!(
+                "position test: end {:.2} m from the start after the heading drift, {k:.1}σ = {:.2} m: {verdict}",
+                self.value,
+                k * self.sigma
+            ),
+            name => format!(
+                "{name} test: {:.1}° off, {k:.1}σ = {:.1}°: {verdict}",
+                self.value.to_degrees(),
+                (k * self.sigma).to_degrees()
+            ),
+        }
+    }
+}
+
+/// What the tests decided.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Decision {
+    /// Position and heading applied.
+    Closed,
+    /// The position alone (the heading failed, `on_heading_rejected = "position-only"`, or
+    /// `pose_graph.dock_yaw = false`).
+    PositionOnly,
+    /// Nothing applied: the open trajectory stands.
+    NotClosed,
+}
+
+impl Decision {
+    /// `closed`, `position-only` or `not-closed`.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Decision::Closed => "closed",
+            Decision::PositionOnly => "position-only",
+            Decision::NotClosed => "not-closed",
+        }
+    }
+}
+
+/// The tests' outcome.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Verdict {
+    /// Position, heading, consistency (empty when the tests are off).
+    pub tests: Vec<DockTest>,
+    /// What may be applied.
+    pub decision: Decision,
+    /// The heading drift that best explains the end position alone, rad (the consistency
+    /// test's `δ̂`).
+    pub drift_rad: f64,
+    /// One sentence: what was decided and why, with the numbers.
+    pub reason: String,
+}
+
+/// Steps of the path: `(time fraction at the step's middle, displacement)`, on the poses at
+/// `nodes`.
+fn steps(poses: &[pb::Pose2D], nodes: &[usize]) -> Vec<(f64, Vector2<f64>)> {
+    let t0 = poses[0].t_ns;
+    let span = (poses[poses.len() - 1].t_ns - t0).max(1) as f64;
+    nodes
+        .windows(2)
+        .map(|w| {
+            let (a, b) = (&poses[w[0]], &poses[w[1]]);
+            let mid = 0.5 * ((a.t_ns - t0) as f64 + (b.t_ns - t0) as f64) / span;
+            (mid, Vector2::new(b.x - a.x, b.y - a.y))
+        })
+        .collect()
+}
+
+/// The end gap of the path with a heading drift `δ w` taken out of each step,
+/// `e(δ) = Σ R(−δ w) d`, and `∂e/∂δ = −Σ w J R(−δ w) d`.
+fn dedrifted_gap(steps: &[(f64, Vector2<f64>)], delta: f64) -> (Vector2<f64>, Vector2<f64>) {
+    let mut e = Vector2::zeros();
+    let mut de = Vector2::zeros();
+    for (w, d) in steps {
+        let (s, c) = (-delta * w).sin_cos();
+        let r = Vector2::new(c * d.x - s * d.y, s * d.x + c * d.y);
+        e += r;
+        de -= Vector2::new(-r.y, r.x) * *w;
+    }
+    (e, de)
+}
+
+/// The minimum of `cost` over `[−π, π]`: a 1° grid, then a golden-section search around the
+/// best grid point.
+fn minimise(cost: impl Fn(f64) -> f64) -> f64 {
+    let pi = std::f64::consts::PI;
+    let best = (0..=360)
+        .map(|i| -pi + 2.0 * pi * f64::from(i) / 360.0)
+        .min_by(|a, b| cost(*a).total_cmp(&cost(*b)))
+        .unwrap_or(0.0);
+    let step = 1f64.to_radians();
+    let (mut lo, mut hi) = (best - step, best + step);
+    let g = 0.5 * (5f64.sqrt() - 1.0);
+    for _ in 0..40 {
+        let (a, b) = (hi - g * (hi - lo), lo + g * (hi - lo));
+        if cost(a) < cost(b) {
+            hi = b;
+        } else {
+            lo = a;
+        }
+    }
+    0.5 * (lo + hi)
+}
+
+/// The 2×2 position block of a `Pose2D` covariance (symmetrised), if it is well formed.
+pub(crate) fn position_covariance(p: &pb::Pose2D) -> Option<Matrix2<f64>> {
+    let c = &p.covariance;
+    (c.len() == 9 && c.iter().all(|v| v.is_finite()))
+        .then(|| Matrix2::new(c[0], 0.5 * (c[1] + c[3]), 0.5 * (c[1] + c[3]), c[4]))
+}
+
+/// `cov` with its eigenvalues floored at `floor` (`floor · I` when unknown).
+pub(crate) fn floored(cov: Option<Matrix2<f64>>, floor: f64) -> Matrix2<f64> {
+    let Some(c) = cov else { return Matrix2::identity() * floor };
+    let eig = c.symmetric_eigen();
+    let v = eig.eigenvectors;
+    let l = eig.eigenvalues.map(|l| l.max(floor));
+    v * Matrix2::from_diagonal(&l) * v.transpose()
+}
+
+/// Tests the dock return of `poses` (a run's trajectory, at least 3 poses, checked by the
+/// caller) under `cfg` (see the module docs). `graph` gives the dock's σ and the position
+/// floors; `want_heading` is false when the method closes the position only
+/// (`pose_graph.dock_yaw = false`, the paper's MLP loss): every test still gates it, since a
+/// robot that does not face the way it left is not on its dock.
+pub fn test_dock_return(
+    poses: &[pb::Pose2D],
+    cfg: &DockTestConfig,
+    graph: &PoseGraphConfig,
+    want_heading: bool,
+) -> Verdict {
+    let full = if want_heading { Decision::Closed } else { Decision::PositionOnly };
+    if !cfg.enabled {
+        return Verdict {
+            tests: Vec::new(),
+            decision: full,
+            drift_rad: 0.0,
+            reason: "dock tests off (dock_test.enabled = false): every constraint applied"
+                .into(),
+        };
+    }
+    let n = poses.len();
+    let (first, last) = (&poses[0], &poses[n - 1]);
+    let t_s = (last.t_ns - first.t_ns) as f64 * 1e-9;
+    let nodes = crate::select_nodes(poses, 2.0);
+    let steps = steps(poses, &nodes);
+    let path_m: f64 = steps.iter().map(|(_, d)| d.norm()).sum();
+    // the position error that is not the heading's, and the seated robot's own spread
+    let floor = (graph.pos_floor_m_per_sqrt_m.powi(2) * path_m
+        + graph.pos_floor_m_per_sqrt_s.powi(2) * t_s)
+        .max(1e-8);
+    let growth = match (position_covariance(first), position_covariance(last)) {
+        (Some(a), Some(b)) => Some(b - a),
+        _ => None,
+    };
+    let sigma_p = floored(growth, floor) + Matrix2::identity() * graph.dock_sigma_m.powi(2);
+    let info_p = sigma_p.try_inverse().unwrap_or_else(|| Matrix2::identity() / floor);
+    let sd = (cfg.heading_drift_deg_per_min.to_radians() * t_s / 60.0).max(1e-6);
+    let dp = Vector2::new(last.x - first.x, last.y - first.y);
+    let mahalanobis = |e: Vector2<f64>| (e.transpose() * info_p * e)[0];
+    // the position test: the end gap after the drift that explains it best, with the drift's
+    // own prior (its χ² is the end gap's against Σ_p + the drift's effect)
+    let with_prior = minimise(|d| mahalanobis(dedrifted_gap(&steps, d).0) + (d / sd).powi(2));
+    let (resid, _) = dedrifted_gap(&steps, with_prior);
+    let chi2_p = mahalanobis(resid) + (with_prior / sd).powi(2);
+    let along = if resid.norm() > 1e-12 { resid / resid.norm() } else { Vector2::x() };
+    let position = DockTest {
+        name: "position",
+        value: resid.norm(),
+        sigma: (along.transpose() * sigma_p * along)[0].sqrt(),
+        chi2: chi2_p,
+        gate: cfg.position_gate,
+        passed: chi2_p <= cfg.position_gate,
+    };
+    let sdock = graph.dock_yaw_sigma_deg.to_radians();
+    let rh = wrap_angle(last.yaw - first.yaw);
+    let sh = (sd * sd + sdock * sdock).sqrt();
+    let heading = DockTest {
+        name: "heading",
+        value: rh,
+        sigma: sh,
+        chi2: (rh / sh).powi(2),
+        gate: cfg.heading_gate,
+        passed: (rh / sh).powi(2) <= cfg.heading_gate,
+    };
+    // the consistency test: two estimates of the same drift, the end heading's and the end
+    // position's alone (no prior: it is common to both)
+    let drift = minimise(|d| mahalanobis(dedrifted_gap(&steps, d).0));
+    let (_, de) = dedrifted_gap(&steps, drift);
+    let var_drift = 1.0 / mahalanobis(de).max(1e-12);
+    let c = wrap_angle(rh - drift);
+    let sc = (var_drift + sdock * sdock).sqrt();
+    let consistency = DockTest {
+        name: "consistency",
+        value: c,
+        sigma: sc,
+        chi2: (c / sc).powi(2),
+        gate: cfg.heading_gate,
+        passed: (c / sc).powi(2) <= cfg.heading_gate,
+    };
+    let tests = vec![position, heading, consistency];
+    let failed: Vec<String> = tests.iter().filter(|t| !t.passed).map(DockTest::sentence).collect();
+    let (decision, reason) = if !tests[0].passed {
+        (
+            Decision::NotClosed,
+            format!("{}: not docked, no closure", tests[0].sentence()),
+        )
+    } else if failed.is_empty() {
+        let all = tests.iter().map(DockTest::sentence).collect::<Vec<_>>().join("; ");
+        if want_heading {
+            (Decision::Closed, all)
+        } else {
+            (Decision::PositionOnly, format!("{all}; the method closes the position only"))
+        }
+    } else {
+        match cfg.on_heading_rejected {
+            OnHeadingRejected::Open => (
+                Decision::NotClosed,
+                format!("{}: not applied (not facing the way it left: not seated), no closure", failed.join("; ")),
+            ),
+            OnHeadingRejected::PositionOnly => (
+                Decision::PositionOnly,
+                format!("{}: heading not applied, position only", failed.join("; ")),
+            ),
+        }
+    };
+    Verdict { tests, decision, drift_rad: drift, reason }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A lawnmower loop at 0.3 m/s, 10 Hz, back to its start; the heading error grows linearly
+    /// to `drift` rad; the end is then turned by `end_turn` rad and moved by `end_offset` m
+    /// (a robot that parked). Position σ grows as 0.02 m/√s.
+    pub(crate) fn run(drift: f64, end_turn: f64, end_offset: [f64; 2]) -> Vec<pb::Pose2D> {
+        let mut truth = Vec::new();
+        let (mut x, mut y, mut yaw) = (0.0f64, 0.0f64, 0.0f64);
+        let legs: Vec<(f64, f64)> = (0..8)
+            .flat_map(|i| {
+                let turn = if i % 2 == 0 { 1.0 } else { -1.0 };
+                [(8.0, 0.0), (0.0, turn * std::f64::consts::FRAC_PI_2), (0.5, 0.0), (0.0, turn * std::f64::consts::FRAC_PI_2)]
+            })
+            .collect();
+        for (dist, turn) in legs {
+            if dist > 0.0 {
+                for _ in 0..(dist / 0.03) as usize {
+                    truth.push((x, y, yaw));
+                    x += 0.03 * yaw.cos();
+                    y += 0.03 * yaw.sin();
+                }
+            } else {
+                for i in 0..20 {
+                    truth.push((x, y, yaw + turn * f64::from(i) / 20.0));
+                }
+                yaw += turn;
+            }
+        }
+        // home along x = 0 then y back to the start
+        while y.abs() > 0.03 {
+            truth.push((x, y, -y.signum() * std::f64::consts::FRAC_PI_2));
+            y -= 0.03 * y.signum();
+        }
+        while x.abs() > 0.03 {
+            truth.push((x, y, std::f64::consts::PI));
+            x -= 0.03 * x.signum();
+        }
+        truth.push((end_offset[0], end_offset[1], end_turn));
+        let n = truth.len();
+        // the odometry: truth with a linear heading error carried through the path
+        let mut out = Vec::with_capacity(n);
+        let (mut ex, mut ey) = (0.0, 0.0);
+        for i in 0..n {
+            let w = i as f64 / (n - 1) as f64;
+            if i > 0 {
+                let (dx, dy) = (truth[i].0 - truth[i - 1].0, truth[i].1 - truth[i - 1].1);
+                let (s, c) = (drift * w).sin_cos();
+                ex += c * dx - s * dy;
+                ey += s * dx + c * dy;
+            }
+            let var = 0.02f64.powi(2) * i as f64 * 0.1;
+            out.push(pb::Pose2D {
+                t_ns: i as u64 * 100_000_000,
+                x: ex,
+                y: ey,
+                yaw: truth[i].2 + drift * w,
+                covariance: vec![var, 0.0, 0.0, 0.0, var, 0.0, 0.0, 0.0, 0.0025],
+                frame_id: "odom".into(),
+            });
+        }
+        out
+    }
+
+    fn verdict(p: &[pb::Pose2D]) -> Verdict {
+        test_dock_return(p, &DockTestConfig::default(), &PoseGraphConfig::default(), true)
+    }
+
+    #[test]
+    fn a_seated_run_passes_every_test_and_the_drift_is_found() {
+        let p = run(12f64.to_radians(), 0.0, [0.0, 0.0]);
+        let v = verdict(&p);
+        assert_eq!(v.decision, Decision::Closed, "{}", v.reason);
+        assert!((v.drift_rad.to_degrees() - 12.0).abs() < 1.0, "{}", v.drift_rad.to_degrees());
+    }
+
+    #[test]
+    fn a_robot_facing_the_other_way_fails_the_heading_test() {
+        let p = run(5f64.to_radians(), 171f64.to_radians(), [0.0, 0.0]);
+        let v = verdict(&p);
+        assert_eq!(v.decision, Decision::NotClosed);
+        assert!(!v.tests[1].passed);
+        assert!(v.reason.contains("heading test: 176.0° off"), "{}", v.reason);
+    }
+
+    #[test]
+    fn a_turn_within_the_drift_fails_the_consistency_test() {
+        // 20° off: within the heading's 3σ (27° for this 4-minute run at 2°/min), but not
+        // what the end position says the heading drifted
+        let p = run(3f64.to_radians(), 20f64.to_radians(), [0.0, 0.0]);
+        let loose = DockTestConfig { heading_drift_deg_per_min: 2.0, ..DockTestConfig::default() };
+        let v = test_dock_return(&p, &loose, &PoseGraphConfig::default(), true);
+        assert!(v.tests[1].passed, "{}", v.reason);
+        assert!(!v.tests[2].passed, "{}", v.reason);
+        assert_eq!(v.decision, Decision::NotClosed);
+        let cfg = DockTestConfig { on_heading_rejected: OnHeadingRejected::PositionOnly, ..loose };
+        let v = test_dock_return(&p, &cfg, &PoseGraphConfig::default(), true);
+        assert_eq!(v.decision, Decision::PositionOnly);
+    }
+
+    #[test]
+    fn a_robot_parked_away_fails_the_position_test() {
+        let p = run(3f64.to_radians(), 0.0, [1.5, 0.0]);
+        let v = verdict(&p);
+        assert!(!v.tests[0].passed, "{}", v.reason);
+        assert_eq!(v.decision, Decision::NotClosed);
+        assert!(v.reason.contains("not docked"), "{}", v.reason);
+    }
+
+    #[test]
+    fn off_applies_everything() {
+        let p = run(0.0, 3.0, [5.0, 0.0]);
+        let cfg = DockTestConfig { enabled: false, ..DockTestConfig::default() };
+        let v = test_dock_return(&p, &cfg, &PoseGraphConfig::default(), true);
+        assert_eq!(v.decision, Decision::Closed);
+        assert!(v.tests.is_empty());
+    }
+}
