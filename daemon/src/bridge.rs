@@ -214,10 +214,14 @@ impl Bridge {
             .declare_queryable(&key)
             .callback(move |q| {
                 let Some(bytes) = get(&lock(&l)) else {
-                    let _ = q.reply_err(format!("no {} yet: the run has not produced one", stream.name)).wait();
+                    let _ = q
+                        .reply_err(format!("no {} yet: the run has not produced one", stream.name))
+                        .wait();
                     return;
                 };
-                if let Err(e) = q.reply(reply_key.clone(), bytes).encoding(encoding(stream.schema)).wait() {
+                if let Err(e) =
+                    q.reply(reply_key.clone(), bytes).encoding(encoding(stream.schema)).wait()
+                {
                     tracing::warn!(error = %e, "{} reply failed", stream.name);
                 }
             })

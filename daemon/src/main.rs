@@ -568,6 +568,19 @@ fn mapping_configs(
     Ok((capture, mapping))
 }
 
+/// The config's loop-closure stage settings (the built-in defaults without one).
+fn loop_closure_config(
+    cfg: &config::Config,
+    path: Option<&Path>,
+) -> anyhow::Result<piggyback_loop_closure::LoopClosureConfig> {
+    let name = path.map_or(config::BUILTIN_NAME.to_string(), |p| p.display().to_string());
+    match cfg.stages.iter().find(|s| s.kind == stages::LOOP_CLOSURE) {
+        Some(s) => piggyback_loop_closure::LoopClosureConfig::from_toml(&s.config)
+            .with_context(|| format!("{name}: stages.{}.config", s.name)),
+        None => Ok(Default::default()),
+    }
+}
+
 fn counter(label: &str) -> impl FnMut(u64, u64) {
     let bar = progress::bar(0, label);
     move |done, total| {
@@ -727,7 +740,10 @@ fn real_main(cli: Cli) -> anyhow::Result<u8> {
                 }
             }
             if !no_loop_closure {
-                methods = methods.into_iter().map(|m| m.with_closures()).collect();
+                // the closure rows with the config's loop-closure settings (dock tests, robust
+                // loss), each with its row's method
+                let lc = loop_closure_config(&load_config(config.as_deref())?, config.as_deref())?;
+                methods = methods.into_iter().map(|m| m.with_closures_from(&lc)).collect();
             }
             // The runs as the daemon with this config (or the built-in one) segments them.
             let segmentation = load_config(config.as_deref())?.runs;

@@ -96,6 +96,16 @@ impl EvalMethod {
         self
     }
 
+    /// [`Self::with_closures`], each closure row's settings `base` (the config file's
+    /// loop-closure stage: dock tests, robust loss, …) with the row's method.
+    pub fn with_closures_from(self, base: &LoopClosureConfig) -> Self {
+        let mut m = self.with_closures();
+        for c in &mut m.closures {
+            c.config = LoopClosureConfig { method: c.config.method, ..base.clone() };
+        }
+        m
+    }
+
     /// With the loop-closed rows the README's Table I shows: the paper's MLP for the RAE rows
     /// (RAE-LC) and the heading-frame network, the pose graph beside it for RAE K = 5 and the
     /// heading-frame network.
@@ -159,6 +169,9 @@ pub struct EvalReport {
     /// Each closure row with its open row: `(closed label, open label)`.
     #[serde(default)]
     pub closure_of: Vec<(String, String)>,
+    /// Every run report of every closure row: `(recording, row, decision, reason)`.
+    #[serde(default)]
+    pub decisions: Vec<(String, String, String, String)>,
 }
 
 /// A closed row counts as worse than its open row on a run when its error is more than this
@@ -170,7 +183,8 @@ pub const WORSE_FRACTION: f64 = 0.05;
 /// metadata).
 pub fn end_kind(path: &Path) -> String {
     let meta = piggyback_proto::recording::Reader::open(path).and_then(|r| r.metadata());
-    let Some(params) = meta.ok().and_then(|m| m.get("piggyback.sim").and_then(|s| s.get("params").cloned()))
+    let Some(params) =
+        meta.ok().and_then(|m| m.get("piggyback.sim").and_then(|s| s.get("params").cloned()))
     else {
         return "unknown".into();
     };
@@ -228,12 +242,8 @@ impl EvalReport {
         }
         let mut t = String::new();
         for kind in kinds {
-            let recs: Vec<&str> = self
-                .end_kinds
-                .iter()
-                .filter(|(_, k)| k == kind)
-                .map(|(r, _)| r.as_str())
-                .collect();
+            let recs: Vec<&str> =
+                self.end_kinds.iter().filter(|(_, k)| k == kind).map(|(r, _)| r.as_str()).collect();
             t.push_str(&format!("\nRuns that end {kind} ({}):\n\n", recs.len()));
             let rows: Vec<TableRow> = self
                 .table
@@ -245,7 +255,9 @@ impl EvalReport {
                 })
                 .collect();
             t.push_str(&table_i(&rows));
-            t.push_str("\n| Closed row | worse than open by > 5 % (RTE / RTE-metric) |\n|---|---:|\n");
+            t.push_str(
+                "\n| Closed row | worse than open by > 5 % (RTE / RTE-metric) |\n|---|---:|\n",
+            );
             for (closed, open) in &self.closure_of {
                 let (mut worse, mut worse_metric, mut n) = (0, 0, 0);
                 for r in &recs {
@@ -374,6 +386,8 @@ struct Scored {
     open: Vec<Pose>,
     closed: Vec<(Vec<Pose>, usize)>,
     runs: usize,
+    /// Per closure row, its run reports.
+    reports: Vec<Vec<pb::ClosureReport>>,
 }
 
 fn run_method(
@@ -396,10 +410,24 @@ fn run_method(
     let out = p.run_file(path, &spec, &mut |_| {})?;
     let open: Vec<Pose> = out.decoded::<pb::Pose2D>(&names::POSE)?.iter().map(Pose::from).collect();
     let mut closed = Vec::new();
+    let mut reports = Vec::new();
     for i in 0..closures.len() {
         let stage = format!("closure-{i}");
+        let mut of_row = Vec::new();
+        for c in out
+            .published
+            .iter()
+            .filter(|c| c.stage == stage && c.message.stream.name == names::CLOSURE.name)
+        {
+            of_row.push(c.message.decode()?);
+        }
+        reports.push(of_row);
         let mut refined: Vec<pb::Trajectory> = Vec::new();
-        for c in out.published.iter().filter(|c| c.stage == stage) {
+        for c in out
+            .published
+            .iter()
+            .filter(|c| c.stage == stage && c.message.stream.name == names::TRAJECTORY_REFINED.name)
+        {
             refined.push(c.message.decode()?);
         }
         // Each run: its refined poses if it was refined, else its open ones.
@@ -420,7 +448,7 @@ fn run_method(
     }
     let docked = out.runs.iter().filter(|r| r.kind == RunKind::Docked).count();
     tracing::debug!(recording = %path.display(), runs = out.runs.len(), docked, "segmented");
-    Ok(Scored { open, closed, runs: out.runs.len() })
+    Ok(Scored { open, closed, runs: out.runs.len(), reports })
 }
 
 fn stage_config_error(
@@ -491,6 +519,7 @@ pub fn eval_runs(
     let mut per_row: Vec<Vec<Vec<GridMetrics>>> = vec![Vec::new(); labels.len()];
     let mut heading = Vec::new();
     let mut end_kinds = Vec::new();
+    let mut decisions = Vec::new();
     let closure_of = methods
         .iter()
         .flat_map(|m| m.closures.iter().map(|c| (c.label.clone(), m.label.clone())))
@@ -538,6 +567,16 @@ pub fn eval_runs(
                 runs.push((path.display().to_string(), label.clone(), metrics));
                 row += 1;
             }
+            for (c, reports) in m.closures.iter().zip(&scored.reports) {
+                for r in reports {
+                    decisions.push((
+                        path.display().to_string(),
+                        c.label.clone(),
+                        r.decision.clone(),
+                        r.reason.clone(),
+                    ));
+                }
+            }
             for (_, refined) in &scored.closed {
                 closure[crow].1 += refined;
                 closure[crow].2 += scored.runs;
@@ -547,5 +586,5 @@ pub fn eval_runs(
     }
     progress(recordings.len(), recordings.len());
     let table = labels.iter().zip(&per_row).filter_map(|(l, r)| mean_rows(l, r)).collect();
-    Ok(EvalReport { runs, table, skipped, closure, heading, end_kinds, closure_of })
+    Ok(EvalReport { runs, table, skipped, closure, heading, end_kinds, closure_of, decisions })
 }

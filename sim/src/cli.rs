@@ -19,7 +19,8 @@ use serde::Serialize;
 
 use crate::planner::Pattern;
 use crate::sim::{
-    CameraConfig, DockYawOffset, EndingSpec, Pause, PauseTruth, RunTruth, SimConfig, SimSummary, Simulation,
+    CameraConfig, DockYawOffset, EndingSpec, Pause, PauseTruth, RunTruth, SimConfig, SimSummary,
+    Simulation,
 };
 use crate::store::{BUILTIN_NAMES, Store};
 use crate::{McapSink, SimError, deterministic_writer_options, plot};
@@ -180,11 +181,8 @@ impl SimulateArgs {
         c.dock_yaw_offset = self.dock_yaw_offset_deg;
         c.mount_yaw_deg = self.mount_yaw_deg;
         c.imu_rate_hz = self.imu_rate_hz;
-        c.ending = self.end.unwrap_or(if self.batch {
-            EndingSpec::Mixed
-        } else {
-            EndingSpec::default()
-        });
+        c.ending =
+            self.end.unwrap_or(if self.batch { EndingSpec::Mixed } else { EndingSpec::default() });
         c
     }
 }

@@ -38,8 +38,8 @@ pub mod store;
 
 pub use planner::Pattern;
 pub use sim::{
-    CameraConfig, DockYawOffset, EndParams, EndingSpec, McapSink, Pause, PauseTruth, RunParams, RunTruth, SimConfig,
-    RunEnding, SimSummary, Simulation, Sink, simulate,
+    CameraConfig, DockYawOffset, EndParams, EndingSpec, McapSink, Pause, PauseTruth, RunEnding,
+    RunParams, RunTruth, SimConfig, SimSummary, Simulation, Sink, simulate,
 };
 pub use store::Store;
 

@@ -217,9 +217,11 @@ impl std::str::FromStr for EndingSpec {
         if s == "mixed" {
             return Ok(EndingSpec::Mixed);
         }
-        RunEnding::ALL.iter().find(|k| k.as_str() == s).map(|&k| EndingSpec::Kind(k)).ok_or_else(
-            || format!("{s:?}: expected seated, parked, end-command, retry or mixed"),
-        )
+        RunEnding::ALL
+            .iter()
+            .find(|k| k.as_str() == s)
+            .map(|&k| EndingSpec::Kind(k))
+            .ok_or_else(|| format!("{s:?}: expected seated, parked, end-command, retry or mixed"))
     }
 }
 

@@ -13,8 +13,9 @@
 //!   out again, the path closes: `e(δ) = Σ_k R(−δ w_k) d_k ≈ 0` for the path's steps `d_k` at the
 //!   run's time fractions `w_k` —, plus a position error that is not the heading's, of
 //!   covariance `Σ_p = P_end − P_start` (the filter's position covariance grown over the run,
-//!   floored as the pose graph floors it) `+ dock_sigma_m² I`; and a docking error in heading
-//!   of σ `σ_dock = dock_yaw_sigma_deg`;
+//!   floored as the pose graph floors it) `+ position_sigma_m² I` (mostly the odometry of the
+//!   docking manoeuvre itself); and a docking error in heading of σ
+//!   `σ_dock = pose_graph.dock_yaw_sigma_deg`;
 //! * **the position test** (χ², 2 degrees of freedom): the end gap after the heading drift
 //!   that explains it best, `min_δ e(δ)ᵀ Σ_p⁻¹ e(δ) + δ² / σ_δ²` (in the linear case exactly
 //!   the end gap's Mahalanobis distance under `Σ_p + σ_δ² a aᵀ`, `a = ∂e/∂δ`). Failed: the
@@ -69,8 +70,14 @@ pub struct DockTestConfig {
     /// (3σ).
     pub heading_gate: f64,
     /// σ of the odometry's heading drift per minute of the run, degrees (it grows linearly:
-    /// a residual yaw-rate bias). Default 1.0: 20 minutes, 20°.
+    /// a residual yaw-rate bias). Default 1.0: 20 minutes, 20° (measured on held-out simulated
+    /// runs: up to 1.3°/min).
     pub heading_drift_deg_per_min: f64,
+    /// σ of a seated robot's estimated end position that is neither the filter's covariance
+    /// nor the heading drift's, m: mostly the odometry of the docking manoeuvre itself (slow,
+    /// reversing, turning on the spot), off by 0.2–1.3 m over the last 20 s of the held-out
+    /// simulated runs. Default 1.5.
+    pub position_sigma_m: f64,
     /// `"open"` (default: nothing applied) or `"position-only"`.
     pub on_heading_rejected: OnHeadingRejected,
 }
@@ -82,6 +89,7 @@ impl Default for DockTestConfig {
             position_gate: 11.83,
             heading_gate: 9.0,
             heading_drift_deg_per_min: 1.0,
+            position_sigma_m: 1.5,
             on_heading_rejected: OnHeadingRejected::Open,
         }
     }
@@ -231,8 +239,8 @@ pub(crate) fn floored(cov: Option<Matrix2<f64>>, floor: f64) -> Matrix2<f64> {
 }
 
 /// Tests the dock return of `poses` (a run's trajectory, at least 3 poses, checked by the
-/// caller) under `cfg` (see the module docs). `graph` gives the dock's σ and the position
-/// floors; `want_heading` is false when the method closes the position only
+/// caller) under `cfg` (see the module docs). `graph` gives the dock's heading σ and the
+/// position floors; `want_heading` is false when the method closes the position only
 /// (`pose_graph.dock_yaw = false`, the paper's MLP loss): every test still gates it, since a
 /// robot that does not face the way it left is not on its dock.
 pub fn test_dock_return(
@@ -247,8 +255,7 @@ pub fn test_dock_return(
             tests: Vec::new(),
             decision: full,
             drift_rad: 0.0,
-            reason: "dock tests off (dock_test.enabled = false): every constraint applied"
-                .into(),
+            reason: "dock tests off (dock_test.enabled = false): every constraint applied".into(),
         };
     }
     let n = poses.len();
@@ -265,10 +272,9 @@ pub fn test_dock_return(
         (Some(a), Some(b)) => Some(b - a),
         _ => None,
     };
-    let sigma_p = floored(growth, floor) + Matrix2::identity() * graph.dock_sigma_m.powi(2);
+    let sigma_p = floored(growth, floor) + Matrix2::identity() * cfg.position_sigma_m.powi(2);
     let info_p = sigma_p.try_inverse().unwrap_or_else(|| Matrix2::identity() / floor);
     let sd = (cfg.heading_drift_deg_per_min.to_radians() * t_s / 60.0).max(1e-6);
-    let dp = Vector2::new(last.x - first.x, last.y - first.y);
     let mahalanobis = |e: Vector2<f64>| (e.transpose() * info_p * e)[0];
     // the position test: the end gap after the drift that explains it best, with the drift's
     // own prior (its χ² is the end gap's against Σ_p + the drift's effect)
@@ -313,10 +319,7 @@ pub fn test_dock_return(
     let tests = vec![position, heading, consistency];
     let failed: Vec<String> = tests.iter().filter(|t| !t.passed).map(DockTest::sentence).collect();
     let (decision, reason) = if !tests[0].passed {
-        (
-            Decision::NotClosed,
-            format!("{}: not docked, no closure", tests[0].sentence()),
-        )
+        (Decision::NotClosed, format!("{}: not docked, no closure", tests[0].sentence()))
     } else if failed.is_empty() {
         let all = tests.iter().map(DockTest::sentence).collect::<Vec<_>>().join("; ");
         if want_heading {
@@ -328,7 +331,10 @@ pub fn test_dock_return(
         match cfg.on_heading_rejected {
             OnHeadingRejected::Open => (
                 Decision::NotClosed,
-                format!("{}: not applied (not facing the way it left: not seated), no closure", failed.join("; ")),
+                format!(
+                    "{}: not applied (not facing the way it left: not seated), no closure",
+                    failed.join("; ")
+                ),
             ),
             OnHeadingRejected::PositionOnly => (
                 Decision::PositionOnly,
@@ -352,7 +358,12 @@ mod tests {
         let legs: Vec<(f64, f64)> = (0..8)
             .flat_map(|i| {
                 let turn = if i % 2 == 0 { 1.0 } else { -1.0 };
-                [(8.0, 0.0), (0.0, turn * std::f64::consts::FRAC_PI_2), (0.5, 0.0), (0.0, turn * std::f64::consts::FRAC_PI_2)]
+                [
+                    (8.0, 0.0),
+                    (0.0, turn * std::f64::consts::FRAC_PI_2),
+                    (0.5, 0.0),
+                    (0.0, turn * std::f64::consts::FRAC_PI_2),
+                ]
             })
             .collect();
         for (dist, turn) in legs {
@@ -404,8 +415,14 @@ mod tests {
         out
     }
 
+    /// The defaults, with a docking manoeuvre whose odometry is known to 0.1 m (the synthetic
+    /// runs' is exact).
+    fn tight() -> DockTestConfig {
+        DockTestConfig { position_sigma_m: 0.1, ..DockTestConfig::default() }
+    }
+
     fn verdict(p: &[pb::Pose2D]) -> Verdict {
-        test_dock_return(p, &DockTestConfig::default(), &PoseGraphConfig::default(), true)
+        test_dock_return(p, &tight(), &PoseGraphConfig::default(), true)
     }
 
     #[test]
@@ -430,7 +447,7 @@ mod tests {
         // 20° off: within the heading's 3σ (27° for this 4-minute run at 2°/min), but not
         // what the end position says the heading drifted
         let p = run(3f64.to_radians(), 20f64.to_radians(), [0.0, 0.0]);
-        let loose = DockTestConfig { heading_drift_deg_per_min: 2.0, ..DockTestConfig::default() };
+        let loose = DockTestConfig { heading_drift_deg_per_min: 2.0, ..tight() };
         let v = test_dock_return(&p, &loose, &PoseGraphConfig::default(), true);
         assert!(v.tests[1].passed, "{}", v.reason);
         assert!(!v.tests[2].passed, "{}", v.reason);

@@ -116,12 +116,12 @@ fn odometry_factors(
         let floor = (cfg.pos_floor_m_per_sqrt_m.powi(2) * d.norm()
             + cfg.pos_floor_m_per_sqrt_s.powi(2) * dt)
             .max(MIN_POS_VAR_M2);
-        let growth = match (position_covariance(&pb_poses[a]), position_covariance(&pb_poses[b]))
-        {
+        let growth = match (position_covariance(&pb_poses[a]), position_covariance(&pb_poses[b])) {
             (Some(ca), Some(cb)) => Some(rt * (cb - ca) * rt.transpose()),
             _ => None,
         };
-        let ip = floored(growth, floor).try_inverse().unwrap_or_else(|| Matrix2::identity() / floor);
+        let ip =
+            floored(growth, floor).try_inverse().unwrap_or_else(|| Matrix2::identity() / floor);
         let mut info = Matrix3::zeros();
         info.fixed_view_mut::<2, 2>(0, 0).copy_from(&ip);
         info[(2, 2)] = 1.0 / (yaw_q * dt).max(MIN_YAW_VAR_RAD2);
@@ -442,12 +442,11 @@ pub(crate) fn refine_nodes(
     }
     let weights = graph.weights(&x);
     let down_weighted = weights.iter().filter(|w| **w < 0.5).count();
-    let dock_residual = factors.iter().zip(&weights).find(|(f, _)| f.kind == FactorKind::Dock).map(
-        |(f, w)| {
+    let dock_residual =
+        factors.iter().zip(&weights).find(|(f, _)| f.kind == FactorKind::Dock).map(|(f, w)| {
             let (r, _, _) = residual(&x[f.i], &x[f.j], &f.z);
             (r[0].hypot(r[1]), r[2], *w)
-        },
-    );
+        });
     // carry every pose: rigidly with each neighbouring node, blended in time
     let corr: Vec<(f64, f64, f64)> =
         nodes.iter().zip(&x).map(|(&i, s)| (s[0], s[1], s[2] - input[i].yaw)).collect();

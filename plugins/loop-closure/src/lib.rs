@@ -39,10 +39,10 @@
 //! precision = "f32"            # or "f64"
 //! [stages.config.pose_graph]
 //! rate_hz = 0.0                # node rate; 0 = a node at every pose
-//! dock_sigma_m = 0.05
-//! dock_yaw_sigma_deg = 3.0
+//! dock_sigma_m = 3.0           # the end position: as well as a docking manoeuvre's odometry
+//! dock_yaw_sigma_deg = 2.0
 //! dock_yaw = true
-//! yaw_rw_deg_per_sqrt_s = 1.0
+//! yaw_rw_deg_per_sqrt_s = 0.3
 //! pos_floor_m_per_sqrt_m = 0.01
 //! pos_floor_m_per_sqrt_s = 0.01
 //! max_iterations = 20
@@ -53,6 +53,7 @@
 //! position_gate = 11.83        # χ², 2 degrees of freedom (99.73 %)
 //! heading_gate = 9.0           # χ², 1 degree of freedom (3σ)
 //! heading_drift_deg_per_min = 1.0
+//! position_sigma_m = 1.5
 //! on_heading_rejected = "open" # or "position-only"
 //! ```
 //!
@@ -75,10 +76,16 @@
 //! | method | gap after | RMS vs truth | heading RMS |
 //! |---|---:|---:|---:|
 //! | input | 2.04 m | 0.94 m | 8.7° |
-//! | `pose-graph` (defaults) | 0.00 m | 0.027 m | 0.18° |
-//! | `pose-graph`, `dock_yaw = false` | 0.00 m | 0.40 m | |
+//! | `pose-graph` (defaults) | | 0.07 m | 0.64° |
+//! | `pose-graph`, `dock_sigma_m = 0.05`, `yaw_rw_deg_per_sqrt_s = 1` (the earlier defaults) | 0.00 m | 0.013 m | 0.08° |
+//! | `pose-graph`, `dock_yaw = false`, `dock_sigma_m = 0.05` | 0.00 m | 0.82 m | |
 //! | `mlp` (the paper's loss) | 0.04 m | 1.66 m | 8.8° |
 //! | `mlp`, `yaw_closure_weight = 10` | 0.006 m | 0.21 m | 1.2° |
+//!
+//! A pure heading drift is what the earlier defaults suit best; on the held-out simulated
+//! runs, whose end gaps are mostly not the heading's (the docking manoeuvre's own odometry,
+//! the network's speed and direction), they bent 6 of 12 seated runs more than 5 % worse than
+//! the open trajectory, the defaults none (see [`PoseGraphConfig::dock_sigma_m`]).
 //!
 //! The paper's loss closes the gap but spreads it as a translation; on a heading drift that is
 //! not the truth (see [`mlp`]). Time on one core (release): 15 min of poses (9000) — `mlp`
@@ -149,7 +156,13 @@ impl Report {
     }
 
     /// The run report as published on `closure`.
-    pub fn to_pb(&self, run_id: &str, t_ns: u64, end_kind: &str, poses: usize) -> pb::ClosureReport {
+    pub fn to_pb(
+        &self,
+        run_id: &str,
+        t_ns: u64,
+        end_kind: &str,
+        poses: usize,
+    ) -> pb::ClosureReport {
         let (dock_m, dock_rad, dock_w) = self.dock_residual.unwrap_or((0.0, 0.0, 0.0));
         pb::ClosureReport {
             run_id: run_id.to_string(),
@@ -270,7 +283,8 @@ pub fn refine(poses: &[pb::Pose2D], cfg: &LoopClosureConfig) -> Result<Refined, 
                 mlp_cfg.yaw_closure_weight = 0.0;
             }
             let r = mlp::refine_nodes(poses, &input, &nodes, &mlp_cfg)?;
-            (report.frames, report.iterations, report.final_loss) = (nodes.len(), r.epochs, r.final_loss);
+            (report.frames, report.iterations, report.final_loss) =
+                (nodes.len(), r.epochs, r.final_loss);
             r.poses
         }
         (_, Method::PoseGraph) => {

@@ -238,18 +238,24 @@ mod tests {
         pb::Trajectory { run_id: run_id.into(), poses, refined: false }
     }
 
+    /// The pose graph pulling the end onto the start (σ 5 cm).
     fn stage() -> Harness {
-        let cfg =
+        let mut cfg =
             LoopClosureConfig { method: crate::Method::PoseGraph, ..LoopClosureConfig::default() };
+        cfg.pose_graph.dock_sigma_m = 0.05;
         Harness::new(Box::new(LoopClosureStage::new(cfg).unwrap())).unwrap()
     }
 
-    fn check_refined(out: &[piggyback_sdk::stage::Published], run_id: &str, t_ns: u64) {
+    fn check_refined(out: &[piggyback_sdk::stage::Published], run_id: &str, t_ns: u64, gap_m: f64) {
         assert_eq!(out.len(), 2, "{out:?}");
         assert_eq!(out[0].stream.name, names::CLOSURE.name);
         let report: pb::ClosureReport = out[0].decode().unwrap();
         assert_eq!((report.run_id.as_str(), report.end_kind.as_str()), (run_id, "docked"));
-        assert_eq!(report.decision, "closed", "{}", report.reason);
+        assert!(
+            ["closed", "position-only"].contains(&report.decision.as_str()),
+            "{}",
+            report.reason
+        );
         assert_eq!(report.tests.len(), 3);
         assert!(report.tests.iter().all(|t| t.passed));
         assert_eq!(out[1].stream.name, names::TRAJECTORY_REFINED.name);
@@ -260,7 +266,7 @@ mod tests {
         assert_eq!(t.poses.len(), trajectory(run_id).poses.len());
         assert!(t.poses.iter().all(|p| p.frame_id == "map"));
         let (a, b) = (&t.poses[0], &t.poses[t.poses.len() - 1]);
-        assert!((a.x - b.x).hypot(a.y - b.y) < 0.05, "gap after {a:?} {b:?}");
+        assert!((a.x - b.x).hypot(a.y - b.y) < gap_m, "gap after {a:?} {b:?}");
     }
 
     #[test]
@@ -270,7 +276,7 @@ mod tests {
         let out = h.output(&names::TRAJECTORY, 8_000_000_000, &trajectory("r1")).unwrap();
         assert!(out.is_empty());
         let out = h.run_event("r1", RunKind::Docked, 8_100_000_000).unwrap();
-        check_refined(&out, "r1", 8_100_000_000);
+        check_refined(&out, "r1", 8_100_000_000, 0.05);
         assert_eq!(h.driver().counters().sample_errors, 0);
     }
 
@@ -281,17 +287,26 @@ mod tests {
         assert!(h.run_event("r2", RunKind::Docked, 8_000_000_000).unwrap().is_empty());
         let out = h.output(&names::TRAJECTORY, 8_200_000_000, &trajectory("r2")).unwrap();
         // published at the run's end, not at the trajectory's arrival
-        check_refined(&out, "r2", 8_000_000_000);
+        check_refined(&out, "r2", 8_000_000_000, 0.05);
     }
 
     #[test]
-    fn the_default_mlp_stage_refines_too() {
-        let s = LoopClosureStage::new(LoopClosureConfig::default()).unwrap();
-        let mut h = Harness::new(Box::new(s)).unwrap();
-        h.run_event("m", RunKind::Started, 0).unwrap();
-        h.output(&names::TRAJECTORY, 8_000_000_000, &trajectory("m")).unwrap();
-        let out = h.run_event("m", RunKind::Docked, 8_100_000_000).unwrap();
-        check_refined(&out, "m", 8_100_000_000);
+    fn the_default_stage_and_the_mlp_refine_too() {
+        // the default pose graph holds the end position loosely (σ 3 m): the gap narrows
+        let gap_before = {
+            let p = &trajectory("m").poses;
+            let (a, b) = (&p[0], &p[p.len() - 1]);
+            (a.x - b.x).hypot(a.y - b.y)
+        };
+        let mlp = LoopClosureConfig { method: crate::Method::Mlp, ..LoopClosureConfig::default() };
+        for (cfg, gap) in [(LoopClosureConfig::default(), gap_before), (mlp, 0.05)] {
+            let s = LoopClosureStage::new(cfg).unwrap();
+            let mut h = Harness::new(Box::new(s)).unwrap();
+            h.run_event("m", RunKind::Started, 0).unwrap();
+            h.output(&names::TRAJECTORY, 8_000_000_000, &trajectory("m")).unwrap();
+            let out = h.run_event("m", RunKind::Docked, 8_100_000_000).unwrap();
+            check_refined(&out, "m", 8_100_000_000, gap);
+        }
     }
 
     /// The report alone, on `closure`.
@@ -329,7 +344,11 @@ mod tests {
         h.output(&names::TRAJECTORY, 8_000_000_000, &t).unwrap();
         let r = only_report(&h.run_event("t", RunKind::Docked, 8_100_000_000).unwrap());
         assert_eq!(r.decision, "not-closed");
-        assert!(r.reason.contains("heading test") && r.reason.contains("not applied"), "{}", r.reason);
+        assert!(
+            r.reason.contains("heading test") && r.reason.contains("not applied"),
+            "{}",
+            r.reason
+        );
         assert!(!r.tests[1].passed);
     }
 

@@ -35,13 +35,28 @@ fn the_synthetic_run_is_what_it_says() {
     assert!(e.x.hypot(e.y) > 1.0);
 }
 
+/// With the defaults (the dock position at σ 3 m: a docking manoeuvre's odometry is not trusted
+/// to centimetres; a heading walk of 0.3°/√s) the drift is recovered to decimetres — measured
+/// RMS 0.07 m from 0.94 m, yaw RMS 0.64°; with the earlier defaults (σ 5 cm, 1°/√s), which
+/// this pure heading drift suits, to centimetres.
 #[test]
 fn pose_graph_recovers_a_heading_drift_to_centimetres() {
     let (truth, est) = drift_case();
     let r = refine(&est, &cfg(Method::PoseGraph)).unwrap();
     let (rms, max) = common::errors(&r.poses, &truth);
     let yaw = common::yaw_rms_deg(&r.poses, &truth);
-    println!("pose-graph: {:?}\n  RMS {rms:.4} m, max {max:.4} m, yaw RMS {yaw:.3}°", r.report);
+    println!("pose-graph (defaults): RMS {rms:.4} m, max {max:.4} m, yaw RMS {yaw:.3}°");
+    assert!(rms < 0.1 && yaw < 1.0, "RMS {rms} m, yaw RMS {yaw}°");
+    let mut c = cfg(Method::PoseGraph);
+    c.pose_graph.dock_sigma_m = 0.05;
+    c.pose_graph.yaw_rw_deg_per_sqrt_s = 1.0;
+    let r = refine(&est, &c).unwrap();
+    let (rms, max) = common::errors(&r.poses, &truth);
+    let yaw = common::yaw_rms_deg(&r.poses, &truth);
+    println!(
+        "pose-graph (σ 5 cm, 1°/√s): {:?}\n  RMS {rms:.4} m, max {max:.4} m, yaw RMS {yaw:.3}°",
+        r.report
+    );
     assert!(rms < 0.05, "RMS {rms}");
     assert!(r.report.gap_after_m < 0.05, "{:?}", r.report);
     assert_eq!(r.poses.len(), est.len());
@@ -54,7 +69,8 @@ fn pose_graph_recovers_a_heading_drift_to_centimetres() {
 fn pose_graph_without_the_dock_heading_still_closes() {
     let (truth, est) = drift_case();
     let mut c = cfg(Method::PoseGraph);
-    c.pose_graph = PoseGraphConfig { dock_yaw: false, ..PoseGraphConfig::default() };
+    c.pose_graph =
+        PoseGraphConfig { dock_yaw: false, dock_sigma_m: 0.05, ..PoseGraphConfig::default() };
     let r = refine(&est, &c).unwrap();
     let (rms, max) = common::errors(&r.poses, &truth);
     println!("pose-graph, no dock heading: {:?}\n  RMS {rms:.4} m, max {max:.4} m", r.report);
@@ -218,20 +234,32 @@ fn a_run_that_ends_180_degrees_off_keeps_its_open_trajectory() {
         assert!(moved(&r.poses, &est) < 0.01);
         let heading = &r.report.verdict.tests[1];
         assert!(!heading.passed && heading.value.abs().to_degrees() > 170.0, "{heading:?}");
-        assert!(r.report.verdict.reason.contains("heading test: -175.0° off"), "{}", r.report.verdict.reason);
+        assert!(
+            r.report.verdict.reason.contains("heading test: -175.0° off"),
+            "{}",
+            r.report.verdict.reason
+        );
         assert!(r.report.verdict.reason.contains("not applied"));
     }
 }
 
-/// Parked 1.5 m beyond the dock, facing the way it left: the position test fails (the filter's
-/// position σ is 0.24 m at the end), nothing is applied.
+/// Parked 1.5 m from the dock: facing another way (90°), nothing is applied; facing the way
+/// it left, the position test tells it from seated only where the odometry of a docking is
+/// known better than the offset (here `position_sigma_m = 0.2`; the default 1.5 m cannot:
+/// the held-out runs' docking manoeuvres are estimated up to 1.3 m off).
 #[test]
 fn a_run_parked_1_5_m_from_the_dock_is_not_closed() {
-    let (_, est) = ending(&[(0.0, -std::f64::consts::FRAC_PI_2), (1.5, 0.0), (0.0, std::f64::consts::FRAC_PI_2)], 5.0, 1e-4);
-    let r = refine(&est, &cfg(Method::PoseGraph)).unwrap();
-    println!("{}", r.report.verdict.reason);
-    assert!(!r.report.applied(), "{:?}", r.report.verdict);
-    assert!(moved(&r.poses, &est) < 0.01);
+    use std::f64::consts::FRAC_PI_2 as Q;
+    let (_, turned) = ending(&[(0.0, -Q), (1.5, 0.0)], 5.0, 1e-4);
+    let (_, same_way) = ending(&[(0.0, -Q), (1.5, 0.0), (0.0, Q)], 5.0, 1e-4);
+    let mut known = cfg(Method::PoseGraph);
+    known.dock_test.position_sigma_m = 0.2;
+    for (est, c) in [(&turned, cfg(Method::PoseGraph)), (&same_way, known)] {
+        let r = refine(est, &c).unwrap();
+        println!("{}", r.report.verdict.reason);
+        assert!(!r.report.applied(), "{:?}", r.report.verdict);
+        assert!(moved(&r.poses, est) < 0.01);
+    }
 }
 
 /// Seated with a 2° docking error (the end heading 2° off the start's) and a 15° drift: closed,
