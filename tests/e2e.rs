@@ -469,10 +469,18 @@ fn main_job_runs_the_shipped_network_on_the_bundled_recording() {
         [pb::run_event::Kind::Started, pb::run_event::Kind::Docked],
         "{runs:?}"
     );
+    // after its dock tests, recorded with their numbers: the end gap narrows (the dock position
+    // is held as loosely as a docking manoeuvre's odometry is known, σ 3 m)
+    let reports: Vec<pb::ClosureReport> = decoded(&rec, names::CLOSURE.mcap);
+    assert_eq!(reports.len(), 1, "{reports:?}");
+    assert_eq!(reports[0].decision, "closed", "{}", reports[0].reason);
+    assert!(reports[0].tests.len() == 3 && reports[0].tests.iter().all(|t| t.passed));
     let refined: Vec<pb::Trajectory> = decoded(&rec, names::TRAJECTORY_REFINED.mcap);
+    let live: Vec<pb::Trajectory> = decoded(&rec, names::TRAJECTORY.mcap);
     assert_eq!(refined.len(), 1);
-    let (first, last) = (&refined[0].poses[0], refined[0].poses.last().unwrap());
-    assert!(((last.x - first.x).powi(2) + (last.y - first.y).powi(2)).sqrt() < 0.1);
+    let gap = |p: &[pb::Pose2D]| (p[p.len() - 1].x - p[0].x).hypot(p[p.len() - 1].y - p[0].y);
+    assert!(gap(&refined[0].poses) < gap(&live[0].poses), "{:?}", reports[0]);
+    assert!((reports[0].gap_after_m - gap(&refined[0].poses)).abs() < 1e-9);
     // and the trajectory is right: the project's own metric (section IV-C) against the demo's
     // truth. The shipped heading model scores RTE-metric 0.82 m on the 1 m grid here, the
     // constant-speed baseline 1.74 m: a regression to the baseline's level breaks this bound.

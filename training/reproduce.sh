@@ -32,9 +32,11 @@ if step simulate; then
   # 320 training runs and 16 validation runs, stores drawn per run (built-in or procedural);
   # the evaluation runs are procedural stores only, from the test split's seeds: layouts,
   # mounts, robots and IMU noise that training never saw.
-  "$PIGGYBACK" simulate --batch --split train --count 320 --fps 0 --out-dir "$DATA/train"
-  "$PIGGYBACK" simulate --batch --split val --count 16 --fps 0 --out-dir "$DATA/val"
-  "$PIGGYBACK" simulate --batch --split test --store random --count 12 --fps 0 --out-dir "$DATA/eval"
+  # --end seated: the runs the shipped models were trained and measured on (--batch alone
+  # now mixes the run endings: parked, end commands, two-try dockings)
+  "$PIGGYBACK" simulate --batch --split train --count 320 --fps 0 --end seated --out-dir "$DATA/train"
+  "$PIGGYBACK" simulate --batch --split val --count 16 --fps 0 --end seated --out-dir "$DATA/val"
+  "$PIGGYBACK" simulate --batch --split test --store random --count 12 --fps 0 --end seated --out-dir "$DATA/eval"
 fi
 
 if step export; then
