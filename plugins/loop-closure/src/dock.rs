@@ -24,8 +24,8 @@
 //!   heading, `wrap(ψ_T − ψ_0)² / (σ_δ² + σ_dock²)`;
 //! * **the consistency test** (χ², 1 degree of freedom): two estimates of the same drift, the
 //!   end heading's `wrap(ψ_T − ψ_0)` and the end position's alone
-//!   `δ̂ = argmin e(δ)ᵀ Σ_p⁻¹ e(δ)` (of variance `1 / (aᵀ Σ_p⁻¹ a)`; no prior, it is common to
-//!   both), against each other. A seated robot's end heading is explained by the same drift
+//!   `δ̂ = argmin e(δ)ᵀ Σ_p⁻¹ e(δ)` over `|δ| ≤ 5σ_δ` (of variance `1 / (aᵀ Σ_p⁻¹ a)`; no prior,
+//!   it is common to both), against each other. A seated robot's end heading is explained by the same drift
 //!   that moved its end position; a robot parked facing another way shows a heading the
 //!   position does not explain. This test, not the heading test alone, is what catches a
 //!   robot parked a few tens of degrees off, within what the heading may have drifted; where
@@ -200,15 +200,15 @@ fn dedrifted_gap(steps: &[(f64, Vector2<f64>)], delta: f64) -> (Vector2<f64>, Ve
     (e, de)
 }
 
-/// The minimum of `cost` over `[−π, π]`: a 1° grid, then a golden-section search around the
-/// best grid point.
-fn minimise(cost: impl Fn(f64) -> f64) -> f64 {
-    let pi = std::f64::consts::PI;
+/// The minimum of `cost` over `[−range, range]` (at most ±π): a grid of 361 points, then a
+/// golden-section search around the best of them.
+fn minimise(cost: impl Fn(f64) -> f64, range: f64) -> f64 {
+    let r = range.min(std::f64::consts::PI);
+    let step = r / 180.0;
     let best = (0..=360)
-        .map(|i| -pi + 2.0 * pi * f64::from(i) / 360.0)
+        .map(|i| -r + step * f64::from(i))
         .min_by(|a, b| cost(*a).total_cmp(&cost(*b)))
         .unwrap_or(0.0);
-    let step = 1f64.to_radians();
     let (mut lo, mut hi) = (best - step, best + step);
     let g = 0.5 * (5f64.sqrt() - 1.0);
     for _ in 0..40 {
@@ -278,7 +278,9 @@ pub fn test_dock_return(
     let mahalanobis = |e: Vector2<f64>| (e.transpose() * info_p * e)[0];
     // the position test: the end gap after the drift that explains it best, with the drift's
     // own prior (its χ² is the end gap's against Σ_p + the drift's effect)
-    let with_prior = minimise(|d| mahalanobis(dedrifted_gap(&steps, d).0) + (d / sd).powi(2));
+    let pi = std::f64::consts::PI;
+    let with_prior =
+        minimise(|d| mahalanobis(dedrifted_gap(&steps, d).0) + (d / sd).powi(2), pi);
     let (resid, _) = dedrifted_gap(&steps, with_prior);
     let chi2_p = mahalanobis(resid) + (with_prior / sd).powi(2);
     let along = if resid.norm() > 1e-12 { resid / resid.norm() } else { Vector2::x() };
@@ -303,7 +305,9 @@ pub fn test_dock_return(
     };
     // the consistency test: two estimates of the same drift, the end heading's and the end
     // position's alone (no prior: it is common to both)
-    let drift = minimise(|d| mahalanobis(dedrifted_gap(&steps, d).0));
+    // (searched within 5σ of the drift: beyond, a turn of the whole path that happens to close
+    // it is no drift, and where the position says little such a turn can win)
+    let drift = minimise(|d| mahalanobis(dedrifted_gap(&steps, d).0), 5.0 * sd);
     let (_, de) = dedrifted_gap(&steps, drift);
     let var_drift = 1.0 / mahalanobis(de).max(1e-12);
     let c = wrap_angle(rh - drift);
