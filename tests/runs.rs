@@ -15,10 +15,14 @@ use piggyback_proto::names;
 use piggyback_proto::pb;
 use piggyback_proto::recording::{Writer, WriterOptions};
 
-/// `piggyback simulate` on a small shop, no camera, with `extra` arguments.
+/// `piggyback simulate` on a small shop, seed 2, no camera, with `extra` arguments.
 fn simulate(out: &Path, extra: &[&str]) {
+    simulate_seed(out, "2", extra);
+}
+
+fn simulate_seed(out: &Path, seed: &str, extra: &[&str]) {
     let o = Command::new(BIN)
-        .args(["simulate", "--store", "small-shop", "--seed", "2", "--fps", "0", "-o"])
+        .args(["simulate", "--store", "small-shop", "--seed", seed, "--fps", "0", "-o"])
         .arg(out)
         .args(extra)
         .output()
@@ -148,6 +152,41 @@ fn a_recording_that_stops_before_the_dock_is_aborted_and_not_refined() {
     assert!(why.starts_with("skipped") && why.contains("not back at the dock"), "{why}");
     assert!(out.join("trajectory.tum").exists());
     assert!(!out.join("trajectory_refined.tum").exists());
+}
+
+/// Issue 24: a robot parked beside its dock facing another way (seed 6: 178° off) is at rest
+/// near its start — the segmentation says docked — but its dock return fails the heading test:
+/// nothing is applied, and the summary and the recording's `closure` say why with the numbers;
+/// a robot stopped mid-store by an end command (recorded on `/control` by the simulator) ends
+/// its run `ended` on replay, and its report says it was skipped.
+#[test]
+fn a_parked_robot_is_not_closed_and_an_end_command_is_honoured() {
+    let dir = tempfile::tempdir().unwrap();
+    let parked = dir.path().join("parked.mcap");
+    simulate_seed(&parked, "6", &["--minutes", "3", "--end", "parked"]);
+    let out = dir.path().join("p");
+    let rs = runs(&replay(&parked, &out));
+    assert_eq!(rs.len(), 1);
+    assert_eq!(rs[0]["kind"], "docked", "{:#}", rs[0]);
+    let c = &rs[0]["closure"];
+    assert_eq!(c["decision"], "not-closed", "{c:#}");
+    let heading = &c["tests"][1];
+    assert_eq!(heading["name"], "heading");
+    assert_eq!(heading["passed"], false);
+    assert!(heading["value"].as_f64().unwrap().abs().to_degrees() > 150.0, "{heading:#}");
+    let why = rs[0]["loop_closure"].as_str().unwrap();
+    assert!(why.starts_with("not-closed: heading test: ") && why.contains("not applied"), "{why}");
+    assert!(!out.join("trajectory_refined.tum").exists());
+    let reports: Vec<pb::ClosureReport> = decoded(&out.join("outputs.mcap"), names::CLOSURE.mcap);
+    assert_eq!(reports.len(), 1);
+    assert_eq!(reports[0].reason, c["reason"].as_str().unwrap());
+
+    let cmd = dir.path().join("cmd.mcap");
+    simulate(&cmd, &["--minutes", "3", "--end", "end-command"]);
+    let rs = runs(&replay(&cmd, &dir.path().join("c")));
+    assert_eq!(rs.len(), 1);
+    assert_eq!((rs[0]["kind"].as_str(), rs[0]["reason"].as_str()), (Some("ended"), Some("end command")));
+    assert_eq!(rs[0]["closure"]["decision"], "skipped", "{:#}", rs[0]);
 }
 
 #[test]

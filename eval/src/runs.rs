@@ -588,3 +588,65 @@ pub fn eval_runs(
     let table = labels.iter().zip(&per_row).filter_map(|(l, r)| mean_rows(l, r)).collect();
     Ok(EvalReport { runs, table, skipped, closure, heading, end_kinds, closure_of, decisions })
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn grid(rte_m: f64) -> Vec<GridMetrics> {
+        vec![GridMetrics {
+            grid_m: 1.0,
+            rte_m,
+            rte_metric_m: rte_m,
+            rre_rad: 0.1,
+            coverage: 1.0,
+            samples: 10,
+            scale: 1.0,
+        }]
+    }
+
+    /// Two seated runs (the closed row 10 % better on one, 4 % worse on the other) and a parked
+    /// one (20 % worse): the table per ending counts only the parked run as worse.
+    #[test]
+    fn the_table_per_ending_counts_the_runs_made_worse() {
+        let (o, c) = ("open".to_string(), "open + pose graph".to_string());
+        let runs = vec![
+            ("a".into(), o.clone(), grid(1.0)),
+            ("a".into(), c.clone(), grid(0.9)),
+            ("b".into(), o.clone(), grid(1.0)),
+            ("b".into(), c.clone(), grid(1.04)),
+            ("p".into(), o.clone(), grid(1.0)),
+            ("p".into(), c.clone(), grid(1.2)),
+        ];
+        let table = vec![
+            mean_rows(&o, &[grid(1.0), grid(1.0), grid(1.0)]).unwrap(),
+            mean_rows(&c, &[grid(0.9), grid(1.04), grid(1.2)]).unwrap(),
+        ];
+        let report = EvalReport {
+            runs,
+            table,
+            skipped: vec![],
+            closure: vec![],
+            heading: vec![],
+            end_kinds: vec![
+                ("a".into(), "seated".into()),
+                ("b".into(), "seated".into()),
+                ("p".into(), "parked".into()),
+            ],
+            closure_of: vec![(c.clone(), o.clone())],
+            decisions: vec![],
+        };
+        let text = report.end_kind_text();
+        let parked = text.find("Runs that end parked (1)").unwrap();
+        let seated = text.find("Runs that end seated (2)").unwrap();
+        assert!(text[parked..seated].contains("| open + pose graph | 1 / 1 of 1 |"), "{text}");
+        assert!(text[seated..].contains("| open + pose graph | 0 / 0 of 2 |"), "{text}");
+        // the seated rows' mean: (0.9 + 1.04) / 2
+        assert!(text[seated..].contains("| open + pose graph | 0.97 |"), "{text}");
+    }
+
+    #[test]
+    fn a_recording_without_simulator_metadata_has_no_known_ending() {
+        assert_eq!(end_kind(Path::new("no-such-recording.mcap")), "unknown");
+    }
+}

@@ -48,6 +48,10 @@ fn baseline_replay_eval_and_export_on_a_simulator_recording() {
     .unwrap();
     println!("{}", report.table_text());
     assert!(report.table[0].grids.iter().all(|g| g.coverage > 0.9));
+    // the demo's robot ends seated on its dock (the simulator's `ending` in its metadata)
+    if std::env::var_os("PIGGYBACK_SIM_RECORDING").is_none() {
+        assert_eq!(report.end_kinds, vec![(rec.display().to_string(), "seated".to_string())]);
+    }
     // the network path on the same data (a toy model: checks windows and gaps, not accuracy)
     let model = dir.path().join("toy.onnx");
     std::fs::write(&model, piggyback_rae_odometry::network::toy::equivariant(0.5, 0.0, 0.0, 0.0))
