@@ -185,7 +185,10 @@ fn a_parked_robot_is_not_closed_and_an_end_command_is_honoured() {
     simulate(&cmd, &["--minutes", "3", "--end", "end-command"]);
     let rs = runs(&replay(&cmd, &dir.path().join("c")));
     assert_eq!(rs.len(), 1);
-    assert_eq!((rs[0]["kind"].as_str(), rs[0]["reason"].as_str()), (Some("ended"), Some("end command")));
+    assert_eq!(
+        (rs[0]["kind"].as_str(), rs[0]["reason"].as_str()),
+        (Some("ended"), Some("end command"))
+    );
     assert_eq!(rs[0]["closure"]["decision"], "skipped", "{:#}", rs[0]);
 }
 

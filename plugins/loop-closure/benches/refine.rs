@@ -17,14 +17,12 @@ const TRIALS: usize = 3;
 
 fn main() {
     let runs = [("15 min", 9000usize), ("1 h", 36000)];
+    let mlp = LoopClosureConfig { method: Method::Mlp, ..LoopClosureConfig::default() };
     let mut configs = vec![
-        ("mlp (default: 2 Hz, f32)", LoopClosureConfig::default()),
-        (
-            "pose-graph (default: every pose)",
-            LoopClosureConfig { method: Method::PoseGraph, ..LoopClosureConfig::default() },
-        ),
+        ("mlp (2 Hz, f32)", mlp.clone()),
+        ("pose-graph (the default: every pose; with the dock tests)", LoopClosureConfig::default()),
     ];
-    let mut f64_cfg = LoopClosureConfig::default();
+    let mut f64_cfg = mlp;
     f64_cfg.mlp.precision = Precision::F64;
     configs.insert(1, ("mlp (2 Hz, f64)", f64_cfg));
     println!(

@@ -113,6 +113,12 @@ pub struct DockTest {
 }
 
 impl DockTest {
+    /// A one-dimensional test: `value` of σ `sigma` against `gate` (χ², 1 degree of freedom).
+    fn scalar(name: &'static str, value: f64, sigma: f64, gate: f64) -> Self {
+        let chi2 = (value / sigma).powi(2);
+        Self { name, value, sigma, chi2, gate, passed: chi2 <= gate }
+    }
+
     /// `heading test: 171.0° off, 3σ = 14.2°: passed` (the value and the gate in the value's
     /// unit: the gate is `√gate · σ`).
     pub fn sentence(&self) -> String {
@@ -279,8 +285,7 @@ pub fn test_dock_return(
     // the position test: the end gap after the drift that explains it best, with the drift's
     // own prior (its χ² is the end gap's against Σ_p + the drift's effect)
     let pi = std::f64::consts::PI;
-    let with_prior =
-        minimise(|d| mahalanobis(dedrifted_gap(&steps, d).0) + (d / sd).powi(2), pi);
+    let with_prior = minimise(|d| mahalanobis(dedrifted_gap(&steps, d).0) + (d / sd).powi(2), pi);
     let (resid, _) = dedrifted_gap(&steps, with_prior);
     let chi2_p = mahalanobis(resid) + (with_prior / sd).powi(2);
     let along = if resid.norm() > 1e-12 { resid / resid.norm() } else { Vector2::x() };
@@ -295,31 +300,17 @@ pub fn test_dock_return(
     let sdock = graph.dock_yaw_sigma_deg.to_radians();
     let rh = wrap_angle(last.yaw - first.yaw);
     let sh = (sd * sd + sdock * sdock).sqrt();
-    let heading = DockTest {
-        name: "heading",
-        value: rh,
-        sigma: sh,
-        chi2: (rh / sh).powi(2),
-        gate: cfg.heading_gate,
-        passed: (rh / sh).powi(2) <= cfg.heading_gate,
-    };
+    let heading = DockTest::scalar("heading", rh, sh, cfg.heading_gate);
     // the consistency test: two estimates of the same drift, the end heading's and the end
-    // position's alone (no prior: it is common to both)
-    // (searched within 5σ of the drift: beyond, a turn of the whole path that happens to close
-    // it is no drift, and where the position says little such a turn can win)
+    // position's alone (no prior: it is common to both), searched within 5σ of the drift —
+    // beyond, a turn of the whole path that happens to close it is no drift, and where the
+    // position says little such a turn can win
     let drift = minimise(|d| mahalanobis(dedrifted_gap(&steps, d).0), 5.0 * sd);
     let (_, de) = dedrifted_gap(&steps, drift);
     let var_drift = 1.0 / mahalanobis(de).max(1e-12);
     let c = wrap_angle(rh - drift);
     let sc = (var_drift + sdock * sdock).sqrt();
-    let consistency = DockTest {
-        name: "consistency",
-        value: c,
-        sigma: sc,
-        chi2: (c / sc).powi(2),
-        gate: cfg.heading_gate,
-        passed: (c / sc).powi(2) <= cfg.heading_gate,
-    };
+    let consistency = DockTest::scalar("consistency", c, sc, cfg.heading_gate);
     let tests = vec![position, heading, consistency];
     let failed: Vec<String> = tests.iter().filter(|t| !t.passed).map(DockTest::sentence).collect();
     let (decision, reason) = if !tests[0].passed {

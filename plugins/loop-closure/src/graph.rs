@@ -270,25 +270,22 @@ struct Graph<'a> {
 }
 
 impl Graph<'_> {
-    /// Robust cost, and per factor `(s, weight)`.
-    fn cost(&self, x: &[[f64; 3]]) -> f64 {
-        self.factors
-            .iter()
-            .map(|f| {
-                let (r, _, _) = residual(&x[f.i], &x[f.j], &f.z);
-                self.robust.kernel((r.transpose() * f.info * r)[0], self.scale).0
-            })
-            .sum()
+    /// `(ρ(s), ρ'(s))` of each factor at `x`.
+    fn kernels(&self, x: &[[f64; 3]]) -> impl Iterator<Item = (f64, f64)> {
+        self.factors.iter().map(move |f| {
+            let (r, _, _) = residual(&x[f.i], &x[f.j], &f.z);
+            self.robust.kernel((r.transpose() * f.info * r)[0], self.scale)
+        })
     }
 
+    /// The robust cost `Σ ρ(s)`.
+    fn cost(&self, x: &[[f64; 3]]) -> f64 {
+        self.kernels(x).map(|k| k.0).sum()
+    }
+
+    /// Each factor's robust weight `ρ'(s)`.
     fn weights(&self, x: &[[f64; 3]]) -> Vec<f64> {
-        self.factors
-            .iter()
-            .map(|f| {
-                let (r, _, _) = residual(&x[f.i], &x[f.j], &f.z);
-                self.robust.kernel((r.transpose() * f.info * r)[0], self.scale).1
-            })
-            .collect()
+        self.kernels(x).map(|k| k.1).collect()
     }
 
     /// The reweighted normal equations at `x` (node 0 fixed).

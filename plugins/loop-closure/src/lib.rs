@@ -88,12 +88,21 @@
 //! the open trajectory, the defaults none (see [`PoseGraphConfig::dock_sigma_m`]).
 //!
 //! The paper's loss closes the gap but spreads it as a translation; on a heading drift that is
-//! not the truth (see [`mlp`]). Time on one core (release): 15 min of poses (9000) — `mlp`
-//! 0.16 s, `pose-graph` 0.03 s; one hour (36000) — `mlp` 0.75 s, `pose-graph` 0.44 s.
+//! not the truth (see [`mlp`]). Time on one core (`benches/refine.rs`, dev profile, this crate
+//! at `opt-level = 2`): 15 min of poses (9000) — `mlp` 0.40 s, `pose-graph` with the dock
+//! tests 0.09 s; one hour (36000) — `mlp` 1.7 s, `pose-graph` 0.52 s.
 //!
 //! [`refine`] is the library entry; [`stage::LoopClosureStage`] the daemon stage
-//! (`kind = "loop-closure"`), which refines a run's `trajectory` when the run ends `Docked` and
-//! publishes it on `trajectory_refined`.
+//! (`kind = "loop-closure"`), which tests and refines a run's `trajectory` when the run ends
+//! `Docked`, publishes the refined trajectory on `trajectory_refined` when a constraint was
+//! applied, and a run report on `closure` for every run that ended.
+//!
+//! Solver choice: ours, extended (factors of any kind between any two nodes, a robust kernel by
+//! reweighting), not a general crate (apex-solver, factrs, tiny-solver): the problem is a
+//! chain of 3-DoF poses with one loop factor, whose normal matrix our block pattern factors
+//! without fill-in in 0.09 s for a 15-minute run; the general solvers were not measured
+//! against it here (a landmark issue that adds many factors across the chain is where that
+//! measurement belongs).
 //!
 //! Crate choices: nalgebra (the workspace's one math crate; its dynamic `gemm` calls the
 //! `matrixmultiply` kernels for f32/f64) for the MLP's batched matrix products; gradients are
