@@ -441,6 +441,13 @@ fn the_daemon_rides_out_its_router_restarting_and_its_map_outlives_it() {
     );
     assert!(recorded(&rec, names::TRAJECTORY_REFINED.mcap) >= 1);
     let item = maps.iter().rev().find(|m| m.refined).unwrap().items[0].name.clone();
+    // the run's loop-closure report reached the monitor
+    let reports: Vec<pb::ClosureReport> = seen
+        .iter()
+        .filter(|(k, _)| k.ends_with("/closure"))
+        .filter_map(|(_, b)| pb::ClosureReport::decode(b.as_slice()).ok())
+        .collect();
+    assert_eq!(reports.iter().map(|r| r.decision.as_str()).collect::<Vec<_>>(), ["closed"]);
     drop(seen);
 
     // the robot is offline now: its map comes from the router's store, before and after the
@@ -469,6 +476,18 @@ fn the_daemon_rides_out_its_router_restarting_and_its_map_outlives_it() {
     assert_eq!(m[0]["robot"], "r1");
     assert_eq!(m[0]["stored"], true, "{:?}", m[0]);
     assert_eq!(m[0]["refined"], true);
+    // and `piggyback monitor` shows its last loop closure, from the router's store
+    let o = Command::new(BIN)
+        .args(["monitor", "--once", "--json", "--connect", &format!("tls/localhost:{port}")])
+        .arg("--zenoh-config")
+        .arg(&mz5)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let robots: Vec<serde_json::Value> = serde_json::from_slice(&o.stdout).unwrap();
+    let r1 = robots.iter().find(|v| v["robot"] == "r1").unwrap();
+    let closure = r1["closure"].as_str().unwrap();
+    assert!(closure.contains(" closed: position test: "), "{r1:#}");
     for ch in &mut r.0 {
         let _ = ch.kill();
         let _ = ch.wait();
