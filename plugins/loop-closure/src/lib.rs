@@ -76,7 +76,7 @@
 //! | method | gap after | RMS vs truth | heading RMS |
 //! |---|---:|---:|---:|
 //! | input | 2.04 m | 0.94 m | 8.7° |
-//! | `pose-graph` (defaults) | | 0.07 m | 0.64° |
+//! | `pose-graph` (defaults) | — | 0.07 m | 0.64° |
 //! | `pose-graph`, `dock_sigma_m = 0.05`, `yaw_rw_deg_per_sqrt_s = 1` (the earlier defaults) | 0.00 m | 0.013 m | 0.08° |
 //! | `pose-graph`, `dock_yaw = false`, `dock_sigma_m = 0.05` | 0.00 m | 0.82 m | |
 //! | `mlp` (the paper's loss) | 0.04 m | 1.66 m | 8.8° |

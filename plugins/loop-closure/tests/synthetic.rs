@@ -280,3 +280,27 @@ fn a_seated_run_with_a_2_degree_docking_error_is_closed() {
         assert!(rms < 1.0 && max < 1.5, "RMS {rms}°, max {max}°");
     }
 }
+
+/// The robust loss alone (the dock tests off): a dock heading 180° off its start is one wrong
+/// constraint; under the default Cauchy loss it is down-weighted and the run is barely bent,
+/// without one (least squares) the whole run is turned.
+#[test]
+fn the_robust_loss_keeps_a_wrong_constraint_from_bending_the_run() {
+    let (truth, est) = ending(&[(0.0, std::f64::consts::PI)], 5.0, 1e-3);
+    let (open, _) = heading_error_deg(&est, &truth);
+    let mut c = cfg(Method::PoseGraph);
+    c.dock_test.enabled = false;
+    let robust = refine(&est, &c).unwrap();
+    c.pose_graph.robust = piggyback_loop_closure::Robust::None;
+    let plain = refine(&est, &c).unwrap();
+    let (with, _) = heading_error_deg(&robust.poses, &truth);
+    let (without, _) = heading_error_deg(&plain.poses, &truth);
+    println!(
+        "heading RMS: open {open:.2}°, Cauchy {with:.2}° (dock weight {:?}), least squares {without:.2}°",
+        robust.report.dock_residual
+    );
+    assert!(with < open + 1.0, "{with}° against {open}° open");
+    assert!(without > open + 10.0, "{without}°");
+    let (_, _, w) = robust.report.dock_residual.unwrap();
+    assert!(w < 0.1 && robust.report.down_weighted >= 1, "{:?}", robust.report);
+}

@@ -56,7 +56,13 @@ fn the_filter_with_a_heading_state_and_every_new_measurement_off_reproduces_the_
         })
         .collect();
     assert!(want.len() > 1000, "{} poses in the golden file", want.len());
-    assert_eq!(run.poses.len(), want.len());
+    // The bundled demo was regenerated once since (issue 24: the simulator now applies the
+    // drawn docking yaw, a turn on the spot after backing onto the dock, 24 s before the end
+    // of the recording); every sample before that turn is the same, so the poses up to 40 s
+    // before the golden run's end are compared.
+    let until = want[want.len() - 1][0] - 40e9;
+    let want: Vec<[f64; 4]> = want.into_iter().filter(|w| w[0] <= until).collect();
+    assert!(run.poses.len() >= want.len() && want.len() > 1000);
     let mut worst = 0.0f64;
     for (p, w) in run.poses.iter().zip(&want) {
         assert_eq!(p.t_ns as f64, w[0]);
@@ -72,7 +78,7 @@ fn the_filter_with_a_heading_state_and_every_new_measurement_off_reproduces_the_
     carried.heading_prior.min_segments = usize::MAX;
     assert!(carried.heading_state());
     let run = run_odometry(&root().join("data/demo.mcap"), &carried, "demo", &mut |_| {}).unwrap();
-    assert_eq!(run.poses.len(), want.len());
+    assert!(run.poses.len() >= want.len());
     for (p, w) in run.poses.iter().zip(&want) {
         assert!((p.x - w[1]).abs() < 1e-5 && (p.y - w[2]).abs() < 1e-5, "{p:?} vs {w:?}");
     }
