@@ -256,8 +256,16 @@ fn access_control_matrix_through_a_fleet_router_and_two_store_routers() {
     assert!(payloads(&seen_store_a).contains(&"a1 own".to_string()));
     // a store-A robot sees nothing of store B
     assert!(seen_by_a1.lock().unwrap().is_empty(), "{:?}", seen_by_a1.lock().unwrap());
-    // the command reached its robot only
-    assert_eq!(payloads(&cmds_a1), vec!["stop, please".to_string()]);
+    // the command reached its robot only (its subscription crosses two routers: on a loaded
+    // machine the 3 s above were once not enough, so the command is put again until it arrives,
+    // for up to 20 s)
+    let until = Instant::now() + Duration::from_secs(20);
+    while payloads(&cmds_a1).is_empty() && Instant::now() < until {
+        put(&monitor_put, "piggyback/store-a/robot-1/cmd/end", "stop, please");
+        std::thread::sleep(Duration::from_millis(500));
+    }
+    let cmds = payloads(&cmds_a1);
+    assert!(!cmds.is_empty() && cmds.iter().all(|c| c == "stop, please"), "{cmds:?}");
     assert!(cmds_a2.lock().unwrap().is_empty());
     // the monitor's query was answered through both routers
     assert_eq!(replies, vec!["a1 ok".to_string()]);
