@@ -37,7 +37,7 @@ use crate::runs::{ClosureRow, EvalMethod, EvalRunError, row_config};
 #[derive(Debug, Clone, PartialEq)]
 pub enum PoseSource {
     /// The odometry of a Table I row, refined at the dock by `closure` when given.
-    Odometry { method: Box<EvalMethod>, closure: Option<ClosureRow> },
+    Odometry { method: Box<EvalMethod>, closure: Option<Box<ClosureRow>> },
     /// The recording's ground truth (`/truth/robot_pose`).
     Truth,
 }
@@ -130,7 +130,7 @@ pub fn table_ii_rows(heading_model: Option<PathBuf>) -> Vec<MappingRow> {
             label: "RAE-LC (K=5)".into(),
             poses: PoseSource::Odometry {
                 method: Box::new(k5.clone()),
-                closure: Some(ClosureRow::mlp("RAE-LC (K=5)")),
+                closure: Some(Box::new(ClosureRow::mlp("RAE-LC (K=5)"))),
             },
         });
     }
@@ -139,7 +139,7 @@ pub fn table_ii_rows(heading_model: Option<PathBuf>) -> Vec<MappingRow> {
         rows.push(MappingRow {
             label: format!("{} + pose graph (the default config)", method.label),
             poses: PoseSource::Odometry {
-                closure: Some(ClosureRow::pose_graph("pose graph")),
+                closure: Some(Box::new(ClosureRow::pose_graph("pose graph"))),
                 method: Box::new(method),
             },
         });

@@ -268,17 +268,14 @@ fn a_run_parked_1_5_m_from_the_dock_is_not_closed() {
 fn a_seated_run_with_a_2_degree_docking_error_is_closed() {
     let (truth, est) = ending(&[(0.0, 2f64.to_radians())], 15.0, 1e-3);
     let (before, _) = heading_error_deg(&est, &truth);
-    for method in [Method::PoseGraph] {
-        let r = refine(&est, &cfg(method)).unwrap();
-        let (rms, max) = heading_error_deg(&r.poses, &truth);
-        println!(
-            "{}: {} — heading error RMS {before:.2}° → {rms:.2}°, max {max:.2}°",
-            method.as_str(),
-            r.report.verdict.reason
-        );
-        assert_eq!(r.report.verdict.decision, piggyback_loop_closure::Decision::Closed);
-        assert!(rms < 1.0 && max < 1.5, "RMS {rms}°, max {max}°");
-    }
+    let r = refine(&est, &cfg(Method::PoseGraph)).unwrap();
+    let (rms, max) = heading_error_deg(&r.poses, &truth);
+    println!(
+        "pose-graph: {} — heading error RMS {before:.2}° → {rms:.2}°, max {max:.2}°",
+        r.report.verdict.reason
+    );
+    assert_eq!(r.report.verdict.decision, piggyback_loop_closure::Decision::Closed);
+    assert!(rms < 1.0 && max < 1.0, "RMS {rms}°, max {max}°");
 }
 
 /// The robust loss alone (the dock tests off): a dock heading 180° off its start is one wrong
