@@ -706,7 +706,8 @@ fn real_main(cli: Cli) -> anyhow::Result<u8> {
             if mapping {
                 let daemon = load_config(config.as_deref())?;
                 let (capture, map_cfg) = mapping_configs(&daemon, config.as_deref())?;
-                let rows = piggyback_eval::mapping::table_ii_rows(heading_model.clone());
+                let lc = loop_closure_config(&daemon, config.as_deref())?;
+                let rows = piggyback_eval::mapping::table_ii_rows(heading_model.clone(), &lc);
                 let mut p = counter("eval --mapping");
                 let mut prog = |i: usize, n: usize| p(i as u64, n as u64);
                 let setup = piggyback_eval::mapping::MappingSetup {

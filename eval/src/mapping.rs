@@ -115,8 +115,19 @@ impl Stage for TruthPoses {
 
 /// The rows the README's Table II shows: the baseline, the paper's RAE-LC (K = 5), the
 /// default config (heading-frame network + pose graph, when `heading_model` is given) and the
-/// ground truth.
-pub fn table_ii_rows(heading_model: Option<PathBuf>) -> Vec<MappingRow> {
+/// ground truth; each closure with `closure`'s settings (the config's loop-closure stage) and
+/// its row's method.
+pub fn table_ii_rows(
+    heading_model: Option<PathBuf>,
+    closure: &piggyback_loop_closure::LoopClosureConfig,
+) -> Vec<MappingRow> {
+    let with = |mut row: ClosureRow| {
+        row.config = piggyback_loop_closure::LoopClosureConfig {
+            method: row.config.method,
+            ..closure.clone()
+        };
+        Some(Box::new(row))
+    };
     let paper = crate::runs::paper_methods();
     let mut rows = Vec::new();
     if let Some(b) = paper.iter().find(|m| m.k == 0) {
@@ -130,7 +141,7 @@ pub fn table_ii_rows(heading_model: Option<PathBuf>) -> Vec<MappingRow> {
             label: "RAE-LC (K=5)".into(),
             poses: PoseSource::Odometry {
                 method: Box::new(k5.clone()),
-                closure: Some(Box::new(ClosureRow::mlp("RAE-LC (K=5)"))),
+                closure: with(ClosureRow::mlp("RAE-LC (K=5)")),
             },
         });
     }
@@ -139,7 +150,7 @@ pub fn table_ii_rows(heading_model: Option<PathBuf>) -> Vec<MappingRow> {
         rows.push(MappingRow {
             label: format!("{} + pose graph (the default config)", method.label),
             poses: PoseSource::Odometry {
-                closure: Some(Box::new(ClosureRow::pose_graph("pose graph"))),
+                closure: with(ClosureRow::pose_graph("pose graph")),
                 method: Box::new(method),
             },
         });

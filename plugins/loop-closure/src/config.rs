@@ -126,8 +126,8 @@ pub struct PoseGraphConfig {
     /// is off by up to 1.3 m in its last 20 s and the rest of an end gap is not the heading's
     /// — pulled onto the start at 0.05 m (the earlier default) the run's other errors are bent
     /// into the path: on the README's held-out runs 6 of 12 seated runs came out worse than the
-    /// open trajectory by more than 5 % (at most +27 %), none at 3 m (at most +1 %; the mean
-    /// RTE@1 m −9 % against −11 %).
+    /// open trajectory by more than 5 % (at most +27 %), none with today's defaults (at most
+    /// +2 %; the mean RTE@1 m 0.87 m against 0.86 m).
     pub dock_sigma_m: f64,
     /// σ of the dock-return factor's heading, degrees: how well a robot docks facing the way
     /// it left (the dock tests use it too). Default 2.
@@ -135,10 +135,13 @@ pub struct PoseGraphConfig {
     /// Constrain the heading at the dock too (the robot docks facing the way it left).
     /// Default true.
     pub dock_yaw: bool,
-    /// Heading random-walk density of the odometry edges, °/√s. Default 0.3: 10° at one σ
-    /// over 20 minutes, what the held-out runs drift (the dock heading factor pins the end
-    /// heading whatever the density; a looser walk, 1.0 before, lets the solver bend the
-    /// heading to close position gaps that are not the heading's).
+    /// Heading random-walk density of the odometry edges, °/√s. Default 0: from the dock
+    /// tests' drift model, so that the walk's σ over the run is the drift's,
+    /// `dock_test.heading_drift_deg_per_min × T` (a density of `rate · √T`: 0.48°/√s for a
+    /// 14-minute run, 0.88°/√s for 47 minutes). A fixed density does not grow as a drift does:
+    /// 1.0 (the earlier default) let the solver bend a short run's heading to close position
+    /// gaps that are not the heading's, 0.3 made the robust loss drop a long run's true 78°
+    /// drift.
     pub yaw_rw_deg_per_sqrt_s: f64,
     /// Floor of the position-increment σ per √metre travelled, m/√m. Default 0.01.
     pub pos_floor_m_per_sqrt_m: f64,
@@ -159,7 +162,7 @@ impl Default for PoseGraphConfig {
             dock_sigma_m: 3.0,
             dock_yaw_sigma_deg: 2.0,
             dock_yaw: true,
-            yaw_rw_deg_per_sqrt_s: 0.3,
+            yaw_rw_deg_per_sqrt_s: 0.0,
             pos_floor_m_per_sqrt_m: 0.01,
             pos_floor_m_per_sqrt_s: 0.01,
             max_iterations: 20,
@@ -296,7 +299,7 @@ impl LoopClosureConfig {
         let positive = "a finite number > 0";
         let non_negative = "a finite number >= 0 (0 = every pose)";
         let d = &self.dock_test;
-        let checks: [(&'static str, f64, bool, &'static str); 16] = [
+        let checks: [(&'static str, f64, bool, &'static str); 17] = [
             (
                 "pose_graph.robust_scale",
                 g.robust_scale,
@@ -315,6 +318,12 @@ impl LoopClosureConfig {
                 d.position_sigma_m,
                 fin_pos(d.position_sigma_m),
                 "a finite number > 0 (m; default 1.5)",
+            ),
+            (
+                "dock_test.position_sigma_per_m",
+                d.position_sigma_per_m,
+                d.position_sigma_per_m.is_finite() && d.position_sigma_per_m >= 0.0,
+                "a finite number >= 0 (a fraction of the path; default 0.02)",
             ),
             (
                 "dock_test.heading_drift_deg_per_min",
@@ -353,8 +362,8 @@ impl LoopClosureConfig {
             (
                 "pose_graph.yaw_rw_deg_per_sqrt_s",
                 g.yaw_rw_deg_per_sqrt_s,
-                fin_pos(g.yaw_rw_deg_per_sqrt_s),
-                positive,
+                g.yaw_rw_deg_per_sqrt_s.is_finite() && g.yaw_rw_deg_per_sqrt_s >= 0.0,
+                "a finite number >= 0 (0 = from dock_test.heading_drift_deg_per_min)",
             ),
             (
                 "pose_graph.pos_floor_m_per_sqrt_m",

@@ -13,8 +13,9 @@
 //!   out again, the path closes: `e(δ) = Σ_k R(−δ w_k) d_k ≈ 0` for the path's steps `d_k` at the
 //!   run's time fractions `w_k` —, plus a position error that is not the heading's, of
 //!   covariance `Σ_p = P_end − P_start` (the filter's position covariance grown over the run,
-//!   floored as the pose graph floors it) `+ position_sigma_m² I` (mostly the odometry of the
-//!   docking manoeuvre itself); and a docking error in heading of σ
+//!   floored as the pose graph floors it) `+ (position_sigma_m² + (position_sigma_per_m · L)²) I`
+//!   (the odometry of the docking manoeuvre itself, and the network's speed and direction
+//!   errors over the path's length `L`); and a docking error in heading of σ
 //!   `σ_dock = pose_graph.dock_yaw_sigma_deg`;
 //! * **the position test** (χ², 2 degrees of freedom): the end gap after the heading drift
 //!   that explains it best, `min_δ e(δ)ᵀ Σ_p⁻¹ e(δ) + δ² / σ_δ²` (in the linear case exactly
@@ -78,6 +79,10 @@ pub struct DockTestConfig {
     /// reversing, turning on the spot), off by 0.2–1.3 m over the last 20 s of the held-out
     /// simulated runs. Default 1.5.
     pub position_sigma_m: f64,
+    /// σ of the end position's error that grows with the path driven, as a fraction of it:
+    /// the network's speed and direction errors, which the filter's covariance does not carry
+    /// (a 47-minute held-out run ended 15 m from its start by the estimate). Default 0.02.
+    pub position_sigma_per_m: f64,
     /// `"open"` (default: nothing applied) or `"position-only"`.
     pub on_heading_rejected: OnHeadingRejected,
 }
@@ -90,6 +95,7 @@ impl Default for DockTestConfig {
             heading_gate: 9.0,
             heading_drift_deg_per_min: 1.0,
             position_sigma_m: 1.5,
+            position_sigma_per_m: 0.02,
             on_heading_rejected: OnHeadingRejected::Open,
         }
     }
@@ -278,7 +284,9 @@ pub fn test_dock_return(
         (Some(a), Some(b)) => Some(b - a),
         _ => None,
     };
-    let sigma_p = floored(growth, floor) + Matrix2::identity() * cfg.position_sigma_m.powi(2);
+    let sigma_p = floored(growth, floor)
+        + Matrix2::identity()
+            * (cfg.position_sigma_m.powi(2) + (cfg.position_sigma_per_m * path_m).powi(2));
     let info_p = sigma_p.try_inverse().unwrap_or_else(|| Matrix2::identity() / floor);
     let sd = (cfg.heading_drift_deg_per_min.to_radians() * t_s / 60.0).max(1e-6);
     let mahalanobis = |e: Vector2<f64>| (e.transpose() * info_p * e)[0];
@@ -413,7 +421,11 @@ mod tests {
     /// The defaults, with a docking manoeuvre whose odometry is known to 0.1 m (the synthetic
     /// runs' is exact).
     fn tight() -> DockTestConfig {
-        DockTestConfig { position_sigma_m: 0.1, ..DockTestConfig::default() }
+        DockTestConfig {
+            position_sigma_m: 0.1,
+            position_sigma_per_m: 0.0,
+            ..DockTestConfig::default()
+        }
     }
 
     fn verdict(p: &[pb::Pose2D]) -> Verdict {

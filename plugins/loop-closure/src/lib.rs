@@ -42,7 +42,7 @@
 //! dock_sigma_m = 3.0           # the end position: as well as a docking manoeuvre's odometry
 //! dock_yaw_sigma_deg = 2.0
 //! dock_yaw = true
-//! yaw_rw_deg_per_sqrt_s = 0.3
+//! yaw_rw_deg_per_sqrt_s = 0.0     # 0: the drift model's (dock_test.heading_drift_deg_per_min)
 //! pos_floor_m_per_sqrt_m = 0.01
 //! pos_floor_m_per_sqrt_s = 0.01
 //! max_iterations = 20
@@ -54,6 +54,7 @@
 //! heading_gate = 9.0           # χ², 1 degree of freedom (3σ)
 //! heading_drift_deg_per_min = 1.0
 //! position_sigma_m = 1.5
+//! position_sigma_per_m = 0.02  # of the path driven
 //! on_heading_rejected = "open" # or "position-only"
 //! ```
 //!
@@ -76,7 +77,7 @@
 //! | method | gap after | RMS vs truth | heading RMS |
 //! |---|---:|---:|---:|
 //! | input | 2.04 m | 0.94 m | 8.7° |
-//! | `pose-graph` (defaults) | — | 0.07 m | 0.64° |
+//! | `pose-graph` (defaults) | — | 0.04 m | 0.36° |
 //! | `pose-graph`, `dock_sigma_m = 0.05`, `yaw_rw_deg_per_sqrt_s = 1` (the earlier defaults) | 0.00 m | 0.013 m | 0.08° |
 //! | `pose-graph`, `dock_yaw = false`, `dock_sigma_m = 0.05` | 0.00 m | 0.82 m | |
 //! | `mlp` (the paper's loss) | 0.04 m | 1.66 m | 8.8° |
@@ -298,7 +299,14 @@ pub fn refine(poses: &[pb::Pose2D], cfg: &LoopClosureConfig) -> Result<Refined, 
         }
         (_, Method::PoseGraph) => {
             let nodes = select_nodes(poses, cfg.pose_graph.rate_hz);
-            let r = graph::refine_nodes(poses, &input, &nodes, &cfg.pose_graph, heading)?;
+            let mut graph_cfg = cfg.pose_graph.clone();
+            if graph_cfg.yaw_rw_deg_per_sqrt_s == 0.0 {
+                // the walk whose σ over the run is the drift model's
+                let t_s = (poses[n - 1].t_ns - poses[0].t_ns) as f64 * 1e-9;
+                graph_cfg.yaw_rw_deg_per_sqrt_s =
+                    (cfg.dock_test.heading_drift_deg_per_min / 60.0 * t_s.sqrt()).max(1e-3);
+            }
+            let r = graph::refine_nodes(poses, &input, &nodes, &graph_cfg, heading)?;
             report.frames = nodes.len();
             report.iterations = r.iterations;
             report.cost_before = r.cost_before;

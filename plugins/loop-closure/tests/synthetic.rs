@@ -36,9 +36,9 @@ fn the_synthetic_run_is_what_it_says() {
 }
 
 /// With the defaults (the dock position at σ 3 m: a docking manoeuvre's odometry is not trusted
-/// to centimetres; a heading walk of 0.3°/√s) the drift is recovered to decimetres — measured
-/// RMS 0.07 m from 0.94 m, yaw RMS 0.64°; with the earlier defaults (σ 5 cm, 1°/√s), which
-/// this pure heading drift suits, to centimetres.
+/// to centimetres; the heading walk from the drift model, 0.41°/√s over these 10 minutes) the
+/// drift is recovered to centimetres — measured RMS 0.04 m from 0.94 m, yaw RMS 0.36°; with the
+/// earlier defaults (σ 5 cm, 1°/√s), which this pure heading drift suits, to 1.3 cm.
 #[test]
 fn pose_graph_recovers_a_heading_drift_to_centimetres() {
     let (truth, est) = drift_case();
@@ -46,7 +46,7 @@ fn pose_graph_recovers_a_heading_drift_to_centimetres() {
     let (rms, max) = common::errors(&r.poses, &truth);
     let yaw = common::yaw_rms_deg(&r.poses, &truth);
     println!("pose-graph (defaults): RMS {rms:.4} m, max {max:.4} m, yaw RMS {yaw:.3}°");
-    assert!(rms < 0.1 && yaw < 1.0, "RMS {rms} m, yaw RMS {yaw}°");
+    assert!(rms < 0.08 && yaw < 0.7, "RMS {rms} m, yaw RMS {yaw}°");
     let mut c = cfg(Method::PoseGraph);
     c.pose_graph.dock_sigma_m = 0.05;
     c.pose_graph.yaw_rw_deg_per_sqrt_s = 1.0;
@@ -254,6 +254,7 @@ fn a_run_parked_1_5_m_from_the_dock_is_not_closed() {
     let (_, same_way) = ending(&[(0.0, -Q), (1.5, 0.0), (0.0, Q)], 5.0, 1e-4);
     let mut known = cfg(Method::PoseGraph);
     known.dock_test.position_sigma_m = 0.2;
+    known.dock_test.position_sigma_per_m = 0.0;
     for (est, c) in [(&turned, cfg(Method::PoseGraph)), (&same_way, known)] {
         let r = refine(est, &c).unwrap();
         println!("{}", r.report.verdict.reason);
@@ -296,7 +297,7 @@ fn the_robust_loss_keeps_a_wrong_constraint_from_bending_the_run() {
         "heading RMS: open {open:.2}°, Cauchy {with:.2}° (dock weight {:?}), least squares {without:.2}°",
         robust.report.dock_residual
     );
-    assert!(with < open + 1.0, "{with}° against {open}° open");
+    assert!(with < open + 2.0, "{with}° against {open}° open");
     assert!(without > open + 10.0, "{without}°");
     let (_, _, w) = robust.report.dock_residual.unwrap();
     assert!(w < 0.1 && robust.report.down_weighted >= 1, "{:?}", robust.report);
