@@ -121,13 +121,7 @@ pub fn table_ii_rows(
     heading_model: Option<PathBuf>,
     closure: &piggyback_loop_closure::LoopClosureConfig,
 ) -> Vec<MappingRow> {
-    let with = |mut row: ClosureRow| {
-        row.config = piggyback_loop_closure::LoopClosureConfig {
-            method: row.config.method,
-            ..closure.clone()
-        };
-        Some(Box::new(row))
-    };
+    let with = |row: ClosureRow| Some(Box::new(row.with_settings(closure)));
     let paper = crate::runs::paper_methods();
     let mut rows = Vec::new();
     if let Some(b) = paper.iter().find(|m| m.k == 0) {

@@ -57,6 +57,13 @@ pub struct ClosureRow {
 }
 
 impl ClosureRow {
+    /// This row with `base`'s settings (the config file's loop-closure stage: dock tests,
+    /// robust loss, …) and its own method.
+    pub fn with_settings(mut self, base: &LoopClosureConfig) -> Self {
+        self.config = LoopClosureConfig { method: self.config.method, ..base.clone() };
+        self
+    }
+
     /// The paper's MLP refinement (`method = "mlp"`, its defaults).
     pub fn mlp(label: &str) -> Self {
         let config = LoopClosureConfig {
@@ -100,9 +107,7 @@ impl EvalMethod {
     /// loop-closure stage: dock tests, robust loss, …) with the row's method.
     pub fn with_closures_from(self, base: &LoopClosureConfig) -> Self {
         let mut m = self.with_closures();
-        for c in &mut m.closures {
-            c.config = LoopClosureConfig { method: c.config.method, ..base.clone() };
-        }
+        m.closures = m.closures.into_iter().map(|c| c.with_settings(base)).collect();
         m
     }
 

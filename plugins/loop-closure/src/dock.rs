@@ -38,7 +38,7 @@
 //! runs measured worse than the open trajectory (the README's Table I per end kind);
 //! `"position-only"` applies the position constraint alone.
 
-use nalgebra::{Matrix2, Vector2};
+use nalgebra::{Matrix2, Rotation2, Vector2};
 use serde::{Deserialize, Serialize};
 
 use piggyback_proto::geometry::wrap_angle;
@@ -204,8 +204,7 @@ fn dedrifted_gap(steps: &[(f64, Vector2<f64>)], delta: f64) -> (Vector2<f64>, Ve
     let mut e = Vector2::zeros();
     let mut de = Vector2::zeros();
     for (w, d) in steps {
-        let (s, c) = (-delta * w).sin_cos();
-        let r = Vector2::new(c * d.x - s * d.y, s * d.x + c * d.y);
+        let r = Rotation2::new(-delta * w) * d;
         e += r;
         de -= Vector2::new(-r.y, r.x) * *w;
     }
@@ -218,17 +217,26 @@ fn minimise(cost: impl Fn(f64) -> f64, range: f64) -> f64 {
     let r = range.min(std::f64::consts::PI);
     let step = r / 180.0;
     let best = (0..=360)
-        .map(|i| -r + step * f64::from(i))
-        .min_by(|a, b| cost(*a).total_cmp(&cost(*b)))
-        .unwrap_or(0.0);
-    let (mut lo, mut hi) = (best - step, best + step);
+        .map(|i| {
+            let d = -r + step * f64::from(i);
+            (d, cost(d))
+        })
+        .min_by(|a, b| a.1.total_cmp(&b.1))
+        .map_or(0.0, |(d, _)| d);
+    // golden section: one new evaluation per step, the other point carried over
     let g = 0.5 * (5f64.sqrt() - 1.0);
+    let (mut lo, mut hi) = (best - step, best + step);
+    let (mut a, mut b) = (hi - g * (hi - lo), lo + g * (hi - lo));
+    let (mut fa, mut fb) = (cost(a), cost(b));
     for _ in 0..40 {
-        let (a, b) = (hi - g * (hi - lo), lo + g * (hi - lo));
-        if cost(a) < cost(b) {
-            hi = b;
+        if fa < fb {
+            (hi, b, fb) = (b, a, fa);
+            a = hi - g * (hi - lo);
+            fa = cost(a);
         } else {
-            lo = a;
+            (lo, a, fa) = (a, b, fb);
+            b = lo + g * (hi - lo);
+            fb = cost(b);
         }
     }
     0.5 * (lo + hi)
