@@ -428,6 +428,9 @@ impl Bridge {
                     let bytes = m.payload().to_vec();
                     let now = resend.put(s.name, &bytes);
                     if s.name == names::POSE.name {
+                        if let Ok(p) = pb::Pose2D::decode(bytes.as_slice()) {
+                            board.live_pose(p);
+                        }
                         lock(&latest).pose = Some(bytes.clone());
                     }
                     if s.name == names::MAP.name {

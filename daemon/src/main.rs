@@ -377,6 +377,19 @@ fn init_logging(format: LogFormat) {
     };
 }
 
+/// The fleet tools' log filter: zenoh's crates at errors only.
+const TOOL_LOG: &str = "info,zenoh=error,zenoh_transport=error,zenoh_link=error,zenoh_link_commons=error,zenoh_link_tcp=error,zenoh_link_tls=error,zenoh_config=error,zenoh_runtime=error";
+
+/// Logging of the fleet tools (`query`, `monitor`, `view`): their answer is on stdout, and
+/// zenoh's own warnings (a link retried, a scouting note) are not the user's business there;
+/// `RUST_LOG` still decides when set.
+fn init_tool_logging() {
+    use tracing_subscriber::EnvFilter;
+    let filter = EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| EnvFilter::new(TOOL_LOG));
+    let _ = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).try_init();
+}
+
 /// The config file, or the built-in defaults (`config/default.toml`, compiled in).
 fn load_config(path: Option<&Path>) -> Result<Config, ConfigError> {
     match path {
@@ -407,6 +420,9 @@ fn exit_code(e: &anyhow::Error) -> u8 {
             _ => None,
         });
         if input.is_some_and(InputError::is_bad_input) {
+            return exit::BAD_INPUT;
+        }
+        if c.is::<query::FleetClientError>() {
             return exit::BAD_INPUT;
         }
         if c.is::<piggyback_sdk::input::CsvError>()
@@ -806,12 +822,26 @@ fn real_main(cli: Cli) -> anyhow::Result<u8> {
             }
         }
         Cmd::Monitor { ref fleet, once, json, timeout_ms } => {
-            init_logging(log_format(LogFormat::Text));
+            init_tool_logging();
             let session =
                 query::client(&fleet.connect, fleet.zenoh_config.as_deref()).context("monitor")?;
             let timeout = std::time::Duration::from_millis(timeout_ms);
             loop {
-                let robots = query::monitor(&session, fleet.store.as_deref(), timeout)?;
+                let robots = match query::monitor(&session, fleet.store.as_deref(), timeout) {
+                    Ok(r) => r,
+                    // refreshing: nobody there yet is a state to show, not an end
+                    Err(e) if !once && e.is::<query::FleetClientError>() => {
+                        if !json {
+                            print!("\x1b[2J\x1b[H");
+                        }
+                        eprintln!("monitor: {e:#}; asking again");
+                        std::thread::sleep(std::time::Duration::from_secs(1));
+                        continue;
+                    }
+                    Err(e) => {
+                        return Err(e.context(format!("monitor at {}", fleet.connect.join(", "))));
+                    }
+                };
                 if json {
                     println!("{}", serde_json::to_string(&robots)?);
                 } else {
@@ -875,7 +905,7 @@ fn real_main(cli: Cli) -> anyhow::Result<u8> {
             Ok(exit::OK)
         }
         Cmd::View { ref store, ref robot, ref connect, ref zenoh_config, listen } => {
-            init_logging(log_format(LogFormat::Text));
+            init_tool_logging();
             let session = query::client(connect, zenoh_config.as_deref()).context("view")?;
             let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
             for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
@@ -903,11 +933,12 @@ fn real_main(cli: Cli) -> anyhow::Result<u8> {
             Ok(exit::OK)
         }
         Cmd::Query { ref item, ref fleet, timeout_ms, json } => {
-            init_logging(log_format(LogFormat::Text));
+            init_tool_logging();
             let session =
                 query::client(&fleet.connect, fleet.zenoh_config.as_deref()).context("query")?;
             let timeout = std::time::Duration::from_millis(timeout_ms);
-            let matches = query::query(&session, item, fleet.store.as_deref(), timeout)?;
+            let matches = query::query(&session, item, fleet.store.as_deref(), timeout)
+                .with_context(|| format!("query {item:?} at {}", fleet.connect.join(", ")))?;
             if json {
                 println!("{}", serde_json::to_string_pretty(&matches)?);
             } else if matches.is_empty() {
@@ -915,7 +946,8 @@ fn real_main(cli: Cli) -> anyhow::Result<u8> {
             } else {
                 print!("{}", query::table(&matches));
             }
-            Ok(exit::OK)
+            // nothing matched: 1, as grep; no robot answered at all: 4 (the error above)
+            Ok(if matches.is_empty() { exit::FAILURE } else { exit::OK })
         }
         Cmd::Config(ConfigCmd::Check { ref file }) => match config::load(file) {
             Ok(_) => {

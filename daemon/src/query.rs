@@ -41,7 +41,23 @@ pub struct Match {
     pub stored: bool,
 }
 
-/// Asks (see the module docs); matches best first.
+/// Why a fleet client got nothing to show: exit status 4 (`docs/exit-codes.md`), as a refused
+/// input, for `query` and `monitor --once` alike.
+#[derive(Debug, thiserror::Error)]
+pub enum FleetClientError {
+    #[error("cannot connect to {endpoints}: {why}{hint}")]
+    Unreachable { endpoints: String, why: String, hint: &'static str },
+    #[error(
+        "no robot answered on {selector} within {timeout_ms} ms: no daemon, nor a router with robots, is there (is the daemon running with [fleet] enabled, is --store right?)"
+    )]
+    NoAnswer { selector: String, timeout_ms: u128 },
+}
+
+/// What a TLS endpoint without a zenoh config needs.
+const TLS_HINT: &str = " (a tls/ endpoint needs --zenoh-config with the CA and this client's certificate: deploy/README.md, step 5)";
+
+/// Asks (see the module docs); matches best first. [`FleetClientError::NoAnswer`] when no
+/// robot (nor a router's store) answered at all.
 pub fn query(
     session: &zenoh::Session,
     item: &str,
@@ -50,7 +66,11 @@ pub fn query(
 ) -> anyhow::Result<Vec<Match>> {
     let topic = names::MAP.fleet.unwrap_or("map");
     let mut out = Vec::new();
-    for (key, bytes, stored) in ask(session, store, topic, &format!("?item={item}"), timeout)? {
+    let asked = ask(session, store, topic, &format!("?item={item}"), timeout)?;
+    if asked.answers == 0 {
+        return Err(no_answer(&asked.selector, timeout).into());
+    }
+    for (key, bytes, stored) in asked.replies {
         let Some((store, robot)) = robot_of(&key) else { continue };
         let map = pb::ObjectMap::decode(bytes.as_slice())
             .with_context(|| format!("query: {key}: not an ObjectMap"))?;
@@ -69,7 +89,7 @@ pub fn query(
                 refined: map.refined,
                 name_source: it.name_source.clone(),
                 depth_source: it.depth_source.clone(),
-                score: piggyback_mapping::names::similarity(item, &it.name),
+                score: piggyback_mapping::names::query_score(item, &it.name),
                 stored,
             });
         }
@@ -116,11 +136,14 @@ pub fn table(matches: &[Match]) -> String {
 pub struct RobotView {
     pub store: String,
     pub robot: String,
-    /// The open run (empty: none; the robot rests on its dock or the source ended).
+    /// The robot's current or last run (empty: none yet).
     pub run_id: String,
-    /// Path length of the latest trajectory, m.
+    /// `run_id` is open: the robot is out cleaning.
+    pub run_open: bool,
+    /// Path length of the run so far, m: live from the robot's status during a run, else of
+    /// the run's latest trajectory (loop-closed when it was).
     pub distance_m: f64,
-    /// The latest trajectory's last pose (x, y in m, yaw in rad), and whether it is loop-closed.
+    /// The newest pose (x, y in m, yaw in rad), as `distance_m`; and whether it is loop-closed.
     pub last_pose: Option<[f64; 3]>,
     pub trajectory_refined: bool,
     /// Captures of the capture stage (its status figure).
@@ -143,16 +166,30 @@ pub struct RobotView {
     pub closure: String,
 }
 
+/// The answers to one question of [`ask`].
+struct Asked {
+    selector: String,
+    /// (key, payload, stored) per key.
+    replies: Vec<(String, Vec<u8>, bool)>,
+    /// Replies of any kind, errors ("no map yet") included: 0 means nobody is there.
+    answers: usize,
+}
+
+fn no_answer(selector: &str, timeout: Duration) -> FleetClientError {
+    FleetClientError::NoAnswer { selector: selector.to_string(), timeout_ms: timeout.as_millis() }
+}
+
 /// Every robot's answer on `piggyback/<store or *>/*/<topic><params>` (a robot that answers
-/// with an error, no map yet, is left out). Asks `piggyback/<store|*>/*/<topic><params>`; one answer per key, the robot's own before
-/// a router's stored one (`stored` true: the robot did not answer, the router's store did).
+/// with an error, no map yet, is counted but left out); one answer per key, the robot's own
+/// before a router's stored one (`stored` true: the robot did not answer, the router's store
+/// did).
 fn ask(
     session: &zenoh::Session,
     store: Option<&str>,
     topic: &str,
     params: &str,
     timeout: Duration,
-) -> anyhow::Result<Vec<(String, Vec<u8>, bool)>> {
+) -> anyhow::Result<Asked> {
     let selector = format!("{}/{}/*/{topic}{params}", names::FLEET_ROOT, store.unwrap_or("*"));
     let replies = session
         .get(&selector)
@@ -161,7 +198,9 @@ fn ask(
         .wait()
         .map_err(|e| anyhow::anyhow!("asking {selector}: {e}"))?;
     let mut by_key: std::collections::BTreeMap<String, (Vec<u8>, bool)> = Default::default();
+    let mut answers = 0;
     while let Ok(r) = replies.recv() {
+        answers += 1;
         if let Ok(sample) = r.result() {
             let stored =
                 sample.attachment().is_some_and(|a| a.to_bytes().as_ref() == crate::router::STORED);
@@ -176,7 +215,11 @@ fn ask(
             }
         }
     }
-    Ok(by_key.into_iter().map(|(k, (b, s))| (k, b, s)).collect())
+    Ok(Asked {
+        selector,
+        replies: by_key.into_iter().map(|(k, (b, s))| (k, b, s)).collect(),
+        answers,
+    })
 }
 
 fn robot_of(key: &str) -> Option<(String, String)> {
@@ -194,15 +237,22 @@ pub fn monitor(
     timeout: Duration,
 ) -> anyhow::Result<Vec<RobotView>> {
     use std::collections::BTreeMap;
-    let get = |topic: &str| ask(session, store, topic, "", timeout);
+    let get = |topic: &str| ask(session, store, topic, "", timeout).map(|a| a.replies);
     let mut robots: BTreeMap<(String, String), RobotView> = BTreeMap::new();
     let now_ns = crate::status::wall_ns();
-    for (key, bytes, _) in get(names::STATUS.fleet.unwrap_or("status"))? {
+    let status = ask(session, store, names::STATUS.fleet.unwrap_or("status"), "", timeout)?;
+    let (status_selector, status_answers) = (status.selector.clone(), status.answers);
+    for (key, bytes, _) in status.replies {
         let Some(id) = robot_of(&key) else { continue };
         let Ok(st) = pb::DaemonStatus::decode(bytes.as_slice()) else { continue };
         let v = robots.entry(id.clone()).or_default();
         (v.store, v.robot) = id;
         v.run_id = st.run_id.clone();
+        v.run_open = st.run_open;
+        if let Some(p) = &st.pose {
+            v.distance_m = st.run_distance_m;
+            v.last_pose = Some([p.x, p.y, p.yaw]);
+        }
         v.stages = st.stages.len();
         v.stages_running =
             st.stages.iter().filter(|s| s.state() == pb::stage_status::State::Running).count();
@@ -232,9 +282,13 @@ pub fn monitor(
         let Ok(t) = pb::Trajectory::decode(bytes.as_slice()) else { continue };
         let v = robots.entry(id.clone()).or_default();
         (v.store, v.robot) = id;
-        v.distance_m = t.poses.windows(2).map(|w| (w[1].x - w[0].x).hypot(w[1].y - w[0].y)).sum();
-        v.last_pose = t.poses.last().map(|p| [p.x, p.y, p.yaw]);
-        v.trajectory_refined = t.refined;
+        // the run's trajectory once it has ended (loop-closed, maybe); live figures before
+        if v.last_pose.is_none() || (!v.run_open && t.run_id == v.run_id) {
+            v.distance_m =
+                t.poses.windows(2).map(|w| (w[1].x - w[0].x).hypot(w[1].y - w[0].y)).sum();
+            v.last_pose = t.poses.last().map(|p| [p.x, p.y, p.yaw]);
+            v.trajectory_refined = t.refined;
+        }
         v.stored |= stored;
     }
     for (key, bytes, stored) in get(names::CLOSURE.fleet.unwrap_or("closure"))? {
@@ -253,25 +307,46 @@ pub fn monitor(
         v.map_items = Some(m.items.len());
         v.stored |= stored;
     }
+    if robots.is_empty() && status_answers == 0 {
+        return Err(no_answer(&status_selector, timeout).into());
+    }
     Ok(robots.into_values().collect())
 }
 
-/// A client session to `connect` (a daemon, a store or fleet router).
+/// A fleet tool's session (`monitor`, `query`, `view`, `stream`): a zenoh **client** of
+/// `connect` — a store or fleet router, or a daemon's own peer endpoint (the embedded
+/// default), which serves clients too. Not the robot's leaf peer of [`crate::bridge`]: a router
+/// routes subscriptions and queries to its clients, while a peer behind a TLS router with gossip
+/// off learns none (the issue-30 finding), and a tool has no run to keep while the router is
+/// down: it fails at once with [`FleetClientError::Unreachable`].
 pub fn client(
     connect: &[String],
     zenoh_config: Option<&std::path::Path>,
 ) -> anyhow::Result<zenoh::Session> {
     let fleet = FleetSection {
         enabled: true,
-        mode: ZenohMode::Client,
+        mode: ZenohMode::Peer,
         listen: vec![],
         connect: connect.to_vec(),
         multicast_scouting: false,
         zenoh_config: zenoh_config.map(std::path::Path::to_path_buf),
     };
-    zenoh::open(crate::bridge::zenoh_config(&fleet)?)
-        .wait()
-        .map_err(|e| anyhow::anyhow!("cannot connect to {connect:?}: {e}"))
+    let mut z = crate::bridge::zenoh_config(&fleet)?;
+    z.insert_json5("mode", "\"client\"")
+        .map_err(|e| anyhow::anyhow!("fleet client: zenoh config mode: {e}"))?;
+    zenoh::open(z).wait().map_err(|e| {
+        let tls = connect.iter().any(|c| c.starts_with("tls/"));
+        FleetClientError::Unreachable {
+            endpoints: connect.join(", "),
+            why: e.to_string(),
+            hint: if tls && zenoh_config.is_none() {
+                TLS_HINT
+            } else {
+                " (is the daemon or router running there, and the endpoint right?)"
+            },
+        }
+        .into()
+    })
 }
 
 /// The robots as a table.
@@ -294,7 +369,11 @@ pub fn monitor_table(robots: &[RobotView]) -> String {
             "| {} | {} | {} | {:.1} | {} | {} | {} | {}/{} | {} | {} | {} | {:.1} |\n",
             r.store,
             r.robot,
-            if r.run_id.is_empty() { "—" } else { &r.run_id },
+            match (r.run_id.is_empty(), r.run_open) {
+                (true, _) => "—".to_string(),
+                (false, true) => format!("{} (open)", r.run_id),
+                (false, false) => format!("{} (ended)", r.run_id),
+            },
             r.distance_m,
             pose,
             opt(r.captures.map(|c| c.to_string())),

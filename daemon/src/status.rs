@@ -56,6 +56,11 @@ struct Inner {
     last_end_ns: Option<u64>,
     /// An end command arrived (`…/cmd/end`) and the source has not taken it yet.
     end_requested: bool,
+    /// The run `run_id` is open.
+    run_open: bool,
+    /// The newest live pose and the open run's path length over the live poses, m.
+    pose: Option<pb::Pose2D>,
+    run_distance_m: f64,
 }
 
 /// Shared, thread-safe health state.
@@ -188,9 +193,25 @@ impl Board {
             i.run_id = ev.run_id.clone();
             if ev.kind() == pb::run_event::Kind::Started {
                 i.runs_started += 1;
+                i.run_open = true;
+                i.run_distance_m = 0.0;
             } else {
                 i.last_end_ns = Some(ev.t_ns);
+                i.run_open = false;
             }
+        })
+    }
+
+    /// A live pose of the odometry: the newest pose, and the open run's path grows by the step
+    /// from the one before.
+    pub fn live_pose(&self, p: pb::Pose2D) {
+        self.with(|i| {
+            if i.run_open
+                && let Some(prev) = &i.pose
+            {
+                i.run_distance_m += (p.x - prev.x).hypot(p.y - prev.y);
+            }
+            i.pose = Some(p);
         })
     }
 
@@ -369,6 +390,9 @@ impl Board {
             recording: i.recording.clone(),
             input: Some(i.input),
             ingest: i.ingest.clone(),
+            pose: i.pose.clone(),
+            run_distance_m: i.run_distance_m,
+            run_open: i.run_open,
         })
     }
 }

@@ -202,10 +202,20 @@ fn distinct_words(s: &str) -> Vec<Vec<char>> {
 }
 
 fn token_score(query: &str, name: &str) -> f64 {
+    let (matched, q, n) = token_match(query, name);
+    if q == 0 || n == 0 {
+        return 0.0;
+    }
+    2.0 * matched / (q + n) as f64
+}
+
+/// The total `M` of the one-to-one matching of the query's distinct words to the name's (see
+/// [`similarity`]), and the two word counts.
+fn token_match(query: &str, name: &str) -> (f64, usize, usize) {
     let q = distinct_words(query);
     let n = distinct_words(name);
     if q.is_empty() || n.is_empty() {
-        return 0.0;
+        return (0.0, q.len(), n.len());
     }
     let mut pairs: Vec<(f64, usize, usize)> = Vec::new();
     for (i, a) in q.iter().enumerate() {
@@ -227,7 +237,53 @@ fn token_score(query: &str, name: &str) -> f64 {
             matched += s;
         }
     }
-    2.0 * matched / (q.len() + n.len()) as f64
+    (matched, q.len(), n.len())
+}
+
+/// How well an item name answers a person's query, in [0, 1] (`piggyback query`, the fleet's
+/// `…/map?item=NAME`). Unlike [`similarity`], which compares two names of one product and so is
+/// symmetric, a query is usually a part of the name a store stocks it under: "ketchup" asks for
+/// "kestrel ketchup 500ml". So the score is mostly the query's **coverage** — the share of its
+/// distinct words found in the name (`M / |Q|`, the same word matching and typo tolerance as
+/// [`similarity`]) — and a quarter the two-sided token score, so that of two names holding
+/// every query word the one with fewer other words ranks first:
+/// `0.75 · M / |Q| + 0.25 · 2M / (|Q| + |N|)`. Spacing is forgiven: the query with its spaces
+/// removed is also scored as one word against each word of the name and each pair of adjacent
+/// words joined ("sun screen" finds "sunscreen"), and by the compact score of [`similarity`]
+/// ("oatmilk"); the largest counts. Equal names score 1.
+///
+/// So `"ketchup"` vs `"kestrel ketchup 500ml"` scores 0.875, `"milk"` vs `"oat milk"` 0.92,
+/// `"ketchpu"` (a typo) 0.75, and `"oat milk"` vs `"almond milk"` 0.5 (half the query missing).
+pub fn query_score(query: &str, name: &str) -> f64 {
+    query_score_normalized(&normalize(query), &normalize(name))
+}
+
+fn query_score_normalized(query: &str, name: &str) -> f64 {
+    if query.is_empty() || name.is_empty() {
+        return 0.0;
+    }
+    if query == name {
+        return 1.0;
+    }
+    let (m, q, n) = token_match(query, name);
+    let token = if q == 0 || n == 0 {
+        0.0
+    } else {
+        0.75 * m / q as f64 + 0.25 * 2.0 * m / (q + n) as f64
+    };
+    // spacing within the name's words: "sun screen" for "sunscreen", "sunscreen" for "sun
+    // screen" (the query, spaces removed, against each word and each pair of adjacent words)
+    let joined: Vec<char> = query.chars().filter(|c| !c.is_whitespace()).collect();
+    let words: Vec<Vec<char>> = name.split_whitespace().map(|w| w.chars().collect()).collect();
+    let pairs = words.windows(2).map(|w| [w[0].as_slice(), w[1].as_slice()].concat());
+    let spaced = words
+        .iter()
+        .cloned()
+        .chain(pairs)
+        .map(|w| word_similarity(&joined, &w))
+        .fold(0.0, f64::max);
+    let spaced = 0.75 * spaced + 0.25 * 2.0 * spaced / (1 + words.len()) as f64;
+    token.max(spaced).max(compact_score(query, name))
 }
 
 fn word_similarity(a: &[char], b: &[char]) -> f64 {
@@ -285,7 +341,7 @@ fn edit_distance(a: &[char], b: &[char]) -> usize {
     prev[b.len()]
 }
 
-/// Ranks `items` by the [`similarity`] of their names to `query`, best first.
+/// Ranks `items` by the [`query_score`] of their names for `query`, best first.
 ///
 /// Items scoring below `min_score` are left out (pass a `min_score` above 0 to drop unrelated
 /// names). Equal scores are ordered by name (byte order of `name_of`), then by their order in
@@ -300,7 +356,7 @@ pub fn rank<'a, T>(
     let mut scored: Vec<(f64, &'a T)> = items
         .iter()
         .filter_map(|item| {
-            let s = similarity_normalized(&q, &normalize(name_of(item)));
+            let s = query_score_normalized(&q, &normalize(name_of(item)));
             (s >= min_score).then_some((s, item))
         })
         .collect();
@@ -426,6 +482,25 @@ mod tests {
         assert_eq!(edit_distance(&c("kitten"), &c("sitting")), 3);
         assert_eq!(edit_distance(&c(""), &c("abc")), 3);
         assert_eq!(edit_distance(&c("abc"), &c("abc")), 0);
+    }
+
+    #[test]
+    fn a_query_finds_a_product_by_one_word_of_its_name() {
+        let close = |a: f64, b: f64| (a - b).abs() < 1e-9;
+        assert!(close(query_score("ketchup", "Kestrel Ketchup 500ml"), 0.875));
+        assert!(close(query_score("milk", "Oat Milk"), 0.75 + 0.25 * 2.0 / 3.0));
+        assert!(close(query_score("oat milk", "almond milk"), 0.5));
+        assert!(close(query_score("Oat Milk", "oat milks"), 1.0));
+        // a typo, a plural, spacing
+        assert!(query_score("ketchpu", "kestrel ketchup 500ml") > 0.7);
+        assert!(query_score("granolas", "meadow granola 750g") > 0.85);
+        assert!(query_score("sun screen", "harbor sunscreen spf50") >= 0.6);
+        // another product sharing no word, or only a brand the query does not name
+        assert_eq!(query_score("ketchup", "kestrel mustard 500ml"), 0.0);
+        // every query word in the name: the shorter name first
+        assert!(query_score("oat milk", "oat milk 1l") > query_score("oat milk", "meadow oat milk 1l"));
+        // the name association stays two-sided: a word is not the same product
+        assert!(similarity("ketchup", "kestrel ketchup 500ml") < 0.6);
     }
 
     #[test]
