@@ -366,3 +366,62 @@ fn sensor_logger_pushes_give_the_zip_imports_trajectory_and_bad_requests_are_ref
     assert_eq!(ing.late, 0, "{ing:?}");
     assert_eq!(ing.duplicate_batches, retries, "{ing:?}");
 }
+
+/// Issue 30: a phone whose push loses a 0.2 s batch in its first second, and sends a reading
+/// the decoder cannot use, keeps its odometry: the stage runs through
+/// the whole stream (before, the lost batch read as 41 Hz and parked it for the daemon's life),
+/// the lost batch is a gap in the status, the bad reading one rejected reading (not its batch),
+/// and the status gives the phone's own 100 Hz.
+#[test]
+fn a_push_stream_with_a_lost_batch_keeps_its_odometry() {
+    let dir = tempfile::tempdir().unwrap();
+    let src = simulate(
+        dir.path(),
+        "phone.mcap",
+        &["--minutes", "1", "--seed", "8", "--fps", "0", "--imu-rate-hz", "100"],
+    );
+    let samples: Vec<pb::ImuSample> = decoded(&src, names::IMU.mcap);
+    let port = free_port();
+    let http_port = free_port();
+    let cfg = live_config(
+        dir.path(),
+        "http-lost",
+        "http",
+        &format!("[source.http]\nlisten = \"127.0.0.1:{http_port}\""),
+        port,
+    );
+    let mut daemon = spawn_daemon(&cfg, dir.path());
+    let up = (0..400).any(|_| {
+        std::thread::sleep(Duration::from_millis(50));
+        TcpStream::connect(("127.0.0.1", http_port)).is_ok()
+    });
+    assert!(up, "the endpoint did not come up");
+    for (i, chunk) in samples.chunks(20).enumerate() {
+        if i == 2 {
+            continue; // 0.4–0.6 s never arrives
+        }
+        let mut body = push_body(i, chunk);
+        if i == 5 {
+            // one reading without its z (the rest of the batch is used)
+            body = body.replacen(r#""values":{"z":"#, r#""values":{"q":"#, 1);
+        }
+        assert_eq!(post(http_port, "/push", "", body.as_bytes()), 200, "batch {i}");
+    }
+    assert_eq!(post(http_port, "/push/end", "", b""), 200);
+    let st = wait_exit(&mut daemon, Duration::from_secs(120));
+    assert!(st.success(), "{st}");
+    let rec = dir.path().join("rec.mcap");
+    let status: Vec<pb::DaemonStatus> = decoded(&rec, names::STATUS.mcap);
+    let last = status.last().expect("a status");
+    let odo = last.stages.iter().find(|s| s.name == "odometry").expect("the odometry stage");
+    assert_ne!(odo.state(), pb::stage_status::State::Parked, "{odo:?}");
+    assert!(odo.last_error.is_empty(), "{odo:?}");
+    // poses over the whole minute, not only the first second
+    let poses: Vec<pb::Pose2D> = decoded(&rec, names::POSE.mcap);
+    let span_s = poses.last().unwrap().t_ns.saturating_sub(poses[0].t_ns) as f64 * 1e-9;
+    assert!(span_s > 50.0, "poses over {span_s:.1} s");
+    let ing = last_ingest(&rec);
+    assert!((ing.sender_rate_hz - 100.0).abs() < 1.0, "{ing:?}");
+    assert_eq!(ing.rejected, 1, "{ing:?}");
+    assert!(last.input.unwrap().gaps >= 1, "{:?}", last.input);
+}

@@ -271,9 +271,15 @@ pub fn monitor(
             st.stages.iter().find_map(|s| s.figures.get("captures").copied()).map(|c| c as u64);
         v.last_seen_s = now_ns.saturating_sub(st.wall_ns) as f64 * 1e-9;
         if let Some(i) = &st.ingest {
+            let gaps = st.input.map_or(0, |s| s.gaps);
+            let rate = if (i.sender_rate_hz - i.measured_rate_hz).abs() > 0.5 {
+                format!("{:.0} Hz sent, {:.0} Hz {}", i.sender_rate_hz, i.measured_rate_hz, i.rate_mode)
+            } else {
+                format!("{:.0} Hz {}", i.measured_rate_hz, i.rate_mode)
+            };
             v.source = format!(
-                "{} {:.0} Hz {}, {} late, {} rejected, clock {:+.1} s",
-                i.transport, i.measured_rate_hz, i.rate_mode, i.late, i.rejected, i.clock_offset_s
+                "{} {rate}, {gaps} gaps, {} late, {} rejected, clock {:+.1} s",
+                i.transport, i.late, i.rejected, i.clock_offset_s
             );
         }
     }

@@ -301,7 +301,8 @@ fn handle(
     let decoded = decoder.push(readings);
     let k = &decoder.counts;
     c.late.store(k.late, Ordering::Relaxed);
-    c.refused.store(k.outliers + k.bad_frames + k.no_gravity, Ordering::Relaxed);
+    c.refused.store(k.outliers + k.bad_frames + k.no_gravity + k.unusable, Ordering::Relaxed);
+    c.sender_rate_mhz.store((k.sender_rate_hz * 1e3) as u64, Ordering::Relaxed);
     drop(decoder);
     // A full queue makes this request wait (the app holds its next batch meanwhile): nothing
     // the phone sent is dropped for being early.

@@ -89,8 +89,12 @@ pub struct TransportCounters {
     /// Readings a decoder dropped as older than their stream's newest (Sensor Logger's two
     /// streams are ordered before the feed sees them).
     pub late: AtomicU64,
-    /// Readings a decoder refused: outliers, pictures without a size, no gravity to add.
+    /// Readings a decoder refused: outliers, pictures without a size, no gravity to add, a
+    /// reading it could not decode.
     pub refused: AtomicU64,
+    /// The sender's own reading rate, mHz, where the transport resamples before the feed
+    /// (Sensor Logger's two streams); 0: the feed's measured rate is the sender's.
+    pub sender_rate_mhz: AtomicU64,
 }
 
 impl TransportCounters {
@@ -431,7 +435,7 @@ pub fn live(
     rep.input.rate = feed.cond.mode();
     rep.input.imu_out = feed.cond.imu_out();
     rep.input.path = transport.into();
-    tracing::info!(status = ?feed.status(), rejected = counters.rejected.load(Ordering::Relaxed), "live source ended");
+    tracing::info!(status = ?with_counters(feed.status(), counters), "live source ended");
     match failed {
         Some(e) => Err(e),
         None => Ok(rep),
@@ -442,6 +446,8 @@ fn with_counters(mut s: pb::IngestStatus, c: &TransportCounters) -> pb::IngestSt
     s.rejected += c.rejected.load(Ordering::Relaxed) + c.refused.load(Ordering::Relaxed);
     s.late += c.late.load(Ordering::Relaxed);
     s.duplicate_batches += c.duplicates.load(Ordering::Relaxed);
+    let sender = c.sender_rate_mhz.load(Ordering::Relaxed) as f64 * 1e-3;
+    s.sender_rate_hz = if sender > 0.0 { sender } else { s.measured_rate_hz };
     s
 }
 

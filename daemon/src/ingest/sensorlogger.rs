@@ -46,8 +46,6 @@ pub const G: f64 = 9.80665;
 pub enum SensorLoggerError {
     #[error("not a Sensor Logger push (JSON with messageId and payload): {0}")]
     Json(#[from] serde_json::Error),
-    #[error("reading {index} ({name:?}): {why}")]
-    Reading { index: usize, name: String, why: String },
 }
 
 #[derive(Debug, Deserialize)]
@@ -56,15 +54,9 @@ struct Push {
     message_id: Option<u64>,
     #[serde(rename = "sessionId", default)]
     session_id: Option<String>,
-    payload: Vec<RawReading>,
-}
-
-#[derive(Debug, Deserialize)]
-struct RawReading {
-    name: String,
-    time: serde_json::Value,
-    #[serde(default)]
-    values: serde_json::Map<String, serde_json::Value>,
+    /// Each reading is decoded on its own (an unusable one is skipped and counted, never the
+    /// batch around it).
+    payload: Vec<serde_json::Value>,
 }
 
 /// One reading of an XYZ sensor or a camera picture.
@@ -82,6 +74,9 @@ pub enum Reading {
     },
     /// Any other sensor (location, battery, …): ignored.
     Other,
+    /// A reading of ours the decoder cannot use (no time, a missing axis, an image that is not
+    /// base64): skipped and counted (`DecodeCounts::unusable`), the rest of the push goes on.
+    Unusable { index: usize, name: String, why: String },
 }
 
 impl Reading {
@@ -94,7 +89,17 @@ impl Reading {
     }
 }
 
-/// The app's time field: an integer of UTC ns (some versions send it as a string).
+/// A number the app may send as a JSON number or as a string of one ("1700000000000000000",
+/// "9.81"; versions and platforms differ).
+fn number(v: &serde_json::Value) -> Option<f64> {
+    match v {
+        serde_json::Value::Number(n) => n.as_f64(),
+        serde_json::Value::String(s) => s.trim().parse().ok(),
+        _ => None,
+    }
+}
+
+/// The app's time field: an integer of UTC ns, as a number or a string.
 fn time_ns(v: &serde_json::Value) -> Option<u64> {
     match v {
         serde_json::Value::Number(n) => {
@@ -112,52 +117,54 @@ pub struct PushId {
     pub session_id: Option<String>,
 }
 
-/// The readings of one push body (in body order), and who sent it.
+/// The readings of one push body (in body order), and who sent it. Only a body that is not a
+/// push at all (not JSON, no `payload` array) is an error; each reading is decoded on its own
+/// and one the decoder cannot use is a [`Reading::Unusable`], naming it and why.
 pub fn parse_push(body: &[u8]) -> Result<(PushId, Vec<Reading>), SensorLoggerError> {
     let push: Push = serde_json::from_slice(body)?;
     let id = PushId { message_id: push.message_id, session_id: push.session_id };
-    let mut out = Vec::with_capacity(push.payload.len());
-    for (index, r) in push.payload.into_iter().enumerate() {
-        let bad = |why: &str| SensorLoggerError::Reading {
-            index,
-            name: r.name.clone(),
-            why: why.to_string(),
-        };
-        let name = r.name.to_ascii_lowercase();
-        let Some(t_ns) =
-            time_ns(&r.time).filter(|t| *t <= piggyback_sdk::input::resample::MAX_TIME_NS)
-        else {
-            if is_imu(&name) || name == "camera" {
-                return Err(bad("`time` is not a number of nanoseconds since 1970 (before 2096)"));
-            }
-            out.push(Reading::Other);
-            continue;
-        };
-        if is_imu(&name) {
-            let f = |k: &str| r.values.get(k).and_then(serde_json::Value::as_f64);
-            let (Some(x), Some(y), Some(z)) = (f("x"), f("y"), f("z")) else {
-                return Err(bad("`values` lacks a numeric x, y or z"));
-            };
-            out.push(Reading::Xyz { name, t_ns, v: [x, y, z] });
-        } else if name == "camera" {
-            let Some(img) = r.values.get("image").and_then(serde_json::Value::as_str) else {
-                return Err(bad("`values.image` (base64) is missing"));
-            };
-            let data = base64::engine::general_purpose::STANDARD
-                .decode(img.trim())
-                .map_err(|e| bad(&format!("`values.image` is not base64: {e}")))?;
-            let format = r
-                .values
-                .get("imageFormat")
-                .and_then(serde_json::Value::as_str)
-                .unwrap_or("jpg")
-                .to_ascii_lowercase();
-            out.push(Reading::Image { t_ns, format, data });
-        } else {
-            out.push(Reading::Other);
-        }
-    }
+    let out = push.payload.iter().enumerate().map(|(index, r)| reading(index, r)).collect();
     Ok((id, out))
+}
+
+/// One reading of a push (see [`parse_push`]).
+fn reading(index: usize, r: &serde_json::Value) -> Reading {
+    let name = r.get("name").and_then(serde_json::Value::as_str).unwrap_or("").to_string();
+    let bad = |why: &str| Reading::Unusable { index, name: name.clone(), why: why.to_string() };
+    let lower = name.to_ascii_lowercase();
+    if !is_imu(&lower) && lower != "camera" {
+        return Reading::Other;
+    }
+    let Some(t_ns) = r
+        .get("time")
+        .and_then(time_ns)
+        .filter(|t| *t <= piggyback_sdk::input::resample::MAX_TIME_NS)
+    else {
+        return bad("`time` is not a number of nanoseconds since 1970 (before 2096)");
+    };
+    let values = r.get("values").and_then(serde_json::Value::as_object);
+    // a field inside `values`, or beside it in the reading (the documentation shows the first;
+    // senders do both)
+    let field = |k: &str| values.and_then(|v| v.get(k)).or_else(|| r.get(k));
+    if is_imu(&lower) {
+        let f = |k: &str| field(k).and_then(number).filter(|x| x.is_finite());
+        let (Some(x), Some(y), Some(z)) = (f("x"), f("y"), f("z")) else {
+            return bad("`values` lacks a numeric x, y or z");
+        };
+        return Reading::Xyz { name: lower, t_ns, v: [x, y, z] };
+    }
+    let Some(img) = field("image").and_then(serde_json::Value::as_str) else {
+        return bad("`values.image` (base64) is missing");
+    };
+    let data = match base64::engine::general_purpose::STANDARD.decode(img.trim()) {
+        Ok(d) => d,
+        Err(e) => return bad(&format!("`values.image` is not base64: {e}")),
+    };
+    let format = field("imageFormat")
+        .and_then(serde_json::Value::as_str)
+        .unwrap_or("jpg")
+        .to_ascii_lowercase();
+    Reading::Image { t_ns, format, data }
 }
 
 /// The sensors that make the IMU (push reading names; the lowercase stems of an export's CSV
@@ -196,6 +203,11 @@ pub struct DecodeCounts {
     pub bad_frames: u64,
     /// Readings more than 10 s from their batch's others: dropped.
     pub outliers: u64,
+    /// Readings of ours that could not be decoded ([`Reading::Unusable`]): skipped.
+    pub unusable: u64,
+    /// The phone's own rate, Hz: the median interval of its first specific-force readings
+    /// (0 until 32 are in), before they are resampled onto the stages' grid.
+    pub sender_rate_hz: f64,
 }
 
 /// The decoder of one phone's stream (module docs): readings in, joined IMU samples and
@@ -207,6 +219,8 @@ pub struct Decoder {
     joiner: SplitJoiner,
     last_acc: Option<u64>,
     last_gyr: Option<u64>,
+    /// The first specific-force intervals, ns (for `sender_rate_hz`).
+    acc_steps: Vec<u64>,
     /// Recent gravity readings, for the user + gravity variant.
     gravity: VecDeque<(u64, [f64; 3])>,
     seen: HashSet<u64>,
@@ -232,6 +246,7 @@ impl Decoder {
             joiner: SplitJoiner::new(imu_rate_hz, piggyback_sdk::input::DEFAULT_GAP_S),
             last_acc: None,
             last_gyr: None,
+            acc_steps: Vec::new(),
             gravity: VecDeque::new(),
             seen: HashSet::new(),
             seen_order: VecDeque::new(),
@@ -354,6 +369,17 @@ impl Decoder {
                     out.frames.push((header, data));
                 }
                 Reading::Other => {}
+                Reading::Unusable { index, name, why } => {
+                    self.counts.unusable += 1;
+                    // once per power of two: a sender that always sends one bad field does not
+                    // flood the log
+                    if self.counts.unusable.is_power_of_two() {
+                        tracing::warn!(
+                            unusable = self.counts.unusable,
+                            "Sensor Logger: reading {index} ({name:?}) skipped: {why}"
+                        );
+                    }
+                }
             }
         }
         acc.sort_by_key(|r| r.0);
@@ -397,6 +423,16 @@ impl Decoder {
                 if self.last_acc.is_some_and(|l| t <= l) {
                     self.counts.late += 1;
                     continue;
+                }
+                if let Some(l) = self.last_acc
+                    && self.counts.sender_rate_hz == 0.0
+                {
+                    self.acc_steps.push(t - l);
+                    if self.acc_steps.len() >= 32 {
+                        let mid = self.acc_steps.len() / 2;
+                        let median = *self.acc_steps.select_nth_unstable(mid).1;
+                        self.counts.sender_rate_hz = 1e9 / median as f64;
+                    }
                 }
                 self.last_acc = Some(t);
                 self.joiner.push_acc(t, v, &mut |s| imu.push(s));
@@ -537,22 +573,43 @@ mod tests {
     }
 
     #[test]
-    fn malformed_readings_name_the_reading() {
-        let e = parse_push(
-            br#"{"messageId":1,"payload":[{"name":"gyroscope","time":5,"values":{"x":1}}]}"#,
-        )
-        .unwrap_err()
-        .to_string();
-        assert!(
-            e.contains("reading 0") && e.contains("gyroscope") && e.contains("x, y or z"),
-            "{e}"
+    fn an_unusable_reading_is_skipped_and_named_the_push_goes_on() {
+        let t = 1_700_000_000_000_000_000u64;
+        let body = format!(
+            r#"{{"messageId":1,"payload":[{{"name":"gyroscope","time":{t},"values":{{"x":1}}}},{{"name":"gyroscope","time":{t},"values":{{"x":1,"y":2,"z":3}}}},{{"name":"camera","time":5,"values":{{"image":"@@@"}}}},{{"name":"location","time":"soon"}}]}}"#
         );
+        let (_, r) = parse_push(body.as_bytes()).unwrap();
+        assert_eq!(r.len(), 4);
+        match &r[0] {
+            Reading::Unusable { index: 0, name, why } => {
+                assert_eq!(name, "gyroscope");
+                assert!(why.contains("x, y or z"), "{why}");
+            }
+            other => panic!("{other:?}"),
+        }
+        assert_eq!(r[1], Reading::Xyz { name: "gyroscope".into(), t_ns: t, v: [1.0, 2.0, 3.0] });
+        assert!(matches!(&r[2], Reading::Unusable { why, .. } if why.contains("base64")));
+        assert_eq!(r[3], Reading::Other);
+        let mut d = Decoder::new(PhonePlatform::Android, 50.0);
+        d.push(r);
+        assert_eq!(d.counts.unusable, 2);
+        // only a body that is no push at all is refused
         assert!(parse_push(b"{not json").is_err());
-        let e = parse_push(
-            br#"{"messageId":1,"payload":[{"name":"camera","time":5,"values":{"image":"@@@"}}]}"#,
-        )
-        .unwrap_err()
-        .to_string();
-        assert!(e.contains("base64"), "{e}");
+        assert!(parse_push(br#"{"messageId":1}"#).is_err());
+    }
+
+    #[test]
+    fn numbers_as_strings_and_an_image_beside_values_are_read() {
+        let t = 1_700_000_000_000_000_000u64;
+        let png = base64::engine::general_purpose::STANDARD.encode([1u8, 2, 3]);
+        let body = format!(
+            r#"{{"messageId":1,"payload":[{{"name":"accelerometerUncalibrated","time":"{t}","values":{{"x":"0.5","y":"-0.25","z":"9.81"}}}},{{"name":"camera","time":{t},"image":"{png}","imageFormat":"png","values":{{}}}}]}}"#
+        );
+        let (_, r) = parse_push(body.as_bytes()).unwrap();
+        assert_eq!(
+            r[0],
+            Reading::Xyz { name: "accelerometeruncalibrated".into(), t_ns: t, v: [0.5, -0.25, 9.81] }
+        );
+        assert_eq!(r[1], Reading::Image { t_ns: t, format: "png".into(), data: vec![1, 2, 3] });
     }
 }

@@ -187,7 +187,7 @@ pub enum OdometryError {
     Network(#[from] NetworkError),
     /// The measured sample rate is not the configured one.
     #[error(
-        "IMU sample rate is {measured_hz:.2} Hz (measured over the first {span_s:.2} s, {samples} samples) \
+        "IMU sample rate is {measured_hz:.2} Hz (the median interval over the first {span_s:.2} s, {samples} samples) \
          but the odometry is configured for {expected_hz} Hz (preprocess.orientation.sample_rate_hz; the network \
          was trained at 50 Hz): resample the input to {expected_hz} Hz before replaying it, or fix the phone app's IMU rate"
     )]

@@ -32,12 +32,14 @@
 //!   lost sample is tolerated, the window then spans 1.3 s instead of 1.28 s) makes the windows
 //!   that span it unusable in the same way; a gap longer than one window (1.28 s) empties the window
 //!   buffer (logged), while the pose and the filter carry on;
-//! * **a sample rate other than the configured one** (50 Hz) is measured over the first second
-//!   of timestamps; beyond `rate_tolerance` (default 10 %) the core refuses with
+//! * **a sample rate other than the configured one** (50 Hz) is measured as the median sample
+//!   interval over the first second of timestamps (so a lost batch, a gap, is not a slower
+//!   rate: the gap rules above take it); beyond `rate_tolerance` (default 10 %) the core refuses with
 //!   [`OdometryError::SampleRate`] (a [`piggyback_sdk::StageError::Fatal`] in the daemon) naming the measured
-//!   rate and the fix. We refuse rather than resample: the VQF time constants, the 64-sample
-//!   window and the trained network all assume the configured rate, and a silent resampler
-//!   would hide a mis-configured phone app.
+//!   rate and the fix. Every daemon source passes the stream through the resampler
+//!   (`piggyback_sdk::input::resample`) first, so this refusal is for inputs that bypass it (a
+//!   foreign bus publisher, `dataset export` of an unresampled file): the VQF time constants,
+//!   the 64-sample window and the trained network all assume the configured rate.
 
 use std::time::{Duration, Instant};
 
@@ -128,6 +130,9 @@ enum Source {
     Baseline,
 }
 
+/// Sample intervals the rate check measures at least (besides a second of samples).
+const RATE_MIN_STEPS: usize = 16;
+
 /// The shared streaming core of the stage and the replay.
 pub struct OdometryCore {
     config: OdometryConfig,
@@ -139,6 +144,9 @@ pub struct OdometryCore {
     rate_start: Option<u64>,
     rate_checked: bool,
     rate_samples: u64,
+    /// The sample intervals measured so far (ns), until the rate is checked.
+    rate_steps: Vec<u64>,
+    rate_last: Option<u64>,
     counters: Counters,
     poses: Vec<pb::Pose2D>,
     profile: bool,
@@ -219,6 +227,8 @@ impl OdometryCore {
             rate_start: None,
             rate_checked: false,
             rate_samples: 0,
+            rate_steps: Vec::new(),
+            rate_last: None,
             counters: Counters::default(),
             poses: Vec::new(),
             profile: false,
@@ -341,6 +351,8 @@ impl OdometryCore {
         self.rate_start = None;
         self.rate_checked = false;
         self.rate_samples = 0;
+        self.rate_steps.clear();
+        self.rate_last = None;
         self.poses.clear();
         Ok(())
     }
@@ -392,12 +404,23 @@ impl OdometryCore {
         }
         let start = *self.rate_start.get_or_insert(t_ns);
         self.rate_samples += 1;
+        if let Some(last) = self.rate_last.replace(t_ns)
+            && t_ns > last
+        {
+            self.rate_steps.push(t_ns - last);
+        }
         let span_s = t_ns.saturating_sub(start) as f64 * 1e-9;
-        if span_s < 1.0 {
+        if span_s < 1.0 || self.rate_steps.len() < RATE_MIN_STEPS {
             return Ok(());
         }
         self.rate_checked = true;
-        let measured_hz = (self.rate_samples - 1) as f64 / span_s;
+        // the median interval, as the sources' resampler decides: a lost batch (a gap) or a
+        // burst does not move it, while counting samples over the span would read a stream
+        // with a 0.2 s gap at its start as 41 Hz (issue 30)
+        let mut steps = std::mem::take(&mut self.rate_steps);
+        let mid = steps.len() / 2;
+        let median_ns = *steps.select_nth_unstable(mid).1;
+        let measured_hz = 1e9 / median_ns as f64;
         let expected_hz = self.config.preprocess.orientation.sample_rate_hz;
         if ((measured_hz - expected_hz) / expected_hz).abs() > self.config.rate_tolerance {
             return Err(OdometryError::SampleRate {

@@ -194,3 +194,21 @@ fn one_lost_sample_is_tolerated_a_longer_gap_is_not() {
         assert_eq!(core.counters().gaps, u64::from(!usable), "drop {drop}");
     }
 }
+
+/// Issue 30: a phone's HTTP push loses a 0.2 s batch in the stream's first second. Counting
+/// samples over the span read that as 41 Hz and parked the stage for the daemon's life; the
+/// median interval reads 50 Hz, and the lost batch is a gap, counted.
+#[test]
+fn a_lost_batch_in_the_first_second_is_a_gap_not_another_rate() {
+    let (imu, _) = common::synth(2.0, 8.0, 50.0, 0.3);
+    // samples 10..20 (0.2 s) never arrive
+    let kept: Vec<ImuSample> = imu[..10].iter().chain(&imu[20..]).copied().collect();
+    let mut h = Harness::new(Box::new(OdometryStage::from_core(rae_core()))).unwrap();
+    let out = feed(&mut h, &kept);
+    assert!(out.len() > 50, "{} poses", out.len());
+    let mut core = rae_core();
+    for s in &kept {
+        core.push(s).unwrap();
+    }
+    assert_eq!(core.counters().gaps + core.counters().long_gaps, 1);
+}
