@@ -572,3 +572,40 @@ fn replay_maps_with_a_captioner_and_a_depth_model() {
     assert_eq!(asked.load(std::sync::atomic::Ordering::SeqCst), n, "nothing asked again");
     assert_eq!(again["items"], json["items"]);
 }
+
+/// Issue 30: two daemons on one machine with one bus prefix would silently share their IMU,
+/// frames, poses and maps. The second refuses to start (exit 3, naming the key and the fix);
+/// without a prefix in the config each derives its own from its store and robot.
+#[test]
+fn a_second_daemon_on_the_same_bus_prefix_refuses_to_start() {
+    let dir = tempfile::tempdir().unwrap();
+    let demo = root().join("data/demo.mcap");
+    let cfg = write_config(dir.path(), "clash", &demo, "1", None);
+    let mut first = spawn_daemon(&cfg, dir.path());
+    // the first holds the prefix once its lock file names it
+    let text = std::fs::read_to_string(&cfg).unwrap();
+    let prefix = text.lines().find_map(|l| l.strip_prefix("prefix = \"")).unwrap();
+    let prefix = prefix.trim_end_matches('"');
+    let lock = std::env::temp_dir().join(format!("piggyback-bus-{prefix}.lock"));
+    let until = std::time::Instant::now() + Duration::from_secs(30);
+    while std::fs::read_to_string(&lock).map_or(true, |s| s.trim() != first.id().to_string()) {
+        assert!(std::time::Instant::now() < until, "the first daemon never claimed {prefix}");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    let o = Command::new(BIN)
+        .args(["run", "--no-record", "--no-fleet", "--config"])
+        .arg(&cfg)
+        .current_dir(dir.path())
+        .output()
+        .unwrap();
+    let _ = first.kill();
+    let _ = first.wait();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(3), "{err}");
+    assert!(err.contains(&format!("bus.prefix {prefix:?} is in use")), "{err}");
+    assert!(err.contains(&format!("pid {}", first.id())), "{err}");
+    assert!(err.contains("[bus] prefix"), "{err}");
+    // the built-in config has no prefix: it is derived from the store and robot
+    let o = Command::new(BIN).args(["config", "defaults"]).output().unwrap();
+    assert!(String::from_utf8_lossy(&o.stdout).contains("prefix = \"\""));
+}

@@ -27,6 +27,25 @@ pub struct Config {
     pub stages: Vec<StageSection>,
 }
 
+impl Config {
+    /// `bus.prefix` when none is given: `piggyback_<store>_<robot>_`, the ids' other characters
+    /// as `_`. Called once the command line's `--store`/`--robot` are applied, before the daemon
+    /// starts (its stages get the effective config, so they use it too).
+    pub fn resolve_bus_prefix(&mut self) {
+        if self.bus.prefix.is_empty() {
+            self.bus.prefix = derived_bus_prefix(&self.daemon.store, &self.daemon.robot);
+        }
+    }
+}
+
+/// See [`Config::resolve_bus_prefix`].
+pub fn derived_bus_prefix(store: &str, robot: &str) -> String {
+    let clean = |s: &str| -> String {
+        s.chars().map(|c| if c.is_ascii_alphanumeric() || c == '-' { c } else { '_' }).collect()
+    };
+    format!("piggyback_{}_{}_", clean(store), clean(robot))
+}
+
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct DaemonSection {
@@ -463,6 +482,11 @@ pub fn parse(path: &Path, text: &str) -> Result<Config, ConfigError> {
         runs: section(&table, "runs", &mut problems),
         stages: Vec::new(),
     };
+    // no bus.prefix given (or ""): derived from the store and robot when the daemon starts
+    // (`Config::resolve_bus_prefix`), so two daemons of two robots never share a bus
+    if table.get("bus").and_then(|b| b.get("prefix")).is_none() {
+        cfg.bus.prefix.clear();
+    }
     match table.get("stages") {
         None => {}
         Some(toml::Value::Array(items)) => {
@@ -495,10 +519,14 @@ pub fn validate(cfg: &Config) -> Vec<Problem> {
             bad(key, e.to_string());
         }
     }
-    if cfg.bus.prefix.is_empty()
-        || !cfg.bus.prefix.chars().all(|c| c.is_ascii_alphanumeric() || c == '_' || c == '-')
-    {
-        bad("bus.prefix", format!("{:?}: use letters, digits, '_' or '-'", cfg.bus.prefix));
+    if !cfg.bus.prefix.chars().all(|c| c.is_ascii_alphanumeric() || c == '_' || c == '-') {
+        bad(
+            "bus.prefix",
+            format!(
+                "{:?}: use letters, digits, '_' or '-' (or leave it out: derived from the store and robot)",
+                cfg.bus.prefix
+            ),
+        );
     }
     for (key, v) in [
         ("bus.imu_buffer", cfg.bus.imu_buffer),
@@ -646,6 +674,20 @@ pub fn load(path: &Path) -> Result<Config, ConfigError> {
 
 #[cfg(test)]
 mod tests {
+
+    #[test]
+    fn no_bus_prefix_is_derived_from_the_store_and_robot() {
+        let t = Path::new("t.toml");
+        let mut c = parse(t, "[daemon]\nstore = \"store-12\"\nrobot = \"vac.3\"\n").unwrap();
+        assert_eq!(c.bus.prefix, "");
+        c.resolve_bus_prefix();
+        assert_eq!(c.bus.prefix, "piggyback_store-12_vac_3_");
+        assert!(validate(&c).iter().all(|p| p.key != "bus.prefix"), "{:?}", validate(&c));
+        // one given is kept
+        let mut c = parse(t, "[bus]\nprefix = \"mine_\"\n").unwrap();
+        c.resolve_bus_prefix();
+        assert_eq!(c.bus.prefix, "mine_");
+    }
     use super::*;
 
     #[test]

@@ -114,8 +114,58 @@ fn recording_path(cfg: &Config, stem: &str) -> PathBuf {
     p
 }
 
+/// Another daemon on this machine holds the bus prefix: a refused start (exit status 3, as a
+/// config problem: the fix is in the config).
+#[derive(Debug, thiserror::Error)]
+#[error(
+    "bus.prefix {prefix:?} is in use by another piggyback daemon on this machine{holder}: two daemons on one bus would record and publish each other's IMU, frames, poses and maps as their own. Give this one its own [bus] prefix (or leave bus.prefix out: it is then derived from daemon.store and daemon.robot), or stop the other one (lock {lock})"
+)]
+pub struct BusInUse {
+    pub prefix: String,
+    pub holder: String,
+    pub lock: String,
+}
+
+/// The machine-wide claim on a bus prefix: an advisory lock on a file of the temporary folder
+/// named after the prefix, held for the daemon's life. The kernel drops it when the process
+/// ends, however it ends, so a crashed daemon leaves no stale claim.
+fn claim_bus(prefix: &str) -> anyhow::Result<std::fs::File> {
+    use std::io::{Read, Seek, Write};
+    let path = std::env::temp_dir().join(format!("piggyback-bus-{prefix}.lock"));
+    let mut f = std::fs::OpenOptions::new()
+        .read(true)
+        .write(true)
+        .create(true)
+        .truncate(false)
+        .open(&path)
+        .with_context(|| format!("bus: cannot open the prefix lock {}", path.display()))?;
+    match f.try_lock() {
+        Ok(()) => {}
+        Err(std::fs::TryLockError::WouldBlock) => {
+            let mut pid = String::new();
+            let _ = f.read_to_string(&mut pid);
+            let pid = pid.trim();
+            return Err(BusInUse {
+                prefix: prefix.to_string(),
+                holder: if pid.is_empty() { String::new() } else { format!(" (pid {pid})") },
+                lock: path.display().to_string(),
+            }
+            .into());
+        }
+        Err(std::fs::TryLockError::Error(e)) => {
+            return Err(anyhow::anyhow!("bus: cannot lock {}: {e}", path.display()));
+        }
+    }
+    f.set_len(0)?;
+    f.rewind()?;
+    write!(f, "{}", std::process::id())?;
+    f.flush()?;
+    Ok(f)
+}
+
 /// Runs the daemon until the run completes or a signal arrives.
 pub fn run(cfg: &Config, effective_config: &Path) -> anyhow::Result<Outcome> {
+    let _claim = claim_bus(&cfg.bus.prefix)?;
     let signalled = Arc::new(AtomicBool::new(false));
     for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
         signal_hook::flag::register(sig, signalled.clone())

@@ -404,7 +404,10 @@ fn exit_code(e: &anyhow::Error) -> u8 {
     use piggyback_proto::recording::RecordingError;
     use piggyback_sdk::input::InputError;
     for c in e.chain() {
-        if c.is::<ConfigError>() || c.is::<crate::replay::StageBuild>() {
+        if c.is::<ConfigError>()
+            || c.is::<crate::replay::StageBuild>()
+            || c.is::<daemon::BusInUse>()
+        {
             return exit::BAD_CONFIG;
         }
         if let Some(o) = c.downcast_ref::<piggyback_rae_odometry::config::OdometryError>() {
@@ -472,7 +475,8 @@ fn apply(mut cfg: Config, a: &RunArgs) -> Config {
     cfg
 }
 
-fn cmd_run(cfg: Config) -> anyhow::Result<u8> {
+fn cmd_run(mut cfg: Config) -> anyhow::Result<u8> {
+    cfg.resolve_bus_prefix();
     let problems = config::validate(&cfg);
     if !problems.is_empty() {
         for p in &problems {
