@@ -614,12 +614,93 @@ fn ws_frame(s: &mut std::net::TcpStream) -> (u8, Vec<u8>) {
     (h[0] & 0x0f, p)
 }
 
+/// A WebSocket client of the view offering `protocol`: the stream and the answer's head.
+fn ws_connect(wport: u16, protocol: &str) -> (std::net::TcpStream, String) {
+    use std::io::{Read, Write};
+    let until = Instant::now() + Duration::from_secs(30);
+    let mut ws = loop {
+        match std::net::TcpStream::connect(("127.0.0.1", wport)) {
+            Ok(s) => break s,
+            Err(_) if Instant::now() < until => std::thread::sleep(Duration::from_millis(100)),
+            Err(e) => panic!("the view does not listen: {e}"),
+        }
+    };
+    ws.set_read_timeout(Some(Duration::from_secs(10))).unwrap();
+    ws.write_all(
+        format!(
+            "GET / HTTP/1.1\r\nHost: 127.0.0.1:{wport}\r\nUpgrade: websocket\r\nConnection: Upgrade\r\nSec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\nSec-WebSocket-Version: 13\r\nSec-WebSocket-Protocol: {protocol}\r\n\r\n"
+        )
+        .as_bytes(),
+    )
+    .unwrap();
+    let mut head = Vec::new();
+    let mut b = [0u8; 1];
+    while !head.ends_with(b"\r\n\r\n") {
+        ws.read_exact(&mut b).unwrap();
+        head.push(b[0]);
+    }
+    (ws, String::from_utf8_lossy(&head).to_string())
+}
+
+/// The channels the view advertises first (after its serverInfo).
+fn ws_channels(ws: &mut std::net::TcpStream) -> Vec<serde_json::Value> {
+    let mut channels: Vec<serde_json::Value> = Vec::new();
+    for _ in 0..4 {
+        let (op, p) = ws_frame(ws);
+        if op != 1 {
+            continue;
+        }
+        let j: serde_json::Value = serde_json::from_slice(&p).unwrap();
+        if j["op"] == "advertise" {
+            channels.extend(j["channels"].as_array().unwrap().iter().cloned());
+        }
+        if channels.len() >= 5 {
+            break;
+        }
+    }
+    channels
+}
+
+/// Subscribes `id` to `topic` (a client frame is masked); the channel's id.
+fn ws_subscribe(ws: &mut std::net::TcpStream, channels: &[serde_json::Value], topic: &str, id: u32) {
+    use std::io::Write;
+    let ch = channels.iter().find(|c| c["topic"] == topic).unwrap()["id"].as_u64().unwrap();
+    let msg = format!("{{\"op\":\"subscribe\",\"subscriptions\":[{{\"id\":{id},\"channelId\":{ch}}}]}}");
+    let mask = [1u8, 2, 3, 4];
+    let mut f = vec![0x81, 0x80 | msg.len() as u8];
+    f.extend_from_slice(&mask);
+    f.extend(msg.bytes().enumerate().map(|(i, c)| c ^ mask[i % 4]));
+    ws.write_all(&f).unwrap();
+}
+
+/// The next message-data frame on `ws` within `within` (put `again` meanwhile, if any): its
+/// subscription id and the SceneUpdate in it.
+fn ws_scene(
+    ws: &mut std::net::TcpStream,
+    within: Duration,
+    mut again: impl FnMut(),
+) -> (u32, foxglove::messages::SceneUpdate) {
+    use prost::Message;
+    let until = Instant::now() + within;
+    let data = loop {
+        again();
+        let (op, p) = ws_frame(ws);
+        if op == 2 && p.first() == Some(&1) {
+            break p;
+        }
+        assert!(Instant::now() < until, "no map message");
+    };
+    let sub = u32::from_le_bytes(data[1..5].try_into().unwrap());
+    (sub, foxglove::messages::SceneUpdate::decode(&data[13..]).unwrap())
+}
+
 /// `piggyback view`: a Foxglove client (the WebSocket protocol, by hand) connects, sees the
-/// robot's channels advertised, subscribes to the map and receives the robot's map live.
+/// robot's channels advertised, subscribes to the map and receives the robot's map live. A
+/// client that joins later, offering only the protocol's former name as Lichtblick does, is
+/// answered in that name and gets the latest map at once, with no new one put.
 #[test]
 fn a_robot_live_in_foxglove_through_the_view() {
     use prost::Message;
-    use std::io::{Read, Write};
     let zport = free_port();
     let wport = free_port();
     // the "robot": a zenoh peer listening on loopback
@@ -643,59 +724,14 @@ fn a_robot_live_in_foxglove_through_the_view() {
             .spawn()
             .unwrap(),
     ]);
-    let until = Instant::now() + Duration::from_secs(30);
-    let mut ws = loop {
-        match std::net::TcpStream::connect(("127.0.0.1", wport)) {
-            Ok(s) => break s,
-            Err(_) if Instant::now() < until => std::thread::sleep(Duration::from_millis(100)),
-            Err(e) => panic!("the view does not listen: {e}"),
-        }
-    };
-    ws.set_read_timeout(Some(Duration::from_secs(10))).unwrap();
-    ws.write_all(
-        format!(
-            "GET / HTTP/1.1\r\nHost: 127.0.0.1:{wport}\r\nUpgrade: websocket\r\nConnection: Upgrade\r\nSec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\nSec-WebSocket-Version: 13\r\nSec-WebSocket-Protocol: foxglove.sdk.v1\r\n\r\n"
-        )
-        .as_bytes(),
-    )
-    .unwrap();
-    let mut head = Vec::new();
-    let mut b = [0u8; 1];
-    while !head.ends_with(b"\r\n\r\n") {
-        ws.read_exact(&mut b).unwrap();
-        head.push(b[0]);
-    }
-    let head = String::from_utf8_lossy(&head).to_string();
+    let (mut ws, head) = ws_connect(wport, "foxglove.sdk.v1");
     assert!(head.starts_with("HTTP/1.1 101"), "{head}");
-    // serverInfo, then the channels
-    let mut channels: Vec<serde_json::Value> = Vec::new();
-    for _ in 0..4 {
-        let (op, p) = ws_frame(&mut ws);
-        if op != 1 {
-            continue;
-        }
-        let j: serde_json::Value = serde_json::from_slice(&p).unwrap();
-        if j["op"] == "advertise" {
-            channels.extend(j["channels"].as_array().unwrap().iter().cloned());
-        }
-        if channels.len() >= 5 {
-            break;
-        }
-    }
+    let channels = ws_channels(&mut ws);
     let topics: Vec<&str> = channels.iter().filter_map(|c| c["topic"].as_str()).collect();
     for t in ["/foxglove/pose", "/tf", "/foxglove/trajectory", "/foxglove/map"] {
         assert!(topics.contains(&t), "{t} not advertised: {topics:?}");
     }
-    let map_ch =
-        channels.iter().find(|c| c["topic"] == "/foxglove/map").unwrap()["id"].as_u64().unwrap();
-    // subscribe (a client frame is masked)
-    let msg =
-        format!("{{\"op\":\"subscribe\",\"subscriptions\":[{{\"id\":7,\"channelId\":{map_ch}}}]}}");
-    let mask = [1u8, 2, 3, 4];
-    let mut f = vec![0x81, 0x80 | msg.len() as u8];
-    f.extend_from_slice(&mask);
-    f.extend(msg.bytes().enumerate().map(|(i, c)| c ^ mask[i % 4]));
-    ws.write_all(&f).unwrap();
+    ws_subscribe(&mut ws, &channels, "/foxglove/map", 7);
     std::thread::sleep(Duration::from_millis(500));
     let map = pb::ObjectMap {
         run_id: "s1-r1-1".into(),
@@ -712,20 +748,25 @@ fn a_robot_live_in_foxglove_through_the_view() {
         ..Default::default()
     };
     // the robot's map arrives live as a SceneUpdate on the subscription
-    let until = Instant::now() + Duration::from_secs(10);
-    let data = loop {
-        robot.put("piggyback/s1/r1/map", map.encode_to_vec()).wait().unwrap();
-        let (op, p) = ws_frame(&mut ws);
-        if op == 2 && p.first() == Some(&1) {
-            break p;
-        }
-        assert!(Instant::now() < until, "no map message");
+    let (sub, scene) = ws_scene(&mut ws, Duration::from_secs(10), || {
+        robot.put("piggyback/s1/r1/map", map.encode_to_vec()).wait().unwrap()
+    });
+    assert_eq!(sub, 7, "subscription id");
+    let has_item = |s: &foxglove::messages::SceneUpdate| {
+        s.entities.iter().any(|e| e.texts.iter().any(|t| t.text.contains("oat milk")))
     };
-    assert_eq!(u32::from_le_bytes(data[1..5].try_into().unwrap()), 7, "subscription id");
-    let scene = foxglove::messages::SceneUpdate::decode(&data[13..]).unwrap();
+    assert!(has_item(&scene), "{scene:?}");
+    // a late joiner speaking foxglove.websocket.v1: the map without a new put
+    let (mut late, head) = ws_connect(wport, "foxglove.websocket.v1");
+    assert!(head.starts_with("HTTP/1.1 101"), "{head}");
     assert!(
-        scene.entities.iter().any(|e| e.texts.iter().any(|t| t.text.contains("oat milk"))),
-        "{scene:?}"
+        head.to_ascii_lowercase().contains("sec-websocket-protocol: foxglove.websocket.v1\r\n"),
+        "{head}"
     );
+    let channels = ws_channels(&mut late);
+    ws_subscribe(&mut late, &channels, "/foxglove/map", 3);
+    let (sub, scene) = ws_scene(&mut late, Duration::from_secs(10), || {});
+    assert_eq!(sub, 3, "subscription id");
+    assert!(has_item(&scene), "{scene:?}");
     drop(view.0.pop());
 }

@@ -282,6 +282,7 @@ pub fn run(cfg: &Config, effective_config: &Path) -> anyhow::Result<Outcome> {
     let mut source_error = None;
     let mut spent_publishers = None;
     let mut ended_at: Option<Instant> = None;
+    let mut said_staying = false;
     let mut part_error = None;
     while !signalled.load(Ordering::Relaxed) {
         notifier.alive();
@@ -321,9 +322,22 @@ pub fn run(cfg: &Config, effective_config: &Path) -> anyhow::Result<Outcome> {
             ended_at = Some(Instant::now());
         }
         if let Some(t) = ended_at
+            && !cfg.daemon.exit_at_end
+            && !said_staying
+            && (board.all_run_ended() || t.elapsed() > cfg.daemon.shutdown_timeout)
+        {
+            said_staying = true;
+            tracing::info!(
+                "the source has ended; still serving the map, trajectory and status queries (`piggyback query`, `monitor`) until SIGINT/SIGTERM (daemon.exit_at_end = false)"
+            );
+        }
+        if let Some(t) = ended_at
             && cfg.daemon.exit_at_end
         {
             if board.all_run_ended() || source_error.is_some() {
+                tracing::info!(
+                    "the run has ended: exiting, and with it the map and trajectory queries (daemon.exit_at_end = true; set it false, or pass --stay, to keep serving them)"
+                );
                 outcome = Outcome::Completed;
                 break;
             }
