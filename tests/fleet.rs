@@ -330,15 +330,32 @@ fn the_deploy_config_passes_config_check_once_installed() {
 /// The reconnection test's daemon config: the default pipeline on the demo at 3× real time,
 /// a TLS client of the store router on `port`.
 fn reconnect_config(dir: &Path, c: &Path, port: u16) -> (std::path::PathBuf, std::path::PathBuf) {
-    let z5 = dir.join("robot.json5");
+    robot_config(dir, c, port, "r1", "reconnect")
+}
+
+/// A native zenoh config of TLS with `name`'s certificate from `c`.
+fn tls_json5(path: &Path, c: &Path, name: &str) {
     std::fs::write(
-        &z5,
+        path,
         format!(
-            "{{ transport: {{ link: {{ tls: {{ root_ca_certificate: \"{c}/ca.pem\", connect_certificate: \"{c}/r1.store-a.robot.piggyback.pem\", connect_private_key: \"{c}/r1.store-a.robot.piggyback-key.pem\", enable_mtls: true }} }} }} }}",
+            "{{ transport: {{ link: {{ tls: {{ root_ca_certificate: \"{c}/ca.pem\", connect_certificate: \"{c}/{name}.pem\", connect_private_key: \"{c}/{name}-key.pem\", enable_mtls: true }} }} }} }}",
             c = c.display()
         ),
     )
     .unwrap();
+}
+
+/// Robot `robot` of store A: the default pipeline on the demo at 3× real time, a TLS client
+/// of the store router on `port`.
+fn robot_config(
+    dir: &Path,
+    c: &Path,
+    port: u16,
+    robot: &str,
+    tag: &str,
+) -> (std::path::PathBuf, std::path::PathBuf) {
+    let z5 = dir.join("robot.json5");
+    tls_json5(&z5, c, &format!("{robot}.store-a.robot.piggyback"));
     let default = std::fs::read_to_string(root().join("config/default.toml")).unwrap();
     let stages = &default[default.find("[[stages]]").unwrap()..];
     let stages = stages
@@ -346,7 +363,7 @@ fn reconnect_config(dir: &Path, c: &Path, port: u16) -> (std::path::PathBuf, std
         .replace("\"out/", &format!("\"{}/out/", dir.display()));
     let cfg = write_config_with(
         dir,
-        "reconnect",
+        tag,
         &root().join("data/demo.mcap"),
         "3",
         None,
@@ -362,7 +379,7 @@ fn reconnect_config(dir: &Path, c: &Path, port: u16) -> (std::path::PathBuf, std
     );
     let text = text.replace(
         "[daemon]\nstore = \"test-store\"\nrobot = \"r1\"",
-        "[daemon]\nstore = \"store-a\"\nrobot = \"r1\"",
+        &format!("[daemon]\nstore = \"store-a\"\nrobot = \"{robot}\""),
     );
     std::fs::write(&cfg, text).unwrap();
     (cfg, z5)
@@ -461,14 +478,7 @@ fn the_daemon_rides_out_its_router_restarting_and_its_map_outlives_it() {
     // the robot is offline now: its map comes from the router's store, before and after the
     // router restarts
     let mz5 = dir.path().join("monitor.json5");
-    std::fs::write(
-        &mz5,
-        format!(
-            "{{ transport: {{ link: {{ tls: {{ root_ca_certificate: \"{c}/ca.pem\", connect_certificate: \"{c}/ops.monitor.piggyback.pem\", connect_private_key: \"{c}/ops.monitor.piggyback-key.pem\", enable_mtls: true }} }} }} }}",
-            c = c.display()
-        ),
-    )
-    .unwrap();
+    tls_json5(&mz5, &c, "ops.monitor.piggyback");
     let ask = || -> Vec<serde_json::Value> {
         let o = Command::new(BIN)
             .args(["query", &item, "--json", "--connect", &format!("tls/localhost:{port}")])
@@ -506,6 +516,114 @@ fn the_daemon_rides_out_its_router_restarting_and_its_map_outlives_it() {
     let again = ask();
     assert_eq!(again.len(), m.len(), "the store lost matches over a router restart");
     assert_eq!(again[0]["stored"], true);
+}
+
+/// Issue 30, day one in a store: robot 1 of store A runs the demo through its store router;
+/// an operator on the fleet router sees it live with the project's own tools, through both
+/// routers with certificates — `monitor --once --json` shows the open run with its distance
+/// and pose from the robot itself, a `view` client gets its live poses, and once the run has
+/// ended (the daemon serving on, `exit_at_end = false`) `query ketchup` finds the robot's
+/// map by one word, answered by the robot, not a router's store.
+#[test]
+fn monitor_query_and_view_see_a_running_robot_live_through_two_routers() {
+    let dir = tempfile::tempdir().unwrap();
+    let (_routers, c, [pf, pa, _]) = two_store_fleet(dir.path(), None);
+    let (cfg, _z5) = robot_config(dir.path(), &c, pa, "robot-1", "day-one");
+    let text = std::fs::read_to_string(&cfg).unwrap().replace(
+        "shutdown_timeout = 30000",
+        "shutdown_timeout = 30000\nexit_at_end = false",
+    );
+    std::fs::write(&cfg, text).unwrap();
+    let mz5 = dir.path().join("monitor.json5");
+    tls_json5(&mz5, &c, "ops.monitor.piggyback");
+    let fleet = format!("tls/localhost:{pf}");
+    let tool = |args: &[&str]| {
+        Command::new(BIN)
+            .args(args)
+            .args(["--connect", &fleet, "--zenoh-config"])
+            .arg(&mz5)
+            .output()
+            .unwrap()
+    };
+    let mut daemon = Routers(vec![spawn_daemon(&cfg, dir.path())]);
+    let wport = free_port();
+    let mut view = Routers(vec![
+        Command::new(BIN)
+            .args(["view", "--store", "store-a", "--robot", "robot-1", "--connect", &fleet])
+            .arg("--zenoh-config")
+            .arg(&mz5)
+            .args(["--listen", &format!("127.0.0.1:{wport}")])
+            .spawn()
+            .unwrap(),
+    ]);
+    // the monitor: the robot out on its run, live
+    let robot_1 = |o: &std::process::Output| -> Option<serde_json::Value> {
+        let v: Vec<serde_json::Value> = serde_json::from_slice(&o.stdout).ok()?;
+        v.into_iter().find(|r| r["store"] == "store-a" && r["robot"] == "robot-1")
+    };
+    let until = Instant::now() + Duration::from_secs(180);
+    let live = loop {
+        let o = tool(&["monitor", "--once", "--json"]);
+        if let Some(r) = robot_1(&o)
+            && r["run_open"] == true
+            && r["distance_m"].as_f64().unwrap_or(0.0) > 2.0
+        {
+            break r;
+        }
+        assert!(Instant::now() < until, "the monitor never saw the run: {o:?}");
+        std::thread::sleep(Duration::from_millis(500));
+    };
+    assert_eq!(live["stored"], false, "{live:#}");
+    assert!(live["last_pose"].is_array(), "{live:#}");
+    assert!(live["stages_running"].as_u64().unwrap() >= 4, "{live:#}");
+    // the view: the robot's poses, live
+    let (mut ws, head) = ws_connect(wport, "foxglove.sdk.v1");
+    assert!(head.starts_with("HTTP/1.1 101"), "{head}");
+    let channels = ws_channels(&mut ws);
+    ws_subscribe(&mut ws, &channels, "/foxglove/pose", 5);
+    let until = Instant::now() + Duration::from_secs(20);
+    loop {
+        let (op, p) = ws_frame(&mut ws);
+        if op == 2 && p.first() == Some(&1) {
+            assert_eq!(u32::from_le_bytes(p[1..5].try_into().unwrap()), 5);
+            break;
+        }
+        assert!(Instant::now() < until, "no live pose in the view");
+    }
+    drop(ws);
+    // the run ends; the robot serves on and answers for its map itself
+    let until = Instant::now() + Duration::from_secs(240);
+    loop {
+        let o = tool(&["monitor", "--once", "--json"]);
+        if let Some(r) = robot_1(&o)
+            && r["run_open"] == false
+            && r["closure"].as_str().is_some_and(|c| !c.is_empty())
+        {
+            break;
+        }
+        assert!(Instant::now() < until, "the run never ended: {o:?}");
+        std::thread::sleep(Duration::from_secs(1));
+    }
+    let o = tool(&["query", "ketchup", "--json"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let m: Vec<serde_json::Value> = serde_json::from_slice(&o.stdout).unwrap();
+    assert!(!m.is_empty(), "ketchup not found");
+    assert!(m.iter().all(|x| x["item"].as_str().unwrap().contains("ketchup")), "{m:?}");
+    assert_eq!(m[0]["robot"], "robot-1");
+    assert_eq!(m[0]["stored"], false, "{:?}", m[0]);
+    // nothing matched: 1; an endpoint that is not there: 4
+    assert_eq!(tool(&["query", "zzyzx-nothing"]).status.code(), Some(1));
+    let o = Command::new(BIN)
+        .args(["query", "ketchup", "--connect", &format!("tcp/127.0.0.1:{}", free_port())])
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(4), "{}", String::from_utf8_lossy(&o.stderr));
+    // a TLS endpoint without the certificate: 4, with the fix
+    let o = Command::new(BIN).args(["monitor", "--once", "--connect", &fleet]).output().unwrap();
+    assert_eq!(o.status.code(), Some(4), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("--zenoh-config"));
+    drop(view.0.pop());
+    drop(daemon.0.pop());
 }
 
 /// A foreign client (Python `eclipse-zenoh`) with a monitor's certificate on the fleet router
