@@ -623,3 +623,59 @@ fn where_is_the_item_a_query_across_the_fleet_finds_it_in_the_robots_map() {
     unsafe { libc::kill(d.id() as i32, libc::SIGTERM) };
     assert!(wait_exit(&mut d, Duration::from_secs(30)).success());
 }
+
+/// Issue 30: `piggyback calibrate` on the demo, given the field of view and the position the
+/// simulator used, finds the camera's rotation on the robot from the IMU alone: against the
+/// recording's own `camera_info` (the simulator's truth, which calibrate does not read), the
+/// intrinsics are the same and the rotation is within 2°. `--write` puts it into a config that
+/// `config check` passes and the mapping stage reads.
+#[test]
+fn calibrate_finds_the_demo_cameras_rotation_from_the_imu() {
+    use nalgebra::{Quaternion, UnitQuaternion};
+    let demo = root().join("data/demo.mcap");
+    let infos: Vec<pb::CameraInfo> = decoded(&demo, names::CAMERA_INFO.mcap);
+    let truth = &infos[0];
+    let hfov = 2.0 * (f64::from(truth.width) / 2.0 / truth.fx).atan().to_degrees();
+    let t = truth.base_t_optical.unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = dir.path().join("robot.toml");
+    let default = std::fs::read_to_string(root().join("config/default.toml")).unwrap();
+    std::fs::write(&cfg, default.replace("\"models/", &format!("\"{}/models/", root().display())))
+        .unwrap();
+    let o = Command::new(BIN)
+        .arg("calibrate")
+        .arg(&demo)
+        .args(["--hfov-deg", &hfov.to_string()])
+        .arg(format!("--position-m={},{},{}", t.x, t.y, t.z))
+        .arg("--config")
+        .arg(&cfg)
+        .args(["--write", "--json"])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let c: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(c["width"], truth.width);
+    assert!((c["fx"].as_f64().unwrap() - truth.fx).abs() < 1e-6 * truth.fx, "{c}");
+    let q = |v: [f64; 4]| UnitQuaternion::from_quaternion(Quaternion::new(v[3], v[0], v[1], v[2]));
+    let got: Vec<f64> =
+        c["base_q_optical_xyzw"].as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).collect();
+    let tq = truth.base_q_optical.unwrap();
+    let angle =
+        q([got[0], got[1], got[2], got[3]]).angle_to(&q([tq.x, tq.y, tq.z, tq.w])).to_degrees();
+    let (gq, tq) = (q([got[0], got[1], got[2], got[3]]), q([tq.x, tq.y, tq.z, tq.w]));
+    let z = nalgebra::Vector3::z();
+    assert!(
+        angle < 2.0,
+        "calibrated rotation {angle:.2}° from the truth (optical axis {:?} vs {:?}, picture down {:?} vs {:?}): {c}",
+        gq * z,
+        tq * z,
+        gq * nalgebra::Vector3::y(),
+        tq * nalgebra::Vector3::y()
+    );
+    // the written config passes the check, with the camera in its mapping stage
+    let o = Command::new(BIN).args(["config", "check"]).arg(&cfg).output().unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stdout));
+    let text = std::fs::read_to_string(&cfg).unwrap();
+    assert!(text.contains("[stages.config.camera]"), "{text}");
+    assert!(text.starts_with("# piggyback daemon configuration"), "the file's comments went");
+}

@@ -2,6 +2,7 @@
 //! `docs/exit-codes.md` for what each exit status means.
 
 mod bridge;
+mod calibrate;
 mod config;
 mod daemon;
 mod import;
@@ -35,7 +36,8 @@ mod exit {
     pub const OK: u8 = 0;
     /// A runtime failure (I/O, bus, zenoh, a stage that cannot start).
     pub const FAILURE: u8 = 1;
-    // 2: command-line usage error (clap).
+    /// A command-line usage error (clap's own, and the checks clap cannot make).
+    pub const USAGE: u8 = 2;
     /// The configuration is invalid (`config check`, or any command given a bad config).
     pub const BAD_CONFIG: u8 = 3;
     /// An input file was refused (import of a malformed CSV, play of a non-MCAP file).
@@ -269,6 +271,36 @@ enum Cmd {
         /// Where the Foxglove WebSocket server listens (loopback by default).
         #[arg(long, default_value = "127.0.0.1:8765")]
         listen: std::net::SocketAddr,
+    },
+    /// The phone camera's calibration for the mapping stage (`[stages.config.camera]`): the
+    /// intrinsics from its field of view, the rotation on the robot from the IMU's gravity and
+    /// the odometry's mount estimate on RECORDING (a run recorded on the robot, camera on), the
+    /// position as measured. Prints the TOML; `--write` puts it into `--config`'s mapping stage.
+    Calibrate {
+        /// A recording made with the phone on its mount (the daemon's own, or an import).
+        recording: PathBuf,
+        /// The camera's horizontal field of view, degrees (the phone's spec, or
+        /// 2·atan(18 / f35) from its 35 mm equivalent focal length f35 in mm).
+        #[arg(long)]
+        hfov_deg: f64,
+        /// The camera's position in base_link, m: forward, left, up (from the floor midway
+        /// between the wheels), as measured with a tape.
+        #[arg(long, value_delimiter = ',', allow_hyphen_values = true, required = true)]
+        position_m: Vec<f64>,
+        /// Which phone axis is up in the pictures (auto: the one most up, as a camera app saves
+        /// an upright picture).
+        #[arg(long, value_enum, default_value = "auto")]
+        image_up: calibrate::ImageUp,
+        /// The daemon config whose odometry measures the mount and, with --write, that gets
+        /// the calibration (the built-in defaults without it).
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// Write the calibration into --config's mapping stage (comments and order kept).
+        #[arg(long, requires = "config")]
+        write: bool,
+        /// Print the measured figures as JSON too.
+        #[arg(long)]
+        json: bool,
     },
     /// Where is ITEM? Asks every robot's map (`piggyback/<store>/<robot>/map?item=ITEM`) and
     /// prints the matches, best first, with store, robot, position and how sure the map is.
@@ -952,6 +984,46 @@ fn real_main(cli: Cli) -> anyhow::Result<u8> {
             }
             // nothing matched: 1, as grep; no robot answered at all: 4 (the error above)
             Ok(if matches.is_empty() { exit::FAILURE } else { exit::OK })
+        }
+        Cmd::Calibrate {
+            ref recording,
+            hfov_deg,
+            ref position_m,
+            image_up,
+            ref config,
+            write,
+            json,
+        } => {
+            init_logging(log_format(LogFormat::Text));
+            let &[x, y, z] = position_m.as_slice() else {
+                eprintln!("calibrate: --position-m takes three numbers, x,y,z in metres (forward, left, up)");
+                return Ok(exit::USAGE);
+            };
+            let cfg = load_config(config.as_deref())?;
+            let p = [x, y, z];
+            let c = calibrate::calibrate(&cfg, recording, hfov_deg, p, image_up)
+                .with_context(|| format!("calibrate {}", recording.display()))?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&c)?);
+            }
+            let table = calibrate::camera_toml(&c);
+            match config {
+                Some(file) if write => {
+                    let text = std::fs::read_to_string(file)
+                        .with_context(|| format!("reading {}", file.display()))?;
+                    let out = calibrate::write_into(&text, file, table)?;
+                    std::fs::write(file, &out)
+                        .with_context(|| format!("writing {}", file.display()))?;
+                    config::load(file)?;
+                    eprintln!("{}: the mapping stage's camera is calibrated", file.display());
+                }
+                _ => {
+                    let mut doc = toml_edit::DocumentMut::new();
+                    doc.insert("camera", toml_edit::Item::Table(table));
+                    println!("# into the mapping stage's [stages.config] (or run with --config FILE --write)\n[stages.config.camera]{}", doc.to_string().split_once("[camera]").map_or(String::new(), |(_, t)| t.to_string()));
+                }
+            }
+            Ok(exit::OK)
         }
         Cmd::Config(ConfigCmd::Check { ref file }) => match config::load(file) {
             Ok(_) => {
