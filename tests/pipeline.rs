@@ -244,6 +244,8 @@ fn every_command_follows_one_exit_status_table() {
             says: "train",
         },
         Case { args: vec!["config".into(), "check".into(), s(&bad_cfg)], code: 3, says: "robto" },
+        // a missing option clap cannot see (one of -o / --batch): usage, as clap's own
+        Case { args: vec!["simulate".into()], code: 2, says: "-o" },
     ];
     for cmd in [
         vec!["replay", "X", "--out", "O"],

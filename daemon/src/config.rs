@@ -508,6 +508,42 @@ pub fn parse(path: &Path, text: &str) -> Result<Config, ConfigError> {
 }
 
 /// Semantic checks beyond the types.
+/// What is valid but will not give what a user expects: today a mapping stage on a live
+/// source with no camera calibration (a phone pushes no `camera_info`, so every capture would
+/// be unplaceable: "no map"). `config check` prints these as warnings (exit 0); the daemon logs
+/// them at its start.
+pub fn warnings(cfg: &Config) -> Vec<Problem> {
+    let live = matches!(cfg.source.kind, SourceKind::Http | SourceKind::Zenoh | SourceKind::Iio);
+    let mut out = Vec::new();
+    for (i, st) in cfg.stages.iter().enumerate() {
+        if !live || !st.enabled || st.kind != "mapping" {
+            continue;
+        }
+        let cam = st.config.get("camera").and_then(toml::Value::as_table);
+        let has = |k: &str| cam.is_some_and(|c| c.contains_key(k));
+        let missing: Vec<&str> = ["base_t_optical_m", "base_q_optical_xyzw", "intrinsics"]
+            .into_iter()
+            .filter(|k| !has(k))
+            .collect();
+        if !missing.is_empty() {
+            out.push(Problem {
+                key: format!("stages[{i}].config.camera"),
+                message: format!(
+                    "the mapping stage {:?} has no {} and a {} source sends no camera_info: no capture can be placed, no map. Calibrate the phone's camera: `piggyback calibrate RECORDING --hfov-deg D --position-m X,Y,Z --config FILE --write` (README, \"A phone's camera\")",
+                    st.name,
+                    missing.join(", "),
+                    match cfg.source.kind {
+                        SourceKind::Http => "http",
+                        SourceKind::Zenoh => "zenoh",
+                        _ => "iio",
+                    }
+                ),
+            });
+        }
+    }
+    out
+}
+
 pub fn validate(cfg: &Config) -> Vec<Problem> {
     let mut p = Vec::new();
     let mut bad = |key: &str, message: String| p.push(Problem { key: key.to_string(), message });

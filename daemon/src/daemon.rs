@@ -111,6 +111,13 @@ fn recording_path(cfg: &Config, stem: &str) -> PathBuf {
         p = base.with_file_name(format!("{stem}-{n}.mcap"));
         n += 1;
     }
+    if p != base {
+        tracing::warn!(
+            exists = %base.display(),
+            recording = %p.display(),
+            "recorder: the recording path exists; recording beside it (nothing is overwritten)"
+        );
+    }
     p
 }
 

@@ -93,6 +93,7 @@ enum Cmd {
         /// `dataset export` and `eval`.
         #[arg(long, value_name = "FILE.tum")]
         truth: Option<PathBuf>,
+        /// The recording to write (.mcap).
         #[arg(short, long)]
         output: PathBuf,
         /// IMU gaps longer than this are kept but reported, and recorded on /log.
@@ -112,6 +113,7 @@ enum Cmd {
     Stage {
         /// The stage's `name` in the config.
         name: Option<String>,
+        /// The daemon config that holds the stage (the supervisor passes its effective config).
         #[arg(long)]
         config: Option<PathBuf>,
         /// List the built-in stage kinds.
@@ -258,8 +260,10 @@ enum Cmd {
     /// One robot live in Foxglove: its pose, trajectory and map from the fleet, served through
     /// Foxglove's WebSocket protocol (connect Foxglove to ws://LISTEN); until SIGTERM.
     View {
+        /// The robot's store (the fleet key's second chunk).
         #[arg(long)]
         store: String,
+        /// The robot (the fleet key's third chunk).
         #[arg(long)]
         robot: String,
         /// zenoh endpoint(s) to connect to (a store or fleet router, or the daemon itself).
@@ -338,6 +342,7 @@ enum DatasetCmd {
     /// stage's own preprocessing (format: plugins/rae-odometry/README.md).
     Export {
         runs: Vec<PathBuf>,
+        /// The data set folder to write (windows, targets, manifest).
         #[arg(short, long)]
         output: PathBuf,
         /// Samples between window starts.
@@ -509,6 +514,9 @@ fn apply(mut cfg: Config, a: &RunArgs) -> Config {
 
 fn cmd_run(mut cfg: Config) -> anyhow::Result<u8> {
     cfg.resolve_bus_prefix();
+    for w in config::warnings(&cfg) {
+        tracing::warn!("config: {w}");
+    }
     let problems = config::validate(&cfg);
     if !problems.is_empty() {
         for p in &problems {
@@ -844,9 +852,13 @@ fn real_main(cli: Cli) -> anyhow::Result<u8> {
             init_logging(log_format(LogFormat::Text));
             match piggyback_sim::cli::run(args) {
                 Ok(()) => Ok(exit::OK),
+                // a missing or contradictory option: a usage error, as clap's own
+                Err(e @ piggyback_sim::SimError::Args(_)) => {
+                    eprintln!("simulate: {e}");
+                    Ok(exit::USAGE)
+                }
                 Err(
-                    e @ (piggyback_sim::SimError::Args(_)
-                    | piggyback_sim::SimError::StoreIo { .. }
+                    e @ (piggyback_sim::SimError::StoreIo { .. }
                     | piggyback_sim::SimError::StoreParse { .. }
                     | piggyback_sim::SimError::StoreInvalid { .. }
                     | piggyback_sim::SimError::UnknownStore { .. }),
@@ -1026,8 +1038,20 @@ fn real_main(cli: Cli) -> anyhow::Result<u8> {
             Ok(exit::OK)
         }
         Cmd::Config(ConfigCmd::Check { ref file }) => match config::load(file) {
-            Ok(_) => {
-                println!("{}: ok", file.display());
+            Ok(cfg) => {
+                let warnings = config::warnings(&cfg);
+                for w in &warnings {
+                    println!("{}: warning: {w}", file.display());
+                }
+                println!(
+                    "{}: ok{}",
+                    file.display(),
+                    if warnings.is_empty() {
+                        String::new()
+                    } else {
+                        format!(" ({} warning(s))", warnings.len())
+                    }
+                );
                 Ok(exit::OK)
             }
             Err(ConfigError::Invalid { path, problems }) => {

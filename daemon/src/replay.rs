@@ -179,7 +179,15 @@ pub fn run(cfg: &Config, input: &Path, out: &Path, opts: &Options) -> anyhow::Re
         kinds.push(s.kind.clone());
     }
     let mut pipeline = Pipeline::new(stages)?;
-    let bar = crate::progress::bar(0, "replay");
+    // the bar's length: the recording's IMU samples and frames (its summary), what the input
+    // layer reads nearly all of; a CSV or a recording without a summary: a counting spinner
+    let len = piggyback_proto::recording::Reader::open(input)
+        .ok()
+        .and_then(|r| r.topic_counts())
+        .map_or(0, |c| {
+            [names::IMU.mcap, names::FRAME.mcap].iter().filter_map(|t| c.get(*t)).sum::<u64>()
+        });
+    let bar = crate::progress::bar(len, "replay");
     let spec = RunSpec::segmented(&cfg.daemon.store, &cfg.daemon.robot, cfg.runs.clone());
     let output = pipeline.run_file(input, &spec, &mut |n| {
         if let Some(b) = &bar {

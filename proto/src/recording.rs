@@ -508,6 +508,20 @@ impl Reader {
         self.map.is_empty()
     }
 
+    /// Messages per topic by the file's summary statistics (`None`: no summary, e.g. a
+    /// recording cut short), for a progress bar's length.
+    pub fn topic_counts(&self) -> Option<BTreeMap<String, u64>> {
+        let summary = mcap::read::Summary::read(&self.map).ok()??;
+        let stats = summary.stats?;
+        Some(
+            stats
+                .channel_message_counts
+                .iter()
+                .filter_map(|(id, n)| Some((summary.channels.get(id)?.topic.clone(), *n)))
+                .collect(),
+        )
+    }
+
     /// True when the file ends with a footer and magic (the writer finished cleanly).
     pub fn is_complete(&self) -> bool {
         self.map.ends_with(mcap::MAGIC) && mcap::read::footer(&self.map).is_ok()
