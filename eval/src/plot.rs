@@ -156,11 +156,74 @@ pub fn plot(pic: &Picture<'_>, path: &Path) -> Result<(), PlotError> {
             }
         }
     };
+    let text_w = |text: &str, scale: i32| text.chars().count() as i32 * 6 * scale;
     for i in pic.items {
         let (px, py) = to_px(i.x, i.y);
-        label(&i.name, (px + 6, py - 3), 1, &RGBColor(60, 20, 20));
+        // right of the item, or left of it where the right would run off the picture
+        let tw = text_w(&i.name, 1);
+        let x = if px + 6 + tw < w as i32 { px + 6 } else { (px - 6 - tw).max(0) };
+        label(&i.name, (x, (py - 3).clamp(0, h as i32 - 8)), 1, &RGBColor(60, 20, 20));
     }
     label(&pic.title, (8, 8), 2, &BLACK);
+    // axes: a labelled tick every `step` metres (at least 60 px apart) along the bottom and
+    // the left edge, and the axes' names
+    let step = [1.0, 2.0, 5.0, 10.0, 20.0, 50.0]
+        .into_iter()
+        .find(|s| s * px_per_m >= 60.0)
+        .unwrap_or(100.0);
+    let ink = RGBColor(90, 90, 90);
+    let (hi, wi) = (h as i32, w as i32);
+    let mut g = (x0 / step).ceil() * step;
+    while g <= x1 {
+        let (px, _) = to_px(g, y0);
+        let t = format!("{g:.0}");
+        root.draw(&PathElement::new(vec![(px, hi - 1), (px, hi - 6)], ink.stroke_width(1)))
+            .map_err(|e| err(&e))?;
+        label(&t, (px - text_w(&t, 1) / 2, hi - 16), 1, &ink);
+        g += step;
+    }
+    let mut g = (y0 / step).ceil() * step;
+    while g <= y1 {
+        let (_, py) = to_px(x0, g);
+        let t = format!("{g:.0}");
+        root.draw(&PathElement::new(vec![(0, py), (5, py)], ink.stroke_width(1)))
+            .map_err(|e| err(&e))?;
+        label(&t, (8, py - 3), 1, &ink);
+        g += step;
+    }
+    label("x (m)", (wi / 2 - text_w("x (m)", 1) / 2, hi - 28), 1, &ink);
+    label("y (m)", (8, hi / 2 - 20), 1, &ink);
+    // a scale bar of `step` metres, bottom right
+    let bar = (step * px_per_m) as i32;
+    let (bx, by) = (wi - bar - 16, hi - 40);
+    root.draw(&PathElement::new(vec![(bx, by), (bx + bar, by)], BLACK.stroke_width(3)))
+        .map_err(|e| err(&e))?;
+    let t = format!("{step:.0} m");
+    label(&t, (bx + bar / 2 - text_w(&t, 1) / 2, by - 12), 1, &BLACK);
+    // the legend, top right
+    let entries: Vec<(&str, RGBColor, bool)> = [
+        ("estimate", RGBColor(30, 90, 200), true),
+        ("truth", RGBColor(150, 150, 150), !pic.truth.is_empty()),
+        ("capture", RGBColor(240, 140, 20), !pic.captures.is_empty()),
+        ("mapped item", red, !pic.items.is_empty()),
+        ("true place", green, !pic.true_items.is_empty()),
+    ]
+    .into_iter()
+    .filter(|e| e.2)
+    .collect();
+    let lw = 30 + entries.iter().map(|e| text_w(e.0, 1)).max().unwrap_or(0);
+    let (lx, ly) = (wi - lw - 12, 8);
+    root.draw(&Rectangle::new(
+        [(lx - 6, ly - 4), (wi - 6, ly + 14 * entries.len() as i32)],
+        WHITE.mix(0.9).filled(),
+    ))
+    .map_err(|e| err(&e))?;
+    for (k, (name, colour, _)) in entries.iter().enumerate() {
+        let y = ly + 14 * k as i32 + 3;
+        root.draw(&PathElement::new(vec![(lx, y), (lx + 20, y)], colour.stroke_width(3)))
+            .map_err(|e| err(&e))?;
+        label(name, (lx + 26, y - 3), 1, &BLACK);
+    }
     root.present().map_err(|e| err(&e))?;
     Ok(())
 }
