@@ -579,7 +579,15 @@ fn where_is_the_item_a_query_across_the_fleet_finds_it_in_the_robots_map() {
             .unwrap();
         o.status.success().then(|| serde_json::from_slice(&o.stdout).unwrap())
     };
-    let ask = |item: &str, store: &str| try_ask(item, store).expect("the query runs");
+    // (exit status, JSON printed)
+    let ask = |item: &str, store: &str| -> (Option<i32>, String) {
+        let o = Command::new(BIN)
+            .args(["query", item, "--store", store, "--json", "--timeout-ms", "1000"])
+            .args(["--connect", &format!("tcp/127.0.0.1:{port}")])
+            .output()
+            .unwrap();
+        (o.status.code(), String::from_utf8_lossy(&o.stdout).trim().to_string())
+    };
     // a plural, upper case: the map's "copperleaf battery 1l" (the demo's product)
     let t0 = std::time::Instant::now();
     let found = loop {
@@ -617,9 +625,13 @@ fn where_is_the_item_a_query_across_the_fleet_finds_it_in_the_robots_map() {
     assert_eq!(r["stages_running"], r["stages"], "{r}");
     assert!(r["distance_m"].as_f64().unwrap() > 20.0, "{r}");
     assert_eq!(r["trajectory_refined"], true, "{r}");
-    // another store has no such robot; an item nobody saw is not found
-    assert_eq!(ask("Copperleaf Batteries 1L", "store-12"), serde_json::json!([]));
-    assert_eq!(ask("toothpaste", "demo-store"), serde_json::json!([]));
+    // another store has no robot to answer: 4; an item nobody saw is not found: 1, as grep
+    assert_eq!(ask("Copperleaf Batteries 1L", "store-12").0, Some(4));
+    assert_eq!(ask("toothpaste", "demo-store"), (Some(1), "[]".to_string()));
+    // one word of a name finds it
+    let (code, json) = ask("battery", "demo-store");
+    assert_eq!(code, Some(0));
+    assert!(json.contains("copperleaf battery 1l"), "{json}");
     unsafe { libc::kill(d.id() as i32, libc::SIGTERM) };
     assert!(wait_exit(&mut d, Duration::from_secs(30)).success());
 }

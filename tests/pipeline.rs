@@ -611,3 +611,58 @@ fn a_second_daemon_on_the_same_bus_prefix_refuses_to_start() {
     let o = Command::new(BIN).args(["config", "defaults"]).output().unwrap();
     assert!(String::from_utf8_lossy(&o.stdout).contains("prefix = \"\""));
 }
+
+/// Issue 30: a live recording replays to a map. The daemon's recording carries the camera's
+/// side channels its source played (camera_info, depth, products_seen) and the camera
+/// calibration of its config (a phone sends none: `piggyback calibrate` writes it into the
+/// mapping stage), so `replay` of the recording, with a config that has no `[camera]`, places
+/// the captures and maps the items the live run mapped.
+#[test]
+fn a_live_recording_replays_to_the_live_map() {
+    let dir = tempfile::tempdir().unwrap();
+    let demo = root().join("data/demo.mcap");
+    let default = std::fs::read_to_string(root().join("config/default.toml")).unwrap();
+    let stages = default[default.find("[[stages]]").unwrap()..]
+        .replace("\"models/", &format!("\"{}/models/", root().display()))
+        .replace("\"out/", &format!("\"{}/out/", dir.path().display()));
+    // the mapping stage calibrated as calibrate writes it (a distinct fx, to tell it apart
+    // from the simulator's camera_info in the recording)
+    let info: Vec<pb::CameraInfo> = decoded(&demo, names::CAMERA_INFO.mcap);
+    let (i, t, q) = (&info[0], info[0].base_t_optical.unwrap(), info[0].base_q_optical.unwrap());
+    let camera = format!(
+        "[stages.config.camera]\nbase_t_optical_m = [{}, {}, {}]\nbase_q_optical_xyzw = [{}, {}, {}, {}]\nintrinsics = {{ width = {}, height = {}, fx = {}, fy = {}, cx = {}, cy = {} }}\n",
+        t.x, t.y, t.z, q.x, q.y, q.z, q.w, i.width, i.height, i.fx + 0.5, i.fy + 0.5, i.cx, i.cy
+    );
+    let at = stages.find("kind = \"mapping\"").unwrap();
+    let end = stages[at..].find("\n[[stages]]").map_or(stages.len(), |e| at + e);
+    let calibrated = format!("{}\n{camera}{}", &stages[..end], &stages[end..]);
+    let cfg = write_config_with(dir.path(), "live-map", &demo, "max", None, 20000, &calibrated);
+    run_daemon(&cfg, dir.path());
+    let rec = dir.path().join("rec.mcap");
+    for topic in [names::DEPTH.mcap, names::PRODUCTS_SEEN.mcap] {
+        assert_eq!(recorded(&rec, topic), recorded(&demo, topic), "{topic}");
+    }
+    let infos: Vec<pb::CameraInfo> = decoded(&rec, names::CAMERA_INFO.mcap);
+    assert!(infos.iter().any(|c| (c.fx - (i.fx + 0.5)).abs() < 1e-9), "the config's camera");
+    assert_eq!(infos.len(), recorded(&demo, names::CAMERA_INFO.mcap) + 1);
+    let live: Vec<pb::ObjectMap> = decoded(&rec, names::MAP.mcap);
+    let live = live.iter().rev().find(|m| m.refined).expect("a refined live map");
+    // replayed with the default pipeline: no [camera] in it
+    let plain = write_config_with(dir.path(), "plain", &demo, "max", None, 20000, &stages);
+    let out = dir.path().join("replayed");
+    let o = Command::new(BIN)
+        .arg("replay")
+        .arg(&rec)
+        .arg("--out")
+        .arg(&out)
+        .arg("--config")
+        .arg(&plain)
+        .current_dir(dir.path())
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let map: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("map.json")).unwrap()).unwrap();
+    let items = map["items"].as_array().unwrap();
+    assert!(items.len() * 10 >= live.items.len() * 9, "{} of {} items", items.len(), live.items.len());
+}

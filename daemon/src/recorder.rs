@@ -1,7 +1,10 @@
 //! The recorder: every bus message and every stage result into one MCAP file.
 //!
 //! It subscribes before the source starts, so it sees the run from its first sample. IMU
-//! samples and frames (unless `recorder.record_inputs = false`), run control, the output
+//! samples and frames with the camera's side channels a source publishes beside them
+//! (camera_info, depth, products_seen; unless `recorder.record_inputs = false`), the camera
+//! calibration of the config's mapping stage (a phone sends none; once, at the first sample's
+//! time), run control, the output
 //! streams the stages *declare* with `record = true` (read from their heartbeats, so a
 //! third-party stage's streams are recorded like ours; the daemon waits for every stage's first
 //! heartbeat before the source starts) and, once a second, the daemon's status are written with
@@ -26,6 +29,9 @@ use crate::status::Board;
 struct Subs {
     imu: Option<ImuSubscriber>,
     frames: Option<FrameSubscriber>,
+    /// The camera's side channels a source publishes with its frames (camera_info, depth,
+    /// products_seen: `crate::play::SIDE_CHANNELS`), with the inputs.
+    side: Vec<(&'static Stream, OutputSubscriber)>,
     outputs: Vec<(&'static Stream, OutputSubscriber)>,
 }
 
@@ -36,6 +42,9 @@ pub struct Recorder {
     writer: Writer,
     /// The board's declarations version last followed.
     declarations_seen: u64,
+    /// The camera calibration of the config, written at the first message's time: a phone
+    /// sends none, so without it a replay of the recording could place no capture.
+    camera: Option<pb::CameraInfo>,
 }
 
 impl Recorder {
@@ -43,11 +52,21 @@ impl Recorder {
         cfg: &RecorderSection,
         path: &std::path::Path,
         bus_opts: &BusOptions,
+        camera: Option<pb::CameraInfo>,
     ) -> anyhow::Result<Self> {
         let bus = Bus::open("recorder", bus_opts)?;
+        let side = if cfg.record_inputs {
+            crate::play::SIDE_CHANNELS
+                .iter()
+                .map(|&st| Ok((st, bus.stream_subscriber(st)?)))
+                .collect::<Result<_, piggyback_sdk::bus::BusError>>()?
+        } else {
+            Vec::new()
+        };
         let subs = Subs {
             imu: if cfg.record_inputs { Some(bus.imu_subscriber()?) } else { None },
             frames: if cfg.record_inputs { Some(bus.frame_subscriber()?) } else { None },
+            side,
             // the run events and every stage output: as declared (the board declares the
             // daemon's own run events)
             outputs: Vec::new(),
@@ -63,7 +82,7 @@ impl Recorder {
                 ..Default::default()
             },
         )?;
-        Ok(Self { bus, subs, writer, declarations_seen: 0 })
+        Ok(Self { bus, subs, writer, declarations_seen: 0, camera })
     }
 
     /// Subscribes to streams the stages declared since the last call.
@@ -93,6 +112,10 @@ impl Recorder {
         let mut n = 0;
         if let Some(sub) = self.subs.imu.as_mut() {
             while let Some(s) = sub.try_recv()? {
+                if let Some(mut ci) = self.camera.take() {
+                    ci.t_ns = s.t_ns;
+                    self.writer.write_camera_info(&ci)?;
+                }
                 self.writer.write(names::IMU.mcap, s.t_ns, &pb::ImuSample::from(&s))?;
                 n += 1;
             }
@@ -112,10 +135,17 @@ impl Recorder {
                 n += 1;
             }
         }
-        for (stream, sub) in &mut self.subs.outputs {
+        for (stream, sub) in self.subs.side.iter_mut().chain(&mut self.subs.outputs) {
             while let Some(m) = sub.try_recv()? {
                 let h = *m.user_header();
-                self.writer.write_stream(stream, h.t_ns, h.seq as u32, m.payload())?;
+                if stream.name == names::CAMERA_INFO.name
+                    && let Ok(ci) = <pb::CameraInfo as prost::Message>::decode(m.payload())
+                {
+                    // with its Foxglove mirror, as the simulator writes it
+                    self.writer.write_camera_info(&ci)?;
+                } else {
+                    self.writer.write_stream(stream, h.t_ns, h.seq as u32, m.payload())?;
+                }
                 n += 1;
             }
         }
