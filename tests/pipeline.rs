@@ -666,3 +666,68 @@ fn a_live_recording_replays_to_the_live_map() {
     let items = map["items"].as_array().unwrap();
     assert!(items.len() * 10 >= live.items.len() * 9, "{} of {} items", items.len(), live.items.len());
 }
+
+/// Issue 30: what perception returned is in the recording. The daemon runs the demo with the
+/// captioner (a local server) and a depth model; its recording carries every answer
+/// (`/mapping/products`, `/mapping/depth`), and `replay` of it with `names = "perceived"`,
+/// `depth = "perceived"` maps the live run's items again without asking anyone.
+#[test]
+fn a_live_runs_perception_is_recorded_and_replays_without_asking_again() {
+    let dir = tempfile::tempdir().unwrap();
+    let demo = root().join("data/demo.mcap");
+    let (addr, asked) = recording_namer(&demo);
+    let default = std::fs::read_to_string(root().join("config/default.toml")).unwrap();
+    let stages = default[default.find("[[stages]]").unwrap()..]
+        .replace("\"models/", &format!("\"{}/models/", root().display()))
+        .replace("\"out/", &format!("\"{}/out/", dir.path().display()));
+    let model = root().join("models/test/depth-tiny.onnx");
+    let live_stages = stages.replace("names = \"recorded\"", "names = \"captioner\"").replace(
+        "depth = \"recorded\"",
+        &format!(
+            "depth = \"depth-anything\"\n[stages.config.depth_anything]\nmodel = \"{}\"\n[stages.config.captioner]\nendpoint = \"http://{addr}/v1/chat/completions\"\nmodel = \"recording\"\nqueue_dir = \"{}\"\napi_key_env = \"PIGGYBACK_NO_KEY_IN_TESTS\"",
+            model.display(),
+            dir.path().join("queue").display()
+        ),
+    );
+    let cfg = write_config_with(dir.path(), "perceived", &demo, "max", None, 20000, &live_stages);
+    run_daemon(&cfg, dir.path());
+    let n = asked.load(std::sync::atomic::Ordering::SeqCst);
+    let rec = dir.path().join("rec.mcap");
+    let captures = recorded(&rec, names::CAPTURE.mcap);
+    assert!(n >= 20, "{n} requests");
+    assert_eq!(recorded(&rec, names::PERCEIVED_PRODUCTS.mcap), captures);
+    assert_eq!(recorded(&rec, names::PERCEIVED_DEPTH.mcap), captures);
+    let live: Vec<pb::ObjectMap> = decoded(&rec, names::MAP.mcap);
+    let live = live.iter().rev().find(|m| m.refined).expect("a refined live map");
+    let replay_stages = stages
+        .replace("names = \"recorded\"", "names = \"perceived\"")
+        .replace("depth = \"recorded\"", "depth = \"perceived\"");
+    let rcfg = write_config_with(dir.path(), "replay", &demo, "max", None, 20000, &replay_stages);
+    let out = dir.path().join("replayed");
+    let o = Command::new(BIN)
+        .arg("replay")
+        .arg(&rec)
+        .args(["--out"])
+        .arg(&out)
+        .arg("--config")
+        .arg(&rcfg)
+        .current_dir(dir.path())
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert_eq!(asked.load(std::sync::atomic::Ordering::SeqCst), n, "nothing asked again");
+    let map: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("map.json")).unwrap()).unwrap();
+    let names_of = |v: &[serde_json::Value]| {
+        let mut n: Vec<String> = v.iter().map(|i| i["name"].as_str().unwrap().into()).collect();
+        n.sort();
+        n
+    };
+    let mut want: Vec<String> = live.items.iter().map(|i| i.name.clone()).collect();
+    want.sort();
+    assert_eq!(names_of(map["items"].as_array().unwrap()), want);
+    assert!(
+        map["items"].as_array().unwrap().iter().all(|i| i["name_source"] == "recorded:/mapping/products"),
+        "{map}"
+    );
+}

@@ -871,8 +871,13 @@ fn real_main(cli: Cli) -> anyhow::Result<u8> {
         }
         Cmd::Monitor { ref fleet, once, json, timeout_ms } => {
             init_tool_logging();
-            let session =
-                query::client(&fleet.connect, fleet.zenoh_config.as_deref()).context("monitor")?;
+            let session = if once {
+                query::client(&fleet.connect, fleet.zenoh_config.as_deref())
+            } else {
+                let never = std::sync::atomic::AtomicBool::new(false);
+                query::client_waiting(&fleet.connect, fleet.zenoh_config.as_deref(), &never)
+            }
+            .context("monitor")?;
             let timeout = std::time::Duration::from_millis(timeout_ms);
             loop {
                 let robots = match query::monitor(&session, fleet.store.as_deref(), timeout) {
@@ -954,12 +959,13 @@ fn real_main(cli: Cli) -> anyhow::Result<u8> {
         }
         Cmd::View { ref store, ref robot, ref connect, ref zenoh_config, listen } => {
             init_tool_logging();
-            let session = query::client(connect, zenoh_config.as_deref()).context("view")?;
             let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
             for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
                 signal_hook::flag::register(sig, stop.clone())
                     .context("installing signal handlers")?;
             }
+            let session =
+                query::client_waiting(connect, zenoh_config.as_deref(), &stop).context("view")?;
             view::view(&session, store, robot, listen, &stop)?;
             let _ = zenoh::Wait::wait(session.close());
             Ok(exit::OK)

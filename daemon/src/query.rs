@@ -355,6 +355,37 @@ pub fn client(
     })
 }
 
+/// [`client`] for the tools that stay up (`view`, `monitor` refreshing): while the endpoint
+/// cannot be reached (a router still starting, a link down), tries again every second until
+/// it can or `stop` is set; a TLS endpoint without a zenoh config fails at once (no retry
+/// mends it).
+pub fn client_waiting(
+    connect: &[String],
+    zenoh_config: Option<&std::path::Path>,
+    stop: &std::sync::atomic::AtomicBool,
+) -> anyhow::Result<zenoh::Session> {
+    let mut said = false;
+    loop {
+        match client(connect, zenoh_config) {
+            Ok(s) => return Ok(s),
+            Err(e)
+                if !stop.load(std::sync::atomic::Ordering::Relaxed)
+                    && matches!(
+                        e.downcast_ref::<FleetClientError>(),
+                        Some(FleetClientError::Unreachable { hint, .. }) if *hint != TLS_HINT
+                    ) =>
+            {
+                if !said {
+                    tracing::warn!("{e:#}; trying again every second");
+                    said = true;
+                }
+                std::thread::sleep(Duration::from_secs(1));
+            }
+            Err(e) => return Err(e),
+        }
+    }
+}
+
 /// The robots as a table.
 pub fn monitor_table(robots: &[RobotView]) -> String {
     let mut s = String::from(

@@ -108,6 +108,25 @@ stream!(
     "piggyback.v1.ClosureReport"
 );
 stream!(MAP, "map", "piggyback/out/map", "/map", Some("map"), "piggyback.v1.ObjectMap");
+// What the mapping stage's live providers (a captioner, a depth model) returned for each
+// capture, stamped with the capture's frame time: a recording carries them, and its replay
+// maps from them (the `recorded` providers) without asking again.
+stream!(
+    PERCEIVED_PRODUCTS,
+    "perceived_products",
+    "piggyback/out/perceived_products",
+    "/mapping/products",
+    None,
+    "piggyback.v1.VisibleProducts"
+);
+stream!(
+    PERCEIVED_DEPTH,
+    "perceived_depth",
+    "piggyback/out/perceived_depth",
+    "/mapping/depth",
+    None,
+    "piggyback.v1.DepthImage"
+);
 // Daemon. Run events (started, docked, ended, aborted), decided by the source's run
 // segmentation: the stages are framed by them on the bus, the recorder keeps them and the
 // fleet bridge puts them on `…/event`.
@@ -181,6 +200,8 @@ pub const ALL: &[Stream] = &[
     TRAJECTORY_REFINED,
     CLOSURE,
     MAP,
+    PERCEIVED_PRODUCTS,
+    PERCEIVED_DEPTH,
     CONTROL,
     STATUS,
     LOG,

@@ -16,6 +16,10 @@ pub enum NamesFrom {
     /// ([`crate::captioner`]; `[captioner]` says where).
     #[serde(rename = "captioner")]
     Captioner,
+    /// What a live run's namer returned, from its recording's `perceived_products`
+    /// (`/mapping/products`): a phone's run replayed without asking its captioner again.
+    #[serde(rename = "perceived")]
+    Perceived,
 }
 
 /// Which provider measures the captures' depth.
@@ -29,6 +33,10 @@ pub enum DepthFrom {
     /// `[depth_anything]` names the model).
     #[serde(rename = "depth-anything")]
     DepthAnything,
+    /// What a live run's depth model returned, from its recording's `perceived_depth`
+    /// (`/mapping/depth`).
+    #[serde(rename = "perceived")]
+    Perceived,
 }
 
 /// `[stages.config.camera]`: the camera's calibration, when the recording's `camera_info` does

@@ -135,6 +135,11 @@ struct Matcher<T> {
     wanted_from: u64,
     /// Capture id by frame time, for the captures waiting or answered.
     ids: Vec<(u64, u64)>,
+    /// How far (frame time) past a capture the held messages may go before it is answered
+    /// "no recorded message": [`HORIZON_NS`] for a source's side channel, which comes with
+    /// its frame; none for a live run's perceived answers, which come when the provider
+    /// answered (seconds to minutes later, in any order).
+    horizon_ns: u64,
 }
 
 /// Messages kept at most (at 10 Hz frames, 3.4 min: the recorded side channels run ahead of
@@ -152,7 +157,13 @@ impl<T: Clone> Matcher<T> {
             newest: 0,
             wanted_from: 0,
             ids: Vec::new(),
+            horizon_ns: HORIZON_NS,
         }
+    }
+
+    /// The messages are a live run's perceived answers: a capture waits for its own.
+    fn unlimited(&mut self) {
+        self.horizon_ns = u64::MAX / 4;
     }
 
     fn hold(&mut self, frame_t: u64, v: T) {
@@ -166,7 +177,7 @@ impl<T: Clone> Matcher<T> {
         while let Some(c) = self.waiting.pop_front() {
             if let Some((_, v)) = self.held.iter().find(|(t, _)| *t == c) {
                 self.ready.push((c, Ok(v.clone())));
-            } else if newest > c + HORIZON_NS {
+            } else if newest > c.saturating_add(self.horizon_ns) {
                 self.ready.push((c, Err("no recorded message for its frame".into())));
             } else {
                 still.push_back(c);
@@ -180,10 +191,12 @@ impl<T: Clone> Matcher<T> {
         while self.held.front().is_some_and(|(t, _)| *t < self.wanted_from) {
             self.held.pop_front();
         }
+        let unlimited = self.horizon_ns > HORIZON_NS;
         if let Some((_, v)) = self.held.iter().find(|(t, _)| *t == frame_t) {
             self.ready.push((frame_t, Ok(v.clone())));
-        } else if self.held.front().is_some_and(|(t, _)| *t > frame_t)
-            || self.newest > frame_t + HORIZON_NS
+        } else if !unlimited
+            && (self.held.front().is_some_and(|(t, _)| *t > frame_t)
+                || self.newest > frame_t + HORIZON_NS)
         {
             self.ready.push((frame_t, Err("no recorded message for its frame".into())));
         } else {
@@ -222,15 +235,27 @@ impl<T: Clone> Matcher<T> {
     }
 }
 
-/// Names and pixel boxes from the recording's `products_seen` stream (the simulator's visible
-/// products).
+/// Names and pixel boxes from the recording: its `products_seen` stream (the simulator's
+/// visible products; [`RecordedNames::default`]), or what a live run's namer returned
+/// (`perceived_products`; [`RecordedNames::perceived`]).
 pub struct RecordedNames {
     m: Matcher<Vec<NamedItem>>,
+    stream: &'static Stream,
 }
 
 impl Default for RecordedNames {
     fn default() -> Self {
-        Self { m: Matcher::new() }
+        Self { m: Matcher::new(), stream: &names::PRODUCTS_SEEN }
+    }
+}
+
+impl RecordedNames {
+    /// From a live run's `perceived_products`: recorded when the namer answered (seconds to
+    /// minutes after the frame, in any order), so a capture waits for its own.
+    pub fn perceived() -> Self {
+        let mut m = Matcher::new();
+        m.unlimited();
+        Self { m, stream: &names::PERCEIVED_PRODUCTS }
     }
 }
 
@@ -244,40 +269,57 @@ impl Namer for RecordedNames {
     }
 
     fn poll(&mut self) -> Vec<Answer<Vec<NamedItem>>> {
-        let p =
-            Provenance { provider: "recorded".into(), detail: names::PRODUCTS_SEEN.mcap.into() };
+        let p = Provenance { provider: "recorded".into(), detail: self.stream.mcap.into() };
         self.m.answers("names", &p)
     }
 
     fn streams(&self) -> Vec<&'static Stream> {
-        vec![&names::PRODUCTS_SEEN]
+        vec![self.stream]
     }
 
     fn recorded(&mut self, stream: &'static Stream, data: &[u8]) {
-        if stream.name != names::PRODUCTS_SEEN.name {
+        if stream.name != self.stream.name {
             return;
         }
         let Ok(v) = pb::VisibleProducts::decode(data) else {
-            tracing::warn!("mapping: a products_seen message did not decode; skipped");
+            tracing::warn!("mapping: a {} message did not decode; skipped", stream.name);
             return;
         };
+        // a box of no area: a name without one (a captioner that gives none)
         let items = v
             .products
             .into_iter()
-            .map(|p| NamedItem { name: p.name, bbox: Some([p.x_min, p.y_min, p.x_max, p.y_max]) })
+            .map(|p| {
+                let boxed = p.x_max > p.x_min && p.y_max > p.y_min;
+                NamedItem {
+                    name: p.name,
+                    bbox: boxed.then_some([p.x_min, p.y_min, p.x_max, p.y_max]),
+                }
+            })
             .collect();
         self.m.hold(v.t_ns, items);
     }
 }
 
-/// Metric depth from the recording's `depth` stream.
+/// Metric depth from the recording: its `depth` stream ([`RecordedDepth::default`]), or what a
+/// live run's depth model returned (`perceived_depth`; [`RecordedDepth::perceived`]).
 pub struct RecordedDepth {
     m: Matcher<std::sync::Arc<DepthMap>>,
+    stream: &'static Stream,
 }
 
 impl Default for RecordedDepth {
     fn default() -> Self {
-        Self { m: Matcher::new() }
+        Self { m: Matcher::new(), stream: &names::DEPTH }
+    }
+}
+
+impl RecordedDepth {
+    /// From a live run's `perceived_depth` (see [`RecordedNames::perceived`]).
+    pub fn perceived() -> Self {
+        let mut m = Matcher::new();
+        m.unlimited();
+        Self { m, stream: &names::PERCEIVED_DEPTH }
     }
 }
 
@@ -291,7 +333,7 @@ impl DepthProvider for RecordedDepth {
     }
 
     fn poll(&mut self) -> Vec<Answer<DepthMap>> {
-        let p = Provenance { provider: "recorded".into(), detail: names::DEPTH.mcap.into() };
+        let p = Provenance { provider: "recorded".into(), detail: self.stream.mcap.into() };
         self.m
             .answers("depth", &p)
             .into_iter()
@@ -304,21 +346,53 @@ impl DepthProvider for RecordedDepth {
     }
 
     fn streams(&self) -> Vec<&'static Stream> {
-        vec![&names::DEPTH]
+        vec![self.stream]
     }
 
     fn recorded(&mut self, stream: &'static Stream, data: &[u8]) {
-        if stream.name != names::DEPTH.name {
+        if stream.name != self.stream.name {
             return;
         }
         let Ok(d) = pb::DepthImage::decode(data) else {
-            tracing::warn!("mapping: a depth message did not decode; skipped");
+            tracing::warn!("mapping: a {} message did not decode; skipped", stream.name);
             return;
         };
         match depth_map(&d) {
             Ok(m) => self.m.hold(d.t_ns, std::sync::Arc::new(m)),
             Err(e) => tracing::warn!(frame_ns = d.t_ns, "mapping: recorded depth skipped: {e}"),
         }
+    }
+}
+
+/// A [`DepthMap`] as a `DepthImage` of the frame at `t_ns` (the inverse of [`depth_map`]).
+pub fn depth_image(t_ns: u64, d: &DepthMap) -> pb::DepthImage {
+    let i = &d.intrinsics;
+    pb::DepthImage {
+        t_ns,
+        frame_seq: 0,
+        width: i.width,
+        height: i.height,
+        depth_m_f32le: d.data.iter().flat_map(|v| v.to_le_bytes()).collect(),
+        fx: i.fx,
+        fy: i.fy,
+        cx: i.cx,
+        cy: i.cy,
+    }
+}
+
+/// Names (with their boxes; none: a box of no area) as a `VisibleProducts` of the frame at
+/// `t_ns` (what [`RecordedNames`] reads back).
+pub fn visible_products(t_ns: u64, items: &[NamedItem]) -> pb::VisibleProducts {
+    pb::VisibleProducts {
+        t_ns,
+        frame_seq: 0,
+        products: items
+            .iter()
+            .map(|n| {
+                let [x_min, y_min, x_max, y_max] = n.bbox.unwrap_or([0; 4]);
+                pb::ProductBox { name: n.name.clone(), x_min, y_min, x_max, y_max, distance_m: 0.0 }
+            })
+            .collect(),
     }
 }
 

@@ -23,8 +23,10 @@
 //! # Configuration (every key optional; the defaults)
 //!
 //! ```toml
-//! names = "recorded"         # the namer: the recording's products_seen (names with pixel boxes), or "captioner" ([captioner])
-//! depth = "recorded"         # the depth provider: the recording's depth stream, or "depth-anything" ([depth_anything])
+//! names = "recorded"         # the namer: the recording's products_seen (names with pixel boxes), "captioner" ([captioner]),
+//!                            # or "perceived": what a live run's namer returned (its recording's /mapping/products)
+//! depth = "recorded"         # the depth provider: the recording's depth stream, "depth-anything" ([depth_anything]),
+//!                            # or "perceived": what a live run's depth model returned (/mapping/depth)
 //! max_depth_m = 6.0          # observations farther than this from the camera are dropped
 //! image_stride = 4           # without boxes: every n-th depth pixel stands for the image's names
 //! publish_every = 20         # an incremental map every this many newly mapped captures (0 = at the end only)
@@ -102,6 +104,10 @@ pub struct MappingStage {
     counts: MappingCounts,
     name_source: String,
     depth_source: String,
+    /// What the live providers returned, to publish at the capture's frame time: the
+    /// recording keeps it (`names::PERCEIVED_PRODUCTS`, `PERCEIVED_DEPTH`).
+    perceived_names: Vec<pb::VisibleProducts>,
+    perceived_depth: Vec<pb::DepthImage>,
 }
 
 impl MappingStage {
@@ -110,6 +116,7 @@ impl MappingStage {
         config.validate()?;
         let namer: Box<dyn Namer> = match config.names {
             NamesFrom::Recorded => Box::new(RecordedNames::default()),
+            NamesFrom::Perceived => Box::new(RecordedNames::perceived()),
             NamesFrom::Captioner => {
                 let c = config.captioner.clone().unwrap_or_default();
                 Box::new(crate::captioner::Captioner::new(&c).map_err(MappingError::Captioner)?)
@@ -117,6 +124,7 @@ impl MappingStage {
         };
         let depth: Box<dyn DepthProvider> = match config.depth {
             DepthFrom::Recorded => Box::new(RecordedDepth::default()),
+            DepthFrom::Perceived => Box::new(RecordedDepth::perceived()),
             DepthFrom::DepthAnything => {
                 let c = config.depth_anything.clone().unwrap_or_default();
                 Box::new(
@@ -148,6 +156,8 @@ impl MappingStage {
             depth,
             runs: VecDeque::new(),
             counts: MappingCounts::default(),
+            perceived_names: Vec::new(),
+            perceived_depth: Vec::new(),
         }
     }
 
@@ -242,6 +252,24 @@ impl MappingStage {
         }
         let names = self.namer.poll();
         let depth = self.depth.poll();
+        // what a live provider returned goes into the recording, at its capture's frame time
+        let frame_t = |runs: &VecDeque<RunMap>, id: u64| {
+            runs.iter().rev().flat_map(|r| r.recs.iter()).find(|r| r.id == id).map(|r| r.frame_t)
+        };
+        if !matches!(self.config.names, NamesFrom::Recorded | NamesFrom::Perceived) {
+            for a in &names {
+                if let (Ok(items), Some(t)) = (&a.result, frame_t(&self.runs, a.capture)) {
+                    self.perceived_names.push(crate::perception::visible_products(t, items));
+                }
+            }
+        }
+        if !matches!(self.config.depth, DepthFrom::Recorded | DepthFrom::Perceived) {
+            for a in &depth {
+                if let (Ok(d), Some(t)) = (&a.result, frame_t(&self.runs, a.capture)) {
+                    self.perceived_depth.push(crate::perception::depth_image(t, d));
+                }
+            }
+        }
         if let Some(p) = put(
             &mut self.runs,
             names,
@@ -374,8 +402,20 @@ impl MappingStage {
         }
     }
 
+    /// Publishes what the live providers returned since the last call.
+    fn publish_perceived(&mut self, out: &mut Outputs) -> Result<(), StageError> {
+        for m in std::mem::take(&mut self.perceived_names) {
+            out.publish(&names::PERCEIVED_PRODUCTS, m.t_ns, &m)?;
+        }
+        for m in std::mem::take(&mut self.perceived_depth) {
+            out.publish(&names::PERCEIVED_DEPTH, m.t_ns, &m)?;
+        }
+        Ok(())
+    }
+
     fn after_event(&mut self, out: &mut Outputs) -> Result<(), StageError> {
         self.collect();
+        self.publish_perceived(out)?;
         // an ended run whose last answers came late (the uplink was down past `end_wait_s`)
         // is published again once they are all in
         let settled = self.namer.pending() + self.depth.pending() == 0;
@@ -468,7 +508,14 @@ impl Stage for MappingStage {
     }
 
     fn outputs(&self) -> Vec<OutputDecl> {
-        vec![OutputDecl::new(&names::MAP)]
+        let mut v = vec![OutputDecl::new(&names::MAP)];
+        if !matches!(self.config.names, NamesFrom::Recorded | NamesFrom::Perceived) {
+            v.push(OutputDecl::new(&names::PERCEIVED_PRODUCTS));
+        }
+        if !matches!(self.config.depth, DepthFrom::Recorded | DepthFrom::Perceived) {
+            v.push(OutputDecl::new(&names::PERCEIVED_DEPTH));
+        }
+        v
     }
 
     fn on_event(&mut self, event: &Event<'_>, out: &mut Outputs) -> Result<(), StageError> {
@@ -485,6 +532,7 @@ impl Stage for MappingStage {
                     if let Some(i) = self.runs.iter().position(|r| r.run_id == t.run_id) {
                         self.runs[i].refined = Some(t.poses.iter().map(Pose::from).collect());
                         self.collect();
+                        self.publish_perceived(out)?;
                         let id = t.run_id.clone();
                         self.publish(&id, out)?;
                     }
@@ -498,6 +546,7 @@ impl Stage for MappingStage {
             Event::Run(r) if r.kind.is_end() => {
                 self.wait_for_answers();
                 self.collect();
+                self.publish_perceived(out)?;
                 let id = r.run_id.to_string();
                 let Some(run) = self.runs.iter_mut().find(|x| x.run_id == id) else {
                     return Ok(());
