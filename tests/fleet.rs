@@ -361,15 +361,8 @@ fn robot_config(
     let stages = stages
         .replace("\"models/", &format!("\"{}/models/", root().display()))
         .replace("\"out/", &format!("\"{}/out/", dir.display()));
-    let cfg = write_config_with(
-        dir,
-        tag,
-        &root().join("data/demo.mcap"),
-        "3",
-        None,
-        20000,
-        &stages,
-    );
+    let cfg =
+        write_config_with(dir, tag, &root().join("data/demo.mcap"), "3", None, 20000, &stages);
     let text = std::fs::read_to_string(&cfg).unwrap().replace(
         "[fleet]\nenabled = false",
         &format!(
@@ -529,10 +522,9 @@ fn monitor_query_and_view_see_a_running_robot_live_through_two_routers() {
     let dir = tempfile::tempdir().unwrap();
     let (_routers, c, [pf, pa, _]) = two_store_fleet(dir.path(), None);
     let (cfg, _z5) = robot_config(dir.path(), &c, pa, "robot-1", "day-one");
-    let text = std::fs::read_to_string(&cfg).unwrap().replace(
-        "shutdown_timeout = 30000",
-        "shutdown_timeout = 30000\nexit_at_end = false",
-    );
+    let text = std::fs::read_to_string(&cfg)
+        .unwrap()
+        .replace("shutdown_timeout = 30000", "shutdown_timeout = 30000\nexit_at_end = false");
     std::fs::write(&cfg, text).unwrap();
     let mz5 = dir.path().join("monitor.json5");
     tls_json5(&mz5, &c, "ops.monitor.piggyback");
@@ -780,10 +772,16 @@ fn ws_channels(ws: &mut std::net::TcpStream) -> Vec<serde_json::Value> {
 }
 
 /// Subscribes `id` to `topic` (a client frame is masked); the channel's id.
-fn ws_subscribe(ws: &mut std::net::TcpStream, channels: &[serde_json::Value], topic: &str, id: u32) {
+fn ws_subscribe(
+    ws: &mut std::net::TcpStream,
+    channels: &[serde_json::Value],
+    topic: &str,
+    id: u32,
+) {
     use std::io::Write;
     let ch = channels.iter().find(|c| c["topic"] == topic).unwrap()["id"].as_u64().unwrap();
-    let msg = format!("{{\"op\":\"subscribe\",\"subscriptions\":[{{\"id\":{id},\"channelId\":{ch}}}]}}");
+    let msg =
+        format!("{{\"op\":\"subscribe\",\"subscriptions\":[{{\"id\":{id},\"channelId\":{ch}}}]}}");
     let mask = [1u8, 2, 3, 4];
     let mut f = vec![0x81, 0x80 | msg.len() as u8];
     f.extend_from_slice(&mask);

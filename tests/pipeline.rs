@@ -631,7 +631,19 @@ fn a_live_recording_replays_to_the_live_map() {
     let (i, t, q) = (&info[0], info[0].base_t_optical.unwrap(), info[0].base_q_optical.unwrap());
     let camera = format!(
         "[stages.config.camera]\nbase_t_optical_m = [{}, {}, {}]\nbase_q_optical_xyzw = [{}, {}, {}, {}]\nintrinsics = {{ width = {}, height = {}, fx = {}, fy = {}, cx = {}, cy = {} }}\n",
-        t.x, t.y, t.z, q.x, q.y, q.z, q.w, i.width, i.height, i.fx + 0.5, i.fy + 0.5, i.cx, i.cy
+        t.x,
+        t.y,
+        t.z,
+        q.x,
+        q.y,
+        q.z,
+        q.w,
+        i.width,
+        i.height,
+        i.fx + 0.5,
+        i.fy + 0.5,
+        i.cx,
+        i.cy
     );
     let at = stages.find("kind = \"mapping\"").unwrap();
     let end = stages[at..].find("\n[[stages]]").map_or(stages.len(), |e| at + e);
@@ -664,7 +676,12 @@ fn a_live_recording_replays_to_the_live_map() {
     let map: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(out.join("map.json")).unwrap()).unwrap();
     let items = map["items"].as_array().unwrap();
-    assert!(items.len() * 10 >= live.items.len() * 9, "{} of {} items", items.len(), live.items.len());
+    assert!(
+        items.len() * 10 >= live.items.len() * 9,
+        "{} of {} items",
+        items.len(),
+        live.items.len()
+    );
 }
 
 /// Issue 30: what perception returned is in the recording. The daemon runs the demo with the
@@ -727,7 +744,11 @@ fn a_live_runs_perception_is_recorded_and_replays_without_asking_again() {
     want.sort();
     assert_eq!(names_of(map["items"].as_array().unwrap()), want);
     assert!(
-        map["items"].as_array().unwrap().iter().all(|i| i["name_source"] == "recorded:/mapping/products"),
+        map["items"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .all(|i| i["name_source"] == "recorded:/mapping/products"),
         "{map}"
     );
 }

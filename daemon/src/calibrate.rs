@@ -106,12 +106,8 @@ pub fn base_r_optical(
 
 /// The phone axis most up (`Auto`), or the one given.
 fn image_up_axis(up: &Vector3<f64>, choice: ImageUp) -> (Vector3<f64>, &'static str) {
-    let axes = [
-        (Vector3::x(), "+x"),
-        (-Vector3::x(), "-x"),
-        (Vector3::y(), "+y"),
-        (-Vector3::y(), "-y"),
-    ];
+    let axes =
+        [(Vector3::x(), "+x"), (-Vector3::x(), "-x"), (Vector3::y(), "+y"), (-Vector3::y(), "-y")];
     let pick = |name: &str| axes.iter().find(|a| a.1 == name).copied().unwrap_or(axes[2]);
     match choice {
         ImageUp::PlusX => pick("+x"),
@@ -275,10 +271,10 @@ pub fn camera_toml(c: &Calibration) -> toml_edit::Table {
 pub fn write_into(text: &str, file: &Path, camera: toml_edit::Table) -> anyhow::Result<String> {
     let mut doc: toml_edit::DocumentMut =
         text.parse().with_context(|| format!("{}: not TOML", file.display()))?;
-    let stages = doc
-        .get_mut("stages")
-        .and_then(toml_edit::Item::as_array_of_tables_mut)
-        .with_context(|| format!("{}: no [[stages]]: add the mapping stage first", file.display()))?;
+    let stages =
+        doc.get_mut("stages").and_then(toml_edit::Item::as_array_of_tables_mut).with_context(
+            || format!("{}: no [[stages]]: add the mapping stage first", file.display()),
+        )?;
     let mapping = stages
         .iter_mut()
         .find(|t| t.get("kind").and_then(toml_edit::Item::as_str) == Some("mapping"))
@@ -288,9 +284,9 @@ pub fn write_into(text: &str, file: &Path, camera: toml_edit::Table) -> anyhow::
     if !mapping.contains_key("config") {
         mapping.insert("config", toml_edit::Item::Table(toml_edit::Table::new()));
     }
-    let config = mapping["config"]
-        .as_table_mut()
-        .with_context(|| format!("{}: the mapping stage's `config` is not a table", file.display()))?;
+    let config = mapping["config"].as_table_mut().with_context(|| {
+        format!("{}: the mapping stage's `config` is not a table", file.display())
+    })?;
     config.insert("camera", toml_edit::Item::Table(camera));
     Ok(doc.to_string())
 }
@@ -303,7 +299,8 @@ mod tests {
     fn a_portrait_phone_looking_forward_is_the_level_camera() {
         // portrait, rear camera to the robot's front: phone +y up, -z forward; mount yaw 0
         let r = base_r_optical(&Vector3::y(), &-Vector3::z(), 0.0, &Vector3::y()).unwrap();
-        let level = UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(0.5, -0.5, 0.5, -0.5));
+        let level =
+            UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(0.5, -0.5, 0.5, -0.5));
         assert!(r.angle_to(&level.to_rotation_matrix()) < 1e-9, "{r}");
         // optical z (forward) is base x; optical y (down) is base -z
         assert!((r * Vector3::z() - Vector3::x()).norm() < 1e-9);

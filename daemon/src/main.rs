@@ -422,9 +422,9 @@ const TOOL_LOG: &str = "info,zenoh=error,zenoh_transport=error,zenoh_link=error,
 /// `RUST_LOG` still decides when set.
 fn init_tool_logging() {
     use tracing_subscriber::EnvFilter;
-    let filter = EnvFilter::try_from_default_env()
-        .unwrap_or_else(|_| EnvFilter::new(TOOL_LOG));
-    let _ = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).try_init();
+    let filter = EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new(TOOL_LOG));
+    let _ =
+        tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).try_init();
 }
 
 /// The config file, or the built-in defaults (`config/default.toml`, compiled in).
@@ -1014,7 +1014,9 @@ fn real_main(cli: Cli) -> anyhow::Result<u8> {
         } => {
             init_logging(log_format(LogFormat::Text));
             let &[x, y, z] = position_m.as_slice() else {
-                eprintln!("calibrate: --position-m takes three numbers, x,y,z in metres (forward, left, up)");
+                eprintln!(
+                    "calibrate: --position-m takes three numbers, x,y,z in metres (forward, left, up)"
+                );
                 return Ok(exit::USAGE);
             };
             let cfg = load_config(config.as_deref())?;
@@ -1038,7 +1040,12 @@ fn real_main(cli: Cli) -> anyhow::Result<u8> {
                 _ => {
                     let mut doc = toml_edit::DocumentMut::new();
                     doc.insert("camera", toml_edit::Item::Table(table));
-                    println!("# into the mapping stage's [stages.config] (or run with --config FILE --write)\n[stages.config.camera]{}", doc.to_string().split_once("[camera]").map_or(String::new(), |(_, t)| t.to_string()));
+                    println!(
+                        "# into the mapping stage's [stages.config] (or run with --config FILE --write)\n[stages.config.camera]{}",
+                        doc.to_string()
+                            .split_once("[camera]")
+                            .map_or(String::new(), |(_, t)| t.to_string())
+                    );
                 }
             }
             Ok(exit::OK)

@@ -273,7 +273,10 @@ pub fn monitor(
         if let Some(i) = &st.ingest {
             let gaps = st.input.map_or(0, |s| s.gaps);
             let rate = if (i.sender_rate_hz - i.measured_rate_hz).abs() > 0.5 {
-                format!("{:.0} Hz sent, {:.0} Hz {}", i.sender_rate_hz, i.measured_rate_hz, i.rate_mode)
+                format!(
+                    "{:.0} Hz sent, {:.0} Hz {}",
+                    i.sender_rate_hz, i.measured_rate_hz, i.rate_mode
+                )
             } else {
                 format!("{:.0} Hz {}", i.measured_rate_hz, i.rate_mode)
             };

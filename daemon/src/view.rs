@@ -181,7 +181,9 @@ pub fn view(
         .map_err(|e| anyhow::anyhow!("view: cannot subscribe to {prefix}/**: {e}"))?;
     // what the robot (or a router's store) has already: its latest pose, trajectory and map
     for t in [pose_t, traj_t, map_t] {
-        if let Ok(replies) = session.get(format!("{prefix}/{t}")).timeout(Duration::from_secs(3)).wait() {
+        if let Ok(replies) =
+            session.get(format!("{prefix}/{t}")).timeout(Duration::from_secs(3)).wait()
+        {
             while let Ok(r) = replies.recv() {
                 if let Ok(s) = r.result() {
                     show(s.key_expr().as_ref(), &s.payload().to_bytes());
@@ -193,9 +195,8 @@ pub fn view(
     while !stop.load(Ordering::Relaxed) {
         match front.accept() {
             Ok((conn, peer)) => {
-                let spawned = std::thread::Builder::new()
-                    .name("view-conn".into())
-                    .spawn(move || {
+                let spawned =
+                    std::thread::Builder::new().name("view-conn".into()).spawn(move || {
                         if let Err(e) = pass(conn, inner) {
                             tracing::debug!(%peer, "view: connection ended: {e}");
                         }
@@ -307,7 +308,8 @@ mod tests {
 
     #[test]
     fn only_a_client_without_the_current_name_is_renamed() {
-        let h = |p: &str| format!("GET / HTTP/1.1\r\nHost: x\r\nsec-websocket-protocol: {p}\r\n\r\n");
+        let h =
+            |p: &str| format!("GET / HTTP/1.1\r\nHost: x\r\nsec-websocket-protocol: {p}\r\n\r\n");
         assert!(offers_only_former_name(&h("foxglove.websocket.v1")));
         assert!(!offers_only_former_name(&h("foxglove.websocket.v1, foxglove.sdk.v1")));
         assert!(!offers_only_former_name(&h("foxglove.sdk.v1.1")));

@@ -76,7 +76,11 @@ pub enum Reading {
     Other,
     /// A reading of ours the decoder cannot use (no time, a missing axis, an image that is not
     /// base64): skipped and counted (`DecodeCounts::unusable`), the rest of the push goes on.
-    Unusable { index: usize, name: String, why: String },
+    Unusable {
+        index: usize,
+        name: String,
+        why: String,
+    },
 }
 
 impl Reading {
@@ -608,7 +612,11 @@ mod tests {
         let (_, r) = parse_push(body.as_bytes()).unwrap();
         assert_eq!(
             r[0],
-            Reading::Xyz { name: "accelerometeruncalibrated".into(), t_ns: t, v: [0.5, -0.25, 9.81] }
+            Reading::Xyz {
+                name: "accelerometeruncalibrated".into(),
+                t_ns: t,
+                v: [0.5, -0.25, 9.81]
+            }
         );
         assert_eq!(r[1], Reading::Image { t_ns: t, format: "png".into(), data: vec![1, 2, 3] });
     }

@@ -266,11 +266,8 @@ fn query_score_normalized(query: &str, name: &str) -> f64 {
         return 1.0;
     }
     let (m, q, n) = token_match(query, name);
-    let token = if q == 0 || n == 0 {
-        0.0
-    } else {
-        0.75 * m / q as f64 + 0.25 * 2.0 * m / (q + n) as f64
-    };
+    let token =
+        if q == 0 || n == 0 { 0.0 } else { 0.75 * m / q as f64 + 0.25 * 2.0 * m / (q + n) as f64 };
     // spacing within the name's words: "sun screen" for "sunscreen", "sunscreen" for "sun
     // screen" (the query, spaces removed, against each word and each pair of adjacent words)
     let joined: Vec<char> = query.chars().filter(|c| !c.is_whitespace()).collect();
@@ -498,7 +495,9 @@ mod tests {
         // another product sharing no word, or only a brand the query does not name
         assert_eq!(query_score("ketchup", "kestrel mustard 500ml"), 0.0);
         // every query word in the name: the shorter name first
-        assert!(query_score("oat milk", "oat milk 1l") > query_score("oat milk", "meadow oat milk 1l"));
+        assert!(
+            query_score("oat milk", "oat milk 1l") > query_score("oat milk", "meadow oat milk 1l")
+        );
         // the name association stays two-sided: a word is not the same product
         assert!(similarity("ketchup", "kestrel ketchup 500ml") < 0.6);
     }
