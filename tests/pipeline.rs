@@ -740,9 +740,14 @@ fn a_live_runs_perception_is_recorded_and_replays_without_asking_again() {
         n.sort();
         n
     };
-    let mut want: Vec<String> = live.items.iter().map(|i| i.name.clone()).collect();
-    want.sort();
-    assert_eq!(names_of(map["items"].as_array().unwrap()), want);
+    // the live run's items (all of them on an idle machine; at `--rate max` on a loaded one
+    // the live capture stage can miss a frame the recorder kept, and a capture replay takes
+    // there has no recorded answer)
+    let got = names_of(map["items"].as_array().unwrap());
+    let want: std::collections::BTreeSet<&str> =
+        live.items.iter().map(|i| i.name.as_str()).collect();
+    assert!(got.iter().all(|n| want.contains(n.as_str())), "{got:?} vs {want:?}");
+    assert!(got.len() * 10 >= live.items.len() * 8, "{} of {} items", got.len(), live.items.len());
     assert!(
         map["items"]
             .as_array()

@@ -1032,11 +1032,15 @@ fn real_main(cli: Cli) -> anyhow::Result<u8> {
                     let text = std::fs::read_to_string(file)
                         .with_context(|| format!("reading {}", file.display()))?;
                     let out = calibrate::write_into(&text, file, table)?;
-                    std::fs::write(file, &out)
+                    // checked before it replaces the file, and replaced whole (a rename)
+                    config::parse(file, &out)?;
+                    let tmp = file.with_extension("toml.calibrate");
+                    std::fs::write(&tmp, &out)
+                        .and_then(|()| std::fs::rename(&tmp, file))
                         .with_context(|| format!("writing {}", file.display()))?;
-                    config::load(file)?;
                     eprintln!("{}: the mapping stage's camera is calibrated", file.display());
                 }
+                _ if json => {}
                 _ => {
                     let mut doc = toml_edit::DocumentMut::new();
                     doc.insert("camera", toml_edit::Item::Table(table));

@@ -195,6 +195,8 @@ impl Board {
                 i.runs_started += 1;
                 i.run_open = true;
                 i.run_distance_m = 0.0;
+                // the new run's poses start from its own origin
+                i.pose = None;
             } else {
                 i.last_end_ns = Some(ev.t_ns);
                 i.run_open = false;
