@@ -740,14 +740,26 @@ fn a_live_runs_perception_is_recorded_and_replays_without_asking_again() {
         n.sort();
         n
     };
-    // the live run's items (all of them on an idle machine; at `--rate max` on a loaded one
-    // the live capture stage can miss a frame the recorder kept, and a capture replay takes
-    // there has no recorded answer)
+    // every replayed capture whose frame has a recorded answer is mapped from it, with the
+    // live run's names. (On an idle machine replay takes the live run's captures; on a loaded
+    // one the live capture stage sees frames and poses in another order when the odometry
+    // lags — issue 27's finding — picks another frame than replay does, and replay then
+    // captures a frame no answer was recorded for.)
     let got = names_of(map["items"].as_array().unwrap());
     let want: std::collections::BTreeSet<&str> =
         live.items.iter().map(|i| i.name.as_str()).collect();
     assert!(got.iter().all(|n| want.contains(n.as_str())), "{got:?} vs {want:?}");
-    assert!(got.len() * 10 >= live.items.len() * 8, "{} of {} items", got.len(), live.items.len());
+    let answered: std::collections::BTreeSet<u64> =
+        decoded::<pb::VisibleProducts>(&rec, names::PERCEIVED_PRODUCTS.mcap)
+            .iter()
+            .map(|v| v.t_ns)
+            .collect();
+    let replayed: Vec<pb::Capture> = decoded(&out.join("outputs.mcap"), names::CAPTURE.mcap);
+    let expected = replayed.iter().filter(|c| answered.contains(&c.frame_t_ns)).count();
+    assert!(expected * 2 >= replayed.len(), "{expected} of {} captures answered", replayed.len());
+    let maps: Vec<pb::ObjectMap> = decoded(&out.join("outputs.mcap"), names::MAP.mcap);
+    let last = maps.iter().rev().find(|m| m.refined).expect("a refined replayed map");
+    assert_eq!(last.captures_mapped as usize, expected, "{} captures", last.captures);
     assert!(
         map["items"]
             .as_array()
