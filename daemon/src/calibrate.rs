@@ -32,6 +32,8 @@ use piggyback_proto::names;
 use piggyback_proto::pb;
 use serde::Serialize;
 
+use piggyback_mapping::geometry::Intrinsics;
+
 use crate::config::Config;
 
 /// Straight driving the mount estimate needs at least here, s (two of its 20 s batches).
@@ -55,12 +57,8 @@ pub enum ImageUp {
 /// What `calibrate` measured and made.
 #[derive(Debug, Clone, Serialize)]
 pub struct Calibration {
-    pub width: u32,
-    pub height: u32,
-    pub fx: f64,
-    pub fy: f64,
-    pub cx: f64,
-    pub cy: f64,
+    #[serde(flatten)]
+    pub intrinsics: Intrinsics,
     pub base_t_optical_m: [f64; 3],
     pub base_q_optical_xyzw: [f64; 4],
     /// Gravity's direction in the phone frame (unit, up), from the mean specific force.
@@ -205,12 +203,14 @@ pub fn calibrate(
     let fx = (f64::from(width) / 2.0) / (hfov_deg.to_radians() / 2.0).tan();
     let optical_axis = r * Vector3::z();
     Ok(Calibration {
-        width,
-        height,
-        fx,
-        fy: fx,
-        cx: (f64::from(width) - 1.0) / 2.0,
-        cy: (f64::from(height) - 1.0) / 2.0,
+        intrinsics: Intrinsics {
+            width,
+            height,
+            fx,
+            fy: fx,
+            cx: (f64::from(width) - 1.0) / 2.0,
+            cy: (f64::from(height) - 1.0) / 2.0,
+        },
         base_t_optical_m: position_m,
         base_q_optical_xyzw: [q.i, q.j, q.k, q.w],
         up_in_phone: [up.x, up.y, up.z],
@@ -247,15 +247,16 @@ pub fn camera_toml(c: &Calibration) -> toml_edit::Table {
     t["base_t_optical_m"] = arr(&c.base_t_optical_m);
     t["base_q_optical_xyzw"] = arr(&c.base_q_optical_xyzw);
     let mut i = toml_edit::InlineTable::new();
-    i.insert("width", i64::from(c.width).into());
-    i.insert("height", i64::from(c.height).into());
-    for (k, v) in [("fx", c.fx), ("fy", c.fy), ("cx", c.cx), ("cy", c.cy)] {
+    let k = &c.intrinsics;
+    i.insert("width", i64::from(k.width).into());
+    i.insert("height", i64::from(k.height).into());
+    for (k, v) in [("fx", k.fx), ("fy", k.fy), ("cx", k.cx), ("cy", k.cy)] {
         i.insert(k, ((v * 1e3).round() / 1e3).into());
     }
     t["intrinsics"] = toml_edit::value(i);
     t.decor_mut().set_prefix(format!(
         "\n# `piggyback calibrate`: hfov → fx {:.1} px; gravity in the phone frame ({:.3}, {:.3}, {:.3}); mount yaw {:.2}°{}; camera pitch {:+.1}°; picture up = phone {}\n",
-        c.fx,
+        c.intrinsics.fx,
         c.up_in_phone[0],
         c.up_in_phone[1],
         c.up_in_phone[2],
@@ -327,12 +328,14 @@ mod tests {
     fn the_camera_table_goes_into_the_mapping_stage_keeping_the_rest() {
         let text = "# my robot\n[daemon]\nstore = \"s\" # here\n\n[[stages]]\nname = \"odometry\"\nkind = \"rae-odometry\"\n\n[[stages]]\nname = \"mapping\"\nkind = \"mapping\"\n[stages.config]\nnames = \"captioner\"\n";
         let c = Calibration {
-            width: 640,
-            height: 480,
-            fx: 500.0,
-            fy: 500.0,
-            cx: 319.5,
-            cy: 239.5,
+            intrinsics: Intrinsics {
+                width: 640,
+                height: 480,
+                fx: 500.0,
+                fy: 500.0,
+                cx: 319.5,
+                cy: 239.5,
+            },
             base_t_optical_m: [0.1, 0.0, 0.3],
             base_q_optical_xyzw: [-0.5, 0.5, -0.5, 0.5],
             up_in_phone: [0.0, 1.0, 0.0],

@@ -174,22 +174,12 @@ fn claim_bus(prefix: &str) -> anyhow::Result<std::fs::File> {
 /// extrinsic and the intrinsics, as `piggyback calibrate` writes it), as a `CameraInfo` for the
 /// recording; `None` without one.
 fn configured_camera(cfg: &Config) -> Option<piggyback_proto::pb::CameraInfo> {
-    use piggyback_proto::pb;
     let st = cfg.stages.iter().find(|s| s.enabled && s.kind == "mapping")?;
     let cam: piggyback_mapping::config::CameraConfig =
         st.config.get("camera")?.clone().try_into().ok()?;
     let (t, q, i) = (cam.base_t_optical_m?, cam.base_q_optical_xyzw?, cam.intrinsics?);
-    Some(pb::CameraInfo {
-        t_ns: 0,
-        width: i.width,
-        height: i.height,
-        fx: i.fx,
-        fy: i.fy,
-        cx: i.cx,
-        cy: i.cy,
-        base_t_optical: Some(pb::Vector3 { x: t[0], y: t[1], z: t[2] }),
-        base_q_optical: Some(pb::Quaternion { x: q[0], y: q[1], z: q[2], w: q[3] }),
-    })
+    let e = piggyback_mapping::geometry::extrinsic(t, q);
+    Some(piggyback_mapping::geometry::camera_info(0, &i, Some(&e)))
 }
 
 /// Runs the daemon until the run completes or a signal arrives.
