@@ -82,10 +82,17 @@ fn sigkilled_stage_is_restarted_and_the_gap_reported() {
     // (how fast it comes back is a bench matter, not asserted on a shared machine)
     let second = wait_child(d.id(), &[first], Duration::from_secs(20)).expect("stage restarted");
     assert_ne!(first, second);
-    // Let the new incarnation report, then ask the daemon.
-    std::thread::sleep(Duration::from_millis(800));
-    let st = query_status(port, "piggyback/test-store/r1/status").expect("status over zenoh");
-    let probe = st.stages.iter().find(|s| s.name == "probe").expect("probe in status");
+    // Ask the daemon until the new incarnation has reported its first sample (it recovers the
+    // run from the recording first: how long that takes on a loaded machine is not asserted)
+    let until = std::time::Instant::now() + Duration::from_secs(20);
+    let probe = loop {
+        let st = query_status(port, "piggyback/test-store/r1/status").expect("status over zenoh");
+        let probe = st.stages.iter().find(|s| s.name == "probe").expect("probe in status").clone();
+        if probe.samples_in > 0 || std::time::Instant::now() > until {
+            break probe;
+        }
+        std::thread::sleep(Duration::from_millis(200));
+    };
     assert_eq!(probe.restarts, 1, "{probe:?}");
     assert!(probe.gaps >= 1 && probe.samples_missed >= 1, "gap reported: {probe:?}");
     assert!(probe.last_error.contains("SIGKILL"), "{probe:?}");

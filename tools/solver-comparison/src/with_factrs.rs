@@ -9,8 +9,8 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicUsize, Ordering};
 
 use factrs::containers::{Graph, Values};
-use factrs::fac;
-use factrs::linalg::{ForwardProp, Matrix3, Numeric, VectorX, vectorx};
+use factrs::{assign_symbols, fac};
+use factrs::linalg::{Const, ForwardProp, Matrix3, Numeric, VectorX};
 use factrs::noise::GaussianNoise;
 use factrs::optimizers::{
     GncGemanMcClure, GncParams, GraduatedNonConvexity, LevenMarquardt, LevenParams, OptError,
@@ -20,12 +20,11 @@ use factrs::residuals::{PriorResidual, Residual2};
 use factrs::robust::Cauchy;
 use factrs::traits::{Optimizer, Variable};
 use factrs::variables::{SE2, SO2};
-use nalgebra::Const;
 
 use crate::Solution;
 use crate::problem::Problem;
 
-factrs::assign_symbols!(X: SE2);
+assign_symbols!(X: SE2);
 
 /// Our residual `(R(ψ_i)ᵀ(p_j − p_i) − z_p, wrap(ψ_j − ψ_i − z_ψ))` on two SE2 variables.
 #[derive(Clone, Debug)]
@@ -47,11 +46,12 @@ impl Residual2 for OurBetween {
         let (dx, dy) = (b.x() - a.x(), b.y() - a.y());
         // the wrapped heading difference: the angle of the relative rotation
         let dpsi = SO2::from_theta(b.theta() - ti - T::from(self.z[2])).log()[0];
-        vectorx![
+        // (factrs's vectorx! names the crate nalgebra, which is 0.35 here, factrs's 0.34)
+        VectorX::from_vec(vec![
             c * dx + s * dy - T::from(self.z[0]),
             -s * dx + c * dy - T::from(self.z[1]),
-            dpsi
-        ]
+            dpsi,
+        ])
     }
 }
 
@@ -123,12 +123,13 @@ pub fn solve_lm(p: &Problem) -> Result<Solution, String> {
 /// factrs graduated non-convexity over LM. factrs's GNC treats factors between consecutive
 /// keys as known inliers (they keep their Cauchy kernel) and puts its graduated Geman–McClure
 /// kernel on the others: here the dock factor (and the prior). A different robust problem
-/// from ours; its iterations are GNC's outer steps.
+/// from ours; its iterations are GNC's outer steps. Its inner LM runs with factrs's default
+/// tolerances (relative 1e-6, 100 iterations): with ours (1e-10) the inner LM ends in
+/// `FailedToStep` once no damping lowers the cost, and GNC passes that error on.
 pub fn solve_gnc(p: &Problem) -> Result<Solution, String> {
     let (graph, values) = graph(p);
     let steps = Arc::new(AtomicUsize::new(0));
-    let mut params: GncParams<LevenMarquardt> = GncParams::default();
-    params.inner = lm_params(p);
+    let params: GncParams<LevenMarquardt> = GncParams::default();
     let mut opt: GraduatedNonConvexity<GncGemanMcClure, LevenMarquardt> =
         GraduatedNonConvexity::new(params, graph);
     opt.add_observer(Steps(steps.clone()));
