@@ -67,7 +67,11 @@ fn args() -> Args {
             _ => a.runs.push(s.into()),
         }
     }
-    assert!(!a.runs.is_empty(), "usage: solver-comparison [--repo DIR] [--cache DIR] [--reps N] RUN.mcap...");
+    a.repo = std::fs::canonicalize(&a.repo).expect("--repo exists");
+    assert!(
+        !a.runs.is_empty(),
+        "usage: solver-comparison [--repo DIR] [--cache DIR] [--reps N] RUN.mcap..."
+    );
     a
 }
 
@@ -78,6 +82,8 @@ fn replay(a: &Args, run: &Path) -> PathBuf {
     let out = dir.join("outputs.mcap");
     if !out.exists() {
         std::fs::create_dir_all(&dir).expect("cache directory");
+        // absolute: the replay runs in the repo root
+        let dir = std::fs::canonicalize(&dir).expect("cache directory");
         let run = std::fs::canonicalize(run).expect("run exists");
         let status = Command::new(a.repo.join("target/debug/piggyback"))
             .current_dir(&a.repo) // the default config's model path is relative to the repo
@@ -87,7 +93,12 @@ fn replay(a: &Args, run: &Path) -> PathBuf {
             .stderr(std::fs::File::create(dir.join("log.txt")).expect("log file"))
             .status()
             .expect("piggyback runs");
-        assert!(status.success(), "replay of {} failed: see {}/log.txt", run.display(), dir.display());
+        assert!(
+            status.success(),
+            "replay of {} failed: see {}/log.txt",
+            run.display(),
+            dir.display()
+        );
     }
     out
 }
@@ -142,13 +153,13 @@ struct Total {
 fn main() {
     let a = args();
     let cfg = LoopClosureConfig::default();
-    let names_: Vec<&str> = ["open (input)", "ours"]
-        .into_iter()
-        .chain(solvers().iter().map(|s| s.0))
-        .collect();
+    let names_: Vec<&str> =
+        ["open (input)", "ours"].into_iter().chain(solvers().iter().map(|s| s.0)).collect();
     let mut totals: Vec<Total> = names_.iter().map(|_| Total::default()).collect();
     let mut skipped = Vec::new();
-    println!("| run | poses | solver | time ms | iterations | robust cost | max Δp m | max Δψ rad | ATE m |");
+    println!(
+        "| run | poses | solver | time ms | iterations | robust cost | max Δp m | max Δψ rad | ATE m |"
+    );
     println!("|---|---:|---|---:|---:|---:|---:|---:|---:|");
     for run in &a.runs {
         let out = replay(&a, run);
@@ -183,7 +194,11 @@ fn main() {
         let ours: Vec<[f64; 3]> = refined.poses.iter().map(|p| [p.x, p.y, p.yaw]).collect();
         let check = problem.cost(&ours);
         let rel = (check - refined.report.final_loss).abs() / refined.report.final_loss.max(1e-300);
-        assert!(rel < 1e-6, "{label}: restated cost {check} ≠ refine's {}", refined.report.final_loss);
+        assert!(
+            rel < 1e-6,
+            "{label}: restated cost {check} ≠ refine's {}",
+            refined.report.final_loss
+        );
         // ours: refine as a whole, and its dock tests alone; the solve is the difference
         let (t_refine, _) = timed(a.reps, || refine(poses, &cfg));
         let (t_dock, _) = timed(a.reps, || {
@@ -196,7 +211,10 @@ fn main() {
         });
         let mut rows: Vec<(f64, Result<Solution, String>)> = vec![
             (0.0, Ok(Solution { poses: problem.x0.clone(), iterations: 0 })),
-            (t_refine - t_dock, Ok(Solution { poses: ours.clone(), iterations: refined.report.iterations })),
+            (
+                t_refine - t_dock,
+                Ok(Solution { poses: ours.clone(), iterations: refined.report.iterations }),
+            ),
         ];
         for (_, solve) in solvers() {
             rows.push(timed(a.reps, || solve(&problem)));
@@ -207,8 +225,13 @@ fn main() {
                     let cost = problem.cost(&s.poses);
                     let (dp, dy) = max_diff(&s.poses, &ours);
                     let e = ate(&s.poses, &t_ns, &truth);
-                    let iters = if s.iterations == 0 { "–".into() } else { s.iterations.to_string() };
-                    let time = if *name == "open (input)" { "–".into() } else { format!("{:.1}", t * 1e3) };
+                    let iters =
+                        if s.iterations == 0 { "–".into() } else { s.iterations.to_string() };
+                    let time = if *name == "open (input)" {
+                        "–".into()
+                    } else {
+                        format!("{:.1}", t * 1e3)
+                    };
                     println!(
                         "| {label} | {} | {name} | {time} | {iters} | {cost:.2} | {dp:.2e} | {dy:.2e} | {e:.3} |",
                         poses.len()
@@ -221,7 +244,11 @@ fn main() {
                     total.dy = total.dy.max(dy);
                 }
                 Err(err) => {
-                    println!("| {label} | {} | {name} | {:.1} | failed: {err} | | | | |", poses.len(), t * 1e3);
+                    println!(
+                        "| {label} | {} | {name} | {:.1} | failed: {err} | | | | |",
+                        poses.len(),
+                        t * 1e3
+                    );
                     total.failed += 1;
                 }
             }
@@ -233,7 +260,9 @@ fn main() {
             refined.report.iterations
         );
     }
-    println!("\n| solver | runs | failed | total time s | Σ robust cost | mean ATE m | max Δp m | max Δψ rad |");
+    println!(
+        "\n| solver | runs | failed | total time s | Σ robust cost | mean ATE m | max Δp m | max Δψ rad |"
+    );
     println!("|---|---:|---:|---:|---:|---:|---:|---:|");
     for (name, t) in names_.iter().zip(&totals) {
         println!(

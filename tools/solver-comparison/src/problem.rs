@@ -25,6 +25,7 @@ pub struct Problem {
     /// Cauchy scale `c`, σ.
     pub scale: f64,
     /// Levenberg–Marquardt iterations at most (ours: 20).
+    #[cfg_attr(not(any(feature = "factrs", feature = "tiny-solver")), allow(dead_code))]
     pub max_iterations: usize,
 }
 
@@ -88,7 +89,9 @@ pub fn build(poses: &[pb::Pose2D], cfg: &LoopClosureConfig) -> Problem {
         z: Vector3::zeros(),
         info: Matrix3::from_diagonal(&Vector3::new(ip, ip, iy)),
     });
-    Problem { x0: poses.iter().map(|p| [p.x, p.y, p.yaw]).collect(), factors,
+    Problem {
+        x0: poses.iter().map(|p| [p.x, p.y, p.yaw]).collect(),
+        factors,
         scale: g.robust_scale,
         max_iterations: g.max_iterations,
     }

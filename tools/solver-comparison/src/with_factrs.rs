@@ -9,7 +9,6 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicUsize, Ordering};
 
 use factrs::containers::{Graph, Values};
-use factrs::{assign_symbols, fac};
 use factrs::linalg::{Const, ForwardProp, Matrix3, Numeric, VectorX};
 use factrs::noise::GaussianNoise;
 use factrs::optimizers::{
@@ -20,6 +19,7 @@ use factrs::residuals::{PriorResidual, Residual2};
 use factrs::robust::Cauchy;
 use factrs::traits::{Optimizer, Variable};
 use factrs::variables::{SE2, SO2};
+use factrs::{assign_symbols, fac};
 
 use crate::Solution;
 use crate::problem::Problem;
@@ -103,7 +103,11 @@ fn read(p: &Problem, values: &Values, iterations: usize) -> Solution {
     Solution { poses, iterations }
 }
 
-fn finish(p: &Problem, r: Result<Values, OptError>, steps: &AtomicUsize) -> Result<Solution, String> {
+fn finish(
+    p: &Problem,
+    r: Result<Values, OptError>,
+    steps: &AtomicUsize,
+) -> Result<Solution, String> {
     match r {
         Ok(v) | Err(OptError::MaxIterations(v)) => Ok(read(p, &v, steps.load(Ordering::Relaxed))),
         Err(OptError::FailedToStep) => Err("LM failed to step (λ above its maximum)".into()),

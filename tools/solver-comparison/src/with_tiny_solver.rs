@@ -65,7 +65,10 @@ pub fn solve_lm(p: &Problem) -> Result<crate::Solution, String> {
         problem.fix_variable(&name(0), a);
     }
     let init: HashMap<String, na::DVector<f64>> =
-        p.x0.iter().enumerate().map(|(k, x)| (name(k), na::DVector::from_vec(x.to_vec()))).collect();
+        p.x0.iter()
+            .enumerate()
+            .map(|(k, x)| (name(k), na::DVector::from_vec(x.to_vec())))
+            .collect();
     let options = OptimizerOptions {
         max_iteration: p.max_iterations,
         min_rel_error_decrease_threshold: 1e-10,
