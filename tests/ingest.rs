@@ -238,6 +238,25 @@ fn export_zip(path: &Path, samples: &[pb::ImuSample]) {
     z.finish().unwrap();
 }
 
+/// A simulated minute of a phone's 100 Hz IMU (seed `seed`, no camera), as its samples.
+fn phone_imu(dir: &Path, seed: &str) -> Vec<pb::ImuSample> {
+    let src = simulate(
+        dir,
+        "phone.mcap",
+        &["--minutes", "1", "--seed", seed, "--fps", "0", "--imu-rate-hz", "100"],
+    );
+    decoded(&src, names::IMU.mcap)
+}
+
+/// Waits up to 20 s for the daemon's HTTP push endpoint on loopback `port`.
+fn wait_for_endpoint(port: u16) {
+    let up = (0..400).any(|_| {
+        std::thread::sleep(Duration::from_millis(50));
+        TcpStream::connect(("127.0.0.1", port)).is_ok()
+    });
+    assert!(up, "the endpoint did not come up");
+}
+
 /// One HTTP/1.1 request on loopback; the status code of the answer.
 fn http(port: u16, head: &str, body: &[u8]) -> u16 {
     let mut s = TcpStream::connect(("127.0.0.1", port)).unwrap();
@@ -271,12 +290,7 @@ fn post(port: u16, path: &str, auth: &str, body: &[u8]) -> u16 {
 #[test]
 fn sensor_logger_pushes_give_the_zip_imports_trajectory_and_bad_requests_are_refused() {
     let dir = tempfile::tempdir().unwrap();
-    let src = simulate(
-        dir.path(),
-        "phone.mcap",
-        &["--minutes", "1", "--seed", "7", "--fps", "0", "--imu-rate-hz", "100"],
-    );
-    let samples: Vec<pb::ImuSample> = decoded(&src, names::IMU.mcap);
+    let samples = phone_imu(dir.path(), "7");
     // the export, imported and replayed
     let zip = dir.path().join("export.zip");
     export_zip(&zip, &samples);
@@ -298,12 +312,7 @@ fn sensor_logger_pushes_give_the_zip_imports_trajectory_and_bad_requests_are_ref
         port,
     );
     let mut daemon = spawn_daemon(&cfg, dir.path());
-    // wait for the endpoint
-    let up = (0..400).any(|_| {
-        std::thread::sleep(Duration::from_millis(50));
-        TcpStream::connect(("127.0.0.1", http_port)).is_ok()
-    });
-    assert!(up, "the endpoint did not come up");
+    wait_for_endpoint(http_port);
     // refusals first: none of them may hurt the stream that follows
     let body = push_body(0, &samples[..10]);
     assert_eq!(post(http_port, "/push", "", body.as_bytes()), 401);
@@ -375,12 +384,7 @@ fn sensor_logger_pushes_give_the_zip_imports_trajectory_and_bad_requests_are_ref
 #[test]
 fn a_push_stream_with_a_lost_batch_keeps_its_odometry() {
     let dir = tempfile::tempdir().unwrap();
-    let src = simulate(
-        dir.path(),
-        "phone.mcap",
-        &["--minutes", "1", "--seed", "8", "--fps", "0", "--imu-rate-hz", "100"],
-    );
-    let samples: Vec<pb::ImuSample> = decoded(&src, names::IMU.mcap);
+    let samples = phone_imu(dir.path(), "8");
     let port = free_port();
     let http_port = free_port();
     let cfg = live_config(
@@ -391,11 +395,7 @@ fn a_push_stream_with_a_lost_batch_keeps_its_odometry() {
         port,
     );
     let mut daemon = spawn_daemon(&cfg, dir.path());
-    let up = (0..400).any(|_| {
-        std::thread::sleep(Duration::from_millis(50));
-        TcpStream::connect(("127.0.0.1", http_port)).is_ok()
-    });
-    assert!(up, "the endpoint did not come up");
+    wait_for_endpoint(http_port);
     for (i, chunk) in samples.chunks(20).enumerate() {
         if i == 2 {
             continue; // 0.4–0.6 s never arrives

@@ -99,11 +99,13 @@
 //! applied, and a run report on `closure` for every run that ended.
 //!
 //! Solver choice: ours, extended (factors of any kind between any two nodes, a robust kernel by
-//! reweighting), not a general crate (apex-solver, factrs, tiny-solver): the problem is a
-//! chain of 3-DoF poses with one loop factor, whose normal matrix our block pattern factors
-//! without fill-in in 0.09 s for a 15-minute run; the general solvers were not measured
-//! against it here (a landmark issue that adds many factors across the chain is where that
-//! measurement belongs).
+//! reweighting), not a general crate: the problem is a chain of 3-DoF poses with one loop
+//! factor, whose normal matrix our block pattern factors without fill-in. Measured by
+//! `tools/solver-comparison/` on the 15 held-out runs our dock tests close (about 8 300 nodes
+//! each, release): factrs 0.3 and tiny-solver 0.18 reach our solution to within 1e-6 m, in
+//! 2.56 s and 12.6 s in all against our 0.77 s, and either adds about 2 minutes of clean build
+//! (faer) and a second nalgebra; apex-solver was not tried. Landmark factors across the chain
+//! are where the libraries' fill-reducing orderings could win: measure again there.
 //!
 //! Crate choices: nalgebra (the workspace's one math crate; its dynamic `gemm` calls the
 //! `matrixmultiply` kernels for f32/f64) for the MLP's batched matrix products; gradients are
