@@ -22,6 +22,14 @@ pub enum NamesFrom {
     Perceived,
 }
 
+impl NamesFrom {
+    /// A provider that looks at the picture (its answers go into the recording), not one that
+    /// reads them back from it.
+    pub fn is_live(self) -> bool {
+        !matches!(self, NamesFrom::Recorded | NamesFrom::Perceived)
+    }
+}
+
 /// Which provider measures the captures' depth.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
 pub enum DepthFrom {
@@ -37,6 +45,13 @@ pub enum DepthFrom {
     /// (`/mapping/depth`).
     #[serde(rename = "perceived")]
     Perceived,
+}
+
+impl DepthFrom {
+    /// A provider that measures the picture (see [`NamesFrom::is_live`]).
+    pub fn is_live(self) -> bool {
+        !matches!(self, DepthFrom::Recorded | DepthFrom::Perceived)
+    }
 }
 
 /// `[stages.config.camera]`: the camera's calibration, when the recording's `camera_info` does

@@ -256,14 +256,14 @@ impl MappingStage {
         let frame_t = |runs: &VecDeque<RunMap>, id: u64| {
             runs.iter().rev().flat_map(|r| r.recs.iter()).find(|r| r.id == id).map(|r| r.frame_t)
         };
-        if !matches!(self.config.names, NamesFrom::Recorded | NamesFrom::Perceived) {
+        if self.config.names.is_live() {
             for a in &names {
                 if let (Ok(items), Some(t)) = (&a.result, frame_t(&self.runs, a.capture)) {
                     self.perceived_names.push(crate::perception::visible_products(t, items));
                 }
             }
         }
-        if !matches!(self.config.depth, DepthFrom::Recorded | DepthFrom::Perceived) {
+        if self.config.depth.is_live() {
             for a in &depth {
                 if let (Ok(d), Some(t)) = (&a.result, frame_t(&self.runs, a.capture)) {
                     self.perceived_depth.push(crate::perception::depth_image(t, d));
@@ -509,10 +509,10 @@ impl Stage for MappingStage {
 
     fn outputs(&self) -> Vec<OutputDecl> {
         let mut v = vec![OutputDecl::new(&names::MAP)];
-        if !matches!(self.config.names, NamesFrom::Recorded | NamesFrom::Perceived) {
+        if self.config.names.is_live() {
             v.push(OutputDecl::new(&names::PERCEIVED_PRODUCTS));
         }
-        if !matches!(self.config.depth, DepthFrom::Recorded | DepthFrom::Perceived) {
+        if self.config.depth.is_live() {
             v.push(OutputDecl::new(&names::PERCEIVED_DEPTH));
         }
         v
