@@ -216,8 +216,9 @@ fn access_control_matrix_through_a_fleet_router_and_two_store_routers() {
     put(&phone, "piggyback/store-a/robot-1/ingest/imu", "phone imu");
     put(&phone, "piggyback/store-a/robot-1/pose", "phone as a1");
     put(&phone, "piggyback/store-a/robot-2/ingest/imu", "phone into a2");
-    // the queryable's declaration crosses two routers; on a loaded machine the 3 s above were
-    // once not enough (no reply at all), so ask again until it answers, for up to 20 s
+    // the queryable's declaration crosses two routers; on a loaded machine (this file's other
+    // tests run a daemon and three routers beside it) the 3 s above were not enough (no reply
+    // at all), so ask again until it answers, for up to 60 s
     let ask = || -> Vec<String> {
         monitor
             .get("piggyback/*/*/status")
@@ -229,11 +230,10 @@ fn access_control_matrix_through_a_fleet_router_and_two_store_routers() {
             .map(|s| String::from_utf8_lossy(&s.payload().to_bytes()).to_string())
             .collect()
     };
+    let until = Instant::now() + Duration::from_secs(60);
     let mut replies = ask();
-    for _ in 0..3 {
-        if !replies.is_empty() {
-            break;
-        }
+    while replies.is_empty() && Instant::now() < until {
+        std::thread::sleep(Duration::from_millis(500));
         replies = ask();
     }
     std::thread::sleep(Duration::from_secs(2));
