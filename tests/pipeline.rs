@@ -130,11 +130,18 @@ fn a_sigkilled_odometry_continues_its_trajectory_and_the_gap_is_in_status() {
     let dir = tempfile::tempdir().unwrap();
     let src = root().join("data/demo.mcap");
     let (_, truth) = demo_imu(0);
-    let cfg = odometry_config(dir.path(), "kill", &src, "4.0", "");
+    // A tight hang timeout: the restarted stage rebuilds two minutes of the run from the
+    // recording, which takes longer than this, and must not be taken for hung meanwhile (its
+    // heartbeats come from their own thread, with progress).
+    let stages = format!(
+        "[[stages]]\nname = \"odometry\"\nkind = \"rae-odometry\"\nmode = \"process\"\n[stages.config]\nmodel = \"{}\"\n",
+        root().join("models/velocity-heading.onnx").display()
+    );
+    let cfg = write_config_with(dir.path(), "kill", &src, "4.0", None, 1500, &stages);
     let mut d = spawn_daemon(&cfg, dir.path());
     let first = wait_child(d.id(), &[], Duration::from_secs(30)).expect("odometry process");
-    // mid-run: well after the first poses (the model loads, then 1.28 s windows at 4x)
-    std::thread::sleep(Duration::from_secs(12));
+    // late in the run: 30 s at 4x is two minutes of it (it ends 176 s in)
+    std::thread::sleep(Duration::from_secs(30));
     unsafe { libc::kill(first as i32, libc::SIGKILL) };
     let second = wait_child(d.id(), &[first], Duration::from_secs(30)).expect("restarted");
     assert_ne!(first, second);
@@ -173,6 +180,44 @@ fn a_sigkilled_odometry_continues_its_trajectory_and_the_gap_is_in_status() {
         odo.samples_missed > 0 || odo.gaps > 0 || largest_gap_s > 0.15,
         "gap reported: {odo:?}"
     );
+}
+
+#[test]
+fn a_stage_rebuilding_half_an_hour_of_its_run_is_busy_not_hung() {
+    // Default supervision (3 s hang timeout). The odometry is killed 25 minutes into a
+    // 30-minute run; its successor replays those 25 minutes from the recording before it goes
+    // on live, longer than the hang timeout on a debug build. Its heartbeats come from their
+    // own thread and show progress, so it is restarted once, not killed again and again.
+    let dir = tempfile::tempdir().unwrap();
+    let src = dir.path().join("long.mcap");
+    let sim = Command::new(BIN)
+        .args(["simulate", "--minutes", "30", "--fps", "0", "-o"])
+        .arg(&src)
+        .output()
+        .unwrap();
+    assert!(sim.status.success(), "{}", String::from_utf8_lossy(&sim.stderr));
+    let stages = format!(
+        "[[stages]]\nname = \"odometry\"\nkind = \"rae-odometry\"\nmode = \"process\"\n[stages.config]\nmodel = \"{}\"\n",
+        root().join("models/velocity-heading.onnx").display()
+    );
+    let cfg = write_config_with(dir.path(), "long", &src, "60.0", None, 3000, &stages);
+    let mut d = spawn_daemon(&cfg, dir.path());
+    let first = wait_child(d.id(), &[], Duration::from_secs(30)).expect("odometry process");
+    // 25 s at 60x: 25 minutes of the run
+    std::thread::sleep(Duration::from_secs(25));
+    unsafe { libc::kill(first as i32, libc::SIGKILL) };
+    let second = wait_child(d.id(), &[first], Duration::from_secs(30)).expect("restarted");
+    assert_ne!(first, second);
+    assert!(wait_exit(&mut d, Duration::from_secs(300)).success());
+    let rec = dir.path().join("rec.mcap");
+    let status: Vec<pb::DaemonStatus> = decoded(&rec, names::STATUS.mcap);
+    let odo = status.last().unwrap().stages.iter().find(|s| s.name == "odometry").unwrap().clone();
+    assert_eq!(odo.restarts, 1, "rebuilding is not a hang: {odo:?}");
+    // most of 25 minutes at 50 Hz came back from the recording
+    assert!(odo.samples_recovered > 20 * 60 * 50, "{odo:?}");
+    assert!(odo.progress > odo.samples_recovered, "progress counts the replayed events: {odo:?}");
+    let traj: Vec<pb::Trajectory> = decoded(&rec, names::TRAJECTORY.mcap);
+    assert_eq!(traj.len(), 1, "the run ended with its whole trajectory");
 }
 
 fn example_stage_bin() -> PathBuf {

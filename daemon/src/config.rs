@@ -88,6 +88,13 @@ pub enum Rate {
     Max,
 }
 
+impl Rate {
+    /// The slowest factor of real time: a thousandth (an hour of recording in 41 days).
+    pub const MIN: f64 = 1e-3;
+    /// The fastest factor: past this, `max` is what is meant.
+    pub const MAX: f64 = 1e6;
+}
+
 impl std::str::FromStr for Rate {
     type Err = String;
     fn from_str(s: &str) -> Result<Self, String> {
@@ -95,8 +102,12 @@ impl std::str::FromStr for Rate {
             return Ok(Rate::Max);
         }
         match s.parse::<f64>() {
-            Ok(f) if f.is_finite() && f > 0.0 => Ok(Rate::Factor(f)),
-            _ => Err(format!("rate {s:?} is neither a positive number nor \"max\"")),
+            Ok(f) if (Rate::MIN..=Rate::MAX).contains(&f) => Ok(Rate::Factor(f)),
+            _ => Err(format!(
+                "rate {s:?} is neither a factor of real time from {} to {} nor \"max\"",
+                Rate::MIN,
+                Rate::MAX
+            )),
         }
     }
 }
@@ -316,7 +327,8 @@ pub struct SupervisorSection {
     pub backoff_initial: Duration,
     #[serde(with = "millis")]
     pub backoff_max: Duration,
-    /// A stage process silent (no heartbeat) this long is hung: it is killed and restarted.
+    /// A stage process silent (no heartbeat) this long, or working without progress this long,
+    /// is hung: it is killed and restarted.
     #[serde(with = "millis")]
     pub hang_timeout: Duration,
     /// Heartbeat period of each stage.
@@ -786,6 +798,9 @@ mod tests {
     fn rate_parses() {
         assert_eq!("max".parse::<Rate>().unwrap(), Rate::Max);
         assert_eq!("2.5".parse::<Rate>().unwrap(), Rate::Factor(2.5));
+        for bad in ["0", "-1", "1e-300", "1e300", "inf", "NaN", "fast"] {
+            assert!(bad.parse::<Rate>().is_err(), "{bad}");
+        }
         assert!("0".parse::<Rate>().is_err());
         assert!("-1".parse::<Rate>().is_err());
     }

@@ -22,8 +22,6 @@ mod view;
 
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
-use std::sync::Arc;
-use std::sync::atomic::AtomicBool;
 
 use anyhow::Context;
 use clap::{Args, Parser, Subcommand};
@@ -97,7 +95,7 @@ enum Cmd {
         #[arg(short, long)]
         output: PathBuf,
         /// IMU gaps longer than this are kept but reported, and recorded on /log.
-        #[arg(long, default_value_t = 1.0)]
+        #[arg(long, default_value_t = 1.0, value_parser = seconds)]
         max_gap_s: f64,
         /// CSV: the unit of column t (s, ms, us, ns).
         #[arg(long, default_value = "s")]
@@ -209,7 +207,7 @@ enum Cmd {
         #[arg(long)]
         json: bool,
         /// How long to wait for the robots' answers, ms.
-        #[arg(long, default_value_t = 1000)]
+        #[arg(long, default_value_t = 1000, value_parser = clap::value_parser!(u64).range(1..=MAX_TIMEOUT_MS))]
         timeout_ms: u64,
     },
     /// The reference publisher of the zenoh ingest: streams a recording or CSV IMU log as a
@@ -237,7 +235,7 @@ enum Cmd {
         #[arg(long, default_value_t = 100)]
         batch_ms: u64,
         /// How long to wait for the daemon's subscription, s.
-        #[arg(long, default_value_t = 30.0)]
+        #[arg(long, default_value_t = 30.0, value_parser = seconds)]
         wait_s: f64,
         /// Print what was sent as JSON.
         #[arg(long)]
@@ -314,7 +312,7 @@ enum Cmd {
         #[command(flatten)]
         fleet: FleetClientArgs,
         /// How long to wait for the robots' answers, ms.
-        #[arg(long, default_value_t = 2000)]
+        #[arg(long, default_value_t = 2000, value_parser = clap::value_parser!(u64).range(1..=MAX_TIMEOUT_MS))]
         timeout_ms: u64,
         /// JSON instead of a table.
         #[arg(long)]
@@ -401,6 +399,17 @@ struct RunArgs {
     /// Keep running after the source ends (until SIGTERM).
     #[arg(long)]
     stay: bool,
+}
+
+/// The longest `--timeout-ms` a fleet tool waits for answers: an hour.
+const MAX_TIMEOUT_MS: u64 = 3_600_000;
+
+/// A flag in seconds: a finite number, zero or more, at most a day.
+fn seconds(s: &str) -> Result<f64, String> {
+    match s.parse::<f64>() {
+        Ok(v) if (0.0..=86_400.0).contains(&v) => Ok(v),
+        _ => Err(format!("{s:?} is not a number of seconds from 0 to 86400")),
+    }
 }
 
 fn init_logging(format: LogFormat) {
@@ -562,33 +571,20 @@ fn cmd_stage(name: Option<String>, config: Option<PathBuf>, list: bool) -> anyho
     let path = config
         .or_else(|| std::env::var_os(env::CONFIG).map(PathBuf::from))
         .context("give --config FILE")?;
-    let mut launch = match Launch::from_config(&name, &path, Mode::Process) {
-        Ok(l) => l,
-        Err(e) => {
-            eprintln!("error: {}", piggyback_sdk::error_chain(&e));
-            return Ok(exit::BAD_CONFIG);
-        }
-    };
-    launch.options.history = std::env::var_os(env::HISTORY).map(PathBuf::from);
-    let cfg = config::load(&path)?;
-    let section = cfg
-        .stages
-        .iter()
-        .find(|s| s.name == name)
-        .with_context(|| format!("{}: no [[stages]] named {name:?}", path.display()))?;
-    let stage = match stages::build(&section.kind, &section.config) {
-        Ok(s) => s,
-        Err(e) => {
-            tracing::error!(stage = %name, "cannot start: {}", piggyback_sdk::error_chain(e.as_ref()));
-            return Ok(runner::EXIT_PARKED as u8);
-        }
-    };
-    let stop = Arc::new(AtomicBool::new(false));
-    for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
-        signal_hook::flag::register(sig, stop.clone())?;
-    }
-    let r = runner::run_stage(&name, stage, &launch.bus, &launch.options, stop);
-    Ok(runner::exit_status(&r) as u8)
+    let launch = Launch::from_config(&name, &path, Mode::Process).map(|mut l| {
+        l.options.history = std::env::var_os(env::HISTORY).map(PathBuf::from);
+        l
+    });
+    // the kind, from the same config (a config the launch could read names it)
+    let kind = config::load(&path)
+        .ok()
+        .and_then(|cfg| cfg.stages.into_iter().find(|s| s.name == name).map(|s| s.kind));
+    // The one stage entry point, the SDK's (the same exit statuses as a third-party stage's).
+    let code = runner::launch_main(launch, |table| match &kind {
+        Some(k) => stages::build(k, table),
+        None => Err(format!("{}: no valid [[stages]] named {name:?}", path.display()).into()),
+    });
+    Ok(code as u8)
 }
 
 /// The `rae-odometry` stage settings of a daemon config (the built-in defaults without one).
@@ -924,8 +920,7 @@ fn real_main(cli: Cli) -> anyhow::Result<u8> {
         } => {
             init_logging(log_format(LogFormat::Text));
             // The daemon may still be starting: try to connect until `wait_s` has passed.
-            let until =
-                std::time::Instant::now() + std::time::Duration::from_secs_f64(wait_s.max(0.0));
+            let until = std::time::Instant::now() + piggyback_sdk::duration_s(wait_s);
             let session = loop {
                 match query::client(connect, zenoh_config.as_deref()) {
                     Ok(s) => break s,

@@ -266,7 +266,7 @@ pub fn play(
         // Pacing by the source clock.
         let (wall0, t0) = *started.get_or_insert((Instant::now(), t));
         if let Rate::Factor(f) = rate {
-            let due = wall0 + Duration::from_secs_f64(t.saturating_sub(t0) as f64 * 1e-9 / f);
+            let due = wall0 + piggyback_sdk::duration_s(t.saturating_sub(t0) as f64 * 1e-9 / f);
             while let Some(left) = due.checked_duration_since(Instant::now()) {
                 if stop.load(Ordering::Relaxed) {
                     return Ok(Flow::Break(()));

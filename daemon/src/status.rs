@@ -30,6 +30,8 @@ pub struct StageEntry {
     pub pid: u32,
     /// Why the stage last died, shown while the stage reports no error of its own.
     pub last_death: String,
+    /// How long its progress has stood still while it works (its heartbeats' liveness).
+    pub stall: piggyback_sdk::liveness::Stall,
 }
 
 #[derive(Debug, Default)]
@@ -251,6 +253,7 @@ impl Board {
                     dead_last_seq: None,
                     pid: 0,
                     last_death: String::new(),
+                    stall: Default::default(),
                 },
             );
         })
@@ -279,7 +282,9 @@ impl Board {
                 }
                 e.dead_last_seq = None;
             }
-            e.last_heartbeat = Some(Instant::now());
+            let now = Instant::now();
+            e.last_heartbeat = Some(now);
+            e.stall.beat(st.state(), st.idle, st.progress, now);
             if e.status.outputs != st.outputs {
                 i.declarations_version += 1;
             }
@@ -306,6 +311,7 @@ impl Board {
                 e.last_death = why.to_string();
                 e.status.samples_in = 0;
                 e.last_heartbeat = None;
+                e.stall = Default::default();
             }
             i.last_error = format!("stage {name}: {why}");
         })
@@ -330,6 +336,7 @@ impl Board {
                 e.status.pid = pid;
                 e.pid = pid;
                 e.last_heartbeat = None;
+                e.stall = Default::default();
             }
         })
     }

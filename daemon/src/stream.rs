@@ -54,7 +54,7 @@ pub fn stream(
     };
     let imu_pub = declare(&imu_key, names::INGEST_IMU_SCHEMA)?;
     let cam_pub = declare(&cam_key, names::INGEST_CAMERA_SCHEMA)?;
-    let until = Instant::now() + Duration::from_secs_f64(wait_s.max(0.0));
+    let until = Instant::now() + piggyback_sdk::duration_s(wait_s);
     loop {
         let matched = imu_pub
             .matching_status()
@@ -100,7 +100,8 @@ pub fn stream(
         first_last = Some(first_last.map_or((t, t), |(a, b)| (a.min(t), b.max(t))));
         let (wall_start, t0) = *started.get_or_insert((Instant::now(), t));
         if let Rate::Factor(f) = rate {
-            let due = wall_start + Duration::from_secs_f64(t.saturating_sub(t0) as f64 * 1e-9 / f);
+            let due =
+                wall_start + piggyback_sdk::duration_s(t.saturating_sub(t0) as f64 * 1e-9 / f);
             if let Some(left) = due.checked_duration_since(Instant::now()) {
                 std::thread::sleep(left);
             }

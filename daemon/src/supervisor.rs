@@ -4,7 +4,10 @@
 //! effective config, written to a private file). The supervisor polls its children: one that
 //! exits, crashes or is killed is restarted after a back-off that doubles per consecutive crash
 //! (reset after it has run cleanly for 10 s); one that stops sending heartbeats for
-//! `supervisor.hang_timeout` is hung — it is SIGKILLed and restarted. After each death the
+//! `supervisor.hang_timeout`, or whose heartbeats show it working without progress that long,
+//! is hung — it is SIGKILLed and restarted. A stage busy with progress (rebuilding a long run
+//! from its recording, waiting on a model at a run's end) is not: its heartbeats come from a
+//! thread of their own (`piggyback_sdk::liveness`). After each death the
 //! shared-memory resources of dead bus nodes are removed, and the samples the stage missed
 //! meanwhile are counted on the health board. The rest of the pipeline never waits for it: the
 //! bus drops a sample for a subscriber whose queue stays full past `bus.block_timeout`.
@@ -168,9 +171,16 @@ impl Supervisor {
                 Ok(Handle::Process(child))
             }
             Mode::Thread => {
-                let stage = crate::stages::build(&s.kind, &s.config).map_err(|e| {
-                    anyhow::anyhow!("stage {}: {}", s.name, piggyback_sdk::error_chain(e.as_ref()))
-                })?;
+                // built on the stage's thread once its heartbeats are going (a model loads)
+                let (kind, table) = (s.kind.clone(), s.config.clone());
+                let build = move || {
+                    crate::stages::build(&kind, &table).map_err(|e| {
+                        StageError::config(format!(
+                            "configuration: {}",
+                            piggyback_sdk::error_chain(e.as_ref())
+                        ))
+                    })
+                };
                 let stop = Arc::new(AtomicBool::new(false));
                 let (name, bus, stop2) = (s.name.clone(), self.bus.clone(), stop.clone());
                 let opts = RunnerOptions {
@@ -180,7 +190,7 @@ impl Supervisor {
                 };
                 let join = std::thread::Builder::new()
                     .name(format!("stage-{name}"))
-                    .spawn(move || runner::run_stage(&name, stage, &bus, &opts, stop2))?;
+                    .spawn(move || runner::run_built(&name, build, &bus, &opts, stop2))?;
                 Ok(Handle::Thread { join, stop })
             }
         }
@@ -238,24 +248,37 @@ impl Supervisor {
                 _ => None,
             };
             // Hung?
-            let hung = exit.is_none() && self.stages[i].handle.is_some() && !self.stopping && {
-                let since = self.board.stage(&name).and_then(|e| e.last_heartbeat);
+            // Hung: silent (the process is frozen), or working without progress (a handler
+            // that never returns); busy with progress — recovering a long run, waiting on a
+            // model — is not hung (piggyback_sdk::liveness).
+            let hung = if exit.is_none() && self.stages[i].handle.is_some() && !self.stopping {
+                let entry = self.board.stage(&name);
+                let since = entry.as_ref().and_then(|e| e.last_heartbeat);
                 let silent = since.map_or(self.stages[i].started.elapsed(), |t| t.elapsed());
-                silent > self.cfg.hang_timeout
+                let stalled = entry.map_or(Duration::ZERO, |e| e.stall.stalled_for(Instant::now()));
+                if silent > self.cfg.hang_timeout {
+                    Some("no heartbeat")
+                } else if stalled > self.cfg.hang_timeout {
+                    Some("no progress while working")
+                } else {
+                    None
+                }
+            } else {
+                None
             };
             let s = &mut self.stages[i];
-            if hung {
+            if let Some(why) = hung {
                 match s.handle.as_mut() {
                     Some(Handle::Process(child)) => {
-                        tracing::error!(stage = %name, timeout = ?self.cfg.hang_timeout, "stage hung (no heartbeat); killing it");
+                        tracing::error!(stage = %name, timeout = ?self.cfg.hang_timeout, "stage hung ({why}); killing it");
                         let _ = child.kill();
                         let _ = child.wait();
                         s.handle = None;
-                        self.board.stage_died(&name, "hung: no heartbeat; killed");
+                        self.board.stage_died(&name, &format!("hung: {why}; killed"));
                         died = true;
                     }
                     Some(Handle::Thread { .. }) if !s.failed => {
-                        tracing::error!(stage = %name, "stage thread hung; it cannot be killed, restart the daemon");
+                        tracing::error!(stage = %name, "stage thread hung ({why}); it cannot be killed, restart the daemon");
                         self.board.set_stage_state(&name, stage_status::State::Failed, 0);
                         self.board.error(format!("stage {name}: thread hung"));
                         s.failed = true;

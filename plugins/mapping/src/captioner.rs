@@ -340,8 +340,8 @@ impl Captioner {
         });
         let (tx, rx) = channel();
         let agent: ureq::Agent = ureq::Agent::config_builder()
-            .timeout_connect(Some(Duration::from_secs_f64(cfg.connect_timeout_s)))
-            .timeout_global(Some(Duration::from_secs_f64(cfg.timeout_s)))
+            .timeout_connect(Some(piggyback_sdk::duration_s(cfg.connect_timeout_s)))
+            .timeout_global(Some(piggyback_sdk::duration_s(cfg.timeout_s)))
             .http_status_as_error(false)
             .build()
             .into();
@@ -368,6 +368,17 @@ impl Captioner {
     pub fn queued(&self) -> usize {
         self.in_flight.load(std::sync::atomic::Ordering::SeqCst)
     }
+}
+
+/// The longest `Retry-After` honoured: a server asking for more (or for `1e300`) is asked again
+/// after an hour.
+const RETRY_AFTER_MAX: Duration = Duration::from_secs(3600);
+
+/// A `Retry-After` header's delay in seconds (RFC 9110; the HTTP-date form is not read), at
+/// most [`RETRY_AFTER_MAX`]. `None` when it is not a non-negative number.
+fn retry_after(value: &str) -> Option<Duration> {
+    let s = value.trim().parse::<f64>().ok().filter(|s| *s >= 0.0)?;
+    Some(piggyback_sdk::duration_s(s).min(RETRY_AFTER_MAX))
 }
 
 fn sleep_unless_stopped(shared: &Shared, d: Duration) -> bool {
@@ -428,7 +439,7 @@ fn worker(
                         "captioner: {why}; will retry"
                     );
                     backoff = (backoff * 2.0).min(cfg.backoff_max_s);
-                    if !sleep_unless_stopped(shared, Duration::from_secs_f64(wait)) {
+                    if !sleep_unless_stopped(shared, piggyback_sdk::duration_s(wait)) {
                         return; // the job stays in pending/ for the next start
                     }
                 }
@@ -509,13 +520,8 @@ fn ask(cfg: &CaptionerConfig, agent: &ureq::Agent, key: Option<&str>, job: &Job)
         Err(e) => return Outcome::Retry { after: None, why: format!("request failed ({e})") },
     };
     let status = resp.status().as_u16();
-    let retry_after = resp
-        .headers()
-        .get("retry-after")
-        .and_then(|v| v.to_str().ok())
-        .and_then(|s| s.trim().parse::<f64>().ok())
-        .filter(|s| s.is_finite() && *s >= 0.0)
-        .map(Duration::from_secs_f64);
+    let retry_after =
+        resp.headers().get("retry-after").and_then(|v| v.to_str().ok()).and_then(retry_after);
     let text = match resp.body_mut().read_to_string() {
         Ok(t) => t,
         Err(e) => {
@@ -626,5 +632,22 @@ impl Drop for Captioner {
         for w in self.workers.drain(..) {
             let _ = w.join();
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn retry_after_is_read_and_bounded() {
+        assert_eq!(retry_after(" 2.5 "), Some(Duration::from_millis(2500)));
+        assert_eq!(retry_after("0"), Some(Duration::ZERO));
+        // absurd values wait at most the cap instead of panicking
+        assert_eq!(retry_after("1e300"), Some(RETRY_AFTER_MAX));
+        assert_eq!(retry_after("inf"), Some(RETRY_AFTER_MAX));
+        assert_eq!(retry_after("-1"), None);
+        assert_eq!(retry_after("NaN"), None);
+        assert_eq!(retry_after("Wed, 21 Oct 2026 07:28:00 GMT"), None);
     }
 }

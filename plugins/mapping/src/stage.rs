@@ -382,9 +382,9 @@ impl MappingStage {
 
     /// At a run's end: the answers still out (a model on its worker thread), for at most
     /// `end_wait_s`, so that the run's map has every capture (and a replay gives the same map).
-    fn wait_for_answers(&mut self) {
+    fn wait_for_answers(&mut self, out: &Outputs) {
         let t0 = std::time::Instant::now();
-        let limit = std::time::Duration::from_secs_f64(self.config.end_wait_s);
+        let limit = piggyback_sdk::duration_s(self.config.end_wait_s);
         loop {
             self.collect();
             let left = self.namer.pending() + self.depth.pending();
@@ -398,6 +398,8 @@ impl MappingStage {
                 );
                 return;
             }
+            // waiting on a model is work, not a hang (the host's liveness)
+            out.progress();
             std::thread::sleep(std::time::Duration::from_millis(5));
         }
     }
@@ -544,7 +546,7 @@ impl Stage for MappingStage {
                 self.after_event(out)
             }
             Event::Run(r) if r.kind.is_end() => {
-                self.wait_for_answers();
+                self.wait_for_answers(out);
                 self.collect();
                 self.publish_perceived(out)?;
                 let id = r.run_id.to_string();

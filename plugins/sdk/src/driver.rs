@@ -141,6 +141,7 @@ impl Driver {
     fn deliver(&mut self, t_ns: u64, ev: &Event<'_>) -> Result<(), StageError> {
         self.advance(t_ns)?;
         self.counters.events_in += 1;
+        self.out.progress();
         let r = self.stage.on_event(ev, &mut self.out);
         self.handle(r)
     }

@@ -12,6 +12,7 @@
 //! * [`bus`] — the iceoryx2 services (IMU, frames, stage outputs, health), gap tracking,
 //!   wake-ups;
 //! * [`harness`] — drives a stage in a unit test;
+//! * [`liveness`] — heartbeats that tell a busy stage from a hung one;
 //! * [`probe`] — a diagnostic stage that checks delivery.
 //!
 //! A third-party stage is any executable that links this crate and calls
@@ -22,6 +23,7 @@ pub mod bus;
 pub mod driver;
 pub mod harness;
 pub mod input;
+pub mod liveness;
 pub mod probe;
 pub mod replay;
 pub mod runner;
@@ -47,8 +49,39 @@ pub fn error_chain(e: &(dyn std::error::Error + 'static)) -> String {
     parts.join(": ")
 }
 
+/// The longest wait [`duration_s`] gives: a year (far past any run, far below where
+/// `Instant::now() + d` would overflow).
+pub const MAX_WAIT: std::time::Duration = std::time::Duration::from_secs(365 * 24 * 3600);
+
+/// A duration of `s` seconds taken from outside — a flag, a config value, a server's
+/// `Retry-After` — that cannot panic: NaN and negatives are zero, anything longer than
+/// [`MAX_WAIT`] (infinity included) is [`MAX_WAIT`]. `Duration::from_secs_f64` panics on all
+/// three, and `Instant + Duration` on a sum past the clock's range.
+pub fn duration_s(s: f64) -> std::time::Duration {
+    if s.is_nan() || s <= 0.0 {
+        return std::time::Duration::ZERO;
+    }
+    std::time::Duration::try_from_secs_f64(s).map_or(MAX_WAIT, |d| d.min(MAX_WAIT))
+}
+
 #[cfg(test)]
 mod tests {
+    use std::time::{Duration, Instant};
+
+    #[test]
+    fn outside_durations_never_panic() {
+        use super::{MAX_WAIT, duration_s};
+        assert_eq!(duration_s(1.5), Duration::from_millis(1500));
+        assert_eq!(duration_s(0.0), Duration::ZERO);
+        assert_eq!(duration_s(-3.0), Duration::ZERO);
+        assert_eq!(duration_s(f64::NAN), Duration::ZERO);
+        assert_eq!(duration_s(f64::INFINITY), MAX_WAIT);
+        assert_eq!(duration_s(1e300), MAX_WAIT);
+        assert_eq!(duration_s(1e-300), Duration::ZERO);
+        // the longest is still a deadline
+        let _ = Instant::now() + duration_s(f64::INFINITY);
+    }
+
     #[derive(Debug, thiserror::Error)]
     #[error("outer")]
     struct Outer(#[source] Inner);

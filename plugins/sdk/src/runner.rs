@@ -3,11 +3,14 @@
 //! [`run_stage`]), and the same [`Driver`] as the replay engine.
 //!
 //! The loop sleeps on the bus [`Waiter`], drains its inputs (run control first while no run is
-//! open, then IMU, frames and other stages' outputs), hands each to the driver, and publishes a
-//! `StageStatus` heartbeat on [`names::BUS_HEALTH`] every [`RunnerOptions::heartbeat`]: its
-//! counters, its declared output streams (the recorder and the fleet bridge route those), its
-//! state. The daemon's supervisor reads these heartbeats to count missed samples across a
-//! restart and to spot a hung stage.
+//! open, then IMU, frames and other stages' outputs) and hands each to the driver. A thread of
+//! its own publishes a `StageStatus` heartbeat on [`names::BUS_HEALTH`] every
+//! [`RunnerOptions::heartbeat`], from before the stage starts until it stops, whatever the loop
+//! is doing: its counters (refreshed by the loop as often), its declared output streams (the
+//! recorder and the fleet bridge route those), its state (Starting, Recovering, Running), its
+//! progress and whether the loop is idle ([`crate::liveness`]). The daemon's supervisor reads
+//! these heartbeats to count missed samples across a restart and to tell a busy stage from a
+//! hung one.
 //!
 //! Order: the source publishes a run's `STARTED` before the run's first sample and its end
 //! after its last (`crate::runs`), and a run's events carry data time. Before each sample,
@@ -33,8 +36,8 @@
 
 use std::collections::VecDeque;
 use std::path::{Path, PathBuf};
-use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex, PoisonError};
 use std::time::{Duration, Instant};
 
 use piggyback_proto::names;
@@ -49,6 +52,7 @@ use crate::bus::{
 };
 use crate::driver::Driver;
 use crate::input::{self, Flow, Input, ReadOptions};
+use crate::liveness::Liveness;
 use crate::stage::{OutputDecl, Outputs, RunKind, Stage, StageError};
 
 /// Exit status of a stage process parked by a fatal error (the supervisor does not restart it).
@@ -109,7 +113,7 @@ struct Host {
     frames: Option<FrameSubscriber>,
     streams: Vec<(&'static names::Stream, OutputSubscriber)>,
     control: OutputSubscriber,
-    health: OutputPublisher,
+    beat: Arc<Beat>,
     waiter: Waiter,
     decls: Vec<OutputDecl>,
     frames_in_place: u64,
@@ -325,12 +329,22 @@ impl Host {
             samples_recovered: self.recovered,
             sample_errors: c.sample_errors,
             figures: health.figures.into_iter().collect(),
+            progress: self.beat.live.progress(),
+            idle: self.beat.live.idle(),
         }
     }
 
+    /// Sets the state and publishes a heartbeat now (a change of state).
     fn heartbeat(&mut self, d: &Driver, state: stage_status::State) -> Result<(), BusError> {
+        self.beat.live.set_state(state);
         let st = self.status(d, state);
-        self.health.publish(st.t_ns, &st).map(|_| ())
+        self.beat.publish(st)
+    }
+
+    /// Hands the heartbeat thread a fresh picture of the counters (it beats with the latest).
+    fn refresh(&mut self, d: &Driver) {
+        let st = self.status(d, self.beat.live.state());
+        *self.beat.snapshot.lock().unwrap_or_else(PoisonError::into_inner) = Some(st);
     }
 
     /// Rebuilds the stage's state from the run in `path` (see the module docs).
@@ -338,6 +352,7 @@ impl Host {
         if !path.exists() {
             return Ok(());
         }
+        let began = Instant::now();
         let inputs = d.stage().inputs();
         // The recording holds the bus's samples, already at the stages' rate.
         let mut opts = ReadOptions {
@@ -370,6 +385,7 @@ impl Host {
             tracing::info!(stage = %self.name, "no open run in the history: starting from scratch");
             return Ok(());
         };
+        self.beat.live.set_state(stage_status::State::Recovering);
         let deadline = Instant::now() + HISTORY_WAIT;
         let mut fed_until: Option<u64> = None;
         let mut frames_until: Option<u64> = None;
@@ -456,6 +472,8 @@ impl Host {
             if caught_up || Instant::now() >= deadline {
                 break Ok(());
             }
+            // waiting for the recorder is work in progress, not a hang
+            self.beat.live.tick();
             std::thread::sleep(Duration::from_millis(250));
         };
         d.outputs_mut().set_muted(false);
@@ -468,9 +486,80 @@ impl Host {
             recovered = self.recovered,
             history_until_ns = fed_until.unwrap_or(0),
             live_from_ns = self.early.front().map_or(0, |s| s.t_ns),
+            took_s = began.elapsed().as_secs_f64(),
             "state rebuilt from the run's recording"
         );
         Ok(())
+    }
+}
+
+/// The heartbeat thread's half of a host: the health publisher, the latest picture of the
+/// counters, and the liveness each beat is stamped with ([`crate::liveness`]).
+struct Beat {
+    publisher: Mutex<OutputPublisher>,
+    snapshot: Mutex<Option<pb::StageStatus>>,
+    live: Arc<Liveness>,
+}
+
+impl Beat {
+    /// Publishes `st` now and keeps it as the picture the thread beats with.
+    fn publish(&self, st: pb::StageStatus) -> Result<(), BusError> {
+        let r = self.publisher.lock().unwrap_or_else(PoisonError::into_inner).publish(st.t_ns, &st);
+        *self.snapshot.lock().unwrap_or_else(PoisonError::into_inner) = Some(st);
+        r.map(|_| ())
+    }
+
+    /// One beat of the thread: the latest picture, with the liveness as it is now.
+    fn beat(&self) -> Result<(), BusError> {
+        let Some(mut st) = self.snapshot.lock().unwrap_or_else(PoisonError::into_inner).clone()
+        else {
+            return Ok(());
+        };
+        st.state = self.live.state() as i32;
+        st.progress = self.live.progress();
+        st.idle = self.live.idle();
+        self.publisher.lock().unwrap_or_else(PoisonError::into_inner).publish(st.t_ns, &st)?;
+        Ok(())
+    }
+}
+
+/// Beats every `period` on a thread of its own, from before the stage starts until dropped.
+struct BeatThread {
+    stop: Arc<AtomicBool>,
+    join: Option<std::thread::JoinHandle<()>>,
+}
+
+impl BeatThread {
+    fn start(name: &str, beat: Arc<Beat>, period: Duration) -> Result<Self, StageError> {
+        let stop = Arc::new(AtomicBool::new(false));
+        let flag = stop.clone();
+        let span = tracing::Span::current();
+        let join = std::thread::Builder::new()
+            .name(format!("{name}-heartbeat"))
+            .spawn(move || {
+                let _enter = span.enter();
+                let mut failures = 0u64;
+                while !flag.load(Ordering::Relaxed) {
+                    if let Err(e) = beat.beat() {
+                        failures += 1;
+                        if failures.is_power_of_two() {
+                            tracing::warn!(failures, "heartbeat not sent: {e}");
+                        }
+                    }
+                    std::thread::sleep(period);
+                }
+            })
+            .map_err(StageError::fatal)?;
+        Ok(Self { stop, join: Some(join) })
+    }
+}
+
+impl Drop for BeatThread {
+    fn drop(&mut self) {
+        self.stop.store(true, Ordering::Relaxed);
+        if let Some(j) = self.join.take() {
+            let _ = j.join();
+        }
     }
 }
 
@@ -493,9 +582,54 @@ pub fn run_stage(
     opts: &RunnerOptions,
     stop: Arc<AtomicBool>,
 ) -> Result<RunOutcome, StageError> {
+    run_built(name, move || Ok(stage), bus_opts, opts, stop)
+}
+
+/// [`run_stage`] for a stage that `build` makes once the host's heartbeats are going (state
+/// Starting): a stage that takes long to build — a model to load — is not taken for hung. A
+/// build error parks the stage (a restart would repeat it).
+pub fn run_built(
+    name: &str,
+    build: impl FnOnce() -> Result<Box<dyn Stage>, StageError>,
+    bus_opts: &BusOptions,
+    opts: &RunnerOptions,
+    stop: Arc<AtomicBool>,
+) -> Result<RunOutcome, StageError> {
     let span = tracing::info_span!("stage", name = %name, mode = opts.mode.as_str());
     let _enter = span.enter();
     let bus = Bus::open(&format!("stage-{name}"), bus_opts)?;
+    let beat = Arc::new(Beat {
+        publisher: Mutex::new(bus.output_publisher(names::BUS_HEALTH)?),
+        snapshot: Mutex::new(Some(pb::StageStatus {
+            name: name.to_string(),
+            state: stage_status::State::Starting as i32,
+            mode: opts.mode.as_str().to_string(),
+            pid: std::process::id(),
+            ..Default::default()
+        })),
+        live: Arc::new(Liveness::default()),
+    });
+    let _beating = BeatThread::start(name, beat.clone(), opts.heartbeat)?;
+    let parked = |e: StageError| -> Result<RunOutcome, StageError> {
+        tracing::error!("cannot start: {}", crate::error_chain(&e));
+        let st = pb::StageStatus {
+            name: name.to_string(),
+            state: stage_status::State::Parked as i32,
+            mode: opts.mode.as_str().to_string(),
+            pid: std::process::id(),
+            last_error: crate::error_chain(&e),
+            ..Default::default()
+        };
+        beat.live.set_state(stage_status::State::Parked);
+        beat.publish(st)?;
+        std::thread::sleep(LINGER);
+        Ok(RunOutcome::Parked(e))
+    };
+    let stage = match build() {
+        Ok(s) => s,
+        Err(e) if e.parks() => return parked(e),
+        Err(e) => return Err(e),
+    };
     let inputs = stage.inputs();
     let decls = stage.outputs();
     let mut host = Host {
@@ -509,7 +643,7 @@ pub fn run_stage(
             .map(|s| Ok((*s, bus.stream_subscriber(s)?)))
             .collect::<Result<_, BusError>>()?,
         control: bus.stream_subscriber(&names::CONTROL)?,
-        health: bus.output_publisher(names::BUS_HEALTH)?,
+        beat: beat.clone(),
         waiter: bus.waiter()?,
         decls: decls.clone(),
         frames_in_place: 0,
@@ -523,25 +657,14 @@ pub fn run_stage(
         early: VecDeque::new(),
         pending: VecDeque::new(),
     };
-    let out = Outputs::on_bus(&bus, &decls)?;
+    let mut out = Outputs::on_bus(&bus, &decls)?;
+    out.set_liveness(beat.live.clone());
     let mut d = match Driver::new(name, stage, out) {
         Ok(d) => d,
-        Err(e) if e.parks() => {
-            tracing::error!("cannot start: {}", crate::error_chain(&e));
-            let st = pb::StageStatus {
-                name: name.to_string(),
-                state: stage_status::State::Parked as i32,
-                mode: opts.mode.as_str().to_string(),
-                pid: std::process::id(),
-                last_error: crate::error_chain(&e),
-                ..Default::default()
-            };
-            host.health.publish(0, &st)?;
-            std::thread::sleep(LINGER);
-            return Ok(RunOutcome::Parked(e));
-        }
+        Err(e) if e.parks() => return parked(e),
         Err(e) => return Err(e),
     };
+    host.refresh(&d);
     let result = (|| -> Result<(), StageError> {
         if let Some(h) = &opts.history {
             host.recover(&mut d, h)?;
@@ -559,12 +682,15 @@ pub fn run_stage(
             }
             n += fetched;
             if last_beat.elapsed() >= opts.heartbeat {
-                host.heartbeat(&d, stage_status::State::Running)?;
+                host.refresh(&d);
                 last_beat = Instant::now();
             }
             if n == 0 {
                 let left = opts.heartbeat.saturating_sub(last_beat.elapsed());
-                host.waiter.wait(left.max(Duration::from_millis(1)))?;
+                host.beat.live.set_idle(true);
+                let woke = host.waiter.wait(left.max(Duration::from_millis(1)));
+                host.beat.live.set_idle(false);
+                woke?;
             }
         }
         host.read_control()?;
@@ -714,12 +840,24 @@ impl Launch {
 pub fn stage_main(
     build: impl FnOnce(&toml::Table) -> Result<Box<dyn Stage>, crate::BoxError>,
 ) -> std::process::ExitCode {
+    std::process::ExitCode::from(launch_main(Launch::from_env(), build) as u8)
+}
+
+/// The one process entry of a stage, [`stage_main`]'s and `piggyback stage`'s: runs the stage
+/// `launch` names, built by `build` from its config table once its heartbeats are going, until
+/// SIGTERM/SIGINT. Exit status: 0 stopped, [`EXIT_PARKED`] parked — a launch the supervisor's
+/// config cannot start or a bad stage config, which a restart would repeat —, 1 failed.
+pub fn launch_main(
+    launch: Result<Launch, LaunchError>,
+    build: impl FnOnce(&toml::Table) -> Result<Box<dyn Stage>, crate::BoxError>,
+) -> i32 {
     let code = (|| -> Result<i32, crate::BoxError> {
-        let launch = Launch::from_env()?;
-        let stage = match build(&launch.config) {
-            Ok(s) => s,
+        let launch = match launch {
+            Ok(l) => l,
             Err(e) => {
-                tracing::error!(stage = %launch.name, "configuration: {}", crate::error_chain(e.as_ref()));
+                let text = crate::error_chain(&e);
+                tracing::error!("{text}");
+                eprintln!("error: {text}");
                 return Ok(EXIT_PARKED);
             }
         };
@@ -727,17 +865,23 @@ pub fn stage_main(
         for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
             signal_hook::flag::register(sig, stop.clone())?;
         }
-        let r = run_stage(&launch.name, stage, &launch.bus, &launch.options, stop);
+        let config = launch.config.clone();
+        let make = move || {
+            build(&config).map_err(|e| {
+                StageError::config(format!("configuration: {}", crate::error_chain(e.as_ref())))
+            })
+        };
+        let r = run_built(&launch.name, make, &launch.bus, &launch.options, stop);
         Ok(exit_status(&r))
     })();
     match code {
-        Ok(c) => std::process::ExitCode::from(c as u8),
+        Ok(c) => c,
         Err(e) => {
             // Also on stderr: a stage binary may have installed no log subscriber.
             let text = crate::error_chain(e.as_ref());
             tracing::error!("{text}");
             eprintln!("error: {text}");
-            std::process::ExitCode::from(1)
+            1
         }
     }
 }

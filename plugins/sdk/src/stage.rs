@@ -277,6 +277,7 @@ pub struct Outputs {
     now_ns: u64,
     run_id: String,
     muted: bool,
+    liveness: Option<std::sync::Arc<crate::liveness::Liveness>>,
 }
 
 impl Outputs {
@@ -302,7 +303,22 @@ impl Outputs {
             now_ns: 0,
             run_id: String::new(),
             muted: false,
+            liveness: None,
         }
+    }
+
+    /// Tells the host the stage is at work: a handler that takes long on one event (a solve, a
+    /// wait for a model's answers) calls this as it goes, so that its heartbeats show progress
+    /// and the supervisor does not take it for hung ([`crate::liveness`]). Cheap; a no-op
+    /// under the replay engine.
+    pub fn progress(&self) {
+        if let Some(l) = &self.liveness {
+            l.tick();
+        }
+    }
+
+    pub(crate) fn set_liveness(&mut self, l: std::sync::Arc<crate::liveness::Liveness>) {
+        self.liveness = Some(l);
     }
 
     /// The run clock: the source time of the newest event handed to the stage, ns.
