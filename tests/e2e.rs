@@ -698,3 +698,21 @@ fn calibrate_finds_the_demo_cameras_rotation_from_the_imu() {
     assert!(text.contains("[stages.config.camera]"), "{text}");
     assert!(text.starts_with("# piggyback daemon configuration"), "the file's comments went");
 }
+
+/// Issue 27: `eval --mapping` without model flags runs the rows it can and names the ones it
+/// cannot (the paper's RAE-LC needs a rotation-equivariant model), as Table I does.
+#[test]
+fn eval_mapping_without_models_names_and_skips_the_rows_it_cannot_run() {
+    let o = Command::new(BIN)
+        .args(["eval", "--mapping"])
+        .arg(root().join("data/demo.mcap"))
+        .current_dir(root())
+        .output()
+        .unwrap();
+    let out = String::from_utf8_lossy(&o.stdout);
+    assert!(o.status.success(), "{}: {}", o.status, String::from_utf8_lossy(&o.stderr));
+    assert!(out.contains("| Ground-truth poses |"), "{out}");
+    assert!(out.contains("| Baseline"), "{out}");
+    assert!(out.contains("not run: RAE-LC (K=5):"), "{out}");
+    assert!(!out.contains("| RAE-LC"), "{out}");
+}

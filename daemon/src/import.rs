@@ -322,8 +322,8 @@ type ExportTable = (Vec<String>, Vec<(usize, Vec<String>)>);
 
 /// The header and rows of one CSV entry.
 fn export_csv(zip_path: &Path, entry: &str, text: &str) -> Result<ExportTable, ImportError> {
-    let mut lines = text.lines().enumerate().filter(|(_, l)| !l.trim().is_empty());
-    let Some((_, head)) = lines.next() else {
+    let read = input::csv::records(&zip_path.join(entry), text.as_bytes())?;
+    let Some((_, head)) = read.header else {
         return Err(ImportError::ExportRow {
             path: zip_path.into(),
             entry: entry.into(),
@@ -331,12 +331,8 @@ fn export_csv(zip_path: &Path, entry: &str, text: &str) -> Result<ExportTable, I
             why: "empty file (expected a header such as time,seconds_elapsed,z,y,x)".into(),
         });
     };
-    let header = head.split(',').map(|c| c.trim().trim_matches('"').to_ascii_lowercase()).collect();
-    let rows = lines
-        .map(|(i, l)| {
-            (i + 1, l.split(',').map(|c| c.trim().trim_matches('"').to_string()).collect())
-        })
-        .collect();
+    let header = head.iter().map(|c| c.to_ascii_lowercase()).collect();
+    let rows = read.rows.into_iter().map(|(line, cells)| (line as usize, cells)).collect();
     Ok((header, rows))
 }
 

@@ -31,7 +31,7 @@ use piggyback_sdk::{Event, Inputs, OutputDecl, Outputs, Stage, StageError};
 use prost::Message;
 use serde::{Deserialize, Serialize};
 
-use crate::runs::{ClosureRow, EvalMethod, EvalRunError, row_config};
+use crate::runs::{ClosureRow, EvalMethod, EvalRunError, checked_config, row_config};
 
 /// Where a mapping row's poses come from.
 #[derive(Debug, Clone, PartialEq)]
@@ -69,6 +69,9 @@ pub struct MappingReport {
     pub rows: Vec<MappingRowResult>,
     /// `(recording, row, item, xy error in m)`.
     pub items: Vec<(String, String, String, f64)>,
+    /// Rows the config cannot run, and why (named, not fatal, as in Table I).
+    #[serde(default)]
+    pub skipped: Vec<(String, String)>,
 }
 
 impl MappingReport {
@@ -82,6 +85,9 @@ impl MappingReport {
                 "| {} | {:.2} ± {:.2} | {} / {} |\n",
                 r.label, r.mean_m, r.std_m, r.found, r.items
             ));
+        }
+        for (label, why) in &self.skipped {
+            s.push_str(&format!("not run: {label}: {why}\n"));
         }
         s
     }
@@ -313,6 +319,23 @@ pub fn eval_mapping(
 ) -> Result<MappingReport, EvalRunError> {
     let MappingSetup { base, capture, mapping, segmentation, plot_dir } = *setup;
     let mut report = MappingReport::default();
+    // Rows the config cannot run are named and skipped, as Table I does.
+    let mut kept = Vec::with_capacity(rows.len());
+    for row in rows {
+        let checked = match &row.poses {
+            PoseSource::Odometry { method, .. } => checked_config(base, method).map(|_| ()),
+            PoseSource::Truth => Ok(()),
+        };
+        match checked {
+            Ok(()) => kept.push(row.clone()),
+            Err(e) => {
+                let why = piggyback_sdk::error_chain(&e);
+                tracing::warn!(row = %row.label, "row not run: {why}");
+                report.skipped.push((row.label.clone(), why));
+            }
+        }
+    }
+    let rows = kept.as_slice();
     let mut per_row: Vec<(usize, Vec<f64>)> = vec![(0, Vec::new()); rows.len()];
     let total = recordings.len() * rows.len();
     for (i, path) in recordings.iter().enumerate() {

@@ -381,6 +381,20 @@ pub(crate) fn row_config(
     Ok(c)
 }
 
+/// [`row_config`], checked by building the odometry stage from it: what a row cannot run (no
+/// model for a network row; a heading-frame model asked for K > 1) fails here, before any
+/// recording is read, so that Table I and Table II name and skip it.
+pub(crate) fn checked_config(
+    base: &OdometryConfig,
+    m: &EvalMethod,
+) -> Result<OdometryConfig, EvalRunError> {
+    row_config(base, m).and_then(|c| {
+        OdometryStage::new(c.clone())
+            .map(|_| c)
+            .map_err(|source| EvalRunError::Config { label: m.label.clone(), source })
+    })
+}
+
 fn run_id(path: &Path) -> String {
     path.file_stem().map_or_else(|| "eval".into(), |s| s.to_string_lossy().into_owned())
 }
@@ -495,12 +509,7 @@ pub fn eval_runs(
     let mut kept = Vec::with_capacity(methods.len());
     let mut skipped = Vec::new();
     for m in methods {
-        let checked = row_config(base, m).and_then(|c| {
-            OdometryStage::new(c.clone())
-                .map(|_| c)
-                .map_err(|source| EvalRunError::Config { label: m.label.clone(), source })
-        });
-        match checked {
+        match checked_config(base, m) {
             Ok(c) => {
                 configs.push(c);
                 kept.push(m.clone());

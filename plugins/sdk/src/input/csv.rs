@@ -3,14 +3,14 @@
 //! frame. `import`, `play` (through an import) and `replay` all read CSV through it, so they
 //! accept and refuse the same files.
 //!
-//! Accepted and ignored: a UTF-8 byte-order mark, CRLF line ends, spaces around cells, blank
-//! lines, `#` comment lines; extra columns (named once in a warning). Refused, naming the file,
+//! Cells are parsed by the `csv` crate (BurntSushi's, the Rust standard): RFC 4180 quoting, so a
+//! quoted cell may hold commas. Accepted and ignored: a UTF-8 byte-order mark, CRLF line ends,
+//! spaces around cells, blank lines, `#` comment lines; extra columns (named once in a warning). Refused, naming the file,
 //! line and column: a missing required column, a row with the wrong number of cells, a cell
 //! that is not a number, a time that is not seconds ≥ 0. Values `nan` / `inf` *are* numbers:
 //! they are read as such and left to the [`super::Validator`], which drops and counts them like
 //! a NaN in a recording — one decision per defect, whatever the file type.
 
-use std::io::BufRead;
 use std::path::{Path, PathBuf};
 
 use piggyback_proto::shm::ImuSample;
@@ -65,13 +65,70 @@ pub struct CsvImu {
     pub extra_columns: Vec<String>,
 }
 
-/// Splits a data line into trimmed cells; `None` for a blank or comment line.
-pub fn cells(line: &str) -> Option<Vec<&str>> {
-    let l = line.trim().trim_start_matches('\u{feff}').trim();
-    if l.is_empty() || l.starts_with('#') {
-        return None;
+/// The records of a CSV text, parsed by the `csv` crate (RFC 4180: quoted cells may hold
+/// commas, quotes and line breaks): the header row and the data rows, each with its 1-based
+/// line, cells trimmed. Blank lines and lines starting with `#` are skipped, a UTF-8
+/// byte-order mark is dropped. `path` names the source in errors. No cell counts are checked
+/// here ([`CsvTable::read`] does).
+pub fn records(path: &Path, reader: impl std::io::Read) -> Result<CsvRecords, CsvError> {
+    use std::io::BufRead as _;
+    let io = |source| CsvError::Io { path: path.to_path_buf(), source };
+    let mut reader = std::io::BufReader::new(reader);
+    if reader.fill_buf().map_err(io)?.starts_with(b"\xef\xbb\xbf") {
+        reader.consume(3);
     }
-    Some(l.split(',').map(str::trim).collect())
+    let mut rd = ::csv::ReaderBuilder::new()
+        .has_headers(false)
+        .flexible(true)
+        .trim(::csv::Trim::All)
+        .from_reader(NoCr(reader));
+    let mut header: Option<(u64, Vec<String>)> = None;
+    let mut rows = Vec::new();
+    for rec in rd.records() {
+        let rec = rec.map_err(|e| CsvError::Io { path: path.to_path_buf(), source: e.into() })?;
+        let line = rec.position().map_or(0, ::csv::Position::line);
+        let cells: Vec<String> = rec.iter().map(str::to_string).collect();
+        // blank, or a comment (csv's own comment option miscounts the lines after one)
+        if cells.iter().all(String::is_empty) || cells[0].starts_with('#') {
+            continue;
+        }
+        match header {
+            None => header = Some((line, cells)),
+            Some(_) => rows.push((line, cells)),
+        }
+    }
+    Ok(CsvRecords { header, rows })
+}
+
+/// Drops carriage returns: csv counts a CRLF file's lines one short from its second record on.
+struct NoCr<R>(R);
+
+impl<R: std::io::Read> std::io::Read for NoCr<R> {
+    fn read(&mut self, buf: &mut [u8]) -> std::io::Result<usize> {
+        loop {
+            let n = self.0.read(buf)?;
+            if n == 0 {
+                return Ok(0);
+            }
+            let mut k = 0;
+            for i in 0..n {
+                if buf[i] != b'\r' {
+                    buf[k] = buf[i];
+                    k += 1;
+                }
+            }
+            if k > 0 {
+                return Ok(k);
+            }
+        }
+    }
+}
+
+/// What [`records`] read: the header (its line and cells), if any, and the data rows.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct CsvRecords {
+    pub header: Option<(u64, Vec<String>)>,
+    pub rows: Vec<(u64, Vec<String>)>,
 }
 
 /// A CSV file with a header naming its columns, read by the rules of this module (any CSV
@@ -93,18 +150,11 @@ impl CsvTable {
     pub fn read(path: &Path, required: &[&str], expected: &'static str) -> Result<Self, CsvError> {
         let io = |source| CsvError::Io { path: path.to_path_buf(), source };
         let f = std::fs::File::open(path).map_err(io)?;
-        let mut lines = std::io::BufReader::new(f).lines().enumerate();
-        let (header_line, columns) = loop {
-            match lines.next() {
-                Some((i, l)) => {
-                    let l = l.map_err(io)?;
-                    if let Some(c) = cells(&l) {
-                        break (i + 1, c.into_iter().map(str::to_string).collect::<Vec<_>>());
-                    }
-                }
-                None => return Err(CsvError::Empty { path: path.to_path_buf(), expected }),
-            }
+        let CsvRecords { header, rows: data } = records(path, f)?;
+        let Some((header_line, columns)) = header else {
+            return Err(CsvError::Empty { path: path.to_path_buf(), expected });
         };
+        let header_line = header_line as usize;
         let missing: Vec<String> = required
             .iter()
             .filter(|c| !columns.iter().any(|h| h == *c))
@@ -124,20 +174,17 @@ impl CsvTable {
         if !extra.is_empty() {
             tracing::warn!(file = %path.display(), columns = ?extra, "extra CSV columns ignored");
         }
-        let mut rows = Vec::new();
-        for (i, l) in lines {
-            let l = l.map_err(io)?;
-            let Some(c) = cells(&l) else { continue };
-            let line = i + 1;
+        let mut rows = Vec::with_capacity(data.len());
+        for (line, c) in data {
             if c.len() != columns.len() {
                 return Err(CsvError::Cells {
                     path: path.to_path_buf(),
-                    line,
+                    line: line as usize,
                     found: c.len(),
                     expected: columns.len(),
                 });
             }
-            rows.push((line as u64, c.into_iter().map(str::to_string).collect()));
+            rows.push((line, c));
         }
         if rows.is_empty() {
             return Err(CsvError::Empty { path: path.to_path_buf(), expected });
@@ -274,6 +321,20 @@ mod tests {
         assert_eq!(s.rows[0].sample.gyr, [0.0, 0.0, 0.1]);
         assert!(s.rows[1].sample.acc[0].is_nan(), "nan is a number: the validator drops it");
         assert_eq!(s.extra_columns, vec!["extra".to_string()]);
+    }
+
+    #[test]
+    fn quoted_cells_are_cells() {
+        let s = read(
+            "\"t\",\"ax\",ay,az,gx,gy,gz,note\n\"1.5\",0,9.8,0,0,0,0.1,\"stopped, then \"\"went\"\"\"\n",
+        )
+        .unwrap();
+        assert_eq!(s.rows.len(), 1);
+        assert_eq!(s.rows[0].sample.t_ns, 1_500_000_000);
+        assert_eq!(s.rows[0].sample.acc, [0.0, 9.8, 0.0]);
+        let d = tempfile::tempdir().unwrap();
+        let r = records(&d.path().join("x.csv"), "t,file\n1,\"a,b.jpg\"\n".as_bytes()).unwrap();
+        assert_eq!(r.rows, vec![(2, vec!["1".to_string(), "a,b.jpg".to_string()])]);
     }
 
     #[test]
