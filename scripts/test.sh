@@ -36,4 +36,13 @@ fi
 # The training pipeline's data-format and CLI tests (torch-free; the torch ones skip).
 .venv/bin/python -m pytest -q training/tests
 
+# The lean edge build (README "The edge build"): it compiles, and links none of the offline
+# tools. Built before the tests, which rebuild the full binary they run.
+if cargo tree --locked -p piggyback --no-default-features --features edge -e normal --prefix none \
+  | grep -E '^(plotters|piggyback-sim|piggyback-eval|freetype)'; then
+  echo "the edge build links an offline tool (above)" >&2
+  exit 1
+fi
+cargo build --locked -p piggyback --no-default-features --features edge
+
 cargo test --workspace --locked

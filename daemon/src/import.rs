@@ -42,7 +42,7 @@ pub enum ImportError {
     #[error("{path}: no samples")]
     Empty { path: PathBuf },
     #[error(transparent)]
-    Truth(#[from] piggyback_eval::TumError),
+    Truth(#[from] piggyback_proto::tum::TumError),
     #[error(
         "{path}: the ground truth ({truth_start} s .. {truth_end} s) does not overlap the IMU ({imu_start} s .. {imu_end} s); both files must use the same clock"
     )]
@@ -131,7 +131,7 @@ fn atomically(
 /// `/truth/robot_pose` and `/truth/phone_pose` messages of a TUM truth file, in time order.
 fn truth_messages(path: &Path) -> Result<Vec<(u64, pb::Pose2D, pb::Pose3D)>, ImportError> {
     use piggyback_proto::geometry::heading_of_axis;
-    let poses = piggyback_eval::read_tum_3d(path)?;
+    let poses = piggyback_proto::tum::read_tum_3d(path)?;
     let Some(first) = poses.first() else { return Err(ImportError::Empty { path: path.into() }) };
     // the carrier's yaw: the heading of the phone axis the HACF would pick at the start
     let (_, axis) =

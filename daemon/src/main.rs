@@ -142,6 +142,7 @@ enum Cmd {
         plot: bool,
     },
     /// The paper's Table I (RTE, RTE-metric, RRE, coverage per grid) over recordings with truth.
+    #[cfg(feature = "tools")]
     Eval {
         /// Simulated recordings with ground truth (held out from training).
         runs: Vec<PathBuf>,
@@ -191,6 +192,7 @@ enum Cmd {
     #[command(subcommand)]
     Dataset(DatasetCmd),
     /// Simulate a robot vacuum in a store: IMU, camera, ground truth, as an MCAP recording.
+    #[cfg(feature = "tools")]
     Simulate(piggyback_sim::cli::SimulateArgs),
     /// Configuration tools.
     #[command(subcommand)]
@@ -602,6 +604,7 @@ fn odometry_config(
 }
 
 /// The config's capture-trigger and mapping settings (their defaults where it has none).
+#[cfg(feature = "tools")]
 fn mapping_configs(
     cfg: &config::Config,
     path: Option<&Path>,
@@ -625,6 +628,7 @@ fn mapping_configs(
 }
 
 /// The config's loop-closure stage settings (the built-in defaults without one).
+#[cfg(feature = "tools")]
 fn loop_closure_config(
     cfg: &config::Config,
     path: Option<&Path>,
@@ -731,6 +735,10 @@ fn real_main(cli: Cli) -> anyhow::Result<u8> {
             cmd_stage(name.clone(), config.clone(), list)
         }
         Cmd::Replay { ref input, ref out, ref config, ensemble, no_loop_closure, plot } => {
+            if plot && !cfg!(feature = "tools") {
+                eprintln!("error: {}", replay::NO_PLOTTER);
+                return Ok(exit::USAGE);
+            }
             let cfg = load_config(config.as_deref());
             init_logging(log_format(cfg.as_ref().map_or(LogFormat::Text, |c| c.daemon.log_format)));
             let opts = replay::Options { ensemble, loop_closure: !no_loop_closure, plot };
@@ -739,6 +747,7 @@ fn real_main(cli: Cli) -> anyhow::Result<u8> {
             tracing::info!(out = %out.display(), poses = s.poses, distance_m = s.distance_m, dropped = s.validation.dropped(), "replay written");
             Ok(exit::OK)
         }
+        #[cfg(feature = "tools")]
         Cmd::Eval {
             ref runs,
             ref grid,
@@ -844,6 +853,7 @@ fn real_main(cli: Cli) -> anyhow::Result<u8> {
             tracing::info!(runs = m.runs.len(), output = %output.display(), "data set written");
             Ok(exit::OK)
         }
+        #[cfg(feature = "tools")]
         Cmd::Simulate(ref args) => {
             init_logging(log_format(LogFormat::Text));
             match piggyback_sim::cli::run(args) {

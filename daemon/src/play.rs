@@ -187,7 +187,7 @@ impl<'a> Feeder<'a> {
                     Err(e) => return Err(e.into()),
                 }
             }
-            Input::Output { stream, t_ns, data } => {
+            Input::Output { stream, t_ns, data, .. } => {
                 if let Some((_, p)) = pubs.side.iter_mut().find(|(st, _)| st.name == stream.name) {
                     p.publish_encoded(t_ns, &data)?;
                 }

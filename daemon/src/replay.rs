@@ -273,7 +273,7 @@ pub fn run(cfg: &Config, input: &Path, out: &Path, opts: &Options) -> anyhow::Re
             .collect();
         summary.captures = caps.len();
         if !caps.is_empty() {
-            piggyback_eval::write_tum(&out.join(file("captures")), &caps)?;
+            piggyback_proto::tum::write_tum(&out.join(file("captures")), &caps)?;
             files.push(file("captures"));
         }
         // the run's last map: the loop-closed one when the run refined
@@ -291,11 +291,11 @@ pub fn run(cfg: &Config, input: &Path, out: &Path, opts: &Options) -> anyhow::Re
             summary.poses = p.len();
             summary.distance_m = path_length(&p);
             summary.end_gap_m = end_gap(&p);
-            piggyback_eval::write_tum(&out.join(file("trajectory")), &p)?;
+            piggyback_proto::tum::write_tum(&out.join(file("trajectory")), &p)?;
             files.push(file("trajectory"));
         }
         if let Some(p) = of(&smoothed) {
-            piggyback_eval::write_tum(&out.join(file("trajectory_smoothed")), &p)?;
+            piggyback_proto::tum::write_tum(&out.join(file("trajectory_smoothed")), &p)?;
             files.push(file("trajectory_smoothed"));
         }
         let report = reports.iter().rev().find(|r| r.run_id == run.run_id);
@@ -303,7 +303,7 @@ pub fn run(cfg: &Config, input: &Path, out: &Path, opts: &Options) -> anyhow::Re
         summary.loop_closure = match (of(&refined), run.kind) {
             (Some(p), _) => {
                 summary.refined_end_gap_m = end_gap(&p);
-                piggyback_eval::write_tum(&out.join(file("trajectory_refined")), &p)?;
+                piggyback_proto::tum::write_tum(&out.join(file("trajectory_refined")), &p)?;
                 files.push(file("trajectory_refined"));
                 "refined".into()
             }
@@ -383,6 +383,7 @@ pub fn run(cfg: &Config, input: &Path, out: &Path, opts: &Options) -> anyhow::Re
 
 /// The run's picture: its estimate, the recording's truth over the run's time (when it has
 /// one), its captures and its map with the true places of the mapped items.
+#[cfg(feature = "tools")]
 fn plot_run(
     input: &Path,
     run: &RunRecord,
@@ -405,6 +406,22 @@ fn plot_run(
     piggyback_eval::plot::plot_with_map(path, title, estimate, &truth, captures, map, &products)?;
     Ok(())
 }
+
+/// The edge build has no plotter (`replay --plot` is refused before anything is replayed).
+#[cfg(not(feature = "tools"))]
+fn plot_run(
+    _: &Path,
+    _: &RunRecord,
+    _: &[Pose],
+    _: &[Pose],
+    _: Option<&pb::ObjectMap>,
+    _: &Path,
+) -> anyhow::Result<()> {
+    anyhow::bail!(NO_PLOTTER)
+}
+
+/// Why the edge build refuses `replay --plot`.
+pub const NO_PLOTTER: &str = "--plot: this is the edge build of piggyback, without the offline tools (plotters); build it with its default features to draw runs";
 
 fn path_length(p: &[Pose]) -> f64 {
     p.windows(2).map(|w| (w[1].xy() - w[0].xy()).norm()).sum()

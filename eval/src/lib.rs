@@ -42,7 +42,6 @@ pub mod metrics;
 pub mod plot;
 pub mod runs;
 pub mod table;
-pub mod tum;
 
 pub use metrics::{
     EvalConfig, EvalError, GridMetrics, SampleOn, ape_similarity, evaluate, grid_sample,
@@ -50,4 +49,5 @@ pub use metrics::{
 };
 pub use runs::{ClosureRow, EvalMethod, EvalReport, EvalRunError, eval_runs, paper_methods};
 pub use table::{TableRow, mean_rows, table_i};
-pub use tum::{TumError, TumPose, read_tum, read_tum_3d, write_tum};
+// TUM trajectory files live with the geometry (the edge daemon writes them without eval).
+pub use piggyback_proto::tum::{self, TumError, TumPose, read_tum, read_tum_3d, write_tum};

@@ -10,7 +10,8 @@
 //! * [`geometry`] — the shared planar math (rotations about z, angle wrapping, yaw quaternions,
 //!   Umeyama alignment) and the timestamped planar [`geometry::Pose`];
 //! * [`split`] — the train / val / test splits and the simulator's seed convention;
-//! * [`time`] — decimal seconds to nanoseconds, exactly.
+//! * [`time`] — decimal seconds to nanoseconds, exactly;
+//! * [`tum`] — TUM trajectory files (evo's format), read and written to the nanosecond.
 //!
 //! ```
 //! use piggyback_proto::pb;
@@ -27,6 +28,7 @@ pub mod recording;
 pub mod shm;
 pub mod split;
 pub mod time;
+pub mod tum;
 
 /// The `piggyback.v1` protobuf messages.
 #[allow(clippy::all, missing_docs)]

@@ -29,7 +29,7 @@
 //! let poses = (0..=30u64).map(|k| {
 //!     let t_ns = 100_000_000 * k;
 //!     let pose = pb::Pose2D { t_ns, x: 0.05 * k as f64, ..Default::default() };
-//!     Input::Output { stream: &names::POSE, t_ns, data: pose.encode_to_vec() }
+//!     Input::Output { stream: &names::POSE, t_ns, seq: 0, data: pose.encode_to_vec() }
 //! });
 //! let stage = SpeedometerStage::new(SpeedometerConfig::default())?; // window_s = 1.0
 //! let mut pipeline = Pipeline::new(vec![("speedometer".into(), Box::new(stage) as _)])?;

@@ -37,7 +37,7 @@ fn drive(t0_ns: u64) -> Vec<Input> {
                 covariance: vec![],
                 frame_id: "odom".into(),
             };
-            Input::Output { stream: &names::POSE, t_ns, data: pose.encode_to_vec() }
+            Input::Output { stream: &names::POSE, t_ns, seq: 0, data: pose.encode_to_vec() }
         })
         .collect()
 }
@@ -111,6 +111,7 @@ fn a_new_run_starts_a_new_window() {
     let mut second = vec![Input::Output {
         stream: &names::POSE,
         t_ns: T0_NS + 20 * S,
+        seq: 0,
         data: far.encode_to_vec(),
     }];
     second.extend(drive(T0_NS + 21 * S));
@@ -126,7 +127,12 @@ fn a_bad_pose_is_rejected_and_the_stage_goes_on() {
     let mut inputs = drive(T0_NS);
     inputs.insert(
         5,
-        Input::Output { stream: &names::POSE, t_ns: T0_NS + 450_000_000, data: vec![0xff; 3] },
+        Input::Output {
+            stream: &names::POSE,
+            t_ns: T0_NS + 450_000_000,
+            seq: 0,
+            data: vec![0xff; 3],
+        },
     );
     let stage = build(&toml::Table::new()).unwrap();
     let mut p = Pipeline::new(vec![(NAME.to_string(), stage)]).unwrap();

@@ -251,8 +251,8 @@ impl Pipeline {
             Input::Frame { header, data } => {
                 self.each(out, |d| d.frame(header, data), |i| i.frames)
             }
-            Input::Output { stream, t_ns, data } => {
-                let header = OutputHeader { t_ns: *t_ns, seq: 0 };
+            Input::Output { stream, t_ns, seq, data } => {
+                let header = OutputHeader { t_ns: *t_ns, seq: *seq };
                 let name = stream.name;
                 self.each(
                     out,
@@ -481,3 +481,51 @@ impl Pipeline {
 #[derive(Debug, thiserror::Error)]
 #[error("replay stopped by a stage failure")]
 struct Stopped;
+
+#[cfg(test)]
+mod tests {
+    use piggyback_proto::recording::{Writer, WriterOptions};
+
+    use super::*;
+    use crate::stage::{Event, Inputs, OutputDecl};
+
+    /// Notes the bus sequence number of every pose it is handed.
+    struct Seqs(std::sync::Arc<std::sync::Mutex<Vec<u64>>>);
+
+    impl Stage for Seqs {
+        fn inputs(&self) -> Inputs {
+            Inputs { streams: vec![&names::POSE], ..Inputs::default() }
+        }
+        fn outputs(&self) -> Vec<OutputDecl> {
+            Vec::new()
+        }
+        fn on_event(&mut self, event: &Event<'_>, _: &mut Outputs) -> Result<(), StageError> {
+            if let Event::Output { header, .. } = event {
+                self.0.lock().map_err(|_| StageError::fatal("poisoned"))?.push(header.seq);
+            }
+            Ok(())
+        }
+    }
+
+    #[test]
+    fn recorded_outputs_are_replayed_with_their_recorded_sequence_numbers() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("poses.mcap");
+        let mut w = Writer::create(&path, WriterOptions::default()).unwrap();
+        // a replay needs IMU; the poses lie between its samples
+        for (i, seq) in [41u32, 42, 44].into_iter().enumerate() {
+            let t = 1_000_000_000 + i as u64 * 20_000_000;
+            let v = |z| Some(pb::Vector3 { x: 0.0, y: 0.0, z });
+            let s = pb::ImuSample { t_ns: t, seq: i as u64, acc: v(9.81), gyr: v(0.0) };
+            w.write(names::IMU.mcap, t, &s).unwrap();
+            let p = pb::Pose2D { t_ns: t + 1, ..Default::default() };
+            w.write_stream(&names::POSE, p.t_ns, seq, &p.encode_to_vec()).unwrap();
+        }
+        w.finish().unwrap();
+        let seen = std::sync::Arc::new(std::sync::Mutex::new(Vec::new()));
+        let mut p =
+            Pipeline::new(vec![("seqs".into(), Box::new(Seqs(seen.clone())) as _)]).unwrap();
+        p.run_file(&path, &RunSpec::new("r"), &mut |_| {}).unwrap();
+        assert_eq!(*seen.lock().unwrap(), vec![41, 42, 44], "a gap in the recording stays a gap");
+    }
+}

@@ -434,13 +434,13 @@ impl Host {
                         self.recovered += 1;
                         self.apply_due(d, header.t_ns).and_then(|()| d.frame(header, data))
                     }
-                    Input::Output { stream, t_ns, data } => {
+                    Input::Output { stream, t_ns, seq, data } => {
                         if outputs_until.is_some_and(|t| *t_ns <= t) {
                             return Ok(Flow::Continue(()));
                         }
                         outputs_until = Some(*t_ns);
                         self.recovered += 1;
-                        let header = OutputHeader { t_ns: *t_ns, seq: 0 };
+                        let header = OutputHeader { t_ns: *t_ns, seq: *seq };
                         self.apply_due(d, *t_ns).and_then(|()| d.output(stream, &header, data))
                     }
                 };

@@ -40,8 +40,10 @@ pub enum Input {
     Imu(ImuSample),
     /// A camera frame.
     Frame { header: FrameHeader, data: Vec<u8> },
-    /// A recorded message of a stage output stream the reader was asked for.
-    Output { stream: &'static Stream, t_ns: u64, data: Vec<u8> },
+    /// A recorded message of a stage output stream the reader was asked for, with the bus
+    /// sequence number it was recorded with (the MCAP message's `sequence`; 0 for input made
+    /// in memory).
+    Output { stream: &'static Stream, t_ns: u64, seq: u64, data: Vec<u8> },
 }
 
 impl Input {
@@ -348,6 +350,7 @@ fn classify(
                 return Some(Pending::Other(Input::Output {
                     stream: s,
                     t_ns: msg.log_time_ns,
+                    seq: u64::from(msg.sequence),
                     data: msg.data,
                 }));
             }

@@ -3,7 +3,7 @@
 //! converters read.
 //!
 //! Why exact timestamps: a TUM file is matched against truth by time, and the seconds column
-//! is read to the nanosecond ([`piggyback_proto::time::parse_seconds_ns`]), so a file written
+//! is read to the nanosecond ([`crate::time::parse_seconds_ns`]), so a file written
 //! here reads back with the timestamps it was written with. Planar poses are written with
 //! z = 0 and a yaw-only quaternion; [`read_tum`] projects a 3D file to planar poses (yaw
 //! z-y-x), [`read_tum_3d`] keeps it whole.
@@ -11,9 +11,9 @@
 use std::io::{BufRead, Write};
 use std::path::{Path, PathBuf};
 
+use crate::geometry::{Pose, yaw_of, yaw_quaternion_xyzw};
+use crate::time::parse_seconds_ns;
 use nalgebra::{Quaternion, UnitQuaternion, Vector3};
-use piggyback_proto::geometry::{Pose, yaw_of, yaw_quaternion_xyzw};
-use piggyback_proto::time::parse_seconds_ns;
 
 /// Why a TUM file could not be read or written.
 #[derive(Debug, thiserror::Error)]
@@ -148,7 +148,7 @@ pub fn read_tum(path: &Path) -> Result<Vec<Pose>, TumError> {
 
 #[cfg(test)]
 mod tests {
-    use piggyback_proto::geometry::wrap_angle;
+    use crate::geometry::wrap_angle;
 
     use super::*;
 
