@@ -507,6 +507,14 @@ fn replay_maps_with_depth_from_a_model_on_the_stored_pictures() {
 fn recording_namer(
     recording: &Path,
 ) -> (std::net::SocketAddr, std::sync::Arc<std::sync::atomic::AtomicUsize>) {
+    slow_recording_namer(recording, Duration::ZERO)
+}
+
+/// [`recording_namer`] taking `delay` over each answer (a model at work).
+fn slow_recording_namer(
+    recording: &Path,
+    delay: Duration,
+) -> (std::net::SocketAddr, std::sync::Arc<std::sync::atomic::AtomicUsize>) {
     use std::collections::HashMap;
     use std::io::{BufRead, BufReader, Read, Write};
     let frames: Vec<pb::Frame> = decoded(recording, names::FRAME.mcap);
@@ -552,6 +560,7 @@ fn recording_namer(
                     }
                     let mut body = vec![0u8; len];
                     r.read_exact(&mut body).unwrap();
+                    std::thread::sleep(delay);
                     count.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
                     let req: serde_json::Value = serde_json::from_slice(&body).unwrap();
                     let url =
@@ -655,6 +664,47 @@ fn a_second_daemon_on_the_same_bus_prefix_refuses_to_start() {
     // the built-in config has no prefix: it is derived from the store and robot
     let o = Command::new(BIN).args(["config", "defaults"]).output().unwrap();
     assert!(String::from_utf8_lossy(&o.stdout).contains("prefix = \"\""));
+}
+
+/// Issue 27: at a run's end the mapping stage waits for the captioner's answers still out — here
+/// a model taking 1.5 s per picture, two at a time, so the wait lasts well past the 3 s hang
+/// timeout. It is busy, not hung: its heartbeats show progress, it is not marked failed, and the
+/// run's map has every capture.
+#[test]
+fn mapping_waiting_for_a_slow_model_at_the_run_end_is_not_taken_for_hung() {
+    let dir = tempfile::tempdir().unwrap();
+    let demo = root().join("data/demo.mcap");
+    let (addr, asked) = slow_recording_namer(&demo, Duration::from_millis(1500));
+    let default = std::fs::read_to_string(root().join("config/default.toml")).unwrap();
+    let stages = default[default.find("[[stages]]").unwrap()..]
+        .replace("\"models/", &format!("\"{}/models/", root().display()))
+        .replace("\"out/", &format!("\"{}/out/", dir.path().display()))
+        .replace("names = \"recorded\"", "names = \"captioner\"")
+        .replace(
+            "depth = \"recorded\"",
+            &format!(
+                "depth = \"recorded\"\n[stages.config.captioner]\nendpoint = \"http://{addr}/v1/chat/completions\"\nmodel = \"recording\"\nqueue_dir = \"{}\"\napi_key_env = \"PIGGYBACK_NO_KEY_IN_TESTS\"",
+                dir.path().join("queue").display()
+            ),
+        );
+    let cfg = write_config_with(dir.path(), "slowmodel", &demo, "max", None, 3000, &stages);
+    let began = std::time::Instant::now();
+    run_daemon(&cfg, dir.path());
+    let rec = dir.path().join("rec.mcap");
+    let captures = recorded(&rec, names::CAPTURE.mcap);
+    let n = asked.load(std::sync::atomic::Ordering::SeqCst);
+    assert!(n >= captures && captures >= 20, "{n} answers for {captures} captures");
+    // the answers alone took longer than the hang timeout past any run of the demo at max rate
+    assert!(began.elapsed() > Duration::from_secs(15), "{:?}", began.elapsed());
+    let status: Vec<pb::DaemonStatus> = decoded(&rec, names::STATUS.mcap);
+    let last = status.last().unwrap();
+    let mapping = last.stages.iter().find(|s| s.name == "mapping").unwrap();
+    assert_ne!(mapping.state(), pb::stage_status::State::Failed, "{mapping:?}");
+    assert!(!last.last_error.contains("hung"), "{}", last.last_error);
+    assert!(status.iter().all(|s| !s.last_error.contains("hung")), "taken for hung once");
+    let maps: Vec<pb::ObjectMap> = decoded(&rec, names::MAP.mcap);
+    let end_map = maps.iter().rev().find(|m| !m.refined).or(maps.last()).unwrap();
+    assert_eq!(end_map.captures_mapped as usize, captures, "every capture in the run's map");
 }
 
 /// Issue 30: a live recording replays to a map. The daemon's recording carries the camera's
