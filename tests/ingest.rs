@@ -336,6 +336,27 @@ fn sensor_logger_pushes_give_the_zip_imports_trajectory_and_bad_requests_are_ref
     assert_eq!(http(http_port, head, b""), 401);
     assert!(t.elapsed() < Duration::from_secs(5));
     assert_eq!(http(http_port, "GET / HTTP/1.1\r\nHost: x\r\n\r\n", b""), 405);
+    // eight requests mid-body take every slot: a ninth is told to come back (503, Retry-After),
+    // and once they are gone the endpoint serves again
+    let partial = format!(
+        "POST /push?token={token} HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Length: 100\r\n\r\n{{\"messageId\""
+    );
+    let held: Vec<TcpStream> = (0..8)
+        .map(|_| {
+            let mut s = TcpStream::connect(("127.0.0.1", http_port)).unwrap();
+            s.write_all(partial.as_bytes()).unwrap();
+            s
+        })
+        .collect();
+    std::thread::sleep(Duration::from_millis(300)); // their heads are read
+    let busy = "POST /push HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Length: 0\r\n\r\n";
+    assert_eq!(http(http_port, busy, b""), 503);
+    drop(held);
+    let freed = (0..50).any(|_| {
+        std::thread::sleep(Duration::from_millis(100));
+        http(http_port, "GET / HTTP/1.1\r\nHost: x\r\n\r\n", b"") == 405
+    });
+    assert!(freed, "the slots came back");
     // the stream: 0.5 s batches, some sent twice (a retry), with the token in the URL
     let mut retries = 0;
     for (i, chunk) in samples.chunks(50).enumerate() {
@@ -371,7 +392,8 @@ fn sensor_logger_pushes_give_the_zip_imports_trajectory_and_bad_requests_are_ref
     assert_same_poses(&live, &out.join("outputs.mcap"));
     let ing = last_ingest(&live);
     assert_eq!(ing.transport, "http");
-    assert_eq!(ing.rejected, 6, "{ing:?}");
+    // six refused requests, the busy one, and the eight that went away mid-body
+    assert_eq!(ing.rejected, 6 + 1 + 8, "{ing:?}");
     assert_eq!(ing.late, 0, "{ing:?}");
     assert_eq!(ing.duplicate_batches, retries, "{ing:?}");
 }
@@ -419,7 +441,7 @@ fn a_push_stream_with_a_lost_batch_keeps_its_odometry() {
     // poses over the whole minute, not only the first second
     let poses: Vec<pb::Pose2D> = decoded(&rec, names::POSE.mcap);
     let span_s = poses.last().unwrap().t_ns.saturating_sub(poses[0].t_ns) as f64 * 1e-9;
-    assert!(span_s > 50.0, "poses over {span_s:.1} s");
+    assert!(span_s > 50.0, "poses over {span_s:.1} s: {odo:?} {:?} {:?}", last.input, last.ingest);
     let ing = last_ingest(&rec);
     assert!((ing.sender_rate_hz - 100.0).abs() < 1.0, "{ing:?}");
     assert_eq!(ing.rejected, 1, "{ing:?}");

@@ -358,11 +358,15 @@ impl Board {
         })
     }
 
-    /// Every stage has sent a heartbeat since its (re)start.
+    /// Every stage is past starting since its (re)start: a heartbeat that is not `Starting`
+    /// (a starting stage beats while it builds — a model loads — before its subscribers exist,
+    /// so a source started then would publish samples nobody reads), or parked.
     pub fn all_ready(&self) -> bool {
         self.with(|i| {
             i.stages.values().all(|e| {
-                e.last_heartbeat.is_some() || e.status.state == stage_status::State::Parked as i32
+                let state = e.status.state();
+                (e.last_heartbeat.is_some() && state != stage_status::State::Starting)
+                    || state == stage_status::State::Parked
             })
         })
     }

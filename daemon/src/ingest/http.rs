@@ -11,18 +11,21 @@
 //! * `POST <path ending in /end>`: the phone's stream ends (the input ends as at the end of a
 //!   file).
 //!
-//! Built on `std::net` and `httparse` (hyper's request parser): one request per connection,
-//! answered then closed, so a refused body is never read nor drained. At most 8 connections
-//! are served at once, each dropped after 10 s of silence; chunked bodies are refused (411:
-//! the app sends `Content-Length`).
+//! Built on hyper (HTTP/1, on a tokio runtime of its own thread). Limits come first: a body
+//! whose `Content-Length` is over the limit is refused without reading it, a chunked body is
+//! read only up to the limit; a request's head must come within 10 s, its body within 10 s more;
+//! at most 8 requests are served at once, more are answered `503` with `Retry-After: 1` (the app
+//! retries the batch). A request that was refused is not drained: its connection is closed.
 
-use std::io::{Read, Write};
-use std::net::{SocketAddr, TcpListener, TcpStream};
-use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+use std::net::SocketAddr;
+use std::sync::atomic::Ordering;
 use std::sync::mpsc::SyncSender;
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
+use http_body_util::{BodyExt, Full, Limited};
+use hyper::body::{Bytes, Incoming};
+use hyper::{Request, Response, StatusCode};
 use sha2::{Digest, Sha256};
 
 use super::sensorlogger::{Decoder, parse_push};
@@ -31,20 +34,22 @@ use crate::config::HttpSection;
 
 /// The largest request head (request line and headers) read.
 const MAX_HEAD: usize = 16 * 1024;
-/// Connections served at once; more wait in the listen backlog.
+/// Requests served at once; more are answered 503 with `Retry-After`.
 const MAX_CONNECTIONS: usize = 8;
-/// A client silent this long mid-request is dropped.
+/// A client silent this long mid-request is dropped (for the head, and again for the body).
 const READ_TIMEOUT: Duration = Duration::from_secs(10);
 
 /// Stops the server thread when dropped.
 struct Guard {
-    stop: Arc<AtomicBool>,
+    stop: Option<tokio::sync::oneshot::Sender<()>>,
     thread: Option<std::thread::JoinHandle<()>>,
 }
 
 impl Drop for Guard {
     fn drop(&mut self) {
-        self.stop.store(true, Ordering::Relaxed);
+        if let Some(s) = self.stop.take() {
+            let _ = s.send(());
+        }
         if let Some(t) = self.thread.take() {
             let _ = t.join();
         }
@@ -75,16 +80,11 @@ fn same(given: &str, token: &str) -> bool {
     a.iter().zip(b.iter()).fold(0u8, |acc, (x, y)| acc | (x ^ y)) == 0
 }
 
-/// A parsed request head.
+/// What the handler needs of a request's head.
 struct Head {
-    method: String,
     path: String,
     query: String,
     authorization: Option<String>,
-    content_length: Option<u64>,
-    chunked: bool,
-    /// Body bytes read along with the head.
-    rest: Vec<u8>,
 }
 
 fn authorised(h: &Head, token: &Option<String>) -> bool {
@@ -95,73 +95,26 @@ fn authorised(h: &Head, token: &Option<String>) -> bool {
     h.query.split('&').filter_map(|kv| kv.strip_prefix("token=")).any(|t| same(t, token))
 }
 
-fn respond(stream: &mut TcpStream, code: u16, text: &str) {
-    let reason = match code {
-        200 => "OK",
-        400 => "Bad Request",
-        401 => "Unauthorized",
-        405 => "Method Not Allowed",
-        411 => "Length Required",
-        413 => "Content Too Large",
-        431 => "Request Header Fields Too Large",
-        _ => "Error",
-    };
-    let msg = format!(
-        "HTTP/1.1 {code} {reason}\r\nContent-Type: text/plain; charset=utf-8\r\nContent-Length: {}\r\nConnection: close\r\n\r\n{text}",
-        text.len()
+type Answer = Response<Full<Bytes>>;
+
+fn respond(code: u16, text: &str) -> Answer {
+    let mut r = Response::new(Full::new(Bytes::from(text.to_string())));
+    *r.status_mut() = StatusCode::from_u16(code).unwrap_or(StatusCode::INTERNAL_SERVER_ERROR);
+    r.headers_mut().insert(
+        hyper::header::CONTENT_TYPE,
+        hyper::header::HeaderValue::from_static("text/plain; charset=utf-8"),
     );
-    if let Err(e) = stream.write_all(msg.as_bytes()) {
-        tracing::debug!(error = %e, "ingest http: the client went away before the answer");
-    }
+    r
 }
 
-/// Reads the request head (up to [`MAX_HEAD`] bytes). `Err(code)` for a head to refuse;
-/// `Err(0)` for a connection closed before it sent anything.
-fn read_head(stream: &mut TcpStream) -> Result<Head, u16> {
-    let mut buf = Vec::with_capacity(4096);
-    let mut chunk = [0u8; 4096];
-    loop {
-        let n = stream.read(&mut chunk).map_err(|_| 400u16)?;
-        if n == 0 {
-            // closed: with nothing sent, a connection probe (not answered, not counted)
-            return Err(if buf.is_empty() { 0 } else { 400 });
-        }
-        buf.extend_from_slice(&chunk[..n]);
-        let mut headers = [httparse::EMPTY_HEADER; 64];
-        let mut req = httparse::Request::new(&mut headers);
-        match req.parse(&buf) {
-            Ok(httparse::Status::Complete(len)) => {
-                let (path, query) = req.path.unwrap_or("/").split_once('?').map_or_else(
-                    || (req.path.unwrap_or("/").to_string(), String::new()),
-                    |(p, q)| (p.to_string(), q.to_string()),
-                );
-                let header = |name: &str| {
-                    req.headers
-                        .iter()
-                        .find(|h| h.name.eq_ignore_ascii_case(name))
-                        .map(|h| String::from_utf8_lossy(h.value).trim().to_string())
-                };
-                let content_length = match header("content-length") {
-                    Some(v) => Some(v.parse::<u64>().map_err(|_| 400u16)?),
-                    None => None,
-                };
-                let chunked = header("transfer-encoding")
-                    .is_some_and(|v| v.to_ascii_lowercase().contains("chunked"));
-                return Ok(Head {
-                    method: req.method.unwrap_or("").to_string(),
-                    path,
-                    query,
-                    authorization: header("authorization"),
-                    content_length,
-                    chunked,
-                    rest: buf[len..].to_vec(),
-                });
-            }
-            Ok(httparse::Status::Partial) if buf.len() < MAX_HEAD => continue,
-            Ok(httparse::Status::Partial) => return Err(431),
-            Err(_) => return Err(400),
-        }
-    }
+/// What one connection's requests share.
+struct Shared {
+    token: Option<String>,
+    max: u64,
+    decoder: Mutex<Decoder>,
+    tx: SyncSender<Arrival>,
+    counters: Arc<TransportCounters>,
+    slots: Arc<tokio::sync::Semaphore>,
 }
 
 /// Starts the endpoint on `cfg.listen`; returns its transport and the address it listens on.
@@ -170,111 +123,142 @@ pub fn start(
     imu_rate_hz: f64,
     tx: SyncSender<Arrival>,
 ) -> anyhow::Result<(Transport, SocketAddr)> {
-    let token = Arc::new(read_token(cfg)?);
-    let listener = TcpListener::bind(&cfg.listen)
+    let token = read_token(cfg)?;
+    let listener = std::net::TcpListener::bind(&cfg.listen)
         .map_err(|e| anyhow::anyhow!("source.http.listen {}: cannot listen: {e}", cfg.listen))?;
     listener.set_nonblocking(true)?;
     let addr = listener.local_addr()?;
     let counters = Arc::new(TransportCounters::default());
-    let stop = Arc::new(AtomicBool::new(false));
-    let (c, s) = (counters.clone(), stop.clone());
-    let max = cfg.max_body_bytes;
     let has_token = token.is_some();
-    // One decoder for the phone's stream; connections take turns at it.
-    let decoder = Arc::new(Mutex::new(Decoder::new(cfg.platform, imu_rate_hz)));
-    let open = Arc::new(AtomicUsize::new(0));
+    let shared = Arc::new(Shared {
+        token,
+        max: cfg.max_body_bytes,
+        // one decoder for the phone's stream; requests take turns at it
+        decoder: Mutex::new(Decoder::new(cfg.platform, imu_rate_hz)),
+        tx,
+        counters: counters.clone(),
+        slots: Arc::new(tokio::sync::Semaphore::new(MAX_CONNECTIONS)),
+    });
+    let rt = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
+    let (stop, mut stopped) = tokio::sync::oneshot::channel::<()>();
     let thread = std::thread::Builder::new().name("ingest-http".into()).spawn(move || {
-        while !s.load(Ordering::Relaxed) {
-            match listener.accept() {
-                Ok((mut stream, _)) => {
-                    if open.load(Ordering::Relaxed) >= MAX_CONNECTIONS {
-                        c.reject("too many connections at once");
-                        respond(&mut stream, 400, "too many connections\n");
-                        continue;
+        rt.block_on(async move {
+            let listener = match tokio::net::TcpListener::from_std(listener) {
+                Ok(l) => l,
+                Err(e) => return tracing::error!(error = %e, "ingest http: cannot listen"),
+            };
+            loop {
+                let stream = tokio::select! {
+                    _ = &mut stopped => break,
+                    r = listener.accept() => match r {
+                        Ok((stream, _)) => stream,
+                        Err(e) => {
+                            tracing::warn!(error = %e, "ingest http: accept failed");
+                            tokio::time::sleep(Duration::from_millis(100)).await;
+                            continue;
+                        }
+                    },
+                };
+                let shared = shared.clone();
+                tokio::spawn(async move {
+                    let io = hyper_util::rt::TokioIo::new(stream);
+                    let service = hyper::service::service_fn(move |req| {
+                        let shared = shared.clone();
+                        async move { Ok::<_, std::convert::Infallible>(serve(req, shared).await) }
+                    });
+                    let conn = hyper::server::conn::http1::Builder::new()
+                        .timer(hyper_util::rt::TokioTimer::new())
+                        .header_read_timeout(READ_TIMEOUT)
+                        .max_buf_size(MAX_HEAD.max(8192))
+                        .keep_alive(false)
+                        .serve_connection(io, service);
+                    if let Err(e) = conn.await {
+                        tracing::debug!(error = %e, "ingest http: connection ended");
                     }
-                    open.fetch_add(1, Ordering::Relaxed);
-                    let (token, decoder, tx, c, open) =
-                        (token.clone(), decoder.clone(), tx.clone(), c.clone(), open.clone());
-                    let spawned = std::thread::Builder::new()
-                        .name("ingest-http-conn".into())
-                        .spawn(move || {
-                            let _ = stream.set_nonblocking(false);
-                            let _ = stream.set_read_timeout(Some(READ_TIMEOUT));
-                            let _ = stream.set_write_timeout(Some(READ_TIMEOUT));
-                            handle(&mut stream, &token, max, &decoder, &tx, &c);
-                            let _ = stream.shutdown(std::net::Shutdown::Both);
-                            open.fetch_sub(1, Ordering::Relaxed);
-                        });
-                    if spawned.is_err() {
-                        tracing::warn!("ingest http: cannot start a connection thread");
-                    }
-                }
-                Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => {
-                    std::thread::sleep(Duration::from_millis(20));
-                }
-                Err(e) => {
-                    tracing::warn!(error = %e, "ingest http: accept failed");
-                    std::thread::sleep(Duration::from_millis(100));
-                }
+                });
             }
-        }
+        });
     })?;
     tracing::info!(%addr, token = has_token, "Sensor Logger HTTP push endpoint listening");
-    Ok((Transport { counters, _guard: Box::new(Guard { stop, thread: Some(thread) }) }, addr))
+    Ok((
+        Transport { counters, _guard: Box::new(Guard { stop: Some(stop), thread: Some(thread) }) },
+        addr,
+    ))
 }
 
-/// One request on `stream`, answered; the connection is closed after it (no body is ever read
-/// past what the limit allows, nor drained).
-fn handle(
-    stream: &mut TcpStream,
-    token: &Option<String>,
-    max: u64,
-    decoder: &Mutex<Decoder>,
-    tx: &SyncSender<Arrival>,
-    c: &TransportCounters,
-) {
-    let recv_ns = crate::status::wall_ns();
-    let head = match read_head(stream) {
-        Ok(h) => h,
-        Err(0) => return,
-        Err(code) => {
-            c.reject("an unreadable request head");
-            return respond(stream, code, "bad request\n");
-        }
+/// One request, answered (the connection closes after it: no refused body is drained).
+async fn serve(req: Request<Incoming>, shared: Arc<Shared>) -> Answer {
+    let c = &shared.counters;
+    let Ok(_slot) = shared.slots.clone().try_acquire_owned() else {
+        c.reject("too many requests at once");
+        let mut r = respond(503, "busy: send the batch again\n");
+        r.headers_mut()
+            .insert(hyper::header::RETRY_AFTER, hyper::header::HeaderValue::from_static("1"));
+        return r;
     };
-    if head.method != "POST" {
-        return respond(stream, 405, "POST a Sensor Logger push here\n");
+    let recv_ns = crate::status::wall_ns();
+    if req.method() != hyper::Method::POST {
+        return respond(405, "POST a Sensor Logger push here\n");
     }
-    if !authorised(&head, token) {
+    let head = Head {
+        path: req.uri().path().to_string(),
+        query: req.uri().query().unwrap_or("").to_string(),
+        authorization: req
+            .headers()
+            .get(hyper::header::AUTHORIZATION)
+            .and_then(|v| v.to_str().ok())
+            .map(str::to_string),
+    };
+    if !authorised(&head, &shared.token) {
         c.reject("a request without this robot's token");
-        return respond(
-            stream,
-            401,
-            "missing or wrong token (?token=… or Authorization: Bearer …)\n",
-        );
+        return respond(401, "missing or wrong token (?token=… or Authorization: Bearer …)\n");
     }
-    if head.chunked {
-        c.reject("a chunked body (send Content-Length)");
-        return respond(stream, 411, "send the body with Content-Length\n");
-    }
-    let len = head.content_length.unwrap_or(0);
-    if len > max {
+    let max = shared.max;
+    let announced = req
+        .headers()
+        .get(hyper::header::CONTENT_LENGTH)
+        .and_then(|v| v.to_str().ok())
+        .and_then(|v| v.trim().parse::<u64>().ok());
+    if let Some(len) = announced.filter(|&l| l > max) {
         c.reject(format!("a body of {len} bytes (source.http.max_body_bytes {max})"));
-        return respond(stream, 413, "body too large\n");
+        return respond(413, "body too large\n");
     }
-    let mut body = head.rest;
-    body.truncate(len as usize);
-    let left = len as usize - body.len();
-    if left > 0 {
-        let mut more = vec![0u8; left];
-        if let Err(e) = stream.read_exact(&mut more) {
-            c.reject(format!("reading a body: {e}"));
-            return respond(stream, 400, "unreadable body\n");
+    let limit = usize::try_from(max).unwrap_or(usize::MAX);
+    let body =
+        match tokio::time::timeout(READ_TIMEOUT, Limited::new(req.into_body(), limit).collect())
+            .await
+        {
+            Ok(Ok(b)) => b.to_bytes(),
+            Ok(Err(e)) if e.is::<http_body_util::LengthLimitError>() => {
+                c.reject(format!("a body over {max} bytes (source.http.max_body_bytes)"));
+                return respond(413, "body too large\n");
+            }
+            Ok(Err(e)) => {
+                c.reject(format!("reading a body: {e}"));
+                return respond(400, "unreadable body\n");
+            }
+            Err(_) => {
+                c.reject("a body not sent within 10 s");
+                return respond(408, "the body did not come\n");
+            }
+        };
+    // decoding, and waiting for the source when it is behind, off the runtime's thread
+    let task = tokio::task::spawn_blocking(move || handle(&head, &body, recv_ns, &shared));
+    match task.await {
+        Ok((code, text)) => respond(code, &text),
+        Err(e) => {
+            tracing::error!(error = %e, "ingest http: the request's handler failed");
+            respond(500, "internal error\n")
         }
-        body.extend_from_slice(&more);
     }
+}
+
+/// A push (or the stream's end) that passed the limits: decoded and handed to the source.
+/// Returns the status and text of the answer.
+fn handle(head: &Head, body: &[u8], recv_ns: u64, shared: &Shared) -> (u16, String) {
+    let (c, tx) = (&shared.counters, &shared.tx);
     let ends = head.path.trim_end_matches('/').ends_with("/end");
-    let mut decoder = match decoder.lock() {
+    let mut decoder = match shared.decoder.lock() {
         Ok(g) => g,
         Err(p) => p.into_inner(),
     };
@@ -284,18 +268,18 @@ fn handle(
             let _ = tx.send(Arrival::Imu { batch: None, samples: tail, recv_ns, newest_ns: None });
         }
         let _ = tx.send(Arrival::End);
-        return respond(stream, 200, "stream ended\n");
+        return (200, "stream ended\n".into());
     }
-    let (id, readings) = match parse_push(&body) {
+    let (id, readings) = match parse_push(body) {
         Ok(p) => p,
         Err(e) => {
             c.reject(format!("a malformed push: {e}"));
-            return respond(stream, 400, &format!("{e}\n"));
+            return (400, format!("{e}\n"));
         }
     };
     if !decoder.first_time(&id) {
         c.duplicates.fetch_add(1, Ordering::Relaxed);
-        return respond(stream, 200, "duplicate\n");
+        return (200, "duplicate\n".into());
     }
     let newest_ns = readings.iter().filter_map(super::sensorlogger::Reading::imu_time).max();
     let decoded = decoder.push(readings);
@@ -314,5 +298,5 @@ fn handle(
             let _ = tx.send(Arrival::Frame { header, data, recv_ns });
         }
     }
-    respond(stream, 200, "ok\n")
+    (200, "ok\n".into())
 }
