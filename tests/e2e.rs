@@ -716,3 +716,38 @@ fn eval_mapping_without_models_names_and_skips_the_rows_it_cannot_run() {
     assert!(out.contains("not run: RAE-LC (K=5):"), "{out}");
     assert!(!out.contains("| RAE-LC"), "{out}");
 }
+
+/// Issue 27: `replay --ensemble K` reaches the odometry's typed config (no TOML surgery): K
+/// rotated copies of each window, which a heading-frame model refuses by name and the
+/// rotation-equivariant one runs.
+#[test]
+fn replay_ensemble_reaches_the_odometry_config() {
+    let dir = tempfile::tempdir().unwrap();
+    let replay = |extra: &[&str], out: &str| {
+        Command::new(BIN)
+            .arg("replay")
+            .arg(root().join("data/demo.mcap"))
+            .arg("--out")
+            .arg(dir.path().join(out))
+            .args(extra)
+            .env("PIGGYBACK_LOG_FORMAT", "json")
+            .current_dir(root())
+            .output()
+            .unwrap()
+    };
+    let o = replay(&["--ensemble", "3"], "heading");
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success(), "{err}");
+    assert!(err.contains("set ensemble.k = 1"), "{err}");
+    let cfg = dir.path().join("hacf.toml");
+    let text = std::fs::read_to_string(root().join("config/default.toml"))
+        .unwrap()
+        .replace("models/velocity-heading.onnx", "models/velocity-hacf.onnx");
+    std::fs::write(&cfg, text).unwrap();
+    let cfg = cfg.display().to_string();
+    let o = replay(&["--ensemble", "3", "--config", &cfg], "hacf");
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.success(), "{err}");
+    // the network runs the three rotated copies as one batch
+    assert!(err.contains("\"batch\":3"), "{err}");
+}

@@ -185,11 +185,8 @@ fn configured_camera(cfg: &Config) -> Option<piggyback_proto::pb::CameraInfo> {
 /// Runs the daemon until the run completes or a signal arrives.
 pub fn run(cfg: &Config, effective_config: &Path) -> anyhow::Result<Outcome> {
     let _claim = claim_bus(&cfg.bus.prefix)?;
-    let signalled = Arc::new(AtomicBool::new(false));
-    for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
-        signal_hook::flag::register(sig, signalled.clone())
-            .context("installing signal handlers")?;
-    }
+    let signalled =
+        piggyback_sdk::runner::stop_on_signals().context("installing signal handlers")?;
     let removed = bus::cleanup_dead_nodes(&cfg.bus)?;
     if removed > 0 {
         tracing::warn!(

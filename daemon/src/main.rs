@@ -964,11 +964,7 @@ fn real_main(cli: Cli) -> anyhow::Result<u8> {
         }
         Cmd::View { ref store, ref robot, ref connect, ref zenoh_config, listen } => {
             init_tool_logging();
-            let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
-            for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
-                signal_hook::flag::register(sig, stop.clone())
-                    .context("installing signal handlers")?;
-            }
+            let stop = runner::stop_on_signals().context("installing signal handlers")?;
             let session =
                 query::client_waiting(connect, zenoh_config.as_deref(), &stop).context("view")?;
             view::view(&session, store, robot, listen, &stop)?;
@@ -983,11 +979,7 @@ fn real_main(cli: Cli) -> anyhow::Result<u8> {
                 println!("{}", serde_json::to_string_pretty(&router::zenoh_config(&cfg)?)?);
                 return Ok(exit::OK);
             }
-            let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
-            for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
-                signal_hook::flag::register(sig, stop.clone())
-                    .context("installing signal handlers")?;
-            }
+            let stop = runner::stop_on_signals().context("installing signal handlers")?;
             router::run(&cfg, &stop)?;
             Ok(exit::OK)
         }

@@ -149,30 +149,11 @@ pub fn run(cfg: &Config, input: &Path, out: &Path, opts: &Options) -> anyhow::Re
             not_run.push((s.name.clone(), "an external executable: it runs live only".to_string()));
             continue;
         }
-        let mut table = s.config.clone();
-        if let (Some(k), "rae-odometry") = (ensemble, s.kind.as_str()) {
-            // `--ensemble K`: K uniform angles; the config's function and floor are kept
-            let e =
-                table.entry("ensemble").or_insert_with(|| toml::Value::Table(toml::Table::new()));
-            if let Some(e) = e.as_table_mut() {
-                e.remove("angles_deg");
-                e.insert("k".into(), toml::Value::Integer(k as i64));
-            }
-        }
-        let pictures = toml::Value::String(out.join("captures").display().to_string());
-        if s.kind == crate::stages::CAPTURE_TRIGGER {
-            // the pictures go with the replay's other outputs: DIR/captures/<run>/<sha256>.jpg
-            table.insert("dir".into(), pictures.clone());
-        }
-        if s.kind == "mapping" {
-            // ... where a depth model and a captioner read them
-            for key in ["depth_anything", "captioner"] {
-                if let Some(d) = table.get_mut(key).and_then(|v| v.as_table_mut()) {
-                    d.insert("images_dir".into(), pictures.clone());
-                }
-            }
-        }
-        let stage = crate::stages::build(&s.kind, &table)
+        // `--ensemble K`: K uniform angles; the pictures go with the replay's other outputs
+        // (DIR/captures/<run>/<sha256>.jpg), where a depth model and a captioner read them
+        let tune =
+            crate::stages::Tune { ensemble_k: ensemble, pictures: Some(out.join("captures")) };
+        let stage = crate::stages::build_tuned(&s.kind, &s.config, &tune)
             .map_err(|e: BoxError| anyhow::Error::from(StageBuild(e)))
             .with_context(|| format!("stage {:?}", s.name))?;
         stages.push((s.name.clone(), stage));

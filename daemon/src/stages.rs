@@ -14,7 +14,18 @@ use piggyback_sdk::{BoxError, Stage};
 use serde::Deserialize;
 
 /// Builds a stage from its config table.
-type BuildFn = fn(&toml::Table) -> Result<Box<dyn Stage>, BoxError>;
+type BuildFn = fn(&toml::Table, &Tune) -> Result<Box<dyn Stage>, BoxError>;
+
+/// What a host changes of a stage's configured settings, on the stage's own typed config (never
+/// by editing its TOML by key name): `replay --ensemble K`, and the folder replay's pictures go
+/// to (the capture trigger stores there; the mapping's captioner and depth model read there).
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Tune {
+    /// The odometry's ensemble: K uniform angles (its function and floor kept).
+    pub ensemble_k: Option<usize>,
+    /// The captured pictures' folder.
+    pub pictures: Option<std::path::PathBuf>,
+}
 
 /// One stage kind.
 pub struct Kind {
@@ -26,6 +37,14 @@ pub struct Kind {
     build: Option<BuildFn>,
     /// Only meaningful on the live bus (the replay engine skips it).
     pub live_only: bool,
+    /// The IMU rate the stage's config asks of a live source (which resamples onto it, as the
+    /// replay engine does from the built stage's `Inputs::imu_rate_hz`), read without building
+    /// the stage (no model is loaded).
+    imu_rate_hz: fn(&toml::Table) -> Option<f64>,
+}
+
+fn no_rate(_: &toml::Table) -> Option<f64> {
+    None
 }
 
 /// The kind of third-party stage executables.
@@ -45,6 +64,7 @@ pub const KINDS: &[Kind] = &[
         check: |t| probe_config(t).map(|_| ()),
         build: Some(build_probe),
         live_only: true,
+        imu_rate_hz: no_rate,
     },
     Kind {
         name: "rae-odometry",
@@ -52,6 +72,11 @@ pub const KINDS: &[Kind] = &[
         check: check_odometry,
         build: Some(build_odometry),
         live_only: false,
+        imu_rate_hz: |t| {
+            piggyback_rae_odometry::config::OdometryConfig::from_toml(t)
+                .ok()
+                .map(|c| c.preprocess.orientation.sample_rate_hz)
+        },
     },
     Kind {
         name: LOOP_CLOSURE,
@@ -60,10 +85,11 @@ pub const KINDS: &[Kind] = &[
             piggyback_loop_closure::LoopClosureConfig::from_toml(t)?;
             Ok(())
         },
-        build: Some(|t| {
+        build: Some(|t, _| {
             Ok(Box::new(piggyback_loop_closure::stage::LoopClosureStage::from_toml(t)?))
         }),
         live_only: false,
+        imu_rate_hz: no_rate,
     },
     Kind {
         name: CAPTURE_TRIGGER,
@@ -72,8 +98,15 @@ pub const KINDS: &[Kind] = &[
             piggyback_capture_trigger::CaptureConfig::from_toml(t)?;
             Ok(())
         },
-        build: Some(|t| Ok(Box::new(piggyback_capture_trigger::CaptureStage::from_toml(t)?))),
+        build: Some(|t, tune| {
+            let mut c = piggyback_capture_trigger::CaptureConfig::from_toml(t)?;
+            if let Some(p) = &tune.pictures {
+                c.dir.clone_from(p);
+            }
+            Ok(Box::new(piggyback_capture_trigger::CaptureStage::new(c)?))
+        }),
         live_only: false,
+        imu_rate_hz: no_rate,
     },
     Kind {
         name: "mapping",
@@ -87,8 +120,20 @@ pub const KINDS: &[Kind] = &[
             }
             Ok(())
         },
-        build: Some(|t| Ok(Box::new(piggyback_mapping::stage::MappingStage::from_toml(t)?))),
+        build: Some(|t, tune| {
+            let mut c = piggyback_mapping::config::MappingConfig::from_toml(t)?;
+            if let Some(p) = &tune.pictures {
+                if let Some(d) = c.depth_anything.as_mut() {
+                    d.images_dir.clone_from(p);
+                }
+                if let Some(k) = c.captioner.as_mut() {
+                    k.images_dir.clone_from(p);
+                }
+            }
+            Ok(Box::new(piggyback_mapping::stage::MappingStage::new(c)?))
+        }),
         live_only: false,
+        imu_rate_hz: no_rate,
     },
     Kind {
         name: EXTERNAL,
@@ -96,6 +141,7 @@ pub const KINDS: &[Kind] = &[
         check: |_| Ok(()),
         build: None,
         live_only: false,
+        imu_rate_hz: no_rate,
     },
 ];
 
@@ -135,10 +181,17 @@ pub fn check_onnx(path: &Path) -> Result<(), BoxError> {
     Ok(())
 }
 
-fn build_odometry(cfg: &toml::Table) -> Result<Box<dyn Stage>, BoxError> {
+fn build_odometry(cfg: &toml::Table, tune: &Tune) -> Result<Box<dyn Stage>, BoxError> {
     // Relative model paths are relative to the working directory, like every path of the config.
-    let s = piggyback_rae_odometry::stage::OdometryStage::from_toml(cfg, None)?;
-    Ok(Box::new(s))
+    let mut c = piggyback_rae_odometry::config::OdometryConfig::from_toml(cfg)?;
+    if let Some(k) = tune.ensemble_k {
+        c.ensemble = piggyback_rae_odometry::rae::EnsembleConfig {
+            k: Some(k),
+            angles_deg: None,
+            ..c.ensemble
+        };
+    }
+    Ok(Box::new(piggyback_rae_odometry::stage::OdometryStage::new(c)?))
 }
 
 #[derive(Deserialize)]
@@ -153,7 +206,7 @@ fn probe_config(cfg: &toml::Table) -> Result<ProbeConfig, BoxError> {
         .map_err(|e| e.message().to_string())?)
 }
 
-fn build_probe(cfg: &toml::Table) -> Result<Box<dyn Stage>, BoxError> {
+fn build_probe(cfg: &toml::Table, _: &Tune) -> Result<Box<dyn Stage>, BoxError> {
     Ok(Box::new(ProbeStage::new(probe_config(cfg)?.report)))
 }
 
@@ -165,11 +218,20 @@ pub fn check(kind_name: &str, cfg: &toml::Table) -> Result<(), BoxError> {
 
 /// Builds a built-in stage of `kind` from its config table.
 pub fn build(kind_name: &str, cfg: &toml::Table) -> Result<Box<dyn Stage>, BoxError> {
+    build_tuned(kind_name, cfg, &Tune::default())
+}
+
+/// [`build`], with the host's changes to its typed config.
+pub fn build_tuned(
+    kind_name: &str,
+    cfg: &toml::Table,
+    tune: &Tune,
+) -> Result<Box<dyn Stage>, BoxError> {
     let k = kind(kind_name).ok_or_else(|| format!("unknown stage kind {kind_name:?}"))?;
     let b = k.build.ok_or_else(|| {
         format!("stage kind {kind_name:?} is an external executable; the supervisor starts it")
     })?;
-    b(cfg)
+    b(cfg, tune)
 }
 
 /// The IMU rate the configured stages need (the odometry's
@@ -178,9 +240,8 @@ pub fn build(kind_name: &str, cfg: &toml::Table) -> Result<Box<dyn Stage>, BoxEr
 /// `None` when no enabled stage names one (or its config does not parse: `config check` has
 /// refused that already).
 pub fn imu_rate_hz(stages: &[crate::config::StageSection]) -> Option<f64> {
-    stages.iter().filter(|s| s.enabled && s.kind == "rae-odometry").find_map(|s| {
-        piggyback_rae_odometry::config::OdometryConfig::from_toml(&s.config)
-            .ok()
-            .map(|c| c.preprocess.orientation.sample_rate_hz)
-    })
+    stages
+        .iter()
+        .filter(|s| s.enabled)
+        .find_map(|s| kind(&s.kind).and_then(|k| (k.imu_rate_hz)(&s.config)))
 }

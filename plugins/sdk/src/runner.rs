@@ -843,6 +843,16 @@ pub fn stage_main(
     std::process::ExitCode::from(launch_main(Launch::from_env(), build) as u8)
 }
 
+/// A flag that SIGINT and SIGTERM set: how every piggyback process (daemon, stage, router,
+/// viewer) learns it is asked to stop.
+pub fn stop_on_signals() -> std::io::Result<Arc<AtomicBool>> {
+    let stop = Arc::new(AtomicBool::new(false));
+    for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
+        signal_hook::flag::register(sig, stop.clone())?;
+    }
+    Ok(stop)
+}
+
 /// The one process entry of a stage, [`stage_main`]'s and `piggyback stage`'s: runs the stage
 /// `launch` names, built by `build` from its config table once its heartbeats are going, until
 /// SIGTERM/SIGINT. Exit status: 0 stopped, [`EXIT_PARKED`] parked — a launch the supervisor's
@@ -861,10 +871,7 @@ pub fn launch_main(
                 return Ok(EXIT_PARKED);
             }
         };
-        let stop = Arc::new(AtomicBool::new(false));
-        for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
-            signal_hook::flag::register(sig, stop.clone())?;
-        }
+        let stop = stop_on_signals()?;
         let config = launch.config.clone();
         let make = move || {
             build(&config).map_err(|e| {
