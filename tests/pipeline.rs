@@ -26,13 +26,17 @@ fn demo_imu(n: usize) -> (Vec<pb::ImuSample>, Vec<pb::Pose2D>) {
 
 /// A daemon config running the shipped odometry (a process) on `src`; `extra` goes into its
 /// `[stages.config]` (and may add stages after it).
-fn odometry_config(dir: &Path, tag: &str, src: &Path, rate: &str, extra: &str) -> PathBuf {
+/// The odometry as a process with the shipped heading model, then `extra`.
+fn odometry_stages(extra: &str) -> String {
     let model = root().join("models/velocity-heading.onnx");
-    let stages = format!(
+    format!(
         "[[stages]]\nname = \"odometry\"\nkind = \"rae-odometry\"\nmode = \"process\"\n[stages.config]\nmodel = \"{}\"\n{extra}",
         model.display()
-    );
-    write_config_with(dir, tag, src, rate, None, 20000, &stages)
+    )
+}
+
+fn odometry_config(dir: &Path, tag: &str, src: &Path, rate: &str, extra: &str) -> PathBuf {
+    write_config_with(dir, tag, src, rate, None, 20000, &odometry_stages(extra))
 }
 
 fn run_daemon(cfg: &Path, dir: &Path) -> String {
@@ -133,11 +137,7 @@ fn a_sigkilled_odometry_continues_its_trajectory_and_the_gap_is_in_status() {
     // A tight hang timeout: the restarted stage rebuilds two minutes of the run from the
     // recording, which takes longer than this, and must not be taken for hung meanwhile (its
     // heartbeats come from their own thread, with progress).
-    let stages = format!(
-        "[[stages]]\nname = \"odometry\"\nkind = \"rae-odometry\"\nmode = \"process\"\n[stages.config]\nmodel = \"{}\"\n",
-        root().join("models/velocity-heading.onnx").display()
-    );
-    let cfg = write_config_with(dir.path(), "kill", &src, "4.0", None, 1500, &stages);
+    let cfg = write_config_with(dir.path(), "kill", &src, "4.0", None, 1500, &odometry_stages(""));
     let mut d = spawn_daemon(&cfg, dir.path());
     let first = wait_child(d.id(), &[], Duration::from_secs(30)).expect("odometry process");
     // late in the run: 30 s at 4x is two minutes of it (it ends 176 s in)
@@ -196,11 +196,7 @@ fn a_stage_rebuilding_half_an_hour_of_its_run_is_busy_not_hung() {
         .output()
         .unwrap();
     assert!(sim.status.success(), "{}", String::from_utf8_lossy(&sim.stderr));
-    let stages = format!(
-        "[[stages]]\nname = \"odometry\"\nkind = \"rae-odometry\"\nmode = \"process\"\n[stages.config]\nmodel = \"{}\"\n",
-        root().join("models/velocity-heading.onnx").display()
-    );
-    let cfg = write_config_with(dir.path(), "long", &src, "60.0", None, 3000, &stages);
+    let cfg = write_config_with(dir.path(), "long", &src, "60.0", None, 3000, &odometry_stages(""));
     let mut d = spawn_daemon(&cfg, dir.path());
     let first = wait_child(d.id(), &[], Duration::from_secs(30)).expect("odometry process");
     // 25 s at 60x: 25 minutes of the run
