@@ -6,6 +6,7 @@
 //! * [`driver`] — the one place a stage is driven (clock, ticks, error policy);
 //! * [`runner`] — hosts a stage on the bus, as a thread or as a process, same code; rebuilds a
 //!   restarted stage's state from the run's recording;
+//! * [`schedule`] — the order a host hands its stage the inputs in (time merge, run events);
 //! * [`replay`] — the replay engine: a pipeline of stages driven from a recording, in process;
 //! * [`input`] — the one input layer: the CSV reader, the sample validator, recordings in
 //!   log-time order;
@@ -28,6 +29,7 @@ pub mod probe;
 pub mod replay;
 pub mod runner;
 pub mod runs;
+pub mod schedule;
 pub mod stage;
 
 pub use stage::{

@@ -53,6 +53,7 @@ use crate::bus::{
 use crate::driver::Driver;
 use crate::input::{self, Flow, Input, ReadOptions};
 use crate::liveness::Liveness;
+use crate::schedule::{Merge, RunControl, Timed};
 use crate::stage::{OutputDecl, Outputs, RunKind, Stage, StageError};
 
 /// Exit status of a stage process parked by a fatal error (the supervisor does not restart it).
@@ -129,7 +130,24 @@ struct Host {
     /// IMU samples taken off the queue while waiting for the history.
     early: VecDeque<ImuSample>,
     /// Run events read from the control queue and not yet due.
-    pending: VecDeque<pb::RunEvent>,
+    pending: RunControl,
+}
+
+/// The head of one of a host's input queues.
+enum Item {
+    Imu(ImuSample),
+    Frame(FrameSample),
+    Output(OutputSample),
+}
+
+impl Timed for Item {
+    fn t_ns(&self) -> u64 {
+        match self {
+            Item::Imu(s) => s.t_ns,
+            Item::Frame(f) => f.user_header().t_ns,
+            Item::Output(m) => m.user_header().t_ns,
+        }
+    }
 }
 
 impl Host {
@@ -143,61 +161,35 @@ impl Host {
         d.imu(s)
     }
 
-    /// Drains the data queues; returns how many events were handled.
-    /// Drains the data queues, handing the items on in time order across them (the queue
-    /// heads are compared, the oldest goes first), so a run event falls between the same
-    /// items as in a replay; returns how many items were handled.
+    /// Drains the data queues, handing the items on in time order across them
+    /// ([`Merge`]: the oldest head goes first; ties: IMU, then frames, then outputs in input
+    /// order), so a run event falls between the same items as in a replay; returns how many
+    /// items were handled.
     fn drain_data(&mut self, d: &mut Driver) -> Result<u64, StageError> {
         let mut n = 0;
-        let mut imu: Option<ImuSample> = None;
-        let mut frame: Option<FrameSample> = None;
-        let mut outputs: Vec<Option<OutputSample>> =
-            (0..self.streams.len()).map(|_| None).collect();
+        let mut merge = Merge::new(2 + self.streams.len());
         loop {
-            if imu.is_none() {
-                imu = match self.early.pop_front() {
-                    Some(s) => Some(s),
-                    None => match self.imu.as_mut() {
-                        Some(sub) => sub.try_recv()?,
+            let next = merge.next(|k| -> Result<Option<Item>, BusError> {
+                Ok(match k {
+                    0 => match self.early.pop_front() {
+                        Some(s) => Some(Item::Imu(s)),
+                        None => match self.imu.as_mut() {
+                            Some(sub) => sub.try_recv()?.map(Item::Imu),
+                            None => None,
+                        },
+                    },
+                    1 => match self.frames.as_mut() {
+                        Some(sub) => sub.try_recv()?.map(Item::Frame),
                         None => None,
                     },
-                };
-            }
-            if frame.is_none()
-                && let Some(sub) = self.frames.as_mut()
-            {
-                frame = sub.try_recv()?;
-            }
-            for (head, (_, sub)) in outputs.iter_mut().zip(self.streams.iter_mut()) {
-                if head.is_none() {
-                    *head = sub.try_recv()?;
-                }
-            }
-            // The oldest head (ties: IMU, then frames, then outputs in input order).
-            let mut best: Option<(u64, usize)> = imu.as_ref().map(|s| (s.t_ns, 0));
-            let mut consider = |t: u64, k: usize| {
-                if best.is_none_or(|(bt, _)| t < bt) {
-                    best = Some((t, k));
-                }
-            };
-            if let Some(f) = &frame {
-                consider(f.user_header().t_ns, 1);
-            }
-            for (i, m) in outputs.iter().enumerate() {
-                if let Some(m) = m {
-                    consider(m.user_header().t_ns, 2 + i);
-                }
-            }
-            let Some((_, k)) = best else { break };
+                    k => self.streams[k - 2].1.try_recv()?.map(Item::Output),
+                })
+            })?;
+            let Some((k, item)) = next else { break };
             n += 1;
-            match k {
-                0 => {
-                    if let Some(s) = imu.take() {
-                        self.imu_sample(d, &s)?;
-                    }
-                }
-                1 => {
-                    let Some(f) = frame.take() else { continue };
+            match item {
+                Item::Imu(s) => self.imu_sample(d, &s)?,
+                Item::Frame(f) => {
                     let header = *f.user_header();
                     if self.skip_frames_until.is_some_and(|t| header.t_ns <= t) {
                         continue;
@@ -209,10 +201,8 @@ impl Host {
                     }
                     d.frame(&header, data)?;
                 }
-                k => {
-                    let i = k - 2;
-                    let Some(m) = outputs[i].take() else { continue };
-                    let stream: &'static names::Stream = self.streams[i].0;
+                Item::Output(m) => {
+                    let stream: &'static names::Stream = self.streams[k - 2].0;
                     if self.skip_outputs_until.is_some_and(|t| m.user_header().t_ns <= t) {
                         continue;
                     }
@@ -248,7 +238,7 @@ impl Host {
         while let Some(m) = self.control.try_recv()? {
             n += 1;
             match pb::RunEvent::decode(m.payload()) {
-                Ok(ev) => self.pending.push_back(ev),
+                Ok(ev) => self.pending.push(ev),
                 Err(e) => {
                     tracing::warn!(stage = %self.name, error = %e, "undecodable run-control message")
                 }
@@ -267,16 +257,7 @@ impl Host {
     /// Applies the pending run events due before an item at `t_ns` (a start at or before it,
     /// an end before it).
     fn apply_due(&mut self, d: &mut Driver, t_ns: u64) -> Result<(), StageError> {
-        while let Some(ev) = self.pending.front() {
-            let due = if ev.kind() == pb::run_event::Kind::Started {
-                ev.t_ns <= t_ns
-            } else {
-                ev.t_ns < t_ns
-            };
-            if !due {
-                break;
-            }
-            let Some(ev) = self.pending.pop_front() else { break };
+        while let Some(ev) = self.pending.due(t_ns) {
             self.control_event(d, &ev)?;
         }
         Ok(())
@@ -285,7 +266,7 @@ impl Host {
     /// Applies every pending run event (their data has all been handled).
     fn control_all(&mut self, d: &mut Driver) -> Result<u64, StageError> {
         let mut n = 0;
-        while let Some(ev) = self.pending.pop_front() {
+        while let Some(ev) = self.pending.any() {
             n += 1;
             self.control_event(d, &ev)?;
         }
@@ -413,7 +394,7 @@ impl Host {
                     }
                     control_until = Some(at);
                     if let Ok(ev) = pb::RunEvent::decode(data.as_slice()) {
-                        self.pending.push_back(ev);
+                        self.pending.push(ev);
                     }
                     return Ok(Flow::Continue(()));
                 }
@@ -655,7 +636,7 @@ pub fn run_built(
         skip_frames_until: None,
         skip_outputs_until: None,
         early: VecDeque::new(),
-        pending: VecDeque::new(),
+        pending: RunControl::default(),
     };
     let mut out = Outputs::on_bus(&bus, &decls)?;
     out.set_liveness(beat.live.clone());
