@@ -837,7 +837,8 @@ pub fn stop_on_signals() -> std::io::Result<Arc<AtomicBool>> {
 /// The one process entry of a stage, [`stage_main`]'s and `piggyback stage`'s: runs the stage
 /// `launch` names, built by `build` from its config table once its heartbeats are going, until
 /// SIGTERM/SIGINT. Exit status: 0 stopped, [`EXIT_PARKED`] parked — a launch the supervisor's
-/// config cannot start or a bad stage config, which a restart would repeat —, 1 failed.
+/// config cannot start or a bad stage config, which a restart would repeat —, 1 failed (also
+/// when no supervisor started it: its environment is missing).
 pub fn launch_main(
     launch: Result<Launch, LaunchError>,
     build: impl FnOnce(&toml::Table) -> Result<Box<dyn Stage>, crate::BoxError>,
@@ -845,6 +846,8 @@ pub fn launch_main(
     let code = (|| -> Result<i32, crate::BoxError> {
         let launch = match launch {
             Ok(l) => l,
+            // not started by a supervisor (run by hand): a plain failure
+            Err(e @ LaunchError::Env { .. }) => return Err(e.into()),
             Err(e) => {
                 let text = crate::error_chain(&e);
                 tracing::error!("{text}");
