@@ -801,7 +801,5 @@ mod tests {
         for bad in ["0", "-1", "1e-300", "1e300", "inf", "NaN", "fast"] {
             assert!(bad.parse::<Rate>().is_err(), "{bad}");
         }
-        assert!("0".parse::<Rate>().is_err());
-        assert!("-1".parse::<Rate>().is_err());
     }
 }

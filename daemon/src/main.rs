@@ -577,14 +577,18 @@ fn cmd_stage(name: Option<String>, config: Option<PathBuf>, list: bool) -> anyho
         l.options.history = std::env::var_os(env::HISTORY).map(PathBuf::from);
         l
     });
-    // the kind, from the same config (a config the launch could read names it)
-    let kind = config::load(&path)
-        .ok()
-        .and_then(|cfg| cfg.stages.into_iter().find(|s| s.name == name).map(|s| s.kind));
+    // the kind, from the same config; why not, when it cannot say (the stage parks with it)
+    let kind = config::load(&path).map_err(|e| format!("{e:#}")).and_then(|cfg| {
+        cfg.stages
+            .into_iter()
+            .find(|s| s.name == name)
+            .map(|s| s.kind)
+            .ok_or_else(|| format!("{}: no [[stages]] named {name:?}", path.display()))
+    });
     // The one stage entry point, the SDK's (the same exit statuses as a third-party stage's).
     let code = runner::launch_main(launch, |table| match &kind {
-        Some(k) => stages::build(k, table),
-        None => Err(format!("{}: no valid [[stages]] named {name:?}", path.display()).into()),
+        Ok(k) => stages::build(k, table),
+        Err(why) => Err(why.clone().into()),
     });
     Ok(code as u8)
 }

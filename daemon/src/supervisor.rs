@@ -173,14 +173,7 @@ impl Supervisor {
             Mode::Thread => {
                 // built on the stage's thread once its heartbeats are going (a model loads)
                 let (kind, table) = (s.kind.clone(), s.config.clone());
-                let build = move || {
-                    crate::stages::build(&kind, &table).map_err(|e| {
-                        StageError::config(format!(
-                            "configuration: {}",
-                            piggyback_sdk::error_chain(e.as_ref())
-                        ))
-                    })
-                };
+                let build = move || crate::stages::build(&kind, &table);
                 let stop = Arc::new(AtomicBool::new(false));
                 let (name, bus, stop2) = (s.name.clone(), self.bus.clone(), stop.clone());
                 let opts = RunnerOptions {

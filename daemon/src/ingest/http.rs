@@ -35,7 +35,7 @@ use crate::config::HttpSection;
 /// The largest request head (request line and headers) read.
 const MAX_HEAD: usize = 16 * 1024;
 /// Requests served at once; more are answered 503 with `Retry-After`.
-const MAX_CONNECTIONS: usize = 8;
+const MAX_REQUESTS: usize = 8;
 /// A client silent this long mid-request is dropped (for the head, and again for the body).
 const READ_TIMEOUT: Duration = Duration::from_secs(10);
 
@@ -137,7 +137,7 @@ pub fn start(
         decoder: Mutex::new(Decoder::new(cfg.platform, imu_rate_hz)),
         tx,
         counters: counters.clone(),
-        slots: Arc::new(tokio::sync::Semaphore::new(MAX_CONNECTIONS)),
+        slots: Arc::new(tokio::sync::Semaphore::new(MAX_REQUESTS)),
     });
     let rt = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
     let (stop, mut stopped) = tokio::sync::oneshot::channel::<()>();
@@ -169,7 +169,7 @@ pub fn start(
                     let conn = hyper::server::conn::http1::Builder::new()
                         .timer(hyper_util::rt::TokioTimer::new())
                         .header_read_timeout(READ_TIMEOUT)
-                        .max_buf_size(MAX_HEAD.max(8192))
+                        .max_buf_size(MAX_HEAD) // hyper asks at least 8 KiB
                         .keep_alive(false)
                         .serve_connection(io, service);
                     if let Err(e) = conn.await {

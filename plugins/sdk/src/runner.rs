@@ -325,7 +325,7 @@ impl Host {
     /// Hands the heartbeat thread a fresh picture of the counters (it beats with the latest).
     fn refresh(&mut self, d: &Driver) {
         let st = self.status(d, self.beat.live.state());
-        *self.beat.snapshot.lock().unwrap_or_else(PoisonError::into_inner) = Some(st);
+        *self.beat.snapshot.lock().unwrap_or_else(PoisonError::into_inner) = st;
     }
 
     /// Rebuilds the stage's state from the run in `path` (see the module docs).
@@ -478,7 +478,7 @@ impl Host {
 /// counters, and the liveness each beat is stamped with ([`crate::liveness`]).
 struct Beat {
     publisher: Mutex<OutputPublisher>,
-    snapshot: Mutex<Option<pb::StageStatus>>,
+    snapshot: Mutex<pb::StageStatus>,
     live: Arc<Liveness>,
 }
 
@@ -486,16 +486,13 @@ impl Beat {
     /// Publishes `st` now and keeps it as the picture the thread beats with.
     fn publish(&self, st: pb::StageStatus) -> Result<(), BusError> {
         let r = self.publisher.lock().unwrap_or_else(PoisonError::into_inner).publish(st.t_ns, &st);
-        *self.snapshot.lock().unwrap_or_else(PoisonError::into_inner) = Some(st);
+        *self.snapshot.lock().unwrap_or_else(PoisonError::into_inner) = st;
         r.map(|_| ())
     }
 
     /// One beat of the thread: the latest picture, with the liveness as it is now.
     fn beat(&self) -> Result<(), BusError> {
-        let Some(mut st) = self.snapshot.lock().unwrap_or_else(PoisonError::into_inner).clone()
-        else {
-            return Ok(());
-        };
+        let mut st = self.snapshot.lock().unwrap_or_else(PoisonError::into_inner).clone();
         st.state = self.live.state() as i32;
         st.progress = self.live.progress();
         st.idle = self.live.idle();
@@ -568,10 +565,10 @@ pub fn run_stage(
 
 /// [`run_stage`] for a stage that `build` makes once the host's heartbeats are going (state
 /// Starting): a stage that takes long to build — a model to load — is not taken for hung. A
-/// build error parks the stage (a restart would repeat it).
+/// build error is a configuration error: it parks the stage (a restart would repeat it).
 pub fn run_built(
     name: &str,
-    build: impl FnOnce() -> Result<Box<dyn Stage>, StageError>,
+    build: impl FnOnce() -> Result<Box<dyn Stage>, crate::BoxError>,
     bus_opts: &BusOptions,
     opts: &RunnerOptions,
     stop: Arc<AtomicBool>,
@@ -581,13 +578,13 @@ pub fn run_built(
     let bus = Bus::open(&format!("stage-{name}"), bus_opts)?;
     let beat = Arc::new(Beat {
         publisher: Mutex::new(bus.output_publisher(names::BUS_HEALTH)?),
-        snapshot: Mutex::new(Some(pb::StageStatus {
+        snapshot: Mutex::new(pb::StageStatus {
             name: name.to_string(),
             state: stage_status::State::Starting as i32,
             mode: opts.mode.as_str().to_string(),
             pid: std::process::id(),
             ..Default::default()
-        })),
+        }),
         live: Arc::new(Liveness::default()),
     });
     let _beating = BeatThread::start(name, beat.clone(), opts.heartbeat)?;
@@ -608,8 +605,10 @@ pub fn run_built(
     };
     let stage = match build() {
         Ok(s) => s,
-        Err(e) if e.parks() => return parked(e),
-        Err(e) => return Err(e),
+        Err(e) => {
+            let why = format!("configuration: {}", crate::error_chain(e.as_ref()));
+            return parked(StageError::config(why));
+        }
     };
     let inputs = stage.inputs();
     let decls = stage.outputs();
@@ -857,12 +856,7 @@ pub fn launch_main(
         };
         let stop = stop_on_signals()?;
         let config = launch.config.clone();
-        let make = move || {
-            build(&config).map_err(|e| {
-                StageError::config(format!("configuration: {}", crate::error_chain(e.as_ref())))
-            })
-        };
-        let r = run_built(&launch.name, make, &launch.bus, &launch.options, stop);
+        let r = run_built(&launch.name, move || build(&config), &launch.bus, &launch.options, stop);
         Ok(exit_status(&r))
     })();
     match code {

@@ -5,8 +5,8 @@
 //!
 //! Cells are parsed by the `csv` crate (BurntSushi's, the Rust standard): RFC 4180 quoting, so a
 //! quoted cell may hold commas. Accepted and ignored: a UTF-8 byte-order mark, CRLF line ends,
-//! spaces around cells, blank lines, `#` comment lines; extra columns (named once in a warning). Refused, naming the file,
-//! line and column: a missing required column, a row with the wrong number of cells, a cell
+//! spaces around cells, blank lines, `#` comment lines; extra columns (named once in a
+//! warning). Refused, naming the file, line and column: a missing required column, a row with the wrong number of cells, a cell
 //! that is not a number, a time that is not seconds ≥ 0. Values `nan` / `inf` *are* numbers:
 //! they are read as such and left to the [`super::Validator`], which drops and counts them like
 //! a NaN in a recording — one decision per defect, whatever the file type.
