@@ -43,6 +43,9 @@ pub struct PlayReport {
     pub runs: Vec<RunRecord>,
 }
 
+/// How often the source tells its watermark (`piggyback_sdk::schedule`) while it publishes.
+const SOURCE_BEAT: Duration = Duration::from_millis(5);
+
 /// How long a dock decision waits for the odometry's pose of the rest it judges.
 const POSE_WAIT: Duration = Duration::from_secs(10);
 
@@ -56,6 +59,8 @@ pub struct Publishers {
     /// The camera's side channels a recording carries (camera_info, depth, products_seen),
     /// played onto the bus like the frames they belong to.
     pub side: Vec<(&'static names::Stream, OutputPublisher)>,
+    /// The source's heartbeat: its watermark, for the stages' schedulers.
+    pub health: OutputPublisher,
 }
 
 /// The recorded camera side channels a playback publishes (see [`Publishers::side`]).
@@ -73,21 +78,38 @@ impl Publishers {
                 .iter()
                 .map(|&st| Ok((st, bus.stream_publisher(st)?)))
                 .collect::<Result<_, piggyback_sdk::bus::BusError>>()?,
+            health: bus.output_publisher(names::BUS_HEALTH)?,
         })
+    }
+
+    /// Tells the stages that the source has published everything keyed at or before
+    /// `complete_ns` (`piggyback_sdk::schedule`).
+    pub fn beat(&mut self, complete_ns: u64) -> Result<(), piggyback_sdk::bus::BusError> {
+        let st = pb::StageStatus {
+            name: piggyback_sdk::schedule::SOURCE.to_string(),
+            state: pb::stage_status::State::Running as i32,
+            pid: std::process::id(),
+            complete_ns,
+            ..Default::default()
+        };
+        self.health.publish(complete_ns.min(i64::MAX as u64), &st)?;
+        Ok(())
     }
 }
 
-/// Publishes a run event and notes it on the board and in the report.
+/// Publishes a run event, keyed `key_ns` (the sample it goes before), and notes it on the
+/// board and in the report.
 fn control(
     p: &mut Publishers,
     board: &Board,
     rep: &mut PlayReport,
     d: RunDecision,
+    key_ns: u64,
 ) -> Result<(), piggyback_sdk::bus::BusError> {
     let ev = d.to_pb();
     tracing::info!(run = %d.run_id, kind = d.kind.as_str(), reason = %d.reason, "run event");
     board.run_event(&ev);
-    p.control.publish(d.t_ns, &ev)?;
+    p.control.publish_keyed(d.t_ns, key_ns, &ev)?;
     RunRecord::note(&mut rep.runs, &d);
     Ok(())
 }
@@ -117,6 +139,7 @@ pub struct Feeder<'a> {
     /// The rest stretch whose pose the odometry never delivered (waited for once only).
     gave_up_on: Option<u64>,
     last_t: u64,
+    last_beat: Option<Instant>,
     n: u64,
     pub rep: PlayReport,
 }
@@ -136,6 +159,7 @@ impl<'a> Feeder<'a> {
             seg: RunSegmenter::new(runs.clone(), ids.0, ids.1),
             gave_up_on: None,
             last_t: 0,
+            last_beat: None,
             n: 0,
             rep: PlayReport::default(),
         }
@@ -172,7 +196,7 @@ impl<'a> Feeder<'a> {
                     }
                 }
                 for d in self.seg.imu(&s) {
-                    control(pubs, board, &mut self.rep, d)?;
+                    control(pubs, board, &mut self.rep, d, s.t_ns)?;
                 }
                 pubs.imu.publish(s)?;
                 self.rep.imu += 1;
@@ -195,6 +219,11 @@ impl<'a> Feeder<'a> {
         }
         self.last_t = self.last_t.max(t);
         board.set_clock(self.last_t);
+        if self.last_beat.is_none_or(|b| b.elapsed() >= SOURCE_BEAT) {
+            // Complete through the last time but one: another input of this time may follow.
+            pubs.beat(self.last_t.saturating_sub(1))?;
+            self.last_beat = Some(Instant::now());
+        }
         self.n += 1;
         if self.n.is_multiple_of(32) {
             // Hands a stage that (re)started since the run began its STARTED message.
@@ -230,8 +259,10 @@ impl<'a> Feeder<'a> {
             read_poses(pubs, &mut self.seg)?;
         }
         if let Some(d) = self.seg.finish(how, why) {
-            control(pubs, board, &mut self.rep, d)?;
+            control(pubs, board, &mut self.rep, d, self.last_t.saturating_add(1))?;
         }
+        // Nothing more comes: the stages need not wait for the source any longer.
+        pubs.beat(u64::MAX)?;
         Ok(self.rep)
     }
 }

@@ -25,6 +25,14 @@ pub struct Stream {
     pub schema: &'static str,
 }
 
+impl Stream {
+    /// Published by a stage (`piggyback/out/…`), not by the daemon's source (the IMU, the
+    /// camera and its side channels, the run control).
+    pub fn is_stage_output(&self) -> bool {
+        self.bus.starts_with("piggyback/out/")
+    }
+}
+
 macro_rules! stream {
     ($id:ident, $name:literal, $bus:literal, $mcap:literal, $fleet:expr, $schema:literal) => {
         #[doc = concat!("`", $name, "`: MCAP `", $mcap, "`, `", $schema, "`.")]

@@ -69,4 +69,14 @@ pub struct FrameHeader {
 pub struct OutputHeader {
     pub t_ns: u64,
     pub seq: u64,
+    /// The order key (`piggyback_sdk::schedule`): the publisher's clock when it published,
+    /// never below an earlier message's of the same publisher. Hosts merge their inputs by it.
+    pub key_ns: u64,
+}
+
+impl OutputHeader {
+    /// A header whose order key is its time (a recorded message, a source's).
+    pub fn at(t_ns: u64, seq: u64) -> Self {
+        Self { t_ns, seq, key_ns: t_ns }
+    }
 }

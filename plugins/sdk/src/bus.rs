@@ -354,7 +354,8 @@ impl Bus {
             .service_builder(&service_name(s)?)
             .publish_subscribe::<[u8]>()
             .user_header::<H>()
-            .enable_safe_overflow(false)
+            // Heartbeats: the newest matter; a host busy for a while must not block them.
+            .enable_safe_overflow(s == names::BUS_HEALTH)
             .subscriber_max_buffer_size(buffer)
             .max_subscribers(self.opts.max_subscribers)
             .max_publishers(max_publishers)
@@ -682,40 +683,54 @@ pub struct OutputPublisher {
 }
 
 impl OutputPublisher {
-    /// Encodes `msg` straight into a loaned slice and publishes it; returns the sequence number.
+    /// Encodes `msg` straight into a loaned slice and publishes it, its order key its time;
+    /// returns the sequence number.
     pub fn publish<M: prost::Message + prost::Name>(
         &mut self,
         t_ns: u64,
         msg: &M,
     ) -> Result<u64, BusError> {
-        let len = msg.encoded_len();
+        self.publish_keyed(t_ns, t_ns, msg)
+    }
+
+    /// [`Self::publish`] with an order key of its own (`crate::schedule`).
+    pub fn publish_keyed<M: prost::Message + prost::Name>(
+        &mut self,
+        t_ns: u64,
+        key_ns: u64,
+        msg: &M,
+    ) -> Result<u64, BusError> {
+        let service = self.service;
+        self.send(t_ns, key_ns, msg.encoded_len(), |mut buf| {
+            msg.encode(&mut buf)
+                .map_err(|e| BusError::Encode { schema: service, reason: e.to_string() })
+        })
+    }
+
+    /// Publishes an already encoded message of the service's schema (a recorded one, played
+    /// back; its order key its time); returns the sequence number.
+    pub fn publish_encoded(&mut self, t_ns: u64, data: &[u8]) -> Result<u64, BusError> {
+        self.send(t_ns, t_ns, data.len(), |buf| {
+            buf.copy_from_slice(data);
+            Ok(())
+        })
+    }
+
+    fn send(
+        &mut self,
+        t_ns: u64,
+        key_ns: u64,
+        len: usize,
+        fill: impl FnOnce(&mut [u8]) -> Result<(), BusError>,
+    ) -> Result<u64, BusError> {
         let seq = self.seq;
         let err = |e: &dyn std::fmt::Debug| BusError::Send {
             service: self.service.into(),
             reason: format!("{e:?}"),
         };
         let mut loan = self.publisher.loan_slice(len).map_err(|e| err(&e))?;
-        *loan.user_header_mut() = OutputHeader { t_ns, seq };
-        let mut buf: &mut [u8] = loan.payload_mut();
-        msg.encode(&mut buf)
-            .map_err(|e| BusError::Encode { schema: self.service, reason: e.to_string() })?;
-        loan.send().map_err(|e| err(&e))?;
-        let _ = self.wake.notify();
-        self.seq += 1;
-        Ok(seq)
-    }
-
-    /// Publishes an already encoded message of the service's schema (a recorded one, played
-    /// back); returns the sequence number.
-    pub fn publish_encoded(&mut self, t_ns: u64, data: &[u8]) -> Result<u64, BusError> {
-        let seq = self.seq;
-        let err = |e: &dyn std::fmt::Debug| BusError::Send {
-            service: self.service.into(),
-            reason: format!("{e:?}"),
-        };
-        let mut loan = self.publisher.loan_slice(data.len()).map_err(|e| err(&e))?;
-        *loan.user_header_mut() = OutputHeader { t_ns, seq };
-        loan.payload_mut().copy_from_slice(data);
+        *loan.user_header_mut() = OutputHeader { t_ns, seq, key_ns };
+        fill(loan.payload_mut())?;
         loan.send().map_err(|e| err(&e))?;
         let _ = self.wake.notify();
         self.seq += 1;

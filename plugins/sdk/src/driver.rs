@@ -138,7 +138,8 @@ impl Driver {
         Ok(())
     }
 
-    fn deliver(&mut self, t_ns: u64, ev: &Event<'_>) -> Result<(), StageError> {
+    fn deliver(&mut self, t_ns: u64, key_ns: u64, ev: &Event<'_>) -> Result<(), StageError> {
+        self.out.set_key(key_ns);
         self.advance(t_ns)?;
         self.counters.events_in += 1;
         self.out.progress();
@@ -149,13 +150,13 @@ impl Driver {
     /// One IMU sample.
     pub fn imu(&mut self, s: &ImuSample) -> Result<(), StageError> {
         self.counters.imu_in += 1;
-        self.deliver(s.t_ns, &Event::Imu(s))
+        self.deliver(s.t_ns, s.t_ns, &Event::Imu(s))
     }
 
     /// One frame.
     pub fn frame(&mut self, header: &FrameHeader, data: &[u8]) -> Result<(), StageError> {
         self.counters.frames_in += 1;
-        self.deliver(header.t_ns, &Event::Frame { header, data })
+        self.deliver(header.t_ns, header.t_ns, &Event::Frame { header, data })
     }
 
     /// One message of another stage's output stream.
@@ -165,7 +166,7 @@ impl Driver {
         header: &OutputHeader,
         data: &[u8],
     ) -> Result<(), StageError> {
-        self.deliver(header.t_ns, &Event::Output { stream, header, data })
+        self.deliver(header.t_ns, header.key_ns, &Event::Output { stream, header, data })
     }
 
     /// A run event. A start while a run is open ends nothing (the stage sees the new start);
@@ -177,6 +178,20 @@ impl Driver {
         t_ns: u64,
         reason: &str,
     ) -> Result<(), StageError> {
+        self.run_event_keyed(run_id, kind, t_ns, t_ns, reason)
+    }
+
+    /// [`Self::run_event`] with the order key the source published it under (the time of the
+    /// sample it came before, [`crate::schedule`]).
+    pub fn run_event_keyed(
+        &mut self,
+        run_id: &str,
+        kind: RunKind,
+        t_ns: u64,
+        key_ns: u64,
+        reason: &str,
+    ) -> Result<(), StageError> {
+        self.out.set_key(key_ns);
         if kind.is_end() && self.run.as_deref() != Some(run_id) {
             return Ok(());
         }

@@ -61,7 +61,7 @@ impl Harness {
         t_ns: u64,
         msg: &M,
     ) -> Result<Vec<Published>, StageError> {
-        let header = OutputHeader { t_ns, seq: self.seq };
+        let header = OutputHeader::at(t_ns, self.seq);
         self.seq += 1;
         let data = msg.encode_to_vec();
         self.driver.output(stream, &header, &data)?;

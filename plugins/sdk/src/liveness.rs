@@ -22,6 +22,7 @@ pub struct Liveness {
     progress: AtomicU64,
     state: AtomicI32,
     idle: AtomicBool,
+    complete: AtomicU64,
 }
 
 impl Default for Liveness {
@@ -30,6 +31,7 @@ impl Default for Liveness {
             progress: AtomicU64::new(0),
             state: AtomicI32::new(State::Starting as i32),
             idle: AtomicBool::new(false),
+            complete: AtomicU64::new(0),
         }
     }
 }
@@ -59,6 +61,15 @@ impl Liveness {
 
     pub fn idle(&self) -> bool {
         self.idle.load(Ordering::Relaxed)
+    }
+
+    /// The stage's watermark ([`crate::schedule`]); it only grows.
+    pub fn set_complete(&self, through_ns: u64) {
+        self.complete.fetch_max(through_ns, Ordering::Relaxed);
+    }
+
+    pub fn complete(&self) -> u64 {
+        self.complete.load(Ordering::Relaxed)
     }
 }
 

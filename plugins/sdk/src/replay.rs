@@ -35,11 +35,14 @@
 
 use std::path::Path;
 
+use std::collections::VecDeque;
+
 use piggyback_proto::names::Stream;
-use piggyback_proto::shm::OutputHeader;
+use piggyback_proto::shm::{FrameHeader, ImuSample, OutputHeader};
 
 use crate::driver::Driver;
 use crate::input::{self, Flow, Input, InputError, InputReport, ReadOptions};
+use crate::schedule::{Control, Keyed, Merge};
 pub use crate::runs::RunRecord;
 use crate::runs::{END_COMMAND, InputEnd, RunDecision, RunSegmenter, SegmenterConfig};
 use crate::stage::{BoxError, Outputs, Published, RunKind, Stage, StageError};
@@ -161,6 +164,42 @@ pub struct Pipeline {
     inputs: Vec<crate::stage::Inputs>,
     produced: Vec<&'static str>,
     seq: Vec<u64>,
+    /// Each stage's input queues and merge ([`crate::schedule`], as the live runner's).
+    slots: Vec<Slot>,
+    /// The source's watermarks: its control, its data.
+    control_ns: u64,
+    source_ns: u64,
+}
+
+/// One queued input of a stage.
+enum Queued {
+    Control(Control),
+    Imu(ImuSample),
+    Frame { header: FrameHeader, data: Vec<u8> },
+    Output { stream: &'static Stream, header: OutputHeader, data: Vec<u8> },
+}
+
+impl Keyed for Queued {
+    fn key_ns(&self) -> u64 {
+        match self {
+            Queued::Control(c) => c.key_ns,
+            Queued::Imu(s) => s.t_ns,
+            Queued::Frame { header, .. } => header.t_ns,
+            Queued::Output { header, .. } => header.key_ns,
+        }
+    }
+}
+
+/// Merge inputs before the streams: control, IMU, frames (as the runner's).
+const FIRST_STREAM: usize = 3;
+
+/// A stage's queues (control, IMU, frames, its streams), its merge and its watermark.
+struct Slot {
+    queues: Vec<VecDeque<Queued>>,
+    merge: Merge<Queued>,
+    /// Per stream input: the stage of this pipeline that produces it (else the recording).
+    producers: Vec<Option<usize>>,
+    complete_ns: u64,
 }
 
 impl Pipeline {
@@ -168,8 +207,22 @@ impl Pipeline {
     pub fn new(stages: Vec<(String, Box<dyn Stage>)>) -> Result<Self, ReplayError> {
         let mut drivers = Vec::new();
         let mut produced = Vec::new();
-        for (name, stage) in stages {
+        let mut slots = Vec::new();
+        let mut producer_of: Vec<(&'static str, usize)> = Vec::new();
+        for (i, (name, stage)) in stages.into_iter().enumerate() {
             let decls = stage.outputs();
+            let streams = stage.inputs().streams;
+            let n = FIRST_STREAM + streams.len();
+            slots.push(Slot {
+                queues: (0..n).map(|_| VecDeque::new()).collect(),
+                merge: Merge::new(n),
+                producers: streams
+                    .iter()
+                    .map(|s| producer_of.iter().find(|(p, _)| *p == s.name).map(|&(_, k)| k))
+                    .collect(),
+                complete_ns: 0,
+            });
+            producer_of.extend(decls.iter().map(|d| (d.stream.name, i)));
             produced.extend(decls.iter().map(|d| d.stream.name));
             let out = Outputs::capture(&decls);
             let d = Driver::new(&name, stage, out)
@@ -178,7 +231,7 @@ impl Pipeline {
         }
         let seq = vec![0; drivers.len()];
         let inputs = drivers.iter().map(|d| d.stage().inputs()).collect();
-        Ok(Self { drivers, inputs, produced, seq })
+        Ok(Self { drivers, inputs, produced, seq, slots, control_ns: 0, source_ns: 0 })
     }
 
     /// What the reader must deliver: frames if a stage reads them; recorded streams that a
@@ -204,80 +257,140 @@ impl Pipeline {
         ReplayError::Stage { stage: d.name().to_string(), source }
     }
 
-    /// Routes what stage `from` published to the stages after it, then captures it.
-    fn route(&mut self, from: usize, out: &mut Vec<Captured>) -> Result<(), ReplayError> {
-        let msgs = self.drivers[from].take_captured();
-        for m in msgs {
+    /// Queues what stage `from` published for the stages after it that read it, and captures
+    /// it.
+    fn route(&mut self, from: usize, out: &mut Vec<Captured>) {
+        for m in self.drivers[from].take_captured() {
             for j in from + 1..self.drivers.len() {
-                let wants = self.drivers[j]
-                    .stage()
-                    .inputs()
-                    .streams
-                    .iter()
-                    .any(|s| s.name == m.stream.name);
-                if wants {
-                    let header = OutputHeader { t_ns: m.t_ns, seq: self.seq[from] };
-                    let r = self.drivers[j].output(m.stream, &header, &m.data);
-                    r.map_err(|e| Self::stage_err(&self.drivers[j], e))?;
-                    self.route(j, out)?;
+                if let Some(k) = self.inputs[j].streams.iter().position(|s| s.name == m.stream.name)
+                {
+                    let header = OutputHeader { t_ns: m.t_ns, seq: self.seq[from], key_ns: m.key_ns };
+                    self.slots[j].queues[FIRST_STREAM + k].push_back(Queued::Output {
+                        stream: m.stream,
+                        header,
+                        data: m.data.clone(),
+                    });
                 }
             }
             self.seq[from] += 1;
             out.push(Captured { stage: self.drivers[from].name().to_string(), message: m });
         }
-        Ok(())
     }
 
-    fn each(
-        &mut self,
-        out: &mut Vec<Captured>,
-        mut f: impl FnMut(&mut Driver) -> Result<(), StageError>,
-        filter: impl Fn(&crate::stage::Inputs) -> bool,
-    ) -> Result<(), ReplayError> {
-        for i in 0..self.drivers.len() {
-            if !filter(&self.inputs[i]) {
-                continue;
+    /// Runs every stage from `first` on over what may go of its queues, in pipeline order
+    /// (a stage's outputs reach only the stages after it), and updates their watermarks.
+    fn pump(&mut self, first: usize, out: &mut Vec<Captured>) -> Result<(), ReplayError> {
+        for i in first..self.drivers.len() {
+            let complete: Vec<u64> = (0..self.slots[i].queues.len())
+                .map(|k| match k {
+                    0 => self.control_ns,
+                    1 | 2 => self.source_ns,
+                    k => match self.slots[i].producers[k - FIRST_STREAM] {
+                        Some(p) => self.slots[p].complete_ns,
+                        None => self.source_ns,
+                    },
+                })
+                .collect();
+            loop {
+                let slot = &mut self.slots[i];
+                let queues = &mut slot.queues;
+                slot.merge
+                    .fill(|k| Ok::<_, std::convert::Infallible>(queues[k].pop_front()))
+                    .unwrap_or_else(|e| match e {});
+                let Some((_, item)) = slot.merge.take(|k| complete[k]) else {
+                    slot.complete_ns = crate::schedule::complete_through(
+                        self.drivers[i].outputs().key_ns(),
+                        slot.merge.next_key(|k| complete[k]),
+                    );
+                    break;
+                };
+                let d = &mut self.drivers[i];
+                let r = match &item {
+                    Queued::Control(c) => {
+                        let e = &c.event;
+                        match RunKind::from_pb(e.kind()) {
+                            Some(kind) => {
+                                d.run_event_keyed(&e.run_id, kind, e.t_ns, c.key_ns, &e.reason)
+                            }
+                            None => Ok(()),
+                        }
+                    }
+                    Queued::Imu(s) => d.imu(s),
+                    Queued::Frame { header, data } => d.frame(header, data),
+                    Queued::Output { stream, header, data } => d.output(stream, header, data),
+                };
+                r.map_err(|e| Self::stage_err(&self.drivers[i], e))?;
+                self.route(i, out);
             }
-            f(&mut self.drivers[i]).map_err(|e| Self::stage_err(&self.drivers[i], e))?;
-            self.route(i, out)?;
         }
         Ok(())
     }
 
-    /// Hands one input to the stages that read it.
+    /// Hands one input of the source (keyed by its time) to the stages that read it.
     pub fn feed(&mut self, input: &Input, out: &mut Vec<Captured>) -> Result<(), ReplayError> {
-        match input {
-            Input::Imu(s) => self.each(out, |d| d.imu(s), |i| i.imu),
-            Input::Frame { header, data } => {
-                self.each(out, |d| d.frame(header, data), |i| i.frames)
-            }
-            Input::Output { stream, t_ns, seq, data } => {
-                let header = OutputHeader { t_ns: *t_ns, seq: *seq };
-                let name = stream.name;
-                self.each(
-                    out,
-                    |d| d.output(stream, &header, data),
-                    |i| i.streams.iter().any(|s| s.name == name),
-                )
+        let t = input.t_ns();
+        for (i, inputs) in self.inputs.iter().enumerate() {
+            let q = &mut self.slots[i].queues;
+            match input {
+                Input::Imu(s) if inputs.imu => q[1].push_back(Queued::Imu(*s)),
+                Input::Frame { header, data } if inputs.frames => {
+                    q[2].push_back(Queued::Frame { header: *header, data: data.clone() })
+                }
+                Input::Output { stream, t_ns, seq, data } => {
+                    if let Some(k) = inputs.streams.iter().position(|s| s.name == stream.name) {
+                        q[FIRST_STREAM + k].push_back(Queued::Output {
+                            stream,
+                            header: OutputHeader::at(*t_ns, *seq),
+                            data: data.clone(),
+                        });
+                    }
+                }
+                _ => {}
             }
         }
+        // The source publishes in key order, run events before the sample of their key.
+        self.control_ns = self.control_ns.max(t);
+        self.source_ns = self.source_ns.max(t.saturating_sub(1));
+        self.pump(0, out)
     }
 
-    /// A run event to every stage.
-    pub fn run_event(
+    /// A run event, keyed `key_ns`, to every stage (the time of the sample the source publishes
+    /// it before; past the last input for the end of the input).
+    fn run_event(
         &mut self,
-        run_id: &str,
-        kind: RunKind,
-        t_ns: u64,
-        reason: &str,
+        d: &RunDecision,
+        key_ns: u64,
         out: &mut Vec<Captured>,
     ) -> Result<(), ReplayError> {
-        self.each(out, |d| d.run_event(run_id, kind, t_ns, reason), |_| true)
+        for slot in &mut self.slots {
+            slot.queues[0].push_back(Queued::Control(Control { event: d.to_pb(), key_ns }));
+        }
+        self.control_ns = self.control_ns.max(key_ns);
+        self.pump(0, out)
     }
 
-    /// Stops every stage.
-    pub fn stop(&mut self, out: &mut Vec<Captured>) -> Result<(), ReplayError> {
-        self.each(out, |d| d.stop(), |_| true)
+    /// The end of the source: every queue drains, then each stage stops (what it publishes
+    /// then reaches the stages after it before they stop).
+    fn finish(&mut self, out: &mut Vec<Captured>) -> Result<(), ReplayError> {
+        self.control_ns = u64::MAX;
+        self.source_ns = u64::MAX;
+        self.pump(0, out)?;
+        for i in 0..self.drivers.len() {
+            self.drivers[i].stop().map_err(|e| Self::stage_err(&self.drivers[i], e))?;
+            self.route(i, out);
+            self.slots[i].complete_ns = u64::MAX;
+            self.pump(i + 1, out)?;
+        }
+        Ok(())
+    }
+
+    /// Starts over on the source's side (a new input; the stages go on).
+    fn begin(&mut self) {
+        self.control_ns = 0;
+        self.source_ns = 0;
+        for s in &mut self.slots {
+            s.complete_ns = 0;
+        }
     }
 
     fn errors(&self) -> Vec<(String, u64, String)> {
@@ -290,10 +403,11 @@ impl Pipeline {
             .collect()
     }
 
-    /// A decided run event to every stage, noted in `runs`.
+    /// A decided run event, keyed `key_ns`, to every stage, noted in `runs`.
     fn decision(
         &mut self,
         d: &RunDecision,
+        key_ns: u64,
         runs: &mut Vec<RunRecord>,
         out: &mut Vec<Captured>,
     ) -> Result<(), ReplayError> {
@@ -302,9 +416,14 @@ impl Pipeline {
         let ev = d.to_pb();
         out.push(Captured {
             stage: RUNS_STAGE.to_string(),
-            message: Published { stream: &names::CONTROL, t_ns: d.t_ns, data: ev.encode_to_vec() },
+            message: Published {
+                stream: &names::CONTROL,
+                t_ns: d.t_ns,
+                key_ns,
+                data: ev.encode_to_vec(),
+            },
         });
-        self.run_event(&d.run_id, d.kind, d.t_ns, &d.reason, out)
+        self.run_event(d, key_ns, out)
     }
 
     /// Replays the inputs of `path` (see the module docs).
@@ -336,6 +455,7 @@ impl Pipeline {
             t.sort_unstable();
             commands.extend(t);
         }
+        self.begin();
         let mut out = Vec::new();
         let mut runs: Vec<RunRecord> = Vec::new();
         let mut framed: Option<String> = None;
@@ -354,7 +474,7 @@ impl Pipeline {
                             t_ns: t,
                             reason: "replay".into(),
                         };
-                        self.decision(&d, &mut runs, &mut out)?;
+                        self.decision(&d, t, &mut runs, &mut out)?;
                         framed = Some(d.run_id);
                     }
                     return self.feed(&input, &mut out);
@@ -367,7 +487,7 @@ impl Pipeline {
                             }
                         }
                         for d in seg.imu(s) {
-                            self.decision(&d, &mut runs, &mut out)?;
+                            self.decision(&d, s.t_ns, &mut runs, &mut out)?;
                         }
                         let from = out.len();
                         self.feed(&input, &mut out)?;
@@ -412,9 +532,9 @@ impl Pipeline {
             (None, None) => None,
         };
         if let Some(d) = end {
-            self.decision(&d, &mut runs, &mut out)?;
+            self.decision(&d, last_t.saturating_add(1), &mut runs, &mut out)?;
         }
-        self.stop(&mut out)?;
+        self.finish(&mut out)?;
         Ok(ReplayOutput {
             published: out,
             input: report,
@@ -431,6 +551,7 @@ impl Pipeline {
         spec: &RunSpec,
         inputs: impl IntoIterator<Item = Input>,
     ) -> Result<ReplayOutput, ReplayError> {
+        self.begin();
         let mut out = Vec::new();
         let mut last_t = None;
         let mut runs = Vec::new();
@@ -444,7 +565,7 @@ impl Pipeline {
                     reason: "replay".into(),
                 };
                 RunRecord::note(&mut runs, &d);
-                self.run_event(&d.run_id, d.kind, t, &d.reason, &mut out)?;
+                self.run_event(&d, t, &mut out)?;
             }
             last_t = Some(last_t.map_or(t, |l: u64| l.max(t)));
             self.feed(&input, &mut out)?;
@@ -458,9 +579,9 @@ impl Pipeline {
                 reason: "end of input".into(),
             };
             RunRecord::note(&mut runs, &d);
-            self.run_event(&d.run_id, d.kind, t, &d.reason, &mut out)?;
+            self.run_event(&d, t.saturating_add(1), &mut out)?;
         }
-        self.stop(&mut out)?;
+        self.finish(&mut out)?;
         Ok(ReplayOutput {
             published: out,
             input: InputReport::default(),

@@ -53,7 +53,7 @@ use crate::bus::{
 use crate::driver::Driver;
 use crate::input::{self, Flow, Input, ReadOptions};
 use crate::liveness::Liveness;
-use crate::schedule::{Merge, RunControl, Timed};
+use crate::schedule::{self, Control, Keyed, Merge, Producers};
 use crate::stage::{OutputDecl, Outputs, RunKind, Stage, StageError};
 
 /// Exit status of a stage process parked by a fatal error (the supervisor does not restart it).
@@ -104,6 +104,9 @@ const CAUGHT_UP_NS: u64 = 60_000_000;
 /// the stages see the samples on the dock; the orientation filter converges there).
 const WARM_UP_NS: u64 = 30_000_000_000;
 
+/// The shortest spacing of the heartbeats that tell a watermark that moved.
+const IMMEDIATE: Duration = Duration::from_millis(5);
+
 /// How long a stopping stage keeps its publishers alive after its last message.
 const LINGER: Duration = Duration::from_millis(200);
 
@@ -129,95 +132,180 @@ struct Host {
     skip_outputs_until: Option<u64>,
     /// IMU samples taken off the queue while waiting for the history.
     early: VecDeque<ImuSample>,
-    /// Run events read from the control queue and not yet due.
-    pending: RunControl,
+    /// Run events read from the control queue and not yet handed on.
+    control_q: VecDeque<Control>,
+    /// The heads of the inputs: control, IMU, frames, then the streams ([`crate::schedule`]).
+    merge: Merge<Item>,
+    /// The producers' watermarks, from the heartbeats.
+    health: OutputSubscriber,
+    producers: Producers,
+    /// The largest key received on any input, and per stream the last key received.
+    seen_ns: u64,
+    last_key: Vec<u64>,
 }
 
 /// The head of one of a host's input queues.
 enum Item {
+    Control(Control),
     Imu(ImuSample),
     Frame(FrameSample),
     Output(OutputSample),
 }
 
-impl Timed for Item {
-    fn t_ns(&self) -> u64 {
+impl Keyed for Item {
+    fn key_ns(&self) -> u64 {
         match self {
+            Item::Control(c) => c.key_ns,
             Item::Imu(s) => s.t_ns,
             Item::Frame(f) => f.user_header().t_ns,
-            Item::Output(m) => m.user_header().t_ns,
+            Item::Output(m) => m.user_header().key_ns,
         }
     }
 }
+
+/// Merge inputs before the streams: control, IMU, frames.
+const FIRST_STREAM: usize = 3;
 
 impl Host {
     fn imu_sample(&mut self, d: &mut Driver, s: &ImuSample) -> Result<(), StageError> {
         if self.skip_imu_until.is_some_and(|t| s.t_ns <= t) {
             return Ok(());
         }
-        self.control_due(d, s.t_ns)?;
         self.first_seq.get_or_insert(s.seq);
         self.last_seq = Some(s.seq);
         d.imu(s)
     }
 
-    /// Drains the data queues, handing the items on in time order across them
-    /// ([`Merge`]: the oldest head goes first; ties: IMU, then frames, then outputs in input
-    /// order), so a run event falls between the same items as in a replay; returns how many
-    /// items were handled.
-    fn drain_data(&mut self, d: &mut Driver) -> Result<u64, StageError> {
-        let mut n = 0;
-        let mut merge = Merge::new(2 + self.streams.len());
-        loop {
-            let next = merge.next(|k| -> Result<Option<Item>, BusError> {
-                Ok(match k {
-                    0 => match self.early.pop_front() {
-                        Some(s) => Some(Item::Imu(s)),
-                        None => match self.imu.as_mut() {
-                            Some(sub) => sub.try_recv()?.map(Item::Imu),
-                            None => None,
-                        },
-                    },
-                    1 => match self.frames.as_mut() {
-                        Some(sub) => sub.try_recv()?.map(Item::Frame),
-                        None => None,
-                    },
-                    k => self.streams[k - 2].1.try_recv()?.map(Item::Output),
-                })
-            })?;
-            let Some((k, item)) = next else { break };
-            n += 1;
-            match item {
-                Item::Imu(s) => self.imu_sample(d, &s)?,
-                Item::Frame(f) => {
-                    let header = *f.user_header();
-                    if self.skip_frames_until.is_some_and(|t| header.t_ns <= t) {
-                        continue;
-                    }
-                    self.control_due(d, header.t_ns)?;
-                    let data = f.payload();
-                    if is_shared_memory(data.as_ptr()) {
-                        self.frames_in_place += 1;
-                    }
-                    d.frame(&header, data)?;
-                }
-                Item::Output(m) => {
-                    let stream: &'static names::Stream = self.streams[k - 2].0;
-                    if self.skip_outputs_until.is_some_and(|t| m.user_header().t_ns <= t) {
-                        continue;
-                    }
-                    self.control_due(d, m.user_header().t_ns)?;
-                    d.output(stream, m.user_header(), m.payload())?;
+    /// The next item of input `k` off its queue (see [`FIRST_STREAM`]).
+    fn fill(&mut self, k: usize) -> Result<Option<Item>, BusError> {
+        let item = match k {
+            0 => {
+                self.read_control()?;
+                self.control_q.pop_front().map(Item::Control)
+            }
+            1 => match self.early.pop_front() {
+                Some(s) => Some(Item::Imu(s)),
+                None => match self.imu.as_mut() {
+                    Some(sub) => sub.try_recv()?.map(Item::Imu),
+                    None => None,
+                },
+            },
+            2 => match self.frames.as_mut() {
+                Some(sub) => sub.try_recv()?.map(Item::Frame),
+                None => None,
+            },
+            k => self.streams[k - FIRST_STREAM].1.try_recv()?.map(Item::Output),
+        };
+        if let Some(it) = &item {
+            let key = it.key_ns();
+            self.seen_ns = self.seen_ns.max(key);
+            if k >= FIRST_STREAM {
+                self.last_key[k - FIRST_STREAM] = key;
+            }
+        }
+        Ok(item)
+    }
+
+    /// Reads the producers' heartbeats.
+    fn read_health(&mut self) -> Result<(), BusError> {
+        let now = Instant::now();
+        while let Some(m) = self.health.try_recv()? {
+            if let Ok(st) = pb::StageStatus::decode(m.payload()) {
+                self.producers.observe(&st, now);
+            }
+        }
+        Ok(())
+    }
+
+    /// The watermark of input `k`, given `seen`: the largest key received before the queues
+    /// were last polled. Whatever the source published before an item that was received is
+    /// in its queue by then (it publishes in key order, run events before the sample of their
+    /// key), so the source's streams are complete through `seen − 1`, its control through
+    /// `seen`; its heartbeats say more when nothing comes. A stage's stream: its producer's
+    /// heartbeat, or the key it last sent − 1.
+    fn complete(&self, k: usize, seen: u64, now: Instant) -> u64 {
+        let source = self.producers.source_ns();
+        match k {
+            0 => source.max(seen),
+            1 | 2 => source.max(seen.saturating_sub(1)),
+            k => {
+                let stream = self.streams[k - FIRST_STREAM].0;
+                let last = self.last_key[k - FIRST_STREAM].saturating_sub(1);
+                if stream.is_stage_output() {
+                    self.producers.stream_ns(stream.name, now).max(last)
+                } else {
+                    source.max(seen.saturating_sub(1)).max(last)
                 }
             }
         }
-        Ok(n)
     }
 
-    fn control_event(&mut self, d: &mut Driver, ev: &pb::RunEvent) -> Result<(), StageError> {
+    /// Hands on the items that may go, in key order across the inputs under their watermarks
+    /// ([`crate::schedule`]); with `flush` (the host stops: nothing more comes) every item
+    /// queued. Returns how many items were handled; updates the stage's own watermark.
+    fn drain_data(&mut self, d: &mut Driver, flush: bool) -> Result<u64, StageError> {
+        let mut n = 0;
+        self.read_health()?;
+        let mut merge = std::mem::replace(&mut self.merge, Merge::new(0));
+        let result = (|| -> Result<(), StageError> {
+            loop {
+                merge.fill(|k| self.fill(k))?;
+                // What arrived before this second look is all in the queues now.
+                let seen = self.seen_ns;
+                merge.fill(|k| self.fill(k))?;
+                let now = Instant::now();
+                let next = if flush {
+                    merge.take(|_| u64::MAX)
+                } else {
+                    merge.take(|k| self.complete(k, seen, now))
+                };
+                let Some((k, item)) = next else {
+                    let through = schedule::complete_through(
+                        d.outputs().key_ns(),
+                        merge.next_key(|k| self.complete(k, seen, now)),
+                    );
+                    self.beat.live.set_complete(through);
+                    return Ok(());
+                };
+                n += 1;
+                self.hand_on(d, k, item)?;
+            }
+        })();
+        self.merge = merge;
+        result.map(|()| n)
+    }
+
+    fn hand_on(&mut self, d: &mut Driver, k: usize, item: Item) -> Result<(), StageError> {
+        match item {
+            Item::Control(c) => self.control_event(d, &c)?,
+            Item::Imu(s) => self.imu_sample(d, &s)?,
+            Item::Frame(f) => {
+                let header = *f.user_header();
+                if self.skip_frames_until.is_some_and(|t| header.t_ns <= t) {
+                    return Ok(());
+                }
+                let data = f.payload();
+                if is_shared_memory(data.as_ptr()) {
+                    self.frames_in_place += 1;
+                }
+                d.frame(&header, data)?;
+            }
+            Item::Output(m) => {
+                let stream: &'static names::Stream = self.streams[k - FIRST_STREAM].0;
+                if self.skip_outputs_until.is_some_and(|t| m.user_header().t_ns <= t) {
+                    return Ok(());
+                }
+                d.output(stream, m.user_header(), m.payload())?;
+            }
+        }
+        Ok(())
+    }
+
+    fn control_event(&mut self, d: &mut Driver, c: &Control) -> Result<(), StageError> {
+        let ev = &c.event;
         let Some(kind) = RunKind::from_pb(ev.kind()) else { return Ok(()) };
         let open = d.run() == Some(ev.run_id.as_str());
-        d.run_event(&ev.run_id, kind, ev.t_ns, &ev.reason)?;
+        d.run_event_keyed(&ev.run_id, kind, ev.t_ns, c.key_ns, &ev.reason)?;
         if kind.is_end() {
             if open {
                 tracing::info!(stage = %self.name, run = %ev.run_id, kind = kind.as_str(), "end of run handled");
@@ -232,43 +320,19 @@ impl Host {
         Ok(())
     }
 
-    /// Reads the control queue into `pending`; returns how many messages it read.
-    fn read_control(&mut self) -> Result<u64, StageError> {
+    /// Reads the control queue into `control_q`; returns how many messages it read.
+    fn read_control(&mut self) -> Result<u64, BusError> {
         let mut n = 0;
         while let Some(m) = self.control.try_recv()? {
             n += 1;
             match pb::RunEvent::decode(m.payload()) {
-                Ok(ev) => self.pending.push(ev),
+                Ok(event) => {
+                    self.control_q.push_back(Control { event, key_ns: m.user_header().key_ns })
+                }
                 Err(e) => {
                     tracing::warn!(stage = %self.name, error = %e, "undecodable run-control message")
                 }
             }
-        }
-        Ok(n)
-    }
-
-    /// Reads the control queue, then applies the pending run events due before an item at
-    /// `t_ns`.
-    fn control_due(&mut self, d: &mut Driver, t_ns: u64) -> Result<(), StageError> {
-        self.read_control()?;
-        self.apply_due(d, t_ns)
-    }
-
-    /// Applies the pending run events due before an item at `t_ns` (a start at or before it,
-    /// an end before it).
-    fn apply_due(&mut self, d: &mut Driver, t_ns: u64) -> Result<(), StageError> {
-        while let Some(ev) = self.pending.due(t_ns) {
-            self.control_event(d, &ev)?;
-        }
-        Ok(())
-    }
-
-    /// Applies every pending run event (their data has all been handled).
-    fn control_all(&mut self, d: &mut Driver) -> Result<u64, StageError> {
-        let mut n = 0;
-        while let Some(ev) = self.pending.any() {
-            n += 1;
-            self.control_event(d, &ev)?;
         }
         Ok(n)
     }
@@ -312,6 +376,7 @@ impl Host {
             figures: health.figures.into_iter().collect(),
             progress: self.beat.live.progress(),
             idle: self.beat.live.idle(),
+            complete_ns: self.beat.live.complete(),
         }
     }
 
@@ -326,6 +391,16 @@ impl Host {
     fn refresh(&mut self, d: &Driver) {
         let st = self.status(d, self.beat.live.state());
         *self.beat.snapshot.lock().unwrap_or_else(PoisonError::into_inner) = st;
+    }
+
+    /// Hands on the queued run events keyed at or before an item keyed `key_ns` (history).
+    fn apply_due(&mut self, d: &mut Driver, key_ns: u64) -> Result<(), StageError> {
+        while self.control_q.front().is_some_and(|c| c.key_ns <= key_ns) {
+            if let Some(c) = self.control_q.pop_front() {
+                self.control_event(d, &c)?;
+            }
+        }
+        Ok(())
     }
 
     /// Rebuilds the stage's state from the run in `path` (see the module docs).
@@ -384,8 +459,8 @@ impl Host {
                 if at < start_at && (is_control || input.t_ns() + WARM_UP_NS < start_t) {
                     return Ok(Flow::Continue(()));
                 }
-                // Run events go through `pending` and are applied by the live rule (before
-                // the first item they are due for), whatever order the recorder wrote them in.
+                // Run events queue up as live ones do and go before the first item of their key
+                // or later, whatever order the recorder wrote them in.
                 if let Input::Output { stream, data, .. } = &input
                     && stream.name == names::CONTROL.name
                 {
@@ -394,7 +469,7 @@ impl Host {
                     }
                     control_until = Some(at);
                     if let Ok(ev) = pb::RunEvent::decode(data.as_slice()) {
-                        self.pending.push(ev);
+                        self.control_q.push_back(Control::recorded(ev));
                     }
                     return Ok(Flow::Continue(()));
                 }
@@ -421,7 +496,7 @@ impl Host {
                         }
                         outputs_until = Some(*t_ns);
                         self.recovered += 1;
-                        let header = OutputHeader { t_ns: *t_ns, seq: *seq };
+                        let header = OutputHeader::at(*t_ns, *seq);
                         self.apply_due(d, *t_ns).and_then(|()| d.output(stream, &header, data))
                     }
                 };
@@ -496,6 +571,7 @@ impl Beat {
         st.state = self.live.state() as i32;
         st.progress = self.live.progress();
         st.idle = self.live.idle();
+        st.complete_ns = self.live.complete();
         self.publisher.lock().unwrap_or_else(PoisonError::into_inner).publish(st.t_ns, &st)?;
         Ok(())
     }
@@ -635,7 +711,12 @@ pub fn run_built(
         skip_frames_until: None,
         skip_outputs_until: None,
         early: VecDeque::new(),
-        pending: RunControl::default(),
+        control_q: VecDeque::new(),
+        merge: Merge::new(FIRST_STREAM + inputs.streams.len()),
+        health: bus.output_subscriber(names::BUS_HEALTH)?,
+        producers: Producers::new(Instant::now()),
+        seen_ns: 0,
+        last_key: vec![0; inputs.streams.len()],
     };
     let mut out = Outputs::on_bus(&bus, &decls)?;
     out.set_liveness(beat.live.clone());
@@ -652,17 +733,19 @@ pub fn run_built(
         host.heartbeat(&d, stage_status::State::Running)?;
         tracing::info!(pid = std::process::id(), "stage running");
         let mut last_beat = Instant::now();
+        let mut last_complete = 0;
         while !stop.load(Ordering::Relaxed) {
-            let fetched = host.read_control()?;
-            let mut n = host.drain_data(&mut d)?;
-            if n == 0 {
-                // A pass over every data queue, begun after these events were read, found
-                // nothing: their data is all handled.
-                n += host.control_all(&mut d)?;
-            }
-            n += fetched;
-            if last_beat.elapsed() >= opts.heartbeat {
+            let n = host.drain_data(&mut d, false)?;
+            let complete = host.beat.live.complete();
+            // A watermark that moved is told at once (consumers wait on it), not at the next
+            // beat; but at most every IMMEDIATE.
+            let tell = complete > last_complete && last_beat.elapsed() >= IMMEDIATE;
+            if tell || last_beat.elapsed() >= opts.heartbeat {
                 host.refresh(&d);
+                if tell {
+                    host.beat.beat()?;
+                }
+                last_complete = complete;
                 last_beat = Instant::now();
             }
             if n == 0 {
@@ -673,9 +756,7 @@ pub fn run_built(
                 woke?;
             }
         }
-        host.read_control()?;
-        host.drain_data(&mut d)?;
-        host.control_all(&mut d)?;
+        host.drain_data(&mut d, true)?;
         d.stop()
     })();
     match result {

@@ -260,6 +260,8 @@ pub trait Stage: Send {
 pub struct Published {
     pub stream: &'static Stream,
     pub t_ns: u64,
+    /// Its order key ([`crate::schedule`]): the publisher's clock when it published.
+    pub key_ns: u64,
     pub data: Vec<u8>,
 }
 
@@ -275,6 +277,9 @@ pub struct Outputs {
     allowed: Vec<&'static Stream>,
     published: u64,
     now_ns: u64,
+    /// The largest order key of the events handed to the stage: what it publishes is keyed no
+    /// lower ([`crate::schedule`]).
+    key_ns: u64,
     run_id: String,
     muted: bool,
     liveness: Option<std::sync::Arc<crate::liveness::Liveness>>,
@@ -301,6 +306,7 @@ impl Outputs {
             allowed: decls.iter().map(|d| d.stream).collect(),
             published: 0,
             now_ns: 0,
+            key_ns: 0,
             run_id: String::new(),
             muted: false,
             liveness: None,
@@ -335,6 +341,16 @@ impl Outputs {
         self.now_ns = self.now_ns.max(t_ns);
     }
 
+    /// The order key of what the stage publishes now: its clock, or the key of the event it
+    /// handles if that is later.
+    pub fn key_ns(&self) -> u64 {
+        self.now_ns.max(self.key_ns)
+    }
+
+    pub(crate) fn set_key(&mut self, key_ns: u64) {
+        self.key_ns = self.key_ns.max(key_ns);
+    }
+
     pub(crate) fn set_run(&mut self, run_id: &str) {
         self.run_id.clear();
         self.run_id.push_str(run_id);
@@ -367,13 +383,16 @@ impl Outputs {
         if self.muted {
             return Ok(());
         }
+        let key_ns = self.key_ns();
         match &mut self.sink {
             Sink::Bus(map) => {
                 if let Some(p) = map.get_mut(stream.name) {
-                    p.publish(t_ns, msg)?;
+                    p.publish_keyed(t_ns, key_ns, msg)?;
                 }
             }
-            Sink::Capture(v) => v.push(Published { stream, t_ns, data: msg.encode_to_vec() }),
+            Sink::Capture(v) => {
+                v.push(Published { stream, t_ns, key_ns, data: msg.encode_to_vec() })
+            }
         }
         self.published += 1;
         Ok(())
