@@ -359,7 +359,7 @@ mod tests {
         for i in 0..10 {
             let t = trajectory(&format!("r{i}"));
             let data = t.encode_to_vec();
-            let header = piggyback_proto::shm::OutputHeader { t_ns: i, seq: i };
+            let header = piggyback_proto::shm::OutputHeader::at(i, i);
             s.on_event(
                 &Event::Output { stream: &names::TRAJECTORY, header: &header, data: &data },
                 &mut out,

@@ -163,7 +163,7 @@ impl Producers {
         p.complete_ns = p.complete_ns.max(st.complete_ns);
         p.done = done;
         p.last = now;
-        if !st.outputs.is_empty() || done {
+        if !st.outputs.is_empty() {
             p.streams = st.outputs.iter().map(|o| o.name.clone()).collect();
         }
     }
@@ -219,115 +219,187 @@ mod tests {
     #[derive(Debug, Clone, PartialEq)]
     struct It(u64, &'static str);
 
-    impl Timed for It {
-        fn t_ns(&self) -> u64 {
+    impl Keyed for It {
+        fn key_ns(&self) -> u64 {
             self.0
         }
     }
 
-    fn drain(queues: &mut [VecDeque<It>]) -> Vec<(usize, It)> {
+    fn drain(queues: &mut [VecDeque<It>]) -> Vec<(usize, u64)> {
         let mut m = Merge::new(queues.len());
         let mut out = Vec::new();
-        while let Some(x) =
-            m.next(|k| Ok::<_, ()>(queues[k].pop_front())).unwrap_or_else(|()| unreachable!())
+        while let Some((k, it)) = m
+            .next(|k| Ok::<_, ()>(queues[k].pop_front()), |_| u64::MAX)
+            .unwrap_or_else(|()| unreachable!())
         {
-            out.push(x);
+            out.push((k, it.0));
         }
         out
     }
 
     #[test]
-    fn the_oldest_head_goes_first_and_ties_go_to_the_lower_input() {
+    fn the_lowest_key_goes_first_and_ties_go_to_the_lower_input() {
         let mut q = [
             VecDeque::from([It(10, "imu"), It(30, "imu"), It(50, "imu")]),
             VecDeque::from([It(30, "frame"), It(40, "frame")]),
             VecDeque::from([It(5, "pose"), It(30, "pose"), It(60, "pose")]),
         ];
-        let got: Vec<(usize, u64)> = drain(&mut q).into_iter().map(|(k, i)| (k, i.0)).collect();
         assert_eq!(
-            got,
+            drain(&mut q),
             vec![(2, 5), (0, 10), (0, 30), (1, 30), (2, 30), (1, 40), (0, 50), (2, 60)]
         );
     }
 
     #[test]
-    fn a_queue_that_fills_later_joins_the_merge() {
+    fn a_head_waits_for_an_input_that_may_still_bring_something_before_it() {
+        // frames (0) and poses (1): the poses lag
         let mut m = Merge::new(2);
-        let mut a = VecDeque::from([It(1, "a"), It(3, "a")]);
-        let mut b: VecDeque<It> = VecDeque::new();
-        let mut next = |a: &mut VecDeque<It>, b: &mut VecDeque<It>| {
-            m.next(|k| Ok::<_, ()>(if k == 0 { a.pop_front() } else { b.pop_front() }))
-                .unwrap_or_else(|()| unreachable!())
-                .map(|(_, i)| i.0)
+        let mut frames = VecDeque::from([It(30, "frame")]);
+        let mut poses: VecDeque<It> = VecDeque::new();
+        let mut poses_through = 10;
+        let mut step = |frames: &mut VecDeque<It>, poses: &mut VecDeque<It>, through: u64| {
+            m.next(
+                |k| Ok::<_, ()>(if k == 0 { frames.pop_front() } else { poses.pop_front() }),
+                |k| if k == 0 { 0 } else { through },
+            )
+            .unwrap_or_else(|()| unreachable!())
+            .map(|(_, i)| i.0)
         };
-        assert_eq!(next(&mut a, &mut b), Some(1));
-        b.push_back(It(2, "b"));
-        // 3 was taken as a's head; b's 2 is older and goes first
-        assert_eq!(next(&mut a, &mut b), Some(2));
-        assert_eq!(next(&mut a, &mut b), Some(3));
-        assert_eq!(next(&mut a, &mut b), None);
+        assert_eq!(step(&mut frames, &mut poses, poses_through), None, "a pose before 30 may come");
+        poses.push_back(It(20, "pose"));
+        assert_eq!(step(&mut frames, &mut poses, poses_through), Some(20));
+        poses_through = 28;
+        assert_eq!(step(&mut frames, &mut poses, poses_through), None, "a pose at 29 may come");
+        // complete through 29: a pose at 30 would go after the frame (the higher input)
+        poses_through = 29;
+        assert_eq!(step(&mut frames, &mut poses, poses_through), Some(30));
+    }
+
+    #[test]
+    fn on_a_tie_a_lower_input_must_be_complete_through_the_key_itself() {
+        let mut m = Merge::new(2);
+        let mut q = [VecDeque::new(), VecDeque::from([It(30, "b")])];
+        let through = std::cell::Cell::new(29);
+        let mut next = |q: &mut [VecDeque<It>; 2]| {
+            m.next(|k| Ok::<_, ()>(q[k].pop_front()), |_| through.get())
+                .unwrap_or_else(|()| unreachable!())
+                .map(|(k, i)| (k, i.0))
+        };
+        assert_eq!(next(&mut q), None, "input 0 may still bring a 30, which goes first");
+        through.set(30);
+        assert_eq!(next(&mut q), Some((1, 30)));
     }
 
     #[test]
     fn a_failing_queue_stops_the_merge_with_its_error() {
         let mut m: Merge<It> = Merge::new(2);
-        let r = m.next(|k| if k == 1 { Err("bus gone") } else { Ok(Some(It(1, "a"))) });
+        let r = m.next(|k| if k == 1 { Err("bus gone") } else { Ok(Some(It(1, "a"))) }, |_| 0);
         assert_eq!(r.unwrap_err(), "bus gone");
     }
 
-    fn ev(kind: pb::run_event::Kind, t_ns: u64) -> pb::RunEvent {
-        pb::RunEvent { run_id: "r".into(), kind: kind as i32, t_ns, ..Default::default() }
-    }
-
+    /// The property the live runner rests on: whatever order the items of two producers
+    /// arrive in, and however their watermarks lag, the consumer takes them in one order — the
+    /// sorted merge the replay engine gives.
     #[test]
-    fn a_start_comes_before_its_sample_and_an_end_after_it() {
-        use pb::run_event::Kind;
-        let mut c = RunControl::default();
-        c.push(ev(Kind::Started, 20));
-        c.push(ev(Kind::Docked, 40));
-        assert!(c.due(19).is_none(), "not yet started");
-        assert_eq!(c.due(20).map(|e| e.t_ns), Some(20), "the start before the sample at 20");
-        assert!(c.due(40).is_none(), "the sample at the end's time is the run's last");
-        assert_eq!(c.due(41).map(|e| e.t_ns), Some(40));
-        assert!(c.is_empty());
-    }
-
-    #[test]
-    fn events_are_due_in_order_and_the_rest_flush_when_the_data_is_handled() {
-        use pb::run_event::Kind;
-        let mut c = RunControl::default();
-        c.push(ev(Kind::Docked, 100));
-        c.push(ev(Kind::Started, 50)); // a start published after the end: waits for it
-        assert!(c.due(60).is_none(), "the end at 100 is not due, so nor is what follows");
-        assert_eq!(c.any().map(|e| e.t_ns), Some(100));
-        assert_eq!(c.any().map(|e| e.t_ns), Some(50));
-        assert!(c.any().is_none());
-    }
-
-    /// The runner's loop over in-memory queues: every sample of a run is handled inside it.
-    #[test]
-    fn samples_between_runs_stream_on_and_a_run_frames_its_own() {
-        use pb::run_event::Kind;
-        let mut q = [
-            VecDeque::from((0..10).map(|i| It(i * 10, "imu")).collect::<Vec<_>>()),
-            VecDeque::from([It(35, "frame"), It(75, "frame")]),
-        ];
-        let mut c = RunControl::default();
-        c.push(ev(Kind::Started, 30));
-        c.push(ev(Kind::Docked, 60));
-        let mut m = Merge::new(2);
-        let mut open = false;
-        let mut inside = Vec::new();
-        while let Some((_, it)) =
-            m.next(|k| Ok::<_, ()>(q[k].pop_front())).unwrap_or_else(|()| unreachable!())
-        {
-            while let Some(e) = c.due(it.0) {
-                open = e.kind() == Kind::Started;
+    fn arrival_order_and_lagging_watermarks_do_not_change_the_order() {
+        let a: Vec<u64> = (0..200).map(|i| i * 7).collect();
+        let b: Vec<u64> = (0..150).map(|i| i * 9 + 3).collect();
+        let mut want: Vec<(u64, usize)> =
+            a.iter().map(|&t| (t, 0)).chain(b.iter().map(|&t| (t, 1))).collect();
+        want.sort();
+        let mut rng = 0x2545_f491_4f6c_dd1d_u64;
+        let mut rand = move |n: u64| {
+            rng ^= rng << 13;
+            rng ^= rng >> 7;
+            rng ^= rng << 17;
+            rng % n
+        };
+        for _ in 0..50 {
+            let mut m = Merge::new(2);
+            let (mut sent, mut queues) = ([0usize; 2], [VecDeque::new(), VecDeque::new()]);
+            let mut through = [0u64; 2];
+            let mut got = Vec::new();
+            let src = [&a, &b];
+            while got.len() < want.len() {
+                // a producer sends a few, or its watermark moves up to what it sent
+                let p = rand(2) as usize;
+                if rand(3) == 0 {
+                    if sent[p] > 0 {
+                        through[p] = through[p].max(src[p][sent[p] - 1]);
+                    }
+                    if sent[p] == src[p].len() {
+                        through[p] = u64::MAX;
+                    }
+                } else {
+                    for _ in 0..rand(4) {
+                        if let Some(&t) = src[p].get(sent[p]) {
+                            queues[p].push_back(It(t, ""));
+                            sent[p] += 1;
+                        }
+                    }
+                }
+                while let Some((k, it)) = m
+                    .next(|k| Ok::<_, ()>(queues[k].pop_front()), |k| through[k])
+                    .unwrap_or_else(|()| unreachable!())
+                {
+                    got.push((it.0, k));
+                }
             }
-            if open {
-                inside.push(it.0);
-            }
+            assert_eq!(got, want);
         }
-        assert_eq!(inside, vec![30, 35, 40, 50, 60]);
+    }
+
+    #[test]
+    fn a_stage_is_complete_just_below_its_next_input_and_its_clock() {
+        let mut m = Merge::new(2);
+        m.fill(|k| Ok::<_, ()>(if k == 0 { Some(It(50, "head")) } else { None })).unwrap();
+        // input 1 complete through 39: its next is at 40 or later, below the head
+        assert_eq!(m.next_key(|_| 39), 40);
+        assert_eq!(complete_through(20, m.next_key(|_| 39)), 39);
+        // the stage's own clock is past that: what it publishes is keyed no lower
+        assert_eq!(complete_through(45, m.next_key(|_| 39)), 44);
+        assert_eq!(complete_through(0, m.next_key(|_| u64::MAX)), 49);
+        m.clear();
+        assert_eq!(m.next_key(|_| u64::MAX), u64::MAX, "everything came: complete for good");
+    }
+
+    #[test]
+    fn a_recorded_run_event_goes_before_its_start_sample_and_after_its_last() {
+        use pb::run_event::Kind;
+        let ev = |kind: Kind| pb::RunEvent { kind: kind as i32, t_ns: 100, ..Default::default() };
+        assert_eq!(Control::recorded(ev(Kind::Started)).key_ns, 100);
+        assert_eq!(Control::recorded(ev(Kind::Docked)).key_ns, 101);
+    }
+
+    fn status(name: &str, state: pb::stage_status::State, streams: &[&str], c: u64) -> pb::StageStatus {
+        pb::StageStatus {
+            name: name.into(),
+            state: state as i32,
+            outputs: streams
+                .iter()
+                .map(|s| pb::StreamDecl { name: s.to_string(), ..Default::default() })
+                .collect(),
+            complete_ns: c,
+            ..Default::default()
+        }
+    }
+
+    #[test]
+    fn producers_say_how_far_their_streams_are_complete() {
+        use pb::stage_status::State;
+        let t0 = Instant::now();
+        let mut p = Producers::new(t0);
+        assert_eq!(p.stream_ns("pose", t0), 0, "its producer may not have beaten yet");
+        assert_eq!(p.stream_ns("pose", t0 + PRODUCER_WAIT), u64::MAX, "nobody here makes it");
+        p.observe(&status("odometry", State::Running, &["pose"], 500), t0);
+        p.observe(&status(SOURCE, State::Running, &[], 900), t0);
+        assert_eq!(p.stream_ns("pose", t0), 500);
+        assert_eq!(p.source_ns(), 900);
+        // a restarted incarnation starts at 0; what its predecessor announced holds
+        p.observe(&status("odometry", State::Starting, &["pose"], 0), t0);
+        assert_eq!(p.stream_ns("pose", t0), 500);
+        assert_eq!(p.stream_ns("pose", t0 + PRODUCER_SILENT), u64::MAX, "gone silent");
+        p.observe(&status("odometry", State::Parked, &[], 0), t0);
+        assert_eq!(p.stream_ns("pose", t0), u64::MAX, "parked: it will publish nothing more");
     }
 }
