@@ -47,6 +47,67 @@ fn run_daemon(cfg: &Path, dir: &Path) -> String {
     err
 }
 
+/// Every stage output of `replayed` (`replay`'s outputs.mcap) is in the live recording, byte
+/// for byte, message for message; returns the topics and their message counts.
+fn assert_same_outputs(live: &Path, replayed: &Path) -> Vec<(String, usize)> {
+    let mut topics: Vec<String> = Reader::open(replayed)
+        .unwrap()
+        .messages()
+        .unwrap()
+        .map(|m| m.unwrap().topic.to_string())
+        .collect();
+    topics.sort();
+    topics.dedup();
+    let mut counts = Vec::new();
+    for topic in topics {
+        let (a, b) = (raw(live, &topic), raw(replayed, &topic));
+        assert_eq!(a.len(), b.len(), "{topic}: live {} vs replay {} messages", a.len(), b.len());
+        let first_diff = a.iter().zip(&b).position(|(x, y)| x != y);
+        assert_eq!(first_diff, None, "{topic}: live and replay differ (bytes)");
+        counts.push((topic, a.len()));
+    }
+    counts
+}
+
+fn replay_with(src: &Path, cfg: &Path, out: &Path, dir: &Path) {
+    let o = Command::new(BIN)
+        .arg("replay")
+        .arg(src)
+        .arg("--out")
+        .arg(out)
+        .arg("--config")
+        .arg(cfg)
+        .current_dir(dir)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+}
+
+/// Issue 27: one scheduler. The default pipeline — the odometry as a process, the loop
+/// closure, the capture trigger (frames and poses) and the mapping stage (captures, the
+/// camera's side channels and the loop-closed trajectory) as threads — gives the same bytes
+/// live and replayed for every stage output, though live the odometry lags the frames
+/// (played as fast as the stages take them) and each stage merges its inputs as they come.
+#[test]
+fn live_and_replay_give_the_same_bytes_for_every_stage_on_the_demo() {
+    let dir = tempfile::tempdir().unwrap();
+    let demo = root().join("data/demo.mcap");
+    let default = std::fs::read_to_string(root().join("config/default.toml")).unwrap();
+    let stages = default[default.find("[[stages]]").unwrap()..]
+        .replace("\"models/", &format!("\"{}/models/", root().display()))
+        .replace("\"out/", &format!("\"{}/out/", dir.path().display()));
+    let cfg = write_config_with(dir.path(), "same", &demo, "max", None, 20000, &stages);
+    run_daemon(&cfg, dir.path());
+    let out = dir.path().join("replayed");
+    replay_with(&demo, &cfg, &out, dir.path());
+    let counts = assert_same_outputs(&dir.path().join("rec.mcap"), &out.join("outputs.mcap"));
+    let n = |t: &str| counts.iter().find(|(x, _)| x == t).map_or(0, |(_, n)| *n);
+    assert!(n(names::POSE.mcap) > 1000, "{counts:?}");
+    assert!(n(names::CAPTURE.mcap) > 20, "{counts:?}");
+    assert_eq!(n(names::TRAJECTORY_REFINED.mcap), 1, "{counts:?}");
+    assert!(n(names::MAP.mcap) >= 2, "the run's end map and the loop-closed one: {counts:?}");
+}
+
 #[test]
 fn live_and_replay_outputs_are_identical_on_a_defective_recording() {
     let dir = tempfile::tempdir().unwrap();
@@ -72,30 +133,22 @@ fn live_and_replay_outputs_are_identical_on_a_defective_recording() {
         }
         w.finish().unwrap();
     }
-    let cfg = odometry_config(dir.path(), "equiv", &src, "max", "");
+    // the odometry, and the loop closure reading its poses (a run that ends away from its
+    // start: aborted, reported without closure)
+    let closure = "[[stages]]\nname = \"loop-closure\"\nkind = \"loop-closure\"\nmode = \"thread\"\n";
+    let cfg = odometry_config(dir.path(), "equiv", &src, "max", closure);
     let err = run_daemon(&cfg, dir.path());
     assert!(err.contains("dropped: a NaN or infinite value"), "{err}");
     let live = dir.path().join("rec.mcap");
     let out = dir.path().join("replayed");
-    let o = Command::new(BIN)
-        .arg("replay")
-        .arg(&src)
-        .arg("--out")
-        .arg(&out)
-        .arg("--config")
-        .arg(&cfg)
-        .current_dir(dir.path())
-        .output()
-        .unwrap();
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    replay_with(&src, &cfg, &out, dir.path());
     let replayed = out.join("outputs.mcap");
-    for topic in [names::POSE.mcap, names::VELOCITY.mcap] {
-        let (a, b) = (raw(&live, topic), raw(&replayed, topic));
-        assert!(a.len() > 300, "{topic}: {} live messages", a.len());
-        assert_eq!(a.len(), b.len(), "{topic}: live {} vs replay {}", a.len(), b.len());
-        let first_diff = a.iter().zip(&b).position(|(x, y)| x != y);
-        assert_eq!(first_diff, None, "{topic}: live and replay differ (bytes)");
+    let counts = assert_same_outputs(&live, &replayed);
+    for topic in [names::POSE.mcap, names::VELOCITY.mcap, names::CLOSURE.mcap] {
+        let n = counts.iter().find(|(t, _)| t == topic).map_or(0, |(_, n)| *n);
+        assert!(n >= 1, "{topic}: {counts:?}");
     }
+    assert!(raw(&live, names::POSE.mcap).len() > 300);
     let live_traj: Vec<pb::Trajectory> = decoded(&live, names::TRAJECTORY.mcap);
     let replay_traj: Vec<pb::Trajectory> = decoded(&replayed, names::TRAJECTORY.mcap);
     assert_eq!(live_traj, replay_traj, "same run id, same poses");
@@ -749,10 +802,9 @@ fn a_live_recording_replays_to_the_live_map() {
     assert!(infos.iter().any(|c| (c.fx - (i.fx + 0.5)).abs() < 1e-9), "the config's camera");
     assert_eq!(infos.len(), recorded(&demo, names::CAMERA_INFO.mcap) + 1);
     let live: Vec<pb::ObjectMap> = decoded(&rec, names::MAP.mcap);
-    // the loop-closed map, when it came before the daemon stopped (on a loaded machine the
-    // daemon may stop once every stage has confirmed the run's end, before the mapping stage
-    // has the refined trajectory: issue 27's scheduling)
-    let live_refined = live.iter().rev().find(|m| m.refined);
+    // the loop-closed map: the daemon stops only once every stage is complete for good (its
+    // watermark), so the map the loop closure's trajectory makes after the run's end is in
+    let live_refined = live.iter().rev().find(|m| m.refined).expect("the loop-closed map");
     // replayed with the default pipeline: no [camera] in it
     let plain = write_config_with(dir.path(), "plain", &demo, "max", None, 20000, &stages);
     let out = dir.path().join("replayed");
@@ -771,15 +823,12 @@ fn a_live_recording_replays_to_the_live_map() {
         serde_json::from_str(&std::fs::read_to_string(out.join("map.json")).unwrap()).unwrap();
     let items = map["items"].as_array().unwrap();
     assert_eq!(map["frame_id"], "map", "placed by the loop-closed trajectory");
-    match live_refined {
-        Some(live) => assert!(
-            items.len() * 10 >= live.items.len() * 9,
-            "{} of {} items",
-            items.len(),
-            live.items.len()
-        ),
-        None => assert!(items.len() >= 20, "{} items", items.len()),
-    }
+    assert!(
+        items.len() * 10 >= live_refined.items.len() * 9,
+        "{} of {} items",
+        items.len(),
+        live_refined.items.len()
+    );
 }
 
 /// Issue 30: what perception returned is in the recording. The daemon runs the demo with the

@@ -9,13 +9,15 @@
 //! than drops, see `piggyback_sdk::bus`). The runs in it are decided by the SDK's run
 //! segmentation (`piggyback_sdk::runs`, the same as `replay`'s): each sample goes through the
 //! segmenter before it is published, the run events it decides are published on the control
-//! stream before the sample, and the live poses of the odometry are read back from the bus for
+//! stream before the sample (keyed by it: `piggyback_sdk::schedule`), and the live poses of the odometry are read back from the bus for
 //! the dock decisions (waiting for the one a decision needs when the odometry lags). An end
 //! command (`…/cmd/end`, through the board) ends the open run at the next sample. The run ids
 //! come from the data (`piggyback_proto::names::run_id` of each run's start). A recording that
 //! ends early plays up to the damage, then ends the open run as at any end of input; a topic
 //! with an unknown schema is skipped with one warning; dropped samples are logged once per
-//! stretch and counted in `status`.
+//! stretch and counted in `status`. Every few milliseconds while it publishes, and with
+//! `u64::MAX` once its input has ended, the source tells the stages its watermark on the
+//! health service (a heartbeat named `source`): the stages' schedulers wait on it.
 
 use std::path::{Path, PathBuf};
 use std::sync::Arc;

@@ -345,14 +345,19 @@ impl Board {
         self.with(|i| i.stages.get(name).cloned())
     }
 
-    /// Every stage has handled the end of the last run (or none is hosted, or no run began).
+    /// Every stage has handled the end of the last run (or none is hosted, or no run began),
+    /// and everything its inputs will ever bring: its watermark says it is complete for good
+    /// (`piggyback_sdk::schedule`; the source has ended, and every stage before it), so the
+    /// last maps of a run that its producers publish after the end are in too.
     pub fn all_run_ended(&self) -> bool {
         // A parked stage will never confirm: it does not hold the run up. A stage confirms the
         // last end when it reports the run ended with its run clock at that end.
         self.with(|i| {
             let Some(last_end) = i.last_end_ns else { return i.runs_started == 0 };
             i.stages.values().all(|e| {
-                (e.status.run_ended && e.status.t_ns >= last_end)
+                (e.status.run_ended
+                    && e.status.t_ns >= last_end
+                    && e.status.complete_ns >= u64::MAX - 1)
                     || e.status.state == stage_status::State::Parked as i32
             })
         })

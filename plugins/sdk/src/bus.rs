@@ -14,7 +14,8 @@
 //! Back-pressure: a full subscriber queue makes the publisher retry for up to
 //! [`BusOptions::block_timeout`] (so `play --rate max` never drops a sample while its consumers
 //! keep up), then drop that sample for that subscriber only — a hung stage cannot stall the
-//! pipeline, and its gap shows in its counters.
+//! pipeline, and its gap shows in its counters. The health service (heartbeats, watermarks)
+//! never blocks: a full queue loses its oldest beat, and the newest is what counts.
 //!
 //! iceoryx2's configuration is built here, never read from `config/iceoryx2.toml` in the
 //! working directory, and each daemon instance (and each test) uses its own

@@ -3,21 +3,23 @@
 //! [`Driver`] (clock, ticks, error policy) as the live daemon, so `piggyback replay`, `eval`
 //! and the tests run exactly what the daemon runs.
 //!
-//! Order of events, as live:
+//! Order of events, as live ([`crate::schedule`]: every stage merges its inputs by order key
+//! under their watermarks, in the replay engine exactly as in the runner):
 //!
 //! 1. the runs: with [`RunId::Segmented`] (what `piggyback replay` uses) the SDK's run
 //!    segmentation ([`crate::runs`]) decides them from the IMU samples and the poses the
 //!    pipeline publishes, exactly as the daemon's source does live — several runs in a
-//!    recording of a day, a run's events before the sample that caused them, end commands
+//!    recording of a day, a run's events keyed by the sample they go before, end commands
 //!    recorded on the control stream honoured at their time. Otherwise one run frames the whole
 //!    input: `Run(Started)` at the time of the first input;
-//! 2. every input in log-time order ([`crate::input::read_inputs`]): an IMU sample or frame to
-//!    each stage that reads it; a recorded stage-output message to each stage that reads that
-//!    stream *unless a stage of this pipeline produces it* (then the recomputed one is used);
-//!    what a stage publishes goes at once to the stages after it that read that stream;
-//! 3. the open run's end at the time of the last input (`Ended`, `Aborted` when interrupted;
-//!    segmented: as [`crate::runs::RunSegmenter::finish`] decides), after which each stage's
-//!    `stop`.
+//! 2. every input in log-time order ([`crate::input::read_inputs`]) joins the queues of the
+//!    stages that read it: an IMU sample, a frame, a recorded stage-output message of a stream
+//!    that *no stage of this pipeline produces* (else the recomputed one is used). After each,
+//!    the stages, in pipeline order, take what may go of their queues; what a stage publishes
+//!    joins the queues of the stages after it that read that stream, keyed by its clock;
+//! 3. the open run's end just past the last input (`Ended`, `Aborted` when interrupted;
+//!    segmented: as [`crate::runs::RunSegmenter::finish`] decides); every queue drains; then
+//!    each stage's `stop`, what it publishes then reaching the stages after it first.
 //!
 //! Every published message is captured with the name of the stage that published it.
 //!

@@ -2,25 +2,28 @@
 //! its own process (`piggyback stage NAME`, or a third-party executable calling
 //! [`run_stage`]), and the same [`Driver`] as the replay engine.
 //!
-//! The loop sleeps on the bus [`Waiter`], drains its inputs (run control first while no run is
-//! open, then IMU, frames and other stages' outputs) and hands each to the driver. A thread of
-//! its own publishes a `StageStatus` heartbeat on [`names::BUS_HEALTH`] every
+//! The loop sleeps on the bus [`Waiter`], takes what may go of its inputs (run control, IMU,
+//! frames and other stages' outputs) and hands each to the driver. A thread of its own
+//! publishes a `StageStatus` heartbeat on [`names::BUS_HEALTH`] every
 //! [`RunnerOptions::heartbeat`], from before the stage starts until it stops, whatever the loop
 //! is doing: its counters (refreshed by the loop as often), its declared output streams (the
 //! recorder and the fleet bridge route those), its state (Starting, Recovering, Running), its
-//! progress and whether the loop is idle ([`crate::liveness`]). The daemon's supervisor reads
-//! these heartbeats to count missed samples across a restart and to tell a busy stage from a
-//! hung one.
+//! progress, whether the loop is idle ([`crate::liveness`]) and its watermark. The daemon's
+//! supervisor reads these heartbeats to count missed samples across a restart and to tell a
+//! busy stage from a hung one; the other stages read the watermarks.
 //!
-//! Order: the source publishes a run's `STARTED` before the run's first sample and its end
-//! after its last (`crate::runs`), and a run's events carry data time. Before each sample,
-//! frame or output is handed on, the loop reads the control queue (what the source published
-//! before the sample is there by then) and applies the run events that are due: a start at or
-//! before the item's time, an end before it. So a stage never handles samples of a run before
-//! its start nor after its end, while samples stream on between runs — the same order as the
-//! replay engine's; the data queues are merged by time for it (their oldest head goes first).
-//! Events that no later item makes due (the last end of a recording) are
-//! applied once a pass over every data queue, begun after they were read, found nothing.
+//! **Order** ([`crate::schedule`], the same rule as the replay engine's): the inputs are merged
+//! by order key, and a head goes only when no input without one can still bring an item that
+//! goes before it. What the source published before an item that arrived is in its queue by
+//! then (it publishes in key order, a run's events before the sample of their key), so the
+//! keys seen bound the source's streams; the source's heartbeats (`source`, every few ms while
+//! it plays, `u64::MAX` at the end of its input) say more when nothing comes; a stage's
+//! stream is bounded by its producer's heartbeat (told at once when it moves, at most every
+//! 5 ms). So a stage never handles samples of a run before its start nor after its end, and a
+//! stage with two inputs sees the same order whether its producers lag or not. A stream no
+//! stage here declares within [`schedule::PRODUCER_WAIT`] of the start, or whose producer
+//! stopped, parked or fell silent, is not waited for. When the host stops, what is queued is
+//! handed on in key order without waiting.
 //!
 //! **Restart without losing the run**: with [`RunnerOptions::history`] (the daemon passes the
 //! recording it is writing) a (re)started stage first rebuilds its state by replaying the
