@@ -835,6 +835,10 @@ fn a_live_recording_replays_to_the_live_map() {
 /// captioner (a local server) and a depth model; its recording carries every answer
 /// (`/mapping/products`, `/mapping/depth`), and `replay` of it with `names = "perceived"`,
 /// `depth = "perceived"` maps the live run's items again without asking anyone.
+///
+/// Issue 27: and `replay` of the demo with the live config, asking the server again, gives the
+/// live run's bytes for every stage output — captures, what perception returned, every map —
+/// however fast the answers came live.
 #[test]
 fn a_live_runs_perception_is_recorded_and_replays_without_asking_again() {
     let dir = tempfile::tempdir().unwrap();
@@ -845,15 +849,18 @@ fn a_live_runs_perception_is_recorded_and_replays_without_asking_again() {
         .replace("\"models/", &format!("\"{}/models/", root().display()))
         .replace("\"out/", &format!("\"{}/out/", dir.path().display()));
     let model = root().join("models/test/depth-tiny.onnx");
-    let live_stages = stages.replace("names = \"recorded\"", "names = \"captioner\"").replace(
-        "depth = \"recorded\"",
-        &format!(
-            "depth = \"depth-anything\"\n[stages.config.depth_anything]\nmodel = \"{}\"\n[stages.config.captioner]\nendpoint = \"http://{addr}/v1/chat/completions\"\nmodel = \"recording\"\nqueue_dir = \"{}\"\napi_key_env = \"PIGGYBACK_NO_KEY_IN_TESTS\"",
-            model.display(),
-            dir.path().join("queue").display()
-        ),
-    );
-    let cfg = write_config_with(dir.path(), "perceived", &demo, "max", None, 20000, &live_stages);
+    let live_stages = |queue: &str| {
+        stages.replace("names = \"recorded\"", "names = \"captioner\"").replace(
+            "depth = \"recorded\"",
+            &format!(
+                "depth = \"depth-anything\"\n[stages.config.depth_anything]\nmodel = \"{}\"\n[stages.config.captioner]\nendpoint = \"http://{addr}/v1/chat/completions\"\nmodel = \"recording\"\nqueue_dir = \"{}\"\napi_key_env = \"PIGGYBACK_NO_KEY_IN_TESTS\"",
+                model.display(),
+                dir.path().join(queue).display()
+            ),
+        )
+    };
+    let cfg =
+        write_config_with(dir.path(), "perceived", &demo, "max", None, 20000, &live_stages("q1"));
     run_daemon(&cfg, dir.path());
     let n = asked.load(std::sync::atomic::Ordering::SeqCst);
     let rec = dir.path().join("rec.mcap");
@@ -862,59 +869,36 @@ fn a_live_runs_perception_is_recorded_and_replays_without_asking_again() {
     assert_eq!(recorded(&rec, names::PERCEIVED_PRODUCTS.mcap), captures);
     assert_eq!(recorded(&rec, names::PERCEIVED_DEPTH.mcap), captures);
     let live: Vec<pb::ObjectMap> = decoded(&rec, names::MAP.mcap);
-    assert!(!live.is_empty(), "no live map");
+    let live_refined = live.iter().rev().find(|m| m.refined).expect("the loop-closed map");
+    // replayed from the demo with the live config (another queue: the server is asked again)
+    let again = write_config_with(dir.path(), "again", &demo, "max", None, 20000, &live_stages("q2"));
+    let out = dir.path().join("again");
+    replay_with(&demo, &again, &out, dir.path());
+    assert_eq!(asked.load(std::sync::atomic::Ordering::SeqCst), 2 * n, "asked once more each");
+    let counts = assert_same_outputs(&rec, &out.join("outputs.mcap"));
+    assert!(counts.iter().any(|(t, k)| t == names::PERCEIVED_DEPTH.mcap && *k == captures));
+    // replayed from the live recording, from what perception returned
     let replay_stages = stages
         .replace("names = \"recorded\"", "names = \"perceived\"")
         .replace("depth = \"recorded\"", "depth = \"perceived\"");
     let rcfg = write_config_with(dir.path(), "replay", &demo, "max", None, 20000, &replay_stages);
     let out = dir.path().join("replayed");
-    let o = Command::new(BIN)
-        .arg("replay")
-        .arg(&rec)
-        .args(["--out"])
-        .arg(&out)
-        .arg("--config")
-        .arg(&rcfg)
-        .current_dir(dir.path())
-        .output()
-        .unwrap();
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    assert_eq!(asked.load(std::sync::atomic::Ordering::SeqCst), n, "nothing asked again");
-    let map: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(out.join("map.json")).unwrap()).unwrap();
-    let names_of = |v: &[serde_json::Value]| {
-        let mut n: Vec<String> = v.iter().map(|i| i["name"].as_str().unwrap().into()).collect();
-        n.sort();
-        n
-    };
-    // every replayed capture whose frame has a recorded answer is mapped from it, with the
-    // live run's names. (On an idle machine replay takes the live run's captures; on a loaded
-    // one the live capture stage sees frames and poses in another order when the odometry
-    // lags — issue 27's finding — picks another frame than replay does, and replay then
-    // captures a frame no answer was recorded for.)
-    let got = names_of(map["items"].as_array().unwrap());
-    // (any live map's names: the loop-closed one may not have come before the daemon stopped
-    // on a loaded machine, and clusters differ by the poses that place them)
-    let want: std::collections::BTreeSet<&str> =
-        live.iter().flat_map(|m| &m.items).map(|i| i.name.as_str()).collect();
-    assert!(got.iter().all(|n| want.contains(n.as_str())), "{got:?} vs {want:?}");
-    let answered: std::collections::BTreeSet<u64> =
-        decoded::<pb::VisibleProducts>(&rec, names::PERCEIVED_PRODUCTS.mcap)
-            .iter()
-            .map(|v| v.t_ns)
-            .collect();
-    let replayed: Vec<pb::Capture> = decoded(&out.join("outputs.mcap"), names::CAPTURE.mcap);
-    let expected = replayed.iter().filter(|c| answered.contains(&c.frame_t_ns)).count();
-    assert!(expected * 2 >= replayed.len(), "{expected} of {} captures answered", replayed.len());
+    replay_with(&rec, &rcfg, &out, dir.path());
+    assert_eq!(asked.load(std::sync::atomic::Ordering::SeqCst), 2 * n, "nothing asked again");
+    // the same captures, each mapped from its recorded answer: the live run's map
+    assert_eq!(raw(&out.join("outputs.mcap"), names::CAPTURE.mcap), raw(&rec, names::CAPTURE.mcap));
     let maps: Vec<pb::ObjectMap> = decoded(&out.join("outputs.mcap"), names::MAP.mcap);
     let last = maps.iter().rev().find(|m| m.refined).expect("a refined replayed map");
-    assert_eq!(last.captures_mapped as usize, expected, "{} captures", last.captures);
-    assert!(
-        map["items"]
-            .as_array()
-            .unwrap()
+    assert_eq!(last.captures_mapped, live_refined.captures_mapped);
+    let placed = |m: &pb::ObjectMap| -> Vec<(String, i64, i64)> {
+        let mut v: Vec<_> = m
+            .items
             .iter()
-            .all(|i| i["name_source"] == "recorded:/mapping/products"),
-        "{map}"
-    );
+            .map(|i| (i.name.clone(), (i.x * 1e6).round() as i64, (i.y * 1e6).round() as i64))
+            .collect();
+        v.sort();
+        v
+    };
+    assert_eq!(placed(last), placed(live_refined));
+    assert!(last.items.iter().all(|i| i.name_source == "recorded:/mapping/products"), "{last:?}");
 }

@@ -78,12 +78,14 @@ pub struct MappingConfig {
     pub max_depth_m: f64,
     /// Without pixel boxes: every n-th depth pixel (each axis) stands for the image's names.
     pub image_stride: u32,
-    /// An incremental map every this many newly mapped captures; 0 = only at the run's end.
+    /// An incremental map every this many captures of a run; 0 = only at the run's end.
     pub publish_every: u32,
     /// Runs kept after their end, waiting for their loop-closed trajectory.
     pub keep_runs: usize,
-    /// At a run's end, how long to wait for answers still out, s.
-    pub end_wait_s: f64,
+    /// Before a map is published, how long to wait for the providers' answers still out
+    /// (an outage: past it, late answers join by a new map), s.
+    #[serde(alias = "end_wait_s")]
+    pub answer_wait_s: f64,
     pub cluster: ClusterParams,
     pub camera: CameraConfig,
     /// With `depth = "depth-anything"`: the model and its settings.
@@ -101,7 +103,7 @@ impl Default for MappingConfig {
             image_stride: 4,
             publish_every: 20,
             keep_runs: 4,
-            end_wait_s: 60.0,
+            answer_wait_s: 60.0,
             cluster: ClusterParams::default(),
             camera: CameraConfig::default(),
             depth_anything: None,
@@ -158,10 +160,10 @@ impl MappingConfig {
                 expected: "at least 1",
             });
         }
-        if !(self.end_wait_s.is_finite() && self.end_wait_s >= 0.0) {
+        if !(self.answer_wait_s.is_finite() && self.answer_wait_s >= 0.0) {
             return Err(MappingError::Number {
-                key: "end_wait_s",
-                value: self.end_wait_s,
+                key: "answer_wait_s",
+                value: self.answer_wait_s,
                 expected: "a finite number of seconds >= 0",
             });
         }

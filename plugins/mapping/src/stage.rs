@@ -9,12 +9,19 @@
 //! extrinsic calibration, clusters them per normalised name ([`crate::cluster`]) and is
 //! published as `ObjectMap`:
 //!
-//! * while the run goes on, every `publish_every` newly mapped captures (live poses, `odom`);
-//! * at the run's end (live poses, `odom`), after waiting up to `end_wait_s` for the answers
-//!   still out, and again when late answers (an uplink down past that wait) have all come in;
+//! * while the run goes on, every `publish_every` captures of the run (live poses, `odom`);
+//! * at the run's end (live poses, `odom`), and again when late answers (an uplink down past
+//!   `answer_wait_s`) have all come in;
 //! * when the run's loop-closed trajectory (`trajectory_refined`) arrives — before or after the
 //!   run's end event, live the two may come in either order — again, every capture re-posed
 //!   from it at its frame's time (`refined = true`, frame `map`).
+//!
+//! A map waits for its captures' answers: before each map is published, the stage waits on the
+//! ids of the captures still unanswered (a captioner, a model on its worker threads), for up to
+//! `answer_wait_s` of an outage. So what a map holds depends on the captures and the events
+//! before it, never on how fast the answers came, and live and replay publish the same maps;
+//! between maps the providers work on several captures at once. What the live providers
+//! returned is published (`perceived_*`) with each map, in capture order.
 //!
 //! The camera's calibration (intrinsics of the frames, the optical frame in `base_link`) comes
 //! from `[camera]` of the config, or else from the recording's `camera_info` stream; a capture
@@ -29,9 +36,9 @@
 //!                            # or "perceived": what a live run's depth model returned (/mapping/depth)
 //! max_depth_m = 6.0          # observations farther than this from the camera are dropped
 //! image_stride = 4           # without boxes: every n-th depth pixel stands for the image's names
-//! publish_every = 20         # an incremental map every this many newly mapped captures (0 = at the end only)
+//! publish_every = 20         # an incremental map every this many captures of a run (0 = at the end only)
 //! keep_runs = 4              # ended runs kept for their loop-closed trajectory
-//! end_wait_s = 60.0          # at a run's end, wait this long for answers still out (a model at work)
+//! answer_wait_s = 60.0       # before a map, wait this long for answers still out (an outage; late ones join a later map)
 //! [cluster]
 //! radius_m = 1.0             # one item's points closer than this (xy) chain into one cluster
 //! min_observations = 2       # a cluster with fewer is dropped as an outlier
@@ -72,6 +79,8 @@ struct Rec {
     depth: Option<Result<DepthMap, String>>,
     /// (normalised name, point in the optical frame); computed once both answered.
     obs: Option<Vec<(String, Point3<f64>)>>,
+    /// The camera's intrinsics when the capture came (what its observations are computed with).
+    intrinsics: Option<Intrinsics>,
 }
 
 struct RunMap {
@@ -80,6 +89,8 @@ struct RunMap {
     refined: Option<Vec<Pose>>,
     ended: bool,
     mapped_since_publish: u32,
+    /// Captures since the last map (the incremental maps' trigger).
+    received_since_publish: u32,
 }
 
 /// What the stage counted (its status figures).
@@ -184,6 +195,7 @@ impl MappingStage {
             refined: None,
             ended: false,
             mapped_since_publish: 0,
+            received_since_publish: 0,
         });
         let n = self.runs.len() - 1;
         &mut self.runs[n]
@@ -195,13 +207,15 @@ impl MappingStage {
             c.pose.as_ref().map_or(Pose { t_ns: c.frame_t_ns, x: 0.0, y: 0.0, yaw: 0.0 }, |p| {
                 Pose { t_ns: c.frame_t_ns, ..Pose::from(p) }
             });
-        let input = [CaptureInput { capture: &c, image: None, frame: self.intrinsics }];
+        let intrinsics = self.intrinsics;
+        let input = [CaptureInput { capture: &c, image: None, frame: intrinsics }];
         self.namer.submit(&input);
         self.depth.submit(&input);
         let run = self.run_mut(&c.run_id);
         if run.recs.iter().any(|r| r.id == c.id) {
             return;
         }
+        run.received_since_publish += 1;
         run.recs.push(Rec {
             id: c.id,
             frame_t: c.frame_t_ns,
@@ -209,6 +223,7 @@ impl MappingStage {
             names: None,
             depth: None,
             obs: None,
+            intrinsics,
         });
     }
 
@@ -293,7 +308,7 @@ impl MappingStage {
             for rec in run.recs.iter_mut().filter(|r| r.obs.is_none()) {
                 let (Some(n), Some(d)) = (&rec.names, &rec.depth) else { continue };
                 let obs = match (n, d) {
-                    (Ok(items), Ok(depth)) => match self.intrinsics {
+                    (Ok(items), Ok(depth)) => match rec.intrinsics.or(self.intrinsics) {
                         Some(intr) => observations(items, depth, &intr, max_depth, stride),
                         None => {
                             self.counts.uncalibrated += 1;
@@ -367,6 +382,7 @@ impl MappingStage {
             return Ok(());
         };
         self.runs[i].mapped_since_publish = 0;
+        self.runs[i].received_since_publish = 0;
         self.counts.maps_published += 1;
         self.counts.items_last_map = msg.items.len() as u64;
         tracing::info!(
@@ -380,11 +396,19 @@ impl MappingStage {
         out.publish(&names::MAP, t, &msg)
     }
 
-    /// At a run's end: the answers still out (a model on its worker thread), for at most
-    /// `end_wait_s`, so that the run's map has every capture (and a replay gives the same map).
+    /// Before a map: the answers still out (a model on its worker thread), waited for by
+    /// capture for at most `answer_wait_s`, so that the map holds every capture before it (and
+    /// a replay gives the same map); then takes them, and publishes what the live providers
+    /// returned.
+    fn settle(&mut self, out: &mut Outputs) -> Result<(), StageError> {
+        self.wait_for_answers(out);
+        self.collect();
+        self.publish_perceived(out)
+    }
+
     fn wait_for_answers(&mut self, out: &Outputs) {
         let t0 = std::time::Instant::now();
-        let limit = piggyback_sdk::duration_s(self.config.end_wait_s);
+        let limit = piggyback_sdk::duration_s(self.config.answer_wait_s);
         loop {
             self.collect();
             let left = self.namer.pending() + self.depth.pending();
@@ -394,7 +418,7 @@ impl MappingStage {
             if t0.elapsed() >= limit {
                 tracing::warn!(
                     pending = left,
-                    "mapping: the run ends with captures still unanswered; they join the map when they come"
+                    "mapping: captures still unanswered after answer_wait_s; they join a later map when they come"
                 );
                 return;
             }
@@ -404,8 +428,10 @@ impl MappingStage {
         }
     }
 
-    /// Publishes what the live providers returned since the last call.
+    /// Publishes what the live providers returned since the last call, in capture order.
     fn publish_perceived(&mut self, out: &mut Outputs) -> Result<(), StageError> {
+        self.perceived_names.sort_by_key(|m| m.t_ns);
+        self.perceived_depth.sort_by_key(|m| m.t_ns);
         for m in std::mem::take(&mut self.perceived_names) {
             out.publish(&names::PERCEIVED_PRODUCTS, m.t_ns, &m)?;
         }
@@ -416,26 +442,38 @@ impl MappingStage {
     }
 
     fn after_event(&mut self, out: &mut Outputs) -> Result<(), StageError> {
-        self.collect();
-        self.publish_perceived(out)?;
-        // an ended run whose last answers came late (the uplink was down past `end_wait_s`)
-        // is published again once they are all in
-        let settled = self.namer.pending() + self.depth.pending() == 0;
         let every = self.config.publish_every;
         let due: Vec<String> = self
             .runs
             .iter()
-            .filter(|r| {
-                if r.ended {
-                    settled && r.mapped_since_publish > 0
-                } else {
-                    every > 0 && r.mapped_since_publish >= every
-                }
-            })
+            .filter(|r| !r.ended && every > 0 && r.received_since_publish >= every)
             .map(|r| r.run_id.clone())
             .collect();
+        if !due.is_empty() {
+            self.settle(out)?;
+        }
         for id in due {
             self.publish(&id, out)?;
+        }
+        // an ended run whose last answers came late (the uplink was down past
+        // `answer_wait_s`) is published again once they are all in
+        let late = |r: &RunMap| {
+            r.ended && (r.mapped_since_publish > 0 || r.recs.iter().any(|c| c.obs.is_none()))
+        };
+        if self.runs.iter().any(late) {
+            self.collect();
+            if self.namer.pending() + self.depth.pending() == 0 {
+                self.publish_perceived(out)?;
+                let late: Vec<String> = self
+                    .runs
+                    .iter()
+                    .filter(|r| r.ended && r.mapped_since_publish > 0)
+                    .map(|r| r.run_id.clone())
+                    .collect();
+                for id in late {
+                    self.publish(&id, out)?;
+                }
+            }
         }
         Ok(())
     }
@@ -533,8 +571,7 @@ impl Stage for MappingStage {
                     let t = pb::Trajectory::decode(*data).map_err(StageError::sample)?;
                     if let Some(i) = self.runs.iter().position(|r| r.run_id == t.run_id) {
                         self.runs[i].refined = Some(t.poses.iter().map(Pose::from).collect());
-                        self.collect();
-                        self.publish_perceived(out)?;
+                        self.settle(out)?;
                         let id = t.run_id.clone();
                         self.publish(&id, out)?;
                     }
@@ -546,9 +583,7 @@ impl Stage for MappingStage {
                 self.after_event(out)
             }
             Event::Run(r) if r.kind.is_end() => {
-                self.wait_for_answers(out);
-                self.collect();
-                self.publish_perceived(out)?;
+                self.settle(out)?;
                 let id = r.run_id.to_string();
                 let Some(run) = self.runs.iter_mut().find(|x| x.run_id == id) else {
                     return Ok(());

@@ -331,7 +331,7 @@ fn late_answers_after_the_run_end_republish_the_map() {
         }
     }
     let open = Arc::new(AtomicBool::new(false));
-    let cfg = MappingConfig { end_wait_s: 0.0, ..MappingConfig::default() };
+    let cfg = MappingConfig { answer_wait_s: 0.0, ..MappingConfig::default() };
     let stage = MappingStage::with_providers(
         cfg,
         Box::new(Late { open: open.clone(), asked: Vec::new() }),
