@@ -885,8 +885,13 @@ fn a_live_runs_perception_is_recorded_and_replays_without_asking_again() {
     let out = dir.path().join("replayed");
     replay_with(&rec, &rcfg, &out, dir.path());
     assert_eq!(asked.load(std::sync::atomic::Ordering::SeqCst), 2 * n, "nothing asked again");
-    // the same captures, each mapped from its recorded answer: the live run's map
-    assert_eq!(raw(&out.join("outputs.mcap"), names::CAPTURE.mcap), raw(&rec, names::CAPTURE.mcap));
+    // the same frames captured (the recording's order of samples and frames of one time is
+    // the recorder's, so the capture trigger's clock may differ), each mapped from its
+    // recorded answer: the live run's map
+    let frames = |p: &Path| -> Vec<u64> {
+        decoded::<pb::Capture>(p, names::CAPTURE.mcap).iter().map(|c| c.frame_t_ns).collect()
+    };
+    assert_eq!(frames(&out.join("outputs.mcap")), frames(&rec));
     let maps: Vec<pb::ObjectMap> = decoded(&out.join("outputs.mcap"), names::MAP.mcap);
     let last = maps.iter().rev().find(|m| m.refined).expect("a refined replayed map");
     assert_eq!(last.captures_mapped, live_refined.captures_mapped);

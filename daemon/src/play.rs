@@ -10,7 +10,9 @@
 //! segmentation (`piggyback_sdk::runs`, the same as `replay`'s): each sample goes through the
 //! segmenter before it is published, the run events it decides are published on the control
 //! stream before the sample (keyed by it: `piggyback_sdk::schedule`), and the live poses of the odometry are read back from the bus for
-//! the dock decisions (waiting for the one a decision needs when the odometry lags). An end
+//! the dock decisions (waiting, when the odometry lags, for the pose a decision needs or for
+//! the odometry's watermark to say it has handled every earlier sample without one: on data,
+//! as replay decides, never on a clock). An end
 //! command (`…/cmd/end`, through the board) ends the open run at the next sample. The run ids
 //! come from the data (`piggyback_proto::names::run_id` of each run's start). A recording that
 //! ends early plays up to the damage, then ends the open run as at any end of input; a topic
@@ -29,6 +31,7 @@ use piggyback_proto::pb;
 use piggyback_sdk::bus::{Bus, FramePublisher, ImuPublisher, OutputPublisher, OutputSubscriber};
 use piggyback_sdk::input::{self, Flow, Input};
 use piggyback_sdk::runs::{InputEnd, RunDecision, RunRecord, RunSegmenter, SegmenterConfig};
+use piggyback_sdk::schedule::Producers;
 use prost::Message;
 
 use crate::config::Rate;
@@ -48,16 +51,17 @@ pub struct PlayReport {
 /// How often the source tells its watermark (`piggyback_sdk::schedule`) while it publishes.
 const SOURCE_BEAT: Duration = Duration::from_millis(5);
 
-/// How long a dock decision waits for the odometry's pose of the rest it judges.
-const POSE_WAIT: Duration = Duration::from_secs(10);
 
 /// Publishers a playback writes to.
 pub struct Publishers {
     pub imu: ImuPublisher,
     pub frames: FramePublisher,
     pub control: OutputPublisher,
-    /// The odometry's live poses, for the dock decisions.
+    /// The odometry's live poses, for the dock decisions, and the heartbeats that say how far
+    /// they are complete.
     pub poses: OutputSubscriber,
+    heartbeats: OutputSubscriber,
+    producers: Producers,
     /// The camera's side channels a recording carries (camera_info, depth, products_seen),
     /// played onto the bus like the frames they belong to.
     pub side: Vec<(&'static names::Stream, OutputPublisher)>,
@@ -76,6 +80,8 @@ impl Publishers {
             frames: bus.frame_publisher()?,
             control: bus.stream_publisher(&names::CONTROL)?,
             poses: bus.stream_subscriber(&names::POSE)?,
+            heartbeats: bus.output_subscriber(names::BUS_HEALTH)?,
+            producers: Producers::new(Instant::now()),
             side: SIDE_CHANNELS
                 .iter()
                 .map(|&st| Ok((st, bus.stream_publisher(st)?)))
@@ -116,16 +122,41 @@ fn control(
     Ok(())
 }
 
-/// Feeds the poses the odometry has published to the segmenter.
+/// Feeds the poses the odometry has published to the segmenter; returns how far the pose
+/// stream is complete (its producer's watermark, `piggyback_sdk::schedule`).
 fn read_poses(
     p: &mut Publishers,
     seg: &mut RunSegmenter,
-) -> Result<(), piggyback_sdk::bus::BusError> {
+) -> Result<u64, piggyback_sdk::bus::BusError> {
+    let now = Instant::now();
+    while let Some(m) = p.heartbeats.try_recv()? {
+        if let Ok(st) = pb::StageStatus::decode(m.payload()) {
+            p.producers.observe(&st, now);
+        }
+    }
     while let Some(m) = p.poses.try_recv()? {
         match pb::Pose2D::decode(m.payload()) {
             Ok(pose) => seg.pose(pose.t_ns, pose.x, pose.y),
             Err(e) => tracing::warn!(error = %e, "undecodable pose"),
         }
+    }
+    Ok(p.producers.stream_ns(names::POSE.name, now))
+}
+
+/// Waits until the segmenter has the pose `needs` asks for, or the odometry is complete through
+/// `through` without having published it (then the decision goes without it, as replay's
+/// does); a stopped, parked or silent odometry is not waited for.
+fn wait_for_pose(
+    p: &mut Publishers,
+    seg: &mut RunSegmenter,
+    through: u64,
+    stop: &AtomicBool,
+    needs: impl Fn(&RunSegmenter) -> Option<u64>,
+) -> Result<(), piggyback_sdk::bus::BusError> {
+    let mut complete = read_poses(p, seg)?;
+    while needs(seg).is_some() && complete < through && !stop.load(Ordering::Relaxed) {
+        std::thread::sleep(Duration::from_millis(1));
+        complete = read_poses(p, seg)?;
     }
     Ok(())
 }
@@ -181,14 +212,9 @@ impl<'a> Feeder<'a> {
                     && self.gave_up_on != Some(need)
                     && board.declares(names::POSE.name)
                 {
-                    let until = Instant::now() + POSE_WAIT;
-                    while self.seg.needs_pose(&s).is_some()
-                        && Instant::now() < until
-                        && !stop.load(Ordering::Relaxed)
-                    {
-                        std::thread::sleep(Duration::from_millis(2));
-                        read_poses(pubs, &mut self.seg)?;
-                    }
+                    // the odometry has handled every sample before this one
+                    let through = self.last_t.saturating_sub(1);
+                    wait_for_pose(pubs, &mut self.seg, through, stop, |seg| seg.needs_pose(&s))?;
                     if self.seg.needs_pose(&s).is_some() {
                         tracing::warn!(
                             rest_from_ns = need,
@@ -250,15 +276,10 @@ impl<'a> Feeder<'a> {
         board.set_published(pubs.imu.published(), pubs.frames.published());
         let (how, why) = InputEnd::of(interrupted || stop.load(Ordering::Relaxed), failed, damaged);
         // The end-of-input decision reads the pose of the rest the input ended in.
-        let until = Instant::now() + POSE_WAIT;
         read_poses(pubs, &mut self.seg)?;
-        while self.seg.needs_pose_at_end().is_some()
-            && Instant::now() < until
-            && board.declares(names::POSE.name)
-            && !stop.load(Ordering::Relaxed)
-        {
-            std::thread::sleep(Duration::from_millis(5));
-            read_poses(pubs, &mut self.seg)?;
+        if board.declares(names::POSE.name) {
+            let through = self.last_t.saturating_sub(1);
+            wait_for_pose(pubs, &mut self.seg, through, stop, RunSegmenter::needs_pose_at_end)?;
         }
         if let Some(d) = self.seg.finish(how, why) {
             control(pubs, board, &mut self.rep, d, self.last_t.saturating_add(1))?;

@@ -89,8 +89,14 @@ struct RunMap {
     refined: Option<Vec<Pose>>,
     ended: bool,
     mapped_since_publish: u32,
-    /// Captures since the last map (the incremental maps' trigger).
+    /// Captures since the last incremental map (their trigger).
     received_since_publish: u32,
+    /// Incremental maps due and not yet published: the captures they hold (the first n of the
+    /// run), their time and the camera's extrinsic then. Each goes out once those captures are
+    /// all answered.
+    due: VecDeque<(usize, u64, Option<Isometry3<f64>>)>,
+    /// Captures whose perceived answers are published (in capture order).
+    perceived_upto: usize,
 }
 
 /// What the stage counted (its status figures).
@@ -196,6 +202,8 @@ impl MappingStage {
             ended: false,
             mapped_since_publish: 0,
             received_since_publish: 0,
+            due: VecDeque::new(),
+            perceived_upto: 0,
         });
         let n = self.runs.len() - 1;
         &mut self.runs[n]
@@ -329,12 +337,20 @@ impl MappingStage {
         }
     }
 
-    /// The map of `run` with its current poses.
-    fn build(&self, run: &RunMap, t_ns: u64) -> Option<pb::ObjectMap> {
-        let ext = self.extrinsic?;
+    /// The map of `run` with its current poses: of its first `upto` captures, placed with the
+    /// camera's extrinsic `ext`.
+    fn build(
+        &self,
+        run: &RunMap,
+        t_ns: u64,
+        upto: usize,
+        ext: Option<Isometry3<f64>>,
+    ) -> Option<pb::ObjectMap> {
+        let ext = ext?;
         let mut obs = Vec::new();
         let mut mapped = 0u32;
-        for rec in &run.recs {
+        let recs = &run.recs[..upto.min(run.recs.len())];
+        for rec in recs {
             let Some(o) = &rec.obs else { continue };
             mapped += 1;
             let pose = match &run.refined {
@@ -363,15 +379,47 @@ impl MappingStage {
         let mut msg = map.to_pb();
         msg.refined = run.refined.is_some();
         msg.frame_id = if msg.refined { "map" } else { "odom" }.to_string();
-        msg.captures = run.recs.len() as u32;
+        msg.captures = recs.len() as u32;
         msg.captures_mapped = mapped;
         Some(msg)
     }
 
     fn publish(&mut self, run_id: &str, out: &mut Outputs) -> Result<(), StageError> {
         let Some(i) = self.runs.iter().position(|r| r.run_id == run_id) else { return Ok(()) };
-        let t = out.now_ns();
-        let Some(msg) = self.build(&self.runs[i], t) else {
+        self.publish_due(i, true, out)?;
+        self.publish_map(i, out.now_ns(), usize::MAX, self.extrinsic, out)?;
+        let run = &mut self.runs[i];
+        run.mapped_since_publish = 0;
+        run.received_since_publish = 0;
+        Ok(())
+    }
+
+    /// Publishes the incremental maps of run `i` whose captures are all answered (`all`: every
+    /// one due, answered or not: the run's end, the answers waited for).
+    fn publish_due(&mut self, i: usize, all: bool, out: &mut Outputs) -> Result<(), StageError> {
+        while let Some(&(upto, t, ext)) = self.runs[i].due.front() {
+            let answered = self.runs[i].recs.iter().take(upto).all(|r| r.obs.is_some());
+            if !(all || answered) {
+                break;
+            }
+            self.runs[i].due.pop_front();
+            self.publish_map(i, t, upto, ext, out)?;
+        }
+        Ok(())
+    }
+
+    /// Publishes the map of run `i`'s first `upto` captures, stamped `t`.
+    fn publish_map(
+        &mut self,
+        i: usize,
+        t: u64,
+        upto: usize,
+        ext: Option<Isometry3<f64>>,
+        out: &mut Outputs,
+    ) -> Result<(), StageError> {
+        let run_id = self.runs[i].run_id.clone();
+        let run_id = run_id.as_str();
+        let Some(msg) = self.build(&self.runs[i], t, upto, ext) else {
             if self.counts.uncalibrated == 0 {
                 tracing::warn!(
                     run = run_id,
@@ -381,8 +429,6 @@ impl MappingStage {
             self.counts.uncalibrated += 1;
             return Ok(());
         };
-        self.runs[i].mapped_since_publish = 0;
-        self.runs[i].received_since_publish = 0;
         self.counts.maps_published += 1;
         self.counts.items_last_map = msg.items.len() as u64;
         tracing::info!(
@@ -428,51 +474,74 @@ impl MappingStage {
         }
     }
 
-    /// Publishes what the live providers returned since the last call, in capture order.
+    /// Publishes what the live providers returned, in capture order: each run's captures up
+    /// to the first not yet answered.
     fn publish_perceived(&mut self, out: &mut Outputs) -> Result<(), StageError> {
-        self.perceived_names.sort_by_key(|m| m.t_ns);
-        self.perceived_depth.sort_by_key(|m| m.t_ns);
-        for m in std::mem::take(&mut self.perceived_names) {
-            out.publish(&names::PERCEIVED_PRODUCTS, m.t_ns, &m)?;
+        let (names_live, depth_live) = (self.config.names.is_live(), self.config.depth.is_live());
+        if !(names_live || depth_live) {
+            return Ok(());
         }
-        for m in std::mem::take(&mut self.perceived_depth) {
-            out.publish(&names::PERCEIVED_DEPTH, m.t_ns, &m)?;
+        for i in 0..self.runs.len() {
+            let run = &self.runs[i];
+            let upto = run.recs.iter().position(|r| r.obs.is_none()).unwrap_or(run.recs.len());
+            let from = run.perceived_upto;
+            for k in from..upto {
+                let t = self.runs[i].recs[k].frame_t;
+                if names_live
+                    && let Some(j) = self.perceived_names.iter().position(|m| m.t_ns == t)
+                {
+                    let m = self.perceived_names.swap_remove(j);
+                    out.publish(&names::PERCEIVED_PRODUCTS, m.t_ns, &m)?;
+                }
+                if depth_live
+                    && let Some(j) = self.perceived_depth.iter().position(|m| m.t_ns == t)
+                {
+                    let m = self.perceived_depth.swap_remove(j);
+                    out.publish(&names::PERCEIVED_DEPTH, m.t_ns, &m)?;
+                }
+            }
+            self.runs[i].perceived_upto = upto.max(from);
         }
         Ok(())
     }
 
     fn after_event(&mut self, out: &mut Outputs) -> Result<(), StageError> {
+        // an incremental map is due every `publish_every` captures; it holds those captures
+        // and goes out once they are all answered (the providers work on, the stage does not
+        // wait), stamped with the time it was due: what it holds never depends on how fast
+        // the answers came
         let every = self.config.publish_every;
-        let due: Vec<String> = self
-            .runs
-            .iter()
-            .filter(|r| !r.ended && every > 0 && r.received_since_publish >= every)
-            .map(|r| r.run_id.clone())
-            .collect();
-        if !due.is_empty() {
-            self.settle(out)?;
+        let (now, ext) = (out.now_ns(), self.extrinsic);
+        for run in self.runs.iter_mut().filter(|r| !r.ended) {
+            if every > 0 && run.received_since_publish >= every {
+                run.received_since_publish = 0;
+                run.due.push_back((run.recs.len(), now, ext));
+            }
         }
-        for id in due {
-            self.publish(&id, out)?;
+        let waiting = |r: &RunMap| {
+            !r.due.is_empty()
+                || (r.ended
+                    && (r.mapped_since_publish > 0 || r.recs.iter().any(|c| c.obs.is_none())))
+        };
+        if !self.runs.iter().any(waiting) {
+            return Ok(());
+        }
+        self.collect();
+        self.publish_perceived(out)?;
+        for i in 0..self.runs.len() {
+            self.publish_due(i, false, out)?;
         }
         // an ended run whose last answers came late (the uplink was down past
         // `answer_wait_s`) is published again once they are all in
-        let late = |r: &RunMap| {
-            r.ended && (r.mapped_since_publish > 0 || r.recs.iter().any(|c| c.obs.is_none()))
-        };
-        if self.runs.iter().any(late) {
-            self.collect();
-            if self.namer.pending() + self.depth.pending() == 0 {
-                self.publish_perceived(out)?;
-                let late: Vec<String> = self
-                    .runs
-                    .iter()
-                    .filter(|r| r.ended && r.mapped_since_publish > 0)
-                    .map(|r| r.run_id.clone())
-                    .collect();
-                for id in late {
-                    self.publish(&id, out)?;
-                }
+        if self.namer.pending() + self.depth.pending() == 0 {
+            let late: Vec<String> = self
+                .runs
+                .iter()
+                .filter(|r| r.ended && r.mapped_since_publish > 0)
+                .map(|r| r.run_id.clone())
+                .collect();
+            for id in late {
+                self.publish(&id, out)?;
             }
         }
         Ok(())
