@@ -144,8 +144,8 @@ fn read_poses(
 }
 
 /// Waits until the segmenter has the pose `needs` asks for, or the odometry is complete through
-/// `through` without having published it (then the decision goes without it, as replay's
-/// does); a stopped, parked or silent odometry is not waited for.
+/// `through` (what the source has published) without having published it (then the decision
+/// goes without it, as replay's does); a stopped, parked or silent odometry is not waited for.
 fn wait_for_pose(
     p: &mut Publishers,
     seg: &mut RunSegmenter,
@@ -154,9 +154,16 @@ fn wait_for_pose(
     needs: impl Fn(&RunSegmenter) -> Option<u64>,
 ) -> Result<(), piggyback_sdk::bus::BusError> {
     let mut complete = read_poses(p, seg)?;
+    let mut beat = Instant::now();
     while needs(seg).is_some() && complete < through && !stop.load(Ordering::Relaxed) {
         std::thread::sleep(Duration::from_millis(1));
         complete = read_poses(p, seg)?;
+        // the source has published everything up to `through`: saying so lets a stage that
+        // lost samples (a restart) go on, and with it the pose stream's watermark
+        if beat.elapsed() >= SOURCE_BEAT {
+            p.beat(through)?;
+            beat = Instant::now();
+        }
     }
     Ok(())
 }
