@@ -47,6 +47,14 @@ fn run_daemon(cfg: &Path, dir: &Path) -> String {
     err
 }
 
+/// The default config's stages, their paths under the repo (models) and `dir` (outputs).
+fn default_stages(dir: &Path) -> String {
+    let default = std::fs::read_to_string(root().join("config/default.toml")).unwrap();
+    default[default.find("[[stages]]").unwrap()..]
+        .replace("\"models/", &format!("\"{}/models/", root().display()))
+        .replace("\"out/", &format!("\"{}/out/", dir.display()))
+}
+
 /// Every stage output of `replayed` (`replay`'s outputs.mcap) is in the live recording, byte
 /// for byte, message for message; returns the topics and their message counts.
 fn assert_same_outputs(live: &Path, replayed: &Path) -> Vec<(String, usize)> {
@@ -92,10 +100,7 @@ fn replay_with(src: &Path, cfg: &Path, out: &Path, dir: &Path) {
 fn live_and_replay_give_the_same_bytes_for_every_stage_on_the_demo() {
     let dir = tempfile::tempdir().unwrap();
     let demo = root().join("data/demo.mcap");
-    let default = std::fs::read_to_string(root().join("config/default.toml")).unwrap();
-    let stages = default[default.find("[[stages]]").unwrap()..]
-        .replace("\"models/", &format!("\"{}/models/", root().display()))
-        .replace("\"out/", &format!("\"{}/out/", dir.path().display()));
+    let stages = default_stages(dir.path());
     let cfg = write_config_with(dir.path(), "same", &demo, "max", None, 20000, &stages);
     run_daemon(&cfg, dir.path());
     let out = dir.path().join("replayed");
@@ -264,7 +269,8 @@ fn a_stage_rebuilding_half_an_hour_of_its_run_is_busy_not_hung() {
     assert_eq!(odo.restarts, 1, "rebuilding is not a hang: {odo:?}");
     // most of 25 minutes at 50 Hz came back from the recording
     assert!(odo.samples_recovered > 20 * 60 * 50, "{odo:?}");
-    assert!(odo.progress > odo.samples_recovered, "progress counts the replayed events: {odo:?}");
+    // (at 60x the rest of the run may all be in the recording by the time it caught up)
+    assert!(odo.progress >= odo.samples_recovered, "progress counts the replayed events: {odo:?}");
     let traj: Vec<pb::Trajectory> = decoded(&rec, names::TRAJECTORY.mcap);
     assert_eq!(traj.len(), 1, "the run ended with its whole trajectory");
 }
@@ -724,10 +730,7 @@ fn mapping_waiting_for_a_slow_model_at_the_run_end_is_not_taken_for_hung() {
     let dir = tempfile::tempdir().unwrap();
     let demo = root().join("data/demo.mcap");
     let (addr, asked) = slow_recording_namer(&demo, Duration::from_millis(1500));
-    let default = std::fs::read_to_string(root().join("config/default.toml")).unwrap();
-    let stages = default[default.find("[[stages]]").unwrap()..]
-        .replace("\"models/", &format!("\"{}/models/", root().display()))
-        .replace("\"out/", &format!("\"{}/out/", dir.path().display()))
+    let stages = default_stages(dir.path())
         .replace("names = \"recorded\"", "names = \"captioner\"")
         .replace(
             "depth = \"recorded\"",
@@ -765,10 +768,7 @@ fn mapping_waiting_for_a_slow_model_at_the_run_end_is_not_taken_for_hung() {
 fn a_live_recording_replays_to_the_live_map() {
     let dir = tempfile::tempdir().unwrap();
     let demo = root().join("data/demo.mcap");
-    let default = std::fs::read_to_string(root().join("config/default.toml")).unwrap();
-    let stages = default[default.find("[[stages]]").unwrap()..]
-        .replace("\"models/", &format!("\"{}/models/", root().display()))
-        .replace("\"out/", &format!("\"{}/out/", dir.path().display()));
+    let stages = default_stages(dir.path());
     // the mapping stage calibrated as calibrate writes it (a distinct fx, to tell it apart
     // from the simulator's camera_info in the recording)
     let info: Vec<pb::CameraInfo> = decoded(&demo, names::CAMERA_INFO.mcap);
@@ -844,10 +844,7 @@ fn a_live_runs_perception_is_recorded_and_replays_without_asking_again() {
     let dir = tempfile::tempdir().unwrap();
     let demo = root().join("data/demo.mcap");
     let (addr, asked) = recording_namer(&demo);
-    let default = std::fs::read_to_string(root().join("config/default.toml")).unwrap();
-    let stages = default[default.find("[[stages]]").unwrap()..]
-        .replace("\"models/", &format!("\"{}/models/", root().display()))
-        .replace("\"out/", &format!("\"{}/out/", dir.path().display()));
+    let stages = default_stages(dir.path());
     let model = root().join("models/test/depth-tiny.onnx");
     let live_stages = |queue: &str| {
         stages.replace("names = \"recorded\"", "names = \"captioner\"").replace(
