@@ -18,11 +18,14 @@ use anyhow::Context;
 use piggyback_sdk::bus::{self, Bus};
 
 use crate::bridge::Bridge;
-use crate::config::{Config, SourceKind};
+use crate::config::{Config, Rate, SourceKind};
 use crate::play::{self, Publishers};
 use crate::recorder::Recorder;
 use crate::status::Board;
 use crate::supervisor::Supervisor;
+
+/// How long a recording played at `rate = "max"` waits for a full subscriber queue.
+const MAX_RATE_BLOCK: Duration = Duration::from_secs(20);
 
 /// How a daemon run ended.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -200,9 +203,20 @@ pub fn run(cfg: &Config, effective_config: &Path) -> anyhow::Result<Outcome> {
     // The source's publishers exist before any subscriber: an iceoryx2 subscriber connects to
     // the publishers that exist when it is created, but to a later publisher only at its next
     // receive — a fast source could fill its queue before that and lose samples.
+    // Played as fast as the stages take it, a recording waits for a stage that lags (a stage
+    // waits on its producers' watermarks: the capture trigger on the odometry's) rather than
+    // drop samples for it after `bus.block_timeout`; a hung stage is the supervisor's to
+    // restart, within `supervisor.hang_timeout`.
+    let source_bus = match (cfg.source.kind, cfg.source.rate) {
+        (SourceKind::Mcap, Rate::Max) => {
+            let block_timeout = cfg.bus.block_timeout.max(MAX_RATE_BLOCK);
+            Some(Bus::open("source", &bus::BusOptions { block_timeout, ..cfg.bus.clone() })?)
+        }
+        _ => None,
+    };
     let pubs = match cfg.source.kind {
         SourceKind::Mcap | SourceKind::Zenoh | SourceKind::Http | SourceKind::Iio => {
-            Some(Publishers::new(&daemon_bus)?)
+            Some(Publishers::new(source_bus.as_ref().unwrap_or(&daemon_bus))?)
         }
         SourceKind::None => None,
     };
