@@ -95,7 +95,8 @@ fn replay_with(src: &Path, cfg: &Path, out: &Path, dir: &Path) {
 /// closure, the capture trigger (frames and poses) and the mapping stage (captures, the
 /// camera's side channels and the loop-closed trajectory) as threads — gives the same bytes
 /// live and replayed for every stage output, though live the odometry lags the frames
-/// (played as fast as the stages take them) and each stage merges its inputs as they come.
+/// (played as fast as the stages take them) and each stage merges its inputs as they come;
+/// and so does `replay` of the daemon's own recording of the run.
 #[test]
 fn live_and_replay_give_the_same_bytes_for_every_stage_on_the_demo() {
     let dir = tempfile::tempdir().unwrap();
@@ -105,7 +106,13 @@ fn live_and_replay_give_the_same_bytes_for_every_stage_on_the_demo() {
     run_daemon(&cfg, dir.path());
     let out = dir.path().join("replayed");
     replay_with(&demo, &cfg, &out, dir.path());
-    let counts = assert_same_outputs(&dir.path().join("rec.mcap"), &out.join("outputs.mcap"));
+    let rec = dir.path().join("rec.mcap");
+    let counts = assert_same_outputs(&rec, &out.join("outputs.mcap"));
+    // and the daemon's own recording replays to the same bytes (the recorder writes each
+    // topic's queue in turn: the reader puts them back in log-time order)
+    let again = dir.path().join("again");
+    replay_with(&rec, &cfg, &again, dir.path());
+    assert_eq!(assert_same_outputs(&rec, &again.join("outputs.mcap")), counts);
     let n = |t: &str| counts.iter().find(|(x, _)| x == t).map_or(0, |(_, n)| *n);
     assert!(n(names::POSE.mcap) > 1000, "{counts:?}");
     assert!(n(names::CAPTURE.mcap) > 20, "{counts:?}");
@@ -882,20 +889,20 @@ fn a_live_runs_perception_is_recorded_and_replays_without_asking_again() {
     let out = dir.path().join("replayed");
     replay_with(&rec, &rcfg, &out, dir.path());
     assert_eq!(asked.load(std::sync::atomic::Ordering::SeqCst), 2 * n, "nothing asked again");
-    // the frames captured and the live run's map, from the recorded answers. (Not to the byte:
-    // a recording holds what the recorder received, in its order, which on a loaded machine
-    // is not the source's for messages of one time — see the issue-27 note.)
-    let frames = |p: &Path| -> std::collections::BTreeSet<u64> {
-        decoded::<pb::Capture>(p, names::CAPTURE.mcap).iter().map(|c| c.frame_t_ns).collect()
-    };
-    let (replayed, live_frames) = (frames(&out.join("outputs.mcap")), frames(&rec));
-    let common = replayed.intersection(&live_frames).count();
-    assert!(common * 10 >= live_frames.len() * 9, "{common} of {} frames", live_frames.len());
+    // the same captures, each mapped from its recorded answer: the live run's map
+    assert_eq!(raw(&out.join("outputs.mcap"), names::CAPTURE.mcap), raw(&rec, names::CAPTURE.mcap));
     let maps: Vec<pb::ObjectMap> = decoded(&out.join("outputs.mcap"), names::MAP.mcap);
     let last = maps.iter().rev().find(|m| m.refined).expect("a refined replayed map");
-    let live_names: std::collections::BTreeSet<&str> =
-        live_refined.items.iter().map(|i| i.name.as_str()).collect();
-    assert!(last.items.iter().all(|i| live_names.contains(i.name.as_str())), "{last:?}");
-    assert!(last.items.len() * 10 >= live_refined.items.len() * 8, "{} items", last.items.len());
+    assert_eq!(last.captures_mapped, live_refined.captures_mapped);
+    let placed = |m: &pb::ObjectMap| -> Vec<(String, i64, i64)> {
+        let mut v: Vec<_> = m
+            .items
+            .iter()
+            .map(|i| (i.name.clone(), (i.x * 1e6).round() as i64, (i.y * 1e6).round() as i64))
+            .collect();
+        v.sort();
+        v
+    };
+    assert_eq!(placed(last), placed(live_refined));
     assert!(last.items.iter().all(|i| i.name_source == "recorded:/mapping/products"), "{last:?}");
 }

@@ -8,9 +8,11 @@
 //! So a defect gets the same verdict from every command (see [`validate`]).
 //!
 //! Order: recordings are read in file order through a reorder buffer of
-//! [`REORDER_HORIZON_NS`] (1 s) of log time, so inputs reach the stages in log-time order even
-//! where a writer interleaved topics (the recorder writes each topic's queue in turn); ties keep
-//! file order. A recording that ends early (a crashed recorder, a truncated copy) is read up to
+//! [`REORDER_HORIZON_NS`] (30 s) of log time, so inputs reach the stages in log-time order even
+//! where a writer interleaved topics: the daemon's recorder writes each subscription's queue in
+//! turn, and when it falls behind (a recording made at `rate = "max"`) one topic lags another
+//! in the file by up to a queue's worth — 20 s of IMU at 50 Hz (`bus.imu_buffer`); 4.2 s
+//! measured on the demo. Ties keep file order. A recording that ends early (a crashed recorder, a truncated copy) is read up to
 //! the damage, which the report names; it is not an error.
 
 pub mod csv;
@@ -30,8 +32,8 @@ pub use self::csv::{CsvError, CsvTable, CsvUnits, read_imu_csv, read_imu_csv_in}
 pub use self::resample::{RateMode, Resampler, SplitJoiner};
 pub use self::validate::{DEFAULT_GAP_S, Defect, InputSummary, Validator, Verdict};
 
-/// How much log time the reorder buffer holds back.
-pub const REORDER_HORIZON_NS: u64 = 1_000_000_000;
+/// How much log time the reorder buffer holds back (see the module docs).
+pub const REORDER_HORIZON_NS: u64 = 30_000_000_000;
 
 /// One input, as the sources hand it on.
 #[derive(Debug, Clone, PartialEq)]
