@@ -248,10 +248,12 @@ fn huge_declared_record_length_is_refused_without_allocating() {
     bytes[9..17].copy_from_slice(&(2u64 << 30).to_le_bytes());
     std::fs::write(&src, &bytes).unwrap();
     let (st, err) = play(dir.path(), &src);
-    assert!(st.success(), "{st}: {err}");
     // The reader bounds every record by the file's own length: the 2 GiB header is reported as
-    // damage at the first record, nothing is allocated for it, nothing is played.
+    // damage at the first record, nothing is allocated for it, nothing is played — and a
+    // recording with no readable IMU at all is an input error (exit 4), as an empty CSV is.
+    assert_eq!(st.code(), Some(4), "{st}: {err}");
     assert!(err.contains("src.mcap") && err.contains("ends early after 0"), "{err}");
+    assert!(err.contains("no IMU samples"), "{err}");
     assert_eq!(recorded(&dir.path().join("rec.mcap"), names::IMU.mcap), 0);
 }
 

@@ -147,7 +147,8 @@ fn live_and_replay_outputs_are_identical_on_a_defective_recording() {
     }
     // the odometry, and the loop closure reading its poses (a run that ends away from its
     // start: aborted, reported without closure)
-    let closure = "[[stages]]\nname = \"loop-closure\"\nkind = \"loop-closure\"\nmode = \"thread\"\n";
+    let closure =
+        "[[stages]]\nname = \"loop-closure\"\nkind = \"loop-closure\"\nmode = \"thread\"\n";
     let cfg = odometry_config(dir.path(), "equiv", &src, "max", closure);
     let err = run_daemon(&cfg, dir.path());
     assert!(err.contains("dropped: a NaN or infinite value"), "{err}");
@@ -875,7 +876,8 @@ fn a_live_runs_perception_is_recorded_and_replays_without_asking_again() {
     let live: Vec<pb::ObjectMap> = decoded(&rec, names::MAP.mcap);
     let live_refined = live.iter().rev().find(|m| m.refined).expect("the loop-closed map");
     // replayed from the demo with the live config (another queue: the server is asked again)
-    let again = write_config_with(dir.path(), "again", &demo, "max", None, 20000, &live_stages("q2"));
+    let again =
+        write_config_with(dir.path(), "again", &demo, "max", None, 20000, &live_stages("q2"));
     let out = dir.path().join("again");
     replay_with(&demo, &again, &out, dir.path());
     assert_eq!(asked.load(std::sync::atomic::Ordering::SeqCst), 2 * n, "asked once more each");

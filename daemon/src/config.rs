@@ -152,7 +152,7 @@ pub enum SourceKind {
     None,
 }
 
-/// Which clock a live source's samples keep (`crate::ingest`).
+/// Which clock a live source's samples keep (`crate::sources::ingest`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum ClockMode {

@@ -17,10 +17,10 @@ use std::time::{Duration, Instant};
 use anyhow::Context;
 use piggyback_sdk::bus::{self, Bus};
 
-use crate::bridge::Bridge;
 use crate::config::{Config, Rate, SourceKind};
-use crate::play::{self, Publishers};
+use crate::fleet::bridge::Bridge;
 use crate::recorder::Recorder;
+use crate::sources::play::{self, Publishers};
 use crate::status::Board;
 use crate::supervisor::Supervisor;
 
@@ -281,7 +281,7 @@ pub fn run(cfg: &Config, effective_config: &Path) -> anyhow::Result<Outcome> {
     let mut source = match pubs {
         Some(pubs) if cfg.source.kind != SourceKind::Mcap => {
             tracing::info!(kind = ?cfg.source.kind, clock = ?cfg.source.clock, "live source");
-            Some(crate::ingest::spawn_live(
+            Some(crate::sources::ingest::spawn_live(
                 cfg,
                 fleet_session.take(),
                 pubs,

@@ -1,24 +1,26 @@
 //! `piggyback` — the edge daemon and its tools. See the README for the commands and
 //! `docs/exit-codes.md` for what each exit status means.
+//!
+//! Rooms, in the order the data goes: [`sources`] (what comes in), the edge daemon at the top
+//! level ([`daemon`] with its [`supervisor`] of the stages, [`stages`], the [`recorder`] and the
+//! health [`status`] board), [`fleet`] (what goes out, and the operators' tools on it), and
+//! [`tools`] (offline, on recordings).
 
-mod bridge;
-mod calibrate;
 mod config;
 mod daemon;
-mod import;
-mod ingest;
+mod fleet;
 mod notify;
-mod play;
 mod progress;
-mod query;
 mod recorder;
-mod replay;
-mod router;
+mod sources;
 mod stages;
 mod status;
-mod stream;
 mod supervisor;
-mod view;
+mod tools;
+
+use fleet::{query, router, view};
+use sources::{import, ingest, stream};
+use tools::{calibrate, replay};
 
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
@@ -453,7 +455,7 @@ fn exit_code(e: &anyhow::Error) -> u8 {
     use piggyback_sdk::input::InputError;
     for c in e.chain() {
         if c.is::<ConfigError>()
-            || c.is::<crate::replay::StageBuild>()
+            || c.is::<crate::tools::replay::StageBuild>()
             || c.is::<daemon::BusInUse>()
         {
             return exit::BAD_CONFIG;
@@ -477,7 +479,7 @@ fn exit_code(e: &anyhow::Error) -> u8 {
             return exit::BAD_INPUT;
         }
         if c.is::<piggyback_sdk::input::CsvError>()
-            || c.is::<crate::replay::NoPose>()
+            || c.is::<crate::tools::replay::NoPose>()
             || c.is::<import::ImportError>()
             || matches!(c.downcast_ref::<RecordingError>(), Some(RecordingError::NotMcap { .. }))
         {

@@ -30,7 +30,7 @@ struct Subs {
     imu: Option<ImuSubscriber>,
     frames: Option<FrameSubscriber>,
     /// The camera's side channels a source publishes with its frames (camera_info, depth,
-    /// products_seen: `crate::play::SIDE_CHANNELS`), with the inputs.
+    /// products_seen: `crate::sources::play::SIDE_CHANNELS`), with the inputs.
     side: Vec<(&'static Stream, OutputSubscriber)>,
     outputs: Vec<(&'static Stream, OutputSubscriber)>,
 }
@@ -56,7 +56,7 @@ impl Recorder {
     ) -> anyhow::Result<Self> {
         let bus = Bus::open("recorder", bus_opts)?;
         let side = if cfg.record_inputs {
-            crate::play::SIDE_CHANNELS
+            crate::sources::play::SIDE_CHANNELS
                 .iter()
                 .map(|&st| Ok((st, bus.stream_subscriber(st)?)))
                 .collect::<Result<_, piggyback_sdk::bus::BusError>>()?

@@ -487,14 +487,12 @@ impl MappingStage {
             let from = run.perceived_upto;
             for k in from..upto {
                 let t = self.runs[i].recs[k].frame_t;
-                if names_live
-                    && let Some(j) = self.perceived_names.iter().position(|m| m.t_ns == t)
+                if names_live && let Some(j) = self.perceived_names.iter().position(|m| m.t_ns == t)
                 {
                     let m = self.perceived_names.swap_remove(j);
                     out.publish(&names::PERCEIVED_PRODUCTS, m.t_ns, &m)?;
                 }
-                if depth_live
-                    && let Some(j) = self.perceived_depth.iter().position(|m| m.t_ns == t)
+                if depth_live && let Some(j) = self.perceived_depth.iter().position(|m| m.t_ns == t)
                 {
                     let m = self.perceived_depth.swap_remove(j);
                     out.publish(&names::PERCEIVED_DEPTH, m.t_ns, &m)?;

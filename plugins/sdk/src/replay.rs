@@ -44,9 +44,9 @@ use piggyback_proto::shm::{FrameHeader, ImuSample, OutputHeader};
 
 use crate::driver::Driver;
 use crate::input::{self, Flow, Input, InputError, InputReport, ReadOptions};
-use crate::schedule::{Control, Keyed, Merge};
 pub use crate::runs::RunRecord;
 use crate::runs::{END_COMMAND, InputEnd, RunDecision, RunSegmenter, SegmenterConfig};
+use crate::schedule::{Control, Keyed, Merge};
 use crate::stage::{BoxError, Outputs, Published, RunKind, Stage, StageError};
 use piggyback_proto::names;
 use piggyback_proto::pb;
@@ -266,7 +266,8 @@ impl Pipeline {
             for j in from + 1..self.drivers.len() {
                 if let Some(k) = self.inputs[j].streams.iter().position(|s| s.name == m.stream.name)
                 {
-                    let header = OutputHeader { t_ns: m.t_ns, seq: self.seq[from], key_ns: m.key_ns };
+                    let header =
+                        OutputHeader { t_ns: m.t_ns, seq: self.seq[from], key_ns: m.key_ns };
                     self.slots[j].queues[FIRST_STREAM + k].push_back(Queued::Output {
                         stream: m.stream,
                         header,

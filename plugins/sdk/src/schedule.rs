@@ -44,7 +44,10 @@ impl<T: Keyed> Merge<T> {
     }
 
     /// Fills each empty head with `fill(k)`: the next item of queue `k`, if any.
-    pub fn fill<E>(&mut self, mut fill: impl FnMut(usize) -> Result<Option<T>, E>) -> Result<(), E> {
+    pub fn fill<E>(
+        &mut self,
+        mut fill: impl FnMut(usize) -> Result<Option<T>, E>,
+    ) -> Result<(), E> {
         for (k, head) in self.heads.iter_mut().enumerate() {
             if head.is_none() {
                 *head = fill(k)?;
@@ -371,7 +374,12 @@ mod tests {
         assert_eq!(Control::recorded(ev(Kind::Docked)).key_ns, 101);
     }
 
-    fn status(name: &str, state: pb::stage_status::State, streams: &[&str], c: u64) -> pb::StageStatus {
+    fn status(
+        name: &str,
+        state: pb::stage_status::State,
+        streams: &[&str],
+        c: u64,
+    ) -> pb::StageStatus {
         pb::StageStatus {
             name: name.into(),
             state: state as i32,

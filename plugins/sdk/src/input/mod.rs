@@ -295,8 +295,9 @@ pub fn read_inputs(
     }
     rep.rate = cond.mode();
     rep.imu_out = cond.imu_out();
-    if rep.imu.accepted == 0 && rep.imu.dropped() == 0 && !rep.interrupted && rep.damaged.is_none()
-    {
+    // Nothing readable at all — an empty input, or a recording damaged before its first sample
+    // (the MCAP magic and garbage) — is an input error, not a run that played nothing.
+    if rep.imu.accepted == 0 && rep.imu.dropped() == 0 && !rep.interrupted {
         return Err(InputError::NoImu(path.to_path_buf()));
     }
     Ok(rep)

@@ -202,8 +202,9 @@ fn ask(
     while let Ok(r) = replies.recv() {
         answers += 1;
         if let Ok(sample) = r.result() {
-            let stored =
-                sample.attachment().is_some_and(|a| a.to_bytes().as_ref() == crate::router::STORED);
+            let stored = sample
+                .attachment()
+                .is_some_and(|a| a.to_bytes().as_ref() == crate::fleet::router::STORED);
             let key = sample.key_expr().to_string();
             let bytes = sample.payload().to_bytes().to_vec();
             match by_key.get(&key) {
@@ -324,7 +325,7 @@ pub fn monitor(
 
 /// A fleet tool's session (`monitor`, `query`, `view`, `stream`): a zenoh **client** of
 /// `connect` — a store or fleet router, or a daemon's own peer endpoint (the embedded
-/// default), which serves clients too. Not the robot's leaf peer of [`crate::bridge`]: a router
+/// default), which serves clients too. Not the robot's leaf peer of [`crate::fleet::bridge`]: a router
 /// routes subscriptions and queries to its clients, while a peer behind a TLS router with gossip
 /// off learns none (the issue-30 finding), and a tool has no run to keep while the router is
 /// down: it fails at once with [`FleetClientError::Unreachable`].
@@ -340,7 +341,7 @@ pub fn client(
         multicast_scouting: false,
         zenoh_config: zenoh_config.map(std::path::Path::to_path_buf),
     };
-    let mut z = crate::bridge::zenoh_config(&fleet)?;
+    let mut z = crate::fleet::bridge::zenoh_config(&fleet)?;
     z.insert_json5("mode", "\"client\"")
         .map_err(|e| anyhow::anyhow!("fleet client: zenoh config mode: {e}"))?;
     zenoh::open(z).wait().map_err(|e| {

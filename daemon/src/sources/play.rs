@@ -51,7 +51,6 @@ pub struct PlayReport {
 /// How often the source tells its watermark (`piggyback_sdk::schedule`) while it publishes.
 const SOURCE_BEAT: Duration = Duration::from_millis(5);
 
-
 /// Publishers a playback writes to.
 pub struct Publishers {
     pub imu: ImuPublisher,
@@ -169,7 +168,7 @@ fn wait_for_pose(
 }
 
 /// What every source does with each input it hands on: the run segmentation, the bus, the
-/// board. Playback of a file ([`play`]) and the live sources (`crate::ingest`) feed through it,
+/// board. Playback of a file ([`play`]) and the live sources (`crate::sources::ingest`) feed through it,
 /// so a live stream and a recording of it reach the stages the same way.
 pub struct Feeder<'a> {
     pubs: &'a mut Publishers,

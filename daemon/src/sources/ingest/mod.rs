@@ -45,7 +45,7 @@ use piggyback_sdk::input::{Conditioner, Flow, Input, Validator, Verdict};
 use piggyback_sdk::runs::SegmenterConfig;
 
 use crate::config::{ClockMode, SourceSection};
-use crate::play::{Feeder, PlayReport, Publishers};
+use crate::sources::play::{Feeder, PlayReport, Publishers};
 use crate::status::Board;
 
 /// Batches remembered for duplicate detection.
