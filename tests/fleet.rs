@@ -537,9 +537,9 @@ fn monitor_query_and_view_see_a_running_robot_live_through_two_routers() {
             .output()
             .unwrap()
     };
-    let mut daemon = Routers(vec![spawn_daemon(&cfg, dir.path())]);
+    let daemon = Routers(vec![spawn_daemon(&cfg, dir.path())]);
     let wport = free_port();
-    let mut view = Routers(vec![
+    let view = Routers(vec![
         Command::new(BIN)
             .args(["view", "--store", "store-a", "--robot", "robot-1", "--connect", &fleet])
             .arg("--zenoh-config")
@@ -614,8 +614,9 @@ fn monitor_query_and_view_see_a_running_robot_live_through_two_routers() {
     let o = Command::new(BIN).args(["monitor", "--once", "--connect", &fleet]).output().unwrap();
     assert_eq!(o.status.code(), Some(4), "{}", String::from_utf8_lossy(&o.stderr));
     assert!(String::from_utf8_lossy(&o.stderr).contains("--zenoh-config"));
-    drop(view.0.pop());
-    drop(daemon.0.pop());
+    // (dropping the guards kills them: a `Child` dropped alone lives on, an orphan)
+    drop(view);
+    drop(daemon);
 }
 
 /// A foreign client (Python `eclipse-zenoh`) with a monitor's certificate on the fleet router
@@ -825,7 +826,7 @@ fn a_robot_live_in_foxglove_through_the_view() {
     zc.insert_json5("listen/endpoints", &format!("[\"tcp/127.0.0.1:{zport}\"]")).unwrap();
     zc.insert_json5("scouting/multicast/enabled", "false").unwrap();
     let robot = zenoh::open(zc).wait().unwrap();
-    let mut view = Routers(vec![
+    let view = Routers(vec![
         Command::new(BIN)
             .args([
                 "view",
@@ -884,5 +885,5 @@ fn a_robot_live_in_foxglove_through_the_view() {
     let (sub, scene) = ws_scene(&mut late, Duration::from_secs(10), || {});
     assert_eq!(sub, 3, "subscription id");
     assert!(has_item(&scene), "{scene:?}");
-    drop(view.0.pop());
+    drop(view); // the guard kills it (a `Child` dropped alone lives on)
 }
