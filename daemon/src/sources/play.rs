@@ -99,7 +99,7 @@ impl Publishers {
             complete_ns,
             ..Default::default()
         };
-        self.health.publish(complete_ns.min(i64::MAX as u64), &st)?;
+        self.health.publish(complete_ns, &st)?;
         Ok(())
     }
 }

@@ -171,6 +171,8 @@ pub struct Pipeline {
     /// The source's watermarks: its control, its data.
     control_ns: u64,
     source_ns: u64,
+    /// Scratch: the watermarks of one stage's inputs (reused, not allocated per input).
+    complete: Vec<u64>,
 }
 
 /// One queued input of a stage.
@@ -233,7 +235,16 @@ impl Pipeline {
         }
         let seq = vec![0; drivers.len()];
         let inputs = drivers.iter().map(|d| d.stage().inputs()).collect();
-        Ok(Self { drivers, inputs, produced, seq, slots, control_ns: 0, source_ns: 0 })
+        Ok(Self {
+            drivers,
+            inputs,
+            produced,
+            seq,
+            slots,
+            control_ns: 0,
+            source_ns: 0,
+            complete: Vec::new(),
+        })
     }
 
     /// What the reader must deliver: frames if a stage reads them; recorded streams that a
@@ -283,24 +294,30 @@ impl Pipeline {
     /// Runs every stage from `first` on over what may go of its queues, in pipeline order
     /// (a stage's outputs reach only the stages after it), and updates their watermarks.
     fn pump(&mut self, first: usize, out: &mut Vec<Captured>) -> Result<(), ReplayError> {
+        // the watermarks of stage i's inputs: the source's, or the producing stage's (earlier
+        // in the pipeline, so already settled in this pass); one buffer for every pass
+        let mut complete = std::mem::take(&mut self.complete);
         for i in first..self.drivers.len() {
-            let complete: Vec<u64> = (0..self.slots[i].queues.len())
-                .map(|k| match k {
-                    0 => self.control_ns,
-                    1 | 2 => self.source_ns,
-                    k => match self.slots[i].producers[k - FIRST_STREAM] {
-                        Some(p) => self.slots[p].complete_ns,
-                        None => self.source_ns,
-                    },
-                })
-                .collect();
+            complete.clear();
+            complete.extend((0..self.slots[i].queues.len()).map(|k| match k {
+                0 => self.control_ns,
+                1 | 2 => self.source_ns,
+                k => match self.slots[i].producers[k - FIRST_STREAM] {
+                    Some(p) => self.slots[p].complete_ns,
+                    None => self.source_ns,
+                },
+            }));
             loop {
                 let slot = &mut self.slots[i];
                 let queues = &mut slot.queues;
-                slot.merge
-                    .fill(|k| Ok::<_, std::convert::Infallible>(queues[k].pop_front()))
+                let next = slot
+                    .merge
+                    .next(
+                        |k| Ok::<_, std::convert::Infallible>(queues[k].pop_front()),
+                        |k| complete[k],
+                    )
                     .unwrap_or_else(|e| match e {});
-                let Some((_, item)) = slot.merge.take(|k| complete[k]) else {
+                let Some((_, item)) = next else {
                     slot.complete_ns = crate::schedule::complete_through(
                         self.drivers[i].outputs().key_ns(),
                         slot.merge.next_key(|k| complete[k]),
@@ -322,10 +339,14 @@ impl Pipeline {
                     Queued::Frame { header, data } => d.frame(header, data),
                     Queued::Output { stream, header, data } => d.output(stream, header, data),
                 };
-                r.map_err(|e| Self::stage_err(&self.drivers[i], e))?;
+                if let Err(e) = r {
+                    self.complete = complete;
+                    return Err(Self::stage_err(&self.drivers[i], e));
+                }
                 self.route(i, out);
             }
         }
+        self.complete = complete;
         Ok(())
     }
 

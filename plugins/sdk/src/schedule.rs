@@ -100,11 +100,6 @@ impl<T: Keyed> Merge<T> {
             .min()
             .unwrap_or(u64::MAX)
     }
-
-    /// Drops every head (the host starts over from its queues).
-    pub fn clear(&mut self) {
-        self.heads.iter_mut().for_each(|h| *h = None);
-    }
 }
 
 /// A stage's watermark: it publishes under keys no lower than its own key floor (`key_ns`, the
@@ -362,8 +357,8 @@ mod tests {
         // the stage's own clock is past that: what it publishes is keyed no lower
         assert_eq!(complete_through(45, m.next_key(|_| 39)), 44);
         assert_eq!(complete_through(0, m.next_key(|_| u64::MAX)), 49);
-        m.clear();
-        assert_eq!(m.next_key(|_| u64::MAX), u64::MAX, "everything came: complete for good");
+        let empty: Merge<It> = Merge::new(2);
+        assert_eq!(empty.next_key(|_| u64::MAX), u64::MAX, "everything came: complete for good");
     }
 
     #[test]
