@@ -240,7 +240,45 @@ fn truncated_recording_plays_up_to_the_damage() {
 }
 
 #[test]
-fn huge_declared_record_length_is_refused_without_allocating() {
+fn a_damaged_chunk_is_skipped_and_playback_goes_on_with_the_next() {
+    let dir = tempfile::tempdir().unwrap();
+    let src = dir.path().join("src.mcap");
+    write_recording(&src, 5000, 2000);
+    let mut bytes = std::fs::read(&src).unwrap();
+    // The top-level chunks (opcode 0x06), walked from the magic to the data end (0x0f).
+    let mut chunks = Vec::new();
+    let mut at = 8;
+    while bytes[at] != 0x0f {
+        if bytes[at] == 0x06 {
+            chunks.push(at);
+        }
+        at += 9 + u64::from_le_bytes(bytes[at + 1..at + 9].try_into().unwrap()) as usize;
+    }
+    assert!(chunks.len() >= 3, "{} chunks", chunks.len());
+    // One flipped bit in the middle of the second chunk's compressed data.
+    let mid = (chunks[1] + chunks[2]) / 2;
+    bytes[mid] ^= 0x04;
+    std::fs::write(&src, &bytes).unwrap();
+    let (st, err) = play(dir.path(), &src);
+    assert!(st.success(), "{st}: {err}");
+    assert!(
+        err.contains("src.mcap") && err.contains("damaged chunk") && err.contains("skipped"),
+        "{err}"
+    );
+    let rec = dir.path().join("rec.mcap");
+    let played = piggyback_proto::recording::read_topic::<pb::ImuSample>(&rec, names::IMU.mcap);
+    // The samples' place in the source (the bus numbers what it plays anew).
+    let seqs: Vec<u64> =
+        played.unwrap().iter().map(|s| (s.t_ns - 1_750_000_000_000_000_000) / 20_000_000).collect();
+    // The first chunk's samples, a gap, then the rest of the recording to its last sample.
+    assert_eq!(seqs.first(), Some(&0));
+    assert_eq!(seqs.last(), Some(&4999), "playback stopped at the damage: {err}");
+    assert!(seqs.len() > 1000 && seqs.len() < 5000, "played {}", seqs.len());
+    assert_eq!(seqs.windows(2).filter(|w| w[1] != w[0] + 1).count(), 1, "one gap");
+}
+
+#[test]
+fn huge_declared_record_length_is_skipped_without_allocating() {
     let dir = tempfile::tempdir().unwrap();
     let src = dir.path().join("src.mcap");
     write_recording(&src, 100, 0);
@@ -248,13 +286,26 @@ fn huge_declared_record_length_is_refused_without_allocating() {
     bytes[9..17].copy_from_slice(&(2u64 << 30).to_le_bytes());
     std::fs::write(&src, &bytes).unwrap();
     let (st, err) = play(dir.path(), &src);
-    // The reader bounds every record by the file's own length: the 2 GiB header is reported as
-    // damage at the first record, nothing is allocated for it, nothing is played — and a
-    // recording with no readable IMU at all is an input error (exit 4), as an empty CSV is.
+    // The reader bounds every record by the file's own length: the 2 GiB header is damage at
+    // the first record, nothing is allocated for it, and the summary's chunk index says where
+    // the data goes on: every sample plays.
+    assert!(st.success(), "{st}: {err}");
+    assert!(err.contains("src.mcap") && err.contains("damaged record at byte 8"), "{err}");
+    assert_eq!(recorded(&dir.path().join("rec.mcap"), names::IMU.mcap), 100);
+    // Cut off its summary too (a crashed recorder): no chunk index, and the scan finds the chunk.
+    let summary_start = bytes.len() - 200.min(bytes.len() / 2);
+    let chunk = (17..bytes.len()).find(|&o| bytes[o] == 0x06).unwrap();
+    assert!(chunk < summary_start);
+    std::fs::write(&src, &bytes[..summary_start]).unwrap();
+    let (st, err) = play(dir.path(), &src);
+    assert!(st.success(), "{st}: {err}");
+    assert_eq!(recorded(&dir.path().join("rec.mcap"), names::IMU.mcap), 100, "{err}");
+    // Garbage after the magic and nothing readable: an input error (exit 4), as an empty CSV is.
+    std::fs::write(&src, [&bytes[..8], &[0xA5u8; 4096][..]].concat()).unwrap();
+    let (st, err) = play(dir.path(), &src);
     assert_eq!(st.code(), Some(4), "{st}: {err}");
     assert!(err.contains("src.mcap") && err.contains("ends early after 0"), "{err}");
     assert!(err.contains("no IMU samples"), "{err}");
-    assert_eq!(recorded(&dir.path().join("rec.mcap"), names::IMU.mcap), 0);
 }
 
 #[test]

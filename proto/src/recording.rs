@@ -12,7 +12,13 @@
 //! **Reading.** [`Reader`] maps the file and streams it linearly: it needs no summary section
 //! (so it reads crashed recordings), bounds every record by the file's own length (so a
 //! corrupt 2 GiB length field fails instead of allocating), and names the file, the message
-//! index and what is wrong in every error.
+//! index and what is wrong in every error. Each chunk is read whole and checked against its
+//! CRC before any of its messages goes out, so a damaged chunk (a flipped bit, a bad length)
+//! gives none of its messages: it is skipped and named ([`RecordingError::Damaged`], with the
+//! log time it covered), and reading goes on with the next chunk. Where a record's own length
+//! is what is damaged, the next chunk is found through the summary's chunk index when the file
+//! has one, else by scanning for the next record that reads as a whole chunk with a good CRC.
+//! Only when nothing readable follows does the recording end early ([`RecordingError::Truncated`]).
 
 use std::collections::{BTreeMap, HashMap};
 use std::fs::File;
@@ -54,6 +60,22 @@ pub enum RecordingError {
         #[source]
         source: mcap::McapError,
     },
+    /// A damaged stretch of a recording, skipped: reading goes on after it.
+    #[error(
+        "{path}: damaged {what} at byte {offset} skipped ({}): {source}; reading goes on with \
+         the next readable chunk", span_words(*span_ns)
+    )]
+    Damaged {
+        path: PathBuf,
+        /// Where the damaged record starts in the file.
+        offset: u64,
+        /// "chunk" or "record".
+        what: &'static str,
+        /// The log time the lost records cover, ns, where the file still says it.
+        span_ns: Option<(u64, u64)>,
+        #[source]
+        source: mcap::McapError,
+    },
     #[error("{path}: MCAP write failed: {source}")]
     Write {
         path: PathBuf,
@@ -74,6 +96,20 @@ pub enum RecordingError {
         #[source]
         source: prost::DecodeError,
     },
+}
+
+/// A damaged stretch's log time in words.
+fn span_words(span_ns: Option<(u64, u64)>) -> String {
+    match span_ns {
+        Some((a, b)) => format!(
+            "log time {}.{:09} s to {}.{:09} s",
+            a / 1_000_000_000,
+            a % 1_000_000_000,
+            b / 1_000_000_000,
+            b % 1_000_000_000
+        ),
+        None => "log time unknown".into(),
+    }
 }
 
 /// Tuning of [`Writer`].
@@ -527,23 +563,57 @@ impl Reader {
         self.map.ends_with(mcap::MAGIC) && mcap::read::footer(&self.map).is_ok()
     }
 
-    /// Every message in file order. After an error the iterator ends.
+    /// Every message in file order. A damaged chunk is one `Err(`[`RecordingError::Damaged`]`)`
+    /// and the messages after it follow; an `Err(`[`RecordingError::Truncated`]`)` (nothing
+    /// readable after the damage) or any other error ends the iterator.
     pub fn messages(&self) -> Result<Messages<'_>, RecordingError> {
-        let reader = mcap::sans_io::LinearReader::new_with_options(
-            mcap::sans_io::LinearReaderOptions::default()
-                .with_skip_end_magic(true)
-                .with_record_length_limit(MAX_RECORD_BYTES),
-        );
+        let mut schemas = HashMap::new();
+        let mut channels = HashMap::new();
+        let mut chunk_starts = Vec::new();
+        // A finished file's summary knows every schema, channel and chunk: a lost chunk then
+        // loses only its own messages, never the channel definitions later chunks use.
+        if let Ok(Some(summary)) = mcap::read::Summary::read(&self.map) {
+            for (id, sc) in &summary.schemas {
+                schemas.insert(*id, Arc::from(sc.name.as_str()));
+            }
+            for (id, c) in &summary.channels {
+                let schema =
+                    c.schema.as_ref().map_or_else(|| Arc::from(""), |s| Arc::from(s.name.as_str()));
+                channels.insert(
+                    *id,
+                    (Arc::from(c.topic.as_str()), schema, Arc::from(c.message_encoding.as_str())),
+                );
+            }
+            chunk_starts = summary.chunk_indexes.iter().map(|c| c.chunk_start_offset).collect();
+            chunk_starts.sort_unstable();
+        }
         Ok(Messages {
             path: &self.path,
             map: &self.map,
-            pos: 0,
-            reader,
+            pos: mcap::MAGIC.len(),
+            chunk: None,
             index: 0,
             done: false,
-            schemas: HashMap::new(),
-            channels: HashMap::new(),
+            schemas,
+            channels,
+            chunk_starts,
+            lost_channels: std::collections::HashSet::new(),
         })
+    }
+
+    /// [`Self::messages`] past every damaged chunk (each logged as a warning): for the
+    /// queries that want what is readable. Still ends with a `Truncated` or another error.
+    pub fn readable_messages(
+        &self,
+    ) -> Result<impl Iterator<Item = Result<RecordedMessage, RecordingError>> + '_, RecordingError>
+    {
+        Ok(self.messages()?.filter(|m| match m {
+            Err(e @ RecordingError::Damaged { .. }) => {
+                tracing::warn!("{e}");
+                false
+            }
+            _ => true,
+        }))
     }
 
     /// The metadata records (name → key → value), read linearly so a crashed file works too.
@@ -575,24 +645,45 @@ pub const MAX_RECORD_BYTES: usize = 64 << 20;
 /// Topic, schema name and message encoding of a channel.
 type ChannelNames = (Arc<str>, Arc<str>, Arc<str>);
 
+/// MCAP opcodes the reader walks by (the format's specification).
+const OP_CHUNK: u8 = 0x06;
+const OP_FOOTER: u8 = 0x02;
+const OP_DATA_END: u8 = 0x0F;
+/// The largest opcode the specification defines.
+const OP_MAX: u8 = 0x0F;
+/// Opcode and length in front of every record.
+const RECORD_PREFIX: usize = 9;
+
 /// Iterator over a recording's messages; see [`Reader::messages`].
 ///
-/// It drives mcap's sans-I/O linear reader from the mapped file with a record length limit
-/// ([`MAX_RECORD_BYTES`]) that also bounds every record inside a chunk and every chunk's
-/// declared decompressed size, so a corrupt length field is an error, never an allocation.
+/// It walks the top-level records of the mapped file itself (opcode, length, body), so it
+/// always knows where each record starts and ends. Each chunk goes through mcap's sans-I/O
+/// linear reader on its own, with its CRC checked before any message is yielded and a record
+/// length limit ([`MAX_RECORD_BYTES`]) that also bounds every record inside a chunk and every
+/// chunk's declared decompressed size, so a corrupt length field is an error, never an
+/// allocation.
 pub struct Messages<'a> {
     path: &'a Path,
     map: &'a [u8],
+    /// Offset of the next top-level record.
     pos: usize,
-    reader: mcap::sans_io::LinearReader,
+    /// The chunk being read: its reader and its offset.
+    chunk: Option<(mcap::sans_io::LinearReader, usize)>,
     index: u64,
     done: bool,
     schemas: HashMap<u16, Arc<str>>,
     channels: HashMap<u16, ChannelNames>,
+    /// Chunk offsets from the summary's chunk index (empty without a summary).
+    chunk_starts: Vec<u64>,
+    /// Channels whose messages came with no definition (it was in a lost chunk): told once.
+    lost_channels: std::collections::HashSet<u16>,
 }
 
 impl Messages<'_> {
-    fn fail(&mut self, source: mcap::McapError) -> Option<Result<RecordedMessage, RecordingError>> {
+    fn truncated(
+        &mut self,
+        source: mcap::McapError,
+    ) -> Option<Result<RecordedMessage, RecordingError>> {
         self.done = true;
         Some(Err(RecordingError::Truncated {
             path: self.path.to_path_buf(),
@@ -600,6 +691,96 @@ impl Messages<'_> {
             source,
         }))
     }
+
+    fn damaged(
+        &self,
+        offset: usize,
+        what: &'static str,
+        span_ns: Option<(u64, u64)>,
+        source: mcap::McapError,
+    ) -> RecordingError {
+        RecordingError::Damaged {
+            path: self.path.to_path_buf(),
+            offset: offset as u64,
+            what,
+            span_ns,
+            source,
+        }
+    }
+
+    /// The log time a chunk at `at` covers, by its header (`None` for any other record).
+    fn chunk_span(&self, at: usize) -> Option<(u64, u64)> {
+        if self.map.get(at) != Some(&OP_CHUNK) {
+            return None;
+        }
+        let body = self.map.get(at + RECORD_PREFIX..)?;
+        // The chunk header starts with the start and end times, u64 little-endian.
+        let a = u64::from_le_bytes(body.get(..8)?.try_into().ok()?);
+        let b = u64::from_le_bytes(body.get(8..16)?.try_into().ok()?);
+        (a <= b).then_some((a, b))
+    }
+
+    /// Where reading can go on after a record at `at` that cannot be walked over: the next
+    /// chunk of the summary's index, else the next offset that holds a whole chunk with a good
+    /// CRC.
+    fn resync(&self, at: usize) -> Option<usize> {
+        if !self.chunk_starts.is_empty() {
+            return self
+                .chunk_starts
+                .iter()
+                .map(|&o| o as usize)
+                .find(|&o| o > at && record_at(self.map, o).is_some_and(|(op, _)| op == OP_CHUNK));
+        }
+        (at + 1..self.map.len().saturating_sub(RECORD_PREFIX))
+            .filter(|&o| self.map[o] == OP_CHUNK)
+            .find(|&o| self.is_good_chunk(o))
+    }
+
+    /// True when the record at `at` is a chunk that decodes whole with a good, non-zero CRC.
+    fn is_good_chunk(&self, at: usize) -> bool {
+        let Some((OP_CHUNK, body)) = record_at(self.map, at) else { return false };
+        match mcap::parse_record(OP_CHUNK, body) {
+            Ok(mcap::records::Record::Chunk { header, .. }) if header.uncompressed_crc != 0 => {}
+            _ => return false,
+        }
+        let mut r = chunk_reader();
+        feed_all(&mut r, &self.map[at..at + RECORD_PREFIX + body.len()]);
+        loop {
+            match r.next_event() {
+                None => return true,
+                Some(Err(_)) => return false,
+                Some(Ok(mcap::sans_io::LinearReadEvent::ReadRequest(_))) => r.notify_read(0),
+                Some(Ok(_)) => {}
+            }
+        }
+    }
+}
+
+/// The top-level record at `at` of `map`: opcode and body, when its length fits the file.
+fn record_at(map: &[u8], at: usize) -> Option<(u8, &[u8])> {
+    let head = map.get(at..at.checked_add(RECORD_PREFIX)?)?;
+    let op = head[0];
+    let len = usize::try_from(u64::from_le_bytes(head[1..].try_into().ok()?)).ok()?;
+    let body = map.get(at + RECORD_PREFIX..(at + RECORD_PREFIX).checked_add(len)?)?;
+    (op != 0 && op <= OP_MAX).then_some((op, body))
+}
+
+/// A reader for one top-level chunk record (no magic around it), its CRC checked before any of
+/// its records is yielded.
+fn chunk_reader() -> mcap::sans_io::LinearReader {
+    mcap::sans_io::LinearReader::new_with_options(
+        mcap::sans_io::LinearReaderOptions::default()
+            .with_skip_start_magic(true)
+            .with_skip_end_magic(true)
+            .with_prevalidate_chunk_crcs(true)
+            .with_record_length_limit(MAX_RECORD_BYTES),
+    )
+}
+
+/// Hands `bytes` to a sans-I/O reader in one piece.
+fn feed_all(r: &mut mcap::sans_io::LinearReader, bytes: &[u8]) {
+    r.insert(bytes.len()).copy_from_slice(bytes);
+    r.notify_read(bytes.len());
 }
 
 impl Iterator for Messages<'_> {
@@ -608,75 +789,149 @@ impl Iterator for Messages<'_> {
     fn next(&mut self) -> Option<Self::Item> {
         use mcap::records::Record;
         use mcap::sans_io::LinearReadEvent;
-        if self.done {
-            return None;
-        }
         loop {
-            let event = match self.reader.next_event() {
-                None => {
-                    self.done = true;
-                    return None;
-                }
-                Some(Err(e)) => return self.fail(e),
-                Some(Ok(ev)) => ev,
-            };
-            let (opcode, data) = match event {
-                LinearReadEvent::ReadRequest(n) => {
-                    let n = n.min(self.map.len() - self.pos);
-                    self.reader.insert(n).copy_from_slice(&self.map[self.pos..self.pos + n]);
-                    self.reader.notify_read(n);
-                    self.pos += n;
-                    continue;
-                }
-                LinearReadEvent::Record { opcode, data } => (opcode, data),
-            };
-            let record = match mcap::parse_record(opcode, data) {
-                Ok(r) => r,
-                Err(e) => return self.fail(e),
-            };
-            match record {
-                Record::Schema { header, .. } => {
-                    self.schemas.insert(header.id, Arc::from(header.name.as_str()));
-                }
-                Record::Channel(c) => {
-                    let schema =
-                        self.schemas.get(&c.schema_id).cloned().unwrap_or_else(|| Arc::from(""));
-                    self.channels.insert(
-                        c.id,
-                        (
-                            Arc::from(c.topic.as_str()),
+            if self.done {
+                return None;
+            }
+            if let Some((reader, at)) = &mut self.chunk {
+                let at = *at;
+                let event = match reader.next_event() {
+                    None => {
+                        self.chunk = None;
+                        continue;
+                    }
+                    Some(Err(e)) => {
+                        self.chunk = None;
+                        return Some(Err(self.damaged(at, "chunk", self.chunk_span(at), e)));
+                    }
+                    Some(Ok(LinearReadEvent::ReadRequest(_))) => {
+                        // The whole record was handed over: the chunk ends here.
+                        reader.notify_read(0);
+                        continue;
+                    }
+                    Some(Ok(LinearReadEvent::Record { opcode, data })) => {
+                        mcap::parse_record(opcode, data).map(Record::into_owned)
+                    }
+                };
+                let record = match event {
+                    Ok(r) => r,
+                    Err(e) => {
+                        self.chunk = None;
+                        return Some(Err(self.damaged(at, "chunk", self.chunk_span(at), e)));
+                    }
+                };
+                match record {
+                    Record::Schema { header, .. } => {
+                        self.schemas.insert(header.id, Arc::from(header.name.as_str()));
+                    }
+                    Record::Channel(c) => {
+                        let schema = self
+                            .schemas
+                            .get(&c.schema_id)
+                            .cloned()
+                            .unwrap_or_else(|| Arc::from(""));
+                        self.channels.insert(
+                            c.id,
+                            (
+                                Arc::from(c.topic.as_str()),
+                                schema,
+                                Arc::from(c.message_encoding.as_str()),
+                            ),
+                        );
+                    }
+                    Record::Message { header, data } => {
+                        let Some((topic, schema, encoding)) =
+                            self.channels.get(&header.channel_id).cloned()
+                        else {
+                            if self.lost_channels.insert(header.channel_id) {
+                                let t = header.log_time;
+                                return Some(Err(self.damaged(
+                                    at,
+                                    "record",
+                                    Some((t, t)),
+                                    mcap::McapError::UnknownChannel(
+                                        header.sequence,
+                                        header.channel_id,
+                                    ),
+                                )));
+                            }
+                            continue;
+                        };
+                        let msg = RecordedMessage {
+                            index: self.index,
+                            topic,
                             schema,
-                            Arc::from(c.message_encoding.as_str()),
-                        ),
-                    );
+                            encoding,
+                            log_time_ns: header.log_time,
+                            sequence: header.sequence,
+                            data: data.into_owned(),
+                        };
+                        self.index += 1;
+                        return Some(Ok(msg));
+                    }
+                    _ => {}
                 }
-                Record::Message { header, data } => {
-                    let Some((topic, schema, encoding)) =
-                        self.channels.get(&header.channel_id).cloned()
-                    else {
-                        return self.fail(mcap::McapError::UnknownChannel(
-                            header.sequence,
-                            header.channel_id,
-                        ));
-                    };
-                    let msg = RecordedMessage {
-                        index: self.index,
-                        topic,
-                        schema,
-                        encoding,
-                        log_time_ns: header.log_time,
-                        sequence: header.sequence,
-                        data: data.into_owned(),
-                    };
-                    self.index += 1;
-                    return Some(Ok(msg));
+                continue;
+            }
+            // The next top-level record.
+            let at = self.pos;
+            if at >= self.map.len() {
+                self.done = true;
+                return None;
+            }
+            let map = self.map;
+            let Some((op, body)) = record_at(map, at) else {
+                // Its length or opcode is what is damaged: nothing tells where it ends.
+                let source = mcap::McapError::UnexpectedEof;
+                return match self.resync(at) {
+                    Some(next) => {
+                        self.pos = next;
+                        Some(Err(self.damaged(at, "record", self.chunk_span(at), source)))
+                    }
+                    None => self.truncated(source),
+                };
+            };
+            let end = at + RECORD_PREFIX + body.len();
+            self.pos = end;
+            match op {
+                OP_CHUNK => {
+                    let mut r = chunk_reader();
+                    feed_all(&mut r, &map[at..end]);
+                    self.chunk = Some((r, at));
                 }
                 // The summary section follows: nothing more to stream.
-                Record::DataEnd(_) | Record::Footer(_) => {
+                OP_DATA_END | OP_FOOTER => {
                     self.done = true;
                     return None;
                 }
-                _ => {}
+                _ => match mcap::parse_record(op, body) {
+                    Ok(Record::Schema { header, .. }) => {
+                        self.schemas.insert(header.id, Arc::from(header.name.as_str()));
+                    }
+                    Ok(Record::Channel(c)) => {
+                        let schema = self
+                            .schemas
+                            .get(&c.schema_id)
+                            .cloned()
+                            .unwrap_or_else(|| Arc::from(""));
+                        self.channels.insert(
+                            c.id,
+                            (
+                                Arc::from(c.topic.as_str()),
+                                schema,
+                                Arc::from(c.message_encoding.as_str()),
+                            ),
+                        );
+                    }
+                    Ok(Record::Message { .. }) => {
+                        // Messages outside chunks: read them through a reader like a chunk's.
+                        let mut r = chunk_reader();
+                        feed_all(&mut r, &map[at..end]);
+                        self.chunk = Some((r, at));
+                    }
+                    Ok(_) => {}
+                    Err(e) => return Some(Err(self.damaged(at, "record", None, e))),
+                },
             }
         }
     }
@@ -708,15 +963,15 @@ impl RecordedMessage {
     }
 }
 
-/// Recording queries: every message on `topic`, decoded as `M`, in file order. A recording that
-/// ends early gives the messages before the damage.
+/// Recording queries: every message on `topic`, decoded as `M`, in file order, past damaged
+/// chunks. A recording that ends early gives the messages before the damage.
 pub fn read_topic<M: prost::Message + prost::Name + Default>(
     path: impl AsRef<Path>,
     topic: &str,
 ) -> Result<Vec<M>, RecordingError> {
     let r = Reader::open(path)?;
     let mut out = Vec::new();
-    for m in r.messages()? {
+    for m in r.readable_messages()? {
         let Ok(m) = m else { break };
         if *m.topic == *topic {
             out.push(m.decode(r.path())?);
@@ -731,7 +986,7 @@ pub fn read_topic<M: prost::Message + prost::Name + Default>(
 pub fn read_truth(path: impl AsRef<Path>) -> Result<Vec<crate::geometry::Pose>, RecordingError> {
     let r = Reader::open(path)?;
     let mut out = Vec::new();
-    for m in r.messages()? {
+    for m in r.readable_messages()? {
         let m = m?;
         if *m.topic == *crate::names::TRUTH_ROBOT_POSE.mcap {
             let p: crate::pb::Pose2D = m.decode(r.path())?;
@@ -901,7 +1156,7 @@ mod tests {
     }
 
     #[test]
-    fn huge_declared_chunk_size_is_harmless() {
+    fn huge_declared_chunk_size_is_a_damaged_chunk_not_an_allocation() {
         let dir = tempfile::tempdir().unwrap();
         let p = dir.path().join("a.mcap");
         let mut w = Writer::create(&p, WriterOptions::default()).unwrap();
@@ -915,10 +1170,113 @@ mod tests {
         bytes[chunk + 25..chunk + 33].copy_from_slice(&(64u64 << 30).to_le_bytes());
         std::fs::write(&p, &bytes).unwrap();
         let r = Reader::open(&p).unwrap();
-        // The reader decompresses in bounded pieces and never sizes a buffer from the header:
-        // the lie costs nothing (an allocation of 64 GiB would abort this test).
-        let ok = r.messages().unwrap().filter(Result::is_ok).count();
-        assert_eq!(ok, 10);
+        // The lie is caught by the record length limit before anything is sized from it (an
+        // allocation of 64 GiB would abort this test): the chunk is damaged, named, skipped.
+        let all: Vec<_> = r.messages().unwrap().collect();
+        assert_eq!(all.len(), 1, "{all:?}");
+        let err = all[0].as_ref().unwrap_err();
+        assert!(
+            matches!(err, RecordingError::Damaged { offset, span_ns: Some((a, b)), .. }
+                if *offset == chunk as u64 && *a == imu(0).t_ns && *b == imu(9).t_ns),
+            "{err}"
+        );
+    }
+
+    /// A recording of `n` IMU samples in many small chunks; its bytes and its chunks' offsets.
+    fn chunked(p: &Path, n: u64) -> (Vec<u8>, Vec<usize>) {
+        let opts = WriterOptions { chunk_bytes: 2000, ..Default::default() };
+        let mut w = Writer::create(p, opts).unwrap();
+        for i in 0..n {
+            w.write("/imu", imu(i).t_ns, &imu(i)).unwrap();
+        }
+        w.finish().unwrap();
+        let bytes = std::fs::read(p).unwrap();
+        let mut chunks = Vec::new();
+        let mut at = 8;
+        while bytes[at] != 0x0F {
+            if bytes[at] == 0x06 {
+                chunks.push(at);
+            }
+            at += 9 + u64::from_le_bytes(bytes[at + 1..at + 9].try_into().unwrap()) as usize;
+        }
+        (bytes, chunks)
+    }
+
+    /// Reads `p` through: the samples' indices in `imu(i)` terms and the errors.
+    fn read_through(p: &Path) -> (Vec<u64>, Vec<RecordingError>) {
+        let r = Reader::open(p).unwrap();
+        let (mut got, mut errs) = (Vec::new(), Vec::new());
+        for m in r.messages().unwrap() {
+            match m {
+                Ok(m) => got.push(m.decode::<pb::ImuSample>(r.path()).unwrap().seq),
+                Err(e) => errs.push(e),
+            }
+        }
+        (got, errs)
+    }
+
+    /// The samples a chunk at `at` holds, by its header's time span.
+    fn samples_of(bytes: &[u8], at: usize) -> std::ops::RangeInclusive<u64> {
+        let t = |o: usize| u64::from_le_bytes(bytes[o..o + 8].try_into().unwrap());
+        let seq = |t_ns: u64| (t_ns - 1_000_000_000) / 20_000_000;
+        seq(t(at + 9))..=seq(t(at + 17))
+    }
+
+    #[test]
+    fn a_flipped_bit_in_a_chunk_loses_that_chunk_only_and_names_its_span() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("a.mcap");
+        let (mut bytes, chunks) = chunked(&p, 3000);
+        assert!(chunks.len() > 10, "{} chunks", chunks.len());
+        let bad = chunks[chunks.len() / 2];
+        let lost = samples_of(&bytes, bad);
+        // A bit in the compressed data, well inside the chunk.
+        let mid = bad + (chunks[chunks.len() / 2 + 1] - bad) / 2;
+        bytes[mid] ^= 0x10;
+        std::fs::write(&p, &bytes).unwrap();
+        let (got, errs) = read_through(&p);
+        let want: Vec<u64> = (0..3000).filter(|i| !lost.contains(i)).collect();
+        assert_eq!(got, want);
+        assert_eq!(errs.len(), 1, "{errs:?}");
+        let t = |i: u64| imu(i).t_ns;
+        assert!(
+            matches!(&errs[0], RecordingError::Damaged { offset, what: "chunk", span_ns: Some(s), .. }
+                if *offset == bad as u64 && *s == (t(*lost.start()), t(*lost.end()))),
+            "{}",
+            errs[0]
+        );
+        let text = errs[0].to_string();
+        assert!(text.contains("a.mcap") && text.contains("skipped"), "{text}");
+    }
+
+    #[test]
+    fn a_damaged_record_length_is_passed_by_the_chunk_index_or_by_a_scan() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("a.mcap");
+        let (bytes, chunks) = chunked(&p, 3000);
+        let k = chunks.len() / 3;
+        let lost = samples_of(&bytes, chunks[k]);
+        let mut damaged = bytes.clone();
+        // The chunk's own length: 1 TiB, past the end of the file.
+        damaged[chunks[k] + 1..chunks[k] + 9].copy_from_slice(&(1u64 << 40).to_le_bytes());
+        // A finished file: the summary's chunk index says where the next chunk starts.
+        std::fs::write(&p, &damaged).unwrap();
+        let (got, errs) = read_through(&p);
+        let want: Vec<u64> = (0..3000).filter(|i| !lost.contains(i)).collect();
+        assert_eq!(got, want);
+        assert!(matches!(&errs[..], [RecordingError::Damaged { what: "record", .. }]), "{errs:?}");
+        // A crashed file (no summary, cut inside the chunk after the last whole one): a scan
+        // finds the next chunk, and the cut is where it ends.
+        let cut = chunks[chunks.len() - 1] + 40;
+        std::fs::write(&p, &damaged[..cut]).unwrap();
+        let (got, errs) = read_through(&p);
+        let last = samples_of(&bytes, chunks[chunks.len() - 1]);
+        let want: Vec<u64> = (0..*last.start()).filter(|i| !lost.contains(i)).collect();
+        assert_eq!(got, want);
+        assert!(
+            matches!(&errs[..], [RecordingError::Damaged { .. }, RecordingError::Truncated { .. }]),
+            "{errs:?}"
+        );
     }
 
     #[test]

@@ -77,6 +77,13 @@ pub struct SimulateArgs {
     /// 400 Hz run, so a resampler can be checked against the 50 Hz run of the same seed.
     #[arg(long, value_name = "HZ", default_value_t = 50)]
     pub imu_rate_hz: u32,
+    /// A gyro bias that grows after the start to D degrees per minute of yaw rate (sign and a
+    /// time constant of 2–10 min drawn; `imu.gyro_warmup` in the metadata): the heading drift of
+    /// a phone warming up, which the dock's rest cannot see (1.75 gives the 15–30° in 20 minutes
+    /// of runs recorded by other means; sim/README.md). Default none; everything else is drawn
+    /// as without it.
+    #[arg(long, value_name = "D")]
+    pub gyro_warmup_deg_per_min: Option<f64>,
     /// How the (last) run ends: seated (on the dock, with the drawn docking error), parked
     /// (at rest 0.3–1.5 m from the dock, facing any way), end-command (stopped mid-store by an
     /// end command), retry (a docking that needs two tries), or mixed (drawn per run: 40 / 25
@@ -141,6 +148,7 @@ impl SimulateArgs {
             dock_yaw_offset_deg: None,
             mount_yaw_deg: None,
             imu_rate_hz: 50,
+            gyro_warmup_deg_per_min: None,
             end: None,
             output: None,
             plot: None,
@@ -181,6 +189,7 @@ impl SimulateArgs {
         c.dock_yaw_offset = self.dock_yaw_offset_deg;
         c.mount_yaw_deg = self.mount_yaw_deg;
         c.imu_rate_hz = self.imu_rate_hz;
+        c.gyro_warmup_deg_per_min = self.gyro_warmup_deg_per_min;
         c.ending =
             self.end.unwrap_or(if self.batch { EndingSpec::Mixed } else { EndingSpec::default() });
         c

@@ -86,6 +86,40 @@ pub struct ImuParams {
     /// Probability that a delivered sample is dropped (1e-4–2e-3).
     pub drop_probability: f64,
     pub vibration: VibrationParams,
+    /// A yaw-rate bias that appears after the start (off unless asked for).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub gyro_warmup: Option<GyroWarmUp>,
+}
+
+/// A gyro bias that settles after the start, as a phone's does while it warms up once the
+/// motors, the screen and the camera run: `yaw_rate_rps · (1 − e^(−t/τ))` about the robot's
+/// vertical axis (`base_link` z), t from the start of the recording. The odometry's rest at the
+/// dock sees almost none of it, nothing sees it while the robot drives, so the heading drifts
+/// about linearly after the first minutes: the drift of runs recorded by other means than this
+/// simulator (20–30° in 20 minutes), which the drawn turn-on bias, flicker and random walk do
+/// not reach.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct GyroWarmUp {
+    /// The settled yaw-rate bias, rad/s (signed).
+    pub yaw_rate_rps: f64,
+    /// Time constant, s.
+    pub tau_s: f64,
+}
+
+impl GyroWarmUp {
+    /// The drawn warm-up for a settled drift of `deg_per_min` (sign drawn, τ 2–10 min).
+    pub fn draw(deg_per_min: f64, rng: &mut ChaCha8Rng) -> Self {
+        let sign = if rng.random_bool(0.5) { 1.0 } else { -1.0 };
+        Self {
+            yaw_rate_rps: sign * (deg_per_min / 60.0).to_radians(),
+            tau_s: rng.random_range(120.0..600.0),
+        }
+    }
+
+    /// The yaw-rate bias at `t_s` after the start, rad/s.
+    pub fn at(&self, t_s: f64) -> f64 {
+        self.yaw_rate_rps * (1.0 - (-t_s.max(0.0) / self.tau_s).exp())
+    }
 }
 
 fn sym(rng: &mut ChaCha8Rng, a: f64) -> f64 {
@@ -173,6 +207,7 @@ impl ImuParams {
             clock_ppm: sym(rng, 20.0),
             jitter_s: rng.random_range(20e-6..300e-6),
             drop_probability: rng.random_range(1e-4..2e-3),
+            gyro_warmup: None,
             vibration: VibrationParams {
                 brush_hz: rng.random_range(15.0..30.0),
                 fan_hz: rng.random_range(110.0..190.0),
@@ -196,6 +231,7 @@ impl ImuParams {
             clock_ppm: 0.0,
             jitter_s: 0.0,
             drop_probability: 0.0,
+            gyro_warmup: None,
             vibration: VibrationParams {
                 brush_hz: 20.0,
                 fan_hz: 150.0,
@@ -521,7 +557,10 @@ impl ImuModel {
             return Some(ImuOutput { t_ns, seq, acc: fa + ba, gyr: fg + bg, true_time_s: t_s });
         }
         let ba = self.acc.bias(&mut self.rng);
-        let bg = self.gyr.bias(&mut self.rng);
+        let mut bg = self.gyr.bias(&mut self.rng);
+        if let Some(w) = &self.params.gyro_warmup {
+            bg += self.base_from_phone.inverse() * Vector3::z() * w.at(t_s);
+        }
         self.held_bias = Some((ba, bg));
         let seq = self.seq;
         self.seq += 1;
@@ -596,5 +635,31 @@ mod tests {
             let g = p.gyro.noise_density / DEG;
             assert!((0.007..0.014).contains(&g));
         }
+    }
+
+    #[test]
+    fn a_gyro_warm_up_turns_the_heading_by_its_integral_about_the_robots_vertical() {
+        use rand::SeedableRng;
+        let warm = GyroWarmUp { yaw_rate_rps: (1.2f64 / 60.0).to_radians(), tau_s: 300.0 };
+        let params = ImuParams { gyro_warmup: Some(warm), ..ImuParams::perfect() };
+        let base_from_phone = Rotation3::from_euler_angles(0.3, -1.2, 0.7);
+        let mut m = ImuModel::new(params, base_from_phone, 0, ChaCha8Rng::seed_from_u64(1));
+        let (mut yaw, mut last) = (0.0, 0.0);
+        let minutes = 20.0;
+        let n = (minutes * 60.0 * INTERNAL_RATE_HZ) as usize;
+        for k in 1..=n {
+            let t = k as f64 / INTERNAL_RATE_HZ;
+            if let Some(s) = m.push(t, Vector3::zeros(), Vector3::zeros(), false) {
+                yaw += (base_from_phone * s.gyr).z * (t - last);
+                last = t;
+            }
+        }
+        // ∫ b (1 − e^(−t/τ)) dt = b (T − τ (1 − e^(−T/τ))), closed form.
+        let t_end = minutes * 60.0;
+        let expected =
+            warm.yaw_rate_rps * (t_end - warm.tau_s * (1.0 - (-t_end / warm.tau_s).exp()));
+        assert!((yaw - expected).abs() < 1e-3 * expected.abs(), "{yaw} against {expected}");
+        // 1.2°/min settled: about 19° in 20 minutes, the drift of runs recorded by other means.
+        assert!((18.0..20.0).contains(&expected.to_degrees()), "{}", expected.to_degrees());
     }
 }

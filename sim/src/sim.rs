@@ -20,7 +20,7 @@ use piggyback_proto::recording::Writer;
 
 use crate::SimError;
 use crate::camera::{Intrinsics, Renderer, SeenProduct};
-use crate::imu::{DECIMATION, ImuModel, ImuOutput, ImuParams};
+use crate::imu::{DECIMATION, GyroWarmUp, ImuModel, ImuOutput, ImuParams};
 use crate::kinematics::{
     BodyState, ImuReading, Mount, PhoneOrientation, PhoneState, STANDARD_GRAVITY, ideal_imu,
     mount_rotation, phone_state,
@@ -290,6 +290,8 @@ pub struct SimConfig {
     pub imu_rate_hz: u32,
     /// How the last run ends (earlier runs of a day always end seated).
     pub ending: EndingSpec,
+    /// A gyro warm-up settling at this yaw-rate bias, deg/min ([`GyroWarmUp`]); `None`: none.
+    pub gyro_warmup_deg_per_min: Option<f64>,
 }
 
 impl SimConfig {
@@ -310,6 +312,7 @@ impl SimConfig {
             mount_yaw_deg: None,
             imu_rate_hz: 50,
             ending: EndingSpec::default(),
+            gyro_warmup_deg_per_min: None,
         }
     }
 }
@@ -593,7 +596,17 @@ impl Simulation {
             roll_deg: r_mount.random_range(-2.0..2.0),
             lever_arm_m: [rad * ang.cos(), rad * ang.sin(), r_mount.random_range(0.10..0.18)],
         };
-        let imu = if cfg.perfect_imu { ImuParams::perfect() } else { ImuParams::draw(&mut r_imu) };
+        let mut imu =
+            if cfg.perfect_imu { ImuParams::perfect() } else { ImuParams::draw(&mut r_imu) };
+        if let Some(d) = cfg.gyro_warmup_deg_per_min {
+            if !(d.is_finite() && (0.0..=60.0).contains(&d)) {
+                return Err(SimError::Args(format!(
+                    "--gyro-warmup-deg-per-min {d}: expected 0 to 60 degrees per minute"
+                )));
+            }
+            // A stream of its own, so nothing else shifts.
+            imu.gyro_warmup = Some(GyroWarmUp::draw(d, &mut stream(seed, 14)));
+        }
         // Lanes mostly follow the walls, sometimes not.
         let base_dir = if r_plan.random_bool(0.5) { 0.0 } else { std::f64::consts::FRAC_PI_2 };
         let lane_dir = if r_plan.random_bool(0.7) {

@@ -359,6 +359,10 @@ pub fn play(
     if let Some(d) = &rep.input.damaged {
         board.error(d.clone());
     }
+    if let Some(last) = rep.input.skipped.last() {
+        let n = rep.input.skipped.len();
+        board.error(format!("{n} damaged chunk(s) of the recording skipped, the last: {last}"));
+    }
     read?;
     Ok(rep)
 }

@@ -138,7 +138,7 @@ pub fn calibrate(
     let mut frame = None;
     let mut sum = Vector3::zeros();
     let mut n = 0u64;
-    for m in rec.messages()? {
+    for m in rec.readable_messages()? {
         let m = m?;
         if &*m.topic == names::IMU.mcap {
             let s: pb::ImuSample = m.decode(recording)?;

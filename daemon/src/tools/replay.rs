@@ -57,6 +57,8 @@ pub struct Summary {
     /// The IMU rate as read and what the resampler did with it (`input::resample`).
     pub imu_rate: Option<input::RateMode>,
     pub damaged: Option<String>,
+    /// Damaged chunks skipped, each with the log time it covered (replay went on after each).
+    pub skipped: Vec<String>,
     pub poses: usize,
     /// Summed over the runs.
     pub duration_s: f64,
@@ -350,6 +352,7 @@ pub fn run(cfg: &Config, input: &Path, out: &Path, opts: &Options) -> anyhow::Re
         validation: output.input.imu,
         imu_rate: output.input.rate,
         damaged: output.input.damaged.clone(),
+        skipped: output.input.skipped.clone(),
         poses: poses.len(),
         duration_s,
         distance_m,

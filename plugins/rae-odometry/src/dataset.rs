@@ -208,7 +208,7 @@ impl RunWindows {
 fn phone_truth(path: &Path) -> Result<Vec<(u64, UnitQuaternion<f64>)>, RecordingError> {
     let r = Reader::open(path)?;
     let mut out = Vec::new();
-    for m in r.messages()? {
+    for m in r.readable_messages()? {
         let m = m?;
         if *m.topic == *names::TRUTH_PHONE_POSE.mcap {
             let p: pb::Pose3D = m.decode(r.path())?;

@@ -12,8 +12,12 @@
 //! where a writer interleaved topics: the daemon's recorder writes each subscription's queue in
 //! turn, and when it falls behind (a recording made at `rate = "max"`) one topic lags another
 //! in the file by up to a queue's worth — 20 s of IMU at 50 Hz (`bus.imu_buffer`); 4.2 s
-//! measured on the demo. Ties keep file order. A recording that ends early (a crashed recorder, a truncated copy) is read up to
-//! the damage, which the report names; it is not an error.
+//! measured on the demo. Ties keep file order. A damaged chunk inside a recording (a flipped
+//! bit, a bad length) is skipped, named with the log time it covered
+//! ([`InputReport::skipped`]), and reading goes on with the next readable chunk; the IMU gap it
+//! leaves is a gap like any other to the validator. A recording that ends early (a crashed
+//! recorder, a truncated copy) is read up to the damage, which the report names; neither is an
+//! error.
 
 pub mod csv;
 pub mod resample;
@@ -90,6 +94,9 @@ pub struct InputReport {
     pub extra_columns: Vec<String>,
     /// Set when a recording ended early; it was read up to the damage.
     pub damaged: Option<String>,
+    /// Damaged chunks skipped on the way, each named with the log time it covered; reading
+    /// went on after each.
+    pub skipped: Vec<String>,
     /// What the resampler decided (`None`: no rate was asked for).
     pub rate: Option<RateMode>,
     /// IMU samples handed on after resampling (equal to `imu.accepted` when native).
@@ -253,6 +260,11 @@ pub fn read_inputs(
                         tracing::warn!("{e}; read up to the damage");
                         rep.damaged = Some(crate::error_chain(&e));
                         break;
+                    }
+                    Err(e @ RecordingError::Damaged { .. }) => {
+                        tracing::warn!("{}", crate::error_chain(&e));
+                        rep.skipped.push(crate::error_chain(&e));
+                        continue;
                     }
                     Err(e) => return Err(e.into()),
                 };
