@@ -192,6 +192,36 @@ fn a_parked_robot_is_not_closed_and_an_end_command_is_honoured() {
     assert_eq!(rs[0]["closure"]["decision"], "skipped", "{:#}", rs[0]);
 }
 
+/// Issue 24: a phone whose gyro bias moves after the start (warming up) drifts the heading far
+/// beyond the dock tests' drift model (1°/min); the orientation filter sees the new bias at the
+/// end rest, the odometry's poses carry it, and the dock tests take the drift it predicts out:
+/// the seated run is closed, and its report says by how much.
+#[test]
+fn a_warming_phones_drift_is_explained_by_the_rests_and_the_seated_run_is_closed() {
+    let dir = tempfile::tempdir().unwrap();
+    let warm = dir.path().join("warm.mcap");
+    let extra = ["--minutes", "4", "--end", "seated", "--gyro-warmup-deg-per-min", "15"];
+    simulate_seed(&warm, "3", &extra);
+    let rs = runs(&replay(&warm, &dir.path().join("w")));
+    assert_eq!(rs.len(), 1);
+    assert_eq!(rs[0]["kind"], "docked", "{:#}", rs[0]);
+    let c = &rs[0]["closure"];
+    assert_eq!(c["decision"], "closed", "{c:#}");
+    let reason = c["reason"].as_str().unwrap();
+    let predicted: f64 = reason
+        .split("taken out of every test: ")
+        .nth(1)
+        .and_then(|r| r.split('°').next())
+        .and_then(|d| d.parse().ok())
+        .unwrap_or_else(|| panic!("no predicted drift in {reason}"));
+    // the end heading is beyond what the drift model alone accepts (3σ of 1°/min and the
+    // dock's 2° over this run of under 5 minutes: at most 15.4°), the rests explain it, and
+    // what is left after the predicted drift is small
+    let left = c["tests"][1]["value"].as_f64().unwrap().to_degrees();
+    assert!((left + predicted).abs() > 16.0, "{reason}");
+    assert!(left.abs() < 8.0, "{reason}");
+}
+
 #[test]
 fn an_end_command_over_zenoh_ends_the_run_and_is_on_the_fleet() {
     use zenoh::Wait;

@@ -142,6 +142,7 @@ fn main() {
                         yaw: 0.1,
                         covariance: vec![0.01, 0.0, 0.0, 0.0, 0.01, 0.0, 0.0, 0.0, 0.001],
                         frame_id: "odom".into(),
+                        yaw_rate_bias: None,
                     };
                     publisher.put(p.encode_to_vec()).wait().unwrap();
                     sent += 1;

@@ -1198,6 +1198,7 @@ impl Sink for McapSink<'_> {
                 yaw: store.dock.yaw,
                 covariance: vec![],
                 frame_id: "map".into(),
+                yaw_rate_bias: None,
             },
         )?;
         let products = world_products
@@ -1255,6 +1256,7 @@ impl Sink for McapSink<'_> {
                 yaw: robot.yaw,
                 covariance: vec![],
                 frame_id: "world".into(),
+                yaw_rate_bias: None,
             },
         )?;
         self.writer.write(

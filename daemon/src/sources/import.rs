@@ -152,6 +152,7 @@ fn truth_messages(path: &Path) -> Result<Vec<(u64, pb::Pose2D, pb::Pose3D)>, Imp
                     yaw,
                     covariance: vec![],
                     frame_id: "world".into(),
+                    yaw_rate_bias: None,
                 },
                 pb::Pose3D {
                     t_ns: p.t_ns,

@@ -36,6 +36,7 @@ fn drive(t0_ns: u64) -> Vec<Input> {
                 yaw: YAW,
                 covariance: vec![],
                 frame_id: "odom".into(),
+                yaw_rate_bias: None,
             };
             Input::Output { stream: &names::POSE, t_ns, seq: 0, data: pose.encode_to_vec() }
         })

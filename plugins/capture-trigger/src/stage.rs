@@ -280,6 +280,7 @@ impl CaptureStage {
                 yaw: pose.yaw,
                 covariance: vec![],
                 frame_id: self.pose_frame_id.clone(),
+                yaw_rate_bias: None,
             }),
             frame_t_ns: frame_t,
             frame_seq,

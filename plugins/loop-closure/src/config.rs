@@ -299,7 +299,7 @@ impl LoopClosureConfig {
         let positive = "a finite number > 0";
         let non_negative = "a finite number >= 0 (0 = every pose)";
         let d = &self.dock_test;
-        let checks: [(&'static str, f64, bool, &'static str); 17] = [
+        let checks: [(&'static str, f64, bool, &'static str); 19] = [
             (
                 "pose_graph.robust_scale",
                 g.robust_scale,
@@ -330,6 +330,18 @@ impl LoopClosureConfig {
                 d.heading_drift_deg_per_min,
                 fin_pos(d.heading_drift_deg_per_min),
                 "a finite number > 0 (degrees per minute; default 1)",
+            ),
+            (
+                "dock_test.unexplained_drift_deg_per_min",
+                d.unexplained_drift_deg_per_min,
+                fin_pos(d.unexplained_drift_deg_per_min),
+                "a finite number > 0 (degrees per minute; default 0.5)",
+            ),
+            (
+                "dock_test.bias_walk_deg_s_per_sqrt_s",
+                d.bias_walk_deg_s_per_sqrt_s,
+                d.bias_walk_deg_s_per_sqrt_s.is_finite() && d.bias_walk_deg_s_per_sqrt_s >= 0.0,
+                "a finite number >= 0 (°/s per √s; default 0.0005)",
             ),
             ("mlp.lr", m.lr, m.lr.is_finite() && m.lr > 0.0, positive),
             ("mlp.rate_hz", m.rate_hz, m.rate_hz.is_finite() && m.rate_hz >= 0.0, non_negative),

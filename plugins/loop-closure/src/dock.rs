@@ -32,6 +32,20 @@
 //!   robot parked a few tens of degrees off, within what the heading may have drifted; where
 //!   the path cannot tell (its steps' time-weighted sum `a` near zero) it passes.
 //!
+//! **The drift the rests saw** (`rest_bias`, default on). The orientation filter re-estimates
+//! the gyro bias whenever the robot rests, so its bias about the vertical at the run's first
+//! pose (the start rest on the dock) and at its last (the end rest) is known
+//! (`Pose2D.yaw_rate_bias`), though nothing observes it while the robot drives. Their
+//! difference `Δb` is what the heading drifted by: however the bias went from one to the
+//! other (monotonically: a phone warming up, a slow wander), the drift lies between 0 and
+//! `Δb·T`. With the bias on the poses, the drift's prior is the middle of that range with the
+//! σ of a uniform spread over it, `Δb·T/2 ± |Δb|·T/√12`, plus what the rests cannot
+//! explain — `unexplained_drift_deg_per_min × T` (a bias only the motors' vibration makes, the
+//! gyro's scale error) and the bias's random walk between the rests, `q·√(T³/12)` — in place
+//! of `heading_drift_deg_per_min × T`; every test takes it as its drift. A run whose heading drifted far (a warm-up: 20–30° in 20 minutes)
+//! passes because the rests explain it, and a robot parked a few tens of degrees off fails
+//! where the rests say the heading did not drift that way ([`predicted_drift`]).
+//!
 //! A failed heading or consistency test means the robot does not face the way it left: it
 //! is not seated on its dock (a seated robot faces the dock's way), so by default
 //! (`on_heading_rejected = "open"`) nothing is applied — closing only the position of such
@@ -85,6 +99,19 @@ pub struct DockTestConfig {
     pub position_sigma_per_m: f64,
     /// `"open"` (default: nothing applied) or `"position-only"`.
     pub on_heading_rejected: OnHeadingRejected,
+    /// Predict the heading drift from the orientation filter's gyro-bias change between the
+    /// run's first and last pose (`Pose2D.yaw_rate_bias`: the filter sees the gyro at the start
+    /// and end rests). Default true; poses without the bias use `heading_drift_deg_per_min`.
+    pub rest_bias: bool,
+    /// With `rest_bias`: σ of the heading drift the bias change does not explain that grows
+    /// with the run, degrees per minute (a bias the rests do not see, such as one the motors'
+    /// vibration makes; the gyro's scale error on the run's turning). Default 0.5, half the
+    /// drift model's.
+    pub unexplained_drift_deg_per_min: f64,
+    /// With `rest_bias`: the gyro bias's random walk between the rests, °/s per √s: its
+    /// integral, pinned at both rests, has σ `q·√(T³/12)` (a Brownian bridge). Default 0.0005,
+    /// the odometry filter's phone-gyro figure (`[kalman] yaw_bias_walk_deg_s_per_sqrt_s`).
+    pub bias_walk_deg_s_per_sqrt_s: f64,
 }
 
 impl Default for DockTestConfig {
@@ -97,6 +124,9 @@ impl Default for DockTestConfig {
             position_sigma_m: 1.5,
             position_sigma_per_m: 0.02,
             on_heading_rejected: OnHeadingRejected::Open,
+            rest_bias: true,
+            unexplained_drift_deg_per_min: 0.5,
+            bias_walk_deg_s_per_sqrt_s: 0.0005,
         }
     }
 }
@@ -179,6 +209,9 @@ pub struct Verdict {
     /// The heading drift that best explains the end position alone, rad (the consistency
     /// test's `δ̂`).
     pub drift_rad: f64,
+    /// The drift predicted from the rests' gyro-bias change and its σ, rad (`None`: the poses
+    /// carry no bias, or `rest_bias = false`; the prediction is then 0 ± the drift model's).
+    pub predicted_drift_rad: Option<(f64, f64)>,
     /// One sentence: what was decided and why, with the numbers.
     pub reason: String,
 }
@@ -275,6 +308,7 @@ pub fn test_dock_return(
             tests: Vec::new(),
             decision: full,
             drift_rad: 0.0,
+            predicted_drift_rad: None,
             reason: "dock tests off (dock_test.enabled = false): every constraint applied".into(),
         };
     }
@@ -296,14 +330,24 @@ pub fn test_dock_return(
         + Matrix2::identity()
             * (cfg.position_sigma_m.powi(2) + (cfg.position_sigma_per_m * path_m).powi(2));
     let info_p = sigma_p.try_inverse().unwrap_or_else(|| Matrix2::identity() / floor);
-    let sd = (cfg.heading_drift_deg_per_min.to_radians() * t_s / 60.0).max(1e-6);
+    // the heading drift under the hypothesis: from the bias change the rests saw when the
+    // poses carry it, else 0 ± the drift model's σ
+    let predicted = match (first.yaw_rate_bias, last.yaw_rate_bias) {
+        (Some(a), Some(b)) if cfg.rest_bias && (b - a).is_finite() => {
+            Some(predicted_drift(b - a, t_s, cfg))
+        }
+        _ => None,
+    };
+    let (mu, sd) = predicted
+        .unwrap_or((0.0, (cfg.heading_drift_deg_per_min.to_radians() * t_s / 60.0).max(1e-6)));
     let mahalanobis = |e: Vector2<f64>| (e.transpose() * info_p * e)[0];
     // the position test: the end gap after the drift that explains it best, with the drift's
     // own prior (its χ² is the end gap's against Σ_p + the drift's effect)
     let pi = std::f64::consts::PI;
-    let with_prior = minimise(|d| mahalanobis(dedrifted_gap(&steps, d).0) + (d / sd).powi(2), pi);
+    let prior = |d: f64| ((d - mu) / sd).powi(2);
+    let with_prior = minimise(|d| mahalanobis(dedrifted_gap(&steps, d).0) + prior(d), pi);
     let (resid, _) = dedrifted_gap(&steps, with_prior);
-    let chi2_p = mahalanobis(resid) + (with_prior / sd).powi(2);
+    let chi2_p = mahalanobis(resid) + prior(with_prior);
     let along = if resid.norm() > 1e-12 { resid / resid.norm() } else { Vector2::x() };
     let position = DockTest {
         name: "position",
@@ -316,12 +360,12 @@ pub fn test_dock_return(
     let sdock = graph.dock_yaw_sigma_deg.to_radians();
     let rh = wrap_angle(last.yaw - first.yaw);
     let sh = (sd * sd + sdock * sdock).sqrt();
-    let heading = DockTest::scalar("heading", rh, sh, cfg.heading_gate);
+    let heading = DockTest::scalar("heading", wrap_angle(rh - mu), sh, cfg.heading_gate);
     // the consistency test: two estimates of the same drift, the end heading's and the end
     // position's alone (no prior: it is common to both), searched within 5σ of the drift —
     // beyond, a turn of the whole path that happens to close it is no drift, and where the
     // position says little such a turn can win
-    let drift = minimise(|d| mahalanobis(dedrifted_gap(&steps, d).0), 5.0 * sd);
+    let drift = mu + minimise(|e| mahalanobis(dedrifted_gap(&steps, mu + e).0), 5.0 * sd);
     let (_, de) = dedrifted_gap(&steps, drift);
     let var_drift = 1.0 / mahalanobis(de).max(1e-12);
     let c = wrap_angle(rh - drift);
@@ -353,7 +397,30 @@ pub fn test_dock_return(
             ),
         }
     };
-    Verdict { tests, decision, drift_rad: drift, reason }
+    let reason = match predicted {
+        Some((m, s)) => format!(
+            "{reason} (the drift the rests' gyro-bias change predicts, taken out of every test: \
+             {:.1}° ± {:.1}°)",
+            m.to_degrees(),
+            s.to_degrees()
+        ),
+        None => reason,
+    };
+    Verdict { tests, decision, drift_rad: drift, predicted_drift_rad: predicted, reason }
+}
+
+/// The heading drift a gyro-bias change `delta_b` (rad/s) between a run's start and end rests
+/// makes over `t_s` seconds, and its σ, rad. How the bias went from one to the other is not
+/// observed; any monotone way gives a drift between 0 and `delta_b · T`, so the prediction is
+/// its middle with the σ of a uniform spread over that range (`|delta_b| T / √12`); on top, what
+/// the bias change does not explain: `unexplained_drift_deg_per_min · T` and the bias's random
+/// walk between the rests, `q √(T³/12)`.
+pub fn predicted_drift(delta_b: f64, t_s: f64, cfg: &DockTestConfig) -> (f64, f64) {
+    let span = delta_b * t_s;
+    let unexplained = cfg.unexplained_drift_deg_per_min.to_radians() * t_s / 60.0;
+    let walk = cfg.bias_walk_deg_s_per_sqrt_s.to_radians() * (t_s.powi(3) / 12.0).sqrt();
+    let var = span * span / 12.0 + unexplained * unexplained + walk * walk;
+    (0.5 * span, var.sqrt().max(1e-6))
 }
 
 #[cfg(test)]
@@ -421,6 +488,7 @@ mod tests {
                 yaw: truth[i].2 + drift * w,
                 covariance: vec![var, 0.0, 0.0, 0.0, var, 0.0, 0.0, 0.0, 0.0025],
                 frame_id: "odom".into(),
+                yaw_rate_bias: None,
             });
         }
         out
@@ -488,5 +556,57 @@ mod tests {
         let v = test_dock_return(&p, &cfg, &PoseGraphConfig::default(), true);
         assert_eq!(v.decision, Decision::Closed);
         assert!(v.tests.is_empty());
+    }
+
+    /// `p` with the orientation filter's bias `a` at its first pose and `b` at its last (rad/s).
+    fn with_bias(mut p: Vec<pb::Pose2D>, a: f64, b: f64) -> Vec<pb::Pose2D> {
+        let n = p.len();
+        p[0].yaw_rate_bias = Some(a);
+        p[n - 1].yaw_rate_bias = Some(b);
+        p
+    }
+
+    #[test]
+    fn the_rests_bias_change_predicts_a_drift_the_drift_model_would_reject() {
+        // 25° in about 4.4 minutes: far beyond 1°/min, as a phone warming up drifts
+        let drift = 25f64.to_radians();
+        let p = run(drift, 0.0, [0.0, 0.0]);
+        let t_s = (p[p.len() - 1].t_ns - p[0].t_ns) as f64 * 1e-9;
+        let v = verdict(&p);
+        assert!(!v.tests[1].passed, "{}", v.reason);
+        assert_eq!(v.predicted_drift_rad, None);
+        // the bias rose steadily by 2·drift/T: the drift is its integral, (Δb T) / 2
+        let p = with_bias(p, 0.01, 0.01 + 2.0 * drift / t_s);
+        let v = verdict(&p);
+        assert_eq!(v.decision, Decision::Closed, "{}", v.reason);
+        let (mu, sd) = v.predicted_drift_rad.unwrap();
+        assert!((mu - drift).abs() < 1e-9, "{mu}");
+        // the spread of any monotone way between the rests, 0.5°/min unexplained and the walk
+        let walk = 0.0005f64.to_radians() * (t_s.powi(3) / 12.0).sqrt();
+        let linear = 0.5f64.to_radians() * t_s / 60.0;
+        let want = ((2.0 * drift).powi(2) / 12.0 + linear * linear + walk * walk).sqrt();
+        assert!((sd - want).abs() < 1e-9, "{sd} {want}");
+        assert!(
+            v.reason
+                .contains("the rests' gyro-bias change predicts, taken out of every test: 25.0°"),
+            "{}",
+            v.reason
+        );
+        let off = DockTestConfig { rest_bias: false, ..tight() };
+        let v = test_dock_return(&p, &off, &PoseGraphConfig::default(), true);
+        assert!(!v.tests[1].passed && v.predicted_drift_rad.is_none(), "{}", v.reason);
+    }
+
+    #[test]
+    fn a_turn_the_rests_bias_change_does_not_explain_fails_the_heading_test() {
+        // parked 12° off, the gyro bias the same at both rests: within the drift model's 3σ
+        // (13°), not within what the unchanged bias leaves (3σ 8°: 0.5°/min, the walk, the
+        // dock's 2°)
+        let p = run(0.0, 12f64.to_radians(), [0.0, 0.0]);
+        assert!(verdict(&p).tests[1].passed);
+        let v = verdict(&with_bias(p, 0.002, 0.002));
+        assert!(!v.tests[1].passed, "{}", v.reason);
+        assert_eq!(v.decision, Decision::NotClosed);
+        assert!(v.reason.contains("heading test: 12.0° off"), "{}", v.reason);
     }
 }

@@ -53,6 +53,9 @@
 //! position_gate = 11.83        # χ², 2 degrees of freedom (99.73 %)
 //! heading_gate = 9.0           # χ², 1 degree of freedom (3σ)
 //! heading_drift_deg_per_min = 1.0
+//! rest_bias = true             # the drift predicted from the start and end rests' gyro bias
+//! unexplained_drift_deg_per_min = 0.5
+//! bias_walk_deg_s_per_sqrt_s = 0.0005
 //! position_sigma_m = 1.5
 //! position_sigma_per_m = 0.02  # of the path driven
 //! on_heading_rejected = "open" # or "position-only"
@@ -339,6 +342,7 @@ pub fn refine(poses: &[pb::Pose2D], cfg: &LoopClosureConfig) -> Result<Refined, 
             yaw: piggyback_proto::geometry::wrap_angle(q.yaw),
             covariance: p.covariance.clone(),
             frame_id: cfg.frame_id.clone(),
+            yaw_rate_bias: p.yaw_rate_bias,
         })
         .collect();
     Ok(Refined { poses, report })

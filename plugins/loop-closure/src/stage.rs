@@ -220,6 +220,7 @@ mod tests {
                     yaw,
                     covariance: vec![var, 0.0, 0.0, 0.0, var, 0.0, 0.0, 0.0, 0.0025],
                     frame_id: "odom".into(),
+                    yaw_rate_bias: None,
                 });
                 x += 0.1 * yaw.cos();
                 y += 0.1 * yaw.sin();

@@ -70,6 +70,9 @@ pub struct Estimate {
     pub yaw: f64,
     /// Covariance of (x, y, yaw).
     pub covariance: Matrix3<f64>,
+    /// The orientation filter's gyro-bias estimate about the vertical, rad/s
+    /// ([`HacfSample::yaw_rate_bias`]).
+    pub yaw_rate_bias: f64,
 }
 
 impl Estimate {
@@ -82,6 +85,7 @@ impl Estimate {
             yaw: self.yaw,
             covariance: self.covariance.transpose().iter().copied().collect(),
             frame_id: frame_id.to_string(),
+            yaw_rate_bias: Some(self.yaw_rate_bias),
         }
     }
 
@@ -569,7 +573,14 @@ impl OdometryCore {
         let mut covariance = Matrix3::zeros();
         covariance.fixed_view_mut::<2, 2>(0, 0).copy_from(&st.position_covariance());
         covariance[(2, 2)] = self.config.yaw_sigma_rad.powi(2) + st.heading_variance();
-        let e = Estimate { t_ns: h.t_ns, velocity, position: st.position(), yaw, covariance };
+        let e = Estimate {
+            t_ns: h.t_ns,
+            velocity,
+            position: st.position(),
+            yaw,
+            covariance,
+            yaw_rate_bias: h.yaw_rate_bias,
+        };
         self.counters.estimates += 1;
         self.poses.push(e.pose_msg(&self.config.frame_id));
         Ok(e)

@@ -337,6 +337,9 @@ pub struct HacfSample {
     pub quat: UnitQuaternion<f64>,
     /// VQF rest detection.
     pub rest: bool,
+    /// VQF's gyro-bias estimate about the vertical (the HACF's z), rad/s: it follows the gyro
+    /// at rest and stays put while the robot drives (the accelerometer cannot observe it).
+    pub yaw_rate_bias: f64,
 }
 
 /// The orientation filter and the HACF transform as one streaming step. The odometry stage and
@@ -417,8 +420,9 @@ impl Preprocessor {
             .map_err(|source| PreprocessError::Sample { t_ns, source })?;
         self.last_t_ns = Some(t_ns);
         let gyr = if self.config.subtract_gyro_bias { gyr - o.bias } else { gyr };
+        let yaw_rate_bias = (o.quat * o.bias).z;
         let (acc, gyr, quat) = self.hacf.apply(&o.quat, &acc, &gyr);
-        Ok(HacfSample { t_ns, acc, gyr, quat, rest: o.rest })
+        Ok(HacfSample { t_ns, acc, gyr, quat, rest: o.rest, yaw_rate_bias })
     }
 
     /// Batch form of [`push`](Self::push); continues from the current state. Stops at the first

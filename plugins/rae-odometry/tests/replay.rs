@@ -28,6 +28,7 @@ fn write_recording(
             yaw: t.yaw,
             covariance: vec![],
             frame_id: "world".into(),
+            yaw_rate_bias: None,
         };
         w.write(names::TRUTH_ROBOT_POSE.mcap, t.t_ns, &p).unwrap();
     }

@@ -93,6 +93,7 @@ pub fn to_pb(poses: &[(f64, f64, f64, f64)], q: f64) -> Vec<pb::Pose2D> {
                 yaw: piggyback_proto::geometry::wrap_angle(yaw),
                 covariance: vec![v, 0.0, 0.0, 0.0, v, 0.0, 0.0, 0.0, 0.05 * 0.05],
                 frame_id: "odom".into(),
+                yaw_rate_bias: None,
             }
         })
         .collect()
