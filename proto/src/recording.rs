@@ -27,8 +27,6 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use mcap::read::Options as ReadOptions;
-
 use crate::FILE_DESCRIPTOR_SET;
 
 /// Errors of recording I/O. Every variant names the file.
@@ -547,6 +545,9 @@ impl Reader {
     /// Messages per topic by the file's summary statistics (`None`: no summary, e.g. a
     /// recording cut short), for a progress bar's length.
     pub fn topic_counts(&self) -> Option<BTreeMap<String, u64>> {
+        if !summary_is_bounded(&self.map) {
+            return None;
+        }
         let summary = mcap::read::Summary::read(&self.map).ok()??;
         let stats = summary.stats?;
         Some(
@@ -572,7 +573,10 @@ impl Reader {
         let mut chunk_starts = Vec::new();
         // A finished file's summary knows every schema, channel and chunk: a lost chunk then
         // loses only its own messages, never the channel definitions later chunks use.
-        if let Ok(Some(summary)) = mcap::read::Summary::read(&self.map) {
+        let summary = summary_is_bounded(&self.map)
+            .then(|| mcap::read::Summary::read(&self.map).ok().flatten())
+            .flatten();
+        if let Some(summary) = summary {
             for (id, sc) in &summary.schemas {
                 schemas.insert(*id, Arc::from(sc.name.as_str()));
             }
@@ -618,21 +622,22 @@ impl Reader {
 
     /// The metadata records (name → key → value), read linearly so a crashed file works too.
     pub fn metadata(&self) -> Result<BTreeMap<String, BTreeMap<String, String>>, RecordingError> {
-        let reader = mcap::read::LinearReader::new_with_options(
-            &self.map,
-            ReadOptions::IgnoreEndMagic.into(),
-        )
-        .map_err(|source| RecordingError::NotMcap { path: self.path.clone(), source })?;
         let mut out = BTreeMap::new();
-        for rec in reader {
-            match rec {
-                Ok(mcap::records::Record::Metadata(m)) => {
-                    out.insert(m.name, m.metadata);
-                }
-                Ok(_) => {}
-                // Metadata before the damage is still good.
-                Err(_) => break,
+        let mut at = mcap::MAGIC.len();
+        // Metadata records are top-level records of the data section; metadata before a
+        // damaged record is still good.
+        while let Some((op, body)) = record_at(&self.map, at) {
+            match op {
+                OP_DATA_END | OP_FOOTER => break,
+                0x0C => match parse_bounded(op, body) {
+                    Ok(mcap::records::Record::Metadata(m)) => {
+                        out.insert(m.name, m.metadata);
+                    }
+                    _ => break,
+                },
+                _ => {}
             }
+            at += RECORD_PREFIX + body.len();
         }
         Ok(out)
     }
@@ -646,6 +651,9 @@ pub const MAX_RECORD_BYTES: usize = 64 << 20;
 type ChannelNames = (Arc<str>, Arc<str>, Arc<str>);
 
 /// MCAP opcodes the reader walks by (the format's specification).
+const OP_SCHEMA: u8 = 0x03;
+const OP_CHANNEL: u8 = 0x04;
+const OP_MESSAGE: u8 = 0x05;
 const OP_CHUNK: u8 = 0x06;
 const OP_FOOTER: u8 = 0x02;
 const OP_DATA_END: u8 = 0x0F;
@@ -708,6 +716,24 @@ impl Messages<'_> {
         }
     }
 
+    /// Takes in a schema or channel definition (anything else is ignored).
+    fn define(&mut self, record: &mcap::records::Record<'_>) {
+        use mcap::records::Record;
+        match record {
+            Record::Schema { header, .. } => {
+                self.schemas.insert(header.id, Arc::from(header.name.as_str()));
+            }
+            Record::Channel(c) => {
+                let schema =
+                    self.schemas.get(&c.schema_id).cloned().unwrap_or_else(|| Arc::from(""));
+                let names =
+                    (Arc::from(c.topic.as_str()), schema, Arc::from(c.message_encoding.as_str()));
+                self.channels.insert(c.id, names);
+            }
+            _ => {}
+        }
+    }
+
     /// The log time a chunk at `at` covers, by its header (`None` for any other record).
     fn chunk_span(&self, at: usize) -> Option<(u64, u64)> {
         if self.map.get(at) != Some(&OP_CHUNK) {
@@ -739,7 +765,7 @@ impl Messages<'_> {
     /// True when the record at `at` is a chunk that decodes whole with a good, non-zero CRC.
     fn is_good_chunk(&self, at: usize) -> bool {
         let Some((OP_CHUNK, body)) = record_at(self.map, at) else { return false };
-        match mcap::parse_record(OP_CHUNK, body) {
+        match parse_bounded(OP_CHUNK, body) {
             Ok(mcap::records::Record::Chunk { header, .. }) if header.uncompressed_crc != 0 => {}
             _ => return false,
         }
@@ -763,6 +789,99 @@ fn record_at(map: &[u8], at: usize) -> Option<(u8, &[u8])> {
     let len = usize::try_from(u64::from_le_bytes(head[1..].try_into().ok()?)).ok()?;
     let body = map.get(at + RECORD_PREFIX..(at + RECORD_PREFIX).checked_add(len)?)?;
     (op != 0 && op <= OP_MAX).then_some((op, body))
+}
+
+/// `mcap::parse_record`, after checking that every length field of the record fits it
+/// ([`oversized_field`]): the parser reserves a declared string length before reading it, so a
+/// corrupt 4 GiB length inside a small record would be a 4 GiB allocation (found by `fuzz/`,
+/// target `mcap_input`).
+fn parse_bounded(op: u8, body: &[u8]) -> Result<mcap::records::Record<'_>, mcap::McapError> {
+    if let Some(len) = oversized_field(op, body) {
+        return Err(mcap::McapError::RecordTooLarge { opcode: op, len });
+    }
+    mcap::parse_record(op, body)
+}
+
+/// The first length field of a record that runs past the record's end (`None`: all fit, or a
+/// record with no length field the parser reserves by). The layouts are the MCAP
+/// specification's: fixed-size fields, u32-prefixed strings and byte arrays, u32-prefixed maps.
+fn oversized_field(op: u8, body: &[u8]) -> Option<u64> {
+    /// One field: so many fixed bytes, a string (or byte array), a map of strings, a map of
+    /// fixed-size entries.
+    #[derive(Clone, Copy)]
+    enum F {
+        Fixed(usize),
+        Str,
+        StrMap,
+        Map,
+    }
+    use F::{Fixed, Map, Str, StrMap};
+    let layout: &[F] = match op {
+        OP_SCHEMA => &[Fixed(2), Str, Str, Str],     // schema
+        OP_CHANNEL => &[Fixed(4), Str, Str, StrMap], // channel
+        OP_CHUNK => &[Fixed(28), Str],               // chunk header
+        0x08 => &[Fixed(32), Map, Fixed(8), Str],    // chunk index
+        0x0A => &[Fixed(40), Str, Str],              // attachment index
+        0x0B => &[Fixed(42), Map],                   // statistics
+        0x0C => &[Str, StrMap],                      // metadata
+        0x0D => &[Fixed(16), Str],                   // metadata index
+        _ => return None,
+    };
+    fn prefix(b: &[u8]) -> Option<usize> {
+        let p: [u8; 4] = b.get(..4)?.try_into().ok()?;
+        usize::try_from(u32::from_le_bytes(p)).ok()
+    }
+    let mut rest = body;
+    for f in layout {
+        let (len, fits) = match f {
+            Fixed(n) => (*n, rest.len() >= *n),
+            Str | StrMap | Map => match prefix(rest) {
+                Some(n) => (4 + n, rest.len() >= 4 + n),
+                None => (4, false),
+            },
+        };
+        if !fits {
+            return Some(len as u64);
+        }
+        if let StrMap = f {
+            // the map's keys and values, each a string within it
+            let mut m = &rest[4..len];
+            while !m.is_empty() {
+                match prefix(m) {
+                    Some(n) if m.len() >= 4 + n => m = &m[4 + n..],
+                    Some(n) => return Some(n as u64),
+                    None => return Some(4),
+                }
+            }
+        }
+        rest = &rest[len..];
+    }
+    None
+}
+
+/// True when every record of the summary section (found through the footer) has its length
+/// fields within it, so `mcap::read::Summary::read` cannot be made to reserve what the file
+/// does not hold.
+fn summary_is_bounded(map: &[u8]) -> bool {
+    let magic = mcap::MAGIC.len();
+    // the footer record (opcode, length 20, summary start u64, summary offset start u64, crc)
+    let Some(footer) = map.len().checked_sub(magic + RECORD_PREFIX + 20) else { return false };
+    let Some((OP_FOOTER, body)) = record_at(map, footer) else { return false };
+    let Some(start) = body.get(..8).and_then(|b| b.try_into().ok()).map(u64::from_le_bytes) else {
+        return false;
+    };
+    let Ok(mut at) = usize::try_from(start) else { return false };
+    if at == 0 {
+        return true; // no summary: nothing to read
+    }
+    while at < footer {
+        let Some((op, body)) = record_at(map, at) else { return false };
+        if oversized_field(op, body).is_some() {
+            return false;
+        }
+        at += RECORD_PREFIX + body.len();
+    }
+    at == footer
 }
 
 /// A reader for one top-level chunk record (no magic around it), its CRC checked before any of
@@ -810,7 +929,10 @@ impl Iterator for Messages<'_> {
                         continue;
                     }
                     Some(Ok(LinearReadEvent::Record { opcode, data })) => {
-                        mcap::parse_record(opcode, data).map(Record::into_owned)
+                        if !matches!(opcode, OP_SCHEMA | OP_CHANNEL | OP_MESSAGE) {
+                            continue;
+                        }
+                        parse_bounded(opcode, data).map(Record::into_owned)
                     }
                 };
                 let record = match event {
@@ -821,24 +943,6 @@ impl Iterator for Messages<'_> {
                     }
                 };
                 match record {
-                    Record::Schema { header, .. } => {
-                        self.schemas.insert(header.id, Arc::from(header.name.as_str()));
-                    }
-                    Record::Channel(c) => {
-                        let schema = self
-                            .schemas
-                            .get(&c.schema_id)
-                            .cloned()
-                            .unwrap_or_else(|| Arc::from(""));
-                        self.channels.insert(
-                            c.id,
-                            (
-                                Arc::from(c.topic.as_str()),
-                                schema,
-                                Arc::from(c.message_encoding.as_str()),
-                            ),
-                        );
-                    }
                     Record::Message { header, data } => {
                         let Some((topic, schema, encoding)) =
                             self.channels.get(&header.channel_id).cloned()
@@ -869,7 +973,7 @@ impl Iterator for Messages<'_> {
                         self.index += 1;
                         return Some(Ok(msg));
                     }
-                    _ => {}
+                    other => self.define(&other),
                 }
                 continue;
             }
@@ -895,6 +999,10 @@ impl Iterator for Messages<'_> {
             self.pos = end;
             match op {
                 OP_CHUNK => {
+                    if let Some(len) = oversized_field(OP_CHUNK, body) {
+                        let e = mcap::McapError::RecordTooLarge { opcode: OP_CHUNK, len };
+                        return Some(Err(self.damaged(at, "chunk", self.chunk_span(at), e)));
+                    }
                     let mut r = chunk_reader();
                     feed_all(&mut r, &map[at..end]);
                     self.chunk = Some((r, at));
@@ -904,34 +1012,19 @@ impl Iterator for Messages<'_> {
                     self.done = true;
                     return None;
                 }
-                _ => match mcap::parse_record(op, body) {
-                    Ok(Record::Schema { header, .. }) => {
-                        self.schemas.insert(header.id, Arc::from(header.name.as_str()));
-                    }
-                    Ok(Record::Channel(c)) => {
-                        let schema = self
-                            .schemas
-                            .get(&c.schema_id)
-                            .cloned()
-                            .unwrap_or_else(|| Arc::from(""));
-                        self.channels.insert(
-                            c.id,
-                            (
-                                Arc::from(c.topic.as_str()),
-                                schema,
-                                Arc::from(c.message_encoding.as_str()),
-                            ),
-                        );
-                    }
+                // schemas, channels and messages are what is streamed; indexes, attachments
+                // and metadata are not parsed here
+                OP_SCHEMA | OP_CHANNEL | OP_MESSAGE => match parse_bounded(op, body) {
                     Ok(Record::Message { .. }) => {
                         // Messages outside chunks: read them through a reader like a chunk's.
                         let mut r = chunk_reader();
                         feed_all(&mut r, &map[at..end]);
                         self.chunk = Some((r, at));
                     }
-                    Ok(_) => {}
+                    Ok(other) => self.define(&other),
                     Err(e) => return Some(Err(self.damaged(at, "record", None, e))),
                 },
+                _ => {}
             }
         }
     }
@@ -1326,5 +1419,79 @@ mod tests {
         std::fs::write(&p, b"t,ax,ay,az\n").unwrap();
         let err = Reader::open(&p).err().unwrap();
         assert!(err.to_string().contains("not an MCAP"), "{err}");
+    }
+
+    /// Found by `fuzz/` (target `mcap_input`): a string length of 4 GiB inside a small record
+    /// made the parser reserve 4 GiB. Every such field is checked against its record first: a
+    /// chunk header's compression, a channel's topic and its metadata map, a metadata record's
+    /// name, a summary's chunk index — each an error or a skipped record, never an allocation.
+    #[test]
+    fn a_huge_string_length_inside_a_record_is_damage_not_an_allocation() {
+        fn record(op: u8, body: &[u8]) -> Vec<u8> {
+            let mut r = vec![op];
+            r.extend_from_slice(&(body.len() as u64).to_le_bytes());
+            r.extend_from_slice(body);
+            r
+        }
+        let huge = u32::MAX.to_le_bytes();
+        // a chunk header: three u64 and a crc, then the compression string's length
+        let mut chunk = vec![0u8; 28];
+        chunk[24..28].copy_from_slice(&1u32.to_le_bytes());
+        chunk.extend_from_slice(&huge);
+        chunk.extend_from_slice(&[0u8; 16]);
+        // a channel: id, schema id, then the topic's length
+        let mut channel = vec![1, 0, 0, 0];
+        channel.extend_from_slice(&huge);
+        // a metadata record: the name's length
+        let metadata = huge.to_vec();
+        let dir = tempfile::tempdir().unwrap();
+        for (name, rec) in [
+            ("chunk", record(0x06, &chunk)),
+            ("channel", record(0x04, &channel)),
+            ("metadata", record(0x0C, &metadata)),
+        ] {
+            let p = dir.path().join(format!("{name}.mcap"));
+            // twice, so that a scan for the next chunk meets the second after the first
+            let bytes = [mcap::MAGIC, &rec, &rec[..], &[0xA5; 64][..]].concat();
+            std::fs::write(&p, &bytes).unwrap();
+            let r = Reader::open(&p).unwrap();
+            let all: Vec<_> = r.messages().unwrap().collect();
+            assert!(all.iter().all(Result::is_err), "{name}: {all:?}");
+            assert!(r.metadata().unwrap().is_empty(), "{name}");
+            assert!(r.topic_counts().is_none(), "{name}");
+        }
+        // a finished file whose summary holds a chunk index with a 4 GiB compression string:
+        // the summary is not read (no counts), the messages still are
+        let p = dir.path().join("summary.mcap");
+        let mut w = Writer::create(&p, WriterOptions::default()).unwrap();
+        for i in 0..10 {
+            w.write("/imu", imu(i).t_ns, &imu(i)).unwrap();
+        }
+        w.finish().unwrap();
+        let mut bytes = std::fs::read(&p).unwrap();
+        let index = (0..bytes.len() - 9).rev().find(|&o| {
+            bytes[o] == 0x08
+                && u64::from_le_bytes(bytes[o + 1..o + 9].try_into().unwrap()) < 200
+                && o + 9 + 32 + 4 < bytes.len()
+        });
+        let index = index.expect("a chunk index in the summary");
+        // past the four u64, the message index offsets map's byte length: 4 GiB
+        bytes[index + 9 + 32..index + 9 + 36].copy_from_slice(&huge);
+        std::fs::write(&p, &bytes).unwrap();
+        let r = Reader::open(&p).unwrap();
+        assert!(r.topic_counts().is_none());
+        assert_eq!(r.messages().unwrap().filter(Result::is_ok).count(), 10);
+        // found by the fuzzer too: a footer record shorter than its fields, where a footer
+        // belongs (the end of the file, before the magic)
+        let mut short = [mcap::MAGIC, &record(0x02, &[0u8; 7])].concat();
+        short.extend_from_slice(&[0u8; 20 - 7]);
+        short.extend_from_slice(mcap::MAGIC);
+        let footer = short.len() - mcap::MAGIC.len() - 9 - 20;
+        short[footer] = 0x02;
+        short[footer + 1..footer + 9].copy_from_slice(&7u64.to_le_bytes());
+        std::fs::write(&p, &short).unwrap();
+        let r = Reader::open(&p).unwrap();
+        assert!(r.topic_counts().is_none());
+        let _ = r.messages().unwrap().count();
     }
 }

@@ -331,7 +331,7 @@ pub fn run(cfg: &Config, input: &Path, out: &Path, opts: &Options) -> anyhow::Re
     };
     let wall = t0.elapsed().as_secs_f64();
     let summary = Summary {
-        format: "piggyback-replay-summary/7",
+        format: "piggyback-replay-summary/8",
         input: input.display().to_string(),
         run_id: output.run_id.clone(),
         runs,

@@ -42,9 +42,10 @@
 //! σ of a uniform spread over it, `Δb·T/2 ± |Δb|·T/√12`, plus what the rests cannot
 //! explain — `unexplained_drift_deg_per_min × T` (a bias only the motors' vibration makes, the
 //! gyro's scale error) and the bias's random walk between the rests, `q·√(T³/12)` — in place
-//! of `heading_drift_deg_per_min × T`; every test takes it as its drift. A run whose heading drifted far (a warm-up: 20–30° in 20 minutes)
-//! passes because the rests explain it, and a robot parked a few tens of degrees off fails
-//! where the rests say the heading did not drift that way ([`predicted_drift`]).
+//! of `heading_drift_deg_per_min × T`; every test takes it as its drift. A run whose heading
+//! drifted far (a warm-up: 20–30° in 20 minutes) passes because the rests explain it, and a
+//! robot parked a few tens of degrees off fails where the rests say the heading did not drift
+//! that way ([`predicted_drift`]).
 //!
 //! A failed heading or consistency test means the robot does not face the way it left: it
 //! is not seated on its dock (a seated robot faces the dock's way), so by default
