@@ -3,8 +3,8 @@
 # (the demo, default pipeline: the odometry as a process, loop closure, captures and mapping
 # as threads, recorder on), each kill followed by the checks:
 #   1. the recording left behind reads up to its last closed chunk: `piggyback replay` of it
-#      exits 0 (or 4 when the kill came before the first chunk with IMU was closed) and says
-#      nothing but "ends early" about it;
+#      exits 0 (or 4 when the kill came before a run started: no IMU yet, or no pose) and
+#      finds no damaged chunk in it;
 #   2. nothing half-written among the captures: every file under captures/ is <sha256>.jpg and
 #      hashes to its name (the trigger writes a temporary file, fsyncs and renames);
 #   3. the next start is clean: the same command on the same bus prefix starts, plays and
@@ -30,28 +30,32 @@ mapfile -t MOMENTS < <(python3 -c "
 import random; r = random.Random(28)
 print('\n'.join(f'{r.uniform(0.3, 180.0 / $RATE):.2f}' for _ in range($N)))")
 
-start() { # $1: log file; runs the daemon in its own process group
+start() { # $1: log file; runs the daemon in its own process group, its pid in PID
     (cd "$WORK" && exec setsid "$BIN" run --config config.toml --rate "$RATE" --no-fleet \
         --bus-prefix "$PREFIX" >"$1" 2>&1) &
-    echo $!
+    PID=$!
 }
 
 for i in $(seq 0 $((N - 1))); do
     at=${MOMENTS[$i]}
     rm -rf "$WORK/out"
-    pid=$(start "$WORK/kill.log")
+    start "$WORK/kill.log"
     sleep "$at"
-    kill -KILL -- "-$pid" 2>/dev/null
-    wait "$pid" 2>/dev/null
+    kill -KILL -- "-$PID" 2>/dev/null
+    wait "$PID" 2>/dev/null
     problems=()
+    seen="no recording"
     # 1. the recording
     rec=$(ls "$WORK"/out/recordings/*.mcap 2>/dev/null | head -1)
     if [ -n "$rec" ]; then
+        seen="recording $(stat -c %s "$rec") B"
         "$BIN" replay "$rec" --out "$WORK/replay" --config "$WORK/config.toml" \
             >"$WORK/replay.log" 2>&1
         rc=$?
+        seen="$seen, replay exit $rc, $(grep -o '"poses": [0-9]*' "$WORK/replay/summary.json" 2>/dev/null | head -1 | tr -d '"')"
         if [ $rc -ne 0 ] && [ $rc -ne 4 ]; then problems+=("replay of the recording exit $rc"); fi
-        if [ $rc -eq 4 ] && ! grep -q "no IMU samples" "$WORK/replay.log"; then
+        # exit 4 is right for a recording killed before its first run: no IMU yet, or no run
+        if [ $rc -eq 4 ] && ! grep -qE "no IMU samples|published no pose" "$WORK/replay.log"; then
             problems+=("replay refused the recording: $(grep -m1 -i error "$WORK/replay.log")")
         fi
         if grep -q "damaged chunk" "$WORK/replay.log"; then
@@ -60,6 +64,7 @@ for i in $(seq 0 $((N - 1))); do
         rm -rf "$WORK/replay"
     fi
     # 2. the captures
+    seen="$seen, $(find "$WORK/out/captures" -type f 2>/dev/null | wc -l) captures"
     if [ -d "$WORK/out/captures" ]; then
         while IFS= read -r f; do
             name=$(basename "$f")
@@ -72,14 +77,14 @@ for i in $(seq 0 $((N - 1))); do
     fi
     # 3. the next start
     rm -rf "$WORK/out"
-    pid=$(start "$WORK/next.log")
+    start "$WORK/next.log"
     sleep 4
-    kill -TERM -- "-$pid" 2>/dev/null
-    wait "$pid"
+    kill -TERM -- "-$PID" 2>/dev/null
+    wait "$PID"
     rc=$?
     if [ $rc -ne 0 ]; then problems+=("the next start exit $rc: $(grep -m1 -E 'ERROR|error' "$WORK/next.log")"); fi
     if [ ${#problems[@]} -eq 0 ]; then
-        echo "kill $((i + 1))/$N at ${at}s: ok"
+        echo "kill $((i + 1))/$N at ${at}s: ok ($seen)"
     else
         fail=$((fail + 1))
         echo "kill $((i + 1))/$N at ${at}s: FAILED: ${problems[*]}"
