@@ -223,7 +223,7 @@ pub fn run(cfg: &Config, effective_config: &Path) -> anyhow::Result<Outcome> {
 
     // The recording the stages rebuild their state from after a restart.
     let mut history: Option<PathBuf> = None;
-    let recorder = if cfg.recorder.enabled {
+    let mut recorder = if cfg.recorder.enabled {
         let path = recording_path(cfg, &stem);
         let rec = Recorder::new(&cfg.recorder, &path, &cfg.bus, configured_camera(cfg))
             .with_context(|| format!("starting the recorder on {}", path.display()))?;
@@ -317,12 +317,24 @@ pub fn run(cfg: &Config, effective_config: &Path) -> anyhow::Result<Outcome> {
     while !signalled.load(Ordering::Relaxed) {
         notifier.alive();
         sup.poll();
-        // The recorder and the bridge run until stopped: one that ended has failed (disk full,
-        // zenoh gone). Stop the run rather than go on unrecorded.
+        // The recorder runs until stopped: one that ended has failed (a full disk, its folder
+        // gone). The pipeline goes on unrecorded — the poses, captures and maps still reach the
+        // stages and the fleet — with the problem in status; what it wrote reads up to its
+        // last closed chunk. The daemon exits 1 at the end.
         if recorder.as_ref().is_some_and(Background::died)
-            || bridge.as_ref().is_some_and(Background::died)
+            && let Some(r) = recorder.take()
         {
-            tracing::error!("the recorder or the fleet bridge stopped; shutting down");
+            let why = match r.finish() {
+                Err(e) => format!("{e:#}"),
+                Ok(_) => "it ended".to_string(),
+            };
+            tracing::error!("the recording stopped: {why}; the pipeline goes on unrecorded");
+            board.error(format!("the recording stopped: {why}"));
+            part_error = Some(());
+        }
+        // The bridge runs until stopped too: one that ended has failed (zenoh gone).
+        if bridge.as_ref().is_some_and(Background::died) {
+            tracing::error!("the fleet bridge stopped; shutting down");
             part_error = Some(());
             break;
         }

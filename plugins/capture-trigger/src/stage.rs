@@ -59,6 +59,8 @@ pub struct CaptureStage {
     in_run: bool,
     held_bytes: usize,
     over_quota_logged: bool,
+    /// A store error was logged in this run.
+    store_error_logged: bool,
     counts: CaptureCounts,
 }
 
@@ -84,6 +86,7 @@ impl CaptureStage {
             in_run: false,
             held_bytes: 0,
             over_quota_logged: false,
+            store_error_logged: false,
             counts: CaptureCounts::default(),
         })
     }
@@ -260,12 +263,18 @@ impl CaptureStage {
                     }
                 }
                 Err(e) => {
+                    // a full disk fails every later capture the same way: said once per run,
+                    // counted always (the figure `store_errors`)
                     self.counts.store_errors += 1;
-                    tracing::error!(
-                        run = run_id,
-                        frame_ns = frame_t,
-                        "capture image not stored: {e}"
-                    );
+                    if !self.store_error_logged {
+                        self.store_error_logged = true;
+                        tracing::error!(
+                            run = run_id,
+                            frame_ns = frame_t,
+                            "capture image not stored: {e}; captures are published without \
+                             their image while the store fails (counted, said once per run)"
+                        );
+                    }
                 }
             }
         }
@@ -297,6 +306,7 @@ impl CaptureStage {
         self.pending = None;
         self.poses.clear();
         self.over_quota_logged = false;
+        self.store_error_logged = false;
     }
 }
 
