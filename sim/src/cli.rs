@@ -79,9 +79,9 @@ pub struct SimulateArgs {
     pub imu_rate_hz: u32,
     /// A gyro bias that grows after the start to D degrees per minute of yaw rate (sign and a
     /// time constant of 2–10 min drawn; `imu.gyro_warmup` in the metadata): the heading drift of
-    /// a phone warming up, which the dock's rest cannot see (1.75 gives the 15–30° in 20 minutes
-    /// of runs recorded by other means; sim/README.md). Default none; everything else is drawn
-    /// as without it.
+    /// a phone warming up, which the dock's rest cannot see (1.75: 12–29° in 20 minutes on six
+    /// seated runs, as runs recorded by other means drift 20–30°; sim/README.md). Default none;
+    /// everything else is drawn as without it.
     #[arg(long, value_name = "D")]
     pub gyro_warmup_deg_per_min: Option<f64>,
     /// How the (last) run ends: seated (on the dock, with the drawn docking error), parked
