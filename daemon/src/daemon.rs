@@ -353,8 +353,9 @@ pub fn run(cfg: &Config, effective_config: &Path) -> anyhow::Result<Outcome> {
                     if let Some(d) = &rep.input.damaged {
                         tracing::warn!("the recording was damaged; played up to the damage: {d}");
                     }
-                    for d in &rep.input.skipped {
-                        tracing::warn!("played past a damaged chunk: {d}");
+                    if !rep.input.skipped.is_empty() {
+                        let n = rep.input.skipped.len();
+                        tracing::warn!("played past {n} damaged chunk(s) (each named above)");
                     }
                 }
                 Ok(None) => {}
