@@ -67,8 +67,24 @@ fn assert_same_outputs(live: &Path, replayed: &Path) -> Vec<(String, usize)> {
     topics.sort();
     topics.dedup();
     let mut counts = Vec::new();
+    // in log-time order (ties in file order): a Foxglove mirror fed by two streams (`/tf`:
+    // `map → odom` at a run's start from the run events, `odom → base_link` from the poses)
+    // is written live in the order the recorder drains its subscriptions, which can put a
+    // run's first pose before its start event in the file
+    let timed = |path: &Path, topic: &str| {
+        let r = Reader::open(path).unwrap();
+        let mut m: Vec<(u64, Vec<u8>)> = r
+            .messages()
+            .unwrap()
+            .map(Result::unwrap)
+            .filter(|m| &*m.topic == topic)
+            .map(|m| (m.log_time_ns, m.data))
+            .collect();
+        m.sort_by_key(|(t, _)| *t);
+        m.into_iter().map(|(_, d)| d).collect::<Vec<_>>()
+    };
     for topic in topics {
-        let (a, b) = (raw(live, &topic), raw(replayed, &topic));
+        let (a, b) = (timed(live, &topic), timed(replayed, &topic));
         assert_eq!(a.len(), b.len(), "{topic}: live {} vs replay {} messages", a.len(), b.len());
         let first_diff = a.iter().zip(&b).position(|(x, y)| x != y);
         assert_eq!(first_diff, None, "{topic}: live and replay differ (bytes)");
