@@ -673,6 +673,22 @@ fn a_python_monitor_sees_two_stores_and_reads_a_stopped_robots_map() {
             }
         }));
     }
+    // both stores' poses reach the fleet router before the Python monitor starts its 5 s: how
+    // long a store router's link takes to come up is not what this test is about (under load
+    // store B's had not within the fixed 3 s above, and the monitor saw none of its poses)
+    {
+        let m = wait_client(pf, &c, "ops.monitor.piggyback");
+        let (_sub, seen) = subscribe(&m, "piggyback/*/robot-1/pose");
+        let until = Instant::now() + Duration::from_secs(60);
+        let both = |s: &Seen| {
+            let s = s.lock().unwrap();
+            ["store-a", "store-b"].iter().all(|st| s.iter().any(|(k, _)| k.contains(st)))
+        };
+        while !both(&seen) {
+            assert!(Instant::now() < until, "the fleet router never saw both stores' poses");
+            std::thread::sleep(Duration::from_millis(50));
+        }
+    }
     let schema = dir.path().join("piggyback.fds");
     std::fs::write(&schema, piggyback_proto::FILE_DESCRIPTOR_SET).unwrap();
     let out = Command::new(&py)
