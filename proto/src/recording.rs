@@ -581,12 +581,8 @@ impl Reader {
                 schemas.insert(*id, Arc::from(sc.name.as_str()));
             }
             for (id, c) in &summary.channels {
-                let schema =
-                    c.schema.as_ref().map_or_else(|| Arc::from(""), |s| Arc::from(s.name.as_str()));
-                channels.insert(
-                    *id,
-                    (Arc::from(c.topic.as_str()), schema, Arc::from(c.message_encoding.as_str())),
-                );
+                let schema = c.schema.as_ref().map_or("", |s| s.name.as_str());
+                channels.insert(*id, channel_names(&c.topic, schema, &c.message_encoding));
             }
             chunk_starts = summary.chunk_indexes.iter().map(|c| c.chunk_start_offset).collect();
             chunk_starts.sort_unstable();
@@ -649,6 +645,10 @@ pub const MAX_RECORD_BYTES: usize = 64 << 20;
 
 /// Topic, schema name and message encoding of a channel.
 type ChannelNames = (Arc<str>, Arc<str>, Arc<str>);
+
+fn channel_names(topic: &str, schema: &str, encoding: &str) -> ChannelNames {
+    (Arc::from(topic), Arc::from(schema), Arc::from(encoding))
+}
 
 /// MCAP opcodes the reader walks by (the format's specification).
 const OP_SCHEMA: u8 = 0x03;
@@ -724,14 +724,41 @@ impl Messages<'_> {
                 self.schemas.insert(header.id, Arc::from(header.name.as_str()));
             }
             Record::Channel(c) => {
-                let schema =
-                    self.schemas.get(&c.schema_id).cloned().unwrap_or_else(|| Arc::from(""));
-                let names =
-                    (Arc::from(c.topic.as_str()), schema, Arc::from(c.message_encoding.as_str()));
-                self.channels.insert(c.id, names);
+                let schema = self.schemas.get(&c.schema_id).map(|s| &**s).unwrap_or("");
+                self.channels.insert(c.id, channel_names(&c.topic, schema, &c.message_encoding));
             }
             _ => {}
         }
+    }
+
+    /// The message of a record read at `at` (inside a chunk or not): `Some` to yield — the
+    /// message, or the damage of a channel never defined (told once per channel) — `None` to
+    /// go on (a later message of such a channel).
+    fn message(
+        &mut self,
+        at: usize,
+        header: &mcap::records::MessageHeader,
+        data: std::borrow::Cow<'_, [u8]>,
+    ) -> Option<Result<RecordedMessage, RecordingError>> {
+        let Some((topic, schema, encoding)) = self.channels.get(&header.channel_id).cloned() else {
+            if !self.lost_channels.insert(header.channel_id) {
+                return None;
+            }
+            let t = header.log_time;
+            let e = mcap::McapError::UnknownChannel(header.sequence, header.channel_id);
+            return Some(Err(self.damaged(at, "record", Some((t, t)), e)));
+        };
+        let msg = RecordedMessage {
+            index: self.index,
+            topic,
+            schema,
+            encoding,
+            log_time_ns: header.log_time,
+            sequence: header.sequence,
+            data: data.into_owned(),
+        };
+        self.index += 1;
+        Some(Ok(msg))
     }
 
     /// The log time a chunk at `at` covers, by its header (`None` for any other record).
@@ -833,15 +860,16 @@ fn oversized_field(op: u8, body: &[u8]) -> Option<u64> {
     }
     let mut rest = body;
     for f in layout {
-        let (len, fits) = match f {
-            Fixed(n) => (*n, rest.len() >= *n),
+        // the bytes the field takes, and the length it declares
+        let (len, declared) = match f {
+            Fixed(n) => (*n, *n),
             Str | StrMap | Map => match prefix(rest) {
-                Some(n) => (4 + n, rest.len() >= 4 + n),
-                None => (4, false),
+                Some(n) => (4 + n, n),
+                None => (4, 4),
             },
         };
-        if !fits {
-            return Some(len as u64);
+        if rest.len() < len {
+            return Some(declared as u64);
         }
         if let StrMap = f {
             // the map's keys and values, each a string within it
@@ -944,34 +972,9 @@ impl Iterator for Messages<'_> {
                 };
                 match record {
                     Record::Message { header, data } => {
-                        let Some((topic, schema, encoding)) =
-                            self.channels.get(&header.channel_id).cloned()
-                        else {
-                            if self.lost_channels.insert(header.channel_id) {
-                                let t = header.log_time;
-                                return Some(Err(self.damaged(
-                                    at,
-                                    "record",
-                                    Some((t, t)),
-                                    mcap::McapError::UnknownChannel(
-                                        header.sequence,
-                                        header.channel_id,
-                                    ),
-                                )));
-                            }
-                            continue;
-                        };
-                        let msg = RecordedMessage {
-                            index: self.index,
-                            topic,
-                            schema,
-                            encoding,
-                            log_time_ns: header.log_time,
-                            sequence: header.sequence,
-                            data: data.into_owned(),
-                        };
-                        self.index += 1;
-                        return Some(Ok(msg));
+                        if let Some(item) = self.message(at, &header, data) {
+                            return Some(item);
+                        }
                     }
                     other => self.define(&other),
                 }
@@ -1015,11 +1018,11 @@ impl Iterator for Messages<'_> {
                 // schemas, channels and messages are what is streamed; indexes, attachments
                 // and metadata are not parsed here
                 OP_SCHEMA | OP_CHANNEL | OP_MESSAGE => match parse_bounded(op, body) {
-                    Ok(Record::Message { .. }) => {
-                        // Messages outside chunks: read them through a reader like a chunk's.
-                        let mut r = chunk_reader();
-                        feed_all(&mut r, &map[at..end]);
-                        self.chunk = Some((r, at));
+                    // a message outside any chunk
+                    Ok(Record::Message { header, data }) => {
+                        if let Some(item) = self.message(at, &header, data) {
+                            return Some(item);
+                        }
                     }
                     Ok(other) => self.define(&other),
                     Err(e) => return Some(Err(self.damaged(at, "record", None, e))),
@@ -1459,9 +1462,19 @@ mod tests {
             assert!(all.iter().all(Result::is_err), "{name}: {all:?}");
             assert!(r.metadata().unwrap().is_empty(), "{name}");
             assert!(r.topic_counts().is_none(), "{name}");
+            // the guard, not the parser, said no (with overcommit, an unguarded 4 GiB reserve
+            // may well succeed and fail later, so the kind of error is what tells)
+            let guarded = |e: &mcap::McapError| matches!(e, mcap::McapError::RecordTooLarge { len, .. } if *len == u64::from(u32::MAX));
+            assert!(guarded(&parse_bounded(rec[0], &rec[9..]).unwrap_err()), "{name}");
+            if name != "metadata" {
+                assert!(
+                    matches!(&all[0], Err(RecordingError::Damaged { source, .. }) if guarded(source)),
+                    "{name}: {all:?}"
+                );
+            }
         }
-        // a finished file whose summary holds a chunk index with a 4 GiB compression string:
-        // the summary is not read (no counts), the messages still are
+        // a finished file whose summary holds a chunk index with a 4 GiB map length: the
+        // summary is not read (no counts), the messages still are
         let p = dir.path().join("summary.mcap");
         let mut w = Writer::create(&p, WriterOptions::default()).unwrap();
         for i in 0..10 {
@@ -1493,5 +1506,34 @@ mod tests {
         let r = Reader::open(&p).unwrap();
         assert!(r.topic_counts().is_none());
         let _ = r.messages().unwrap().count();
+    }
+
+    /// Messages outside any chunk (a writer with chunks off) are read as they are.
+    #[test]
+    fn messages_outside_chunks_are_read() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("flat.mcap");
+        {
+            let f = File::create(&p).unwrap();
+            let mut w =
+                mcap::WriteOptions::new().use_chunks(false).create(BufWriter::new(f)).unwrap();
+            let sid =
+                w.add_schema("piggyback.v1.ImuSample", "protobuf", FILE_DESCRIPTOR_SET).unwrap();
+            let cid = w.add_channel(sid, "/imu", "protobuf", &BTreeMap::new()).unwrap();
+            for i in 0..5 {
+                let h = mcap::records::MessageHeader {
+                    channel_id: cid,
+                    sequence: i as u32,
+                    log_time: imu(i).t_ns,
+                    publish_time: imu(i).t_ns,
+                };
+                w.write_to_known_channel(&h, &prost::Message::encode_to_vec(&imu(i))).unwrap();
+            }
+            w.finish().unwrap();
+        }
+        let r = Reader::open(&p).unwrap();
+        let got: Vec<pb::ImuSample> =
+            r.messages().unwrap().map(|m| m.unwrap().decode(r.path()).unwrap()).collect();
+        assert_eq!(got, (0..5).map(imu).collect::<Vec<_>>());
     }
 }

@@ -103,6 +103,9 @@ pub struct DockTestConfig {
     /// Predict the heading drift from the orientation filter's gyro-bias change between the
     /// run's first and last pose (`Pose2D.yaw_rate_bias`: the filter sees the gyro at the start
     /// and end rests). Default true; poses without the bias use `heading_drift_deg_per_min`.
+    /// Where the odometry corrects its heading during the run (`[heading_prior]`, off by
+    /// default), the pose's drift is less than the bias change made: a fully corrected run
+    /// lies at the range's end (0), 1.7σ from the prediction, inside the gate.
     pub rest_bias: bool,
     /// With `rest_bias`: σ of the heading drift the bias change does not explain that grows
     /// with the run, degrees per minute (a bias the rests do not see, such as one the motors'

@@ -262,8 +262,9 @@ pub fn read_inputs(
                         break;
                     }
                     Err(e @ RecordingError::Damaged { .. }) => {
-                        tracing::warn!("{}", crate::error_chain(&e));
-                        rep.skipped.push(crate::error_chain(&e));
+                        let why = crate::error_chain(&e);
+                        tracing::warn!("{why}");
+                        rep.skipped.push(why);
                         continue;
                     }
                     Err(e) => return Err(e.into()),
