@@ -248,6 +248,10 @@ enum Cmd {
         /// stamps them (the daemon's probe stage then measures the end-to-end latency).
         #[arg(long)]
         restamp: bool,
+        /// Stream the file this many times back to back, each repetition following the one
+        /// before (with --restamp: each restamped to its own start), then the last batch.
+        #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u64).range(1..=100_000))]
+        repeat: u64,
     },
     /// A store's or the fleet's zenoh router with mutual TLS and access control made from the
     /// fleet's key space (`deploy/router/*.toml`, `deploy/README.md`); until SIGTERM.
@@ -933,6 +937,7 @@ fn real_main(cli: Cli) -> anyhow::Result<u8> {
             wait_s,
             json,
             restamp,
+            repeat,
         } => {
             init_logging(log_format(LogFormat::Text));
             // The daemon may still be starting: try to connect until `wait_s` has passed.
@@ -947,9 +952,17 @@ fn real_main(cli: Cli) -> anyhow::Result<u8> {
                     Err(e) => return Err(e.context("stream")),
                 }
             };
-            let rep =
-                stream::stream(&session, file, (store, robot), rate, batch_ms, wait_s, restamp)
-                    .with_context(|| format!("streaming {}", file.display()))?;
+            let rep = stream::stream(
+                &session,
+                file,
+                (store, robot),
+                rate,
+                batch_ms,
+                wait_s,
+                restamp,
+                repeat,
+            )
+            .with_context(|| format!("streaming {}", file.display()))?;
             // let the last puts leave before the session closes
             std::thread::sleep(std::time::Duration::from_millis(300));
             let _ = zenoh::Wait::wait(session.close());

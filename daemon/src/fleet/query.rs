@@ -164,6 +164,13 @@ pub struct RobotView {
     /// The last run's loop closure: its run, decision and why (`run-3 not-closed: heading
     /// test: …`); empty before a run has ended.
     pub closure: String,
+    /// What waits, per stage: how far its data time is behind the source's newest sample, s,
+    /// and, for the stages that read the IMU, the samples published and not yet handled (its
+    /// queue's depth). A live source's reorder buffer (samples) and frame queue (bytes).
+    pub behind_s: std::collections::BTreeMap<String, f64>,
+    pub imu_queued: std::collections::BTreeMap<String, u64>,
+    pub ingest_held: Option<u64>,
+    pub ingest_queued_bytes: Option<u64>,
 }
 
 /// The answers to one question of [`ask`].
@@ -271,7 +278,19 @@ pub fn monitor(
         v.captures =
             st.stages.iter().find_map(|s| s.figures.get("captures").copied()).map(|c| c as u64);
         v.last_seen_s = now_ns.saturating_sub(st.wall_ns) as f64 * 1e-9;
+        for s in &st.stages {
+            if s.t_ns > 0 && st.t_ns > 0 {
+                v.behind_s.insert(s.name.clone(), st.t_ns.saturating_sub(s.t_ns) as f64 * 1e-9);
+            }
+            if s.last_imu_seq > 0 {
+                // sequence numbers count from 0
+                let queued = st.imu_published.saturating_sub(s.last_imu_seq + 1);
+                v.imu_queued.insert(s.name.clone(), queued);
+            }
+        }
         if let Some(i) = &st.ingest {
+            v.ingest_held = Some(i.held_samples);
+            v.ingest_queued_bytes = Some(i.queued_frame_bytes);
             let gaps = st.input.map_or(0, |s| s.gaps);
             let rate = if (i.sender_rate_hz - i.measured_rate_hz).abs() > 0.5 {
                 format!(

@@ -3,6 +3,8 @@
 //! a phone app would: `piggyback.v1.ImuBatch` every `batch_ms` on
 //! `piggyback/<store>/<robot>/ingest/imu` and each camera frame as a
 //! `foxglove.CompressedImage` on `…/ingest/camera`, then a last, empty batch marked `last`.
+//! `--repeat N` streams the file N times back to back, each time following the one before (a
+//! night of runs from one recording, for the soak: `scripts/soak.sh`).
 //!
 //! Puts block rather than drop when the network is behind (zenoh congestion control
 //! `Block`), and the stream waits (up to `wait_s`) until the daemon's subscription is seen, so
@@ -27,7 +29,9 @@ pub struct StreamReport {
     pub batches: u64,
     pub samples: u64,
     pub frames: u64,
-    /// The source's span, s.
+    /// Times the file was streamed (`--repeat`).
+    pub repetitions: u64,
+    /// The source's span, s (all repetitions).
     pub span_s: f64,
     pub wall_s: f64,
 }
@@ -41,6 +45,7 @@ pub fn stream(
     batch_ms: u64,
     wait_s: f64,
     restamp: bool,
+    repeat: u64,
 ) -> anyhow::Result<StreamReport> {
     let imu_key = names::fleet_key(ids.0, ids.1, names::INGEST_IMU)?;
     let cam_key = names::fleet_key(ids.0, ids.1, names::INGEST_CAMERA)?;
@@ -79,8 +84,6 @@ pub fn stream(
     let mut batch_start: Option<u64> = None;
     let mut started: Option<(Instant, u64)> = None;
     let mut first_last: Option<(u64, u64)> = None;
-    // --restamp: the file's times moved so that its first input is now (a phone on NTP time).
-    let mut shift: Option<i64> = None;
     let wall0 = Instant::now();
     let put_batch = |batch: &mut pb::ImuBatch, rep: &mut StreamReport| -> anyhow::Result<()> {
         batch.sent_ns = crate::status::wall_ns();
@@ -95,61 +98,77 @@ pub fn stream(
     };
     // The file as it is: no resampling here (the daemon does it), frames too.
     let opts = input::ReadOptions { frames: true, ..Default::default() };
-    let read = input::read_inputs(path, &opts, &mut |_, inp, _| {
-        let t = inp.t_ns();
-        first_last = Some(first_last.map_or((t, t), |(a, b)| (a.min(t), b.max(t))));
-        let (wall_start, t0) = *started.get_or_insert((Instant::now(), t));
-        if let Rate::Factor(f) = rate {
-            let due =
-                wall_start + piggyback_sdk::duration_s(t.saturating_sub(t0) as f64 * 1e-9 / f);
-            if let Some(left) = due.checked_duration_since(Instant::now()) {
-                std::thread::sleep(left);
-            }
-        }
-        let d = *shift.get_or_insert_with(|| {
-            if restamp { crate::status::wall_ns() as i64 - t as i64 } else { 0 }
-        });
-        match inp {
-            Input::Imu(mut s) => {
-                s.t_ns = s.t_ns.saturating_add_signed(d);
-                let start = *batch_start.get_or_insert(s.t_ns);
-                batch.samples.push(pb::ImuSample::from(&s));
-                rep.samples += 1;
-                if s.t_ns >= start + batch_ns {
-                    put_batch(&mut batch, &mut rep)?;
-                    batch_start = None;
+    // Where the next repetition's first IMU sample goes (the previous one's last plus its
+    // sample period), when not restamped.
+    let mut next_start: Option<u64> = None;
+    for _ in 0..repeat.max(1) {
+        // --restamp: the file's times moved so that its first input is now (a phone on NTP
+        // time); else each repetition follows the one before.
+        let mut shift: Option<i64> = None;
+        let mut imu_span: Option<(u64, u64, u64)> = None; // first, last, samples (shifted)
+        let read = input::read_inputs(path, &opts, &mut |_, inp, _| {
+            let raw = inp.t_ns();
+            let d = *shift.get_or_insert_with(|| match (restamp, next_start) {
+                (true, _) => crate::status::wall_ns() as i64 - raw as i64,
+                (false, Some(at)) => at as i64 - raw as i64,
+                (false, None) => 0,
+            });
+            let t = raw.saturating_add_signed(d);
+            first_last = Some(first_last.map_or((t, t), |(a, b)| (a.min(t), b.max(t))));
+            let (wall_start, t0) = *started.get_or_insert((Instant::now(), t));
+            if let Rate::Factor(f) = rate {
+                let due =
+                    wall_start + piggyback_sdk::duration_s(t.saturating_sub(t0) as f64 * 1e-9 / f);
+                if let Some(left) = due.checked_duration_since(Instant::now()) {
+                    std::thread::sleep(left);
                 }
             }
-            Input::Frame { mut header, data } => {
-                header.t_ns = header.t_ns.saturating_add_signed(d);
-                let format = piggyback_proto::mirror::image_format(
-                    pb::ImageEncoding::try_from(header.encoding as i32)
-                        .unwrap_or(pb::ImageEncoding::Jpeg),
-                );
-                let img = piggyback_proto::mirror::compressed_image(
-                    header.t_ns,
-                    piggyback_proto::mirror::CAMERA_FRAME,
-                    format,
-                    data,
-                );
-                cam_pub
-                    .put(img.encode_to_vec())
-                    .wait()
-                    .map_err(|e| anyhow::anyhow!("{cam_key}: put: {e}"))?;
-                rep.frames += 1;
+            match inp {
+                Input::Imu(mut s) => {
+                    s.t_ns = t;
+                    imu_span =
+                        Some(imu_span.map_or((t, t, 1), |(a, b, n)| (a.min(t), b.max(t), n + 1)));
+                    let start = *batch_start.get_or_insert(s.t_ns);
+                    batch.samples.push(pb::ImuSample::from(&s));
+                    rep.samples += 1;
+                    if s.t_ns >= start + batch_ns {
+                        put_batch(&mut batch, &mut rep)?;
+                        batch_start = None;
+                    }
+                }
+                Input::Frame { mut header, data } => {
+                    header.t_ns = t;
+                    let format = piggyback_proto::mirror::image_format(
+                        pb::ImageEncoding::try_from(header.encoding as i32)
+                            .unwrap_or(pb::ImageEncoding::Jpeg),
+                    );
+                    let img = piggyback_proto::mirror::compressed_image(
+                        header.t_ns,
+                        piggyback_proto::mirror::CAMERA_FRAME,
+                        format,
+                        data,
+                    );
+                    cam_pub
+                        .put(img.encode_to_vec())
+                        .wait()
+                        .map_err(|e| anyhow::anyhow!("{cam_key}: put: {e}"))?;
+                    rep.frames += 1;
+                }
+                Input::Output { .. } => {}
             }
-            Input::Output { .. } => {}
+            Ok(Flow::Continue(()))
+        })?;
+        if read.damaged.is_some() {
+            tracing::warn!(path = %path.display(), "the recording was damaged; streamed up to the damage");
         }
-        Ok(Flow::Continue(()))
-    })?;
+        next_start = imu_span.map(|(a, b, n)| b + (b - a) / n.saturating_sub(1).max(1));
+        rep.repetitions += 1;
+    }
     if !batch.samples.is_empty() {
         put_batch(&mut batch, &mut rep)?;
     }
     batch.last = true;
     put_batch(&mut batch, &mut rep)?;
-    if read.damaged.is_some() {
-        tracing::warn!(path = %path.display(), "the recording was damaged; streamed up to the damage");
-    }
     rep.span_s = first_last.map_or(0.0, |(a, b)| (b - a) as f64 * 1e-9);
     rep.wall_s = wall0.elapsed().as_secs_f64();
     Ok(rep)

@@ -184,6 +184,7 @@ impl Feed {
     pub fn status(&self) -> pb::IngestStatus {
         let mut s = self.status.clone();
         s.rejected = self.refused;
+        s.held_samples = self.held.len() as u64;
         s.clock_offset_s = self.envelope.map(|e| e as f64 * 1e-9).unwrap_or(0.0);
         if let Some(m) = self.cond.mode() {
             s.rate_mode = m.name().into();
@@ -446,6 +447,7 @@ fn with_counters(mut s: pb::IngestStatus, c: &TransportCounters) -> pb::IngestSt
     s.rejected += c.rejected.load(Ordering::Relaxed) + c.refused.load(Ordering::Relaxed);
     s.late += c.late.load(Ordering::Relaxed);
     s.duplicate_batches += c.duplicates.load(Ordering::Relaxed);
+    s.queued_frame_bytes = c.queued_bytes.load(Ordering::Relaxed);
     let sender = c.sender_rate_mhz.load(Ordering::Relaxed) as f64 * 1e-3;
     s.sender_rate_hz = if sender > 0.0 { sender } else { s.measured_rate_hz };
     s
