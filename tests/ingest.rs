@@ -130,6 +130,55 @@ fn a_recording_streamed_over_zenoh_at_real_time_gives_the_replay_trajectory() {
 }
 
 #[test]
+fn a_phone_clock_set_an_hour_ahead_and_back_mid_stream_keeps_the_trajectory() {
+    // issue 28, faults on purpose: the phone's clock set by an hour mid-run, and back
+    let dir = tempfile::tempdir().unwrap();
+    let src = simulate(dir.path(), "sim.mcap", &["--minutes", "0.5", "--seed", "12", "--fps", "0"]);
+    let port = free_port();
+    let cfg = live_config(dir.path(), "zstep", "zenoh", "", port);
+    let mut daemon = spawn_daemon(&cfg, dir.path());
+    let o = Command::new(BIN)
+        .arg("stream")
+        .arg(&src)
+        .args(["--store", "test-store", "--robot", "r1", "--rate", "1"])
+        .args(["--clock-step", "10:3600", "--clock-step", "20:-3600"])
+        .arg("--connect")
+        .arg(format!("tcp/127.0.0.1:{port}"))
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let st = wait_exit(&mut daemon, Duration::from_secs(120));
+    assert!(st.success(), "{st}");
+    let live = dir.path().join("rec.mcap");
+    let ing = last_ingest(&live);
+    assert_eq!(ing.clock_steps, 2, "both steps seen: {ing:?}");
+    // no hour's gap and no hour of samples dropped as going back: the stream goes on
+    let status: Vec<pb::DaemonStatus> = decoded(&live, names::STATUS.mcap);
+    let input = status.iter().rev().find_map(|s| s.input).expect("the input's figures");
+    assert!(input.longest_gap_s < 0.1, "{input:?}");
+    let (sent, got) = (recorded(&src, names::IMU.mcap), recorded(&live, names::IMU.mcap));
+    assert!(got + 10 >= sent && got <= sent, "{got} of {sent} samples: {input:?} {ing:?}");
+    let span = |rec: &Path| {
+        let imu: Vec<pb::ImuSample> = decoded(rec, names::IMU.mcap);
+        (imu.last().unwrap().t_ns - imu[0].t_ns) as f64 * 1e-9
+    };
+    let (sent_s, got_s) = (span(&src), span(&live));
+    assert!(
+        (got_s - sent_s).abs() < 0.5,
+        "the stream's time spans the file's: {got_s} vs {sent_s} s"
+    );
+    // and the trajectory is the unstepped one's, to the transport's jitter
+    let out = dir.path().join("replayed");
+    replay(&src, &cfg, &out);
+    let (a, b): (Vec<pb::Pose2D>, Vec<pb::Pose2D>) =
+        (decoded(&live, names::POSE.mcap), decoded(&out.join("outputs.mcap"), names::POSE.mcap));
+    assert!(a.len() > 100 && a.len().abs_diff(b.len()) <= 2, "{} vs {} poses", a.len(), b.len());
+    let (p, q) = (a.last().unwrap(), b.last().unwrap());
+    let d = ((p.x - q.x).powi(2) + (p.y - q.y).powi(2)).sqrt();
+    assert!(d < 0.05, "the end differs by {d:.3} m: {p:?} vs {q:?}");
+}
+
+#[test]
 fn a_400_hz_recording_is_resampled_to_the_50_hz_trajectory_within_tolerance() {
     let dir = tempfile::tempdir().unwrap();
     let common = ["--minutes", "3", "--seed", "5", "--fps", "0"];

@@ -1,24 +1,9 @@
-//! `piggyback` — the edge daemon and its tools. See the README for the commands and
-//! `docs/exit-codes.md` for what each exit status means.
-//!
-//! Rooms, in the order the data goes: [`sources`] (what comes in), the edge daemon at the top
-//! level ([`daemon`] with its [`supervisor`] of the stages, [`stages`], the [`recorder`] and the
-//! health [`status`] board), [`fleet`] (what goes out, and the operators' tools on it), and
-//! [`tools`] (offline, on recordings).
-
-mod config;
-mod daemon;
-mod fleet;
-mod notify;
-mod progress;
-mod recorder;
-mod sources;
-mod stages;
-mod status;
-mod supervisor;
-mod tools;
+//! `piggyback` — the edge daemon and its tools: the command line over the `piggyback` library
+//! (`src/lib.rs`, its rooms). See the README for the commands and `docs/exit-codes.md` for
+//! what each exit status means.
 
 use fleet::{query, router, view};
+use piggyback::{config, daemon, fleet, progress, sources, stages, tools};
 use sources::{import, ingest, stream};
 use tools::{calibrate, replay};
 
@@ -29,7 +14,7 @@ use anyhow::Context;
 use clap::{Args, Parser, Subcommand};
 use piggyback_sdk::runner::{self, Mode};
 
-use crate::config::{Config, ConfigError, LogFormat, Rate, SourceKind};
+use piggyback::config::{Config, ConfigError, LogFormat, Rate, SourceKind};
 
 /// Exit statuses (also in docs/exit-codes.md).
 mod exit {
@@ -252,6 +237,11 @@ enum Cmd {
         /// before (with --restamp: each restamped to its own start), then the last batch.
         #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u64).range(1..=100_000))]
         repeat: u64,
+        /// A fault on purpose: set the phone's clock by BY seconds once AT seconds of the
+        /// stream are sent (`AT:BY`, e.g. `10:3600`; repeatable). The daemon's ingest takes
+        /// the step out (docs/ingest.md).
+        #[arg(long, value_name = "AT:BY")]
+        clock_step: Vec<stream::ClockStep>,
     },
     /// A store's or the fleet's zenoh router with mutual TLS and access control made from the
     /// fleet's key space (`deploy/router/*.toml`, `deploy/README.md`); until SIGTERM.
@@ -459,7 +449,7 @@ fn exit_code(e: &anyhow::Error) -> u8 {
     use piggyback_sdk::input::InputError;
     for c in e.chain() {
         if c.is::<ConfigError>()
-            || c.is::<crate::tools::replay::StageBuild>()
+            || c.is::<piggyback::tools::replay::StageBuild>()
             || c.is::<daemon::BusInUse>()
         {
             return exit::BAD_CONFIG;
@@ -483,7 +473,7 @@ fn exit_code(e: &anyhow::Error) -> u8 {
             return exit::BAD_INPUT;
         }
         if c.is::<piggyback_sdk::input::CsvError>()
-            || c.is::<crate::tools::replay::NoPose>()
+            || c.is::<piggyback::tools::replay::NoPose>()
             || c.is::<import::ImportError>()
             || matches!(c.downcast_ref::<RecordingError>(), Some(RecordingError::NotMcap { .. }))
         {
@@ -938,6 +928,7 @@ fn real_main(cli: Cli) -> anyhow::Result<u8> {
             json,
             restamp,
             repeat,
+            ref clock_step,
         } => {
             init_logging(log_format(LogFormat::Text));
             // The daemon may still be starting: try to connect until `wait_s` has passed.
@@ -956,11 +947,8 @@ fn real_main(cli: Cli) -> anyhow::Result<u8> {
                 &session,
                 file,
                 (store, robot),
-                rate,
-                batch_ms,
-                wait_s,
-                restamp,
-                repeat,
+                stream::StreamOptions { rate, batch_ms, wait_s, restamp, repeat },
+                clock_step,
             )
             .with_context(|| format!("streaming {}", file.display()))?;
             // let the last puts leave before the session closes

@@ -36,17 +36,53 @@ pub struct StreamReport {
     pub wall_s: f64,
 }
 
+/// How a stream is paced and stamped (the `piggyback stream` flags).
+#[derive(Debug, Clone, Copy)]
+pub struct StreamOptions {
+    /// Pace: a factor of real time, or as fast as the network takes it.
+    pub rate: Rate,
+    /// One IMU batch per this many ms of samples.
+    pub batch_ms: u64,
+    /// How long to wait for the daemon's subscription, s.
+    pub wait_s: f64,
+    /// Move the file's times so that its first input is now.
+    pub restamp: bool,
+    /// Times the file is streamed, back to back.
+    pub repeat: u64,
+}
+
+/// A fault on purpose (`--clock-step AT:BY`): the phone's clock set by `by_s` seconds once
+/// `at_s` seconds of the stream have been sent; every later stamp carries it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ClockStep {
+    pub at_s: f64,
+    pub by_s: f64,
+}
+
+impl std::str::FromStr for ClockStep {
+    type Err = String;
+    fn from_str(v: &str) -> Result<Self, String> {
+        let bad = || format!("{v:?}: expected AT:BY in seconds, e.g. 10:3600 or 20:-3600");
+        let (a, b) = v.split_once(':').ok_or_else(bad)?;
+        let (at_s, by_s): (f64, f64) =
+            (a.trim().parse().map_err(|_| bad())?, b.trim().parse().map_err(|_| bad())?);
+        if !(at_s.is_finite() && by_s.is_finite() && at_s >= 0.0 && by_s.abs() <= 86_400.0 * 365.0)
+        {
+            return Err(format!("{v:?}: AT must be 0 or more and BY at most a year either way"));
+        }
+        Ok(Self { at_s, by_s })
+    }
+}
+
 /// Streams `path` to `store`/`robot` over `session`.
 pub fn stream(
     session: &zenoh::Session,
     path: &Path,
     ids: (&str, &str),
-    rate: Rate,
-    batch_ms: u64,
-    wait_s: f64,
-    restamp: bool,
-    repeat: u64,
+    opt: StreamOptions,
+    steps: &[ClockStep],
 ) -> anyhow::Result<StreamReport> {
+    let StreamOptions { rate, batch_ms, wait_s, restamp, repeat } = opt;
     let imu_key = names::fleet_key(ids.0, ids.1, names::INGEST_IMU)?;
     let cam_key = names::fleet_key(ids.0, ids.1, names::INGEST_CAMERA)?;
     let declare = |key: &str, schema: &str| {
@@ -116,6 +152,10 @@ pub fn stream(
             let t = raw.saturating_add_signed(d);
             first_last = Some(first_last.map_or((t, t), |(a, b)| (a.min(t), b.max(t))));
             let (wall_start, t0) = *started.get_or_insert((Instant::now(), t));
+            // the phone's clock as set so far (the pacing goes by the true time)
+            let sent_s = t.saturating_sub(t0) as f64 * 1e-9;
+            let set_ns: i64 =
+                steps.iter().filter(|c| sent_s >= c.at_s).map(|c| (c.by_s * 1e9) as i64).sum();
             if let Rate::Factor(f) = rate {
                 let due =
                     wall_start + piggyback_sdk::duration_s(t.saturating_sub(t0) as f64 * 1e-9 / f);
@@ -125,19 +165,20 @@ pub fn stream(
             }
             match inp {
                 Input::Imu(mut s) => {
-                    s.t_ns = t;
+                    s.t_ns = t.saturating_add_signed(set_ns);
                     imu_span =
                         Some(imu_span.map_or((t, t, 1), |(a, b, n)| (a.min(t), b.max(t), n + 1)));
-                    let start = *batch_start.get_or_insert(s.t_ns);
+                    // batches by the true time (a clock set back must not hold one open)
+                    let start = *batch_start.get_or_insert(t);
                     batch.samples.push(pb::ImuSample::from(&s));
                     rep.samples += 1;
-                    if s.t_ns >= start + batch_ns {
+                    if t >= start + batch_ns {
                         put_batch(&mut batch, &mut rep)?;
                         batch_start = None;
                     }
                 }
                 Input::Frame { mut header, data } => {
-                    header.t_ns = t;
+                    header.t_ns = t.saturating_add_signed(set_ns);
                     let format = piggyback_proto::mirror::image_format(
                         pb::ImageEncoding::try_from(header.encoding as i32)
                             .unwrap_or(pb::ImageEncoding::Jpeg),

@@ -159,23 +159,7 @@ pub fn start(
                         }
                     },
                 };
-                let shared = shared.clone();
-                tokio::spawn(async move {
-                    let io = hyper_util::rt::TokioIo::new(stream);
-                    let service = hyper::service::service_fn(move |req| {
-                        let shared = shared.clone();
-                        async move { Ok::<_, std::convert::Infallible>(serve(req, shared).await) }
-                    });
-                    let conn = hyper::server::conn::http1::Builder::new()
-                        .timer(hyper_util::rt::TokioTimer::new())
-                        .header_read_timeout(READ_TIMEOUT)
-                        .max_buf_size(MAX_HEAD) // hyper asks at least 8 KiB
-                        .keep_alive(false)
-                        .serve_connection(io, service);
-                    if let Err(e) = conn.await {
-                        tracing::debug!(error = %e, "ingest http: connection ended");
-                    }
-                });
+                tokio::spawn(connection(stream, shared.clone()));
             }
         });
     })?;
@@ -184,6 +168,71 @@ pub fn start(
         Transport { counters, _guard: Box::new(Guard { stop: Some(stop), thread: Some(thread) }) },
         addr,
     ))
+}
+
+/// Serves one client's connection: HTTP/1, one request (the limits of the module docs).
+async fn connection<I>(io: I, shared: Arc<Shared>)
+where
+    I: tokio::io::AsyncRead + tokio::io::AsyncWrite + Unpin + Send + 'static,
+{
+    let io = hyper_util::rt::TokioIo::new(io);
+    let service = hyper::service::service_fn(move |req| {
+        let shared = shared.clone();
+        async move { Ok::<_, std::convert::Infallible>(serve(req, shared).await) }
+    });
+    let conn = hyper::server::conn::http1::Builder::new()
+        .timer(hyper_util::rt::TokioTimer::new())
+        .header_read_timeout(READ_TIMEOUT)
+        .max_buf_size(MAX_HEAD) // hyper asks at least 8 KiB
+        .keep_alive(false)
+        // a client that sends its request and closes its side still gets the answer
+        .half_close(true)
+        .serve_connection(io, service);
+    if let Err(e) = conn.await {
+        tracing::debug!(error = %e, "ingest http: connection ended");
+    }
+}
+
+/// The whole request path on bytes: `raw` is what one client sends on its connection before
+/// closing its side; it goes through hyper, the limits, the token check and the push decoder
+/// as a request on the socket does. Returns what the endpoint wrote back and the arrivals it
+/// handed the source. For the fuzz target (`fuzz/`) and the tests.
+pub fn answer(
+    raw: &[u8],
+    token: Option<&str>,
+    max_body_bytes: u64,
+    platform: crate::config::PhonePlatform,
+    imu_rate_hz: f64,
+) -> std::io::Result<(Vec<u8>, Vec<Arrival>)> {
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    let (tx, rx) = std::sync::mpsc::sync_channel(super::QUEUE);
+    let drain = std::thread::spawn(move || rx.iter().collect::<Vec<_>>());
+    let shared = Arc::new(Shared {
+        token: token.map(str::to_string),
+        max: max_body_bytes,
+        decoder: Mutex::new(Decoder::new(platform, imu_rate_hz)),
+        tx,
+        counters: Arc::new(TransportCounters::default()),
+        slots: Arc::new(tokio::sync::Semaphore::new(MAX_REQUESTS)),
+    });
+    let rt = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
+    let written = rt.block_on(async move {
+        let (mut client, server) = tokio::io::duplex(64 * 1024);
+        let served = tokio::spawn(connection(server, shared));
+        let (mut rd, mut wr) = tokio::io::split(&mut client);
+        let send = async {
+            // the endpoint may answer and close before it has read everything (413)
+            let _ = wr.write_all(raw).await;
+            let _ = wr.shutdown().await;
+        };
+        let mut back = Vec::new();
+        let (_, read) = tokio::join!(send, rd.read_to_end(&mut back));
+        let _ = served.await;
+        read.map(|_| back)
+    })?;
+    drop(rt);
+    let arrivals = drain.join().unwrap_or_default();
+    Ok((written, arrivals))
 }
 
 /// One request, answered (the connection closes after it: no refused body is drained).
@@ -299,4 +348,66 @@ fn handle(head: &Head, body: &[u8], recv_ns: u64, shared: &Shared) -> (u16, Stri
         }
     }
     (200, "ok\n".into())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::PhonePlatform;
+
+    fn request(head: &str, body: &str) -> Vec<u8> {
+        format!("{head}\r\nContent-Length: {}\r\n\r\n{body}", body.len()).into_bytes()
+    }
+
+    fn status(written: &[u8]) -> u16 {
+        let text = String::from_utf8_lossy(written);
+        text.split_whitespace().nth(1).and_then(|c| c.parse().ok()).unwrap_or(0)
+    }
+
+    fn imu_samples(arrivals: &[Arrival]) -> usize {
+        arrivals
+            .iter()
+            .map(|a| if let Arrival::Imu { samples, .. } = a { samples.len() } else { 0 })
+            .sum()
+    }
+
+    const TOKEN: &str = "0123456789abcdef0123";
+
+    #[test]
+    fn the_request_path_on_bytes_answers_as_the_socket_does() {
+        let body = super::super::sensorlogger::tests::push_body(
+            1,
+            1_700_000_000_000_000_000,
+            500,
+            "accelerometeruncalibrated",
+            "gyroscope",
+        );
+        let run =
+            |raw: &[u8]| answer(raw, Some(TOKEN), 1 << 20, PhonePlatform::Android, 50.0).unwrap();
+        // a push with the token in the URL, as Sensor Logger sends it
+        let (w, arrivals) =
+            run(&request(&format!("POST /push?token={TOKEN} HTTP/1.1\r\nHost: x"), &body));
+        assert_eq!(status(&w), 200, "{}", String::from_utf8_lossy(&w));
+        assert!(imu_samples(&arrivals) > 0, "a push's readings reach the source");
+        // the wrong token, a body over the limit announced, a GET, garbage: refused, nothing on
+        let (w, a) = run(&request("POST /push?token=wrong HTTP/1.1\r\nHost: x", &body));
+        assert_eq!((status(&w), a.len()), (401, 0));
+        let (w, a) = run(format!(
+            "POST /push?token={TOKEN} HTTP/1.1\r\nHost: x\r\nContent-Length: 99999999\r\n\r\n"
+        )
+        .as_bytes());
+        assert_eq!((status(&w), a.len()), (413, 0));
+        let (w, a) = run(&request(&format!("GET /?token={TOKEN} HTTP/1.1\r\nHost: x"), ""));
+        assert_eq!((status(&w), a.len()), (405, 0));
+        let (w, a) =
+            run(&request(&format!("POST /push?token={TOKEN} HTTP/1.1\r\nHost: x"), "{not json"));
+        assert_eq!((status(&w), a.len()), (400, 0));
+        let (_, a) = run(b"\x00\xffGARBAGE\r\n\r\n");
+        assert!(a.is_empty());
+        // the end of the stream
+        let (w, a) =
+            run(&request(&format!("POST /push/end?token={TOKEN} HTTP/1.1\r\nHost: x"), ""));
+        assert_eq!(status(&w), 200);
+        assert!(matches!(a.last(), Some(Arrival::End)));
+    }
 }

@@ -17,13 +17,16 @@
 //! * **Duplicates.** A batch whose sequence number was seen in the last 1024 is dropped
 //!   (`duplicate_batches`); a repeated sample time is the validator's duplicate.
 //! * **Clock.** The offset receiver − sender is the smallest (arrival time − newest sample
-//!   time) seen, a lower envelope of the transport delay (reported as `clock_offset_s`).
-//!   `clock = "sender"` (default) keeps the sender's timestamps: phones keep UTC by NTP, and a
-//!   recording of the stream then replays with the same times. `clock = "receiver"` adds the
-//!   offset locked at the first batch to every sample and frame; when the envelope over the
-//!   last 50 batches moves by more than `clock_step` (1 s) from it — the sender's clock was
-//!   stepped — the offset is locked again and the step counted (`clock_steps`); samples that
-//!   then fall behind are the validator's `backwards`.
+//!   time) seen, a lower envelope of the transport delay (reported as `clock_offset_s`). The
+//!   sender's clock stepped when the envelope over the last 50 batches moves by more than
+//!   `clock_step` (1 s) from the locked offset, at once when a batch's envelope falls that far
+//!   below it (the clock jumped ahead) or its samples are that much older than the newest sent
+//!   (the clock went back): the offset is locked again and the step counted (`clock_steps`).
+//!   `clock = "sender"` (default) keeps the sender's timestamps, with its clock's steps taken
+//!   out: phones keep UTC by NTP, a recording of the stream replays with the same times, and a
+//!   phone whose clock is set by an hour mid-run goes on from where it was (no hour's gap, no
+//!   hour of samples dropped as going back). `clock = "receiver"` adds the locked offset to
+//!   every sample and frame. Samples that fall behind are the validator's `backwards`.
 //! * **Gaps** are the validator's (`gaps`, `longest_gap_s` in status); the resampler leaves them
 //!   gaps.
 
@@ -141,6 +144,10 @@ pub struct Feed {
     envelope: Option<i64>,
     recent: VecDeque<i64>,
     locked: Option<i64>,
+    /// The offset locked at the first batch: the sender's timeline (`clock = "sender"`).
+    first_locked: Option<i64>,
+    /// The newest sample time the sender sent (its own clock).
+    newest_sent: Option<u64>,
     last_arrival: Option<Instant>,
     status: pb::IngestStatus,
 }
@@ -166,6 +173,8 @@ impl Feed {
             envelope: None,
             recent: VecDeque::new(),
             locked: None,
+            first_locked: None,
+            newest_sent: None,
             last_arrival: None,
             status: pb::IngestStatus {
                 transport: transport.to_string(),
@@ -207,10 +216,24 @@ impl Feed {
             self.recent.pop_front();
         }
         let window_min = self.recent.iter().copied().min().unwrap_or(est);
+        // Samples more than a step older than the newest the sender sent: its clock went back
+        // (no reorder is that long; a transport delay would bring newer samples late, not older
+        // ones). Known at once, as a step forward is (the envelope drops below the lock).
+        let went_back =
+            self.newest_sent.is_some_and(|n| newest_ns as i64 + self.step_ns < n as i64);
+        self.newest_sent = Some(self.newest_sent.map_or(newest_ns, |n| n.max(newest_ns)));
+        if went_back {
+            self.newest_sent = Some(newest_ns);
+        }
         match self.locked {
-            None => self.locked = Some(est),
-            Some(l) if (window_min - l).abs() > self.step_ns || est < l - self.step_ns => {
-                let now = if est < l - self.step_ns { est } else { window_min };
+            None => {
+                self.locked = Some(est);
+                self.first_locked = Some(est);
+            }
+            Some(l)
+                if (window_min - l).abs() > self.step_ns || est < l - self.step_ns || went_back =>
+            {
+                let now = if est < l - self.step_ns || went_back { est } else { window_min };
                 tracing::warn!(
                     from_s = l as f64 * 1e-9,
                     to_s = now as f64 * 1e-9,
@@ -224,9 +247,16 @@ impl Feed {
             }
             Some(_) => {}
         }
-        match self.clock {
-            ClockMode::Sender => 0,
-            ClockMode::Receiver => self.locked.unwrap_or(0),
+        self.shift()
+    }
+
+    /// What is added to the sender's times: the locked offset (`receiver`), or the steps of
+    /// the sender's clock taken out, 0 until its first step (`sender`).
+    fn shift(&self) -> i64 {
+        match (self.clock, self.locked, self.first_locked) {
+            (ClockMode::Receiver, Some(l), _) => l,
+            (ClockMode::Sender, Some(l), Some(f)) => l - f,
+            _ => 0,
         }
     }
 
@@ -300,11 +330,9 @@ impl Feed {
             }
             Arrival::Frame { mut header, data, recv_ns } => {
                 self.status.frames += 1;
-                let shift = match self.clock {
-                    ClockMode::Sender => 0,
-                    ClockMode::Receiver => {
-                        self.locked.unwrap_or_else(|| recv_ns as i64 - header.t_ns as i64)
-                    }
+                let shift = match (self.clock, self.locked) {
+                    (ClockMode::Receiver, None) => recv_ns as i64 - header.t_ns as i64,
+                    _ => self.shift(),
                 };
                 header.t_ns = header.t_ns.saturating_add_signed(shift);
                 let sum = self.validator.summary();
@@ -618,6 +646,38 @@ mod tests {
         assert_eq!(out[0], 1000 + 5010);
         // after the step the samples carry receiver time again
         assert_eq!(*out.last().unwrap(), 1000 + 1900 + 3000 + 50 + 2010);
+    }
+
+    #[test]
+    fn a_phone_clock_set_an_hour_ahead_and_back_mid_run_goes_on_from_where_it_was() {
+        const HOUR_MS: u64 = 3_600_000;
+        for clock in [ClockMode::Sender, ClockMode::Receiver] {
+            let mut f = Feed::new(&src(clock), "test", None);
+            // 10 ms transport delay; batches of 10 samples every 100 ms for 30 s; the phone's
+            // clock set an hour ahead at 10 s and back again at 20 s
+            let mut arrivals = Vec::new();
+            for b in 0..300u64 {
+                let t = 10 * HOUR_MS + b * 100;
+                let step = if (100..200).contains(&b) { HOUR_MS } else { 0 };
+                let ms: Vec<u64> = (0..10).map(|k| t + k * 10 + step).collect();
+                arrivals.push(batch(b, &ms, t + 90 + 10));
+            }
+            let out = drive(&mut f, arrivals);
+            let s = f.status();
+            assert_eq!(s.clock_steps, 2, "{clock:?}: {s:?}");
+            assert_eq!(
+                out.len(),
+                3000,
+                "{clock:?}: every sample handed on, none dropped as going back"
+            );
+            let d = |i: usize| out[i + 1] - out[i];
+            assert!((0..out.len() - 1).all(|i| d(i) == 10), "{clock:?}: 10 ms apart throughout");
+            let expected0 = match clock {
+                ClockMode::Sender => 10 * HOUR_MS,
+                ClockMode::Receiver => 10 * HOUR_MS + 10,
+            };
+            assert_eq!(out[0], expected0, "{clock:?}");
+        }
     }
 
     #[test]

@@ -480,7 +480,7 @@ impl Decoder {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
 
     /// A push body as the app writes it (PUSHING.md's shape), readings of two streams whose

@@ -27,6 +27,23 @@ fn send(tx: &SyncSender<Arrival>, c: &TransportCounters, a: Arrival) {
     }
 }
 
+/// An `…/ingest/imu` payload (`piggyback.v1.ImuBatch`) received at `recv_ns`, as the source
+/// takes it, and whether the sender said its stream ends after it.
+pub fn imu_arrival(payload: &[u8], recv_ns: u64) -> Result<(Arrival, bool), prost::DecodeError> {
+    let b = pb::ImuBatch::decode(payload)?;
+    let samples = b.samples.iter().map(ImuSample::from).collect();
+    Ok((Arrival::Imu { batch: Some(b.seq), samples, recv_ns, newest_ns: None }, b.last))
+}
+
+/// An `…/ingest/camera` payload (`foxglove.CompressedImage`) received at `recv_ns`, as the
+/// source's frame number `seq`.
+pub fn frame_arrival(payload: &[u8], seq: u64, recv_ns: u64) -> Result<Arrival, String> {
+    let (t_ns, width, height, enc, data) =
+        piggyback_proto::mirror::frame_of_compressed_image(payload).map_err(|e| e.to_string())?;
+    let header = FrameHeader { t_ns, seq, width, height, encoding: enc as u32, _reserved: 0 };
+    Ok(Arrival::Frame { header, data, recv_ns })
+}
+
 /// Subscribes to this robot's ingest keys; arrivals go to `tx`.
 pub fn start(
     session: &zenoh::Session,
@@ -42,15 +59,10 @@ pub fn start(
         .declare_subscriber(&imu_key)
         .callback(move |sample| {
             let recv_ns = crate::status::wall_ns();
-            match pb::ImuBatch::decode(sample.payload().to_bytes().as_ref()) {
-                Ok(b) => {
-                    let samples = b.samples.iter().map(ImuSample::from).collect();
-                    send(
-                        &t,
-                        &c,
-                        Arrival::Imu { batch: Some(b.seq), samples, recv_ns, newest_ns: None },
-                    );
-                    if b.last {
+            match imu_arrival(sample.payload().to_bytes().as_ref(), recv_ns) {
+                Ok((arrival, last)) => {
+                    send(&t, &c, arrival);
+                    if last {
                         // not a blocking send in zenoh's receive thread: the source ends
                         // once it has taken what is queued
                         c.ended.store(true, std::sync::atomic::Ordering::Relaxed);
@@ -69,20 +81,12 @@ pub fn start(
         .declare_subscriber(&cam_key)
         .callback(move |sample| {
             let recv_ns = crate::status::wall_ns();
-            match piggyback_proto::mirror::frame_of_compressed_image(
-                sample.payload().to_bytes().as_ref(),
-            ) {
-                Ok((t_ns, width, height, enc, data)) => {
-                    let header = FrameHeader {
-                        t_ns,
-                        seq: seq.fetch_add(1, std::sync::atomic::Ordering::Relaxed),
-                        width,
-                        height,
-                        encoding: enc as u32,
-                        _reserved: 0,
-                    };
+            let n = seq.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+            match frame_arrival(sample.payload().to_bytes().as_ref(), n, recv_ns) {
+                Ok(arrival) => {
+                    let Arrival::Frame { data, .. } = &arrival else { return };
                     if c.room_for_frame(data.len()) {
-                        send(&t, &c, Arrival::Frame { header, data, recv_ns });
+                        send(&t, &c, arrival);
                     }
                 }
                 Err(e) => c.reject(format!("{}: {e}", sample.key_expr())),
