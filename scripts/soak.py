@@ -3,9 +3,10 @@
 
 The daemon runs the default pipeline (config/default.toml: the odometry as a process, loop
 closure, captures and mapping as threads, recorder and fleet bridge on) with the zenoh ingest as
-its source; `piggyback stream --restamp --repeat N` streams the demo recording into it at real
-time, one repetition after another, as a phone would over a night of runs (every repetition is
-a run from the dock and back). Every minute the sampler reads, for the daemon's process group
+its source; `piggyback stream --restamp --repeat N` streams a simulated night into it at real
+time, one repetition after another, as a phone would: ten 3-minute runs of the demo's store,
+a minute's rest on the dock between them (made once, into OUT/night.mcap, with the demo's
+picture settings; each run ends docked, is loop-closed, captured and mapped). Every minute the sampler reads, for the daemon's process group
 (the daemon and its stage processes), the resident memory (VmRSS), the open files
 (/proc/PID/fd) and the CPU used, and from the daemon's own status (`piggyback monitor --once
 --json`) what waits: each stage's IMU queue and how far behind the source it is, the ingest's
@@ -16,7 +17,7 @@ Checked: over the last 90 minutes (the last three quarters of a shorter soak) th
 the open files stay within ±5 % of their median, the IMU queues stay under a quarter
 of a subscriber's queue, every stage keeps running, and the daemon exits 0 on SIGTERM.
 
-Usage: scripts/soak.py [--minutes 120] [--out out/soak]
+Usage: scripts/soak.py [--minutes 120] [--out out/soak] [--input REC.mcap]
 Needs target/debug/piggyback (cargo build -p piggyback); nothing leaves 127.0.0.1.
 Writes OUT/samples.csv (one row a minute) and OUT/summary.json; exits 1 when a check failed.
 """
@@ -37,7 +38,7 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
-DEMO_S = 180.0  # the demo recording's length
+MIN_INPUT_S = 180.0  # the shortest input the repetitions are counted for
 CLK = os.sysconf("SC_CLK_TCK")
 
 
@@ -103,6 +104,7 @@ def main() -> int:
     ap.add_argument("--minutes", type=float, default=120.0)
     ap.add_argument("--out", type=Path, default=ROOT / "out" / "soak")
     ap.add_argument("--every-s", type=float, default=60.0, help="sampling period")
+    ap.add_argument("--input", type=Path, help="the recording streamed (default: a simulated night)")
     ap.add_argument("--bin", type=Path, default=ROOT / "target" / "debug" / "piggyback")
     a = ap.parse_args()
     a.out.mkdir(parents=True, exist_ok=True)
@@ -117,7 +119,17 @@ def main() -> int:
     assert 'kind = "mcap"' in cfg
     cfg = cfg.replace('kind = "mcap"', 'kind = "zenoh"', 1)
     (work / "config.toml").write_text(cfg)
-    repeat = math.ceil(a.minutes * 60 / DEMO_S) + 1
+    night = a.input or a.out / "night.mcap"
+    if not night.exists():
+        subprocess.run(
+            [str(bin_), "simulate", "--store", "small-shop", "--seed", "1", "--minutes", "3",
+             "--runs", "10", "--dock-rest-between", "60", "--image-size", "160",
+             "--jpeg-quality", "50", "--depth-every", "1", "--depth-downsample", "8",
+             "-o", str(night)],
+            check=True, capture_output=True,
+        )
+    # more than enough: the stream is stopped when the soak's time is up
+    repeat = math.ceil(a.minutes * 60 / MIN_INPUT_S) + 1
     dlog = open(a.out / "daemon.log", "w")
     daemon = subprocess.Popen(
         [str(bin_), "run", "--config", "config.toml", "--store", store, "--robot", robot,
@@ -126,7 +138,7 @@ def main() -> int:
     )
     slog = open(a.out / "stream.log", "w")
     streamer = subprocess.Popen(
-        [str(bin_), "stream", str(ROOT / "data" / "demo.mcap"), "--store", store, "--robot", robot,
+        [str(bin_), "stream", str(night), "--store", store, "--robot", robot,
          "--connect", f"tcp/127.0.0.1:{port}", "--restamp", "--repeat", str(repeat),
          "--wait-s", "60"],
         cwd=work, stdout=slog, stderr=subprocess.STDOUT, start_new_session=True,

@@ -783,6 +783,54 @@ fn mapping_waiting_for_a_slow_model_at_the_run_end_is_not_taken_for_hung() {
     assert_eq!(end_map.captures_mapped as usize, captures, "every capture in the run's map");
 }
 
+/// Issue 28, faults on purpose: the captioner's server is down for the whole run (nothing
+/// listens on its port). The run goes on: every pose and capture is recorded, the run is
+/// loop-closed, the maps come out (without the unanswered captures) after `answer_wait_s`, the
+/// mapping stage is neither failed nor taken for hung, and every capture waits in the
+/// captioner's queue for the next start (nothing asked for is lost).
+#[test]
+fn the_captioner_down_for_a_whole_run_loses_no_pose_and_no_capture() {
+    let dir = tempfile::tempdir().unwrap();
+    let demo = root().join("data/demo.mcap");
+    let down = free_port(); // nothing listens there
+    let queue = dir.path().join("queue");
+    let stages = default_stages(dir.path())
+        .replace("names = \"recorded\"", "names = \"captioner\"\nanswer_wait_s = 4.0")
+        .replace(
+            "depth = \"recorded\"",
+            &format!(
+                "depth = \"recorded\"\n[stages.config.captioner]\nendpoint = \"http://127.0.0.1:{down}/v1/chat/completions\"\nmodel = \"recording\"\nqueue_dir = \"{}\"\napi_key_env = \"PIGGYBACK_NO_KEY_IN_TESTS\"\nconnect_timeout_s = 0.5\nbackoff_initial_s = 0.2\nbackoff_max_s = 1.0",
+                queue.display()
+            ),
+        );
+    let cfg = write_config_with(dir.path(), "captdown", &demo, "max", None, 3000, &stages);
+    let err = run_daemon(&cfg, dir.path());
+    let rec = dir.path().join("rec.mcap");
+    // the odometry and the captures as without the captioner: the demo's whole run
+    let (poses, captures) = (recorded(&rec, names::POSE.mcap), recorded(&rec, names::CAPTURE.mcap));
+    assert!(poses > 1000 && captures >= 20, "{poses} poses, {captures} captures");
+    let trajs: Vec<pb::Trajectory> = decoded(&rec, names::TRAJECTORY_REFINED.mcap);
+    assert!(!trajs.is_empty(), "the run is loop-closed");
+    // the maps come out, with no capture answered
+    let maps: Vec<pb::ObjectMap> = decoded(&rec, names::MAP.mcap);
+    let end_map = maps.iter().rev().find(|m| !m.refined).expect("the run's map");
+    assert_eq!((end_map.captures_mapped, end_map.items.len()), (0, 0), "{end_map:?}");
+    assert!(maps.iter().any(|m| m.refined), "the loop-closed map");
+    // the mapping stage is busy waiting, not failed, not hung
+    let status: Vec<pb::DaemonStatus> = decoded(&rec, names::STATUS.mcap);
+    let mapping = status.last().unwrap().stages.iter().find(|s| s.name == "mapping").unwrap();
+    assert_ne!(mapping.state(), pb::stage_status::State::Failed, "{mapping:?}");
+    assert!(status.iter().all(|s| !s.last_error.contains("hung")), "taken for hung once");
+    assert!(err.contains("still unanswered after answer_wait_s"), "the wait is logged: {err}");
+    // and the operator sees why in the robot's status (`piggyback monitor`)
+    let said = status.iter().flat_map(|s| &s.stages).filter(|s| s.name == "mapping");
+    let said: Vec<&str> = said.map(|s| s.last_error.as_str()).filter(|e| !e.is_empty()).collect();
+    assert!(said.iter().any(|e| e.contains("captioner")), "{said:?}");
+    // every capture waits in the queue for the next start
+    let pending = std::fs::read_dir(queue.join("pending")).map_or(0, |d| d.count());
+    assert_eq!(pending, captures, "every capture pending in the captioner's queue");
+}
+
 /// Issue 30: a live recording replays to a map. The daemon's recording carries the camera's
 /// side channels its source played (camera_info, depth, products_seen) and the camera
 /// calibration of its config (a phone sends none: `piggyback calibrate` writes it into the

@@ -274,7 +274,15 @@ pub fn monitor(
                 )
             })
             .map(|s| format!("{}: {}", s.name, s.last_error))
-            .unwrap_or_else(|| st.last_error.clone());
+            .or_else(|| (!st.last_error.is_empty()).then(|| st.last_error.clone()))
+            // a running stage's trouble (the captioner's server down, being retried)
+            .or_else(|| {
+                st.stages
+                    .iter()
+                    .find(|s| !s.last_error.is_empty())
+                    .map(|s| format!("{}: {}", s.name, s.last_error))
+            })
+            .unwrap_or_default();
         v.captures =
             st.stages.iter().find_map(|s| s.figures.get("captures").copied()).map(|c| c as u64);
         v.last_seen_s = now_ns.saturating_sub(st.wall_ns) as f64 * 1e-9;

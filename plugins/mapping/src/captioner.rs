@@ -264,6 +264,17 @@ struct Shared {
     queue: Mutex<VecDeque<Job>>,
     wake: Condvar,
     stop: std::sync::atomic::AtomicBool,
+    /// Why the last request failed and is being retried; cleared by the next answer.
+    trouble: Mutex<Option<String>>,
+}
+
+impl Shared {
+    fn set_trouble(&self, why: Option<String>) {
+        match self.trouble.lock() {
+            Ok(mut t) => *t = why,
+            Err(p) => *p.into_inner() = why,
+        }
+    }
 }
 
 /// The captioner (see the module docs).
@@ -337,6 +348,7 @@ impl Captioner {
             queue: Mutex::new(resumed),
             wake: Condvar::new(),
             stop: std::sync::atomic::AtomicBool::new(false),
+            trouble: Mutex::new(None),
         });
         let (tx, rx) = channel();
         let agent: ureq::Agent = ureq::Agent::config_builder()
@@ -438,6 +450,7 @@ fn worker(
                         retry_in_s = wait,
                         "captioner: {why}; will retry"
                     );
+                    shared.set_trouble(Some(format!("{}: {why}; retrying", cfg.endpoint)));
                     backoff = (backoff * 2.0).min(cfg.backoff_max_s);
                     if !sleep_unless_stopped(shared, piggyback_sdk::duration_s(wait)) {
                         return; // the job stays in pending/ for the next start
@@ -445,6 +458,7 @@ fn worker(
                 }
             }
         };
+        shared.set_trouble(None);
         let dir = if stored.error.is_some() { "failed" } else { "done" };
         let path = cfg.queue_dir.join(dir).join(format!("{}.json", job.capture));
         match serde_json::to_vec_pretty(&stored) {
@@ -610,6 +624,14 @@ impl Namer for Captioner {
 
     fn pending(&self) -> usize {
         self.queued() + self.ready.len()
+    }
+
+    fn trouble(&self) -> Option<String> {
+        let t = match self.shared.trouble.lock() {
+            Ok(t) => t.clone(),
+            Err(p) => p.into_inner().clone(),
+        };
+        t.map(|t| format!("captioner {t} ({} captures waiting)", self.pending()))
     }
 }
 

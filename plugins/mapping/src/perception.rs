@@ -100,6 +100,11 @@ pub trait Namer: Send {
     fn pending(&self) -> usize {
         0
     }
+    /// What keeps answers from coming now (a server down, being retried), for the stage's
+    /// status; `None` when nothing does.
+    fn trouble(&self) -> Option<String> {
+        None
+    }
 }
 
 /// Measures the metric depth of captures.

@@ -675,9 +675,11 @@ impl Stage for MappingStage {
     fn health(&self) -> Health {
         let c = &self.counts;
         Health {
-            last_error: None,
+            // an outage of the providers is the operator's to see (`piggyback monitor`)
+            last_error: self.namer.trouble(),
             figures: vec![
                 ("captures".into(), c.captures as f64),
+                ("captures_waiting".into(), (self.namer.pending() + self.depth.pending()) as f64),
                 ("captures_mapped".into(), c.mapped as f64),
                 ("perception_errors".into(), c.perception_errors as f64),
                 ("uncalibrated".into(), c.uncalibrated as f64),
