@@ -107,6 +107,7 @@ def main() -> int:
     ap.add_argument("--input", type=Path, help="the recording streamed (default: a simulated night)")
     ap.add_argument("--bin", type=Path, default=ROOT / "target" / "debug" / "piggyback")
     a = ap.parse_args()
+    a.out = a.out.resolve()
     a.out.mkdir(parents=True, exist_ok=True)
     work = Path(tempfile.mkdtemp(prefix="soak"))
     # the binary copied: a rebuild during the soak does not pull it from under the daemon
@@ -119,7 +120,7 @@ def main() -> int:
     assert 'kind = "mcap"' in cfg
     cfg = cfg.replace('kind = "mcap"', 'kind = "zenoh"', 1)
     (work / "config.toml").write_text(cfg)
-    night = a.input or a.out / "night.mcap"
+    night = (a.input or a.out / "night.mcap").resolve()
     if not night.exists():
         subprocess.run(
             [str(bin_), "simulate", "--store", "small-shop", "--seed", "1", "--minutes", "3",
@@ -160,6 +161,9 @@ def main() -> int:
             while time.monotonic() < min(due, end + 1) and daemon.poll() is None:
                 time.sleep(1)
             if daemon.poll() is not None or time.monotonic() > end + 1:
+                break
+            if streamer.poll() not in (None, 0):
+                print(f"the stream failed (exit {streamer.returncode}): see {a.out / 'stream.log'}")
                 break
             now = time.monotonic()
             procs = tree(daemon.pid)

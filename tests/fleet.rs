@@ -511,6 +511,90 @@ fn the_daemon_rides_out_its_router_restarting_and_its_map_outlives_it() {
     assert_eq!(again[0]["stored"], true);
 }
 
+/// Issue 28, faults on purpose: the store router flapping — up 10 s, killed, down 10 s,
+/// started again, over and over — while the demo runs at 3×. The daemon runs and records
+/// through (every IMU sample, no stage restarted, exit 0), and after every return of the router
+/// the monitor gets the robot's live poses again within 8 s (both sessions reconnect each
+/// time).
+#[test]
+fn the_daemon_rides_out_its_store_router_flapping_every_10_s() {
+    let dir = tempfile::tempdir().unwrap();
+    let c = dir.path().join("certs");
+    certs(&c, &["store-a.router.piggyback", "r1.store-a.robot.piggyback", "ops.monitor.piggyback"]);
+    let port = free_port();
+    let body = format!(
+        "role = \"store\"\nstore = \"store-a\"\nrobots = [\"r1\"]\nmonitors = [\"ops\"]\nlisten = [\"tls/127.0.0.1:{port}\"]\nstorage = \"{}\"",
+        dir.path().join("router.redb").display()
+    );
+    let mut r = Routers(vec![router(dir.path(), &c, "store-a", &body)]);
+    let (cfg, _z5) = robot_config(dir.path(), &c, port, "r1", "flap");
+    let monitor = wait_client(port, &c, "ops.monitor.piggyback");
+    let poses: Arc<Mutex<Vec<Instant>>> = Default::default();
+    let w = poses.clone();
+    let _sub = monitor
+        .declare_subscriber("piggyback/store-a/r1/pose")
+        .callback(move |_| w.lock().unwrap().push(Instant::now()))
+        .wait()
+        .unwrap();
+    let mut daemon = spawn_daemon(&cfg, dir.path());
+    let until = Instant::now() + Duration::from_secs(60);
+    while poses.lock().unwrap().is_empty() {
+        assert!(Instant::now() < until, "no pose from the daemon");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    // (when the router came back, when it went again)
+    let mut ups: Vec<(Instant, Instant)> = Vec::new();
+    let mut up = Instant::now();
+    let sleep_unless_exited = |d: &mut Child, s: u64| {
+        let end = Instant::now() + Duration::from_secs(s);
+        while Instant::now() < end {
+            if d.try_wait().unwrap().is_some() {
+                return false;
+            }
+            std::thread::sleep(Duration::from_millis(50));
+        }
+        true
+    };
+    loop {
+        let alive = sleep_unless_exited(&mut daemon, 10);
+        for ch in &mut r.0 {
+            let _ = ch.kill();
+            let _ = ch.wait();
+        }
+        r.0.clear();
+        ups.push((up, Instant::now()));
+        if !alive || !sleep_unless_exited(&mut daemon, 10) {
+            break;
+        }
+        r.0.push(router(dir.path(), &c, "store-a", &body));
+        up = Instant::now();
+    }
+    let st = wait_exit(&mut daemon, Duration::from_secs(240));
+    assert!(st.success(), "{st}");
+    assert!(ups.len() >= 3, "the router went {} times during the run", ups.len());
+    let poses = poses.lock().unwrap();
+    // every whole up period after the first: poses again within 8 s of the router's return
+    for (k, (from, to)) in ups.iter().enumerate().skip(1) {
+        if *to < *from + Duration::from_secs(9) {
+            continue; // the daemon ended within it
+        }
+        let back = poses.iter().find(|t| *t > from).map(|t| t.duration_since(*from));
+        assert!(
+            back.is_some_and(|b| b < Duration::from_secs(8) && *from + b < *to),
+            "up period {k}: poses again after {back:?}"
+        );
+    }
+    // nothing recorded was lost, no stage restarted
+    let rec = dir.path().join("rec.mcap");
+    assert_eq!(
+        recorded(&rec, names::IMU.mcap),
+        recorded(&root().join("data/demo.mcap"), names::IMU.mcap)
+    );
+    let status: Vec<pb::DaemonStatus> = decoded(&rec, names::STATUS.mcap);
+    let last = status.last().unwrap();
+    assert!(last.stages.iter().all(|s| s.restarts == 0), "{:?}", last.stages);
+}
+
 /// Issue 30, day one in a store: robot 1 of store A runs the demo through its store router;
 /// an operator on the fleet router sees it live with the project's own tools, through both
 /// routers with certificates — `monitor --once --json` shows the open run with its distance
