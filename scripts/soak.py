@@ -37,6 +37,9 @@ import tempfile
 import time
 from pathlib import Path
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from proctree import tree  # noqa: E402
+
 ROOT = Path(__file__).resolve().parent.parent
 MIN_INPUT_S = 180.0  # the shortest input the repetitions are counted for
 CLK = os.sysconf("SC_CLK_TCK")
@@ -46,38 +49,6 @@ def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
-
-
-def tree(root: int) -> dict:
-    """RSS (bytes), open files and CPU ticks of `root` and every live descendant (the stage
-    processes run in process groups of their own)."""
-    procs, parent = {}, {}
-    for d in os.listdir("/proc"):
-        if not d.isdigit():
-            continue
-        try:
-            stat = Path(f"/proc/{d}/stat").read_text()
-            fields = stat[stat.rindex(")") + 2 :].split()
-            parent[int(d)] = int(fields[1])
-            rss = 0
-            for line in Path(f"/proc/{d}/status").read_text().splitlines():
-                if line.startswith("VmRSS:"):
-                    rss = int(line.split()[1]) * 1024
-            procs[int(d)] = {"rss": rss, "fds": None, "ticks": int(fields[11]) + int(fields[12])}
-        except (FileNotFoundError, ProcessLookupError, ValueError, PermissionError, IndexError):
-            continue
-    mine, todo = {}, [root]
-    while todo:
-        pid = todo.pop()
-        if pid not in procs or pid in mine:
-            continue
-        try:
-            procs[pid]["fds"] = len(os.listdir(f"/proc/{pid}/fd"))
-        except (FileNotFoundError, PermissionError):
-            continue
-        mine[pid] = procs[pid]
-        todo.extend(c for c, p in parent.items() if p == pid)
-    return mine
 
 
 def monitor(bin_: Path, port: int, store: str) -> dict:

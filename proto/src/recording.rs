@@ -161,6 +161,9 @@ impl Writer {
         let inner = mcap::WriteOptions::new()
             .compression(Some(mcap::Compression::Zstd))
             .compression_level(opts.compression_level)
+            // one chunk (1 MiB) at a time on the recorder's own thread: zstd's multithreaded
+            // mode (the crate's default, a worker per core) held 42 MB of job buffers for it
+            .compression_threads(0)
             .profile("")
             .library(concat!("piggyback ", env!("CARGO_PKG_VERSION")))
             // We close chunks ourselves (see the module docs); this is only an upper bound.

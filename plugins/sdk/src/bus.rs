@@ -85,14 +85,16 @@ pub struct BusOptions {
     pub frame_buffer: usize,
     /// Largest encoded frame, bytes.
     pub frame_max_bytes: usize,
-    /// Queue length of each stage-output subscriber (messages).
+    /// Queue length of each stage-output subscriber (messages). 64 = 6 s of the 10 Hz poses.
+    /// Memory: a publisher of a growable slice keeps a reference count per slot of every
+    /// segment it may grow to (255 × 8 B × subscribers × this), on the heap.
     pub output_buffer: usize,
     /// Largest encoded stage output, bytes (a full trajectory or map can be large).
     pub output_max_bytes: usize,
     /// How long a publisher retries into a full subscriber queue before dropping for it.
     #[serde(with = "millis")]
     pub block_timeout: Duration,
-    /// Subscribers per service (recorder, bridge, stages).
+    /// Subscribers per service (recorder, bridge, stages). Every queue's memory scales with it.
     pub max_subscribers: usize,
 }
 
@@ -103,7 +105,7 @@ impl Default for BusOptions {
             imu_buffer: 1024,
             frame_buffer: 32,
             frame_max_bytes: 1 << 20,
-            output_buffer: 256,
+            output_buffer: 64,
             output_max_bytes: 1 << 16,
             block_timeout: Duration::from_secs(2),
             max_subscribers: 16,
