@@ -37,7 +37,7 @@
 //! whether to restart (a crash, a bus failure) or park (a fatal or configuration error, which
 //! a restart would repeat). A process host exits with [`EXIT_PARKED`] so the supervisor knows.
 
-use std::collections::VecDeque;
+use std::collections::{BTreeMap, VecDeque};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex, PoisonError};
@@ -375,6 +375,7 @@ impl Host {
             frames_in: c.frames_in,
             outputs: self.decls.iter().map(OutputDecl::to_pb).collect(),
             samples_recovered: self.recovered,
+            outputs_recovered: d.outputs().recovered(),
             sample_errors: c.sample_errors,
             figures: health.figures.into_iter().collect(),
             progress: self.beat.live.progress(),
@@ -421,9 +422,22 @@ impl Host {
             imu_rate_hz: None,
         };
         opts.streams.push(&names::CONTROL);
-        // Pass 1: where does the current run start (message index, run-clock time)?
+        // Pass 1: where does the current run start (message index, run-clock time)? And, per
+        // recorded output of the stage, the newest its previous incarnation published: what
+        // the history recomputes beyond it is published (the time the stage was down).
+        let own: Vec<&'static piggyback_proto::names::Stream> =
+            self.decls.iter().filter(|d| d.record).map(|d| d.stream).collect();
+        let mut published: BTreeMap<&'static str, u64> = own.iter().map(|s| (s.name, 0)).collect();
+        let mut first_opts = opts.clone();
+        first_opts.streams.extend(own.iter().copied());
         let mut run_start: Option<(u64, u64)> = None;
-        let first_pass = input::read_inputs(path, &opts, &mut |at, input, _| {
+        let first_pass = input::read_inputs(path, &first_opts, &mut |at, input, _| {
+            if let Input::Output { stream, t_ns, .. } = &input
+                && let Some(p) = published.get_mut(stream.name)
+            {
+                *p = (*p).max(*t_ns);
+                return Ok(Flow::Continue(()));
+            }
             if let Input::Output { stream, data, .. } = &input
                 && stream.name == names::CONTROL.name
                 && let Ok(ev) = pb::RunEvent::decode(data.as_slice())
@@ -451,7 +465,8 @@ impl Host {
         let mut outputs_until: Option<u64> = None;
         // Index of the last run event taken from the history (a re-read must not repeat it).
         let mut control_until: Option<u64> = None;
-        d.outputs_mut().set_muted(true);
+        let published_until = published.clone();
+        d.outputs_mut().set_muted_until(Some(published));
         let result = loop {
             // Pass 2: feed the run (the part not fed yet).
             let mut failure = None;
@@ -535,7 +550,7 @@ impl Host {
             self.beat.live.tick();
             std::thread::sleep(Duration::from_millis(250));
         };
-        d.outputs_mut().set_muted(false);
+        d.outputs_mut().set_muted_until(None);
         result?;
         self.skip_imu_until = fed_until;
         self.skip_frames_until = frames_until;
@@ -548,6 +563,15 @@ impl Host {
             took_s = began.elapsed().as_secs_f64(),
             "state rebuilt from the run's recording"
         );
+        let down = d.outputs().recovered();
+        if down > 0 {
+            tracing::info!(
+                stage = %self.name,
+                published = down,
+                after = ?published_until,
+                "published the outputs recomputed for the time the stage was down"
+            );
+        }
         Ok(())
     }
 }

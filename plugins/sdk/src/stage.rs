@@ -281,7 +281,12 @@ pub struct Outputs {
     /// lower ([`crate::schedule`]).
     key_ns: u64,
     run_id: String,
-    muted: bool,
+    /// While a restarted stage catches up on its run's history: per output stream, the newest
+    /// time its previous incarnation published (from the recording). `None`: not catching up.
+    muted_until: Option<BTreeMap<&'static str, u64>>,
+    /// Messages published while catching up, newer than what the previous incarnation had
+    /// published: the outputs for the time the stage was down.
+    recovered: u64,
     liveness: Option<std::sync::Arc<crate::liveness::Liveness>>,
 }
 
@@ -308,7 +313,8 @@ impl Outputs {
             now_ns: 0,
             key_ns: 0,
             run_id: String::new(),
-            muted: false,
+            muted_until: None,
+            recovered: 0,
             liveness: None,
         }
     }
@@ -356,10 +362,18 @@ impl Outputs {
         self.run_id.push_str(run_id);
     }
 
-    /// While muted (a restarted stage catching up on history it already published), messages
-    /// are checked but go nowhere.
-    pub(crate) fn set_muted(&mut self, muted: bool) {
-        self.muted = muted;
+    /// While a restarted stage catches up on its run's history, what it recomputes is checked
+    /// but goes nowhere up to `until` (per stream: the newest time its previous incarnation
+    /// published; a stream missing from it, not recorded, goes nowhere at all); what is newer
+    /// is published — the outputs of the time it was down, so that subscribers see no gap.
+    /// `None` ends the catching up.
+    pub(crate) fn set_muted_until(&mut self, until: Option<BTreeMap<&'static str, u64>>) {
+        self.muted_until = until;
+    }
+
+    /// Messages published while catching up (see [`Outputs::set_muted_until`]).
+    pub fn recovered(&self) -> u64 {
+        self.recovered
     }
 
     /// Publishes `msg` on `stream`, which must be one of the stage's declared outputs and whose
@@ -380,8 +394,11 @@ impl Outputs {
                 expected: stream.schema,
             });
         }
-        if self.muted {
-            return Ok(());
+        if let Some(until) = &self.muted_until {
+            match until.get(stream.name) {
+                Some(&u) if t_ns > u => self.recovered += 1,
+                _ => return Ok(()),
+            }
         }
         let key_ns = self.key_ns();
         match &mut self.sink {
