@@ -159,7 +159,7 @@ pub fn start(
                         }
                     },
                 };
-                tokio::spawn(connection(stream, shared.clone()));
+                tokio::spawn(connection(stream, shared.clone(), false));
             }
         });
     })?;
@@ -171,7 +171,10 @@ pub fn start(
 }
 
 /// Serves one client's connection: HTTP/1, one request (the limits of the module docs).
-async fn connection<I>(io: I, shared: Arc<Shared>)
+/// `half_close`: a client's end of sending is not the end of the connection (only for
+/// [`answer`], whose client sends everything and then closes its side; on a socket a client
+/// that closes has gone, as hyper has it by default).
+async fn connection<I>(io: I, shared: Arc<Shared>, half_close: bool)
 where
     I: tokio::io::AsyncRead + tokio::io::AsyncWrite + Unpin + Send + 'static,
 {
@@ -185,8 +188,7 @@ where
         .header_read_timeout(READ_TIMEOUT)
         .max_buf_size(MAX_HEAD) // hyper asks at least 8 KiB
         .keep_alive(false)
-        // a client that sends its request and closes its side still gets the answer
-        .half_close(true)
+        .half_close(half_close)
         .serve_connection(io, service);
     if let Err(e) = conn.await {
         tracing::debug!(error = %e, "ingest http: connection ended");
@@ -218,7 +220,7 @@ pub fn answer(
     let rt = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
     let written = rt.block_on(async move {
         let (mut client, server) = tokio::io::duplex(64 * 1024);
-        let served = tokio::spawn(connection(server, shared));
+        let served = tokio::spawn(connection(server, shared, true));
         let (mut rd, mut wr) = tokio::io::split(&mut client);
         let send = async {
             // the endpoint may answer and close before it has read everything (413)

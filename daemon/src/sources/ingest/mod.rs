@@ -17,16 +17,18 @@
 //! * **Duplicates.** A batch whose sequence number was seen in the last 1024 is dropped
 //!   (`duplicate_batches`); a repeated sample time is the validator's duplicate.
 //! * **Clock.** The offset receiver − sender is the smallest (arrival time − newest sample
-//!   time) seen, a lower envelope of the transport delay (reported as `clock_offset_s`). The
-//!   sender's clock stepped when the envelope over the last 50 batches moves by more than
-//!   `clock_step` (1 s) from the locked offset, at once when a batch's envelope falls that far
-//!   below it (the clock jumped ahead) or its samples are that much older than the newest sent
-//!   (the clock went back): the offset is locked again and the step counted (`clock_steps`).
-//!   `clock = "sender"` (default) keeps the sender's timestamps, with its clock's steps taken
-//!   out: phones keep UTC by NTP, a recording of the stream replays with the same times, and a
-//!   phone whose clock is set by an hour mid-run goes on from where it was (no hour's gap, no
-//!   hour of samples dropped as going back). `clock = "receiver"` adds the locked offset to
-//!   every sample and frame. Samples that fall behind are the validator's `backwards`.
+//!   time) seen since the sender's clock last stepped, a lower envelope of the transport delay
+//!   (reported as `clock_offset_s`). The sender's clock stepped when a batch's times go back by
+//!   more than `clock_step` (1 s) from the batch before (no stream's do; a reorder is shorter),
+//!   or ahead by more than that beyond the time between their arrivals, and the next batch goes
+//!   on from it (else the jumped batch was an odd one, held up on the way, and is placed as it
+//!   is); counted in `clock_steps`. A backlog sent fast after an outage is no step (its times go
+//!   on 10 ms apart), nor is a pause of the phone (its times and the arrivals move alike).
+//!   `clock = "sender"` (default) keeps the sender's timestamps with the steps taken out: phones
+//!   keep UTC by NTP, a recording of the stream replays with the same times, and a phone whose
+//!   clock is set by an hour mid-run goes on from where it was. `clock = "receiver"` adds the
+//!   offset locked at the first batch (and again at each step) to every sample and frame.
+//!   Samples that fall behind are the validator's `backwards`.
 //! * **Gaps** are the validator's (`gaps`, `longest_gap_s` in status); the resampler leaves them
 //!   gaps.
 
@@ -53,8 +55,6 @@ use crate::status::Board;
 
 /// Batches remembered for duplicate detection.
 const SEEN_BATCHES: usize = 1024;
-/// Batches over which the clock envelope is watched for steps.
-const STEP_WINDOW: usize = 50;
 /// Arrivals a transport may queue before it refuses more (bounded memory).
 pub const QUEUE: usize = 1024;
 /// Bytes of camera frames a transport may queue for the source; a frame beyond is refused.
@@ -122,6 +122,15 @@ impl TransportCounters {
     }
 }
 
+/// A batch held back by the step detection.
+struct Suspect {
+    samples: Vec<ImuSample>,
+    recv_ns: u64,
+    newest_ns: u64,
+    /// How far it jumped beyond the time between arrivals, ns.
+    jump: i64,
+}
+
 /// The order, duplicate and clock rules, the validator and the resampler (module docs).
 pub struct Feed {
     clock: ClockMode,
@@ -140,14 +149,15 @@ pub struct Feed {
     max_seq: Option<u64>,
     /// Samples refused by the feed: outliers, impossible times.
     refused: u64,
-    /// Lowest (arrival − newest sample) seen, ns.
+    /// Lowest (arrival − newest sample) seen since the last step, ns.
     envelope: Option<i64>,
-    recent: VecDeque<i64>,
     locked: Option<i64>,
-    /// The offset locked at the first batch: the sender's timeline (`clock = "sender"`).
-    first_locked: Option<i64>,
-    /// The newest sample time the sender sent (its own clock).
-    newest_sent: Option<u64>,
+    /// `clock = "sender"`: the steps of the sender's clock taken out so far, ns.
+    taken_out: i64,
+    /// The previous batch's newest sample (sender's clock) and arrival (receiver's).
+    prev: Option<(u64, u64)>,
+    /// A batch that jumped, waiting for the next one to tell a step from an odd batch.
+    suspect: Option<Suspect>,
     last_arrival: Option<Instant>,
     status: pb::IngestStatus,
 }
@@ -171,10 +181,10 @@ impl Feed {
             max_seq: None,
             refused: 0,
             envelope: None,
-            recent: VecDeque::new(),
             locked: None,
-            first_locked: None,
-            newest_sent: None,
+            taken_out: 0,
+            prev: None,
+            suspect: None,
             last_arrival: None,
             status: pb::IngestStatus {
                 transport: transport.to_string(),
@@ -211,41 +221,8 @@ impl Feed {
     fn clock(&mut self, recv_ns: u64, newest_ns: u64) -> i64 {
         let est = recv_ns as i64 - newest_ns as i64;
         self.envelope = Some(self.envelope.map_or(est, |e| e.min(est)));
-        self.recent.push_back(est);
-        if self.recent.len() > STEP_WINDOW {
-            self.recent.pop_front();
-        }
-        let window_min = self.recent.iter().copied().min().unwrap_or(est);
-        // Samples more than a step older than the newest the sender sent: its clock went back
-        // (no reorder is that long; a transport delay would bring newer samples late, not older
-        // ones). Known at once, as a step forward is (the envelope drops below the lock).
-        let went_back =
-            self.newest_sent.is_some_and(|n| newest_ns as i64 + self.step_ns < n as i64);
-        self.newest_sent = Some(self.newest_sent.map_or(newest_ns, |n| n.max(newest_ns)));
-        if went_back {
-            self.newest_sent = Some(newest_ns);
-        }
-        match self.locked {
-            None => {
-                self.locked = Some(est);
-                self.first_locked = Some(est);
-            }
-            Some(l)
-                if (window_min - l).abs() > self.step_ns || est < l - self.step_ns || went_back =>
-            {
-                let now = if est < l - self.step_ns || went_back { est } else { window_min };
-                tracing::warn!(
-                    from_s = l as f64 * 1e-9,
-                    to_s = now as f64 * 1e-9,
-                    "ingest: the sender's clock stepped; offset locked again"
-                );
-                self.status.clock_steps += 1;
-                self.locked = Some(now);
-                self.envelope = Some(now);
-                self.recent.clear();
-                self.recent.push_back(now);
-            }
-            Some(_) => {}
+        if self.locked.is_none() {
+            self.locked = Some(est);
         }
         self.shift()
     }
@@ -253,11 +230,84 @@ impl Feed {
     /// What is added to the sender's times: the locked offset (`receiver`), or the steps of
     /// the sender's clock taken out, 0 until its first step (`sender`).
     fn shift(&self) -> i64 {
-        match (self.clock, self.locked, self.first_locked) {
-            (ClockMode::Receiver, Some(l), _) => l,
-            (ClockMode::Sender, Some(l), Some(f)) => l - f,
-            _ => 0,
+        match (self.clock, self.locked) {
+            (ClockMode::Receiver, Some(l)) => l,
+            (ClockMode::Receiver, None) => 0,
+            (ClockMode::Sender, _) => self.taken_out,
         }
+    }
+
+    /// Whether a batch (newest sample `newest_ns`, arrived at `recv_ns`) jumps from the one
+    /// before: its times go back by more than the step limit (no stream's times do; a reorder
+    /// is shorter), or ahead by more than the step limit beyond the time between their
+    /// arrivals. Returns the jump beyond that time. A backlog sent after an outage is none (its
+    /// times go on 10 ms apart, however long the outage and however fast it comes), nor is a
+    /// pause of the phone (its times and the arrivals move alike).
+    fn jump(&self, newest_ns: u64, recv_ns: u64) -> Option<i64> {
+        let (n, r) = self.prev?;
+        let ds = newest_ns as i64 - n as i64;
+        let j = ds - (recv_ns as i64 - r as i64);
+        (ds < -self.step_ns || (ds > self.step_ns && j > self.step_ns)).then_some(j)
+    }
+
+    /// Samples whose newest (the sender's clock) is `newest_ns`, arrived at `recv_ns`: into the
+    /// reorder buffer on the receiver's timeline, what is due handed on.
+    fn place(
+        &mut self,
+        samples: Vec<ImuSample>,
+        recv_ns: u64,
+        newest_ns: u64,
+        out: &mut dyn FnMut(Input, &piggyback_sdk::input::InputSummary) -> anyhow::Result<()>,
+    ) -> anyhow::Result<()> {
+        let shift = self.clock(recv_ns, newest_ns);
+        for mut s in samples {
+            s.t_ns = s.t_ns.saturating_add_signed(shift);
+            if self.released.is_some_and(|r| s.t_ns <= r) {
+                self.status.late += 1;
+                continue;
+            }
+            if self.held.range((s.t_ns + 1, 0)..).next().is_some() {
+                self.status.reordered += 1;
+            }
+            self.held.insert((s.t_ns, self.arrivals), s);
+            self.arrivals += 1;
+            self.newest = self.newest.max(s.t_ns);
+        }
+        self.release(self.newest.saturating_sub(self.reorder_ns), out)?;
+        // a sender whose times stand still must not fill the memory
+        while self.held.len() > MAX_HELD {
+            let Some((&(t, _), _)) = self.held.first_key_value() else { break };
+            self.release(t, out)?;
+        }
+        Ok(())
+    }
+
+    /// A batch that jumped waits for the next one. If that one goes on from it, the sender's
+    /// clock was stepped (counted in `clock_steps`): `sender` takes the step out from the
+    /// jumped batch on, `receiver` locks its offset again. If it goes on from before, the jumped batch was an odd one
+    /// (held up on the way): it is placed as it is.
+    fn settle_suspect(
+        &mut self,
+        next: Option<(u64, u64)>,
+        out: &mut dyn FnMut(Input, &piggyback_sdk::input::InputSummary) -> anyhow::Result<()>,
+    ) -> anyhow::Result<()> {
+        let Some(sus) = self.suspect.take() else { return Ok(()) };
+        let confirmed = next.is_some_and(|(n, r)| {
+            let j = (n as i64 - sus.newest_ns as i64) - (r as i64 - sus.recv_ns as i64);
+            j.abs() <= self.step_ns
+        });
+        if confirmed {
+            tracing::warn!(
+                step_s = sus.jump as f64 * 1e-9,
+                "ingest: the sender's clock stepped; the step is taken out of its times"
+            );
+            self.taken_out -= sus.jump;
+            self.locked = self.locked.map(|l| l - sus.jump);
+            // the offset of the sender's clock as it is now
+            self.envelope = self.locked;
+            self.status.clock_steps += 1;
+        }
+        self.place(sus.samples, sus.recv_ns, sus.newest_ns, out)
     }
 
     /// Takes one arrival; hands what is due on to `out`. Returns `false` at the sender's end.
@@ -307,26 +357,16 @@ impl Feed {
                     self.refused += (before - samples.len()) as u64;
                 }
                 let Some(newest) = samples.iter().map(|s| s.t_ns).max() else { return Ok(true) };
-                let shift = self.clock(recv_ns, newest_ns.unwrap_or(newest).max(newest));
-                for mut s in samples {
-                    s.t_ns = s.t_ns.saturating_add_signed(shift);
-                    if self.released.is_some_and(|r| s.t_ns <= r) {
-                        self.status.late += 1;
-                        continue;
-                    }
-                    if self.held.range((s.t_ns + 1, 0)..).next().is_some() {
-                        self.status.reordered += 1;
-                    }
-                    self.held.insert((s.t_ns, self.arrivals), s);
-                    self.arrivals += 1;
-                    self.newest = self.newest.max(s.t_ns);
+                let newest = newest_ns.unwrap_or(newest).max(newest);
+                if self.suspect.is_some() {
+                    self.settle_suspect(Some((newest, recv_ns)), out)?;
+                } else if let Some(jump) = self.jump(newest, recv_ns) {
+                    self.prev = Some((newest, recv_ns));
+                    self.suspect = Some(Suspect { samples, recv_ns, newest_ns: newest, jump });
+                    return Ok(true);
                 }
-                self.release(self.newest.saturating_sub(self.reorder_ns), out)?;
-                // a sender whose times stand still must not fill the memory
-                while self.held.len() > MAX_HELD {
-                    let Some((&(t, _), _)) = self.held.first_key_value() else { break };
-                    self.release(t, out)?;
-                }
+                self.prev = Some((newest, recv_ns));
+                self.place(samples, recv_ns, newest, out)?;
             }
             Arrival::Frame { mut header, data, recv_ns } => {
                 self.status.frames += 1;
@@ -387,6 +427,7 @@ impl Feed {
         &mut self,
         out: &mut dyn FnMut(Input, &piggyback_sdk::input::InputSummary) -> anyhow::Result<()>,
     ) -> anyhow::Result<()> {
+        self.settle_suspect(None, out)?;
         self.release(u64::MAX, out)?;
         let sum = self.validator.summary();
         let _: Flow = self.cond.finish(&mut |i| out(i, &sum).map(|_| Flow::Continue(())))?;
@@ -677,6 +718,41 @@ mod tests {
                 ClockMode::Receiver => 10 * HOUR_MS + 10,
             };
             assert_eq!(out[0], expected0, "{clock:?}");
+        }
+    }
+
+    #[test]
+    fn a_backlog_sent_fast_and_a_batch_held_up_are_not_clock_steps() {
+        for clock in [ClockMode::Sender, ClockMode::Receiver] {
+            let mut f = Feed::new(&src(clock), "test", None);
+            let mut arrivals = Vec::new();
+            // 10 s live, then an outage: the 60 s of batches it held come at its end, within
+            // 60 ms, before the next live one
+            for b in 0..100u64 {
+                let t = 1_000_000 + b * 100;
+                arrivals.push(batch(b, &[t, t + 50], t + 50 + 10));
+            }
+            for b in 100..700u64 {
+                let t = 1_000_000 + b * 100;
+                arrivals.push(batch(b, &[t, t + 50], 1_000_000 + 70_000 + (b - 100) / 10));
+            }
+            // then live again, one batch held up on the way for 3 s
+            for b in 700..760u64 {
+                let t = 1_000_000 + b * 100;
+                let delay = if b == 720 { 3000 } else { 10 };
+                arrivals.push(batch(b, &[t, t + 50], t + 50 + delay));
+            }
+            arrivals.sort_by_key(|a| match a {
+                Arrival::Imu { recv_ns, .. } => *recv_ns,
+                _ => 0,
+            });
+            let out = drive(&mut f, arrivals);
+            let s = f.status();
+            assert_eq!(s.clock_steps, 0, "{clock:?}: {s:?}");
+            if clock == ClockMode::Sender {
+                assert_eq!(out[0], 1_000_000, "the sender's times kept");
+                assert!(out.len() >= 2 * 760 - 2, "{clock:?}: {} samples", out.len());
+            }
         }
     }
 
