@@ -389,7 +389,7 @@ fn the_daemon_rides_out_its_router_restarting_and_its_map_outlives_it() {
     let dir = tempfile::tempdir().unwrap();
     let c = dir.path().join("certs");
     certs(&c, &["store-a.router.piggyback", "r1.store-a.robot.piggyback", "ops.monitor.piggyback"]);
-    let port = free_port();
+    let port = reusable_port();
     let body = format!(
         "role = \"store\"\nstore = \"store-a\"\nrobots = [\"r1\"]\nmonitors = [\"ops\"]\nlisten = [\"tls/127.0.0.1:{port}\"]\nstorage = \"{}\"",
         dir.path().join("router.redb").display()
@@ -521,7 +521,7 @@ fn the_daemon_rides_out_its_store_router_flapping_every_10_s() {
     let dir = tempfile::tempdir().unwrap();
     let c = dir.path().join("certs");
     certs(&c, &["store-a.router.piggyback", "r1.store-a.robot.piggyback", "ops.monitor.piggyback"]);
-    let port = free_port();
+    let port = reusable_port();
     let body = format!(
         "role = \"store\"\nstore = \"store-a\"\nrobots = [\"r1\"]\nmonitors = [\"ops\"]\nlisten = [\"tls/127.0.0.1:{port}\"]\nstorage = \"{}\"",
         dir.path().join("router.redb").display()

@@ -212,7 +212,8 @@ pub struct SourceSection {
     /// Live sources: how long samples wait for late ones of earlier time (sender time).
     #[serde(with = "millis")]
     pub reorder: Duration,
-    /// Live sources: a move of the clock offset larger than this is a step of the sender's clock.
+    /// Live sources: the sender's times jumping by more than this (beyond the arrivals') is a
+    /// step of its clock.
     #[serde(with = "millis")]
     pub clock_step: Duration,
     pub http: HttpSection,

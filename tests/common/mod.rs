@@ -26,6 +26,17 @@ pub fn free_port() -> u16 {
         .expect("a free loopback port")
 }
 
+/// A free TCP port on 127.0.0.1 below the ephemeral range (Linux: 32768 and up), for a server
+/// a test stops and starts again on the same port: while it is down, no other test's
+/// [`free_port`] can be handed the port.
+pub fn reusable_port() -> u16 {
+    let start = 20_000 + (std::process::id() % 5_000) as u16 * 2;
+    (start..32_000)
+        .chain(20_000..start)
+        .find(|p| TcpListener::bind(("127.0.0.1", *p)).is_ok())
+        .expect("a free loopback port below the ephemeral range")
+}
+
 /// A bus prefix no other test or daemon uses (tests run in parallel).
 pub fn unique_prefix(tag: &str) -> String {
     static N: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
