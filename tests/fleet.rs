@@ -378,6 +378,19 @@ fn robot_config(
     (cfg, z5)
 }
 
+/// Store A's router for robot r1 and the monitor `ops`, on a port it may be restarted on:
+/// the certificates' folder, the port and the router's config body.
+fn store_a_with_r1(dir: &Path) -> (std::path::PathBuf, u16, String) {
+    let c = dir.join("certs");
+    certs(&c, &["store-a.router.piggyback", "r1.store-a.robot.piggyback", "ops.monitor.piggyback"]);
+    let port = reusable_port();
+    let body = format!(
+        "role = \"store\"\nstore = \"store-a\"\nrobots = [\"r1\"]\nmonitors = [\"ops\"]\nlisten = [\"tls/127.0.0.1:{port}\"]\nstorage = \"{}\"",
+        dir.join("router.redb").display()
+    );
+    (c, port, body)
+}
+
 /// The daemon as a TLS client of its store router, the router stopped for 10 s while the run
 /// goes (from just before it starts), then started again: the daemon runs and records through,
 /// and the monitor on the router gets every run event and the final, loop-closed map. Then the
@@ -387,13 +400,7 @@ fn robot_config(
 fn the_daemon_rides_out_its_router_restarting_and_its_map_outlives_it() {
     use prost::Message;
     let dir = tempfile::tempdir().unwrap();
-    let c = dir.path().join("certs");
-    certs(&c, &["store-a.router.piggyback", "r1.store-a.robot.piggyback", "ops.monitor.piggyback"]);
-    let port = reusable_port();
-    let body = format!(
-        "role = \"store\"\nstore = \"store-a\"\nrobots = [\"r1\"]\nmonitors = [\"ops\"]\nlisten = [\"tls/127.0.0.1:{port}\"]\nstorage = \"{}\"",
-        dir.path().join("router.redb").display()
-    );
+    let (c, port, body) = store_a_with_r1(dir.path());
     // the robot's box boots before its store's router: the daemon starts without it
     let mut r = Routers(Vec::new());
     let (cfg, _z5) = reconnect_config(dir.path(), &c, port);
@@ -519,13 +526,7 @@ fn the_daemon_rides_out_its_router_restarting_and_its_map_outlives_it() {
 #[test]
 fn the_daemon_rides_out_its_store_router_flapping_every_10_s() {
     let dir = tempfile::tempdir().unwrap();
-    let c = dir.path().join("certs");
-    certs(&c, &["store-a.router.piggyback", "r1.store-a.robot.piggyback", "ops.monitor.piggyback"]);
-    let port = reusable_port();
-    let body = format!(
-        "role = \"store\"\nstore = \"store-a\"\nrobots = [\"r1\"]\nmonitors = [\"ops\"]\nlisten = [\"tls/127.0.0.1:{port}\"]\nstorage = \"{}\"",
-        dir.path().join("router.redb").display()
-    );
+    let (c, port, body) = store_a_with_r1(dir.path());
     let mut r = Routers(vec![router(dir.path(), &c, "store-a", &body)]);
     let (cfg, _z5) = robot_config(dir.path(), &c, port, "r1", "flap");
     let monitor = wait_client(port, &c, "ops.monitor.piggyback");
