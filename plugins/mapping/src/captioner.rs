@@ -214,7 +214,8 @@ pub fn parse_answer(text: &str) -> Vec<StoredItem> {
             c == '-' || c == '*' || c == '•' || c.is_ascii_digit() || c == '.' || c == ')'
         });
         for part in line.split([',', ';']) {
-            let name = part.trim().trim_matches(|c: char| c == '"' || c == '*' || c == '.');
+            // quotes and emphasis off, then the spaces they held in (`" "` is no name)
+            let name = part.trim().trim_matches(|c: char| c == '"' || c == '*' || c == '.').trim();
             if name.is_empty() || name.len() > 120 || name.ends_with(':') {
                 continue;
             }
@@ -659,5 +660,15 @@ mod tests {
         assert_eq!(retry_after("-1"), None);
         assert_eq!(retry_after("NaN"), None);
         assert_eq!(retry_after("Wed, 21 Oct 2026 07:28:00 GMT"), None);
+    }
+
+    #[test]
+    fn a_name_of_quotes_around_spaces_is_no_name() {
+        // found by the `captioner_answer` fuzz target: `" "` among free text became an item
+        // named " "
+        let items = parse_answer("Products:\n- Oat milk\n- \" \"\n- \"*  *\", tea");
+        let names: Vec<&str> = items.iter().map(|i| i.name.as_str()).collect();
+        assert_eq!(names, ["Oat milk", "tea"]);
+        assert!(items.iter().all(|i| !i.name.trim().is_empty()));
     }
 }
