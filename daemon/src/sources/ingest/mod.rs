@@ -284,8 +284,8 @@ impl Feed {
 
     /// A batch that jumped waits for the next one. If that one goes on from it, the sender's
     /// clock was stepped (counted in `clock_steps`): `sender` takes the step out from the
-    /// jumped batch on, `receiver` locks its offset again. If it goes on from before, the jumped batch was an odd one
-    /// (held up on the way): it is placed as it is.
+    /// jumped batch on, `receiver` locks its offset again. If it goes on from before, the
+    /// jumped batch was an odd one (held up on the way): it is placed as it is.
     fn settle_suspect(
         &mut self,
         next: Option<(u64, u64)>,
