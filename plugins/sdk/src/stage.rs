@@ -435,3 +435,28 @@ impl Published {
         M::decode(self.data.as_slice())
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use piggyback_proto::names;
+
+    #[test]
+    fn catching_up_publishes_only_what_the_predecessor_had_not() {
+        let decls = [OutputDecl::new(&names::POSE), OutputDecl::new(&names::VELOCITY)];
+        let mut out = Outputs::capture(&decls);
+        // the predecessor published poses up to t = 20; velocities: not recorded
+        out.set_muted_until(Some(BTreeMap::from([(names::POSE.name, 20)])));
+        for t in [10, 20, 30, 40] {
+            out.publish(&names::POSE, t, &pb::Pose2D { t_ns: t, ..Default::default() }).unwrap();
+            out.publish(&names::VELOCITY, t, &pb::Velocity2D::default()).unwrap();
+        }
+        assert_eq!(out.recovered(), 2);
+        // live again: everything goes out
+        out.set_muted_until(None);
+        out.publish(&names::VELOCITY, 50, &pb::Velocity2D::default()).unwrap();
+        let got: Vec<(&str, u64)> =
+            out.take_captured().iter().map(|p| (p.stream.name, p.t_ns)).collect();
+        assert_eq!(got, [("pose", 30), ("pose", 40), ("velocity", 50)]);
+    }
+}
