@@ -7,7 +7,8 @@ daemon and its stage processes, the proportional set size (PSS: a page shared by
 counts 1/n, so the sum counts the bus's shared memory once) by cause — heap and anonymous maps,
 each kind of iceoryx2 shared-memory segment, the executable, other files — and the resident
 sizes (RSS, which counts shared pages in every process). Prints the peak of the PSS sum with
-its breakdown at that moment, and the peak of the RSS sum; with `--json`, as JSON. Counts the
+its breakdown at that moment, and the peak of the RSS sum with its own; with `--json`, as
+JSON. Counts the
 poses and captures of the recording it made when the `mcap` Python package is there (a budget
 must not lose one).
 
@@ -74,11 +75,13 @@ def main() -> int:
         cwd=work, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
     )
     peak = {"pss_kb": 0}
-    peak_rss = 0
+    peak_rss, rss_by = 0, {}
     while p.poll() is None:
         procs = tree(p.pid)
         rss = sum(x["rss"] for x in procs.values()) // 1024
-        peak_rss = max(peak_rss, rss)
+        if rss > peak_rss:
+            peak_rss = rss
+            rss_by = {role(pid, p.pid): breakdown(pid, "Rss") for pid in procs}
         by = {role(pid, p.pid): breakdown(pid) for pid in procs}
         pss = sum(sum(b.values()) for b in by.values())
         if pss > peak["pss_kb"]:
@@ -96,6 +99,10 @@ def main() -> int:
             r: {k: round(v / 1024, 1) for k, v in sorted(b.items(), key=lambda kv: -kv[1])}
             for r, b in peak.get("by_process", {}).items()
         },
+        "rss_by_process_mb": {
+            r: {k: round(v / 1024, 1) for k, v in sorted(b.items(), key=lambda kv: -kv[1])}
+            for r, b in rss_by.items()
+        },
         "recorded": count(recs[0]) if recs else {},
     }
     shutil.rmtree(work, ignore_errors=True)
@@ -105,6 +112,9 @@ def main() -> int:
         print(f"exit {out['exit']} in {out['wall_s']} s; peak PSS sum {out['peak_pss_mb']} MB "
               f"at {out['peak_at_s']} s; peak RSS sum {out['peak_rss_sum_mb']} MB; {out['recorded']}")
         for r, b in out["by_process_mb"].items():
+            print(f"  {r}: {sum(b.values()):.1f} MB = " + ", ".join(f"{k} {v}" for k, v in b.items()))
+        print("RSS at the peak of the RSS sum:")
+        for r, b in out["rss_by_process_mb"].items():
             print(f"  {r}: {sum(b.values()):.1f} MB = " + ", ".join(f"{k} {v}" for k, v in b.items()))
     if p.returncode != 0:
         print(err[-2000:], file=sys.stderr)

@@ -38,12 +38,13 @@ def tree(root: int) -> dict:
     return mine
 
 
-def breakdown(pid: int) -> dict:
+def breakdown(pid: int, field: str = "Pss") -> dict:
     """A process's memory by cause, kB, from /proc/PID/smaps: proportional set size (a page
     shared by n processes counts 1/n, so the sum over processes counts it once) of the heap and
     anonymous maps (malloc's arenas, thread stacks), each kind of iceoryx2 shared-memory segment
     (`/dev/shm/*.<kind>`: connection queues, data, ...), the executable's own pages and the
-    other files (libraries)."""
+    other files (libraries). `field="Rss"`: the resident size by the same causes (a shared page
+    counted in every process that maps it)."""
     out = {}
     kind = None
     try:
@@ -60,7 +61,7 @@ def breakdown(pid: int) -> dict:
                     kind = "executable"
                 else:
                     kind = "other files"
-            elif line.startswith("Pss:") and kind:
+            elif line.startswith(field + ":") and kind:
                 out[kind] = out.get(kind, 0) + int(line.split()[1])
     except (FileNotFoundError, ProcessLookupError, PermissionError):
         pass

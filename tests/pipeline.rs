@@ -837,6 +837,28 @@ fn the_captioner_down_for_a_whole_run_loses_no_pose_and_no_capture() {
     assert_eq!(pending, captures, "every capture pending in the captioner's queue");
 }
 
+/// Issue 28: a stage that reads frames but not the IMU (capture, mapping) waited on the IMU's
+/// watermark, which only the source's heartbeat moves; the source, blocked on that stage's full
+/// frame queue, could not beat: the run stalled for the publisher's `block_timeout` and frames
+/// were dropped for the stage. With a frame queue of 2 it happened on every run at full speed.
+#[test]
+fn a_short_frame_queue_at_full_speed_neither_stalls_nor_drops_a_frame() {
+    let dir = tempfile::tempdir().unwrap();
+    let demo = root().join("data/demo.mcap");
+    let stages = default_stages(dir.path());
+    let cfg = write_config_with(dir.path(), "fq2", &demo, "max", None, 3000, &stages);
+    let text =
+        std::fs::read_to_string(&cfg).unwrap().replace("[bus]\n", "[bus]\nframe_buffer = 2\n");
+    std::fs::write(&cfg, text).unwrap();
+    let err = run_daemon(&cfg, dir.path());
+    for bad in ["stayed full", "sequence gap"] {
+        assert!(!err.contains(bad), "{bad}: {err}");
+    }
+    let rec = dir.path().join("rec.mcap");
+    let (poses, captures) = (recorded(&rec, names::POSE.mcap), recorded(&rec, names::CAPTURE.mcap));
+    assert!(poses > 1000 && captures >= 30, "{poses} poses, {captures} captures");
+}
+
 /// Issue 30: a live recording replays to a map. The daemon's recording carries the camera's
 /// side channels its source played (camera_info, depth, products_seen) and the camera
 /// calibration of its config (a phone sends none: `piggyback calibrate` writes it into the

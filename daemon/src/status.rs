@@ -445,6 +445,9 @@ fn intern(d: &pb::StreamDecl) -> &'static Stream {
         mcap: leak(&d.mcap),
         fleet: (!d.fleet.is_empty()).then(|| leak(&d.fleet)),
         schema: leak(&d.schema),
+        // The daemon only subscribes to a third-party stream; its publisher's bound is the
+        // stage's own declaration (a subscriber needs none).
+        size: names::Size::Growable,
     }));
     seen.push(s);
     s

@@ -7,6 +7,11 @@ pub const BUS_IMU: &str = IMU.bus;
 pub const BUS_FRAME: &str = FRAME.bus;
 /// iceoryx2 service on which every stage publishes its [`crate::pb::StageStatus`].
 pub const BUS_HEALTH: &str = "piggyback/health";
+/// The largest [`crate::pb::StageStatus`] on [`BUS_HEALTH`] (a status's `last_error` is cut to
+/// [`MAX_ERROR_BYTES`] to stay within it).
+pub const HEALTH_SIZE: Size = Size::Bounded(64 * 1024);
+/// The longest error text a status carries; a longer one is cut at a character boundary.
+pub const MAX_ERROR_BYTES: usize = 8 * 1024;
 /// iceoryx2 event service every publisher notifies after a send; consumers sleep on it.
 pub const BUS_WAKE: &str = "piggyback/wake";
 
@@ -23,6 +28,25 @@ pub struct Stream {
     pub fleet: Option<&'static str>,
     /// Fully-qualified protobuf message name.
     pub schema: &'static str,
+    /// How large one message may be on the bus: what its publisher's shared memory is sized by.
+    pub size: Size,
+}
+
+/// The largest message of a stream, as its bus publisher allocates for it.
+///
+/// A bounded stream's publisher keeps one fixed shared-memory segment of slots that size; a
+/// growable one may grow its segment (by powers of two, up to 255 times), and iceoryx2 keeps,
+/// in every publisher, subscriber and connection, the bookkeeping of every segment it may grow
+/// to — the main job's largest memory cost before the bounded streams (README, *The memory
+/// budget*). A message larger than its stream's bound is refused with an error that names both.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Size {
+    /// At most this many encoded bytes.
+    Bounded(usize),
+    /// Any size (a whole run's trajectory, a map, a depth image).
+    Growable,
+    /// A setting of the bus (the camera frames: `bus.frame_max_bytes`).
+    Setting,
 }
 
 impl Stream {
@@ -34,32 +58,64 @@ impl Stream {
 }
 
 macro_rules! stream {
-    ($id:ident, $name:literal, $bus:literal, $mcap:literal, $fleet:expr, $schema:literal) => {
+    ($id:ident, $name:literal, $bus:literal, $mcap:literal, $fleet:expr, $schema:literal, $size:expr) => {
         #[doc = concat!("`", $name, "`: MCAP `", $mcap, "`, `", $schema, "`.")]
-        pub const $id: Stream =
-            Stream { name: $name, bus: $bus, mcap: $mcap, fleet: $fleet, schema: $schema };
+        pub const $id: Stream = Stream {
+            name: $name,
+            bus: $bus,
+            mcap: $mcap,
+            fleet: $fleet,
+            schema: $schema,
+            size: $size,
+        };
     };
 }
 
 // Sources.
-stream!(IMU, "imu", "piggyback/imu", "/imu", None, "piggyback.v1.ImuSample");
-stream!(FRAME, "frame", "piggyback/camera/frame", "/camera/image", None, "piggyback.v1.Frame");
+stream!(
+    IMU,
+    "imu",
+    "piggyback/imu",
+    "/imu",
+    None,
+    "piggyback.v1.ImuSample",
+    Size::Bounded(core::mem::size_of::<crate::shm::ImuSample>())
+);
+stream!(
+    FRAME,
+    "frame",
+    "piggyback/camera/frame",
+    "/camera/image",
+    None,
+    "piggyback.v1.Frame",
+    Size::Setting
+);
 stream!(
     CAMERA_INFO,
     "camera_info",
     "piggyback/camera/info",
     "/camera/info",
     None,
-    "piggyback.v1.CameraInfo"
+    "piggyback.v1.CameraInfo",
+    Size::Bounded(16 * 1024)
 );
-stream!(DEPTH, "depth", "piggyback/camera/depth", "/camera/depth", None, "piggyback.v1.DepthImage");
+stream!(
+    DEPTH,
+    "depth",
+    "piggyback/camera/depth",
+    "/camera/depth",
+    None,
+    "piggyback.v1.DepthImage",
+    Size::Growable
+);
 stream!(
     PRODUCTS_SEEN,
     "products_seen",
     "piggyback/camera/products",
     "/camera/products",
     None,
-    "piggyback.v1.VisibleProducts"
+    "piggyback.v1.VisibleProducts",
+    Size::Growable
 );
 // Stage outputs.
 stream!(
@@ -68,16 +124,26 @@ stream!(
     "piggyback/out/velocity",
     "/odometry/velocity",
     None,
-    "piggyback.v1.Velocity2D"
+    "piggyback.v1.Velocity2D",
+    Size::Bounded(16 * 1024)
 );
-stream!(POSE, "pose", "piggyback/out/pose", "/odometry/pose", Some("pose"), "piggyback.v1.Pose2D");
+stream!(
+    POSE,
+    "pose",
+    "piggyback/out/pose",
+    "/odometry/pose",
+    Some("pose"),
+    "piggyback.v1.Pose2D",
+    Size::Bounded(16 * 1024)
+);
 stream!(
     CAPTURE,
     "capture",
     "piggyback/out/capture",
     "/capture",
     Some("capture"),
-    "piggyback.v1.Capture"
+    "piggyback.v1.Capture",
+    Size::Bounded(16 * 1024)
 );
 stream!(
     TRAJECTORY,
@@ -85,7 +151,8 @@ stream!(
     "piggyback/out/trajectory",
     "/trajectory",
     Some("trajectory"),
-    "piggyback.v1.Trajectory"
+    "piggyback.v1.Trajectory",
+    Size::Growable
 );
 stream!(
     TRAJECTORY_SMOOTHED,
@@ -93,7 +160,8 @@ stream!(
     "piggyback/out/trajectory_smoothed",
     "/odometry/trajectory_smoothed",
     None,
-    "piggyback.v1.Trajectory"
+    "piggyback.v1.Trajectory",
+    Size::Growable
 );
 // The loop-closed run (frame `map`), on the same fleet topic as the live one: subscribers tell
 // them apart by `Trajectory.refined`, and the `…/trajectory` queryable answers the latest.
@@ -103,7 +171,8 @@ stream!(
     "piggyback/out/trajectory_refined",
     "/trajectory_refined",
     Some("trajectory"),
-    "piggyback.v1.Trajectory"
+    "piggyback.v1.Trajectory",
+    Size::Growable
 );
 // What the loop closure did with each run that ended: the dock tests, the decision, the
 // solver's figures.
@@ -113,9 +182,18 @@ stream!(
     "piggyback/out/closure",
     "/closure",
     Some("closure"),
-    "piggyback.v1.ClosureReport"
+    "piggyback.v1.ClosureReport",
+    Size::Growable
 );
-stream!(MAP, "map", "piggyback/out/map", "/map", Some("map"), "piggyback.v1.ObjectMap");
+stream!(
+    MAP,
+    "map",
+    "piggyback/out/map",
+    "/map",
+    Some("map"),
+    "piggyback.v1.ObjectMap",
+    Size::Growable
+);
 // What the mapping stage's live providers (a captioner, a depth model) returned for each
 // capture, stamped with the capture's frame time: a recording carries them, and its replay
 // maps from them (the `recorded` providers) without asking again.
@@ -125,7 +203,8 @@ stream!(
     "piggyback/out/perceived_products",
     "/mapping/products",
     None,
-    "piggyback.v1.VisibleProducts"
+    "piggyback.v1.VisibleProducts",
+    Size::Growable
 );
 stream!(
     PERCEIVED_DEPTH,
@@ -133,7 +212,8 @@ stream!(
     "piggyback/out/perceived_depth",
     "/mapping/depth",
     None,
-    "piggyback.v1.DepthImage"
+    "piggyback.v1.DepthImage",
+    Size::Growable
 );
 // Daemon. Run events (started, docked, ended, aborted), decided by the source's run
 // segmentation: the stages are framed by them on the bus, the recorder keeps them and the
@@ -144,7 +224,8 @@ stream!(
     "piggyback/control",
     "/control",
     Some("event"),
-    "piggyback.v1.RunEvent"
+    "piggyback.v1.RunEvent",
+    Size::Bounded(16 * 1024)
 );
 stream!(
     STATUS,
@@ -152,9 +233,10 @@ stream!(
     "piggyback/status",
     "/status",
     Some("status"),
-    "piggyback.v1.DaemonStatus"
+    "piggyback.v1.DaemonStatus",
+    Size::Growable
 );
-stream!(LOG, "log", "piggyback/log", "/log", None, "piggyback.v1.LogEntry");
+stream!(LOG, "log", "piggyback/log", "/log", None, "piggyback.v1.LogEntry", Size::Growable);
 // Ground truth written by the simulator (never published live).
 stream!(
     TRUTH_ROBOT_POSE,
@@ -162,7 +244,8 @@ stream!(
     "piggyback/truth/robot_pose",
     "/truth/robot_pose",
     None,
-    "piggyback.v1.Pose2D"
+    "piggyback.v1.Pose2D",
+    Size::Growable
 );
 stream!(
     TRUTH_PHONE_POSE,
@@ -170,7 +253,8 @@ stream!(
     "piggyback/truth/phone_pose",
     "/truth/phone_pose",
     None,
-    "piggyback.v1.Pose3D"
+    "piggyback.v1.Pose3D",
+    Size::Growable
 );
 stream!(
     TRUTH_DOCK,
@@ -178,7 +262,8 @@ stream!(
     "piggyback/truth/dock",
     "/truth/dock",
     None,
-    "piggyback.v1.Pose2D"
+    "piggyback.v1.Pose2D",
+    Size::Growable
 );
 stream!(
     TRUTH_PRODUCTS,
@@ -186,7 +271,8 @@ stream!(
     "piggyback/truth/products",
     "/truth/products",
     None,
-    "piggyback.v1.ProductList"
+    "piggyback.v1.ProductList",
+    Size::Growable
 );
 
 /// The reason of a run end that an end command caused (`…/cmd/end`); a replay of a recording

@@ -85,7 +85,7 @@ impl Publishers {
                 .iter()
                 .map(|&st| Ok((st, bus.stream_publisher(st)?)))
                 .collect::<Result<_, piggyback_sdk::bus::BusError>>()?,
-            health: bus.output_publisher(names::BUS_HEALTH)?,
+            health: bus.health_publisher()?,
         })
     }
 

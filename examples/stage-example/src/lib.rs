@@ -58,6 +58,9 @@ pub const SPEED: Stream = Stream {
     mcap: "/example/speed",
     fleet: Some("speed"),
     schema: "piggyback.v1.Velocity2D",
+    // A `Velocity2D` is a few dozen bytes: a bounded stream's publisher keeps one fixed
+    // shared-memory segment (`names::Size`).
+    size: names::Size::Bounded(1024),
 };
 
 /// The `[stages.config]` table of the stage.

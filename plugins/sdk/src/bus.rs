@@ -37,7 +37,7 @@ const WAKE_PORTS: usize = 64;
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
-use piggyback_proto::names::{self, Stream};
+use piggyback_proto::names::{self, Size, Stream};
 use piggyback_proto::shm::{FrameHeader, ImuSample, OutputHeader};
 use serde::{Deserialize, Serialize};
 
@@ -67,6 +67,10 @@ pub enum BusError {
         "bus: frame of {len} bytes exceeds bus.frame_max_bytes = {max}; raise it in the config"
     )]
     FrameTooLarge { len: usize, max: usize },
+    #[error(
+        "bus: a message of {len} bytes exceeds the {max} bytes declared for {service:?} (its stream's `size` in piggyback_proto::names; declare it `Size::Growable` if it has no bound)"
+    )]
+    TooLarge { service: &'static str, len: usize, max: usize },
     #[error("bus: cannot encode a {schema} message: {reason}")]
     Encode { schema: &'static str, reason: String },
     #[error("bus: wait failed: {reason}")]
@@ -86,10 +90,11 @@ pub struct BusOptions {
     /// Largest encoded frame, bytes.
     pub frame_max_bytes: usize,
     /// Queue length of each stage-output subscriber (messages). 64 = 6 s of the 10 Hz poses.
-    /// Memory: a publisher of a growable slice keeps a reference count per slot of every
+    /// Memory: a publisher of a growable stream keeps a reference count per slot of every
     /// segment it may grow to (255 × 8 B × subscribers × this), on the heap.
     pub output_buffer: usize,
-    /// Largest encoded stage output, bytes (a full trajectory or map can be large).
+    /// The first segment's slot of a growable stream's publisher, bytes; a larger message (a
+    /// full trajectory or map) grows it. Bounded streams use their declared bound.
     pub output_max_bytes: usize,
     /// How long a publisher retries into a full subscriber queue before dropping for it.
     #[serde(with = "millis")]
@@ -185,6 +190,15 @@ fn service_name(s: &str) -> Result<ServiceName, BusError> {
     })
 }
 
+/// Heartbeats a subscriber of [`names::BUS_HEALTH`] holds: a second of one stage's at the
+/// fastest beat (`RunnerOptions::heartbeat`), more than a second's of the source's at its 5 ms
+/// only while the subscriber is busy — and then only the newest matters.
+const HEALTH_QUEUE: usize = 8;
+
+/// Publishers gone with samples unread that one subscriber keeps reading from (see
+/// [`iceoryx2_config`]).
+const EXPIRED_CONNECTIONS: usize = 8;
+
 /// The iceoryx2 configuration of a bus with these options (never read from a file).
 pub fn iceoryx2_config(opts: &BusOptions) -> Result<Config, BusError> {
     let mut config = Config::default();
@@ -194,6 +208,12 @@ pub fn iceoryx2_config(opts: &BusOptions) -> Result<Config, BusError> {
             value: opts.prefix.clone(),
             reason: format!("{e:?} (use letters, digits and '_')"),
         })?;
+    // A subscriber keeps a slot for every publisher that left with samples it has not read
+    // yet; iceoryx2's default of 128 makes each subscriber's connection table ~0.5 MB (the
+    // daemon has some thirty). A publisher of ours leaves when its stage restarts: eight
+    // gone at once, each with unread samples, is far beyond a crash loop, and a subscriber
+    // borrows at most two samples, so no connection it still reads from is ever evicted.
+    config.defaults.publish_subscribe.subscriber_expired_connection_buffer = EXPIRED_CONNECTIONS;
     Ok(config)
 }
 
@@ -261,6 +281,7 @@ impl Bus {
 
     fn backpressure(
         &self,
+        service: &'static str,
     ) -> impl Fn(&iceoryx2::port::BackpressureInfo) -> BackpressureAction + Send + 'static {
         let limit = self.opts.block_timeout;
         // Receivers that already timed out once are dropped for at once while their queue stays
@@ -280,6 +301,7 @@ impl Bus {
             if info.elapsed_time >= limit {
                 d.insert(info.receiver_port_id, Instant::now());
                 tracing::warn!(
+                    service,
                     waited = ?info.elapsed_time,
                     receiver = info.receiver_port_id,
                     "a subscriber's queue stayed full; dropping samples for it for {DEGRADED_FOR:?}"
@@ -318,7 +340,7 @@ impl Bus {
         let publisher = factory
             .publisher_builder()
             .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
-            .set_backpressure_handler(self.backpressure())
+            .set_backpressure_handler(self.backpressure(s))
             .create()
             .map_err(|e| BusError::Port {
                 service: s.into(),
@@ -373,6 +395,13 @@ impl Bus {
         if service == names::BUS_HEALTH { self.opts.max_subscribers * 2 } else { 2 }
     }
 
+    /// The queue of each subscriber of a slice service: the heartbeats' newest matter (their
+    /// queue overflows safely, dropping the oldest), so theirs is short; every queue slot costs
+    /// memory in each publisher, subscriber and connection of the service.
+    fn queue_for(&self, service: &str) -> usize {
+        if service == names::BUS_HEALTH { HEALTH_QUEUE } else { self.opts.output_buffer }
+    }
+
     /// Publisher of camera frames.
     pub fn frame_publisher(&self) -> Result<FramePublisher, BusError> {
         let s = names::BUS_FRAME;
@@ -381,7 +410,7 @@ impl Bus {
             .publisher_builder()
             .initial_max_slice_len(self.opts.frame_max_bytes)
             .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
-            .set_backpressure_handler(self.backpressure())
+            .set_backpressure_handler(self.backpressure(s))
             .create()
             .map_err(|e| BusError::Port {
                 service: s.into(),
@@ -411,40 +440,58 @@ impl Bus {
         Ok(FrameSubscriber { service: s, subscriber, gaps: GapTracker::default() })
     }
 
-    /// Publisher of protobuf messages on a bus service (a stage output, or the health service).
-    pub fn output_publisher(&self, service: &'static str) -> Result<OutputPublisher, BusError> {
+    /// Publisher of protobuf messages on a bus service (a stage output, a side channel, the
+    /// run control, the health service), its messages at most `size`.
+    pub fn output_publisher(
+        &self,
+        service: &'static str,
+        size: Size,
+    ) -> Result<OutputPublisher, BusError> {
         let factory = self.slice_factory::<OutputHeader>(
             service,
-            self.opts.output_buffer,
+            self.queue_for(service),
             self.publishers_for(service),
             history_for(service),
         )?;
+        // A bounded stream keeps one fixed segment: iceoryx2 then keeps one segment's
+        // bookkeeping per publisher, subscriber and connection instead of 255.
+        let (slot, strategy, max) = match size {
+            Size::Bounded(n) => (n, AllocationStrategy::Static, Some(n)),
+            Size::Growable | Size::Setting => {
+                (self.opts.output_max_bytes, AllocationStrategy::PowerOfTwo, None)
+            }
+        };
         let publisher = factory
             .publisher_builder()
-            .initial_max_slice_len(self.opts.output_max_bytes)
-            .allocation_strategy(AllocationStrategy::PowerOfTwo)
+            .initial_max_slice_len(slot)
+            .allocation_strategy(strategy)
             .backpressure_strategy(BackpressureStrategy::RetryUntilDelivered)
-            .set_backpressure_handler(self.backpressure())
+            .set_backpressure_handler(self.backpressure(service))
             .create()
             .map_err(|e| BusError::Port {
                 service: service.into(),
                 port: "publisher",
                 reason: format!("{e:?}"),
             })?;
-        Ok(OutputPublisher { service, publisher, wake: self.wake_notifier()?, seq: 0 })
+        Ok(OutputPublisher { service, publisher, wake: self.wake_notifier()?, seq: 0, max })
+    }
+
+    /// Publisher of [`piggyback_proto::pb::StageStatus`] heartbeats on [`names::BUS_HEALTH`].
+    pub fn health_publisher(&self) -> Result<OutputPublisher, BusError> {
+        self.output_publisher(names::BUS_HEALTH, names::HEALTH_SIZE)
     }
 
     /// Subscriber of protobuf messages on a bus service.
     pub fn output_subscriber(&self, service: &'static str) -> Result<OutputSubscriber, BusError> {
         let factory = self.slice_factory::<OutputHeader>(
             service,
-            self.opts.output_buffer,
+            self.queue_for(service),
             self.publishers_for(service),
             history_for(service),
         )?;
         let subscriber = factory
             .subscriber_builder()
-            .buffer_size(self.opts.output_buffer)
+            .buffer_size(self.queue_for(service))
             .history_request(history_for(service))
             .create()
             .map_err(|e| BusError::Port {
@@ -457,7 +504,7 @@ impl Bus {
 
     /// Publisher of a stage-output stream.
     pub fn stream_publisher(&self, stream: &'static Stream) -> Result<OutputPublisher, BusError> {
-        self.output_publisher(stream.bus)
+        self.output_publisher(stream.bus, stream.size)
     }
 
     /// Subscriber of a stage-output stream.
@@ -662,8 +709,11 @@ impl<H: std::fmt::Debug + ZeroCopySend + Sequenced + 'static> SliceSubscriber<H>
     pub fn try_recv(&mut self) -> Result<Option<iceoryx2::sample::Sample<Svc, [u8], H>>, BusError> {
         match self.subscriber.receive() {
             Ok(Some(sample)) => {
-                let seq = sample.user_header().seq();
-                self.gaps.observe(self.service, sample.header().publisher_id().value(), seq);
+                // Heartbeats overflow by design (the newest matters): no gap to tell.
+                if self.service != names::BUS_HEALTH {
+                    let seq = sample.user_header().seq();
+                    self.gaps.observe(self.service, sample.header().publisher_id().value(), seq);
+                }
                 Ok(Some(sample))
             }
             Ok(None) => Ok(None),
@@ -683,6 +733,8 @@ pub struct OutputPublisher {
     publisher: Publisher<Svc, [u8], OutputHeader>,
     wake: Notifier<Svc>,
     seq: u64,
+    /// The stream's bound, bytes (none: growable).
+    max: Option<usize>,
 }
 
 impl OutputPublisher {
@@ -731,6 +783,9 @@ impl OutputPublisher {
             service: self.service.into(),
             reason: format!("{e:?}"),
         };
+        if let Some(max) = self.max.filter(|&max| len > max) {
+            return Err(BusError::TooLarge { service: self.service, len, max });
+        }
         let mut loan = self.publisher.loan_slice(len).map_err(|e| err(&e))?;
         *loan.user_header_mut() = OutputHeader { t_ns, seq, key_ns };
         fill(loan.payload_mut())?;
@@ -794,4 +849,177 @@ fn shm_ranges() -> Vec<(usize, usize)> {
             Some((usize::from_str_radix(lo, 16).ok()?, usize::from_str_radix(hi, 16).ok()?))
         })
         .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use piggyback_proto::pb;
+
+    fn bus(tag: &str) -> Bus {
+        let opts = BusOptions {
+            prefix: format!("pbu_{tag}_{}_", std::process::id()),
+            ..Default::default()
+        };
+        Bus::open("test", &opts).unwrap()
+    }
+
+    fn receive_all(sub: &mut OutputSubscriber) -> Vec<pb::Trajectory> {
+        let mut got = Vec::new();
+        while let Some(s) = sub.try_recv().unwrap() {
+            got.push(prost::Message::decode(s.payload()).unwrap());
+        }
+        got
+    }
+
+    fn trajectory(poses: usize) -> pb::Trajectory {
+        pb::Trajectory {
+            run_id: "r".into(),
+            poses: (0..poses)
+                .map(|i| pb::Pose2D { t_ns: i as u64, x: i as f64, ..Default::default() })
+                .collect(),
+            refined: false,
+        }
+    }
+
+    #[test]
+    fn a_bounded_stream_refuses_a_message_over_its_bound_and_carries_one_at_it() {
+        static S: Stream = Stream {
+            name: "bounded",
+            bus: "piggyback/test/bounded",
+            mcap: "/test/bounded",
+            fleet: None,
+            schema: "piggyback.v1.Trajectory",
+            size: Size::Bounded(256),
+        };
+        let bus = bus("bounded");
+        let mut publisher = bus.stream_publisher(&S).unwrap();
+        let mut sub = bus.stream_subscriber(&S).unwrap();
+        let fits = (1..100).map(trajectory).take_while(|t| prost::Message::encoded_len(t) <= 256);
+        let at_bound = fits.last().unwrap();
+        publisher.publish(1, &at_bound).unwrap();
+        let over = trajectory(at_bound.poses.len() + 1);
+        let len = prost::Message::encoded_len(&over);
+        match publisher.publish(2, &over) {
+            Err(BusError::TooLarge { service, len: l, max: 256 }) => {
+                assert_eq!((service, l), (S.bus, len));
+            }
+            other => panic!("not refused: {other:?}"),
+        }
+        // The refusal costs nothing: the next message goes out, numbered on.
+        publisher.publish(3, &trajectory(1)).unwrap();
+        let got = receive_all(&mut sub);
+        assert_eq!(got, vec![at_bound, trajectory(1)]);
+    }
+
+    #[test]
+    fn a_growable_stream_carries_a_message_many_times_its_first_segment() {
+        static S: Stream = Stream {
+            name: "growable",
+            bus: "piggyback/test/growable",
+            mcap: "/test/growable",
+            fleet: None,
+            schema: "piggyback.v1.Trajectory",
+            size: Size::Growable,
+        };
+        let bus = bus("growable");
+        let mut publisher = bus.stream_publisher(&S).unwrap();
+        let mut sub = bus.stream_subscriber(&S).unwrap();
+        let big = trajectory(20_000);
+        assert!(prost::Message::encoded_len(&big) > 4 * BusOptions::default().output_max_bytes);
+        publisher.publish(1, &trajectory(3)).unwrap();
+        publisher.publish(2, &big).unwrap();
+        assert_eq!(receive_all(&mut sub), vec![trajectory(3), big]);
+    }
+
+    #[test]
+    fn every_bounded_stream_holds_its_fullest_message() {
+        // Every field set, names and ids far longer than any the daemon makes (a run id is
+        // `<store>-<robot>-<seconds>`, a frame id a REP-105 name).
+        let long = |n: usize| "x".repeat(n);
+        let bound = |s: &Stream| match s.size {
+            Size::Bounded(max) => max,
+            other => panic!("{} is {other:?}", s.name),
+        };
+        let pose = pb::Pose2D {
+            t_ns: u64::MAX,
+            x: f64::MAX,
+            y: f64::MAX,
+            yaw: f64::MAX,
+            covariance: vec![f64::MAX; 9],
+            frame_id: long(256),
+            yaw_rate_bias: Some(f64::MAX),
+        };
+        let fullest: [(&Stream, usize); 5] = [
+            (&names::POSE, prost::Message::encoded_len(&pose)),
+            (
+                &names::VELOCITY,
+                prost::Message::encoded_len(&pb::Velocity2D {
+                    t_ns: u64::MAX,
+                    vx: f64::MAX,
+                    vy: f64::MAX,
+                    covariance: vec![f64::MAX; 4],
+                    frame_id: long(256),
+                    ..Default::default()
+                }),
+            ),
+            (
+                &names::CAMERA_INFO,
+                prost::Message::encoded_len(&pb::CameraInfo {
+                    t_ns: u64::MAX,
+                    width: u32::MAX,
+                    height: u32::MAX,
+                    fx: f64::MAX,
+                    fy: f64::MAX,
+                    cx: f64::MAX,
+                    cy: f64::MAX,
+                    base_t_optical: Some(pb::Vector3 { x: 1.0, y: 1.0, z: 1.0 }),
+                    base_q_optical: Some(pb::Quaternion { w: 1.0, x: 1.0, y: 1.0, z: 1.0 }),
+                }),
+            ),
+            (
+                &names::CAPTURE,
+                prost::Message::encoded_len(&pb::Capture {
+                    id: u64::MAX,
+                    t_ns: u64::MAX,
+                    pose: Some(pose.clone()),
+                    frame_t_ns: u64::MAX,
+                    frame_seq: u64::MAX,
+                    run_id: long(1024),
+                    image: long(2048),
+                    sha256: long(64),
+                }),
+            ),
+            (
+                &names::CONTROL,
+                prost::Message::encoded_len(&pb::RunEvent {
+                    run_id: long(1024),
+                    t_ns: u64::MAX,
+                    kind: pb::run_event::Kind::Ended as i32,
+                    reason: long(4096),
+                }),
+            ),
+        ];
+        for (stream, len) in fullest {
+            assert!(len <= bound(stream), "{}: {len} B against {} B", stream.name, bound(stream));
+        }
+        let status = pb::StageStatus {
+            name: long(256),
+            mode: long(64),
+            last_error: long(names::MAX_ERROR_BYTES),
+            outputs: (0..32)
+                .map(|_| pb::StreamDecl {
+                    name: long(64),
+                    bus: long(128),
+                    mcap: long(128),
+                    fleet: long(64),
+                    schema: long(128),
+                    ..Default::default()
+                })
+                .collect(),
+            ..Default::default()
+        };
+        let Size::Bounded(health) = names::HEALTH_SIZE else { panic!("health is not bounded") };
+        assert!(prost::Message::encoded_len(&status) <= health);
+    }
 }

@@ -226,9 +226,15 @@ impl Host {
     /// key), so the source's streams are complete through `seen − 1`, its control through
     /// `seen`; its heartbeats say more when nothing comes. A stage's stream: its producer's
     /// heartbeat, or the key it last sent − 1.
+    /// An input the stage does not read (the IMU of a stage of frames and poses) is complete:
+    /// it never holds a head back. (It once did: a stage of frames waited on the IMU's
+    /// watermark, which only the source's heartbeat moves, while the source, blocked on that
+    /// stage's full frame queue, could not beat — 20 s stalled and 5 s of frames dropped.)
     fn complete(&self, k: usize, seen: u64, now: Instant) -> u64 {
         let source = self.producers.source_ns();
         match k {
+            1 if self.imu.is_none() && self.early.is_empty() => u64::MAX,
+            2 if self.frames.is_none() => u64::MAX,
             0 => source.max(seen),
             1 | 2 => source.max(seen.saturating_sub(1)),
             k => {
@@ -586,7 +592,8 @@ struct Beat {
 
 impl Beat {
     /// Publishes `st` now and keeps it as the picture the thread beats with.
-    fn publish(&self, st: pb::StageStatus) -> Result<(), BusError> {
+    fn publish(&self, mut st: pb::StageStatus) -> Result<(), BusError> {
+        cut_text(&mut st.last_error, names::MAX_ERROR_BYTES);
         let r = self.publisher.lock().unwrap_or_else(PoisonError::into_inner).publish(st.t_ns, &st);
         *self.snapshot.lock().unwrap_or_else(PoisonError::into_inner) = st;
         r.map(|_| ())
@@ -602,6 +609,20 @@ impl Beat {
         self.publisher.lock().unwrap_or_else(PoisonError::into_inner).publish(st.t_ns, &st)?;
         Ok(())
     }
+}
+
+/// Cuts `text` to at most `max` bytes at a character boundary, marking the cut with `…`.
+fn cut_text(text: &mut String, max: usize) {
+    if text.len() <= max {
+        return;
+    }
+    let mark = "…";
+    let mut end = max.saturating_sub(mark.len());
+    while !text.is_char_boundary(end) {
+        end -= 1;
+    }
+    text.truncate(end);
+    text.push_str(mark);
 }
 
 /// Beats every `period` on a thread of its own, from before the stage starts until dropped.
@@ -680,7 +701,7 @@ pub fn run_built(
     let _enter = span.enter();
     let bus = Bus::open(&format!("stage-{name}"), bus_opts)?;
     let beat = Arc::new(Beat {
-        publisher: Mutex::new(bus.output_publisher(names::BUS_HEALTH)?),
+        publisher: Mutex::new(bus.health_publisher()?),
         snapshot: Mutex::new(pb::StageStatus {
             name: name.to_string(),
             state: stage_status::State::Starting as i32,
@@ -976,5 +997,23 @@ pub fn launch_main(
             eprintln!("error: {text}");
             1
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::cut_text;
+
+    #[test]
+    fn a_long_error_is_cut_at_a_character_boundary_and_marked() {
+        let mut short = "captioner down".to_string();
+        cut_text(&mut short, 64);
+        assert_eq!(short, "captioner down");
+        // 'é' is two bytes: a cut at an odd byte would split one.
+        let mut long = "é".repeat(100);
+        cut_text(&mut long, 51);
+        assert!(long.len() <= 51, "{} bytes", long.len());
+        assert!(long.ends_with('…'));
+        assert_eq!(long.trim_end_matches('…'), "é".repeat(24));
     }
 }
