@@ -427,6 +427,7 @@ fn intern(d: &pb::StreamDecl) -> &'static Stream {
             && s.mcap == d.mcap
             && s.schema == d.schema
             && s.fleet.unwrap_or("") == d.fleet
+            && s.rate_hz == d.rate_hz
     };
     if let Some(s) = names::ALL.iter().find(|s| same(s)) {
         return s;
@@ -448,6 +449,7 @@ fn intern(d: &pb::StreamDecl) -> &'static Stream {
         // The daemon only subscribes to a third-party stream; its publisher's bound is the
         // stage's own declaration (a subscriber needs none).
         size: names::Size::Growable,
+        rate_hz: d.rate_hz,
     }));
     seen.push(s);
     s

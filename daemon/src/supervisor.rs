@@ -91,7 +91,7 @@ impl Supervisor {
         daemon_bus: &bus::Bus,
     ) -> anyhow::Result<Self> {
         let exe = std::env::current_exe()?;
-        let health = daemon_bus.output_subscriber(piggyback_proto::names::BUS_HEALTH)?;
+        let health = daemon_bus.health_subscriber()?;
         let stages = stages
             .iter()
             .filter(|s| s.enabled)

@@ -30,6 +30,10 @@ pub struct Stream {
     pub schema: &'static str,
     /// How large one message may be on the bus: what its publisher's shared memory is sized by.
     pub size: Size,
+    /// The most messages a second it carries at real time (0: a few a run); its subscribers'
+    /// queues on the bus are sized by it (`piggyback_sdk::bus`). The truth streams are never
+    /// on the bus (0).
+    pub rate_hz: u32,
 }
 
 /// The largest message of a stream, as its bus publisher allocates for it.
@@ -58,7 +62,7 @@ impl Stream {
 }
 
 macro_rules! stream {
-    ($id:ident, $name:literal, $bus:literal, $mcap:literal, $fleet:expr, $schema:literal, $size:expr) => {
+    ($id:ident, $name:literal, $bus:literal, $mcap:literal, $fleet:expr, $schema:literal, $size:expr, $rate:literal) => {
         #[doc = concat!("`", $name, "`: MCAP `", $mcap, "`, `", $schema, "`.")]
         pub const $id: Stream = Stream {
             name: $name,
@@ -67,6 +71,7 @@ macro_rules! stream {
             fleet: $fleet,
             schema: $schema,
             size: $size,
+            rate_hz: $rate,
         };
     };
 }
@@ -79,7 +84,8 @@ stream!(
     "/imu",
     None,
     "piggyback.v1.ImuSample",
-    Size::Bounded(core::mem::size_of::<crate::shm::ImuSample>())
+    Size::Bounded(core::mem::size_of::<crate::shm::ImuSample>()),
+    400
 );
 stream!(
     FRAME,
@@ -88,7 +94,8 @@ stream!(
     "/camera/image",
     None,
     "piggyback.v1.Frame",
-    Size::Setting
+    Size::Setting,
+    30
 );
 stream!(
     CAMERA_INFO,
@@ -97,7 +104,8 @@ stream!(
     "/camera/info",
     None,
     "piggyback.v1.CameraInfo",
-    Size::Bounded(16 * 1024)
+    Size::Bounded(16 * 1024),
+    30
 );
 stream!(
     DEPTH,
@@ -106,7 +114,8 @@ stream!(
     "/camera/depth",
     None,
     "piggyback.v1.DepthImage",
-    Size::Growable
+    Size::Growable,
+    30
 );
 stream!(
     PRODUCTS_SEEN,
@@ -115,7 +124,8 @@ stream!(
     "/camera/products",
     None,
     "piggyback.v1.VisibleProducts",
-    Size::Growable
+    Size::Growable,
+    30
 );
 // Stage outputs.
 stream!(
@@ -125,7 +135,8 @@ stream!(
     "/odometry/velocity",
     None,
     "piggyback.v1.Velocity2D",
-    Size::Bounded(16 * 1024)
+    Size::Bounded(16 * 1024),
+    10
 );
 stream!(
     POSE,
@@ -134,7 +145,8 @@ stream!(
     "/odometry/pose",
     Some("pose"),
     "piggyback.v1.Pose2D",
-    Size::Bounded(16 * 1024)
+    Size::Bounded(16 * 1024),
+    10
 );
 stream!(
     CAPTURE,
@@ -143,7 +155,8 @@ stream!(
     "/capture",
     Some("capture"),
     "piggyback.v1.Capture",
-    Size::Bounded(16 * 1024)
+    Size::Bounded(16 * 1024),
+    2
 );
 stream!(
     TRAJECTORY,
@@ -152,7 +165,8 @@ stream!(
     "/trajectory",
     Some("trajectory"),
     "piggyback.v1.Trajectory",
-    Size::Growable
+    Size::Growable,
+    0
 );
 stream!(
     TRAJECTORY_SMOOTHED,
@@ -161,7 +175,8 @@ stream!(
     "/odometry/trajectory_smoothed",
     None,
     "piggyback.v1.Trajectory",
-    Size::Growable
+    Size::Growable,
+    0
 );
 // The loop-closed run (frame `map`), on the same fleet topic as the live one: subscribers tell
 // them apart by `Trajectory.refined`, and the `…/trajectory` queryable answers the latest.
@@ -172,7 +187,8 @@ stream!(
     "/trajectory_refined",
     Some("trajectory"),
     "piggyback.v1.Trajectory",
-    Size::Growable
+    Size::Growable,
+    0
 );
 // What the loop closure did with each run that ended: the dock tests, the decision, the
 // solver's figures.
@@ -183,7 +199,8 @@ stream!(
     "/closure",
     Some("closure"),
     "piggyback.v1.ClosureReport",
-    Size::Growable
+    Size::Growable,
+    0
 );
 stream!(
     MAP,
@@ -192,7 +209,8 @@ stream!(
     "/map",
     Some("map"),
     "piggyback.v1.ObjectMap",
-    Size::Growable
+    Size::Growable,
+    0
 );
 // What the mapping stage's live providers (a captioner, a depth model) returned for each
 // capture, stamped with the capture's frame time: a recording carries them, and its replay
@@ -204,7 +222,8 @@ stream!(
     "/mapping/products",
     None,
     "piggyback.v1.VisibleProducts",
-    Size::Growable
+    Size::Growable,
+    2
 );
 stream!(
     PERCEIVED_DEPTH,
@@ -213,7 +232,8 @@ stream!(
     "/mapping/depth",
     None,
     "piggyback.v1.DepthImage",
-    Size::Growable
+    Size::Growable,
+    2
 );
 // Daemon. Run events (started, docked, ended, aborted), decided by the source's run
 // segmentation: the stages are framed by them on the bus, the recorder keeps them and the
@@ -225,7 +245,8 @@ stream!(
     "/control",
     Some("event"),
     "piggyback.v1.RunEvent",
-    Size::Bounded(16 * 1024)
+    Size::Bounded(16 * 1024),
+    0
 );
 stream!(
     STATUS,
@@ -234,9 +255,10 @@ stream!(
     "/status",
     Some("status"),
     "piggyback.v1.DaemonStatus",
-    Size::Growable
+    Size::Growable,
+    1
 );
-stream!(LOG, "log", "piggyback/log", "/log", None, "piggyback.v1.LogEntry", Size::Growable);
+stream!(LOG, "log", "piggyback/log", "/log", None, "piggyback.v1.LogEntry", Size::Growable, 10);
 // Ground truth written by the simulator (never published live).
 stream!(
     TRUTH_ROBOT_POSE,
@@ -245,7 +267,8 @@ stream!(
     "/truth/robot_pose",
     None,
     "piggyback.v1.Pose2D",
-    Size::Growable
+    Size::Growable,
+    0
 );
 stream!(
     TRUTH_PHONE_POSE,
@@ -254,7 +277,8 @@ stream!(
     "/truth/phone_pose",
     None,
     "piggyback.v1.Pose3D",
-    Size::Growable
+    Size::Growable,
+    0
 );
 stream!(
     TRUTH_DOCK,
@@ -263,7 +287,8 @@ stream!(
     "/truth/dock",
     None,
     "piggyback.v1.Pose2D",
-    Size::Growable
+    Size::Growable,
+    0
 );
 stream!(
     TRUTH_PRODUCTS,
@@ -272,7 +297,8 @@ stream!(
     "/truth/products",
     None,
     "piggyback.v1.ProductList",
-    Size::Growable
+    Size::Growable,
+    0
 );
 
 /// The reason of a run end that an end command caused (`…/cmd/end`); a replay of a recording

@@ -79,7 +79,7 @@ impl Publishers {
             frames: bus.frame_publisher()?,
             control: bus.stream_publisher(&names::CONTROL)?,
             poses: bus.stream_subscriber(&names::POSE)?,
-            heartbeats: bus.output_subscriber(names::BUS_HEALTH)?,
+            heartbeats: bus.health_subscriber()?,
             producers: Producers::new(Instant::now()),
             side: SIDE_CHANNELS
                 .iter()

@@ -61,6 +61,8 @@ pub const SPEED: Stream = Stream {
     // A `Velocity2D` is a few dozen bytes: a bounded stream's publisher keeps one fixed
     // shared-memory segment (`names::Size`).
     size: names::Size::Bounded(1024),
+    // At most once a window (1 s by default; a shorter window publishes more often).
+    rate_hz: 10,
 };
 
 /// The `[stages.config]` table of the stage.

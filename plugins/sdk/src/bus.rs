@@ -89,9 +89,10 @@ pub struct BusOptions {
     pub frame_buffer: usize,
     /// Largest encoded frame, bytes.
     pub frame_max_bytes: usize,
-    /// Queue length of each stage-output subscriber (messages). 64 = 6 s of the 10 Hz poses.
-    /// Memory: a publisher of a growable stream keeps a reference count per slot of every
-    /// segment it may grow to (255 × 8 B × subscribers × this), on the heap.
+    /// The longest queue of a stream's subscriber (messages): a stream's is its declared rate
+    /// × [`OUTPUT_QUEUE_S`], at least [`MIN_OUTPUT_QUEUE`], at most this. 64 = 6.4 s of the
+    /// 10 Hz poses. Memory: a publisher of a growable stream keeps a reference count per slot
+    /// of every segment it may grow to (255 × 8 B × subscribers × its queue), on the heap.
     pub output_buffer: usize,
     /// The first segment's slot of a growable stream's publisher, bytes; a larger message (a
     /// full trajectory or map) grows it. Bounded streams use their declared bound.
@@ -190,9 +191,18 @@ fn service_name(s: &str) -> Result<ServiceName, BusError> {
     })
 }
 
-/// Heartbeats a subscriber of [`names::BUS_HEALTH`] holds: a second of one stage's at the
-/// fastest beat (`RunnerOptions::heartbeat`), more than a second's of the source's at its 5 ms
-/// only while the subscriber is busy — and then only the newest matters.
+/// How long a subscriber of a stream may fall behind its declared rate before its publisher
+/// waits on it (`bus.block_timeout`, then drops for it): 64 of the 10 Hz poses.
+pub const OUTPUT_QUEUE_S: f64 = 6.4;
+
+/// The shortest queue of a stream (a stream of a few messages a run: its end's burst, with
+/// the loop-closed copies, fits many times over).
+pub const MIN_OUTPUT_QUEUE: usize = 16;
+
+/// Heartbeats a subscriber of [`names::BUS_HEALTH`] holds of each publisher: under a second of
+/// a stage's (`RunnerOptions::heartbeat`, 100 ms), 40 ms of the source's at full speed (every
+/// 5 ms). The queue overflows safely, dropping the oldest: only the newest matters (a
+/// watermark, a state).
 const HEALTH_QUEUE: usize = 8;
 
 /// Publishers gone with samples unread that one subscriber keeps reading from (see
@@ -395,13 +405,6 @@ impl Bus {
         if service == names::BUS_HEALTH { self.opts.max_subscribers * 2 } else { 2 }
     }
 
-    /// The queue of each subscriber of a slice service: the heartbeats' newest matter (their
-    /// queue overflows safely, dropping the oldest), so theirs is short; every queue slot costs
-    /// memory in each publisher, subscriber and connection of the service.
-    fn queue_for(&self, service: &str) -> usize {
-        if service == names::BUS_HEALTH { HEALTH_QUEUE } else { self.opts.output_buffer }
-    }
-
     /// Publisher of camera frames.
     pub fn frame_publisher(&self) -> Result<FramePublisher, BusError> {
         let s = names::BUS_FRAME;
@@ -441,15 +444,17 @@ impl Bus {
     }
 
     /// Publisher of protobuf messages on a bus service (a stage output, a side channel, the
-    /// run control, the health service), its messages at most `size`.
-    pub fn output_publisher(
+    /// run control, the health service), its messages at most `size`, each subscriber's
+    /// queue `queue` long.
+    fn output_publisher(
         &self,
         service: &'static str,
         size: Size,
+        queue: usize,
     ) -> Result<OutputPublisher, BusError> {
         let factory = self.slice_factory::<OutputHeader>(
             service,
-            self.queue_for(service),
+            queue,
             self.publishers_for(service),
             history_for(service),
         )?;
@@ -476,22 +481,21 @@ impl Bus {
         Ok(OutputPublisher { service, publisher, wake: self.wake_notifier()?, seq: 0, max })
     }
 
-    /// Publisher of [`piggyback_proto::pb::StageStatus`] heartbeats on [`names::BUS_HEALTH`].
-    pub fn health_publisher(&self) -> Result<OutputPublisher, BusError> {
-        self.output_publisher(names::BUS_HEALTH, names::HEALTH_SIZE)
-    }
-
-    /// Subscriber of protobuf messages on a bus service.
-    pub fn output_subscriber(&self, service: &'static str) -> Result<OutputSubscriber, BusError> {
+    /// Subscriber of protobuf messages on a bus service, its queue `queue` long.
+    fn output_subscriber(
+        &self,
+        service: &'static str,
+        queue: usize,
+    ) -> Result<OutputSubscriber, BusError> {
         let factory = self.slice_factory::<OutputHeader>(
             service,
-            self.queue_for(service),
+            queue,
             self.publishers_for(service),
             history_for(service),
         )?;
         let subscriber = factory
             .subscriber_builder()
-            .buffer_size(self.queue_for(service))
+            .buffer_size(queue)
             .history_request(history_for(service))
             .create()
             .map_err(|e| BusError::Port {
@@ -502,14 +506,33 @@ impl Bus {
         Ok(OutputSubscriber { service, subscriber, gaps: GapTracker::default() })
     }
 
-    /// Publisher of a stage-output stream.
-    pub fn stream_publisher(&self, stream: &'static Stream) -> Result<OutputPublisher, BusError> {
-        self.output_publisher(stream.bus, stream.size)
+    /// Publisher of [`piggyback_proto::pb::StageStatus`] heartbeats on [`names::BUS_HEALTH`].
+    pub fn health_publisher(&self) -> Result<OutputPublisher, BusError> {
+        self.output_publisher(names::BUS_HEALTH, names::HEALTH_SIZE, HEALTH_QUEUE)
     }
 
-    /// Subscriber of a stage-output stream.
+    /// Subscriber of the heartbeats on [`names::BUS_HEALTH`].
+    pub fn health_subscriber(&self) -> Result<OutputSubscriber, BusError> {
+        self.output_subscriber(names::BUS_HEALTH, HEALTH_QUEUE)
+    }
+
+    /// Publisher of a stream (a stage output, a side channel, the run control).
+    pub fn stream_publisher(&self, stream: &'static Stream) -> Result<OutputPublisher, BusError> {
+        self.output_publisher(stream.bus, stream.size, self.stream_queue(stream))
+    }
+
+    /// Subscriber of a stream.
     pub fn stream_subscriber(&self, stream: &'static Stream) -> Result<OutputSubscriber, BusError> {
-        self.output_subscriber(stream.bus)
+        self.output_subscriber(stream.bus, self.stream_queue(stream))
+    }
+
+    /// Each subscriber's queue of a stream, from the rate it declares: [`OUTPUT_QUEUE_S`] of
+    /// its messages, at least [`MIN_OUTPUT_QUEUE`], at most `bus.output_buffer` (the ceiling
+    /// wins). Every queue
+    /// slot costs memory in each publisher, subscriber and connection of the stream.
+    pub fn stream_queue(&self, stream: &Stream) -> usize {
+        let q = (f64::from(stream.rate_hz) * OUTPUT_QUEUE_S).ceil() as usize;
+        q.max(MIN_OUTPUT_QUEUE).min(self.opts.output_buffer).max(1)
     }
 }
 
@@ -891,6 +914,7 @@ mod tests {
             fleet: None,
             schema: "piggyback.v1.Trajectory",
             size: Size::Bounded(256),
+            rate_hz: 0,
         };
         let bus = bus("bounded");
         let mut publisher = bus.stream_publisher(&S).unwrap();
@@ -921,6 +945,7 @@ mod tests {
             fleet: None,
             schema: "piggyback.v1.Trajectory",
             size: Size::Growable,
+            rate_hz: 0,
         };
         let bus = bus("growable");
         let mut publisher = bus.stream_publisher(&S).unwrap();
@@ -930,6 +955,26 @@ mod tests {
         publisher.publish(1, &trajectory(3)).unwrap();
         publisher.publish(2, &big).unwrap();
         assert_eq!(receive_all(&mut sub), vec![trajectory(3), big]);
+    }
+
+    #[test]
+    fn a_streams_queue_is_its_rate_over_six_seconds_within_the_bounds() {
+        let bus = bus("queues");
+        // 10 Hz × 6.4 s; the per-frame streams at the longest; the per-run and per-capture
+        // streams at the shortest
+        assert_eq!(bus.stream_queue(&names::POSE), 64);
+        assert_eq!(bus.stream_queue(&names::CAMERA_INFO), BusOptions::default().output_buffer);
+        assert_eq!(bus.stream_queue(&names::CAPTURE), MIN_OUTPUT_QUEUE);
+        assert_eq!(bus.stream_queue(&names::TRAJECTORY_REFINED), MIN_OUTPUT_QUEUE);
+        // `bus.output_buffer` is the ceiling, below the floor too
+        let opts = BusOptions {
+            prefix: format!("pbu_q2_{}_", std::process::id()),
+            output_buffer: 4,
+            ..Default::default()
+        };
+        let small = Bus::open("test", &opts).unwrap();
+        assert_eq!(small.stream_queue(&names::POSE), 4);
+        assert_eq!(small.stream_queue(&names::CAPTURE), 4);
     }
 
     #[test]

@@ -761,7 +761,7 @@ pub fn run_built(
         early: VecDeque::new(),
         control_q: VecDeque::new(),
         merge: Merge::new(FIRST_STREAM + inputs.streams.len()),
-        health: bus.output_subscriber(names::BUS_HEALTH)?,
+        health: bus.health_subscriber()?,
         producers: Producers::new(Instant::now()),
         seen_ns: 0,
         last_key: vec![0; inputs.streams.len()],

@@ -156,6 +156,7 @@ impl OutputDecl {
             schema: self.stream.schema.to_string(),
             record: self.record,
             publish: self.publish && self.stream.fleet.is_some(),
+            rate_hz: self.stream.rate_hz,
         }
     }
 }
