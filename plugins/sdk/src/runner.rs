@@ -226,6 +226,7 @@ impl Host {
     /// key), so the source's streams are complete through `seen − 1`, its control through
     /// `seen`; its heartbeats say more when nothing comes. A stage's stream: its producer's
     /// heartbeat, or the key it last sent − 1.
+    ///
     /// An input the stage does not read (the IMU of a stage of frames and poses) is complete:
     /// it never holds a head back. (It once did: a stage of frames waited on the IMU's
     /// watermark, which only the source's heartbeat moves, while the source, blocked on that
