@@ -134,6 +134,36 @@ fn live_and_replay_give_the_same_bytes_for_every_stage_on_the_demo() {
     assert!(n(names::CAPTURE.mcap) > 20, "{counts:?}");
     assert_eq!(n(names::TRAJECTORY_REFINED.mcap), 1, "{counts:?}");
     assert!(n(names::MAP.mcap) >= 2, "the run's end map and the loop-closed one: {counts:?}");
+    assert_declared_rates(&rec);
+}
+
+/// Every stream of a recording keeps the rate it declares (`names::Stream::rate_hz`, which
+/// sizes its queues on the bus): at most that many messages in any second of data time, and a
+/// stream of a few a run (0) at most half the shortest queue over the demo's one run.
+fn assert_declared_rates(rec: &Path) {
+    let r = Reader::open(rec).unwrap();
+    let mut times: std::collections::HashMap<String, Vec<u64>> = Default::default();
+    for m in r.messages().unwrap() {
+        let m = m.unwrap();
+        times.entry(m.topic.to_string()).or_default().push(m.log_time_ns);
+    }
+    for stream in names::ALL {
+        let Some(t) = times.get_mut(stream.mcap) else { continue };
+        t.sort_unstable();
+        if stream.rate_hz == 0 {
+            let most = piggyback_sdk::bus::MIN_OUTPUT_QUEUE / 2;
+            assert!(t.len() <= most, "{}: {} in one run, more than {most}", stream.name, t.len());
+            continue;
+        }
+        let (mut lo, mut most) = (0, 0);
+        for hi in 0..t.len() {
+            while t[hi] - t[lo] >= 1_000_000_000 {
+                lo += 1;
+            }
+            most = most.max(hi - lo + 1);
+        }
+        assert!(most as u32 <= stream.rate_hz, "{}: {most} in a second", stream.name);
+    }
 }
 
 #[test]

@@ -127,7 +127,8 @@ stream!(
     Size::Growable,
     30
 );
-// Stage outputs.
+// Stage outputs. The odometry's 10 Hz (every 5 samples at 50 Hz) has up to 11 in a second of a
+// phone's jittered stamps (tests/pipeline.rs `assert_declared_rates`): 12 declared.
 stream!(
     VELOCITY,
     "velocity",
@@ -136,7 +137,7 @@ stream!(
     None,
     "piggyback.v1.Velocity2D",
     Size::Bounded(16 * 1024),
-    10
+    12
 );
 stream!(
     POSE,
@@ -146,7 +147,7 @@ stream!(
     Some("pose"),
     "piggyback.v1.Pose2D",
     Size::Bounded(16 * 1024),
-    10
+    12
 );
 stream!(
     CAPTURE,
@@ -248,6 +249,7 @@ stream!(
     Size::Bounded(16 * 1024),
     0
 );
+// Recorded once a wall second and at the end (never on the bus).
 stream!(
     STATUS,
     "status",
@@ -256,7 +258,7 @@ stream!(
     Some("status"),
     "piggyback.v1.DaemonStatus",
     Size::Growable,
-    1
+    2
 );
 stream!(LOG, "log", "piggyback/log", "/log", None, "piggyback.v1.LogEntry", Size::Growable, 10);
 // Ground truth written by the simulator (never published live).
