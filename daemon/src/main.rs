@@ -1093,7 +1093,23 @@ fn real_main(cli: Cli) -> anyhow::Result<u8> {
     }
 }
 
+/// glibc's malloc keeps an arena per thread that allocates (up to eight per core), each with
+/// its own free memory: with zenoh's runtimes, 8 MB of the daemon's resident memory on the demo
+/// (README, *The memory budget*). Two arenas are plenty for the daemon's few busy threads.
+/// `MALLOC_ARENA_MAX` in the environment still decides when it is set.
+fn limit_malloc_arenas() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    if std::env::var_os("MALLOC_ARENA_MAX").is_none() {
+        // SAFETY: mallopt only sets a tunable of glibc's allocator; called first thing in
+        // main, before any other thread exists.
+        unsafe {
+            libc::mallopt(libc::M_ARENA_MAX, 2);
+        }
+    }
+}
+
 fn main() -> ExitCode {
+    limit_malloc_arenas();
     let cli = Cli::parse();
     match real_main(cli) {
         Ok(code) => ExitCode::from(code),
