@@ -8,9 +8,8 @@ counts 1/n, so the sum counts the bus's shared memory once) by cause — heap an
 each kind of iceoryx2 shared-memory segment, the executable, other files — and the resident
 sizes (RSS, which counts shared pages in every process). Prints the peak of the PSS sum with
 its breakdown at that moment, and the peak of the RSS sum with its own; with `--json`, as
-JSON. Counts the
-poses and captures of the recording it made when the `mcap` Python package is there (a budget
-must not lose one).
+JSON. Counts the poses and captures of the recording it made when the `mcap` Python package is
+there (a budget must not lose one).
 
 Usage: scripts/memory.py [--bin target/debug/piggyback] [--json] [-- RUN FLAGS...]
 e.g. scripts/memory.py -- --rate max --no-fleet

@@ -440,7 +440,7 @@ impl Bus {
                     reason: format!("{e:?}"),
                 },
             )?;
-        Ok(FrameSubscriber { service: s, subscriber, gaps: GapTracker::default() })
+        Ok(FrameSubscriber { service: s, subscriber, gaps: GapTracker::default(), gapless: true })
     }
 
     /// Publisher of protobuf messages on a bus service (a stage output, a side channel, the
@@ -503,7 +503,7 @@ impl Bus {
                 port: "subscriber",
                 reason: format!("{e:?}"),
             })?;
-        Ok(OutputSubscriber { service, subscriber, gaps: GapTracker::default() })
+        Ok(OutputSubscriber { service, subscriber, gaps: GapTracker::default(), gapless: true })
     }
 
     /// Publisher of [`piggyback_proto::pb::StageStatus`] heartbeats on [`names::BUS_HEALTH`].
@@ -511,9 +511,12 @@ impl Bus {
         self.output_publisher(names::BUS_HEALTH, names::HEALTH_SIZE, HEALTH_QUEUE)
     }
 
-    /// Subscriber of the heartbeats on [`names::BUS_HEALTH`].
+    /// Subscriber of the heartbeats on [`names::BUS_HEALTH`]. They overflow by design (the
+    /// newest matters): its gaps are not tracked.
     pub fn health_subscriber(&self) -> Result<OutputSubscriber, BusError> {
-        self.output_subscriber(names::BUS_HEALTH, HEALTH_QUEUE)
+        let mut sub = self.output_subscriber(names::BUS_HEALTH, HEALTH_QUEUE)?;
+        sub.gapless = false;
+        Ok(sub)
     }
 
     /// Publisher of a stream (a stage output, a side channel, the run control).
@@ -528,8 +531,8 @@ impl Bus {
 
     /// Each subscriber's queue of a stream, from the rate it declares: [`OUTPUT_QUEUE_S`] of
     /// its messages, at least [`MIN_OUTPUT_QUEUE`], at most `bus.output_buffer` (the ceiling
-    /// wins). Every queue
-    /// slot costs memory in each publisher, subscriber and connection of the stream.
+    /// wins). Every queue slot costs memory in each publisher, subscriber and connection of
+    /// the stream.
     pub fn stream_queue(&self, stream: &Stream) -> usize {
         let q = (f64::from(stream.rate_hz) * OUTPUT_QUEUE_S).ceil() as usize;
         q.max(MIN_OUTPUT_QUEUE).min(self.opts.output_buffer).max(1)
@@ -715,6 +718,8 @@ pub struct SliceSubscriber<H: std::fmt::Debug + ZeroCopySend + 'static> {
     service: &'static str,
     subscriber: Subscriber<Svc, [u8], H>,
     pub gaps: GapTracker,
+    /// Every sample counts: a sequence gap is logged and counted (all but the heartbeats).
+    gapless: bool,
 }
 
 /// Subscriber of camera frames.
@@ -732,8 +737,7 @@ impl<H: std::fmt::Debug + ZeroCopySend + Sequenced + 'static> SliceSubscriber<H>
     pub fn try_recv(&mut self) -> Result<Option<iceoryx2::sample::Sample<Svc, [u8], H>>, BusError> {
         match self.subscriber.receive() {
             Ok(Some(sample)) => {
-                // Heartbeats overflow by design (the newest matters): no gap to tell.
-                if self.service != names::BUS_HEALTH {
+                if self.gapless {
                     let seq = sample.user_header().seq();
                     self.gaps.observe(self.service, sample.header().publisher_id().value(), seq);
                 }
