@@ -25,6 +25,7 @@ bin=target/release/piggyback
 install -m 0644 deploy/systemd/piggyback.sysusers.conf /usr/lib/sysusers.d/piggyback.conf
 systemd-sysusers /usr/lib/sysusers.d/piggyback.conf
 install -m 0755 "$bin" /usr/local/bin/piggyback
+install -m 0755 "$bin-stage" /usr/local/bin/piggyback-stage
 install -d -o root -g piggyback -m 0750 /etc/piggyback /etc/piggyback/certs
 install -o root -g piggyback -m 0644 "$certs/ca.pem" /etc/piggyback/certs/ca.pem
 

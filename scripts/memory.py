@@ -36,6 +36,8 @@ def role(pid: int, root: int) -> str:
         return "daemon"
     try:
         args = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
+        if args[0].endswith(b"piggyback-stage"):
+            return "stage " + args[1].decode()
         if b"stage" in args:
             return "stage " + args[args.index(b"stage") + 1].decode()
     except (FileNotFoundError, IndexError, ValueError):

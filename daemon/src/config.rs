@@ -81,6 +81,19 @@ pub enum LogFormat {
     Json,
 }
 
+/// Logs to stderr in `format`, filtered by `RUST_LOG` (default: info, zenoh's crates at warn):
+/// the daemon, its tools and its stage processes alike.
+pub fn init_logging(format: LogFormat) {
+    use tracing_subscriber::EnvFilter;
+    let filter = EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| EnvFilter::new("info,zenoh=warn,zenoh_transport=warn"));
+    let b = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr);
+    let _ = match format {
+        LogFormat::Json => b.json().try_init(),
+        LogFormat::Text => b.try_init(),
+    };
+}
+
 /// Playback speed: a factor of real time, or as fast as the consumers take it.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Rate {

@@ -12,7 +12,7 @@ use std::process::ExitCode;
 
 use anyhow::Context;
 use clap::{Args, Parser, Subcommand};
-use piggyback_sdk::runner::{self, Mode};
+use piggyback_sdk::runner;
 
 use piggyback::config::{Config, ConfigError, LogFormat, Rate, SourceKind};
 
@@ -410,16 +410,7 @@ fn seconds(s: &str) -> Result<f64, String> {
     }
 }
 
-fn init_logging(format: LogFormat) {
-    use tracing_subscriber::EnvFilter;
-    let filter = EnvFilter::try_from_default_env()
-        .unwrap_or_else(|_| EnvFilter::new("info,zenoh=warn,zenoh_transport=warn"));
-    let b = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr);
-    let _ = match format {
-        LogFormat::Json => b.json().try_init(),
-        LogFormat::Text => b.try_init(),
-    };
-}
+use piggyback::config::init_logging;
 
 /// The fleet tools' log filter: zenoh's crates at errors only.
 const TOOL_LOG: &str = "info,zenoh=error,zenoh_transport=error,zenoh_link=error,zenoh_link_commons=error,zenoh_link_tcp=error,zenoh_link_tls=error,zenoh_config=error,zenoh_runtime=error";
@@ -562,31 +553,7 @@ fn cmd_stage(name: Option<String>, config: Option<PathBuf>, list: bool) -> anyho
         }
         return Ok(exit::OK);
     }
-    use piggyback_sdk::runner::{Launch, env};
-    let name = name
-        .or_else(|| std::env::var(env::NAME).ok())
-        .context("give the stage name (or --list)")?;
-    let path = config
-        .or_else(|| std::env::var_os(env::CONFIG).map(PathBuf::from))
-        .context("give --config FILE")?;
-    let launch = Launch::from_config(&name, &path, Mode::Process).map(|mut l| {
-        l.options.history = std::env::var_os(env::HISTORY).map(PathBuf::from);
-        l
-    });
-    // the kind, from the same config; why not, when it cannot say (the stage parks with it)
-    let kind = config::load(&path).map_err(|e| format!("{e:#}")).and_then(|cfg| {
-        cfg.stages
-            .into_iter()
-            .find(|s| s.name == name)
-            .map(|s| s.kind)
-            .ok_or_else(|| format!("{}: no [[stages]] named {name:?}", path.display()))
-    });
-    // The one stage entry point, the SDK's (the same exit statuses as a third-party stage's).
-    let code = runner::launch_main(launch, |table| match &kind {
-        Ok(k) => stages::build(k, table),
-        Err(why) => Err(why.clone().into()),
-    });
-    Ok(code as u8)
+    Ok(stages::process_main(name, config)? as u8)
 }
 
 /// The `rae-odometry` stage settings of a daemon config (the built-in defaults without one).

@@ -210,6 +210,43 @@ fn build_probe(cfg: &toml::Table, _: &Tune) -> Result<Box<dyn Stage>, BoxError> 
     Ok(Box::new(ProbeStage::new(probe_config(cfg)?.report)))
 }
 
+/// The one entry point of a built-in stage run as its own process, behind both `piggyback stage
+/// NAME` and the lean `piggyback-stage NAME` the supervisor starts: the stage `name` (else
+/// [`env::NAME`]) of the daemon config `config` (else [`env::CONFIG`]), run by the SDK's
+/// [`runner::launch_main`] with its exit statuses (those of a third-party stage). An error only
+/// when neither names the stage or the config (run by hand); a config that names no such stage
+/// parks the stage with the reason, as any bad config does.
+///
+/// [`env::NAME`]: piggyback_sdk::runner::env::NAME
+/// [`env::CONFIG`]: piggyback_sdk::runner::env::CONFIG
+/// [`runner::launch_main`]: piggyback_sdk::runner::launch_main
+pub fn process_main(name: Option<String>, config: Option<PathBuf>) -> anyhow::Result<i32> {
+    use anyhow::Context;
+    use piggyback_sdk::runner::{self, Launch, Mode, env};
+    let name = name
+        .or_else(|| std::env::var(env::NAME).ok())
+        .context("give the stage name (or --list)")?;
+    let path = config
+        .or_else(|| std::env::var_os(env::CONFIG).map(PathBuf::from))
+        .context("give --config FILE")?;
+    let launch = Launch::from_config(&name, &path, Mode::Process).map(|mut l| {
+        l.options.history = std::env::var_os(env::HISTORY).map(PathBuf::from);
+        l
+    });
+    // the kind, from the same config; why not, when it cannot say (the stage parks with it)
+    let kind = crate::config::load(&path).map_err(|e| format!("{e:#}")).and_then(|cfg| {
+        cfg.stages
+            .into_iter()
+            .find(|s| s.name == name)
+            .map(|s| s.kind)
+            .ok_or_else(|| format!("{}: no [[stages]] named {name:?}", path.display()))
+    });
+    Ok(runner::launch_main(launch, |table| match &kind {
+        Ok(k) => build(k, table),
+        Err(why) => Err(why.clone().into()),
+    }))
+}
+
 /// Checks a stage's config without building it.
 pub fn check(kind_name: &str, cfg: &toml::Table) -> Result<(), BoxError> {
     let k = kind(kind_name).ok_or_else(|| format!("unknown stage kind {kind_name:?}"))?;

@@ -18,7 +18,7 @@
 //! Shutdown is a ladder: SIGTERM (or the stop flag) to every stage, `supervisor.stop_grace` to
 //! finish, then SIGKILL.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::process::{Child, Command};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -64,11 +64,59 @@ pub struct Supervisor {
     config_path: PathBuf,
     history: Option<PathBuf>,
     log_format: crate::config::LogFormat,
-    exe: PathBuf,
+    exe: StageExecutable,
     board: Arc<Board>,
     health: OutputSubscriber,
     stopping: bool,
     last_sweep: Instant,
+}
+
+/// How a built-in stage's process is started: the program and the arguments before its name.
+#[derive(Debug, Clone, PartialEq)]
+pub struct StageExecutable {
+    pub path: PathBuf,
+    pub args: Vec<&'static str>,
+}
+
+/// The lean stage executable's file name (`src/bin/piggyback-stage.rs`).
+pub const STAGE_EXE: &str = "piggyback-stage";
+
+/// The sources this build of the library came from (`build.rs`): `piggyback-stage
+/// --source-id` prints its own.
+pub const SOURCE_ID: &str = env!("PIGGYBACK_SOURCE_ID");
+
+/// Built-in stages run as processes from `piggyback-stage` when it lies beside the daemon's
+/// executable `daemon_exe` and was built from the same sources ([`SOURCE_ID`]; `cargo build`,
+/// `cargo test` and the installer build both): it maps a fraction of the daemon's pages, so
+/// each stage process costs less memory. Else from the daemon's own executable, `piggyback
+/// stage NAME`, the same entry point: always when `cargo run` rebuilt only the daemon, so a
+/// stage never runs older code than the daemon (said once, at start).
+pub fn stage_executable(daemon_exe: &Path) -> StageExecutable {
+    let own = StageExecutable { path: daemon_exe.to_path_buf(), args: vec!["stage"] };
+    let lean = daemon_exe.with_file_name(STAGE_EXE);
+    if !lean.is_file() {
+        return own;
+    }
+    let id = Command::new(&lean).arg("--source-id").output();
+    match id {
+        Ok(o) if o.status.success() && String::from_utf8_lossy(&o.stdout).trim() == SOURCE_ID => {
+            StageExecutable { path: lean, args: Vec::new() }
+        }
+        Ok(o) => {
+            tracing::info!(
+                lean = %lean.display(),
+                its_sources = %String::from_utf8_lossy(&o.stdout).trim(),
+                ours = %SOURCE_ID,
+                "the stage executable beside the daemon is from another build (`cargo build` \
+                 rebuilds both): stage processes run from the daemon's own executable"
+            );
+            own
+        }
+        Err(e) => {
+            tracing::warn!(lean = %lean.display(), error = %e, "cannot run the stage executable beside the daemon: stage processes run from the daemon's own executable");
+            own
+        }
+    }
 }
 
 /// The exit reason of a parked stage.
@@ -90,7 +138,7 @@ impl Supervisor {
         board: Arc<Board>,
         daemon_bus: &bus::Bus,
     ) -> anyhow::Result<Self> {
-        let exe = std::env::current_exe()?;
+        let exe = stage_executable(&std::env::current_exe()?);
         let health = daemon_bus.health_subscriber()?;
         let stages = stages
             .iter()
@@ -132,8 +180,8 @@ impl Supervisor {
                         c
                     }
                     None => {
-                        let mut c = Command::new(&self.exe);
-                        c.arg("stage").arg(&s.name);
+                        let mut c = Command::new(&self.exe.path);
+                        c.args(&self.exe.args).arg(&s.name);
                         c
                     }
                 };
@@ -428,5 +476,35 @@ impl Drop for Supervisor {
         if !self.stopping {
             self.stop_all();
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::os::unix::fs::PermissionsExt;
+
+    /// A `piggyback-stage` beside `daemon` that answers `--source-id` with `id`.
+    fn lean(dir: &Path, id: &str) {
+        let p = dir.join(STAGE_EXE);
+        std::fs::write(&p, format!("#!/bin/sh\necho {id}\n")).unwrap();
+        std::fs::set_permissions(&p, std::fs::Permissions::from_mode(0o755)).unwrap();
+    }
+
+    #[test]
+    fn the_lean_stage_executable_is_used_only_when_built_from_the_same_sources() {
+        let dir = tempfile::tempdir().unwrap();
+        let daemon = dir.path().join("piggyback");
+        std::fs::write(&daemon, "").unwrap();
+        let own = StageExecutable { path: daemon.clone(), args: vec!["stage"] };
+        // none beside it (`cargo run` on a fresh checkout)
+        assert_eq!(stage_executable(&daemon), own);
+        // one from an older build
+        lean(dir.path(), "0123456789abcdef");
+        assert_eq!(stage_executable(&daemon), own);
+        // one from this build
+        lean(dir.path(), SOURCE_ID);
+        let used = StageExecutable { path: dir.path().join(STAGE_EXE), args: Vec::new() };
+        assert_eq!(stage_executable(&daemon), used);
     }
 }

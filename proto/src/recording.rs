@@ -593,6 +593,8 @@ impl Reader {
         Ok(Messages {
             path: &self.path,
             map: &self.map,
+            mmap: &self.map,
+            released: 0,
             pos: mcap::MAGIC.len(),
             chunk: None,
             index: 0,
@@ -646,6 +648,11 @@ impl Reader {
 /// or map we write, far below an allocation that could hurt the machine.
 pub const MAX_RECORD_BYTES: usize = 64 << 20;
 
+/// How many bytes of a recording read through [`Messages`] are handed back at once.
+const RELEASE_EVERY: usize = 1 << 20;
+/// Released lengths are a multiple of this (a page on every platform we run on).
+const RELEASE_ALIGN: usize = 64 << 10;
+
 /// Topic, schema name and message encoding of a channel.
 type ChannelNames = (Arc<str>, Arc<str>, Arc<str>);
 
@@ -676,6 +683,10 @@ const RECORD_PREFIX: usize = 9;
 pub struct Messages<'a> {
     path: &'a Path,
     map: &'a [u8],
+    /// The same map, to hand the pages read back to the kernel ([`Messages::release`]).
+    mmap: &'a memmap2::Mmap,
+    /// The bytes before this offset were handed back.
+    released: usize,
     /// Offset of the next top-level record.
     pos: usize,
     /// The chunk being read: its reader and its offset.
@@ -717,6 +728,29 @@ impl Messages<'_> {
             span_ns,
             source,
         }
+    }
+
+    /// Hands back the map's pages before `upto` once a [`RELEASE_EVERY`] of them were read: a
+    /// recording is read once, front to back (each chunk is copied into its reader whole), so
+    /// the pages behind need not stay in this process's resident set. Without this an hour's
+    /// recording played through would count in full in the player's RSS. A page touched again
+    /// (a resync, a chunk's span) is simply read again from the page cache.
+    fn release(&mut self, upto: usize) {
+        let len = (upto.saturating_sub(self.released) / RELEASE_ALIGN) * RELEASE_ALIGN;
+        if len < RELEASE_EVERY {
+            return;
+        }
+        // SAFETY: `Mmap::map` is a read-only shared file mapping: MADV_DONTNEED only drops this
+        // process's page-table entries for the range, and a later read of it faults the same
+        // bytes back in from the file. No byte any borrow sees changes.
+        #[allow(unsafe_code)]
+        let r = unsafe {
+            self.mmap.unchecked_advise_range(memmap2::UncheckedAdvice::DontNeed, self.released, len)
+        };
+        if let Err(e) = r {
+            tracing::debug!(error = %e, "madvise(DONTNEED) of a read recording failed");
+        }
+        self.released += len;
     }
 
     /// Takes in a schema or channel definition (anything else is ignored).
@@ -1012,6 +1046,7 @@ impl Iterator for Messages<'_> {
                     let mut r = chunk_reader();
                     feed_all(&mut r, &map[at..end]);
                     self.chunk = Some((r, at));
+                    self.release(end);
                 }
                 // The summary section follows: nothing more to stream.
                 OP_DATA_END | OP_FOOTER => {
@@ -1170,6 +1205,70 @@ mod tests {
             |topic: &str| msgs.iter().find(|m| *m.topic == *topic).map(|m| m.schema.to_string());
         assert_eq!(schema(fx::CAPTURE).as_deref(), Some("foxglove.CompressedImage"));
         assert_eq!(schema(fx::MAP).as_deref(), Some("foxglove.SceneUpdate"));
+    }
+
+    /// The pages of a recording read through are handed back as it is read (an hour's file
+    /// played through must not stay resident), and every message still reads back whole.
+    #[cfg(target_os = "linux")]
+    #[test]
+    fn a_recording_read_through_does_not_stay_resident() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("big.mcap");
+        let opts = WriterOptions { chunk_bytes: 128 << 10, ..WriterOptions::default() };
+        let mut w = Writer::create(&p, opts).unwrap();
+        // incompressible pictures: 64 × 96 KiB = 6 MiB on disk
+        let mut x = 0x2545_f491_4f6c_dd1du64;
+        let mut noise = |n: usize| -> Vec<u8> {
+            (0..n)
+                .map(|_| {
+                    x ^= x << 13;
+                    x ^= x >> 7;
+                    x ^= x << 17;
+                    x as u8
+                })
+                .collect()
+        };
+        let frames: Vec<pb::Frame> = (0..64u64)
+            .map(|i| pb::Frame { t_ns: 1 + i, data: noise(96 << 10), ..Default::default() })
+            .collect();
+        for f in &frames {
+            w.write(crate::names::FRAME.mcap, f.t_ns, f).unwrap();
+        }
+        w.finish().unwrap();
+        assert!(std::fs::metadata(&p).unwrap().len() > 6 << 20);
+        let r = Reader::open(&p).unwrap();
+        let mut read = Vec::new();
+        let mut most_resident = 0;
+        for m in r.messages().unwrap() {
+            let m = m.unwrap();
+            if *m.topic == *crate::names::FRAME.mcap {
+                read.push(m.decode::<pb::Frame>(r.path()).unwrap());
+            }
+            most_resident = most_resident.max(resident_kb(&p));
+        }
+        assert_eq!(read, frames);
+        // what is behind is handed back in steps of RELEASE_EVERY; a chunk is ~0.5 MiB
+        assert!(most_resident < 3 << 10, "{most_resident} kB of the map resident");
+    }
+
+    /// This process's resident kB of its mappings of `path` (/proc/self/smaps).
+    #[cfg(target_os = "linux")]
+    fn resident_kb(path: &Path) -> u64 {
+        let smaps = std::fs::read_to_string("/proc/self/smaps").unwrap();
+        let name = path.to_str().unwrap();
+        let mut ours = false;
+        let mut kb = 0;
+        for line in smaps.lines() {
+            if line.split_whitespace().nth(1).is_some_and(|perm| perm.len() == 4)
+                && line.contains('-')
+                && !line.starts_with(char::is_uppercase)
+            {
+                ours = line.ends_with(name);
+            } else if ours && let Some(v) = line.strip_prefix("Rss:") {
+                kb += v.trim().trim_end_matches(" kB").parse::<u64>().unwrap();
+            }
+        }
+        kb
     }
 
     #[test]

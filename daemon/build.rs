@@ -1,0 +1,64 @@
+//! `PIGGYBACK_SOURCE_ID`: a hash of every workspace source the `piggyback` library is built
+//! from (the crates' `src/`, their manifests, `Cargo.lock`, the enabled features). Both of the
+//! package's executables carry it, so the supervisor can tell whether the lean `piggyback-stage`
+//! beside it was built from the same sources as itself: `cargo run` rebuilds only the binary it
+//! runs, and a stage binary left from an older build must never run a newer daemon's stages
+//! (`src/supervisor.rs`, `stage_executable`).
+
+use std::hash::{DefaultHasher, Hash, Hasher};
+use std::path::{Path, PathBuf};
+
+/// The workspace's folders the library's code comes from, relative to the workspace root.
+const SOURCES: &[&str] = &[
+    "proto",
+    "plugins/sdk",
+    "plugins/rae-odometry",
+    "plugins/loop-closure",
+    "plugins/capture-trigger",
+    "plugins/mapping",
+    "sim",
+    "eval",
+    "daemon",
+];
+
+fn main() {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let mut files = Vec::new();
+    for crate_dir in SOURCES {
+        let dir = root.join(crate_dir);
+        for sub in ["src", "proto", "build.rs", "Cargo.toml"] {
+            let p = dir.join(sub);
+            if p.exists() {
+                println!("cargo:rerun-if-changed={}", p.display());
+                walk(&p, &mut files);
+            }
+        }
+    }
+    for top in ["Cargo.toml", "Cargo.lock"] {
+        let p = root.join(top);
+        println!("cargo:rerun-if-changed={}", p.display());
+        files.push(p);
+    }
+    files.sort();
+    let mut h = DefaultHasher::new();
+    for f in &files {
+        f.strip_prefix(&root).unwrap_or(f).hash(&mut h);
+        std::fs::read(f).unwrap_or_default().hash(&mut h);
+    }
+    let mut features: Vec<String> =
+        std::env::vars().map(|(k, _)| k).filter(|k| k.starts_with("CARGO_FEATURE_")).collect();
+    features.sort();
+    features.hash(&mut h);
+    std::env::var("PROFILE").unwrap_or_default().hash(&mut h);
+    println!("cargo:rustc-env=PIGGYBACK_SOURCE_ID={:016x}", h.finish());
+}
+
+fn walk(p: &Path, out: &mut Vec<PathBuf>) {
+    if p.is_dir() {
+        for e in std::fs::read_dir(p).into_iter().flatten().flatten() {
+            walk(&e.path(), out);
+        }
+    } else {
+        out.push(p.to_path_buf());
+    }
+}
