@@ -44,5 +44,11 @@ if cargo tree --locked -p piggyback --no-default-features --features edge -e nor
   exit 1
 fi
 cargo build --locked -p piggyback --no-default-features --features edge
+# The stage executable links the stages and the SDK only: no daemon, fleet (zenoh) or tools.
+if cargo tree --locked -p piggyback-stages -e normal --prefix none \
+  | grep -E '^(piggyback v|zenoh v|plotters|piggyback-sim|piggyback-eval|hyper v)'; then
+  echo "the stage executable links the daemon, the fleet or an offline tool (above)" >&2
+  exit 1
+fi
 
 cargo test --workspace --locked

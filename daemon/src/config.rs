@@ -84,14 +84,10 @@ pub enum LogFormat {
 /// Logs to stderr in `format`, filtered by `RUST_LOG` (default: info, zenoh's crates at warn):
 /// the daemon, its tools and its stage processes alike.
 pub fn init_logging(format: LogFormat) {
-    use tracing_subscriber::EnvFilter;
-    let filter = EnvFilter::try_from_default_env()
-        .unwrap_or_else(|_| EnvFilter::new("info,zenoh=warn,zenoh_transport=warn"));
-    let b = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr);
-    let _ = match format {
-        LogFormat::Json => b.json().try_init(),
-        LogFormat::Text => b.try_init(),
-    };
+    piggyback_stages::init_logging(
+        format == LogFormat::Json,
+        "info,zenoh=warn,zenoh_transport=warn",
+    );
 }
 
 /// Playback speed: a factor of real time, or as fast as the consumers take it.
@@ -365,37 +361,7 @@ impl Default for SupervisorSection {
     }
 }
 
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct StageSection {
-    /// Unique name (bus node, logs, status).
-    pub name: String,
-    /// Which stage implementation: see `piggyback stage --list`.
-    pub kind: String,
-    #[serde(default = "default_mode")]
-    pub mode: Mode,
-    #[serde(default = "default_true")]
-    pub enabled: bool,
-    /// The stage's own settings.
-    #[serde(default = "empty_table")]
-    pub config: toml::Table,
-    /// `kind = "external"`: the executable (relative to the working directory) ...
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub command: Option<PathBuf>,
-    /// ... and its arguments. It reads the `piggyback_sdk::runner::env` variables.
-    #[serde(default, skip_serializing_if = "Vec::is_empty")]
-    pub args: Vec<String>,
-}
-
-fn default_mode() -> Mode {
-    Mode::Process
-}
-fn default_true() -> bool {
-    true
-}
-fn empty_table() -> toml::Table {
-    toml::Table::new()
-}
+pub use piggyback_stages::StageSection;
 
 /// A problem found in a config file, with its key path.
 #[derive(Debug, Clone, PartialEq)]

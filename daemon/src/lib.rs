@@ -15,7 +15,9 @@ pub mod notify;
 pub mod progress;
 pub mod recorder;
 pub mod sources;
-pub mod stages;
 pub mod status;
 pub mod supervisor;
 pub mod tools;
+
+/// The stage kinds and their config sections (the stages room, `plugins/stages`).
+pub use piggyback_stages as stages;

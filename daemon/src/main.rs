@@ -440,7 +440,7 @@ fn exit_code(e: &anyhow::Error) -> u8 {
     use piggyback_sdk::input::InputError;
     for c in e.chain() {
         if c.is::<ConfigError>()
-            || c.is::<piggyback::tools::replay::StageBuild>()
+            || c.is::<piggyback::stages::StageBuildError>()
             || c.is::<daemon::BusInUse>()
         {
             return exit::BAD_CONFIG;

@@ -33,6 +33,7 @@ use prost::Message;
 
 use crate::config::{StageSection, SupervisorSection};
 use crate::status::Board;
+use piggyback_stages::{SOURCE_ID, STAGE_EXE};
 
 enum Handle {
     Process(Child),
@@ -78,17 +79,10 @@ pub struct StageExecutable {
     pub args: Vec<&'static str>,
 }
 
-/// The lean stage executable's file name (`src/bin/piggyback-stage.rs`).
-pub const STAGE_EXE: &str = "piggyback-stage";
-
-/// The sources this build of the library came from (`build.rs`): `piggyback-stage
-/// --source-id` prints its own.
-pub const SOURCE_ID: &str = env!("PIGGYBACK_SOURCE_ID");
-
 /// Built-in stages run as processes from `piggyback-stage` when it lies beside the daemon's
-/// executable `daemon_exe` and was built from the same sources ([`SOURCE_ID`]; `cargo build`,
-/// `cargo test` and the installer build both): it maps a fraction of the daemon's pages, so
-/// each stage process costs less memory. Else from the daemon's own executable, `piggyback
+/// executable `daemon_exe` and was built from the same stage sources ([`SOURCE_ID`]; `cargo
+/// build`, `cargo test` and the installer build both): it links no daemon, fleet or tools, so
+/// each stage process maps a fraction of the daemon's pages. Else from the daemon's own executable, `piggyback
 /// stage NAME`, the same entry point: always when `cargo run` rebuilt only the daemon, so a
 /// stage never runs older code than the daemon (said once, at start).
 pub fn stage_executable(daemon_exe: &Path) -> StageExecutable {

@@ -32,9 +32,9 @@ use piggyback_proto::geometry::Pose;
 use piggyback_proto::names;
 use piggyback_proto::pb;
 use piggyback_proto::recording::{Writer, WriterOptions};
+use piggyback_sdk::RunKind;
 use piggyback_sdk::input;
 use piggyback_sdk::replay::{Pipeline, RunRecord, RunSpec};
-use piggyback_sdk::{BoxError, RunKind, Stage};
 use serde::Serialize;
 
 use crate::config::Config;
@@ -130,37 +130,12 @@ pub struct Options {
 pub fn run(cfg: &Config, input: &Path, out: &Path, opts: &Options) -> anyhow::Result<Summary> {
     let (ensemble, loop_closure) = (opts.ensemble, opts.loop_closure);
     let t0 = Instant::now();
-    let mut stages: Vec<(String, Box<dyn Stage>)> = Vec::new();
-    let mut kinds = Vec::new();
-    let mut not_run = Vec::new();
-    let mut has_loop_closure = false;
-    for s in cfg.stages.iter().filter(|s| s.enabled) {
-        if s.kind == crate::stages::LOOP_CLOSURE {
-            if !loop_closure {
-                not_run.push((s.name.clone(), "--no-loop-closure".to_string()));
-                continue;
-            }
-            has_loop_closure = true;
-        }
-        let Some(kind) = crate::stages::kind(&s.kind) else { continue };
-        if kind.live_only {
-            not_run.push((s.name.clone(), "checks the live bus only".to_string()));
-            continue;
-        }
-        if s.kind == crate::stages::EXTERNAL {
-            not_run.push((s.name.clone(), "an external executable: it runs live only".to_string()));
-            continue;
-        }
-        // `--ensemble K`: K uniform angles; the pictures go with the replay's other outputs
-        // (DIR/captures/<run>/<sha256>.jpg), where a depth model and a captioner read them
-        let tune =
-            crate::stages::Tune { ensemble_k: ensemble, pictures: Some(out.join("captures")) };
-        let stage = crate::stages::build_tuned(&s.kind, &s.config, &tune)
-            .map_err(|e: BoxError| anyhow::Error::from(StageBuild(e)))
-            .with_context(|| format!("stage {:?}", s.name))?;
-        stages.push((s.name.clone(), stage));
-        kinds.push(s.kind.clone());
-    }
+    // `--ensemble K`: K uniform angles; the pictures go with the replay's other outputs
+    // (DIR/captures/<run>/<sha256>.jpg), where a depth model and a captioner read them
+    let tune = crate::stages::Tune { ensemble_k: ensemble, pictures: Some(out.join("captures")) };
+    let crate::stages::ReplayPipeline { stages, kinds, not_run } =
+        crate::stages::replay_pipeline(&cfg.stages, &tune, loop_closure)?;
+    let has_loop_closure = kinds.iter().any(|k| k == crate::stages::LOOP_CLOSURE);
     let mut pipeline = Pipeline::new(stages)?;
     // the bar's length: the recording's IMU samples and frames (its summary), what the input
     // layer reads nearly all of; a CSV or a recording without a summary: a counting spinner
@@ -414,11 +389,6 @@ fn path_length(p: &[Pose]) -> f64 {
 fn end_gap(p: &[Pose]) -> Option<f64> {
     Some((p.last()?.xy() - p.first()?.xy()).norm())
 }
-
-/// A stage that could not be built (its error, kept typed for the exit status).
-#[derive(Debug, thiserror::Error)]
-#[error("cannot build the stage")]
-pub struct StageBuild(#[source] pub BoxError);
 
 /// A run report as `summary.json` shows it.
 fn closure_json(r: &pb::ClosureReport) -> serde_json::Value {

@@ -1009,7 +1009,6 @@ mod tests {
                     vy: f64::MAX,
                     covariance: vec![f64::MAX; 4],
                     frame_id: long(256),
-                    ..Default::default()
                 }),
             ),
             (

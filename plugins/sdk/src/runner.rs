@@ -880,6 +880,8 @@ pub enum LaunchError {
 #[derive(Debug, Clone)]
 pub struct Launch {
     pub name: String,
+    /// The section's `kind` (empty when it names none): which built-in stage a host builds.
+    pub kind: String,
     pub bus: BusOptions,
     pub options: RunnerOptions,
     /// The stage's own `[stages.config]` table.
@@ -917,8 +919,10 @@ impl Launch {
             .ok_or_else(|| bad("stages", format!("no [[stages]] named {name:?}")))?;
         let config =
             section.get("config").and_then(toml::Value::as_table).cloned().unwrap_or_default();
+        let kind = section.get("kind").and_then(toml::Value::as_str).unwrap_or_default();
         Ok(Self {
             name: name.to_string(),
+            kind: kind.to_string(),
             bus,
             options: RunnerOptions { heartbeat, mode, history: None },
             config,

@@ -1,8 +1,8 @@
 //! `piggyback-stage NAME [--config FILE]`: one built-in stage as its own process, the lean
 //! executable the supervisor starts for a `mode = "process"` stage when it lies beside the
-//! daemon's (it links the stages and the SDK, not the fleet, the sources or the tools, so each
-//! stage process maps a fraction of `piggyback`'s pages). The same entry point as `piggyback
-//! stage NAME` ([`piggyback::stages::process_main`]), with its exit statuses.
+//! daemon's (it links the stages and the SDK, not the daemon, the fleet, the sources or the
+//! tools, so each stage process maps a fraction of `piggyback`'s pages). The same entry point as
+//! `piggyback stage NAME` ([`piggyback_stages::process_main`]), with its exit statuses.
 //!
 //! `--source-id` prints the sources it was built from, which the supervisor compares with its
 //! own before it uses this executable. Without arguments it reads the stage's name and config from the environment the supervisor
@@ -10,8 +10,6 @@
 
 use std::path::PathBuf;
 use std::process::ExitCode;
-
-use piggyback::config::{LogFormat, init_logging};
 
 const USAGE: &str = "usage: piggyback-stage [NAME] [--config FILE] | --source-id";
 
@@ -26,7 +24,7 @@ fn main() -> ExitCode {
                 None => return usage("--config needs a FILE"),
             },
             Some("--source-id") => {
-                println!("{}", piggyback::supervisor::SOURCE_ID);
+                println!("{}", piggyback_stages::SOURCE_ID);
                 return ExitCode::SUCCESS;
             }
             Some("-h" | "--help") => {
@@ -38,8 +36,8 @@ fn main() -> ExitCode {
         }
     }
     let json = std::env::var(piggyback_sdk::runner::env::LOG_FORMAT).is_ok_and(|f| f == "json");
-    init_logging(if json { LogFormat::Json } else { LogFormat::Text });
-    match piggyback::stages::process_main(name, config) {
+    piggyback_stages::init_logging(json, "info");
+    match piggyback_stages::process_main(name, config) {
         Ok(code) => ExitCode::from(code as u8),
         Err(e) => {
             eprintln!("error: {e:#}");

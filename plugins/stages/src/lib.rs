@@ -1,17 +1,74 @@
-//! The stage kinds the daemon can host (`[[stages]] kind = ...`).
+//! The stages room: the stage kinds a daemon can host (`[[stages]] kind = ...`), the config
+//! section that names one ([`StageSection`]), and `piggyback-stage`, the executable a supervisor
+//! runs a stage process from (`src/bin/piggyback-stage.rs`, [`process_main`]).
 //!
-//! One table: name, what it does, how to check its config *without side effects* (no model is
-//! loaded, no file written: `config check` and `run`'s start-up validation call only this),
-//! how to build it. A built-in stage runs the same whether `mode = "thread"` or
+//! One table ([`KINDS`]): name, what it does, how to check its config *without side effects*
+//! (no model is loaded, no file written: `config check` and `run`'s start-up validation call
+//! only this), how to build it. A built-in stage runs the same whether `mode = "thread"` or
 //! `mode = "process"` (see `piggyback_sdk::runner`); kind `external` is a third-party
 //! executable the supervisor starts (`command`, `args`), speaking the same bus.
+//!
+//! The crate sits between the stages and the daemon: it links the stage crates and the SDK,
+//! and none of the daemon, its sources, the fleet or the tools, so a stage process maps only
+//! what a stage runs.
 
 use std::io::Read;
 use std::path::{Path, PathBuf};
 
 use piggyback_sdk::probe::ProbeStage;
+use piggyback_sdk::runner::Mode;
 use piggyback_sdk::{BoxError, Stage};
-use serde::Deserialize;
+use serde::{Deserialize, Serialize};
+
+/// One `[[stages]]` entry of a daemon config.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct StageSection {
+    /// Unique name (bus node, logs, status).
+    pub name: String,
+    /// Which stage implementation: see `piggyback stage --list`.
+    pub kind: String,
+    #[serde(default = "default_mode")]
+    pub mode: Mode,
+    #[serde(default = "default_true")]
+    pub enabled: bool,
+    /// The stage's own settings.
+    #[serde(default)]
+    pub config: toml::Table,
+    /// `kind = "external"`: the executable (relative to the working directory) ...
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub command: Option<PathBuf>,
+    /// ... and its arguments. It reads the `piggyback_sdk::runner::env` variables.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub args: Vec<String>,
+}
+
+fn default_mode() -> Mode {
+    Mode::Process
+}
+
+fn default_true() -> bool {
+    true
+}
+
+/// The sources this build of the stages came from (`build.rs`: the stage crates, the SDK, the
+/// schemas, `Cargo.lock`, the features and the profile). `piggyback-stage --source-id` prints
+/// it, so a supervisor can tell a stage executable built from the same sources as itself from
+/// one left by an older build.
+pub const SOURCE_ID: &str = env!("PIGGYBACK_SOURCE_ID");
+
+/// The stage executable's file name, beside the daemon's (`src/bin/piggyback-stage.rs`).
+pub const STAGE_EXE: &str = "piggyback-stage";
+
+/// Logs to stderr, JSON or text, filtered by `RUST_LOG` (else `default_filter`): the daemon,
+/// its tools and its stage processes alike.
+pub fn init_logging(json: bool, default_filter: &str) {
+    use tracing_subscriber::EnvFilter;
+    let filter =
+        EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new(default_filter));
+    let b = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr);
+    let _ = if json { b.json().try_init() } else { b.try_init() };
+}
 
 /// Builds a stage from its config table.
 type BuildFn = fn(&toml::Table, &Tune) -> Result<Box<dyn Stage>, BoxError>;
@@ -211,18 +268,18 @@ fn build_probe(cfg: &toml::Table, _: &Tune) -> Result<Box<dyn Stage>, BoxError> 
 }
 
 /// The one entry point of a built-in stage run as its own process, behind both `piggyback stage
-/// NAME` and the lean `piggyback-stage NAME` the supervisor starts: the stage `name` (else
-/// [`env::NAME`]) of the daemon config `config` (else [`env::CONFIG`]), run by the SDK's
+/// NAME` and `piggyback-stage NAME`: the stage `name` (else [`env::NAME`]) of the daemon config
+/// `config` (else [`env::CONFIG`]), built by its kind and run by the SDK's
 /// [`runner::launch_main`] with its exit statuses (those of a third-party stage). An error only
-/// when neither names the stage or the config (run by hand); a config that names no such stage
-/// parks the stage with the reason, as any bad config does.
+/// when neither names the stage or the config (run by hand); a config that names no such stage,
+/// or a kind this build does not have, parks the stage with the reason, as any bad config does.
 ///
 /// [`env::NAME`]: piggyback_sdk::runner::env::NAME
 /// [`env::CONFIG`]: piggyback_sdk::runner::env::CONFIG
 /// [`runner::launch_main`]: piggyback_sdk::runner::launch_main
 pub fn process_main(name: Option<String>, config: Option<PathBuf>) -> anyhow::Result<i32> {
     use anyhow::Context;
-    use piggyback_sdk::runner::{self, Launch, Mode, env};
+    use piggyback_sdk::runner::{self, Launch, env};
     let name = name
         .or_else(|| std::env::var(env::NAME).ok())
         .context("give the stage name (or --list)")?;
@@ -233,18 +290,73 @@ pub fn process_main(name: Option<String>, config: Option<PathBuf>) -> anyhow::Re
         l.options.history = std::env::var_os(env::HISTORY).map(PathBuf::from);
         l
     });
-    // the kind, from the same config; why not, when it cannot say (the stage parks with it)
-    let kind = crate::config::load(&path).map_err(|e| format!("{e:#}")).and_then(|cfg| {
-        cfg.stages
-            .into_iter()
-            .find(|s| s.name == name)
-            .map(|s| s.kind)
-            .ok_or_else(|| format!("{}: no [[stages]] named {name:?}", path.display()))
-    });
-    Ok(runner::launch_main(launch, |table| match &kind {
-        Ok(k) => build(k, table),
-        Err(why) => Err(why.clone().into()),
+    let kind = launch.as_ref().ok().map(|l| l.kind.clone());
+    Ok(runner::launch_main(launch, |table| match kind {
+        Some(k) => build(&k, table),
+        None => Err("the stage's launch failed".into()),
     }))
+}
+
+/// The stages of a config an offline host runs (`piggyback replay`), built with the host's
+/// changes `tune`, in config order; and the enabled ones it leaves out, each with why: a stage
+/// that checks the live bus only, an external executable, the loop closure without
+/// `loop_closure`. The live host runs every enabled stage (the supervisor, thread or process).
+pub fn replay_pipeline(
+    sections: &[StageSection],
+    tune: &Tune,
+    loop_closure: bool,
+) -> Result<ReplayPipeline, StageBuildError> {
+    let mut p = ReplayPipeline::default();
+    for s in sections.iter().filter(|s| s.enabled) {
+        let why = match kind(&s.kind) {
+            None => Some(format!("unknown stage kind {:?}", s.kind)),
+            Some(_) if s.kind == LOOP_CLOSURE && !loop_closure => Some("--no-loop-closure".into()),
+            Some(k) if k.live_only => Some("checks the live bus only".into()),
+            Some(k) if k.build.is_none() => {
+                Some("an external executable: it runs live only".into())
+            }
+            Some(_) => None,
+        };
+        if let Some(why) = why {
+            p.not_run.push((s.name.clone(), why));
+            continue;
+        }
+        let stage = build_tuned(&s.kind, &s.config, tune)
+            .map_err(|source| StageBuildError { stage: s.name.clone(), source })?;
+        p.stages.push((s.name.clone(), stage));
+        p.kinds.push(s.kind.clone());
+    }
+    Ok(p)
+}
+
+/// What [`replay_pipeline`] builds.
+#[derive(Default)]
+pub struct ReplayPipeline {
+    /// Name and stage, in config order.
+    pub stages: Vec<(String, Box<dyn Stage>)>,
+    /// Each stage's kind.
+    pub kinds: Vec<String>,
+    /// The enabled stages left out: name, why.
+    pub not_run: Vec<(String, String)>,
+}
+
+/// A configured stage that could not be built (its config, a model that does not load).
+#[derive(Debug)]
+pub struct StageBuildError {
+    pub stage: String,
+    pub source: BoxError,
+}
+
+impl std::fmt::Display for StageBuildError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "stage {:?}: cannot build the stage", self.stage)
+    }
+}
+
+impl std::error::Error for StageBuildError {
+    fn source(&self) -> Option<&(dyn std::error::Error + 'static)> {
+        Some(self.source.as_ref())
+    }
 }
 
 /// Checks a stage's config without building it.
@@ -276,9 +388,66 @@ pub fn build_tuned(
 /// replay engine does from the stages' declared [`piggyback_sdk::Inputs::imu_rate_hz`].
 /// `None` when no enabled stage names one (or its config does not parse: `config check` has
 /// refused that already).
-pub fn imu_rate_hz(stages: &[crate::config::StageSection]) -> Option<f64> {
+pub fn imu_rate_hz(stages: &[StageSection]) -> Option<f64> {
     stages
         .iter()
         .filter(|s| s.enabled)
         .find_map(|s| kind(&s.kind).and_then(|k| (k.imu_rate_hz)(&s.config)))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn section(name: &str, kind: &str, config: &str) -> StageSection {
+        StageSection {
+            name: name.into(),
+            kind: kind.into(),
+            mode: Mode::Thread,
+            enabled: true,
+            config: config.parse().unwrap(),
+            command: None,
+            args: Vec::new(),
+        }
+    }
+
+    /// The offline host runs what it can, in config order, and says why it leaves out the rest.
+    #[test]
+    fn the_replay_pipeline_runs_what_an_offline_host_can_and_says_why_not_the_rest() {
+        let mut off = section("off", "probe", "");
+        off.enabled = false;
+        let sections = [
+            section("probe", "probe", ""),
+            section("odometry", "rae-odometry", "method = \"baseline\""),
+            section("ext", EXTERNAL, ""),
+            section("loop-closure", LOOP_CLOSURE, ""),
+            off,
+        ];
+        let p = replay_pipeline(&sections, &Tune::default(), true).unwrap();
+        let names: Vec<&str> = p.stages.iter().map(|(n, _)| n.as_str()).collect();
+        assert_eq!(names, ["odometry", "loop-closure"]);
+        assert_eq!(p.kinds, ["rae-odometry", LOOP_CLOSURE]);
+        assert_eq!(
+            p.not_run,
+            [
+                ("probe".to_string(), "checks the live bus only".to_string()),
+                ("ext".to_string(), "an external executable: it runs live only".to_string()),
+            ]
+        );
+        let p = replay_pipeline(&sections, &Tune::default(), false).unwrap();
+        assert_eq!(p.kinds, ["rae-odometry"]);
+        assert!(p.not_run.contains(&("loop-closure".into(), "--no-loop-closure".into())));
+    }
+
+    /// A stage that cannot be built names itself, with its own error as the cause.
+    #[test]
+    fn a_stage_that_cannot_be_built_is_named_with_its_cause() {
+        let bad =
+            [section("odometry", "rae-odometry", "method = \"rae\"\nmodel = \"no-such.onnx\"")];
+        let e = replay_pipeline(&bad, &Tune::default(), true).err().expect("an error");
+        assert_eq!(e.stage, "odometry");
+        let chain = piggyback_sdk::error_chain(&e);
+        assert!(chain.starts_with("stage \"odometry\": cannot build the stage: "), "{chain}");
+        assert!(chain.contains("no-such.onnx"), "{chain}");
+    }
 }

@@ -1,14 +1,15 @@
-//! `PIGGYBACK_SOURCE_ID`: a hash of every workspace source the `piggyback` library is built
-//! from (the crates' `src/`, their manifests, `Cargo.lock`, the enabled features). Both of the
-//! package's executables carry it, so the supervisor can tell whether the lean `piggyback-stage`
-//! beside it was built from the same sources as itself: `cargo run` rebuilds only the binary it
-//! runs, and a stage binary left from an older build must never run a newer daemon's stages
-//! (`src/supervisor.rs`, `stage_executable`).
+//! `PIGGYBACK_SOURCE_ID`: a hash of every workspace source a stage is built from (the stage
+//! crates', the SDK's and the schemas' `src/`, their manifests, `Cargo.lock`, the enabled
+//! features and the profile). The daemon and `piggyback-stage` both carry it through this crate,
+//! so the supervisor can tell whether the `piggyback-stage` beside it was built from the same
+//! sources: `cargo run -p piggyback` rebuilds only the daemon, and a stage binary left from an
+//! older build must never run a newer daemon's stages (`daemon/src/supervisor.rs`,
+//! `stage_executable`).
 
 use std::hash::{DefaultHasher, Hash, Hasher};
 use std::path::{Path, PathBuf};
 
-/// The workspace's folders the library's code comes from, relative to the workspace root.
+/// The workspace's folders a stage's code comes from, relative to the workspace root.
 const SOURCES: &[&str] = &[
     "proto",
     "plugins/sdk",
@@ -16,13 +17,11 @@ const SOURCES: &[&str] = &[
     "plugins/loop-closure",
     "plugins/capture-trigger",
     "plugins/mapping",
-    "sim",
-    "eval",
-    "daemon",
+    "plugins/stages",
 ];
 
 fn main() {
-    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../..");
     let mut files = Vec::new();
     for crate_dir in SOURCES {
         let dir = root.join(crate_dir);
