@@ -294,40 +294,7 @@ impl Default for RecorderSection {
     }
 }
 
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum ZenohMode {
-    Peer,
-    Client,
-    Router,
-}
-
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct FleetSection {
-    pub enabled: bool,
-    pub mode: ZenohMode,
-    /// zenoh endpoints to listen on, e.g. `tcp/127.0.0.1:7447`.
-    pub listen: Vec<String>,
-    /// zenoh endpoints to connect to (a store router in a fleet deployment).
-    pub connect: Vec<String>,
-    pub multicast_scouting: bool,
-    /// A native zenoh json5 config (TLS, access control) applied before the keys above.
-    pub zenoh_config: Option<PathBuf>,
-}
-
-impl Default for FleetSection {
-    fn default() -> Self {
-        Self {
-            enabled: true,
-            mode: ZenohMode::Peer,
-            listen: vec!["tcp/127.0.0.1:7447".into()],
-            connect: vec![],
-            multicast_scouting: false,
-            zenoh_config: None,
-        }
-    }
-}
+pub use piggyback_fleet::{FleetSection, ZenohMode};
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]

@@ -306,7 +306,7 @@ pub fn run(cfg: &Config, effective_config: &Path) -> anyhow::Result<Outcome> {
     };
 
     // Stages up, source started: systemd may count the service as running.
-    let mut notifier = crate::notify::Notifier::from_env();
+    let mut notifier = piggyback_sdk::notify::Notifier::from_env();
     notifier.ready();
     let mut outcome = Outcome::Signalled;
     let mut source_error = None;

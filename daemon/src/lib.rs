@@ -11,7 +11,6 @@
 pub mod config;
 pub mod daemon;
 pub mod fleet;
-pub mod notify;
 pub mod progress;
 pub mod recorder;
 pub mod sources;

@@ -3,14 +3,12 @@
 
 use std::collections::BTreeMap;
 use std::sync::Mutex;
-use std::time::{Instant, SystemTime, UNIX_EPOCH};
+use std::time::Instant;
 
 use piggyback_proto::names::{self, Stream};
 use piggyback_proto::pb::{self, stage_status};
 
-pub fn wall_ns() -> u64 {
-    SystemTime::now().duration_since(UNIX_EPOCH).map_or(0, |d| d.as_nanos() as u64)
-}
+pub use piggyback_sdk::wall_ns;
 
 /// A stage as the supervisor sees it.
 #[derive(Debug, Clone)]

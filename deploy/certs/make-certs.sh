@@ -12,7 +12,7 @@
 # every certificate of the run: make each router's in a run of its own.
 #
 # The names say who holds the certificate; the routers' access control reads them
-# (`piggyback router`, daemon/src/fleet/router.rs):
+# (`piggyback router`, fleet/src/router.rs):
 #   <robot>.<store>.robot.piggyback   a robot's daemon (publishes only under piggyback/<store>/<robot>/)
 #   <name>.monitor.piggyback          an operator's monitor (reads everything, puts only cmd/**)
 #   <store>.router.piggyback          a store's router

@@ -38,41 +38,7 @@ use zenoh::bytes::Encoding;
 
 use crate::config::{FleetSection, ZenohMode};
 use crate::status::Board;
-
-/// The zenoh config of `[fleet]`: the native json5 file if given, then our keys on top.
-pub fn zenoh_config(cfg: &FleetSection) -> anyhow::Result<zenoh::Config> {
-    let mut z = match &cfg.zenoh_config {
-        Some(p) => {
-            zenoh::Config::from_file(p).map_err(|e| anyhow::anyhow!("{}: {e}", p.display()))?
-        }
-        None => zenoh::Config::default(),
-    };
-    // "client" (a robot of a store router) opens as a zenoh peer that connects to its router
-    // only: a zenoh client cannot open while its router is down (zenoh 1.10 fails at once), and
-    // a robot that boots before its store's router must run and record all the same. It
-    // listens nowhere and learns no other peers (gossip off), so it is a leaf of its router.
-    let mode = match cfg.mode {
-        ZenohMode::Peer | ZenohMode::Client => "peer",
-        ZenohMode::Router => "router",
-    };
-    let set = |z: &mut zenoh::Config, k: &str, v: String| {
-        z.insert_json5(k, &v).map_err(|e| anyhow::anyhow!("fleet: zenoh config {k} = {v}: {e}"))
-    };
-    set(&mut z, "mode", format!("{mode:?}"))?;
-    if !cfg.listen.is_empty() {
-        set(&mut z, "listen/endpoints", serde_json::to_string(&cfg.listen)?)?;
-    }
-    if !cfg.connect.is_empty() {
-        set(&mut z, "connect/endpoints", serde_json::to_string(&cfg.connect)?)?;
-    }
-    set(&mut z, "scouting/multicast/enabled", cfg.multicast_scouting.to_string())?;
-    if cfg.mode == ZenohMode::Client {
-        set(&mut z, "listen/endpoints", serde_json::to_string(&cfg.listen)?)?;
-        set(&mut z, "scouting/gossip/enabled", "false".into())?;
-        set(&mut z, "connect/exit_on_failure", "false".into())?;
-    }
-    Ok(z)
-}
+use piggyback_fleet::zenoh_config;
 
 fn encoding(schema: &str) -> Encoding {
     Encoding::APPLICATION_PROTOBUF.with_schema(schema)

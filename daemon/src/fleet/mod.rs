@@ -1,8 +1,7 @@
 //! Where the data goes out: the fleet bridge from the bus onto zenoh with the daemon's
-//! queryables ([`bridge`]), a store's or the fleet's zenoh router ([`router`]), and the
-//! operators' tools on the fleet keys ([`query`] and `monitor`, [`view`] for Foxglove).
+//! queryables ([`bridge`]); the routers, clients and viewer on the fleet keys are the fleet
+//! room's (`fleet/`, crate `piggyback-fleet`), re-exported here.
 
 pub mod bridge;
-pub mod query;
-pub mod router;
-pub mod view;
+
+pub use piggyback_fleet::{query, router, view};

@@ -25,6 +25,7 @@ pub mod driver;
 pub mod harness;
 pub mod input;
 pub mod liveness;
+pub mod notify;
 pub mod probe;
 pub mod replay;
 pub mod runner;
@@ -64,6 +65,13 @@ pub fn duration_s(s: f64) -> std::time::Duration {
         return std::time::Duration::ZERO;
     }
     std::time::Duration::try_from_secs_f64(s).map_or(MAX_WAIT, |d| d.min(MAX_WAIT))
+}
+
+/// The wall clock, ns since the Unix epoch (0 before it).
+pub fn wall_ns() -> u64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_nanos() as u64)
 }
 
 #[cfg(test)]

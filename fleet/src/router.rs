@@ -306,7 +306,7 @@ pub fn run(cfg: &RouterConfig, stop: &std::sync::atomic::AtomicBool) -> anyhow::
         None => None,
     };
     tracing::info!(role = ?cfg.role, store = ?cfg.store, listen = ?cfg.listen, connect = ?cfg.connect, storage = ?cfg.storage, zid = %session.zid(), "router up");
-    let mut notifier = crate::notify::Notifier::from_env();
+    let mut notifier = piggyback_sdk::notify::Notifier::from_env();
     notifier.ready();
     while !stop.load(std::sync::atomic::Ordering::Relaxed) {
         notifier.alive();

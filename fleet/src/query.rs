@@ -16,7 +16,7 @@ use prost::Message;
 use serde::Serialize;
 use zenoh::Wait;
 
-use crate::config::{FleetSection, ZenohMode};
+use crate::{FleetSection, ZenohMode};
 
 /// One match.
 #[derive(Debug, Clone, Serialize)]
@@ -209,9 +209,8 @@ fn ask(
     while let Ok(r) = replies.recv() {
         answers += 1;
         if let Ok(sample) = r.result() {
-            let stored = sample
-                .attachment()
-                .is_some_and(|a| a.to_bytes().as_ref() == crate::fleet::router::STORED);
+            let stored =
+                sample.attachment().is_some_and(|a| a.to_bytes().as_ref() == crate::router::STORED);
             let key = sample.key_expr().to_string();
             let bytes = sample.payload().to_bytes().to_vec();
             match by_key.get(&key) {
@@ -247,7 +246,7 @@ pub fn monitor(
     use std::collections::BTreeMap;
     let get = |topic: &str| ask(session, store, topic, "", timeout).map(|a| a.replies);
     let mut robots: BTreeMap<(String, String), RobotView> = BTreeMap::new();
-    let now_ns = crate::status::wall_ns();
+    let now_ns = piggyback_sdk::wall_ns();
     let status = ask(session, store, names::STATUS.fleet.unwrap_or("status"), "", timeout)?;
     let (status_selector, status_answers) = (status.selector.clone(), status.answers);
     for (key, bytes, _) in status.replies {
@@ -352,7 +351,7 @@ pub fn monitor(
 
 /// A fleet tool's session (`monitor`, `query`, `view`, `stream`): a zenoh **client** of
 /// `connect` — a store or fleet router, or a daemon's own peer endpoint (the embedded
-/// default), which serves clients too. Not the robot's leaf peer of [`crate::fleet::bridge`]: a router
+/// default), which serves clients too. Not the robot's leaf peer of the daemon's bridge: a router
 /// routes subscriptions and queries to its clients, while a peer behind a TLS router with gossip
 /// off learns none (the issue-30 finding), and a tool has no run to keep while the router is
 /// down: it fails at once with [`FleetClientError::Unreachable`].
@@ -368,7 +367,7 @@ pub fn client(
         multicast_scouting: false,
         zenoh_config: zenoh_config.map(std::path::Path::to_path_buf),
     };
-    let mut z = crate::fleet::bridge::zenoh_config(&fleet)?;
+    let mut z = crate::zenoh_config(&fleet)?;
     z.insert_json5("mode", "\"client\"")
         .map_err(|e| anyhow::anyhow!("fleet client: zenoh config mode: {e}"))?;
     zenoh::open(z).wait().map_err(|e| {
