@@ -177,11 +177,21 @@ pub fn children(pid: u32) -> Vec<u32> {
     out
 }
 
-/// Waits until `pid` has a child process other than those in `not`; returns it.
+/// Whether `pid` runs a stage: its environment names one (`PIGGYBACK_STAGE_NAME`, which the
+/// supervisor sets on every stage process and on nothing else it starts, e.g. the lean stage
+/// executable's `--source-id` check, nor a fork before its exec).
+pub fn is_stage_process(pid: u32) -> bool {
+    std::fs::read(format!("/proc/{pid}/environ"))
+        .is_ok_and(|env| env.split(|b| *b == 0).any(|kv| kv.starts_with(b"PIGGYBACK_STAGE_NAME=")))
+}
+
+/// Waits until `pid` has a child stage process other than those in `not`; returns it.
 pub fn wait_child(pid: u32, not: &[u32], timeout: Duration) -> Option<u32> {
     let deadline = Instant::now() + timeout;
     while Instant::now() < deadline {
-        if let Some(c) = children(pid).into_iter().find(|c| !not.contains(c)) {
+        if let Some(c) =
+            children(pid).into_iter().find(|c| !not.contains(c) && is_stage_process(*c))
+        {
             return Some(c);
         }
         std::thread::sleep(Duration::from_millis(5));
