@@ -18,7 +18,7 @@ the open files stay within ±5 % of their median, the IMU queues stay under a qu
 of a subscriber's queue, every stage keeps running, and the daemon exits 0 on SIGTERM.
 
 Usage: scripts/soak.py [--minutes 120] [--out out/soak] [--input REC.mcap]
-Needs target/debug/piggyback (cargo build -p piggyback); nothing leaves 127.0.0.1.
+Needs target/debug/piggyback and piggyback-stage (`cargo build`); nothing leaves 127.0.0.1.
 Writes OUT/samples.csv (one row a minute) and OUT/summary.json; exits 1 when a check failed.
 """
 
@@ -81,9 +81,14 @@ def main() -> int:
     a.out = a.out.resolve()
     a.out.mkdir(parents=True, exist_ok=True)
     work = Path(tempfile.mkdtemp(prefix="soak"))
-    # the binary copied: a rebuild during the soak does not pull it from under the daemon
+    # the binaries copied: a rebuild during the soak does not pull them from under the daemon;
+    # the lean stage executable beside it, as deploy/install.sh installs it (the daemon uses it
+    # only when it was built from the same sources)
     bin_ = work / "piggyback"
     shutil.copy2(a.bin, bin_)
+    lean = a.bin.with_name("piggyback-stage")
+    if lean.is_file():
+        shutil.copy2(lean, work / lean.name)
     (work / "models").symlink_to(ROOT / "models")
     port = free_port()
     store, robot = "soak-store", "robot-1"

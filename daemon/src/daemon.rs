@@ -282,7 +282,10 @@ pub fn run(cfg: &Config, effective_config: &Path) -> anyhow::Result<Outcome> {
         Some(pubs) if cfg.source.kind != SourceKind::Mcap => {
             tracing::info!(kind = ?cfg.source.kind, clock = ?cfg.source.clock, "live source");
             Some(crate::sources::ingest::spawn_live(
-                cfg,
+                &cfg.source,
+                crate::stages::imu_rate_hz(&cfg.stages),
+                (cfg.daemon.store.clone(), cfg.daemon.robot.clone()),
+                cfg.runs.clone(),
                 fleet_session.take(),
                 pubs,
                 board.clone(),

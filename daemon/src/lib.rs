@@ -3,20 +3,23 @@
 //! `docs/exit-codes.md` for what each exit status means. A library so that the fuzz targets
 //! (`fuzz/`) reach the parsers of what a stranger sends.
 //!
-//! Rooms, in the order the data goes: [`sources`] (what comes in), the edge daemon at the top
-//! level ([`daemon`] with its [`supervisor`] of the stages, [`stages`], the [`recorder`] and the
-//! health [`status`] board), [`fleet`] (what goes out, and the operators' tools on it), and
-//! [`tools`] (offline, on recordings).
+//! Rooms, in the order the data goes: [`sources`] (what comes in; `sources/`), the edge daemon
+//! here ([`daemon`] with its [`supervisor`] of the [`stages`] (`plugins/stages/`), the
+//! [`recorder`] and the health [`status`] board), [`fleet`] (what goes out, and the operators'
+//! tools on it; `fleet/`), and [`tools`] (offline, on recordings).
 
 pub mod config;
 pub mod daemon;
-pub mod fleet;
-pub mod progress;
 pub mod recorder;
-pub mod sources;
-pub mod status;
 pub mod supervisor;
 pub mod tools;
 
+/// The fleet room (`fleet/`): the bridge onto zenoh, the router, query and monitor, the view.
+pub use piggyback_fleet as fleet;
+/// The health board the sources, supervisor and recorder report on (`piggyback_sdk::board`).
+pub use piggyback_sdk::board as status;
+/// The sources room (`sources/`): play, the live ingest, import, stream, the `[source]` table.
+pub use piggyback_sources as sources;
+pub use piggyback_sources::progress;
 /// The stage kinds and their config sections (the stages room, `plugins/stages`).
 pub use piggyback_stages as stages;

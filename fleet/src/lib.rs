@@ -1,17 +1,15 @@
 //! The fleet room: what a robot's data becomes on zenoh and the operators' tools on it — the
-//! `[fleet]` settings and the zenoh config they make ([`FleetSection`], [`zenoh_config`]), a
-//! store's or the fleet's zenoh router with its store of the robots' latest results
-//! ([`router`]), the clients (`query` and `monitor`, [`query`]) and the Foxglove viewer
+//! `[fleet]` settings and the zenoh config they make ([`FleetSection`], [`zenoh_config`]), the
+//! robot's bridge from the bus and its health board onto zenoh with its queryables
+//! ([`bridge`]), a store's or the fleet's zenoh router with its store of the robots' latest
+//! results ([`router`]), the clients (`query` and `monitor`, [`query`]) and the Foxglove viewer
 //! ([`view`]). The keys and schemas are `piggyback_proto::names`'.
-//!
-//! The robot's side, the bridge from the daemon's bus and health board onto zenoh, is the
-//! daemon's (`daemon/src/fleet/bridge.rs`): it reads the daemon's board, which this crate does
-//! not know; it opens its session with [`zenoh_config`].
 
 use std::path::PathBuf;
 
 use serde::{Deserialize, Serialize};
 
+pub mod bridge;
 pub mod query;
 pub mod router;
 pub mod view;

@@ -1,6 +1,6 @@
 //! # piggyback-sdk — the stage SDK
 //!
-//! Everything a stage needs, and nothing of the daemon:
+//! Everything a stage needs, and the host's parts the daemon's rooms share (no daemon logic):
 //!
 //! * [`stage`] — the [`Stage`] trait (API v2), its [`Event`]s, [`Outputs`] and the run clock;
 //! * [`driver`] — the one place a stage is driven (clock, ticks, error policy);
@@ -14,12 +14,16 @@
 //!   wake-ups;
 //! * [`harness`] — drives a stage in a unit test;
 //! * [`liveness`] — heartbeats that tell a busy stage from a hung one;
-//! * [`probe`] — a diagnostic stage that checks delivery.
+//! * [`probe`] — a diagnostic stage that checks delivery;
+//! * [`board`] — a host's health board: what the sources, the supervisor and the recorder
+//!   report, and the fleet bridge answers as `…/status`;
+//! * [`notify`] — systemd's readiness and watchdog protocol, for the daemon and the router.
 //!
 //! A third-party stage is any executable that links this crate and calls
 //! [`runner::run_stage`] with the daemon's bus settings (see `examples/stage-example/`); its
 //! tests run it in process under [`replay::Pipeline`].
 
+pub mod board;
 pub mod bus;
 pub mod driver;
 pub mod harness;

@@ -49,9 +49,9 @@ use piggyback_proto::shm::{FrameHeader, ImuSample};
 use piggyback_sdk::input::{Conditioner, Flow, Input, Validator, Verdict};
 use piggyback_sdk::runs::SegmenterConfig;
 
-use crate::config::{ClockMode, SourceSection};
-use crate::sources::play::{Feeder, PlayReport, Publishers};
-use crate::status::Board;
+use crate::play::{Feeder, PlayReport, Publishers};
+use crate::{ClockMode, SourceSection};
+use piggyback_sdk::board::Board;
 
 /// Batches remembered for duplicate detection.
 const SEEN_BATCHES: usize = 1024;
@@ -529,42 +529,47 @@ pub struct Transport {
     pub _guard: Box<dyn Send>,
 }
 
-/// Starts the configured live source (`source.kind` zenoh or http) on its own thread, as
-/// `play::spawn_play` does for a file. The transport is up (subscribed, listening) when this
-/// returns, so a bad address fails the start, not the run.
+/// Starts the configured live source (`source.kind` zenoh, http or iio) on its own thread, as
+/// `play::spawn_play` does for a file, resampled onto `imu_rate_hz` (50 Hz when the odometry
+/// names none), for robot `ids` (store, robot). The transport is up (subscribed, listening) when
+/// this returns, so a bad address fails the start, not the run. A zenoh source needs the fleet
+/// `session`.
+#[allow(clippy::too_many_arguments)]
 pub fn spawn_live(
-    cfg: &crate::config::Config,
+    source: &SourceSection,
+    imu_rate_hz: Option<f64>,
+    ids: (String, String),
+    runs: SegmenterConfig,
     session: Option<zenoh::Session>,
     mut pubs: Publishers,
     board: Arc<Board>,
     stop: Arc<AtomicBool>,
 ) -> anyhow::Result<std::thread::JoinHandle<anyhow::Result<(PlayReport, Publishers)>>> {
-    use crate::config::SourceKind;
-    let imu_rate_hz = crate::stages::imu_rate_hz(&cfg.stages);
+    use crate::SourceKind;
     let (tx, rx) = std::sync::mpsc::sync_channel(QUEUE);
-    let (transport, name) = match cfg.source.kind {
+    let (transport, name) = match source.kind {
         SourceKind::Zenoh => {
             let session = session.ok_or_else(|| {
                 anyhow::anyhow!("source.kind = \"zenoh\" needs the fleet session ([fleet] enabled)")
             })?;
-            (zenoh_ingest::start(&session, &cfg.daemon.store, &cfg.daemon.robot, tx)?, "zenoh")
+            (zenoh_ingest::start(&session, &ids.0, &ids.1, tx)?, "zenoh")
         }
         SourceKind::Http => {
-            let (t, addr) = http::start(&cfg.source.http, imu_rate_hz.unwrap_or(50.0), tx)?;
+            let (t, addr) = http::start(&source.http, imu_rate_hz.unwrap_or(50.0), tx)?;
             tracing::info!(%addr, "ingest: http");
             (t, "http")
         }
         SourceKind::Iio => {
-            let imu = iio::start(&cfg.source.iio.devices, imu_rate_hz.unwrap_or(50.0), tx.clone())?;
-            let cam = &cfg.source.iio.camera;
+            let imu = iio::start(&source.iio.devices, imu_rate_hz.unwrap_or(50.0), tx.clone())?;
+            let cam = &source.iio.camera;
             let t = if cam.as_os_str().is_empty() {
                 imu
             } else {
                 let settings = v4l2::CameraSettings {
                     device: cam.clone(),
-                    width: cfg.source.iio.width,
-                    height: cfg.source.iio.height,
-                    fps: cfg.source.iio.fps,
+                    width: source.iio.width,
+                    height: source.iio.height,
+                    fps: source.iio.fps,
                 };
                 let camera = v4l2::start(&settings, tx, imu.counters.clone())?;
                 Transport { counters: imu.counters, _guard: Box::new((imu._guard, camera)) }
@@ -573,9 +578,7 @@ pub fn spawn_live(
         }
         other => anyhow::bail!("source.kind {other:?} is not a live source"),
     };
-    let src = cfg.source.clone();
-    let ids = (cfg.daemon.store.clone(), cfg.daemon.robot.clone());
-    let runs = cfg.runs.clone();
+    let src = source.clone();
     Ok(std::thread::Builder::new().name("source".into()).spawn(move || {
         let _span = tracing::info_span!("source", transport = name).entered();
         let counters = transport.counters.clone();

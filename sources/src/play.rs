@@ -34,8 +34,8 @@ use piggyback_sdk::runs::{InputEnd, RunDecision, RunRecord, RunSegmenter, Segmen
 use piggyback_sdk::schedule::Producers;
 use prost::Message;
 
-use crate::config::Rate;
-use crate::status::Board;
+use crate::Rate;
+use piggyback_sdk::board::Board;
 
 /// What a playback did.
 #[derive(Debug, Default, Clone, PartialEq)]
@@ -168,7 +168,7 @@ fn wait_for_pose(
 }
 
 /// What every source does with each input it hands on: the run segmentation, the bus, the
-/// board. Playback of a file ([`play`]) and the live sources (`crate::sources::ingest`) feed through it,
+/// board. Playback of a file ([`play`]) and the live sources (`crate::ingest`) feed through it,
 /// so a live stream and a recording of it reach the stages the same way.
 pub struct Feeder<'a> {
     pubs: &'a mut Publishers,

@@ -21,7 +21,7 @@ use zenoh::Wait;
 use zenoh::bytes::Encoding;
 use zenoh::qos::CongestionControl;
 
-use crate::config::Rate;
+use crate::Rate;
 
 /// What a stream sent.
 #[derive(Debug, Default, serde::Serialize)]
@@ -122,7 +122,7 @@ pub fn stream(
     let mut first_last: Option<(u64, u64)> = None;
     let wall0 = Instant::now();
     let put_batch = |batch: &mut pb::ImuBatch, rep: &mut StreamReport| -> anyhow::Result<()> {
-        batch.sent_ns = crate::status::wall_ns();
+        batch.sent_ns = piggyback_sdk::wall_ns();
         batch.seq = rep.batches;
         imu_pub
             .put(batch.encode_to_vec())
@@ -145,7 +145,7 @@ pub fn stream(
         let read = input::read_inputs(path, &opts, &mut |_, inp, _| {
             let raw = inp.t_ns();
             let d = *shift.get_or_insert_with(|| match (restamp, next_start) {
-                (true, _) => crate::status::wall_ns() as i64 - raw as i64,
+                (true, _) => piggyback_sdk::wall_ns() as i64 - raw as i64,
                 (false, Some(at)) => at as i64 - raw as i64,
                 (false, None) => 0,
             });

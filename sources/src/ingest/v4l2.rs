@@ -299,7 +299,7 @@ fn monotonic_to_realtime_ns() -> i64 {
     // SAFETY: a valid timespec pointer.
     unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut ts) };
     let mono = ts.tv_sec * 1_000_000_000 + ts.tv_nsec;
-    crate::status::wall_ns() as i64 - mono
+    piggyback_sdk::wall_ns() as i64 - mono
 }
 
 /// Opens and starts the camera; its frames go to `tx` from a thread of their own, counted in
@@ -414,7 +414,7 @@ pub fn start(
                 c.reject(format!("{e:#}"));
                 continue;
             }
-            let recv_ns = crate::status::wall_ns();
+            let recv_ns = piggyback_sdk::wall_ns();
             let m = &maps[b.index as usize];
             let n = (b.bytesused as usize).min(m.len);
             // SAFETY: the driver filled `bytesused` bytes of this mapped buffer, which is ours

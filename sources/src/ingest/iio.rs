@@ -344,7 +344,7 @@ pub fn start(
                         continue;
                     }
                 };
-                let recv_ns = crate::status::wall_ns();
+                let recv_ns = piggyback_sdk::wall_ns();
                 let mut samples = Vec::new();
                 let mut g = match j.lock() {
                     Ok(g) => g,

@@ -36,7 +36,7 @@ use piggyback_proto::shm::{FrameHeader, ImuSample};
 use piggyback_sdk::input::SplitJoiner;
 use serde::Deserialize;
 
-use crate::config::PhonePlatform;
+use crate::PhonePlatform;
 
 /// Standard gravity, m/s² (Sensor Logger's `g`).
 pub const G: f64 = 9.80665;

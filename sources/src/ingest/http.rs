@@ -30,7 +30,7 @@ use sha2::{Digest, Sha256};
 
 use super::sensorlogger::{Decoder, parse_push};
 use super::{Arrival, Transport, TransportCounters};
-use crate::config::HttpSection;
+use crate::HttpSection;
 
 /// The largest request head (request line and headers) read.
 const MAX_HEAD: usize = 16 * 1024;
@@ -203,7 +203,7 @@ pub fn answer(
     raw: &[u8],
     token: Option<&str>,
     max_body_bytes: u64,
-    platform: crate::config::PhonePlatform,
+    platform: crate::PhonePlatform,
     imu_rate_hz: f64,
 ) -> std::io::Result<(Vec<u8>, Vec<Arrival>)> {
     use tokio::io::{AsyncReadExt, AsyncWriteExt};
@@ -247,7 +247,7 @@ async fn serve(req: Request<Incoming>, shared: Arc<Shared>) -> Answer {
             .insert(hyper::header::RETRY_AFTER, hyper::header::HeaderValue::from_static("1"));
         return r;
     };
-    let recv_ns = crate::status::wall_ns();
+    let recv_ns = piggyback_sdk::wall_ns();
     if req.method() != hyper::Method::POST {
         return respond(405, "POST a Sensor Logger push here\n");
     }
@@ -355,7 +355,7 @@ fn handle(head: &Head, body: &[u8], recv_ns: u64, shared: &Shared) -> (u16, Stri
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::config::PhonePlatform;
+    use crate::PhonePlatform;
 
     fn request(head: &str, body: &str) -> Vec<u8> {
         format!("{head}\r\nContent-Length: {}\r\n\r\n{body}", body.len()).into_bytes()

@@ -306,13 +306,13 @@ fn import_into(
 
 /// `piggyback import EXPORT.zip -o out.mcap`: a Sensor Logger zip export (its accelerometer,
 /// gyroscope and camera files, raw or calibrated), decoded and resampled onto `imu_rate_hz`
-/// exactly as the HTTP push of the same readings is (`crate::sources::ingest::sensorlogger`), so an
+/// exactly as the HTTP push of the same readings is (`crate::ingest::sensorlogger`), so an
 /// export replays the way the live stream ran. `platform` `None`: from the export's
 /// `Metadata.csv` (`platform`, `standardisation`), Android when it has none.
 pub fn import_sensor_logger(
     zip_path: &Path,
     out: &Path,
-    platform: Option<crate::config::PhonePlatform>,
+    platform: Option<crate::PhonePlatform>,
     imu_rate_hz: f64,
 ) -> Result<ImportReport, ImportError> {
     atomically(out, |tmp| sensor_logger_into(zip_path, tmp, platform, imu_rate_hz))
@@ -340,11 +340,11 @@ fn export_csv(zip_path: &Path, entry: &str, text: &str) -> Result<ExportTable, I
 fn sensor_logger_into(
     zip_path: &Path,
     out: &Path,
-    platform: Option<crate::config::PhonePlatform>,
+    platform: Option<crate::PhonePlatform>,
     imu_rate_hz: f64,
 ) -> Result<ImportReport, ImportError> {
-    use crate::config::PhonePlatform;
-    use crate::sources::ingest::sensorlogger::{Decoder, Reading};
+    use crate::PhonePlatform;
+    use crate::ingest::sensorlogger::{Decoder, Reading};
     use std::io::Read;
     let zerr = |source| ImportError::Zip { path: zip_path.to_path_buf(), source };
     let file = std::fs::File::open(zip_path).map_err(|source| ImportError::Io {
@@ -389,7 +389,7 @@ fn sensor_logger_into(
         if ext != "csv" {
             continue;
         }
-        let is_imu = crate::sources::ingest::sensorlogger::IMU_NAMES.contains(&stem.as_str());
+        let is_imu = crate::ingest::sensorlogger::IMU_NAMES.contains(&stem.as_str());
         if !is_imu && stem != "metadata" {
             continue;
         }

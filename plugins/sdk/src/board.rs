@@ -1,5 +1,7 @@
-//! The daemon's health board: what `piggyback/<store>/<robot>/status` answers and the recorder
-//! writes on `/status`. Sources, recorder and supervisor update it; the bridge reads it.
+//! A host's health board: what `piggyback/<store>/<robot>/status` answers and the recorder
+//! writes on `/status`. The daemon's sources, recorder and supervisor update it; the fleet
+//! bridge (`piggyback_fleet::bridge`) reads it. Here, below both, so that neither room depends
+//! on the daemon.
 
 use std::collections::BTreeMap;
 use std::sync::Mutex;
@@ -8,7 +10,7 @@ use std::time::Instant;
 use piggyback_proto::names::{self, Stream};
 use piggyback_proto::pb::{self, stage_status};
 
-pub use piggyback_sdk::wall_ns;
+pub use crate::wall_ns;
 
 /// A stage as the supervisor sees it.
 #[derive(Debug, Clone)]
@@ -29,7 +31,7 @@ pub struct StageEntry {
     /// Why the stage last died, shown while the stage reports no error of its own.
     pub last_death: String,
     /// How long its progress has stood still while it works (its heartbeats' liveness).
-    pub stall: piggyback_sdk::liveness::Stall,
+    pub stall: crate::liveness::Stall,
 }
 
 #[derive(Debug, Default)]
@@ -135,7 +137,7 @@ impl Board {
     fn declared(&self) -> Vec<pb::StreamDecl> {
         self.with(|i| {
             let mut out: Vec<pb::StreamDecl> =
-                vec![piggyback_sdk::OutputDecl::new(&names::CONTROL).to_pb()];
+                vec![crate::OutputDecl::new(&names::CONTROL).to_pb()];
             for e in i.stages.values() {
                 for d in &e.status.outputs {
                     if !out.iter().any(|o| o.name == d.name) {
@@ -345,7 +347,7 @@ impl Board {
 
     /// Every stage has handled the end of the last run (or none is hosted, or no run began),
     /// and everything its inputs will ever bring: its watermark says it is complete for good
-    /// (`piggyback_sdk::schedule`; the source has ended, and every stage before it), so the
+    /// (`crate::schedule`; the source has ended, and every stage before it), so the
     /// last maps of a run that its producers publish after the end are in too.
     pub fn all_run_ended(&self) -> bool {
         // A parked stage will never confirm: it does not hold the run up. A stage confirms the

@@ -20,7 +20,7 @@
 //! Commands: a put on `…/cmd/end` (any payload; a UTF-8 payload is logged as the operator's
 //! note) ends the open run at the source's next sample (`piggyback_sdk::runs`).
 //!
-//! The bridge is the only part of piggyback that talks zenoh. Its embedded default is peer
+//! The bridge is the daemon's one way out onto zenoh. Its embedded default is peer
 //! mode listening on `tcp/127.0.0.1:7447` with multicast scouting off: a local client connects
 //! with no router and nothing leaves the machine.
 
@@ -36,9 +36,9 @@ use prost::Message;
 use zenoh::Wait;
 use zenoh::bytes::Encoding;
 
-use crate::config::{FleetSection, ZenohMode};
-use crate::status::Board;
-use piggyback_fleet::zenoh_config;
+use piggyback_sdk::board::Board;
+
+use crate::{FleetSection, ZenohMode, zenoh_config};
 
 fn encoding(schema: &str) -> Encoding {
     Encoding::APPLICATION_PROTOBUF.with_schema(schema)

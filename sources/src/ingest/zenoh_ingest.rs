@@ -58,7 +58,7 @@ pub fn start(
     let imu = session
         .declare_subscriber(&imu_key)
         .callback(move |sample| {
-            let recv_ns = crate::status::wall_ns();
+            let recv_ns = piggyback_sdk::wall_ns();
             match imu_arrival(sample.payload().to_bytes().as_ref(), recv_ns) {
                 Ok((arrival, last)) => {
                     send(&t, &c, arrival);
@@ -80,7 +80,7 @@ pub fn start(
     let cam = session
         .declare_subscriber(&cam_key)
         .callback(move |sample| {
-            let recv_ns = crate::status::wall_ns();
+            let recv_ns = piggyback_sdk::wall_ns();
             let n = seq.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
             match frame_arrival(sample.payload().to_bytes().as_ref(), n, recv_ns) {
                 Ok(arrival) => {
