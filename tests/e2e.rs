@@ -11,7 +11,7 @@ use common::*;
 use piggyback_proto::geometry::Pose;
 use piggyback_proto::names;
 use piggyback_proto::pb;
-use piggyback_proto::recording::Reader;
+use piggyback_recording::Reader;
 use prost::Message;
 use zenoh::Wait;
 
@@ -266,7 +266,7 @@ fn a_damaged_chunk_is_skipped_and_playback_goes_on_with_the_next() {
         "{err}"
     );
     let rec = dir.path().join("rec.mcap");
-    let played = piggyback_proto::recording::read_topic::<pb::ImuSample>(&rec, names::IMU.mcap);
+    let played = piggyback_recording::read_topic::<pb::ImuSample>(&rec, names::IMU.mcap);
     // The samples' place in the source (the bus numbers what it plays anew).
     let seqs: Vec<u64> =
         played.unwrap().iter().map(|s| (s.t_ns - 1_750_000_000_000_000_000) / 20_000_000).collect();
@@ -462,7 +462,7 @@ fn nan_and_backwards_samples_in_a_recording_are_dropped_and_logged() {
     let dir = tempfile::tempdir().unwrap();
     let src = dir.path().join("src.mcap");
     {
-        let mut w = piggyback_proto::recording::Writer::create(&src, Default::default()).unwrap();
+        let mut w = piggyback_recording::Writer::create(&src, Default::default()).unwrap();
         for i in 0..100u64 {
             let mut t = 1_000_000_000 + i * 20_000_000;
             let mut acc = pb::Vector3 { x: 0.0, y: 0.0, z: 9.81 };
@@ -547,7 +547,7 @@ fn main_job_runs_the_shipped_network_on_the_bundled_recording() {
     let est: Vec<Pose> =
         decoded::<pb::Pose2D>(&rec, names::POSE.mcap).iter().map(Pose::from).collect();
     assert!(est.iter().all(|p| p.x.is_finite() && p.y.is_finite()));
-    let truth = piggyback_proto::recording::read_truth(root().join("data/demo.mcap")).unwrap();
+    let truth = piggyback_recording::read_truth(root().join("data/demo.mcap")).unwrap();
     let m = piggyback_eval::evaluate(&est, &truth, &piggyback_eval::EvalConfig::default()).unwrap();
     let one_m = m.iter().find(|g| (g.grid_m - 1.0).abs() < 1e-9).unwrap();
     assert!(one_m.rte_metric_m < 1.2, "RTE-metric@1m {} m: {m:?}", one_m.rte_metric_m);

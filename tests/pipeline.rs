@@ -14,7 +14,7 @@ use common::*;
 use piggyback_proto::geometry::{Pose, interpolate};
 use piggyback_proto::names;
 use piggyback_proto::pb;
-use piggyback_proto::recording::{Reader, Writer, WriterOptions};
+use piggyback_recording::{Reader, Writer, WriterOptions};
 
 /// The first `n` IMU samples of the bundled demo, with its truth.
 fn demo_imu(n: usize) -> (Vec<pb::ImuSample>, Vec<pb::Pose2D>) {

@@ -13,7 +13,7 @@ use std::process::Command;
 use common::*;
 use piggyback_proto::names;
 use piggyback_proto::pb;
-use piggyback_proto::recording::{Writer, WriterOptions};
+use piggyback_recording::{Writer, WriterOptions};
 
 /// `piggyback simulate` on a small shop, seed 2, no camera, with `extra` arguments.
 fn simulate(out: &Path, extra: &[&str]) {

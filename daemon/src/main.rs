@@ -436,7 +436,7 @@ fn load_config(path: Option<&Path>) -> Result<Config, ConfigError> {
 /// The one exit-status table (`docs/exit-codes.md`) for every command: what the error chain
 /// holds decides — a config problem 3, a refused input 4, anything else 1 (clap: 2).
 fn exit_code(e: &anyhow::Error) -> u8 {
-    use piggyback_proto::recording::RecordingError;
+    use piggyback_recording::RecordingError;
     use piggyback_sdk::input::InputError;
     for c in e.chain() {
         if c.is::<ConfigError>()
@@ -533,7 +533,7 @@ fn cmd_run(mut cfg: Config) -> anyhow::Result<u8> {
         {
             piggyback_sdk::input::read_imu_csv(&cfg.source.path)?;
         } else {
-            piggyback_proto::recording::Reader::open(&cfg.source.path)?;
+            piggyback_recording::Reader::open(&cfg.source.path)?;
         }
     }
     // The stage processes read the effective config (file + flags) from a private file.

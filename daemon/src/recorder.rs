@@ -12,7 +12,7 @@
 //! status too, with the wall clock inside the message). Poses are mirrored as Foxglove
 //! `PoseInFrame` and `FrameTransform` (odom → base_link) so Foxglove shows them in 3D. Chunks are closed and flushed every `recorder.chunk_bytes` or
 //! `recorder.flush_interval`: a crash or SIGKILL of the daemon loses at most that much (see
-//! `piggyback_proto::recording`). On stop it drains its queues, then writes the index.
+//! `piggyback_recording`). On stop it drains its queues, then writes the index.
 
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -20,7 +20,7 @@ use std::time::{Duration, Instant};
 
 use piggyback_proto::names::{self, Stream};
 use piggyback_proto::pb;
-use piggyback_proto::recording::{Writer, WriterOptions};
+use piggyback_recording::{Writer, WriterOptions};
 use piggyback_sdk::bus::{Bus, BusOptions, FrameSubscriber, ImuSubscriber, OutputSubscriber};
 
 use crate::config::RecorderSection;

@@ -19,7 +19,7 @@
 //! nothing below depends on it. What both sides need — the planar [`Pose`] and its
 //! interpolation, the Umeyama alignment, the seconds parser and the truth query of a
 //! recording — lives once in `piggyback-proto` ([`piggyback_proto::geometry`],
-//! [`piggyback_proto::time`], [`piggyback_proto::recording::read_truth`]).
+//! [`piggyback_proto::time`], [`piggyback_recording::read_truth`]).
 //!
 //! ```
 //! use piggyback_eval::{EvalConfig, evaluate};

@@ -22,9 +22,9 @@ use piggyback_mapping::stage::MappingStage;
 use piggyback_proto::geometry::{Pose, interpolate};
 use piggyback_proto::names;
 use piggyback_proto::pb;
-use piggyback_proto::recording::{read_topic, read_truth};
 use piggyback_rae_odometry::config::OdometryConfig;
 use piggyback_rae_odometry::stage::OdometryStage;
+use piggyback_recording::{read_topic, read_truth};
 use piggyback_sdk::replay::{Pipeline, ReplayError, RunSpec};
 use piggyback_sdk::runs::SegmenterConfig;
 use piggyback_sdk::{Event, Inputs, OutputDecl, Outputs, Stage, StageError};
@@ -274,7 +274,7 @@ fn plot_row(
 /// The recording's true product places (`/truth/products`): normalised name → xy, m.
 pub fn true_products(
     path: &Path,
-) -> Result<Vec<(String, [f64; 2])>, piggyback_proto::recording::RecordingError> {
+) -> Result<Vec<(String, [f64; 2])>, piggyback_recording::RecordingError> {
     let lists: Vec<pb::ProductList> = read_topic(path, names::TRUTH_PRODUCTS.mcap)?;
     Ok(lists
         .iter()

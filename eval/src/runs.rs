@@ -17,11 +17,11 @@ use piggyback_loop_closure::{LoopClosureConfig, LoopClosureStage};
 use piggyback_proto::geometry::Pose;
 use piggyback_proto::names;
 use piggyback_proto::pb;
-use piggyback_proto::recording::{RecordingError, read_truth};
 use piggyback_rae_odometry::config::{Method, OdometryConfig, OdometryError};
 use piggyback_rae_odometry::rae::EnsembleConfig;
 use piggyback_rae_odometry::replay::OdometryReplayError;
 use piggyback_rae_odometry::stage::OdometryStage;
+use piggyback_recording::{RecordingError, read_truth};
 use piggyback_sdk::replay::{Pipeline, RunSpec};
 use piggyback_sdk::runs::SegmenterConfig;
 use piggyback_sdk::{RunKind, Stage};
@@ -187,7 +187,7 @@ pub const WORSE_FRACTION: f64 = 0.05;
 /// (`seated` for simulator recordings made before endings were drawn; `unknown` without the
 /// metadata).
 pub fn end_kind(path: &Path) -> String {
-    let meta = piggyback_proto::recording::Reader::open(path).and_then(|r| r.metadata());
+    let meta = piggyback_recording::Reader::open(path).and_then(|r| r.metadata());
     let Some(params) =
         meta.ok().and_then(|m| m.get("piggyback.sim").and_then(|s| s.get("params").cloned()))
     else {

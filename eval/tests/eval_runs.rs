@@ -6,10 +6,10 @@
 mod common;
 
 use piggyback_eval::{EvalConfig, EvalRunError, eval_runs, paper_methods};
-use piggyback_proto::recording::{Writer, WriterOptions};
 use piggyback_proto::{names, pb};
 use piggyback_rae_odometry::config::OdometryConfig;
 use piggyback_rae_odometry::network::toy;
+use piggyback_recording::{Writer, WriterOptions};
 use piggyback_sdk::runs::SegmenterConfig;
 
 #[test]

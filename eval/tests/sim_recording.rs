@@ -7,12 +7,12 @@
 use std::path::PathBuf;
 
 use piggyback_eval::{EvalConfig, EvalMethod, eval_runs};
-use piggyback_proto::recording::read_truth;
 use piggyback_proto::split::Split;
 use piggyback_rae_odometry::config::{Method, OdometryConfig};
 use piggyback_rae_odometry::dataset::{ExportConfig, export};
 use piggyback_rae_odometry::rae::EnsembleConfig;
 use piggyback_rae_odometry::replay::run_odometry;
+use piggyback_recording::read_truth;
 use piggyback_sdk::runs::SegmenterConfig;
 
 #[test]

@@ -10,7 +10,7 @@
 //! | `/foxglove/trajectory`, `/foxglove/trajectory_refined` | `…/trajectory` | `foxglove.PosesInFrame` |
 //! | `/foxglove/map` | `…/map` | `foxglove.SceneUpdate`: a labelled sphere per item |
 //!
-//! The same mirrors as the recorder's (`piggyback_proto::mirror`), so the live view and a
+//! The same mirrors as the recorder's (`piggyback_recording::mirror`), so the live view and a
 //! recording opened in Foxglove look the same. Pictures are not on the fleet keys (a robot's
 //! captures stay on its disk and in its recording).
 //!
@@ -32,7 +32,8 @@ use std::time::Duration;
 use foxglove::messages::{FrameTransform, PoseInFrame, PosesInFrame, SceneUpdate};
 use foxglove::websocket::{ChannelView, Client, ServerListener};
 use piggyback_proto::names::{self, foxglove as fx};
-use piggyback_proto::{mirror, pb};
+use piggyback_proto::pb;
+use piggyback_recording::mirror;
 use prost::Message;
 use zenoh::Wait;
 

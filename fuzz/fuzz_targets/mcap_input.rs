@@ -23,7 +23,7 @@ fuzz_target!(|data: &[u8]| {
     };
     let _ = read_inputs(&path, &opts, &mut |_, _, _| Ok(std::ops::ControlFlow::Continue(())));
     // the metadata reader too (the simulator's truth, the recording's provenance)
-    if let Ok(r) = piggyback_proto::recording::Reader::open(&path) {
+    if let Ok(r) = piggyback_recording::Reader::open(&path) {
         let _ = r.metadata();
         let _ = r.topic_counts();
     }

@@ -1,9 +1,9 @@
 //! `PIGGYBACK_SOURCE_ID`: a hash of every workspace source a stage is built from (the stage
-//! crates', the SDK's and the schemas' `src/`, their manifests, `Cargo.lock`, the enabled
-//! features and the profile). The daemon and `piggyback-stage` both carry it through this crate,
-//! so the supervisor can tell whether the `piggyback-stage` beside it was built from the same
-//! sources: `cargo run -p piggyback` rebuilds only the daemon, and a stage binary left from an
-//! older build must never run a newer daemon's stages (`daemon/src/supervisor.rs`,
+//! crates', the SDK's, the schemas' and the recordings' `src/`, their manifests, `Cargo.lock`,
+//! the enabled features and the profile). The daemon and `piggyback-stage` both carry it through
+//! this crate, so the supervisor can tell whether the `piggyback-stage` beside it was built from
+//! the same sources: `cargo run -p piggyback` rebuilds only the daemon, and a stage binary left
+//! from an older build must never run a newer daemon's stages (`daemon/src/supervisor.rs`,
 //! `stage_executable`).
 
 use std::hash::{DefaultHasher, Hash, Hasher};
@@ -12,6 +12,7 @@ use std::path::{Path, PathBuf};
 /// The workspace's folders a stage's code comes from, relative to the workspace root.
 const SOURCES: &[&str] = &[
     "proto",
+    "recording",
     "plugins/sdk",
     "plugins/rae-odometry",
     "plugins/loop-closure",

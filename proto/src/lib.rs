@@ -1,12 +1,12 @@
 //! # piggyback-proto
 //!
-//! The one schema set of piggyback, used by the bus, the recorder and the fleet:
+//! The one schema set of piggyback, used by the bus, the recorder and the fleet (MCAP
+//! recordings in these schemas are `piggyback-recording`'s):
 //!
 //! * [`pb`] — the `piggyback.v1` protobuf messages (prost, compiled at build time by protox, no
 //!   system `protoc`), and [`FILE_DESCRIPTOR_SET`], the schema every MCAP channel carries;
 //! * [`shm`] — the fixed-size `#[repr(C)]` structs that travel over shared memory;
 //! * [`names`] — every bus service, MCAP topic and zenoh key expression, named once;
-//! * [`recording`] — MCAP writing (chunked, indexed, crash-tolerant) and bounded reading;
 //! * [`geometry`] — the shared planar math (rotations about z, angle wrapping, yaw quaternions,
 //!   Umeyama alignment) and the timestamped planar [`geometry::Pose`];
 //! * [`split`] — the train / val / test splits and the simulator's seed convention;
@@ -22,9 +22,7 @@
 //! ```
 
 pub mod geometry;
-pub mod mirror;
 pub mod names;
-pub mod recording;
 pub mod shm;
 pub mod split;
 pub mod time;

@@ -5,7 +5,7 @@
 use std::collections::BTreeMap;
 
 use piggyback_proto::pb;
-use piggyback_proto::recording::Reader;
+use piggyback_recording::Reader;
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     let args: Vec<String> = std::env::args().skip(1).collect();

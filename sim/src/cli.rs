@@ -12,8 +12,8 @@ use std::sync::Mutex;
 use std::sync::atomic::{AtomicU64, Ordering};
 
 use indicatif::{ProgressBar, ProgressStyle};
-use piggyback_proto::recording::Writer;
 use piggyback_proto::split::{Split, split_seed};
+use piggyback_recording::Writer;
 use rand::{Rng, SeedableRng};
 use serde::Serialize;
 

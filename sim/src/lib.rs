@@ -9,7 +9,7 @@
 //! Every model and every drawn parameter range is documented in the crate's `README.md`.
 //!
 //! ```no_run
-//! use piggyback_proto::recording::{Writer, WriterOptions};
+//! use piggyback_recording::{Writer, WriterOptions};
 //! use piggyback_sim::{SimConfig, store};
 //!
 //! let store = store::builtin("small-shop").expect("a built-in store");
@@ -62,7 +62,7 @@ pub enum SimError {
     #[error("store {store:?}: planning failed: {why}")]
     Plan { store: String, why: String },
     #[error(transparent)]
-    Recording(#[from] piggyback_proto::recording::RecordingError),
+    Recording(#[from] piggyback_recording::RecordingError),
     #[error("cannot encode a camera frame: {0}")]
     Image(#[from] image::ImageError),
     #[error("{path}: cannot draw the plot: {why}")]
@@ -89,9 +89,6 @@ pub enum SimError {
 /// Writer options that make the file a pure function of its content: chunks close by size
 /// only, never by wall time (the default's `flush_interval` would make chunking, and so the
 /// bytes, depend on how fast the machine ran).
-pub fn deterministic_writer_options() -> piggyback_proto::recording::WriterOptions {
-    piggyback_proto::recording::WriterOptions {
-        flush_interval: Duration::MAX,
-        ..Default::default()
-    }
+pub fn deterministic_writer_options() -> piggyback_recording::WriterOptions {
+    piggyback_recording::WriterOptions { flush_interval: Duration::MAX, ..Default::default() }
 }

@@ -16,7 +16,7 @@ use serde::Serialize;
 use piggyback_proto::geometry::wrap_angle;
 use piggyback_proto::names;
 use piggyback_proto::pb;
-use piggyback_proto::recording::Writer;
+use piggyback_recording::Writer;
 
 use crate::SimError;
 use crate::camera::{Intrinsics, Renderer, SeenProduct};

@@ -6,7 +6,7 @@
 
 use piggyback_proto::names;
 use piggyback_proto::pb;
-use piggyback_proto::recording::{Reader, Writer, read_topic};
+use piggyback_recording::{Reader, Writer, read_topic};
 use piggyback_sim::sim::CameraConfig;
 use piggyback_sim::{EndingSpec, RunEnding, SimConfig, Simulation, simulate, store};
 

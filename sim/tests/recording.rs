@@ -7,7 +7,7 @@ use std::collections::BTreeMap;
 use nalgebra::{Quaternion, UnitQuaternion, Vector3};
 use piggyback_proto::names;
 use piggyback_proto::pb;
-use piggyback_proto::recording::Reader;
+use piggyback_recording::Reader;
 use piggyback_sim::cli::{SimulateArgs, run, run_batch, run_one};
 use piggyback_sim::sim::CameraConfig;
 use piggyback_sim::{SimConfig, store};
@@ -52,8 +52,7 @@ fn streams_rates_and_camera_consistency() {
     let params: serde_json::Value = serde_json::from_str(&sim["params"]).unwrap();
     assert_eq!(params["seed"], 8);
     assert!(params["imu"]["acc"]["noise_density"].as_f64().unwrap() > 0.0);
-    let mut by_topic: BTreeMap<String, Vec<piggyback_proto::recording::RecordedMessage>> =
-        BTreeMap::new();
+    let mut by_topic: BTreeMap<String, Vec<piggyback_recording::RecordedMessage>> = BTreeMap::new();
     for m in r.messages().unwrap() {
         let m = m.unwrap();
         by_topic.entry(m.topic.to_string()).or_default().push(m);

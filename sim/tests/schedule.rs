@@ -6,7 +6,7 @@
 use nalgebra::Vector3;
 use piggyback_proto::names;
 use piggyback_proto::pb;
-use piggyback_proto::recording::Reader;
+use piggyback_recording::Reader;
 use piggyback_sim::cli::run_one;
 use piggyback_sim::imu::ImuOutput;
 use piggyback_sim::kinematics::PhoneState;

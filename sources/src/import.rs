@@ -11,8 +11,8 @@ use std::path::{Path, PathBuf};
 
 use piggyback_proto::names;
 use piggyback_proto::pb;
-use piggyback_proto::recording::{RecordingError, Writer, WriterOptions};
 use piggyback_proto::shm::ImuSample;
+use piggyback_recording::{RecordingError, Writer, WriterOptions};
 use piggyback_sdk::input::{self, CsvTable};
 
 /// Why an import was refused. Each names the file and the line.
@@ -232,7 +232,7 @@ fn import_into(
                 frame: file.clone(),
                 source,
             })?;
-            let (width, height) = piggyback_proto::mirror::jpeg_size(&data).unwrap_or((0, 0));
+            let (width, height) = piggyback_recording::mirror::jpeg_size(&data).unwrap_or((0, 0));
             let f = pb::Frame {
                 t_ns: *t_ns,
                 seq: rep.frames,
@@ -502,7 +502,7 @@ fn sensor_logger_into(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use piggyback_proto::recording::Reader;
+    use piggyback_recording::Reader;
 
     fn write(dir: &Path, name: &str, text: &str) -> PathBuf {
         let p = dir.join(name);
@@ -604,7 +604,7 @@ mod tests {
         let r = import(&p, &extras, &out, 1.0).unwrap();
         assert_eq!((r.imu, r.truth), (1500, 1500));
         // the robot pose carries the rear camera's heading
-        let poses = piggyback_proto::recording::read_truth(&out).unwrap();
+        let poses = piggyback_recording::read_truth(&out).unwrap();
         assert_eq!(poses.len(), 1500);
         assert!((poses[10].yaw - heading).abs() < 1e-9, "{:?}", poses[10]);
         assert!((poses[1499].x - 0.4 * 29.98 * heading.cos()).abs() < 1e-9);

@@ -179,13 +179,13 @@ pub fn stream(
                 }
                 Input::Frame { mut header, data } => {
                     header.t_ns = t.saturating_add_signed(set_ns);
-                    let format = piggyback_proto::mirror::image_format(
+                    let format = piggyback_recording::mirror::image_format(
                         pb::ImageEncoding::try_from(header.encoding as i32)
                             .unwrap_or(pb::ImageEncoding::Jpeg),
                     );
-                    let img = piggyback_proto::mirror::compressed_image(
+                    let img = piggyback_recording::mirror::compressed_image(
                         header.t_ns,
-                        piggyback_proto::mirror::CAMERA_FRAME,
+                        piggyback_recording::mirror::CAMERA_FRAME,
                         format,
                         data,
                     );

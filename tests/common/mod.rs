@@ -9,7 +9,7 @@ use std::time::{Duration, Instant};
 
 use piggyback_proto::names;
 use piggyback_proto::pb;
-use piggyback_proto::recording::{Reader, Writer, WriterOptions};
+use piggyback_recording::{Reader, Writer, WriterOptions};
 
 pub const BIN: &str = env!("CARGO_BIN_EXE_piggyback");
 

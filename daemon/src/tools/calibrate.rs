@@ -134,7 +134,7 @@ pub fn calibrate(
         position_m.iter().all(|v| v.is_finite() && v.abs() < 5.0),
         "--position-m {position_m:?}: the camera's position in base_link in metres (forward, left, up), each within 5 m"
     );
-    let rec = piggyback_proto::recording::Reader::open(recording)?;
+    let rec = piggyback_recording::Reader::open(recording)?;
     let mut frame = None;
     let mut sum = Vector3::zeros();
     let mut n = 0u64;

@@ -31,7 +31,7 @@ use anyhow::Context;
 use piggyback_proto::geometry::Pose;
 use piggyback_proto::names;
 use piggyback_proto::pb;
-use piggyback_proto::recording::{Writer, WriterOptions};
+use piggyback_recording::{Writer, WriterOptions};
 use piggyback_sdk::RunKind;
 use piggyback_sdk::input;
 use piggyback_sdk::replay::{Pipeline, RunRecord, RunSpec};
@@ -139,7 +139,7 @@ pub fn run(cfg: &Config, input: &Path, out: &Path, opts: &Options) -> anyhow::Re
     let mut pipeline = Pipeline::new(stages)?;
     // the bar's length: the recording's IMU samples and frames (its summary), what the input
     // layer reads nearly all of; a CSV or a recording without a summary: a counting spinner
-    let len = piggyback_proto::recording::Reader::open(input)
+    let len = piggyback_recording::Reader::open(input)
         .ok()
         .and_then(|r| r.topic_counts())
         .map_or(0, |c| {
@@ -353,7 +353,7 @@ fn plot_run(
 ) -> anyhow::Result<()> {
     let is_mcap = input.extension().is_some_and(|e| e.eq_ignore_ascii_case("mcap"));
     let (truth, products) = if is_mcap {
-        let truth = piggyback_proto::recording::read_truth(input)?
+        let truth = piggyback_recording::read_truth(input)?
             .into_iter()
             .filter(|p| p.t_ns >= run.start_ns && p.t_ns <= run.end_ns)
             .collect();

@@ -33,8 +33,8 @@ use nalgebra::{Quaternion, UnitQuaternion, Vector2, Vector3};
 use piggyback_proto::geometry::{heading_of_axis, interpolate, rotate2};
 use piggyback_proto::names;
 use piggyback_proto::pb;
-use piggyback_proto::recording::{Reader, RecordingError, read_truth};
 use piggyback_proto::split::{Split, seed_split};
+use piggyback_recording::{Reader, RecordingError, read_truth};
 use piggyback_sdk::input::{InputError, read_imu};
 use serde::{Deserialize, Serialize};
 

@@ -7,12 +7,12 @@ mod common;
 use std::collections::BTreeMap;
 
 use nalgebra::Vector3;
-use piggyback_proto::recording::{Writer, WriterOptions};
 use piggyback_proto::split::Split;
 use piggyback_proto::{names, pb};
 use piggyback_rae_odometry::dataset::{DatasetError, ExportConfig, export, split_of, windows_of};
 use piggyback_rae_odometry::hacf::{PreprocessConfig, Preprocessor};
 use piggyback_rae_odometry::window::WindowBuffer;
+use piggyback_recording::{Writer, WriterOptions};
 
 fn write_run(
     path: &std::path::Path,

@@ -5,11 +5,11 @@
 mod common;
 
 use piggyback_proto::geometry::Pose;
-use piggyback_proto::recording::{Writer, WriterOptions};
 use piggyback_proto::{names, pb};
 use piggyback_rae_odometry::config::{Method, OdometryConfig};
 use piggyback_rae_odometry::replay::run_odometry;
 use piggyback_rae_odometry::stage::OdometryStage;
+use piggyback_recording::{Writer, WriterOptions};
 use piggyback_sdk::RunKind;
 use piggyback_sdk::harness::Harness;
 
@@ -44,7 +44,7 @@ fn the_replay_engine_gives_the_harness_poses_bit_for_bit_from_mcap_and_csv() {
     let (read, report) = piggyback_sdk::input::read_imu(&rec).unwrap();
     assert_eq!(read, imu);
     assert_eq!(report.imu.accepted, imu.len() as u64);
-    assert_eq!(piggyback_proto::recording::read_truth(&rec).unwrap().len(), truth.len());
+    assert_eq!(piggyback_recording::read_truth(&rec).unwrap().len(), truth.len());
 
     let cfg = OdometryConfig { method: Method::Baseline, ..OdometryConfig::default() };
     let mut calls = 0;

@@ -466,8 +466,7 @@ impl Pipeline {
         let mut commands: std::collections::VecDeque<u64> = std::collections::VecDeque::new();
         if seg.is_some() && input::FileKind::of(path)? == input::FileKind::Mcap {
             let recorded: Vec<pb::RunEvent> =
-                piggyback_proto::recording::read_topic(path, names::CONTROL.mcap)
-                    .unwrap_or_default();
+                piggyback_recording::read_topic(path, names::CONTROL.mcap).unwrap_or_default();
             let mut t: Vec<u64> = recorded
                 .iter()
                 .filter(|e| {
@@ -629,7 +628,7 @@ struct Stopped;
 
 #[cfg(test)]
 mod tests {
-    use piggyback_proto::recording::{Writer, WriterOptions};
+    use piggyback_recording::{Writer, WriterOptions};
 
     use super::*;
     use crate::stage::{Event, Inputs, OutputDecl};

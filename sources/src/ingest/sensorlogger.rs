@@ -350,9 +350,9 @@ impl Decoder {
                 },
                 Reading::Image { t_ns, format, data } => {
                     let size = match format.as_str() {
-                        "jpg" | "jpeg" => piggyback_proto::mirror::jpeg_size(&data)
+                        "jpg" | "jpeg" => piggyback_recording::mirror::jpeg_size(&data)
                             .map(|s| (s, pb::ImageEncoding::Jpeg)),
-                        "png" => piggyback_proto::mirror::png_size(&data)
+                        "png" => piggyback_recording::mirror::png_size(&data)
                             .map(|s| (s, pb::ImageEncoding::Png)),
                         _ => None,
                     };

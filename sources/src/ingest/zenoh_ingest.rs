@@ -39,7 +39,8 @@ pub fn imu_arrival(payload: &[u8], recv_ns: u64) -> Result<(Arrival, bool), pros
 /// source's frame number `seq`.
 pub fn frame_arrival(payload: &[u8], seq: u64, recv_ns: u64) -> Result<Arrival, String> {
     let (t_ns, width, height, enc, data) =
-        piggyback_proto::mirror::frame_of_compressed_image(payload).map_err(|e| e.to_string())?;
+        piggyback_recording::mirror::frame_of_compressed_image(payload)
+            .map_err(|e| e.to_string())?;
     let header = FrameHeader { t_ns, seq, width, height, encoding: enc as u32, _reserved: 0 };
     Ok(Arrival::Frame { header, data, recv_ns })
 }

@@ -17,7 +17,8 @@ use std::time::Instant;
 use nalgebra::Vector2;
 use piggyback_loop_closure::{Decision, LoopClosureConfig, refine};
 use piggyback_proto::geometry::{Pose, interpolate, umeyama, wrap_angle};
-use piggyback_proto::{names, pb, recording};
+use piggyback_proto::{names, pb};
+use piggyback_recording as recording;
 
 use problem::Problem;
 

@@ -29,8 +29,8 @@ use std::path::{Path, PathBuf};
 
 use piggyback_proto::names::{self, Stream};
 use piggyback_proto::pb;
-use piggyback_proto::recording::{Reader, RecordingError};
 use piggyback_proto::shm::{FrameHeader, ImuSample};
+use piggyback_recording::{Reader, RecordingError};
 
 pub use self::csv::{CsvError, CsvTable, CsvUnits, read_imu_csv, read_imu_csv_in};
 pub use self::resample::{RateMode, Resampler, SplitJoiner};
@@ -323,7 +323,7 @@ enum Pending {
 }
 
 fn classify(
-    msg: piggyback_proto::recording::RecordedMessage,
+    msg: piggyback_recording::RecordedMessage,
     opts: &ReadOptions,
     path: &Path,
     rep: &mut InputReport,

@@ -6,8 +6,8 @@ use foxglove::messages::{
     Quaternion, SceneEntity, SceneUpdate, SpherePrimitive, TextPrimitive, Timestamp, Vector3,
 };
 
-use crate::geometry::yaw_quaternion_xyzw;
-use crate::pb;
+use piggyback_proto::geometry::yaw_quaternion_xyzw;
+use piggyback_proto::pb;
 
 fn stamp(t_ns: u64) -> Timestamp {
     Timestamp::new((t_ns / 1_000_000_000) as u32, (t_ns % 1_000_000_000) as u32)

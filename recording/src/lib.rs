@@ -1,4 +1,8 @@
-//! MCAP recordings in the project's own schemas.
+//! # piggyback-recording — MCAP recordings in the project's own schemas
+//!
+//! The recording room, above the schemas (`piggyback-proto`): the writer with the Foxglove
+//! mirrors ([`mirror`]) and the reader every input goes through. The schema crate so needs no
+//! MCAP, zstd or Foxglove.
 //!
 //! **Writing.** Every channel carries protobuf messages with the full `piggyback.v1`
 //! FileDescriptorSet as its schema (Foxglove mirrors carry Foxglove's), so `mcap`, Foxglove and
@@ -20,6 +24,8 @@
 //! has one, else by scanning for the next record that reads as a whole chunk with a good CRC.
 //! Only when nothing readable follows does the recording end early ([`RecordingError::Truncated`]).
 
+pub mod mirror;
+
 use std::collections::{BTreeMap, HashMap};
 use std::fs::File;
 use std::io::BufWriter;
@@ -27,7 +33,7 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use crate::FILE_DESCRIPTOR_SET;
+use piggyback_proto::FILE_DESCRIPTOR_SET;
 
 /// Errors of recording I/O. Every variant names the file.
 #[derive(Debug, thiserror::Error)]
@@ -184,7 +190,10 @@ impl Writer {
             waiting_captures: Vec::new(),
         };
         let mut meta = BTreeMap::new();
-        meta.insert("format_version".to_string(), crate::RECORDING_FORMAT_VERSION.to_string());
+        meta.insert(
+            "format_version".to_string(),
+            piggyback_proto::RECORDING_FORMAT_VERSION.to_string(),
+        );
         meta.insert(
             "writer".to_string(),
             concat!("piggyback ", env!("CARGO_PKG_VERSION")).to_string(),
@@ -257,13 +266,14 @@ impl Writer {
     /// transform (identity: the run's odom origin is the dock, the map's origin).
     pub fn write_stream(
         &mut self,
-        stream: &crate::names::Stream,
+        stream: &piggyback_proto::names::Stream,
         t_ns: u64,
         sequence: u32,
         data: &[u8],
     ) -> Result<(), RecordingError> {
-        use crate::names::{self, foxglove as fx};
-        use crate::{mirror, pb};
+        use crate::mirror;
+        use piggyback_proto::names::{self, foxglove as fx};
+        use piggyback_proto::pb;
         use prost::Message;
         self.write_encoded(stream.mcap, stream.schema, t_ns, sequence, data)?;
         let name = stream.name;
@@ -319,8 +329,8 @@ impl Writer {
     /// Writes a camera frame, its Foxglove mirror (`foxglove.CompressedImage` on
     /// `/foxglove/camera`, frame `camera`) and keeps it for the image of a capture of it
     /// ([`Writer::hold_frame`]).
-    pub fn write_frame(&mut self, f: &crate::pb::Frame) -> Result<(), RecordingError> {
-        use crate::names::{self, foxglove as fx};
+    pub fn write_frame(&mut self, f: &piggyback_proto::pb::Frame) -> Result<(), RecordingError> {
+        use piggyback_proto::names::{self, foxglove as fx};
         self.write(names::FRAME.mcap, f.t_ns, f)?;
         let format = crate::mirror::image_format(f.encoding());
         // one copy of the picture, shared by its mirrors and the held frame
@@ -361,8 +371,11 @@ impl Writer {
     /// Writes the camera's calibration and its Foxglove mirror (`foxglove.CameraCalibration` on
     /// `/foxglove/camera_calibration`, frame `camera`, so the Image panel and the 3D panel know
     /// the camera).
-    pub fn write_camera_info(&mut self, ci: &crate::pb::CameraInfo) -> Result<(), RecordingError> {
-        use crate::names::{self, foxglove as fx};
+    pub fn write_camera_info(
+        &mut self,
+        ci: &piggyback_proto::pb::CameraInfo,
+    ) -> Result<(), RecordingError> {
+        use piggyback_proto::names::{self, foxglove as fx};
         self.write(names::CAMERA_INFO.mcap, ci.t_ns, ci)?;
         self.write_foxglove(fx::CAMERA_CALIBRATION, ci.t_ns, &crate::mirror::camera_calibration(ci))
     }
@@ -1117,14 +1130,16 @@ pub fn read_topic<M: prost::Message + prost::Name + Default>(
 /// Recording queries: the ground-truth robot poses (`/truth/robot_pose`, `Pose2D` of base_link
 /// in `world`, written by the simulator or `piggyback import --truth`) of the recording at
 /// `path`, sorted by time; empty when it has none.
-pub fn read_truth(path: impl AsRef<Path>) -> Result<Vec<crate::geometry::Pose>, RecordingError> {
+pub fn read_truth(
+    path: impl AsRef<Path>,
+) -> Result<Vec<piggyback_proto::geometry::Pose>, RecordingError> {
     let r = Reader::open(path)?;
     let mut out = Vec::new();
     for m in r.readable_messages()? {
         let m = m?;
-        if *m.topic == *crate::names::TRUTH_ROBOT_POSE.mcap {
-            let p: crate::pb::Pose2D = m.decode(r.path())?;
-            out.push(crate::geometry::Pose::from(&p));
+        if *m.topic == *piggyback_proto::names::TRUTH_ROBOT_POSE.mcap {
+            let p: piggyback_proto::pb::Pose2D = m.decode(r.path())?;
+            out.push(piggyback_proto::geometry::Pose::from(&p));
         }
     }
     out.sort_by_key(|p| p.t_ns);
@@ -1134,7 +1149,7 @@ pub fn read_truth(path: impl AsRef<Path>) -> Result<Vec<crate::geometry::Pose>, 
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::pb;
+    use piggyback_proto::pb;
 
     fn imu(i: u64) -> pb::ImuSample {
         pb::ImuSample {
@@ -1152,16 +1167,19 @@ mod tests {
         let mut w = Writer::create(&p, WriterOptions::default()).unwrap();
         for (t, x) in [(30u64, 3.0), (10, 1.0), (20, 2.0)] {
             let pose = pb::Pose2D { t_ns: t, x, y: -x, yaw: 0.1 * x, ..Default::default() };
-            w.write(crate::names::TRUTH_ROBOT_POSE.mcap, t, &pose).unwrap();
-            w.write(crate::names::IMU.mcap, t, &imu(t)).unwrap();
+            w.write(piggyback_proto::names::TRUTH_ROBOT_POSE.mcap, t, &pose).unwrap();
+            w.write(piggyback_proto::names::IMU.mcap, t, &imu(t)).unwrap();
         }
         w.finish().unwrap();
         let truth = read_truth(&p).unwrap();
         assert_eq!(truth.iter().map(|p| p.t_ns).collect::<Vec<_>>(), [10, 20, 30]);
-        assert_eq!(truth[1], crate::geometry::Pose { t_ns: 20, x: 2.0, y: -2.0, yaw: 0.2 });
+        assert_eq!(
+            truth[1],
+            piggyback_proto::geometry::Pose { t_ns: 20, x: 2.0, y: -2.0, yaw: 0.2 }
+        );
         let q = dir.path().join("none.mcap");
         let mut w = Writer::create(&q, WriterOptions::default()).unwrap();
-        w.write(crate::names::IMU.mcap, 1, &imu(1)).unwrap();
+        w.write(piggyback_proto::names::IMU.mcap, 1, &imu(1)).unwrap();
         w.finish().unwrap();
         assert!(read_truth(&q).unwrap().is_empty());
         assert!(read_truth(dir.path().join("missing.mcap")).is_err());
@@ -1171,7 +1189,7 @@ mod tests {
     /// before it or (live, read off the bus later) after it; a map becomes a scene.
     #[test]
     fn captures_and_maps_get_their_foxglove_mirrors() {
-        use crate::names::{self, foxglove as fx};
+        use piggyback_proto::names::{self, foxglove as fx};
         use prost::Message;
         let dir = tempfile::tempdir().unwrap();
         let p = dir.path().join("m.mcap");
@@ -1232,7 +1250,7 @@ mod tests {
             .map(|i| pb::Frame { t_ns: 1 + i, data: noise(96 << 10), ..Default::default() })
             .collect();
         for f in &frames {
-            w.write(crate::names::FRAME.mcap, f.t_ns, f).unwrap();
+            w.write(piggyback_proto::names::FRAME.mcap, f.t_ns, f).unwrap();
         }
         w.finish().unwrap();
         assert!(std::fs::metadata(&p).unwrap().len() > 6 << 20);
@@ -1241,7 +1259,7 @@ mod tests {
         let mut most_resident = 0;
         for m in r.messages().unwrap() {
             let m = m.unwrap();
-            if *m.topic == *crate::names::FRAME.mcap {
+            if *m.topic == *piggyback_proto::names::FRAME.mcap {
                 read.push(m.decode::<pb::Frame>(r.path()).unwrap());
             }
             most_resident = most_resident.max(resident_kb(&p));
@@ -1277,7 +1295,7 @@ mod tests {
         let p = dir.path().join("a.mcap");
         let mut w = Writer::create(&p, WriterOptions::default()).unwrap();
         for i in 0..1000 {
-            w.write(crate::names::IMU.mcap, imu(i).t_ns, &imu(i)).unwrap();
+            w.write(piggyback_proto::names::IMU.mcap, imu(i).t_ns, &imu(i)).unwrap();
         }
         assert_eq!(w.finish().unwrap(), 1000);
         let r = Reader::open(&p).unwrap();
@@ -1288,7 +1306,7 @@ mod tests {
             assert_eq!(m.decode::<pb::ImuSample>(r.path()).unwrap(), imu(i as u64));
         }
         let meta = r.metadata().unwrap();
-        assert_eq!(meta["piggyback"]["format_version"], crate::RECORDING_FORMAT_VERSION);
+        assert_eq!(meta["piggyback"]["format_version"], piggyback_proto::RECORDING_FORMAT_VERSION);
         let err = msgs[0].decode::<pb::Frame>(r.path()).unwrap_err();
         assert!(err.to_string().contains("piggyback.v1.ImuSample"), "{err}");
     }
