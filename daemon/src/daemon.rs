@@ -97,7 +97,7 @@ fn join<T>(
 /// The stem of a recording's file name: `<store>-<robot>-<unix seconds>` of the wall clock
 /// (the daemon's session; the runs inside carry their own ids).
 pub fn recording_stem(store: &str, robot: &str) -> String {
-    format!("{store}-{robot}-{}", crate::status::wall_ns() / 1_000_000_000)
+    format!("{store}-{robot}-{}", piggyback_sdk::wall_ns() / 1_000_000_000)
 }
 
 /// The recording path of this run. An existing file is never overwritten: a `-1`, `-2`, ...

@@ -20,6 +20,5 @@ pub use piggyback_fleet as fleet;
 pub use piggyback_sdk::board as status;
 /// The sources room (`sources/`): play, the live ingest, import, stream, the `[source]` table.
 pub use piggyback_sources as sources;
-pub use piggyback_sources::progress;
 /// The stage kinds and their config sections (the stages room, `plugins/stages`).
 pub use piggyback_stages as stages;

@@ -3,8 +3,8 @@
 //! what each exit status means.
 
 use fleet::{query, router, view};
-use piggyback::{config, daemon, fleet, progress, sources, stages, tools};
-use sources::{import, ingest, stream};
+use piggyback::{config, daemon, fleet, sources, stages, tools};
+use sources::{import, ingest, progress, stream};
 use tools::{calibrate, replay};
 
 use std::path::{Path, PathBuf};

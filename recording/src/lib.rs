@@ -33,7 +33,7 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use piggyback_proto::FILE_DESCRIPTOR_SET;
+use piggyback_proto::{FILE_DESCRIPTOR_SET, geometry, names, pb};
 
 /// Errors of recording I/O. Every variant names the file.
 #[derive(Debug, thiserror::Error)]
@@ -266,14 +266,12 @@ impl Writer {
     /// transform (identity: the run's odom origin is the dock, the map's origin).
     pub fn write_stream(
         &mut self,
-        stream: &piggyback_proto::names::Stream,
+        stream: &names::Stream,
         t_ns: u64,
         sequence: u32,
         data: &[u8],
     ) -> Result<(), RecordingError> {
-        use crate::mirror;
-        use piggyback_proto::names::{self, foxglove as fx};
-        use piggyback_proto::pb;
+        use names::foxglove as fx;
         use prost::Message;
         self.write_encoded(stream.mcap, stream.schema, t_ns, sequence, data)?;
         let name = stream.name;
@@ -329,18 +327,13 @@ impl Writer {
     /// Writes a camera frame, its Foxglove mirror (`foxglove.CompressedImage` on
     /// `/foxglove/camera`, frame `camera`) and keeps it for the image of a capture of it
     /// ([`Writer::hold_frame`]).
-    pub fn write_frame(&mut self, f: &piggyback_proto::pb::Frame) -> Result<(), RecordingError> {
-        use piggyback_proto::names::{self, foxglove as fx};
+    pub fn write_frame(&mut self, f: &pb::Frame) -> Result<(), RecordingError> {
+        use names::foxglove as fx;
         self.write(names::FRAME.mcap, f.t_ns, f)?;
-        let format = crate::mirror::image_format(f.encoding());
+        let format = mirror::image_format(f.encoding());
         // one copy of the picture, shared by its mirrors and the held frame
         let data = prost::bytes::Bytes::from(f.data.clone());
-        let img = crate::mirror::compressed_image(
-            f.t_ns,
-            crate::mirror::CAMERA_FRAME,
-            format,
-            data.clone(),
-        );
+        let img = mirror::compressed_image(f.t_ns, mirror::CAMERA_FRAME, format, data.clone());
         self.write_foxglove(fx::CAMERA, f.t_ns, &img)?;
         if let Some(i) = self.waiting_captures.iter().position(|c| c.0 == f.t_ns) {
             let (_, t_capture) = self.waiting_captures.remove(i);
@@ -371,13 +364,10 @@ impl Writer {
     /// Writes the camera's calibration and its Foxglove mirror (`foxglove.CameraCalibration` on
     /// `/foxglove/camera_calibration`, frame `camera`, so the Image panel and the 3D panel know
     /// the camera).
-    pub fn write_camera_info(
-        &mut self,
-        ci: &piggyback_proto::pb::CameraInfo,
-    ) -> Result<(), RecordingError> {
-        use piggyback_proto::names::{self, foxglove as fx};
+    pub fn write_camera_info(&mut self, ci: &pb::CameraInfo) -> Result<(), RecordingError> {
+        use names::foxglove as fx;
         self.write(names::CAMERA_INFO.mcap, ci.t_ns, ci)?;
-        self.write_foxglove(fx::CAMERA_CALIBRATION, ci.t_ns, &crate::mirror::camera_calibration(ci))
+        self.write_foxglove(fx::CAMERA_CALIBRATION, ci.t_ns, &mirror::camera_calibration(ci))
     }
 
     fn write_raw(
@@ -1130,16 +1120,14 @@ pub fn read_topic<M: prost::Message + prost::Name + Default>(
 /// Recording queries: the ground-truth robot poses (`/truth/robot_pose`, `Pose2D` of base_link
 /// in `world`, written by the simulator or `piggyback import --truth`) of the recording at
 /// `path`, sorted by time; empty when it has none.
-pub fn read_truth(
-    path: impl AsRef<Path>,
-) -> Result<Vec<piggyback_proto::geometry::Pose>, RecordingError> {
+pub fn read_truth(path: impl AsRef<Path>) -> Result<Vec<geometry::Pose>, RecordingError> {
     let r = Reader::open(path)?;
     let mut out = Vec::new();
     for m in r.readable_messages()? {
         let m = m?;
-        if *m.topic == *piggyback_proto::names::TRUTH_ROBOT_POSE.mcap {
-            let p: piggyback_proto::pb::Pose2D = m.decode(r.path())?;
-            out.push(piggyback_proto::geometry::Pose::from(&p));
+        if *m.topic == *names::TRUTH_ROBOT_POSE.mcap {
+            let p: pb::Pose2D = m.decode(r.path())?;
+            out.push(geometry::Pose::from(&p));
         }
     }
     out.sort_by_key(|p| p.t_ns);
@@ -1149,7 +1137,6 @@ pub fn read_truth(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use piggyback_proto::pb;
 
     fn imu(i: u64) -> pb::ImuSample {
         pb::ImuSample {
@@ -1167,19 +1154,16 @@ mod tests {
         let mut w = Writer::create(&p, WriterOptions::default()).unwrap();
         for (t, x) in [(30u64, 3.0), (10, 1.0), (20, 2.0)] {
             let pose = pb::Pose2D { t_ns: t, x, y: -x, yaw: 0.1 * x, ..Default::default() };
-            w.write(piggyback_proto::names::TRUTH_ROBOT_POSE.mcap, t, &pose).unwrap();
-            w.write(piggyback_proto::names::IMU.mcap, t, &imu(t)).unwrap();
+            w.write(names::TRUTH_ROBOT_POSE.mcap, t, &pose).unwrap();
+            w.write(names::IMU.mcap, t, &imu(t)).unwrap();
         }
         w.finish().unwrap();
         let truth = read_truth(&p).unwrap();
         assert_eq!(truth.iter().map(|p| p.t_ns).collect::<Vec<_>>(), [10, 20, 30]);
-        assert_eq!(
-            truth[1],
-            piggyback_proto::geometry::Pose { t_ns: 20, x: 2.0, y: -2.0, yaw: 0.2 }
-        );
+        assert_eq!(truth[1], geometry::Pose { t_ns: 20, x: 2.0, y: -2.0, yaw: 0.2 });
         let q = dir.path().join("none.mcap");
         let mut w = Writer::create(&q, WriterOptions::default()).unwrap();
-        w.write(piggyback_proto::names::IMU.mcap, 1, &imu(1)).unwrap();
+        w.write(names::IMU.mcap, 1, &imu(1)).unwrap();
         w.finish().unwrap();
         assert!(read_truth(&q).unwrap().is_empty());
         assert!(read_truth(dir.path().join("missing.mcap")).is_err());
@@ -1189,7 +1173,7 @@ mod tests {
     /// before it or (live, read off the bus later) after it; a map becomes a scene.
     #[test]
     fn captures_and_maps_get_their_foxglove_mirrors() {
-        use piggyback_proto::names::{self, foxglove as fx};
+        use names::foxglove as fx;
         use prost::Message;
         let dir = tempfile::tempdir().unwrap();
         let p = dir.path().join("m.mcap");
@@ -1250,7 +1234,7 @@ mod tests {
             .map(|i| pb::Frame { t_ns: 1 + i, data: noise(96 << 10), ..Default::default() })
             .collect();
         for f in &frames {
-            w.write(piggyback_proto::names::FRAME.mcap, f.t_ns, f).unwrap();
+            w.write(names::FRAME.mcap, f.t_ns, f).unwrap();
         }
         w.finish().unwrap();
         assert!(std::fs::metadata(&p).unwrap().len() > 6 << 20);
@@ -1259,7 +1243,7 @@ mod tests {
         let mut most_resident = 0;
         for m in r.messages().unwrap() {
             let m = m.unwrap();
-            if *m.topic == *piggyback_proto::names::FRAME.mcap {
+            if *m.topic == *names::FRAME.mcap {
                 read.push(m.decode::<pb::Frame>(r.path()).unwrap());
             }
             most_resident = most_resident.max(resident_kb(&p));
@@ -1295,7 +1279,7 @@ mod tests {
         let p = dir.path().join("a.mcap");
         let mut w = Writer::create(&p, WriterOptions::default()).unwrap();
         for i in 0..1000 {
-            w.write(piggyback_proto::names::IMU.mcap, imu(i).t_ns, &imu(i)).unwrap();
+            w.write(names::IMU.mcap, imu(i).t_ns, &imu(i)).unwrap();
         }
         assert_eq!(w.finish().unwrap(), 1000);
         let r = Reader::open(&p).unwrap();

@@ -177,12 +177,13 @@ pub fn children(pid: u32) -> Vec<u32> {
     out
 }
 
-/// Whether `pid` runs a stage: its environment names one (`PIGGYBACK_STAGE_NAME`, which the
+/// Whether `pid` runs a stage: its environment names one (`runner::env::NAME`, which the
 /// supervisor sets on every stage process and on nothing else it starts, e.g. the lean stage
 /// executable's `--source-id` check, nor a fork before its exec).
 pub fn is_stage_process(pid: u32) -> bool {
+    let var = format!("{}=", piggyback_sdk::runner::env::NAME);
     std::fs::read(format!("/proc/{pid}/environ"))
-        .is_ok_and(|env| env.split(|b| *b == 0).any(|kv| kv.starts_with(b"PIGGYBACK_STAGE_NAME=")))
+        .is_ok_and(|env| env.split(|b| *b == 0).any(|kv| kv.starts_with(var.as_bytes())))
 }
 
 /// Waits until `pid` has a child stage process other than those in `not`; returns it.

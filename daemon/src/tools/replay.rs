@@ -145,7 +145,7 @@ pub fn run(cfg: &Config, input: &Path, out: &Path, opts: &Options) -> anyhow::Re
         .map_or(0, |c| {
             [names::IMU.mcap, names::FRAME.mcap].iter().filter_map(|t| c.get(*t)).sum::<u64>()
         });
-    let bar = crate::progress::bar(len, "replay");
+    let bar = crate::sources::progress::bar(len, "replay");
     let spec = RunSpec::segmented(&cfg.daemon.store, &cfg.daemon.robot, cfg.runs.clone());
     let output = pipeline.run_file(input, &spec, &mut |n| {
         if let Some(b) = &bar {

@@ -10,8 +10,6 @@ use std::time::Instant;
 use piggyback_proto::names::{self, Stream};
 use piggyback_proto::pb::{self, stage_status};
 
-pub use crate::wall_ns;
-
 /// A stage as the supervisor sees it.
 #[derive(Debug, Clone)]
 pub struct StageEntry {
@@ -384,7 +382,7 @@ impl Board {
             robot: i.robot.clone(),
             version: env!("CARGO_PKG_VERSION").to_string(),
             t_ns: i.clock_ns,
-            wall_ns: wall_ns(),
+            wall_ns: crate::wall_ns(),
             uptime_ns: uptime,
             imu_published: i.imu_published,
             frames_published: i.frames_published,

@@ -108,9 +108,7 @@ impl Stage for ProbeStage {
                 {
                     self.r.imu_time_breaks += 1;
                 }
-                let now = std::time::SystemTime::now()
-                    .duration_since(std::time::UNIX_EPOCH)
-                    .map_or(0, |d| d.as_nanos() as u64);
+                let now = crate::wall_ns();
                 if self.ages.len() == AGES {
                     self.ages.pop_front();
                 }
