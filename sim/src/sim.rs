@@ -1342,6 +1342,7 @@ impl Sink for McapSink<'_> {
                     fy: di.fy,
                     cx: di.cx,
                     cy: di.cy,
+                    ..Default::default()
                 },
             )?;
         }
@@ -1360,7 +1361,7 @@ impl Sink for McapSink<'_> {
         self.writer.write(
             names::PRODUCTS_SEEN.mcap,
             f.t_ns,
-            &pb::VisibleProducts { t_ns: f.t_ns, frame_seq: f.seq, products },
+            &pb::VisibleProducts { t_ns: f.t_ns, frame_seq: f.seq, products, ..Default::default() },
         )?;
         Ok(())
     }

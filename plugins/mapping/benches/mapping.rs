@@ -76,7 +76,7 @@ fn input() -> Input {
             });
         }
         frames.push((
-            pb::VisibleProducts { t_ns, frame_seq: k, products },
+            pb::VisibleProducts { t_ns, frame_seq: k, products, ..Default::default() },
             pb::DepthImage {
                 t_ns,
                 frame_seq: k,
@@ -87,6 +87,7 @@ fn input() -> Input {
                 fy: f / f64::from(DEPTH_K),
                 cx: (cx + 0.5) / f64::from(DEPTH_K) - 0.5,
                 cy: (cy + 0.5) / f64::from(DEPTH_K) - 0.5,
+                ..Default::default()
             },
             pb::Capture {
                 id: t_ns,

@@ -12,22 +12,11 @@ pub enum NamesFrom {
     #[default]
     #[serde(rename = "recorded")]
     Recorded,
-    /// A multimodal LLM behind an OpenAI-compatible chat API on the stored picture
-    /// ([`crate::captioner`]; `[captioner]` says where).
-    #[serde(rename = "captioner")]
-    Captioner,
-    /// What a live run's namer returned, from its recording's `perceived_products`
-    /// (`/mapping/products`): a phone's run replayed without asking its captioner again.
+    /// What the perception stage's namer returned (`perceived_products`, `/mapping/products`):
+    /// live from the stage ([`crate::perceive`]), or from a live run's recording, replayed
+    /// without asking its captioner again.
     #[serde(rename = "perceived")]
     Perceived,
-}
-
-impl NamesFrom {
-    /// A provider that looks at the picture (its answers go into the recording), not one that
-    /// reads them back from it.
-    pub fn is_live(self) -> bool {
-        !matches!(self, NamesFrom::Recorded | NamesFrom::Perceived)
-    }
 }
 
 /// Which provider measures the captures' depth.
@@ -37,21 +26,10 @@ pub enum DepthFrom {
     #[default]
     #[serde(rename = "recorded")]
     Recorded,
-    /// Depth Anything V2 (metric) on the stored picture ([`crate::depth_anything`];
-    /// `[depth_anything]` names the model).
-    #[serde(rename = "depth-anything")]
-    DepthAnything,
-    /// What a live run's depth model returned, from its recording's `perceived_depth`
-    /// (`/mapping/depth`).
+    /// What the perception stage's depth model returned (`perceived_depth`, `/mapping/depth`),
+    /// live or from a live run's recording (see [`NamesFrom::Perceived`]).
     #[serde(rename = "perceived")]
     Perceived,
-}
-
-impl DepthFrom {
-    /// A provider that measures the picture (see [`NamesFrom::is_live`]).
-    pub fn is_live(self) -> bool {
-        !matches!(self, DepthFrom::Recorded | DepthFrom::Perceived)
-    }
 }
 
 /// `[stages.config.camera]`: the camera's calibration, when the recording's `camera_info` does
@@ -82,16 +60,8 @@ pub struct MappingConfig {
     pub publish_every: u32,
     /// Runs kept after their end, waiting for their loop-closed trajectory.
     pub keep_runs: usize,
-    /// Before a map is published, how long to wait for the providers' answers still out
-    /// (an outage: past it, late answers join by a new map), s.
-    #[serde(alias = "end_wait_s")]
-    pub answer_wait_s: f64,
     pub cluster: ClusterParams,
     pub camera: CameraConfig,
-    /// With `depth = "depth-anything"`: the model and its settings.
-    pub depth_anything: Option<crate::depth_anything::DepthAnythingConfig>,
-    /// With `names = "captioner"`: the endpoint, model, prompt, queue.
-    pub captioner: Option<crate::captioner::CaptionerConfig>,
 }
 
 impl Default for MappingConfig {
@@ -103,11 +73,8 @@ impl Default for MappingConfig {
             image_stride: 4,
             publish_every: 20,
             keep_runs: 4,
-            answer_wait_s: 60.0,
             cluster: ClusterParams::default(),
             camera: CameraConfig::default(),
-            depth_anything: None,
-            captioner: None,
         }
     }
 }
@@ -123,18 +90,30 @@ pub enum MappingError {
     #[error("mapping config: camera: {0}")]
     Camera(String),
     #[error(
-        "mapping config: depth = \"depth-anything\" needs [depth_anything] model = \"PATH\" (an ONNX export of Depth Anything V2 metric; see models/README.md)"
+        "mapping config: {0} moved to the perception stage: add a [[stages]] kind = \"perception\" before the mapping stage, with names = \"captioner\" / depth = \"depth-anything\", its [captioner] / [depth_anything] tables and answer_wait_s in that stage's [stages.config], and set names / depth = \"perceived\" here (plugins/mapping/src/perceive.rs)"
     )]
-    NoDepthModel,
-    #[error("mapping config")]
-    Depth(#[source] crate::depth_anything::DepthModelError),
-    #[error("mapping config")]
-    Captioner(#[source] crate::captioner::CaptionerError),
+    Moved(String),
+}
+
+/// The mapping settings that belong to the perception stage now ([`crate::perceive`]).
+fn moved(table: &toml::Table) -> Option<String> {
+    for (key, value) in [("names", "captioner"), ("depth", "depth-anything")] {
+        if table.get(key).and_then(toml::Value::as_str) == Some(value) {
+            return Some(format!("{key} = {value:?}"));
+        }
+    }
+    ["captioner", "depth_anything", "answer_wait_s", "end_wait_s"]
+        .into_iter()
+        .find(|k| table.contains_key(*k))
+        .map(str::to_string)
 }
 
 impl MappingConfig {
     /// From the daemon's `[stages.config]` table; unknown keys are rejected with their path.
     pub fn from_toml(table: &toml::Table) -> Result<Self, MappingError> {
+        if let Some(key) = moved(table) {
+            return Err(MappingError::Moved(key));
+        }
         let cfg: Self = serde_path_to_error::deserialize(toml::Value::Table(table.clone()))
             .map_err(|e| MappingError::Toml {
                 path: e.path().to_string(),
@@ -159,21 +138,6 @@ impl MappingConfig {
                 value: 0.0,
                 expected: "at least 1",
             });
-        }
-        if !(self.answer_wait_s.is_finite() && self.answer_wait_s >= 0.0) {
-            return Err(MappingError::Number {
-                key: "answer_wait_s",
-                value: self.answer_wait_s,
-                expected: "a finite number of seconds >= 0",
-            });
-        }
-        if self.depth == DepthFrom::DepthAnything
-            && self.depth_anything.as_ref().is_none_or(|d| d.model.as_os_str().is_empty())
-        {
-            return Err(MappingError::NoDepthModel);
-        }
-        if let Some(c) = &self.captioner {
-            c.validate().map_err(MappingError::Captioner)?;
         }
         if self.keep_runs == 0 {
             return Err(MappingError::Number {
@@ -238,6 +202,11 @@ mod tests {
         assert!(e.contains("max_depth_m"), "{e}");
         let e = parse("names = \"gpt\"").unwrap_err().to_string();
         assert!(e.contains("names"), "{e}");
+        // the live providers are the perception stage's: the error says where they went
+        for old in ["names = \"captioner\"", "depth = \"depth-anything\"", "answer_wait_s = 4.0"] {
+            let e = parse(old).unwrap_err().to_string();
+            assert!(e.contains("perception stage") && e.contains("perceived"), "{e}");
+        }
         let e = parse("[camera]\nbase_t_optical_m = [0, 0, 0.3]").unwrap_err().to_string();
         assert!(e.contains("base_q_optical_xyzw"), "{e}");
         let e =

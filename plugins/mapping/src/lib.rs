@@ -22,6 +22,7 @@ pub mod depth_anything;
 pub mod geometry;
 pub mod map;
 pub mod names;
+pub mod perceive;
 pub mod perception;
 pub mod stage;
 

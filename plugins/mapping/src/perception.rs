@@ -132,7 +132,7 @@ pub trait DepthProvider: Send {
 /// has none is answered with an error once messages `horizon_ns` newer than its frame arrived
 /// (or at once, when the recorded message was already dropped from the buffer).
 struct Matcher<T> {
-    held: VecDeque<(u64, T)>,
+    held: VecDeque<(u64, Result<T, String>)>,
     waiting: VecDeque<u64>,
     ready: Vec<(u64, Result<T, String>)>,
     newest: u64,
@@ -171,7 +171,7 @@ impl<T: Clone> Matcher<T> {
         self.horizon_ns = u64::MAX / 4;
     }
 
-    fn hold(&mut self, frame_t: u64, v: T) {
+    fn hold(&mut self, frame_t: u64, v: Result<T, String>) {
         if self.held.len() >= HELD {
             self.held.pop_front();
         }
@@ -181,7 +181,7 @@ impl<T: Clone> Matcher<T> {
         let mut still = VecDeque::new();
         while let Some(c) = self.waiting.pop_front() {
             if let Some((_, v)) = self.held.iter().find(|(t, _)| *t == c) {
-                self.ready.push((c, Ok(v.clone())));
+                self.ready.push((c, v.clone()));
             } else if newest > c.saturating_add(self.horizon_ns) {
                 self.ready.push((c, Err("no recorded message for its frame".into())));
             } else {
@@ -198,7 +198,7 @@ impl<T: Clone> Matcher<T> {
         }
         let unlimited = self.horizon_ns > HORIZON_NS;
         if let Some((_, v)) = self.held.iter().find(|(t, _)| *t == frame_t) {
-            self.ready.push((frame_t, Ok(v.clone())));
+            self.ready.push((frame_t, v.clone()));
         } else if !unlimited
             && (self.held.front().is_some_and(|(t, _)| *t > frame_t)
                 || self.newest > frame_t + HORIZON_NS)
@@ -290,6 +290,11 @@ impl Namer for RecordedNames {
             tracing::warn!("mapping: a {} message did not decode; skipped", stream.name);
             return;
         };
+        if !v.error.is_empty() {
+            // the namer's answer for this capture was an error
+            self.m.hold(v.t_ns, Err(v.error));
+            return;
+        }
         // a box of no area: a name without one (a captioner that gives none)
         let items = v
             .products
@@ -302,7 +307,7 @@ impl Namer for RecordedNames {
                 }
             })
             .collect();
-        self.m.hold(v.t_ns, items);
+        self.m.hold(v.t_ns, Ok(items));
     }
 }
 
@@ -362,8 +367,12 @@ impl DepthProvider for RecordedDepth {
             tracing::warn!("mapping: a {} message did not decode; skipped", stream.name);
             return;
         };
+        if !d.error.is_empty() {
+            self.m.hold(d.t_ns, Err(d.error));
+            return;
+        }
         match depth_map(&d) {
-            Ok(m) => self.m.hold(d.t_ns, std::sync::Arc::new(m)),
+            Ok(m) => self.m.hold(d.t_ns, Ok(std::sync::Arc::new(m))),
             Err(e) => tracing::warn!(frame_ns = d.t_ns, "mapping: recorded depth skipped: {e}"),
         }
     }
@@ -382,7 +391,18 @@ pub fn depth_image(t_ns: u64, d: &DepthMap) -> pb::DepthImage {
         fy: i.fy,
         cx: i.cx,
         cy: i.cy,
+        ..Default::default()
     }
+}
+
+/// A depth model's failure for the frame at `t_ns`, as its `DepthImage` answer.
+pub fn depth_error(t_ns: u64, error: &str) -> pb::DepthImage {
+    pb::DepthImage { t_ns, error: error.to_string(), ..Default::default() }
+}
+
+/// A namer's failure for the frame at `t_ns`, as its `VisibleProducts` answer.
+pub fn products_error(t_ns: u64, error: &str) -> pb::VisibleProducts {
+    pb::VisibleProducts { t_ns, error: error.to_string(), ..Default::default() }
 }
 
 /// Names (with their boxes; none: a box of no area) as a `VisibleProducts` of the frame at
@@ -398,6 +418,7 @@ pub fn visible_products(t_ns: u64, items: &[NamedItem]) -> pb::VisibleProducts {
                 pb::ProductBox { name: n.name.clone(), x_min, y_min, x_max, y_max, distance_m: 0.0 }
             })
             .collect(),
+        ..Default::default()
     }
 }
 
@@ -434,6 +455,7 @@ mod tests {
                 y_max: 4,
                 distance_m: 1.0,
             }],
+            ..Default::default()
         }
         .encode_to_vec()
     }

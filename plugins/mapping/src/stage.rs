@@ -1,7 +1,8 @@
 //! The mapping stage (`kind = "mapping"`): captures in, the run's object map out on `map`.
 //!
-//! For each `Capture` of a run the stage asks its namer and its depth provider
-//! ([`crate::perception`]); once both answered, the capture's observations are computed in the
+//! For each `Capture` of a run the stage takes its names and depth from its providers
+//! ([`crate::perception`]: the recording's side channels, or what the perception stage
+//! ([`crate::perceive`]) answered, `perceived`); once both are in, the capture's observations are computed in the
 //! camera's optical frame — per named item with a pixel box, the box centre back-projected at
 //! the box's robust depth ([`crate::geometry::DepthMap::box_depth`]); without boxes (the paper's
 //! association), every name of the image at the robust centre of the image's points — and kept
@@ -10,18 +11,18 @@
 //! published as `ObjectMap`:
 //!
 //! * while the run goes on, every `publish_every` captures of the run (live poses, `odom`);
-//! * at the run's end (live poses, `odom`), and again when late answers (an uplink down past
-//!   `answer_wait_s`) have all come in;
+//! * at the run's end (live poses, `odom`), and again when late answers (the perception
+//!   stage let an outage go, its `answer_wait_s`) have all come in;
 //! * when the run's loop-closed trajectory (`trajectory_refined`) arrives — before or after the
 //!   run's end event, live the two may come in either order — again, every capture re-posed
 //!   from it at its frame's time (`refined = true`, frame `map`).
 //!
-//! A map waits for its captures' answers: before each map is published, the stage waits on the
-//! ids of the captures still unanswered (a captioner, a model on its worker threads), for up to
-//! `answer_wait_s` of an outage. So what a map holds depends on the captures and the events
-//! before it, never on how fast the answers came, and live and replay publish the same maps;
-//! between maps the providers work on several captures at once. What the live providers
-//! returned is published (`perceived_*`) with each map, in capture order.
+//! A map waits for its captures' answers by capture id, never on a clock: an incremental map
+//! goes out once the captures it holds are all answered. The perception stage publishes each
+//! answer under its capture's order key and holds its watermark while answers are out, so the
+//! answers are in before the stage takes anything after their capture (the run's end, a
+//! loop-closed trajectory): what a map holds depends on the captures and the events before it,
+//! never on how fast the answers came, and live and replay publish the same maps.
 //!
 //! The camera's calibration (intrinsics of the frames, the optical frame in `base_link`) comes
 //! from `[camera]` of the config, or else from the recording's `camera_info` stream; a capture
@@ -30,15 +31,13 @@
 //! # Configuration (every key optional; the defaults)
 //!
 //! ```toml
-//! names = "recorded"         # the namer: the recording's products_seen (names with pixel boxes), "captioner" ([captioner]),
-//!                            # or "perceived": what a live run's namer returned (its recording's /mapping/products)
-//! depth = "recorded"         # the depth provider: the recording's depth stream, "depth-anything" ([depth_anything]),
-//!                            # or "perceived": what a live run's depth model returned (/mapping/depth)
+//! names = "recorded"         # the namer: the recording's products_seen (names with pixel boxes), or "perceived":
+//!                            # what the perception stage's captioner answered (live, or its recording's /mapping/products)
+//! depth = "recorded"         # the depth provider: the recording's depth stream, or "perceived" (/mapping/depth)
 //! max_depth_m = 6.0          # observations farther than this from the camera are dropped
 //! image_stride = 4           # without boxes: every n-th depth pixel stands for the image's names
 //! publish_every = 20         # an incremental map every this many captures of a run (0 = at the end only)
 //! keep_runs = 4              # ended runs kept for their loop-closed trajectory
-//! answer_wait_s = 60.0       # before a map, wait this long for answers still out (an outage; late ones join a later map)
 //! [cluster]
 //! radius_m = 1.0             # one item's points closer than this (xy) chain into one cluster
 //! min_observations = 2       # a cluster with fewer is dropped as an outlier
@@ -95,8 +94,6 @@ struct RunMap {
     /// run), their time and the camera's extrinsic then. Each goes out once those captures are
     /// all answered.
     due: VecDeque<(usize, u64, Option<Isometry3<f64>>)>,
-    /// Captures whose perceived answers are published (in capture order).
-    perceived_upto: usize,
 }
 
 /// What the stage counted (its status figures).
@@ -121,10 +118,6 @@ pub struct MappingStage {
     counts: MappingCounts,
     name_source: String,
     depth_source: String,
-    /// What the live providers returned, to publish at the capture's frame time: the
-    /// recording keeps it (`names::PERCEIVED_PRODUCTS`, `PERCEIVED_DEPTH`).
-    perceived_names: Vec<pb::VisibleProducts>,
-    perceived_depth: Vec<pb::DepthImage>,
 }
 
 impl MappingStage {
@@ -134,25 +127,15 @@ impl MappingStage {
         let namer: Box<dyn Namer> = match config.names {
             NamesFrom::Recorded => Box::new(RecordedNames::default()),
             NamesFrom::Perceived => Box::new(RecordedNames::perceived()),
-            NamesFrom::Captioner => {
-                let c = config.captioner.clone().unwrap_or_default();
-                Box::new(crate::captioner::Captioner::new(&c).map_err(MappingError::Captioner)?)
-            }
         };
         let depth: Box<dyn DepthProvider> = match config.depth {
             DepthFrom::Recorded => Box::new(RecordedDepth::default()),
             DepthFrom::Perceived => Box::new(RecordedDepth::perceived()),
-            DepthFrom::DepthAnything => {
-                let c = config.depth_anything.clone().unwrap_or_default();
-                Box::new(
-                    crate::depth_anything::DepthAnything::new(&c).map_err(MappingError::Depth)?,
-                )
-            }
         };
         Ok(Self::with_providers(config, namer, depth))
     }
 
-    /// A stage with other providers (tests, the perception issue's real ones).
+    /// A stage with other providers (tests).
     pub fn with_providers(
         config: MappingConfig,
         namer: Box<dyn Namer>,
@@ -173,8 +156,6 @@ impl MappingStage {
             depth,
             runs: VecDeque::new(),
             counts: MappingCounts::default(),
-            perceived_names: Vec::new(),
-            perceived_depth: Vec::new(),
         }
     }
 
@@ -203,7 +184,6 @@ impl MappingStage {
             mapped_since_publish: 0,
             received_since_publish: 0,
             due: VecDeque::new(),
-            perceived_upto: 0,
         });
         let n = self.runs.len() - 1;
         &mut self.runs[n]
@@ -275,24 +255,6 @@ impl MappingStage {
         }
         let names = self.namer.poll();
         let depth = self.depth.poll();
-        // what a live provider returned goes into the recording, at its capture's frame time
-        let frame_t = |runs: &VecDeque<RunMap>, id: u64| {
-            runs.iter().rev().flat_map(|r| r.recs.iter()).find(|r| r.id == id).map(|r| r.frame_t)
-        };
-        if self.config.names.is_live() {
-            for a in &names {
-                if let (Ok(items), Some(t)) = (&a.result, frame_t(&self.runs, a.capture)) {
-                    self.perceived_names.push(crate::perception::visible_products(t, items));
-                }
-            }
-        }
-        if self.config.depth.is_live() {
-            for a in &depth {
-                if let (Ok(d), Some(t)) = (&a.result, frame_t(&self.runs, a.capture)) {
-                    self.perceived_depth.push(crate::perception::depth_image(t, d));
-                }
-            }
-        }
         if let Some(p) = put(
             &mut self.runs,
             names,
@@ -442,67 +404,6 @@ impl MappingStage {
         out.publish(&names::MAP, t, &msg)
     }
 
-    /// Before a map: the answers still out (a model on its worker thread), waited for by
-    /// capture for at most `answer_wait_s`, so that the map holds every capture before it (and
-    /// a replay gives the same map); then takes them, and publishes what the live providers
-    /// returned.
-    fn settle(&mut self, out: &mut Outputs) -> Result<(), StageError> {
-        self.wait_for_answers(out);
-        self.collect();
-        self.publish_perceived(out)
-    }
-
-    fn wait_for_answers(&mut self, out: &Outputs) {
-        let t0 = std::time::Instant::now();
-        let limit = piggyback_sdk::duration_s(self.config.answer_wait_s);
-        loop {
-            self.collect();
-            let left = self.namer.pending() + self.depth.pending();
-            if left == 0 {
-                return;
-            }
-            if t0.elapsed() >= limit {
-                tracing::warn!(
-                    pending = left,
-                    "mapping: captures still unanswered after answer_wait_s; they join a later map when they come"
-                );
-                return;
-            }
-            // waiting on a model is work, not a hang (the host's liveness)
-            out.progress();
-            std::thread::sleep(std::time::Duration::from_millis(5));
-        }
-    }
-
-    /// Publishes what the live providers returned, in capture order: each run's captures up
-    /// to the first not yet answered.
-    fn publish_perceived(&mut self, out: &mut Outputs) -> Result<(), StageError> {
-        let (names_live, depth_live) = (self.config.names.is_live(), self.config.depth.is_live());
-        if !(names_live || depth_live) {
-            return Ok(());
-        }
-        for i in 0..self.runs.len() {
-            let run = &self.runs[i];
-            let upto = run.recs.iter().position(|r| r.obs.is_none()).unwrap_or(run.recs.len());
-            let from = run.perceived_upto;
-            for k in from..upto {
-                let t = self.runs[i].recs[k].frame_t;
-                if names_live && let Some(j) = self.perceived_names.iter().position(|m| m.t_ns == t)
-                {
-                    let m = self.perceived_names.swap_remove(j);
-                    out.publish(&names::PERCEIVED_PRODUCTS, m.t_ns, &m)?;
-                }
-                if depth_live && let Some(j) = self.perceived_depth.iter().position(|m| m.t_ns == t)
-                {
-                    let m = self.perceived_depth.swap_remove(j);
-                    out.publish(&names::PERCEIVED_DEPTH, m.t_ns, &m)?;
-                }
-            }
-            self.runs[i].perceived_upto = upto.max(from);
-        }
-        Ok(())
-    }
-
     fn after_event(&mut self, out: &mut Outputs) -> Result<(), StageError> {
         // an incremental map is due every `publish_every` captures; it holds those captures
         // and goes out once they are all answered (the providers work on, the stage does not
@@ -525,12 +426,11 @@ impl MappingStage {
             return Ok(());
         }
         self.collect();
-        self.publish_perceived(out)?;
         for i in 0..self.runs.len() {
             self.publish_due(i, false, out)?;
         }
-        // an ended run whose last answers came late (the uplink was down past
-        // `answer_wait_s`) is published again once they are all in
+        // an ended run whose last answers came late (the perception stage let an outage go)
+        // is published again once they are all in
         if self.namer.pending() + self.depth.pending() == 0 {
             let late: Vec<String> = self
                 .runs
@@ -615,14 +515,7 @@ impl Stage for MappingStage {
     }
 
     fn outputs(&self) -> Vec<OutputDecl> {
-        let mut v = vec![OutputDecl::new(&names::MAP)];
-        if self.config.names.is_live() {
-            v.push(OutputDecl::new(&names::PERCEIVED_PRODUCTS));
-        }
-        if self.config.depth.is_live() {
-            v.push(OutputDecl::new(&names::PERCEIVED_DEPTH));
-        }
-        v
+        vec![OutputDecl::new(&names::MAP)]
     }
 
     fn on_event(&mut self, event: &Event<'_>, out: &mut Outputs) -> Result<(), StageError> {
@@ -638,7 +531,7 @@ impl Stage for MappingStage {
                     let t = pb::Trajectory::decode(*data).map_err(StageError::sample)?;
                     if let Some(i) = self.runs.iter().position(|r| r.run_id == t.run_id) {
                         self.runs[i].refined = Some(t.poses.iter().map(Pose::from).collect());
-                        self.settle(out)?;
+                        self.collect();
                         let id = t.run_id.clone();
                         self.publish(&id, out)?;
                     }
@@ -650,7 +543,7 @@ impl Stage for MappingStage {
                 self.after_event(out)
             }
             Event::Run(r) if r.kind.is_end() => {
-                self.settle(out)?;
+                self.collect();
                 let id = r.run_id.to_string();
                 let Some(run) = self.runs.iter_mut().find(|x| x.run_id == id) else {
                     return Ok(());
@@ -665,11 +558,6 @@ impl Stage for MappingStage {
             Event::Tick { .. } => self.after_event(out),
             _ => Ok(()),
         }
-    }
-
-    fn tick(&self) -> Option<std::time::Duration> {
-        // answers of a model or a captioner come from their threads between events
-        Some(std::time::Duration::from_secs(1))
     }
 
     fn health(&self) -> Health {

@@ -215,7 +215,12 @@ fn the_stage_maps_live_then_refines_with_the_loop_closed_poses() {
                 distance_m: 0.0,
             })
             .collect();
-        let vis = pb::VisibleProducts { t_ns: frame_t, frame_seq: k as u64, products };
+        let vis = pb::VisibleProducts {
+            t_ns: frame_t,
+            frame_seq: k as u64,
+            products,
+            ..Default::default()
+        };
         h.output(&names::PRODUCTS_SEEN, frame_t, &vis).unwrap();
         let d = pb::DepthImage {
             t_ns: frame_t,
@@ -227,6 +232,7 @@ fn the_stage_maps_live_then_refines_with_the_loop_closed_poses() {
             fy: depth_k.fy,
             cx: depth_k.cx,
             cy: depth_k.cy,
+            ..Default::default()
         };
         h.output(&names::DEPTH, frame_t, &d).unwrap();
         let live = pb::Pose2D {
@@ -283,7 +289,7 @@ fn the_stage_maps_live_then_refines_with_the_loop_closed_poses() {
     }
 }
 
-/// A namer whose answers come late (an uplink down past the run's end): the stage publishes the
+/// A namer whose answers come late (the perception stage let an outage go): the stage publishes the
 /// run's map again once they are in.
 #[test]
 fn late_answers_after_the_run_end_republish_the_map() {
@@ -331,7 +337,7 @@ fn late_answers_after_the_run_end_republish_the_map() {
         }
     }
     let open = Arc::new(AtomicBool::new(false));
-    let cfg = MappingConfig { answer_wait_s: 0.0, ..MappingConfig::default() };
+    let cfg = MappingConfig::default();
     let stage = MappingStage::with_providers(
         cfg,
         Box::new(Late { open: open.clone(), asked: Vec::new() }),
@@ -355,6 +361,7 @@ fn late_answers_after_the_run_end_republish_the_map() {
             fy: depth_k.fy,
             cx: depth_k.cx,
             cy: depth_k.cy,
+            ..Default::default()
         };
         h.output(&names::DEPTH, frame_t, &d).unwrap();
         let cap = pb::Capture {

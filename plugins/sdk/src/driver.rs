@@ -214,6 +214,17 @@ impl Driver {
         self.handle(r)
     }
 
+    /// Calls the stage's `poll` ([`Stage::poll`]).
+    pub fn poll(&mut self) -> Result<(), StageError> {
+        let r = self.stage.poll(&mut self.out);
+        self.handle(r)
+    }
+
+    /// The stage's hold on its watermark ([`Stage::hold_ns`]).
+    pub fn hold_ns(&self) -> Option<u64> {
+        self.stage.hold_ns()
+    }
+
     /// Calls the stage's `stop`.
     pub fn stop(&mut self) -> Result<(), StageError> {
         let r = self.stage.stop(&mut self.out);

@@ -318,10 +318,17 @@ impl Pipeline {
                     )
                     .unwrap_or_else(|e| match e {});
                 let Some((_, item)) = next else {
-                    slot.complete_ns = crate::schedule::complete_through(
-                        self.drivers[i].outputs().key_ns(),
-                        slot.merge.next_key(|k| complete[k]),
-                    );
+                    let next_key = slot.merge.next_key(|k| complete[k]);
+                    // answers that came in (a provider's threads), then the watermark held
+                    // below the requests still out
+                    if let Err(e) = self.drivers[i].poll() {
+                        self.complete = complete;
+                        return Err(Self::stage_err(&self.drivers[i], e));
+                    }
+                    self.route(i, out);
+                    let d = &self.drivers[i];
+                    let through = crate::schedule::complete_through(d.outputs().key_ns(), next_key);
+                    self.slots[i].complete_ns = crate::schedule::held(through, d.hold_ns());
                     break;
                 };
                 let d = &mut self.drivers[i];
@@ -399,6 +406,12 @@ impl Pipeline {
         self.control_ns = u64::MAX;
         self.source_ns = u64::MAX;
         self.pump(0, out)?;
+        // a stage with answers still out holds the stages after it: they drain as the answers
+        // come (the stage bounds its own wait, Stage::hold_ns)
+        while self.drivers.iter().any(|d| d.hold_ns().is_some()) {
+            std::thread::sleep(std::time::Duration::from_millis(1));
+            self.pump(0, out)?;
+        }
         for i in 0..self.drivers.len() {
             self.drivers[i].stop().map_err(|e| Self::stage_err(&self.drivers[i], e))?;
             self.route(i, out);
@@ -671,5 +684,127 @@ mod tests {
             Pipeline::new(vec![("seqs".into(), Box::new(Seqs(seen.clone())) as _)]).unwrap();
         p.run_file(&path, &RunSpec::new("r"), &mut |_| {}).unwrap();
         assert_eq!(*seen.lock().unwrap(), vec![41, 42, 44], "a gap in the recording stays a gap");
+    }
+
+    /// Asks a worker thread about every 5th IMU sample; publishes each answer as a pose keyed
+    /// at the sample that asked, in the order asked, and holds its watermark below the oldest
+    /// question still out.
+    struct Asker {
+        ask: std::sync::mpsc::Sender<(u64, u64)>,
+        answers: std::sync::mpsc::Receiver<(u64, u64)>,
+        /// (key, t, answered)
+        out: VecDeque<(u64, u64, bool)>,
+        n: u64,
+    }
+
+    impl Asker {
+        /// `spin`: the worker yields up to this many times before each answer (slowness).
+        fn new(spin: u64) -> Self {
+            let (ask, rx) = std::sync::mpsc::channel::<(u64, u64)>();
+            let (tx, answers) = std::sync::mpsc::channel();
+            std::thread::spawn(move || {
+                let mut r = 12345u64;
+                for q in rx {
+                    r = r.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+                    for _ in 0..(r >> 33) % (spin + 1) {
+                        std::thread::yield_now();
+                    }
+                    if tx.send(q).is_err() {
+                        return;
+                    }
+                }
+            });
+            Self { ask, answers, out: VecDeque::new(), n: 0 }
+        }
+    }
+
+    impl Stage for Asker {
+        fn inputs(&self) -> Inputs {
+            Inputs { imu: true, ..Inputs::default() }
+        }
+        fn outputs(&self) -> Vec<OutputDecl> {
+            vec![OutputDecl::new(&names::POSE)]
+        }
+        fn on_event(&mut self, event: &Event<'_>, out: &mut Outputs) -> Result<(), StageError> {
+            if let Event::Imu(s) = event {
+                self.n += 1;
+                if self.n % 5 == 0 {
+                    self.out.push_back((out.key_ns(), s.t_ns, false));
+                    self.ask.send((out.key_ns(), s.t_ns)).map_err(StageError::fatal)?;
+                }
+            }
+            Ok(())
+        }
+        fn poll(&mut self, out: &mut Outputs) -> Result<(), StageError> {
+            while let Ok((key, _)) = self.answers.try_recv() {
+                if let Some(q) = self.out.iter_mut().find(|q| q.0 == key) {
+                    q.2 = true;
+                }
+            }
+            while self.out.front().is_some_and(|q| q.2) {
+                let Some((key, t, _)) = self.out.pop_front() else { break };
+                out.publish_keyed(
+                    &names::POSE,
+                    t,
+                    key,
+                    &pb::Pose2D { t_ns: t, ..Default::default() },
+                )?;
+            }
+            Ok(())
+        }
+        fn hold_ns(&self) -> Option<u64> {
+            self.out.front().map(|q| q.0)
+        }
+    }
+
+    /// Notes the order it is handed IMU samples and poses in.
+    struct Order(std::sync::Arc<std::sync::Mutex<Vec<(char, u64)>>>);
+
+    impl Stage for Order {
+        fn inputs(&self) -> Inputs {
+            Inputs { imu: true, streams: vec![&names::POSE], ..Inputs::default() }
+        }
+        fn outputs(&self) -> Vec<OutputDecl> {
+            Vec::new()
+        }
+        fn on_event(&mut self, event: &Event<'_>, _: &mut Outputs) -> Result<(), StageError> {
+            let e = match event {
+                Event::Imu(s) => ('i', s.t_ns),
+                Event::Output { header, .. } => ('p', header.t_ns),
+                _ => return Ok(()),
+            };
+            self.0.lock().map_err(|_| StageError::fatal("poisoned"))?.push(e);
+            Ok(())
+        }
+    }
+
+    #[test]
+    fn answers_that_come_late_reach_the_next_stage_where_they_were_asked() {
+        let order = |spin: u64| {
+            let seen = std::sync::Arc::new(std::sync::Mutex::new(Vec::new()));
+            let mut p = Pipeline::new(vec![
+                ("asker".into(), Box::new(Asker::new(spin)) as _),
+                ("order".into(), Box::new(Order(seen.clone())) as _),
+            ])
+            .unwrap();
+            let inputs = (1..=200u64)
+                .map(|i| Input::Imu(ImuSample { t_ns: i * 20_000_000, ..Default::default() }));
+            p.run_inputs(&RunSpec::new("r"), inputs).unwrap();
+            let got = seen.lock().unwrap().clone();
+            got
+        };
+        let at_once = order(0);
+        // every answer right after the sample that asked, before the next sample
+        let mut want = Vec::new();
+        for i in 1..=200u64 {
+            want.push(('i', i * 20_000_000));
+            if i % 5 == 0 {
+                want.push(('p', i * 20_000_000));
+            }
+        }
+        assert_eq!(at_once, want);
+        for spin in [0, 50, 2000] {
+            assert_eq!(order(spin), want, "answers slowed by up to {spin} yields");
+        }
     }
 }

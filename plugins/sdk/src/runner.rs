@@ -110,6 +110,10 @@ const WARM_UP_NS: u64 = 30_000_000_000;
 /// The shortest spacing of the heartbeats that tell a watermark that moved.
 const IMMEDIATE: Duration = Duration::from_millis(5);
 
+/// How often a stage holding its watermark for answers still out is polled when no event
+/// comes ([`crate::Stage::poll`]).
+const POLL_HELD: Duration = Duration::from_millis(2);
+
 /// How long a stopping stage keeps its publishers alive after its last message.
 const LINGER: Duration = Duration::from_millis(200);
 
@@ -256,6 +260,9 @@ impl Host {
     fn drain_data(&mut self, d: &mut Driver, flush: bool) -> Result<u64, StageError> {
         let mut n = 0;
         self.read_health()?;
+        // answers that came in since (a provider's threads): published before the stage's
+        // watermark is told again
+        d.poll()?;
         let mut merge = std::mem::replace(&mut self.merge, Merge::new(0));
         let result = (|| -> Result<(), StageError> {
             loop {
@@ -270,9 +277,12 @@ impl Host {
                     merge.take(|k| self.complete(k, seen, now))
                 };
                 let Some((k, item)) = next else {
-                    let through = schedule::complete_through(
-                        d.outputs().key_ns(),
-                        merge.next_key(|k| self.complete(k, seen, now)),
+                    let through = schedule::held(
+                        schedule::complete_through(
+                            d.outputs().key_ns(),
+                            merge.next_key(|k| self.complete(k, seen, now)),
+                        ),
+                        d.hold_ns(),
                     );
                     self.beat.live.set_complete(through);
                     return Ok(());
@@ -798,7 +808,11 @@ pub fn run_built(
                 last_beat = Instant::now();
             }
             if n == 0 {
-                let left = opts.heartbeat.saturating_sub(last_beat.elapsed());
+                let mut left = opts.heartbeat.saturating_sub(last_beat.elapsed());
+                if d.hold_ns().is_some() {
+                    // answers are out: looked for every POLL_HELD (Stage::poll)
+                    left = left.min(POLL_HELD);
+                }
                 host.beat.live.set_idle(true);
                 let woke = host.waiter.wait(left.max(Duration::from_millis(1)));
                 host.beat.live.set_idle(false);

@@ -109,6 +109,15 @@ pub fn complete_through(key_ns: u64, next_key: u64) -> u64 {
     key_ns.max(next_key).saturating_sub(1)
 }
 
+/// A stage's watermark `through` held below the lowest key it may still publish under
+/// (`hold_ns`, [`crate::Stage::hold_ns`]: the key of a request whose answer is still out).
+pub fn held(through: u64, hold_ns: Option<u64>) -> u64 {
+    match hold_ns {
+        Some(h) => through.min(h.saturating_sub(1)),
+        None => through,
+    }
+}
+
 /// The name a source's heartbeat carries ([`Producers`]).
 pub const SOURCE: &str = "source";
 

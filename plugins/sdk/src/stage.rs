@@ -250,6 +250,24 @@ pub trait Stage: Send {
         Ok(())
     }
 
+    /// Work that finishes off the event loop: a stage that hands requests to a provider (a
+    /// model on its threads, a server) publishes the answers that came in since. The host calls
+    /// it after the events it handed on and, while [`Stage::hold_ns`] is `Some`, every few
+    /// milliseconds when no event comes (live) or before it lets the stages after it go on
+    /// (replay). It must not block.
+    fn poll(&mut self, _out: &mut Outputs) -> Result<(), StageError> {
+        Ok(())
+    }
+
+    /// The lowest order key the stage may still publish under, when lower than its clock: the
+    /// key of the oldest request still out, whose answer it will publish under that key
+    /// ([`Outputs::publish_keyed`]). The host holds the stage's watermark below it
+    /// ([`crate::schedule::held`]), so its consumers take what comes after the request only
+    /// once the answer is in: what they see never depends on how fast the answers came.
+    fn hold_ns(&self) -> Option<u64> {
+        None
+    }
+
     /// The stage's view of its own health.
     fn health(&self) -> Health {
         Health::default()
@@ -385,6 +403,19 @@ impl Outputs {
         t_ns: u64,
         msg: &M,
     ) -> Result<(), StageError> {
+        self.publish_keyed(stream, t_ns, self.key_ns(), msg)
+    }
+
+    /// [`Self::publish`] under an earlier order key: the key of the event a late answer belongs
+    /// to (never above [`Self::key_ns`]). The stage keeps its [`Stage::hold_ns`] at or below
+    /// every key it will still publish under, so that keys never decrease along a stream.
+    pub fn publish_keyed<M: prost::Message + prost::Name>(
+        &mut self,
+        stream: &'static Stream,
+        t_ns: u64,
+        key_ns: u64,
+        msg: &M,
+    ) -> Result<(), StageError> {
         if !self.allowed.iter().any(|s| s.name == stream.name) {
             return Err(StageError::Undeclared { stream: stream.name });
         }
@@ -401,7 +432,7 @@ impl Outputs {
                 _ => return Ok(()),
             }
         }
-        let key_ns = self.key_ns();
+        let key_ns = key_ns.min(self.key_ns());
         match &mut self.sink {
             Sink::Bus(map) => {
                 if let Some(p) = map.get_mut(stream.name) {

@@ -75,7 +75,8 @@ type BuildFn = fn(&toml::Table, &Tune) -> Result<Box<dyn Stage>, BoxError>;
 
 /// What a host changes of a stage's configured settings, on the stage's own typed config (never
 /// by editing its TOML by key name): `replay --ensemble K`, and the folder replay's pictures go
-/// to (the capture trigger stores there; the mapping's captioner and depth model read there).
+/// to (the capture trigger stores there; the perception stage's captioner and depth model read
+/// there).
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct Tune {
     /// The odometry's ensemble: K uniform angles (its function and floor kept).
@@ -109,6 +110,9 @@ pub const EXTERNAL: &str = "external";
 
 /// The loop-closure kind (`replay --no-loop-closure` leaves it out).
 pub const LOOP_CLOSURE: &str = "loop-closure";
+
+/// The perception kind (`replay` points its providers at the pictures in the output folder).
+pub const PERCEPTION: &str = "perception";
 
 /// The capture-trigger kind (`replay` points its image store into the output folder).
 pub const CAPTURE_TRIGGER: &str = "capture-trigger";
@@ -166,19 +170,19 @@ pub const KINDS: &[Kind] = &[
         imu_rate_hz: no_rate,
     },
     Kind {
-        name: "mapping",
-        about: "names and depth of each capture, back-projected by the capture's pose and clustered per name: the run's object map (live, then loop-closed)",
+        name: PERCEPTION,
+        about: "asks a captioner (a multimodal LLM) and a depth model about each capture: their answers on the bus, keyed by the capture",
         check: |t| {
-            let c = piggyback_mapping::config::MappingConfig::from_toml(t)?;
+            let c = piggyback_mapping::perceive::PerceptionConfig::from_toml(t)?;
             if let Some(d) = &c.depth_anything
-                && c.depth == piggyback_mapping::config::DepthFrom::DepthAnything
+                && c.depth == piggyback_mapping::perceive::AskDepth::DepthAnything
             {
                 check_onnx(&d.model)?;
             }
             Ok(())
         },
         build: Some(|t, tune| {
-            let mut c = piggyback_mapping::config::MappingConfig::from_toml(t)?;
+            let mut c = piggyback_mapping::perceive::PerceptionConfig::from_toml(t)?;
             if let Some(p) = &tune.pictures {
                 if let Some(d) = c.depth_anything.as_mut() {
                     d.images_dir.clone_from(p);
@@ -187,6 +191,20 @@ pub const KINDS: &[Kind] = &[
                     k.images_dir.clone_from(p);
                 }
             }
+            Ok(Box::new(piggyback_mapping::perceive::PerceptionStage::new(c)?))
+        }),
+        live_only: false,
+        imu_rate_hz: no_rate,
+    },
+    Kind {
+        name: "mapping",
+        about: "names and depth of each capture (recorded, or the perception stage's answers), back-projected by the capture's pose and clustered per name: the run's object map (live, then loop-closed)",
+        check: |t| {
+            piggyback_mapping::config::MappingConfig::from_toml(t)?;
+            Ok(())
+        },
+        build: Some(|t, _| {
+            let c = piggyback_mapping::config::MappingConfig::from_toml(t)?;
             Ok(Box::new(piggyback_mapping::stage::MappingStage::new(c)?))
         }),
         live_only: false,
