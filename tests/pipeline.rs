@@ -55,6 +55,44 @@ fn default_stages(dir: &Path) -> String {
         .replace("\"out/", &format!("\"{}/out/", dir.display()))
 }
 
+/// `stages` with a perception stage before the mapping stage (`config`: the body of its
+/// `[stages.config]`), and the mapping stage reading its answers: names and / or depth
+/// `"perceived"`.
+fn with_perception(stages: &str, config: &str, names: bool, depth: bool) -> String {
+    let mapping = "[[stages]]\nname = \"mapping\"";
+    assert!(stages.contains(mapping), "no mapping stage in {stages}");
+    let mut s = stages.replacen(
+        mapping,
+        &format!(
+            "[[stages]]\nname = \"perception\"\nkind = \"perception\"\nmode = \"thread\"\n[stages.config]\n{config}\n\n{mapping}"
+        ),
+        1,
+    );
+    if names {
+        s = s.replace("names = \"recorded\"", "names = \"perceived\"");
+    }
+    if depth {
+        s = s.replace("depth = \"recorded\"", "depth = \"perceived\"");
+    }
+    s
+}
+
+/// The perception stage's captioner at a local server, its queue in `queue` (`[captioner]`).
+fn captioner_at(addr: impl std::fmt::Display, queue: &Path) -> String {
+    format!(
+        "[stages.config.captioner]\nendpoint = \"http://{addr}/v1/chat/completions\"\nmodel = \"recording\"\nqueue_dir = \"{}\"\napi_key_env = \"PIGGYBACK_NO_KEY_IN_TESTS\"\n",
+        queue.display()
+    )
+}
+
+/// The perception stage's depth from the generated stand-in model (`[depth_anything]`).
+fn depth_model(extra: &str) -> String {
+    format!(
+        "[stages.config.depth_anything]\nmodel = \"{}\"\n{extra}",
+        root().join("models/test/depth-tiny.onnx").display()
+    )
+}
+
 /// Every stage output of `replayed` (`replay`'s outputs.mcap) is in the live recording, byte
 /// for byte, message for message; returns the topics and their message counts.
 fn assert_same_outputs(live: &Path, replayed: &Path) -> Vec<(String, usize)> {
@@ -562,21 +600,15 @@ fn replay_demo(cfg: &Path, out: &Path) -> std::process::Output {
         .unwrap()
 }
 
-/// The mapping stage with its depth from a Depth Anything model (the generated stand-in,
+/// The mapping stage with its depth from a Depth Anything model in the perception stage (the generated stand-in,
 /// `models/test/depth-tiny.onnx`: depth = the picture's red value × scale) on the stored
 /// captures of the demo: replay writes a map whose items say where their depth came from.
 #[test]
 fn replay_maps_with_depth_from_a_model_on_the_stored_pictures() {
     let dir = tempfile::tempdir().unwrap();
-    let mut cfg = std::fs::read_to_string(root().join("config/default.toml")).unwrap();
-    let model = root().join("models/test/depth-tiny.onnx");
-    cfg = cfg.replace(
-        "depth = \"recorded\"",
-        &format!(
-            "depth = \"depth-anything\"\n[stages.config.depth_anything]\nmodel = \"{}\"\nscale = 3.0",
-            model.display()
-        ),
-    );
+    let cfg = std::fs::read_to_string(root().join("config/default.toml")).unwrap();
+    let depth = format!("depth = \"depth-anything\"\n{}", depth_model("scale = 3.0"));
+    let cfg = with_perception(&cfg, &depth, false, true);
     let path = dir.path().join("cfg.toml");
     std::fs::write(&path, cfg).unwrap();
     let check = Command::new(BIN)
@@ -707,18 +739,14 @@ fn replay_maps_with_a_captioner_and_a_depth_model() {
     let dir = tempfile::tempdir().unwrap();
     let demo = root().join("data/demo.mcap");
     let (addr, asked) = recording_namer(&demo);
-    let mut cfg = std::fs::read_to_string(root().join("config/default.toml")).unwrap();
-    let model = root().join("models/test/depth-tiny.onnx");
+    let cfg = std::fs::read_to_string(root().join("config/default.toml")).unwrap();
     let queue = dir.path().join("queue");
-    cfg = cfg.replace("names = \"recorded\"", "names = \"captioner\"");
-    cfg = cfg.replace(
-        "depth = \"recorded\"",
-        &format!(
-            "depth = \"depth-anything\"\n[stages.config.depth_anything]\nmodel = \"{}\"\n[stages.config.captioner]\nendpoint = \"http://{addr}/v1/chat/completions\"\nmodel = \"recording\"\nqueue_dir = \"{}\"\napi_key_env = \"PIGGYBACK_NO_KEY_IN_TESTS\"",
-            model.display(),
-            queue.display()
-        ),
+    let both = format!(
+        "names = \"captioner\"\ndepth = \"depth-anything\"\n{}{}",
+        depth_model(""),
+        captioner_at(addr, &queue)
     );
+    let cfg = with_perception(&cfg, &both, true, true);
     let path = dir.path().join("cfg.toml");
     std::fs::write(&path, cfg).unwrap();
     let replay = |out: &Path| {
@@ -781,24 +809,18 @@ fn a_second_daemon_on_the_same_bus_prefix_refuses_to_start() {
     assert!(String::from_utf8_lossy(&o.stdout).contains("prefix = \"\""));
 }
 
-/// Issue 27: at a run's end the mapping stage waits for the captioner's answers still out — here
-/// a model taking 1.5 s per picture, two at a time, so the wait lasts well past the 3 s hang
-/// timeout. It is busy, not hung: its heartbeats show progress, it is not marked failed, and the
-/// run's map has every capture.
+/// Issue 27: at a run's end the perception stage waits for the captioner's answers still out,
+/// and the mapping stage for them — here a model taking 1.5 s per picture, two at a time, so the
+/// wait lasts well past the 3 s hang timeout. Neither is taken for hung or marked failed, and
+/// the run's map has every capture.
 #[test]
 fn mapping_waiting_for_a_slow_model_at_the_run_end_is_not_taken_for_hung() {
     let dir = tempfile::tempdir().unwrap();
     let demo = root().join("data/demo.mcap");
     let (addr, asked) = slow_recording_namer(&demo, Duration::from_millis(1500));
-    let stages = default_stages(dir.path())
-        .replace("names = \"recorded\"", "names = \"captioner\"")
-        .replace(
-            "depth = \"recorded\"",
-            &format!(
-                "depth = \"recorded\"\n[stages.config.captioner]\nendpoint = \"http://{addr}/v1/chat/completions\"\nmodel = \"recording\"\nqueue_dir = \"{}\"\napi_key_env = \"PIGGYBACK_NO_KEY_IN_TESTS\"",
-                dir.path().join("queue").display()
-            ),
-        );
+    let captioner =
+        format!("names = \"captioner\"\n{}", captioner_at(addr, &dir.path().join("queue")));
+    let stages = with_perception(&default_stages(dir.path()), &captioner, true, false);
     let cfg = write_config_with(dir.path(), "slowmodel", &demo, "max", None, 3000, &stages);
     let began = std::time::Instant::now();
     run_daemon(&cfg, dir.path());
@@ -810,8 +832,10 @@ fn mapping_waiting_for_a_slow_model_at_the_run_end_is_not_taken_for_hung() {
     assert!(began.elapsed() > Duration::from_secs(15), "{:?}", began.elapsed());
     let status: Vec<pb::DaemonStatus> = decoded(&rec, names::STATUS.mcap);
     let last = status.last().unwrap();
-    let mapping = last.stages.iter().find(|s| s.name == "mapping").unwrap();
-    assert_ne!(mapping.state(), pb::stage_status::State::Failed, "{mapping:?}");
+    for name in ["perception", "mapping"] {
+        let st = last.stages.iter().find(|s| s.name == name).unwrap();
+        assert_ne!(st.state(), pb::stage_status::State::Failed, "{st:?}");
+    }
     assert!(!last.last_error.contains("hung"), "{}", last.last_error);
     assert!(status.iter().all(|s| !s.last_error.contains("hung")), "taken for hung once");
     let maps: Vec<pb::ObjectMap> = decoded(&rec, names::MAP.mcap);
@@ -821,24 +845,21 @@ fn mapping_waiting_for_a_slow_model_at_the_run_end_is_not_taken_for_hung() {
 
 /// Issue 28, faults on purpose: the captioner's server is down for the whole run (nothing
 /// listens on its port). The run goes on: every pose and capture is recorded, the run is
-/// loop-closed, the maps come out (without the unanswered captures) after `answer_wait_s`, the
-/// mapping stage is neither failed nor taken for hung, and every capture waits in the
-/// captioner's queue for the next start (nothing asked for is lost).
+/// loop-closed, the maps come out (without the unanswered captures) once the perception stage
+/// lets the outage go (`answer_wait_s`), neither it nor the mapping stage is failed or taken for
+/// hung, and every capture waits in the captioner's queue for the next start (nothing asked
+/// for is lost).
 #[test]
 fn the_captioner_down_for_a_whole_run_loses_no_pose_and_no_capture() {
     let dir = tempfile::tempdir().unwrap();
     let demo = root().join("data/demo.mcap");
     let down = free_port(); // nothing listens there
     let queue = dir.path().join("queue");
-    let stages = default_stages(dir.path())
-        .replace("names = \"recorded\"", "names = \"captioner\"\nanswer_wait_s = 4.0")
-        .replace(
-            "depth = \"recorded\"",
-            &format!(
-                "depth = \"recorded\"\n[stages.config.captioner]\nendpoint = \"http://127.0.0.1:{down}/v1/chat/completions\"\nmodel = \"recording\"\nqueue_dir = \"{}\"\napi_key_env = \"PIGGYBACK_NO_KEY_IN_TESTS\"\nconnect_timeout_s = 0.5\nbackoff_initial_s = 0.2\nbackoff_max_s = 1.0",
-                queue.display()
-            ),
-        );
+    let captioner = format!(
+        "names = \"captioner\"\nanswer_wait_s = 4.0\n{}connect_timeout_s = 0.5\nbackoff_initial_s = 0.2\nbackoff_max_s = 1.0",
+        captioner_at(&format!("127.0.0.1:{down}"), &queue)
+    );
+    let stages = with_perception(&default_stages(dir.path()), &captioner, true, false);
     let cfg = write_config_with(dir.path(), "captdown", &demo, "max", None, 3000, &stages);
     let err = run_daemon(&cfg, dir.path());
     let rec = dir.path().join("rec.mcap");
@@ -852,14 +873,16 @@ fn the_captioner_down_for_a_whole_run_loses_no_pose_and_no_capture() {
     let end_map = maps.iter().rev().find(|m| !m.refined).expect("the run's map");
     assert_eq!((end_map.captures_mapped, end_map.items.len()), (0, 0), "{end_map:?}");
     assert!(maps.iter().any(|m| m.refined), "the loop-closed map");
-    // the mapping stage is busy waiting, not failed, not hung
+    // the perception and mapping stages are neither failed nor hung
     let status: Vec<pb::DaemonStatus> = decoded(&rec, names::STATUS.mcap);
-    let mapping = status.last().unwrap().stages.iter().find(|s| s.name == "mapping").unwrap();
-    assert_ne!(mapping.state(), pb::stage_status::State::Failed, "{mapping:?}");
+    for name in ["perception", "mapping"] {
+        let st = status.last().unwrap().stages.iter().find(|s| s.name == name).unwrap();
+        assert_ne!(st.state(), pb::stage_status::State::Failed, "{st:?}");
+    }
     assert!(status.iter().all(|s| !s.last_error.contains("hung")), "taken for hung once");
-    assert!(err.contains("still unanswered after answer_wait_s"), "the wait is logged: {err}");
+    assert!(err.contains("no answer for answer_wait_s"), "the outage is logged: {err}");
     // and the operator sees why in the robot's status (`piggyback monitor`)
-    let said = status.iter().flat_map(|s| &s.stages).filter(|s| s.name == "mapping");
+    let said = status.iter().flat_map(|s| &s.stages).filter(|s| s.name == "perception");
     let said: Vec<&str> = said.map(|s| s.last_error.as_str()).filter(|e| !e.is_empty()).collect();
     assert!(said.iter().any(|e| e.contains("captioner")), "{said:?}");
     // every capture waits in the queue for the next start
@@ -962,9 +985,10 @@ fn a_live_recording_replays_to_the_live_map() {
 }
 
 /// Issue 30: what perception returned is in the recording. The daemon runs the demo with the
-/// captioner (a local server) and a depth model; its recording carries every answer
-/// (`/mapping/products`, `/mapping/depth`), and `replay` of it with `names = "perceived"`,
-/// `depth = "perceived"` maps the live run's items again without asking anyone.
+/// perception stage asking the captioner (a local server) and a depth model; its recording
+/// carries every answer (`/mapping/products`, `/mapping/depth`), and `replay` of it without the
+/// perception stage, the mapping stage on `"perceived"`, maps the live run's items again
+/// without asking anyone.
 ///
 /// Issue 27: and `replay` of the demo with the live config, asking the server again, gives the
 /// live run's bytes for every stage output — captures, what perception returned, every map —
@@ -975,16 +999,13 @@ fn a_live_runs_perception_is_recorded_and_replays_without_asking_again() {
     let demo = root().join("data/demo.mcap");
     let (addr, asked) = recording_namer(&demo);
     let stages = default_stages(dir.path());
-    let model = root().join("models/test/depth-tiny.onnx");
     let live_stages = |queue: &str| {
-        stages.replace("names = \"recorded\"", "names = \"captioner\"").replace(
-            "depth = \"recorded\"",
-            &format!(
-                "depth = \"depth-anything\"\n[stages.config.depth_anything]\nmodel = \"{}\"\n[stages.config.captioner]\nendpoint = \"http://{addr}/v1/chat/completions\"\nmodel = \"recording\"\nqueue_dir = \"{}\"\napi_key_env = \"PIGGYBACK_NO_KEY_IN_TESTS\"",
-                model.display(),
-                dir.path().join(queue).display()
-            ),
-        )
+        let both = format!(
+            "names = \"captioner\"\ndepth = \"depth-anything\"\n{}{}",
+            depth_model(""),
+            captioner_at(addr, &dir.path().join(queue))
+        );
+        with_perception(&stages, &both, true, true)
     };
     let cfg =
         write_config_with(dir.path(), "perceived", &demo, "max", None, 20000, &live_stages("q1"));
@@ -1028,5 +1049,6 @@ fn a_live_runs_perception_is_recorded_and_replays_without_asking_again() {
         v
     };
     assert_eq!(placed(last), placed(live_refined));
-    assert!(last.items.iter().all(|i| i.name_source == "recorded:/mapping/products"), "{last:?}");
+    // each item says which captioner named it, also replayed from its recording
+    assert!(last.items.iter().all(|i| i.name_source == "openai-chat:recording"), "{last:?}");
 }

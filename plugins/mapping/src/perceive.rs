@@ -165,7 +165,8 @@ enum Part<T> {
     /// Not asked (the provider is off) or already published.
     Done,
     Waiting,
-    Ready(Result<T, String>),
+    /// The answer, and who gave it (`provider:model`).
+    Ready(Result<T, String>, String),
 }
 
 impl<T> Part<T> {
@@ -315,14 +316,14 @@ impl PerceptionStage {
             if let Some(x) = find(&mut self.asked, &mut self.late, a.capture)
                 && matches!(x.names, Part::Waiting)
             {
-                x.names = Part::Ready(a.result.map_err(|e| e.to_string()));
+                x.names = Part::Ready(a.result.map_err(|e| e.to_string()), a.provenance.label());
             }
         }
         for a in depth {
             if let Some(x) = find(&mut self.asked, &mut self.late, a.capture)
                 && matches!(x.depth, Part::Waiting)
             {
-                x.depth = Part::Ready(a.result.map_err(|e| e.to_string()));
+                x.depth = Part::Ready(a.result.map_err(|e| e.to_string()), a.provenance.label());
             }
         }
     }
@@ -334,23 +335,25 @@ impl PerceptionStage {
         counts: &mut PerceptionCounts,
         out: &mut Outputs,
     ) -> Result<(), StageError> {
-        if matches!(a.names, Part::Ready(_))
-            && let Part::Ready(r) = std::mem::replace(&mut a.names, Part::Done)
+        if matches!(a.names, Part::Ready(..))
+            && let Part::Ready(r, source) = std::mem::replace(&mut a.names, Part::Done)
         {
-            let msg = match &r {
+            let mut msg = match &r {
                 Ok(items) => visible_products(a.frame_t, items),
                 Err(e) => products_error(a.frame_t, e),
             };
+            msg.source = source;
             note(counts, a.id, "names", r.as_ref().err());
             out.publish_keyed(&names::PERCEIVED_PRODUCTS, a.frame_t, key_ns, &msg)?;
         }
-        if matches!(a.depth, Part::Ready(_))
-            && let Part::Ready(r) = std::mem::replace(&mut a.depth, Part::Done)
+        if matches!(a.depth, Part::Ready(..))
+            && let Part::Ready(r, source) = std::mem::replace(&mut a.depth, Part::Done)
         {
-            let msg = match &r {
+            let mut msg = match &r {
                 Ok(d) => depth_image(a.frame_t, d),
                 Err(e) => depth_error(a.frame_t, e),
             };
+            msg.source = source;
             note(counts, a.id, "depth", r.as_ref().err());
             out.publish_keyed(&names::PERCEIVED_DEPTH, a.frame_t, key_ns, &msg)?;
         }

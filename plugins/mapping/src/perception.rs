@@ -246,11 +246,13 @@ impl<T: Clone> Matcher<T> {
 pub struct RecordedNames {
     m: Matcher<Vec<NamedItem>>,
     stream: &'static Stream,
+    /// Who named them, when the messages say (the perception stage's answers do).
+    source: Option<String>,
 }
 
 impl Default for RecordedNames {
     fn default() -> Self {
-        Self { m: Matcher::new(), stream: &names::PRODUCTS_SEEN }
+        Self { m: Matcher::new(), stream: &names::PRODUCTS_SEEN, source: None }
     }
 }
 
@@ -260,7 +262,7 @@ impl RecordedNames {
     pub fn perceived() -> Self {
         let mut m = Matcher::new();
         m.unlimited();
-        Self { m, stream: &names::PERCEIVED_PRODUCTS }
+        Self { m, stream: &names::PERCEIVED_PRODUCTS, source: None }
     }
 }
 
@@ -274,7 +276,7 @@ impl Namer for RecordedNames {
     }
 
     fn poll(&mut self) -> Vec<Answer<Vec<NamedItem>>> {
-        let p = Provenance { provider: "recorded".into(), detail: self.stream.mcap.into() };
+        let p = provenance(&self.source, self.stream);
         self.m.answers("names", &p)
     }
 
@@ -290,6 +292,9 @@ impl Namer for RecordedNames {
             tracing::warn!("mapping: a {} message did not decode; skipped", stream.name);
             return;
         };
+        if !v.source.is_empty() {
+            self.source = Some(v.source.clone());
+        }
         if !v.error.is_empty() {
             // the namer's answer for this capture was an error
             self.m.hold(v.t_ns, Err(v.error));
@@ -316,11 +321,22 @@ impl Namer for RecordedNames {
 pub struct RecordedDepth {
     m: Matcher<std::sync::Arc<DepthMap>>,
     stream: &'static Stream,
+    /// Who measured it, when the messages say.
+    source: Option<String>,
+}
+
+/// Who produced recorded answers: what the messages say (the perception stage's provider),
+/// else the recording's topic.
+fn provenance(source: &Option<String>, stream: &Stream) -> Provenance {
+    match source {
+        Some(s) => Provenance { provider: s.clone(), detail: String::new() },
+        None => Provenance { provider: "recorded".into(), detail: stream.mcap.into() },
+    }
 }
 
 impl Default for RecordedDepth {
     fn default() -> Self {
-        Self { m: Matcher::new(), stream: &names::DEPTH }
+        Self { m: Matcher::new(), stream: &names::DEPTH, source: None }
     }
 }
 
@@ -329,7 +345,7 @@ impl RecordedDepth {
     pub fn perceived() -> Self {
         let mut m = Matcher::new();
         m.unlimited();
-        Self { m, stream: &names::PERCEIVED_DEPTH }
+        Self { m, stream: &names::PERCEIVED_DEPTH, source: None }
     }
 }
 
@@ -343,7 +359,7 @@ impl DepthProvider for RecordedDepth {
     }
 
     fn poll(&mut self) -> Vec<Answer<DepthMap>> {
-        let p = Provenance { provider: "recorded".into(), detail: self.stream.mcap.into() };
+        let p = provenance(&self.source, self.stream);
         self.m
             .answers("depth", &p)
             .into_iter()
@@ -367,6 +383,9 @@ impl DepthProvider for RecordedDepth {
             tracing::warn!("mapping: a {} message did not decode; skipped", stream.name);
             return;
         };
+        if !d.source.is_empty() {
+            self.source = Some(d.source.clone());
+        }
         if !d.error.is_empty() {
             self.m.hold(d.t_ns, Err(d.error));
             return;
