@@ -213,9 +213,9 @@ stream!(
     Size::Growable,
     0
 );
-// What the mapping stage's live providers (a captioner, a depth model) returned for each
-// capture, stamped with the capture's frame time: a recording carries them, and its replay
-// maps from them (the `recorded` providers) without asking again.
+// What the perception stage's providers (a captioner, a depth model) answered for each capture,
+// stamped with the capture's frame time and keyed by the capture: the mapping stage maps from
+// them (`perceived`), and a recording carries them, so its replay maps without asking again.
 stream!(
     PERCEIVED_PRODUCTS,
     "perceived_products",

@@ -326,7 +326,7 @@ mod tests {
 
     #[test]
     fn the_camera_table_goes_into_the_mapping_stage_keeping_the_rest() {
-        let text = "# my robot\n[daemon]\nstore = \"s\" # here\n\n[[stages]]\nname = \"odometry\"\nkind = \"rae-odometry\"\n\n[[stages]]\nname = \"mapping\"\nkind = \"mapping\"\n[stages.config]\nnames = \"captioner\"\n";
+        let text = "# my robot\n[daemon]\nstore = \"s\" # here\n\n[[stages]]\nname = \"odometry\"\nkind = \"rae-odometry\"\n\n[[stages]]\nname = \"mapping\"\nkind = \"mapping\"\n[stages.config]\nnames = \"perceived\"\n";
         let c = Calibration {
             intrinsics: Intrinsics {
                 width: 640,
@@ -351,7 +351,7 @@ mod tests {
         let cam = &v["stages"][1]["config"]["camera"];
         assert_eq!(cam["intrinsics"]["fx"].as_float(), Some(500.0));
         assert_eq!(cam["base_t_optical_m"][0].as_float(), Some(0.1));
-        assert_eq!(v["stages"][1]["config"]["names"].as_str(), Some("captioner"));
+        assert_eq!(v["stages"][1]["config"]["names"].as_str(), Some("perceived"));
         // the mapping stage's own parser takes it
         let mc: piggyback_mapping::config::MappingConfig =
             toml::from_str(&toml::to_string(&v["stages"][1]["config"]).unwrap()).unwrap();

@@ -5,7 +5,9 @@
 //! Modules: [`names`] (normalisation and fuzzy lookup), [`geometry`] (intrinsics, camera
 //! extrinsics, back-projection), [`cluster`] (robust per-name clustering), [`map`] (the object
 //! map, its `map.json` schema and queries), [`perception`] (the namer and depth-provider
-//! interfaces and the recorded providers), [`config`] and [`stage`] (the `mapping` stage).
+//! interfaces and the recorded providers), [`captioner`] and [`depth_anything`] (the live
+//! providers), [`perceive`] (the `perception` stage that asks them, its answers on the bus),
+//! [`config`] and [`stage`] (the `mapping` stage).
 //!
 //! The pipeline for one detection: [`DepthMap::box_depth`] gives the median depth `z` (optical z,
 //! metres) in the box's centre and the box centre (u, v) in frame pixels;
