@@ -111,6 +111,11 @@ pub struct SimulateArgs {
     /// Downsampling factor of the depth map.
     #[arg(long, default_value_t = 4)]
     pub depth_downsample: u32,
+    /// The names and depth written: `ideal` (the truth) or `realistic` (a multimodal LLM's misses,
+    /// variants, wrong names and box jitter; monocular depth's per-picture scale error and
+    /// noise; drawn per run, in the metadata's `perception`).
+    #[arg(long, default_value = "ideal", value_name = "ideal|realistic")]
+    pub perception: crate::perceive::PerceptionSpec,
     /// Leave out the Foxglove PoseInFrame mirror of the truth.
     #[arg(long)]
     pub no_foxglove: bool,
@@ -158,6 +163,7 @@ impl SimulateArgs {
             depth_every: 1,
             depth_downsample: 4,
             no_foxglove: false,
+            perception: crate::perceive::PerceptionSpec::Ideal,
             batch: false,
             count: 10,
             split: Split::Train,
@@ -190,6 +196,7 @@ impl SimulateArgs {
         c.mount_yaw_deg = self.mount_yaw_deg;
         c.imu_rate_hz = self.imu_rate_hz;
         c.gyro_warmup_deg_per_min = self.gyro_warmup_deg_per_min;
+        c.perception = self.perception;
         c.ending =
             self.end.unwrap_or(if self.batch { EndingSpec::Mixed } else { EndingSpec::default() });
         c

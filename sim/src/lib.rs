@@ -30,6 +30,7 @@ pub mod camera;
 pub mod cli;
 pub mod imu;
 pub mod kinematics;
+pub mod perceive;
 pub mod planner;
 pub mod plot;
 pub mod robot;

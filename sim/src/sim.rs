@@ -25,6 +25,7 @@ use crate::kinematics::{
     BodyState, ImuReading, Mount, PhoneOrientation, PhoneState, STANDARD_GRAVITY, ideal_imu,
     mount_rotation, phone_state,
 };
+use crate::perceive::{Perceiver, PerceptionParams, PerceptionSpec};
 use crate::planner::{LegKind, Pattern, PlanParams, Planner, TRANSIT_CLEARANCE_M, dock_points};
 use crate::robot::{ChassisParams, FloorParams, PHYSICS_DT_S, Phase, Robot, RobotParams};
 use crate::store::{Store, hsv_to_rgb};
@@ -292,6 +293,9 @@ pub struct SimConfig {
     pub ending: EndingSpec,
     /// A gyro warm-up settling at this yaw-rate bias, deg/min ([`GyroWarmUp`]); `None`: none.
     pub gyro_warmup_deg_per_min: Option<f64>,
+    /// The names and depth written: the truth, or what real models would answer
+    /// ([`crate::perceive`]).
+    pub perception: PerceptionSpec,
 }
 
 impl SimConfig {
@@ -313,6 +317,7 @@ impl SimConfig {
             imu_rate_hz: 50,
             ending: EndingSpec::default(),
             gyro_warmup_deg_per_min: None,
+            perception: PerceptionSpec::Ideal,
         }
     }
 }
@@ -367,6 +372,9 @@ pub struct RunParams {
     /// `store_plan` and `world_in_map` metadata hold the turned dock).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub dock_yaw_offset_deg: Option<f64>,
+    /// The realistic perception drawn (`--perception realistic`; left out when ideal).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub perception: Option<PerceptionParams>,
 }
 
 fn is_one(v: &u32) -> bool {
@@ -424,7 +432,7 @@ pub struct FrameOut<'a> {
     pub base_q_optical: nalgebra::UnitQuaternion<f64>,
     pub depth: Option<(Intrinsics, &'a [f32])>,
     /// (name, box, distance from the camera to the product's centre, m)
-    pub products: Vec<(&'a str, SeenProduct, f64)>,
+    pub products: Vec<(String, SeenProduct, f64)>,
 }
 
 /// Receives a run's outputs, in time order per stream.
@@ -660,6 +668,8 @@ impl Simulation {
             dock_rest_between_s: (cfg.runs > 1).then_some(cfg.dock_rest_between_s),
             pauses: cfg.pauses.clone(),
             dock_yaw_offset_deg,
+            perception: (cfg.perception == PerceptionSpec::Realistic)
+                .then(|| PerceptionParams::draw(&mut stream(seed, 15))),
         };
         let mount = Mount {
             lever_arm: Vector3::from(mount_p.lever_arm_m),
@@ -724,6 +734,10 @@ impl Simulation {
             )
         };
         let cam = self.cfg.camera;
+        let mut perceiver = p.perception.map(|pp| {
+            let names = store.products.iter().map(|x| x.name.clone()).collect();
+            Perceiver::new(pp, stream(self.cfg.seed, 16), names)
+        });
         let mut renderer = (cam.fps > 0)
             .then(|| Renderer::new(store, floor_rgb, p.floor.tile_m, p.floor.tile_offset_m));
         let frame_every = 400u32.checked_div(cam.fps).map_or(u64::MAX, u64::from);
@@ -1091,15 +1105,24 @@ impl Simulation {
                     p.intrinsics.height,
                     image::ExtendedColorType::Rgb8,
                 )?;
-                let products = out
+                let mut products: Vec<_> = out
                     .products
                     .iter()
                     .map(|sp| {
                         let pr = &store.products[sp.index];
                         let dist = (pr.position.coords - pos_map).norm();
-                        (pr.name.as_str(), sp.clone(), dist)
+                        (pr.name.clone(), sp.clone(), dist)
                     })
                     .collect();
+                // what real models would answer, from their own random stream
+                let mut depth =
+                    out.depth.as_ref().map(|(i, d)| (*i, std::borrow::Cow::Borrowed(d.as_slice())));
+                if let Some(pc) = perceiver.as_mut() {
+                    products = pc.names(products, p.intrinsics.width, p.intrinsics.height);
+                    if let Some((_, d)) = depth.as_mut() {
+                        *d = std::borrow::Cow::Owned(pc.depth(d));
+                    }
+                }
                 let fo = FrameOut {
                     t_ns: imu.phone_time_ns(t1),
                     seq: frame_seq,
@@ -1111,7 +1134,7 @@ impl Simulation {
                     base_q_optical: nalgebra::UnitQuaternion::from_rotation_matrix(
                         &(self.mount.rotation * self.mount.camera),
                     ),
-                    depth: out.depth.as_ref().map(|(i, d)| (*i, d.as_slice())),
+                    depth: depth.as_ref().map(|(i, d)| (*i, d.as_ref())),
                     products,
                 };
                 sink.frame(&fo)?;
@@ -1350,7 +1373,7 @@ impl Sink for McapSink<'_> {
             .products
             .iter()
             .map(|(n, b, d)| pb::ProductBox {
-                name: (*n).to_string(),
+                name: n.clone(),
                 x_min: b.x_min,
                 y_min: b.y_min,
                 x_max: b.x_max,

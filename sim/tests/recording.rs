@@ -234,3 +234,44 @@ fn cli_single_run_with_plot_and_batch() {
     let e = run(&bad).unwrap_err().to_string();
     assert!(e.contains("no-such-store") && e.contains("small-shop"), "{e}");
 }
+
+/// `--perception realistic` changes what the models would answer — the names and boxes, the
+/// depth — and nothing else: the IMU, the truth and the pictures are the ideal run's, byte for
+/// byte; the drawn perception is in the metadata.
+#[test]
+fn realistic_perception_changes_only_the_names_and_the_depth() {
+    let dir = tempfile::tempdir().unwrap();
+    let (ideal, real) = (dir.path().join("ideal.mcap"), dir.path().join("real.mcap"));
+    run_one(&short(6), &ideal, &mut |_| {}).unwrap();
+    let mut cfg = short(6);
+    cfg.perception = piggyback_sim::perceive::PerceptionSpec::Realistic;
+    run_one(&cfg, &real, &mut |_| {}).unwrap();
+    let topic = |p: &std::path::Path, t: &str| -> Vec<Vec<u8>> {
+        let r = Reader::open(p).unwrap();
+        r.messages()
+            .unwrap()
+            .map(|m| m.unwrap())
+            .filter(|m| &*m.topic == t)
+            .map(|m| m.data)
+            .collect()
+    };
+    for t in
+        [names::IMU.mcap, names::FRAME.mcap, names::TRUTH_ROBOT_POSE.mcap, names::CAMERA_INFO.mcap]
+    {
+        assert!(topic(&ideal, t) == topic(&real, t), "{t} differs");
+    }
+    for t in [names::PRODUCTS_SEEN.mcap, names::DEPTH.mcap] {
+        let (a, b) = (topic(&ideal, t), topic(&real, t));
+        assert_eq!(a.len(), b.len(), "{t}: one message per frame, as ideal");
+        assert!(a != b, "{t} is the truth");
+    }
+    let r = Reader::open(&real).unwrap();
+    let params: serde_json::Value =
+        serde_json::from_str(&r.metadata().unwrap()["piggyback.sim"]["params"]).unwrap();
+    let miss = params["perception"]["miss"].as_f64().unwrap();
+    assert!((0.05..0.25).contains(&miss), "{params}");
+    let r = Reader::open(&ideal).unwrap();
+    let params: serde_json::Value =
+        serde_json::from_str(&r.metadata().unwrap()["piggyback.sim"]["params"]).unwrap();
+    assert!(params.get("perception").is_none(), "ideal runs' metadata stays as it was");
+}
