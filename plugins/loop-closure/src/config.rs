@@ -189,6 +189,8 @@ pub struct LoopClosureConfig {
     /// The tests the dock return must pass before either method applies it
     /// ([`crate::dock`]).
     pub dock_test: DockTestConfig,
+    /// Products as landmarks of the pose graph ([`crate::landmarks`]).
+    pub landmarks: crate::landmarks::LandmarkConfig,
 }
 
 impl Default for LoopClosureConfig {
@@ -200,6 +202,7 @@ impl Default for LoopClosureConfig {
             mlp: MlpConfig::default(),
             pose_graph: PoseGraphConfig::default(),
             dock_test: DockTestConfig::default(),
+            landmarks: crate::landmarks::LandmarkConfig::default(),
         }
     }
 }
@@ -210,7 +213,7 @@ impl Default for LoopClosureConfig {
 pub enum LoopClosureError {
     /// The TOML table does not match [`LoopClosureConfig`] (unknown key, wrong type).
     #[error(
-        "loop-closure config: {path}: {message} (keys: method, input, frame_id, [mlp], [pose_graph], [dock_test]; see the crate docs)"
+        "loop-closure config: {path}: {message} (keys: method, input, frame_id, [mlp], [pose_graph], [dock_test], [landmarks]; see the crate docs)"
     )]
     Toml {
         /// Key path (`mlp.epochs`), `.` for the table itself.
@@ -294,6 +297,7 @@ impl LoopClosureConfig {
 
     /// Checks every number.
     pub fn validate(&self) -> Result<(), LoopClosureError> {
+        self.landmarks.validate()?;
         let m = &self.mlp;
         let g = &self.pose_graph;
         let positive = "a finite number > 0";

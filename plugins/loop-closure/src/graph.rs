@@ -68,6 +68,11 @@ pub(crate) enum FactorKind {
     Odometry,
     /// The last node back on the first: the dock return.
     Dock,
+    /// A pose node's sighting of a landmark node ([`crate::landmarks`]): the product's position
+    /// in the pose's frame; the heading carries no information.
+    Landmark,
+    /// A landmark node's orientation, which nothing observes, held at 0 (its gauge).
+    LandmarkGauge,
 }
 
 /// One relative-pose factor `i → j`: measurement, information, kind.
@@ -90,6 +95,77 @@ pub(crate) struct GraphResult {
     pub down_weighted: usize,
     /// The dock factor at the solution: residual (m, rad) and robust weight.
     pub dock_residual: Option<(f64, f64, f64)>,
+    /// The landmarks' positions at the solution (frame of the first node's map).
+    pub landmarks: Vec<[f64; 2]>,
+    /// Landmark factors whose final robust weight is below ½.
+    pub landmark_outliers: usize,
+}
+
+/// The landmarks a graph is built with: the run's sightings and their association.
+pub(crate) struct LandmarkInput<'a> {
+    pub sightings: &'a [crate::landmarks::Sighting],
+    pub landmarks: &'a [crate::landmarks::Landmark],
+    pub cfg: &'a crate::landmarks::LandmarkConfig,
+}
+
+/// The landmark nodes (numbered from `first`) and their factors, on the input poses: each
+/// sighting from the pose node nearest its frame's time, carried to that node by the odometry.
+fn landmark_factors(
+    pb_poses: &[pb::Pose2D],
+    input: &[P3],
+    nodes: &[usize],
+    first: usize,
+    lm: &LandmarkInput<'_>,
+) -> (Vec<[f64; 3]>, Vec<Factor>) {
+    let mut init = Vec::new();
+    let mut factors = Vec::new();
+    let node_t: Vec<u64> = nodes.iter().map(|&i| pb_poses[i].t_ns).collect();
+    let x0 = input[nodes[0]];
+    for l in lm.landmarks {
+        let id = first + init.len();
+        let mut sum = nalgebra::Vector2::zeros();
+        let mut used = 0usize;
+        for &k in &l.sightings {
+            let s = &lm.sightings[k];
+            let Some(f) = crate::landmarks::pose_at(pb_poses, s.t_ns) else { continue };
+            let w = nalgebra::Vector2::new(f.x, f.y) + rot_t(f.yaw).transpose() * s.point;
+            // the nearest node in time
+            let at = node_t.partition_point(|&t| t < s.t_ns);
+            let kn = match (at.checked_sub(1), node_t.get(at)) {
+                (Some(a), Some(&tb)) if s.t_ns - node_t[a] <= tb - s.t_ns => a,
+                (_, Some(_)) => at,
+                (Some(a), None) => a,
+                (None, None) => continue,
+            };
+            let pn = input[nodes[kn]];
+            let rn = rot_t(pn.yaw);
+            let z = rn * (w - nalgebra::Vector2::new(pn.x, pn.y));
+            let r_nf = rn * rot_t(f.yaw).transpose();
+            let cov = r_nf * lm.cfg.covariance(&s.point) * r_nf.transpose();
+            let Some(ip) = cov.try_inverse() else { continue };
+            let mut info = Matrix3::zeros();
+            info.fixed_view_mut::<2, 2>(0, 0).copy_from(&ip);
+            factors.push(Factor {
+                kind: FactorKind::Landmark,
+                i: kn,
+                j: id,
+                z: Vector3::new(z.x, z.y, 0.0),
+                info,
+            });
+            sum += w;
+            used += 1;
+        }
+        let mean = sum / used.max(1) as f64;
+        factors.push(Factor {
+            kind: FactorKind::LandmarkGauge,
+            i: 0,
+            j: id,
+            z: Vector3::new(0.0, 0.0, -x0.yaw),
+            info: Matrix3::from_diagonal(&Vector3::new(0.0, 0.0, 1.0)),
+        });
+        init.push([mean.x, mean.y, 0.0]);
+    }
+    (init, factors)
 }
 
 fn rot_t(yaw: f64) -> Matrix2<f64> {
@@ -339,22 +415,31 @@ fn values(pattern: &Pattern, blocks: &[Vec<Matrix3<f64>>], lambda: f64, out: &mu
     }
 }
 
-/// Builds and solves the graph on the `nodes` of `input`, and carries every pose along; the
-/// dock factor constrains the heading only with `dock_heading`.
+/// Builds and solves the graph on the `nodes` of `input`, and carries every pose along: the
+/// dock factor when `dock` is `Some` (constraining the heading with `Some(true)`), the
+/// landmarks' when given.
 pub(crate) fn refine_nodes(
     pb_poses: &[pb::Pose2D],
     input: &[P3],
     nodes: &[usize],
     cfg: &PoseGraphConfig,
-    dock_heading: bool,
+    dock: Option<bool>,
+    landmarks: Option<&LandmarkInput<'_>>,
 ) -> Result<GraphResult, LoopClosureError> {
     let n = nodes.len();
     let mut factors = odometry_factors(pb_poses, input, nodes, cfg);
-    factors.push(dock_factor(n, cfg, dock_heading));
-    let graph = Graph { factors: &factors, robust: cfg.robust, scale: cfg.robust_scale };
+    if let Some(heading) = dock {
+        factors.push(dock_factor(n, cfg, heading));
+    }
     let mut x: Vec<[f64; 3]> =
         nodes.iter().map(|&i| [input[i].x, input[i].y, input[i].yaw]).collect();
-    let m = n - 1;
+    if let Some(lm) = landmarks {
+        let (init, lf) = landmark_factors(pb_poses, input, nodes, n, lm);
+        x.extend(init);
+        factors.extend(lf);
+    }
+    let graph = Graph { factors: &factors, robust: cfg.robust, scale: cfg.robust_scale };
+    let m = x.len() - 1;
     let pattern = Pattern::new(m, &factors);
     let (offsets, rows) = pattern.csc();
     let mut vals = Vec::with_capacity(rows.len());
@@ -404,7 +489,7 @@ pub(crate) fn refine_nodes(
             c.solve_mut(&mut rhs);
             let mut step_max = 0.0f64;
             trial[0] = x[0];
-            for k in 1..n {
+            for k in 1..x.len() {
                 for a in 0..3 {
                     let s = rhs[(3 * (k - 1) + a, 0)];
                     step_max = step_max.max(s.abs());
@@ -444,6 +529,12 @@ pub(crate) fn refine_nodes(
             let (r, _, _) = residual(&x[f.i], &x[f.j], &f.z);
             (r[0].hypot(r[1]), r[2], *w)
         });
+    let landmark_outliers = factors
+        .iter()
+        .zip(&weights)
+        .filter(|(f, w)| f.kind == FactorKind::Landmark && **w < 0.5)
+        .count();
+    let landmarks_at: Vec<[f64; 2]> = x[n..].iter().map(|l| [l[0], l[1]]).collect();
     // carry every pose: rigidly with each neighbouring node, blended in time
     let corr: Vec<(f64, f64, f64)> =
         nodes.iter().zip(&x).map(|(&i, s)| (s[0], s[1], s[2] - input[i].yaw)).collect();
@@ -469,7 +560,16 @@ pub(crate) fn refine_nodes(
             yaw: p.yaw + corr[k].2 + alpha * (corr[k + 1].2 - corr[k].2),
         });
     }
-    Ok(GraphResult { poses, iterations, cost_before, cost, down_weighted, dock_residual })
+    Ok(GraphResult {
+        poses,
+        iterations,
+        cost_before,
+        cost,
+        down_weighted,
+        dock_residual,
+        landmarks: landmarks_at,
+        landmark_outliers,
+    })
 }
 
 #[cfg(test)]

@@ -59,6 +59,14 @@
 //! position_sigma_m = 1.5
 //! position_sigma_per_m = 0.02  # of the path driven
 //! on_heading_rejected = "open" # or "position-only"
+//! [stages.config.landmarks]    # products as landmarks of the pose graph ([`landmarks`])
+//! enabled = false
+//! bearing_sigma_deg = 3.0      # a box centre's bearing
+//! range_sigma_rel = 0.15       # of the range (monocular depth's per-picture scale)
+//! range_sigma_min_m = 0.05
+//! gate = 13.8                  # χ², 2 degrees of freedom (99.9 %)
+//! min_similarity = 0.85        # of the normalised names
+//! min_captures = 2             # seen in fewer captures: no constraint
 //! ```
 //!
 //! # The dock return is a hypothesis ([`dock`])
@@ -123,6 +131,7 @@
 pub mod config;
 pub mod dock;
 pub mod graph;
+pub mod landmarks;
 pub mod mlp;
 pub mod stage;
 
@@ -162,12 +171,17 @@ pub struct Report {
     pub dock_residual: Option<(f64, f64, f64)>,
     /// Wall time of the refinement, s (the only non-deterministic field).
     pub elapsed_s: f64,
+    /// Products as landmarks: landmarks in the graph, sightings tied to them, and those
+    /// down-weighted by the robust loss at the solution.
+    pub landmarks: usize,
+    pub landmark_sightings: usize,
+    pub landmark_outliers: usize,
 }
 
 impl Report {
-    /// True when a constraint was applied (the poses are refined).
+    /// True when a constraint was applied (the poses are refined): the dock's, or landmarks'.
     pub fn applied(&self) -> bool {
-        self.verdict.decision != Decision::NotClosed
+        self.verdict.decision != Decision::NotClosed || self.landmarks > 0
     }
 
     /// The run report as published on `closure`.
@@ -210,6 +224,9 @@ impl Report {
             dock_weight: dock_w,
             drift_rad: self.verdict.drift_rad,
             poses: u32::try_from(poses).unwrap_or(u32::MAX),
+            landmarks: u32::try_from(self.landmarks).unwrap_or(u32::MAX),
+            landmark_sightings: u32::try_from(self.landmark_sightings).unwrap_or(u32::MAX),
+            landmark_outliers: u32::try_from(self.landmark_outliers).unwrap_or(u32::MAX),
         }
     }
 }
@@ -242,6 +259,8 @@ pub struct Refined {
     pub poses: Vec<pb::Pose2D>,
     /// What was done.
     pub report: Report,
+    /// The landmarks of the graph at the solution (frame `map`): name, position, sightings.
+    pub landmarks: Vec<(String, [f64; 2], usize)>,
 }
 
 /// A planar pose, the unit both methods work in.
@@ -261,6 +280,18 @@ pub(crate) struct P3 {
 /// config, or an optimisation that diverged. A non-finite or malformed covariance is treated as
 /// unknown.
 pub fn refine(poses: &[pb::Pose2D], cfg: &LoopClosureConfig) -> Result<Refined, LoopClosureError> {
+    refine_with(poses, &[], cfg)
+}
+
+/// [`refine`] with the run's product sightings (in time order, grouped by capture): with
+/// `cfg.landmarks.enabled` and the pose graph, the products seen in several captures are
+/// landmarks of the graph ([`landmarks`]) — with the dock's constraints where the dock tests let
+/// them through, alone where they do not.
+pub fn refine_with(
+    poses: &[pb::Pose2D],
+    sightings: &[landmarks::Sighting],
+    cfg: &LoopClosureConfig,
+) -> Result<Refined, LoopClosureError> {
     let started = Instant::now();
     cfg.validate()?;
     check_input(poses)?;
@@ -284,12 +315,18 @@ pub fn refine(poses: &[pb::Pose2D], cfg: &LoopClosureConfig) -> Result<Refined, 
         down_weighted: 0,
         dock_residual: None,
         elapsed_s: 0.0,
+        landmarks: 0,
+        landmark_sightings: 0,
+        landmark_outliers: 0,
     };
+    let use_landmarks =
+        cfg.landmarks.enabled && cfg.method == Method::PoseGraph && !sightings.is_empty();
     let heading = report.verdict.decision == Decision::Closed;
+    let mut placed = Vec::new();
     let out = match (report.verdict.decision, cfg.method) {
-        (Decision::NotClosed, _) => {
+        (Decision::NotClosed, _) if !use_landmarks => {
             report.elapsed_s = started.elapsed().as_secs_f64();
-            return Ok(Refined { poses: poses.to_vec(), report });
+            return Ok(Refined { poses: poses.to_vec(), report, landmarks: Vec::new() });
         }
         (_, Method::Mlp) => {
             let nodes = select_nodes(poses, cfg.mlp.rate_hz);
@@ -302,7 +339,7 @@ pub fn refine(poses: &[pb::Pose2D], cfg: &LoopClosureConfig) -> Result<Refined, 
                 (nodes.len(), r.epochs, r.final_loss);
             r.poses
         }
-        (_, Method::PoseGraph) => {
+        (decision, Method::PoseGraph) => {
             let nodes = select_nodes(poses, cfg.pose_graph.rate_hz);
             let mut graph_cfg = cfg.pose_graph.clone();
             if graph_cfg.yaw_rw_deg_per_sqrt_s == 0.0 {
@@ -311,7 +348,56 @@ pub fn refine(poses: &[pb::Pose2D], cfg: &LoopClosureConfig) -> Result<Refined, 
                 graph_cfg.yaw_rw_deg_per_sqrt_s =
                     (cfg.dock_test.heading_drift_deg_per_min / 60.0 * t_s.sqrt()).max(1e-3);
             }
-            let r = graph::refine_nodes(poses, &input, &nodes, &graph_cfg, heading)?;
+            let dock = (decision != Decision::NotClosed).then_some(heading);
+            let rw = graph_cfg.yaw_rw_deg_per_sqrt_s.to_radians();
+            let similarity = &piggyback_mapping::names::similarity;
+            let associate = |on: &[pb::Pose2D]| {
+                if use_landmarks {
+                    landmarks::associate(sightings, on, &cfg.landmarks, rw, similarity)
+                } else {
+                    Vec::new()
+                }
+            };
+            let solve = |lms: &[landmarks::Landmark]| {
+                let input_lm =
+                    graph::LandmarkInput { sightings, landmarks: lms, cfg: &cfg.landmarks };
+                graph::refine_nodes(
+                    poses,
+                    &input,
+                    &nodes,
+                    &graph_cfg,
+                    dock,
+                    (!lms.is_empty()).then_some(&input_lm),
+                )
+            };
+            let mut lms = associate(poses);
+            if dock.is_none() && lms.is_empty() {
+                report.elapsed_s = started.elapsed().as_secs_f64();
+                return Ok(Refined { poses: poses.to_vec(), report, landmarks: Vec::new() });
+            }
+            let mut r = solve(&lms)?;
+            if use_landmarks {
+                // once more on the corrected path: the sightings of a product that the drift
+                // had put past the gate join their landmark now
+                let corrected: Vec<pb::Pose2D> = poses
+                    .iter()
+                    .zip(&r.poses)
+                    .map(|(p, q)| pb::Pose2D { x: q.x, y: q.y, yaw: q.yaw, ..p.clone() })
+                    .collect();
+                let again = associate(&corrected);
+                if again != lms && !(dock.is_none() && again.is_empty()) {
+                    lms = again;
+                    r = solve(&lms)?;
+                }
+            }
+            placed = lms
+                .iter()
+                .zip(&r.landmarks)
+                .map(|(l, p)| (l.name.clone(), *p, l.sightings.len()))
+                .collect();
+            report.landmarks = lms.len();
+            report.landmark_sightings = lms.iter().map(|l| l.sightings.len()).sum();
+            report.landmark_outliers = r.landmark_outliers;
             report.frames = nodes.len();
             report.iterations = r.iterations;
             report.cost_before = r.cost_before;
@@ -345,7 +431,7 @@ pub fn refine(poses: &[pb::Pose2D], cfg: &LoopClosureConfig) -> Result<Refined, 
             yaw_rate_bias: p.yaw_rate_bias,
         })
         .collect();
-    Ok(Refined { poses, report })
+    Ok(Refined { poses, report, landmarks: placed })
 }
 
 fn check_input(poses: &[pb::Pose2D]) -> Result<(), LoopClosureError> {

@@ -1,0 +1,181 @@
+//! Products as landmarks of the pose graph (issue 25): a synthetic store — 14 lanes of 10 m,
+//! 1 m apart, 20 products on four lines between them — driven in 10 minutes with a heading
+//! drift growing to 15° (the synthetic run of `tests/synthetic.rs`), a forward camera seeing
+//! the products within 3 m and ±70° of its heading once a second, exact to 1 cm. One product
+//! is stocked twice (one name, two places); one box is named as another product 4 m away.
+#![allow(clippy::unwrap_used, clippy::expect_used)] // test code: a panic is the failure report
+
+mod common;
+
+use nalgebra::Vector2;
+use piggyback_loop_closure::landmarks::{LandmarkConfig, Sighting, associate};
+use piggyback_loop_closure::{Decision, LoopClosureConfig, refine, refine_with};
+use piggyback_proto::pb;
+
+/// (name, x, y): 5 products on each of 4 lines; "oat milk" twice.
+fn products() -> Vec<(String, f64, f64)> {
+    let mut v = Vec::new();
+    for (l, y) in [-0.6, 3.5, 7.5, 11.5].into_iter().enumerate() {
+        for k in 0..5 {
+            v.push((format!("product {}", 5 * l + k), 1.0 + 2.0 * k as f64, y));
+        }
+    }
+    v[2].0 = "oat milk".into(); // (5, -0.6)
+    v[13].0 = "oat milk".into(); // (7, 7.5)
+    v
+}
+
+const ROWS: usize = 14;
+const DRIFT_DEG: f64 = 15.0;
+
+/// The drift model's heading walk over the run (the loop closure's default: 1°/min).
+fn heading_rw(t: &[(f64, f64, f64, f64)]) -> f64 {
+    (1.0f64 / 60.0 * t.last().unwrap().0.sqrt()).to_radians()
+}
+
+/// The sightings of the true path, with the index of the true product of each; the box of
+/// product 6 in the first capture after 40 s that sees it is named "product 4".
+fn sightings(truth: &[(f64, f64, f64, f64)]) -> (Vec<Sighting>, Vec<usize>) {
+    let prods = products();
+    let mut noise = 1u64;
+    let mut n = move || {
+        noise = noise.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+        ((noise >> 11) as f64 / (1u64 << 53) as f64 - 0.5) * 0.02
+    };
+    let (mut out, mut truth_of) = (Vec::new(), Vec::new());
+    let mut renamed = false;
+    for (k, &(t, x, y, yaw)) in truth.iter().enumerate().step_by(10) {
+        let (s, c) = yaw.sin_cos();
+        for (i, (name, px, py)) in prods.iter().enumerate() {
+            let (dx, dy) = (px - x, py - y);
+            let body = Vector2::new(c * dx + s * dy, -s * dx + c * dy);
+            let bearing = body.y.atan2(body.x).to_degrees();
+            if body.norm() > 3.0 || bearing.abs() > 70.0 {
+                continue;
+            }
+            let mut name = name.clone();
+            if k >= 400 && i == 6 && !renamed {
+                name = "product 4".into();
+                renamed = true;
+            }
+            out.push(Sighting {
+                t_ns: (t * 1e9).round() as u64,
+                capture: k as u64,
+                name,
+                point: body + Vector2::new(n(), n()),
+            });
+            truth_of.push(i);
+        }
+    }
+    (out, truth_of)
+}
+
+/// Landmarks on, their σ those of these sightings (1 cm).
+fn cfg() -> LoopClosureConfig {
+    LoopClosureConfig {
+        landmarks: LandmarkConfig {
+            enabled: true,
+            bearing_sigma_deg: 0.5,
+            range_sigma_rel: 0.01,
+            range_sigma_min_m: 0.01,
+            ..LandmarkConfig::default()
+        },
+        ..LoopClosureConfig::default()
+    }
+}
+
+fn similarity(a: &str, b: &str) -> f64 {
+    piggyback_mapping::names::similarity(a, b)
+}
+
+#[test]
+fn each_landmark_is_one_product_and_a_product_stocked_twice_stays_two() {
+    let t = common::truth(ROWS, 10.0);
+    let est = common::to_pb(&common::drifted(&t, DRIFT_DEG), 1e-3);
+    let (s, truth_of) = sightings(&t);
+    let lms = associate(&s, &est, &cfg().landmarks, heading_rw(&t), &similarity);
+    let wrong = (0..s.len()).find(|&k| truth_of[k] == 6 && s[k].name == "product 4").unwrap();
+    for l in &lms {
+        let owners: std::collections::BTreeSet<usize> =
+            l.sightings.iter().map(|&k| truth_of[k]).collect();
+        assert_eq!(owners.len(), 1, "{} ties sightings of products {owners:?}", l.name);
+        let mut caps: Vec<u64> = l.sightings.iter().map(|&k| s[k].capture).collect();
+        caps.dedup();
+        assert_eq!(caps.len(), l.sightings.len(), "two boxes of one capture in {}", l.name);
+        assert!(!l.sightings.contains(&wrong), "the wrongly named box joined {}", l.name);
+    }
+    // the two "oat milk" stay apart (on the odometry, the drift may still split a product's
+    // sightings in two; refine_with associates again on the corrected path)
+    let oat: std::collections::BTreeSet<usize> =
+        lms.iter().filter(|l| l.name == "oat milk").map(|l| truth_of[l.sightings[0]]).collect();
+    assert_eq!(oat.len(), 2, "{lms:#?}");
+}
+
+#[test]
+fn landmarks_and_the_dock_recover_a_heading_drift_to_centimetres() {
+    let t = common::truth(ROWS, 10.0);
+    let truth = common::to_pb(&t, 1e-3);
+    let est = common::to_pb(&common::drifted(&t, DRIFT_DEG), 1e-3);
+    let (s, truth_of) = sightings(&t);
+    let (open, _) = common::errors(&est, &truth);
+    let dock_only = refine(&est, &LoopClosureConfig::default()).unwrap();
+    let (dock, _) = common::errors(&dock_only.poses, &truth);
+    let r = refine_with(&est, &s, &cfg()).unwrap();
+    let (rms, max) = common::errors(&r.poses, &truth);
+    println!(
+        "open {open:.3} m, dock {dock:.3} m, landmarks + dock {rms:.4} m (max {max:.4}), {:?}",
+        r.report
+    );
+    assert_eq!(r.report.verdict.decision, Decision::Closed);
+    let seen: std::collections::BTreeSet<usize> = truth_of.iter().copied().collect();
+    assert_eq!(r.report.landmarks, seen.len(), "one landmark per product seen: {:?}", r.landmarks);
+    assert_eq!(r.report.landmark_outliers, 0);
+    // measured: RMS 0.041 m, max 0.063 m (the dock alone 0.042 m on this pure heading drift,
+    // which the dock suits best; open 0.94 m)
+    assert!(rms < 0.05 && max < 0.08, "RMS {rms} m, max {max} m");
+    assert!(rms < open / 10.0 && rms < dock * 1.1, "{rms} m: open {open} m, dock {dock} m");
+    // every landmark where its product is
+    let prods = products();
+    for (name, p, _) in &r.landmarks {
+        let d = prods
+            .iter()
+            .enumerate()
+            .filter(|(i, q)| q.0 == *name && truth_of.contains(i))
+            .map(|(_, q)| (q.1 - p[0]).hypot(q.2 - p[1]))
+            .fold(f64::INFINITY, f64::min);
+        assert!(d < 0.06, "{name} placed {d} m off");
+    }
+}
+
+#[test]
+fn landmarks_alone_correct_a_run_that_did_not_come_back() {
+    let t = common::truth(ROWS, 10.0);
+    // the run stops at the end of its last lane, 13 m from the dock: no dock return to test
+    let end = t.iter().position(|p| p.2 > 12.99 && p.1 < 0.01).unwrap();
+    let t = &t[..end];
+    let truth = common::to_pb(t, 1e-3);
+    let est = common::to_pb(&common::drifted(t, DRIFT_DEG), 1e-3);
+    let (s, _) = sightings(t);
+    let (open, _) = common::errors(&est, &truth);
+    let r = refine_with(&est, &s, &cfg()).unwrap();
+    let (rms, _) = common::errors(&r.poses, &truth);
+    println!("open {open:.3} m, landmarks alone {rms:.4} m, {:?}", r.report);
+    assert_eq!(r.report.verdict.decision, Decision::NotClosed);
+    assert!(r.report.applied() && r.report.landmarks >= 18, "{:?}", r.report);
+    assert!(rms < open / 4.0, "landmarks alone {rms} m against {open} m open");
+    // without landmarks the run is handed back as it was
+    let plain = refine(&est, &LoopClosureConfig::default()).unwrap();
+    assert!(!plain.report.applied());
+}
+
+#[test]
+fn a_pb_pose_without_covariance_still_associates() {
+    let t = common::truth(2, 5.0);
+    let mut est: Vec<pb::Pose2D> = common::to_pb(&t, 1e-3);
+    for p in &mut est {
+        p.covariance.clear();
+    }
+    let (s, _) = sightings(&t);
+    let lms = associate(&s, &est, &cfg().landmarks, heading_rw(&t), &similarity);
+    assert!(!lms.is_empty());
+}
