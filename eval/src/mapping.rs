@@ -120,8 +120,8 @@ impl Stage for TruthPoses {
 }
 
 /// The rows the README's Table II shows: the baseline, the paper's RAE-LC (K = 5), the
-/// default config (heading-frame network + pose graph, when `heading_model` is given) and the
-/// ground truth; each closure with `closure`'s settings (the config's loop-closure stage) and
+/// default config (heading-frame network + pose graph, when `heading_model` is given), the same
+/// with the products as landmarks of the graph, and the ground truth; each closure with `closure`'s settings (the config's loop-closure stage) and
 /// its row's method.
 pub fn table_ii_rows(
     heading_model: Option<PathBuf>,
@@ -151,6 +151,16 @@ pub fn table_ii_rows(
             label: format!("{} + pose graph (the default config)", method.label),
             poses: PoseSource::Odometry {
                 closure: with(ClosureRow::pose_graph("pose graph")),
+                method: Box::new(method.clone()),
+            },
+        });
+        // the products as landmarks of the same graph (issue 25)
+        let mut landmarks = ClosureRow::pose_graph("pose graph + landmarks").with_settings(closure);
+        landmarks.config.landmarks.enabled = true;
+        rows.push(MappingRow {
+            label: format!("{} + pose graph + landmarks", method.label),
+            poses: PoseSource::Odometry {
+                closure: Some(Box::new(landmarks)),
                 method: Box::new(method),
             },
         });

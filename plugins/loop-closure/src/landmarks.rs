@@ -46,6 +46,13 @@ pub struct LandmarkConfig {
     pub min_similarity: f64,
     /// A landmark constrains the path when seen in at least this many captures. Default 2.
     pub min_captures: usize,
+    /// The names of the captures: the recording's (`"recorded"`, the simulator's) or the
+    /// perception stage's (`"perceived"`), as the mapping stage's `names`.
+    pub names: piggyback_mapping::config::NamesFrom,
+    /// Their depth, likewise.
+    pub depth: piggyback_mapping::config::DepthFrom,
+    /// Products farther than this from the camera are not used, m. Default 6.
+    pub max_depth_m: f64,
 }
 
 impl Default for LandmarkConfig {
@@ -58,6 +65,9 @@ impl Default for LandmarkConfig {
             gate: 13.8,
             min_similarity: 0.85,
             min_captures: 2,
+            names: piggyback_mapping::config::NamesFrom::Recorded,
+            depth: piggyback_mapping::config::DepthFrom::Recorded,
+            max_depth_m: 6.0,
         }
     }
 }
@@ -77,7 +87,8 @@ pub struct Sighting {
 impl LandmarkConfig {
     /// Checks every number.
     pub fn validate(&self) -> Result<(), crate::LoopClosureError> {
-        let checks: [(&'static str, f64, bool); 5] = [
+        let checks: [(&'static str, f64, bool); 6] = [
+            ("landmarks.max_depth_m", self.max_depth_m, self.max_depth_m > 0.0),
             ("landmarks.bearing_sigma_deg", self.bearing_sigma_deg, self.bearing_sigma_deg > 0.0),
             ("landmarks.range_sigma_rel", self.range_sigma_rel, self.range_sigma_rel >= 0.0),
             ("landmarks.range_sigma_min_m", self.range_sigma_min_m, self.range_sigma_min_m > 0.0),

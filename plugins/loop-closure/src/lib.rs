@@ -67,6 +67,9 @@
 //! gate = 13.8                  # χ², 2 degrees of freedom (99.9 %)
 //! min_similarity = 0.85        # of the normalised names
 //! min_captures = 2             # seen in fewer captures: no constraint
+//! names = "recorded"          # the captures' names: "recorded" or "perceived" (as the mapping stage's)
+//! depth = "recorded"
+//! max_depth_m = 6.0
 //! ```
 //!
 //! # The dock return is a hypothesis ([`dock`])
@@ -79,6 +82,19 @@
 //! (the heading drift the end position implies), each with a χ² gate. What fails is not
 //! applied, and the run report ([`Report::to_pb`], published on `closure`) says which test
 //! failed with its numbers.
+//!
+//! # Products as landmarks ([`landmarks`], off by default)
+//!
+//! With `[landmarks] enabled` the stage also reads the run's captures and their names and depth,
+//! and the pose graph gets a node per product seen in at least two captures and a factor per
+//! sighting (range–bearing, under the same robust loss), associated by name and a Mahalanobis
+//! gate on the odometry, then once more on the corrected path. They refine a docked run with
+//! the dock's constraints, and alone where the dock tests reject the return (a robot parked
+//! facing another way). On the synthetic 10-minute run below with a product every few metres,
+//! seen to 1 cm (`tests/landmarks.rs`): RMS 0.94 m open, 0.042 m with the dock, 0.041 m with
+//! the dock and the landmarks; cut before it returns (no dock), 0.95 m open and 0.056 m with
+//! the landmarks alone. Not yet: the per-run speed scale and the camera's yaw as states, a
+//! live incremental solve (issue 25).
 //!
 //! # What they achieve (tests/synthetic.rs, benches/refine.rs)
 //!

@@ -11,6 +11,10 @@
 //! * `Ended` / `Aborted`: nothing to close — the robot is not back at its start — logged as
 //!   skipped (this needs no trajectory, so it is decided on the event).
 //!
+//! With `[landmarks] enabled`, the stage also reads the captures, the camera's calibration and
+//! their names and depth (recorded, or the perception stage's), and refines each docked run with
+//! its products as landmarks ([`crate::refine_with`], [`crate::landmarks`]).
+//!
 //! A refinement that fails is a rejected event ([`StageError::Sample`]): the stage goes on.
 //! Memory stays bounded: a run is forgotten once handled (its id kept in a short list, so that
 //! its late other half is dropped), and at most [`MAX_PENDING`] half-complete runs are kept.
@@ -41,13 +45,26 @@ pub struct LoopClosureStage {
     config: LoopClosureConfig,
     pending: VecDeque<Pending>,
     done: VecDeque<String>,
+    /// With landmarks: the captures' sightings, and per run those taken so far.
+    feed: Option<piggyback_mapping::sightings::SightingFeed>,
+    sightings: VecDeque<(String, Vec<crate::landmarks::Sighting>)>,
 }
 
 impl LoopClosureStage {
     /// A stage with `config` (validated).
     pub fn new(config: LoopClosureConfig) -> Result<Self, LoopClosureError> {
         config.validate()?;
-        Ok(Self { config, pending: VecDeque::new(), done: VecDeque::new() })
+        let l = &config.landmarks;
+        let feed = l.enabled.then(|| {
+            piggyback_mapping::sightings::SightingFeed::new(l.names, l.depth, l.max_depth_m, 4)
+        });
+        Ok(Self {
+            config,
+            pending: VecDeque::new(),
+            done: VecDeque::new(),
+            feed,
+            sightings: VecDeque::new(),
+        })
     }
 
     /// From the daemon's `[stages.config]` table.
@@ -102,8 +119,14 @@ impl LoopClosureStage {
         let (Some(_), Some((RunKind::Docked, t_ns))) = (&p.poses, p.end) else { return Ok(()) };
         let poses = self.pending.remove(i).and_then(|p| p.poses).unwrap_or_default();
         self.mark_done(run_id);
+        self.take_sightings();
+        let mut seen = match self.sightings.iter().position(|(r, _)| r == run_id) {
+            Some(k) => self.sightings.remove(k).map(|(_, v)| v).unwrap_or_default(),
+            None => Vec::new(),
+        };
+        seen.sort_by_key(|s| (s.t_ns, s.capture));
         let end_kind = RunKind::Docked.as_str();
-        let refined = match crate::refine(&poses, &self.config) {
+        let refined = match crate::refine_with(&poses, &seen, &self.config) {
             Ok(r) => r,
             Err(e) => {
                 tracing::warn!(run = run_id, "loop closure failed: {e}");
@@ -142,11 +165,40 @@ impl LoopClosureStage {
             pb::Trajectory { run_id: run_id.to_string(), poses: refined.poses, refined: true };
         out.publish(&names::TRAJECTORY_REFINED, t_ns, &msg)
     }
+
+    /// Moves the sightings the feed has ready into their runs.
+    fn take_sightings(&mut self) {
+        let Some(feed) = self.feed.as_mut() else { return };
+        for c in feed.take() {
+            let k = match self.sightings.iter().position(|(r, _)| *r == c.run_id) {
+                Some(k) => k,
+                None => {
+                    if self.sightings.len() > MAX_PENDING {
+                        self.sightings.pop_front();
+                    }
+                    self.sightings.push_back((c.run_id.clone(), Vec::new()));
+                    self.sightings.len() - 1
+                }
+            };
+            self.sightings[k].1.extend(c.items.into_iter().map(|(name, p)| {
+                crate::landmarks::Sighting {
+                    t_ns: c.frame_t_ns,
+                    capture: c.capture,
+                    name,
+                    point: nalgebra::Vector2::new(p.x, p.y),
+                }
+            }));
+        }
+    }
 }
 
 impl Stage for LoopClosureStage {
     fn inputs(&self) -> Inputs {
-        Inputs { streams: vec![self.config.input.stream()], ..Inputs::default() }
+        let mut streams = vec![self.config.input.stream()];
+        if let Some(f) = &self.feed {
+            streams.extend(f.streams());
+        }
+        Inputs { streams, ..Inputs::default() }
     }
 
     fn outputs(&self) -> Vec<OutputDecl> {
@@ -164,6 +216,15 @@ impl Stage for LoopClosureStage {
                     p.poses = Some(traj.poses);
                     self.try_close(&run_id, out)?;
                 }
+                Ok(())
+            }
+            Event::Output { stream, data, .. }
+                if self.feed.as_ref().is_some_and(|f| f.reads(stream)) =>
+            {
+                if let Some(f) = self.feed.as_mut() {
+                    f.on_output(stream, data).map_err(StageError::sample)?;
+                }
+                self.take_sightings();
                 Ok(())
             }
             Event::Run(r) if r.kind.is_end() => {

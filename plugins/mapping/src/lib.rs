@@ -26,6 +26,7 @@ pub mod map;
 pub mod names;
 pub mod perceive;
 pub mod perception;
+pub mod sightings;
 pub mod stage;
 
 pub use cluster::{Cluster, ClusterError, ClusterParams, Observation};

@@ -61,7 +61,6 @@ use crate::cluster::{Observation, cluster};
 use crate::config::{DepthFrom, MappingConfig, MappingError, NamesFrom};
 use crate::geometry::{DepthMap, Intrinsics, base_in_map};
 use crate::map::ObjectMap;
-use crate::names::normalize;
 use crate::perception::{
     Answer, CaptureInput, DepthProvider, NamedItem, Namer, Provenance, RecordedDepth, RecordedNames,
 };
@@ -279,7 +278,9 @@ impl MappingStage {
                 let (Some(n), Some(d)) = (&rec.names, &rec.depth) else { continue };
                 let obs = match (n, d) {
                     (Ok(items), Ok(depth)) => match rec.intrinsics.or(self.intrinsics) {
-                        Some(intr) => observations(items, depth, &intr, max_depth, stride),
+                        Some(intr) => {
+                            crate::sightings::observations(items, depth, &intr, max_depth, stride)
+                        }
                         None => {
                             self.counts.uncalibrated += 1;
                             tracing::warn!(
@@ -454,57 +455,6 @@ impl MappingStage {
         }
         v
     }
-}
-
-/// A capture's observations in the optical frame.
-fn observations(
-    items: &[NamedItem],
-    depth: &DepthMap,
-    frame: &Intrinsics,
-    max_depth_m: f64,
-    stride: u32,
-) -> Vec<(String, Point3<f64>)> {
-    let mut out = Vec::new();
-    let mut unboxed = Vec::new();
-    for it in items {
-        let name = normalize(&it.name);
-        if name.is_empty() {
-            continue;
-        }
-        match it.bbox {
-            Some([x0, y0, x1, y1]) => {
-                if let Some(b) = depth.box_depth(frame, x0, y0, x1, y1)
-                    && b.z_m <= max_depth_m
-                {
-                    out.push((name, frame.back_project(b.u, b.v, b.z_m)));
-                }
-            }
-            None => unboxed.push(name),
-        }
-    }
-    if !unboxed.is_empty() {
-        let pts: Vec<Point3<f64>> =
-            depth.image_points(stride).into_iter().filter(|p| p.z <= max_depth_m).collect();
-        if let Some(c) = median_point(&pts) {
-            for n in unboxed {
-                out.push((n, c));
-            }
-        }
-    }
-    out
-}
-
-/// Per-axis median.
-fn median_point(pts: &[Point3<f64>]) -> Option<Point3<f64>> {
-    if pts.is_empty() {
-        return None;
-    }
-    let med = |k: usize| {
-        let mut v: Vec<f64> = pts.iter().map(|p| p[k]).collect();
-        v.sort_by(f64::total_cmp);
-        v[v.len() / 2]
-    };
-    Some(Point3::new(med(0), med(1), med(2)))
 }
 
 impl Stage for MappingStage {

@@ -194,6 +194,32 @@ impl Keyed for Queued {
     }
 }
 
+/// The stages in an order in which each comes after the stages that produce the streams it
+/// reads (the engine hands a stage's outputs to the stages after it), keeping the given order
+/// where the data allows it: a config may list its stages in any order, as the live host runs
+/// them. Stages in a cycle keep their given order.
+pub fn data_order(mut stages: Vec<(String, Box<dyn Stage>)>) -> Vec<(String, Box<dyn Stage>)> {
+    let io: Vec<(Vec<&'static str>, Vec<&'static str>)> = stages
+        .iter()
+        .map(|(_, s)| {
+            let reads = s.inputs().streams.iter().map(|x| x.name).collect();
+            let writes = s.outputs().iter().map(|d| d.stream.name).collect();
+            (reads, writes)
+        })
+        .collect();
+    let mut left: Vec<usize> = (0..stages.len()).collect();
+    let mut order = Vec::with_capacity(stages.len());
+    while !left.is_empty() {
+        // the first stage none of whose streams another stage still left produces
+        let ready = left.iter().position(|&i| {
+            io[i].0.iter().all(|r| left.iter().all(|&j| j == i || !io[j].1.contains(r)))
+        });
+        order.push(left.remove(ready.unwrap_or(0)));
+    }
+    let mut slots: Vec<Option<(String, Box<dyn Stage>)>> = stages.drain(..).map(Some).collect();
+    order.into_iter().filter_map(|i| slots[i].take()).collect()
+}
+
 /// Merge inputs before the streams: control, IMU, frames (as the runner's).
 const FIRST_STREAM: usize = 3;
 
@@ -207,8 +233,10 @@ struct Slot {
 }
 
 impl Pipeline {
-    /// Starts every stage (their `start`).
+    /// Starts every stage (their `start`), each after the stages whose streams it reads
+    /// ([`data_order`]).
     pub fn new(stages: Vec<(String, Box<dyn Stage>)>) -> Result<Self, ReplayError> {
+        let stages = data_order(stages);
         let mut drivers = Vec::new();
         let mut produced = Vec::new();
         let mut slots = Vec::new();
@@ -806,5 +834,20 @@ mod tests {
         for spin in [0, 50, 2000] {
             assert_eq!(order(spin), want, "answers slowed by up to {spin} yields");
         }
+    }
+
+    #[test]
+    fn a_stage_listed_before_its_producer_runs_after_it() {
+        let seen = std::sync::Arc::new(std::sync::Mutex::new(Vec::new()));
+        let mut p = Pipeline::new(vec![
+            ("order".into(), Box::new(Order(seen.clone())) as _),
+            ("asker".into(), Box::new(Asker::new(0)) as _),
+        ])
+        .unwrap();
+        let inputs = (1..=10u64)
+            .map(|i| Input::Imu(ImuSample { t_ns: i * 20_000_000, ..Default::default() }));
+        p.run_inputs(&RunSpec::new("r"), inputs).unwrap();
+        let poses = seen.lock().unwrap().iter().filter(|e| e.0 == 'p').count();
+        assert_eq!(poses, 2, "the consumer got the producer's outputs");
     }
 }
