@@ -175,6 +175,32 @@ fn live_and_replay_give_the_same_bytes_for_every_stage_on_the_demo() {
     assert_declared_rates(&rec);
 }
 
+/// Issue 25: with the products as landmarks of the loop closure's graph (the stage reads the
+/// captures and the recording's names and depth too), live and replay still give the same bytes
+/// for every stage output, and the run report counts the landmarks.
+#[test]
+fn live_and_replay_give_the_same_bytes_with_products_as_landmarks() {
+    let dir = tempfile::tempdir().unwrap();
+    let demo = root().join("data/demo.mcap");
+    let stages = default_stages(dir.path()).replacen(
+        "method = \"pose-graph\"",
+        "method = \"pose-graph\"\n[stages.config.landmarks]\nenabled = true",
+        1,
+    );
+    assert!(stages.contains("[stages.config.landmarks]"));
+    let cfg = write_config_with(dir.path(), "landmarks", &demo, "max", None, 20000, &stages);
+    run_daemon(&cfg, dir.path());
+    let out = dir.path().join("replayed");
+    replay_with(&demo, &cfg, &out, dir.path());
+    let rec = dir.path().join("rec.mcap");
+    let counts = assert_same_outputs(&rec, &out.join("outputs.mcap"));
+    let n = |t: &str| counts.iter().find(|(x, _)| x == t).map_or(0, |(_, n)| *n);
+    assert_eq!(n(names::TRAJECTORY_REFINED.mcap), 1, "{counts:?}");
+    let reports: Vec<pb::ClosureReport> = decoded(&rec, names::CLOSURE.mcap);
+    let r = reports.last().unwrap();
+    assert!(r.landmarks >= 5 && r.landmark_sightings > 2 * r.landmarks, "{r:?}");
+}
+
 /// Every stream of a recording keeps the rate it declares (`names::Stream::rate_hz`, which
 /// sizes its queues on the bus): at most that many messages in any second of data time, and a
 /// stream of a few a run (0) at most half the shortest queue over the demo's one run.
