@@ -418,5 +418,8 @@ fn closure_json(r: &pb::ClosureReport) -> serde_json::Value {
         "dock_residual_rad": r.dock_residual_rad,
         "dock_weight": r.dock_weight,
         "drift_rad": r.drift_rad,
+        "landmarks": r.landmarks,
+        "landmark_sightings": r.landmark_sightings,
+        "landmark_outliers": r.landmark_outliers,
     })
 }

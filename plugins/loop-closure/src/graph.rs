@@ -273,6 +273,8 @@ impl Robust {
 struct Pattern {
     /// Row blocks of each block column, ascending (the diagonal included).
     rows: Vec<Vec<usize>>,
+    /// Each node's place among the free nodes (`None`: node 0, fixed): the elimination order.
+    at: Vec<Option<usize>>,
     /// Per factor: `(column of i, place of j in it)` and `(column of j, place of i in it)`
     /// for the off-diagonal blocks (both nodes free), and the places of the diagonals.
     places: Vec<FactorPlaces>,
@@ -287,11 +289,19 @@ struct FactorPlaces {
 }
 
 impl Pattern {
-    fn new(m: usize, factors: &[Factor]) -> Self {
+    /// Over the free nodes `1..=m` in the order `order` (a permutation of them: the order the
+    /// sparse Cholesky eliminates them in, which decides its fill-in).
+    fn new(order: &[usize], factors: &[Factor]) -> Self {
+        let m = order.len();
+        let mut at = vec![None; m + 1];
+        for (k, &node) in order.iter().enumerate() {
+            at[node] = Some(k);
+        }
         let mut rows: Vec<Vec<usize>> = (0..m).map(|k| vec![k]).collect();
         for f in factors {
-            if f.i > 0 && f.j > 0 && f.i != f.j {
-                let (a, b) = (f.i - 1, f.j - 1);
+            if let (Some(a), Some(b)) = (at[f.i], at[f.j])
+                && a != b
+            {
                 rows[a].push(b);
                 rows[b].push(a);
             }
@@ -300,20 +310,21 @@ impl Pattern {
             r.sort_unstable();
             r.dedup();
         }
-        let at = |col: usize, row: usize, rows: &[Vec<usize>]| rows[col].binary_search(&row).ok();
+        let place =
+            |col: usize, row: usize, rows: &[Vec<usize>]| rows[col].binary_search(&row).ok();
         let places = factors
             .iter()
             .map(|f| {
-                let (fi, fj) = (f.i.checked_sub(1), f.j.checked_sub(1));
+                let (fi, fj) = (at[f.i], at[f.j]);
                 FactorPlaces {
-                    ii: fi.and_then(|a| at(a, a, &rows)),
-                    jj: fj.and_then(|b| at(b, b, &rows)),
-                    ij: fi.zip(fj).and_then(|(a, b)| at(a, b, &rows)),
-                    ji: fi.zip(fj).and_then(|(a, b)| at(b, a, &rows)),
+                    ii: fi.and_then(|a| place(a, a, &rows)),
+                    jj: fj.and_then(|b| place(b, b, &rows)),
+                    ij: fi.zip(fj).and_then(|(a, b)| place(a, b, &rows)),
+                    ji: fi.zip(fj).and_then(|(a, b)| place(b, a, &rows)),
                 }
             })
             .collect();
-        Self { rows, places }
+        Self { rows, at, places }
     }
 
     /// The CSC offsets and row indices of the full symmetric matrix.
@@ -376,16 +387,16 @@ impl Graph<'_> {
             let w = self.robust.kernel(s, self.scale).1;
             let info = f.info * w;
             let (oja, ojb, or) = (info * ja, info * jb, info * r);
-            if let (Some(b), Some(p)) = (f.j.checked_sub(1), pl.jj) {
+            if let (Some(b), Some(p)) = (pattern.at[f.j], pl.jj) {
                 blocks[b][p] += jb.transpose() * ojb;
                 g[b] += jb.transpose() * or;
             }
-            if let (Some(a), Some(p)) = (f.i.checked_sub(1), pl.ii) {
+            if let (Some(a), Some(p)) = (pattern.at[f.i], pl.ii) {
                 blocks[a][p] += ja.transpose() * oja;
                 g[a] += ja.transpose() * or;
             }
             if let (Some(a), Some(b), Some(pij), Some(pji)) =
-                (f.i.checked_sub(1), f.j.checked_sub(1), pl.ij, pl.ji)
+                (pattern.at[f.i], pattern.at[f.j], pl.ij, pl.ji)
             {
                 // column a, row b: H_{b,a} = J_bᵀ Ω J_a; column b, row a: its transpose
                 let hba = jb.transpose() * oja;
@@ -415,6 +426,29 @@ fn values(pattern: &Pattern, blocks: &[Vec<Matrix3<f64>>], lambda: f64, out: &mu
     }
 }
 
+/// The order the free nodes are eliminated in: the pose nodes `1..n` in time, each landmark
+/// right after the last pose node that sees it. A landmark seen again minutes later then
+/// couples only the nodes between its sightings with the few landmarks alive across them (seen
+/// before and after), where landmarks after every pose (or first) would make the factor dense
+/// (a 40-minute run of the held-out set: 79 s for 20 iterations, against a fraction of a second).
+fn elimination_order(n: usize, total: usize, factors: &[Factor]) -> Vec<usize> {
+    let mut last = vec![0usize; total];
+    for f in factors.iter().filter(|f| f.kind == FactorKind::Landmark) {
+        last[f.j] = last[f.j].max(f.i);
+    }
+    let mut after: Vec<Vec<usize>> = vec![Vec::new(); n];
+    for (l, &k) in last.iter().enumerate().skip(n) {
+        after[k.min(n - 1)].push(l);
+    }
+    let mut order = Vec::with_capacity(total.saturating_sub(1));
+    order.extend(after[0].iter().copied());
+    for (k, lms) in after.iter().enumerate().skip(1) {
+        order.push(k);
+        order.extend(lms.iter().copied());
+    }
+    order
+}
+
 /// Builds and solves the graph on the `nodes` of `input`, and carries every pose along: the
 /// dock factor when `dock` is `Some` (constraining the heading with `Some(true)`), the
 /// landmarks' when given.
@@ -440,7 +474,7 @@ pub(crate) fn refine_nodes(
     }
     let graph = Graph { factors: &factors, robust: cfg.robust, scale: cfg.robust_scale };
     let m = x.len() - 1;
-    let pattern = Pattern::new(m, &factors);
+    let pattern = Pattern::new(&elimination_order(n, x.len(), &factors), &factors);
     let (offsets, rows) = pattern.csc();
     let mut vals = Vec::with_capacity(rows.len());
     let cost_before = graph.cost(&x);
@@ -490,8 +524,9 @@ pub(crate) fn refine_nodes(
             let mut step_max = 0.0f64;
             trial[0] = x[0];
             for k in 1..x.len() {
+                let Some(c) = pattern.at[k] else { continue };
                 for a in 0..3 {
-                    let s = rhs[(3 * (k - 1) + a, 0)];
+                    let s = rhs[(3 * c + a, 0)];
                     step_max = step_max.max(s.abs());
                     trial[k][a] = x[k][a] + s;
                 }
@@ -614,7 +649,7 @@ mod tests {
         ];
         let x = vec![[0.0, 0.0, 0.0], [1.0, 0.2, 0.3], [1.5, 1.0, 1.2], [0.4, 0.9, 2.5]];
         let graph = Graph { factors: &factors, robust: Robust::Cauchy, scale: 1.0 };
-        let pattern = Pattern::new(3, &factors);
+        let pattern = Pattern::new(&[1, 2, 3], &factors);
         let (off, rows) = pattern.csc();
         let nm = graph.normal(&x, &pattern);
         let mut v = Vec::new();

@@ -53,6 +53,11 @@ pub struct LandmarkConfig {
     pub depth: piggyback_mapping::config::DepthFrom,
     /// Products farther than this from the camera are not used, m. Default 6.
     pub max_depth_m: f64,
+    /// Node rate of a graph with landmarks, Hz (at least the pose graph's `rate_hz`): a
+    /// landmark seen again minutes later ties every node between its sightings in the sparse
+    /// factorisation (fill-in), so the nodes are thinned; the poses between follow them.
+    /// Default 1.
+    pub node_rate_hz: f64,
 }
 
 impl Default for LandmarkConfig {
@@ -68,6 +73,7 @@ impl Default for LandmarkConfig {
             names: piggyback_mapping::config::NamesFrom::Recorded,
             depth: piggyback_mapping::config::DepthFrom::Recorded,
             max_depth_m: 6.0,
+            node_rate_hz: 1.0,
         }
     }
 }
@@ -87,8 +93,9 @@ pub struct Sighting {
 impl LandmarkConfig {
     /// Checks every number.
     pub fn validate(&self) -> Result<(), crate::LoopClosureError> {
-        let checks: [(&'static str, f64, bool); 6] = [
+        let checks: [(&'static str, f64, bool); 7] = [
             ("landmarks.max_depth_m", self.max_depth_m, self.max_depth_m > 0.0),
+            ("landmarks.node_rate_hz", self.node_rate_hz, self.node_rate_hz >= 0.0),
             ("landmarks.bearing_sigma_deg", self.bearing_sigma_deg, self.bearing_sigma_deg > 0.0),
             ("landmarks.range_sigma_rel", self.range_sigma_rel, self.range_sigma_rel >= 0.0),
             ("landmarks.range_sigma_min_m", self.range_sigma_min_m, self.range_sigma_min_m > 0.0),

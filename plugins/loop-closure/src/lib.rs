@@ -70,6 +70,7 @@
 //! names = "recorded"          # the captures' names: "recorded" or "perceived" (as the mapping stage's)
 //! depth = "recorded"
 //! max_depth_m = 6.0
+//! node_rate_hz = 1.0           # graph nodes with landmarks (fill-in), Hz
 //! ```
 //!
 //! # The dock return is a hypothesis ([`dock`])
@@ -267,6 +268,10 @@ pub fn skipped_report(
     }
 }
 
+/// Levenberg–Marquardt iterations of the solve whose result the landmarks are associated
+/// again on (the final solve runs `pose_graph.max_iterations`).
+const ASSOCIATION_ITERATIONS: usize = 5;
+
 /// A refined trajectory.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Refined {
@@ -356,7 +361,14 @@ pub fn refine_with(
             r.poses
         }
         (decision, Method::PoseGraph) => {
-            let nodes = select_nodes(poses, cfg.pose_graph.rate_hz);
+            // with landmarks the nodes are thinned (at most landmarks.node_rate_hz; see there)
+            let rate = match (use_landmarks, cfg.pose_graph.rate_hz) {
+                (true, r) if r == 0.0 || r > cfg.landmarks.node_rate_hz => {
+                    cfg.landmarks.node_rate_hz
+                }
+                (_, r) => r,
+            };
+            let nodes = select_nodes(poses, rate);
             let mut graph_cfg = cfg.pose_graph.clone();
             if graph_cfg.yaw_rw_deg_per_sqrt_s == 0.0 {
                 // the walk whose σ over the run is the drift model's
@@ -374,7 +386,8 @@ pub fn refine_with(
                     Vec::new()
                 }
             };
-            let solve = |lms: &[landmarks::Landmark]| {
+            let solve = |lms: &[landmarks::Landmark], max_iterations: usize| {
+                let graph_cfg = PoseGraphConfig { max_iterations, ..graph_cfg.clone() };
                 let input_lm =
                     graph::LandmarkInput { sightings, landmarks: lms, cfg: &cfg.landmarks };
                 graph::refine_nodes(
@@ -391,7 +404,9 @@ pub fn refine_with(
                 report.elapsed_s = started.elapsed().as_secs_f64();
                 return Ok(Refined { poses: poses.to_vec(), report, landmarks: Vec::new() });
             }
-            let mut r = solve(&lms)?;
+            // a first solve for the second association need not converge
+            let first = if use_landmarks { ASSOCIATION_ITERATIONS } else { usize::MAX };
+            let mut r = solve(&lms, graph_cfg.max_iterations.min(first))?;
             if use_landmarks {
                 // once more on the corrected path: the sightings of a product that the drift
                 // had put past the gate join their landmark now
@@ -401,9 +416,9 @@ pub fn refine_with(
                     .map(|(p, q)| pb::Pose2D { x: q.x, y: q.y, yaw: q.yaw, ..p.clone() })
                     .collect();
                 let again = associate(&corrected);
-                if again != lms && !(dock.is_none() && again.is_empty()) {
+                if !(dock.is_none() && again.is_empty()) {
                     lms = again;
-                    r = solve(&lms)?;
+                    r = solve(&lms, graph_cfg.max_iterations)?;
                 }
             }
             placed = lms
