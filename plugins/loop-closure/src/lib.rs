@@ -92,10 +92,13 @@
 //! gate on the odometry, then once more on the corrected path. They refine a docked run with
 //! the dock's constraints, and alone where the dock tests reject the return (a robot parked
 //! facing another way). On the synthetic 10-minute run below with a product every few metres,
-//! seen to 1 cm (`tests/landmarks.rs`): RMS 0.94 m open, 0.042 m with the dock, 0.041 m with
-//! the dock and the landmarks; cut before it returns (no dock), 0.95 m open and 0.056 m with
-//! the landmarks alone. Not yet: the per-run speed scale and the camera's yaw as states, a
-//! live incremental solve (issue 25).
+//! seen to 1 cm (`tests/landmarks.rs`): RMS 0.94 m open, 0.042 m with the dock, 0.040 m with
+//! the dock and the landmarks; cut before it returns (no dock), 0.95 m open and 0.055 m with
+//! the landmarks alone. The graph's nodes are thinned to `node_rate_hz` and eliminated in time
+//! order, each landmark after the last node that sees it (fill-in): a 41-minute held-out run
+//! with 212 landmarks and 2205 sightings solves in 14.7 s (debug build), short of the issue's
+//! 2 s. Not yet: the per-run speed scale and the camera's yaw as states, a live incremental
+//! solve (issue 25).
 //!
 //! # What they achieve (tests/synthetic.rs, benches/refine.rs)
 //!

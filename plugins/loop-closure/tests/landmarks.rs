@@ -130,7 +130,7 @@ fn landmarks_and_the_dock_recover_a_heading_drift_to_centimetres() {
     let seen: std::collections::BTreeSet<usize> = truth_of.iter().copied().collect();
     assert_eq!(r.report.landmarks, seen.len(), "one landmark per product seen: {:?}", r.landmarks);
     assert_eq!(r.report.landmark_outliers, 0);
-    // measured: RMS 0.041 m, max 0.063 m (the dock alone 0.042 m on this pure heading drift,
+    // measured: RMS 0.040 m, max 0.062 m (the dock alone 0.042 m on this pure heading drift,
     // which the dock suits best; open 0.94 m)
     assert!(rms < 0.05 && max < 0.08, "RMS {rms} m, max {max} m");
     assert!(rms < open / 10.0 && rms < dock * 1.1, "{rms} m: open {open} m, dock {dock} m");
