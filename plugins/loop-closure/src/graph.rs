@@ -168,7 +168,8 @@ fn landmark_factors(
     (init, factors)
 }
 
-fn rot_t(yaw: f64) -> Matrix2<f64> {
+/// `R(yaw)ᵀ`: a vector of the odometry frame in a pose's body frame.
+pub(crate) fn rot_t(yaw: f64) -> Matrix2<f64> {
     let (s, c) = yaw.sin_cos();
     Matrix2::new(c, s, -s, c)
 }

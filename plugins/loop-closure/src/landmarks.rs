@@ -130,8 +130,7 @@ impl LandmarkConfig {
         let r = point.norm();
         let sr = (self.range_sigma_rel * r).max(self.range_sigma_min_m);
         let sb = (r * self.bearing_sigma_deg.to_radians()).max(self.range_sigma_min_m);
-        let (s, c) = point.y.atan2(point.x).sin_cos();
-        let u = Matrix2::new(c, -s, s, c);
+        let u = rot(point.y.atan2(point.x));
         u * Matrix2::new(sr * sr, 0.0, 0.0, sb * sb) * u.transpose()
     }
 }
@@ -179,9 +178,9 @@ pub(crate) fn pose_at(poses: &[pb::Pose2D], t_ns: u64) -> Option<PoseAt> {
     }
 }
 
+/// `R(yaw)`: a vector of a body frame in the odometry frame.
 fn rot(yaw: f64) -> Matrix2<f64> {
-    let (s, c) = yaw.sin_cos();
-    Matrix2::new(c, -s, s, c)
+    crate::graph::rot_t(yaw).transpose()
 }
 
 /// The running estimate of a landmark during association.

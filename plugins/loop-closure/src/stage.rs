@@ -56,7 +56,9 @@ impl LoopClosureStage {
         config.validate()?;
         let l = &config.landmarks;
         let feed = l.enabled.then(|| {
-            piggyback_mapping::sightings::SightingFeed::new(l.names, l.depth, l.max_depth_m, 4)
+            // names without boxes at the mapping stage's default sampling of the depth map
+            let stride = piggyback_mapping::config::MappingConfig::default().image_stride;
+            piggyback_mapping::sightings::SightingFeed::new(l.names, l.depth, l.max_depth_m, stride)
         });
         Ok(Self {
             config,
@@ -196,7 +198,7 @@ impl Stage for LoopClosureStage {
     fn inputs(&self) -> Inputs {
         let mut streams = vec![self.config.input.stream()];
         if let Some(f) = &self.feed {
-            streams.extend(f.streams());
+            streams.extend_from_slice(f.streams());
         }
         Inputs { streams, ..Inputs::default() }
     }

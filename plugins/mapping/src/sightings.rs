@@ -88,13 +88,15 @@ pub struct SightingFeed {
     extrinsic: Option<Isometry3<f64>>,
     max_depth_m: f64,
     image_stride: u32,
+    /// What it reads ([`Self::streams`]), asked once.
+    streams: Vec<&'static Stream>,
     /// Captures waiting for their answers.
-    waiting: Vec<(
-        pb::Capture,
-        Option<Result<Vec<NamedItem>, String>>,
-        Option<Result<DepthMap, String>>,
-    )>,
+    waiting: Vec<Waiting>,
 }
+
+/// A capture with its names and depth, each once answered.
+type Waiting =
+    (pb::Capture, Option<Result<Vec<NamedItem>, String>>, Option<Result<DepthMap, String>>);
 
 /// Captures waiting for answers, at most (the oldest is given up).
 const WAITING: usize = 256;
@@ -111,7 +113,14 @@ impl SightingFeed {
             DepthFrom::Recorded => Box::new(RecordedDepth::default()),
             DepthFrom::Perceived => Box::new(RecordedDepth::perceived()),
         };
+        let mut streams = vec![&names::CAPTURE, &names::CAMERA_INFO];
+        for s in namer.streams().into_iter().chain(depth.streams()) {
+            if !streams.iter().any(|x| x.name == s.name) {
+                streams.push(s);
+            }
+        }
         Self {
+            streams,
             namer,
             depth,
             intrinsics: None,
@@ -123,19 +132,13 @@ impl SightingFeed {
     }
 
     /// The streams it reads: captures, the camera's calibration, the providers' answers.
-    pub fn streams(&self) -> Vec<&'static Stream> {
-        let mut v = vec![&names::CAPTURE, &names::CAMERA_INFO];
-        for s in self.namer.streams().into_iter().chain(self.depth.streams()) {
-            if !v.iter().any(|x| x.name == s.name) {
-                v.push(s);
-            }
-        }
-        v
+    pub fn streams(&self) -> &[&'static Stream] {
+        &self.streams
     }
 
     /// Whether `stream` is one of [`Self::streams`].
     pub fn reads(&self, stream: &Stream) -> bool {
-        self.streams().iter().any(|s| s.name == stream.name)
+        self.streams.iter().any(|s| s.name == stream.name)
     }
 
     /// A message of one of [`Self::streams`].

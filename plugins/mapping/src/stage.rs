@@ -2,8 +2,8 @@
 //!
 //! For each `Capture` of a run the stage takes its names and depth from its providers
 //! ([`crate::perception`]: the recording's side channels, or what the perception stage
-//! ([`crate::perceive`]) answered, `perceived`); once both are in, the capture's observations are computed in the
-//! camera's optical frame — per named item with a pixel box, the box centre back-projected at
+//! ([`crate::perceive`]) answered, `perceived`); once both are in, the capture's observations
+//! are computed in the camera's optical frame — per named item with a pixel box, the box centre back-projected at
 //! the box's robust depth ([`crate::geometry::DepthMap::box_depth`]); without boxes (the paper's
 //! association), every name of the image at the robust centre of the image's points — and kept
 //! (the depth map itself is dropped). A map places them with the capture's pose and the camera's
