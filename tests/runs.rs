@@ -298,6 +298,17 @@ fn the_mount_yaw_estimate_follows_the_phone_mount() {
         simulate(&rec, &["--minutes", "8", "--mount-yaw-deg", &mount.to_string()]);
         let summary = replay(&rec, &dir.path().join(format!("out{mount}")));
         let stages = summary["stages"].as_array().unwrap();
+        // each stage under its own kind (the replay runs them in the order of their data)
+        for s in stages {
+            let kind = match s["name"].as_str() {
+                Some("odometry") => "rae-odometry",
+                Some("capture") => "capture-trigger",
+                Some("loop-closure") => "loop-closure",
+                Some("mapping") => "mapping",
+                _ => continue,
+            };
+            assert_eq!(s["kind"], kind, "{s}");
+        }
         let odometry = stages.iter().find(|s| s["kind"] == "rae-odometry").unwrap();
         let f = &odometry["figures"];
         let (est, sigma) = (

@@ -136,6 +136,9 @@ pub fn run(cfg: &Config, input: &Path, out: &Path, opts: &Options) -> anyhow::Re
     let crate::stages::ReplayPipeline { stages, kinds, not_run } =
         crate::stages::replay_pipeline(&cfg.stages, &tune, loop_closure)?;
     let has_loop_closure = kinds.iter().any(|k| k == crate::stages::LOOP_CLOSURE);
+    // each stage's kind by its name: the pipeline runs them in the order of their data
+    let kind_of: Vec<(String, String)> =
+        stages.iter().map(|(name, _)| name.clone()).zip(kinds).collect();
     let mut pipeline = Pipeline::new(stages)?;
     // the bar's length: the recording's IMU samples and frames (its summary), what the input
     // layer reads nearly all of; a CSV or a recording without a summary: a counting spinner
@@ -313,10 +316,13 @@ pub fn run(cfg: &Config, input: &Path, out: &Path, opts: &Options) -> anyhow::Re
         stages: pipeline
             .drivers()
             .iter()
-            .zip(&kinds)
-            .map(|(d, kind)| StageSummary {
+            .map(|d| StageSummary {
                 name: d.name().to_string(),
-                kind: kind.clone(),
+                kind: kind_of
+                    .iter()
+                    .find(|(name, _)| name == d.name())
+                    .map(|(_, kind)| kind.clone())
+                    .unwrap_or_default(),
                 published: output.published.iter().filter(|c| c.stage == d.name()).count(),
                 rejected: d.counters().sample_errors,
                 last_error: d.counters().last_error.clone(),
@@ -421,5 +427,9 @@ fn closure_json(r: &pb::ClosureReport) -> serde_json::Value {
         "landmarks": r.landmarks,
         "landmark_sightings": r.landmark_sightings,
         "landmark_outliers": r.landmark_outliers,
+        "speed_scale": r.speed_scale,
+        "speed_scale_sigma": r.speed_scale_sigma,
+        "camera_yaw_rad": r.camera_yaw_rad,
+        "camera_yaw_sigma_rad": r.camera_yaw_sigma_rad,
     })
 }

@@ -23,9 +23,23 @@
 //! `dock_yaw = true`: the robot docks facing the way it left).
 //!
 //! **Factors.** The graph is a list of [`Factor`]s, each a relative-pose measurement between
-//! two nodes with its information and its kind (odometry, dock; the landmark factors of a
-//! later stage join the same list); the normal matrix's block pattern is made from the
-//! factors, so a factor between any two nodes has its place.
+//! two nodes (and the calibration node, below) with its information and its kind (odometry,
+//! dock, landmark, gauge, prior); the normal matrix's block pattern is made from the factors,
+//! so a factor between any nodes has its place.
+//!
+//! **The calibration node** (with landmarks; [`crate::landmarks`]'s `speed_scale_sigma` and
+//! `camera_yaw_sigma_deg`): one more node `(s, δ, ·)` that every odometry and landmark factor
+//! depends on. `s` is the run's speed scale: an odometry factor measures `s · z_p` (the
+//! network's speed is off by a factor per run, 0.7–1.2 on the held-out runs), and a landmark
+//! factor's part carried by the odometry likewise; `δ` is the camera's yaw on the robot beyond
+//! its extrinsic: the sighting's point is turned by `R(δ)` (about `base_link`'s origin: the
+//! camera's offset from it turns by the same few tenths of a degree, millimetres). A prior
+//! holds them at `(1, 0)` with those σ (not robust); only the landmarks make them observable —
+//! a product seen from two places measures the distance between them —, so the node is in a
+//! graph only with landmarks. Its marginal σ comes from the factor at the solution (the node is
+//! eliminated last: the inverse of its diagonal block's `L Lᵀ`). The poses between nodes follow
+//! with their offsets scaled by `s`; the mapping places the products with `δ`
+//! (`Trajectory.camera_yaw_rad`).
 //!
 //! **Robust loss** (`robust`, `robust_scale`): every factor's squared Mahalanobis residual `s`
 //! goes through a kernel `ρ(s)` — Cauchy `c² ln(1 + s/c²)` (the default) or Huber (`s` up to
@@ -38,8 +52,9 @@
 //! additively (headings unwrapped, residuals wrapped). The normal matrix is assembled into a
 //! `nalgebra-sparse` CSC pattern made once from the factors, factored symbolically once, and
 //! each iteration refactors the values and solves. With the first node fixed the odometry chain
-//! and the dock factor give a block-tridiagonal matrix, whose Cholesky factor has no fill-in, so
-//! no reordering is needed (factors across the chain will need one). Iterations stop when the
+//! and the dock factor give a block-tridiagonal matrix, whose Cholesky factor has no fill-in;
+//! with landmarks the nodes are eliminated in time order, each landmark after the last pose
+//! that sees it, the calibration node last (`elimination_order`). Iterations stop when the
 //! relative cost decrease falls below 1e-10, the step below 1e-9, or after `max_iterations`.
 //!
 //! **Between nodes** a pose follows its two neighbouring nodes rigidly: its offset from each
@@ -73,6 +88,29 @@ pub(crate) enum FactorKind {
     Landmark,
     /// A landmark node's orientation, which nothing observes, held at 0 (its gauge).
     LandmarkGauge,
+    /// The calibration node's prior: speed scale 1, camera yaw 0 (not robust).
+    Calibration,
+}
+
+/// How a factor's position measurement depends on the calibration node `(s, δ, ·)`: it is
+/// `s · odo + R(δ) · cam` — the part the odometry carried scaled by the run's speed scale, the
+/// part the camera measured rotated by its yaw on the robot (at `s = 1, δ = 0`, `z`'s position).
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct Cal {
+    pub odo: nalgebra::Vector2<f64>,
+    pub cam: nalgebra::Vector2<f64>,
+}
+
+/// The run's calibration as the landmarks observe it, with its marginal σ.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Calibration {
+    /// True distance over the odometry's (1: the odometry's speeds are right).
+    pub speed_scale: f64,
+    pub speed_scale_sigma: f64,
+    /// The camera's yaw on the robot beyond its configured extrinsic, rad (positive: the
+    /// camera looks left of where it was thought to).
+    pub camera_yaw_rad: f64,
+    pub camera_yaw_sigma_rad: f64,
 }
 
 /// One relative-pose factor `i → j`: measurement, information, kind.
@@ -82,6 +120,8 @@ pub(crate) struct Factor {
     pub j: usize,
     pub z: Vector3<f64>,
     pub info: Matrix3<f64>,
+    /// The measurement's dependence on the calibration (when the graph has that node).
+    pub cal: Option<Cal>,
 }
 
 /// The pose graph's result, before the protobuf wrapping.
@@ -99,6 +139,8 @@ pub(crate) struct GraphResult {
     pub landmarks: Vec<[f64; 2]>,
     /// Landmark factors whose final robust weight is below ½.
     pub landmark_outliers: usize,
+    /// The speed scale and camera yaw, when estimated.
+    pub calibration: Option<Calibration>,
 }
 
 /// The landmarks a graph is built with: the run's sightings and their association.
@@ -139,8 +181,11 @@ fn landmark_factors(
             };
             let pn = input[nodes[kn]];
             let rn = rot_t(pn.yaw);
-            let z = rn * (w - nalgebra::Vector2::new(pn.x, pn.y));
             let r_nf = rn * rot_t(f.yaw).transpose();
+            // the odometry's part (node to frame) and the camera's (frame to product)
+            let odo = rn * (nalgebra::Vector2::new(f.x - pn.x, f.y - pn.y));
+            let cam = r_nf * s.point;
+            let z = odo + cam;
             let cov = r_nf * lm.cfg.covariance(&s.point) * r_nf.transpose();
             let Some(ip) = cov.try_inverse() else { continue };
             let mut info = Matrix3::zeros();
@@ -151,6 +196,7 @@ fn landmark_factors(
                 j: id,
                 z: Vector3::new(z.x, z.y, 0.0),
                 info,
+                cal: Some(Cal { odo, cam }),
             });
             sum += w;
             used += 1;
@@ -162,6 +208,7 @@ fn landmark_factors(
             j: id,
             z: Vector3::new(0.0, 0.0, -x0.yaw),
             info: Matrix3::from_diagonal(&Vector3::new(0.0, 0.0, 1.0)),
+            cal: None,
         });
         init.push([mean.x, mean.y, 0.0]);
     }
@@ -208,6 +255,7 @@ fn odometry_factors(
             j: k,
             z: Vector3::new(zp.x, zp.y, wrap_angle(pb_.yaw - pa.yaw)),
             info,
+            cal: Some(Cal { odo: zp, cam: nalgebra::Vector2::zeros() }),
         });
     }
     factors
@@ -224,6 +272,25 @@ fn dock_factor(n: usize, cfg: &PoseGraphConfig, with_heading: bool) -> Factor {
         j: n - 1,
         z: Vector3::zeros(),
         info: Matrix3::from_diagonal(&Vector3::new(ip, ip, iy)),
+        cal: None,
+    }
+}
+
+/// The calibration node `c`'s prior: `(1, 0, 0)` with σ `speed_scale_sigma` and
+/// `camera_yaw_sigma_deg`; a state whose σ is 0 is not estimated (held, see [`Graph::free`]).
+fn calibration_prior(c: usize, cfg: &crate::landmarks::LandmarkConfig) -> Factor {
+    let info = |sigma: f64| if sigma > 0.0 { 1.0 / (sigma * sigma) } else { 1.0 };
+    Factor {
+        kind: FactorKind::Calibration,
+        i: 0,
+        j: c,
+        z: Vector3::new(1.0, 0.0, 0.0),
+        info: Matrix3::from_diagonal(&Vector3::new(
+            info(cfg.speed_scale_sigma),
+            info(cfg.camera_yaw_sigma_deg.to_radians()),
+            1.0,
+        )),
+        cal: None,
     }
 }
 
@@ -256,6 +323,44 @@ fn residual(
     (e, ja, jb)
 }
 
+/// A factor's residual at `x` and its Jacobians w.r.t. its nodes ([`Graph::nodes`]: `i`, `j`,
+/// and the calibration node `cal` with the factor's [`Cal`]); `free` masks the calibration's
+/// states that are not estimated.
+fn linearize(
+    f: &Factor,
+    x: &[[f64; 3]],
+    cal: Option<usize>,
+    free: [bool; 3],
+) -> (Vector3<f64>, [Matrix3<f64>; 3]) {
+    if f.kind == FactorKind::Calibration {
+        let e = Vector3::from(x[f.j]) - f.z;
+        return (e, [Matrix3::zeros(), Matrix3::identity(), Matrix3::zeros()]);
+    }
+    let (z, jc) = match (f.cal, cal) {
+        (Some(p), Some(c)) => {
+            let [s, d, _] = x[c];
+            let (sd, cd) = d.sin_cos();
+            let r = Matrix2::new(cd, -sd, sd, cd);
+            let zp = p.odo * s + r * p.cam;
+            // ∂e/∂s = −odo, ∂e/∂δ = −R'(δ)·cam
+            let dr = Matrix2::new(-sd, -cd, cd, -sd) * p.cam;
+            let mut jc = Matrix3::zeros();
+            if free[0] {
+                jc[(0, 0)] = -p.odo.x;
+                jc[(1, 0)] = -p.odo.y;
+            }
+            if free[1] {
+                jc[(0, 1)] = -dr.x;
+                jc[(1, 1)] = -dr.y;
+            }
+            (Vector3::new(zp.x, zp.y, f.z[2]), jc)
+        }
+        _ => (f.z, Matrix3::zeros()),
+    };
+    let (e, ja, jb) = residual(&x[f.i], &x[f.j], &z);
+    (e, [ja, jb, jc])
+}
+
 impl Robust {
     /// `(ρ(s), ρ'(s))` of a squared Mahalanobis residual `s`, scale `c` σ.
     fn kernel(self, s: f64, c: f64) -> (f64, f64) {
@@ -276,53 +381,49 @@ struct Pattern {
     rows: Vec<Vec<usize>>,
     /// Each node's place among the free nodes (`None`: node 0, fixed): the elimination order.
     at: Vec<Option<usize>>,
-    /// Per factor: `(column of i, place of j in it)` and `(column of j, place of i in it)`
-    /// for the off-diagonal blocks (both nodes free), and the places of the diagonals.
-    places: Vec<FactorPlaces>,
-}
-
-#[derive(Clone, Copy, Default)]
-struct FactorPlaces {
-    ii: Option<usize>,
-    jj: Option<usize>,
-    ij: Option<usize>,
-    ji: Option<usize>,
+    /// Per factor, for each pair `(p, q)` of its nodes ([`Graph::nodes`]) both free: the place
+    /// of row block `q` in column `p`.
+    places: Vec<[[Option<usize>; 3]; 3]>,
 }
 
 impl Pattern {
     /// Over the free nodes `1..=m` in the order `order` (a permutation of them: the order the
     /// sparse Cholesky eliminates them in, which decides its fill-in).
-    fn new(order: &[usize], factors: &[Factor]) -> Self {
+    fn new(order: &[usize], factors: &[Factor], cal: Option<usize>) -> Self {
         let m = order.len();
         let mut at = vec![None; m + 1];
         for (k, &node) in order.iter().enumerate() {
             at[node] = Some(k);
         }
+        let free = |f: &Factor| Graph::nodes(f, cal).map(|n| n.and_then(|n| at[n]));
         let mut rows: Vec<Vec<usize>> = (0..m).map(|k| vec![k]).collect();
         for f in factors {
-            if let (Some(a), Some(b)) = (at[f.i], at[f.j])
-                && a != b
-            {
-                rows[a].push(b);
-                rows[b].push(a);
+            let nodes = free(f);
+            for a in nodes.iter().flatten() {
+                for b in nodes.iter().flatten() {
+                    if a != b {
+                        rows[*a].push(*b);
+                    }
+                }
             }
         }
         for r in &mut rows {
             r.sort_unstable();
             r.dedup();
         }
-        let place =
-            |col: usize, row: usize, rows: &[Vec<usize>]| rows[col].binary_search(&row).ok();
         let places = factors
             .iter()
             .map(|f| {
-                let (fi, fj) = (at[f.i], at[f.j]);
-                FactorPlaces {
-                    ii: fi.and_then(|a| place(a, a, &rows)),
-                    jj: fj.and_then(|b| place(b, b, &rows)),
-                    ij: fi.zip(fj).and_then(|(a, b)| place(a, b, &rows)),
-                    ji: fi.zip(fj).and_then(|(a, b)| place(b, a, &rows)),
+                let nodes = free(f);
+                let mut pl = [[None; 3]; 3];
+                for (p, a) in nodes.iter().enumerate() {
+                    for (q, b) in nodes.iter().enumerate() {
+                        if let (Some(a), Some(b)) = (a, b) {
+                            pl[p][q] = rows[*a].binary_search(b).ok();
+                        }
+                    }
                 }
+                pl
             })
             .collect();
         Self { rows, at, places }
@@ -355,14 +456,31 @@ struct Graph<'a> {
     factors: &'a [Factor],
     robust: Robust,
     scale: f64,
+    /// The calibration node, when the graph has one, and which of its states are estimated.
+    cal: Option<usize>,
+    free: [bool; 3],
 }
 
 impl Graph<'_> {
+    /// A factor's nodes: `i`, `j`, and the calibration node when the factor depends on it.
+    fn nodes(f: &Factor, cal: Option<usize>) -> [Option<usize>; 3] {
+        [Some(f.i), Some(f.j), cal.filter(|_| f.cal.is_some())]
+    }
+
+    /// `(ρ(s), ρ'(s))` of a factor at residual `r`: the calibration's prior is not robust.
+    fn kernel(&self, f: &Factor, r: &Vector3<f64>) -> (f64, f64) {
+        let s = (r.transpose() * f.info * r)[0];
+        match f.kind {
+            FactorKind::Calibration => (s, 1.0),
+            _ => self.robust.kernel(s, self.scale),
+        }
+    }
+
     /// `(ρ(s), ρ'(s))` of each factor at `x`.
     fn kernels(&self, x: &[[f64; 3]]) -> impl Iterator<Item = (f64, f64)> {
         self.factors.iter().map(move |f| {
-            let (r, _, _) = residual(&x[f.i], &x[f.j], &f.z);
-            self.robust.kernel((r.transpose() * f.info * r)[0], self.scale)
+            let (r, _) = linearize(f, x, self.cal, self.free);
+            self.kernel(f, &r)
         })
     }
 
@@ -383,26 +501,20 @@ impl Graph<'_> {
             pattern.rows.iter().map(|r| vec![Matrix3::zeros(); r.len()]).collect();
         let mut g = vec![Vector3::zeros(); m];
         for (f, pl) in self.factors.iter().zip(&pattern.places) {
-            let (r, ja, jb) = residual(&x[f.i], &x[f.j], &f.z);
-            let s = (r.transpose() * f.info * r)[0];
-            let w = self.robust.kernel(s, self.scale).1;
-            let info = f.info * w;
-            let (oja, ojb, or) = (info * ja, info * jb, info * r);
-            if let (Some(b), Some(p)) = (pattern.at[f.j], pl.jj) {
-                blocks[b][p] += jb.transpose() * ojb;
-                g[b] += jb.transpose() * or;
-            }
-            if let (Some(a), Some(p)) = (pattern.at[f.i], pl.ii) {
-                blocks[a][p] += ja.transpose() * oja;
-                g[a] += ja.transpose() * or;
-            }
-            if let (Some(a), Some(b), Some(pij), Some(pji)) =
-                (pattern.at[f.i], pattern.at[f.j], pl.ij, pl.ji)
-            {
-                // column a, row b: H_{b,a} = J_bᵀ Ω J_a; column b, row a: its transpose
-                let hba = jb.transpose() * oja;
-                blocks[a][pij] += hba;
-                blocks[b][pji] += hba.transpose();
+            let (r, jac) = linearize(f, x, self.cal, self.free);
+            let info = f.info * self.kernel(f, &r).1;
+            let nodes = Self::nodes(f, self.cal).map(|n| n.and_then(|n| pattern.at[n]));
+            let or = info * r;
+            for (p, col) in nodes.iter().enumerate() {
+                let Some(col) = *col else { continue };
+                g[col] += jac[p].transpose() * or;
+                let ojp = info * jac[p];
+                for q in 0..3 {
+                    // column of node p, row of node q: H_qp = J_qᵀ Ω J_p
+                    if let Some(place) = pl[p][q] {
+                        blocks[col][place] += jac[q].transpose() * ojp;
+                    }
+                }
             }
         }
         Normal { blocks, g }
@@ -432,7 +544,14 @@ fn values(pattern: &Pattern, blocks: &[Vec<Matrix3<f64>>], lambda: f64, out: &mu
 /// couples only the nodes between its sightings with the few landmarks alive across them (seen
 /// before and after), where landmarks after every pose (or first) would make the factor dense
 /// (a 40-minute run of the held-out set: 79 s for 20 iterations, against a fraction of a second).
-fn elimination_order(n: usize, total: usize, factors: &[Factor]) -> Vec<usize> {
+/// The calibration node `cal`, which every odometry and landmark factor touches, comes last: it
+/// fills only its own rows.
+fn elimination_order(
+    n: usize,
+    total: usize,
+    factors: &[Factor],
+    cal: Option<usize>,
+) -> Vec<usize> {
     let mut last = vec![0usize; total];
     for f in factors.iter().filter(|f| f.kind == FactorKind::Landmark) {
         last[f.j] = last[f.j].max(f.i);
@@ -447,6 +566,7 @@ fn elimination_order(n: usize, total: usize, factors: &[Factor]) -> Vec<usize> {
         order.push(k);
         order.extend(lms.iter().copied());
     }
+    order.extend(cal);
     order
 }
 
@@ -468,14 +588,24 @@ pub(crate) fn refine_nodes(
     }
     let mut x: Vec<[f64; 3]> =
         nodes.iter().map(|&i| [input[i].x, input[i].y, input[i].yaw]).collect();
+    let mut cal = None;
+    let mut free = [false; 3];
     if let Some(lm) = landmarks {
         let (init, lf) = landmark_factors(pb_poses, input, nodes, n, lm);
         x.extend(init);
         factors.extend(lf);
+        free = [lm.cfg.speed_scale_sigma > 0.0, lm.cfg.camera_yaw_sigma_deg > 0.0, false];
+        if free.iter().any(|f| *f) {
+            cal = Some(x.len());
+            factors.push(calibration_prior(x.len(), lm.cfg));
+            x.push([1.0, 0.0, 0.0]);
+        }
     }
-    let graph = Graph { factors: &factors, robust: cfg.robust, scale: cfg.robust_scale };
+    let n_landmarks = x.len() - n - usize::from(cal.is_some());
+    let graph = Graph { factors: &factors, robust: cfg.robust, scale: cfg.robust_scale, cal, free };
     let m = x.len() - 1;
-    let pattern = Pattern::new(&elimination_order(n, x.len(), &factors), &factors);
+    let order = elimination_order(n, n + n_landmarks, &factors, cal);
+    let pattern = Pattern::new(&order, &factors, cal);
     let (offsets, rows) = pattern.csc();
     let mut vals = Vec::with_capacity(rows.len());
     let cost_before = graph.cost(&x);
@@ -558,11 +688,31 @@ pub(crate) fn refine_nodes(
             break;
         }
     }
+    let calibration = cal.map(|c| {
+        // the marginal σ: the calibration block is eliminated last, so its covariance is the
+        // inverse of L_cc L_ccᵀ (the Schur complement) of the undamped matrix at the solution
+        let Normal { blocks, .. } = graph.normal(&x, &pattern);
+        values(&pattern, &blocks, 0.0, &mut vals);
+        let cov = chol.as_mut().and_then(|ch| {
+            ch.refactor(&vals).ok()?;
+            last_block_covariance(ch.l(), 3 * m)
+        });
+        let sd = |k: usize| match cov {
+            Some(cv) if free[k] => cv[(k, k)].max(0.0).sqrt(),
+            _ => 0.0,
+        };
+        Calibration {
+            speed_scale: x[c][0],
+            speed_scale_sigma: sd(0),
+            camera_yaw_rad: x[c][1],
+            camera_yaw_sigma_rad: sd(1),
+        }
+    });
     let weights = graph.weights(&x);
     let down_weighted = weights.iter().filter(|w| **w < 0.5).count();
     let dock_residual =
         factors.iter().zip(&weights).find(|(f, _)| f.kind == FactorKind::Dock).map(|(f, w)| {
-            let (r, _, _) = residual(&x[f.i], &x[f.j], &f.z);
+            let (r, _) = linearize(f, &x, cal, free);
             (r[0].hypot(r[1]), r[2], *w)
         });
     let landmark_outliers = factors
@@ -570,15 +720,17 @@ pub(crate) fn refine_nodes(
         .zip(&weights)
         .filter(|(f, w)| f.kind == FactorKind::Landmark && **w < 0.5)
         .count();
-    let landmarks_at: Vec<[f64; 2]> = x[n..].iter().map(|l| [l[0], l[1]]).collect();
-    // carry every pose: rigidly with each neighbouring node, blended in time
+    let landmarks_at: Vec<[f64; 2]> = x[n..n + n_landmarks].iter().map(|l| [l[0], l[1]]).collect();
+    // carry every pose: rigidly with each neighbouring node (its offset scaled by the speed
+    // scale), blended in time
+    let speed = cal.map_or(1.0, |c| x[c][0]);
     let corr: Vec<(f64, f64, f64)> =
         nodes.iter().zip(&x).map(|(&i, s)| (s[0], s[1], s[2] - input[i].yaw)).collect();
     let carry = |k: usize, p: &P3| {
         let base = input[nodes[k]];
         let (cx, cy, dyaw) = corr[k];
         let (s, c) = dyaw.sin_cos();
-        let (dx, dy) = (p.x - base.x, p.y - base.y);
+        let (dx, dy) = (speed * (p.x - base.x), speed * (p.y - base.y));
         (cx + c * dx - s * dy, cy + s * dx + c * dy)
     };
     let mut poses = Vec::with_capacity(input.len());
@@ -605,7 +757,23 @@ pub(crate) fn refine_nodes(
         dock_residual,
         landmarks: landmarks_at,
         landmark_outliers,
+        calibration,
     })
+}
+
+/// `(L_cc L_ccᵀ)⁻¹` of the last 3×3 block of a lower Cholesky factor of order `dim`.
+fn last_block_covariance(l: &CscMatrix<f64>, dim: usize) -> Option<Matrix3<f64>> {
+    let first = dim.checked_sub(3)?;
+    let mut lcc = Matrix3::zeros();
+    for col in first..dim {
+        let c = l.col(col);
+        for (&row, &v) in c.row_indices().iter().zip(c.values()) {
+            if row >= first {
+                lcc[(row - first, col - first)] = v;
+            }
+        }
+    }
+    (lcc * lcc.transpose()).try_inverse()
 }
 
 #[cfg(test)]
@@ -634,48 +802,115 @@ mod tests {
     }
 
     fn factor(kind: FactorKind, i: usize, j: usize) -> Factor {
-        Factor { kind, i, j, z: Vector3::new(0.3, -0.1, 0.2), info: Matrix3::identity() * 2.0 }
+        Factor {
+            kind,
+            i,
+            j,
+            z: Vector3::new(0.3, -0.1, 0.2),
+            info: Matrix3::identity() * 2.0,
+            cal: None,
+        }
+    }
+
+    fn with_cal(mut f: Factor) -> Factor {
+        let odo = nalgebra::Vector2::new(0.2, -0.3);
+        f.cal = Some(Cal { odo, cam: f.z.xy() - odo });
+        f
+    }
+
+    /// The Jacobians w.r.t. the speed scale and the camera yaw, and that a state not estimated
+    /// has none.
+    #[test]
+    fn calibration_jacobians_match_central_differences() {
+        let f = with_cal(factor(FactorKind::Landmark, 0, 1));
+        let x = vec![[0.3, -0.2, 0.7], [1.1, 0.4, 0.0], [0.9, 0.05, 0.0]];
+        let all = [true, true, false];
+        let (e0, jac) = linearize(&f, &x, Some(2), all);
+        // at s = 1, δ = 0 the measurement is z
+        let (e1, _, _) = residual(&x[0], &x[1], &f.z);
+        let (e_ref, _) = linearize(&f, &[x[0], x[1], [1.0, 0.0, 0.0]], Some(2), all);
+        assert!((e_ref - e1).norm() < 1e-12);
+        assert!(e0.norm() > 0.0);
+        let h = 1e-6;
+        for (node, a) in [(0, 0), (0, 2), (1, 1), (2, 0), (2, 1)] {
+            let (mut p, mut m) = (x.clone(), x.clone());
+            p[node][a] += h;
+            m[node][a] -= h;
+            let fd = (linearize(&f, &p, Some(2), all).0 - linearize(&f, &m, Some(2), all).0)
+                / (2.0 * h);
+            assert!((fd - jac[node].column(a)).norm() < 1e-8, "node {node} col {a}: {fd}");
+        }
+        let (_, held) = linearize(&f, &x, Some(2), [true, false, false]);
+        assert_eq!(held[2].column(1).norm(), 0.0);
+        assert!(held[2].column(0).norm() > 0.0);
     }
 
     /// The sparse normal matrix equals the dense `Σ wJᵀΩJ` of every factor, for a chain with a
-    /// dock factor and a factor across the chain (as a landmark's will be).
+    /// dock factor, a factor across the chain (as a landmark's), and a calibration node that
+    /// some factors depend on, with its prior.
     #[test]
     fn normal_matrix_matches_dense_assembly() {
         let factors = vec![
-            factor(FactorKind::Odometry, 0, 1),
-            factor(FactorKind::Odometry, 1, 2),
+            with_cal(factor(FactorKind::Odometry, 0, 1)),
+            with_cal(factor(FactorKind::Odometry, 1, 2)),
             factor(FactorKind::Odometry, 2, 3),
             factor(FactorKind::Dock, 0, 3),
-            factor(FactorKind::Dock, 1, 3),
+            with_cal(factor(FactorKind::Landmark, 1, 3)),
+            Factor { z: Vector3::new(1.0, 0.0, 0.0), ..factor(FactorKind::Calibration, 0, 4) },
         ];
-        let x = vec![[0.0, 0.0, 0.0], [1.0, 0.2, 0.3], [1.5, 1.0, 1.2], [0.4, 0.9, 2.5]];
-        let graph = Graph { factors: &factors, robust: Robust::Cauchy, scale: 1.0 };
-        let pattern = Pattern::new(&[1, 2, 3], &factors);
+        let x = vec![
+            [0.0, 0.0, 0.0],
+            [1.0, 0.2, 0.3],
+            [1.5, 1.0, 1.2],
+            [0.4, 0.9, 2.5],
+            [1.1, 0.03, 0.0],
+        ];
+        let (cal, free) = (Some(4), [true, true, false]);
+        let graph = Graph { factors: &factors, robust: Robust::Cauchy, scale: 1.0, cal, free };
+        let pattern = Pattern::new(&[1, 2, 3, 4], &factors, cal);
         let (off, rows) = pattern.csc();
         let nm = graph.normal(&x, &pattern);
         let mut v = Vec::new();
         values(&pattern, &nm.blocks, 0.0, &mut v);
-        let sparse = DMatrix::from(&CscMatrix::try_from_csc_data(9, 9, off, rows, v).unwrap());
-        let mut dense = DMatrix::<f64>::zeros(12, 12);
-        let mut grad = DMatrix::<f64>::zeros(12, 1);
+        let sparse = DMatrix::from(&CscMatrix::try_from_csc_data(12, 12, off, rows, v).unwrap());
+        let mut dense = DMatrix::<f64>::zeros(15, 15);
+        let mut grad = DMatrix::<f64>::zeros(15, 1);
         for f in &factors {
-            let (r, ja, jb) = residual(&x[f.i], &x[f.j], &f.z);
-            let w = Robust::Cauchy.kernel((r.transpose() * f.info * r)[0], 1.0).1;
-            let mut j = DMatrix::<f64>::zeros(3, 12);
-            j.view_mut((0, 3 * f.i), (3, 3)).copy_from(&ja);
-            j.view_mut((0, 3 * f.j), (3, 3)).copy_from(&jb);
+            let (r, jac) = linearize(f, &x, cal, free);
+            let w = graph.kernel(f, &r).1;
+            let mut j = DMatrix::<f64>::zeros(3, 15);
+            for (p, node) in Graph::nodes(f, cal).iter().enumerate() {
+                if let Some(node) = node {
+                    let mut v = j.view_mut((0, 3 * node), (3, 3));
+                    v += jac[p];
+                }
+            }
             let info = DMatrix::from_iterator(3, 3, f.info.iter().copied()) * w;
             dense += j.transpose() * &info * &j;
             grad += j.transpose() * &info * DMatrix::from_column_slice(3, 1, r.as_slice());
         }
-        let free = dense.view((3, 3), (9, 9)).clone_owned();
-        assert!((&sparse - &free).abs().max() < 1e-12, "{sparse} vs {free}");
+        let free_part = dense.view((3, 3), (12, 12)).clone_owned();
+        assert!((&sparse - &free_part).abs().max() < 1e-12, "{sparse} vs {free_part}");
         assert!((&sparse - sparse.transpose()).abs().max() < 1e-12);
-        for k in 0..3 {
+        for k in 0..4 {
             for a in 0..3 {
                 assert!((nm.g[k][a] - grad[(3 * (k + 1) + a, 0)]).abs() < 1e-12);
             }
         }
+    }
+
+    /// The marginal covariance of the last block from the sparse factor equals the dense
+    /// inverse's block.
+    #[test]
+    fn last_block_covariance_is_the_inverse_s_block() {
+        let a = DMatrix::<f64>::from_fn(7, 7, |i, j| ((i * 7 + j) as f64 * 0.37).sin());
+        let h = &a * a.transpose() + DMatrix::<f64>::identity(7, 7);
+        let csc = CscMatrix::from(&h);
+        let chol = CscCholesky::factor(&csc).unwrap();
+        let cov = last_block_covariance(chol.l(), 7).unwrap();
+        let inv = h.try_inverse().unwrap();
+        let want = inv.view((4, 4), (3, 3));
+        assert!((cov - want).abs().max() < 1e-10, "{cov} vs {want}");
     }
 
     #[test]

@@ -58,6 +58,14 @@ pub struct LandmarkConfig {
     /// factorisation (fill-in), so the nodes are thinned; the poses between follow them.
     /// Default 1.
     pub node_rate_hz: f64,
+    /// σ of the prior on the run's speed scale (true distance over the odometry's) around 1;
+    /// 0: not estimated. The landmarks' ranges make it observable (a product seen from two
+    /// places measures the distance between them). Default 0.2 (the network's per-run scale
+    /// errors run 0.7–1.2).
+    pub speed_scale_sigma: f64,
+    /// σ of the prior on the camera's yaw on the robot beyond its extrinsic, degrees; 0: not
+    /// estimated. Default 2.
+    pub camera_yaw_sigma_deg: f64,
 }
 
 impl Default for LandmarkConfig {
@@ -74,6 +82,8 @@ impl Default for LandmarkConfig {
             depth: piggyback_mapping::config::DepthFrom::Recorded,
             max_depth_m: 6.0,
             node_rate_hz: 1.0,
+            speed_scale_sigma: 0.2,
+            camera_yaw_sigma_deg: 2.0,
         }
     }
 }
@@ -93,13 +103,19 @@ pub struct Sighting {
 impl LandmarkConfig {
     /// Checks every number.
     pub fn validate(&self) -> Result<(), crate::LoopClosureError> {
-        let checks: [(&'static str, f64, bool); 7] = [
+        let checks: [(&'static str, f64, bool); 9] = [
             ("landmarks.max_depth_m", self.max_depth_m, self.max_depth_m > 0.0),
             ("landmarks.node_rate_hz", self.node_rate_hz, self.node_rate_hz >= 0.0),
             ("landmarks.bearing_sigma_deg", self.bearing_sigma_deg, self.bearing_sigma_deg > 0.0),
             ("landmarks.range_sigma_rel", self.range_sigma_rel, self.range_sigma_rel >= 0.0),
             ("landmarks.range_sigma_min_m", self.range_sigma_min_m, self.range_sigma_min_m > 0.0),
             ("landmarks.gate", self.gate, self.gate > 0.0),
+            ("landmarks.speed_scale_sigma", self.speed_scale_sigma, self.speed_scale_sigma >= 0.0),
+            (
+                "landmarks.camera_yaw_sigma_deg",
+                self.camera_yaw_sigma_deg,
+                self.camera_yaw_sigma_deg >= 0.0,
+            ),
             (
                 "landmarks.min_similarity",
                 self.min_similarity,

@@ -164,6 +164,7 @@ pub use config::{
     Robust,
 };
 pub use dock::{Decision, DockTest, DockTestConfig, OnHeadingRejected, Verdict};
+pub use graph::Calibration;
 pub use stage::LoopClosureStage;
 
 /// What a refinement did.
@@ -196,6 +197,10 @@ pub struct Report {
     pub landmarks: usize,
     pub landmark_sightings: usize,
     pub landmark_outliers: usize,
+    /// With landmarks: the run's speed scale and the camera's yaw on the robot, estimated in
+    /// the graph (`landmarks.speed_scale_sigma`, `landmarks.camera_yaw_sigma_deg`) and applied
+    /// to the refined poses.
+    pub calibration: Option<Calibration>,
 }
 
 impl Report {
@@ -247,6 +252,10 @@ impl Report {
             landmarks: u32::try_from(self.landmarks).unwrap_or(u32::MAX),
             landmark_sightings: u32::try_from(self.landmark_sightings).unwrap_or(u32::MAX),
             landmark_outliers: u32::try_from(self.landmark_outliers).unwrap_or(u32::MAX),
+            speed_scale: self.calibration.map_or(0.0, |c| c.speed_scale),
+            speed_scale_sigma: self.calibration.map_or(0.0, |c| c.speed_scale_sigma),
+            camera_yaw_rad: self.calibration.map_or(0.0, |c| c.camera_yaw_rad),
+            camera_yaw_sigma_rad: self.calibration.map_or(0.0, |c| c.camera_yaw_sigma_rad),
         }
     }
 }
@@ -342,6 +351,7 @@ pub fn refine_with(
         landmarks: 0,
         landmark_sightings: 0,
         landmark_outliers: 0,
+        calibration: None,
     };
     let use_landmarks =
         cfg.landmarks.enabled && cfg.method == Method::PoseGraph && !sightings.is_empty();
@@ -432,6 +442,7 @@ pub fn refine_with(
             report.landmarks = lms.len();
             report.landmark_sightings = lms.iter().map(|l| l.sightings.len()).sum();
             report.landmark_outliers = r.landmark_outliers;
+            report.calibration = r.calibration;
             report.frames = nodes.len();
             report.iterations = r.iterations;
             report.cost_before = r.cost_before;

@@ -163,8 +163,12 @@ impl LoopClosureStage {
         if !r.applied() {
             return Ok(());
         }
-        let msg =
-            pb::Trajectory { run_id: run_id.to_string(), poses: refined.poses, refined: true };
+        let msg = pb::Trajectory {
+            run_id: run_id.to_string(),
+            poses: refined.poses,
+            refined: true,
+            camera_yaw_rad: r.calibration.map_or(0.0, |c| c.camera_yaw_rad),
+        };
         out.publish(&names::TRAJECTORY_REFINED, t_ns, &msg)
     }
 
@@ -299,7 +303,7 @@ mod tests {
             covariance: vec![var, 0.0, 0.0, 0.0, var, 0.0, 0.0, 0.0, 0.0025],
             ..Default::default()
         });
-        pb::Trajectory { run_id: run_id.into(), poses, refined: false }
+        pb::Trajectory { run_id: run_id.into(), poses, ..Default::default() }
     }
 
     /// The pose graph pulling the end onto the start (σ 5 cm).

@@ -7,7 +7,6 @@
 
 mod common;
 
-use nalgebra::Vector2;
 use piggyback_loop_closure::landmarks::{LandmarkConfig, Sighting, associate};
 use piggyback_loop_closure::{Decision, LoopClosureConfig, refine, refine_with};
 use piggyback_proto::pb;
@@ -33,39 +32,13 @@ fn heading_rw(t: &[(f64, f64, f64, f64)]) -> f64 {
     (1.0f64 / 60.0 * t.last().unwrap().0.sqrt()).to_radians()
 }
 
-/// The sightings of the true path, with the index of the true product of each; the box of
-/// product 6 in the first capture after 40 s that sees it is named "product 4".
+/// The sightings of the true path ([`common::sightings`]), with the index of the true product
+/// of each; the box of product 6 in the first capture after 40 s that sees it is named
+/// "product 4".
 fn sightings(truth: &[(f64, f64, f64, f64)]) -> (Vec<Sighting>, Vec<usize>) {
-    let prods = products();
-    let mut noise = 1u64;
-    let mut n = move || {
-        noise = noise.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
-        ((noise >> 11) as f64 / (1u64 << 53) as f64 - 0.5) * 0.02
-    };
-    let (mut out, mut truth_of) = (Vec::new(), Vec::new());
-    let mut renamed = false;
-    for (k, &(t, x, y, yaw)) in truth.iter().enumerate().step_by(10) {
-        let (s, c) = yaw.sin_cos();
-        for (i, (name, px, py)) in prods.iter().enumerate() {
-            let (dx, dy) = (px - x, py - y);
-            let body = Vector2::new(c * dx + s * dy, -s * dx + c * dy);
-            let bearing = body.y.atan2(body.x).to_degrees();
-            if body.norm() > 3.0 || bearing.abs() > 70.0 {
-                continue;
-            }
-            let mut name = name.clone();
-            if k >= 400 && i == 6 && !renamed {
-                name = "product 4".into();
-                renamed = true;
-            }
-            out.push(Sighting {
-                t_ns: (t * 1e9).round() as u64,
-                capture: k as u64,
-                name,
-                point: body + Vector2::new(n(), n()),
-            });
-            truth_of.push(i);
-        }
+    let (mut out, truth_of) = common::sightings(truth, &products());
+    if let Some(k) = (0..out.len()).find(|&k| out[k].capture >= 400 && truth_of[k] == 6) {
+        out[k].name = "product 4".into();
     }
     (out, truth_of)
 }
@@ -130,9 +103,13 @@ fn landmarks_and_the_dock_recover_a_heading_drift_to_centimetres() {
     let seen: std::collections::BTreeSet<usize> = truth_of.iter().copied().collect();
     assert_eq!(r.report.landmarks, seen.len(), "one landmark per product seen: {:?}", r.landmarks);
     assert_eq!(r.report.landmark_outliers, 0);
-    // measured: RMS 0.040 m, max 0.062 m (the dock alone 0.042 m on this pure heading drift,
-    // which the dock suits best; open 0.94 m)
+    // measured: RMS 0.045 m, max 0.070 m (the dock alone 0.042 m on this pure heading drift,
+    // which the dock suits best; open 0.94 m); without the speed-scale and camera-yaw states
+    // 0.040 m: two more unknowns, which this run does not need
     assert!(rms < 0.05 && max < 0.08, "RMS {rms} m, max {max} m");
+    let c = r.report.calibration.expect("estimated");
+    assert!((c.speed_scale - 1.0).abs() < 3.0 * c.speed_scale_sigma.max(1e-3), "{c:?}");
+    assert!(c.camera_yaw_rad.abs() < 3.0 * c.camera_yaw_sigma_rad.max(1e-3), "{c:?}");
     assert!(rms < open / 10.0 && rms < dock * 1.1, "{rms} m: open {open} m, dock {dock} m");
     // every landmark where its product is
     let prods = products();
@@ -143,8 +120,47 @@ fn landmarks_and_the_dock_recover_a_heading_drift_to_centimetres() {
             .filter(|(i, q)| q.0 == *name && truth_of.contains(i))
             .map(|(_, q)| (q.1 - p[0]).hypot(q.2 - p[1]))
             .fold(f64::INFINITY, f64::min);
-        assert!(d < 0.06, "{name} placed {d} m off");
+        assert!(d < 0.08, "{name} placed {d} m off");
     }
+}
+
+/// The odometry's distances 15 % short (a per-run speed scale of the network) and the camera
+/// yawed 2° left of its extrinsic, beside the heading drift: the graph estimates both and the
+/// path is recovered as without them; with both states off (σ 0) it is not.
+#[test]
+fn landmarks_estimate_the_speed_scale_and_the_camera_yaw() {
+    const SHORT: f64 = 0.85;
+    const CAMERA_YAW_DEG: f64 = 2.0;
+    let t = common::truth(ROWS, 10.0);
+    let truth = common::to_pb(&t, 1e-3);
+    let d = common::drifted(&t, DRIFT_DEG);
+    let (x0, y0) = (d[0].1, d[0].2);
+    let scaled: Vec<_> = d
+        .iter()
+        .map(|&(t, x, y, yaw)| (t, x0 + SHORT * (x - x0), y0 + SHORT * (y - y0), yaw))
+        .collect();
+    let est = common::to_pb(&scaled, 1e-3);
+    // the camera looks 2° left of where it is thought to: a product appears 2° to the right
+    let (s, _) = sightings(&t);
+    let r_cam = nalgebra::Rotation2::new(-CAMERA_YAW_DEG.to_radians());
+    let s: Vec<Sighting> = s.into_iter().map(|x| Sighting { point: r_cam * x.point, ..x }).collect();
+    let r = refine_with(&est, &s, &cfg()).unwrap();
+    let (rms, max) = common::errors(&r.poses, &truth);
+    let c = r.report.calibration.expect("estimated");
+    println!("with the states: {rms:.4} m (max {max:.4}), {c:?}");
+    let mut off = cfg();
+    off.landmarks.speed_scale_sigma = 0.0;
+    off.landmarks.camera_yaw_sigma_deg = 0.0;
+    let plain = refine_with(&est, &s, &off).unwrap();
+    let (rms_off, _) = common::errors(&plain.poses, &truth);
+    println!("without: {rms_off:.4} m, {:?}", plain.report.calibration);
+    assert!(plain.report.calibration.is_none());
+    assert!((c.speed_scale - 1.0 / SHORT).abs() < 0.01, "{c:?}");
+    assert!(c.speed_scale_sigma > 0.0 && c.speed_scale_sigma < 0.01, "{c:?}");
+    assert!((c.camera_yaw_rad.to_degrees() - CAMERA_YAW_DEG).abs() < 0.3, "{c:?}");
+    assert!(c.camera_yaw_sigma_rad > 0.0, "{c:?}");
+    assert!(rms < 0.06 && max < 0.12, "RMS {rms} m, max {max} m");
+    assert!(rms < rms_off / 2.0, "{rms} m with the states, {rms_off} m without");
 }
 
 #[test]

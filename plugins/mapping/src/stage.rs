@@ -85,6 +85,8 @@ struct RunMap {
     run_id: String,
     recs: Vec<Rec>,
     refined: Option<Vec<Pose>>,
+    /// The camera's yaw beyond its extrinsic that the refinement estimated (landmarks), rad.
+    camera_yaw: f64,
     ended: bool,
     mapped_since_publish: u32,
     /// Captures since the last incremental map (their trigger).
@@ -179,6 +181,7 @@ impl MappingStage {
             run_id: run_id.to_string(),
             recs: Vec::new(),
             refined: None,
+            camera_yaw: 0.0,
             ended: false,
             mapped_since_publish: 0,
             received_since_publish: 0,
@@ -321,7 +324,7 @@ impl MappingStage {
                 None => Some(rec.pose),
             };
             let Some(p) = pose else { continue };
-            let t = base_in_map(p.x, p.y, p.yaw) * ext;
+            let t = base_in_map(p.x, p.y, p.yaw) * base_in_map(0.0, 0.0, run.camera_yaw) * ext;
             for (name, pt) in o {
                 obs.push(Observation {
                     name: name.clone(),
@@ -481,6 +484,8 @@ impl Stage for MappingStage {
                     let t = pb::Trajectory::decode(*data).map_err(StageError::sample)?;
                     if let Some(i) = self.runs.iter().position(|r| r.run_id == t.run_id) {
                         self.runs[i].refined = Some(t.poses.iter().map(Pose::from).collect());
+                        self.runs[i].camera_yaw =
+                            if t.camera_yaw_rad.is_finite() { t.camera_yaw_rad } else { 0.0 };
                         self.collect();
                         let id = t.run_id.clone();
                         self.publish(&id, out)?;

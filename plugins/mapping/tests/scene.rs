@@ -269,7 +269,12 @@ fn the_stage_maps_live_then_refines_with_the_loop_closed_poses() {
     assert_eq!(live.frame_id, "odom");
     assert_eq!((live.captures, live.captures_mapped), (4, 4));
     assert_eq!(live.items.len(), 5);
-    let refined = pb::Trajectory { run_id: "r1".into(), poses: truth_poses, refined: true };
+    let refined = pb::Trajectory {
+        run_id: "r1".into(),
+        poses: truth_poses,
+        refined: true,
+        ..Default::default()
+    };
     let out = h.output(&names::TRAJECTORY_REFINED, 9_100_000_000, &refined).unwrap();
     assert_eq!(out.len(), 1);
     let map: pb::ObjectMap = out[0].decode().unwrap();
@@ -286,6 +291,27 @@ fn the_stage_maps_live_then_refines_with_the_loop_closed_poses() {
         let l = live.items.iter().find(|i| i.name == e.name).unwrap();
         let off = (Point3::new(l.x, l.y, l.z) - truth).norm();
         assert!(off > 0.3, "{name}: live entry only {off} m off");
+    }
+    // a refinement that found the camera 0.1 rad left of its extrinsic, and each heading 0.1 rad
+    // right of where the map says (what the two trade): the products are placed with both
+    let turned: Vec<pb::Pose2D> = refined
+        .poses
+        .iter()
+        .map(|p| pb::Pose2D { yaw: p.yaw - 0.1, ..p.clone() })
+        .collect();
+    for (camera_yaw_rad, within) in [(0.1, true), (0.0, false)] {
+        let t = pb::Trajectory {
+            poses: turned.clone(),
+            camera_yaw_rad,
+            ..refined.clone()
+        };
+        let out = h.output(&names::TRAJECTORY_REFINED, 9_200_000_000, &t).unwrap();
+        let map: pb::ObjectMap = out[0].decode().unwrap();
+        for (name, truth) in products() {
+            let e = map.items.iter().find(|i| i.name == normalize(name)).unwrap();
+            let err = (Point3::new(e.x, e.y, e.z) - truth).norm();
+            assert_eq!(err < 0.02, within, "{name}: camera yaw {camera_yaw_rad}: {err} m off");
+        }
     }
 }
 

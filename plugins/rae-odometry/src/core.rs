@@ -394,12 +394,12 @@ impl OdometryCore {
         let smoothed = self.smoothed_poses().map(|poses| pb::Trajectory {
             run_id: run_id.to_string(),
             poses,
-            refined: false,
+            ..Default::default()
         });
         let poses = std::mem::take(&mut self.poses);
         self.kalman = Kalman::new(self.config.kalman.clone())?;
         self.in_run = false;
-        Ok((pb::Trajectory { run_id: run_id.to_string(), poses, refined: false }, smoothed))
+        Ok((pb::Trajectory { run_id: run_id.to_string(), poses, ..Default::default() }, smoothed))
     }
 
     fn check_rate(&mut self, t_ns: u64) -> Result<(), OdometryError> {

@@ -905,7 +905,7 @@ mod tests {
             poses: (0..poses)
                 .map(|i| pb::Pose2D { t_ns: i as u64, x: i as f64, ..Default::default() })
                 .collect(),
-            refined: false,
+            ..Default::default()
         }
     }
 

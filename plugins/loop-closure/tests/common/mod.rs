@@ -140,15 +140,55 @@ pub fn yaw_rms_deg(est: &[pb::Pose2D], truth: &[pb::Pose2D]) -> f64 {
     (s / est.len() as f64).sqrt().to_degrees()
 }
 
-/// A returning lawnmower run of about `poses` 10 Hz poses (for the bench; within a few poses),
-/// drifted by 15° over the run: 14 rows for runs up to 15 min, 30 beyond, their length chosen
-/// for the duration.
-pub fn long_run(poses: usize) -> Vec<pb::Pose2D> {
+/// The true path of [`long_run`].
+pub fn long_truth(poses: usize) -> Vec<(f64, f64, f64, f64)> {
     let dur_s = poses as f64 / RATE_HZ;
     let rows = if dur_s <= 900.0 { 14 } else { 30 };
     // 2·rows turns of 1 s; straights: rows·row_m + 2·(rows − 1) m at 0.3 m/s
     let turns_s = 2.0 * rows as f64;
     let row_m = ((dur_s - turns_s) * SPEED_MPS - 2.0 * (rows - 1) as f64) / rows as f64;
-    let t = truth(rows, row_m);
-    to_pb(&drifted(&t, 15.0), 1e-3)
+    truth(rows, row_m)
+}
+
+/// A returning lawnmower run of about `poses` 10 Hz poses (for the bench; within a few poses),
+/// drifted by 15° over the run: 14 rows for runs up to 15 min, 30 beyond, their length chosen
+/// for the duration.
+pub fn long_run(poses: usize) -> Vec<pb::Pose2D> {
+    to_pb(&drifted(&long_truth(poses), 15.0), 1e-3)
+}
+
+/// What a forward camera sees of `products` `(name, x, y)` along the true path, once a second
+/// (every 10th pose): each product within 3 m and ±70° of the heading, as a [`Sighting`] in
+/// `base_link` with a uniform error of ±1 cm per axis; with the index of each one's product.
+///
+/// [`Sighting`]: piggyback_loop_closure::landmarks::Sighting
+pub fn sightings(
+    truth: &[(f64, f64, f64, f64)],
+    products: &[(String, f64, f64)],
+) -> (Vec<piggyback_loop_closure::landmarks::Sighting>, Vec<usize>) {
+    let mut noise = 1u64;
+    let mut n = move || {
+        noise = noise.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+        ((noise >> 11) as f64 / (1u64 << 53) as f64 - 0.5) * 0.02
+    };
+    let (mut out, mut truth_of) = (Vec::new(), Vec::new());
+    for (k, &(t, x, y, yaw)) in truth.iter().enumerate().step_by(10) {
+        let (s, c) = yaw.sin_cos();
+        for (i, (name, px, py)) in products.iter().enumerate() {
+            let (dx, dy) = (px - x, py - y);
+            let body = nalgebra::Vector2::new(c * dx + s * dy, -s * dx + c * dy);
+            let bearing = body.y.atan2(body.x).to_degrees();
+            if body.norm() > 3.0 || bearing.abs() > 70.0 {
+                continue;
+            }
+            out.push(piggyback_loop_closure::landmarks::Sighting {
+                t_ns: (t * 1e9).round() as u64,
+                capture: k as u64,
+                name: name.clone(),
+                point: body + nalgebra::Vector2::new(n(), n()),
+            });
+            truth_of.push(i);
+        }
+    }
+    (out, truth_of)
 }
