@@ -770,6 +770,47 @@ fn eval_mapping_without_models_names_and_skips_the_rows_it_cannot_run() {
     assert!(!out.contains("| RAE-LC"), "{out}");
 }
 
+/// Issue 25: `eval --landmarks` adds Table I's row with the products as landmarks of the pose
+/// graph, its captures from the config's capture stage; on the demo (3 minutes, one docked run)
+/// it is measured at RTE@1 m 0.14 m against the pose graph's 0.44 m.
+#[test]
+fn eval_landmarks_adds_the_landmark_row_to_table_i() {
+    let dir = tempfile::tempdir().unwrap();
+    let json = dir.path().join("eval.json");
+    let o = Command::new(BIN)
+        .arg("eval")
+        .arg(root().join("data/demo.mcap"))
+        .args(["--config", "config/default.toml", "--model", "models/velocity-hacf.onnx"])
+        .args(["--heading-model", "models/velocity-heading.onnx", "--heading-only"])
+        .args(["--landmarks", "--grid", "1.0", "--json"])
+        .arg(&json)
+        .current_dir(root())
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let report: serde_json::Value = serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
+    let rte = |row: &str| {
+        report["table"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|r| r["method"] == row)
+            .unwrap_or_else(|| panic!("no row {row}: {report}"))["grids"][0]["rte_m"]
+            .as_f64()
+            .unwrap()
+    };
+    let graph = rte("Heading-frame network (K=1) + pose graph");
+    let landmarks = rte("Heading-frame network (K=1) + pose graph + landmarks");
+    assert!(landmarks < 0.6 * graph, "landmarks {landmarks} m, pose graph {graph} m");
+    // --landmarks needs the loop-closed rows
+    let o = Command::new(BIN)
+        .args(["eval", "data/demo.mcap", "--landmarks", "--no-loop-closure"])
+        .current_dir(root())
+        .output()
+        .unwrap();
+    assert!(!o.status.success());
+}
+
 /// Issue 27: `replay --ensemble K` reaches the odometry's typed config (no TOML surgery): K
 /// rotated copies of each window, which a heading-frame model refuses by name and the
 /// rotation-equivariant one runs.

@@ -160,6 +160,11 @@ enum Cmd {
         /// Only the heading-frame network's rows (with --heading-model).
         #[arg(long)]
         heading_only: bool,
+        /// Also the heading-frame network's row with the products as landmarks of the pose
+        /// graph (with --heading-model; recordings with a camera, captured by the config's
+        /// capture stage; on one without, the row is the pose graph's).
+        #[arg(long, conflicts_with = "no_loop_closure")]
+        landmarks: bool,
         /// Also write each recording's truth and every row's trajectory as TUM files under
         /// DIR/<recording stem>/ (truth.tum, <row>.tum).
         #[arg(long, value_name = "DIR")]
@@ -726,6 +731,7 @@ fn real_main(cli: Cli) -> anyhow::Result<u8> {
             no_loop_closure,
             heading_prior,
             heading_only,
+            landmarks,
             ref dump,
             mapping,
             ref plot,
@@ -775,8 +781,13 @@ fn real_main(cli: Cli) -> anyhow::Result<u8> {
             if !no_loop_closure {
                 // the closure rows with the config's loop-closure settings (dock tests, robust
                 // loss), each with its row's method
-                let lc = loop_closure_config(&load_config(config.as_deref())?, config.as_deref())?;
+                let daemon = load_config(config.as_deref())?;
+                let lc = loop_closure_config(&daemon, config.as_deref())?;
                 methods = methods.into_iter().map(|m| m.with_closures_from(&lc)).collect();
+                if landmarks {
+                    let (capture, _) = mapping_configs(&daemon, config.as_deref())?;
+                    methods = methods.into_iter().map(|m| m.with_landmarks(&lc, &capture)).collect();
+                }
             }
             // The runs as the daemon with this config (or the built-in one) segments them.
             let segmentation = load_config(config.as_deref())?.runs;

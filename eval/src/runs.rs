@@ -2,7 +2,8 @@
 //! ground truth.
 //!
 //! Each method runs as the daemon runs it: the odometry stage, followed by a loop-closure stage
-//! per closure row of the method ([`EvalMethod::closures`]), under the SDK's replay engine
+//! per closure row of the method ([`EvalMethod::closures`]) — and the capture stage when a
+//! closure row uses the products as landmarks ([`EvalMethod::with_landmarks`]) —, under the SDK's replay engine
 //! with the live run segmentation (`piggyback_sdk::runs`: the run starts when the robot leaves
 //! its dock and ends docked or not) — the same input layer, driver and stages as live. The
 //! open row scores the published poses, each closure row the refined trajectory of each run
@@ -13,6 +14,7 @@
 
 use std::path::{Path, PathBuf};
 
+use piggyback_capture_trigger::{CaptureConfig, CaptureStage};
 use piggyback_loop_closure::{LoopClosureConfig, LoopClosureStage};
 use piggyback_proto::geometry::Pose;
 use piggyback_proto::names;
@@ -54,6 +56,10 @@ pub struct EvalMethod {
 pub struct ClosureRow {
     pub label: String,
     pub config: LoopClosureConfig,
+    /// With landmarks: the capture stage whose captures (and the recording's names and depth)
+    /// give the sightings.
+    #[serde(default)]
+    pub capture: Option<CaptureConfig>,
 }
 
 impl ClosureRow {
@@ -70,7 +76,7 @@ impl ClosureRow {
             method: piggyback_loop_closure::Method::Mlp,
             ..LoopClosureConfig::default()
         };
-        Self { label: label.into(), config }
+        Self { label: label.into(), config, capture: None }
     }
 
     /// The pose-graph alternative (`method = "pose-graph"`, its defaults).
@@ -79,7 +85,7 @@ impl ClosureRow {
             method: piggyback_loop_closure::Method::PoseGraph,
             ..LoopClosureConfig::default()
         };
-        Self { label: label.into(), config }
+        Self { label: label.into(), config, capture: None }
     }
 }
 
@@ -109,6 +115,22 @@ impl EvalMethod {
         let mut m = self.with_closures();
         m.closures = m.closures.into_iter().map(|c| c.with_settings(base)).collect();
         m
+    }
+
+    /// With the products as landmarks of the pose graph (`base`'s settings, landmarks on), fed
+    /// by `capture`'s captures: a row for the heading-frame network (the default config's
+    /// odometry); other rows are unchanged. On a recording without a camera the row is the pose
+    /// graph's.
+    pub fn with_landmarks(mut self, base: &LoopClosureConfig, capture: &CaptureConfig) -> Self {
+        if self.model.is_none() || self.k != 1 {
+            return self;
+        }
+        let mut row = ClosureRow::pose_graph(&format!("{} + pose graph + landmarks", self.label))
+            .with_settings(base);
+        row.config.landmarks.enabled = true;
+        row.capture = Some(CaptureConfig { store: false, ..capture.clone() });
+        self.closures.push(row);
+        self
     }
 
     /// With the loop-closed rows the README's Table I shows: the paper's MLP for the RAE rows
@@ -419,6 +441,15 @@ fn run_method(
         "odometry".into(),
         Box::new(OdometryStage::new(odometry.clone()).map_err(OdometryReplayError::Config)?),
     )];
+    if let Some(capture) = closures.iter().find_map(|c| c.capture.as_ref()) {
+        let stage = CaptureStage::new(capture.clone()).map_err(|e| {
+            OdometryReplayError::Replay(piggyback_sdk::replay::ReplayError::Stage {
+                stage: "capture".into(),
+                source: piggyback_sdk::StageError::config(e),
+            })
+        })?;
+        stages.push(("capture".into(), Box::new(stage)));
+    }
     for (i, c) in closures.iter().enumerate() {
         let stage = LoopClosureStage::new(c.config.clone())
             .map_err(|e| OdometryReplayError::Replay(stage_config_error(&c.label, e)))?;
