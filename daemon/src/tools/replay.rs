@@ -431,5 +431,7 @@ fn closure_json(r: &pb::ClosureReport) -> serde_json::Value {
         "speed_scale_sigma": r.speed_scale_sigma,
         "camera_yaw_rad": r.camera_yaw_rad,
         "camera_yaw_sigma_rad": r.camera_yaw_sigma_rad,
+        "depth_scale": r.depth_scale,
+        "depth_scale_sigma": r.depth_scale_sigma,
     })
 }

@@ -2,8 +2,8 @@
 //! a returning lawnmower run of 30 and 60 minutes (30 lanes 1 m apart, 10 Hz poses, the
 //! odometry 15° drifted and its distances 10 % short), a product every metre on a shelf line
 //! every 4 lanes, seen once a second within 3 m and ±70° (1 cm error). `refine_with` at its
-//! defaults with landmarks on — two associations, two solves, the dock's tests and factor —,
-//! with and without the speed-scale and camera-yaw states, on one core.
+//! defaults with landmarks on — two associations, two solves, the dock's tests and factor, the
+//! speed and depth scales —, and with no calibration states, on one core.
 //!
 //! Run: `cargo bench -p piggyback-loop-closure --bench landmarks` (release). Prints a table; no
 //! assertions. Best of 3 trials.
@@ -52,17 +52,15 @@ fn main() {
         }
         let (s, truth_of) = common::sightings(&t, &products);
         let seen = truth_of.iter().collect::<std::collections::BTreeSet<_>>().len();
-        for (states, speed_sigma, yaw_sigma) in [("scale + camera yaw", 0.2, 2.0), ("none", 0.0, 0.0)]
-        {
-            let cfg = LoopClosureConfig {
-                landmarks: LandmarkConfig {
-                    enabled: true,
-                    speed_scale_sigma: speed_sigma,
-                    camera_yaw_sigma_deg: yaw_sigma,
-                    ..LandmarkConfig::default()
-                },
-                ..LoopClosureConfig::default()
-            };
+        let defaults = LandmarkConfig { enabled: true, ..LandmarkConfig::default() };
+        let none = LandmarkConfig {
+            speed_scale_sigma: 0.0,
+            camera_yaw_sigma_deg: 0.0,
+            depth_scale_sigma: 0.0,
+            ..defaults.clone()
+        };
+        for (states, landmarks) in [("the defaults", defaults), ("none", none)] {
+            let cfg = LoopClosureConfig { landmarks, ..LoopClosureConfig::default() };
             let mut best = f64::INFINITY;
             let mut last = None;
             for _ in 0..TRIALS {

@@ -27,19 +27,22 @@
 //! dock, landmark, gauge, prior); the normal matrix's block pattern is made from the factors,
 //! so a factor between any nodes has its place.
 //!
-//! **The calibration node** (with landmarks; [`crate::landmarks`]'s `speed_scale_sigma` and
-//! `camera_yaw_sigma_deg`): one more node `(s, δ, ·)` that every odometry and landmark factor
-//! depends on. `s` is the run's speed scale: an odometry factor measures `s · z_p` (the
-//! network's speed is off by a factor per run, 0.7–1.2 on the held-out runs), and a landmark
-//! factor's part carried by the odometry likewise; `δ` is the camera's yaw on the robot beyond
-//! its extrinsic: the sighting's point is turned by `R(δ)` (about `base_link`'s origin: the
-//! camera's offset from it turns by the same few tenths of a degree, millimetres). A prior
-//! holds them at `(1, 0)` with those σ (not robust); only the landmarks make them observable —
-//! a product seen from two places measures the distance between them —, so the node is in a
-//! graph only with landmarks. Its marginal σ comes from the factor at the solution (the node is
+//! **The calibration node** (with landmarks; [`crate::landmarks`]'s `speed_scale_sigma`,
+//! `camera_yaw_sigma_deg` and `depth_scale_sigma`): one more node `(s, δ, k)` that every
+//! odometry and landmark factor depends on. `s` is the run's speed scale: an odometry factor
+//! measures `s · z_p` (the network's speed is off by a factor per run, 0.7–1.2 on the held-out
+//! runs), and a landmark factor's part carried by the odometry likewise; `δ` is the camera's yaw
+//! on the robot beyond its extrinsic: the sighting's point is turned by `R(δ)` (about
+//! `base_link`'s origin: the camera's offset from it turns by the same few tenths of a degree,
+//! millimetres); `k` is the depth's scale over the run: the sighting's point is scaled by `k`
+//! (monocular metric depth is biased per scene). The landmarks observe only the ratio `s / k`
+//! (a product seen from two places measures the distance between them in the depth's metres), so
+//! the priors decide how the run's one scale is shared between the odometry and the depth: they
+//! hold the states at `(1, 0, 1)` with those σ (not robust), and the node is in a graph only
+//! with landmarks. Its marginal σ comes from the factor at the solution (the node is
 //! eliminated last: the inverse of its diagonal block's `L Lᵀ`). The poses between nodes follow
-//! with their offsets scaled by `s`; the mapping places the products with `δ`
-//! (`Trajectory.camera_yaw_rad`).
+//! with their offsets scaled by `s`; the mapping places the products with `δ` and `k`
+//! (`Trajectory.camera_yaw_rad`, `Trajectory.depth_scale`).
 //!
 //! **Robust loss** (`robust`, `robust_scale`): every factor's squared Mahalanobis residual `s`
 //! goes through a kernel `ρ(s)` — Cauchy `c² ln(1 + s/c²)` (the default) or Huber (`s` up to
@@ -92,9 +95,10 @@ pub(crate) enum FactorKind {
     Calibration,
 }
 
-/// How a factor's position measurement depends on the calibration node `(s, δ, ·)`: it is
-/// `s · odo + R(δ) · cam` — the part the odometry carried scaled by the run's speed scale, the
-/// part the camera measured rotated by its yaw on the robot (at `s = 1, δ = 0`, `z`'s position).
+/// How a factor's position measurement depends on the calibration node `(s, δ, k)`: it is
+/// `s · odo + k · R(δ) · cam` — the part the odometry carried scaled by the run's speed scale,
+/// the part the camera measured rotated by its yaw on the robot and scaled by the depth's scale
+/// (at `s = 1, δ = 0, k = 1`, `z`'s position).
 #[derive(Debug, Clone, Copy)]
 pub(crate) struct Cal {
     pub odo: nalgebra::Vector2<f64>,
@@ -111,6 +115,9 @@ pub struct Calibration {
     /// camera looks left of where it was thought to).
     pub camera_yaw_rad: f64,
     pub camera_yaw_sigma_rad: f64,
+    /// True range over the depth's (1: the depth is metric).
+    pub depth_scale: f64,
+    pub depth_scale_sigma: f64,
 }
 
 /// One relative-pose factor `i → j`: measurement, information, kind.
@@ -276,19 +283,20 @@ fn dock_factor(n: usize, cfg: &PoseGraphConfig, with_heading: bool) -> Factor {
     }
 }
 
-/// The calibration node `c`'s prior: `(1, 0, 0)` with σ `speed_scale_sigma` and
-/// `camera_yaw_sigma_deg`; a state whose σ is 0 is not estimated (held, see [`Graph::free`]).
+/// The calibration node `c`'s prior: `(1, 0, 1)` with σ `speed_scale_sigma`,
+/// `camera_yaw_sigma_deg` and `depth_scale_sigma`; a state whose σ is 0 is not estimated (held,
+/// see [`Graph::free`]).
 fn calibration_prior(c: usize, cfg: &crate::landmarks::LandmarkConfig) -> Factor {
     let info = |sigma: f64| if sigma > 0.0 { 1.0 / (sigma * sigma) } else { 1.0 };
     Factor {
         kind: FactorKind::Calibration,
         i: 0,
         j: c,
-        z: Vector3::new(1.0, 0.0, 0.0),
+        z: Vector3::new(1.0, 0.0, 1.0),
         info: Matrix3::from_diagonal(&Vector3::new(
             info(cfg.speed_scale_sigma),
             info(cfg.camera_yaw_sigma_deg.to_radians()),
-            1.0,
+            info(cfg.depth_scale_sigma),
         )),
         cal: None,
     }
@@ -338,12 +346,12 @@ fn linearize(
     }
     let (z, jc) = match (f.cal, cal) {
         (Some(p), Some(c)) => {
-            let [s, d, _] = x[c];
+            let [s, d, k] = x[c];
             let (sd, cd) = d.sin_cos();
-            let r = Matrix2::new(cd, -sd, sd, cd);
-            let zp = p.odo * s + r * p.cam;
-            // ∂e/∂s = −odo, ∂e/∂δ = −R'(δ)·cam
-            let dr = Matrix2::new(-sd, -cd, cd, -sd) * p.cam;
+            let rc = Matrix2::new(cd, -sd, sd, cd) * p.cam;
+            let zp = p.odo * s + rc * k;
+            // ∂e/∂s = −odo, ∂e/∂δ = −k·R'(δ)·cam, ∂e/∂k = −R(δ)·cam
+            let dr = Matrix2::new(-sd, -cd, cd, -sd) * p.cam * k;
             let mut jc = Matrix3::zeros();
             if free[0] {
                 jc[(0, 0)] = -p.odo.x;
@@ -353,11 +361,34 @@ fn linearize(
                 jc[(0, 1)] = -dr.x;
                 jc[(1, 1)] = -dr.y;
             }
+            if free[2] {
+                jc[(0, 2)] = -rc.x;
+                jc[(1, 2)] = -rc.y;
+            }
             (Vector3::new(zp.x, zp.y, f.z[2]), jc)
         }
         _ => (f.z, Matrix3::zeros()),
     };
-    let (e, ja, jb) = residual(&x[f.i], &x[f.j], &z);
+    let (mut e, mut ja, mut jb) = residual(&x[f.i], &x[f.j], &z);
+    let mut jc = jc;
+    if let (Some(_), Some(c)) = (f.cal, cal) {
+        // the position residual in the odometry's metres (divided by s): a solution shrunk
+        // with its scales as one would otherwise shrink every residual with it, a pull towards
+        // scale 0 that only the priors resist (and that biases s low, as regression to the
+        // mean does); so the global scale is the priors' to share, the ratios the data's
+        let inv = 1.0 / x[c][0];
+        for r in 0..2 {
+            for col in 0..3 {
+                ja[(r, col)] *= inv;
+                jb[(r, col)] *= inv;
+                jc[(r, col)] *= inv;
+            }
+            e[r] *= inv;
+            if free[0] {
+                jc[(r, 0)] -= e[r] * inv;
+            }
+        }
+    }
     (e, [ja, jb, jc])
 }
 
@@ -594,11 +625,15 @@ pub(crate) fn refine_nodes(
         let (init, lf) = landmark_factors(pb_poses, input, nodes, n, lm);
         x.extend(init);
         factors.extend(lf);
-        free = [lm.cfg.speed_scale_sigma > 0.0, lm.cfg.camera_yaw_sigma_deg > 0.0, false];
+        free = [
+            lm.cfg.speed_scale_sigma > 0.0,
+            lm.cfg.camera_yaw_sigma_deg > 0.0,
+            lm.cfg.depth_scale_sigma > 0.0,
+        ];
         if free.iter().any(|f| *f) {
             cal = Some(x.len());
             factors.push(calibration_prior(x.len(), lm.cfg));
-            x.push([1.0, 0.0, 0.0]);
+            x.push([1.0, 0.0, 1.0]);
         }
     }
     let n_landmarks = x.len() - n - usize::from(cal.is_some());
@@ -706,6 +741,8 @@ pub(crate) fn refine_nodes(
             speed_scale_sigma: sd(0),
             camera_yaw_rad: x[c][1],
             camera_yaw_sigma_rad: sd(1),
+            depth_scale: x[c][2],
+            depth_scale_sigma: sd(2),
         }
     });
     let weights = graph.weights(&x);
@@ -823,16 +860,16 @@ mod tests {
     #[test]
     fn calibration_jacobians_match_central_differences() {
         let f = with_cal(factor(FactorKind::Landmark, 0, 1));
-        let x = vec![[0.3, -0.2, 0.7], [1.1, 0.4, 0.0], [0.9, 0.05, 0.0]];
-        let all = [true, true, false];
+        let x = vec![[0.3, -0.2, 0.7], [1.1, 0.4, 0.0], [0.9, 0.05, 1.08]];
+        let all = [true, true, true];
         let (e0, jac) = linearize(&f, &x, Some(2), all);
         // at s = 1, δ = 0 the measurement is z
         let (e1, _, _) = residual(&x[0], &x[1], &f.z);
-        let (e_ref, _) = linearize(&f, &[x[0], x[1], [1.0, 0.0, 0.0]], Some(2), all);
+        let (e_ref, _) = linearize(&f, &[x[0], x[1], [1.0, 0.0, 1.0]], Some(2), all);
         assert!((e_ref - e1).norm() < 1e-12);
         assert!(e0.norm() > 0.0);
         let h = 1e-6;
-        for (node, a) in [(0, 0), (0, 2), (1, 1), (2, 0), (2, 1)] {
+        for (node, a) in [(0, 0), (0, 2), (1, 1), (2, 0), (2, 1), (2, 2)] {
             let (mut p, mut m) = (x.clone(), x.clone());
             p[node][a] += h;
             m[node][a] -= h;
@@ -856,16 +893,16 @@ mod tests {
             factor(FactorKind::Odometry, 2, 3),
             factor(FactorKind::Dock, 0, 3),
             with_cal(factor(FactorKind::Landmark, 1, 3)),
-            Factor { z: Vector3::new(1.0, 0.0, 0.0), ..factor(FactorKind::Calibration, 0, 4) },
+            Factor { z: Vector3::new(1.0, 0.0, 1.0), ..factor(FactorKind::Calibration, 0, 4) },
         ];
         let x = vec![
             [0.0, 0.0, 0.0],
             [1.0, 0.2, 0.3],
             [1.5, 1.0, 1.2],
             [0.4, 0.9, 2.5],
-            [1.1, 0.03, 0.0],
+            [1.1, 0.03, 0.95],
         ];
-        let (cal, free) = (Some(4), [true, true, false]);
+        let (cal, free) = (Some(4), [true, true, true]);
         let graph = Graph { factors: &factors, robust: Robust::Cauchy, scale: 1.0, cal, free };
         let pattern = Pattern::new(&[1, 2, 3, 4], &factors, cal);
         let (off, rows) = pattern.csc();

@@ -64,8 +64,16 @@ pub struct LandmarkConfig {
     /// errors run 0.7–1.2).
     pub speed_scale_sigma: f64,
     /// σ of the prior on the camera's yaw on the robot beyond its extrinsic, degrees; 0: not
-    /// estimated. Default 2.
+    /// estimated. Default 0: on the held-out runs it took up the network's offset between the
+    /// heading and the direction of travel (4–10° on runs whose camera has none) and made the
+    /// map worse (README, Table II).
     pub camera_yaw_sigma_deg: f64,
+    /// σ of the prior on the depth's scale over the run (true range over the depth's) around
+    /// 1; 0: not estimated (the depth is taken as metric). The landmarks measure only the ratio
+    /// of the speed scale to this one; the two priors share the run's one scale between the
+    /// odometry and the depth. Default 0.1 (a monocular metric depth model's bias in one scene;
+    /// the simulator's realistic depth has none, and on it 0 maps 0.04 m better: README).
+    pub depth_scale_sigma: f64,
 }
 
 impl Default for LandmarkConfig {
@@ -83,7 +91,8 @@ impl Default for LandmarkConfig {
             max_depth_m: 6.0,
             node_rate_hz: 1.0,
             speed_scale_sigma: 0.2,
-            camera_yaw_sigma_deg: 2.0,
+            camera_yaw_sigma_deg: 0.0,
+            depth_scale_sigma: 0.1,
         }
     }
 }
@@ -103,7 +112,7 @@ pub struct Sighting {
 impl LandmarkConfig {
     /// Checks every number.
     pub fn validate(&self) -> Result<(), crate::LoopClosureError> {
-        let checks: [(&'static str, f64, bool); 9] = [
+        let checks: [(&'static str, f64, bool); 10] = [
             ("landmarks.max_depth_m", self.max_depth_m, self.max_depth_m > 0.0),
             ("landmarks.node_rate_hz", self.node_rate_hz, self.node_rate_hz >= 0.0),
             ("landmarks.bearing_sigma_deg", self.bearing_sigma_deg, self.bearing_sigma_deg > 0.0),
@@ -111,6 +120,7 @@ impl LandmarkConfig {
             ("landmarks.range_sigma_min_m", self.range_sigma_min_m, self.range_sigma_min_m > 0.0),
             ("landmarks.gate", self.gate, self.gate > 0.0),
             ("landmarks.speed_scale_sigma", self.speed_scale_sigma, self.speed_scale_sigma >= 0.0),
+            ("landmarks.depth_scale_sigma", self.depth_scale_sigma, self.depth_scale_sigma >= 0.0),
             (
                 "landmarks.camera_yaw_sigma_deg",
                 self.camera_yaw_sigma_deg,

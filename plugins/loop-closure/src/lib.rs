@@ -197,9 +197,10 @@ pub struct Report {
     pub landmarks: usize,
     pub landmark_sightings: usize,
     pub landmark_outliers: usize,
-    /// With landmarks: the run's speed scale and the camera's yaw on the robot, estimated in
-    /// the graph (`landmarks.speed_scale_sigma`, `landmarks.camera_yaw_sigma_deg`) and applied
-    /// to the refined poses.
+    /// With landmarks: the run's speed scale, the camera's yaw on the robot and the depth's
+    /// scale, estimated in the graph (`landmarks.speed_scale_sigma`, `camera_yaw_sigma_deg`,
+    /// `depth_scale_sigma`): the speed scale applied to the refined poses, the others handed to
+    /// the mapping with them.
     pub calibration: Option<Calibration>,
 }
 
@@ -256,6 +257,8 @@ impl Report {
             speed_scale_sigma: self.calibration.map_or(0.0, |c| c.speed_scale_sigma),
             camera_yaw_rad: self.calibration.map_or(0.0, |c| c.camera_yaw_rad),
             camera_yaw_sigma_rad: self.calibration.map_or(0.0, |c| c.camera_yaw_sigma_rad),
+            depth_scale: self.calibration.map_or(0.0, |c| c.depth_scale),
+            depth_scale_sigma: self.calibration.map_or(0.0, |c| c.depth_scale_sigma),
         }
     }
 }

@@ -168,6 +168,7 @@ impl LoopClosureStage {
             poses: refined.poses,
             refined: true,
             camera_yaw_rad: r.calibration.map_or(0.0, |c| c.camera_yaw_rad),
+            depth_scale: r.calibration.map_or(0.0, |c| c.depth_scale),
         };
         out.publish(&names::TRAJECTORY_REFINED, t_ns, &msg)
     }

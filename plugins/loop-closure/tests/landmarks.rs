@@ -43,7 +43,7 @@ fn sightings(truth: &[(f64, f64, f64, f64)]) -> (Vec<Sighting>, Vec<usize>) {
     (out, truth_of)
 }
 
-/// Landmarks on, their σ those of these sightings (1 cm).
+/// Landmarks on, their σ those of these sightings (1 cm), their depth metric.
 fn cfg() -> LoopClosureConfig {
     LoopClosureConfig {
         landmarks: LandmarkConfig {
@@ -51,6 +51,7 @@ fn cfg() -> LoopClosureConfig {
             bearing_sigma_deg: 0.5,
             range_sigma_rel: 0.01,
             range_sigma_min_m: 0.01,
+            depth_scale_sigma: 0.0,
             ..LandmarkConfig::default()
         },
         ..LoopClosureConfig::default()
@@ -144,7 +145,9 @@ fn landmarks_estimate_the_speed_scale_and_the_camera_yaw() {
     let (s, _) = sightings(&t);
     let r_cam = nalgebra::Rotation2::new(-CAMERA_YAW_DEG.to_radians());
     let s: Vec<Sighting> = s.into_iter().map(|x| Sighting { point: r_cam * x.point, ..x }).collect();
-    let r = refine_with(&est, &s, &cfg()).unwrap();
+    let mut with = cfg();
+    with.landmarks.camera_yaw_sigma_deg = 2.0;
+    let r = refine_with(&est, &s, &with).unwrap();
     let (rms, max) = common::errors(&r.poses, &truth);
     let c = r.report.calibration.expect("estimated");
     println!("with the states: {rms:.4} m (max {max:.4}), {c:?}");
@@ -161,6 +164,16 @@ fn landmarks_estimate_the_speed_scale_and_the_camera_yaw() {
     assert!(c.camera_yaw_sigma_rad > 0.0, "{c:?}");
     assert!(rms < 0.06 && max < 0.12, "RMS {rms} m, max {max} m");
     assert!(rms < rms_off / 2.0, "{rms} m with the states, {rms_off} m without");
+    // with the depth's scale unknown too, the landmarks measure only the ratio of the two
+    // scales; the priors share it (σ 0.2 and 0.1: most of it goes to the speed)
+    let mut both = with.clone();
+    both.landmarks.depth_scale_sigma = 0.1;
+    let r = refine_with(&est, &s, &both).unwrap();
+    let c = r.report.calibration.expect("estimated");
+    println!("with the depth's scale: {c:?}");
+    assert!((c.speed_scale / c.depth_scale - 1.0 / SHORT).abs() < 0.01, "{c:?}");
+    assert!(c.speed_scale > 1.1 && c.depth_scale < 1.0, "{c:?}");
+    assert!(c.depth_scale_sigma > 0.0);
 }
 
 #[test]

@@ -85,8 +85,10 @@ struct RunMap {
     run_id: String,
     recs: Vec<Rec>,
     refined: Option<Vec<Pose>>,
-    /// The camera's yaw beyond its extrinsic that the refinement estimated (landmarks), rad.
+    /// The camera's yaw beyond its extrinsic that the refinement estimated (landmarks), rad,
+    /// and the depth's scale (1: metric).
     camera_yaw: f64,
+    depth_scale: f64,
     ended: bool,
     mapped_since_publish: u32,
     /// Captures since the last incremental map (their trigger).
@@ -182,6 +184,7 @@ impl MappingStage {
             recs: Vec::new(),
             refined: None,
             camera_yaw: 0.0,
+            depth_scale: 1.0,
             ended: false,
             mapped_since_publish: 0,
             received_since_publish: 0,
@@ -328,7 +331,8 @@ impl MappingStage {
             for (name, pt) in o {
                 obs.push(Observation {
                     name: name.clone(),
-                    point: t * pt,
+                    // the ranges scaled about the camera (the optical frame's origin)
+                    point: t * Point3::from(pt.coords * run.depth_scale),
                     capture: rec.id,
                     weight: 1.0,
                 });
@@ -486,6 +490,12 @@ impl Stage for MappingStage {
                         self.runs[i].refined = Some(t.poses.iter().map(Pose::from).collect());
                         self.runs[i].camera_yaw =
                             if t.camera_yaw_rad.is_finite() { t.camera_yaw_rad } else { 0.0 };
+                        self.runs[i].depth_scale =
+                            if t.depth_scale.is_finite() && t.depth_scale > 0.0 {
+                                t.depth_scale
+                            } else {
+                                1.0
+                            };
                         self.collect();
                         let id = t.run_id.clone();
                         self.publish(&id, out)?;
