@@ -328,6 +328,28 @@ pub fn refine_with(
     sightings: &[landmarks::Sighting],
     cfg: &LoopClosureConfig,
 ) -> Result<Refined, LoopClosureError> {
+    refine_run(poses, sightings, cfg, None)
+}
+
+/// A run that did not end on its dock (`end_kind`: the segmenter's `ended` or `aborted`): no
+/// dock return to test or apply; with `cfg.landmarks.enabled` and sightings, [`refine_with`]'s
+/// landmarks alone correct it, else it is handed back unchanged (decision `not-closed`).
+pub fn refine_away(
+    poses: &[pb::Pose2D],
+    sightings: &[landmarks::Sighting],
+    cfg: &LoopClosureConfig,
+    end_kind: &str,
+) -> Result<Refined, LoopClosureError> {
+    refine_run(poses, sightings, cfg, Some(end_kind))
+}
+
+/// [`refine_with`], or [`refine_away`] for a run that ended `away` (its end kind).
+fn refine_run(
+    poses: &[pb::Pose2D],
+    sightings: &[landmarks::Sighting],
+    cfg: &LoopClosureConfig,
+    away: Option<&str>,
+) -> Result<Refined, LoopClosureError> {
     let started = Instant::now();
     cfg.validate()?;
     check_input(poses)?;
@@ -336,7 +358,16 @@ pub fn refine_with(
         Method::Mlp => cfg.mlp.yaw_closure_weight > 0.0,
         Method::PoseGraph => cfg.pose_graph.dock_yaw,
     };
-    let verdict = dock::test_dock_return(poses, &cfg.dock_test, &cfg.pose_graph, want_heading);
+    let verdict = match away {
+        None => dock::test_dock_return(poses, &cfg.dock_test, &cfg.pose_graph, want_heading),
+        Some(kind) => Verdict {
+            tests: Vec::new(),
+            decision: Decision::NotClosed,
+            drift_rad: 0.0,
+            predicted_drift_rad: None,
+            reason: format!("the run {kind}, not on its dock: no dock return to test"),
+        },
+    };
     let gap = |a: &P3, b: &P3| (a.x - b.x).hypot(a.y - b.y);
     let n = input.len();
     let mut report = Report {

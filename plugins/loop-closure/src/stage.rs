@@ -13,7 +13,8 @@
 //!
 //! With `[landmarks] enabled`, the stage also reads the captures, the camera's calibration and
 //! their names and depth (recorded, or the perception stage's), and refines each docked run with
-//! its products as landmarks ([`crate::refine_with`], [`crate::landmarks`]).
+//! its products as landmarks ([`crate::refine_with`], [`crate::landmarks`]) — and each run that
+//! ended away from its dock too, with the landmarks alone ([`crate::refine_away`]).
 //!
 //! A refinement that fails is a rejected event ([`StageError::Sample`]): the stage goes on.
 //! Memory stays bounded: a run is forgotten once handled (its id kept in a short list, so that
@@ -113,12 +114,13 @@ impl LoopClosureStage {
         self.done.push_back(run_id.to_string());
     }
 
-    /// Tests, refines and publishes when both halves of a docked run are in: the run report
-    /// on `closure` always, the refined trajectory when a constraint was applied.
+    /// Tests, refines and publishes when both halves of a run are in (a docked run, or with
+    /// landmarks any): the run report on `closure` always, the refined trajectory when a
+    /// constraint was applied.
     fn try_close(&mut self, run_id: &str, out: &mut Outputs) -> Result<(), StageError> {
         let Some(i) = self.pending.iter().position(|p| p.run_id == run_id) else { return Ok(()) };
         let p = &self.pending[i];
-        let (Some(_), Some((RunKind::Docked, t_ns))) = (&p.poses, p.end) else { return Ok(()) };
+        let (Some(_), Some((kind, t_ns))) = (&p.poses, p.end) else { return Ok(()) };
         let poses = self.pending.remove(i).and_then(|p| p.poses).unwrap_or_default();
         self.mark_done(run_id);
         self.take_sightings();
@@ -127,8 +129,12 @@ impl LoopClosureStage {
             None => Vec::new(),
         };
         seen.sort_by_key(|s| (s.t_ns, s.capture));
-        let end_kind = RunKind::Docked.as_str();
-        let refined = match crate::refine_with(&poses, &seen, &self.config) {
+        let end_kind = kind.as_str();
+        let refined = match kind {
+            RunKind::Docked => crate::refine_with(&poses, &seen, &self.config),
+            _ => crate::refine_away(&poses, &seen, &self.config, end_kind),
+        };
+        let refined = match refined {
             Ok(r) => r,
             Err(e) => {
                 tracing::warn!(run = run_id, "loop closure failed: {e}");
@@ -235,7 +241,8 @@ impl Stage for LoopClosureStage {
                 Ok(())
             }
             Event::Run(r) if r.kind.is_end() => {
-                if r.kind != RunKind::Docked {
+                // without landmarks a run that did not dock has nothing to close
+                if r.kind != RunKind::Docked && self.feed.is_none() {
                     if !self.done.iter().any(|d| d == r.run_id) {
                         let reason = format!(
                             "run {} ({}): not at rest near its start, no closure",

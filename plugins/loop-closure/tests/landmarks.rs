@@ -197,6 +197,27 @@ fn landmarks_alone_correct_a_run_that_did_not_come_back() {
     assert!(!plain.report.applied());
 }
 
+/// A run the segmenter says did not end docked (`ended`): even back at its start, no dock
+/// constraint is tested or applied; the landmarks alone correct it.
+#[test]
+fn a_run_that_ended_away_is_corrected_by_the_landmarks_alone() {
+    let t = common::truth(ROWS, 10.0);
+    let truth = common::to_pb(&t, 1e-3);
+    let est = common::to_pb(&common::drifted(&t, DRIFT_DEG), 1e-3);
+    let (s, _) = sightings(&t);
+    let r = piggyback_loop_closure::refine_away(&est, &s, &cfg(), "ended").unwrap();
+    assert_eq!(r.report.verdict.decision, Decision::NotClosed);
+    assert!(r.report.verdict.tests.is_empty() && r.report.dock_residual.is_none());
+    assert!(r.report.verdict.reason.contains("ended"), "{}", r.report.verdict.reason);
+    assert!(r.report.applied() && r.report.landmarks >= 18, "{:?}", r.report);
+    let (open, _) = common::errors(&est, &truth);
+    let (rms, _) = common::errors(&r.poses, &truth);
+    assert!(rms < open / 4.0, "landmarks alone {rms} m against {open} m open");
+    let plain = piggyback_loop_closure::refine_away(&est, &[], &cfg(), "ended").unwrap();
+    assert!(!plain.report.applied());
+    assert_eq!(plain.poses, est);
+}
+
 #[test]
 fn a_pb_pose_without_covariance_still_associates() {
     let t = common::truth(2, 5.0);
