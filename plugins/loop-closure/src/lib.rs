@@ -90,15 +90,19 @@
 //! and the pose graph gets a node per product seen in at least two captures and a factor per
 //! sighting (range–bearing, under the same robust loss), associated by name and a Mahalanobis
 //! gate on the odometry, then once more on the corrected path. They refine a docked run with
-//! the dock's constraints, and alone where the dock tests reject the return (a robot parked
-//! facing another way). On the synthetic 10-minute run below with a product every few metres,
-//! seen to 1 cm (`tests/landmarks.rs`): RMS 0.94 m open, 0.042 m with the dock, 0.040 m with
-//! the dock and the landmarks; cut before it returns (no dock), 0.95 m open and 0.055 m with
-//! the landmarks alone. The graph's nodes are thinned to `node_rate_hz` and eliminated in time
-//! order, each landmark after the last node that sees it (fill-in): a 41-minute held-out run
-//! with 212 landmarks and 2205 sightings solves in 14.7 s (debug build), short of the issue's
-//! 2 s. Not yet: the per-run speed scale and the camera's yaw as states, a live incremental
-//! solve (issue 25).
+//! the dock's constraints, alone where the dock tests reject the return (a robot parked facing
+//! another way), and alone a run that ended away from its dock ([`refine_away`]). With them
+//! the graph also estimates the run's speed scale and the depth's scale (and, off by default,
+//! the camera's yaw): [`graph`]'s calibration node, reported in the closure report. On the
+//! synthetic 10-minute run below with a product every few metres, seen to 1 cm
+//! (`tests/landmarks.rs`): RMS 0.94 m open, 0.042 m with the dock, 0.045 m with the dock and
+//! the landmarks; cut before it returns (no dock), 0.95 m open and 0.055 m with the landmarks
+//! alone; with the odometry's distances 15 % short too, 0.20 m without the speed scale and
+//! 0.034 m with it (found 1.178 for 1.176). The graph's nodes are thinned to `node_rate_hz`
+//! and eliminated in time order, each landmark after the last node that sees it (fill-in), the
+//! calibration node last: the full solve of a 30-minute run takes 0.84 s, of an hour 4.4 s
+//! (release, `cargo bench -p piggyback-loop-closure --bench landmarks`). Not yet: a live
+//! incremental solve (issue 25).
 //!
 //! # What they achieve (tests/synthetic.rs, benches/refine.rs)
 //!
