@@ -120,9 +120,10 @@ impl Stage for TruthPoses {
 }
 
 /// The rows the README's Table II shows: the baseline, the paper's RAE-LC (K = 5), the
-/// default config (heading-frame network + pose graph, when `heading_model` is given), the same
-/// with the products as landmarks of the graph, and the ground truth; each closure with `closure`'s settings (the config's loop-closure stage) and
-/// its row's method.
+/// heading-frame network + pose graph (when `heading_model` is given), the same with the
+/// products as landmarks of the graph (the default config), and the ground truth; each closure
+/// with `closure`'s settings (the config's loop-closure stage), its row's method, and the
+/// landmarks on only in their row.
 pub fn table_ii_rows(
     heading_model: Option<PathBuf>,
     closure: &piggyback_loop_closure::LoopClosureConfig,
@@ -148,17 +149,17 @@ pub fn table_ii_rows(
     if let Some(m) = heading_model {
         let method = EvalMethod::heading_frame(m);
         rows.push(MappingRow {
-            label: format!("{} + pose graph (the default config)", method.label),
+            label: format!("{} + pose graph", method.label),
             poses: PoseSource::Odometry {
                 closure: with(ClosureRow::pose_graph("pose graph")),
                 method: Box::new(method.clone()),
             },
         });
-        // the products as landmarks of the same graph (issue 25)
+        // the products as landmarks of the same graph (issue 25): the shipped default
         let mut landmarks = ClosureRow::pose_graph("pose graph + landmarks").with_settings(closure);
         landmarks.config.landmarks.enabled = true;
         rows.push(MappingRow {
-            label: format!("{} + pose graph + landmarks", method.label),
+            label: format!("{} + pose graph + landmarks (the default config)", method.label),
             poses: PoseSource::Odometry {
                 closure: Some(Box::new(landmarks)),
                 method: Box::new(method),

@@ -64,9 +64,12 @@ pub struct ClosureRow {
 
 impl ClosureRow {
     /// This row with `base`'s settings (the config file's loop-closure stage: dock tests,
-    /// robust loss, …) and its own method.
+    /// robust loss, the landmarks' settings, …), its own method, and the landmarks off (the
+    /// row with them is [`EvalMethod::with_landmarks`]'s).
     pub fn with_settings(mut self, base: &LoopClosureConfig) -> Self {
-        self.config = LoopClosureConfig { method: self.config.method, ..base.clone() };
+        let mut config = LoopClosureConfig { method: self.config.method, ..base.clone() };
+        config.landmarks.enabled = false;
+        self.config = config;
         self
     }
 

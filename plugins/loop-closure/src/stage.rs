@@ -161,6 +161,10 @@ impl LoopClosureStage {
             gap_after_m = r.gap_after_m,
             final_loss = r.final_loss,
             down_weighted = r.down_weighted,
+            landmarks = r.landmarks,
+            landmark_sightings = r.landmark_sightings,
+            speed_scale = r.calibration.map_or(1.0, |c| c.speed_scale),
+            depth_scale = r.calibration.map_or(1.0, |c| c.depth_scale),
             elapsed_s = r.elapsed_s,
             "loop closure: {}",
             r.verdict.reason
