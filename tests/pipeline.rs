@@ -182,12 +182,15 @@ fn live_and_replay_give_the_same_bytes_for_every_stage_on_the_demo() {
 fn live_and_replay_give_the_same_bytes_with_products_as_landmarks() {
     let dir = tempfile::tempdir().unwrap();
     let demo = root().join("data/demo.mcap");
-    let stages = default_stages(dir.path()).replacen(
-        "method = \"pose-graph\"",
-        "method = \"pose-graph\"\n[stages.config.landmarks]\nenabled = true",
-        1,
-    );
-    assert!(stages.contains("[stages.config.landmarks]"));
+    // the default config's loop closure has them
+    let stages = default_stages(dir.path());
+    let parsed: toml::Table = toml::from_str(&stages).unwrap();
+    let lc = parsed["stages"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|s| s["kind"].as_str() == Some("loop-closure"));
+    assert_eq!(lc.unwrap()["config"]["landmarks"]["enabled"].as_bool(), Some(true), "{stages}");
     let cfg = write_config_with(dir.path(), "landmarks", &demo, "max", None, 20000, &stages);
     run_daemon(&cfg, dir.path());
     let out = dir.path().join("replayed");
@@ -883,7 +886,7 @@ fn the_captioner_down_for_a_whole_run_loses_no_pose_and_no_capture() {
     let queue = dir.path().join("queue");
     let captioner = format!(
         "names = \"captioner\"\nanswer_wait_s = 4.0\n{}connect_timeout_s = 0.5\nbackoff_initial_s = 0.2\nbackoff_max_s = 1.0",
-        captioner_at(&format!("127.0.0.1:{down}"), &queue)
+        captioner_at(format!("127.0.0.1:{down}"), &queue)
     );
     let stages = with_perception(&default_stages(dir.path()), &captioner, true, false);
     let cfg = write_config_with(dir.path(), "captdown", &demo, "max", None, 3000, &stages);

@@ -786,7 +786,8 @@ fn real_main(cli: Cli) -> anyhow::Result<u8> {
                 methods = methods.into_iter().map(|m| m.with_closures_from(&lc)).collect();
                 if landmarks {
                     let (capture, _) = mapping_configs(&daemon, config.as_deref())?;
-                    methods = methods.into_iter().map(|m| m.with_landmarks(&lc, &capture)).collect();
+                    methods =
+                        methods.into_iter().map(|m| m.with_landmarks(&lc, &capture)).collect();
                 }
             }
             // The runs as the daemon with this config (or the built-in one) segments them.

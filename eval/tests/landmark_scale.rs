@@ -45,7 +45,8 @@ impl Stage for TrueOdometry {
             Event::Run(r) => {
                 let poses = std::mem::take(&mut self.poses);
                 let t_ns = poses.last().map_or(0, |p| p.t_ns);
-                let t = pb::Trajectory { run_id: r.run_id.to_string(), poses, ..Default::default() };
+                let t =
+                    pb::Trajectory { run_id: r.run_id.to_string(), poses, ..Default::default() };
                 out.publish(&names::TRAJECTORY, t_ns, &t)
             }
             _ => Ok(()),
@@ -72,10 +73,8 @@ fn closure_report(rec: &std::path::Path, cfg: LoopClosureConfig) -> pb::ClosureR
 fn on_true_poses_the_speed_scale_is_one() {
     let dir = tempfile::tempdir().unwrap();
     let rec = dir.path().join("realistic.mcap");
-    let mut sim = piggyback_sim::SimConfig::new(
-        piggyback_sim::store::builtin("small-shop").unwrap(),
-        7,
-    );
+    let mut sim =
+        piggyback_sim::SimConfig::new(piggyback_sim::store::builtin("small-shop").unwrap(), 7);
     sim.minutes = Some(6.0);
     sim.perception = piggyback_sim::perceive::PerceptionSpec::Realistic;
     sim.camera = piggyback_sim::sim::CameraConfig {

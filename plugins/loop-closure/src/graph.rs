@@ -577,12 +577,7 @@ fn values(pattern: &Pattern, blocks: &[Vec<Matrix3<f64>>], lambda: f64, out: &mu
 /// (a 40-minute run of the held-out set: 79 s for 20 iterations, against a fraction of a second).
 /// The calibration node `cal`, which every odometry and landmark factor touches, comes last: it
 /// fills only its own rows.
-fn elimination_order(
-    n: usize,
-    total: usize,
-    factors: &[Factor],
-    cal: Option<usize>,
-) -> Vec<usize> {
+fn elimination_order(n: usize, total: usize, factors: &[Factor], cal: Option<usize>) -> Vec<usize> {
     let mut last = vec![0usize; total];
     for f in factors.iter().filter(|f| f.kind == FactorKind::Landmark) {
         last[f.j] = last[f.j].max(f.i);
@@ -873,8 +868,8 @@ mod tests {
             let (mut p, mut m) = (x.clone(), x.clone());
             p[node][a] += h;
             m[node][a] -= h;
-            let fd = (linearize(&f, &p, Some(2), all).0 - linearize(&f, &m, Some(2), all).0)
-                / (2.0 * h);
+            let fd =
+                (linearize(&f, &p, Some(2), all).0 - linearize(&f, &m, Some(2), all).0) / (2.0 * h);
             assert!((fd - jac[node].column(a)).norm() < 1e-8, "node {node} col {a}: {fd}");
         }
         let (_, held) = linearize(&f, &x, Some(2), [true, false, false]);

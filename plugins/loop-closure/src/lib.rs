@@ -84,7 +84,7 @@
 //! applied, and the run report ([`Report::to_pb`], published on `closure`) says which test
 //! failed with its numbers.
 //!
-//! # Products as landmarks ([`landmarks`], off by default)
+//! # Products as landmarks ([`landmarks`]; off in [`LoopClosureConfig::default`], on in the shipped config)
 //!
 //! With `[landmarks] enabled` the stage also reads the run's captures and their names and depth,
 //! and the pose graph gets a node per product seen in at least two captures and a factor per

@@ -39,6 +39,8 @@ struct Pending {
     poses: Option<Vec<pb::Pose2D>>,
     /// The run's end: kind and time.
     end: Option<(RunKind, u64)>,
+    /// Why it ended (the segmenter's reason).
+    end_reason: String,
 }
 
 /// The daemon stage: `trajectory` (or `trajectory_smoothed`) in, `trajectory_refined` out.
@@ -102,7 +104,12 @@ impl LoopClosureStage {
                 "loop closure: forgot a run that never got both its trajectory and its end"
             );
         }
-        self.pending.push_back(Pending { run_id: run_id.to_string(), poses: None, end: None });
+        self.pending.push_back(Pending {
+            run_id: run_id.to_string(),
+            poses: None,
+            end: None,
+            end_reason: String::new(),
+        });
         self.pending.back_mut()
     }
 
@@ -121,6 +128,7 @@ impl LoopClosureStage {
         let Some(i) = self.pending.iter().position(|p| p.run_id == run_id) else { return Ok(()) };
         let p = &self.pending[i];
         let (Some(_), Some((kind, t_ns))) = (&p.poses, p.end) else { return Ok(()) };
+        let end_reason = p.end_reason.clone();
         let poses = self.pending.remove(i).and_then(|p| p.poses).unwrap_or_default();
         self.mark_done(run_id);
         self.take_sightings();
@@ -149,6 +157,13 @@ impl LoopClosureStage {
                 return Err(StageError::sample(e));
             }
         };
+        if kind != RunKind::Docked && !refined.report.applied() {
+            // nothing to close and no landmarks to correct it by: as without landmarks
+            let reason = format!("{}; no landmarks", away_reason(kind, &end_reason));
+            tracing::info!(run = run_id, "loop closure skipped: {reason}");
+            let report = crate::skipped_report(run_id, t_ns, end_kind, self.config.method, reason);
+            return out.publish(&names::CLOSURE, t_ns, &report);
+        }
         let r = &refined.report;
         tracing::info!(
             run = run_id,
@@ -248,11 +263,7 @@ impl Stage for LoopClosureStage {
                 // without landmarks a run that did not dock has nothing to close
                 if r.kind != RunKind::Docked && self.feed.is_none() {
                     if !self.done.iter().any(|d| d == r.run_id) {
-                        let reason = format!(
-                            "run {} ({}): not at rest near its start, no closure",
-                            r.kind.as_str(),
-                            r.reason
-                        );
+                        let reason = away_reason(r.kind, r.reason);
                         tracing::info!(run = r.run_id, "loop closure skipped: {reason}");
                         self.mark_done(r.run_id);
                         let report = crate::skipped_report(
@@ -268,6 +279,7 @@ impl Stage for LoopClosureStage {
                 }
                 if let Some(p) = self.entry(r.run_id) {
                     p.end = Some((r.kind, r.t_ns));
+                    p.end_reason = r.reason.to_string();
                     self.try_close(r.run_id, out)?;
                 }
                 Ok(())
@@ -275,6 +287,11 @@ impl Stage for LoopClosureStage {
             _ => Ok(()),
         }
     }
+}
+
+/// Why a run that did not end docked is not closed.
+fn away_reason(kind: RunKind, why: &str) -> String {
+    format!("run {} ({why}): not at rest near its start, no closure", kind.as_str())
 }
 
 #[cfg(test)]

@@ -144,7 +144,8 @@ fn landmarks_estimate_the_speed_scale_and_the_camera_yaw() {
     // the camera looks 2° left of where it is thought to: a product appears 2° to the right
     let (s, _) = sightings(&t);
     let r_cam = nalgebra::Rotation2::new(-CAMERA_YAW_DEG.to_radians());
-    let s: Vec<Sighting> = s.into_iter().map(|x| Sighting { point: r_cam * x.point, ..x }).collect();
+    let s: Vec<Sighting> =
+        s.into_iter().map(|x| Sighting { point: r_cam * x.point, ..x }).collect();
     let mut with = cfg();
     with.landmarks.camera_yaw_sigma_deg = 2.0;
     let r = refine_with(&est, &s, &with).unwrap();

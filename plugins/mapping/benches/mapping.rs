@@ -101,7 +101,8 @@ fn input() -> Input {
         ));
         poses.push(pb::Pose2D { y: pose.y + 0.2, frame_id: "map".into(), ..pose });
     }
-    let refined = pb::Trajectory { run_id: "bench".into(), poses, refined: true, ..Default::default() };
+    let refined =
+        pb::Trajectory { run_id: "bench".into(), poses, refined: true, ..Default::default() };
     Input { info, frames, refined }
 }
 

@@ -294,17 +294,10 @@ fn the_stage_maps_live_then_refines_with_the_loop_closed_poses() {
     }
     // a refinement that found the camera 0.1 rad left of its extrinsic, and each heading 0.1 rad
     // right of where the map says (what the two trade): the products are placed with both
-    let turned: Vec<pb::Pose2D> = refined
-        .poses
-        .iter()
-        .map(|p| pb::Pose2D { yaw: p.yaw - 0.1, ..p.clone() })
-        .collect();
+    let turned: Vec<pb::Pose2D> =
+        refined.poses.iter().map(|p| pb::Pose2D { yaw: p.yaw - 0.1, ..p.clone() }).collect();
     for (camera_yaw_rad, within) in [(0.1, true), (0.0, false)] {
-        let t = pb::Trajectory {
-            poses: turned.clone(),
-            camera_yaw_rad,
-            ..refined.clone()
-        };
+        let t = pb::Trajectory { poses: turned.clone(), camera_yaw_rad, ..refined.clone() };
         let out = h.output(&names::TRAJECTORY_REFINED, 9_200_000_000, &t).unwrap();
         let map: pb::ObjectMap = out[0].decode().unwrap();
         for (name, truth) in products() {

@@ -756,7 +756,7 @@ mod tests {
         fn on_event(&mut self, event: &Event<'_>, out: &mut Outputs) -> Result<(), StageError> {
             if let Event::Imu(s) = event {
                 self.n += 1;
-                if self.n % 5 == 0 {
+                if self.n.is_multiple_of(5) {
                     self.out.push_back((out.key_ns(), s.t_ns, false));
                     self.ask.send((out.key_ns(), s.t_ns)).map_err(StageError::fatal)?;
                 }
@@ -818,8 +818,7 @@ mod tests {
             let inputs = (1..=200u64)
                 .map(|i| Input::Imu(ImuSample { t_ns: i * 20_000_000, ..Default::default() }));
             p.run_inputs(&RunSpec::new("r"), inputs).unwrap();
-            let got = seen.lock().unwrap().clone();
-            got
+            seen.lock().unwrap().clone()
         };
         let at_once = order(0);
         // every answer right after the sample that asked, before the next sample
