@@ -778,10 +778,10 @@ fn real_main(cli: Cli) -> anyhow::Result<u8> {
                     methods.push(m.with_heading_prior());
                 }
             }
+            let daemon = load_config(config.as_deref())?;
             if !no_loop_closure {
                 // the closure rows with the config's loop-closure settings (dock tests, robust
                 // loss), each with its row's method
-                let daemon = load_config(config.as_deref())?;
                 let lc = loop_closure_config(&daemon, config.as_deref())?;
                 methods = methods.into_iter().map(|m| m.with_closures_from(&lc)).collect();
                 if landmarks {
@@ -791,7 +791,7 @@ fn real_main(cli: Cli) -> anyhow::Result<u8> {
                 }
             }
             // The runs as the daemon with this config (or the built-in one) segments them.
-            let segmentation = load_config(config.as_deref())?.runs;
+            let segmentation = daemon.runs;
             let ec = piggyback_eval::EvalConfig {
                 grids_m: grid.clone(),
                 dump_dir: dump.clone(),

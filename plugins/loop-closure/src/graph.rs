@@ -347,11 +347,10 @@ fn linearize(
     let (z, jc) = match (f.cal, cal) {
         (Some(p), Some(c)) => {
             let [s, d, k] = x[c];
-            let (sd, cd) = d.sin_cos();
-            let rc = Matrix2::new(cd, -sd, sd, cd) * p.cam;
+            let rc = rot_t(d).transpose() * p.cam;
             let zp = p.odo * s + rc * k;
-            // ∂e/∂s = −odo, ∂e/∂δ = −k·R'(δ)·cam, ∂e/∂k = −R(δ)·cam
-            let dr = Matrix2::new(-sd, -cd, cd, -sd) * p.cam * k;
+            // ∂e/∂s = −odo, ∂e/∂δ = −k·R'(δ)·cam (R(δ)·cam turned a quarter), ∂e/∂k = −R(δ)·cam
+            let dr = nalgebra::Vector2::new(-rc.y, rc.x) * k;
             let mut jc = Matrix3::zeros();
             if free[0] {
                 jc[(0, 0)] = -p.odo.x;

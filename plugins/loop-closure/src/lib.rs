@@ -95,7 +95,7 @@
 //! the graph also estimates the run's speed scale and the depth's scale (and, off by default,
 //! the camera's yaw): [`graph`]'s calibration node, reported in the closure report. On the
 //! synthetic 10-minute run below with a product every few metres, seen to 1 cm
-//! (`tests/landmarks.rs`): RMS 0.94 m open, 0.042 m with the dock, 0.045 m with the dock and
+//! (`tests/landmarks.rs`): RMS 0.94 m open, 0.042 m with the dock, 0.039 m with the dock and
 //! the landmarks; cut before it returns (no dock), 0.95 m open and 0.055 m with the landmarks
 //! alone; with the odometry's distances 15 % short too, 0.20 m without the speed scale and
 //! 0.034 m with it (found 1.178 for 1.176). The graph's nodes are thinned to `node_rate_hz`

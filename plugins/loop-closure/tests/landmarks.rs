@@ -104,13 +104,13 @@ fn landmarks_and_the_dock_recover_a_heading_drift_to_centimetres() {
     let seen: std::collections::BTreeSet<usize> = truth_of.iter().copied().collect();
     assert_eq!(r.report.landmarks, seen.len(), "one landmark per product seen: {:?}", r.landmarks);
     assert_eq!(r.report.landmark_outliers, 0);
-    // measured: RMS 0.045 m, max 0.070 m (the dock alone 0.042 m on this pure heading drift,
-    // which the dock suits best; open 0.94 m); without the speed-scale and camera-yaw states
-    // 0.040 m: two more unknowns, which this run does not need
+    // measured: RMS 0.039 m, max 0.060 m, with the speed scale as a state (the dock alone
+    // 0.042 m on this pure heading drift, which the dock suits best; open 0.94 m)
     assert!(rms < 0.05 && max < 0.08, "RMS {rms} m, max {max} m");
     let c = r.report.calibration.expect("estimated");
     assert!((c.speed_scale - 1.0).abs() < 3.0 * c.speed_scale_sigma.max(1e-3), "{c:?}");
-    assert!(c.camera_yaw_rad.abs() < 3.0 * c.camera_yaw_sigma_rad.max(1e-3), "{c:?}");
+    // the camera's yaw is not a state by default (see landmarks.rs)
+    assert!(c.camera_yaw_rad == 0.0 && c.camera_yaw_sigma_rad == 0.0, "{c:?}");
     assert!(rms < open / 10.0 && rms < dock * 1.1, "{rms} m: open {open} m, dock {dock} m");
     // every landmark where its product is
     let prods = products();
