@@ -191,6 +191,30 @@ stream!(
     Size::Growable,
     0
 );
+// The landmarks' live solve during a run (the loop-closure stage, `[landmarks]
+// live_every_captures`): the run so far corrected (frame `map`, `Trajectory.refined` false: not
+// yet loop-closed), and REP-105's `map → odom` at its last pose (a `Pose2D` in frame `map`: the
+// odom frame's origin and heading), which takes any live `odom` pose into `map`.
+stream!(
+    TRAJECTORY_LIVE,
+    "trajectory_live",
+    "piggyback/out/trajectory_live",
+    "/loop_closure/trajectory_live",
+    None,
+    "piggyback.v1.Trajectory",
+    Size::Growable,
+    0
+);
+stream!(
+    MAP_ODOM,
+    "map_odom",
+    "piggyback/out/map_odom",
+    "/loop_closure/map_odom",
+    Some("map_odom"),
+    "piggyback.v1.Pose2D",
+    Size::Bounded(16 * 1024),
+    0
+);
 // What the loop closure did with each run that ended: the dock tests, the decision, the
 // solver's figures.
 stream!(
@@ -320,6 +344,8 @@ pub const ALL: &[Stream] = &[
     TRAJECTORY,
     TRAJECTORY_SMOOTHED,
     TRAJECTORY_REFINED,
+    TRAJECTORY_LIVE,
+    MAP_ODOM,
     CLOSURE,
     MAP,
     PERCEIVED_PRODUCTS,

@@ -74,6 +74,14 @@ pub struct LandmarkConfig {
     /// odometry and the depth. Default 0.1 (a monocular metric depth model's bias in one scene;
     /// the simulator's realistic depth has none, and on it 0 maps 0.04 m better: README).
     pub depth_scale_sigma: f64,
+    /// The live solve ([`crate::live`]): during a run, the run so far is corrected by its
+    /// landmarks alone after every this many captures, and published (`trajectory_live`,
+    /// `map_odom`); 0: only at the run's end. Default 0 (the shipped config: 10).
+    pub live_every_captures: usize,
+    /// The live solve waits at least this share of the run so far between two solves (a solve
+    /// costs about the run's length, so its share of a core stays bounded however long the
+    /// run). Default 0.1.
+    pub live_interval_of_run: f64,
 }
 
 impl Default for LandmarkConfig {
@@ -93,6 +101,8 @@ impl Default for LandmarkConfig {
             speed_scale_sigma: 0.2,
             camera_yaw_sigma_deg: 0.0,
             depth_scale_sigma: 0.1,
+            live_every_captures: 0,
+            live_interval_of_run: 0.1,
         }
     }
 }
@@ -112,7 +122,12 @@ pub struct Sighting {
 impl LandmarkConfig {
     /// Checks every number.
     pub fn validate(&self) -> Result<(), crate::LoopClosureError> {
-        let checks: [(&'static str, f64, bool); 10] = [
+        let checks: [(&'static str, f64, bool); 11] = [
+            (
+                "landmarks.live_interval_of_run",
+                self.live_interval_of_run,
+                (0.0..=1.0).contains(&self.live_interval_of_run),
+            ),
             ("landmarks.max_depth_m", self.max_depth_m, self.max_depth_m > 0.0),
             ("landmarks.node_rate_hz", self.node_rate_hz, self.node_rate_hz >= 0.0),
             ("landmarks.bearing_sigma_deg", self.bearing_sigma_deg, self.bearing_sigma_deg > 0.0),
@@ -140,6 +155,13 @@ impl LandmarkConfig {
                     expected: "a finite number in range (see plugins/loop-closure/src/landmarks.rs)",
                 });
             }
+        }
+        if self.live_every_captures > 0 && !self.enabled {
+            return Err(crate::LoopClosureError::Number {
+                field: "landmarks.live_every_captures",
+                value: self.live_every_captures as f64,
+                expected: "0 unless landmarks.enabled = true (the live solve is the landmarks')",
+            });
         }
         if self.min_captures == 0 {
             return Err(crate::LoopClosureError::Number {

@@ -71,6 +71,8 @@
 //! depth = "recorded"
 //! max_depth_m = 6.0
 //! node_rate_hz = 1.0           # graph nodes with landmarks (fill-in), Hz
+//! live_every_captures = 0      # the live solve after every N captures; 0 = at the end only
+//! live_interval_of_run = 0.1   # and at least this share of the run so far after the last
 //! ```
 //!
 //! # The dock return is a hypothesis ([`dock`])
@@ -156,6 +158,7 @@ pub mod config;
 pub mod dock;
 pub mod graph;
 pub mod landmarks;
+pub mod live;
 pub mod mlp;
 pub mod stage;
 
@@ -345,6 +348,15 @@ pub fn refine_away(
     end_kind: &str,
 ) -> Result<Refined, LoopClosureError> {
     refine_run(poses, sightings, cfg, Some(end_kind))
+}
+
+/// A run still under way (the live solve, [`live`]): as [`refine_away`], its landmarks alone.
+pub fn refine_live(
+    poses: &[pb::Pose2D],
+    sightings: &[landmarks::Sighting],
+    cfg: &LoopClosureConfig,
+) -> Result<Refined, LoopClosureError> {
+    refine_run(poses, sightings, cfg, Some("is under way"))
 }
 
 /// [`refine_with`], or [`refine_away`] for a run that ended `away` (its end kind).

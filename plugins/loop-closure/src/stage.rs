@@ -16,6 +16,10 @@
 //! its products as landmarks ([`crate::refine_with`], [`crate::landmarks`]) — and each run that
 //! ended away from its dock too, with the landmarks alone ([`crate::refine_away`]).
 //!
+//! With `[landmarks] live_every_captures` too, the stage reads the odometry's live `pose` and
+//! corrects the run while it is under way ([`crate::live`]): the run so far on
+//! `trajectory_live` and `map → odom` on `map_odom` after every few captures.
+//!
 //! A refinement that fails is a rejected event ([`StageError::Sample`]): the stage goes on.
 //! Memory stays bounded: a run is forgotten once handled (its id kept in a short list, so that
 //! its late other half is dropped), and at most [`MAX_PENDING`] half-complete runs are kept.
@@ -24,7 +28,7 @@ use std::collections::VecDeque;
 
 use piggyback_proto::names;
 use piggyback_proto::pb;
-use piggyback_sdk::{Event, Inputs, OutputDecl, Outputs, RunKind, Stage, StageError};
+use piggyback_sdk::{Event, Health, Inputs, OutputDecl, Outputs, RunKind, Stage, StageError};
 use prost::Message;
 
 use crate::config::{LoopClosureConfig, LoopClosureError};
@@ -51,6 +55,19 @@ pub struct LoopClosureStage {
     /// With landmarks: the captures' sightings, and per run those taken so far.
     feed: Option<piggyback_mapping::sightings::SightingFeed>,
     sightings: VecDeque<(String, Vec<crate::landmarks::Sighting>)>,
+    /// The run under way, for the live solve (`landmarks.live_every_captures`).
+    live: Option<crate::live::LiveRun>,
+    live_counts: LiveCounts,
+}
+
+/// The live solve's figures, for the stage's health.
+#[derive(Debug, Default)]
+struct LiveCounts {
+    solves: u64,
+    published: u64,
+    failed: u64,
+    last_elapsed_s: f64,
+    total_elapsed_s: f64,
 }
 
 impl LoopClosureStage {
@@ -69,7 +86,57 @@ impl LoopClosureStage {
             done: VecDeque::new(),
             feed,
             sightings: VecDeque::new(),
+            live: None,
+            live_counts: LiveCounts::default(),
         })
+    }
+
+    fn live_enabled(&self) -> bool {
+        self.feed.is_some() && self.config.landmarks.live_every_captures > 0
+    }
+
+    /// Runs the live solve when one is due and ready, and publishes what it corrected. A solve
+    /// that fails is logged and counted; the run goes on (its end solve is unaffected).
+    fn live_step(&mut self, out: &mut Outputs) -> Result<(), StageError> {
+        while self.live.as_ref().is_some_and(|r| r.ready()) {
+            self.live_solve(out)?;
+        }
+        Ok(())
+    }
+
+    fn live_solve(&mut self, out: &mut Outputs) -> Result<(), StageError> {
+        let Some(run) = self.live.as_mut() else { return Ok(()) };
+        let solved = run.solve(&self.config);
+        let run_id = run.run_id().to_string();
+        self.live_counts.solves += 1;
+        let sol = match solved {
+            Ok(Some(sol)) => sol,
+            Ok(None) => return Ok(()),
+            Err(e) => {
+                self.live_counts.failed += 1;
+                tracing::warn!(run = run_id, "loop closure: the live solve failed: {e}");
+                return Ok(());
+            }
+        };
+        let r = &sol.report;
+        self.live_counts.published += 1;
+        self.live_counts.last_elapsed_s = r.elapsed_s;
+        self.live_counts.total_elapsed_s += r.elapsed_s;
+        tracing::debug!(
+            run = run_id,
+            poses = sol.trajectory.poses.len(),
+            landmarks = r.landmarks,
+            landmark_sightings = r.landmark_sightings,
+            iterations = r.iterations,
+            speed_scale = r.calibration.map_or(1.0, |c| c.speed_scale),
+            map_odom_x = sol.map_odom.x,
+            map_odom_y = sol.map_odom.y,
+            map_odom_yaw = sol.map_odom.yaw,
+            elapsed_s = r.elapsed_s,
+            "loop closure: live solve"
+        );
+        out.publish(&names::TRAJECTORY_LIVE, sol.t_ns, &sol.trajectory)?;
+        out.publish(&names::MAP_ODOM, sol.t_ns, &sol.map_odom)
     }
 
     /// From the daemon's `[stages.config]` table.
@@ -212,14 +279,20 @@ impl LoopClosureStage {
                     self.sightings.len() - 1
                 }
             };
-            self.sightings[k].1.extend(c.items.into_iter().map(|(name, p)| {
-                crate::landmarks::Sighting {
+            let seen: Vec<_> = c
+                .items
+                .into_iter()
+                .map(|(name, p)| crate::landmarks::Sighting {
                     t_ns: c.frame_t_ns,
                     capture: c.capture,
                     name,
                     point: nalgebra::Vector2::new(p.x, p.y),
-                }
-            }));
+                })
+                .collect();
+            if let Some(run) = self.live.as_mut().filter(|r| r.run_id() == c.run_id) {
+                run.on_capture(c.frame_t_ns, seen.iter().cloned(), &self.config);
+            }
+            self.sightings[k].1.extend(seen);
         }
     }
 }
@@ -230,11 +303,34 @@ impl Stage for LoopClosureStage {
         if let Some(f) = &self.feed {
             streams.extend_from_slice(f.streams());
         }
+        if self.live_enabled() {
+            streams.push(&names::POSE);
+        }
         Inputs { streams, ..Inputs::default() }
     }
 
     fn outputs(&self) -> Vec<OutputDecl> {
-        vec![OutputDecl::new(&names::TRAJECTORY_REFINED), OutputDecl::new(&names::CLOSURE)]
+        let mut v =
+            vec![OutputDecl::new(&names::TRAJECTORY_REFINED), OutputDecl::new(&names::CLOSURE)];
+        if self.live_enabled() {
+            v.push(OutputDecl::new(&names::TRAJECTORY_LIVE));
+            v.push(OutputDecl::new(&names::MAP_ODOM));
+        }
+        v
+    }
+
+    fn health(&self) -> Health {
+        let c = &self.live_counts;
+        Health {
+            last_error: None,
+            figures: vec![
+                ("live_solves".into(), c.solves as f64),
+                ("live_published".into(), c.published as f64),
+                ("live_failed".into(), c.failed as f64),
+                ("live_last_solve_s".into(), c.last_elapsed_s),
+                ("live_solve_s_total".into(), c.total_elapsed_s),
+            ],
+        }
     }
 
     fn on_event(&mut self, event: &Event<'_>, out: &mut Outputs) -> Result<(), StageError> {
@@ -250,6 +346,12 @@ impl Stage for LoopClosureStage {
                 }
                 Ok(())
             }
+            Event::Output { stream, data, .. } if stream.name == names::POSE.name => {
+                if let Some(run) = self.live.as_mut() {
+                    run.on_pose(pb::Pose2D::decode(*data).map_err(StageError::sample)?);
+                }
+                self.live_step(out)
+            }
             Event::Output { stream, data, .. }
                 if self.feed.as_ref().is_some_and(|f| f.reads(stream)) =>
             {
@@ -257,9 +359,19 @@ impl Stage for LoopClosureStage {
                     f.on_output(stream, data).map_err(StageError::sample)?;
                 }
                 self.take_sightings();
+                self.live_step(out)
+            }
+            Event::Run(r) if r.kind == RunKind::Started => {
+                if self.live_enabled() {
+                    self.live = Some(crate::live::LiveRun::new(r.run_id, r.t_ns));
+                }
                 Ok(())
             }
             Event::Run(r) if r.kind.is_end() => {
+                if self.live.as_ref().is_some_and(|l| l.run_id() == r.run_id) {
+                    // the end solve takes over
+                    self.live = None;
+                }
                 // without landmarks a run that did not dock has nothing to close
                 if r.kind != RunKind::Docked && self.feed.is_none() {
                     if !self.done.iter().any(|d| d == r.run_id) {
