@@ -373,7 +373,7 @@ pub fn by_name(name: &str) -> Option<&'static Stream> {
 pub mod foxglove {
     /// `foxglove.PoseInFrame` of the online odometry estimate.
     pub const POSE: &str = "/foxglove/pose";
-    /// `foxglove.FrameTransform` odom → base_link (and map → odom at each run's start).
+    /// `foxglove.FrameTransform` odom → base_link (and map → odom at each run's start and from each live `map_odom`).
     pub const TF: &str = "/tf";
     /// `foxglove.PosesInFrame` of each run's live trajectory (frame `odom`).
     pub const TRAJECTORY: &str = "/foxglove/trajectory";

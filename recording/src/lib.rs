@@ -263,7 +263,8 @@ impl Writer {
     /// `foxglove.SceneUpdate` (a labelled sphere per item); a `capture` as the
     /// `foxglove.CompressedImage` of its frame when the frame was written or held
     /// ([`Writer::write_frame`], [`Writer::hold_frame`]); a run's start also as the `map → odom`
-    /// transform (identity: the run's odom origin is the dock, the map's origin).
+    /// transform (identity: the run's odom origin is the dock, the map's origin), and each
+    /// `map_odom` of the live solve as it.
     pub fn write_stream(
         &mut self,
         stream: &names::Stream,
@@ -288,6 +289,11 @@ impl Writer {
                     fx::TRAJECTORY_REFINED
                 };
                 self.write_foxglove(topic, t_ns, &mirror::poses_in_frame(&t, t_ns))?;
+            }
+        } else if name == names::MAP_ODOM.name {
+            // the live correction: REP-105's map → odom, until the next
+            if let Ok(p) = pb::Pose2D::decode(data) {
+                self.write_foxglove(fx::TF, t_ns, &mirror::frame_transform(&p, "odom"))?;
             }
         } else if name == names::MAP.name {
             if let Ok(m) = pb::ObjectMap::decode(data) {

@@ -15,7 +15,10 @@
 //!   stage let an outage go, its `answer_wait_s`) have all come in;
 //! * when the run's loop-closed trajectory (`trajectory_refined`) arrives — before or after the
 //!   run's end event, live the two may come in either order — again, every capture re-posed
-//!   from it at its frame's time (`refined = true`, frame `map`).
+//!   from it at its frame's time (`refined = true`, frame `map`);
+//! * while the run goes on, when the loop closure's live solve corrected it
+//!   (`trajectory_live`): the captures it covered re-posed from it (`refined = false`, frame
+//!   `map`).
 //!
 //! A map waits for its captures' answers by capture id, never on a clock: an incremental map
 //! goes out once the captures it holds are all answered. The perception stage publishes each
@@ -79,6 +82,13 @@ struct Rec {
     obs: Option<Vec<(String, Point3<f64>)>>,
     /// The camera's intrinsics when the capture came (what its observations are computed with).
     intrinsics: Option<Intrinsics>,
+}
+
+/// The run so far as the loop closure's live solve corrected it (`trajectory_live`).
+struct LivePlacement {
+    poses: Vec<Pose>,
+    camera_yaw: f64,
+    depth_scale: f64,
 }
 
 struct RunMap {
@@ -306,33 +316,39 @@ impl MappingStage {
         }
     }
 
-    /// The map of `run` with its current poses: of its first `upto` captures, placed with the
-    /// camera's extrinsic `ext`.
+    /// The map of `run` with its current poses (the loop-closed ones once in, or `live`'s): of
+    /// its first `upto` captures, placed with the camera's extrinsic `ext`.
     fn build(
         &self,
         run: &RunMap,
         t_ns: u64,
         upto: usize,
         ext: Option<Isometry3<f64>>,
+        live: Option<&LivePlacement>,
     ) -> Option<pb::ObjectMap> {
         let ext = ext?;
         let mut obs = Vec::new();
         let mut mapped = 0u32;
         let recs = &run.recs[..upto.min(run.recs.len())];
+        let (poses, camera_yaw, depth_scale) = match (&run.refined, live) {
+            (Some(traj), _) => (Some(traj.as_slice()), run.camera_yaw, run.depth_scale),
+            (None, Some(l)) => (Some(l.poses.as_slice()), l.camera_yaw, l.depth_scale),
+            (None, None) => (None, 0.0, 1.0),
+        };
         for rec in recs {
             let Some(o) = &rec.obs else { continue };
             mapped += 1;
-            let pose = match &run.refined {
+            let pose = match poses {
                 Some(traj) => interpolate(traj, rec.frame_t, REPOSE_MAX_GAP_NS),
                 None => Some(rec.pose),
             };
             let Some(p) = pose else { continue };
-            let t = base_in_map(p.x, p.y, p.yaw) * base_in_map(0.0, 0.0, run.camera_yaw) * ext;
+            let t = base_in_map(p.x, p.y, p.yaw) * base_in_map(0.0, 0.0, camera_yaw) * ext;
             for (name, pt) in o {
                 obs.push(Observation {
                     name: name.clone(),
                     // the ranges scaled about the camera (the optical frame's origin)
-                    point: t * Point3::from(pt.coords * run.depth_scale),
+                    point: t * Point3::from(pt.coords * depth_scale),
                     capture: rec.id,
                     weight: 1.0,
                 });
@@ -348,7 +364,7 @@ impl MappingStage {
         );
         let mut msg = map.to_pb();
         msg.refined = run.refined.is_some();
-        msg.frame_id = if msg.refined { "map" } else { "odom" }.to_string();
+        msg.frame_id = if poses.is_some() { "map" } else { "odom" }.to_string();
         msg.captures = recs.len() as u32;
         msg.captures_mapped = mapped;
         Some(msg)
@@ -357,7 +373,7 @@ impl MappingStage {
     fn publish(&mut self, run_id: &str, out: &mut Outputs) -> Result<(), StageError> {
         let Some(i) = self.runs.iter().position(|r| r.run_id == run_id) else { return Ok(()) };
         self.publish_due(i, true, out)?;
-        self.publish_map(i, out.now_ns(), usize::MAX, self.extrinsic, out)?;
+        self.publish_map(i, out.now_ns(), usize::MAX, self.extrinsic, None, out)?;
         let run = &mut self.runs[i];
         run.mapped_since_publish = 0;
         run.received_since_publish = 0;
@@ -373,7 +389,7 @@ impl MappingStage {
                 break;
             }
             self.runs[i].due.pop_front();
-            self.publish_map(i, t, upto, ext, out)?;
+            self.publish_map(i, t, upto, ext, None, out)?;
         }
         Ok(())
     }
@@ -385,11 +401,12 @@ impl MappingStage {
         t: u64,
         upto: usize,
         ext: Option<Isometry3<f64>>,
+        live: Option<&LivePlacement>,
         out: &mut Outputs,
     ) -> Result<(), StageError> {
         let run_id = self.runs[i].run_id.clone();
         let run_id = run_id.as_str();
-        let Some(msg) = self.build(&self.runs[i], t, upto, ext) else {
+        let Some(msg) = self.build(&self.runs[i], t, upto, ext, live) else {
             if self.counts.uncalibrated == 0 {
                 tracing::warn!(
                     run = run_id,
@@ -407,9 +424,38 @@ impl MappingStage {
             captures = msg.captures,
             mapped = msg.captures_mapped,
             refined = msg.refined,
+            frame = msg.frame_id,
             "mapping: map published"
         );
         out.publish(&names::MAP, t, &msg)
+    }
+
+    /// The loop closure's live solve corrected the run so far: its captures up to the solve's
+    /// last pose are mapped with it (frame `map`, `refined` false: not yet loop-closed), once. A
+    /// run already loop-closed or ended keeps its map.
+    fn on_live(&mut self, t: &pb::Trajectory, out: &mut Outputs) -> Result<(), StageError> {
+        let Some(i) =
+            self.runs.iter().position(|r| r.run_id == t.run_id && !r.ended && r.refined.is_none())
+        else {
+            return Ok(());
+        };
+        let Some(end) = t.poses.last().map(|p| p.t_ns) else { return Ok(()) };
+        let live = LivePlacement {
+            poses: t.poses.iter().map(Pose::from).collect(),
+            camera_yaw: if t.camera_yaw_rad.is_finite() { t.camera_yaw_rad } else { 0.0 },
+            depth_scale: if t.depth_scale.is_finite() && t.depth_scale > 0.0 {
+                t.depth_scale
+            } else {
+                1.0
+            },
+        };
+        self.collect();
+        // the captures the solve covered (their answers are in: the loop closure mapped them)
+        let upto = self.runs[i].recs.partition_point(|r| r.frame_t <= end);
+        if upto == 0 {
+            return Ok(());
+        }
+        self.publish_map(i, out.now_ns(), upto, self.extrinsic, Some(&live), out)
     }
 
     fn after_event(&mut self, out: &mut Outputs) -> Result<(), StageError> {
@@ -466,7 +512,12 @@ impl MappingStage {
 
 impl Stage for MappingStage {
     fn inputs(&self) -> Inputs {
-        let mut streams = vec![&names::CAPTURE, &names::CAMERA_INFO, &names::TRAJECTORY_REFINED];
+        let mut streams = vec![
+            &names::CAPTURE,
+            &names::CAMERA_INFO,
+            &names::TRAJECTORY_REFINED,
+            &names::TRAJECTORY_LIVE,
+        ];
         streams.extend(self.recorded_streams());
         Inputs { imu: false, frames: false, streams, imu_rate_hz: None }
     }
@@ -501,6 +552,9 @@ impl Stage for MappingStage {
                         self.publish(&id, out)?;
                     }
                     return Ok(());
+                } else if stream.name == names::TRAJECTORY_LIVE.name {
+                    let t = pb::Trajectory::decode(*data).map_err(StageError::sample)?;
+                    return self.on_live(&t, out);
                 } else {
                     self.namer.recorded(stream, data);
                     self.depth.recorded(stream, data);
