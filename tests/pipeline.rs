@@ -202,6 +202,16 @@ fn live_and_replay_give_the_same_bytes_with_products_as_landmarks() {
     let reports: Vec<pb::ClosureReport> = decoded(&rec, names::CLOSURE.mcap);
     let r = reports.last().unwrap();
     assert!(r.landmarks >= 5 && r.landmark_sightings > 2 * r.landmarks, "{r:?}");
+    // the live solve during the run (every 10 captures): the run so far corrected, map → odom
+    // (also on /tf), and the map of the captures it covered placed by it
+    let live = n(names::TRAJECTORY_LIVE.mcap);
+    assert!(live >= 1, "{counts:?}");
+    assert_eq!(n(names::MAP_ODOM.mcap), live, "{counts:?}");
+    let maps: Vec<pb::ObjectMap> = decoded(&rec, names::MAP.mcap);
+    let placed = maps.iter().filter(|m| m.frame_id == "map" && !m.refined).count();
+    assert_eq!(placed, live, "a map per live solve: {maps:?}");
+    let t: Vec<pb::Trajectory> = decoded(&rec, names::TRAJECTORY_LIVE.mcap);
+    assert!(t.iter().all(|t| !t.refined && t.poses.iter().all(|p| p.frame_id == "map")));
 }
 
 /// Every stream of a recording keeps the rate it declares (`names::Stream::rate_hz`, which

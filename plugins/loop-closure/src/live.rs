@@ -11,10 +11,15 @@
 //! however long the run: with the interval a tenth of the run, the solves of a run of length T
 //! add up to about 11 solves of length T (`benches/landmarks.rs` measures it).
 //!
+//! **The path is the captures' poses**: each capture carries the odometry's pose at its frame,
+//! and the live graph's nodes are those poses (a capture every metre and quarter turn: about
+//! the end solve's 1 Hz node rate), the odometry between two captures one factor. The stage does
+//! not read the odometry's 10 Hz `pose` stream: a stage waiting with a full queue of poses for
+//! the captures that need those poses would stall the odometry until the bus drops one.
+//!
 //! **Live equals replay**: what a solve sees is a function of the data alone, never of when it
 //! arrived. A solve due at the K-th capture covers the first K captures (the sighting feed hands
-//! them over in capture order) and the poses up to that capture's frame time, and it runs once a
-//! pose at or after that time is in — so an odometry that lags the captures only delays it.
+//! them over in capture order), their poses and sightings.
 
 use piggyback_proto::pb;
 
@@ -85,9 +90,11 @@ impl LiveRun {
         self.solves
     }
 
-    /// An odometry pose of the run (one out of time order, or not finite, is dropped).
-    pub fn on_pose(&mut self, p: pb::Pose2D) {
+    /// An odometry pose of the run (one before the run's start or out of time order, or not
+    /// finite, is dropped).
+    fn on_pose(&mut self, p: pb::Pose2D) {
         if !(p.x.is_finite() && p.y.is_finite() && p.yaw.is_finite())
+            || p.t_ns < self.start_ns
             || self.poses.last().is_some_and(|q| p.t_ns <= q.t_ns)
         {
             return;
@@ -106,14 +113,18 @@ impl LiveRun {
         self.poses.push(p);
     }
 
-    /// A capture of the run, taken at `frame_t_ns`, with its sightings; decides whether a solve
-    /// is due (see the module docs).
+    /// A capture of the run, taken at `frame_t_ns` at the odometry's `pose`, with its
+    /// sightings; decides whether a solve is due (see the module docs).
     pub fn on_capture(
         &mut self,
         frame_t_ns: u64,
+        pose: Option<&pb::Pose2D>,
         sightings: impl IntoIterator<Item = Sighting>,
         cfg: &LoopClosureConfig,
     ) {
+        if let Some(p) = pose {
+            self.on_pose(pb::Pose2D { t_ns: frame_t_ns, ..p.clone() });
+        }
         if self.full {
             return;
         }
@@ -132,22 +143,17 @@ impl LiveRun {
         }
     }
 
-    /// Whether the next due solve can run: the odometry has reached its last capture.
+    /// Whether a solve is due.
     pub fn ready(&self) -> bool {
-        self.due
-            .front()
-            .is_some_and(|&k| self.poses.last().is_some_and(|p| p.t_ns >= self.captures[k - 1].0))
+        !self.due.is_empty()
     }
 
-    /// Runs the next due solve if [`Self::ready`] (call again: several may be): `Ok(None)` when
-    /// none was, or when the landmarks applied nothing (too few seen twice yet).
+    /// Runs the next due solve if [`Self::ready`]: `Ok(None)` when none was, or when the
+    /// landmarks applied nothing (too few seen twice yet).
     pub fn solve(
         &mut self,
         cfg: &LoopClosureConfig,
     ) -> Result<Option<LiveSolution>, LoopClosureError> {
-        if !self.ready() {
-            return Ok(None);
-        }
         let Some(k) = self.due.pop_front() else { return Ok(None) };
         let (t_k, n_sightings) = self.captures[k - 1];
         let upto = self.poses.partition_point(|p| p.t_ns <= t_k);
@@ -225,29 +231,23 @@ mod tests {
         let mut run = LiveRun::new("r", 0);
         // captures at 1, 2, 3, ... s
         let s = |k: u64| k * 1_000_000_000;
-        run.on_capture(s(1), [], &c);
-        assert!(run.due.is_empty());
-        run.on_capture(s(2), [], &c);
-        assert_eq!(run.due, [2]);
-        // not ready before the odometry reaches the capture
-        run.on_pose(pose(0, 0.0, 0.0, 0.0));
-        run.on_pose(pose(s(2) - 1, 0.0, 0.0, 0.0));
+        let at = pose(0, 0.0, 0.0, 0.0);
+        run.on_capture(s(1), Some(&at), [], &c);
         assert!(!run.ready());
-        assert_eq!(run.solve(&c).unwrap(), None);
+        run.on_capture(s(2), Some(&at), [], &c);
         assert_eq!(run.due, [2]);
-        // two captures more, but half the run (2 s of 4) has not passed: what is due depends
-        // on the captures alone, not on whether the odometry caught up
-        run.on_capture(s(3), [], &c);
-        run.on_capture(s(3) + 1, [], &c);
-        assert_eq!(run.due, [2]);
-        run.on_capture(s(4), [], &c);
-        assert_eq!(run.due, [2, 5]);
-        run.on_pose(pose(s(2), 0.0, 0.0, 0.0));
-        // ready: too few poses, nothing applied, but done
-        assert!(run.ready());
+        // too few poses, nothing applied, but done
         assert_eq!(run.solve(&c).unwrap(), None);
+        assert!(!run.ready());
+        // two captures more, but half the run (2 s of 4) has not passed
+        run.on_capture(s(3), Some(&at), [], &c);
+        run.on_capture(s(3) + 1, None, [], &c);
+        assert!(!run.ready());
+        run.on_capture(s(4), Some(&at), [], &c);
         assert_eq!(run.due, [5]);
-        assert!(!run.ready());
+        // the captures' poses at their frames' times; the one without a pose is skipped
+        let t: Vec<u64> = run.poses.iter().map(|p| p.t_ns).collect();
+        assert_eq!(t, [s(1), s(2), s(3), s(4)]);
     }
 
     #[test]

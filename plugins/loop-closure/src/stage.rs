@@ -16,9 +16,9 @@
 //! its products as landmarks ([`crate::refine_with`], [`crate::landmarks`]) — and each run that
 //! ended away from its dock too, with the landmarks alone ([`crate::refine_away`]).
 //!
-//! With `[landmarks] live_every_captures` too, the stage reads the odometry's live `pose` and
-//! corrects the run while it is under way ([`crate::live`]): the run so far on
-//! `trajectory_live` and `map → odom` on `map_odom` after every few captures.
+//! With `[landmarks] live_every_captures` too, the stage corrects the run while it is under way
+//! ([`crate::live`], the path of the captures' poses): the run so far on `trajectory_live` and
+//! `map → odom` on `map_odom` after every few captures.
 //!
 //! A refinement that fails is a rejected event ([`StageError::Sample`]): the stage goes on.
 //! Memory stays bounded: a run is forgotten once handled (its id kept in a short list, so that
@@ -290,7 +290,7 @@ impl LoopClosureStage {
                 })
                 .collect();
             if let Some(run) = self.live.as_mut().filter(|r| r.run_id() == c.run_id) {
-                run.on_capture(c.frame_t_ns, seen.iter().cloned(), &self.config);
+                run.on_capture(c.frame_t_ns, c.pose.as_ref(), seen.iter().cloned(), &self.config);
             }
             self.sightings[k].1.extend(seen);
         }
@@ -302,9 +302,6 @@ impl Stage for LoopClosureStage {
         let mut streams = vec![self.config.input.stream()];
         if let Some(f) = &self.feed {
             streams.extend_from_slice(f.streams());
-        }
-        if self.live_enabled() {
-            streams.push(&names::POSE);
         }
         Inputs { streams, ..Inputs::default() }
     }
@@ -345,12 +342,6 @@ impl Stage for LoopClosureStage {
                     self.try_close(&run_id, out)?;
                 }
                 Ok(())
-            }
-            Event::Output { stream, data, .. } if stream.name == names::POSE.name => {
-                if let Some(run) = self.live.as_mut() {
-                    run.on_pose(pb::Pose2D::decode(*data).map_err(StageError::sample)?);
-                }
-                self.live_step(out)
             }
             Event::Output { stream, data, .. }
                 if self.feed.as_ref().is_some_and(|f| f.reads(stream)) =>

@@ -232,8 +232,9 @@ fn a_pb_pose_without_covariance_still_associates() {
 }
 
 /// The live solve ([`piggyback_loop_closure::live`]) on the synthetic run, fed as the stage is:
-/// the odometry's poses and the captures' sightings interleaved, the odometry `lag` poses behind.
-fn live_solutions(lag: usize) -> Vec<piggyback_loop_closure::live::LiveSolution> {
+/// a capture at every 10th pose (the sightings' captures are pose indices) with the odometry's
+/// pose at its frame (no covariance: the captures carry none).
+fn live_solutions() -> Vec<piggyback_loop_closure::live::LiveSolution> {
     let t = common::truth(ROWS, 10.0);
     let est = common::to_pb(&common::drifted(&t, DRIFT_DEG), 1e-3);
     let (s, _) = sightings(&t);
@@ -241,68 +242,61 @@ fn live_solutions(lag: usize) -> Vec<piggyback_loop_closure::live::LiveSolution>
     cfg.landmarks.live_every_captures = 10;
     let mut run = piggyback_loop_closure::live::LiveRun::new("live", 0);
     let mut out = Vec::new();
-    let mut solve = |run: &mut piggyback_loop_closure::live::LiveRun| {
+    for k in (0..est.len()).step_by(10) {
+        let seen: Vec<Sighting> = s.iter().filter(|x| x.capture == k as u64).cloned().collect();
+        let pose = pb::Pose2D { covariance: Vec::new(), ..est[k].clone() };
+        run.on_capture(est[k].t_ns, Some(&pose), seen, &cfg);
         while let Some(sol) = run.solve(&cfg).unwrap() {
             out.push(sol);
-        }
-    };
-    // a capture at every 10th pose (the sightings' captures are pose indices)
-    for k in 0..est.len() + lag {
-        if k % 10 == 0 && k < est.len() {
-            let seen: Vec<Sighting> = s.iter().filter(|x| x.capture == k as u64).cloned().collect();
-            run.on_capture(est[k].t_ns, seen, &cfg);
-            solve(&mut run);
-        }
-        if k >= lag {
-            run.on_pose(est[k - lag].clone());
-            solve(&mut run);
         }
     }
     out
 }
 
 #[test]
-fn the_live_solve_corrects_the_run_while_it_drives_and_does_not_depend_on_the_odometry_lag() {
+fn the_live_solve_corrects_the_run_while_it_drives() {
     let t = common::truth(ROWS, 10.0);
     let truth = common::to_pb(&t, 1e-3);
     let est = common::to_pb(&common::drifted(&t, DRIFT_DEG), 1e-3);
-    let live = live_solutions(0);
+    let at = |t_ns: u64| est.iter().position(|p| p.t_ns == t_ns).unwrap();
+    let live = live_solutions();
     // 600 captures; a tenth of the run at least between solves: far fewer solves than captures
     assert!((5..=30).contains(&live.len()), "{} live solves", live.len());
     let mut last_t = 0;
     for sol in &live {
         assert!(sol.t_ns > last_t);
         last_t = sol.t_ns;
-        let n = sol.trajectory.poses.len();
-        assert_eq!(sol.trajectory.poses.last().unwrap().t_ns, sol.t_ns);
+        let p = &sol.trajectory.poses;
+        assert_eq!(p.last().unwrap().t_ns, sol.t_ns);
         assert!(!sol.trajectory.refined);
-        assert!(sol.trajectory.poses.iter().all(|p| p.frame_id == "map"));
+        assert!(p.iter().all(|p| p.frame_id == "map"));
         // map → odom takes the odometry's pose at the solve onto the corrected one
-        let (o, c, m) = (&est[n - 1], &sol.trajectory.poses[n - 1], &sol.map_odom);
+        let (o, c, m) = (&est[at(sol.t_ns)], p.last().unwrap(), &sol.map_odom);
         let (sn, cs) = m.yaw.sin_cos();
         assert!((m.x + cs * o.x - sn * o.y - c.x).abs() < 1e-9, "{m:?}");
         assert!((m.y + sn * o.x + cs * o.y - c.y).abs() < 1e-9, "{m:?}");
-        // every solve at least as good as the odometry so far
-        let (open, _) = common::errors(&est[..n], &truth[..n]);
-        let (rms, _) = common::errors(&sol.trajectory.poses, &truth[..n]);
-        assert!(rms <= open * 1.05 + 0.01, "at {n} poses: live {rms:.3} m, open {open:.3} m");
+        // every solve at least as good as the odometry at the captures so far
+        let idx: Vec<usize> = p.iter().map(|q| at(q.t_ns)).collect();
+        let pick = |v: &[pb::Pose2D]| idx.iter().map(|&i| v[i].clone()).collect::<Vec<_>>();
+        let (open, _) = common::errors(&pick(&est), &pick(&truth));
+        let (rms, _) = common::errors(p, &pick(&truth));
+        assert!(
+            rms <= open * 1.05 + 0.01,
+            "at {} captures: live {rms:.3} m, open {open:.3} m",
+            p.len()
+        );
     }
-    // the last covers most of the run and corrects it as the end solve does
-    let sol = live.last().unwrap();
-    let n = sol.trajectory.poses.len();
-    assert!(n > est.len() * 3 / 4, "{n} of {}", est.len());
-    let (open, _) = common::errors(&est[..n], &truth[..n]);
-    let (rms, _) = common::errors(&sol.trajectory.poses, &truth[..n]);
+    // the last covers most of the run and corrects it about as the end solve does
+    let p = &live.last().unwrap().trajectory.poses;
+    let idx: Vec<usize> = p.iter().map(|q| at(q.t_ns)).collect();
+    assert!(*idx.last().unwrap() > est.len() * 3 / 4, "{idx:?}");
+    let pick = |v: &[pb::Pose2D]| idx.iter().map(|&i| v[i].clone()).collect::<Vec<_>>();
+    let (open, _) = common::errors(&pick(&est), &pick(&truth));
+    let (rms, _) = common::errors(p, &pick(&truth));
     println!(
-        "live: {} solves, the last at {n} poses: open {open:.3} m, live {rms:.4} m",
-        live.len()
+        "live: {} solves, the last at {} captures: open {open:.3} m, live {rms:.4} m",
+        live.len(),
+        p.len()
     );
     assert!(rms < open / 4.0, "live {rms} m against {open} m open");
-    // the odometry 5 s behind the captures: the same solves, the same answers
-    let lagging = live_solutions(50);
-    assert_eq!(lagging.len(), live.len());
-    for (a, b) in live.iter().zip(&lagging) {
-        assert_eq!(a.trajectory, b.trajectory);
-        assert_eq!(a.map_odom, b.map_odom);
-    }
 }

@@ -75,6 +75,8 @@ pub struct CaptureSightings {
     pub run_id: String,
     /// The frame's time, ns.
     pub frame_t_ns: u64,
+    /// The odometry's pose at the frame (the capture's).
+    pub pose: Option<pb::Pose2D>,
     pub items: Vec<(String, Point3<f64>)>,
 }
 
@@ -201,6 +203,7 @@ impl SightingFeed {
                 capture: c.id,
                 run_id: c.run_id,
                 frame_t_ns: c.frame_t_ns,
+                pose: c.pose,
                 items,
             });
         }
