@@ -47,6 +47,9 @@ pub enum PoseSource {
 pub struct MappingRow {
     pub label: String,
     pub poses: PoseSource,
+    /// Compare the map the loop closure's live solve placed last during the run (frame `map`,
+    /// not refined: the landmarks live) instead of the run's last map.
+    pub live: bool,
 }
 
 /// One row's result.
@@ -135,6 +138,7 @@ pub fn table_ii_rows(
         rows.push(MappingRow {
             label: b.label.clone(),
             poses: PoseSource::Odometry { method: Box::new(b.clone()), closure: None },
+            live: false,
         });
     }
     if let Some(k5) = paper.iter().find(|m| m.k == 5) {
@@ -144,6 +148,7 @@ pub fn table_ii_rows(
                 method: Box::new(k5.clone()),
                 closure: with(ClosureRow::mlp("RAE-LC (K=5)")),
             },
+            live: false,
         });
     }
     if let Some(m) = heading_model {
@@ -154,19 +159,39 @@ pub fn table_ii_rows(
                 closure: with(ClosureRow::pose_graph("pose graph")),
                 method: Box::new(method.clone()),
             },
+            live: false,
         });
         // the products as landmarks of the same graph (issue 25): the shipped default
         let mut landmarks = ClosureRow::pose_graph("pose graph + landmarks").with_settings(closure);
         landmarks.config.landmarks.enabled = true;
+        // the landmarks live, during the run (the config's live solve, else every 10 captures)
+        let mut live = landmarks.clone();
+        live.config.landmarks.live_every_captures = match closure.landmarks.live_every_captures {
+            0 => 10,
+            n => n,
+        };
+        rows.push(MappingRow {
+            label: format!("{} + landmarks live (the last map during the run)", method.label),
+            poses: PoseSource::Odometry {
+                closure: Some(Box::new(live)),
+                method: Box::new(method.clone()),
+            },
+            live: true,
+        });
         rows.push(MappingRow {
             label: format!("{} + pose graph + landmarks (the default config)", method.label),
             poses: PoseSource::Odometry {
                 closure: Some(Box::new(landmarks)),
                 method: Box::new(method),
             },
+            live: false,
         });
     }
-    rows.push(MappingRow { label: "Ground-truth poses".into(), poses: PoseSource::Truth });
+    rows.push(MappingRow {
+        label: "Ground-truth poses".into(),
+        poses: PoseSource::Truth,
+        live: false,
+    });
     rows
 }
 
@@ -213,15 +238,24 @@ fn run_row(
         .iter()
         .map(Pose::from)
         .collect();
-    let refined: Vec<pb::Trajectory> =
-        out.decoded(&names::TRAJECTORY_REFINED).map_err(|e| err(e.into()))?;
+    let refined: Vec<pb::Trajectory> = if row.live {
+        out.decoded(&names::TRAJECTORY_LIVE).map_err(|e| err(e.into()))?
+    } else {
+        out.decoded(&names::TRAJECTORY_REFINED).map_err(|e| err(e.into()))?
+    };
     let captures: Vec<pb::Capture> = out.decoded(&names::CAPTURE).map_err(|e| err(e.into()))?;
     Ok(out
         .runs
         .iter()
         .filter_map(|r| {
-            let map = maps.iter().rev().find(|m| m.run_id == r.run_id)?.clone();
-            let path: Vec<Pose> = match refined.iter().find(|t| t.run_id == r.run_id) {
+            let map = maps
+                .iter()
+                .rev()
+                .find(|m| {
+                    m.run_id == r.run_id && (!row.live || (m.frame_id == "map" && !m.refined))
+                })?
+                .clone();
+            let path: Vec<Pose> = match refined.iter().rev().find(|t| t.run_id == r.run_id) {
                 Some(t) => t.poses.iter().map(Pose::from).collect(),
                 None => live
                     .iter()

@@ -68,7 +68,9 @@ impl ClosureRow {
     /// row with them is [`EvalMethod::with_landmarks`]'s).
     pub fn with_settings(mut self, base: &LoopClosureConfig) -> Self {
         let mut config = LoopClosureConfig { method: self.config.method, ..base.clone() };
+        // and their live solve, which needs them
         config.landmarks.enabled = false;
+        config.landmarks.live_every_captures = 0;
         self.config = config;
         self
     }

@@ -3,7 +3,10 @@
 //! odometry 15° drifted and its distances 10 % short), a product every metre on a shelf line
 //! every 4 lanes, seen once a second within 3 m and ±70° (1 cm error). `refine_with` at its
 //! defaults with landmarks on — two associations, two solves, the dock's tests and factor, the
-//! speed and depth scales —, and with no calibration states, on one core.
+//! speed and depth scales —, and with no calibration states, on one core. Then the live solve
+//! (`live_every_captures = 10`, `live_interval_of_run = 0.1`, the shipped config) over the same
+//! runs, a capture a second with the odometry's pose: every solve's time summed, and its share
+//! of one core over the run's length (issue 25's target: under 2 %).
 //!
 //! Run: `cargo bench -p piggyback-loop-closure --bench landmarks` (release). Prints a table; no
 //! assertions. Best of 3 trials.
@@ -30,6 +33,7 @@ fn main() {
         "| run | poses | products seen | landmarks | sightings | states | iterations | RMS error, m | speed scale | best s |"
     );
     println!("|---|---:|---:|---:|---:|---|---:|---:|---:|---:|");
+    let mut live_rows = Vec::new();
     for (label, n) in [("30 min", 18000usize), ("1 h", 36000)] {
         let t = common::long_truth(n);
         let (x0, y0) = (t[0].1, t[0].2);
@@ -59,6 +63,7 @@ fn main() {
             depth_scale_sigma: 0.0,
             ..defaults.clone()
         };
+        live_rows.push(live_row(label, &est, &s, &defaults));
         for (states, landmarks) in [("the defaults", defaults), ("none", none)] {
             let cfg = LoopClosureConfig { landmarks, ..LoopClosureConfig::default() };
             let mut best = f64::INFINITY;
@@ -83,4 +88,47 @@ fn main() {
             );
         }
     }
+    println!();
+    println!("the live solve (a capture a second, every 10 captures and a tenth of the run):");
+    println!();
+    println!(
+        "| run | solves | landmarks at the last | solve time in all, s | longest, s | share of a core |"
+    );
+    println!("|---|---:|---:|---:|---:|---:|");
+    for row in live_rows {
+        println!("{row}");
+    }
+}
+
+/// The live solve over a run: captures at every 10th pose, as the stage feeds it.
+fn live_row(
+    label: &str,
+    est: &[piggyback_proto::pb::Pose2D],
+    s: &[piggyback_loop_closure::landmarks::Sighting],
+    landmarks: &LandmarkConfig,
+) -> String {
+    let mut lm = landmarks.clone();
+    lm.live_every_captures = 10;
+    lm.live_interval_of_run = 0.1;
+    let cfg = LoopClosureConfig { landmarks: lm, ..LoopClosureConfig::default() };
+    let mut run = piggyback_loop_closure::live::LiveRun::new("bench", est[0].t_ns);
+    let (mut solves, mut total, mut longest, mut landmarks_last) = (0, 0.0f64, 0.0f64, 0);
+    for k in (0..est.len()).step_by(10) {
+        let seen: Vec<_> = s.iter().filter(|x| x.capture == k as u64).cloned().collect();
+        run.on_capture(est[k].t_ns, Some(&est[k]), seen, &cfg);
+        while run.ready() {
+            let t0 = Instant::now();
+            let sol = run.solve(&cfg).expect("live solve");
+            let dt = t0.elapsed().as_secs_f64();
+            (solves, total, longest) = (solves + 1, total + dt, longest.max(dt));
+            if let Some(sol) = sol {
+                landmarks_last = sol.report.landmarks;
+            }
+        }
+    }
+    let span = (est[est.len() - 1].t_ns - est[0].t_ns) as f64 * 1e-9;
+    format!(
+        "| {label} | {solves} | {landmarks_last} | {total:.3} | {longest:.3} | {:.2} % |",
+        100.0 * total / span
+    )
 }
