@@ -103,8 +103,17 @@
 //! 0.034 m with it (found 1.178 for 1.176). The graph's nodes are thinned to `node_rate_hz`
 //! and eliminated in time order, each landmark after the last node that sees it (fill-in), the
 //! calibration node last: the full solve of a 30-minute run takes 0.84 s, of an hour 4.4 s
-//! (release, `cargo bench -p piggyback-loop-closure --bench landmarks`). Not yet: a live
-//! incremental solve (issue 25).
+//! (release, `cargo bench -p piggyback-loop-closure --bench landmarks`).
+//!
+//! **Live** ([`live`], `live_every_captures`; 10 in the shipped config): during a run the stage
+//! solves the run so far with its landmarks alone after every few captures (and at least a tenth
+//! of the run after the last solve), on the captures' poses, and publishes the corrected run on
+//! `trajectory_live` and `map → odom` on `map_odom` (the mapping stage maps the captures it
+//! covered with it; the recorder mirrors it on `/tf`). What a solve sees depends on the data
+//! alone, so live and replay publish the same bytes (`tests/pipeline.rs`). On the synthetic run
+//! the last live solve, 90 % into the run, is 0.055 m RMS at the captures against 0.90 m open;
+//! the live solves of a 30-minute run take 0.33 % of a core, of an hour 1.05 % (the longest
+//! single solve 0.83 s and 4.9 s: the stage is busy that long; same bench).
 //!
 //! # What they achieve (tests/synthetic.rs, benches/refine.rs)
 //!
@@ -133,7 +142,8 @@
 //! [`refine`] is the library entry; [`stage::LoopClosureStage`] the daemon stage
 //! (`kind = "loop-closure"`), which tests and refines a run's `trajectory` when the run ends
 //! `Docked`, publishes the refined trajectory on `trajectory_refined` when a constraint was
-//! applied, and a run report on `closure` for every run that ended.
+//! applied, and a run report on `closure` for every run that ended (with the live solve, also
+//! `trajectory_live` and `map_odom` during the run).
 //!
 //! Solver choice: ours, extended (factors of any kind between any two nodes, a robust kernel by
 //! reweighting), not a general crate: the problem is a chain of 3-DoF poses with one loop
