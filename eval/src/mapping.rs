@@ -255,20 +255,21 @@ fn run_row(
                     m.run_id == r.run_id && (!row.live || (m.frame_id == "map" && !m.refined))
                 })?
                 .clone();
-            let path: Vec<Pose> = match refined.iter().rev().find(|t| t.run_id == r.run_id) {
-                Some(t) => t.poses.iter().map(Pose::from).collect(),
-                None => live
-                    .iter()
-                    .filter(|p| p.t_ns >= r.start_ns && p.t_ns <= r.end_ns)
-                    .copied()
-                    .collect(),
+            let odometry: Vec<Pose> = live
+                .iter()
+                .filter(|p| p.t_ns >= r.start_ns && p.t_ns <= r.end_ns)
+                .copied()
+                .collect();
+            let (path, open) = match refined.iter().rev().find(|t| t.run_id == r.run_id) {
+                Some(t) => (t.poses.iter().map(Pose::from).collect(), odometry),
+                None => (odometry, Vec::new()),
             };
             let captures = captures
                 .iter()
                 .filter(|c| c.run_id == r.run_id)
                 .filter_map(|c| interpolate(&path, c.frame_t_ns, 1_000_000_000))
                 .collect();
-            Some(RunMap { map, path, captures, span: (r.start_ns, r.end_ns) })
+            Some(RunMap { map, path, open, captures, span: (r.start_ns, r.end_ns) })
         })
         .collect())
 }
@@ -277,6 +278,8 @@ fn run_row(
 struct RunMap {
     map: pb::ObjectMap,
     path: Vec<Pose>,
+    /// The odometry before the correction, when `path` is a corrected one.
+    open: Vec<Pose>,
     captures: Vec<Pose>,
     span: (u64, u64),
 }
@@ -304,16 +307,16 @@ fn plot_row(
         .map_err(|e| EvalRunError::Dump { path: dir.to_path_buf(), why: e.to_string() })?;
     let path = dir.join(name);
     let title = format!("{stem}: {row}");
-    crate::plot::plot_with_map(
-        &path,
+    let pic = crate::plot::Picture {
         title,
-        &run.path,
-        &truth,
-        &run.captures,
-        Some(&run.map),
-        products,
-    )
-    .map_err(|e| EvalRunError::Dump { path, why: e.why })
+        estimate: &run.path,
+        open: &run.open,
+        truth: &truth,
+        captures: &run.captures,
+        ..Default::default()
+    };
+    crate::plot::plot_with_map(&path, pic, Some(&run.map), products)
+        .map_err(|e| EvalRunError::Dump { path, why: e.why })
 }
 
 /// The recording's true product places (`/truth/products`): normalised name → xy, m.

@@ -4,8 +4,10 @@
 //! plotters on a bitmap; labels use our own pixel font ([`crate::glyphs`]), so no font file is
 //! needed.
 //!
-//! Colours: grey = true path, blue = estimated path, orange dots = captures, red dots with
-//! labels = mapped items, green crosses = the items' true places, thin red lines = the error.
+//! Colours: grey = true path, blue = estimated path, thin light blue = the odometry before the
+//! correction (when the estimate is a loop-closed or landmark-corrected one: the picture shows
+//! the correction), orange dots = captures, red dots with labels = mapped items, green crosses =
+//! the items' true places, thin red lines = the error.
 
 use std::path::{Path, PathBuf};
 
@@ -25,6 +27,8 @@ pub struct Item {
 pub struct Picture<'a> {
     pub title: String,
     pub estimate: &'a [Pose],
+    /// The odometry before the correction, when `estimate` is a corrected path (else empty).
+    pub open: &'a [Pose],
     pub truth: &'a [Pose],
     pub captures: &'a [Pose],
     pub items: &'a [Item],
@@ -40,14 +44,11 @@ pub struct PlotError {
     pub why: String,
 }
 
-/// Writes a run's picture with its map to `path`: the map's items by name and, of `products`
-/// (true places by normalised name), those the map has.
+/// Writes a run's picture (`paths`: its title, paths and captures) with its map to `path`: the
+/// map's items by name and, of `products` (true places by normalised name), those the map has.
 pub fn plot_with_map(
     path: &Path,
-    title: String,
-    estimate: &[Pose],
-    truth: &[Pose],
-    captures: &[Pose],
+    paths: Picture<'_>,
     map: Option<&piggyback_proto::pb::ObjectMap>,
     products: &[(String, [f64; 2])],
 ) -> Result<(), PlotError> {
@@ -59,9 +60,12 @@ pub fn plot_with_map(
         .filter(|(n, _)| items.iter().any(|i| &i.name == n))
         .map(|(n, xy)| Item { name: n.clone(), x: xy[0], y: xy[1] })
         .collect();
-    let pic = Picture { title, estimate, truth, captures, items: &items, true_items: &true_items };
+    let pic = Picture { items: &items, true_items: &true_items, ..paths };
     plot(&pic, path)
 }
+
+/// The odometry's path before the correction.
+const OPEN: RGBColor = RGBColor(140, 180, 235);
 
 /// Writes `pic` as a PNG to `path`.
 pub fn plot(pic: &Picture<'_>, path: &Path) -> Result<(), PlotError> {
@@ -70,6 +74,7 @@ pub fn plot(pic: &Picture<'_>, path: &Path) -> Result<(), PlotError> {
     let xy = pic
         .estimate
         .iter()
+        .chain(pic.open)
         .chain(pic.truth)
         .chain(pic.captures)
         .map(|p| (p.x, p.y))
@@ -112,6 +117,11 @@ pub fn plot(pic: &Picture<'_>, path: &Path) -> Result<(), PlotError> {
                 path_of(pic.truth),
                 RGBColor(150, 150, 150).stroke_width(2),
             )))
+            .map_err(|e| err(&e))?;
+    }
+    if !pic.open.is_empty() {
+        chart
+            .draw_series(std::iter::once(PathElement::new(path_of(pic.open), OPEN.stroke_width(1))))
             .map_err(|e| err(&e))?;
     }
     chart
@@ -203,6 +213,7 @@ pub fn plot(pic: &Picture<'_>, path: &Path) -> Result<(), PlotError> {
     // the legend, top right
     let entries: Vec<(&str, RGBColor, bool)> = [
         ("estimate", RGBColor(30, 90, 200), true),
+        ("before the correction", OPEN, !pic.open.is_empty()),
         ("truth", RGBColor(150, 150, 150), !pic.truth.is_empty()),
         ("capture", RGBColor(240, 140, 20), !pic.captures.is_empty()),
         ("mapped item", red, !pic.items.is_empty()),
@@ -243,6 +254,7 @@ mod tests {
         let pic = Picture {
             title: "test".into(),
             estimate: &line,
+            open: &[],
             truth: &line,
             captures: &line[..5],
             items: &items,
@@ -252,6 +264,11 @@ mod tests {
         plot(&pic, &p).unwrap();
         let bytes = std::fs::read(&p).unwrap();
         assert_eq!(&bytes[1..4], b"PNG");
+        // the odometry before the correction is drawn too
+        let bent: Vec<Pose> = line.iter().map(|p| Pose { y: p.y + 0.5, ..*p }).collect();
+        let q = d.path().join("c.png");
+        plot(&Picture { open: &bent, ..pic.clone() }, &q).unwrap();
+        assert_ne!(std::fs::read(&q).unwrap(), bytes);
         let e = plot(&Picture::default(), &d.path().join("b.png")).unwrap_err().to_string();
         assert!(e.contains("nothing to draw"), "{e}");
     }

@@ -280,6 +280,9 @@ pub fn run(cfg: &Config, input: &Path, out: &Path, opts: &Options) -> anyhow::Re
         };
         if opts.plot {
             let est = of(&refined).or_else(|| of(&live)).unwrap_or_default();
+            // a loop-closed path is drawn over the odometry it corrected
+            let open =
+                if of(&refined).is_some() { of(&live).unwrap_or_default() } else { Vec::new() };
             // the captures where the drawn (loop-closed) path puts them
             let caps: Vec<Pose> = caps
                 .iter()
@@ -290,7 +293,7 @@ pub fn run(cfg: &Config, input: &Path, out: &Path, opts: &Options) -> anyhow::Re
                 .collect();
             let map = maps.iter().rev().find(|m| m.run_id == run.run_id);
             let name = named("plot", "png");
-            plot_run(input, run, &est, &caps, map, &out.join(&name))?;
+            plot_run(input, run, [&est, &open], &caps, map, &out.join(&name))?;
             files.push(name);
         }
         summary.outputs = files.clone();
@@ -352,7 +355,7 @@ pub fn run(cfg: &Config, input: &Path, out: &Path, opts: &Options) -> anyhow::Re
 fn plot_run(
     input: &Path,
     run: &RunRecord,
-    estimate: &[Pose],
+    [estimate, open]: [&[Pose]; 2],
     captures: &[Pose],
     map: Option<&pb::ObjectMap>,
     path: &Path,
@@ -367,8 +370,15 @@ fn plot_run(
     } else {
         (Vec::new(), Vec::new())
     };
-    let title = run.run_id.clone();
-    piggyback_eval::plot::plot_with_map(path, title, estimate, &truth, captures, map, &products)?;
+    let pic = piggyback_eval::plot::Picture {
+        title: run.run_id.clone(),
+        estimate,
+        open,
+        truth: &truth,
+        captures,
+        ..Default::default()
+    };
+    piggyback_eval::plot::plot_with_map(path, pic, map, &products)?;
     Ok(())
 }
 
@@ -377,7 +387,7 @@ fn plot_run(
 fn plot_run(
     _: &Path,
     _: &RunRecord,
-    _: &[Pose],
+    _: [&[Pose]; 2],
     _: &[Pose],
     _: Option<&pb::ObjectMap>,
     _: &Path,
