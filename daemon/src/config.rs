@@ -298,9 +298,10 @@ pub fn parse(path: &Path, text: &str) -> Result<Config, ConfigError> {
 }
 
 /// Semantic checks beyond the types.
-/// What is valid but will not give what a user expects: today a mapping stage on a live
-/// source with no camera calibration (a phone pushes no `camera_info`, so every capture would
-/// be unplaceable: "no map"). `config check` prints these as warnings (exit 0); the daemon logs
+/// What is valid but will not give what a user expects: a mapping stage on a live source with
+/// no camera calibration (a phone pushes no `camera_info`, so every capture would be
+/// unplaceable: "no map"); a loop closure's landmarks that would see no products or other ones
+/// than the map ([`landmark_warnings`]). `config check` prints these as warnings (exit 0); the daemon logs
 /// them at its start.
 pub fn warnings(cfg: &Config) -> Vec<Problem> {
     let live = matches!(cfg.source.kind, SourceKind::Http | SourceKind::Zenoh | SourceKind::Iio);
@@ -329,6 +330,65 @@ pub fn warnings(cfg: &Config) -> Vec<Problem> {
                     }
                 ),
             });
+        }
+    }
+    out.extend(landmark_warnings(cfg));
+    out
+}
+
+/// A loop closure with the products as landmarks that would see none of them, or other names
+/// and depth than the map: no capture stage; its `landmarks.names` or `depth` unlike the mapping
+/// stage's (a live source has no recorded ones, and a replay would correct the path with other
+/// answers than the map is built from); `"perceived"` with no perception stage to answer.
+fn landmark_warnings(cfg: &Config) -> Vec<Problem> {
+    use toml::Value;
+    fn on<'a>(
+        cfg: &'a Config,
+        kind: &'a str,
+    ) -> impl Iterator<Item = (usize, &'a StageSection)> + 'a {
+        cfg.stages.iter().enumerate().filter(move |(_, s)| s.enabled && s.kind == kind)
+    }
+    let text = |t: Option<&toml::Table>, k: &str| {
+        t.and_then(|t| t.get(k)).and_then(Value::as_str).unwrap_or("recorded").to_string()
+    };
+    let mut out = Vec::new();
+    for (i, lc) in on(cfg, crate::stages::LOOP_CLOSURE) {
+        let lm = lc.config.get("landmarks").and_then(Value::as_table);
+        if !lm.and_then(|t| t.get("enabled")).and_then(Value::as_bool).unwrap_or(false) {
+            continue;
+        }
+        if on(cfg, crate::stages::CAPTURE_TRIGGER).next().is_none() {
+            out.push(Problem {
+                key: format!("stages[{i}].config.landmarks.enabled"),
+                message: format!(
+                    "the loop closure {:?} has the products as landmarks but no capture-trigger stage is enabled: no capture, no landmark (enable one, or set enabled = false)",
+                    lc.name
+                ),
+            });
+            continue;
+        }
+        for key in ["names", "depth"] {
+            let mine = text(lm, key);
+            for (j, m) in on(cfg, "mapping") {
+                let theirs = text(Some(&m.config), key);
+                if theirs != mine {
+                    out.push(Problem {
+                        key: format!("stages[{i}].config.landmarks.{key}"),
+                        message: format!(
+                            "= {mine:?}, but the mapping stage {:?} reads {theirs:?} (stages[{j}].config.{key}): the loop closure would correct the path with other {key} than the map is built from, or with none (a live source records none); set both alike",
+                            m.name
+                        ),
+                    });
+                }
+            }
+            if mine == "perceived" && on(cfg, crate::stages::PERCEPTION).next().is_none() {
+                out.push(Problem {
+                    key: format!("stages[{i}].config.landmarks.{key}"),
+                    message: format!(
+                        "= \"perceived\", but no perception stage is enabled to answer: the loop closure would see no products (add the perception stage, or read \"recorded\")"
+                    ),
+                });
+            }
         }
     }
     out
@@ -531,6 +591,33 @@ mod tests {
         let cfg = load(&p).unwrap();
         assert_eq!(cfg.fleet.listen, vec!["tcp/127.0.0.1:7447".to_string()]);
         assert!(!cfg.fleet.multicast_scouting);
+    }
+
+    #[test]
+    fn landmarks_that_would_see_other_products_than_the_map_or_none_are_warned() {
+        let root = Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/.."));
+        let text = std::fs::read_to_string(root.join("config/default.toml")).unwrap();
+        let models = root.join("models/");
+        let text = text.replace("model = \"models/", &format!("model = \"{}", models.display()));
+        let mut cfg = parse(Path::new("default.toml"), &text).unwrap();
+        assert_eq!(landmark_warnings(&cfg), [], "the shipped config");
+        let at = |cfg: &Config, kind: &str| cfg.stages.iter().position(|s| s.kind == kind).unwrap();
+        let (m, lc) = (at(&cfg, "mapping"), at(&cfg, "loop-closure"));
+        cfg.stages[m].config.insert("names".into(), "perceived".into());
+        let w = landmark_warnings(&cfg);
+        assert_eq!(w.len(), 1, "{w:?}");
+        assert_eq!(w[0].key, format!("stages[{lc}].config.landmarks.names"));
+        assert!(w[0].message.contains("reads \"perceived\""), "{}", w[0].message);
+        // both perceived, but nothing perceives
+        let lm = cfg.stages[lc].config.get_mut("landmarks").and_then(|v| v.as_table_mut()).unwrap();
+        lm.insert("names".into(), "perceived".into());
+        let w = landmark_warnings(&cfg);
+        assert!(w.len() == 1 && w[0].message.contains("no perception stage"), "{w:?}");
+        // no captures at all
+        let c = at(&cfg, "capture-trigger");
+        cfg.stages[c].enabled = false;
+        let w = warnings(&cfg);
+        assert!(w.iter().any(|p| p.message.contains("no capture-trigger stage")), "{w:?}");
     }
 
     #[test]
