@@ -384,9 +384,9 @@ fn landmark_warnings(cfg: &Config) -> Vec<Problem> {
             if mine == "perceived" && on(cfg, crate::stages::PERCEPTION).next().is_none() {
                 out.push(Problem {
                     key: format!("stages[{i}].config.landmarks.{key}"),
-                    message: format!(
+                    message:
                         "= \"perceived\", but no perception stage is enabled to answer: the loop closure would see no products (add the perception stage, or read \"recorded\")"
-                    ),
+                        .into(),
                 });
             }
         }
