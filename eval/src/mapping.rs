@@ -123,8 +123,9 @@ impl Stage for TruthPoses {
 }
 
 /// The rows the README's Table II shows: the baseline, the paper's RAE-LC (K = 5), the
-/// heading-frame network + pose graph (when `heading_model` is given), the same with the
-/// products as landmarks of the graph (the default config), and the ground truth; each closure
+/// heading-frame network (when `heading_model` is given) open, with the pose graph, with the
+/// landmarks live (the map the live solve placed last during the run) and with the products as
+/// landmarks of the graph at the run's end (the default config), and the ground truth; each closure
 /// with `closure`'s settings (the config's loop-closure stage), its row's method, and the
 /// landmarks on only in their row.
 pub fn table_ii_rows(
@@ -153,6 +154,11 @@ pub fn table_ii_rows(
     }
     if let Some(m) = heading_model {
         let method = EvalMethod::heading_frame(m);
+        rows.push(MappingRow {
+            label: format!("{} (open, no closure)", method.label),
+            poses: PoseSource::Odometry { method: Box::new(method.clone()), closure: None },
+            live: false,
+        });
         rows.push(MappingRow {
             label: format!("{} + pose graph", method.label),
             poses: PoseSource::Odometry {
