@@ -1,0 +1,14 @@
+//! The store map (issue 26): one map per store across its runs and robots. Each run's object
+//! map is aligned to the store's by its product constellation ([`align`]: names plus geometry,
+//! RANSAC over the name matches), fused into it and compared with it ([`store`]: items
+//! confirmed, moved, missing, new), and kept in an embedded store ([`persist`], redb).
+//!
+//! Not yet (issue 26): the stage that feeds it from the daemon's maps and publishes it on the
+//! fleet, the queries, the exports, the simulator's days and the evaluation.
+
+pub mod align;
+pub mod persist;
+pub mod store;
+
+pub use align::{AlignConfig, Alignment, NotAligned, Rigid2};
+pub use store::{Change, RunInput, RunItem, Status, StoreConfig, StoreItem, StoreMap, Update};

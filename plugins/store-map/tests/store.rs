@@ -1,0 +1,214 @@
+//! The store map on a synthetic store: 60 products on four shelf lines of a 20 m × 12 m store,
+//! runs that see each product with an independent error, each run's map moved by a small rigid
+//! error of its own (the dock frame's), some products missed and some misnamed.
+#![allow(clippy::unwrap_used, clippy::expect_used)] // test code: a panic is the failure report
+
+use piggyback_store_map::align::{AlignConfig, Named, align};
+use piggyback_store_map::persist::Maps;
+use piggyback_store_map::{Rigid2, RunInput, RunItem, Status, StoreConfig, StoreMap};
+
+/// (name, x, y) of the store's products.
+fn products() -> Vec<(String, f64, f64)> {
+    let mut v = Vec::new();
+    for (l, y) in [1.0, 4.0, 7.0, 10.0].into_iter().enumerate() {
+        for k in 0..15 {
+            v.push((format!("product {}", 15 * l + k), 1.0 + 1.3 * k as f64, y));
+        }
+    }
+    v
+}
+
+/// A seeded uniform in [-1, 1).
+struct Rng(u64);
+impl Rng {
+    fn next(&mut self) -> f64 {
+        self.0 = self.0.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+        (self.0 >> 11) as f64 / (1u64 << 52) as f64 - 1.0
+    }
+}
+
+/// A run's map: each product at `motion⁻¹` of its place (the run's frame) with an error of
+/// about `sigma` m, every `miss`-th one not seen; the captures along the shelf lines.
+fn run_of(
+    products: &[(String, f64, f64)],
+    motion: Rigid2,
+    sigma: f64,
+    seed: u64,
+    miss: usize,
+) -> (Vec<RunItem>, Vec<(f64, f64)>) {
+    let mut rng = Rng(seed);
+    // the inverse motion
+    let (s, c) = motion.yaw.sin_cos();
+    let inv = |x: f64, y: f64| {
+        let (dx, dy) = (x - motion.tx, y - motion.ty);
+        (c * dx + s * dy, -s * dx + c * dy)
+    };
+    let items = products
+        .iter()
+        .enumerate()
+        .filter(|(k, _)| miss == 0 || !(k + seed as usize).is_multiple_of(miss))
+        .map(|(_, (n, x, y))| {
+            let (x, y) = inv(*x, *y);
+            // a triangular error of σ `sigma` per axis
+            let e = |r: &mut Rng| sigma * 1.5f64.sqrt() * (r.next() + r.next());
+            RunItem { name: n.clone(), x: x + e(&mut rng), y: y + e(&mut rng), spread_m: 0.1 }
+        })
+        .collect();
+    let mut caps = Vec::new();
+    for y in [2.5, 5.5, 8.5] {
+        let mut x = 0.0;
+        while x < 21.0 {
+            caps.push(inv(x, y));
+            x += 1.0;
+        }
+    }
+    (items, caps)
+}
+
+fn named(v: &[RunItem]) -> Vec<Named<'_>> {
+    v.iter().map(|i| Named { name: &i.name, x: i.x, y: i.y }).collect()
+}
+
+#[test]
+fn a_run_is_aligned_by_its_products_despite_misses_and_wrong_names() {
+    let p = products();
+    let store: Vec<RunItem> = p
+        .iter()
+        .map(|(n, x, y)| RunItem { name: n.clone(), x: *x, y: *y, spread_m: 0.1 })
+        .collect();
+    let truth = Rigid2 { yaw: 20f64.to_radians(), tx: 3.0, ty: -1.0 };
+    let (mut run, _) = run_of(&p, truth, 0.05, 3, 6);
+    // five boxes named as another product
+    for k in 0..5 {
+        run[4 * k].name = format!("product {}", (4 * k + 17) % 60);
+    }
+    let a = align(&named(&run), &named(&store), &AlignConfig::default()).unwrap();
+    let m = a.motion;
+    assert!((m.yaw - truth.yaw).abs() < 0.3f64.to_radians(), "{m:?}");
+    assert!((m.tx - truth.tx).abs() < 0.05 && (m.ty - truth.ty).abs() < 0.05, "{m:?}");
+    assert!(a.inliers.len() >= run.len() - 6, "{} of {}", a.inliers.len(), run.len());
+    assert!(a.rms_m < 0.1, "{}", a.rms_m);
+}
+
+#[test]
+fn a_run_of_another_store_is_kept_apart() {
+    let p = products();
+    let mut store = StoreMap::new("s");
+    let cfg = StoreConfig::default();
+    let (items, caps) = run_of(&p, Rigid2::IDENTITY, 0.05, 1, 0);
+    store.update(&RunInput { run_id: "a", t_ns: 1, items: &items, captures: &caps }, &cfg);
+    // the same products, stocked elsewhere: shuffled places
+    let mut other = p.clone();
+    let n = other.len();
+    for k in 0..n {
+        let j = (k * 37 + 11) % n;
+        let (xk, yk) = (other[k].1, other[k].2);
+        (other[k].1, other[k].2) = (other[j].1, other[j].2);
+        (other[j].1, other[j].2) = (xk, yk);
+    }
+    let (items, caps) = run_of(&other, Rigid2::IDENTITY, 0.05, 2, 0);
+    let before = store.clone();
+    let u = store.update(&RunInput { run_id: "b", t_ns: 2, items: &items, captures: &caps }, &cfg);
+    assert!(u.alignment.is_none(), "{u:?}");
+    assert!(u.reason.contains("kept apart"), "{}", u.reason);
+    assert!(u.changes.is_empty());
+    assert_eq!(store.items, before.items, "nothing merged");
+    assert_eq!((store.runs, store.kept_apart), (1, 1));
+}
+
+/// Mean distance of the store map's items from their true places.
+fn error(store: &StoreMap, p: &[(String, f64, f64)]) -> f64 {
+    let e: Vec<f64> = store
+        .items
+        .iter()
+        .filter_map(|i| p.iter().find(|q| q.0 == i.name).map(|q| (q.1 - i.x).hypot(q.2 - i.y)))
+        .collect();
+    e.iter().sum::<f64>() / e.len() as f64
+}
+
+#[test]
+fn the_store_maps_error_falls_as_runs_come() {
+    let p = products();
+    let cfg = StoreConfig::default();
+    let mut store = StoreMap::new("s");
+    let mut errs = Vec::new();
+    for k in 0..5u64 {
+        // the dock frame of each run off by a little (the first run's is the store's)
+        let m = if k == 0 {
+            Rigid2::IDENTITY
+        } else {
+            Rigid2 { yaw: (1.5 * k as f64 - 4.0).to_radians(), tx: 0.2, ty: -0.1 * k as f64 }
+        };
+        let (items, caps) = run_of(&p, m, 0.25, 100 + k, 9);
+        let u = store.update(
+            &RunInput { run_id: &format!("r{k}"), t_ns: k, items: &items, captures: &caps },
+            &cfg,
+        );
+        assert!(u.alignment.is_some(), "run {k}: {}", u.reason);
+        // nothing moved: false alarms at most 5 % of the items the run saw (issue 26)
+        let false_alarms: Vec<_> = u
+            .changes
+            .iter()
+            .filter(|c| !matches!(c.kind, Status::Confirmed | Status::New))
+            .collect();
+        assert!(false_alarms.len() * 20 <= items.len(), "run {k}: {false_alarms:?}");
+        errs.push(error(&store, &p));
+    }
+    println!("store map error after each run: {errs:.3?}");
+    assert!(errs[4] <= errs[0] / 2.0, "{errs:?}");
+    assert!(errs[4] < 0.3, "{errs:?}");
+    assert!(store.items.len() <= p.len() + 3, "{} items", store.items.len());
+    assert!(store.items.iter().all(|i| i.spread_m() < 0.3), "spread falls as runs come");
+}
+
+#[test]
+fn moved_missing_and_new_products_are_reported() {
+    let mut p = products();
+    let cfg = StoreConfig::default();
+    let mut store = StoreMap::new("s");
+    let run = |p: &[(String, f64, f64)], k: u64| run_of(p, Rigid2::IDENTITY, 0.1, k, 0);
+    let (items, caps) = run(&p, 1);
+    store.update(&RunInput { run_id: "r1", t_ns: 1, items: &items, captures: &caps }, &cfg);
+    // day 2: product 3 moved 2.6 m along its shelf, product 20 gone, "oat milk" new
+    p[3].1 += 2.6;
+    let gone = p.remove(20);
+    p.push(("oat milk".into(), 5.0, 4.0));
+    let (items, caps) = run(&p, 2);
+    let u = store.update(&RunInput { run_id: "r2", t_ns: 2, items: &items, captures: &caps }, &cfg);
+    let kinds = |k: Status| u.changes.iter().filter(move |c| c.kind == k).map(|c| c.name.clone());
+    assert_eq!(kinds(Status::Moved).collect::<Vec<_>>(), ["product 3"]);
+    assert_eq!(kinds(Status::New).collect::<Vec<_>>(), ["oat milk"]);
+    // missing only after two runs that covered its place
+    assert_eq!(kinds(Status::Missing).count(), 0);
+    let moved = u.changes.iter().find(|c| c.kind == Status::Moved).unwrap();
+    assert!((moved.distance_m - 2.6).abs() < 0.3, "{moved:?}");
+    let (items, caps) = run(&p, 3);
+    let u = store.update(&RunInput { run_id: "r3", t_ns: 3, items: &items, captures: &caps }, &cfg);
+    let missing: Vec<&str> =
+        u.changes.iter().filter(|c| c.kind == Status::Missing).map(|c| c.name.as_str()).collect();
+    assert_eq!(missing, [gone.0.as_str()]);
+    let it = store.items.iter().find(|i| i.name == "product 3").unwrap();
+    assert_eq!(it.status, Status::Confirmed);
+    assert!((it.x - p[3].1).abs() < 0.3, "{it:?}");
+}
+
+#[test]
+fn the_store_map_survives_a_restart() {
+    let d = tempfile::tempdir().unwrap();
+    let path = d.path().join("store.redb");
+    let p = products();
+    let mut store = StoreMap::new("store-12");
+    let (items, caps) = run_of(&p, Rigid2::IDENTITY, 0.1, 5, 0);
+    store.update(
+        &RunInput { run_id: "r1", t_ns: 7, items: &items, captures: &caps },
+        &StoreConfig::default(),
+    );
+    {
+        let maps = Maps::open(&path).unwrap();
+        assert_eq!(maps.get("store-12").unwrap(), None);
+        maps.put(&store).unwrap();
+    }
+    let maps = Maps::open(&path).unwrap();
+    assert_eq!(maps.get("store-12").unwrap(), Some(store));
+    assert_eq!(maps.get("store-13").unwrap(), None);
+}
