@@ -237,6 +237,28 @@ stream!(
     Size::Growable,
     0
 );
+// The store map (the store-map stage): the store's map after each merged run, and what the run
+// changed (or why it was kept apart).
+stream!(
+    STORE_MAP,
+    "store_map",
+    "piggyback/out/store_map",
+    "/store_map",
+    Some("store-map"),
+    "piggyback.v1.StoreMap",
+    Size::Growable,
+    0
+);
+stream!(
+    STORE_CHANGES,
+    "store_changes",
+    "piggyback/out/store_changes",
+    "/store_map/changes",
+    Some("changes"),
+    "piggyback.v1.StoreChanges",
+    Size::Growable,
+    0
+);
 // What the perception stage's providers (a captioner, a depth model) answered for each capture,
 // stamped with the capture's frame time and keyed by the capture: the mapping stage maps from
 // them (`perceived`), and a recording carries them, so its replay maps without asking again.
@@ -348,6 +370,8 @@ pub const ALL: &[Stream] = &[
     MAP_ODOM,
     CLOSURE,
     MAP,
+    STORE_MAP,
+    STORE_CHANGES,
     PERCEIVED_PRODUCTS,
     PERCEIVED_DEPTH,
     CONTROL,

@@ -211,6 +211,17 @@ pub const KINDS: &[Kind] = &[
         imu_rate_hz: no_rate,
     },
     Kind {
+        name: "store-map",
+        about: "aligns each run's loop-closed map to its store's map by the products, fuses it and reports what changed (confirmed, moved, missing, new); keeps the store map in redb",
+        check: |t| {
+            piggyback_store_map::stage::StoreMapConfig::from_toml(t)?;
+            Ok(())
+        },
+        build: Some(|t, _| Ok(Box::new(piggyback_store_map::stage::StoreMapStage::from_toml(t)?))),
+        live_only: false,
+        imu_rate_hz: no_rate,
+    },
+    Kind {
         name: EXTERNAL,
         about: "a third-party stage executable on the SDK (`command`, `args`), started by the supervisor",
         check: |_| Ok(()),

@@ -3,11 +3,15 @@
 //! RANSAC over the name matches), fused into it and compared with it ([`store`]: items
 //! confirmed, moved, missing, new), and kept in an embedded store ([`persist`], redb).
 //!
-//! Not yet (issue 26): the stage that feeds it from the daemon's maps and publishes it on the
-//! fleet, the queries, the exports, the simulator's days and the evaluation.
+//! [`stage::StoreMapStage`] (`kind = "store-map"`) feeds it from the daemon's loop-closed maps
+//! and publishes it (`store_map`, `store_changes`, on the fleet too).
+//!
+//! Not yet (issue 26): the router's copy, the queries by name and SKU, the catalog, the
+//! exports, the simulator's days and the evaluation.
 
 pub mod align;
 pub mod persist;
+pub mod stage;
 pub mod store;
 
 pub use align::{AlignConfig, Alignment, NotAligned, Rigid2};

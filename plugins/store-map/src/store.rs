@@ -167,7 +167,15 @@ pub struct StoreMap {
     pub kept_apart: u32,
     /// The last run merged, ns.
     pub t_ns: u64,
+    /// The runs merged or kept apart, the last [`RUNS_REMEMBERED`]: a run's map that comes
+    /// again (republished with late answers, or replayed to a restarted stage) is not merged
+    /// twice.
+    #[serde(default)]
+    pub seen_runs: Vec<String>,
 }
+
+/// Runs a store map remembers it took.
+pub const RUNS_REMEMBERED: usize = 64;
 
 impl StoreMap {
     /// An empty map of `store`.
@@ -175,8 +183,17 @@ impl StoreMap {
         Self { store: store.to_string(), ..Self::default() }
     }
 
+    /// Whether `run_id` was taken already.
+    pub fn has_seen(&self, run_id: &str) -> bool {
+        self.seen_runs.iter().any(|r| r == run_id)
+    }
+
     /// Aligns `run`, fuses it and says what changed (see the module docs).
     pub fn update(&mut self, run: &RunInput<'_>, cfg: &StoreConfig) -> Update {
+        if self.seen_runs.len() >= RUNS_REMEMBERED {
+            self.seen_runs.remove(0);
+        }
+        self.seen_runs.push(run.run_id.to_string());
         let run_var =
             |i: &RunItem, rms: f64| i.spread_m.powi(2) + rms.powi(2) + cfg.run_sigma_m.powi(2);
         if self.items.is_empty() {

@@ -1,0 +1,131 @@
+//! The store-map stage under the SDK's harness: two runs' loop-closed maps of one store, the
+//! second with a product moved; the store map kept across a restart, a map that comes again not
+//! merged twice, a live map ignored.
+#![allow(clippy::unwrap_used, clippy::expect_used)] // test code: a panic is the failure report
+
+use piggyback_proto::names;
+use piggyback_proto::pb;
+use piggyback_sdk::RunKind;
+use piggyback_sdk::harness::Harness;
+use piggyback_store_map::stage::{StoreMapConfig, StoreMapStage};
+
+/// 30 products on three shelf lines; `shift` moves product 4 along its shelf.
+fn map(run_id: &str, refined: bool, shift: f64) -> pb::ObjectMap {
+    let items = (0..30)
+        .map(|k| pb::MapItem {
+            name: format!("product {k}"),
+            x: 1.0 + 1.5 * (k % 10) as f64 + if k == 4 { shift } else { 0.0 },
+            y: 2.0 + 3.0 * (k / 10) as f64 + 0.05 * ((k * 7 % 5) as f64 - 2.0),
+            spread_m: 0.1,
+            observations: 3,
+            ..Default::default()
+        })
+        .collect();
+    pb::ObjectMap {
+        run_id: run_id.into(),
+        t_ns: 1_000,
+        items,
+        refined,
+        frame_id: if refined { "map" } else { "odom" }.into(),
+        ..Default::default()
+    }
+}
+
+fn capture(run_id: &str, k: u64) -> pb::Capture {
+    let t = k * 1_000_000_000;
+    pb::Capture {
+        id: t,
+        frame_t_ns: t,
+        run_id: run_id.into(),
+        pose: Some(pb::Pose2D {
+            t_ns: t,
+            x: (k % 16) as f64,
+            y: 0.5 + 3.0 * (k / 16) as f64,
+            ..Default::default()
+        }),
+        ..Default::default()
+    }
+}
+
+fn stage(path: &std::path::Path) -> Harness {
+    let cfg =
+        StoreMapConfig { store: "store-12".into(), path: path.to_path_buf(), ..Default::default() };
+    Harness::new(Box::new(StoreMapStage::new(cfg).unwrap())).unwrap()
+}
+
+/// Feeds one run: its captures, then its map; returns what the stage published.
+fn feed(h: &mut Harness, run_id: &str, m: &pb::ObjectMap) -> Vec<piggyback_sdk::stage::Published> {
+    h.run_event(run_id, RunKind::Started, 0).unwrap();
+    for k in 0..48 {
+        h.output(&names::CAPTURE, k * 1_000_000_000, &capture(run_id, k)).unwrap();
+    }
+    let out = h.output(&names::MAP, 60_000_000_000, m).unwrap();
+    h.run_event(run_id, RunKind::Docked, 61_000_000_000).unwrap();
+    out
+}
+
+#[test]
+fn runs_merge_into_the_store_map_which_survives_a_restart() {
+    let d = tempfile::tempdir().unwrap();
+    let path = d.path().join("store.redb");
+    let mut h = stage(&path);
+    // a live map is not the run's: nothing
+    h.run_event("r0", RunKind::Started, 0).unwrap();
+    assert!(h.output(&names::MAP, 1, &map("r0", false, 0.0)).unwrap().is_empty());
+    let out = feed(&mut h, "r1", &map("r1", true, 0.0));
+    assert_eq!(out.len(), 2, "{out:?}");
+    assert_eq!(out[0].stream.name, names::STORE_CHANGES.name);
+    let c: pb::StoreChanges = out[0].decode().unwrap();
+    assert!(
+        c.aligned && c.changes.iter().all(|c| c.kind == "new") && c.changes.len() == 30,
+        "{c:?}"
+    );
+    let m: pb::StoreMap = out[1].decode().unwrap();
+    assert_eq!((m.store.as_str(), m.items.len(), m.runs), ("store-12", 30, 1));
+    drop(h);
+    // restarted: the map is back; run 2 has product 4 moved 2 m
+    let mut h = stage(&path);
+    let out = feed(&mut h, "r2", &map("r2", true, 2.0));
+    let c: pb::StoreChanges = out[0].decode().unwrap();
+    assert!(c.aligned, "{}", c.reason);
+    let moved: Vec<_> = c.changes.iter().filter(|c| c.kind == "moved").collect();
+    assert_eq!(moved.len(), 1, "{c:?}");
+    assert_eq!(moved[0].name, "product 4");
+    assert!(moved[0].has_from && (moved[0].distance_m - 2.0).abs() < 0.1, "{:?}", moved[0]);
+    assert_eq!(c.changes.iter().filter(|c| c.kind == "confirmed").count(), 29);
+    let m: pb::StoreMap = out[1].decode().unwrap();
+    assert_eq!((m.items.len(), m.runs), (30, 2));
+    // the same run's map again (republished): not merged twice
+    assert!(h.output(&names::MAP, 62_000_000_000, &map("r2", true, 2.0)).unwrap().is_empty());
+    assert_eq!(h.driver().counters().sample_errors, 0);
+}
+
+#[test]
+fn a_run_that_does_not_align_is_kept_apart_and_says_why() {
+    let d = tempfile::tempdir().unwrap();
+    let mut h = stage(&d.path().join("s.redb"));
+    feed(&mut h, "r1", &map("r1", true, 0.0));
+    // another store: its products on other shelves
+    let mut other = map("r2", true, 0.0);
+    for (k, it) in other.items.iter_mut().enumerate() {
+        it.name = format!("product {}", (k * 7 + 3) % 30);
+    }
+    let out = feed(&mut h, "r2", &other);
+    let c: pb::StoreChanges = out[0].decode().unwrap();
+    assert!(!c.aligned && c.changes.is_empty(), "{c:?}");
+    assert!(c.reason.contains("kept apart"), "{}", c.reason);
+    let m: pb::StoreMap = out[1].decode().unwrap();
+    assert_eq!((m.runs, m.kept_apart), (1, 1));
+}
+
+#[test]
+fn bad_settings_name_their_key() {
+    let t: toml::Table = "[merge]\nmoved_m = -1.0\n".parse().unwrap();
+    let e = StoreMapConfig::from_toml(&t).unwrap_err().to_string();
+    assert!(e.contains("merge.moved_m"), "{e}");
+    let t: toml::Table = "[merge]\nmoved = 1.0\n".parse().unwrap();
+    let e = StoreMapConfig::from_toml(&t).unwrap_err().to_string();
+    assert!(e.contains("merge.moved") && e.contains("unknown field"), "{e}");
+    let c = StoreMapConfig::from_toml(&toml::Table::new()).unwrap();
+    assert_eq!(c.store, "store");
+}
