@@ -37,6 +37,12 @@ pub struct SimulateArgs {
     /// Seed of the run; the same seed gives the same bytes.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// The store on day K: the same store and products, with K days of seeded changes
+    /// (products moved, removed, added; drawn from the store's name and the day alone, in the
+    /// metadata's `store_day`). With --batch, run i is on day K + i (a week of one store: --store
+    /// NAME --count 7 --day 0). Default: the store as built, no `store_day`.
+    #[arg(long, value_name = "K")]
+    pub day: Option<u32>,
     /// Length of the run in minutes (the robot is back on its dock at the end). Default: one
     /// full coverage pass. With --runs N > 1, M is per run (the first counted from the start,
     /// later ones from leaving the dock; the rests between runs come on top, so the recording is
@@ -145,6 +151,7 @@ impl SimulateArgs {
         Self {
             store: None,
             seed: 0,
+            day: None,
             minutes: None,
             runs: 1,
             dock_rest_between: 60.0,
@@ -212,8 +219,10 @@ pub fn run(args: &SimulateArgs) -> Result<(), SimError> {
         SimError::Args("-o/--output PATH is required (or use --batch --out-dir DIR)".into())
     })?;
     let spec = args.store.as_deref().unwrap_or("small-shop");
-    let store = Store::resolve(spec, args.seed)?;
-    let cfg = args.config(store, args.seed);
+    let mut store = Store::resolve(spec, args.seed)?;
+    let day = args.day.map(|k| store.apply_days(k));
+    let mut cfg = args.config(store, args.seed);
+    cfg.store_day = day;
     let bar = progress_bar(1000);
     let summary = run_one(&cfg, out, &mut |f| {
         if let Some(b) = &bar {
@@ -408,9 +417,12 @@ fn batch_one(
         Some(spec) if spec != "any" => Store::resolve(spec, seed)?,
         _ => batch_store(seed),
     };
+    let mut store = store;
+    let day = args.day.map(|k| store.apply_days(k + (index - args.first_index) as u32));
     let name = store.name.clone();
     let file = format!("{}-{index:06}.mcap", args.split.as_str());
-    let cfg = args.config(store, seed);
+    let mut cfg = args.config(store, seed);
+    cfg.store_day = day;
     let wrap =
         |e: SimError| SimError::Batch { index, seed, store: name.clone(), source: Box::new(e) };
     let summary = run_one(&cfg, &dir.join(&file), &mut |_| {}).map_err(wrap)?;

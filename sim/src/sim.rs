@@ -296,6 +296,9 @@ pub struct SimConfig {
     /// The names and depth written: the truth, or what real models would answer
     /// ([`crate::perceive`]).
     pub perception: PerceptionSpec,
+    /// The store's day (`--day K`): what changed in its products since day 0, already applied
+    /// to [`Self::store`] ([`Store::apply_days`]); `None`: the store as built.
+    pub store_day: Option<crate::store::StoreDay>,
 }
 
 impl SimConfig {
@@ -318,6 +321,7 @@ impl SimConfig {
             ending: EndingSpec::default(),
             gyro_warmup_deg_per_min: None,
             perception: PerceptionSpec::Ideal,
+            store_day: None,
         }
     }
 }
@@ -375,6 +379,10 @@ pub struct RunParams {
     /// The realistic perception drawn (`--perception realistic`; left out when ideal).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub perception: Option<PerceptionParams>,
+    /// The store's day and what changed in its products since day 0 (`--day K`; left out
+    /// without).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub store_day: Option<crate::store::StoreDay>,
 }
 
 fn is_one(v: &u32) -> bool {
@@ -670,6 +678,7 @@ impl Simulation {
             dock_yaw_offset_deg,
             perception: (cfg.perception == PerceptionSpec::Realistic)
                 .then(|| PerceptionParams::draw(&mut stream(seed, 15))),
+            store_day: cfg.store_day.clone(),
         };
         let mount = Mount {
             lever_arm: Vector3::from(mount_p.lever_arm_m),

@@ -22,7 +22,7 @@ mod products;
 
 pub use builtin::{BUILTIN_NAMES, EXTRA_BUILTIN_NAMES, PROCEDURAL_NAME, builtin};
 pub use geometry::{point_in_polygon, polygon_area, segment_distance, segments_intersect};
-pub use products::{fnv1a, hsv_to_rgb};
+pub use products::{DayChange, StoreDay, fnv1a, hsv_to_rgb};
 
 use nalgebra::{Point2, Point3, Vector2, Vector3};
 use serde::{Deserialize, Serialize};

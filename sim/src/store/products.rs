@@ -183,3 +183,176 @@ pub fn hsv_to_rgb(h: f64, s: f64, v: f64) -> [u8; 3] {
     };
     [(r * 255.0).round() as u8, (g * 255.0).round() as u8, (b * 255.0).round() as u8]
 }
+
+/// One change of a store's products between two days (`simulate --day K`).
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct DayChange {
+    /// The day it happened (1: between day 0, the store as built, and day 1).
+    pub day: u32,
+    /// `"moved"`, `"removed"` or `"added"`.
+    pub kind: &'static str,
+    pub name: String,
+    /// Where it was (moved, removed), `map` frame, m.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub from: Option<[f64; 2]>,
+    /// Where it is (moved, added), m.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub to: Option<[f64; 2]>,
+}
+
+/// The store's products on a later day: what changed since day 0, day by day (the
+/// `store_day` of the `piggyback.sim` metadata).
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct StoreDay {
+    pub day: u32,
+    pub changes: Vec<DayChange>,
+}
+
+impl Store {
+    /// The store's products on day `day` (0: as built): each day about 3 % of the products are
+    /// moved (two products more than 1.5 m apart swap places: restocked elsewhere), 2 % removed,
+    /// and as many new ones stocked where the removed ones were; drawn from the store's name and
+    /// the day alone, so every run of a day sees the same store whatever its seed.
+    pub fn apply_days(&mut self, day: u32) -> StoreDay {
+        use rand::SeedableRng;
+        let xy = |p: &Product| [p.position.x, p.position.y];
+        let mut changes = Vec::new();
+        let mut used: std::collections::BTreeSet<String> =
+            self.products.iter().map(|p| p.name.clone()).collect();
+        let mut unused: Vec<String> = BRANDS
+            .iter()
+            .flat_map(|b| ITEMS.iter().map(move |i| format!("{b} {i}")))
+            .filter(|n| !used.contains(n))
+            .collect();
+        for d in 1..=day {
+            let seed =
+                fnv1a(self.name.as_bytes()) ^ u64::from(d).wrapping_mul(0x9e37_79b9_7f4a_7c15);
+            let mut rng = ChaCha8Rng::seed_from_u64(seed);
+            let n = self.products.len();
+            if n < 4 {
+                break;
+            }
+            let (moves, removes) = ((n * 3 / 200).max(1), (n / 50).max(1));
+            let mut touched = std::collections::BTreeSet::new();
+            for _ in 0..moves {
+                for _try in 0..20 {
+                    let (i, j) = (rng.random_range(0..n), rng.random_range(0..n));
+                    let far = (self.products[i].position - self.products[j].position).xy().norm();
+                    if i == j || far < 1.5 || touched.contains(&i) || touched.contains(&j) {
+                        continue;
+                    }
+                    let (a, b) = (xy(&self.products[i]), xy(&self.products[j]));
+                    let pi = self.products[i].clone();
+                    let pj = self.products[j].clone();
+                    for (k, to) in [(i, &pj), (j, &pi)] {
+                        let p = &mut self.products[k];
+                        (p.position, p.normal, p.obstacle, p.face) =
+                            (to.position, to.normal, to.obstacle, to.face);
+                    }
+                    changes.push(DayChange {
+                        day: d,
+                        kind: "moved",
+                        name: pi.name,
+                        from: Some(a),
+                        to: Some(b),
+                    });
+                    changes.push(DayChange {
+                        day: d,
+                        kind: "moved",
+                        name: pj.name,
+                        from: Some(b),
+                        to: Some(a),
+                    });
+                    touched.extend([i, j]);
+                    break;
+                }
+            }
+            for _ in 0..removes {
+                let candidates: Vec<usize> =
+                    (0..self.products.len()).filter(|k| !touched.contains(k)).collect();
+                let Some(&k) = candidates.get(rng.random_range(0..candidates.len().max(1))) else {
+                    break;
+                };
+                let gone = self.products.remove(k);
+                // indices past k shift down
+                touched = touched.into_iter().map(|t| if t > k { t - 1 } else { t }).collect();
+                changes.push(DayChange {
+                    day: d,
+                    kind: "removed",
+                    name: gone.name.clone(),
+                    from: Some(xy(&gone)),
+                    to: None,
+                });
+                if unused.is_empty() {
+                    continue;
+                }
+                let name = unused.remove(rng.random_range(0..unused.len()));
+                used.insert(name.clone());
+                let h = fnv1a(name.as_bytes());
+                let new = Product {
+                    name: name.clone(),
+                    color: hsv_to_rgb((h % 1000) as f64 / 1000.0, 0.7, 0.85),
+                    ..gone
+                };
+                changes.push(DayChange {
+                    day: d,
+                    kind: "added",
+                    name,
+                    from: None,
+                    to: Some(xy(&new)),
+                });
+                touched.insert(self.products.len());
+                self.products.push(new);
+            }
+        }
+        StoreDay { day, changes }
+    }
+}
+
+#[cfg(test)]
+mod day_tests {
+    use super::*;
+
+    #[test]
+    fn a_day_changes_the_same_products_whatever_the_run_and_says_which() {
+        let base = super::super::builtin("parallel-aisles").unwrap();
+        let n = base.products.len();
+        let mut a = base.clone();
+        let day = a.apply_days(2);
+        let mut b = super::super::builtin("parallel-aisles").unwrap();
+        assert_eq!(b.apply_days(2), day, "drawn from the store and the day alone");
+        assert_eq!(a.products, b.products);
+        let count = |k: &str| day.changes.iter().filter(|c| c.kind == k).count();
+        assert!(count("moved") >= 2 && count("removed") >= 2, "{day:?}");
+        assert_eq!(count("added"), count("removed"));
+        assert_eq!(a.products.len(), n);
+        assert!(day.changes.iter().all(|c| c.day == 1 || c.day == 2));
+        // each change as said: moved products where they went, removed ones gone, new ones in
+        for c in &day.changes {
+            let now = a.products.iter().find(|p| p.name == c.name);
+            match c.kind {
+                "removed" => assert!(
+                    now.is_none()
+                        || day.changes.iter().any(|x| x.name == c.name && x.kind != "removed"),
+                    "{c:?}"
+                ),
+                "added" => assert!(now.is_some(), "{c:?}"),
+                _ => {
+                    let moved_again = day.changes.iter().filter(|x| x.name == c.name).count() > 1;
+                    let p = now.unwrap();
+                    let to = c.to.unwrap();
+                    assert!(
+                        moved_again || (p.position.x - to[0]).hypot(p.position.y - to[1]) < 1e-9,
+                        "{c:?}"
+                    );
+                    let from = c.from.unwrap();
+                    assert!((from[0] - to[0]).hypot(from[1] - to[1]) >= 1.5);
+                }
+            }
+        }
+        // day 0 is the store as built
+        let mut c = base.clone();
+        assert!(c.apply_days(0).changes.is_empty());
+        assert_eq!(c.products, base.products);
+    }
+}
