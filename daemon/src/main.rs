@@ -179,6 +179,12 @@ enum Cmd {
         /// and their true places) as DIR/<recording>.<row>.png.
         #[arg(long, value_name = "DIR")]
         plot: Option<PathBuf>,
+        /// The store map instead, over the recordings as one store's runs in the order given
+        /// (`simulate --batch --store NAME --day 0`): after each run, its map's and the store
+        /// map's item error and the changes reported against the simulator's (with
+        /// --heading-model: the default config's odometry; the config's store-map settings).
+        #[arg(long, conflicts_with = "mapping")]
+        store_map: bool,
     },
     /// Training data sets.
     #[command(subcommand)]
@@ -735,11 +741,56 @@ fn real_main(cli: Cli) -> anyhow::Result<u8> {
             ref dump,
             mapping,
             ref plot,
+            store_map,
         } => {
             init_logging(log_format(LogFormat::Text));
             let mut cfg = odometry_config(config.as_deref())?;
             if model.is_some() {
                 cfg.model.clone_from(model);
+            }
+            if store_map {
+                let Some(h) = heading_model else {
+                    anyhow::bail!(
+                        "eval --store-map needs --heading-model FILE (the default config's odometry, e.g. models/velocity-heading.onnx)"
+                    );
+                };
+                let daemon = load_config(config.as_deref())?;
+                let (capture, map_cfg) = mapping_configs(&daemon, config.as_deref())?;
+                let lc = loop_closure_config(&daemon, config.as_deref())?;
+                let name = config
+                    .as_deref()
+                    .map_or(config::BUILTIN_NAME.to_string(), |p| p.display().to_string());
+                let sm = match daemon.stages.iter().find(|s| s.kind == "store-map") {
+                    Some(s) => piggyback_store_map::stage::StoreMapConfig::from_toml(&s.config)
+                        .with_context(|| format!("{name}: stages.{}.config", s.name))?,
+                    None => {
+                        piggyback_store_map::stage::StoreMapConfig::from_toml(&Default::default())?
+                    }
+                };
+                let mut p = counter("eval --store-map");
+                let mut prog = |i: usize, n: usize| p(i as u64, n as u64);
+                let setup = piggyback_eval::mapping::MappingSetup {
+                    base: &cfg,
+                    capture: &capture,
+                    mapping: &map_cfg,
+                    segmentation: &daemon.runs,
+                    plot_dir: None,
+                };
+                let report = piggyback_eval::store_map::eval_store_map(
+                    runs,
+                    h.clone(),
+                    &lc,
+                    &sm,
+                    &setup,
+                    &mut prog,
+                )?;
+                if let Some(path) = json {
+                    let text = serde_json::to_string_pretty(&report)?;
+                    std::fs::write(path, text + "\n")
+                        .with_context(|| format!("writing {}", path.display()))?;
+                }
+                print!("{}", report.table_text());
+                return Ok(exit::OK);
             }
             if mapping {
                 let daemon = load_config(config.as_deref())?;

@@ -41,6 +41,7 @@ pub mod mapping;
 pub mod metrics;
 pub mod plot;
 pub mod runs;
+pub mod store_map;
 pub mod table;
 
 pub use metrics::{

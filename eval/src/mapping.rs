@@ -168,8 +168,7 @@ pub fn table_ii_rows(
             live: false,
         });
         // the products as landmarks of the same graph (issue 25): the shipped default
-        let mut landmarks = ClosureRow::pose_graph("pose graph + landmarks").with_settings(closure);
-        landmarks.config.landmarks.enabled = true;
+        let landmarks = landmark_closure(closure);
         // the landmarks live, during the run (the config's live solve, else every 10 captures)
         let mut live = landmarks.clone();
         live.config.landmarks.live_every_captures = match closure.landmarks.live_every_captures {
@@ -201,19 +200,31 @@ pub fn table_ii_rows(
     rows
 }
 
-fn replay_error(path: &Path, label: &str, e: impl Into<piggyback_sdk::BoxError>) -> EvalRunError {
+/// The loop closure of the default config's row: the pose graph with `closure`'s settings and
+/// the products as landmarks, solved at the run's end.
+pub fn landmark_closure(closure: &piggyback_loop_closure::LoopClosureConfig) -> ClosureRow {
+    let mut row = ClosureRow::pose_graph("pose graph + landmarks").with_settings(closure);
+    row.config.landmarks.enabled = true;
+    row
+}
+
+pub(crate) fn replay_error(
+    path: &Path,
+    label: &str,
+    e: impl Into<piggyback_sdk::BoxError>,
+) -> EvalRunError {
     EvalRunError::Mapping { path: path.to_path_buf(), label: label.to_string(), why: e.into() }
 }
 
-/// The last map of each run of one row on one recording.
-fn run_row(
+/// The stages of one row: its pose source (and loop closure), the capture trigger (no images
+/// stored) and the mapping stage.
+pub(crate) fn row_stages(
     path: &Path,
     row: &MappingRow,
     base: &OdometryConfig,
     capture: &CaptureConfig,
     mapping: &MappingConfig,
-    segmentation: &SegmenterConfig,
-) -> Result<Vec<RunMap>, EvalRunError> {
+) -> Result<Vec<(String, Box<dyn Stage>)>, EvalRunError> {
     let err = |e: piggyback_sdk::BoxError| replay_error(path, &row.label, e);
     let mut stages: Vec<(String, Box<dyn Stage>)> = Vec::new();
     match &row.poses {
@@ -233,6 +244,20 @@ fn run_row(
     stages.push(("capture".into(), Box::new(cap)));
     let map = MappingStage::new(mapping.clone()).map_err(|e| err(e.into()))?;
     stages.push(("mapping".into(), Box::new(map)));
+    Ok(stages)
+}
+
+/// The last map of each run of one row on one recording.
+fn run_row(
+    path: &Path,
+    row: &MappingRow,
+    base: &OdometryConfig,
+    capture: &CaptureConfig,
+    mapping: &MappingConfig,
+    segmentation: &SegmenterConfig,
+) -> Result<Vec<RunMap>, EvalRunError> {
+    let err = |e: piggyback_sdk::BoxError| replay_error(path, &row.label, e);
+    let stages = row_stages(path, row, base, capture, mapping)?;
     let mut p = Pipeline::new(stages).map_err(|e: ReplayError| err(e.into()))?;
     let spec = RunSpec::segmented("eval", "mapping", segmentation.clone());
     let out = p.run_file(path, &spec, &mut |_| {}).map_err(|e| err(e.into()))?;
@@ -339,14 +364,14 @@ pub fn true_products(
 }
 
 /// Items with exactly one true location: normalised name → xy.
-fn unique_truth(path: &Path) -> Result<Vec<(String, [f64; 2])>, EvalRunError> {
+pub(crate) fn unique_truth(path: &Path) -> Result<Vec<(String, [f64; 2])>, EvalRunError> {
     let all = true_products(path)?;
     let count = |n: &str| all.iter().filter(|(m, _)| m == n).count();
     Ok(all.iter().filter(|(n, _)| count(n) == 1).cloned().collect())
 }
 
 /// Names the recording's cameras saw (normalised).
-fn seen_names(path: &Path) -> Result<std::collections::BTreeSet<String>, EvalRunError> {
+pub(crate) fn seen_names(path: &Path) -> Result<std::collections::BTreeSet<String>, EvalRunError> {
     let seen: Vec<pb::VisibleProducts> = read_topic(path, names::PRODUCTS_SEEN.mcap)?;
     Ok(seen.iter().flat_map(|v| v.products.iter().map(|p| normalize(&p.name))).collect())
 }

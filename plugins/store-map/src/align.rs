@@ -37,6 +37,30 @@ impl Rigid2 {
         (c * x - s * y + self.tx, s * x + c * y + self.ty)
     }
 
+    /// `self ∘ other`: `other` first.
+    pub fn compose(&self, other: &Self) -> Self {
+        let (tx, ty) = self.apply(other.tx, other.ty);
+        Self { yaw: wrap(self.yaw + other.yaw), tx, ty }
+    }
+
+    /// The motion back.
+    pub fn inverse(&self) -> Self {
+        let (s, c) = self.yaw.sin_cos();
+        Self { yaw: -self.yaw, tx: -(c * self.tx + s * self.ty), ty: -(-s * self.tx + c * self.ty) }
+    }
+
+    /// The mean of `motions` (their yaws' circular mean, their translations' mean).
+    pub fn mean(motions: &[Self]) -> Option<Self> {
+        if motions.is_empty() {
+            return None;
+        }
+        let n = motions.len() as f64;
+        let (s, c) =
+            motions.iter().fold((0.0, 0.0), |(s, c), m| (s + m.yaw.sin(), c + m.yaw.cos()));
+        let (tx, ty) = motions.iter().fold((0.0, 0.0), |(a, b), m| (a + m.tx, b + m.ty));
+        Some(Self { yaw: s.atan2(c), tx: tx / n, ty: ty / n })
+    }
+
     /// The least-squares motion taking `from[k]` onto `to[k]` (2-D Kabsch; `None` for fewer
     /// than two points or all of them at one place).
     pub fn fit(from: &[(f64, f64)], to: &[(f64, f64)]) -> Option<Self> {
@@ -62,6 +86,11 @@ impl Rigid2 {
         let (s, c) = yaw.sin_cos();
         Some(Self { yaw, tx: ta.0 - (c * fa.0 - s * fa.1), ty: ta.1 - (s * fa.0 + c * fa.1) })
     }
+}
+
+fn wrap(a: f64) -> f64 {
+    let t = (a + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU);
+    t - std::f64::consts::PI
 }
 
 /// A named point on the floor, m.
@@ -261,6 +290,16 @@ mod tests {
         assert!((f.yaw - 0.3).abs() < 1e-12 && (f.tx - 1.0).abs() < 1e-12, "{f:?}");
         assert!((f.ty + 2.0).abs() < 1e-12);
         assert_eq!(Rigid2::fit(&from[..1], &to[..1]), None);
+        // composition and inverse
+        let back = m.inverse().compose(&m);
+        assert!(back.yaw.abs() < 1e-12 && back.tx.abs() < 1e-12 && back.ty.abs() < 1e-12);
+        let n = Rigid2 { yaw: -0.1, tx: 0.5, ty: 0.0 };
+        let (x, y) = m.compose(&n).apply(2.0, 3.0);
+        let (a, b) = n.apply(2.0, 3.0);
+        let (ex, ey) = m.apply(a, b);
+        assert!((x - ex).abs() < 1e-12 && (y - ey).abs() < 1e-12);
+        let mean = Rigid2::mean(&[m, n]).unwrap();
+        assert!((mean.yaw - 0.1).abs() < 1e-12 && (mean.tx - 0.75).abs() < 1e-12);
         assert_eq!(Rigid2::fit(&[(1.0, 1.0); 3], &[(2.0, 2.0); 3]), None);
     }
 }

@@ -20,6 +20,8 @@
 //! coverage_m = 2.5           # a capture this close covered an item's place
 //! missing_after = 2          # covered and not seen this many runs in a row: missing
 //! run_sigma_m = 0.4          # what a run's poses are off beyond its clusters' spread
+//! same_dock_m = 2.0          # a run aligned within this (and same_dock_deg) is from the map's dock:
+//! same_dock_deg = 15.0       # the store's frame is the mean of those runs' dock frames
 //! [merge.align]
 //! min_similarity = 0.85
 //! inlier_m = 0.75

@@ -17,6 +17,14 @@
 //!
 //! The first run of a store is its map (all new). A run that cannot be aligned changes nothing:
 //! the update says why.
+//!
+//! **The store's frame is the mean of its runs' dock frames.** Each run's map is in its own
+//! dock frame (`map`: origin its dock), and what a run's poses are off is mostly a motion of the
+//! whole map (the heading at the start, the speed scale) — so a store map held in its first
+//! run's frame would keep that run's error however many runs followed. The runs from the same
+//! dock (an alignment within [`StoreConfig::same_dock_m`] and `same_dock_deg` of no motion) each
+//! say where the dock is; after each one the store map is moved into the mean of their frames.
+//! A second robot's runs (another dock) are aligned and merged, but do not move the frame.
 
 use serde::{Deserialize, Serialize};
 
@@ -42,6 +50,11 @@ pub struct StoreConfig {
     pub missing_after: u32,
     /// σ of a run's item beyond its cluster's spread: what its poses are off, m. Default 0.4.
     pub run_sigma_m: f64,
+    /// A run aligned within this translation of no motion is from the store map's dock, m.
+    /// Default 2.
+    pub same_dock_m: f64,
+    /// …and within this rotation, degrees. Default 15.
+    pub same_dock_deg: f64,
 }
 
 impl Default for StoreConfig {
@@ -53,6 +66,8 @@ impl Default for StoreConfig {
             coverage_m: 2.5,
             missing_after: 2,
             run_sigma_m: 0.4,
+            same_dock_m: 2.0,
+            same_dock_deg: 15.0,
         }
     }
 }
@@ -172,6 +187,10 @@ pub struct StoreMap {
     /// twice.
     #[serde(default)]
     pub seen_runs: Vec<String>,
+    /// The dock frames of the runs from the store map's dock, in the store's frame (the last
+    /// [`RUNS_REMEMBERED`]); their mean is the store's frame.
+    #[serde(default)]
+    pub dock_frames: Vec<Rigid2>,
 }
 
 /// Runs a store map remembers it took.
@@ -200,6 +219,7 @@ impl StoreMap {
             self.items = run.items.iter().map(|i| self.new_item(i, run_var(i, 0.0), run)).collect();
             self.runs += 1;
             self.t_ns = run.t_ns;
+            self.dock_frames = vec![Rigid2::IDENTITY];
             let changes = self.items.iter().map(|s| change(s, Status::New, None)).collect();
             return Update {
                 run_id: run.run_id.to_string(),
@@ -331,6 +351,15 @@ impl StoreMap {
         }
         self.runs += 1;
         self.t_ns = run.t_ns;
+        let same_dock =
+            m.tx.hypot(m.ty) <= cfg.same_dock_m && m.yaw.abs() <= cfg.same_dock_deg.to_radians();
+        if same_dock {
+            if self.dock_frames.len() >= RUNS_REMEMBERED {
+                self.dock_frames.remove(0);
+            }
+            self.dock_frames.push(m);
+            self.reanchor(&mut changes);
+        }
         let reason = format!(
             "aligned: {} of {} named items agree ({:.2} m RMS), turned {:.1}°, moved ({:.2}, {:.2}) m",
             a.inliers.len(),
@@ -341,6 +370,22 @@ impl StoreMap {
             m.ty
         );
         Update { run_id: run.run_id.to_string(), alignment: Some(a), reason, changes }
+    }
+
+    /// Moves the store map (and `changes`) into the mean of its dock frames.
+    fn reanchor(&mut self, changes: &mut [Change]) {
+        let Some(mean) = Rigid2::mean(&self.dock_frames) else { return };
+        let back = mean.inverse();
+        for it in &mut self.items {
+            (it.x, it.y) = back.apply(it.x, it.y);
+        }
+        for c in changes {
+            (c.x, c.y) = back.apply(c.x, c.y);
+            c.from = c.from.map(|f| back.apply(f.0, f.1));
+        }
+        for f in &mut self.dock_frames {
+            *f = back.compose(f);
+        }
     }
 
     fn new_item(&self, i: &RunItem, var: f64, run: &RunInput<'_>) -> StoreItem {

@@ -133,12 +133,17 @@ fn the_store_maps_error_falls_as_runs_come() {
     let mut store = StoreMap::new("s");
     let mut errs = Vec::new();
     for k in 0..5u64 {
-        // the dock frame of each run off by a little (the first run's is the store's)
-        let m = if k == 0 {
-            Rigid2::IDENTITY
-        } else {
-            Rigid2 { yaw: (1.5 * k as f64 - 4.0).to_radians(), tx: 0.2, ty: -0.1 * k as f64 }
-        };
+        // the dock frame of each run off by a little, the first's too (about no motion on
+        // average: each run's dock frame is as good as any other's)
+        let frames = [
+            (1.5, 0.15, -0.1),
+            (-2.0, -0.2, 0.1),
+            (1.0, 0.1, 0.2),
+            (-1.5, -0.1, -0.15),
+            (0.5, 0.05, -0.05),
+        ];
+        let (yaw, tx, ty) = frames[k as usize];
+        let m = Rigid2 { yaw: f64::to_radians(yaw), tx, ty };
         let (items, caps) = run_of(&p, m, 0.25, 100 + k, 9);
         let u = store.update(
             &RunInput { run_id: &format!("r{k}"), t_ns: k, items: &items, captures: &caps },

@@ -1,0 +1,251 @@
+//! `piggyback eval --store-map RUNS...`: the store map over a sequence of runs of one store (in
+//! the order given: `simulate --batch --store NAME --day 0 --count 7` makes a week). Each run
+//! goes through the default config's stages — the heading-frame network's odometry, the loop
+//! closure with the products as landmarks, the capture trigger, the mapping stage — and the
+//! store-map stage, whose map is kept in a redb file across the runs (as the daemon keeps it
+//! across nights). After each run: the run's own map's item error and the store map's, against
+//! that day's truth (`/truth/products`, names with one place), and the changes it reported
+//! against the simulator's (`store_day` of the `piggyback.sim` metadata): *moved* reported for
+//! products moved since the run before (precision, recall over the moved products the run's map
+//! has), and each removed product reported *missing* within two runs.
+
+use std::collections::BTreeSet;
+use std::path::{Path, PathBuf};
+
+use piggyback_proto::names;
+use piggyback_proto::pb;
+use piggyback_sdk::replay::{Pipeline, ReplayError, RunSpec};
+use piggyback_store_map::stage::{StoreMapConfig, StoreMapStage};
+use serde::{Deserialize, Serialize};
+
+use crate::mapping::{
+    MappingRow, MappingSetup, PoseSource, replay_error, row_stages, unique_truth,
+};
+use crate::runs::{EvalMethod, EvalRunError};
+
+/// One run of the sequence.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct StoreMapRun {
+    pub recording: String,
+    /// The simulator's day (`None`: no `store_day` in the metadata).
+    pub day: Option<u32>,
+    pub aligned: bool,
+    pub reason: String,
+    /// Mean item error of the run's own map and of the store map after it, m (items whose name
+    /// has one true place that day).
+    pub run_error_m: f64,
+    pub store_error_m: f64,
+    pub store_items: usize,
+    /// Moved: reported, of them truly moved since the run before, and the truly moved ones the
+    /// run's map has.
+    pub moved_reported: usize,
+    pub moved_right: usize,
+    pub moved_truth: usize,
+    /// Reported missing, and of them truly removed.
+    pub missing_reported: usize,
+    pub missing_right: usize,
+    /// Products removed since the day before, and those reported missing by the run after.
+    pub removed: usize,
+    /// Items the run's map has (the false alarms' denominator).
+    pub run_items: usize,
+}
+
+/// The whole sequence.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct StoreMapReport {
+    pub runs: Vec<StoreMapRun>,
+    /// Removed products reported missing within two runs, of those removed (not counting the
+    /// last run's, which had no second run).
+    pub missing_within_two: (usize, usize),
+}
+
+impl StoreMapReport {
+    /// The per-run table and the totals, Markdown.
+    pub fn table_text(&self) -> String {
+        let mut s = String::from(
+            "| run | day | aligned | run map error [m] | store map error [m] | store items | moved: right / reported / truly moved | missing: right / reported | removed |\n|---|---:|---|---:|---:|---:|---:|---:|---:|\n",
+        );
+        for r in &self.runs {
+            s += &format!(
+                "| {} | {} | {} | {:.2} | {:.2} | {} | {} / {} / {} | {} / {} | {} |\n",
+                r.recording,
+                r.day.map_or("–".into(), |d| d.to_string()),
+                if r.aligned { "yes" } else { "kept apart" },
+                r.run_error_m,
+                r.store_error_m,
+                r.store_items,
+                r.moved_right,
+                r.moved_reported,
+                r.moved_truth,
+                r.missing_right,
+                r.missing_reported,
+                r.removed,
+            );
+        }
+        let sum = |f: fn(&StoreMapRun) -> usize| self.runs.iter().skip(1).map(f).sum::<usize>();
+        let (right, reported, truth) =
+            (sum(|r| r.moved_right), sum(|r| r.moved_reported), sum(|r| r.moved_truth));
+        let items = sum(|r| r.run_items).max(1);
+        s += &format!(
+            "\nmoved (runs 2–): recall {right}/{truth}, precision {right}/{reported}, false alarms {:.1} % of the items a run saw; removed reported missing within two runs: {}/{}\n",
+            100.0 * (reported - right) as f64 / items as f64,
+            self.missing_within_two.0,
+            self.missing_within_two.1
+        );
+        s
+    }
+}
+
+/// The simulator's day and its changes (name, kind, day) from the metadata.
+fn store_day(path: &Path) -> Option<(u32, Vec<(String, String, u32)>)> {
+    let meta = piggyback_recording::Reader::open(path).and_then(|r| r.metadata()).ok()?;
+    let params = meta.get("piggyback.sim")?.get("params")?;
+    let v: serde_json::Value = serde_json::from_str(params).ok()?;
+    let d = v.get("store_day")?;
+    let day = d["day"].as_u64()? as u32;
+    let changes = d["changes"]
+        .as_array()?
+        .iter()
+        .filter_map(|c| {
+            Some((
+                piggyback_mapping::names::normalize(c["name"].as_str()?),
+                c["kind"].as_str()?.to_string(),
+                c["day"].as_u64()? as u32,
+            ))
+        })
+        .collect();
+    Some((day, changes))
+}
+
+/// Mean distance of `items` (name, x, y) from their one true place.
+fn mean_error<'a>(
+    items: impl Iterator<Item = (&'a str, f64, f64)>,
+    truth: &[(String, [f64; 2])],
+) -> f64 {
+    let e: Vec<f64> = items
+        .filter_map(|(n, x, y)| {
+            truth.iter().find(|t| t.0 == n).map(|t| (t.1[0] - x).hypot(t.1[1] - y))
+        })
+        .collect();
+    if e.is_empty() { f64::NAN } else { e.iter().sum::<f64>() / e.len() as f64 }
+}
+
+/// Runs the sequence (see the module docs); `progress(done, total)`.
+pub fn eval_store_map(
+    recordings: &[PathBuf],
+    heading_model: PathBuf,
+    closure: &piggyback_loop_closure::LoopClosureConfig,
+    store: &StoreMapConfig,
+    setup: &MappingSetup<'_>,
+    progress: &mut dyn FnMut(usize, usize),
+) -> Result<StoreMapReport, EvalRunError> {
+    let method = EvalMethod::heading_frame(heading_model);
+    let row = MappingRow {
+        label: format!("{} + pose graph + landmarks (the default config)", method.label),
+        poses: PoseSource::Odometry {
+            method: Box::new(method),
+            closure: Some(Box::new(crate::mapping::landmark_closure(closure))),
+        },
+        live: false,
+    };
+    let dir = tempfile::tempdir().map_err(|e| EvalRunError::Dump {
+        path: std::env::temp_dir(),
+        why: format!("a folder for the store map: {e}"),
+    })?;
+    let store = StoreMapConfig { path: dir.path().join("store-map.redb"), ..store.clone() };
+    let mut report = StoreMapReport::default();
+    let mut prev_day: Option<u32> = None;
+    // removed products waiting to be reported missing: (name, runs left)
+    let mut waiting: Vec<(String, u32)> = Vec::new();
+    for (k, path) in recordings.iter().enumerate() {
+        progress(k, recordings.len());
+        let err = |e: piggyback_sdk::BoxError| replay_error(path, &row.label, e);
+        let mut stages = row_stages(path, &row, setup.base, setup.capture, setup.mapping)?;
+        let sm = StoreMapStage::new(store.clone()).map_err(|e| err(e.into()))?;
+        stages.push(("store-map".into(), Box::new(sm)));
+        let mut p = Pipeline::new(stages).map_err(|e: ReplayError| err(e.into()))?;
+        let spec = RunSpec::segmented("eval", "store-map", setup.segmentation.clone());
+        let out = p.run_file(path, &spec, &mut |_| {}).map_err(|e| err(e.into()))?;
+        let maps: Vec<pb::ObjectMap> = out.decoded(&names::MAP).map_err(|e| err(e.into()))?;
+        let changes: Vec<pb::StoreChanges> =
+            out.decoded(&names::STORE_CHANGES).map_err(|e| err(e.into()))?;
+        let smaps: Vec<pb::StoreMap> = out.decoded(&names::STORE_MAP).map_err(|e| err(e.into()))?;
+        let truth = unique_truth(path)?;
+        // every name stocked that day (a name stocked twice has no one place, but is there)
+        let present: BTreeSet<String> =
+            crate::mapping::true_products(path)?.into_iter().map(|(n, _)| n).collect();
+        let day = store_day(path);
+        let since = |d: u32| prev_day.is_none_or(|p| d > p);
+        let (moved_truth, removed): (BTreeSet<String>, BTreeSet<String>) = match &day {
+            Some((_, ch)) if k > 0 => (
+                ch.iter().filter(|c| c.1 == "moved" && since(c.2)).map(|c| c.0.clone()).collect(),
+                ch.iter().filter(|c| c.1 == "removed" && since(c.2)).map(|c| c.0.clone()).collect(),
+            ),
+            _ => Default::default(),
+        };
+        let run_map = maps.iter().rev().find(|m| m.refined);
+        let run_names: BTreeSet<String> =
+            run_map.map(|m| m.items.iter().map(|i| i.name.clone()).collect()).unwrap_or_default();
+        let c = changes.last();
+        let reported = |kind: &str| -> BTreeSet<String> {
+            c.map(|c| c.changes.iter().filter(|x| x.kind == kind).map(|x| x.name.clone()).collect())
+                .unwrap_or_default()
+        };
+        let (moved, missing) = (reported("moved"), reported("missing"));
+        // the removed products of the days before this run wait two runs for their missing
+        for (name, left) in &mut waiting {
+            if missing.contains(name) {
+                *left = u32::MAX;
+            } else {
+                *left = left.saturating_sub(1);
+            }
+        }
+        let done: Vec<(String, u32)> =
+            waiting.iter().filter(|w| w.1 == 0 || w.1 == u32::MAX).cloned().collect();
+        report.missing_within_two.0 += done.iter().filter(|w| w.1 == u32::MAX).count();
+        report.missing_within_two.1 += done.len();
+        waiting.retain(|w| w.1 != 0 && w.1 != u32::MAX);
+        for name in &removed {
+            if missing.contains(name) {
+                report.missing_within_two.0 += 1;
+                report.missing_within_two.1 += 1;
+            } else {
+                waiting.push((name.clone(), 1));
+            }
+        }
+        let last_store = smaps.last();
+        report.runs.push(StoreMapRun {
+            recording: path
+                .file_name()
+                .map_or_else(|| path.display().to_string(), |f| f.to_string_lossy().into_owned()),
+            day: day.as_ref().map(|d| d.0),
+            aligned: c.is_some_and(|c| c.aligned),
+            reason: c.map_or_else(|| "no loop-closed map".into(), |c| c.reason.clone()),
+            run_error_m: run_map.map_or(f64::NAN, |m| {
+                mean_error(m.items.iter().map(|i| (i.name.as_str(), i.x, i.y)), &truth)
+            }),
+            store_error_m: last_store.map_or(f64::NAN, |m| {
+                mean_error(
+                    m.items
+                        .iter()
+                        .filter(|i| i.status != "missing")
+                        .map(|i| (i.name.as_str(), i.x, i.y)),
+                    &truth,
+                )
+            }),
+            store_items: last_store.map_or(0, |m| m.items.len()),
+            moved_reported: moved.len(),
+            moved_right: moved.intersection(&moved_truth).count(),
+            moved_truth: moved_truth.intersection(&run_names).count(),
+            missing_reported: missing.len(),
+            missing_right: missing.iter().filter(|n| !present.contains(*n)).count(),
+            removed: removed.len(),
+            run_items: run_names.len(),
+        });
+        if let Some((d, _)) = day {
+            prev_day = Some(d);
+        }
+    }
+    progress(recordings.len(), recordings.len());
+    Ok(report)
+}
