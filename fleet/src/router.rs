@@ -336,11 +336,18 @@ fn kept(key: &str) -> Option<&'static str> {
 }
 
 /// The fleet topics a router keeps.
-const KEPT: [Option<&str>; 4] =
-    [names::MAP.fleet, names::TRAJECTORY.fleet, names::CLOSURE.fleet, names::CONTROL.fleet];
+const KEPT: [Option<&str>; 6] = [
+    names::MAP.fleet,
+    names::TRAJECTORY.fleet,
+    names::CLOSURE.fleet,
+    names::CONTROL.fleet,
+    // the store map and what each run changed (the store-map stage): the last of each robot's
+    names::STORE_MAP.fleet,
+    names::STORE_CHANGES.fleet,
+];
 
-/// The router's store (`storage = "FILE"` in its config): every robot's last map and
-/// trajectory and its last 64 run events, in a redb file, so a monitor can ask for the map of a
+/// The router's store (`storage = "FILE"` in its config): every robot's last map, trajectory,
+/// closure report, store map and store changes, and its last 64 run events, in a redb file, so a monitor can ask for the map of a
 /// robot that is offline, after the router restarted too. Stored replies carry the
 /// [`STORED`] attachment; `piggyback query` and `monitor` prefer a robot's own answer.
 pub struct Store {
