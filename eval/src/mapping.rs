@@ -216,6 +216,9 @@ pub(crate) fn replay_error(
     EvalRunError::Mapping { path: path.to_path_buf(), label: label.to_string(), why: e.into() }
 }
 
+/// A stage of a pipeline with its name.
+pub(crate) type NamedStage = (String, Box<dyn Stage>);
+
 /// The stages of one row: its pose source (and loop closure), the capture trigger (no images
 /// stored) and the mapping stage.
 pub(crate) fn row_stages(
@@ -224,9 +227,9 @@ pub(crate) fn row_stages(
     base: &OdometryConfig,
     capture: &CaptureConfig,
     mapping: &MappingConfig,
-) -> Result<Vec<(String, Box<dyn Stage>)>, EvalRunError> {
+) -> Result<Vec<NamedStage>, EvalRunError> {
     let err = |e: piggyback_sdk::BoxError| replay_error(path, &row.label, e);
-    let mut stages: Vec<(String, Box<dyn Stage>)> = Vec::new();
+    let mut stages: Vec<NamedStage> = Vec::new();
     match &row.poses {
         PoseSource::Odometry { method, closure } => {
             let c = row_config(base, method)?;

@@ -96,8 +96,11 @@ impl StoreMapReport {
     }
 }
 
-/// The simulator's day and its changes (name, kind, day) from the metadata.
-fn store_day(path: &Path) -> Option<(u32, Vec<(String, String, u32)>)> {
+/// A change of the simulator's: normalised name, kind, day.
+type DayChange = (String, String, u32);
+
+/// The simulator's day and its changes from the metadata.
+fn store_day(path: &Path) -> Option<(u32, Vec<DayChange>)> {
     let meta = piggyback_recording::Reader::open(path).and_then(|r| r.metadata()).ok()?;
     let params = meta.get("piggyback.sim")?.get("params")?;
     let v: serde_json::Value = serde_json::from_str(params).ok()?;

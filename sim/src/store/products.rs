@@ -311,8 +311,6 @@ impl Store {
 
 #[cfg(test)]
 mod day_tests {
-    use super::*;
-
     #[test]
     fn a_day_changes_the_same_products_whatever_the_run_and_says_which() {
         let base = super::super::builtin("parallel-aisles").unwrap();
