@@ -47,6 +47,8 @@ pub struct CaptureStage {
     store: Option<ImageStore>,
     frames: VecDeque<Held>,
     poses: VecDeque<Pose>,
+    /// Each pose's covariance (row-major 3×3, the odometry's), beside `poses`.
+    covariances: VecDeque<Vec<f64>>,
     pose_frame_id: String,
     /// The pose of the last trigger (the reference of the next).
     last: Option<Pose>,
@@ -78,6 +80,7 @@ impl CaptureStage {
             store,
             frames: VecDeque::new(),
             poses: VecDeque::new(),
+            covariances: VecDeque::new(),
             pose_frame_id: String::new(),
             last: None,
             pending: None,
@@ -114,11 +117,13 @@ impl CaptureStage {
             return Ok(()); // out of order or repeated: not a new pose
         }
         self.poses.push_back(pose);
+        self.covariances.push_back(p.covariance.clone());
         self.pose_clock = pose.t_ns;
         self.trim_frames();
         let keep = Self::ns(self.config.buffer_s + self.config.max_wait_s + 1.0);
         while self.poses.front().is_some_and(|f| f.t_ns + keep < pose.t_ns) {
             self.poses.pop_front();
+            self.covariances.pop_front();
         }
         let fire = match &self.last {
             None => self.config.capture_at_start,
@@ -234,6 +239,10 @@ impl CaptureStage {
         let pose = interpolate(poses, frame_t, Self::ns(self.config.max_frame_age_s))
             .or_else(|| interpolate(poses, trig.t_ns, 0))
             .unwrap_or(Pose { t_ns: frame_t, x: 0.0, y: 0.0, yaw: 0.0 });
+        // the covariance of the first pose at or after the frame (the last one before it when
+        // none is): what the loop closure's live solve weighs the capture's pose by
+        let at = poses.partition_point(|p| p.t_ns < frame_t).min(poses.len().saturating_sub(1));
+        let covariance = self.covariances.get(at).cloned().unwrap_or_default();
         let run_id = out.run_id().to_string();
         let (mut image, mut sha256) = (String::new(), String::new());
         if let Some(store) = &mut self.store {
@@ -287,7 +296,7 @@ impl CaptureStage {
                 x: pose.x,
                 y: pose.y,
                 yaw: pose.yaw,
-                covariance: vec![],
+                covariance,
                 frame_id: self.pose_frame_id.clone(),
                 yaw_rate_bias: None,
             }),
@@ -305,6 +314,7 @@ impl CaptureStage {
         self.last = None;
         self.pending = None;
         self.poses.clear();
+        self.covariances.clear();
         self.over_quota_logged = false;
         self.store_error_logged = false;
     }

@@ -11,8 +11,8 @@
 //! however long the run: with the interval a tenth of the run, the solves of a run of length T
 //! add up to about 11 solves of length T (`benches/landmarks.rs` measures it).
 //!
-//! **The path is the captures' poses**: each capture carries the odometry's pose at its frame,
-//! and the live graph's nodes are those poses (a capture every metre and quarter turn: about
+//! **The path is the captures' poses**: each capture carries the odometry's pose at its frame
+//! (with the odometry's covariance there), and the live graph's nodes are those poses (a capture every metre and quarter turn: about
 //! the end solve's 1 Hz node rate), the odometry between two captures one factor. The stage does
 //! not read the odometry's 10 Hz `pose` stream: a stage waiting with a full queue of poses for
 //! the captures that need those poses would stall the odometry until the bus drops one.

@@ -233,7 +233,7 @@ fn a_pb_pose_without_covariance_still_associates() {
 
 /// The live solve ([`piggyback_loop_closure::live`]) on the synthetic run, fed as the stage is:
 /// a capture at every 10th pose (the sightings' captures are pose indices) with the odometry's
-/// pose at its frame (no covariance: the captures carry none).
+/// pose at its frame, with its covariance as the captures carry it.
 fn live_solutions() -> Vec<piggyback_loop_closure::live::LiveSolution> {
     let t = common::truth(ROWS, 10.0);
     let est = common::to_pb(&common::drifted(&t, DRIFT_DEG), 1e-3);
@@ -244,8 +244,7 @@ fn live_solutions() -> Vec<piggyback_loop_closure::live::LiveSolution> {
     let mut out = Vec::new();
     for k in (0..est.len()).step_by(10) {
         let seen: Vec<Sighting> = s.iter().filter(|x| x.capture == k as u64).cloned().collect();
-        let pose = pb::Pose2D { covariance: Vec::new(), ..est[k].clone() };
-        run.on_capture(est[k].t_ns, Some(&pose), seen, &cfg);
+        run.on_capture(est[k].t_ns, Some(&est[k]), seen, &cfg);
         while let Some(sol) = run.solve(&cfg).unwrap() {
             out.push(sol);
         }

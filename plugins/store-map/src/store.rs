@@ -13,7 +13,9 @@
 //!   (and the run's variance);
 //! * **new**: a run item whose name the store does not have (not associated otherwise);
 //! * **missing**: a store item not associated whose place the run's pictures covered (a capture
-//!   within [`StoreConfig::coverage_m`] of it) in [`StoreConfig::missing_after`] runs in a row.
+//!   within [`StoreConfig::coverage_m`] of it) in [`StoreConfig::missing_after`] runs in a row —
+//!   once it was seen in two runs (or moved): an item one run saw and no other is more likely a
+//!   box the captioner misnamed than a product taken away.
 //!
 //! The first run of a store is its map (all new). A run that cannot be aligned changes nothing:
 //! the update says why.
@@ -340,7 +342,10 @@ impl StoreMap {
                 continue;
             }
             let covered = caps.iter().any(|c| (c.0 - it.x).hypot(c.1 - it.y) <= cfg.coverage_m);
-            if !covered {
+            // an item one run saw once and none again is more likely a misnamed box than a
+            // product taken away: it is not called missing (it stays, unconfirmed)
+            let confirmed = it.runs_seen >= 2 || it.status == Status::Moved;
+            if !covered || !confirmed {
                 continue;
             }
             it.missed += 1;

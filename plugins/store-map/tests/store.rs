@@ -172,8 +172,11 @@ fn moved_missing_and_new_products_are_reported() {
     let cfg = StoreConfig::default();
     let mut store = StoreMap::new("s");
     let run = |p: &[(String, f64, f64)], k: u64| run_of(p, Rigid2::IDENTITY, 0.1, k, 0);
-    let (items, caps) = run(&p, 1);
-    store.update(&RunInput { run_id: "r1", t_ns: 1, items: &items, captures: &caps }, &cfg);
+    // day 1, twice: every product confirmed
+    for (id, k) in [("r1", 1), ("r1b", 11)] {
+        let (items, caps) = run(&p, k);
+        store.update(&RunInput { run_id: id, t_ns: k, items: &items, captures: &caps }, &cfg);
+    }
     // day 2: product 3 moved 2.6 m along its shelf, product 20 gone, "oat milk" new
     p[3].1 += 2.6;
     let gone = p.remove(20);
