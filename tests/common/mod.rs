@@ -20,10 +20,21 @@ pub fn root() -> PathBuf {
 
 /// A free TCP port on 127.0.0.1.
 pub fn free_port() -> u16 {
-    TcpListener::bind("127.0.0.1:0")
-        .and_then(|l| l.local_addr())
-        .map(|a| a.port())
-        .expect("a free loopback port")
+    // never the same port twice in one test binary: the port is free when handed out, not
+    // after, and two tests running at once could be handed one port (then one's HTTP client
+    // talks to the other's zenoh listener, which closes without an answer)
+    static HANDED: std::sync::Mutex<Vec<u16>> = std::sync::Mutex::new(Vec::new());
+    loop {
+        let p = TcpListener::bind("127.0.0.1:0")
+            .and_then(|l| l.local_addr())
+            .map(|a| a.port())
+            .expect("a free loopback port");
+        let mut handed = HANDED.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
+        if !handed.contains(&p) {
+            handed.push(p);
+            return p;
+        }
+    }
 }
 
 /// A free TCP port on 127.0.0.1 below the ephemeral range (Linux: 32768 and up), for a server
