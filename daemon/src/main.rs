@@ -619,6 +619,16 @@ fn loop_closure_config(
     }
 }
 
+/// `eval --json FILE`: the report, pretty-printed.
+#[cfg(feature = "tools")]
+fn write_json(path: Option<&Path>, report: &impl serde::Serialize) -> anyhow::Result<()> {
+    if let Some(path) = path {
+        let text = serde_json::to_string_pretty(report)?;
+        std::fs::write(path, text + "\n").with_context(|| format!("writing {}", path.display()))?;
+    }
+    Ok(())
+}
+
 fn counter(label: &str) -> impl FnMut(u64, u64) {
     let bar = progress::bar(0, label);
     move |done, total| {
@@ -784,11 +794,7 @@ fn real_main(cli: Cli) -> anyhow::Result<u8> {
                     &setup,
                     &mut prog,
                 )?;
-                if let Some(path) = json {
-                    let text = serde_json::to_string_pretty(&report)?;
-                    std::fs::write(path, text + "\n")
-                        .with_context(|| format!("writing {}", path.display()))?;
-                }
+                write_json(json.as_deref(), &report)?;
                 print!("{}", report.table_text());
                 return Ok(exit::OK);
             }
@@ -807,11 +813,7 @@ fn real_main(cli: Cli) -> anyhow::Result<u8> {
                     plot_dir: plot.as_deref(),
                 };
                 let report = piggyback_eval::mapping::eval_mapping(runs, &rows, &setup, &mut prog)?;
-                if let Some(path) = json {
-                    let text = serde_json::to_string_pretty(&report)?;
-                    std::fs::write(path, text + "\n")
-                        .with_context(|| format!("writing {}", path.display()))?;
-                }
+                write_json(json.as_deref(), &report)?;
                 print!("{}", report.table_text());
                 return Ok(exit::OK);
             }
@@ -852,11 +854,7 @@ fn real_main(cli: Cli) -> anyhow::Result<u8> {
             let mut prog = |i: usize, n: usize| p(i as u64, n as u64);
             let report =
                 piggyback_eval::eval_runs(runs, &cfg, &methods, &ec, &segmentation, &mut prog)?;
-            if let Some(path) = json {
-                let text = serde_json::to_string_pretty(&report)?;
-                std::fs::write(path, text + "\n")
-                    .with_context(|| format!("writing {}", path.display()))?;
-            }
+            write_json(json.as_deref(), &report)?;
             print!("{}", report.table_text());
             Ok(exit::OK)
         }

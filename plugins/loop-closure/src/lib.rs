@@ -111,7 +111,7 @@
 //! `trajectory_live` and `map → odom` on `map_odom` (the mapping stage maps the captures it
 //! covered with it; the recorder mirrors it on `/tf`). What a solve sees depends on the data
 //! alone, so live and replay publish the same bytes (`tests/pipeline.rs`). On the synthetic run
-//! the last live solve, 90 % into the run, is 0.055 m RMS at the captures against 0.90 m open;
+//! the last live solve, 90 % into the run, is 0.054 m RMS at the captures against 0.90 m open;
 //! the live solves of a 30-minute run take 0.33 % of a core, of an hour 1.05 % (the longest
 //! single solve 0.83 s and 4.9 s: the stage is busy that long; same bench).
 //!

@@ -8,8 +8,8 @@
 //! **When** ([`LiveRun::on_capture`]): a solve is due after every `live_every_captures` captures
 //! and at least `live_interval_of_run` of the run so far after the previous one. A solve costs
 //! about the run's length (its nodes), so the second rule bounds the solves' share of a core
-//! however long the run: with the interval a tenth of the run, the solves of a run of length T
-//! add up to about 11 solves of length T (`benches/landmarks.rs` measures it).
+//! however long the run (`benches/landmarks.rs`: 0.33 % of a core over a 30-minute run, 1.05 %
+//! over an hour, release).
 //!
 //! **The path is the captures' poses**: each capture carries the odometry's pose at its frame
 //! (with the odometry's covariance there), and the live graph's nodes are those poses (a capture every metre and quarter turn: about
