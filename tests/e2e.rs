@@ -652,13 +652,30 @@ fn where_is_the_item_a_query_across_the_fleet_finds_it_in_the_robots_map() {
     let t0 = std::time::Instant::now();
     let found = loop {
         let v = try_ask("Copperleaf Batteries 1L", "demo-store").unwrap_or_default();
-        if v.as_array().is_some_and(|a| !a.is_empty() && a[0]["refined"] == true) {
+        let answered = |a: &Vec<serde_json::Value>| {
+            a.iter().any(|m| m["refined"] == true && m["store_map"].is_null())
+                && a.iter().any(|m| !m["store_map"].is_null())
+        };
+        if v.as_array().is_some_and(answered) {
             break v;
         }
-        assert!(t0.elapsed() < Duration::from_secs(90), "no loop-closed map answered: {v}");
+        assert!(
+            t0.elapsed() < Duration::from_secs(90),
+            "no loop-closed map and store map answered: {v}"
+        );
         std::thread::sleep(Duration::from_millis(500));
     };
-    let m = &found[0];
+    // the store map's answer first (the one every run makes better): the demo's one run made it
+    let s = &found[0];
+    assert_eq!(s["item"], "copperleaf battery 1l", "{found}");
+    let facts = &s["store_map"];
+    assert_eq!((facts["status"].as_str(), facts["runs_seen"].as_u64()), (Some("new"), Some(1)));
+    assert_eq!(facts["runs"], 1, "{s}");
+    let m = found.as_array().unwrap().iter().find(|m| m["store_map"].is_null()).unwrap();
+    // one run: the store map's place is that run's
+    let gap = (s["x"].as_f64().unwrap() - m["x"].as_f64().unwrap())
+        .hypot(s["y"].as_f64().unwrap() - m["y"].as_f64().unwrap());
+    assert!(gap < 0.01, "store map {s} against the run's map {m}");
     assert_eq!((m["store"].as_str(), m["robot"].as_str()), (Some("demo-store"), Some("robot-1")));
     assert_eq!(m["item"], "copperleaf battery 1l");
     assert!(m["observations"].as_u64().unwrap() >= 2);

@@ -185,6 +185,12 @@ enum Cmd {
         /// --heading-model: the default config's odometry; the config's store-map settings).
         #[arg(long, conflicts_with = "mapping")]
         store_map: bool,
+        /// With --store-map: keep each run's maps (what the store-map stage takes of it) as
+        /// DIR/<recording>.maps.mcap, and take them from there when present — the store map's
+        /// settings evaluated again in seconds (delete the files when the stages before it
+        /// change).
+        #[arg(long, value_name = "DIR", requires = "store_map")]
+        maps: Option<PathBuf>,
     },
     /// Training data sets.
     #[command(subcommand)]
@@ -283,6 +289,9 @@ enum Cmd {
         #[arg(long, default_value = "127.0.0.1:8765")]
         listen: std::net::SocketAddr,
     },
+    /// The store map (the `store-map` stage's): exports.
+    #[command(subcommand)]
+    StoreMap(StoreMapCmd),
     /// The phone camera's calibration for the mapping stage (`[stages.config.camera]`): the
     /// intrinsics from its field of view, the rotation on the robot from the IMU's gravity and
     /// the odometry's mount estimate on RECORDING (a run recorded on the robot, camera on), the
@@ -313,8 +322,9 @@ enum Cmd {
         #[arg(long)]
         json: bool,
     },
-    /// Where is ITEM? Asks every robot's map (`piggyback/<store>/<robot>/map?item=ITEM`) and
-    /// prints the matches, best first, with store, robot, position and how sure the map is.
+    /// Where is ITEM? Asks every robot's store map and map
+    /// (`piggyback/<store>/<robot>/store-map?item=ITEM`, `…/map?item=ITEM`) and prints the
+    /// matches, best first, with store, robot, position and how sure the map is.
     Query {
         /// The item's name (fuzzy: case, plurals, a typo).
         item: String,
@@ -326,6 +336,27 @@ enum Cmd {
         /// JSON instead of a table.
         #[arg(long)]
         json: bool,
+    },
+}
+
+#[derive(Subcommand)]
+enum StoreMapCmd {
+    /// Writes a store map as DIR/<store>.geojson and DIR/<store>.csv (and DIR/<store>.png, the
+    /// floor with its items coloured by status, in the full build): from the redb file a
+    /// daemon's store-map stage keeps it in (`--file`, the stage's `path`), or else from the
+    /// fleet (each robot's, or its store router's copy: DIR/<store>.<robot>.*).
+    Export {
+        /// The store-map stage's file (its `path`).
+        #[arg(long, value_name = "FILE")]
+        file: Option<PathBuf>,
+        #[command(flatten)]
+        fleet: FleetClientArgs,
+        /// How long to wait for the fleet's answers, ms (without --file).
+        #[arg(long, default_value_t = 2000, value_parser = clap::value_parser!(u64).range(1..=MAX_TIMEOUT_MS))]
+        timeout_ms: u64,
+        /// The folder to write (created if need be).
+        #[arg(short, long, value_name = "DIR")]
+        out: PathBuf,
     },
 }
 
@@ -752,6 +783,7 @@ fn real_main(cli: Cli) -> anyhow::Result<u8> {
             mapping,
             ref plot,
             store_map,
+            ref maps,
         } => {
             init_logging(log_format(LogFormat::Text));
             let mut cfg = odometry_config(config.as_deref())?;
@@ -792,6 +824,7 @@ fn real_main(cli: Cli) -> anyhow::Result<u8> {
                     &lc,
                     &sm,
                     &setup,
+                    maps.as_deref(),
                     &mut prog,
                 )?;
                 write_json(json.as_deref(), &report)?;
@@ -1034,6 +1067,83 @@ fn real_main(cli: Cli) -> anyhow::Result<u8> {
             }
             // nothing matched: 1, as grep; no robot answered at all: 4 (the error above)
             Ok(if matches.is_empty() { exit::FAILURE } else { exit::OK })
+        }
+        Cmd::StoreMap(StoreMapCmd::Export { ref file, ref fleet, timeout_ms, ref out }) => {
+            init_tool_logging();
+            let maps: Vec<(String, piggyback_proto::pb::StoreMap)> = match file {
+                Some(f) => {
+                    if !f.exists() {
+                        eprintln!(
+                            "store-map export: {}: no such file (the store-map stage's `path` in the daemon's config)",
+                            f.display()
+                        );
+                        return Ok(exit::BAD_INPUT);
+                    }
+                    let kept = piggyback_store_map::persist::Maps::open(f)?;
+                    let stores = match &fleet.store {
+                        Some(s) => vec![s.clone()],
+                        None => kept.stores()?,
+                    };
+                    let mut v = Vec::new();
+                    for s in stores {
+                        match kept.get(&s)? {
+                            Some(m) => v.push((s, piggyback_store_map::stage::map_pb(&m))),
+                            None => {
+                                eprintln!(
+                                    "store-map export: {}: no store map of store {s:?} (it has: {})",
+                                    f.display(),
+                                    kept.stores()?.join(", ")
+                                );
+                                return Ok(exit::BAD_INPUT);
+                            }
+                        }
+                    }
+                    v
+                }
+                None => {
+                    let session = query::client(&fleet.connect, fleet.zenoh_config.as_deref())
+                        .context("store-map export")?;
+                    let timeout = std::time::Duration::from_millis(timeout_ms);
+                    query::store_maps(&session, fleet.store.as_deref(), timeout)
+                        .with_context(|| {
+                            format!("store-map export from {}", fleet.connect.join(", "))
+                        })?
+                        .into_iter()
+                        .map(|(store, robot, m)| (format!("{store}.{robot}"), m))
+                        .collect()
+                }
+            };
+            std::fs::create_dir_all(out)
+                .with_context(|| format!("store-map export: cannot create {}", out.display()))?;
+            for (stem, m) in &maps {
+                let write = |ext: &str, text: String| -> anyhow::Result<PathBuf> {
+                    let p = out.join(format!("{stem}.{ext}"));
+                    std::fs::write(&p, text).with_context(|| {
+                        format!("store-map export: cannot write {}", p.display())
+                    })?;
+                    Ok(p)
+                };
+                let geo = serde_json::to_string_pretty(&piggyback_store_map::export::geojson(m))?;
+                let g = write("geojson", geo)?;
+                let c = write("csv", piggyback_store_map::export::csv(m)?)?;
+                #[cfg(feature = "tools")]
+                {
+                    let png = out.join(format!("{stem}.png"));
+                    if m.items.is_empty() {
+                        tracing::warn!("{stem}: no items to draw, no PNG");
+                    } else {
+                        piggyback_eval::plot::plot_store_map(&png, m, &[])?;
+                    }
+                }
+                eprintln!(
+                    "{stem}: {} items, {} runs: {} and {}",
+                    m.items.len(),
+                    m.runs,
+                    g.display(),
+                    c.display()
+                );
+            }
+            Ok(exit::OK)
         }
         Cmd::Calibrate {
             ref recording,

@@ -34,6 +34,9 @@ pub struct Picture<'a> {
     pub items: &'a [Item],
     /// True places of the items, matched to `items` by name.
     pub true_items: &'a [Item],
+    /// Each item's status in a store map (`new`, `confirmed`, `moved`, `missing`), parallel to
+    /// `items`; empty: the items of a run's map (all "mapped item").
+    pub statuses: &'a [String],
 }
 
 /// Why a picture could not be drawn.
@@ -66,6 +69,41 @@ pub fn plot_with_map(
 
 /// The odometry's path before the correction.
 const OPEN: RGBColor = RGBColor(140, 180, 235);
+
+/// A store map's items by status: (status, colour).
+const STATUS_COLOURS: [(&str, RGBColor); 4] = [
+    ("confirmed", RGBColor(70, 70, 80)),
+    ("new", RGBColor(20, 150, 60)),
+    ("moved", RGBColor(240, 140, 20)),
+    ("missing", RGBColor(210, 40, 40)),
+];
+
+/// Writes the store map `m` as a PNG to `path`: the floor with its items, coloured by status
+/// (confirmed dark grey, new green, moved orange, missing red); with `products` (true places by
+/// normalised name, the simulator's) each item's true place too.
+pub fn plot_store_map(
+    path: &Path,
+    m: &piggyback_proto::pb::StoreMap,
+    products: &[(String, [f64; 2])],
+) -> Result<(), PlotError> {
+    let items: Vec<Item> =
+        m.items.iter().map(|i| Item { name: i.name.clone(), x: i.x, y: i.y }).collect();
+    let statuses: Vec<String> = m.items.iter().map(|i| i.status.clone()).collect();
+    let true_items: Vec<Item> = products
+        .iter()
+        .filter(|(n, _)| items.iter().any(|i| &i.name == n))
+        .map(|(n, xy)| Item { name: n.clone(), x: xy[0], y: xy[1] })
+        .collect();
+    let title = format!("store map of {}: {} items, {} runs", m.store, m.items.len(), m.runs);
+    let pic = Picture {
+        title,
+        items: &items,
+        true_items: &true_items,
+        statuses: &statuses,
+        ..Picture::default()
+    };
+    plot(&pic, path)
+}
 
 /// Writes `pic` as a PNG to `path`.
 pub fn plot(pic: &Picture<'_>, path: &Path) -> Result<(), PlotError> {
@@ -153,8 +191,19 @@ pub fn plot(pic: &Picture<'_>, path: &Path) -> Result<(), PlotError> {
                 .map_err(|e| err(&e))?;
         }
     }
+    let colour_of = |k: usize| {
+        pic.statuses
+            .get(k)
+            .and_then(|s| STATUS_COLOURS.iter().find(|c| c.0 == s.as_str()))
+            .map_or(red, |c| c.1)
+    };
     chart
-        .draw_series(pic.items.iter().map(|i| Circle::new((i.x, i.y), 4, red.filled())))
+        .draw_series(
+            pic.items
+                .iter()
+                .enumerate()
+                .map(|(k, i)| Circle::new((i.x, i.y), 4, colour_of(k).filled())),
+        )
         .map_err(|e| err(&e))?;
     // labels: the pixel font, right of each item
     let to_px = |x: f64, y: f64| (((x - x0) * px_per_m) as i32, ((y1 - y) * px_per_m) as i32);
@@ -212,14 +261,15 @@ pub fn plot(pic: &Picture<'_>, path: &Path) -> Result<(), PlotError> {
     label(&t, (bx + bar / 2 - text_w(&t, 1) / 2, by - 12), 1, &BLACK);
     // the legend, top right
     let entries: Vec<(&str, RGBColor, bool)> = [
-        ("estimate", RGBColor(30, 90, 200), true),
+        ("estimate", RGBColor(30, 90, 200), !pic.estimate.is_empty()),
         ("before the correction", OPEN, !pic.open.is_empty()),
         ("truth", RGBColor(150, 150, 150), !pic.truth.is_empty()),
         ("capture", RGBColor(240, 140, 20), !pic.captures.is_empty()),
-        ("mapped item", red, !pic.items.is_empty()),
+        ("mapped item", red, !pic.items.is_empty() && pic.statuses.is_empty()),
         ("true place", green, !pic.true_items.is_empty()),
     ]
     .into_iter()
+    .chain(STATUS_COLOURS.iter().map(|(s, c)| (*s, *c, pic.statuses.iter().any(|t| t == s))))
     .filter(|e| e.2)
     .collect();
     let lw = 30 + entries.iter().map(|e| text_w(e.0, 1)).max().unwrap_or(0);
@@ -259,6 +309,7 @@ mod tests {
             captures: &line[..5],
             items: &items,
             true_items: &truth,
+            statuses: &[],
         };
         let p = d.path().join("a.png");
         plot(&pic, &p).unwrap();
@@ -271,5 +322,22 @@ mod tests {
         assert_ne!(std::fs::read(&q).unwrap(), bytes);
         let e = plot(&Picture::default(), &d.path().join("b.png")).unwrap_err().to_string();
         assert!(e.contains("nothing to draw"), "{e}");
+        // a store map, its items coloured by status: a moved item drawn otherwise than a new one
+        let item = |name: &str, status: &str| piggyback_proto::pb::StoreMapItem {
+            name: name.into(),
+            x: 1.0,
+            y: 1.0,
+            status: status.into(),
+            ..Default::default()
+        };
+        let m = |status: &str| piggyback_proto::pb::StoreMap {
+            store: "store-12".into(),
+            items: vec![item("oat milk", status), item("rye bread", "confirmed")],
+            ..Default::default()
+        };
+        let (a, b) = (d.path().join("new.png"), d.path().join("moved.png"));
+        plot_store_map(&a, &m("new"), &[]).unwrap();
+        plot_store_map(&b, &m("moved"), &[]).unwrap();
+        assert_ne!(std::fs::read(&a).unwrap(), std::fs::read(&b).unwrap());
     }
 }

@@ -13,9 +13,12 @@ use std::collections::BTreeSet;
 use std::path::{Path, PathBuf};
 
 use piggyback_proto::names;
+use piggyback_proto::names::Stream;
 use piggyback_proto::pb;
+use piggyback_sdk::harness::Harness;
 use piggyback_sdk::replay::{Pipeline, ReplayError, RunSpec};
 use piggyback_store_map::stage::{StoreMapConfig, StoreMapStage};
+use prost::Message;
 use serde::{Deserialize, Serialize};
 
 use crate::mapping::{
@@ -48,6 +51,12 @@ pub struct StoreMapRun {
     pub removed: usize,
     /// Items the run's map has (the false alarms' denominator).
     pub run_items: usize,
+    /// Items the store map dropped after this run (seen by one run only, misnamed most likely).
+    #[serde(default)]
+    pub dropped: usize,
+    /// How far the run's items are off the store map's after the refit, m.
+    #[serde(default)]
+    pub run_sigma_m: f64,
 }
 
 /// The whole sequence.
@@ -63,17 +72,19 @@ impl StoreMapReport {
     /// The per-run table and the totals, Markdown.
     pub fn table_text(&self) -> String {
         let mut s = String::from(
-            "| run | day | aligned | run map error [m] | store map error [m] | store items | moved: right / reported / truly moved | missing: right / reported | removed |\n|---|---:|---|---:|---:|---:|---:|---:|---:|\n",
+            "| run | day | aligned | run σ [m] | run map error [m] | store map error [m] | store items | dropped | moved: right / reported / truly moved | missing: right / reported | removed |\n|---|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|\n",
         );
         for r in &self.runs {
             s += &format!(
-                "| {} | {} | {} | {:.2} | {:.2} | {} | {} / {} / {} | {} / {} | {} |\n",
+                "| {} | {} | {} | {:.2} | {:.2} | {:.2} | {} | {} | {} / {} / {} | {} / {} | {} |\n",
                 r.recording,
                 r.day.map_or("–".into(), |d| d.to_string()),
                 if r.aligned { "yes" } else { "kept apart" },
+                r.run_sigma_m,
                 r.run_error_m,
                 r.store_error_m,
                 r.store_items,
+                r.dropped,
                 r.moved_right,
                 r.moved_reported,
                 r.moved_truth,
@@ -95,6 +106,9 @@ impl StoreMapReport {
         s
     }
 }
+
+/// True places by normalised name.
+type Products = Vec<(String, [f64; 2])>;
 
 /// A change of the simulator's: normalised name, kind, day.
 type DayChange = (String, String, u32);
@@ -133,13 +147,78 @@ fn mean_error<'a>(
     if e.is_empty() { f64::NAN } else { e.iter().sum::<f64>() / e.len() as f64 }
 }
 
-/// Runs the sequence (see the module docs); `progress(done, total)`.
+/// The store-map stage's inputs of one run, in the order its pipeline published them: stream,
+/// time (ns), encoded message.
+type StageInputs = Vec<(&'static Stream, u64, Vec<u8>)>;
+
+/// The streams the store-map stage reads (as its `inputs`).
+const STAGE_INPUTS: [&Stream; 3] = [&names::CAPTURE, &names::TRAJECTORY_REFINED, &names::MAP];
+
+/// Where `recording`'s store-map inputs are kept in `dir`.
+fn maps_file(dir: &Path, recording: &Path) -> PathBuf {
+    let stem = recording.file_stem().map_or_else(|| "run".into(), |s| s.to_string_lossy());
+    dir.join(format!("{stem}.maps.mcap"))
+}
+
+/// One run through the default config's stages up to the mapping: what the store-map stage
+/// takes of it. With `dir`, taken from `dir/<recording>.maps.mcap` when that file is there, else
+/// computed and written to it.
+fn run_maps(
+    path: &Path,
+    row: &MappingRow,
+    setup: &MappingSetup<'_>,
+    dir: Option<&Path>,
+) -> Result<StageInputs, EvalRunError> {
+    let err = |e: piggyback_sdk::BoxError| replay_error(path, &row.label, e);
+    let kept = dir.map(|d| maps_file(d, path));
+    if let Some(f) = kept.as_deref().filter(|f| f.exists()) {
+        let r = piggyback_recording::Reader::open(f).map_err(|e| err(e.into()))?;
+        let mut inputs = Vec::new();
+        for m in r.messages().map_err(|e| err(e.into()))? {
+            let m = m.map_err(|e| err(e.into()))?;
+            if let Some(s) = STAGE_INPUTS.iter().find(|s| *s.mcap == *m.topic) {
+                inputs.push((*s, m.log_time_ns, m.data));
+            }
+        }
+        tracing::info!(recording = %path.display(), maps = %f.display(), "eval --store-map: the run's maps taken from the file");
+        return Ok(inputs);
+    }
+    let stages = row_stages(path, row, setup.base, setup.capture, setup.mapping)?;
+    let mut p = Pipeline::new(stages).map_err(|e: ReplayError| err(e.into()))?;
+    let spec = RunSpec::segmented("eval", "store-map", setup.segmentation.clone());
+    let out = p.run_file(path, &spec, &mut |_| {}).map_err(|e| err(e.into()))?;
+    let inputs: StageInputs = out
+        .published
+        .into_iter()
+        .filter_map(|c| {
+            let s = STAGE_INPUTS.iter().find(|s| s.name == c.message.stream.name)?;
+            Some((*s, c.message.t_ns, c.message.data))
+        })
+        .collect();
+    if let Some(f) = kept {
+        let write = || -> Result<(), piggyback_recording::RecordingError> {
+            let mut w = piggyback_recording::Writer::create(&f, Default::default())?;
+            for (seq, (s, t, data)) in inputs.iter().enumerate() {
+                w.write_encoded(s.mcap, s.schema, *t, seq as u32, data)?;
+            }
+            w.finish().map(|_| ())
+        };
+        write().map_err(|e| EvalRunError::Dump { path: f.clone(), why: e.to_string() })?;
+    }
+    Ok(inputs)
+}
+
+/// Runs the sequence (see the module docs); `progress(done, total)`. With `maps_dir`, each run's
+/// maps (the store-map stage's inputs) are kept there and taken from there when present: a
+/// week's store map is evaluated again in seconds after its `[merge]` settings change (delete
+/// the files when the stages before it change).
 pub fn eval_store_map(
     recordings: &[PathBuf],
     heading_model: PathBuf,
     closure: &piggyback_loop_closure::LoopClosureConfig,
     store: &StoreMapConfig,
     setup: &MappingSetup<'_>,
+    maps_dir: Option<&Path>,
     progress: &mut dyn FnMut(usize, usize),
 ) -> Result<StoreMapReport, EvalRunError> {
     let method = EvalMethod::heading_frame(heading_model);
@@ -155,7 +234,21 @@ pub fn eval_store_map(
         path: std::env::temp_dir(),
         why: format!("a folder for the store map: {e}"),
     })?;
-    let store = StoreMapConfig { path: dir.path().join("store-map.redb"), ..store.clone() };
+    // with `maps_dir`, the store map is kept there (and drawn there at the end, with the last
+    // day's true places): `piggyback store-map export --file DIR/store-map.redb` opens it
+    let file = match maps_dir {
+        Some(d) => {
+            let f = d.join("store-map.redb");
+            std::fs::create_dir_all(d)
+                .and_then(|()| if f.exists() { std::fs::remove_file(&f) } else { Ok(()) })
+                .map_err(|e| EvalRunError::Dump { path: f.clone(), why: e.to_string() })?;
+            f
+        }
+        None => dir.path().join("store-map.redb"),
+    };
+    let store = StoreMapConfig { path: file, ..store.clone() };
+    // the last store map and its day's true places
+    let mut last: Option<(pb::StoreMap, Products)> = None;
     let mut report = StoreMapReport::default();
     let mut prev_day: Option<u32> = None;
     // removed products waiting to be reported missing: (name, runs left)
@@ -163,16 +256,40 @@ pub fn eval_store_map(
     for (k, path) in recordings.iter().enumerate() {
         progress(k, recordings.len());
         let err = |e: piggyback_sdk::BoxError| replay_error(path, &row.label, e);
-        let mut stages = row_stages(path, &row, setup.base, setup.capture, setup.mapping)?;
+        let inputs = run_maps(path, &row, setup, maps_dir)?;
+        // the store-map stage opened afresh for each run, its map read back from the file (as
+        // the daemon's stage after a night's restart)
         let sm = StoreMapStage::new(store.clone()).map_err(|e| err(e.into()))?;
-        stages.push(("store-map".into(), Box::new(sm)));
-        let mut p = Pipeline::new(stages).map_err(|e: ReplayError| err(e.into()))?;
-        let spec = RunSpec::segmented("eval", "store-map", setup.segmentation.clone());
-        let out = p.run_file(path, &spec, &mut |_| {}).map_err(|e| err(e.into()))?;
-        let maps: Vec<pb::ObjectMap> = out.decoded(&names::MAP).map_err(|e| err(e.into()))?;
-        let changes: Vec<pb::StoreChanges> =
-            out.decoded(&names::STORE_CHANGES).map_err(|e| err(e.into()))?;
-        let smaps: Vec<pb::StoreMap> = out.decoded(&names::STORE_MAP).map_err(|e| err(e.into()))?;
+        let mut h = Harness::new(Box::new(sm)).map_err(|e| err(e.into()))?;
+        let mut published = Vec::new();
+        for (stream, t_ns, data) in &inputs {
+            published.extend(h.output_encoded(stream, *t_ns, data).map_err(|e| err(e.into()))?);
+        }
+        published.extend(h.stop().map_err(|e| err(e.into()))?);
+        let decoded = |s: &Stream| -> Vec<&[u8]> {
+            published
+                .iter()
+                .filter(|p| p.stream.name == s.name)
+                .map(|p| p.data.as_slice())
+                .collect()
+        };
+        let decode_err = |e: prost::DecodeError| err(e.into());
+        let maps_of_run: Vec<pb::ObjectMap> = inputs
+            .iter()
+            .filter(|i| i.0.name == names::MAP.name)
+            .map(|i| pb::ObjectMap::decode(i.2.as_slice()))
+            .collect::<Result<_, _>>()
+            .map_err(decode_err)?;
+        let changes: Vec<pb::StoreChanges> = decoded(&names::STORE_CHANGES)
+            .into_iter()
+            .map(pb::StoreChanges::decode)
+            .collect::<Result<_, _>>()
+            .map_err(decode_err)?;
+        let smaps: Vec<pb::StoreMap> = decoded(&names::STORE_MAP)
+            .into_iter()
+            .map(pb::StoreMap::decode)
+            .collect::<Result<_, _>>()
+            .map_err(decode_err)?;
         let truth = unique_truth(path)?;
         // every name stocked that day (a name stocked twice has no one place, but is there)
         let present: BTreeSet<String> =
@@ -186,7 +303,7 @@ pub fn eval_store_map(
             ),
             _ => Default::default(),
         };
-        let run_map = maps.iter().rev().find(|m| m.refined);
+        let run_map = maps_of_run.iter().rev().find(|m| m.refined);
         let run_names: BTreeSet<String> =
             run_map.map(|m| m.items.iter().map(|i| i.name.clone()).collect()).unwrap_or_default();
         let c = changes.last();
@@ -217,6 +334,9 @@ pub fn eval_store_map(
             }
         }
         let last_store = smaps.last();
+        if let Some(m) = last_store {
+            last = Some((m.clone(), crate::mapping::true_products(path)?));
+        }
         report.runs.push(StoreMapRun {
             recording: path
                 .file_name()
@@ -244,11 +364,18 @@ pub fn eval_store_map(
             missing_right: missing.iter().filter(|n| !present.contains(*n)).count(),
             removed: removed.len(),
             run_items: run_names.len(),
+            dropped: c.map_or(0, |c| c.dropped as usize),
+            run_sigma_m: c.map_or(0.0, |c| c.sigma_m),
         });
         if let Some((d, _)) = day {
             prev_day = Some(d);
         }
     }
     progress(recordings.len(), recordings.len());
+    if let (Some(d), Some((m, truth))) = (maps_dir, &last) {
+        crate::plot::plot_store_map(&d.join("store-map.png"), m, truth).map_err(|e| {
+            EvalRunError::Dump { path: d.join("store-map.png"), why: e.to_string() }
+        })?;
+    }
     Ok(report)
 }

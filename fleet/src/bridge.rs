@@ -4,6 +4,8 @@
 //! declarations) is put on `piggyback/<store>/<robot>/<topic>` as protobuf (`application/protobuf`, the message name as the encoding's schema). Queryables:
 //! * `…/status` — the daemon's health (`DaemonStatus`);
 //! * `…/map` (`?item=NAME`: the items whose name matches, fuzzy, best first) and `…/trajectory` — the latest result;
+//! * `…/store-map` (`?item=NAME` likewise) and `…/changes` — the store map and what the last run
+//!   changed in it (with a `store-map` stage);
 //! * `…/pose` — the last pose, for a monitor that joins late;
 //! * `…/schema` — the `piggyback.v1` FileDescriptorSet, so any client can decode the rest.
 //!
@@ -59,6 +61,9 @@ struct Latest {
     pose: Option<Vec<u8>>,
     /// The last run report of the loop closure.
     closure: Option<Vec<u8>>,
+    /// The store map (the store-map stage's latest) and the last run's changes to it.
+    store_map: Option<pb::StoreMap>,
+    changes: Option<Vec<u8>>,
 }
 
 /// The streams the fleet must not lose: put again after the robot's router comes back.
@@ -271,6 +276,32 @@ impl Bridge {
             .wait()
             .map_err(|e| anyhow::anyhow!("fleet: cannot declare {map_key}: {e}"))?;
         let l = latest.clone();
+        let store_map_key = self.key(names::STORE_MAP.fleet.unwrap_or("store-map"))?;
+        let reply_key = store_map_key.clone();
+        let _store_map = self
+            .session
+            .declare_queryable(&store_map_key)
+            .callback(move |q| {
+                let item = q.parameters().get("item").map(str::to_string);
+                let Some(mut map) = lock(&l).store_map.clone() else {
+                    let _ = q.reply_err("no store map yet: no run has been merged").wait();
+                    return;
+                };
+                if let Some(item) = item {
+                    map = piggyback_store_map::stage::matching(&map, &item);
+                }
+                let bytes = map.encode_to_vec();
+                if let Err(e) = q
+                    .reply(reply_key.clone(), bytes)
+                    .encoding(encoding(names::STORE_MAP.schema))
+                    .wait()
+                {
+                    tracing::warn!(error = %e, "store map reply failed");
+                }
+            })
+            .wait()
+            .map_err(|e| anyhow::anyhow!("fleet: cannot declare {store_map_key}: {e}"))?;
+        let l = latest.clone();
         let pose_key = self.key(names::POSE.fleet.unwrap_or("pose"))?;
         let pose_reply_key = pose_key.clone();
         // a monitor that joins late asks for the robot's last pose
@@ -292,6 +323,8 @@ impl Bridge {
             .map_err(|e| anyhow::anyhow!("fleet: cannot declare {pose_key}: {e}"))?;
         let _traj = self.latest_queryable(&names::TRAJECTORY, &latest, |l| l.trajectory.clone())?;
         let _closure = self.latest_queryable(&names::CLOSURE, &latest, |l| l.closure.clone())?;
+        let _changes =
+            self.latest_queryable(&names::STORE_CHANGES, &latest, |l| l.changes.clone())?;
         let b = board.clone();
         let end_key = self.key(names::CMD_END)?;
         let _end = self
@@ -410,6 +443,13 @@ impl Bridge {
                         lock(&latest).trajectory = Some(bytes.clone());
                     } else if s.name == names::CLOSURE.name {
                         lock(&latest).closure = Some(bytes.clone());
+                    } else if s.name == names::STORE_MAP.name {
+                        match pb::StoreMap::decode(bytes.as_slice()) {
+                            Ok(m) => lock(&latest).store_map = Some(m),
+                            Err(e) => tracing::warn!(error = %e, "undecodable store map"),
+                        }
+                    } else if s.name == names::STORE_CHANGES.name {
+                        lock(&latest).changes = Some(bytes.clone());
                     }
                     if now
                         && let Some(p) = publishers.get(s.name)

@@ -1,8 +1,11 @@
 //! `piggyback query ITEM [--store S] [--connect ENDPOINT] [--json]`: "where is the oat milk?" —
-//! asks every robot's map queryable (`piggyback/<store>/<robot>/map?item=ITEM`, which answers
-//! with the matching items of its latest map, fuzzy and best first) and prints each match with
-//! its store, robot, position and how sure the map is (observations, spread, whether the map
-//! was loop-closed, where its names and depth came from).
+//! asks every robot's store map and map queryables (`piggyback/<store>/<robot>/store-map?item=ITEM`
+//! and `…/map?item=ITEM`, which answer with the matching items, fuzzy and best first) and prints
+//! each match with its store, robot, position and how sure the map is: for the store map, in
+//! how many runs it was seen, what the last run said of it (confirmed, moved, new, missing) and
+//! when it was last seen; for a run's map, its observations, spread, whether the map was
+//! loop-closed, where its names and depth came from. At equal scores the store map's answer
+//! comes first: it is the one that every run made better.
 //!
 //! `piggyback monitor [--store S] [--connect ENDPOINT] [--once] [--json]`: every robot's state
 //! from its `status`, `trajectory` and `map` queryables, refreshed every second (or once).
@@ -39,6 +42,43 @@ pub struct Match {
     pub score: f64,
     /// From a router's store: the robot itself did not answer (offline).
     pub stored: bool,
+    /// From the store map (`None`: from a run's map).
+    pub store_map: Option<StoreMapFacts>,
+}
+
+/// What the store map says of a match.
+#[derive(Debug, Clone, Serialize)]
+pub struct StoreMapFacts {
+    /// Runs that saw it at its place, and runs the store map has taken.
+    pub runs_seen: u32,
+    pub runs: u32,
+    /// confirmed, moved, new or missing.
+    pub status: String,
+    /// The run clock's ns when it was last seen.
+    pub last_seen_ns: u64,
+}
+
+impl StoreMapFacts {
+    /// "confirmed, seen in 5 of 7 runs, last 2026-12-24T03:10:00Z".
+    pub fn text(&self) -> String {
+        format!(
+            "store map: {}, seen in {} of {} runs, last {}",
+            self.status,
+            self.runs_seen,
+            self.runs,
+            time_text(self.last_seen_ns)
+        )
+    }
+}
+
+/// A run-clock time: UTC where it is a date (after 2001), else seconds of the run clock.
+fn time_text(t_ns: u64) -> String {
+    if t_ns >= 1_000_000_000 * 1_000_000_000 {
+        let t = std::time::UNIX_EPOCH + Duration::from_nanos(t_ns);
+        humantime::format_rfc3339_seconds(t).to_string()
+    } else {
+        format!("t = {:.0} s", t_ns as f64 * 1e-9)
+    }
 }
 
 /// Why a fleet client got nothing to show: exit status 4 (`docs/exit-codes.md`), as a refused
@@ -65,10 +105,51 @@ pub fn query(
     timeout: Duration,
 ) -> anyhow::Result<Vec<Match>> {
     let topic = names::MAP.fleet.unwrap_or("map");
+    let store_topic = names::STORE_MAP.fleet.unwrap_or("store-map");
     let mut out = Vec::new();
-    let asked = ask(session, store, topic, &format!("?item={item}"), timeout)?;
-    if asked.answers == 0 {
+    let params = format!("?item={item}");
+    // both at once: a robot without a store map must not make the query wait twice
+    let (asked, asked_store) = std::thread::scope(|s| {
+        let maps = s.spawn(|| ask(session, store, topic, &params, timeout));
+        let stores = ask(session, store, store_topic, &params, timeout);
+        (
+            maps.join().unwrap_or_else(|_| Err(anyhow::anyhow!("query: the map query panicked"))),
+            stores,
+        )
+    });
+    let (asked, asked_store) = (asked?, asked_store?);
+    if asked.answers == 0 && asked_store.answers == 0 {
         return Err(no_answer(&asked.selector, timeout).into());
+    }
+    for (key, bytes, stored) in asked_store.replies {
+        let Some((store, robot)) = robot_of(&key) else { continue };
+        let map = pb::StoreMap::decode(bytes.as_slice())
+            .with_context(|| format!("query: {key}: not a StoreMap"))?;
+        for it in &map.items {
+            out.push(Match {
+                store: store.clone(),
+                robot: robot.clone(),
+                run_id: it.last_run.clone(),
+                item: it.name.clone(),
+                x: it.x,
+                y: it.y,
+                z: 0.0,
+                frame_id: map.frame_id.clone(),
+                observations: it.pictures,
+                spread_m: it.spread_m,
+                refined: true,
+                name_source: String::new(),
+                depth_source: String::new(),
+                score: piggyback_mapping::names::query_score(item, &it.name),
+                stored,
+                store_map: Some(StoreMapFacts {
+                    runs_seen: it.runs_seen,
+                    runs: map.runs,
+                    status: it.status.clone(),
+                    last_seen_ns: it.last_seen_ns,
+                }),
+            });
+        }
     }
     for (key, bytes, stored) in asked.replies {
         let Some((store, robot)) = robot_of(&key) else { continue };
@@ -91,15 +172,39 @@ pub fn query(
                 depth_source: it.depth_source.clone(),
                 score: piggyback_mapping::names::query_score(item, &it.name),
                 stored,
+                store_map: None,
             });
         }
     }
     out.sort_by(|a, b| {
         b.score
             .total_cmp(&a.score)
+            .then(b.store_map.is_some().cmp(&a.store_map.is_some()))
             .then(b.observations.cmp(&a.observations))
             .then(a.store.cmp(&b.store))
     });
+    Ok(out)
+}
+
+/// Every robot's store map (`piggyback/<store>/<robot>/store-map`; a robot's own answer before
+/// its router's copy), as (store, robot, map). [`FleetClientError::NoAnswer`] when nothing
+/// answered.
+pub fn store_maps(
+    session: &zenoh::Session,
+    store: Option<&str>,
+    timeout: Duration,
+) -> anyhow::Result<Vec<(String, String, pb::StoreMap)>> {
+    let asked = ask(session, store, names::STORE_MAP.fleet.unwrap_or("store-map"), "", timeout)?;
+    if asked.replies.is_empty() {
+        return Err(no_answer(&asked.selector, timeout).into());
+    }
+    let mut out = Vec::new();
+    for (key, bytes, _) in asked.replies {
+        let Some((store, robot)) = robot_of(&key) else { continue };
+        let m = pb::StoreMap::decode(bytes.as_slice())
+            .with_context(|| format!("{key}: not a StoreMap"))?;
+        out.push((store, robot, m));
+    }
     Ok(out)
 }
 
@@ -119,11 +224,13 @@ pub fn table(matches: &[Match]) -> String {
             m.z,
             m.observations,
             m.spread_m,
-            match (m.refined, m.stored) {
-                (true, false) => "loop-closed",
-                (false, false) => "live",
-                (true, true) => "loop-closed, stored (robot offline)",
-                (false, true) => "stored (robot offline)",
+            match (&m.store_map, m.refined, m.stored) {
+                (Some(f), _, false) => f.text(),
+                (Some(f), _, true) => format!("{}, stored (robot offline)", f.text()),
+                (None, true, false) => "loop-closed".into(),
+                (None, false, false) => "live".into(),
+                (None, true, true) => "loop-closed, stored (robot offline)".into(),
+                (None, false, true) => "stored (robot offline)".into(),
             },
             m.score
         ));

@@ -424,6 +424,24 @@ impl Store {
     }
 }
 
+/// A kept map or store map (`bytes`, of `topic`) with only the items matching `item`, as the
+/// robots' queryables answer `?item=NAME`; any other topic as it is.
+fn matching(topic: &str, bytes: Vec<u8>, item: &str) -> Vec<u8> {
+    use piggyback_proto::pb;
+    use prost::Message;
+    if Some(topic) == names::MAP.fleet
+        && let Ok(m) = pb::ObjectMap::decode(bytes.as_slice())
+    {
+        return piggyback_mapping::map::matching(&m, item).encode_to_vec();
+    }
+    if Some(topic) == names::STORE_MAP.fleet
+        && let Ok(m) = pb::StoreMap::decode(bytes.as_slice())
+    {
+        return piggyback_store_map::stage::matching(&m, item).encode_to_vec();
+    }
+    bytes
+}
+
 /// Subscribes the router's own session to the kept topics and answers queries for them from
 /// the store. Returns the handles that keep both alive.
 pub fn serve_store(
@@ -463,15 +481,8 @@ pub fn serve_store(
                     }
                 };
                 for (key, mut bytes) in found {
-                    if let Some(item) = &item
-                        && key.ends_with(names::MAP.fleet.unwrap_or("map"))
-                        && let Ok(map) = <piggyback_proto::pb::ObjectMap as prost::Message>::decode(
-                            bytes.as_slice(),
-                        )
-                    {
-                        bytes = prost::Message::encode_to_vec(&piggyback_mapping::map::matching(
-                            &map, item,
-                        ));
+                    if let Some(item) = &item {
+                        bytes = matching(topic, bytes, item);
                     }
                     if let Err(e) = q.reply(key, bytes).attachment(STORED).wait() {
                         tracing::warn!(error = %e, "router store: reply failed");

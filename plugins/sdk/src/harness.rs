@@ -61,10 +61,19 @@ impl Harness {
         t_ns: u64,
         msg: &M,
     ) -> Result<Vec<Published>, StageError> {
+        self.output_encoded(stream, t_ns, &msg.encode_to_vec())
+    }
+
+    /// Feeds another stage's output message, already encoded (as read from a recording).
+    pub fn output_encoded(
+        &mut self,
+        stream: &'static Stream,
+        t_ns: u64,
+        data: &[u8],
+    ) -> Result<Vec<Published>, StageError> {
         let header = OutputHeader::at(t_ns, self.seq);
         self.seq += 1;
-        let data = msg.encode_to_vec();
-        self.driver.output(stream, &header, &data)?;
+        self.driver.output(stream, &header, data)?;
         Ok(self.take())
     }
 

@@ -51,33 +51,91 @@ impl Rigid2 {
 
     /// The mean of `motions` (their yaws' circular mean, their translations' mean).
     pub fn mean(motions: &[Self]) -> Option<Self> {
-        if motions.is_empty() {
+        Self::mean_weighted(motions, &vec![1.0; motions.len()])
+    }
+
+    /// [`Rigid2::mean`] with a weight per motion (≥ 0; `None` also when they sum to 0).
+    pub fn mean_weighted(motions: &[Self], w: &[f64]) -> Option<Self> {
+        let sw: f64 = w.iter().take(motions.len()).sum();
+        if motions.is_empty() || sw.is_nan() || sw <= 0.0 {
             return None;
         }
-        let n = motions.len() as f64;
-        let (s, c) =
-            motions.iter().fold((0.0, 0.0), |(s, c), m| (s + m.yaw.sin(), c + m.yaw.cos()));
-        let (tx, ty) = motions.iter().fold((0.0, 0.0), |(a, b), m| (a + m.tx, b + m.ty));
-        Some(Self { yaw: s.atan2(c), tx: tx / n, ty: ty / n })
+        let (mut s, mut c, mut tx, mut ty) = (0.0, 0.0, 0.0, 0.0);
+        for (m, w) in motions.iter().zip(w) {
+            (s, c) = (s + w * m.yaw.sin(), c + w * m.yaw.cos());
+            (tx, ty) = (tx + w * m.tx, ty + w * m.ty);
+        }
+        Some(Self { yaw: s.atan2(c), tx: tx / sw, ty: ty / sw })
+    }
+
+    /// A robust [`Rigid2::mean_weighted`]: from the weighted medians of the yaws (about their
+    /// circular mean) and of the translations, a few rounds of Cauchy-reweighted means, the
+    /// scales 1.4826 × the median absolute deviations (at least 0.5° and 5 cm). One motion far
+    /// from the others — a run whose heading at the start was off — moves it little.
+    pub fn robust_mean(motions: &[Self], w: &[f64]) -> Option<Self> {
+        let mut m = Self::mean_weighted(motions, w)?;
+        let n = motions.len().min(w.len());
+        if n < 3 {
+            return Some(m);
+        }
+        let (motions, w) = (&motions[..n], &w[..n]);
+        let yaw_of = |a: &Self, about: f64| wrap(a.yaw - about);
+        let about = m.yaw;
+        let yaws: Vec<f64> = motions.iter().map(|a| yaw_of(a, about)).collect();
+        m = Self {
+            yaw: wrap(about + weighted_median(&yaws, w)),
+            tx: weighted_median(&motions.iter().map(|a| a.tx).collect::<Vec<_>>(), w),
+            ty: weighted_median(&motions.iter().map(|a| a.ty).collect::<Vec<_>>(), w),
+        };
+        let mad = |v: Vec<f64>| {
+            let mut v = v;
+            v.sort_by(f64::total_cmp);
+            1.4826 * v[v.len() / 2]
+        };
+        let s_yaw =
+            mad(motions.iter().map(|a| yaw_of(a, m.yaw).abs()).collect()).max(0.5f64.to_radians());
+        let s_t = mad(motions.iter().map(|a| (a.tx - m.tx).hypot(a.ty - m.ty)).collect()).max(0.05);
+        for _ in 0..5 {
+            // Cauchy at 2.385 scales: 95 % of the mean's efficiency where the motions scatter
+            // normally
+            let rw: Vec<f64> = motions
+                .iter()
+                .zip(w)
+                .map(|(a, w)| {
+                    let e = (yaw_of(a, m.yaw) / (2.385 * s_yaw)).powi(2)
+                        + ((a.tx - m.tx).hypot(a.ty - m.ty) / (2.385 * s_t)).powi(2);
+                    w / (1.0 + e)
+                })
+                .collect();
+            m = Self::mean_weighted(motions, &rw)?;
+        }
+        Some(m)
     }
 
     /// The least-squares motion taking `from[k]` onto `to[k]` (2-D Kabsch; `None` for fewer
     /// than two points or all of them at one place).
     pub fn fit(from: &[(f64, f64)], to: &[(f64, f64)]) -> Option<Self> {
-        let n = from.len().min(to.len());
-        if n < 2 {
+        Self::fit_weighted(from, to, &vec![1.0; from.len().min(to.len())])
+    }
+
+    /// [`Rigid2::fit`] with a weight per pair (≥ 0; `None` also when they sum to 0).
+    pub fn fit_weighted(from: &[(f64, f64)], to: &[(f64, f64)], w: &[f64]) -> Option<Self> {
+        let n = from.len().min(to.len()).min(w.len());
+        let sw: f64 = w[..n].iter().sum();
+        if n < 2 || sw.is_nan() || sw <= 0.0 {
             return None;
         }
         let mean = |v: &[(f64, f64)]| {
-            let (sx, sy) = v[..n].iter().fold((0.0, 0.0), |(a, b), p| (a + p.0, b + p.1));
-            (sx / n as f64, sy / n as f64)
+            let (sx, sy) =
+                v[..n].iter().zip(w).fold((0.0, 0.0), |(a, b), (p, w)| (a + w * p.0, b + w * p.1));
+            (sx / sw, sy / sw)
         };
         let (fa, ta) = (mean(from), mean(to));
         let (mut sxx, mut sxy) = (0.0, 0.0);
-        for (f, t) in from[..n].iter().zip(&to[..n]) {
+        for ((f, t), w) in from[..n].iter().zip(&to[..n]).zip(w) {
             let (ax, ay, bx, by) = (f.0 - fa.0, f.1 - fa.1, t.0 - ta.0, t.1 - ta.1);
-            sxx += ax * bx + ay * by;
-            sxy += ax * by - ay * bx;
+            sxx += w * (ax * bx + ay * by);
+            sxy += w * (ax * by - ay * bx);
         }
         if sxx.abs() + sxy.abs() < 1e-12 {
             return None;
@@ -86,6 +144,21 @@ impl Rigid2 {
         let (s, c) = yaw.sin_cos();
         Some(Self { yaw, tx: ta.0 - (c * fa.0 - s * fa.1), ty: ta.1 - (s * fa.0 + c * fa.1) })
     }
+}
+
+/// The weighted median of `v` (weights ≥ 0; `v` not empty).
+fn weighted_median(v: &[f64], w: &[f64]) -> f64 {
+    let mut p: Vec<(f64, f64)> = v.iter().copied().zip(w.iter().copied()).collect();
+    p.sort_by(|a, b| a.0.total_cmp(&b.0));
+    let half = p.iter().map(|q| q.1).sum::<f64>() / 2.0;
+    let mut acc = 0.0;
+    for q in &p {
+        acc += q.1;
+        if acc >= half {
+            return q.0;
+        }
+    }
+    p.last().map_or(0.0, |q| q.0)
 }
 
 fn wrap(a: f64) -> f64 {

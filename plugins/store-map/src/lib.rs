@@ -4,12 +4,14 @@
 //! confirmed, moved, missing, new), and kept in an embedded store ([`persist`], redb).
 //!
 //! [`stage::StoreMapStage`] (`kind = "store-map"`) feeds it from the daemon's loop-closed maps
-//! and publishes it (`store_map`, `store_changes`, on the fleet too).
+//! and publishes it (`store_map`, `store_changes`, on the fleet too, where `piggyback query`
+//! asks it); [`export`] writes it as GeoJSON and CSV.
 //!
-//! Not yet (issue 26): the router's copy, the queries by name and SKU, the catalog, the
-//! exports, the simulator's days and the evaluation.
+//! Not yet (issue 26): one store map shared by a store's robots (each daemon keeps its own), the
+//! catalog and the queries by SKU.
 
 pub mod align;
+pub mod export;
 pub mod persist;
 pub mod stage;
 pub mod store;

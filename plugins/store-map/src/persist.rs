@@ -4,6 +4,8 @@
 
 use std::path::{Path, PathBuf};
 
+use redb::ReadableTable;
+
 use crate::store::StoreMap;
 
 const MAPS: redb::TableDefinition<&str, &[u8]> = redb::TableDefinition::new("store_maps");
@@ -48,6 +50,18 @@ impl Maps {
         let t = r.open_table(MAPS).map_err(|e| self.err("open its table", &e))?;
         let Some(v) = t.get(store).map_err(|e| self.err("read", &e))? else { return Ok(None) };
         serde_json::from_slice(v.value()).map(Some).map_err(|e| self.err("decode the map", &e))
+    }
+
+    /// The stores it keeps a map of.
+    pub fn stores(&self) -> Result<Vec<String>, PersistError> {
+        let r = self.db.begin_read().map_err(|e| self.err("begin a read", &e))?;
+        let t = r.open_table(MAPS).map_err(|e| self.err("open its table", &e))?;
+        let mut v = Vec::new();
+        for e in t.iter().map_err(|e| self.err("read", &e))? {
+            let (k, _) = e.map_err(|e| self.err("read", &e))?;
+            v.push(k.value().to_string());
+        }
+        Ok(v)
     }
 
     /// Keeps `map` (under its store id), replacing the one before.

@@ -19,7 +19,8 @@
 //! moved_sigmas = 2.5         # ...and farther than this many σ of the two places' difference
 //! coverage_m = 2.5           # a capture this close covered an item's place
 //! missing_after = 2          # covered and not seen this many runs in a row: missing
-//! run_sigma_m = 0.4          # what a run's poses are off beyond its clusters' spread
+//! min_pictures = 3           # in this many pictures of one run, an item can go missing
+//! run_sigma_m = 0.15         # the least a run's items are taken to be off (the refit's σ)
 //! same_dock_m = 2.0          # a run aligned within this (and same_dock_deg) is from the map's dock:
 //! same_dock_deg = 15.0       # the store's frame is the mean of those runs' dock frames
 //! [merge.align]
@@ -214,6 +215,7 @@ impl StoreMapStage {
                 x: i.x,
                 y: i.y,
                 spread_m: i.spread_m,
+                pictures: i.observations,
             })
             .collect();
         let run = RunInput { run_id: &m.run_id, t_ns: m.t_ns, items: &items, captures: &captures };
@@ -258,11 +260,27 @@ pub fn map_pb(m: &StoreMap) -> pb::StoreMap {
                 last_seen_ns: i.last_seen_ns,
                 last_run: i.last_run.clone(),
                 missed: i.missed,
+                pictures: i.pictures,
             })
             .collect(),
         runs: m.runs,
         kept_apart: m.kept_apart,
     }
+}
+
+/// `m` with only the items matching `item`, best match first (the mapping's fuzzy ranking,
+/// `QUERY_MIN_SCORE`): what the fleet's store-map queryable answers for `?item=NAME`.
+pub fn matching(m: &pb::StoreMap, item: &str) -> pb::StoreMap {
+    let items = piggyback_mapping::names::rank(
+        item,
+        &m.items,
+        |i| i.name.as_str(),
+        piggyback_mapping::map::QUERY_MIN_SCORE,
+    )
+    .into_iter()
+    .map(|(_, i)| i.clone())
+    .collect();
+    pb::StoreMap { items, ..m.clone() }
 }
 
 /// A run's update as its message.
@@ -280,6 +298,8 @@ pub fn changes_pb(store: &str, t_ns: u64, u: &Update) -> pb::StoreChanges {
         yaw_rad: a.map_or(0.0, |a| a.motion.yaw),
         tx: a.map_or(0.0, |a| a.motion.tx),
         ty: a.map_or(0.0, |a| a.motion.ty),
+        dropped: u.dropped as u32,
+        sigma_m: u.sigma_m,
         changes: u
             .changes
             .iter()

@@ -5,27 +5,50 @@
 //! [`StoreConfig::moved_sigmas`] σ of the two places' difference where that is wider (a young
 //! store map, a run's poses that are off) — nearest first, one to one.
 //!
-//! * **confirmed**: associated; the item's place is fused with the run's (weighted by the
-//!   inverse of each one's variance: the run's its cluster's spread, its alignment's residual
-//!   and [`StoreConfig::run_sigma_m`] for what the run's poses are off), its spread shrinks;
+//! * **confirmed**: associated; the run's sighting is added to the item's;
 //! * **moved**: a run item not associated while a store item of its name is not associated
 //!   either — seen beyond the move gate from its place: the store item takes the run's place
-//!   (and the run's variance);
+//!   (its earlier sightings are let go) — if the store item is *established* (below). One that
+//!   is not takes the run's place as *new*: its one doubtful sighting was more likely a
+//!   misnamed box (on a realistic week this halves the false *moved*, 50 → 27, and keeps the
+//!   true ones, 31 of 34; `piggyback eval --store-map`);
 //! * **new**: a run item whose name the store does not have (not associated otherwise);
 //! * **missing**: a store item not associated whose place the run's pictures covered (a capture
 //!   within [`StoreConfig::coverage_m`] of it) in [`StoreConfig::missing_after`] runs in a row —
-//!   once it was seen in two runs (or moved): an item one run saw and no other is more likely a
-//!   box the captioner misnamed than a product taken away.
+//!   once it is *established*: seen in two runs, moved, or seen in at least
+//!   [`StoreConfig::min_pictures`] pictures of its run. An item that is not (one run saw it in
+//!   one or two pictures) is more likely a box the captioner misnamed than a product taken away:
+//!   it is dropped from the map instead, and the update counts it.
 //!
 //! The first run of a store is its map (all new). A run that cannot be aligned changes nothing:
 //! the update says why.
+//!
+//! # Fusion: every run's sightings, refitted
+//!
+//! The map keeps each item's sightings, in their runs' frames, and each run's motion into the
+//! store's frame ([`FusedRun`]; the last [`RUNS_REMEMBERED`] runs). After each run it refits
+//! them all, a few rounds of:
+//!
+//! 1. each item's place: the robust mean (Cauchy-weighted, 2σ) of its sightings moved by their
+//!    runs, each weighted by the inverse of its variance — its cluster's spread² plus its
+//!    run's σ²;
+//! 2. each run's motion: the weighted 2-D Kabsch fit of its sightings onto the places of the
+//!    items other runs saw too, and its σ: 1.2 × the median distance of those sightings from
+//!    their places (the RMS of a 2-D normal's distances, robust to a misnamed or moved one),
+//!    at least [`StoreConfig::run_sigma_m`];
+//! 3. the store's frame (below).
+//!
+//! So a run whose poses were off — its loop closure did not correct it — is found out by the
+//! runs after it, its own first among them, and weighs less everywhere; the first run is not
+//! taken as the truth. A product moved within one run's map by its error is weighed down
+//! there by the robust mean.
 //!
 //! **The store's frame is the mean of its runs' dock frames.** Each run's map is in its own
 //! dock frame (`map`: origin its dock), and what a run's poses are off is mostly a motion of the
 //! whole map (the heading at the start, the speed scale) — so a store map held in its first
 //! run's frame would keep that run's error however many runs followed. The runs from the same
 //! dock (an alignment within [`StoreConfig::same_dock_m`] and `same_dock_deg` of no motion) each
-//! say where the dock is; after each one the store map is moved into the mean of their frames.
+//! say where the dock is; every refit round moves the store map into the mean of their frames.
 //! A second robot's runs (another dock) are aligned and merged, but do not move the frame.
 
 use serde::{Deserialize, Serialize};
@@ -50,7 +73,12 @@ pub struct StoreConfig {
     pub coverage_m: f64,
     /// Covered but not seen in this many runs in a row: *missing*. Default 2.
     pub missing_after: u32,
-    /// σ of a run's item beyond its cluster's spread: what its poses are off, m. Default 0.4.
+    /// Seen in at least this many pictures of one run, an item is established after that run
+    /// alone (see the module docs). Default 3 (a product on a shelf the robot drives along is in
+    /// three pictures or more: one a metre, seen within 3 m).
+    pub min_pictures: u32,
+    /// The least σ a run's items are taken to be off beyond their clusters' spread, m (what its
+    /// fit says, but not less). Default 0.15.
     pub run_sigma_m: f64,
     /// A run aligned within this translation of no motion is from the store map's dock, m.
     /// Default 2.
@@ -67,7 +95,8 @@ impl Default for StoreConfig {
             moved_sigmas: 2.5,
             coverage_m: 2.5,
             missing_after: 2,
-            run_sigma_m: 0.4,
+            min_pictures: 3,
+            run_sigma_m: 0.15,
             same_dock_m: 2.0,
             same_dock_deg: 15.0,
         }
@@ -119,6 +148,12 @@ pub struct StoreItem {
     pub first_seen_ns: u64,
     pub last_seen_ns: u64,
     pub last_run: String,
+    /// Pictures that saw it, over its runs.
+    #[serde(default)]
+    pub pictures: u32,
+    /// Its sightings since it was first seen at its place (the last [`RUNS_REMEMBERED`] runs').
+    #[serde(default)]
+    pub sightings: Vec<Sighting>,
 }
 
 impl StoreItem {
@@ -126,6 +161,40 @@ impl StoreItem {
     pub fn spread_m(&self) -> f64 {
         self.var_m2.sqrt()
     }
+
+    /// Whether it can go missing (see the module docs).
+    fn established(&self, cfg: &StoreConfig) -> bool {
+        self.runs_seen >= 2 || self.status == Status::Moved || self.pictures >= cfg.min_pictures
+    }
+}
+
+/// One run's sighting of an item: the place in the run's frame.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Sighting {
+    /// The run's [`FusedRun::serial`].
+    pub run: u32,
+    /// m.
+    pub x: f64,
+    pub y: f64,
+    /// Its cluster's spread², m².
+    pub var_m2: f64,
+}
+
+/// A run merged into the store map.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct FusedRun {
+    /// Its number in the store map (the order it was merged).
+    pub serial: u32,
+    pub run_id: String,
+    /// Its frame → the store's.
+    pub motion: Rigid2,
+    /// How far its items are off, beyond their clusters' spread, m (the refit's).
+    pub sigma_m: f64,
+    /// From the store map's dock: its motion takes part in the store's frame.
+    pub same_dock: bool,
+    /// Sightings its motion was fitted to (0: not refitted yet, its alignment's).
+    #[serde(default)]
+    pub fitted: u32,
 }
 
 /// An item of one run's map (its frame: the run's `map`).
@@ -137,6 +206,8 @@ pub struct RunItem {
     pub y: f64,
     /// Its cluster's spread, m.
     pub spread_m: f64,
+    /// Pictures that saw it.
+    pub pictures: u32,
 }
 
 /// One run, as the store map takes it.
@@ -171,6 +242,11 @@ pub struct Update {
     pub alignment: Option<Alignment>,
     pub reason: String,
     pub changes: Vec<Change>,
+    /// Items dropped: one run saw them, not established, and the runs after it covered their
+    /// place without seeing them (misnamed boxes, most likely).
+    pub dropped: usize,
+    /// The run's [`FusedRun::sigma_m`] after the refit (0 when kept apart).
+    pub sigma_m: f64,
 }
 
 /// The map of one store across its runs.
@@ -189,10 +265,12 @@ pub struct StoreMap {
     /// twice.
     #[serde(default)]
     pub seen_runs: Vec<String>,
-    /// The dock frames of the runs from the store map's dock, in the store's frame (the last
-    /// [`RUNS_REMEMBERED`]); their mean is the store's frame.
+    /// The runs merged, the last [`RUNS_REMEMBERED`], oldest first.
     #[serde(default)]
-    pub dock_frames: Vec<Rigid2>,
+    pub fused: Vec<FusedRun>,
+    /// The next run's [`FusedRun::serial`].
+    #[serde(default)]
+    pub next_serial: u32,
 }
 
 /// Runs a store map remembers it took.
@@ -215,43 +293,50 @@ impl StoreMap {
             self.seen_runs.remove(0);
         }
         self.seen_runs.push(run.run_id.to_string());
-        let run_var =
-            |i: &RunItem, rms: f64| i.spread_m.powi(2) + rms.powi(2) + cfg.run_sigma_m.powi(2);
-        if self.items.is_empty() {
-            self.items = run.items.iter().map(|i| self.new_item(i, run_var(i, 0.0), run)).collect();
-            self.runs += 1;
-            self.t_ns = run.t_ns;
-            self.dock_frames = vec![Rigid2::IDENTITY];
-            let changes = self.items.iter().map(|s| change(s, Status::New, None)).collect();
-            return Update {
-                run_id: run.run_id.to_string(),
-                alignment: Some(Alignment {
-                    motion: Rigid2::IDENTITY,
-                    candidates: 0,
-                    inliers: Vec::new(),
-                    rms_m: 0.0,
-                }),
-                reason: format!("the store map's first run: {} items", self.items.len()),
-                changes,
-            };
-        }
-        let named: Vec<Named<'_>> =
-            run.items.iter().map(|i| Named { name: &i.name, x: i.x, y: i.y }).collect();
-        let store: Vec<Named<'_>> =
-            self.items.iter().map(|i| Named { name: &i.name, x: i.x, y: i.y }).collect();
-        let a = match align(&named, &store, &cfg.align) {
-            Ok(a) => a,
-            Err(e) => {
-                self.kept_apart += 1;
-                return Update {
-                    run_id: run.run_id.to_string(),
-                    alignment: None,
-                    reason: not_aligned(&e),
-                    changes: Vec::new(),
-                };
+        let serial = self.next_serial;
+        let first = self.items.is_empty();
+        let a = if first {
+            Alignment { motion: Rigid2::IDENTITY, candidates: 0, inliers: Vec::new(), rms_m: 0.0 }
+        } else {
+            let named: Vec<Named<'_>> =
+                run.items.iter().map(|i| Named { name: &i.name, x: i.x, y: i.y }).collect();
+            let store: Vec<Named<'_>> =
+                self.items.iter().map(|i| Named { name: &i.name, x: i.x, y: i.y }).collect();
+            match align(&named, &store, &cfg.align) {
+                Ok(a) => a,
+                Err(e) => {
+                    self.kept_apart += 1;
+                    return Update {
+                        run_id: run.run_id.to_string(),
+                        alignment: None,
+                        reason: not_aligned(&e),
+                        changes: Vec::new(),
+                        dropped: 0,
+                        sigma_m: 0.0,
+                    };
+                }
             }
         };
+        self.next_serial += 1;
         let m = a.motion;
+        let sigma = a.rms_m.max(cfg.run_sigma_m);
+        let same_dock = first
+            || (m.tx.hypot(m.ty) <= cfg.same_dock_m
+                && m.yaw.abs() <= cfg.same_dock_deg.to_radians());
+        if self.fused.len() >= RUNS_REMEMBERED {
+            let gone = self.fused.remove(0).serial;
+            for it in &mut self.items {
+                it.sightings.retain(|o| o.run != gone);
+            }
+        }
+        self.fused.push(FusedRun {
+            serial,
+            run_id: run.run_id.to_string(),
+            motion: m,
+            sigma_m: sigma,
+            same_dock,
+            fitted: a.inliers.len() as u32,
+        });
         let moved: Vec<RunItem> = run
             .items
             .iter()
@@ -260,17 +345,16 @@ impl StoreMap {
                 RunItem { x, y, ..i.clone() }
             })
             .collect();
-        let caps: Vec<(f64, f64)> = run.captures.iter().map(|c| m.apply(c.0, c.1)).collect();
         let alike = |a: &str, b: &str| {
             a == b || piggyback_mapping::names::similarity(a, b) >= cfg.align.min_similarity
         };
+        let var_of = |i: &RunItem| i.spread_m.powi(2) + sigma.powi(2);
         // one to one, nearest first, within the move gate
         let mut pairs = Vec::new();
         for (r, ri) in moved.iter().enumerate() {
-            let var = run_var(ri, a.rms_m);
             for (s, si) in self.items.iter().enumerate() {
                 let d = (ri.x - si.x).hypot(ri.y - si.y);
-                let gate = cfg.moved_m.max(cfg.moved_sigmas * (var + si.var_m2).sqrt());
+                let gate = cfg.moved_m.max(cfg.moved_sigmas * (var_of(ri) + si.var_m2).sqrt());
                 if d <= gate && alike(&ri.name, &si.name) {
                     pairs.push((d, r, s));
                 }
@@ -284,129 +368,284 @@ impl StoreMap {
                 store_of[s] = Some(r);
             }
         }
-        let mut changes = Vec::new();
-        for (r, ri) in moved.iter().enumerate() {
-            let var = run_var(ri, a.rms_m);
-            match run_of[r] {
+        // what the run did, by store item: its kind, where it was (moved), how far the run saw
+        // it (confirmed)
+        let mut did: Vec<Did> = Vec::new();
+        for (r, ri) in run.items.iter().enumerate() {
+            let seen = Sighting { run: serial, x: ri.x, y: ri.y, var_m2: ri.spread_m.powi(2) };
+            let at = (moved[r].x, moved[r].y);
+            let s = match run_of[r] {
                 Some(s) => {
                     let it = &mut self.items[s];
-                    let d = (ri.x - it.x).hypot(ri.y - it.y);
-                    let (ws, wr) = (1.0 / it.var_m2, 1.0 / var);
-                    it.x = (ws * it.x + wr * ri.x) / (ws + wr);
-                    it.y = (ws * it.y + wr * ri.y) / (ws + wr);
-                    it.var_m2 = 1.0 / (ws + wr);
+                    let d = (at.0 - it.x).hypot(at.1 - it.y);
+                    it.sightings.push(seen);
                     it.runs_seen += 1;
-                    it.missed = 0;
                     it.status = Status::Confirmed;
-                    it.last_seen_ns = run.t_ns;
-                    it.last_run = run.run_id.to_string();
-                    let mut c = change(it, Status::Confirmed, None);
-                    c.distance_m = d;
-                    changes.push(c);
+                    did.push((s, Status::Confirmed, None, d));
+                    s
                 }
                 None => {
                     // a store item of its name seen nowhere this run: moved
+                    let d = |s: usize| (self.items[s].x - at.0).hypot(self.items[s].y - at.1);
                     let was = (0..self.items.len())
                         .filter(|&s| store_of[s].is_none() && alike(&ri.name, &self.items[s].name))
-                        .min_by(|&a, &b| {
-                            let d =
-                                |s: usize| (self.items[s].x - ri.x).hypot(self.items[s].y - ri.y);
-                            d(a).total_cmp(&d(b))
-                        });
+                        .min_by(|&a, &b| d(a).total_cmp(&d(b)));
                     match was {
                         Some(s) => {
                             store_of[s] = Some(r);
-                            let from = (self.items[s].x, self.items[s].y);
                             let it = &mut self.items[s];
-                            (it.x, it.y, it.var_m2) = (ri.x, ri.y, var);
+                            let from = (it.x, it.y);
+                            // …and of the place it was: an item one run saw in few pictures was
+                            // more likely a misnamed box, and this its first sure sighting: new
+                            let kind =
+                                if it.established(cfg) { Status::Moved } else { Status::New };
+                            (it.x, it.y, it.var_m2) = (at.0, at.1, var_of(&moved[r]));
+                            it.sightings = vec![seen];
                             it.runs_seen = 1;
-                            it.missed = 0;
-                            it.status = Status::Moved;
-                            it.last_seen_ns = run.t_ns;
-                            it.last_run = run.run_id.to_string();
-                            changes.push(change(it, Status::Moved, Some(from)));
+                            it.pictures = 0;
+                            it.status = kind;
+                            if kind == Status::New {
+                                it.first_seen_ns = run.t_ns;
+                                did.push((s, kind, None, 0.0));
+                            } else {
+                                did.push((s, kind, Some(from), 0.0));
+                            }
+                            s
                         }
                         None => {
-                            let it = self.new_item(ri, var, run);
-                            changes.push(change(&it, Status::New, None));
-                            self.items.push(it);
+                            self.items.push(StoreItem {
+                                name: ri.name.clone(),
+                                x: at.0,
+                                y: at.1,
+                                var_m2: var_of(&moved[r]),
+                                runs_seen: 1,
+                                missed: 0,
+                                status: Status::New,
+                                first_seen_ns: run.t_ns,
+                                last_seen_ns: run.t_ns,
+                                last_run: String::new(),
+                                pictures: 0,
+                                sightings: vec![seen],
+                            });
                             store_of.push(Some(r));
+                            did.push((self.items.len() - 1, Status::New, None, 0.0));
+                            self.items.len() - 1
                         }
                     }
                 }
-            }
+            };
+            let it = &mut self.items[s];
+            it.missed = 0;
+            it.pictures += ri.pictures;
+            it.last_seen_ns = run.t_ns;
+            it.last_run = run.run_id.to_string();
         }
-        // not seen: missed where covered
+        self.refit(cfg);
+        // not seen: missed where covered (by the captures placed with the run's refitted motion)
+        let m = self.fused.last().map_or(m, |f| f.motion);
+        let caps: Vec<(f64, f64)> = run.captures.iter().map(|c| m.apply(c.0, c.1)).collect();
+        let mut drop = vec![false; self.items.len()];
         for (s, it) in self.items.iter_mut().enumerate() {
             if store_of[s].is_some() {
                 continue;
             }
-            let covered = caps.iter().any(|c| (c.0 - it.x).hypot(c.1 - it.y) <= cfg.coverage_m);
-            // an item one run saw once and none again is more likely a misnamed box than a
-            // product taken away: it is not called missing (it stays, unconfirmed)
-            let confirmed = it.runs_seen >= 2 || it.status == Status::Moved;
-            if !covered || !confirmed {
+            if !caps.iter().any(|c| (c.0 - it.x).hypot(c.1 - it.y) <= cfg.coverage_m) {
                 continue;
             }
             it.missed += 1;
-            if it.missed == cfg.missing_after && it.status != Status::Missing {
+            if !it.established(cfg) {
+                drop[s] = it.missed >= cfg.missing_after;
+            } else if it.missed == cfg.missing_after && it.status != Status::Missing {
                 it.status = Status::Missing;
-                changes.push(change(it, Status::Missing, None));
+                did.push((s, Status::Missing, None, 0.0));
             }
         }
+        let mut changes: Vec<Change> = did
+            .iter()
+            .map(|&(s, kind, from, d)| {
+                let mut c = change(&self.items[s], kind, from);
+                if kind == Status::Confirmed {
+                    c.distance_m = d;
+                }
+                c
+            })
+            .collect();
+        changes.sort_by_key(|c| c.kind != Status::Confirmed);
+        let dropped = drop.iter().filter(|d| **d).count();
+        let mut k = 0;
+        self.items.retain(|_| {
+            k += 1;
+            !drop[k - 1]
+        });
         self.runs += 1;
         self.t_ns = run.t_ns;
-        let same_dock =
-            m.tx.hypot(m.ty) <= cfg.same_dock_m && m.yaw.abs() <= cfg.same_dock_deg.to_radians();
-        if same_dock {
-            if self.dock_frames.len() >= RUNS_REMEMBERED {
-                self.dock_frames.remove(0);
-            }
-            self.dock_frames.push(m);
-            self.reanchor(&mut changes);
+        let f = self.fused.last().map_or(0.0, |f| f.sigma_m);
+        let reason = if first {
+            format!("the store map's first run: {} items", self.items.len())
+        } else {
+            format!(
+                "aligned: {} of {} named items agree ({:.2} m RMS), turned {:.1}°, moved ({:.2}, {:.2}) m; after the refit its items are {f:.2} m off{}",
+                a.inliers.len(),
+                a.candidates,
+                a.rms_m,
+                m.yaw.to_degrees(),
+                m.tx,
+                m.ty,
+                if dropped > 0 {
+                    format!(
+                        "; {dropped} items dropped (one run saw them, the runs after it did not: misnamed, most likely)"
+                    )
+                } else {
+                    String::new()
+                }
+            )
+        };
+        Update {
+            run_id: run.run_id.to_string(),
+            alignment: Some(a),
+            reason,
+            changes,
+            dropped,
+            sigma_m: f,
         }
-        let reason = format!(
-            "aligned: {} of {} named items agree ({:.2} m RMS), turned {:.1}°, moved ({:.2}, {:.2}) m",
-            a.inliers.len(),
-            a.candidates,
-            a.rms_m,
-            m.yaw.to_degrees(),
-            m.tx,
-            m.ty
-        );
-        Update { run_id: run.run_id.to_string(), alignment: Some(a), reason, changes }
     }
 
-    /// Moves the store map (and `changes`) into the mean of its dock frames.
-    fn reanchor(&mut self, changes: &mut [Change]) {
-        let Some(mean) = Rigid2::mean(&self.dock_frames) else { return };
+    /// Refits the items' places and the runs' motions to the sightings (see the module docs).
+    fn refit(&mut self, cfg: &StoreConfig) {
+        const ROUNDS: usize = 4;
+        let floor = cfg.run_sigma_m;
+        for _ in 0..ROUNDS {
+            let runs = &self.fused;
+            let run = |serial: u32| runs.iter().find(|r| r.serial == serial);
+            for it in &mut self.items {
+                let pts: Vec<Weighted> = it
+                    .sightings
+                    .iter()
+                    .filter_map(|o| {
+                        let r = run(o.run)?;
+                        Some((r.motion.apply(o.x, o.y), o.var_m2 + r.sigma_m.max(floor).powi(2)))
+                    })
+                    .collect();
+                if let Some((x, y, var)) = robust_mean(&pts, (it.x, it.y)) {
+                    (it.x, it.y, it.var_m2) = (x, y, var);
+                }
+            }
+            // each run against the places the other runs give (its own sightings left out: a
+            // run weighed much would otherwise find itself right)
+            let mut fits: Vec<RunFit> = vec![RunFit::default(); self.fused.len()];
+            for it in self.items.iter().filter(|i| i.sightings.len() >= 2) {
+                let pts: Vec<(usize, (f64, f64), Weighted)> = it
+                    .sightings
+                    .iter()
+                    .filter_map(|o| {
+                        let k = self.fused.iter().position(|r| r.serial == o.run)?;
+                        let r = &self.fused[k];
+                        let var = o.var_m2 + r.sigma_m.max(floor).powi(2);
+                        Some((k, (o.x, o.y), (r.motion.apply(o.x, o.y), var)))
+                    })
+                    .collect();
+                for (j, &(k, at, (p, var))) in pts.iter().enumerate() {
+                    let others: Vec<Weighted> =
+                        pts.iter().enumerate().filter(|(i, _)| *i != j).map(|(_, q)| q.2).collect();
+                    let Some((x, y, var_others)) = robust_mean(&others, (it.x, it.y)) else {
+                        continue;
+                    };
+                    let e = (p.0 - x).hypot(p.1 - y);
+                    let var = var + var_others;
+                    let f = &mut fits[k];
+                    f.from.push(at);
+                    f.to.push((x, y));
+                    f.w.push(cauchy(e, var) / var);
+                }
+            }
+            for (r, f) in self.fused.iter_mut().zip(&fits) {
+                if f.from.len() < cfg.align.min_inliers {
+                    continue;
+                }
+                let Some(fit) = Rigid2::fit_weighted(&f.from, &f.to, &f.w) else { continue };
+                r.motion = fit;
+                r.fitted = f.from.len() as u32;
+                let mut e: Vec<f64> = f
+                    .from
+                    .iter()
+                    .zip(&f.to)
+                    .map(|(p, q)| {
+                        let (x, y) = fit.apply(p.0, p.1);
+                        (x - q.0).hypot(y - q.1)
+                    })
+                    .collect();
+                e.sort_by(f64::total_cmp);
+                r.sigma_m = 1.2 * e[e.len() / 2];
+            }
+            self.reanchor(floor);
+        }
+    }
+
+    /// Moves the store map into the robust mean of its same-dock runs' frames
+    /// ([`Rigid2::robust_mean`]), each weighted by how well its motion is known (sightings
+    /// fitted / σ²): a run whose poses were off, or whose heading at the start was, says little
+    /// of where the dock is.
+    fn reanchor(&mut self, floor: f64) {
+        let docks: Vec<&FusedRun> = self.fused.iter().filter(|f| f.same_dock).collect();
+        let motions: Vec<Rigid2> = docks.iter().map(|f| f.motion).collect();
+        let w: Vec<f64> = docks
+            .iter()
+            .map(|f| f64::from(f.fitted.max(1)) / f.sigma_m.max(floor).powi(2))
+            .collect();
+        let Some(mean) = Rigid2::robust_mean(&motions, &w) else { return };
         let back = mean.inverse();
         for it in &mut self.items {
             (it.x, it.y) = back.apply(it.x, it.y);
         }
-        for c in changes {
-            (c.x, c.y) = back.apply(c.x, c.y);
-            c.from = c.from.map(|f| back.apply(f.0, f.1));
-        }
-        for f in &mut self.dock_frames {
-            *f = back.compose(f);
+        for f in &mut self.fused {
+            f.motion = back.compose(&f.motion);
         }
     }
+}
 
-    fn new_item(&self, i: &RunItem, var: f64, run: &RunInput<'_>) -> StoreItem {
-        StoreItem {
-            name: i.name.clone(),
-            x: i.x,
-            y: i.y,
-            var_m2: var,
-            runs_seen: 1,
-            missed: 0,
-            status: Status::New,
-            first_seen_ns: run.t_ns,
-            last_seen_ns: run.t_ns,
-            last_run: run.run_id.to_string(),
-        }
+/// A place in the store's frame and its variance (m, m²).
+type Weighted = ((f64, f64), f64);
+
+/// What a run did to a store item: its index, the kind, where it was (moved), how far the run
+/// saw it from its place (confirmed).
+type Did = (usize, Status, Option<(f64, f64)>, f64);
+
+/// A run's sightings against the other runs' places: run frame, store frame, weight.
+#[derive(Debug, Clone, Default)]
+struct RunFit {
+    from: Vec<(f64, f64)>,
+    to: Vec<(f64, f64)>,
+    w: Vec<f64>,
+}
+
+/// Cauchy's weight of a residual `e` of variance `var` (scale 3σ).
+fn cauchy(e: f64, var: f64) -> f64 {
+    1.0 / (1.0 + e * e / (9.0 * var))
+}
+
+/// The robust mean of weighted points (place, variance), from `start`: a few rounds of
+/// Cauchy-reweighted means; with its variance. `None` for no points.
+fn robust_mean(pts: &[Weighted], start: (f64, f64)) -> Option<(f64, f64, f64)> {
+    if pts.is_empty() {
+        return None;
     }
+    let mean = |w: &dyn Fn(&Weighted) -> f64| {
+        let (mut sx, mut sy, mut sw) = (0.0, 0.0, 0.0);
+        for p in pts {
+            let w = w(p);
+            (sx, sy, sw) = (sx + w * p.0.0, sy + w * p.0.1, sw + w);
+        }
+        (sx / sw, sy / sw, sw)
+    };
+    // the plain weighted mean first where `start` says nothing (an item just seen)
+    let (mut x, mut y, mut sw) = mean(&|p| 1.0 / p.1);
+    if pts.len() > 1 && start.0.is_finite() && start.1.is_finite() {
+        (x, y) = start;
+    }
+    for _ in 0..5 {
+        (x, y, sw) = mean(&|p| cauchy((p.0.0 - x).hypot(p.0.1 - y), p.1) / p.1);
+    }
+    Some((x, y, 1.0 / sw))
 }
 
 fn change(it: &StoreItem, kind: Status, from: Option<(f64, f64)>) -> Change {

@@ -51,7 +51,13 @@ fn run_of(
             let (x, y) = inv(*x, *y);
             // a triangular error of σ `sigma` per axis
             let e = |r: &mut Rng| sigma * 1.5f64.sqrt() * (r.next() + r.next());
-            RunItem { name: n.clone(), x: x + e(&mut rng), y: y + e(&mut rng), spread_m: 0.1 }
+            RunItem {
+                name: n.clone(),
+                x: x + e(&mut rng),
+                y: y + e(&mut rng),
+                spread_m: 0.1,
+                pictures: 4,
+            }
         })
         .collect();
     let mut caps = Vec::new();
@@ -74,7 +80,7 @@ fn a_run_is_aligned_by_its_products_despite_misses_and_wrong_names() {
     let p = products();
     let store: Vec<RunItem> = p
         .iter()
-        .map(|(n, x, y)| RunItem { name: n.clone(), x: *x, y: *y, spread_m: 0.1 })
+        .map(|(n, x, y)| RunItem { name: n.clone(), x: *x, y: *y, spread_m: 0.1, pictures: 1 })
         .collect();
     let truth = Rigid2 { yaw: 20f64.to_radians(), tx: 3.0, ty: -1.0 };
     let (mut run, _) = run_of(&p, truth, 0.05, 3, 6);
@@ -219,4 +225,78 @@ fn the_store_map_survives_a_restart() {
     let maps = Maps::open(&path).unwrap();
     assert_eq!(maps.get("store-12").unwrap(), Some(store));
     assert_eq!(maps.get("store-13").unwrap(), None);
+}
+
+/// The dock frames of five runs (yaw °, x, y).
+const FRAMES: [(f64, f64, f64); 5] = [
+    (1.5, 0.15, -0.1),
+    (-2.0, -0.2, 0.1),
+    (1.0, 0.1, 0.2),
+    (-1.5, -0.1, -0.15),
+    (0.5, 0.05, -0.05),
+];
+
+/// The store map of runs `k` of [`FRAMES`] with these item errors (k, σ per axis in m).
+fn runs_of(runs: &[(usize, f64)]) -> StoreMap {
+    let p = products();
+    let cfg = StoreConfig::default();
+    let mut store = StoreMap::new("s");
+    for &(k, sigma) in runs {
+        let (yaw, tx, ty) = FRAMES[k];
+        let m = Rigid2 { yaw: yaw.to_radians(), tx, ty };
+        let (items, caps) = run_of(&p, m, sigma, 200 + k as u64, 9);
+        let id = format!("r{k}");
+        let run = RunInput { run_id: &id, t_ns: k as u64, items: &items, captures: &caps };
+        let u = store.update(&run, &cfg);
+        assert!(u.alignment.is_some(), "run {k}: {}", u.reason);
+    }
+    store
+}
+
+#[test]
+fn a_run_whose_poses_were_off_weighs_less_the_first_too() {
+    let p = products();
+    let good: Vec<(usize, f64)> = (1..5).map(|k| (k, 0.2)).collect();
+    let four_good = error(&runs_of(&good), &p);
+    // the first run 0.8 m off, then the same four: it is not taken as the truth, the runs
+    // after it find it out
+    let store = runs_of(&[&[(0, 0.8)], good.as_slice()].concat());
+    let bad_first = error(&store, &p);
+    // the plain mean of all five would be √(0.8² + 4·0.2²)/5 = 0.18 m per axis against the
+    // four good runs' 0.1 m
+    let plain = runs_of(&[(0, 0.2), (1, 0.2), (2, 0.2), (3, 0.2), (4, 0.2)]);
+    let sigmas: Vec<f64> = store.fused.iter().map(|f| f.sigma_m).collect();
+    println!(
+        "four good runs: {four_good:.3} m; the first run 0.8 m off, then those four: {bad_first:.3} m (five good: {:.3} m); runs' σ {sigmas:.2?}",
+        error(&plain, &p)
+    );
+    assert!(sigmas[1..].iter().all(|s| *s < sigmas[0] / 2.0), "{sigmas:?}");
+    assert!(bad_first < 1.15 * four_good, "{bad_first} against {four_good}");
+}
+
+#[test]
+fn an_item_one_run_saw_in_one_picture_is_dropped_one_seen_in_many_goes_missing() {
+    let p = products();
+    let cfg = StoreConfig::default();
+    let mut store = StoreMap::new("s");
+    let (mut items, caps) = run_of(&p, Rigid2::IDENTITY, 0.1, 1, 0);
+    // a misnamed box seen once, and a product seen in six pictures that is then taken away
+    items.push(RunItem { name: "tomato soup".into(), x: 3.0, y: 1.1, spread_m: 0.1, pictures: 1 });
+    items.push(RunItem { name: "rye bread".into(), x: 6.0, y: 4.1, spread_m: 0.1, pictures: 6 });
+    store.update(&RunInput { run_id: "r0", t_ns: 0, items: &items, captures: &caps }, &cfg);
+    let mut dropped = 0;
+    let mut missing = Vec::new();
+    for k in 1..=2u64 {
+        let (items, caps) = run_of(&p, Rigid2::IDENTITY, 0.1, 1 + k, 0);
+        let id = format!("r{k}");
+        let u =
+            store.update(&RunInput { run_id: &id, t_ns: k, items: &items, captures: &caps }, &cfg);
+        dropped += u.dropped;
+        missing
+            .extend(u.changes.iter().filter(|c| c.kind == Status::Missing).map(|c| c.name.clone()));
+    }
+    assert_eq!(dropped, 1);
+    assert!(store.items.iter().all(|i| i.name != "tomato soup"));
+    assert_eq!(missing, ["rye bread"]);
+    assert_eq!(store.items.len(), p.len() + 1);
 }
