@@ -862,3 +862,73 @@ fn replay_ensemble_reaches_the_odometry_config() {
     // the network runs the three rotated copies as one batch
     assert!(err.contains("\"batch\":3"), "{err}");
 }
+
+/// Issue 26: `piggyback store-map export` on the file a daemon's store-map stage keeps: GeoJSON
+/// and CSV a store manager opens, a PNG of the floor; a wrong file or store named as such.
+#[test]
+fn store_map_export_writes_geojson_csv_and_a_picture() {
+    use piggyback_store_map::{RunInput, RunItem, StoreConfig, StoreMap};
+    let dir = tempfile::tempdir().unwrap();
+    let file = dir.path().join("store-map.redb");
+    let mut m = StoreMap::new("store-12");
+    let items: Vec<RunItem> = (0..12)
+        .map(|k| RunItem {
+            name: if k == 0 { "oat milk, barista".into() } else { format!("product {k}") },
+            x: 1.0 + 1.5 * (k % 6) as f64,
+            y: 2.0 + 3.0 * (k / 6) as f64,
+            spread_m: 0.1,
+            pictures: 4,
+        })
+        .collect();
+    let caps = [(0.0, 0.0)];
+    m.update(
+        &RunInput { run_id: "r1", t_ns: 7, items: &items, captures: &caps },
+        &StoreConfig::default(),
+    );
+    piggyback_store_map::persist::Maps::open(&file).unwrap().put(&m).unwrap();
+    let out = dir.path().join("exports");
+    let o = Command::new(BIN)
+        .args(["store-map", "export", "--file"])
+        .arg(&file)
+        .arg("--out")
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let geo: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("store-12.geojson")).unwrap())
+            .unwrap();
+    assert_eq!(geo["type"], "FeatureCollection");
+    let f = geo["features"].as_array().unwrap();
+    assert_eq!(f.len(), 12);
+    assert_eq!(f[0]["properties"]["name"], "oat milk, barista");
+    assert_eq!(f[0]["geometry"]["coordinates"], serde_json::json!([1.0, 2.0]));
+    let csv = std::fs::read_to_string(out.join("store-12.csv")).unwrap();
+    assert_eq!(csv.lines().count(), 13, "{csv}");
+    assert!(csv.starts_with("name,x_m,y_m,spread_m,status,"), "{csv}");
+    assert!(csv.contains("\n\"oat milk, barista\",1.000,2.000,"), "quoted: {csv}");
+    let png = std::fs::read(out.join("store-12.png")).unwrap();
+    assert_eq!(&png[1..4], b"PNG");
+    // no such file, no such store: bad input (4), named
+    let run = |args: &[&str]| {
+        let o = Command::new(BIN).args(args).output().unwrap();
+        (o.status.code(), String::from_utf8_lossy(&o.stderr).into_owned())
+    };
+    let missing = dir.path().join("nope.redb");
+    let (code, err) =
+        run(&["store-map", "export", "--file", missing.to_str().unwrap(), "--out", "x"]);
+    assert_eq!(code, Some(4), "{err}");
+    assert!(err.contains("nope.redb: no such file"), "{err}");
+    let (code, err) = run(&[
+        "store-map",
+        "export",
+        "--file",
+        file.to_str().unwrap(),
+        "--store",
+        "store-13",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert_eq!(code, Some(4), "{err}");
+    assert!(err.contains("no store map of store \"store-13\" (it has: store-12)"), "{err}");
+}

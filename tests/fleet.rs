@@ -494,6 +494,9 @@ fn the_daemon_rides_out_its_router_restarting_and_its_map_outlives_it() {
     assert_eq!(m[0]["robot"], "r1");
     assert_eq!(m[0]["stored"], true, "{:?}", m[0]);
     assert_eq!(m[0]["refined"], true);
+    // the store map's answer too (the demo config's store-map stage), and first
+    assert_eq!(m[0]["store_map"]["runs"], 1, "{:?}", m[0]);
+    assert!(m.iter().any(|x| x["store_map"].is_null()), "{m:?}");
     // and `piggyback monitor` shows its last loop closure, from the router's store
     let o = Command::new(BIN)
         .args(["monitor", "--once", "--json", "--connect", &format!("tls/localhost:{port}")])
@@ -516,6 +519,7 @@ fn the_daemon_rides_out_its_router_restarting_and_its_map_outlives_it() {
     let again = ask();
     assert_eq!(again.len(), m.len(), "the store lost matches over a router restart");
     assert_eq!(again[0]["stored"], true);
+    assert_eq!(again[0]["store_map"], m[0]["store_map"], "the store map over a router restart");
 }
 
 /// Issue 28, faults on purpose: the store router flapping — up 10 s, killed, down 10 s,
@@ -732,6 +736,23 @@ fn a_python_monitor_sees_two_stores_and_reads_a_stopped_robots_map() {
         ..Default::default()
     };
     a2.put("piggyback/store-a/robot-2/map", map.encode_to_vec()).wait().unwrap();
+    // and its store's map after three runs
+    let store_item = |name: &str, status: &str| pb::StoreMapItem {
+        name: name.into(),
+        x: 3.0,
+        y: 4.0,
+        runs_seen: 3,
+        status: status.into(),
+        ..Default::default()
+    };
+    let store_map = pb::StoreMap {
+        store: "store-a".into(),
+        frame_id: "map".into(),
+        runs: 3,
+        items: vec![store_item("oat milk", "confirmed"), store_item("rye bread", "moved")],
+        ..Default::default()
+    };
+    a2.put("piggyback/store-a/robot-2/store-map", store_map.encode_to_vec()).wait().unwrap();
     std::thread::sleep(Duration::from_millis(500));
     a2.close().wait().unwrap();
     // two robots in two stores drive
@@ -801,6 +822,15 @@ fn a_python_monitor_sees_two_stores_and_reads_a_stopped_robots_map() {
         maps.iter().any(|m| m["key"] == "piggyback/store-a/robot-2/map"
             && m["stored"] == true
             && m["items"] == 1),
+        "{r}"
+    );
+    // the store map, from the fleet router's store, with only the item asked for
+    let sm = r["store_maps"].as_array().unwrap();
+    assert!(
+        sm.iter().any(|m| m["key"] == "piggyback/store-a/robot-2/store-map"
+            && m["stored"] == true
+            && m["runs"] == 3
+            && m["items"] == serde_json::json!([{"name": "oat milk", "status": "confirmed", "runs_seen": 3}])),
         "{r}"
     );
     drop(routers);

@@ -48,7 +48,8 @@
 //! whole map (the heading at the start, the speed scale) — so a store map held in its first
 //! run's frame would keep that run's error however many runs followed. The runs from the same
 //! dock (an alignment within [`StoreConfig::same_dock_m`] and `same_dock_deg` of no motion) each
-//! say where the dock is; every refit round moves the store map into the mean of their frames.
+//! say where the dock is; every refit round moves the store map into the robust mean of their
+//! frames (a run whose heading at the start was off is an outlier there).
 //! A second robot's runs (another dock) are aligned and merged, but do not move the frame.
 
 use serde::{Deserialize, Serialize};
@@ -192,9 +193,6 @@ pub struct FusedRun {
     pub sigma_m: f64,
     /// From the store map's dock: its motion takes part in the store's frame.
     pub same_dock: bool,
-    /// Sightings its motion was fitted to (0: not refitted yet, its alignment's).
-    #[serde(default)]
-    pub fitted: u32,
 }
 
 /// An item of one run's map (its frame: the run's `map`).
@@ -335,7 +333,6 @@ impl StoreMap {
             motion: m,
             sigma_m: sigma,
             same_dock,
-            fitted: a.inliers.len() as u32,
         });
         let moved: Vec<RunItem> = run
             .items
@@ -564,7 +561,6 @@ impl StoreMap {
                 }
                 let Some(fit) = Rigid2::fit_weighted(&f.from, &f.to, &f.w) else { continue };
                 r.motion = fit;
-                r.fitted = f.from.len() as u32;
                 let mut e: Vec<f64> = f
                     .from
                     .iter()
@@ -577,22 +573,19 @@ impl StoreMap {
                 e.sort_by(f64::total_cmp);
                 r.sigma_m = 1.2 * e[e.len() / 2];
             }
-            self.reanchor(floor);
+            self.reanchor();
         }
     }
 
     /// Moves the store map into the robust mean of its same-dock runs' frames
-    /// ([`Rigid2::robust_mean`]), each weighted by how well its motion is known (sightings
-    /// fitted / σ²): a run whose poses were off, or whose heading at the start was, says little
-    /// of where the dock is.
-    fn reanchor(&mut self, floor: f64) {
-        let docks: Vec<&FusedRun> = self.fused.iter().filter(|f| f.same_dock).collect();
-        let motions: Vec<Rigid2> = docks.iter().map(|f| f.motion).collect();
-        let w: Vec<f64> = docks
-            .iter()
-            .map(|f| f64::from(f.fitted.max(1)) / f.sigma_m.max(floor).powi(2))
-            .collect();
-        let Some(mean) = Rigid2::robust_mean(&motions, &w) else { return };
+    /// ([`Rigid2::robust_mean`]): each run's dock frame is one witness of where the dock is,
+    /// and one whose heading at the start was off moves the store's frame little. (Weighing the
+    /// witnesses by their runs' σ as well made the store map worse on both measured weeks: a
+    /// run's σ says how its map's shape differs from the others', not where its dock is.)
+    fn reanchor(&mut self) {
+        let docks: Vec<Rigid2> =
+            self.fused.iter().filter(|f| f.same_dock).map(|f| f.motion).collect();
+        let Some(mean) = Rigid2::robust_mean(&docks, &vec![1.0; docks.len()]) else { return };
         let back = mean.inverse();
         for it in &mut self.items {
             (it.x, it.y) = back.apply(it.x, it.y);
