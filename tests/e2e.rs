@@ -878,6 +878,7 @@ fn store_map_export_writes_geojson_csv_and_a_picture() {
             y: 2.0 + 3.0 * (k / 6) as f64,
             spread_m: 0.1,
             pictures: 4,
+            sku: String::new(),
         })
         .collect();
     let caps = [(0.0, 0.0)];

@@ -44,6 +44,8 @@ pub struct Match {
     pub stored: bool,
     /// From the store map (`None`: from a run's map).
     pub store_map: Option<StoreMapFacts>,
+    /// Its SKU in the store's catalog (a store map with a catalog; else empty).
+    pub sku: String,
 }
 
 /// What the store map says of a match.
@@ -140,8 +142,13 @@ pub fn query(
                 refined: true,
                 name_source: String::new(),
                 depth_source: String::new(),
-                score: piggyback_mapping::names::query_score(item, &it.name),
+                score: if !it.sku.is_empty() && it.sku.eq_ignore_ascii_case(item.trim()) {
+                    1.0
+                } else {
+                    piggyback_mapping::names::query_score(item, &it.name)
+                },
                 stored,
+                sku: it.sku.clone(),
                 store_map: Some(StoreMapFacts {
                     runs_seen: it.runs_seen,
                     runs: map.runs,
@@ -173,6 +180,7 @@ pub fn query(
                 score: piggyback_mapping::names::query_score(item, &it.name),
                 stored,
                 store_map: None,
+                sku: String::new(),
             });
         }
     }

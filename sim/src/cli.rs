@@ -99,6 +99,11 @@ pub struct SimulateArgs {
     /// The recording to write (.mcap).
     #[arg(short = 'o', long, value_name = "PATH")]
     pub output: Option<PathBuf>,
+    /// Also write the store's product catalog (CSV `sku,name,aliases`, the store-map stage's
+    /// `catalog`): every product stocked from day 0 through the last day simulated (--day K, and
+    /// with --batch K + count − 1). Alone (no -o, no --batch): only the catalog.
+    #[arg(long, value_name = "FILE")]
+    pub catalog: Option<PathBuf>,
     /// Also draw the floor plan, products and path into this PNG.
     #[arg(long, value_name = "PATH.png")]
     pub plot: Option<PathBuf>,
@@ -152,6 +157,7 @@ impl SimulateArgs {
             store: None,
             seed: 0,
             day: None,
+            catalog: None,
             minutes: None,
             runs: 1,
             dock_rest_between: 60.0,
@@ -212,6 +218,19 @@ impl SimulateArgs {
 
 /// Runs `piggyback simulate`.
 pub fn run(args: &SimulateArgs) -> Result<(), SimError> {
+    if let Some(path) = &args.catalog {
+        let spec = args.store.as_deref().unwrap_or("small-shop");
+        if args.batch && spec == "any" {
+            return Err(SimError::Args("--catalog needs one --store (not any)".into()));
+        }
+        let store = Store::resolve(spec, args.seed)?;
+        let last =
+            args.day.unwrap_or(0) + if args.batch { args.count.max(1) as u32 - 1 } else { 0 };
+        write_catalog(&store, last, path)?;
+        if !args.batch && args.output.is_none() {
+            return Ok(());
+        }
+    }
     if args.batch {
         return run_batch(args).map(|_| ());
     }
@@ -405,6 +424,33 @@ pub fn run_batch(args: &SimulateArgs) -> Result<Vec<BatchEntry>, SimError> {
         Some(e) => Err(e),
         None => Ok(entries),
     }
+}
+
+/// The catalog of `store`'s products stocked on days 0 through `last` (see `--catalog`): SKU a
+/// hash of the name (the same product, the same SKU, in every catalog of the store).
+fn write_catalog(store: &Store, last: u32, path: &Path) -> Result<(), SimError> {
+    let mut names: Vec<String> = Vec::new();
+    for d in 0..=last {
+        let mut s = store.clone();
+        s.apply_days(d);
+        for p in &s.products {
+            if !names.contains(&p.name) {
+                names.push(p.name.clone());
+            }
+        }
+    }
+    let mut text = String::from("sku,name,aliases\n");
+    for n in &names {
+        let sku = format!("SKU-{:08X}", crate::store::fnv1a(n.as_bytes()) as u32);
+        text += &format!("{sku},\"{}\",\n", n.replace('"', "\"\""));
+    }
+    std::fs::write(path, text).map_err(|source| SimError::Io {
+        path: path.to_path_buf(),
+        action: "write the catalog",
+        source,
+    })?;
+    tracing::info!(catalog = %path.display(), products = names.len(), last_day = last, "catalog written");
+    Ok(())
 }
 
 fn batch_one(

@@ -11,6 +11,7 @@
 //! catalog and the queries by SKU.
 
 pub mod align;
+pub mod catalog;
 pub mod export;
 pub mod persist;
 pub mod stage;

@@ -14,6 +14,8 @@
 //! ```toml
 //! store = "store"            # the store's id (one map per store; the daemon's [daemon] store)
 //! path = ""                  # the redb file that keeps it ("": not kept, in memory only)
+//! catalog = ""               # the store's products, a CSV sku,name,aliases ("": none)
+//! catalog_min_score = 0.8    # a name this alike to a catalog entry's takes its name and SKU
 //! [merge]
 //! moved_m = 1.0              # farther from its place: moved
 //! moved_sigmas = 2.5         # ...and farther than this many σ of the two places' difference
@@ -46,14 +48,30 @@ use crate::persist::Maps;
 use crate::store::{RunInput, RunItem, StoreConfig, StoreMap, Update};
 
 /// `[[stages]] kind = "store-map"` settings.
-#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct StoreMapConfig {
     /// The store's id. Default `"store"`.
     pub store: String,
     /// The redb file that keeps the map; empty: in memory only.
     pub path: PathBuf,
+    /// The store's product catalog, a CSV ([`crate::catalog`]); empty: none.
+    pub catalog: PathBuf,
+    /// A name at least this alike to a catalog entry's takes its name and SKU. Default 0.8.
+    pub catalog_min_score: f64,
     pub merge: StoreConfig,
+}
+
+impl Default for StoreMapConfig {
+    fn default() -> Self {
+        Self {
+            store: String::new(),
+            path: PathBuf::new(),
+            catalog: PathBuf::new(),
+            catalog_min_score: 0.8,
+            merge: StoreConfig::default(),
+        }
+    }
 }
 
 /// Why the config was rejected.
@@ -61,13 +79,15 @@ pub struct StoreMapConfig {
 #[non_exhaustive]
 pub enum StoreMapError {
     #[error(
-        "store-map config: {path}: {message} (keys: store, path, [merge], [merge.align]; see plugins/store-map/src/stage.rs)"
+        "store-map config: {path}: {message} (keys: store, path, catalog, catalog_min_score, [merge], [merge.align]; see plugins/store-map/src/stage.rs)"
     )]
     Toml { path: String, message: String },
     #[error("store-map config: {field} = {value}: expected {expected}")]
     Number { field: &'static str, value: f64, expected: &'static str },
     #[error(transparent)]
     Persist(#[from] crate::persist::PersistError),
+    #[error(transparent)]
+    Catalog(#[from] crate::catalog::CatalogError),
 }
 
 impl StoreMapConfig {
@@ -90,7 +110,13 @@ impl StoreMapConfig {
         let m = &self.merge;
         let a = &m.align;
         let positive = "a finite number > 0";
-        let checks: [(&'static str, f64, bool, &'static str); 8] = [
+        let checks: [(&'static str, f64, bool, &'static str); 9] = [
+            (
+                "catalog_min_score",
+                self.catalog_min_score,
+                (0.0..=1.0).contains(&self.catalog_min_score),
+                "between 0 and 1",
+            ),
             ("merge.moved_m", m.moved_m, m.moved_m > 0.0, positive),
             ("merge.moved_sigmas", m.moved_sigmas, m.moved_sigmas >= 0.0, "a number >= 0"),
             ("merge.coverage_m", m.coverage_m, m.coverage_m > 0.0, positive),
@@ -141,6 +167,7 @@ struct RunData {
 /// The stage.
 pub struct StoreMapStage {
     config: StoreMapConfig,
+    catalog: Option<crate::catalog::Catalog>,
     map: StoreMap,
     maps: Option<Maps>,
     runs: VecDeque<RunData>,
@@ -153,6 +180,9 @@ impl StoreMapStage {
         config.validate()?;
         let maps =
             (!config.path.as_os_str().is_empty()).then(|| Maps::open(&config.path)).transpose()?;
+        let catalog = (!config.catalog.as_os_str().is_empty())
+            .then(|| crate::catalog::Catalog::from_csv(&config.catalog))
+            .transpose()?;
         let map = match &maps {
             Some(m) => m.get(&config.store)?.unwrap_or_else(|| StoreMap::new(&config.store)),
             None => StoreMap::new(&config.store),
@@ -164,7 +194,7 @@ impl StoreMapStage {
             kept = !config.path.as_os_str().is_empty(),
             "store map loaded"
         );
-        Ok(Self { config, map, maps, runs: VecDeque::new(), last_error: None })
+        Ok(Self { config, catalog, map, maps, runs: VecDeque::new(), last_error: None })
     }
 
     /// From the daemon's `[stages.config]` table.
@@ -210,15 +240,33 @@ impl StoreMapStage {
         let items: Vec<RunItem> = m
             .items
             .iter()
-            .map(|i| RunItem {
-                name: piggyback_mapping::names::normalize(&i.name),
-                x: i.x,
-                y: i.y,
-                spread_m: i.spread_m,
-                pictures: i.observations,
+            .map(|i| {
+                let (name, sku) = match &self.catalog {
+                    Some(c) => {
+                        let g = c.ground(&i.name, self.config.catalog_min_score);
+                        (g.name, g.sku)
+                    }
+                    None => (piggyback_mapping::names::normalize(&i.name), String::new()),
+                };
+                RunItem {
+                    name,
+                    x: i.x,
+                    y: i.y,
+                    spread_m: i.spread_m,
+                    pictures: i.observations,
+                    sku,
+                }
             })
             .collect();
+        // a catalog makes a captioner's variants of one product one name: one item where they
+        // are within the move gate of each other
+        let items = if self.catalog.is_some() {
+            merge_alike(items, self.config.merge.moved_m)
+        } else {
+            items
+        };
         let run = RunInput { run_id: &m.run_id, t_ns: m.t_ns, items: &items, captures: &captures };
+        self.map.catalog = self.catalog.is_some();
         let u = self.map.update(&run, &self.config.merge);
         tracing::info!(
             store = self.config.store,
@@ -238,6 +286,27 @@ impl StoreMapStage {
         out.publish(&names::STORE_CHANGES, m.t_ns, &changes_pb(&self.config.store, m.t_ns, &u))?;
         out.publish(&names::STORE_MAP, m.t_ns, &map_pb(&self.map))
     }
+}
+
+/// Items of one name within `within_m` of each other made one (the place weighted by their
+/// pictures, the spread the widest, the pictures summed).
+fn merge_alike(items: Vec<RunItem>, within_m: f64) -> Vec<RunItem> {
+    let mut out: Vec<RunItem> = Vec::with_capacity(items.len());
+    for i in items {
+        let near =
+            out.iter_mut().find(|o| o.name == i.name && (o.x - i.x).hypot(o.y - i.y) <= within_m);
+        match near {
+            Some(o) => {
+                let (a, b) = (f64::from(o.pictures.max(1)), f64::from(i.pictures.max(1)));
+                o.x = (a * o.x + b * i.x) / (a + b);
+                o.y = (a * o.y + b * i.y) / (a + b);
+                o.spread_m = o.spread_m.max(i.spread_m);
+                o.pictures += i.pictures;
+            }
+            None => out.push(i),
+        }
+    }
+    out
 }
 
 /// The store map as its message.
@@ -261,16 +330,29 @@ pub fn map_pb(m: &StoreMap) -> pb::StoreMap {
                 last_run: i.last_run.clone(),
                 missed: i.missed,
                 pictures: i.pictures,
+                sku: i.sku.clone(),
             })
             .collect(),
         runs: m.runs,
         kept_apart: m.kept_apart,
+        catalog: m.catalog,
     }
 }
 
-/// `m` with only the items matching `item`, best match first (the mapping's fuzzy ranking,
-/// `QUERY_MIN_SCORE`): what the fleet's store-map queryable answers for `?item=NAME`.
+/// `m` with only the items matching `item` — the item of that SKU, else those whose name
+/// matches, best first (the mapping's fuzzy ranking, `QUERY_MIN_SCORE`): what the fleet's
+/// store-map queryable answers for `?item=NAME` (or `?item=SKU`).
 pub fn matching(m: &pb::StoreMap, item: &str) -> pb::StoreMap {
+    // a SKU names one product: its item alone
+    let by_sku: Vec<pb::StoreMapItem> = m
+        .items
+        .iter()
+        .filter(|i| !i.sku.is_empty() && i.sku.eq_ignore_ascii_case(item.trim()))
+        .cloned()
+        .collect();
+    if !by_sku.is_empty() {
+        return pb::StoreMap { items: by_sku, ..m.clone() };
+    }
     let items = piggyback_mapping::names::rank(
         item,
         &m.items,

@@ -155,6 +155,9 @@ pub struct StoreItem {
     /// Its sightings since it was first seen at its place (the last [`RUNS_REMEMBERED`] runs').
     #[serde(default)]
     pub sightings: Vec<Sighting>,
+    /// Its SKU in the store's catalog (empty: no catalog, or its name matched none).
+    #[serde(default)]
+    pub sku: String,
 }
 
 impl StoreItem {
@@ -206,6 +209,8 @@ pub struct RunItem {
     pub spread_m: f64,
     /// Pictures that saw it.
     pub pictures: u32,
+    /// Its SKU in the store's catalog (empty: no catalog, or its name matched none).
+    pub sku: String,
 }
 
 /// One run, as the store map takes it.
@@ -269,6 +274,10 @@ pub struct StoreMap {
     /// The next run's [`FusedRun::serial`].
     #[serde(default)]
     pub next_serial: u32,
+    /// Its names were matched to a catalog of the store's products (an item without a SKU is
+    /// then one the catalog has no entry for).
+    #[serde(default)]
+    pub catalog: bool,
 }
 
 /// Runs a store map remembers it took.
@@ -423,6 +432,7 @@ impl StoreMap {
                                 last_run: String::new(),
                                 pictures: 0,
                                 sightings: vec![seen],
+                                sku: ri.sku.clone(),
                             });
                             store_of.push(Some(r));
                             did.push((self.items.len() - 1, Status::New, None, 0.0));
@@ -434,6 +444,9 @@ impl StoreMap {
             let it = &mut self.items[s];
             it.missed = 0;
             it.pictures += ri.pictures;
+            if it.sku.is_empty() {
+                it.sku.clone_from(&ri.sku);
+            }
             it.last_seen_ns = run.t_ns;
             it.last_run = run.run_id.to_string();
         }

@@ -129,3 +129,51 @@ fn bad_settings_name_their_key() {
     let c = StoreMapConfig::from_toml(&toml::Table::new()).unwrap();
     assert_eq!(c.store, "store");
 }
+
+#[test]
+fn a_catalog_names_the_items_with_its_skus_and_one_product_is_one_item() {
+    let d = tempfile::tempdir().unwrap();
+    let catalog = d.path().join("catalog.csv");
+    let mut text = String::from("sku,name,aliases\n");
+    for k in 0..30 {
+        text += &format!("SKU-{k:03},Copperleaf product {k},\n");
+    }
+    std::fs::write(&catalog, text).unwrap();
+    let cfg =
+        StoreMapConfig { store: "store-12".into(), catalog: catalog.clone(), ..Default::default() };
+    let mut h = Harness::new(Box::new(StoreMapStage::new(cfg).unwrap())).unwrap();
+    // the captioner's names: most without the brand, product 4 also as a second cluster with
+    // it (one product, two names), and a box the catalog does not have
+    let mut m = map("r1", true, 0.0);
+    m.items[3].name = "Copperleaf Product 3".into();
+    let mut twin = m.items[4].clone();
+    twin.name = "copperleaf product 4".into();
+    twin.x += 0.2;
+    m.items.push(twin);
+    m.items.push(pb::MapItem {
+        name: "mystery box".into(),
+        x: 30.0,
+        y: 2.0,
+        observations: 3,
+        ..Default::default()
+    });
+    let out = feed(&mut h, "r1", &m);
+    let sm: pb::StoreMap = out[1].decode().unwrap();
+    assert!(sm.catalog);
+    assert_eq!(sm.items.len(), 31, "one item per product, and the unmatched box");
+    let p4: Vec<_> = sm.items.iter().filter(|i| i.sku == "SKU-004").collect();
+    assert_eq!(p4.len(), 1);
+    assert_eq!(p4[0].name, "copperleaf product 4");
+    assert_eq!(p4[0].pictures, 6, "the two clusters' pictures");
+    let unmatched: Vec<_> = sm.items.iter().filter(|i| i.sku.is_empty()).collect();
+    assert_eq!(unmatched.len(), 1);
+    assert_eq!(unmatched[0].name, "mystery box");
+    // a query by SKU finds that product alone
+    let q = piggyback_store_map::stage::matching(&sm, "sku-017");
+    assert_eq!(q.items.len(), 1);
+    assert_eq!(q.items[0].name, "copperleaf product 17");
+    // a catalog that cannot be read stops the stage's start, naming the file
+    let bad = StoreMapConfig { catalog: d.path().join("no-such.csv"), ..Default::default() };
+    let e = StoreMapStage::new(bad).err().unwrap().to_string();
+    assert!(e.contains("no-such.csv"), "{e}");
+}

@@ -57,6 +57,7 @@ fn run_of(
                 y: y + e(&mut rng),
                 spread_m: 0.1,
                 pictures: 4,
+                sku: String::new(),
             }
         })
         .collect();
@@ -80,7 +81,14 @@ fn a_run_is_aligned_by_its_products_despite_misses_and_wrong_names() {
     let p = products();
     let store: Vec<RunItem> = p
         .iter()
-        .map(|(n, x, y)| RunItem { name: n.clone(), x: *x, y: *y, spread_m: 0.1, pictures: 1 })
+        .map(|(n, x, y)| RunItem {
+            name: n.clone(),
+            x: *x,
+            y: *y,
+            spread_m: 0.1,
+            pictures: 1,
+            sku: String::new(),
+        })
         .collect();
     let truth = Rigid2 { yaw: 20f64.to_radians(), tx: 3.0, ty: -1.0 };
     let (mut run, _) = run_of(&p, truth, 0.05, 3, 6);
@@ -281,8 +289,22 @@ fn an_item_one_run_saw_in_one_picture_is_dropped_one_seen_in_many_goes_missing()
     let mut store = StoreMap::new("s");
     let (mut items, caps) = run_of(&p, Rigid2::IDENTITY, 0.1, 1, 0);
     // a misnamed box seen once, and a product seen in six pictures that is then taken away
-    items.push(RunItem { name: "tomato soup".into(), x: 3.0, y: 1.1, spread_m: 0.1, pictures: 1 });
-    items.push(RunItem { name: "rye bread".into(), x: 6.0, y: 4.1, spread_m: 0.1, pictures: 6 });
+    items.push(RunItem {
+        name: "tomato soup".into(),
+        x: 3.0,
+        y: 1.1,
+        spread_m: 0.1,
+        pictures: 1,
+        sku: String::new(),
+    });
+    items.push(RunItem {
+        name: "rye bread".into(),
+        x: 6.0,
+        y: 4.1,
+        spread_m: 0.1,
+        pictures: 6,
+        sku: String::new(),
+    });
     store.update(&RunInput { run_id: "r0", t_ns: 0, items: &items, captures: &caps }, &cfg);
     let mut dropped = 0;
     let mut missing = Vec::new();
