@@ -702,6 +702,11 @@ fn where_is_the_item_a_query_across_the_fleet_finds_it_in_the_robots_map() {
     assert_eq!(r["stages_running"], r["stages"], "{r}");
     assert!(r["distance_m"].as_f64().unwrap() > 20.0, "{r}");
     assert_eq!(r["trajectory_refined"], true, "{r}");
+    // and its store map: the demo's one run, all of it new
+    assert_eq!(r["store_map_items"], r["map_items"], "{r}");
+    assert_eq!(r["store_map_runs"], 1, "{r}");
+    let changes = r["store_changes"].as_str().unwrap();
+    assert!(changes.ends_with(&format!("aligned, {} new", r["map_items"])), "{r}");
     // another store has no robot to answer: 4; an item nobody saw is not found: 1, as grep
     assert_eq!(ask("Copperleaf Batteries 1L", "store-12").0, Some(4));
     assert_eq!(ask("toothpaste", "demo-store"), (Some(1), "[]".to_string()));

@@ -265,6 +265,11 @@ pub struct RobotView {
     pub captures: Option<u64>,
     /// Items of the latest map.
     pub map_items: Option<usize>,
+    /// The store map: items, runs merged (`…/store-map`), and what its last run changed
+    /// ("run-7: aligned, 3 moved, 1 missing, 4 new", from `…/changes`).
+    pub store_map_items: Option<usize>,
+    pub store_map_runs: Option<u32>,
+    pub store_changes: String,
     /// Stages: running / all; the first problem (a parked or failed stage, the last error).
     pub stages_running: usize,
     pub stages: usize,
@@ -458,6 +463,22 @@ pub fn monitor(
         v.map_items = Some(m.items.len());
         v.stored |= stored;
     }
+    for (key, bytes, stored) in get(names::STORE_MAP.fleet.unwrap_or("store-map"))? {
+        let Some(id) = robot_of(&key) else { continue };
+        let Ok(m) = pb::StoreMap::decode(bytes.as_slice()) else { continue };
+        let v = robots.entry(id.clone()).or_default();
+        (v.store, v.robot) = id;
+        (v.store_map_items, v.store_map_runs) = (Some(m.items.len()), Some(m.runs));
+        v.stored |= stored;
+    }
+    for (key, bytes, stored) in get(names::STORE_CHANGES.fleet.unwrap_or("changes"))? {
+        let Some(id) = robot_of(&key) else { continue };
+        let Ok(c) = pb::StoreChanges::decode(bytes.as_slice()) else { continue };
+        let v = robots.entry(id.clone()).or_default();
+        (v.store, v.robot) = id;
+        v.store_changes = changes_text(&c);
+        v.stored |= stored;
+    }
     if robots.is_empty() && status_answers == 0 {
         return Err(no_answer(&status_selector, timeout).into());
     }
@@ -531,10 +552,27 @@ pub fn client_waiting(
     }
 }
 
+/// What one run changed in its store map, in a few words: "run-7: aligned, 3 moved, 1
+/// missing, 4 new" (or "run-7: kept apart").
+pub fn changes_text(c: &pb::StoreChanges) -> String {
+    if !c.aligned {
+        return format!("{}: kept apart", c.run_id);
+    }
+    let count = |k: &str| c.changes.iter().filter(|x| x.kind == k).count();
+    let mut parts = vec![format!("{}: aligned", c.run_id)];
+    for k in ["moved", "missing", "new"] {
+        let n = count(k);
+        if n > 0 {
+            parts.push(format!("{n} {k}"));
+        }
+    }
+    parts.join(", ")
+}
+
 /// The robots as a table.
 pub fn monitor_table(robots: &[RobotView]) -> String {
     let mut s = String::from(
-        "| store | robot | run | distance [m] | last pose (x, y, yaw°) | captures | map items | stages | source | loop closure | problem | last seen [s] |\n|---|---|---|---:|---|---:|---:|---|---|---|---|---:|\n",
+        "| store | robot | run | distance [m] | last pose (x, y, yaw°) | captures | map items | store map | stages | source | loop closure | problem | last seen [s] |\n|---|---|---|---:|---|---:|---:|---|---|---|---|---|---:|\n",
     );
     for r in robots {
         let pose = r.last_pose.map_or("—".to_string(), |p| {
@@ -548,7 +586,7 @@ pub fn monitor_table(robots: &[RobotView]) -> String {
         });
         let opt = |v: Option<String>| v.unwrap_or_else(|| "—".into());
         s.push_str(&format!(
-            "| {} | {} | {} | {:.1} | {} | {} | {} | {}/{} | {} | {} | {} | {:.1} |\n",
+            "| {} | {} | {} | {:.1} | {} | {} | {} | {} | {}/{} | {} | {} | {} | {:.1} |\n",
             r.store,
             r.robot,
             match (r.run_id.is_empty(), r.run_open) {
@@ -560,6 +598,11 @@ pub fn monitor_table(robots: &[RobotView]) -> String {
             pose,
             opt(r.captures.map(|c| c.to_string())),
             opt(r.map_items.map(|c| c.to_string())),
+            match (r.store_map_items, r.store_map_runs) {
+                (Some(n), Some(k)) if r.store_changes.is_empty() => format!("{n} items, {k} runs"),
+                (Some(n), Some(k)) => format!("{n} items, {k} runs; {}", r.store_changes),
+                _ => "—".into(),
+            },
             r.stages_running,
             r.stages,
             if r.source.is_empty() { "—" } else { &r.source },

@@ -413,6 +413,8 @@ pub mod foxglove {
     pub const CAMERA_CALIBRATION: &str = "/foxglove/camera_calibration";
     /// `foxglove.SceneUpdate` of the object map: a labelled sphere per item.
     pub const MAP: &str = "/foxglove/map";
+    /// `foxglove.SceneUpdate` of the store map: a labelled sphere per item, coloured by status.
+    pub const STORE_MAP: &str = "/foxglove/store_map";
 }
 
 /// The id of a run of `store`/`robot` whose first sample is at source time `t_ns`:

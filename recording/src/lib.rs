@@ -260,8 +260,9 @@ impl Writer {
     /// Foxglove with the path, the pose, the refined path, the pictures and the map, no
     /// plug-in): a `pose` also as `foxglove.PoseInFrame` and the `odom → base_link` transform; a
     /// trajectory (live or refined) also as `foxglove.PosesInFrame`; a `map` as
-    /// `foxglove.SceneUpdate` (a labelled sphere per item); a `capture` as the
-    /// `foxglove.CompressedImage` of its frame when the frame was written or held
+    /// `foxglove.SceneUpdate` (a labelled sphere per item), a `store_map` likewise (coloured by
+    /// status); a `capture` as the `foxglove.CompressedImage` of its frame when the frame was
+    /// written or held
     /// ([`Writer::write_frame`], [`Writer::hold_frame`]); a run's start also as the `map → odom`
     /// transform (identity: the run's odom origin is the dock, the map's origin), and each
     /// `map_odom` of the live solve as it.
@@ -298,6 +299,11 @@ impl Writer {
         } else if name == names::MAP.name {
             if let Ok(m) = pb::ObjectMap::decode(data) {
                 self.write_foxglove(fx::MAP, t_ns, &mirror::scene_update(&m, t_ns))?;
+            }
+        } else if name == names::STORE_MAP.name {
+            if let Ok(m) = pb::StoreMap::decode(data) {
+                let scene = mirror::store_scene_update(&m, t_ns);
+                self.write_foxglove(fx::STORE_MAP, t_ns, &scene)?;
             }
         } else if name == names::CAPTURE.name {
             if let Ok(c) = pb::Capture::decode(data) {
@@ -1202,6 +1208,16 @@ mod tests {
             ..Default::default()
         };
         w.write_stream(&names::MAP, 30, 0, &map.encode_to_vec()).unwrap();
+        let store_map = pb::StoreMap {
+            store: "store-12".into(),
+            items: vec![pb::StoreMapItem {
+                name: "oat milk".into(),
+                status: "moved".into(),
+                ..Default::default()
+            }],
+            ..Default::default()
+        };
+        w.write_stream(&names::STORE_MAP, 31, 0, &store_map.encode_to_vec()).unwrap();
         w.finish().unwrap();
         let r = Reader::open(&p).unwrap();
         let msgs: Vec<_> = r.messages().unwrap().collect::<Result<_, _>>().unwrap();
@@ -1213,6 +1229,8 @@ mod tests {
             |topic: &str| msgs.iter().find(|m| *m.topic == *topic).map(|m| m.schema.to_string());
         assert_eq!(schema(fx::CAPTURE).as_deref(), Some("foxglove.CompressedImage"));
         assert_eq!(schema(fx::MAP).as_deref(), Some("foxglove.SceneUpdate"));
+        assert_eq!(on(fx::STORE_MAP), 1);
+        assert_eq!(schema(fx::STORE_MAP).as_deref(), Some("foxglove.SceneUpdate"));
     }
 
     /// The pages of a recording read through are handed back as it is read (an hour's file

@@ -134,12 +134,23 @@ pub fn scene_update(m: &pb::ObjectMap, t_ns: u64) -> SceneUpdate {
             text: format!("{} ({})", i.name, i.observations),
         })
         .collect();
+    labelled_spheres(frame_id, format!("map/{}", m.run_id), t_ns, spheres, texts)
+}
+
+/// One entity of spheres and their labels, replacing the entity of that id.
+fn labelled_spheres(
+    frame_id: String,
+    id: String,
+    t_ns: u64,
+    spheres: Vec<SpherePrimitive>,
+    texts: Vec<TextPrimitive>,
+) -> SceneUpdate {
     SceneUpdate {
         deletions: vec![],
         entities: vec![SceneEntity {
             timestamp: Some(stamp(t_ns)),
             frame_id,
-            id: format!("map/{}", m.run_id),
+            id,
             lifetime: None,
             frame_locked: false,
             metadata: vec![],
@@ -153,6 +164,54 @@ pub fn scene_update(m: &pb::ObjectMap, t_ns: u64) -> SceneUpdate {
             models: vec![],
         }],
     }
+}
+
+/// The colour of a store map item's status (as `piggyback eval`'s picture of it): confirmed
+/// dark grey, new green, moved orange, missing red.
+fn status_colour(status: &str) -> Color {
+    let (r, g, b) = match status {
+        "new" => (0.08, 0.59, 0.24),
+        "moved" => (0.94, 0.55, 0.08),
+        "missing" => (0.82, 0.16, 0.16),
+        _ => (0.27, 0.27, 0.31),
+    };
+    Color { r, g, b, a: 0.9 }
+}
+
+/// `StoreMap` → `foxglove.SceneUpdate`: one entity per store (`store-map/<store>`, replacing
+/// the one before), a sphere per item (diameter its spread, at least 0.2 m) coloured by its
+/// status, and a label "name (status, N runs)" above it, in the store's frame.
+pub fn store_scene_update(m: &pb::StoreMap, t_ns: u64) -> SceneUpdate {
+    let frame_id = if m.frame_id.is_empty() { "map".to_string() } else { m.frame_id.clone() };
+    let at = |x: f64, y: f64, z: f64| Pose {
+        position: Some(Vector3 { x, y, z }),
+        orientation: Some(Quaternion { x: 0.0, y: 0.0, z: 0.0, w: 1.0 }),
+    };
+    let spheres = m
+        .items
+        .iter()
+        .map(|i| {
+            let d = (2.0 * i.spread_m).max(0.2);
+            SpherePrimitive {
+                pose: Some(at(i.x, i.y, 0.0)),
+                size: Some(Vector3 { x: d, y: d, z: d }),
+                color: Some(status_colour(&i.status)),
+            }
+        })
+        .collect();
+    let texts = m
+        .items
+        .iter()
+        .map(|i| TextPrimitive {
+            pose: Some(at(i.x, i.y, 0.25)),
+            billboard: true,
+            font_size: 14.0,
+            scale_invariant: true,
+            color: Some(Color { r: 1.0, g: 1.0, b: 1.0, a: 1.0 }),
+            text: format!("{} ({}, {} runs)", i.name, i.status, i.runs_seen),
+        })
+        .collect();
+    labelled_spheres(frame_id, format!("store-map/{}", m.store), t_ns, spheres, texts)
 }
 
 /// Why an incoming `foxglove.CompressedImage` is not a frame we can use.
