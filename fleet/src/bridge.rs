@@ -171,12 +171,13 @@ impl Bridge {
         Ok(names::fleet_key(&self.store, &self.robot, topic)?)
     }
 
-    /// A queryable on `stream`'s fleet key that answers the latest message `get` finds.
+    /// A queryable on `stream`'s fleet key that answers what `get` finds of the latest message,
+    /// given the query's `?item=` (where the stream has items: only those matching it).
     fn latest_queryable(
         &self,
         stream: &'static Stream,
         latest: &Arc<Mutex<Latest>>,
-        get: fn(&Latest) -> Option<Vec<u8>>,
+        get: fn(&Latest, Option<&str>) -> Option<Vec<u8>>,
     ) -> anyhow::Result<zenoh::query::Queryable<()>> {
         let l = latest.clone();
         let key = self.key(stream.fleet.unwrap_or(stream.name))?;
@@ -184,12 +185,14 @@ impl Bridge {
         self.session
             .declare_queryable(&key)
             .callback(move |q| {
-                let Some(bytes) = get(&lock(&l)) else {
+                let item = q.parameters().get("item").map(str::to_string);
+                let Some(bytes) = get(&lock(&l), item.as_deref()) else {
                     let _ = q
                         .reply_err(format!("no {} yet: the run has not produced one", stream.name))
                         .wait();
                     return;
                 };
+                // this robot's own key (a query may name many robots with a wildcard)
                 if let Err(e) =
                     q.reply(reply_key.clone(), bytes).encoding(encoding(stream.schema)).wait()
                 {
@@ -249,58 +252,21 @@ impl Bridge {
             })
             .wait()
             .map_err(|e| anyhow::anyhow!("fleet: cannot declare {schema_key}: {e}"))?;
-        let l = latest.clone();
-        let map_key = self.key(names::MAP.fleet.unwrap_or("map"))?;
-        let reply_key = map_key.clone();
-        let _map = self
-            .session
-            .declare_queryable(&map_key)
-            .callback(move |q| {
-                let item = q.parameters().get("item").map(str::to_string);
-                let Some(mut map) = lock(&l).map.clone() else {
-                    let _ = q.reply_err("no map yet: the run has not produced one").wait();
-                    return;
-                };
-                if let Some(item) = item {
-                    // fuzzy and ranked: case, plurals, punctuation and a typo do not matter
-                    map = piggyback_mapping::map::matching(&map, &item);
-                }
-                // this robot's own key (a query may name many robots with a wildcard)
-                let key = reply_key.clone();
-                if let Err(e) =
-                    q.reply(key, map.encode_to_vec()).encoding(encoding(names::MAP.schema)).wait()
-                {
-                    tracing::warn!(error = %e, "map reply failed");
-                }
+        // fuzzy and ranked: case, plurals, punctuation and a typo do not matter
+        let _map = self.latest_queryable(&names::MAP, &latest, |l, item| {
+            let m = l.map.as_ref()?;
+            Some(match item {
+                Some(i) => piggyback_mapping::map::matching(m, i).encode_to_vec(),
+                None => m.encode_to_vec(),
             })
-            .wait()
-            .map_err(|e| anyhow::anyhow!("fleet: cannot declare {map_key}: {e}"))?;
-        let l = latest.clone();
-        let store_map_key = self.key(names::STORE_MAP.fleet.unwrap_or("store-map"))?;
-        let reply_key = store_map_key.clone();
-        let _store_map = self
-            .session
-            .declare_queryable(&store_map_key)
-            .callback(move |q| {
-                let item = q.parameters().get("item").map(str::to_string);
-                let Some(mut map) = lock(&l).store_map.clone() else {
-                    let _ = q.reply_err("no store map yet: no run has been merged").wait();
-                    return;
-                };
-                if let Some(item) = item {
-                    map = piggyback_store_map::stage::matching(&map, &item);
-                }
-                let bytes = map.encode_to_vec();
-                if let Err(e) = q
-                    .reply(reply_key.clone(), bytes)
-                    .encoding(encoding(names::STORE_MAP.schema))
-                    .wait()
-                {
-                    tracing::warn!(error = %e, "store map reply failed");
-                }
+        })?;
+        let _store_map = self.latest_queryable(&names::STORE_MAP, &latest, |l, item| {
+            let m = l.store_map.as_ref()?;
+            Some(match item {
+                Some(i) => piggyback_store_map::stage::matching(m, i).encode_to_vec(),
+                None => m.encode_to_vec(),
             })
-            .wait()
-            .map_err(|e| anyhow::anyhow!("fleet: cannot declare {store_map_key}: {e}"))?;
+        })?;
         let l = latest.clone();
         let pose_key = self.key(names::POSE.fleet.unwrap_or("pose"))?;
         let pose_reply_key = pose_key.clone();
@@ -321,10 +287,11 @@ impl Bridge {
             })
             .wait()
             .map_err(|e| anyhow::anyhow!("fleet: cannot declare {pose_key}: {e}"))?;
-        let _traj = self.latest_queryable(&names::TRAJECTORY, &latest, |l| l.trajectory.clone())?;
-        let _closure = self.latest_queryable(&names::CLOSURE, &latest, |l| l.closure.clone())?;
+        let _traj =
+            self.latest_queryable(&names::TRAJECTORY, &latest, |l, _| l.trajectory.clone())?;
+        let _closure = self.latest_queryable(&names::CLOSURE, &latest, |l, _| l.closure.clone())?;
         let _changes =
-            self.latest_queryable(&names::STORE_CHANGES, &latest, |l| l.changes.clone())?;
+            self.latest_queryable(&names::STORE_CHANGES, &latest, |l, _| l.changes.clone())?;
         let b = board.clone();
         let end_key = self.key(names::CMD_END)?;
         let _end = self

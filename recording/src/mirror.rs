@@ -105,36 +105,43 @@ pub fn camera_calibration(ci: &pb::CameraInfo) -> CameraCalibration {
 /// as a label above it, in the map's frame.
 pub fn scene_update(m: &pb::ObjectMap, t_ns: u64) -> SceneUpdate {
     let frame_id = if m.frame_id.is_empty() { "map".to_string() } else { m.frame_id.clone() };
-    let at = |x: f64, y: f64, z: f64| Pose {
-        position: Some(Vector3 { x, y, z }),
-        orientation: Some(Quaternion { x: 0.0, y: 0.0, z: 0.0, w: 1.0 }),
-    };
     let colour = Color { r: 0.9, g: 0.2, b: 0.2, a: 0.9 };
-    let spheres = m
-        .items
-        .iter()
-        .map(|i| {
-            let d = (2.0 * i.spread_m).max(0.2);
-            SpherePrimitive {
-                pose: Some(at(i.x, i.y, i.z)),
-                size: Some(Vector3 { x: d, y: d, z: d }),
-                color: Some(colour),
-            }
-        })
-        .collect();
+    let spheres = m.items.iter().map(|i| sphere(i.x, i.y, i.z, i.spread_m, colour)).collect();
     let texts = m
         .items
         .iter()
-        .map(|i| TextPrimitive {
-            pose: Some(at(i.x, i.y, i.z + 0.25)),
-            billboard: true,
-            font_size: 14.0,
-            scale_invariant: true,
-            color: Some(Color { r: 1.0, g: 1.0, b: 1.0, a: 1.0 }),
-            text: format!("{} ({})", i.name, i.observations),
-        })
+        .map(|i| label(i.x, i.y, i.z, format!("{} ({})", i.name, i.observations)))
         .collect();
     labelled_spheres(frame_id, format!("map/{}", m.run_id), t_ns, spheres, texts)
+}
+
+fn at(x: f64, y: f64, z: f64) -> Pose {
+    Pose {
+        position: Some(Vector3 { x, y, z }),
+        orientation: Some(Quaternion { x: 0.0, y: 0.0, z: 0.0, w: 1.0 }),
+    }
+}
+
+/// An item's sphere: its diameter the spread's double, at least 0.2 m.
+fn sphere(x: f64, y: f64, z: f64, spread_m: f64, color: Color) -> SpherePrimitive {
+    let d = (2.0 * spread_m).max(0.2);
+    SpherePrimitive {
+        pose: Some(at(x, y, z)),
+        size: Some(Vector3 { x: d, y: d, z: d }),
+        color: Some(color),
+    }
+}
+
+/// An item's label, above it.
+fn label(x: f64, y: f64, z: f64, text: String) -> TextPrimitive {
+    TextPrimitive {
+        pose: Some(at(x, y, z + 0.25)),
+        billboard: true,
+        font_size: 14.0,
+        scale_invariant: true,
+        color: Some(Color { r: 1.0, g: 1.0, b: 1.0, a: 1.0 }),
+        text,
+    }
 }
 
 /// One entity of spheres and their labels, replacing the entity of that id.
@@ -183,33 +190,15 @@ fn status_colour(status: &str) -> Color {
 /// status, and a label "name (status, N runs)" above it, in the store's frame.
 pub fn store_scene_update(m: &pb::StoreMap, t_ns: u64) -> SceneUpdate {
     let frame_id = if m.frame_id.is_empty() { "map".to_string() } else { m.frame_id.clone() };
-    let at = |x: f64, y: f64, z: f64| Pose {
-        position: Some(Vector3 { x, y, z }),
-        orientation: Some(Quaternion { x: 0.0, y: 0.0, z: 0.0, w: 1.0 }),
-    };
     let spheres = m
         .items
         .iter()
-        .map(|i| {
-            let d = (2.0 * i.spread_m).max(0.2);
-            SpherePrimitive {
-                pose: Some(at(i.x, i.y, 0.0)),
-                size: Some(Vector3 { x: d, y: d, z: d }),
-                color: Some(status_colour(&i.status)),
-            }
-        })
+        .map(|i| sphere(i.x, i.y, 0.0, i.spread_m, status_colour(&i.status)))
         .collect();
     let texts = m
         .items
         .iter()
-        .map(|i| TextPrimitive {
-            pose: Some(at(i.x, i.y, 0.25)),
-            billboard: true,
-            font_size: 14.0,
-            scale_invariant: true,
-            color: Some(Color { r: 1.0, g: 1.0, b: 1.0, a: 1.0 }),
-            text: format!("{} ({}, {} runs)", i.name, i.status, i.runs_seen),
-        })
+        .map(|i| label(i.x, i.y, 0.0, format!("{} ({}, {} runs)", i.name, i.status, i.runs_seen)))
         .collect();
     labelled_spheres(frame_id, format!("store-map/{}", m.store), t_ns, spheres, texts)
 }
