@@ -1018,3 +1018,106 @@ fn a_robot_live_in_foxglove_through_the_view() {
     assert!(has_item(&scene), "{scene:?}");
     drop(view); // the guard kills it (a `Child` dropped alone lives on)
 }
+
+/// Issue 26: two robots of one store share one store map at the store's router
+/// (`store_map = "FILE"`): the second robot's dock is elsewhere (its map turned 90° and 8 m
+/// away), its run is aligned by the products and merged; a monitor reads the shared map with an
+/// item query, also after the router restarted (kept in its file).
+#[test]
+fn two_robots_of_a_store_share_its_map_at_the_router_which_keeps_it() {
+    use prost::Message;
+    let dir = tempfile::tempdir().unwrap();
+    let c = dir.path().join("certs");
+    certs(
+        &c,
+        &[
+            "store-a.router.piggyback",
+            "r1.store-a.robot.piggyback",
+            "r2.store-a.robot.piggyback",
+            "ops.monitor.piggyback",
+        ],
+    );
+    let port = reusable_port();
+    let body = format!(
+        "role = \"store\"\nstore = \"store-a\"\nrobots = [\"r1\", \"r2\"]\nmonitors = [\"ops\"]\nlisten = [\"tls/127.0.0.1:{port}\"]\nstore_map = \"{}\"",
+        dir.path().join("shared.redb").display()
+    );
+    let mut routers = Routers(vec![router(dir.path(), &c, "store-a", &body)]);
+    // 30 products on three shelf lines, in each robot's own dock frame
+    let map = |robot: &str, yaw: f64, tx: f64, ty: f64| {
+        let (s, co) = yaw.sin_cos();
+        let items = (0..30)
+            .map(|k| {
+                let (x, y) = (1.0 + 1.5 * (k % 10) as f64, 2.0 + 3.0 * (k / 10) as f64);
+                // the robot's frame: the store's moved by the inverse of (yaw, tx, ty)
+                let (dx, dy) = (x - tx, y - ty);
+                pb::MapItem {
+                    name: format!("product {k}"),
+                    x: co * dx + s * dy,
+                    y: -s * dx + co * dy,
+                    spread_m: 0.1,
+                    observations: 4,
+                    ..Default::default()
+                }
+            })
+            .collect();
+        pb::ObjectMap {
+            run_id: format!("store-a-{robot}-1"),
+            t_ns: 1_000,
+            refined: true,
+            frame_id: "map".into(),
+            items,
+            ..Default::default()
+        }
+    };
+    let monitor = wait_client(port, &c, "ops.monitor.piggyback");
+    // the shared map ("": all of it, else the items matching)
+    let shared = |item: &str| -> Option<pb::StoreMap> {
+        let q = if item.is_empty() { String::new() } else { format!("?item={item}") };
+        let replies = monitor
+            .get(format!("piggyback/store-a/router/store-map{q}"))
+            .timeout(Duration::from_secs(2))
+            .wait()
+            .unwrap();
+        let r = replies.recv().ok()?;
+        pb::StoreMap::decode(r.result().ok()?.payload().to_bytes().as_ref()).ok()
+    };
+    for (robot, yaw, tx, ty) in
+        [("r1", 0.0, 0.0, 0.0), ("r2", std::f64::consts::FRAC_PI_2, 8.0, 3.0)]
+    {
+        let s = wait_client(port, &c, &format!("{robot}.store-a.robot.piggyback"));
+        std::thread::sleep(Duration::from_millis(500));
+        let m = map(robot, yaw, tx, ty);
+        s.put(format!("piggyback/store-a/{robot}/map"), m.encode_to_vec()).wait().unwrap();
+        let until = Instant::now() + Duration::from_secs(30);
+        let want = if robot == "r1" { 1 } else { 2 };
+        while shared("").is_none_or(|m| m.runs < want) {
+            assert!(Instant::now() < until, "the router never merged {robot}'s run");
+            std::thread::sleep(Duration::from_millis(100));
+        }
+        s.close().wait().unwrap();
+    }
+    let all = shared("").unwrap();
+    assert_eq!((all.runs, all.kept_apart, all.items.len()), (2, 0, 30), "{all:?}");
+    assert!(all.items.iter().all(|i| i.status == "confirmed" && i.runs_seen == 2), "{all:?}");
+    // in the first robot's dock frame
+    let p7 = shared("product 7").unwrap();
+    assert_eq!(p7.items.len(), 1, "{p7:?}");
+    assert!((p7.items[0].x - 11.5).abs() < 0.05 && (p7.items[0].y - 2.0).abs() < 0.05, "{p7:?}");
+    // the router restarts: the shared map is kept
+    for ch in &mut routers.0 {
+        let _ = ch.kill();
+        let _ = ch.wait();
+    }
+    routers.0.clear();
+    routers.0.push(router(dir.path(), &c, "store-a", &body));
+    let until = Instant::now() + Duration::from_secs(30);
+    let again = loop {
+        if let Some(m) = shared("") {
+            break m;
+        }
+        assert!(Instant::now() < until, "no shared map after the router restarted");
+        std::thread::sleep(Duration::from_millis(200));
+    };
+    assert_eq!((again.runs, again.items.len()), (2, 30));
+}

@@ -2,8 +2,8 @@
 //! `[fleet]` settings and the zenoh config they make ([`FleetSection`], [`zenoh_config`]), the
 //! robot's bridge from the bus and its health board onto zenoh with its queryables
 //! ([`bridge`]), a store's or the fleet's zenoh router with its store of the robots' latest
-//! results ([`router`]), the clients (`query` and `monitor`, [`query`]) and the Foxglove viewer
-//! ([`view`]). The keys and schemas are `piggyback_proto::names`'.
+//! results ([`router`]) and, at a store's router, the store's shared map ([`shared`]), the
+//! clients (`query` and `monitor`, [`query`]) and the Foxglove viewer ([`view`]). The keys and schemas are `piggyback_proto::names`'.
 
 use std::path::PathBuf;
 
@@ -12,6 +12,7 @@ use serde::{Deserialize, Serialize};
 pub mod bridge;
 pub mod query;
 pub mod router;
+pub mod shared;
 pub mod view;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]

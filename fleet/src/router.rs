@@ -66,6 +66,13 @@ pub struct RouterConfig {
     /// nothing is kept.
     #[serde(default)]
     pub storage: Option<PathBuf>,
+    /// Role store: the store's shared map, merged from all its robots' runs, in this redb file
+    /// (`crate::shared`); none: each robot's daemon keeps its own only.
+    #[serde(default)]
+    pub store_map: Option<PathBuf>,
+    /// Role store, with `store_map`: the store's product catalog (CSV `sku,name,aliases`).
+    #[serde(default)]
+    pub catalog: Option<PathBuf>,
 }
 
 /// Common name of a robot's certificate.
@@ -144,6 +151,14 @@ pub fn zenoh_config(cfg: &RouterConfig) -> anyhow::Result<Value> {
             if !cfg.stores.is_empty() {
                 anyhow::bail!("`stores` is for role = \"fleet\"; a store router has `store`");
             }
+            if cfg.store_map.is_some()
+                && cfg.robots.iter().any(|r| r == crate::shared::ROUTER_CHUNK)
+            {
+                anyhow::bail!(
+                    "a robot may not be named {:?} where the router keeps the store's map (`store_map`): its key is the shared map's",
+                    crate::shared::ROUTER_CHUNK
+                );
+            }
             for r in &cfg.robots {
                 names::check_key_chunk("robot", r)?;
                 // key expressions under the robot's own prefix (wildcards: not fleet keys)
@@ -201,6 +216,11 @@ pub fn zenoh_config(cfg: &RouterConfig) -> anyhow::Result<Value> {
             if cfg.store.is_some() || !cfg.robots.is_empty() {
                 anyhow::bail!(
                     "`store` and `robots` are for role = \"store\"; the fleet router lists `stores`"
+                );
+            }
+            if cfg.store_map.is_some() || cfg.catalog.is_some() {
+                anyhow::bail!(
+                    "`store_map` and `catalog` are for role = \"store\": a store's router keeps its store's map"
                 );
             }
             for s in &cfg.stores {
@@ -304,6 +324,17 @@ pub fn run(cfg: &RouterConfig, stop: &std::sync::atomic::AtomicBool) -> anyhow::
     let _store = match &cfg.storage {
         Some(p) => Some(serve_store(&session, std::sync::Arc::new(Store::open(p)?))?),
         None => None,
+    };
+    let _shared = match (&cfg.store_map, &cfg.store) {
+        (Some(path), Some(store)) => Some(crate::shared::serve(
+            &session,
+            &crate::shared::SharedConfig {
+                store: store.clone(),
+                path: path.clone(),
+                catalog: cfg.catalog.clone(),
+            },
+        )?),
+        _ => None,
     };
     tracing::info!(role = ?cfg.role, store = ?cfg.store, listen = ?cfg.listen, connect = ?cfg.connect, storage = ?cfg.storage, zid = %session.zid(), "router up");
     let mut notifier = piggyback_sdk::notify::Notifier::from_env();
