@@ -73,13 +73,13 @@ const OPEN: RGBColor = RGBColor(140, 180, 235);
 /// A store map's items by status: (status, colour).
 const STATUS_COLOURS: [(&str, RGBColor); 4] = [
     ("confirmed", RGBColor(70, 70, 80)),
-    ("new", RGBColor(20, 150, 60)),
+    ("new", RGBColor(40, 110, 220)),
     ("moved", RGBColor(240, 140, 20)),
     ("missing", RGBColor(210, 40, 40)),
 ];
 
 /// Writes the store map `m` as a PNG to `path`: the floor with its items, coloured by status
-/// (confirmed dark grey, new green, moved orange, missing red); with `products` (true places by
+/// (confirmed dark grey, new blue, moved orange, missing red); with `products` (true places by
 /// normalised name, the simulator's) each item's true place too.
 pub fn plot_store_map(
     path: &Path,

@@ -174,10 +174,10 @@ fn labelled_spheres(
 }
 
 /// The colour of a store map item's status (as `piggyback eval`'s picture of it): confirmed
-/// dark grey, new green, moved orange, missing red.
+/// dark grey, new blue, moved orange, missing red.
 fn status_colour(status: &str) -> Color {
     let (r, g, b) = match status {
-        "new" => (0.08, 0.59, 0.24),
+        "new" => (0.16, 0.43, 0.86),
         "moved" => (0.94, 0.55, 0.08),
         "missing" => (0.82, 0.16, 0.16),
         _ => (0.27, 0.27, 0.31),
