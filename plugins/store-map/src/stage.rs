@@ -24,7 +24,7 @@
 //! min_pictures = 3           # in this many pictures of one run, an item can go missing
 //! run_sigma_m = 0.15         # the least a run's items are taken to be off (the refit's σ)
 //! same_dock_m = 2.0          # a run aligned within this (and same_dock_deg) is from the map's dock:
-//! same_dock_deg = 15.0       # the store's frame is the mean of those runs' dock frames
+//! same_dock_deg = 15.0       # the store's frame is the robust mean of those runs' dock frames
 //! [merge.align]
 //! min_similarity = 0.85
 //! inlier_m = 0.75
