@@ -1099,6 +1099,25 @@ fn two_robots_of_a_store_share_its_map_at_the_router_which_keeps_it() {
     }
     let all = shared("").unwrap();
     assert_eq!((all.runs, all.kept_apart, all.items.len()), (2, 0, 30), "{all:?}");
+    // a store manager's export of it, from the fleet
+    let mz5 = dir.path().join("monitor.json5");
+    tls_json5(&mz5, &c, "ops.monitor.piggyback");
+    let out = dir.path().join("exports");
+    let o = Command::new(BIN)
+        .args(["store-map", "export", "--store", "store-a", "--connect"])
+        .arg(format!("tls/localhost:{port}"))
+        .arg("--zenoh-config")
+        .arg(&mz5)
+        .arg("--out")
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let geo: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("store-a.router.geojson")).unwrap())
+            .unwrap();
+    assert_eq!(geo["features"].as_array().unwrap().len(), 30);
+    assert!(out.join("store-a.router.csv").exists() && out.join("store-a.router.png").exists());
     assert!(all.items.iter().all(|i| i.status == "confirmed" && i.runs_seen == 2), "{all:?}");
     // in the first robot's dock frame
     let p7 = shared("product 7").unwrap();

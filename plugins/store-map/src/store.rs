@@ -10,7 +10,7 @@
 //!   either — seen beyond the move gate from its place: the store item takes the run's place
 //!   (its earlier sightings are let go) — if the store item is *established* (below). One that
 //!   is not takes the run's place as *new*: its one doubtful sighting was more likely a
-//!   misnamed box (on a realistic week this halves the false *moved*, 50 → 27, and keeps the
+//!   misnamed box (on a realistic week this halves the false *moved*, 50 → 26, and keeps the
 //!   true ones, 31 of 34; `piggyback eval --store-map`);
 //! * **new**: a run item whose name the store does not have (not associated otherwise);
 //! * **missing**: a store item not associated whose place the run's pictures covered (a capture
@@ -412,6 +412,7 @@ impl StoreMap {
                             it.status = kind;
                             if kind == Status::New {
                                 it.first_seen_ns = run.t_ns;
+                                it.name.clone_from(&ri.name);
                                 did.push((s, kind, None, 0.0));
                             } else {
                                 did.push((s, kind, Some(from), 0.0));
