@@ -40,6 +40,9 @@ const MAX_REQUESTS: usize = 8;
 const READ_TIMEOUT: Duration = Duration::from_secs(10);
 
 /// Stops the server thread when dropped.
+/// How long a stopping endpoint waits for the requests in flight to be answered.
+const STOP_GRACE: Duration = Duration::from_secs(2);
+
 struct Guard {
     stop: Option<tokio::sync::oneshot::Sender<()>>,
     thread: Option<std::thread::JoinHandle<()>>,
@@ -147,6 +150,7 @@ pub fn start(
                 Ok(l) => l,
                 Err(e) => return tracing::error!(error = %e, "ingest http: cannot listen"),
             };
+            let mut open = tokio::task::JoinSet::new();
             loop {
                 let stream = tokio::select! {
                     _ = &mut stopped => break,
@@ -159,7 +163,15 @@ pub fn start(
                         }
                     },
                 };
-                tokio::spawn(connection(stream, shared.clone(), false));
+                while open.try_join_next().is_some() {}
+                open.spawn(connection(stream, shared.clone(), false));
+            }
+            // the requests in flight are answered before the runtime goes: `/push/end` ends
+            // the source, which stops the endpoint while its own answer is being written
+            drop(listener);
+            let drained = async { while open.join_next().await.is_some() {} };
+            if tokio::time::timeout(STOP_GRACE, drained).await.is_err() {
+                tracing::warn!("ingest http: requests still open at stop, not answered");
             }
         });
     })?;
@@ -374,6 +386,29 @@ mod tests {
     }
 
     const TOKEN: &str = "0123456789abcdef0123";
+
+    /// `/push/end` ends the source, which stops the endpoint at once: the phone still gets its
+    /// answer (it got none, now and then, when the runtime went with the answer unwritten).
+    #[test]
+    fn the_end_of_the_stream_is_answered_though_it_stops_the_endpoint() {
+        use std::io::{Read, Write};
+        for _ in 0..20 {
+            let (tx, rx) = std::sync::mpsc::sync_channel(super::super::QUEUE);
+            let cfg = HttpSection { listen: "127.0.0.1:0".into(), ..HttpSection::default() };
+            let (transport, addr) = start(&cfg, 50.0, tx).unwrap();
+            let client = std::thread::spawn(move || {
+                let mut s = std::net::TcpStream::connect(addr).unwrap();
+                s.write_all(&request("POST /push/end HTTP/1.1\r\nHost: x", "")).unwrap();
+                let mut back = Vec::new();
+                let _ = s.read_to_end(&mut back);
+                status(&back)
+            });
+            // the source's side: the end arrives, the transport goes
+            while !matches!(rx.recv().unwrap(), Arrival::End) {}
+            drop(transport);
+            assert_eq!(client.join().unwrap(), 200);
+        }
+    }
 
     #[test]
     fn the_request_path_on_bytes_answers_as_the_socket_does() {
