@@ -7,8 +7,9 @@
 //! and publishes it (`store_map`, `store_changes`, on the fleet too, where `piggyback query`
 //! asks it); [`export`] writes it as GeoJSON and CSV.
 //!
-//! Not yet (issue 26): one store map shared by a store's robots (each daemon keeps its own), the
-//! catalog and the queries by SKU.
+//! [`catalog`] grounds the names in a store's product list (SKUs). Each daemon keeps its own
+//! store map; a store's router keeps the one its robots share (`piggyback_fleet::shared`, the
+//! same stage).
 
 pub mod align;
 pub mod catalog;
