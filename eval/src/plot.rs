@@ -70,13 +70,14 @@ pub fn plot_with_map(
 /// The odometry's path before the correction.
 const OPEN: RGBColor = RGBColor(140, 180, 235);
 
-/// A store map's items by status: (status, colour).
-const STATUS_COLOURS: [(&str, RGBColor); 4] = [
-    ("confirmed", RGBColor(70, 70, 80)),
-    ("new", RGBColor(40, 110, 220)),
-    ("moved", RGBColor(240, 140, 20)),
-    ("missing", RGBColor(210, 40, 40)),
-];
+/// The statuses of a store map's items, in the legend's order (colours:
+/// `piggyback_recording::mirror::store_status_rgb`, the Foxglove scene's).
+const STATUSES: [&str; 4] = ["confirmed", "new", "moved", "missing"];
+
+fn status_colour(status: &str) -> RGBColor {
+    let [r, g, b] = piggyback_recording::mirror::store_status_rgb(status);
+    RGBColor(r, g, b)
+}
 
 /// Writes the store map `m` as a PNG to `path`: the floor with its items, coloured by status
 /// (confirmed dark grey, new blue, moved orange, missing red); with `products` (true places by
@@ -191,12 +192,7 @@ pub fn plot(pic: &Picture<'_>, path: &Path) -> Result<(), PlotError> {
                 .map_err(|e| err(&e))?;
         }
     }
-    let colour_of = |k: usize| {
-        pic.statuses
-            .get(k)
-            .and_then(|s| STATUS_COLOURS.iter().find(|c| c.0 == s.as_str()))
-            .map_or(red, |c| c.1)
-    };
+    let colour_of = |k: usize| pic.statuses.get(k).map_or(red, |s| status_colour(s));
     chart
         .draw_series(
             pic.items
@@ -269,7 +265,7 @@ pub fn plot(pic: &Picture<'_>, path: &Path) -> Result<(), PlotError> {
         ("true place", green, !pic.true_items.is_empty()),
     ]
     .into_iter()
-    .chain(STATUS_COLOURS.iter().map(|(s, c)| (*s, *c, pic.statuses.iter().any(|t| t == s))))
+    .chain(STATUSES.iter().map(|s| (*s, status_colour(s), pic.statuses.iter().any(|t| t == s))))
     .filter(|e| e.2)
     .collect();
     let lw = 30 + entries.iter().map(|e| text_w(e.0, 1)).max().unwrap_or(0);

@@ -154,6 +154,14 @@ type StageInputs = Vec<(&'static Stream, u64, Vec<u8>)>;
 /// The streams the store-map stage reads (as its `inputs`).
 const STAGE_INPUTS: [&Stream; 3] = [&names::CAPTURE, &names::TRAJECTORY_REFINED, &names::MAP];
 
+/// The messages of `stream` among `msgs` (stream, encoded), decoded.
+fn decode_all<'a, M: Message + Default>(
+    msgs: impl Iterator<Item = (&'a Stream, &'a [u8])>,
+    stream: &Stream,
+) -> Result<Vec<M>, prost::DecodeError> {
+    msgs.filter(|(s, _)| s.name == stream.name).map(|(_, d)| M::decode(d)).collect()
+}
+
 /// Where `recording`'s store-map inputs are kept in `dir`.
 fn maps_file(dir: &Path, recording: &Path) -> PathBuf {
     let stem = recording.file_stem().map_or_else(|| "run".into(), |s| s.to_string_lossy());
@@ -266,30 +274,13 @@ pub fn eval_store_map(
             published.extend(h.output_encoded(stream, *t_ns, data).map_err(|e| err(e.into()))?);
         }
         published.extend(h.stop().map_err(|e| err(e.into()))?);
-        let decoded = |s: &Stream| -> Vec<&[u8]> {
-            published
-                .iter()
-                .filter(|p| p.stream.name == s.name)
-                .map(|p| p.data.as_slice())
-                .collect()
-        };
         let decode_err = |e: prost::DecodeError| err(e.into());
-        let maps_of_run: Vec<pb::ObjectMap> = inputs
-            .iter()
-            .filter(|i| i.0.name == names::MAP.name)
-            .map(|i| pb::ObjectMap::decode(i.2.as_slice()))
-            .collect::<Result<_, _>>()
-            .map_err(decode_err)?;
-        let changes: Vec<pb::StoreChanges> = decoded(&names::STORE_CHANGES)
-            .into_iter()
-            .map(pb::StoreChanges::decode)
-            .collect::<Result<_, _>>()
-            .map_err(decode_err)?;
-        let smaps: Vec<pb::StoreMap> = decoded(&names::STORE_MAP)
-            .into_iter()
-            .map(pb::StoreMap::decode)
-            .collect::<Result<_, _>>()
-            .map_err(decode_err)?;
+        let ins = || inputs.iter().map(|i| (i.0, i.2.as_slice()));
+        let outs = || published.iter().map(|p| (p.stream, p.data.as_slice()));
+        let maps_of_run: Vec<pb::ObjectMap> = decode_all(ins(), &names::MAP).map_err(decode_err)?;
+        let changes: Vec<pb::StoreChanges> =
+            decode_all(outs(), &names::STORE_CHANGES).map_err(decode_err)?;
+        let smaps: Vec<pb::StoreMap> = decode_all(outs(), &names::STORE_MAP).map_err(decode_err)?;
         let truth = unique_truth(path)?;
         // every name stocked that day (a name stocked twice has no one place, but is there)
         let present: BTreeSet<String> =

@@ -173,15 +173,19 @@ fn labelled_spheres(
     }
 }
 
-/// The colour of a store map item's status (as `piggyback eval`'s picture of it): confirmed
-/// dark grey, new blue, moved orange, missing red.
+/// The colour of a store map item's status, 8-bit RGB — one palette for the Foxglove scene and
+/// `piggyback eval`'s picture: confirmed dark grey, new blue, moved orange, missing red.
+pub fn store_status_rgb(status: &str) -> [u8; 3] {
+    match status {
+        "new" => [40, 110, 220],
+        "moved" => [240, 140, 20],
+        "missing" => [210, 40, 40],
+        _ => [70, 70, 80],
+    }
+}
+
 fn status_colour(status: &str) -> Color {
-    let (r, g, b) = match status {
-        "new" => (0.16, 0.43, 0.86),
-        "moved" => (0.94, 0.55, 0.08),
-        "missing" => (0.82, 0.16, 0.16),
-        _ => (0.27, 0.27, 0.31),
-    };
+    let [r, g, b] = store_status_rgb(status).map(|c| f64::from(c) / 255.0);
     Color { r, g, b, a: 0.9 }
 }
 

@@ -439,16 +439,18 @@ fn write_catalog(store: &Store, last: u32, path: &Path) -> Result<(), SimError> 
             }
         }
     }
-    let mut text = String::from("sku,name,aliases\n");
-    for n in &names {
-        let sku = format!("SKU-{:08X}", crate::store::fnv1a(n.as_bytes()) as u32);
-        text += &format!("{sku},\"{}\",\n", n.replace('"', "\"\""));
-    }
-    std::fs::write(path, text).map_err(|source| SimError::Io {
+    let io = |source: std::io::Error| SimError::Io {
         path: path.to_path_buf(),
         action: "write the catalog",
         source,
-    })?;
+    };
+    let mut w = csv::Writer::from_path(path).map_err(|e| io(e.into()))?;
+    w.write_record(["sku", "name", "aliases"]).map_err(|e| io(e.into()))?;
+    for n in &names {
+        let sku = format!("SKU-{:08X}", crate::store::fnv1a(n.as_bytes()) as u32);
+        w.write_record([sku.as_str(), n, ""]).map_err(|e| io(e.into()))?;
+    }
+    w.flush().map_err(io)?;
     tracing::info!(catalog = %path.display(), products = names.len(), last_day = last, "catalog written");
     Ok(())
 }

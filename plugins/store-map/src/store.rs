@@ -29,7 +29,7 @@
 //! store's frame ([`FusedRun`]; the last [`RUNS_REMEMBERED`] runs). After each run it refits
 //! them all, a few rounds of:
 //!
-//! 1. each item's place: the robust mean (Cauchy-weighted, 2σ) of its sightings moved by their
+//! 1. each item's place: the robust mean (Cauchy-weighted, 3σ) of its sightings moved by their
 //!    runs, each weighted by the inverse of its variance — its cluster's spread² plus its
 //!    run's σ²;
 //! 2. each run's motion: the weighted 2-D Kabsch fit of its sightings onto the places of the
@@ -453,8 +453,8 @@ impl StoreMap {
         }
         self.refit(cfg);
         // not seen: missed where covered (by the captures placed with the run's refitted motion)
-        let m = self.fused.last().map_or(m, |f| f.motion);
-        let caps: Vec<(f64, f64)> = run.captures.iter().map(|c| m.apply(c.0, c.1)).collect();
+        let refitted = self.fused.last().map_or(m, |f| f.motion);
+        let caps: Vec<(f64, f64)> = run.captures.iter().map(|c| refitted.apply(c.0, c.1)).collect();
         let mut drop = vec![false; self.items.len()];
         for (s, it) in self.items.iter_mut().enumerate() {
             if store_of[s].is_some() {
@@ -483,11 +483,8 @@ impl StoreMap {
             .collect();
         changes.sort_by_key(|c| c.kind != Status::Confirmed);
         let dropped = drop.iter().filter(|d| **d).count();
-        let mut k = 0;
-        self.items.retain(|_| {
-            k += 1;
-            !drop[k - 1]
-        });
+        let mut keep = drop.iter().map(|d| !d);
+        self.items.retain(|_| keep.next().unwrap_or(true));
         self.runs += 1;
         self.t_ns = run.t_ns;
         let f = self.fused.last().map_or(0.0, |f| f.sigma_m);
@@ -525,17 +522,18 @@ impl StoreMap {
     fn refit(&mut self, cfg: &StoreConfig) {
         const ROUNDS: usize = 4;
         let floor = cfg.run_sigma_m;
+        // a sighting in the store's frame, with its variance (and its run's index)
+        let placed = |runs: &[FusedRun], o: &Sighting| -> Option<(usize, Weighted)> {
+            let k = runs.iter().position(|r| r.serial == o.run)?;
+            let r = &runs[k];
+            Some((k, (r.motion.apply(o.x, o.y), o.var_m2 + r.sigma_m.max(floor).powi(2))))
+        };
         for _ in 0..ROUNDS {
-            let runs = &self.fused;
-            let run = |serial: u32| runs.iter().find(|r| r.serial == serial);
             for it in &mut self.items {
                 let pts: Vec<Weighted> = it
                     .sightings
                     .iter()
-                    .filter_map(|o| {
-                        let r = run(o.run)?;
-                        Some((r.motion.apply(o.x, o.y), o.var_m2 + r.sigma_m.max(floor).powi(2)))
-                    })
+                    .filter_map(|o| placed(&self.fused, o).map(|p| p.1))
                     .collect();
                 if let Some((x, y, var)) = robust_mean(&pts, (it.x, it.y)) {
                     (it.x, it.y, it.var_m2) = (x, y, var);
@@ -548,12 +546,7 @@ impl StoreMap {
                 let pts: Vec<(usize, (f64, f64), Weighted)> = it
                     .sightings
                     .iter()
-                    .filter_map(|o| {
-                        let k = self.fused.iter().position(|r| r.serial == o.run)?;
-                        let r = &self.fused[k];
-                        let var = o.var_m2 + r.sigma_m.max(floor).powi(2);
-                        Some((k, (o.x, o.y), (r.motion.apply(o.x, o.y), var)))
-                    })
+                    .filter_map(|o| placed(&self.fused, o).map(|(k, w)| (k, (o.x, o.y), w)))
                     .collect();
                 for (j, &(k, at, (p, var))) in pts.iter().enumerate() {
                     let others: Vec<Weighted> =
