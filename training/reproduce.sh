@@ -15,7 +15,7 @@
 # The two trainings run side by side, one core each; on a 2-core machine this takes the
 # budgets below (the shipped runs took 104 and 58 min; the script itself was not timed end
 # to end). The seeds of every run follow from its split and index
-# (sim/README.md), so the simulated data is the same on every machine.
+# (tools/sim/README.md), so the simulated data is the same on every machine.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 

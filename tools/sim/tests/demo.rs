@@ -10,7 +10,7 @@ use piggyback_sim::cli::{SimulateArgs, run};
 
 #[test]
 fn demo_recording_is_reproducible() {
-    let demo = Path::new(env!("CARGO_MANIFEST_DIR")).join("../data/demo.mcap");
+    let demo = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../data/demo.mcap");
     let Ok(expected) = std::fs::read(&demo) else {
         panic!(
             "{} is missing; regenerate it with the command in this test's header",

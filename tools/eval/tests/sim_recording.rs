@@ -18,7 +18,7 @@ use piggyback_sdk::runs::SegmenterConfig;
 #[test]
 fn baseline_replay_eval_and_export_on_a_simulator_recording() {
     let rec = std::env::var_os("PIGGYBACK_SIM_RECORDING").map_or_else(
-        || PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../data/demo.mcap")),
+        || PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../../data/demo.mcap")),
         PathBuf::from,
     );
     assert!(rec.exists(), "{} missing", rec.display());

@@ -86,7 +86,7 @@ pub struct SimulateArgs {
     /// A gyro bias that grows after the start to D degrees per minute of yaw rate (sign and a
     /// time constant of 2–10 min drawn; `imu.gyro_warmup` in the metadata): the heading drift of
     /// a phone warming up, which the dock's rest cannot see (1.75: 12–29° in 20 minutes on six
-    /// seated runs, as runs recorded by other means drift 20–30°; sim/README.md). Default none;
+    /// seated runs, as runs recorded by other means drift 20–30°; tools/sim/README.md). Default none;
     /// everything else is drawn as without it.
     #[arg(long, value_name = "D")]
     pub gyro_warmup_deg_per_min: Option<f64>,

@@ -2,7 +2,7 @@
 #![allow(clippy::unwrap_used, clippy::expect_used)] // test and bench code: a panic is the failure report
 
 // the odometry tests' IMU synthesiser, one copy
-#[path = "../../plugins/rae-odometry/tests/common/mod.rs"]
+#[path = "../../../plugins/rae-odometry/tests/common/mod.rs"]
 mod common;
 
 use piggyback_eval::{EvalConfig, EvalRunError, eval_runs, paper_methods};
