@@ -1,19 +1,21 @@
-//! The `piggyback` library: the edge daemon and its tools, behind the `piggyback` binary
-//! (`src/main.rs`, the command line). See the README for the commands and
-//! `docs/exit-codes.md` for what each exit status means. A library so that the fuzz targets
-//! (`fuzz/`) reach the parsers of what a stranger sends.
+//! The `piggyback` library: the edge daemon, behind the `piggyback` binary (`src/main.rs`, the
+//! command line). See the README for the commands and `docs/exit-codes.md` for what each exit
+//! status means. The binary's modules, as a library so that `cargo doc` documents them.
 //!
 //! Rooms, in the order the data goes: [`sources`] (what comes in; `sources/`), the edge daemon
 //! here ([`daemon`] with its [`supervisor`] of the [`stages`] (`plugins/stages/`), the
 //! [`recorder`] and the health [`status`] board), [`fleet`] (what goes out, and the operators'
-//! tools on it; `fleet/`), and [`tools`] (offline, on recordings).
+//! tools on it; `fleet/`), and the offline tools on recordings ([`replay`], [`calibrate`];
+//! `tools/`). The launch [`config`] (`config/`) has a table for each.
 
-pub mod config;
 pub mod daemon;
 pub mod recorder;
 pub mod supervisor;
-pub mod tools;
 
+/// The launch config (`config/`): one TOML file, its tables from the rooms they configure.
+pub use piggyback_config as config;
+/// The offline tools on recordings (`tools/replay`): replay and the camera calibration.
+pub use piggyback_replay::{calibrate, replay};
 /// The fleet room (`fleet/`): the bridge onto zenoh, the router, query and monitor, the view.
 pub use piggyback_fleet as fleet;
 /// The health board the sources, supervisor and recorder report on (`piggyback_sdk::board`).

@@ -3,9 +3,8 @@
 //! what each exit status means.
 
 use fleet::{query, router, view};
-use piggyback::{config, daemon, fleet, sources, stages, tools};
+use piggyback::{calibrate, config, daemon, fleet, replay, sources, stages};
 use sources::{import, ingest, progress, stream};
-use tools::{calibrate, replay};
 
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
@@ -506,7 +505,7 @@ fn exit_code(e: &anyhow::Error) -> u8 {
             return exit::BAD_INPUT;
         }
         if c.is::<piggyback_sdk::input::CsvError>()
-            || c.is::<piggyback::tools::replay::NoPose>()
+            || c.is::<piggyback::replay::NoPose>()
             || c.is::<import::ImportError>()
             || matches!(c.downcast_ref::<RecordingError>(), Some(RecordingError::NotMcap { .. }))
         {
@@ -754,7 +753,7 @@ fn real_main(cli: Cli) -> anyhow::Result<u8> {
             cmd_stage(name.clone(), config.clone(), list)
         }
         Cmd::Replay { ref input, ref out, ref config, ensemble, no_loop_closure, plot } => {
-            if plot && !cfg!(feature = "tools") {
+            if plot && !replay::CAN_PLOT {
                 eprintln!("error: {}", replay::NO_PLOTTER);
                 return Ok(exit::USAGE);
             }

@@ -4,8 +4,8 @@
 #![no_main]
 
 use libfuzzer_sys::fuzz_target;
-use piggyback::config::PhonePlatform;
-use piggyback::sources::ingest::http;
+use piggyback_sources::PhonePlatform;
+use piggyback_sources::ingest::http;
 
 const TOKEN: &str = "0123456789abcdef0123";
 

@@ -4,8 +4,8 @@
 #![no_main]
 
 use libfuzzer_sys::fuzz_target;
-use piggyback::config::PhonePlatform;
-use piggyback::sources::ingest::sensorlogger::{Decoder, parse_push};
+use piggyback_sources::PhonePlatform;
+use piggyback_sources::ingest::sensorlogger::{Decoder, parse_push};
 
 fuzz_target!(|data: &[u8]| {
     let Some((&pick, body)) = data.split_first() else { return };

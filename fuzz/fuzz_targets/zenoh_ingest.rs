@@ -8,8 +8,8 @@
 #![no_main]
 
 use libfuzzer_sys::fuzz_target;
-use piggyback::config::{ClockMode, SourceSection};
-use piggyback::sources::ingest::{Feed, zenoh_ingest};
+use piggyback_sources::{ClockMode, SourceSection};
+use piggyback_sources::ingest::{Feed, zenoh_ingest};
 use piggyback_sdk::input::Input;
 
 fuzz_target!(|data: &[u8]| {

@@ -11,7 +11,7 @@
 //! * **The rotation `base_link ← optical`** from the IMU, as the odometry sees the phone: the
 //!   mean specific force over the recording in the phone frame is gravity (the robot's own
 //!   accelerations average out; its floor is flat), which gives `base_link` z; the odometry's
-//!   mount estimate (`crate::tools::replay` of the recording, the stage's `mount_yaw_deg` figure) gives
+//!   mount estimate (`crate::replay` of the recording, the stage's `mount_yaw_deg` figure) gives
 //!   the robot's forward axis from the heading frame's (the HACF reference axis, the rear
 //!   camera's `-z`, projected on the floor). The rear camera looks along the phone's `-z`; the
 //!   picture's up is the phone axis (±x, ±y) that points most up, as a phone's camera app
@@ -34,7 +34,7 @@ use serde::Serialize;
 
 use piggyback_mapping::geometry::Intrinsics;
 
-use crate::config::Config;
+use piggyback_config::Config;
 
 /// Straight driving the mount estimate needs at least here, s (two of its 20 s batches).
 const MOUNT_MIN_S: f64 = 40.0;
@@ -182,11 +182,11 @@ pub fn calibrate(
         m.insert("min_s".into(), toml::Value::Float(MOUNT_MIN_S));
     }
     let out = tempfile::tempdir()?;
-    let summary = crate::tools::replay::run(
+    let summary = crate::replay::run(
         &odo,
         recording,
         out.path(),
-        &crate::tools::replay::Options { ensemble: None, loop_closure: false, plot: false },
+        &crate::replay::Options { ensemble: None, loop_closure: false, plot: false },
     )
     .with_context(|| format!("the odometry on {}", recording.display()))?;
     let figures = &summary.stages.first().context("the odometry did not run")?.figures;

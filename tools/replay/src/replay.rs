@@ -37,7 +37,7 @@ use piggyback_sdk::input;
 use piggyback_sdk::replay::{Pipeline, RunRecord, RunSpec};
 use serde::Serialize;
 
-use crate::config::Config;
+use piggyback_config::Config;
 
 /// `summary.json`.
 #[derive(Debug, Clone, Serialize)]
@@ -132,10 +132,10 @@ pub fn run(cfg: &Config, input: &Path, out: &Path, opts: &Options) -> anyhow::Re
     let t0 = Instant::now();
     // `--ensemble K`: K uniform angles; the pictures go with the replay's other outputs
     // (DIR/captures/<run>/<sha256>.jpg), where a depth model and a captioner read them
-    let tune = crate::stages::Tune { ensemble_k: ensemble, pictures: Some(out.join("captures")) };
-    let crate::stages::ReplayPipeline { stages, kinds, not_run } =
-        crate::stages::replay_pipeline(&cfg.stages, &tune, loop_closure)?;
-    let has_loop_closure = kinds.iter().any(|k| k == crate::stages::LOOP_CLOSURE);
+    let tune = piggyback_stages::Tune { ensemble_k: ensemble, pictures: Some(out.join("captures")) };
+    let piggyback_stages::ReplayPipeline { stages, kinds, not_run } =
+        piggyback_stages::replay_pipeline(&cfg.stages, &tune, loop_closure)?;
+    let has_loop_closure = kinds.iter().any(|k| k == piggyback_stages::LOOP_CLOSURE);
     // each stage's kind by its name: the pipeline runs them in the order of their data
     let kind_of: Vec<(String, String)> =
         stages.iter().map(|(name, _)| name.clone()).zip(kinds).collect();
@@ -148,7 +148,7 @@ pub fn run(cfg: &Config, input: &Path, out: &Path, opts: &Options) -> anyhow::Re
         .map_or(0, |c| {
             [names::IMU.mcap, names::FRAME.mcap].iter().filter_map(|t| c.get(*t)).sum::<u64>()
         });
-    let bar = crate::sources::progress::bar(len, "replay");
+    let bar = piggyback_sources::progress::bar(len, "replay");
     let spec = RunSpec::segmented(&cfg.daemon.store, &cfg.daemon.robot, cfg.runs.clone());
     let output = pipeline.run_file(input, &spec, &mut |n| {
         if let Some(b) = &bar {
@@ -351,7 +351,7 @@ pub fn run(cfg: &Config, input: &Path, out: &Path, opts: &Options) -> anyhow::Re
 
 /// The run's picture: its estimate, the recording's truth over the run's time (when it has
 /// one), its captures and its map with the true places of the mapped items.
-#[cfg(feature = "tools")]
+#[cfg(feature = "plot")]
 fn plot_run(
     input: &Path,
     run: &RunRecord,
@@ -383,7 +383,7 @@ fn plot_run(
 }
 
 /// The edge build has no plotter (`replay --plot` is refused before anything is replayed).
-#[cfg(not(feature = "tools"))]
+#[cfg(not(feature = "plot"))]
 fn plot_run(
     _: &Path,
     _: &RunRecord,
@@ -394,6 +394,9 @@ fn plot_run(
 ) -> anyhow::Result<()> {
     anyhow::bail!(NO_PLOTTER)
 }
+
+/// Whether this build draws runs (`replay --plot`; the `plot` feature, which the edge build leaves out).
+pub const CAN_PLOT: bool = cfg!(feature = "plot");
 
 /// Why the edge build refuses `replay --plot`.
 pub const NO_PLOTTER: &str = "--plot: this is the edge build of piggyback, without the offline tools (plotters); build it with its default features to draw runs";

@@ -352,12 +352,12 @@ fn landmark_warnings(cfg: &Config) -> Vec<Problem> {
         t.and_then(|t| t.get(k)).and_then(Value::as_str).unwrap_or("recorded").to_string()
     };
     let mut out = Vec::new();
-    for (i, lc) in on(cfg, crate::stages::LOOP_CLOSURE) {
+    for (i, lc) in on(cfg, piggyback_stages::LOOP_CLOSURE) {
         let lm = lc.config.get("landmarks").and_then(Value::as_table);
         if !lm.and_then(|t| t.get("enabled")).and_then(Value::as_bool).unwrap_or(false) {
             continue;
         }
-        if on(cfg, crate::stages::CAPTURE_TRIGGER).next().is_none() {
+        if on(cfg, piggyback_stages::CAPTURE_TRIGGER).next().is_none() {
             out.push(Problem {
                 key: format!("stages[{i}].config.landmarks.enabled"),
                 message: format!(
@@ -381,7 +381,7 @@ fn landmark_warnings(cfg: &Config) -> Vec<Problem> {
                     });
                 }
             }
-            if mine == "perceived" && on(cfg, crate::stages::PERCEPTION).next().is_none() {
+            if mine == "perceived" && on(cfg, piggyback_stages::PERCEPTION).next().is_none() {
                 out.push(Problem {
                     key: format!("stages[{i}].config.landmarks.{key}"),
                     message:
@@ -501,17 +501,17 @@ pub fn validate(cfg: &Config) -> Vec<Problem> {
                 format!("{:?}: use letters, digits, '-' or '_'", s.name),
             );
         }
-        let external = s.kind == crate::stages::EXTERNAL;
-        if crate::stages::kind(&s.kind).is_none() {
+        let external = s.kind == piggyback_stages::EXTERNAL;
+        if piggyback_stages::kind(&s.kind).is_none() {
             bad(
                 &format!("stages[{i}].kind"),
                 format!(
                     "unknown stage kind {:?}; known: {}",
                     s.kind,
-                    crate::stages::KINDS.iter().map(|k| k.name).collect::<Vec<_>>().join(", ")
+                    piggyback_stages::KINDS.iter().map(|k| k.name).collect::<Vec<_>>().join(", ")
                 ),
             );
-        } else if let Err(e) = crate::stages::check(&s.kind, &s.config) {
+        } else if let Err(e) = piggyback_stages::check(&s.kind, &s.config) {
             bad(&format!("stages[{i}].config"), piggyback_sdk::error_chain(e.as_ref()));
         }
         match (&s.command, external) {
@@ -541,7 +541,7 @@ pub fn validate(cfg: &Config) -> Vec<Problem> {
 
 /// The built-in defaults: `config/default.toml`, compiled in. `run`, `play` and `replay`
 /// without `--config` run exactly this (the shipped pipeline and model).
-pub const BUILTIN: &str = include_str!("../../config/default.toml");
+pub const BUILTIN: &str = include_str!("../default.toml");
 
 /// The name the built-in defaults are reported under.
 pub const BUILTIN_NAME: &str = "config/default.toml (built in)";
