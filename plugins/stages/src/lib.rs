@@ -70,8 +70,123 @@ pub fn init_logging(json: bool, default_filter: &str) {
     let _ = if json { b.json().try_init() } else { b.try_init() };
 }
 
-/// Builds a stage from its config table.
-type BuildFn = fn(&toml::Table, &Tune) -> Result<Box<dyn Stage>, BoxError>;
+/// Reads a kind's config table into its typed settings.
+type ParseFn = fn(&toml::Table) -> Result<StageSpec, BoxError>;
+
+/// A built-in stage: its kind with its typed settings. The one way every host builds a stage
+/// ([`StageSpec::build`]): the daemon's runner and `piggyback-stage` from a config table
+/// ([`StageSpec::from_toml`]), `replay` from the config with its [`Tune`] applied to the typed
+/// settings ([`StageSpec::tune`]), and `eval` from the typed settings of its rows
+/// ([`pipeline`]).
+#[derive(Debug, Clone)]
+#[allow(clippy::large_enum_variant)]
+pub enum StageSpec {
+    /// `probe`: where to write its report.
+    Probe(Option<PathBuf>),
+    Odometry(piggyback_rae_odometry::config::OdometryConfig),
+    LoopClosure(piggyback_loop_closure::LoopClosureConfig),
+    Capture(piggyback_capture_trigger::CaptureConfig),
+    Perception(piggyback_mapping::perceive::PerceptionConfig),
+    Mapping(piggyback_mapping::config::MappingConfig),
+    StoreMap(piggyback_store_map::stage::StoreMapConfig),
+}
+
+impl StageSpec {
+    /// The kind `kind_name`'s settings from its config table.
+    pub fn from_toml(kind_name: &str, cfg: &toml::Table) -> Result<Self, BoxError> {
+        let k = kind(kind_name).ok_or_else(|| format!("unknown stage kind {kind_name:?}"))?;
+        let parse = k.parse.ok_or_else(|| {
+            format!("stage kind {kind_name:?} is an external executable; the supervisor starts it")
+        })?;
+        parse(cfg)
+    }
+
+    /// The kind's name (as in [`KINDS`]).
+    pub fn kind(&self) -> &'static str {
+        match self {
+            StageSpec::Probe(_) => PROBE,
+            StageSpec::Odometry(_) => ODOMETRY,
+            StageSpec::LoopClosure(_) => LOOP_CLOSURE,
+            StageSpec::Capture(_) => CAPTURE_TRIGGER,
+            StageSpec::Perception(_) => PERCEPTION,
+            StageSpec::Mapping(_) => MAPPING,
+            StageSpec::StoreMap(_) => STORE_MAP,
+        }
+    }
+
+    /// The host's changes (see [`Tune`]), on the typed settings.
+    pub fn tune(&mut self, tune: &Tune) {
+        match self {
+            StageSpec::Odometry(c) => {
+                if let Some(k) = tune.ensemble_k {
+                    c.ensemble = piggyback_rae_odometry::rae::EnsembleConfig {
+                        k: Some(k),
+                        angles_deg: None,
+                        ..c.ensemble.clone()
+                    };
+                }
+            }
+            StageSpec::Capture(c) => {
+                if let Some(p) = &tune.pictures {
+                    c.dir.clone_from(p);
+                }
+            }
+            StageSpec::Perception(c) => {
+                if let Some(p) = &tune.pictures {
+                    if let Some(d) = c.depth_anything.as_mut() {
+                        d.images_dir.clone_from(p);
+                    }
+                    if let Some(k) = c.captioner.as_mut() {
+                        k.images_dir.clone_from(p);
+                    }
+                }
+            }
+            StageSpec::Probe(_)
+            | StageSpec::LoopClosure(_)
+            | StageSpec::Mapping(_)
+            | StageSpec::StoreMap(_) => {}
+        }
+    }
+
+    /// The stage. Relative paths (models, folders) are relative to the working directory, like
+    /// every path of the config.
+    pub fn build(self) -> Result<Box<dyn Stage>, BoxError> {
+        Ok(match self {
+            StageSpec::Probe(report) => Box::new(ProbeStage::new(report)),
+            StageSpec::Odometry(c) => {
+                Box::new(piggyback_rae_odometry::stage::OdometryStage::new(c)?)
+            }
+            StageSpec::LoopClosure(c) => {
+                Box::new(piggyback_loop_closure::stage::LoopClosureStage::new(c)?)
+            }
+            StageSpec::Capture(c) => Box::new(piggyback_capture_trigger::CaptureStage::new(c)?),
+            StageSpec::Perception(c) => {
+                Box::new(piggyback_mapping::perceive::PerceptionStage::new(c)?)
+            }
+            StageSpec::Mapping(c) => Box::new(piggyback_mapping::stage::MappingStage::new(c)?),
+            StageSpec::StoreMap(c) => Box::new(piggyback_store_map::stage::StoreMapStage::new(c)?),
+        })
+    }
+}
+
+/// A stage with its name, as the replay engine takes them.
+pub type NamedStage = (String, Box<dyn Stage>);
+
+/// The stages `specs` (name, typed settings), built in the given order; the first that cannot
+/// be built names itself. What an offline host hands the replay engine
+/// (`piggyback_sdk::replay::Pipeline`): `replay` through [`replay_pipeline`], `eval` with its
+/// rows' settings.
+pub fn pipeline(
+    specs: impl IntoIterator<Item = (String, StageSpec)>,
+) -> Result<Vec<NamedStage>, StageBuildError> {
+    specs
+        .into_iter()
+        .map(|(name, spec)| match spec.build() {
+            Ok(stage) => Ok((name, stage)),
+            Err(source) => Err(StageBuildError { stage: name, source }),
+        })
+        .collect()
+}
 
 /// What a host changes of a stage's configured settings, on the stage's own typed config (never
 /// by editing its TOML by key name): `replay --ensemble K`, and the folder replay's pictures go
@@ -91,8 +206,9 @@ pub struct Kind {
     pub about: &'static str,
     /// Checks the config table (types, ranges, that files exist) without building the stage.
     check: fn(&toml::Table) -> Result<(), BoxError>,
-    /// Builds it (`None`: not built in process — an external executable).
-    build: Option<BuildFn>,
+    /// Reads its config table into its typed settings (`None`: not built in process — an
+    /// external executable).
+    parse: Option<ParseFn>,
     /// Only meaningful on the live bus (the replay engine skips it).
     pub live_only: bool,
     /// The IMU rate the stage's config asks of a live source (which resamples onto it, as the
@@ -108,6 +224,18 @@ fn no_rate(_: &toml::Table) -> Option<f64> {
 /// The kind of third-party stage executables.
 pub const EXTERNAL: &str = "external";
 
+/// The bus probe's kind.
+pub const PROBE: &str = "probe";
+
+/// The odometry's kind.
+pub const ODOMETRY: &str = "rae-odometry";
+
+/// The mapping stage's kind.
+pub const MAPPING: &str = "mapping";
+
+/// The store map's kind.
+pub const STORE_MAP: &str = "store-map";
+
 /// The loop-closure kind (`replay --no-loop-closure` leaves it out).
 pub const LOOP_CLOSURE: &str = "loop-closure";
 
@@ -120,18 +248,20 @@ pub const CAPTURE_TRIGGER: &str = "capture-trigger";
 /// Every kind.
 pub const KINDS: &[Kind] = &[
     Kind {
-        name: "probe",
+        name: PROBE,
         about: "checks bus delivery (IMU order, zero-copy frames) and writes a JSON report (live only)",
         check: |t| probe_config(t).map(|_| ()),
-        build: Some(build_probe),
+        parse: Some(|t| Ok(StageSpec::Probe(probe_config(t)?.report))),
         live_only: true,
         imu_rate_hz: no_rate,
     },
     Kind {
-        name: "rae-odometry",
+        name: ODOMETRY,
         about: "VQF + HACF + velocity network with the rotation-augmented ensemble (or the constant-speed baseline) + Kalman filter: velocity and pose",
         check: check_odometry,
-        build: Some(build_odometry),
+        parse: Some(|t| {
+            Ok(StageSpec::Odometry(piggyback_rae_odometry::config::OdometryConfig::from_toml(t)?))
+        }),
         live_only: false,
         imu_rate_hz: |t| {
             piggyback_rae_odometry::config::OdometryConfig::from_toml(t)
@@ -146,8 +276,8 @@ pub const KINDS: &[Kind] = &[
             piggyback_loop_closure::LoopClosureConfig::from_toml(t)?;
             Ok(())
         },
-        build: Some(|t, _| {
-            Ok(Box::new(piggyback_loop_closure::stage::LoopClosureStage::from_toml(t)?))
+        parse: Some(|t| {
+            Ok(StageSpec::LoopClosure(piggyback_loop_closure::LoopClosureConfig::from_toml(t)?))
         }),
         live_only: false,
         imu_rate_hz: no_rate,
@@ -159,12 +289,8 @@ pub const KINDS: &[Kind] = &[
             piggyback_capture_trigger::CaptureConfig::from_toml(t)?;
             Ok(())
         },
-        build: Some(|t, tune| {
-            let mut c = piggyback_capture_trigger::CaptureConfig::from_toml(t)?;
-            if let Some(p) = &tune.pictures {
-                c.dir.clone_from(p);
-            }
-            Ok(Box::new(piggyback_capture_trigger::CaptureStage::new(c)?))
+        parse: Some(|t| {
+            Ok(StageSpec::Capture(piggyback_capture_trigger::CaptureConfig::from_toml(t)?))
         }),
         live_only: false,
         imu_rate_hz: no_rate,
@@ -181,43 +307,35 @@ pub const KINDS: &[Kind] = &[
             }
             Ok(())
         },
-        build: Some(|t, tune| {
-            let mut c = piggyback_mapping::perceive::PerceptionConfig::from_toml(t)?;
-            if let Some(p) = &tune.pictures {
-                if let Some(d) = c.depth_anything.as_mut() {
-                    d.images_dir.clone_from(p);
-                }
-                if let Some(k) = c.captioner.as_mut() {
-                    k.images_dir.clone_from(p);
-                }
-            }
-            Ok(Box::new(piggyback_mapping::perceive::PerceptionStage::new(c)?))
+        parse: Some(|t| {
+            Ok(StageSpec::Perception(piggyback_mapping::perceive::PerceptionConfig::from_toml(t)?))
         }),
         live_only: false,
         imu_rate_hz: no_rate,
     },
     Kind {
-        name: "mapping",
+        name: MAPPING,
         about: "names and depth of each capture (recorded, or the perception stage's answers), back-projected by the capture's pose and clustered per name: the run's object map (live, then loop-closed)",
         check: |t| {
             piggyback_mapping::config::MappingConfig::from_toml(t)?;
             Ok(())
         },
-        build: Some(|t, _| {
-            let c = piggyback_mapping::config::MappingConfig::from_toml(t)?;
-            Ok(Box::new(piggyback_mapping::stage::MappingStage::new(c)?))
+        parse: Some(|t| {
+            Ok(StageSpec::Mapping(piggyback_mapping::config::MappingConfig::from_toml(t)?))
         }),
         live_only: false,
         imu_rate_hz: no_rate,
     },
     Kind {
-        name: "store-map",
+        name: STORE_MAP,
         about: "aligns each run's loop-closed map to its store's map by the products, fuses it and reports what changed (confirmed, moved, missing, new); keeps the store map in redb",
         check: |t| {
             piggyback_store_map::stage::StoreMapConfig::from_toml(t)?;
             Ok(())
         },
-        build: Some(|t, _| Ok(Box::new(piggyback_store_map::stage::StoreMapStage::from_toml(t)?))),
+        parse: Some(|t| {
+            Ok(StageSpec::StoreMap(piggyback_store_map::stage::StoreMapConfig::from_toml(t)?))
+        }),
         live_only: false,
         imu_rate_hz: no_rate,
     },
@@ -225,7 +343,7 @@ pub const KINDS: &[Kind] = &[
         name: EXTERNAL,
         about: "a third-party stage executable on the SDK (`command`, `args`), started by the supervisor",
         check: |_| Ok(()),
-        build: None,
+        parse: None,
         live_only: false,
         imu_rate_hz: no_rate,
     },
@@ -267,19 +385,6 @@ pub fn check_onnx(path: &Path) -> Result<(), BoxError> {
     Ok(())
 }
 
-fn build_odometry(cfg: &toml::Table, tune: &Tune) -> Result<Box<dyn Stage>, BoxError> {
-    // Relative model paths are relative to the working directory, like every path of the config.
-    let mut c = piggyback_rae_odometry::config::OdometryConfig::from_toml(cfg)?;
-    if let Some(k) = tune.ensemble_k {
-        c.ensemble = piggyback_rae_odometry::rae::EnsembleConfig {
-            k: Some(k),
-            angles_deg: None,
-            ..c.ensemble
-        };
-    }
-    Ok(Box::new(piggyback_rae_odometry::stage::OdometryStage::new(c)?))
-}
-
 #[derive(Deserialize)]
 #[serde(deny_unknown_fields)]
 struct ProbeConfig {
@@ -290,10 +395,6 @@ struct ProbeConfig {
 fn probe_config(cfg: &toml::Table) -> Result<ProbeConfig, BoxError> {
     Ok(ProbeConfig::deserialize(toml::Value::Table(cfg.clone()))
         .map_err(|e| e.message().to_string())?)
-}
-
-fn build_probe(cfg: &toml::Table, _: &Tune) -> Result<Box<dyn Stage>, BoxError> {
-    Ok(Box::new(ProbeStage::new(probe_config(cfg)?.report)))
 }
 
 /// The one entry point of a built-in stage run as its own process, behind both `piggyback stage
@@ -336,12 +437,13 @@ pub fn replay_pipeline(
     loop_closure: bool,
 ) -> Result<ReplayPipeline, StageBuildError> {
     let mut p = ReplayPipeline::default();
+    let mut specs = Vec::new();
     for s in sections.iter().filter(|s| s.enabled) {
         let why = match kind(&s.kind) {
             None => Some(format!("unknown stage kind {:?}", s.kind)),
             Some(_) if s.kind == LOOP_CLOSURE && !loop_closure => Some("--no-loop-closure".into()),
             Some(k) if k.live_only => Some("checks the live bus only".into()),
-            Some(k) if k.build.is_none() => {
+            Some(k) if k.parse.is_none() => {
                 Some("an external executable: it runs live only".into())
             }
             Some(_) => None,
@@ -350,11 +452,13 @@ pub fn replay_pipeline(
             p.not_run.push((s.name.clone(), why));
             continue;
         }
-        let stage = build_tuned(&s.kind, &s.config, tune)
+        let mut spec = StageSpec::from_toml(&s.kind, &s.config)
             .map_err(|source| StageBuildError { stage: s.name.clone(), source })?;
-        p.stages.push((s.name.clone(), stage));
+        spec.tune(tune);
+        specs.push((s.name.clone(), spec));
         p.kinds.push(s.kind.clone());
     }
+    p.stages = pipeline(specs)?;
     Ok(p)
 }
 
@@ -362,7 +466,7 @@ pub fn replay_pipeline(
 #[derive(Default)]
 pub struct ReplayPipeline {
     /// Name and stage, in config order.
-    pub stages: Vec<(String, Box<dyn Stage>)>,
+    pub stages: Vec<NamedStage>,
     /// Each stage's kind.
     pub kinds: Vec<String>,
     /// The enabled stages left out: name, why.
@@ -405,11 +509,9 @@ pub fn build_tuned(
     cfg: &toml::Table,
     tune: &Tune,
 ) -> Result<Box<dyn Stage>, BoxError> {
-    let k = kind(kind_name).ok_or_else(|| format!("unknown stage kind {kind_name:?}"))?;
-    let b = k.build.ok_or_else(|| {
-        format!("stage kind {kind_name:?} is an external executable; the supervisor starts it")
-    })?;
-    b(cfg, tune)
+    let mut spec = StageSpec::from_toml(kind_name, cfg)?;
+    spec.tune(tune);
+    spec.build()
 }
 
 /// The IMU rate the configured stages need (the odometry's
@@ -466,6 +568,41 @@ mod tests {
         let p = replay_pipeline(&sections, &Tune::default(), false).unwrap();
         assert_eq!(p.kinds, ["rae-odometry"]);
         assert!(p.not_run.contains(&("loop-closure".into(), "--no-loop-closure".into())));
+    }
+
+    /// Every built-in kind reads its table into the typed settings of that kind, and a host's
+    /// changes land on those settings, never on the TOML.
+    #[test]
+    fn a_kind_reads_its_table_into_its_typed_settings_which_the_host_tunes() {
+        for k in KINDS {
+            // the one kind with nothing to do by default: asked for depth (its model is
+            // loaded only when the stage is built)
+            let table = if k.name == PERCEPTION {
+                "depth = \"depth-anything\"\n[depth_anything]\nmodel = \"depth.onnx\""
+                    .parse()
+                    .unwrap()
+            } else {
+                toml::Table::new()
+            };
+            let spec = StageSpec::from_toml(k.name, &table);
+            match spec {
+                Ok(spec) => assert_eq!(spec.kind(), k.name),
+                Err(e) if k.name == EXTERNAL => {
+                    assert!(e.to_string().contains("external executable"), "{e}")
+                }
+                Err(e) => panic!("{}: {e}", k.name),
+            }
+        }
+        let tune = Tune { ensemble_k: Some(3), pictures: Some("out/pictures".into()) };
+        let mut capture = StageSpec::from_toml(CAPTURE_TRIGGER, &toml::Table::new()).unwrap();
+        capture.tune(&tune);
+        let StageSpec::Capture(c) = capture else { panic!("not the capture trigger") };
+        assert_eq!(c.dir, Path::new("out/pictures"));
+        let mut odometry =
+            StageSpec::from_toml(ODOMETRY, &"method = \"baseline\"".parse().unwrap()).unwrap();
+        odometry.tune(&tune);
+        let StageSpec::Odometry(o) = odometry else { panic!("not the odometry") };
+        assert_eq!((o.ensemble.k, o.ensemble.angles_deg), (Some(3), None));
     }
 
     /// A stage that cannot be built names itself, with its own error as the cause.

@@ -14,20 +14,18 @@
 
 use std::path::{Path, PathBuf};
 
-use piggyback_capture_trigger::{CaptureConfig, CaptureStage};
-use piggyback_loop_closure::LoopClosureStage;
+use piggyback_capture_trigger::CaptureConfig;
 use piggyback_mapping::config::MappingConfig;
 use piggyback_mapping::names::normalize;
-use piggyback_mapping::stage::MappingStage;
 use piggyback_proto::geometry::{Pose, interpolate};
 use piggyback_proto::names;
 use piggyback_proto::pb;
 use piggyback_rae_odometry::config::OdometryConfig;
-use piggyback_rae_odometry::stage::OdometryStage;
 use piggyback_recording::{read_topic, read_truth};
 use piggyback_sdk::replay::{Pipeline, ReplayError, RunSpec};
 use piggyback_sdk::runs::SegmenterConfig;
 use piggyback_sdk::{Event, Inputs, OutputDecl, Outputs, Stage, StageError};
+use piggyback_stages::{NamedStage, StageSpec};
 use prost::Message;
 use serde::{Deserialize, Serialize};
 
@@ -216,8 +214,6 @@ pub(crate) fn replay_error(
     EvalRunError::Mapping { path: path.to_path_buf(), label: label.to_string(), why: e.into() }
 }
 
-/// A stage of a pipeline with its name.
-pub(crate) type NamedStage = (String, Box<dyn Stage>);
 
 /// The stages of one row: its pose source (and loop closure), the capture trigger (no images
 /// stored) and the mapping stage.
@@ -228,25 +224,26 @@ pub(crate) fn row_stages(
     capture: &CaptureConfig,
     mapping: &MappingConfig,
 ) -> Result<Vec<NamedStage>, EvalRunError> {
-    let err = |e: piggyback_sdk::BoxError| replay_error(path, &row.label, e);
-    let mut stages: Vec<NamedStage> = Vec::new();
+    let mut specs = Vec::new();
+    let mut truth = false;
     match &row.poses {
         PoseSource::Odometry { method, closure } => {
-            let c = row_config(base, method)?;
-            let odo = OdometryStage::new(c).map_err(|e| err(e.into()))?;
-            stages.push(("odometry".into(), Box::new(odo)));
+            specs.push(("odometry".to_string(), StageSpec::Odometry(row_config(base, method)?)));
             if let Some(cl) = closure {
-                let lc = LoopClosureStage::new(cl.config.clone()).map_err(|e| err(e.into()))?;
-                stages.push(("loop-closure".into(), Box::new(lc)));
+                specs.push(("loop-closure".into(), StageSpec::LoopClosure(cl.config.clone())));
             }
         }
-        PoseSource::Truth => stages.push(("truth".into(), Box::new(TruthPoses))),
+        PoseSource::Truth => truth = true,
     }
-    let cap = CaptureStage::new(CaptureConfig { store: false, ..capture.clone() })
-        .map_err(|e| err(e.into()))?;
-    stages.push(("capture".into(), Box::new(cap)));
-    let map = MappingStage::new(mapping.clone()).map_err(|e| err(e.into()))?;
-    stages.push(("mapping".into(), Box::new(map)));
+    let capture = CaptureConfig { store: false, ..capture.clone() };
+    specs.push(("capture".into(), StageSpec::Capture(capture)));
+    specs.push(("mapping".into(), StageSpec::Mapping(mapping.clone())));
+    let mut stages = piggyback_stages::pipeline(specs)
+        .map_err(|e| replay_error(path, &row.label, Box::new(e)))?;
+    if truth {
+        // the recording's true poses in the odometry's place (eval's own stage, of no kind)
+        stages.insert(0, ("truth".into(), Box::new(TruthPoses)));
+    }
     Ok(stages)
 }
 

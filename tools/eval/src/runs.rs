@@ -14,8 +14,8 @@
 
 use std::path::{Path, PathBuf};
 
-use piggyback_capture_trigger::{CaptureConfig, CaptureStage};
-use piggyback_loop_closure::{LoopClosureConfig, LoopClosureStage};
+use piggyback_capture_trigger::CaptureConfig;
+use piggyback_loop_closure::LoopClosureConfig;
 use piggyback_proto::geometry::Pose;
 use piggyback_proto::names;
 use piggyback_proto::pb;
@@ -24,9 +24,10 @@ use piggyback_rae_odometry::rae::EnsembleConfig;
 use piggyback_rae_odometry::replay::OdometryReplayError;
 use piggyback_rae_odometry::stage::OdometryStage;
 use piggyback_recording::{RecordingError, read_truth};
+use piggyback_sdk::RunKind;
 use piggyback_sdk::replay::{Pipeline, RunSpec};
 use piggyback_sdk::runs::SegmenterConfig;
-use piggyback_sdk::{RunKind, Stage};
+use piggyback_stages::StageSpec;
 use serde::{Deserialize, Serialize};
 
 use crate::metrics::{EvalConfig, EvalError, GridMetrics, evaluate};
@@ -442,24 +443,22 @@ fn run_method(
     closures: &[ClosureRow],
     runs: &SegmenterConfig,
 ) -> Result<Scored, OdometryReplayError> {
-    let mut stages: Vec<(String, Box<dyn Stage>)> = vec![(
-        "odometry".into(),
-        Box::new(OdometryStage::new(odometry.clone()).map_err(OdometryReplayError::Config)?),
-    )];
+    let mut specs = vec![("odometry".to_string(), StageSpec::Odometry(odometry.clone()))];
     if let Some(capture) = closures.iter().find_map(|c| c.capture.as_ref()) {
-        let stage = CaptureStage::new(capture.clone()).map_err(|e| {
-            OdometryReplayError::Replay(piggyback_sdk::replay::ReplayError::Stage {
-                stage: "capture".into(),
-                source: piggyback_sdk::StageError::config(e),
-            })
-        })?;
-        stages.push(("capture".into(), Box::new(stage)));
+        specs.push(("capture".into(), StageSpec::Capture(capture.clone())));
     }
     for (i, c) in closures.iter().enumerate() {
-        let stage = LoopClosureStage::new(c.config.clone())
-            .map_err(|e| OdometryReplayError::Replay(stage_config_error(&c.label, e)))?;
-        stages.push((format!("closure-{i}"), Box::new(stage)));
+        specs.push((format!("closure-{i}"), StageSpec::LoopClosure(c.config.clone())));
     }
+    // a closure stage that cannot be built is named by its row's label
+    let stages = piggyback_stages::pipeline(specs).map_err(|e| {
+        let row = e.stage.strip_prefix("closure-").and_then(|i| i.parse::<usize>().ok());
+        let stage = row.and_then(|i| closures.get(i)).map_or(e.stage, |c| c.label.clone());
+        OdometryReplayError::Replay(piggyback_sdk::replay::ReplayError::Stage {
+            stage,
+            source: piggyback_sdk::StageError::config(e.source),
+        })
+    })?;
     let mut p = Pipeline::new(stages)?;
     let spec = RunSpec::segmented("eval", &run_id(path), runs.clone());
     let out = p.run_file(path, &spec, &mut |_| {})?;
@@ -504,16 +503,6 @@ fn run_method(
     let docked = out.runs.iter().filter(|r| r.kind == RunKind::Docked).count();
     tracing::debug!(recording = %path.display(), runs = out.runs.len(), docked, "segmented");
     Ok(Scored { open, closed, runs: out.runs.len(), reports })
-}
-
-fn stage_config_error(
-    label: &str,
-    e: piggyback_loop_closure::LoopClosureError,
-) -> piggyback_sdk::replay::ReplayError {
-    piggyback_sdk::replay::ReplayError::Stage {
-        stage: label.to_string(),
-        source: piggyback_sdk::StageError::config(e),
-    }
 }
 
 /// Writes `poses` as `<dir>/<label as a file name>.tum` (the eval's `dump_dir`).
