@@ -14,10 +14,10 @@ pub mod supervisor;
 
 /// The launch config (`config/`): one TOML file, its tables from the rooms they configure.
 pub use piggyback_config as config;
-/// The offline tools on recordings (`tools/replay`): replay and the camera calibration.
-pub use piggyback_replay::{calibrate, replay};
 /// The fleet room (`fleet/`): the bridge onto zenoh, the router, query and monitor, the view.
 pub use piggyback_fleet as fleet;
+/// The offline tools on recordings (`tools/replay`): replay and the camera calibration.
+pub use piggyback_replay::{calibrate, replay};
 /// The health board the sources, supervisor and recorder report on (`piggyback_sdk::board`).
 pub use piggyback_sdk::board as status;
 /// The sources room (`sources/`): play, the live ingest, import, stream, the `[source]` table.

@@ -132,7 +132,8 @@ pub fn run(cfg: &Config, input: &Path, out: &Path, opts: &Options) -> anyhow::Re
     let t0 = Instant::now();
     // `--ensemble K`: K uniform angles; the pictures go with the replay's other outputs
     // (DIR/captures/<run>/<sha256>.jpg), where a depth model and a captioner read them
-    let tune = piggyback_stages::Tune { ensemble_k: ensemble, pictures: Some(out.join("captures")) };
+    let tune =
+        piggyback_stages::Tune { ensemble_k: ensemble, pictures: Some(out.join("captures")) };
     let piggyback_stages::ReplayPipeline { stages, kinds, not_run } =
         piggyback_stages::replay_pipeline(&cfg.stages, &tune, loop_closure)?;
     let has_loop_closure = kinds.iter().any(|k| k == piggyback_stages::LOOP_CLOSURE);
