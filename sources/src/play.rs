@@ -7,8 +7,8 @@
 //! It publishes the IMU samples and camera frames on the bus, paced at `rate` × real time from
 //! the source timestamps, or as fast as the consumers take them (`max`: the bus blocks rather
 //! than drops, see `piggyback_sdk::bus`). The runs in it are decided by the SDK's run
-//! segmentation (`piggyback_sdk::runs`, the same as `replay`'s): each sample goes through the
-//! segmenter before it is published, the run events it decides are published on the control
+//! segmentation (`piggyback_sdk::runs::Segmentation`, the same component `replay` runs): each
+//! sample goes through it before it is published, the run events it decides are published on the control
 //! stream before the sample (keyed by it: `piggyback_sdk::schedule`), and the live poses of the odometry are read back from the bus for
 //! the dock decisions (waiting, when the odometry lags, for the pose a decision needs or for
 //! the odometry's watermark to say it has handled every earlier sample without one: on data,
@@ -30,7 +30,7 @@ use piggyback_proto::names;
 use piggyback_proto::pb;
 use piggyback_sdk::bus::{Bus, FramePublisher, ImuPublisher, OutputPublisher, OutputSubscriber};
 use piggyback_sdk::input::{self, Flow, Input};
-use piggyback_sdk::runs::{InputEnd, RunDecision, RunRecord, RunSegmenter, SegmenterConfig};
+use piggyback_sdk::runs::{InputEnd, RunDecision, RunRecord, Segmentation, SegmenterConfig};
 use piggyback_sdk::schedule::Producers;
 use prost::Message;
 
@@ -121,11 +121,11 @@ fn control(
     Ok(())
 }
 
-/// Feeds the poses the odometry has published to the segmenter; returns how far the pose
+/// Feeds the poses the odometry has published to the segmentation; returns how far the pose
 /// stream is complete (its producer's watermark, `piggyback_sdk::schedule`).
 fn read_poses(
     p: &mut Publishers,
-    seg: &mut RunSegmenter,
+    seg: &mut Segmentation,
 ) -> Result<u64, piggyback_sdk::bus::BusError> {
     let now = Instant::now();
     while let Some(m) = p.heartbeats.try_recv()? {
@@ -142,19 +142,23 @@ fn read_poses(
     Ok(p.producers.stream_ns(names::POSE.name, now))
 }
 
-/// Waits until the segmenter has the pose `needs` asks for, or the odometry is complete through
-/// `through` (what the source has published) without having published it (then the decision
-/// goes without it, as replay's does); a stopped, parked or silent odometry is not waited for.
+/// Waits until the segmentation has the pose `waits` asks for, or the odometry is complete
+/// through `through` (what the source has published) without having published it: then the
+/// decision goes without it, as replay's does ([`Segmentation::go_without`]). A stopped,
+/// parked or silent odometry is not waited for.
 fn wait_for_pose(
     p: &mut Publishers,
-    seg: &mut RunSegmenter,
+    seg: &mut Segmentation,
     through: u64,
     stop: &AtomicBool,
-    needs: impl Fn(&RunSegmenter) -> Option<u64>,
+    waits: impl Fn(&Segmentation) -> Option<u64>,
 ) -> Result<(), piggyback_sdk::bus::BusError> {
+    if waits(seg).is_none() {
+        return Ok(());
+    }
     let mut complete = read_poses(p, seg)?;
     let mut beat = Instant::now();
-    while needs(seg).is_some() && complete < through && !stop.load(Ordering::Relaxed) {
+    while waits(seg).is_some() && complete < through && !stop.load(Ordering::Relaxed) {
         std::thread::sleep(Duration::from_millis(1));
         complete = read_poses(p, seg)?;
         // the source has published everything up to `through`: saying so lets a stage that
@@ -163,6 +167,11 @@ fn wait_for_pose(
             p.beat(through)?;
             beat = Instant::now();
         }
+    }
+    if let Some(rest_from) = waits(seg)
+        && !stop.load(Ordering::Relaxed)
+    {
+        seg.go_without(rest_from);
     }
     Ok(())
 }
@@ -174,9 +183,7 @@ pub struct Feeder<'a> {
     pubs: &'a mut Publishers,
     board: &'a Board,
     stop: &'a AtomicBool,
-    seg: RunSegmenter,
-    /// The rest stretch whose pose the odometry never delivered (waited for once only).
-    gave_up_on: Option<u64>,
+    seg: Segmentation,
     last_t: u64,
     last_beat: Option<Instant>,
     n: u64,
@@ -195,8 +202,7 @@ impl<'a> Feeder<'a> {
             pubs,
             board,
             stop,
-            seg: RunSegmenter::new(runs.clone(), ids.0, ids.1),
-            gave_up_on: None,
+            seg: Segmentation::new(runs.clone(), ids.0, ids.1),
             last_t: 0,
             last_beat: None,
             n: 0,
@@ -214,23 +220,13 @@ impl<'a> Feeder<'a> {
                 if board.take_end_request() {
                     self.seg.request_end();
                 }
-                if let Some(need) = self.seg.needs_pose(&s)
-                    && self.gave_up_on != Some(need)
-                    && board.declares(names::POSE.name)
-                {
-                    // the odometry has handled every sample before this one
+                if board.declares(names::POSE.name) {
+                    // until the odometry has handled every sample before this one
                     let through = self.last_t.saturating_sub(1);
-                    wait_for_pose(pubs, &mut self.seg, through, stop, |seg| seg.needs_pose(&s))?;
-                    if self.seg.needs_pose(&s).is_some() {
-                        tracing::warn!(
-                            rest_from_ns = need,
-                            "no pose from the odometry for the rest being judged: the run is not ended by it"
-                        );
-                        self.gave_up_on = Some(need);
-                    }
+                    wait_for_pose(pubs, &mut self.seg, through, stop, |seg| seg.waits_for(&s))?;
                 }
-                for d in self.seg.imu(&s) {
-                    control(pubs, board, &mut self.rep, d, s.t_ns)?;
+                for (d, key) in self.seg.imu(&s) {
+                    control(pubs, board, &mut self.rep, d, key)?;
                 }
                 pubs.imu.publish(s)?;
                 self.rep.imu += 1;
@@ -285,10 +281,10 @@ impl<'a> Feeder<'a> {
         read_poses(pubs, &mut self.seg)?;
         if board.declares(names::POSE.name) {
             let through = self.last_t.saturating_sub(1);
-            wait_for_pose(pubs, &mut self.seg, through, stop, RunSegmenter::needs_pose_at_end)?;
+            wait_for_pose(pubs, &mut self.seg, through, stop, Segmentation::waits_at_end)?;
         }
-        if let Some(d) = self.seg.finish(how, why) {
-            control(pubs, board, &mut self.rep, d, self.last_t.saturating_add(1))?;
+        if let Some((d, key)) = self.seg.finish(how, why, self.last_t) {
+            control(pubs, board, &mut self.rep, d, key)?;
         }
         // Nothing more comes: the stages need not wait for the source any longer.
         pubs.beat(u64::MAX)?;

@@ -7,8 +7,8 @@
 //! under their watermarks, in the replay engine exactly as in the runner):
 //!
 //! 1. the runs: with [`RunId::Segmented`] (what `piggyback replay` uses) the SDK's run
-//!    segmentation ([`crate::runs`]) decides them from the IMU samples and the poses the
-//!    pipeline publishes, exactly as the daemon's source does live — several runs in a
+//!    segmentation ([`crate::runs::Segmentation`]) decides them from the IMU samples and the
+//!    poses the pipeline publishes, exactly as the daemon's source does live — several runs in a
 //!    recording of a day, a run's events keyed by the sample they go before, end commands
 //!    recorded on the control stream honoured at their time. Otherwise one run frames the whole
 //!    input: `Run(Started)` at the time of the first input;
@@ -18,7 +18,7 @@
 //!    the stages, in pipeline order, take what may go of their queues; what a stage publishes
 //!    joins the queues of the stages after it that read that stream, keyed by its clock;
 //! 3. the open run's end just past the last input (`Ended`, `Aborted` when interrupted;
-//!    segmented: as [`crate::runs::RunSegmenter::finish`] decides); every queue drains; then
+//!    segmented: as [`crate::runs::Segmentation::finish`] decides); every queue drains; then
 //!    each stage's `stop`, what it publishes then reaching the stages after it first.
 //!
 //! Every published message is captured with the name of the stage that published it.
@@ -45,7 +45,7 @@ use piggyback_proto::shm::{FrameHeader, ImuSample, OutputHeader};
 use crate::driver::Driver;
 use crate::input::{self, Flow, Input, InputError, InputReport, ReadOptions};
 pub use crate::runs::RunRecord;
-use crate::runs::{END_COMMAND, InputEnd, RunDecision, RunSegmenter, SegmenterConfig};
+use crate::runs::{END_COMMAND, InputEnd, RunDecision, Segmentation, SegmenterConfig};
 use crate::schedule::{Control, Keyed, Merge};
 use crate::stage::{BoxError, Outputs, Published, RunKind, Stage, StageError};
 use piggyback_proto::names;
@@ -149,10 +149,10 @@ impl RunSpec {
         }
     }
 
-    fn segmenter(&self) -> Option<RunSegmenter> {
+    fn segmentation(&self) -> Option<Segmentation> {
         match &self.run_id {
             RunId::Segmented { store, robot, config } => {
-                Some(RunSegmenter::new(config.clone(), store, robot))
+                Some(Segmentation::new(config.clone(), store, robot))
             }
             _ => None,
         }
@@ -500,24 +500,26 @@ impl Pipeline {
     ) -> Result<ReplayOutput, ReplayError> {
         let mut opts = self.read_options();
         opts.gap_s = spec.gap_s;
-        let mut seg = spec.segmenter();
+        let mut seg = spec.segmentation();
         // End commands the daemon recorded (`/control`, reason `end command…`): each ends the
         // run open at its time, as it did live. Read ahead, so that where the recorder wrote
         // the event among the samples does not matter.
-        let mut commands: std::collections::VecDeque<u64> = std::collections::VecDeque::new();
-        if seg.is_some() && input::FileKind::of(path)? == input::FileKind::Mcap {
-            let recorded: Vec<pb::RunEvent> =
-                piggyback_recording::read_topic(path, names::CONTROL.mcap).unwrap_or_default();
-            let mut t: Vec<u64> = recorded
-                .iter()
-                .filter(|e| {
-                    e.reason.starts_with(END_COMMAND)
-                        && RunKind::from_pb(e.kind()).is_some_and(RunKind::is_end)
-                })
-                .map(|e| e.t_ns)
-                .collect();
-            t.sort_unstable();
-            commands.extend(t);
+        if let Some(sg) = seg.take() {
+            let mut t = Vec::new();
+            if input::FileKind::of(path)? == input::FileKind::Mcap {
+                let recorded: Vec<pb::RunEvent> =
+                    piggyback_recording::read_topic(path, names::CONTROL.mcap).unwrap_or_default();
+                t.extend(
+                    recorded
+                        .iter()
+                        .filter(|e| {
+                            e.reason.starts_with(END_COMMAND)
+                                && RunKind::from_pb(e.kind()).is_some_and(RunKind::is_end)
+                        })
+                        .map(|e| e.t_ns),
+                );
+            }
+            seg = Some(sg.with_recorded_commands(t));
         }
         self.begin();
         let mut out = Vec::new();
@@ -545,13 +547,15 @@ impl Pipeline {
                 };
                 match &input {
                     Input::Imu(s) => {
-                        while commands.front().is_some_and(|&c| c < s.t_ns) {
-                            if let Some(c) = commands.pop_front() {
-                                seg.request_end_after(c);
-                            }
+                        // every pose of the samples before this one has come (the stages
+                        // have taken all that may go): one still missing never comes
+                        if let Some(rest_from) = seg.waits_for(s)
+                            && self.produced.contains(&names::POSE.name)
+                        {
+                            seg.go_without(rest_from);
                         }
-                        for d in seg.imu(s) {
-                            self.decision(&d, s.t_ns, &mut runs, &mut out)?;
+                        for (d, key) in seg.imu(s) {
+                            self.decision(&d, key, &mut runs, &mut out)?;
                         }
                         let from = out.len();
                         self.feed(&input, &mut out)?;
@@ -586,17 +590,31 @@ impl Pipeline {
         progress(n);
         let (how, why) = InputEnd::of(report.interrupted, false, report.damaged.is_some());
         let end = match (seg.as_mut(), framed) {
-            (Some(seg), _) => seg.finish(how, why),
-            (None, Some(run_id)) => Some(RunDecision {
-                run_id,
-                kind: if how == InputEnd::Interrupted { RunKind::Aborted } else { RunKind::Ended },
-                t_ns: last_t,
-                reason: why.into(),
-            }),
+            (Some(seg), _) => {
+                if let Some(rest_from) = seg.waits_at_end()
+                    && self.produced.contains(&names::POSE.name)
+                {
+                    seg.go_without(rest_from);
+                }
+                seg.finish(how, why, last_t)
+            }
+            (None, Some(run_id)) => Some((
+                RunDecision {
+                    run_id,
+                    kind: if how == InputEnd::Interrupted {
+                        RunKind::Aborted
+                    } else {
+                        RunKind::Ended
+                    },
+                    t_ns: last_t,
+                    reason: why.into(),
+                },
+                last_t.saturating_add(1),
+            )),
             (None, None) => None,
         };
-        if let Some(d) = end {
-            self.decision(&d, last_t.saturating_add(1), &mut runs, &mut out)?;
+        if let Some((d, key)) = end {
+            self.decision(&d, key, &mut runs, &mut out)?;
         }
         self.finish(&mut out)?;
         Ok(ReplayOutput {

@@ -43,8 +43,9 @@
 //! carries the sample's own time (the sample belongs to the run); an end carries the previous
 //! sample's time (the sample does not). The decisions read poses only up to the start of the
 //! rest stretch they judge, which the odometry published long before (`dock_rest_s` earlier):
-//! live, the host waits for that pose if the odometry lags ([`RunSegmenter::needs_pose`]), so
-//! both hosts decide on the same data.
+//! the poses are an input that lags. Both hosts, the daemon's sources live and the replay
+//! engine, run the one [`Segmentation`] (the segmenter, the end commands, the keys of the
+//! events, the pose a decision waits for), so they decide on the same data.
 
 use piggyback_proto::shm::ImuSample;
 
@@ -674,6 +675,97 @@ impl RunSegmenter {
     }
 }
 
+/// The run segmentation as every host runs it: the [`RunSegmenter`] with the end commands it
+/// is given (live, from the fleet; replayed, the recorded ones at their time), fed the IMU
+/// samples and the odometry's poses, deciding the run events and the key each goes under. The
+/// daemon's sources (`piggyback_sources::play::Feeder`) host it live, the replay engine
+/// offline; they differ only in how the poses reach it.
+///
+/// The poses are an input that lags: a decision at sample `s` reads the pose at the start of
+/// the rest stretch it judges ([`Segmentation::waits_for`]), which the odometry published long
+/// before `s` (`dock_rest_s` earlier). A host hands it the poses it has and, while it waits,
+/// those that come, until the pose is there or the pose stream is complete through every sample
+/// handed on before `s` without it: then [`Segmentation::go_without`] and the decision goes
+/// without it, and is not waited for again. The replay engine has every earlier pose by then,
+/// so it never waits.
+#[derive(Debug, Clone)]
+pub struct Segmentation {
+    seg: RunSegmenter,
+    /// Recorded end commands not yet applied: the time each took effect, ascending.
+    commands: std::collections::VecDeque<u64>,
+    /// The rest stretch whose pose never came (waited for once only).
+    went_without: Option<u64>,
+}
+
+/// A run event decided, with the order key it goes under ([`crate::schedule`]).
+pub type KeyedDecision = (RunDecision, u64);
+
+impl Segmentation {
+    /// Runs named `<store>-<robot>-<unix seconds of the start>`.
+    pub fn new(cfg: SegmenterConfig, store: &str, robot: &str) -> Self {
+        Self {
+            seg: RunSegmenter::new(cfg, store, robot),
+            commands: std::collections::VecDeque::new(),
+            went_without: None,
+        }
+    }
+
+    /// With the end commands a recording holds (the times they took effect, any order): each
+    /// ends the run open at its time, as it did live.
+    pub fn with_recorded_commands(mut self, t_ns: impl IntoIterator<Item = u64>) -> Self {
+        let mut t: Vec<u64> = t_ns.into_iter().collect();
+        t.sort_unstable();
+        self.commands.extend(t);
+        self
+    }
+
+    /// An end command now: the open run ends at the next sample.
+    pub fn request_end(&mut self) {
+        self.seg.request_end();
+    }
+
+    /// A pose of the odometry's `pose` stream, in time order.
+    pub fn pose(&mut self, t_ns: u64, x: f64, y: f64) {
+        self.seg.pose(t_ns, x, y);
+    }
+
+    /// The pose time the decision at sample `s` waits for (`None`: it may go).
+    pub fn waits_for(&self, s: &ImuSample) -> Option<u64> {
+        self.seg.needs_pose(s).filter(|&n| self.went_without != Some(n))
+    }
+
+    /// At the end of the input: the pose time the last decision waits for.
+    pub fn waits_at_end(&self) -> Option<u64> {
+        self.seg.needs_pose_at_end().filter(|&n| self.went_without != Some(n))
+    }
+
+    /// The pose stream is complete through the samples before the one being decided and has
+    /// not brought the pose the decision waits for (`rest_from_ns`): it goes without it.
+    pub fn go_without(&mut self, rest_from_ns: u64) {
+        tracing::warn!(
+            rest_from_ns,
+            "no pose from the odometry for the rest being judged: the run is not ended by it"
+        );
+        self.went_without = Some(rest_from_ns);
+    }
+
+    /// Sample `s`, before it is handed on: the run events that go before it, keyed by it.
+    pub fn imu(&mut self, s: &ImuSample) -> Vec<KeyedDecision> {
+        while self.commands.front().is_some_and(|&c| c < s.t_ns) {
+            if let Some(c) = self.commands.pop_front() {
+                self.seg.request_end_after(c);
+            }
+        }
+        self.seg.imu(s).into_iter().map(|d| (d, s.t_ns)).collect()
+    }
+
+    /// The input ended after its last input at `last_t_ns`: the open run's end, keyed just
+    /// past it.
+    pub fn finish(&mut self, how: InputEnd, why: &str, last_t_ns: u64) -> Option<KeyedDecision> {
+        self.seg.finish(how, why).map(|d| (d, last_t_ns.saturating_add(1)))
+    }
+}
+
 #[cfg(test)]
 mod tests {
     #![allow(clippy::unwrap_used, clippy::expect_used)]
@@ -754,6 +846,66 @@ mod tests {
         let docked_after = (end.t_ns - rest_from) as f64 * 1e-9;
         assert!((29.9..31.0).contains(&docked_after), "{docked_after} s");
         assert!(s.seg.finish(InputEnd::Complete, "end of recording").is_none());
+    }
+
+    /// The host-side component: a decision waits for the pose at the start of the rest it
+    /// judges, which may come late (the poses lag); without it the run does not dock, and it is
+    /// not waited for again; a recorded end command ends the run at its time.
+    #[test]
+    fn the_segmentation_waits_for_the_lagging_pose_of_the_rest_it_judges() {
+        // moving 60 s out and 60 s back, then at rest; the poses walk along x at 10 Hz
+        let pose_x = |k: u64| {
+            let moving_s = (k.saturating_sub(250) as f64 * 0.02).min(120.0);
+            0.3 * if moving_s <= 60.0 { moving_s } else { 120.0 - moving_s }
+        };
+        let moving = |k: u64| (250..6250).contains(&k);
+        let run = |lag: u64, poses: bool, command_at: Option<u64>| {
+            let mut seg = Segmentation::new(SegmenterConfig::default(), "s", "r")
+                .with_recorded_commands(command_at.map(|k| sample(k, false).t_ns));
+            let (mut out, mut waited) = (Vec::new(), 0);
+            for k in 0..9000u64 {
+                let s = sample(k, moving(k));
+                // the poses of the samples up to `lag` before this one have come
+                if poses && k >= lag && (k - lag).is_multiple_of(5) {
+                    seg.pose(sample(k - lag, false).t_ns, pose_x(k - lag), 0.0);
+                }
+                if let Some(rest_from) = seg.waits_for(&s) {
+                    waited += 1;
+                    assert!(rest_from < s.t_ns);
+                    if !poses {
+                        seg.go_without(rest_from);
+                        assert_eq!(seg.waits_for(&s), None, "waited for once only");
+                    }
+                }
+                out.extend(seg.imu(&s).into_iter().map(|(d, key)| {
+                    assert_eq!(key, s.t_ns, "a decision is keyed by the sample it goes before");
+                    d
+                }));
+            }
+            let end = seg.finish(InputEnd::Complete, "end of recording", sample(8999, false).t_ns);
+            if let Some((d, key)) = end {
+                assert_eq!(key, sample(8999, false).t_ns + 1, "the end of the input: past it");
+                out.push(d);
+            }
+            (out.iter().map(|d| d.kind).collect::<Vec<_>>(), out, waited)
+        };
+        // poses 10 s late: the dock 30 s into the rest still finds the pose it needs
+        let (kinds, late, waited) = run(500, true, None);
+        assert_eq!(kinds, [RunKind::Started, RunKind::Docked], "{late:?}");
+        assert_eq!(waited, 0, "the pose of the rest's start came long before it was due");
+        let (_, on_time, _) = run(0, true, None);
+        assert_eq!(late, on_time, "how late the poses come does not change the decisions");
+        // no pose at all: the run is not ended as docked (the end of the input aborts it)
+        let (kinds, _, waited) = run(0, false, None);
+        assert_eq!(kinds, [RunKind::Started, RunKind::Aborted]);
+        assert!(waited >= 1);
+        // a recorded end command 5 s into the rest, at the start: the run ends there, docked,
+        // before the 30 s of rest would dock it
+        let (kinds, out, _) = run(0, true, Some(6700));
+        assert_eq!(kinds, [RunKind::Started, RunKind::Docked], "{out:?}");
+        assert!(out[1].t_ns < on_time[1].t_ns);
+        assert!(out[1].reason.starts_with(END_COMMAND), "{:?}", out[1]);
+        assert_eq!(out[1].t_ns, sample(6700, false).t_ns, "ended at the command's time");
     }
 
     #[test]

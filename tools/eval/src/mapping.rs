@@ -214,7 +214,6 @@ pub(crate) fn replay_error(
     EvalRunError::Mapping { path: path.to_path_buf(), label: label.to_string(), why: e.into() }
 }
 
-
 /// The stages of one row: its pose source (and loop closure), the capture trigger (no images
 /// stored) and the mapping stage.
 pub(crate) fn row_stages(
