@@ -307,7 +307,7 @@ pub fn warnings(cfg: &Config) -> Vec<Problem> {
     let live = matches!(cfg.source.kind, SourceKind::Http | SourceKind::Zenoh | SourceKind::Iio);
     let mut out = Vec::new();
     for (i, st) in cfg.stages.iter().enumerate() {
-        if !live || !st.enabled || st.kind != "mapping" {
+        if !live || !st.enabled || st.kind != piggyback_stages::MAPPING {
             continue;
         }
         let cam = st.config.get("camera").and_then(toml::Value::as_table);
@@ -369,7 +369,7 @@ fn landmark_warnings(cfg: &Config) -> Vec<Problem> {
         }
         for key in ["names", "depth"] {
             let mine = text(lm, key);
-            for (j, m) in on(cfg, "mapping") {
+            for (j, m) in on(cfg, piggyback_stages::MAPPING) {
                 let theirs = text(Some(&m.config), key);
                 if theirs != mine {
                     out.push(Problem {

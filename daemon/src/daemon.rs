@@ -177,7 +177,7 @@ fn claim_bus(prefix: &str) -> anyhow::Result<std::fs::File> {
 /// extrinsic and the intrinsics, as `piggyback calibrate` writes it), as a `CameraInfo` for the
 /// recording; `None` without one.
 fn configured_camera(cfg: &Config) -> Option<piggyback_proto::pb::CameraInfo> {
-    let st = cfg.stages.iter().find(|s| s.enabled && s.kind == "mapping")?;
+    let st = cfg.stages.iter().find(|s| s.enabled && s.kind == crate::stages::MAPPING)?;
     let cam: piggyback_mapping::config::CameraConfig =
         st.config.get("camera")?.clone().try_into().ok()?;
     let (t, q, i) = (cam.base_t_optical_m?, cam.base_q_optical_xyzw?, cam.intrinsics?);

@@ -603,7 +603,7 @@ fn odometry_config(
 ) -> anyhow::Result<piggyback_rae_odometry::config::OdometryConfig> {
     let cfg = load_config(path)?;
     let name = path.map_or(config::BUILTIN_NAME.to_string(), |p| p.display().to_string());
-    let Some(section) = cfg.stages.iter().find(|s| s.kind == "rae-odometry") else {
+    let Some(section) = cfg.stages.iter().find(|s| s.kind == stages::ODOMETRY) else {
         anyhow::bail!("{name}: no [[stages]] of kind \"rae-odometry\"");
     };
     // a relative `model` is relative to the working directory, like every path of the config
@@ -627,7 +627,7 @@ fn mapping_configs(
             .with_context(|| format!("{name}: stages.{}.config", s.name))?,
         None => Default::default(),
     };
-    let mapping = match section("mapping") {
+    let mapping = match section(stages::MAPPING) {
         Some(s) => piggyback_mapping::config::MappingConfig::from_toml(&s.config)
             .with_context(|| format!("{name}: stages.{}.config", s.name))?,
         None => Default::default(),
@@ -801,7 +801,7 @@ fn real_main(cli: Cli) -> anyhow::Result<u8> {
                 let name = config
                     .as_deref()
                     .map_or(config::BUILTIN_NAME.to_string(), |p| p.display().to_string());
-                let sm = match daemon.stages.iter().find(|s| s.kind == "store-map") {
+                let sm = match daemon.stages.iter().find(|s| s.kind == stages::STORE_MAP) {
                     Some(s) => piggyback_store_map::stage::StoreMapConfig::from_toml(&s.config)
                         .with_context(|| format!("{name}: stages.{}.config", s.name))?,
                     None => {

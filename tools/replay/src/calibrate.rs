@@ -169,7 +169,7 @@ pub fn calibrate(
     let up = up.normalize();
     // the odometry on the recording: its mount estimate
     let mut odo = cfg.clone();
-    odo.stages.retain(|s| s.kind == "rae-odometry" && s.enabled);
+    odo.stages.retain(|s| s.kind == piggyback_stages::ODOMETRY && s.enabled);
     anyhow::ensure!(!odo.stages.is_empty(), "the config has no enabled rae-odometry stage");
     let reference = reference_axis(&odo, &up)?;
     // the estimate from as little driving as its jackknife takes (two 20 s batches): the
@@ -278,7 +278,9 @@ pub fn write_into(text: &str, file: &Path, camera: toml_edit::Table) -> anyhow::
         )?;
     let mapping = stages
         .iter_mut()
-        .find(|t| t.get("kind").and_then(toml_edit::Item::as_str) == Some("mapping"))
+        .find(|t| {
+            t.get("kind").and_then(toml_edit::Item::as_str) == Some(piggyback_stages::MAPPING)
+        })
         .with_context(|| {
             format!("{}: no [[stages]] of kind \"mapping\": add it first", file.display())
         })?;
