@@ -57,6 +57,17 @@ pub struct StoreMapRun {
     /// How far the run's items are off the store map's after the refit, m.
     #[serde(default)]
     pub run_sigma_m: f64,
+    /// The scale that takes the run's map best onto the true places (Umeyama with scale over
+    /// the items of one true place; > 1: the map is too small, the odometry's metres short).
+    #[serde(default)]
+    pub run_scale: f64,
+    /// The same of the store map after the run, and its mean item error after that best
+    /// similarity fit: the error that is left when the store's frame and scale are taken out,
+    /// m. Fusion takes out what differs from run to run; a scale all runs share stays.
+    #[serde(default)]
+    pub store_scale: f64,
+    #[serde(default)]
+    pub store_error_similar_m: f64,
 }
 
 /// The whole sequence.
@@ -72,17 +83,20 @@ impl StoreMapReport {
     /// The per-run table and the totals, Markdown.
     pub fn table_text(&self) -> String {
         let mut s = String::from(
-            "| run | day | aligned | run σ [m] | run map error [m] | store map error [m] | store items | dropped | moved: right / reported / truly moved | missing: right / reported | removed |\n|---|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|\n",
+            "| run | day | aligned | run σ [m] | run map error [m] | run map scale | store map error [m] | store map scale, error after the best similarity fit [m] | store items | dropped | moved: right / reported / truly moved | missing: right / reported | removed |\n|---|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n",
         );
         for r in &self.runs {
             s += &format!(
-                "| {} | {} | {} | {:.2} | {:.2} | {:.2} | {} | {} | {} / {} / {} | {} / {} | {} |\n",
+                "| {} | {} | {} | {:.2} | {:.2} | {:.3} | {:.2} | {:.3}, {:.2} | {} | {} | {} / {} / {} | {} / {} | {} |\n",
                 r.recording,
                 r.day.map_or("–".into(), |d| d.to_string()),
                 if r.aligned { "yes" } else { "kept apart" },
                 r.run_sigma_m,
                 r.run_error_m,
+                r.run_scale,
                 r.store_error_m,
+                r.store_scale,
+                r.store_error_similar_m,
                 r.store_items,
                 r.dropped,
                 r.moved_right,
@@ -145,6 +159,30 @@ fn mean_error<'a>(
         })
         .collect();
     if e.is_empty() { f64::NAN } else { e.iter().sum::<f64>() / e.len() as f64 }
+}
+
+/// The similarity (rotation, translation, scale) that takes `items` (name, x, y) best onto
+/// their one true place (Umeyama, `piggyback_proto::geometry`): its scale, and the items' mean
+/// distance from their places after it, m. NaN with fewer than three items matched.
+fn similar_fit<'a>(
+    items: impl Iterator<Item = (&'a str, f64, f64)>,
+    truth: &[(String, [f64; 2])],
+) -> (f64, f64) {
+    use nalgebra::Vector2;
+    let (est, tru): (Vec<Vector2<f64>>, Vec<Vector2<f64>>) = items
+        .filter_map(|(n, x, y)| {
+            let t = truth.iter().find(|t| t.0 == n)?;
+            Some((Vector2::new(x, y), Vector2::new(t.1[0], t.1[1])))
+        })
+        .unzip();
+    if est.len() < 3 {
+        return (f64::NAN, f64::NAN);
+    }
+    let Ok(sim) = piggyback_proto::geometry::umeyama(&est, &tru, true) else {
+        return (f64::NAN, f64::NAN);
+    };
+    let e = est.iter().zip(&tru).map(|(p, t)| (sim.apply(p) - t).norm()).sum::<f64>();
+    (sim.scale, e / est.len() as f64)
 }
 
 /// The store-map stage's inputs of one run, in the order its pipeline published them: stream,
@@ -328,6 +366,10 @@ pub fn eval_store_map(
         if let Some(m) = last_store {
             last = Some((m.clone(), crate::mapping::true_products(path)?));
         }
+        let store_fit = last_store.map_or((f64::NAN, f64::NAN), |m| {
+            let present = m.items.iter().filter(|i| i.status != "missing");
+            similar_fit(present.map(|i| (i.name.as_str(), i.x, i.y)), &truth)
+        });
         report.runs.push(StoreMapRun {
             recording: path
                 .file_name()
@@ -347,6 +389,11 @@ pub fn eval_store_map(
                     &truth,
                 )
             }),
+            run_scale: run_map.map_or(f64::NAN, |m| {
+                similar_fit(m.items.iter().map(|i| (i.name.as_str(), i.x, i.y)), &truth).0
+            }),
+            store_scale: store_fit.0,
+            store_error_similar_m: store_fit.1,
             store_items: last_store.map_or(0, |m| m.items.len()),
             moved_reported: moved.len(),
             moved_right: moved.intersection(&moved_truth).count(),
@@ -369,4 +416,37 @@ pub fn eval_store_map(
         })?;
     }
     Ok(report)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A map 10 % too small, turned and shifted, is the truth after its best similarity: the
+    /// scale that takes it there is 1/0.9, and nothing is left; a name with no true place and
+    /// too few matches give nothing.
+    #[test]
+    fn the_best_similarity_fit_finds_the_scale_a_map_lacks() {
+        let truth: Products = (0..12)
+            .map(|i| (format!("p{i}"), [f64::from(i % 4) * 3.0, f64::from(i / 4) * 2.5]))
+            .collect();
+        let (c, s) = (0.3f64.cos(), 0.3f64.sin());
+        let names: Vec<String> = truth.iter().map(|t| t.0.clone()).collect();
+        let map: Vec<(&str, f64, f64)> = truth
+            .iter()
+            .zip(&names)
+            .map(|((_, [x, y]), n)| {
+                let (x, y) = (0.9 * x, 0.9 * y);
+                (n.as_str(), c * x - s * y + 1.0, s * x + c * y - 2.0)
+            })
+            .chain([("not stocked", 50.0, 50.0)])
+            .collect();
+        let (scale, err) = similar_fit(map.iter().copied(), &truth);
+        assert!((scale - 1.0 / 0.9).abs() < 1e-9, "{scale}");
+        assert!(err < 1e-9, "{err}");
+        // the rigid error of the same map is not nothing
+        assert!(mean_error(map.iter().copied(), &truth) > 0.5);
+        let (scale, err) = similar_fit(map[..2].iter().copied(), &truth);
+        assert!(scale.is_nan() && err.is_nan());
+    }
 }
