@@ -893,9 +893,15 @@ fn store_map_export_writes_geojson_csv_and_a_picture() {
     );
     piggyback_store_map::persist::Maps::open(&file).unwrap().put(&m).unwrap();
     let out = dir.path().join("exports");
+    // the store's aisles: the two shelf lines, their fronts at x = 0
+    let aisles = dir.path().join("aisles.csv");
+    std::fs::write(&aisles, "aisle,front_x,front_y,back_x,back_y\nA1,0,2,10,2\nA2,0,5,10,5\n")
+        .unwrap();
     let o = Command::new(BIN)
         .args(["store-map", "export", "--file"])
         .arg(&file)
+        .arg("--aisles")
+        .arg(&aisles)
         .arg("--out")
         .arg(&out)
         .output()
@@ -911,8 +917,10 @@ fn store_map_export_writes_geojson_csv_and_a_picture() {
     assert_eq!(f[0]["geometry"]["coordinates"], serde_json::json!([1.0, 2.0]));
     let csv = std::fs::read_to_string(out.join("store-12.csv")).unwrap();
     assert_eq!(csv.lines().count(), 13, "{csv}");
-    assert!(csv.starts_with("name,x_m,y_m,spread_m,status,"), "{csv}");
-    assert!(csv.contains("\n\"oat milk, barista\",1.000,2.000,"), "quoted: {csv}");
+    assert!(csv.starts_with("name,sku,aisle,aisle_m,x_m,y_m,spread_m,status,"), "{csv}");
+    assert!(csv.contains("\n\"oat milk, barista\",,A1,1.00,1.000,2.000,"), "quoted: {csv}");
+    assert!(csv.contains("\nproduct 7,,A2,2.50,2.500,5.000,"), "{csv}");
+    assert_eq!(f[7]["properties"]["aisle"], "A2");
     let png = std::fs::read(out.join("store-12.png")).unwrap();
     assert_eq!(&png[1..4], b"PNG");
     // no such file, no such store: bad input (4), named
@@ -937,4 +945,18 @@ fn store_map_export_writes_geojson_csv_and_a_picture() {
     ]);
     assert_eq!(code, Some(4), "{err}");
     assert!(err.contains("no store map of store \"store-13\" (it has: store-12)"), "{err}");
+    // an aisles file without the columns: bad input, the file and the fix named
+    std::fs::write(&aisles, "name,x,y\n").unwrap();
+    let (code, err) = run(&[
+        "store-map",
+        "export",
+        "--file",
+        file.to_str().unwrap(),
+        "--aisles",
+        aisles.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert_eq!(code, Some(4), "{err}");
+    assert!(err.contains("aisles.csv") && err.contains("it needs aisle,front_x"), "{err}");
 }

@@ -348,6 +348,10 @@ enum StoreMapCmd {
         /// The store-map stage's file (its `path`).
         #[arg(long, value_name = "FILE")]
         file: Option<PathBuf>,
+        /// The store's aisles (a CSV aisle,front_x,front_y,back_x,back_y): each item in its
+        /// aisle, so far from the front (a store map from a stage with `aisles` has them already).
+        #[arg(long, value_name = "FILE")]
+        aisles: Option<PathBuf>,
         #[command(flatten)]
         fleet: FleetClientArgs,
         /// How long to wait for the fleet's answers, ms (without --file).
@@ -1067,9 +1071,25 @@ fn real_main(cli: Cli) -> anyhow::Result<u8> {
             // nothing matched: 1, as grep; no robot answered at all: 4 (the error above)
             Ok(if matches.is_empty() { exit::FAILURE } else { exit::OK })
         }
-        Cmd::StoreMap(StoreMapCmd::Export { ref file, ref fleet, timeout_ms, ref out }) => {
+        Cmd::StoreMap(StoreMapCmd::Export {
+            ref file,
+            ref aisles,
+            ref fleet,
+            timeout_ms,
+            ref out,
+        }) => {
             init_tool_logging();
-            let maps: Vec<(String, piggyback_proto::pb::StoreMap)> = match file {
+            let aisles = match aisles {
+                Some(a) => match piggyback_store_map::aisles::Aisles::from_csv(a) {
+                    Ok(a) => Some(a),
+                    Err(e) => {
+                        eprintln!("store-map export: {e}");
+                        return Ok(exit::BAD_INPUT);
+                    }
+                },
+                None => None,
+            };
+            let mut maps: Vec<(String, piggyback_proto::pb::StoreMap)> = match file {
                 Some(f) => {
                     if !f.exists() {
                         eprintln!(
@@ -1112,6 +1132,11 @@ fn real_main(cli: Cli) -> anyhow::Result<u8> {
                         .collect()
                 }
             };
+            if let Some(a) = &aisles {
+                for (_, m) in &mut maps {
+                    piggyback_store_map::stage::locate_items(m, a);
+                }
+            }
             std::fs::create_dir_all(out)
                 .with_context(|| format!("store-map export: cannot create {}", out.display()))?;
             for (stem, m) in &maps {

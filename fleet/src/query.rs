@@ -58,13 +58,23 @@ pub struct StoreMapFacts {
     pub status: String,
     /// The run clock's ns when it was last seen.
     pub last_seen_ns: u64,
+    /// Its aisle (the store's aisles file) and its distance from the aisle's front, m; empty:
+    /// no aisles, or near none.
+    pub aisle: String,
+    pub aisle_m: f64,
 }
 
 impl StoreMapFacts {
-    /// "confirmed, seen in 5 of 7 runs, last 2026-12-24T03:10:00Z".
+    /// "confirmed, aisle 3, 1.2 m from the front, seen in 5 of 7 runs, last
+    /// 2026-12-24T03:10:00Z" (the aisle where the store has an aisles file).
     pub fn text(&self) -> String {
+        let aisle = if self.aisle.is_empty() {
+            String::new()
+        } else {
+            format!("aisle {}, {:.1} m from the front, ", self.aisle, self.aisle_m)
+        };
         format!(
-            "store map: {}, seen in {} of {} runs, last {}",
+            "store map: {}, {aisle}seen in {} of {} runs, last {}",
             self.status,
             self.runs_seen,
             self.runs,
@@ -154,6 +164,8 @@ pub fn query(
                     runs: map.runs,
                     status: it.status.clone(),
                     last_seen_ns: it.last_seen_ns,
+                    aisle: it.aisle.clone(),
+                    aisle_m: it.aisle_m,
                 }),
             });
         }
@@ -616,4 +628,30 @@ pub fn monitor_table(robots: &[RobotView]) -> String {
         ));
     }
     s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_store_maps_answer_says_the_aisle_where_the_store_has_aisles() {
+        let mut f = StoreMapFacts {
+            runs_seen: 5,
+            runs: 7,
+            status: "confirmed".into(),
+            last_seen_ns: 1_798_000_000_000_000_000,
+            aisle: "3".into(),
+            aisle_m: 1.234,
+        };
+        assert_eq!(
+            f.text(),
+            "store map: confirmed, aisle 3, 1.2 m from the front, seen in 5 of 7 runs, last 2026-12-23T04:26:40Z"
+        );
+        f.aisle.clear();
+        assert_eq!(
+            f.text(),
+            "store map: confirmed, seen in 5 of 7 runs, last 2026-12-23T04:26:40Z"
+        );
+    }
 }

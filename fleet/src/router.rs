@@ -73,6 +73,10 @@ pub struct RouterConfig {
     /// Role store, with `store_map`: the store's product catalog (CSV `sku,name,aliases`).
     #[serde(default)]
     pub catalog: Option<PathBuf>,
+    /// Role store, with `store_map`: the store's aisles (CSV
+    /// `aisle,front_x,front_y,back_x,back_y`), so the shared map says each item's aisle.
+    #[serde(default)]
+    pub aisles: Option<PathBuf>,
 }
 
 /// Common name of a robot's certificate.
@@ -218,9 +222,9 @@ pub fn zenoh_config(cfg: &RouterConfig) -> anyhow::Result<Value> {
                     "`store` and `robots` are for role = \"store\"; the fleet router lists `stores`"
                 );
             }
-            if cfg.store_map.is_some() || cfg.catalog.is_some() {
+            if cfg.store_map.is_some() || cfg.catalog.is_some() || cfg.aisles.is_some() {
                 anyhow::bail!(
-                    "`store_map` and `catalog` are for role = \"store\": a store's router keeps its store's map"
+                    "`store_map`, `catalog` and `aisles` are for role = \"store\": a store's router keeps its store's map"
                 );
             }
             for s in &cfg.stores {
@@ -332,6 +336,7 @@ pub fn run(cfg: &RouterConfig, stop: &std::sync::atomic::AtomicBool) -> anyhow::
                 store: store.clone(),
                 path: path.clone(),
                 catalog: cfg.catalog.clone(),
+                aisles: cfg.aisles.clone(),
             },
         )?),
         _ => None,

@@ -26,12 +26,13 @@ use zenoh::Wait;
 /// The key chunk the shared map is published under, in place of a robot's.
 pub const ROUTER_CHUNK: &str = "router";
 
-/// `[store_map]`-less settings: the file, and the store's catalog (optional).
+/// `[store_map]`-less settings: the file, and the store's catalog and aisles (optional).
 #[derive(Debug, Clone)]
 pub struct SharedConfig {
     pub store: String,
     pub path: PathBuf,
     pub catalog: Option<PathBuf>,
+    pub aisles: Option<PathBuf>,
 }
 
 /// Keeps the handles alive (subscribers, queryable, the merging thread).
@@ -60,13 +61,13 @@ pub fn serve(session: &zenoh::Session, cfg: &SharedConfig) -> anyhow::Result<Sha
         store: cfg.store.clone(),
         path: cfg.path.clone(),
         catalog: cfg.catalog.clone().unwrap_or_default(),
+        aisles: cfg.aisles.clone().unwrap_or_default(),
         ..StoreMapConfig::default()
     };
     let stage = StoreMapStage::new(stage_cfg)
         .map_err(|e| anyhow::anyhow!("router: the store's shared map: {e}"))?;
-    let latest: Arc<Mutex<Option<pb::StoreMap>>> = Arc::new(Mutex::new(
-        Some(piggyback_store_map::stage::map_pb(stage.map())).filter(|m| m.runs > 0),
-    ));
+    let latest: Arc<Mutex<Option<pb::StoreMap>>> =
+        Arc::new(Mutex::new(Some(stage.message()).filter(|m| m.runs > 0)));
     let mut h = Harness::new(Box::new(stage))
         .map_err(|e| anyhow::anyhow!("router: the store's shared map: {e}"))?;
     let (tx, rx) = mpsc::channel::<(&'static Stream, u64, Vec<u8>)>();

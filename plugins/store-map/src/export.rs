@@ -11,8 +11,11 @@ use piggyback_proto::pb;
 use serde_json::{Value, json};
 
 /// The CSV's columns, in order.
-pub const CSV_COLUMNS: [&str; 11] = [
+pub const CSV_COLUMNS: [&str; 14] = [
     "name",
+    "sku",
+    "aisle",
+    "aisle_m",
     "x_m",
     "y_m",
     "spread_m",
@@ -36,6 +39,9 @@ pub fn geojson(m: &pb::StoreMap) -> Value {
                 "geometry": { "type": "Point", "coordinates": [i.x, i.y] },
                 "properties": {
                     "name": i.name,
+                    "sku": i.sku,
+                    "aisle": i.aisle,
+                    "aisle_m": i.aisle_m,
                     "status": i.status,
                     "spread_m": i.spread_m,
                     "runs_seen": i.runs_seen,
@@ -67,6 +73,9 @@ pub fn csv(m: &pb::StoreMap) -> Result<String, ::csv::Error> {
     for i in &m.items {
         w.write_record([
             i.name.clone(),
+            i.sku.clone(),
+            i.aisle.clone(),
+            if i.aisle.is_empty() { String::new() } else { format!("{:.2}", i.aisle_m) },
             format!("{:.3}", i.x),
             format!("{:.3}", i.y),
             format!("{:.3}", i.spread_m),
@@ -101,6 +110,8 @@ mod tests {
                     runs_seen: 3,
                     status: "confirmed".into(),
                     pictures: 12,
+                    aisle: "3".into(),
+                    aisle_m: 1.2,
                     ..Default::default()
                 },
                 pb::StoreMapItem {
@@ -122,6 +133,7 @@ mod tests {
         assert_eq!(f.len(), 2);
         assert_eq!(f[0]["geometry"]["coordinates"], json!([1.25, -2.5]));
         assert_eq!(f[0]["properties"]["name"], "oat milk, barista");
+        assert_eq!(f[0]["properties"]["aisle"], "3");
         assert_eq!(f[1]["properties"]["status"], "moved");
     }
 
@@ -133,6 +145,8 @@ mod tests {
         let rows: Vec<::csv::StringRecord> = r.records().map(Result::unwrap).collect();
         assert_eq!(rows.len(), 2);
         assert_eq!(&rows[0][0], "oat milk, barista");
-        assert_eq!((&rows[0][1], &rows[0][2], &rows[0][4]), ("1.250", "-2.500", "confirmed"));
+        assert_eq!((&rows[0][4], &rows[0][5], &rows[0][7]), ("1.250", "-2.500", "confirmed"));
+        assert_eq!((&rows[0][2], &rows[0][3]), ("3", "1.20"), "its aisle, so far from the front");
+        assert_eq!((&rows[1][2], &rows[1][3]), ("", ""), "near no aisle: none");
     }
 }

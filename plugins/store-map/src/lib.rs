@@ -7,10 +7,12 @@
 //! and publishes it (`store_map`, `store_changes`, on the fleet too, where `piggyback query`
 //! asks it); [`export`] writes it as GeoJSON and CSV.
 //!
-//! [`catalog`] grounds the names in a store's product list (SKUs). Each daemon keeps its own
+//! [`catalog`] grounds the names in a store's product list (SKUs); [`aisles`] says where an
+//! item is as the store says it (its aisle, and how far from the aisle's front). Each daemon keeps its own
 //! store map; a store's router keeps the one its robots share (`piggyback_fleet::shared`, the
 //! same stage).
 
+pub mod aisles;
 pub mod align;
 pub mod catalog;
 pub mod export;

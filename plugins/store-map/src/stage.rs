@@ -16,6 +16,7 @@
 //! path = ""                  # the redb file that keeps it ("": not kept, in memory only)
 //! catalog = ""               # the store's products, a CSV sku,name,aliases ("": none)
 //! catalog_min_score = 0.8    # a name this alike to a catalog entry's takes its name and SKU
+//! aisles = ""                # the store's aisles, a CSV aisle,front_x,front_y,back_x,back_y ("": none)
 //! [merge]
 //! moved_m = 1.0              # farther from its place: moved
 //! moved_sigmas = 2.5         # ...and farther than this many σ of the two places' difference
@@ -59,6 +60,9 @@ pub struct StoreMapConfig {
     pub catalog: PathBuf,
     /// A name at least this alike to a catalog entry's takes its name and SKU. Default 0.8.
     pub catalog_min_score: f64,
+    /// The store's aisles, a CSV ([`crate::aisles`]): each item is said to be in its aisle, so
+    /// far from the front; empty: none.
+    pub aisles: PathBuf,
     pub merge: StoreConfig,
 }
 
@@ -69,6 +73,7 @@ impl Default for StoreMapConfig {
             path: PathBuf::new(),
             catalog: PathBuf::new(),
             catalog_min_score: 0.8,
+            aisles: PathBuf::new(),
             merge: StoreConfig::default(),
         }
     }
@@ -79,7 +84,7 @@ impl Default for StoreMapConfig {
 #[non_exhaustive]
 pub enum StoreMapError {
     #[error(
-        "store-map config: {path}: {message} (keys: store, path, catalog, catalog_min_score, [merge], [merge.align]; see plugins/store-map/src/stage.rs)"
+        "store-map config: {path}: {message} (keys: store, path, catalog, catalog_min_score, aisles, [merge], [merge.align]; see plugins/store-map/src/stage.rs)"
     )]
     Toml { path: String, message: String },
     #[error("store-map config: {field} = {value}: expected {expected}")]
@@ -88,6 +93,8 @@ pub enum StoreMapError {
     Persist(#[from] crate::persist::PersistError),
     #[error(transparent)]
     Catalog(#[from] crate::catalog::CatalogError),
+    #[error(transparent)]
+    Aisles(#[from] crate::aisles::AislesError),
 }
 
 impl StoreMapConfig {
@@ -168,6 +175,7 @@ struct RunData {
 pub struct StoreMapStage {
     config: StoreMapConfig,
     catalog: Option<crate::catalog::Catalog>,
+    aisles: Option<crate::aisles::Aisles>,
     map: StoreMap,
     maps: Option<Maps>,
     runs: VecDeque<RunData>,
@@ -183,6 +191,9 @@ impl StoreMapStage {
         let catalog = (!config.catalog.as_os_str().is_empty())
             .then(|| crate::catalog::Catalog::from_csv(&config.catalog))
             .transpose()?;
+        let aisles = (!config.aisles.as_os_str().is_empty())
+            .then(|| crate::aisles::Aisles::from_csv(&config.aisles))
+            .transpose()?;
         let map = match &maps {
             Some(m) => m.get(&config.store)?.unwrap_or_else(|| StoreMap::new(&config.store)),
             None => StoreMap::new(&config.store),
@@ -194,7 +205,7 @@ impl StoreMapStage {
             kept = !config.path.as_os_str().is_empty(),
             "store map loaded"
         );
-        Ok(Self { config, catalog, map, maps, runs: VecDeque::new(), last_error: None })
+        Ok(Self { config, catalog, aisles, map, maps, runs: VecDeque::new(), last_error: None })
     }
 
     /// From the daemon's `[stages.config]` table.
@@ -205,6 +216,15 @@ impl StoreMapStage {
     /// The store's map now.
     pub fn map(&self) -> &StoreMap {
         &self.map
+    }
+
+    /// The store's map now, as its message (each item in its aisle, with the store's aisles).
+    pub fn message(&self) -> pb::StoreMap {
+        let mut m = map_pb(&self.map);
+        if let Some(a) = &self.aisles {
+            locate_items(&mut m, a);
+        }
+        m
     }
 
     fn run(&mut self, run_id: &str) -> &mut RunData {
@@ -284,7 +304,7 @@ impl StoreMapStage {
             self.last_error = Some(e.to_string());
         }
         out.publish(&names::STORE_CHANGES, m.t_ns, &changes_pb(&self.config.store, m.t_ns, &u))?;
-        out.publish(&names::STORE_MAP, m.t_ns, &map_pb(&self.map))
+        out.publish(&names::STORE_MAP, m.t_ns, &self.message())
     }
 }
 
@@ -331,11 +351,23 @@ pub fn map_pb(m: &StoreMap) -> pb::StoreMap {
                 missed: i.missed,
                 pictures: i.pictures,
                 sku: i.sku.clone(),
+                aisle: String::new(),
+                aisle_m: 0.0,
             })
             .collect(),
         runs: m.runs,
         kept_apart: m.kept_apart,
         catalog: m.catalog,
+    }
+}
+
+/// Each item of `m` in its aisle of `aisles`, with its distance from the aisle's front (none
+/// where it is near no aisle).
+pub fn locate_items(m: &mut pb::StoreMap, aisles: &crate::aisles::Aisles) {
+    for i in &mut m.items {
+        let at = aisles.locate(i.x, i.y);
+        i.aisle = at.as_ref().map_or_else(String::new, |l| l.aisle.clone());
+        i.aisle_m = at.map_or(0.0, |l| l.from_front_m);
     }
 }
 

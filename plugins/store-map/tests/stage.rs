@@ -177,3 +177,39 @@ fn a_catalog_names_the_items_with_its_skus_and_one_product_is_one_item() {
     let e = StoreMapStage::new(bad).err().unwrap().to_string();
     assert!(e.contains("no-such.csv"), "{e}");
 }
+
+#[test]
+fn with_the_stores_aisles_each_item_is_said_to_be_in_its_aisle_so_far_from_the_front() {
+    let d = tempfile::tempdir().unwrap();
+    let aisles = d.path().join("aisles.csv");
+    // the three shelf lines, their fronts at x = 0; the third aisle only reaches 0.02 m
+    std::fs::write(
+        &aisles,
+        "aisle,front_x,front_y,back_x,back_y,reach_m\n1,0,2,16,2,\n2,0,5,16,5,\n3,0,8,16,8,0.02\n",
+    )
+    .unwrap();
+    let cfg = StoreMapConfig { store: "store-12".into(), aisles, ..Default::default() };
+    let mut h = Harness::new(Box::new(StoreMapStage::new(cfg).unwrap())).unwrap();
+    let out = feed(&mut h, "r1", &map("r1", true, 0.0));
+    let sm: pb::StoreMap = out[1].decode().unwrap();
+    assert_eq!(sm.items.len(), 30);
+    for i in &sm.items {
+        let k: usize = i.name.trim_start_matches("product ").parse().unwrap();
+        let off_line = 0.05 * ((k * 7 % 5) as f64 - 2.0);
+        if k / 10 == 2 && off_line.abs() > 0.02 {
+            assert_eq!(i.aisle, "", "{}: beyond aisle 3's reach", i.name);
+            continue;
+        }
+        assert_eq!(i.aisle, (k / 10 + 1).to_string(), "{}", i.name);
+        assert!(
+            (i.aisle_m - (1.0 + 1.5 * (k % 10) as f64)).abs() < 1e-9,
+            "{}: {}",
+            i.name,
+            i.aisle_m
+        );
+    }
+    // an aisles file that cannot be read stops the stage's start, naming the file
+    let bad = StoreMapConfig { aisles: d.path().join("no-such.csv"), ..Default::default() };
+    let e = StoreMapStage::new(bad).err().unwrap().to_string();
+    assert!(e.contains("aisles") && e.contains("no-such.csv"), "{e}");
+}
