@@ -202,8 +202,27 @@ fn access_control_matrix_through_a_fleet_router_and_two_store_routers() {
         })
         .wait()
         .unwrap();
-    // routers and the links between them learn the declarations
-    std::thread::sleep(Duration::from_secs(3));
+    // routers and the links between them learn the declarations: on a loaded machine a fixed
+    // 3 s was not always enough (the fleet monitor missed robot 1's first put), so each robot
+    // puts a warm-up until both monitors see it (for up to 60 s), and the real puts follow
+    let until = Instant::now() + Duration::from_secs(60);
+    for (s, key) in [
+        (&a1, "piggyback/store-a/robot-1/pose"),
+        (&a2, "piggyback/store-a/robot-2/map"),
+        (&b1, "piggyback/store-b/robot-1/pose"),
+    ] {
+        let seen = |w: &Seen| w.lock().unwrap().iter().any(|(k, p)| k == key && p == "warm-up");
+        while !(seen(&seen_fleet) && (key.contains("store-b") || seen(&seen_store_a)))
+            && Instant::now() < until
+        {
+            put(s, key, "warm-up");
+            std::thread::sleep(Duration::from_millis(200));
+        }
+    }
+    std::thread::sleep(Duration::from_secs(1));
+    for w in [&seen_fleet, &seen_store_a] {
+        w.lock().unwrap().retain(|(_, p)| p != "warm-up");
+    }
 
     put(&a1, "piggyback/store-a/robot-1/pose", "a1 own");
     put(&a1, "piggyback/store-b/robot-1/pose", "a1 as b1");

@@ -68,6 +68,10 @@ pub struct StoreMapRun {
     pub store_scale: f64,
     #[serde(default)]
     pub store_error_similar_m: f64,
+    /// With the store's aisles (the config's store-map `aisles`): of the store map's items with
+    /// one true place in an aisle, those whose aisle is their true place's, and all of them.
+    #[serde(default)]
+    pub aisle_right: (usize, usize),
 }
 
 /// The whole sequence.
@@ -83,11 +87,11 @@ impl StoreMapReport {
     /// The per-run table and the totals, Markdown.
     pub fn table_text(&self) -> String {
         let mut s = String::from(
-            "| run | day | aligned | run σ [m] | run map error [m] | run map scale | store map error [m] | store map scale, error after the best similarity fit [m] | store items | dropped | moved: right / reported / truly moved | missing: right / reported | removed |\n|---|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n",
+            "| run | day | aligned | run σ [m] | run map error [m] | run map scale | store map error [m] | store map scale, error after the best similarity fit [m] | items in their aisle | store items | dropped | moved: right / reported / truly moved | missing: right / reported | removed |\n|---|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n",
         );
         for r in &self.runs {
             s += &format!(
-                "| {} | {} | {} | {:.2} | {:.2} | {:.3} | {:.2} | {:.3}, {:.2} | {} | {} | {} / {} / {} | {} / {} | {} |\n",
+                "| {} | {} | {} | {:.2} | {:.2} | {:.3} | {:.2} | {:.3}, {:.2} | {} | {} | {} | {} / {} / {} | {} / {} | {} |\n",
                 r.recording,
                 r.day.map_or("–".into(), |d| d.to_string()),
                 if r.aligned { "yes" } else { "kept apart" },
@@ -97,6 +101,11 @@ impl StoreMapReport {
                 r.store_error_m,
                 r.store_scale,
                 r.store_error_similar_m,
+                if r.aisle_right.1 == 0 {
+                    "–".to_string()
+                } else {
+                    format!("{} / {}", r.aisle_right.0, r.aisle_right.1)
+                },
                 r.store_items,
                 r.dropped,
                 r.moved_right,
@@ -183,6 +192,23 @@ fn similar_fit<'a>(
     };
     let e = est.iter().zip(&tru).map(|(p, t)| (sim.apply(p) - t).norm()).sum::<f64>();
     (sim.scale, e / est.len() as f64)
+}
+
+/// Of `m`'s items (not missing) whose name has one true place that is in an aisle: those the
+/// store map puts in that aisle, and all of them.
+fn aisle_share(
+    m: &pb::StoreMap,
+    truth: &[(String, [f64; 2])],
+    aisles: &piggyback_store_map::aisles::Aisles,
+) -> (usize, usize) {
+    let mut n = (0, 0);
+    for i in m.items.iter().filter(|i| i.status != "missing") {
+        let Some(t) = truth.iter().find(|t| t.0 == i.name) else { continue };
+        let Some(true_aisle) = aisles.locate(t.1[0], t.1[1]) else { continue };
+        n.1 += 1;
+        n.0 += usize::from(i.aisle == true_aisle.aisle);
+    }
+    n
 }
 
 /// The store-map stage's inputs of one run, in the order its pipeline published them: stream,
@@ -293,6 +319,11 @@ pub fn eval_store_map(
         None => dir.path().join("store-map.redb"),
     };
     let store = StoreMapConfig { path: file, ..store.clone() };
+    // the store's aisles, to score the aisle the store map says each item is in
+    let aisles = (!store.aisles.as_os_str().is_empty())
+        .then(|| piggyback_store_map::aisles::Aisles::from_csv(&store.aisles))
+        .transpose()
+        .map_err(|e| EvalRunError::Dump { path: store.aisles.clone(), why: e.to_string() })?;
     // the last store map and its day's true places
     let mut last: Option<(pb::StoreMap, Products)> = None;
     let mut report = StoreMapReport::default();
@@ -366,6 +397,10 @@ pub fn eval_store_map(
         if let Some(m) = last_store {
             last = Some((m.clone(), crate::mapping::true_products(path)?));
         }
+        let aisle_right = match (&aisles, last_store) {
+            (Some(a), Some(m)) => aisle_share(m, &truth, a),
+            _ => (0, 0),
+        };
         let store_fit = last_store.map_or((f64::NAN, f64::NAN), |m| {
             let present = m.items.iter().filter(|i| i.status != "missing");
             similar_fit(present.map(|i| (i.name.as_str(), i.x, i.y)), &truth)
@@ -394,6 +429,7 @@ pub fn eval_store_map(
             }),
             store_scale: store_fit.0,
             store_error_similar_m: store_fit.1,
+            aisle_right,
             store_items: last_store.map_or(0, |m| m.items.len()),
             moved_reported: moved.len(),
             moved_right: moved.intersection(&moved_truth).count(),

@@ -104,6 +104,12 @@ pub struct SimulateArgs {
     /// with --batch K + count − 1). Alone (no -o, no --batch): only the catalog.
     #[arg(long, value_name = "FILE")]
     pub catalog: Option<PathBuf>,
+    /// Also write the store's aisles (CSV `aisle,front_x,front_y,back_x,back_y`, the store-map
+    /// stage's `aisles`): one per shelf face with products, its line 0.5 m out from the face,
+    /// its front the end nearer the dock, in the frame of the runs' maps (the dock's). Alone (no
+    /// -o, no --batch): only the aisles.
+    #[arg(long, value_name = "FILE")]
+    pub aisles: Option<PathBuf>,
     /// Also draw the floor plan, products and path into this PNG.
     #[arg(long, value_name = "PATH.png")]
     pub plot: Option<PathBuf>,
@@ -158,6 +164,7 @@ impl SimulateArgs {
             seed: 0,
             day: None,
             catalog: None,
+            aisles: None,
             minutes: None,
             runs: 1,
             dock_rest_between: 60.0,
@@ -227,6 +234,16 @@ pub fn run(args: &SimulateArgs) -> Result<(), SimError> {
         let last =
             args.day.unwrap_or(0) + if args.batch { args.count.max(1) as u32 - 1 } else { 0 };
         write_catalog(&store, last, path)?;
+        if !args.batch && args.output.is_none() && args.aisles.is_none() {
+            return Ok(());
+        }
+    }
+    if let Some(path) = &args.aisles {
+        let spec = args.store.as_deref().unwrap_or("small-shop");
+        if args.batch && spec == "any" {
+            return Err(SimError::Args("--aisles needs one --store (not any)".into()));
+        }
+        write_aisles(&Store::resolve(spec, args.seed)?, path)?;
         if !args.batch && args.output.is_none() {
             return Ok(());
         }
@@ -455,6 +472,59 @@ fn write_catalog(store: &Store, last: u32, path: &Path) -> Result<(), SimError> 
     Ok(())
 }
 
+/// How far out from its shelf face an aisle's line is written (`--aisles`), m: the middle of
+/// where a shopper stands to look at the face.
+const AISLE_OFFSET_M: f64 = 0.5;
+
+/// The aisles of `store` (see `--aisles`): one per face of a shelf, counter or island that has
+/// products, named `<kind> <index> <face>` ("shelf 3 north"), in the dock's frame (the frame a
+/// run's map and the store map are in: x forward from the dock, y to its left).
+fn write_aisles(store: &Store, path: &Path) -> Result<(), SimError> {
+    let (c, s) = (store.dock.yaw.cos(), store.dock.yaw.sin());
+    // the plan's point in the dock's frame
+    let in_dock = |p: nalgebra::Point2<f64>| {
+        let (dx, dy) = (p.x - store.dock.x, p.y - store.dock.y);
+        (c * dx + s * dy, -s * dx + c * dy)
+    };
+    let io = |source: std::io::Error| SimError::Io {
+        path: path.to_path_buf(),
+        action: "write the aisles",
+        source,
+    };
+    let mut w = csv::Writer::from_path(path).map_err(|e| io(e.into()))?;
+    w.write_record(["aisle", "front_x", "front_y", "back_x", "back_y"])
+        .map_err(|e| io(e.into()))?;
+    let mut n = 0;
+    for (i, o) in store.obstacles.iter().enumerate() {
+        for face in crate::store::Face::ALL {
+            if !store.products.iter().any(|p| p.obstacle == i && p.face == face) {
+                continue;
+            }
+            let (a, d, len) = o.face_line(face);
+            let out = face.normal() * AISLE_OFFSET_M;
+            let (mut front, mut back) = (in_dock(a + out), in_dock(a + d * len + out));
+            if front.0.hypot(front.1) > back.0.hypot(back.1) {
+                std::mem::swap(&mut front, &mut back);
+            }
+            let kind = format!("{:?}", o.kind).to_lowercase();
+            let face = format!("{face:?}").to_lowercase();
+            let f = |v: f64| format!("{v:.3}");
+            w.write_record([
+                format!("{kind} {} {face}", i + 1),
+                f(front.0),
+                f(front.1),
+                f(back.0),
+                f(back.1),
+            ])
+            .map_err(|e| io(e.into()))?;
+            n += 1;
+        }
+    }
+    w.flush().map_err(io)?;
+    tracing::info!(aisles = %path.display(), count = n, "aisles written");
+    Ok(())
+}
+
 fn batch_one(
     args: &SimulateArgs,
     dir: &Path,
@@ -498,6 +568,58 @@ mod tests {
     struct Cli {
         #[command(flatten)]
         args: SimulateArgs,
+    }
+
+    /// `--aisles`: one aisle per product face, each product 0.5 m from its face's aisle line
+    /// in the dock's frame (where the runs' maps put it), the front the end nearer the dock.
+    #[test]
+    fn the_aisles_run_along_the_faces_with_products_in_the_docks_frame() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("aisles.csv");
+        let c = Cli::try_parse_from(["simulate", "--store", "small-shop", "--aisles"])
+            .err()
+            .map(|_| ());
+        assert!(c.is_some(), "--aisles needs a file");
+        let c = Cli::try_parse_from([
+            "simulate",
+            "--store",
+            "small-shop",
+            "--aisles",
+            path.to_str().unwrap(),
+        ])
+        .unwrap();
+        run(&c.args).unwrap();
+        let mut r = csv::Reader::from_path(&path).unwrap();
+        assert_eq!(r.headers().unwrap(), vec!["aisle", "front_x", "front_y", "back_x", "back_y"]);
+        let rows: Vec<(String, [f64; 4])> = r
+            .records()
+            .map(|rec| {
+                let rec = rec.unwrap();
+                let v = |k: usize| rec[k].parse::<f64>().unwrap();
+                (rec[0].to_string(), [v(1), v(2), v(3), v(4)])
+            })
+            .collect();
+        let store = Store::resolve("small-shop", 0).unwrap();
+        let (co, si) = (store.dock.yaw.cos(), store.dock.yaw.sin());
+        let faces: std::collections::BTreeSet<(usize, String)> =
+            store.products.iter().map(|p| (p.obstacle, format!("{:?}", p.face))).collect();
+        assert_eq!(rows.len(), faces.len(), "one aisle per face with products");
+        for p in &store.products {
+            let (dx, dy) = (p.position.x - store.dock.x, p.position.y - store.dock.y);
+            let q = nalgebra::Vector2::new(co * dx + si * dy, -si * dx + co * dy);
+            let face = format!("{:?}", p.face).to_lowercase();
+            let (_, [fx, fy, bx, by]) = rows
+                .iter()
+                .find(|(n, _)| n.ends_with(&format!(" {} {face}", p.obstacle + 1)))
+                .unwrap_or_else(|| panic!("no aisle for {}", p.name));
+            let (f, b) = (nalgebra::Vector2::new(*fx, *fy), nalgebra::Vector2::new(*bx, *by));
+            assert!(f.norm() <= b.norm(), "the front is the end nearer the dock");
+            let d = b - f;
+            let t = ((q - f).dot(&d) / d.norm_squared()).clamp(0.0, 1.0);
+            let off = (f + d * t - q).norm();
+            // products stand a few millimetres proud of their face
+            assert!((off - AISLE_OFFSET_M).abs() < 0.01, "{}: {off} m off its aisle", p.name);
+        }
     }
 
     #[test]
