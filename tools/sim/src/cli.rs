@@ -472,20 +472,89 @@ fn write_catalog(store: &Store, last: u32, path: &Path) -> Result<(), SimError> 
     Ok(())
 }
 
-/// How far out from its shelf face an aisle's line is written (`--aisles`), m: the middle of
-/// where a shopper stands to look at the face.
+/// The widest floor between two facing shelf faces that is one aisle (`--aisles`), m.
+const AISLE_MAX_WIDTH_M: f64 = 3.0;
+
+/// How far out from a shelf face with no face across it its aisle's line is (`--aisles`), m:
+/// the middle of where a shopper stands to look at it.
 const AISLE_OFFSET_M: f64 = 0.5;
 
-/// The aisles of `store` (see `--aisles`): one per face of a shelf, counter or island that has
-/// products, named `<kind> <index> <face>` ("shelf 3 north"), in the dock's frame (the frame a
-/// run's map and the store map are in: x forward from the dock, y to its left).
+/// The aisles of `store` (see `--aisles`), in the dock's frame (the frame a run's map and the
+/// store map are in: x forward from the dock, y to its left). Two faces with products that face
+/// each other across at most [`AISLE_MAX_WIDTH_M`] of floor, along a stretch of both, are one
+/// aisle, its line midway between them over the two faces' length: `aisle 1`, `aisle 2`, …,
+/// numbered from the dock. A face with none across it is an aisle of its own, its line
+/// [`AISLE_OFFSET_M`] out: `<kind> <index> <face>` ("shelf 3 north", "counter 9 west"). Each
+/// aisle's front is its end nearer the dock.
 fn write_aisles(store: &Store, path: &Path) -> Result<(), SimError> {
+    use crate::store::Face;
+    use nalgebra::{Point2, Vector2};
     let (c, s) = (store.dock.yaw.cos(), store.dock.yaw.sin());
-    // the plan's point in the dock's frame
-    let in_dock = |p: nalgebra::Point2<f64>| {
+    let in_dock = |p: Point2<f64>| {
         let (dx, dy) = (p.x - store.dock.x, p.y - store.dock.y);
         (c * dx + s * dy, -s * dx + c * dy)
     };
+    // the faces with products: obstacle, face, the face's line (a, b), its outward normal
+    let mut faces: Vec<(usize, Face, Point2<f64>, Point2<f64>, Vector2<f64>)> = Vec::new();
+    for (i, o) in store.obstacles.iter().enumerate() {
+        for face in Face::ALL {
+            if store.products.iter().any(|p| p.obstacle == i && p.face == face) {
+                let (a, d, len) = o.face_line(face);
+                faces.push((i, face, a, a + d * len, face.normal()));
+            }
+        }
+    }
+    // (name or none for a numbered aisle, front, back, distance from the dock)
+    let mut out: Vec<(Option<String>, (f64, f64), (f64, f64))> = Vec::new();
+    let mut paired = vec![false; faces.len()];
+    for i in 0..faces.len() {
+        if paired[i] {
+            continue;
+        }
+        let (_, _, a, b, n) = faces[i];
+        // the nearest face across: opposite normal, in front of this one, overlapping along it
+        let across = (i + 1..faces.len())
+            .filter(|&j| !paired[j] && faces[j].4.dot(&n) < -0.99)
+            .filter_map(|j| {
+                let (_, _, c2, d2, _) = faces[j];
+                let gap = (c2 - a).dot(&n);
+                let t = b - a;
+                let (lo, hi) = ((c2 - a).dot(&t), (d2 - a).dot(&t));
+                let overlap = hi.max(lo).min(t.norm_squared()) - hi.min(lo).max(0.0);
+                (gap > 0.0 && gap <= AISLE_MAX_WIDTH_M && overlap > 0.0).then_some((gap, j))
+            })
+            .min_by(|x, y| x.0.total_cmp(&y.0));
+        let (name, p, q) = match across {
+            Some((gap, j)) => {
+                paired[j] = true;
+                // midway, over both faces' extent along the aisle
+                let t = (b - a).normalize();
+                let (c2, d2) = (faces[j].2, faces[j].3);
+                let along = [0.0, (b - a).norm(), (c2 - a).dot(&t), (d2 - a).dot(&t)];
+                let lo = along.iter().copied().fold(f64::INFINITY, f64::min);
+                let hi = along.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+                let mid = a + n * (gap / 2.0);
+                (None, mid + t * lo, mid + t * hi)
+            }
+            None => {
+                let (o, face) = (faces[i].0, faces[i].1);
+                let kind = format!("{:?}", store.obstacles[o].kind).to_lowercase();
+                let name = format!("{kind} {} {}", o + 1, format!("{face:?}").to_lowercase());
+                (Some(name), a + n * AISLE_OFFSET_M, b + n * AISLE_OFFSET_M)
+            }
+        };
+        let (mut front, mut back) = (in_dock(p), in_dock(q));
+        if front.0.hypot(front.1) > back.0.hypot(back.1) {
+            std::mem::swap(&mut front, &mut back);
+        }
+        out.push((name, front, back));
+    }
+    // the numbered aisles from the dock out (by their front end)
+    out.sort_by(|x, y| {
+        (x.0.is_some(), x.1.0.hypot(x.1.1))
+            .partial_cmp(&(y.0.is_some(), y.1.0.hypot(y.1.1)))
+            .unwrap_or(std::cmp::Ordering::Equal)
+    });
     let io = |source: std::io::Error| SimError::Io {
         path: path.to_path_buf(),
         action: "write the aisles",
@@ -494,34 +563,14 @@ fn write_aisles(store: &Store, path: &Path) -> Result<(), SimError> {
     let mut w = csv::Writer::from_path(path).map_err(|e| io(e.into()))?;
     w.write_record(["aisle", "front_x", "front_y", "back_x", "back_y"])
         .map_err(|e| io(e.into()))?;
-    let mut n = 0;
-    for (i, o) in store.obstacles.iter().enumerate() {
-        for face in crate::store::Face::ALL {
-            if !store.products.iter().any(|p| p.obstacle == i && p.face == face) {
-                continue;
-            }
-            let (a, d, len) = o.face_line(face);
-            let out = face.normal() * AISLE_OFFSET_M;
-            let (mut front, mut back) = (in_dock(a + out), in_dock(a + d * len + out));
-            if front.0.hypot(front.1) > back.0.hypot(back.1) {
-                std::mem::swap(&mut front, &mut back);
-            }
-            let kind = format!("{:?}", o.kind).to_lowercase();
-            let face = format!("{face:?}").to_lowercase();
-            let f = |v: f64| format!("{v:.3}");
-            w.write_record([
-                format!("{kind} {} {face}", i + 1),
-                f(front.0),
-                f(front.1),
-                f(back.0),
-                f(back.1),
-            ])
+    let f = |v: f64| format!("{v:.3}");
+    for (k, (name, front, back)) in out.iter().enumerate() {
+        let name = name.clone().unwrap_or_else(|| format!("aisle {}", k + 1));
+        w.write_record([name, f(front.0), f(front.1), f(back.0), f(back.1)])
             .map_err(|e| io(e.into()))?;
-            n += 1;
-        }
     }
     w.flush().map_err(io)?;
-    tracing::info!(aisles = %path.display(), count = n, "aisles written");
+    tracing::info!(aisles = %path.display(), count = out.len(), "aisles written");
     Ok(())
 }
 
@@ -570,55 +619,66 @@ mod tests {
         args: SimulateArgs,
     }
 
-    /// `--aisles`: one aisle per product face, each product 0.5 m from its face's aisle line
-    /// in the dock's frame (where the runs' maps put it), the front the end nearer the dock.
+    /// `--aisles`: every product is near an aisle's line in the dock's frame (where the runs'
+    /// maps put it) — midway across a numbered aisle between two faces, or 0.5 m out from a
+    /// face alone —, the front is the end nearer the dock, and facing shelves share an aisle.
     #[test]
-    fn the_aisles_run_along_the_faces_with_products_in_the_docks_frame() {
+    fn the_aisles_run_between_the_faces_with_products_in_the_docks_frame() {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("aisles.csv");
-        let c = Cli::try_parse_from(["simulate", "--store", "small-shop", "--aisles"])
-            .err()
-            .map(|_| ());
-        assert!(c.is_some(), "--aisles needs a file");
-        let c = Cli::try_parse_from([
-            "simulate",
-            "--store",
-            "small-shop",
-            "--aisles",
-            path.to_str().unwrap(),
-        ])
-        .unwrap();
-        run(&c.args).unwrap();
-        let mut r = csv::Reader::from_path(&path).unwrap();
-        assert_eq!(r.headers().unwrap(), vec!["aisle", "front_x", "front_y", "back_x", "back_y"]);
-        let rows: Vec<(String, [f64; 4])> = r
-            .records()
-            .map(|rec| {
-                let rec = rec.unwrap();
-                let v = |k: usize| rec[k].parse::<f64>().unwrap();
-                (rec[0].to_string(), [v(1), v(2), v(3), v(4)])
-            })
-            .collect();
-        let store = Store::resolve("small-shop", 0).unwrap();
-        let (co, si) = (store.dock.yaw.cos(), store.dock.yaw.sin());
-        let faces: std::collections::BTreeSet<(usize, String)> =
-            store.products.iter().map(|p| (p.obstacle, format!("{:?}", p.face))).collect();
-        assert_eq!(rows.len(), faces.len(), "one aisle per face with products");
-        for p in &store.products {
-            let (dx, dy) = (p.position.x - store.dock.x, p.position.y - store.dock.y);
-            let q = nalgebra::Vector2::new(co * dx + si * dy, -si * dx + co * dy);
-            let face = format!("{:?}", p.face).to_lowercase();
-            let (_, [fx, fy, bx, by]) = rows
-                .iter()
-                .find(|(n, _)| n.ends_with(&format!(" {} {face}", p.obstacle + 1)))
-                .unwrap_or_else(|| panic!("no aisle for {}", p.name));
-            let (f, b) = (nalgebra::Vector2::new(*fx, *fy), nalgebra::Vector2::new(*bx, *by));
-            assert!(f.norm() <= b.norm(), "the front is the end nearer the dock");
-            let d = b - f;
-            let t = ((q - f).dot(&d) / d.norm_squared()).clamp(0.0, 1.0);
-            let off = (f + d * t - q).norm();
-            // products stand a few millimetres proud of their face
-            assert!((off - AISLE_OFFSET_M).abs() < 0.01, "{}: {off} m off its aisle", p.name);
+        assert!(Cli::try_parse_from(["simulate", "--aisles"]).is_err(), "--aisles needs a file");
+        for store_name in ["small-shop", "parallel-aisles"] {
+            let c = Cli::try_parse_from([
+                "simulate",
+                "--store",
+                store_name,
+                "--aisles",
+                path.to_str().unwrap(),
+            ])
+            .unwrap();
+            run(&c.args).unwrap();
+            let mut r = csv::Reader::from_path(&path).unwrap();
+            assert_eq!(
+                r.headers().unwrap(),
+                vec!["aisle", "front_x", "front_y", "back_x", "back_y"]
+            );
+            let rows: Vec<(String, [f64; 4])> = r
+                .records()
+                .map(|rec| {
+                    let rec = rec.unwrap();
+                    let v = |k: usize| rec[k].parse::<f64>().unwrap();
+                    (rec[0].to_string(), [v(1), v(2), v(3), v(4)])
+                })
+                .collect();
+            assert!(
+                rows.iter().any(|r| r.0 == "aisle 1"),
+                "{store_name}: facing shelves share an aisle"
+            );
+            let store = Store::resolve(store_name, 0).unwrap();
+            let (co, si) = (store.dock.yaw.cos(), store.dock.yaw.sin());
+            for (name, [fx, fy, bx, by]) in &rows {
+                assert!(
+                    fx.hypot(*fy) <= bx.hypot(*by) + 1e-9,
+                    "{name}: its front is nearer the dock"
+                );
+            }
+            for p in &store.products {
+                let (dx, dy) = (p.position.x - store.dock.x, p.position.y - store.dock.y);
+                let q = nalgebra::Vector2::new(co * dx + si * dy, -si * dx + co * dy);
+                let off = rows
+                    .iter()
+                    .map(|(_, [fx, fy, bx, by])| {
+                        let (f, b) =
+                            (nalgebra::Vector2::new(*fx, *fy), nalgebra::Vector2::new(*bx, *by));
+                        let d = b - f;
+                        let t = ((q - f).dot(&d) / d.norm_squared()).clamp(0.0, 1.0);
+                        (f + d * t - q).norm()
+                    })
+                    .fold(f64::INFINITY, f64::min);
+                // products stand a few millimetres proud of their face
+                let most = (AISLE_MAX_WIDTH_M / 2.0).max(AISLE_OFFSET_M) + 0.01;
+                assert!(off <= most, "{store_name}: {} is {off} m from every aisle", p.name);
+            }
         }
     }
 
