@@ -495,7 +495,8 @@ fn write_aisles(store: &Store, path: &Path) -> Result<(), SimError> {
         (c * dx + s * dy, -s * dx + c * dy)
     };
     // the faces with products: obstacle, face, the face's line (a, b), its outward normal
-    let mut faces: Vec<(usize, Face, Point2<f64>, Point2<f64>, Vector2<f64>)> = Vec::new();
+    type FaceLine = (usize, Face, Point2<f64>, Point2<f64>, Vector2<f64>);
+    let mut faces: Vec<FaceLine> = Vec::new();
     for (i, o) in store.obstacles.iter().enumerate() {
         for face in Face::ALL {
             if store.products.iter().any(|p| p.obstacle == i && p.face == face) {
@@ -504,8 +505,9 @@ fn write_aisles(store: &Store, path: &Path) -> Result<(), SimError> {
             }
         }
     }
-    // (name or none for a numbered aisle, front, back, distance from the dock)
-    let mut out: Vec<(Option<String>, (f64, f64), (f64, f64))> = Vec::new();
+    // name (none: a numbered aisle), front, back
+    type AisleLine = (Option<String>, (f64, f64), (f64, f64));
+    let mut out: Vec<AisleLine> = Vec::new();
     let mut paired = vec![false; faces.len()];
     for i in 0..faces.len() {
         if paired[i] {
