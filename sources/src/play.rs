@@ -8,9 +8,9 @@
 //! the source timestamps, or as fast as the consumers take them (`max`: the bus blocks rather
 //! than drops, see `piggyback_sdk::bus`). The runs in it are decided by the SDK's run
 //! segmentation (`piggyback_sdk::runs::Segmentation`, the same component `replay` runs): each
-//! sample goes through it before it is published, the run events it decides are published on the control
-//! stream before the sample (keyed by it: `piggyback_sdk::schedule`), and the live poses of the odometry are read back from the bus for
-//! the dock decisions (waiting, when the odometry lags, for the pose a decision needs or for
+//! sample goes through it before it is published, the run events it decides are published on
+//! the control stream before the sample (keyed by it: `piggyback_sdk::schedule`), and the live
+//! poses of the odometry are read back from the bus for the dock decisions (waiting, when the odometry lags, for the pose a decision needs or for
 //! the odometry's watermark to say it has handled every earlier sample without one: on data,
 //! as replay decides, never on a clock). An end
 //! command (`…/cmd/end`, through the board) ends the open run at the next sample. The run ids
