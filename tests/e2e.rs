@@ -888,7 +888,7 @@ fn store_map_export_writes_geojson_csv_and_a_picture() {
         .collect();
     let caps = [(0.0, 0.0)];
     m.update(
-        &RunInput { run_id: "r1", t_ns: 7, items: &items, captures: &caps },
+        &RunInput { run_id: "r1", t_ns: 7, items: &items, captures: &caps, aisles: None },
         &StoreConfig::default(),
     );
     piggyback_store_map::persist::Maps::open(&file).unwrap().put(&m).unwrap();

@@ -285,7 +285,13 @@ impl StoreMapStage {
         } else {
             items
         };
-        let run = RunInput { run_id: &m.run_id, t_ns: m.t_ns, items: &items, captures: &captures };
+        let run = RunInput {
+            run_id: &m.run_id,
+            t_ns: m.t_ns,
+            items: &items,
+            captures: &captures,
+            aisles: self.aisles.as_ref(),
+        };
         self.map.catalog = self.catalog.is_some();
         let u = self.map.update(&run, &self.config.merge);
         tracing::info!(

@@ -14,7 +14,8 @@
 //!   true ones, 31 of 34; `piggyback eval --store-map`);
 //! * **new**: a run item whose name the store does not have (not associated otherwise);
 //! * **missing**: a store item not associated whose place the run's pictures covered (a capture
-//!   within [`StoreConfig::coverage_m`] of it) in [`StoreConfig::missing_after`] runs in a row —
+//!   within [`StoreConfig::coverage_m`] of it, and in its aisle where the store has aisles and
+//!   both are in one: [`crate::aisles`]) in [`StoreConfig::missing_after`] runs in a row —
 //!   once it is *established*: seen in two runs, moved, or seen in at least
 //!   [`StoreConfig::min_pictures`] pictures of its run. An item that is not (one run saw it in
 //!   one or two pictures) is more likely a box the captioner misnamed than a product taken away:
@@ -222,6 +223,9 @@ pub struct RunInput<'a> {
     pub items: &'a [RunItem],
     /// Where its pictures were taken (its frame), m.
     pub captures: &'a [(f64, f64)],
+    /// The store's aisles, if it has them: a capture covers a place only in the place's aisle
+    /// (a shelf between them hides it), where both are in one.
+    pub aisles: Option<&'a crate::aisles::Aisles>,
 }
 
 /// What changed, per item.
@@ -455,12 +459,23 @@ impl StoreMap {
         // not seen: missed where covered (by the captures placed with the run's refitted motion)
         let refitted = self.fused.last().map_or(m, |f| f.motion);
         let caps: Vec<(f64, f64)> = run.captures.iter().map(|c| refitted.apply(c.0, c.1)).collect();
+        // with the store's aisles, a capture covers only its own aisle's places
+        let aisle = |x: f64, y: f64| run.aisles.and_then(|a| a.locate(x, y)).map(|l| l.aisle);
+        let cap_aisles: Vec<Option<String>> = caps.iter().map(|c| aisle(c.0, c.1)).collect();
         let mut drop = vec![false; self.items.len()];
         for (s, it) in self.items.iter_mut().enumerate() {
             if store_of[s].is_some() {
                 continue;
             }
-            if !caps.iter().any(|c| (c.0 - it.x).hypot(c.1 - it.y) <= cfg.coverage_m) {
+            let item_aisle = aisle(it.x, it.y);
+            let covers = |(c, ca): (&(f64, f64), &Option<String>)| {
+                (c.0 - it.x).hypot(c.1 - it.y) <= cfg.coverage_m
+                    && match (&item_aisle, ca) {
+                        (Some(a), Some(b)) => a == b,
+                        _ => true,
+                    }
+            };
+            if !caps.iter().zip(&cap_aisles).any(covers) {
                 continue;
             }
             it.missed += 1;

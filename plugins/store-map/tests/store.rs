@@ -110,7 +110,10 @@ fn a_run_of_another_store_is_kept_apart() {
     let mut store = StoreMap::new("s");
     let cfg = StoreConfig::default();
     let (items, caps) = run_of(&p, Rigid2::IDENTITY, 0.05, 1, 0);
-    store.update(&RunInput { run_id: "a", t_ns: 1, items: &items, captures: &caps }, &cfg);
+    store.update(
+        &RunInput { run_id: "a", t_ns: 1, items: &items, captures: &caps, aisles: None },
+        &cfg,
+    );
     // the same products, stocked elsewhere: shuffled places
     let mut other = p.clone();
     let n = other.len();
@@ -122,7 +125,10 @@ fn a_run_of_another_store_is_kept_apart() {
     }
     let (items, caps) = run_of(&other, Rigid2::IDENTITY, 0.05, 2, 0);
     let before = store.clone();
-    let u = store.update(&RunInput { run_id: "b", t_ns: 2, items: &items, captures: &caps }, &cfg);
+    let u = store.update(
+        &RunInput { run_id: "b", t_ns: 2, items: &items, captures: &caps, aisles: None },
+        &cfg,
+    );
     assert!(u.alignment.is_none(), "{u:?}");
     assert!(u.reason.contains("kept apart"), "{}", u.reason);
     assert!(u.changes.is_empty());
@@ -160,7 +166,13 @@ fn the_store_maps_error_falls_as_runs_come() {
         let m = Rigid2 { yaw: f64::to_radians(yaw), tx, ty };
         let (items, caps) = run_of(&p, m, 0.25, 100 + k, 9);
         let u = store.update(
-            &RunInput { run_id: &format!("r{k}"), t_ns: k, items: &items, captures: &caps },
+            &RunInput {
+                run_id: &format!("r{k}"),
+                t_ns: k,
+                items: &items,
+                captures: &caps,
+                aisles: None,
+            },
             &cfg,
         );
         assert!(u.alignment.is_some(), "run {k}: {}", u.reason);
@@ -189,14 +201,20 @@ fn moved_missing_and_new_products_are_reported() {
     // day 1, twice: every product confirmed
     for (id, k) in [("r1", 1), ("r1b", 11)] {
         let (items, caps) = run(&p, k);
-        store.update(&RunInput { run_id: id, t_ns: k, items: &items, captures: &caps }, &cfg);
+        store.update(
+            &RunInput { run_id: id, t_ns: k, items: &items, captures: &caps, aisles: None },
+            &cfg,
+        );
     }
     // day 2: product 3 moved 2.6 m along its shelf, product 20 gone, "oat milk" new
     p[3].1 += 2.6;
     let gone = p.remove(20);
     p.push(("oat milk".into(), 5.0, 4.0));
     let (items, caps) = run(&p, 2);
-    let u = store.update(&RunInput { run_id: "r2", t_ns: 2, items: &items, captures: &caps }, &cfg);
+    let u = store.update(
+        &RunInput { run_id: "r2", t_ns: 2, items: &items, captures: &caps, aisles: None },
+        &cfg,
+    );
     let kinds = |k: Status| u.changes.iter().filter(move |c| c.kind == k).map(|c| c.name.clone());
     assert_eq!(kinds(Status::Moved).collect::<Vec<_>>(), ["product 3"]);
     assert_eq!(kinds(Status::New).collect::<Vec<_>>(), ["oat milk"]);
@@ -205,7 +223,10 @@ fn moved_missing_and_new_products_are_reported() {
     let moved = u.changes.iter().find(|c| c.kind == Status::Moved).unwrap();
     assert!((moved.distance_m - 2.6).abs() < 0.3, "{moved:?}");
     let (items, caps) = run(&p, 3);
-    let u = store.update(&RunInput { run_id: "r3", t_ns: 3, items: &items, captures: &caps }, &cfg);
+    let u = store.update(
+        &RunInput { run_id: "r3", t_ns: 3, items: &items, captures: &caps, aisles: None },
+        &cfg,
+    );
     let missing: Vec<&str> =
         u.changes.iter().filter(|c| c.kind == Status::Missing).map(|c| c.name.as_str()).collect();
     assert_eq!(missing, [gone.0.as_str()]);
@@ -222,7 +243,7 @@ fn the_store_map_survives_a_restart() {
     let mut store = StoreMap::new("store-12");
     let (items, caps) = run_of(&p, Rigid2::IDENTITY, 0.1, 5, 0);
     store.update(
-        &RunInput { run_id: "r1", t_ns: 7, items: &items, captures: &caps },
+        &RunInput { run_id: "r1", t_ns: 7, items: &items, captures: &caps, aisles: None },
         &StoreConfig::default(),
     );
     {
@@ -254,7 +275,8 @@ fn runs_of(runs: &[(usize, f64)]) -> StoreMap {
         let m = Rigid2 { yaw: yaw.to_radians(), tx, ty };
         let (items, caps) = run_of(&p, m, sigma, 200 + k as u64, 9);
         let id = format!("r{k}");
-        let run = RunInput { run_id: &id, t_ns: k as u64, items: &items, captures: &caps };
+        let run =
+            RunInput { run_id: &id, t_ns: k as u64, items: &items, captures: &caps, aisles: None };
         let u = store.update(&run, &cfg);
         assert!(u.alignment.is_some(), "run {k}: {}", u.reason);
     }
@@ -305,14 +327,19 @@ fn an_item_one_run_saw_in_one_picture_is_dropped_one_seen_in_many_goes_missing()
         pictures: 6,
         sku: String::new(),
     });
-    store.update(&RunInput { run_id: "r0", t_ns: 0, items: &items, captures: &caps }, &cfg);
+    store.update(
+        &RunInput { run_id: "r0", t_ns: 0, items: &items, captures: &caps, aisles: None },
+        &cfg,
+    );
     let mut dropped = 0;
     let mut missing = Vec::new();
     for k in 1..=2u64 {
         let (items, caps) = run_of(&p, Rigid2::IDENTITY, 0.1, 1 + k, 0);
         let id = format!("r{k}");
-        let u =
-            store.update(&RunInput { run_id: &id, t_ns: k, items: &items, captures: &caps }, &cfg);
+        let u = store.update(
+            &RunInput { run_id: &id, t_ns: k, items: &items, captures: &caps, aisles: None },
+            &cfg,
+        );
         dropped += u.dropped;
         missing
             .extend(u.changes.iter().filter(|c| c.kind == Status::Missing).map(|c| c.name.clone()));
@@ -321,4 +348,68 @@ fn an_item_one_run_saw_in_one_picture_is_dropped_one_seen_in_many_goes_missing()
     assert!(store.items.iter().all(|i| i.name != "tomato soup"));
     assert_eq!(missing, ["rye bread"]);
     assert_eq!(store.items.len(), p.len() + 1);
+}
+
+/// With the store's aisles, a capture covers only the places of its own aisle: a product
+/// behind the shelf of the aisle the robot drove (2.1 m away, within `coverage_m`) is not
+/// reported missing because the robot did not go down its aisle; without them it is.
+#[test]
+fn with_aisles_a_capture_does_not_cover_a_place_behind_a_shelf() {
+    let d = tempfile::tempdir().unwrap();
+    let file = d.path().join("aisles.csv");
+    std::fs::write(
+        &file,
+        "aisle,front_x,front_y,back_x,back_y,reach_m\nA,0,2.3,20,2.3,1.5\nB,0,5,20,5,1.5\n",
+    )
+    .unwrap();
+    let aisles = piggyback_store_map::aisles::Aisles::from_csv(&file).unwrap();
+    // aisle A's products at y = 1, aisle B's at y = 4.4 (the shelf between them)
+    let item = |name: String, x: f64, y: f64| RunItem {
+        name,
+        x,
+        y,
+        spread_m: 0.1,
+        pictures: 4,
+        sku: String::new(),
+    };
+    let a: Vec<RunItem> =
+        (0..12).map(|k| item(format!("a{k}"), 1.0 + 1.5 * k as f64, 1.0)).collect();
+    let b: Vec<RunItem> =
+        (0..12).map(|k| item(format!("b{k}"), 1.0 + 1.5 * k as f64, 4.4)).collect();
+    let lane = |y: f64| -> Vec<(f64, f64)> { (0..20).map(|x| (f64::from(x), y)).collect() };
+    let both: Vec<RunItem> = a.iter().chain(&b).cloned().collect();
+    let all_lanes: Vec<(f64, f64)> = lane(2.3).into_iter().chain(lane(5.0)).collect();
+    let cfg = StoreConfig::default();
+    for with in [None, Some(&aisles)] {
+        let mut store = StoreMap::new("s");
+        for k in 0..2 {
+            let run = RunInput {
+                run_id: &format!("r{k}"),
+                t_ns: k,
+                items: &both,
+                captures: &all_lanes,
+                aisles: with,
+            };
+            store.update(&run, &cfg);
+        }
+        // two runs down aisle A only: B's products are not seen
+        let only_a = lane(2.3);
+        let mut missing = 0;
+        for k in 2..4 {
+            let run = RunInput {
+                run_id: &format!("r{k}"),
+                t_ns: k,
+                items: &a,
+                captures: &only_a,
+                aisles: with,
+            };
+            let u = store.update(&run, &cfg);
+            missing += u.changes.iter().filter(|c| c.kind == Status::Missing).count();
+        }
+        if with.is_some() {
+            assert_eq!(missing, 0, "aisle B was not driven: nothing of it is missing");
+        } else {
+            assert_eq!(missing, b.len(), "without aisles, 2.1 m covers the place behind the shelf");
+        }
+    }
 }
