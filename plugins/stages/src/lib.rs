@@ -330,7 +330,15 @@ pub const KINDS: &[Kind] = &[
         name: STORE_MAP,
         about: "aligns each run's loop-closed map to its store's map by the products, fuses it and reports what changed (confirmed, moved, missing, new); keeps the store map in redb",
         check: |t| {
-            piggyback_store_map::stage::StoreMapConfig::from_toml(t)?;
+            // the catalog and the aisles are read (not kept) so a bad file is named here, as
+            // the stage's start would
+            let c = piggyback_store_map::stage::StoreMapConfig::from_toml(t)?;
+            if !c.catalog.as_os_str().is_empty() {
+                piggyback_store_map::catalog::Catalog::from_csv(&c.catalog)?;
+            }
+            if !c.aisles.as_os_str().is_empty() {
+                piggyback_store_map::aisles::Aisles::from_csv(&c.aisles)?;
+            }
             Ok(())
         },
         parse: Some(|t| {
@@ -603,6 +611,18 @@ mod tests {
         odometry.tune(&tune);
         let StageSpec::Odometry(o) = odometry else { panic!("not the odometry") };
         assert_eq!((o.ensemble.k, o.ensemble.angles_deg), (Some(3), None));
+    }
+
+    /// The store map's catalog and aisles files are read by the check, so `config check`
+    /// names a bad one as the stage's start would.
+    #[test]
+    fn the_store_maps_check_reads_its_catalog_and_aisles() {
+        for key in ["catalog", "aisles"] {
+            let t: toml::Table = format!("{key} = \"no-such-{key}.csv\"").parse().unwrap();
+            let e = check(STORE_MAP, &t).unwrap_err().to_string();
+            assert!(e.contains(&format!("no-such-{key}.csv")), "{e}");
+        }
+        assert!(check(STORE_MAP, &toml::Table::new()).is_ok());
     }
 
     /// A stage that cannot be built names itself, with its own error as the cause.
