@@ -4,7 +4,8 @@
 //!
 //! One table ([`KINDS`]): name, what it does, how to check its config *without side effects*
 //! (no model is loaded, no file written: `config check` and `run`'s start-up validation call
-//! only this), how to build it. A built-in stage runs the same whether `mode = "thread"` or
+//! only this), how to read its table into its typed settings ([`StageSpec`], which every host
+//! builds a stage from). A built-in stage runs the same whether `mode = "thread"` or
 //! `mode = "process"` (see `piggyback_sdk::runner`); kind `external` is a third-party
 //! executable the supervisor starts (`command`, `args`), speaking the same bus.
 //!
