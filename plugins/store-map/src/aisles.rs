@@ -56,13 +56,8 @@ impl Aisles {
     /// coordinates, two distinct ends, a positive reach.
     pub fn from_csv(path: &Path) -> Result<Self, AislesError> {
         let read = |why: String| AislesError::Read { path: path.to_path_buf(), why };
-        let mut r = csv::ReaderBuilder::new()
-            .trim(csv::Trim::All)
-            .flexible(true)
-            .from_path(path)
-            .map_err(|e| read(e.to_string()))?;
-        let headers = r.headers().map_err(|e| read(e.to_string()))?.clone();
-        let col = |name: &str| headers.iter().position(|h| h.eq_ignore_ascii_case(name));
+        let (mut r, headers) = crate::table::open(path).map_err(read)?;
+        let col = |name: &str| crate::table::column(&headers, name);
         let need = ["aisle", "front_x", "front_y", "back_x", "back_y"];
         let cols: Vec<usize> = need.iter().filter_map(|n| col(n)).collect();
         if cols.len() != need.len() {

@@ -55,13 +55,8 @@ impl Catalog {
     /// Reads `path` (see the module docs); every row checked: a SKU and a name, no SKU twice.
     pub fn from_csv(path: &Path) -> Result<Self, CatalogError> {
         let read = |why: String| CatalogError::Read { path: path.to_path_buf(), why };
-        let mut r = csv::ReaderBuilder::new()
-            .trim(csv::Trim::All)
-            .flexible(true)
-            .from_path(path)
-            .map_err(|e| read(e.to_string()))?;
-        let headers = r.headers().map_err(|e| read(e.to_string()))?.clone();
-        let col = |name: &str| headers.iter().position(|h| h.eq_ignore_ascii_case(name));
+        let (mut r, headers) = crate::table::open(path).map_err(read)?;
+        let col = |name: &str| crate::table::column(&headers, name);
         let (Some(sku_col), Some(name_col)) = (col("sku"), col("name")) else {
             return Err(read(format!(
                 "its header is {:?}: it needs sku and name",

@@ -19,6 +19,7 @@ pub mod export;
 pub mod persist;
 pub mod stage;
 pub mod store;
+mod table;
 
 pub use align::{AlignConfig, Alignment, NotAligned, Rigid2};
 pub use store::{Change, RunInput, RunItem, Status, StoreConfig, StoreItem, StoreMap, Update};
