@@ -105,9 +105,10 @@ pub struct SimulateArgs {
     #[arg(long, value_name = "FILE")]
     pub catalog: Option<PathBuf>,
     /// Also write the store's aisles (CSV `aisle,front_x,front_y,back_x,back_y`, the store-map
-    /// stage's `aisles`): one per shelf face with products, its line 0.5 m out from the face,
-    /// its front the end nearer the dock, in the frame of the runs' maps (the dock's). Alone (no
-    /// -o, no --batch): only the aisles.
+    /// stage's `aisles`), in the frame of the runs' maps (the store's own dock's): two faces with
+    /// products (on any day simulated) facing each other across at most 3 m are one numbered
+    /// aisle, a face alone its own; each aisle's front is its end nearer the dock. Alone (no -o,
+    /// no --batch): only the aisles.
     #[arg(long, value_name = "FILE")]
     pub aisles: Option<PathBuf>,
     /// Also draw the floor plan, products and path into this PNG.
@@ -225,25 +226,29 @@ impl SimulateArgs {
 
 /// Runs `piggyback simulate`.
 pub fn run(args: &SimulateArgs) -> Result<(), SimError> {
-    if let Some(path) = &args.catalog {
+    if args.catalog.is_some() || args.aisles.is_some() {
+        // the store's files: of the one store every run of this command simulates
         let spec = args.store.as_deref().unwrap_or("small-shop");
-        if args.batch && spec == "any" {
-            return Err(SimError::Args("--catalog needs one --store (not any)".into()));
+        if args.batch && (spec == "any" || spec == crate::store::PROCEDURAL_NAME) {
+            return Err(SimError::Args(format!(
+                "--catalog and --aisles need one --store for every run (not {spec}, which --batch draws per run)"
+            )));
+        }
+        if args.aisles.is_some() && args.dock_yaw_offset_deg.is_some() {
+            return Err(SimError::Args(
+                "--aisles are in the store's own dock's frame: leave out --dock-yaw-offset-deg"
+                    .into(),
+            ));
         }
         let store = Store::resolve(spec, args.seed)?;
         let last =
             args.day.unwrap_or(0) + if args.batch { args.count.max(1) as u32 - 1 } else { 0 };
-        write_catalog(&store, last, path)?;
-        if !args.batch && args.output.is_none() && args.aisles.is_none() {
-            return Ok(());
+        if let Some(path) = &args.catalog {
+            write_catalog(&store, last, path)?;
         }
-    }
-    if let Some(path) = &args.aisles {
-        let spec = args.store.as_deref().unwrap_or("small-shop");
-        if args.batch && spec == "any" {
-            return Err(SimError::Args("--aisles needs one --store (not any)".into()));
+        if let Some(path) = &args.aisles {
+            write_aisles(&store, last, path)?;
         }
-        write_aisles(&Store::resolve(spec, args.seed)?, path)?;
         if !args.batch && args.output.is_none() {
             return Ok(());
         }
@@ -443,17 +448,23 @@ pub fn run_batch(args: &SimulateArgs) -> Result<Vec<BatchEntry>, SimError> {
     }
 }
 
+/// Every product `store` stocks on days 0 through `last`, day by day (a product stocked on
+/// several days once per day).
+fn stocked_through(store: &Store, last: u32) -> impl Iterator<Item = crate::store::Product> + '_ {
+    (0..=last).flat_map(move |d| {
+        let mut s = store.clone();
+        s.apply_days(d);
+        s.products
+    })
+}
+
 /// The catalog of `store`'s products stocked on days 0 through `last` (see `--catalog`): SKU a
 /// hash of the name (the same product, the same SKU, in every catalog of the store).
 fn write_catalog(store: &Store, last: u32, path: &Path) -> Result<(), SimError> {
     let mut names: Vec<String> = Vec::new();
-    for d in 0..=last {
-        let mut s = store.clone();
-        s.apply_days(d);
-        for p in &s.products {
-            if !names.contains(&p.name) {
-                names.push(p.name.clone());
-            }
+    for p in stocked_through(store, last) {
+        if !names.contains(&p.name) {
+            names.push(p.name);
         }
     }
     let io = |source: std::io::Error| SimError::Io {
@@ -485,8 +496,9 @@ const AISLE_OFFSET_M: f64 = 0.5;
 /// aisle, its line midway between them over the two faces' length: `aisle 1`, `aisle 2`, …,
 /// numbered from the dock. A face with none across it is an aisle of its own, its line
 /// [`AISLE_OFFSET_M`] out: `<kind> <index> <face>` ("shelf 3 north", "counter 9 west"). Each
-/// aisle's front is its end nearer the dock.
-fn write_aisles(store: &Store, path: &Path) -> Result<(), SimError> {
+/// aisle's front is its end nearer the dock. A face has products if it has them on any of
+/// days 0 through `last`.
+fn write_aisles(store: &Store, last: u32, path: &Path) -> Result<(), SimError> {
     use crate::store::Face;
     use nalgebra::{Point2, Vector2};
     let (c, s) = (store.dock.yaw.cos(), store.dock.yaw.sin());
@@ -497,9 +509,11 @@ fn write_aisles(store: &Store, path: &Path) -> Result<(), SimError> {
     // the faces with products: obstacle, face, the face's line (a, b), its outward normal
     type FaceLine = (usize, Face, Point2<f64>, Point2<f64>, Vector2<f64>);
     let mut faces: Vec<FaceLine> = Vec::new();
+    let stocked: Vec<(usize, Face)> =
+        stocked_through(store, last).map(|p| (p.obstacle, p.face)).collect();
     for (i, o) in store.obstacles.iter().enumerate() {
         for face in Face::ALL {
-            if store.products.iter().any(|p| p.obstacle == i && p.face == face) {
+            if stocked.contains(&(i, face)) {
                 let (a, d, len) = o.face_line(face);
                 faces.push((i, face, a, a + d * len, face.normal()));
             }
