@@ -39,10 +39,10 @@ const MAX_REQUESTS: usize = 8;
 /// A client silent this long mid-request is dropped (for the head, and again for the body).
 const READ_TIMEOUT: Duration = Duration::from_secs(10);
 
-/// Stops the server thread when dropped.
 /// How long a stopping endpoint waits for the requests in flight to be answered.
 const STOP_GRACE: Duration = Duration::from_secs(2);
 
+/// Stops the server thread when dropped.
 struct Guard {
     stop: Option<tokio::sync::oneshot::Sender<()>>,
     thread: Option<std::thread::JoinHandle<()>>,

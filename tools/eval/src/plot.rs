@@ -58,13 +58,18 @@ pub fn plot_with_map(
     let items: Vec<Item> = map
         .map(|m| m.items.iter().map(|i| Item { name: i.name.clone(), x: i.x, y: i.y }).collect())
         .unwrap_or_default();
-    let true_items: Vec<Item> = products
+    let true_items = true_places(&items, products);
+    let pic = Picture { items: &items, true_items: &true_items, ..paths };
+    plot(&pic, path)
+}
+
+/// Of `products` (true places by normalised name), those of a name `items` has.
+fn true_places(items: &[Item], products: &[(String, [f64; 2])]) -> Vec<Item> {
+    products
         .iter()
         .filter(|(n, _)| items.iter().any(|i| &i.name == n))
         .map(|(n, xy)| Item { name: n.clone(), x: xy[0], y: xy[1] })
-        .collect();
-    let pic = Picture { items: &items, true_items: &true_items, ..paths };
-    plot(&pic, path)
+        .collect()
 }
 
 /// The odometry's path before the correction.
@@ -90,11 +95,7 @@ pub fn plot_store_map(
     let items: Vec<Item> =
         m.items.iter().map(|i| Item { name: i.name.clone(), x: i.x, y: i.y }).collect();
     let statuses: Vec<String> = m.items.iter().map(|i| i.status.clone()).collect();
-    let true_items: Vec<Item> = products
-        .iter()
-        .filter(|(n, _)| items.iter().any(|i| &i.name == n))
-        .map(|(n, xy)| Item { name: n.clone(), x: xy[0], y: xy[1] })
-        .collect();
+    let true_items = true_places(&items, products);
     let title = format!("store map of {}: {} items, {} runs", m.store, m.items.len(), m.runs);
     let pic = Picture {
         title,

@@ -157,17 +157,27 @@ fn store_day(path: &Path) -> Option<(u32, Vec<DayChange>)> {
     Some((day, changes))
 }
 
+/// `items` (name, x, y) whose name has one true place, each with that place.
+fn with_truth<'a>(
+    items: impl Iterator<Item = (&'a str, f64, f64)>,
+    truth: &[(String, [f64; 2])],
+) -> (Vec<nalgebra::Vector2<f64>>, Vec<nalgebra::Vector2<f64>>) {
+    items
+        .filter_map(|(n, x, y)| {
+            let t = truth.iter().find(|t| t.0 == n)?;
+            Some((nalgebra::Vector2::new(x, y), nalgebra::Vector2::new(t.1[0], t.1[1])))
+        })
+        .unzip()
+}
+
 /// Mean distance of `items` (name, x, y) from their one true place.
 fn mean_error<'a>(
     items: impl Iterator<Item = (&'a str, f64, f64)>,
     truth: &[(String, [f64; 2])],
 ) -> f64 {
-    let e: Vec<f64> = items
-        .filter_map(|(n, x, y)| {
-            truth.iter().find(|t| t.0 == n).map(|t| (t.1[0] - x).hypot(t.1[1] - y))
-        })
-        .collect();
-    if e.is_empty() { f64::NAN } else { e.iter().sum::<f64>() / e.len() as f64 }
+    let (est, tru) = with_truth(items, truth);
+    let e = est.iter().zip(&tru).map(|(p, t)| (p - t).norm()).sum::<f64>();
+    if est.is_empty() { f64::NAN } else { e / est.len() as f64 }
 }
 
 /// The similarity (rotation, translation, scale) that takes `items` (name, x, y) best onto
@@ -177,13 +187,7 @@ fn similar_fit<'a>(
     items: impl Iterator<Item = (&'a str, f64, f64)>,
     truth: &[(String, [f64; 2])],
 ) -> (f64, f64) {
-    use nalgebra::Vector2;
-    let (est, tru): (Vec<Vector2<f64>>, Vec<Vector2<f64>>) = items
-        .filter_map(|(n, x, y)| {
-            let t = truth.iter().find(|t| t.0 == n)?;
-            Some((Vector2::new(x, y), Vector2::new(t.1[0], t.1[1])))
-        })
-        .unzip();
+    let (est, tru) = with_truth(items, truth);
     if est.len() < 3 {
         return (f64::NAN, f64::NAN);
     }
