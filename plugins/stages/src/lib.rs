@@ -2,10 +2,10 @@
 //! section that names one ([`StageSection`]), and `piggyback-stage`, the executable a supervisor
 //! runs a stage process from (`src/bin/piggyback-stage.rs`, [`process_main`]).
 //!
-//! One table ([`KINDS`]): name, what it does, how to check its config *without side effects*
-//! (no model is loaded, no file written: `config check` and `run`'s start-up validation call
-//! only this), how to read its table into its typed settings ([`StageSpec`], which every host
-//! builds a stage from). A built-in stage runs the same whether `mode = "thread"` or
+//! One table ([`KINDS`]): name, what it does, how to read its table into its typed settings
+//! ([`StageSpec`]: every host builds a stage from it, and [`StageSpec::check`] checks it
+//! *without side effects* — no model is loaded, no file written: `config check` and `run`'s
+//! start-up validation call only [`check`]). A built-in stage runs the same whether `mode = "thread"` or
 //! `mode = "process"` (see `piggyback_sdk::runner`); kind `external` is a third-party
 //! executable the supervisor starts (`command`, `args`), speaking the same bus.
 //!
@@ -115,6 +115,50 @@ impl StageSpec {
         }
     }
 
+    /// What `config check` checks beyond the types and ranges the table's reading checked,
+    /// without building the stage (no model loaded, no file written): the odometry's settings
+    /// together, and that the files named (a model, a catalog, the aisles) are there and read.
+    pub fn check(&self) -> Result<(), BoxError> {
+        match self {
+            StageSpec::Odometry(c) => {
+                c.validate()?;
+                if let Some(m) = &c.model {
+                    check_onnx(m)?;
+                }
+            }
+            StageSpec::Perception(c) => {
+                if let Some(d) = &c.depth_anything
+                    && c.depth == piggyback_mapping::perceive::AskDepth::DepthAnything
+                {
+                    check_onnx(&d.model)?;
+                }
+            }
+            StageSpec::StoreMap(c) => {
+                // read (not kept), so a bad file is named here as at the stage's start
+                if !c.catalog.as_os_str().is_empty() {
+                    piggyback_store_map::catalog::Catalog::from_csv(&c.catalog)?;
+                }
+                if !c.aisles.as_os_str().is_empty() {
+                    piggyback_store_map::aisles::Aisles::from_csv(&c.aisles)?;
+                }
+            }
+            StageSpec::Probe(_)
+            | StageSpec::LoopClosure(_)
+            | StageSpec::Capture(_)
+            | StageSpec::Mapping(_) => {}
+        }
+        Ok(())
+    }
+
+    /// The IMU rate the stage asks of a live source (which resamples onto it, as the replay
+    /// engine does from the built stage's `Inputs::imu_rate_hz`), known without building it.
+    pub fn imu_rate_hz(&self) -> Option<f64> {
+        match self {
+            StageSpec::Odometry(c) => Some(c.preprocess.orientation.sample_rate_hz),
+            _ => None,
+        }
+    }
+
     /// The host's changes (see [`Tune`]), on the typed settings.
     pub fn tune(&mut self, tune: &Tune) {
         match self {
@@ -205,21 +249,12 @@ pub struct Tune {
 pub struct Kind {
     pub name: &'static str,
     pub about: &'static str,
-    /// Checks the config table (types, ranges, that files exist) without building the stage.
-    check: fn(&toml::Table) -> Result<(), BoxError>,
     /// Reads its config table into its typed settings (`None`: not built in process — an
-    /// external executable).
+    /// external executable). What `config check` checks beyond that is
+    /// [`StageSpec::check`]'s.
     parse: Option<ParseFn>,
     /// Only meaningful on the live bus (the replay engine skips it).
     pub live_only: bool,
-    /// The IMU rate the stage's config asks of a live source (which resamples onto it, as the
-    /// replay engine does from the built stage's `Inputs::imu_rate_hz`), read without building
-    /// the stage (no model is loaded).
-    imu_rate_hz: fn(&toml::Table) -> Option<f64>,
-}
-
-fn no_rate(_: &toml::Table) -> Option<f64> {
-    None
 }
 
 /// The kind of third-party stage executables.
@@ -251,125 +286,68 @@ pub const KINDS: &[Kind] = &[
     Kind {
         name: PROBE,
         about: "checks bus delivery (IMU order, zero-copy frames) and writes a JSON report (live only)",
-        check: |t| probe_config(t).map(|_| ()),
         parse: Some(|t| Ok(StageSpec::Probe(probe_config(t)?.report))),
         live_only: true,
-        imu_rate_hz: no_rate,
     },
     Kind {
         name: ODOMETRY,
         about: "VQF + HACF + velocity network with the rotation-augmented ensemble (or the constant-speed baseline) + Kalman filter: velocity and pose",
-        check: check_odometry,
         parse: Some(|t| {
             Ok(StageSpec::Odometry(piggyback_rae_odometry::config::OdometryConfig::from_toml(t)?))
         }),
         live_only: false,
-        imu_rate_hz: |t| {
-            piggyback_rae_odometry::config::OdometryConfig::from_toml(t)
-                .ok()
-                .map(|c| c.preprocess.orientation.sample_rate_hz)
-        },
     },
     Kind {
         name: LOOP_CLOSURE,
         about: "refines each run that ends back on the dock (the paper's MLP, or a pose graph): the refined trajectory in frame map",
-        check: |t| {
-            piggyback_loop_closure::LoopClosureConfig::from_toml(t)?;
-            Ok(())
-        },
         parse: Some(|t| {
             Ok(StageSpec::LoopClosure(piggyback_loop_closure::LoopClosureConfig::from_toml(t)?))
         }),
         live_only: false,
-        imu_rate_hz: no_rate,
     },
     Kind {
         name: CAPTURE_TRIGGER,
         about: "keeps one camera frame every metre and quarter turn of estimated motion: stores it content-addressed under the run's folder and publishes a capture",
-        check: |t| {
-            piggyback_capture_trigger::CaptureConfig::from_toml(t)?;
-            Ok(())
-        },
         parse: Some(|t| {
             Ok(StageSpec::Capture(piggyback_capture_trigger::CaptureConfig::from_toml(t)?))
         }),
         live_only: false,
-        imu_rate_hz: no_rate,
     },
     Kind {
         name: PERCEPTION,
         about: "asks a captioner (a multimodal LLM) and a depth model about each capture: their answers on the bus, keyed by the capture",
-        check: |t| {
-            let c = piggyback_mapping::perceive::PerceptionConfig::from_toml(t)?;
-            if let Some(d) = &c.depth_anything
-                && c.depth == piggyback_mapping::perceive::AskDepth::DepthAnything
-            {
-                check_onnx(&d.model)?;
-            }
-            Ok(())
-        },
         parse: Some(|t| {
             Ok(StageSpec::Perception(piggyback_mapping::perceive::PerceptionConfig::from_toml(t)?))
         }),
         live_only: false,
-        imu_rate_hz: no_rate,
     },
     Kind {
         name: MAPPING,
         about: "names and depth of each capture (recorded, or the perception stage's answers), back-projected by the capture's pose and clustered per name: the run's object map (live, then loop-closed)",
-        check: |t| {
-            piggyback_mapping::config::MappingConfig::from_toml(t)?;
-            Ok(())
-        },
         parse: Some(|t| {
             Ok(StageSpec::Mapping(piggyback_mapping::config::MappingConfig::from_toml(t)?))
         }),
         live_only: false,
-        imu_rate_hz: no_rate,
     },
     Kind {
         name: STORE_MAP,
         about: "aligns each run's loop-closed map to its store's map by the products, fuses it and reports what changed (confirmed, moved, missing, new); keeps the store map in redb",
-        check: |t| {
-            // the catalog and the aisles are read (not kept) so a bad file is named here, as
-            // the stage's start would
-            let c = piggyback_store_map::stage::StoreMapConfig::from_toml(t)?;
-            if !c.catalog.as_os_str().is_empty() {
-                piggyback_store_map::catalog::Catalog::from_csv(&c.catalog)?;
-            }
-            if !c.aisles.as_os_str().is_empty() {
-                piggyback_store_map::aisles::Aisles::from_csv(&c.aisles)?;
-            }
-            Ok(())
-        },
         parse: Some(|t| {
             Ok(StageSpec::StoreMap(piggyback_store_map::stage::StoreMapConfig::from_toml(t)?))
         }),
         live_only: false,
-        imu_rate_hz: no_rate,
     },
     Kind {
         name: EXTERNAL,
         about: "a third-party stage executable on the SDK (`command`, `args`), started by the supervisor",
-        check: |_| Ok(()),
         parse: None,
         live_only: false,
-        imu_rate_hz: no_rate,
     },
 ];
 
 /// The kind named `name`.
 pub fn kind(name: &str) -> Option<&'static Kind> {
     KINDS.iter().find(|k| k.name == name)
-}
-
-fn check_odometry(cfg: &toml::Table) -> Result<(), BoxError> {
-    let c = piggyback_rae_odometry::config::OdometryConfig::from_toml(cfg)?;
-    c.validate()?;
-    if let Some(m) = &c.model {
-        check_onnx(m)?;
-    }
-    Ok(())
 }
 
 /// A model path names a readable file that starts like an ONNX `ModelProto` (field 1,
@@ -504,7 +482,11 @@ impl std::error::Error for StageBuildError {
 /// Checks a stage's config without building it.
 pub fn check(kind_name: &str, cfg: &toml::Table) -> Result<(), BoxError> {
     let k = kind(kind_name).ok_or_else(|| format!("unknown stage kind {kind_name:?}"))?;
-    (k.check)(cfg)
+    match k.parse {
+        Some(parse) => parse(cfg)?.check(),
+        // an external executable's settings are its own
+        None => Ok(()),
+    }
 }
 
 /// Builds a built-in stage of `kind` from its config table.
@@ -532,7 +514,7 @@ pub fn imu_rate_hz(stages: &[StageSection]) -> Option<f64> {
     stages
         .iter()
         .filter(|s| s.enabled)
-        .find_map(|s| kind(&s.kind).and_then(|k| (k.imu_rate_hz)(&s.config)))
+        .find_map(|s| StageSpec::from_toml(&s.kind, &s.config).ok()?.imu_rate_hz())
 }
 
 #[cfg(test)]
