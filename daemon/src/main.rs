@@ -608,7 +608,7 @@ fn odometry_config(
     let cfg = load_config(path)?;
     let name = path.map_or(config::BUILTIN_NAME.to_string(), |p| p.display().to_string());
     let Some(section) = cfg.stages.iter().find(|s| s.kind == stages::ODOMETRY) else {
-        anyhow::bail!("{name}: no [[stages]] of kind \"rae-odometry\"");
+        anyhow::bail!("{name}: no [[stages]] of kind \"{}\"", stages::ODOMETRY);
     };
     // a relative `model` is relative to the working directory, like every path of the config
     piggyback_rae_odometry::config::OdometryConfig::from_toml(&section.config)

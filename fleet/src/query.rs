@@ -66,12 +66,17 @@ pub struct StoreMapFacts {
 
 impl StoreMapFacts {
     /// "confirmed, aisle 3, 1.2 m from the front, seen in 5 of 7 runs, last
-    /// 2026-12-24T03:10:00Z" (the aisle where the store has an aisles file).
+    /// 2026-12-24T03:10:00Z" (the aisle where the store has an aisles file; "aisle" before a
+    /// number, a name of its own as it is).
     pub fn text(&self) -> String {
-        let aisle = if self.aisle.is_empty() {
-            String::new()
-        } else {
-            format!("aisle {}, {:.1} m from the front, ", self.aisle, self.aisle_m)
+        // an aisle named by its number is "aisle 3"; one with a name of its own ("frozen",
+        // "shelf 3 north") is said by that name
+        let aisle = match self.aisle.as_str() {
+            "" => String::new(),
+            a if a.chars().all(|c| c.is_ascii_digit()) => {
+                format!("aisle {a}, {:.1} m from the front, ", self.aisle_m)
+            }
+            a => format!("{a}, {:.1} m from the front, ", self.aisle_m),
         };
         format!(
             "store map: {}, {aisle}seen in {} of {} runs, last {}",
@@ -648,6 +653,8 @@ mod tests {
             f.text(),
             "store map: confirmed, aisle 3, 1.2 m from the front, seen in 5 of 7 runs, last 2026-12-23T04:26:40Z"
         );
+        f.aisle = "frozen".into();
+        assert!(f.text().starts_with("store map: confirmed, frozen, 1.2 m from the front, "));
         f.aisle.clear();
         assert_eq!(
             f.text(),

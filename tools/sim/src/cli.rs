@@ -493,8 +493,8 @@ const AISLE_OFFSET_M: f64 = 0.5;
 /// The aisles of `store` (see `--aisles`), in the dock's frame (the frame a run's map and the
 /// store map are in: x forward from the dock, y to its left). Two faces with products that face
 /// each other across at most [`AISLE_MAX_WIDTH_M`] of floor, along a stretch of both, are one
-/// aisle, its line midway between them over the two faces' length: `aisle 1`, `aisle 2`, …,
-/// numbered from the dock. A face with none across it is an aisle of its own, its line
+/// aisle, its line midway between them over the two faces' length: `1`, `2`, …, numbered from
+/// the dock. A face with none across it is an aisle of its own, its line
 /// [`AISLE_OFFSET_M`] out: `<kind> <index> <face>` ("shelf 3 north", "counter 9 west"). Each
 /// aisle's front is its end nearer the dock. A face has products if it has them on any of
 /// days 0 through `last`.
@@ -581,7 +581,7 @@ fn write_aisles(store: &Store, last: u32, path: &Path) -> Result<(), SimError> {
         .map_err(|e| io(e.into()))?;
     let f = |v: f64| format!("{v:.3}");
     for (k, (name, front, back)) in out.iter().enumerate() {
-        let name = name.clone().unwrap_or_else(|| format!("aisle {}", k + 1));
+        let name = name.clone().unwrap_or_else(|| (k + 1).to_string());
         w.write_record([name, f(front.0), f(front.1), f(back.0), f(back.1)])
             .map_err(|e| io(e.into()))?;
     }
@@ -667,7 +667,7 @@ mod tests {
                 })
                 .collect();
             assert!(
-                rows.iter().any(|r| r.0 == "aisle 1"),
+                rows.iter().any(|r| r.0 == "1"),
                 "{store_name}: facing shelves share an aisle"
             );
             let store = Store::resolve(store_name, 0).unwrap();
