@@ -666,10 +666,7 @@ mod tests {
                     (rec[0].to_string(), [v(1), v(2), v(3), v(4)])
                 })
                 .collect();
-            assert!(
-                rows.iter().any(|r| r.0 == "1"),
-                "{store_name}: facing shelves share an aisle"
-            );
+            assert!(rows.iter().any(|r| r.0 == "1"), "{store_name}: facing shelves share an aisle");
             let store = Store::resolve(store_name, 0).unwrap();
             let (co, si) = (store.dock.yaw.cos(), store.dock.yaw.sin());
             for (name, [fx, fy, bx, by]) in &rows {
