@@ -500,10 +500,7 @@ fn the_daemon_rides_out_its_router_restarting_and_its_map_outlives_it() {
     tls_json5(&mz5, &c, "ops.monitor.piggyback");
     let ask = || -> Vec<serde_json::Value> {
         let o = Command::new(BIN)
-            // 10 s, not the default 2 s: on a loaded 2-core CI machine beside the other fleet tests'
-            // daemons, the TLS handshake and the store's read took longer than 2 s once
-            .args(["query", &item, "--json", "--timeout-ms", "10000"])
-            .args(["--connect", &format!("tls/localhost:{port}")])
+            .args(["query", &item, "--json", "--connect", &format!("tls/localhost:{port}")])
             .arg("--zenoh-config")
             .arg(&mz5)
             .output()
@@ -521,8 +518,7 @@ fn the_daemon_rides_out_its_router_restarting_and_its_map_outlives_it() {
     assert!(m.iter().any(|x| x["store_map"].is_null()), "{m:?}");
     // and `piggyback monitor` shows its last loop closure, from the router's store
     let o = Command::new(BIN)
-        .args(["monitor", "--once", "--json", "--timeout-ms", "10000"])
-        .args(["--connect", &format!("tls/localhost:{port}")])
+        .args(["monitor", "--once", "--json", "--connect", &format!("tls/localhost:{port}")])
         .arg("--zenoh-config")
         .arg(&mz5)
         .output()

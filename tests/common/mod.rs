@@ -39,13 +39,19 @@ pub fn free_port() -> u16 {
 
 /// A free TCP port on 127.0.0.1 below the ephemeral range (Linux: 32768 and up), for a server
 /// a test stops and starts again on the same port: while it is down, no other test's
-/// [`free_port`] can be handed the port.
+/// [`free_port`] can be handed the port, and no other test's `reusable_port` either (each is
+/// handed once per test binary: a port free while one test's router was down was once handed
+/// to another test, whose router then answered the first test's queries).
 pub fn reusable_port() -> u16 {
+    static HANDED: std::sync::Mutex<Vec<u16>> = std::sync::Mutex::new(Vec::new());
+    let mut handed = HANDED.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
     let start = 20_000 + (std::process::id() % 5_000) as u16 * 2;
-    (start..32_000)
+    let p = (start..32_000)
         .chain(20_000..start)
-        .find(|p| TcpListener::bind(("127.0.0.1", *p)).is_ok())
-        .expect("a free loopback port below the ephemeral range")
+        .find(|p| !handed.contains(p) && TcpListener::bind(("127.0.0.1", *p)).is_ok())
+        .expect("a free loopback port below the ephemeral range");
+    handed.push(p);
+    p
 }
 
 /// A bus prefix no other test or daemon uses (tests run in parallel).
