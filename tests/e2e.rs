@@ -872,7 +872,7 @@ fn replay_ensemble_reaches_the_odometry_config() {
 /// and CSV a store manager opens, a PNG of the floor; a wrong file or store named as such.
 #[test]
 fn store_map_export_writes_geojson_csv_and_a_picture() {
-    use piggyback_store_map::{RunInput, RunItem, StoreConfig, StoreMap};
+    use piggyback_store_map::{RunInput, RunItem, Shot, StoreConfig, StoreMap};
     let dir = tempfile::tempdir().unwrap();
     let file = dir.path().join("store-map.redb");
     let mut m = StoreMap::new("store-12");
@@ -884,9 +884,10 @@ fn store_map_export_writes_geojson_csv_and_a_picture() {
             spread_m: 0.1,
             pictures: 4,
             sku: String::new(),
+            shots: Vec::new(),
         })
         .collect();
-    let caps = [(0.0, 0.0)];
+    let caps = [Shot { x: 0.0, y: 0.0, yaw: 0.0 }];
     m.update(
         &RunInput { run_id: "r1", t_ns: 7, items: &items, captures: &caps, aisles: None },
         &StoreConfig::default(),

@@ -22,4 +22,6 @@ pub mod store;
 mod table;
 
 pub use align::{AlignConfig, Alignment, NotAligned, Rigid2};
-pub use store::{Change, RunInput, RunItem, Status, StoreConfig, StoreItem, StoreMap, Update};
+pub use store::{
+    Change, RunInput, RunItem, Shot, Status, StoreConfig, StoreItem, StoreMap, Update, View,
+};

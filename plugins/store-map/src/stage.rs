@@ -46,7 +46,7 @@ use prost::Message;
 use serde::{Deserialize, Serialize};
 
 use crate::persist::Maps;
-use crate::store::{RunInput, RunItem, StoreConfig, StoreMap, Update};
+use crate::store::{RunInput, RunItem, Shot, StoreConfig, StoreMap, Update};
 
 /// `[[stages]] kind = "store-map"` settings.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -166,8 +166,8 @@ const RUNS_KEPT: usize = 4;
 
 struct RunData {
     run_id: String,
-    /// Frame time and the capture's (odometry) pose.
-    captures: Vec<(u64, Pose)>,
+    /// The capture's id, its frame's time and its (odometry) pose.
+    captures: Vec<(u64, u64, Pose)>,
     refined: Option<Vec<Pose>>,
 }
 
@@ -248,15 +248,17 @@ impl StoreMapStage {
             return Ok(());
         }
         let data = self.run(&m.run_id);
-        let captures: Vec<(f64, f64)> = data
+        let captures: Vec<Shot> = data
             .captures
             .iter()
-            .map(|(t, p)| {
+            .map(|(_, t, p)| {
                 let q = data.refined.as_deref().and_then(|r| interpolate(r, *t, 1_000_000_000));
                 let q = q.unwrap_or(*p);
-                (q.x, q.y)
+                Shot { x: q.x, y: q.y, yaw: q.yaw }
             })
             .collect();
+        let shot_of: std::collections::HashMap<u64, usize> =
+            data.captures.iter().enumerate().map(|(k, c)| (c.0, k)).collect();
         let items: Vec<RunItem> = m
             .items
             .iter()
@@ -275,6 +277,7 @@ impl StoreMapStage {
                     spread_m: i.spread_m,
                     pictures: i.observations,
                     sku,
+                    shots: i.captures.iter().filter_map(|c| shot_of.get(c).copied()).collect(),
                 }
             })
             .collect();
@@ -328,6 +331,7 @@ fn merge_alike(items: Vec<RunItem>, within_m: f64) -> Vec<RunItem> {
                 o.y = (a * o.y + b * i.y) / (a + b);
                 o.spread_m = o.spread_m.max(i.spread_m);
                 o.pictures += i.pictures;
+                o.shots.extend(i.shots);
             }
             None => out.push(i),
         }
@@ -455,7 +459,7 @@ impl Stage for StoreMapStage {
             let c = pb::Capture::decode(*data).map_err(StageError::sample)?;
             if let Some(p) = &c.pose {
                 let pose = Pose { t_ns: c.frame_t_ns, ..Pose::from(p) };
-                self.run(&c.run_id).captures.push((c.frame_t_ns, pose));
+                self.run(&c.run_id).captures.push((c.id, c.frame_t_ns, pose));
             }
         } else if stream.name == names::TRAJECTORY_REFINED.name {
             let t = pb::Trajectory::decode(*data).map_err(StageError::sample)?;

@@ -13,13 +13,22 @@
 //!   misnamed box (on a realistic week this halves the false *moved*, 50 → 26, and keeps the
 //!   true ones, 31 of 34; `piggyback eval --store-map`);
 //! * **new**: a run item whose name the store does not have (not associated otherwise);
+//! * **seen as a variant**: a store item not associated whose name (or a variant of it) the run
+//!   saw within its gate — the sighting taken by another store item, its duplicate — was seen
+//!   (not missed). Where the two store items are within each other's gate as well, they are one
+//!   product the map held twice (two clusters of one run, a variant name): merged into the one
+//!   the run took, and the update says how many;
 //! * **missing**: a store item not associated whose place the run's pictures covered (a capture
-//!   within [`StoreConfig::coverage_m`] of it, and in its aisle where the store has aisles and
-//!   both are in one: [`crate::aisles`]) in [`StoreConfig::missing_after`] runs in a row —
-//!   once it is *established*: seen in two runs, moved, or seen in at least
-//!   [`StoreConfig::min_pictures`] pictures of its run. An item that is not (one run saw it in
-//!   one or two pictures) is more likely a box the captioner misnamed than a product taken away:
-//!   it is dropped from the map instead, and the update counts it.
+//!   within [`StoreConfig::coverage_m`] of it, inside the run's [`View`], and in its aisle where
+//!   the store has aisles and both are in one: [`crate::aisles`]) in
+//!   [`StoreConfig::missing_after`] runs in a row — once it is *established*: seen in two runs,
+//!   moved, or seen in at least [`StoreConfig::min_pictures`] pictures of its run. An item that
+//!   is not (one run saw it in one or two pictures) is more likely a box the captioner misnamed
+//!   than a product taken away: it is dropped from the map instead, and the update counts it.
+//!   So is an item one run saw whose name this run saw at another place and not at its own.
+//!
+//! On the realistic week these take the false *missing* reports from 59 to 24 over four runs,
+//! and 23 of 25 removed products are reported within two runs (25 before; README).
 //!
 //! The first run of a store is its map (all new). A run that cannot be aligned changes nothing:
 //! the update says why.
@@ -212,6 +221,71 @@ pub struct RunItem {
     pub pictures: u32,
     /// Its SKU in the store's catalog (empty: no catalog, or its name matched none).
     pub sku: String,
+    /// The run's pictures that saw it: indices into [`RunInput::captures`] (empty where not
+    /// known; the run's [`View`] is learnt from these).
+    pub shots: Vec<usize>,
+}
+
+/// Where one of the run's pictures was taken (its frame): m, and the robot's heading, rad.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Shot {
+    pub x: f64,
+    pub y: f64,
+    pub yaw: f64,
+}
+
+/// Which way a run's camera looked: the bearings, from the robot's heading, of the products its
+/// own pictures saw — learnt per run from its sightings, so neither the phone's mount nor its
+/// lens need to be known. A picture covers a place within [`StoreConfig::coverage_m`] only at
+/// a bearing inside this band: a shelf behind the camera, or across the aisle from a phone
+/// that looks to one side, was not in the picture, and not seeing a product there says
+/// nothing.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct View {
+    /// The bearings' circular mean, rad.
+    pub centre: f64,
+    /// The band about it: the 2.5th and 97.5th percentiles of the bearings' differences from
+    /// `centre`, widened by [`View::MARGIN`], rad.
+    pub lo: f64,
+    pub hi: f64,
+}
+
+impl View {
+    /// Sightings below this many teach nothing: the band is not learnt (every bearing covers).
+    pub const MIN_SIGHTINGS: usize = 30;
+    /// Added to each side of the band, rad (15°: a product's place is known to about half a
+    /// metre, 14° at 2 m).
+    pub const MARGIN: f64 = 0.26;
+
+    /// The band of the bearings from each picture to what it saw; `None` below
+    /// [`View::MIN_SIGHTINGS`] sightings.
+    pub fn learn(sightings: impl IntoIterator<Item = (Shot, (f64, f64))>) -> Option<Self> {
+        let bearings: Vec<f64> = sightings
+            .into_iter()
+            .map(|(s, (x, y))| wrap((y - s.y).atan2(x - s.x) - s.yaw))
+            .collect();
+        if bearings.len() < Self::MIN_SIGHTINGS {
+            return None;
+        }
+        let (sin, cos) = bearings.iter().fold((0.0, 0.0), |(a, b), t| (a + t.sin(), b + t.cos()));
+        let centre = sin.atan2(cos);
+        let mut d: Vec<f64> = bearings.iter().map(|b| wrap(b - centre)).collect();
+        d.sort_by(f64::total_cmp);
+        let at = |q: f64| d[((d.len() - 1) as f64 * q).round() as usize];
+        Some(Self { centre, lo: at(0.025) - Self::MARGIN, hi: at(0.975) + Self::MARGIN })
+    }
+
+    /// Whether a picture taken at `shot` had the place `(x, y)` inside the band.
+    pub fn sees(&self, shot: &Shot, x: f64, y: f64) -> bool {
+        let d = wrap((y - shot.y).atan2(x - shot.x) - shot.yaw - self.centre);
+        (self.lo..=self.hi).contains(&d)
+    }
+}
+
+/// An angle into (-π, π].
+fn wrap(a: f64) -> f64 {
+    let t = a.rem_euclid(std::f64::consts::TAU);
+    if t > std::f64::consts::PI { t - std::f64::consts::TAU } else { t }
 }
 
 /// One run, as the store map takes it.
@@ -221,8 +295,8 @@ pub struct RunInput<'a> {
     /// ns.
     pub t_ns: u64,
     pub items: &'a [RunItem],
-    /// Where its pictures were taken (its frame), m.
-    pub captures: &'a [(f64, f64)],
+    /// Where its pictures were taken (its frame).
+    pub captures: &'a [Shot],
     /// The store's aisles, if it has them: a capture covers a place only in the place's aisle
     /// (a shelf between them hides it), where both are in one.
     pub aisles: Option<&'a crate::aisles::Aisles>,
@@ -306,6 +380,8 @@ impl StoreMap {
         self.seen_runs.push(run.run_id.to_string());
         let serial = self.next_serial;
         let first = self.items.is_empty();
+        // the items that could go missing before this run (see below: the run's detection rate)
+        let was_established: Vec<bool> = self.items.iter().map(|i| i.established(cfg)).collect();
         let a = if first {
             Alignment { motion: Rigid2::IDENTITY, candidates: 0, inliers: Vec::new(), rms_m: 0.0 }
         } else {
@@ -359,13 +435,14 @@ impl StoreMap {
             a == b || piggyback_mapping::names::similarity(a, b) >= cfg.align.min_similarity
         };
         let var_of = |i: &RunItem| i.spread_m.powi(2) + sigma.powi(2);
+        // the move gate between two places of these variances, m
+        let gate = |var: f64| cfg.moved_m.max(cfg.moved_sigmas * var.sqrt());
         // one to one, nearest first, within the move gate
         let mut pairs = Vec::new();
         for (r, ri) in moved.iter().enumerate() {
             for (s, si) in self.items.iter().enumerate() {
                 let d = (ri.x - si.x).hypot(ri.y - si.y);
-                let gate = cfg.moved_m.max(cfg.moved_sigmas * (var_of(ri) + si.var_m2).sqrt());
-                if d <= gate && alike(&ri.name, &si.name) {
+                if d <= gate(var_of(ri) + si.var_m2) && alike(&ri.name, &si.name) {
                     pairs.push((d, r, s));
                 }
             }
@@ -447,7 +524,6 @@ impl StoreMap {
                 }
             };
             let it = &mut self.items[s];
-            it.missed = 0;
             it.pictures += ri.pictures;
             if it.sku.is_empty() {
                 it.sku.clone_from(&ri.sku);
@@ -455,31 +531,129 @@ impl StoreMap {
             it.last_seen_ns = run.t_ns;
             it.last_run = run.run_id.to_string();
         }
-        self.refit(cfg);
-        // not seen: missed where covered (by the captures placed with the run's refitted motion)
-        let refitted = self.fused.last().map_or(m, |f| f.motion);
-        let caps: Vec<(f64, f64)> = run.captures.iter().map(|c| refitted.apply(c.0, c.1)).collect();
-        // with the store's aisles, a capture covers only its own aisle's places
-        let aisle = |x: f64, y: f64| run.aisles.and_then(|a| a.locate(x, y)).map(|l| l.aisle);
-        let cap_aisles: Vec<Option<String>> = caps.iter().map(|c| aisle(c.0, c.1)).collect();
-        let mut drop = vec![false; self.items.len()];
-        for (s, it) in self.items.iter_mut().enumerate() {
+        // A store item the run did not take, whose name (or a variant of it) the run saw within
+        // its gate — taken by another store item of that name: seen there. Where those two store
+        // items are within each other's gate too, they are one product the map held twice (one
+        // run's clusters of it, a variant name): merged into the one the run took.
+        let mut taken_by: Vec<Option<usize>> = vec![None; moved.len()];
+        for (s, r) in store_of.iter().enumerate() {
+            if let Some(r) = *r {
+                taken_by[r] = Some(s);
+            }
+        }
+        let mut seen_as: Vec<Option<usize>> = vec![None; self.items.len()];
+        let mut merged = vec![false; self.items.len()];
+        for s in 0..self.items.len() {
             if store_of[s].is_some() {
                 continue;
             }
-            let item_aisle = aisle(it.x, it.y);
-            let covers = |(c, ca): (&(f64, f64), &Option<String>)| {
-                (c.0 - it.x).hypot(c.1 - it.y) <= cfg.coverage_m
-                    && match (&item_aisle, ca) {
-                        (Some(a), Some(b)) => a == b,
-                        _ => true,
-                    }
+            let si = &self.items[s];
+            let d = |ri: &RunItem| (ri.x - si.x).hypot(ri.y - si.y);
+            let Some(r) = (0..moved.len())
+                .filter(|&r| {
+                    let ri = &moved[r];
+                    alike(&ri.name, &si.name) && d(ri) <= gate(var_of(ri) + si.var_m2)
+                })
+                .min_by(|&a, &b| d(&moved[a]).total_cmp(&d(&moved[b])))
+            else {
+                continue;
             };
-            if !caps.iter().zip(&cap_aisles).any(covers) {
+            seen_as[s] = Some(r);
+            let Some(t) = taken_by[r].filter(|&t| t != s && !merged[t]) else { continue };
+            let ti = &self.items[t];
+            if alike(&si.name, &ti.name)
+                && (si.x - ti.x).hypot(si.y - ti.y) <= gate(si.var_m2 + ti.var_m2)
+            {
+                merged[s] = true;
+                let gone = std::mem::take(&mut self.items[s].sightings);
+                let (runs, pictures, first) = {
+                    let g = &self.items[s];
+                    (g.runs_seen, g.pictures, g.first_seen_ns)
+                };
+                let into = &mut self.items[t];
+                into.sightings.extend(gone);
+                into.runs_seen = into.runs_seen.max(runs);
+                into.pictures += pictures;
+                into.first_seen_ns = into.first_seen_ns.min(first);
+            }
+        }
+        self.refit(cfg);
+        // not seen: missed where covered (by the captures placed with the run's refitted motion)
+        let refitted = self.fused.last().map_or(m, |f| f.motion);
+        let caps: Vec<Shot> = run
+            .captures
+            .iter()
+            .map(|c| {
+                let (x, y) = refitted.apply(c.x, c.y);
+                Shot { x, y, yaw: c.yaw + refitted.yaw }
+            })
+            .collect();
+        // which way the run's camera looked (a motion turns the pictures and what they saw alike)
+        let view = View::learn(run.items.iter().flat_map(|i| {
+            i.shots.iter().filter_map(|&k| run.captures.get(k).map(|s| (*s, (i.x, i.y))))
+        }));
+        // with the store's aisles, a capture covers only its own aisle's places
+        let aisle = |x: f64, y: f64| run.aisles.and_then(|a| a.locate(x, y)).map(|l| l.aisle);
+        let cap_aisles: Vec<Option<String>> = caps.iter().map(|c| aisle(c.x, c.y)).collect();
+        // the run item that saw each store item (taken by it, or seen as a variant)
+        let seen_by: Vec<Option<usize>> =
+            store_of.iter().zip(&seen_as).map(|(t, v)| t.or(*v)).collect();
+        // each store item's place, covered: a capture of the run had it within reach, in the
+        // run's view and in its aisle
+        let covered: Vec<bool> = self
+            .items
+            .iter()
+            .map(|it| {
+                let item_aisle = aisle(it.x, it.y);
+                caps.iter().zip(&cap_aisles).any(|(c, ca)| {
+                    (c.x - it.x).hypot(c.y - it.y) <= cfg.coverage_m
+                        && view.is_none_or(|v| v.sees(c, it.x, it.y))
+                        && match (&item_aisle, ca) {
+                            (Some(a), Some(b)) => a == b,
+                            _ => true,
+                        }
+                })
+            })
+            .collect();
+        // the run's detection rate, for its report: of the items established before it whose
+        // place it covered, those it saw
+        let (mut looked, mut saw) = (0usize, 0usize);
+        for s in 0..was_established.len() {
+            if was_established[s] && covered[s] && !merged[s] {
+                looked += 1;
+                saw += usize::from(seen_by[s].is_some());
+            }
+        }
+        let detection = if looked == 0 { 0.0 } else { saw as f64 / looked as f64 };
+        // an item one run saw, whose name this run saw at another place and not at its own:
+        // the one sighting was more likely a box the captioner misnamed than a second place of
+        // the product (dropped, as an item not established, rather than reported missing)
+        let elsewhere: Vec<bool> = (0..self.items.len())
+            .map(|s| {
+                let it = &self.items[s];
+                it.runs_seen == 1
+                    && it.status != Status::Moved
+                    && seen_by[s].is_none()
+                    && (0..self.items.len()).any(|t| {
+                        t != s && seen_by[t].is_some() && alike(&self.items[t].name, &it.name)
+                    })
+            })
+            .collect();
+        let mut drop = vec![false; self.items.len()];
+        for (s, it) in self.items.iter_mut().enumerate() {
+            if merged[s] {
+                drop[s] = true;
+                continue;
+            }
+            if seen_by[s].is_some() {
+                it.missed = 0;
+                continue;
+            }
+            if !covered[s] {
                 continue;
             }
             it.missed += 1;
-            if !it.established(cfg) {
+            if !it.established(cfg) || elsewhere[s] {
                 drop[s] = it.missed >= cfg.missing_after;
             } else if it.missed == cfg.missing_after && it.status != Status::Missing {
                 it.status = Status::Missing;
@@ -497,7 +671,8 @@ impl StoreMap {
             })
             .collect();
         changes.sort_by_key(|c| c.kind != Status::Confirmed);
-        let dropped = drop.iter().filter(|d| **d).count();
+        let n_merged = merged.iter().filter(|m| **m).count();
+        let dropped = drop.iter().filter(|d| **d).count() - n_merged;
         let mut keep = drop.iter().map(|d| !d);
         self.items.retain(|_| keep.next().unwrap_or(true));
         self.runs += 1;
@@ -507,16 +682,24 @@ impl StoreMap {
             format!("the store map's first run: {} items", self.items.len())
         } else {
             format!(
-                "aligned: {} of {} named items agree ({:.2} m RMS), turned {:.1}°, moved ({:.2}, {:.2}) m; after the refit its items are {f:.2} m off{}",
+                "aligned: {} of {} named items agree ({:.2} m RMS), turned {:.1}°, moved ({:.2}, {:.2}) m; after the refit its items are {f:.2} m off; it saw {saw} of the {looked} established items its pictures covered ({:.0} %){}{}",
                 a.inliers.len(),
                 a.candidates,
                 a.rms_m,
                 m.yaw.to_degrees(),
                 m.tx,
                 m.ty,
+                100.0 * detection,
                 if dropped > 0 {
                     format!(
                         "; {dropped} items dropped (one run saw them, the runs after it did not: misnamed, most likely)"
+                    )
+                } else {
+                    String::new()
+                },
+                if n_merged > 0 {
+                    format!(
+                        "; {n_merged} items the map held twice merged (one product, seen as one here)"
                     )
                 } else {
                     String::new()

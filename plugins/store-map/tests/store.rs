@@ -5,7 +5,7 @@
 
 use piggyback_store_map::align::{AlignConfig, Named, align};
 use piggyback_store_map::persist::Maps;
-use piggyback_store_map::{Rigid2, RunInput, RunItem, Status, StoreConfig, StoreMap};
+use piggyback_store_map::{Rigid2, RunInput, RunItem, Shot, Status, StoreConfig, StoreMap, View};
 
 /// (name, x, y) of the store's products.
 fn products() -> Vec<(String, f64, f64)> {
@@ -28,14 +28,15 @@ impl Rng {
 }
 
 /// A run's map: each product at `motion⁻¹` of its place (the run's frame) with an error of
-/// about `sigma` m, every `miss`-th one not seen; the captures along the shelf lines.
+/// about `sigma` m, every `miss`-th one not seen; the captures along the shelf lines (no
+/// sightings linked to them: the run's view is not learnt).
 fn run_of(
     products: &[(String, f64, f64)],
     motion: Rigid2,
     sigma: f64,
     seed: u64,
     miss: usize,
-) -> (Vec<RunItem>, Vec<(f64, f64)>) {
+) -> (Vec<RunItem>, Vec<Shot>) {
     let mut rng = Rng(seed);
     // the inverse motion
     let (s, c) = motion.yaw.sin_cos();
@@ -58,6 +59,7 @@ fn run_of(
                 spread_m: 0.1,
                 pictures: 4,
                 sku: String::new(),
+                shots: Vec::new(),
             }
         })
         .collect();
@@ -65,7 +67,8 @@ fn run_of(
     for y in [2.5, 5.5, 8.5] {
         let mut x = 0.0;
         while x < 21.0 {
-            caps.push(inv(x, y));
+            let (cx, cy) = inv(x, y);
+            caps.push(Shot { x: cx, y: cy, yaw: -motion.yaw });
             x += 1.0;
         }
     }
@@ -88,6 +91,7 @@ fn a_run_is_aligned_by_its_products_despite_misses_and_wrong_names() {
             spread_m: 0.1,
             pictures: 1,
             sku: String::new(),
+            shots: Vec::new(),
         })
         .collect();
     let truth = Rigid2 { yaw: 20f64.to_radians(), tx: 3.0, ty: -1.0 };
@@ -318,6 +322,7 @@ fn an_item_one_run_saw_in_one_picture_is_dropped_one_seen_in_many_goes_missing()
         spread_m: 0.1,
         pictures: 1,
         sku: String::new(),
+        shots: Vec::new(),
     });
     items.push(RunItem {
         name: "rye bread".into(),
@@ -326,6 +331,7 @@ fn an_item_one_run_saw_in_one_picture_is_dropped_one_seen_in_many_goes_missing()
         spread_m: 0.1,
         pictures: 6,
         sku: String::new(),
+        shots: Vec::new(),
     });
     store.update(
         &RunInput { run_id: "r0", t_ns: 0, items: &items, captures: &caps, aisles: None },
@@ -371,14 +377,16 @@ fn with_aisles_a_capture_does_not_cover_a_place_behind_a_shelf() {
         spread_m: 0.1,
         pictures: 4,
         sku: String::new(),
+        shots: Vec::new(),
     };
     let a: Vec<RunItem> =
         (0..12).map(|k| item(format!("a{k}"), 1.0 + 1.5 * k as f64, 1.0)).collect();
     let b: Vec<RunItem> =
         (0..12).map(|k| item(format!("b{k}"), 1.0 + 1.5 * k as f64, 4.4)).collect();
-    let lane = |y: f64| -> Vec<(f64, f64)> { (0..20).map(|x| (f64::from(x), y)).collect() };
+    let lane =
+        |y: f64| -> Vec<Shot> { (0..20).map(|x| Shot { x: f64::from(x), y, yaw: 0.0 }).collect() };
     let both: Vec<RunItem> = a.iter().chain(&b).cloned().collect();
-    let all_lanes: Vec<(f64, f64)> = lane(2.3).into_iter().chain(lane(5.0)).collect();
+    let all_lanes: Vec<Shot> = lane(2.3).into_iter().chain(lane(5.0)).collect();
     let cfg = StoreConfig::default();
     for with in [None, Some(&aisles)] {
         let mut store = StoreMap::new("s");
@@ -410,6 +418,169 @@ fn with_aisles_a_capture_does_not_cover_a_place_behind_a_shelf() {
             assert_eq!(missing, 0, "aisle B was not driven: nothing of it is missing");
         } else {
             assert_eq!(missing, b.len(), "without aisles, 2.1 m covers the place behind the shelf");
+        }
+    }
+}
+
+/// One product the first run mapped twice — two clusters of one name 0.4 m apart, and a variant
+/// of another's name beside it — is one item once a run sees it once: merged, and neither copy
+/// is reported missing. A box the first run named as a product seen elsewhere is dropped, not
+/// reported missing, once runs see that name at its own place only.
+#[test]
+fn a_product_the_map_held_twice_is_merged_and_a_misnamed_box_is_dropped_not_missing() {
+    let p = products();
+    let cfg = StoreConfig::default();
+    // a plural the captioner says: alike, the store map's association takes it for the name
+    assert!(piggyback_mapping::names::similarity("product 7", "products 7") >= 0.85);
+    let mut store = StoreMap::new("s");
+    let (mut items, caps) = run_of(&p, Rigid2::IDENTITY, 0.05, 1, 0);
+    let extra = |name: &str, x: f64, y: f64| RunItem {
+        name: name.into(),
+        x,
+        y,
+        spread_m: 0.1,
+        pictures: 4,
+        sku: String::new(),
+        shots: Vec::new(),
+    };
+    // product 5 at (7.5, 1): a second cluster; product 7 at (10.1, 1): a variant beside it;
+    // a box at (3.6, 7) named "product 40" (whose place is (7.5, 7))
+    items.push(extra("product 5", 7.5, 1.4));
+    items.push(extra("products 7", 10.1, 1.4));
+    items.push(extra("product 40", 3.6, 7.0));
+    let u = store.update(
+        &RunInput { run_id: "r0", t_ns: 0, items: &items, captures: &caps, aisles: None },
+        &cfg,
+    );
+    assert_eq!(store.items.len(), p.len() + 3, "{}", u.reason);
+    let (mut merged, mut dropped, mut missing) = (false, 0, Vec::new());
+    for k in 1..=3u64 {
+        let (items, caps) = run_of(&p, Rigid2::IDENTITY, 0.05, 1 + k, 0);
+        let id = format!("r{k}");
+        let u = store.update(
+            &RunInput { run_id: &id, t_ns: k, items: &items, captures: &caps, aisles: None },
+            &cfg,
+        );
+        merged |= u.reason.contains("2 items the map held twice merged");
+        dropped += u.dropped;
+        missing
+            .extend(u.changes.iter().filter(|c| c.kind == Status::Missing).map(|c| c.name.clone()));
+    }
+    assert!(merged, "the two copies are merged in the first run that sees the product once");
+    assert_eq!(missing, Vec::<String>::new());
+    assert_eq!(dropped, 1, "the misnamed box");
+    assert_eq!(store.items.len(), p.len());
+    for n in ["product 5", "product 7", "product 40"] {
+        let it: Vec<_> = store.items.iter().filter(|i| i.name == n).collect();
+        let q = p.iter().find(|q| q.0 == n).unwrap();
+        assert_eq!(it.len(), 1, "{n}");
+        assert!((it[0].x - q.1).hypot(it[0].y - q.2) < 0.3, "{n}: {:?}", it[0]);
+    }
+}
+
+/// The bearings a run's pictures saw products at, learnt: a camera looking left (90°) with a
+/// field of ±25° gives a band about 90° that holds them, and no bearing on the right.
+#[test]
+fn a_runs_view_is_the_band_of_bearings_its_pictures_saw_products_at() {
+    let shot = Shot { x: 1.0, y: 2.0, yaw: 0.3 };
+    let seen: Vec<(Shot, (f64, f64))> = (0..50)
+        .map(|k| {
+            let b = 0.3 + 90f64.to_radians() + (-25.0 + f64::from(k)).to_radians();
+            (shot, (1.0 + 2.0 * b.cos(), 2.0 + 2.0 * b.sin()))
+        })
+        .collect();
+    let v = View::learn(seen.iter().copied()).unwrap();
+    assert!((v.centre.to_degrees() - 89.0).abs() < 0.5, "{v:?}");
+    // the 2.5th and 97.5th percentiles of -24..24° about the mean, widened by the margin
+    let lo = v.lo.to_degrees() + View::MARGIN.to_degrees();
+    let hi = v.hi.to_degrees() - View::MARGIN.to_degrees();
+    assert!((lo + 23.0).abs() < 1.01 && (hi - 23.0).abs() < 1.01, "{lo} {hi}");
+    let at = |deg: f64| {
+        let b = 0.3 + deg.to_radians();
+        v.sees(&shot, 1.0 + b.cos(), 2.0 + b.sin())
+    };
+    assert!(at(90.0) && at(70.0) && at(110.0));
+    assert!(!at(-90.0) && !at(0.0) && !at(180.0));
+    assert_eq!(View::learn(seen[..View::MIN_SIGHTINGS - 1].iter().copied()), None);
+}
+
+/// A phone that looks left, on a robot driving a lane between two shelves: the runs that drove
+/// the lane both ways saw both shelves; two runs that drove it one way only saw the left one.
+/// The right shelf's products, 1.5 m from every picture, are not reported missing: the run's
+/// view (learnt from what its pictures saw) never had them. Without the pictures linked to
+/// what they saw, the view is not known and the distance alone calls them covered.
+#[test]
+fn a_place_outside_the_runs_view_is_not_covered() {
+    let cfg = StoreConfig::default();
+    let left: Vec<(String, f64)> =
+        (0..12).map(|k| (format!("l{k}"), 1.0 + 1.5 * k as f64)).collect();
+    let right: Vec<(String, f64)> =
+        (0..12).map(|k| (format!("r{k}"), 1.0 + 1.5 * k as f64)).collect();
+    // a lane at y = 2.5; the left shelf (driving +x) at y = 4, the right one at y = 1
+    let lane = |yaw: f64| -> Vec<Shot> {
+        (0..40).map(|x| Shot { x: 0.5 * f64::from(x), y: 2.5, yaw }).collect()
+    };
+    // what the camera sees: 90° ± 40° from the heading, within 2.5 m
+    let seen_by = |caps: &[Shot], x: f64, y: f64| -> Vec<usize> {
+        (0..caps.len())
+            .filter(|&k| {
+                let c = caps[k];
+                let b =
+                    ((y - c.y).atan2(x - c.x) - c.yaw - std::f64::consts::FRAC_PI_2).sin().asin();
+                let ahead = ((y - c.y).atan2(x - c.x) - c.yaw).sin() > 0.0;
+                ahead && b.abs() <= 40f64.to_radians() && (c.x - x).hypot(c.y - y) <= 2.5
+            })
+            .collect()
+    };
+    let run = |ways: &[f64], linked: bool| -> (Vec<RunItem>, Vec<Shot>) {
+        let caps: Vec<Shot> = ways.iter().flat_map(|w| lane(*w)).collect();
+        let mut items = Vec::new();
+        for (names, y) in [(&left, 4.0), (&right, 1.0)] {
+            for (n, x) in names {
+                let shots = seen_by(&caps, *x, y);
+                if shots.is_empty() {
+                    continue;
+                }
+                items.push(RunItem {
+                    name: n.clone(),
+                    x: *x,
+                    y,
+                    spread_m: 0.1,
+                    pictures: shots.len() as u32,
+                    sku: String::new(),
+                    shots: if linked { shots } else { Vec::new() },
+                });
+            }
+        }
+        (items, caps)
+    };
+    for linked in [true, false] {
+        let mut store = StoreMap::new("s");
+        for k in 0..2 {
+            let (items, caps) = run(&[0.0, std::f64::consts::PI], linked);
+            assert_eq!(items.len(), 24, "both ways: both shelves");
+            let id = format!("both{k}");
+            store.update(
+                &RunInput { run_id: &id, t_ns: k, items: &items, captures: &caps, aisles: None },
+                &cfg,
+            );
+        }
+        let mut missing = 0;
+        for k in 2..4 {
+            let (items, caps) = run(&[0.0], linked);
+            assert!(items.iter().all(|i| i.name.starts_with('l')), "one way: the left shelf only");
+            let id = format!("one{k}");
+            let u = store.update(
+                &RunInput { run_id: &id, t_ns: k, items: &items, captures: &caps, aisles: None },
+                &cfg,
+            );
+            assert!(u.alignment.is_some(), "{}", u.reason);
+            missing += u.changes.iter().filter(|c| c.kind == Status::Missing).count();
+        }
+        if linked {
+            assert_eq!(missing, 0, "the right shelf was never in the view");
+        } else {
+            assert_eq!(missing, right.len(), "without the view, 1.5 m covers the right shelf");
         }
     }
 }
