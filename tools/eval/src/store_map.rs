@@ -157,6 +157,35 @@ fn store_day(path: &Path) -> Option<(u32, Vec<DayChange>)> {
     Some((day, changes))
 }
 
+/// A simulated recording's dock in its store's plan (`world_in_map` of its `piggyback.sim`
+/// metadata); the identity for a recording without it.
+fn world_in_map(path: &Path) -> nalgebra::Isometry2<f64> {
+    let dock = || -> Option<nalgebra::Isometry2<f64>> {
+        let meta = piggyback_recording::Reader::open(path).and_then(|r| r.metadata()).ok()?;
+        let v: serde_json::Value =
+            serde_json::from_str(meta.get("piggyback.sim")?.get("world_in_map")?).ok()?;
+        let f = |k: &str| v.get(k).and_then(serde_json::Value::as_f64);
+        Some(nalgebra::Isometry2::new(nalgebra::Vector2::new(f("x")?, f("y")?), f("yaw")?))
+    };
+    dock().unwrap_or_else(nalgebra::Isometry2::identity)
+}
+
+/// Places in the frame of a run docked at `dock` moved into the frame of one docked at `first`
+/// (both docks in the store's plan).
+fn into_frame_of(
+    first: &nalgebra::Isometry2<f64>,
+    dock: &nalgebra::Isometry2<f64>,
+    v: Vec<(String, [f64; 2])>,
+) -> Vec<(String, [f64; 2])> {
+    let m = first.inverse() * dock;
+    v.into_iter()
+        .map(|(n, p)| {
+            let q = m * nalgebra::Point2::new(p[0], p[1]);
+            (n, [q.x, q.y])
+        })
+        .collect()
+}
+
 /// `items` (name, x, y) whose name has one true place, each with that place.
 fn with_truth<'a>(
     items: impl Iterator<Item = (&'a str, f64, f64)>,
@@ -334,6 +363,8 @@ pub fn eval_store_map(
     let mut prev_day: Option<u32> = None;
     // removed products waiting to be reported missing: (name, runs left)
     let mut waiting: Vec<(String, u32)> = Vec::new();
+    // the first run's dock in the store's plan (the store map's frame)
+    let mut first_dock: Option<nalgebra::Isometry2<f64>> = None;
     for (k, path) in recordings.iter().enumerate() {
         progress(k, recordings.len());
         let err = |e: piggyback_sdk::BoxError| replay_error(path, &row.label, e);
@@ -355,6 +386,12 @@ pub fn eval_store_map(
             decode_all(outs(), &names::STORE_CHANGES).map_err(decode_err)?;
         let smaps: Vec<pb::StoreMap> = decode_all(outs(), &names::STORE_MAP).map_err(decode_err)?;
         let truth = unique_truth(path)?;
+        // the store map is in the first run's dock frame: a second robot's run (its own dock)
+        // has its truth moved there, by the two docks' places in the store's plan
+        let dock = world_in_map(path);
+        let first_dock = *first_dock.get_or_insert(dock);
+        let into_store = |v| into_frame_of(&first_dock, &dock, v);
+        let store_truth = into_store(truth.clone());
         // every name stocked that day (a name stocked twice has no one place, but is there)
         let present: BTreeSet<String> =
             crate::mapping::true_products(path)?.into_iter().map(|(n, _)| n).collect();
@@ -399,15 +436,15 @@ pub fn eval_store_map(
         }
         let last_store = smaps.last();
         if let Some(m) = last_store {
-            last = Some((m.clone(), crate::mapping::true_products(path)?));
+            last = Some((m.clone(), into_store(crate::mapping::true_products(path)?)));
         }
         let aisle_right = match (&aisles, last_store) {
-            (Some(a), Some(m)) => aisle_share(m, &truth, a),
+            (Some(a), Some(m)) => aisle_share(m, &store_truth, a),
             _ => (0, 0),
         };
         let store_fit = last_store.map_or((f64::NAN, f64::NAN), |m| {
             let present = m.items.iter().filter(|i| i.status != "missing");
-            similar_fit(present.map(|i| (i.name.as_str(), i.x, i.y)), &truth)
+            similar_fit(present.map(|i| (i.name.as_str(), i.x, i.y)), &store_truth)
         });
         report.runs.push(StoreMapRun {
             recording: path
@@ -425,7 +462,7 @@ pub fn eval_store_map(
                         .iter()
                         .filter(|i| i.status != "missing")
                         .map(|i| (i.name.as_str(), i.x, i.y)),
-                    &truth,
+                    &store_truth,
                 )
             }),
             run_scale: run_map.map_or(f64::NAN, |m| {
@@ -461,6 +498,42 @@ pub fn eval_store_map(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A second robot's truth, in its own dock's frame, moved into the first robot's: by hand,
+    /// the first docked at (9, 0.3) facing +y, the second at (7.7, 5.25) facing −x; a product
+    /// 1 m ahead of the second dock is at (6.7, 5.25) in the plan, (4.95, 2.3) from the first.
+    /// The docks come from the recordings' `world_in_map`; a recording without one is docked
+    /// at the plan's origin.
+    #[test]
+    fn a_second_robots_truth_is_moved_into_the_first_robots_frame() {
+        let dir = tempfile::tempdir().unwrap();
+        let rec = |name: &str, dock: Option<&str>| {
+            let path = dir.path().join(name);
+            let mut w = piggyback_recording::Writer::create(
+                &path,
+                piggyback_recording::WriterOptions::default(),
+            )
+            .unwrap();
+            if let Some(d) = dock {
+                let meta = [("world_in_map".to_string(), d.to_string())].into_iter().collect();
+                w.write_metadata("piggyback.sim", meta).unwrap();
+            }
+            w.finish().unwrap();
+            path
+        };
+        let first =
+            world_in_map(&rec("a.mcap", Some(r#"{"x":9,"y":0.3,"yaw":1.5707963267948966}"#)));
+        let second =
+            world_in_map(&rec("b.mcap", Some(r#"{"x":7.7,"y":5.25,"yaw":3.141592653589793}"#)));
+        let moved = into_frame_of(&first, &second, vec![("p".into(), [1.0, 0.0])]);
+        assert!(
+            (moved[0].1[0] - 4.95).abs() < 1e-9 && (moved[0].1[1] - 2.3).abs() < 1e-9,
+            "{moved:?}"
+        );
+        let same = into_frame_of(&first, &first, vec![("p".into(), [1.0, 2.0])]);
+        assert!((same[0].1[0] - 1.0).abs() < 1e-12 && (same[0].1[1] - 2.0).abs() < 1e-12);
+        assert_eq!(world_in_map(&rec("c.mcap", None)), nalgebra::Isometry2::identity());
+    }
 
     /// A map 10 % too small, turned and shifted, is the truth after its best similarity: the
     /// scale that takes it there is 1/0.9, and nothing is left; a name with no true place and

@@ -43,6 +43,15 @@ pub struct SimulateArgs {
     /// NAME --count 7 --day 0). Default: the store as built, no `store_day`.
     #[arg(long, value_name = "K")]
     pub day: Option<u32>,
+    /// Which of the store's robots: 1, docked at the store's own dock; 2, a second robot of the
+    /// same store, docked at the place by a wall farthest from it (its runs' frames are its
+    /// own dock's; `store_robot` and `world_in_map` in the metadata).
+    #[arg(long, value_name = "N", default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..=2))]
+    pub robot: u32,
+    /// --batch: the store's robots taking turns, 1 or 2: run i is robot 1 + i mod N, and with
+    /// --day K on day K + i div N (a week of one store for two robots: --count 14 --robots 2).
+    #[arg(long, value_name = "N", default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..=2))]
+    pub robots: u32,
     /// Length of the run in minutes (the robot is back on its dock at the end). Default: one
     /// full coverage pass. With --runs N > 1, M is per run (the first counted from the start,
     /// later ones from leaving the dock; the rests between runs come on top, so the recording is
@@ -164,6 +173,8 @@ impl SimulateArgs {
             store: None,
             seed: 0,
             day: None,
+            robot: 1,
+            robots: 1,
             catalog: None,
             aisles: None,
             minutes: None,
@@ -192,6 +203,13 @@ impl SimulateArgs {
             out_dir: None,
             jobs: None,
         }
+    }
+
+    /// The robot and the day of the `k`-th run of a batch (`--robots`, `--day`).
+    fn robot_and_day(&self, k: u64) -> (u32, Option<u32>) {
+        let n = u64::from(self.robots.max(1));
+        let robot = if n > 1 { 1 + (k % n) as u32 } else { self.robot };
+        (robot, self.day.map(|d| d + (k / n) as u32))
     }
 
     fn camera(&self) -> CameraConfig {
@@ -226,6 +244,16 @@ impl SimulateArgs {
 
 /// Runs `piggyback simulate`.
 pub fn run(args: &SimulateArgs) -> Result<(), SimError> {
+    if args.robots > 1 && !args.batch {
+        return Err(SimError::Args(
+            "--robots N takes turns over the runs of --batch; for one run of the second robot: --robot 2".into(),
+        ));
+    }
+    if args.robots > 1 && args.robot > 1 {
+        return Err(SimError::Args(
+            "--robot and --robots: --robots 2 makes every other run the second robot's; leave out --robot".into(),
+        ));
+    }
     if args.catalog.is_some() || args.aisles.is_some() {
         // the store's files: of the one store every run of this command simulates
         let spec = args.store.as_deref().unwrap_or("small-shop");
@@ -241,8 +269,20 @@ pub fn run(args: &SimulateArgs) -> Result<(), SimError> {
             ));
         }
         let store = Store::resolve(spec, args.seed)?;
-        let last =
-            args.day.unwrap_or(0) + if args.batch { args.count.max(1) as u32 - 1 } else { 0 };
+        let last = if args.batch {
+            args.robot_and_day(args.count.max(1) - 1).1.unwrap_or(0)
+        } else {
+            args.day.unwrap_or(0)
+        };
+        for path in args.catalog.iter().chain(&args.aisles) {
+            if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+                std::fs::create_dir_all(dir).map_err(|source| SimError::Io {
+                    path: dir.to_path_buf(),
+                    action: "create the folder of the store's files",
+                    source,
+                })?;
+            }
+        }
         if let Some(path) = &args.catalog {
             write_catalog(&store, last, path)?;
         }
@@ -264,6 +304,7 @@ pub fn run(args: &SimulateArgs) -> Result<(), SimError> {
     let day = args.day.map(|k| store.apply_days(k));
     let mut cfg = args.config(store, args.seed);
     cfg.store_day = day;
+    cfg.store_robot = args.robot;
     let bar = progress_bar(1000);
     let summary = run_one(&cfg, out, &mut |f| {
         if let Some(b) = &bar {
@@ -274,7 +315,7 @@ pub fn run(args: &SimulateArgs) -> Result<(), SimError> {
         b.finish_and_clear();
     }
     if let Some(p) = &args.plot {
-        plot::plot_run(&cfg.store, &summary.trace, p)?;
+        plot::plot_run(&crate::sim::robot_store(&cfg.store, cfg.store_robot)?, &summary.trace, p)?;
     }
     tracing::info!(
         output = %out.display(),
@@ -350,6 +391,9 @@ pub struct BatchEntry {
     pub seed: u64,
     pub split: Split,
     pub store: String,
+    /// The store's robot (`--robots`; left out for robot 1).
+    #[serde(skip_serializing_if = "is_robot_one")]
+    pub robot: u32,
     pub file: String,
     pub duration_s: f64,
     pub imu_samples: u64,
@@ -359,6 +403,10 @@ pub struct BatchEntry {
     /// The pauses as applied (left out when none).
     #[serde(skip_serializing_if = "Vec::is_empty")]
     pub pauses: Vec<PauseTruth>,
+}
+
+fn is_robot_one(r: &u32) -> bool {
+    *r == 1
 }
 
 /// The store of batch run `seed` when none is given: a built-in one or a procedural one.
@@ -601,11 +649,13 @@ fn batch_one(
         _ => batch_store(seed),
     };
     let mut store = store;
-    let day = args.day.map(|k| store.apply_days(k + (index - args.first_index) as u32));
+    let (robot, day) = args.robot_and_day(index - args.first_index);
+    let day = day.map(|k| store.apply_days(k));
     let name = store.name.clone();
     let file = format!("{}-{index:06}.mcap", args.split.as_str());
     let mut cfg = args.config(store, seed);
     cfg.store_day = day;
+    cfg.store_robot = robot;
     let wrap =
         |e: SimError| SimError::Batch { index, seed, store: name.clone(), source: Box::new(e) };
     let summary = run_one(&cfg, &dir.join(&file), &mut |_| {}).map_err(wrap)?;
@@ -615,6 +665,7 @@ fn batch_one(
         seed,
         split: args.split,
         store: name,
+        robot,
         file,
         duration_s: summary.duration_s,
         imu_samples: summary.imu_samples,
@@ -633,6 +684,42 @@ mod tests {
     struct Cli {
         #[command(flatten)]
         args: SimulateArgs,
+    }
+
+    /// `--robots 2`: the store's two robots take turns, each day one run of each; --robots
+    /// without --batch, or beside --robot, is refused with the fix.
+    #[test]
+    fn two_robots_take_turns_over_a_batchs_days() {
+        let c = Cli::try_parse_from([
+            "simulate",
+            "--batch",
+            "--robots",
+            "2",
+            "--day",
+            "3",
+            "--count",
+            "5",
+            "--out-dir",
+            "x",
+        ])
+        .unwrap();
+        let got: Vec<(u32, Option<u32>)> = (0..5).map(|k| c.args.robot_and_day(k)).collect();
+        assert_eq!(got, [(1, Some(3)), (2, Some(3)), (1, Some(4)), (2, Some(4)), (1, Some(5))]);
+        let one =
+            Cli::try_parse_from(["simulate", "--batch", "--robot", "2", "--out-dir", "x"]).unwrap();
+        assert_eq!(one.args.robot_and_day(4), (2, None));
+        let e =
+            run(&Cli::try_parse_from(["simulate", "--robots", "2", "-o", "x.mcap"]).unwrap().args)
+                .unwrap_err()
+                .to_string();
+        assert!(e.contains("--robot 2"), "{e}");
+        let e = run(&Cli::try_parse_from(["simulate", "--batch", "--robots", "2", "--robot", "2"])
+            .unwrap()
+            .args)
+        .unwrap_err()
+        .to_string();
+        assert!(e.contains("leave out --robot"), "{e}");
+        assert!(Cli::try_parse_from(["simulate", "--robot", "3"]).is_err());
     }
 
     /// `--aisles`: every product is near an aisle's line in the dock's frame (where the runs'

@@ -299,6 +299,9 @@ pub struct SimConfig {
     /// The store's day (`--day K`): what changed in its products since day 0, already applied
     /// to [`Self::store`] ([`Store::apply_days`]); `None`: the store as built.
     pub store_day: Option<crate::store::StoreDay>,
+    /// Which of the store's robots (`--robot N`): 1, the store's own dock; 2, a second robot
+    /// docked at [`Store::second_dock`].
+    pub store_robot: u32,
 }
 
 impl SimConfig {
@@ -322,6 +325,7 @@ impl SimConfig {
             gyro_warmup_deg_per_min: None,
             perception: PerceptionSpec::Ideal,
             store_day: None,
+            store_robot: 1,
         }
     }
 }
@@ -383,6 +387,30 @@ pub struct RunParams {
     /// without).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub store_day: Option<crate::store::StoreDay>,
+    /// Which of the store's robots (`--robot N`; left out for the store's own, 1): its dock is
+    /// `world_in_map`.
+    #[serde(skip_serializing_if = "is_one")]
+    pub store_robot: u32,
+}
+
+/// `store` as robot `robot` of it sees it: robot 1 at the store's own dock, robot 2 at
+/// [`Store::second_dock`].
+pub fn robot_store(store: &Store, robot: u32) -> Result<Store, SimError> {
+    match robot {
+        1 => Ok(store.clone()),
+        2 => {
+            let mut s = store.clone();
+            s.dock = store.second_dock().ok_or_else(|| {
+                SimError::Args(format!(
+                    "--robot 2: the store {} has no second place by a wall where a robot docks",
+                    store.name
+                ))
+            })?;
+            s.validate(&format!("{} (the second robot's dock)", store.name))?;
+            Ok(s)
+        }
+        n => Err(SimError::Args(format!("--robot {n}: a store has robots 1 (its own dock) and 2"))),
+    }
 }
 
 fn is_one(v: &u32) -> bool {
@@ -558,6 +586,7 @@ impl Simulation {
         }
         let mut cfg = cfg;
         cfg.pauses.sort_by(|a, b| a.at_s.total_cmp(&b.at_s));
+        cfg.store = robot_store(&cfg.store, cfg.store_robot)?;
         let seed = cfg.seed;
         // The dock's turn comes from a stream of its own, so nothing else shifts.
         let dock_yaw_offset_deg = cfg.dock_yaw_offset.map(|d| match d {
@@ -679,6 +708,7 @@ impl Simulation {
             perception: (cfg.perception == PerceptionSpec::Realistic)
                 .then(|| PerceptionParams::draw(&mut stream(seed, 15))),
             store_day: cfg.store_day.clone(),
+            store_robot: cfg.store_robot,
         };
         let mount = Mount {
             lever_arm: Vector3::from(mount_p.lever_arm_m),

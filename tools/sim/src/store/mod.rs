@@ -226,6 +226,36 @@ impl Store {
         self.clearance(p) >= r
     }
 
+    /// A second robot's dock (`simulate --robot 2`): the place by a wall farthest from
+    /// [`Store::dock`] where a docked robot fits and faces 1 m of free floor into the room,
+    /// 0.3 m out from the wall (as the built-in docks), every 0.25 m along the walls. `None` when
+    /// no such place exists.
+    pub fn second_dock(&self) -> Option<Dock> {
+        let first = Point2::new(self.dock.x, self.dock.y);
+        let mut best: Option<(f64, Dock)> = None;
+        for (a, b) in self.walls() {
+            let along = b - a;
+            let len = along.norm();
+            if len < 1.0 {
+                continue;
+            }
+            // counter-clockwise walls: the room is on the left
+            let inward = Vector2::new(-along.y, along.x) / len;
+            let steps = (len / 0.25) as usize;
+            for k in 1..steps {
+                let p = a + along * (k as f64 * 0.25 / len) + inward * 0.3;
+                let fits = self.is_free(p, ROBOT_RADIUS_M + 0.01)
+                    && self.is_free(p + inward * 0.6, ROBOT_RADIUS_M + 0.02)
+                    && self.is_free(p + inward * 1.0, ROBOT_RADIUS_M + 0.1);
+                let d = (p - first).norm();
+                if fits && best.is_none_or(|(bd, _)| d > bd) {
+                    best = Some((d, Dock { x: p.x, y: p.y, yaw: inward.y.atan2(inward.x) }));
+                }
+            }
+        }
+        best.map(|b| b.1)
+    }
+
     /// Checks the plan; `path` and keys name the offending part.
     pub fn validate(&self, path: &str) -> Result<(), SimError> {
         let bad = |key: String, why: String| {
@@ -306,6 +336,24 @@ impl Store {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Every built-in store has a second robot's dock, far from its own, valid as a dock (the
+    /// robot fits, faces free floor) and facing into the room.
+    #[test]
+    fn every_builtin_store_has_a_second_dock_far_from_its_own() {
+        for name in BUILTIN_NAMES.iter().chain(EXTRA_BUILTIN_NAMES) {
+            let store = Store::resolve(name, 0).unwrap();
+            let d = store.second_dock().unwrap_or_else(|| panic!("{name}: no second dock"));
+            let far = (d.x - store.dock.x).hypot(d.y - store.dock.y);
+            let (lo, hi) = store.bounds();
+            assert!(far > 0.5 * (hi - lo).norm(), "{name}: {d:?} only {far:.1} m from the dock");
+            let mut two = store.clone();
+            two.dock = d;
+            two.validate(name).unwrap();
+            let ahead = Point2::new(d.x, d.y) + Vector2::new(d.yaw.cos(), d.yaw.sin()) * 1.0;
+            assert!(store.wall_clearance(ahead) > store.wall_clearance(Point2::new(d.x, d.y)));
+        }
+    }
 
     #[test]
     fn builtins_are_valid_and_sized() {
