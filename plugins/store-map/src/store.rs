@@ -566,11 +566,16 @@ impl StoreMap {
             {
                 merged[s] = true;
                 let gone = std::mem::take(&mut self.items[s].sightings);
-                let (runs, pictures, first) = {
+                let (runs, pictures, first, name) = {
                     let g = &self.items[s];
-                    (g.runs_seen, g.pictures, g.first_seen_ns)
+                    (g.runs_seen, g.pictures, g.first_seen_ns, g.name.clone())
                 };
                 let into = &mut self.items[t];
+                // the name of the copy more runs (then more pictures) saw: the product's own
+                // more likely than a variant the captioner said once
+                if (runs, pictures) > (into.runs_seen, into.pictures) {
+                    into.name = name;
+                }
                 into.sightings.extend(gone);
                 into.runs_seen = into.runs_seen.max(runs);
                 into.pictures += pictures;
