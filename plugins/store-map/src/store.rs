@@ -27,8 +27,8 @@
 //!   than a product taken away: it is dropped from the map instead, and the update counts it.
 //!   So is an item one run saw whose name this run saw at another place and not at its own.
 //!
-//! On the realistic week these take the false *missing* reports from 59 to 24 over four runs,
-//! and 23 of 25 removed products are reported within two runs (25 before; README).
+//! On the realistic week these take the false *missing* reports from 59 to 25 over four runs,
+//! and 24 of 25 removed products are reported within two runs (25 before; README).
 //!
 //! The first run of a store is its map (all new). A run that cannot be aligned changes nothing:
 //! the update says why.
@@ -244,8 +244,9 @@ pub struct Shot {
 pub struct View {
     /// The bearings' circular mean, rad.
     pub centre: f64,
-    /// The band about it: the 2.5th and 97.5th percentiles of the bearings' differences from
-    /// `centre`, widened by [`View::MARGIN`], rad.
+    /// The band about it: the 0.5th and 99.5th percentiles of the bearings' differences from
+    /// `centre` (the picture's edges, less a sighting given to the wrong item now and then),
+    /// widened by [`View::MARGIN`], rad.
     pub lo: f64,
     pub hi: f64,
 }
@@ -272,7 +273,7 @@ impl View {
         let mut d: Vec<f64> = bearings.iter().map(|b| wrap(b - centre)).collect();
         d.sort_by(f64::total_cmp);
         let at = |q: f64| d[((d.len() - 1) as f64 * q).round() as usize];
-        Some(Self { centre, lo: at(0.025) - Self::MARGIN, hi: at(0.975) + Self::MARGIN })
+        Some(Self { centre, lo: at(0.005) - Self::MARGIN, hi: at(0.995) + Self::MARGIN })
     }
 
     /// Whether a picture taken at `shot` had the place `(x, y)` inside the band.

@@ -491,10 +491,10 @@ fn a_runs_view_is_the_band_of_bearings_its_pictures_saw_products_at() {
         .collect();
     let v = View::learn(seen.iter().copied()).unwrap();
     assert!((v.centre.to_degrees() - 89.0).abs() < 0.5, "{v:?}");
-    // the 2.5th and 97.5th percentiles of -24..24° about the mean, widened by the margin
+    // the 0.5th and 99.5th percentiles of -24..24° about the mean, widened by the margin
     let lo = v.lo.to_degrees() + View::MARGIN.to_degrees();
     let hi = v.hi.to_degrees() - View::MARGIN.to_degrees();
-    assert!((lo + 23.0).abs() < 1.01 && (hi - 23.0).abs() < 1.01, "{lo} {hi}");
+    assert!((lo + 24.0).abs() < 1.01 && (hi - 24.0).abs() < 1.01, "{lo} {hi}");
     let at = |deg: f64| {
         let b = 0.3 + deg.to_radians();
         v.sees(&shot, 1.0 + b.cos(), 2.0 + b.sin())
