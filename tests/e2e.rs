@@ -868,6 +868,70 @@ fn replay_ensemble_reaches_the_odometry_config() {
     assert!(err.contains("\"batch\":3"), "{err}");
 }
 
+/// Issue 26: a store's two robots (`simulate --batch --robots 2`: the second docked at the far
+/// wall, its recordings in its own dock's frame), two days of 4-minute runs, through `eval
+/// --store-map`: every run is aligned to the one store map — the second robot's by its
+/// products, a quarter turn and metres from the first's frame — and the store map, in the first
+/// robot's frame, is scored against each run's truth moved there (measured: the second robot's
+/// first run leaves it 0.48 m off, the last 0.21 m, against the first run's map 0.47 m).
+#[test]
+fn two_robots_of_a_store_make_one_store_map() {
+    let dir = tempfile::tempdir().unwrap();
+    let week = dir.path().join("week");
+    let o = Command::new(BIN)
+        .args(["simulate", "--batch", "--split", "test", "--store", "small-shop"])
+        .args(["--first-index", "700", "--count", "4", "--robots", "2", "--day", "0"])
+        .args(["--minutes", "4", "--image-size", "96", "--jpeg-quality", "40", "--end", "seated"])
+        .arg("--out-dir")
+        .arg(&week)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let manifest: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(week.join("manifest.json")).unwrap()).unwrap();
+    let robots: Vec<u64> = manifest
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|e| e.get("robot").and_then(serde_json::Value::as_u64).unwrap_or(1))
+        .collect();
+    assert_eq!(robots, [1, 2, 1, 2]);
+    let json = dir.path().join("store-map.json");
+    let o = Command::new(BIN)
+        .args(["eval", "--store-map"])
+        .args((700..704).map(|i| week.join(format!("test-000{i}.mcap"))))
+        .args(["--config", "config/default.toml"])
+        .args(["--heading-model", "models/velocity-heading.onnx", "--json"])
+        .arg(&json)
+        .current_dir(root())
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let report: serde_json::Value = serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
+    let runs = report["runs"].as_array().unwrap();
+    assert_eq!(runs.len(), 4);
+    let f = |r: &serde_json::Value, k: &str| r[k].as_f64().unwrap();
+    for (k, r) in runs.iter().enumerate() {
+        assert_eq!(r["aligned"], true, "run {k}: {r}");
+        // the alignment's motion: "…, moved (x, y) m; …"
+        let reason = r["reason"].as_str().unwrap();
+        if k > 0 {
+            let moved = reason.split("moved (").nth(1).and_then(|t| t.split(") m").next());
+            let xy: Vec<f64> =
+                moved.unwrap().split(", ").map(|v| v.parse::<f64>().unwrap()).collect();
+            let far = xy[0].hypot(xy[1]);
+            if robots[k] == 2 {
+                assert!(far > 3.0, "run {k}: the second robot's dock is far: {reason}");
+            } else {
+                assert!(far < 1.0, "run {k}: from the store map's dock: {reason}");
+            }
+        }
+        // in the first robot's frame: the second robot's truth moved there
+        assert!(f(r, "store_error_m") < 0.8, "run {k}: {r}");
+    }
+    assert!(f(&runs[3], "store_error_m") < f(&runs[0], "run_error_m"), "{runs:?}");
+}
+
 /// Issue 26: `piggyback store-map export` on the file a daemon's store-map stage keeps: GeoJSON
 /// and CSV a store manager opens, a PNG of the floor; a wrong file or store named as such.
 #[test]
