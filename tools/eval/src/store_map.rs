@@ -363,6 +363,8 @@ pub fn eval_store_map(
     let mut prev_day: Option<u32> = None;
     // removed products waiting to be reported missing: (name, runs left)
     let mut waiting: Vec<(String, u32)> = Vec::new();
+    // moved products not yet reported moved, and whether a run has seen them (see below)
+    let mut pending_moved: std::collections::BTreeMap<String, bool> = Default::default();
     // the first run's dock in the store's plan (the store map's frame)
     let mut first_dock: Option<nalgebra::Isometry2<f64>> = None;
     for (k, path) in recordings.iter().enumerate() {
@@ -407,12 +409,27 @@ pub fn eval_store_map(
         let run_map = maps_of_run.iter().rev().find(|m| m.refined);
         let run_names: BTreeSet<String> =
             run_map.map(|m| m.items.iter().map(|i| i.name.clone()).collect()).unwrap_or_default();
+        // The products moved since the day before wait for their *moved* through the runs of
+        // their day: with two robots, the day's second run reports what the first did not see
+        // (each product counted once as truly moved, when a run first sees it). A new day's
+        // first run starts them afresh.
+        if day.as_ref().is_some_and(|d| since(d.0)) {
+            pending_moved = moved_truth.iter().map(|n| (n.clone(), false)).collect();
+        }
+        let mut moved_seen = 0;
+        for (name, seen) in &mut pending_moved {
+            if !*seen && run_names.contains(name) {
+                *seen = true;
+                moved_seen += 1;
+            }
+        }
         let c = changes.last();
         let reported = |kind: &str| -> BTreeSet<String> {
             c.map(|c| c.changes.iter().filter(|x| x.kind == kind).map(|x| x.name.clone()).collect())
                 .unwrap_or_default()
         };
         let (moved, missing) = (reported("moved"), reported("missing"));
+        let moved_right = moved.iter().filter(|n| pending_moved.remove(*n).is_some()).count();
         // the removed products of the days before this run wait two runs for their missing
         for (name, left) in &mut waiting {
             if missing.contains(name) {
@@ -473,8 +490,8 @@ pub fn eval_store_map(
             aisle_right,
             store_items: last_store.map_or(0, |m| m.items.len()),
             moved_reported: moved.len(),
-            moved_right: moved.intersection(&moved_truth).count(),
-            moved_truth: moved_truth.intersection(&run_names).count(),
+            moved_right,
+            moved_truth: moved_seen,
             missing_reported: missing.len(),
             missing_right: missing.iter().filter(|n| !present.contains(*n)).count(),
             removed: removed.len(),
