@@ -157,6 +157,37 @@ fn store_day(path: &Path) -> Option<(u32, Vec<DayChange>)> {
     Some((day, changes))
 }
 
+/// The products moved since the day before, waiting for their *moved* through the runs of
+/// their day: with two robots the day's second run reports what the first did not see. Each
+/// is counted once as truly moved (when a run first sees it) and once as found (when a run
+/// reports it); a new day's first run starts afresh.
+#[derive(Debug, Default)]
+struct PendingMoved(std::collections::BTreeMap<String, bool>);
+
+impl PendingMoved {
+    /// A new day: its moved products wait, the day before's are let go.
+    fn new_day(&mut self, moved: &BTreeSet<String>) {
+        self.0 = moved.iter().map(|n| (n.clone(), false)).collect();
+    }
+
+    /// The waiting products a run saw for the first time: how many.
+    fn seen(&mut self, run_names: &BTreeSet<String>) -> usize {
+        let mut n = 0;
+        for (name, seen) in &mut self.0 {
+            if !*seen && run_names.contains(name) {
+                *seen = true;
+                n += 1;
+            }
+        }
+        n
+    }
+
+    /// The run's *moved* reports of waiting products: how many (they wait no more).
+    fn reported(&mut self, moved: &BTreeSet<String>) -> usize {
+        moved.iter().filter(|n| self.0.remove(*n).is_some()).count()
+    }
+}
+
 /// A simulated recording's dock in its store's plan (`world_in_map` of its `piggyback.sim`
 /// metadata); the identity for a recording without it.
 fn world_in_map(path: &Path) -> nalgebra::Isometry2<f64> {
@@ -364,7 +395,7 @@ pub fn eval_store_map(
     // removed products waiting to be reported missing: (name, runs left)
     let mut waiting: Vec<(String, u32)> = Vec::new();
     // moved products not yet reported moved, and whether a run has seen them (see below)
-    let mut pending_moved: std::collections::BTreeMap<String, bool> = Default::default();
+    let mut pending_moved = PendingMoved::default();
     // the first run's dock in the store's plan (the store map's frame)
     let mut first_dock: Option<nalgebra::Isometry2<f64>> = None;
     for (k, path) in recordings.iter().enumerate() {
@@ -409,27 +440,17 @@ pub fn eval_store_map(
         let run_map = maps_of_run.iter().rev().find(|m| m.refined);
         let run_names: BTreeSet<String> =
             run_map.map(|m| m.items.iter().map(|i| i.name.clone()).collect()).unwrap_or_default();
-        // The products moved since the day before wait for their *moved* through the runs of
-        // their day: with two robots, the day's second run reports what the first did not see
-        // (each product counted once as truly moved, when a run first sees it). A new day's
-        // first run starts them afresh.
         if day.as_ref().is_some_and(|d| since(d.0)) {
-            pending_moved = moved_truth.iter().map(|n| (n.clone(), false)).collect();
+            pending_moved.new_day(&moved_truth);
         }
-        let mut moved_seen = 0;
-        for (name, seen) in &mut pending_moved {
-            if !*seen && run_names.contains(name) {
-                *seen = true;
-                moved_seen += 1;
-            }
-        }
+        let moved_seen = pending_moved.seen(&run_names);
         let c = changes.last();
         let reported = |kind: &str| -> BTreeSet<String> {
             c.map(|c| c.changes.iter().filter(|x| x.kind == kind).map(|x| x.name.clone()).collect())
                 .unwrap_or_default()
         };
         let (moved, missing) = (reported("moved"), reported("missing"));
-        let moved_right = moved.iter().filter(|n| pending_moved.remove(*n).is_some()).count();
+        let moved_right = pending_moved.reported(&moved);
         // the removed products of the days before this run wait two runs for their missing
         for (name, left) in &mut waiting {
             if missing.contains(name) {
@@ -515,6 +536,25 @@ pub fn eval_store_map(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A day with two robots: the first run sees two of three moved products and reports one,
+    /// the second run reports the other it saw and the one the first did not see, and a false
+    /// one; each product counts once as truly moved and once as found. The next day starts
+    /// afresh: a product of the day before reported then is not found.
+    #[test]
+    fn a_moved_product_is_found_by_any_run_of_its_day() {
+        let set = |v: &[&str]| -> BTreeSet<String> { v.iter().map(|s| s.to_string()).collect() };
+        let mut p = PendingMoved::default();
+        p.new_day(&set(&["a", "b", "c"]));
+        assert_eq!(p.seen(&set(&["a", "b", "x"])), 2);
+        assert_eq!(p.reported(&set(&["a"])), 1);
+        assert_eq!(p.seen(&set(&["a", "b", "c"])), 1, "c only: a and b were seen");
+        assert_eq!(p.reported(&set(&["b", "c", "x"])), 2, "x is not waiting");
+        assert_eq!(p.reported(&set(&["a"])), 0, "found once");
+        p.new_day(&set(&["d"]));
+        assert_eq!(p.seen(&set(&["d", "b"])), 1);
+        assert_eq!(p.reported(&set(&["b"])), 0, "the day before's");
+    }
 
     /// A second robot's truth, in its own dock's frame, moved into the first robot's: by hand,
     /// the first docked at (9, 0.3) facing +y, the second at (7.7, 5.25) facing −x; a product
