@@ -136,11 +136,16 @@ type Products = Vec<(String, [f64; 2])>;
 /// A change of the simulator's: normalised name, kind, day.
 type DayChange = (String, String, u32);
 
+/// The JSON value `key` of a simulated recording's `piggyback.sim` metadata (`None`: not a
+/// simulated recording, or no such key).
+fn sim_metadata(path: &Path, key: &str) -> Option<serde_json::Value> {
+    let meta = piggyback_recording::Reader::open(path).and_then(|r| r.metadata()).ok()?;
+    serde_json::from_str(meta.get("piggyback.sim")?.get(key)?).ok()
+}
+
 /// The simulator's day and its changes from the metadata.
 fn store_day(path: &Path) -> Option<(u32, Vec<DayChange>)> {
-    let meta = piggyback_recording::Reader::open(path).and_then(|r| r.metadata()).ok()?;
-    let params = meta.get("piggyback.sim")?.get("params")?;
-    let v: serde_json::Value = serde_json::from_str(params).ok()?;
+    let v = sim_metadata(path, "params")?;
     let d = v.get("store_day")?;
     let day = d["day"].as_u64()? as u32;
     let changes = d["changes"]
@@ -192,9 +197,7 @@ impl PendingMoved {
 /// metadata); the identity for a recording without it.
 fn world_in_map(path: &Path) -> nalgebra::Isometry2<f64> {
     let dock = || -> Option<nalgebra::Isometry2<f64>> {
-        let meta = piggyback_recording::Reader::open(path).and_then(|r| r.metadata()).ok()?;
-        let v: serde_json::Value =
-            serde_json::from_str(meta.get("piggyback.sim")?.get("world_in_map")?).ok()?;
+        let v = sim_metadata(path, "world_in_map")?;
         let f = |k: &str| v.get(k).and_then(serde_json::Value::as_f64);
         Some(nalgebra::Isometry2::new(nalgebra::Vector2::new(f("x")?, f("y")?), f("yaw")?))
     };

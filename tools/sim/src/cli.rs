@@ -275,13 +275,7 @@ pub fn run(args: &SimulateArgs) -> Result<(), SimError> {
             args.day.unwrap_or(0)
         };
         for path in args.catalog.iter().chain(&args.aisles) {
-            if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
-                std::fs::create_dir_all(dir).map_err(|source| SimError::Io {
-                    path: dir.to_path_buf(),
-                    action: "create the folder of the store's files",
-                    source,
-                })?;
-            }
+            create_parent(path, "create the folder of the store's files")?;
         }
         if let Some(path) = &args.catalog {
             write_catalog(&store, last, path)?;
@@ -348,19 +342,25 @@ pub fn run(args: &SimulateArgs) -> Result<(), SimError> {
     Ok(())
 }
 
+/// Creates the folder `path` is to be written in, if it has one; `action` names it in the error.
+fn create_parent(path: &Path, action: &'static str) -> Result<(), SimError> {
+    match path.parent().filter(|d| !d.as_os_str().is_empty()) {
+        Some(dir) => std::fs::create_dir_all(dir).map_err(|source| SimError::Io {
+            path: dir.to_path_buf(),
+            action,
+            source,
+        }),
+        None => Ok(()),
+    }
+}
+
 /// Simulates `cfg` into the file `out`.
 pub fn run_one(
     cfg: &SimConfig,
     out: &Path,
     progress: &mut dyn FnMut(f64),
 ) -> Result<SimSummary, SimError> {
-    if let Some(dir) = out.parent().filter(|d| !d.as_os_str().is_empty()) {
-        std::fs::create_dir_all(dir).map_err(|source| SimError::Io {
-            path: dir.to_path_buf(),
-            action: "create the output folder",
-            source,
-        })?;
-    }
+    create_parent(out, "create the output folder")?;
     let sim = Simulation::new(cfg.clone())?;
     let mut writer = Writer::create(out, deterministic_writer_options())?;
     let summary = {
