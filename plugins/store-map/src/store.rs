@@ -17,7 +17,8 @@
 //!   saw within its gate — the sighting taken by another store item, its duplicate — was seen
 //!   (not missed). Where the two store items are within each other's gate as well, they are one
 //!   product the map held twice (two clusters of one run, a variant name): merged into the one
-//!   the run took, and the update says how many;
+//!   the run took, and the update says how many. Two items whose catalog SKUs differ are two
+//!   products, never one another's variant;
 //! * **missing**: a store item not associated whose place the run's pictures covered (a capture
 //!   within [`StoreConfig::coverage_m`] of it, inside the run's [`View`], and in its aisle where
 //!   the store has aisles and both are in one: [`crate::aisles`]) in
@@ -281,6 +282,13 @@ impl View {
         let d = wrap((y - shot.y).atan2(x - shot.x) - shot.yaw - self.centre);
         (self.lo..=self.hi).contains(&d)
     }
+}
+
+/// Whether two SKUs can be one product's: the same, or one not known (no catalog, a name it
+/// has no entry for). Two alike names the store's catalog tells apart ("oat milk" and "oat
+/// milk 1l", two entries) are two products, never seen as one another nor merged.
+fn one_sku(a: &str, b: &str) -> bool {
+    a.is_empty() || b.is_empty() || a == b
 }
 
 /// An angle into (-π, π].
@@ -553,7 +561,9 @@ impl StoreMap {
             let Some(r) = (0..moved.len())
                 .filter(|&r| {
                     let ri = &moved[r];
-                    alike(&ri.name, &si.name) && d(ri) <= gate(var_of(ri) + si.var_m2)
+                    alike(&ri.name, &si.name)
+                        && one_sku(&ri.sku, &si.sku)
+                        && d(ri) <= gate(var_of(ri) + si.var_m2)
                 })
                 .min_by(|&a, &b| d(&moved[a]).total_cmp(&d(&moved[b])))
             else {
@@ -563,6 +573,7 @@ impl StoreMap {
             let Some(t) = taken_by[r].filter(|&t| t != s && !merged[t]) else { continue };
             let ti = &self.items[t];
             if alike(&si.name, &ti.name)
+                && one_sku(&si.sku, &ti.sku)
                 && (si.x - ti.x).hypot(si.y - ti.y) <= gate(si.var_m2 + ti.var_m2)
             {
                 merged[s] = true;
@@ -641,7 +652,11 @@ impl StoreMap {
                     && it.status != Status::Moved
                     && seen_by[s].is_none()
                     && (0..self.items.len()).any(|t| {
-                        t != s && seen_by[t].is_some() && alike(&self.items[t].name, &it.name)
+                        let o = &self.items[t];
+                        t != s
+                            && seen_by[t].is_some()
+                            && alike(&o.name, &it.name)
+                            && one_sku(&o.sku, &it.sku)
                     })
             })
             .collect();

@@ -584,3 +584,49 @@ fn a_place_outside_the_runs_view_is_not_covered() {
         }
     }
 }
+
+/// Two products a catalog tells apart by SKU, alike by name and side by side ("product 7" and
+/// "products 7", 0.4 m apart): the later runs see the first only, and the second is not taken
+/// for its variant — neither merged into it nor seen as it — but goes missing.
+#[test]
+fn two_skus_are_two_products_however_alike_their_names() {
+    let p = products();
+    let cfg = StoreConfig::default();
+    let mut store = StoreMap::new("s");
+    let with_sku = |mut items: Vec<RunItem>| {
+        for i in &mut items {
+            i.sku = format!("sku-{}", i.name);
+        }
+        items
+    };
+    let (items, caps) = run_of(&p, Rigid2::IDENTITY, 0.05, 1, 0);
+    let mut items = with_sku(items);
+    items.push(RunItem {
+        name: "products 7".into(),
+        x: 10.1,
+        y: 1.4,
+        spread_m: 0.1,
+        pictures: 4,
+        sku: "sku-7b".into(),
+        shots: Vec::new(),
+    });
+    store.update(
+        &RunInput { run_id: "r0", t_ns: 0, items: &items, captures: &caps, aisles: None },
+        &cfg,
+    );
+    let mut missing = Vec::new();
+    for k in 1..=2u64 {
+        let (items, caps) = run_of(&p, Rigid2::IDENTITY, 0.05, 1 + k, 0);
+        let items = with_sku(items);
+        let id = format!("r{k}");
+        let u = store.update(
+            &RunInput { run_id: &id, t_ns: k, items: &items, captures: &caps, aisles: None },
+            &cfg,
+        );
+        assert!(!u.reason.contains("merged"), "{}", u.reason);
+        missing
+            .extend(u.changes.iter().filter(|c| c.kind == Status::Missing).map(|c| c.name.clone()));
+    }
+    assert_eq!(missing, ["products 7"]);
+    assert_eq!(store.items.len(), p.len() + 1);
+}
