@@ -5,9 +5,9 @@
 //! One table ([`KINDS`]): name, what it does, how to read its table into its typed settings
 //! ([`StageSpec`]: every host builds a stage from it, and [`StageSpec::check`] checks it
 //! *without side effects* — no model is loaded, no file written: `config check` and `run`'s
-//! start-up validation call only [`check`]). A built-in stage runs the same whether `mode = "thread"` or
-//! `mode = "process"` (see `piggyback_sdk::runner`); kind `external` is a third-party
-//! executable the supervisor starts (`command`, `args`), speaking the same bus.
+//! start-up validation call only [`check`]). A built-in stage runs the same whether
+//! `mode = "thread"` or `mode = "process"` (see `piggyback_sdk::runner`); kind `external` is a
+//! third-party executable the supervisor starts (`command`, `args`), speaking the same bus.
 //!
 //! The crate sits between the stages and the daemon: it links the stage crates and the SDK,
 //! and none of the daemon, its sources, the fleet or the tools, so a stage process maps only
