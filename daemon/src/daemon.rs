@@ -16,6 +16,8 @@ use std::time::{Duration, Instant};
 
 use anyhow::Context;
 use piggyback_sdk::bus::{self, Bus};
+use piggyback_sdk::runs::InputEnd;
+use piggyback_sdk::runs::live::LiveRuns;
 
 use crate::config::{Config, Rate, SourceKind};
 use crate::fleet::bridge::Bridge;
@@ -185,6 +187,14 @@ fn configured_camera(cfg: &Config) -> Option<piggyback_proto::pb::CameraInfo> {
     Some(piggyback_mapping::geometry::camera_info(0, &i, Some(&e)))
 }
 
+/// The source has ended: the run segmentation learns so even when the source could not tell
+/// it (it failed before its end; the first word counts, so a source that told it is believed).
+fn end_runs<T>(runs: &Option<(piggyback_sdk::runs::live::EndOfInput, T)>) {
+    if let Some((end, _)) = runs {
+        end.end(InputEnd::Failed, "input failed", 0);
+    }
+}
+
 /// Runs the daemon until the run completes or a signal arrives.
 pub fn run(cfg: &Config, effective_config: &Path) -> anyhow::Result<Outcome> {
     let _claim = claim_bus(&cfg.bus.prefix)?;
@@ -214,11 +224,21 @@ pub fn run(cfg: &Config, effective_config: &Path) -> anyhow::Result<Outcome> {
         }
         _ => None,
     };
-    let pubs = match cfg.source.kind {
+    // The run segmentation reads the samples the source publishes and the odometry's poses:
+    // its subscribers, too, exist before the source publishes.
+    let (pubs, runs) = match cfg.source.kind {
         SourceKind::Mcap | SourceKind::Zenoh | SourceKind::Http | SourceKind::Iio => {
-            Some(Publishers::new(source_bus.as_ref().unwrap_or(&daemon_bus))?)
+            let bus = source_bus.as_ref().unwrap_or(&daemon_bus);
+            let ids = (cfg.daemon.store.as_str(), cfg.daemon.robot.as_str());
+            let runs = LiveRuns::new(&cfg.runs, ids, bus, board.clone())?;
+            (Some(Publishers::new(bus, runs.end_of_input())?), Some(runs))
         }
-        SourceKind::None => None,
+        SourceKind::None => (None, None),
+    };
+    let runs_stop = Arc::new(AtomicBool::new(false));
+    let mut runs = match runs {
+        Some(r) => Some((r.end_of_input(), r.spawn(runs_stop.clone())?)),
+        None => None,
     };
 
     // The recording the stages rebuild their state from after a restart.
@@ -285,7 +305,6 @@ pub fn run(cfg: &Config, effective_config: &Path) -> anyhow::Result<Outcome> {
                 &cfg.source,
                 crate::stages::imu_rate_hz(&cfg.stages),
                 (cfg.daemon.store.clone(), cfg.daemon.robot.clone()),
-                cfg.runs.clone(),
                 fleet_session.take(),
                 pubs,
                 board.clone(),
@@ -298,8 +317,6 @@ pub fn run(cfg: &Config, effective_config: &Path) -> anyhow::Result<Outcome> {
                 cfg.source.path.clone(),
                 cfg.source.rate,
                 crate::stages::imu_rate_hz(&cfg.stages),
-                (cfg.daemon.store.clone(), cfg.daemon.robot.clone()),
-                cfg.runs.clone(),
                 pubs,
                 board.clone(),
                 src_stop.clone(),
@@ -350,7 +367,6 @@ pub fn run(cfg: &Config, effective_config: &Path) -> anyhow::Result<Outcome> {
                         frames = rep.frames,
                         dropped = rep.input.imu.dropped(),
                         imu_rate = ?rep.input.rate,
-                        runs = rep.runs.len(),
                         "source finished"
                     );
                     if let Some(d) = &rep.input.damaged {
@@ -369,6 +385,7 @@ pub fn run(cfg: &Config, effective_config: &Path) -> anyhow::Result<Outcome> {
                 }
             }
             ended_at = Some(Instant::now());
+            end_runs(&runs);
         }
         if let Some(t) = ended_at
             && !cfg.daemon.exit_at_end
@@ -410,6 +427,15 @@ pub fn run(cfg: &Config, effective_config: &Path) -> anyhow::Result<Outcome> {
         Ok(Some((_, pubs))) => spent_publishers = Some(pubs),
         Ok(None) => {}
         Err(e) => tracing::error!("{e:#}"),
+    }
+    end_runs(&runs);
+    runs_stop.store(true, Ordering::Relaxed);
+    if let Some((_, h)) = runs.take() {
+        match h.join() {
+            Ok(Ok(records)) => tracing::info!(runs = records.len(), "run segmentation finished"),
+            Ok(Err(e)) => tracing::error!("the run segmentation failed: {e}"),
+            Err(_) => tracing::error!("the run segmentation panicked"),
+        }
     }
     sup.stop_all();
     drop(spent_publishers);

@@ -6,20 +6,15 @@
 //!
 //! It publishes the IMU samples and camera frames on the bus, paced at `rate` × real time from
 //! the source timestamps, or as fast as the consumers take them (`max`: the bus blocks rather
-//! than drops, see `piggyback_sdk::bus`). The runs in it are decided by the SDK's run
-//! segmentation (`piggyback_sdk::runs::Segmentation`, the same component `replay` runs): each
-//! sample goes through it before it is published, the run events it decides are published on
-//! the control stream before the sample (keyed by it: `piggyback_sdk::schedule`), and the live
-//! poses of the odometry are read back from the bus for the dock decisions (waiting, when the odometry lags, for the pose a decision needs or for
-//! the odometry's watermark to say it has handled every earlier sample without one: on data,
-//! as replay decides, never on a clock). An end
-//! command (`…/cmd/end`, through the board) ends the open run at the next sample. The run ids
-//! come from the data (`piggyback_proto::names::run_id` of each run's start). A recording that
-//! ends early plays up to the damage, then ends the open run as at any end of input; a topic
-//! with an unknown schema is skipped with one warning; dropped samples are logged once per
-//! stretch and counted in `status`. Every few milliseconds while it publishes, and with
-//! `u64::MAX` once its input has ended, the source tells the stages its watermark on the
-//! health service (a heartbeat named `source`): the stages' schedulers wait on it.
+//! than drops, see `piggyback_sdk::bus`). It knows nothing of runs: the SDK's run segmentation
+//! (`piggyback_sdk::runs::live`, the component `replay` runs in process) reads the samples and
+//! the odometry's poses off the bus and publishes the run events; the source tells it only
+//! where the input ended ([`EndOfInput`]). A recording that ends early plays up to the damage,
+//! then ends as at any end of input; a topic with an unknown schema is skipped with one
+//! warning; dropped samples are logged once per stretch and counted in `status`. Every few
+//! milliseconds while it publishes, and with `u64::MAX` once its input has ended, the source
+//! tells the stages its watermark on the health service (a heartbeat named `source`): the
+//! stages' schedulers wait on it.
 
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -28,11 +23,10 @@ use std::time::{Duration, Instant};
 
 use piggyback_proto::names;
 use piggyback_proto::pb;
-use piggyback_sdk::bus::{Bus, FramePublisher, ImuPublisher, OutputPublisher, OutputSubscriber};
+use piggyback_sdk::bus::{Bus, FramePublisher, ImuPublisher, OutputPublisher};
 use piggyback_sdk::input::{self, Flow, Input};
-use piggyback_sdk::runs::{InputEnd, RunDecision, RunRecord, Segmentation, SegmenterConfig};
-use piggyback_sdk::schedule::Producers;
-use prost::Message;
+use piggyback_sdk::runs::InputEnd;
+use piggyback_sdk::runs::live::EndOfInput;
 
 use crate::Rate;
 use piggyback_sdk::board::Board;
@@ -44,8 +38,6 @@ pub struct PlayReport {
     pub input: input::InputReport,
     pub imu: u64,
     pub frames: u64,
-    /// The runs, as decided.
-    pub runs: Vec<RunRecord>,
 }
 
 /// How often the source tells its watermark (`piggyback_sdk::schedule`) while it publishes.
@@ -55,17 +47,13 @@ const SOURCE_BEAT: Duration = Duration::from_millis(5);
 pub struct Publishers {
     pub imu: ImuPublisher,
     pub frames: FramePublisher,
-    pub control: OutputPublisher,
-    /// The odometry's live poses, for the dock decisions, and the heartbeats that say how far
-    /// they are complete.
-    pub poses: OutputSubscriber,
-    heartbeats: OutputSubscriber,
-    producers: Producers,
     /// The camera's side channels a recording carries (camera_info, depth, products_seen),
     /// played onto the bus like the frames they belong to.
     pub side: Vec<(&'static names::Stream, OutputPublisher)>,
     /// The source's heartbeat: its watermark, for the stages' schedulers.
     pub health: OutputPublisher,
+    /// Where the run segmentation learns that the input ended.
+    end: EndOfInput,
 }
 
 /// The recorded camera side channels a playback publishes (see [`Publishers::side`]).
@@ -73,14 +61,12 @@ pub const SIDE_CHANNELS: [&names::Stream; 3] =
     [&names::CAMERA_INFO, &names::DEPTH, &names::PRODUCTS_SEEN];
 
 impl Publishers {
-    pub fn new(bus: &Bus) -> Result<Self, piggyback_sdk::bus::BusError> {
+    /// Publishers on `bus`, telling `end` where the input ended.
+    pub fn new(bus: &Bus, end: EndOfInput) -> Result<Self, piggyback_sdk::bus::BusError> {
         Ok(Self {
             imu: bus.imu_publisher()?,
             frames: bus.frame_publisher()?,
-            control: bus.stream_publisher(&names::CONTROL)?,
-            poses: bus.stream_subscriber(&names::POSE)?,
-            heartbeats: bus.health_subscriber()?,
-            producers: Producers::new(Instant::now()),
+            end,
             side: SIDE_CHANNELS
                 .iter()
                 .map(|&st| Ok((st, bus.stream_publisher(st)?)))
@@ -104,86 +90,13 @@ impl Publishers {
     }
 }
 
-/// Publishes a run event, keyed `key_ns` (the sample it goes before), and notes it on the
-/// board and in the report.
-fn control(
-    p: &mut Publishers,
-    board: &Board,
-    rep: &mut PlayReport,
-    d: RunDecision,
-    key_ns: u64,
-) -> Result<(), piggyback_sdk::bus::BusError> {
-    let ev = d.to_pb();
-    tracing::info!(run = %d.run_id, kind = d.kind.as_str(), reason = %d.reason, "run event");
-    board.run_event(&ev);
-    p.control.publish_keyed(d.t_ns, key_ns, &ev)?;
-    RunRecord::note(&mut rep.runs, &d);
-    Ok(())
-}
-
-/// Feeds the poses the odometry has published to the segmentation; returns how far the pose
-/// stream is complete (its producer's watermark, `piggyback_sdk::schedule`).
-fn read_poses(
-    p: &mut Publishers,
-    seg: &mut Segmentation,
-) -> Result<u64, piggyback_sdk::bus::BusError> {
-    let now = Instant::now();
-    while let Some(m) = p.heartbeats.try_recv()? {
-        if let Ok(st) = pb::StageStatus::decode(m.payload()) {
-            p.producers.observe(&st, now);
-        }
-    }
-    while let Some(m) = p.poses.try_recv()? {
-        match pb::Pose2D::decode(m.payload()) {
-            Ok(pose) => seg.pose(pose.t_ns, pose.x, pose.y),
-            Err(e) => tracing::warn!(error = %e, "undecodable pose"),
-        }
-    }
-    Ok(p.producers.stream_ns(names::POSE.name, now))
-}
-
-/// Waits until the segmentation has the pose `waits` asks for, or the odometry is complete
-/// through `through` (what the source has published) without having published it: then the
-/// decision goes without it, as replay's does ([`Segmentation::go_without`]). A stopped,
-/// parked or silent odometry is not waited for.
-fn wait_for_pose(
-    p: &mut Publishers,
-    seg: &mut Segmentation,
-    through: u64,
-    stop: &AtomicBool,
-    waits: impl Fn(&Segmentation) -> Option<u64>,
-) -> Result<(), piggyback_sdk::bus::BusError> {
-    if waits(seg).is_none() {
-        return Ok(());
-    }
-    let mut complete = read_poses(p, seg)?;
-    let mut beat = Instant::now();
-    while waits(seg).is_some() && complete < through && !stop.load(Ordering::Relaxed) {
-        std::thread::sleep(Duration::from_millis(1));
-        complete = read_poses(p, seg)?;
-        // the source has published everything up to `through`: saying so lets a stage that
-        // lost samples (a restart) go on, and with it the pose stream's watermark
-        if beat.elapsed() >= SOURCE_BEAT {
-            p.beat(through)?;
-            beat = Instant::now();
-        }
-    }
-    if let Some(rest_from) = waits(seg)
-        && !stop.load(Ordering::Relaxed)
-    {
-        seg.go_without(rest_from);
-    }
-    Ok(())
-}
-
-/// What every source does with each input it hands on: the run segmentation, the bus, the
-/// board. Playback of a file ([`play`]) and the live sources (`crate::ingest`) feed through it,
-/// so a live stream and a recording of it reach the stages the same way.
+/// What every source does with each input it hands on: the bus, the board, the watermark.
+/// Playback of a file ([`play`]) and the live sources (`crate::ingest`) feed through it, so a
+/// live stream and a recording of it reach the stages the same way.
 pub struct Feeder<'a> {
     pubs: &'a mut Publishers,
     board: &'a Board,
     stop: &'a AtomicBool,
-    seg: Segmentation,
     last_t: u64,
     last_beat: Option<Instant>,
     n: u64,
@@ -191,43 +104,16 @@ pub struct Feeder<'a> {
 }
 
 impl<'a> Feeder<'a> {
-    pub fn new(
-        ids: (&str, &str),
-        runs: &SegmenterConfig,
-        pubs: &'a mut Publishers,
-        board: &'a Board,
-        stop: &'a AtomicBool,
-    ) -> Self {
-        Self {
-            pubs,
-            board,
-            stop,
-            seg: Segmentation::new(runs.clone(), ids.0, ids.1),
-            last_t: 0,
-            last_beat: None,
-            n: 0,
-            rep: PlayReport::default(),
-        }
+    pub fn new(pubs: &'a mut Publishers, board: &'a Board, stop: &'a AtomicBool) -> Self {
+        Self { pubs, board, stop, last_t: 0, last_beat: None, n: 0, rep: PlayReport::default() }
     }
 
     /// Hands one validated input on (see [`play`]).
     pub fn input(&mut self, inp: Input, summary: &input::InputSummary) -> anyhow::Result<()> {
-        let (pubs, board, stop) = (&mut *self.pubs, self.board, self.stop);
+        let (pubs, board) = (&mut *self.pubs, self.board);
         let t = inp.t_ns();
         match inp {
             Input::Imu(s) => {
-                read_poses(pubs, &mut self.seg)?;
-                if board.take_end_request() {
-                    self.seg.request_end();
-                }
-                if board.declares(names::POSE.name) {
-                    // until the odometry has handled every sample before this one
-                    let through = self.last_t.saturating_sub(1);
-                    wait_for_pose(pubs, &mut self.seg, through, stop, |seg| seg.waits_for(&s))?;
-                }
-                for (d, key) in self.seg.imu(&s) {
-                    control(pubs, board, &mut self.rep, d, key)?;
-                }
                 pubs.imu.publish(s)?;
                 self.rep.imu += 1;
             }
@@ -255,10 +141,6 @@ impl<'a> Feeder<'a> {
             self.last_beat = Some(Instant::now());
         }
         self.n += 1;
-        if self.n.is_multiple_of(32) {
-            // Hands a stage that (re)started since the run began its STARTED message.
-            pubs.control.update_connections();
-        }
         if self.n.is_multiple_of(256) {
             board.set_published(pubs.imu.published(), pubs.frames.published());
             board.set_input(summary.to_pb());
@@ -267,9 +149,10 @@ impl<'a> Feeder<'a> {
     }
 
     /// The input ended (`interrupted`: stopped; `failed`: could not be read on; `damaged`:
-    /// read up to damage): ends the open run as decided for that end.
+    /// read up to damage): tells the run segmentation, which ends the open run as decided for
+    /// that end, and the stages that nothing more comes.
     pub fn finish(
-        mut self,
+        self,
         interrupted: bool,
         failed: bool,
         damaged: bool,
@@ -277,16 +160,7 @@ impl<'a> Feeder<'a> {
         let (pubs, board, stop) = (&mut *self.pubs, self.board, self.stop);
         board.set_published(pubs.imu.published(), pubs.frames.published());
         let (how, why) = InputEnd::of(interrupted || stop.load(Ordering::Relaxed), failed, damaged);
-        // The end-of-input decision reads the pose of the rest the input ended in.
-        read_poses(pubs, &mut self.seg)?;
-        if board.declares(names::POSE.name) {
-            let through = self.last_t.saturating_sub(1);
-            wait_for_pose(pubs, &mut self.seg, through, stop, Segmentation::waits_at_end)?;
-        }
-        if let Some((d, key)) = self.seg.finish(how, why, self.last_t) {
-            control(pubs, board, &mut self.rep, d, key)?;
-        }
-        // Nothing more comes: the stages need not wait for the source any longer.
+        pubs.end.end(how, why, self.last_t);
         pubs.beat(u64::MAX)?;
         Ok(self.rep)
     }
@@ -299,13 +173,11 @@ pub fn play(
     path: &Path,
     rate: Rate,
     imu_rate_hz: Option<f64>,
-    ids: (&str, &str),
-    runs: &SegmenterConfig,
     pubs: &mut Publishers,
     board: &Board,
     stop: &AtomicBool,
 ) -> anyhow::Result<PlayReport> {
-    let mut feeder = Feeder::new(ids, runs, pubs, board, stop);
+    let mut feeder = Feeder::new(pubs, board, stop);
     let mut started: Option<(Instant, u64)> = None;
     let progress = crate::progress::bar(0, "play");
     let opts = input::ReadOptions {
@@ -371,16 +243,13 @@ pub fn spawn_play(
     path: PathBuf,
     rate: Rate,
     imu_rate_hz: Option<f64>,
-    ids: (String, String),
-    runs: SegmenterConfig,
     mut pubs: Publishers,
     board: Arc<Board>,
     stop: Arc<AtomicBool>,
 ) -> std::io::Result<std::thread::JoinHandle<anyhow::Result<(PlayReport, Publishers)>>> {
     std::thread::Builder::new().name("source".into()).spawn(move || {
         let _span = tracing::info_span!("source", path = %path.display()).entered();
-        let rep =
-            play(&path, rate, imu_rate_hz, (&ids.0, &ids.1), &runs, &mut pubs, &board, &stop)?;
+        let rep = play(&path, rate, imu_rate_hz, &mut pubs, &board, &stop)?;
         Ok((rep, pubs))
     })
 }

@@ -45,7 +45,9 @@ use piggyback_proto::shm::{FrameHeader, ImuSample, OutputHeader};
 use crate::driver::Driver;
 use crate::input::{self, Flow, Input, InputError, InputReport, ReadOptions};
 pub use crate::runs::RunRecord;
-use crate::runs::{END_COMMAND, InputEnd, RunDecision, Segmentation, SegmenterConfig};
+use crate::runs::{
+    END_COMMAND, InputEnd, Offered, Poses, RunDecision, Segmentation, SegmenterConfig,
+};
 use crate::schedule::{Control, Keyed, Merge};
 use crate::stage::{BoxError, Outputs, Published, RunKind, Stage, StageError};
 use piggyback_proto::names;
@@ -522,6 +524,12 @@ impl Pipeline {
             seg = Some(sg.with_recorded_commands(t));
         }
         self.begin();
+        // Depth first: the poses of every sample before the one decided have come.
+        let poses = if self.produced.contains(&names::POSE.name) {
+            Poses::Through(u64::MAX)
+        } else {
+            Poses::Absent
+        };
         let mut out = Vec::new();
         let mut runs: Vec<RunRecord> = Vec::new();
         let mut framed: Option<String> = None;
@@ -548,14 +556,11 @@ impl Pipeline {
                 match &input {
                     Input::Imu(s) => {
                         // every pose of the samples before this one has come (the stages
-                        // have taken all that may go): one still missing never comes
-                        if let Some(rest_from) = seg.waits_for(s)
-                            && self.produced.contains(&names::POSE.name)
-                        {
-                            seg.go_without(rest_from);
-                        }
-                        for (d, key) in seg.imu(s) {
-                            self.decision(&d, key, &mut runs, &mut out)?;
+                        // have taken all that may go): the decision never waits
+                        if let Offered::Decided(decided) = seg.offer(s, poses) {
+                            for (d, key) in decided {
+                                self.decision(&d, key, &mut runs, &mut out)?;
+                            }
                         }
                         let from = out.len();
                         self.feed(&input, &mut out)?;
@@ -590,14 +595,10 @@ impl Pipeline {
         progress(n);
         let (how, why) = InputEnd::of(report.interrupted, false, report.damaged.is_some());
         let end = match (seg.as_mut(), framed) {
-            (Some(seg), _) => {
-                if let Some(rest_from) = seg.waits_at_end()
-                    && self.produced.contains(&names::POSE.name)
-                {
-                    seg.go_without(rest_from);
-                }
-                seg.finish(how, why, last_t)
-            }
+            (Some(seg), _) => match seg.offer_finish(how, why, last_t, poses) {
+                Offered::Decided(d) => d,
+                Offered::Waits => None,
+            },
             (None, Some(run_id)) => Some((
                 RunDecision {
                     run_id,

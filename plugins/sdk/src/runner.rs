@@ -226,9 +226,9 @@ impl Host {
 
     /// The watermark of input `k`, given `seen`: the largest key received before the queues
     /// were last polled. Whatever the source published before an item that was received is
-    /// in its queue by then (it publishes in key order, run events before the sample of their
-    /// key), so the source's streams are complete through `seen − 1`, its control through
-    /// `seen`; its heartbeats say more when nothing comes. A stage's stream: its producer's
+    /// in its queue by then (it publishes in key order), so the source's streams are complete
+    /// through `seen − 1`; its heartbeats say more when nothing comes. The control stream: the
+    /// run segmentation's heartbeat ([`crate::runs::live`]). A stage's stream: its producer's
     /// heartbeat, or the key it last sent − 1.
     ///
     /// An input the stage does not read (the IMU of a stage of frames and poses) is complete:
@@ -240,7 +240,7 @@ impl Host {
         match k {
             1 if self.imu.is_none() && self.early.is_empty() => u64::MAX,
             2 if self.frames.is_none() => u64::MAX,
-            0 => source.max(seen),
+            0 => self.producers.control_ns(now),
             1 | 2 => source.max(seen.saturating_sub(1)),
             k => {
                 let stream = self.streams[k - FIRST_STREAM].0;

@@ -121,6 +121,10 @@ pub fn held(through: u64, hold_ns: Option<u64>) -> u64 {
 /// The name a source's heartbeat carries ([`Producers`]).
 pub const SOURCE: &str = "source";
 
+/// The name the run segmentation's live host beats under ([`crate::runs::live`]): its
+/// watermark is the control stream's (the run events).
+pub const RUNS: &str = "runs";
+
 /// How long a host waits at its start to hear the producer of a stage stream it reads before
 /// it takes the stream for one no stage here produces (and merges it by arrival).
 pub const PRODUCER_WAIT: Duration = Duration::from_secs(2);
@@ -135,6 +139,8 @@ pub const PRODUCER_SILENT: Duration = Duration::from_secs(10);
 pub struct Producers {
     since: Instant,
     source_ns: u64,
+    /// The run segmentation's watermark, and when it last beat.
+    runs: Option<(u64, Instant)>,
     stages: HashMap<String, Producer>,
 }
 
@@ -149,7 +155,7 @@ struct Producer {
 impl Producers {
     /// Knowing nothing yet, at `now`.
     pub fn new(now: Instant) -> Self {
-        Self { since: now, source_ns: 0, stages: HashMap::new() }
+        Self { since: now, source_ns: 0, runs: None, stages: HashMap::new() }
     }
 
     /// A heartbeat arrived at `now`.
@@ -157,6 +163,11 @@ impl Producers {
         use pb::stage_status::State;
         if st.name == SOURCE {
             self.source_ns = self.source_ns.max(st.complete_ns);
+            return;
+        }
+        if st.name == RUNS {
+            let ns = self.runs.map_or(0, |(ns, _)| ns).max(st.complete_ns);
+            self.runs = Some((ns, now));
             return;
         }
         let done = matches!(st.state(), State::Stopped | State::Parked | State::Failed);
@@ -178,6 +189,19 @@ impl Producers {
     /// The source's watermark by its heartbeats.
     pub fn source_ns(&self) -> u64 {
         self.source_ns
+    }
+
+    /// The watermark of the control stream (the run events) at `now`: the run segmentation's
+    /// by its heartbeats; `u64::MAX` (not waited for) when it fell silent for
+    /// [`PRODUCER_SILENT`], or none beat within [`PRODUCER_WAIT`] of the start (no
+    /// segmentation on this bus: run events are taken as they come); 0 before that.
+    pub fn control_ns(&self, now: Instant) -> u64 {
+        match self.runs {
+            Some((_, last)) if now.duration_since(last) >= PRODUCER_SILENT => u64::MAX,
+            Some((ns, _)) => ns,
+            None if now.duration_since(self.since) >= PRODUCER_WAIT => u64::MAX,
+            None => 0,
+        }
     }
 
     /// The watermark of stage stream `stream` at `now`: its producer's; `u64::MAX` (not waited
@@ -413,5 +437,22 @@ mod tests {
         assert_eq!(p.stream_ns("pose", t0 + PRODUCER_SILENT), u64::MAX, "gone silent");
         p.observe(&status("odometry", State::Parked, &[], 0), t0);
         assert_eq!(p.stream_ns("pose", t0), u64::MAX, "parked: it will publish nothing more");
+    }
+
+    #[test]
+    fn the_control_stream_is_as_complete_as_the_run_segmentation_says() {
+        use pb::stage_status::State;
+        let t0 = Instant::now();
+        let mut p = Producers::new(t0);
+        assert_eq!(p.control_ns(t0), 0, "the segmentation may not have beaten yet");
+        assert_eq!(p.control_ns(t0 + PRODUCER_WAIT), u64::MAX, "no segmentation on this bus");
+        let t1 = t0 + PRODUCER_WAIT;
+        p.observe(&status(RUNS, State::Running, &[], 700), t1);
+        p.observe(&status(SOURCE, State::Running, &[], 900), t1);
+        assert_eq!(p.control_ns(t1), 700, "heard late, waited for");
+        assert_eq!(p.source_ns(), 900, "each its own watermark");
+        p.observe(&status(RUNS, State::Running, &[], 600), t1);
+        assert_eq!(p.control_ns(t1), 700, "a watermark never goes back");
+        assert_eq!(p.control_ns(t1 + PRODUCER_SILENT), u64::MAX, "gone silent");
     }
 }

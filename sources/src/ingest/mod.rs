@@ -47,7 +47,6 @@ use std::time::{Duration, Instant};
 use piggyback_proto::pb;
 use piggyback_proto::shm::{FrameHeader, ImuSample};
 use piggyback_sdk::input::{Conditioner, Flow, Input, Validator, Verdict};
-use piggyback_sdk::runs::SegmenterConfig;
 
 use crate::play::{Feeder, PlayReport, Publishers};
 use crate::{ClockMode, SourceSection};
@@ -444,13 +443,11 @@ pub fn live(
     transport: &str,
     counters: &TransportCounters,
     imu_rate_hz: Option<f64>,
-    ids: (&str, &str),
-    runs: &SegmenterConfig,
     pubs: &mut Publishers,
     board: &Board,
     stop: &AtomicBool,
 ) -> anyhow::Result<PlayReport> {
-    let mut feeder = Feeder::new(ids, runs, pubs, board, stop);
+    let mut feeder = Feeder::new(pubs, board, stop);
     let mut feed = Feed::new(src, transport, imu_rate_hz);
     let mut last_status = Instant::now();
     let mut interrupted = false;
@@ -539,7 +536,6 @@ pub fn spawn_live(
     source: &SourceSection,
     imu_rate_hz: Option<f64>,
     ids: (String, String),
-    runs: SegmenterConfig,
     session: Option<zenoh::Session>,
     mut pubs: Publishers,
     board: Arc<Board>,
@@ -582,18 +578,7 @@ pub fn spawn_live(
     Ok(std::thread::Builder::new().name("source".into()).spawn(move || {
         let _span = tracing::info_span!("source", transport = name).entered();
         let counters = transport.counters.clone();
-        let rep = live(
-            rx,
-            &src,
-            name,
-            &counters,
-            imu_rate_hz,
-            (&ids.0, &ids.1),
-            &runs,
-            &mut pubs,
-            &board,
-            &stop,
-        );
+        let rep = live(rx, &src, name, &counters, imu_rate_hz, &mut pubs, &board, &stop);
         drop(transport);
         Ok((rep?, pubs))
     })?)

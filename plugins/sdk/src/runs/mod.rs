@@ -47,6 +47,8 @@
 //! engine, run the one [`Segmentation`] (the segmenter, the end commands, the keys of the
 //! events, the pose a decision waits for), so they decide on the same data.
 
+pub mod live;
+
 use piggyback_proto::shm::ImuSample;
 
 use crate::stage::RunKind;
@@ -695,6 +697,27 @@ pub struct Segmentation {
     commands: std::collections::VecDeque<u64>,
     /// The rest stretch whose pose never came (waited for once only).
     went_without: Option<u64>,
+    /// The time of the last sample handed on ([`Segmentation::imu`]).
+    last_imu_ns: Option<u64>,
+}
+
+/// How far a host's pose stream is complete, for [`Segmentation::offer`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Poses {
+    /// No stage produces poses (or the host stops): decisions go on what has come.
+    Absent,
+    /// Every pose keyed at or below this time (the IMU sample the odometry handled) has been
+    /// handed to [`Segmentation::pose`].
+    Through(u64),
+}
+
+/// What [`Segmentation::offer`] makes of a sample (or the end of the input).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Offered<T> {
+    /// The decision waits for a pose that may still come: hand on the poses that come, and
+    /// offer it again.
+    Waits,
+    Decided(T),
 }
 
 /// A run event decided, with the order key it goes under ([`crate::schedule`]).
@@ -707,6 +730,7 @@ impl Segmentation {
             seg: RunSegmenter::new(cfg, store, robot),
             commands: std::collections::VecDeque::new(),
             went_without: None,
+            last_imu_ns: None,
         }
     }
 
@@ -730,18 +754,18 @@ impl Segmentation {
     }
 
     /// The pose time the decision at sample `s` waits for (`None`: it may go).
-    pub fn waits_for(&self, s: &ImuSample) -> Option<u64> {
+    fn waits_for(&self, s: &ImuSample) -> Option<u64> {
         self.seg.needs_pose(s).filter(|&n| self.went_without != Some(n))
     }
 
     /// At the end of the input: the pose time the last decision waits for.
-    pub fn waits_at_end(&self) -> Option<u64> {
+    fn waits_at_end(&self) -> Option<u64> {
         self.seg.needs_pose_at_end().filter(|&n| self.went_without != Some(n))
     }
 
     /// The pose stream is complete through the samples before the one being decided and has
     /// not brought the pose the decision waits for (`rest_from_ns`): it goes without it.
-    pub fn go_without(&mut self, rest_from_ns: u64) {
+    fn go_without(&mut self, rest_from_ns: u64) {
         tracing::warn!(
             rest_from_ns,
             "no pose from the odometry for the rest being judged: the run is not ended by it"
@@ -749,8 +773,55 @@ impl Segmentation {
         self.went_without = Some(rest_from_ns);
     }
 
+    /// Whether the decision waiting for the pose of the rest from `rest_from` may go without
+    /// it: the pose stream is complete through every sample handed on before.
+    fn may_go_without(&mut self, rest_from: Option<u64>, poses: Poses) -> bool {
+        let Some(rest_from) = rest_from else { return true };
+        match poses {
+            Poses::Absent => true,
+            Poses::Through(t) if t >= self.last_imu_ns.unwrap_or(0) => {
+                self.go_without(rest_from);
+                true
+            }
+            Poses::Through(_) => false,
+        }
+    }
+
+    /// Sample `s`, offered by a host whose pose stream is complete as `poses` says: the run
+    /// events that go before it, keyed by it ([`Self::imu`]) — or [`Offered::Waits`] while
+    /// the decision at `s` waits for a pose that may still come. This is the one rule of every host: a decision waits for its pose
+    /// until the pose stream is complete through the sample before `s`, then goes without it
+    /// ([`Self::go_without`]). The replay engine has every earlier pose by then (it offers
+    /// `Poses::Through(u64::MAX)`); the live host waits on the odometry's watermark.
+    pub fn offer(&mut self, s: &ImuSample, poses: Poses) -> Offered<Vec<KeyedDecision>> {
+        let waits = self.waits_for(s);
+        if self.may_go_without(waits, poses) {
+            Offered::Decided(self.imu(s))
+        } else {
+            Offered::Waits
+        }
+    }
+
+    /// The input ended after its last input at `last_t_ns`, offered as [`Self::offer`]: the
+    /// open run's end ([`Self::finish`]), or [`Offered::Waits`].
+    pub fn offer_finish(
+        &mut self,
+        how: InputEnd,
+        why: &str,
+        last_t_ns: u64,
+        poses: Poses,
+    ) -> Offered<Option<KeyedDecision>> {
+        let waits = self.waits_at_end();
+        if self.may_go_without(waits, poses) {
+            Offered::Decided(self.finish(how, why, last_t_ns))
+        } else {
+            Offered::Waits
+        }
+    }
+
     /// Sample `s`, before it is handed on: the run events that go before it, keyed by it.
     pub fn imu(&mut self, s: &ImuSample) -> Vec<KeyedDecision> {
+        self.last_imu_ns = Some(s.t_ns);
         while self.commands.front().is_some_and(|&c| c < s.t_ns) {
             if let Some(c) = self.commands.pop_front() {
                 self.seg.request_end_after(c);
@@ -863,28 +934,55 @@ mod tests {
             let mut seg = Segmentation::new(SegmenterConfig::default(), "s", "r")
                 .with_recorded_commands(command_at.map(|k| sample(k, false).t_ns));
             let (mut out, mut waited) = (Vec::new(), 0);
+            // the odometry: it has handled the samples before `handled`, a pose every 5th
+            let mut handled = 0u64;
+            let odometry = |seg: &mut Segmentation, upto: u64, handled: &mut u64| {
+                while *handled < upto {
+                    let j = *handled;
+                    if poses && j.is_multiple_of(5) {
+                        seg.pose(sample(j, false).t_ns, pose_x(j), 0.0);
+                    }
+                    *handled += 1;
+                }
+            };
+            let through = |handled: u64| {
+                Poses::Through(handled.checked_sub(1).map_or(0, |j| sample(j, false).t_ns))
+            };
             for k in 0..9000u64 {
                 let s = sample(k, moving(k));
-                // the poses of the samples up to `lag` before this one have come
-                if poses && k >= lag && (k - lag).is_multiple_of(5) {
-                    seg.pose(sample(k - lag, false).t_ns, pose_x(k - lag), 0.0);
-                }
-                if let Some(rest_from) = seg.waits_for(&s) {
-                    waited += 1;
-                    assert!(rest_from < s.t_ns);
-                    if !poses {
-                        seg.go_without(rest_from);
-                        assert_eq!(seg.waits_for(&s), None, "waited for once only");
+                // the odometry is `lag` samples behind
+                odometry(&mut seg, k.saturating_sub(lag), &mut handled);
+                let mut waits = false;
+                let decided = loop {
+                    match seg.offer(&s, through(handled)) {
+                        Offered::Decided(d) => break d,
+                        Offered::Waits => {
+                            waits = true;
+                            assert!(handled < k, "it waits only for what may still come");
+                            odometry(&mut seg, handled + 1, &mut handled);
+                        }
                     }
-                }
-                out.extend(seg.imu(&s).into_iter().map(|(d, key)| {
+                };
+                waited += u64::from(waits);
+                out.extend(decided.into_iter().map(|(d, key)| {
                     assert_eq!(key, s.t_ns, "a decision is keyed by the sample it goes before");
                     d
                 }));
             }
-            let end = seg.finish(InputEnd::Complete, "end of recording", sample(8999, false).t_ns);
+            let last = sample(8999, false).t_ns;
+            let end = loop {
+                match seg.offer_finish(
+                    InputEnd::Complete,
+                    "end of recording",
+                    last,
+                    through(handled),
+                ) {
+                    Offered::Decided(d) => break d,
+                    Offered::Waits => odometry(&mut seg, handled + 1, &mut handled),
+                }
+            };
             if let Some((d, key)) = end {
-                assert_eq!(key, sample(8999, false).t_ns + 1, "the end of the input: past it");
+                assert_eq!(key, last + 1, "the end of the input: past it");
                 out.push(d);
             }
             (out.iter().map(|d| d.kind).collect::<Vec<_>>(), out, waited)
@@ -895,10 +993,24 @@ mod tests {
         assert_eq!(waited, 0, "the pose of the rest's start came long before it was due");
         let (_, on_time, _) = run(0, true, None);
         assert_eq!(late, on_time, "how late the poses come does not change the decisions");
-        // no pose at all: the run is not ended as docked (the end of the input aborts it)
-        let (kinds, _, waited) = run(0, false, None);
+        // no pose at all: the run is not ended as docked (the end of the input aborts it);
+        // a lagging odometry is waited for once, until it has handled every earlier sample
+        let (kinds, without, waited) = run(0, false, None);
         assert_eq!(kinds, [RunKind::Started, RunKind::Aborted]);
-        assert!(waited >= 1);
+        assert_eq!(waited, 0, "complete through the sample before: nothing to wait for");
+        let (_, lagging, waited) = run(500, false, None);
+        assert_eq!(waited, 1, "waited for once only");
+        assert_eq!(lagging, without);
+        // no pose stream at all: decided as without the pose, never waiting
+        let mut seg = Segmentation::new(SegmenterConfig::default(), "s", "r");
+        let mut kinds = Vec::new();
+        for k in 0..9000u64 {
+            let Offered::Decided(d) = seg.offer(&sample(k, moving(k)), Poses::Absent) else {
+                panic!("waited with no pose stream")
+            };
+            kinds.extend(d.into_iter().map(|(d, _)| d.kind));
+        }
+        assert_eq!(kinds, [RunKind::Started]);
         // a recorded end command 5 s into the rest, at the start: the run ends there, docked,
         // before the 30 s of rest would dock it
         let (kinds, out, _) = run(0, true, Some(6700));

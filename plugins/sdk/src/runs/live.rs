@@ -1,0 +1,275 @@
+//! The run segmentation's live host: a component of the daemon beside its source and its
+//! stages, fed by the bus like a stage (the IMU samples the source published, the odometry's
+//! poses, the producers' heartbeats), publishing the run events on the control stream.
+//!
+//! Data flows one way: the source publishes the data and knows nothing of runs; this host reads
+//! the poses downstream of the odometry, never the source. It runs the one rule every host runs
+//! ([`Segmentation::offer`]): a decision that needs the pose of the rest it judges waits until
+//! the odometry's watermark ([`crate::schedule`]) says it has handled every sample before the one
+//! decided, then goes without it — on data, as the replay engine decides, never on a clock.
+//!
+//! **Its watermark is the control stream's.** It beats under [`schedule::RUNS`]; the stages'
+//! hosts take an item keyed `k` only once the control stream is complete through `k`
+//! ([`crate::schedule::Producers::control_ns`]). It is complete through the last sample it
+//! decided on (a decision is keyed by the sample it goes before, so the next comes at a later
+//! sample); while a decision waits at sample `s`, through `s − 1`; with its queue empty, through
+//! the source's watermark (every sample the source published before that heartbeat was in the
+//! queue); `u64::MAX` once it has published the end of the input's run. The odometry, which
+//! reads the control stream, is not held back by a decision that waits: the wait is for poses of
+//! samples the control stream is already complete through.
+//!
+//! **The end of the input** comes from the source in process ([`EndOfInput`]: how it ended and
+//! the time of its last input), after the last sample was published; the host decides the open
+//! run's end once it has decided on every sample. An end command (`…/cmd/end`, through the
+//! board) ends the open run at the next sample.
+
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex, PoisonError};
+use std::time::{Duration, Instant};
+
+use piggyback_proto::names;
+use piggyback_proto::pb;
+use piggyback_proto::shm::ImuSample;
+use prost::Message;
+
+use super::{InputEnd, KeyedDecision, Offered, Poses, RunRecord, Segmentation, SegmenterConfig};
+use crate::board::Board;
+use crate::bus::{Bus, BusError, ImuSubscriber, OutputPublisher, OutputSubscriber, Waiter};
+use crate::schedule::{self, Producers};
+
+/// The shortest spacing of the heartbeats that tell a watermark that moved.
+const IMMEDIATE: Duration = Duration::from_millis(5);
+
+/// The longest spacing of the heartbeats (the stages take a silent host for gone after
+/// [`schedule::PRODUCER_SILENT`]).
+const PERIOD: Duration = Duration::from_millis(100);
+
+/// How the input ended, as the source tells the host (see the module docs).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Ended {
+    pub how: InputEnd,
+    pub why: &'static str,
+    /// The time of the input's last item (of any kind), ns: the end goes just past it.
+    pub last_t_ns: u64,
+}
+
+/// Where the source says the input ended; shared with the host (cloned).
+#[derive(Debug, Clone, Default)]
+pub struct EndOfInput(Arc<Mutex<Option<Ended>>>);
+
+impl EndOfInput {
+    /// The input ended (`how`, `why`) after its last item at `last_t_ns`. Call after the last
+    /// sample was published. The first call counts.
+    pub fn end(&self, how: InputEnd, why: &'static str, last_t_ns: u64) {
+        let mut e = self.0.lock().unwrap_or_else(PoisonError::into_inner);
+        e.get_or_insert(Ended { how, why, last_t_ns });
+    }
+
+    fn get(&self) -> Option<Ended> {
+        *self.0.lock().unwrap_or_else(PoisonError::into_inner)
+    }
+}
+
+/// The host (see the module docs). Create it before the source publishes, so that its
+/// subscribers see every sample; then [`LiveRuns::spawn`].
+pub struct LiveRuns {
+    seg: Segmentation,
+    imu: ImuSubscriber,
+    poses: OutputSubscriber,
+    health_in: OutputSubscriber,
+    producers: Producers,
+    control: OutputPublisher,
+    health: OutputPublisher,
+    waiter: Waiter,
+    board: Arc<Board>,
+    end: EndOfInput,
+    /// The sample whose decision waits for a pose.
+    waiting: Option<ImuSample>,
+    /// The control stream is complete through this.
+    through: u64,
+    last_imu_ns: u64,
+    beaten: Option<(u64, Instant)>,
+    decided: u64,
+    records: Vec<RunRecord>,
+}
+
+impl LiveRuns {
+    /// A host deciding the runs of `ids` (store, robot) on `bus`.
+    pub fn new(
+        cfg: &SegmenterConfig,
+        ids: (&str, &str),
+        bus: &Bus,
+        board: Arc<Board>,
+    ) -> Result<Self, BusError> {
+        Ok(Self {
+            seg: Segmentation::new(cfg.clone(), ids.0, ids.1),
+            imu: bus.imu_subscriber()?,
+            poses: bus.stream_subscriber(&names::POSE)?,
+            health_in: bus.health_subscriber()?,
+            producers: Producers::new(Instant::now()),
+            control: bus.stream_publisher(&names::CONTROL)?,
+            health: bus.health_publisher()?,
+            waiter: bus.waiter()?,
+            board,
+            end: EndOfInput::default(),
+            waiting: None,
+            through: 0,
+            last_imu_ns: 0,
+            beaten: None,
+            decided: 0,
+            records: Vec::new(),
+        })
+    }
+
+    /// Where the source tells this host the input ended.
+    pub fn end_of_input(&self) -> EndOfInput {
+        self.end.clone()
+    }
+
+    /// Runs the host on its own thread until it has decided the end of the input's run (or
+    /// `stop` is set and the input has ended). Returns the runs.
+    pub fn spawn(
+        self,
+        stop: Arc<AtomicBool>,
+    ) -> std::io::Result<std::thread::JoinHandle<Result<Vec<RunRecord>, BusError>>> {
+        std::thread::Builder::new().name("runs".into()).spawn(move || {
+            let _span = tracing::info_span!("runs").entered();
+            self.run(&stop)
+        })
+    }
+
+    /// See [`LiveRuns::spawn`].
+    pub fn run(mut self, stop: &AtomicBool) -> Result<Vec<RunRecord>, BusError> {
+        self.beat(0, true)?;
+        loop {
+            // In this order: what the source published before it said it ended, or before the
+            // watermark it beat, is in the queue when the queue is drained.
+            let ended = self.end.get();
+            self.read_inputs()?;
+            let source_ns = self.producers.source_ns();
+            let idle = self.decide(stop)?;
+            if idle && let Some(e) = ended {
+                let last = e.last_t_ns.max(self.last_imu_ns);
+                match self.seg.offer_finish(e.how, e.why, last, self.poses(stop)) {
+                    Offered::Decided(d) => {
+                        if let Some(d) = d {
+                            self.publish(d)?;
+                        }
+                        self.beat(u64::MAX, true)?;
+                        return Ok(self.records);
+                    }
+                    Offered::Waits => {}
+                }
+            } else if idle && source_ns != u64::MAX {
+                // every sample published before the source's heartbeat was decided on: the
+                // next decision goes before a later one
+                self.through = self.through.max(source_ns);
+            }
+            let through = self.through;
+            self.beat(through, false)?;
+            self.waiter.wait(IMMEDIATE)?;
+        }
+    }
+
+    /// Reads the heartbeats and the poses that came.
+    fn read_inputs(&mut self) -> Result<(), BusError> {
+        let now = Instant::now();
+        while let Some(m) = self.health_in.try_recv()? {
+            if let Ok(st) = pb::StageStatus::decode(m.payload()) {
+                self.producers.observe(&st, now);
+            }
+        }
+        while let Some(m) = self.poses.try_recv()? {
+            match pb::Pose2D::decode(m.payload()) {
+                Ok(p) => self.seg.pose(p.t_ns, p.x, p.y),
+                Err(e) => tracing::warn!(error = %e, "undecodable pose"),
+            }
+        }
+        Ok(())
+    }
+
+    /// How far the pose stream is complete: the odometry's watermark (not waited for when
+    /// the host stops, or no stage declares poses).
+    fn poses(&self, stop: &AtomicBool) -> Poses {
+        if stop.load(Ordering::Relaxed) || !self.board.declares(names::POSE.name) {
+            Poses::Absent
+        } else {
+            Poses::Through(self.producers.stream_ns(names::POSE.name, Instant::now()))
+        }
+    }
+
+    /// Decides on the queued samples until one waits for a pose; returns whether the queue
+    /// is empty with no sample waiting.
+    fn decide(&mut self, stop: &AtomicBool) -> Result<bool, BusError> {
+        loop {
+            let s = match self.waiting.take() {
+                Some(s) => s,
+                None => match self.imu.try_recv()? {
+                    Some(s) => s,
+                    None => return Ok(true),
+                },
+            };
+            if self.board.take_end_request() {
+                self.seg.request_end();
+            }
+            match self.seg.offer(&s, self.poses(stop)) {
+                Offered::Decided(decided) => {
+                    for d in decided {
+                        self.publish(d)?;
+                    }
+                    self.through = self.through.max(s.t_ns);
+                    self.last_imu_ns = s.t_ns;
+                    self.decided += 1;
+                    if self.decided.is_multiple_of(32) {
+                        // Hands a stage that (re)started since the run began its STARTED
+                        // message (the control stream keeps its last).
+                        self.control.update_connections();
+                    }
+                }
+                Offered::Waits => {
+                    self.through = self.through.max(s.t_ns.saturating_sub(1));
+                    self.waiting = Some(s);
+                    return Ok(false);
+                }
+            }
+            let through = self.through;
+            self.beat(through, false)?;
+        }
+    }
+
+    /// Publishes a run event under its key, and notes it on the board and in the runs.
+    fn publish(&mut self, (d, key): KeyedDecision) -> Result<(), BusError> {
+        let ev = d.to_pb();
+        tracing::info!(run = %d.run_id, kind = d.kind.as_str(), reason = %d.reason, "run event");
+        self.board.run_event(&ev);
+        self.control.publish_keyed(d.t_ns, key, &ev)?;
+        RunRecord::note(&mut self.records, &d);
+        Ok(())
+    }
+
+    /// Tells the stages how far the control stream is complete: now with `force`, else when
+    /// it moved and [`IMMEDIATE`] has passed, or every [`PERIOD`].
+    fn beat(&mut self, through: u64, force: bool) -> Result<(), BusError> {
+        let now = Instant::now();
+        let due = match self.beaten {
+            None => true,
+            Some((ns, at)) => {
+                let since = now.duration_since(at);
+                (ns != through && since >= IMMEDIATE) || since >= PERIOD
+            }
+        };
+        if !(force || due) {
+            return Ok(());
+        }
+        let st = pb::StageStatus {
+            name: schedule::RUNS.to_string(),
+            state: pb::stage_status::State::Running as i32,
+            pid: std::process::id(),
+            complete_ns: through,
+            ..Default::default()
+        };
+        self.health.publish(through, &st)?;
+        self.beaten = Some((through, now));
+        Ok(())
+    }
+}
