@@ -273,3 +273,163 @@ impl LiveRuns {
         Ok(())
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::super::tests::sample;
+    use super::*;
+    use crate::OutputDecl;
+    use crate::bus::BusOptions;
+    use crate::stage::RunKind;
+
+    const N: u64 = 9000;
+
+    /// At rest 5 s, moving 120 s (60 s out along x, 60 s back), then at rest: one run, docked.
+    fn moving(k: u64) -> bool {
+        (250..6250).contains(&k)
+    }
+
+    fn pose_x(k: u64) -> f64 {
+        let moving_s = (k.saturating_sub(250) as f64 * 0.02).min(120.0);
+        0.3 * if moving_s <= 60.0 { moving_s } else { 120.0 - moving_s }
+    }
+
+    fn t(k: u64) -> u64 {
+        sample(k, false).t_ns
+    }
+
+    fn status(name: &str, outputs: &[&'static names::Stream], complete_ns: u64) -> pb::StageStatus {
+        pb::StageStatus {
+            name: name.into(),
+            state: pb::stage_status::State::Running as i32,
+            outputs: outputs.iter().map(|s| OutputDecl::new(s).to_pb()).collect(),
+            complete_ns,
+            ..Default::default()
+        }
+    }
+
+    /// The run events as the replay engine decides them: every earlier pose given.
+    fn in_process(declared: bool, poses: bool) -> Vec<(String, i32, u64)> {
+        let mut seg = Segmentation::new(SegmenterConfig::default(), "s", "r");
+        let through = if declared { Poses::Through(u64::MAX) } else { Poses::Absent };
+        let mut out = Vec::new();
+        for k in 0..N {
+            let Offered::Decided(d) = seg.offer(&sample(k, moving(k)), through) else {
+                panic!("waited in process")
+            };
+            out.extend(d);
+            if poses && k.is_multiple_of(5) {
+                seg.pose(t(k), pose_x(k), 0.0);
+            }
+        }
+        let Offered::Decided(end) = seg.offer_finish(InputEnd::Complete, "end", t(N - 1), through)
+        else {
+            panic!("waited at the end in process")
+        };
+        out.extend(end);
+        out.into_iter().map(|(d, key)| (d.run_id, d.kind.to_pb() as i32, key)).collect()
+    }
+
+    /// The same data through the live host on a bus: a source thread publishing as fast as
+    /// the bus takes it, and an odometry (this thread) that lags, handling a sample only once
+    /// the control stream is complete through it, as a stage's host does.
+    fn live(tag: &str, declared: bool, poses: bool) -> (Vec<(String, i32, u64)>, Vec<RunRecord>) {
+        let opts = BusOptions {
+            prefix: format!("pbr_{tag}_{}_", std::process::id()),
+            ..Default::default()
+        };
+        let bus = Bus::open("test", &opts).unwrap();
+        // the publishers exist before the host's subscribers
+        let mut imu = bus.imu_publisher().unwrap();
+        let mut source_health = bus.health_publisher().unwrap();
+        let mut pose_pub = bus.stream_publisher(&names::POSE).unwrap();
+        let mut odometry_health = bus.health_publisher().unwrap();
+        let board = Arc::new(Board::new("s", "r"));
+        if declared {
+            board.add_stage("odometry", "thread");
+            board.heartbeat(status("odometry", &[&names::POSE], 0));
+        }
+        let host = LiveRuns::new(&SegmenterConfig::default(), ("s", "r"), &bus, board).unwrap();
+        let end = host.end_of_input();
+        let mut control = bus.stream_subscriber(&names::CONTROL).unwrap();
+        let mut health = bus.health_subscriber().unwrap();
+        let stop = Arc::new(AtomicBool::new(false));
+        let runs = host.spawn(stop).unwrap();
+        let source = std::thread::spawn(move || {
+            for k in 0..N {
+                imu.publish(sample(k, moving(k))).unwrap();
+                if k.is_multiple_of(16) {
+                    source_health.publish(0, &status(schedule::SOURCE, &[], t(k) - 1)).unwrap();
+                }
+            }
+            end.end(InputEnd::Complete, "end", t(N - 1));
+            source_health.publish(0, &status(schedule::SOURCE, &[], u64::MAX)).unwrap();
+        });
+        let (mut events, mut control_ns, mut checked, mut next) = (Vec::new(), 0, 0, 0u64);
+        let mut waited = false;
+        loop {
+            let finished = runs.is_finished();
+            while let Some(m) = health.try_recv().unwrap() {
+                let st = pb::StageStatus::decode(m.payload()).unwrap();
+                if st.name == schedule::RUNS {
+                    control_ns = control_ns.max(st.complete_ns);
+                }
+            }
+            while let Some(m) = control.try_recv().unwrap() {
+                let key = m.user_header().key_ns;
+                assert!(
+                    key > checked,
+                    "a run event keyed {key} after the stream was complete through {checked}"
+                );
+                let ev = pb::RunEvent::decode(m.payload()).unwrap();
+                events.push((ev.run_id, ev.kind, key));
+            }
+            // every event keyed at or before the watermark read first is in by now
+            checked = control_ns;
+            if finished {
+                break;
+            }
+            // the odometry: a few samples a step, those the control stream is complete through
+            let mut handled = 0;
+            while next < N && t(next) <= control_ns && handled < 40 {
+                if poses && next.is_multiple_of(5) {
+                    pose_pub
+                        .publish(
+                            t(next),
+                            &pb::Pose2D { t_ns: t(next), x: pose_x(next), ..Default::default() },
+                        )
+                        .unwrap();
+                }
+                next += 1;
+                handled += 1;
+            }
+            if next > 0 {
+                odometry_health
+                    .publish(0, &status("odometry", &[&names::POSE], t(next - 1)))
+                    .unwrap();
+            }
+            std::thread::sleep(Duration::from_micros(200));
+        }
+        source.join().unwrap();
+        (events, runs.join().unwrap().unwrap())
+    }
+
+    #[test]
+    fn the_live_host_decides_as_the_replay_engine_and_never_publishes_under_its_watermark() {
+        for (tag, declared, poses, kinds) in [
+            ("dock", true, true, [RunKind::Started, RunKind::Docked]),
+            // the odometry declares poses and publishes none: waited for, then gone without
+            ("nopose", true, false, [RunKind::Started, RunKind::Aborted]),
+            // no stage makes poses: nothing waited for
+            ("nostream", false, false, [RunKind::Started, RunKind::Aborted]),
+        ] {
+            let want = in_process(declared, poses);
+            let kinds: Vec<i32> = kinds.iter().map(|k| k.to_pb() as i32).collect();
+            assert_eq!(want.iter().map(|e| e.1).collect::<Vec<_>>(), kinds, "{tag}");
+            let (got, records) = live(tag, declared, poses);
+            assert_eq!(got, want, "{tag}: live as in process, with the same keys");
+            assert_eq!(records.len(), 1, "{tag}");
+            assert_eq!(records[0].kind.to_pb() as i32, kinds[1], "{tag}");
+        }
+    }
+}

@@ -845,7 +845,7 @@ mod tests {
     const DT: u64 = 20_000_000;
 
     /// A sample at `t`, moving (vibration) or at rest (sensor noise only).
-    fn sample(k: u64, moving: bool) -> ImuSample {
+    pub(super) fn sample(k: u64, moving: bool) -> ImuSample {
         let noise = |salt: u64| {
             ((k.wrapping_mul(7919).wrapping_add(salt * 104_729)) % 101) as f64 / 101.0 - 0.5
         };
