@@ -432,7 +432,12 @@ pub fn run(cfg: &Config, effective_config: &Path) -> anyhow::Result<Outcome> {
     runs_stop.store(true, Ordering::Relaxed);
     if let Some((_, h)) = runs.take() {
         match h.join() {
-            Ok(Ok(records)) => tracing::info!(runs = records.len(), "run segmentation finished"),
+            Ok(Ok(r)) => tracing::info!(
+                runs = r.runs.len(),
+                samples = r.samples,
+                missed = r.missed,
+                "run segmentation finished"
+            ),
             Ok(Err(e)) => tracing::error!("the run segmentation failed: {e}"),
             Err(_) => tracing::error!("the run segmentation panicked"),
         }

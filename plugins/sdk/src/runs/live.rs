@@ -70,6 +70,16 @@ impl EndOfInput {
     }
 }
 
+/// What the host decided, and what it read.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct RunsReport {
+    /// The runs, in order.
+    pub runs: Vec<RunRecord>,
+    /// IMU samples decided on, and those the bus lost before the host read them.
+    pub samples: u64,
+    pub missed: u64,
+}
+
 /// The host (see the module docs). Create it before the source publishes, so that its
 /// subscribers see every sample; then [`LiveRuns::spawn`].
 pub struct LiveRuns {
@@ -131,7 +141,7 @@ impl LiveRuns {
     pub fn spawn(
         self,
         stop: Arc<AtomicBool>,
-    ) -> std::io::Result<std::thread::JoinHandle<Result<Vec<RunRecord>, BusError>>> {
+    ) -> std::io::Result<std::thread::JoinHandle<Result<RunsReport, BusError>>> {
         std::thread::Builder::new().name("runs".into()).spawn(move || {
             let _span = tracing::info_span!("runs").entered();
             self.run(&stop)
@@ -139,7 +149,7 @@ impl LiveRuns {
     }
 
     /// See [`LiveRuns::spawn`].
-    pub fn run(mut self, stop: &AtomicBool) -> Result<Vec<RunRecord>, BusError> {
+    pub fn run(mut self, stop: &AtomicBool) -> Result<RunsReport, BusError> {
         self.beat(0, true)?;
         loop {
             // In this order: what the source published before it said it ended, or before the
@@ -156,7 +166,18 @@ impl LiveRuns {
                             self.publish(d)?;
                         }
                         self.beat(u64::MAX, true)?;
-                        return Ok(self.records);
+                        let missed = self.imu.gaps.missed;
+                        if missed > 0 {
+                            tracing::warn!(
+                                missed,
+                                "the run segmentation missed IMU samples the bus dropped for it"
+                            );
+                        }
+                        return Ok(RunsReport {
+                            runs: self.records,
+                            samples: self.decided,
+                            missed,
+                        });
                     }
                     Offered::Waits => {}
                 }
@@ -333,7 +354,7 @@ mod tests {
     /// The same data through the live host on a bus: a source thread publishing as fast as
     /// the bus takes it, and an odometry (this thread) that lags, handling a sample only once
     /// the control stream is complete through it, as a stage's host does.
-    fn live(tag: &str, declared: bool, poses: bool) -> (Vec<(String, i32, u64)>, Vec<RunRecord>) {
+    fn live(tag: &str, declared: bool, poses: bool) -> (Vec<(String, i32, u64)>, RunsReport, bool) {
         let opts = BusOptions {
             prefix: format!("pbr_{tag}_{}_", std::process::id()),
             ..Default::default()
@@ -366,7 +387,10 @@ mod tests {
             source_health.publish(0, &status(schedule::SOURCE, &[], u64::MAX)).unwrap();
         });
         let (mut events, mut control_ns, mut checked, mut next) = (Vec::new(), 0, 0, 0u64);
-        let mut waited = false;
+        // The odometry holds at sample HOLD, before the rest, until the host's watermark has
+        // stood still for a while after the source's last sample: where it stands.
+        const HOLD: u64 = 6000;
+        let (mut stalled_at, mut still_since) = (None, (0, Instant::now()));
         loop {
             let finished = runs.is_finished();
             while let Some(m) = health.try_recv().unwrap() {
@@ -389,9 +413,15 @@ mod tests {
             if finished {
                 break;
             }
+            if control_ns != still_since.0 {
+                still_since = (control_ns, Instant::now());
+            } else if stalled_at.is_none() && still_since.1.elapsed() > Duration::from_millis(100) {
+                stalled_at = Some(control_ns);
+            }
+            let upto = if stalled_at.is_some() { N } else { HOLD };
             // the odometry: a few samples a step, those the control stream is complete through
             let mut handled = 0;
-            while next < N && t(next) <= control_ns && handled < 40 {
+            while next < upto && t(next) <= control_ns && handled < 40 {
                 if poses && next.is_multiple_of(5) {
                     pose_pub
                         .publish(
@@ -410,26 +440,31 @@ mod tests {
             }
             std::thread::sleep(Duration::from_micros(200));
         }
+        let waited = stalled_at.is_some_and(|w| w < t(N - 1));
         source.join().unwrap();
-        (events, runs.join().unwrap().unwrap())
+        (events, runs.join().unwrap().unwrap(), waited)
     }
 
     #[test]
     fn the_live_host_decides_as_the_replay_engine_and_never_publishes_under_its_watermark() {
-        for (tag, declared, poses, kinds) in [
-            ("dock", true, true, [RunKind::Started, RunKind::Docked]),
+        for (tag, declared, poses, kinds, waits) in [
+            // the dock decision waits for the lagging odometry's pose of the rest's start
+            ("dock", true, true, [RunKind::Started, RunKind::Docked], true),
             // the odometry declares poses and publishes none: waited for, then gone without
-            ("nopose", true, false, [RunKind::Started, RunKind::Aborted]),
-            // no stage makes poses: nothing waited for
-            ("nostream", false, false, [RunKind::Started, RunKind::Aborted]),
+            ("nopose", true, false, [RunKind::Started, RunKind::Aborted], true),
+            // no stage makes poses: nothing to wait for
+            ("nostream", false, false, [RunKind::Started, RunKind::Aborted], false),
         ] {
             let want = in_process(declared, poses);
             let kinds: Vec<i32> = kinds.iter().map(|k| k.to_pb() as i32).collect();
             assert_eq!(want.iter().map(|e| e.1).collect::<Vec<_>>(), kinds, "{tag}");
-            let (got, records) = live(tag, declared, poses);
+            let (got, report, waited) = live(tag, declared, poses);
+            // (a host that needs no pose may still stand still a moment on a busy machine)
+            assert!(waited || !waits, "{tag}: the host waits for the odometry where it must");
             assert_eq!(got, want, "{tag}: live as in process, with the same keys");
-            assert_eq!(records.len(), 1, "{tag}");
-            assert_eq!(records[0].kind.to_pb() as i32, kinds[1], "{tag}");
+            assert_eq!((report.samples, report.missed), (N, 0), "{tag}: every sample, none lost");
+            assert_eq!(report.runs.len(), 1, "{tag}");
+            assert_eq!(report.runs[0].kind.to_pb() as i32, kinds[1], "{tag}");
         }
     }
 }
