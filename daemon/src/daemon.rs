@@ -17,7 +17,7 @@ use std::time::{Duration, Instant};
 use anyhow::Context;
 use piggyback_sdk::bus::{self, Bus};
 use piggyback_sdk::runs::InputEnd;
-use piggyback_sdk::runs::live::LiveRuns;
+use piggyback_sdk::runs::live::{LiveRuns, RunsReport};
 
 use crate::config::{Config, Rate, SourceKind};
 use crate::fleet::bridge::Bridge;
@@ -195,6 +195,30 @@ fn end_runs<T>(runs: &Option<(piggyback_sdk::runs::live::EndOfInput, T)>) {
     }
 }
 
+/// Waits for the run segmentation's end and says how it went.
+fn join_runs<E>(
+    runs: Option<(E, std::thread::JoinHandle<Result<RunsReport, bus::BusError>>)>,
+    board: &Board,
+) -> bool {
+    let Some((_, h)) = runs else { return true };
+    let why = match h.join() {
+        Ok(Ok(r)) => {
+            tracing::info!(
+                runs = r.runs.len(),
+                samples = r.samples,
+                missed = r.missed,
+                "run segmentation finished"
+            );
+            return true;
+        }
+        Ok(Err(e)) => format!("{e}"),
+        Err(_) => "it panicked".to_string(),
+    };
+    tracing::error!("the run segmentation stopped: {why}; the stages go on without run events");
+    board.error(format!("the run segmentation stopped: {why}"));
+    false
+}
+
 /// Runs the daemon until the run completes or a signal arrives.
 pub fn run(cfg: &Config, effective_config: &Path) -> anyhow::Result<Outcome> {
     let _claim = claim_bus(&cfg.bus.prefix)?;
@@ -352,6 +376,15 @@ pub fn run(cfg: &Config, effective_config: &Path) -> anyhow::Result<Outcome> {
             board.error(format!("the recording stopped: {why}"));
             part_error = Some(());
         }
+        // The run segmentation runs until the end of the input's run: one that ended before
+        // the source did has failed (the stages take the run events as they come, after
+        // `schedule::PRODUCER_SILENT`).
+        if source.is_some()
+            && runs.as_ref().is_some_and(|(_, h)| h.is_finished())
+            && !join_runs(runs.take(), &board)
+        {
+            part_error = Some(());
+        }
         // The bridge runs until stopped too: one that ended has failed (zenoh gone).
         if bridge.as_ref().is_some_and(Background::died) {
             tracing::error!("the fleet bridge stopped; shutting down");
@@ -430,18 +463,7 @@ pub fn run(cfg: &Config, effective_config: &Path) -> anyhow::Result<Outcome> {
     }
     end_runs(&runs);
     runs_stop.store(true, Ordering::Relaxed);
-    if let Some((_, h)) = runs.take() {
-        match h.join() {
-            Ok(Ok(r)) => tracing::info!(
-                runs = r.runs.len(),
-                samples = r.samples,
-                missed = r.missed,
-                "run segmentation finished"
-            ),
-            Ok(Err(e)) => tracing::error!("the run segmentation failed: {e}"),
-            Err(_) => tracing::error!("the run segmentation panicked"),
-        }
-    }
+    join_runs(runs.take(), &board);
     sup.stop_all();
     drop(spent_publishers);
     let recorded = recorder.map(Background::finish).transpose();

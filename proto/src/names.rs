@@ -282,8 +282,8 @@ stream!(
     Size::Growable,
     2
 );
-// Daemon. Run events (started, docked, ended, aborted), decided by the source's run
-// segmentation: the stages are framed by them on the bus, the recorder keeps them and the
+// Daemon. Run events (started, docked, ended, aborted), decided by the run segmentation
+// (`piggyback_sdk::runs::live` in the daemon, in process in replay): the stages are framed by them on the bus, the recorder keeps them and the
 // fleet bridge puts them on `…/event`.
 stream!(
     CONTROL,

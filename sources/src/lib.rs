@@ -1,6 +1,6 @@
 //! The sources room: where the data comes in. A recording or CSV played onto the bus
-//! ([`play`], whose `Feeder` every source feeds through: the run segmentation, the bus, the
-//! health board), the live phone sources ([`ingest`]: zenoh, Sensor Logger's HTTP push, the
+//! ([`play`], whose `Feeder` every source feeds through: the bus, the health board, the
+//! watermark; the run segmentation reads what it publishes, `piggyback_sdk::runs::live`), the live phone sources ([`ingest`]: zenoh, Sensor Logger's HTTP push, the
 //! board's own IIO IMU and camera), the import of CSV logs into recordings ([`import`]), the
 //! reference publisher of the zenoh ingest ([`stream`]), and the `[source]` settings they all
 //! read ([`SourceSection`]). The daemon (`daemon/`) starts one of them; `piggyback import` and

@@ -131,7 +131,7 @@ impl Board {
 
     /// The output streams the daemon and the stages declared (the stages' from their
     /// heartbeats), first declaration of each name kept. The daemon's own: the run events of
-    /// its source, recorded and on the fleet (`…/event`).
+    /// its run segmentation (`crate::runs::live`), recorded and on the fleet (`…/event`).
     fn declared(&self) -> Vec<pb::StreamDecl> {
         self.with(|i| {
             let mut out: Vec<pb::StreamDecl> =
@@ -187,7 +187,7 @@ impl Board {
         })
     }
 
-    /// A run event the source published: the status shows the run (the last one between runs).
+    /// A run event the run segmentation published: the status shows the run (the last one between runs).
     pub fn run_event(&self, ev: &pb::RunEvent) {
         self.with(|i| {
             i.run_id = ev.run_id.clone();

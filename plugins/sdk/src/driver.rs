@@ -181,8 +181,8 @@ impl Driver {
         self.run_event_keyed(run_id, kind, t_ns, t_ns, reason)
     }
 
-    /// [`Self::run_event`] with the order key the source published it under (the time of the
-    /// sample it came before, [`crate::schedule`]).
+    /// [`Self::run_event`] with the order key it was published under (the time of the sample
+    /// it goes before, [`crate::schedule`]).
     pub fn run_event_keyed(
         &mut self,
         run_id: &str,

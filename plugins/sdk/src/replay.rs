@@ -8,7 +8,8 @@
 //!
 //! 1. the runs: with [`RunId::Segmented`] (what `piggyback replay` uses) the SDK's run
 //!    segmentation ([`crate::runs::Segmentation`]) decides them from the IMU samples and the
-//!    poses the pipeline publishes, exactly as the daemon's source does live — several runs in a
+//!    poses the pipeline publishes, exactly as the daemon's live host does
+//!    ([`crate::runs::live`]) — several runs in a
 //!    recording of a day, a run's events keyed by the sample they go before, end commands
 //!    recorded on the control stream honoured at their time. Otherwise one run frames the whole
 //!    input: `Run(Started)` at the time of the first input;
@@ -123,7 +124,7 @@ pub struct RunSpec {
 pub enum RunId {
     /// This id.
     Given(String),
-    /// The runs the live source's segmentation finds in the data, named as it names them.
+    /// The runs the daemon's live segmentation finds in the data, named as it names them.
     Segmented { store: String, robot: String, config: SegmenterConfig },
 }
 
@@ -409,14 +410,14 @@ impl Pipeline {
                 _ => {}
             }
         }
-        // The source publishes in key order, run events before the sample of their key.
+        // Inputs come in key order, and a sample's run events go before it (keyed by it).
         self.control_ns = self.control_ns.max(t);
         self.source_ns = self.source_ns.max(t.saturating_sub(1));
         self.pump(0, out)
     }
 
-    /// A run event, keyed `key_ns`, to every stage (the time of the sample the source publishes
-    /// it before; past the last input for the end of the input).
+    /// A run event, keyed `key_ns`, to every stage (the time of the sample it goes before;
+    /// past the last input for the end of the input).
     fn run_event(
         &mut self,
         d: &RunDecision,

@@ -5,15 +5,16 @@
 //! **Order keys.** Every item carries an order key, ns of data time: an IMU sample or a frame
 //! its time; a stage's output the publisher's clock when it published ([`crate::Outputs::key_ns`],
 //! never lower than the key of the event it was handling); a run event the time of the sample
-//! the source published it before (a start: its first sample; an end: the sample after the
-//! run's last, or just past the last at the end of the input). Keys never decrease along one
+//! it goes before (a start: its first sample; an end: the sample after the run's last, or just
+//! past the last at the end of the input). Keys never decrease along one
 //! stream. A stage is handed its inputs in the order of `(key, input)`: control first, then the
 //! IMU, frames, and the declared streams in order.
 //!
 //! **Watermarks.** A head is handed on only when no input without a head can still bring an
 //! item that goes before it: each input has a watermark (*complete through* ω: nothing with a
-//! key at or below ω will still come on it), from the source's and the producing stages'
-//! heartbeats and from the keys already seen. So a stage with two inputs (frames and poses)
+//! key at or below ω will still come on it), from the heartbeats of the source, of the run
+//! segmentation (the control stream's, [`crate::runs::live`]) and of the producing stages, and
+//! from the keys already seen. So a stage with two inputs (frames and poses)
 //! sees the same order whether the odometry lags or not, and the replay engine, which knows
 //! every watermark exactly, produces that same order.
 //!

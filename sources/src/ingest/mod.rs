@@ -5,7 +5,7 @@
 //! turns what it receives into [`Arrival`]s on one channel. One
 //! [`Feed`] puts them in order, applies the clock rule, and passes every sample through the
 //! one validator and the one resampler (`piggyback_sdk::input`), then the playback's
-//! [`Feeder`] (run segmentation, bus, board): a live stream reaches the stages the way a
+//! [`Feeder`] (bus, board, watermark): a live stream reaches the stages the way a
 //! recording of it does in `play` and `replay`.
 //!
 //! The rules (`docs/ingest.md`):

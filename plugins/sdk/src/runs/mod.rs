@@ -43,9 +43,10 @@
 //! carries the sample's own time (the sample belongs to the run); an end carries the previous
 //! sample's time (the sample does not). The decisions read poses only up to the start of the
 //! rest stretch they judge, which the odometry published long before (`dock_rest_s` earlier):
-//! the poses are an input that lags. Both hosts, the daemon's sources live and the replay
-//! engine, run the one [`Segmentation`] (the segmenter, the end commands, the keys of the
-//! events, the pose a decision waits for), so they decide on the same data.
+//! the poses are an input that lags. Both hosts, the daemon's live host ([`live`]: fed by the
+//! bus, beside the source) and the replay engine, run the one [`Segmentation`] (the segmenter,
+//! the end commands, the keys of the events, the rule of the pose a decision waits for:
+//! [`Segmentation::offer`]), so they decide on the same data.
 
 pub mod live;
 
@@ -680,14 +681,14 @@ impl RunSegmenter {
 /// The run segmentation as every host runs it: the [`RunSegmenter`] with the end commands it
 /// is given (live, from the fleet; replayed, the recorded ones at their time), fed the IMU
 /// samples and the odometry's poses, deciding the run events and the key each goes under. The
-/// daemon's sources (`piggyback_sources::play::Feeder`) host it live, the replay engine
-/// offline; they differ only in how the poses reach it.
+/// daemon's live host ([`live::LiveRuns`]) runs it fed by the bus, the replay engine in
+/// process; they differ only in how the poses reach it.
 ///
 /// The poses are an input that lags: a decision at sample `s` reads the pose at the start of
-/// the rest stretch it judges ([`Segmentation::waits_for`]), which the odometry published long
-/// before `s` (`dock_rest_s` earlier). A host hands it the poses it has and, while it waits,
-/// those that come, until the pose is there or the pose stream is complete through every sample
-/// handed on before `s` without it: then [`Segmentation::go_without`] and the decision goes
+/// the rest stretch it judges, which the odometry published long before `s` (`dock_rest_s`
+/// earlier). A host hands it the poses it has and offers `s` ([`Segmentation::offer`]) with
+/// how far the pose stream is complete; the decision waits until the pose is there or the pose
+/// stream is complete through every sample handed on before `s` without it: then it goes
 /// without it, and is not waited for again. The replay engine has every earlier pose by then,
 /// so it never waits.
 #[derive(Debug, Clone)]
@@ -789,10 +790,11 @@ impl Segmentation {
 
     /// Sample `s`, offered by a host whose pose stream is complete as `poses` says: the run
     /// events that go before it, keyed by it ([`Self::imu`]) — or [`Offered::Waits`] while
-    /// the decision at `s` waits for a pose that may still come. This is the one rule of every host: a decision waits for its pose
-    /// until the pose stream is complete through the sample before `s`, then goes without it
-    /// ([`Self::go_without`]). The replay engine has every earlier pose by then (it offers
-    /// `Poses::Through(u64::MAX)`); the live host waits on the odometry's watermark.
+    /// the decision at `s` waits for a pose that may still come. This is the one rule of
+    /// every host: a decision waits for its pose until the pose stream is complete through the
+    /// sample before `s`, then goes without it (a warning says so, once per rest). The replay
+    /// engine has every earlier pose by then (it offers `Poses::Through(u64::MAX)`); the live
+    /// host waits on the odometry's watermark.
     pub fn offer(&mut self, s: &ImuSample, poses: Poses) -> Offered<Vec<KeyedDecision>> {
         let waits = self.waits_for(s);
         if self.may_go_without(waits, poses) {
