@@ -15,11 +15,11 @@
 //! **Order** ([`crate::schedule`], the same rule as the replay engine's): the inputs are merged
 //! by order key, and a head goes only when no input without one can still bring an item that
 //! goes before it. What the source published before an item that arrived is in its queue by
-//! then (it publishes in key order, a run's events before the sample of their key), so the
-//! keys seen bound the source's streams; the source's heartbeats (`source`, every few ms while
-//! it plays, `u64::MAX` at the end of its input) say more when nothing comes; a stage's
-//! stream is bounded by its producer's heartbeat (told at once when it moves, at most every
-//! 5 ms). So a stage never handles samples of a run before its start nor after its end, and a
+//! then (it publishes in key order), so the keys seen bound the source's streams; the source's
+//! heartbeats (`source`, every few ms while it plays, `u64::MAX` at the end of its input) say
+//! more when nothing comes; the run events are bounded by the run segmentation's heartbeat
+//! (`runs`, [`crate::runs::live`]) and a stage's stream by its producer's (each told at once
+//! when it moves, at most every 5 ms). So a stage never handles samples of a run before its start nor after its end, and a
 //! stage with two inputs sees the same order whether its producers lag or not. A stream no
 //! stage here declares within [`schedule::PRODUCER_WAIT`] of the start, or whose producer
 //! stopped, parked or fell silent, is not waited for. When the host stops, what is queued is
