@@ -56,6 +56,10 @@ pub struct StoreMapFacts {
     pub runs: u32,
     /// confirmed, moved, new or missing.
     pub status: String,
+    /// Unconfirmed: one run saw it there, in `pictures` pictures (too few to be sure it is
+    /// not a misnamed box).
+    pub tentative: bool,
+    pub pictures: u32,
     /// The run clock's ns when it was last seen.
     pub last_seen_ns: u64,
     /// Its aisle (the store's aisles file) and its distance from the aisle's front, m; empty:
@@ -78,8 +82,13 @@ impl StoreMapFacts {
             }
             a => format!("{a}, {:.1} m from the front, ", self.aisle_m),
         };
+        let unconfirmed = if self.tentative {
+            format!(" (unconfirmed: one run saw it there, in {} pictures)", self.pictures)
+        } else {
+            String::new()
+        };
         format!(
-            "store map: {}, {aisle}seen in {} of {} runs, last {}",
+            "store map: {}{unconfirmed}, {aisle}seen in {} of {} runs, last {}",
             self.status,
             self.runs_seen,
             self.runs,
@@ -168,6 +177,8 @@ pub fn query(
                     runs_seen: it.runs_seen,
                     runs: map.runs,
                     status: it.status.clone(),
+                    tentative: it.tentative,
+                    pictures: it.pictures,
                     last_seen_ns: it.last_seen_ns,
                     aisle: it.aisle.clone(),
                     aisle_m: it.aisle_m,
@@ -645,6 +656,8 @@ mod tests {
             runs_seen: 5,
             runs: 7,
             status: "confirmed".into(),
+            tentative: false,
+            pictures: 14,
             last_seen_ns: 1_798_000_000_000_000_000,
             aisle: "3".into(),
             aisle_m: 1.234,
@@ -659,6 +672,11 @@ mod tests {
         assert_eq!(
             f.text(),
             "store map: confirmed, seen in 5 of 7 runs, last 2026-12-23T04:26:40Z"
+        );
+        (f.status, f.tentative, f.pictures, f.runs_seen) = ("new".into(), true, 2, 1);
+        assert_eq!(
+            f.text(),
+            "store map: new (unconfirmed: one run saw it there, in 2 pictures), seen in 1 of 7 runs, last 2026-12-23T04:26:40Z"
         );
     }
 }

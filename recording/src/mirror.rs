@@ -202,7 +202,15 @@ pub fn store_scene_update(m: &pb::StoreMap, t_ns: u64) -> SceneUpdate {
     let texts = m
         .items
         .iter()
-        .map(|i| label(i.x, i.y, 0.0, format!("{} ({}, {} runs)", i.name, i.status, i.runs_seen)))
+        .map(|i| {
+            let unconfirmed = if i.tentative { ", unconfirmed" } else { "" };
+            label(
+                i.x,
+                i.y,
+                0.0,
+                format!("{} ({}{unconfirmed}, {} runs)", i.name, i.status, i.runs_seen),
+            )
+        })
         .collect();
     labelled_spheres(frame_id, format!("store-map/{}", m.store), t_ns, spheres, texts)
 }

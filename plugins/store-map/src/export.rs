@@ -11,7 +11,7 @@ use piggyback_proto::pb;
 use serde_json::{Value, json};
 
 /// The CSV's columns, in order.
-pub const CSV_COLUMNS: [&str; 14] = [
+pub const CSV_COLUMNS: [&str; 15] = [
     "name",
     "sku",
     "aisle",
@@ -20,6 +20,7 @@ pub const CSV_COLUMNS: [&str; 14] = [
     "y_m",
     "spread_m",
     "status",
+    "tentative",
     "runs_seen",
     "pictures",
     "missed",
@@ -43,6 +44,7 @@ pub fn geojson(m: &pb::StoreMap) -> Value {
                     "aisle": i.aisle,
                     "aisle_m": i.aisle_m,
                     "status": i.status,
+                    "tentative": i.tentative,
                     "spread_m": i.spread_m,
                     "runs_seen": i.runs_seen,
                     "pictures": i.pictures,
@@ -80,6 +82,7 @@ pub fn csv(m: &pb::StoreMap) -> Result<String, ::csv::Error> {
             format!("{:.3}", i.y),
             format!("{:.3}", i.spread_m),
             i.status.clone(),
+            i.tentative.to_string(),
             i.runs_seen.to_string(),
             i.pictures.to_string(),
             i.missed.to_string(),

@@ -363,6 +363,7 @@ pub fn map_pb(m: &StoreMap) -> pb::StoreMap {
                 sku: i.sku.clone(),
                 aisle: String::new(),
                 aisle_m: 0.0,
+                tentative: i.tentative,
             })
             .collect(),
         runs: m.runs,

@@ -28,6 +28,11 @@
 //!   than a product taken away: it is dropped from the map instead, and the update counts it.
 //!   So is an item one run saw whose name this run saw at another place and not at its own.
 //!
+//! An item whose place rests on one run's sighting in fewer than [`StoreConfig::min_pictures`]
+//! pictures is *tentative* ([`StoreItem::tentative`]): unconfirmed until another run sees it
+//! there. On the realistic week such items, misnamed boxes on another product's shelf most of
+//! them, made a third of the store map's item error (README, "Unconfirmed items").
+//!
 //! On the realistic week these take the false *missing* reports from 59 to 25 over four runs,
 //! and 24 of 25 removed products are reported within two runs (25 before; README).
 //!
@@ -169,12 +174,21 @@ pub struct StoreItem {
     /// Its SKU in the store's catalog (empty: no catalog, or its name matched none).
     #[serde(default)]
     pub sku: String,
+    /// Unconfirmed: its place rests on one run's sighting in fewer than
+    /// [`StoreConfig::min_pictures`] pictures (set by each update; see the module docs).
+    #[serde(default)]
+    pub tentative: bool,
 }
 
 impl StoreItem {
     /// The place's σ, m.
     pub fn spread_m(&self) -> f64 {
         self.var_m2.sqrt()
+    }
+
+    /// Whether its place rests on one run's sighting in fewer than `min_pictures` pictures.
+    fn unconfirmed(&self, cfg: &StoreConfig) -> bool {
+        self.runs_seen <= 1 && self.pictures < cfg.min_pictures
     }
 
     /// Whether it can go missing (see the module docs).
@@ -524,6 +538,7 @@ impl StoreMap {
                                 pictures: 0,
                                 sightings: vec![seen],
                                 sku: ri.sku.clone(),
+                                tentative: false,
                             });
                             store_of.push(Some(r));
                             did.push((self.items.len() - 1, Status::New, None, 0.0));
@@ -696,6 +711,9 @@ impl StoreMap {
         let dropped = drop.iter().filter(|d| **d).count() - n_merged;
         let mut keep = drop.iter().map(|d| !d);
         self.items.retain(|_| keep.next().unwrap_or(true));
+        for it in &mut self.items {
+            it.tentative = it.unconfirmed(cfg);
+        }
         self.runs += 1;
         self.t_ns = run.t_ns;
         let f = self.fused.last().map_or(0.0, |f| f.sigma_m);

@@ -309,7 +309,7 @@ fn a_run_whose_poses_were_off_weighs_less_the_first_too() {
 }
 
 #[test]
-fn an_item_one_run_saw_in_one_picture_is_dropped_one_seen_in_many_goes_missing() {
+fn an_item_one_run_saw_in_one_picture_is_unconfirmed_then_dropped_one_seen_in_many_goes_missing() {
     let p = products();
     let cfg = StoreConfig::default();
     let mut store = StoreMap::new("s");
@@ -333,14 +333,32 @@ fn an_item_one_run_saw_in_one_picture_is_dropped_one_seen_in_many_goes_missing()
         sku: String::new(),
         shots: Vec::new(),
     });
+    // and a product new to the store, in two pictures, that the next run sees again
+    let oat_milk = RunItem {
+        name: "oat milk".into(),
+        x: 9.0,
+        y: 7.1,
+        spread_m: 0.1,
+        pictures: 2,
+        sku: String::new(),
+        shots: Vec::new(),
+    };
+    items.push(oat_milk.clone());
     store.update(
         &RunInput { run_id: "r0", t_ns: 0, items: &items, captures: &caps, aisles: None },
         &cfg,
     );
+    // what one run saw in fewer than `min_pictures` pictures is unconfirmed, in the message too
+    let unconfirmed = |store: &StoreMap| -> Vec<String> {
+        let m = piggyback_store_map::stage::map_pb(store);
+        m.items.iter().filter(|i| i.tentative).map(|i| i.name.clone()).collect()
+    };
+    assert_eq!(unconfirmed(&store), ["tomato soup", "oat milk"]);
     let mut dropped = 0;
     let mut missing = Vec::new();
     for k in 1..=2u64 {
-        let (items, caps) = run_of(&p, Rigid2::IDENTITY, 0.1, 1 + k, 0);
+        let (mut items, caps) = run_of(&p, Rigid2::IDENTITY, 0.1, 1 + k, 0);
+        items.push(oat_milk.clone());
         let id = format!("r{k}");
         let u = store.update(
             &RunInput { run_id: &id, t_ns: k, items: &items, captures: &caps, aisles: None },
@@ -353,7 +371,8 @@ fn an_item_one_run_saw_in_one_picture_is_dropped_one_seen_in_many_goes_missing()
     assert_eq!(dropped, 1);
     assert!(store.items.iter().all(|i| i.name != "tomato soup"));
     assert_eq!(missing, ["rye bread"]);
-    assert_eq!(store.items.len(), p.len() + 1);
+    assert_eq!(store.items.len(), p.len() + 2);
+    assert!(unconfirmed(&store).is_empty(), "seen again: confirmed");
 }
 
 /// With the store's aisles, a capture covers only the places of its own aisle: a product

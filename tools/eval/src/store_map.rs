@@ -38,6 +38,12 @@ pub struct StoreMapRun {
     /// has one true place that day).
     pub run_error_m: f64,
     pub store_error_m: f64,
+    /// The same over the store map's confirmed items (not tentative: the map stands behind
+    /// their places), and how many there are.
+    #[serde(default)]
+    pub store_error_confirmed_m: f64,
+    #[serde(default)]
+    pub store_confirmed: usize,
     pub store_items: usize,
     /// Moved: reported, of them truly moved since the run before, and the truly moved ones the
     /// run's map has.
@@ -87,11 +93,11 @@ impl StoreMapReport {
     /// The per-run table and the totals, Markdown.
     pub fn table_text(&self) -> String {
         let mut s = String::from(
-            "| run | day | aligned | run σ [m] | run map error [m] | run map scale | store map error [m] | store map scale, error after the best similarity fit [m] | items in their aisle | store items | dropped | moved: right / reported / truly moved | missing: right / reported | removed |\n|---|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n",
+            "| run | day | aligned | run σ [m] | run map error [m] | run map scale | store map error [m] | store map error, confirmed items [m] | store map scale, error after the best similarity fit [m] | items in their aisle | store items (confirmed) | dropped | moved: right / reported / truly moved | missing: right / reported | removed |\n|---|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n",
         );
         for r in &self.runs {
             s += &format!(
-                "| {} | {} | {} | {:.2} | {:.2} | {:.3} | {:.2} | {:.3}, {:.2} | {} | {} | {} | {} / {} / {} | {} / {} | {} |\n",
+                "| {} | {} | {} | {:.2} | {:.2} | {:.3} | {:.2} | {:.2} | {:.3}, {:.2} | {} | {} ({}) | {} | {} / {} / {} | {} / {} | {} |\n",
                 r.recording,
                 r.day.map_or("–".into(), |d| d.to_string()),
                 if r.aligned { "yes" } else { "kept apart" },
@@ -99,6 +105,7 @@ impl StoreMapReport {
                 r.run_error_m,
                 r.run_scale,
                 r.store_error_m,
+                r.store_error_confirmed_m,
                 r.store_scale,
                 r.store_error_similar_m,
                 if r.aisle_right.1 == 0 {
@@ -107,6 +114,7 @@ impl StoreMapReport {
                     format!("{} / {}", r.aisle_right.0, r.aisle_right.1)
                 },
                 r.store_items,
+                r.store_confirmed,
                 r.dropped,
                 r.moved_right,
                 r.moved_reported,
@@ -508,6 +516,18 @@ pub fn eval_store_map(
             }),
             run_scale: run_map.map_or(f64::NAN, |m| {
                 similar_fit(m.items.iter().map(|i| (i.name.as_str(), i.x, i.y)), &truth).0
+            }),
+            store_error_confirmed_m: last_store.map_or(f64::NAN, |m| {
+                mean_error(
+                    m.items
+                        .iter()
+                        .filter(|i| i.status != "missing" && !i.tentative)
+                        .map(|i| (i.name.as_str(), i.x, i.y)),
+                    &store_truth,
+                )
+            }),
+            store_confirmed: last_store.map_or(0, |m| {
+                m.items.iter().filter(|i| i.status != "missing" && !i.tentative).count()
             }),
             store_scale: store_fit.0,
             store_error_similar_m: store_fit.1,
