@@ -19,8 +19,9 @@
 //! heartbeats (`source`, every few ms while it plays, `u64::MAX` at the end of its input) say
 //! more when nothing comes; the run events are bounded by the run segmentation's heartbeat
 //! (`runs`, [`crate::runs::live`]) and a stage's stream by its producer's (each told at once
-//! when it moves, at most every 5 ms). So a stage never handles samples of a run before its start nor after its end, and a
-//! stage with two inputs sees the same order whether its producers lag or not. A stream no
+//! when it moves, at most every 5 ms). So a stage never handles samples of a run before its
+//! start nor after its end, and a stage with two inputs sees the same order whether its
+//! producers lag or not. A stream no
 //! stage here declares within [`schedule::PRODUCER_WAIT`] of the start, or whose producer
 //! stopped, parked or fell silent, is not waited for. When the host stops, what is queued is
 //! handed on in key order without waiting.

@@ -6,17 +6,17 @@
 //! its time; a stage's output the publisher's clock when it published ([`crate::Outputs::key_ns`],
 //! never lower than the key of the event it was handling); a run event the time of the sample
 //! it goes before (a start: its first sample; an end: the sample after the run's last, or just
-//! past the last at the end of the input). Keys never decrease along one
-//! stream. A stage is handed its inputs in the order of `(key, input)`: control first, then the
-//! IMU, frames, and the declared streams in order.
+//! past the last at the end of the input). Keys never decrease along one stream. A stage is
+//! handed its inputs in the order of `(key, input)`: control first, then the IMU, frames, and
+//! the declared streams in order.
 //!
 //! **Watermarks.** A head is handed on only when no input without a head can still bring an
 //! item that goes before it: each input has a watermark (*complete through* ω: nothing with a
 //! key at or below ω will still come on it), from the heartbeats of the source, of the run
 //! segmentation (the control stream's, [`crate::runs::live`]) and of the producing stages, and
-//! from the keys already seen. So a stage with two inputs (frames and poses)
-//! sees the same order whether the odometry lags or not, and the replay engine, which knows
-//! every watermark exactly, produces that same order.
+//! from the keys already seen. So a stage with two inputs (frames and poses) sees the same
+//! order whether the odometry lags or not, and the replay engine, which knows every watermark
+//! exactly, produces that same order.
 //!
 //! * [`Merge`]: the heads of the input queues, the oldest deliverable one first;
 //! * [`Merge::next_key`] and [`complete_through`]: a stage's own watermark, from its inputs'

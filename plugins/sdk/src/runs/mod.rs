@@ -1,7 +1,7 @@
 //! Run segmentation: where a cleaning run begins and ends in a stream of IMU samples and live
-//! pose estimates — the one decision every host makes the same way (the daemon's source live,
-//! the [`crate::replay`] engine offline), so a recording re-segments into the runs the daemon
-//! announced.
+//! pose estimates — the one decision every host makes the same way (the daemon's live host,
+//! [`live`], and the [`crate::replay`] engine offline), so a recording re-segments into the
+//! runs the daemon announced.
 //!
 //! A commercial robot vacuum leaves its dock, cleans, and comes back to charge. From the phone
 //! alone:
