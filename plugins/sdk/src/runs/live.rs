@@ -12,9 +12,11 @@
 //! hosts take an item keyed `k` only once the control stream is complete through `k`
 //! ([`crate::schedule::Producers::control_ns`]). It is complete through the last sample it
 //! decided on (a decision is keyed by the sample it goes before, so the next comes at a later
-//! sample); while a decision waits at sample `s`, through `s − 1`; with its queue empty, through
-//! the source's watermark (every sample the source published before that heartbeat was in the
-//! queue); `u64::MAX` once it has published the end of the input's run. The odometry, which
+//! sample); while a decision waits at sample `s`, through `s − 1`; `u64::MAX` once it has
+//! published the end of the input's run. Not through the source's watermark when its queue is
+//! empty: a live source resamples the IMU, and its frames can come out ahead of samples still
+//! in the resampler (a watermark taken from them let a run's start through after its first
+//! samples: `tests/ingest.rs`, the zenoh stream at real time). The odometry, which
 //! reads the control stream, is not held back by a decision that waits: the wait is for poses of
 //! samples the control stream is already complete through.
 //!
@@ -156,7 +158,6 @@ impl LiveRuns {
             // watermark it beat, is in the queue when the queue is drained.
             let ended = self.end.get();
             self.read_inputs()?;
-            let source_ns = self.producers.source_ns();
             let idle = self.decide(stop)?;
             if idle && let Some(e) = ended {
                 let last = e.last_t_ns.max(self.last_imu_ns);
@@ -181,10 +182,6 @@ impl LiveRuns {
                     }
                     Offered::Waits => {}
                 }
-            } else if idle && source_ns != u64::MAX {
-                // every sample published before the source's heartbeat was decided on: the
-                // next decision goes before a later one
-                self.through = self.through.max(source_ns);
             }
             let through = self.through;
             self.beat(through, false)?;
