@@ -154,8 +154,8 @@ impl LiveRuns {
     pub fn run(mut self, stop: &AtomicBool) -> Result<RunsReport, BusError> {
         self.beat(0, true)?;
         loop {
-            // In this order: what the source published before it said it ended, or before the
-            // watermark it beat, is in the queue when the queue is drained.
+            // In this order: what the source published before it said the input ended is in
+            // the queue when the queue is drained.
             let ended = self.end.get();
             self.read_inputs()?;
             let idle = self.decide(stop)?;
