@@ -448,7 +448,7 @@ impl Host {
         let mut published: BTreeMap<&'static str, u64> = own.iter().map(|s| (s.name, 0)).collect();
         let mut first_opts = opts.clone();
         first_opts.streams.extend(own.iter().copied());
-        let mut run_start: Option<(u64, u64)> = None;
+        let mut history = History::default();
         let first_pass = input::read_inputs(path, &first_opts, &mut |at, input, _| {
             if let Input::Output { stream, t_ns, .. } = &input
                 && let Some(p) = published.get_mut(stream.name)
@@ -460,11 +460,7 @@ impl Host {
                 && stream.name == names::CONTROL.name
                 && let Ok(ev) = pb::RunEvent::decode(data.as_slice())
             {
-                match RunKind::from_pb(ev.kind()) {
-                    Some(RunKind::Started) => run_start = Some((at, ev.t_ns)),
-                    Some(_) => run_start = None,
-                    None => {}
-                }
+                history.note_event(at, &ev);
             }
             Ok(Flow::Continue(()))
         });
@@ -472,66 +468,33 @@ impl Host {
             tracing::info!(stage = %self.name, "no readable history yet: starting from scratch");
             return Ok(());
         };
-        let Some((start_at, start_t)) = run_start else {
+        if history.start.is_none() {
             tracing::info!(stage = %self.name, "no open run in the history: starting from scratch");
             return Ok(());
-        };
+        }
         self.beat.live.set_state(stage_status::State::Recovering);
         let deadline = Instant::now() + HISTORY_WAIT;
-        let mut fed_until: Option<u64> = None;
-        let mut frames_until: Option<u64> = None;
-        let mut outputs_until: Option<u64> = None;
-        // Index of the last run event taken from the history (a re-read must not repeat it).
-        let mut control_until: Option<u64> = None;
         let published_until = published.clone();
         d.outputs_mut().set_muted_until(Some(published));
         let result = loop {
             // Pass 2: feed the run (the part not fed yet).
             let mut failure = None;
             let read = input::read_inputs(path, &opts, &mut |at, input, _| {
-                // The run's own events from its start; its data from a warm-up before it (the
-                // samples a stage sees on the dock, between runs: VQF converges there).
-                let is_control = matches!(&input, Input::Output { stream, .. } if stream.name == names::CONTROL.name);
-                if at < start_at && (is_control || input.t_ns() + WARM_UP_NS < start_t) {
-                    return Ok(Flow::Continue(()));
-                }
-                // Run events queue up as live ones do and go before the first item of their key
-                // or later, whatever order the recorder wrote them in.
-                if let Input::Output { stream, data, .. } = &input
-                    && stream.name == names::CONTROL.name
-                {
-                    if control_until.is_some_and(|c| at <= c) {
+                match history.take(at, &input) {
+                    Take::Skip => return Ok(Flow::Continue(())),
+                    Take::Control(ev) => {
+                        self.control_q.push_back(Control::recorded(ev));
                         return Ok(Flow::Continue(()));
                     }
-                    control_until = Some(at);
-                    if let Ok(ev) = pb::RunEvent::decode(data.as_slice()) {
-                        self.control_q.push_back(Control::recorded(ev));
-                    }
-                    return Ok(Flow::Continue(()));
+                    Take::Feed => {}
                 }
+                self.recovered += 1;
                 let r = match &input {
-                    Input::Imu(s) => {
-                        if fed_until.is_some_and(|t| s.t_ns <= t) {
-                            return Ok(Flow::Continue(()));
-                        }
-                        fed_until = Some(s.t_ns);
-                        self.recovered += 1;
-                        self.apply_due(d, s.t_ns).and_then(|()| d.imu(s))
-                    }
+                    Input::Imu(s) => self.apply_due(d, s.t_ns).and_then(|()| d.imu(s)),
                     Input::Frame { header, data } => {
-                        if frames_until.is_some_and(|t| header.t_ns <= t) {
-                            return Ok(Flow::Continue(()));
-                        }
-                        frames_until = Some(header.t_ns);
-                        self.recovered += 1;
                         self.apply_due(d, header.t_ns).and_then(|()| d.frame(header, data))
                     }
                     Input::Output { stream, t_ns, seq, data } => {
-                        if outputs_until.is_some_and(|t| *t_ns <= t) {
-                            return Ok(Flow::Continue(()));
-                        }
-                        outputs_until = Some(*t_ns);
-                        self.recovered += 1;
                         let header = OutputHeader::at(*t_ns, *seq);
                         self.apply_due(d, *t_ns).and_then(|()| d.output(stream, &header, data))
                     }
@@ -557,7 +520,7 @@ impl Host {
                 }
             }
             let live_first = self.early.front().map(|s| s.t_ns);
-            let caught_up = match (fed_until, live_first) {
+            let caught_up = match (history.fed_until, live_first) {
                 (Some(h), Some(l)) => h + CAUGHT_UP_NS >= l,
                 _ => self.imu.is_none(),
             };
@@ -570,13 +533,13 @@ impl Host {
         };
         d.outputs_mut().set_muted_until(None);
         result?;
-        self.skip_imu_until = fed_until;
-        self.skip_frames_until = frames_until;
-        self.skip_outputs_until = outputs_until;
+        self.skip_imu_until = history.fed_until;
+        self.skip_frames_until = history.frames_until;
+        self.skip_outputs_until = history.outputs_until;
         tracing::info!(
             stage = %self.name,
             recovered = self.recovered,
-            history_until_ns = fed_until.unwrap_or(0),
+            history_until_ns = history.fed_until.unwrap_or(0),
             live_from_ns = self.early.front().map_or(0, |s| s.t_ns),
             took_s = began.elapsed().as_secs_f64(),
             "state rebuilt from the run's recording"
@@ -591,6 +554,77 @@ impl Host {
             );
         }
         Ok(())
+    }
+}
+
+/// What of a recording a (re)started stage is fed to rebuild its state — the half of
+/// [`Host::recover`] that is logic, not I/O (see the module docs): the current run, its own
+/// events from its start, its data from a warm-up before it; and, read again (the recorder has
+/// flushed more), nothing twice.
+#[derive(Debug, Default)]
+struct History {
+    /// The current run's start: the index of its `Started` event in the recording, its time.
+    start: Option<(u64, u64)>,
+    /// The newest time fed of each kind of data, and the index of the last run event taken.
+    fed_until: Option<u64>,
+    frames_until: Option<u64>,
+    outputs_until: Option<u64>,
+    control_until: Option<u64>,
+}
+
+/// What [`History::take`] makes of a recorded input.
+#[derive(Debug, PartialEq)]
+enum Take {
+    Skip,
+    /// A run event of the current run, to queue as live ones are.
+    Control(pb::RunEvent),
+    /// Data to feed the stage.
+    Feed,
+}
+
+impl History {
+    /// First pass: the recording's run event `ev` at index `at`. A start opens the current run,
+    /// an end closes it.
+    fn note_event(&mut self, at: u64, ev: &pb::RunEvent) {
+        match RunKind::from_pb(ev.kind()) {
+            Some(RunKind::Started) => self.start = Some((at, ev.t_ns)),
+            Some(_) => self.start = None,
+            None => {}
+        }
+    }
+
+    /// Second pass (and every re-read): what to do with the recorded `input` at index `at`.
+    fn take(&mut self, at: u64, input: &Input) -> Take {
+        let Some((start_at, start_t)) = self.start else { return Take::Skip };
+        let control = match input {
+            Input::Output { stream, data, .. } if stream.name == names::CONTROL.name => Some(data),
+            _ => None,
+        };
+        // The run's own events from its start; its data from a warm-up before it (the samples
+        // a stage sees on the dock, between runs: VQF converges there).
+        if at < start_at && (control.is_some() || input.t_ns() + WARM_UP_NS < start_t) {
+            return Take::Skip;
+        }
+        // Run events queue up as live ones do and go before the first item of their key or
+        // later, whatever order the recorder wrote them in.
+        if let Some(data) = control {
+            if self.control_until.is_some_and(|c| at <= c) {
+                return Take::Skip;
+            }
+            self.control_until = Some(at);
+            return pb::RunEvent::decode(data.as_slice()).map_or(Take::Skip, Take::Control);
+        }
+        let until = match input {
+            Input::Imu(_) => &mut self.fed_until,
+            Input::Frame { .. } => &mut self.frames_until,
+            Input::Output { .. } => &mut self.outputs_until,
+        };
+        let t = input.t_ns();
+        if until.is_some_and(|u| t <= u) {
+            return Take::Skip;
+        }
+        *until = Some(t);
+        Take::Feed
     }
 }
 
@@ -1022,7 +1056,87 @@ pub fn launch_main(
 
 #[cfg(test)]
 mod tests {
-    use super::cut_text;
+    use super::*;
+
+    fn event(kind: pb::run_event::Kind, t_s: u64) -> pb::RunEvent {
+        pb::RunEvent {
+            run_id: "r".into(),
+            t_ns: t_s * 1_000_000_000,
+            kind: kind as i32,
+            ..Default::default()
+        }
+    }
+
+    fn control(ev: &pb::RunEvent) -> Input {
+        Input::Output { stream: &names::CONTROL, t_ns: ev.t_ns, seq: 0, data: ev.encode_to_vec() }
+    }
+
+    fn imu(t_s: u64) -> Input {
+        Input::Imu(ImuSample { t_ns: t_s * 1_000_000_000, ..Default::default() })
+    }
+
+    fn frame(t_s: u64) -> Input {
+        let header =
+            piggyback_proto::shm::FrameHeader { t_ns: t_s * 1_000_000_000, ..Default::default() };
+        Input::Frame { header, data: Vec::new() }
+    }
+
+    /// A stage restarted in its second run is fed that run from a warm-up before its start,
+    /// its own events only, and, when the recording is read again, nothing twice.
+    #[test]
+    fn a_restarted_stage_is_fed_its_current_run_from_a_warm_up_and_nothing_twice() {
+        use pb::run_event::Kind;
+        let (start1, end1, start2) =
+            (event(Kind::Started, 100), event(Kind::Docked, 200), event(Kind::Started, 300));
+        // (index in the recording, input)
+        let recording = vec![
+            (0, imu(90)),
+            (1, control(&start1)),
+            (2, imu(150)),
+            (3, control(&end1)),
+            (4, imu(250)),
+            (5, imu(280)),
+            (6, frame(285)),
+            (7, control(&start2)),
+            (8, imu(300)),
+            (9, frame(305)),
+            (10, imu(310)),
+        ];
+        let mut h = History::default();
+        for (at, input) in &recording {
+            if let Input::Output { data, .. } = input {
+                h.note_event(*at, &pb::RunEvent::decode(data.as_slice()).unwrap());
+            }
+        }
+        assert_eq!(h.start, Some((7, 300_000_000_000)), "the open run is the second");
+        let took: Vec<(u64, Take)> =
+            recording.iter().map(|(at, i)| (*at, h.take(*at, i))).collect();
+        let fed: Vec<u64> = took.iter().filter(|t| t.1 == Take::Feed).map(|t| t.0).collect();
+        // 30 s of warm-up before the start (280 s, the frame at 285 s), not the first run's
+        assert_eq!(fed, [5, 6, 8, 9, 10]);
+        let events: Vec<u64> =
+            took.iter().filter(|t| matches!(t.1, Take::Control(_))).map(|t| t.0).collect();
+        assert_eq!(events, [7], "the current run's own start, not the first run's events");
+        // read again with more flushed: only what is new
+        let mut again = recording.clone();
+        again.push((11, imu(320)));
+        again.push((12, control(&event(Kind::Docked, 330))));
+        let took: Vec<(u64, Take)> = again.iter().map(|(at, i)| (*at, h.take(*at, i))).collect();
+        let new: Vec<u64> = took.iter().filter(|t| t.1 != Take::Skip).map(|t| t.0).collect();
+        assert_eq!(new, [11, 12]);
+        assert_eq!(h.fed_until, Some(320_000_000_000), "live samples up to it are skipped");
+        assert_eq!(h.frames_until, Some(305_000_000_000));
+    }
+
+    #[test]
+    fn a_history_whose_last_run_ended_starts_the_stage_from_scratch() {
+        use pb::run_event::Kind;
+        let mut h = History::default();
+        h.note_event(1, &event(Kind::Started, 100));
+        h.note_event(3, &event(Kind::Aborted, 200));
+        assert_eq!(h.start, None);
+        assert_eq!(h.take(4, &imu(210)), Take::Skip);
+    }
 
     #[test]
     fn a_long_error_is_cut_at_a_character_boundary_and_marked() {
