@@ -151,6 +151,11 @@ fn sim_metadata(path: &Path, key: &str) -> Option<serde_json::Value> {
     serde_json::from_str(meta.get("piggyback.sim")?.get(key)?).ok()
 }
 
+/// The store map's items it stands behind: present (not missing) and not tentative.
+fn confirmed(m: &pb::StoreMap) -> impl Iterator<Item = &pb::StoreMapItem> {
+    m.items.iter().filter(|i| i.status != "missing" && !i.tentative)
+}
+
 /// The simulator's day and its changes from the metadata.
 fn store_day(path: &Path) -> Option<(u32, Vec<DayChange>)> {
     let v = sim_metadata(path, "params")?;
@@ -518,17 +523,9 @@ pub fn eval_store_map(
                 similar_fit(m.items.iter().map(|i| (i.name.as_str(), i.x, i.y)), &truth).0
             }),
             store_error_confirmed_m: last_store.map_or(f64::NAN, |m| {
-                mean_error(
-                    m.items
-                        .iter()
-                        .filter(|i| i.status != "missing" && !i.tentative)
-                        .map(|i| (i.name.as_str(), i.x, i.y)),
-                    &store_truth,
-                )
+                mean_error(confirmed(m).map(|i| (i.name.as_str(), i.x, i.y)), &store_truth)
             }),
-            store_confirmed: last_store.map_or(0, |m| {
-                m.items.iter().filter(|i| i.status != "missing" && !i.tentative).count()
-            }),
+            store_confirmed: last_store.map_or(0, |m| confirmed(m).count()),
             store_scale: store_fit.0,
             store_error_similar_m: store_fit.1,
             aisle_right,
