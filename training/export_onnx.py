@@ -55,6 +55,7 @@ def export_onnx(ck: dict, out_path: str) -> str:
         "piggyback.channels": ",".join(CHANNELS),
         "piggyback.output": "vx,vy m/s",
         "piggyback.width": str(ck["model_config"]["width"]),
+        "piggyback.norm": str(ck["model_config"].get("norm", "batch")),
         "piggyback.parameters": str(parameter_count(model)),
         "piggyback.epoch": str(ck.get("epoch", "")),
     }

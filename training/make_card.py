@@ -42,6 +42,8 @@ def render_card(log: dict, reproduce: str, onnx_name: str | None, onnx_bytes: in
     w = m["width"]
     chans = [_scaled(c, w) for c in STAGE_CHANNELS]
     frame = cfg["frame"]
+    norm = "GN" if m.get("norm", "batch") == "group" else "BN"
+    rio = float(cfg.get("equivariance_weight", 0.0) or 0.0)
     lines = []
     lines.append("# Velocity network: RoNIN ResNet1D")
     lines.append("")
@@ -80,10 +82,13 @@ def render_card(log: dict, reproduce: str, onnx_name: str | None, onnx_bytes: in
     lines.append("")
     lines.append("## Architecture")
     lines.append("")
-    lines.append(f"- stem: conv1d k7 s2 ({chans[0]} ch) + BN + ReLU + max-pool k3 s2")
+    lines.append(f"- stem: conv1d k7 s2 ({chans[0]} ch) + {norm} + ReLU + max-pool k3 s2")
     lines.append(f"- four stages of {BLOCKS_PER_STAGE} basic blocks, "
                  f"{'-'.join(map(str, chans))} channels, strides 1-2-2-2")
-    lines.append(f"- head: conv1d k1 to {_scaled(TRANSITION_CHANNELS, w)} ch + BN, flatten, "
+    if norm == "GN":
+        lines.append("- normalisation: GroupNorm (RIO's; up to 32 groups, at least 2 channels "
+                     "each) where RoNIN has BatchNorm")
+    lines.append(f"- head: conv1d k1 to {_scaled(TRANSITION_CHANNELS, w)} ch + {norm}, flatten, "
                  f"FC {_scaled(FC_DIM, w)} + ReLU + dropout {m['dropout']:g}, "
                  f"FC {_scaled(FC_DIM, w)} + ReLU + dropout, FC 2")
     lines.append(f"- width multiplier {w:g}; **{m['parameters']:,} parameters**")
@@ -91,7 +96,9 @@ def render_card(log: dict, reproduce: str, onnx_name: str | None, onnx_bytes: in
     lines.append("## Training")
     lines.append("")
     n_ep = len(log["epochs"])
-    lines.append(f"- Adam, lr {cfg['lr']:g}, MSE loss, batch size {cfg['batch_size']}, "
+    loss = (f"MSE + {rio:g} × RIO's rotation-equivariance loss (MSE of f(Rx) against R f(x), "
+            "R a random rotation about z)" if rio > 0 else "MSE loss")
+    lines.append(f"- Adam, lr {cfg['lr']:g}, {loss}, batch size {cfg['batch_size']}, "
                  f"seed {cfg['seed']}, device {log['device']}, {log['threads']} CPU thread(s)")
     lines.append(f"- epochs run: {n_ep} (max {cfg['epochs']}, early-stopping patience "
                  f"{cfg['patience']}); stopped by: {log['finished']}")
@@ -110,6 +117,28 @@ def render_card(log: dict, reproduce: str, onnx_name: str | None, onnx_bytes: in
     if "test_loss" in best:
         lines.append(f"| test (best epoch) | {best['epoch']} | {_fmt(best['test_loss'], 6)} | "
                      f"{_fmt(best['test_rmse'])} |")
+    lines.append("")
+    traj = log.get("best_trajectory")
+    lines.append("Trajectory-level validation (the integrated path, RTE@1 m of `piggyback eval` "
+                 "on the validation runs, open row, `training/trajectory_score.py`):")
+    lines.append("")
+    if traj and traj.get("epoch") is not None:
+        scored = [e for e in log["epochs"] if "val_rte_m" in e]
+        at_best = next((e for e in scored if e["epoch"] == best["epoch"]), None)
+        lines.append("| | epoch | row | runs | RTE@1 m (m) | RTE-metric@1 m (m) | RMSE (m/s) |")
+        lines.append("| --- | ---: | --- | ---: | ---: | ---: | ---: |")
+        lines.append(f"| best trajectory | {traj['epoch']} | {traj['row']} | {traj['runs']} | "
+                     f"{_fmt(traj['val_rte_m'])} | {_fmt(traj.get('val_rte_metric_m'))} | "
+                     f"{_fmt(traj.get('val_rmse'))} |")
+        if at_best is not None:
+            lines.append(f"| best validation loss | {best['epoch']} | {traj['row']} | "
+                         f"{traj['runs']} | {_fmt(at_best['val_rte_m'])} | "
+                         f"{_fmt(at_best.get('val_rte_metric_m'))} | {_fmt(best.get('val_rmse'))} |")
+        lines.append("")
+        lines.append(f"{len(scored)} epoch(s) scored; exported: the best by "
+                     f"{log.get('selected_by', 'val-loss')}.")
+    else:
+        lines.append("not scored in this run (train.py without --val-runs).")
     lines.append("")
     if onnx_check:
         lines.append(f"onnxruntime vs torch on random windows: max abs diff "

@@ -3,10 +3,13 @@
     python training/train.py --data DIR --out OUT [--frame hacf|heading] [--width 1.0]
         [--batch-size 32] [--lr 1e-4] [--epochs 500] [--patience 30] [--seed 0]
         [--device auto|cpu|cuda] [--threads N] [--max-minutes M] [--resume]
+        [--norm batch|group] [--equivariance-weight L]
+        [--val-runs RUNS... [--select-by val-loss|trajectory] [--piggyback BIN]]
 
 Writes into OUT:
     last.pt        full training state after the latest finished epoch (for --resume)
     best.pt        the weights with the lowest validation loss so far
+    best-trajectory.pt  with --val-runs: the weights with the lowest RTE@1 m on those runs
     log.json       configuration, per-epoch train/val loss, best epoch, why it stopped
     model.onnx     best.pt exported (opset 17, dynamic batch), checked against onnxruntime
     MODEL_CARD.md  data, architecture, scores and the command that reproduces the run
@@ -15,6 +18,12 @@ Validation is split by run, from each run's `split` field in the manifest. Train
 the validation loss has not improved for --patience epochs, after --epochs epochs, or when the
 --max-minutes budget would be exceeded (an unfinished epoch is thrown away, so a later
 --resume repeats it and the result stays the same as one uninterrupted run).
+
+RIO (Cao et al. 2022): `--equivariance-weight L` adds its rotation-equivariance loss,
+L · MSE(f(R x), R f(x)) for a random rotation R about z of each window, beside the MSE;
+`--norm group` its GroupNorm. With `--val-runs` every candidate (each `--score-every` epochs)
+is also scored by the integrated trajectory — RTE@1 m of `piggyback eval` on those runs
+(`trajectory_score.py`) — and `--select-by trajectory` exports the best of those instead.
 """
 
 from __future__ import annotations
@@ -34,11 +43,15 @@ from torch import nn  # noqa: E402
 from common import (CHECKPOINT_KIND, TrainingError, atomic_torch_save,  # noqa: E402
                     atomic_write_json, file_sha256, load_checkpoint, select_device, set_threads)
 from dataset import FRAMES, MANIFEST, DatasetError, load_manifest, load_split  # noqa: E402
-from model import ResNet1D, parameter_count  # noqa: E402
+from model import NORMS, ResNet1D, parameter_count  # noqa: E402
+from trajectory_score import ScoreError, score  # noqa: E402
 
 # Settings that define the run: --resume refuses to continue when any of them changed.
 IDENTITY_KEYS = ("frame", "width", "dropout", "batch_size", "lr", "seed", "augment",
-                 "steps_per_epoch", "manifest_sha256")
+                 "steps_per_epoch", "manifest_sha256", "norm", "equivariance_weight",
+                 "val_runs")
+# What a run made before a key existed had.
+IDENTITY_DEFAULTS = {"norm": "batch", "equivariance_weight": 0.0, "val_runs": []}
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -59,6 +72,22 @@ def parse_args(argv=None) -> argparse.Namespace:
                     help="cap on optimiser steps per epoch (0: one full pass over the training set)")
     ap.add_argument("--no-augment", dest="augment", action="store_false",
                     help="turn off the random horizontal rotation (hacf frame only)")
+    ap.add_argument("--norm", choices=NORMS, default="batch",
+                    help="batch: BatchNorm (RoNIN); group: GroupNorm (RIO)")
+    ap.add_argument("--equivariance-weight", type=float, default=0.0,
+                    help="RIO's rotation-equivariance loss weight (0: off; hacf frame only)")
+    ap.add_argument("--val-runs", nargs="+", default=[], metavar="RUN",
+                    help="recordings with truth (the validation split's) on which every "
+                         "candidate's integrated trajectory is scored (RTE@1 m, piggyback eval)")
+    ap.add_argument("--select-by", choices=("val-loss", "trajectory"), default="val-loss",
+                    help="which best epoch is exported: the lowest validation loss, or the "
+                         "lowest RTE@1 m on --val-runs")
+    ap.add_argument("--score-every", type=int, default=1,
+                    help="score the trajectory every N epochs (and at the last)")
+    ap.add_argument("--piggyback", default="target/release/piggyback",
+                    help="the binary that scores trajectories")
+    ap.add_argument("--eval-config", default=None,
+                    help="the daemon config the trajectory score runs with (default: built-in)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto")
     ap.add_argument("--threads", type=int, default=None, help="torch CPU threads")
@@ -69,12 +98,21 @@ def parse_args(argv=None) -> argparse.Namespace:
                     help="skip ONNX export, ONNX check and model card at the end")
     ap.add_argument("--quiet", action="store_true")
     a = ap.parse_args(argv)
-    if a.batch_size < 2:
+    if a.batch_size < 2 and a.norm == "batch":
         ap.error("--batch-size must be at least 2 (batch norm)")
     if a.lr < 0:
         ap.error("--lr must be >= 0")
     if a.epochs < 1 or a.patience < 1:
         ap.error("--epochs and --patience must be >= 1")
+    if a.equivariance_weight < 0:
+        ap.error("--equivariance-weight must be >= 0")
+    if a.equivariance_weight > 0 and a.frame != "hacf":
+        ap.error("--equivariance-weight needs --frame hacf (a heading-frame model is not "
+                 "rotation-equivariant)")
+    if a.select_by == "trajectory" and not a.val_runs:
+        ap.error("--select-by trajectory needs --val-runs RUNS.mcap (simulate --batch --split val)")
+    if a.score_every < 1:
+        ap.error("--score-every must be >= 1")
     if a.frame == "heading":
         a.augment = False
     return a
@@ -101,6 +139,20 @@ def rotate_batch(x: torch.Tensor, y: torch.Tensor, theta: torch.Tensor):
         out[:, i + 1] = sx * a + cx * b
     yr = torch.stack([c * y[:, 0] - s * y[:, 1], s * y[:, 0] + c * y[:, 1]], dim=1)
     return out, yr
+
+
+def rotate_vectors(v: torch.Tensor, theta: torch.Tensor) -> torch.Tensor:
+    """Rotate planar vectors [B, 2] by +theta [B] about z."""
+    c, s = torch.cos(theta), torch.sin(theta)
+    return torch.stack([c * v[:, 0] - s * v[:, 1], s * v[:, 0] + c * v[:, 1]], dim=1)
+
+
+def equivariance_loss(model: nn.Module, x: torch.Tensor, pred: torch.Tensor,
+                      theta: torch.Tensor) -> torch.Tensor:
+    """RIO's rotation-equivariance loss, per component: MSE between f(R x) and R f(x), R the
+    rotation by theta about z (acc xy and gyr xy turned); zero for an equivariant model."""
+    xr, _ = rotate_batch(x, torch.zeros_like(pred), theta)
+    return torch.mean((model(xr) - rotate_vectors(pred, theta)) ** 2)
 
 
 @torch.no_grad()
@@ -146,6 +198,13 @@ def reproduce_command(args: argparse.Namespace, epochs: int, device: torch.devic
         parts.append("--no-augment")
     if args.threads:
         parts.append(f"--threads {args.threads}")
+    if args.norm != "batch":
+        parts.append(f"--norm {args.norm}")
+    if args.equivariance_weight:
+        parts.append(f"--equivariance-weight {args.equivariance_weight:g}")
+    if args.val_runs:
+        parts.append("--val-runs " + " ".join(_shown_path(r, "VAL_RUN") for r in args.val_runs))
+        parts.append(f"--score-every {args.score_every} --select-by {args.select_by}")
     return " ".join(parts)
 
 
@@ -153,7 +212,9 @@ def run_identity(args: argparse.Namespace, manifest_sha: str) -> dict:
     return {"frame": args.frame, "width": args.width, "dropout": args.dropout,
             "batch_size": args.batch_size, "lr": args.lr, "seed": args.seed,
             "augment": bool(args.augment), "steps_per_epoch": args.steps_per_epoch,
-            "manifest_sha256": manifest_sha}
+            "manifest_sha256": manifest_sha, "norm": args.norm,
+            "equivariance_weight": args.equivariance_weight,
+            "val_runs": sorted(os.path.basename(r) for r in args.val_runs)}
 
 
 def train(args: argparse.Namespace) -> dict:
@@ -189,7 +250,8 @@ def train(args: argparse.Namespace) -> dict:
     xtr_t, ytr_t = torch.from_numpy(xtr).to(device), torch.from_numpy(ytr).to(device)
     xva_t, yva_t = torch.from_numpy(xva).to(device), torch.from_numpy(yva).to(device)
 
-    model = ResNet1D(window=manifest.window, width=args.width, dropout=args.dropout).to(device)
+    model = ResNet1D(window=manifest.window, width=args.width, dropout=args.dropout,
+                     norm=args.norm).to(device)
     optim = torch.optim.Adam(model.parameters(), lr=args.lr)
     loss_fn = nn.MSELoss()
     gen = torch.Generator(device="cpu")
@@ -198,11 +260,14 @@ def train(args: argparse.Namespace) -> dict:
     os.makedirs(args.out, exist_ok=True)
     last_path = os.path.join(args.out, "last.pt")
     best_path = os.path.join(args.out, "best.pt")
+    best_traj_path = os.path.join(args.out, "best-trajectory.pt")
+    candidate_onnx = os.path.join(args.out, "candidate.onnx")
     log_path = os.path.join(args.out, "log.json")
     identity = run_identity(args, manifest_sha)
 
     epoch = 0
     best = {"epoch": None, "val_loss": math.inf}
+    best_traj = {"epoch": None, "val_rte_m": math.inf}
     bad_epochs = 0
     history: list[dict] = []
     finished = None
@@ -211,8 +276,8 @@ def train(args: argparse.Namespace) -> dict:
             raise TrainingError(f"{last_path}: nothing to resume. Fix: drop --resume to start "
                                 "a new run in this folder")
         ck = load_checkpoint(last_path)
-        changed = {k: (ck["identity"].get(k), identity[k]) for k in IDENTITY_KEYS
-                   if ck["identity"].get(k) != identity[k]}
+        had = {k: ck["identity"].get(k, IDENTITY_DEFAULTS.get(k)) for k in IDENTITY_KEYS}
+        changed = {k: (had[k], identity[k]) for k in IDENTITY_KEYS if had[k] != identity[k]}
         if changed:
             desc = ", ".join(f"{k}: was {a!r}, now {b!r}" for k, (a, b) in changed.items())
             raise TrainingError(f"{last_path}: cannot resume, the run's settings changed ({desc}). "
@@ -224,6 +289,7 @@ def train(args: argparse.Namespace) -> dict:
         if device.type == "cuda" and ck["rng"].get("cuda") is not None:
             torch.cuda.set_rng_state(ck["rng"]["cuda"])
         epoch, best, bad_epochs = ck["epoch"], ck["best"], ck["bad_epochs"]
+        best_traj = ck.get("best_trajectory", best_traj)
         history = ck["history"]
         # Re-decide whether the run is over with this invocation's --epochs and --patience,
         # so a finished run can be extended by resuming with a larger limit.
@@ -250,6 +316,8 @@ def train(args: argparse.Namespace) -> dict:
                       "parameters": parameter_count(model)},
             "device": device.type, "threads": torch.get_num_threads(),
             "epochs": history, "best": best, "finished": finished,
+            "best_trajectory": best_traj if args.val_runs else None,
+            "selected_by": args.select_by,
         })
 
     n = xtr_t.shape[0]
@@ -286,7 +354,12 @@ def train(args: argparse.Namespace) -> dict:
                 theta = (torch.rand(idx.shape[0], generator=gen) * 2 - 1) * math.pi
                 xb, yb = rotate_batch(xb, yb, theta.to(device))
             optim.zero_grad(set_to_none=True)
-            loss = loss_fn(model(xb), yb)
+            pred = model(xb)
+            loss = loss_fn(pred, yb)
+            if args.equivariance_weight > 0:
+                phi = (torch.rand(idx.shape[0], generator=gen) * 2 - 1) * math.pi
+                loss = loss + args.equivariance_weight * equivariance_loss(model, xb, pred,
+                                                                           phi.to(device))
             loss.backward()
             optim.step()
             total += loss.detach() * idx.shape[0]
@@ -324,14 +397,36 @@ def train(args: argparse.Namespace) -> dict:
         state_common = {"kind": CHECKPOINT_KIND, "model_config": model.config(),
                         "frame": args.frame, "sample_rate_hz": manifest.sample_rate_hz,
                         "epoch": epoch, "identity": identity}
+        weights = {k: v.detach().cpu() for k, v in model.state_dict().items()}
         if improved:
-            atomic_torch_save(best_path, {**state_common,
-                                          "model": {k: v.detach().cpu() for k, v in model.state_dict().items()},
-                                          "val_loss": val_loss})
+            atomic_torch_save(best_path, {**state_common, "model": weights, "val_loss": val_loss})
         if bad_epochs >= args.patience:
             finished = "early stopping"
         elif epoch >= args.epochs:
             finished = "max epochs"
+        if args.val_runs and (epoch % args.score_every == 0 or finished is not None):
+            # the candidate as the product runs it: exported, through the Rust stage
+            from export_onnx import export_onnx
+            export_onnx({**state_common, "model": weights}, candidate_onnx)
+            t1 = time.monotonic()
+            kind = "rio" if args.equivariance_weight > 0 else args.frame
+            traj = score(args.piggyback, candidate_onnx, kind, args.val_runs,
+                         config=args.eval_config)
+            rec["val_rte_m"] = traj["rte_m"]
+            rec["val_rte_metric_m"] = traj["rte_metric_m"]
+            rec["score_seconds"] = round(time.monotonic() - t1, 3)
+            last_epoch_s = seconds + rec["score_seconds"]
+            rec["best_trajectory"] = traj["rte_m"] < best_traj["val_rte_m"]
+            if rec["best_trajectory"]:
+                best_traj = {"epoch": epoch, "val_rte_m": traj["rte_m"],
+                             "val_rte_metric_m": traj["rte_metric_m"], "row": traj["row"],
+                             "runs": traj["runs"], "val_loss": val_loss,
+                             "val_rmse": rmse_from_mse(val_loss)}
+                atomic_torch_save(best_traj_path, {**state_common, "model": weights,
+                                                   "val_loss": val_loss,
+                                                   "val_rte_m": traj["rte_m"]})
+            say(f"           {traj['row']} on {traj['runs']} validation run(s): RTE@1 m "
+                f"{traj['rte_m']:.3f} m{'  *' if rec['best_trajectory'] else ''}")
         atomic_torch_save(last_path, {
             **state_common,
             "model": {k: v.detach().cpu() for k, v in model.state_dict().items()},
@@ -339,6 +434,7 @@ def train(args: argparse.Namespace) -> dict:
             "rng": {"generator": gen.get_state(), "torch": torch.get_rng_state(),
                     "cuda": torch.cuda.get_rng_state() if device.type == "cuda" else None},
             "best": best, "bad_epochs": bad_epochs, "history": history, "finished": finished,
+            "best_trajectory": best_traj,
         })
         write_log()
 
@@ -352,24 +448,34 @@ def train(args: argparse.Namespace) -> dict:
         f"(rmse {best.get('val_rmse', float('nan')):.4f} m/s) at epoch {best['epoch']}")
 
     result = {"finished": finished, "epochs": epoch, "best": best, "out": args.out}
-    if best["epoch"] is not None and len(xte):
-        ckb = load_checkpoint(best_path)
+    if args.val_runs:
+        result["best_trajectory"] = best_traj
+        say(f"best trajectory: RTE@1 m {best_traj['val_rte_m']:.3f} m at epoch "
+            f"{best_traj['epoch']} (the best validation loss was epoch {best['epoch']})")
+    # the checkpoint that is exported
+    if args.select_by == "trajectory":
+        chosen, chosen_path = best_traj, best_traj_path
+    else:
+        chosen, chosen_path = best, best_path
+    if chosen["epoch"] is not None and len(xte):
+        ckb = load_checkpoint(chosen_path)
         mb = ResNet1D(**ckb["model_config"]).to(device)
         mb.load_state_dict(ckb["model"])
         test_loss = evaluate(mb, torch.from_numpy(xte).to(device), torch.from_numpy(yte).to(device))
-        best["test_loss"] = test_loss
-        best["test_rmse"] = rmse_from_mse(test_loss)
-        say(f"test (best epoch): loss {test_loss:.6g}, rmse {best['test_rmse']:.4f} m/s")
+        chosen["test_loss"] = test_loss
+        chosen["test_rmse"] = rmse_from_mse(test_loss)
+        say(f"test (exported epoch {chosen['epoch']}): loss {test_loss:.6g}, "
+            f"rmse {chosen['test_rmse']:.4f} m/s")
     result["reproduce"] = reproduce_command(args, epoch, device)
     if finished is not None or best["epoch"] is not None:
         write_log()
 
-    if args.export and best["epoch"] is not None:
+    if args.export and chosen["epoch"] is not None:
         from check_onnx import DEFAULT_TOL, compare
         from export_onnx import export_onnx
         from make_card import write_card
 
-        ckb = load_checkpoint(best_path)
+        ckb = load_checkpoint(chosen_path)
         onnx_path = os.path.join(args.out, "model.onnx")
         export_onnx(ckb, onnx_path)
         worst, _ = compare(onnx_path, ckb)
@@ -393,7 +499,7 @@ def main(argv=None) -> int:
     args = parse_args(argv)
     try:
         train(args)
-    except (TrainingError, DatasetError) as e:
+    except (TrainingError, DatasetError, ScoreError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     return 0

@@ -391,3 +391,177 @@ def test_check_onnx_dump_writes_npy_pairs(data_dir, tmp_path, monkeypatch, capsy
         assert want.shape == (c["batch"], 2)
         got = sess.run(None, {"input": xin})[0]
         assert np.max(np.abs(got - want)) <= 1e-5
+
+
+# --- RIO: GroupNorm, the rotation-equivariance loss, models chosen by trajectories ----------
+
+def test_equivariance_loss_is_zero_only_for_an_equivariant_model():
+    torch = _torch()
+    from torch import nn
+
+    from train import equivariance_loss
+
+    class MeanAcc(nn.Module):
+        """The window's mean horizontal acceleration: rotation-equivariant by construction."""
+
+        def forward(self, x):
+            return x[:, 0:2].mean(dim=2)
+
+    class Fixed(nn.Module):
+        """A constant velocity: not equivariant (turning the input does not turn it)."""
+
+        def forward(self, x):
+            return torch.tensor([[0.3, 0.0]]).expand(x.shape[0], 2)
+
+    g = torch.Generator().manual_seed(3)
+    x = torch.randn(16, 6, 64, generator=g)
+    theta = (torch.rand(16, generator=g) * 2 - 1) * math.pi
+    for model, zero in ((MeanAcc(), True), (Fixed(), False)):
+        loss = float(equivariance_loss(model, x, model(x), theta))
+        if zero:
+            assert loss < 1e-12, loss
+        else:
+            # |f - R f|^2 / 2 per component, averaged: 0.09 (1 - cos theta) on average
+            expect = float(torch.mean(0.09 * (1 - torch.cos(theta))))
+            assert abs(loss - expect) < 1e-6, (loss, expect)
+
+
+def test_rio_training_group_norm_exports_agrees_and_says_so(data_dir, tmp_path):
+    torch = _torch()
+    import onnx
+
+    import train
+    from check_onnx import compare
+    from common import load_checkpoint, model_from_checkpoint
+
+    out = str(tmp_path / "rio")
+    rc = train.main(["--data", data_dir, "--out", out, "--epochs", "3", "--lr", "1e-3",
+                     "--batch-size", "16", "--norm", "group", "--equivariance-weight", "1",
+                     *TINY])
+    assert rc == 0
+    ck = load_checkpoint(os.path.join(out, "best.pt"))
+    assert ck["model_config"]["norm"] == "group" and ck["identity"]["equivariance_weight"] == 1
+    model = model_from_checkpoint(ck)
+    assert any(isinstance(m, torch.nn.GroupNorm) for m in model.modules())
+    assert not any(isinstance(m, torch.nn.BatchNorm1d) for m in model.modules())
+    # GroupNorm: a window's answer does not depend on the batch it came in
+    x = torch.randn(5, 6, 64, generator=torch.Generator().manual_seed(0))
+    with torch.no_grad():
+        torch.testing.assert_close(model(x[2:3]), model(x)[2:3], rtol=1e-5, atol=1e-6)
+    worst, _ = compare(os.path.join(out, "model.onnx"), ck, batches=(1, 7))
+    assert worst <= 1e-5
+    meta = {p.key: p.value for p in onnx.load(os.path.join(out, "model.onnx")).metadata_props}
+    assert meta["piggyback.norm"] == "group"
+    card = open(os.path.join(out, "MODEL_CARD.md")).read()
+    assert "GroupNorm" in card and "rotation-equivariance loss" in card
+    assert "--norm group --equivariance-weight 1" in card
+    # the loss is part of the run's identity: resuming without it is refused
+    assert train.main(["--data", data_dir, "--out", out, "--epochs", "4", "--lr", "1e-3",
+                       "--batch-size", "16", "--norm", "group", "--resume", *TINY]) == 2
+
+
+def test_rio_loss_needs_the_hacf_frame(data_dir, tmp_path, capsys):
+    _torch()
+    import train
+
+    with pytest.raises(SystemExit):
+        train.parse_args(["--data", data_dir, "--out", str(tmp_path / "x"), "--frame", "heading",
+                          "--equivariance-weight", "1"])
+    assert "needs --frame hacf" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        train.parse_args(["--data", data_dir, "--out", str(tmp_path / "x"),
+                          "--select-by", "trajectory"])
+    assert "--val-runs" in capsys.readouterr().err
+
+
+def test_select_by_trajectory_exports_the_best_integrated_candidate(data_dir, tmp_path,
+                                                                    monkeypatch):
+    _torch()
+    import onnx
+
+    import train
+
+    # scripted: the validation loss falls every epoch, the trajectory is best at epoch 2
+    losses = iter([1.0, 0.8, 0.6, 0.5, 9.9])
+    rtes = iter([0.9, 0.4, 0.7, 0.8])
+    calls = []
+
+    def fake_score(piggyback, model, kind, runs, row=None, config=None, timeout_s=None):
+        assert os.path.isfile(model) and model.endswith("candidate.onnx")
+        calls.append((piggyback, kind, tuple(runs), config))
+        r = next(rtes)
+        return {"row": "RAE (K=5)", "grid_m": 1.0, "rte_m": r, "rte_metric_m": r + 0.1,
+                "coverage": 1.0, "runs": len(runs), "per_run_rte_m": {}}
+
+    monkeypatch.setattr(train, "evaluate", lambda *a, **k: next(losses))
+    monkeypatch.setattr(train, "score", fake_score)
+    out = str(tmp_path / "sel")
+    runs = [str(tmp_path / "val-000.mcap"), str(tmp_path / "val-001.mcap")]
+    assert train.main(["--data", data_dir, "--out", out, "--epochs", "4", "--steps-per-epoch",
+                       "1", "--val-runs", *runs, "--select-by", "trajectory",
+                       "--piggyback", "bin/pb", *TINY]) == 0
+    assert calls == [("bin/pb", "hacf", tuple(runs), None)] * 4
+    log = json.load(open(os.path.join(out, "log.json")))
+    assert log["best"]["epoch"] == 4 and log["best_trajectory"]["epoch"] == 2
+    assert log["best_trajectory"]["val_rte_m"] == 0.4
+    assert [e["val_rte_m"] for e in log["epochs"]] == [0.9, 0.4, 0.7, 0.8]
+    meta = {p.key: p.value for p in onnx.load(os.path.join(out, "model.onnx")).metadata_props}
+    assert meta["piggyback.epoch"] == "2"
+    card = open(os.path.join(out, "MODEL_CARD.md")).read()
+    assert "| best trajectory | 2 | RAE (K=5) | 2 | 0.4000 |" in card, card
+    assert "| best validation loss | 4 | RAE (K=5) | 2 | 0.8000 |" in card, card
+    assert "exported: the best by trajectory" in card
+    assert "--select-by trajectory" in log["reproduce"]
+    assert not any(os.path.isabs(tok) for tok in log["reproduce"].split())
+
+
+def test_ttt_adapts_an_unfamiliar_batch_and_resets_on_a_familiar_one():
+    torch = _torch()
+    from model import ResNet1D
+    from rio_ttt import AdaptiveTTT, ensemble, spread
+
+    torch.manual_seed(0)
+    model = ResNet1D(width=0.125, norm="group", dropout=0.0)
+    x = torch.randn(8, 6, 64, generator=torch.Generator().manual_seed(1))
+    with torch.no_grad():
+        before = float(spread(ensemble(model.eval(), x, 4)).mean())
+    assert before > 0  # a network with random weights is not equivariant
+    ttt = AdaptiveTTT(model, k=4, threshold=0.0, steps=5, lr=1e-3)
+    _, adapted = ttt.predict(x)
+    assert adapted and ttt.adapted
+    with torch.no_grad():
+        after = float(spread(ensemble(model, x, 4)).mean())
+    assert after < before, (before, after)
+    changed = any(not torch.equal(v, ttt.trained[k]) for k, v in model.state_dict().items())
+    assert changed
+    # familiar (the threshold above any spread): the trained weights come back
+    ttt.threshold = math.inf
+    _, adapted = ttt.predict(x)
+    assert not adapted and not ttt.adapted
+    for k, v in model.state_dict().items():
+        assert torch.equal(v, ttt.trained[k]), k
+
+
+def test_ttt_cli_measures_held_out_runs(data_dir, tmp_path, capsys):
+    _torch()
+    import rio_ttt
+    import train
+
+    out = str(tmp_path / "rio")
+    assert train.main(["--data", data_dir, "--out", out, "--epochs", "2", "--lr", "1e-3",
+                       "--batch-size", "16", "--norm", "group", "--equivariance-weight", "1",
+                       "--no-export", *TINY]) == 0
+    res_path = str(tmp_path / "ttt.json")
+    assert rio_ttt.main(["--checkpoint", os.path.join(out, "best.pt"), "--data", data_dir,
+                         "--k", "3", "--batch", "16", "--json", res_path]) == 0
+    res = json.load(open(res_path))
+    assert len(res["runs"]) == 1 and res["runs"][0]["windows"] == 96
+    r = res["runs"][0]
+    assert r["rmse_plain"] > 0 and r["rmse_ttt"] > 0 and 0 <= r["adapted_share"] <= 1
+    assert "velocity RMSE" in capsys.readouterr().out
+    # a heading-frame model is refused by name
+    head = str(tmp_path / "head")
+    assert train.main(["--data", data_dir, "--out", head, "--epochs", "1", "--frame", "heading",
+                       "--no-export", *TINY]) == 0
+    assert rio_ttt.main(["--checkpoint", os.path.join(head, "best.pt"), "--data", data_dir]) == 2
+    assert "RIO needs a HACF model" in capsys.readouterr().err
