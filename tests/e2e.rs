@@ -1025,3 +1025,51 @@ fn store_map_export_writes_geojson_csv_and_a_picture() {
     assert_eq!(code, Some(4), "{err}");
     assert!(err.contains("aisles.csv") && err.contains("it needs aisle,front_x"), "{err}");
 }
+
+/// Issue 29: training's trajectory score (`training/trajectory_score.py`, what `train.py
+/// --val-runs` scores every candidate with) runs `piggyback eval --row` and reads its JSON: on
+/// the demo it gives exactly Table I's RAE (K=5) row; `--row` keeps only that row and names a
+/// row that does not exist.
+#[test]
+fn the_training_trajectory_score_is_the_eval_row() {
+    let Some(py) = python() else { return };
+    let dir = tempfile::tempdir().unwrap();
+    let json = dir.path().join("eval.json");
+    let eval = |row: &str| {
+        Command::new(BIN)
+            .arg("eval")
+            .arg(root().join("data/demo.mcap"))
+            .args(["--model", "models/velocity-hacf.onnx", "--no-loop-closure", "--grid", "1.0"])
+            .args(["--row", row, "--json"])
+            .arg(&json)
+            .current_dir(root())
+            .output()
+            .unwrap()
+    };
+    let o = eval("RAE (K=5)");
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let report: serde_json::Value = serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
+    let table = report["table"].as_array().unwrap();
+    assert_eq!(table.len(), 1, "{report}");
+    assert_eq!(table[0]["method"], "RAE (K=5)");
+    let direct = table[0]["grids"][0]["rte_m"].as_f64().unwrap();
+    assert!(direct > 0.0 && direct.is_finite());
+
+    let o = Command::new(py)
+        .arg("training/trajectory_score.py")
+        .args(["--piggyback", BIN, "--model", "models/velocity-hacf.onnx", "--kind", "hacf"])
+        .arg(root().join("data/demo.mcap"))
+        .current_dir(root())
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let score: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(score["row"], "RAE (K=5)");
+    assert_eq!(score["runs"], 1);
+    assert_eq!(score["rte_m"].as_f64(), Some(direct));
+
+    let o = eval("RAE (K=7)");
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("no such row") && err.contains("\"RoNIN (K=1)\""), "{err}");
+}

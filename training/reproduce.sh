@@ -10,7 +10,11 @@
 # THREADS for torch's threads per training, MINUTES_HACF / MINUTES_HEADING for the budgets and
 # EPOCHS_HACF / EPOCHS_HEADING to stop at a fixed epoch count instead (the model cards give the
 # epoch counts of the shipped models: with those and the same thread count the runs repeat
-# exactly).
+# exactly). SCORE_RUNS=N (N > 0) also scores every SCORE_EVERY-th epoch's candidate by its
+# integrated trajectory on the first N validation runs (RTE@1 m through PIGGYBACK eval), and
+# SELECT_BY=trajectory exports the best of those instead of the lowest validation loss. RIO=1
+# also trains RIO's network (GroupNorm, rotation-equivariance loss; MINUTES_RIO / EPOCHS_RIO)
+# after the two, and the eval step adds its rows.
 #
 # The two trainings run side by side, one core each; on a 2-core machine this takes the
 # budgets below (the shipped runs took 104 and 58 min; the script itself was not timed end
@@ -43,12 +47,24 @@ if step export; then
   "$PIGGYBACK" dataset export "$DATA"/train/*.mcap "$DATA"/val/*.mcap --stride 20 -o "$DATA/windows"
 fi
 
-train() { # frame minutes epochs
-  local stop=(--max-minutes "$2")
+SCORE_RUNS="${SCORE_RUNS:-0}"
+SCORE_EVERY="${SCORE_EVERY:-5}"
+SELECT_BY="${SELECT_BY:-val-loss}"
+
+train() { # name minutes epochs [extra train.py flags]
+  local name="$1" stop=(--max-minutes "$2")
   [ -n "$3" ] && stop=(--epochs "$3")
-  "$PY" training/train.py --data "$DATA/windows" --out "$DATA/train-$1" --frame "$1" \
+  shift 3
+  local frame=hacf score=()
+  [ "$name" = heading ] && frame=heading
+  if [ "$SCORE_RUNS" -gt 0 ]; then
+    mapfile -t runs < <(ls "$DATA"/val/*.mcap | head -n "$SCORE_RUNS")
+    score=(--val-runs "${runs[@]}" --score-every "$SCORE_EVERY" --select-by "$SELECT_BY"
+           --piggyback "$PIGGYBACK" --eval-config config/default.toml)
+  fi
+  "$PY" training/train.py --data "$DATA/windows" --out "$DATA/train-$name" --frame "$frame" \
     --width 0.25 --batch-size 128 --lr 1e-4 --dropout 0.5 --patience 20 --seed 0 \
-    --device cpu --threads "$THREADS" --steps-per-epoch 2000 "${stop[@]}"
+    --device cpu --threads "$THREADS" --steps-per-epoch 2000 "${stop[@]}" "${score[@]}" "$@"
 }
 
 if step train; then
@@ -58,10 +74,17 @@ if step train; then
   heading=$!
   wait "$hacf" "$heading"
   tail -n 3 "$DATA/train-hacf.log" "$DATA/train-heading.log"
+  if [ "${RIO:-0}" = 1 ]; then
+    train rio "${MINUTES_RIO:-105}" "${EPOCHS_RIO:-}" --norm group --equivariance-weight 1 \
+      > "$DATA/train-rio.log" 2>&1
+    tail -n 3 "$DATA/train-rio.log"
+  fi
 fi
 
 if step eval; then
+  rio=()
+  [ "${RIO:-0}" = 1 ] && rio=(--rio-model "$DATA/train-rio/model.onnx")
   "$PIGGYBACK" eval "$DATA"/eval/*.mcap --config config/default.toml \
     --model "$DATA/train-hacf/model.onnx" --heading-model "$DATA/train-heading/model.onnx" \
-    --json "$DATA/eval.json"
+    "${rio[@]}" --json "$DATA/eval.json"
 fi

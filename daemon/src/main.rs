@@ -159,6 +159,14 @@ enum Cmd {
         /// Only the heading-frame network's rows (with --heading-model).
         #[arg(long)]
         heading_only: bool,
+        /// Also RIO's rows (K = 3, 5) with this HACF model trained with RIO's
+        /// rotation-equivariance loss (`training/train.py --equivariance-weight`).
+        #[arg(long, value_name = "FILE")]
+        rio_model: Option<PathBuf>,
+        /// Only this open row and its closed rows (repeatable; the label as Table I prints
+        /// it, e.g. "RAE (K=5)"): what training's trajectory-level validation runs.
+        #[arg(long = "row", value_name = "LABEL", conflicts_with_all = ["mapping", "store_map"])]
+        rows: Vec<String>,
         /// Also the heading-frame network's row with the products as landmarks of the pose
         /// graph (with --heading-model; recordings with a camera, captured by the config's
         /// capture stage; on one without, the row is the pose graph's).
@@ -781,6 +789,8 @@ fn real_main(cli: Cli) -> anyhow::Result<u8> {
             no_loop_closure,
             heading_prior,
             heading_only,
+            ref rio_model,
+            ref rows,
             landmarks,
             ref dump,
             mapping,
@@ -867,6 +877,10 @@ fn real_main(cli: Cli) -> anyhow::Result<u8> {
                     methods.push(m.with_heading_prior());
                 }
             }
+            if let Some(r) = rio_model {
+                methods.extend([3, 5].map(|k| piggyback_eval::EvalMethod::rio(r.clone(), k)));
+            }
+            let mut methods = piggyback_eval::select_rows(methods, rows)?;
             let daemon = load_config(config.as_deref())?;
             if !no_loop_closure {
                 // the closure rows with the config's loop-closure settings (dock tests, robust

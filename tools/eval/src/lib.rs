@@ -48,7 +48,9 @@ pub use metrics::{
     EvalConfig, EvalError, GridMetrics, SampleOn, ape_similarity, evaluate, grid_sample,
     heading_error_deg,
 };
-pub use runs::{ClosureRow, EvalMethod, EvalReport, EvalRunError, eval_runs, paper_methods};
+pub use runs::{
+    ClosureRow, EvalMethod, EvalReport, EvalRunError, eval_runs, paper_methods, select_rows,
+};
 pub use table::{TableRow, mean_rows, table_i};
 // TUM trajectory files live with the geometry (the edge daemon writes them without eval).
 pub use piggyback_proto::tum::{self, TumError, TumPose, read_tum, read_tum_3d, write_tum};

@@ -108,6 +108,22 @@ impl EvalMethod {
         }
     }
 
+    /// RIO's row (Cao et al. 2022) at ensemble size `k`: a HACF network trained with RIO's
+    /// rotation-equivariance loss (`training/train.py --equivariance-weight`), run as the RAE
+    /// stage runs an ensemble — the window rotated `k` times, each answer rotated back, the
+    /// mean. RIO's adaptive test-time training needs gradients, which tract has not: this row
+    /// is RIO without it (`training/rio_ttt.py` measures that part on windows).
+    pub fn rio(model: PathBuf, k: usize) -> Self {
+        EvalMethod {
+            label: format!("RIO (K={k})"),
+            method: Method::Rae,
+            k,
+            model: Some(model),
+            closures: Vec::new(),
+            heading_prior: false,
+        }
+    }
+
     /// The same row with the rectilinear-store heading prior on.
     pub fn with_heading_prior(mut self) -> Self {
         self.label = format!("{} + heading prior", self.label);
@@ -177,6 +193,24 @@ pub fn paper_methods() -> Vec<EvalMethod> {
         m("RAE (K=3)", Method::Rae, 3),
         m("RAE (K=5)", Method::Rae, 5),
     ]
+}
+
+/// Only the rows of `methods` labelled in `rows` (`eval --row`), in `methods`' order; every
+/// method when `rows` is empty. A label that names no row is an error that lists the rows.
+pub fn select_rows(
+    methods: Vec<EvalMethod>,
+    rows: &[String],
+) -> Result<Vec<EvalMethod>, EvalRunError> {
+    if rows.is_empty() {
+        return Ok(methods);
+    }
+    if let Some(unknown) = rows.iter().find(|r| !methods.iter().any(|m| &m.label == *r)) {
+        return Err(EvalRunError::UnknownRow {
+            label: unknown.clone(),
+            rows: methods.iter().map(|m| m.label.clone()).collect(),
+        });
+    }
+    Ok(methods.into_iter().filter(|m| rows.contains(&m.label)).collect())
 }
 
 /// Per-run, per-method metrics and the averaged table.
@@ -331,6 +365,16 @@ pub enum EvalRunError {
     /// Reading a recording's ground truth.
     #[error(transparent)]
     Truth(#[from] RecordingError),
+    /// `--row` named a row this eval does not have.
+    #[error(
+        "eval --row {label:?}: no such row; the rows of this eval are {rows:?} (the network rows need --model, --heading-model or --rio-model)"
+    )]
+    UnknownRow {
+        /// The label asked for.
+        label: String,
+        /// The rows there are.
+        rows: Vec<String>,
+    },
     /// The odometry refused a row's configuration (model, ensemble, ...).
     #[error("eval: {label}: {source}")]
     Config {
@@ -642,6 +686,24 @@ mod tests {
             samples: 10,
             scale: 1.0,
         }]
+    }
+
+    /// `--row` keeps the rows named, in Table I's order, and refuses a label with the rows
+    /// there are.
+    #[test]
+    fn rows_are_selected_by_label_and_an_unknown_one_is_named() {
+        let mut methods = paper_methods();
+        methods.push(EvalMethod::rio(PathBuf::from("rio.onnx"), 5));
+        let all = select_rows(methods.clone(), &[]).unwrap();
+        assert_eq!(all, methods);
+        let two =
+            select_rows(methods.clone(), &["RIO (K=5)".into(), "RoNIN (K=1)".into()]).unwrap();
+        let labels: Vec<&str> = two.iter().map(|m| m.label.as_str()).collect();
+        assert_eq!(labels, ["RoNIN (K=1)", "RIO (K=5)"]);
+        assert_eq!(two[1].k, 5);
+        assert_eq!(two[1].model.as_deref(), Some(Path::new("rio.onnx")));
+        let e = select_rows(methods, &["RAE (K=7)".into()]).unwrap_err().to_string();
+        assert!(e.contains("\"RAE (K=7)\": no such row") && e.contains("\"RIO (K=5)\""), "{e}");
     }
 
     /// Two seated runs (the closed row 10 % better on one, 4 % worse on the other) and a parked
