@@ -124,16 +124,15 @@ def render_card(log: dict, reproduce: str, onnx_name: str | None, onnx_bytes: in
     lines.append("")
     if traj and traj.get("epoch") is not None:
         scored = [e for e in log["epochs"] if "val_rte_m" in e]
-        at_best = next((e for e in scored if e["epoch"] == best["epoch"]), None)
         lines.append("| | epoch | row | runs | RTE@1 m (m) | RTE-metric@1 m (m) | RMSE (m/s) |")
         lines.append("| --- | ---: | --- | ---: | ---: | ---: | ---: |")
         lines.append(f"| best trajectory | {traj['epoch']} | {traj['row']} | {traj['runs']} | "
                      f"{_fmt(traj['val_rte_m'])} | {_fmt(traj.get('val_rte_metric_m'))} | "
                      f"{_fmt(traj.get('val_rmse'))} |")
-        if at_best is not None:
+        if "val_rte_m" in best:
             lines.append(f"| best validation loss | {best['epoch']} | {traj['row']} | "
-                         f"{traj['runs']} | {_fmt(at_best['val_rte_m'])} | "
-                         f"{_fmt(at_best.get('val_rte_metric_m'))} | {_fmt(best.get('val_rmse'))} |")
+                         f"{traj['runs']} | {_fmt(best['val_rte_m'])} | "
+                         f"{_fmt(best.get('val_rte_metric_m'))} | {_fmt(best.get('val_rmse'))} |")
         lines.append("")
         lines.append(f"{len(scored)} epoch(s) scored; exported: the best by "
                      f"{log.get('selected_by', 'val-loss')}.")

@@ -448,6 +448,26 @@ def train(args: argparse.Namespace) -> dict:
         f"(rmse {best.get('val_rmse', float('nan')):.4f} m/s) at epoch {best['epoch']}")
 
     result = {"finished": finished, "epochs": epoch, "best": best, "out": args.out}
+    if args.val_runs and best["epoch"] is not None and "val_rte_m" not in best:
+        # the lowest validation loss's trajectory too, so the card gives both
+        at = next((e for e in history if e["epoch"] == best["epoch"]), {})
+        if "val_rte_m" in at:
+            best["val_rte_m"], best["val_rte_metric_m"] = at["val_rte_m"], at["val_rte_metric_m"]
+        else:
+            from export_onnx import export_onnx
+            export_onnx(load_checkpoint(best_path), candidate_onnx)
+            kind = "rio" if args.equivariance_weight > 0 else args.frame
+            traj = score(args.piggyback, candidate_onnx, kind, args.val_runs,
+                         config=args.eval_config)
+            best["val_rte_m"], best["val_rte_metric_m"] = traj["rte_m"], traj["rte_metric_m"]
+            if traj["rte_m"] < best_traj["val_rte_m"]:
+                ckb = load_checkpoint(best_path)
+                best_traj = {"epoch": best["epoch"], "val_rte_m": traj["rte_m"],
+                             "val_rte_metric_m": traj["rte_metric_m"], "row": traj["row"],
+                             "runs": traj["runs"], "val_loss": best["val_loss"],
+                             "val_rmse": best["val_rmse"]}
+                atomic_torch_save(best_traj_path, {**ckb, "val_rte_m": traj["rte_m"]})
+        say(f"best validation loss (epoch {best['epoch']}): RTE@1 m {best['val_rte_m']:.3f} m")
     if args.val_runs:
         result["best_trajectory"] = best_traj
         say(f"best trajectory: RTE@1 m {best_traj['val_rte_m']:.3f} m at epoch "

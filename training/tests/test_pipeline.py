@@ -513,6 +513,24 @@ def test_select_by_trajectory_exports_the_best_integrated_candidate(data_dir, tm
     assert "exported: the best by trajectory" in card
     assert "--select-by trajectory" in log["reproduce"]
     assert not any(os.path.isabs(tok) for tok in log["reproduce"].split())
+    # scored every 3rd epoch (and the last): the best validation loss's epoch is scored at the
+    # end, so the card gives both
+    losses = iter([1.0, 0.5, 0.6, 0.7, 9.9])
+    rtes = iter([0.9, 0.8, 0.6])
+    calls.clear()
+    out2 = str(tmp_path / "sel2")
+    assert train.main(["--data", data_dir, "--out", out2, "--epochs", "4", "--steps-per-epoch",
+                       "1", "--val-runs", *runs, "--score-every", "3", "--piggyback", "bin/pb",
+                       *TINY]) == 0
+    assert len(calls) == 3  # epochs 3 and 4, then the best loss's epoch 2
+    log = json.load(open(os.path.join(out2, "log.json")))
+    assert log["best"]["epoch"] == 2 and log["best"]["val_rte_m"] == 0.6
+    # and, scored better than every candidate, it is the best trajectory too
+    assert log["best_trajectory"]["epoch"] == 2 and log["selected_by"] == "val-loss"
+    meta = {p.key: p.value for p in onnx.load(os.path.join(out2, "model.onnx")).metadata_props}
+    assert meta["piggyback.epoch"] == "2"
+    card = open(os.path.join(out2, "MODEL_CARD.md")).read()
+    assert "| best validation loss | 2 | RAE (K=5) | 2 | 0.6000 |" in card, card
 
 
 def test_ttt_adapts_an_unfamiliar_batch_and_resets_on_a_familiar_one():
