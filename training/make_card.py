@@ -45,7 +45,7 @@ def render_card(log: dict, reproduce: str, onnx_name: str | None, onnx_bytes: in
     norm = "GN" if m.get("norm", "batch") == "group" else "BN"
     rio = float(cfg.get("equivariance_weight", 0.0) or 0.0)
     lines = []
-    lines.append("# Velocity network: RoNIN ResNet1D")
+    lines.append("# Velocity network: RoNIN ResNet1D" + (", trained as RIO" if rio > 0 else ""))
     lines.append("")
     lines.append(f"Predicts the planar velocity (m/s) of the phone from a window of "
                  f"{data['window']} IMU samples ({data['window'] / data['sample_rate_hz']:.2f} s at "

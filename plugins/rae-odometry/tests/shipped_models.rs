@@ -96,3 +96,10 @@ fn hacf_model_matches_torch() {
 fn heading_model_matches_torch() {
     check("velocity-heading.onnx", ModelFrame::Heading);
 }
+
+/// RIO's network has GroupNorm where the others have BatchNorm (exported as
+/// InstanceNormalization between reshapes): tract runs that too.
+#[test]
+fn rio_model_matches_torch() {
+    check("velocity-rio.onnx", ModelFrame::Hacf);
+}
