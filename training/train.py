@@ -11,7 +11,8 @@ Writes into OUT:
     best.pt        the weights with the lowest validation loss so far
     best-trajectory.pt  with --val-runs: the weights with the lowest RTE@1 m on those runs
     log.json       configuration, per-epoch train/val loss, best epoch, why it stopped
-    model.onnx     best.pt exported (opset 17, dynamic batch), checked against onnxruntime
+    model.onnx     best.pt (or best-trajectory.pt, --select-by trajectory) exported (opset 17,
+                   dynamic batch), checked against onnxruntime
     MODEL_CARD.md  data, architecture, scores and the command that reproduces the run
 
 Validation is split by run, from each run's `split` field in the manifest. Training stops when
@@ -83,7 +84,8 @@ def parse_args(argv=None) -> argparse.Namespace:
                     help="which best epoch is exported: the lowest validation loss, or the "
                          "lowest RTE@1 m on --val-runs")
     ap.add_argument("--score-every", type=int, default=1,
-                    help="score the trajectory every N epochs (and at the last)")
+                    help="score the trajectory every N epochs (and the last epoch when the run "
+                         "ends by --epochs or early stopping)")
     ap.add_argument("--piggyback", default="target/release/piggyback",
                     help="the binary that scores trajectories")
     ap.add_argument("--eval-config", default=None,
@@ -241,6 +243,13 @@ def train(args: argparse.Namespace) -> dict:
                             "with split 'val'). Fix: mark at least one whole run as split 'val' "
                             "in the export; validation is split by run")
 
+    if args.val_runs:
+        # before any training: a scorer that cannot run would stop the run at its first score
+        missing = [r for r in [args.piggyback, *args.val_runs] if not os.path.isfile(r)]
+        if missing:
+            raise TrainingError(f"--piggyback / --val-runs: no such file {missing[0]}. Fix: build "
+                                "the binary (cargo build -p piggyback) and pass the validation "
+                                "runs' recordings (simulate --batch --split val)")
     xtr, ytr = load_split(manifest, "train", args.frame)
     xva, yva = load_split(manifest, "val", args.frame)
     xte, yte = load_split(manifest, "test", args.frame)

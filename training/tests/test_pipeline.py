@@ -497,10 +497,18 @@ def test_select_by_trajectory_exports_the_best_integrated_candidate(data_dir, tm
     monkeypatch.setattr(train, "score", fake_score)
     out = str(tmp_path / "sel")
     runs = [str(tmp_path / "val-000.mcap"), str(tmp_path / "val-001.mcap")]
+    pb = str(tmp_path / "pb")
+    # a binary or a run that is not there is refused before any training
+    args = ["--data", data_dir, "--epochs", "4", "--steps-per-epoch", "1", "--val-runs", *runs,
+            "--piggyback", pb, *TINY]
+    assert train.main(["--out", str(tmp_path / "none"), *args]) == 2
+    assert not calls
+    for f in (*runs, pb):
+        open(f, "w").close()
     assert train.main(["--data", data_dir, "--out", out, "--epochs", "4", "--steps-per-epoch",
                        "1", "--val-runs", *runs, "--select-by", "trajectory",
-                       "--piggyback", "bin/pb", *TINY]) == 0
-    assert calls == [("bin/pb", "hacf", tuple(runs), None)] * 4
+                       "--piggyback", pb, *TINY]) == 0
+    assert calls == [(pb, "hacf", tuple(runs), None)] * 4
     log = json.load(open(os.path.join(out, "log.json")))
     assert log["best"]["epoch"] == 4 and log["best_trajectory"]["epoch"] == 2
     assert log["best_trajectory"]["val_rte_m"] == 0.4
@@ -520,7 +528,7 @@ def test_select_by_trajectory_exports_the_best_integrated_candidate(data_dir, tm
     calls.clear()
     out2 = str(tmp_path / "sel2")
     assert train.main(["--data", data_dir, "--out", out2, "--epochs", "4", "--steps-per-epoch",
-                       "1", "--val-runs", *runs, "--score-every", "3", "--piggyback", "bin/pb",
+                       "1", "--val-runs", *runs, "--score-every", "3", "--piggyback", pb,
                        *TINY]) == 0
     assert len(calls) == 3  # epochs 3 and 4, then the best loss's epoch 2
     log = json.load(open(os.path.join(out2, "log.json")))
