@@ -129,6 +129,12 @@ def seed_everything(seed: int, device: torch.device) -> None:
         torch.backends.cudnn.benchmark = False
 
 
+def rotate_vectors(v: torch.Tensor, theta: torch.Tensor) -> torch.Tensor:
+    """Rotate planar vectors [B, 2] by +theta [B] about z."""
+    c, s = torch.cos(theta), torch.sin(theta)
+    return torch.stack([c * v[:, 0] - s * v[:, 1], s * v[:, 0] + c * v[:, 1]], dim=1)
+
+
 def rotate_batch(x: torch.Tensor, y: torch.Tensor, theta: torch.Tensor):
     """Rotate acc xy, gyr xy (channels 0,1 and 3,4) and the target by +theta about z."""
     c = torch.cos(theta)
@@ -139,14 +145,7 @@ def rotate_batch(x: torch.Tensor, y: torch.Tensor, theta: torch.Tensor):
         a, b = x[:, i], x[:, i + 1]
         out[:, i] = cx * a - sx * b
         out[:, i + 1] = sx * a + cx * b
-    yr = torch.stack([c * y[:, 0] - s * y[:, 1], s * y[:, 0] + c * y[:, 1]], dim=1)
-    return out, yr
-
-
-def rotate_vectors(v: torch.Tensor, theta: torch.Tensor) -> torch.Tensor:
-    """Rotate planar vectors [B, 2] by +theta [B] about z."""
-    c, s = torch.cos(theta), torch.sin(theta)
-    return torch.stack([c * v[:, 0] - s * v[:, 1], s * v[:, 0] + c * v[:, 1]], dim=1)
+    return out, rotate_vectors(y, theta)
 
 
 def equivariance_loss(model: nn.Module, x: torch.Tensor, pred: torch.Tensor,
@@ -311,6 +310,20 @@ def train(args: argparse.Namespace) -> dict:
 
     log_extra: dict = {}
 
+    def score_checkpoint(ck: dict) -> dict:
+        """A candidate as the product runs it: exported, through the Rust stage, on --val-runs."""
+        from export_onnx import export_onnx
+        export_onnx(ck, candidate_onnx)
+        kind = "rio" if args.equivariance_weight > 0 else args.frame
+        return score(args.piggyback, candidate_onnx, kind, args.val_runs, config=args.eval_config)
+
+    def keep_best_trajectory(ck: dict, traj: dict, val_loss: float) -> dict:
+        """Saves `ck` as best-trajectory.pt; the log's record of it."""
+        atomic_torch_save(best_traj_path, {**ck, "val_loss": val_loss, "val_rte_m": traj["rte_m"]})
+        return {"epoch": ck["epoch"], "val_rte_m": traj["rte_m"],
+                "val_rte_metric_m": traj["rte_metric_m"], "row": traj["row"],
+                "runs": traj["runs"], "val_loss": val_loss, "val_rmse": rmse_from_mse(val_loss)}
+
     def write_log():
         atomic_write_json(log_path, {**log_extra,
             "reproduce": reproduce_command(args, epoch, device),
@@ -414,31 +427,21 @@ def train(args: argparse.Namespace) -> dict:
         elif epoch >= args.epochs:
             finished = "max epochs"
         if args.val_runs and (epoch % args.score_every == 0 or finished is not None):
-            # the candidate as the product runs it: exported, through the Rust stage
-            from export_onnx import export_onnx
-            export_onnx({**state_common, "model": weights}, candidate_onnx)
             t1 = time.monotonic()
-            kind = "rio" if args.equivariance_weight > 0 else args.frame
-            traj = score(args.piggyback, candidate_onnx, kind, args.val_runs,
-                         config=args.eval_config)
+            traj = score_checkpoint({**state_common, "model": weights})
             rec["val_rte_m"] = traj["rte_m"]
             rec["val_rte_metric_m"] = traj["rte_metric_m"]
             rec["score_seconds"] = round(time.monotonic() - t1, 3)
             last_epoch_s = seconds + rec["score_seconds"]
             rec["best_trajectory"] = traj["rte_m"] < best_traj["val_rte_m"]
             if rec["best_trajectory"]:
-                best_traj = {"epoch": epoch, "val_rte_m": traj["rte_m"],
-                             "val_rte_metric_m": traj["rte_metric_m"], "row": traj["row"],
-                             "runs": traj["runs"], "val_loss": val_loss,
-                             "val_rmse": rmse_from_mse(val_loss)}
-                atomic_torch_save(best_traj_path, {**state_common, "model": weights,
-                                                   "val_loss": val_loss,
-                                                   "val_rte_m": traj["rte_m"]})
+                best_traj = keep_best_trajectory({**state_common, "model": weights}, traj,
+                                                 val_loss)
             say(f"           {traj['row']} on {traj['runs']} validation run(s): RTE@1 m "
                 f"{traj['rte_m']:.3f} m{'  *' if rec['best_trajectory'] else ''}")
         atomic_torch_save(last_path, {
             **state_common,
-            "model": {k: v.detach().cpu() for k, v in model.state_dict().items()},
+            "model": weights,
             "optimizer": optim.state_dict(),
             "rng": {"generator": gen.get_state(), "torch": torch.get_rng_state(),
                     "cuda": torch.cuda.get_rng_state() if device.type == "cuda" else None},
@@ -463,19 +466,11 @@ def train(args: argparse.Namespace) -> dict:
         if "val_rte_m" in at:
             best["val_rte_m"], best["val_rte_metric_m"] = at["val_rte_m"], at["val_rte_metric_m"]
         else:
-            from export_onnx import export_onnx
-            export_onnx(load_checkpoint(best_path), candidate_onnx)
-            kind = "rio" if args.equivariance_weight > 0 else args.frame
-            traj = score(args.piggyback, candidate_onnx, kind, args.val_runs,
-                         config=args.eval_config)
+            ckb = load_checkpoint(best_path)
+            traj = score_checkpoint(ckb)
             best["val_rte_m"], best["val_rte_metric_m"] = traj["rte_m"], traj["rte_metric_m"]
             if traj["rte_m"] < best_traj["val_rte_m"]:
-                ckb = load_checkpoint(best_path)
-                best_traj = {"epoch": best["epoch"], "val_rte_m": traj["rte_m"],
-                             "val_rte_metric_m": traj["rte_metric_m"], "row": traj["row"],
-                             "runs": traj["runs"], "val_loss": best["val_loss"],
-                             "val_rmse": best["val_rmse"]}
-                atomic_torch_save(best_traj_path, {**ckb, "val_rte_m": traj["rte_m"]})
+                best_traj = keep_best_trajectory(ckb, traj, best["val_loss"])
         say(f"best validation loss (epoch {best['epoch']}): RTE@1 m {best['val_rte_m']:.3f} m")
     if args.val_runs:
         result["best_trajectory"] = best_traj
