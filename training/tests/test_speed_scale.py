@@ -1,0 +1,117 @@
+"""The speed-scale measurement's numpy parts on a synthetic run whose motion is known (no torch,
+no onnxruntime: these run in CI)."""
+
+from __future__ import annotations
+
+import math
+import os
+import sys
+
+import numpy as np
+import pytest
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path.insert(0, os.path.dirname(HERE))
+
+import speed_scale  # noqa: E402
+from dataset import DatasetError, write_dataset  # noqa: E402
+
+FS, STRIDE, WINDOW = 50.0, 10, 64
+
+
+def _run():
+    """A stream [6, T] and its true velocity [2, T]: rests, straight drives at 0.5 m/s² to
+    0.3 m/s and back, in-place turns between them (the velocity zero while turning)."""
+    v, gz = [], []
+
+    def hold(seconds, vel, rate=0.0):
+        for _ in range(int(seconds * FS)):
+            v.append(vel)
+            gz.append(rate)
+
+    def ramp(direction, v0, v1):
+        d = np.array([math.cos(direction), math.sin(direction)])
+        n = int(round(abs(v1 - v0) / 0.5 * FS))
+        for i in range(n):
+            v.append(d * (v0 + (v1 - v0) * i / n))
+            gz.append(0.0)
+
+    hold(3.0, np.zeros(2))
+    for k, direction in enumerate((0.0, math.pi / 2, math.pi, 0.3)):
+        d = np.array([math.cos(direction), math.sin(direction)])
+        ramp(direction, 0.0, 0.3)
+        hold(3.0, 0.3 * d)
+        ramp(direction, 0.3, 0.0)
+        hold(4.0 if k % 2 else 0.5, np.zeros(2))  # a rest on every other stop
+        hold(1.5, np.zeros(2), rate=1.0)  # an in-place turn
+    hold(5.0, np.zeros(2))
+    vel = np.array(v).T
+    s = np.zeros((6, vel.shape[1]))
+    s[0:2, :-1] = np.diff(vel, axis=1) * FS  # v[i] = Σ_{l<i} a[l] / fs, as the integration reads it
+    s[2] = 9.81
+    s[5] = gz
+    # sensor noise, and the floor's vibration while driving (what tells driving from rest)
+    rng = np.random.default_rng(3)
+    moving = np.linalg.norm(vel, axis=0) > 0
+    s[0:3] += rng.normal(0.0, 0.003, (3, s.shape[1])) + rng.normal(0.0, 0.1, (3, s.shape[1])) * moving
+    s[3:6] += rng.normal(0.0, 1e-4, (3, s.shape[1]))
+    return s, vel
+
+
+def _windows(s, vel):
+    n = (s.shape[1] - WINDOW) // STRIDE + 1
+    x = np.stack([s[:, j * STRIDE: j * STRIDE + WINDOW] for j in range(n)]).astype(np.float32)
+    y = np.stack([vel[:, j * STRIDE: j * STRIDE + WINDOW].mean(axis=1) for j in range(n)])
+    return x, y
+
+
+def test_the_stream_and_its_stride_are_read_back_from_the_windows():
+    s, vel = _run()
+    x, _ = _windows(s, vel)
+    assert speed_scale.stride_of(x) == STRIDE
+    back = speed_scale.stream(x, STRIDE)
+    np.testing.assert_array_equal(back, s[:, : back.shape[1]].astype(np.float32))
+    holed = x.copy()
+    holed[1:] = np.roll(x[1:], 1, axis=2)  # the second window no longer continues the first
+    with pytest.raises(DatasetError, match="not one continuous stream"):
+        speed_scale.stride_of(holed)
+
+
+def test_a_network_off_by_a_factor_is_measured_and_the_truth_is_one():
+    s, vel = _run()
+    x, y = _windows(s, vel)
+    row = speed_scale.measure_run(x, y, 0.7 * y, FS, 0.8, math.radians(2.0), 0.1)
+    assert row["pairs"] > 10
+    assert abs(row["scale"] - 0.7) < 1e-9
+    # the vibration integrates to about 0.01 m/s a pair, and pairs chosen by the accelerometer's
+    # change favour those it overstates: the perfect network's estimate is a little under 1
+    assert 0.95 < row["perfect_estimate"] < 1.0
+    assert abs(row["estimate"] - 0.7 * row["perfect_estimate"]) < 1e-9
+    assert row["rmse_corrected_mps"] < 0.2 * row["rmse_mps"]
+
+
+def test_the_rests_are_the_still_periods_of_at_least_1_5_s():
+    s, vel = _run()
+    # the start, the two 4-s stops and the end; not the 0.5-s stops, nor the cruises (no
+    # acceleration, but the floor's vibration)
+    found = speed_scale.rests(s, FS)
+    assert len(found) == 4, found
+    assert all(not np.linalg.norm(vel[:, a + 5: b - 5], axis=0).any() for a, b in found)
+
+
+def test_pairs_across_a_turn_do_not_count():
+    s, vel = _run()
+    x, y = _windows(s, vel)
+    still = np.abs(x[:, 5, :]).max(axis=1) < math.radians(2.0)
+    acc_v = speed_scale.window_velocities(speed_scale.stream(x, STRIDE), len(x), STRIDE, WINDOW, FS)
+    j1, j2 = speed_scale.pairs(acc_v, still, 10, 0.1)
+    assert len(j1) and still[j1].all() and still[j2].all() and (j2 > j1).all() and (j2 - j1 <= 10).all()
+
+
+def test_a_split_that_is_not_there_is_named(tmp_path, capsys):
+    s, vel = _run()
+    x, y = _windows(s, vel)
+    root = write_dataset(str(tmp_path / "w"), [{"name": "r0", "split": "val", "inputs": x,
+                                                 "targets": y, "yaw": np.zeros(len(x))}])
+    assert speed_scale.main(["--data", root, "--model", "m.onnx"]) == 2
+    assert "no run of split 'test'" in capsys.readouterr().err
