@@ -11,7 +11,10 @@ specific force integrated from one to the other. That holds for the phone; it ho
 `base_link` (the targets' body) only where the robot does not turn at either end (the lever arm
 adds ω × r), so only pairs of windows without rotation (|ω_z| under `--gyr-max-deg` throughout)
 count. Over pairs up to `--max-lag` apart whose accelerometer change is above `--min-dv`, the
-median of |Δv̂| / |Δv_acc| estimates the speed scale.
+median of |Δv̂| / |Δv_acc| estimates the speed scale (`median`). The second estimator
+(`deming`) takes every pair without rotation, whatever its change, so the selection cannot
+favour the accelerometer's noise, and fits the slope of Δv̂ on Δv_acc by Deming regression,
+with noise on both sides.
 
 Two checks say whether that estimate can be used:
 
@@ -24,9 +27,10 @@ It also counts the rests (VQF's rule on the windows' signals: the gyro below 0.5
 accelerometer within 0.1 m/s² of its low-pass, both low-passed at 0.5 s, for 1.5 s), which are
 the only moments the robot's speed is known to be zero.
 
-The windows must come from one continuous stream per run (`piggyback dataset export` of a
-recording without gaps: consecutive windows overlap by the window less the stride); the stride
-is read from the overlap. Only the prediction step needs onnxruntime (`training/requirements.txt`);
+The windows are read as `piggyback dataset export` writes them: consecutive windows overlap by
+the window less the stride, and the stride is read from the overlap. Where they do not (the
+export skips windows across a gap or a rejected sample), a new stretch begins, and no pair
+spans two stretches. Only the prediction step needs onnxruntime (`training/requirements.txt`);
 the rest is numpy and runs in CI.
 """
 
@@ -53,18 +57,27 @@ REST_TAU_S = 0.5
 MOVING_MPS = 0.05
 
 
-def stride_of(x: np.ndarray) -> int:
-    """The stride between consecutive windows [N,6,T] of one stream: the shift by which window
-    j+1 repeats window j. A DatasetError when no shift fits (windows not from one stream)."""
+def stride_of(x: np.ndarray) -> tuple[int, np.ndarray]:
+    """The stride between consecutive windows [N,6,T] and where the stream breaks: the shift by
+    which most windows j+1 repeat window j, and the indices j+1 that do not (a gap or a
+    rejected sample in the export starts a new stretch there). A DatasetError when no shift
+    fits most of them (windows not cut from a stream)."""
     n, _, t = x.shape
     if n < 2:
         raise DatasetError("fewer than 2 windows: no stride to read. Fix: export a longer run")
     for s in range(1, t):
-        if np.array_equal(x[:-1, :, s:], x[1:, :, : t - s]):
-            return s
+        follows = np.all(x[:-1, :, s:] == x[1:, :, : t - s], axis=(1, 2))
+        if follows.mean() > 0.5:
+            return s, np.flatnonzero(~follows) + 1
     raise DatasetError(
-        "consecutive windows do not overlap: the run's windows are not one continuous stream "
-        "(a gap or a rejected sample in the export). Fix: export a recording without gaps")
+        "consecutive windows do not overlap: the run's windows are not cut from one stream. "
+        "Fix: pass windows as `piggyback dataset export` writes them")
+
+
+def stretches(n: int, breaks: np.ndarray) -> list[tuple[int, int]]:
+    """The windows [a, b) between the breaks."""
+    edges = [0, *breaks.tolist(), n]
+    return [(a, b) for a, b in zip(edges[:-1], edges[1:]) if b > a]
 
 
 def stream(x: np.ndarray, stride: int) -> np.ndarray:
@@ -103,17 +116,12 @@ def window_velocities(s: np.ndarray, n: int, stride: int, window: int, fs: float
     return ((c[:, starts + window] - c[:, starts]) / window).T
 
 
-def pairs(acc_v: np.ndarray, still: np.ndarray, max_lag: int, min_dv: float) -> tuple[np.ndarray, np.ndarray]:
-    """Window pairs (j1 < j2 ≤ j1 + max_lag), both without rotation, whose accelerometer
-    velocity change is at least `min_dv`."""
-    j1s, j2s = [], []
-    for lag in range(1, max_lag + 1):
-        j1 = np.flatnonzero(still[:-lag] & still[lag:])
-        j2 = j1 + lag
-        keep = np.linalg.norm(acc_v[j2] - acc_v[j1], axis=1) >= min_dv
-        j1s.append(j1[keep])
-        j2s.append(j2[keep])
-    return np.concatenate(j1s), np.concatenate(j2s)
+def pairs(acc_v: np.ndarray, still: np.ndarray, stretch: np.ndarray, max_lag: int,
+          min_dv: float) -> tuple[np.ndarray, np.ndarray]:
+    """The pairs of [`all_pairs`] whose accelerometer velocity change is at least `min_dv`."""
+    j1, j2 = all_pairs(still, stretch, max_lag)
+    keep = np.linalg.norm(acc_v[j2] - acc_v[j1], axis=1) >= min_dv
+    return j1[keep], j2[keep]
 
 
 def scale_estimate(v: np.ndarray, acc_v: np.ndarray, j1: np.ndarray, j2: np.ndarray) -> float:
@@ -121,6 +129,37 @@ def scale_estimate(v: np.ndarray, acc_v: np.ndarray, j1: np.ndarray, j2: np.ndar
     if len(j1) == 0:
         return float("nan")
     return float(np.median(np.linalg.norm(v[j2] - v[j1], axis=1) / np.linalg.norm(acc_v[j2] - acc_v[j1], axis=1)))
+
+
+def all_pairs(still: np.ndarray, stretch: np.ndarray, max_lag: int) -> tuple[np.ndarray, np.ndarray]:
+    """Every window pair (j1 < j2 ≤ j1 + max_lag) of one stretch, both without rotation."""
+    j1s, j2s = [], []
+    for lag in range(1, max_lag + 1):
+        j1 = np.flatnonzero(still[:-lag] & still[lag:] & (stretch[:-lag] == stretch[lag:]))
+        j1s.append(j1)
+        j2s.append(j1 + lag)
+    return np.concatenate(j1s), np.concatenate(j2s)
+
+
+def deming_estimate(v: np.ndarray, acc_v: np.ndarray, j1: np.ndarray, j2: np.ndarray) -> float:
+    """The slope of Δv on Δv_acc by Deming regression through the origin, over every pair (no
+    selection, so no selection bias), with both sides' noise. The ratio of the two noises is that
+    of their changes' robust spreads (median |Δ| per axis): most pairs of a drive have no true
+    change, so the spread is the noise's."""
+    if len(j1) == 0:
+        return float("nan")
+    a = (acc_v[j2] - acc_v[j1]).ravel()
+    q = (v[j2] - v[j1]).ravel()
+    sa, sq = np.median(np.abs(a)), np.median(np.abs(q))
+    saq = float(np.mean(a * q))
+    if sa == 0 or saq == 0:
+        return float("nan")
+    lam = (sq / sa) ** 2
+    d = float(np.mean(q * q)) - lam * float(np.mean(a * a))
+    return (d + math.sqrt(d * d + 4 * lam * saq * saq)) / (2 * saq)
+
+
+ESTIMATORS = ("median", "deming")
 
 
 def speed_scale(pred: np.ndarray, truth: np.ndarray) -> float:
@@ -133,27 +172,46 @@ def measure_run(x: np.ndarray, y: np.ndarray, pred: np.ndarray, fs: float, max_l
                 gyr_max_rad_s: float, min_dv: float) -> dict:
     """One run's figures: its scale, the estimates and the rests."""
     n, _, t = x.shape
-    stride = stride_of(x)
-    s = stream(x, stride)
-    acc_v = window_velocities(s, n, stride, t, fs)
+    stride, breaks = stride_of(x)
+    acc_v = np.zeros((n, 2))
+    stretch = np.zeros(n, int)
+    found_rests, samples = 0, 0
+    for k, (a, b) in enumerate(stretches(n, breaks)):
+        s = stream(x[a:b], stride)
+        acc_v[a:b] = window_velocities(s, b - a, stride, t, fs)
+        stretch[a:b] = k
+        found_rests += len(rests(s, fs))
+        samples += s.shape[1]
     still = np.abs(x[:, 5, :]).max(axis=1) < gyr_max_rad_s
-    j1, j2 = pairs(acc_v, still, max(1, int(round(max_lag_s * fs / stride))), min_dv)
     y = y.astype(np.float64)
     pred = pred.astype(np.float64)
-    scale = speed_scale(pred, y)
-    estimate = scale_estimate(pred, acc_v, j1, j2)
+    lags = max(1, int(round(max_lag_s * fs / stride)))
+    j1, j2 = pairs(acc_v, still, stretch, lags, min_dv)
+    a1, a2 = all_pairs(still, stretch, lags)
     rmse = lambda p: float(np.sqrt(np.mean(np.sum((p - y) ** 2, axis=1))))  # noqa: E731
-    return {
-        "windows": n, "stride": stride, "minutes": s.shape[1] / fs / 60,
-        "rests": len(rests(s, fs)), "still_windows": float(still.mean()), "pairs": len(j1),
-        "scale": scale, "estimate": estimate, "perfect_estimate": scale_estimate(y, acc_v, j1, j2),
-        "rmse_mps": rmse(pred),
-        "rmse_corrected_mps": rmse(pred / estimate) if math.isfinite(estimate) and estimate > 0 else float("nan"),
+    row = {
+        "windows": n, "stride": stride, "stretches": len(breaks) + 1, "minutes": samples / fs / 60,
+        "rests": found_rests, "still_windows": float(still.mean()), "pairs": len(j1),
+        "all_pairs": len(a1), "scale": speed_scale(pred, y), "rmse_mps": rmse(pred),
     }
+    for name, f, (i1, i2) in (("median", scale_estimate, (j1, j2)), ("deming", deming_estimate, (a1, a2))):
+        e = f(pred, acc_v, i1, i2)
+        row[name] = {
+            "estimate": e, "perfect_estimate": f(y, acc_v, i1, i2),
+            "rmse_corrected_mps": rmse(pred / e) if math.isfinite(e) and e > 0 else float("nan"),
+        }
+    return row
 
 
-def predict(model: str, x: np.ndarray, k: int) -> np.ndarray:
-    """The model's velocities [N,2], averaged over K turned copies as the RAE stage does."""
+def predict(model: str, x: np.ndarray, k: int, yaw: np.ndarray | None = None) -> np.ndarray:
+    """The model's velocities [N,2] in the HACF, averaged over K turned copies as the RAE stage
+    does. With `yaw` the model is a heading-frame one: each window is turned by −yaw first
+    (`dataset.to_frame`) and its answer back by +yaw."""
+    if yaw is not None:
+        turned, _ = rotate_xy(x, np.zeros((x.shape[0], 2), np.float32), -yaw.astype(np.float64))
+        p = predict(model, turned, k)
+        c, sn = np.cos(yaw), np.sin(yaw)
+        return np.stack([c * p[:, 0] - sn * p[:, 1], sn * p[:, 0] + c * p[:, 1]], axis=1)
     import onnxruntime as ort
 
     sess = ort.InferenceSession(model, providers=["CPUExecutionProvider"])
@@ -169,24 +227,30 @@ def predict(model: str, x: np.ndarray, k: int) -> np.ndarray:
 
 
 def summarize(rows: list[dict]) -> dict:
-    ok = [r for r in rows if math.isfinite(r["estimate"]) and r["estimate"] > 0]
     mean = lambda v: float(np.mean(v)) if v else float("nan")  # noqa: E731
-    return {
-        "runs": len(rows), "runs_with_pairs": len(ok),
-        "mean_abs_log_scale": mean([abs(math.log(r["scale"])) for r in ok]),
-        "mean_abs_log_scale_corrected": mean([abs(math.log(r["scale"] / r["estimate"])) for r in ok]),
-        "perfect_estimate_min": min((r["perfect_estimate"] for r in ok), default=float("nan")),
-        "perfect_estimate_max": max((r["perfect_estimate"] for r in ok), default=float("nan")),
-        "mean_rmse_mps": mean([r["rmse_mps"] for r in ok]),
-        "mean_rmse_corrected_mps": mean([r["rmse_corrected_mps"] for r in ok]),
-        "rests_per_run": mean([r["rests"] for r in rows]),
-    }
+    out = {"runs": len(rows), "rests_per_run": mean([r["rests"] for r in rows]),
+           "mean_abs_log_scale": mean([abs(math.log(r["scale"])) for r in rows]),
+           "mean_rmse_mps": mean([r["rmse_mps"] for r in rows])}
+    for name in ESTIMATORS:
+        ok = [r for r in rows if math.isfinite(r[name]["estimate"]) and r[name]["estimate"] > 0]
+        out[name] = {
+            "runs_with_pairs": len(ok),
+            "mean_abs_log_scale": mean([abs(math.log(r["scale"])) for r in ok]),
+            "mean_abs_log_scale_corrected": mean([abs(math.log(r["scale"] / r[name]["estimate"])) for r in ok]),
+            "perfect_estimate_mean": mean([r[name]["perfect_estimate"] for r in ok]),
+            "perfect_estimate_min": min((r[name]["perfect_estimate"] for r in ok), default=float("nan")),
+            "perfect_estimate_max": max((r[name]["perfect_estimate"] for r in ok), default=float("nan")),
+            "mean_rmse_mps": mean([r["rmse_mps"] for r in ok]),
+            "mean_rmse_corrected_mps": mean([r[name]["rmse_corrected_mps"] for r in ok]),
+        }
+    return out
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--data", required=True, help="a `piggyback dataset export` directory")
-    ap.add_argument("--model", required=True, help="a HACF-frame ONNX model")
+    ap.add_argument("--model", required=True, help="an ONNX velocity model")
+    ap.add_argument("--frame", choices=("hacf", "heading"), default="hacf", help="the model's frame")
     ap.add_argument("--split", default="test")
     ap.add_argument("--k", type=int, default=1, help="turned copies averaged (the RAE stage's K)")
     ap.add_argument("--max-lag", type=float, default=0.4, help="longest pair, s")
@@ -201,17 +265,17 @@ def main(argv: list[str] | None = None) -> int:
             raise DatasetError(f"{a.data}: no run of split {a.split!r}. Fix: pass --split with one the manifest has")
         rows = []
         for run in runs:
-            x, y, _ = load_run(m, run)
+            x, y, yaw = load_run(m, run)
             try:
-                row = measure_run(x, y, predict(a.model, x, a.k), m.sample_rate_hz, a.max_lag,
-                                  math.radians(a.gyr_max_deg), a.min_dv)
+                pred = predict(a.model, x, a.k, yaw if a.frame == "heading" else None)
+                row = measure_run(x, y, pred, m.sample_rate_hz, a.max_lag, math.radians(a.gyr_max_deg), a.min_dv)
             except DatasetError as e:
                 raise DatasetError(f"{os.path.join(m.root, run.inputs)}: run {run.name!r}: {e}") from None
             rows.append({"run": run.name, **row})
-            print(f"{run.name:<14} {row['minutes']:5.1f} min  rests {row['rests']:2d}  pairs {row['pairs']:4d}  "
-                  f"scale {row['scale']:.3f}  estimate {row['estimate']:.3f}  "
-                  f"perfect network's estimate {row['perfect_estimate']:.3f}  "
-                  f"RMSE {row['rmse_mps']:.3f} -> {row['rmse_corrected_mps']:.3f} m/s", flush=True)
+            est = "  ".join(f"{k} {row[k]['estimate']:.3f} (perfect network's {row[k]['perfect_estimate']:.3f}, "
+                            f"RMSE -> {row[k]['rmse_corrected_mps']:.3f})" for k in ESTIMATORS)
+            print(f"{run.name:<14} {row['minutes']:5.1f} min  rests {row['rests']:2d}  pairs {row['pairs']:4d}/"
+                  f"{row['all_pairs']:5d}  scale {row['scale']:.3f}  RMSE {row['rmse_mps']:.3f} m/s  {est}", flush=True)
     except DatasetError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -68,26 +68,62 @@ def _windows(s, vel):
 def test_the_stream_and_its_stride_are_read_back_from_the_windows():
     s, vel = _run()
     x, _ = _windows(s, vel)
-    assert speed_scale.stride_of(x) == STRIDE
+    stride, breaks = speed_scale.stride_of(x)
+    assert stride == STRIDE and len(breaks) == 0
     back = speed_scale.stream(x, STRIDE)
     np.testing.assert_array_equal(back, s[:, : back.shape[1]].astype(np.float32))
-    holed = x.copy()
-    holed[1:] = np.roll(x[1:], 1, axis=2)  # the second window no longer continues the first
-    with pytest.raises(DatasetError, match="not one continuous stream"):
-        speed_scale.stride_of(holed)
+    # windows dropped across a gap: a new stretch from there
+    holed = np.delete(x, [40, 41, 42], axis=0)
+    stride, breaks = speed_scale.stride_of(holed)
+    assert stride == STRIDE and breaks.tolist() == [40]
+    assert speed_scale.stretches(len(holed), breaks) == [(0, 40), (40, len(holed))]
+    with pytest.raises(DatasetError, match="not cut from one stream"):
+        speed_scale.stride_of(x[::2, :, ::-1].copy())
+
+
+def test_a_gap_splits_the_run_and_no_pair_spans_it():
+    s, vel = _run()
+    x, y = _windows(s, vel)
+    keep = np.r_[0:60, 75:len(x)]
+    whole = speed_scale.measure_run(x, y, 0.7 * y, FS, 0.8, math.radians(2.0), 0.1)
+    holed = speed_scale.measure_run(x[keep], y[keep], 0.7 * y[keep], FS, 0.8, math.radians(2.0), 0.1)
+    assert holed["stretches"] == 2 and 0 < holed["pairs"] <= whole["pairs"]
+    assert abs(holed["median"]["estimate"] - 0.7 * holed["median"]["perfect_estimate"]) < 1e-9
+    assert 0.95 < holed["median"]["perfect_estimate"] < 1.0
 
 
 def test_a_network_off_by_a_factor_is_measured_and_the_truth_is_one():
     s, vel = _run()
     x, y = _windows(s, vel)
     row = speed_scale.measure_run(x, y, 0.7 * y, FS, 0.8, math.radians(2.0), 0.1)
-    assert row["pairs"] > 10
+    assert row["pairs"] > 10 and row["all_pairs"] > 10 * row["pairs"]
     assert abs(row["scale"] - 0.7) < 1e-9
     # the vibration integrates to about 0.01 m/s a pair, and pairs chosen by the accelerometer's
     # change favour those it overstates: the perfect network's estimate is a little under 1
-    assert 0.95 < row["perfect_estimate"] < 1.0
-    assert abs(row["estimate"] - 0.7 * row["perfect_estimate"]) < 1e-9
-    assert row["rmse_corrected_mps"] < 0.2 * row["rmse_mps"]
+    median = row["median"]
+    assert 0.95 < median["perfect_estimate"] < 1.0
+    assert abs(median["estimate"] - 0.7 * median["perfect_estimate"]) < 1e-9
+    assert median["rmse_corrected_mps"] < 0.2 * row["rmse_mps"]
+    # every pair, no selection: nearer 1
+    deming = row["deming"]
+    assert abs(deming["perfect_estimate"] - 1.0) < abs(median["perfect_estimate"] - 1.0)
+    assert abs(deming["estimate"] - 0.7) < 0.02
+
+
+def test_deming_takes_the_noise_of_both_sides():
+    rng = np.random.default_rng(5)
+    true = np.concatenate([np.zeros(4000), rng.normal(0.0, 0.3, 400)])  # most pairs: no change
+    acc = true + rng.normal(0.0, 0.03, true.size)
+    net = 0.6 * true + rng.normal(0.0, 0.05, true.size)
+    v = np.stack([net, np.zeros_like(net)], axis=1)
+    a = np.stack([acc, np.zeros_like(acc)], axis=1)
+    # pairs (2i, 2i+1) whose changes are those above
+    va, aa = np.zeros((2 * true.size, 2)), np.zeros((2 * true.size, 2))
+    va[1::2], aa[1::2] = v, a
+    j1, j2 = np.arange(0, 2 * true.size, 2), np.arange(1, 2 * true.size, 2)
+    assert abs(speed_scale.deming_estimate(va, aa, j1, j2) - 0.6) < 0.03
+    # least squares on the accelerometer's change would be pulled towards 0
+    assert np.sum(net * acc) / np.sum(acc * acc) < 0.6 * 0.97
 
 
 def test_the_rests_are_the_still_periods_of_at_least_1_5_s():
@@ -104,7 +140,7 @@ def test_pairs_across_a_turn_do_not_count():
     x, y = _windows(s, vel)
     still = np.abs(x[:, 5, :]).max(axis=1) < math.radians(2.0)
     acc_v = speed_scale.window_velocities(speed_scale.stream(x, STRIDE), len(x), STRIDE, WINDOW, FS)
-    j1, j2 = speed_scale.pairs(acc_v, still, 10, 0.1)
+    j1, j2 = speed_scale.pairs(acc_v, still, np.zeros(len(x), int), 10, 0.1)
     assert len(j1) and still[j1].all() and still[j2].all() and (j2 > j1).all() and (j2 - j1 <= 10).all()
 
 
