@@ -1073,3 +1073,84 @@ fn the_training_trajectory_score_is_the_eval_row() {
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(err.contains("no such row") && err.contains("\"RoNIN (K=1)\""), "{err}");
 }
+
+/// `eval --velocities`: velocities computed outside the stage (here the truth's, as `dataset
+/// export` writes the targets, keyed by the windows' times) run through the same filter. They
+/// must give a better path than the shipped network, and a folder without a recording's file
+/// stops the eval naming that file.
+#[test]
+fn velocities_computed_elsewhere_are_scored_by_the_same_filter() {
+    let dir = tempfile::tempdir().unwrap();
+    let windows = dir.path().join("windows");
+    let o = Command::new(BIN)
+        .args(["dataset", "export", "data/demo.mcap", "--stride", "5", "--split", "test", "-o"])
+        .arg(&windows)
+        .current_dir(root())
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let bytes = |name: &str| std::fs::read(windows.join(name)).unwrap();
+    let targets: Vec<f32> = bytes("demo.targets.f32")
+        .chunks(4)
+        .map(|b| f32::from_le_bytes(b.try_into().unwrap()))
+        .collect();
+    let times: Vec<u64> = bytes("demo.t_end_ns.u64")
+        .chunks(8)
+        .map(|b| u64::from_le_bytes(b.try_into().unwrap()))
+        .collect();
+    assert_eq!(targets.len(), 2 * times.len());
+    assert!(times.len() > 1000 && times.windows(2).all(|w| w[1] > w[0]));
+    let truth = dir.path().join("truth");
+    std::fs::create_dir_all(&truth).unwrap();
+    let mut csv = String::from("t_ns,vx,vy,cov_xx,cov_xy,cov_yy\n");
+    for (t, v) in times.iter().zip(targets.chunks(2)) {
+        csv.push_str(&format!("{t},{},{},0.0001,0,0.0001\n", v[0], v[1]));
+    }
+    std::fs::write(truth.join("demo.velocities.csv"), csv).unwrap();
+
+    let json = dir.path().join("eval.json");
+    let o = Command::new(BIN)
+        .args(["eval", "data/demo.mcap", "--model", "models/velocity-hacf.onnx"])
+        .args([
+            "--no-loop-closure",
+            "--grid",
+            "1.0",
+            "--row",
+            "RAE (K=5)",
+            "--row",
+            "Velocities: truth",
+        ])
+        .arg("--velocities")
+        .arg(&truth)
+        .arg("--json")
+        .arg(&json)
+        .current_dir(root())
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let report: serde_json::Value = serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
+    let rte = |label: &str| {
+        report["table"].as_array().unwrap().iter().find(|r| r["method"] == label).unwrap()["grids"]
+            [0]["rte_m"]
+            .as_f64()
+            .unwrap()
+    };
+    let (network, recorded) = (rte("RAE (K=5)"), rte("Velocities: truth"));
+    // the truth's velocities still carry VQF's heading drift and the window's lag
+    assert!(recorded < 0.5 * network && recorded > 0.0, "truth {recorded} m, network {network} m");
+
+    let empty = dir.path().join("empty");
+    std::fs::create_dir_all(&empty).unwrap();
+    let o = Command::new(BIN)
+        .args(["eval", "data/demo.mcap", "--no-loop-closure", "--velocities"])
+        .arg(&empty)
+        .current_dir(root())
+        .output()
+        .unwrap();
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        err.contains("demo.velocities.csv") && err.contains("cannot read the velocity file"),
+        "{err}"
+    );
+}

@@ -12,6 +12,8 @@ Layout of a data set directory DIR:
   DIR/<stem>.inputs.f32   N x 6 x window little-endian float32, C order
   DIR/<stem>.targets.f32  N x 2 float32, velocity (m/s) in the HACF frame of the inputs
   DIR/<stem>.yaw.f32      N float32, HACF yaw (rad) of the phone's forward axis at window end
+  DIR/<stem>.t_end_ns.u64 N uint64, each window's newest sample time (ns); manifest key
+                          "t_end_ns", absent in data sets exported before it
 
 Two target frames are offered:
 
@@ -40,6 +42,8 @@ MANIFEST = "manifest.json"
 
 _TOP_KEYS = {"format", "version", "window", "channels", "frame", "sample_rate_hz", "runs"}
 _RUN_KEYS = {"name", "source", "split", "windows", "inputs", "targets", "yaw"}
+# Written by exports since the velocity files of `method = "recorded"` (absent before).
+_OPTIONAL_RUN_KEYS = {"t_end_ns"}
 
 
 class DatasetError(ValueError):
@@ -55,6 +59,7 @@ class Run:
     inputs: str
     targets: str
     yaw: str
+    t_end_ns: str | None = None
 
 
 @dataclass
@@ -182,7 +187,7 @@ def load_manifest(root: str) -> Manifest:
         missing = sorted(_RUN_KEYS - set(r))
         if missing:
             raise _err(mpath, where, "missing field(s) " + ", ".join(missing), "re-run the export")
-        for k in sorted(set(r) - _RUN_KEYS):
+        for k in sorted(set(r) - _RUN_KEYS - _OPTIONAL_RUN_KEYS):
             warnings.append(f"{mpath}: {where}: unknown field '{k}' ignored")
         name = r["name"]
         if not isinstance(name, str) or not name:
@@ -204,9 +209,11 @@ def load_manifest(root: str) -> Manifest:
             raise _err(mpath, f"{where}.windows", f"expected an integer >= 0, got {n!r}",
                        "re-run the export")
         files = {}
-        for key, suffix, per in (("inputs", ".inputs.f32", 6 * window),
-                                 ("targets", ".targets.f32", 2),
-                                 ("yaw", ".yaw.f32", 1)):
+        keys = [("inputs", ".inputs.f32", 6 * window, 4, "float32"), ("targets", ".targets.f32", 2, 4, "float32"),
+                ("yaw", ".yaw.f32", 1, 4, "float32")]
+        if "t_end_ns" in r:
+            keys.append(("t_end_ns", ".t_end_ns.u64", 1, 8, "u64"))
+        for key, suffix, per, itemsize, unit in keys:
             rel = _check_rel_file(mpath, root, f"{where}.{key}", r[key], suffix)
             norm = os.path.normpath(rel)
             if norm in seen_files:
@@ -214,16 +221,17 @@ def load_manifest(root: str) -> Manifest:
                            "give every run its own files")
             seen_files.add(norm)
             size = os.path.getsize(os.path.join(root, rel))
-            want = n * per * 4
+            want = n * per * itemsize
             if size != want:
-                got = size / (per * 4)
+                got = size / (per * itemsize)
                 raise _err(mpath, f"{where}.{key}",
-                           f"{rel} has {size} bytes, expected {want} ({n} windows x {per} float32); "
+                           f"{rel} has {size} bytes, expected {want} ({n} windows x {per} {unit}); "
                            f"the file holds {got:g} windows",
                            "re-export the run, or set 'windows' to the number of windows written")
             files[key] = rel
         runs.append(Run(name=name, source=r["source"], split=r["split"], windows=n,
-                        inputs=files["inputs"], targets=files["targets"], yaw=files["yaw"]))
+                        inputs=files["inputs"], targets=files["targets"], yaw=files["yaw"],
+                        t_end_ns=files.get("t_end_ns")))
     return Manifest(root=root, window=window, sample_rate_hz=float(rate), frame="hacf",
                     runs=runs, warnings=warnings, raw=raw)
 
@@ -248,6 +256,16 @@ def load_run(manifest: Manifest, run: Run) -> tuple[np.ndarray, np.ndarray, np.n
                 f"{int(bad.sum())} window(s) hold NaN or infinity (first: window {first}). "
                 "Fix: drop those windows in the export (gaps, bad samples)")
     return x, y, yaw
+
+
+def load_times(manifest: Manifest, run: Run) -> np.ndarray:
+    """Each window's newest sample time [N] (u64 ns), for a velocity file of `method =
+    "recorded"`; a DatasetError for a data set exported before the exporter wrote them."""
+    if run.t_end_ns is None:
+        raise DatasetError(
+            f"{os.path.join(manifest.root, MANIFEST)}: run {run.name!r} has no 't_end_ns' (window "
+            "times). Fix: re-export with a current `piggyback dataset export`")
+    return np.fromfile(os.path.join(manifest.root, run.t_end_ns), dtype="<u8").reshape(run.windows)
 
 
 def rotate_xy(x: np.ndarray, y: np.ndarray, angle: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -290,7 +308,8 @@ def load_split(manifest: Manifest, split: str, frame: str = "hacf") -> tuple[np.
 def write_dataset(root: str, runs: list[dict], window: int = 64, sample_rate_hz: float = 50) -> str:
     """Write a data set in the exporter's format (used by synth.py and the tests).
 
-    Each entry of `runs`: name, source, split, inputs [N,6,T], targets [N,2], yaw [N].
+    Each entry of `runs`: name, source, split, inputs [N,6,T], targets [N,2], yaw [N], and
+    optionally t_end_ns [N] (u64 ns).
     """
     os.makedirs(root, exist_ok=True)
     entries = []
@@ -304,10 +323,16 @@ def write_dataset(root: str, runs: list[dict], window: int = 64, sample_rate_hz:
         np.ascontiguousarray(x).tofile(os.path.join(root, f"{stem}.inputs.f32"))
         np.ascontiguousarray(y).tofile(os.path.join(root, f"{stem}.targets.f32"))
         np.ascontiguousarray(yaw).tofile(os.path.join(root, f"{stem}.yaw.f32"))
-        entries.append({"name": r["name"], "source": r.get("source", "synthetic"),
-                        "split": r["split"], "windows": int(n),
-                        "inputs": f"{stem}.inputs.f32", "targets": f"{stem}.targets.f32",
-                        "yaw": f"{stem}.yaw.f32"})
+        entry = {"name": r["name"], "source": r.get("source", "synthetic"),
+                 "split": r["split"], "windows": int(n),
+                 "inputs": f"{stem}.inputs.f32", "targets": f"{stem}.targets.f32",
+                 "yaw": f"{stem}.yaw.f32"}
+        if "t_end_ns" in r:
+            t = np.asarray(r["t_end_ns"], dtype="<u8")
+            assert t.shape == (n,)
+            t.tofile(os.path.join(root, f"{stem}.t_end_ns.u64"))
+            entry["t_end_ns"] = f"{stem}.t_end_ns.u64"
+        entries.append(entry)
     manifest = {"format": FORMAT, "version": VERSION, "window": window, "channels": CHANNELS,
                 "frame": "hacf", "sample_rate_hz": sample_rate_hz, "runs": entries}
     with open(os.path.join(root, MANIFEST), "w", encoding="utf-8") as f:

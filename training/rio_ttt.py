@@ -33,7 +33,7 @@ import torch  # noqa: E402
 from torch import nn  # noqa: E402
 
 from common import TrainingError, load_checkpoint, model_from_checkpoint, set_threads  # noqa: E402
-from dataset import DatasetError, load_manifest, load_run  # noqa: E402
+from dataset import DatasetError, load_manifest, load_run, load_times  # noqa: E402
 from train import rotate_batch, rotate_vectors  # noqa: E402
 
 
@@ -83,7 +83,7 @@ class AdaptiveTTT:
         self.adapted = False
 
     def predict(self, x: torch.Tensor):
-        """The ensemble mean for a batch of windows [B, 6, T] → ([B, 2], adapted on it?)."""
+        """The K answers for a batch of windows [B, 6, T] → ([K, B, 2], adapted on it?)."""
         self.model.eval()  # dropout off; GroupNorm has no running statistics to update
         with torch.no_grad():
             familiar = float(spread(ensemble(self.model, x, self.k)).mean()) <= self.threshold
@@ -98,31 +98,50 @@ class AdaptiveTTT:
                 self.optim.step()
             self.adapted = True
         with torch.no_grad():
-            return ensemble(self.model, x, self.k).mean(dim=0), not familiar
+            return ensemble(self.model, x, self.k), not familiar
 
 
 def run_windows(ttt: AdaptiveTTT | None, model: nn.Module, x: torch.Tensor, k: int,
                 batch: int):
-    """Every window of one run in time order, in batches: the predictions and the share of
-    batches adapted (`ttt` None: the plain ensemble)."""
-    preds, adapted = [], 0
+    """Every window of one run in time order, in batches: the K answers [K, N, 2] and the
+    share of batches adapted (`ttt` None: the plain ensemble)."""
+    members, adapted = [], 0
     for i in range(0, x.shape[0], batch):
         xb = x[i:i + batch]
         if ttt is None:
             model.eval()
             with torch.no_grad():
-                preds.append(ensemble(model, xb, k).mean(dim=0))
+                members.append(ensemble(model, xb, k))
         else:
-            p, a = ttt.predict(xb)
-            preds.append(p)
+            m, a = ttt.predict(xb)
+            members.append(m)
             adapted += int(a)
     n = max(1, math.ceil(x.shape[0] / batch))
-    return torch.cat(preds), adapted / n
+    return torch.cat(members, dim=1), adapted / n
+
+
+VELOCITY_HEADER = "t_ns,vx,vy,cov_xx,cov_xy,cov_yy"
+
+
+def write_velocities(path: str, t_ns: np.ndarray, members: torch.Tensor) -> None:
+    """A velocity file for `method = "recorded"` (plugins/rae-odometry/src/recorded.rs): per
+    window its time, the K answers' mean (RIO's combination) and their spread covariance
+    (the RAE stage's, n − 1; the stage adds its floor)."""
+    m = members.detach().double().numpy()
+    mean = m.mean(axis=0)
+    d = m - mean
+    cov = np.einsum("kni,knj->nij", d, d) / max(m.shape[0] - 1, 1)
+    with open(path, "w", encoding="utf-8") as f:
+        f.write(VELOCITY_HEADER + "\n")
+        for t, v, c in zip(t_ns.tolist(), mean, cov):
+            f.write(f"{t},{v[0]:.9g},{v[1]:.9g},{c[0, 0]:.9g},{c[0, 1]:.9g},{c[1, 1]:.9g}\n")
 
 
 def measure(ck: dict, manifest, split: str, k: int, steps: int, lr: float, batch: int,
-            quantile: float) -> dict:
-    """Per run of `split`: velocity RMSE with the plain ensemble and with the adaptation."""
+            quantile: float, velocities: str | None = None) -> dict:
+    """Per run of `split`: velocity RMSE with the plain ensemble and with the adaptation. With
+    `velocities`, also each run's velocity files, `velocities/plain/<run>.velocities.csv` and
+    `velocities/ttt/<run>.velocities.csv` (`piggyback eval --velocities` scores them)."""
     if ck["frame"] != "hacf":
         raise TrainingError(f"checkpoint frame {ck['frame']!r}: RIO needs a HACF model "
                             "(train.py --frame hacf)")
@@ -131,6 +150,10 @@ def measure(ck: dict, manifest, split: str, k: int, steps: int, lr: float, batch
     if not val or not runs:
         raise TrainingError(f"{manifest.root}: needs runs of split 'val' (the threshold) and "
                             f"{split!r} (the measure)")
+    times = {r.name: load_times(manifest, r) for r in runs} if velocities else {}
+    if velocities:
+        for sub in ("plain", "ttt"):
+            os.makedirs(os.path.join(velocities, sub), exist_ok=True)
     model = model_from_checkpoint(ck)
     xv = torch.from_numpy(np.concatenate([load_run(manifest, r)[0] for r in val]))
     threshold = float(np.quantile(spreads(model, xv, k, batch), quantile))
@@ -138,9 +161,12 @@ def measure(ck: dict, manifest, split: str, k: int, steps: int, lr: float, batch
            "threshold_m2_s2": threshold, "runs": []}
     for r in runs:
         x, y = (torch.from_numpy(a) for a in load_run(manifest, r)[:2])
-        plain, _ = run_windows(None, model, x, k, batch)
+        plain_members, _ = run_windows(None, model, x, k, batch)
         ttt = AdaptiveTTT(copy.deepcopy(model), k, threshold, steps, lr)
-        adapted, share = run_windows(ttt, ttt.model, x, k, batch)
+        ttt_members, share = run_windows(ttt, ttt.model, x, k, batch)
+        plain, adapted = plain_members.mean(dim=0), ttt_members.mean(dim=0)
+        for sub, members in (("plain", plain_members), ("ttt", ttt_members)) if velocities else ():
+            write_velocities(os.path.join(velocities, sub, f"{r.name}.velocities.csv"), times[r.name], members)
         rmse = lambda p: math.sqrt(float(torch.mean(torch.sum((p - y) ** 2, dim=1))))  # noqa: E731
         out["runs"].append({"run": r.name, "windows": int(x.shape[0]),
                             "rmse_plain": rmse(plain), "rmse_ttt": rmse(adapted),
@@ -161,12 +187,16 @@ def main(argv=None) -> int:
                     help="the threshold: this quantile of the validation batches' spread")
     ap.add_argument("--threads", type=int, default=None)
     ap.add_argument("--json", help="also write the result here")
+    ap.add_argument("--velocities", metavar="DIR",
+                    help="also write each run's velocities, plain and adapted, as DIR/plain and "
+                         "DIR/ttt (for `piggyback eval --velocities`; needs windows exported "
+                         "with their times)")
     a = ap.parse_args(argv)
     try:
         set_threads(a.threads)
         torch.manual_seed(0)
         res = measure(load_checkpoint(a.checkpoint), load_manifest(a.data), a.split, a.k,
-                      a.steps, a.lr, a.batch, a.quantile)
+                      a.steps, a.lr, a.batch, a.quantile, a.velocities)
     except (TrainingError, DatasetError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -163,6 +163,12 @@ enum Cmd {
         /// rotation-equivariance loss (`training/train.py --equivariance-weight`).
         #[arg(long, value_name = "FILE")]
         rio_model: Option<PathBuf>,
+        /// Also a row of velocities computed elsewhere (repeatable): DIR holds one
+        /// `<recording stem>.velocities.csv` per recording (CSV t_ns,vx,vy,cov_xx,cov_xy,cov_yy,
+        /// HACF frame; `training/rio_ttt.py --velocities` writes them), run through the same
+        /// filter in place of the network. The row is "Velocities: <DIR's name>".
+        #[arg(long = "velocities", value_name = "DIR")]
+        velocities: Vec<PathBuf>,
         /// Only this open row and its closed rows (repeatable; the label as Table I prints
         /// it, e.g. "RAE (K=5)"): what training's trajectory-level validation runs.
         #[arg(long = "row", value_name = "LABEL", conflicts_with_all = ["mapping", "store_map"])]
@@ -790,6 +796,7 @@ fn real_main(cli: Cli) -> anyhow::Result<u8> {
             heading_prior,
             heading_only,
             ref rio_model,
+            ref velocities,
             ref rows,
             landmarks,
             ref dump,
@@ -880,6 +887,7 @@ fn real_main(cli: Cli) -> anyhow::Result<u8> {
             if let Some(r) = rio_model {
                 methods.extend([3, 5].map(|k| piggyback_eval::EvalMethod::rio(r.clone(), k)));
             }
+            methods.extend(velocities.iter().cloned().map(piggyback_eval::EvalMethod::recorded));
             let mut methods = piggyback_eval::select_rows(methods, rows)?;
             let daemon = load_config(config.as_deref())?;
             if !no_loop_closure {

@@ -67,6 +67,34 @@ def test_manifest_loads_and_summarises(data_dir):
     np.testing.assert_allclose(y, synth_target(x), rtol=0, atol=1e-6)
 
 
+def _with_times(src, dst):
+    """A copy of a data set whose runs carry their window times (t_end_ns), 0.1 s apart."""
+    root = _copy_dataset(src, dst)
+
+    def add(m):
+        for r in m["runs"]:
+            t = 1_000_000_000 + 100_000_000 * np.arange(r["windows"], dtype="<u8")
+            t.tofile(os.path.join(root, f"{r['name']}.t_end_ns.u64"))
+            r["t_end_ns"] = f"{r['name']}.t_end_ns.u64"
+
+    _edit_manifest(root, add)
+    return root
+
+
+def test_window_times_are_read_and_checked(data_dir, tmp_path):
+    with pytest.raises(DatasetError, match="no 't_end_ns'.*re-export"):
+        dataset.load_times(load_manifest(data_dir), load_manifest(data_dir).runs[0])
+    root = _with_times(data_dir, tmp_path / "timed")
+    m = load_manifest(root)
+    assert m.warnings == []
+    t = dataset.load_times(m, m.runs[0])
+    assert t.dtype == np.dtype("<u8") and t.shape == (96,) and t[1] - t[0] == 100_000_000
+    with open(os.path.join(root, m.runs[0].t_end_ns), "ab") as f:
+        f.write(b"\0" * 8)
+    with pytest.raises(DatasetError, match="expected 768 \\(96 windows x 1 u64\\)"):
+        load_manifest(root)
+
+
 def test_files_are_little_endian_c_order(data_dir):
     m = load_manifest(data_dir)
     r = m.runs[0]
@@ -591,3 +619,25 @@ def test_ttt_cli_measures_held_out_runs(data_dir, tmp_path, capsys):
                        "--no-export", *TINY]) == 0
     assert rio_ttt.main(["--checkpoint", os.path.join(head, "best.pt"), "--data", data_dir]) == 2
     assert "RIO needs a HACF model" in capsys.readouterr().err
+    # velocity files for `piggyback eval --velocities`: they need the windows' times
+    vel = str(tmp_path / "vel")
+    ck = ["--checkpoint", os.path.join(out, "best.pt"), "--k", "3", "--batch", "16", "--velocities", vel]
+    assert rio_ttt.main([*ck, "--data", data_dir]) == 2
+    assert "no 't_end_ns'" in capsys.readouterr().err
+    timed = _with_times(data_dir, tmp_path / "timed")
+    assert rio_ttt.main([*ck, "--data", timed]) == 0
+    m = load_manifest(timed)
+    test = m.runs_in("test")[0]
+    times = dataset.load_times(m, test)
+    for sub in ("plain", "ttt"):
+        lines = open(os.path.join(vel, sub, f"{test.name}.velocities.csv")).read().splitlines()
+        assert lines[0] == "t_ns,vx,vy,cov_xx,cov_xy,cov_yy" and len(lines) == 1 + 96
+        rows = [line.split(",") for line in lines[1:]]
+        assert [int(r[0]) for r in rows] == times.tolist()
+        c = np.array([[float(v) for v in r[3:]] for r in rows])
+        assert (c[:, 0] >= 0).all() and (c[:, 2] >= 0).all() and (c[:, 1] ** 2 <= c[:, 0] * c[:, 2] + 1e-12).all()
+    plain = np.array([[float(v) for v in line.split(",")[1:3]]
+                      for line in open(os.path.join(vel, "plain", f"{test.name}.velocities.csv")).read().splitlines()[1:]])
+    _, y, _ = load_run(m, test)
+    rmse = math.sqrt(float(np.mean(np.sum((plain - y) ** 2, axis=1))))
+    assert abs(rmse - json.load(open(res_path))["runs"][0]["rmse_plain"]) < 1e-4

@@ -22,14 +22,17 @@ pub enum Method {
     Rae,
     /// Constant speed along the gyro heading while moving ([`crate::baseline`]).
     Baseline,
+    /// Velocities computed elsewhere, read from `velocities` ([`crate::recorded`]).
+    Recorded,
 }
 
 impl Method {
-    /// `"rae"` or `"baseline"`.
+    /// `"rae"`, `"baseline"` or `"recorded"`.
     pub fn as_str(self) -> &'static str {
         match self {
             Method::Rae => "rae",
             Method::Baseline => "baseline",
+            Method::Recorded => "recorded",
         }
     }
 }
@@ -38,9 +41,13 @@ impl Method {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct OdometryConfig {
-    /// `"rae"` (default) or `"baseline"`. With `"rae"` and no `model`, the baseline is used
-    /// (logged as a warning).
+    /// `"rae"` (default), `"baseline"` or `"recorded"`. With `"rae"` and no `model`, the
+    /// baseline is used (logged as a warning). `"recorded"` needs `velocities`.
     pub method: Method,
+    /// With `method = "recorded"`: a file of velocities computed elsewhere, one per window
+    /// ([`crate::recorded`]: CSV `t_ns,vx,vy,cov_xx,cov_xy,cov_yy`, HACF frame), used in place
+    /// of the network. `piggyback eval --velocities DIR` sets it per recording.
+    pub velocities: Option<PathBuf>,
     /// ONNX velocity model (input `[batch, 6, 64]` f32, output `[batch, 2]`). Relative paths
     /// are resolved by the caller (the daemon: against the working directory, like every path
     /// of its config).
@@ -123,6 +130,7 @@ impl Default for OdometryConfig {
     fn default() -> Self {
         Self {
             method: Method::Rae,
+            velocities: None,
             model: None,
             ensemble: EnsembleConfig::default(),
             window: WINDOW,
@@ -176,6 +184,25 @@ pub enum OdometryError {
     /// The model could not be loaded.
     #[error("odometry: {0}")]
     Rae(#[from] RaeError),
+    /// `method = "recorded"` without a file.
+    #[error(
+        "odometry config: method = \"recorded\" needs velocities = \"FILE\" (a velocity file: CSV t_ns,vx,vy,cov_xx,cov_xy,cov_yy)"
+    )]
+    NoVelocities,
+    /// A velocity file with another method.
+    #[error(
+        "odometry config: velocities = {path:?} is read only with method = \"recorded\" (method is \"{}\"): set method = \"recorded\" or remove velocities",
+        method.as_str()
+    )]
+    VelocitiesUnused {
+        /// The file.
+        path: PathBuf,
+        /// The method set.
+        method: Method,
+    },
+    /// The velocity file could not be used.
+    #[error("odometry: {0}")]
+    Recorded(#[from] crate::recorded::RecordedError),
     /// Kalman config or a filter failure.
     #[error("odometry: {0}")]
     Kalman(#[from] KalmanError),
@@ -241,6 +268,16 @@ impl OdometryConfig {
         if let Some((field, value, expected)) = self.mount.invalid() {
             return Err(OdometryError::Number { field, value, expected });
         }
+        match (self.method, &self.velocities) {
+            (Method::Recorded, None) => return Err(OdometryError::NoVelocities),
+            (Method::Rae | Method::Baseline, Some(path)) => {
+                return Err(OdometryError::VelocitiesUnused {
+                    path: path.clone(),
+                    method: self.method,
+                });
+            }
+            _ => {}
+        }
         Preprocessor::new(self.preprocess.clone()).map_err(OdometryError::Preprocess)?;
         self.ensemble.angles()?;
         self.kalman.validate()?;
@@ -255,6 +292,9 @@ impl OdometryConfig {
 
     /// The method actually used: the baseline when `method = "rae"` but no model is set.
     pub fn effective_method(&self) -> Method {
-        if self.model.is_none() { Method::Baseline } else { self.method }
+        match self.method {
+            Method::Rae if self.model.is_none() => Method::Baseline,
+            m => m,
+        }
     }
 }

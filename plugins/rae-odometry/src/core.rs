@@ -132,6 +132,7 @@ pub struct Timings {
 enum Source {
     Rae(Box<Rae>),
     Baseline,
+    Recorded(Box<crate::recorded::RecordedVelocities>),
 }
 
 /// Sample intervals the rate check measures at least (besides a second of samples).
@@ -190,8 +191,13 @@ impl OdometryCore {
     /// Validates `config`, loads the model (if any) once.
     pub fn new(config: OdometryConfig) -> Result<Self, OdometryError> {
         config.validate()?;
-        let source = match (config.effective_method(), &config.model) {
-            (Method::Rae, Some(path)) => Source::Rae(Box::new(Rae::load(path, &config.ensemble)?)),
+        let source = match (config.effective_method(), &config.model, &config.velocities) {
+            (Method::Recorded, _, Some(path)) => {
+                Source::Recorded(Box::new(crate::recorded::RecordedVelocities::load(path)?))
+            }
+            (Method::Rae, Some(path), _) => {
+                Source::Rae(Box::new(Rae::load(path, &config.ensemble)?))
+            }
             _ => {
                 if config.method == Method::Rae {
                     tracing::warn!(
@@ -264,14 +270,15 @@ impl OdometryCore {
         match self.source {
             Source::Rae(_) => Method::Rae,
             Source::Baseline => Method::Baseline,
+            Source::Recorded(_) => Method::Recorded,
         }
     }
 
-    /// Ensemble size (0 for the baseline).
+    /// Ensemble size (0 for the baseline and recorded velocities).
     pub fn k(&self) -> usize {
         match &self.source {
             Source::Rae(r) => r.k(),
-            Source::Baseline => 0,
+            Source::Baseline | Source::Recorded(_) => 0,
         }
     }
 
@@ -500,6 +507,11 @@ impl OdometryCore {
                 Some((out.velocity, out.covariance))
             }
             Source::Rae(_) => None,
+            // the file's velocity and covariance, the ensemble's floor added as to the
+            // network's spread (crate::recorded)
+            Source::Recorded(r) => r.at(h.t_ns).map(|(v, c)| {
+                (v, c + Matrix2::identity() * self.config.ensemble.floor_mps.powi(2))
+            }),
         };
         if let Some(t) = started {
             self.timings.velocity += t.elapsed();

@@ -91,6 +91,11 @@ pub struct ManifestRun {
     pub targets: String,
     /// `<stem>.yaw.f32`: N f32.
     pub yaw: String,
+    /// `<stem>.t_end_ns.u64`: N little-endian u64, each window's newest sample time, ns (what
+    /// a velocity file for `method = "recorded"` is keyed by, [`crate::recorded`]). Absent in
+    /// data sets exported before it was written.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub t_end_ns: Option<String>,
 }
 
 /// `DIR/manifest.json`.
@@ -329,11 +334,18 @@ pub fn windows_of(path: &Path, config: &ExportConfig) -> Result<RunWindows, Data
 }
 
 fn write_f32(path: &Path, data: &[f32]) -> Result<(), DatasetError> {
+    write_le(path, data.iter().map(|v| v.to_le_bytes()))
+}
+
+fn write_le<const N: usize>(
+    path: &Path,
+    data: impl Iterator<Item = [u8; N]>,
+) -> Result<(), DatasetError> {
     let io = |source| DatasetError::Io { path: path.to_path_buf(), action: "write", source };
     let f = std::fs::File::create(path).map_err(io)?;
     let mut w = std::io::BufWriter::new(f);
     for v in data {
-        w.write_all(&v.to_le_bytes()).map_err(io)?;
+        w.write_all(&v).map_err(io)?;
     }
     w.flush().map_err(io)
 }
@@ -389,10 +401,14 @@ pub fn export(
             inputs: format!("{stem}.inputs.f32"),
             targets: format!("{stem}.targets.f32"),
             yaw: format!("{stem}.yaw.f32"),
+            t_end_ns: Some(format!("{stem}.t_end_ns.u64")),
         };
         write_f32(&out_dir.join(&run.inputs), &w.inputs)?;
         write_f32(&out_dir.join(&run.targets), &w.targets)?;
         write_f32(&out_dir.join(&run.yaw), &w.yaw)?;
+        if let Some(t) = &run.t_end_ns {
+            write_le(&out_dir.join(t), w.t_end_ns.iter().map(|t| t.to_le_bytes()))?;
+        }
         manifest.runs.push(run);
     }
     progress(runs.len(), runs.len());

@@ -45,6 +45,7 @@ pub mod kalman;
 pub mod mount;
 pub mod network;
 pub mod rae;
+pub mod recorded;
 pub mod replay;
 pub mod stage;
 pub mod window;

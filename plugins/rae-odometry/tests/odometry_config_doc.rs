@@ -18,3 +18,18 @@ fn readme_odometry_config_is_the_default() {
     let e = OdometryConfig::from_toml(&bad).unwrap_err().to_string();
     assert!(e.contains('K'), "{e}");
 }
+
+#[test]
+fn recorded_velocities_need_their_method_and_their_file() {
+    let parse = |text: &str| OdometryConfig::from_toml(&toml::from_str(text).unwrap()).unwrap();
+    let e = parse("method = \"recorded\"\n").validate().unwrap_err().to_string();
+    assert!(e.contains("method = \"recorded\" needs velocities = \"FILE\""), "{e}");
+    let e = parse("velocities = \"v.csv\"\n").validate().unwrap_err().to_string();
+    assert!(e.contains("is read only with method = \"recorded\" (method is \"rae\")"), "{e}");
+    let c = parse("method = \"recorded\"\nvelocities = \"v.csv\"\n");
+    c.validate().unwrap();
+    assert_eq!(c.effective_method(), piggyback_rae_odometry::config::Method::Recorded);
+    // the file is read when the stage is built: a missing one is named
+    let e = piggyback_rae_odometry::core::OdometryCore::new(c).unwrap_err().to_string();
+    assert!(e.contains("v.csv: cannot read the velocity file"), "{e}");
+}

@@ -50,6 +50,10 @@ pub struct EvalMethod {
     /// With the rectilinear-store heading prior (`heading_prior.enabled`).
     #[serde(default)]
     pub heading_prior: bool,
+    /// `method = "recorded"`: the folder of velocity files, one per recording
+    /// (`<recording stem>.velocities.csv`, `piggyback_rae_odometry::recorded`).
+    #[serde(default)]
+    pub velocities: Option<PathBuf>,
 }
 
 /// A loop-closed row: the odometry of its [`EvalMethod`], refined at the dock.
@@ -105,6 +109,7 @@ impl EvalMethod {
             model: Some(model),
             closures: Vec::new(),
             heading_prior: false,
+            velocities: None,
         }
     }
 
@@ -121,7 +126,31 @@ impl EvalMethod {
             model: Some(model),
             closures: Vec::new(),
             heading_prior: false,
+            velocities: None,
         }
+    }
+
+    /// A row of velocities computed elsewhere (RIO's test-time training, a model in Python):
+    /// each recording's `<stem>.velocities.csv` in `dir` in place of the network, through the
+    /// same filter and metric. Labelled after the folder: `Velocities: <folder name>`.
+    pub fn recorded(dir: PathBuf) -> Self {
+        let name = dir
+            .file_name()
+            .map_or_else(|| dir.display().to_string(), |n| n.to_string_lossy().into_owned());
+        EvalMethod {
+            label: format!("Velocities: {name}"),
+            method: Method::Recorded,
+            k: 0,
+            model: None,
+            closures: Vec::new(),
+            heading_prior: false,
+            velocities: Some(dir),
+        }
+    }
+
+    /// The velocity file of `recording` for a [`Self::recorded`] row.
+    pub fn velocity_file(&self, recording: &Path) -> Option<PathBuf> {
+        self.velocities.as_ref().map(|d| d.join(format!("{}.velocities.csv", run_id(recording))))
     }
 
     /// The same row with the rectilinear-store heading prior on.
@@ -186,6 +215,7 @@ pub fn paper_methods() -> Vec<EvalMethod> {
         model: None,
         closures: Vec::new(),
         heading_prior: false,
+        velocities: None,
     };
     vec![
         m("Baseline (constant speed, gyro heading)", Method::Baseline, 0),
@@ -444,6 +474,10 @@ pub(crate) fn row_config(
     if m.model.is_some() {
         c.model.clone_from(&m.model);
     }
+    if m.method == Method::Recorded {
+        // the file is per recording ([`recording_config`]); the stage is checked with the first
+        c.velocities.clone_from(&m.velocities);
+    }
     if m.method == Method::Rae {
         if c.model.is_none() {
             return Err(EvalRunError::NoModel { label: m.label.clone() });
@@ -461,10 +495,24 @@ pub(crate) fn checked_config(
     m: &EvalMethod,
 ) -> Result<OdometryConfig, EvalRunError> {
     row_config(base, m).and_then(|c| {
+        if m.method == Method::Recorded {
+            // checked per recording, before the first is run (eval_runs)
+            return Ok(c);
+        }
         OdometryStage::new(c.clone())
             .map(|_| c)
             .map_err(|source| EvalRunError::Config { label: m.label.clone(), source })
     })
+}
+
+/// The row's config for one recording: a [`EvalMethod::recorded`] row reads that recording's
+/// velocity file; every other row's is `c` as it is.
+fn recording_config(c: &OdometryConfig, m: &EvalMethod, recording: &Path) -> OdometryConfig {
+    let mut c = c.clone();
+    if let Some(file) = m.velocity_file(recording) {
+        c.velocities = Some(file);
+    }
+    c
 }
 
 fn run_id(path: &Path) -> String {
@@ -591,6 +639,17 @@ pub fn eval_runs(
         }
     }
     let methods = kept.as_slice();
+    // A recorded row's files were asked for by name: a missing or bad one is fatal, and found
+    // before the first recording is run.
+    for (m, c) in methods.iter().zip(&configs) {
+        if m.method != Method::Recorded {
+            continue;
+        }
+        for path in recordings {
+            OdometryStage::new(recording_config(c, m, path))
+                .map_err(|source| EvalRunError::Config { label: m.label.clone(), source })?;
+        }
+    }
     let mut runs = Vec::new();
     // Per row (open, then its closures, method by method): metrics per recording.
     let labels: Vec<String> = methods
@@ -625,6 +684,7 @@ pub fn eval_runs(
         let mut row = 0;
         let mut crow = 0;
         for (m, c) in methods.iter().zip(&configs) {
+            let c = &recording_config(c, m, path);
             let scored = run_method(path, c, &m.closures, segmentation).map_err(|source| {
                 EvalRunError::Odometry {
                     path: path.clone(),

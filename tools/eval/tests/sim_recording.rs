@@ -36,6 +36,7 @@ fn baseline_replay_eval_and_export_on_a_simulator_recording() {
         model: None,
         closures: Vec::new(),
         heading_prior: false,
+        velocities: None,
     }];
     let report = eval_runs(
         std::slice::from_ref(&rec),
