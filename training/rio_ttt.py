@@ -1,20 +1,25 @@
-"""RIO's adaptive test-time training (Cao et al., CVPR 2022), measured on windows.
+"""RIO's adaptive test-time training (Cao et al., CVPR 2022), on windows and on trajectories.
 
     python training/rio_ttt.py --checkpoint OUT/best.pt --data DIR [--split test] [--k 5]
-        [--steps 3] [--lr 1e-4] [--batch 32] [--quantile 0.9] [--json FILE]
+        [--steps 3] [--lr 1e-4] [--batch 32] [--quantile 0.9] [--json FILE] [--velocities VEL]
 
 At run time RIO runs each batch of windows K times, turned by K angles about z, turns each
-answer back and takes the mean (as the RAE stage does); the spread of the K answers says how
-familiar the input is. When a batch's spread is above a threshold (its `--quantile` on the
+answer back and takes the mean (the RAE stage takes the per-axis median); the spread of the K
+answers says how familiar the input is. When a batch's spread is above a threshold (its `--quantile` on the
 validation windows), a few Adam steps on the rotation-consistency loss — the spread itself,
 which needs no label — adapt the network before it answers; when a batch is familiar again,
 the network is reset to its trained weights. GroupNorm (`train.py --norm group`) is what makes
 this safe: no batch statistics drift while it adapts.
 
-The product cannot do this: tract has no gradients, so the Rust stage runs RIO without it
-(`piggyback eval --rio-model`, rows RIO (K=3), RIO (K=5)). This measures what the adaptation
-changes where it can be measured without the stage: the velocity RMSE of each held-out run's
-windows, in time order, with and without it.
+The stage cannot do this: tract has no gradients, so `piggyback eval --rio-model` runs RIO
+without it (rows RIO (K=3), RIO (K=5)). This measures the velocity RMSE of each held-out run's
+windows, in time order, with and without the adaptation. With `--velocities VEL` it also
+writes each run's velocities, the adapted ensemble's to VEL/ttt and the plain one's to
+VEL/plain, as the velocity files of `method = "recorded"`
+(plugins/rae-odometry/src/recorded.rs): `piggyback eval --velocities VEL/ttt` then scores
+them through the stage's own filter, by the same metric as every other row. That needs
+windows exported with their times (any current `piggyback dataset export`; `--stride 5`, the
+stage's, gives every emission a window within two samples).
 """
 
 from __future__ import annotations
@@ -175,7 +180,7 @@ def measure(ck: dict, manifest, split: str, k: int, steps: int, lr: float, batch
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description="RIO's adaptive test-time training on windows.")
+    ap = argparse.ArgumentParser(description="RIO's adaptive test-time training on held-out windows.")
     ap.add_argument("--checkpoint", required=True, help="best.pt of a HACF training run")
     ap.add_argument("--data", required=True, help="the window data set (manifest.json)")
     ap.add_argument("--split", default="test", help="the runs measured (the threshold: 'val')")

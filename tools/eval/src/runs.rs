@@ -117,7 +117,8 @@ impl EvalMethod {
     /// rotation-equivariance loss (`training/train.py --equivariance-weight`), run as the RAE
     /// stage runs an ensemble — the window rotated `k` times, each answer rotated back, the
     /// mean. RIO's adaptive test-time training needs gradients, which tract has not: this row
-    /// is RIO without it (`training/rio_ttt.py` measures that part on windows).
+    /// is RIO without it (with it: `training/rio_ttt.py --velocities` and a
+    /// [`Self::recorded`] row).
     pub fn rio(model: PathBuf, k: usize) -> Self {
         EvalMethod {
             label: format!("RIO (K={k})"),
@@ -474,10 +475,8 @@ pub(crate) fn row_config(
     if m.model.is_some() {
         c.model.clone_from(&m.model);
     }
-    if m.method == Method::Recorded {
-        // the file is per recording ([`recording_config`]); the stage is checked with the first
-        c.velocities.clone_from(&m.velocities);
-    }
+    // a recorded row's file is per recording ([`recording_config`]); no other row reads one
+    c.velocities = None;
     if m.method == Method::Rae {
         if c.model.is_none() {
             return Err(EvalRunError::NoModel { label: m.label.clone() });
