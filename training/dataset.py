@@ -268,6 +268,19 @@ def load_times(manifest: Manifest, run: Run) -> np.ndarray:
     return np.fromfile(os.path.join(manifest.root, run.t_end_ns), dtype="<u8").reshape(run.windows)
 
 
+VELOCITY_HEADER = "t_ns,vx,vy,cov_xx,cov_xy,cov_yy"
+
+
+def write_velocities(path: str, t_ns: np.ndarray, velocity: np.ndarray, covariance: np.ndarray) -> None:
+    """A velocity file of `method = "recorded"` (plugins/rae-odometry/src/recorded.rs): per
+    window its time (ns), its velocity [N,2] in the window's HACF frame (m/s) and covariance
+    [N,2,2] ((m/s)²; the stage adds its floor), in time order."""
+    with open(path, "w", encoding="utf-8") as f:
+        f.write(VELOCITY_HEADER + "\n")
+        for t, v, c in zip(np.asarray(t_ns).tolist(), np.asarray(velocity, np.float64), np.asarray(covariance, np.float64)):
+            f.write(f"{t},{v[0]:.9g},{v[1]:.9g},{c[0, 0]:.9g},{c[0, 1]:.9g},{c[1, 1]:.9g}\n")
+
+
 def rotate_xy(x: np.ndarray, y: np.ndarray, angle: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Rotate windows [N,6,T] (acc xy, gyr xy) and velocities [N,2] by +angle [N] about z."""
     c = np.cos(angle).astype(np.float32)

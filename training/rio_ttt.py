@@ -38,6 +38,7 @@ import torch  # noqa: E402
 from torch import nn  # noqa: E402
 
 from common import TrainingError, load_checkpoint, model_from_checkpoint, set_threads  # noqa: E402
+import dataset  # noqa: E402
 from dataset import DatasetError, load_manifest, load_run, load_times  # noqa: E402
 from train import rotate_batch, rotate_vectors  # noqa: E402
 
@@ -125,21 +126,13 @@ def run_windows(ttt: AdaptiveTTT | None, model: nn.Module, x: torch.Tensor, k: i
     return torch.cat(members, dim=1), adapted / n
 
 
-VELOCITY_HEADER = "t_ns,vx,vy,cov_xx,cov_xy,cov_yy"
-
-
 def write_velocities(path: str, t_ns: np.ndarray, members: torch.Tensor) -> None:
-    """A velocity file for `method = "recorded"` (plugins/rae-odometry/src/recorded.rs): per
-    window its time, the K answers' mean (RIO's combination) and their spread covariance
-    (the RAE stage's, n − 1; the stage adds its floor)."""
+    """A velocity file of the K answers [K, N, 2]: their mean (RIO's combination) and their
+    spread covariance (the RAE stage's, n − 1)."""
     m = members.detach().double().numpy()
     mean = m.mean(axis=0)
     d = m - mean
-    cov = np.einsum("kni,knj->nij", d, d) / max(m.shape[0] - 1, 1)
-    with open(path, "w", encoding="utf-8") as f:
-        f.write(VELOCITY_HEADER + "\n")
-        for t, v, c in zip(t_ns.tolist(), mean, cov):
-            f.write(f"{t},{v[0]:.9g},{v[1]:.9g},{c[0, 0]:.9g},{c[0, 1]:.9g},{c[1, 1]:.9g}\n")
+    dataset.write_velocities(path, t_ns, mean, np.einsum("kni,knj->nij", d, d) / max(m.shape[0] - 1, 1))
 
 
 def measure(ck: dict, manifest, split: str, k: int, steps: int, lr: float, batch: int,

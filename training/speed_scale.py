@@ -16,6 +16,10 @@ median of |Δv̂| / |Δv_acc| estimates the speed scale (`median`). The second e
 favour the accelerometer's noise, and fits the slope of Δv̂ on Δv_acc by Deming regression,
 with noise on both sides.
 
+With `--velocities DIR` it also writes each run's velocities as the network gives them and
+divided by each estimate, as the velocity files of `method = "recorded"`, so that `piggyback
+eval --velocities DIR/deming` scores the correction on the trajectories.
+
 Two checks say whether that estimate can be used:
 
 - **the estimate of a perfect network**: the same estimator with the truth's velocities in place
@@ -46,7 +50,7 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 import numpy as np  # noqa: E402
 
-from dataset import DatasetError, load_manifest, load_run, rotate_xy  # noqa: E402
+from dataset import DatasetError, load_manifest, load_run, load_times, rotate_xy, write_velocities  # noqa: E402
 
 # VQF's rest rule with the stage's thresholds (plugins/rae-odometry/src/orientation.rs).
 REST_GYR_RAD_S = math.radians(0.5)
@@ -203,27 +207,45 @@ def measure_run(x: np.ndarray, y: np.ndarray, pred: np.ndarray, fs: float, max_l
     return row
 
 
-def predict(model: str, x: np.ndarray, k: int, yaw: np.ndarray | None = None) -> np.ndarray:
-    """The model's velocities [N,2] in the HACF, averaged over K turned copies as the RAE stage
-    does. With `yaw` the model is a heading-frame one: each window is turned by −yaw first
+def members(model: str, x: np.ndarray, k: int, yaw: np.ndarray | None = None) -> np.ndarray:
+    """The model's K answers [K,N,2] in the HACF, each for the window turned by 2πi/K and
+    turned back (the RAE stage's ensemble; it takes their per-axis median, this file their
+    mean). With `yaw` the model is a heading-frame one: each window is turned by −yaw first
     (`dataset.to_frame`) and its answer back by +yaw."""
     if yaw is not None:
         turned, _ = rotate_xy(x, np.zeros((x.shape[0], 2), np.float32), -yaw.astype(np.float64))
-        p = predict(model, turned, k)
+        m = members(model, turned, k)
         c, sn = np.cos(yaw), np.sin(yaw)
-        return np.stack([c * p[:, 0] - sn * p[:, 1], sn * p[:, 0] + c * p[:, 1]], axis=1)
+        return np.stack([c * m[..., 0] - sn * m[..., 1], sn * m[..., 0] + c * m[..., 1]], axis=-1)
     import onnxruntime as ort
 
     sess = ort.InferenceSession(model, providers=["CPUExecutionProvider"])
     name = sess.get_inputs()[0].name
-    out = np.zeros((x.shape[0], 2))
+    out = np.zeros((k, x.shape[0], 2))
     for i in range(k):
         theta = np.full(x.shape[0], 2 * math.pi * i / k)
         xr, _ = rotate_xy(x, np.zeros((x.shape[0], 2), np.float32), theta)
         p = np.concatenate([sess.run(None, {name: xr[b:b + 512]})[0] for b in range(0, len(xr), 512)])
         c, sn = math.cos(theta[0]), math.sin(theta[0])
-        out += np.stack([c * p[:, 0] + sn * p[:, 1], -sn * p[:, 0] + c * p[:, 1]], axis=1) / k
+        out[i] = np.stack([c * p[:, 0] + sn * p[:, 1], -sn * p[:, 0] + c * p[:, 1]], axis=1)
     return out
+
+
+def spread(m: np.ndarray) -> np.ndarray:
+    """The answers' covariance [N,2,2] (n − 1, as the RAE stage; zero for one answer)."""
+    d = m - m.mean(axis=0)
+    return np.einsum("kni,knj->nij", d, d) / max(m.shape[0] - 1, 1)
+
+
+def write_corrected(out: str, name: str, t_ns: np.ndarray, m: np.ndarray, row: dict) -> None:
+    """The run's velocity files (`method = "recorded"`): as the network gives them
+    (`out/as-is`) and divided by each estimator's estimate (`out/<estimator>`; as is where it
+    has none)."""
+    v, c = m.mean(axis=0), spread(m)
+    for sub, e in (("as-is", 1.0), *((k, row[k]["estimate"]) for k in ESTIMATORS)):
+        e = e if math.isfinite(e) and e > 0 else 1.0
+        os.makedirs(os.path.join(out, sub), exist_ok=True)
+        write_velocities(os.path.join(out, sub, f"{name}.velocities.csv"), t_ns, v / e, c / e**2)
 
 
 def summarize(rows: list[dict]) -> dict:
@@ -257,6 +279,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--gyr-max-deg", type=float, default=2.0, help="|ω_z| bound of a window without rotation, °/s")
     ap.add_argument("--min-dv", type=float, default=0.1, help="smallest accelerometer velocity change, m/s")
     ap.add_argument("--json", help="write the figures here")
+    ap.add_argument("--velocities", metavar="DIR",
+                    help="also write each run's velocity files, as is and divided by each estimate "
+                         "(DIR/as-is, DIR/median, DIR/deming), for `piggyback eval --velocities`")
     a = ap.parse_args(argv)
     try:
         m = load_manifest(a.data)
@@ -267,8 +292,11 @@ def main(argv: list[str] | None = None) -> int:
         for run in runs:
             x, y, yaw = load_run(m, run)
             try:
-                pred = predict(a.model, x, a.k, yaw if a.frame == "heading" else None)
-                row = measure_run(x, y, pred, m.sample_rate_hz, a.max_lag, math.radians(a.gyr_max_deg), a.min_dv)
+                answers = members(a.model, x, a.k, yaw if a.frame == "heading" else None)
+                row = measure_run(x, y, answers.mean(axis=0), m.sample_rate_hz, a.max_lag,
+                                  math.radians(a.gyr_max_deg), a.min_dv)
+                if a.velocities:
+                    write_corrected(a.velocities, run.name, load_times(m, run), answers, row)
             except DatasetError as e:
                 raise DatasetError(f"{os.path.join(m.root, run.inputs)}: run {run.name!r}: {e}") from None
             rows.append({"run": run.name, **row})

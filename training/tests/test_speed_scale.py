@@ -151,3 +151,25 @@ def test_a_split_that_is_not_there_is_named(tmp_path, capsys):
                                                  "targets": y, "yaw": np.zeros(len(x))}])
     assert speed_scale.main(["--data", root, "--model", "m.onnx"]) == 2
     assert "no run of split 'test'" in capsys.readouterr().err
+
+
+def test_the_velocity_files_are_as_is_and_divided_by_each_estimate(tmp_path):
+    rng = np.random.default_rng(7)
+    answers = rng.normal(0.0, 0.2, (3, 5, 2))
+    t = 1_000_000_000 + 100_000_000 * np.arange(5, dtype=np.uint64)
+    row = {"median": {"estimate": 0.5}, "deming": {"estimate": float("nan")}}
+    speed_scale.write_corrected(str(tmp_path), "r0", t, answers, row)
+
+    def read(sub):
+        lines = open(tmp_path / sub / "r0.velocities.csv").read().splitlines()
+        assert lines[0] == "t_ns,vx,vy,cov_xx,cov_xy,cov_yy" and len(lines) == 6
+        return np.array([[float(v) for v in line.split(",")] for line in lines[1:]])
+
+    as_is, halved, unchanged = read("as-is"), read("median"), read("deming")
+    assert as_is[:, 0].astype(np.uint64).tolist() == t.tolist()
+    np.testing.assert_allclose(as_is[:, 1:3], answers.mean(axis=0), rtol=1e-8)
+    np.testing.assert_allclose(as_is[:, 3], np.var(answers[..., 0], axis=0, ddof=1), rtol=1e-8)
+    np.testing.assert_allclose(halved[:, 1:3], 2 * as_is[:, 1:3], rtol=1e-8)
+    np.testing.assert_allclose(halved[:, 3:], 4 * as_is[:, 3:], rtol=1e-8)
+    # no estimate: the velocities as they are
+    np.testing.assert_array_equal(unchanged, as_is)
