@@ -271,6 +271,13 @@ def load_times(manifest: Manifest, run: Run) -> np.ndarray:
 VELOCITY_HEADER = "t_ns,vx,vy,cov_xx,cov_xy,cov_yy"
 
 
+def spread_covariance(members: np.ndarray) -> np.ndarray:
+    """The covariance [N,2,2] of K answers [K,N,2] per window, over n − 1 as the RAE stage's
+    (`rae::spread_covariance`, without its floor); zero for one answer."""
+    d = members - members.mean(axis=0)
+    return np.einsum("kni,knj->nij", d, d) / max(members.shape[0] - 1, 1)
+
+
 def write_velocities(path: str, t_ns: np.ndarray, velocity: np.ndarray, covariance: np.ndarray) -> None:
     """A velocity file of `method = "recorded"` (plugins/rae-odometry/src/recorded.rs): per
     window its time (ns), its velocity [N,2] in the window's HACF frame (m/s) and covariance

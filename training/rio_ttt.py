@@ -5,10 +5,10 @@
 
 At run time RIO runs each batch of windows K times, turned by K angles about z, turns each
 answer back and takes the mean (the RAE stage takes the per-axis median); the spread of the K
-answers says how familiar the input is. When a batch's spread is above a threshold (its `--quantile` on the
-validation windows), a few Adam steps on the rotation-consistency loss — the spread itself,
-which needs no label — adapt the network before it answers; when a batch is familiar again,
-the network is reset to its trained weights. GroupNorm (`train.py --norm group`) is what makes
+answers says how familiar the input is. When a batch's spread is above a threshold (its
+`--quantile` on the validation windows), a few Adam steps on the rotation-consistency loss —
+the spread itself, which needs no label — adapt the network before it answers; when a batch
+is familiar again, the network is reset to its trained weights. GroupNorm (`train.py --norm group`) is what makes
 this safe: no batch statistics drift while it adapts.
 
 The stage cannot do this: tract has no gradients, so `piggyback eval --rio-model` runs RIO
@@ -130,9 +130,7 @@ def write_velocities(path: str, t_ns: np.ndarray, members: torch.Tensor) -> None
     """A velocity file of the K answers [K, N, 2]: their mean (RIO's combination) and their
     spread covariance (the RAE stage's, n − 1)."""
     m = members.detach().double().numpy()
-    mean = m.mean(axis=0)
-    d = m - mean
-    dataset.write_velocities(path, t_ns, mean, np.einsum("kni,knj->nij", d, d) / max(m.shape[0] - 1, 1))
+    dataset.write_velocities(path, t_ns, m.mean(axis=0), dataset.spread_covariance(m))
 
 
 def measure(ck: dict, manifest, split: str, k: int, steps: int, lr: float, batch: int,

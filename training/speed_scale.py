@@ -50,7 +50,8 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 import numpy as np  # noqa: E402
 
-from dataset import DatasetError, load_manifest, load_run, load_times, rotate_xy, write_velocities  # noqa: E402
+from dataset import (  # noqa: E402
+    DatasetError, load_manifest, load_run, load_times, rotate_xy, spread_covariance, write_velocities)
 
 # VQF's rest rule with the stage's thresholds (plugins/rae-odometry/src/orientation.rs).
 REST_GYR_RAD_S = math.radians(0.5)
@@ -231,17 +232,11 @@ def members(model: str, x: np.ndarray, k: int, yaw: np.ndarray | None = None) ->
     return out
 
 
-def spread(m: np.ndarray) -> np.ndarray:
-    """The answers' covariance [N,2,2] (n − 1, as the RAE stage; zero for one answer)."""
-    d = m - m.mean(axis=0)
-    return np.einsum("kni,knj->nij", d, d) / max(m.shape[0] - 1, 1)
-
-
 def write_corrected(out: str, name: str, t_ns: np.ndarray, m: np.ndarray, row: dict) -> None:
     """The run's velocity files (`method = "recorded"`): as the network gives them
     (`out/as-is`) and divided by each estimator's estimate (`out/<estimator>`; as is where it
     has none)."""
-    v, c = m.mean(axis=0), spread(m)
+    v, c = m.mean(axis=0), spread_covariance(m)
     for sub, e in (("as-is", 1.0), *((k, row[k]["estimate"]) for k in ESTIMATORS)):
         e = e if math.isfinite(e) and e > 0 else 1.0
         os.makedirs(os.path.join(out, sub), exist_ok=True)
