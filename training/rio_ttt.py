@@ -8,8 +8,8 @@ answer back and takes the mean (the RAE stage takes the per-axis median); the sp
 answers says how familiar the input is. When a batch's spread is above a threshold (its
 `--quantile` on the validation windows), a few Adam steps on the rotation-consistency loss —
 the spread itself, which needs no label — adapt the network before it answers; when a batch
-is familiar again, the network is reset to its trained weights. GroupNorm (`train.py --norm group`) is what makes
-this safe: no batch statistics drift while it adapts.
+is familiar again, the network is reset to its trained weights. GroupNorm (`train.py --norm
+group`) is what makes this safe: no batch statistics drift while it adapts.
 
 The stage cannot do this: tract has no gradients, so `piggyback eval --rio-model` runs RIO
 without it (rows RIO (K=3), RIO (K=5)). This measures the velocity RMSE of each held-out run's
