@@ -86,8 +86,8 @@ fn export_writes_the_documented_format() {
     assert_eq!(json["frame"], "hacf");
     assert_eq!(json["sample_rate_hz"], 50.0);
     let keys: Vec<&str> = json["runs"][0].as_object().unwrap().keys().map(String::as_str).collect();
-    assert_eq!(keys.len(), 7, "{keys:?}");
-    for k in ["name", "source", "split", "windows", "inputs", "targets", "yaw"] {
+    assert_eq!(keys.len(), 8, "{keys:?}");
+    for k in ["name", "source", "split", "windows", "inputs", "targets", "yaw", "t_end_ns"] {
         assert!(keys.contains(&k), "{k}");
     }
     assert_eq!(json["runs"][0]["split"], "val");
@@ -101,7 +101,19 @@ fn export_writes_the_documented_format() {
         assert_eq!(f32s(&out.join(&run.inputs)).len(), n * 6 * 64);
         assert_eq!(f32s(&out.join(&run.targets)).len(), n * 2);
         assert_eq!(f32s(&out.join(&run.yaw)).len(), n);
+        let times: Vec<u64> = std::fs::read(out.join(run.t_end_ns.as_ref().unwrap()))
+            .unwrap()
+            .chunks(8)
+            .map(|b| u64::from_le_bytes(b.try_into().unwrap()))
+            .collect();
+        assert_eq!(times.len(), n);
+        assert!(times.windows(2).all(|w| w[1] > w[0]));
     }
+    // each window's time is its newest sample's, as the export computed it
+    let times = std::fs::read(out.join("a.t_end_ns.u64")).unwrap();
+    let expected = windows_of(&a, &cfg).unwrap().t_end_ns;
+    assert_eq!(times.len(), 8 * expected.len());
+    assert!(times.chunks(8).map(|b| u64::from_le_bytes(b.try_into().unwrap())).eq(expected));
 
     // inputs are exactly the stage's windows: the same Preprocessor and WindowBuffer
     let inputs = f32s(&out.join("a.inputs.f32"));
