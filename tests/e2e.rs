@@ -1139,6 +1139,32 @@ fn velocities_computed_elsewhere_are_scored_by_the_same_filter() {
     // the truth's velocities still carry VQF's heading drift and the window's lag
     assert!(recorded < 0.5 * network && recorded > 0.0, "truth {recorded} m, network {network} m");
 
+    // a file made for another time: every step predict-only, and the run's log says so
+    let elsewhere = dir.path().join("elsewhere");
+    std::fs::create_dir_all(&elsewhere).unwrap();
+    let shifted: String = std::fs::read_to_string(truth.join("demo.velocities.csv"))
+        .unwrap()
+        .lines()
+        .enumerate()
+        .map(|(i, l)| match l.split_once(',') {
+            Some((t, rest)) if i > 0 => {
+                format!("{},{rest}\n", t.parse::<u64>().unwrap() + 3_600_000_000_000)
+            }
+            _ => format!("{l}\n"),
+        })
+        .collect();
+    std::fs::write(elsewhere.join("demo.velocities.csv"), shifted).unwrap();
+    let o = Command::new(BIN)
+        .args(["eval", "data/demo.mcap", "--no-loop-closure", "--grid", "1.0"])
+        .args(["--row", "Velocities: elsewhere", "--velocities"])
+        .arg(&elsewhere)
+        .current_dir(root())
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("had no line for more than a tenth of the run's poses"), "{err}");
+
     let empty = dir.path().join("empty");
     std::fs::create_dir_all(&empty).unwrap();
     let o = Command::new(BIN)

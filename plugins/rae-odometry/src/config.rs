@@ -46,7 +46,8 @@ pub struct OdometryConfig {
     pub method: Method,
     /// With `method = "recorded"`: a file of velocities computed elsewhere, one per window
     /// ([`crate::recorded`]: CSV `t_ns,vx,vy,cov_xx,cov_xy,cov_yy`, HACF frame), used in place
-    /// of the network. `piggyback eval --velocities DIR` sets it per recording.
+    /// of the network; a relative path is resolved as `model`'s. `piggyback eval --velocities
+    /// DIR` sets it per recording.
     pub velocities: Option<PathBuf>,
     /// ONNX velocity model (input `[batch, 6, 64]` f32, output `[batch, 2]`). Relative paths
     /// are resolved by the caller (the daemon: against the working directory, like every path

@@ -116,6 +116,9 @@ pub struct Counters {
     pub estimates: u64,
     /// Emissions whose window was unusable (predict-only).
     pub skipped_windows: u64,
+    /// Emissions for which a velocity file (`method = "recorded"`) had no line near their time
+    /// (predict-only, counted in `skipped_windows` too).
+    pub recorded_misses: u64,
 }
 
 /// Time spent per step, summed (only when profiling is on).
@@ -509,9 +512,13 @@ impl OdometryCore {
             Source::Rae(_) => None,
             // the file's velocity and covariance, the ensemble's floor added as to the
             // network's spread (crate::recorded)
-            Source::Recorded(r) => r.at(h.t_ns).map(|(v, c)| {
-                (v, c + Matrix2::identity() * self.config.ensemble.floor_mps.powi(2))
-            }),
+            Source::Recorded(r) => {
+                let line = r.at(h.t_ns);
+                self.counters.recorded_misses += u64::from(line.is_none());
+                line.map(|(v, c)| {
+                    (v, c + Matrix2::identity() * self.config.ensemble.floor_mps.powi(2))
+                })
+            }
         };
         if let Some(t) = started {
             self.timings.velocity += t.elapsed();

@@ -18,28 +18,33 @@ use crate::core::OdometryCore;
 /// `trajectory` at each run end out.
 pub struct OdometryStage {
     core: OdometryCore,
+    /// `recorded_misses` when the last run ended (a run's own are the difference).
+    misses_before_run: u64,
 }
 
 impl OdometryStage {
     /// Builds the stage (loads the model once).
     pub fn new(config: OdometryConfig) -> Result<Self, OdometryError> {
-        Ok(Self { core: OdometryCore::new(config)? })
+        Ok(Self { core: OdometryCore::new(config)?, misses_before_run: 0 })
     }
 
-    /// From the daemon's TOML table; relative `model` paths are resolved against `base_dir`.
+    /// From the daemon's TOML table; relative `model` and `velocities` paths are resolved
+    /// against `base_dir`.
     pub fn from_toml(table: &toml::Table, base_dir: Option<&Path>) -> Result<Self, OdometryError> {
         let mut config = OdometryConfig::from_toml(table)?;
-        if let (Some(base), Some(m)) = (base_dir, config.model.as_mut())
-            && m.is_relative()
-        {
-            *m = base.join(&*m);
+        for path in [config.model.as_mut(), config.velocities.as_mut()].into_iter().flatten() {
+            if let Some(base) = base_dir
+                && path.is_relative()
+            {
+                *path = base.join(&*path);
+            }
         }
         Self::new(config)
     }
 
     /// Wraps an existing core (tests with in-memory models).
     pub fn from_core(core: OdometryCore) -> Self {
-        Self { core }
+        Self { core, misses_before_run: 0 }
     }
 
     /// The core.
@@ -108,6 +113,19 @@ impl Stage for OdometryStage {
                 }
                 let (traj, smoothed) = self.core.finish_run(r.run_id).map_err(to_stage_error)?;
                 let m = self.core.mount_yaw();
+                let total = self.core.counters().recorded_misses;
+                let missed = total - std::mem::replace(&mut self.misses_before_run, total);
+                if self.core.method() == crate::config::Method::Recorded
+                    && missed * 10 > traj.poses.len() as u64
+                {
+                    // a file made for another recording, or for a part of this one
+                    tracing::warn!(
+                        run = r.run_id,
+                        missed,
+                        poses = traj.poses.len(),
+                        "odometry: the velocity file had no line for more than a tenth of the run's poses: those steps were predict-only"
+                    );
+                }
                 tracing::info!(
                     run = r.run_id,
                     end = r.kind.as_str(),
@@ -142,6 +160,10 @@ impl Stage for OdometryStage {
             if let Some(s) = e.sigma_rad {
                 figures.push(("mount_yaw_sigma_deg".into(), s.to_degrees()));
             }
+        }
+        if self.core.method() == crate::config::Method::Recorded {
+            // emissions the velocity file had no line for (predict-only)
+            figures.push(("velocities_missed".into(), self.core.counters().recorded_misses as f64));
         }
         if self.core.config().heading_state() {
             let st = self.core.kalman().state();
