@@ -1180,3 +1180,46 @@ fn velocities_computed_elsewhere_are_scored_by_the_same_filter() {
         "{err}"
     );
 }
+
+/// `dataset export` reads a recording as a daemon source does: a phone's 400 Hz IMU goes
+/// through the resampler onto the stage's 50 Hz (on its 20-ms grid), and gives the windows and
+/// targets of the same draw recorded at 50 Hz.
+#[test]
+fn a_400_hz_phone_is_exported_through_the_resampler() {
+    let dir = tempfile::tempdir().unwrap();
+    let export = |hz: &str| {
+        let rec = dir.path().join(format!("r{hz}.mcap"));
+        let o = Command::new(BIN)
+            .args(["simulate", "--minutes", "1", "--seed", "5", "--fps", "0", "--imu-rate-hz", hz])
+            .arg("-o")
+            .arg(&rec)
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        let out = dir.path().join(format!("w{hz}"));
+        let o = Command::new(BIN)
+            .args(["dataset", "export", "--split", "train", "-o"])
+            .arg(&out)
+            .arg(&rec)
+            .current_dir(root())
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        let read = |name: String| std::fs::read(out.join(name)).unwrap();
+        let times: Vec<u64> = read(format!("r{hz}.t_end_ns.u64"))
+            .chunks(8)
+            .map(|b| u64::from_le_bytes(b.try_into().unwrap()))
+            .collect();
+        let targets: Vec<f32> = read(format!("r{hz}.targets.f32"))
+            .chunks(4)
+            .map(|b| f32::from_le_bytes(b.try_into().unwrap()))
+            .collect();
+        (times, targets)
+    };
+    let (t400, y400) = export("400");
+    let (t50, y50) = export("50");
+    assert!(t400.len() > 200 && t400.len() == t50.len(), "{} vs {}", t400.len(), t50.len());
+    assert!(t400.iter().all(|t| t % 20_000_000 == 0), "the resampler's grid");
+    let worst = y400.iter().zip(&y50).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
+    assert!(worst < 0.03, "targets differ by up to {worst} m/s");
+}

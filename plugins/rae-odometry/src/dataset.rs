@@ -1,8 +1,9 @@
 //! Training-window export: `piggyback dataset export RUNS... -o DIR`.
 //!
 //! Why in Rust: the network must be trained on exactly what the stage feeds it at run time.
-//! So each recording's IMU, read and validated by the SDK's input layer as the daemon reads it
-//! ([`piggyback_sdk::input::read_imu`]), goes through the same [`Preprocessor`] (VQF +
+//! So each recording's IMU, read, validated and resampled onto the stage's rate by the SDK's
+//! input layer as the daemon reads it ([`piggyback_sdk::input::read_imu_at`]: a phone's 100–400
+//! Hz recording is low-passed onto 50 Hz as a live source's is), goes through the same [`Preprocessor`] (VQF +
 //! HACF) and the same [`WindowBuffer`] rules (no window across a rejected sample or a
 //! timestamp gap) as [`crate::stage`]; the Python trainer only reads the arrays written here. The format is
 //! documented in the crate README ("Training windows") and versioned in the manifest.
@@ -35,7 +36,7 @@ use piggyback_proto::names;
 use piggyback_proto::pb;
 use piggyback_proto::split::{Split, seed_split};
 use piggyback_recording::{Reader, RecordingError, read_truth};
-use piggyback_sdk::input::{InputError, read_imu};
+use piggyback_sdk::input::{InputError, read_imu_at};
 use serde::{Deserialize, Serialize};
 
 use crate::hacf::{PreprocessConfig, Preprocessor};
@@ -250,7 +251,9 @@ pub fn split_of(path: &Path, flag: Option<Split>) -> Result<Split, DatasetError>
 
 /// Windows and targets of one recording (see the module docs).
 pub fn windows_of(path: &Path, config: &ExportConfig) -> Result<RunWindows, DatasetError> {
-    let (imu, _) = read_imu(path)?;
+    // through the resampler onto the stage's rate, as every daemon source hands the IMU on
+    // (a 400 Hz phone's recording gives the windows the stage would see of it)
+    let (imu, _) = read_imu_at(path, Some(config.preprocess.orientation.sample_rate_hz))?;
     let truth = read_truth(path)?;
     if truth.is_empty() {
         return Err(DatasetError::NoTruth(path.to_path_buf()));

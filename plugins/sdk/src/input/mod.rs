@@ -386,8 +386,18 @@ fn classify(
 
 /// Every accepted IMU sample of `path`, in order (tools that need the samples, not a pipeline).
 pub fn read_imu(path: &Path) -> Result<(Vec<ImuSample>, InputReport), InputError> {
+    read_imu_at(path, None)
+}
+
+/// [`read_imu`], the samples resampled onto `imu_rate_hz` as every source hands them to the
+/// stages ([`resample`]); `None`: as recorded.
+pub fn read_imu_at(
+    path: &Path,
+    imu_rate_hz: Option<f64>,
+) -> Result<(Vec<ImuSample>, InputReport), InputError> {
     let mut out = Vec::new();
-    let rep = read_inputs(path, &ReadOptions::default(), &mut |_, input, _| {
+    let opts = ReadOptions { imu_rate_hz, ..ReadOptions::default() };
+    let rep = read_inputs(path, &opts, &mut |_, input, _| {
         if let Input::Imu(s) = input {
             out.push(s);
         }
