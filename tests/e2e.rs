@@ -1223,3 +1223,35 @@ fn a_400_hz_phone_is_exported_through_the_resampler() {
     let worst = y400.iter().zip(&y50).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
     assert!(worst < 0.03, "targets differ by up to {worst} m/s");
 }
+
+/// `training/reproduce.sh`'s torch-free steps, tiny: the widened simulator's runs (bounce at
+/// 100 Hz, diagonal aisles at 200 Hz, turned docks and lanes at 400 Hz) are simulated and
+/// exported through the resampler into one window set the trainer reads.
+#[test]
+fn the_training_command_simulates_and_exports_the_widened_runs() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("data");
+    for step in ["simulate", "export"] {
+        let o = Command::new("bash")
+            .arg("training/reproduce.sh")
+            .arg(&data)
+            .env("STEP", step)
+            .env("PIGGYBACK", BIN)
+            .env("PY", "no-python-here")
+            .envs([("TRAIN_RUNS", "2"), ("VAL_RUNS", "1"), ("EVAL_RUNS", "1"), ("WIDE", "1")])
+            .envs([("WIDE_RUNS", "1"), ("RUN_MINUTES", "1"), ("JOBS", "2")])
+            .current_dir(root())
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{step}: {}", String::from_utf8_lossy(&o.stderr));
+    }
+    let manifest: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(data.join("windows/manifest.json")).unwrap())
+            .unwrap();
+    let runs = manifest["runs"].as_array().unwrap();
+    let split = |s: &str| runs.iter().filter(|r| r["split"] == s).count();
+    // 2 lane runs + 2 bounce + 1 diagonal-aisle + 1 turned dock + 1 at 400 Hz; 1 + 4 bounce
+    assert_eq!((split("train"), split("val")), (7, 5), "{manifest}");
+    assert!(runs.iter().all(|r| r["windows"].as_u64().unwrap() > 100), "{manifest}");
+    assert!(std::fs::read_dir(data.join("eval")).unwrap().count() >= 1);
+}
