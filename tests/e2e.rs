@@ -792,6 +792,19 @@ fn eval_mapping_without_models_names_and_skips_the_rows_it_cannot_run() {
     assert!(!out.contains("| RAE-LC"), "{out}");
 }
 
+/// RTE of the first grid of `row` in the `eval --json` report at `json`.
+fn table_rte(json: &std::path::Path, row: &str) -> f64 {
+    let report: serde_json::Value = serde_json::from_slice(&std::fs::read(json).unwrap()).unwrap();
+    report["table"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|r| r["method"] == row)
+        .unwrap_or_else(|| panic!("no row {row}: {report}"))["grids"][0]["rte_m"]
+        .as_f64()
+        .unwrap()
+}
+
 /// Issue 25: `eval --landmarks` adds Table I's row with the products as landmarks of the pose
 /// graph, its captures from the config's capture stage; on the demo (3 minutes, one docked run)
 /// it is measured at RTE@1 m 0.14 m against the pose graph's 0.44 m.
@@ -810,19 +823,8 @@ fn eval_landmarks_adds_the_landmark_row_to_table_i() {
         .output()
         .unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let report: serde_json::Value = serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
-    let rte = |row: &str| {
-        report["table"]
-            .as_array()
-            .unwrap()
-            .iter()
-            .find(|r| r["method"] == row)
-            .unwrap_or_else(|| panic!("no row {row}: {report}"))["grids"][0]["rte_m"]
-            .as_f64()
-            .unwrap()
-    };
-    let graph = rte("Heading-frame network (K=1) + pose graph");
-    let landmarks = rte("Heading-frame network (K=1) + pose graph + landmarks");
+    let graph = table_rte(&json, "Heading-frame network (K=1) + pose graph");
+    let landmarks = table_rte(&json, "Heading-frame network (K=1) + pose graph + landmarks");
     assert!(landmarks < 0.6 * graph, "landmarks {landmarks} m, pose graph {graph} m");
     // --landmarks needs the loop-closed rows
     let o = Command::new(BIN)
@@ -1128,14 +1130,8 @@ fn velocities_computed_elsewhere_are_scored_by_the_same_filter() {
         .output()
         .unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let report: serde_json::Value = serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
-    let rte = |label: &str| {
-        report["table"].as_array().unwrap().iter().find(|r| r["method"] == label).unwrap()["grids"]
-            [0]["rte_m"]
-            .as_f64()
-            .unwrap()
-    };
-    let (network, recorded) = (rte("RAE (K=5)"), rte("Velocities: truth"));
+    let (network, recorded) =
+        (table_rte(&json, "RAE (K=5)"), table_rte(&json, "Velocities: truth"));
     // the truth's velocities still carry VQF's heading drift and the window's lag
     assert!(recorded < 0.5 * network && recorded > 0.0, "truth {recorded} m, network {network} m");
 
