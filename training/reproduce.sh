@@ -29,8 +29,8 @@
 # validation runs. ONLY="hacf" (or "heading", "hacf heading" the default) picks the trainings.
 # TRAIN_RUNS / VAL_RUNS / EVAL_RUNS (320 / 16 / 12) and RUN_MINUTES (a length for every run;
 # default: the simulator's) size the data, JOBS the simulator's parallel runs (default: every
-# core), STEPS the steps per epoch (2000). NOT RUN ON A GPU YET: the GPU path is the CPU path with --device cuda; no session with
-# a GPU has timed it (the tests run it tiny on the CPU).
+# core), STEPS the steps per epoch (2000). NOT RUN ON A GPU YET: the GPU path is the CPU path
+# with --device cuda; no session with a GPU has timed it (the tests run it tiny on the CPU).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -117,8 +117,11 @@ if step train; then
     esac
     pids+=($!)
   done
-  wait "${pids[@]}"
+  # each training's own status: a failed one stops the script after the logs' ends are shown
+  failed=0
+  for pid in "${pids[@]}"; do wait "$pid" || failed=1; done
   for name in $ONLY; do tail -n 3 "$DATA/train-$name.log"; done
+  [ "$failed" = 0 ]
   if [ "${RIO:-0}" = 1 ]; then
     train rio "${MINUTES_RIO:-105}" "${EPOCHS_RIO:-}" --norm group --equivariance-weight 1 \
       > "$DATA/train-rio.log" 2>&1
