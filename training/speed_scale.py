@@ -101,8 +101,10 @@ def _low_pass(s: np.ndarray, tau_s: float, fs: float) -> np.ndarray:
 
 
 def rests(s: np.ndarray, fs: float) -> list[tuple[int, int]]:
-    """Rest periods [start, end) in samples, by VQF's rule with the stage's thresholds; start
-    is where the stillness began (VQF reports rest `REST_MIN_S` later)."""
+    """Rest periods [start, end) in samples, by an approximation of VQF's rest rule with the
+    stage's thresholds (first-order low-passes where VQF has second-order ones: the windows do
+    not carry the stage's own rest flag); start is where the stillness began (VQF reports rest
+    `REST_MIN_S` later)."""
     gyr = np.linalg.norm(_low_pass(s[3:6], REST_TAU_S, fs), axis=0)
     acc = np.linalg.norm(s[0:3] - _low_pass(s[0:3], REST_TAU_S, fs), axis=0)
     still = np.concatenate([[False], (gyr < REST_GYR_RAD_S) & (acc < REST_ACC_MPS2), [False]])
@@ -121,10 +123,18 @@ def window_velocities(s: np.ndarray, n: int, stride: int, window: int, fs: float
     return ((c[:, starts + window] - c[:, starts]) / window).T
 
 
-def pairs(acc_v: np.ndarray, still: np.ndarray, stretch: np.ndarray, max_lag: int,
-          min_dv: float) -> tuple[np.ndarray, np.ndarray]:
-    """The pairs of [`all_pairs`] whose accelerometer velocity change is at least `min_dv`."""
-    j1, j2 = all_pairs(still, stretch, max_lag)
+def all_pairs(still: np.ndarray, stretch: np.ndarray, max_lag: int) -> tuple[np.ndarray, np.ndarray]:
+    """Every window pair (j1 < j2 ≤ j1 + max_lag) of one stretch, both without rotation."""
+    j1s, j2s = [], []
+    for lag in range(1, max_lag + 1):
+        j1 = np.flatnonzero(still[:-lag] & still[lag:] & (stretch[:-lag] == stretch[lag:]))
+        j1s.append(j1)
+        j2s.append(j1 + lag)
+    return np.concatenate(j1s), np.concatenate(j2s)
+
+
+def changed(acc_v: np.ndarray, j1: np.ndarray, j2: np.ndarray, min_dv: float) -> tuple[np.ndarray, np.ndarray]:
+    """The pairs whose accelerometer velocity change is at least `min_dv`."""
     keep = np.linalg.norm(acc_v[j2] - acc_v[j1], axis=1) >= min_dv
     return j1[keep], j2[keep]
 
@@ -134,16 +144,6 @@ def scale_estimate(v: np.ndarray, acc_v: np.ndarray, j1: np.ndarray, j2: np.ndar
     if len(j1) == 0:
         return float("nan")
     return float(np.median(np.linalg.norm(v[j2] - v[j1], axis=1) / np.linalg.norm(acc_v[j2] - acc_v[j1], axis=1)))
-
-
-def all_pairs(still: np.ndarray, stretch: np.ndarray, max_lag: int) -> tuple[np.ndarray, np.ndarray]:
-    """Every window pair (j1 < j2 ≤ j1 + max_lag) of one stretch, both without rotation."""
-    j1s, j2s = [], []
-    for lag in range(1, max_lag + 1):
-        j1 = np.flatnonzero(still[:-lag] & still[lag:] & (stretch[:-lag] == stretch[lag:]))
-        j1s.append(j1)
-        j2s.append(j1 + lag)
-    return np.concatenate(j1s), np.concatenate(j2s)
 
 
 def deming_estimate(v: np.ndarray, acc_v: np.ndarray, j1: np.ndarray, j2: np.ndarray) -> float:
@@ -191,8 +191,8 @@ def measure_run(x: np.ndarray, y: np.ndarray, pred: np.ndarray, fs: float, max_l
     y = y.astype(np.float64)
     pred = pred.astype(np.float64)
     lags = max(1, int(round(max_lag_s * fs / stride)))
-    j1, j2 = pairs(acc_v, still, stretch, lags, min_dv)
     a1, a2 = all_pairs(still, stretch, lags)
+    j1, j2 = changed(acc_v, a1, a2, min_dv)
     rmse = lambda p: float(np.sqrt(np.mean(np.sum((p - y) ** 2, axis=1))))  # noqa: E731
     row = {
         "windows": n, "stride": stride, "stretches": len(breaks) + 1, "minutes": samples / fs / 60,

@@ -1,4 +1,5 @@
-//! Timestamps as text: decimal seconds (TUM files, CSV logs) to u64 nanoseconds.
+//! Timestamps as text: decimal seconds (TUM files, CSV logs) to u64 nanoseconds; and the
+//! sample of a time series nearest a time ([`nearest_index`]).
 //!
 //! Why here: the TUM reader (piggyback-eval) and the CSV IMU reader (the stage SDK) both read
 //! seconds columns, and a timestamp must come out the same, to the nanosecond, whichever file
@@ -69,9 +70,39 @@ pub fn parse_time_ns(s: &str, unit: TimeUnit) -> Option<u64> {
     })
 }
 
+/// The index of the element of `items` (sorted by `time`) nearest `t_ns`, if it is within
+/// `max_gap_ns` of it; of two equally near, the earlier.
+pub fn nearest_index<T>(
+    items: &[T],
+    t_ns: u64,
+    max_gap_ns: u64,
+    time: impl Fn(&T) -> u64,
+) -> Option<usize> {
+    let i = items.partition_point(|x| time(x) < t_ns);
+    [i.checked_sub(1), (i < items.len()).then_some(i)]
+        .into_iter()
+        .flatten()
+        .min_by_key(|&j| time(&items[j]).abs_diff(t_ns))
+        .filter(|&j| time(&items[j]).abs_diff(t_ns) <= max_gap_ns)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_nearest_sample_within_the_gap() {
+        let t = [100u64, 200, 300];
+        let at = |t_ns, gap| nearest_index(&t, t_ns, gap, |&x| x);
+        assert_eq!(at(140, 50), Some(0));
+        assert_eq!(at(160, 50), Some(1));
+        assert_eq!(at(150, 50), Some(0)); // a tie: the earlier
+        assert_eq!(at(300, 0), Some(2));
+        assert_eq!(at(351, 50), None);
+        assert_eq!(at(49, 50), None);
+        assert_eq!(at(50, 50), Some(0));
+        assert_eq!(nearest_index(&[] as &[u64], 5, 10, |&x| x), None);
+    }
 
     #[test]
     fn seconds_to_ns() {

@@ -140,7 +140,7 @@ def test_pairs_across_a_turn_do_not_count():
     x, y = _windows(s, vel)
     still = np.abs(x[:, 5, :]).max(axis=1) < math.radians(2.0)
     acc_v = speed_scale.window_velocities(speed_scale.stream(x, STRIDE), len(x), STRIDE, WINDOW, FS)
-    j1, j2 = speed_scale.pairs(acc_v, still, np.zeros(len(x), int), 10, 0.1)
+    j1, j2 = speed_scale.changed(acc_v, *speed_scale.all_pairs(still, np.zeros(len(x), int), 10), 0.1)
     assert len(j1) and still[j1].all() and still[j2].all() and (j2 > j1).all() and (j2 - j1 <= 10).all()
 
 

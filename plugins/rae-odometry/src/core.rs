@@ -11,8 +11,9 @@
 //! [`Estimate`] at the time of the newest sample:
 //!
 //! * velocity: the rotation-augmented ensemble on the window (`method = "rae"`, K = 1 is
-//!   RoNIN) or the constant-speed baseline (`method = "baseline"`, or no `model` configured),
-//!   with its covariance;
+//!   RoNIN), the constant-speed baseline (`method = "baseline"`, or no `model` configured) or
+//!   a velocity file's line for this time (`method = "recorded"`, [`crate::recorded`]), with
+//!   its covariance;
 //! * the Kalman filter predicts to that time and fuses the velocity, then the motion
 //!   constraints that are on (`[constraints]`: no side slip; zero velocity and zero yaw rate at
 //!   rest) and the heading prior's measurement (`[heading_prior]`);

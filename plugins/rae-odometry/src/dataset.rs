@@ -35,6 +35,7 @@ use piggyback_proto::geometry::{heading_of_axis, interpolate, rotate2};
 use piggyback_proto::names;
 use piggyback_proto::pb;
 use piggyback_proto::split::{Split, seed_split};
+use piggyback_proto::time::nearest_index;
 use piggyback_recording::{Reader, RecordingError, read_truth};
 use piggyback_sdk::input::{InputError, read_imu_at};
 use serde::{Deserialize, Serialize};
@@ -309,14 +310,8 @@ pub fn windows_of(path: &Path, config: &ExportConfig) -> Result<RunWindows, Data
         let true_yaw = if phone.is_empty() {
             Some(b.yaw)
         } else {
-            let i = phone.partition_point(|(t, _)| *t < h.t_ns);
-            [i.checked_sub(1), (i < phone.len()).then_some(i)]
-                .into_iter()
-                .flatten()
-                .map(|j| phone[j])
-                .min_by_key(|(t, _)| t.abs_diff(h.t_ns))
-                .filter(|(t, _)| t.abs_diff(h.t_ns) <= max_gap)
-                .and_then(|(_, q)| heading_of_axis(&q, &axis))
+            nearest_index(&phone, h.t_ns, max_gap, |(t, _)| *t)
+                .and_then(|j| heading_of_axis(&phone[j].1, &axis))
         };
         let Some(true_yaw) = true_yaw else { continue };
         since = 0;

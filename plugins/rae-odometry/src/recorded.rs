@@ -29,6 +29,7 @@
 use std::path::{Path, PathBuf};
 
 use nalgebra::{Matrix2, Vector2};
+use piggyback_proto::time::nearest_index;
 
 /// The header line, as it must be.
 pub const HEADER: &str = "t_ns,vx,vy,cov_xx,cov_xy,cov_yy";
@@ -204,13 +205,8 @@ impl RecordedVelocities {
     /// The velocity and covariance of the line nearest `t_ns`, if within half the file's median
     /// spacing.
     pub fn at(&self, t_ns: u64) -> Option<(Vector2<f64>, Matrix2<f64>)> {
-        let i = self.t_ns.partition_point(|&t| t < t_ns);
-        let j = [i.checked_sub(1), (i < self.t_ns.len()).then_some(i)]
-            .into_iter()
-            .flatten()
-            .min_by_key(|&j| self.t_ns[j].abs_diff(t_ns))?;
-        (self.t_ns[j].abs_diff(t_ns) <= self.tolerance_ns)
-            .then(|| (self.velocity[j], self.covariance[j]))
+        nearest_index(&self.t_ns, t_ns, self.tolerance_ns, |&t| t)
+            .map(|j| (self.velocity[j], self.covariance[j]))
     }
 }
 

@@ -258,15 +258,8 @@ pub fn ape_similarity(
     let pairs: Vec<(Pose, Pose)> = estimate
         .iter()
         .filter_map(|e| {
-            let i = truth.partition_point(|g| g.t_ns < e.t_ns);
-            let cands = [i.checked_sub(1), (i < truth.len()).then_some(i)];
-            cands
-                .into_iter()
-                .flatten()
-                .map(|j| truth[j])
-                .min_by_key(|g| g.t_ns.abs_diff(e.t_ns))
-                .filter(|g| g.t_ns.abs_diff(e.t_ns) <= max)
-                .map(|g| (*e, g))
+            piggyback_proto::time::nearest_index(truth, e.t_ns, max, |g| g.t_ns)
+                .map(|j| (*e, truth[j]))
         })
         .collect();
     let (rmse, _, _, _) = score_pairs(&pairs, "APE")?;
