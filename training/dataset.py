@@ -328,8 +328,7 @@ def load_split(manifest: Manifest, split: str, frame: str = "hacf") -> tuple[np.
 def write_dataset(root: str, runs: list[dict], window: int = 64, sample_rate_hz: float = 50) -> str:
     """Write a data set in the exporter's format (used by synth.py and the tests).
 
-    Each entry of `runs`: name, source, split, inputs [N,6,T], targets [N,2], yaw [N], and
-    optionally t_end_ns [N] (u64 ns).
+    Each entry of `runs`: name, source, split, inputs [N,6,T], targets [N,2], yaw [N].
     """
     os.makedirs(root, exist_ok=True)
     entries = []
@@ -343,16 +342,10 @@ def write_dataset(root: str, runs: list[dict], window: int = 64, sample_rate_hz:
         np.ascontiguousarray(x).tofile(os.path.join(root, f"{stem}.inputs.f32"))
         np.ascontiguousarray(y).tofile(os.path.join(root, f"{stem}.targets.f32"))
         np.ascontiguousarray(yaw).tofile(os.path.join(root, f"{stem}.yaw.f32"))
-        entry = {"name": r["name"], "source": r.get("source", "synthetic"),
-                 "split": r["split"], "windows": int(n),
-                 "inputs": f"{stem}.inputs.f32", "targets": f"{stem}.targets.f32",
-                 "yaw": f"{stem}.yaw.f32"}
-        if "t_end_ns" in r:
-            t = np.asarray(r["t_end_ns"], dtype="<u8")
-            assert t.shape == (n,)
-            t.tofile(os.path.join(root, f"{stem}.t_end_ns.u64"))
-            entry["t_end_ns"] = f"{stem}.t_end_ns.u64"
-        entries.append(entry)
+        entries.append({"name": r["name"], "source": r.get("source", "synthetic"),
+                        "split": r["split"], "windows": int(n),
+                        "inputs": f"{stem}.inputs.f32", "targets": f"{stem}.targets.f32",
+                        "yaw": f"{stem}.yaw.f32"})
     manifest = {"format": FORMAT, "version": VERSION, "window": window, "channels": CHANNELS,
                 "frame": "hacf", "sample_rate_hz": sample_rate_hz, "runs": entries}
     with open(os.path.join(root, MANIFEST), "w", encoding="utf-8") as f:
